@@ -1,0 +1,5 @@
+"""auvswarm.bus: the wire. The only package that imports zenoh or msgpack.
+
+Layers: ``messages`` (typed frozen values, pure Python) <- ``schema`` (bytes <-> messages,
+strict validation) <- ``keys`` (key expressions) <- ``session`` (Zenoh configuration).
+"""
