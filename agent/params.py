@@ -1,0 +1,64 @@
+"""Frozen parameter dataclasses of one AUV and its controller (Table 1 defaults).
+
+Field metadata drives validation in ``world.scenario``: ``min`` / ``max`` (inclusive
+unless ``min_exclusive`` / ``max_exclusive``), ``choices``, ``unit`` and ``doc``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+def _f(default, doc: str, unit: str = "", **limits):
+    return field(default=default, metadata={"doc": doc, "unit": unit, **limits})
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """One AUV's physical parameters (Sec. 2.2, 2.3.1, Table 1)."""
+
+    capability: float = _f(1.0, "mission capability E_i (Sec. 2.3.1)", "", min=0.0, min_exclusive=True)
+    r_sense_m: float = _f(600.0, "sensing radius r_i = R_s (Eq. 12)", "m", min=0.0, min_exclusive=True)
+    v_max_mps: float = _f(5.0, "maximum speed (Eq. 11)", "m/s", min=0.0, min_exclusive=True)
+    u_max_mps2: float = _f(1.5, "actuator limit per axis |u_x|, |u_y| (Table 1)", "m/s^2", min=0.0, min_exclusive=True)
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyParams:
+    """CBF-QP safety layer parameters (Eq. 39-50, Sec. 5)."""
+
+    d_safe_m: float = _f(50.0, "AUV-AUV centre distance and AUV-obstacle surface clearance", "m", min=0.0)
+    lambda1: float = _f(0.5, "inter-AUV ZCBF class-K gain (Eq. 41)", "1/s", min=0.0, min_exclusive=True)
+    lambda3: float = _f(0.5, "velocity ZCBF gain (Eq. 48)", "1/s", min=0.0, min_exclusive=True)
+    k1: float = _f(0.5, "obstacle HOCBF gain k1 (Eq. 46)", "1/s", min=0.0, min_exclusive=True)
+    k2: float = _f(0.5, "obstacle HOCBF gain k2 (Eq. 46)", "1/s", min=0.0, min_exclusive=True)
+    slack_penalty: float = _f(1.0e4, "slack penalty p (Eq. 50)", "", min=0.0, min_exclusive=True)
+    eps_hys_m: float = _f(0.5, "active-set release hysteresis beyond R_s (Sec. 3.2)", "m", min=0.0)
+    max_neighbour_rows: int = _f(16, "fixed QP size: inter-AUV rows", "", min=0)
+    max_obstacle_rows: int = _f(8, "fixed QP size: obstacle rows", "", min=0)
+
+
+CONTROLLER_KINDS = ("proposed", "lloyd", "apf", "cbf_only")
+
+
+@dataclass(frozen=True, slots=True)
+class AgentParams:
+    """Controller parameters shared by the swarm (Eq. 38, Remark 2, Sec. 5.3).
+
+    ``workload_unit_m2``: the controller measures workloads T_i in units of this many
+    m^2 of phi-weighted area. 929.79 m^2 makes the paper's steady state
+    R* = integral(phi) / (sum(E) * unit) = 908 (Fig. 3a) with the paper's phi and E.
+    """
+
+    controller: str = _f("proposed", "control law", "", choices=CONTROLLER_KINDS)
+    kp: float = _f(0.5, "proportional gain k_p (Eq. 38)", "", min=0.0)
+    kd: float = _f(1.0, "derivative gain k_d (Eq. 38)", "1/s", min=0.0)
+    workload_unit_m2: float = _f(929.79, "workload unit", "m^2", min=0.0, min_exclusive=True)
+    robust: bool = _f(False, "robust agent: staleness-aware neighbour model (issue 6)")
+    neighbour_timeout_s: float = _f(30.0, "robust agent drops neighbours silent this long", "s", min=0.0, min_exclusive=True)
+    eps_v_mps: float = _f(0.05, "deadlock test: speed below this (Remark 2)", "m/s", min=0.0)
+    eps_g: float = _f(1.0, "deadlock test: gradient norm above this (Remark 2)", "", min=0.0)
+    perturb_mps2: float = _f(0.2, "deadlock perturbation magnitude (Remark 2)", "m/s^2", min=0.0)
+    apf_gain: float = _f(2.0e5, "APF repulsion gain (Sec. 5.3 b)", "m^3/s^2", min=0.0)
+    apf_range_m: float = _f(150.0, "APF influence distance beyond d_safe", "m", min=0.0)
+    lloyd_kp: float = _f(0.5, "Lloyd / CBF-only PD gain to the centroid", "1/s^2", min=0.0)
