@@ -93,3 +93,55 @@ class Decision:
     u: Vec2
     packet: Packet | None = None
     diagnostics: Diagnostics = field(default_factory=Diagnostics)
+
+
+# --- lifecycle (DESIGN section 6; bus/SCHEMA.md "Lifecycle") -----------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Hello:
+    """Agent -> world: agent ``agent`` (OS process ``pid``, control law ``controller``)
+    is up. Sent after the agent declared its subscribers and its liveliness token."""
+
+    agent: int
+    pid: int
+    controller: str
+
+
+@dataclass(frozen=True, slots=True)
+class Start:
+    """World -> agents: run ``run`` starts; ``digest`` identifies the resolved scenario
+    (agents compare it with the ``config`` they hold); ``t0`` is the simulated time of
+    the first observation, s."""
+
+    run: str
+    digest: str
+    t0: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Stop:
+    """World -> agents: the run is over (``reason``: e.g. "done", "aborted"); exit."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    """World -> agents: the resolved scenario of run ``run`` as a nested map of
+    TOML-safe values (str keys; str, int, float, bool, arrays and tables as values),
+    so that a restarted agent can join a running run. ``digest`` as in ``Start``.
+
+    The decoder returns fresh ``dict`` / ``list`` objects; treat them as read-only."""
+
+    run: str
+    digest: str
+    scenario: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Bye:
+    """Agent -> world: agent ``agent`` leaves cleanly (``reason``: e.g. "stop", "signal")."""
+
+    agent: int
+    reason: str = ""

@@ -1,0 +1,424 @@
+"""Zenoh sessions and the Zenoh -> asyncio bridge (DESIGN section 6, ZENOH_NOTES).
+
+Layers, bottom up:
+
+* configuration: ``router_config`` (the world: router mode, listens), ``client_config``
+  (agents, tools: client mode, connect), both with multicast and gossip scouting off and a
+  short link lease (``lease_ms``, default 1000 ms) so that a frozen process is noticed
+  within about a second; ``free_port`` / ``loopback_endpoint`` for the launcher;
+* ``open_session``: a context manager, so sessions are always closed (an unclosed session
+  with callback subscribers hangs the interpreter at exit);
+* publishers with the QoS of their traffic: ``command_publisher`` (congestion control
+  BLOCK, priority REAL_TIME: commands, lockstep observations, lifecycle) and
+  ``state_publisher`` (DROP, DATA_HIGH: real-time state streams);
+* the bridge: ``subscribe`` (every sample, in order), ``subscribe_latest`` (latest value per
+  key), ``watch_liveliness``. Their Zenoh-thread callbacks only copy the bytes into a deque
+  (or dict) and schedule one wake-up with ``loop.call_soon_threadsafe``; the event loop
+  reads them with ``await sub.recv()`` or ``async for``.
+
+Order: a session's subscribers must be declared before its liveliness token, and a sender
+sends only after it has seen the receiver's token (a put sent before the remote
+subscription has propagated is lost).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import re
+import socket
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from typing import Any, NamedTuple
+
+import zenoh
+
+from bus.schema import encode
+
+__all__ = [
+    "DEFAULT_LEASE_MS",
+    "free_port",
+    "loopback_endpoint",
+    "check_endpoint",
+    "router_config",
+    "client_config",
+    "open_session",
+    "command_publisher",
+    "state_publisher",
+    "publish",
+    "Received",
+    "LivelinessEvent",
+    "SubscriptionClosed",
+    "Subscription",
+    "LatestSubscription",
+    "subscribe",
+    "subscribe_latest",
+    "watch_liveliness",
+    "declare_alive",
+    "ConfigServer",
+    "query_bytes",
+]
+
+DEFAULT_LEASE_MS = 1000
+_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/[^\s]+")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that was free a moment ago (bind to port 0, read, close).
+
+    Racy by nature: the launcher picks it and hands it to the world at once."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int) -> str:
+    """``"tcp/127.0.0.1:PORT"``; ``port`` in 1..65535."""
+    if type(port) is not int or not 0 < port < 65536:
+        raise ValueError(f"port: expected int in 1 .. 65535, found {port!r}")
+    return f"tcp/127.0.0.1:{port}"
+
+
+def check_endpoint(endpoint: object) -> str:
+    """Return ``endpoint`` if it looks like a Zenoh locator (``tcp/HOST:PORT``, ``udp/...``,
+    ``tls/...``, ``quic/...``, ``ws/...``, ``unixsock-stream/...``), else ``ValueError``."""
+    if not isinstance(endpoint, str) or _ENDPOINT_RE.fullmatch(endpoint) is None:
+        raise ValueError(f"endpoint: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447, "
+                         f"found {endpoint!r}")
+    return endpoint
+
+
+def _endpoints(name: str, endpoints: Sequence[str]) -> list[str]:
+    if isinstance(endpoints, str) or not endpoints:
+        raise ValueError(f"{name}: expected a non-empty sequence of endpoints, found {endpoints!r}")
+    return [check_endpoint(e) for e in endpoints]
+
+
+def _base(mode: str, lease_ms: int) -> zenoh.Config:
+    if type(lease_ms) is not int or lease_ms < 100:
+        raise ValueError(f"lease_ms: expected int >= 100, found {lease_ms!r}")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", f'"{mode}"')
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    cfg.insert_json5("scouting/delay", "0")  # else open() waits ~500 ms for scouting
+    cfg.insert_json5("transport/link/tx/lease", str(lease_ms))
+    return cfg
+
+
+def router_config(*, listen: Sequence[str], connect: Sequence[str] = (),
+                  lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+    """The world's session: router mode listening on ``listen`` (e.g.
+    ``[loopback_endpoint(port)]`` or ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally
+    also connecting to other routers; scouting off; link lease ``lease_ms``."""
+    cfg = _base("router", lease_ms)
+    cfg.insert_json5("listen/endpoints", _json_list(_endpoints("listen", listen)))
+    if connect:
+        cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
+    return cfg
+
+
+def client_config(*, connect: Sequence[str], lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+    """An agent's (or a tool's) session: client mode connecting to ``connect`` (the world's
+    endpoint, e.g. ``tcp/HOST:PORT``); scouting off; link lease ``lease_ms``."""
+    cfg = _base("client", lease_ms)
+    cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
+    return cfg
+
+
+def _json_list(items: list[str]) -> str:
+    return "[" + ", ".join('"' + i.replace("\\", "\\\\").replace('"', '\\"') + '"' for i in items) + "]"
+
+
+@contextlib.contextmanager
+def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session and always close it (``with open_session(cfg) as s:``).
+
+    A client whose router is not up yet fails at once (``zenoh.ZError``); ``retry_s`` > 0
+    retries every 50 ms for that long first. Close sessions before the event loop closes;
+    never ``fork`` while one is open."""
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            session = zenoh.open(config)
+            break
+        except zenoh.ZError:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.05)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# --- publishers -----------------------------------------------------------------------------
+
+
+def command_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Reliable control traffic (commands, lockstep observations, lifecycle): congestion
+    control BLOCK, priority REAL_TIME (one priority, so these keep their order)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     priority=zenoh.Priority.REAL_TIME)
+
+
+def state_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A state stream where only the latest value matters (real-time observations):
+    congestion control DROP, priority DATA_HIGH. Pair with ``subscribe_latest``."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                     priority=zenoh.Priority.DATA_HIGH)
+
+
+def publish(publisher: zenoh.Publisher, msg: Any) -> int:
+    """``publisher.put(bus.schema.encode(msg))``; returns the payload size in bytes."""
+    data = encode(msg)
+    publisher.put(data)
+    return len(data)
+
+
+# --- the asyncio bridge -----------------------------------------------------------------------
+
+
+class Received(NamedTuple):
+    """One sample handed to the event loop: its key expression and payload bytes."""
+
+    key: str
+    payload: bytes
+
+
+class LivelinessEvent(NamedTuple):
+    """A liveliness token appeared (``alive``) or disappeared (not ``alive``)."""
+
+    key: str
+    alive: bool
+
+
+class SubscriptionClosed(Exception):
+    """``recv()`` on a closed subscription whose queue is empty."""
+
+
+class _Bridge:
+    """Zenoh thread -> event loop hand-off: the callback stores, schedules at most one
+    pending wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
+
+    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None):
+        self.key_expr = key_expr
+        self._loop = loop or asyncio.get_running_loop()
+        self._event = asyncio.Event()
+        self._wake_pending = False
+        self._closed = False
+        self._zobj: Any = None
+
+    # Zenoh thread
+    def _schedule(self) -> None:
+        if not self._wake_pending:
+            self._wake_pending = True
+            try:
+                self._loop.call_soon_threadsafe(self._wake)
+            except RuntimeError:  # the loop is closed: nobody is listening any more
+                pass
+
+    # event loop
+    def _wake(self) -> None:
+        self._wake_pending = False
+        self._event.set()
+
+    def _has_items(self) -> bool:
+        raise NotImplementedError
+
+    def _pop(self) -> Any:
+        raise NotImplementedError
+
+    async def recv(self) -> Any:
+        """The next item; waits for one. Raises ``SubscriptionClosed`` once closed and
+        drained."""
+        while True:
+            if self._has_items():
+                return self._pop()
+            if self._closed:
+                raise SubscriptionClosed(self.key_expr)
+            self._event.clear()
+            await self._event.wait()
+
+    def try_recv(self) -> Any | None:
+        """The next item if one is queued, else ``None``."""
+        return self._pop() if self._has_items() else None
+
+    def __aiter__(self) -> "_Bridge":
+        return self
+
+    async def __anext__(self) -> Any:
+        try:
+            return await self.recv()
+        except SubscriptionClosed:
+            raise StopAsyncIteration from None
+
+    def close(self) -> None:
+        """Undeclare the Zenoh entity (if its session is still open); wake waiters."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._zobj is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._zobj.undeclare()
+        self._event.set()
+
+    def __enter__(self) -> "_Bridge":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Subscription(_Bridge):
+    """Every sample on ``key_expr``, in arrival order, as ``Received``. ``maxlen`` bounds
+    the queue (oldest dropped and counted in ``dropped``); ``None``: unbounded."""
+
+    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None = None,
+                 maxlen: int | None = None):
+        super().__init__(key_expr, loop)
+        self._q: collections.deque = collections.deque(maxlen=maxlen)
+        self._maxlen = maxlen
+        self.dropped = 0
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, schedule, return
+        q = self._q
+        if self._maxlen is not None and len(q) >= self._maxlen:
+            self.dropped += 1
+        q.append(Received(str(sample.key_expr), sample.payload.to_bytes()))
+        self._schedule()
+
+    def _has_items(self) -> bool:
+        return bool(self._q)
+
+    def _pop(self) -> Received:
+        return self._q.popleft()
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class LatestSubscription(_Bridge):
+    """Latest value per key on ``key_expr`` (state streams). ``recv()`` returns the next key
+    holding a value not yet received (keys in first-arrival order); values overwritten
+    before being received are counted in ``overwritten``. ``latest(key)`` peeks."""
+
+    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None = None):
+        super().__init__(key_expr, loop)
+        self._lock = threading.Lock()
+        self._pending: dict[str, bytes] = {}
+        self._latest: dict[str, bytes] = {}
+        self.overwritten = 0
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            if key in self._pending:
+                self.overwritten += 1
+            self._pending[key] = payload
+            self._latest[key] = payload
+        self._schedule()
+
+    def _has_items(self) -> bool:
+        return bool(self._pending)
+
+    def _pop(self) -> Received:
+        with self._lock:
+            key = next(iter(self._pending))
+            return Received(key, self._pending.pop(key))
+
+    def latest(self, key: str) -> bytes | None:
+        """The last payload seen on ``key`` (received or not), or ``None``."""
+        with self._lock:
+            return self._latest.get(key)
+
+
+class _LivelinessWatch(Subscription):
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
+        self._q.append(LivelinessEvent(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        self._schedule()
+
+
+def subscribe(session: zenoh.Session, key_expr: str, *, maxlen: int | None = None,
+              remote_only: bool = False,
+              loop: asyncio.AbstractEventLoop | None = None) -> Subscription:
+    """Subscribe to ``key_expr``; ``await sub.recv()`` -> ``Received(key, payload)``.
+
+    ``remote_only`` ignores this session's own puts. Call from the event loop (or pass
+    ``loop``). Close with ``sub.close()`` or ``with``."""
+    sub = Subscription(key_expr, loop, maxlen)
+    kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
+    sub._zobj = session.declare_subscriber(key_expr, sub._on_sample, **kw)
+    return sub
+
+
+def subscribe_latest(session: zenoh.Session, key_expr: str, *, remote_only: bool = False,
+                     loop: asyncio.AbstractEventLoop | None = None) -> LatestSubscription:
+    """Subscribe to ``key_expr`` keeping only the latest payload per key."""
+    sub = LatestSubscription(key_expr, loop)
+    kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
+    sub._zobj = session.declare_subscriber(key_expr, sub._on_sample, **kw)
+    return sub
+
+
+def watch_liveliness(session: zenoh.Session, key_expr: str, *, history: bool = True,
+                     loop: asyncio.AbstractEventLoop | None = None) -> Subscription:
+    """Liveliness tokens on ``key_expr`` (e.g. ``RunKeys(run).alive_all``) as
+    ``LivelinessEvent(key, alive)``; ``history`` also reports tokens already alive."""
+    sub = _LivelinessWatch(key_expr, loop)
+    sub._zobj = session.liveliness().declare_subscriber(key_expr, sub._on_sample, history=history)
+    return sub
+
+
+@contextlib.contextmanager
+def declare_alive(session: zenoh.Session, key: str) -> Iterator[zenoh.LivelinessToken]:
+    """Hold a liveliness token on ``key`` for the ``with`` block (declare it after the
+    subscribers). It also disappears when the session closes or the process dies."""
+    token = session.liveliness().declare_token(key)
+    try:
+        yield token
+    finally:
+        with contextlib.suppress(zenoh.ZError):
+            token.undeclare()
+
+
+class ConfigServer:
+    """Answer Zenoh queries on ``key`` with ``payload`` (the world serves the encoded
+    ``config`` message so a restarted agent can fetch it). Set ``.payload`` to update;
+    ``close()`` (or ``with``) undeclares."""
+
+    def __init__(self, session: zenoh.Session, key: str, payload: bytes):
+        self.key = key
+        self.payload = payload
+        self._q = session.declare_queryable(key, self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:  # Zenoh thread
+        query.reply(self.key, self.payload)
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._q.undeclare()
+
+    def __enter__(self) -> "ConfigServer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _query_blocking(session: zenoh.Session, key: str, timeout_s: float) -> bytes | None:
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+    return None
+
+
+async def query_bytes(session: zenoh.Session, key: str, *, timeout_s: float = 2.0) -> bytes | None:
+    """The first reply's payload to a query on ``key`` (``None``: no reply within
+    ``timeout_s``). The blocking get runs in a worker thread."""
+    return await asyncio.to_thread(_query_blocking, session, key, timeout_s)
+
+
