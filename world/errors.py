@@ -1,0 +1,27 @@
+"""Errors of the ``world`` package.
+
+Every message names the offending key (a dotted path from the scenario root, with
+``[i]`` for array entries), the expected and the found value:
+``faults.channel.dropout: expected a number in [0, 1], found 1.5``.
+"""
+
+from __future__ import annotations
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario: unknown key, wrong type, out-of-range value, NaN,
+    inconsistent lengths, or a malformed ``--set`` override.
+
+    Attributes: ``key`` (dotted key path or ``None``), ``source`` (file name or
+    ``None``; not part of the message so that messages are stable).
+    """
+
+    def __init__(self, message: str, *, key: str | None = None, source: str | None = None):
+        super().__init__(message)
+        self.key = key
+        self.source = source
+
+
+class RecordingError(RuntimeError):
+    """A run directory that cannot be written or read (e.g. a recording that already
+    exists, or a file that is not an auvswarm recording)."""

@@ -1,0 +1,241 @@
+"""Table 2 metrics from ground truth (Sec. 5.3, DESIGN section 4 "Metrics").
+
+Inputs are arrays over the whole run: times ``t`` (K,) in s, true positions ``p``
+(K, N, 2) in m, ratios R_i = T_i / E_i ``ratios`` (K, N) (Eq. 16, workload units),
+controller compute times ``compute_ms`` (K, N) in ms, and an optional ``alive``
+mask (K, N). Definitions:
+
+- **CCost** = population standard deviation (ddof = 0) of R_i across the live agents
+  at the last tick. **ccost_cv** = CCost / mean(R_i) there (the paper's 0.15 on
+  R = 908 is 1.65e-4).
+- **CTime** = the first recorded time t_k such that ccost_cv(t_j) <= 1e-2 for every
+  j >= k, i.e. the time after which the ratio spread stays within 1 % of the mean
+  for the rest of the run; ``None`` (N/A) if ccost_cv at the last tick is above the
+  threshold. Ticks where ccost_cv is undefined (mean R <= 0, NaN) count as above.
+- **MOD** = min over the run and all agents of the obstacle surface distance
+  ||p_i - p_o|| - r_o, clipped at 0 (an AUV inside an obstacle reports 0.00, as
+  Table 2 does); ``mod_signed_m`` keeps the signed value (negative = penetration).
+  ``None`` without obstacles.
+- **MAD** = min over the run of the inter-agent centre distance ||p_i - p_j||;
+  ``None`` for N < 2.
+- **Violations** = number of ticks at which any true distance is below its threshold
+  (strictly): some AUV-AUV centre distance < d_safe, or some AUV-obstacle surface
+  distance < d_safe. ``violations_auv`` and ``violations_obstacle`` count the two
+  kinds of tick separately (a tick may count in both; ``violations`` counts it once).
+- **Runtime** = mean controller compute time per agent per control step (ms), over
+  the (tick, agent) entries where the agent was alive and the value is finite.
+
+Distances count every body, dead or alive (a killed process's vehicle is still in
+the water); ratio statistics use live agents only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+__all__ = [
+    "Metrics", "compute_metrics", "ratio_spread", "ctime", "pair_distance_min",
+    "obstacle_distance", "OnlineMetrics", "CTIME_CV_THRESHOLD",
+]
+
+CTIME_CV_THRESHOLD = 1e-2
+_CHUNK = 1 << 21  # elements per chunk for the pairwise distances
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Table 2 row (see the module docstring for the definitions)."""
+
+    ccost: float | None
+    ccost_cv: float | None
+    ctime_s: float | None
+    mod_m: float | None
+    mod_signed_m: float | None
+    mad_m: float | None
+    violations: int
+    violations_auv: int
+    violations_obstacle: int
+    runtime_ms: float | None
+
+    def as_dict(self) -> dict:
+        """JSON-safe dict (None for undefined values)."""
+        return asdict(self)
+
+
+def _none_if_nan(x) -> float | None:
+    x = float(x)
+    return None if not math.isfinite(x) else x
+
+
+def ratio_spread(ratios: np.ndarray, alive: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Population std (ddof = 0) and coefficient of variation std/mean of R_i across
+    the live agents, per tick. ``ratios`` (K, N) or (N,); returns two arrays of shape
+    (K,) (or scalars for (N,)). cv is NaN where mean R <= 0 or no agent is alive."""
+    r = np.asarray(ratios, dtype=np.float64)
+    if alive is not None:
+        r = np.where(np.asarray(alive, dtype=bool), r, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        valid = np.isfinite(r)
+        cnt = valid.sum(axis=-1)
+        rz = np.where(valid, r, 0.0)
+        mean = rz.sum(axis=-1) / cnt
+        var = (np.where(valid, r - np.expand_dims(mean, -1), 0.0) ** 2).sum(axis=-1) / cnt
+        std = np.sqrt(var)
+        cv = np.where(mean > 0, std / np.where(mean > 0, mean, 1.0), np.nan)
+    return std, cv
+
+
+def ctime(t: np.ndarray, cv: np.ndarray, *, threshold: float = CTIME_CV_THRESHOLD) -> float | None:
+    """CTime: the first ``t[k]`` with ``cv[j] <= threshold`` for all j >= k; ``None`` if
+    ``cv[-1] > threshold`` (or NaN) or the run is empty."""
+    t = np.asarray(t, dtype=np.float64)
+    ok = np.asarray(cv, dtype=np.float64) <= threshold  # NaN -> False
+    if ok.size == 0 or not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    return float(t[0] if bad.size == 0 else t[bad[-1] + 1])
+
+
+def pair_distance_min(p: np.ndarray) -> np.ndarray:
+    """Minimum inter-agent centre distance per tick: p (K, N, 2) in m -> (K,) in m
+    (+inf for N < 2)."""
+    p = np.asarray(p, dtype=np.float64)
+    k, n = p.shape[0], p.shape[1]
+    if n < 2:
+        return np.full(k, np.inf)
+    i, j = np.triu_indices(n, 1)
+    out = np.empty(k)
+    step = max(1, _CHUNK // i.size)
+    for a in range(0, k, step):
+        d = p[a:a + step, i, :] - p[a:a + step, j, :]
+        out[a:a + step] = np.sqrt(np.min(np.einsum("kpc,kpc->kp", d, d), axis=1))
+    return out
+
+
+def obstacle_distance(p: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Distance of each agent to the nearest obstacle surface, min_o ||p_i - p_o|| - r_o
+    (signed: negative inside). p (K, N, 2), centers (M, 2), radii (M,) -> (K, N) in m
+    (+inf without obstacles). The curves of Fig. 6 and 8."""
+    p = np.asarray(p, dtype=np.float64)
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    out = np.full(p.shape[:-1], np.inf)
+    for m in range(c.shape[0]):  # M is small (a few obstacles)
+        d = np.hypot(p[..., 0] - c[m, 0], p[..., 1] - c[m, 1]) - r[m]
+        np.minimum(out, d, out=out)
+    return out
+
+
+def compute_metrics(*, t: np.ndarray, p: np.ndarray, ratios: np.ndarray,
+                    obstacle_centers: np.ndarray | None = None,
+                    obstacle_radii: np.ndarray | None = None,
+                    d_safe_m: float, compute_ms: np.ndarray | None = None,
+                    alive: np.ndarray | None = None,
+                    ctime_threshold: float = CTIME_CV_THRESHOLD) -> Metrics:
+    """Table 2 metrics of a run (definitions in the module docstring).
+
+    ``t`` (K,) s; ``p`` (K, N, 2) m; ``ratios`` (K, N); ``obstacle_centers`` (M, 2) m,
+    ``obstacle_radii`` (M,) m; ``d_safe_m`` the threshold (m); ``compute_ms`` (K, N)
+    ms; ``alive`` (K, N) bool.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    ratios = np.asarray(ratios, dtype=np.float64)
+    k, n = p.shape[0], p.shape[1]
+    if t.shape != (k,) or p.shape != (k, n, 2) or ratios.shape != (k, n):
+        raise ValueError(f"t, p, ratios: expected shapes (K,), (K, N, 2), (K, N), "
+                         f"found {t.shape}, {p.shape}, {ratios.shape}")
+    if k == 0:
+        raise ValueError("t: expected at least one tick, found 0")
+    alive_a = None if alive is None else np.asarray(alive, dtype=bool)
+    std, cv = ratio_spread(ratios, alive_a)
+    pair = pair_distance_min(p)
+    oc = np.zeros((0, 2)) if obstacle_centers is None else obstacle_centers
+    orad = np.zeros(0) if obstacle_radii is None else obstacle_radii
+    obs = obstacle_distance(p, oc, orad).min(axis=1) if n else np.full(k, np.inf)
+    bad_auv = pair < d_safe_m
+    bad_obs = obs < d_safe_m
+    runtime = None
+    if compute_ms is not None:
+        c = np.asarray(compute_ms, dtype=np.float64)
+        mask = np.isfinite(c) if alive_a is None else (np.isfinite(c) & alive_a)
+        runtime = float(c[mask].mean()) if mask.any() else None
+    mod_signed = float(obs.min())
+    return Metrics(
+        ccost=_none_if_nan(std[-1]),
+        ccost_cv=_none_if_nan(cv[-1]),
+        ctime_s=ctime(t, cv, threshold=ctime_threshold),
+        mod_m=None if not math.isfinite(mod_signed) else max(0.0, mod_signed),
+        mod_signed_m=_none_if_nan(mod_signed),
+        mad_m=_none_if_nan(pair.min()),
+        violations=int(np.count_nonzero(bad_auv | bad_obs)),
+        violations_auv=int(np.count_nonzero(bad_auv)),
+        violations_obstacle=int(np.count_nonzero(bad_obs)),
+        runtime_ms=runtime,
+    )
+
+
+class OnlineMetrics:
+    """The same metrics, accumulated one tick at a time (for the progress bar and
+    for long runs that should not keep arrays): ``update(...)`` per tick, the current
+    ratio spread in :attr:`cv`, and :meth:`result` equal to :func:`compute_metrics`
+    over the ticks seen."""
+
+    def __init__(self, *, obstacle_centers=None, obstacle_radii=None,
+                 d_safe_m: float, ctime_threshold: float = CTIME_CV_THRESHOLD):
+        self._c = np.asarray([] if obstacle_centers is None else obstacle_centers, dtype=np.float64).reshape(-1, 2)
+        self._r = np.asarray([] if obstacle_radii is None else obstacle_radii, dtype=np.float64).reshape(-1)
+        self._d = float(d_safe_m)
+        self._thr = float(ctime_threshold)
+        self._first_ok_t: float | None = None  # start of the current run of ok ticks
+        self.std = math.nan
+        self.cv = math.nan
+        self._pair = math.inf
+        self._obs = math.inf
+        self._v = self._va = self._vo = 0
+        self._rt_sum = 0.0
+        self._rt_n = 0
+        self.ticks = 0
+
+    def update(self, t: float, p: np.ndarray, ratios: np.ndarray, *,
+               compute_ms: np.ndarray | None = None, alive: np.ndarray | None = None) -> None:
+        """Add one tick: time ``t`` (s), positions (N, 2), ratios (N,), compute (N,) ms,
+        alive (N,) bool."""
+        p = np.asarray(p, dtype=np.float64)[None]
+        std, cv = ratio_spread(np.asarray(ratios, dtype=np.float64)[None],
+                               None if alive is None else np.asarray(alive, dtype=bool)[None])
+        self.std, self.cv = float(std[0]), float(cv[0])
+        if self.cv <= self._thr:
+            if self._first_ok_t is None:
+                self._first_ok_t = float(t)
+        else:
+            self._first_ok_t = None
+        pair = float(pair_distance_min(p)[0])
+        obs = float(obstacle_distance(p, self._c, self._r).min()) if p.shape[1] else math.inf
+        self._pair = min(self._pair, pair)
+        self._obs = min(self._obs, obs)
+        ba, bo = pair < self._d, obs < self._d
+        self._va += ba
+        self._vo += bo
+        self._v += ba or bo
+        if compute_ms is not None:
+            c = np.asarray(compute_ms, dtype=np.float64)
+            mask = np.isfinite(c) if alive is None else (np.isfinite(c) & np.asarray(alive, dtype=bool))
+            self._rt_sum += float(c[mask].sum())
+            self._rt_n += int(mask.sum())
+        self.ticks += 1
+
+    def result(self) -> Metrics:
+        """The metrics of the ticks seen so far."""
+        if self.ticks == 0:
+            raise ValueError("OnlineMetrics: expected at least one tick, found 0")
+        return Metrics(
+            ccost=_none_if_nan(self.std), ccost_cv=_none_if_nan(self.cv), ctime_s=self._first_ok_t,
+            mod_m=None if not math.isfinite(self._obs) else max(0.0, self._obs),
+            mod_signed_m=_none_if_nan(self._obs), mad_m=_none_if_nan(self._pair),
+            violations=int(self._v), violations_auv=int(self._va), violations_obstacle=int(self._vo),
+            runtime_ms=(self._rt_sum / self._rt_n) if self._rt_n else None,
+        )

@@ -1,0 +1,456 @@
+"""The run directory: resolved scenario, append-only recording, summary.
+
+Layout of a run directory::
+
+    scenario.toml       the resolved scenario (every key, defaults filled in)
+    recording.sqlite    append-only SQLite database (WAL mode), tables below
+    summary.json        the run's summary (metrics, engine, seed, trajectory hash)
+
+SQLite tables (one transaction per flush; the recorder commits at least every
+``flush_every_s`` simulated seconds, so a killed run keeps everything up to its
+last commit and the file stays readable by any SQLite client):
+
+- ``meta(key TEXT PRIMARY KEY, value TEXT)``: ``format`` = "auvswarm-recording",
+  ``version``, ``n_agents``, ``scenario_json``, ``scenario_sha256``, ``closed``
+  ("1" once :meth:`Recorder.close` ran) and free keys from :meth:`Recorder.set_meta`.
+- ``ticks(k INTEGER PRIMARY KEY, t REAL)``: tick index and simulated time (s).
+- ``agents(k, agent, x, y, vx, vy, ux, uy, alive, <Diagnostics fields>)``, primary
+  key (k, agent): true position (m), velocity (m/s), the applied command (m/s^2), and
+  the controller's :class:`bus.messages.Diagnostics` (``workload``, ``ratio``,
+  ``area_m2``, ``grad_norm``, ``slack``, ``h_min``, ``n_active``, ``qp_status``,
+  ``fallbacks``, ``perturbed``, ``compute_ms``, ``n_neighbours``); NULL diagnostics
+  when the agent gave none that tick (dead, frozen, late).
+- ``packets(kind TEXT, t REAL, sender INTEGER, receiver INTEGER, seq INTEGER,
+  reason TEXT, age REAL, t_deliver REAL)``: channel events (``send``, ``deliver``,
+  ``drop``, ``corrupt``, ...), in the order recorded.
+- ``events(t REAL, kind TEXT, agent INTEGER, detail TEXT)``: free-form run events
+  (agent died, restarted, fallback, ...).
+
+Floats are stored as SQLite REAL (IEEE float64, bit exact; NaN is stored as NULL
+and loads back as NaN).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import operator
+import os
+import sqlite3
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from bus.messages import Diagnostics
+from world.errors import RecordingError
+from world.scenario import dumps_toml
+
+__all__ = [
+    "Recorder", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
+    "DIAG_FIELDS", "PACKET_FIELDS", "RECORDING_FILE", "SCENARIO_FILE", "SUMMARY_FILE",
+]
+
+FORMAT = "auvswarm-recording"
+VERSION = 1
+RECORDING_FILE = "recording.sqlite"
+SCENARIO_FILE = "scenario.toml"
+SUMMARY_FILE = "summary.json"
+
+_SQL_TYPES = {float: "REAL", int: "INTEGER", bool: "INTEGER", str: "TEXT"}
+_DIAG_HINTS = typing.get_type_hints(Diagnostics)
+DIAG_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Diagnostics))
+STATE_FIELDS = ("x", "y", "vx", "vy", "ux", "uy")
+PACKET_FIELDS = ("kind", "t", "sender", "receiver", "seq", "reason", "age", "t_deliver")
+_PACKET_TYPES = {"kind": str, "t": float, "sender": int, "receiver": int, "seq": int,
+                 "reason": str, "age": float, "t_deliver": float}
+_DIAG_GET = operator.attrgetter(*DIAG_FIELDS)
+_DIAG_NONE = (None,) * len(DIAG_FIELDS)
+
+
+def _schema() -> list[str]:
+    diag_cols = ", ".join(f"{n} {_SQL_TYPES[_DIAG_HINTS[n]]}" for n in DIAG_FIELDS)
+    state_cols = ", ".join(f"{n} REAL" for n in STATE_FIELDS)
+    pkt_cols = ", ".join(f"{n} {_SQL_TYPES[_PACKET_TYPES[n]]}" for n in PACKET_FIELDS)
+    return [
+        "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)",
+        "CREATE TABLE ticks (k INTEGER PRIMARY KEY, t REAL NOT NULL)",
+        f"CREATE TABLE agents (k INTEGER NOT NULL, agent INTEGER NOT NULL, {state_cols}, "
+        f"alive INTEGER NOT NULL, {diag_cols}, PRIMARY KEY (k, agent)) WITHOUT ROWID",
+        f"CREATE TABLE packets ({pkt_cols})",
+        "CREATE TABLE events (t REAL, kind TEXT NOT NULL, agent INTEGER, detail TEXT)",
+    ]
+
+
+def _plain(x: Any) -> Any:
+    """numpy scalars -> Python; non-finite floats -> None (JSON null)."""
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _py(x: Any) -> Any:
+    """numpy scalars -> Python scalars (what sqlite3 can bind)."""
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def _json_safe(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _json_safe(dataclasses.asdict(x))
+    return _plain(x)
+
+
+class Recorder:
+    """Append-only writer of one run directory (see the module docstring).
+
+    ``Recorder(run_dir, scenario_dict, n_agents, *, flush_every_s=1.0,
+    overwrite=False)`` creates the directory, writes ``scenario.toml`` and opens
+    ``recording.sqlite``. Rows are buffered and written with ``executemany`` in one
+    transaction per :meth:`flush`; :meth:`record_tick` flushes by itself once
+    ``flush_every_s`` simulated seconds have passed since the last commit. Use as a
+    context manager (``close`` on exit, also on error).
+    """
+
+    def __init__(self, run_dir: str | Path, scenario_dict: dict, n_agents: int, *,
+                 flush_every_s: float = 1.0, overwrite: bool = False, record_packets: bool = True):
+        if not (isinstance(n_agents, int) and n_agents >= 1):
+            raise ValueError(f"n_agents: expected an integer >= 1, found {n_agents!r}")
+        if not (flush_every_s > 0):
+            raise ValueError(f"flush_every_s: expected a number > 0, found {flush_every_s!r}")
+        self.run_dir = Path(run_dir)
+        self.n_agents = n_agents
+        self.flush_every_s = float(flush_every_s)
+        self.record_packets = bool(record_packets)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        db = self.run_dir / RECORDING_FILE
+        if db.exists():
+            if not overwrite:
+                raise RecordingError(f"run_dir: expected a directory without a recording, "
+                                     f"found {RECORDING_FILE} in {self.run_dir}")
+            for suffix in ("", "-wal", "-shm"):
+                Path(str(db) + suffix).unlink(missing_ok=True)
+            (self.run_dir / SUMMARY_FILE).unlink(missing_ok=True)
+        scenario_json = json.dumps(scenario_dict, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        (self.run_dir / SCENARIO_FILE).write_text(
+            dumps_toml(scenario_dict, header="Resolved scenario of this run (all keys, defaults filled in)."),
+            encoding="utf-8")
+        self._con = sqlite3.connect(db, isolation_level=None)
+        self._con.execute("PRAGMA journal_mode=WAL")
+        self._con.execute("PRAGMA synchronous=NORMAL")
+        self._con.execute("BEGIN")
+        for stmt in _schema():
+            self._con.execute(stmt)
+        self._con.executemany("INSERT INTO meta VALUES (?, ?)", [
+            ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)),
+            ("scenario_json", scenario_json),
+            ("scenario_sha256", hashlib.sha256(scenario_json.encode()).hexdigest()),
+            ("closed", "0"),
+        ])
+        self._con.execute("COMMIT")
+        ncol = 2 + len(STATE_FIELDS) + 1 + len(DIAG_FIELDS)
+        self._agent_sql = f"INSERT INTO agents VALUES ({', '.join('?' * ncol)})"
+        self._packet_sql = f"INSERT INTO packets VALUES ({', '.join('?' * len(PACKET_FIELDS))})"
+        self._ticks: list[tuple[int, float]] = []
+        self._states: list[np.ndarray] = []
+        self._alive: list[np.ndarray] = []
+        self._diags: list[tuple] = []
+        self._packets: list[tuple] = []
+        self._events: list[tuple] = []
+        self._meta: list[tuple[str, str]] = []
+        self._last_commit_t: float | None = None
+        self._closed = False
+
+    # -- writing ---------------------------------------------------------------------
+
+    def record_tick(self, k: int, t: float, p: np.ndarray, v: np.ndarray, u: np.ndarray,
+                    diag_rows: Sequence[Diagnostics | dict | None] | None = None, *,
+                    alive: np.ndarray | Sequence[bool] | None = None) -> None:
+        """Buffer tick ``k`` at time ``t`` (s): true positions ``p`` (N, 2) m, velocities
+        ``v`` (N, 2) m/s, applied commands ``u`` (N, 2) m/s^2, one diagnostics row per
+        agent (a :class:`Diagnostics`, a mapping with its field names, or ``None``),
+        and ``alive`` (N,) (default: all alive). Flushes when due."""
+        self._check_open()
+        n = self.n_agents
+        state = np.concatenate([np.asarray(p, dtype=np.float64).reshape(n, 2),
+                                np.asarray(v, dtype=np.float64).reshape(n, 2),
+                                np.asarray(u, dtype=np.float64).reshape(n, 2)], axis=1)
+        self._ticks.append((int(k), float(t)))
+        self._states.append(state)
+        self._alive.append(np.ones(n, dtype=bool) if alive is None else np.asarray(alive, dtype=bool).reshape(n))
+        if diag_rows is None:
+            self._diags.extend([_DIAG_NONE] * n)
+        else:
+            if len(diag_rows) != n:
+                raise ValueError(f"diag_rows: expected {n} rows, found {len(diag_rows)}")
+            for d in diag_rows:
+                if d is None:
+                    self._diags.append(_DIAG_NONE)
+                elif isinstance(d, dict):
+                    self._diags.append(tuple(d.get(name) for name in DIAG_FIELDS))
+                else:
+                    self._diags.append(_DIAG_GET(d))
+        if self._last_commit_t is None:
+            self._last_commit_t = float(t)
+        if float(t) - self._last_commit_t >= self.flush_every_s - 1e-9 or len(self._diags) >= 200_000:
+            self.flush()
+            self._last_commit_t = float(t)
+
+    def record_packet_events(self, events: Iterable[Any]) -> None:
+        """Buffer channel events: objects or mappings with (a subset of) the fields
+        ``kind, t, sender, receiver, seq, reason, age, t_deliver`` (missing -> NULL).
+        No-op when the recorder was created with ``record_packets=False``."""
+        self._check_open()
+        if not self.record_packets:
+            return
+        for e in events:
+            if isinstance(e, dict):
+                row = tuple(_py(e.get(name)) for name in PACKET_FIELDS)
+            else:
+                row = tuple(_py(getattr(e, name, None)) for name in PACKET_FIELDS)
+            self._packets.append(row)
+
+    def record_event(self, t: float, kind: str, agent: int | None = None, detail: Any = None) -> None:
+        """Buffer a free-form run event at time ``t`` (s); ``detail`` is stored as text
+        (JSON for anything but a string)."""
+        self._check_open()
+        if detail is not None and not isinstance(detail, str):
+            detail = json.dumps(_json_safe(detail), sort_keys=True)
+        self._events.append((float(t), str(kind), None if agent is None else int(agent), detail))
+
+    def set_meta(self, key: str, value: Any) -> None:
+        """Set a ``meta`` entry (written at the next flush; JSON for non-strings)."""
+        self._check_open()
+        self._meta.append((str(key), value if isinstance(value, str) else json.dumps(_json_safe(value))))
+
+    def flush(self) -> None:
+        """Write all buffered rows in one transaction and commit."""
+        self._check_open()
+        con = self._con
+        con.execute("BEGIN")
+        try:
+            if self._ticks:
+                n = self.n_agents
+                ks = np.repeat(np.asarray([k for k, _ in self._ticks], dtype=np.int64), n)
+                agent = np.tile(np.arange(n, dtype=np.int64), len(self._ticks))
+                state = np.concatenate(self._states, axis=0).tolist()
+                alive = np.concatenate(self._alive).astype(np.int64).tolist()
+                rows = [(kk, a, *s, al, *d) for kk, a, s, al, d in
+                        zip(ks.tolist(), agent.tolist(), state, alive, self._diags)]
+                con.executemany("INSERT INTO ticks VALUES (?, ?)", self._ticks)
+                try:
+                    con.executemany(self._agent_sql, rows)
+                except (sqlite3.InterfaceError, sqlite3.ProgrammingError):
+                    # numpy scalars in diagnostics: convert (slow path) and retry
+                    con.executemany(self._agent_sql, [tuple(_py(x) for x in r) for r in rows])
+            if self._packets:
+                con.executemany(self._packet_sql, self._packets)
+            if self._events:
+                con.executemany("INSERT INTO events VALUES (?, ?, ?, ?)", self._events)
+            if self._meta:
+                con.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", self._meta)
+            con.execute("COMMIT")
+        except BaseException:
+            con.execute("ROLLBACK")
+            raise
+        self._ticks, self._states, self._alive, self._diags = [], [], [], []
+        self._packets, self._events, self._meta = [], [], []
+
+    def close(self) -> None:
+        """Flush, mark the recording closed and close the database (idempotent)."""
+        if self._closed:
+            return
+        self._meta.append(("closed", "1"))
+        try:
+            self.flush()
+            self._con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        finally:
+            self._con.close()
+            self._closed = True
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RecordingError(f"recorder: expected an open recording, found it closed ({self.run_dir})")
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------- reading
+
+@dataclass(frozen=True)
+class Run:
+    """A loaded recording. Arrays: ``k`` (K,), ``t`` (K,) s, ``p``/``v``/``u``
+    (K, N, 2), ``alive`` (K, N) bool; ``diag[name]`` (K, N) per Diagnostics field
+    (also as attributes: ``run.ratio``), missing values NaN (float), -1 (int), False
+    (bool), "" (str); ``packets`` and ``events`` structured arrays; ``closed`` False
+    for a recording whose writer never closed it (killed run)."""
+
+    run_dir: Path
+    meta: dict
+    scenario: dict
+    summary: dict | None
+    k: np.ndarray
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    alive: np.ndarray
+    diag: dict
+    packets: np.ndarray
+    events: np.ndarray
+    closed: bool
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.meta["n_agents"])
+
+    @property
+    def n_ticks(self) -> int:
+        return int(self.k.shape[0])
+
+    def __getattr__(self, name: str):
+        diag = object.__getattribute__(self, "diag")
+        if name in diag:
+            return diag[name]
+        raise AttributeError(f"Run has no attribute {name!r}")
+
+
+def _structured(rows: list[tuple], names: Sequence[str], kinds: dict[str, type]) -> np.ndarray:
+    dtype = []
+    cols = list(zip(*rows)) if rows else [()] * len(names)
+    for name, col in zip(names, cols):
+        kind = kinds[name]
+        if kind is str:
+            width = max([len(c) for c in col if c is not None] + [1])
+            dtype.append((name, f"U{width}"))
+        elif kind is float:
+            dtype.append((name, "f8"))
+        else:
+            dtype.append((name, "i8"))
+    out = np.empty(len(rows), dtype=dtype)
+    for (name, _), col in zip(dtype, cols):
+        kind = kinds[name]
+        if kind is str:
+            out[name] = ["" if c is None else c for c in col]
+        elif kind is float:
+            out[name] = np.array(col, dtype=np.float64) if rows else []
+        else:
+            out[name] = [-1 if c is None else c for c in col]
+    return out
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """Load a run directory (also one whose writer was killed: everything up to the
+    last commit)."""
+    run_dir = Path(run_dir)
+    db = run_dir / RECORDING_FILE
+    if not db.exists():
+        raise RecordingError(f"run_dir: expected a directory with {RECORDING_FILE}, found none in {run_dir}")
+    con = sqlite3.connect(db)
+    try:
+        try:
+            meta = dict(con.execute("SELECT key, value FROM meta").fetchall())
+        except sqlite3.DatabaseError as exc:
+            raise RecordingError(f"{db}: expected an auvswarm recording, found {exc}") from exc
+        if meta.get("format") != FORMAT:
+            raise RecordingError(f"{db}: expected format {FORMAT!r}, found {meta.get('format')!r}")
+        n = int(meta["n_agents"])
+        con.execute("BEGIN")  # one snapshot for all tables
+        ticks = con.execute("SELECT k, t FROM ticks ORDER BY k").fetchall()
+        k = np.array([r[0] for r in ticks], dtype=np.int64)
+        t = np.array([r[1] for r in ticks], dtype=np.float64)
+        K = k.size
+        num_diag = [f for f in DIAG_FIELDS if _DIAG_HINTS[f] is not str]
+        str_diag = [f for f in DIAG_FIELDS if _DIAG_HINTS[f] is str]
+        cols = ["k", "agent", *STATE_FIELDS, "alive", *num_diag]
+        rows = con.execute(f"SELECT {', '.join(cols)} FROM agents ORDER BY k, agent").fetchall()
+        srows = con.execute(f"SELECT {', '.join(str_diag)} FROM agents ORDER BY k, agent").fetchall() \
+            if str_diag else []
+        packets = con.execute(f"SELECT {', '.join(PACKET_FIELDS)} FROM packets ORDER BY rowid").fetchall()
+        events = con.execute("SELECT t, kind, agent, detail FROM events ORDER BY rowid").fetchall()
+        con.execute("COMMIT")
+    finally:
+        con.close()
+    mat = np.array(rows, dtype=np.float64).reshape(len(rows), len(cols))
+    ki = np.searchsorted(k, mat[:, 0].astype(np.int64))
+    ai = mat[:, 1].astype(np.int64)
+
+    def grid(col: int, fill: float) -> np.ndarray:
+        g = np.full((K, n), fill, dtype=np.float64)
+        g[ki, ai] = mat[:, col]
+        return g
+
+    state = np.stack([grid(2 + j, np.nan) for j in range(len(STATE_FIELDS))], axis=-1)
+    alive = grid(2 + len(STATE_FIELDS), 0.0).astype(bool)
+    diag: dict[str, np.ndarray] = {}
+    base = 3 + len(STATE_FIELDS)
+    for j, name in enumerate(num_diag):
+        kind = _DIAG_HINTS[name]
+        g = grid(base + j, np.nan)
+        if kind is float:
+            diag[name] = g
+        elif kind is bool:
+            diag[name] = np.where(np.isnan(g), 0.0, g).astype(bool)
+        else:
+            diag[name] = np.where(np.isnan(g), -1, g).astype(np.int64)
+    for j, name in enumerate(str_diag):
+        g = np.full((K, n), "", dtype=object)
+        g[ki, ai] = ["" if r[j] is None else r[j] for r in srows]
+        diag[name] = g
+    summary = read_summary(run_dir)
+    return Run(
+        run_dir=run_dir, meta=meta, scenario=json.loads(meta["scenario_json"]), summary=summary,
+        k=k, t=t, p=state[..., 0:2].copy(), v=state[..., 2:4].copy(), u=state[..., 4:6].copy(),
+        alive=alive, diag=diag,
+        packets=_structured(packets, PACKET_FIELDS, _PACKET_TYPES),
+        events=_structured(events, ("t", "kind", "agent", "detail"),
+                           {"t": float, "kind": str, "agent": int, "detail": str}),
+        closed=meta.get("closed") == "1",
+    )
+
+
+# ----------------------------------------------------------------------------- hashes, summary
+
+def trajectory_sha256(p: np.ndarray, v: np.ndarray) -> str:
+    """SHA-256 (hex) of the true positions and velocities as little-endian float64 in
+    (tick, agent, x, y, vx, vy) order; ``p``, ``v`` of shape (K, N, 2). Used to compare
+    runs across engines."""
+    p = np.asarray(p, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    if p.shape != v.shape or p.ndim != 3 or p.shape[-1] != 2:
+        raise ValueError(f"p, v: expected equal shapes (K, N, 2), found {p.shape}, {v.shape}")
+    data = np.ascontiguousarray(np.concatenate([p, v], axis=-1), dtype="<f8")
+    return hashlib.sha256(data.tobytes()).hexdigest()
+
+
+def write_summary(run_dir: str | Path, summary: dict) -> Path:
+    """Write ``summary.json`` atomically (temp file + rename). numpy values become
+    Python values, non-finite floats become null."""
+    path = Path(run_dir) / SUMMARY_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(_json_safe(summary), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def read_summary(run_dir: str | Path) -> dict | None:
+    """``summary.json`` of a run directory, or ``None`` if it has none (yet)."""
+    path = Path(run_dir) / SUMMARY_FILE
+    if not path.exists():
+        return None
+    return json.loads(path.read_text(encoding="utf-8"))
