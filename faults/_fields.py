@@ -1,0 +1,64 @@
+"""Validation of frozen parameter dataclasses from their field metadata.
+
+The metadata convention is shared with ``agent.params`` / ``world.scenario``: ``min`` /
+``max`` (inclusive unless ``min_exclusive`` / ``max_exclusive``), ``choices``. Types are
+taken from the (string) annotations ``float``, ``int``, ``bool`` and ``str``; other
+annotations are checked by the owning module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from faults.errors import FaultConfigError
+
+_TYPE_NAMES = {"float": "a number", "int": "an integer", "bool": "a boolean", "str": "a string"}
+
+
+def _type_ok(annotation: str, value: object) -> bool:
+    if annotation == "bool":
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if annotation == "float":
+        return isinstance(value, (int, float))
+    if annotation == "int":
+        return isinstance(value, int)
+    if annotation == "str":
+        return isinstance(value, str)
+    return True
+
+
+def validate_fields(obj: object, path: str) -> None:
+    """Check every field of dataclass ``obj`` against its metadata.
+
+    Raises ``FaultConfigError`` naming ``<path>.<field>`` on the first violation.
+    Numbers must be finite.
+    """
+    for f in dataclasses.fields(obj):  # type: ignore[arg-type]
+        value = getattr(obj, f.name)
+        where = f"{path}.{f.name}"
+        annotation = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        if not _type_ok(annotation, value):
+            raise FaultConfigError(where, _TYPE_NAMES[annotation], value)
+        meta = f.metadata
+        if "choices" in meta and value not in meta["choices"]:
+            raise FaultConfigError(where, "one of " + ", ".join(repr(c) for c in meta["choices"]), value)
+        if annotation in ("float", "int"):
+            if not math.isfinite(value):
+                raise FaultConfigError(where, "a finite number", value)
+            if "min" in meta:
+                lo = meta["min"]
+                if meta.get("min_exclusive", False):
+                    if not value > lo:
+                        raise FaultConfigError(where, f"> {lo}", value)
+                elif not value >= lo:
+                    raise FaultConfigError(where, f">= {lo}", value)
+            if "max" in meta:
+                hi = meta["max"]
+                if meta.get("max_exclusive", False):
+                    if not value < hi:
+                        raise FaultConfigError(where, f"< {hi}", value)
+                elif not value <= hi:
+                    raise FaultConfigError(where, f"<= {hi}", value)
