@@ -582,10 +582,12 @@ def apply_override(mapping: dict, text: str) -> dict:
     for i, part in enumerate(parts[:-1]):
         if isinstance(node, list):
             idx = int(part)
-            if idx >= len(node):
+            if idx > len(node):
                 where = ".".join(parts[:i])
-                raise ScenarioError(f"{key}: expected an index in [0, {len(node) - 1}] of {where}, found {idx}",
-                                    key=key)
+                raise ScenarioError(f"{key}: expected an index in [0, {len(node)}] of {where} "
+                                    f"({len(node)} appends an entry), found {idx}", key=key)
+            if idx == len(node):
+                node.append({})
             node = node[idx]
             continue
         nxt = node.get(part)
@@ -599,7 +601,9 @@ def apply_override(mapping: dict, text: str) -> dict:
     if isinstance(node, list):
         idx = int(last)
         if idx > len(node):
-            raise ScenarioError(f"{key}: expected an index in [0, {len(node)}], found {idx}", key=key)
+            where = ".".join(parts[:-1])
+            raise ScenarioError(f"{key}: expected an index in [0, {len(node)}] of {where} "
+                                f"({len(node)} appends an entry), found {idx}", key=key)
         if idx == len(node):
             node.append(value)
         else:

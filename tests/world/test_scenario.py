@@ -1,0 +1,222 @@
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent.params import AgentParams, VehicleParams
+from world.errors import ScenarioError
+from world.scenario import (
+    Scenario, apply_override, digest, dumps_toml, initial_state, load_scenario, parse_scenario,
+    scenario_to_dict, seed_streams, vehicle_params,
+)
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+
+
+def err(mapping):
+    with pytest.raises(ScenarioError) as info:
+        parse_scenario(mapping)
+    return str(info.value)
+
+
+@pytest.mark.parametrize("mapping, message", [
+    ({"faults": {"channel": {"dropout": 1.5}}}, "faults.channel.dropout: expected a number in [0, 1], found 1.5"),
+    ({"faults": {"channel": {"dropot": 0.1}}}, "faults.channel.dropot: unknown key, did you mean 'dropout'?"),
+    ({"zzz": 1}, "zzz: unknown key, expected one of: name, description, seed, duration_s, dt_s, domain, "
+                 "density, partition, obstacles, swarm, agent, safety, faults, run"),
+    ({"seed": True}, "seed: expected an integer >= 0, found true"),
+    ({"seed": 1.0}, "seed: expected an integer >= 0, found 1.0"),
+    ({"seed": -1}, "seed: expected an integer >= 0, found -1"),
+    ({"duration_s": float("nan")}, "duration_s: expected a finite number > 0, found nan"),
+    ({"duration_s": float("inf")}, "duration_s: expected a finite number > 0, found inf"),
+    ({"dt_s": "0.1"}, "dt_s: expected a finite number > 0, found '0.1'"),
+    ({"agent": {"robust": 1}}, "agent.robust: expected a boolean, found 1"),
+    ({"agent": {"controller": "lloid"}}, "agent.controller: expected one of 'proposed', 'lloyd', 'apf', "
+                                         "'cbf_only', found 'lloid'"),
+    ({"domain": 3}, "domain: expected a table, found 3"),
+    ({"domain": {"bounds_m": [0, 0, 1]}}, "domain.bounds_m: expected a list of 4 finite numbers, found [0, 0, 1]"),
+    ({"domain": {"bounds_m": [0, 0, -1, 5]}}, "domain.bounds_m: expected x_min < x_max and y_min < y_max, "
+                                              "found [0.0, 0.0, -1.0, 5.0]"),
+    ({"obstacles": {"a": 1}}, "obstacles: expected a list of tables, found a table"),
+    ({"obstacles": [{"center_m": [1, 2], "radius_m": 0}]}, "obstacles[0].radius_m: expected a finite number > 0, found 0"),
+    ({"obstacles": [{"center_m": [9000, 2], "radius_m": 1}]},
+     "obstacles[0].center_m: expected a point inside the domain [0, 5000] x [0, 5000], found [9000.0, 2.0]"),
+    ({"density": {"centers_m": [[1, 2, 3]]}}, "density.centers_m[0]: expected a list of 2 finite numbers, found [1, 2, 3]"),
+    ({"density": {"weights": [1.0]}}, "density.weights: expected 3 values (one per density.centers_m entry), found 1"),
+    ({"swarm": {"capability": [1, 2]}}, "swarm.capability: expected 5 values (one per agent, swarm.n = 5), found 2"),
+    ({"swarm": {"r_sense_m": [600.0] * 4}}, "swarm.r_sense_m: expected a number or 5 values (one per agent, "
+                                            "swarm.n = 5), found 4"),
+    ({"swarm": {"r_sense_m": "x"}}, "swarm.r_sense_m: expected a finite number > 0 or a list of finite numbers > 0, "
+                                    "found 'x'"),
+    ({"swarm": {"r_sense_m": [1, 2, 3, 4, -5]}}, "swarm.r_sense_m[4]: expected a finite number > 0, found -5"),
+    ({"swarm": {"capability": [1, 2, 3, 4, 0]}}, "swarm.capability[4]: expected a finite number > 0, found 0"),
+    ({"swarm": {"positions_m": [[0, 0]] * 4}}, "swarm.positions_m: expected 5 positions (one per agent, "
+                                               "swarm.n = 5), found 4"),
+    ({"swarm": {"start_center_m": [100, 100]}}, "swarm.start_center_m: expected a start square (centre +- "
+     "swarm.start_half_width_m = 300) inside the domain [0, 5000] x [0, 5000], found [100.0, 100.0]"),
+    ({"partition": {"target_ratio": "aut"}}, "partition.target_ratio: expected 'auto' or a finite number >= 0, found 'aut'"),
+    ({"partition": {"target_ratio": -1}}, "partition.target_ratio: expected 'auto' or a finite number >= 0, found -1"),
+    ({"faults": {"process": [{"agent": 9}]}}, "faults.process[0].agent: expected an agent index in [0, 4], found 9"),
+    ({"faults": {"process": [{"action": "explode"}]}},
+     "faults.process[0].action: expected one of 'kill', 'freeze', 'thaw', 'restart', found 'explode'"),
+    ({"run": {"flush_every_s": 2.0}}, "run.flush_every_s: expected a number in (0, 1], found 2.0"),
+])
+def test_validation_messages(mapping, message):
+    assert err(mapping) == message
+
+
+def test_error_carries_key_and_source(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text("[faults.channel]\ndropout = 2\n")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(f)
+    assert info.value.key == "faults.channel.dropout"
+    assert info.value.source == str(f)
+    assert isinstance(info.value, ValueError)
+
+
+def test_invalid_toml_is_a_scenario_error(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("seed = = 3\n")
+    with pytest.raises(ScenarioError, match=r"^bad.toml: expected valid TOML, found a syntax error"):
+        load_scenario(f)
+
+
+def test_float_accepts_int_and_defaults_fill_in():
+    s = parse_scenario({"duration_s": 10, "agent": {"kp": 1}})
+    assert s.duration_s == 10.0 and isinstance(s.duration_s, float)
+    assert s.agent == dataclasses.replace(AgentParams(), kp=1.0)
+    assert s.n_ticks == 100
+
+
+def test_overrides():
+    m = apply_override({}, "faults.channel.dropout=0.25")
+    assert m == {"faults": {"channel": {"dropout": 0.25}}}
+    m = apply_override(m, "agent.controller=lloyd")  # bare string
+    m = apply_override(m, "swarm.r_sense_m=[500, 600, 700, 800, 900]")
+    m = apply_override(m, "partition.target_ratio=auto")
+    m = apply_override(m, "agent.robust=true")
+    s = parse_scenario(m)
+    assert s.faults.channel.dropout == 0.25 and s.agent.controller == "lloyd" and s.agent.robust is True
+    assert vehicle_params(s, 2).r_sense_m == 700.0
+    # array of tables: whole value, or one entry by index
+    m = apply_override({}, "obstacles=[{center_m = [100.0, 100.0], radius_m = 10.0}]")
+    m = apply_override(m, "obstacles.0.radius_m=20")
+    assert parse_scenario(m).obstacles[0].radius_m == 20.0
+    m = apply_override(m, "obstacles.1.center_m=[200, 200]")  # append
+    assert len(parse_scenario(m).obstacles) == 2
+
+
+def test_override_does_not_mutate_input():
+    base = {"faults": {"channel": {"dropout": 0.1}}}
+    apply_override(base, "faults.channel.dropout=0.2")
+    assert base == {"faults": {"channel": {"dropout": 0.1}}}
+
+
+@pytest.mark.parametrize("text, message", [
+    ("faults.chanel.dropout=0.1", "faults.chanel: unknown key, did you mean 'channel'?"),
+    ("faults.channel.dropot=0.1", "faults.channel.dropot: unknown key, did you mean 'dropout'?"),
+    ("dropout", "--set: expected KEY=VALUE, found 'dropout'"),
+    ("=3", "--set: expected KEY=VALUE with a dotted KEY, found '=3'"),
+    ("seed.x=1", "seed.x: unknown key, seed is not a table"),
+    ("obstacles.x=1", "obstacles.x: unknown key, expected an array index for obstacles"),
+    ("obstacles.3.radius_m=1", "obstacles.3.radius_m: expected an index in [0, 0] of obstacles (0 appends an entry), found 3"),
+])
+def test_bad_overrides(text, message):
+    with pytest.raises(ScenarioError) as info:
+        apply_override({}, text)
+    assert str(info.value) == message
+
+
+def test_override_value_is_validated(tmp_path):
+    with pytest.raises(ScenarioError, match=r"^faults\.channel\.dropout: expected a number in \[0, 1\], found 3$"):
+        load_scenario(SCENARIOS / "paper_obstacles.toml", ["faults.channel.dropout=3"])
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_scenarios_load_and_round_trip(path):
+    s = load_scenario(path)
+    d = scenario_to_dict(s)
+    assert parse_scenario(d) == s
+    assert parse_scenario(tomllib.loads(dumps_toml(d))) == s
+    assert digest(parse_scenario(d)) == digest(s)
+    p, v = initial_state(s)
+    assert p.shape == (5, 2) and not v.any()
+
+
+def test_paper_obstacles_matches_table1():
+    s = load_scenario(SCENARIOS / "paper_obstacles.toml")
+    assert [(o.center_m, o.radius_m) for o in s.obstacles] == [
+        ((2500.0, 3300.0), 300.0), ((1800.0, 1900.0), 250.0), ((3200.0, 1900.0), 250.0)]
+    assert s.swarm.capability == (1.0, 1.5, 2.0, 2.5, 3.0)
+    assert vehicle_params(s, 4) == VehicleParams(capability=3.0, r_sense_m=600.0, v_max_mps=5.0, u_max_mps2=1.5)
+    assert (s.duration_s, s.dt_s, s.safety.d_safe_m, s.partition.mode) == (1500.0, 0.1, 50.0, "full")
+    assert s.agent.kp == 0.5 and s.agent.kd == 1.0
+    assert load_scenario(SCENARIOS / "paper_obstacles_sensing.toml").partition.mode == "sensing"
+    assert load_scenario(SCENARIOS / "paper_free.toml").obstacles == ()
+
+
+def test_round_trip_with_optional_and_per_agent_fields():
+    s = parse_scenario({"swarm": {"n": 2, "capability": [1, 2], "positions_m": [[10, 10], [20, 20]],
+                                  "u_max_mps2": [1.0, 2.0]},
+                        "partition": {"target_ratio": 3},
+                        "faults": {"process": [{"t_s": 5, "agent": 1, "action": "freeze"}]}})
+    assert parse_scenario(scenario_to_dict(s)) == s
+    assert parse_scenario(tomllib.loads(dumps_toml(scenario_to_dict(s)))) == s
+    p, _ = initial_state(s)
+    np.testing.assert_array_equal(p, [[10, 10], [20, 20]])
+
+
+def test_start_positions_deterministic_and_clear():
+    s = load_scenario(SCENARIOS / "paper_obstacles.toml")
+    p1, _ = initial_state(s)
+    p2, _ = initial_state(s)
+    np.testing.assert_array_equal(p1, p2)
+    assert np.all(np.abs(p1 - 2500.0) <= 300.0)
+    d = np.hypot(*(p1[:, None, :] - p1[None, :, :]).transpose(2, 0, 1))
+    assert d[np.triu_indices(5, 1)].min() > s.safety.d_safe_m
+    p3, _ = initial_state(parse_scenario({**scenario_to_dict(s), "seed": 2}))
+    assert not np.array_equal(p1, p3)
+    # crowded start square: resampling keeps agents apart
+    tight = parse_scenario({"swarm": {"start_half_width_m": 60.0}, "safety": {"d_safe_m": 20.0}})
+    p, _ = initial_state(tight)
+    d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
+    assert d[np.triu_indices(5, 1)].min() > 20.0
+
+
+def test_impossible_start_is_an_error():
+    s = parse_scenario({"swarm": {"start_half_width_m": 10.0}})
+    with pytest.raises(ScenarioError, match=r"^swarm\.start_half_width_m: expected a start square with room"):
+        initial_state(s)
+
+
+def test_seed_streams_layout():
+    s = parse_scenario({"seed": 7})
+    st = seed_streams(s)
+    root = np.random.SeedSequence(7)
+    start, channel, process, agents = root.spawn(4)
+    assert st.start.spawn_key == start.spawn_key == (0,)
+    assert st.channel.spawn_key == (1,) and st.process.spawn_key == (2,)
+    assert [a.spawn_key for a in st.agents] == [(3, i) for i in range(5)]
+    assert np.random.default_rng(st.agents[2]).random() == np.random.default_rng(agents.spawn(5)[2]).random()
+
+
+def test_digest_changes_with_content():
+    a = parse_scenario({})
+    b = parse_scenario({"seed": 2})
+    assert digest(a) != digest(b) and digest(a) == digest(parse_scenario({}))
+    assert len(digest(a)) == 64
+
+
+def test_scenario_is_frozen():
+    s = parse_scenario({})
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.seed = 3  # type: ignore[misc]
+
+
+def test_direct_construction_checks_cross_fields():
+    with pytest.raises(ScenarioError, match=r"^swarm\.capability: expected 5 values"):
+        dataclasses.replace(parse_scenario({}), swarm=dataclasses.replace(parse_scenario({}).swarm, capability=(1.0,)))
