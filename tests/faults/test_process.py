@@ -1,0 +1,94 @@
+"""Tests of faults.process: validation, due(), and the state each action implies."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from faults.errors import FaultConfigError
+from faults.process import ProcessFault, ProcessSchedule, ProcessState
+
+F = ProcessFault
+DT = 0.1
+
+
+def test_due_returns_every_fault_exactly_once_over_a_tick_loop():
+    faults = [F(0.0, 1, "freeze"), F(0.3, 1, "thaw"), F(0.3, 2, "kill"), F(1.05, 2, "restart"), F(2.0, 0, "kill")]
+    sched = ProcessSchedule(faults, 3)
+    seen = []
+    t_prev = None
+    for k in range(31):
+        t = k * DT
+        for f in sched.due(t_prev, t):
+            seen.append((k, f))
+        t_prev = t
+    assert seen == [(0, faults[0]), (3, faults[1]), (3, faults[2]), (11, faults[3]), (20, faults[4])]
+
+
+def test_due_is_half_open_and_tolerates_float_rounding():
+    sched = ProcessSchedule([F(0.3, 0, "kill")], 1)
+    assert sched.due(0.1, 0.2) == []
+    assert sched.due(0.2, 3 * 0.1) == [sched.faults[0]]  # 3 * 0.1 = 0.30000000000000004
+    assert sched.due(0.1 + 0.2, 0.4) == []  # not returned twice
+
+
+def test_states_implied_by_the_actions():
+    sched = ProcessSchedule([F(1.0, 0, "freeze"), F(2.0, 0, "thaw"), F(3.0, 1, "kill"), F(4.0, 1, "restart"),
+                             F(5.0, 2, "freeze"), F(6.0, 2, "kill"), F(7.0, 0, "restart")], 3)
+    assert sched.state_at(0.0) == ProcessState.initial(3)
+    s = sched.state_at(1.5)
+    assert s.is_frozen(0) and not s.is_alive(0) and not s.is_dead(0)
+    assert sched.state_at(2.0).is_alive(0)
+    s = sched.state_at(3.0)
+    assert s.is_dead(1) and s.incarnation == (0, 0, 0)
+    s = sched.state_at(4.0)
+    assert s.is_alive(1) and s.incarnation == (0, 1, 0)  # a fresh process rejoins
+    assert sched.state_at(5.5).is_frozen(2) and sched.state_at(6.0).is_dead(2)
+    end = sched.state_at(math.inf)
+    assert end.status == ("alive", "alive", "dead") and end.incarnation == (1, 1, 0)
+
+
+def test_state_machine_replays_due_faults():
+    sched = ProcessSchedule([F(0.5, 0, "kill"), F(0.5, 0, "restart"), F(0.8, 1, "freeze")], 2)
+    state = ProcessState.initial(2)
+    t_prev = None
+    for k in range(10):
+        for f in sched.due(t_prev, k * DT):
+            state = state.apply(f)
+        assert state == sched.state_at(k * DT)
+        t_prev = k * DT
+
+
+@pytest.mark.parametrize("faults, message", [
+    ([F(2.0, 0, "kill"), F(1.0, 1, "kill")],
+     "faults.process[1].t_s: expected faults sorted by time (>= 2, the previous t_s), found 1.0"),
+    ([F(1.0, 5, "kill")], "faults.process[0].agent: expected an agent index in [0, 2], found 5"),
+    ([F(1.0, -1, "kill")], "faults.process[0].agent: expected >= 0, found -1"),
+    ([F(1.0, 0, "pause")],
+     "faults.process[0].action: expected one of 'kill', 'freeze', 'thaw', 'restart', found 'pause'"),
+    ([F(-1.0, 0, "kill")], "faults.process[0].t_s: expected >= 0.0, found -1.0"),
+    ([F(math.inf, 0, "kill")], "faults.process[0].t_s: expected a finite number, found inf"),
+    ([F(1.0, 0, "thaw")],
+     "faults.process[0].action: expected one of 'kill', 'freeze', 'restart' for agent 0, which is 'alive' "
+     "at t = 1 s, found 'thaw'"),
+    ([F(1.0, 0, "kill"), F(2.0, 0, "freeze")],
+     "faults.process[1].action: expected one of 'restart' for agent 0, which is 'dead' at t = 2 s, found 'freeze'"),
+    ([F(1.0, 0.5, "kill")], "faults.process[0].agent: expected an integer, found 0.5"),
+    ([(1.0, 0, "kill")], "faults.process[0]: expected a ProcessFault, found (1.0, 0, 'kill')"),
+])
+def test_validation_names_the_field_the_expected_and_the_found_value(faults, message):
+    with pytest.raises(FaultConfigError) as err:
+        ProcessSchedule(faults, 3)
+    assert str(err.value) == message
+    assert isinstance(err.value, ValueError)
+
+
+def test_invalid_transition_in_apply_raises():
+    with pytest.raises(ValueError, match=r"^agent 0: cannot thaw from status 'alive'$"):
+        ProcessState.initial(1).apply(F(0.0, 0, "thaw"))
+
+
+def test_custom_path_prefix():
+    with pytest.raises(FaultConfigError, match=r"^scenario.process\[0\].agent"):
+        ProcessSchedule([F(0.0, 9, "kill")], 2, path="scenario.process")
