@@ -1,21 +1,222 @@
-"""``auvswarm`` command line (placeholder until the engines land)."""
+"""``auvswarm``: the command line. Parsing builds a config and calls a function; the same
+functions are what the tests call.
+
+    auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
+                 [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
+    auvswarm table2 [--engine E] [--duration S] [--out DIR]
+    auvswarm plot RUN_DIR [RUN_DIR ...]
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from world.errors import ScenarioError
+
+DEFAULT_SCENARIO = "scenarios/paper_obstacles.toml"
+ENGINE_CHOICES = ("inproc", "lockstep", "realtime")
+CONTROLLERS = ("proposed", "lloyd", "apf", "cbf_only")
+
+# Table 2 of the paper (Exp. 3).
+PAPER_TABLE2 = {
+    "proposed": dict(ccost=0.15, ctime_s=702, mod_m=50.02, mad_m=170.45, violations=0, runtime_ms=0.71),
+    "lloyd": dict(ccost=396.41, ctime_s=None, mod_m=0.00, mad_m=170.45, violations=4252, runtime_ms=0.20),
+    "apf": dict(ccost=5.85, ctime_s=730, mod_m=0.00, mad_m=72.67, violations=6978, runtime_ms=0.21),
+    "cbf_only": dict(ccost=396.41, ctime_s=None, mod_m=50.01, mad_m=170.45, violations=0, runtime_ms=0.73),
+}
+METHOD_NAMES = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based", "cbf_only": "CBF-Only"}
+
+
+def _default_scenario() -> str:
+    """The default scenario, relative to the working directory, else to the checkout."""
+    here = Path(DEFAULT_SCENARIO)
+    if here.exists():
+        return str(here)
+    repo = Path(__file__).resolve().parent.parent / DEFAULT_SCENARIO
+    return str(repo)
+
+
+def load(scenario_path: str, *, overrides: list[str], controller: str | None = None,
+         seed: int | None = None, duration: float | None = None):
+    """Load a scenario with the CLI's overrides applied (``--controller`` etc. are
+    shorthands for ``--set agent.controller=...``)."""
+    from world.scenario import load_scenario
+
+    extra = list(overrides)
+    if controller is not None:
+        extra.append(f"agent.controller={json.dumps(controller)}")
+    if seed is not None:
+        extra.append(f"seed={int(seed)}")
+    if duration is not None:
+        extra.append(f"duration_s={float(duration)!r}")
+    return load_scenario(scenario_path, extra)
+
+
+def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
+        progress: bool | None = None, listen: str | None = None, overwrite: bool = False) -> dict:
+    """Run one scenario on ``engine``; write the run directory; return the summary."""
+    if engine == "inproc":
+        from world.engine import run_inproc
+
+        summary = run_inproc(scenario, out_dir, progress=progress, overwrite=overwrite)
+    elif engine in ("lockstep", "realtime"):
+        from world import zenoh_engine
+
+        summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
+                                   overwrite=overwrite)
+    else:
+        raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
+    if figures:
+        plot_dirs([out_dir])
+    return summary
+
+
+def plot_dirs(run_dirs: list[str | Path]) -> list[Path]:
+    """Figures of each run into RUN_DIR/figures/."""
+    from world import plots
+    from world.recording import load_run
+
+    out: list[Path] = []
+    for d in run_dirs:
+        out.extend(plots.plot_run(load_run(d), Path(d) / "figures"))
+    return out
+
+
+def _fmt(x, nd=2) -> str:
+    if x is None:
+        return "N/A"
+    if isinstance(x, int):
+        return str(x)
+    if abs(x) != 0 and (abs(x) < 1e-2 or abs(x) >= 1e5):
+        return f"{x:.3g}"
+    return f"{x:.{nd}f}"
+
+
+def format_summary(s: dict) -> str:
+    return (
+        f"{s['controller']} on {s['engine']}: ccost {_fmt(s['ccost'])} (cv {_fmt(s['ccost_cv'])}), "
+        f"ctime {_fmt(s['ctime_s'], 1)} s, MOD {_fmt(s['mod_m'])} m, MAD {_fmt(s['mad_m'])} m, "
+        f"violations {s['violations']}, runtime {_fmt(s['runtime_ms'], 3)} ms/step, "
+        f"wall {s['wall_s']:.1f} s (x{_fmt(s['realtime_factor'], 0)} real time)"
+    )
+
+
+def format_table2(summaries: dict[str, dict]) -> str:
+    """Our Table 2 beside the paper's."""
+    cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
+            ("MOD (m)", "mod_m", 2), ("MAD (m)", "mad_m", 2), ("Vio.", "violations", 0),
+            ("Runtime (ms)", "runtime_ms", 3)]
+    head = f"{'Method':<16}{'':<7}" + "".join(f"{c[0]:>13}" for c in cols)
+    lines = [head, "-" * len(head)]
+    for key, s in summaries.items():
+        ours = "".join(f"{_fmt(s.get(c[1]), c[2]):>13}" for c in cols)
+        paper = PAPER_TABLE2.get(key, {})
+        pcv = None
+        if key in PAPER_TABLE2 and paper.get("ccost") is not None:
+            pcv = {"proposed": 0.15 / 908}.get(key)
+        theirs = "".join(
+            f"{_fmt(pcv if c[1] == 'ccost_cv' else paper.get(c[1]), c[2]):>13}" for c in cols)
+        lines.append(f"{METHOD_NAMES.get(key, key):<16}{'ours':<7}{ours}")
+        lines.append(f"{'':<16}{'paper':<7}{theirs}")
+    return "\n".join(lines)
+
+
+def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
+           scenario_path: str | None = None, figures: bool = True, progress: bool | None = None,
+           overrides: list[str] = ()) -> dict[str, dict]:
+    """The four methods on Experiment 3; returns {method: summary}; writes
+    OUT/<method>/ run directories, OUT/table2.txt, OUT/table2.json and the comparison figures."""
+    out = Path(out_dir)
+    summaries: dict[str, dict] = {}
+    for method in CONTROLLERS:
+        sc = load(scenario_path or _default_scenario(), overrides=list(overrides), controller=method,
+                  duration=duration)
+        summaries[method] = run(sc, engine=engine, out_dir=out / method, figures=False, progress=progress,
+                                overwrite=True)
+    text = format_table2(summaries)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table2.txt").write_text(text + "\n", encoding="utf-8")
+    (out / "table2.json").write_text(json.dumps(summaries, indent=2) + "\n", encoding="utf-8")
+    if figures:
+        from world import plots
+        from world.recording import load_run
+
+        runs = {m: load_run(out / m) for m in CONTROLLERS}
+        plots.plot_comparison(runs, out / "figures")
+        for m in CONTROLLERS:
+            plots.plot_run(runs[m], out / m / "figures")
+    return summaries
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="auvswarm", description=__doc__)
-    parser.add_subparsers(dest="command")
-    return parser
+    p = argparse.ArgumentParser(prog="auvswarm", description="Heterogeneous AUV swarm coverage with CBF safety "
+                                "(Mao et al. 2026), one process per vehicle over Eclipse Zenoh.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run one scenario")
+    r.add_argument("scenario", nargs="?", default=None, help=f"scenario TOML (default {DEFAULT_SCENARIO})")
+    r.add_argument("--engine", choices=ENGINE_CHOICES, default="inproc")
+    r.add_argument("--controller", choices=CONTROLLERS, default=None)
+    r.add_argument("--seed", type=int, default=None)
+    r.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set faults.channel.dropout=0.3 (repeatable)")
+    r.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/<scenario>-<time>)")
+    r.add_argument("--no-figures", action="store_true", help="skip the figures")
+    r.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="Zenoh engines: the world's listen endpoint, e.g. tcp/0.0.0.0:7447")
+
+    t = sub.add_parser("table2", help="the four methods on Experiment 3, beside the paper's Table 2")
+    t.add_argument("--engine", choices=ENGINE_CHOICES, default="inproc")
+    t.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    t.add_argument("--scenario", default=None)
+    t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    t.add_argument("--out", default="runs/table2", metavar="DIR")
+    t.add_argument("--no-figures", action="store_true")
+
+    pl = sub.add_parser("plot", help="figures from recordings")
+    pl.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    parser.parse_args(argv)
-    parser.print_help()
-    return 0
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "run":
+            path = args.scenario or _default_scenario()
+            sc = load(path, overrides=args.overrides, controller=args.controller, seed=args.seed,
+                      duration=args.duration)
+            out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+            summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen)
+            print(format_summary(summary))
+            print(f"run directory: {out}")
+            return 0
+        if args.command == "table2":
+            sums = table2(engine=args.engine, out_dir=args.out, duration=args.duration,
+                          scenario_path=args.scenario, figures=not args.no_figures, overrides=args.overrides)
+            print(format_table2(sums))
+            print(f"written: {args.out}/table2.txt, {args.out}/figures/")
+            return 0
+        if args.command == "plot":
+            for f in plot_dirs(args.run_dirs):
+                print(f)
+            return 0
+        parser.print_help()
+        return 0
+    except ScenarioError as exc:
+        print(f"auvswarm: scenario error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError) as exc:
+        print(f"auvswarm: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("auvswarm: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,216 @@
+"""The four control laws of Sec. 5.3 behind one interface: ``step(observation) -> decision``.
+
+``proposed``  Eq. 38 nominal PD on the workload-consensus cost gradient (DESIGN §4), with the
+              deadlock perturbation of Remark 2, through the CBF-QP of Eq. 50.
+``lloyd``     PD to the phi-weighted centroid of the cell; actuator box and velocity ZCBF
+              only (no collision rows).
+``apf``       the proposed nominal plus repulsive potential fields from obstacles and
+              neighbours (no CBF); actuator box and velocity ZCBF only.
+``cbf_only``  Lloyd's nominal through the full safety QP (no workload consensus).
+
+A controller is a deterministic object: its state is the neighbour table (latest packet per
+sender), the QP's warm start and active sets, and its own ``numpy.random.Generator``. It reads
+no clock and does no I/O; the engine measures its compute time.
+
+Units: the controller measures workloads in units of ``AgentParams.workload_unit_m2``
+(T_i [unit] = T_i [m^2] / unit), so R_i = T_i / E_i is in the same unit and J (DESIGN §4) is
+``sum T_k^2 / E_k - 2 c sum T_k`` in unit^2. Its gradient in unit^2/m is the coverage core's
+boundary formula (R in units, F in m) divided by the unit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from agent import coverage
+from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
+from agent.safety import SafetyFilter
+from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
+
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable"]
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerConfig:
+    """Everything one agent knows a priori: its own vehicle, the swarm-wide controller and
+    safety parameters, and the stored map (domain, density, partition mode; Sec. 2.3.1)."""
+
+    agent_id: int
+    vehicle: VehicleParams
+    agent: AgentParams
+    safety: SafetyParams
+    density: coverage.GaussianMixture
+    domain: tuple[float, float, float, float]
+    mode: str = "full"
+    target_ratio: float = 0.0  # c, in workload units
+    workload_obstacles: tuple[Obstacle, ...] = ()  # obstacle interiors excluded from Q
+
+
+class NeighbourTable:
+    """Latest packet per sender, with the tick time it was received.
+
+    The paper's agent (``robust = false``) trusts the last packet as if it were current.
+    The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
+    ``p_j(t) = p_j + v_j (t - t_sent)``, and drops neighbours silent for longer than
+    ``neighbour_timeout_s``; ``age`` feeds the staleness margin of the barrier.
+    """
+
+    def __init__(self) -> None:
+        self._latest: dict[int, Packet] = {}
+
+    def update(self, inbox: tuple[Packet, ...], own_id: int) -> None:
+        for pkt in inbox:
+            if pkt.sender == own_id:
+                continue
+            old = self._latest.get(pkt.sender)
+            if old is None or (pkt.t_sent, pkt.seq) > (old.t_sent, old.seq):
+                self._latest[pkt.sender] = pkt
+
+    def forget(self, sender: int) -> None:
+        self._latest.pop(sender, None)
+
+    def packets(self) -> list[Packet]:
+        return [self._latest[s] for s in sorted(self._latest)]
+
+
+class Controller:
+    """One agent's control law; ``step(obs) -> Decision`` (pure apart from its own state)."""
+
+    def __init__(self, config: ControllerConfig, rng: np.random.Generator):
+        if config.agent.controller not in CONTROLLER_KINDS:
+            raise ValueError(
+                f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
+                f"found {config.agent.controller!r}"
+            )
+        self.config = config
+        self.kind = config.agent.controller
+        self._rng = rng
+        self._table = NeighbourTable()
+        self._filter = SafetyFilter(config.vehicle, config.safety)
+        self._seq = 0
+        self._unit = float(config.agent.workload_unit_m2)
+        self._excl = tuple((o.center, o.radius_m) for o in config.workload_obstacles)
+
+    # -- helpers ----------------------------------------------------------------------
+
+    def _neighbours(self, t: float) -> list[tuple[Packet, np.ndarray, float]]:
+        """(packet, believed position (m), age (s)) for each known neighbour."""
+        a = self.config.agent
+        out = []
+        for pkt in self._table.packets():
+            age = max(0.0, t - pkt.t_sent)
+            if a.robust:
+                if age > a.neighbour_timeout_s:
+                    self._table.forget(pkt.sender)
+                    continue
+                p = np.array(pkt.p) + np.array(pkt.v) * age
+            else:
+                p = np.array(pkt.p)
+            out.append((pkt, p, age))
+        return out
+
+    def _staleness_margin(self, pkt: Packet, age: float) -> float:
+        """Robust agent: bound on the error of the dead-reckoned neighbour position, 0.5
+        u_max tau^2 (CHANNEL_NOTES, "Staleness margin"), plus the neighbour's own one-step
+        bound; 0 for the paper's agent."""
+        if not self.config.agent.robust:
+            return 0.0
+        u_max = self.config.vehicle.u_max_mps2
+        return 0.5 * math.sqrt(2.0) * u_max * age * age
+
+    # -- the step ---------------------------------------------------------------------
+
+    def step(self, obs: Observation) -> Decision:
+        """Eq. 38 (+ Remark 2) and Eq. 50 for ``proposed``; see the module docstring."""
+        cfg = self.config
+        a = cfg.agent
+        veh = cfg.vehicle
+        self._table.update(obs.inbox, cfg.agent_id)
+        p = np.array(obs.p, dtype=float)
+        v = np.array(obs.v, dtype=float)
+        nbrs = self._neighbours(obs.t)
+        if nbrs:
+            nbr_p = np.array([q for _, q, _ in nbrs])
+            nbr_r = np.array([pk.r_sense_m for pk, _, _ in nbrs])
+            nbr_ratio = np.array([pk.ratio for pk, _, _ in nbrs])
+        else:
+            nbr_p = np.zeros((0, 2))
+            nbr_r = np.zeros(0)
+            nbr_ratio = np.zeros(0)
+        cell = coverage.local_cell(
+            p, veh.r_sense_m, nbr_p, nbr_r, cfg.density, cfg.domain, mode=cfg.mode,
+            obstacles=self._excl,
+        )
+        workload = cell.workload / self._unit
+        ratio = workload / veh.capability
+        perturbed = False
+        grad_norm = 0.0
+        if self.kind in ("proposed", "apf"):
+            grad = cell.gradient(ratio, nbr_ratio, cfg.target_ratio) / self._unit
+            grad_norm = float(math.hypot(grad[0], grad[1]))
+            u_nom = -a.kp * grad - a.kd * v
+            if (
+                self.kind == "proposed"
+                and float(np.hypot(v[0], v[1])) < a.eps_v_mps
+                and grad_norm > a.eps_g
+                and a.perturb_mps2 > 0.0
+            ):
+                theta = self._rng.uniform(0.0, 2.0 * math.pi)
+                u_nom = u_nom + a.perturb_mps2 * np.array([math.cos(theta), math.sin(theta)])
+                perturbed = True
+        else:
+            u_nom = a.lloyd_kp * (np.asarray(cell.centroid) - p) - a.kd * v
+
+        obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
+        if self.kind == "apf":
+            u_nom = u_nom + self._repulsion(p, nbrs, obs.obstacles)
+        if self.kind in ("proposed", "cbf_only"):
+            neighbours = [(pk.sender, q, pk.v) for pk, q, _ in nbrs]
+            res = self._filter.filter(u_nom, p, v, neighbours, obstacles)
+        else:
+            res = self._filter.filter(u_nom, p, v, (), ())
+        u = res.u
+
+        packet = Packet(
+            sender=cfg.agent_id, seq=self._seq, t_sent=float(obs.t),
+            p=(float(p[0]), float(p[1])), v=(float(v[0]), float(v[1])),
+            capability=float(veh.capability), r_sense_m=float(veh.r_sense_m),
+            workload=float(workload), ratio=float(ratio),
+        )
+        self._seq += 1
+        diag = Diagnostics(
+            workload=float(workload), ratio=float(ratio), area_m2=float(cell.area),
+            grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
+            n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
+            perturbed=perturbed, n_neighbours=len(nbrs),
+        )
+        return Decision(k=obs.k, agent=cfg.agent_id, u=(float(u[0]), float(u[1])),
+                        packet=packet, diagnostics=diag)
+
+    def _repulsion(self, p: np.ndarray, nbrs, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
+        """APF repulsion (Sec. 5.3 b), the classic Khatib field on the clearance rho:
+        u_rep = k (1/rho - 1/rho0) / rho^2 * n for rho < rho0, with rho the distance beyond
+        d_safe... measured from the threshold surface (rho = d - d_safe, floored at 1 m) and
+        rho0 = ``apf_range_m``."""
+        a = self.config.agent
+        d_safe = self.config.safety.d_safe_m
+        out = np.zeros(2)
+        sources = [(q, 0.0) for _, q, _ in nbrs] + [(np.array(o.center), o.radius_m) for o in obstacles]
+        for c, r in sources:
+            d_vec = p - c
+            d = float(math.hypot(d_vec[0], d_vec[1]))
+            if d < 1e-9:
+                continue
+            rho = max(d - r - d_safe, 1.0)
+            if rho < a.apf_range_m:
+                mag = a.apf_gain * (1.0 / rho - 1.0 / a.apf_range_m) / (rho * rho)
+                out += mag * d_vec / d
+        return out
+
+
+def make_controller(config: ControllerConfig, rng: np.random.Generator) -> Controller:
+    """The controller for ``config.agent.controller`` (one of CONTROLLER_KINDS)."""
+    return Controller(config, rng)

@@ -1,0 +1,194 @@
+"""The run loop shared by every engine, and the in-process engine.
+
+An engine is a way to get tick k's decisions from the agents: by function call
+(``InprocAgents``), or over Zenoh (``world.zenoh_engine``). The loop, the world, the
+recording and the summary are the same code for all of them, which is what makes
+``inproc`` and ``lockstep`` produce identical trajectories.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from agent.controllers import make_controller
+from bus.messages import Decision, Observation
+from world import metrics as metrics_mod
+from world.recording import Recorder, trajectory_sha256, write_summary
+from world.scenario import Scenario, scenario_to_dict, seed_streams, digest
+from world.sim import World, controller_config
+
+__all__ = ["AgentPool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
+
+
+class AgentPool(Protocol):
+    """Where decisions come from. ``exchange`` gets tick k's observations (``None`` for
+    agents that cannot observe) and returns the decisions that arrived for tick k."""
+
+    name: str
+
+    def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]: ...
+
+    def close(self) -> None: ...
+
+
+class InprocAgents:
+    """All controllers in this process, called in agent order; compute time measured
+    around each ``step`` (the controllers themselves read no clock)."""
+
+    name = "inproc"
+
+    def __init__(self, scenario: Scenario):
+        streams = seed_streams(scenario)
+        self._scenario = scenario
+        self._streams = streams
+        self._controllers = [self._make(i, 0) for i in range(scenario.swarm.n)]
+        self._incarnation = [0] * scenario.swarm.n
+
+    def _make(self, i: int, incarnation: int):
+        seq = self._streams.agents[i]
+        if incarnation:
+            seq = seq.spawn(incarnation)[-1]
+        return make_controller(controller_config(self._scenario, i), np.random.default_rng(seq))
+
+    def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]:
+        out: dict[int, Decision] = {}
+        for i, obs in enumerate(observations):
+            if obs is None:
+                continue
+            if world.incarnation[i] != self._incarnation[i]:
+                # restarted process: a fresh controller, as a new process would be
+                self._incarnation[i] = world.incarnation[i]
+                self._controllers[i] = self._make(i, world.incarnation[i])
+            t0 = time.perf_counter()
+            d = self._controllers[i].step(obs)
+            ms = (time.perf_counter() - t0) * 1e3
+            out[i] = dataclasses.replace(d, diagnostics=dataclasses.replace(d.diagnostics, compute_ms=ms))
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool | None):
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="tick", dynamic_ncols=True, file=sys.stderr, leave=True)
+
+
+def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
+             progress: bool | None = None, overwrite: bool = False) -> dict:
+    """Run ``scenario`` to its end with decisions from ``pool``; write the run directory
+    (resolved scenario, recording, summary.json) and return the summary."""
+    s = scenario
+    world = World(s)
+    n, K = world.n, world.n_ticks
+    P = np.empty((K, n, 2))
+    V = np.empty((K, n, 2))
+    R = np.full((K, n), np.nan)
+    A = np.full((K, n), np.nan)
+    C = np.full((K, n), np.nan)
+    S = np.zeros((K, n))
+    ALIVE = np.ones((K, n), dtype=bool)
+    T = np.arange(K) * world.dt
+    bar = _progress(K, progress)
+    online_cv = math.nan
+    wall0 = time.perf_counter()
+    packets = {"send": 0, "deliver": 0, "drop": 0}
+    ages: list[float] = []
+    with Recorder(out_dir, scenario_to_dict(s), n, flush_every_s=s.run.flush_every_s,
+                  overwrite=overwrite, record_packets=s.run.record_packets) as rec:
+        rec.set_meta("engine", pool.name)
+        rec.set_meta("controller", s.agent.controller)
+        try:
+            for k in range(K):
+                obs = world.observe()
+                decisions = pool.exchange(world, obs)
+                res = world.apply(decisions)
+                diags = [None if d is None else d.diagnostics for d in res.decisions]
+                rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
+                if res.events:
+                    rec.record_packet_events(res.events)
+                    for e in res.events:
+                        packets[e.kind] = packets.get(e.kind, 0) + 1
+                        if e.kind == "deliver":
+                            ages.append(e.age)
+                P[k], V[k], ALIVE[k] = res.p, res.v, res.alive
+                for i, d in enumerate(diags):
+                    if d is not None:
+                        R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
+                    elif k:
+                        R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
+                if bar is not None and (k % 50 == 0 or k == K - 1):
+                    live = R[k][ALIVE[k] & np.isfinite(R[k])]
+                    online_cv = float(live.std() / live.mean()) if live.size and live.mean() else math.nan
+                    el = time.perf_counter() - wall0
+                    bar.set_postfix_str(f"t={res.t:7.1f}s x{(res.t + world.dt) / max(el, 1e-9):5.0f} rt cv={online_cv:.2e}")
+                    bar.update(k + 1 - bar.n)
+            for t_ev, agent, action in world.process_events:
+                rec.record_event(t_ev, action, agent)
+        finally:
+            if bar is not None:
+                bar.close()
+            pool.close()
+        wall = time.perf_counter() - wall0
+        summary = summarise(s, pool.name, T, P, V, R, A, C, S, ALIVE, wall_s=wall,
+                            packets=packets, ages=np.array(ages), world=world)
+        rec.set_meta("summary", summary)
+    write_summary(out_dir, summary)
+    return summary
+
+
+def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
+              packets: dict, ages: np.ndarray, world: World) -> dict:
+    """summary.json (issue 4 item 5): Table 2 metrics plus run facts."""
+    oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
+    orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
+    m = metrics_mod.compute_metrics(t=T, p=P, ratios=R, obstacle_centers=oc, obstacle_radii=orad,
+                                    d_safe_m=s.safety.d_safe_m, compute_ms=C, alive=ALIVE)
+    sent = packets.get("send", 0)
+    delivered = packets.get("deliver", 0)
+    n = s.swarm.n
+    possible = sent * (n - 1)
+    out = {
+        "engine": engine,
+        "controller": s.agent.controller,
+        "scenario": s.name,
+        "scenario_digest": digest(s),
+        "seed": s.seed,
+        "duration_s": float(T[-1] + s.dt_s) if len(T) else 0.0,
+        "ticks": int(len(T)),
+        "n_agents": n,
+        **m.as_dict(),
+        "ratios_final": [None if not math.isfinite(x) else float(x) for x in R[-1]],
+        "areas_final": [None if not math.isfinite(x) else float(x) for x in A[-1]],
+        "slack_max": float(np.nanmax(S)) if S.size else 0.0,
+        "trajectory_sha256": trajectory_sha256(P, V),
+        "wall_s": wall_s,
+        "realtime_factor": (float(T[-1] + s.dt_s) / wall_s) if wall_s > 0 and len(T) else None,
+        "packets_sent": sent,
+        "packets_delivered": delivered,
+        "delivery_ratio": (delivered / possible) if possible else None,
+        "packet_age_mean_s": float(ages.mean()) if ages.size else None,
+        "packet_age_max_s": float(ages.max()) if ages.size else None,
+        "corrupt_rejected": world.rejected_corrupt,
+        "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
+        "process_events": [[t, a, act] for t, a, act in world.process_events],
+    }
+    return out
+
+
+def run_inproc(scenario: Scenario, out_dir: str | Path, *, progress: bool | None = None,
+               overwrite: bool = False) -> dict:
+    """The in-process engine: the fast path for tests and sweeps."""
+    return run_loop(scenario, InprocAgents(scenario), out_dir, progress=progress, overwrite=overwrite)

@@ -1,0 +1,236 @@
+"""The world: ground truth of one run and its transition (DESIGN §3).
+
+``World`` owns the true states, the acoustic channel, the process-fault schedule and the
+per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick k
+(t_k = k dt):
+
+1. ``observe()``: apply the process faults due in (t_{k-1}, t_k], release the channel's
+   copies with t_deliver <= t_k into the receivers' inboxes (corrupt copies are encoded,
+   corrupted and decoded: the decoder rejects them and the world counts them), and build
+   one ``Observation`` per live, responsive agent (own state, obstacles within sensing
+   range, inbox sorted by (t_deliver, sender, seq)).
+2. The engine gets a ``Decision`` from each agent (by function call or over Zenoh).
+3. ``apply(decisions)``: the actuator box |u_x|, |u_y| <= u_max (Table 1) is applied by the
+   world; an agent with no decision for tick k (dead, frozen, or late) gets the vehicle's
+   failsafe, maximum braking within the box (like a link-loss failsafe, CHANNEL_NOTES);
+   packets go to the channel with the true positions at t_k; the exact zero-order-hold
+   double integrator (Eq. 10) advances the truth to t_{k+1}.
+
+Same seed, same scenario, same decisions: same result, whatever the engine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent import coverage
+from agent.controllers import ControllerConfig
+from bus import schema
+from bus.messages import Decision, Observation, Obstacle, Packet
+from faults.channel import AcousticChannel, ChannelEvent
+from faults.process import ProcessSchedule
+from world import dynamics
+from world.scenario import Scenario, initial_state, seed_streams, vehicle_params
+
+__all__ = ["World", "TickResult", "controller_config", "density_of", "target_ratio_units"]
+
+
+def density_of(s: Scenario) -> coverage.GaussianMixture:
+    """The scenario's density phi (Sec. 5)."""
+    d = s.density
+    return coverage.GaussianMixture(np.array(d.centers_m, dtype=float), alpha=d.alpha, floor=d.floor,
+                                    weights=np.array(d.weights, dtype=float))
+
+
+def _obstacles(s: Scenario) -> tuple[Obstacle, ...]:
+    return tuple(Obstacle(center=(float(o.center_m[0]), float(o.center_m[1])), radius_m=float(o.radius_m))
+                 for o in s.obstacles)
+
+
+def target_ratio_units(s: Scenario) -> float:
+    """c in workload units: ``partition.target_ratio``, or for "auto" integral(phi over Q) /
+    (sum E * unit) (DESIGN §4: agents below the target are pulled toward dense arcs)."""
+    c = s.partition.target_ratio
+    if c != "auto":
+        return float(c)
+    mass = density_of(s).total_mass(tuple(s.domain.bounds_m))
+    return float(mass / (sum(s.swarm.capability) * s.agent.workload_unit_m2))
+
+
+def controller_config(s: Scenario, i: int) -> ControllerConfig:
+    """Agent ``i``'s a-priori knowledge: its vehicle, the swarm parameters, the stored map."""
+    return ControllerConfig(
+        agent_id=i,
+        vehicle=vehicle_params(s, i),
+        agent=s.agent,
+        safety=s.safety,
+        density=density_of(s),
+        domain=tuple(float(x) for x in s.domain.bounds_m),
+        mode=s.partition.mode,
+        target_ratio=target_ratio_units(s),
+        workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
+    )
+
+
+@dataclass
+class TickResult:
+    """What ``apply`` did at tick k: the state at t_k, the applied commands, and the
+    decisions (``None`` where the failsafe acted)."""
+
+    k: int
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    decisions: list[Decision | None]
+    alive: np.ndarray
+    events: list[ChannelEvent] = field(default_factory=list)
+
+
+class World:
+    """Ground truth and its transition for one scenario (module docstring)."""
+
+    def __init__(self, scenario: Scenario):
+        s = scenario
+        self.scenario = s
+        self.n = s.swarm.n
+        self.dt = float(s.dt_s)
+        self.n_ticks = int(round(s.duration_s / s.dt_s))
+        streams = seed_streams(s)
+        self.p, self.v = initial_state(s)
+        self.p = np.array(self.p, dtype=float)
+        self.v = np.array(self.v, dtype=float)
+        self.vehicles = [vehicle_params(s, i) for i in range(self.n)]
+        self.u_max = np.array([[vp.u_max_mps2] * 2 for vp in self.vehicles])
+        self.r_sense = np.array([vp.r_sense_m for vp in self.vehicles])
+        self.obstacles = _obstacles(s)
+        self._obs_c = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
+        self._obs_r = np.array([o.radius_m for o in self.obstacles], dtype=float)
+        self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
+                                       step_s=self.dt)
+        self.schedule = ProcessSchedule(s.faults.process, self.n)
+        self.status = ["alive"] * self.n
+        self.incarnation = [0] * self.n
+        self.k = 0
+        self._t_prev: float | None = None
+        self._inbox: list[list[tuple[float, int, int, Packet]]] = [[] for _ in range(self.n)]
+        self._pending_events: list[ChannelEvent] = []
+        self.rejected_corrupt = 0
+        self.process_events: list[tuple[float, int, str]] = []
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the current tick, s."""
+        return self.k * self.dt
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.n_ticks
+
+    def alive_mask(self) -> np.ndarray:
+        return np.array([st != "dead" for st in self.status])
+
+    # -- 1. observations ---------------------------------------------------------------
+
+    def _apply_process_faults(self, t: float) -> None:
+        for f in self.schedule.due(self._t_prev, t):
+            before = self.status[f.agent]
+            if f.action == "kill":
+                self.status[f.agent] = "dead"
+            elif f.action == "freeze":
+                if before == "alive":
+                    self.status[f.agent] = "frozen"
+            elif f.action == "thaw":
+                if before == "frozen":
+                    self.status[f.agent] = "alive"
+            elif f.action == "restart":
+                self.status[f.agent] = "alive"
+                self.incarnation[f.agent] += 1
+            self.channel.set_alive(f.agent, self.status[f.agent] != "dead")
+            self.process_events.append((t, f.agent, f.action))
+        self._t_prev = t
+
+    def mark(self, agent: int, status: str) -> None:
+        """Engines report what they saw of a real process: "alive", "frozen" or "dead"."""
+        if status not in ("alive", "frozen", "dead"):
+            raise ValueError(f"status: expected 'alive', 'frozen' or 'dead', found {status!r}")
+        if self.status[agent] != status:
+            self.process_events.append((self.t, agent, status))
+        self.status[agent] = status
+        self.channel.set_alive(agent, status != "dead")
+
+    def _deliver(self, t: float) -> None:
+        deliveries, events = self.channel.deliver(t)
+        self._pending_events.extend(events)
+        for d in deliveries:
+            pkt = d.packet
+            if d.corrupt:
+                data = d.corrupted(schema.encode(pkt))
+                try:
+                    pkt = schema.decode(data)
+                except schema.SchemaError:
+                    self.rejected_corrupt += 1
+                    continue
+                if not isinstance(pkt, Packet):
+                    self.rejected_corrupt += 1
+                    continue
+            self._inbox[d.receiver].append((d.t_deliver, d.sender, d.seq, pkt))
+
+    def observe(self) -> list[Observation | None]:
+        """Observations for tick k, ``None`` for agents that are dead or frozen."""
+        t = self.t
+        self._apply_process_faults(t)
+        self._deliver(t)
+        out: list[Observation | None] = []
+        for i in range(self.n):
+            box = self._inbox[i]
+            self._inbox[i] = []
+            if self.status[i] != "alive":
+                out.append(None)
+                continue
+            box.sort(key=lambda e: (e[0], e[1], e[2]))
+            obs_near: tuple[Obstacle, ...] = ()
+            if len(self.obstacles):
+                d = np.hypot(self._obs_c[:, 0] - self.p[i, 0], self._obs_c[:, 1] - self.p[i, 1]) - self._obs_r
+                obs_near = tuple(o for o, di in zip(self.obstacles, d) if di <= self.r_sense[i])
+            out.append(Observation(
+                k=self.k, t=t, agent=i,
+                p=(float(self.p[i, 0]), float(self.p[i, 1])),
+                v=(float(self.v[i, 0]), float(self.v[i, 1])),
+                obstacles=obs_near,
+                inbox=tuple(e[3] for e in box),
+            ))
+        return out
+
+    # -- 3. transition -------------------------------------------------------------------
+
+    def apply(self, decisions: dict[int, Decision]) -> TickResult:
+        """Apply the decisions of tick k, hand packets to the channel, advance to t_{k+1}."""
+        t = self.t
+        u = np.zeros((self.n, 2))
+        used: list[Decision | None] = [None] * self.n
+        for i in range(self.n):
+            d = decisions.get(i)
+            if d is not None and self.status[i] == "alive" and d.k == self.k:
+                u[i] = d.u
+                used[i] = d
+            else:
+                # failsafe: maximum braking within the box
+                u[i] = -self.v[i] / self.dt
+        u = dynamics.clip_box(u, self.u_max)
+        events = self._pending_events
+        self._pending_events = []
+        for i, d in enumerate(used):
+            if d is None or d.packet is None:
+                continue
+            if not self.channel.may_transmit(i, t):
+                continue
+            size = len(schema.encode(d.packet))
+            events.extend(self.channel.send(d.packet, size, t, self.p))
+        res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
+                         alive=self.alive_mask(), events=events)
+        self.p, self.v = dynamics.step(self.p, self.v, u, self.dt)
+        self.k += 1
+        return res
