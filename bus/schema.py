@@ -736,7 +736,15 @@ def _to_wire(f: Field, x: Any) -> Any:
     if k == "optional":
         return None if x is None else _struct_to_wire(STRUCTS[f.sub], x)
     if k == "list":
-        return tuple(_struct_to_wire(STRUCTS[f.sub], it) for it in x)
+        sub = STRUCTS[f.sub]
+        out = []
+        for i, it in enumerate(x):
+            try:
+                out.append(_struct_to_wire(sub, it))
+            except _Bad as e:
+                e.parts.append(f"[{i}]")
+                raise
+        return tuple(out)
     return x
 
 
@@ -785,7 +793,26 @@ def encode(msg: Any, *, validate: bool = True) -> bytes:
 
 # --- documentation ------------------------------------------------------------------------
 
-TABLE_HEADER = ("key", "field", "msgpack type", "unit", "range", "required", "meaning")
+TABLE_HEADER = ("key", "field", "msgpack type", "unit", "range", "required", "default", "meaning")
+
+
+def _default_text(s: Struct, f: Field) -> str:
+    if f.required:
+        return "-"
+    d = _default(s.cls, f.attr)
+    if type(d) is _Factory:
+        return "all defaults"
+    if d is None:
+        return "nil"
+    if d == ():
+        return "[]"
+    if type(d) is bool:
+        return "true" if d else "false"
+    if type(d) is float and d == math.inf:
+        return "+inf"
+    if type(d) is str:
+        return f'"{d}"'
+    return repr(d)
 
 
 def describe() -> dict[str, list[tuple[str, ...]]]:
@@ -796,7 +823,7 @@ def describe() -> dict[str, list[tuple[str, ...]]]:
         rows = []
         for f in s.fields:
             rows.append((f.key, f.attr, f.msgpack_type(), f.unit or "-", f.range_text(),
-                         "yes" if f.required else "no", f.doc))
+                         "yes" if f.required else "no", _default_text(s, f), f.doc))
         out[s.name] = rows
     return out
 

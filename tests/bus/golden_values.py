@@ -1,0 +1,56 @@
+"""The example value of each message type behind ``tests/bus/golden/<type>.{msgpack,json}``.
+
+Regenerate the files (only when the schema deliberately changes, with a version bump or a
+new optional field) with ``python -m tests.bus.make_golden``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from bus.messages import (
+    Bye, Config, Decision, Diagnostics, Hello, Observation, Obstacle, Packet, Start, Stop,
+)
+
+PACKET = Packet(sender=2, seq=41, t_sent=4.1, p=(2510.5, 2388.25), v=(1.5, -0.75),
+                capability=1.5, r_sense_m=600.0, workload=1362.0, ratio=908.0)
+
+GOLDEN = {
+    "packet": PACKET,
+    "obs": Observation(
+        k=42, t=4.2, agent=3, p=(2400.0, 2650.5), v=(-0.5, 1.25),
+        obstacles=(Obstacle(center=(2500.0, 3300.0), radius_m=300.0),),
+        inbox=(PACKET,
+               Packet(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0),
+                      capability=2.5, r_sense_m=600.0, workload=2270.0, ratio=908.0)),
+    ),
+    "cmd": Decision(
+        k=42, agent=3, u=(1.5, -0.25), packet=dataclasses.replace(PACKET, sender=3, seq=42),
+        diagnostics=Diagnostics(workload=1816.0, ratio=908.0, area_m2=2.5e6, grad_norm=0.125,
+                                slack=0.0, h_min=1234.5, n_active=2, qp_status="solved",
+                                fallbacks=0, perturbed=False, compute_ms=0.71, n_neighbours=4),
+    ),
+    "hello": Hello(agent=3, pid=4242, controller="proposed"),
+    "start": Start(run="exp3-seed0", digest="9f86d081884c7d65", t0=0.0),
+    "stop": Stop(reason="done"),
+    "config": Config(run="exp3-seed0", digest="9f86d081884c7d65", scenario={
+        "name": "paper_obstacles", "duration_s": 1500.0, "dt_s": 0.1, "n_agents": 5,
+        "partition": {"mode": "full"},
+        "agent": {"robust": False, "controller": "proposed"},
+        "vehicles": {"capability": [1.0, 1.5, 2.0, 2.5, 3.0]},
+        "obstacles": [{"center": [2500.0, 3300.0], "radius_m": 300.0}],
+    }),
+    "bye": Bye(agent=3, reason="stop"),
+}
+
+
+def to_plain(value):
+    """A message as JSON-able plain data: dataclasses -> dicts of their attributes,
+    tuples -> lists."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [to_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: to_plain(v) for k, v in value.items()}
+    return value

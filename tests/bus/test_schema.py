@@ -1,0 +1,307 @@
+"""Contract tests of ``bus.schema``: golden vectors, round trips, every error class."""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+import msgpack
+import pytest
+from hypothesis import given, settings
+
+from bus import schema
+from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop
+from bus.schema import MESSAGES, SchemaError, decode, encode
+from tests.bus.golden_values import GOLDEN, to_plain
+from tests.bus.strategies import message_strategy
+
+GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
+TYPES = sorted(MESSAGES)
+
+
+def golden_bytes(name: str) -> bytes:
+    return (GOLDEN_DIR / f"{name}.msgpack").read_bytes()
+
+
+def wire(name: str) -> dict:
+    """The golden message of type ``name`` as a mutable plain msgpack map."""
+    return msgpack.unpackb(golden_bytes(name), raw=False)
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def rejects(data: bytes) -> str:
+    with pytest.raises(SchemaError) as info:
+        decode(data)
+    return str(info.value)
+
+
+# --- golden vectors -----------------------------------------------------------------------
+
+
+def test_every_message_type_has_a_golden_vector():
+    assert sorted(GOLDEN) == TYPES
+    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.msgpack")) == TYPES
+    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.json")) == TYPES
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_encode_golden_value_gives_golden_bytes(name):
+    assert encode(GOLDEN[name]) == golden_bytes(name)
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_decode_golden_bytes_gives_golden_value(name):
+    assert decode(golden_bytes(name)) == GOLDEN[name]
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_golden_json_matches_bytes_and_value(name):
+    doc = json.loads((GOLDEN_DIR / f"{name}.json").read_text())
+    assert doc["type"] == name
+    assert bytes.fromhex(doc["hex"]) == golden_bytes(name)
+    decoded = decode(golden_bytes(name))
+    assert type(decoded).__name__ == doc["class"]
+    assert to_plain(decoded) == doc["value"]
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_golden_bytes_are_plain_msgpack_maps_with_type_and_version(name):
+    m = wire(name)
+    assert m["type"] == name and m["v"] == MESSAGES[name].version
+
+
+# --- round trips ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", TYPES)
+def test_round_trip_property(name):
+    @settings(max_examples=60, deadline=None)
+    @given(message_strategy(name))
+    def check(msg):
+        data = encode(msg)
+        assert decode(data) == msg
+        assert encode(decode(data)) == data
+
+    check()
+
+
+def test_optional_fields_take_their_defaults_when_absent():
+    m = wire("cmd")
+    del m["pkt"], m["diag"]
+    assert decode(pack(m)) == Decision(k=42, agent=3, u=(1.5, -0.25))
+    m = wire("obs")
+    del m["obst"], m["inbox"]
+    obs = decode(pack(m))
+    assert obs.obstacles == () and obs.inbox == ()
+
+
+def test_unknown_fields_are_tolerated_at_every_level():
+    m = wire("obs")
+    m["future"] = {"x": [1, 2, 3]}
+    m["inbox"][0]["snr_db"] = 12.5
+    m["obst"][0]["kind"] = "rock"
+    assert decode(pack(m)) == GOLDEN["obs"]
+
+
+def test_float_fields_accept_integers_and_float32():
+    m = wire("packet")
+    m["ts"] = 4
+    m["pos"] = [2510, 2388]
+    assert decode(pack(m)).t_sent == 4.0 and type(decode(pack(m)).p[0]) is float
+    f32 = msgpack.packb({**wire("stop")}, use_single_float=True)
+    assert decode(f32) == Stop("done")
+    m = wire("obs")
+    assert decode(msgpack.packb(m, use_single_float=True)).p == (2400.0, 2650.5)
+
+
+def test_h_min_may_be_plus_infinity():
+    d = Decision(k=0, agent=0, u=(0.0, 0.0))  # default diagnostics: h_min = +inf
+    assert decode(encode(d)).diagnostics.h_min == math.inf
+
+
+def test_nil_packet_in_cmd_means_no_packet():
+    m = wire("cmd")
+    m["pkt"] = None
+    assert decode(pack(m)).packet is None
+
+
+def test_config_tree_returns_fresh_dicts_and_lists():
+    cfg = decode(golden_bytes("config"))
+    assert isinstance(cfg.scenario["vehicles"]["capability"], list)
+    assert cfg == GOLDEN["config"]
+
+
+def test_decode_accepts_bytearray_and_memoryview():
+    data = golden_bytes("obs")
+    assert decode(bytearray(data)) == decode(memoryview(data)) == GOLDEN["obs"]
+
+
+def test_encode_converts_numpy_scalars():
+    np = pytest.importorskip("numpy")
+    pkt = Packet(sender=np.int64(2), seq=np.int64(41), t_sent=np.float64(4.1),
+                 p=tuple(np.array([2510.5, 2388.25])), v=tuple(np.array([1.5, -0.75])),
+                 capability=np.float64(1.5), r_sense_m=np.float32(600.0),
+                 workload=np.float64(1362.0), ratio=np.float64(908.0))
+    assert encode(pkt) == golden_bytes("packet")
+
+
+# --- errors: exact texts ------------------------------------------------------------------
+
+
+def _mutated(name, path, value=..., delete=False):
+    m = wire(name)
+    node = m
+    for p in path[:-1]:
+        node = node[p]
+    if delete:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return pack(m)
+
+
+ERRORS = [
+    # garbage
+    ("garbage", b"\xc1", "message: expected one msgpack map, found invalid msgpack"),
+    ("empty", b"", "message: expected one msgpack map, found truncated msgpack"),
+    ("truncated", None, "message: expected one msgpack map, found truncated msgpack"),
+    ("extra bytes", None, "message: expected one msgpack map, found extra bytes after the first value"),
+    ("int key", pack({1: 2}), "message: expected one msgpack map, found a map key that is not str"),
+    ("not a map", pack([1, 2, 3]), "message: expected map, found array of 3 items"),
+    ("nil", pack(None), "message: expected map, found nil"),
+    # type and version
+    ("no type", pack({"v": 1}), "message.type: missing required field"),
+    ("type not str", pack({"type": 7, "v": 1}), "message.type: expected str, found int 7"),
+    ("unknown type", pack({"type": "foo", "v": 1}),
+     "message.type: expected one of bye, cmd, config, hello, obs, packet, start, stop, found str 'foo'"),
+    ("no version", _mutated("obs", ["v"], delete=True), "obs.v: missing required field"),
+    ("bad version", _mutated("obs", ["v"], 2), "obs.v: expected supported version 1, found 2"),
+    ("bool version", _mutated("obs", ["v"], True), "obs.v: expected int, found bool True"),
+    # missing fields
+    ("missing k", _mutated("obs", ["k"], delete=True), "obs.k: missing required field"),
+    ("missing nested", _mutated("obs", ["inbox", 1, "ts"], delete=True),
+     "obs.inbox[1].ts: missing required field"),
+    ("missing cmd.u", _mutated("cmd", ["u"], delete=True), "cmd.u: missing required field"),
+    # wrong types
+    ("bool for int", _mutated("obs", ["k"], True), "obs.k: expected int, found bool True"),
+    ("float for int", _mutated("obs", ["k"], 42.0), "obs.k: expected int, found float 42.0"),
+    ("str for float", _mutated("obs", ["t"], "4.2"), "obs.t: expected float64, found str '4.2'"),
+    ("bool for float", _mutated("packet", ["E"], True), "packet.E: expected float64, found bool True"),
+    ("vec too long", _mutated("obs", ["pos"], [1.0, 2.0, 3.0]),
+     "obs.pos: expected array of 2 floats, found array of 3 items"),
+    ("vec not array", _mutated("cmd", ["u"], {"x": 1.0}),
+     "cmd.u: expected array of 2 floats, found map of 1 entry"),
+    ("vec element", _mutated("obs", ["inbox", 0, "vel"], [0.0, None]),
+     "obs.inbox[0].vel[1]: expected float64, found nil"),
+    ("bin for str", _mutated("stop", ["reason"], b"done"), "stop.reason: expected str, found bin of 4 bytes"),
+    ("int for bool", _mutated("cmd", ["diag", "pt"], 1), "cmd.diag.pt: expected bool, found int 1"),
+    ("inbox not array", _mutated("obs", ["inbox"], {}), "obs.inbox: expected array, found map of 0 entries"),
+    ("packet not map", _mutated("obs", ["inbox", 1], [1]), "obs.inbox[1]: expected map, found array of 1 item"),
+    ("ext type", _mutated("obs", ["t"], msgpack.ExtType(5, b"x")), "obs.t: expected float64, found ext type 5"),
+    ("tree key", None, "config.scenario.agent: expected str keys, found key bin of 1 bytes"),
+    ("tree nil", _mutated("config", ["scenario", "agent", "robust"], None),
+     "config.scenario.agent.robust: expected str, int, float, bool, array or map, found nil"),
+    # non-finite
+    ("nan", _mutated("obs", ["pos", 0], float("nan")), "obs.pos[0]: expected a finite float, found nan"),
+    ("inf", _mutated("obs", ["inbox", 1, "T"], float("inf")),
+     "obs.inbox[1].T: expected a finite float, found inf"),
+    ("-inf h", _mutated("cmd", ["diag", "h"], float("-inf")),
+     "cmd.diag.h: expected a finite or +inf float, found -inf"),
+    ("nan in tree", _mutated("config", ["scenario", "vehicles", "capability", 2], float("nan")),
+     "config.scenario.vehicles.capability[2]: expected a float that is not NaN, found nan"),
+    # out of range
+    ("negative radius", _mutated("obs", ["obst", 0, "r"], -1.0), "obs.obst[0].r: expected > 0, found -1.0"),
+    ("zero capability", _mutated("packet", ["E"], 0.0), "packet.E: expected > 0, found 0.0"),
+    ("negative seq", _mutated("obs", ["inbox", 0, "seq"], -1),
+     "obs.inbox[0].seq: expected int in 0 .. 2^63-1, found -1"),
+    ("huge int", _mutated("packet", ["seq"], 2**64 - 1),
+     "packet.seq: expected int in 0 .. 2^63-1, found 18446744073709551615"),
+    ("id range", _mutated("cmd", ["id"], 70000), "cmd.id: expected int in 0 .. 65535, found 70000"),
+    ("negative time", _mutated("obs", ["t"], -0.5), "obs.t: expected >= 0, found -0.5"),
+    ("huge int as float", _mutated("obs", ["t"], 2**60),
+     "obs.t: expected a float, found int 1152921504606846976 (beyond 2^53)"),
+    ("bad run id", _mutated("start", ["run"], "a/b"),
+     "start.run: expected str matching [A-Za-z0-9][A-Za-z0-9_.-]{0,63}, found str 'a/b'"),
+    ("empty digest", _mutated("start", ["digest"], ""), "start.digest: expected str of 1..128 chars, found str ''"),
+    ("controller", _mutated("hello", ["controller"], "Proposed!"),
+     "hello.controller: expected str matching [a-z][a-z0-9_]{0,31}, found str 'Proposed!'"),
+    # oversize
+    ("oversize", b"\x00" * 70000, "message: expected at most 65536 bytes, found 70000"),
+    ("too many packets", None, "obs.inbox: expected at most 256 items, found 257"),
+    ("deep tree", None, "config.scenario" + ".a" * 16 + ": expected nesting depth <= 16, found deeper"),
+]
+
+
+def _special(label):
+    if label == "truncated":
+        return golden_bytes("obs")[:-3]
+    if label == "extra bytes":
+        return golden_bytes("stop") + b"\x00"
+    if label == "tree key":
+        m = wire("config")
+        m["scenario"]["agent"][b"x"] = 1
+        return pack(m)
+    if label == "too many packets":
+        m = wire("obs")
+        m["inbox"] = [m["inbox"][0]] * 257
+        return pack(m)
+    if label == "deep tree":
+        m = wire("config")
+        node = m["scenario"]
+        for _ in range(16):
+            node["a"] = {}
+            node = node["a"]
+        return pack(m)
+    raise KeyError(label)
+
+
+@pytest.mark.parametrize("label,data,text", ERRORS, ids=[e[0] for e in ERRORS])
+def test_error_text(label, data, text):
+    if data is None:
+        data = _special(label)
+    assert rejects(data) == text
+
+
+def test_schema_error_is_a_value_error_with_the_path():
+    with pytest.raises(ValueError) as info:
+        decode(_mutated("obs", ["inbox", 1, "pos"], delete=True))
+    assert info.value.path == "obs.inbox[1].pos"
+    assert info.value.what == "missing required field"
+
+
+def test_decode_rejects_non_bytes():
+    with pytest.raises(SchemaError, match=r"^message: expected bytes, found str 'x'$"):
+        decode("x")
+
+
+def test_encode_validates():
+    bad = Packet(sender=1, seq=0, t_sent=0.0, p=(float("nan"), 0.0), v=(0.0, 0.0),
+                 capability=1.0, r_sense_m=600.0, workload=0.0, ratio=0.0)
+    with pytest.raises(SchemaError, match=r"^packet\.pos\[0\]: expected a finite float, found nan$"):
+        encode(bad)
+    obs = Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(bad,))
+    with pytest.raises(SchemaError, match=r"^obs\.inbox\[0\]\.pos\[0\]: "):
+        encode(obs)
+    with pytest.raises(SchemaError, match=r"^obs\.obst\[0\]: expected Obstacle, found tuple$"):
+        encode(Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0),
+                           obstacles=(((0.0, 0.0), 1.0),)))
+    with pytest.raises(SchemaError, match=r"^cmd\.diag\.qp: expected str of 1\.\.32 chars, found str ''$"):
+        encode(Decision(k=0, agent=1, u=(0.0, 0.0), diagnostics=Diagnostics(qp_status="")))
+    with pytest.raises(SchemaError, match=r"^message: expected a message \(.*\), found dict$"):
+        encode({"type": "stop"})
+    with pytest.raises(SchemaError, match=r"^config\.scenario\.x: expected str, int, float, bool, "
+                                          r"array or map, found nil$"):
+        encode(Config(run="r", digest="d", scenario={"x": None}))
+
+
+def test_encode_rejects_oversize_messages():
+    pkt = GOLDEN["packet"]
+    obs = Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(pkt,) * 256)
+    assert len(encode(obs)) < schema.MAX_MESSAGE_BYTES  # 256 packets fit
+    big = Config(run="r", digest="d", scenario={f"k{i}": "x" * 4000 for i in range(20)})
+    with pytest.raises(SchemaError, match=r"^message: expected at most 65536 bytes, found \d+$"):
+        encode(big)
