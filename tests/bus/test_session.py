@@ -1,0 +1,207 @@
+"""``bus.session`` over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+
+import msgpack
+import pytest
+import zenoh
+
+from bus import session as S
+from bus.keys import RunKeys
+from bus.messages import Hello, Stop
+from bus.schema import decode, encode
+from tests.bus.golden_values import GOLDEN
+
+T = 5.0  # seconds: per-await timeout
+
+
+@contextlib.contextmanager
+def router_and_client():
+    ep = S.loopback_endpoint(S.free_port())
+    with S.open_session(S.router_config(listen=[ep])) as world, \
+            S.open_session(S.client_config(connect=[ep]), retry_s=2.0) as agent:
+        yield ep, world, agent
+
+
+async def wait_alive(watch, *keys):
+    """Wait until every token of ``keys`` has been seen alive."""
+    missing = set(keys)
+    while missing:
+        ev = await asyncio.wait_for(watch.recv(), T)
+        if ev.alive:
+            missing.discard(ev.key)
+
+
+def test_configs_validate_their_options():
+    with pytest.raises(ValueError, match=r"^endpoint: expected PROTO/ADDRESS .*, found '127.0.0.1:7447'$"):
+        S.router_config(listen=["127.0.0.1:7447"])
+    with pytest.raises(ValueError, match=r"^connect: expected a non-empty sequence of endpoints, found 'tcp/x:1'$"):
+        S.client_config(connect="tcp/x:1")
+    with pytest.raises(ValueError, match=r"^lease_ms: expected int >= 100, found 10$"):
+        S.client_config(connect=["tcp/127.0.0.1:1"], lease_ms=10)
+    with pytest.raises(ValueError, match=r"^port: expected int in 1 \.\. 65535, found 0$"):
+        S.loopback_endpoint(0)
+    assert S.check_endpoint("tcp/0.0.0.0:7447") == "tcp/0.0.0.0:7447"
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+@pytest.mark.asyncio
+async def test_pub_sub_round_trip_through_the_bridge():
+    k = RunKeys("rt")
+    with router_and_client() as (_, world, agent):
+        cmds = S.subscribe(world, k.cmd_all)
+        alive = S.watch_liveliness(world, k.alive_all)
+        obs_sub = S.subscribe(agent, k.obs(3))
+        with S.declare_alive(agent, k.alive(3)):  # after the agent's subscribers
+            await wait_alive(alive, k.alive(3))
+            S.publish(S.command_publisher(world, k.obs(3)), GOLDEN["obs"])
+            got = await asyncio.wait_for(obs_sub.recv(), T)
+            assert got.key == k.obs(3) and decode(got.payload) == GOLDEN["obs"]
+            pub = S.command_publisher(agent, k.cmd(3))
+            for _ in range(50):  # a burst arrives complete and in order
+                S.publish(pub, GOLDEN["cmd"])
+            n = 0
+            async for r in cmds:
+                assert r.key == k.cmd(3) and decode(r.payload) == GOLDEN["cmd"]
+                n += 1
+                if n == 50:
+                    break
+        for sub in (cmds, alive, obs_sub):
+            sub.close()
+        with pytest.raises(S.SubscriptionClosed):
+            await cmds.recv()
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+@pytest.mark.asyncio
+async def test_two_runs_on_one_router_do_not_hear_each_other():
+    a, b = RunKeys("run-a"), RunKeys("run-b")
+    with router_and_client() as (ep, world, agent):
+        with S.open_session(S.client_config(connect=[ep])) as other:
+            sub_a = S.subscribe(world, a.all)
+            sub_b = S.subscribe(world, b.all)
+            alive = S.watch_liveliness(world, "auvswarm/v1/*/alive/*")
+            with S.declare_alive(agent, a.alive(1)), S.declare_alive(other, b.alive(1)):
+                await wait_alive(alive, a.alive(1), b.alive(1))
+                S.publish(S.command_publisher(agent, a.hello(1)), Hello(1, os.getpid(), "lloyd"))
+                S.publish(S.command_publisher(other, b.hello(1)), Hello(1, os.getpid(), "apf"))
+                ra = await asyncio.wait_for(sub_a.recv(), T)
+                rb = await asyncio.wait_for(sub_b.recv(), T)
+                assert decode(ra.payload).controller == "lloyd" and ra.key == a.hello(1)
+                assert decode(rb.payload).controller == "apf" and rb.key == b.hello(1)
+                await asyncio.sleep(0.2)
+                assert sub_a.try_recv() is None and sub_b.try_recv() is None
+            for s in (sub_a, sub_b, alive):
+                s.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+@pytest.mark.asyncio
+async def test_liveliness_token_disappears_when_the_client_session_closes():
+    k = RunKeys("live")
+    ep = S.loopback_endpoint(S.free_port())
+    with S.open_session(S.router_config(listen=[ep])) as world:
+        alive = S.watch_liveliness(world, k.alive_all)
+        with S.open_session(S.client_config(connect=[ep])) as agent:
+            agent.liveliness().declare_token(k.alive(5))  # never undeclared: the close drops it
+            ev = await asyncio.wait_for(alive.recv(), T)
+            assert ev == S.LivelinessEvent(k.alive(5), True)
+        ev = await asyncio.wait_for(alive.recv(), T)
+        assert ev == S.LivelinessEvent(k.alive(5), False)
+        # history: a watcher declared later sees tokens already alive
+        with S.open_session(S.client_config(connect=[ep])) as agent, \
+                S.declare_alive(agent, k.alive(6)):
+            await asyncio.sleep(0.2)
+            with S.watch_liveliness(world, k.alive_all) as late:
+                assert await asyncio.wait_for(late.recv(), T) == S.LivelinessEvent(k.alive(6), True)
+        alive.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+@pytest.mark.asyncio
+async def test_latest_only_subscription_keeps_the_newest_value_per_key():
+    k = RunKeys("latest")
+    with router_and_client() as (_, world, agent):
+        latest = S.subscribe_latest(agent, k.obs_all)
+        alive = S.watch_liveliness(world, k.alive_all)
+        with S.declare_alive(agent, k.alive(1)):
+            await wait_alive(alive, k.alive(1))
+            pubs = {i: S.state_publisher(world, k.obs(i)) for i in (1, 2)}
+            for seq in range(20):
+                for i, pub in pubs.items():
+                    pub.put(encode(Stop(f"{i}:{seq}")))
+            for _ in range(200):  # until both final values have arrived
+                if latest.latest(k.obs(1)) and latest.latest(k.obs(2)) and \
+                        decode(latest.latest(k.obs(1))).reason == "1:19" and \
+                        decode(latest.latest(k.obs(2))).reason == "2:19":
+                    break
+                await asyncio.sleep(0.01)
+            got = {}
+            while (r := latest.try_recv()) is not None:
+                got[r.key] = decode(r.payload).reason
+            assert got == {k.obs(1): "1:19", k.obs(2): "2:19"}
+            assert latest.overwritten > 0
+        latest.close()
+        alive.close()
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+@pytest.mark.asyncio
+async def test_config_is_served_to_queries():
+    k = RunKeys("cfg")
+    with router_and_client() as (_, world, agent):
+        with S.ConfigServer(world, k.config, encode(GOLDEN["config"])):
+            data = await S.query_bytes(agent, k.config, timeout_s=2.0)
+            assert decode(data) == GOLDEN["config"]
+        assert await S.query_bytes(agent, RunKeys("nobody").config, timeout_s=0.3) is None
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+def test_third_party_plain_session_decodes_per_the_document():
+    """A tool with plain zenoh + plain msgpack (no bus code) sees and decodes the traffic."""
+    k = RunKeys("third")
+    ep = S.loopback_endpoint(S.free_port())
+    with S.open_session(S.router_config(listen=[ep])) as world:
+        # --- the third party: only zenoh and msgpack from here ...
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{ep}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        seen = []
+        with zenoh.open(conf) as tool:
+            sub = tool.declare_subscriber("auvswarm/**")  # default FIFO handler
+            token = tool.liveliness().declare_token("tools/alive/spy")
+            # ... the world waits for any subscriber to be up, then sends everything
+            got_token = world.liveliness().get("tools/alive/*", timeout=T)
+            assert any(r.ok is not None for r in got_token)
+            pubs = {name: S.command_publisher(world, key) for name, key in {
+                "obs": k.obs(3), "cmd": k.cmd(3), "packet": k.pkt(2), "hello": k.hello(3),
+                "start": k.start, "stop": k.stop, "config": k.config, "bye": k.bye(3)}.items()}
+            for name, pub in pubs.items():
+                S.publish(pub, GOLDEN[name])
+            for _ in pubs:
+                sample = sub.recv()
+                m = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+                seen.append((str(sample.key_expr), m))
+            token.undeclare()
+            sub.undeclare()
+    by_type = {m["type"]: (key, m) for key, m in seen}
+    assert sorted(by_type) == sorted(pubs)
+    key, obs = by_type["obs"]
+    assert key == "auvswarm/v1/third/obs/3" and obs["v"] == 1
+    assert obs["k"] == 42 and obs["id"] == 3 and obs["pos"] == [2400.0, 2650.5]
+    assert obs["inbox"][0]["id"] == 2 and obs["inbox"][0]["R"] == 908.0
+    assert obs["obst"][0] == {"c": [2500.0, 3300.0], "r": 300.0}
+    assert by_type["cmd"][1]["u"] == [1.5, -0.25] and by_type["cmd"][1]["diag"]["qp"] == "solved"
+    assert by_type["config"][1]["scenario"]["n_agents"] == 5
+    assert by_type["stop"][1] == {"type": "stop", "v": 1, "reason": "done"}
