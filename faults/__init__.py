@@ -1,2 +1,9 @@
-"""auvswarm.faults: the imperfect sea (``channel``: acoustic channel models) and the
-imperfect processes (``process``: scheduled kill / freeze / restart)."""
+"""auvswarm.faults: the imperfect sea and the imperfect processes. Pure, seeded models;
+the world and the engines apply them.
+
+- ``errors``    ``FaultConfigError(ValueError)``: "<field path>: expected X, found Y"
+- ``acoustics`` link physics: Thorp, Stojanovic path loss, Urick noise, SNR, BPSK, PER
+- ``channel``   ``ChannelParams`` and ``AcousticChannel`` (schedule, send, deliver, history)
+- ``process``   ``ProcessFault``, ``ProcessSchedule`` and ``ProcessState`` (kill, freeze,
+  thaw, restart)
+"""

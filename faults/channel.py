@@ -327,9 +327,9 @@ class AcousticChannel:
         goes to exactly one tick. Liveness is not considered here. Stateless and pure.
         """
         p = self.params
+        self._check_agent(agent, "agent")
         if p.schedule == "every_step":
             return True
-        self._check_agent(agent, "agent")
         if p.schedule == "period":
             period, offset = p.period_s, 0.0
         else:
