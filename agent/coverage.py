@@ -1,0 +1,979 @@
+"""Density, modified Voronoi partition, exact workloads and the cost gradient (Sec. 2.3, 3.1).
+
+Layers (top to bottom):
+
+* public API: :class:`GaussianMixture` (the density phi), :func:`partition` (all agents),
+  :func:`cost_gradient` (one agent, from everybody's ratios) and :func:`local_cell` (one agent
+  from its own and its neighbours' positions only: what a distributed AUV knows);
+* geometry: the cell Omega_i of one agent as a list of oriented boundary pieces (segments
+  and circular arcs), each tagged with who owns the other side;
+* quadrature: Green's theorem on the pieces with Gauss-Legendre nodes; the Gaussian terms
+  use closed-form antiderivatives (erf), so the only approximation is 1-D quadrature of
+  smooth integrands (relative error below 1e-9 in practice).
+
+``partition`` and ``cost_gradient`` are loops over :func:`local_cell`: there is one copy of
+the geometry.
+
+Partition (Eq. 12-14, DESIGN section 4), ``mode="sensing"``::
+
+    Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c)
+
+i.e. the points of Q inside i's sensing disk C_i for which i is the closest agent among
+those whose disk contains the point (H_ij is the half-plane closer to i than to j). With
+equal radii this is V_i ∩ C_i (Eq. 13). Only neighbours with ||p_i - p_j|| < r_i + r_j
+matter. ``mode="full"`` is the plain Voronoi partition of the domain rectangle Q.
+
+Optionally, obstacle discs are removed from every cell (``obstacles=``; default: none).
+Their arcs are static boundary pieces (no gradient term).
+
+Cost (DESIGN section 4, generalising Eq. 30-37)::
+
+    J = sum_k T_k^2 / E_k - 2 c sum_k T_k
+    grad_{p_i} J = sum over pieces Gamma of dOmega_i moving with p_i of 2 (R_i - R_o(Gamma)) F_Gamma
+
+o(Gamma) owns the other side (neighbour j, or "uncovered" with ratio c); the moving pieces
+are bisectors with neighbours, F = ∫ phi (q - p_i) / ||p_j - p_i|| ds, and arcs of i's own
+sensing circle, F = ∫ phi (q - p_i) / r_i ds. With equal radii and c = 0 this is Eq. 37.
+
+Units: positions, radii in m; workloads and areas in m^2 (phi is dimensionless); ratios
+in whatever unit the caller uses (the gradient is linear in them).
+
+Degenerate input:
+
+* coincident agents (distance < ``COINCIDENT_M``): :func:`partition` and
+  :func:`cost_gradient` raise :class:`~agent.errors.CoverageError`; :func:`local_cell`
+  ignores such a neighbour (listed in ``LocalCell.ignored``) so a controller keeps running.
+* empty cell or zero workload (only possible when an obstacle covers the agent): workload 0
+  and the centroid is the agent's own position.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple, Sequence
+
+import numpy as np
+from scipy.special import erf
+
+from agent.errors import CoverageError
+
+__all__ = [
+    "COINCIDENT_M",
+    "MODES",
+    "BoundaryPiece",
+    "GaussianMixture",
+    "LocalCell",
+    "Partition",
+    "cost_gradient",
+    "local_cell",
+    "partition",
+]
+
+MODES = ("sensing", "full")
+COINCIDENT_M = 1e-9
+"""Two agents closer than this (m) are coincident (see module docstring)."""
+
+# Quadrature: every piece is cut into sub-pieces of at most _PIECE_M metres, each integrated
+# with _GL_N Gauss-Legendre nodes. The Gaussians of the paper have width 1/sqrt(alpha) = 316 m;
+# the sub-piece length is scaled with that width (see GaussianMixture._piece_m).
+_GL_N = 8
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(_GL_N)
+_GL_T = (_GL_X + 1.0) * 0.5  # nodes on [0, 1]
+_GL_W2 = _GL_W * 0.5  # weights on [0, 1]
+_TEST_EPS_M = 1e-6  # offset of the membership test points either side of a piece
+_MIN_PIECE_M = 1e-9  # pieces shorter than this are dropped
+_TWO_PI = 2.0 * math.pi
+
+# Owner codes of the other side of a boundary piece (>= 0: neighbour index).
+UNCOVERED = -1
+STATIC = -2
+# Curve labels inside the geometry engine (>= 0: bisector with neighbour index).
+_OWN = -1
+
+
+def _fail(arg: str, expected: str, found) -> CoverageError:
+    return CoverageError(f"{arg}: expected {expected} but found {found}")
+
+
+# --------------------------------------------------------------------------------------
+# density
+
+
+class GaussianMixture:
+    """Density phi(q) = sum_k w_k exp(-alpha ||q - c_k||^2) + floor (Sec. 5), dimensionless.
+
+    ``centers`` (K, 2) in m, ``alpha`` in 1/m^2, ``floor`` >= 0, ``weights`` (K,) >= 0
+    (default all 1). Immutable; ``__call__`` is vectorised over (..., 2) arrays.
+    """
+
+    __slots__ = ("centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m")
+
+    def __init__(self, centers, alpha: float = 1e-5, floor: float = 0.3, weights=None):
+        c = np.array(centers, dtype=float)
+        if c.ndim != 2 or c.shape[1] != 2:
+            raise _fail("centers", "shape (K, 2)", f"shape {c.shape}")
+        if not np.isfinite(c).all():
+            raise _fail("centers", "finite values", c.tolist())
+        if not (isinstance(alpha, (int, float, np.floating)) and math.isfinite(alpha) and alpha > 0):
+            raise _fail("alpha", "a finite number > 0", alpha)
+        if not (isinstance(floor, (int, float, np.floating)) and math.isfinite(floor) and floor >= 0):
+            raise _fail("floor", "a finite number >= 0", floor)
+        if weights is None:
+            w = np.ones(len(c))
+        else:
+            w = np.array(weights, dtype=float)
+            if w.shape != (len(c),):
+                raise _fail("weights", f"shape ({len(c)},)", f"shape {w.shape}")
+            if not (np.isfinite(w).all() and (w >= 0).all()):
+                raise _fail("weights", "finite values >= 0", w.tolist())
+        c.setflags(write=False)
+        w.setflags(write=False)
+        sa = math.sqrt(alpha)
+        for name, value in (
+            ("centers", c),
+            ("alpha", float(alpha)),
+            ("floor", float(floor)),
+            ("weights", w),
+            ("_sqrt_a", sa),
+            ("_half_sqrt_pi_a", 0.5 * math.sqrt(math.pi / alpha)),
+            ("_piece_m", min(1e4, 0.95 / sa)),
+        ):
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"GaussianMixture is immutable (tried to set {name!r})")
+
+    @classmethod
+    def paper(cls) -> "GaussianMixture":
+        """The paper's phi (Sec. 5): centres (2500, 4000), (1200, 1200), (3800, 1200) m,
+        alpha = 1e-5 1/m^2, floor 0.3."""
+        return cls([(2500.0, 4000.0), (1200.0, 1200.0), (3800.0, 1200.0)], alpha=1e-5, floor=0.3)
+
+    def __call__(self, q) -> np.ndarray:
+        """phi at points ``q`` of shape (..., 2) (m); returns shape (...)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape[-1:] != (2,):
+            raise _fail("q", "shape (..., 2)", f"shape {q.shape}")
+        d2 = ((q[..., None, :] - self.centers) ** 2).sum(-1)
+        return np.exp(-self.alpha * d2) @ self.weights + self.floor
+
+    def total_mass(self, domain) -> float:
+        """∫_Q phi dq over the rectangle ``domain`` = (xmin, ymin, xmax, ymax), in m^2 (closed form).
+
+        The paper's phi over (0, 0, 5000, 5000) gives 8,442,476.53 m^2.
+        """
+        xmin, ymin, xmax, ymax = _check_domain(domain)
+        sa = self._sqrt_a
+        cx, cy = self.centers[:, 0], self.centers[:, 1]
+        ix = erf(sa * (xmax - cx)) - erf(sa * (xmin - cx))
+        iy = erf(sa * (ymax - cy)) - erf(sa * (ymin - cy))
+        gauss = float(self.weights @ (ix * iy)) * math.pi / (4.0 * self.alpha)
+        return gauss + self.floor * (xmax - xmin) * (ymax - ymin)
+
+    def __repr__(self) -> str:
+        return (
+            f"GaussianMixture(centers={self.centers.tolist()}, alpha={self.alpha}, "
+            f"floor={self.floor}, weights={self.weights.tolist()})"
+        )
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, GaussianMixture):
+            return NotImplemented
+        return (
+            self.alpha == other.alpha
+            and self.floor == other.floor
+            and np.array_equal(self.centers, other.centers)
+            and np.array_equal(self.weights, other.weights)
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+# --------------------------------------------------------------------------------------
+# results
+
+
+class BoundaryPiece(NamedTuple):
+    """One oriented piece of dOmega_i (counter-clockwise w.r.t. Omega_i).
+
+    ``kind`` is "segment" (from ``start`` to ``end``) or "arc" (of the circle ``center``,
+    ``radius``, angles ``theta0`` -> ``theta1`` rad, increasing = counter-clockwise).
+    ``owner``: neighbour index owning the other side, ``UNCOVERED`` (-1) or ``STATIC`` (-2,
+    domain edge, obstacle or a neighbour's sensing circle: no gradient term).
+    ``moving``: the piece moves with p_i (bisector or own sensing arc).
+    """
+
+    kind: str
+    start: tuple
+    end: tuple
+    center: tuple | None
+    radius: float | None
+    theta0: float | None
+    theta1: float | None
+    owner: int
+    moving: bool
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LocalCell:
+    """Agent i's cell Omega_i from its own and its neighbours' positions (Eq. 14-16).
+
+    ``workload`` T_i = ∫_{Omega_i} phi (m^2, Eq. 15), ``area`` (m^2), ``centroid`` (2,) the
+    phi-weighted centroid (m; the agent's own position when the workload is 0).
+    ``neighbours``: indices (into the neighbour arrays passed in) of the neighbours sharing
+    a moving boundary piece. ``ignored``: neighbour indices ignored as coincident.
+    ``boundary_force`` (M + 1, 2), m: row j = sum of F_Gamma over the moving pieces whose
+    other side neighbour j owns, row M = over own arcs bordering uncovered space (DESIGN §4).
+    """
+
+    position: np.ndarray
+    radius_m: float
+    mode: str
+    workload: float
+    area: float
+    centroid: np.ndarray
+    neighbours: tuple
+    ignored: tuple
+    boundary_force: np.ndarray
+    _seg: np.ndarray = field(repr=False)  # (P, 7): ax ay ux uy s0 s1 slot
+    _arc: np.ndarray = field(repr=False)  # (P, 6): cx cy rho th0 th1 slot
+    _seg_owner: np.ndarray = field(repr=False)
+    _arc_owner: np.ndarray = field(repr=False)
+    _arc_moving: np.ndarray = field(repr=False)
+
+    def gradient(self, own_ratio: float, neighbour_ratios, target_ratio: float = 0.0) -> np.ndarray:
+        """grad_{p_i} J (2,) = sum_Gamma 2 (R_i - R_o(Gamma)) F_Gamma (DESIGN §4; Eq. 37 for c = 0).
+
+        ``own_ratio`` R_i, ``neighbour_ratios`` (M,) R_j aligned with the neighbour arrays,
+        ``target_ratio`` c (the ratio of uncovered space). Units: ratio unit x m.
+        """
+        m = len(self.boundary_force) - 1
+        rn = np.asarray(neighbour_ratios, dtype=float)
+        if rn.shape != (m,):
+            raise _fail("neighbour_ratios", f"shape ({m},)", f"shape {rn.shape}")
+        own = float(own_ratio)
+        c = float(target_ratio)
+        if not (math.isfinite(own) and math.isfinite(c) and np.isfinite(rn).all()):
+            raise _fail("ratios", "finite values", (own, rn.tolist(), c))
+        f = self.boundary_force
+        g = 2.0 * ((own - rn) @ f[:m] + (own - c) * f[m])
+        return g
+
+    @property
+    def pieces(self) -> tuple:
+        """The boundary as a tuple of :class:`BoundaryPiece` (for plots and tests)."""
+        out = []
+        for (ax, ay, ux, uy, s0, s1, _), own in zip(self._seg, self._seg_owner):
+            out.append(
+                BoundaryPiece(
+                    "segment", (ax + s0 * ux, ay + s0 * uy), (ax + s1 * ux, ay + s1 * uy),
+                    None, None, None, None, int(own), int(own) >= 0,
+                )
+            )
+        for (cx, cy, rho, t0, t1, _), own, mov in zip(self._arc, self._arc_owner, self._arc_moving):
+            out.append(
+                BoundaryPiece(
+                    "arc", (cx + rho * math.cos(t0), cy + rho * math.sin(t0)),
+                    (cx + rho * math.cos(t1), cy + rho * math.sin(t1)),
+                    (cx, cy), rho, t0, t1, int(own), bool(mov),
+                )
+            )
+        return tuple(out)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Partition:
+    """Result of :func:`partition` (Eq. 14-15): per-agent ``workloads`` (N,) m^2, ``areas``
+    (N,) m^2, phi-weighted ``centroids`` (N, 2) m, ``neighbours`` (tuple of tuples of agent
+    indices sharing a moving boundary piece), ``cells`` (the :class:`LocalCell` of each agent,
+    neighbour indices local to that cell: ``others[i]``)."""
+
+    mode: str
+    workloads: np.ndarray
+    areas: np.ndarray
+    centroids: np.ndarray
+    neighbours: tuple
+    cells: tuple
+    others: tuple
+
+    @property
+    def covered_area(self) -> float:
+        """Sum of the cell areas, m^2."""
+        return float(self.areas.sum())
+
+
+# --------------------------------------------------------------------------------------
+# validation
+
+
+def _check_domain(domain):
+    try:
+        d = tuple(float(v) for v in domain)
+    except (TypeError, ValueError):
+        raise _fail("domain", "(xmin, ymin, xmax, ymax)", repr(domain)) from None
+    if len(d) != 4:
+        raise _fail("domain", "(xmin, ymin, xmax, ymax)", repr(domain))
+    if not all(math.isfinite(v) for v in d):
+        raise _fail("domain", "finite values", d)
+    if not (d[0] < d[2] and d[1] < d[3]):
+        raise _fail("domain", "xmin < xmax and ymin < ymax", d)
+    return d
+
+
+def _check_mode(mode):
+    if mode not in MODES:
+        raise _fail("mode", "one of 'sensing', 'full'", repr(mode))
+
+
+def _check_density(density):
+    if not isinstance(density, GaussianMixture):
+        raise _fail("density", "a GaussianMixture", type(density).__name__)
+
+
+def _check_points(arg, value, n=None):
+    a = np.asarray(value, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 2 or (n is not None and len(a) != n):
+        exp = "shape (N, 2)" if n is None else f"shape ({n}, 2)"
+        raise _fail(arg, exp, f"shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise _fail(arg, "finite values", a.tolist())
+    return a
+
+
+def _check_radii(arg, value, n):
+    a = np.asarray(value, dtype=float)
+    if a.shape != (n,):
+        raise _fail(arg, f"shape ({n},)", f"shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise _fail(arg, "finite values", a.tolist())
+    if (a <= 0).any():
+        raise _fail(arg, "radii > 0 m", a.tolist())
+    return a
+
+
+def _check_inside(arg, pts, dom):
+    bad = (pts[:, 0] < dom[0]) | (pts[:, 0] > dom[2]) | (pts[:, 1] < dom[1]) | (pts[:, 1] > dom[3])
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise _fail(arg, f"points inside the domain {dom}", f"{pts[k].tolist()} at index {k}")
+
+
+def _check_obstacles(obstacles):
+    if obstacles is None:
+        return np.zeros((0, 3))
+    out = []
+    try:
+        items = list(obstacles)
+    except TypeError:
+        raise _fail("obstacles", "a sequence of ((x, y), radius)", repr(obstacles)) from None
+    for k, ob in enumerate(items):
+        try:
+            (cx, cy), rad = ob
+            row = (float(cx), float(cy), float(rad))
+        except (TypeError, ValueError):
+            raise _fail("obstacles", "items ((x, y), radius)", f"{ob!r} at index {k}") from None
+        if not all(math.isfinite(v) for v in row):
+            raise _fail("obstacles", "finite values", f"{ob!r} at index {k}")
+        if row[2] <= 0:
+            raise _fail("obstacles", "radius > 0 m", f"{ob!r} at index {k}")
+        out.append(row)
+    return np.array(out, dtype=float).reshape(-1, 3)
+
+
+def _check_coincident(pos):
+    n = len(pos)
+    if n < 2:
+        return
+    d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
+    d2[np.diag_indices(n)] = np.inf
+    k = int(np.argmin(d2))
+    i, j = divmod(k, n)
+    if d2[i, j] < COINCIDENT_M**2:
+        raise _fail(
+            "positions",
+            f"distinct agents (pairwise distance >= {COINCIDENT_M} m)",
+            f"agents {min(i, j)} and {max(i, j)} at distance {math.sqrt(d2[i, j]):.3g} m",
+        )
+
+
+# --------------------------------------------------------------------------------------
+# public API
+
+
+def local_cell(
+    p_i,
+    r_i: float,
+    neighbour_positions,
+    neighbour_radii,
+    density: GaussianMixture,
+    domain,
+    mode: str = "sensing",
+    *,
+    obstacles: Sequence = (),
+) -> LocalCell:
+    """Agent i's cell, workload, area, centroid and boundary forces from local knowledge.
+
+    ``p_i`` (2,) m, ``r_i`` sensing radius m (unused in ``full`` mode but validated),
+    ``neighbour_positions`` (M, 2) m and ``neighbour_radii`` (M,) m of the neighbours i knows
+    (any superset of the relevant ones; others are pruned), ``density`` phi, ``domain``
+    (xmin, ymin, xmax, ymax) m, ``mode`` "sensing" (Eq. 12-14) or "full" (plain Voronoi),
+    ``obstacles``: ((x, y), radius) discs excluded from the cell (default none).
+
+    A neighbour closer than ``COINCIDENT_M`` to p_i is ignored (``.ignored``) so a controller
+    keeps running. Use ``.gradient(own_ratio, neighbour_ratios, target_ratio)`` for
+    grad_{p_i} J (DESIGN §4, Eq. 30-37).
+    """
+    _check_mode(mode)
+    _check_density(density)
+    dom = _check_domain(domain)
+    p = np.asarray(p_i, dtype=float)
+    if p.shape != (2,):
+        raise _fail("p_i", "shape (2,)", f"shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise _fail("p_i", "finite values", p.tolist())
+    _check_inside("p_i", p[None, :], dom)
+    try:
+        r = float(r_i)
+    except (TypeError, ValueError):
+        raise _fail("r_i", "a number > 0 (m)", repr(r_i)) from None
+    if not (math.isfinite(r) and r > 0):
+        raise _fail("r_i", "a finite number > 0 (m)", r_i)
+    pn = np.asarray(neighbour_positions, dtype=float)
+    if pn.size == 0:
+        pn = pn.reshape(0, 2)
+    pn = _check_points("neighbour_positions", pn)
+    rn = _check_radii("neighbour_radii", neighbour_radii, len(pn))
+    obs = _check_obstacles(obstacles)
+    return _local_cell(p, r, pn, rn, density, dom, mode, obs)
+
+
+def partition(
+    positions,
+    radii,
+    density: GaussianMixture,
+    domain,
+    mode: str = "sensing",
+    *,
+    obstacles: Sequence = (),
+) -> Partition:
+    """Modified Voronoi partition of all agents (Eq. 12-14; ``full``: plain Voronoi of Q).
+
+    ``positions`` (N, 2) m inside ``domain`` = (xmin, ymin, xmax, ymax) m, ``radii`` (N,)
+    sensing radii m, ``density`` phi, ``obstacles`` ((x, y), radius) discs excluded from the
+    cells (default none). Returns workloads T_i (Eq. 15, m^2), areas (m^2) and phi-weighted
+    centroids (m). Coincident agents raise :class:`CoverageError`.
+    """
+    pos, rad, dom, obs = _check_all(positions, radii, density, domain, mode, obstacles)
+    return _partition(pos, rad, density, dom, mode, obs)
+
+
+def cost_gradient(
+    i: int,
+    positions,
+    radii,
+    ratios,
+    density: GaussianMixture,
+    domain,
+    mode: str = "sensing",
+    target_ratio: float = 0.0,
+    *,
+    obstacles: Sequence = (),
+) -> np.ndarray:
+    """grad_{p_i} J (2,) of J = sum_k T_k^2/E_k - 2c sum_k T_k (DESIGN §4; Eq. 37 when c = 0).
+
+    ``ratios`` (N,) R_k = T_k / E_k as agent i knows them (any unit; the result is in that
+    unit x m), ``target_ratio`` c: the ratio assigned to uncovered space.
+    """
+    pos, rad, dom, obs = _check_all(positions, radii, density, domain, mode, obstacles)
+    n = len(pos)
+    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not (0 <= i < n):
+        raise _fail("i", f"an agent index in [0, {n})", repr(i))
+    rat = np.asarray(ratios, dtype=float)
+    if rat.shape != (n,):
+        raise _fail("ratios", f"shape ({n},)", f"shape {rat.shape}")
+    if not np.isfinite(rat).all():
+        raise _fail("ratios", "finite values", rat.tolist())
+    try:
+        c = float(target_ratio)
+    except (TypeError, ValueError):
+        raise _fail("target_ratio", "a finite number", repr(target_ratio)) from None
+    if not math.isfinite(c):
+        raise _fail("target_ratio", "a finite number", target_ratio)
+    others = np.delete(np.arange(n), i)
+    cell = _local_cell(pos[i], float(rad[i]), pos[others], rad[others], density, dom, mode, obs)
+    return cell.gradient(rat[i], rat[others], c)
+
+
+def _check_all(positions, radii, density, domain, mode, obstacles):
+    _check_mode(mode)
+    _check_density(density)
+    dom = _check_domain(domain)
+    pos = _check_points("positions", positions)
+    if len(pos) == 0:
+        raise _fail("positions", "at least one agent", "shape (0, 2)")
+    rad = _check_radii("radii", radii, len(pos))
+    _check_inside("positions", pos, dom)
+    _check_coincident(pos)
+    obs = _check_obstacles(obstacles)
+    return pos, rad, dom, obs
+
+
+def _partition(pos, rad, density, dom, mode, obs) -> Partition:
+    n = len(pos)
+    cells, others_all, nbrs = [], [], []
+    idx = np.arange(n)
+    for i in range(n):
+        others = np.delete(idx, i)
+        cell = _local_cell(pos[i], float(rad[i]), pos[others], rad[others], density, dom, mode, obs)
+        cells.append(cell)
+        others_all.append(tuple(int(k) for k in others))
+        nbrs.append(tuple(int(others[k]) for k in cell.neighbours))
+    workloads = np.array([c.workload for c in cells])
+    areas = np.array([c.area for c in cells])
+    centroids = np.array([c.centroid for c in cells]).reshape(n, 2)
+    for a in (workloads, areas, centroids):
+        a.setflags(write=False)
+    return Partition(mode, workloads, areas, centroids, tuple(nbrs), tuple(cells), tuple(others_all))
+
+
+# --------------------------------------------------------------------------------------
+# geometry
+
+
+def _clip(poly, px, py, qx, qy, label):
+    """Sutherland-Hodgman: clip polygon [(x, y, edge_label), ...] (CCW) to the half-plane
+    closer to (px, py) than to (qx, qy); the new edge gets ``label``."""
+    nx, ny = qx - px, qy - py
+    mx, my = 0.5 * (px + qx), 0.5 * (py + qy)
+    off = mx * nx + my * ny
+    s = [x * nx + y * ny - off for (x, y, _) in poly]
+    if max(s) <= 0.0:
+        return poly
+    out = []
+    m = len(poly)
+    for k in range(m):
+        ax, ay, la = poly[k]
+        sa = s[k]
+        kb = k + 1 if k + 1 < m else 0
+        sb = s[kb]
+        if sa <= 0.0:
+            out.append((ax, ay, la))
+            if sb > 0.0:
+                bx, by, _ = poly[kb]
+                t = sa / (sa - sb)
+                out.append((ax + t * (bx - ax), ay + t * (by - ay), label))
+        elif sb <= 0.0:
+            bx, by, _ = poly[kb]
+            t = sa / (sa - sb)
+            out.append((ax + t * (bx - ax), ay + t * (by - ay), la))
+    return out
+
+
+def _poly_to_segments(poly):
+    """Polygon [(x, y, label)] -> segment rows (ax, ay, ux, uy, 0, length, label)."""
+    rows = []
+    m = len(poly)
+    for k in range(m):
+        ax, ay, la = poly[k]
+        bx, by, _ = poly[k + 1 if k + 1 < m else 0]
+        dx, dy = bx - ax, by - ay
+        ln = math.hypot(dx, dy)
+        if ln > _MIN_PIECE_M:
+            rows.append((ax, ay, dx / ln, dy / ln, 0.0, ln, la))
+    return rows
+
+
+class _Ctx(NamedTuple):
+    dom: tuple
+    px: float
+    py: float
+    r2: float  # own radius squared, inf in full mode
+    nb: np.ndarray  # (J, 2) relevant neighbours
+    nb_r2: np.ndarray  # (J,) their radii squared (inf in full mode)
+    obs: np.ndarray  # (O, 3) relevant obstacles
+
+
+def _member(X, ctx: _Ctx):
+    """Membership of points X (P, 2) in Omega_i, straight from the definition (Eq. 14)."""
+    x, y = X[:, 0], X[:, 1]
+    dom = ctx.dom
+    ok = (x >= dom[0]) & (x <= dom[2]) & (y >= dom[1]) & (y <= dom[3])
+    di = (x - ctx.px) ** 2 + (y - ctx.py) ** 2
+    if ctx.r2 != math.inf:
+        ok &= di <= ctx.r2
+    if len(ctx.nb):
+        D = (x[:, None] - ctx.nb[:, 0]) ** 2 + (y[:, None] - ctx.nb[:, 1]) ** 2
+        ok &= ((di[:, None] <= D) | (D > ctx.nb_r2)).all(1)
+    if len(ctx.obs):
+        o = ctx.obs
+        Do = (x[:, None] - o[:, 0]) ** 2 + (y[:, None] - o[:, 1]) ** 2
+        ok &= (Do >= o[:, 2] ** 2).all(1)
+    return ok
+
+
+def _split(segs, circles, ctx: _Ctx, own_breaks=None):
+    """Split candidate curves at their mutual intersections and keep the sub-pieces with
+    Omega_i on exactly one side, oriented counter-clockwise w.r.t. Omega_i.
+
+    ``segs`` (S, 7) rows (ax, ay, ux, uy, t0, t1, label); ``circles`` (K, 4) rows
+    (cx, cy, rho, label). Returns (seg pieces (P, 7), their labels, out points, arc pieces
+    (Q, 6), their labels, out points), pieces as (..., s_start, s_end, label) with the
+    parameter running in the CCW direction, and "out points": test points just outside.
+    """
+    S, K = len(segs), len(circles)
+    A = segs[:, 0:2]
+    U = segs[:, 2:4]
+    T0, T1 = segs[:, 4], segs[:, 5]
+    C = circles[:, 0:2]
+    RH = circles[:, 2]
+    cid_parts = [np.arange(S), np.arange(S), S + np.arange(K), S + np.arange(K)]
+    par_parts = [T0, T1, np.zeros(K), np.full(K, _TWO_PI)]
+    if S > 1:
+        # seg-seg: A_s + t U_s = A_s' + t' U_s'
+        cr = U[:, None, 0] * U[None, :, 1] - U[:, None, 1] * U[None, :, 0]
+        dA = A[None, :, :] - A[:, None, :]
+        num = dA[..., 0] * U[None, :, 1] - dA[..., 1] * U[None, :, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / cr
+        ok = (np.abs(cr) > 1e-12) & (t > T0[:, None]) & (t < T1[:, None])
+        si, _ = np.nonzero(ok)
+        cid_parts.append(si)
+        par_parts.append(t[ok])
+    if S and K:
+        # seg-circle: |A + t U - C|^2 = rho^2
+        dAC = A[:, None, :] - C[None, :, :]
+        b = (U[:, None, :] * dAC).sum(-1)
+        c = (dAC**2).sum(-1) - RH**2
+        disc = b * b - c
+        has = disc > 0.0
+        sq = np.sqrt(np.where(has, disc, 0.0))
+        for sgn in (-1.0, 1.0):
+            t = -b + sgn * sq
+            ok = has & (t > T0[:, None]) & (t < T1[:, None])
+            si, ki = np.nonzero(ok)
+            tt = t[ok]
+            cid_parts.append(si)
+            par_parts.append(tt)
+            qx = A[si, 0] + tt * U[si, 0] - C[ki, 0]
+            qy = A[si, 1] + tt * U[si, 1] - C[ki, 1]
+            cid_parts.append(S + ki)
+            par_parts.append(np.arctan2(qy, qx) % _TWO_PI)
+    if K > 1:
+        dC = C[None, :, :] - C[:, None, :]
+        d = np.sqrt((dC**2).sum(-1))
+        ok = (d < RH[:, None] + RH[None, :]) & (d > np.abs(RH[:, None] - RH[None, :])) & (d > 0)
+        ki, kj = np.nonzero(ok)
+        if len(ki):
+            dd = d[ki, kj]
+            a = (dd * dd + RH[ki] ** 2 - RH[kj] ** 2) / (2.0 * dd * RH[ki])
+            half = np.arccos(np.clip(a, -1.0, 1.0))
+            base = np.arctan2(dC[ki, kj, 1], dC[ki, kj, 0])
+            cid_parts += [S + ki, S + ki]
+            par_parts += [(base - half) % _TWO_PI, (base + half) % _TWO_PI]
+    if own_breaks is not None and len(own_breaks):
+        # extra breakpoints on circle 0 (the own circle): where the far side changes owner
+        cid_parts.append(np.full(len(own_breaks), S))
+        par_parts.append(own_breaks)
+    cid = np.concatenate(cid_parts)
+    par = np.concatenate(par_parts)
+    order = np.lexsort((par, cid))
+    cid = cid[order]
+    par = par[order]
+    same = cid[1:] == cid[:-1]
+    lo = par[:-1][same]
+    hi = par[1:][same]
+    pc = cid[:-1][same]
+    is_seg = pc < S
+    # geometry of mid points
+    mid = 0.5 * (lo + hi)
+    si = pc[is_seg]
+    ki = pc[~is_seg] - S
+    sm = mid[is_seg]
+    am = mid[~is_seg]
+    seg_len = hi[is_seg] - lo[is_seg]
+    arc_len = (hi[~is_seg] - lo[~is_seg]) * RH[ki]
+    ca, sa = np.cos(am), np.sin(am)
+    # points, tangents (direction of increasing parameter)
+    mx = np.concatenate([A[si, 0] + sm * U[si, 0], C[ki, 0] + RH[ki] * ca])
+    my = np.concatenate([A[si, 1] + sm * U[si, 1], C[ki, 1] + RH[ki] * sa])
+    tx = np.concatenate([U[si, 0], -sa])
+    ty = np.concatenate([U[si, 1], ca])
+    X = np.empty((2 * len(mx), 2))
+    X[0::2, 0] = mx - _TEST_EPS_M * ty  # left
+    X[0::2, 1] = my + _TEST_EPS_M * tx
+    X[1::2, 0] = mx + _TEST_EPS_M * ty  # right
+    X[1::2, 1] = my - _TEST_EPS_M * tx
+    inside = _member(X, ctx)
+    left, right = inside[0::2], inside[1::2]
+    keep = (left != right) & (np.concatenate([seg_len, arc_len]) > _MIN_PIECE_M)
+    ns = len(si)
+    out_pts = np.where(left[:, None], X[1::2], X[0::2])
+    lo_s, hi_s = lo[is_seg], hi[is_seg]
+    lo_a, hi_a = lo[~is_seg], hi[~is_seg]
+    ks, ka = keep[:ns], keep[ns:]
+    ls, la = left[:ns], left[ns:]
+    seg_rows = np.column_stack(
+        [A[si], U[si], np.where(ls, lo_s, hi_s), np.where(ls, hi_s, lo_s), segs[si, 6]]
+    )[ks]
+    arc_rows = np.column_stack(
+        [C[ki], RH[ki], np.where(la, lo_a, hi_a), np.where(la, hi_a, lo_a), circles[ki, 3]]
+    )[ka]
+    return seg_rows, out_pts[:ns][ks], arc_rows, out_pts[ns:][ka]
+
+
+def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
+    px, py = float(p[0]), float(p[1])
+    m = len(pn)
+    d2 = (pn[:, 0] - px) ** 2 + (pn[:, 1] - py) ** 2
+    coincident = d2 < COINCIDENT_M**2
+    ignored = tuple(int(k) for k in np.nonzero(coincident)[0]) if coincident.any() else ()
+    xmin, ymin, xmax, ymax = dom
+    if mode == "full":
+        poly = [(xmin, ymin, STATIC), (xmax, ymin, STATIC), (xmax, ymax, STATIC), (xmin, ymax, STATIC)]
+        order = np.argsort(d2)
+        rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
+        used = []
+        for k in order.tolist():
+            dk2 = d2[k]
+            if dk2 >= 4.0 * rho2:
+                break  # this and every farther neighbour's bisector misses the cell
+            if coincident[k]:
+                continue
+            qx, qy = float(pn[k, 0]), float(pn[k, 1])
+            new = _clip(poly, px, py, qx, qy, k)
+            if new is not poly:
+                poly = new
+                rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
+            used.append(k)
+        segs = _poly_to_segments(poly)
+        rho = math.sqrt(rho2)
+        if len(obs):
+            od = np.hypot(obs[:, 0] - px, obs[:, 1] - py)
+            obs_rel = obs[od < rho + obs[:, 2]]
+        else:
+            obs_rel = obs
+        seg_arr = np.array(segs, dtype=float).reshape(-1, 7)
+        if len(obs_rel) == 0:
+            seg_rows = seg_arr
+            seg_out = None
+            arc_rows = np.zeros((0, 6))
+            arc_out = None
+        else:
+            used_a = np.array(used, dtype=int)
+            ctx = _Ctx(dom, px, py, math.inf, pn[used_a], np.full(len(used_a), math.inf), obs_rel)
+            circ = np.column_stack([obs_rel[:, :2], obs_rel[:, 2], np.full(len(obs_rel), STATIC)])
+            seg_rows, seg_out, arc_rows, arc_out = _split(seg_arr, circ, ctx)
+        seg_slot = seg_rows[:, 6].astype(int)
+        seg_owner = np.where(seg_slot >= 0, seg_slot, STATIC)
+        arc_slot = np.full(len(arc_rows), STATIC, dtype=int)
+        arc_owner = arc_slot
+        arc_moving = np.zeros(len(arc_rows), dtype=bool)
+    else:
+        rel = (d2 < (r + rn) ** 2) & ~coincident
+        rel_idx = np.nonzero(rel)[0]
+        # start: domain ∩ (bounding box of C_i, 1 m margin)
+        bx0, by0 = max(xmin, px - r - 1.0), max(ymin, py - r - 1.0)
+        bx1, by1 = min(xmax, px + r + 1.0), min(ymax, py + r + 1.0)
+        poly = [(bx0, by0, STATIC), (bx1, by0, STATIC), (bx1, by1, STATIC), (bx0, by1, STATIC)]
+        small, large = [], []
+        for k in rel_idx.tolist():
+            if rn[k] >= r:
+                # r_j >= r_i: inside C_i the constraint H_ij ∪ C_j^c is just H_ij (convex)
+                poly = _clip(poly, px, py, float(pn[k, 0]), float(pn[k, 1]), k)
+                if rn[k] > r:
+                    # splits own arcs where the far side becomes covered by j (owner changes)
+                    large.append(k)
+            else:
+                small.append(k)
+        segs = _poly_to_segments(poly)
+        circ = [(px, py, r, _OWN)]
+        for k in small:
+            qx, qy = float(pn[k, 0]), float(pn[k, 1])
+            nx, ny = qx - px, qy - py
+            dk = math.hypot(nx, ny)
+            h2 = r * r - 0.25 * dk * dk
+            if h2 > 0.0:
+                h = math.sqrt(h2)
+                segs.append((0.5 * (px + qx), 0.5 * (py + qy), -ny / dk, nx / dk, -h, h, k))
+            circ.append((qx, qy, float(rn[k]), STATIC))
+        for k in large:
+            circ.append((float(pn[k, 0]), float(pn[k, 1]), float(rn[k]), STATIC))
+        if len(obs):
+            od = np.hypot(obs[:, 0] - px, obs[:, 1] - py)
+            obs_rel = obs[od < r + obs[:, 2]]
+            for cx, cy, ro in obs_rel.tolist():
+                circ.append((cx, cy, ro, STATIC))
+        else:
+            obs_rel = obs
+        ctx = _Ctx(dom, px, py, r * r, pn[rel_idx], rn[rel_idx] ** 2, obs_rel)
+        seg_arr = np.array(segs, dtype=float).reshape(-1, 7)
+        circ_arr = np.array(circ, dtype=float)
+        own_breaks = _owner_switches(px, py, r, pn, rn, large) if len(large) > 1 else None
+        seg_rows, seg_out, arc_rows, arc_out = _split(seg_arr, circ_arr, ctx, own_breaks)
+        seg_slot = seg_rows[:, 6].astype(int)
+        seg_owner = np.where(seg_slot >= 0, seg_slot, STATIC)
+        arc_lab = arc_rows[:, 5].astype(int)
+        arc_moving = arc_lab == _OWN
+        arc_owner = np.full(len(arc_rows), STATIC, dtype=int)
+        if arc_moving.any():
+            arc_owner[arc_moving] = _outside_owner(arc_out[arc_moving], ctx, rel_idx)
+        arc_slot = np.where(arc_owner == UNCOVERED, m, arc_owner)
+    # slots: neighbour index (0..m-1), m = uncovered, STATIC = no gradient term
+    seg_rows = np.column_stack([seg_rows[:, :6], seg_slot]) if len(seg_rows) else np.zeros((0, 7))
+    arc_rows = np.column_stack([arc_rows[:, :5], arc_slot]) if len(arc_rows) else np.zeros((0, 6))
+    return _integrate(p, r, pn, m, density, seg_rows, arc_rows, seg_owner, arc_owner, arc_moving, mode, ignored)
+
+
+def _owner_switches(px, py, r, pn, rn, large):
+    """Angles (rad) on the own circle where it crosses the bisector of two neighbours j, k
+    with overlapping disks: there the owner of the far side of an own arc can change.
+    Only neighbours with r_j > r_i can own the far side of an own arc."""
+    out = []
+    for a, j in enumerate(large):
+        xj, yj, rj = float(pn[j, 0]), float(pn[j, 1]), float(rn[j])
+        for k in large[a + 1 :]:
+            xk, yk, rk = float(pn[k, 0]), float(pn[k, 1]), float(rn[k])
+            nx, ny = xk - xj, yk - yj
+            d = math.hypot(nx, ny)
+            if d >= rj + rk or d < COINCIDENT_M:
+                continue
+            nx, ny = nx / d, ny / d
+            s0 = (0.5 * (xj + xk) - px) * nx + (0.5 * (yj + yk) - py) * ny
+            if abs(s0) >= r:
+                continue
+            half = math.sqrt(r * r - s0 * s0)
+            fx, fy = s0 * nx, s0 * ny
+            out.append(math.atan2(fy + half * nx, fx - half * ny) % _TWO_PI)
+            out.append(math.atan2(fy - half * nx, fx + half * ny) % _TWO_PI)
+    return np.array(out)
+
+
+def _outside_owner(X, ctx: _Ctx, rel_idx):
+    """Owner of points X just outside an own arc: the closest neighbour whose disk contains
+    the point, UNCOVERED if none, STATIC if outside Q or inside an obstacle."""
+    x, y = X[:, 0], X[:, 1]
+    dom = ctx.dom
+    out = np.full(len(X), UNCOVERED, dtype=int)
+    if len(ctx.nb):
+        D = (x[:, None] - ctx.nb[:, 0]) ** 2 + (y[:, None] - ctx.nb[:, 1]) ** 2
+        D = np.where(D <= ctx.nb_r2, D, np.inf)
+        k = np.argmin(D, axis=1)
+        cov = np.isfinite(D[np.arange(len(X)), k])
+        out[cov] = rel_idx[k[cov]]
+    static = ~((x >= dom[0]) & (x <= dom[2]) & (y >= dom[1]) & (y <= dom[3]))
+    if len(ctx.obs):
+        o = ctx.obs
+        Do = (x[:, None] - o[:, 0]) ** 2 + (y[:, None] - o[:, 1]) ** 2
+        static |= (Do < o[:, 2] ** 2).any(1)
+    out[static] = STATIC
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# quadrature
+
+
+def _nodes(start, end, length, piece_m):
+    """Sub-divide pieces (param start -> end, geometric length) and return per-node
+    (piece index, parameter, signed parameter weight)."""
+    nsub = np.maximum(1, np.ceil(length / piece_m)).astype(int)
+    rep = np.repeat(np.arange(len(start)), nsub)
+    first = np.cumsum(nsub) - nsub
+    k = np.arange(len(rep)) - first[rep]
+    h = (end - start)[rep] / nsub[rep]
+    a = start[rep] + k * h
+    t = a[:, None] + h[:, None] * _GL_T
+    w = h[:, None] * _GL_W2
+    return np.repeat(rep, _GL_N), t.ravel(), w.ravel()
+
+
+def _integrate(p, r, pn, m, density, seg, arc, seg_owner, arc_owner, arc_moving, mode, ignored):
+    """Workload, area, centroid and boundary forces of the cell bounded by ``seg``/``arc``
+    (Green's theorem; Eq. 15 and the F_Gamma of DESIGN §4)."""
+    px, py = float(p[0]), float(p[1])
+    L = density._piece_m
+    # segments: q = A + t U ; arcs: q = C + rho (cos t, sin t)
+    si, st, sw = _nodes(seg[:, 4], seg[:, 5], np.abs(seg[:, 5] - seg[:, 4]), L)
+    ai, at, aw = _nodes(arc[:, 3], arc[:, 4], np.abs(arc[:, 4] - arc[:, 3]) * arc[:, 2], L)
+    ca, sa = np.cos(at), np.sin(at)
+    rho = arc[ai, 2]
+    x = np.concatenate([seg[si, 0] + st * seg[si, 2], arc[ai, 0] + rho * ca])
+    y = np.concatenate([seg[si, 1] + st * seg[si, 3], arc[ai, 1] + rho * sa])
+    dx = np.concatenate([seg[si, 2] * sw, -rho * sa * aw])
+    dy = np.concatenate([seg[si, 3] * sw, rho * ca * aw])
+    slot = np.concatenate([seg[si, 6], arc[ai, 5]]).astype(int)
+    # |dq| per node and the 1/||p_j - p_i|| or 1/r_i factor of F_Gamma
+    ds = np.concatenate([np.abs(sw), rho * np.abs(aw)])
+    xl = x - px
+    yl = y - py
+    area = float(xl @ dy)
+    mom_x = 0.5 * float((xl * xl) @ dy)
+    mom_y = -0.5 * float((yl * yl) @ dx)
+    fl = density.floor
+    mass = fl * area
+    mom_x *= fl
+    mom_y *= fl
+    cx = density.centers[:, 0]
+    cy = density.centers[:, 1]
+    wk = density.weights
+    a = density.alpha
+    sq = density._sqrt_a
+    hs = density._half_sqrt_pi_a
+    X = x[:, None] - cx
+    Y = y[:, None] - cy
+    ex = np.exp(-a * X * X)
+    ey = np.exp(-a * Y * Y)
+    erx = erf(sq * X)
+    ery = erf(sq * Y)
+    inv2a = 0.5 / a
+    # ∫∫ e dA = ∮ hs erf_x e_y dy ; ∫∫ (x-px) e dA = ∮ e_y [(cx-px) hs erf_x - e_x/(2a)] dy
+    gy = (ey * wk) * dy[:, None]
+    gx = (ex * wk) * dx[:, None]
+    mass += hs * float((erx * gy).sum())
+    mom_x += float(((((cx - px) * hs) * erx - inv2a * ex) * gy).sum())
+    mom_y -= float(((((cy - py) * hs) * ery - inv2a * ey) * gx).sum())
+    # boundary forces F_Gamma
+    moving = slot >= 0
+    force = np.zeros((m + 1, 2))
+    if moving.any():
+        phi = (ex[moving] * ey[moving]) @ wk + fl
+        sl = slot[moving]
+        scale = np.empty(m + 1)
+        if m:
+            scale[:m] = 1.0 / np.hypot(pn[:, 0] - px, pn[:, 1] - py)
+        scale[m] = 1.0 / r
+        # own arcs bordering a neighbour use 1/r_i, bisectors 1/||p_j - p_i||
+        node_scale = scale[sl]
+        if len(arc):
+            is_arc = np.zeros(len(x), dtype=bool)
+            is_arc[len(si):] = True
+            node_scale = np.where(is_arc[moving], 1.0 / r, node_scale)
+        wgt = phi * ds[moving] * node_scale
+        force[:, 0] = np.bincount(sl, wgt * xl[moving], minlength=m + 1)
+        force[:, 1] = np.bincount(sl, wgt * yl[moving], minlength=m + 1)
+    if mass > 0.0 and area > 0.0:
+        centroid = np.array([px + mom_x / mass, py + mom_y / mass])
+    else:
+        centroid = np.array([px, py])
+        mass = max(mass, 0.0)
+    nbrs = np.nonzero(np.any(force[:m] != 0.0, axis=1))[0] if m else np.zeros(0, dtype=int)
+    position = np.array([px, py])
+    for arr in (position, centroid, force):
+        arr.setflags(write=False)
+    return LocalCell(
+        position=position,
+        radius_m=float(r),
+        mode=mode,
+        workload=float(mass),
+        area=float(area),
+        centroid=centroid,
+        neighbours=tuple(int(k) for k in nbrs),
+        ignored=ignored,
+        boundary_force=force,
+        _seg=seg,
+        _arc=arc,
+        _seg_owner=seg_owner,
+        _arc_owner=arc_owner,
+        _arc_moving=arc_moving,
+    )

@@ -1,0 +1,11 @@
+"""Error classes of the ``agent`` package.
+
+Every class subclasses a builtin so callers can catch the builtin; messages name the
+argument, the expected value and the value found ("<arg>: expected X but found Y").
+"""
+
+from __future__ import annotations
+
+
+class CoverageError(ValueError):
+    """Bad input to ``agent.coverage`` (shape, NaN/inf, radius, domain, mode, coincident agents)."""
