@@ -20,9 +20,10 @@ last commit and the file stays readable by any SQLite client):
   ``area_m2``, ``grad_norm``, ``slack``, ``h_min``, ``n_active``, ``qp_status``,
   ``fallbacks``, ``perturbed``, ``compute_ms``, ``n_neighbours``); NULL diagnostics
   when the agent gave none that tick (dead, frozen, late).
-- ``packets(kind TEXT, t REAL, sender INTEGER, receiver INTEGER, seq INTEGER,
-  reason TEXT, age REAL, t_deliver REAL)``: channel events (``send``, ``deliver``,
-  ``drop``, ``corrupt``, ...), in the order recorded.
+- ``packets(kind, t, sender, receiver, seq, t_sent, reason, age, t_deliver, copy,
+  corrupt, reordered)``: the channel's :class:`faults.channel.ChannelEvent` history
+  (``send`` with receiver -1, ``deliver``, ``drop`` with a ``reason``), in the order
+  recorded.
 - ``events(t REAL, kind TEXT, agent INTEGER, detail TEXT)``: free-form run events
   (agent died, restarted, fallback, ...).
 
@@ -47,6 +48,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from bus.messages import Diagnostics
+from faults.channel import ChannelEvent
 from world.errors import RecordingError
 from world.scenario import dumps_toml
 
@@ -65,10 +67,11 @@ _SQL_TYPES = {float: "REAL", int: "INTEGER", bool: "INTEGER", str: "TEXT"}
 _DIAG_HINTS = typing.get_type_hints(Diagnostics)
 DIAG_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Diagnostics))
 STATE_FIELDS = ("x", "y", "vx", "vy", "ux", "uy")
-PACKET_FIELDS = ("kind", "t", "sender", "receiver", "seq", "reason", "age", "t_deliver")
-_PACKET_TYPES = {"kind": str, "t": float, "sender": int, "receiver": int, "seq": int,
-                 "reason": str, "age": float, "t_deliver": float}
+_EVENT_HINTS = typing.get_type_hints(ChannelEvent)
+PACKET_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(ChannelEvent))
+_PACKET_TYPES = {name: _EVENT_HINTS[name] for name in PACKET_FIELDS}
 _DIAG_GET = operator.attrgetter(*DIAG_FIELDS)
+_PACKET_GET = operator.attrgetter(*PACKET_FIELDS)
 _DIAG_NONE = (None,) * len(DIAG_FIELDS)
 
 
@@ -208,14 +211,17 @@ class Recorder:
             self._last_commit_t = float(t)
 
     def record_packet_events(self, events: Iterable[Any]) -> None:
-        """Buffer channel events: objects or mappings with (a subset of) the fields
-        ``kind, t, sender, receiver, seq, reason, age, t_deliver`` (missing -> NULL).
+        """Buffer channel events: :class:`faults.channel.ChannelEvent` objects, or any
+        objects / mappings with (a subset of) its fields (missing -> NULL).
         No-op when the recorder was created with ``record_packets=False``."""
         self._check_open()
         if not self.record_packets:
             return
+        get = _PACKET_GET
         for e in events:
-            if isinstance(e, dict):
+            if type(e) is ChannelEvent:  # fast path (plain Python values by construction)
+                row = get(e)
+            elif isinstance(e, dict):
                 row = tuple(_py(e.get(name)) for name in PACKET_FIELDS)
             else:
                 row = tuple(_py(getattr(e, name, None)) for name in PACKET_FIELDS)
@@ -330,27 +336,29 @@ class Run:
         raise AttributeError(f"Run has no attribute {name!r}")
 
 
-def _structured(rows: list[tuple], names: Sequence[str], kinds: dict[str, type]) -> np.ndarray:
-    dtype = []
-    cols = list(zip(*rows)) if rows else [()] * len(names)
-    for name, col in zip(names, cols):
-        kind = kinds[name]
+def _select_structured(con: sqlite3.Connection, table: str, kinds: dict[str, type]) -> np.ndarray:
+    """All rows of ``table`` (insertion order) as a structured array; NULLs become
+    NaN (float), -1 (int), False (bool) or "" (str), filled in by SQLite."""
+    exprs, dtype = [], []
+    for name, kind in kinds.items():
         if kind is str:
-            width = max([len(c) for c in col if c is not None] + [1])
+            width = con.execute(f"SELECT max(length({name})) FROM {table}").fetchone()[0] or 1
+            exprs.append(f"IFNULL({name}, '')")
             dtype.append((name, f"U{width}"))
         elif kind is float:
+            exprs.append(name)
             dtype.append((name, "f8"))
+        elif kind is bool:
+            exprs.append(f"IFNULL({name}, 0) != 0")
+            dtype.append((name, "?"))
         else:
+            exprs.append(f"IFNULL({name}, -1)")
             dtype.append((name, "i8"))
+    rows = con.execute(f"SELECT {', '.join(exprs)} FROM {table} ORDER BY rowid").fetchall()
     out = np.empty(len(rows), dtype=dtype)
-    for (name, _), col in zip(dtype, cols):
-        kind = kinds[name]
-        if kind is str:
-            out[name] = ["" if c is None else c for c in col]
-        elif kind is float:
-            out[name] = np.array(col, dtype=np.float64) if rows else []
-        else:
-            out[name] = [-1 if c is None else c for c in col]
+    if rows:
+        for (name, _), col in zip(dtype, zip(*rows)):
+            out[name] = np.array(col, dtype=np.float64) if kinds[name] is float else col  # None -> NaN
     return out
 
 
@@ -381,8 +389,8 @@ def load_run(run_dir: str | Path) -> Run:
         rows = con.execute(f"SELECT {', '.join(cols)} FROM agents ORDER BY k, agent").fetchall()
         srows = con.execute(f"SELECT {', '.join(str_diag)} FROM agents ORDER BY k, agent").fetchall() \
             if str_diag else []
-        packets = con.execute(f"SELECT {', '.join(PACKET_FIELDS)} FROM packets ORDER BY rowid").fetchall()
-        events = con.execute("SELECT t, kind, agent, detail FROM events ORDER BY rowid").fetchall()
+        packets = _select_structured(con, "packets", _PACKET_TYPES)
+        events = _select_structured(con, "events", {"t": float, "kind": str, "agent": int, "detail": str})
         con.execute("COMMIT")
     finally:
         con.close()
@@ -417,9 +425,7 @@ def load_run(run_dir: str | Path) -> Run:
         run_dir=run_dir, meta=meta, scenario=json.loads(meta["scenario_json"]), summary=summary,
         k=k, t=t, p=state[..., 0:2].copy(), v=state[..., 2:4].copy(), u=state[..., 4:6].copy(),
         alive=alive, diag=diag,
-        packets=_structured(packets, PACKET_FIELDS, _PACKET_TYPES),
-        events=_structured(events, ("t", "kind", "agent", "detail"),
-                           {"t": float, "kind": str, "agent": int, "detail": str}),
+        packets=packets, events=events,
         closed=meta.get("closed") == "1",
     )
 

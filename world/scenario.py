@@ -44,8 +44,9 @@ from typing import Any, Literal
 import numpy as np
 
 from agent.params import AgentParams, SafetyParams, VehicleParams
-from faults.channel import ChannelParams
-from faults.process import ProcessFault
+from faults.channel import ChannelParams, validate_channel_params
+from faults.errors import FaultConfigError
+from faults.process import ProcessFault, ProcessSchedule
 from world.errors import ScenarioError
 
 __all__ = [
@@ -487,6 +488,12 @@ def _check_cross(s: Scenario) -> None:
     for i, pf in enumerate(s.faults.process):
         if pf.agent >= n:
             raise err(f"faults.process[{i}].agent", f"an agent index in [0, {n - 1}]", pf.agent)
+    # the fault models' own semantic rules (schedules, bursts, partitions, transitions)
+    try:
+        validate_channel_params(s.faults.channel, n_agents=n, path="faults.channel")
+        ProcessSchedule(s.faults.process, n, path="faults.process")
+    except FaultConfigError as exc:
+        raise ScenarioError(str(exc), key=exc.path) from exc
 
 
 def parse_scenario(mapping: dict, *, source: str | None = None) -> Scenario:
