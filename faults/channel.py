@@ -459,3 +459,53 @@ class AcousticChannel:
     def _check_agent(self, agent: int, name: str) -> None:
         if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < self.n_agents:
             raise ValueError(f"{name}: expected an agent index in [0, {self.n_agents - 1}], found {agent!r}")
+
+
+def history_violations(events) -> list[str]:
+    """Check a channel history (``ChannelEvent``s in recorded order) against the model,
+    Jepsen style; returns human-readable violations (empty when the history is valid).
+
+    Invariants: times never go backwards; every deliver/drop follows the send of its
+    packet (keyed by sender, seq, t_sent) and names another agent; each receiver copy
+    has at most one outcome, and receiver copy 0 of a packet at most one outcome overall
+    (dropped at send time, or later delivered / dropped); a duplicate (copy 1) only
+    exists for a copy 0 that was not dropped at send time; a delivery happens at or
+    after its t_deliver, which is not before t_sent; ``age = t - t_sent``. Copies still
+    in flight at the end of the history have no outcome yet, which is allowed.
+    """
+    out: list[str] = []
+    sent: set[tuple] = set()
+    outcome: dict[tuple, str] = {}
+    t_last = -math.inf
+    for i, e in enumerate(events):
+        if e.kind not in EVENT_KINDS:
+            out.append(f"event {i}: unknown kind {e.kind!r}")
+            continue
+        if e.t < t_last - TIME_EPS_S:
+            out.append(f"event {i}: time goes backwards ({e.t} after {t_last})")
+        t_last = max(t_last, e.t)
+        pkt = (e.sender, e.seq, e.t_sent)
+        if e.kind == "send":
+            if pkt in sent:
+                out.append(f"event {i}: packet {pkt} sent twice")
+            sent.add(pkt)
+            continue
+        if pkt not in sent:
+            out.append(f"event {i}: {e.kind} of packet {pkt} that was never sent")
+        if e.receiver == e.sender:
+            out.append(f"event {i}: {e.kind} to the sender itself")
+        if abs(e.age - (e.t - e.t_sent)) > TIME_EPS_S:
+            out.append(f"event {i}: age {e.age} != t - t_sent = {e.t - e.t_sent}")
+        key = pkt + (e.receiver, e.copy)
+        if key in outcome:
+            out.append(f"event {i}: second outcome for copy {key} (first: {outcome[key]})")
+        at_send = e.kind == "drop" and math.isnan(e.t_deliver)
+        outcome[key] = "drop at send" if at_send else e.kind
+        if e.copy == 1 and outcome.get(pkt + (e.receiver, 0)) in (None, "drop at send"):
+            out.append(f"event {i}: duplicate of copy {pkt + (e.receiver, 0)} that was not scheduled")
+        if e.kind == "deliver":
+            if e.t < e.t_deliver - TIME_EPS_S:
+                out.append(f"event {i}: delivered at {e.t} before t_deliver {e.t_deliver}")
+            if e.t_deliver < e.t_sent - TIME_EPS_S:
+                out.append(f"event {i}: t_deliver {e.t_deliver} before t_sent {e.t_sent}")
+    return out

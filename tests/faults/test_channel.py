@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from bus.messages import Packet
 from faults import acoustics
 from faults.channel import (DRAWS_PER_RECEIVER, AcousticChannel, ChannelEvent, ChannelParams, Delivery,
-                            PartitionWindow, corrupt_bytes)
+                            PartitionWindow, corrupt_bytes, history_violations)
 from faults.errors import FaultConfigError
 
 DT = 0.1
@@ -499,3 +499,22 @@ def test_delay_and_ordering_invariants(latency, jitter, prop, bitrate, size, dro
         for r in range(n):
             if r != s:
                 assert ((s, seq, r) in outcome) != ((s, seq, r, 0) in seen)
+
+
+# ---- history checker -------------------------------------------------------------------
+
+def test_recorded_history_satisfies_the_model():
+    _, history, _ = run_world(FAULTY, 5, 80, seed=3, kill={20: (1, False), 40: (1, True)})
+    assert history_violations(history) == []
+
+
+def test_history_checker_reports_tampering():
+    _, history, _ = run_world(ChannelParams(latency_s=0.25), 3, 10, seed=0)
+    deliver = next(i for i, e in enumerate(history) if e.kind == "deliver")
+    e = history[deliver]
+    tampered = history + [e]
+    assert any("second outcome" in v for v in history_violations(tampered))
+    early = dataclasses.replace(e, t=e.t_deliver - 0.1, age=e.t_deliver - 0.1 - e.t_sent)
+    assert any("before t_deliver" in v for v in history_violations(history[:deliver] + [early]))
+    orphan = dataclasses.replace(e, seq=999)
+    assert any("never sent" in v for v in history_violations(history + [orphan]))
