@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import time
 
 import msgpack
 import pytest
@@ -182,8 +183,10 @@ def test_third_party_plain_session_decodes_per_the_document():
             sub = tool.declare_subscriber("auvswarm/**")  # default FIFO handler
             token = tool.liveliness().declare_token("tools/alive/spy")
             # ... the world waits for any subscriber to be up, then sends everything
-            got_token = world.liveliness().get("tools/alive/*", timeout=T)
-            assert any(r.ok is not None for r in got_token)
+            deadline = time.monotonic() + T
+            while not any(r.ok is not None for r in world.liveliness().get("tools/alive/*", timeout=T)):
+                assert time.monotonic() < deadline, "the tool's token never appeared"
+                time.sleep(0.01)
             pubs = {name: S.command_publisher(world, key) for name, key in {
                 "obs": k.obs(3), "cmd": k.cmd(3), "packet": k.pkt(2), "hello": k.hello(3),
                 "start": k.start, "stop": k.stop, "config": k.config, "bye": k.bye(3)}.items()}
