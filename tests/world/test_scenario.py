@@ -33,6 +33,8 @@ def err(mapping):
     ({"duration_s": float("nan")}, "duration_s: expected a finite number > 0, found nan"),
     ({"duration_s": float("inf")}, "duration_s: expected a finite number > 0, found inf"),
     ({"dt_s": "0.1"}, "dt_s: expected a finite number > 0, found '0.1'"),
+    ({"dt_s": True}, "dt_s: expected a finite number > 0, found true"),
+    ({"dt_s": 10000.0}, "dt_s: expected a step no longer than duration_s = 1500, found 10000.0"),
     ({"agent": {"robust": 1}}, "agent.robust: expected a boolean, found 1"),
     ({"agent": {"controller": "lloid"}}, "agent.controller: expected one of 'proposed', 'lloyd', 'apf', "
                                          "'cbf_only', found 'lloid'"),
@@ -220,3 +222,35 @@ def test_scenario_is_frozen():
 def test_direct_construction_checks_cross_fields():
     with pytest.raises(ScenarioError, match=r"^swarm\.capability: expected 5 values"):
         dataclasses.replace(parse_scenario({}), swarm=dataclasses.replace(parse_scenario({}).swarm, capability=(1.0,)))
+
+
+def test_unknown_key_inside_array_of_tables():
+    assert err({"obstacles": [{"center_m": [1, 2], "radius": 3}]}) == \
+        "obstacles[0].radius: unknown key, did you mean 'radius_m'?"
+
+
+def test_fault_model_rules_become_scenario_errors():
+    assert err({"faults": {"channel": {"schedule": "period"}}}) == \
+        "faults.channel.period_s: expected > 0 with schedule = 'period', found 0.0"
+    assert err({"faults": {"process": [{"t_s": 5, "agent": 0, "action": "thaw"}]}}).startswith(
+        "faults.process[0].action: expected one of")
+
+
+def test_channel_partitions_parse_from_tables():
+    s = parse_scenario({"faults": {"channel": {"partitions": [
+        {"t_start_s": 10, "t_end_s": 20, "groups": [[0, 1], [2]]}]}}})
+    assert s.faults.channel.partitions[0].groups == ((0, 1), (2,))
+    assert parse_scenario(tomllib.loads(dumps_toml(scenario_to_dict(s)))) == s
+    assert err({"faults": {"channel": {"partitions": [{"t_start_s": 1, "t_end_s": 2, "groups": [[7]]}]}}}) == \
+        "faults.channel.partitions[0].groups[0][0]: expected an agent index in [0, 4], found 7"
+
+
+def test_density_mass_and_auto_target_ratio():
+    from world.scenario import density_mass_m2, target_ratio
+    s = load_scenario(SCENARIOS / "paper_obstacles_sensing.toml")
+    assert density_mass_m2(s) == pytest.approx(8_442_476.53, abs=0.01)  # DESIGN section 4
+    assert target_ratio(s) == pytest.approx(908.0, abs=0.01)            # Fig. 3a
+    assert target_ratio(parse_scenario({"partition": {"target_ratio": 12}})) == 12.0
+    # obstacle interiors excluded: the paper's three disks hold about 2.1e5 m^2 of phi
+    ex = parse_scenario({**scenario_to_dict(s), "partition": {"obstacles_in_workload": False}})
+    assert density_mass_m2(ex) == pytest.approx(8_442_476.53 - 209_550.4, rel=1e-5)
