@@ -265,8 +265,8 @@ _DIAG = (
     Field("h", "h_min", "float", "1", "smallest barrier value (+inf: no active rows)",
           required=False, inf_ok=True),
     Field("na", "n_active", "int", "", "active safety rows", required=False, lo=0, hi=MAX_INT64),
-    Field("qp", "qp_status", "str", "", 'QP status: "solved", "solved_inaccurate", '
-          '"fallback", "none" (others may appear)', required=False, min_len=1, max_len=32),
+    Field("qp", "qp_status", "str", "", 'QP status, e.g. "solved", "solved inaccurate", '
+          '"fallback", "none" (free text)', required=False, min_len=1, max_len=64),
     Field("fb", "fallbacks", "int", "", "solver failures so far", required=False, lo=0, hi=MAX_INT64),
     Field("pt", "perturbed", "bool", "", "deadlock perturbation applied (Remark 2)", required=False),
     Field("ms", "compute_ms", "float", "ms", "controller compute time", required=False, lo=0.0),
@@ -840,6 +840,30 @@ def markdown_tables() -> dict[str, str]:
     return out
 
 
-if __name__ == "__main__":  # print the tables for bus/SCHEMA.md
-    for _name, _table in markdown_tables().items():
-        print(f"<!-- fields:{_name} -->\n{_table}\n")
+def update_doc(text: str) -> str:
+    """``text`` (``bus/SCHEMA.md``) with every table under a ``<!-- fields:NAME -->``
+    marker replaced by the current ``markdown_tables()[NAME]``."""
+    tables = markdown_tables()
+    out, lines, i = [], text.splitlines(), 0
+    while i < len(lines):
+        out.append(lines[i])
+        m = re.fullmatch(r"<!-- fields:(\w+) -->", lines[i].strip())
+        i += 1
+        if m:
+            out.extend(tables[m.group(1)].splitlines())
+            while i < len(lines) and lines[i].startswith("|"):
+                i += 1
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":  # python -m bus.schema [--update bus/SCHEMA.md]
+    import sys
+
+    if sys.argv[1:2] == ["--update"]:
+        with open(sys.argv[2], encoding="utf-8") as fh:
+            doc = fh.read()
+        with open(sys.argv[2], "w", encoding="utf-8") as fh:
+            fh.write(update_doc(doc))
+    else:
+        for _name, _table in markdown_tables().items():
+            print(f"<!-- fields:{_name} -->\n{_table}\n")

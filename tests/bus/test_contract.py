@@ -125,3 +125,7 @@ def test_documented_limits_are_the_code_limits():
     assert f"at most {schema.MAX_MESSAGE_BYTES} bytes" in DOC
     assert f"at most {schema.MAX_TREE_DEPTH} levels deep with at most {schema.MAX_TREE_NODES} values" in DOC
     assert schema.RUN_ID_PATTERN in DOC
+
+
+def test_update_doc_is_a_fixed_point_of_the_committed_document():
+    assert schema.update_doc(DOC) == DOC

@@ -289,7 +289,7 @@ def test_encode_validates():
     with pytest.raises(SchemaError, match=r"^obs\.obst\[0\]: expected Obstacle, found tuple$"):
         encode(Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0),
                            obstacles=(((0.0, 0.0), 1.0),)))
-    with pytest.raises(SchemaError, match=r"^cmd\.diag\.qp: expected str of 1\.\.32 chars, found str ''$"):
+    with pytest.raises(SchemaError, match=r"^cmd\.diag\.qp: expected str of 1\.\.64 chars, found str ''$"):
         encode(Decision(k=0, agent=1, u=(0.0, 0.0), diagnostics=Diagnostics(qp_status="")))
     with pytest.raises(SchemaError, match=r"^message: expected a message \(.*\), found dict$"):
         encode({"type": "stop"})
