@@ -36,6 +36,8 @@ class SafetyParams:
     eps_hys_m: float = _f(0.5, "active-set release hysteresis beyond R_s (Sec. 3.2)", "m", min=0.0)
     max_neighbour_rows: int = _f(16, "fixed QP size: inter-AUV rows", "", min=0)
     max_obstacle_rows: int = _f(8, "fixed QP size: obstacle rows", "", min=0)
+    dt_s: float = _f(0.1, "control interval of the zero-order hold; tightens the velocity row to the exact one-step bound (0: the paper's continuous-time row)", "s", min=0.0)
+    margin_m: float = _f(1.0, "inflation of d_safe inside the filter only (metrics keep d_safe): the one-step relative kinematic bound 2 v_max dt, absorbing ZOH sampling and the finite slack penalty", "m", min=0.0)
 
 
 CONTROLLER_KINDS = ("proposed", "lloyd", "apf", "cbf_only")

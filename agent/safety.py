@@ -1,0 +1,685 @@
+"""CBF safety layer: constraint rows (Eq. 39-49) and the slack QP (Eq. 50) on OSQP.
+
+Every constraint row is written in one convention, ``A @ u >= b`` with ``A`` of shape
+(2,) (per row) and ``u`` the AUV's commanded acceleration in m/s^2, and each generator
+also returns its barrier value ``h``. The rows are generated here and nowhere else:
+
+``inter_auv_rows``  inter-AUV ZCBF h_ij (Eq. 39-43) with the half-and-half split of Eq. 42.
+``obstacle_rows``   static-obstacle HOCBF h_io (Eq. 44-46), surface clearance (DESIGN §4).
+``velocity_row``    speed ZCBF h_v (Eq. 47-49); the paper's ``A_v u <= b_v`` is stored as
+                    ``(-A_v) u >= -b_v``.
+
+``SafetyFilter`` owns one OSQP problem per agent with a fixed sparsity pattern and solves
+Eq. 50 (with the actuator box of Table 1) once per control step.
+
+Conventions chosen where the paper leaves a gap (all conservative):
+
+* **d <= d_safe** (Eq. 39 undefined): the square root is extended sign-preservingly,
+  ``h_ij = 2 sgn(d - d_s) sqrt(u_max |d - d_s|) + Δpᵀ Δv / d``, which is continuous, increasing
+  in d and negative inside, so the row keeps pushing the pair apart. Its L_f h uses the same
+  extension with ``|d - d_s|`` floored at ``_GAP_FLOOR_M`` so it stays finite at d = d_s.
+* **b clipping.** Each collision row's ``b`` is clipped to ``[-cap, cap]`` with
+  ``cap = u_max * ||A||_1``, the largest ``A @ u`` the box can deliver. The lower clip changes
+  nothing (the row is then satisfied by every command in the box); the upper clip replaces an
+  unattainable demand (e.g. L_f h -> -inf as d -> d_safe+ while closing) by "push at full power
+  along A", which keeps the shared slack δ from growing without bound and relaxing all other rows.
+* **Sampled data.** The paper's rows are continuous-time; the world applies them with a
+  zero-order hold over ``dt_s``. The velocity row is tightened to the exact one-step condition
+  (see ``velocity_row``) and the collision thresholds are inflated by ``margin_m``
+  (``SafetyParams``), so the true sampled-data trajectory keeps its thresholds.
+* **Coincident points** (d < ``_DIR_EPS_M``): the unit direction is undefined; ``A = (1, 0)``.
+* **Activation** (Sec. 3.2): a neighbour is active while its centre distance is <= R_s; an
+  obstacle while its *surface* distance ``||p - p_o|| - r_o`` is <= R_s (a superset of the
+  paper's centre-distance rule, so never less safe, and it still works for r_o > R_s). Either
+  is released only beyond R_s + ε_hys.
+* **Fallback.** If OSQP does not return ``solved`` / ``solved inaccurate`` with a finite
+  solution that passes the box and velocity checks, the command is the maximum-braking command
+  inside the box, ``u = clip(-v / dt, -u_max, u_max)`` per axis (``-u_max sgn(v)`` if
+  ``dt_s = 0``), which never increases the speed; the result says ``status="fallback"`` and the
+  filter's ``fallbacks`` counter is incremented. Nothing is raised out of ``filter`` except
+  ``SafetyError`` for invalid input.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Hashable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from agent.params import SafetyParams, VehicleParams
+
+__all__ = [
+    "SafetyError",
+    "Rows",
+    "SafetyResult",
+    "SafetyFilter",
+    "inter_auv_barrier",
+    "inter_auv_rows",
+    "obstacle_barrier",
+    "obstacle_rows",
+    "velocity_row",
+    "braking_command",
+    "OSQP_SETTINGS",
+]
+
+_GAP_FLOOR_M = 1.0e-9  # floor on |d - d_safe| inside L_f h_ij (m)
+_DIR_EPS_M = 1.0e-9  # below this distance the unit direction is undefined (m)
+_VEL_CAP_FRACTION = 0.999  # hard velocity row demands at most this share of full braking
+_ACCEPT = ("solved", "solved inaccurate")
+_CHECK_TOL = 1.0e-6  # acceptance check of a returned solution (m/s^2 and m^2/s^3)
+_SIGMA = True  # OSQP's third variable is σ = sqrt(p) δ (better conditioned than δ itself)
+_REFINE_TOL = (1.0e-3, 1.0e-1)  # KKT refinement: candidate rows have residual below these (relative)
+_REFINE_MAX_CAND = 10
+
+#: OSQP settings used by every ``SafetyFilter`` (fixed at construction, never at import).
+OSQP_SETTINGS = dict(
+    verbose=False,
+    eps_abs=1.0e-4,
+    eps_rel=1.0e-4,
+    polishing=True,
+    polish_refine_iter=3,
+    warm_starting=True,
+    max_iter=4000,
+)
+
+
+class SafetyError(ValueError):
+    """Invalid input to the safety layer; the message names the argument."""
+
+
+@dataclass(frozen=True, slots=True)
+class Rows:
+    """Constraint rows ``A @ u >= b`` with their barrier values.
+
+    ``A``: (n, 2) row coefficients (unit vectors for collision rows), ``b``: (n,) in m/s^2
+    (collision rows) or m^2/s^3 (velocity row), ``h``: (n,) barrier values (m/s for h_ij,
+    m for h_io, m^2/s^2 for h_v).
+    """
+
+    A: np.ndarray
+    b: np.ndarray
+    h: np.ndarray
+
+
+# ----------------------------------------------------------------------------- rows
+
+
+def _unit(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (n,) and unit directions (n, 2) of the rows of ``dp``; (1, 0) if coincident."""
+    d = np.sqrt(dp[:, 0] ** 2 + dp[:, 1] ** 2)
+    near = d < _DIR_EPS_M
+    safe_d = np.where(near, 1.0, d)
+    n = dp / safe_d[:, None]
+    if near.any():
+        n[near] = (1.0, 0.0)
+    return d, n
+
+
+def _clip_b(A: np.ndarray, b: np.ndarray, u_max: float) -> np.ndarray:
+    cap = u_max * (np.abs(A[:, 0]) + np.abs(A[:, 1]))
+    return np.minimum(np.maximum(b, -cap), cap)
+
+
+def inter_auv_barrier(dp, dv, *, u_max: float, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
+    """h_ij (Eq. 39) and L_f h_ij (printed after Eq. 43) for relative states.
+
+    ``dp = p_i - p_j`` (m) and ``dv = v_i - v_j`` (m/s), shape (n, 2). Returns ``h`` (m/s)
+    and ``L_f h`` (m/s^2), the derivative of h along Eq. 10 with u = 0:
+
+        L_f h = u_max Δpᵀ Δv / (sqrt(u_max (d - d_s)) d) + ||Δv||^2 / d - (Δpᵀ Δv)^2 / d^3.
+
+    For d <= d_s the square root is extended sign-preservingly and |d - d_s| is floored at
+    ``_GAP_FLOOR_M`` in the denominator (module docstring); values are always finite.
+    """
+    dp = np.asarray(dp, dtype=float).reshape(-1, 2)
+    dv = np.asarray(dv, dtype=float).reshape(-1, 2)
+    d, n = _unit(dp)
+    d_pos = np.maximum(d, _DIR_EPS_M)
+    s = n[:, 0] * dv[:, 0] + n[:, 1] * dv[:, 1]  # range rate Δpᵀ Δv / d (m/s)
+    gap = d - d_safe
+    root = np.sqrt(u_max * np.abs(gap))
+    h = 2.0 * np.copysign(root, gap) + s
+    root_floor = np.maximum(root, math.sqrt(u_max * _GAP_FLOOR_M))
+    dv2 = dv[:, 0] ** 2 + dv[:, 1] ** 2
+    lfh = u_max * s / root_floor + (dv2 - s * s) / d_pos
+    return h, lfh
+
+
+def inter_auv_rows(
+    p_i, v_i, p_j, v_j, *, u_max: float, d_safe: float, lambda1: float
+) -> Rows:
+    """Inter-AUV ZCBF rows (Eq. 39-43) with the symmetric responsibility split (Eq. 42).
+
+    ``p_i``, ``v_i``: own position (m) and velocity (m/s), shape (2,); ``p_j``, ``v_j``:
+    neighbours, shape (n, 2). Row: ``A_ij = Δpᵀ / ||Δp||``, ``b_ij = -(L_f h + λ1 h) / 2``
+    (Eq. 43), b clipped to ``±u_max ||A||_1`` (module docstring). ``h`` is h_ij (m/s).
+    """
+    p_j = np.asarray(p_j, dtype=float).reshape(-1, 2)
+    v_j = np.asarray(v_j, dtype=float).reshape(-1, 2)
+    dp = np.asarray(p_i, dtype=float) - p_j
+    dv = np.asarray(v_i, dtype=float) - v_j
+    h, lfh = inter_auv_barrier(dp, dv, u_max=u_max, d_safe=d_safe)
+    _, A = _unit(dp)
+    b = _clip_b(A, -0.5 * (lfh + lambda1 * h), u_max)
+    return Rows(A, b, h)
+
+
+def obstacle_barrier(p_i, v_i, centers, radii, *, d_safe: float):
+    """h_io, L_f h_io, L_f^2 h_io (Eq. 44-46) for static circular obstacles.
+
+    ``h_io = ||p_i - p_o|| - (r_o + d_safe)`` (m, surface clearance, DESIGN §4),
+    ``L_f h = (p_i - p_o)ᵀ v_i / ||p_i - p_o||`` (m/s),
+    ``L_f^2 h = ||v_i||^2 / ||p_i - p_o|| - ((p_i - p_o)ᵀ v_i)^2 / ||p_i - p_o||^3`` (m/s^2).
+    ``centers`` (n, 2) in m, ``radii`` (n,) in m. Returns (h, L_f h, L_f^2 h, A).
+    """
+    centers = np.asarray(centers, dtype=float).reshape(-1, 2)
+    radii = np.asarray(radii, dtype=float).reshape(-1)
+    v_i = np.asarray(v_i, dtype=float)
+    dp = np.asarray(p_i, dtype=float) - centers
+    d, n = _unit(dp)
+    d_pos = np.maximum(d, _DIR_EPS_M)
+    h = d - (radii + d_safe)
+    lfh = n @ v_i
+    lf2h = (float(v_i @ v_i) - lfh * lfh) / d_pos
+    return h, lfh, lf2h, n
+
+
+def obstacle_rows(p_i, v_i, centers, radii, *, u_max: float, d_safe: float, k1: float, k2: float) -> Rows:
+    """Obstacle HOCBF rows (Eq. 46): ``A_io = (p_i - p_o)ᵀ / ||p_i - p_o||``,
+    ``b_io = -(L_f^2 h + (k1 + k2) L_f h + k1 k2 h)`` (m/s^2), b clipped to ``±u_max ||A||_1``.
+    ``h`` is h_io (m)."""
+    h, lfh, lf2h, A = obstacle_barrier(p_i, v_i, centers, radii, d_safe=d_safe)
+    b = _clip_b(A, -(lf2h + (k1 + k2) * lfh + k1 * k2 * h), u_max)
+    return Rows(A, b, h)
+
+
+def velocity_row(v_i, *, v_max: float, u_max: float, lambda3: float, dt: float = 0.0) -> Rows:
+    """Speed ZCBF row (Eq. 47-49) in the ``A @ u >= b`` convention.
+
+    Paper: ``A_v u <= b_v`` with ``A_v = 2 v_iᵀ``, ``b_v = λ3 (v_max^2 - ||v_i||^2)`` (Eq. 49),
+    i.e. Eq. 48. Stored as ``A = -2 v_iᵀ``, ``b = -b_v`` (m^2/s^3); ``h = v_max^2 - ||v||^2``.
+
+    Sampled data (``dt > 0``, s): under a zero-order hold ``||v + u dt||^2 = ||v||^2 +
+    2 dt vᵀu + dt^2 ||u||^2`` and ``||u||^2 <= 2 u_max^2`` in the box, so
+    ``b_v = min(λ3 h, h / dt - 2 dt u_max^2)`` guarantees ``||v_{k+1}|| <= v_max`` for every
+    box command satisfying the row; the second term binds only within ~1e-3 v_max of the limit.
+    ``dt = 0`` gives the paper's row unchanged.
+
+    Feasibility: the row is hard, so ``-b_v`` is capped at ``_VEL_CAP_FRACTION`` of the
+    largest braking the box can deliver, ``2 u_max ||v||_1``; the cap binds only when
+    ``||v||`` is already well above ``v_max`` (then the row demands near-full braking).
+    """
+    v = np.asarray(v_i, dtype=float).reshape(2)
+    h = v_max * v_max - float(v @ v)
+    b_v = lambda3 * h
+    if dt > 0.0:
+        b_v = min(b_v, h / dt - 2.0 * dt * u_max * u_max)
+    cap = 2.0 * u_max * (abs(v[0]) + abs(v[1]))
+    b = min(-b_v, _VEL_CAP_FRACTION * cap)
+    return Rows((-2.0 * v).reshape(1, 2), np.array([b]), np.array([h]))
+
+
+def braking_command(v_i, *, u_max: float, dt: float = 0.0) -> np.ndarray:
+    """Maximum-braking command inside the box (m/s^2): ``clip(-v / dt, -u_max, u_max)`` per
+    axis, or ``-u_max sgn(v)`` when ``dt = 0``. Never increases any velocity component's size."""
+    v = np.asarray(v_i, dtype=float).reshape(2)
+    if dt > 0.0:
+        return np.clip(-v / dt, -u_max, u_max)
+    return -u_max * np.sign(v)
+
+
+# ----------------------------------------------------------------------------- result
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyResult:
+    """Outcome of one ``SafetyFilter.filter`` call.
+
+    ``u``: applied command (2,), m/s^2, inside the box. ``slack``: δ* >= 0 (m/s^2).
+    ``active``: ((kind, id), ...) of the collision rows in the QP, kind "neighbour" or
+    "obstacle"; ``h``: their barrier values (m/s for neighbours, m for obstacles), aligned.
+    ``h_min``: smallest of ``h`` (inf if none; mixed units, each row in its own).
+    ``h_velocity``: v_max^2 - ||v||^2 (m^2/s^2). ``status``: "solved", "solved inaccurate"
+    or "fallback"; ``solver_status``: OSQP's own status string (or the failed check).
+    ``solve_time_s``: wall time of update + solve. ``iterations``: OSQP iterations.
+    ``fallback``: True if ``u`` is the braking fallback. ``truncated``: rows dropped because
+    more were active than the fixed QP size (the least critical, largest h, are dropped).
+    ``rows``: the collision rows given to the QP (``A u + δ >= b``, aligned with ``active``);
+    ``velocity``: the hard velocity row (``A u >= b``).
+    """
+
+    u: np.ndarray
+    slack: float
+    active: tuple
+    h: tuple
+    h_min: float
+    h_velocity: float
+    status: str
+    solver_status: str
+    solve_time_s: float
+    iterations: int
+    exact: bool
+    fallback: bool
+    truncated: int
+    rows: Rows
+    velocity: Rows
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _vec2(x, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise SafetyError(f"{name}: expected a finite array of shape (2,) but found {x!r}") from exc
+    if a.shape != (2,):
+        raise SafetyError(f"{name}: expected a finite array of shape (2,) but found shape {a.shape}")
+    if not (math.isfinite(a[0]) and math.isfinite(a[1])):
+        raise SafetyError(f"{name}: expected a finite array of shape (2,) but found {a.tolist()}")
+    return a
+
+
+# ----------------------------------------------------------------------------- filter
+
+
+class SafetyFilter:
+    """One agent's CBF-QP safety filter (Eq. 50) on a persistent OSQP problem.
+
+    Decision variables ``(u_x, u_y, δ)``; objective ``||u - û||^2 + p δ^2``. OSQP sees
+    ``(u_x, u_y, σ)`` with ``σ = sqrt(p) δ``, ``P = 2 I``, ``q = (-2û, 0)``. Rows, fixed pattern:
+
+    * ``m_c = max_neighbour_rows + max_obstacle_rows`` collision rows ``A u + δ >= b``
+      (neighbours in the first ``max_neighbour_rows`` slots, obstacles after them)
+      (unused rows: zero coefficients and ``l = -inf``),
+    * the velocity row ``-2vᵀu >= -b_v`` (hard),
+    * the box ``-u_max <= u_x, u_y <= u_max`` (Table 1, per axis),
+    * ``δ >= 0``.
+
+    Per call only ``q``, the row coefficients and ``l`` are updated, then OSQP is solved with
+    warm start. If the nominal command already satisfies every row (the usual case far from
+    obstacles) it is the optimum and OSQP is not called. An OSQP result that is not polished
+    is made exact by ``_refine`` (KKT on the active set the iterate identifies), so ``u`` and
+    ``δ`` agree with an exact QP solver to ~1e-9; ``SafetyResult.exact`` says so. Active sets persist between calls (hysteresis, Sec. 3.2); call ``reset`` to
+    forget them. Counters: ``fallbacks``, ``truncations`` (rows dropped), ``solves``.
+    """
+
+    def __init__(self, vehicle: VehicleParams, safety: SafetyParams):
+        if not isinstance(vehicle, VehicleParams):
+            raise SafetyError(f"vehicle: expected VehicleParams but found {type(vehicle).__name__}")
+        if not isinstance(safety, SafetyParams):
+            raise SafetyError(f"safety: expected SafetyParams but found {type(safety).__name__}")
+        self.vehicle = vehicle
+        self.safety = safety
+        self._u_max = float(vehicle.u_max_mps2)
+        self._v_max = float(vehicle.v_max_mps)
+        self._r_on = float(vehicle.r_sense_m)
+        self._r_off = self._r_on + float(safety.eps_hys_m)
+        self._d_safe = float(safety.d_safe_m) + float(safety.margin_m)
+        self._dt = float(safety.dt_s)
+        self._nn = int(safety.max_neighbour_rows)
+        self._no = int(safety.max_obstacle_rows)
+        m = self._nn + self._no
+        self._m = m
+        self._active_nbr: set = set()
+        self._active_obs: set = set()
+        self.fallbacks = 0
+        self.truncations = 0
+        self.solves = 0
+        self.refinements = 0
+
+        # Constraint matrix in CSC with an explicit, fixed pattern (zeros kept).
+        # column 0: collision rows 0..m-1, velocity row m, box-x row m+1
+        # column 1: collision rows 0..m-1, velocity row m, box-y row m+2
+        # column 2: collision rows 0..m-1, slack row m+3
+        pen = float(safety.slack_penalty)
+        self._dscale = 1.0 / math.sqrt(pen) if _SIGMA else 1.0
+        rows_c = np.arange(m)
+        indices = np.concatenate([rows_c, [m, m + 1], rows_c, [m, m + 2], rows_c, [m + 3]])
+        indptr = np.array([0, m + 2, 2 * m + 4, 3 * m + 5])
+        self._Ax = np.zeros(3 * m + 5)
+        self._ix0 = slice(0, m)  # collision A[:, 0]
+        self._ivx = m  # velocity row, x
+        self._ix1 = slice(m + 2, 2 * m + 2)  # collision A[:, 1]
+        self._ivy = 2 * m + 2
+        self._isl = slice(2 * m + 4, 3 * m + 4)  # slack coefficients of collision rows
+        self._Ax[m + 1] = 1.0
+        self._Ax[2 * m + 3] = 1.0
+        self._Ax[3 * m + 4] = 1.0
+        # OSQP computes its Ruiz scaling once, at setup, and reuses it for every update; so the
+        # pattern is set up with representative values (unit collision rows, a unit velocity
+        # row), not zeros, or the scaling would blow the later coefficients up.
+        Ax0 = self._Ax.copy()
+        Ax0[self._ix0] = Ax0[self._ix1] = math.sqrt(0.5)
+        Ax0[self._ivx] = Ax0[self._ivy] = math.sqrt(0.5)
+        Ax0[self._isl] = self._dscale
+        A = sp.csc_matrix((Ax0, indices, indptr), shape=(m + 4, 3))
+        # The solver's third variable is σ = sqrt(p) δ, so P = 2 I (the objective is
+        # ||u - û||^2 + σ^2); with p = 1e4 this conditions ADMM far better than P = diag(2, 2, 2p).
+        P = sp.csc_matrix(np.diag([2.0, 2.0, 2.0 if _SIGMA else 2.0 * pen]))
+        self._H = np.diag([2.0, 2.0, 2.0 * pen])  # Hessian of Eq. 50 in (u, δ)
+        self._l = np.full(m + 4, -np.inf)
+        self._uvec = np.full(m + 4, np.inf)
+        self._l[m + 1 : m + 3] = -self._u_max
+        self._uvec[m + 1 : m + 3] = self._u_max
+        self._l[m + 3] = 0.0
+        self._l[m] = -self._v_max**2  # placeholder, updated per call
+        self._q = np.zeros(3)
+        self._solver = osqp.OSQP()
+        self._solver.setup(P, self._q, A, self._l, self._uvec, **OSQP_SETTINGS)
+
+    # -- active sets ------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the active sets (counters are kept)."""
+        self._active_nbr.clear()
+        self._active_obs.clear()
+
+    @property
+    def active_ids(self) -> tuple[frozenset, frozenset]:
+        """(neighbour ids, obstacle ids) currently in the active sets."""
+        return frozenset(self._active_nbr), frozenset(self._active_obs)
+
+    def _select(self, ids: list, dist: np.ndarray, active: set) -> np.ndarray:
+        """Hysteresis (Sec. 3.2): active if dist <= R_s, kept while dist <= R_s + ε_hys."""
+        keep = np.zeros(len(ids), dtype=bool)
+        new = set()
+        for k, ident in enumerate(ids):
+            dk = dist[k]
+            if dk <= self._r_on or (ident in active and dk <= self._r_off):
+                keep[k] = True
+                new.add(ident)
+        active.clear()
+        active.update(new)
+        return keep
+
+    # -- main ---------------------------------------------------------------------------
+
+    def filter(
+        self,
+        u_nom,
+        p,
+        v,
+        neighbours: Iterable[tuple[Hashable, object, object]] = (),
+        obstacles: Iterable[tuple[Hashable, object, float]] = (),
+    ) -> SafetyResult:
+        """Solve Eq. 50 for the nominal command ``u_nom`` (m/s^2) at own state ``p`` (m),
+        ``v`` (m/s), with ``neighbours`` = [(id, p_j, v_j), ...] and ``obstacles`` =
+        [(id, center (m), radius (m)), ...]. Raises ``SafetyError`` for invalid input only;
+        solver failures give the braking fallback (module docstring)."""
+        u_nom = _vec2(u_nom, "u_nom")
+        p = _vec2(p, "p")
+        v = _vec2(v, "v")
+        n_ids, n_p, n_v = self._parse_neighbours(neighbours)
+        o_ids, o_c, o_r = self._parse_obstacles(obstacles)
+        sp_ = self.safety
+        u_max = self._u_max
+
+        kinds: list = []
+        A_parts: list = []
+        b_parts: list = []
+        h_parts: list = []
+        truncated = 0
+        for kind, ids, gen, dist, active, cap in (
+            ("neighbour", n_ids, None, None, self._active_nbr, self._nn),
+            ("obstacle", o_ids, None, None, self._active_obs, self._no),
+        ):
+            if not ids:
+                active.clear()
+                continue
+            if kind == "neighbour":
+                dist = np.hypot(n_p[:, 0] - p[0], n_p[:, 1] - p[1])
+            else:
+                dist = np.hypot(o_c[:, 0] - p[0], o_c[:, 1] - p[1]) - o_r
+            keep = self._select(ids, dist, active)
+            if not keep.any():
+                continue
+            idx = np.flatnonzero(keep)
+            if kind == "neighbour":
+                rows = inter_auv_rows(p, v, n_p[idx], n_v[idx], u_max=u_max, d_safe=self._d_safe, lambda1=sp_.lambda1)
+            else:
+                rows = obstacle_rows(p, v, o_c[idx], o_r[idx], u_max=u_max, d_safe=self._d_safe, k1=sp_.k1, k2=sp_.k2)
+            order = np.arange(len(idx))
+            if len(idx) > cap:
+                order = np.argsort(rows.h, kind="stable")[:cap]
+                truncated += len(idx) - cap
+            kinds.extend((kind, ids[idx[k]]) for k in order)
+            A_parts.append(rows.A[order])
+            b_parts.append(rows.b[order])
+            h_parts.append(rows.h[order])
+        if truncated:
+            self.truncations += truncated
+
+        vel = velocity_row(v, v_max=self._v_max, u_max=u_max, lambda3=sp_.lambda3, dt=self._dt)
+        n_rows = len(kinds)
+        if n_rows:
+            A_c = np.concatenate(A_parts) if len(A_parts) > 1 else A_parts[0]
+            b_c = np.concatenate(b_parts) if len(b_parts) > 1 else b_parts[0]
+            h_c = np.concatenate(h_parts) if len(h_parts) > 1 else h_parts[0]
+        else:
+            A_c = np.zeros((0, 2))
+            b_c = h_c = np.zeros(0)
+        return self._solve(u_nom, v, kinds, A_c, b_c, h_c, vel, truncated)
+
+    def _parse_neighbours(self, neighbours):
+        ids, ps, vs = [], [], []
+        seen = set()
+        for k, item in enumerate(neighbours):
+            try:
+                ident, pj, vj = item
+            except (TypeError, ValueError) as exc:
+                raise SafetyError(f"neighbours[{k}]: expected (id, p_j, v_j) but found {item!r}") from exc
+            if ident in seen:
+                raise SafetyError(f"neighbours[{k}]: expected unique ids but found {ident!r} twice")
+            seen.add(ident)
+            ids.append(ident)
+            ps.append(_vec2(pj, f"neighbours[{k}].p_j"))
+            vs.append(_vec2(vj, f"neighbours[{k}].v_j"))
+        if not ids:
+            return ids, None, None
+        return ids, np.array(ps), np.array(vs)
+
+    def _parse_obstacles(self, obstacles):
+        ids, cs, rs = [], [], []
+        seen = set()
+        for k, item in enumerate(obstacles):
+            try:
+                ident, c, r = item
+            except (TypeError, ValueError) as exc:
+                raise SafetyError(f"obstacles[{k}]: expected (id, center, radius) but found {item!r}") from exc
+            if ident in seen:
+                raise SafetyError(f"obstacles[{k}]: expected unique ids but found {ident!r} twice")
+            seen.add(ident)
+            try:
+                r = float(r)
+            except (TypeError, ValueError) as exc:
+                raise SafetyError(f"obstacles[{k}].radius: expected a finite number >= 0 but found {r!r}") from exc
+            if not (math.isfinite(r) and r >= 0.0):
+                raise SafetyError(f"obstacles[{k}].radius: expected a finite number >= 0 but found {r!r}")
+            ids.append(ident)
+            cs.append(_vec2(c, f"obstacles[{k}].center"))
+            rs.append(r)
+        if not ids:
+            return ids, None, None
+        return ids, np.array(cs), np.array(rs)
+
+    def _solve(self, u_nom, v, kinds, A_c, b_c, h_c, vel: Rows, truncated: int) -> SafetyResult:
+        t0 = time.perf_counter()
+        if self._nominal_feasible(u_nom, A_c, b_c, vel):
+            # The unconstrained optimum (u = û, δ = 0) is feasible, hence optimal: no OSQP call
+            # (this also keeps OSQP's polish from meeting an empty active set, which makes its C
+            # code print to stdout).
+            return self._result(u_nom.copy(), 0.0, kinds, h_c, A_c, b_c, vel, "solved",
+                                "nominal feasible", time.perf_counter() - t0, 0, True, False, truncated)
+        m = self._m
+        n = len(kinds)
+        Ax = self._Ax
+        l = self._l
+        Ax[self._ix0] = 0.0
+        Ax[self._ix1] = 0.0
+        Ax[self._isl] = 0.0
+        l[:m] = -np.inf
+        if n:
+            nn_slots = sum(1 for kd in kinds if kd[0] == "neighbour")
+            # neighbours fill slots 0.., obstacles slots max_neighbour_rows..
+            slots = np.concatenate([np.arange(nn_slots), self._nn + np.arange(n - nn_slots)])
+            s0 = self._ix0.start
+            s1 = self._ix1.start
+            ss = self._isl.start
+            Ax[s0 + slots] = A_c[:, 0]
+            Ax[s1 + slots] = A_c[:, 1]
+            Ax[ss + slots] = self._dscale
+            l[slots] = b_c
+        Av = vel.A[0]
+        Ax[self._ivx] = Av[0]
+        Ax[self._ivy] = Av[1]
+        l[m] = vel.b[0]
+        q = self._q
+        q[0] = -2.0 * u_nom[0]
+        q[1] = -2.0 * u_nom[1]
+
+        self._solver.update(q=q, l=l, Ax=Ax)
+        res = self._solver.solve(raise_error=False)
+        info = res.info
+        status = str(info.status)
+        x = res.x
+        if x is not None and len(x) == 3:
+            x = np.array([x[0], x[1], x[2] * self._dscale])  # back to (u, δ)
+        polished = status == "solved" and int(info.status_polish) == 1
+        refined = False
+        if not polished and x is not None and len(x) == 3 and np.all(np.isfinite(x)):
+            xr = self._refine(u_nom, x, A_c, b_c, vel)
+            if xr is not None:
+                x, refined = xr, True
+        dt_solve = time.perf_counter() - t0
+        self.solves += 1
+        if refined:
+            self.refinements += 1
+        reason = self._check("solved" if refined else status, x, A_c, b_c, vel)
+        if refined:
+            status = f"{status} + kkt refinement"
+        if reason is None:
+            u = np.clip(x[:2], -self._u_max, self._u_max)
+            slack = max(float(x[2]), 0.0)
+            return self._result(u, slack, kinds, h_c, A_c, b_c, vel, "solved" if (polished or refined) else status,
+                                status, dt_solve, int(info.iter), polished or refined, False, truncated)
+        self.fallbacks += 1
+        u = braking_command(v, u_max=self._u_max, dt=self._dt)
+        slack = max(float(np.max(b_c - A_c @ u, initial=0.0)), 0.0)
+        return self._result(u, slack, kinds, h_c, A_c, b_c, vel, "fallback", reason, dt_solve,
+                            int(info.iter), False, True, truncated)
+
+    def _nominal_feasible(self, u_nom, A_c, b_c, vel: Rows) -> bool:
+        um = self._u_max
+        if abs(u_nom[0]) > um or abs(u_nom[1]) > um:
+            return False
+        Av = vel.A[0]
+        if Av[0] * u_nom[0] + Av[1] * u_nom[1] < vel.b[0]:
+            return False
+        return not (len(b_c) and bool(np.any(A_c @ u_nom < b_c)))
+
+    def _result(self, u, slack, kinds, h_c, A_c, b_c, vel, status, solver_status, dt_solve, iters, exact,
+                fallback, truncated) -> SafetyResult:
+        u.setflags(write=False)
+        return SafetyResult(
+            u=u,
+            slack=slack,
+            active=tuple(kinds),
+            h=tuple(h_c.tolist()),
+            h_min=float(h_c.min()) if len(h_c) else math.inf,
+            h_velocity=float(vel.h[0]),
+            status=status,
+            solver_status=solver_status,
+            solve_time_s=dt_solve,
+            iterations=iters,
+            exact=exact,
+            fallback=fallback,
+            truncated=truncated,
+            rows=Rows(A_c, b_c, h_c),
+            velocity=vel,
+        )
+
+    def _refine(self, u_nom, x, A_c, b_c, vel: Rows):
+        """Exact KKT solution of Eq. 50 near an inexact OSQP iterate, or None.
+
+        ADMM converges slowly on degenerate instances (hard rows against a large slack price
+        p δ), so OSQP may stop at ``max_iter`` or fail to polish although its iterate already
+        identifies the active set. The rows within ``_REFINE_TOL`` of active at ``x`` are taken
+        as candidates (a tight, then a wide tolerance, at most ``_REFINE_MAX_CAND`` rows); every subset of at most three of them is tried (smallest first) and the
+        first that satisfies all KKT conditions exactly is returned (the optimum of a strictly
+        convex QP is unique, so any such point is it).
+        """
+        G, g = self._all_rows(A_c, b_c, vel)
+        r = G @ x - g
+        scale = np.maximum(1.0, np.abs(g))
+        tried = 0
+        for tol in _REFINE_TOL:
+            cand = np.flatnonzero(r <= tol * scale)
+            if len(cand) > _REFINE_MAX_CAND:
+                cand = cand[np.argsort(r[cand] / scale[cand])[:_REFINE_MAX_CAND]]
+            if len(cand) == tried:
+                continue
+            tried = len(cand)
+            xs = self._kkt_subsets(u_nom, G, g, scale, cand)
+            if xs is not None:
+                return xs
+        return None
+
+    def _kkt_subsets(self, u_nom, G, g, scale, cand):
+        H = self._H
+        f = np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
+        for k in range(0, 4):
+            for S in itertools.combinations(cand.tolist(), k):
+                GS = G[list(S)]
+                K = np.zeros((3 + k, 3 + k))
+                K[:3, :3] = H
+                K[:3, 3:] = -GS.T
+                K[3:, :3] = GS
+                try:
+                    sol = np.linalg.solve(K, np.concatenate([-f, g[list(S)]]))
+                except np.linalg.LinAlgError:
+                    continue
+                xs, lam = sol[:3], sol[3:]
+                if not np.all(np.isfinite(sol)):
+                    continue
+                if np.all(lam >= -1e-10 * max(1.0, float(np.abs(lam).max(initial=0.0)))) and np.all(
+                    G @ xs - g >= -1e-10 * scale
+                ):
+                    return xs
+        return None
+
+    def _all_rows(self, A_c, b_c, vel: Rows):
+        """Every row of Eq. 50 as ``G x >= g`` with ``x = (u_x, u_y, δ)``."""
+        n = len(b_c)
+        u_max = self._u_max
+        G = np.zeros((n + 6, 3))
+        G[:n, :2] = A_c
+        G[:n, 2] = 1.0
+        G[n, :2] = vel.A[0]
+        G[n + 1 :, :] = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1))
+        g = np.concatenate([b_c, vel.b, (-u_max, -u_max, -u_max, -u_max, 0.0)])
+        return G, g
+
+    def _check(self, status: str, x, A_c, b_c, vel: Rows) -> str | None:
+        """None if the solution is acceptable, else the reason (for ``solver_status``)."""
+        if status not in _ACCEPT:
+            return status
+        if x is None or len(x) != 3 or not np.all(np.isfinite(x)):
+            return f"{status}: non-finite solution"
+        tol = _CHECK_TOL
+        if abs(x[0]) > self._u_max + tol or abs(x[1]) > self._u_max + tol:
+            return f"{status}: box violated"
+        if x[2] < -tol:
+            return f"{status}: negative slack"
+        scale = max(1.0, abs(vel.b[0]))
+        if float(vel.A[0] @ x[:2]) < vel.b[0] - tol * scale:
+            return f"{status}: velocity row violated"
+        if len(b_c) and np.any(A_c @ x[:2] + x[2] < b_c - tol):
+            return f"{status}: collision row violated"
+        return None

@@ -1,0 +1,374 @@
+"""Safety layer (Eq. 39-50): rows against the paper, QP against an independent solver, closed loop."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from agent.params import SafetyParams, VehicleParams
+from agent.safety import (
+    SafetyError,
+    SafetyFilter,
+    braking_command,
+    inter_auv_barrier,
+    inter_auv_rows,
+    obstacle_barrier,
+    obstacle_rows,
+    velocity_row,
+)
+from tests.agent.test_safety_reference import solve_enumeration
+
+VP = VehicleParams()
+SP = SafetyParams()
+U_MAX, V_MAX, D_S = VP.u_max_mps2, VP.v_max_mps, SP.d_safe_m
+GOLDEN = Path(__file__).parent / "golden" / "safety_qp.json"
+
+
+def random_pair(rng):
+    p_i = rng.uniform(-500, 500, 2)
+    ang = rng.uniform(0, 2 * np.pi)
+    d = rng.uniform(D_S + 5.0, 600.0)
+    p_j = p_i + d * np.array([math.cos(ang), math.sin(ang)])
+    return p_i, rng.normal(0, 3, 2), p_j, rng.normal(0, 3, 2)
+
+
+# ----------------------------------------------------------------------------- rows vs paper
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_inter_auv_row_matches_paper(seed):
+    rng = np.random.default_rng(seed)
+    p_i, v_i, p_j, v_j = random_pair(rng)
+    dp, dv = p_i - p_j, v_i - v_j
+    nd = np.linalg.norm(dp)
+    h = 2 * math.sqrt(U_MAX * (nd - D_S)) + dp @ dv / nd  # Eq. 39
+    lfh = U_MAX * (dp @ dv) / (math.sqrt(U_MAX * (nd - D_S)) * nd) + (dv @ dv) / nd - (dp @ dv) ** 2 / nd**3
+    b = -0.5 * (lfh + SP.lambda1 * h)  # Eq. 43
+    rows = inter_auv_rows(p_i, v_i, p_j, v_j, u_max=U_MAX, d_safe=D_S, lambda1=SP.lambda1)
+    cap = U_MAX * np.abs(dp / nd).sum()
+    np.testing.assert_allclose(rows.A[0], dp / nd, rtol=1e-12)
+    np.testing.assert_allclose(rows.h[0], h, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rows.b[0], np.clip(b, -cap, cap), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_obstacle_row_matches_paper(seed):
+    rng = np.random.default_rng(100 + seed)
+    c, r = rng.uniform(-300, 300, 2), rng.uniform(100, 300)
+    ang = rng.uniform(0, 2 * np.pi)
+    p = c + rng.uniform(r + D_S + 1, r + 600) * np.array([math.cos(ang), math.sin(ang)])
+    v = rng.normal(0, 3, 2)
+    d = p - c
+    nd = np.linalg.norm(d)
+    h = nd - (r + D_S)
+    lfh = d @ v / nd
+    lf2h = v @ v / nd - (d @ v) ** 2 / nd**3
+    b = -(lf2h + (SP.k1 + SP.k2) * lfh + SP.k1 * SP.k2 * h)  # Eq. 46
+    rows = obstacle_rows(p, v, [c], [r], u_max=U_MAX, d_safe=D_S, k1=SP.k1, k2=SP.k2)
+    cap = U_MAX * np.abs(d / nd).sum()
+    np.testing.assert_allclose(rows.A[0], d / nd, rtol=1e-12)
+    np.testing.assert_allclose(rows.h[0], h, rtol=1e-12)
+    np.testing.assert_allclose(rows.b[0], np.clip(b, -cap, cap), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_velocity_row_matches_paper(seed):
+    rng = np.random.default_rng(200 + seed)
+    v = rng.normal(0, 2.5, 2)
+    rows = velocity_row(v, v_max=V_MAX, u_max=U_MAX, lambda3=SP.lambda3, dt=0.0)
+    A_v, b_v = 2 * v, SP.lambda3 * (V_MAX**2 - v @ v)  # Eq. 49: A_v u <= b_v
+    np.testing.assert_allclose(rows.A[0], -A_v)  # stored as (-A_v) u >= -b_v
+    np.testing.assert_allclose(rows.b[0], min(-b_v, 0.999 * 2 * U_MAX * np.abs(v).sum()))
+    np.testing.assert_allclose(rows.h[0], V_MAX**2 - v @ v)
+    u = rng.uniform(-U_MAX, U_MAX, 2)
+    lhs_paper = -2 * v @ u + SP.lambda3 * (V_MAX**2 - v @ v)  # Eq. 48
+    assert (lhs_paper >= 0) == (rows.A[0] @ u >= rows.b[0]) or abs(lhs_paper) < 1e-9
+
+
+def test_velocity_row_sampled_data_is_exact_one_step_bound():
+    rng = np.random.default_rng(5)
+    dt = 0.1
+    for _ in range(2000):
+        speed = V_MAX * rng.uniform(0.98, 1.02)
+        ang = rng.uniform(0, 2 * np.pi)
+        v = speed * np.array([math.cos(ang), math.sin(ang)])
+        row = velocity_row(v, v_max=V_MAX, u_max=U_MAX, lambda3=SP.lambda3, dt=dt)
+        u = rng.uniform(-U_MAX, U_MAX, 2)
+        if row.A[0] @ u >= row.b[0]:
+            assert np.linalg.norm(v + u * dt) <= V_MAX + 1e-12
+        # the hard row stays feasible inside the box: maximum braking satisfies it
+        ub = -U_MAX * np.sign(v)
+        assert row.A[0] @ ub >= row.b[0]
+
+
+# ----------------------------------------------------------------------------- Lie derivatives
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_inter_auv_lie_derivative_finite_difference(seed):
+    rng = np.random.default_rng(300 + seed)
+    p_i, v_i, p_j, v_j = random_pair(rng)
+    dp, dv = p_i - p_j, v_i - v_j
+    eps = 1e-4
+    h = lambda t: inter_auv_barrier(dp + t * dv, dv, u_max=U_MAX, d_safe=D_S)[0][0]  # flow of Eq. 10, u = 0
+    fd = (h(eps) - h(-eps)) / (2 * eps)
+    lfh = inter_auv_barrier(dp, dv, u_max=U_MAX, d_safe=D_S)[1][0]
+    np.testing.assert_allclose(lfh, fd, rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_obstacle_lie_derivatives_finite_difference(seed):
+    rng = np.random.default_rng(400 + seed)
+    c, r = np.zeros(2), 250.0
+    ang = rng.uniform(0, 2 * np.pi)
+    p = rng.uniform(320, 900) * np.array([math.cos(ang), math.sin(ang)])
+    v = rng.normal(0, 3, 2)
+    h = lambda t: obstacle_barrier(p + t * v, v, [c], [r], d_safe=D_S)[0][0]
+    eps = 1e-2
+    _, lfh, lf2h, _ = obstacle_barrier(p, v, [c], [r], d_safe=D_S)
+    np.testing.assert_allclose(lfh[0], (h(eps) - h(-eps)) / (2 * eps), rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(lf2h[0], (h(eps) - 2 * h(0.0) + h(-eps)) / eps**2, rtol=1e-4, atol=1e-7)
+
+
+# ----------------------------------------------------------------------------- edge conventions
+
+
+def test_inter_auv_row_inside_and_at_boundary_is_finite_and_pushes_apart():
+    for d in [D_S - 20.0, D_S - 1e-9, D_S, D_S + 1e-12, 1e-12, 0.0]:
+        for dv in ([0.0, 0.0], [-3.0, 0.0], [3.0, 0.0]):
+            rows = inter_auv_rows([d, 0.0], dv, [[0.0, 0.0]], [[0.0, 0.0]], u_max=U_MAX, d_safe=D_S, lambda1=0.5)
+            assert np.all(np.isfinite(rows.A)) and np.all(np.isfinite(rows.b)) and np.all(np.isfinite(rows.h))
+            assert abs(rows.b[0]) <= U_MAX * np.abs(rows.A[0]).sum() + 1e-12
+    # inside, at rest: h < 0 and the row demands a push away (b > 0 along +x)
+    rows = inter_auv_rows([40.0, 0.0], [0, 0], [[0.0, 0.0]], [[0.0, 0.0]], u_max=U_MAX, d_safe=D_S, lambda1=0.5)
+    assert rows.h[0] < 0 and rows.b[0] > 0 and rows.A[0][0] == 1.0
+    # closing at the boundary: the demand saturates at full power away
+    rows = inter_auv_rows([D_S + 1e-6, 0.0], [-1.0, 0], [[0.0, 0.0]], [[0.0, 0.0]], u_max=U_MAX, d_safe=D_S, lambda1=0.5)
+    assert rows.b[0] == pytest.approx(U_MAX)
+    # h is continuous and increasing through d = d_safe
+    ds = np.linspace(D_S - 1, D_S + 1, 201)
+    hs = [inter_auv_barrier([[d, 0.0]], [[0.0, 0.0]], u_max=U_MAX, d_safe=D_S)[0][0] for d in ds]
+    assert np.all(np.diff(hs) > 0)
+
+
+def test_braking_command_inside_box_and_never_speeds_up():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        v = rng.normal(0, 4, 2)
+        u = braking_command(v, u_max=U_MAX, dt=0.1)
+        assert np.all(np.abs(u) <= U_MAX)
+        assert np.all(np.abs(v + u * 0.1) <= np.abs(v) + 1e-15)
+
+
+# ----------------------------------------------------------------------------- QP vs reference
+
+
+def random_instance(rng, n_nbr=4, spread=200.0):
+    p = rng.uniform(2200, 2800, 2)
+    v = rng.normal(0, 3, 2)
+    v *= min(1.0, 4.99 / np.linalg.norm(v))
+    nb = [(j, p + rng.uniform(-spread, spread, 2), rng.normal(0, 3, 2)) for j in range(n_nbr)]
+    obs = [("A", (2500, 3300), 300.0), ("B", (1800, 1900), 250.0), ("C", (3200, 1900), 250.0)]
+    return rng.uniform(-2, 2, 2), p, v, nb, obs
+
+
+def reference(u_nom, res):
+    return solve_enumeration(u_nom, res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX, SP.slack_penalty)
+
+
+def test_qp_matches_enumeration_on_random_instances():
+    rng = np.random.default_rng(2024)
+    f = SafetyFilter(VP, SP)
+    n_slack = n_active = 0
+    for _ in range(120):
+        u_nom, p, v, nb, obs = random_instance(rng)
+        res = f.filter(u_nom, p, v, nb, obs)
+        ref = reference(u_nom, res)
+        np.testing.assert_allclose(np.r_[res.u, res.slack], ref, atol=1e-6)
+        assert not res.fallback and res.exact
+        n_slack += ref[2] > 1e-6
+        n_active += res.status == "solved" and res.iterations > 0
+    assert n_slack >= 10  # instances infeasible without slack are covered
+    assert n_active >= 40
+    assert f.fallbacks == 0
+
+
+# ----------------------------------------------------------------------------- golden file
+
+
+def golden_cases():
+    rng = np.random.default_rng(7)
+    return [random_instance(rng, n_nbr=3, spread=150.0) for _ in range(12)]
+
+
+def test_golden_qp_solutions():
+    data = json.loads(GOLDEN.read_text())
+    tol = data["tolerances"]
+    f = SafetyFilter(VP, SP)
+    cases = golden_cases()
+    assert len(cases) == len(data["cases"])
+    for (u_nom, p, v, nb, obs), want in zip(cases, data["cases"]):
+        f.reset()
+        res = f.filter(u_nom, p, v, nb, obs)
+        np.testing.assert_allclose(res.u, want["u"], atol=tol["u_mps2"])
+        assert res.slack == pytest.approx(want["slack"], abs=tol["slack_mps2"])
+        assert [list(map(str, a)) for a in res.active] == want["active"]
+        np.testing.assert_allclose(res.h, want["h"], atol=tol["h"])
+
+
+def write_golden():  # pragma: no cover - run by hand to regenerate
+    f = SafetyFilter(VP, SP)
+    out = []
+    for u_nom, p, v, nb, obs in golden_cases():
+        f.reset()
+        res = f.filter(u_nom, p, v, nb, obs)
+        ref = reference(u_nom, res)
+        out.append({"u": ref[:2].tolist(), "slack": float(ref[2]), "active": [list(map(str, a)) for a in res.active],
+                    "h": list(res.h)})
+    GOLDEN.write_text(json.dumps({
+        "description": "Eq. 50 solutions (exact active-set enumeration) for tests/agent/test_safety.py::golden_cases",
+        "tolerances": {"u_mps2": 1e-6, "slack_mps2": 1e-6, "h": 1e-9},
+        "cases": out}, indent=1) + "\n")
+
+
+# ----------------------------------------------------------------------------- filter behaviour
+
+
+def test_hysteresis_on_neighbours_and_obstacles():
+    f = SafetyFilter(VP, SP)
+    R = VP.r_sense_m
+    def step(dn, do):
+        return f.filter([0, 0], [0, 0], [0, 0], [(7, [dn, 0.0], [0, 0])], [("o", [0.0, do + 100.0], 100.0)])
+    assert step(R + 0.3, R + 0.3).active == ()  # not yet within R_s
+    assert {a[0] for a in step(R, R).active} == {"neighbour", "obstacle"}  # activation at R_s
+    assert len(step(R + 0.4, R + 0.4).active) == 2  # kept inside the hysteresis band
+    assert step(R + 0.6, R + 0.6).active == ()  # released beyond R_s + eps_hys
+    assert step(R + 0.4, R + 0.4).active == ()  # and not re-activated in the band
+
+
+def test_truncation_keeps_most_critical_rows():
+    sp_ = replace(SP, max_neighbour_rows=2)
+    f = SafetyFilter(VP, sp_)
+    nb = [(j, [100.0 + 50 * j, 0.0], [0.0, 0.0]) for j in range(5)]
+    res = f.filter([0, 0], [0, 0], [0, 0], nb, [])
+    assert res.truncated == 3 and f.truncations == 3
+    assert [a[1] for a in res.active] == [0, 1]  # the two closest (smallest h)
+
+
+def test_solver_failure_falls_back_to_braking_and_counts(monkeypatch):
+    f = SafetyFilter(VP, SP)
+    v = np.array([3.0, -4.0])
+    bad = SimpleNamespace(x=np.full(3, np.nan), info=SimpleNamespace(status="maximum iterations reached", iter=4000, status_polish=0))
+    monkeypatch.setattr(f._solver, "solve", lambda **kw: bad)
+    res = f.filter([1.5, 1.5], [0, 0], v, [(1, [80.0, 0.0], [-3.0, 0.0])], [])
+    assert res.fallback and res.status == "fallback" and f.fallbacks == 1
+    assert res.solver_status == "maximum iterations reached"
+    np.testing.assert_allclose(res.u, braking_command(v, u_max=U_MAX, dt=SP.dt_s))
+    bad2 = SimpleNamespace(x=np.array([5.0, 0.0, 0.0]), info=SimpleNamespace(status="solved", iter=3, status_polish=1))
+    monkeypatch.setattr(f._solver, "solve", lambda **kw: bad2)
+    res = f.filter([1.5, 1.5], [0, 0], v, [(1, [80.0, 0.0], [-3.0, 0.0])], [])
+    assert res.fallback and f.fallbacks == 2 and "box" in res.solver_status
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"u_nom": [np.nan, 0]}, "u_nom: expected a finite array of shape (2,) but found [nan, 0.0]"),
+        ({"p": [0, 0, 0]}, "p: expected a finite array of shape (2,) but found shape (3,)"),
+        ({"v": [np.inf, 0]}, "v: expected a finite array of shape (2,) but found [inf, 0.0]"),
+        ({"neighbours": [(1, [0, np.nan], [0, 0])]}, "neighbours[0].p_j: expected a finite array of shape (2,) but found [0.0, nan]"),
+        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j) but found (1, [0, 1])"),
+        ({"neighbours": [(1, [0, 1], [0, 0]), (1, [0, 2], [0, 0])]}, "neighbours[1]: expected unique ids but found 1 twice"),
+        ({"obstacles": [("o", [0, 0], -1.0)]}, "obstacles[0].radius: expected a finite number >= 0 but found -1.0"),
+        ({"obstacles": [("o", [0, 0, 1], 1.0)]}, "obstacles[0].center: expected a finite array of shape (2,) but found shape (3,)"),
+    ],
+)
+def test_invalid_input_raises_safety_error_naming_the_argument(kwargs, message):
+    args = {"u_nom": [0, 0], "p": [0, 0], "v": [0, 0], "neighbours": (), "obstacles": ()} | kwargs
+    with pytest.raises(SafetyError) as info:
+        SafetyFilter(VP, SP).filter(**args)
+    assert str(info.value) == message
+    assert isinstance(info.value, ValueError)
+
+
+def test_unknown_keyword_raises():
+    with pytest.raises(TypeError):
+        SafetyFilter(VP, SP).filter([0, 0], [0, 0], [0, 0], neighbors=())
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+DT = 0.1
+
+
+def pd_nominal(p, v, goal):
+    """Saturated PD toward a goal (stands in for the coverage controller)."""
+    return np.clip(0.5 * (goal - p) - 1.0 * v, -U_MAX, U_MAX)
+
+
+def closed_loop(P, V, goals, obstacles, steps, *, use_filter=True):
+    """Exact ZOH double integrator at dt = 0.1 s; returns the worst true distances."""
+    P, V, goals = np.array(P, float), np.array(V, float), np.array(goals, float)
+    n = len(P)
+    filters = [SafetyFilter(VP, SP) for _ in range(n)]
+    obs = [(k, c, r) for k, (c, r) in enumerate(obstacles)]
+    worst = {"auv": math.inf, "obstacle": math.inf, "speed": 0.0, "u": 0.0, "fallbacks": 0}
+    for _ in range(steps):
+        U = np.empty((n, 2))
+        for i in range(n):
+            u_nom = pd_nominal(P[i], V[i], goals[i])
+            if use_filter:
+                nb = [(j, P[j], V[j]) for j in range(n) if j != i]
+                res = filters[i].filter(u_nom, P[i], V[i], nb, obs)
+                U[i] = res.u
+                worst["fallbacks"] += res.fallback
+            else:
+                U[i] = u_nom  # box only
+        worst["u"] = max(worst["u"], float(np.abs(U).max()))
+        P = P + V * DT + 0.5 * U * DT**2
+        V = V + U * DT
+        for i in range(n):
+            for j in range(i + 1, n):
+                worst["auv"] = min(worst["auv"], float(np.linalg.norm(P[i] - P[j])))
+            for c, r in obstacles:
+                worst["obstacle"] = min(worst["obstacle"], float(np.linalg.norm(P[i] - np.asarray(c))) - r)
+        worst["speed"] = max(worst["speed"], float(np.linalg.norm(V, axis=1).max()))
+    return worst
+
+
+def assert_safe(w):
+    assert w["auv"] >= D_S
+    assert w["obstacle"] >= D_S
+    assert w["speed"] <= V_MAX + 1e-6
+    assert w["u"] <= U_MAX
+    assert w["fallbacks"] == 0
+
+
+def test_closed_loop_head_on():
+    assert_safe(closed_loop([[0, 0], [800, 0]], [[V_MAX, 0], [-V_MAX, 0]], [[2000, 0], [-1200, 0]], [], 1200))
+
+
+def test_closed_loop_straight_at_obstacle_and_box_only_collides():
+    args = ([[0, 0]], [[V_MAX, 0]], [[2000, 0]], [((1000.0, 0.0), 300.0)], 1200)
+    assert_safe(closed_loop(*args))
+    unfiltered = closed_loop(*args, use_filter=False)
+    assert unfiltered["obstacle"] < 0  # without the filter it runs into the obstacle
+
+
+def test_closed_loop_four_crossing():
+    P = [[-600, 0], [600, 0], [0, -600], [0, 600]]
+    V = [[V_MAX, 0], [-V_MAX, 0], [0, V_MAX], [0, -V_MAX]]
+    goals = [[1200, 0], [-1200, 0], [0, 1200], [0, -1200]]
+    assert_safe(closed_loop(P, V, goals, [], 1200))
+
+
+def test_closed_loop_corner_between_obstacle_and_neighbour():
+    # the goal (0, 345) lies in a gap too narrow for both margins; the neighbour holds (0, 390)
+    w = closed_loop([[-800, 345], [0, 390]], [[V_MAX, 0], [0, 0]], [[0, 345], [0, 390]], [((0.0, 0.0), 300.0)], 1500)
+    assert_safe(w)
