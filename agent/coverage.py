@@ -646,15 +646,21 @@ def _split(segs, circles, ctx: _Ctx, own_breaks=None):
         b = (U[:, None, :] * dAC).sum(-1)
         c = (dAC**2).sum(-1) - RH**2
         disc = b * b - c
-        has = disc > 0.0
-        sq = np.sqrt(np.where(has, disc, 0.0))
+        # near-tangency (the line passes within the test offset of the circle) counts as a
+        # tangency: split there, or a test point straddling the circle misclassifies the piece
+        tang = 4.0 * _TEST_EPS_M * RH  # |disc| below this: the gap is below the test offset
+        has = disc > -tang
+        sq = np.where(disc > tang, np.sqrt(np.abs(disc)), 0.0)
         for sgn in (-1.0, 1.0):
             t = -b + sgn * sq
             ok = has & (t > T0[:, None]) & (t < T1[:, None])
             si, ki = np.nonzero(ok)
-            tt = t[ok]
             cid_parts.append(si)
-            par_parts.append(tt)
+            par_parts.append(t[ok])
+            # on the circle keep every crossing of the segment's line (extra breakpoints
+            # are harmless; one at a segment end point must not be lost)
+            si, ki = np.nonzero(has)
+            tt = t[has]
             qx = A[si, 0] + tt * U[si, 0] - C[ki, 0]
             qy = A[si, 1] + tt * U[si, 1] - C[ki, 1]
             cid_parts.append(S + ki)
@@ -662,12 +668,17 @@ def _split(segs, circles, ctx: _Ctx, own_breaks=None):
     if K > 1:
         dC = C[None, :, :] - C[:, None, :]
         d = np.sqrt((dC**2).sum(-1))
-        ok = (d < RH[:, None] + RH[None, :]) & (d > np.abs(RH[:, None] - RH[None, :])) & (d > 0)
+        tol = 2.0 * _TEST_EPS_M  # near-tangency counts as tangency (see seg-circle)
+        ok = (d < RH[:, None] + RH[None, :] + tol) & (d > np.abs(RH[:, None] - RH[None, :]) - tol) & (d > 0)
         ki, kj = np.nonzero(ok)
         if len(ki):
             dd = d[ki, kj]
             a = (dd * dd + RH[ki] ** 2 - RH[kj] ** 2) / (2.0 * dd * RH[ki])
             half = np.arccos(np.clip(a, -1.0, 1.0))
+            rs = RH[ki] + RH[kj]
+            rd = np.abs(RH[ki] - RH[kj])
+            gap = np.minimum(np.abs(dd - rs), np.abs(dd - rd))
+            half = np.where(gap < tol, np.where(a > 0, 0.0, math.pi), half)
             base = np.arctan2(dC[ki, kj, 1], dC[ki, kj, 0])
             cid_parts += [S + ki, S + ki]
             par_parts += [(base - half) % _TWO_PI, (base + half) % _TWO_PI]
