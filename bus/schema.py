@@ -765,6 +765,81 @@ def _struct_to_wire(s: Struct, obj: Any) -> dict:
     return out
 
 
+def _field_encoder(f: Field) -> Callable[[Any], Any]:
+    """Convert a domain value to its wire form and check it (one pass, for ``encode``)."""
+    check = _checker(f)
+    k = f.kind
+    if k == "float":
+        return lambda x: check(float(x))
+    if k == "vec2":
+        def vec(x: Any) -> tuple:
+            if len(x) != 2:
+                return check(tuple(x))
+            return check((float(x[0]), float(x[1])))
+        return vec
+    if k == "int":
+        return lambda x: check(x if type(x) is int or type(x) is bool else int(x))
+    if k in ("struct", "optional", "list"):
+        enc = _STRUCT_ENCODERS_LAZY(f.sub)
+        if k == "struct":
+            return enc
+        if k == "optional":
+            return lambda x: None if x is None else enc(x)
+        n_max = f.max_items
+
+        def lst(x: Any) -> tuple:
+            if len(x) > n_max:
+                raise _Bad(f"expected at most {n_max} items, found {len(x)}")
+            out = []
+            for i, it in enumerate(x):
+                try:
+                    out.append(enc(it))
+                except _Bad as e:
+                    e.parts.append(f"[{i}]")
+                    raise
+            return tuple(out)
+        return lst
+    if k == "tree":
+        return lambda x: (check(x), x)[1]
+    return check
+
+
+_STRUCT_ENCODERS: dict[str, Callable[[Any], dict]] = {}
+
+
+def _STRUCT_ENCODERS_LAZY(name: str) -> Callable[[Any], dict]:
+    def enc(obj: Any) -> dict:
+        return _STRUCT_ENCODERS[name](obj)
+    return enc
+
+
+def _make_struct_encoder(s: Struct) -> Callable[[Any], dict]:
+    cls = s.cls
+    rows = tuple((f.key, f.attr, _field_encoder(f)) for f in s.fields)
+
+    def enc(obj: Any) -> dict:
+        if type(obj) is not cls:
+            raise _Bad(f"expected {cls.__name__}, found {type(obj).__name__}")
+        out = {}
+        for key, attr, fenc in rows:
+            x = getattr(obj, attr)
+            try:
+                out[key] = fenc(x)
+            except _Bad as e:
+                e.parts.append(f".{key}")
+                raise
+            except (TypeError, ValueError, IndexError, OverflowError) as exc:
+                e = _Bad(f"cannot encode {type(x).__name__} ({exc})")
+                e.parts.append(f".{key}")
+                raise e from None
+        return out
+
+    return enc
+
+
+for _s in STRUCTS.values():
+    _STRUCT_ENCODERS[_s.name] = _make_struct_encoder(_s)
+
 _packer_opts = {"use_bin_type": True, "use_single_float": False}
 
 
@@ -778,9 +853,10 @@ def encode(msg: Any, *, validate: bool = True) -> bytes:
                                      f" found {type(msg).__name__}")
     mt = MESSAGES[name]
     try:
-        body = _struct_to_wire(STRUCTS[mt.struct], msg)
         if validate:
-            _decode_struct(_COMPILED[mt.struct], body)
+            body = _STRUCT_ENCODERS[mt.struct](msg)
+        else:
+            body = _struct_to_wire(STRUCTS[mt.struct], msg)
     except _Bad as e:
         raise SchemaError(name + "".join(reversed(e.parts)), e.what) from None
     wire = {"type": name, "v": mt.version}
