@@ -1,0 +1,121 @@
+"""Benchmark of agent.coverage (issue 2 item 4).
+
+Per-agent cost of cell + workload + gradient (``local_cell(...)`` then ``.gradient(...)``,
+the call a controller makes every tick) at the paper's N = 5 start and at N = 50 spread
+over the domain, both partition modes, against the paper's method (a 1 m grid) on the
+same workloads, all measured in this run. Run: ``python bench/coverage.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.coverage import GaussianMixture, local_cell, partition
+
+DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
+E_TABLE1 = np.array([1.0, 1.5, 2.0, 2.5, 3.0])
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    seed: int = 2026
+    repeats: int = 300  # timed rounds over all agents (N = 5); N = 50 uses repeats // 10
+    grid_m: float = 1.0
+    grid_runs: int = 1
+
+
+def paper_start(rng):
+    """N = 5 uniformly within +-300 m of (2500, 2500), r = 600 m (Sec. 5)."""
+    return 2500.0 + rng.uniform(-300.0, 300.0, (5, 2)), np.full(5, 600.0)
+
+
+def spread(rng, n=50):
+    return rng.uniform(0.0, 5000.0, (n, 2)), np.full(n, 600.0)
+
+
+def time_per_agent(pos, rad, phi, mode, repeats, c):
+    """Median wall time (us) of one agent's local_cell + gradient, over repeats x agents."""
+    n = len(pos)
+    E = np.resize(E_TABLE1, n)
+    R = partition(pos, rad, phi, DOMAIN, mode).workloads / E
+    others = [np.delete(np.arange(n), i) for i in range(n)]
+    args = [(pos[i], rad[i], pos[o], rad[o], R[i], R[o]) for i, o in enumerate(others)]
+    samples = []
+    clock = time.perf_counter
+    for _ in range(repeats):
+        for p, r, pn, rn, ri, ro in args:
+            t0 = clock()
+            cell = local_cell(p, r, pn, rn, phi, DOMAIN, mode)
+            cell.gradient(ri, ro, c)
+            samples.append(clock() - t0)
+    return float(np.median(samples) * 1e6)
+
+
+def grid_workloads(pos, rad, phi, mode, h=1.0):
+    """The paper's method: phi summed over h x h cells owned by their centre's agent (m^2)."""
+    n = len(pos)
+    T = np.zeros(n)
+    if mode == "sensing":
+        lo = np.floor(np.maximum((pos - rad[:, None]).min(0), 0.0) / h) * h
+        hi = np.minimum((pos + rad[:, None]).max(0), 5000.0)
+    else:
+        lo, hi = np.array([0.0, 0.0]), np.array([5000.0, 5000.0])
+    xs = np.arange(lo[0] + h / 2, hi[0], h)
+    ys = np.arange(lo[1] + h / 2, hi[1], h)
+    rows = max(1, int(2_000_000 // len(xs)))
+    for k in range(0, len(ys), rows):
+        X, Y = np.meshgrid(xs, ys[k : k + rows])
+        q = np.stack([X.ravel(), Y.ravel()], 1)
+        d2 = (q[:, 0, None] - pos[:, 0]) ** 2 + (q[:, 1, None] - pos[:, 1]) ** 2
+        if mode == "sensing":
+            d2 = np.where(d2 <= rad**2, d2, np.inf)
+        own = np.argmin(d2, 1)
+        ok = np.isfinite(d2[np.arange(len(q)), own])
+        T += np.bincount(own[ok], phi(q[ok]), minlength=n) * h * h
+    return T
+
+
+def main(config: BenchConfig) -> dict:
+    phi = GaussianMixture.paper()
+    rng = np.random.default_rng(config.seed)
+    pos5, rad5 = paper_start(rng)
+    pos50, rad50 = spread(rng)
+    c = phi.total_mass(DOMAIN) / E_TABLE1.sum()
+    out = {}
+    print(f"agent.coverage benchmark (seed {config.seed}); per-agent median of local_cell + gradient")
+    for mode in ("full", "sensing"):
+        t5 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
+        t50 = time_per_agent(pos50, rad50, phi, mode, max(3, config.repeats // 10), c)
+        exact = partition(pos5, rad5, phi, DOMAIN, mode).workloads
+        tg = []
+        for _ in range(config.grid_runs):
+            t0 = time.perf_counter()
+            grid = grid_workloads(pos5, rad5, phi, mode, config.grid_m)
+            tg.append(time.perf_counter() - t0)
+        tgrid = min(tg) / len(pos5) * 1e6
+        err = float(np.max(np.abs(grid / exact - 1.0)))
+        out[mode] = dict(n5_us=t5, n50_us=t50, grid_us=tgrid, grid_err=err, speedup=tgrid / t5)
+        print(
+            f"  {mode:8s} N=5: {t5:7.1f} us/agent   N=50: {t50:7.1f} us/agent   "
+            f"{config.grid_m:g} m grid: {tgrid / 1e3:8.1f} ms/agent (max rel. error {err:.1e})   "
+            f"speed-up x{tgrid / t5:,.0f}"
+        )
+    return out
+
+
+def _parse(argv=None) -> BenchConfig:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=BenchConfig.seed)
+    ap.add_argument("--repeats", type=int, default=BenchConfig.repeats)
+    ap.add_argument("--grid-m", type=float, default=BenchConfig.grid_m)
+    ap.add_argument("--grid-runs", type=int, default=BenchConfig.grid_runs)
+    a = ap.parse_args(argv)
+    return BenchConfig(seed=a.seed, repeats=a.repeats, grid_m=a.grid_m, grid_runs=a.grid_runs)
+
+
+if __name__ == "__main__":
+    main(_parse())
