@@ -780,7 +780,7 @@ def _field_encoder(f: Field) -> Callable[[Any], Any]:
     if k == "int":
         return lambda x: check(x if type(x) is int or type(x) is bool else int(x))
     if k in ("struct", "optional", "list"):
-        enc = _STRUCT_ENCODERS_LAZY(f.sub)
+        enc = _lazy_struct_encoder(f.sub)
         if k == "struct":
             return enc
         if k == "optional":
@@ -807,7 +807,9 @@ def _field_encoder(f: Field) -> Callable[[Any], Any]:
 _STRUCT_ENCODERS: dict[str, Callable[[Any], dict]] = {}
 
 
-def _STRUCT_ENCODERS_LAZY(name: str) -> Callable[[Any], dict]:
+def _lazy_struct_encoder(name: str) -> Callable[[Any], dict]:
+    """Late binding: structs refer to structs defined after them."""
+
     def enc(obj: Any) -> dict:
         return _STRUCT_ENCODERS[name](obj)
     return enc
