@@ -1,0 +1,784 @@
+"""The paper's figures (Sec. 5, Figures 2-11) from run recordings.
+
+Pure functions of loaded runs (:func:`world.recording.load_run`): nothing here runs
+inside the simulator, and nothing here changes a run. Two layers:
+
+* ``fig_*`` builders take a :class:`~world.recording.Run` (or a dict of runs) and
+  return a :class:`matplotlib.figure.Figure` (``None`` when the figure does not apply,
+  e.g. obstacle distances of a run without obstacles). Tests inspect these.
+* :func:`plot_run` and :func:`plot_comparison` build the figures and save them as PNG
+  files into a directory, returning the paths written.
+
+Figures and file names (``NN`` follows the paper's numbering)::
+
+    plot_run:        fig02_trajectories.png  (fig04_... when the run has obstacles)
+                     fig03_state.png         (fig05_state.png with obstacles)
+                     fig06_obstacle_distance.png   (only with obstacles)
+                     fig09_min_auv_distance.png    (only with N >= 2)
+                     fig07_cost.png
+    plot_comparison: fig07_cost_comparison.png
+                     fig08_obstacle_distance_comparison.png   (only with obstacles)
+                     fig09_auv_distance_comparison.png        (only with N >= 2)
+                     fig10_trajectories_comparison.png
+                     fig11_ratios_comparison.png
+
+Long runs are decimated for drawing only where the picture does not change: distance
+curves keep the minimum of every window (:func:`decimate_min`, so a dip below 50 m is
+never hidden), other time series keep each window's minimum and maximum
+(:func:`decimate_envelope`, so saturation and chattering stay visible), trajectories
+keep every ``stride``-th point plus the last one.
+
+Dead agents (``alive`` False): their diagnostic curves stop (NaN), their bodies'
+distance curves and trajectories continue in grey (a killed process's vehicle is
+still in the water, as in :mod:`world.metrics`), and a grey cross marks the death.
+
+The backend: figures are built with :class:`matplotlib.figure.Figure` directly (no
+pyplot state, nothing to close); importing this module selects the non-interactive
+Agg backend unless pyplot is already in use.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Mapping
+
+import matplotlib
+
+if "matplotlib.pyplot" not in sys.modules:  # never switch a user's interactive session
+    matplotlib.use("Agg")
+
+import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle, Patch
+
+from world import metrics
+from world.recording import Run, load_run
+
+__all__ = [
+    "plot_run", "plot_comparison",
+    "fig_trajectories", "fig_state", "fig_obstacle_distance", "fig_min_auv_distance", "fig_cost",
+    "fig_cost_comparison", "fig_obstacle_distance_comparison", "fig_auv_distance_comparison",
+    "fig_trajectories_comparison", "fig_ratios_comparison",
+    "decimate_min", "decimate_envelope", "METHOD_LABELS", "METHOD_ORDER", "DPI",
+]
+
+DPI = 130
+MAX_POINTS = 3000
+"""Points per drawn time series (after decimation); runs shorter than this are drawn as is."""
+TRAJ_POINTS = 4000
+RASTER_N = 400
+METHOD_ORDER = ("proposed", "lloyd", "apf", "cbf_only")
+METHOD_LABELS = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based",
+                 "cbf_only": "CBF-Only"}
+_METHOD_COLORS = {"proposed": "#e6a100", "lloyd": "#1f77b4", "apf": "#2ca02c", "cbf_only": "#d62728"}
+_RC = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
+       "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 12}
+_DEAD = "0.6"
+
+
+# ----------------------------------------------------------------------------- decimation
+
+def _n_windows_width(n: int, max_points: int) -> int:
+    return max(1, math.ceil(n / max(1, max_points)))
+
+
+def decimate_min(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Window minima of a time series for drawing: ``t`` (K,), ``y`` (K,). Returns the
+    input unchanged (copies) when K <= ``max_points``; otherwise, per window of
+    ceil(K / max_points) samples, the sample where ``y`` is smallest (its own time), so
+    the global minimum and every dip survive. NaN is ignored; an all-NaN window gives
+    one NaN sample (a gap in the line)."""
+    t = np.asarray(t, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if t.shape != y.shape or t.ndim != 1:
+        raise ValueError(f"t, y: expected equal 1-D shapes, found {t.shape}, {y.shape}")
+    n = t.size
+    if n <= max_points:
+        return t.copy(), y.copy()
+    w = _n_windows_width(n, max_points)
+    m = math.ceil(n / w)
+    ypad = np.full(m * w, np.nan)
+    ypad[:n] = y
+    blocks = ypad.reshape(m, w)
+    nan = np.isnan(blocks)
+    idx = np.argmin(np.where(nan, np.inf, blocks), axis=1) + np.arange(m) * w
+    idx = np.minimum(idx, n - 1)
+    all_nan = nan.all(axis=1)
+    return t[idx], np.where(all_nan, np.nan, y[idx])
+
+
+def decimate_envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Min/max envelope of a time series for drawing: per window, its minimum and maximum
+    samples in time order (at most ``max_points`` points). Unchanged when K <=
+    ``max_points``. Keeps saturation at the actuator box and chattering visible."""
+    t = np.asarray(t, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if t.shape != y.shape or t.ndim != 1:
+        raise ValueError(f"t, y: expected equal 1-D shapes, found {t.shape}, {y.shape}")
+    n = t.size
+    if n <= max_points:
+        return t.copy(), y.copy()
+    w = _n_windows_width(n, max(1, max_points // 2))
+    m = math.ceil(n / w)
+    ypad = np.full(m * w, np.nan)
+    ypad[:n] = y
+    blocks = ypad.reshape(m, w)
+    nan = np.isnan(blocks)
+    base = np.arange(m) * w
+    i_lo = np.argmin(np.where(nan, np.inf, blocks), axis=1) + base
+    i_hi = np.argmax(np.where(nan, -np.inf, blocks), axis=1) + base
+    i_lo, i_hi = np.minimum(i_lo, n - 1), np.minimum(i_hi, n - 1)
+    first, second = np.minimum(i_lo, i_hi), np.maximum(i_lo, i_hi)
+    idx = np.stack([first, second], axis=1).reshape(-1)
+    yy = y[idx]
+    yy[np.repeat(nan.all(axis=1), 2)] = np.nan
+    return t[idx], yy
+
+
+# ----------------------------------------------------------------------------- run facts
+
+def _as_run(run) -> Run:
+    if isinstance(run, Run):
+        return run
+    if isinstance(run, (str, Path)):
+        return load_run(run)
+    raise TypeError(f"run: expected a world.recording.Run or a run directory, found {type(run).__name__}")
+
+
+def _per_agent(value, n: int, default: float) -> np.ndarray:
+    if value is None:
+        return np.full(n, float(default))
+    a = np.atleast_1d(np.asarray(value, dtype=np.float64))
+    if a.size == 1:
+        return np.full(n, float(a[0]))
+    if a.size != n:
+        raise ValueError(f"per-agent value: expected 1 or {n} values, found {a.size}")
+    return a
+
+
+class _Facts:
+    """What the figures need from a run's scenario, meta and summary (with defaults)."""
+
+    def __init__(self, run: Run):
+        s = run.scenario or {}
+        self.n = run.n_agents
+        self.name = str(s.get("name", "scenario"))
+        summ = run.summary or {}
+        self.controller = str(run.meta.get("controller") or summ.get("controller")
+                              or s.get("agent", {}).get("controller", "?"))
+        self.engine = str(run.meta.get("engine") or summ.get("engine")
+                          or s.get("run", {}).get("engine", "?"))
+        self.bounds = tuple(float(x) for x in s.get("domain", {}).get("bounds_m", (0.0, 0.0, 5000.0, 5000.0)))
+        d = s.get("density", {})
+        self.centers = np.asarray(d.get("centers_m", ((2500.0, 4000.0), (1200.0, 1200.0), (3800.0, 1200.0))),
+                                  dtype=np.float64).reshape(-1, 2)
+        self.alpha = float(d.get("alpha", 1e-5))
+        self.floor = float(d.get("floor", 0.3))
+        self.weights = np.asarray(d.get("weights", np.ones(len(self.centers))), dtype=np.float64)
+        obs = s.get("obstacles") or []
+        self.obs_c = np.asarray([o["center_m"] for o in obs], dtype=np.float64).reshape(-1, 2)
+        self.obs_r = np.asarray([o["radius_m"] for o in obs], dtype=np.float64).reshape(-1)
+        part = s.get("partition", {})
+        self.mode = str(part.get("mode", "full"))
+        self.obstacles_in_workload = bool(part.get("obstacles_in_workload", True))
+        sw = s.get("swarm", {})
+        self.capability = _per_agent(sw.get("capability"), self.n, 1.0) if sw.get("capability") is not None \
+            else np.ones(self.n)
+        self.r_sense = _per_agent(sw.get("r_sense_m"), self.n, 600.0)
+        self.u_max = _per_agent(sw.get("u_max_mps2"), self.n, 1.5)
+        self.d_safe = float(s.get("safety", {}).get("d_safe_m", 50.0))
+
+    @property
+    def has_obstacles(self) -> bool:
+        return self.obs_c.shape[0] > 0
+
+    def title(self, what: str) -> str:
+        return f"{what}\n{self.name} · controller {self.controller} · engine {self.engine}"
+
+
+def _colors(n: int) -> list:
+    cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(i % cmap.N) for i in range(n)] if n <= 20 else \
+        [matplotlib.colormaps["hsv"](i / n) for i in range(n)]
+
+
+def _agent_label(f: _Facts, i: int) -> str:
+    return f"AUV {i + 1} (E={f.capability[i]:g})"
+
+
+def _alive(run: Run) -> np.ndarray:
+    return np.asarray(run.alive, dtype=bool)
+
+
+def _masked(values: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    return np.where(alive, np.asarray(values, dtype=np.float64), np.nan)
+
+
+def _death_ticks(alive_i: np.ndarray) -> np.ndarray:
+    """Ticks at which an agent goes from alive to dead."""
+    a = alive_i.astype(np.int8)
+    return np.flatnonzero(np.diff(a) < 0) + 1
+
+
+def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=1.2, dead_body=False, **kw):
+    """Draw one agent's series; with ``alive``: the live part in colour, and the dead part
+    in grey when ``dead_body`` (a body's distance), else not at all."""
+    dec = decimate_envelope if how == "envelope" else decimate_min
+    y = np.asarray(y, dtype=np.float64)
+    if alive is None or alive.all():
+        tt, yy = dec(t, y)
+        return ax.plot(tt, yy, color=color, lw=lw, label=label, **kw)[0]
+    tt, yy = dec(t, np.where(alive, y, np.nan))
+    line = ax.plot(tt, yy, color=color, lw=lw, label=label, **kw)[0]
+    if dead_body:
+        td, yd = dec(t, np.where(alive, np.nan, y))
+        ax.plot(td, yd, color=_DEAD, lw=lw * 0.8, ls="--")
+    for k in _death_ticks(alive):
+        if np.isfinite(y[k - 1]):
+            ax.plot([t[k - 1]], [y[k - 1]], marker="x", color=_DEAD, ms=7, mew=2, zorder=5)
+    return line
+
+
+# ----------------------------------------------------------------------------- map layers
+
+def _density(f: _Facts):
+    from agent.coverage import GaussianMixture
+    return GaussianMixture(f.centers, alpha=f.alpha, floor=f.floor, weights=f.weights)
+
+
+def _draw_density(ax, f: _Facts, *, colorbar_fig: Figure | None = None, n: int = 160):
+    x0, y0, x1, y1 = f.bounds
+    xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
+    X, Y = np.meshgrid(xs, ys)
+    d2 = (X[..., None] - f.centers[:, 0]) ** 2 + (Y[..., None] - f.centers[:, 1]) ** 2
+    phi = np.exp(-f.alpha * d2) @ f.weights + f.floor
+    cs = ax.contourf(X, Y, phi, levels=14, cmap="YlGnBu", alpha=0.45, zorder=0)
+    if colorbar_fig is not None:
+        cb = colorbar_fig.colorbar(cs, ax=ax, shrink=0.8, pad=0.02)
+        cb.set_label(r"density $\phi(q)$")
+    return cs
+
+
+def _draw_obstacles(ax, f: _Facts):
+    for c, r in zip(f.obs_c, f.obs_r):
+        ax.add_patch(Circle(c, r, facecolor="0.55", edgecolor="0.25", lw=1.0, zorder=3))
+        ax.add_patch(Circle(c, r + f.d_safe, fill=False, edgecolor="0.2", lw=1.0, ls="--", zorder=3))
+
+
+def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.ndarray] | None:
+    """Boundary polylines (segments and sampled arcs) of the partition at positions ``pos``
+    (M, 2) with sensing radii ``radii`` (M,), from :func:`agent.coverage.partition`;
+    ``None`` when the exact geometry rejects the input (e.g. coincident agents)."""
+    from agent.coverage import partition
+    from agent.errors import CoverageError
+    x0, y0, x1, y1 = f.bounds
+    eps = 1e-6 * max(x1 - x0, y1 - y0)
+    q = np.column_stack([np.clip(pos[:, 0], x0 + eps, x1 - eps), np.clip(pos[:, 1], y0 + eps, y1 - eps)])
+    obstacles = () if f.obstacles_in_workload else [((c[0], c[1]), r) for c, r in zip(f.obs_c, f.obs_r)]
+    try:
+        part = partition(q, radii, _density(f), f.bounds, mode=f.mode, obstacles=obstacles)
+    except CoverageError:
+        return None
+    lines = []
+    for cell in part.cells:
+        for pc in cell.pieces:
+            if pc.kind == "segment":
+                lines.append(np.array([pc.start, pc.end]))
+            else:
+                th = np.linspace(pc.theta0, pc.theta1, max(8, int(abs(pc.theta1 - pc.theta0) * 40)))
+                cx, cy = pc.center
+                lines.append(np.column_stack([cx + pc.radius * np.cos(th), cy + pc.radius * np.sin(th)]))
+    return lines
+
+
+def _owner_raster(f: _Facts, pos: np.ndarray, radii: np.ndarray, n: int = RASTER_N):
+    """Owner index on an n x n grid (Eq. 14: closest among the agents whose sensing disk
+    holds the point; -1 uncovered; ``full`` mode ignores the disks)."""
+    x0, y0, x1, y1 = f.bounds
+    X, Y = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
+    d2 = (X[..., None] - pos[:, 0]) ** 2 + (Y[..., None] - pos[:, 1]) ** 2
+    if f.mode == "sensing":
+        d2 = np.where(d2 <= radii ** 2, d2, np.inf)
+    own = np.argmin(d2, axis=-1).astype(np.float64)
+    own[~np.isfinite(d2.min(axis=-1))] = -1
+    return X, Y, own
+
+
+def _draw_partition(ax, f: _Facts, p_final: np.ndarray, alive_final: np.ndarray):
+    idx = np.flatnonzero(alive_final & np.isfinite(p_final).all(axis=1))
+    if idx.size == 0:
+        return None
+    pos = p_final[idx]
+    lines = _partition_lines(f, pos, f.r_sense[idx])
+    how = "exact" if lines is not None else "raster"
+    if lines is not None:
+        lc = LineCollection(lines, colors="k", linewidths=1.3, zorder=4, gid="partition")
+        ax.add_collection(lc)
+    else:
+        X, Y, own = _owner_raster(f, pos, f.r_sense[idx])
+        ax.contour(X, Y, own, levels=np.arange(-1, idx.size) + 0.5, colors="k", linewidths=1.3, zorder=4)
+    if f.mode == "sensing":
+        cols = _colors(f.n)
+        for i in idx:
+            ax.add_patch(Circle(p_final[i], f.r_sense[i], fill=False, ls=":", lw=1.2,
+                                edgecolor=cols[i], zorder=4))
+    return how
+
+
+def _stride(k: int, max_points: int = TRAJ_POINTS) -> np.ndarray:
+    s = max(1, math.ceil(k / max_points))
+    idx = np.arange(0, k, s)
+    if idx.size == 0 or idx[-1] != k - 1:
+        idx = np.append(idx, k - 1)
+    return idx
+
+
+def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend: bool = True, lw: float = 1.6):
+    cols = _colors(f.n)
+    alive = _alive(run)
+    K = run.n_ticks
+    idx = _stride(K)
+    for i in range(f.n):
+        p = run.p[idx, i, :]
+        a = alive[idx, i]
+        live = np.where(a[:, None], p, np.nan)
+        ax.plot(live[:, 0], live[:, 1], color=cols[i], lw=lw, label=_agent_label(f, i), zorder=5)
+        if not a.all():
+            dead = np.where(a[:, None], np.nan, p)
+            ax.plot(dead[:, 0], dead[:, 1], color=_DEAD, lw=lw * 0.7, ls="--", zorder=5)
+            for k in _death_ticks(alive[:, i]):
+                ax.plot(*run.p[k - 1, i], marker="x", color="0.3", ms=9, mew=2.2, zorder=7)
+        ok = np.flatnonzero(np.isfinite(run.p[:, i, 0]))
+        if ok.size == 0:
+            continue
+        ps, pe = run.p[ok[0], i], run.p[ok[-1], i]
+        ax.plot(*ps, marker="o", ms=6, mfc="white", mec=cols[i], mew=1.8, zorder=6)
+        end_col = cols[i] if alive[ok[-1], i] else _DEAD
+        ax.plot(*pe, marker="*", ms=13, mfc=end_col, mec="k", mew=0.7, zorder=7)
+        if numbers:
+            ax.annotate(str(i + 1), pe, xytext=(6, 6), textcoords="offset points", fontsize=10,
+                        fontweight="bold", color="k", zorder=8,
+                        bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=cols[i], alpha=0.85))
+    x0, y0, x1, y1 = f.bounds
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    if legend:
+        handles, labels = ax.get_legend_handles_labels()
+        handles += [Line2D([], [], marker="o", ls="", mfc="white", mec="k", label="start"),
+                    Line2D([], [], marker="*", ls="", ms=11, mfc="0.5", mec="k", label="end")]
+        if f.has_obstacles:
+            handles += [Patch(facecolor="0.55", edgecolor="0.25", label="obstacle"),
+                        Line2D([], [], color="0.2", ls="--", label=f"{f.d_safe:g} m safety ring")]
+        return handles
+    return None
+
+
+# ----------------------------------------------------------------------------- single run
+
+def _new_fig(size) -> Figure:
+    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    return fig
+
+
+def fig_trajectories(run: Run) -> Figure:
+    """Fig. 2 / Fig. 4: trajectories (start o, end *, numbered AUVs), the final partition
+    at the final live positions, the density phi as background, obstacles (grey discs)
+    with the d_safe ring (dashed); sensing circles in ``sensing`` mode."""
+    run = _as_run(run)
+    f = _Facts(run)
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((8.2, 7.0))
+        ax = fig.add_subplot()
+        _draw_density(ax, f, colorbar_fig=fig)
+        _draw_obstacles(ax, f)
+        how = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
+        handles = _draw_trajectories(ax, run, f)
+        if how is not None:
+            handles.append(Line2D([], [], color="k", lw=1.3,
+                                  label="final partition" + (" (raster)" if how == "raster" else "")))
+        if f.mode == "sensing":
+            handles.append(Line2D([], [], color="0.3", ls=":", label="sensing range"))
+        ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.0, -0.09), ncol=4, frameon=False)
+        num = 4 if f.has_obstacles else 2
+        env = "obstacle environment" if f.has_obstacles else "obstacle-free environment"
+        ax.set_title(f.title(f"Fig. {num}: trajectories and final {f.mode} partition, {env}"))
+    return fig
+
+
+def _inset_zoom(ax, t, Y, alive, cols, frac: float = 0.3):
+    """Zoomed view of the last ``frac`` of the run (as the paper's Fig. 3a)."""
+    if t.size < 4:
+        return None
+    k0 = int(t.size * (1 - frac))
+    seg = _masked(Y[k0:], alive[k0:])
+    if not np.isfinite(seg).any():
+        return None
+    lo, hi = np.nanmin(seg), np.nanmax(seg)
+    pad = 0.1 * (hi - lo) if hi > lo else max(abs(hi) * 1e-3, 1e-9)
+    ylo, yhi = ax.get_ylim()
+    mid = 0.5 * (lo + hi)
+    upper = (mid - ylo) / (yhi - ylo) < 0.5 if yhi > ylo else True
+    ins = ax.inset_axes([0.5, 0.52, 0.47, 0.42] if upper else [0.5, 0.06, 0.47, 0.42])
+    for i in range(Y.shape[1]):
+        _plot_series(ins, t[k0:], Y[k0:, i], color=cols[i], alive=alive[k0:, i], lw=1.0)
+    ins.set_xlim(t[k0], t[-1])
+    ins.set_ylim(lo - pad, hi + pad)
+    ins.tick_params(labelsize=7)
+    ins.set_title(f"zoom: last {int(frac * 100)} %", fontsize=7.5, pad=2)
+    ins.ticklabel_format(axis="y", useOffset=False)
+    ax.indicate_inset_zoom(ins, edgecolor="0.4")
+    return ins
+
+
+def fig_state(run: Run) -> Figure:
+    """Fig. 3 / Fig. 5 (a-d): (a) R_i = T_i / E_i (Eq. 16) with a zoom on the last 30 %,
+    (b) cell areas (x10^k m^2), (c) u_x and (d) u_y (m/s^2) with the actuator box
+    +-u_max as red dashed lines."""
+    run = _as_run(run)
+    f = _Facts(run)
+    alive = _alive(run)
+    t = run.t
+    cols = _colors(f.n)
+    ratio = np.asarray(run.diag.get("ratio", np.full((run.n_ticks, f.n), np.nan)), dtype=np.float64)
+    area = np.asarray(run.diag.get("area_m2", np.full((run.n_ticks, f.n), np.nan)), dtype=np.float64)
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((12.0, 8.2))
+        axs = fig.subplots(2, 2)
+        a, b, c, d = axs[0, 0], axs[0, 1], axs[1, 0], axs[1, 1]
+        for i in range(f.n):
+            _plot_series(a, t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        a.set_ylabel(r"$R_i = T_i / E_i$")
+        a.set_title("(a) workload-to-capability ratio")
+        if np.isfinite(ratio).any():
+            _inset_zoom(a, t, ratio, alive, cols)
+        else:
+            a.text(0.5, 0.5, "no ratio recorded", transform=a.transAxes, ha="center", color="0.4")
+        amax = np.nanmax(np.abs(area)) if np.isfinite(area).any() else 1.0
+        ex = int(round(math.log10(amax))) if amax > 0 else 0  # 10^7 m^2 for the paper's domain
+        for i in range(f.n):
+            _plot_series(b, t, area[:, i] / 10.0 ** ex, color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        b.set_ylabel(rf"cell area ($\times 10^{{{ex}}}$ m$^2$)")
+        b.set_title("(b) spatial area allocation")
+        for ax, comp, name in ((c, 0, "x"), (d, 1, "y")):
+            for i in range(f.n):
+                _plot_series(ax, t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.8,
+                             label=_agent_label(f, i))
+            for j, um in enumerate(np.unique(f.u_max)):
+                lab = r"$\pm u_{max}$" if j == 0 else None
+                for sgn in (1, -1):
+                    ax.axhline(sgn * um, color="red", ls="--", lw=1.3, label=lab if sgn == 1 else None,
+                               gid="u_max_box")
+            um = float(np.max(f.u_max))
+            ax.set_ylim(-1.25 * um, 1.25 * um)
+            ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
+            ax.set_title(f"({'c' if comp == 0 else 'd'}) control input $u_{name}$")
+        for ax in (a, b, c, d):
+            ax.set_xlabel("time (s)")
+            ax.grid(alpha=0.3)
+            if t.size:
+                ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1)
+        h, lab = c.get_legend_handles_labels()
+        fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), frameon=False)
+        num = 5 if f.has_obstacles else 3
+        fig.suptitle(f.title(f"Fig. {num}: coverage control state"))
+    return fig
+
+
+def _distance_axes(ax, f: _Facts, label: str):
+    ax.axhline(f.d_safe, color="red", ls="--", lw=1.4, label=f"$d_{{safe}}$ = {f.d_safe:g} m", gid="d_safe")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(label)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+
+
+def fig_obstacle_distance(run: Run) -> Figure | None:
+    """Fig. 6: each AUV's distance to the nearest obstacle surface, min_o ||p_i - p_o|| - r_o
+    (m), over time, with the d_safe line; window minima when decimated. ``None`` without
+    obstacles."""
+    run = _as_run(run)
+    f = _Facts(run)
+    if not f.has_obstacles:
+        return None
+    dist = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r)
+    alive = _alive(run)
+    cols = _colors(f.n)
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((9.0, 5.2))
+        ax = fig.add_subplot()
+        for i in range(f.n):
+            line = _plot_series(ax, run.t, dist[:, i], color=cols[i], alive=alive[:, i], how="min",
+                                dead_body=True, label=_agent_label(f, i))
+            line.set_gid(f"obstacle_distance_{i}")
+        _distance_axes(ax, f, "distance to nearest obstacle surface (m)")
+        mn = float(np.nanmin(dist)) if np.isfinite(dist).any() else math.nan
+        if mn < 0:  # penetration: show it, do not clip it away
+            ax.set_ylim(bottom=1.08 * mn)
+            ax.axhspan(1.08 * mn, 0.0, color="0.85", zorder=0, label="inside an obstacle")
+        ax.legend(loc="upper right", ncol=2)
+        ax.set_title(f.title(f"Fig. 6: distance between AUV and nearest obstacle (min {mn:.2f} m)"))
+    return fig
+
+
+def fig_min_auv_distance(run: Run) -> Figure | None:
+    """Fig. 9 (one run): minimum inter-AUV centre distance over time (m) with the d_safe
+    line; window minima when decimated. ``None`` for a single agent."""
+    run = _as_run(run)
+    f = _Facts(run)
+    if f.n < 2:
+        return None
+    dmin = metrics.pair_distance_min(run.p)
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((9.0, 5.0))
+        ax = fig.add_subplot()
+        tt, yy = decimate_min(run.t, dmin)
+        ax.plot(tt, yy, color="#1f77b4", lw=1.4, label=r"$\min_{i \neq j} \|p_i - p_j\|$", gid="min_auv_distance")
+        _distance_axes(ax, f, "minimum inter-AUV distance (m)")
+        ax.legend(loc="upper right")
+        mn = float(np.nanmin(dmin)) if np.isfinite(dmin).any() else math.nan
+        ax.set_title(f.title(f"Fig. 9: minimum inter-AUV distance (min {mn:.2f} m)"))
+    return fig
+
+
+def _cost_series(run: Run) -> tuple[np.ndarray, np.ndarray, float | None]:
+    ratio = np.asarray(run.diag.get("ratio", np.full((run.n_ticks, run.n_agents), np.nan)), dtype=np.float64)
+    std, cv = metrics.ratio_spread(ratio, _alive(run))
+    return std, cv, metrics.ctime(run.t, cv) if run.n_ticks else None
+
+
+def _log_safe(y: np.ndarray) -> np.ndarray:
+    """Non-positive values cannot be drawn on a log axis: shown as gaps."""
+    return np.where(y > 0, y, np.nan)
+
+
+def fig_cost(run: Run) -> Figure:
+    """Fig. 7 for one run: CCost(t) = std of R_i across the live agents (log y), with
+    CTime (the first time after which std/mean stays <= 1 %) marked when defined."""
+    run = _as_run(run)
+    f = _Facts(run)
+    std, cv, ct = _cost_series(run)
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((9.0, 5.0))
+        ax = fig.add_subplot()
+        tt, yy = decimate_envelope(run.t, _log_safe(std))
+        ax.plot(tt, yy, color=_METHOD_COLORS.get(f.controller, "#e6a100"), lw=1.5,
+                label=r"CCost = std$(R_i)$", gid="ccost")
+        if np.isfinite(_log_safe(std)).any():
+            ax.set_yscale("log")
+        else:
+            ax.text(0.5, 0.5, "ratio spread is zero or undefined", transform=ax.transAxes, ha="center", color="0.4")
+        if ct is not None:
+            ax.axvline(ct, color="k", ls=":", lw=1.3, gid="ctime",
+                       label=f"CTime = {ct:.1f} s (std/mean $\\leq$ {metrics.CTIME_CV_THRESHOLD:.0%} after)")
+        final = std[-1] if std.size else math.nan
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(r"CCost = std$(R_i)$")
+        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.12, which="minor")
+        ax.legend(loc="upper right")
+        ct_txt = "N/A" if ct is None else f"{ct:.1f} s"
+        ax.set_title(f.title(f"Fig. 7: coverage cost (final {final:.4g}, CTime {ct_txt})"))
+    return fig
+
+
+def _save(fig: Figure | None, path: Path, out: list[Path]) -> None:
+    if fig is None:
+        return
+    fig.savefig(path, dpi=DPI)
+    out.append(path)
+
+
+def plot_run(run: Run | str | Path, out_dir: str | Path) -> list[Path]:
+    """Write the single-run figures (Fig. 2/4, 3/5, 6, 9, 7) of ``run`` as PNG files into
+    ``out_dir`` (created) and return their paths in that order; figures that do not
+    apply (no obstacles: Fig. 6; one agent: Fig. 9) are skipped."""
+    run = _as_run(run)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    obs = _Facts(run).has_obstacles
+    out: list[Path] = []
+    _save(fig_trajectories(run), out_dir / ("fig04_trajectories.png" if obs else "fig02_trajectories.png"), out)
+    _save(fig_state(run), out_dir / ("fig05_state.png" if obs else "fig03_state.png"), out)
+    _save(fig_obstacle_distance(run), out_dir / "fig06_obstacle_distance.png", out)
+    _save(fig_min_auv_distance(run), out_dir / "fig09_min_auv_distance.png", out)
+    _save(fig_cost(run), out_dir / "fig07_cost.png", out)
+    return out
+
+
+# ----------------------------------------------------------------------------- comparison
+
+def _ordered(runs: Mapping[str, Run]) -> list[tuple[str, Run]]:
+    if not isinstance(runs, Mapping) or not runs:
+        raise ValueError(f"runs: expected a non-empty mapping method -> Run, found {runs!r}")
+    keys = [k for k in METHOD_ORDER if k in runs] + [k for k in runs if k not in METHOD_ORDER]
+    return [(k, _as_run(runs[k])) for k in keys]
+
+
+def _label(key: str) -> str:
+    return METHOD_LABELS.get(key, key)
+
+
+def _color(key: str, j: int):
+    return _METHOD_COLORS.get(key, matplotlib.colormaps["tab10"](4 + j % 6))
+
+
+def _comparison_title(items, what: str) -> str:
+    f = _Facts(items[0][1])
+    engines = sorted({_Facts(r).engine for _, r in items})
+    return f"{what}\n{f.name} · engine {', '.join(engines)}"
+
+
+def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
+    """Fig. 7: CCost(t) = std of R_i for each method (log y), CTime marked where defined."""
+    items = _ordered(runs)
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((9.5, 5.4))
+        ax = fig.add_subplot()
+        any_pos = False
+        for j, (key, run) in enumerate(items):
+            std, _, ct = _cost_series(run)
+            y = _log_safe(std)
+            any_pos |= bool(np.isfinite(y).any())
+            tt, yy = decimate_envelope(run.t, y)
+            final = std[-1] if std.size else math.nan
+            ct_txt = "N/A" if ct is None else f"{ct:.0f} s"
+            ax.plot(tt, yy, color=_color(key, j), lw=1.6, gid=f"ccost_{key}",
+                    label=f"{_label(key)} (final {final:.3g}, CTime {ct_txt})")
+            if ct is not None:
+                ax.axvline(ct, color=_color(key, j), ls=":", lw=1.2)
+        if any_pos:
+            ax.set_yscale("log")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(r"CCost = std$(R_i)$")
+        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.12, which="minor")
+        ax.legend(loc="upper right")
+        ax.set_title(_comparison_title(items, "Fig. 7: comparison of coverage cost evolution"))
+    return fig
+
+
+def fig_obstacle_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
+    """Fig. 8: minimum over the AUVs of the distance to the nearest obstacle surface (m),
+    per method, with the d_safe line. ``None`` when no run has obstacles."""
+    items = _ordered(runs)
+    if not any(_Facts(r).has_obstacles for _, r in items):
+        return None
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((9.5, 5.4))
+        ax = fig.add_subplot()
+        for j, (key, run) in enumerate(items):
+            f = _Facts(run)
+            if not f.has_obstacles:
+                continue
+            d = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r).min(axis=1)
+            tt, yy = decimate_min(run.t, np.maximum(d, 0.0))
+            ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"mod_{key}",
+                    label=f"{_label(key)} (min {max(0.0, float(np.min(d))):.2f} m)")
+        _distance_axes(ax, _Facts(items[0][1]), "min distance to obstacle surface (m)")
+        ax.legend(loc="upper right")
+        ax.set_title(_comparison_title(items, "Fig. 8: minimum distance to static obstacles"))
+    return fig
+
+
+def fig_auv_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
+    """Fig. 9: minimum inter-AUV centre distance (m) per method with the d_safe line.
+    ``None`` when every run has a single agent."""
+    items = _ordered(runs)
+    if all(r.n_agents < 2 for _, r in items):
+        return None
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((9.5, 5.4))
+        ax = fig.add_subplot()
+        for j, (key, run) in enumerate(items):
+            if run.n_agents < 2:
+                continue
+            d = metrics.pair_distance_min(run.p)
+            tt, yy = decimate_min(run.t, d)
+            ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"mad_{key}",
+                    label=f"{_label(key)} (min {float(np.min(d)):.2f} m)")
+        _distance_axes(ax, _Facts(items[0][1]), "minimum inter-AUV distance (m)")
+        ax.legend(loc="upper right")
+        ax.set_title(_comparison_title(items, "Fig. 9: minimum inter-agent distance"))
+    return fig
+
+
+def _grid_for(n: int):
+    cols = 1 if n == 1 else 2
+    return math.ceil(n / cols), cols
+
+
+def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
+    """Fig. 10: trajectories of each method in 2 x 2 panels (density, obstacles with the
+    d_safe ring, start o / end * markers)."""
+    items = _ordered(runs)
+    nr, nc = _grid_for(len(items))
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((5.6 * nc, 5.3 * nr + 0.8))
+        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
+        handles = None
+        for j, (key, run) in enumerate(items):
+            ax = axs[j]
+            f = _Facts(run)
+            _draw_density(ax, f, n=120)
+            _draw_obstacles(ax, f)
+            h = _draw_trajectories(ax, run, f, lw=1.3)
+            handles = handles or h
+            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
+        for ax in axs[len(items):]:
+            ax.set_visible(False)
+        fig.legend(handles=handles, loc="outside lower center", ncol=5, frameon=False)
+        fig.suptitle(_comparison_title(items, "Fig. 10: spatial trajectory comparison"))
+    return fig
+
+
+def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
+    """Fig. 11: R_i(t) of each method in 2 x 2 panels."""
+    items = _ordered(runs)
+    nr, nc = _grid_for(len(items))
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((6.0 * nc, 4.0 * nr + 0.8))
+        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
+        handles = labels = None
+        for j, (key, run) in enumerate(items):
+            ax = axs[j]
+            f = _Facts(run)
+            cols = _colors(f.n)
+            ratio = np.asarray(run.diag.get("ratio", np.full((run.n_ticks, f.n), np.nan)), dtype=np.float64)
+            alive = _alive(run)
+            for i in range(f.n):
+                _plot_series(ax, run.t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(r"$R_i = T_i / E_i$")
+            ax.grid(alpha=0.3)
+            if handles is None:
+                handles, labels = ax.get_legend_handles_labels()
+        for ax in axs[len(items):]:
+            ax.set_visible(False)
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
+        fig.suptitle(_comparison_title(items, "Fig. 11: workload-to-capability ratio $R_i$ evolution"))
+    return fig
+
+
+def plot_comparison(runs: Mapping[str, Run | str | Path], out_dir: str | Path) -> list[Path]:
+    """Write the four-method comparison figures (Fig. 7-11) into ``out_dir`` (created).
+    ``runs`` maps method keys ("proposed", "lloyd", "apf", "cbf_only"; others are drawn
+    after these under their own name) to runs or run directories. Returns the paths
+    written; Fig. 8 is skipped when no run has obstacles, Fig. 9 when all are single-agent."""
+    items = dict(_ordered(runs))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out: list[Path] = []
+    _save(fig_cost_comparison(items), out_dir / "fig07_cost_comparison.png", out)
+    _save(fig_obstacle_distance_comparison(items), out_dir / "fig08_obstacle_distance_comparison.png", out)
+    _save(fig_auv_distance_comparison(items), out_dir / "fig09_auv_distance_comparison.png", out)
+    _save(fig_trajectories_comparison(items), out_dir / "fig10_trajectories_comparison.png", out)
+    _save(fig_ratios_comparison(items), out_dir / "fig11_ratios_comparison.png", out)
+    return out
