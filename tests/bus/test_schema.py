@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 
 from bus import schema
-from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop
+from bus.messages import Config, Decision, Diagnostics, Observation, Packet, Stop
 from bus.schema import MESSAGES, SchemaError, decode, encode
 from tests.bus.golden_values import GOLDEN, to_plain
 from tests.bus.strategies import message_strategy
