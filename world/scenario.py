@@ -282,12 +282,8 @@ def _describe(tp: Any, meta: dict, plural: bool = False) -> str:
         if len(args) == 2 and args[1] is Ellipsis:
             inner = _describe(args[0], meta, plural=True)
             return f"lists of {inner}" if plural else f"a list of {inner}"
-        if dataclasses.is_dataclass(args[0]) if args else False:
-            inner = "tables"
-        elif all(a is args[0] for a in args):
-            inner = _describe(args[0], meta, plural=True)
-        else:
-            inner = "values"
+        same = bool(args) and all(a is args[0] for a in args)
+        inner = _describe(args[0], meta, plural=True) if same else "values"
         return f"lists of {len(args)} {inner}" if plural else f"a list of {len(args)} {inner}"
     if tp in _NOUNS:
         one, many = _NOUNS[tp]
