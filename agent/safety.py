@@ -69,13 +69,14 @@ __all__ = [
 ]
 
 _GAP_FLOOR_M = 1.0e-9  # floor on |d - d_safe| inside L_f h_ij (m)
+_ROOT_FLOOR = math.sqrt(_GAP_FLOOR_M)
 _DIR_EPS_M = 1.0e-9  # below this distance the unit direction is undefined (m)
 _VEL_CAP_FRACTION = 0.999  # hard velocity row demands at most this share of full braking
 _ACCEPT = ("solved", "solved inaccurate")
 _CHECK_TOL = 1.0e-6  # acceptance check of a returned solution (m/s^2 and m^2/s^3)
 _SIGMA = True  # OSQP's third variable is σ = sqrt(p) δ (better conditioned than δ itself)
-_REFINE_TOL = (1.0e-3, 1.0e-1)  # KKT refinement: candidate rows have residual below these (relative)
-_REFINE_MAX_CAND = 10
+_REFINE_TOL = (1.0e-3, 1.0e-1, math.inf)  # KKT refinement: candidate rows have residual below these (relative)
+_REFINE_MAX_CAND = 12
 
 #: OSQP settings used by every ``SafetyFilter`` (fixed at construction, never at import).
 OSQP_SETTINGS = dict(
@@ -110,20 +111,38 @@ class Rows:
 # ----------------------------------------------------------------------------- rows
 
 
-def _unit(dp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distances (n,) and unit directions (n, 2) of the rows of ``dp``; (1, 0) if coincident."""
-    d = np.sqrt(dp[:, 0] ** 2 + dp[:, 1] ** 2)
-    near = d < _DIR_EPS_M
-    safe_d = np.where(near, 1.0, d)
-    n = dp / safe_d[:, None]
-    if near.any():
-        n[near] = (1.0, 0.0)
-    return d, n
+def _direction(dx: float, dy: float) -> tuple[float, float, float]:
+    """Distance and unit direction of (dx, dy); (1, 0) if (nearly) coincident."""
+    d = math.hypot(dx, dy)
+    if d < _DIR_EPS_M:
+        return d, 1.0, 0.0
+    return d, dx / d, dy / d
 
 
-def _clip_b(A: np.ndarray, b: np.ndarray, u_max: float) -> np.ndarray:
-    cap = u_max * (np.abs(A[:, 0]) + np.abs(A[:, 1]))
-    return np.minimum(np.maximum(b, -cap), cap)
+def _inter_auv_one(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1):
+    """One inter-AUV row: (A_x, A_y, b, h, L_f h). Scalar core of Eq. 39-43 (see below)."""
+    d, nx, ny = _direction(dpx, dpy)
+    d_pos = max(d, _DIR_EPS_M)
+    s = nx * dvx + ny * dvy  # range rate Δpᵀ Δv / d (m/s)
+    gap = d - d_safe
+    root = math.sqrt(u_max * abs(gap))
+    h = (2.0 * root if gap >= 0.0 else -2.0 * root) + s
+    lfh = u_max * s / max(root, _ROOT_FLOOR * math.sqrt(u_max)) + (dvx * dvx + dvy * dvy - s * s) / d_pos
+    cap = u_max * (abs(nx) + abs(ny))
+    b = min(max(-0.5 * (lfh + lambda1 * h), -cap), cap)
+    return nx, ny, b, h, lfh
+
+
+def _obstacle_one(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
+    """One obstacle row: (A_x, A_y, b, h, L_f h, L_f^2 h). Scalar core of Eq. 44-46."""
+    d, nx, ny = _direction(dpx, dpy)
+    d_pos = max(d, _DIR_EPS_M)
+    h = d - (radius + d_safe)
+    lfh = nx * vx + ny * vy
+    lf2h = (vx * vx + vy * vy - lfh * lfh) / d_pos
+    cap = u_max * (abs(nx) + abs(ny))
+    b = min(max(-(lf2h + (k1 + k2) * lfh + k1 * k2 * h), -cap), cap)
+    return nx, ny, b, h, lfh, lf2h
 
 
 def inter_auv_barrier(dp, dv, *, u_max: float, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
@@ -139,16 +158,8 @@ def inter_auv_barrier(dp, dv, *, u_max: float, d_safe: float) -> tuple[np.ndarra
     """
     dp = np.asarray(dp, dtype=float).reshape(-1, 2)
     dv = np.asarray(dv, dtype=float).reshape(-1, 2)
-    d, n = _unit(dp)
-    d_pos = np.maximum(d, _DIR_EPS_M)
-    s = n[:, 0] * dv[:, 0] + n[:, 1] * dv[:, 1]  # range rate Δpᵀ Δv / d (m/s)
-    gap = d - d_safe
-    root = np.sqrt(u_max * np.abs(gap))
-    h = 2.0 * np.copysign(root, gap) + s
-    root_floor = np.maximum(root, math.sqrt(u_max * _GAP_FLOOR_M))
-    dv2 = dv[:, 0] ** 2 + dv[:, 1] ** 2
-    lfh = u_max * s / root_floor + (dv2 - s * s) / d_pos
-    return h, lfh
+    out = [_inter_auv_one(a[0], a[1], w[0], w[1], u_max, d_safe, 0.0) for a, w in zip(dp.tolist(), dv.tolist())]
+    return np.array([o[3] for o in out]), np.array([o[4] for o in out])
 
 
 def inter_auv_rows(
@@ -160,14 +171,19 @@ def inter_auv_rows(
     neighbours, shape (n, 2). Row: ``A_ij = Δpᵀ / ||Δp||``, ``b_ij = -(L_f h + λ1 h) / 2``
     (Eq. 43), b clipped to ``±u_max ||A||_1`` (module docstring). ``h`` is h_ij (m/s).
     """
-    p_j = np.asarray(p_j, dtype=float).reshape(-1, 2)
-    v_j = np.asarray(v_j, dtype=float).reshape(-1, 2)
-    dp = np.asarray(p_i, dtype=float) - p_j
-    dv = np.asarray(v_i, dtype=float) - v_j
-    h, lfh = inter_auv_barrier(dp, dv, u_max=u_max, d_safe=d_safe)
-    _, A = _unit(dp)
-    b = _clip_b(A, -0.5 * (lfh + lambda1 * h), u_max)
-    return Rows(A, b, h)
+    px, py = float(p_i[0]), float(p_i[1])
+    vx, vy = float(v_i[0]), float(v_i[1])
+    P = np.asarray(p_j, dtype=float).reshape(-1, 2).tolist()
+    V = np.asarray(v_j, dtype=float).reshape(-1, 2).tolist()
+    out = [_inter_auv_one(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, d_safe, lambda1) for q, w in zip(P, V)]
+    return _rows(out)
+
+
+def _rows(out) -> Rows:
+    if not out:
+        return Rows(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    arr = np.array([o[:4] for o in out])
+    return Rows(arr[:, :2], arr[:, 2].copy(), arr[:, 3].copy())
 
 
 def obstacle_barrier(p_i, v_i, centers, radii, *, d_safe: float):
@@ -178,25 +194,27 @@ def obstacle_barrier(p_i, v_i, centers, radii, *, d_safe: float):
     ``L_f^2 h = ||v_i||^2 / ||p_i - p_o|| - ((p_i - p_o)ᵀ v_i)^2 / ||p_i - p_o||^3`` (m/s^2).
     ``centers`` (n, 2) in m, ``radii`` (n,) in m. Returns (h, L_f h, L_f^2 h, A).
     """
-    centers = np.asarray(centers, dtype=float).reshape(-1, 2)
-    radii = np.asarray(radii, dtype=float).reshape(-1)
-    v_i = np.asarray(v_i, dtype=float)
-    dp = np.asarray(p_i, dtype=float) - centers
-    d, n = _unit(dp)
-    d_pos = np.maximum(d, _DIR_EPS_M)
-    h = d - (radii + d_safe)
-    lfh = n @ v_i
-    lf2h = (float(v_i @ v_i) - lfh * lfh) / d_pos
-    return h, lfh, lf2h, n
+    out = _obstacle_all(p_i, v_i, centers, radii, 1.0, d_safe, 0.0, 0.0)
+    if not out:
+        z = np.zeros(0)
+        return z, z, z, np.zeros((0, 2))
+    arr = np.array(out)
+    return arr[:, 3], arr[:, 4], arr[:, 5], arr[:, :2]
+
+
+def _obstacle_all(p_i, v_i, centers, radii, u_max, d_safe, k1, k2):
+    px, py = float(p_i[0]), float(p_i[1])
+    vx, vy = float(v_i[0]), float(v_i[1])
+    C = np.asarray(centers, dtype=float).reshape(-1, 2).tolist()
+    R = np.asarray(radii, dtype=float).reshape(-1).tolist()
+    return [_obstacle_one(px - c[0], py - c[1], vx, vy, r, u_max, d_safe, k1, k2) for c, r in zip(C, R)]
 
 
 def obstacle_rows(p_i, v_i, centers, radii, *, u_max: float, d_safe: float, k1: float, k2: float) -> Rows:
     """Obstacle HOCBF rows (Eq. 46): ``A_io = (p_i - p_o)ᵀ / ||p_i - p_o||``,
     ``b_io = -(L_f^2 h + (k1 + k2) L_f h + k1 k2 h)`` (m/s^2), b clipped to ``±u_max ||A||_1``.
     ``h`` is h_io (m)."""
-    h, lfh, lf2h, A = obstacle_barrier(p_i, v_i, centers, radii, d_safe=d_safe)
-    b = _clip_b(A, -(lf2h + (k1 + k2) * lfh + k1 * k2 * h), u_max)
-    return Rows(A, b, h)
+    return _rows(_obstacle_all(p_i, v_i, centers, radii, u_max, d_safe, k1, k2))
 
 
 def velocity_row(v_i, *, v_max: float, u_max: float, lambda3: float, dt: float = 0.0) -> Rows:
@@ -275,15 +293,31 @@ class SafetyResult:
 
 
 def _vec2(x, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise SafetyError(f"{name}: expected a finite array of shape (2,) but found {x!r}") from exc
-    if a.shape != (2,):
-        raise SafetyError(f"{name}: expected a finite array of shape (2,) but found shape {a.shape}")
+    if type(x) is np.ndarray and x.shape == (2,) and x.dtype == np.float64:
+        a = x
+    else:
+        try:
+            a = np.asarray(x, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise SafetyError(f"{name}: expected a finite array of shape (2,) but found {x!r}") from exc
+        if a.shape != (2,):
+            raise SafetyError(f"{name}: expected a finite array of shape (2,) but found shape {a.shape}")
     if not (math.isfinite(a[0]) and math.isfinite(a[1])):
         raise SafetyError(f"{name}: expected a finite array of shape (2,) but found {a.tolist()}")
     return a
+
+
+def _stack2(items: list, name: str, field: str) -> np.ndarray:
+    """Stack (2,) vectors into (n, 2); on any problem, name the first offending item."""
+    try:
+        arr = np.array(items, dtype=float)
+        if arr.shape == (len(items), 2) and np.isfinite(arr).all():
+            return arr
+    except (TypeError, ValueError):
+        pass
+    for k, it in enumerate(items):
+        _vec2(it, f"{name}[{k}].{field}")
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 # ----------------------------------------------------------------------------- filter
@@ -469,33 +503,31 @@ class SafetyFilter:
 
     def _parse_neighbours(self, neighbours):
         ids, ps, vs = [], [], []
-        seen = set()
         for k, item in enumerate(neighbours):
             try:
                 ident, pj, vj = item
             except (TypeError, ValueError) as exc:
                 raise SafetyError(f"neighbours[{k}]: expected (id, p_j, v_j) but found {item!r}") from exc
-            if ident in seen:
-                raise SafetyError(f"neighbours[{k}]: expected unique ids but found {ident!r} twice")
-            seen.add(ident)
             ids.append(ident)
-            ps.append(_vec2(pj, f"neighbours[{k}].p_j"))
-            vs.append(_vec2(vj, f"neighbours[{k}].v_j"))
+            ps.append(pj)
+            vs.append(vj)
         if not ids:
             return ids, None, None
-        return ids, np.array(ps), np.array(vs)
+        if len(set(ids)) != len(ids):
+            seen: set = set()
+            for k, ident in enumerate(ids):
+                if ident in seen:
+                    raise SafetyError(f"neighbours[{k}]: expected unique ids but found {ident!r} twice")
+                seen.add(ident)
+        return ids, _stack2(ps, "neighbours", "p_j"), _stack2(vs, "neighbours", "v_j")
 
     def _parse_obstacles(self, obstacles):
         ids, cs, rs = [], [], []
-        seen = set()
         for k, item in enumerate(obstacles):
             try:
                 ident, c, r = item
             except (TypeError, ValueError) as exc:
                 raise SafetyError(f"obstacles[{k}]: expected (id, center, radius) but found {item!r}") from exc
-            if ident in seen:
-                raise SafetyError(f"obstacles[{k}]: expected unique ids but found {ident!r} twice")
-            seen.add(ident)
             try:
                 r = float(r)
             except (TypeError, ValueError) as exc:
@@ -503,11 +535,17 @@ class SafetyFilter:
             if not (math.isfinite(r) and r >= 0.0):
                 raise SafetyError(f"obstacles[{k}].radius: expected a finite number >= 0 but found {r!r}")
             ids.append(ident)
-            cs.append(_vec2(c, f"obstacles[{k}].center"))
+            cs.append(c)
             rs.append(r)
         if not ids:
             return ids, None, None
-        return ids, np.array(cs), np.array(rs)
+        if len(set(ids)) != len(ids):
+            seen: set = set()
+            for k, ident in enumerate(ids):
+                if ident in seen:
+                    raise SafetyError(f"obstacles[{k}]: expected unique ids but found {ident!r} twice")
+                seen.add(ident)
+        return ids, _stack2(cs, "obstacles", "center"), np.array(rs)
 
     def _solve(self, u_nom, v, kinds, A_c, b_c, h_c, vel: Rows, truncated: int) -> SafetyResult:
         t0 = time.perf_counter()

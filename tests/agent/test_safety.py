@@ -266,6 +266,7 @@ def test_solver_failure_falls_back_to_braking_and_counts(monkeypatch):
     v = np.array([3.0, -4.0])
     bad = SimpleNamespace(x=np.full(3, np.nan), info=SimpleNamespace(status="maximum iterations reached", iter=4000, status_polish=0))
     monkeypatch.setattr(f._solver, "solve", lambda **kw: bad)
+    monkeypatch.setattr(f, "_refine", lambda *a: None)
     res = f.filter([1.5, 1.5], [0, 0], v, [(1, [80.0, 0.0], [-3.0, 0.0])], [])
     assert res.fallback and res.status == "fallback" and f.fallbacks == 1
     assert res.solver_status == "maximum iterations reached"

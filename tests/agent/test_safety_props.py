@@ -36,9 +36,6 @@ def states(draw):
     return draw(vec(acc)), draw(vec(coord)), v, nbs, obs
 
 
-FILTER = SafetyFilter(VP, SP)
-
-
 def check_result(res):
     u, d = res.u, res.slack
     assert np.all(np.isfinite(u)) and np.isfinite(d)
@@ -53,7 +50,7 @@ def check_result(res):
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(states())
 def test_qp_result_satisfies_every_row(state):
-    res = FILTER.filter(*state)
+    res = SafetyFilter(VP, SP).filter(*state)  # fresh: no warm start or hysteresis history
     check_result(res)
     assert not res.fallback
 
@@ -66,6 +63,7 @@ def test_fallback_never_raises_and_respects_box(state, failure):
     status = "primal infeasible" if failure == "status" else "solved"
     bad = SimpleNamespace(x=x, info=SimpleNamespace(status=status, iter=1, status_polish=1))
     f._solver.solve = lambda **kw: bad
+    f._refine = lambda *a: None  # and the KKT refinement cannot rescue it
     u_nom = np.array([4.0, 4.0])  # outside the box, so OSQP is always consulted
     res = f.filter(u_nom, *state[1:])
     assert res.fallback and res.status == "fallback" and f.fallbacks == 1
