@@ -600,6 +600,12 @@ class SafetyFilter:
         if refined:
             self.refinements += 1
         reason = self._check("solved" if refined else status, x, A_c, b_c, vel)
+        if reason is not None and not refined and x is not None and len(x) == 3 and np.all(np.isfinite(x)):
+            xr = self._refine(u_nom, x, A_c, b_c, vel)  # e.g. a polished point slightly off the box
+            if xr is not None and self._check("solved", xr, A_c, b_c, vel) is None:
+                x, refined, reason = xr, True, None
+                self.refinements += 1
+        dt_solve = time.perf_counter() - t0
         if refined:
             status = f"{status} + kkt refinement"
         if reason is None:
