@@ -3,6 +3,8 @@ functions are what the tests call.
 
     auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
                  [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
+                 [--speed X] [--run-id RUN]
+    auvswarm agent --id K --join RUN --connect ENDPOINT
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
     auvswarm plot RUN_DIR [RUN_DIR ...]
 """
@@ -57,8 +59,11 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
 
 
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
-        progress: bool | None = None, listen: str | None = None, overwrite: bool = False) -> dict:
-    """Run one scenario on ``engine``; write the run directory; return the summary."""
+        progress: bool | None = None, listen: str | None = None, overwrite: bool = False,
+        speed: float | None = None, run_id: str | None = None) -> dict:
+    """Run one scenario on ``engine``; write the run directory; return the summary.
+    ``listen``, ``speed`` (realtime: simulated s per wall s) and ``run_id`` are for the
+    Zenoh engines."""
     if engine == "inproc":
         from world.engine import run_inproc
 
@@ -67,7 +72,7 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         from world import zenoh_engine
 
         summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
-                                   overwrite=overwrite)
+                                   overwrite=overwrite, speed=speed, run_id=run_id)
     else:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
     if figures:
@@ -159,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run one scenario")
     r.add_argument("scenario", nargs="?", default=None, help=f"scenario TOML (default {DEFAULT_SCENARIO})")
-    r.add_argument("--engine", choices=ENGINE_CHOICES, default="inproc")
+    r.add_argument("--engine", choices=ENGINE_CHOICES, default="lockstep",
+                   help="lockstep (default: one process per AUV over Zenoh, deterministic), realtime "
+                        "(wall clock), inproc (one process, function calls)")
     r.add_argument("--controller", choices=CONTROLLERS, default=None)
     r.add_argument("--seed", type=int, default=None)
     r.add_argument("--duration", type=float, default=None, metavar="SECONDS")
@@ -169,6 +176,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     r.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help="Zenoh engines: the world's listen endpoint, e.g. tcp/0.0.0.0:7447")
+    r.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="realtime engine: simulated seconds per wall second (default run.realtime_speed)")
+    r.add_argument("--run-id", default=None, metavar="RUN",
+                   help="Zenoh engines: the run id in the key expressions (default <scenario>-<random>)")
+
+    a = sub.add_parser("agent", help="one AUV process; --join RUN rejoins a running run")
+    from agent.node import add_arguments as _agent_arguments
+
+    _agent_arguments(a)
 
     t = sub.add_parser("table2", help="the four methods on Experiment 3, beside the paper's Table 2")
     t.add_argument("--engine", choices=ENGINE_CHOICES, default="inproc")
@@ -192,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
             sc = load(path, overrides=args.overrides, controller=args.controller, seed=args.seed,
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen)
+            summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
+                          speed=args.speed, run_id=args.run_id)
             print(format_summary(summary))
             print(f"run directory: {out}")
             return 0
@@ -202,6 +219,14 @@ def main(argv: list[str] | None = None) -> int:
             print(format_table2(sums))
             print(f"written: {args.out}/table2.txt, {args.out}/figures/")
             return 0
+        if args.command == "agent":
+            from agent.node import main as agent_main, options_from_args
+
+            try:
+                opts, join = options_from_args(args)
+            except ValueError as exc:
+                parser.error(str(exc))
+            return agent_main(opts, join=join)
         if args.command == "plot":
             for f in plot_dirs(args.run_dirs):
                 print(f)
@@ -217,6 +242,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("auvswarm: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        engine_mod = sys.modules.get("world.zenoh_engine")
+        if engine_mod is not None and isinstance(exc, engine_mod.EngineError):
+            print(f"auvswarm: {exc}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

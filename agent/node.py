@@ -1,0 +1,396 @@
+"""The AUV process: bus in, controller step, bus out (DESIGN section 3; no math here).
+
+Layers, outside in:
+
+* ``python -m agent`` / ``auvswarm agent`` parse the command line into :class:`AgentOptions`
+  and call :func:`main`, which runs :func:`run_agent` under ``asyncio.run``;
+* :func:`run_agent` opens a client session (always closed), fetches the run's ``config``
+  from the world (a Zenoh query, so a restarted agent can join a running run with only
+  the run id and an endpoint), builds the controller, declares its subscribers, *then* its
+  liveliness token ``auvswarm/v1/<run>/alive/<id>`` (ZENOH_NOTES: a put sent before the
+  subscription has propagated is lost; the world sends only after it sees the token), and
+  runs one ``asyncio.TaskGroup``:
+
+  - ``control``: decode each observation, ``Controller.step`` (timed: the controller reads no
+    clock), publish the command. Lockstep (``run.engine`` of the served scenario is not
+    ``"realtime"``): one command per observation, in order. Realtime: an own control timer
+    with period ``dt_s / realtime_speed`` wall seconds, stepping on the latest observation
+    (latest-only subscription) when a newer one has arrived;
+  - ``watch_world``: exit when the world's token disappears (world killed or frozen: within
+    the lease, about 1 s) or never appears within the join timeout;
+  - ``watch_parent``: exit when the parent process changes (the launcher died: orphans
+    are re-parented), polled every 0.1 s;
+  - ``watch_stop``: exit on the world's ``stop`` message.
+
+SIGINT/SIGTERM (loop signal handlers) end the group too. On the way out the agent sends
+``bye``, undeclares its token and closes the session.
+
+Exit codes: 0 stop or signal, 1 startup/config error, 3 world or parent lost.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from bus import schema
+from bus.keys import RunKeys, check_agent_id, check_run_id
+from bus.messages import Bye, Config, Decision, Diagnostics, Hello, Observation, Stop
+from bus.session import (
+    check_endpoint,
+    client_config,
+    command_publisher,
+    declare_alive,
+    open_session,
+    query_bytes,
+    subscribe,
+    subscribe_latest,
+    watch_liveliness,
+)
+
+__all__ = ["AgentOptions", "AgentExit", "run_agent", "main", "EXIT_OK", "EXIT_ERROR", "EXIT_LOST"]
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_LOST = 3
+PARENT_POLL_S = 0.1
+MAX_LOGGED_REJECTS = 5
+
+
+@dataclass(frozen=True, slots=True)
+class AgentOptions:
+    """One agent process.
+
+    ``incarnation``: the restart count the world has for this agent (the launcher passes
+    it for scheduled restarts so the controller's RNG is ``seed_streams(s).agents[i]
+    .spawn(incarnation)[-1]``, as in ``InprocAgents``); ``None`` for a hand-started join,
+    which then uses incarnation 1. ``parent_pid``: exit when ``os.getppid()`` differs
+    (``None``: the parent at start). ``join_timeout_s``: how long to wait for the world
+    (session, config, the world's token)."""
+
+    agent_id: int
+    run: str
+    connect: str
+    incarnation: int | None = None
+    parent_pid: int | None = None
+    join_timeout_s: float = 20.0
+
+    def __post_init__(self) -> None:
+        check_agent_id(self.agent_id)
+        check_run_id(self.run)
+        check_endpoint(self.connect)
+        if self.incarnation is not None and (type(self.incarnation) is not int or self.incarnation < 0):
+            raise ValueError(f"incarnation: expected int >= 0, found {self.incarnation!r}")
+        if not self.join_timeout_s > 0:
+            raise ValueError(f"join_timeout_s: expected > 0, found {self.join_timeout_s!r}")
+
+
+class AgentExit(Exception):
+    """Ends the agent's task group with an exit code and a one-line reason."""
+
+    def __init__(self, code: int, reason: str):
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+def _log(agent_id: int, text: str) -> None:
+    print(f"agent {agent_id}: {text}", file=sys.stderr, flush=True)
+
+
+async def _open(opts: AgentOptions, stop: asyncio.Event):
+    """Enter ``open_session`` in a worker thread, retrying every 0.1 s until the world's
+    router accepts (it may still be starting) or the join timeout passes."""
+    cfg_error: Exception | None = None
+    deadline = time.monotonic() + opts.join_timeout_s
+    while not stop.is_set():
+        cm = open_session(client_config(connect=[opts.connect]))
+        try:
+            session = await asyncio.to_thread(cm.__enter__)
+            return cm, session
+        except Exception as exc:  # zenoh.ZError: bus.session does not re-export the type
+            cfg_error = exc
+        if time.monotonic() >= deadline:
+            raise AgentExit(EXIT_ERROR, f"cannot connect to {opts.connect} within {opts.join_timeout_s:g} s "
+                                        f"({cfg_error})")
+        await asyncio.sleep(0.1)
+    raise AgentExit(EXIT_OK, "signal")
+
+
+async def _fetch_config(session, opts: AgentOptions, keys: RunKeys, stop: asyncio.Event):
+    """The world's ``config`` -> (Scenario, digest); retries until the join timeout."""
+    from world.scenario import digest, parse_scenario
+
+    deadline = time.monotonic() + opts.join_timeout_s
+    while not stop.is_set():
+        data = await query_bytes(session, keys.config, timeout_s=0.5)
+        if data is not None:
+            try:
+                msg = schema.decode(data)
+            except schema.SchemaError as exc:
+                raise AgentExit(EXIT_ERROR, f"config from the world rejected: {exc}") from None
+            if not isinstance(msg, Config):
+                raise AgentExit(EXIT_ERROR, f"config: expected a config message on {keys.config}, "
+                                            f"found {type(msg).__name__}")
+            if msg.run != opts.run:
+                raise AgentExit(EXIT_ERROR, f"config.run: expected {opts.run!r}, found {msg.run!r}")
+            scenario = parse_scenario(msg.scenario, source=f"config of run {opts.run}")
+            if digest(scenario) != msg.digest:
+                raise AgentExit(EXIT_ERROR, f"config.digest: expected the digest of the served scenario "
+                                            f"{digest(scenario)[:12]}..., found {msg.digest[:12]}...")
+            return scenario, msg.digest
+        if time.monotonic() >= deadline:
+            raise AgentExit(EXIT_ERROR, f"no config for run {opts.run!r} at {keys.config} within "
+                                        f"{opts.join_timeout_s:g} s (is the world running?)")
+    raise AgentExit(EXIT_OK, "signal")
+
+
+def build_controller(scenario, agent_id: int, incarnation: int):
+    """The agent's controller with its own seeded RNG (``InprocAgents._make``)."""
+    from agent.controllers import make_controller
+    from world.scenario import seed_streams
+    from world.sim import controller_config
+
+    n = scenario.swarm.n
+    if agent_id >= n:
+        raise AgentExit(EXIT_ERROR, f"--id: expected an agent index in 0 .. {n - 1} for this run, found {agent_id}")
+    seq = seed_streams(scenario).agents[agent_id]
+    if incarnation:
+        seq = seq.spawn(incarnation)[-1]
+    return make_controller(controller_config(scenario, agent_id), np.random.default_rng(seq))
+
+
+class _Node:
+    """The running agent: one controller, its subscriptions and publishers."""
+
+    def __init__(self, opts: AgentOptions, session, scenario, controller, keys: RunKeys):
+        self.opts = opts
+        self.id = opts.agent_id
+        self.session = session
+        self.scenario = scenario
+        self.controller = controller
+        self.keys = keys
+        self.realtime = scenario.run.engine == "realtime"
+        self.period_s = scenario.dt_s / scenario.run.realtime_speed
+        self.rejected = 0
+        self.encode_errors = 0
+        self.steps = 0
+        self.last_k = -1
+        self.cmd_pub = command_publisher(session, keys.cmd(self.id))
+
+    def _reject(self, what: str) -> None:
+        self.rejected += 1
+        if self.rejected <= MAX_LOGGED_REJECTS:
+            _log(self.id, f"observation rejected: {what}")
+
+    def decode_obs(self, payload: bytes) -> Observation | None:
+        try:
+            msg = schema.decode(payload)
+        except schema.SchemaError as exc:
+            self._reject(str(exc))
+            return None
+        if not isinstance(msg, Observation):
+            self._reject(f"expected an obs message, found {type(msg).__name__}")
+            return None
+        if msg.agent != self.id:
+            self._reject(f"obs.id: expected {self.id}, found {msg.agent}")
+            return None
+        return msg
+
+    def step_and_publish(self, obs: Observation) -> None:
+        t0 = time.perf_counter()
+        d = self.controller.step(obs)
+        ms = (time.perf_counter() - t0) * 1e3
+        d = dataclasses.replace(d, diagnostics=dataclasses.replace(d.diagnostics, compute_ms=ms))
+        self.steps += 1
+        self.last_k = obs.k
+        try:
+            data = schema.encode(d)
+        except schema.SchemaError as exc:
+            # keep the command and the packet, drop diagnostics the schema refuses
+            self.encode_errors += 1
+            if self.encode_errors <= MAX_LOGGED_REJECTS:
+                _log(self.id, f"decision of tick {obs.k} not encodable ({exc}); sending it without diagnostics")
+            try:
+                data = schema.encode(dataclasses.replace(d, diagnostics=Diagnostics(compute_ms=ms)))
+            except schema.SchemaError as exc2:
+                _log(self.id, f"decision of tick {obs.k} dropped: {exc2}")
+                return
+        self.cmd_pub.put(data)
+
+    async def control_lockstep(self, obs_sub) -> None:
+        async for rec in obs_sub:
+            obs = self.decode_obs(rec.payload)
+            if obs is not None:
+                self.step_and_publish(obs)
+
+    async def control_realtime(self, obs_sub) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.period_s
+        nxt = loop.time()
+        while True:
+            nxt += period
+            delay = nxt - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            elif delay < -period:
+                nxt = loop.time()  # fell behind: skip the missed timer slots
+                await asyncio.sleep(0)
+            rec = obs_sub.try_recv()
+            if rec is None:
+                continue
+            obs = self.decode_obs(rec.payload)
+            if obs is not None and obs.k > self.last_k:
+                self.step_and_publish(obs)
+
+
+async def _watch_world(session, keys: RunKeys, timeout_s: float) -> None:
+    seen = False
+    with watch_liveliness(session, keys.alive_world) as sub:
+        while True:
+            try:
+                async with asyncio.timeout(None if seen else timeout_s):
+                    ev = await sub.recv()
+            except TimeoutError:
+                raise AgentExit(EXIT_LOST, f"the world's token {keys.alive_world} did not appear within "
+                                           f"{timeout_s:g} s") from None
+            if ev.alive:
+                seen = True
+            elif seen:
+                raise AgentExit(EXIT_LOST, "the world is gone (its liveliness token disappeared)")
+
+
+async def _watch_parent(parent_pid: int) -> None:
+    while True:
+        await asyncio.sleep(PARENT_POLL_S)
+        if os.getppid() != parent_pid:
+            raise AgentExit(EXIT_LOST, f"parent process {parent_pid} is gone")
+
+
+async def _watch_stop(stop_sub) -> None:
+    async for rec in stop_sub:
+        try:
+            msg = schema.decode(rec.payload)
+        except schema.SchemaError as exc:
+            print(f"stop message rejected: {exc}", file=sys.stderr)
+            continue
+        if isinstance(msg, Stop):
+            raise AgentExit(EXIT_OK, f"stop ({msg.reason})")
+
+
+async def _wait_signal(stop: asyncio.Event) -> None:
+    await stop.wait()
+    raise AgentExit(EXIT_OK, "signal")
+
+
+def _first_exit(eg: BaseExceptionGroup) -> AgentExit | None:
+    for exc in eg.exceptions:
+        if isinstance(exc, AgentExit):
+            return exc
+        if isinstance(exc, BaseExceptionGroup):
+            found = _first_exit(exc)
+            if found is not None:
+                return found
+    return None
+
+
+async def run_agent(opts: AgentOptions) -> int:
+    """Run one agent until stop, signal, or loss of the world/parent; return the exit code."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    parent = opts.parent_pid if opts.parent_pid is not None else os.getppid()
+    keys = RunKeys(opts.run)
+    try:
+        if os.getppid() != parent:
+            raise AgentExit(EXIT_LOST, f"parent process {parent} is gone")
+        cm, session = await _open(opts, stop)
+        try:
+            return await _serve(opts, session, keys, stop, parent)
+        finally:
+            cm.__exit__(None, None, None)
+    except AgentExit as exc:
+        if exc.code != EXIT_OK:
+            _log(opts.agent_id, exc.reason)
+        return exc.code
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+
+
+async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event, parent: int) -> int:
+    scenario, _ = await _fetch_config(session, opts, keys, stop)
+    controller = build_controller(scenario, opts.agent_id, opts.incarnation or 0)
+    node = _Node(opts, session, scenario, controller, keys)
+    # subscribers first, then the token
+    obs_sub = (subscribe_latest if node.realtime else subscribe)(session, keys.obs(opts.agent_id))
+    stop_sub = subscribe(session, keys.stop)
+    reason = "stop"
+    code = EXIT_OK
+    try:
+        with declare_alive(session, keys.alive(opts.agent_id)):
+            hello = command_publisher(session, keys.hello(opts.agent_id))
+            hello.put(schema.encode(Hello(agent=opts.agent_id, pid=os.getpid(), controller=scenario.agent.controller)))
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(node.control_realtime(obs_sub) if node.realtime else node.control_lockstep(obs_sub))
+                    tg.create_task(_watch_world(session, keys, opts.join_timeout_s))
+                    tg.create_task(_watch_parent(parent))
+                    tg.create_task(_watch_stop(stop_sub))
+                    tg.create_task(_wait_signal(stop))
+            except BaseExceptionGroup as eg:
+                ex = _first_exit(eg)
+                if ex is None:
+                    raise
+                reason, code = ex.reason, ex.code
+                if code != EXIT_OK:
+                    _log(opts.agent_id, reason)
+            try:
+                bye = command_publisher(session, keys.bye(opts.agent_id))
+                bye.put(schema.encode(Bye(agent=opts.agent_id, reason=reason[:256])))
+            except Exception as exc:  # zenoh.ZError: the session may already be unusable
+                _log(opts.agent_id, f"bye not sent ({exc})")
+    finally:
+        obs_sub.close()
+        stop_sub.close()
+    return code
+
+
+def main(opts: AgentOptions, *, join: bool = False) -> int:
+    """Run the agent process (``python -m agent``, ``auvswarm agent``); returns the exit code.
+
+    ``join``: started by hand to rejoin a running run (incarnation 1 unless given)."""
+    if join and opts.incarnation is None:
+        opts = dataclasses.replace(opts, incarnation=1)
+    return asyncio.run(run_agent(opts))
+
+
+def add_arguments(p) -> None:
+    """The agent's command-line options (shared by ``python -m agent`` and ``auvswarm agent``)."""
+    p.add_argument("--id", dest="agent_id", type=int, required=True, metavar="K", help="agent index")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--run", default=None, metavar="RUN", help="run id")
+    g.add_argument("--join", default=None, metavar="RUN", help="join the running run RUN (a restarted agent)")
+    p.add_argument("--connect", required=True, metavar="ENDPOINT", help="the world's endpoint, e.g. tcp/HOST:PORT")
+    p.add_argument("--incarnation", type=int, default=None, metavar="N",
+                   help="restart count (seeds the controller's RNG; default 0, or 1 with --join)")
+    p.add_argument("--parent", dest="parent_pid", type=int, default=None, metavar="PID",
+                   help="exit when this parent process is gone (default: the parent at start)")
+    p.add_argument("--join-timeout", dest="join_timeout_s", type=float, default=20.0, metavar="SECONDS",
+                   help="how long to wait for the world (default 20)")
+
+
+def options_from_args(args) -> tuple[AgentOptions, bool]:
+    """``argparse`` namespace -> (AgentOptions, join)."""
+    run = args.run if args.run is not None else args.join
+    opts = AgentOptions(agent_id=args.agent_id, run=run, connect=args.connect, incarnation=args.incarnation,
+                        parent_pid=args.parent_pid, join_timeout_s=args.join_timeout_s)
+    return opts, args.join is not None

@@ -1,0 +1,126 @@
+"""Helpers for the multi-process engine tests: real processes, real Zenoh on loopback.
+
+Every launcher is started in its own session (process group) and killed with its whole
+group at teardown, so a failing test leaves no agent behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+OBSTACLES = str(REPO / "scenarios" / "paper_obstacles.toml")
+
+
+def pid_running(pid: int) -> bool:
+    """``os.kill(pid, 0)`` succeeds and the process is not a zombie (re-parented orphans
+    may be reaped late by a container's init)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def agent_pids(run_id: str) -> dict[int, int]:
+    """{agent id: pid} of the running ``python -m agent ... --run RUN_ID`` processes."""
+    out: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv if a]
+        if "-m" in args and "agent" in args and run_id in args and "--id" in args:
+            if not pid_running(int(d.name)):
+                continue
+            out[int(args[args.index("--id") + 1])] = int(d.name)
+    return out
+
+
+def wait_for(pred, timeout_s: float, what: str, interval_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = pred()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(interval_s)
+
+
+class Launcher:
+    """``python -m world.cli run ...`` (the ``auvswarm run`` launcher) as a subprocess."""
+
+    def __init__(self, args: list[str], out: Path, run_id: str, port: int | None):
+        self.out = out
+        self.run_id = run_id
+        self.endpoint = f"tcp/127.0.0.1:{port}" if port else None
+        cmd = [sys.executable, "-m", "world.cli", "run", *args, "--out", str(out), "--no-figures",
+               "--run-id", run_id]
+        if port:
+            cmd += ["--listen", self.endpoint]
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     stdin=subprocess.DEVNULL, start_new_session=True, text=True)
+        self.stdout = self.stderr = ""
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            self.stdout, self.stderr = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            self.stdout, self.stderr = self.proc.communicate()
+            raise AssertionError(f"launcher did not finish within {timeout_s} s; stderr:\n{self.stderr}")
+        return self.proc.returncode
+
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+@pytest.fixture
+def launch(tmp_path):
+    """``launch(name, *args, port=False)`` starts a launcher writing to tmp_path/name."""
+    from bus.session import free_port
+
+    started: list[Launcher] = []
+
+    def _launch(name: str, *args: str, port: bool = False) -> Launcher:
+        run_id = f"t-{name}-{os.getpid()}-{len(started)}"
+        lx = Launcher(list(args), tmp_path / name, run_id, free_port() if port else None)
+        started.append(lx)
+        return lx
+
+    yield _launch
+    for lx in started:
+        run_id = lx.run_id
+        lx.kill()
+        try:
+            lx.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pass
+        for pid in agent_pids(run_id).values():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

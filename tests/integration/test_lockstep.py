@@ -1,0 +1,46 @@
+"""Lockstep over Zenoh equals inproc: same seed, same trajectory_sha256 (DESIGN section 3)."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.integration.conftest import OBSTACLES
+from world.engine import run_inproc
+from world.scenario import load_scenario
+
+pytestmark = pytest.mark.zenoh
+
+DURATION = "8"
+
+
+@pytest.mark.timeout(90)
+def test_lockstep_equals_inproc_and_itself(launch, tmp_path):
+    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={DURATION}"]), tmp_path / "inproc", progress=False)
+    sums = []
+    for name in ("a", "b"):
+        lx = launch(name, OBSTACLES, "--engine", "lockstep", "--duration", DURATION)
+        assert lx.wait(60) == 0, lx.stderr
+        sums.append(lx.summary())
+    for s in sums:
+        assert s["engine"] == "lockstep"
+        assert s["ticks"] == ref["ticks"]
+        assert s["unresponsive_ticks"] == {} and s["rejected_messages"] == 0
+        assert s["tick_rtt_ms"]["n"] == ref["ticks"]
+    assert sums[0]["trajectory_sha256"] == ref["trajectory_sha256"], "lockstep differs from inproc"
+    assert sums[1]["trajectory_sha256"] == sums[0]["trajectory_sha256"], "two lockstep runs differ"
+    assert sums[0]["scenario_digest"] == ref["scenario_digest"]
+
+
+@pytest.mark.timeout(90)
+def test_scheduled_kill_and_restart_stay_deterministic(launch, tmp_path):
+    """faults.process executed on the real processes (SIGKILL, then a new process with
+    --incarnation 1 that joins) gives the inproc trajectory."""
+    faults = 'faults.process=[{t_s=1.0, agent=2, action="kill"}, {t_s=3.0, agent=2, action="restart"}]'
+    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={DURATION}", faults]), tmp_path / "inproc",
+                     progress=False)
+    lx = launch("faults", OBSTACLES, "--engine", "lockstep", "--duration", DURATION, "--set", faults)
+    assert lx.wait(60) == 0, lx.stderr
+    s = lx.summary()
+    assert s["agents_lost"] == [2]
+    assert [e[1:] for e in s["process_events"]] == [[2, "kill"], [2, "restart"]]
+    assert s["trajectory_sha256"] == ref["trajectory_sha256"]

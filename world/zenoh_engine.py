@@ -1,0 +1,720 @@
+"""The Zenoh engines (DESIGN section 3): ``lockstep`` and ``realtime``, and the launcher.
+
+Process layout. ``auvswarm run --engine lockstep|realtime`` (``run``) *is* the world
+process: it spawns the N agent processes (``python -m agent --id K --run RUN --connect EP
+--parent PID``, ``subprocess.Popen`` before its own session opens; later spawns, for
+scheduled restarts, are fork+exec in C, never a Python-level fork), then opens the
+router-mode session the agents connect to, serves the run's ``config`` (a queryable), holds
+the world's liveliness token, and waits until it has seen all N agent tokens. ``python -m
+world`` is the same function with ``--agents external`` for agents started elsewhere.
+
+The world's loop is ``world.engine.run_loop`` in a worker thread (recording and summary are
+shared with ``inproc``); the engines are ``AgentPool``s whose ``exchange`` hands each tick to
+the asyncio loop in the main thread (the Zenoh bridges, signal handlers, process control):
+
+* ``LockstepPool``: publish every live agent's observation, wait for every one of their
+  commands for tick k (wall-clock deadline ``run.reply_timeout_s``; a late or missing agent
+  is unresponsive for the tick: the world's failsafe, counted in ``unresponsive_ticks``).
+  No wall clock enters any decision otherwise, so a run equals ``inproc`` with the same seed.
+* ``RealtimePool``: tick k at wall time ``k dt / speed``; publish the observations (latest-only
+  streams), apply the latest command of each agent (zero-order hold: a command is used
+  until the next one arrives; its packet is sent once), never wait.
+
+Process faults. A scheduled ``faults.process`` entry is executed on the real process: kill ->
+SIGKILL, freeze -> SIGSTOP, thaw -> SIGCONT, restart -> SIGKILL (if running) and a new agent
+process with ``--incarnation``; lockstep waits for a restarted or thawed agent's token before
+it sends the next observation, so schedules stay deterministic. An unscheduled loss (the
+token disappears: a crash, ``kill -9``) -> ``World.mark(i, "dead")`` (failsafe braking, the
+channel stops delivering to and from it, neighbours time it out); a token that appears for a
+dead agent (``auvswarm agent --id K --join RUN --connect EP``) -> ``mark(i, "alive")`` and
+incarnation + 1.
+
+No orphans: agents exit when the world's token disappears or their parent changes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import os
+import re
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bus import schema
+from bus.keys import RunKeys, check_run_id, parse_id
+from bus.messages import Config, Decision, Start, Stop
+from bus.session import (
+    ConfigServer,
+    command_publisher,
+    declare_alive,
+    free_port,
+    loopback_endpoint,
+    check_endpoint,
+    open_session,
+    router_config,
+    state_publisher,
+    subscribe,
+    watch_liveliness,
+)
+from world.engine import run_loop
+from world.errors import RecordingError
+from world.recording import RECORDING_FILE, write_summary
+from world.scenario import Scenario, digest, scenario_to_dict
+from world.sim import World
+
+__all__ = ["EngineError", "RunAborted", "run", "serve", "new_run_id", "agent_endpoint", "AgentProcesses",
+           "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S"]
+
+ENGINES = ("lockstep", "realtime")
+DEFAULT_STARTUP_TIMEOUT_S = 30.0
+STOP_GRACE_S = 3.0
+MAX_REJECT_EXAMPLES = 5
+
+
+class EngineError(RuntimeError):
+    """A Zenoh run that cannot proceed (agents missing at startup, a dead process, a bad
+    endpoint); the message says what was expected and what was found."""
+
+
+class RunAborted(EngineError):
+    """The world process got SIGINT/SIGTERM."""
+
+
+def new_run_id(scenario: Scenario) -> str:
+    """``<scenario name>-<8 hex>``, cut to a valid run id (the random part only names the run)."""
+    base = re.sub(r"[^A-Za-z0-9_.-]", "-", scenario.name).strip("-._")[:40] or "run"
+    if not base[0].isalnum():
+        base = "r" + base
+    return check_run_id(f"{base}-{secrets.token_hex(4)}")
+
+
+def agent_endpoint(listen: str) -> str:
+    """Where local agents connect for a world listening on ``listen``: a wildcard host
+    (``0.0.0.0``, ``[::]``) becomes loopback."""
+    check_endpoint(listen)
+    proto, _, addr = listen.partition("/")
+    host, sep, port = addr.rpartition(":")
+    if sep and host in ("0.0.0.0", "", "*"):
+        return f"{proto}/127.0.0.1:{port}"
+    if sep and host in ("[::]", "::"):
+        return f"{proto}/[::1]:{port}"
+    return listen
+
+
+def served_scenario(scenario: Scenario, engine: str, speed: float) -> Scenario:
+    """The scenario the agents get: ``run.engine`` and ``run.realtime_speed`` say how to run."""
+    return dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, engine=engine, realtime_speed=speed))
+
+
+# --- agent processes ----------------------------------------------------------------------------
+
+
+class AgentProcesses:
+    """The agent processes this world started: spawn, signal, reap. Agents share the
+    launcher's process group (Ctrl-C reaches them too) and are told its pid (``--parent``)."""
+
+    def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float):
+        self.run_id = run_id
+        self.endpoint = endpoint
+        self.n = n
+        self.join_timeout_s = join_timeout_s
+        self.procs: dict[int, subprocess.Popen] = {}
+        self.old: list[subprocess.Popen] = []
+
+    def command(self, i: int, incarnation: int = 0) -> list[str]:
+        cmd = [sys.executable, "-m", "agent", "--id", str(i), "--run", self.run_id, "--connect", self.endpoint,
+               "--parent", str(os.getpid()), "--join-timeout", f"{self.join_timeout_s:g}"]
+        if incarnation:
+            cmd += ["--incarnation", str(incarnation)]
+        return cmd
+
+    def spawn(self, i: int, incarnation: int = 0) -> subprocess.Popen:
+        old = self.procs.get(i)
+        if old is not None:
+            self.old.append(old)
+        p = subprocess.Popen(self.command(i, incarnation), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                             close_fds=True)
+        self.procs[i] = p
+        return p
+
+    def running(self, i: int) -> bool:
+        p = self.procs.get(i)
+        return p is not None and p.poll() is None
+
+    def exit_code(self, i: int) -> int | None:
+        p = self.procs.get(i)
+        return None if p is None else p.poll()
+
+    def signal(self, i: int, sig: int) -> bool:
+        """Send ``sig`` to agent ``i``'s process; False when there is none running."""
+        p = self.procs.get(i)
+        if p is None or p.poll() is not None:
+            return False
+        try:
+            p.send_signal(sig)
+        except ProcessLookupError:
+            return False
+        return True
+
+    def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
+        """Wait up to ``grace_s`` for every agent to exit (they got ``stop`` or lost the
+        world), then SIGTERM, then SIGKILL; reap all."""
+        procs = list(self.procs.values()) + self.old
+        for p in procs:
+            if p.poll() is None:
+                try:
+                    p.send_signal(signal.SIGCONT)  # a frozen agent cannot exit
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for sig in (None, signal.SIGTERM, signal.SIGKILL):
+            for p in procs:
+                if p.poll() is None and sig is not None:
+                    try:
+                        p.send_signal(sig)
+                    except ProcessLookupError:
+                        pass
+            for p in procs:
+                try:
+                    p.wait(timeout=max(0.05, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            if all(p.poll() is not None for p in procs):
+                return
+            deadline = time.monotonic() + 1.0
+
+
+# --- the pools ----------------------------------------------------------------------------------
+
+
+class _ZenohPool:
+    """What both engines share: the thread -> loop hand-off, presence from liveliness, the
+    process-fault executor, command decoding with rejection counts."""
+
+    name = "zenoh"
+
+    def __init__(self, scenario: Scenario, session, keys: RunKeys, loop: asyncio.AbstractEventLoop,
+                 procs: AgentProcesses | None, *, startup_timeout_s: float, obs_publisher):
+        self.s = scenario
+        self.n = scenario.swarm.n
+        self.session = session
+        self.keys = keys
+        self.loop = loop
+        self.procs = procs
+        self.startup_timeout_s = startup_timeout_s
+        self.obs_pub = [obs_publisher(session, keys.obs(i)) for i in range(self.n)]
+        self.present = [False] * self.n
+        self.expect_gone = [False] * self.n
+        self.frozen = [False] * self.n  # SIGSTOPped by us: its token may expire with the lease
+        self.pending_live: list[tuple[int, bool]] = []
+        self.wake = asyncio.Event()
+        self.abort: str | None = None
+        self.status = ["alive"] * self.n
+        self.inc = [0] * self.n
+        self.rejected = 0
+        self.reject_examples: list[str] = []
+        self.unresponsive = [0] * self.n
+        self.commands = 0
+        self.late = 0
+        self.joins: list[tuple[float, int]] = []
+
+    # -- loop side: pumps --------------------------------------------------------------------
+
+    def reject(self, what: str) -> None:
+        self.rejected += 1
+        if len(self.reject_examples) < MAX_REJECT_EXAMPLES:
+            self.reject_examples.append(what)
+            print(f"world: command rejected: {what}", file=sys.stderr, flush=True)
+
+    def decode_cmd(self, key: str, payload: bytes) -> Decision | None:
+        i = parse_id(key)
+        if i is None or i >= self.n:
+            self.reject(f"key: expected {self.keys.prefix}/cmd/<id in 0 .. {self.n - 1}>, found {key!r}")
+            return None
+        try:
+            d = schema.decode(payload)
+        except schema.SchemaError as exc:
+            self.reject(f"{key}: {exc}")
+            return None
+        if not isinstance(d, Decision):
+            self.reject(f"{key}: expected a cmd message, found {type(d).__name__}")
+            return None
+        if d.agent != i:
+            self.reject(f"{key}: cmd.id: expected {i} (the key's id), found {d.agent}")
+            return None
+        return d
+
+    def on_live(self, key: str, alive: bool) -> None:
+        i = parse_id(key)
+        if i is None or i >= self.n:
+            return
+        self.present[i] = alive
+        self.pending_live.append((i, alive))
+        self.wake.set()
+
+    async def pump_live(self, sub) -> None:
+        async for ev in sub:
+            self.on_live(ev.key, ev.alive)
+
+    async def pump_cmds(self, sub) -> None:
+        async for rec in sub:
+            d = self.decode_cmd(rec.key, rec.payload)
+            if d is not None:
+                self.commands += 1
+                self.on_cmd(d)
+
+    def on_cmd(self, d: Decision) -> None:
+        raise NotImplementedError
+
+    # -- loop side: startup -------------------------------------------------------------------
+
+    async def wait_for_agents(self) -> None:
+        """Until all N agent tokens were seen; ``EngineError`` naming the missing agents (and
+        any spawned process that already exited) after ``startup_timeout_s``."""
+        deadline = self.loop.time() + self.startup_timeout_s
+        while True:
+            self.pending_live.clear()
+            missing = [i for i in range(self.n) if not self.present[i]]
+            if not missing:
+                return
+            if self.procs is not None:
+                dead = [(i, self.procs.exit_code(i)) for i in missing if self.procs.exit_code(i) is not None]
+                if dead:
+                    raise EngineError("startup: agent process " + ", ".join(
+                        f"{i} exited with code {c}" for i, c in dead) + " before joining (see its stderr above)")
+            remaining = deadline - self.loop.time()
+            if remaining <= 0:
+                raise EngineError(f"startup: expected all {self.n} agents to join run {self.keys.run!r} within "
+                                  f"{self.startup_timeout_s:g} s, missing: {', '.join(map(str, missing))}")
+            self.check_abort()
+            self.wake.clear()
+            try:
+                async with asyncio.timeout(min(remaining, 0.1)):
+                    await self.wake.wait()
+            except TimeoutError:
+                pass
+
+    def check_abort(self) -> None:
+        if self.abort is not None:
+            raise RunAborted(f"aborted by {self.abort}")
+
+    # -- loop side: world state (only while the run_loop thread waits in exchange) ----------------
+
+    async def sync_schedule(self, world: World, *, wait: bool) -> None:
+        """Execute on the real processes what the world's fault schedule just did."""
+        for i in range(self.n):
+            st, inc = world.status[i], world.incarnation[i]
+            if inc != self.inc[i]:
+                await self._restart(i, inc, wait=wait)
+            elif st != self.status[i] and self.procs is not None:
+                if st == "dead":
+                    self.expect_gone[i] = self.present[i]
+                    self.procs.signal(i, signal.SIGKILL)
+                elif st == "frozen":
+                    self.frozen[i] = True
+                    self.procs.signal(i, signal.SIGSTOP)
+                elif st == "alive" and self.status[i] == "frozen":
+                    self.procs.signal(i, signal.SIGCONT)
+                    if self.present[i] and not any(j == i for j, _ in self.pending_live):
+                        self.frozen[i] = False  # thawed within the lease: it never left
+            self.status[i], self.inc[i] = st, inc
+
+    async def _restart(self, i: int, inc: int, *, wait: bool) -> None:
+        if self.procs is None:
+            return
+        if self.procs.running(i):
+            self.expect_gone[i] = self.present[i]
+            self.procs.signal(i, signal.SIGKILL)
+            await asyncio.to_thread(self.procs.procs[i].wait)
+            if wait:
+                deadline = self.loop.time() + 2.0
+                while self.present[i] and self.loop.time() < deadline:
+                    self.wake.clear()
+                    try:
+                        async with asyncio.timeout(0.05):
+                            await self.wake.wait()
+                    except TimeoutError:
+                        pass
+        self.present[i] = False
+        self.procs.spawn(i, inc)
+
+    def apply_live(self, world: World) -> None:
+        """Liveliness changes -> world: an unexpected loss marks the agent dead; a token of a
+        dead agent is a join (alive, incarnation + 1). A frozen agent's token expires with
+        its lease: ignored (it comes back on thaw)."""
+        events, self.pending_live = self.pending_live, []
+        for i, alive in events:
+            if not alive:
+                if self.expect_gone[i]:
+                    self.expect_gone[i] = False
+                    continue
+                if self.frozen[i] or self.present[i]:  # lease expiry of a frozen agent, or stale
+                    continue
+                if world.status[i] == "alive":
+                    print(f"world: agent {i} lost at t = {world.t:.1f} s (liveliness token gone)",
+                          file=sys.stderr, flush=True)
+                    world.mark(i, "dead")
+            elif world.status[i] != "dead":
+                if world.status[i] == "alive":
+                    self.frozen[i] = False
+            else:
+                world.mark(i, "alive")
+                world.incarnation[i] += 1
+                self.joins.append((world.t, i))
+                print(f"world: agent {i} rejoined at t = {world.t:.1f} s (incarnation {world.incarnation[i]})",
+                      file=sys.stderr, flush=True)
+        for i in range(self.n):
+            self.status[i], self.inc[i] = world.status[i], world.incarnation[i]
+
+    async def await_present(self, i: int, world: World) -> bool:
+        """Lockstep: wait for a restarted or thawed agent's token (deterministic: the
+        observation goes out only once it can be received); mark it dead on timeout."""
+        deadline = self.loop.time() + self.startup_timeout_s
+        while not self.present[i]:
+            self.check_abort()
+            if self.procs is not None and i in self.procs.procs and not self.procs.running(i):
+                break
+            remaining = deadline - self.loop.time()
+            if remaining <= 0:
+                break
+            self.wake.clear()
+            try:
+                async with asyncio.timeout(min(remaining, 0.1)):
+                    await self.wake.wait()
+            except TimeoutError:
+                pass
+        if self.present[i]:
+            # a token may be re-announced before the subscriptions of a reconnected client
+            await asyncio.sleep(0.05)
+            return True
+        code = self.procs.exit_code(i) if self.procs is not None else None
+        why = f"its process exited with code {code}" if code is not None else \
+            f"no token within {self.startup_timeout_s:g} s"
+        print(f"world: agent {i} did not (re)join at t = {world.t:.1f} s ({why}); marked dead",
+              file=sys.stderr, flush=True)
+        world.mark(i, "dead")
+        self.status[i] = "dead"
+        return False
+
+    # -- the worker-thread side -----------------------------------------------------------------
+
+    def exchange(self, world: World, observations) -> dict[int, Decision]:
+        fut = asyncio.run_coroutine_threadsafe(self._exchange(world, observations), self.loop)
+        return fut.result()
+
+    async def _exchange(self, world: World, observations) -> dict[int, Decision]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def stats(self) -> dict:
+        return {
+            "run_id": self.keys.run,
+            "commands_received": self.commands,
+            "rejected_messages": self.rejected,
+            "rejected_examples": list(self.reject_examples),
+            "unresponsive_ticks": {str(i): c for i, c in enumerate(self.unresponsive) if c},
+            "late_replies": self.late,
+            "joins": [[t, i] for t, i in self.joins],
+        }
+
+
+def _percentiles_ms(samples: list[float]) -> dict:
+    if not samples:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(samples) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}
+
+
+class LockstepPool(_ZenohPool):
+    """Deterministic: every live agent's command for tick k before the world steps."""
+
+    name = "lockstep"
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, obs_publisher=command_publisher, **kw)
+        self.k = -1
+        self.expected: set[int] = set()
+        self.got: dict[int, Decision] = {}
+        self.rtt_s: list[float] = []
+        self.timeout_s = float(self.s.run.reply_timeout_s)
+
+    def on_cmd(self, d: Decision) -> None:
+        if d.k == self.k and d.agent in self.expected:
+            if d.agent not in self.got:
+                self.got[d.agent] = d
+                if len(self.got) >= len(self.expected):
+                    self.wake.set()
+            return
+        if d.k <= self.k:
+            self.late += 1
+        else:
+            self.reject(f"cmd/{d.agent}: cmd.k: expected at most {self.k} (the current tick), found {d.k}")
+
+    def on_live(self, key: str, alive: bool) -> None:
+        super().on_live(key, alive)
+        i = parse_id(key)
+        if not alive and i is not None and i in self.expected:
+            self.expected.discard(i)  # it will not answer; apply_live marks it dead
+
+    async def _exchange(self, world: World, observations) -> dict[int, Decision]:
+        self.check_abort()
+        await self.sync_schedule(world, wait=True)
+        self.apply_live(world)
+        need = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"]
+        for i in need:
+            if not self.present[i]:
+                await self.await_present(i, world)
+        loop = self.loop
+        self.k = world.k
+        self.got = {}
+        self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
+        self.wake.clear()
+        t0 = time.perf_counter()
+        for i in sorted(self.expected):
+            self.obs_pub[i].put(schema.encode(observations[i], validate=False))
+        deadline = loop.time() + self.timeout_s
+        while not self.expected <= self.got.keys():
+            remaining = deadline - loop.time()
+            if remaining <= 0 or self.abort is not None:
+                break
+            try:
+                async with asyncio.timeout(remaining):
+                    await self.wake.wait()
+            except TimeoutError:
+                break
+            self.wake.clear()
+        self.check_abort()
+        if self.expected and self.expected <= self.got.keys():
+            self.rtt_s.append(time.perf_counter() - t0)
+        for i in sorted(self.expected - self.got.keys()):
+            self.unresponsive[i] += 1
+            if self.unresponsive[i] <= 3:
+                print(f"world: agent {i} unresponsive at tick {self.k} (no command within "
+                      f"{self.timeout_s:g} s): failsafe", file=sys.stderr, flush=True)
+        got = {i: d for i, d in self.got.items() if i in self.expected}
+        self.expected = set()
+        self.apply_live(world)
+        return got
+
+    def stats(self) -> dict:
+        out = super().stats()
+        out["tick_rtt_ms"] = _percentiles_ms(self.rtt_s)
+        return out
+
+
+class RealtimePool(_ZenohPool):
+    """The world on the wall clock; commands held until the next one arrives."""
+
+    name = "realtime"
+
+    def __init__(self, *args, speed: float, **kw):
+        super().__init__(*args, obs_publisher=state_publisher, **kw)
+        self.speed = float(speed)
+        self.period_s = self.s.dt_s / self.speed
+        self.hold_limit_s = float(self.s.run.reply_timeout_s)
+        self.wall0: float | None = None
+        self.held: list[tuple[Decision, float, int] | None] = [None] * self.n  # (cmd, arrival, incarnation)
+        self.fresh = [False] * self.n
+        self.late_ticks = 0
+        self.max_lag_s = 0.0
+        self.held_ticks = 0
+        self.stale_ticks = 0
+        self.lag_ticks: list[int] = []
+        self._current_inc = [0] * self.n
+
+    def on_cmd(self, d: Decision) -> None:
+        i = d.agent
+        h = self.held[i]
+        if h is not None and d.k < h[0].k and h[2] == self._current_inc[i]:
+            self.late += 1
+            return
+        self.held[i] = (d, time.perf_counter(), self._current_inc[i])
+        self.fresh[i] = True
+
+    def exchange(self, world: World, observations) -> dict[int, Decision]:
+        now = time.perf_counter()
+        if self.wall0 is None:
+            self.wall0 = now
+        target = self.wall0 + world.k * self.period_s
+        if target > now:
+            time.sleep(target - now)
+        else:
+            lag = now - target
+            self.max_lag_s = max(self.max_lag_s, lag)
+            if lag > self.period_s:
+                self.late_ticks += 1
+        return super().exchange(world, observations)
+
+    async def _exchange(self, world: World, observations) -> dict[int, Decision]:
+        self.check_abort()
+        await self.sync_schedule(world, wait=False)
+        self.apply_live(world)
+        for i in range(self.n):
+            if world.incarnation[i] != self._current_inc[i] or world.status[i] == "dead":
+                self._current_inc[i] = world.incarnation[i]
+                self.held[i] = None  # an old process's command dies with it
+        for i, o in enumerate(observations):
+            if o is not None and world.status[i] == "alive" and self.present[i]:
+                self.obs_pub[i].put(schema.encode(o, validate=False))
+        now = time.perf_counter()
+        out: dict[int, Decision] = {}
+        for i in range(self.n):
+            h = self.held[i]
+            if h is None or world.status[i] != "alive" or h[2] != world.incarnation[i]:
+                continue
+            d, arrived, _ = h
+            if now - arrived > self.hold_limit_s:
+                self.stale_ticks += 1
+                self.unresponsive[i] += 1
+                continue
+            if self.fresh[i]:
+                self.fresh[i] = False
+                self.lag_ticks.append(world.k - d.k)
+                out[i] = dataclasses.replace(d, k=world.k)
+            else:
+                self.held_ticks += 1
+                out[i] = dataclasses.replace(d, k=world.k, packet=None)  # the packet went out once
+        return out
+
+    def stats(self) -> dict:
+        out = super().stats()
+        lag = np.asarray(self.lag_ticks, dtype=float)
+        out.update({
+            "speed": self.speed,
+            "late_ticks": self.late_ticks,
+            "max_world_lag_ms": self.max_lag_s * 1e3,
+            "held_ticks": self.held_ticks,
+            "stale_ticks": self.stale_ticks,
+            "command_lag_ticks_mean": float(lag.mean()) if lag.size else None,
+            "command_lag_ticks_max": int(lag.max()) if lag.size else None,
+        })
+        return out
+
+
+# --- the world process --------------------------------------------------------------------------
+
+
+async def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, listen: str | None = None,
+                speed: float | None = None, run_id: str | None = None, spawn_agents: bool = True,
+                startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S, progress: bool | None = None,
+                overwrite: bool = False) -> dict:
+    """The world process of one Zenoh run (module docstring); returns the summary."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
+    speed = float(scenario.run.realtime_speed if speed is None else speed)
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"speed: expected a finite number > 0, found {speed!r}")
+    run_id = check_run_id(run_id) if run_id is not None else new_run_id(scenario)
+    listen = check_endpoint(listen) if listen is not None else loopback_endpoint(free_port())
+    keys = RunKeys(run_id)
+    db = Path(out_dir) / RECORDING_FILE
+    if db.exists() and not overwrite:  # the Recorder's check, before any process starts
+        raise RecordingError(f"run_dir: expected a directory without a recording, found {RECORDING_FILE} "
+                             f"in {Path(out_dir)}")
+    loop = asyncio.get_running_loop()
+    n = scenario.swarm.n
+    served = served_scenario(scenario, engine, speed)
+    config = schema.encode(Config(run=run_id, digest=digest(served), scenario=scenario_to_dict(served)))
+    procs = AgentProcesses(run_id, agent_endpoint(listen), n, join_timeout_s=startup_timeout_s) \
+        if spawn_agents else None
+
+    abort: list[str] = []
+    pool_ref: list[_ZenohPool] = []
+
+    def on_signal(name: str) -> None:
+        abort.append(name)
+        for p in pool_ref:
+            p.abort = name
+            p.wake.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_signal, signal.Signals(sig).name)
+    print(f"world: run {run_id} ({engine}, {n} agents) listening on {listen}", file=sys.stderr, flush=True)
+    try:
+        if procs is not None:
+            for i in range(n):  # before our session opens: no fork with a session open
+                procs.spawn(i)
+        try:
+            with open_session(router_config(listen=[listen])) as session:
+                return await _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref,
+                                            abort, engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
+                                            progress=progress, overwrite=overwrite, digest_=digest(served))
+        except EngineError:
+            raise
+        except Exception as exc:
+            if type(exc).__name__ == "ZError":  # zenoh.ZError: bus does not re-export it
+                raise EngineError(f"--listen: cannot open a router session on {listen} ({exc})") from None
+            raise
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        if procs is not None:
+            await asyncio.to_thread(procs.stop_all)
+
+
+async def _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref, abort, *, engine,
+                         speed, startup_timeout_s, progress, overwrite, digest_) -> dict:
+    cls = LockstepPool if engine == "lockstep" else RealtimePool
+    extra = {"speed": speed} if engine == "realtime" else {}
+    live_sub = watch_liveliness(session, keys.alive_all)
+    cmd_sub = subscribe(session, keys.cmd_all, remote_only=True)
+    stop_pub = command_publisher(session, keys.stop)
+    start_pub = command_publisher(session, keys.start)
+    pool = cls(scenario, session, keys, loop, procs, startup_timeout_s=startup_timeout_s, **extra)
+    pool_ref.append(pool)
+    if abort:
+        pool.abort = abort[0]
+    stopped = False
+    try:
+        with ConfigServer(session, keys.config, config), live_sub, cmd_sub:
+            async with asyncio.TaskGroup() as tg:
+                pumps = [tg.create_task(pool.pump_live(live_sub)), tg.create_task(pool.pump_cmds(cmd_sub))]
+                try:
+                    with declare_alive(session, keys.alive_world):
+                        try:
+                            await pool.wait_for_agents()
+                            start_pub.put(schema.encode(Start(run=keys.run, digest=digest_, t0=0.0)))
+                            summary = await asyncio.to_thread(run_loop, scenario, pool, out_dir,
+                                                              progress=progress, overwrite=overwrite)
+                            stop_pub.put(schema.encode(Stop(reason="done")))
+                            stopped = True
+                        finally:
+                            if not stopped:
+                                stop_pub.put(schema.encode(Stop(reason="aborted")))
+                finally:
+                    for t in pumps:
+                        t.cancel()
+    except BaseExceptionGroup as eg:  # the pumps only end by cancellation: re-raise the cause
+        raise eg.exceptions[0] from None
+    summary.update(pool.stats())
+    summary["agents_lost"] = sorted(set(summary.get("agents_lost", [])))
+    write_summary(out_dir, summary)
+    return summary
+
+
+def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
+        listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
+        spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S) -> dict:
+    """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
+    with ``spawn_agents``); write the run directory; return the summary (summary.json plus
+    the engine's counters: ``rejected_messages``, ``unresponsive_ticks``, ``tick_rtt_ms``...)."""
+    if threading.current_thread() is not threading.main_thread():
+        raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
+    try:
+        return asyncio.run(serve(scenario, out_dir, engine=engine, listen=listen, speed=speed, run_id=run_id,
+                                 spawn_agents=spawn_agents, startup_timeout_s=startup_timeout_s, progress=progress,
+                                 overwrite=overwrite))
+    except RunAborted as exc:
+        raise KeyboardInterrupt(str(exc)) from None
