@@ -81,6 +81,7 @@ _GL_N = 8
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(_GL_N)
 _GL_T = (_GL_X + 1.0) * 0.5  # nodes on [0, 1]
 _GL_W2 = _GL_W * 0.5  # weights on [0, 1]
+_ARC_SUB_PER_RAD = 1.0 / 0.8  # arcs are also cut into sub-arcs of at most 0.8 rad
 _TEST_EPS_M = 1e-6  # offset of the membership test points either side of a piece
 _MIN_PIECE_M = 1e-9  # pieces shorter than this are dropped
 _TWO_PI = 2.0 * math.pi
@@ -107,7 +108,7 @@ class GaussianMixture:
     (default all 1). Immutable; ``__call__`` is vectorised over (..., 2) arrays.
     """
 
-    __slots__ = ("centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m")
+    __slots__ = ("centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m", "_centers_t")
 
     def __init__(self, centers, alpha: float = 1e-5, floor: float = 0.3, weights=None):
         c = np.array(centers, dtype=float)
@@ -137,7 +138,8 @@ class GaussianMixture:
             ("weights", w),
             ("_sqrt_a", sa),
             ("_half_sqrt_pi_a", 0.5 * math.sqrt(math.pi / alpha)),
-            ("_piece_m", min(1e4, 0.95 / sa)),
+            ("_piece_m", min(1e4, 2.0 / sa)),
+            ("_centers_t", c.T[None, :, :].copy()),
         ):
             object.__setattr__(self, name, value)
 
@@ -236,11 +238,7 @@ class LocalCell:
     neighbours: tuple
     ignored: tuple
     boundary_force: np.ndarray
-    _seg: np.ndarray = field(repr=False)  # (P, 7): ax ay ux uy s0 s1 slot
-    _arc: np.ndarray = field(repr=False)  # (P, 6): cx cy rho th0 th1 slot
-    _seg_owner: np.ndarray = field(repr=False)
-    _arc_owner: np.ndarray = field(repr=False)
-    _arc_moving: np.ndarray = field(repr=False)
+    _raw: tuple = field(repr=False)  # (segment pieces, arc pieces, m), see _integrate
 
     def gradient(self, own_ratio: float, neighbour_ratios, target_ratio: float = 0.0) -> np.ndarray:
         """grad_{p_i} J (2,) = sum_Gamma 2 (R_i - R_o(Gamma)) F_Gamma (DESIGN §4; Eq. 37 for c = 0).
@@ -263,20 +261,20 @@ class LocalCell:
     @property
     def pieces(self) -> tuple:
         """The boundary as a tuple of :class:`BoundaryPiece` (for plots and tests)."""
+        segs, arcs, m = self._raw
+
+        def owner(slot):
+            return slot if slot < m else (UNCOVERED if slot == m else STATIC)
+
         out = []
-        for (ax, ay, ux, uy, s0, s1, _), own in zip(self._seg, self._seg_owner):
-            out.append(
-                BoundaryPiece(
-                    "segment", (ax + s0 * ux, ay + s0 * uy), (ax + s1 * ux, ay + s1 * uy),
-                    None, None, None, None, int(own), int(own) >= 0,
-                )
-            )
-        for (cx, cy, rho, t0, t1, _), own, mov in zip(self._arc, self._arc_owner, self._arc_moving):
+        for x0, y0, x1, y1, slot in segs:
+            out.append(BoundaryPiece("segment", (x0, y0), (x1, y1), None, None, None, None, owner(slot), slot < m))
+        for cx, cy, rho, t0, t1, slot in arcs:
             out.append(
                 BoundaryPiece(
                     "arc", (cx + rho * math.cos(t0), cy + rho * math.sin(t0)),
                     (cx + rho * math.cos(t1), cy + rho * math.sin(t1)),
-                    (cx, cy), rho, t0, t1, int(own), bool(mov),
+                    (cx, cy), rho, t0, t1, owner(slot), slot <= m,
                 )
             )
         return tuple(out)
@@ -734,106 +732,220 @@ def _split(segs, circles, ctx: _Ctx, own_breaks=None):
 
 
 def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
+    """Geometry of Omega_i -> oriented pieces -> :func:`_integrate` (the one copy of the
+    geometry used by ``local_cell``, ``partition`` and ``cost_gradient``)."""
     px, py = float(p[0]), float(p[1])
     m = len(pn)
     d2 = (pn[:, 0] - px) ** 2 + (pn[:, 1] - py) ** 2
     coincident = d2 < COINCIDENT_M**2
-    ignored = tuple(int(k) for k in np.nonzero(coincident)[0]) if coincident.any() else ()
+    ignored = tuple(np.nonzero(coincident)[0].tolist()) if coincident.any() else ()
     xmin, ymin, xmax, ymax = dom
     if mode == "full":
-        poly = [(xmin, ymin, STATIC), (xmax, ymin, STATIC), (xmax, ymax, STATIC), (xmin, ymax, STATIC)]
-        order = np.argsort(d2)
+        st = m + 1  # label of static edges
+        poly = [(xmin, ymin, st), (xmax, ymin, st), (xmax, ymax, st), (xmin, ymax, st)]
         rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
         used = []
-        for k in order.tolist():
-            dk2 = d2[k]
-            if dk2 >= 4.0 * rho2:
+        d2l = d2.tolist()
+        for k in np.argsort(d2).tolist():
+            if d2l[k] >= 4.0 * rho2:
                 break  # this and every farther neighbour's bisector misses the cell
             if coincident[k]:
                 continue
-            qx, qy = float(pn[k, 0]), float(pn[k, 1])
-            new = _clip(poly, px, py, qx, qy, k)
+            new = _clip(poly, px, py, float(pn[k, 0]), float(pn[k, 1]), k)
             if new is not poly:
                 poly = new
                 rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
             used.append(k)
-        segs = _poly_to_segments(poly)
-        rho = math.sqrt(rho2)
-        if len(obs):
-            od = np.hypot(obs[:, 0] - px, obs[:, 1] - py)
-            obs_rel = obs[od < rho + obs[:, 2]]
-        else:
-            obs_rel = obs
-        seg_arr = np.array(segs, dtype=float).reshape(-1, 7)
+        obs_rel = obs[np.hypot(obs[:, 0] - px, obs[:, 1] - py) < math.sqrt(rho2) + obs[:, 2]] if len(obs) else obs
         if len(obs_rel) == 0:
-            seg_rows = seg_arr
-            seg_out = None
-            arc_rows = np.zeros((0, 6))
-            arc_out = None
+            segs, arcs = _poly_edges(poly), []
         else:
             used_a = np.array(used, dtype=int)
             ctx = _Ctx(dom, px, py, math.inf, pn[used_a], np.full(len(used_a), math.inf), obs_rel)
             circ = np.column_stack([obs_rel[:, :2], obs_rel[:, 2], np.full(len(obs_rel), STATIC)])
-            seg_rows, seg_out, arc_rows, arc_out = _split(seg_arr, circ, ctx)
-        seg_slot = seg_rows[:, 6].astype(int)
-        seg_owner = np.where(seg_slot >= 0, seg_slot, STATIC)
-        arc_slot = np.full(len(arc_rows), STATIC, dtype=int)
-        arc_owner = arc_slot
-        arc_moving = np.zeros(len(arc_rows), dtype=bool)
+            segs, arcs = _general(_poly_to_segments(poly), circ, ctx, None, used_a, m)
     else:
         rel = (d2 < (r + rn) ** 2) & ~coincident
         rel_idx = np.nonzero(rel)[0]
         # start: domain ∩ (bounding box of C_i, 1 m margin)
         bx0, by0 = max(xmin, px - r - 1.0), max(ymin, py - r - 1.0)
         bx1, by1 = min(xmax, px + r + 1.0), min(ymax, py + r + 1.0)
-        poly = [(bx0, by0, STATIC), (bx1, by0, STATIC), (bx1, by1, STATIC), (bx0, by1, STATIC)]
+        st = m + 1  # label of static edges
+        poly = [(bx0, by0, st), (bx1, by0, st), (bx1, by1, st), (bx0, by1, st)]
         small, large = [], []
+        rnl = rn.tolist()
         for k in rel_idx.tolist():
-            if rn[k] >= r:
+            if rnl[k] >= r:
                 # r_j >= r_i: inside C_i the constraint H_ij ∪ C_j^c is just H_ij (convex)
                 poly = _clip(poly, px, py, float(pn[k, 0]), float(pn[k, 1]), k)
-                if rn[k] > r:
-                    # splits own arcs where the far side becomes covered by j (owner changes)
+                if rnl[k] > r:
+                    # C_j splits own arcs where the far side becomes covered by j
                     large.append(k)
             else:
                 small.append(k)
-        segs = _poly_to_segments(poly)
-        circ = [(px, py, r, _OWN)]
-        for k in small:
-            qx, qy = float(pn[k, 0]), float(pn[k, 1])
-            nx, ny = qx - px, qy - py
-            dk = math.hypot(nx, ny)
-            h2 = r * r - 0.25 * dk * dk
-            if h2 > 0.0:
-                h = math.sqrt(h2)
-                segs.append((0.5 * (px + qx), 0.5 * (py + qy), -ny / dk, nx / dk, -h, h, k))
-            circ.append((qx, qy, float(rn[k]), STATIC))
-        for k in large:
-            circ.append((float(pn[k, 0]), float(pn[k, 1]), float(rn[k]), STATIC))
-        if len(obs):
-            od = np.hypot(obs[:, 0] - px, obs[:, 1] - py)
-            obs_rel = obs[od < r + obs[:, 2]]
+        obs_rel = obs[np.hypot(obs[:, 0] - px, obs[:, 1] - py) < r + obs[:, 2]] if len(obs) else obs
+        ctx = None
+        if small or len(obs_rel) or large:
+            ctx = _Ctx(dom, px, py, r * r, pn[rel_idx], rn[rel_idx] ** 2, obs_rel)
+        if not small and not len(obs_rel):
+            # convex case: polygon ∩ disk, in plain Python
+            segs, arcs = _poly_disk(poly, px, py, r, m)
+            if large:
+                arcs = _split_own_arcs(arcs, px, py, r, pn, rn, large, ctx, rel_idx, m)
+        else:
+            segs = _poly_to_segments(poly)
+            circ = [(px, py, r, _OWN)]
+            for k in small:
+                qx, qy = float(pn[k, 0]), float(pn[k, 1])
+                nx, ny = qx - px, qy - py
+                dk = math.hypot(nx, ny)
+                h2 = r * r - 0.25 * dk * dk
+                if h2 > 0.0:
+                    h = math.sqrt(h2)
+                    segs.append((0.5 * (px + qx), 0.5 * (py + qy), -ny / dk, nx / dk, -h, h, k))
+                circ.append((qx, qy, rnl[k], STATIC))
+            for k in large:
+                circ.append((float(pn[k, 0]), float(pn[k, 1]), rnl[k], STATIC))
             for cx, cy, ro in obs_rel.tolist():
                 circ.append((cx, cy, ro, STATIC))
-        else:
-            obs_rel = obs
-        ctx = _Ctx(dom, px, py, r * r, pn[rel_idx], rn[rel_idx] ** 2, obs_rel)
-        seg_arr = np.array(segs, dtype=float).reshape(-1, 7)
-        circ_arr = np.array(circ, dtype=float)
-        own_breaks = _owner_switches(px, py, r, pn, rn, large) if len(large) > 1 else None
-        seg_rows, seg_out, arc_rows, arc_out = _split(seg_arr, circ_arr, ctx, own_breaks)
-        seg_slot = seg_rows[:, 6].astype(int)
-        seg_owner = np.where(seg_slot >= 0, seg_slot, STATIC)
-        arc_lab = arc_rows[:, 5].astype(int)
-        arc_moving = arc_lab == _OWN
-        arc_owner = np.full(len(arc_rows), STATIC, dtype=int)
-        if arc_moving.any():
-            arc_owner[arc_moving] = _outside_owner(arc_out[arc_moving], ctx, rel_idx)
-        arc_slot = np.where(arc_owner == UNCOVERED, m, arc_owner)
-    # slots: neighbour index (0..m-1), m = uncovered, STATIC = no gradient term
-    seg_rows = np.column_stack([seg_rows[:, :6], seg_slot]) if len(seg_rows) else np.zeros((0, 7))
-    arc_rows = np.column_stack([arc_rows[:, :5], arc_slot]) if len(arc_rows) else np.zeros((0, 6))
-    return _integrate(p, r, pn, m, density, seg_rows, arc_rows, seg_owner, arc_owner, arc_moving, mode, ignored)
+            own_breaks = _owner_switches(px, py, r, pn, rn, large) if len(large) > 1 else None
+            segs, arcs = _general(segs, np.array(circ, dtype=float), ctx, own_breaks, rel_idx, m)
+    inv_d = (1.0 / np.sqrt(np.where(coincident, 1.0, d2))).tolist()
+    return _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored)
+
+
+def _poly_edges(poly):
+    """Polygon [(x, y, label)] -> pieces (x0, y0, x1, y1, label)."""
+    m = len(poly)
+    out = []
+    for k in range(m):
+        ax, ay, la = poly[k]
+        bx, by, _ = poly[k + 1 if k + 1 < m else 0]
+        out.append((ax, ay, bx, by, la))
+    return out
+
+
+def _poly_disk(poly, px, py, r, m):
+    """Convex polygon (CCW, containing p) ∩ disk(p, r) -> (segment pieces, own arcs), the
+    arcs labelled ``m`` (uncovered far side). Events are driven by vertex insideness, so
+    exits and entries alternate even for tangencies and vertices on the circle."""
+    r2 = r * r
+    nv = len(poly)
+    ins = [(x - px) ** 2 + (y - py) ** 2 < r2 for (x, y, _) in poly]
+    segs = []
+    events = []  # (is_exit, angle)
+    for k in range(nv):
+        ax, ay, la = poly[k]
+        kb = k + 1 if k + 1 < nv else 0
+        bx, by, _ = poly[kb]
+        ia, ib = ins[k], ins[kb]
+        if ia and ib:
+            segs.append((ax, ay, bx, by, la))
+            continue
+        dx, dy = bx - ax, by - ay
+        fx, fy = ax - px, ay - py
+        A = dx * dx + dy * dy
+        if A == 0.0:
+            continue
+        B = fx * dx + fy * dy
+        disc = B * B - A * (fx * fx + fy * fy - r2)
+        if disc <= 0.0:
+            continue
+        sq = math.sqrt(disc)
+        t0 = min(max((-B - sq) / A, 0.0), 1.0)
+        t1 = min(max((-B + sq) / A, 0.0), 1.0)
+        if ia:  # exit
+            t0 = 0.0
+        elif ib:  # entry
+            t1 = 1.0
+        elif not t1 > t0:
+            continue
+        x0, y0 = ax + t0 * dx, ay + t0 * dy
+        x1, y1 = ax + t1 * dx, ay + t1 * dy
+        if not ia:
+            if events and events[-1][0] and events[-1][2] == x0 and events[-1][3] == y0:
+                events.pop()  # exit and re-entry at a vertex on the circle: no arc
+            else:
+                events.append((False, math.atan2(y0 - py, x0 - px), x0, y0))
+        if t1 > t0:
+            segs.append((x0, y0, x1, y1, la))
+        if not ib:
+            events.append((True, math.atan2(y1 - py, x1 - px), x1, y1))
+    if len(events) >= 2 and events[-1][0] and not events[0][0] and events[-1][2:] == events[0][2:]:
+        events = events[1:-1]
+    if not events:
+        if all(ins):
+            return segs, []
+        return [], [(px, py, r, 0.0, _TWO_PI, m)]
+    arcs = []
+    ne = len(events)
+    # rotate so that events start with an exit; then (exit, entry) pairs follow
+    k0 = next(k for k in range(ne) if events[k][0])
+    ev = events[k0:] + events[:k0]
+    for k in range(0, ne - 1, 2):
+        a0, a1 = ev[k][1], ev[k + 1][1]
+        while a1 < a0:
+            a1 += _TWO_PI
+        if a1 - a0 >= _TWO_PI:
+            a1 -= _TWO_PI
+        arcs.append((px, py, r, a0, a1, m))
+    return segs, arcs
+
+
+def _circle_angles(px, py, r, qx, qy, rq):
+    """Angles (rad) on circle (p, r) where it crosses circle (q, rq); [] if it does not."""
+    dx, dy = qx - px, qy - py
+    d = math.hypot(dx, dy)
+    if not (abs(r - rq) < d < r + rq):
+        return []
+    a = (d * d + r * r - rq * rq) / (2.0 * d * r)
+    half = math.acos(min(1.0, max(-1.0, a)))
+    base = math.atan2(dy, dx)
+    return [base - half, base + half]
+
+
+def _split_own_arcs(arcs, px, py, r, pn, rn, large, ctx, rel_idx, m):
+    """Split own arcs where the owner of the far side can change (circles of neighbours
+    with r_j > r_i and bisectors between them) and label each sub-arc with that owner."""
+    cuts = []
+    for k in large:
+        cuts += _circle_angles(px, py, r, float(pn[k, 0]), float(pn[k, 1]), float(rn[k]))
+    if len(large) > 1:
+        cuts += _owner_switches(px, py, r, pn, rn, large).tolist()
+    pieces = []
+    for cx, cy, rho, a0, a1, _ in arcs:
+        inner = sorted(a0 + ((c - a0) % _TWO_PI) for c in cuts)
+        bounds = [a0] + [c for c in inner if a0 < c < a1] + [a1]
+        for b0, b1 in zip(bounds[:-1], bounds[1:]):
+            if b1 - b0 > 1e-15:
+                pieces.append((b0, b1))
+    if not pieces:
+        return []
+    mids = np.array([0.5 * (b0 + b1) for b0, b1 in pieces])
+    rr = r + _TEST_EPS_M
+    X = np.column_stack([px + rr * np.cos(mids), py + rr * np.sin(mids)])
+    owner = _outside_owner(X, ctx, rel_idx).tolist()
+    return [(px, py, r, b0, b1, m if o == UNCOVERED else (m + 1 if o == STATIC else o)) for (b0, b1), o in zip(pieces, owner)]
+
+
+def _general(segs, circ, ctx, own_breaks, rel_idx, m):
+    """General (non-convex) cell: :func:`_split`, then pieces in the format of
+    :func:`_integrate`; own arcs labelled with the owner of their far side."""
+    seg_arr = np.array(segs, dtype=float).reshape(-1, 7)
+    seg_rows, _, arc_rows, arc_out = _split(seg_arr, circ, ctx, own_breaks)
+    a, u, s0, s1 = seg_rows[:, 0:2], seg_rows[:, 2:4], seg_rows[:, 4:5], seg_rows[:, 5:6]
+    p0, p1 = a + s0 * u, a + s1 * u
+    lab = seg_rows[:, 6].astype(int)
+    lab = np.where(lab >= 0, lab, m + 1)
+    segs_out = [(x0, y0, x1, y1, int(k)) for (x0, y0), (x1, y1), k in zip(p0.tolist(), p1.tolist(), lab.tolist())]
+    alab = arc_rows[:, 5].astype(int)
+    slot = np.full(len(arc_rows), m + 1, dtype=int)
+    own = alab == _OWN
+    if own.any():
+        o = _outside_owner(arc_out[own], ctx, rel_idx)
+        slot[own] = np.where(o == UNCOVERED, m, np.where(o == STATIC, m + 1, o))
+    arcs_out = [tuple(row[:5]) + (k,) for row, k in zip(arc_rows.tolist(), slot.tolist())]
+    return segs_out, arcs_out
 
 
 def _owner_switches(px, py, r, pn, rn, large):
@@ -885,90 +997,102 @@ def _outside_owner(X, ctx: _Ctx, rel_idx):
 # quadrature
 
 
-def _nodes(start, end, length, piece_m):
-    """Sub-divide pieces (param start -> end, geometric length) and return per-node
-    (piece index, parameter, signed parameter weight)."""
-    nsub = np.maximum(1, np.ceil(length / piece_m)).astype(int)
-    rep = np.repeat(np.arange(len(start)), nsub)
-    first = np.cumsum(nsub) - nsub
-    k = np.arange(len(rep)) - first[rep]
-    h = (end - start)[rep] / nsub[rep]
-    a = start[rep] + k * h
-    t = a[:, None] + h[:, None] * _GL_T
-    w = h[:, None] * _GL_W2
-    return np.repeat(rep, _GL_N), t.ravel(), w.ravel()
+def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> LocalCell:
+    """Workload, area, centroid and boundary forces of the cell bounded by the oriented
+    pieces (Green's theorem, Eq. 15; F_Gamma of DESIGN §4).
 
-
-def _integrate(p, r, pn, m, density, seg, arc, seg_owner, arc_owner, arc_moving, mode, ignored):
-    """Workload, area, centroid and boundary forces of the cell bounded by ``seg``/``arc``
-    (Green's theorem; Eq. 15 and the F_Gamma of DESIGN §4)."""
-    px, py = float(p[0]), float(p[1])
+    ``segs``: (x0, y0, x1, y1, slot); ``arcs``: (cx, cy, rho, theta0, theta1, slot); slot
+    j < m: the far side is neighbour j (moving piece), m: uncovered (own arcs), m + 1:
+    static (domain, obstacle, a neighbour's circle; no gradient term).
+    """
     L = density._piece_m
-    # segments: q = A + t U ; arcs: q = C + rho (cos t, sin t)
-    si, st, sw = _nodes(seg[:, 4], seg[:, 5], np.abs(seg[:, 5] - seg[:, 4]), L)
-    ai, at, aw = _nodes(arc[:, 3], arc[:, 4], np.abs(arc[:, 4] - arc[:, 3]) * arc[:, 2], L)
-    ca, sa = np.cos(at), np.sin(at)
-    rho = arc[ai, 2]
-    x = np.concatenate([seg[si, 0] + st * seg[si, 2], arc[ai, 0] + rho * ca])
-    y = np.concatenate([seg[si, 1] + st * seg[si, 3], arc[ai, 1] + rho * sa])
-    dx = np.concatenate([seg[si, 2] * sw, -rho * sa * aw])
-    dy = np.concatenate([seg[si, 3] * sw, rho * ca * aw])
-    slot = np.concatenate([seg[si, 6], arc[ai, 5]]).astype(int)
-    # |dq| per node and the 1/||p_j - p_i|| or 1/r_i factor of F_Gamma
-    ds = np.concatenate([np.abs(sw), rho * np.abs(aw)])
+    inv_r = 1.0 / r
+    srow = []
+    for x0, y0, x1, y1, slot in segs:
+        dx, dy = x1 - x0, y1 - y0
+        ln = math.sqrt(dx * dx + dy * dy)
+        if ln <= _MIN_PIECE_M:
+            continue
+        n = int(ln / L) + 1
+        dx /= n
+        dy /= n
+        w = ln / n * inv_d[slot] if slot < m else 0.0
+        for k in range(n):
+            srow.append((x0 + k * dx, y0 + k * dy, dx, dy, w, slot))
+    arow = []
+    for cx, cy, rho, t0, t1, slot in arcs:
+        dt = t1 - t0
+        ln = rho * abs(dt)
+        if ln <= _MIN_PIECE_M:
+            continue
+        n = max(int(ln / L), int(abs(dt) * _ARC_SUB_PER_RAD)) + 1
+        dt /= n
+        w = ln / n * inv_r if slot <= m else 0.0
+        for k in range(n):
+            arow.append((cx, cy, rho, t0 + k * dt, dt, w, slot))
+    T = _GL_T
+    W = _GL_W2
+    xs, ys, dxs, dys, wts, sls = [], [], [], [], [], []
+    if srow:
+        S = np.array(srow)
+        xs.append((S[:, 0:1] + S[:, 2:3] * T).ravel())
+        ys.append((S[:, 1:2] + S[:, 3:4] * T).ravel())
+        dxs.append((S[:, 2:3] * W).ravel())
+        dys.append((S[:, 3:4] * W).ravel())
+        wts.append((S[:, 4:5] * W).ravel())
+        sls.append(S[:, 5])
+    if arow:
+        Ar = np.array(arow)
+        th = Ar[:, 3:4] + Ar[:, 4:5] * T
+        c, s = np.cos(th), np.sin(th)
+        rho = Ar[:, 2:3]
+        rc, rs = rho * c, rho * s
+        xs.append((Ar[:, 0:1] + rc).ravel())
+        ys.append((Ar[:, 1:2] + rs).ravel())
+        dW = Ar[:, 4:5] * W
+        dxs.append((-rs * dW).ravel())
+        dys.append((rc * dW).ravel())
+        wts.append((Ar[:, 5:6] * W).ravel())
+        sls.append(Ar[:, 6])
+    if len(xs) == 1:
+        x, y, dx, dy, wt, sl = xs[0], ys[0], dxs[0], dys[0], wts[0], sls[0]
+    elif xs:
+        x, y, dx, dy, wt, sl = (np.concatenate(v) for v in (xs, ys, dxs, dys, wts, sls))
+    else:
+        x = y = dx = dy = wt = sl = np.zeros(0)
     xl = x - px
     yl = y - py
     area = float(xl @ dy)
-    mom_x = 0.5 * float((xl * xl) @ dy)
-    mom_y = -0.5 * float((yl * yl) @ dx)
     fl = density.floor
-    mass = fl * area
-    mom_x *= fl
-    mom_y *= fl
-    cx = density.centers[:, 0]
-    cy = density.centers[:, 1]
-    wk = density.weights
     a = density.alpha
-    sq = density._sqrt_a
     hs = density._half_sqrt_pi_a
-    X = x[:, None] - cx
-    Y = y[:, None] - cy
-    ex = np.exp(-a * X * X)
-    ey = np.exp(-a * Y * Y)
-    erx = erf(sq * X)
-    ery = erf(sq * Y)
+    Z = np.stack((x, y), 1)[:, :, None] - density._centers_t  # (n, 2, K)
+    E = np.exp(Z * Z * (-a))
+    ER = erf(Z * density._sqrt_a)
+    ex, ey = E[:, 0], E[:, 1]
+    wk = density.weights
+    phig = (ex * ey) @ wk  # Gaussian part of phi at the nodes
+    # ∫∫ e dA = ∮ hs erf_x e_y dy ; ∫∫ (x - px) e dA = ∮ e_y [(cx - px) hs erf_x - e_x/(2a)] dy
+    s1 = ((ER[:, 0] * ey).T @ dy) * wk
+    s2 = ((ER[:, 1] * ex).T @ dx) * wk
+    cen = density.centers
     inv2a = 0.5 / a
-    # ∫∫ e dA = ∮ hs erf_x e_y dy ; ∫∫ (x-px) e dA = ∮ e_y [(cx-px) hs erf_x - e_x/(2a)] dy
-    gy = (ey * wk) * dy[:, None]
-    gx = (ex * wk) * dx[:, None]
-    mass += hs * float((erx * gy).sum())
-    mom_x += float(((((cx - px) * hs) * erx - inv2a * ex) * gy).sum())
-    mom_y -= float(((((cy - py) * hs) * ery - inv2a * ey) * gx).sum())
-    # boundary forces F_Gamma
-    moving = slot >= 0
+    mass = fl * area + hs * float(s1.sum())
+    mom_x = fl * 0.5 * float((xl * xl) @ dy) + hs * float(s1 @ (cen[:, 0] - px)) - inv2a * float(phig @ dy)
+    mom_y = -fl * 0.5 * float((yl * yl) @ dx) - hs * float(s2 @ (cen[:, 1] - py)) + inv2a * float(phig @ dx)
+    # boundary forces F_Gamma, aggregated by the owner of the far side
     force = np.zeros((m + 1, 2))
-    if moving.any():
-        phi = (ex[moving] * ey[moving]) @ wk + fl
-        sl = slot[moving]
-        scale = np.empty(m + 1)
-        if m:
-            scale[:m] = 1.0 / np.hypot(pn[:, 0] - px, pn[:, 1] - py)
-        scale[m] = 1.0 / r
-        # own arcs bordering a neighbour use 1/r_i, bisectors 1/||p_j - p_i||
-        node_scale = scale[sl]
-        if len(arc):
-            is_arc = np.zeros(len(x), dtype=bool)
-            is_arc[len(si):] = True
-            node_scale = np.where(is_arc[moving], 1.0 / r, node_scale)
-        wgt = phi * ds[moving] * node_scale
-        force[:, 0] = np.bincount(sl, wgt * xl[moving], minlength=m + 1)
-        force[:, 1] = np.bincount(sl, wgt * yl[moving], minlength=m + 1)
+    if m + 1 > 0 and len(x):
+        g = (phig + fl) * wt
+        slot = np.repeat(sl.astype(np.intp), _GL_N)
+        force[:, 0] = np.bincount(slot, g * xl, minlength=m + 2)[: m + 1]
+        force[:, 1] = np.bincount(slot, g * yl, minlength=m + 2)[: m + 1]
     if mass > 0.0 and area > 0.0:
         centroid = np.array([px + mom_x / mass, py + mom_y / mass])
     else:
         centroid = np.array([px, py])
         mass = max(mass, 0.0)
-    nbrs = np.nonzero(np.any(force[:m] != 0.0, axis=1))[0] if m else np.zeros(0, dtype=int)
+    nbrs = tuple(sorted({sl_ for *_, sl_ in segs if sl_ < m} | {sl_ for *_, sl_ in arcs if sl_ < m}))
     position = np.array([px, py])
     for arr in (position, centroid, force):
         arr.setflags(write=False)
@@ -977,14 +1101,10 @@ def _integrate(p, r, pn, m, density, seg, arc, seg_owner, arc_owner, arc_moving,
         radius_m=float(r),
         mode=mode,
         workload=float(mass),
-        area=float(area),
+        area=area,
         centroid=centroid,
-        neighbours=tuple(int(k) for k in nbrs),
+        neighbours=nbrs,
         ignored=ignored,
         boundary_force=force,
-        _seg=seg,
-        _arc=arc,
-        _seg_owner=seg_owner,
-        _arc_owner=arc_owner,
-        _arc_moving=arc_moving,
+        _raw=(tuple(segs), tuple(arcs), m),
     )
