@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import sys
+import warnings
 from pathlib import Path
 from typing import Mapping
 
@@ -210,6 +211,35 @@ def _agent_label(f: _Facts, i: int) -> str:
     return f"AUV {i + 1} (E={f.capability[i]:g})"
 
 
+def _diag(run: Run, name: str) -> np.ndarray:
+    """A copy of diagnostic ``name`` as float (K, N), NaN where missing (a copy: the
+    figures never change a run)."""
+    if name not in run.diag:
+        return np.full((run.n_ticks, run.n_agents), np.nan)
+    return np.array(run.diag[name], dtype=np.float64, copy=True)
+
+
+def _warmup_ticks(run: Run) -> int:
+    """Leading ticks at which no live agent had heard any neighbour yet (N >= 2): each
+    agent then believes it owns the whole domain, so R_i and the areas spike for one
+    control step (0.1 s) before the first packets arrive. The ratio and area panels
+    leave these ticks out and say so (they would set the y scale otherwise); the
+    recording and the metrics keep them. At most 5 % of the run, else 0."""
+    if run.n_agents < 2 or "n_neighbours" not in run.diag or run.n_ticks == 0:
+        return 0
+    nb = np.asarray(run.diag["n_neighbours"])
+    heard = ((nb > 0) | ~_alive(run)).all(axis=1) & (nb >= 0).any(axis=1)
+    first = int(np.argmax(heard)) if heard.any() else 0
+    return first if first <= 0.05 * run.n_ticks else 0
+
+
+def _warmup_note(ax, run: Run, k0: int) -> None:
+    if k0:
+        ax.text(0.01, 0.01, f"first {run.t[k0] - run.t[0]:.3g} s not shown (no neighbour packet yet)",
+                transform=ax.transAxes, fontsize=7, color="0.3", ha="left", va="bottom",
+                bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.75), gid="warmup_note")
+
+
 def _alive(run: Run) -> np.ndarray:
     return np.asarray(run.alive, dtype=bool)
 
@@ -281,7 +311,11 @@ def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.n
     obstacles = () if f.obstacles_in_workload else [((c[0], c[1]), r) for c, r in zip(f.obs_c, f.obs_r)]
     try:
         part = partition(q, radii, _density(f), f.bounds, mode=f.mode, obstacles=obstacles)
-    except CoverageError:
+    except CoverageError:  # documented rejection (coincident agents): the raster is the answer
+        return None
+    except (ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
+        warnings.warn(f"partition at the final positions failed ({type(exc).__name__}: {exc}); "
+                      f"drawing the rasterised partition instead", RuntimeWarning, stacklevel=3)
         return None
     lines = []
     for cell in part.cells:
@@ -446,8 +480,10 @@ def fig_state(run: Run) -> Figure:
     alive = _alive(run)
     t = run.t
     cols = _colors(f.n)
-    ratio = np.asarray(run.diag.get("ratio", np.full((run.n_ticks, f.n), np.nan)), dtype=np.float64)
-    area = np.asarray(run.diag.get("area_m2", np.full((run.n_ticks, f.n), np.nan)), dtype=np.float64)
+    ratio, area = _diag(run, "ratio"), _diag(run, "area_m2")
+    k0 = _warmup_ticks(run)
+    ratio[:k0] = np.nan
+    area[:k0] = np.nan
     with matplotlib.rc_context(_RC):
         fig = _new_fig((12.0, 8.2))
         axs = fig.subplots(2, 2)
@@ -464,6 +500,8 @@ def fig_state(run: Run) -> Figure:
         ex = int(round(math.log10(amax))) if amax > 0 else 0  # 10^7 m^2 for the paper's domain
         for i in range(f.n):
             _plot_series(b, t, area[:, i] / 10.0 ** ex, color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        _warmup_note(a, run, k0)
+        _warmup_note(b, run, k0)
         b.set_ylabel(rf"cell area ($\times 10^{{{ex}}}$ m$^2$)")
         b.set_title("(b) spatial area allocation")
         for ax, comp, name in ((c, 0, "x"), (d, 1, "y")):
@@ -474,7 +512,7 @@ def fig_state(run: Run) -> Figure:
                 lab = r"$\pm u_{max}$" if j == 0 else None
                 for sgn in (1, -1):
                     ax.axhline(sgn * um, color="red", ls="--", lw=1.3, label=lab if sgn == 1 else None,
-                               gid="u_max_box")
+                               gid="u_max_box", zorder=6)
             um = float(np.max(f.u_max))
             ax.set_ylim(-1.25 * um, 1.25 * um)
             ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
@@ -489,6 +527,17 @@ def fig_state(run: Run) -> Figure:
         num = 5 if f.has_obstacles else 3
         fig.suptitle(f.title(f"Fig. {num}: coverage control state"))
     return fig
+
+
+def _time_axis(ax, t: np.ndarray) -> None:
+    if t.size:
+        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+
+
+def _time_axis_all(ax, items) -> None:
+    ts = [r.t for _, r in items if r.n_ticks]
+    if ts:
+        _time_axis(ax, np.array([min(t[0] for t in ts), max(t[-1] for t in ts)]))
 
 
 def _distance_axes(ax, f: _Facts, label: str):
@@ -518,11 +567,12 @@ def fig_obstacle_distance(run: Run) -> Figure | None:
                                 dead_body=True, label=_agent_label(f, i))
             line.set_gid(f"obstacle_distance_{i}")
         _distance_axes(ax, f, "distance to nearest obstacle surface (m)")
+        _time_axis(ax, run.t)
         mn = float(np.nanmin(dist)) if np.isfinite(dist).any() else math.nan
         if mn < 0:  # penetration: show it, do not clip it away
             ax.set_ylim(bottom=1.08 * mn)
             ax.axhspan(1.08 * mn, 0.0, color="0.85", zorder=0, label="inside an obstacle")
-        ax.legend(loc="upper right", ncol=2)
+        ax.legend(loc="best", ncol=2)
         ax.set_title(f.title(f"Fig. 6: distance between AUV and nearest obstacle (min {mn:.2f} m)"))
     return fig
 
@@ -541,14 +591,15 @@ def fig_min_auv_distance(run: Run) -> Figure | None:
         tt, yy = decimate_min(run.t, dmin)
         ax.plot(tt, yy, color="#1f77b4", lw=1.4, label=r"$\min_{i \neq j} \|p_i - p_j\|$", gid="min_auv_distance")
         _distance_axes(ax, f, "minimum inter-AUV distance (m)")
-        ax.legend(loc="upper right")
+        _time_axis(ax, run.t)
+        ax.legend(loc="best")
         mn = float(np.nanmin(dmin)) if np.isfinite(dmin).any() else math.nan
         ax.set_title(f.title(f"Fig. 9: minimum inter-AUV distance (min {mn:.2f} m)"))
     return fig
 
 
 def _cost_series(run: Run) -> tuple[np.ndarray, np.ndarray, float | None]:
-    ratio = np.asarray(run.diag.get("ratio", np.full((run.n_ticks, run.n_agents), np.nan)), dtype=np.float64)
+    ratio = _diag(run, "ratio")
     std, cv = metrics.ratio_spread(ratio, _alive(run))
     return std, cv, metrics.ctime(run.t, cv) if run.n_ticks else None
 
@@ -578,11 +629,12 @@ def fig_cost(run: Run) -> Figure:
             ax.axvline(ct, color="k", ls=":", lw=1.3, gid="ctime",
                        label=f"CTime = {ct:.1f} s (std/mean $\\leq$ {metrics.CTIME_CV_THRESHOLD:.0%} after)")
         final = std[-1] if std.size else math.nan
+        _time_axis(ax, run.t)
         ax.set_xlabel("time (s)")
         ax.set_ylabel(r"CCost = std$(R_i)$")
         ax.grid(alpha=0.3)
         ax.grid(alpha=0.12, which="minor")
-        ax.legend(loc="upper right")
+        ax.legend(loc="best")
         ct_txt = "N/A" if ct is None else f"{ct:.1f} s"
         ax.set_title(f.title(f"Fig. 7: coverage cost (final {final:.4g}, CTime {ct_txt})"))
     return fig
@@ -656,10 +708,11 @@ def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
         if any_pos:
             ax.set_yscale("log")
         ax.set_xlabel("time (s)")
+        _time_axis_all(ax, items)
         ax.set_ylabel(r"CCost = std$(R_i)$")
         ax.grid(alpha=0.3)
         ax.grid(alpha=0.12, which="minor")
-        ax.legend(loc="upper right")
+        ax.legend(loc="best")
         ax.set_title(_comparison_title(items, "Fig. 7: comparison of coverage cost evolution"))
     return fig
 
@@ -681,8 +734,9 @@ def fig_obstacle_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
             tt, yy = decimate_min(run.t, np.maximum(d, 0.0))
             ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"mod_{key}",
                     label=f"{_label(key)} (min {max(0.0, float(np.min(d))):.2f} m)")
+        _time_axis_all(ax, items)
         _distance_axes(ax, _Facts(items[0][1]), "min distance to obstacle surface (m)")
-        ax.legend(loc="upper right")
+        ax.legend(loc="best")
         ax.set_title(_comparison_title(items, "Fig. 8: minimum distance to static obstacles"))
     return fig
 
@@ -703,8 +757,9 @@ def fig_auv_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
             tt, yy = decimate_min(run.t, d)
             ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"mad_{key}",
                     label=f"{_label(key)} (min {float(np.min(d)):.2f} m)")
+        _time_axis_all(ax, items)
         _distance_axes(ax, _Facts(items[0][1]), "minimum inter-AUV distance (m)")
-        ax.legend(loc="upper right")
+        ax.legend(loc="best")
         ax.set_title(_comparison_title(items, "Fig. 9: minimum inter-agent distance"))
     return fig
 
@@ -750,7 +805,10 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
             ax = axs[j]
             f = _Facts(run)
             cols = _colors(f.n)
-            ratio = np.asarray(run.diag.get("ratio", np.full((run.n_ticks, f.n), np.nan)), dtype=np.float64)
+            ratio = _diag(run, "ratio")
+            k0 = _warmup_ticks(run)
+            ratio[:k0] = np.nan
+            _warmup_note(ax, run, k0)
             alive = _alive(run)
             for i in range(f.n):
                 _plot_series(ax, run.t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))

@@ -70,8 +70,12 @@ def make_run(run_dir: Path, *, n: int = 5, ticks: int = 800, dt: float = 0.1, ob
                 if not alive[i] or k in nan_ticks:
                     diags.append(None)
                     continue
+                if k == 0:  # before the first packet every agent believes it owns the domain
+                    diags.append({"ratio": 2.5e7 / 929.79 / s.swarm.capability[i], "area_m2": 2.5e7,
+                                  "n_neighbours": 0, "compute_ms": 0.5})
+                    continue
                 diags.append({"ratio": 908.0 + (r0[i] - 908.0) * decay + rng.normal(0, 0.3),
-                              "area_m2": a_inf[i] + (a0[i] - a_inf[i]) * decay,
+                              "area_m2": a_inf[i] + (a0[i] - a_inf[i]) * decay, "n_neighbours": n - 1,
                               "workload": 0.0, "compute_ms": 0.5, "slack": 0.0, "h_min": 1.0})
             rec.record_tick(k, t, p, v, u, diags, alive=alive)
             v_new = v + u * dt
@@ -212,7 +216,7 @@ def test_dead_agent_nan_diagnostics_sensing_mode(tmp_path):
     ax = next(ax for ax in fig.axes if ax.get_title().startswith("(a)"))
     ln = next(ln for ln in ax.get_lines() if ln.get_label().startswith("AUV 2"))
     y = np.asarray(ln.get_ydata(), dtype=float)
-    assert np.isnan(y[200:]).all() and np.isfinite(y[:50]).all()
+    assert np.isnan(y[200:]).all() and np.isfinite(y[1:50]).all()
 
 
 def test_single_agent(tmp_path, low_dpi):
@@ -263,3 +267,16 @@ def test_long_run_is_decimated(tmp_path):
     f = plots._Facts(run)
     d = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r)[:, 0]
     assert np.min(ln.get_ydata()) == d.min()
+
+
+def test_startup_tick_before_first_packet_is_left_out_of_ratio_and_area(obstacle_run):
+    assert plots._warmup_ticks(obstacle_run) == 1
+    fig = plots.fig_state(obstacle_run)
+    assert obstacle_run.ratio[0, 0] > 20_000  # the run is not changed by plotting
+    for title in ("(a)", "(b)"):
+        ax = next(ax for ax in fig.axes if ax.get_title().startswith(title))
+        assert ax.get_ylim()[1] < 3000 if title == "(a)" else ax.get_ylim()[1] < 10
+        assert any(t.get_gid() == "warmup_note" for t in ax.texts)
+        ln = next(ln for ln in ax.get_lines() if ln.get_label().startswith("AUV 1"))
+        y = np.asarray(ln.get_ydata(), dtype=float)
+        assert np.isnan(y[0]) and np.isfinite(y[1:]).all()
