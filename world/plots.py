@@ -407,6 +407,9 @@ def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend:
         handles, labels = ax.get_legend_handles_labels()
         handles += [Line2D([], [], marker="o", ls="", mfc="white", mec="k", label="start"),
                     Line2D([], [], marker="*", ls="", ms=11, mfc="0.5", mec="k", label="end")]
+        if not alive.all():
+            handles.append(Line2D([], [], marker="x", ls="--", color=_DEAD, mec="0.3", mew=2,
+                                  label="agent lost (after: grey)"))
         if f.has_obstacles:
             handles += [Patch(facecolor="0.55", edgecolor="0.25", label="obstacle"),
                         Line2D([], [], color="0.2", ls="--", label=f"{f.d_safe:g} m safety ring")]
@@ -813,6 +816,7 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
             for i in range(f.n):
                 _plot_series(ax, run.t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
             ax.set_title(f"({chr(97 + j)}) {_label(key)}")
+            _time_axis(ax, run.t)
             ax.set_xlabel("time (s)")
             ax.set_ylabel(r"$R_i = T_i / E_i$")
             ax.grid(alpha=0.3)

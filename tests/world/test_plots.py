@@ -280,3 +280,26 @@ def test_startup_tick_before_first_packet_is_left_out_of_ratio_and_area(obstacle
         ln = next(ln for ln in ax.get_lines() if ln.get_label().startswith("AUV 1"))
         y = np.asarray(ln.get_ydata(), dtype=float)
         assert np.isnan(y[0]) and np.isfinite(y[1:]).all()
+
+
+def test_trajectories_draw_the_path_and_the_final_voronoi_partition(obstacle_run):
+    fig = plots.fig_trajectories(obstacle_run)
+    ax = fig.axes[0]
+    p = obstacle_run.p
+    ln = next(ln for ln in ax.get_lines() if ln.get_label().startswith("AUV 3"))
+    np.testing.assert_array_equal(np.column_stack([ln.get_xdata(), ln.get_ydata()]), p[:, 2, :])
+    coll = next(c for c in ax.collections if c.get_gid() == "partition")
+    segs = coll.get_segments()
+    assert len(segs) >= 5
+    final = p[-1]
+    on_bisector = 0
+    for seg in segs:
+        mid = seg.mean(axis=0)
+        d = np.sort(np.linalg.norm(final - mid, axis=1))
+        on_edge = min(mid[0], mid[1], 5000.0 - mid[0], 5000.0 - mid[1]) < 1e-6
+        assert on_edge or abs(d[0] - d[1]) < 1e-6 * d[1]  # full mode: plain Voronoi edges
+        on_bisector += not on_edge
+    assert on_bisector >= 4
+    # obstacles: grey discs plus the dashed d_safe ring
+    rings = sorted(pt.radius for pt in ax.patches if pt.get_linestyle() == "--")
+    assert rings == [300.0, 300.0, 350.0]
