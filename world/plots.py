@@ -576,7 +576,8 @@ def fig_obstacle_distance(run: Run) -> Figure | None:
             ax.set_ylim(bottom=1.08 * mn)
             ax.axhspan(1.08 * mn, 0.0, color="0.85", zorder=0, label="inside an obstacle")
         ax.legend(loc="best", ncol=2)
-        ax.set_title(f.title(f"Fig. 6: distance between AUV and nearest obstacle (min {mn:.2f} m)"))
+        pen = ": inside an obstacle" if mn < 0 else ""
+        ax.set_title(f.title(f"Fig. 6: distance between AUV and nearest obstacle (min {mn:.2f} m{pen})"))
     return fig
 
 
