@@ -16,8 +16,9 @@ Layers, outside in:
     ``"realtime"``): one command per observation, in order. Realtime: an own control timer
     with period ``dt_s / realtime_speed`` wall seconds, stepping on the latest observation
     (latest-only subscription) when a newer one has arrived;
-  - ``watch_world``: exit when the world's token disappears (world killed or frozen: within
-    the lease, about 1 s) or never appears within the join timeout;
+  - ``watch_world``: exit when the world's token disappears for 0.5 s (world killed: the
+    socket closes at once; world frozen: after the lease, about 1 s) or never appears within
+    the join timeout;
   - ``watch_parent``: exit when the parent process changes (the launcher died: orphans
     are re-parented), polled every 0.1 s;
   - ``watch_stop``: exit on the world's ``stop`` message.
@@ -61,6 +62,7 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_LOST = 3
 PARENT_POLL_S = 0.1
+WORLD_GRACE_S = 0.5
 MAX_LOGGED_REJECTS = 5
 
 
@@ -252,19 +254,21 @@ class _Node:
 
 
 async def _watch_world(session, keys: RunKeys, timeout_s: float) -> None:
-    seen = False
+    """Exit when the world's token disappears for longer than ``WORLD_GRACE_S`` (a thawed
+    agent whose link expired sees it go and come back within ~20 ms while it reconnects)."""
+    alive: bool | None = None
     with watch_liveliness(session, keys.alive_world) as sub:
         while True:
+            wait = timeout_s if alive is None else None if alive else WORLD_GRACE_S
             try:
-                async with asyncio.timeout(None if seen else timeout_s):
+                async with asyncio.timeout(wait):
                     ev = await sub.recv()
             except TimeoutError:
-                raise AgentExit(EXIT_LOST, f"the world's token {keys.alive_world} did not appear within "
-                                           f"{timeout_s:g} s") from None
-            if ev.alive:
-                seen = True
-            elif seen:
-                raise AgentExit(EXIT_LOST, "the world is gone (its liveliness token disappeared)")
+                if alive is None:
+                    raise AgentExit(EXIT_LOST, f"the world's token {keys.alive_world} did not appear within "
+                                               f"{timeout_s:g} s") from None
+                raise AgentExit(EXIT_LOST, "the world is gone (its liveliness token disappeared)") from None
+            alive = ev.alive
 
 
 async def _watch_parent(parent_pid: int) -> None:

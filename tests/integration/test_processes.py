@@ -1,0 +1,140 @@
+"""Processes, faults and bad input on the Zenoh engines: real processes on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from bus import schema
+from bus.messages import Decision, Observation
+from bus.session import client_config, command_publisher, free_port, open_session
+from tests.integration.conftest import OBSTACLES, REPO, agent_pids, pid_running, wait_for
+from world.engine import run_inproc
+from world.scenario import load_scenario
+
+pytestmark = pytest.mark.zenoh
+N = 5
+
+
+def _started(lx, timeout_s: float = 30.0) -> dict[int, int]:
+    """Wait until the run loop started (the recording exists: all agents joined); return
+    the agents' pids."""
+    wait_for(lambda: (lx.out / "recording.sqlite").exists() or lx.proc.poll() is not None, timeout_s,
+             "the run to start")
+    assert lx.proc.poll() is None, f"launcher exited early:\n{lx.proc.communicate()[1]}"
+    return wait_for(lambda: p if len(p := agent_pids(lx.run_id)) == N else None, 5.0, "5 agent processes")
+
+
+@pytest.mark.timeout(60)
+def test_realtime_speed_10_has_no_violations(launch):
+    lx = launch("rt", OBSTACLES, "--engine", "realtime", "--speed", "10", "--duration", "10")
+    assert lx.wait(45) == 0, lx.stderr
+    s = lx.summary()
+    assert s["engine"] == "realtime" and s["speed"] == 10.0 and s["ticks"] == 100
+    assert s["violations"] == 0
+    assert 5.0 < s["realtime_factor"] < 11.0
+    assert s["commands_received"] > 0.5 * N * s["ticks"]  # agents on their own timers, latest obs only
+    assert s["command_lag_ticks_max"] <= 10 and s["rejected_messages"] == 0
+
+
+@pytest.mark.timeout(60)
+def test_agent_killed_mid_run_is_lost_and_run_completes(launch):
+    lx = launch("kill", OBSTACLES, "--engine", "lockstep", "--duration", "40")
+    pids = _started(lx)
+    os.kill(pids[3], signal.SIGKILL)
+    os.kill(pids[4], signal.SIGTERM)  # a clean exit: bye, token undeclared
+    wait_for(lambda: not pid_running(pids[4]), 2.0, "agent 4 to exit on SIGTERM")
+    assert lx.wait(45) == 0, lx.stderr
+    s = lx.summary()
+    assert s["agents_lost"] == [3, 4]
+    assert {(a, act) for _, a, act in s["process_events"]} == {(3, "dead"), (4, "dead")}
+    assert s["ticks"] == 400 and s["violations"] == 0
+    assert "agent 3 lost" in lx.stderr
+
+
+@pytest.mark.timeout(60)
+def test_launcher_sigkill_leaves_no_orphans(launch):
+    lx = launch("orphans", OBSTACLES, "--engine", "lockstep", "--duration", "1500")
+    pids = _started(lx)
+    os.kill(lx.proc.pid, signal.SIGKILL)  # the launcher (= world) only, not its group
+    t0 = time.monotonic()
+    wait_for(lambda: not any(pid_running(p) for p in pids.values()), 2.0, f"agents {pids} to exit")
+    assert time.monotonic() - t0 < 2.0
+
+
+@pytest.mark.timeout(60)
+def test_killed_agent_rejoins_with_auvswarm_agent_join(launch):
+    lx = launch("join", OBSTACLES, "--engine", "realtime", "--speed", "10", "--duration", "50", port=True)
+    pids = _started(lx)
+    os.kill(pids[1], signal.SIGKILL)
+    wait_for(lambda: not pid_running(pids[1]), 2.0, "agent 1 to die")
+    time.sleep(0.3)  # let the world notice the loss first
+    joiner = subprocess.Popen([sys.executable, "-m", "world.cli", "agent", "--id", "1", "--join", lx.run_id,
+                               "--connect", lx.endpoint], cwd=REPO, stdin=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        assert lx.wait(45) == 0, lx.stderr
+        assert joiner.wait(5) == 0, joiner.stderr.read()  # it got the stop message
+    finally:
+        if joiner.poll() is None:
+            joiner.kill()
+            joiner.wait()
+    s = lx.summary()
+    acts = [(a, act) for _, a, act in s["process_events"]]
+    assert acts == [(1, "dead"), (1, "alive")]
+    assert [i for _, i in s["joins"]] == [1]
+    assert s["agents_lost"] == [1]
+    assert "agent 1 rejoined" in lx.stderr
+
+
+@pytest.mark.timeout(60)
+def test_malformed_commands_are_rejected_and_counted(launch, tmp_path):
+    duration = "30"
+    lx = launch("bad", OBSTACLES, "--engine", "lockstep", "--duration", duration, port=True)
+    _started(lx)
+    from bus.keys import RunKeys
+
+    keys = RunKeys(lx.run_id)
+    with open_session(client_config(connect=[lx.endpoint]), retry_s=5) as session:
+        time.sleep(0.5)  # past tick 0, so that the stale command below is stale
+        bad = {
+            keys.cmd(0): b"\xc1 not msgpack",
+            keys.cmd(1): schema.encode(Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0))),
+            keys.cmd(3): schema.encode(Decision(k=1, agent=2, u=(1.0, 1.0))),  # id differs from the key's
+            keys.prefix + "/cmd/99": schema.encode(Decision(k=1, agent=99, u=(1.0, 1.0))),
+            keys.cmd(2): schema.encode(Decision(k=0, agent=2, u=(1.5, 1.5))),  # a stale tick: dropped as late
+        }
+        for key, payload in bad.items():
+            command_publisher(session, key).put(payload)
+        time.sleep(0.2)
+    assert lx.wait(45) == 0, lx.stderr
+    s = lx.summary()
+    assert s["rejected_messages"] == 4, s["rejected_examples"]
+    assert s["late_replies"] >= 1
+    assert any("cmd.id: expected 3" in e for e in s["rejected_examples"])
+    # and nothing of it reached the truth
+    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={duration}"]), tmp_path / "inproc", progress=False)
+    assert s["trajectory_sha256"] == ref["trajectory_sha256"]
+
+
+@pytest.mark.timeout(30)
+def test_missing_agents_give_a_clear_startup_error(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "world", OBSTACLES, "--agents", "external", "--startup-timeout", "1",
+                        "--run", "lonely", "--out", str(tmp_path / "w")], cwd=REPO, capture_output=True, text=True,
+                       timeout=20)
+    assert p.returncode == 1
+    assert "startup: expected all 5 agents to join run 'lonely' within 1 s, missing: 0, 1, 2, 3, 4" in p.stderr
+
+
+@pytest.mark.timeout(30)
+def test_agent_without_world_exits_with_a_clear_error():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.run([sys.executable, "-m", "agent", "--id", "0", "--run", "nowhere", "--connect", ep,
+                        "--join-timeout", "1"], cwd=REPO, capture_output=True, text=True, timeout=20)
+    assert p.returncode == 1
+    assert f"agent 0: cannot connect to {ep} within 1 s" in p.stderr

@@ -1,0 +1,66 @@
+"""``python -m world SCENARIO --engine lockstep|realtime ...``: the world process of a Zenoh
+run (router-mode session, the truth, the acoustic channel, the recording).
+
+By default it also launches its N agents (``--agents spawn``, the same as ``auvswarm run
+--engine lockstep|realtime``); with ``--agents external`` it waits for agents started
+elsewhere (``auvswarm agent --id K --run RUN --connect tcp/HOST:PORT``, e.g. on other hosts
+with ``--listen tcp/0.0.0.0:PORT``)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from world.cli import _default_scenario, format_summary, load
+from world.errors import RecordingError, ScenarioError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m world", description="The world process of a Zenoh run.")
+    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default the paper's Exp. 3)")
+    p.add_argument("--engine", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="realtime: simulated seconds per wall second (default run.realtime_speed)")
+    p.add_argument("--controller", default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--run", dest="run_id", default=None, metavar="RUN", help="run id (default <scenario>-<random>)")
+    p.add_argument("--listen", default=None, metavar="ENDPOINT", help="default tcp/127.0.0.1:<free port>")
+    p.add_argument("--agents", choices=("spawn", "external"), default="spawn",
+                   help="spawn the agent processes (default) or wait for agents started elsewhere")
+    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=float, default=30.0, metavar="SECONDS",
+                   help="how long to wait for all agents (default 30)")
+    p.add_argument("--out", default=None, metavar="DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from world import zenoh_engine
+
+    try:
+        sc = load(args.scenario or _default_scenario(), overrides=args.overrides, controller=args.controller,
+                  seed=args.seed, duration=args.duration)
+        out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        summary = zenoh_engine.run(sc, out, engine=args.engine, listen=args.listen, speed=args.speed,
+                                   run_id=args.run_id, spawn_agents=args.agents == "spawn",
+                                   startup_timeout_s=args.startup_timeout_s, overwrite=args.overwrite)
+    except ScenarioError as exc:
+        print(f"world: scenario error: {exc}", file=sys.stderr)
+        return 2
+    except (zenoh_engine.EngineError, RecordingError, ValueError) as exc:
+        print(f"world: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("world: interrupted", file=sys.stderr)
+        return 130
+    print(format_summary(summary))
+    print(f"run directory: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
