@@ -82,6 +82,7 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(_GL_N)
 _GL_T = (_GL_X + 1.0) * 0.5  # nodes on [0, 1]
 _GL_W2 = _GL_W * 0.5  # weights on [0, 1]
 _ARC_SUB_PER_RAD = 1.0 / 0.8  # arcs are also cut into sub-arcs of at most 0.8 rad
+_ARC_TANGENT = np.stack((-_GL_W2, _GL_W2))  # (2, G): d/dtheta (cos, sin) = (-sin, cos)
 _TEST_EPS_M = 1e-6  # offset of the membership test points either side of a piece
 _MIN_PIECE_M = 1e-9  # pieces shorter than this are dropped
 _TWO_PI = 2.0 * math.pi
@@ -139,7 +140,7 @@ class GaussianMixture:
             ("_sqrt_a", sa),
             ("_half_sqrt_pi_a", 0.5 * math.sqrt(math.pi / alpha)),
             ("_piece_m", min(1e4, 2.0 / sa)),
-            ("_centers_t", c.T[None, :, :].copy()),
+            ("_centers_t", c.T[None, :, None, :].copy()),
         ):
             object.__setattr__(self, name, value)
 
@@ -736,22 +737,24 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
     geometry used by ``local_cell``, ``partition`` and ``cost_gradient``)."""
     px, py = float(p[0]), float(p[1])
     m = len(pn)
-    d2 = (pn[:, 0] - px) ** 2 + (pn[:, 1] - py) ** 2
-    coincident = d2 < COINCIDENT_M**2
-    ignored = tuple(np.nonzero(coincident)[0].tolist()) if coincident.any() else ()
+    # plain Python on the (few) neighbours: cheaper than numpy calls at this size
+    pnl = pn.tolist()
+    rnl = rn.tolist()
+    d2l = [(qx - px) ** 2 + (qy - py) ** 2 for qx, qy in pnl]
+    c2 = COINCIDENT_M**2
+    ignored = tuple(k for k in range(m) if d2l[k] < c2)
     xmin, ymin, xmax, ymax = dom
     if mode == "full":
         st = m + 1  # label of static edges
         poly = [(xmin, ymin, st), (xmax, ymin, st), (xmax, ymax, st), (xmin, ymax, st)]
         rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
         used = []
-        d2l = d2.tolist()
-        for k in np.argsort(d2).tolist():
+        for k in sorted(range(m), key=d2l.__getitem__):
             if d2l[k] >= 4.0 * rho2:
                 break  # this and every farther neighbour's bisector misses the cell
-            if coincident[k]:
+            if d2l[k] < c2:
                 continue
-            new = _clip(poly, px, py, float(pn[k, 0]), float(pn[k, 1]), k)
+            new = _clip(poly, px, py, pnl[k][0], pnl[k][1], k)
             if new is not poly:
                 poly = new
                 rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
@@ -765,19 +768,18 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
             circ = np.column_stack([obs_rel[:, :2], obs_rel[:, 2], np.full(len(obs_rel), STATIC)])
             segs, arcs = _general(_poly_to_segments(poly), circ, ctx, None, used_a, m)
     else:
-        rel = (d2 < (r + rn) ** 2) & ~coincident
-        rel_idx = np.nonzero(rel)[0]
+        rel_l = [k for k in range(m) if c2 <= d2l[k] < (r + rnl[k]) ** 2]
+        rel_idx = np.array(rel_l, dtype=np.intp)
         # start: domain ∩ (bounding box of C_i, 1 m margin)
         bx0, by0 = max(xmin, px - r - 1.0), max(ymin, py - r - 1.0)
         bx1, by1 = min(xmax, px + r + 1.0), min(ymax, py + r + 1.0)
         st = m + 1  # label of static edges
         poly = [(bx0, by0, st), (bx1, by0, st), (bx1, by1, st), (bx0, by1, st)]
         small, large = [], []
-        rnl = rn.tolist()
-        for k in rel_idx.tolist():
+        for k in rel_l:
             if rnl[k] >= r:
                 # r_j >= r_i: inside C_i the constraint H_ij ∪ C_j^c is just H_ij (convex)
-                poly = _clip(poly, px, py, float(pn[k, 0]), float(pn[k, 1]), k)
+                poly = _clip(poly, px, py, pnl[k][0], pnl[k][1], k)
                 if rnl[k] > r:
                     # C_j splits own arcs where the far side becomes covered by j
                     large.append(k)
@@ -810,7 +812,7 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
                 circ.append((cx, cy, ro, STATIC))
             own_breaks = _owner_switches(px, py, r, pn, rn, large) if len(large) > 1 else None
             segs, arcs = _general(segs, np.array(circ, dtype=float), ctx, own_breaks, rel_idx, m)
-    inv_d = (1.0 / np.sqrt(np.where(coincident, 1.0, d2))).tolist()
+    inv_d = [1.0 / math.sqrt(v) if v >= c2 else 0.0 for v in d2l]
     return _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored)
 
 
@@ -1030,63 +1032,56 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
         w = ln / n * inv_r if slot <= m else 0.0
         for k in range(n):
             arow.append((cx, cy, rho, t0 + k * dt, dt, w, slot))
-    T = _GL_T
-    W = _GL_W2
-    xs, ys, dxs, dys, wts, sls = [], [], [], [], [], []
+    blocks_q, blocks_d, blocks_w = [], [], []
     if srow:
         S = np.array(srow)
-        xs.append((S[:, 0:1] + S[:, 2:3] * T).ravel())
-        ys.append((S[:, 1:2] + S[:, 3:4] * T).ravel())
-        dxs.append((S[:, 2:3] * W).ravel())
-        dys.append((S[:, 3:4] * W).ravel())
-        wts.append((S[:, 4:5] * W).ravel())
-        sls.append(S[:, 5])
+        blocks_q.append(S[:, 0:2, None] + S[:, 2:4, None] * _GL_T)  # (P, 2, G)
+        blocks_d.append(S[:, 2:4, None] * _GL_W2)
+        blocks_w.append(S[:, 4:6])
     if arow:
         Ar = np.array(arow)
-        th = Ar[:, 3:4] + Ar[:, 4:5] * T
-        c, s = np.cos(th), np.sin(th)
-        rho = Ar[:, 2:3]
-        rc, rs = rho * c, rho * s
-        xs.append((Ar[:, 0:1] + rc).ravel())
-        ys.append((Ar[:, 1:2] + rs).ravel())
-        dW = Ar[:, 4:5] * W
-        dxs.append((-rs * dW).ravel())
-        dys.append((rc * dW).ravel())
-        wts.append((Ar[:, 5:6] * W).ravel())
-        sls.append(Ar[:, 6])
-    if len(xs) == 1:
-        x, y, dx, dy, wt, sl = xs[0], ys[0], dxs[0], dys[0], wts[0], sls[0]
-    elif xs:
-        x, y, dx, dy, wt, sl = (np.concatenate(v) for v in (xs, ys, dxs, dys, wts, sls))
+        th = Ar[:, 3:4] + Ar[:, 4:5] * _GL_T
+        cs = np.stack((np.cos(th), np.sin(th)), 1)  # (P, 2, G)
+        rcs = Ar[:, 2, None, None] * cs
+        blocks_q.append(Ar[:, 0:2, None] + rcs)
+        d = rcs[:, ::-1] * (Ar[:, 4, None, None] * _ARC_TANGENT)  # rho dtheta (-sin, cos) W
+        blocks_d.append(d)
+        blocks_w.append(Ar[:, 5:7])
+    if len(blocks_q) == 1:
+        q, dq, ws = blocks_q[0], blocks_d[0], blocks_w[0]
+    elif blocks_q:
+        q, dq, ws = np.concatenate(blocks_q), np.concatenate(blocks_d), np.concatenate(blocks_w)
     else:
-        x = y = dx = dy = wt = sl = np.zeros(0)
-    xl = x - px
-    yl = y - py
-    area = float(xl @ dy)
+        q, dq, ws = np.zeros((0, 2, _GL_N)), np.zeros((0, 2, _GL_N)), np.zeros((0, 2))
+    ql = q - ((px,), (py,))
+    xl, yl = ql[:, 0], ql[:, 1]
+    dx, dy = dq[:, 0], dq[:, 1]
+    area = float(np.vdot(xl, dy))
     fl = density.floor
     a = density.alpha
     hs = density._half_sqrt_pi_a
-    Z = np.stack((x, y), 1)[:, :, None] - density._centers_t  # (n, 2, K)
+    Z = q[..., None] - density._centers_t  # (P, 2, G, K)
     E = np.exp(Z * Z * (-a))
     ER = erf(Z * density._sqrt_a)
     ex, ey = E[:, 0], E[:, 1]
     wk = density.weights
-    phig = (ex * ey) @ wk  # Gaussian part of phi at the nodes
+    phig = (ex * ey) @ wk  # (P, G): Gaussian part of phi at the nodes
     # ∫∫ e dA = ∮ hs erf_x e_y dy ; ∫∫ (x - px) e dA = ∮ e_y [(cx - px) hs erf_x - e_x/(2a)] dy
-    s1 = ((ER[:, 0] * ey).T @ dy) * wk
-    s2 = ((ER[:, 1] * ex).T @ dx) * wk
+    s1 = ((ER[:, 0] * ey) * dy[..., None]).sum((0, 1)) * wk
+    s2 = ((ER[:, 1] * ex) * dx[..., None]).sum((0, 1)) * wk
     cen = density.centers
     inv2a = 0.5 / a
     mass = fl * area + hs * float(s1.sum())
-    mom_x = fl * 0.5 * float((xl * xl) @ dy) + hs * float(s1 @ (cen[:, 0] - px)) - inv2a * float(phig @ dy)
-    mom_y = -fl * 0.5 * float((yl * yl) @ dx) - hs * float(s2 @ (cen[:, 1] - py)) + inv2a * float(phig @ dx)
+    mom_x = fl * 0.5 * float(np.vdot(xl * xl, dy)) + hs * float(s1 @ (cen[:, 0] - px)) - inv2a * float(np.vdot(phig, dy))
+    mom_y = -fl * 0.5 * float(np.vdot(yl * yl, dx)) - hs * float(s2 @ (cen[:, 1] - py)) + inv2a * float(np.vdot(phig, dx))
     # boundary forces F_Gamma, aggregated by the owner of the far side
     force = np.zeros((m + 1, 2))
-    if m + 1 > 0 and len(x):
-        g = (phig + fl) * wt
-        slot = np.repeat(sl.astype(np.intp), _GL_N)
-        force[:, 0] = np.bincount(slot, g * xl, minlength=m + 2)[: m + 1]
-        force[:, 1] = np.bincount(slot, g * yl, minlength=m + 2)[: m + 1]
+    if len(q):
+        g = (phig + fl) * _GL_W2 * ws[:, 0:1]  # (P, G)
+        fp = (ql * g[:, None, :]).sum(2)  # (P, 2) per sub-piece
+        slot = ws[:, 1].astype(np.intp)
+        force[:, 0] = np.bincount(slot, fp[:, 0], minlength=m + 2)[: m + 1]
+        force[:, 1] = np.bincount(slot, fp[:, 1], minlength=m + 2)[: m + 1]
     if mass > 0.0 and area > 0.0:
         centroid = np.array([px + mom_x / mass, py + mom_y / mass])
     else:

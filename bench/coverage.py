@@ -38,7 +38,8 @@ def spread(rng, n=50):
 
 
 def time_per_agent(pos, rad, phi, mode, repeats, c):
-    """Median wall time (us) of one agent's local_cell + gradient, over repeats x agents."""
+    """(median, 10th percentile) wall time (us) of one agent's local_cell + gradient over
+    repeats x agents; the percentile is less sensitive to other load on the machine."""
     n = len(pos)
     E = np.resize(E_TABLE1, n)
     R = partition(pos, rad, phi, DOMAIN, mode).workloads / E
@@ -52,7 +53,7 @@ def time_per_agent(pos, rad, phi, mode, repeats, c):
             cell = local_cell(p, r, pn, rn, phi, DOMAIN, mode)
             cell.gradient(ri, ro, c)
             samples.append(clock() - t0)
-    return float(np.median(samples) * 1e6)
+    return float(np.median(samples) * 1e6), float(np.percentile(samples, 10) * 1e6)
 
 
 def grid_workloads(pos, rad, phi, mode, h=1.0):
@@ -88,8 +89,8 @@ def main(config: BenchConfig) -> dict:
     out = {}
     print(f"agent.coverage benchmark (seed {config.seed}); per-agent median of local_cell + gradient")
     for mode in ("full", "sensing"):
-        t5 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
-        t50 = time_per_agent(pos50, rad50, phi, mode, max(3, config.repeats // 10), c)
+        t5, t5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
+        t50, t50_p10 = time_per_agent(pos50, rad50, phi, mode, max(3, config.repeats // 10), c)
         exact = partition(pos5, rad5, phi, DOMAIN, mode).workloads
         tg = []
         for _ in range(config.grid_runs):
@@ -98,9 +99,11 @@ def main(config: BenchConfig) -> dict:
             tg.append(time.perf_counter() - t0)
         tgrid = min(tg) / len(pos5) * 1e6
         err = float(np.max(np.abs(grid / exact - 1.0)))
-        out[mode] = dict(n5_us=t5, n50_us=t50, grid_us=tgrid, grid_err=err, speedup=tgrid / t5)
+        out[mode] = dict(
+            n5_us=t5, n5_p10_us=t5_p10, n50_us=t50, n50_p10_us=t50_p10, grid_us=tgrid, grid_err=err, speedup=tgrid / t5
+        )
         print(
-            f"  {mode:8s} N=5: {t5:7.1f} us/agent   N=50: {t50:7.1f} us/agent   "
+            f"  {mode:8s} N=5: {t5:6.1f} us/agent (p10 {t5_p10:5.1f})   N=50: {t50:6.1f} us/agent (p10 {t50_p10:5.1f})   "
             f"{config.grid_m:g} m grid: {tgrid / 1e3:8.1f} ms/agent (max rel. error {err:.1e})   "
             f"speed-up x{tgrid / t5:,.0f}"
         )
