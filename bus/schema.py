@@ -27,6 +27,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import struct
+import zlib
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -49,6 +51,9 @@ __all__ = [
     "SchemaError",
     "encode",
     "decode",
+    "encode_frame",
+    "decode_frame",
+    "FRAME_CRC_BYTES",
     "MESSAGES",
     "STRUCTS",
     "MAX_MESSAGE_BYTES",
@@ -867,6 +872,35 @@ def encode(msg: Any, *, validate: bool = True) -> bytes:
     if len(data) > MAX_MESSAGE_BYTES:
         raise SchemaError("message", f"expected at most {MAX_MESSAGE_BYTES} bytes, found {len(data)}")
     return data
+
+
+FRAME_CRC_BYTES = 4
+
+
+def encode_frame(msg: Any) -> bytes:
+    """An acoustic-modem frame: ``encode(msg)`` followed by its CRC-32 (zlib polynomial,
+    4 bytes little-endian), the frame check sequence every acoustic modem appends. The
+    world's channel sizes and corrupts frames, not bare messages (``bus/SCHEMA.md`` §8)."""
+    data = encode(msg)
+    return data + struct.pack("<I", zlib.crc32(data))
+
+
+def decode_frame(data: bytes) -> Any:
+    """Check a frame's CRC-32, then ``decode`` its message. A frame with flipped bytes is
+    rejected with ``SchemaError`` at ``frame.crc`` (or ``frame`` when too short)."""
+    if type(data) is not bytes:
+        if isinstance(data, (bytearray, memoryview)):
+            data = bytes(data)
+        else:
+            raise SchemaError("frame", f"expected bytes, found {_describe(data)}")
+    if len(data) <= FRAME_CRC_BYTES:
+        raise SchemaError("frame", f"expected more than {FRAME_CRC_BYTES} bytes, found {len(data)}")
+    body, tail = data[:-FRAME_CRC_BYTES], data[-FRAME_CRC_BYTES:]
+    want = zlib.crc32(body)
+    got = struct.unpack("<I", tail)[0]
+    if want != got:
+        raise SchemaError("frame.crc", f"expected 0x{want:08x} (CRC-32 of the message), found 0x{got:08x}")
+    return decode(body)
 
 
 # --- documentation ------------------------------------------------------------------------

@@ -167,9 +167,9 @@ class World:
         for d in deliveries:
             pkt = d.packet
             if d.corrupt:
-                data = d.corrupted(schema.encode(pkt))
+                data = d.corrupted(schema.encode_frame(pkt))
                 try:
-                    pkt = schema.decode(data)
+                    pkt = schema.decode_frame(data)
                 except schema.SchemaError:
                     self.rejected_corrupt += 1
                     continue
@@ -227,7 +227,7 @@ class World:
                 continue
             if not self.channel.may_transmit(i, t):
                 continue
-            size = len(schema.encode(d.packet))
+            size = len(schema.encode_frame(d.packet))
             events.extend(self.channel.send(d.packet, size, t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)
