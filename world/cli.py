@@ -7,6 +7,8 @@ functions are what the tests call.
     auvswarm agent --id K --join RUN --connect ENDPOINT
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
     auvswarm plot RUN_DIR [RUN_DIR ...]
+    auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
+                   [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] --out DIR
 """
 
 from __future__ import annotations
@@ -196,7 +198,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="figures from recordings")
     pl.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+
+    sw = sub.add_parser("sweep", help="a grid of runs (varied keys x seeds) in parallel; CSV and plots")
+    sw.add_argument("scenario", help="scenario TOML")
+    sw.add_argument("--vary", action="append", default=[], required=True, metavar="KEY=V1,V2,...",
+                    help="a scenario key and its values (TOML values), e.g. faults.channel.dropout=0,0.4,0.8 "
+                         "or agent.robust=false,true (repeatable: the grid is the cartesian product)")
+    sw.add_argument("--seeds", type=_positive_int, required=True, metavar="N", help="seeds per grid point")
+    sw.add_argument("--seed-base", type=int, default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
+    sw.add_argument("--controller", choices=CONTROLLERS, default=None)
+    sw.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a scenario key at every grid point (repeatable)")
+    sw.add_argument("--jobs", type=_positive_int, default=None, metavar="J",
+                    help="worker processes (default: the usable cores)")
+    sw.add_argument("--out", required=True, metavar="DIR",
+                    help="sweep directory (sweep.csv, sweep.json, runs/, figures/); rerun to resume")
+    sw.add_argument("--no-figures", action="store_true", help="skip the figures")
     return p
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {v}")
+    return v
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -231,6 +260,16 @@ def main(argv: list[str] | None = None) -> int:
             for f in plot_dirs(args.run_dirs):
                 print(f)
             return 0
+        if args.command == "sweep":
+            from world.sweep import sweep
+
+            res = sweep(args.scenario, vary=args.vary, seeds=args.seeds, seed_base=args.seed_base,
+                        controller=args.controller, duration_s=args.duration, overrides=args.overrides,
+                        jobs=args.jobs, out_dir=args.out, figures=not args.no_figures)
+            print(f"sweep: {len(res.points)} runs ({res.ran} ran, {res.reused} reused, {res.failed} failed) "
+                  f"in {res.wall_s:.1f} s")
+            print(f"written: {res.csv_path}, {res.json_path}" + (f", {args.out}/figures/" if res.figures else ""))
+            return 1 if res.failed else 0
         parser.print_help()
         return 0
     except ScenarioError as exc:

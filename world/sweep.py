@@ -1,0 +1,519 @@
+"""``auvswarm sweep``: a grid of runs (issue 6 item 4).
+
+The grid is the cartesian product of the ``--vary KEY=V1,V2,...`` values (in the order
+given) times the seeds ``seed_base .. seed_base + seeds - 1``. Every grid point is
+loaded and validated before any run starts, so a typo in a key or a value fails with
+the scenario's own error message (naming the key). The runs go to a spawn-context
+process pool (one in-process engine run per task, figures off), each into
+``OUT/runs/<index>-<slug>/``. Layout of ``OUT``::
+
+    sweep.json       the grid definition (written first)
+    sweep.csv        one row per run, appended and flushed as runs complete, rewritten
+                     sorted by grid index at the end
+    runs/NNNN-.../   the run directories (scenario.toml, recording.sqlite, summary.json)
+    figures/         metric vs varied key (``world.sweep_plots``)
+
+Resuming: a run whose directory already holds a ``summary.json`` with the scenario
+digest of its grid point is not rerun; its row comes from that summary. A run that
+raises in its worker becomes a row with status ``error`` and the message in ``error``;
+the sweep carries on and reports the failures at the end.
+
+This module stays light at import time (no numpy): spawn workers import it first and
+pin the numeric libraries to one thread each before numpy loads.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import re
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from world.errors import ScenarioError
+
+__all__ = ["GridPoint", "SweepResult", "build_grid", "format_value", "parse_vary", "parse_value",
+           "split_values", "sweep", "MAIN_METRICS"]
+
+CSV_FILE = "sweep.csv"
+JSON_FILE = "sweep.json"
+RUNS_DIR = "runs"
+FIGURES_DIR = "figures"
+
+# The metrics plotted against every varied key (all also in the CSV).
+MAIN_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost_cv", "ctime_s",
+                "mod_m", "mad_m", "delivery_ratio", "packet_age_mean_s")
+
+# Summary keys that are not per-run scalars (lists) and stay out of the CSV.
+_NON_SCALAR = ("ratios_final", "areas_final", "agents_lost", "process_events")
+# Summary keys written right after the grid columns, in this order.
+_LEAD_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost", "ccost_cv", "ctime_s",
+                 "mod_m", "mad_m", "runtime_ms", "delivery_ratio", "packet_age_mean_s",
+                 "packet_age_max_s", "wall_s")
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+# ----------------------------------------------------------------------------- the grid
+
+def parse_value(text: str) -> Any:
+    """A ``--vary`` / ``--set`` value: a TOML value (``0.3``, ``true``, ``[1, 2]``,
+    ``"lloyd"``), falling back to the bare string (``lloyd``), as ``--set`` does."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``V1,V2,...`` on the commas outside brackets, braces and quotes, so a value
+    may be a TOML array or inline table (``[1, 2],[3, 4]``)."""
+    out: list[str] = []
+    depth, quote, cur = 0, "", []
+    for ch in text:
+        if quote:
+            if ch == quote:
+                quote = ""
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur).strip())
+    return out
+
+
+def format_value(v: Any) -> str:
+    """A value as written in the CSV and in ``--set``: TOML spelling for booleans and
+    arrays, the bare text for strings, ``repr`` for floats, empty for ``None``."""
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(format_value(x) if not isinstance(x, str) else json.dumps(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return json.dumps(v, sort_keys=True)
+    return str(v)
+
+
+def _override_text(v: Any) -> str:
+    """``v`` spelled as a TOML value for an override (strings quoted)."""
+    return json.dumps(v) if isinstance(v, str) else format_value(v)
+
+
+def parse_vary(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:
+    """``["KEY=V1,V2", ...]`` -> ``[(KEY, [v1, v2]), ...]``; raises :class:`ScenarioError`
+    for a malformed spec, an empty value, a repeated key or a value repeated in one key.
+    Keys are checked against the schema later, by :func:`build_grid`."""
+    out: list[tuple[str, list[Any]]] = []
+    seen: set[str] = set()
+    for spec in specs:
+        if "=" not in spec:
+            raise ScenarioError(f"--vary: expected KEY=V1,V2,..., found {spec!r}")
+        key, raw = spec.split("=", 1)
+        key = key.strip()
+        if not key or any(not p for p in key.split(".")):
+            raise ScenarioError(f"--vary: expected KEY=V1,V2,... with a dotted KEY, found {spec!r}")
+        if key == "seed":
+            raise ScenarioError("--vary seed: expected the seeds from --seeds / --seed-base, found seed in --vary",
+                                key="seed")
+        if key in seen:
+            raise ScenarioError(f"--vary {key}: expected each key once, found it twice", key=key)
+        seen.add(key)
+        texts = split_values(raw)
+        if any(not t for t in texts):
+            raise ScenarioError(f"--vary {key}: expected a comma-separated list of values, found {raw!r}", key=key)
+        values = [parse_value(t) for t in texts]
+        spelled = [format_value(v) for v in values]
+        for i, s in enumerate(spelled):
+            if s in spelled[:i]:
+                raise ScenarioError(f"--vary {key}: expected distinct values, found {s} twice", key=key)
+        out.append((key, values))
+    return out
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class GridPoint:
+    """One run of the sweep: ``params`` maps each varied key to its value."""
+
+    index: int
+    params: tuple[tuple[str, Any], ...]
+    seed: int
+    overrides: tuple[str, ...]
+    digest: str
+    run_dir: str  # relative to the sweep directory
+
+    @property
+    def params_dict(self) -> dict[str, Any]:
+        return dict(self.params)
+
+
+def _slug(params: Sequence[tuple[str, Any]], seed: int) -> str:
+    """``dropout=0.3_robust=true_seed=2``: the last part of each key, unless two varied
+    keys share it; characters outside ``[A-Za-z0-9._=+-]`` become ``-``."""
+    lasts = [k.rsplit(".", 1)[-1] for k, _ in params]
+    parts = []
+    for (k, v), last in zip(params, lasts):
+        name = last if lasts.count(last) == 1 else k
+        parts.append(f"{name}={format_value(v)}")
+    parts.append(f"seed={seed}")
+    return re.sub(r"[^A-Za-z0-9._=+-]+", "-", "_".join(parts))[:120]
+
+
+def _base_overrides(*, controller: str | None, duration_s: float | None, overrides: Sequence[str]) -> list[str]:
+    extra = list(overrides)
+    if controller is not None:
+        extra.append(f"agent.controller={json.dumps(controller)}")
+    if duration_s is not None:
+        extra.append(f"duration_s={float(duration_s)!r}")
+    return extra
+
+
+def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any]]], seeds: Sequence[int], *,
+               controller: str | None = None, duration_s: float | None = None,
+               overrides: Sequence[str] = ()) -> list[GridPoint]:
+    """Every grid point, loaded and validated (the scenario's :class:`ScenarioError`
+    propagates unchanged, naming the key). Order: the product of the varied values,
+    first key slowest, then the seeds."""
+    import itertools
+
+    from world.scenario import digest, load_scenario
+
+    base = _base_overrides(controller=controller, duration_s=duration_s, overrides=overrides)
+    keys = [k for k, _ in vary]
+    combos = list(itertools.product(*[list(vs) for _, vs in vary])) if vary else [()]
+    total = len(combos) * len(seeds)
+    width = max(4, len(str(total - 1)))
+    points: list[GridPoint] = []
+    for combo in combos:
+        params = tuple(zip(keys, combo))
+        for seed in seeds:
+            ov = tuple(base + [f"{k}={_override_text(v)}" for k, v in params] + [f"seed={int(seed)}"])
+            sc = load_scenario(scenario_path, ov)
+            idx = len(points)
+            points.append(GridPoint(index=idx, params=params, seed=int(seed), overrides=ov, digest=digest(sc),
+                                    run_dir=f"{RUNS_DIR}/{idx:0{width}d}-{_slug(params, int(seed))}"))
+    return points
+
+
+# ----------------------------------------------------------------------------- workers
+
+def _init_worker() -> None:
+    """Spawn-worker initializer: one BLAS/OpenMP thread per worker (the pool already
+    uses every core), unless the user set the variables."""
+    for var in _THREAD_VARS:
+        os.environ.setdefault(var, "1")
+
+
+def _run_point(scenario_path: str, overrides: tuple[str, ...], run_dir: str) -> dict:
+    """Worker: load the grid point and run it on the in-process engine (no progress
+    bar, no figures)."""
+    from world.engine import run_inproc
+    from world.scenario import load_scenario
+
+    return run_inproc(load_scenario(scenario_path, overrides), run_dir, progress=False, overwrite=True)
+
+
+# ----------------------------------------------------------------------------- rows
+
+def _scalar_keys(summary: dict) -> list[str]:
+    return [k for k, v in summary.items()
+            if k not in _NON_SCALAR and k != "seed" and (v is None or isinstance(v, (bool, int, float, str)))]
+
+
+def _columns(keys: Sequence[str], summary_keys: Sequence[str]) -> list[str]:
+    lead = [k for k in _LEAD_METRICS if k in summary_keys]
+    rest = [k for k in summary_keys if k not in lead]
+    return ["index", *keys, "seed", "status", "error", *lead, *rest, "run_dir"]
+
+
+def _row(point: GridPoint, *, status: str, summary: dict | None = None, error: str = "") -> dict[str, Any]:
+    row: dict[str, Any] = {"index": point.index, **point.params_dict, "seed": point.seed, "status": status,
+                           "error": error, "run_dir": point.run_dir}
+    if summary is not None:
+        for k in _scalar_keys(summary):
+            row[k] = summary[k]
+    return row
+
+
+def _cell(v: Any) -> str:
+    if isinstance(v, float) and not math.isfinite(v):
+        return ""
+    return format_value(v)
+
+
+class _CsvSink:
+    """``sweep.csv`` written as rows arrive (append + flush + fsync-free), the header
+    from the first row that has a summary; rows that come before it wait in memory."""
+
+    def __init__(self, path: Path, keys: Sequence[str]):
+        self.path = path
+        self.keys = list(keys)
+        self.columns: list[str] | None = None
+        self._pending: list[dict] = []
+        self._fh = None
+        self._writer = None
+
+    def add(self, row: dict, summary: dict | None) -> None:
+        if self.columns is None:
+            if summary is None:
+                self._pending.append(row)
+                return
+            self.columns = _columns(self.keys, _scalar_keys(summary))
+            self._fh = self.path.open("w", newline="", encoding="utf-8")
+            self._writer = csv.DictWriter(self._fh, self.columns, extrasaction="ignore")
+            self._writer.writeheader()
+            for r in self._pending:
+                self._write(r)
+            self._pending.clear()
+        self._write(row)
+
+    def _write(self, row: dict) -> None:
+        self._writer.writerow({k: _cell(v) for k, v in row.items()})
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def write_csv(path: Path, rows: Sequence[dict], keys: Sequence[str]) -> None:
+    """The final ``sweep.csv``: sorted by grid index, columns from every row's summary
+    (atomic: temp file + rename)."""
+    summary_keys: list[str] = []
+    fixed = {"index", *keys, "seed", "status", "error", "run_dir"}
+    for r in rows:
+        for k in r:
+            if k not in fixed and k not in summary_keys:
+                summary_keys.append(k)
+    cols = _columns(keys, summary_keys)
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, cols, extrasaction="ignore")
+        w.writeheader()
+        for r in sorted(rows, key=lambda r: r["index"]):
+            w.writerow({k: _cell(v) for k, v in r.items()})
+    os.replace(tmp, path)
+
+
+def read_csv(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a ``sweep.csv`` with values parsed back (numbers, booleans, empty -> None)."""
+    out = []
+    with Path(path).open(newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            row = {}
+            for k, v in r.items():
+                if k in ("error", "run_dir", "status", "trajectory_sha256", "scenario_digest"):
+                    row[k] = v
+                else:
+                    row[k] = None if v == "" else parse_value(v)
+            out.append(row)
+    return out
+
+
+# ----------------------------------------------------------------------------- the sweep
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class SweepResult:
+    """What :func:`sweep` did. ``rows`` sorted by grid index."""
+
+    out_dir: Path
+    rows: list[dict]
+    points: list[GridPoint]
+    ran: int
+    reused: int
+    failed: int
+    csv_path: Path
+    json_path: Path
+    figures: list[Path]
+    wall_s: float
+
+
+def _say(msg: str, bar) -> None:
+    if bar is not None:
+        bar.write(msg, file=sys.stderr)
+    else:
+        print(msg, file=sys.stderr)
+
+
+def _reusable(out: Path, point: GridPoint) -> dict | None:
+    path = out / point.run_dir / "summary.json"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if isinstance(summary, dict) and summary.get("scenario_digest") == point.digest:
+        return summary
+    return None
+
+
+def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str, Sequence[Any]]], seeds: int,
+          out_dir: str | Path, seed_base: int = 1, controller: str | None = None,
+          duration_s: float | None = None, overrides: Sequence[str] = (), jobs: int | None = None,
+          progress: bool | None = None, figures: bool = True,
+          log: Callable[[str], None] | None = None) -> SweepResult:
+    """Run the grid ``vary`` x seeds of ``scenario_path`` in a spawn process pool.
+
+    ``vary``: ``"KEY=V1,V2"`` strings (as on the command line) or ``(KEY, values)``
+    pairs. ``seeds``: how many seeds, ``seed_base .. seed_base + seeds - 1``.
+    ``controller`` / ``duration_s`` / ``overrides`` apply to every point (``--set``
+    first, then the varied keys, then the seed). ``jobs``: worker processes (default:
+    the usable cores). ``progress``: a tqdm bar over runs (default: when stderr is a
+    terminal). Raises :class:`ScenarioError` before any run if a grid point is invalid;
+    a run that fails is a row with status ``error`` (see ``SweepResult.failed``).
+    """
+    t0 = time.perf_counter()
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds: expected an integer >= 1, found {seeds!r}")
+    if isinstance(seed_base, bool) or not isinstance(seed_base, int) or seed_base < 0:
+        raise ValueError(f"seed_base: expected an integer >= 0, found {seed_base!r}")
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise ValueError(f"jobs: expected an integer >= 1 or None, found {jobs!r}")
+    if vary and all(isinstance(v, str) for v in vary):
+        grid_vary = parse_vary(list(vary))  # type: ignore[arg-type]
+    else:
+        grid_vary = [(str(k), list(vs)) for k, vs in vary]  # type: ignore[misc]
+        parse_vary([f"{k}={','.join(_override_text(v) for v in vs)}" for k, vs in grid_vary])
+    keys = [k for k, _ in grid_vary]
+    seed_list = list(range(seed_base, seed_base + seeds))
+    scenario_path = str(scenario_path)
+    points = build_grid(scenario_path, grid_vary, seed_list, controller=controller, duration_s=duration_s,
+                        overrides=overrides)
+
+    out = Path(out_dir)
+    (out / RUNS_DIR).mkdir(parents=True, exist_ok=True)
+    json_path = out / JSON_FILE
+    definition = {
+        "scenario": scenario_path,
+        "vary": [{"key": k, "values": vs} for k, vs in grid_vary],
+        "seeds": seed_list,
+        "controller": controller,
+        "duration_s": duration_s,
+        "overrides": list(overrides),
+        "points": [{"index": p.index, "params": p.params_dict, "seed": p.seed, "digest": p.digest,
+                    "run_dir": p.run_dir} for p in points],
+    }
+    json_path.write_text(json.dumps(definition, indent=2) + "\n", encoding="utf-8")
+
+    csv_path = out / CSV_FILE
+    sink = _CsvSink(csv_path, keys)
+    rows: dict[int, dict] = {}
+    todo: list[GridPoint] = []
+    for p in points:
+        summary = _reusable(out, p)
+        if summary is None:
+            todo.append(p)
+        else:
+            rows[p.index] = _row(p, status="reused", summary=summary)
+            sink.add(rows[p.index], summary)
+
+    if progress is None:
+        progress = sys.stderr.isatty()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(points), initial=len(points) - len(todo), unit="run", dynamic_ncols=True,
+                   file=sys.stderr)
+    say = log or (lambda m: _say(m, bar))
+    if rows:
+        say(f"sweep: {len(rows)} of {len(points)} runs already done (summary.json with the same scenario "
+            f"digest), not rerun")
+    if jobs is not None:
+        n_jobs = jobs
+    elif hasattr(os, "sched_getaffinity"):
+        n_jobs = len(os.sched_getaffinity(0))
+    else:
+        n_jobs = os.cpu_count() or 1
+    n_jobs = max(1, min(n_jobs, len(todo) or 1))
+    failed = 0
+    try:
+        if todo:
+            failed = _execute(todo, out, scenario_path, n_jobs, rows, sink, bar, say)
+    finally:
+        if bar is not None:
+            bar.close()
+        sink.close()
+    ordered = [rows[p.index] for p in points]
+    write_csv(csv_path, ordered, keys)
+    figs: list[Path] = []
+    if figures:
+        from world.sweep_plots import plot_sweep
+
+        figs = plot_sweep(ordered, keys, out / FIGURES_DIR,
+                          title=_title(scenario_path, controller, duration_s, len(seed_list)))
+    if failed:
+        say(f"sweep: {failed} of {len(points)} runs failed (status 'error' in {CSV_FILE})")
+    return SweepResult(out_dir=out, rows=ordered, points=points, ran=len(todo) - failed,
+                       reused=len(points) - len(todo), failed=failed, csv_path=csv_path, json_path=json_path,
+                       figures=figs, wall_s=time.perf_counter() - t0)
+
+
+def _title(scenario_path: str, controller: str | None, duration_s: float | None, n_seeds: int) -> str:
+    parts = [Path(scenario_path).stem]
+    if controller:
+        parts.append(controller)
+    if duration_s is not None:
+        parts.append(f"{duration_s:g} s")
+    parts.append(f"{n_seeds} seed{'s' if n_seeds != 1 else ''}")
+    return ", ".join(parts)
+
+
+def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
+             rows: dict[int, dict], sink: _CsvSink, bar, say) -> int:
+    """Run ``todo`` in a spawn pool; fill ``rows`` as runs complete; return the number
+    of failed runs."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    failed = 0
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, initializer=_init_worker) as pool:
+        futures = {pool.submit(_run_point, scenario_path, p.overrides, str(out / p.run_dir)): p
+                   for p in todo}
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=lambda f: futures[f].index):
+                    p = futures[fut]
+                    try:
+                        summary = fut.result()
+                    except BrokenProcessPool as exc:
+                        failed += 1
+                        summary = None
+                        rows[p.index] = _row(p, status="error",
+                                             error=f"BrokenProcessPool: a worker process died ({exc})")
+                    except Exception as exc:  # the worker's exception, recorded as the row's error
+                        failed += 1
+                        summary = None
+                        rows[p.index] = _row(p, status="error", error=f"{type(exc).__name__}: {exc}")
+                        say(f"sweep: run {p.run_dir} failed: {type(exc).__name__}: {exc}")
+                    else:
+                        rows[p.index] = _row(p, status="ran", summary=summary)
+                    sink.add(rows[p.index], summary)
+                    if bar is not None:
+                        bar.update(1)
+        except BaseException:
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    return failed

@@ -1,0 +1,247 @@
+"""Figures of a sweep: each main metric against each varied key.
+
+Pure functions of the sweep rows (dicts as in ``sweep.csv``: the varied keys, ``seed``,
+``status`` and the summary metrics). For a varied key K, the rows are grouped by the
+values of the other varied keys (one line per combination, e.g. the robust and the
+paper's agent) and, per value of K, summarised over seeds: the median (line and
+markers), the inter-quartile range (dark band) and the min-max range (light band).
+Numeric K is a numeric axis; booleans and strings are categories in the order given
+(drawn as offset bars so the lines do not hide each other). Rows with status ``error``
+and metric values that are N/A (``None``, e.g. CTime of a run that never converged)
+are left out; a point that lost seeds that way is annotated with the count.
+
+    <metric>_vs_<key>.png   one metric against one key
+    overview_<key>.png      all main metrics against one key, one panel each
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["METRIC_LABELS", "LOG_METRICS", "metric_stats", "plot_metric", "plot_sweep"]
+
+METRIC_LABELS = {
+    "violations": "violations (ticks)",
+    "violations_auv": "inter-AUV violations (ticks)",
+    "violations_obstacle": "obstacle violations (ticks)",
+    "ccost_cv": "CCost / mean R (final)",
+    "ctime_s": "CTime (s)",
+    "mod_m": "MOD: min obstacle distance (m)",
+    "mad_m": "MAD: min AUV distance (m)",
+    "delivery_ratio": "packet delivery ratio",
+    "packet_age_mean_s": "mean packet age (s)",
+    "packet_age_max_s": "max packet age (s)",
+    "ccost": "CCost (std of R)",
+    "runtime_ms": "runtime (ms/step)",
+}
+LOG_METRICS = frozenset({"ccost_cv", "ccost"})
+# line style and marker per line, so coinciding lines stay distinguishable
+_STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"), ("-", "v"), ("--", "P"))
+
+
+def _is_numeric(values: Sequence[Any]) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+
+
+def _label(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _finite(x: Any) -> float | None:
+    if x is None or isinstance(x, (bool, str)):
+        return None
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _distinct(values: Sequence[Any]) -> list[Any]:
+    out: list[Any] = []
+    for v in values:
+        if not any(type(v) is type(u) and v == u for u in out):
+            out.append(v)
+    return out
+
+
+def metric_stats(rows: Sequence[dict], key: str, metric: str, keys: Sequence[str]) -> dict:
+    """Per line (combination of the other varied keys) and per value of ``key``:
+    ``{line: [(value, stats | None), ...]}`` with stats = dict(median, q1, q3, min, max,
+    n, missing) over the successful rows' finite ``metric`` values. ``line`` is a
+    tuple of (other key, value) pairs; values in first-seen order."""
+    ok = [r for r in rows if r.get("status") != "error"]
+    others = [k for k in keys if k != key]
+    xs = _distinct([r[key] for r in rows])
+    lines: dict[tuple, list] = {}
+    for combo in _distinct([tuple((k, r[k]) for k in others) for r in rows]):
+        series = []
+        for x in xs:
+            sel = [r for r in ok if type(r[key]) is type(x) and r[key] == x
+                   and all(type(r[k]) is type(v) and r[k] == v for k, v in combo)]
+            vals = sorted(v for v in (_finite(r.get(metric)) for r in sel) if v is not None)
+            if not vals:
+                series.append((x, None if not sel else {"n": 0, "missing": len(sel)}))
+                continue
+            series.append((x, {"median": _quantile(vals, 0.5), "q1": _quantile(vals, 0.25),
+                               "q3": _quantile(vals, 0.75), "min": vals[0], "max": vals[-1],
+                               "n": len(vals), "missing": len(sel) - len(vals)}))
+        lines[combo] = series
+    return lines
+
+
+def _quantile(sorted_vals: Sequence[float], q: float) -> float:
+    """Linear-interpolation quantile (numpy's default) of a sorted, non-empty list."""
+    pos = (len(sorted_vals) - 1) * q
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(sorted_vals) - 1)
+    return sorted_vals[lo] + (sorted_vals[hi] - sorted_vals[lo]) * (pos - lo)
+
+
+def _line_name(combo: tuple) -> str:
+    return ", ".join(f"{k.rsplit('.', 1)[-1]}={_label(v)}" for k, v in combo) or "all"
+
+
+def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[str], *,
+                legend: bool = True) -> None:
+    """Draw ``metric`` against ``key`` on the matplotlib axes ``ax``."""
+    lines = metric_stats(rows, key, metric, keys)
+    xs = _distinct([r[key] for r in rows])
+    numeric = _is_numeric(xs)
+    n_lines = max(1, len(lines))
+    span = (max(xs) - min(xs)) if numeric and len(xs) > 1 else 1.0
+    logy = metric in LOG_METRICS
+    positive_seen = False
+    any_data = False
+    for li, (combo, series) in enumerate(lines.items()):
+        c = f"C{li % 10}"
+        style, marker = _STYLES[li % len(_STYLES)]
+        name = _line_name(combo)
+        pts = [(x, s) for x, s in series if s is not None and s.get("n")]
+        any_data |= bool(pts)
+        off = 0.0
+        if numeric and pts:
+            pts.sort(key=lambda p: p[0])
+            X = [x for x, _ in pts]
+            med = [s["median"] for _, s in pts]
+            if len(X) > 1:
+                ax.fill_between(X, [s["min"] for _, s in pts], [s["max"] for _, s in pts], color=c, alpha=0.12,
+                                linewidth=0)
+                ax.fill_between(X, [s["q1"] for _, s in pts], [s["q3"] for _, s in pts], color=c, alpha=0.3,
+                                linewidth=0)
+            else:
+                ax.errorbar(X, med, yerr=[[med[0] - pts[0][1]["min"]], [pts[0][1]["max"] - med[0]]], color=c,
+                            capsize=3, linewidth=1)
+            ax.plot(X, med, linestyle=style, marker=marker, color=c, markersize=5, linewidth=1.6, label=name,
+                    markerfacecolor="white" if li % 2 else c)
+        elif pts:
+            width = 0.6 / n_lines
+            off = (li - (n_lines - 1) / 2) * width
+            X = [xs.index(x) + off for x, _ in pts]
+            for xp, (_, s) in zip(X, pts):
+                ax.vlines(xp, s["min"], s["max"], color=c, alpha=0.45, linewidth=1.2)
+                ax.vlines(xp, s["q1"], s["q3"], color=c, alpha=0.9, linewidth=5)
+            ax.plot(X, [s["median"] for _, s in pts], marker=marker, color=c, markersize=6, markeredgecolor="white",
+                    label=name, linestyle=style if len(X) > 1 else "none", linewidth=1.0)
+        positive_seen |= any(s["min"] > 0 for _, s in pts)
+        if not numeric:
+            off = (li - (n_lines - 1) / 2) * (0.6 / n_lines)
+        for x, s in series if pts else ():
+            if s is not None and s.get("missing"):
+                xp = (x if numeric else xs.index(x) + off)
+                ypos = s["median"] if s.get("n") else None
+                txt = f"{s['missing']} N/A"
+                if ypos is None:
+                    ax.annotate(txt, (xp, 0.02), xycoords=("data", "axes fraction"), color=c, fontsize=7,
+                                ha="center")
+                else:
+                    ax.annotate(txt, (xp, ypos), textcoords="offset points", xytext=(4, 4), color=c, fontsize=7)
+    if logy and positive_seen:
+        ax.set_yscale("log")
+    if not numeric:
+        ax.set_xticks(range(len(xs)))
+        ax.set_xticklabels([_label(x) for x in xs])
+        ax.set_xlim(-0.6, len(xs) - 0.4)
+    elif len(xs) == 1:
+        ax.set_xlim(xs[0] - 0.5, xs[0] + 0.5)
+    else:
+        ax.set_xlim(min(xs) - 0.03 * span, max(xs) + 0.03 * span)
+    if not any_data:
+        ax.text(0.5, 0.5, "N/A in every run" if ok_rows(rows) else "no successful run", transform=ax.transAxes,
+                ha="center", va="center", color="0.4")
+        ax.set_yticks([])
+    elif metric.startswith("violations") or metric in ("delivery_ratio", "packets_sent", "corrupt_rejected"):
+        top = max([s["max"] for ser in lines.values() for _, s in ser if s is not None and s.get("n")] + [0.0])
+        top = max(top * 1.08, 1.0 if metric == "delivery_ratio" else 1.0)
+        ax.set_ylim(-0.04 * top, top)
+        if metric != "delivery_ratio":
+            from matplotlib.ticker import MaxNLocator
+
+            ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel(key)
+    ax.set_ylabel(METRIC_LABELS.get(metric, metric))
+    ax.grid(True, alpha=0.3, which="both" if logy else "major")
+    if legend and len(lines) > 1 and any_data:
+        ax.legend(fontsize=8, framealpha=0.85)
+
+
+def ok_rows(rows: Sequence[dict]) -> list[dict]:
+    """The rows of runs that completed."""
+    return [r for r in rows if r.get("status") != "error"]
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", name)
+
+
+def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *,
+               metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> list[Path]:
+    """Write ``<metric>_vs_<key>.png`` for each varied key and metric, and one
+    ``overview_<key>.png`` per key; return the paths. No rows or no keys: no figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from world.sweep import MAIN_METRICS
+
+    metrics = list(metrics or MAIN_METRICS)
+    out = Path(out_dir)
+    if not rows or not keys:
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = len({r.get("seed") for r in rows})
+    band = f"median over {seeds} seed{'s' if seeds != 1 else ''}; bands: inter-quartile (dark), min-max (light)"
+    head = f"{title} — {band}" if title else band
+    paths: list[Path] = []
+    for key in keys:
+        for metric in metrics:
+            fig, ax = plt.subplots(figsize=(6.4, 4.2), layout="constrained")
+            plot_metric(ax, rows, key, metric, keys)
+            ax.set_title(f"{METRIC_LABELS.get(metric, metric)} vs {key}", fontsize=10)
+            fig.suptitle(head, fontsize=8, color="0.35")
+            p = out / f"{_safe(metric)}_vs_{_safe(key)}.png"
+            fig.savefig(p, dpi=dpi)
+            plt.close(fig)
+            paths.append(p)
+        ncol = 3
+        nrow = math.ceil(len(metrics) / ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow), layout="constrained", squeeze=False)
+        for i, metric in enumerate(metrics):
+            plot_metric(axes.flat[i], rows, key, metric, keys, legend=(i == 0))
+        for ax in list(axes.flat)[len(metrics):]:
+            ax.set_visible(False)
+        fig.suptitle(f"{head}\nmetrics vs {key}", fontsize=10)
+        p = out / f"overview_{_safe(key)}.png"
+        fig.savefig(p, dpi=dpi)
+        plt.close(fig)
+        paths.append(p)
+    return paths
