@@ -1,0 +1,219 @@
+"""``auvswarm sweep`` (issue 6 item 4): the grid, the CSV, resuming, determinism, up-front
+validation, failed runs, and the figures. Real runs are 3 s of simulated time on 2
+spawn workers so the module stays well under a minute."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from world.cli import main as cli_main
+from world.errors import ScenarioError
+from world.sweep import (MAIN_METRICS, _CsvSink, build_grid, parse_vary, read_csv, split_values, sweep)
+from world.sweep_plots import metric_stats, plot_sweep
+
+SCENARIO = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper_obstacles.toml")
+DURATION = 3.0
+ROBUST = "agent.robust"
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory):
+    """robust false/true x seeds 1, 2 on two workers, with figures."""
+    out = tmp_path_factory.mktemp("sweep")
+    res = sweep(SCENARIO, vary=[f"{ROBUST}=false,true"], seeds=2, duration_s=DURATION, jobs=2, out_dir=out,
+                progress=False, log=lambda m: None)
+    return res
+
+
+# ----------------------------------------------------------------------------- parsing
+
+def test_split_values_keeps_arrays_and_quoted_commas():
+    assert split_values('0,0.5, 1') == ["0", "0.5", "1"]
+    assert split_values('[1, 2],[3, 4]') == ["[1, 2]", "[3, 4]"]
+    assert split_values('"a,b",lloyd') == ['"a,b"', "lloyd"]
+
+
+def test_parse_vary_types_and_errors():
+    assert parse_vary(["agent.robust=false,true", "faults.channel.dropout=0,0.25"]) == [
+        ("agent.robust", [False, True]), ("faults.channel.dropout", [0, 0.25])]
+    assert parse_vary(["agent.controller=proposed,lloyd"]) == [("agent.controller", ["proposed", "lloyd"])]
+    with pytest.raises(ScenarioError, match=r"^--vary: expected KEY=V1,V2,\.\.\., found 'agent\.robust'$"):
+        parse_vary(["agent.robust"])
+    with pytest.raises(ScenarioError, match=r"^--vary agent\.robust: expected each key once, found it twice$"):
+        parse_vary(["agent.robust=true", "agent.robust=false"])
+    with pytest.raises(ScenarioError, match=r"^--vary faults\.channel\.dropout: expected distinct values, "
+                                            r"found 0\.5 twice$"):
+        parse_vary(["faults.channel.dropout=0.5,0.5"])
+    with pytest.raises(ScenarioError, match=r"^--vary seed: expected the seeds from --seeds"):
+        parse_vary(["seed=1,2"])
+
+
+def test_unknown_keyword_argument_raises(tmp_path):
+    with pytest.raises(TypeError, match="duration"):
+        sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, duration=3.0, out_dir=tmp_path)  # type: ignore[call-arg]
+
+
+def test_seeds_and_jobs_validated(tmp_path):
+    with pytest.raises(ValueError, match=r"^seeds: expected an integer >= 1, found 0$"):
+        sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=0, out_dir=tmp_path)
+    with pytest.raises(ValueError, match=r"^jobs: expected an integer >= 1 or None, found 0$"):
+        sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, jobs=0, out_dir=tmp_path)
+
+
+# ----------------------------------------------------------------------------- validation up front
+
+def test_typo_in_a_vary_key_fails_before_any_run(tmp_path):
+    out = tmp_path / "typo"
+    with pytest.raises(ScenarioError) as info:
+        sweep(SCENARIO, vary=["faults.channel.dropotu=0,0.5"], seeds=2, duration_s=DURATION, out_dir=out)
+    assert str(info.value) == "faults.channel.dropotu: unknown key, did you mean 'dropout'?"
+    assert info.value.key == "faults.channel.dropotu"
+    assert not out.exists()
+
+
+def test_bad_value_anywhere_in_the_grid_fails_before_any_run(tmp_path, capsys):
+    out = tmp_path / "bad"
+    rc = cli_main(["sweep", SCENARIO, "--vary", f"{ROBUST}=false,true", "--vary", "faults.channel.dropout=0,1.5",
+                   "--seeds", "2", "--duration", "3", "--out", str(out)])
+    assert rc == 2
+    assert capsys.readouterr().err == ("auvswarm: scenario error: faults.channel.dropout: expected a number in "
+                                       "[0, 1], found 1.5\n")
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- a real sweep
+
+def test_csv_has_one_row_per_grid_point(first):
+    res = first
+    assert (res.ran, res.reused, res.failed) == (4, 0, 0)
+    rows = read_csv(res.csv_path)
+    assert [(r["index"], r[ROBUST], r["seed"]) for r in rows] == [
+        (0, False, 1), (1, False, 2), (2, True, 1), (3, True, 2)]
+    with res.csv_path.open(newline="") as fh:
+        header = next(csv.reader(fh))
+    assert header[:5] == ["index", ROBUST, "seed", "status", "error"]
+    assert header[-1] == "run_dir"
+    for col in (*MAIN_METRICS, "ccost", "runtime_ms", "packet_age_max_s", "wall_s", "trajectory_sha256",
+                "scenario_digest", "packets_sent"):
+        assert col in header, col
+    for r in rows:
+        assert r["status"] == "ran" and r["error"] == ""
+        assert r["duration_s"] == pytest.approx(DURATION)
+        run_dir = res.out_dir / r["run_dir"]
+        assert run_dir.parent == res.out_dir / "runs"
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["trajectory_sha256"] == r["trajectory_sha256"]
+        assert summary["seed"] == r["seed"]
+        assert not (run_dir / "figures").exists()  # figures off per run
+    grid = json.loads(res.json_path.read_text())
+    assert grid["vary"] == [{"key": ROBUST, "values": [False, True]}]
+    assert grid["seeds"] == [1, 2] and len(grid["points"]) == 4
+    assert grid["points"][2]["run_dir"] == "runs/0002-robust=true_seed=1"
+
+
+def test_figures_for_every_metric(first):
+    names = {p.name for p in first.figures}
+    assert {f"{m}_vs_{ROBUST}.png" for m in MAIN_METRICS} <= names
+    assert f"overview_{ROBUST}.png" in names
+    assert all(p.stat().st_size > 5000 for p in first.figures)
+
+
+def test_resume_does_not_rerun(first, capsys):
+    res = first
+    db = {r["run_dir"]: (res.out_dir / r["run_dir"] / "recording.sqlite").stat().st_mtime_ns for r in res.rows}
+    said: list[str] = []
+    again = sweep(SCENARIO, vary=[f"{ROBUST}=false,true"], seeds=2, duration_s=DURATION, jobs=2,
+                  out_dir=res.out_dir, progress=False, figures=False, log=said.append)
+    assert (again.ran, again.reused, again.failed) == (0, 4, 0)
+    assert said == ["sweep: 4 of 4 runs already done (summary.json with the same scenario digest), not rerun"]
+    assert {r["run_dir"]: (res.out_dir / r["run_dir"] / "recording.sqlite").stat().st_mtime_ns
+            for r in again.rows} == db
+    rows = read_csv(again.csv_path)
+    assert [r["status"] for r in rows] == ["reused"] * 4
+    assert [r["trajectory_sha256"] for r in rows] == [r["trajectory_sha256"] for r in res.rows]
+
+
+def test_same_seed_same_trajectory_across_sweeps(first, tmp_path):
+    """A second sweep (seed base 2, one seed, robust only) reproduces the first sweep's
+    (robust=true, seed=2) trajectory byte for byte; the seeds differ from each other."""
+    second = sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, seed_base=2, duration_s=DURATION, jobs=1,
+                   out_dir=tmp_path, progress=False, figures=False, log=lambda m: None)
+    (row,) = read_csv(second.csv_path)
+    ref = {(r[ROBUST], r["seed"]): r["trajectory_sha256"] for r in read_csv(first.csv_path)}
+    assert row["seed"] == 2 and row[ROBUST] is True
+    assert row["trajectory_sha256"] == ref[(True, 2)]
+    assert ref[(True, 1)] != ref[(True, 2)]
+
+
+def test_failed_run_is_a_row_and_the_exit_code_is_nonzero(tmp_path, capsys):
+    """A worker that raises (here: its run directory is a file) becomes an ``error`` row;
+    the other run completes."""
+    out = tmp_path / "fail"
+    grid = build_grid(SCENARIO, [("faults.channel.dropout", [0.0, 0.5])], [1], duration_s=DURATION)
+    blocker = out / grid[1].run_dir
+    blocker.parent.mkdir(parents=True)
+    blocker.write_text("not a directory")
+    rc = cli_main(["sweep", SCENARIO, "--vary", "faults.channel.dropout=0.0,0.5", "--seeds", "1", "--duration", "3",
+                   "--jobs", "2", "--out", str(out), "--no-figures"])
+    assert rc == 1
+    captured = capsys.readouterr()
+    assert "sweep: 2 runs (1 ran, 0 reused, 1 failed)" in captured.out
+    ok, bad = read_csv(out / "sweep.csv")
+    assert ok["status"] == "ran" and ok["violations"] is not None
+    assert bad["status"] == "error" and bad["error"].startswith("FileExistsError")
+    assert bad["faults.channel.dropout"] == 0.5 and bad["violations"] is None
+
+
+# ----------------------------------------------------------------------------- pure pieces
+
+def test_csv_sink_flushes_each_row(tmp_path):
+    path = tmp_path / "sweep.csv"
+    sink = _CsvSink(path, ["k"])
+    sink.add({"index": 1, "k": 2, "seed": 1, "status": "error", "error": "boom", "run_dir": "runs/1"}, None)
+    assert not path.exists()  # waits for a summary to fix the columns
+    sink.add({"index": 0, "k": 1, "seed": 1, "status": "ran", "error": "", "run_dir": "runs/0", "violations": 0},
+             {"violations": 0, "seed": 1, "ratios_final": [1.0]})
+    rows = read_csv(path)  # before close: already on disk
+    assert [(r["index"], r["status"]) for r in rows] == [(1, "error"), (0, "ran")]
+    assert "ratios_final" not in rows[0]
+    sink.close()
+
+
+def _synthetic_rows():
+    rows = []
+    i = 0
+    for robust in (False, True):
+        for d in (0.0, 0.4, 0.8):
+            for seed in (1, 2, 3):
+                rows.append({"index": i, "faults.channel.dropout": d, ROBUST: robust, "seed": seed, "status": "ran",
+                             "violations": 0 if robust else int(100 * d * seed), "ccost_cv": 1e-3 * (1 + d) * seed,
+                             "ctime_s": None if d > 0.5 else 500.0 + seed})
+                i += 1
+    rows[-1] = {**rows[-1], "status": "error", "violations": None}
+    return rows
+
+
+def test_metric_stats_median_quartiles_and_na():
+    rows = _synthetic_rows()
+    lines = metric_stats(rows, "faults.channel.dropout", "violations", ["faults.channel.dropout", ROBUST])
+    paper = dict(lines[((ROBUST, False),)])
+    assert paper[0.4] == {"median": 80.0, "q1": 60.0, "q3": 100.0, "min": 40.0, "max": 120.0, "n": 3, "missing": 0}
+    robust = dict(lines[((ROBUST, True),)])
+    assert robust[0.8]["n"] == 2  # the error row is left out
+    ct = dict(metric_stats(rows, "faults.channel.dropout", "ctime_s", ["faults.channel.dropout", ROBUST])
+              [((ROBUST, False),)])
+    assert ct[0.8] == {"n": 0, "missing": 3}
+
+
+def test_plot_sweep_numeric_and_categorical(tmp_path):
+    rows = _synthetic_rows()
+    paths = plot_sweep(rows, ["faults.channel.dropout", ROBUST], tmp_path,
+                       metrics=["violations", "ccost_cv", "ctime_s"], title="synthetic")
+    assert sorted(p.name for p in paths) == sorted(
+        [f"{m}_vs_{k}.png" for k in ("faults.channel.dropout", ROBUST) for m in ("violations", "ccost_cv", "ctime_s")]
+        + ["overview_faults.channel.dropout.png", f"overview_{ROBUST}.png"])
+    assert plot_sweep([], ["x"], tmp_path / "none") == []
