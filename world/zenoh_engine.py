@@ -8,9 +8,9 @@ router-mode session the agents connect to, serves the run's ``config`` (a querya
 the world's liveliness token, and waits until it has seen all N agent tokens. ``python -m
 world`` is the same function with ``--agents external`` for agents started elsewhere.
 
-The world's loop is ``world.engine.run_loop`` in a worker thread (recording and summary are
-shared with ``inproc``); the engines are ``AgentPool``s whose ``exchange`` hands each tick to
-the asyncio loop in the main thread (the Zenoh bridges, signal handlers, process control):
+The world's loop is ``world.engine.run_loop`` (recording and summary are shared with
+``inproc``); the engines are ``AgentPool``s whose ``exchange`` runs the process's asyncio loop
+(the Zenoh bridges, signal handlers, process control) until the tick's commands are in:
 
 * ``LockstepPool``: publish every live agent's observation, wait for every one of their
   commands for tick k (wall-clock deadline ``run.reply_timeout_s``; a late or missing agent
@@ -408,8 +408,7 @@ class _ZenohPool:
     # -- the worker-thread side -----------------------------------------------------------------
 
     def exchange(self, world: World, observations) -> dict[int, Decision]:
-        fut = asyncio.run_coroutine_threadsafe(self._exchange(world, observations), self.loop)
-        return fut.result()
+        return self.loop.run_until_complete(self._exchange(world, observations))
 
     async def _exchange(self, world: World, observations) -> dict[int, Decision]:
         raise NotImplementedError
@@ -543,21 +542,23 @@ class RealtimePool(_ZenohPool):
         self.held[i] = (d, time.perf_counter(), self._current_inc[i])
         self.fresh[i] = True
 
-    def exchange(self, world: World, observations) -> dict[int, Decision]:
-        now = time.perf_counter()
+    async def _pace(self, k: int) -> None:
+        """Wait for tick k's wall time (commands keep arriving meanwhile)."""
+        loop = self.loop
+        now = loop.time()
         if self.wall0 is None:
             self.wall0 = now
-        target = self.wall0 + world.k * self.period_s
+        target = self.wall0 + k * self.period_s
         if target > now:
-            time.sleep(target - now)
+            await asyncio.sleep(target - now)
         else:
             lag = now - target
             self.max_lag_s = max(self.max_lag_s, lag)
             if lag > self.period_s:
                 self.late_ticks += 1
-        return super().exchange(world, observations)
 
     async def _exchange(self, world: World, observations) -> dict[int, Decision]:
+        await self._pace(world.k)
         self.check_abort()
         await self.sync_schedule(world, wait=False)
         self.apply_live(world)
@@ -606,11 +607,17 @@ class RealtimePool(_ZenohPool):
 # --- the world process --------------------------------------------------------------------------
 
 
-async def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, listen: str | None = None,
-                speed: float | None = None, run_id: str | None = None, spawn_agents: bool = True,
-                startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S, progress: bool | None = None,
-                overwrite: bool = False) -> dict:
-    """The world process of one Zenoh run (module docstring); returns the summary."""
+def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, loop: asyncio.AbstractEventLoop,
+          listen: str | None = None, speed: float | None = None, run_id: str | None = None,
+          spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
+          progress: bool | None = None, overwrite: bool = False) -> dict:
+    """The world process of one Zenoh run (module docstring); returns the summary.
+
+    ``loop`` is a fresh event loop that is *not* running: the run loop stays in this (the
+    main) thread and each ``exchange`` runs the loop until the tick's commands are in
+    (``run_until_complete``). One Python thread, so no GIL hand-offs on the tick path
+    (a worker thread for the run loop cost ~1 ms per hand-off); between ticks the Zenoh
+    callbacks keep queueing into the bridges."""
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     speed = float(scenario.run.realtime_speed if speed is None else speed)
@@ -623,7 +630,6 @@ async def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, listen:
     if db.exists() and not overwrite:  # the Recorder's check, before any process starts
         raise RecordingError(f"run_dir: expected a directory without a recording, found {RECORDING_FILE} "
                              f"in {Path(out_dir)}")
-    loop = asyncio.get_running_loop()
     n = scenario.swarm.n
     served = served_scenario(scenario, engine, speed)
     config = schema.encode(Config(run=run_id, digest=digest(served), scenario=scenario_to_dict(served)))
@@ -648,9 +654,9 @@ async def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, listen:
                 procs.spawn(i)
         try:
             with open_session(router_config(listen=[listen])) as session:
-                return await _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref,
-                                            abort, engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
-                                            progress=progress, overwrite=overwrite, digest_=digest(served))
+                return _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref, abort,
+                                      engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
+                                      progress=progress, overwrite=overwrite, digest_=digest(served))
         except EngineError:
             raise
         except Exception as exc:
@@ -661,15 +667,15 @@ async def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, listen:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         if procs is not None:
-            await asyncio.to_thread(procs.stop_all)
+            procs.stop_all()
 
 
-async def _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref, abort, *, engine,
-                         speed, startup_timeout_s, progress, overwrite, digest_) -> dict:
+def _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref, abort, *, engine,
+                   speed, startup_timeout_s, progress, overwrite, digest_) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
-    live_sub = watch_liveliness(session, keys.alive_all)
-    cmd_sub = subscribe(session, keys.cmd_all, remote_only=True)
+    live_sub = watch_liveliness(session, keys.alive_all, loop=loop)
+    cmd_sub = subscribe(session, keys.cmd_all, remote_only=True, loop=loop)
     stop_pub = command_publisher(session, keys.stop)
     start_pub = command_publisher(session, keys.start)
     pool = cls(scenario, session, keys, loop, procs, startup_timeout_s=startup_timeout_s, **extra)
@@ -677,27 +683,23 @@ async def _serve_session(session, scenario, out_dir, keys, loop, procs, config, 
     if abort:
         pool.abort = abort[0]
     stopped = False
-    try:
-        with ConfigServer(session, keys.config, config), live_sub, cmd_sub:
-            async with asyncio.TaskGroup() as tg:
-                pumps = [tg.create_task(pool.pump_live(live_sub)), tg.create_task(pool.pump_cmds(cmd_sub))]
+    with ConfigServer(session, keys.config, config), live_sub, cmd_sub:
+        pumps = [loop.create_task(pool.pump_live(live_sub)), loop.create_task(pool.pump_cmds(cmd_sub))]
+        try:
+            with declare_alive(session, keys.alive_world):
                 try:
-                    with declare_alive(session, keys.alive_world):
-                        try:
-                            await pool.wait_for_agents()
-                            start_pub.put(schema.encode(Start(run=keys.run, digest=digest_, t0=0.0)))
-                            summary = await asyncio.to_thread(run_loop, scenario, pool, out_dir,
-                                                              progress=progress, overwrite=overwrite)
-                            stop_pub.put(schema.encode(Stop(reason="done")))
-                            stopped = True
-                        finally:
-                            if not stopped:
-                                stop_pub.put(schema.encode(Stop(reason="aborted")))
+                    loop.run_until_complete(pool.wait_for_agents())
+                    start_pub.put(schema.encode(Start(run=keys.run, digest=digest_, t0=0.0)))
+                    summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite)
+                    stop_pub.put(schema.encode(Stop(reason="done")))
+                    stopped = True
                 finally:
-                    for t in pumps:
-                        t.cancel()
-    except BaseExceptionGroup as eg:  # the pumps only end by cancellation: re-raise the cause
-        raise eg.exceptions[0] from None
+                    if not stopped:
+                        stop_pub.put(schema.encode(Stop(reason="aborted")))
+        finally:
+            for t in pumps:
+                t.cancel()
+            loop.run_until_complete(asyncio.gather(*pumps, return_exceptions=True))
     summary.update(pool.stats())
     summary["agents_lost"] = sorted(set(summary.get("agents_lost", [])))
     write_summary(out_dir, summary)
@@ -712,9 +714,13 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     the engine's counters: ``rejected_messages``, ``unresponsive_ticks``, ``tick_rtt_ms``...)."""
     if threading.current_thread() is not threading.main_thread():
         raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
+    loop = asyncio.new_event_loop()
     try:
-        return asyncio.run(serve(scenario, out_dir, engine=engine, listen=listen, speed=speed, run_id=run_id,
-                                 spawn_agents=spawn_agents, startup_timeout_s=startup_timeout_s, progress=progress,
-                                 overwrite=overwrite))
+        return serve(scenario, out_dir, engine=engine, loop=loop, listen=listen, speed=speed, run_id=run_id,
+                     spawn_agents=spawn_agents, startup_timeout_s=startup_timeout_s, progress=progress,
+                     overwrite=overwrite)
     except RunAborted as exc:
         raise KeyboardInterrupt(str(exc)) from None
+    finally:
+        loop.run_until_complete(loop.shutdown_default_executor())
+        loop.close()

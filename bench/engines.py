@@ -1,0 +1,77 @@
+"""Benchmark: the lockstep Zenoh engine against the in-process engine (issue 5 item 5).
+
+    python bench/engines.py [--duration 150] [--scenario scenarios/paper_obstacles.toml]
+
+Runs the same scenario (default: the paper's Experiment 3, shortened to 150 s simulated;
+``--duration 1500`` for the full run) on ``inproc`` and on ``lockstep`` (this process is the
+world, N agent processes over Zenoh on loopback), checks that both give the same
+trajectory, and prints: wall time of the run loop (startup excluded, and the lockstep
+startup on its own), simulated seconds per wall second, the lockstep/inproc wall ratio,
+the tick round trip of the lockstep engine (observations out -> every command back, p50 /
+p99 / max) and the mean controller compute per agent step on both. Target: lockstep
+>= 50x real time for N = 5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from world.engine import run_inproc  # noqa: E402
+from world.scenario import load_scenario  # noqa: E402
+from world import zenoh_engine  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default=str(REPO / "scenarios" / "paper_obstacles.toml"))
+    p.add_argument("--duration", type=float, default=150.0, metavar="SECONDS", help="simulated (default 150)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
+    args = p.parse_args(argv)
+
+    sc = load_scenario(args.scenario, [*args.overrides, f"duration_s={args.duration!r}"])
+    with tempfile.TemporaryDirectory(prefix="bench-engines-") as tmp:
+        t0 = time.perf_counter()
+        ref = run_inproc(sc, Path(tmp) / "inproc", progress=False)
+        inproc_total = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ls = zenoh_engine.run(sc, Path(tmp) / "lockstep", engine="lockstep", progress=False)
+        lockstep_total = time.perf_counter() - t0
+    sim = ref["duration_s"]
+    rtt = ls["tick_rtt_ms"]
+    fig = {
+        "scenario": sc.name, "n_agents": sc.swarm.n, "duration_s": sim, "ticks": ref["ticks"],
+        "inproc_wall_s": ref["wall_s"], "inproc_x_realtime": sim / ref["wall_s"],
+        "lockstep_wall_s": ls["wall_s"], "lockstep_x_realtime": sim / ls["wall_s"],
+        "lockstep_startup_and_teardown_s": lockstep_total - ls["wall_s"],
+        "lockstep_over_inproc_wall": ls["wall_s"] / ref["wall_s"],
+        "tick_rtt_ms": rtt,
+        "controller_ms_inproc": ref["runtime_ms"], "controller_ms_lockstep": ls["runtime_ms"],
+        "same_trajectory": ls["trajectory_sha256"] == ref["trajectory_sha256"],
+        "unresponsive_ticks": ls["unresponsive_ticks"],
+    }
+    print(f"{sc.name}: N = {sc.swarm.n}, {sim:g} s simulated ({ref['ticks']} ticks)")
+    print(f"  inproc    wall {ref['wall_s']:7.2f} s   x{fig['inproc_x_realtime']:6.1f} real time   "
+          f"controller {ref['runtime_ms']:.3f} ms/step")
+    print(f"  lockstep  wall {ls['wall_s']:7.2f} s   x{fig['lockstep_x_realtime']:6.1f} real time   "
+          f"controller {ls['runtime_ms']:.3f} ms/step   (+{fig['lockstep_startup_and_teardown_s']:.1f} s "
+          f"startup/teardown of {sc.swarm.n} agent processes)")
+    print(f"  lockstep / inproc wall ratio: {fig['lockstep_over_inproc_wall']:.2f}")
+    print(f"  lockstep tick round trip: p50 {rtt['p50']:.2f} ms, p99 {rtt['p99']:.2f} ms, max {rtt['max']:.2f} ms")
+    print(f"  same trajectory_sha256: {fig['same_trajectory']}; target lockstep >= 50x real time: "
+          f"{'met' if fig['lockstep_x_realtime'] >= 50 else 'NOT met'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    return 0 if fig["same_trajectory"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
