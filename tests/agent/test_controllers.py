@@ -1,0 +1,409 @@
+"""The four control laws behind ``Controller.step(obs) -> Decision`` (issue 3 item 2).
+
+Interface and purity for every kind, the semantics of each nominal law (Eq. 38 against the
+coverage core's gradient, Lloyd's centroid, APF repulsion, Remark 2's perturbation), and
+closed loops on the exact zero-order-hold double integrator of ``world.dynamics`` at
+dt = 0.1 s. Only the behaviour named in the module docstring of ``agent.controllers`` and in
+DESIGN §4 is tested, not the internals.
+"""
+
+from __future__ import annotations
+
+import builtins
+import math
+import random
+import socket
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agent import coverage
+from agent.controllers import ControllerConfig, make_controller
+from agent.params import CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
+from bus.messages import Decision, Observation, Obstacle, Packet
+from world import dynamics
+
+DT = 0.1
+D_SAFE = 50.0
+DOM = (0.0, 0.0, 3000.0, 3000.0)
+DENS = coverage.GaussianMixture(np.array([[2200.0, 2000.0], [900.0, 1100.0]]), alpha=1e-5, floor=0.3)
+KINDS = CONTROLLER_KINDS
+U_MAX = VehicleParams().u_max_mps2
+V_MAX = VehicleParams().v_max_mps
+PAPER_UNIT = AgentParams().workload_unit_m2
+
+
+def config(kind="proposed", *, i=0, mode="full", c=0.0, E=1.0, r=600.0, density=DENS, domain=DOM,
+           **agent_kw) -> ControllerConfig:
+    return ControllerConfig(
+        agent_id=i, vehicle=VehicleParams(capability=E, r_sense_m=r),
+        agent=AgentParams(controller=kind, **agent_kw), safety=SafetyParams(dt_s=DT),
+        density=density, domain=domain, mode=mode, target_ratio=c,
+    )
+
+
+def packet(sender, p, v=(0.0, 0.0), *, E=1.0, r=600.0, workload=0.0, seq=0, t=0.0) -> Packet:
+    return Packet(sender=sender, seq=seq, t_sent=t, p=tuple(map(float, p)), v=tuple(map(float, v)),
+                  capability=E, r_sense_m=r, workload=workload, ratio=workload / E)
+
+
+def obs(k, p, v=(0.0, 0.0), *, agent=0, obstacles=(), inbox=()) -> Observation:
+    return Observation(k=k, t=k * DT, agent=agent, p=tuple(map(float, p)), v=tuple(map(float, v)),
+                       obstacles=tuple(obstacles), inbox=tuple(inbox))
+
+
+def ctl(cfg, seed=0):
+    return make_controller(cfg, np.random.default_rng(seed))
+
+
+def in_box(u, u_max=U_MAX):
+    return abs(u[0]) <= u_max + 1e-12 and abs(u[1]) <= u_max + 1e-12
+
+
+# three agents of the swarm, far enough apart that no collision row is active (> R_s)
+POS = np.array([[1500.0, 1500.0], [2300.0, 1900.0], [700.0, 1000.0]])
+CAP = np.array([1.0, 2.0, 1.5])
+
+
+def swarm_packets(unit, mode="full", r=600.0):
+    """Neighbour packets of agents 1, 2 with their true workloads (in ``unit``) from the partition."""
+    part = coverage.partition(POS, np.full(3, r), DENS, DOM, mode)
+    T = part.workloads / unit
+    return part, [packet(j, POS[j], E=CAP[j], r=r, workload=T[j]) for j in (1, 2)]
+
+
+# ----------------------------------------------------------------------------- interface
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_step_echoes_tick_and_agent_and_packet_matches_diagnostics(kind):
+    cfg = config(kind, i=0, E=CAP[0])
+    c = ctl(cfg)
+    part, inbox = swarm_packets(PAPER_UNIT)
+    v = (0.4, -0.3)
+    for k in range(5):
+        d = c.step(obs(k + 7, POS[0], v, inbox=inbox if k == 0 else ()))
+        assert isinstance(d, Decision)
+        assert (d.k, d.agent) == (k + 7, 0)
+        assert in_box(d.u)
+        pk, dg = d.packet, d.diagnostics
+        assert (pk.sender, pk.seq, pk.t_sent) == (0, k, (k + 7) * DT)
+        assert pk.p == tuple(POS[0]) and pk.v == v
+        assert (pk.capability, pk.r_sense_m) == (CAP[0], 600.0)
+        assert pk.workload == dg.workload and pk.ratio == dg.ratio
+        assert pk.ratio == pytest.approx(pk.workload / CAP[0], rel=1e-15)
+        # T in the documented workload unit: the partition's m^2 divided by the unit
+        assert dg.workload == pytest.approx(part.workloads[0] / PAPER_UNIT, rel=1e-9)
+        assert dg.area_m2 == pytest.approx(part.areas[0], rel=1e-9)
+        assert dg.n_neighbours == 2  # the table keeps the last packet per sender
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_commands_inside_box_and_speed_limit_on_random_observations(kind):
+    rng = np.random.default_rng(11)
+    obstacles = [Obstacle((1500.0, 2300.0), 300.0), Obstacle((900.0, 1500.0), 200.0)]
+    c = ctl(config(kind, mode="sensing", c=300.0))
+    for k in range(60):
+        p = rng.uniform(1200.0, 1800.0, 2)
+        ang = rng.uniform(0, 2 * math.pi)
+        v = rng.uniform(0, V_MAX) * np.array([math.cos(ang), math.sin(ang)])
+        nb = [packet(j, p + rng.uniform(-300, 300, 2), rng.uniform(-3, 3, 2), workload=rng.uniform(0, 500),
+                     seq=k, t=k * DT) for j in (1, 2, 3)]
+        d = c.step(obs(k, p, v, obstacles=obstacles, inbox=nb))
+        assert in_box(d.u), (k, d.u)
+        assert math.isfinite(d.u[0]) and math.isfinite(d.u[1])
+        assert np.hypot(*(v + DT * np.array(d.u))) <= V_MAX + 1e-6
+        assert d.diagnostics.qp_status in ("solved", "solved inaccurate")
+        assert d.diagnostics.fallbacks == 0
+
+
+def _sequence():
+    """An observation sequence with neighbours, obstacles, and rest states (Remark 2 triggers)."""
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(25):
+        p = 1500.0 + rng.uniform(-200, 200, 2)
+        v = (0.0, 0.0) if k % 3 == 0 else tuple(rng.uniform(-4, 4, 2))
+        inbox = [packet(j, p + rng.uniform(-400, 400, 2), rng.uniform(-2, 2, 2), workload=rng.uniform(50, 400),
+                        seq=k, t=k * DT) for j in (1, 2)]
+        out.append(obs(k, p, v, obstacles=[Obstacle((1500.0, 2000.0), 150.0)], inbox=inbox))
+    return out
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_same_seed_same_observations_same_decisions(kind):
+    a, b = ctl(config(kind), seed=3), ctl(config(kind), seed=3)
+    for k, o in enumerate(_sequence()):
+        da, db = a.step(o), b.step(o)
+        assert da == db, f"first differing step: {k}"
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_step_does_no_io_reads_no_clock_and_leaves_global_rngs_alone(kind, monkeypatch):
+    c = ctl(config(kind))
+    seq = _sequence()
+    c.step(seq[0])  # warm up (lazy imports) outside the trap
+    np_state, py_state = np.random.get_state(), random.getstate()
+
+    def trap(*args, **kwargs):
+        raise AssertionError("a control step used a clock, a file or a socket")
+
+    monkeypatch.setattr(builtins, "open", trap)
+    monkeypatch.setattr(socket, "socket", trap)
+    for name in ("time", "time_ns", "monotonic", "sleep"):
+        monkeypatch.setattr(time, name, trap)
+    for o in seq[1:]:
+        c.step(o)
+    monkeypatch.undo()
+    a, b = np.random.get_state(), np_state
+    assert a[0] == b[0] and (a[1] == b[1]).all() and a[2:] == b[2:]
+    assert random.getstate() == py_state
+
+
+def test_unknown_controller_kind_raises_naming_the_field():
+    cfg = config("proposed")
+    bad = replace(cfg, agent=replace(cfg.agent, controller="voronoi"))
+    with pytest.raises(ValueError) as exc:
+        make_controller(bad, np.random.default_rng(0))
+    assert str(exc.value) == "agent.controller: expected one of proposed, lloyd, apf, cbf_only, found 'voronoi'"
+
+
+@pytest.mark.parametrize("mode", ["full", "sensing"])
+@pytest.mark.parametrize("kind", KINDS)
+def test_neighbour_packet_at_own_position_does_not_crash(kind, mode):
+    c = ctl(config(kind, mode=mode, c=100.0))
+    p = (1500.0, 1500.0)
+    inbox = [packet(1, p, (1.0, 0.0), workload=200.0), packet(2, (1700.0, 1500.0), workload=100.0)]
+    for k, v in enumerate([(0.0, 0.0), (2.0, -1.0)]):
+        d = c.step(obs(k, p, v, inbox=inbox if k == 0 else ()))
+        assert in_box(d.u) and all(math.isfinite(x) for x in d.u)
+        assert d.diagnostics.n_neighbours == 2
+        assert math.isfinite(d.diagnostics.workload)
+
+
+# ----------------------------------------------------------------------------- semantics
+
+
+@pytest.mark.parametrize(
+    "mode, c, unit",
+    [("full", 0.0, PAPER_UNIT), ("full", 0.0, 4.0e4), ("sensing", 150.0, 1.0e4), ("sensing", 0.0, 2.0e4)],
+)
+def test_proposed_nominal_is_eq38_from_the_coverage_gradient(mode, c, unit):
+    """û = -k_p ∇J - k_d v (Eq. 38), ∇J = the coverage core's gradient (ratios in workload
+    units) divided by the unit; with no active collision row and the velocity row slack the
+    QP returns û clipped to the box. The paper's unit saturates (bang-bang transit), the
+    larger units give an unclipped check."""
+    part, inbox = swarm_packets(unit, mode)
+    ratios = part.workloads / unit / CAP
+    v = np.array([0.3, -0.2])  # > eps_v: no perturbation
+    cfg = config("proposed", i=0, mode=mode, c=c, E=CAP[0], workload_unit_m2=unit)
+    d = ctl(cfg).step(obs(0, POS[0], v, inbox=inbox))
+    grad = coverage.cost_gradient(0, POS, np.full(3, 600.0), ratios, DENS, DOM, mode, c) / unit
+    u_nom = -cfg.agent.kp * grad - cfg.agent.kd * v
+    assert np.linalg.norm(u_nom) > 0.1  # a non-trivial nominal
+    if unit != PAPER_UNIT:
+        assert np.abs(u_nom).max() < 0.9 * U_MAX  # the unclipped case really is unclipped
+    else:
+        assert np.abs(u_nom).max() > U_MAX  # the paper's unit saturates
+    assert d.diagnostics.n_active == 0 and not d.diagnostics.perturbed
+    assert d.diagnostics.grad_norm == pytest.approx(np.linalg.norm(grad), rel=1e-9)
+    np.testing.assert_allclose(d.u, np.clip(u_nom, -U_MAX, U_MAX), rtol=1e-9, atol=1e-12)
+
+
+def test_workload_unit_scales_the_gradient_by_one_over_unit_squared():
+    """R is in units (1/unit) and ∇J is divided by the unit once more: ∇J ∝ unit^-2."""
+    norms = []
+    for unit in (1.0e4, 2.0e4):
+        _, inbox = swarm_packets(unit)
+        cfg = config("proposed", E=CAP[0], workload_unit_m2=unit)
+        norms.append(ctl(cfg).step(obs(0, POS[0], (0.3, 0.0), inbox=inbox)).diagnostics.grad_norm)
+    assert norms[0] / norms[1] == pytest.approx(4.0, rel=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["full", "sensing"])
+def test_lloyd_nominal_points_to_the_phi_weighted_centroid(mode):
+    part, inbox = swarm_packets(PAPER_UNIT, mode)
+    centroid = part.centroids[0]
+    # the phi-weighted centroid, not the area centroid (the density is far from uniform)
+    assert np.linalg.norm(centroid - POS[0]) > 20.0
+    kp = 1.0e-3  # small gain: no box clipping, the direction is visible
+    d = ctl(config("lloyd", mode=mode, lloyd_kp=kp)).step(obs(0, POS[0], inbox=inbox))
+    np.testing.assert_allclose(d.u, kp * (centroid - POS[0]), rtol=1e-9, atol=1e-12)
+    cosang = np.dot(d.u, centroid - POS[0]) / (np.linalg.norm(d.u) * np.linalg.norm(centroid - POS[0]))
+    assert cosang == pytest.approx(1.0, abs=1e-12)
+    # the default gain with a velocity: PD, clipped to the box
+    v = np.array([0.5, 0.2])
+    cfg = config("lloyd", mode=mode)
+    d = ctl(cfg).step(obs(0, POS[0], v, inbox=inbox))
+    u_nom = cfg.agent.lloyd_kp * (centroid - POS[0]) - cfg.agent.kd * v
+    np.testing.assert_allclose(d.u, np.clip(u_nom, -U_MAX, U_MAX), rtol=1e-9, atol=1e-12)
+    # CBF-only has Lloyd's nominal: with no active row the commands agree
+    d_cbf = ctl(replace(cfg, agent=replace(cfg.agent, controller="cbf_only"))).step(obs(0, POS[0], v, inbox=inbox))
+    np.testing.assert_allclose(d_cbf.u, d.u, rtol=1e-9, atol=1e-12)
+
+
+def test_apf_repulsion_grows_as_an_obstacle_gets_closer():
+    """APF = the proposed nominal + repulsion (no CBF): the difference from the same step
+    without the obstacle points away from it and grows as the clearance shrinks."""
+    unit = 2.0e5  # tiny coverage gradient, so nothing is clipped
+    cfg = config("apf", E=CAP[0], workload_unit_m2=unit)
+    _, inbox = swarm_packets(unit)
+    p, v = POS[0], (0.3, 0.0)
+    base = np.array(ctl(cfg).step(obs(0, p, v, inbox=inbox)).u)
+    assert np.abs(base).max() < 0.5  # -k_d v plus a tiny gradient: nothing clipped
+    a = cfg.agent
+    mags = []
+    for rho in (a.apf_range_m + 10.0, 140.0, 120.0, 100.0, 80.0, 60.0, 52.0):
+        r_o = 200.0
+        centre = (p[0], p[1] - (r_o + D_SAFE + rho))  # obstacle straight below
+        d = ctl(cfg).step(obs(0, p, v, obstacles=[Obstacle(centre, r_o)], inbox=inbox))
+        assert d.diagnostics.qp_status == "solved" and d.diagnostics.n_active == 0  # no CBF rows
+        rep = np.array(d.u) - base
+        assert abs(rep[0]) < 1e-9  # straight away from the obstacle (+y)
+        mags.append(rep[1])
+    assert mags[0] == pytest.approx(0.0, abs=1e-12)  # beyond the influence distance
+    assert all(m2 > m1 for m1, m2 in zip(mags, mags[1:])), mags
+    assert mags[-1] > 0.5
+
+
+def _rest_case(**agent_kw):
+    """Proposed at rest with a non-zero coverage gradient (unclipped: large unit)."""
+    unit = 2.0e4
+    _, inbox = swarm_packets(unit)
+    return config("proposed", E=CAP[0], workload_unit_m2=unit, **agent_kw), inbox
+
+
+def test_deadlock_perturbation_triggers_only_at_low_speed_and_large_gradient():
+    cfg0, inbox = _rest_case()
+    probe = ctl(cfg0).step(obs(0, POS[0], (0.0, 0.0), inbox=inbox)).diagnostics.grad_norm
+    assert probe > 0.0
+    a = cfg0.agent
+    ref_cfg = replace(cfg0, agent=replace(a, perturb_mps2=0.0))
+    for speed, eps_g, expect in [
+        (0.0, 0.5 * probe, True),
+        (0.9 * a.eps_v_mps, 0.5 * probe, True),
+        (1.1 * a.eps_v_mps, 0.5 * probe, False),  # moving: no deadlock
+        (0.0, 2.0 * probe, False),  # gradient too small: at the optimum, not deadlocked
+    ]:
+        v = (speed, 0.0)
+        cfg = replace(cfg0, agent=replace(a, eps_g=eps_g))
+        d = ctl(cfg).step(obs(0, POS[0], v, inbox=inbox))
+        ref = ctl(replace(ref_cfg, agent=replace(ref_cfg.agent, eps_g=eps_g))).step(obs(0, POS[0], v, inbox=inbox))
+        assert d.diagnostics.perturbed is expect, (speed, eps_g)
+        kick = np.array(d.u) - np.array(ref.u)
+        if expect:
+            assert np.linalg.norm(kick) == pytest.approx(a.perturb_mps2, rel=1e-9)
+        else:
+            assert np.linalg.norm(kick) == 0.0
+
+
+def test_deadlock_perturbation_never_fires_without_a_gradient_or_for_other_kinds():
+    # a lone agent in "full" mode owns all of Q: the gradient is exactly zero
+    d = ctl(config("proposed", eps_g=0.0)).step(obs(0, (1500.0, 1500.0)))
+    assert d.diagnostics.grad_norm == 0.0 and not d.diagnostics.perturbed
+    cfg, inbox = _rest_case(eps_g=0.0)
+    for kind in ("lloyd", "apf", "cbf_only"):
+        k_cfg = replace(cfg, agent=replace(cfg.agent, controller=kind))
+        assert not ctl(k_cfg).step(obs(0, POS[0], inbox=inbox)).diagnostics.perturbed
+
+
+def test_deadlock_perturbation_is_seeded():
+    cfg, inbox = _rest_case(eps_g=0.0)
+
+    def kicks(seed, warmup):
+        c = ctl(cfg, seed)
+        for k in range(warmup):  # moving: no draw
+            assert not c.step(obs(k, POS[0], (1.0, 0.0), inbox=inbox)).diagnostics.perturbed
+        out = []
+        for k in range(warmup, warmup + 3):
+            d = c.step(obs(k, POS[0], inbox=inbox))
+            assert d.diagnostics.perturbed
+            out.append(d.u)
+        return out
+
+    assert kicks(7, 0) == kicks(7, 0)
+    assert kicks(7, 0) == kicks(7, 4)  # the generator is drawn only when the perturbation fires
+    assert kicks(7, 0) != kicks(8, 0)
+    assert len({u for u in kicks(7, 0)}) == 3  # fresh direction each step
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def closed_loop(cfgs, p0, v0=None, obstacles=(), ticks=1000, seed=0):
+    """Real controllers on the exact ZOH double integrator (world.dynamics), the paper's
+    perfect channel (every packet delivered at the next tick). Returns the trajectory
+    P (ticks+1, N, 2), V, and the commands U (ticks, N, 2)."""
+    n = len(cfgs)
+    ctls = [ctl(c, seed + i) for i, c in enumerate(cfgs)]
+    p = np.array(p0, dtype=float)
+    v = np.zeros((n, 2)) if v0 is None else np.array(v0, dtype=float)
+    inbox = [()] * n
+    P, V, U = [p], [v], []
+    for k in range(ticks):
+        ds = [ctls[i].step(obs(k, p[i], v[i], agent=i, obstacles=obstacles, inbox=inbox[i])) for i in range(n)]
+        u = np.array([d.u for d in ds])
+        assert all(d.diagnostics.fallbacks == 0 for d in ds)
+        inbox = [tuple(d.packet for j, d in enumerate(ds) if j != i) for i in range(n)]
+        U.append(u)
+        p, v = dynamics.step(p, v, dynamics.clip_box(u, U_MAX), DT)
+        P.append(p)
+        V.append(v)
+    return np.array(P), np.array(V), np.array(U)
+
+
+def assert_kinematics(V, U):
+    assert np.abs(U).max() <= U_MAX + 1e-12
+    assert np.linalg.norm(V, axis=-1).max() <= V_MAX + 1e-6
+
+
+# A density peak behind an obstacle: in "sensing" mode with a target ratio c above the
+# agent's ratio, the coverage objective pulls the agent toward the dense arcs, straight at
+# the obstacle (DESIGN §4); Lloyd's centroid pulls the same way.
+PEAK_BEHIND = coverage.GaussianMixture(np.array([[2000.0, 1520.0]]), alpha=1e-5, floor=0.05)
+OBSTACLE = Obstacle((1400.0, 1500.0), 200.0)
+
+
+def _clearance(P):
+    c = np.array(OBSTACLE.center)
+    return np.linalg.norm(P[:, 0] - c, axis=-1) - OBSTACLE.radius_m
+
+
+@pytest.mark.parametrize("kind", ["proposed", "cbf_only"])
+def test_closed_loop_objective_behind_an_obstacle_keeps_clear(kind):
+    P, V, U = closed_loop([config(kind, mode="sensing", c=2000.0, density=PEAK_BEHIND)], [[700.0, 1500.0]],
+                          obstacles=(OBSTACLE,), ticks=1500)
+    assert _clearance(P).min() >= D_SAFE
+    assert _clearance(P).min() < D_SAFE + 25.0  # it really was pushed against the obstacle
+    assert_kinematics(V, U)
+
+
+def test_closed_loop_lloyd_runs_into_the_obstacle():
+    P, V, U = closed_loop([config("lloyd", mode="sensing", c=2000.0, density=PEAK_BEHIND)], [[700.0, 1500.0]],
+                          obstacles=(OBSTACLE,), ticks=1500)
+    assert _clearance(P).min() < 0.0  # the baseline is honest: it enters the obstacle
+    assert_kinematics(V, U)
+
+
+# Two AUVs with the paper's V_c (c = 0) on sensing-limited cells: the objective shrinks the
+# uncovered-arc term by overlapping, so the AUVs crowd (DESIGN §4, "a correction") and are
+# pulled into each other. The proposed nominal without the CBF (APF with zero repulsion)
+# shows that; the proposed controller keeps d_safe.
+CROWD = coverage.GaussianMixture(np.array([[1500.0, 1500.0]]), alpha=1e-5, floor=0.3)
+
+
+def _crowd(kind, **agent_kw):
+    cfgs = [config(kind, i=i, mode="sensing", c=0.0, E=E, density=CROWD, **agent_kw) for i, E in enumerate((1.0, 2.0))]
+    P, V, U = closed_loop(cfgs, [[1100.0, 1502.0], [1900.0, 1498.0]], ticks=800)
+    return np.linalg.norm(P[:, 0] - P[:, 1], axis=-1), V, U
+
+
+def test_closed_loop_two_auvs_pulled_into_each_other_keep_d_safe():
+    d_nominal, _, _ = _crowd("apf", apf_gain=0.0)
+    assert d_nominal.min() < D_SAFE  # the objective alone brings them closer than d_safe
+    d, V, U = _crowd("proposed")
+    assert d.min() >= D_SAFE
+    assert d.min() < D_SAFE + 10.0
+    assert_kinematics(V, U)
