@@ -32,15 +32,20 @@ def test_lockstep_equals_inproc_and_itself(launch, tmp_path):
 
 
 @pytest.mark.timeout(90)
-def test_scheduled_kill_and_restart_stay_deterministic(launch, tmp_path):
-    """faults.process executed on the real processes (SIGKILL, then a new process with
-    --incarnation 1 that joins) gives the inproc trajectory."""
-    faults = 'faults.process=[{t_s=1.0, agent=2, action="kill"}, {t_s=3.0, agent=2, action="restart"}]'
-    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={DURATION}", faults]), tmp_path / "inproc",
+def test_scheduled_process_faults_stay_deterministic(launch, tmp_path):
+    """faults.process executed on the real processes (kill: SIGKILL; restart: a new process
+    with --incarnation 1 that joins; freeze/thaw: SIGSTOP/SIGCONT, long enough in wall time
+    for the frozen agent's link lease to expire and the client to reconnect) gives the
+    inproc trajectory."""
+    faults = ('faults.process=[{t_s=1.0, agent=2, action="kill"}, {t_s=3.0, agent=2, action="restart"}, '
+              '{t_s=4.0, agent=3, action="freeze"}, {t_s=24.0, agent=3, action="thaw"}]')
+    duration = "30"
+    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={duration}", faults]), tmp_path / "inproc",
                      progress=False)
-    lx = launch("faults", OBSTACLES, "--engine", "lockstep", "--duration", DURATION, "--set", faults)
+    lx = launch("faults", OBSTACLES, "--engine", "lockstep", "--duration", duration, "--set", faults)
     assert lx.wait(60) == 0, lx.stderr
     s = lx.summary()
     assert s["agents_lost"] == [2]
-    assert [e[1:] for e in s["process_events"]] == [[2, "kill"], [2, "restart"]]
+    assert [e[1:] for e in s["process_events"]] == [[2, "kill"], [2, "restart"], [3, "freeze"], [3, "thaw"]]
+    assert s["unresponsive_ticks"] == {}
     assert s["trajectory_sha256"] == ref["trajectory_sha256"]
