@@ -512,8 +512,21 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
                     if bar is not None:
                         bar.update(1)
         except BaseException:
-            for f in pending:
-                f.cancel()
+            # interrupted: stop the workers now rather than wait for their runs; the rows
+            # so far are in sweep.csv and a rerun resumes
             pool.shutdown(wait=False, cancel_futures=True)
+            _terminate_workers(pool)
             raise
     return failed
+
+
+def _terminate_workers(pool) -> None:
+    """Terminate a process pool's workers (``terminate_workers`` from Python 3.14,
+    the pool's process table before)."""
+    stop = getattr(pool, "terminate_workers", None)
+    if stop is not None:
+        stop()
+        return
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.terminate()

@@ -173,7 +173,7 @@ def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[
     elif len(xs) == 1:
         ax.set_xlim(xs[0] - 0.5, xs[0] + 0.5)
     else:
-        ax.set_xlim(min(xs) - 0.03 * span, max(xs) + 0.03 * span)
+        ax.set_xlim(min(xs) - 0.05 * span, max(xs) + 0.05 * span)
     if not any_data:
         ax.text(0.5, 0.5, "N/A in every run" if ok_rows(rows) else "no successful run", transform=ax.transAxes,
                 ha="center", va="center", color="0.4")
