@@ -91,35 +91,56 @@ class Controller:
         self._table = NeighbourTable()
         self._filter = SafetyFilter(config.vehicle, config.safety)
         self._seq = 0
+        self._prev_ratio: tuple[float, float] | None = None
         self._unit = float(config.agent.workload_unit_m2)
         self._excl = tuple((o.center, o.radius_m) for o in config.workload_obstacles)
 
     # -- helpers ----------------------------------------------------------------------
 
-    def _neighbours(self, t: float) -> list[tuple[Packet, np.ndarray, float]]:
-        """(packet, believed position (m), age (s)) for each known neighbour."""
+    def _neighbours(self, t: float) -> list[tuple[Packet, np.ndarray, float, float]]:
+        """(packet, believed position (m), believed ratio, staleness margin (m)) for each
+        known neighbour at observation time ``t``.
+
+        A packet of age tau = t - t_sent describes the neighbour tau ago; with the paper's
+        perfect channel tau is one control step (DESIGN §3). ``predict`` extrapolates it to
+        ``t`` (first-order hold): p_j + v_j h and R_j + (dR_j/dt) h with h = min(tau,
+        ``predict_horizon_s``); without it the last packet is used as is (the discrete
+        consensus term then mixes R_i(t) with R_j(t - tau) and limit-cycles, see README).
+        The robust agent dead-reckons the position over the whole age, drops neighbours
+        silent for longer than ``neighbour_timeout_s`` and returns a staleness margin.
+        """
         a = self.config.agent
         out = []
         for pkt in self._table.packets():
             age = max(0.0, t - pkt.t_sent)
-            if a.robust:
-                if age > a.neighbour_timeout_s:
-                    self._table.forget(pkt.sender)
-                    continue
-                p = np.array(pkt.p) + np.array(pkt.v) * age
-            else:
-                p = np.array(pkt.p)
-            out.append((pkt, p, age))
+            if a.robust and age > a.neighbour_timeout_s:
+                self._table.forget(pkt.sender)
+                continue
+            h_ratio = min(age, a.predict_horizon_s) if (a.predict or a.robust) else 0.0
+            h_pos = age if a.robust else h_ratio
+            p = np.array(pkt.p) + np.array(pkt.v) * h_pos
+            ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
+            out.append((pkt, p, ratio, self._staleness_margin(age)))
         return out
 
-    def _staleness_margin(self, pkt: Packet, age: float) -> float:
-        """Robust agent: bound on the error of the dead-reckoned neighbour position, 0.5
-        u_max tau^2 (CHANNEL_NOTES, "Staleness margin"), plus the neighbour's own one-step
-        bound; 0 for the paper's agent."""
-        if not self.config.agent.robust:
+    def _staleness_margin(self, age: float) -> float:
+        """Robust agent: distance by which the inter-AUV barrier is inflated for a neighbour
+        whose information is ``age`` s old (0 for the paper's agent).
+
+        The dead-reckoned position p_j + v_j tau is off by at most e_p = min(0.5 a tau^2,
+        2 v_max tau) and the velocity by e_v = min(a tau, 2 v_max), a = sqrt(2) u_max the
+        largest acceleration inside the box (CHANNEL_NOTES, "Staleness margin"). A velocity
+        error e_v is absorbed by the braking barrier (Eq. 39) with e_v^2 / (4 u_max) of extra
+        distance. Both agents reason about each other with equally old information, so the
+        pair's margin is twice one agent's bound.
+        """
+        if not self.config.agent.robust or age <= 0.0:
             return 0.0
-        u_max = self.config.vehicle.u_max_mps2
-        return 0.5 * math.sqrt(2.0) * u_max * age * age
+        veh = self.config.vehicle
+        acc = math.sqrt(2.0) * veh.u_max_mps2
+        e_p = min(0.5 * acc * age * age, 2.0 * veh.v_max_mps * age)
+        e_v = min(acc * age, 2.0 * veh.v_max_mps)
+        return 2.0 * (e_p + e_v * e_v / (4.0 * veh.u_max_mps2))
 
     # -- the step ---------------------------------------------------------------------
 
@@ -133,9 +154,9 @@ class Controller:
         v = np.array(obs.v, dtype=float)
         nbrs = self._neighbours(obs.t)
         if nbrs:
-            nbr_p = np.array([q for _, q, _ in nbrs])
-            nbr_r = np.array([pk.r_sense_m for pk, _, _ in nbrs])
-            nbr_ratio = np.array([pk.ratio for pk, _, _ in nbrs])
+            nbr_p = np.array([q for _, q, _, _ in nbrs])
+            nbr_r = np.array([pk.r_sense_m for pk, _, _, _ in nbrs])
+            nbr_ratio = np.array([r for _, _, r, _ in nbrs])
         else:
             nbr_p = np.zeros((0, 2))
             nbr_r = np.zeros(0)
@@ -168,19 +189,23 @@ class Controller:
         if self.kind == "apf":
             u_nom = u_nom + self._repulsion(p, nbrs, obs.obstacles)
         if self.kind in ("proposed", "cbf_only"):
-            neighbours = [(pk.sender, q, pk.v) for pk, q, _ in nbrs]
+            neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m in nbrs]
             res = self._filter.filter(u_nom, p, v, neighbours, obstacles)
         else:
             res = self._filter.filter(u_nom, p, v, (), ())
         u = res.u
 
+        rate = 0.0
+        if self._prev_ratio is not None and obs.t > self._prev_ratio[0]:
+            rate = (ratio - self._prev_ratio[1]) / (obs.t - self._prev_ratio[0])
         packet = Packet(
             sender=cfg.agent_id, seq=self._seq, t_sent=float(obs.t),
             p=(float(p[0]), float(p[1])), v=(float(v[0]), float(v[1])),
             capability=float(veh.capability), r_sense_m=float(veh.r_sense_m),
-            workload=float(workload), ratio=float(ratio),
+            workload=float(workload), ratio=float(ratio), ratio_rate=float(rate),
         )
         self._seq += 1
+        self._prev_ratio = (float(obs.t), float(ratio))
         diag = Diagnostics(
             workload=float(workload), ratio=float(ratio), area_m2=float(cell.area),
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
@@ -198,7 +223,7 @@ class Controller:
         a = self.config.agent
         d_safe = self.config.safety.d_safe_m
         out = np.zeros(2)
-        sources = [(q, 0.0) for _, q, _ in nbrs] + [(np.array(o.center), o.radius_m) for o in obstacles]
+        sources = [(q, 0.0) for _, q, _, _ in nbrs] + [(np.array(o.center), o.radius_m) for o in obstacles]
         for c, r in sources:
             d_vec = p - c
             d = float(math.hypot(d_vec[0], d_vec[1]))

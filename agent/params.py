@@ -56,6 +56,8 @@ class AgentParams:
     kp: float = _f(0.5, "proportional gain k_p (Eq. 38)", "", min=0.0)
     kd: float = _f(1.0, "derivative gain k_d (Eq. 38)", "1/s", min=0.0)
     workload_unit_m2: float = _f(929.79, "workload unit", "m^2", min=0.0, min_exclusive=True)
+    predict: bool = _f(True, "extrapolate neighbour packets to the observation time: p + v age, R + dR/dt age (horizon below)")
+    predict_horizon_s: float = _f(1.0, "paper agent: longest age extrapolated (older packets are held at this horizon)", "s", min=0.0)
     robust: bool = _f(False, "robust agent: staleness-aware neighbour model (issue 6)")
     neighbour_timeout_s: float = _f(30.0, "robust agent drops neighbours silent this long", "s", min=0.0, min_exclusive=True)
     eps_v_mps: float = _f(0.05, "deadlock test: speed below this (Remark 2)", "m/s", min=0.0)

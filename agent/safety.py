@@ -163,19 +163,28 @@ def inter_auv_barrier(dp, dv, *, u_max: float, d_safe: float) -> tuple[np.ndarra
 
 
 def inter_auv_rows(
-    p_i, v_i, p_j, v_j, *, u_max: float, d_safe: float, lambda1: float
+    p_i, v_i, p_j, v_j, *, u_max: float, d_safe, lambda1: float
 ) -> Rows:
     """Inter-AUV ZCBF rows (Eq. 39-43) with the symmetric responsibility split (Eq. 42).
 
     ``p_i``, ``v_i``: own position (m) and velocity (m/s), shape (2,); ``p_j``, ``v_j``:
     neighbours, shape (n, 2). Row: ``A_ij = Δpᵀ / ||Δp||``, ``b_ij = -(L_f h + λ1 h) / 2``
     (Eq. 43), b clipped to ``±u_max ||A||_1`` (module docstring). ``h`` is h_ij (m/s).
+    ``d_safe`` (m) is one number or one per neighbour (the robust agent inflates each by its
+    neighbour's staleness margin).
     """
     px, py = float(p_i[0]), float(p_i[1])
     vx, vy = float(v_i[0]), float(v_i[1])
     P = np.asarray(p_j, dtype=float).reshape(-1, 2).tolist()
     V = np.asarray(v_j, dtype=float).reshape(-1, 2).tolist()
-    out = [_inter_auv_one(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, d_safe, lambda1) for q, w in zip(P, V)]
+    if np.ndim(d_safe) == 0:
+        D = [float(d_safe)] * len(P)
+    else:
+        D = [float(x) for x in np.asarray(d_safe, dtype=float).reshape(-1)]
+        if len(D) != len(P):
+            raise SafetyError(f"d_safe: expected a number or {len(P)} values (one per neighbour) but found {len(D)}")
+    out = [_inter_auv_one(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, d, lambda1)
+           for q, w, d in zip(P, V, D)]
     return _rows(out)
 
 
@@ -444,7 +453,8 @@ class SafetyFilter:
         obstacles: Iterable[tuple[Hashable, object, float]] = (),
     ) -> SafetyResult:
         """Solve Eq. 50 for the nominal command ``u_nom`` (m/s^2) at own state ``p`` (m),
-        ``v`` (m/s), with ``neighbours`` = [(id, p_j, v_j), ...] and ``obstacles`` =
+        ``v`` (m/s), with ``neighbours`` = [(id, p_j, v_j), ...] (or (id, p_j, v_j, margin_m): d_safe inflated by margin_m
+        for that row) and ``obstacles`` =
         [(id, center (m), radius (m)), ...]. Raises ``SafetyError`` for invalid input only;
         solver failures give the braking fallback (module docstring)."""
         u_nom = _vec2(u_nom, "u_nom")
@@ -476,7 +486,8 @@ class SafetyFilter:
                 continue
             idx = np.flatnonzero(keep)
             if kind == "neighbour":
-                rows = inter_auv_rows(p, v, n_p[idx], n_v[idx], u_max=u_max, d_safe=self._d_safe, lambda1=sp_.lambda1)
+                rows = inter_auv_rows(p, v, n_p[idx], n_v[idx], u_max=u_max,
+                                      d_safe=self._d_safe + self._margins[idx], lambda1=sp_.lambda1)
             else:
                 rows = obstacle_rows(p, v, o_c[idx], o_r[idx], u_max=u_max, d_safe=self._d_safe, k1=sp_.k1, k2=sp_.k2)
             order = np.arange(len(idx))
@@ -502,15 +513,25 @@ class SafetyFilter:
         return self._solve(u_nom, v, kinds, A_c, b_c, h_c, vel, truncated)
 
     def _parse_neighbours(self, neighbours):
-        ids, ps, vs = [], [], []
+        ids, ps, vs, ms = [], [], [], []
         for k, item in enumerate(neighbours):
             try:
-                ident, pj, vj = item
+                if len(item) == 4:
+                    ident, pj, vj, mj = item
+                    mj = float(mj)
+                else:
+                    ident, pj, vj = item
+                    mj = 0.0
             except (TypeError, ValueError) as exc:
-                raise SafetyError(f"neighbours[{k}]: expected (id, p_j, v_j) but found {item!r}") from exc
+                raise SafetyError(f"neighbours[{k}]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m) "
+                                  f"but found {item!r}") from exc
+            if not (math.isfinite(mj) and mj >= 0.0):
+                raise SafetyError(f"neighbours[{k}].margin_m: expected a finite number >= 0 but found {mj!r}")
             ids.append(ident)
             ps.append(pj)
             vs.append(vj)
+            ms.append(mj)
+        self._margins = np.array(ms, dtype=float)
         if not ids:
             return ids, None, None
         if len(set(ids)) != len(ids):

@@ -33,6 +33,7 @@ class Packet:
     r_sense_m: float  # r_i, m (> 0)
     workload: float  # T_i, in the controller's workload unit
     ratio: float  # R_i = T_i / E_i
+    ratio_rate: float = 0.0  # dR_i/dt over the sender's last control step, 1/s (for prediction)
 
 
 @dataclass(frozen=True, slots=True)

@@ -240,6 +240,8 @@ _PACKET = (
     Field("r", "r_sense_m", "float", "m", "sensing radius r_i", lo=0.0, lo_open=True),
     Field("T", "workload", "float", "workload unit", "workload T_i (Eq. 15)", lo=0.0),
     Field("R", "ratio", "float", "workload unit", "ratio R_i = T_i / E_i (Eq. 16)", lo=0.0),
+    Field("dR", "ratio_rate", "float", "workload unit/s", "dR_i/dt over the sender's last control step "
+          "(receivers extrapolate R_i to the current time)", required=False),
 )
 
 _OBSTACLE = (

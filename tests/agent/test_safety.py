@@ -284,7 +284,7 @@ def test_solver_failure_falls_back_to_braking_and_counts(monkeypatch):
         ({"p": [0, 0, 0]}, "p: expected a finite array of shape (2,) but found shape (3,)"),
         ({"v": [np.inf, 0]}, "v: expected a finite array of shape (2,) but found [inf, 0.0]"),
         ({"neighbours": [(1, [0, np.nan], [0, 0])]}, "neighbours[0].p_j: expected a finite array of shape (2,) but found [0.0, nan]"),
-        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j) but found (1, [0, 1])"),
+        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m) but found (1, [0, 1])"),
         ({"neighbours": [(1, [0, 1], [0, 0]), (1, [0, 2], [0, 0])]}, "neighbours[1]: expected unique ids but found 1 twice"),
         ({"obstacles": [("o", [0, 0], -1.0)]}, "obstacles[0].radius: expected a finite number >= 0 but found -1.0"),
         ({"obstacles": [("o", [0, 0, 1], 1.0)]}, "obstacles[0].center: expected a finite array of shape (2,) but found shape (3,)"),
