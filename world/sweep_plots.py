@@ -175,7 +175,8 @@ def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[
     else:
         ax.set_xlim(min(xs) - 0.05 * span, max(xs) + 0.05 * span)
     if not any_data:
-        ax.text(0.5, 0.5, "N/A in every run" if ok_rows(rows) else "no successful run", transform=ax.transAxes,
+        na = "N/A in every run" + ("\n(no steady state reached)" if metric == "ctime_s" else "")
+        ax.text(0.5, 0.5, na if ok_rows(rows) else "no successful run", transform=ax.transAxes,
                 ha="center", va="center", color="0.4")
         ax.set_yticks([])
     elif metric.startswith("violations") or metric in ("delivery_ratio", "packets_sent", "corrupt_rejected"):
