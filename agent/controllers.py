@@ -161,8 +161,12 @@ class Controller:
             nbr_p = np.zeros((0, 2))
             nbr_r = np.zeros(0)
             nbr_ratio = np.zeros(0)
+        # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
+        # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
+        xmin, ymin, xmax, ymax = cfg.domain
+        p_q = np.array([min(max(p[0], xmin), xmax), min(max(p[1], ymin), ymax)])
         cell = coverage.local_cell(
-            p, veh.r_sense_m, nbr_p, nbr_r, cfg.density, cfg.domain, mode=cfg.mode,
+            p_q, veh.r_sense_m, nbr_p, nbr_r, cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         workload = cell.workload / self._unit

@@ -83,21 +83,31 @@ def test_step_echoes_tick_and_agent_and_packet_matches_diagnostics(kind):
     c = ctl(cfg)
     part, inbox = swarm_packets(PAPER_UNIT)
     v = (0.4, -0.3)
+    prev = None
     for k in range(5):
-        d = c.step(obs(k + 7, POS[0], v, inbox=inbox if k == 0 else ()))
+        p = POS[0] + k * DT * np.array(v)  # moving: the ratio changes
+        d = c.step(obs(k + 7, p, v, inbox=inbox if k == 0 else ()))
         assert isinstance(d, Decision)
         assert (d.k, d.agent) == (k + 7, 0)
         assert in_box(d.u)
         pk, dg = d.packet, d.diagnostics
         assert (pk.sender, pk.seq, pk.t_sent) == (0, k, (k + 7) * DT)
-        assert pk.p == tuple(POS[0]) and pk.v == v
+        assert pk.p == tuple(p) and pk.v == v
         assert (pk.capability, pk.r_sense_m) == (CAP[0], 600.0)
         assert pk.workload == dg.workload and pk.ratio == dg.ratio
         assert pk.ratio == pytest.approx(pk.workload / CAP[0], rel=1e-15)
         # T in the documented workload unit: the partition's m^2 divided by the unit
-        assert dg.workload == pytest.approx(part.workloads[0] / PAPER_UNIT, rel=1e-9)
-        assert dg.area_m2 == pytest.approx(part.areas[0], rel=1e-9)
+        cell = coverage.partition(np.vstack([p, POS[1:]]), np.full(3, 600.0), DENS, DOM, "full")
+        assert dg.workload == pytest.approx(cell.workloads[0] / PAPER_UNIT, rel=1e-9)
+        assert dg.area_m2 == pytest.approx(cell.areas[0], rel=1e-9)
         assert dg.n_neighbours == 2  # the table keeps the last packet per sender
+        # dR/dt over the sender's last control step (0 for its first packet)
+        if prev is None:
+            assert pk.ratio_rate == 0.0
+        else:
+            assert pk.ratio_rate == pytest.approx((pk.ratio - prev.ratio) / DT, rel=1e-9)
+            assert pk.ratio_rate != 0.0
+        prev = pk
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -181,6 +191,20 @@ def test_neighbour_packet_at_own_position_does_not_crash(kind, mode):
         assert in_box(d.u) and all(math.isfinite(x) for x in d.u)
         assert d.diagnostics.n_neighbours == 2
         assert math.isfinite(d.diagnostics.workload)
+
+
+@pytest.mark.parametrize("mode", ["full", "sensing"])
+@pytest.mark.parametrize("kind", KINDS)
+def test_auv_outside_the_domain_gets_a_command_not_an_exception(kind, mode):
+    """Nothing confines an AUV to Q (a CBF can push it across the edge): the step must not raise."""
+    c = ctl(config(kind, mode=mode, c=100.0))
+    for k, p in enumerate([(3000.5, 1500.0), (-20.0, -3.0), (3000.0, 3000.0)]):
+        d = c.step(obs(k, p, (1.0, 0.0), inbox=[packet(1, (2500.0, 1500.0), workload=100.0)] if k == 0 else ()))
+        assert in_box(d.u) and all(math.isfinite(x) for x in d.u)
+    if kind in ("lloyd", "cbf_only"):
+        # Lloyd's centroid is a point of Q: the nominal pulls the AUV back in
+        d = ctl(config(kind, mode=mode)).step(obs(0, (3050.0, 1500.0)))
+        assert d.u[0] < 0.0
 
 
 # ----------------------------------------------------------------------------- semantics
