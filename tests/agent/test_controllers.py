@@ -210,6 +210,29 @@ def test_auv_outside_the_domain_gets_a_command_not_an_exception(kind, mode):
 # ----------------------------------------------------------------------------- semantics
 
 
+@pytest.mark.parametrize("predict, age, held", [(True, 0.5, 0.5), (True, 3.0, 1.0), (False, 0.5, 0.0)])
+def test_neighbour_packets_are_extrapolated_to_the_observation_time(predict, age, held):
+    """``predict``: a packet of age tau stands for the neighbour at p_j + v_j h, R_j + dR_j/dt h,
+    h = min(tau, predict_horizon_s) (controllers docstring); without it, as sent."""
+    unit = 4.0e4
+    part, inbox = swarm_packets(unit)
+    vj = np.array([[30.0, -20.0], [-25.0, 10.0]])  # fast, so the shift is visible
+    rate = np.array([3.0, -2.0])
+    inbox = [replace(pk, v=tuple(vj[n]), ratio_rate=float(rate[n]), t_sent=1.0) for n, pk in enumerate(inbox)]
+    cfg = config("proposed", E=CAP[0], workload_unit_m2=unit, predict=predict)
+    assert cfg.agent.predict_horizon_s == 1.0
+    v = np.array([0.3, -0.2])
+    d = ctl(cfg).step(Observation(k=0, t=1.0 + age, agent=0, p=tuple(POS[0]), v=tuple(v), inbox=tuple(inbox)))
+    pos = POS.copy()
+    pos[1:] += vj * held
+    ratios = np.concatenate([[0.0], [pk.ratio for pk in inbox] + rate * held])
+    part = coverage.partition(pos, np.full(3, 600.0), DENS, DOM, "full")
+    ratios[0] = part.workloads[0] / unit / CAP[0]
+    assert d.diagnostics.workload == pytest.approx(part.workloads[0] / unit, rel=1e-9)
+    grad = coverage.cost_gradient(0, pos, np.full(3, 600.0), ratios, DENS, DOM, "full") / unit
+    np.testing.assert_allclose(d.u, np.clip(-cfg.agent.kp * grad - cfg.agent.kd * v, -U_MAX, U_MAX), rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize(
     "mode, c, unit",
     [("full", 0.0, PAPER_UNIT), ("full", 0.0, 4.0e4), ("sensing", 150.0, 1.0e4), ("sensing", 0.0, 2.0e4)],
