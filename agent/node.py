@@ -43,7 +43,7 @@ import numpy as np
 
 from bus import schema
 from bus.keys import RunKeys, check_agent_id, check_run_id
-from bus.messages import Bye, Config, Decision, Diagnostics, Hello, Observation, Stop
+from bus.messages import Bye, Config, Diagnostics, Hello, Observation, Stop
 from bus.session import (
     check_endpoint,
     client_config,
@@ -107,12 +107,18 @@ def _log(agent_id: int, text: str) -> None:
     print(f"agent {agent_id}: {text}", file=sys.stderr, flush=True)
 
 
-async def _open(opts: AgentOptions, stop: asyncio.Event):
+def _check_parent(parent_pid: int) -> None:
+    if os.getppid() != parent_pid:
+        raise AgentExit(EXIT_LOST, f"parent process {parent_pid} is gone")
+
+
+async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
     """Enter ``open_session`` in a worker thread, retrying every 0.1 s until the world's
     router accepts (it may still be starting) or the join timeout passes."""
     cfg_error: Exception | None = None
     deadline = time.monotonic() + opts.join_timeout_s
     while not stop.is_set():
+        _check_parent(parent)
         cm = open_session(client_config(connect=[opts.connect]))
         try:
             session = await asyncio.to_thread(cm.__enter__)
@@ -126,12 +132,13 @@ async def _open(opts: AgentOptions, stop: asyncio.Event):
     raise AgentExit(EXIT_OK, "signal")
 
 
-async def _fetch_config(session, opts: AgentOptions, keys: RunKeys, stop: asyncio.Event):
+async def _fetch_config(session, opts: AgentOptions, keys: RunKeys, stop: asyncio.Event, parent: int):
     """The world's ``config`` -> (Scenario, digest); retries until the join timeout."""
     from world.scenario import digest, parse_scenario
 
     deadline = time.monotonic() + opts.join_timeout_s
     while not stop.is_set():
+        _check_parent(parent)
         data = await query_bytes(session, keys.config, timeout_s=0.5)
         if data is not None:
             try:
@@ -274,8 +281,7 @@ async def _watch_world(session, keys: RunKeys, timeout_s: float) -> None:
 async def _watch_parent(parent_pid: int) -> None:
     while True:
         await asyncio.sleep(PARENT_POLL_S)
-        if os.getppid() != parent_pid:
-            raise AgentExit(EXIT_LOST, f"parent process {parent_pid} is gone")
+        _check_parent(parent_pid)
 
 
 async def _watch_stop(stop_sub) -> None:
@@ -314,9 +320,8 @@ async def run_agent(opts: AgentOptions) -> int:
     parent = opts.parent_pid if opts.parent_pid is not None else os.getppid()
     keys = RunKeys(opts.run)
     try:
-        if os.getppid() != parent:
-            raise AgentExit(EXIT_LOST, f"parent process {parent} is gone")
-        cm, session = await _open(opts, stop)
+        _check_parent(parent)
+        cm, session = await _open(opts, stop, parent)
         try:
             return await _serve(opts, session, keys, stop, parent)
         finally:
@@ -331,7 +336,7 @@ async def run_agent(opts: AgentOptions) -> int:
 
 
 async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event, parent: int) -> int:
-    scenario, _ = await _fetch_config(session, opts, keys, stop)
+    scenario, _ = await _fetch_config(session, opts, keys, stop, parent)
     controller = build_controller(scenario, opts.agent_id, opts.incarnation or 0)
     node = _Node(opts, session, scenario, controller, keys)
     # subscribers first, then the token

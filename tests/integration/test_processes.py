@@ -35,11 +35,16 @@ def test_realtime_speed_10_has_no_violations(launch):
     lx = launch("rt", OBSTACLES, "--engine", "realtime", "--speed", "10", "--duration", "10")
     assert lx.wait(45) == 0, lx.stderr
     s = lx.summary()
+    facts = {k: s[k] for k in ("realtime_factor", "commands_received", "command_lag_ticks_mean",
+                               "command_lag_ticks_max", "late_ticks", "max_world_lag_ms", "held_ticks")}
     assert s["engine"] == "realtime" and s["speed"] == 10.0 and s["ticks"] == 100
-    assert s["violations"] == 0
-    assert 5.0 < s["realtime_factor"] < 11.0
-    assert s["commands_received"] > 0.5 * N * s["ticks"]  # agents on their own timers, latest obs only
-    assert s["command_lag_ticks_max"] <= 10 and s["rejected_messages"] == 0
+    assert s["violations"] == 0, facts
+    assert 5.0 < s["realtime_factor"] < 11.0, facts
+    # agents on their own timers, latest observation only: most ticks get a fresh command,
+    # typically from the previous tick (the bounds leave room for a loaded 2-core machine)
+    assert s["commands_received"] > 0.5 * N * s["ticks"], facts
+    assert s["command_lag_ticks_mean"] < 3.0, facts
+    assert s["rejected_messages"] == 0 and s["unresponsive_ticks"] == {}, facts
 
 
 @pytest.mark.timeout(60)
@@ -58,9 +63,14 @@ def test_agent_killed_mid_run_is_lost_and_run_completes(launch):
 
 
 @pytest.mark.timeout(60)
-def test_launcher_sigkill_leaves_no_orphans(launch):
-    lx = launch("orphans", OBSTACLES, "--engine", "lockstep", "--duration", "1500")
-    pids = _started(lx)
+@pytest.mark.parametrize("when", ["running", "starting"])
+def test_launcher_sigkill_leaves_no_orphans(launch, when):
+    lx = launch(f"orphans-{when}", OBSTACLES, "--engine", "lockstep", "--duration", "1500")
+    if when == "running":
+        pids = _started(lx)
+    else:  # agents still importing, connecting or fetching the config
+        pids = wait_for(lambda: p if len(p := agent_pids(lx.run_id)) == N else None, 20.0, "5 agent processes")
+        assert not (lx.out / "recording.sqlite").exists()
     os.kill(lx.proc.pid, signal.SIGKILL)  # the launcher (= world) only, not its group
     t0 = time.monotonic()
     wait_for(lambda: not any(pid_running(p) for p in pids.values()), 2.0, f"agents {pids} to exit")
