@@ -15,7 +15,8 @@ observation is fed, in the same run and interleaved, to
 The QP is timed from the same calls: ``qp`` is ``SafetyResult.solve_time_s`` (update + solve;
 0 work when the nominal command is feasible), ``qp constrained`` the calls where OSQP ran, and
 on exactly those rows ``fresh OSQP`` (setup + solve) and ``scipy SLSQP``
-(``bench.safety``'s generic paths). ``--profile`` adds a cProfile of the timed steps and a
+(``bench.safety``'s generic paths); it also counts the OSQP calls whose solution is just the
+box projection of the nominal (a cheap pre-check could skip those). ``--profile`` adds a cProfile of the timed steps and a
 breakdown into coverage (``local_cell`` + ``gradient``), safety (``SafetyFilter.filter``) and
 controller glue (the rest of ``step``).
 
@@ -176,7 +177,16 @@ def run(cfg: BenchConfig) -> dict:
         slsqp(u_nom, G, lo, hi, f.safety.slack_penalty)
         t_slsqp.append(time.perf_counter() - t0)
 
+    # OSQP calls whose answer is the box projection of the nominal (no other row binds): a
+    # cheap pre-check could skip them
+    def box_projection_feasible(f, u_nom, r):
+        u = np.clip(u_nom, -f.vehicle.u_max_mps2, f.vehicle.u_max_mps2)
+        ok_rows = len(r.rows.b) == 0 or bool((r.rows.A @ u >= r.rows.b - 1e-9).all())
+        return ok_rows and bool((r.velocity.A @ u >= r.velocity.b - 1e-9).all())
+
+    n_box = sum(box_projection_feasible(f, u, r) for f, u, r in constrained)
     out = {
+        "box_projection_feasible": n_box,
         "controller": cfg.controller,
         "agent_steps": len(acc["step"]),
         "warmup_speeds_mps": speeds.round(2).tolist(),
@@ -281,7 +291,7 @@ def _profile(s, cfg: BenchConfig):
     replay(ctls3)
     prof.disable()
     buf = io.StringIO()
-    pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(18)
+    pstats.Stats(prof, stream=buf).strip_dirs().sort_stats("tottime").print_stats(18)
     return breakdown, buf.getvalue()
 
 
@@ -291,7 +301,8 @@ def report(r: dict) -> str:
     lines.append(f"controller {r['controller']}: {r['agent_steps']} agent-steps at the paper's start "
                  f"(speeds after warm-up {r['warmup_speeds_mps']} m/s; mean {r['mean_neighbours']:.1f} neighbours, "
                  f"{r['mean_active_rows']:.2f} active collision rows; OSQP iterations median {r['osqp_iterations_median']:.0f}; "
-                 f"KKT refinements {r['refinements']}; fallbacks {r['fallbacks']})")
+                 f"KKT refinements {r['refinements']}; fallbacks {r['fallbacks']}; OSQP calls whose solution is "
+                 f"the box projection of the nominal: {r['box_projection_feasible']} of {r['qp_constrained'][2]})")
     lines.append("")
     lines.append("| path | median (us) | p90 (us) | n | ratio to ours (median) |")
     lines.append("|---|---:|---:|---:|---:|")
