@@ -262,6 +262,7 @@ def _profile(s, cfg: BenchConfig):
             cur["safety"] += time.perf_counter() - t0
 
     steps = []
+    gc.disable()
     coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter = cell, grad, filt
     try:
         ctls2 = _make(s, cfg.controller, generic=False)
@@ -277,6 +278,7 @@ def _profile(s, cfg: BenchConfig):
                 parts["safety"].append(cur["safety"])
     finally:
         coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter = orig_cell, orig_grad, orig_filter
+        gc.enable()
     st = np.asarray(steps)
     cov, saf = np.asarray(parts["coverage"]), np.asarray(parts["safety"])
     glue = st - cov - saf
@@ -287,9 +289,11 @@ def _profile(s, cfg: BenchConfig):
 
     prof = cProfile.Profile()
     ctls3 = _make(s, cfg.controller, generic=False)
+    gc.disable()
     prof.enable()
     replay(ctls3)
     prof.disable()
+    gc.enable()
     buf = io.StringIO()
     pstats.Stats(prof, stream=buf).strip_dirs().sort_stats("tottime").print_stats(18)
     return breakdown, buf.getvalue()
