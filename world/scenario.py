@@ -151,6 +151,7 @@ class Swarm:
     u_max_mps2: float | tuple[float, ...] = _per_agent("u_max_mps2", 1.5)
     start_center_m: tuple[float, float] | None = _f(None, "centre of the start square (default: domain centre)", "m")
     start_half_width_m: float = _f(300.0, "half width of the start square", "m", min=0.0)
+    start_min_separation_m: float | None = _f(None, "least distance between drawn start positions (default: safety.d_safe_m)", "m", min=0.0)
     positions_m: tuple[tuple[float, float], ...] | None = _f(None, "explicit start positions, one per agent", "m")
 
 
@@ -460,6 +461,9 @@ def _check_cross(s: Scenario) -> None:
             raise err(f"obstacles[{i}].center_m", dom, list(o.center_m))
     if s.dt_s > s.duration_s:
         raise err("dt_s", f"a step no longer than duration_s = {_num(s.duration_s)}", s.dt_s)
+    if s.safety.dt_s != 0.0 and abs(s.safety.dt_s - s.dt_s) > 1e-12:
+        raise err("safety.dt_s", f"0 (continuous-time velocity row) or the control step dt_s = {_num(s.dt_s)}",
+                  s.safety.dt_s)
     w = s.swarm
     n = w.n
     if len(w.capability) != n:
@@ -748,7 +752,8 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
     Explicit ``swarm.positions_m`` are used as given. Otherwise agent i (in index
     order) is drawn uniformly from the start square with the generator of the
     ``start`` seed stream (x then y), and redrawn until it is more than
-    ``safety.d_safe_m`` from every agent placed before it and its distance to every
+    ``swarm.start_min_separation_m`` (default ``safety.d_safe_m``) from every agent placed
+    before it and its distance to every
     obstacle surface (||p - p_o|| - r_o) exceeds ``safety.d_safe_m``.
     """
     n = s.swarm.n
@@ -760,6 +765,7 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
                    else (0.5 * (x0 + x1), 0.5 * (y0 + y1)), dtype=np.float64)
     h = s.swarm.start_half_width_m
     d = s.safety.d_safe_m
+    sep = d if s.swarm.start_min_separation_m is None else max(d, s.swarm.start_min_separation_m)
     oc = np.asarray([o.center_m for o in s.obstacles], dtype=np.float64).reshape(-1, 2)
     orad = np.asarray([o.radius_m for o in s.obstacles], dtype=np.float64)
     rng = np.random.default_rng(seed_streams(s).start)
@@ -767,7 +773,7 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
     for i in range(n):
         for _ in range(MAX_START_DRAWS):
             q = c + rng.uniform(-h, h, size=2)
-            ok_agents = i == 0 or bool(np.all(np.hypot(*(p[:i] - q).T) > d))
+            ok_agents = i == 0 or bool(np.all(np.hypot(*(p[:i] - q).T) > sep))
             ok_obst = orad.size == 0 or bool(np.all(np.hypot(*(oc - q).T) - orad > d))
             if ok_agents and ok_obst:
                 p[i] = q
@@ -775,7 +781,7 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
         else:
             raise ScenarioError(
                 f"swarm.start_half_width_m: expected a start square with room for {n} agents "
-                f"{_num(d)} m apart and clear of the obstacles, found none after {MAX_START_DRAWS} draws "
+                f"{_num(sep)} m apart and clear of the obstacles, found none after {MAX_START_DRAWS} draws "
                 f"for agent {i}", key="swarm.start_half_width_m")
     return p, v
 
