@@ -120,10 +120,10 @@ class Controller:
             h_pos = age if a.robust else h_ratio
             p = np.array(pkt.p) + np.array(pkt.v) * h_pos
             ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
-            out.append((pkt, p, ratio, self._staleness_margin(age)))
+            out.append((pkt, p, ratio, self.staleness_margin(age)))
         return out
 
-    def _staleness_margin(self, age: float) -> float:
+    def staleness_margin(self, age: float) -> float:
         """Robust agent: distance by which the inter-AUV barrier is inflated for a neighbour
         whose information is ``age`` s old (0 for the paper's agent).
 

@@ -1,0 +1,68 @@
+"""The robust agent (issue 6 item 3) against the paper's agent under stale information."""
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.controllers import make_controller
+from bus.messages import Observation, Packet
+from world.engine import run_inproc
+from world.scenario import load_scenario
+from world.sim import controller_config
+
+
+def _controller(robust: bool, **agent):
+    s = load_scenario("scenarios/paper_obstacles.toml",
+                      [f"agent.robust={str(robust).lower()}"] + [f"agent.{k}={v}" for k, v in agent.items()])
+    return make_controller(controller_config(s, 0), np.random.default_rng(0)), s
+
+
+def _packet(sender, t_sent, p, v=(0.0, 0.0)):
+    return Packet(sender=sender, seq=0, t_sent=t_sent, p=p, v=v, capability=1.5, r_sense_m=600.0,
+                  workload=500.0, ratio=333.0)
+
+
+def test_staleness_margin_formula():
+    ctl, s = _controller(True)
+    u, vmax = s.swarm.u_max_mps2, s.swarm.v_max_mps
+    a = math.sqrt(2.0) * u
+    for tau in (0.1, 1.0, 5.0, 60.0):
+        e_p = min(0.5 * a * tau * tau, 2 * vmax * tau)
+        e_v = min(a * tau, 2 * vmax)
+        assert ctl.staleness_margin(tau) == pytest.approx(2 * (e_p + e_v ** 2 / (4 * u)), rel=1e-12)
+    margins = [ctl.staleness_margin(t) for t in np.linspace(0, 30, 61)]
+    assert margins[0] == 0.0 and all(b >= a_ for a_, b in zip(margins, margins[1:]))
+    paper, _ = _controller(False)
+    assert paper.staleness_margin(5.0) == 0.0
+
+
+def test_robust_agent_drops_silent_neighbours_and_dead_reckons():
+    ctl, s = _controller(True, neighbour_timeout_s=10.0)
+    pkt = _packet(1, 0.0, (2600.0, 2500.0), (1.0, 0.0))
+    obs = Observation(k=0, t=0.5, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0), inbox=(pkt,))
+    d = ctl.step(obs)
+    assert d.diagnostics.n_neighbours == 1
+    believed = ctl._neighbours(4.0)  # the packet is 4 s old: dead-reckoned over the whole age
+    assert believed[0][1] == pytest.approx([2604.0, 2500.0])
+    d = ctl.step(Observation(k=1, t=10.5, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
+    assert d.diagnostics.n_neighbours == 0  # silent for 10.5 s > 10 s timeout
+    paper, _ = _controller(False)
+    paper.step(obs)
+    assert paper._neighbours(4.0)[0][1] == pytest.approx([2601.0, 2500.0])  # horizon 1 s
+    d = paper.step(Observation(k=1, t=60.0, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
+    assert d.diagnostics.n_neighbours == 1  # the paper's agent trusts the last packet forever
+
+
+def test_robust_agent_keeps_separation_under_latency_where_the_paper_agent_does_not(tmp_path):
+    """Experiment 3 start, 5 s of acoustic latency, 120 s: the paper's agent collides, the
+    robust agent keeps every true distance above 50 m."""
+    out = {}
+    for robust in (False, True):
+        s = load_scenario("scenarios/paper_obstacles.toml", [
+            "duration_s=120.0", "faults.channel.latency_s=5.0", f"agent.robust={str(robust).lower()}",
+            "run.record_packets=false"])
+        out[robust] = run_inproc(s, tmp_path / str(robust), progress=False)
+    assert out[False]["violations"] > 0
+    assert out[True]["violations"] == 0
+    assert out[True]["mad_m"] >= 50.0
