@@ -813,15 +813,12 @@ def density_mass_m2(s: Scenario) -> float:
     all of Q in closed form (erf; the paper's phi gives 8,442,476.53 m^2), minus the
     obstacle disks when ``partition.obstacles_in_workload`` is false (then the disks
     must lie inside Q and not overlap each other)."""
-    from math import erf, pi, sqrt
+    from agent.coverage import GaussianMixture
 
     d = s.density
     x0, y0, x1, y1 = s.domain.bounds_m
-    a = sqrt(d.alpha)
-    total = d.floor * (x1 - x0) * (y1 - y0)
-    for (cx, cy), w in zip(d.centers_m, d.weights):
-        total += w * (pi / (4.0 * d.alpha)) * (erf(a * (x1 - cx)) - erf(a * (x0 - cx))) \
-            * (erf(a * (y1 - cy)) - erf(a * (y0 - cy)))
+    total = GaussianMixture(np.asarray(d.centers_m, dtype=float), alpha=d.alpha, floor=d.floor,
+                            weights=np.asarray(d.weights, dtype=float)).total_mass((x0, y0, x1, y1))
     if not s.partition.obstacles_in_workload:
         for i, o in enumerate(s.obstacles):
             (cx, cy), r = o.center_m, o.radius_m

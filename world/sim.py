@@ -32,9 +32,9 @@ from bus.messages import Decision, Observation, Obstacle, Packet
 from faults.channel import AcousticChannel, ChannelEvent
 from faults.process import ProcessSchedule
 from world import dynamics
-from world.scenario import Scenario, initial_state, seed_streams, vehicle_params
+from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "controller_config", "density_of", "target_ratio_units"]
+__all__ = ["World", "TickResult", "controller_config", "density_of"]
 
 
 def density_of(s: Scenario) -> coverage.GaussianMixture:
@@ -49,16 +49,6 @@ def _obstacles(s: Scenario) -> tuple[Obstacle, ...]:
                  for o in s.obstacles)
 
 
-def target_ratio_units(s: Scenario) -> float:
-    """c in workload units: ``partition.target_ratio``, or for "auto" integral(phi over Q) /
-    (sum E * unit) (DESIGN §4: agents below the target are pulled toward dense arcs)."""
-    c = s.partition.target_ratio
-    if c != "auto":
-        return float(c)
-    mass = density_of(s).total_mass(tuple(s.domain.bounds_m))
-    return float(mass / (sum(s.swarm.capability) * s.agent.workload_unit_m2))
-
-
 def controller_config(s: Scenario, i: int) -> ControllerConfig:
     """Agent ``i``'s a-priori knowledge: its vehicle, the swarm parameters, the stored map."""
     return ControllerConfig(
@@ -69,7 +59,7 @@ def controller_config(s: Scenario, i: int) -> ControllerConfig:
         density=density_of(s),
         domain=tuple(float(x) for x in s.domain.bounds_m),
         mode=s.partition.mode,
-        target_ratio=target_ratio_units(s),
+        target_ratio=target_ratio(s),
         workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
     )
 
