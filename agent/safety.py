@@ -74,6 +74,9 @@ _DIR_EPS_M = 1.0e-9  # below this distance the unit direction is undefined (m)
 _VEL_CAP_FRACTION = 0.999  # hard velocity row demands at most this share of full braking
 _ACCEPT = ("solved", "solved inaccurate")
 _CHECK_TOL = 1.0e-6  # acceptance check of a returned solution (m/s^2 and m^2/s^3)
+_ACTIVE_TOL = 1.0e-7  # a row is binding at an accepted solution if its residual is this small (relative)
+#: keys of the rows after the collision rows in ``_all_rows`` (velocity, box, slack)
+_FIXED_ROW_KEYS = [("velocity", 0), ("box", "x_lo"), ("box", "x_hi"), ("box", "y_lo"), ("box", "y_hi"), ("slack", 0)]
 _SIGMA = True  # OSQP's third variable is σ = sqrt(p) δ (better conditioned than δ itself)
 _REFINE_TOL = (1.0e-3, 1.0e-1, math.inf)  # KKT refinement: candidate rows have residual below these (relative)
 _REFINE_MAX_CAND = 12
@@ -376,6 +379,8 @@ class SafetyFilter:
         self.truncations = 0
         self.solves = 0
         self.refinements = 0
+        self.reuses = 0  # steps answered by the previous step's active set (no OSQP call)
+        self._last_active: frozenset | None = None
 
         # Constraint matrix in CSC with an explicit, fixed pattern (zeros kept).
         # column 0: collision rows 0..m-1, velocity row m, box-x row m+1
@@ -576,6 +581,22 @@ class SafetyFilter:
             # code print to stdout).
             return self._result(u_nom.copy(), 0.0, kinds, h_c, A_c, b_c, vel, "solved",
                                 "nominal feasible", time.perf_counter() - t0, 0, True, False, truncated)
+        # Active-set reuse: between control steps the set of binding rows rarely changes.
+        # Solve the KKT system of Eq. 50 with last step's binding rows (what OSQP's polish
+        # does after its iterations) and accept it only if it satisfies every KKT condition
+        # exactly; the optimum of this strictly convex QP is unique, so it is the solution.
+        G, g = self._all_rows(A_c, b_c, vel)
+        keys = list(kinds) + _FIXED_ROW_KEYS
+        if self._last_active is not None:
+            S = [i for i, key in enumerate(keys) if key in self._last_active]
+            if len(S) == len(self._last_active):
+                xs = self._kkt_solve(u_nom, G, g, S)
+                if xs is not None:
+                    self.reuses += 1
+                    u = np.clip(xs[:2], -self._u_max, self._u_max)
+                    return self._result(u, max(float(xs[2]), 0.0), kinds, h_c, A_c, b_c, vel, "solved",
+                                        "active set reused", time.perf_counter() - t0, 0, True, False,
+                                        truncated)
         m = self._m
         n = len(kinds)
         Ax = self._Ax
@@ -630,6 +651,13 @@ class SafetyFilter:
         if refined:
             status = f"{status} + kkt refinement"
         if reason is None:
+            resid = G @ x - g
+            on = np.flatnonzero(resid <= _ACTIVE_TOL * np.maximum(1.0, np.abs(g)))
+            if len(on) > 3:  # degenerate vertex: keep the rows with positive multipliers
+                grad = self._H @ x + np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
+                lam = np.linalg.lstsq(G[on].T, grad, rcond=None)[0]
+                on = on[lam > 1e-9 * max(1.0, float(np.abs(lam).max()))]
+            self._last_active = frozenset(keys[i] for i in on) if len(on) <= 3 else None
             u = np.clip(x[:2], -self._u_max, self._u_max)
             slack = max(float(x[2]), 0.0)
             return self._result(u, slack, kinds, h_c, A_c, b_c, vel, "solved" if (polished or refined) else status,
@@ -694,6 +722,34 @@ class SafetyFilter:
             xs = self._kkt_subsets(u_nom, G, g, scale, cand)
             if xs is not None:
                 return xs
+        return None
+
+    def _kkt_solve(self, u_nom, G, g, S):
+        """The KKT point of Eq. 50 with exactly the rows ``S`` binding, if it satisfies every
+        KKT condition (multipliers >= 0, all rows feasible); else None."""
+        k = len(S)
+        f0, f1 = -2.0 * u_nom[0], -2.0 * u_nom[1]
+        if k == 0:
+            xs = np.array([-f0 / self._H[0, 0], -f1 / self._H[1, 1], 0.0])
+            lam = np.zeros(0)
+        else:
+            GS = G[S]
+            K = np.zeros((3 + k, 3 + k))
+            K[:3, :3] = self._H
+            K[:3, 3:] = -GS.T
+            K[3:, :3] = GS
+            try:
+                sol = np.linalg.solve(K, np.concatenate([(-f0, -f1, 0.0), g[S]]))
+            except np.linalg.LinAlgError:
+                return None
+            if not np.all(np.isfinite(sol)):
+                return None
+            xs, lam = sol[:3], sol[3:]
+        scale = np.maximum(1.0, np.abs(g))
+        if np.all(lam >= -1e-10 * max(1.0, float(np.abs(lam).max(initial=0.0)))) and np.all(
+            G @ xs - g >= -1e-10 * scale
+        ):
+            return xs
         return None
 
     def _kkt_subsets(self, u_nom, G, g, scale, cand):
