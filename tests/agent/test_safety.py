@@ -373,3 +373,28 @@ def test_closed_loop_corner_between_obstacle_and_neighbour():
     # the goal (0, 345) lies in a gap too narrow for both margins; the neighbour holds (0, 390)
     w = closed_loop([[-800, 345], [0, 390]], [[V_MAX, 0], [0, 0]], [[0, 345], [0, 390]], [((0.0, 0.0), 300.0)], 1500)
     assert_safe(w)
+
+
+def test_active_set_reuse_matches_a_fresh_solve_on_a_slowly_varying_sequence():
+    """Consecutive control steps reuse the previous active set (no OSQP call) only when its
+    KKT point is exact: every reused answer equals a fresh filter's answer."""
+    from agent.params import SafetyParams, VehicleParams
+
+    veh, saf = VehicleParams(), SafetyParams()
+    warm = SafetyFilter(veh, saf)
+    rng = np.random.default_rng(3)
+    p = np.array([2400.0, 2500.0])
+    v = np.array([4.9, 0.3])
+    nbr = np.array([2520.0, 2530.0])
+    obs_c = np.array([2500.0, 2900.0])
+    for k in range(200):
+        theta = 0.01 * k
+        u_nom = 3.0 * np.array([np.cos(theta), np.sin(theta)]) + 0.01 * rng.standard_normal(2)
+        args = (u_nom, p, v, [(1, nbr, (0.0, 0.0))], [(0, obs_c, 300.0)])
+        got = warm.filter(*args)
+        ref = SafetyFilter(veh, saf).filter(*args)
+        assert np.allclose(got.u, ref.u, atol=1e-7), (k, got.solver_status, got.u, ref.u)
+        assert got.slack == pytest.approx(ref.slack, abs=1e-7)
+        p = p + v * 0.1 + 0.5 * np.asarray(got.u) * 0.01
+        v = v + np.asarray(got.u) * 0.1
+    assert warm.reuses > 50
