@@ -1,8 +1,9 @@
 """Benchmark of agent.coverage (issue 2 item 4).
 
 Per-agent cost of cell + workload + gradient (``local_cell(...)`` then ``.gradient(...)``,
-the call a controller makes every tick) at the paper's N = 5 start and at N = 50 spread
-over the domain, both partition modes, against the paper's method (a 1 m grid) on the
+the call a controller makes every tick) at the paper's N = 5 start, at N = 50 spread
+over the domain and at N = 200 spread over four times the area (the same density: the
+per-agent cost must not grow with N), both partition modes, against the paper's method (a 1 m grid) on the
 same workloads, all measured in this run. Run: ``python bench/coverage.py``.
 """
 
@@ -37,12 +38,12 @@ def spread(rng, n=50):
     return rng.uniform(0.0, 5000.0, (n, 2)), np.full(n, 600.0)
 
 
-def time_per_agent(pos, rad, phi, mode, repeats, c):
+def time_per_agent(pos, rad, phi, mode, repeats, c, domain=DOMAIN):
     """(median, 10th percentile) wall time (us) of one agent's local_cell + gradient over
     repeats x agents; the percentile is less sensitive to other load on the machine."""
     n = len(pos)
     E = np.resize(E_TABLE1, n)
-    R = partition(pos, rad, phi, DOMAIN, mode).workloads / E
+    R = partition(pos, rad, phi, domain, mode).workloads / E
     others = [np.delete(np.arange(n), i) for i in range(n)]
     args = [(pos[i], rad[i], pos[o], rad[o], R[i], R[o]) for i, o in enumerate(others)]
     samples = []
@@ -50,10 +51,15 @@ def time_per_agent(pos, rad, phi, mode, repeats, c):
     for _ in range(repeats):
         for p, r, pn, rn, ri, ro in args:
             t0 = clock()
-            cell = local_cell(p, r, pn, rn, phi, DOMAIN, mode)
+            cell = local_cell(p, r, pn, rn, phi, domain, mode)
             cell.gradient(ri, ro, c)
             samples.append(clock() - t0)
     return float(np.median(samples) * 1e6), float(np.percentile(samples, 10) * 1e6)
+
+
+def mean_neighbours(pos, rad, phi, mode, domain=DOMAIN):
+    """Mean number of neighbours sharing a moving boundary piece with an agent's cell."""
+    return float(np.mean([len(c) for c in partition(pos, rad, phi, domain, mode).neighbours]))
 
 
 def grid_workloads(pos, rad, phi, mode, h=1.0):
@@ -85,12 +91,20 @@ def main(config: BenchConfig) -> dict:
     rng = np.random.default_rng(config.seed)
     pos5, rad5 = paper_start(rng)
     pos50, rad50 = spread(rng)
+    rng_big = np.random.default_rng(config.seed + 1)
     c = phi.total_mass(DOMAIN) / E_TABLE1.sum()
     out = {}
     print(f"agent.coverage benchmark (seed {config.seed}); per-agent median of local_cell + gradient")
     for mode in ("full", "sensing"):
         t5, t5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
         t50, t50_p10 = time_per_agent(pos50, rad50, phi, mode, max(3, config.repeats // 10), c)
+        # flat in N: 4x the agents on 4x the area (same density) costs the same per agent
+        big = (0.0, 0.0, 10000.0, 10000.0)
+        pos200 = rng_big.uniform(0.0, 10000.0, (200, 2))
+        rad200 = np.full(200, 600.0)
+        t200, t200_p10 = time_per_agent(pos200, rad200, phi, mode, max(2, config.repeats // 40), c, big)
+        nb = (mean_neighbours(pos5, rad5, phi, mode), mean_neighbours(pos50, rad50, phi, mode),
+              mean_neighbours(pos200, rad200, phi, mode, big))
         exact = partition(pos5, rad5, phi, DOMAIN, mode).workloads
         tg = []
         for _ in range(config.grid_runs):
@@ -100,10 +114,13 @@ def main(config: BenchConfig) -> dict:
         tgrid = min(tg) / len(pos5) * 1e6
         err = float(np.max(np.abs(grid / exact - 1.0)))
         out[mode] = dict(
-            n5_us=t5, n5_p10_us=t5_p10, n50_us=t50, n50_p10_us=t50_p10, grid_us=tgrid, grid_err=err, speedup=tgrid / t5
+            n5_us=t5, n5_p10_us=t5_p10, n50_us=t50, n50_p10_us=t50_p10, n200_us=t200, n200_p10_us=t200_p10,
+            neighbours=nb, grid_us=tgrid, grid_err=err, speedup=tgrid / t5
         )
         print(
             f"  {mode:8s} N=5: {t5:6.1f} us/agent (p10 {t5_p10:5.1f})   N=50: {t50:6.1f} us/agent (p10 {t50_p10:5.1f})   "
+            f"N=200 on 4x the area: {t200:6.1f} us/agent (p10 {t200_p10:5.1f})   "
+            f"mean cell neighbours {nb[0]:.1f} / {nb[1]:.1f} / {nb[2]:.1f}   "
             f"{config.grid_m:g} m grid: {tgrid / 1e3:8.1f} ms/agent (max rel. error {err:.1e})   "
             f"speed-up x{tgrid / t5:,.0f}"
         )

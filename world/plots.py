@@ -458,7 +458,11 @@ def _inset_zoom(ax, t, Y, alive, cols, frac: float = 0.3):
     if not np.isfinite(seg).any():
         return None
     lo, hi = np.nanmin(seg), np.nanmax(seg)
-    pad = 0.1 * (hi - lo) if hi > lo else max(abs(hi) * 1e-3, 1e-9)
+    mid_abs = abs(0.5 * (lo + hi))
+    # never zoom below 1e-4 relative: a run converged to rounding noise shows a flat line
+    # with readable ticks instead of fifteen-digit labels
+    floor = max(1e-4 * mid_abs, 1e-9)
+    pad = 0.1 * (hi - lo) if hi - lo > floor else floor
     ylo, yhi = ax.get_ylim()
     mid = 0.5 * (lo + hi)
     upper = (mid - ylo) / (yhi - ylo) < 0.5 if yhi > ylo else True
