@@ -1,0 +1,40 @@
+"""Experiment-scale checks of the paper's Experiment 3 (Sec. 5.3, Table 2).
+
+Marked ``slow``: CI runs a bounded version (the first 150 s, which hold the transit past the
+obstacles where Lloyd collides); ``AUVSWARM_FULL=1`` runs the full 1500 s.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from world.engine import run_inproc
+from world.scenario import load_scenario
+
+FULL = os.environ.get("AUVSWARM_FULL") == "1"
+DURATION_S = 1500.0 if FULL else 150.0
+
+
+def _run(tmp_path, controller: str) -> dict:
+    s = load_scenario("scenarios/paper_obstacles.toml", [
+        f'agent.controller="{controller}"', f"duration_s={DURATION_S}", "run.record_packets=false"])
+    return run_inproc(s, tmp_path / controller, progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800 if FULL else 300)
+def test_experiment3_safety_of_the_four_methods(tmp_path):
+    res = {c: _run(tmp_path, c) for c in ("proposed", "cbf_only", "lloyd", "apf")}
+    for c in ("proposed", "cbf_only"):
+        assert res[c]["violations"] == 0, (c, res[c]["violations"])
+        assert res[c]["mod_m"] >= 50.0 and res[c]["mad_m"] >= 50.0, c
+    # the baseline without the safety QP is honest: it drives through an obstacle
+    assert res["lloyd"]["violations_obstacle"] > 0
+    assert res["lloyd"]["mod_signed_m"] < 0.0
+    for c, r in res.items():
+        assert r["ticks"] == int(round(DURATION_S / 0.1)), c
+    if FULL:
+        # CBF-only keeps Lloyd's unbalanced ratios (Table 2: 396.41 on R = 908)
+        assert res["cbf_only"]["ccost_cv"] > 0.3
