@@ -732,6 +732,9 @@ def _split(segs, circles, ctx: _Ctx, own_breaks=None):
     return seg_rows, out_pts[:ns][ks], arc_rows, out_pts[ns:][ka]
 
 
+_VECTOR_NEIGHBOURS = 16  # above this many neighbours, prune them with numpy first
+
+
 def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
     """Geometry of Omega_i -> oriented pieces -> :func:`_integrate` (the one copy of the
     geometry used by ``local_cell``, ``partition`` and ``cost_gradient``)."""
@@ -740,16 +743,26 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
     # plain Python on the (few) neighbours: cheaper than numpy calls at this size
     pnl = pn.tolist()
     rnl = rn.tolist()
-    d2l = [(qx - px) ** 2 + (qy - py) ** 2 for qx, qy in pnl]
     c2 = COINCIDENT_M**2
-    ignored = tuple(k for k in range(m) if d2l[k] < c2)
+    if m > _VECTOR_NEIGHBOURS:
+        # many neighbours (most of them far): one vectorised pass, so the per-agent cost
+        # follows the relevant neighbours, not N
+        d2 = (pn[:, 0] - px) ** 2 + (pn[:, 1] - py) ** 2
+        d2l = d2.tolist()
+        ignored = tuple(np.flatnonzero(d2 < c2).tolist())
+        near_order = np.argsort(d2, kind="stable").tolist() if mode == "full" else None
+    else:
+        d2 = None
+        d2l = [(qx - px) ** 2 + (qy - py) ** 2 for qx, qy in pnl]
+        ignored = tuple(k for k in range(m) if d2l[k] < c2)
+        near_order = sorted(range(m), key=d2l.__getitem__) if mode == "full" else None
     xmin, ymin, xmax, ymax = dom
     if mode == "full":
         st = m + 1  # label of static edges
         poly = [(xmin, ymin, st), (xmax, ymin, st), (xmax, ymax, st), (xmin, ymax, st)]
         rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
         used = []
-        for k in sorted(range(m), key=d2l.__getitem__):
+        for k in near_order:
             if d2l[k] >= 4.0 * rho2:
                 break  # this and every farther neighbour's bisector misses the cell
             if d2l[k] < c2:
@@ -768,7 +781,10 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
             circ = np.column_stack([obs_rel[:, :2], obs_rel[:, 2], np.full(len(obs_rel), STATIC)])
             segs, arcs = _general(_poly_to_segments(poly), circ, ctx, None, used_a, m)
     else:
-        rel_l = [k for k in range(m) if c2 <= d2l[k] < (r + rnl[k]) ** 2]
+        if d2 is not None:
+            rel_l = np.flatnonzero((d2 >= c2) & (d2 < (r + rn) ** 2)).tolist()
+        else:
+            rel_l = [k for k in range(m) if c2 <= d2l[k] < (r + rnl[k]) ** 2]
         rel_idx = np.array(rel_l, dtype=np.intp)
         # start: domain ∩ (bounding box of C_i, 1 m margin)
         bx0, by0 = max(xmin, px - r - 1.0), max(ymin, py - r - 1.0)

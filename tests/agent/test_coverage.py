@@ -533,3 +533,27 @@ def test_golden_paper_start():
     for i in range(5):
         T, _, _ = ref_cell(i, pos, rad, "sensing", n_rays=2048)
         assert gold["sensing"]["workloads_m2"][i] == pytest.approx(T, rel=1e-4)
+
+
+@pytest.mark.parametrize("mode", ["sensing", "full"])
+def test_many_neighbours_take_the_vectorised_path_with_the_same_answer(mode):
+    """Above 16 neighbours ``local_cell`` prunes them with numpy first; the cells, workloads
+    and gradients equal the independent reference and the few-neighbour path."""
+    rng = np.random.default_rng(11)
+    pos = rng.uniform(200.0, 4800.0, (30, 2))
+    rad = rng.uniform(400.0, 900.0, 30)
+    part = partition(pos, rad, PHI, DOMAIN, mode)
+    E = np.resize(E_TABLE1, 30)
+    R = part.workloads / E
+    for i in (0, 7, 19):
+        T, A, _ = ref_cell(i, pos, rad, mode)
+        assert part.workloads[i] == pytest.approx(T, rel=1e-4)
+        assert part.areas[i] == pytest.approx(A, rel=1e-4)
+        others = np.delete(np.arange(30), i)
+        many = local_cell(pos[i], rad[i], pos[others], rad[others], PHI, DOMAIN, mode)
+        near = np.argsort(np.hypot(*(pos[others] - pos[i]).T))[:12]  # all that matter here
+        few = local_cell(pos[i], rad[i], pos[others][near], rad[others][near], PHI, DOMAIN, mode)
+        assert many.workload == pytest.approx(few.workload, rel=1e-12)
+        g_many = many.gradient(R[i], R[others], 300.0)
+        g_few = few.gradient(R[i], R[others][near], 300.0)
+        np.testing.assert_allclose(g_many, g_few, rtol=1e-10, atol=1e-9)
