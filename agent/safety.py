@@ -319,6 +319,17 @@ def _vec2(x, name: str) -> np.ndarray:
     return a
 
 
+def _check_unique(ids: list, name: str) -> None:
+    """SafetyError naming the first repeated id of ``name``."""
+    if len(set(ids)) == len(ids):
+        return
+    seen: set = set()
+    for k, ident in enumerate(ids):
+        if ident in seen:
+            raise SafetyError(f"{name}[{k}]: expected unique ids but found {ident!r} twice")
+        seen.add(ident)
+
+
 def _stack2(items: list, name: str, field: str) -> np.ndarray:
     """Stack (2,) vectors into (n, 2); on any problem, name the first offending item."""
     try:
@@ -539,12 +550,7 @@ class SafetyFilter:
         self._margins = np.array(ms, dtype=float)
         if not ids:
             return ids, None, None
-        if len(set(ids)) != len(ids):
-            seen: set = set()
-            for k, ident in enumerate(ids):
-                if ident in seen:
-                    raise SafetyError(f"neighbours[{k}]: expected unique ids but found {ident!r} twice")
-                seen.add(ident)
+        _check_unique(ids, "neighbours")
         return ids, _stack2(ps, "neighbours", "p_j"), _stack2(vs, "neighbours", "v_j")
 
     def _parse_obstacles(self, obstacles):
@@ -565,12 +571,7 @@ class SafetyFilter:
             rs.append(r)
         if not ids:
             return ids, None, None
-        if len(set(ids)) != len(ids):
-            seen: set = set()
-            for k, ident in enumerate(ids):
-                if ident in seen:
-                    raise SafetyError(f"obstacles[{k}]: expected unique ids but found {ident!r} twice")
-                seen.add(ident)
+        _check_unique(ids, "obstacles")
         return ids, _stack2(cs, "obstacles", "center"), np.array(rs)
 
     def _solve(self, u_nom, v, kinds, A_c, b_c, h_c, vel: Rows, truncated: int) -> SafetyResult:
