@@ -173,7 +173,15 @@ def build_controller(scenario, agent_id: int, incarnation: int):
     seq = seed_streams(scenario).agents[agent_id]
     if incarnation:
         seq = seq.spawn(incarnation)[-1]
-    return make_controller(controller_config(scenario, agent_id), np.random.default_rng(seq))
+    config = controller_config(scenario, agent_id)
+    if scenario.run.engine == "realtime":
+        # Real time: a command computed from the observation of tick k applies one or more
+        # ticks later (the agent's timer is not the world's). Budget for that latency as the
+        # paper's Sec. 2.3.3 says, d_safe > v^2 / (2 a) + v_max tau_delay, for both vehicles.
+        extra = 2.0 * config.vehicle.v_max_mps * scenario.run.realtime_lag_s
+        config = dataclasses.replace(
+            config, safety=dataclasses.replace(config.safety, margin_m=config.safety.margin_m + extra))
+    return make_controller(config, np.random.default_rng(seq))
 
 
 class _Node:

@@ -175,6 +175,9 @@ class RunOptions:
                                min=0.0, min_exclusive=True)
     reply_timeout_s: float = _f(5.0, "lockstep engine: wall-clock deadline for a reply", "s",
                                 min=0.0, min_exclusive=True)
+    realtime_lag_s: float = _f(0.5, "realtime engine: command latency (simulated) the agents budget for; "
+                               "d_safe is inflated by 2 v_max times this (Sec. 2.3.3: d_safe > ... + v_max tau_delay)",
+                               "s", min=0.0)
 
 
 @dataclass(frozen=True, slots=True)
