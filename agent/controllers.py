@@ -220,10 +220,11 @@ class Controller:
                         packet=packet, diagnostics=diag)
 
     def _repulsion(self, p: np.ndarray, nbrs, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
-        """APF repulsion (Sec. 5.3 b), the classic Khatib field on the clearance rho:
-        u_rep = k (1/rho - 1/rho0) / rho^2 * n for rho < rho0, with rho the distance beyond
-        d_safe... measured from the threshold surface (rho = d - d_safe, floored at 1 m) and
-        rho0 = ``apf_range_m``."""
+        """APF repulsion (Sec. 5.3 b), the classic Khatib field on the clearance rho beyond the
+        safety threshold: u_rep = k (1/rho - 1/rho0) / rho^2 * n for rho < rho0, where n is the
+        unit vector away from the neighbour or obstacle centre, rho = d - r - d_safe (d the
+        centre distance, r the obstacle radius or 0 for a neighbour) floored at 1 m, rho0 =
+        ``apf_range_m`` and k = ``apf_gain`` (m^3/s^2)."""
         a = self.config.agent
         d_safe = self.config.safety.d_safe_m
         out = np.zeros(2)
