@@ -182,6 +182,7 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
         "packet_age_mean_s": float(ages.mean()) if ages.size else None,
         "packet_age_max_s": float(ages.max()) if ages.size else None,
         "corrupt_rejected": world.rejected_corrupt,
+        "nonfinite_commands": world.nonfinite_commands,
         "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
         "process_events": [[t, a, act] for t, a, act in world.process_events],
     }

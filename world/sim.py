@@ -21,6 +21,7 @@ Same seed, same scenario, same decisions: same result, whatever the engine.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,6 +109,7 @@ class World:
         self._inbox: list[list[tuple[float, int, int, Packet]]] = [[] for _ in range(self.n)]
         self._pending_events: list[ChannelEvent] = []
         self.rejected_corrupt = 0
+        self.nonfinite_commands = 0
         self.process_events: list[tuple[float, int, str]] = []
 
     @property
@@ -203,6 +205,11 @@ class World:
         used: list[Decision | None] = [None] * self.n
         for i in range(self.n):
             d = decisions.get(i)
+            if d is not None and not (math.isfinite(d.u[0]) and math.isfinite(d.u[1])):
+                # a broken controller: never integrate NaN/inf, brake instead, and say so
+                self.nonfinite_commands += 1
+                self.process_events.append((t, i, "nonfinite_command"))
+                d = None
             if d is not None and self.status[i] == "alive" and d.k == self.k:
                 u[i] = d.u
                 used[i] = d

@@ -66,3 +66,21 @@ def test_robust_agent_keeps_separation_under_latency_where_the_paper_agent_does_
     assert out[False]["violations"] > 0
     assert out[True]["violations"] == 0
     assert out[True]["mad_m"] >= 50.0
+
+
+def test_a_nonfinite_command_brakes_the_vehicle_and_is_counted():
+    from bus.messages import Decision
+    from world.sim import World
+
+    s = load_scenario("scenarios/paper_obstacles.toml", ["duration_s=1.0"])
+    w = World(s)
+    w.observe()
+    w.v[:] = [[2.0, 0.0]] * s.swarm.n
+    decisions = {i: Decision(k=0, agent=i, u=(1.0, 0.0)) for i in range(s.swarm.n)}
+    decisions[2] = Decision(k=0, agent=2, u=(float("nan"), 0.0))
+    res = w.apply(decisions)
+    assert w.nonfinite_commands == 1
+    assert (0.0, 2, "nonfinite_command") in w.process_events
+    assert res.u[2, 0] == -s.swarm.u_max_mps2  # full braking against v = (2, 0)
+    assert res.u[0, 0] == 1.0
+    assert np.isfinite(w.p).all() and np.isfinite(w.v).all()

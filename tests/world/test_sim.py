@@ -1,0 +1,78 @@
+"""The world transition and the in-process engine (DESIGN §3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from world.engine import InprocAgents, run_inproc
+from world.recording import load_run
+from world.scenario import load_scenario
+from world.sim import World
+
+SUMMARY_KEYS = {"engine", "controller", "seed", "ccost", "ccost_cv", "ctime_s", "mod_m", "mad_m", "violations",
+                "runtime_ms", "ratios_final", "areas_final", "slack_max", "trajectory_sha256"}
+
+
+def _scenario(*overrides: str):
+    return load_scenario("scenarios/paper_obstacles.toml", ["duration_s=20.0", *overrides])
+
+
+def _first_difference(a, b) -> int | None:
+    bad = np.flatnonzero(~np.all(np.isclose(a, b, rtol=0, atol=0).reshape(len(a), -1), axis=1))
+    return int(bad[0]) if bad.size else None
+
+
+def test_same_seed_same_run_and_a_different_seed_differs(tmp_path):
+    s = _scenario()
+    one = run_inproc(s, tmp_path / "a", progress=False)
+    two = run_inproc(s, tmp_path / "b", progress=False)
+    ra, rb = load_run(tmp_path / "a"), load_run(tmp_path / "b")
+    assert _first_difference(ra.p, rb.p) is None, f"first differing tick {_first_difference(ra.p, rb.p)}"
+    assert one["trajectory_sha256"] == two["trajectory_sha256"]
+    other = run_inproc(_scenario("seed=2"), tmp_path / "c", progress=False)
+    assert other["trajectory_sha256"] != one["trajectory_sha256"]
+    assert SUMMARY_KEYS <= set(one)
+
+
+def test_perfect_channel_delivers_each_packet_at_the_next_tick():
+    s = _scenario()
+    w = World(s)
+    pool = InprocAgents(s)
+    obs0 = w.observe()
+    assert all(o.inbox == () for o in obs0)
+    w.apply(pool.exchange(w, obs0))
+    obs1 = w.observe()
+    for o in obs1:
+        assert sorted(p.sender for p in o.inbox) == [j for j in range(s.swarm.n) if j != o.agent]
+        assert all(p.t_sent == 0.0 for p in o.inbox)
+
+
+def test_a_killed_agent_stops_observing_and_its_vehicle_brakes(tmp_path):
+    s = _scenario("faults.process=[{t_s = 5.0, agent = 3, action = \"kill\"}]")
+    out = run_inproc(s, tmp_path / "k", progress=False)
+    run = load_run(tmp_path / "k")
+    k_dead = 50
+    assert not run.alive[k_dead:, 3].any() and run.alive[:k_dead, 3].all()
+    speed = np.hypot(run.v[k_dead:, 3, 0], run.v[k_dead:, 3, 1])
+    assert np.all(np.diff(speed) <= 1e-12) and speed[-1] < 1e-9
+    assert np.isnan(run.diag["ratio"][k_dead:, 3]).all()
+    assert out["agents_lost"] == [3] and out["violations"] == 0
+
+
+def test_corrupted_frames_are_all_rejected_and_counted(tmp_path):
+    out = run_inproc(_scenario("faults.channel.corrupt=1.0", "duration_s=5.0"), tmp_path / "c", progress=False)
+    assert out["packets_delivered"] > 0
+    assert out["corrupt_rejected"] == out["packets_delivered"]
+
+
+@pytest.mark.parametrize("bad, message", [
+    ("faults.channel.corrupt=2.0", "faults.channel.corrupt: expected a number in [0, 1], found 2.0"),
+    ("agent.predict_horizon_s=-1.0", "agent.predict_horizon_s: expected a finite number >= 0, found -1.0"),
+])
+def test_bad_fault_settings_name_the_key(bad, message):
+    from world.errors import ScenarioError
+
+    with pytest.raises(ScenarioError) as err:
+        _scenario(bad)
+    assert str(err.value) == message
