@@ -215,6 +215,7 @@ class Controller:
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
             perturbed=perturbed, n_neighbours=len(nbrs),
+            info_age_s=max((max(0.0, obs.t - pk.t_sent) for pk, _, _, _ in nbrs), default=0.0),
         )
         return Decision(k=obs.k, agent=cfg.agent_id, u=(float(u[0]), float(u[1])),
                         packet=packet, diagnostics=diag)

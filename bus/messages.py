@@ -81,6 +81,7 @@ class Diagnostics:
     perturbed: bool = False
     compute_ms: float = 0.0
     n_neighbours: int = 0
+    info_age_s: float = 0.0  # age of the stalest neighbour packet used this step (s)
 
 
 @dataclass(frozen=True, slots=True)

@@ -279,6 +279,8 @@ _DIAG = (
     Field("ms", "compute_ms", "float", "ms", "controller compute time", required=False, lo=0.0),
     Field("nn", "n_neighbours", "int", "", "neighbours in the partition", required=False,
           lo=0, hi=MAX_INT64),
+    Field("age", "info_age_s", "float", "s", "age of the stalest neighbour packet used this step",
+          required=False, lo=0.0),
 )
 
 _CMD = (

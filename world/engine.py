@@ -99,6 +99,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
     A = np.full((K, n), np.nan)
     C = np.full((K, n), np.nan)
     S = np.zeros((K, n))
+    AGE = np.full((K, n), np.nan)
     ALIVE = np.ones((K, n), dtype=bool)
     T = np.arange(K) * world.dt
     bar = _progress(K, progress)
@@ -127,6 +128,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                 for i, d in enumerate(diags):
                     if d is not None:
                         R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
+                        AGE[k, i] = d.info_age_s
                     elif k:
                         R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
                 if bar is not None and (k % 50 == 0 or k == K - 1):
@@ -143,14 +145,14 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
             pool.close()
         wall = time.perf_counter() - wall0
         summary = summarise(s, pool.name, T, P, V, R, A, C, S, ALIVE, wall_s=wall,
-                            packets=packets, ages=np.array(ages), world=world)
+                            packets=packets, ages=np.array(ages), world=world, info_age=AGE)
         rec.set_meta("summary", summary)
     write_summary(out_dir, summary)
     return summary
 
 
 def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
-              packets: dict, ages: np.ndarray, world: World) -> dict:
+              packets: dict, ages: np.ndarray, world: World, info_age: np.ndarray | None = None) -> dict:
     """summary.json (issue 4 item 5): Table 2 metrics plus run facts."""
     oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
     orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
@@ -181,12 +183,22 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
         "delivery_ratio": (delivered / possible) if possible else None,
         "packet_age_mean_s": float(ages.mean()) if ages.size else None,
         "packet_age_max_s": float(ages.max()) if ages.size else None,
+        # age of information: per agent step, the age of the stalest neighbour packet it used
+        "info_age_mean_s": _finite_stat(info_age, np.mean),
+        "info_age_max_s": _finite_stat(info_age, np.max),
         "corrupt_rejected": world.rejected_corrupt,
         "nonfinite_commands": world.nonfinite_commands,
         "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
         "process_events": [[t, a, act] for t, a, act in world.process_events],
     }
     return out
+
+
+def _finite_stat(x: np.ndarray | None, fn) -> float | None:
+    if x is None:
+        return None
+    v = x[np.isfinite(x)]
+    return float(fn(v)) if v.size else None
 
 
 def run_inproc(scenario: Scenario, out_dir: str | Path, *, progress: bool | None = None,

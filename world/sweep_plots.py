@@ -35,6 +35,8 @@ METRIC_LABELS = {
     "delivery_ratio": "packet delivery ratio",
     "packet_age_mean_s": "mean packet age (s)",
     "packet_age_max_s": "max packet age (s)",
+    "info_age_mean_s": "age of the stalest neighbour info (s, mean)",
+    "info_age_max_s": "age of the stalest neighbour info (s, max)",
     "ccost": "CCost (std of R)",
     "runtime_ms": "runtime (ms/step)",
 }
