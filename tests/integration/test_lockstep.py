@@ -49,3 +49,21 @@ def test_scheduled_process_faults_stay_deterministic(launch, tmp_path):
     assert [e[1:] for e in s["process_events"]] == [[2, "kill"], [2, "restart"], [3, "freeze"], [3, "thaw"]]
     assert s["unresponsive_ticks"] == {}
     assert s["trajectory_sha256"] == ref["trajectory_sha256"]
+
+
+@pytest.mark.timeout(90)
+def test_channel_faults_and_the_robust_agent_stay_deterministic(launch, tmp_path):
+    """Issue 6 item 2: the same channel faults (bursty loss, latency, jitter, duplication,
+    corruption) in lockstep give the inproc trajectory, with the robust agent."""
+    sets = ["faults.channel.dropout=0.3", "faults.channel.burst_len=3.0", "faults.channel.latency_s=0.7",
+            "faults.channel.jitter_s=0.3", "faults.channel.duplicate=0.1", "faults.channel.corrupt=0.1",
+            "agent.robust=true"]
+    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={DURATION}", *sets]), tmp_path / "inproc",
+                     progress=False)
+    args = [a for s in sets for a in ("--set", s)]
+    lx = launch("chan", OBSTACLES, "--engine", "lockstep", "--duration", DURATION, *args)
+    assert lx.wait(60) == 0, lx.stderr
+    s = lx.summary()
+    assert s["corrupt_rejected"] == ref["corrupt_rejected"] > 0
+    assert s["packets_delivered"] == ref["packets_delivered"]
+    assert s["trajectory_sha256"] == ref["trajectory_sha256"]
