@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent import coverage
+from agent.consensus import consensus_gradient
 from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from agent.safety import SafetyFilter
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
@@ -174,7 +175,8 @@ class Controller:
         perturbed = False
         grad_norm = 0.0
         if self.kind in ("proposed", "apf"):
-            grad = cell.gradient(ratio, nbr_ratio, cfg.target_ratio) / self._unit
+            grad = consensus_gradient(cell, ratio, nbr_ratio, nbr_p, cfg.target_ratio,
+                                      bisector=a.bisector_force) / self._unit
             grad_norm = float(math.hypot(grad[0], grad[1]))
             u_nom = -a.kp * grad - a.kd * v
             if (

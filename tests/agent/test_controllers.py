@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 
 from agent import coverage
+from agent.consensus import consensus_gradient
 from agent.controllers import ControllerConfig, make_controller
-from agent.params import CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
+from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
 from world import dynamics
 
@@ -52,6 +53,16 @@ def packet(sender, p, v=(0.0, 0.0), *, E=1.0, r=600.0, workload=0.0, seq=0, t=0.
 def obs(k, p, v=(0.0, 0.0), *, agent=0, obstacles=(), inbox=()) -> Observation:
     return Observation(k=k, t=k * DT, agent=agent, p=tuple(map(float, p)), v=tuple(map(float, v)),
                        obstacles=tuple(obstacles), inbox=tuple(inbox))
+
+
+def nominal_grad(i, pos, ratios, mode, c, bisector):
+    """grad_{p_i} J from the coverage core (exact reading) or through agent.consensus (radial)."""
+    rad = np.full(len(pos), 600.0)
+    if bisector == "exact":
+        return coverage.cost_gradient(i, pos, rad, ratios, DENS, DOM, mode, c)
+    part = coverage.partition(pos, rad, DENS, DOM, mode)
+    o = list(part.others[i])
+    return consensus_gradient(part.cells[i], ratios[i], np.asarray(ratios)[o], pos[o], c, bisector=bisector)
 
 
 def ctl(cfg, seed=0):
@@ -210,8 +221,9 @@ def test_auv_outside_the_domain_gets_a_command_not_an_exception(kind, mode):
 # ----------------------------------------------------------------------------- semantics
 
 
+@pytest.mark.parametrize("bisector", BISECTOR_FORCES)
 @pytest.mark.parametrize("predict, age, held", [(True, 0.5, 0.5), (True, 3.0, 1.0), (False, 0.5, 0.0)])
-def test_neighbour_packets_are_extrapolated_to_the_observation_time(predict, age, held):
+def test_neighbour_packets_are_extrapolated_to_the_observation_time(predict, age, held, bisector):
     """``predict``: a packet of age tau stands for the neighbour at p_j + v_j h, R_j + dR_j/dt h,
     h = min(tau, predict_horizon_s) (controllers docstring); without it, as sent."""
     unit = 4.0e4
@@ -219,7 +231,7 @@ def test_neighbour_packets_are_extrapolated_to_the_observation_time(predict, age
     vj = np.array([[30.0, -20.0], [-25.0, 10.0]])  # fast, so the shift is visible
     rate = np.array([3.0, -2.0])
     inbox = [replace(pk, v=tuple(vj[n]), ratio_rate=float(rate[n]), t_sent=1.0) for n, pk in enumerate(inbox)]
-    cfg = config("proposed", E=CAP[0], workload_unit_m2=unit, predict=predict)
+    cfg = config("proposed", E=CAP[0], workload_unit_m2=unit, predict=predict, bisector_force=bisector)
     assert cfg.agent.predict_horizon_s == 1.0
     v = np.array([0.3, -0.2])
     d = ctl(cfg).step(Observation(k=0, t=1.0 + age, agent=0, p=tuple(POS[0]), v=tuple(v), inbox=tuple(inbox)))
@@ -229,15 +241,16 @@ def test_neighbour_packets_are_extrapolated_to_the_observation_time(predict, age
     part = coverage.partition(pos, np.full(3, 600.0), DENS, DOM, "full")
     ratios[0] = part.workloads[0] / unit / CAP[0]
     assert d.diagnostics.workload == pytest.approx(part.workloads[0] / unit, rel=1e-9)
-    grad = coverage.cost_gradient(0, pos, np.full(3, 600.0), ratios, DENS, DOM, "full") / unit
+    grad = nominal_grad(0, pos, ratios, "full", 0.0, bisector) / unit
     np.testing.assert_allclose(d.u, np.clip(-cfg.agent.kp * grad - cfg.agent.kd * v, -U_MAX, U_MAX), rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("bisector", BISECTOR_FORCES)
 @pytest.mark.parametrize(
     "mode, c, unit",
     [("full", 0.0, PAPER_UNIT), ("full", 0.0, 4.0e4), ("sensing", 150.0, 1.0e4), ("sensing", 0.0, 2.0e4)],
 )
-def test_proposed_nominal_is_eq38_from_the_coverage_gradient(mode, c, unit):
+def test_proposed_nominal_is_eq38_from_the_coverage_gradient(mode, c, unit, bisector):
     """û = -k_p ∇J - k_d v (Eq. 38), ∇J = the coverage core's gradient (ratios in workload
     units) divided by the unit; with no active collision row and the velocity row slack the
     QP returns û clipped to the box. The paper's unit saturates (bang-bang transit), the
@@ -245,9 +258,9 @@ def test_proposed_nominal_is_eq38_from_the_coverage_gradient(mode, c, unit):
     part, inbox = swarm_packets(unit, mode)
     ratios = part.workloads / unit / CAP
     v = np.array([0.3, -0.2])  # > eps_v: no perturbation
-    cfg = config("proposed", i=0, mode=mode, c=c, E=CAP[0], workload_unit_m2=unit)
+    cfg = config("proposed", i=0, mode=mode, c=c, E=CAP[0], workload_unit_m2=unit, bisector_force=bisector)
     d = ctl(cfg).step(obs(0, POS[0], v, inbox=inbox))
-    grad = coverage.cost_gradient(0, POS, np.full(3, 600.0), ratios, DENS, DOM, mode, c) / unit
+    grad = nominal_grad(0, POS, ratios, mode, c, bisector) / unit
     u_nom = -cfg.agent.kp * grad - cfg.agent.kd * v
     assert np.linalg.norm(u_nom) > 0.1  # a non-trivial nominal
     if unit != PAPER_UNIT:

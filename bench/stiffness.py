@@ -1,0 +1,123 @@
+"""How stiff is the consensus mode, and is the paper's sampled PD law stable on it?
+
+For a configuration P (N, 2) the full-information nominal field is
+g_i(P) = grad_{p_i} J (Eq. 37, in the controller's workload unit, ``agent.consensus``), and the
+nominal law is u = -k_p g(P) - k_d v (Eq. 38). Linearised about P, each eigenvalue lambda of
+k_p dg/dP is one mode x'' = -lambda x - k_d x'. With the zero-order hold of Delta t, one mode
+evolves by [[1, dt], [0, 1]] - [dt^2/2, dt]^T [lambda, k_d]; the loop is stable iff that
+matrix's spectral radius is below 1. This script prints, for the ``exact`` and ``radial``
+bisector forces (agent/consensus.py), the largest |k_p lambda| (s^-2) and the worst spectral
+radius, at the scenario's start and at the last recorded positions of any run directories
+given, next to the largest real k_p lambda the sampled loop tolerates (same run, same dt, k_d).
+
+The Jacobian is taken by central differences (``--step`` m) of the exact partition of
+``agent.coverage``; the ratios R_k follow the positions (they are functions of P).
+
+Run: ``python -m bench.stiffness [SCENARIO] [--run RUN_DIR ...] [--set KEY=VALUE ...]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from agent import coverage
+from agent.consensus import consensus_gradient
+from world.scenario import initial_state, load_scenario, target_ratio, vehicle_params
+from world.sim import _obstacles, density_of
+
+SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper_obstacles.toml"
+
+
+def nominal_field(s, pos: np.ndarray, bisector: str) -> np.ndarray:
+    """g(P) (N, 2): every agent's grad_{p_i} J with full information (Eq. 37)."""
+    n = s.swarm.n
+    radii = np.array([vehicle_params(s, i).r_sense_m for i in range(n)])
+    cap = np.array([vehicle_params(s, i).capability for i in range(n)])
+    unit = s.agent.workload_unit_m2
+    excl = () if s.partition.obstacles_in_workload else tuple((o.center, o.radius_m) for o in _obstacles(s))
+    part = coverage.partition(pos, radii, density_of(s), tuple(s.domain.bounds_m), s.partition.mode,
+                              obstacles=excl)
+    ratio = part.workloads / unit / cap
+    c = target_ratio(s)
+    g = np.empty((n, 2))
+    for i in range(n):
+        o = list(part.others[i])
+        g[i] = consensus_gradient(part.cells[i], ratio[i], ratio[o], pos[o], c, bisector=bisector) / unit
+    return g
+
+
+def jacobian(s, pos: np.ndarray, bisector: str, step: float) -> np.ndarray:
+    """d g / d P (2N, 2N) by central differences."""
+    n = len(pos)
+    J = np.empty((2 * n, 2 * n))
+    for a in range(2 * n):
+        dp = np.zeros(2 * n)
+        dp[a] = step
+        plus = nominal_field(s, pos + dp.reshape(n, 2), bisector).ravel()
+        minus = nominal_field(s, pos - dp.reshape(n, 2), bisector).ravel()
+        J[:, a] = (plus - minus) / (2.0 * step)
+    return J
+
+
+def spectral_radius(lam: complex, kd: float, dt: float) -> float:
+    """Spectral radius of one sampled PD mode x'' = -lam x - kd x' under a ZOH of dt."""
+    m = np.array([[1.0 - 0.5 * dt * dt * lam, dt - 0.5 * dt * dt * kd],
+                  [-dt * lam, 1.0 - dt * kd]], dtype=complex)
+    return float(np.max(np.abs(np.linalg.eigvals(m))))
+
+
+def critical_gain(kd: float, dt: float) -> float:
+    """Largest real k_p lambda (s^-2) for which the sampled mode is stable (bisection)."""
+    lo, hi = 0.0, 1.0
+    while spectral_radius(hi, kd, dt) < 1.0:
+        hi *= 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if spectral_radius(mid, kd, dt) < 1.0 else (lo, mid)
+    return lo
+
+
+def analyse(s, pos: np.ndarray, step: float) -> dict:
+    kp, kd, dt = s.agent.kp, s.agent.kd, s.dt_s
+    out = {}
+    for bis in ("exact", "radial"):
+        lam = kp * np.linalg.eigvals(jacobian(s, pos, bis, step))
+        out[bis] = (float(np.max(np.abs(lam))), max(spectral_radius(x, kd, dt) for x in lam))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scenario", nargs="?", default=str(SCENARIO))
+    ap.add_argument("--run", action="append", default=[], help="run directory: analyse its last positions")
+    ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE")
+    ap.add_argument("--step", type=float, default=0.05, help="finite-difference step (m)")
+    args = ap.parse_args(argv)
+    s = load_scenario(args.scenario, args.overrides)
+    configs = [("start of " + s.name, initial_state(s)[0])]
+    if args.run:
+        from world.recording import load_run
+        for d in args.run:
+            r = load_run(d)
+            configs.append((f"end of {d} ({r.scenario.get('agent', {}).get('bisector_force', '?')})", r.p[-1]))
+    crit = critical_gain(s.agent.kd, s.dt_s)
+    print(f"sampled PD loop (dt = {s.dt_s} s, k_d = {s.agent.kd}, k_p = {s.agent.kp}): stable for real "
+          f"k_p lambda < {crit:.1f} s^-2\n")
+    print("| configuration | min AUV distance (m) | exact: max abs(k_p lambda) (s^-2) | exact: spectral radius | "
+          "radial: max abs(k_p lambda) (s^-2) | radial: spectral radius |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, pos in configs:
+        pos = np.asarray(pos, dtype=float)
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        dmin = float(np.min(d[np.triu_indices(len(pos), 1)]))
+        a = analyse(s, pos, args.step)
+        print(f"| {name} | {dmin:.1f} | {a['exact'][0]:.3g} | {a['exact'][1]:.3f} | "
+              f"{a['radial'][0]:.3g} | {a['radial'][1]:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

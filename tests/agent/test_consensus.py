@@ -1,0 +1,128 @@
+"""Tests of agent.consensus: the two readings of the bisector velocity in Eq. 33-38.
+
+The radial force is checked against its definition, 1/2 (∫ phi ds) n_ij, integrated here
+with an independent Gauss-Legendre rule over the cell's boundary pieces; its component along
+each pair's axis against central finite differences of J (the exact directional derivative);
+and the rotation term it drops against a case where that term vanishes by symmetry.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from agent.consensus import consensus_gradient, radial_forces
+from agent.coverage import GaussianMixture, local_cell, partition
+from agent.errors import CoverageError
+from agent.params import BISECTOR_FORCES, AgentParams
+
+DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
+PHI = GaussianMixture.paper()
+E = np.array([1.0, 1.5, 2.0, 2.5, 3.0])
+CLUSTER = np.array([[2450.0, 2255.0], [2632.0, 2312.0], [2200.0, 2407.0], [2381.0, 2438.0], [2288.0, 2523.0]])
+RAD = np.full(5, 600.0)
+XG, WG = np.polynomial.legendre.leggauss(40)
+
+
+def _line_mass(a, b):
+    """∫ phi ds along the segment a -> b (independent Gauss-Legendre, 40 nodes)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    q = a + (b - a) * (0.5 * (XG[:, None] + 1.0))
+    phi = 0.3 + sum(np.exp(-1e-5 * ((q - c) ** 2).sum(1)) for c in ((2500, 4000), (1200, 1200), (3800, 1200)))
+    return 0.5 * np.linalg.norm(b - a) * float(WG @ phi)
+
+
+def _cost_J(pos, mode="full"):
+    T = partition(pos, RAD, PHI, DOMAIN, mode).workloads
+    return float((T**2 / E).sum())
+
+
+@pytest.mark.parametrize("mode", ["full", "sensing"])
+def test_radial_rows_are_half_the_bisector_mass_along_the_axis(mode):
+    i = 3
+    others = [0, 1, 2, 4]
+    cell = local_cell(CLUSTER[i], 600.0, CLUSTER[others], RAD[others], PHI, DOMAIN, mode=mode)
+    f = radial_forces(cell.boundary_force, CLUSTER[i], CLUSTER[others])
+    expect = np.zeros_like(f)
+    for pc in cell.pieces:
+        if pc.kind == "segment" and pc.owner >= 0:
+            n = CLUSTER[others[pc.owner]] - CLUSTER[i]
+            expect[pc.owner] += 0.5 * _line_mass(pc.start, pc.end) * n / np.linalg.norm(n)
+    assert np.abs(expect[:-1]).sum() > 0.0
+    np.testing.assert_allclose(f[:-1], expect[:-1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(f[-1], cell.boundary_force[-1])  # own arcs: unchanged
+
+
+def test_radial_and_exact_agree_along_every_pair_axis_and_with_finite_differences():
+    """Moving p_i along n_ij translates the bisector with j: both readings give the exact
+    directional derivative of J there; they differ only across the axes (the rotation)."""
+    part = partition(CLUSTER, RAD, PHI, DOMAIN, "full")
+    R = part.workloads / E
+    i = 1
+    o = list(part.others[i])
+    cell = part.cells[i]
+    g_ex = consensus_gradient(cell, R[i], R[o], CLUSTER[o], bisector="exact")
+    g_rad = consensus_gradient(cell, R[i], R[o], CLUSTER[o], bisector="radial")
+    assert np.linalg.norm(g_ex - g_rad) > 0.1 * np.linalg.norm(g_ex)  # the rotation term matters here
+    # pair by pair: a two-agent system has one bisector, so one axis to compare along
+    pos2 = CLUSTER[[0, 1]]
+    E2 = E[[0, 1]]
+    p2 = partition(pos2, RAD[:2], PHI, DOMAIN, "full")
+    R2 = p2.workloads / E2
+    n = (pos2[1] - pos2[0]) / np.linalg.norm(pos2[1] - pos2[0])
+    g2_ex = consensus_gradient(p2.cells[0], R2[0], R2[[1]], pos2[[1]], bisector="exact")
+    g2_rad = consensus_gradient(p2.cells[0], R2[0], R2[[1]], pos2[[1]], bisector="radial")
+    h = 0.25
+
+    def J2(p):
+        T = partition(p, RAD[:2], PHI, DOMAIN, "full").workloads
+        return float((T**2 / E2).sum())
+
+    fd = (J2(pos2 + np.array([h * n, [0, 0]])) - J2(pos2 - np.array([h * n, [0, 0]]))) / (2 * h)
+    assert g2_ex @ n == pytest.approx(fd, rel=1e-4)
+    assert g2_rad @ n == pytest.approx(fd, rel=1e-4)
+    t = np.array([-n[1], n[0]])
+    assert abs(g2_rad @ t) <= 1e-9 * np.linalg.norm(g2_rad)
+    assert abs(g2_ex @ t) > 1e-3 * np.linalg.norm(g2_ex)
+
+
+def test_readings_coincide_when_the_bisector_mass_is_symmetric_about_the_axis():
+    """Uniform density and a pair on the domain's horizontal midline: ∫ phi s ds = 0."""
+    flat = GaussianMixture([[2500.0, 2500.0]], weights=[0.0], floor=1.0)
+    pos = np.array([[2000.0, 2500.0], [3200.0, 2500.0]])
+    part = partition(pos, RAD[:2], flat, DOMAIN, "full")
+    R = part.workloads / E[:2]
+    g_ex = consensus_gradient(part.cells[0], R[0], R[[1]], pos[[1]], bisector="exact")
+    g_rad = consensus_gradient(part.cells[0], R[0], R[[1]], pos[[1]], bisector="radial")
+    assert np.linalg.norm(g_ex) > 0.0
+    np.testing.assert_allclose(g_rad, g_ex, rtol=1e-9, atol=1e-9 * np.linalg.norm(g_ex))
+
+
+def test_radial_step_reduces_a_two_agent_imbalance():
+    """A small step of both agents along -grad (radial) moves their ratios together."""
+    pos = CLUSTER[[0, 1]].copy()
+    E2 = E[[0, 1]]
+    p = partition(pos, RAD[:2], PHI, DOMAIN, "full")
+    R = p.workloads / E2
+    g = np.array([consensus_gradient(p.cells[k], R[k], R[[1 - k]], pos[[1 - k]], bisector="radial")
+                  for k in (0, 1)])
+    step = 1.0 * g / np.abs(g).max()
+    R_next = partition(pos - step, RAD[:2], PHI, DOMAIN, "full").workloads / E2
+    assert abs(R_next[0] - R_next[1]) < abs(R[0] - R[1])
+
+
+def test_bad_reading_and_bad_neighbour_rows_are_named():
+    cell = local_cell(CLUSTER[0], 600.0, CLUSTER[1:], RAD[1:], PHI, DOMAIN, mode="full")
+    with pytest.raises(CoverageError, match=re.escape(
+            "bisector: expected one of ('exact', 'radial') but found 'radail'")):
+        consensus_gradient(cell, 1.0, np.ones(4), CLUSTER[1:], bisector="radail")
+    with pytest.raises(CoverageError, match=re.escape(
+            "neighbour_positions: expected 4 rows (one per boundary_force row) but found 3")):
+        radial_forces(cell.boundary_force, CLUSTER[0], CLUSTER[1:4])
+
+
+def test_parameter_choices_and_default():
+    assert BISECTOR_FORCES == ("exact", "radial")
+    assert AgentParams().bisector_force == "radial"
