@@ -109,7 +109,10 @@ class GaussianMixture:
     (default all 1). Immutable; ``__call__`` is vectorised over (..., 2) arrays.
     """
 
-    __slots__ = ("centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m", "_centers_t")
+    __slots__ = (
+        "centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m", "_n_comp",
+        "_neg_scaled_centers", "_weights_l", "_centers_l",
+    )
 
     def __init__(self, centers, alpha: float = 1e-5, floor: float = 0.3, weights=None):
         c = np.array(centers, dtype=float)
@@ -140,7 +143,10 @@ class GaussianMixture:
             ("_sqrt_a", sa),
             ("_half_sqrt_pi_a", 0.5 * math.sqrt(math.pi / alpha)),
             ("_piece_m", min(1e4, 2.0 / sa)),
-            ("_centers_t", c.T[None, :, None, :].copy()),
+            ("_n_comp", len(c)),
+            ("_neg_scaled_centers", (-sa * c.T)[:, :, None].copy()),  # (2, K, 1)
+            ("_weights_l", w.tolist()),
+            ("_centers_l", c.tolist()),
         ):
             object.__setattr__(self, name, value)
 
@@ -247,17 +253,27 @@ class LocalCell:
         ``own_ratio`` R_i, ``neighbour_ratios`` (M,) R_j aligned with the neighbour arrays,
         ``target_ratio`` c (the ratio of uncovered space). Units: ratio unit x m.
         """
-        m = len(self.boundary_force) - 1
+        f = self.boundary_force
+        m = len(f) - 1
         rn = np.asarray(neighbour_ratios, dtype=float)
         if rn.shape != (m,):
             raise _fail("neighbour_ratios", f"shape ({m},)", f"shape {rn.shape}")
         own = float(own_ratio)
         c = float(target_ratio)
-        if not (math.isfinite(own) and math.isfinite(c) and np.isfinite(rn).all()):
-            raise _fail("ratios", "finite values", (own, rn.tolist(), c))
-        f = self.boundary_force
-        g = 2.0 * ((own - rn) @ f[:m] + (own - c) * f[m])
-        return g
+        rl = rn.tolist()
+        # inf/nan propagate into the sum (an overflow of finite values only costs the full check)
+        if not (math.isfinite(own) and math.isfinite(c) and math.isfinite(sum(rl))):
+            if not (math.isfinite(own) and math.isfinite(c) and np.isfinite(rn).all()):
+                raise _fail("ratios", "finite values", (own, rl, c))
+        # plain floats: (own - R_j) F_j summed in order, then the uncovered row
+        *fj, fu = f.tolist()
+        gx = gy = 0.0
+        for rj, (fx, fy) in zip(rl, fj):
+            d = own - rj
+            gx += d * fx
+            gy += d * fy
+        d = own - c
+        return np.array([2.0 * (gx + d * fu[0]), 2.0 * (gy + d * fu[1])])
 
     @property
     def pieces(self) -> tuple:
@@ -423,15 +439,24 @@ def local_cell(
     keeps running. Use ``.gradient(own_ratio, neighbour_ratios, target_ratio)`` for
     grad_{p_i} J (DESIGN §4, Eq. 30-37).
     """
+    # validation: plain-float fast paths; the _check_* helpers produce the error messages
     _check_mode(mode)
     _check_density(density)
-    dom = _check_domain(domain)
+    dom = _DOMAINS.get(domain) if type(domain) is tuple else None
+    if dom is None:
+        dom = _check_domain(domain)
+        if type(domain) is tuple:
+            if len(_DOMAINS) >= 64:
+                _DOMAINS.clear()
+            _DOMAINS[domain] = dom
     p = np.asarray(p_i, dtype=float)
     if p.shape != (2,):
         raise _fail("p_i", "shape (2,)", f"shape {p.shape}")
-    if not np.isfinite(p).all():
-        raise _fail("p_i", "finite values", p.tolist())
-    _check_inside("p_i", p[None, :], dom)
+    px, py = p.tolist()
+    if not (math.isfinite(px) and math.isfinite(py)):
+        raise _fail("p_i", "finite values", [px, py])
+    if not (dom[0] <= px <= dom[2] and dom[1] <= py <= dom[3]):
+        _check_inside("p_i", p[None, :], dom)
     try:
         r = float(r_i)
     except (TypeError, ValueError):
@@ -441,10 +466,27 @@ def local_cell(
     pn = np.asarray(neighbour_positions, dtype=float)
     if pn.size == 0:
         pn = pn.reshape(0, 2)
-    pn = _check_points("neighbour_positions", pn)
-    rn = _check_radii("neighbour_radii", neighbour_radii, len(pn))
-    obs = _check_obstacles(obstacles)
-    return _local_cell(p, r, pn, rn, density, dom, mode, obs)
+    if pn.ndim != 2 or pn.shape[1] != 2:
+        _check_points("neighbour_positions", pn)
+    pnl = pn.tolist()
+    if not math.isfinite(sum(map(sum, pnl))):  # inf/nan propagate (an overflow only costs the full check)
+        _check_points("neighbour_positions", pn)
+    rn = np.asarray(neighbour_radii, dtype=float)
+    if rn.shape != (len(pnl),):
+        _check_radii("neighbour_radii", rn, len(pnl))
+    rnl = rn.tolist()
+    if rnl and not (math.isfinite(sum(rnl)) and min(rnl) > 0.0):
+        _check_radii("neighbour_radii", rn, len(pnl))
+    if type(obstacles) is tuple and not obstacles:
+        obs = _NO_OBSTACLES
+    else:
+        obs = _check_obstacles(obstacles)
+    return _local_cell(p, r, pn, rn, density, dom, mode, obs, (px, py, pnl, rnl))
+
+
+_DOMAINS: dict = {}  # validated domain tuples
+_NO_OBSTACLES = np.zeros((0, 3))
+_NO_OBSTACLES.setflags(write=False)
 
 
 def partition(
@@ -550,22 +592,16 @@ def _clip(poly, px, py, qx, qy, label):
     if max(s) <= 0.0:
         return poly
     out = []
-    m = len(poly)
-    for k in range(m):
-        ax, ay, la = poly[k]
-        sa = s[k]
-        kb = k + 1 if k + 1 < m else 0
-        sb = s[kb]
+    append = out.append
+    for (ax, ay, la), sa, (bx, by, _), sb in zip(poly, s, poly[1:] + poly[:1], s[1:] + s[:1]):
         if sa <= 0.0:
-            out.append((ax, ay, la))
+            append((ax, ay, la))
             if sb > 0.0:
-                bx, by, _ = poly[kb]
                 t = sa / (sa - sb)
-                out.append((ax + t * (bx - ax), ay + t * (by - ay), label))
+                append((ax + t * (bx - ax), ay + t * (by - ay), label))
         elif sb <= 0.0:
-            bx, by, _ = poly[kb]
             t = sa / (sa - sb)
-            out.append((ax + t * (bx - ax), ay + t * (by - ay), la))
+            append((ax + t * (bx - ax), ay + t * (by - ay), la))
     return out
 
 
@@ -735,14 +771,18 @@ def _split(segs, circles, ctx: _Ctx, own_breaks=None):
 _VECTOR_NEIGHBOURS = 16  # above this many neighbours, prune them with numpy first
 
 
-def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
+def _local_cell(p, r, pn, rn, density, dom, mode, obs, lists=None) -> LocalCell:
     """Geometry of Omega_i -> oriented pieces -> :func:`_integrate` (the one copy of the
-    geometry used by ``local_cell``, ``partition`` and ``cost_gradient``)."""
-    px, py = float(p[0]), float(p[1])
-    m = len(pn)
+    geometry used by ``local_cell``, ``partition`` and ``cost_gradient``). ``lists``:
+    (px, py, pn.tolist(), rn.tolist()) if the caller has them."""
     # plain Python on the (few) neighbours: cheaper than numpy calls at this size
-    pnl = pn.tolist()
-    rnl = rn.tolist()
+    if lists is None:
+        px, py = float(p[0]), float(p[1])
+        pnl = pn.tolist()
+        rnl = rn.tolist()
+    else:
+        px, py, pnl, rnl = lists
+    m = len(pnl)
     c2 = COINCIDENT_M**2
     if m > _VECTOR_NEIGHBOURS:
         # many neighbours (most of them far): one vectorised pass, so the per-agent cost
@@ -760,7 +800,7 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
     if mode == "full":
         st = m + 1  # label of static edges
         poly = [(xmin, ymin, st), (xmax, ymin, st), (xmax, ymax, st), (xmin, ymax, st)]
-        rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
+        rho2 = max([(x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly])
         used = []
         for k in near_order:
             if d2l[k] >= 4.0 * rho2:
@@ -770,7 +810,7 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
             new = _clip(poly, px, py, pnl[k][0], pnl[k][1], k)
             if new is not poly:
                 poly = new
-                rho2 = max((x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly)
+                rho2 = max([(x - px) ** 2 + (y - py) ** 2 for (x, y, _) in poly])
             used.append(k)
         obs_rel = obs[np.hypot(obs[:, 0] - px, obs[:, 1] - py) < math.sqrt(rho2) + obs[:, 2]] if len(obs) else obs
         if len(obs_rel) == 0:
@@ -785,7 +825,6 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
             rel_l = np.flatnonzero((d2 >= c2) & (d2 < (r + rn) ** 2)).tolist()
         else:
             rel_l = [k for k in range(m) if c2 <= d2l[k] < (r + rnl[k]) ** 2]
-        rel_idx = np.array(rel_l, dtype=np.intp)
         # start: domain ∩ (bounding box of C_i, 1 m margin)
         bx0, by0 = max(xmin, px - r - 1.0), max(ymin, py - r - 1.0)
         bx1, by1 = min(xmax, px + r + 1.0), min(ymax, py + r + 1.0)
@@ -802,8 +841,9 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
             else:
                 small.append(k)
         obs_rel = obs[np.hypot(obs[:, 0] - px, obs[:, 1] - py) < r + obs[:, 2]] if len(obs) else obs
-        ctx = None
+        ctx = rel_idx = None
         if small or len(obs_rel) or large:
+            rel_idx = np.array(rel_l, dtype=np.intp)
             ctx = _Ctx(dom, px, py, r * r, pn[rel_idx], rn[rel_idx] ** 2, obs_rel)
         if not small and not len(obs_rel):
             # convex case: polygon ∩ disk, in plain Python
@@ -834,13 +874,7 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs) -> LocalCell:
 
 def _poly_edges(poly):
     """Polygon [(x, y, label)] -> pieces (x0, y0, x1, y1, label)."""
-    m = len(poly)
-    out = []
-    for k in range(m):
-        ax, ay, la = poly[k]
-        bx, by, _ = poly[k + 1 if k + 1 < m else 0]
-        out.append((ax, ay, bx, by, la))
-    return out
+    return [(ax, ay, bx, by, la) for (ax, ay, la), (bx, by, _) in zip(poly, poly[1:] + poly[:1])]
 
 
 def _poly_disk(poly, px, py, r, m):
@@ -1015,6 +1049,38 @@ def _outside_owner(X, ctx: _Ctx, rel_idx):
 # quadrature
 
 
+def _node_table(n):
+    """(2, n G) table of one piece cut into n equal sub-pieces: row 0 the Gauss-Legendre
+    nodes on [0, 1] of every sub-piece (in order), row 1 their weights (each sub-piece's
+    weights sum to 1/n)."""
+    tbl = _NODE_TABLES.get(n)
+    if tbl is None:
+        tau = ((np.arange(n)[:, None] + _GL_T) / n).ravel()
+        tbl = np.stack((tau, np.tile(_GL_W2 / n, n)))
+        tbl.setflags(write=False)
+        if n <= 256:
+            _NODE_TABLES[n] = tbl
+    return tbl
+
+
+def _nodes(ns):
+    """(node table (2, N) of all pieces cut into ``ns`` sub-pieces, node counts per piece),
+    cached by ``ns`` (the cuts change rarely from one control step to the next)."""
+    hit = _NODES_CACHE.get(ns)
+    if hit is None:
+        tables = [_node_table(n) for n in ns]
+        tbl = tables[0] if len(tables) == 1 else np.concatenate(tables, axis=1)
+        hit = (tbl, np.array(ns) * _GL_N)
+        if len(_NODES_CACHE) >= 1024:
+            _NODES_CACHE.clear()
+        _NODES_CACHE[ns] = hit
+    return hit
+
+
+_NODE_TABLES: dict = {}
+_NODES_CACHE: dict = {}
+
+
 def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> LocalCell:
     """Workload, area, centroid and boundary forces of the cell bounded by the oriented
     pieces (Green's theorem, Eq. 15; F_Gamma of DESIGN §4).
@@ -1022,99 +1088,117 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
     ``segs``: (x0, y0, x1, y1, slot); ``arcs``: (cx, cy, rho, theta0, theta1, slot); slot
     j < m: the far side is neighbour j (moving piece), m: uncovered (own arcs), m + 1:
     static (domain, obstacle, a neighbour's circle; no gradient term).
+
+    Every piece is cut into n sub-pieces of Gauss-Legendre nodes; all nodes of all pieces
+    are evaluated in one vectorised pass (local coordinates q - p_i, one exp and one erf
+    call for all nodes x all Gaussian components). With e = e_x e_y one Gaussian term and
+    hs = sqrt(pi / alpha) / 2: area = ∮ x dy; ∫∫ e = ∮ hs erf_x e_y dy;
+    ∫∫ (x - p_x) e = ∮ e_y [(c_x - p_x) hs erf_x - e_x / (2 alpha)] dy and the same in y
+    with dx (and the opposite sign).
     """
     L = density._piece_m
-    inv_r = 1.0 / r
-    srow = []
+    rows = []  # per piece: (ax, ay, bx, by, rho, theta0, dtheta) + one-hot force weight (m + 1)
+    ns = []  # sub-pieces per piece
+    nbrs = set()
+    zeros = [0.0] * (m + 1)
     for x0, y0, x1, y1, slot in segs:
         dx, dy = x1 - x0, y1 - y0
         ln = math.sqrt(dx * dx + dy * dy)
+        oh = zeros.copy()
+        if slot < m:
+            nbrs.add(slot)
+            oh[slot] = ln * inv_d[slot]
         if ln <= _MIN_PIECE_M:
             continue
-        n = int(ln / L) + 1
-        dx /= n
-        dy /= n
-        w = ln / n * inv_d[slot] if slot < m else 0.0
-        for k in range(n):
-            srow.append((x0 + k * dx, y0 + k * dy, dx, dy, w, slot))
-    arow = []
+        rows.append([x0 - px, y0 - py, dx, dy, 0.0, 0.0, 0.0] + oh)
+        ns.append(int(ln / L) + 1)
+    n_seg = len(rows)
     for cx, cy, rho, t0, t1, slot in arcs:
         dt = t1 - t0
         ln = rho * abs(dt)
+        oh = zeros.copy()
+        if slot <= m:
+            if slot < m:
+                nbrs.add(slot)
+            oh[slot] = ln / r
         if ln <= _MIN_PIECE_M:
             continue
-        n = max(int(ln / L), int(abs(dt) * _ARC_SUB_PER_RAD)) + 1
-        dt /= n
-        w = ln / n * inv_r if slot <= m else 0.0
-        for k in range(n):
-            arow.append((cx, cy, rho, t0 + k * dt, dt, w, slot))
-    blocks_q, blocks_d, blocks_w = [], [], []
-    if srow:
-        S = np.array(srow)
-        blocks_q.append(S[:, 0:2, None] + S[:, 2:4, None] * _GL_T)  # (P, 2, G)
-        blocks_d.append(S[:, 2:4, None] * _GL_W2)
-        blocks_w.append(S[:, 4:6])
-    if arow:
-        Ar = np.array(arow)
-        th = Ar[:, 3:4] + Ar[:, 4:5] * _GL_T
-        cs = np.stack((np.cos(th), np.sin(th)), 1)  # (P, 2, G)
-        rcs = Ar[:, 2, None, None] * cs
-        blocks_q.append(Ar[:, 0:2, None] + rcs)
-        d = rcs[:, ::-1] * (Ar[:, 4, None, None] * _ARC_TANGENT)  # rho dtheta (-sin, cos) W
-        blocks_d.append(d)
-        blocks_w.append(Ar[:, 5:7])
-    if len(blocks_q) == 1:
-        q, dq, ws = blocks_q[0], blocks_d[0], blocks_w[0]
-    elif blocks_q:
-        q, dq, ws = np.concatenate(blocks_q), np.concatenate(blocks_d), np.concatenate(blocks_w)
+        rows.append([cx - px, cy - py, 0.0, 0.0, rho, t0, dt] + oh)
+        ns.append(max(int(ln / L), int(abs(dt) * _ARC_SUB_PER_RAD)) + 1)
+    if rows:
+        (tau, wn), counts = _nodes(tuple(ns))
+        nn = len(tau)
+        R = np.repeat(np.array(rows).T, counts, axis=1)  # (7 + m + 1, N): each piece's row per node
+        XY = R[0:2] + R[2:4] * tau  # (2, N) node positions relative to p_i
+        if n_seg == len(rows):
+            LW = R[2:4] * wn  # Green weights dx, dy of the nodes
+        else:
+            th = R[5] + R[6] * tau
+            cs = np.empty((2, nn))
+            np.cos(th, out=cs[1])
+            np.sin(th, out=cs[0])
+            cs[0] *= -1.0  # (-sin, cos): d/dtheta of (cos, sin)
+            rc = R[4] * cs
+            XY[0] += rc[1]
+            XY[1] -= rc[0]
+            LW = (R[2:4] + R[6] * rc) * wn
+        K = density._n_comp
+        sa = density._sqrt_a
+        Z = XY[:, None, :] * sa + (density._neg_scaled_centers + np.array(((sa * px,), (sa * py,)))[:, :, None])
+        E = np.exp(Z * -Z)  # (2, K, N): e_x, e_y of every component at every node
+        # integrands (rows): y^2, x^2, erf_y e_x (K), erf_x e_y (K), e_x e_y (K), x
+        RT = np.empty((3 + 3 * K, nn))
+        np.multiply(XY[::-1], XY[::-1], out=RT[0:2])
+        np.multiply(erf(Z[::-1]), E, out=RT[2 : 2 + 2 * K].reshape(2, K, nn))
+        exy = RT[2 + 2 * K : 2 + 3 * K]
+        np.multiply(E[0], E[1], out=exy)
+        RT[-1] = XY[0]
+        sx, sy = (LW @ RT.T).tolist()  # (2, 3 + 3K): rows dx, dy
+        # boundary forces F_Gamma = sum over nodes of phi (q - p_i) w, by the far side's owner
+        g = density.weights @ exy
+        g += density.floor
+        g *= wn
+        XY *= g
+        force = R[7:] @ XY.T  # (m + 1, 2)
+        area = sy[-1]
+        fl = density.floor
+        wk = density._weights_l
+        cen = density._centers_l
+        hs = density._half_sqrt_pi_a
+        inv2a = 0.5 / density.alpha
+        e1 = sy[2 + K : 2 + 2 * K]
+        e2 = sx[2 : 2 + K]
+        mass = fl * area + hs * sum(w * v for w, v in zip(wk, e1))
+        mom_x = (
+            fl * 0.5 * sy[1]
+            + hs * sum(w * v * (c[0] - px) for w, v, c in zip(wk, e1, cen))
+            - inv2a * sum(w * v for w, v in zip(wk, sy[2 + 2 * K :]))
+        )
+        mom_y = (
+            -fl * 0.5 * sx[0]
+            - hs * sum(w * v * (c[1] - py) for w, v, c in zip(wk, e2, cen))
+            + inv2a * sum(w * v for w, v in zip(wk, sx[2 + 2 * K :]))
+        )
     else:
-        q, dq, ws = np.zeros((0, 2, _GL_N)), np.zeros((0, 2, _GL_N)), np.zeros((0, 2))
-    ql = q - ((px,), (py,))
-    xl, yl = ql[:, 0], ql[:, 1]
-    dx, dy = dq[:, 0], dq[:, 1]
-    area = float(np.vdot(xl, dy))
-    fl = density.floor
-    a = density.alpha
-    hs = density._half_sqrt_pi_a
-    Z = q[..., None] - density._centers_t  # (P, 2, G, K)
-    E = np.exp(Z * Z * (-a))
-    ER = erf(Z * density._sqrt_a)
-    ex, ey = E[:, 0], E[:, 1]
-    wk = density.weights
-    phig = (ex * ey) @ wk  # (P, G): Gaussian part of phi at the nodes
-    # ∫∫ e dA = ∮ hs erf_x e_y dy ; ∫∫ (x - px) e dA = ∮ e_y [(cx - px) hs erf_x - e_x/(2a)] dy
-    s1 = ((ER[:, 0] * ey) * dy[..., None]).sum((0, 1)) * wk
-    s2 = ((ER[:, 1] * ex) * dx[..., None]).sum((0, 1)) * wk
-    cen = density.centers
-    inv2a = 0.5 / a
-    mass = fl * area + hs * float(s1.sum())
-    mom_x = fl * 0.5 * float(np.vdot(xl * xl, dy)) + hs * float(s1 @ (cen[:, 0] - px)) - inv2a * float(np.vdot(phig, dy))
-    mom_y = -fl * 0.5 * float(np.vdot(yl * yl, dx)) - hs * float(s2 @ (cen[:, 1] - py)) + inv2a * float(np.vdot(phig, dx))
-    # boundary forces F_Gamma, aggregated by the owner of the far side
-    force = np.zeros((m + 1, 2))
-    if len(q):
-        g = (phig + fl) * _GL_W2 * ws[:, 0:1]  # (P, G)
-        fp = (ql * g[:, None, :]).sum(2)  # (P, 2) per sub-piece
-        slot = ws[:, 1].astype(np.intp)
-        force[:, 0] = np.bincount(slot, fp[:, 0], minlength=m + 2)[: m + 1]
-        force[:, 1] = np.bincount(slot, fp[:, 1], minlength=m + 2)[: m + 1]
+        area = mass = mom_x = mom_y = 0.0
+        force = np.zeros((m + 1, 2))
     if mass > 0.0 and area > 0.0:
         centroid = np.array([px + mom_x / mass, py + mom_y / mass])
     else:
         centroid = np.array([px, py])
         mass = max(mass, 0.0)
-    nbrs = tuple(sorted({sl_ for *_, sl_ in segs if sl_ < m} | {sl_ for *_, sl_ in arcs if sl_ < m}))
     position = np.array([px, py])
-    for arr in (position, centroid, force):
-        arr.setflags(write=False)
+    position.setflags(write=False)
+    centroid.setflags(write=False)
+    force.setflags(write=False)
     return LocalCell(
         position=position,
         radius_m=float(r),
         mode=mode,
         workload=float(mass),
-        area=area,
+        area=float(area),
         centroid=centroid,
-        neighbours=nbrs,
+        neighbours=tuple(sorted(nbrs)),
         ignored=ignored,
         boundary_force=force,
         _raw=(tuple(segs), tuple(arcs), m),
