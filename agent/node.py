@@ -3,7 +3,8 @@
 Layers, outside in:
 
 * ``python -m agent`` / ``auvswarm agent`` parse the command line into :class:`AgentOptions`
-  and call :func:`main`, which runs :func:`run_agent` under ``asyncio.run``;
+  and call :func:`main`, which asks the kernel to kill the process with its parent (Linux)
+  and runs :func:`run_agent` under ``asyncio.run``;
 * :func:`run_agent` opens a client session (always closed), fetches the run's ``config``
   from the world (a Zenoh query, so a restarted agent can join a running run with only
   the run id and an endpoint), builds the controller, declares its subscribers, *then* its
@@ -13,7 +14,10 @@ Layers, outside in:
 
   - ``control``: decode each observation, ``Controller.step`` (timed: the controller reads no
     clock), publish the command. Lockstep (``run.engine`` of the served scenario is not
-    ``"realtime"``): one command per observation, in order. Realtime: an own control timer
+    ``"realtime"``): one command per observation, in order, on a control thread that blocks
+    in a Zenoh FIFO channel (``bus.session.subscribe_blocking``): no Python on Zenoh's
+    threads and no event-loop hop between an observation and its step, while the event loop
+    (watchers, signals) stays idle on the main thread. Realtime: an own control timer
     with period ``dt_s / realtime_speed`` wall seconds, stepping on the latest observation
     (latest-only subscription) when a newer one has arrived;
   - ``watch_world``: exit when the world's token disappears for 0.5 s (world killed: the
@@ -36,6 +40,7 @@ import dataclasses
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -45,6 +50,7 @@ from bus import schema
 from bus.keys import RunKeys, check_agent_id, check_run_id
 from bus.messages import Bye, Config, Diagnostics, Hello, Observation, Stop
 from bus.session import (
+    SubscriptionClosed,
     check_endpoint,
     client_config,
     command_publisher,
@@ -52,6 +58,7 @@ from bus.session import (
     open_session,
     query_bytes,
     subscribe,
+    subscribe_blocking,
     subscribe_latest,
     watch_liveliness,
 )
@@ -64,6 +71,7 @@ EXIT_LOST = 3
 PARENT_POLL_S = 0.1
 WORLD_GRACE_S = 0.5
 MAX_LOGGED_REJECTS = 5
+CONTROL_JOIN_S = 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -200,6 +208,7 @@ class _Node:
         self.encode_errors = 0
         self.steps = 0
         self.last_k = -1
+        self.control_thread: threading.Thread | None = None
         self.cmd_pub = command_publisher(session, keys.cmd(self.id))
 
     def _reject(self, what: str) -> None:
@@ -242,8 +251,15 @@ class _Node:
                 return
         self.cmd_pub.put(data)
 
-    async def control_lockstep(self, obs_sub) -> None:
-        async for rec in obs_sub:
+    def control_lockstep(self, obs_sub) -> None:
+        """Lockstep, on the control thread: every observation in order, until ``obs_sub``
+        (a ``BlockingSubscription``) is closed."""
+        self.control_thread = threading.current_thread()
+        while True:
+            try:
+                rec = obs_sub.recv()
+            except SubscriptionClosed:
+                return
             obs = self.decode_obs(rec.payload)
             if obs is not None:
                 self.step_and_publish(obs)
@@ -266,6 +282,34 @@ class _Node:
             obs = self.decode_obs(rec.payload)
             if obs is not None and obs.k > self.last_k:
                 self.step_and_publish(obs)
+
+
+async def _in_thread(fn, *args, name: str) -> threading.Thread:
+    """Run ``fn(*args)`` on a daemon thread; the task ends with it (its result or its
+    exception). Cancelling the task only stops the waiting: end the thread by closing what
+    it blocks on."""
+    loop = asyncio.get_running_loop()
+    fut = loop.create_future()
+
+    def settle(exc: BaseException | None) -> None:
+        if not fut.done():
+            fut.set_result(None) if exc is None else fut.set_exception(exc)
+
+    def target() -> None:
+        exc: BaseException | None = None
+        try:
+            fn(*args)
+        except BaseException as e:  # handed to the task group
+            exc = e
+        try:
+            loop.call_soon_threadsafe(settle, exc)
+        except RuntimeError:  # the loop is closed: nobody is waiting any more
+            pass
+
+    th = threading.Thread(target=target, name=name, daemon=True)
+    th.start()
+    await fut
+    return th
 
 
 async def _watch_world(session, keys: RunKeys, timeout_s: float) -> None:
@@ -348,7 +392,8 @@ async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event
     controller = build_controller(scenario, opts.agent_id, opts.incarnation or 0)
     node = _Node(opts, session, scenario, controller, keys)
     # subscribers first, then the token
-    obs_sub = (subscribe_latest if node.realtime else subscribe)(session, keys.obs(opts.agent_id))
+    obs_sub = subscribe_latest(session, keys.obs(opts.agent_id)) if node.realtime else \
+        subscribe_blocking(session, keys.obs(opts.agent_id))
     stop_sub = subscribe(session, keys.stop)
     reason = "stop"
     code = EXIT_OK
@@ -358,7 +403,8 @@ async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event
             hello.put(schema.encode(Hello(agent=opts.agent_id, pid=os.getpid(), controller=scenario.agent.controller)))
             try:
                 async with asyncio.TaskGroup() as tg:
-                    tg.create_task(node.control_realtime(obs_sub) if node.realtime else node.control_lockstep(obs_sub))
+                    tg.create_task(node.control_realtime(obs_sub) if node.realtime else
+                                   _in_thread(node.control_lockstep, obs_sub, name=f"agent-{opts.agent_id}-control"))
                     tg.create_task(_watch_world(session, keys, opts.join_timeout_s))
                     tg.create_task(_watch_parent(parent))
                     tg.create_task(_watch_stop(stop_sub))
@@ -376,9 +422,28 @@ async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event
             except Exception as exc:  # zenoh.ZError: the session may already be unusable
                 _log(opts.agent_id, f"bye not sent ({exc})")
     finally:
-        obs_sub.close()
+        obs_sub.close()  # ends the control thread's recv()
         stop_sub.close()
+        th = node.control_thread
+        if th is not None and th is not threading.current_thread():
+            th.join(CONTROL_JOIN_S)  # a step in progress finishes before the session closes
     return code
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: the kernel SIGKILLs this process as soon as its parent exits
+    (``prctl(PR_SET_PDEATHSIG)``), even while it is busy in a long import (building the
+    controller takes seconds on a loaded machine) or a step, where the parent poll cannot
+    run; the poll stays as the portable path. Only for the real parent (``--parent`` may
+    name another process)."""
+    if not sys.platform.startswith("linux") or os.getppid() != parent_pid:
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # the parent poll still applies; a parent gone before the prctl is seen by _check_parent
 
 
 def main(opts: AgentOptions, *, join: bool = False) -> int:
@@ -387,6 +452,7 @@ def main(opts: AgentOptions, *, join: bool = False) -> int:
     ``join``: started by hand to rejoin a running run (incarnation 1 unless given)."""
     if join and opts.incarnation is None:
         opts = dataclasses.replace(opts, incarnation=1)
+    _die_with_parent(opts.parent_pid if opts.parent_pid is not None else os.getppid())
     return asyncio.run(run_agent(opts))
 
 

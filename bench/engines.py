@@ -8,8 +8,15 @@ world, N agent processes over Zenoh on loopback), checks that both give the same
 trajectory, and prints: wall time of the run loop (startup excluded, and the lockstep
 startup on its own), simulated seconds per wall second, the lockstep/inproc wall ratio,
 the tick round trip of the lockstep engine (observations out -> every command back, p50 /
-p99 / max) and the mean controller compute per agent step on both. Target: lockstep
->= 50x real time for N = 5.
+p99 / max), the same without the controller (the round trip minus the slowest agent's
+reported compute time of that tick: transport, encode/decode, wake-ups, waiting for a
+core), the mean controller compute per agent step on both, and the CPU per tick: of the
+world process (run loop and Zenoh threads) and of the N agent processes together, and
+the part of all that which is not the controller (world + agents - N x the inproc
+controller step). Target: lockstep >= 50x real time for N = 5.
+
+On a machine with fewer cores than agents the agents' compute times include waiting for a
+core (``controller ms/step`` is larger in lockstep than in inproc); the CPU figures do not.
 """
 
 from __future__ import annotations
@@ -47,6 +54,12 @@ def main(argv: list[str] | None = None) -> int:
         lockstep_total = time.perf_counter() - t0
     sim = ref["duration_s"]
     rtt = ls["tick_rtt_ms"]
+    ovh = ls.get("tick_overhead_ms") or {}
+    cpu = ls.get("cpu_ms_per_tick") or {}
+    n = sc.swarm.n
+    non_ctrl = None
+    if cpu.get("world") is not None and cpu.get("agents") is not None and cpu.get("n_agents") == n:
+        non_ctrl = cpu["world"] + cpu["agents"] - n * ref["runtime_ms"]
     fig = {
         "scenario": sc.name, "n_agents": sc.swarm.n, "duration_s": sim, "ticks": ref["ticks"],
         "inproc_wall_s": ref["wall_s"], "inproc_x_realtime": sim / ref["wall_s"],
@@ -54,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
         "lockstep_startup_and_teardown_s": lockstep_total - ls["wall_s"],
         "lockstep_over_inproc_wall": ls["wall_s"] / ref["wall_s"],
         "tick_rtt_ms": rtt,
+        "tick_overhead_ms": ovh,
+        "cpu_ms_per_tick": cpu,
+        "non_controller_cpu_ms_per_tick": non_ctrl,
         "controller_ms_inproc": ref["runtime_ms"], "controller_ms_lockstep": ls["runtime_ms"],
         "same_trajectory": ls["trajectory_sha256"] == ref["trajectory_sha256"],
         "unresponsive_ticks": ls["unresponsive_ticks"],
@@ -66,6 +82,12 @@ def main(argv: list[str] | None = None) -> int:
           f"startup/teardown of {sc.swarm.n} agent processes)")
     print(f"  lockstep / inproc wall ratio: {fig['lockstep_over_inproc_wall']:.2f}")
     print(f"  lockstep tick round trip: p50 {rtt['p50']:.2f} ms, p99 {rtt['p99']:.2f} ms, max {rtt['max']:.2f} ms")
+    if ovh.get("p50") is not None:
+        print(f"  round trip minus the slowest agent's step: p50 {ovh['p50']:.2f} ms, p99 {ovh['p99']:.2f} ms")
+    if cpu.get("world") is not None:
+        agents = "n/a" if cpu.get("agents") is None else f"{cpu['agents']:.2f}"
+        extra = "" if non_ctrl is None else f", not controller: {non_ctrl:.2f} ms"
+        print(f"  lockstep CPU per tick: world {cpu['world']:.2f} ms, {n} agents {agents} ms{extra}")
     print(f"  same trajectory_sha256: {fig['same_trajectory']}; target lockstep >= 50x real time: "
           f"{'met' if fig['lockstep_x_realtime'] >= 50 else 'NOT met'}")
     if args.json:

@@ -14,7 +14,15 @@ Layers, bottom up:
 * the bridge: ``subscribe`` (every sample, in order), ``subscribe_latest`` (latest value per
   key), ``watch_liveliness``. Their Zenoh-thread callbacks only copy the bytes into a deque
   (or dict) and schedule one wake-up with ``loop.call_soon_threadsafe``; the event loop
-  reads them with ``await sub.recv()`` or ``async for``.
+  reads them with ``await sub.recv()`` or ``async for``;
+* without an event loop, for the per-tick paths where every hop counts: ``Mailbox`` (one
+  FIFO that several ``subscribe_into`` / ``watch_liveliness_into`` feed from the Zenoh
+  threads; the consuming thread blocks in ``Mailbox.get(timeout)``: the lockstep world
+  waits for N commands and liveliness changes in one place) and ``subscribe_blocking``
+  (no Python callback at all: samples wait in a Zenoh FIFO channel and a worker thread
+  blocks in ``recv()`` with the GIL released: the lockstep agent's control thread). One
+  thread hop per message instead of a callback, a self-pipe write, an event-loop wake-up
+  and a task switch.
 
 Order: a session's subscribers must be declared before its liveliness token, and a sender
 sends only after it has seen the receiver's token (a put sent before the remote
@@ -26,6 +34,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import queue
 import re
 import socket
 import threading
@@ -56,6 +65,11 @@ __all__ = [
     "subscribe",
     "subscribe_latest",
     "watch_liveliness",
+    "Mailbox",
+    "subscribe_into",
+    "watch_liveliness_into",
+    "BlockingSubscription",
+    "subscribe_blocking",
     "declare_alive",
     "ConfigServer",
     "query_bytes",
@@ -371,6 +385,149 @@ def watch_liveliness(session: zenoh.Session, key_expr: str, *, history: bool = T
     sub = _LivelinessWatch(key_expr, loop)
     sub._zobj = session.liveliness().declare_subscriber(key_expr, sub._on_sample, history=history)
     return sub
+
+
+# --- without an event loop -----------------------------------------------------------------
+
+
+class Mailbox:
+    """Zenoh threads -> one consuming thread, no event loop: a FIFO of ``Received`` and
+    ``LivelinessEvent`` items fed by ``subscribe_into`` / ``watch_liveliness_into`` (any
+    number of them), in arrival order.
+
+    ``put`` and ``wake`` may be called from any thread and from signal handlers (the queue
+    is a ``queue.SimpleQueue``, whose ``put`` is reentrant); ``get`` belongs to one thread."""
+
+    _WAKE = object()
+
+    def __init__(self) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+
+    def put(self, item: Any) -> None:
+        self._q.put(item)
+
+    def wake(self) -> None:
+        """Make a waiting ``get`` return now (with whatever is queued, maybe nothing)."""
+        self._q.put(self._WAKE)
+
+    def get(self, timeout: float | None = 0.0) -> list:
+        """Every queued item, oldest first; waits up to ``timeout`` s for the first one
+        (``None``: no limit; 0: never waits). An empty list on timeout or ``wake``."""
+        q = self._q
+        try:
+            if timeout is not None and timeout <= 0:
+                first = q.get_nowait()
+            else:
+                first = q.get(timeout=timeout)
+        except queue.Empty:
+            return []
+        out = [] if first is self._WAKE else [first]
+        while True:
+            try:
+                item = q.get_nowait()
+            except queue.Empty:
+                return out
+            if item is not self._WAKE:
+                out.append(item)
+
+    def __len__(self) -> int:
+        return self._q.qsize()
+
+
+class _Declared:
+    """A Zenoh subscriber feeding a ``Mailbox``; ``close()`` (or ``with``) undeclares."""
+
+    def __init__(self, key_expr: str):
+        self.key_expr = key_expr
+        self._zobj: Any = None
+
+    def close(self) -> None:
+        zobj, self._zobj = self._zobj, None
+        if zobj is not None:
+            with contextlib.suppress(zenoh.ZError):
+                zobj.undeclare()
+
+    def __enter__(self) -> "_Declared":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
+                   remote_only: bool = False) -> _Declared:
+    """Every sample on ``key_expr`` into ``mailbox`` as ``Received(key, payload)``; the
+    Zenoh-thread callback copies the bytes and returns. ``remote_only`` ignores this
+    session's own puts."""
+    put = mailbox.put
+
+    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
+        put(Received(str(sample.key_expr), sample.payload.to_bytes()))
+
+    sub = _Declared(key_expr)
+    kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
+    sub._zobj = session.declare_subscriber(key_expr, on_sample, **kw)
+    return sub
+
+
+def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
+                          history: bool = True) -> _Declared:
+    """Liveliness tokens on ``key_expr`` into ``mailbox`` as ``LivelinessEvent(key,
+    alive)``; ``history`` also reports tokens already alive."""
+    put = mailbox.put
+    kind_put = zenoh.SampleKind.PUT
+
+    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
+        put(LivelinessEvent(str(sample.key_expr), sample.kind == kind_put))
+
+    sub = _Declared(key_expr)
+    sub._zobj = session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
+    return sub
+
+
+class BlockingSubscription:
+    """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()``
+    blocks (GIL released) until the next ``Received`` and raises ``SubscriptionClosed``
+    once the subscription (or its session) is closed. No Python runs on Zenoh's threads:
+    samples wait in a Zenoh FIFO channel of ``capacity`` (when it is full, Zenoh's receive
+    thread waits: size it above the messages in flight). ``close()`` may be called from
+    another thread and wakes a blocked ``recv()``."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, capacity: int = 1024):
+        self.key_expr = key_expr
+        self._zobj = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        self._handler = self._zobj.handler  # recv on the handler: undeclare stays possible
+        self._closed = False
+
+    def recv(self) -> Received:
+        if self._closed:
+            raise SubscriptionClosed(self.key_expr)
+        try:
+            sample = self._handler.recv()
+        except zenoh.ZError:  # "channel is empty and closed"
+            raise SubscriptionClosed(self.key_expr) from None
+        return Received(str(sample.key_expr), sample.payload.to_bytes())
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(zenoh.ZError):
+            self._zobj.undeclare()
+
+    def __enter__(self) -> "BlockingSubscription":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def subscribe_blocking(session: zenoh.Session, key_expr: str, *, capacity: int = 1024) -> BlockingSubscription:
+    """Subscribe to ``key_expr`` for a worker thread's blocking ``recv()`` (see
+    ``BlockingSubscription``)."""
+    if type(capacity) is not int or capacity < 1:
+        raise ValueError(f"capacity: expected int >= 1, found {capacity!r}")
+    return BlockingSubscription(session, key_expr, capacity)
 
 
 @contextlib.contextmanager

@@ -9,8 +9,10 @@ the world's liveliness token, and waits until it has seen all N agent tokens. ``
 world`` is the same function with ``--agents external`` for agents started elsewhere.
 
 The world's loop is ``world.engine.run_loop`` (recording and summary are shared with
-``inproc``); the engines are ``AgentPool``s whose ``exchange`` runs the process's asyncio loop
-(the Zenoh bridges, signal handlers, process control) until the tick's commands are in:
+``inproc``); the engines are ``AgentPool``s whose ``exchange`` waits in one place for
+everything the Zenoh threads hand over (commands and liveliness changes, in arrival order,
+through a ``bus.session.Mailbox``; no event loop: one thread hop per message) until the
+tick's commands are in:
 
 * ``LockstepPool``: publish every live agent's observation, wait for every one of their
   commands for tick k (wall-clock deadline ``run.reply_timeout_s``; a late or missing agent
@@ -34,7 +36,6 @@ No orphans: agents exit when the world's token disappears or their parent change
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import math
 import os
@@ -54,6 +55,8 @@ from bus.keys import RunKeys, check_run_id, parse_id
 from bus.messages import Config, Decision, Start, Stop
 from bus.session import (
     ConfigServer,
+    Mailbox,
+    Received,
     command_publisher,
     declare_alive,
     free_port,
@@ -62,8 +65,8 @@ from bus.session import (
     open_session,
     router_config,
     state_publisher,
-    subscribe,
-    watch_liveliness,
+    subscribe_into,
+    watch_liveliness_into,
 )
 from world.engine import run_loop
 from world.errors import RecordingError
@@ -197,18 +200,19 @@ class AgentProcesses:
 
 
 class _ZenohPool:
-    """What both engines share: the thread -> loop hand-off, presence from liveliness, the
-    process-fault executor, command decoding with rejection counts."""
+    """What both engines share: the Zenoh threads -> this thread hand-off (``mail``: commands
+    and liveliness events), presence from liveliness, the process-fault executor, command
+    decoding with rejection counts."""
 
     name = "zenoh"
 
-    def __init__(self, scenario: Scenario, session, keys: RunKeys, loop: asyncio.AbstractEventLoop,
+    def __init__(self, scenario: Scenario, session, keys: RunKeys, mail: Mailbox,
                  procs: AgentProcesses | None, *, startup_timeout_s: float, obs_publisher):
         self.s = scenario
         self.n = scenario.swarm.n
         self.session = session
         self.keys = keys
-        self.loop = loop
+        self.mail = mail
         self.procs = procs
         self.startup_timeout_s = startup_timeout_s
         self.obs_pub = [obs_publisher(session, keys.obs(i)) for i in range(self.n)]
@@ -216,7 +220,6 @@ class _ZenohPool:
         self.expect_gone = [False] * self.n
         self.frozen = [False] * self.n  # SIGSTOPped by us: its token may expire with the lease
         self.pending_live: list[tuple[int, bool]] = []
-        self.wake = asyncio.Event()
         self.abort: str | None = None
         self.status = ["alive"] * self.n
         self.inc = [0] * self.n
@@ -227,7 +230,26 @@ class _ZenohPool:
         self.late = 0
         self.joins: list[tuple[float, int]] = []
 
-    # -- loop side: pumps --------------------------------------------------------------------
+    # -- the hand-off --------------------------------------------------------------------------
+
+    def pump(self, timeout: float | None = 0.0) -> None:
+        """Handle everything the Zenoh threads queued, waiting up to ``timeout`` s for the
+        first item (0: do not wait). Commands are decoded here, not on Zenoh's threads."""
+        for item in self.mail.get(timeout):
+            if type(item) is Received:
+                d = self.decode_cmd(item.key, item.payload)
+                if d is not None:
+                    self.commands += 1
+                    self.on_cmd(d)
+            else:  # LivelinessEvent
+                self.on_live(item.key, item.alive)
+
+    def wait(self, deadline: float) -> bool:
+        """``pump`` once, waiting until ``deadline`` (``time.monotonic()``) at most; False
+        when the deadline has passed."""
+        remaining = deadline - time.monotonic()
+        self.pump(remaining if remaining > 0 else 0.0)
+        return remaining > 0
 
     def reject(self, what: str) -> None:
         self.rejected += 1
@@ -259,28 +281,16 @@ class _ZenohPool:
             return
         self.present[i] = alive
         self.pending_live.append((i, alive))
-        self.wake.set()
-
-    async def pump_live(self, sub) -> None:
-        async for ev in sub:
-            self.on_live(ev.key, ev.alive)
-
-    async def pump_cmds(self, sub) -> None:
-        async for rec in sub:
-            d = self.decode_cmd(rec.key, rec.payload)
-            if d is not None:
-                self.commands += 1
-                self.on_cmd(d)
 
     def on_cmd(self, d: Decision) -> None:
         raise NotImplementedError
 
-    # -- loop side: startup -------------------------------------------------------------------
+    # -- startup ------------------------------------------------------------------------------
 
-    async def wait_for_agents(self) -> None:
+    def wait_for_agents(self) -> None:
         """Until all N agent tokens were seen; ``EngineError`` naming the missing agents (and
         any spawned process that already exited) after ``startup_timeout_s``."""
-        deadline = self.loop.time() + self.startup_timeout_s
+        deadline = time.monotonic() + self.startup_timeout_s
         while True:
             self.pending_live.clear()
             missing = [i for i in range(self.n) if not self.present[i]]
@@ -291,30 +301,25 @@ class _ZenohPool:
                 if dead:
                     raise EngineError("startup: agent process " + ", ".join(
                         f"{i} exited with code {c}" for i, c in dead) + " before joining (see its stderr above)")
-            remaining = deadline - self.loop.time()
+            remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise EngineError(f"startup: expected all {self.n} agents to join run {self.keys.run!r} within "
                                   f"{self.startup_timeout_s:g} s, missing: {', '.join(map(str, missing))}")
             self.check_abort()
-            self.wake.clear()
-            try:
-                async with asyncio.timeout(min(remaining, 0.1)):
-                    await self.wake.wait()
-            except TimeoutError:
-                pass
+            self.pump(min(remaining, 0.1))
 
     def check_abort(self) -> None:
         if self.abort is not None:
             raise RunAborted(f"aborted by {self.abort}")
 
-    # -- loop side: world state (only while the run_loop thread waits in exchange) ----------------
+    # -- world state ----------------------------------------------------------------------------
 
-    async def sync_schedule(self, world: World, *, wait: bool) -> None:
+    def sync_schedule(self, world: World, *, wait: bool) -> None:
         """Execute on the real processes what the world's fault schedule just did."""
         for i in range(self.n):
             st, inc = world.status[i], world.incarnation[i]
             if inc != self.inc[i]:
-                await self._restart(i, inc, wait=wait)
+                self._restart(i, inc, wait=wait)
             elif st != self.status[i] and self.procs is not None:
                 if st == "dead":
                     self.expect_gone[i] = self.present[i]
@@ -328,22 +333,17 @@ class _ZenohPool:
                         self.frozen[i] = False  # thawed within the lease: it never left
             self.status[i], self.inc[i] = st, inc
 
-    async def _restart(self, i: int, inc: int, *, wait: bool) -> None:
+    def _restart(self, i: int, inc: int, *, wait: bool) -> None:
         if self.procs is None:
             return
         if self.procs.running(i):
             self.expect_gone[i] = self.present[i]
             self.procs.signal(i, signal.SIGKILL)
-            await asyncio.to_thread(self.procs.procs[i].wait)
+            self.procs.procs[i].wait()  # SIGKILL: at once (the Zenoh threads keep queueing meanwhile)
             if wait:
-                deadline = self.loop.time() + 2.0
-                while self.present[i] and self.loop.time() < deadline:
-                    self.wake.clear()
-                    try:
-                        async with asyncio.timeout(0.05):
-                            await self.wake.wait()
-                    except TimeoutError:
-                        pass
+                deadline = time.monotonic() + 2.0
+                while self.present[i] and self.wait(min(deadline, time.monotonic() + 0.05)):
+                    pass
         self.present[i] = False
         self.procs.spawn(i, inc)
 
@@ -375,26 +375,21 @@ class _ZenohPool:
         for i in range(self.n):
             self.status[i], self.inc[i] = world.status[i], world.incarnation[i]
 
-    async def await_present(self, i: int, world: World) -> bool:
+    def await_present(self, i: int, world: World) -> bool:
         """Lockstep: wait for a restarted or thawed agent's token (deterministic: the
         observation goes out only once it can be received); mark it dead on timeout."""
-        deadline = self.loop.time() + self.startup_timeout_s
+        deadline = time.monotonic() + self.startup_timeout_s
         while not self.present[i]:
             self.check_abort()
             if self.procs is not None and i in self.procs.procs and not self.procs.running(i):
                 break
-            remaining = deadline - self.loop.time()
-            if remaining <= 0:
-                break
-            self.wake.clear()
-            try:
-                async with asyncio.timeout(min(remaining, 0.1)):
-                    await self.wake.wait()
-            except TimeoutError:
-                pass
+            if not self.wait(min(deadline, time.monotonic() + 0.1)):
+                break  # the deadline passed
         if self.present[i]:
             # a token may be re-announced before the subscriptions of a reconnected client
-            await asyncio.sleep(0.05)
+            end = time.monotonic() + 0.05
+            while self.wait(end):
+                pass
             return True
         code = self.procs.exit_code(i) if self.procs is not None else None
         why = f"its process exited with code {code}" if code is not None else \
@@ -405,12 +400,9 @@ class _ZenohPool:
         self.status[i] = "dead"
         return False
 
-    # -- the worker-thread side -----------------------------------------------------------------
+    # -- the run loop's side ---------------------------------------------------------------------
 
     def exchange(self, world: World, observations) -> dict[int, Decision]:
-        return self.loop.run_until_complete(self._exchange(world, observations))
-
-    async def _exchange(self, world: World, observations) -> dict[int, Decision]:
         raise NotImplementedError
 
     def close(self) -> None:
@@ -447,14 +439,13 @@ class LockstepPool(_ZenohPool):
         self.expected: set[int] = set()
         self.got: dict[int, Decision] = {}
         self.rtt_s: list[float] = []
+        self.overhead_s: list[float] = []
         self.timeout_s = float(self.s.run.reply_timeout_s)
 
     def on_cmd(self, d: Decision) -> None:
         if d.k == self.k and d.agent in self.expected:
             if d.agent not in self.got:
                 self.got[d.agent] = d
-                if len(self.got) >= len(self.expected):
-                    self.wake.set()
             return
         if d.k <= self.k:
             self.late += 1
@@ -467,36 +458,34 @@ class LockstepPool(_ZenohPool):
         if not alive and i is not None and i in self.expected:
             self.expected.discard(i)  # it will not answer; apply_live marks it dead
 
-    async def _exchange(self, world: World, observations) -> dict[int, Decision]:
+    def exchange(self, world: World, observations) -> dict[int, Decision]:
+        self.pump()
         self.check_abort()
-        await self.sync_schedule(world, wait=True)
+        self.sync_schedule(world, wait=True)
         self.apply_live(world)
         need = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"]
         for i in need:
             if not self.present[i]:
-                await self.await_present(i, world)
-        loop = self.loop
+                self.await_present(i, world)
         self.k = world.k
-        self.got = {}
-        self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
-        self.wake.clear()
+        self.got = got = {}
+        expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
         t0 = time.perf_counter()
-        for i in sorted(self.expected):
+        for i in sorted(expected):
             self.obs_pub[i].put(schema.encode(observations[i], validate=False))
-        deadline = loop.time() + self.timeout_s
-        while not self.expected <= self.got.keys():
-            remaining = deadline - loop.time()
-            if remaining <= 0 or self.abort is not None:
-                break
-            try:
-                async with asyncio.timeout(remaining):
-                    await self.wake.wait()
-            except TimeoutError:
-                break
-            self.wake.clear()
+        deadline = time.monotonic() + self.timeout_s
+        # on_live may shrink self.expected (an agent that left will not answer)
+        while not expected <= got.keys() and self.abort is None and self.wait(deadline):
+            pass
         self.check_abort()
-        if self.expected and self.expected <= self.got.keys():
-            self.rtt_s.append(time.perf_counter() - t0)
+        if expected and expected <= got.keys():
+            rtt = time.perf_counter() - t0
+            self.rtt_s.append(rtt)
+            ms = [d.diagnostics.compute_ms for d in got.values()]
+            if all(math.isfinite(m) for m in ms):
+                # the round trip without the slowest agent's controller step: transport,
+                # encode/decode, wake-ups, waiting for a core
+                self.overhead_s.append(max(0.0, rtt - max(ms) * 1e-3))
         for i in sorted(self.expected - self.got.keys()):
             self.unresponsive[i] += 1
             if self.unresponsive[i] <= 3:
@@ -510,6 +499,7 @@ class LockstepPool(_ZenohPool):
     def stats(self) -> dict:
         out = super().stats()
         out["tick_rtt_ms"] = _percentiles_ms(self.rtt_s)
+        out["tick_overhead_ms"] = _percentiles_ms(self.overhead_s)
         return out
 
 
@@ -542,25 +532,26 @@ class RealtimePool(_ZenohPool):
         self.held[i] = (d, time.perf_counter(), self._current_inc[i])
         self.fresh[i] = True
 
-    async def _pace(self, k: int) -> None:
-        """Wait for tick k's wall time (commands keep arriving meanwhile)."""
-        loop = self.loop
-        now = loop.time()
+    def _pace(self, k: int) -> None:
+        """Wait for tick k's wall time, handling commands as they arrive."""
+        now = time.monotonic()
         if self.wall0 is None:
             self.wall0 = now
         target = self.wall0 + k * self.period_s
         if target > now:
-            await asyncio.sleep(target - now)
+            while self.wait(target) and self.abort is None:
+                pass
         else:
+            self.pump()
             lag = now - target
             self.max_lag_s = max(self.max_lag_s, lag)
             if lag > self.period_s:
                 self.late_ticks += 1
 
-    async def _exchange(self, world: World, observations) -> dict[int, Decision]:
-        await self._pace(world.k)
+    def exchange(self, world: World, observations) -> dict[int, Decision]:
+        self._pace(world.k)
         self.check_abort()
-        await self.sync_schedule(world, wait=False)
+        self.sync_schedule(world, wait=False)
         self.apply_live(world)
         for i in range(self.n):
             if world.incarnation[i] != self._current_inc[i] or world.status[i] == "dead":
@@ -604,20 +595,55 @@ class RealtimePool(_ZenohPool):
         return out
 
 
+# --- CPU accounting (bench/engines.py) ------------------------------------------------------------
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` (all its threads), from /proc; None
+    where there is no /proc or no such process."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _cpu_now(procs: AgentProcesses | None) -> tuple[float, dict[int, float]]:
+    agents: dict[int, float] = {}
+    if procs is not None:
+        for p in [*procs.procs.values(), *procs.old]:
+            c = _proc_cpu_s(p.pid)
+            if c is not None:
+                agents[p.pid] = c
+    return time.process_time(), agents
+
+
+def _cpu_per_tick(a, b, ticks: int) -> dict:
+    """CPU ms per tick of this process (``world``: the run loop, the Zenoh threads) and
+    of the agent processes this world started (``agents``: their sum, processes that
+    ran from start to end only)."""
+    if not ticks:
+        return {"world": None, "agents": None, "n_agents": 0}
+    both = [pid for pid in b[1] if pid in a[1]]
+    return {"world": (b[0] - a[0]) / ticks * 1e3,
+            "agents": (sum(b[1][pid] - a[1][pid] for pid in both) / ticks * 1e3) if both else None,
+            "n_agents": len(both)}
+
+
 # --- the world process --------------------------------------------------------------------------
 
 
-def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, loop: asyncio.AbstractEventLoop,
+def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
           listen: str | None = None, speed: float | None = None, run_id: str | None = None,
           spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
           progress: bool | None = None, overwrite: bool = False) -> dict:
     """The world process of one Zenoh run (module docstring); returns the summary.
 
-    ``loop`` is a fresh event loop that is *not* running: the run loop stays in this (the
-    main) thread and each ``exchange`` runs the loop until the tick's commands are in
-    (``run_until_complete``). One Python thread, so no GIL hand-offs on the tick path
-    (a worker thread for the run loop cost ~1 ms per hand-off); between ticks the Zenoh
-    callbacks keep queueing into the bridges."""
+    Everything runs on this (the main) thread: the run loop, and in each ``exchange`` the
+    wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
+    the pool's ``abort`` and wake that wait; the run stops at the next check (the tick in
+    progress is not applied) and ``RunAborted`` is raised."""
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     speed = float(scenario.run.realtime_speed if speed is None else speed)
@@ -638,15 +664,16 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, loop: asyncio
 
     abort: list[str] = []
     pool_ref: list[_ZenohPool] = []
+    mail = Mailbox()
 
-    def on_signal(name: str) -> None:
+    def on_signal(signum: int, frame) -> None:  # main thread, between two bytecodes
+        name = signal.Signals(signum).name
         abort.append(name)
         for p in pool_ref:
             p.abort = name
-            p.wake.set()
+        mail.wake()  # reentrant: safe in a signal handler
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, on_signal, signal.Signals(sig).name)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     print(f"world: run {run_id} ({engine}, {n} agents) listening on {listen}", file=sys.stderr, flush=True)
     try:
         if procs is not None:
@@ -654,7 +681,7 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, loop: asyncio
                 procs.spawn(i)
         try:
             with open_session(router_config(listen=[listen])) as session:
-                return _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref, abort,
+                return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
                                       progress=progress, overwrite=overwrite, digest_=digest(served))
         except EngineError:
@@ -664,43 +691,40 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str, loop: asyncio
                 raise EngineError(f"--listen: cannot open a router session on {listen} ({exc})") from None
             raise
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if procs is not None:
             procs.stop_all()
 
 
-def _serve_session(session, scenario, out_dir, keys, loop, procs, config, pool_ref, abort, *, engine,
+def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort, *, engine,
                    speed, startup_timeout_s, progress, overwrite, digest_) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
-    live_sub = watch_liveliness(session, keys.alive_all, loop=loop)
-    cmd_sub = subscribe(session, keys.cmd_all, remote_only=True, loop=loop)
+    live_sub = watch_liveliness_into(session, keys.alive_all, mail)
+    cmd_sub = subscribe_into(session, keys.cmd_all, mail, remote_only=True)
     stop_pub = command_publisher(session, keys.stop)
     start_pub = command_publisher(session, keys.start)
-    pool = cls(scenario, session, keys, loop, procs, startup_timeout_s=startup_timeout_s, **extra)
+    pool = cls(scenario, session, keys, mail, procs, startup_timeout_s=startup_timeout_s, **extra)
     pool_ref.append(pool)
     if abort:
         pool.abort = abort[0]
     stopped = False
     with ConfigServer(session, keys.config, config), live_sub, cmd_sub:
-        pumps = [loop.create_task(pool.pump_live(live_sub)), loop.create_task(pool.pump_cmds(cmd_sub))]
-        try:
-            with declare_alive(session, keys.alive_world):
-                try:
-                    loop.run_until_complete(pool.wait_for_agents())
-                    start_pub.put(schema.encode(Start(run=keys.run, digest=digest_, t0=0.0)))
-                    summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite)
-                    stop_pub.put(schema.encode(Stop(reason="done")))
-                    stopped = True
-                finally:
-                    if not stopped:
-                        stop_pub.put(schema.encode(Stop(reason="aborted")))
-        finally:
-            for t in pumps:
-                t.cancel()
-            loop.run_until_complete(asyncio.gather(*pumps, return_exceptions=True))
+        with declare_alive(session, keys.alive_world):
+            try:
+                pool.wait_for_agents()
+                start_pub.put(schema.encode(Start(run=keys.run, digest=digest_, t0=0.0)))
+                cpu0 = _cpu_now(procs)
+                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite)
+                cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
+                stop_pub.put(schema.encode(Stop(reason="done")))
+                stopped = True
+            finally:
+                if not stopped:
+                    stop_pub.put(schema.encode(Stop(reason="aborted")))
     summary.update(pool.stats())
+    summary["cpu_ms_per_tick"] = cpu
     summary["agents_lost"] = sorted(set(summary.get("agents_lost", [])))
     write_summary(out_dir, summary)
     return summary
@@ -714,13 +738,9 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     the engine's counters: ``rejected_messages``, ``unresponsive_ticks``, ``tick_rtt_ms``...)."""
     if threading.current_thread() is not threading.main_thread():
         raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
-    loop = asyncio.new_event_loop()
     try:
-        return serve(scenario, out_dir, engine=engine, loop=loop, listen=listen, speed=speed, run_id=run_id,
+        return serve(scenario, out_dir, engine=engine, listen=listen, speed=speed, run_id=run_id,
                      spawn_agents=spawn_agents, startup_timeout_s=startup_timeout_s, progress=progress,
                      overwrite=overwrite)
     except RunAborted as exc:
         raise KeyboardInterrupt(str(exc)) from None
-    finally:
-        loop.run_until_complete(loop.shutdown_default_executor())
-        loop.close()

@@ -208,3 +208,93 @@ def test_third_party_plain_session_decodes_per_the_document():
     assert by_type["cmd"][1]["u"] == [1.5, -0.25] and by_type["cmd"][1]["diag"]["qp"] == "solved"
     assert by_type["config"][1]["scenario"]["n_agents"] == 5
     assert by_type["stop"][1] == {"type": "stop", "v": 1, "reason": "done"}
+
+
+def _get_until(mail, n: int, timeout_s: float = T) -> list:
+    """At least ``n`` items from ``mail`` (fails after ``timeout_s``)."""
+    out: list = []
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n:
+        remaining = deadline - time.monotonic()
+        assert remaining > 0, f"expected {n} items, found {len(out)}: {out}"
+        out += mail.get(remaining)
+    return out
+
+
+def test_mailbox_is_a_fifo_that_wakes_and_times_out():
+    import threading
+
+    m = S.Mailbox()
+    assert m.get() == [] and m.get(0.01) == []
+    for x in range(3):
+        m.put(x)
+    m.wake()
+    m.put(3)
+    assert len(m) == 5 and m.get() == [0, 1, 2, 3]  # the wake-up itself is not an item
+    m.wake()
+    assert m.get(None) == []  # a wake-up ends a wait without items
+    threading.Timer(0.05, m.put, ("late",)).start()
+    assert m.get(T) == ["late"]  # a wait ends at the first item
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+def test_mailbox_subscriptions_deliver_commands_and_liveliness_in_order():
+    k = RunKeys("mail")
+    with router_and_client() as (_, world, agent):
+        mail = S.Mailbox()
+        with S.watch_liveliness_into(world, k.alive_all, mail), \
+                S.subscribe_into(world, k.cmd_all, mail, remote_only=True) as cmds:
+            with S.declare_alive(agent, k.alive(2)):
+                assert _get_until(mail, 1) == [S.LivelinessEvent(k.alive(2), True)]
+                S.publish(S.command_publisher(world, k.cmd(2)), GOLDEN["cmd"])  # own put: ignored
+                pub = S.command_publisher(agent, k.cmd(2))
+                for _ in range(20):
+                    S.publish(pub, GOLDEN["cmd"])
+                got = _get_until(mail, 20)
+                assert [type(r) for r in got] == [S.Received] * 20
+                assert all(r.key == k.cmd(2) and decode(r.payload) == GOLDEN["cmd"] for r in got)
+            assert _get_until(mail, 1) == [S.LivelinessEvent(k.alive(2), False)]
+            cmds.close()
+            S.publish(pub, GOLDEN["cmd"])
+            time.sleep(0.2)
+            assert mail.get() == []  # closed: nothing more
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+def test_blocking_subscription_hands_samples_to_a_thread_and_close_wakes_it():
+    import threading
+
+    k = RunKeys("blocking")
+    with router_and_client() as (_, world, agent):
+        obs = S.subscribe_blocking(agent, k.obs(1))
+        alive = S.Mailbox()
+        with S.watch_liveliness_into(world, k.alive_all, alive), S.declare_alive(agent, k.alive(1)):
+            _get_until(alive, 1)
+            got: list = []
+            ended = threading.Event()
+
+            def worker():
+                try:
+                    while True:
+                        got.append(obs.recv())
+                except S.SubscriptionClosed:
+                    ended.set()
+
+            th = threading.Thread(target=worker, daemon=True)
+            th.start()
+            pub = S.command_publisher(world, k.obs(1))
+            for _ in range(30):
+                S.publish(pub, GOLDEN["obs"])
+            deadline = time.monotonic() + T
+            while len(got) < 30 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert len(got) == 30 and all(r.key == k.obs(1) and decode(r.payload) == GOLDEN["obs"] for r in got)
+            obs.close()  # from another thread: the blocked recv() ends
+            assert ended.wait(T)
+            th.join(T)
+            with pytest.raises(S.SubscriptionClosed):
+                obs.recv()
+    with pytest.raises(ValueError, match=r"^capacity: expected int >= 1, found 0$"):
+        S.subscribe_blocking(world, k.obs(1), capacity=0)
