@@ -47,6 +47,7 @@ import math
 import time
 from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import osqp
@@ -80,8 +81,13 @@ _FIXED_ROW_KEYS = [("velocity", 0), ("box", "x_lo"), ("box", "x_hi"), ("box", "y
 _SIGMA = True  # OSQP's third variable is σ = sqrt(p) δ (better conditioned than δ itself)
 _REFINE_TOL = (1.0e-3, 1.0e-1, math.inf)  # KKT refinement: candidate rows have residual below these (relative)
 _REFINE_MAX_CAND = 12
+_KKT_TOL = 1.0e-10  # KKT check of an exact candidate: multipliers and row residuals (relative)
+_DEP_TOL = 1.0e-10  # a candidate active set is (nearly) dependent below this det / prod(diag)
+_DUAL_TOL = 1.0e-6  # an OSQP multiplier below this share of the largest marks an inactive row
+_RECENT_SETS = 4  # active-set reuse tries this many recent binding sets
 
-#: OSQP settings used by every ``SafetyFilter`` (fixed at construction, never at import).
+#: Accurate OSQP settings: a stand-alone solve of Eq. 50 (``bench.safety``'s fresh-setup
+#: comparison) and the filter's second pass when its loose first pass cannot be refined.
 OSQP_SETTINGS = dict(
     verbose=False,
     eps_abs=1.0e-4,
@@ -91,6 +97,23 @@ OSQP_SETTINGS = dict(
     warm_starting=True,
     max_iter=4000,
 )
+#: ``SafetyFilter``'s first pass (on top of ``OSQP_SETTINGS``, fixed at construction): the
+#: iterate only has to identify the active set, the KKT refinement makes it exact. No Ruiz
+#: scaling (the rows are unit normals, P = 2 I); termination checked every 5 iterations on the
+#: residuals only (not the duality gap, which is slow to close on these degenerate problems).
+OSQP_FAST = dict(
+    eps_abs=1.0e-2,
+    eps_rel=1.0e-2,
+    polishing=False,
+    check_termination=5,
+    check_dualgap=False,
+    max_iter=500,
+    scaling=0,
+)
+OSQP_FAST_UPDATE = {k: v for k, v in OSQP_FAST.items() if k != "scaling"}  # updatable part
+OSQP_ACCURATE = {k: OSQP_SETTINGS.get(k, v) for k, v in
+                 (("eps_abs", 0), ("eps_rel", 0), ("polishing", 0), ("check_termination", 25), ("check_dualgap", True),
+                  ("max_iter", 0))}
 
 
 class SafetyError(ValueError):
@@ -245,14 +268,20 @@ def velocity_row(v_i, *, v_max: float, u_max: float, lambda3: float, dt: float =
     largest braking the box can deliver, ``2 u_max ||v||_1``; the cap binds only when
     ``||v||`` is already well above ``v_max`` (then the row demands near-full braking).
     """
-    v = np.asarray(v_i, dtype=float).reshape(2)
-    h = v_max * v_max - float(v @ v)
+    vx, vy = np.asarray(v_i, dtype=float).reshape(2).tolist()
+    ax, ay, b, h = _velocity_one(vx, vy, v_max, u_max, lambda3, dt)
+    return Rows(np.array([[ax, ay]]), np.array([b]), np.array([h]))
+
+
+def _velocity_one(vx, vy, v_max, u_max, lambda3, dt):
+    """The velocity row (A_x, A_y, b, h). Scalar core of Eq. 47-49 (see ``velocity_row``)."""
+    h = v_max * v_max - (vx * vx + vy * vy)
     b_v = lambda3 * h
     if dt > 0.0:
         b_v = min(b_v, h / dt - 2.0 * dt * u_max * u_max)
-    cap = 2.0 * u_max * (abs(v[0]) + abs(v[1]))
+    cap = 2.0 * u_max * (abs(vx) + abs(vy))
     b = min(-b_v, _VEL_CAP_FRACTION * cap)
-    return Rows((-2.0 * v).reshape(1, 2), np.array([b]), np.array([h]))
+    return -2.0 * vx, -2.0 * vy, b, h
 
 
 def braking_command(v_i, *, u_max: float, dt: float = 0.0) -> np.ndarray:
@@ -346,6 +375,176 @@ def _stack2(items: list, name: str, field: str) -> np.ndarray:
 # ----------------------------------------------------------------------------- filter
 
 
+class _Invalid(Exception):
+    """Internal: the fast input path met something it does not handle (the validating path
+    then decides, and raises ``SafetyError`` if the input is invalid)."""
+
+
+def _xy(x) -> tuple[float, float]:
+    """(x0, x1) as floats for the common finite inputs (float64 (2,) arrays, 2-tuples/lists of
+    floats or ints); anything else raises ``_Invalid``."""
+    t = type(x)
+    if t is np.ndarray:
+        if x.shape != (2,) or x.dtype != np.float64:
+            raise _Invalid
+        a, b = x.tolist()
+    elif t is tuple or t is list:
+        if len(x) != 2:
+            raise _Invalid
+        a, b = x
+        ta, tb = type(a), type(b)
+        if not ((ta is float or ta is int) and (tb is float or tb is int)):
+            raise _Invalid
+        a, b = float(a), float(b)
+    else:
+        raise _Invalid
+    if not (math.isfinite(a) and math.isfinite(b)):
+        raise _Invalid
+    return a, b
+
+
+def _kkt_point(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
+    """Equality-constrained minimiser of Eq. 50 with the rows ``S`` binding, and their
+    multipliers: ``(x0, x1, x2, lam)`` or None if those rows are (nearly) dependent.
+
+    ``rows[i] = (g0, g1, g2, g, s)`` means ``g0 u_x + g1 u_y + g2 δ >= g`` (``s = max(1, |g|)``
+    scales its tolerances); the objective is ``||u - û||^2 + p δ^2`` (Hessian H = diag(2, 2, 2p),
+    ``ip = 1 / p``). Stationarity ``H x + f = G_Sᵀ λ`` gives
+    ``x = (û + G_S[:, :2]ᵀ λ / 2, ip G_S[:, 2]ᵀ λ / 2)`` and ``M λ = g_S - G_S (û, 0)`` with
+    ``M = G_S H⁻¹ G_Sᵀ`` (k x k, k <= 3, inverted by cofactors): the full (3 + k) KKT system,
+    eliminated by hand. One step of iterative refinement on ``G_S x = g_S`` restores the
+    binding rows to rounding when ``û`` is large."""
+    k = len(S)
+    if k == 0:
+        return ux, uy, 0.0, ()
+    if k == 1:
+        a0, a1, a2, ga, _ = rows[S[0]]
+        m00 = 0.5 * (a0 * a0 + a1 * a1 + ip * a2 * a2)
+        if not m00 > 0.0:
+            return None
+        x0, x1, x2, l0 = ux, uy, 0.0, 0.0
+        for _ in (0, 1):  # solve, then one refinement step
+            d0 = (ga - a0 * x0 - a1 * x1 - a2 * x2) / m00
+            x0 += 0.5 * d0 * a0
+            x1 += 0.5 * d0 * a1
+            x2 += 0.5 * ip * d0 * a2
+            l0 += d0
+        return x0, x1, x2, (l0,)
+    if k == 2:
+        a0, a1, a2, ga, _ = rows[S[0]]
+        b0, b1, b2, gb, _ = rows[S[1]]
+        m00 = 0.5 * (a0 * a0 + a1 * a1 + ip * a2 * a2)
+        m01 = 0.5 * (a0 * b0 + a1 * b1 + ip * a2 * b2)
+        m11 = 0.5 * (b0 * b0 + b1 * b1 + ip * b2 * b2)
+        det = m00 * m11 - m01 * m01
+        if not det > _DEP_TOL * m00 * m11:
+            return None
+        i00, i01, i11 = m11 / det, -m01 / det, m00 / det
+        x0, x1, x2, l0, l1 = ux, uy, 0.0, 0.0, 0.0
+        for _ in (0, 1):
+            e0 = ga - a0 * x0 - a1 * x1 - a2 * x2
+            e1 = gb - b0 * x0 - b1 * x1 - b2 * x2
+            d0 = i00 * e0 + i01 * e1
+            d1 = i01 * e0 + i11 * e1
+            x0 += 0.5 * (d0 * a0 + d1 * b0)
+            x1 += 0.5 * (d0 * a1 + d1 * b1)
+            x2 += 0.5 * ip * (d0 * a2 + d1 * b2)
+            l0 += d0
+            l1 += d1
+        return x0, x1, x2, (l0, l1)
+    if k == 3:
+        a0, a1, a2, ga, _ = rows[S[0]]
+        b0, b1, b2, gb, _ = rows[S[1]]
+        c0, c1, c2, gc, _ = rows[S[2]]
+        m00 = 0.5 * (a0 * a0 + a1 * a1 + ip * a2 * a2)
+        m01 = 0.5 * (a0 * b0 + a1 * b1 + ip * a2 * b2)
+        m02 = 0.5 * (a0 * c0 + a1 * c1 + ip * a2 * c2)
+        m11 = 0.5 * (b0 * b0 + b1 * b1 + ip * b2 * b2)
+        m12 = 0.5 * (b0 * c0 + b1 * c1 + ip * b2 * c2)
+        m22 = 0.5 * (c0 * c0 + c1 * c1 + ip * c2 * c2)
+        i00 = m11 * m22 - m12 * m12  # cofactors of the symmetric 3x3 matrix
+        i01 = m02 * m12 - m01 * m22
+        i02 = m01 * m12 - m02 * m11
+        det = m00 * i00 + m01 * i01 + m02 * i02
+        if not det > _DEP_TOL * m00 * m11 * m22:
+            return None
+        i11 = (m00 * m22 - m02 * m02) / det
+        i12 = (m01 * m02 - m00 * m12) / det
+        i22 = (m00 * m11 - m01 * m01) / det
+        i00, i01, i02 = i00 / det, i01 / det, i02 / det
+        x0, x1, x2, l0, l1, l2 = ux, uy, 0.0, 0.0, 0.0, 0.0
+        for _ in (0, 1):
+            e0 = ga - a0 * x0 - a1 * x1 - a2 * x2
+            e1 = gb - b0 * x0 - b1 * x1 - b2 * x2
+            e2 = gc - c0 * x0 - c1 * x1 - c2 * x2
+            d0 = i00 * e0 + i01 * e1 + i02 * e2
+            d1 = i01 * e0 + i11 * e1 + i12 * e2
+            d2 = i02 * e0 + i12 * e1 + i22 * e2
+            x0 += 0.5 * (d0 * a0 + d1 * b0 + d2 * c0)
+            x1 += 0.5 * (d0 * a1 + d1 * b1 + d2 * c1)
+            x2 += 0.5 * ip * (d0 * a2 + d1 * b2 + d2 * c2)
+            l0 += d0
+            l1 += d1
+            l2 += d2
+        return x0, x1, x2, (l0, l1, l2)
+    return None
+
+
+def _kkt_exact(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
+    """The KKT point of Eq. 50 with exactly the rows ``S`` binding, ``(x0, x1, x2)``, if it
+    satisfies every KKT condition (multipliers >= 0, every row feasible, to ~1e-10 relative);
+    else None. The QP is strictly convex, so such a point is its unique optimum."""
+    out = _kkt_point(ux, uy, ip, rows, S)
+    if out is None:
+        return None
+    x0, x1, x2, lam = out
+    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
+        return None
+    if lam:
+        neg = -_KKT_TOL * max(1.0, max(map(abs, lam)))
+        for lk in lam:
+            if lk < neg:
+                return None
+    for g0, g1, g2, g, s in rows:
+        if g0 * x0 + g1 * x1 + g2 * x2 - g < -_KKT_TOL * s:
+            return None
+    return x0, x1, x2
+
+
+class _StepOSQP(osqp.OSQP):
+    """``osqp.OSQP`` with a lean per-step path for the filter's hot loop.
+
+    ``step_update(q, l, Ax)`` hands the new vectors and A's values straight to the C solver,
+    and ``solve`` returns ``x``, ``y`` and the C solver's own info object instead of copying
+    every info field into a namespace. Both skip the Python wrapper's bookkeeping for
+    derivatives (``adjoint_derivative``), which the filter does not use. If the wrapper's
+    internals are not the expected ones (another osqp version), the public API is used.
+    """
+
+    def _lean(self):
+        ext = getattr(self, "_solver", None)
+        if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info", "solution")):
+            return ext
+        return None
+
+    def step_update(self, q: np.ndarray, l: np.ndarray, Ax: np.ndarray) -> None:
+        """Update ``q``, ``l`` (already within ±OSQP_INFTY) and the values of A."""
+        ext = self._lean()
+        if ext is None:
+            self.update(q=q, l=l, Ax=Ax)
+            return
+        ext.update_data_vec(q=q, l=l, u=None)
+        ext.update_data_mat(P_x=None, P_i=None, A_x=Ax, A_i=None)
+
+    def solve(self, raise_error=False):
+        ext = self._lean()
+        if ext is None or raise_error:
+            return super().solve(raise_error=raise_error)
+        ext.solve()
+        sol = ext.solution
+        return SimpleNamespace(x=sol.x, y=sol.y, info=ext.info)
+
+
 class SafetyFilter:
     """One agent's CBF-QP safety filter (Eq. 50) on a persistent OSQP problem.
 
@@ -355,16 +554,22 @@ class SafetyFilter:
     * ``m_c = max_neighbour_rows + max_obstacle_rows`` collision rows ``A u + δ >= b``
       (neighbours in the first ``max_neighbour_rows`` slots, obstacles after them)
       (unused rows: zero coefficients and ``l = -inf``),
-    * the velocity row ``-2vᵀu >= -b_v`` (hard),
+    * the velocity row ``-2vᵀu >= -b_v`` (hard; given to OSQP divided by ``||2v||``),
     * the box ``-u_max <= u_x, u_y <= u_max`` (Table 1, per axis),
     * ``δ >= 0``.
 
     Per call only ``q``, the row coefficients and ``l`` are updated, then OSQP is solved with
-    warm start. If the nominal command already satisfies every row (the usual case far from
-    obstacles) it is the optimum and OSQP is not called. An OSQP result that is not polished
-    is made exact by ``_refine`` (KKT on the active set the iterate identifies), so ``u`` and
-    ``δ`` agree with an exact QP solver to ~1e-9; ``SafetyResult.exact`` says so. Active sets persist between calls (hysteresis, Sec. 3.2); call ``reset`` to
-    forget them. Counters: ``fallbacks``, ``truncations`` (rows dropped), ``solves``.
+    warm start. Exact answers without an OSQP call, each accepted only after checking every
+    KKT condition: the nominal command when it satisfies every row (the usual case far from
+    obstacles), and the KKT point of the previous step's active set (it rarely changes between
+    steps). OSQP runs with loose tolerances (``OSQP_SETTINGS`` | ``OSQP_FAST``): its iterate
+    only has to identify the active set; ``_refine`` then solves the KKT system on it and
+    checks every KKT condition, so ``u`` and ``δ`` agree with an exact QP solver to ~1e-9
+    (``SafetyResult.exact``). If that fails, OSQP is run again, warm, with the accurate
+    ``OSQP_SETTINGS`` (polish on), as every call was before. Active sets persist between calls
+    (hysteresis, Sec. 3.2); call ``reset`` to forget them. Counters: ``fallbacks``,
+    ``truncations`` (rows dropped), ``solves`` (OSQP calls), ``reuses``, ``refinements``,
+    ``accurate_solves`` (second, accurate OSQP passes).
     """
 
     def __init__(self, vehicle: VehicleParams, safety: SafetyParams):
@@ -380,6 +585,10 @@ class SafetyFilter:
         self._r_off = self._r_on + float(safety.eps_hys_m)
         self._d_safe = float(safety.d_safe_m) + float(safety.margin_m)
         self._dt = float(safety.dt_s)
+        self._lambda1 = float(safety.lambda1)
+        self._lambda3 = float(safety.lambda3)
+        self._k1 = float(safety.k1)
+        self._k2 = float(safety.k2)
         self._nn = int(safety.max_neighbour_rows)
         self._no = int(safety.max_obstacle_rows)
         m = self._nn + self._no
@@ -390,14 +599,16 @@ class SafetyFilter:
         self.truncations = 0
         self.solves = 0
         self.refinements = 0
-        self.reuses = 0  # steps answered by the previous step's active set (no OSQP call)
-        self._last_active: frozenset | None = None
+        self.accurate_solves = 0
+        self.reuses = 0  # steps answered by a recent active set (no OSQP call)
+        self._recent: list[frozenset] = []  # the last distinct binding sets, most recently used first
 
         # Constraint matrix in CSC with an explicit, fixed pattern (zeros kept).
         # column 0: collision rows 0..m-1, velocity row m, box-x row m+1
         # column 1: collision rows 0..m-1, velocity row m, box-y row m+2
         # column 2: collision rows 0..m-1, slack row m+3
         pen = float(safety.slack_penalty)
+        self._ip = 1.0 / pen
         self._dscale = 1.0 / math.sqrt(pen) if _SIGMA else 1.0
         rows_c = np.arange(m)
         indices = np.concatenate([rows_c, [m, m + 1], rows_c, [m, m + 2], rows_c, [m + 3]])
@@ -411,9 +622,8 @@ class SafetyFilter:
         self._Ax[m + 1] = 1.0
         self._Ax[2 * m + 3] = 1.0
         self._Ax[3 * m + 4] = 1.0
-        # OSQP computes its Ruiz scaling once, at setup, and reuses it for every update; so the
-        # pattern is set up with representative values (unit collision rows, a unit velocity
-        # row), not zeros, or the scaling would blow the later coefficients up.
+        # Representative values (unit collision rows, a unit velocity row), not zeros, at
+        # setup, in case the settings ask OSQP for a (setup-time) Ruiz scaling.
         Ax0 = self._Ax.copy()
         Ax0[self._ix0] = Ax0[self._ix1] = math.sqrt(0.5)
         Ax0[self._ivx] = Ax0[self._ivy] = math.sqrt(0.5)
@@ -422,16 +632,22 @@ class SafetyFilter:
         # The solver's third variable is σ = sqrt(p) δ, so P = 2 I (the objective is
         # ||u - û||^2 + σ^2); with p = 1e4 this conditions ADMM far better than P = diag(2, 2, 2p).
         P = sp.csc_matrix(np.diag([2.0, 2.0, 2.0 if _SIGMA else 2.0 * pen]))
-        self._H = np.diag([2.0, 2.0, 2.0 * pen])  # Hessian of Eq. 50 in (u, δ)
-        self._l = np.full(m + 4, -np.inf)
-        self._uvec = np.full(m + 4, np.inf)
+        inf = float(osqp.constant("OSQP_INFTY"))  # OSQP's infinity (what its wrapper clips to)
+        self._inf = inf
+        self._l = np.full(m + 4, -inf)
+        self._uvec = np.full(m + 4, inf)
         self._l[m + 1 : m + 3] = -self._u_max
         self._uvec[m + 1 : m + 3] = self._u_max
         self._l[m + 3] = 0.0
-        self._l[m] = -self._v_max**2  # placeholder, updated per call
+        self._l[m] = -1.0  # placeholder, updated per call
         self._q = np.zeros(3)
-        self._solver = osqp.OSQP()
-        self._solver.setup(P, self._q, A, self._l, self._uvec, **OSQP_SETTINGS)
+        self._used: list = []  # collision slots filled by the previous OSQP update
+        um = self._u_max
+        s_um = max(1.0, um)
+        self._box_rows = ((1.0, 0.0, 0.0, -um, s_um), (-1.0, 0.0, 0.0, -um, s_um), (0.0, 1.0, 0.0, -um, s_um),
+                          (0.0, -1.0, 0.0, -um, s_um), (0.0, 0.0, 1.0, 0.0, 1.0))  # G x >= g rows after velocity
+        self._solver = _StepOSQP()
+        self._solver.setup(P, self._q, A, self._l, self._uvec, **(OSQP_SETTINGS | OSQP_FAST))
 
     # -- active sets ------------------------------------------------------------------
 
@@ -444,19 +660,6 @@ class SafetyFilter:
     def active_ids(self) -> tuple[frozenset, frozenset]:
         """(neighbour ids, obstacle ids) currently in the active sets."""
         return frozenset(self._active_nbr), frozenset(self._active_obs)
-
-    def _select(self, ids: list, dist: np.ndarray, active: set) -> np.ndarray:
-        """Hysteresis (Sec. 3.2): active if dist <= R_s, kept while dist <= R_s + ε_hys."""
-        keep = np.zeros(len(ids), dtype=bool)
-        new = set()
-        for k, ident in enumerate(ids):
-            dk = dist[k]
-            if dk <= self._r_on or (ident in active and dk <= self._r_off):
-                keep[k] = True
-                new.add(ident)
-        active.clear()
-        active.update(new)
-        return keep
 
     # -- main ---------------------------------------------------------------------------
 
@@ -473,62 +676,108 @@ class SafetyFilter:
         for that row) and ``obstacles`` =
         [(id, center (m), radius (m)), ...]. Raises ``SafetyError`` for invalid input only;
         solver failures give the braking fallback (module docstring)."""
-        u_nom = _vec2(u_nom, "u_nom")
-        p = _vec2(p, "p")
-        v = _vec2(v, "v")
-        n_ids, n_p, n_v = self._parse_neighbours(neighbours)
-        o_ids, o_c, o_r = self._parse_obstacles(obstacles)
-        sp_ = self.safety
+        try:
+            ux, uy = _xy(u_nom)
+            px, py = _xy(p)
+            vx, vy = _xy(v)
+        except _Invalid:
+            ux, uy = _vec2(u_nom, "u_nom").tolist()
+            px, py = _vec2(p, "p").tolist()
+            vx, vy = _vec2(v, "v").tolist()
+        nbrs = self._parse_neighbours(neighbours)
+        obss = self._parse_obstacles(obstacles)
         u_max = self._u_max
 
+        # Active sets with hysteresis (Sec. 3.2): a neighbour while its centre distance is
+        # <= R_s, an obstacle while its surface distance is; kept until beyond R_s + ε_hys.
+        r_on, r_off = self._r_on, self._r_off
         kinds: list = []
-        A_parts: list = []
-        b_parts: list = []
-        h_parts: list = []
+        rows: list = []  # (A_x, A_y, 1, b) of the collision rows, then the fixed rows
+        hs: list = []
         truncated = 0
-        for kind, ids, gen, dist, active, cap in (
-            ("neighbour", n_ids, None, None, self._active_nbr, self._nn),
-            ("obstacle", o_ids, None, None, self._active_obs, self._no),
-        ):
-            if not ids:
-                active.clear()
-                continue
-            if kind == "neighbour":
-                dist = np.hypot(n_p[:, 0] - p[0], n_p[:, 1] - p[1])
-            else:
-                dist = np.hypot(o_c[:, 0] - p[0], o_c[:, 1] - p[1]) - o_r
-            keep = self._select(ids, dist, active)
-            if not keep.any():
-                continue
-            idx = np.flatnonzero(keep)
-            if kind == "neighbour":
-                rows = inter_auv_rows(p, v, n_p[idx], n_v[idx], u_max=u_max,
-                                      d_safe=self._d_safe + self._margins[idx], lambda1=sp_.lambda1)
-            else:
-                rows = obstacle_rows(p, v, o_c[idx], o_r[idx], u_max=u_max, d_safe=self._d_safe, k1=sp_.k1, k2=sp_.k2)
-            order = np.arange(len(idx))
-            if len(idx) > cap:
-                order = np.argsort(rows.h, kind="stable")[:cap]
-                truncated += len(idx) - cap
-            kinds.extend((kind, ids[idx[k]]) for k in order)
-            A_parts.append(rows.A[order])
-            b_parts.append(rows.b[order])
-            h_parts.append(rows.h[order])
+        active = self._active_nbr
+        if nbrs:
+            lam1 = self._lambda1
+            d_safe = self._d_safe
+            new, sel = set(), []
+            for ident, qx, qy, wx, wy, mj in nbrs:
+                dk = math.hypot(qx - px, qy - py)
+                if dk <= r_on or (dk <= r_off and ident in active):
+                    new.add(ident)
+                    ax, ay, b, h, _ = _inter_auv_one(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + mj, lam1)
+                    sel.append((ident, ax, ay, b, h))
+            active.clear()
+            active.update(new)
+            truncated += self._append(sel, "neighbour", self._nn, kinds, rows, hs)
+        else:
+            active.clear()
+        nn_rows = len(kinds)
+        active = self._active_obs
+        if obss:
+            d_safe, k1, k2 = self._d_safe, self._k1, self._k2
+            new, sel = set(), []
+            for ident, cx, cy, r in obss:
+                dk = math.hypot(cx - px, cy - py) - r
+                if dk <= r_on or (dk <= r_off and ident in active):
+                    new.add(ident)
+                    ax, ay, b, h, _, _ = _obstacle_one(px - cx, py - cy, vx, vy, r, u_max, d_safe, k1, k2)
+                    sel.append((ident, ax, ay, b, h))
+            active.clear()
+            active.update(new)
+            truncated += self._append(sel, "obstacle", self._no, kinds, rows, hs)
+        else:
+            active.clear()
         if truncated:
             self.truncations += truncated
+        vel = _velocity_one(vx, vy, self._v_max, u_max, self._lambda3, self._dt)
+        return self._solve(ux, uy, vx, vy, kinds, nn_rows, rows, hs, vel, truncated)
 
-        vel = velocity_row(v, v_max=self._v_max, u_max=u_max, lambda3=sp_.lambda3, dt=self._dt)
-        n_rows = len(kinds)
-        if n_rows:
-            A_c = np.concatenate(A_parts) if len(A_parts) > 1 else A_parts[0]
-            b_c = np.concatenate(b_parts) if len(b_parts) > 1 else b_parts[0]
-            h_c = np.concatenate(h_parts) if len(h_parts) > 1 else h_parts[0]
-        else:
-            A_c = np.zeros((0, 2))
-            b_c = h_c = np.zeros(0)
-        return self._solve(u_nom, v, kinds, A_c, b_c, h_c, vel, truncated)
+    @staticmethod
+    def _append(sel: list, kind: str, cap: int, kinds: list, rows: list, hs: list) -> int:
+        """Append the selected rows (at most ``cap``, the most critical = smallest h, in
+        their given order otherwise sorted by h) and return how many were dropped."""
+        dropped = 0
+        if len(sel) > cap:
+            dropped = len(sel) - cap
+            sel = sorted(sel, key=lambda s: s[4])[:cap]  # stable, like the array argsort
+        for ident, ax, ay, b, h in sel:
+            kinds.append((kind, ident))
+            rows.append((ax, ay, 1.0, b, b if b > 1.0 else (-b if b < -1.0 else 1.0)))
+            hs.append(h)
+        return dropped
 
-    def _parse_neighbours(self, neighbours):
+    # -- input ------------------------------------------------------------------------------
+
+    def _parse_neighbours(self, neighbours) -> list:
+        """[(id, p_jx, p_jy, v_jx, v_jy, margin_m), ...] from the validated input."""
+        items = neighbours if type(neighbours) is list else list(neighbours)
+        out = []
+        try:
+            for item in items:
+                if len(item) == 4:
+                    ident, pj, vj, mj = item
+                    mj = float(mj)
+                    if not (math.isfinite(mj) and mj >= 0.0):
+                        raise _Invalid
+                elif len(item) == 3:
+                    ident, pj, vj = item
+                    mj = 0.0
+                else:
+                    raise _Invalid
+                qx, qy = _xy(pj)
+                wx, wy = _xy(vj)
+                out.append((ident, qx, qy, wx, wy, mj))
+            if len({o[0] for o in out}) != len(out):
+                raise _Invalid
+        except (_Invalid, TypeError, ValueError):
+            ids, P, V, M = self._parse_neighbours_checked(items)  # raises SafetyError if invalid
+            if not ids:
+                return []
+            out = [(ident, q[0], q[1], w[0], w[1], mj)
+                   for ident, q, w, mj in zip(ids, P.tolist(), V.tolist(), M)]
+        return out
+
+    def _parse_neighbours_checked(self, neighbours):
         ids, ps, vs, ms = [], [], [], []
         for k, item in enumerate(neighbours):
             try:
@@ -547,13 +796,33 @@ class SafetyFilter:
             ps.append(pj)
             vs.append(vj)
             ms.append(mj)
-        self._margins = np.array(ms, dtype=float)
         if not ids:
-            return ids, None, None
+            return ids, None, None, ms
         _check_unique(ids, "neighbours")
-        return ids, _stack2(ps, "neighbours", "p_j"), _stack2(vs, "neighbours", "v_j")
+        return ids, _stack2(ps, "neighbours", "p_j"), _stack2(vs, "neighbours", "v_j"), ms
 
-    def _parse_obstacles(self, obstacles):
+    def _parse_obstacles(self, obstacles) -> list:
+        """[(id, c_x, c_y, radius), ...] from the validated input."""
+        items = obstacles if type(obstacles) is list else list(obstacles)
+        out = []
+        try:
+            for item in items:
+                ident, c, r = item
+                r = float(r)
+                if not (math.isfinite(r) and r >= 0.0):
+                    raise _Invalid
+                cx, cy = _xy(c)
+                out.append((ident, cx, cy, r))
+            if len({o[0] for o in out}) != len(out):
+                raise _Invalid
+        except (_Invalid, TypeError, ValueError):
+            ids, C, R = self._parse_obstacles_checked(items)  # raises SafetyError if invalid
+            if not ids:
+                return []
+            out = [(ident, c[0], c[1], r) for ident, c, r in zip(ids, C.tolist(), R.tolist())]
+        return out
+
+    def _parse_obstacles_checked(self, obstacles):
         ids, cs, rs = [], [], []
         for k, item in enumerate(obstacles):
             try:
@@ -574,120 +843,240 @@ class SafetyFilter:
         _check_unique(ids, "obstacles")
         return ids, _stack2(cs, "obstacles", "center"), np.array(rs)
 
-    def _solve(self, u_nom, v, kinds, A_c, b_c, h_c, vel: Rows, truncated: int) -> SafetyResult:
+    # -- the QP -----------------------------------------------------------------------------
+
+    def _solve(self, ux, uy, vx, vy, kinds, nn_rows, rows, hs, vel, truncated) -> SafetyResult:
         t0 = time.perf_counter()
-        if self._nominal_feasible(u_nom, A_c, b_c, vel):
-            # The unconstrained optimum (u = û, δ = 0) is feasible, hence optimal: no OSQP call
-            # (this also keeps OSQP's polish from meeting an empty active set, which makes its C
-            # code print to stdout).
-            return self._result(u_nom.copy(), 0.0, kinds, h_c, A_c, b_c, vel, "solved",
-                                "nominal feasible", time.perf_counter() - t0, 0, True, False, truncated)
-        # Active-set reuse: between control steps the set of binding rows rarely changes.
-        # Solve the KKT system of Eq. 50 with last step's binding rows (what OSQP's polish
-        # does after its iterations) and accept it only if it satisfies every KKT condition
-        # exactly; the optimum of this strictly convex QP is unique, so it is the solution.
-        G, g = self._all_rows(A_c, b_c, vel)
-        keys = list(kinds) + _FIXED_ROW_KEYS
-        if self._last_active is not None:
-            S = [i for i, key in enumerate(keys) if key in self._last_active]
-            if len(S) == len(self._last_active):
-                xs = self._kkt_solve(u_nom, G, g, S)
+        u_max = self._u_max
+        avx, avy, bv, hv = vel
+        n = len(kinds)
+        # Nominal feasible: the unconstrained optimum (u = û, δ = 0) satisfies every row, hence
+        # is optimal: no OSQP call (this also keeps OSQP's polish from meeting an empty active
+        # set, which makes its C code print to stdout).
+        if -u_max <= ux <= u_max and -u_max <= uy <= u_max and avx * ux + avy * uy >= bv and all(
+            a0 * ux + a1 * uy >= b for a0, a1, _, b, _ in rows
+        ):
+            return self._result(ux, uy, 0.0, kinds, rows, hs, vel, "solved", "nominal feasible",
+                                time.perf_counter() - t0, 0, True, False, truncated)
+        # every row of Eq. 50 as G x >= g, x = (u_x, u_y, δ); keys as in _FIXED_ROW_KEYS
+        rows.append((avx, avy, 0.0, bv, max(1.0, abs(bv))))
+        rows.extend(self._box_rows)
+        keys = kinds + _FIXED_ROW_KEYS
+        ip = self._ip
+        # Active-set reuse: between control steps the set of binding rows rarely changes, or
+        # alternates between a few (e.g. a command bouncing between two faces of the box).
+        # Solve the KKT system of Eq. 50 with each of the last ``_RECENT_SETS`` distinct
+        # binding sets (most recently used first) and accept one only if it satisfies every
+        # KKT condition exactly; the optimum of this strictly convex QP is unique, so it is the
+        # solution.
+        recent = self._recent
+        if recent:
+            index = {key: i for i, key in enumerate(keys)}
+            for j, last in enumerate(recent):
+                S = sorted([index[key] for key in last if key in index])
+                if len(S) != len(last):
+                    continue
+                xs = _kkt_exact(ux, uy, ip, rows, S)
                 if xs is not None:
                     self.reuses += 1
-                    u = np.clip(xs[:2], -self._u_max, self._u_max)
-                    return self._result(u, max(float(xs[2]), 0.0), kinds, h_c, A_c, b_c, vel, "solved",
+                    if j:
+                        recent.insert(0, recent.pop(j))
+                    return self._result(min(max(xs[0], -u_max), u_max), min(max(xs[1], -u_max), u_max),
+                                        max(xs[2], 0.0), kinds, rows[:n], hs, vel, "solved",
                                         "active set reused", time.perf_counter() - t0, 0, True, False,
                                         truncated)
-        m = self._m
-        n = len(kinds)
-        Ax = self._Ax
-        l = self._l
-        Ax[self._ix0] = 0.0
-        Ax[self._ix1] = 0.0
-        Ax[self._isl] = 0.0
-        l[:m] = -np.inf
-        if n:
-            nn_slots = sum(1 for kd in kinds if kd[0] == "neighbour")
-            # neighbours fill slots 0.., obstacles slots max_neighbour_rows..
-            slots = np.concatenate([np.arange(nn_slots), self._nn + np.arange(n - nn_slots)])
-            s0 = self._ix0.start
-            s1 = self._ix1.start
-            ss = self._isl.start
-            Ax[s0 + slots] = A_c[:, 0]
-            Ax[s1 + slots] = A_c[:, 1]
-            Ax[ss + slots] = self._dscale
-            l[slots] = b_c
-        Av = vel.A[0]
-        Ax[self._ivx] = Av[0]
-        Ax[self._ivy] = Av[1]
-        l[m] = vel.b[0]
-        q = self._q
-        q[0] = -2.0 * u_nom[0]
-        q[1] = -2.0 * u_nom[1]
 
-        self._solver.update(q=q, l=l, Ax=Ax)
+        # OSQP: update q, the collision rows (neighbours in slots 0.., obstacles in slots
+        # max_neighbour_rows..) and the velocity row, then solve with warm start.
+        m = self._m
+        Ax, l = self._Ax, self._l
+        slots = list(range(nn_rows)) + list(range(self._nn, self._nn + n - nn_rows))
+        s1, ss = m + 2, 2 * m + 4
+        now = set(slots)
+        for j in self._used:
+            if j not in now:
+                Ax[j] = Ax[s1 + j] = Ax[ss + j] = 0.0
+                l[j] = -self._inf
+        dscale = self._dscale
+        for j, (a0, a1, _, b, _) in zip(slots, rows):
+            Ax[j] = a0
+            Ax[s1 + j] = a1
+            Ax[ss + j] = dscale
+            l[j] = b
+        self._used = slots
+        nv = math.hypot(avx, avy)
+        if nv > 0.0:  # the velocity row, scaled to a unit normal (the same half-plane)
+            Ax[m], Ax[2 * m + 2], l[m] = avx / nv, avy / nv, bv / nv
+        else:
+            Ax[m], Ax[2 * m + 2], l[m] = 0.0, 0.0, bv
+        q = self._q
+        q[0] = -2.0 * ux
+        q[1] = -2.0 * uy
+        self._solver.step_update(q, l, Ax)
+
+        accurate = False
         res = self._solver.solve(raise_error=False)
-        info = res.info
-        status = str(info.status)
-        x = res.x
-        if x is not None and len(x) == 3:
-            x = np.array([x[0], x[1], x[2] * self._dscale])  # back to (u, δ)
-        polished = status == "solved" and int(info.status_polish) == 1
-        refined = False
-        if not polished and x is not None and len(x) == 3 and np.all(np.isfinite(x)):
-            xr = self._refine(u_nom, x, A_c, b_c, vel)
-            if xr is not None:
-                x, refined = xr, True
-        dt_solve = time.perf_counter() - t0
         self.solves += 1
+        iters = int(res.info.iter)
+        x, y = self._iterate(res)
+        xr = self._refine(ux, uy, x, rows, self._dual_rows(y, slots, n)) if x else None
+        if xr is None:
+            # the loose iterate did not identify the active set: OSQP once more, warm, accurate
+            accurate = True
+            self.accurate_solves += 1
+            self._solver.update_settings(**OSQP_ACCURATE)
+            try:
+                res = self._solver.solve(raise_error=False)
+            finally:
+                self._solver.update_settings(**OSQP_FAST_UPDATE)
+            iters += int(res.info.iter)
+            x, y = self._iterate(res)
+        status = str(res.info.status)
+        polished = accurate and status == "solved" and int(res.info.status_polish) == 1
+        refined = xr is not None
+        if not refined and accurate and not polished and x:
+            xr = self._refine(ux, uy, x, rows, self._dual_rows(y, slots, n))
+            refined = xr is not None
         if refined:
+            x = xr
             self.refinements += 1
-        reason = self._check("solved" if refined else status, x, A_c, b_c, vel)
-        if reason is not None and not refined and x is not None and len(x) == 3 and np.all(np.isfinite(x)):
-            xr = self._refine(u_nom, x, A_c, b_c, vel)  # e.g. a polished point slightly off the box
-            if xr is not None and self._check("solved", xr, A_c, b_c, vel) is None:
+        reason = self._check("solved" if refined else status, x, rows, n)
+        if reason is not None and not refined and x:
+            xr = self._refine(ux, uy, x, rows, None)  # e.g. a polished point slightly off the box
+            if xr is not None and self._check("solved", xr, rows, n) is None:
                 x, refined, reason = xr, True, None
                 self.refinements += 1
         dt_solve = time.perf_counter() - t0
         if refined:
             status = f"{status} + kkt refinement"
         if reason is None:
-            resid = G @ x - g
-            on = np.flatnonzero(resid <= _ACTIVE_TOL * np.maximum(1.0, np.abs(g)))
-            if len(on) > 3:  # degenerate vertex: keep the rows with positive multipliers
-                grad = self._H @ x + np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
-                lam = np.linalg.lstsq(G[on].T, grad, rcond=None)[0]
-                on = on[lam > 1e-9 * max(1.0, float(np.abs(lam).max()))]
-            self._last_active = frozenset(keys[i] for i in on) if len(on) <= 3 else None
-            u = np.clip(x[:2], -self._u_max, self._u_max)
-            slack = max(float(x[2]), 0.0)
-            return self._result(u, slack, kinds, h_c, A_c, b_c, vel, "solved" if (polished or refined) else status,
-                                status, dt_solve, int(info.iter), polished or refined, False, truncated)
+            on = self._binding(ux, uy, x, rows, keys)
+            if on is not None:
+                if on in recent:
+                    recent.remove(on)
+                recent.insert(0, on)
+                del recent[_RECENT_SETS:]
+            return self._result(min(max(x[0], -u_max), u_max), min(max(x[1], -u_max), u_max), max(x[2], 0.0),
+                                kinds, rows[:n], hs, vel, "solved" if (polished or refined) else status,
+                                status, dt_solve, iters, polished or refined, False, truncated)
         self.fallbacks += 1
-        u = braking_command(v, u_max=self._u_max, dt=self._dt)
-        slack = max(float(np.max(b_c - A_c @ u, initial=0.0)), 0.0)
-        return self._result(u, slack, kinds, h_c, A_c, b_c, vel, "fallback", reason, dt_solve,
-                            int(info.iter), False, True, truncated)
+        ub = braking_command((vx, vy), u_max=u_max, dt=self._dt).tolist()
+        slack = max([b - a0 * ub[0] - a1 * ub[1] for a0, a1, _, b, _ in rows[:n]], default=0.0)
+        return self._result(ub[0], ub[1], max(slack, 0.0), kinds, rows[:n], hs, vel, "fallback", reason,
+                            dt_solve, iters, False, True, truncated)
 
-    def _nominal_feasible(self, u_nom, A_c, b_c, vel: Rows) -> bool:
-        um = self._u_max
-        if abs(u_nom[0]) > um or abs(u_nom[1]) > um:
-            return False
-        Av = vel.A[0]
-        if Av[0] * u_nom[0] + Av[1] * u_nom[1] < vel.b[0]:
-            return False
-        return not (len(b_c) and bool(np.any(A_c @ u_nom < b_c)))
+    def _iterate(self, res):
+        """OSQP's solution as (u_x, u_y, δ) floats and its dual, or (None, None)."""
+        x = res.x
+        if x is None or len(x) != 3:
+            return None, None
+        x0, x1, x2 = (float(c) for c in x)
+        x = (x0, x1, x2 * self._dscale)  # back to (u, δ)
+        if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
+            return None, None
+        return x, getattr(res, "y", None)
 
-    def _result(self, u, slack, kinds, h_c, A_c, b_c, vel, status, solver_status, dt_solve, iters, exact,
+    def _dual_rows(self, y, slots, n):
+        """Rows (indices into the ``G x >= g`` list) that carry a nonzero OSQP multiplier,
+        largest first: the active set of OSQP's current iterate."""
+        if y is None or len(y) != self._m + 4:
+            return None
+        m = self._m
+        yl = y.tolist()
+        out = [(-yl[j], k) for k, j in enumerate(slots) if yl[j] < 0.0]
+        yv, ybx, yby, ysl = yl[m], yl[m + 1], yl[m + 2], yl[m + 3]
+        if yv < 0.0:
+            out.append((-yv, n))
+        if ybx:
+            out.append((abs(ybx), n + 1 if ybx < 0.0 else n + 2))
+        if yby:
+            out.append((abs(yby), n + 3 if yby < 0.0 else n + 4))
+        if ysl < 0.0:
+            out.append((-ysl, n + 5))
+        if not out:
+            return []
+        out.sort(reverse=True)
+        floor = _DUAL_TOL * max(1.0, out[0][0])
+        return [k for w, k in out if w > floor]
+
+    def _refine(self, ux, uy, x, rows, dual=None):
+        """Exact KKT solution of Eq. 50 near an (inexact) OSQP iterate ``x``, or None.
+
+        OSQP runs with loose tolerances (and, on its accurate pass, may stop at ``max_iter``
+        or fail to polish on degenerate instances: hard rows against a large slack price
+        p δ), but its iterate already identifies the active set. Tried in turn, each accepted
+        only if it satisfies all KKT conditions exactly (the optimum of a strictly convex QP is
+        unique, so any such point is it): the rows OSQP's dual marks as active (``dual``, the
+        largest multipliers first, up to three, then fewer); the one to three rows with the
+        smallest residuals at ``x``; then every subset of at most three of the rows within
+        ``_REFINE_TOL`` of active at ``x`` (a tight, then a wide tolerance, at most
+        ``_REFINE_MAX_CAND`` rows), smallest first.
+        """
+        ip = self._ip
+        x0, x1, x2 = x
+        r = [(g0 * x0 + g1 * x1 + g2 * x2 - g) / s for g0, g1, g2, g, s in rows]
+        order = sorted(range(len(rows)), key=r.__getitem__)
+        tried = set()
+        firsts = []
+        if dual:
+            firsts += [tuple(dual[:k]) for k in range(min(3, len(dual)), 0, -1)]
+        firsts += [tuple(order[:k]) for k in range(1, 4)]
+        for S in firsts:
+            key = tuple(sorted(S))
+            if key in tried:
+                continue
+            tried.add(key)
+            xs = _kkt_exact(ux, uy, ip, rows, S)
+            if xs is not None:
+                return xs
+        n_cand = -1
+        for tol in _REFINE_TOL:
+            cand = [i for i in order if r[i] <= tol][:_REFINE_MAX_CAND]
+            if len(cand) == n_cand:
+                continue
+            n_cand = len(cand)
+            for k in range(0, 4):
+                for S in itertools.combinations(cand, k):
+                    key = tuple(sorted(S))
+                    if key in tried:
+                        continue
+                    tried.add(key)
+                    xs = _kkt_exact(ux, uy, ip, rows, S)
+                    if xs is not None:
+                        return xs
+        return None
+
+    def _binding(self, ux, uy, x, rows, keys):
+        """Keys of the rows binding at the accepted solution ``x`` (remembered for the next
+        step's active-set reuse), or None at a degenerate vertex (more than three)."""
+        x0, x1, x2 = x
+        on = [i for i, (g0, g1, g2, g, s) in enumerate(rows) if g0 * x0 + g1 * x1 + g2 * x2 - g <= _ACTIVE_TOL * s]
+        if len(on) > 3:  # degenerate vertex: keep the rows with positive multipliers
+            G = np.array([rows[i][:3] for i in on])
+            grad = np.array([2.0 * (x0 - ux), 2.0 * (x1 - uy), 2.0 * x2 / self._ip])
+            lam = np.linalg.lstsq(G.T, grad, rcond=None)[0]
+            on = [i for i, lk in zip(on, lam) if lk > 1e-9 * max(1.0, float(np.abs(lam).max()))]
+        return frozenset(keys[i] for i in on) if len(on) <= 3 else None
+
+    def _result(self, ux, uy, slack, kinds, rows_c, hs, vel, status, solver_status, dt_solve, iters, exact,
                 fallback, truncated) -> SafetyResult:
+        u = np.array((ux, uy))
         u.setflags(write=False)
+        if rows_c:
+            A_c = np.array([r[:2] for r in rows_c])
+            b_c = np.array([r[3] for r in rows_c])
+            h_c = np.array(hs)
+        else:
+            A_c = np.zeros((0, 2))
+            b_c = h_c = np.zeros(0)
+        avx, avy, bv, hv = vel
         return SafetyResult(
             u=u,
             slack=slack,
             active=tuple(kinds),
-            h=tuple(h_c.tolist()),
-            h_min=float(h_c.min()) if len(h_c) else math.inf,
-            h_velocity=float(vel.h[0]),
+            h=tuple(hs),
+            h_min=min(hs) if hs else math.inf,
+            h_velocity=hv,
             status=status,
             solver_status=solver_status,
             solve_time_s=dt_solve,
@@ -696,112 +1085,24 @@ class SafetyFilter:
             fallback=fallback,
             truncated=truncated,
             rows=Rows(A_c, b_c, h_c),
-            velocity=vel,
+            velocity=Rows(np.array(((avx, avy),)), np.array((bv,)), np.array((hv,))),
         )
 
-    def _refine(self, u_nom, x, A_c, b_c, vel: Rows):
-        """Exact KKT solution of Eq. 50 near an inexact OSQP iterate, or None.
-
-        ADMM converges slowly on degenerate instances (hard rows against a large slack price
-        p δ), so OSQP may stop at ``max_iter`` or fail to polish although its iterate already
-        identifies the active set. The rows within ``_REFINE_TOL`` of active at ``x`` are taken
-        as candidates (a tight, then a wide tolerance, at most ``_REFINE_MAX_CAND`` rows); every subset of at most three of them is tried (smallest first) and the
-        first that satisfies all KKT conditions exactly is returned (the optimum of a strictly
-        convex QP is unique, so any such point is it).
-        """
-        G, g = self._all_rows(A_c, b_c, vel)
-        r = G @ x - g
-        scale = np.maximum(1.0, np.abs(g))
-        tried = 0
-        for tol in _REFINE_TOL:
-            cand = np.flatnonzero(r <= tol * scale)
-            if len(cand) > _REFINE_MAX_CAND:
-                cand = cand[np.argsort(r[cand] / scale[cand])[:_REFINE_MAX_CAND]]
-            if len(cand) == tried:
-                continue
-            tried = len(cand)
-            xs = self._kkt_subsets(u_nom, G, g, scale, cand)
-            if xs is not None:
-                return xs
-        return None
-
-    def _kkt_solve(self, u_nom, G, g, S):
-        """The KKT point of Eq. 50 with exactly the rows ``S`` binding, if it satisfies every
-        KKT condition (multipliers >= 0, all rows feasible); else None."""
-        k = len(S)
-        f0, f1 = -2.0 * u_nom[0], -2.0 * u_nom[1]
-        if k == 0:
-            xs = np.array([-f0 / self._H[0, 0], -f1 / self._H[1, 1], 0.0])
-            lam = np.zeros(0)
-        else:
-            GS = G[S]
-            K = np.zeros((3 + k, 3 + k))
-            K[:3, :3] = self._H
-            K[:3, 3:] = -GS.T
-            K[3:, :3] = GS
-            try:
-                sol = np.linalg.solve(K, np.concatenate([(-f0, -f1, 0.0), g[S]]))
-            except np.linalg.LinAlgError:
-                return None
-            if not np.all(np.isfinite(sol)):
-                return None
-            xs, lam = sol[:3], sol[3:]
-        scale = np.maximum(1.0, np.abs(g))
-        if np.all(lam >= -1e-10 * max(1.0, float(np.abs(lam).max(initial=0.0)))) and np.all(
-            G @ xs - g >= -1e-10 * scale
-        ):
-            return xs
-        return None
-
-    def _kkt_subsets(self, u_nom, G, g, scale, cand):
-        H = self._H
-        f = np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
-        for k in range(0, 4):
-            for S in itertools.combinations(cand.tolist(), k):
-                GS = G[list(S)]
-                K = np.zeros((3 + k, 3 + k))
-                K[:3, :3] = H
-                K[:3, 3:] = -GS.T
-                K[3:, :3] = GS
-                try:
-                    sol = np.linalg.solve(K, np.concatenate([-f, g[list(S)]]))
-                except np.linalg.LinAlgError:
-                    continue
-                xs, lam = sol[:3], sol[3:]
-                if not np.all(np.isfinite(sol)):
-                    continue
-                if np.all(lam >= -1e-10 * max(1.0, float(np.abs(lam).max(initial=0.0)))) and np.all(
-                    G @ xs - g >= -1e-10 * scale
-                ):
-                    return xs
-        return None
-
-    def _all_rows(self, A_c, b_c, vel: Rows):
-        """Every row of Eq. 50 as ``G x >= g`` with ``x = (u_x, u_y, δ)``."""
-        n = len(b_c)
-        u_max = self._u_max
-        G = np.zeros((n + 6, 3))
-        G[:n, :2] = A_c
-        G[:n, 2] = 1.0
-        G[n, :2] = vel.A[0]
-        G[n + 1 :, :] = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1))
-        g = np.concatenate([b_c, vel.b, (-u_max, -u_max, -u_max, -u_max, 0.0)])
-        return G, g
-
-    def _check(self, status: str, x, A_c, b_c, vel: Rows) -> str | None:
+    def _check(self, status: str, x, rows, n) -> str | None:
         """None if the solution is acceptable, else the reason (for ``solver_status``)."""
         if status not in _ACCEPT:
             return status
-        if x is None or len(x) != 3 or not np.all(np.isfinite(x)):
+        if not x:
             return f"{status}: non-finite solution"
         tol = _CHECK_TOL
-        if abs(x[0]) > self._u_max + tol or abs(x[1]) > self._u_max + tol:
+        x0, x1, x2 = x
+        if abs(x0) > self._u_max + tol or abs(x1) > self._u_max + tol:
             return f"{status}: box violated"
-        if x[2] < -tol:
+        if x2 < -tol:
             return f"{status}: negative slack"
-        scale = max(1.0, abs(vel.b[0]))
-        if float(vel.A[0] @ x[:2]) < vel.b[0] - tol * scale:
+        avx, avy, _, bv, _ = rows[n]
+        if avx * x0 + avy * x1 < bv - tol * max(1.0, abs(bv)):
             return f"{status}: velocity row violated"
-        if len(b_c) and np.any(A_c @ x[:2] + x[2] < b_c - tol):
+        if any(a0 * x0 + a1 * x1 + x2 < b - tol for a0, a1, _, b, _ in rows[:n]):
             return f"{status}: collision row violated"
         return None
