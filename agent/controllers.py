@@ -98,9 +98,9 @@ class Controller:
 
     # -- helpers ----------------------------------------------------------------------
 
-    def _neighbours(self, t: float) -> list[tuple[Packet, np.ndarray, float, float]]:
-        """(packet, believed position (m), believed ratio, staleness margin (m)) for each
-        known neighbour at observation time ``t``.
+    def _neighbours(self, t: float) -> list[tuple[Packet, tuple[float, float], float, float, float]]:
+        """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
+        each known neighbour at observation time ``t``.
 
         A packet of age tau = t - t_sent describes the neighbour tau ago; with the paper's
         perfect channel tau is one control step (DESIGN §3). ``predict`` extrapolates it to
@@ -111,17 +111,22 @@ class Controller:
         silent for longer than ``neighbour_timeout_s`` and returns a staleness margin.
         """
         a = self.config.agent
+        predict = a.predict or a.robust
+        robust = a.robust
+        timeout = a.neighbour_timeout_s
+        horizon = a.predict_horizon_s
         out = []
         for pkt in self._table.packets():
             age = max(0.0, t - pkt.t_sent)
-            if a.robust and age > a.neighbour_timeout_s:
+            if robust and age > timeout:
                 self._table.forget(pkt.sender)
                 continue
-            h_ratio = min(age, a.predict_horizon_s) if (a.predict or a.robust) else 0.0
-            h_pos = age if a.robust else h_ratio
-            p = np.array(pkt.p) + np.array(pkt.v) * h_pos
+            h_ratio = min(age, horizon) if predict else 0.0
+            h_pos = age if robust else h_ratio
+            (px, py), (vx, vy) = pkt.p, pkt.v
+            p = (px + vx * h_pos, py + vy * h_pos)  # plain floats: the same IEEE operations as arrays
             ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
-            out.append((pkt, p, ratio, self.staleness_margin(age)))
+            out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
         return out
 
     def staleness_margin(self, age: float) -> float:
@@ -151,13 +156,14 @@ class Controller:
         a = cfg.agent
         veh = cfg.vehicle
         self._table.update(obs.inbox, cfg.agent_id)
-        p = np.array(obs.p, dtype=float)
-        v = np.array(obs.v, dtype=float)
+        # own state as plain floats (2-vectors: the same IEEE operations as numpy, less overhead)
+        px, py = float(obs.p[0]), float(obs.p[1])
+        vx, vy = float(obs.v[0]), float(obs.v[1])
         nbrs = self._neighbours(obs.t)
         if nbrs:
-            nbr_p = np.array([q for _, q, _, _ in nbrs])
-            nbr_r = np.array([pk.r_sense_m for pk, _, _, _ in nbrs])
-            nbr_ratio = np.array([r for _, _, r, _ in nbrs])
+            nbr_p = np.array([q for _, q, _, _, _ in nbrs])
+            nbr_r = np.array([pk.r_sense_m for pk, _, _, _, _ in nbrs])
+            nbr_ratio = np.array([r for _, _, r, _, _ in nbrs])
         else:
             nbr_p = np.zeros((0, 2))
             nbr_r = np.zeros(0)
@@ -165,7 +171,7 @@ class Controller:
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
-        p_q = np.array([min(max(p[0], xmin), xmax), min(max(p[1], ymin), ymax)])
+        p_q = np.array([min(max(px, xmin), xmax), min(max(py, ymin), ymax)])
         cell = coverage.local_cell(
             p_q, veh.r_sense_m, nbr_p, nbr_r, cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
@@ -174,55 +180,64 @@ class Controller:
         ratio = workload / veh.capability
         perturbed = False
         grad_norm = 0.0
-        if self.kind in ("proposed", "apf"):
+        kind = self.kind
+        if kind == "proposed" or kind == "apf":
             grad = consensus_gradient(cell, ratio, nbr_ratio, nbr_p, cfg.target_ratio,
                                       bisector=a.bisector_force) / self._unit
-            grad_norm = float(math.hypot(grad[0], grad[1]))
-            u_nom = -a.kp * grad - a.kd * v
+            gx, gy = grad.tolist()
+            grad_norm = math.hypot(gx, gy)
+            kp, kd = a.kp, a.kd
+            ux, uy = -kp * gx - kd * vx, -kp * gy - kd * vy  # Eq. 38
             if (
-                self.kind == "proposed"
-                and float(np.hypot(v[0], v[1])) < a.eps_v_mps
+                kind == "proposed"
+                and math.hypot(vx, vy) < a.eps_v_mps
                 and grad_norm > a.eps_g
                 and a.perturb_mps2 > 0.0
             ):
                 theta = self._rng.uniform(0.0, 2.0 * math.pi)
-                u_nom = u_nom + a.perturb_mps2 * np.array([math.cos(theta), math.sin(theta)])
+                ux += a.perturb_mps2 * math.cos(theta)
+                uy += a.perturb_mps2 * math.sin(theta)
                 perturbed = True
         else:
-            u_nom = a.lloyd_kp * (np.asarray(cell.centroid) - p) - a.kd * v
+            cx, cy = cell.centroid
+            ux = a.lloyd_kp * (float(cx) - px) - a.kd * vx
+            uy = a.lloyd_kp * (float(cy) - py) - a.kd * vy
 
-        obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
-        if self.kind == "apf":
-            u_nom = u_nom + self._repulsion(p, nbrs, obs.obstacles)
-        if self.kind in ("proposed", "cbf_only"):
-            neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m in nbrs]
-            res = self._filter.filter(u_nom, p, v, neighbours, obstacles)
+        if kind == "apf":
+            rx, ry = self._repulsion((px, py), nbrs, obs.obstacles)
+            ux, uy = ux + rx, uy + ry
+        if kind == "proposed" or kind == "cbf_only":
+            obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
+            neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m, _ in nbrs]
+            res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
-            res = self._filter.filter(u_nom, p, v, (), ())
-        u = res.u
+            res = self._filter.filter((ux, uy), (px, py), (vx, vy), (), ())
+        u0, u1 = res.u.tolist()
 
         rate = 0.0
-        if self._prev_ratio is not None and obs.t > self._prev_ratio[0]:
-            rate = (ratio - self._prev_ratio[1]) / (obs.t - self._prev_ratio[0])
+        t = float(obs.t)
+        prev = self._prev_ratio
+        if prev is not None and t > prev[0]:
+            rate = (ratio - prev[1]) / (t - prev[0])
+        workload = float(workload)
+        ratio = float(ratio)
         packet = Packet(
-            sender=cfg.agent_id, seq=self._seq, t_sent=float(obs.t),
-            p=(float(p[0]), float(p[1])), v=(float(v[0]), float(v[1])),
+            sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
             capability=float(veh.capability), r_sense_m=float(veh.r_sense_m),
-            workload=float(workload), ratio=float(ratio), ratio_rate=float(rate),
+            workload=workload, ratio=ratio, ratio_rate=float(rate),
         )
         self._seq += 1
-        self._prev_ratio = (float(obs.t), float(ratio))
+        self._prev_ratio = (t, ratio)
         diag = Diagnostics(
-            workload=float(workload), ratio=float(ratio), area_m2=float(cell.area),
+            workload=workload, ratio=ratio, area_m2=float(cell.area),
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
             perturbed=perturbed, n_neighbours=len(nbrs),
-            info_age_s=max((max(0.0, obs.t - pk.t_sent) for pk, _, _, _ in nbrs), default=0.0),
+            info_age_s=max((age for _, _, _, _, age in nbrs), default=0.0),
         )
-        return Decision(k=obs.k, agent=cfg.agent_id, u=(float(u[0]), float(u[1])),
-                        packet=packet, diagnostics=diag)
+        return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 
-    def _repulsion(self, p: np.ndarray, nbrs, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
+    def _repulsion(self, p: tuple[float, float], nbrs, obstacles: tuple[Obstacle, ...]) -> tuple[float, float]:
         """APF repulsion (Sec. 5.3 b), the classic Khatib field on the clearance rho beyond the
         safety threshold: u_rep = k (1/rho - 1/rho0) / rho^2 * n for rho < rho0, where n is the
         unit vector away from the neighbour or obstacle centre, rho = d - r - d_safe (d the
@@ -230,18 +245,20 @@ class Controller:
         ``apf_range_m`` and k = ``apf_gain`` (m^3/s^2)."""
         a = self.config.agent
         d_safe = self.config.safety.d_safe_m
-        out = np.zeros(2)
-        sources = [(q, 0.0) for _, q, _, _ in nbrs] + [(np.array(o.center), o.radius_m) for o in obstacles]
-        for c, r in sources:
-            d_vec = p - c
-            d = float(math.hypot(d_vec[0], d_vec[1]))
+        px, py = p
+        ox = oy = 0.0
+        sources = [(q, 0.0) for _, q, _, _, _ in nbrs] + [(o.center, o.radius_m) for o in obstacles]
+        for (cx, cy), r in sources:
+            dx, dy = px - cx, py - cy
+            d = math.hypot(dx, dy)
             if d < 1e-9:
                 continue
             rho = max(d - r - d_safe, 1.0)
             if rho < a.apf_range_m:
                 mag = a.apf_gain * (1.0 / rho - 1.0 / a.apf_range_m) / (rho * rho)
-                out += mag * d_vec / d
-        return out
+                ox += mag * dx / d
+                oy += mag * dy / d
+        return ox, oy
 
 
 def make_controller(config: ControllerConfig, rng: np.random.Generator) -> Controller:
