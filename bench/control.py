@@ -12,12 +12,14 @@ observation is fed, in the same run and interleaved, to
 * ``generic step``: a twin controller whose safety QP is a fresh ``SafetyFilter`` (a new OSQP
   setup) on every call, the same step otherwise.
 
-The QP is timed from the same calls: ``qp`` is ``SafetyResult.solve_time_s`` (update + solve;
-0 work when the nominal command is feasible), ``qp constrained`` the calls where OSQP ran, and
-on exactly those rows ``fresh OSQP`` (setup + solve) and ``scipy SLSQP``
-(``bench.safety``'s generic paths); it also counts the OSQP calls whose solution is just the
-box projection of the nominal (a cheap pre-check could skip those). ``--profile`` adds a cProfile of the timed steps and a
-breakdown into coverage (``local_cell`` + ``gradient``), safety (``SafetyFilter.filter``) and
+The QP is timed from the same calls: ``qp`` is ``SafetyResult.solve_time_s`` (the QP after the
+rows are built; ~0 when the nominal command is feasible), ``qp constrained`` the calls where it
+is not (answered by a recent active set or by OSQP), ``qp OSQP`` the calls where OSQP ran, and
+on exactly the constrained rows ``fresh OSQP`` (setup + solve, accurate settings) and
+``scipy SLSQP`` (``bench.safety``'s generic paths). The header counts the paths (nominal
+feasible / active set reused / OSQP) and the constrained calls whose solution is just the box
+projection of the nominal. ``--profile`` adds a cProfile of the timed steps and a breakdown
+into coverage (``local_cell`` + ``consensus_gradient``), safety (``SafetyFilter.filter``) and
 controller glue (the rest of ``step``).
 
 Run: ``python -m bench.control [--controller proposed] [--warmup 50] [--ticks 200] [--profile]``.
@@ -37,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent import coverage
+from agent import controllers, coverage
 from agent.controllers import make_controller
 from agent.params import CONTROLLER_KINDS
 from agent.safety import SafetyFilter
@@ -165,8 +167,10 @@ def run(cfg: BenchConfig) -> dict:
     own = [(f, u, r, w) for f, u, r, w in log if id(f) in fast_filters]
     qp_all = [r.solve_time_s for _, _, r, _ in own]
     filt_all = [w for _, _, _, w in own]
-    constrained = [(f, u, r) for f, u, r, _ in own if r.iterations > 0]
+    constrained = [(f, u, r) for f, u, r, _ in own if r.solver_status != "nominal feasible"]
     qp_con = [r.solve_time_s for _, _, r in constrained]
+    osqp_called = [r for _, _, r, _ in own if r.iterations > 0]
+    n_reused = sum(r.solver_status == "active set reused" for _, _, r, _ in own)
     t_fresh, t_slsqp = [], []
     for f, u_nom, r in constrained:
         G, lo, hi = rows_of(r, f.vehicle.u_max_mps2)
@@ -177,8 +181,7 @@ def run(cfg: BenchConfig) -> dict:
         slsqp(u_nom, G, lo, hi, f.safety.slack_penalty)
         t_slsqp.append(time.perf_counter() - t0)
 
-    # OSQP calls whose answer is the box projection of the nominal (no other row binds): a
-    # cheap pre-check could skip them
+    # constrained calls whose answer is the box projection of the nominal (no other row binds)
     def box_projection_feasible(f, u_nom, r):
         u = np.clip(u_nom, -f.vehicle.u_max_mps2, f.vehicle.u_max_mps2)
         ok_rows = len(r.rows.b) == 0 or bool((r.rows.A @ u >= r.rows.b - 1e-9).all())
@@ -197,9 +200,12 @@ def run(cfg: BenchConfig) -> dict:
         "filter_call": _stats(filt_all),
         "qp": _stats(qp_all),
         "qp_constrained": _stats(qp_con),
+        "qp_osqp": _stats([r.solve_time_s for r in osqp_called]),
+        "paths": (len(own) - len(constrained), n_reused, len(osqp_called)),
+        "accurate_solves": sum(c._filter.accurate_solves for c in fast),
         "fresh_osqp": _stats(t_fresh),
         "slsqp": _stats(t_slsqp),
-        "osqp_iterations_median": float(np.median([r.iterations for _, _, r in constrained])) if constrained else 0.0,
+        "osqp_iterations_median": float(np.median([r.iterations for r in osqp_called])) if osqp_called else 0.0,
         "refinements": sum(c._filter.refinements for c in fast),
         "max_du_generic": acc["du"],
         "fallbacks": acc["fallbacks"],
@@ -235,24 +241,28 @@ def _profile(s, cfg: BenchConfig):
                         ctl_list[i].step(o)
                         timer.append(time.perf_counter() - t0)
 
-    # instrumented replay: coverage and safety wall times inside each step
+    # instrumented replay: coverage and safety wall times inside each step. Coverage is the
+    # partition (``local_cell``) and the consensus gradient (``consensus_gradient``, which calls
+    # ``LocalCell.gradient``); nested calls are counted once, by the outermost.
     parts = {"coverage": [], "safety": []}
-    cur = {"coverage": 0.0, "safety": 0.0}
+    cur = {"coverage": 0.0, "safety": 0.0, "depth": 0}
     orig_cell, orig_grad, orig_filter = coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter
+    orig_cons = controllers.consensus_gradient
 
-    def cell(*a, **k):
-        t0 = time.perf_counter()
-        try:
-            return orig_cell(*a, **k)
-        finally:
-            cur["coverage"] += time.perf_counter() - t0
+    def timed_coverage(fn):
+        def wrapper(*a, **k):
+            if cur["depth"]:
+                return fn(*a, **k)
+            cur["depth"] = 1
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                cur["coverage"] += time.perf_counter() - t0
+                cur["depth"] = 0
+        return wrapper
 
-    def grad(self, *a, **k):
-        t0 = time.perf_counter()
-        try:
-            return orig_grad(self, *a, **k)
-        finally:
-            cur["coverage"] += time.perf_counter() - t0
+    cell, grad, cons = timed_coverage(orig_cell), timed_coverage(orig_grad), timed_coverage(orig_cons)
 
     def filt(self, *a, **k):
         t0 = time.perf_counter()
@@ -264,6 +274,7 @@ def _profile(s, cfg: BenchConfig):
     steps = []
     gc.disable()
     coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter = cell, grad, filt
+    controllers.consensus_gradient = cons
     try:
         ctls2 = _make(s, cfg.controller, generic=False)
         for obs in snapshots:
@@ -278,6 +289,7 @@ def _profile(s, cfg: BenchConfig):
                 parts["safety"].append(cur["safety"])
     finally:
         coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter = orig_cell, orig_grad, orig_filter
+        controllers.consensus_gradient = orig_cons
         gc.enable()
     st = np.asarray(steps)
     cov, saf = np.asarray(parts["coverage"]), np.asarray(parts["safety"])
@@ -302,11 +314,16 @@ def _profile(s, cfg: BenchConfig):
 def report(r: dict) -> str:
     lines = []
     med_step = r["step"][0]
+    n_nom, n_reused, n_osqp = r["paths"]
+    n_calls = n_nom + n_reused + n_osqp
     lines.append(f"controller {r['controller']}: {r['agent_steps']} agent-steps at the paper's start "
                  f"(speeds after warm-up {r['warmup_speeds_mps']} m/s; mean {r['mean_neighbours']:.1f} neighbours, "
-                 f"{r['mean_active_rows']:.2f} active collision rows; OSQP iterations median {r['osqp_iterations_median']:.0f}; "
-                 f"KKT refinements {r['refinements']}; fallbacks {r['fallbacks']}; OSQP calls whose solution is "
-                 f"the box projection of the nominal: {r['box_projection_feasible']} of {r['qp_constrained'][2]})")
+                 f"{r['mean_active_rows']:.2f} active collision rows)")
+    lines.append(f"QP paths: nominal feasible {n_nom}, active set reused {n_reused}, OSQP {n_osqp} "
+                 f"({100.0 * n_osqp / max(n_calls, 1):.0f}% of calls; iterations median {r['osqp_iterations_median']:.0f}); "
+                 f"KKT refinements {r['refinements']}; accurate second passes {r['accurate_solves']}; "
+                 f"fallbacks {r['fallbacks']}; constrained calls whose solution is the box projection of the "
+                 f"nominal: {r['box_projection_feasible']} of {r['qp_constrained'][2]}")
     lines.append("")
     lines.append("| path | median (us) | p90 (us) | n | ratio to ours (median) |")
     lines.append("|---|---:|---:|---:|---:|")
@@ -319,8 +336,9 @@ def report(r: dict) -> str:
     row("control step (`Controller.step`)", "step", "step")
     row("control step, fresh OSQP setup per step", "generic_step", "step")
     row("`SafetyFilter.filter` call", "filter_call", "filter_call")
-    row("QP update+solve (all calls)", "qp", "qp")
-    row("QP update+solve (OSQP called)", "qp_constrained", "qp_constrained")
+    row("QP (all calls)", "qp", "qp")
+    row("QP (constrained: reused active set or OSQP)", "qp_constrained", "qp_constrained")
+    row("QP (OSQP called: update + solve + KKT refinement)", "qp_osqp", "qp_constrained")
     row("fresh OSQP setup+solve, same rows", "fresh_osqp", "qp_constrained")
     row("scipy SLSQP, same rows", "slsqp", "qp_constrained")
     lines.append("")
