@@ -90,7 +90,10 @@ class Controller:
         self.kind = config.agent.controller
         self._rng = rng
         self._table = NeighbourTable()
-        self._filter = SafetyFilter(config.vehicle, config.safety)
+        # The mission space Q is a safe set of the controllers with the safety layer; Lloyd and
+        # APF keep only the box and the velocity row (Sec. 5.3).
+        keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
+        self._filter = SafetyFilter(config.vehicle, config.safety, domain=config.domain if keep_in else None)
         self._seq = 0
         self._prev_ratio: tuple[float, float] | None = None
         self._unit = float(config.agent.workload_unit_m2)

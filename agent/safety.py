@@ -8,6 +8,9 @@ also returns its barrier value ``h``. The rows are generated here and nowhere el
 ``obstacle_rows``   static-obstacle HOCBF h_io (Eq. 44-46), surface clearance (DESIGN §4).
 ``velocity_row``    speed ZCBF h_v (Eq. 47-49); the paper's ``A_v u <= b_v`` is stored as
                     ``(-A_v) u >= -b_v``.
+``boundary_rows``   the mission space Q kept as a safe set: the obstacle HOCBF of Eq. 44-46
+                    applied to each edge's half-plane (the paper's Q is bounded, Sec. 2.3.1,
+                    but it states no row for it).
 
 ``SafetyFilter`` owns one OSQP problem per agent with a fixed sparsity pattern and solves
 Eq. 50 (with the actuator box of Table 1) once per control step.
@@ -65,6 +68,7 @@ __all__ = [
     "obstacle_barrier",
     "obstacle_rows",
     "velocity_row",
+    "boundary_rows",
     "braking_command",
     "OSQP_SETTINGS",
 ]
@@ -252,6 +256,36 @@ def obstacle_rows(p_i, v_i, centers, radii, *, u_max: float, d_safe: float, k1: 
     return _rows(_obstacle_all(p_i, v_i, centers, radii, u_max, d_safe, k1, k2))
 
 
+def _edge_one(nx, ny, dist, vx, vy, u_max, margin, k1, k2):
+    """One domain-edge row (A_x, A_y, b, h, L_f h): Eq. 44-46 for h_e = n_eᵀ p - c_e - margin
+    (``dist`` = n_eᵀ p - c_e, the distance inside the edge; L_f^2 h_e = 0 for a straight edge)."""
+    h = dist - margin
+    lfh = nx * vx + ny * vy
+    cap = u_max * (abs(nx) + abs(ny))
+    b = min(max(-((k1 + k2) * lfh + k1 * k2 * h), -cap), cap)
+    return nx, ny, b, h, lfh
+
+
+_EDGES = (("x_min", 1.0, 0.0), ("x_max", -1.0, 0.0), ("y_min", 0.0, 1.0), ("y_max", 0.0, -1.0))
+
+
+def _edge_distances(px: float, py: float, domain) -> tuple:
+    xmin, ymin, xmax, ymax = domain
+    return px - xmin, xmax - px, py - ymin, ymax - py
+
+
+def boundary_rows(p_i, v_i, domain, *, u_max: float, margin: float, k1: float, k2: float) -> Rows:
+    """Domain-edge HOCBF rows, one per edge of ``domain`` = (xmin, ymin, xmax, ymax) (m), in the
+    order x_min, x_max, y_min, y_max: ``A_e = n_eᵀ`` (the inward normal),
+    ``b_e = -((k1 + k2) L_f h_e + k1 k2 h_e)`` (m/s^2; Eq. 46 with L_f^2 h_e = 0), b clipped to
+    ``±u_max ||A||_1``; ``h_e`` = distance inside the edge minus ``margin`` (m)."""
+    px, py = float(p_i[0]), float(p_i[1])
+    vx, vy = float(v_i[0]), float(v_i[1])
+    dist = _edge_distances(px, py, domain)
+    return _rows([_edge_one(nx, ny, d, vx, vy, u_max, margin, k1, k2)[:4]
+                  for (_, nx, ny), d in zip(_EDGES, dist)])
+
+
 def velocity_row(v_i, *, v_max: float, u_max: float, lambda3: float, dt: float = 0.0) -> Rows:
     """Speed ZCBF row (Eq. 47-49) in the ``A @ u >= b`` convention.
 
@@ -301,8 +335,9 @@ class SafetyResult:
     """Outcome of one ``SafetyFilter.filter`` call.
 
     ``u``: applied command (2,), m/s^2, inside the box. ``slack``: δ* >= 0 (m/s^2).
-    ``active``: ((kind, id), ...) of the collision rows in the QP, kind "neighbour" or
-    "obstacle"; ``h``: their barrier values (m/s for neighbours, m for obstacles), aligned.
+    ``active``: ((kind, id), ...) of the collision rows in the QP, kind "neighbour",
+    "obstacle" or "boundary" (id "x_min", "x_max", "y_min", "y_max"); ``h``: their barrier
+    values (m/s for neighbours, m for obstacles and edges), aligned.
     ``h_min``: smallest of ``h`` (inf if none; mixed units, each row in its own).
     ``h_velocity``: v_max^2 - ||v||^2 (m^2/s^2). ``status``: "solved", "solved inaccurate"
     or "fallback"; ``solver_status``: OSQP's own status string (or the failed check).
@@ -552,7 +587,8 @@ class SafetyFilter:
     ``(u_x, u_y, σ)`` with ``σ = sqrt(p) δ``, ``P = 2 I``, ``q = (-2û, 0)``. Rows, fixed pattern:
 
     * ``m_c = max_neighbour_rows + max_obstacle_rows`` collision rows ``A u + δ >= b``
-      (neighbours in the first ``max_neighbour_rows`` slots, obstacles after them)
+      (neighbours in the first ``max_neighbour_rows`` slots, obstacles after them, then the
+      edges of ``domain`` when given: ``boundary_rows``, active within R_s like obstacles)
       (unused rows: zero coefficients and ``l = -inf``),
     * the velocity row ``-2vᵀu >= -b_v`` (hard; given to OSQP divided by ``||2v||``),
     * the box ``-u_max <= u_x, u_y <= u_max`` (Table 1, per axis),
@@ -572,7 +608,7 @@ class SafetyFilter:
     ``accurate_solves`` (second, accurate OSQP passes).
     """
 
-    def __init__(self, vehicle: VehicleParams, safety: SafetyParams):
+    def __init__(self, vehicle: VehicleParams, safety: SafetyParams, *, domain=None):
         if not isinstance(vehicle, VehicleParams):
             raise SafetyError(f"vehicle: expected VehicleParams but found {type(vehicle).__name__}")
         if not isinstance(safety, SafetyParams):
@@ -595,6 +631,18 @@ class SafetyFilter:
         self._m = m
         self._active_nbr: set = set()
         self._active_obs: set = set()
+        self._active_edge: set = set()
+        self._domain = None
+        if domain is not None:
+            try:
+                dom = tuple(float(x) for x in domain)
+            except (TypeError, ValueError):
+                dom = ()
+            if len(dom) != 4 or not all(math.isfinite(x) for x in dom) or not (dom[0] < dom[2] and dom[1] < dom[3]):
+                raise SafetyError(f"domain: expected (xmin, ymin, xmax, ymax) with xmin < xmax, ymin < ymax, "
+                                  f"finite, but found {domain!r}")
+            self._domain = dom
+        self._margin = float(safety.margin_m)
         self.fallbacks = 0
         self.truncations = 0
         self.solves = 0
@@ -655,6 +703,7 @@ class SafetyFilter:
         """Forget the active sets (counters are kept)."""
         self._active_nbr.clear()
         self._active_obs.clear()
+        self._active_edge.clear()
 
     @property
     def active_ids(self) -> tuple[frozenset, frozenset]:
@@ -727,6 +776,21 @@ class SafetyFilter:
             truncated += self._append(sel, "obstacle", self._no, kinds, rows, hs)
         else:
             active.clear()
+        if self._domain is not None:
+            # The edges of Q (``domain``), as obstacles: active within R_s, same hysteresis,
+            # in the obstacle slots left free.
+            active = self._active_edge
+            k1, k2, margin = self._k1, self._k2, self._margin
+            new, sel = set(), []
+            for (ident, nx, ny), dk in zip(_EDGES, _edge_distances(px, py, self._domain)):
+                if dk <= r_on or (dk <= r_off and ident in active):
+                    new.add(ident)
+                    ax, ay, b, h, _ = _edge_one(nx, ny, dk, vx, vy, u_max, margin, k1, k2)
+                    sel.append((ident, ax, ay, b, h))
+            active.clear()
+            active.update(new)
+            if sel:
+                truncated += self._append(sel, "boundary", self._no - (len(kinds) - nn_rows), kinds, rows, hs)
         if truncated:
             self.truncations += truncated
         vel = _velocity_one(vx, vy, self._v_max, u_max, self._lambda3, self._dt)
