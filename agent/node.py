@@ -196,6 +196,9 @@ class _Node:
     """The running agent: one controller, its subscriptions and publishers."""
 
     def __init__(self, opts: AgentOptions, session, scenario, controller, keys: RunKeys):
+        from world.engine import with_compute_ms  # as InprocAgents does (the same diagnostics)
+
+        self._with_compute_ms = with_compute_ms
         self.opts = opts
         self.id = opts.agent_id
         self.session = session
@@ -234,7 +237,7 @@ class _Node:
         t0 = time.perf_counter()
         d = self.controller.step(obs)
         ms = (time.perf_counter() - t0) * 1e3
-        d = dataclasses.replace(d, diagnostics=dataclasses.replace(d.diagnostics, compute_ms=ms))
+        d = self._with_compute_ms(d, ms)
         self.steps += 1
         self.last_k = obs.k
         try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import sys
 import time
 from pathlib import Path
@@ -18,13 +19,30 @@ from typing import Protocol
 import numpy as np
 
 from agent.controllers import make_controller
-from bus.messages import Decision, Observation
+from bus.messages import Decision, Diagnostics, Observation
 from world import metrics as metrics_mod
 from world.recording import Recorder, trajectory_sha256, write_summary
 from world.scenario import Scenario, scenario_to_dict, seed_streams, digest
 from world.sim import World, controller_config
 
-__all__ = ["AgentPool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
+__all__ = ["AgentPool", "InprocAgents", "run_loop", "run_inproc", "summarise", "with_compute_ms"]
+
+_DIAG_NAMES = tuple(f.name for f in dataclasses.fields(Diagnostics))
+_DIAG_GET = operator.attrgetter(*_DIAG_NAMES)
+_I_MS = _DIAG_NAMES.index("compute_ms")
+_DECISION_NAMES = tuple(f.name for f in dataclasses.fields(Decision))
+_I_DIAG = _DECISION_NAMES.index("diagnostics")
+_DECISION_GET = operator.attrgetter(*_DECISION_NAMES)
+
+
+def with_compute_ms(d: Decision, ms: float) -> Decision:
+    """``d`` with ``diagnostics.compute_ms = ms`` (``dataclasses.replace`` twice, at half
+    the cost: positional constructors)."""
+    diag = list(_DIAG_GET(d.diagnostics))
+    diag[_I_MS] = ms
+    fields = list(_DECISION_GET(d))
+    fields[_I_DIAG] = Diagnostics(*diag)
+    return Decision(*fields)
 
 
 class AgentPool(Protocol):
@@ -69,7 +87,7 @@ class InprocAgents:
             t0 = time.perf_counter()
             d = self._controllers[i].step(obs)
             ms = (time.perf_counter() - t0) * 1e3
-            out[i] = dataclasses.replace(d, diagnostics=dataclasses.replace(d.diagnostics, compute_ms=ms))
+            out[i] = with_compute_ms(d, ms)
         return out
 
     def close(self) -> None:
@@ -125,12 +143,19 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                         if e.kind == "deliver":
                             ages.append(e.age)
                 P[k], V[k], ALIVE[k] = res.p, res.v, res.alive
-                for i, d in enumerate(diags):
-                    if d is not None:
-                        R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
-                        AGE[k, i] = d.info_age_s
-                    elif k:
-                        R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
+                if None not in diags:  # every agent decided: one row assignment per array
+                    R[k] = [d.ratio for d in diags]
+                    A[k] = [d.area_m2 for d in diags]
+                    C[k] = [d.compute_ms for d in diags]
+                    S[k] = [d.slack for d in diags]
+                    AGE[k] = [d.info_age_s for d in diags]
+                else:
+                    for i, d in enumerate(diags):
+                        if d is not None:
+                            R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
+                            AGE[k, i] = d.info_age_s
+                        elif k:
+                            R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
                 if bar is not None and (k % 50 == 0 or k == K - 1):
                     live = R[k][ALIVE[k] & np.isfinite(R[k])]
                     online_cv = float(live.std() / live.mean()) if live.size and live.mean() else math.nan

@@ -22,6 +22,7 @@ Same seed, same scenario, same decisions: same result, whatever the engine.
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,7 +36,9 @@ from faults.process import ProcessSchedule
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "controller_config", "density_of"]
+__all__ = ["World", "TickResult", "FrameSizer", "controller_config", "density_of"]
+
+_INBOX_ORDER = operator.itemgetter(0, 1, 2)  # (t_deliver, sender, seq)
 
 
 def density_of(s: Scenario) -> coverage.GaussianMixture:
@@ -63,6 +66,53 @@ def controller_config(s: Scenario, i: int) -> ControllerConfig:
         target_ratio=target_ratio(s),
         workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
     )
+
+
+class FrameSizer:
+    """``len(schema.encode_frame(packet))``, the air size of a packet, without encoding
+    every packet of every tick.
+
+    A packet whose fields pass the schema's rules (checked from the schema's own field
+    table: exact types, finite, bounds) encodes to a size that depends only on the msgpack
+    widths of its non-negative int fields (floats are always float64, vectors two of them):
+    that size is encoded once per width combination and remembered. Anything else
+    (another type, a value out of range, a schema with other kinds of fields) goes
+    through ``schema.encode_frame``, which raises ``SchemaError`` for an invalid packet."""
+
+    def __init__(self) -> None:
+        fields = schema.STRUCTS["packet"].fields
+        ok = all(f.kind in ("int", "float", "vec2") for f in fields) and \
+            all(f.lo is not None and f.lo >= 0 for f in fields if f.kind == "int")
+        self._plan = tuple((f.attr, f.kind, f.lo, f.lo_open, f.hi) for f in fields) if ok else None
+        self._memo: dict[tuple[int, ...], int] = {}
+
+    def __call__(self, pkt: Packet) -> int:
+        plan = self._plan
+        if plan is None or type(pkt) is not Packet:
+            return len(schema.encode_frame(pkt))
+        isfinite = math.isfinite
+        key: list[int] = []
+        for attr, kind, lo, lo_open, hi in plan:
+            x = getattr(pkt, attr)
+            if kind == "float":
+                if type(x) is not float or not isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) \
+                        or (hi is not None and x > hi):
+                    return len(schema.encode_frame(pkt))
+            elif kind == "int":
+                if type(x) is not int or x < lo or (hi is not None and x > hi):
+                    return len(schema.encode_frame(pkt))
+                key.append(0 if x < 0x80 else 1 if x < 0x100 else 2 if x < 0x10000 else 3 if x < 0x100000000 else 4)
+            else:  # vec2
+                if type(x) is not tuple or len(x) != 2:
+                    return len(schema.encode_frame(pkt))
+                a, b = x
+                if type(a) is not float or type(b) is not float or not (isfinite(a) and isfinite(b)):
+                    return len(schema.encode_frame(pkt))
+        k = tuple(key)
+        size = self._memo.get(k)
+        if size is None:
+            size = self._memo[k] = len(schema.encode_frame(pkt))
+        return size
 
 
 @dataclass
@@ -99,6 +149,9 @@ class World:
         self.obstacles = _obstacles(s)
         self._obs_c = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
         self._obs_r = np.array([o.radius_m for o in self.obstacles], dtype=float)
+        self._near_cache: list[tuple[list[bool], tuple[Obstacle, ...]]] = [([], ())] * self.n
+        self._u_lim = [float(vp.u_max_mps2) for vp in self.vehicles]
+        self._frame_size = FrameSizer()
         self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
                                        step_s=self.dt)
         self.schedule = ProcessSchedule(s.faults.process, self.n)
@@ -170,30 +223,41 @@ class World:
                     continue
             self._inbox[d.receiver].append((d.t_deliver, d.sender, d.seq, pkt))
 
+    def _near_obstacles(self) -> list[tuple[Obstacle, ...]]:
+        """Per agent, the obstacles whose surface is within its sensing radius (one numpy
+        pass for all agents; an agent's tuple is reused while its set does not change)."""
+        if not self.obstacles:
+            return [()] * self.n
+        c, p = self._obs_c, self.p
+        d = np.hypot(c[None, :, 0] - p[:, 0, None], c[None, :, 1] - p[:, 1, None]) - self._obs_r
+        out = []
+        cache = self._near_cache
+        for i, row in enumerate((d <= self.r_sense[:, None]).tolist()):
+            prev_row, prev = cache[i]
+            if row != prev_row:
+                prev = tuple(o for o, m in zip(self.obstacles, row) if m)
+                cache[i] = (row, prev)
+            out.append(prev)
+        return out
+
     def observe(self) -> list[Observation | None]:
         """Observations for tick k, ``None`` for agents that are dead or frozen."""
         t = self.t
+        k = self.k
         self._apply_process_faults(t)
         self._deliver(t)
+        boxes, self._inbox = self._inbox, [[] for _ in range(self.n)]
+        near = self._near_obstacles()
+        pl, vl = self.p.tolist(), self.v.tolist()
         out: list[Observation | None] = []
-        for i in range(self.n):
-            box = self._inbox[i]
-            self._inbox[i] = []
-            if self.status[i] != "alive":
+        for i, st in enumerate(self.status):
+            if st != "alive":
                 out.append(None)
                 continue
-            box.sort(key=lambda e: (e[0], e[1], e[2]))
-            obs_near: tuple[Obstacle, ...] = ()
-            if len(self.obstacles):
-                d = np.hypot(self._obs_c[:, 0] - self.p[i, 0], self._obs_c[:, 1] - self.p[i, 1]) - self._obs_r
-                obs_near = tuple(o for o, di in zip(self.obstacles, d) if di <= self.r_sense[i])
-            out.append(Observation(
-                k=self.k, t=t, agent=i,
-                p=(float(self.p[i, 0]), float(self.p[i, 1])),
-                v=(float(self.v[i, 0]), float(self.v[i, 1])),
-                obstacles=obs_near,
-                inbox=tuple(e[3] for e in box),
-            ))
+            box = boxes[i]
+            if len(box) > 1:
+                box.sort(key=_INBOX_ORDER)
+            out.append(Observation(k, t, i, tuple(pl[i]), tuple(vl[i]), near[i], tuple([e[3] for e in box])))
         return out
 
     # -- 3. transition -------------------------------------------------------------------
@@ -201,22 +265,28 @@ class World:
     def apply(self, decisions: dict[int, Decision]) -> TickResult:
         """Apply the decisions of tick k, hand packets to the channel, advance to t_{k+1}."""
         t = self.t
-        u = np.zeros((self.n, 2))
+        dt = self.dt
+        rows: list[tuple[float, float]] = []
         used: list[Decision | None] = [None] * self.n
-        for i in range(self.n):
+        vl = self.v.tolist()
+        isfinite = math.isfinite
+        for i, st in enumerate(self.status):
             d = decisions.get(i)
-            if d is not None and not (math.isfinite(d.u[0]) and math.isfinite(d.u[1])):
-                # a broken controller: never integrate NaN/inf, brake instead, and say so
-                self.nonfinite_commands += 1
-                self.process_events.append((t, i, "nonfinite_command"))
-                d = None
-            if d is not None and self.status[i] == "alive" and d.k == self.k:
-                u[i] = d.u
+            if d is not None:
+                ux, uy = d.u
+                if not (isfinite(ux) and isfinite(uy)):
+                    # a broken controller: never integrate NaN/inf, brake instead, and say so
+                    self.nonfinite_commands += 1
+                    self.process_events.append((t, i, "nonfinite_command"))
+                    d = None
+            if d is not None and st == "alive" and d.k == self.k:
                 used[i] = d
             else:
                 # failsafe: maximum braking within the box
-                u[i] = -self.v[i] / self.dt
-        u = dynamics.clip_box(u, self.u_max)
+                ux, uy = -vl[i][0] / dt, -vl[i][1] / dt
+            lim = self._u_lim[i]  # the actuator box (finite values: as dynamics.clip_box)
+            rows.append((min(max(float(ux), -lim), lim), min(max(float(uy), -lim), lim)))
+        u = np.array(rows, dtype=np.float64)
         events = self._pending_events
         self._pending_events = []
         for i, d in enumerate(used):
@@ -224,7 +294,7 @@ class World:
                 continue
             if not self.channel.may_transmit(i, t):
                 continue
-            size = len(schema.encode_frame(d.packet))
+            size = self._frame_size(d.packet)
             events.extend(self.channel.send(d.packet, size, t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)

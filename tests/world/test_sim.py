@@ -76,3 +76,67 @@ def test_bad_fault_settings_name_the_key(bad, message):
     with pytest.raises(ScenarioError) as err:
         _scenario(bad)
     assert str(err.value) == message
+
+
+def test_frame_sizer_equals_the_encoded_frame_length():
+    import dataclasses
+
+    from hypothesis import given, settings, strategies as st
+
+    from bus import schema
+    from bus.messages import Packet
+    from tests.bus.strategies import struct_strategy
+    from world.sim import FrameSizer
+
+    size = FrameSizer()
+    edge = st.sampled_from([0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1])
+
+    @settings(max_examples=300, deadline=None)
+    @given(struct_strategy("packet"), edge, st.sampled_from([0, 1, 127, 128, 255, 256, 65535]))
+    def check(pkt, seq, sender):
+        for p in (pkt, dataclasses.replace(pkt, seq=seq, sender=sender)):
+            assert size(p) == len(schema.encode_frame(p))
+
+    check()
+    ok = Packet(sender=1, seq=2, t_sent=0.5, p=(1.0, 2.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
+                workload=1.0, ratio=1.0)
+    assert size(dataclasses.replace(ok, capability=2)) == len(schema.encode_frame(ok))  # int for a float
+    for bad in (dict(workload=float("nan")), dict(ratio=-1.0), dict(capability=0.0), dict(seq=-1),
+                dict(p=(1.0, float("inf")))):
+        with pytest.raises(schema.SchemaError):  # an invalid packet is refused as before
+            size(dataclasses.replace(ok, **bad))
+
+
+def test_with_compute_ms_equals_dataclasses_replace():
+    import dataclasses
+
+    from bus.messages import Decision, Diagnostics, Packet
+    from world.engine import with_compute_ms
+
+    pkt = Packet(sender=1, seq=2, t_sent=0.5, p=(1.0, 2.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
+                 workload=1.0, ratio=1.0)
+    d = Decision(k=3, agent=1, u=(0.5, -0.5), packet=pkt, diagnostics=Diagnostics(ratio=2.0, qp_status="solved"))
+    want = dataclasses.replace(d, diagnostics=dataclasses.replace(d.diagnostics, compute_ms=0.25))
+    assert with_compute_ms(d, 0.25) == want and d.diagnostics.compute_ms != 0.25
+
+
+def test_observations_match_a_direct_construction():
+    """Obstacles within sensing range (computed for all agents at once) and the inbox order."""
+    from bus.messages import Observation
+
+    s = _scenario()
+    w = World(s)
+    pool = InprocAgents(s)
+    seen = 0
+    for _ in range(30):
+        obs = w.observe()
+        for i, o in enumerate(obs):
+            near = tuple(ob for ob in w.obstacles
+                         if np.hypot(ob.center[0] - w.p[i, 0], ob.center[1] - w.p[i, 1]) - ob.radius_m
+                         <= w.r_sense[i])
+            assert o == Observation(k=w.k, t=w.t, agent=i, p=(float(w.p[i, 0]), float(w.p[i, 1])),
+                                    v=(float(w.v[i, 0]), float(w.v[i, 1])), obstacles=near, inbox=o.inbox)
+            assert len({p.sender for p in o.inbox}) == len(o.inbox) and i not in {p.sender for p in o.inbox}
+            seen += len(near)
+        w.apply(pool.exchange(w, obs))
+    assert seen  # some agent had an obstacle in range
