@@ -111,7 +111,7 @@ class GaussianMixture:
 
     __slots__ = (
         "centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m", "_n_comp",
-        "_neg_scaled_centers", "_weights_l", "_centers_l",
+        "_scaled_cx", "_scaled_cy", "_weights_l", "_centers_l",
     )
 
     def __init__(self, centers, alpha: float = 1e-5, floor: float = 0.3, weights=None):
@@ -144,7 +144,8 @@ class GaussianMixture:
             ("_half_sqrt_pi_a", 0.5 * math.sqrt(math.pi / alpha)),
             ("_piece_m", min(1e4, 2.0 / sa)),
             ("_n_comp", len(c)),
-            ("_neg_scaled_centers", (-sa * c.T)[:, :, None].copy()),  # (2, K, 1)
+            ("_scaled_cx", (sa * c[:, 0]).tolist()),
+            ("_scaled_cy", (sa * c[:, 1]).tolist()),
             ("_weights_l", w.tolist()),
             ("_centers_l", c.tolist()),
         ):
@@ -260,6 +261,10 @@ class LocalCell:
             raise _fail("neighbour_ratios", f"shape ({m},)", f"shape {rn.shape}")
         own = float(own_ratio)
         c = float(target_ratio)
+        if m > _VECTOR_NEIGHBOURS:
+            if not (math.isfinite(own) and math.isfinite(c) and np.isfinite(rn).all()):
+                raise _fail("ratios", "finite values", (own, rn.tolist(), c))
+            return 2.0 * ((own - rn) @ f[:m] + (own - c) * f[m])
         rl = rn.tolist()
         # inf/nan propagate into the sum (an overflow of finite values only costs the full check)
         if not (math.isfinite(own) and math.isfinite(c) and math.isfinite(sum(rl))):
@@ -469,14 +474,20 @@ def local_cell(
     if pn.ndim != 2 or pn.shape[1] != 2:
         _check_points("neighbour_positions", pn)
     pnl = pn.tolist()
-    if not math.isfinite(sum(map(sum, pnl))):  # inf/nan propagate (an overflow only costs the full check)
-        _check_points("neighbour_positions", pn)
     rn = np.asarray(neighbour_radii, dtype=float)
-    if rn.shape != (len(pnl),):
+    if len(pnl) > _VECTOR_NEIGHBOURS:
+        _check_points("neighbour_positions", pn)
         _check_radii("neighbour_radii", rn, len(pnl))
-    rnl = rn.tolist()
-    if rnl and not (math.isfinite(sum(rnl)) and min(rnl) > 0.0):
-        _check_radii("neighbour_radii", rn, len(pnl))
+        rnl = rn.tolist()
+    else:
+        # inf/nan propagate into the sums (an overflow of finite values only costs the full check)
+        if not math.isfinite(sum(map(sum, pnl))):
+            _check_points("neighbour_positions", pn)
+        if rn.shape != (len(pnl),):
+            _check_radii("neighbour_radii", rn, len(pnl))
+        rnl = rn.tolist()
+        if rnl and not (math.isfinite(sum(rnl)) and min(rnl) > 0.0):
+            _check_radii("neighbour_radii", rn, len(pnl))
     if type(obstacles) is tuple and not obstacles:
         obs = _NO_OBSTACLES
     else:
@@ -1089,30 +1100,54 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
     j < m: the far side is neighbour j (moving piece), m: uncovered (own arcs), m + 1:
     static (domain, obstacle, a neighbour's circle; no gradient term).
 
-    Every piece is cut into n sub-pieces of Gauss-Legendre nodes; all nodes of all pieces
-    are evaluated in one vectorised pass (local coordinates q - p_i, one exp and one erf
-    call for all nodes x all Gaussian components). With e = e_x e_y one Gaussian term and
-    hs = sqrt(pi / alpha) / 2: area = ∮ x dy; ∫∫ e = ∮ hs erf_x e_y dy;
+    Every piece is cut into n sub-pieces of _GL_N Gauss-Legendre nodes; all nodes of all
+    pieces are evaluated in one vectorised pass (local coordinates q - p_i, one exp call for
+    all nodes x all Gaussian components, one erf call for the nodes of slanted segments and
+    arcs; on an axis-parallel segment the needed erf is the same at every node and is taken
+    once per piece). With e = e_x e_y one Gaussian term and hs = sqrt(pi / alpha) / 2:
+    area = ∮ x dy; ∫∫ e = ∮ hs erf_x e_y dy;
     ∫∫ (x - p_x) e = ∮ e_y [(c_x - p_x) hs erf_x - e_x / (2 alpha)] dy and the same in y
-    with dx (and the opposite sign).
+    with dx (and the opposite sign); floor terms ∮ x^2 / 2 dy, -∮ y^2 / 2 dx.
     """
     L = density._piece_m
-    rows = []  # per piece: (ax, ay, bx, by, rho, theta0, dtheta) + one-hot force weight (m + 1)
-    ns = []  # sub-pieces per piece
+    K = density._n_comp
+    sa = density._sqrt_a
+    spx, spy = sa * px, sa * py
+    # per piece: (ax, ay, bx, by, rho, theta0, dtheta) + one-hot force weight (width)
+    rows, ns = [], []  # slanted segments and arcs
+    arows, ans = [], []  # axis-parallel segments, + erf of their constant coordinate (2 K)
     nbrs = set()
-    zeros = [0.0] * (m + 1)
+    if m > _VECTOR_NEIGHBOURS:
+        # many neighbours: one force column per slot that occurs, not per neighbour
+        cols = sorted({sl_ for *_, sl_ in segs if sl_ < m} | {sl_ for *_, sl_ in arcs if sl_ <= m})
+        col = {sl_: k for k, sl_ in enumerate(cols)}
+    else:
+        cols = col = None
+    width = m + 1 if cols is None else len(cols)
+    zeros = [0.0] * width
+    zk = [0.0] * K
     for x0, y0, x1, y1, slot in segs:
         dx, dy = x1 - x0, y1 - y0
         ln = math.sqrt(dx * dx + dy * dy)
         oh = zeros.copy()
         if slot < m:
             nbrs.add(slot)
-            oh[slot] = ln * inv_d[slot]
+            oh[slot if col is None else col[slot]] = ln * inv_d[slot]
         if ln <= _MIN_PIECE_M:
             continue
-        rows.append([x0 - px, y0 - py, dx, dy, 0.0, 0.0, 0.0] + oh)
-        ns.append(int(ln / L) + 1)
-    n_seg = len(rows)
+        ax, ay = x0 - px, y0 - py
+        if dx == 0.0:
+            # x is the same at every node (bit for bit): erf_x once per piece; erf_y is
+            # not needed (dx = 0)
+            arows.append([ax, ay, dx, dy, 0.0, 0.0, 0.0] + oh + [math.erf(ax * sa + (spx - c)) for c in density._scaled_cx] + zk)
+            ans.append(int(ln / L) + 1)
+        elif dy == 0.0:
+            arows.append([ax, ay, dx, dy, 0.0, 0.0, 0.0] + oh + zk + [math.erf(ay * sa + (spy - c)) for c in density._scaled_cy])
+            ans.append(int(ln / L) + 1)
+        else:
+            rows.append([ax, ay, dx, dy, 0.0, 0.0, 0.0] + oh)
+            ns.append(int(ln / L) + 1)
+    n_slanted = len(rows)
     for cx, cy, rho, t0, t1, slot in arcs:
         dt = t1 - t0
         ln = rho * abs(dt)
@@ -1120,18 +1155,29 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
         if slot <= m:
             if slot < m:
                 nbrs.add(slot)
-            oh[slot] = ln / r
+            oh[slot if col is None else col[slot]] = ln / r
         if ln <= _MIN_PIECE_M:
             continue
         rows.append([cx - px, cy - py, 0.0, 0.0, rho, t0, dt] + oh)
         ns.append(max(int(ln / L), int(abs(dt) * _ARC_SUB_PER_RAD)) + 1)
+    has_arcs = len(rows) > n_slanted
+    n_general = sum(ns) * _GL_N  # nodes of slanted segments and arcs (first), then axis-parallel
+    if arows:
+        pad = zk + zk
+        rows = [row + pad for row in rows] + arows
+        ns += ans
     if rows:
         (tau, wn), counts = _nodes(tuple(ns))
         nn = len(tau)
-        R = np.repeat(np.array(rows).T, counts, axis=1)  # (7 + m + 1, N): each piece's row per node
-        XY = R[0:2] + R[2:4] * tau  # (2, N) node positions relative to p_i
-        if n_seg == len(rows):
-            LW = R[2:4] * wn  # Green weights dx, dy of the nodes
+        R = np.repeat(np.array(rows).T, counts, axis=1)  # (7 + width [+ 2 K], N): each piece's row per node
+        # integrands (rows): x, y, x^2, y^2, erf_x e_y (K), erf_y e_x (K), e_x e_y (K)
+        RT = np.empty((4 + 3 * K, nn))
+        XY = RT[0:2]  # node positions relative to p_i
+        B = R[2:4]
+        np.multiply(B, tau, out=XY)
+        XY += R[0:2]
+        if not has_arcs:
+            LW = B * wn  # Green weights dx, dy of the nodes
         else:
             th = R[5] + R[6] * tau
             cs = np.empty((2, nn))
@@ -1141,44 +1187,49 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
             rc = R[4] * cs
             XY[0] += rc[1]
             XY[1] -= rc[0]
-            LW = (R[2:4] + R[6] * rc) * wn
-        K = density._n_comp
-        sa = density._sqrt_a
-        Z = XY[:, None, :] * sa + (density._neg_scaled_centers + np.array(((sa * px,), (sa * py,)))[:, :, None])
-        E = np.exp(Z * -Z)  # (2, K, N): e_x, e_y of every component at every node
-        # integrands (rows): y^2, x^2, erf_y e_x (K), erf_x e_y (K), e_x e_y (K), x
-        RT = np.empty((3 + 3 * K, nn))
-        np.multiply(XY[::-1], XY[::-1], out=RT[0:2])
-        np.multiply(erf(Z[::-1]), E, out=RT[2 : 2 + 2 * K].reshape(2, K, nn))
-        exy = RT[2 + 2 * K : 2 + 3 * K]
+            LW = (B + R[6] * rc) * wn
+        np.multiply(XY, XY, out=RT[2:4])
+        off = np.array([[[spx - c] for c in density._scaled_cx], [[spy - c] for c in density._scaled_cy]])
+        Z = XY[:, None, :] * density._sqrt_a + off  # (2, K, N): sqrt(alpha) (q - c_k)
+        E = np.exp(Z * -Z)  # e_x, e_y of every component at every node
+        if n_general == nn:
+            ER = erf(Z)
+        else:
+            ER = np.empty((2, K, nn))
+            if n_general:
+                erf(Z[:, :, :n_general], out=ER[:, :, :n_general])
+            ER[:, :, n_general:] = R[7 + width :, n_general:].reshape(2, K, nn - n_general)
+        np.multiply(ER, E[::-1], out=RT[4 : 4 + 2 * K].reshape(2, K, nn))
+        exy = RT[4 + 2 * K :]
         np.multiply(E[0], E[1], out=exy)
-        RT[-1] = XY[0]
-        sx, sy = (LW @ RT.T).tolist()  # (2, 3 + 3K): rows dx, dy
+        sx, sy = (LW @ RT.T).tolist()  # every integrand against dx (sx) and dy (sy)
         # boundary forces F_Gamma = sum over nodes of phi (q - p_i) w, by the far side's owner
         g = density.weights @ exy
         g += density.floor
         g *= wn
         XY *= g
-        force = R[7:] @ XY.T  # (m + 1, 2)
-        area = sy[-1]
+        force = R[7 : 7 + width] @ XY.T  # (m + 1, 2)
+        if cols is not None:
+            force_c = force
+            force = np.zeros((m + 1, 2))
+            if cols:
+                force[cols] = force_c
+        area = sy[0]
         fl = density.floor
-        wk = density._weights_l
-        cen = density._centers_l
+        e_m = e_x = e_y = t_x = t_y = 0.0
+        for k, (w, (cx, cy)) in enumerate(zip(density._weights_l, density._centers_l)):
+            v = w * sy[4 + k]
+            e_m += v
+            e_x += v * (cx - px)
+            u = w * sx[4 + K + k]
+            e_y += u * (cy - py)
+            t_y += w * sy[4 + 2 * K + k]
+            t_x += w * sx[4 + 2 * K + k]
         hs = density._half_sqrt_pi_a
         inv2a = 0.5 / density.alpha
-        e1 = sy[2 + K : 2 + 2 * K]
-        e2 = sx[2 : 2 + K]
-        mass = fl * area + hs * sum(w * v for w, v in zip(wk, e1))
-        mom_x = (
-            fl * 0.5 * sy[1]
-            + hs * sum(w * v * (c[0] - px) for w, v, c in zip(wk, e1, cen))
-            - inv2a * sum(w * v for w, v in zip(wk, sy[2 + 2 * K :]))
-        )
-        mom_y = (
-            -fl * 0.5 * sx[0]
-            - hs * sum(w * v * (c[1] - py) for w, v, c in zip(wk, e2, cen))
-            + inv2a * sum(w * v for w, v in zip(wk, sx[2 + 2 * K :]))
-        )
+        mass = fl * area + hs * e_m
+        mom_x = fl * 0.5 * sy[2] + hs * e_x - inv2a * t_y
+        mom_y = -fl * 0.5 * sx[3] - hs * e_y + inv2a * t_x
     else:
         area = mass = mom_x = mom_y = 0.0
         force = np.zeros((m + 1, 2))

@@ -10,12 +10,16 @@ same workloads, all measured in this run. Run: ``python bench/coverage.py``.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from agent.coverage import GaussianMixture, local_cell, partition
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `python bench/coverage.py` from anywhere
+
+from agent.coverage import GaussianMixture, local_cell, partition  # noqa: E402
 
 DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
 E_TABLE1 = np.array([1.0, 1.5, 2.0, 2.5, 3.0])

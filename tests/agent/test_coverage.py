@@ -557,3 +557,24 @@ def test_many_neighbours_take_the_vectorised_path_with_the_same_answer(mode):
         g_many = many.gradient(R[i], R[others], 300.0)
         g_few = few.gradient(R[i], R[others][near], 300.0)
         np.testing.assert_allclose(g_many, g_few, rtol=1e-10, atol=1e-9)
+
+
+# ------------------------------------------------------------------ quadrature paths
+
+
+@pytest.mark.parametrize("mode", ["full", "sensing"])
+def test_lone_agent_axis_parallel_and_mixed_pieces(mode):
+    """A lone agent's cell: in full mode the domain rectangle (axis-parallel pieces only: the
+    erf of their constant coordinate is taken once per piece) against the closed form; near
+    a corner (sensing: arcs and axis-parallel segments together) against the reference."""
+    none_p, none_r = np.zeros((0, 2)), np.zeros(0)
+    if mode == "full":
+        cell = local_cell((2500.0, 2500.0), 800.0, none_p, none_r, PHI, DOMAIN, mode)
+        assert cell.workload == pytest.approx(PHI.total_mass(DOMAIN), rel=1e-9)  # quadrature: 1.5e-11
+        assert cell.area == pytest.approx(5000.0 * 5000.0, rel=1e-12)
+    p = np.array([[300.0, 400.0]])
+    cell = local_cell(p[0], 800.0, none_p, none_r, PHI, DOMAIN, mode)
+    T, A, c = ref_cell(0, p, np.array([800.0]), mode)
+    assert cell.workload == pytest.approx(T, rel=1e-4)
+    assert cell.area == pytest.approx(A, rel=1e-4)
+    assert np.allclose(cell.centroid, c, atol=0.05)
