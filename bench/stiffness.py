@@ -5,7 +5,8 @@ g_i(P) = grad_{p_i} J (Eq. 37, in the controller's workload unit, ``agent.consen
 nominal law is u = -k_p g(P) - k_d v (Eq. 38). Linearised about P, each eigenvalue lambda of
 k_p dg/dP is one mode x'' = -lambda x - k_d x'. With the zero-order hold of Delta t, one mode
 evolves by [[1, dt], [0, 1]] - [dt^2/2, dt]^T [lambda, k_d]; the loop is stable iff that
-matrix's spectral radius is below 1. This script prints, for the ``exact`` and ``radial``
+matrix's spectral radius is below 1 (1 exactly for the zero modes along a balanced set). Away
+from an equilibrium the linearisation only says how stiff the field is there. This script prints, for the ``exact`` and ``radial``
 bisector forces (agent/consensus.py), the largest |k_p lambda| (s^-2) and the worst spectral
 radius, at the scenario's start and at the last recorded positions of any run directories
 given, next to the largest real k_p lambda the sampled loop tolerates (same run, same dt, k_d).
@@ -102,7 +103,8 @@ def main(argv=None) -> int:
         from world.recording import load_run
         for d in args.run:
             r = load_run(d)
-            configs.append((f"end of {d} ({r.scenario.get('agent', {}).get('bisector_force', '?')})", r.p[-1]))
+            reading = r.scenario.get("agent", {}).get("bisector_force", "?")
+            configs.append((f"end of run {Path(d).name} ({reading})", r.p[-1]))
     crit = critical_gain(s.agent.kd, s.dt_s)
     print(f"sampled PD loop (dt = {s.dt_s} s, k_d = {s.agent.kd}, k_p = {s.agent.kp}): stable for real "
           f"k_p lambda < {crit:.1f} s^-2\n")
