@@ -28,6 +28,7 @@ import dataclasses
 import math
 import re
 import struct
+import threading
 import zlib
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -686,12 +687,10 @@ def _garbage(exc: Exception) -> str:
     return "invalid msgpack"
 
 
-def decode(data: bytes) -> Any:
-    """Decode one message (``bytes``, ``bytearray`` or ``memoryview``) into its frozen
-    dataclass (``Observation``, ``Decision``, ``Packet``, ``Hello``, ...).
-
-    Raises ``SchemaError`` (and nothing else) naming the field path and what was wrong.
-    """
+def _decode_full(data: bytes) -> Any:
+    """The reference decoder: every check of the field tables, in table order, and the
+    precise ``SchemaError`` of the first one that fails. ``decode`` takes a compiled
+    fast path for well-formed messages and comes here for everything else."""
     t = type(data)
     if t is not bytes:
         if t is bytearray or t is memoryview:
@@ -854,10 +853,8 @@ for _s in STRUCTS.values():
 _packer_opts = {"use_bin_type": True, "use_single_float": False}
 
 
-def encode(msg: Any, *, validate: bool = True) -> bytes:
-    """Encode a message dataclass into msgpack bytes (float64 vectors, field order as in
-    ``bus/SCHEMA.md``). With ``validate`` (default) the value is checked by the decoder's
-    rules first, so an encoder never emits what a decoder rejects: ``SchemaError``."""
+def _encode_full(msg: Any, validate: bool = True) -> bytes:
+    """The reference encoder (``encode`` without its compiled fast path)."""
     name = _CLASS_TO_TYPE.get(type(msg))
     if name is None:
         raise SchemaError("message", f"expected a message ({', '.join(c.__name__ for c in _CLASS_TO_TYPE)}),"
@@ -876,6 +873,206 @@ def encode(msg: Any, *, validate: bool = True) -> bytes:
     if len(data) > MAX_MESSAGE_BYTES:
         raise SchemaError("message", f"expected at most {MAX_MESSAGE_BYTES} bytes, found {len(data)}")
     return data
+
+
+# --- compiled fast paths ----------------------------------------------------------------
+#
+# ``decode`` and ``encode`` first try a function generated once, at import, from the same
+# field tables: straight-line code per struct that reads each key once, checks exact types
+# and bounds in one chained comparison, and builds the dataclass through its slot
+# descriptors (no keyword dicts). It only ever *accepts* what the reference path accepts,
+# with the same result: anything it is not sure about (a missing or mistyped field, an
+# integer in a float field, a list instead of a tuple, a bound crossed, any exception)
+# makes it give up, and the reference path above runs from the start and produces the
+# accepted value or the precise ``SchemaError``. So the accepted set and every error
+# message are those of the reference path by construction; ``tests/bus`` also compares the
+# two paths on the golden vectors, the fuzz corpus and random messages.
+
+
+class _Fallback(Exception):
+    """Internal: the fast path gives up; the reference path decides."""
+
+
+class _Consts:
+    """Names for the constants of the generated code: exact literals for ints and finite
+    floats (``repr`` round-trips), ``INF`` / ``NINF``, else a name bound in ``ns``."""
+
+    def __init__(self, ns: dict, prefix: str):
+        self.ns, self.prefix, self.n = ns, prefix, 0
+
+    def __call__(self, value: Any) -> str:
+        t = type(value)
+        if t is int:
+            return repr(value)
+        if t is float:
+            if value == math.inf:
+                return "INF"
+            if value == -math.inf:
+                return "NINF"
+            text = repr(value)
+            if _isfinite(value) and float(text) == value:
+                return f"({text})"
+        self.n += 1
+        name = f"K_{self.prefix}_{self.n}"
+        self.ns[name] = value
+        return name
+
+
+def _fast_check(f: Field, x: str, k: _Consts, ind: str) -> list[str]:
+    """Lines that ``raise F`` unless ``x`` is, in the common case, a valid value of an
+    int, float, vec2, non-pattern str or bool field; ``[]`` for the other kinds.
+
+    Floats: exact ``float``; the lower bound (``NINF <`` when there is none) also rejects
+    NaN (every comparison with NaN is false), ``< INF`` (unless ``inf_ok``) +inf."""
+    kind = f.kind
+    if kind == "int":
+        return [f"{ind}if type({x}) is not int or not {k(int(f.lo))} <= {x} <= {k(int(f.hi))}: raise F"]
+    if kind == "float":
+        lower = "NINF <" if f.lo is None else f"{k(float(f.lo))} {'<' if f.lo_open else '<='}"
+        if f.hi is not None:  # a finite upper bound also excludes +inf
+            upper = f" <= {k(float(f.hi))}"
+        else:
+            upper = "" if f.inf_ok else " < INF"
+        return [f"{ind}if type({x}) is not float or not {lower} {x}{upper}: raise F"]
+    if kind == "vec2":
+        return [f"{ind}if type({x}) is not tuple or len({x}) != 2: raise F",
+                f"{ind}{x}_0, {x}_1 = {x}",
+                f"{ind}if type({x}_0) is not float or type({x}_1) is not float "
+                f"or not (NINF < {x}_0 < INF and NINF < {x}_1 < INF): raise F"]
+    if kind == "str" and not f.pattern:
+        return [f"{ind}if type({x}) is not str or not {k(f.min_len)} <= len({x}) <= {k(f.max_len)}: raise F"]
+    if kind == "bool":
+        return [f"{ind}if type({x}) is not bool: raise F"]
+    return []
+
+
+def _gen_fast_decoder(s: Struct, ns: dict) -> str:
+    """Source of ``_fd_<name>(m)``: the fast decoder of struct ``s`` (map -> dataclass),
+    built through the slot descriptors in the dataclass's field order."""
+    k = _Consts(ns, f"d_{s.name}")
+    by_attr: dict[str, str] = {}
+    body = ["    if type(m) is not dict: raise F", "    g = m.get"]
+    for i, f in enumerate(s.fields):
+        x = f"x{i}"
+        by_attr[f.attr] = x
+        body.append(f"    {x} = g({f.key!r}, MISSING)")
+        ind = "    "
+        if not f.required:
+            d = _default(s.cls, f.attr)
+            body.append(f"    if {x} is MISSING: {x} = {k(d.make) + '()' if type(d) is _Factory else k(d)}")
+            body.append("    else:")
+            ind = "        "
+        lines = _fast_check(f, x, k, ind)
+        if not lines:
+            if f.kind == "struct":
+                lines = [f"{ind}{x} = _fd_{f.sub}({x})"]
+            elif f.kind == "optional":
+                lines = [f"{ind}if {x} is not None: {x} = _fd_{f.sub}({x})"]
+            elif f.kind == "list":
+                lines = [f"{ind}if type({x}) is not tuple or len({x}) > {k(f.max_items)}: raise F",
+                         f"{ind}{x} = tuple([_fd_{f.sub}(it) for it in {x}])"]
+            else:  # str with a pattern, tree: the reference checker (raises _Bad)
+                lines = [f"{ind}{x} = {k(_checker(f))}({x})"]
+        body.extend(lines)
+    body.append(f"    o = NEW({k(s.cls)})")
+    for df in dataclasses.fields(s.cls):
+        body.append(f"    {k(s.cls.__dict__[df.name].__set__)}(o, {by_attr[df.name]})")
+    body.append("    return o")
+    return f"def _fd_{s.name}(m):\n" + "\n".join(body) + "\n"
+
+
+def _gen_fast_encoder(s: Struct, ns: dict, top: MessageType | None) -> str:
+    """Source of ``_fe_<name>(o)`` (``_fet_<name>`` with ``top``: the whole message map,
+    ``type`` and ``v`` first): dataclass -> checked msgpack-ready map, packing to the
+    bytes of what the reference encoders build for a valid value."""
+    k = _Consts(ns, f"e{'t' if top else ''}_{s.name}")
+    body = [f"    if type(o) is not {k(s.cls)}: raise F"]
+    items = [f"'type': {top.type!r}", f"'v': {k(top.version)}"] if top else []
+    for i, f in enumerate(s.fields):
+        x = f"x{i}"
+        body.append(f"    {x} = o.{f.attr}")
+        lines = _fast_check(f, x, k, "    ")
+        if not lines:
+            if f.kind == "struct":
+                lines = [f"    {x} = _fe_{f.sub}({x})"]
+            elif f.kind == "optional":
+                lines = [f"    if {x} is not None: {x} = _fe_{f.sub}({x})"]
+            elif f.kind == "list":
+                lines = [f"    if type({x}) is not tuple or len({x}) > {k(f.max_items)}: raise F",
+                         f"    {x} = [_fe_{f.sub}(it) for it in {x}]"]
+            else:  # str with a pattern, tree: the reference checker; the value goes out as is
+                lines = [f"    {k(_checker(f))}({x})"]
+        body.extend(lines)
+        items.append(f"{f.key!r}: {x}")
+    body.append("    return {" + ", ".join(items) + "}")
+    return f"def _fe{'t' if top else ''}_{s.name}(o):\n" + "\n".join(body) + "\n"
+
+
+def _compile_fast() -> tuple[dict[str, tuple[Callable[[dict], Any], int]], dict[type, Callable[[Any], dict]], dict]:
+    ns: dict[str, Any] = {"F": _Fallback, "MISSING": _MISSING, "NEW": object.__new__,
+                          "INF": math.inf, "NINF": -math.inf}
+    src = []
+    for s in STRUCTS.values():
+        src.append(_gen_fast_decoder(s, ns))
+        src.append(_gen_fast_encoder(s, ns, None))
+    for m in MESSAGES.values():
+        src.append(_gen_fast_encoder(STRUCTS[m.struct], ns, m))
+    text = "\n".join(src)
+    exec(compile(text, "<bus.schema fast paths>", "exec"), ns)
+    ns["__source__"] = text
+    dec = {name: (ns[f"_fd_{m.struct}"], m.version) for name, m in MESSAGES.items()}
+    enc = {STRUCTS[m.struct].cls: ns[f"_fet_{m.struct}"] for m in MESSAGES.values()}
+    return dec, enc, ns
+
+
+_FAST_DECODE, _FAST_ENCODE, _FAST_NS = _compile_fast()
+_fast_decode_get = _FAST_DECODE.get
+_fast_encode_get = _FAST_ENCODE.get
+_local = threading.local()
+
+
+def _packer() -> Any:
+    """This thread's reusable ``msgpack.Packer`` (same options as ``_packer_opts``)."""
+    p = _local.__dict__.get("packer")
+    if p is None:
+        p = _local.packer = msgpack.Packer(**_packer_opts)
+    return p
+
+
+def decode(data: bytes) -> Any:
+    """Decode one message (``bytes``, ``bytearray`` or ``memoryview``) into its frozen
+    dataclass (``Observation``, ``Decision``, ``Packet``, ``Hello``, ...).
+
+    Raises ``SchemaError`` (and nothing else) naming the field path and what was wrong.
+    """
+    if type(data) is bytes and len(data) <= MAX_MESSAGE_BYTES:
+        try:
+            top = _unpackb(data, raw=False, use_list=False, strict_map_key=True)
+            if type(top) is dict:
+                name = top.get("type")
+                fast = _fast_decode_get(name) if type(name) is str else None
+                if fast is not None:
+                    v = top.get("v")
+                    if type(v) is int and v == fast[1]:
+                        return fast[0](top)
+        except Exception:  # noqa: BLE001 -- anything unusual: the reference path decides
+            pass
+    return _decode_full(data)
+
+
+def encode(msg: Any, *, validate: bool = True) -> bytes:
+    """Encode a message dataclass into msgpack bytes (float64 vectors, field order as in
+    ``bus/SCHEMA.md``). With ``validate`` (default) the value is checked by the decoder's
+    rules first, so an encoder never emits what a decoder rejects: ``SchemaError``."""
+    fast = _fast_encode_get(type(msg))
+    if fast is not None:
+        try:
+            data = _packer().pack(fast(msg))
+        except Exception:  # noqa: BLE001 -- anything unusual: the reference path decides
+            return _encode_full(msg, validate)
+        if len(data) <= MAX_MESSAGE_BYTES:
+            return data
+    return _encode_full(msg, validate)
 
 
 FRAME_CRC_BYTES = 4
