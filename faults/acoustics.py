@@ -117,3 +117,36 @@ def logistic_per(distance_m, range_m: float, width_m: float):
     (CHANNEL_NOTES: "A steep logistic PER(range) is realistic")."""
     x = (np.asarray(distance_m, dtype=float) - range_m) / width_m
     return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+class SnrPer:
+    """``per_at_snr_db(snr_db(distance_m, ...), bits)`` for fixed link parameters, bit for
+    bit, at a fraction of the cost: the terms that depend only on the parameters (Thorp's
+    absorption, Urick's noise, the bandwidth term) are computed once by the functions above,
+    and the per-distance part runs the same numpy operations in the same order (``clip`` to
+    [0, 1] as ``minimum(maximum(.))``; ``log1p(-Pb)`` cannot divide by zero since
+    Pb <= 0.5, so ``packet_error_rate``'s error-state guard has nothing to do here).
+    ``faults.channel`` uses it for ``range_model = "snr"``; ``tests/faults`` checks it
+    against the composition of the functions."""
+
+    def __init__(self, *, f_khz: float, source_level_db: float, bandwidth_hz: float, shipping: float = 0.5,
+                 wind_mps: float = 0.0, k: float = SPREADING_PRACTICAL, penalty_db: float = 0.0):
+        self.source_level_db = source_level_db
+        self.penalty_db = penalty_db
+        self._k10 = k * 10.0
+        self._absorption = thorp_absorption_db_per_km(f_khz)
+        self._noise = noise_psd_db(f_khz, shipping, wind_mps)
+        self._band = 10.0 * np.log10(bandwidth_hz)
+
+    def snr_db(self, distance_m):
+        """``snr_db(distance_m, ...)`` with this object's parameters."""
+        l = np.maximum(np.asarray(distance_m, dtype=float), 1.0)
+        loss = self._k10 * np.log10(l) + (l / 1000.0) * self._absorption
+        return self.source_level_db - loss - self._noise - self._band - self.penalty_db
+
+    def per(self, distance_m, bits):
+        """``per_at_snr_db(self.snr_db(distance_m), bits)``."""
+        snr = 10.0 ** (self.snr_db(distance_m) / 10.0)
+        ber = 0.5 * erfc(np.sqrt(np.maximum(snr, 0.0)))
+        ber = np.minimum(np.maximum(ber, 0.0), 1.0)
+        return -np.expm1(bits * np.log1p(-ber))

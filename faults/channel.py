@@ -30,6 +30,7 @@ parameter values; ``deliver`` draws nothing.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -234,6 +235,47 @@ _U_LOSS, _U_RANGE, _U_JITTER, _U_REORDER, _U_HOLD, _U_CORRUPT, _U_DUP, _U_DUP_DE
 DRAWS_PER_RECEIVER = 11
 
 
+def _positional_builder(cls: type):
+    """``cls(*all fields)`` for a frozen slots dataclass without ``__post_init__``, at a
+    fraction of the cost of its ``__init__`` (which sets each slot through
+    ``object.__setattr__``, the price of ``frozen``).
+
+    The object is made as an instance of a mutable twin class with the same ``__slots__``
+    (same memory layout), its slots are set by plain attribute stores, and its class is
+    then switched to ``cls`` (``__class__`` assignment, which Python allows between
+    layout-compatible classes and checks). The result is an ordinary, frozen ``cls``
+    instance with the same slot values as ``cls(...)``: equal, same hash, repr, pickling.
+    Should the switch ever be refused, each slot is set through its descriptor instead."""
+    fields = dataclasses.fields(cls)
+    if not (hasattr(cls, "__slots__") and cls.__dataclass_params__.frozen) or hasattr(cls, "__post_init__") \
+            or not all(f.init for f in fields) or tuple(cls.__slots__) != tuple(f.name for f in fields):
+        raise TypeError(f"{cls.__name__}: not a plain frozen slots dataclass")
+    names = [f.name for f in fields]
+    twin = type(f"_{cls.__name__}Twin", (), {"__slots__": tuple(names)})
+    ns: dict[str, Any] = {"NEW": object.__new__, "T": twin, "C": cls}
+    head = f"def build_{cls.__name__}({', '.join(names)}):"
+    try:
+        object.__new__(twin).__class__ = cls
+        lines = [head, "    o = NEW(T)", *(f"    o.{name} = {name}" for name in names), "    o.__class__ = C"]
+    except TypeError:  # pragma: no cover -- layouts always match for slots-only classes
+        lines = [head, "    o = NEW(C)"]
+        for i, name in enumerate(names):
+            ns[f"S{i}"] = cls.__dict__[name].__set__
+            lines.append(f"    S{i}(o, {name})")
+    lines.append("    return o")
+    exec(compile("\n".join(lines) + "\n", f"<faults.channel {cls.__name__} builder>", "exec"), ns)
+    return ns[f"build_{cls.__name__}"]
+
+
+_new_event = _positional_builder(ChannelEvent)
+_new_delivery = _positional_builder(Delivery)
+# ChannelEvent's defaults, as the objects they are (t_deliver: the very ``math.nan``, so
+# that equal histories compare equal whichever way an event was made).
+_EV_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ChannelEvent)}
+_NO_REASON, _NO_AGE, _NO_T_DELIVER, _NO_COPY = (_EV_DEFAULTS[k] for k in ("reason", "age", "t_deliver", "copy"))
+_SEED_SCALE = 2.0**53
+
+
 class AcousticChannel:
     """The acoustic medium of one run (see the module docstring for the timing and
     geometry conventions).
@@ -290,6 +332,8 @@ class AcousticChannel:
             self._snr_kw = dict(f_khz=p.freq_khz, source_level_db=p.source_level_db, bandwidth_hz=p.bandwidth_hz,
                                 shipping=p.shipping, wind_mps=p.wind_mps, k=p.spreading_k)
             self._snr_penalty_db = acoustics.snr_penalty_db(p.range_m, 8 * p.snr_ref_bytes, **self._snr_kw)
+            self._snr_model = acoustics.SnrPer(penalty_db=self._snr_penalty_db, **self._snr_kw)
+        self._hard = p.range_m if (p.range_model == "hard" and p.range_m > 0.0) else math.inf
         # Partition windows as (t0, t1, group id per agent).
         self._windows = []
         for win in p.partitions:
@@ -327,7 +371,8 @@ class AcousticChannel:
         goes to exactly one tick. Liveness is not considered here. Stateless and pure.
         """
         p = self.params
-        self._check_agent(agent, "agent")
+        if type(agent) is not int or not 0 <= agent < self.n_agents:
+            self._check_agent(agent, "agent")
         if p.schedule == "every_step":
             return True
         if p.schedule == "period":
@@ -350,9 +395,11 @@ class AcousticChannel:
         """
         n = self.n_agents
         sender, seq = packet.sender, packet.seq
-        self._check_agent(sender, "packet.sender")
-        if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
-            raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
+        if type(sender) is not int or not 0 <= sender < n:
+            self._check_agent(sender, "packet.sender")
+        if type(size_bytes) is not int or size_bytes < 0:
+            if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
+                raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
         if not math.isfinite(t_send):
             raise ValueError(f"t_send: expected a finite time in s, found {t_send!r}")
         pos = np.asarray(positions, dtype=float)
@@ -361,70 +408,87 @@ class AcousticChannel:
         p = self.params
         u = self._rng.random((n, DRAWS_PER_RECEIVER)).tolist()
         t_send = float(t_send)
-        events = [ChannelEvent("send", t_send, sender, -1, seq, t_send)]
+        events = [_new_event("send", t_send, sender, -1, seq, t_send, _NO_REASON, _NO_AGE, _NO_T_DELIVER,
+                             _NO_COPY, False, False)]
 
         pl = pos.tolist()
         sx, sy = pl[sender]
-        dist = [math.hypot(x - sx, y - sy) for x, y in pl]
+        hypot = math.hypot
+        dist = [hypot(x - sx, y - sy) for x, y in pl]
         per = None
         if p.range_model == "snr":
-            per = acoustics.per_at_snr_db(
-                acoustics.snr_db(np.asarray(dist), penalty_db=self._snr_penalty_db, **self._snr_kw),
-                8 * size_bytes).tolist()
+            per = self._snr_model.per(dist, 8 * size_bytes).tolist()  # = per_at_snr_db(snr_db(dist))
         elif p.range_model == "logistic":
             per = acoustics.logistic_per(np.asarray(dist), p.range_m, p.cliff_width_m).tolist()
-        hard = p.range_m if (p.range_model == "hard" and p.range_m > 0.0) else math.inf
+        hard = self._hard
         gid = None
         for t0, t1, g in self._windows:
             if t0 <= t_send < t1:
                 gid = g
                 break
-        base = t_send  # accumulate in a fixed order (exact float reproducibility)
+        # accumulate in a fixed order (exact float reproducibility):
+        # t_deliver = t_send + (((fixed + d inv_c) + jitter u) [+ hold u])
         fixed = p.latency_s + (p.preamble_s + size_bytes * self._air_per_byte)
-        sender_alive = self._alive[sender]
+        inv_c, jitter, dropout = self._inv_c, p.jitter_s, p.dropout
+        reorder, hold, corrupt, duplicate, dup_delay = (p.reorder, p.reorder_hold_s, p.corrupt, p.duplicate,
+                                                        p.duplicate_delay_s)
+        alive = self._alive
+        sender_alive = alive[sender]
         bad = self._bad
-        for r in range(n):
-            if r == sender:
-                continue
-            ur = u[r]
-            # Gilbert-Elliott: this packet sees the link's current state, then it moves.
-            if bad is not None:
-                burst = bad[sender][r]
-                bad[sender][r] = (ur[_U_LOSS] >= self._ge_r) if burst else (ur[_U_LOSS] < self._ge_p)
-                lost = False
-            else:
-                burst = False
-                lost = ur[_U_LOSS] < p.dropout
-            d = dist[r]
-            if not sender_alive:
-                reason = "dead_sender"
-            elif not self._alive[r]:
-                reason = "dead_receiver"
-            elif gid is not None and gid[r] != gid[sender]:
-                reason = "partition"
-            elif d > hard:
-                reason = "range"
-            elif per is not None and ur[_U_RANGE] < per[r]:
-                reason = "snr"
-            elif burst:
-                reason = "burst"
-            elif lost:
-                reason = "loss"
-            else:
-                reason = ""
-            if reason:
-                events.append(ChannelEvent("drop", t_send, sender, r, seq, t_send, reason))
-                continue
-            delay = fixed + d * self._inv_c + p.jitter_s * ur[_U_JITTER]
-            reordered = ur[_U_REORDER] < p.reorder
-            if reordered:
-                delay += p.reorder_hold_s * ur[_U_HOLD]
-            t_del = base + delay
-            self._schedule(t_del, sender, seq, r, 0, packet, t_send, ur[_U_CORRUPT] < p.corrupt, reordered,
-                           int(ur[_U_SEED] * 2.0**53))
-            if ur[_U_DUP] < p.duplicate:
-                self._schedule(t_del + p.duplicate_delay_s * ur[_U_DUP_DELAY], sender, seq, r, 1, packet, t_send,
-                               ur[_U_DUP_CORRUPT] < p.corrupt, reordered, int(ur[_U_DUP_SEED] * 2.0**53))
+        if bad is not None:
+            bad_row, ge_r, ge_p = bad[sender], self._ge_r, self._ge_p
+        g_sender = gid[sender] if gid is not None else None
+        pending = self._pending
+        push = heapq.heappush
+        counter = self._counter
+        try:
+            for r in range(n):
+                if r == sender:
+                    continue
+                # the row's columns, in the order of the _U_* indices
+                u_loss, u_range, u_jitter, u_reorder, u_hold, u_corrupt, u_dup, u_dup_delay, u_dup_corrupt, \
+                    u_seed, u_dup_seed = u[r]
+                # Gilbert-Elliott: this packet sees the link's current state, then it moves.
+                if bad is not None:
+                    burst = bad_row[r]
+                    bad_row[r] = (u_loss >= ge_r) if burst else (u_loss < ge_p)
+                    lost = False
+                else:
+                    burst = False
+                    lost = u_loss < dropout
+                d = dist[r]
+                if not sender_alive:
+                    reason = "dead_sender"
+                elif not alive[r]:
+                    reason = "dead_receiver"
+                elif gid is not None and gid[r] != g_sender:
+                    reason = "partition"
+                elif d > hard:
+                    reason = "range"
+                elif per is not None and u_range < per[r]:
+                    reason = "snr"
+                elif burst:
+                    reason = "burst"
+                elif lost:
+                    reason = "loss"
+                else:
+                    delay = fixed + d * inv_c + jitter * u_jitter
+                    reordered = u_reorder < reorder
+                    if reordered:
+                        delay += hold * u_hold
+                    t_del = t_send + delay
+                    counter += 1
+                    push(pending, (t_del, sender, seq, r, 0, counter, packet, t_send, u_corrupt < corrupt, reordered,
+                                   int(u_seed * _SEED_SCALE)))
+                    if u_dup < duplicate:
+                        counter += 1
+                        push(pending, (t_del + dup_delay * u_dup_delay, sender, seq, r, 1, counter, packet, t_send,
+                                       u_dup_corrupt < corrupt, reordered, int(u_dup_seed * _SEED_SCALE)))
+                    continue
+                events.append(_new_event("drop", t_send, sender, r, seq, t_send, reason, _NO_AGE, _NO_T_DELIVER,
+                                         _NO_COPY, False, False))
+        finally:
+            self._counter = counter
         return events
 
     def deliver(self, t: float) -> tuple[list[Delivery], list[ChannelEvent]]:
@@ -439,22 +503,30 @@ class AcousticChannel:
         limit = t + TIME_EPS_S
         deliveries: list[Delivery] = []
         events: list[ChannelEvent] = []
+        if not pending or not pending[0][0] <= limit:
+            return deliveries, events
+        alive = self._alive
+        pop = heapq.heappop
+        add_delivery, add_event = deliveries.append, events.append
         while pending and pending[0][0] <= limit:
-            t_del, sender, seq, r, copy, _, (packet, t_sent, corrupt, reordered, cseed) = heapq.heappop(pending)
+            t_del, sender, seq, r, copy, _, packet, t_sent, corrupt, reordered, cseed = pop(pending)
             age = t - t_sent
-            if not self._alive[r]:
-                events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
-                                           corrupt, reordered))
+            if not alive[r]:
+                add_event(_new_event("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
+                                     corrupt, reordered))
                 continue
-            deliveries.append(Delivery(r, sender, seq, packet, t_sent, t_del, age, corrupt, copy, reordered, cseed))
-            events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, corrupt, reordered))
+            add_delivery(_new_delivery(r, sender, seq, packet, t_sent, t_del, age, corrupt, copy, reordered, cseed))
+            add_event(_new_event("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, corrupt, reordered))
         return deliveries, events
 
     # ---- internals ---------------------------------------------------------------
+    # A scheduled copy is the heap item (t_deliver, sender, seq, receiver, copy, counter,
+    # packet, t_sent, corrupt, reordered, corrupt_seed): ordered by its first six fields
+    # (the counter is unique, so the rest is never compared).
     def _schedule(self, t_del, sender, seq, receiver, copy, packet, t_sent, corrupt, reordered, cseed) -> None:
         self._counter += 1
         heapq.heappush(self._pending, (t_del, sender, seq, receiver, copy, self._counter,
-                                       (packet, t_sent, corrupt, reordered, cseed)))
+                                       packet, t_sent, corrupt, reordered, cseed))
 
     def _check_agent(self, agent: int, name: str) -> None:
         if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < self.n_agents:

@@ -480,7 +480,9 @@ def test_delay_and_ordering_invariants(latency, jitter, prop, bitrate, size, dro
         keys = [(d.t_deliver, d.sender, d.seq, d.receiver, d.copy) for d in got]
         assert keys == sorted(keys)
         for d in got:
-            assert d.t_deliver <= t + 1e-9 and d.age == pytest.approx(t - d.t_sent) and d.age >= 0
+            # age >= -1e-9: deliver(t) releases up to t + 1e-9, and this loop may call deliver
+            # before a (tiny) send time, which a world never does
+            assert d.t_deliver <= t + 1e-9 and d.age == pytest.approx(t - d.t_sent) and d.age >= -1e-9
         delivered += got
     assert ch.in_flight == 0
     air = (8 * size / bitrate) if bitrate > 0 else 0.0
