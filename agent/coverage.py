@@ -14,6 +14,14 @@ Layers (top to bottom):
 ``partition`` and ``cost_gradient`` are loops over :func:`local_cell`: there is one copy of
 the geometry.
 
+Speed: the quadrature, and the geometry of the convex cells (full mode without obstacles
+near the cell; sensing mode with equal radii and no obstacle near), run in one numba kernel
+(agent/_coverage_kernel.py, compiled once per checkout and cached in agent/__pycache__,
+loaded at import). Validation, the other cells' geometry and the results stay here; the
+numpy implementation is kept as the reference path (``_KERNEL = False`` or
+``AUVSWARM_COVERAGE_KERNEL=0``), and tests/agent/test_coverage_kernel.py compares the two on
+random cells to 1e-12.
+
 Partition (Eq. 12-14, DESIGN section 4), ``mode="sensing"``::
 
     Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c)
@@ -50,6 +58,7 @@ Degenerate input:
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
@@ -111,7 +120,7 @@ class GaussianMixture:
 
     __slots__ = (
         "centers", "alpha", "floor", "weights", "_half_sqrt_pi_a", "_sqrt_a", "_piece_m", "_n_comp",
-        "_scaled_cx", "_scaled_cy", "_weights_l", "_centers_l",
+        "_scaled_cx", "_scaled_cy", "_weights_l", "_centers_l", "_kparams",
     )
 
     def __init__(self, centers, alpha: float = 1e-5, floor: float = 0.3, weights=None):
@@ -148,6 +157,14 @@ class GaussianMixture:
             ("_scaled_cy", (sa * c[:, 1]).tolist()),
             ("_weights_l", w.tolist()),
             ("_centers_l", c.tolist()),
+            # the kernel's view (agent/_coverage_kernel.py: cell): K, sqrt(alpha), floor, alpha,
+            # piece length, sqrt(pi / alpha) / 2, 1 / (2 alpha), sqrt(alpha) c_x, sqrt(alpha) c_y,
+            # w, c_x, c_y (a private writable copy: numba types read-only arrays apart)
+            ("_kparams", np.concatenate((
+                [len(c), sa, float(floor), float(alpha), min(1e4, 2.0 / sa),
+                 0.5 * math.sqrt(math.pi / alpha), 0.5 / float(alpha)],
+                sa * c[:, 0], sa * c[:, 1], w, c[:, 0], c[:, 1],
+            ))),
         ):
             object.__setattr__(self, name, value)
 
@@ -246,7 +263,7 @@ class LocalCell:
     neighbours: tuple
     ignored: tuple
     boundary_force: np.ndarray
-    _raw: tuple = field(repr=False)  # (segment pieces, arc pieces, m), see _integrate
+    _raw: tuple = field(repr=False)  # (segment pieces, arc pieces, m), see _integrate; (vector, None, m): _from_kernel
 
     def gradient(self, own_ratio: float, neighbour_ratios, target_ratio: float = 0.0) -> np.ndarray:
         """grad_{p_i} J (2,) = sum_Gamma 2 (R_i - R_o(Gamma)) F_Gamma (DESIGN §4; Eq. 37 for c = 0).
@@ -284,6 +301,13 @@ class LocalCell:
     def pieces(self) -> tuple:
         """The boundary as a tuple of :class:`BoundaryPiece` (for plots and tests)."""
         segs, arcs, m = self._raw
+        if arcs is None:  # the kernel's output vector (see _from_kernel)
+            v = segs.tolist()
+            ns, na = int(v[7]), int(v[8])
+            o = 11 + 2 * (m + 1)
+            segs = [(*v[k : k + 4], int(v[k + 4])) for k in range(o, o + 5 * ns, 5)]
+            o += 5 * ns
+            arcs = [(*v[k : k + 5], int(v[k + 5])) for k in range(o, o + 6 * na, 6)]
 
         def owner(slot):
             return slot if slot < m else (UNCOVERED if slot == m else STATIC)
@@ -782,10 +806,128 @@ def _split(segs, circles, ctx: _Ctx, own_breaks=None):
 _VECTOR_NEIGHBOURS = 16  # above this many neighbours, prune them with numpy first
 
 
+_KERNEL = os.environ.get("AUVSWARM_COVERAGE_KERNEL", "1") != "0"
+"""Use the numba kernel (agent/_coverage_kernel.py); False (or the environment variable
+``AUVSWARM_COVERAGE_KERNEL=0``): the numpy reference path (:func:`_local_cell_ref`), which
+tests/agent/test_coverage_kernel.py compares the kernel with."""
+_kernel_fn = None
+_EMPTY_SEGS = np.zeros((0, 5))
+_EMPTY_ARCS = np.zeros((0, 6))
+_EMPTY_OBS = np.zeros((0, 3))
+
+
+def _kernel():
+    """The compiled kernel, loaded by one call on a lone agent's cell: from numba's cache in
+    agent/__pycache__ (~0.3 s with numba's start-up), or compiled and cached there once per
+    checkout (~7 s of CPU). Processes starting together (a swarm of agents) take turns under
+    a file lock, so one compiles and the others load its cache instead of all compiling."""
+    global _kernel_fn
+    if _kernel_fn is None:
+        from agent import _coverage_kernel
+
+        cell = _coverage_kernel.cell
+        with _compile_lock(os.path.dirname(_coverage_kernel.__file__)):
+            cell(0, 0.5, 0.5, 1.0, 0.0, 0.0, 1.0, 1.0, np.zeros((0, 2)), np.zeros(0), _EMPTY_OBS,
+                 GaussianMixture([(0.5, 0.5)])._kparams, _EMPTY_SEGS, _EMPTY_ARCS)
+        _kernel_fn = cell
+    return _kernel_fn
+
+
+class _compile_lock:
+    """Exclusive flock on __pycache__/_coverage_kernel.lock next to the kernel (no lock where
+    that is not possible: the compile is still safe, numba writes its cache atomically)."""
+
+    def __init__(self, directory):
+        self.path = os.path.join(directory, "__pycache__", "_coverage_kernel.lock")
+        self.fd = None
+
+    def __enter__(self):
+        try:
+            import fcntl
+
+            os.makedirs(os.path.dirname(self.path), exist_ok=True)
+            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            fcntl.flock(self.fd, fcntl.LOCK_EX)
+        except (ImportError, OSError):
+            if self.fd is not None:
+                os.close(self.fd)
+            self.fd = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.close(self.fd)  # releases the lock
+            self.fd = None
+        return False
+
+
+def _kernel_array(a):
+    """``a`` (float64) as the one array type the kernel is compiled for (C order, writable)."""
+    f = a.flags
+    if not (f.c_contiguous and f.writeable):
+        a = np.array(a, dtype=np.float64, order="C")
+    return a
+
+
 def _local_cell(p, r, pn, rn, density, dom, mode, obs, lists=None) -> LocalCell:
-    """Geometry of Omega_i -> oriented pieces -> :func:`_integrate` (the one copy of the
-    geometry used by ``local_cell``, ``partition`` and ``cost_gradient``). ``lists``:
-    (px, py, pn.tolist(), rn.tolist()) if the caller has them."""
+    """Oriented pieces of Omega_i, workload, area, centroid and forces (the one entry used by
+    ``local_cell``, ``partition`` and ``cost_gradient``): the numba kernel, with the Python
+    geometry (:func:`_geometry`) for the cells the kernel does not build itself; or, with
+    ``_KERNEL`` False, :func:`_local_cell_ref`. ``lists``: (px, py, pn.tolist(),
+    rn.tolist()) if the caller has them."""
+    if not _KERNEL:
+        return _local_cell_ref(p, r, pn, rn, density, dom, mode, obs, lists)
+    if lists is None:
+        px, py = float(p[0]), float(p[1])
+    else:
+        px, py = lists[0], lists[1]
+    pn = _kernel_array(pn)
+    rn = _kernel_array(rn)
+    obs_k = _kernel_array(obs) if len(obs) else _EMPTY_OBS
+    cell = _kernel_fn or _kernel()
+    xmin, ymin, xmax, ymax = dom
+    dens = density._kparams
+    out = cell(0 if mode == "full" else 1, px, py, r, xmin, ymin, xmax, ymax, pn, rn, obs_k, dens,
+               _EMPTY_SEGS, _EMPTY_ARCS)
+    if len(out) == 1:
+        # a cell the kernel does not build (obstacles near, r_j != r_i in sensing mode)
+        _, _, m, _, _, segs, arcs = _geometry(p, r, pn, rn, dom, mode, obs, lists)
+        sa = np.array(segs, dtype=np.float64).reshape(-1, 5)
+        aa = np.array(arcs, dtype=np.float64).reshape(-1, 6)
+        out = cell(2, px, py, r, xmin, ymin, xmax, ymax, pn, rn, obs_k, dens, sa, aa)
+    return _from_kernel(out, r, len(pn), mode)
+
+
+def _from_kernel(out, r, m, mode) -> LocalCell:
+    """LocalCell from the kernel's output vector (agent/_coverage_kernel.py: cell): header
+    (status, workload, area, centroid, p_i, #segments, #arcs, #ignored, #neighbours), force
+    (m + 1, 2), pieces (kept there: ``LocalCell.pieces`` reads them), ignored and neighbours.
+    position, centroid and force are read-only views of the (read-only) vector."""
+    out.setflags(write=False)
+    _, mass, area, _, _, _, _, ns, na, ni, nn = out[:11].tolist()
+    o = 11 + 2 * (m + 1) + 5 * int(ns) + 6 * int(na)
+    if ni or nn:
+        idx = [int(v) for v in out[o:].tolist()]
+        ni = int(ni)
+        ignored, nbrs = tuple(idx[:ni]), tuple(idx[ni:])
+    else:
+        ignored = nbrs = ()
+    return LocalCell(out[5:7], r, mode, mass, area, out[3:5], nbrs, ignored,
+                     out[11 : 13 + 2 * m].reshape(m + 1, 2), (out, None, m))
+
+
+def _local_cell_ref(p, r, pn, rn, density, dom, mode, obs, lists=None) -> LocalCell:
+    """The numpy reference path: :func:`_geometry`, then :func:`_integrate`."""
+    px, py, m, d2l, ignored, segs, arcs = _geometry(p, r, pn, rn, dom, mode, obs, lists)
+    c2 = COINCIDENT_M**2
+    inv_d = [1.0 / math.sqrt(v) if v >= c2 else 0.0 for v in d2l]
+    return _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored)
+
+
+def _geometry(p, r, pn, rn, dom, mode, obs, lists=None):
+    """Geometry of Omega_i -> (px, py, m, squared neighbour distances, ignored, segment
+    pieces, arc pieces) in the format of :func:`_integrate` (the one Python copy of the
+    geometry; the kernel's convex cases are tested against it)."""
     # plain Python on the (few) neighbours: cheaper than numpy calls at this size
     if lists is None:
         px, py = float(p[0]), float(p[1])
@@ -879,8 +1021,7 @@ def _local_cell(p, r, pn, rn, density, dom, mode, obs, lists=None) -> LocalCell:
                 circ.append((cx, cy, ro, STATIC))
             own_breaks = _owner_switches(px, py, r, pn, rn, large) if len(large) > 1 else None
             segs, arcs = _general(segs, np.array(circ, dtype=float), ctx, own_breaks, rel_idx, m)
-    inv_d = [1.0 / math.sqrt(v) if v >= c2 else 0.0 for v in d2l]
-    return _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored)
+    return px, py, m, d2l, ignored, segs, arcs
 
 
 def _poly_edges(poly):
@@ -1254,3 +1395,9 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
         boundary_force=force,
         _raw=(tuple(segs), tuple(arcs), m),
     )
+
+
+if _KERNEL:
+    # at import, not in an agent's first control step (a compile there would miss the
+    # lockstep reply deadline): agents import this module before they declare themselves alive
+    _kernel()

@@ -4,7 +4,9 @@ Per-agent cost of cell + workload + gradient (``local_cell(...)`` then ``.gradie
 the call a controller makes every tick) at the paper's N = 5 start, at N = 50 spread
 over the domain and at N = 200 spread over four times the area (the same density: the
 per-agent cost must not grow with N), both partition modes, against the paper's method (a 1 m grid) on the
-same workloads, all measured in this run. Run: ``python bench/coverage.py``.
+same workloads, all measured in this run; at N = 5 also the numpy reference path of
+agent.coverage (``coverage._KERNEL = False``, the implementation before the numba kernel)
+in the same run. Run: ``python bench/coverage.py [--no-reference]``.
 """
 
 from __future__ import annotations
@@ -17,8 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # `python bench/coverage.py` from anywhere
+_HERE = Path(__file__).resolve().parent
+if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
+    # `python bench/coverage.py`: this file would shadow the `coverage` package (numba imports it)
+    sys.path[0] = str(_HERE.parent)
+else:
+    sys.path.insert(0, str(_HERE.parent))  # from anywhere
 
+from agent import coverage  # noqa: E402
 from agent.coverage import GaussianMixture, local_cell, partition  # noqa: E402
 
 DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
@@ -31,6 +39,7 @@ class BenchConfig:
     repeats: int = 300  # timed rounds over all agents (N = 5); N = 50 uses repeats // 10
     grid_m: float = 1.0
     grid_runs: int = 1
+    reference: bool = True  # also time the numpy reference path (coverage._KERNEL = False)
 
 
 def paper_start(rng):
@@ -42,9 +51,19 @@ def spread(rng, n=50):
     return rng.uniform(0.0, 5000.0, (n, 2)), np.full(n, 600.0)
 
 
-def time_per_agent(pos, rad, phi, mode, repeats, c, domain=DOMAIN):
+def time_per_agent(pos, rad, phi, mode, repeats, c, domain=DOMAIN, kernel=True):
     """(median, 10th percentile) wall time (us) of one agent's local_cell + gradient over
-    repeats x agents; the percentile is less sensitive to other load on the machine."""
+    repeats x agents; the percentile is less sensitive to other load on the machine.
+    ``kernel`` False: the numpy reference path of agent.coverage."""
+    old = coverage._KERNEL
+    coverage._KERNEL = kernel
+    try:
+        return _time_per_agent(pos, rad, phi, mode, repeats, c, domain)
+    finally:
+        coverage._KERNEL = old
+
+
+def _time_per_agent(pos, rad, phi, mode, repeats, c, domain):
     n = len(pos)
     E = np.resize(E_TABLE1, n)
     R = partition(pos, rad, phi, domain, mode).workloads / E
@@ -101,6 +120,8 @@ def main(config: BenchConfig) -> dict:
     print(f"agent.coverage benchmark (seed {config.seed}); per-agent median of local_cell + gradient")
     for mode in ("full", "sensing"):
         t5, t5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
+        if config.reference:
+            r5, r5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c, kernel=False)
         t50, t50_p10 = time_per_agent(pos50, rad50, phi, mode, max(3, config.repeats // 10), c)
         # flat in N: 4x the agents on 4x the area (same density) costs the same per agent
         big = (0.0, 0.0, 10000.0, 10000.0)
@@ -121,8 +142,12 @@ def main(config: BenchConfig) -> dict:
             n5_us=t5, n5_p10_us=t5_p10, n50_us=t50, n50_p10_us=t50_p10, n200_us=t200, n200_p10_us=t200_p10,
             neighbours=nb, grid_us=tgrid, grid_err=err, speedup=tgrid / t5
         )
+        ref = ""
+        if config.reference:
+            out[mode].update(n5_numpy_us=r5, n5_numpy_p10_us=r5_p10)
+            ref = f"(numpy reference path {r5:6.1f}, p10 {r5_p10:5.1f}: x{r5 / t5:.1f})   "
         print(
-            f"  {mode:8s} N=5: {t5:6.1f} us/agent (p10 {t5_p10:5.1f})   N=50: {t50:6.1f} us/agent (p10 {t50_p10:5.1f})   "
+            f"  {mode:8s} N=5: {t5:6.1f} us/agent (p10 {t5_p10:5.1f}) {ref}N=50: {t50:6.1f} us/agent (p10 {t50_p10:5.1f})   "
             f"N=200 on 4x the area: {t200:6.1f} us/agent (p10 {t200_p10:5.1f})   "
             f"mean cell neighbours {nb[0]:.1f} / {nb[1]:.1f} / {nb[2]:.1f}   "
             f"{config.grid_m:g} m grid: {tgrid / 1e3:8.1f} ms/agent (max rel. error {err:.1e})   "
@@ -137,8 +162,11 @@ def _parse(argv=None) -> BenchConfig:
     ap.add_argument("--repeats", type=int, default=BenchConfig.repeats)
     ap.add_argument("--grid-m", type=float, default=BenchConfig.grid_m)
     ap.add_argument("--grid-runs", type=int, default=BenchConfig.grid_runs)
+    ap.add_argument("--no-reference", dest="reference", action="store_false",
+                    help="do not time the numpy reference path")
     a = ap.parse_args(argv)
-    return BenchConfig(seed=a.seed, repeats=a.repeats, grid_m=a.grid_m, grid_runs=a.grid_runs)
+    return BenchConfig(seed=a.seed, repeats=a.repeats, grid_m=a.grid_m, grid_runs=a.grid_runs,
+                       reference=a.reference)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,447 @@
+"""numba kernel of :mod:`agent.coverage` (imported lazily by ``coverage._kernel``).
+
+One entry point, :func:`cell`, compiled once per process (``cache=True``: the machine code
+is stored next to this file in ``__pycache__`` and loaded by later processes; numba writes
+its cache files atomically, so processes compiling at the same time are safe). It does, with
+the same floating-point operations as the numpy reference path of ``agent.coverage``:
+
+* the geometry of the convex cells: ``mode="full"`` without obstacles near the cell (domain
+  rectangle clipped by the bisectors of the nearest neighbours, Sutherland-Hodgman as
+  ``coverage._clip``) and ``mode="sensing"`` when every relevant neighbour has r_j = r_i and no
+  obstacle is near (clipped box ∩ own disk, as ``coverage._poly_disk``); any other cell
+  returns status 1 and ``coverage`` builds its pieces in Python (``coverage._geometry``);
+* the quadrature of ``coverage._integrate`` over all nodes of all pieces (exp, erf, moments,
+  boundary forces), for the pieces built here or passed in (``code`` 2).
+
+Tested against the reference path on random cells (tests/agent/test_coverage_kernel.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+# the same constants as agent.coverage (tests/agent/test_coverage_kernel.py checks them)
+GL_N = 8
+_X, _W = np.polynomial.legendre.leggauss(GL_N)
+GL_T = (_X + 1.0) * 0.5
+GL_W2 = _W * 0.5
+ARC_SUB_PER_RAD = 1.0 / 0.8
+MIN_PIECE_M = 1e-9
+COINCIDENT_M = 1e-9
+TWO_PI = 2.0 * math.pi
+HEADER = 11  # status, workload, area, centroid x, y, p_i x, y, #segments, #arcs, #ignored, #neighbours
+
+
+@numba.njit(cache=True, inline="always")
+def _erf(z):
+    """math.erf(z), which is exactly +-1.0 for |z| >= 6 (libm: 1 - tiny; tested)."""
+    if z >= 6.0:
+        return 1.0
+    if z <= -6.0:
+        return -1.0
+    return math.erf(z)
+
+
+@numba.njit(cache=True)
+def _clip(vx, vy, vl, n, px, py, qx, qy, label):
+    """coverage._clip on the polygon (vx, vy, vl)[:n]; returns (count, x, y, labels), count
+    -1 when the polygon is unchanged (no vertex on the far side)."""
+    nx, ny = qx - px, qy - py
+    mx, my = 0.5 * (px + qx), 0.5 * (py + qy)
+    off = mx * nx + my * ny
+    s = np.empty(n)
+    smax = -np.inf
+    for k in range(n):
+        s[k] = vx[k] * nx + vy[k] * ny - off
+        if s[k] > smax:
+            smax = s[k]
+    ox = np.empty(2 * n)
+    oy = np.empty(2 * n)
+    ol = np.empty(2 * n)
+    if smax <= 0.0:
+        return -1, ox, oy, ol
+    c = 0
+    for k in range(n):
+        kb = k + 1 if k + 1 < n else 0
+        sa, sb = s[k], s[kb]
+        ax, ay, bx, by = vx[k], vy[k], vx[kb], vy[kb]
+        if sa <= 0.0:
+            ox[c], oy[c], ol[c] = ax, ay, vl[k]
+            c += 1
+            if sb > 0.0:
+                t = sa / (sa - sb)
+                ox[c], oy[c], ol[c] = ax + t * (bx - ax), ay + t * (by - ay), label
+                c += 1
+        elif sb <= 0.0:
+            t = sa / (sa - sb)
+            ox[c], oy[c], ol[c] = ax + t * (bx - ax), ay + t * (by - ay), vl[k]
+            c += 1
+    return c, ox, oy, ol
+
+
+@numba.njit(cache=True)
+def _poly_disk(vx, vy, vl, nv, px, py, r, m):
+    """coverage._poly_disk: convex polygon ∩ disk(p, r) -> (segments (S, 5), arcs (A, 6))."""
+    r2 = r * r
+    ins = np.empty(nv, dtype=np.bool_)
+    all_in = True
+    for k in range(nv):
+        ins[k] = (vx[k] - px) ** 2 + (vy[k] - py) ** 2 < r2
+        all_in = all_in and ins[k]
+    segs = np.empty((nv, 5))
+    ns = 0
+    ev_exit = np.empty(2 * nv, dtype=np.bool_)
+    ev_a = np.empty(2 * nv)
+    ev_x = np.empty(2 * nv)
+    ev_y = np.empty(2 * nv)
+    ne = 0
+    for k in range(nv):
+        ax, ay, la = vx[k], vy[k], vl[k]
+        kb = k + 1 if k + 1 < nv else 0
+        bx, by = vx[kb], vy[kb]
+        ia, ib = ins[k], ins[kb]
+        if ia and ib:
+            segs[ns, 0], segs[ns, 1], segs[ns, 2], segs[ns, 3], segs[ns, 4] = ax, ay, bx, by, la
+            ns += 1
+            continue
+        dx, dy = bx - ax, by - ay
+        fx, fy = ax - px, ay - py
+        A = dx * dx + dy * dy
+        if A == 0.0:
+            continue
+        B = fx * dx + fy * dy
+        disc = B * B - A * (fx * fx + fy * fy - r2)
+        if disc <= 0.0:
+            continue
+        sq = math.sqrt(disc)
+        # min(max(t, 0.0), 1.0) as Python evaluates it (explicit: faster to compile)
+        t0 = (-B - sq) / A
+        if 0.0 > t0:
+            t0 = 0.0
+        if 1.0 < t0:
+            t0 = 1.0
+        t1 = (-B + sq) / A
+        if 0.0 > t1:
+            t1 = 0.0
+        if 1.0 < t1:
+            t1 = 1.0
+        if ia:
+            t0 = 0.0
+        elif ib:
+            t1 = 1.0
+        elif not t1 > t0:
+            continue
+        x0, y0 = ax + t0 * dx, ay + t0 * dy
+        x1, y1 = ax + t1 * dx, ay + t1 * dy
+        if not ia:
+            if ne > 0 and ev_exit[ne - 1] and ev_x[ne - 1] == x0 and ev_y[ne - 1] == y0:
+                ne -= 1  # exit and re-entry at a vertex on the circle: no arc
+            else:
+                ev_exit[ne], ev_a[ne], ev_x[ne], ev_y[ne] = False, math.atan2(y0 - py, x0 - px), x0, y0
+                ne += 1
+        if t1 > t0:
+            segs[ns, 0], segs[ns, 1], segs[ns, 2], segs[ns, 3], segs[ns, 4] = x0, y0, x1, y1, la
+            ns += 1
+        if not ib:
+            ev_exit[ne], ev_a[ne], ev_x[ne], ev_y[ne] = True, math.atan2(y1 - py, x1 - px), x1, y1
+            ne += 1
+    lo, hi = 0, ne
+    if ne >= 2 and ev_exit[ne - 1] and not ev_exit[0] and ev_x[ne - 1] == ev_x[0] and ev_y[ne - 1] == ev_y[0]:
+        lo, hi = 1, ne - 1
+    n_ev = hi - lo
+    if n_ev == 0:
+        if all_in:
+            return segs[:ns], np.empty((0, 6))
+        arcs = np.empty((1, 6))
+        arcs[0, 0], arcs[0, 1], arcs[0, 2], arcs[0, 3], arcs[0, 4], arcs[0, 5] = px, py, r, 0.0, TWO_PI, m
+        return segs[:0], arcs
+    k0 = 0
+    while not ev_exit[lo + k0]:
+        k0 += 1
+    arcs = np.empty((n_ev // 2, 6))
+    na = 0
+    for k in range(0, n_ev - 1, 2):
+        a0 = ev_a[lo + (k0 + k) % n_ev]
+        a1 = ev_a[lo + (k0 + k + 1) % n_ev]
+        while a1 < a0:
+            a1 += TWO_PI
+        if a1 - a0 >= TWO_PI:
+            a1 -= TWO_PI
+        arcs[na, 0], arcs[na, 1], arcs[na, 2], arcs[na, 3], arcs[na, 4], arcs[na, 5] = px, py, r, a0, a1, m
+        na += 1
+    return segs[:ns], arcs[:na]
+
+
+@numba.njit(cache=True)
+def _argsort(v):
+    """Stable argsort (bottom-up merge sort; np.argsort(kind="mergesort") compiles slowly)."""
+    n = v.shape[0]
+    a = np.arange(n)
+    b = np.empty(n, dtype=np.int64)
+    w = 1
+    while w < n:
+        for lo in range(0, n, 2 * w):
+            mid = lo + w if lo + w < n else n
+            hi = lo + 2 * w if lo + 2 * w < n else n
+            i, j = lo, mid
+            for k in range(lo, hi):
+                if i < mid and (j >= hi or v[a[i]] <= v[a[j]]):
+                    b[k] = a[i]
+                    i += 1
+                else:
+                    b[k] = a[j]
+                    j += 1
+        a, b = b, a
+        w *= 2
+    return a
+
+
+@numba.njit(cache=True)
+def _poly_edges(vx, vy, vl, n):
+    segs = np.empty((n, 5))
+    for k in range(n):
+        kb = k + 1 if k + 1 < n else 0
+        segs[k, 0], segs[k, 1], segs[k, 2], segs[k, 3], segs[k, 4] = vx[k], vy[k], vx[kb], vy[kb], vl[k]
+    return segs
+
+
+@numba.njit(cache=True)
+def cell(code, px, py, r, xmin, ymin, xmax, ymax, pn, rn, obs, dens, segs_in, arcs_in):
+    """Agent i's cell: ``code`` 0 full mode, 1 sensing mode (geometry here), 2 the pieces
+    ``segs_in`` (S, 5) / ``arcs_in`` (A, 6) given (the format of coverage._integrate).
+    ``pn`` (M, 2), ``rn`` (M,) neighbours, ``obs`` (O, 3) obstacles, ``dens`` the density's
+    parameter vector (GaussianMixture._kparams). Returns [1.0] when the geometry needs the
+    general path, else one vector: HEADER values, force (M + 1, 2), segments, arcs, ignored
+    and neighbour indices (see coverage._from_kernel)."""
+    m = pn.shape[0]
+    c2 = COINCIDENT_M**2
+    d2 = np.empty(m)
+    n_ign = 0
+    for k in range(m):
+        d2[k] = (pn[k, 0] - px) ** 2 + (pn[k, 1] - py) ** 2
+        if d2[k] < c2:
+            n_ign += 1
+    st = float(m + 1)  # label of static edges
+    if code == 2:
+        segs = segs_in
+        arcs = arcs_in
+    else:
+        vx = np.empty(4)
+        vy = np.empty(4)
+        vl = np.full(4, st)
+        if code == 0:
+            vx[0], vy[0], vx[1], vy[1], vx[2], vy[2], vx[3], vy[3] = xmin, ymin, xmax, ymin, xmax, ymax, xmin, ymax
+            n = 4
+            rho2 = 0.0
+            for k in range(n):
+                v = (vx[k] - px) ** 2 + (vy[k] - py) ** 2
+                if v > rho2:
+                    rho2 = v
+            order = _argsort(d2)
+            for k in order:
+                if d2[k] >= 4.0 * rho2:
+                    break  # this and every farther neighbour's bisector misses the cell
+                if d2[k] < c2:
+                    continue
+                c, ox, oy, ol = _clip(vx, vy, vl, n, px, py, pn[k, 0], pn[k, 1], float(k))
+                if c >= 0:
+                    vx, vy, vl, n = ox, oy, ol, c
+                    rho2 = 0.0
+                    for j in range(n):
+                        v = (vx[j] - px) ** 2 + (vy[j] - py) ** 2
+                        if v > rho2:
+                            rho2 = v
+            rho = math.sqrt(rho2)
+            for k in range(obs.shape[0]):
+                if math.hypot(obs[k, 0] - px, obs[k, 1] - py) < rho + obs[k, 2]:
+                    return np.ones(1)
+            segs = _poly_edges(vx, vy, vl, n)
+            arcs = np.empty((0, 6))
+        else:
+            # max(xmin, px - r - 1.0) etc. as Python evaluates them
+            v = px - r - 1.0
+            bx0 = v if v > xmin else xmin
+            v = py - r - 1.0
+            by0 = v if v > ymin else ymin
+            v = px + r + 1.0
+            bx1 = v if v < xmax else xmax
+            v = py + r + 1.0
+            by1 = v if v < ymax else ymax
+            vx[0], vy[0], vx[1], vy[1], vx[2], vy[2], vx[3], vy[3] = bx0, by0, bx1, by0, bx1, by1, bx0, by1
+            n = 4
+            for k in range(m):
+                if not (c2 <= d2[k] < (r + rn[k]) ** 2):
+                    continue
+                if rn[k] != r:
+                    return np.ones(1)  # r_j < r_i (not convex) or r_j > r_i (own arcs split)
+                c, ox, oy, ol = _clip(vx, vy, vl, n, px, py, pn[k, 0], pn[k, 1], float(k))
+                if c >= 0:
+                    vx, vy, vl, n = ox, oy, ol, c
+            for k in range(obs.shape[0]):
+                if math.hypot(obs[k, 0] - px, obs[k, 1] - py) < r + obs[k, 2]:
+                    return np.ones(1)
+            segs, arcs = _poly_disk(vx, vy, vl, n, px, py, r, m)
+    # ---- quadrature (coverage._integrate)
+    K = int(dens[0])
+    sa, fl, alpha, L = dens[1], dens[2], dens[3], dens[4]
+    hs, inv2a = dens[5], dens[6]
+    scx = dens[7 : 7 + K]
+    scy = dens[7 + K : 7 + 2 * K]
+    wk = dens[7 + 2 * K : 7 + 3 * K]
+    ccx = dens[7 + 3 * K : 7 + 4 * K]
+    ccy = dens[7 + 4 * K : 7 + 5 * K]
+    spx, spy = sa * px, sa * py
+    scratch = np.zeros((10, K))
+    offx, offy = scratch[0], scratch[1]
+    for k in range(K):
+        offx[k] = spx - scx[k]
+        offy[k] = spy - scy[k]
+    S, A = segs.shape[0], arcs.shape[0]
+    nb = np.zeros(m, dtype=np.bool_)
+    force = np.zeros((m + 1, 2))
+    # sums: area (x dy), x^2 dy, y^2 dx; per component erf_x e_y dy, erf_y e_x dx, e dy, e dx
+    s_area = s_x2 = s_y2 = 0.0
+    s_exy, s_eyx, s_ty, s_tx = scratch[2], scratch[3], scratch[4], scratch[5]
+    ex, ey, erx, ery = scratch[6], scratch[7], scratch[8], scratch[9]
+    for q in range(S + A):
+        is_arc = q >= S
+        if not is_arc:
+            x0, y0, x1, y1 = segs[q, 0], segs[q, 1], segs[q, 2], segs[q, 3]
+            slot = int(segs[q, 4])
+            dx, dy = x1 - x0, y1 - y0
+            ln = math.sqrt(dx * dx + dy * dy)
+            ohw = 0.0
+            if slot < m:
+                nb[slot] = True
+                ohw = ln * (1.0 / math.sqrt(d2[slot]) if d2[slot] >= c2 else 0.0)
+            if ln <= MIN_PIECE_M:
+                continue
+            ax, ay = x0 - px, y0 - py
+            nsub = int(ln / L) + 1
+            rho = t0 = dt = 0.0
+            axis = 1 if dx == 0.0 else (2 if dy == 0.0 else 0)
+            # on an axis-parallel piece the constant coordinate's erf and exp are the same at
+            # every node (bit for bit: the node is 0 * tau + a = a); the other erf is not needed
+            if axis == 1:
+                for k in range(K):
+                    zx = ax * sa + offx[k]
+                    erx[k] = _erf(zx)
+                    ex[k] = math.exp(zx * -zx)
+                    ery[k] = 0.0
+            elif axis == 2:
+                for k in range(K):
+                    zy = ay * sa + offy[k]
+                    erx[k] = 0.0
+                    ery[k] = _erf(zy)
+                    ey[k] = math.exp(zy * -zy)
+        else:
+            a = q - S
+            cx, cy, rho, t0, t1 = arcs[a, 0], arcs[a, 1], arcs[a, 2], arcs[a, 3], arcs[a, 4]
+            slot = int(arcs[a, 5])
+            dt = t1 - t0
+            ln = rho * abs(dt)
+            ohw = 0.0
+            if slot <= m:
+                if slot < m:
+                    nb[slot] = True
+                ohw = ln / r
+            if ln <= MIN_PIECE_M:
+                continue
+            ax, ay = cx - px, cy - py
+            n_len, n_ang = int(ln / L), int(abs(dt) * ARC_SUB_PER_RAD)
+            nsub = (n_ang if n_ang > n_len else n_len) + 1
+            dx = dy = 0.0
+            axis = 0
+        fx = fy = 0.0
+        for j in range(nsub):
+            for g in range(GL_N):
+                tau = (j + GL_T[g]) / nsub
+                wn = GL_W2[g] / nsub
+                if is_arc:
+                    th = t0 + dt * tau
+                    cs, sn = math.cos(th), math.sin(th)
+                    x = ax + rho * cs
+                    y = ay + rho * sn
+                    lwx = (dt * (rho * -sn)) * wn
+                    lwy = (dt * (rho * cs)) * wn
+                else:
+                    x = dx * tau + ax
+                    y = dy * tau + ay
+                    lwx = dx * wn
+                    lwy = dy * wn
+                s_area += lwy * x
+                s_x2 += lwy * (x * x)
+                s_y2 += lwx * (y * y)
+                gs = 0.0
+                for k in range(K):
+                    zx = x * sa + offx[k]
+                    zy = y * sa + offy[k]
+                    if axis != 1:
+                        ex[k] = math.exp(zx * -zx)
+                    if axis != 2:
+                        ey[k] = math.exp(zy * -zy)
+                    if axis == 0:
+                        erx[k] = _erf(zx)
+                        ery[k] = _erf(zy)
+                    e = ex[k] * ey[k]
+                    s_exy[k] += lwy * (erx[k] * ey[k])
+                    s_eyx[k] += lwx * (ery[k] * ex[k])
+                    s_ty[k] += lwy * e
+                    s_tx[k] += lwx * e
+                    gs += wk[k] * e
+                gw = (gs + fl) * wn
+                fx += x * gw
+                fy += y * gw
+        if ohw != 0.0:
+            force[slot, 0] += ohw * fx
+            force[slot, 1] += ohw * fy
+    e_m = e_x = e_y = t_x = t_y = 0.0
+    for k in range(K):
+        v = wk[k] * s_exy[k]
+        e_m += v
+        e_x += v * (ccx[k] - px)
+        u = wk[k] * s_eyx[k]
+        e_y += u * (ccy[k] - py)
+        t_y += wk[k] * s_ty[k]
+        t_x += wk[k] * s_tx[k]
+    area = s_area
+    mass = fl * area + hs * e_m
+    mom_x = fl * 0.5 * s_x2 + hs * e_x - inv2a * t_y
+    mom_y = -fl * 0.5 * s_y2 - hs * e_y + inv2a * t_x
+    if mass > 0.0 and area > 0.0:
+        gx, gy = px + mom_x / mass, py + mom_y / mass
+    else:
+        gx, gy = px, py
+        if 0.0 > mass:
+            mass = 0.0
+    n_nb = 0
+    for k in range(m):
+        if nb[k]:
+            n_nb += 1
+    out = np.empty(HEADER + 2 * (m + 1) + 5 * S + 6 * A + n_ign + n_nb)
+    out[0], out[1], out[2], out[3], out[4], out[5], out[6] = 0.0, mass, area, gx, gy, px, py
+    out[7], out[8], out[9], out[10] = S, A, n_ign, n_nb
+    o = HEADER
+    for k in range(m + 1):
+        out[o], out[o + 1] = force[k, 0], force[k, 1]
+        o += 2
+    for q in range(S):
+        for c in range(5):
+            out[o] = segs[q, c]
+            o += 1
+    for q in range(A):
+        for c in range(6):
+            out[o] = arcs[q, c]
+            o += 1
+    for k in range(m):
+        if d2[k] < c2:
+            out[o] = k
+            o += 1
+    for k in range(m):
+        if nb[k]:
+            out[o] = k
+            o += 1
+    return out

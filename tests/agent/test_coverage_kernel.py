@@ -1,0 +1,202 @@
+"""The numba kernel of agent.coverage (agent/_coverage_kernel.py) against the numpy reference
+path (``coverage._KERNEL = False``: :func:`coverage._local_cell_ref`, the Python geometry and
+the vectorised quadrature) on many random cells: both modes, obstacles, heterogeneous radii,
+many neighbours, coincident neighbours, agents on the domain border."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import agent._coverage_kernel as K
+from agent import coverage
+from agent.coverage import GaussianMixture, local_cell, partition
+
+DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
+PHI = GaussianMixture.paper()
+
+
+def _reference(*args, **kw):
+    old = coverage._KERNEL
+    coverage._KERNEL = False
+    try:
+        return local_cell(*args, **kw)
+    finally:
+        coverage._KERNEL = old
+
+
+def _force_scale(cell, pn):
+    """Bound of sum over nodes |phi (q - p_i) w| / d: the size of the terms a boundary force
+    sums (they cancel, e.g. around a full own circle, so the force itself can be tiny)."""
+    p = np.asarray(cell.position)
+    d = np.hypot(*(np.asarray(pn, float).reshape(-1, 2) - p).T)
+    d = d[d >= 1e-9]
+    den = min([cell.radius_m, *d.tolist()])
+    total = 0.0
+    for pc in cell.pieces:
+        if pc.kind == "segment":
+            ln = math.dist(pc.start, pc.end)
+            reach = max(math.dist(pc.start, p), math.dist(pc.end, p))
+        else:
+            ln = pc.radius * abs(pc.theta1 - pc.theta0)
+            reach = math.dist(pc.center, p) + pc.radius
+        total += ln * reach
+    return 3.3 * total / den  # 3.3 = max of the paper's phi
+
+
+def _assert_same(a, b, tag, pn):
+    scale = max(abs(b.workload), 1.0)
+    assert abs(a.workload - b.workload) <= 1e-12 * scale, tag
+    assert abs(a.area - b.area) <= 1e-12 * max(abs(b.area), 1.0), tag
+    np.testing.assert_allclose(a.centroid, b.centroid, rtol=1e-12, atol=1e-9, err_msg=tag)
+    np.testing.assert_array_equal(a.position, b.position, err_msg=tag)
+    fa, fb = np.asarray(a.boundary_force), np.asarray(b.boundary_force)
+    assert fa.shape == fb.shape, tag
+    assert np.abs(fa - fb).max(initial=0.0) <= 1e-12 * max(_force_scale(b, pn), 1.0), tag
+    assert a.neighbours == b.neighbours, tag
+    assert a.ignored == b.ignored, tag
+    assert a.mode == b.mode and a.radius_m == b.radius_m, tag
+    pa, pb = a.pieces, b.pieces
+    assert len(pa) == len(pb), tag
+    for x, y in zip(pa, pb):
+        assert (x.kind, x.owner, x.moving) == (y.kind, y.owner, y.moving), tag
+        assert type(x.owner) is int, tag
+        for u, v in ((x.start, y.start), (x.end, y.end)):
+            np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-9, err_msg=tag)
+        if x.kind == "arc":
+            assert x.center == y.center and x.radius == y.radius, tag
+            assert abs(x.theta0 - y.theta0) <= 1e-12 and abs(x.theta1 - y.theta1) <= 1e-12, tag
+
+
+def _random_case(rng, k):
+    kind = k % 6
+    n = int(rng.integers(1, 8)) if kind < 4 else int(rng.integers(17, 45))  # > 16: numpy pruning path
+    if kind in (0, 4):
+        pos = 2500.0 + rng.uniform(-400.0, 400.0, (n, 2))  # paper-like start
+    elif kind == 1:
+        pos = rng.uniform(0.0, 5000.0, (n, 2))
+        pos[0] = rng.choice([0.0, 5000.0], 2) + rng.uniform(-1.0, 1.0, 2) * (rng.random() < 0.5) * 50.0
+        pos = np.clip(pos, 0.0, 5000.0)  # on or near the border / a corner
+    else:
+        pos = rng.uniform(0.0, 5000.0, (n, 2))
+    if kind in (2, 3, 5) and rng.random() < 0.7:
+        rad = rng.uniform(300.0, 1200.0, n)  # heterogeneous
+    else:
+        rad = np.full(n, 600.0)
+    if n > 1 and rng.random() < 0.1:
+        pos[1] = np.clip(pos[0] + 1e-12, 0.0, 5000.0)  # coincident neighbour: ignored
+    obstacles = ()
+    if kind in (3, 5) or rng.random() < 0.2:
+        m = int(rng.integers(1, 4))
+        obstacles = tuple(
+            ((float(x), float(y)), float(ro))
+            for (x, y), ro in zip(pos[0] + rng.uniform(-900.0, 900.0, (m, 2)), rng.uniform(50.0, 400.0, m))
+        )
+    return pos, rad, obstacles
+
+
+@pytest.mark.parametrize("mode", ["sensing", "full"])
+def test_kernel_matches_reference_on_random_cells(mode):
+    rng = np.random.default_rng(20261 if mode == "sensing" else 20262)
+    paths = {"kernel geometry": 0, "python geometry": 0}
+    fallback = coverage._geometry
+    calls = []
+
+    def spy(*a, **kw):
+        calls.append(1)
+        return fallback(*a, **kw)
+
+    coverage._geometry = spy
+    try:
+        for k in range(240):
+            pos, rad, obstacles = _random_case(rng, k)
+            n = len(pos)
+            E = rng.uniform(1.0, 3.0, n)
+            for i in range(min(n, 3)):
+                o = np.delete(np.arange(n), i)
+                args = (pos[i], rad[i], pos[o], rad[o], PHI, DOMAIN, mode)
+                before = len(calls)
+                a = local_cell(*args, obstacles=obstacles)
+                paths["python geometry" if len(calls) > before else "kernel geometry"] += 1
+                b = _reference(*args, obstacles=obstacles)
+                tag = f"case {k} agent {i}"
+                _assert_same(a, b, tag, pos[o])
+                ratios = rng.uniform(0.5, 2.0, n) * 1e5 / E
+                c = float(rng.uniform(0.0, 2e5))
+                ga = a.gradient(ratios[i], ratios[o], c)
+                gb = b.gradient(ratios[i], ratios[o], c)
+                # relative to the size of the terms it sums (see _force_scale)
+                dr = np.abs(np.concatenate([ratios[i] - ratios[o], [ratios[i] - c]])).max()
+                size = 2.0 * dr * _force_scale(b, pos[o])
+                assert np.linalg.norm(ga - gb) <= 1e-12 * max(size, 1.0), tag
+    finally:
+        coverage._geometry = fallback
+    # both kernel paths are exercised: geometry in the kernel and pieces passed in
+    assert paths["kernel geometry"] > 100 and paths["python geometry"] > 100, paths
+
+
+@pytest.mark.parametrize("mode", ["sensing", "full"])
+def test_partition_kernel_matches_reference(mode):
+    rng = np.random.default_rng(7)
+    pos = rng.uniform(0.0, 5000.0, (25, 2))
+    rad = rng.uniform(400.0, 900.0, 25)
+    a = partition(pos, rad, PHI, DOMAIN, mode, obstacles=[((2500.0, 2500.0), 300.0)])
+    coverage._KERNEL = False
+    try:
+        b = partition(pos, rad, PHI, DOMAIN, mode, obstacles=[((2500.0, 2500.0), 300.0)])
+    finally:
+        coverage._KERNEL = True
+    np.testing.assert_allclose(a.workloads, b.workloads, rtol=1e-12)
+    np.testing.assert_allclose(a.areas, b.areas, rtol=1e-12)
+    np.testing.assert_allclose(a.centroids, b.centroids, rtol=1e-12)
+    assert a.neighbours == b.neighbours
+
+
+def test_kernel_takes_any_array_layout():
+    """Read-only and non-contiguous inputs give the same cell (the wrapper hands the kernel
+    one array type, so no second specialisation is compiled)."""
+    rng = np.random.default_rng(3)
+    big = rng.uniform(2000.0, 3000.0, (6, 4))
+    pn = big[:, ::2]  # non-contiguous
+    rn = np.full(12, 600.0)[::2]
+    ro = np.ascontiguousarray(pn)
+    ro.setflags(write=False)
+    p = np.array([2500.0, 2500.0])
+    for mode in ("sensing", "full"):
+        a = local_cell(p, 600.0, pn, rn, PHI, DOMAIN, mode)
+        b = local_cell(p, 600.0, ro, np.ascontiguousarray(rn), PHI, DOMAIN, mode)
+        _assert_same(a, b, mode, pn)
+        _assert_same(a, _reference(p, 600.0, pn, rn, PHI, DOMAIN, mode), mode, pn)
+    assert len(K.cell.signatures) == 1, K.cell.signatures
+
+
+def test_kernel_constants_are_the_module_constants():
+    np.testing.assert_array_equal(K.GL_T, coverage._GL_T)
+    np.testing.assert_array_equal(K.GL_W2, coverage._GL_W2)
+    assert K.GL_N == coverage._GL_N
+    assert K.ARC_SUB_PER_RAD == coverage._ARC_SUB_PER_RAD
+    assert K.MIN_PIECE_M == coverage._MIN_PIECE_M
+    assert K.COINCIDENT_M == coverage.COINCIDENT_M
+    assert K.TWO_PI == coverage._TWO_PI
+
+
+def test_erf_is_exactly_one_beyond_six():
+    """The kernel skips erf for |z| >= 6, where libm's erf is exactly +-1.0."""
+    z = np.concatenate([np.linspace(6.0, 30.0, 20001), [6.0, np.nextafter(6.0, 7.0), 1e3]])
+    assert all(math.erf(v) == 1.0 and math.erf(-v) == -1.0 for v in z.tolist())
+    assert K._erf.py_func(6.0) == 1.0 and K._erf.py_func(-7.5) == -1.0
+    assert K._erf.py_func(0.3) == math.erf(0.3)
+
+
+def test_gaussian_mixture_kernel_parameters():
+    phi = GaussianMixture([(1.0, 2.0), (3.0, 4.0)], alpha=2e-5, floor=0.1, weights=[0.5, 2.0])
+    v = phi._kparams
+    assert v[0] == 2 and v[1] == phi._sqrt_a and v[2] == phi.floor and v[3] == phi.alpha
+    assert v[4] == phi._piece_m and v[5] == phi._half_sqrt_pi_a and v[6] == 0.5 / phi.alpha
+    np.testing.assert_array_equal(v[7:9], phi._scaled_cx)
+    np.testing.assert_array_equal(v[9:11], phi._scaled_cy)
+    np.testing.assert_array_equal(v[11:13], phi.weights)
+    np.testing.assert_array_equal(v[13:15], phi.centers[:, 0])
+    np.testing.assert_array_equal(v[15:17], phi.centers[:, 1])
