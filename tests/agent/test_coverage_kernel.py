@@ -18,6 +18,12 @@ DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
 PHI = GaussianMixture.paper()
 
 
+@pytest.fixture(autouse=True)
+def _kernel_on(monkeypatch):
+    """The kernel side uses the kernel even when AUVSWARM_COVERAGE_KERNEL=0 is set."""
+    monkeypatch.setattr(coverage, "_KERNEL", True)
+
+
 def _reference(*args, **kw):
     old = coverage._KERNEL
     coverage._KERNEL = False
