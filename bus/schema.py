@@ -879,8 +879,8 @@ def _encode_full(msg: Any, validate: bool = True) -> bytes:
 #
 # ``decode`` and ``encode`` first try a function generated once, at import, from the same
 # field tables: straight-line code per struct that reads each key once, checks exact types
-# and bounds in one chained comparison, and builds the dataclass through its slot
-# descriptors (no keyword dicts). It only ever *accepts* what the reference path accepts,
+# and bounds in one chained comparison, and builds the dataclass without its frozen
+# ``__init__`` (``_mutable_twin``; no keyword dicts). It only ever *accepts* what the reference path accepts,
 # with the same result: anything it is not sure about (a missing or mistyped field, an
 # integer in a float field, a list instead of a tuple, a bound crossed, any exception)
 # makes it give up, and the reference path above runs from the start and produces the
@@ -946,9 +946,27 @@ def _fast_check(f: Field, x: str, k: _Consts, ind: str) -> list[str]:
     return []
 
 
+def _mutable_twin(cls: type) -> type | None:
+    """A plain class with the slots of the frozen slots dataclass ``cls`` (so the same
+    memory layout), or None. The fast decoders fill an instance of it with ordinary
+    attribute stores and then switch its ``__class__`` to ``cls`` (Python checks that the
+    layouts match): an ordinary frozen ``cls`` object, equal to ``cls(...)`` with the same
+    values, at a fraction of the cost of the frozen ``__init__`` (one ``object.__setattr__``
+    call per field)."""
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    if tuple(getattr(cls, "__slots__", ())) != names or hasattr(cls, "__post_init__") or \
+            not all(f.init for f in dataclasses.fields(cls)):
+        return None
+    twin = type(f"_{cls.__name__}Twin", (), {"__slots__": names})
+    try:
+        object.__new__(twin).__class__ = cls
+    except TypeError:  # pragma: no cover
+        return None
+    return twin
+
+
 def _gen_fast_decoder(s: Struct, ns: dict) -> str:
-    """Source of ``_fd_<name>(m)``: the fast decoder of struct ``s`` (map -> dataclass),
-    built through the slot descriptors in the dataclass's field order."""
+    """Source of ``_fd_<name>(m)``: the fast decoder of struct ``s`` (map -> dataclass)."""
     k = _Consts(ns, f"d_{s.name}")
     by_attr: dict[str, str] = {}
     body = ["    if type(m) is not dict: raise F", "    g = m.get"]
@@ -974,9 +992,15 @@ def _gen_fast_decoder(s: Struct, ns: dict) -> str:
             else:  # str with a pattern, tree: the reference checker (raises _Bad)
                 lines = [f"{ind}{x} = {k(_checker(f))}({x})"]
         body.extend(lines)
-    body.append(f"    o = NEW({k(s.cls)})")
-    for df in dataclasses.fields(s.cls):
-        body.append(f"    {k(s.cls.__dict__[df.name].__set__)}(o, {by_attr[df.name]})")
+    twin = _mutable_twin(s.cls)
+    if twin is not None:
+        body.append(f"    o = NEW({k(twin)})")
+        body.extend(f"    o.{df.name} = {by_attr[df.name]}" for df in dataclasses.fields(s.cls))
+        body.append(f"    o.__class__ = {k(s.cls)}")
+    else:  # pragma: no cover -- every message class is a plain frozen slots dataclass
+        body.append(f"    o = NEW({k(s.cls)})")
+        for df in dataclasses.fields(s.cls):
+            body.append(f"    {k(s.cls.__dict__[df.name].__set__)}(o, {by_attr[df.name]})")
     body.append("    return o")
     return f"def _fd_{s.name}(m):\n" + "\n".join(body) + "\n"
 
