@@ -126,3 +126,29 @@ def test_bad_reading_and_bad_neighbour_rows_are_named():
 def test_parameter_choices_and_default():
     assert BISECTOR_FORCES == ("exact", "radial")
     assert AgentParams().bisector_force == "radial"
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_per_step_radial_path_equals_the_checked_path(seed):
+    """consensus_gradient's plain-float path against radial_forces + LocalCell.gradient."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(500.0, 4500.0, (6, 2))
+    radii = np.full(6, 600.0)
+    mode = ("full", "sensing")[seed % 2]
+    i, o = 0, [1, 2, 3, 4, 5]
+    cell = local_cell(pos[i], 600.0, pos[o], radii[o], PHI, DOMAIN, mode=mode)
+    ratios = rng.uniform(0.0, 2000.0, 6)
+    c = 908.0 if mode == "sensing" else 0.0
+    fast = consensus_gradient(cell, ratios[i], ratios[o], pos[o], c, bisector="radial")
+    f = radial_forces(cell.boundary_force, pos[i], pos[o])
+    from dataclasses import replace
+    ref = replace(cell, boundary_force=f).gradient(ratios[i], ratios[o], c)
+    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+def test_non_finite_ratio_is_named_on_the_radial_path():
+    cell = local_cell(CLUSTER[0], 600.0, CLUSTER[1:], RAD[1:], PHI, DOMAIN, mode="full")
+    with pytest.raises(CoverageError, match="ratios: expected finite values"):
+        consensus_gradient(cell, 1.0, [1.0, np.nan, 1.0, 1.0], CLUSTER[1:], bisector="radial")
+    with pytest.raises(CoverageError, match=re.escape("neighbour_ratios: expected shape (4,)")):
+        consensus_gradient(cell, 1.0, [1.0, 1.0], CLUSTER[1:], bisector="radial")
