@@ -37,6 +37,7 @@ class SafetyParams:
     max_neighbour_rows: int = _f(16, "fixed QP size: inter-AUV rows", "", min=0)
     max_obstacle_rows: int = _f(8, "fixed QP size: obstacle rows", "", min=0)
     dt_s: float = _f(0.1, "control interval of the zero-order hold; tightens the velocity row to the exact one-step bound (0: the paper's continuous-time row)", "s", min=0.0)
+    static_slack_weight: float = _f(0.01, "weight w of the slack on static rows (obstacles, edges of Q): A u + w δ >= b, so relaxing them costs 1/w^2 times more than relaxing an inter-AUV row (Eq. 50 has one δ for all)", "", min=0.0, min_exclusive=True, max=1.0)
     keep_in_domain: bool = _f(True, "HOCBF rows (Eq. 44-46) on the edges of Q keep the AUV inside the mission space (proposed, cbf_only)")
     margin_m: float = _f(1.0, "inflation of d_safe inside the filter only (metrics keep d_safe): the one-step relative kinematic bound 2 v_max dt, absorbing ZOH sampling and the finite slack penalty", "m", min=0.0)
 

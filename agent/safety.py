@@ -30,6 +30,12 @@ Conventions chosen where the paper leaves a gap (all conservative):
   zero-order hold over ``dt_s``. The velocity row is tightened to the exact one-step condition
   (see ``velocity_row``) and the collision thresholds are inflated by ``margin_m``
   (``SafetyParams``), so the true sampled-data trajectory keeps its thresholds.
+* **One slack, weighted** (Eq. 50 has one δ for all collision rows): static rows (obstacles,
+  the edges of Q) carry it with weight ``w = safety.static_slack_weight`` (0.01),
+  ``A u + w δ >= b``, inter-AUV rows with weight 1. When an inter-AUV row cannot be met (a stale
+  neighbour whose inflated barrier is already violated), δ grows to relax it, and an unweighted
+  δ would relax every obstacle row just as much; weighted, a static row gives way by w δ only,
+  at 1/w^2 times the cost, i.e. only when the static rows conflict among themselves.
 * **Coincident points** (d < ``_DIR_EPS_M``): the unit direction is undefined; ``A = (1, 0)``.
 * **Activation** (Sec. 3.2): a neighbour is active while its centre distance is <= R_s; an
   obstacle while its *surface* distance ``||p - p_o|| - r_o`` is <= R_s (a superset of the
@@ -136,6 +142,7 @@ class Rows:
     A: np.ndarray
     b: np.ndarray
     h: np.ndarray
+    w: np.ndarray | None = None  # slack weight of each collision row (A u + w δ >= b); None: 1
 
 
 # ----------------------------------------------------------------------------- rows
@@ -541,7 +548,9 @@ def _kkt_exact(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
             if lk < neg:
                 return None
     for g0, g1, g2, g, s in rows:
-        if g0 * x0 + g1 * x1 + g2 * x2 - g < -_KKT_TOL * s:
+        # a row with slack weight w < 1 (static rows) is checked to w times the tolerance, so
+        # the slack it implies (residual / w) is as accurate as an inter-AUV row's
+        if g0 * x0 + g1 * x1 + g2 * x2 - g < -_KKT_TOL * (s * g2 if 0.0 < g2 < 1.0 else s):
             return None
     return x0, x1, x2
 
@@ -643,6 +652,7 @@ class SafetyFilter:
                                   f"finite, but found {domain!r}")
             self._domain = dom
         self._margin = float(safety.margin_m)
+        self._w_static = float(safety.static_slack_weight)
         self.fallbacks = 0
         self.truncations = 0
         self.solves = 0
@@ -773,7 +783,7 @@ class SafetyFilter:
                     sel.append((ident, ax, ay, b, h))
             active.clear()
             active.update(new)
-            truncated += self._append(sel, "obstacle", self._no, kinds, rows, hs)
+            truncated += self._append(sel, "obstacle", self._no, kinds, rows, hs, self._w_static)
         else:
             active.clear()
         if self._domain is not None:
@@ -790,23 +800,25 @@ class SafetyFilter:
             active.clear()
             active.update(new)
             if sel:
-                truncated += self._append(sel, "boundary", self._no - (len(kinds) - nn_rows), kinds, rows, hs)
+                truncated += self._append(sel, "boundary", self._no - (len(kinds) - nn_rows), kinds, rows, hs,
+                                          self._w_static)
         if truncated:
             self.truncations += truncated
         vel = _velocity_one(vx, vy, self._v_max, u_max, self._lambda3, self._dt)
         return self._solve(ux, uy, vx, vy, kinds, nn_rows, rows, hs, vel, truncated)
 
     @staticmethod
-    def _append(sel: list, kind: str, cap: int, kinds: list, rows: list, hs: list) -> int:
+    def _append(sel: list, kind: str, cap: int, kinds: list, rows: list, hs: list, w: float = 1.0) -> int:
         """Append the selected rows (at most ``cap``, the most critical = smallest h, in
-        their given order otherwise sorted by h) and return how many were dropped."""
+        their given order otherwise sorted by h), with slack weight ``w``, and return how
+        many were dropped."""
         dropped = 0
         if len(sel) > cap:
             dropped = len(sel) - cap
             sel = sorted(sel, key=lambda s: s[4])[:cap]  # stable, like the array argsort
         for ident, ax, ay, b, h in sel:
             kinds.append((kind, ident))
-            rows.append((ax, ay, 1.0, b, b if b > 1.0 else (-b if b < -1.0 else 1.0)))
+            rows.append((ax, ay, w, b, b if b > 1.0 else (-b if b < -1.0 else 1.0)))
             hs.append(h)
         return dropped
 
@@ -962,10 +974,10 @@ class SafetyFilter:
                 Ax[j] = Ax[s1 + j] = Ax[ss + j] = 0.0
                 l[j] = -self._inf
         dscale = self._dscale
-        for j, (a0, a1, _, b, _) in zip(slots, rows):
+        for j, (a0, a1, a2, b, _) in zip(slots, rows):
             Ax[j] = a0
             Ax[s1 + j] = a1
-            Ax[ss + j] = dscale
+            Ax[ss + j] = dscale * a2
             l[j] = b
         self._used = slots
         nv = math.hypot(avx, avy)
@@ -1025,7 +1037,7 @@ class SafetyFilter:
                                 status, dt_solve, iters, polished or refined, False, truncated)
         self.fallbacks += 1
         ub = braking_command((vx, vy), u_max=u_max, dt=self._dt).tolist()
-        slack = max([b - a0 * ub[0] - a1 * ub[1] for a0, a1, _, b, _ in rows[:n]], default=0.0)
+        slack = max([(b - a0 * ub[0] - a1 * ub[1]) / a2 for a0, a1, a2, b, _ in rows[:n]], default=0.0)
         return self._result(ub[0], ub[1], max(slack, 0.0), kinds, rows[:n], hs, vel, "fallback", reason,
                             dt_solve, iters, False, True, truncated)
 
@@ -1129,10 +1141,11 @@ class SafetyFilter:
         if rows_c:
             A_c = np.array([r[:2] for r in rows_c])
             b_c = np.array([r[3] for r in rows_c])
+            w_c = np.array([r[2] for r in rows_c])
             h_c = np.array(hs)
         else:
             A_c = np.zeros((0, 2))
-            b_c = h_c = np.zeros(0)
+            b_c = h_c = w_c = np.zeros(0)
         avx, avy, bv, hv = vel
         return SafetyResult(
             u=u,
@@ -1148,7 +1161,7 @@ class SafetyFilter:
             exact=exact,
             fallback=fallback,
             truncated=truncated,
-            rows=Rows(A_c, b_c, h_c),
+            rows=Rows(A_c, b_c, h_c, w_c),
             velocity=Rows(np.array(((avx, avy),)), np.array((bv,)), np.array((hv,))),
         )
 
@@ -1167,6 +1180,6 @@ class SafetyFilter:
         avx, avy, _, bv, _ = rows[n]
         if avx * x0 + avy * x1 < bv - tol * max(1.0, abs(bv)):
             return f"{status}: velocity row violated"
-        if any(a0 * x0 + a1 * x1 + x2 < b - tol for a0, a1, _, b, _ in rows[:n]):
+        if any(a0 * x0 + a1 * x1 + a2 * x2 < b - tol for a0, a1, a2, b, _ in rows[:n]):
             return f"{status}: collision row violated"
         return None

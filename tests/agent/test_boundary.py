@@ -100,3 +100,22 @@ def test_edges_activate_within_the_sensing_radius_only():
 def test_bad_domain_is_named(domain):
     with pytest.raises(SafetyError, match=re.escape("domain: expected (xmin, ymin, xmax, ymax)")):
         SafetyFilter(VP, SP, domain=domain)
+
+
+def test_static_rows_hold_when_an_inter_auv_row_is_infeasible():
+    """Eq. 50 has one slack δ. A neighbour row that cannot be met (a stale neighbour, its barrier
+    inflated far beyond the actual distance) must not relax an obstacle row as much: static rows
+    carry the slack with weight w = safety.static_slack_weight (A u + w δ >= b)."""
+    from dataclasses import replace
+    p, v = np.array([2500.0, 2500.0]), np.array([0.0, 4.0])
+    obstacle = [("A", (2500.0, 2860.0), 300.0)]  # surface 60 m ahead, closing at 4 m/s: brake
+    neighbour = [(1, (2500.0, 2440.0), (0.0, 5.0), 200.0)]  # behind, inflated by 200 m
+    out = {}
+    for w in (1.0, 0.01):
+        res = SafetyFilter(VP, replace(SP, static_slack_weight=w)).filter([0.0, 1.5], p, v, neighbour, obstacle)
+        k = res.active.index(("obstacle", "A"))
+        out[w] = (float(res.rows.A[k] @ res.u - res.rows.b[k]), res.slack)
+        assert res.slack > 0.1  # the neighbour row is infeasible in the box
+    assert out[1.0][0] < -0.1  # unweighted: the obstacle row gives way by δ
+    assert out[0.01][0] >= -0.01 * out[0.01][1] - 1e-9  # weighted: by w δ only
+    assert out[0.01][0] > out[1.0][0] + 0.1

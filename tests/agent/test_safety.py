@@ -179,7 +179,8 @@ def random_instance(rng, n_nbr=4, spread=200.0):
 
 
 def reference(u_nom, res):
-    return solve_enumeration(u_nom, res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX, SP.slack_penalty)
+    return solve_enumeration(u_nom, res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX, SP.slack_penalty,
+                             w_c=res.rows.w)
 
 
 def test_qp_matches_enumeration_on_random_instances():

@@ -30,7 +30,7 @@ TOL = 1e-9
 
 def reference(u_nom, res):
     return solve_enumeration(u_nom, res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX,
-                             SP.slack_penalty)
+                             SP.slack_penalty, w_c=res.rows.w)
 
 
 def osqp_accurate(u_nom, res):
@@ -38,7 +38,7 @@ def osqp_accurate(u_nom, res):
     None if OSQP does not reach a polished solution.
 
     Like the filter, OSQP sees σ = sqrt(p) δ (P = 2 I), far better conditioned for ADMM."""
-    G, g = qp_constraints(res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX)
+    G, g = qp_constraints(res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX, res.rows.w)
     r_p = np.sqrt(SP.slack_penalty)
     Gs = G.copy()
     Gs[:, 2] /= r_p
@@ -176,7 +176,7 @@ def test_kkt_exact_accepts_only_the_optimum():
     for _ in range(40):
         u_nom, p, v, nb = instance(rng, spread=120.0)
         res = SafetyFilter(VP, SP).filter(u_nom, p, v, nb, OBS)
-        G, g = qp_constraints(res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX)
+        G, g = qp_constraints(res.rows.A, res.rows.b, res.velocity.A[0], res.velocity.b[0], U_MAX, res.rows.w)
         rows = [(*G[i], g[i], max(1.0, abs(g[i]))) for i in range(len(g))]
         ref = reference(u_nom, res)
         hits = 0

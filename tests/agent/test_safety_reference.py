@@ -16,24 +16,26 @@ import pytest
 from scipy.optimize import minimize
 
 
-def qp_constraints(A_c, b_c, A_v, b_v, u_max):
-    """All rows of Eq. 50 as ``G x >= g`` for ``x = (u_x, u_y, δ)``."""
+def qp_constraints(A_c, b_c, A_v, b_v, u_max, w_c=None):
+    """All rows of Eq. 50 as ``G x >= g`` for ``x = (u_x, u_y, δ)``; ``w_c``: the slack
+    weight of each collision row (``A u + w δ >= b``; default 1)."""
     A_c = np.asarray(A_c, dtype=float).reshape(-1, 2)
     n = len(A_c)
-    G = [np.column_stack([A_c, np.ones(n)])] if n else []
+    w = np.ones(n) if w_c is None else np.asarray(w_c, dtype=float).reshape(-1)
+    G = [np.column_stack([A_c, w])] if n else []
     G.append(np.array([[A_v[0], A_v[1], 0.0]]))
     G.append(np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]]))
     g = np.concatenate([np.asarray(b_c, dtype=float).reshape(-1), [b_v], [-u_max] * 4, [0.0]])
     return np.vstack(G), g
 
 
-def solve_enumeration(u_nom, A_c, b_c, A_v, b_v, u_max, penalty, *, feas_tol=1e-9):
+def solve_enumeration(u_nom, A_c, b_c, A_v, b_v, u_max, penalty, *, feas_tol=1e-9, w_c=None):
     """Exact minimiser of ``||u - u_nom||^2 + p δ^2`` s.t. ``G x >= g`` (enumeration of
     active sets of size <= 3). Returns x = (u_x, u_y, δ)."""
-    G, g = qp_constraints(A_c, b_c, A_v, b_v, u_max)
+    G, g = qp_constraints(A_c, b_c, A_v, b_v, u_max, w_c)
     H = np.diag([2.0, 2.0, 2.0 * penalty])
     f = np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
-    best, best_val = None, np.inf
+    best, best_val, best_viol = None, np.inf, np.inf
     m = len(g)
     for k in range(0, 4):
         for S in itertools.combinations(range(m), k):
@@ -50,10 +52,14 @@ def solve_enumeration(u_nom, A_c, b_c, A_v, b_v, u_max, penalty, *, feas_tol=1e-
             except np.linalg.LinAlgError:
                 continue
             x = sol[:3]
+            viol = float(np.max(g - G @ x, initial=0.0))
             if np.all(G @ x >= g - feas_tol * np.maximum(1.0, np.abs(g))):
                 val = 0.5 * x @ H @ x + f @ x
-                if val < best_val - 1e-15:
-                    best, best_val = x, val
+                # objectives equal to rounding: keep the more feasible point (a point off a box
+                # face by ~1e-10 can look 1e-11 better when a static row's slack weight is small)
+                tie = best is not None and abs(val - best_val) <= 1e-9 * max(1.0, abs(best_val))
+                if (tie and viol < best_viol) or (not tie and val < best_val - 1e-15):
+                    best, best_val, best_viol = x, val, viol
     if best is None:
         raise RuntimeError("reference QP infeasible")
     return best
