@@ -6,7 +6,7 @@ over the domain and at N = 200 spread over four times the area (the same density
 per-agent cost must not grow with N), both partition modes, against the paper's method (a 1 m grid) on the
 same workloads, all measured in this run; at N = 5 also the numpy reference path of
 agent.coverage (``coverage._KERNEL = False``, the implementation before the numba kernel)
-in the same run. Run: ``python bench/coverage.py [--no-reference]``.
+in the same run. Run: ``python bench/coverage_core.py [--no-reference]``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 
 _HERE = Path(__file__).resolve().parent
 if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
-    # `python bench/coverage.py`: this file would shadow the `coverage` package (numba imports it)
+    # `python bench/coverage_core.py`: this file would shadow the `coverage` package (numba imports it)
     sys.path[0] = str(_HERE.parent)
 else:
     sys.path.insert(0, str(_HERE.parent))  # from anywhere
