@@ -1092,12 +1092,21 @@ class SafetyFilter:
         x0, x1, x2 = x
         r = [(g0 * x0 + g1 * x1 + g2 * x2 - g) / s for g0, g1, g2, g, s in rows]
         order = sorted(range(len(rows)), key=r.__getitem__)
+        def candidates():
+            if dual:
+                yield from (tuple(dual[:k]) for k in range(min(3, len(dual)), 0, -1))
+            yield from (tuple(order[:k]) for k in range(1, 4))
+            n_cand = -1
+            for tol in _REFINE_TOL:
+                cand = [i for i in order if r[i] <= tol][:_REFINE_MAX_CAND]
+                if len(cand) == n_cand:
+                    continue
+                n_cand = len(cand)
+                for k in range(0, 4):
+                    yield from itertools.combinations(cand, k)
+
         tried = set()
-        firsts = []
-        if dual:
-            firsts += [tuple(dual[:k]) for k in range(min(3, len(dual)), 0, -1)]
-        firsts += [tuple(order[:k]) for k in range(1, 4)]
-        for S in firsts:
+        for S in candidates():
             key = tuple(sorted(S))
             if key in tried:
                 continue
@@ -1105,21 +1114,6 @@ class SafetyFilter:
             xs = _kkt_exact(ux, uy, ip, rows, S)
             if xs is not None:
                 return xs
-        n_cand = -1
-        for tol in _REFINE_TOL:
-            cand = [i for i in order if r[i] <= tol][:_REFINE_MAX_CAND]
-            if len(cand) == n_cand:
-                continue
-            n_cand = len(cand)
-            for k in range(0, 4):
-                for S in itertools.combinations(cand, k):
-                    key = tuple(sorted(S))
-                    if key in tried:
-                        continue
-                    tried.add(key)
-                    xs = _kkt_exact(ux, uy, ip, rows, S)
-                    if xs is not None:
-                        return xs
         return None
 
     def _binding(self, ux, uy, x, rows, keys):
