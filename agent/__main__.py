@@ -3,10 +3,39 @@
 
 from __future__ import annotations
 
-import argparse
+import os
+import signal
 import sys
 
-from agent.node import add_arguments, main, options_from_args
+
+def _die_with_launcher_from_the_start() -> None:
+    """Linux: when started by a launcher (``--parent PID`` = our parent), ask the kernel to
+    SIGKILL us when it exits, before the imports below (numpy, zenoh, the numba kernel take
+    seconds on a loaded machine, during which no parent poll runs). ``agent.node`` does the
+    same again after parsing (it also covers other entry points)."""
+    argv = sys.argv[1:]
+    if not sys.platform.startswith("linux") or "--parent" not in argv:
+        return
+    try:
+        pid = int(argv[argv.index("--parent") + 1])
+    except (ValueError, IndexError):
+        return  # argparse reports it below
+    if pid != os.getppid():
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+if __name__ == "__main__":
+    _die_with_launcher_from_the_start()
+
+import argparse  # noqa: E402
+
+from agent.node import add_arguments, main, options_from_args  # noqa: E402
 
 
 def cli(argv: list[str] | None = None) -> int:
