@@ -13,6 +13,13 @@ functions are what the tests call.
 
 from __future__ import annotations
 
+import os
+
+# An entry point: pin OpenBLAS to one thread before numpy loads (unless the user chose). Every
+# matrix here is tiny, and a run is up to six processes on the cores; idle BLAS threads only
+# cost CPU (lockstep +9 % real-time factor with it, bench/engines.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import json
 import sys
