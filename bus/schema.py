@@ -918,6 +918,21 @@ class _Consts:
         return name
 
 
+def _nested_lines(f: Field, x: str, k: _Consts, ind: str, prefix: str, seq: str) -> list[str]:
+    """Generated lines for a struct / optional / list field, calling the per-struct fast
+    function ``prefix + f.sub`` (decode ``_fd_``, encode ``_fe_``); ``seq`` wraps a list's
+    comprehension ("tuple([{}])" when decoding, "[{}]" when encoding); [] for other kinds."""
+    call = f"{prefix}{f.sub}"
+    if f.kind == "struct":
+        return [f"{ind}{x} = {call}({x})"]
+    if f.kind == "optional":
+        return [f"{ind}if {x} is not None: {x} = {call}({x})"]
+    if f.kind == "list":
+        return [f"{ind}if type({x}) is not tuple or len({x}) > {k(f.max_items)}: raise F",
+                f"{ind}{x} = " + seq.format(f"{call}(it) for it in {x}")]
+    return []
+
+
 def _fast_check(f: Field, x: str, k: _Consts, ind: str) -> list[str]:
     """Lines that ``raise F`` unless ``x`` is, in the common case, a valid value of an
     int, float, vec2, non-pattern str or bool field; ``[]`` for the other kinds.
@@ -982,15 +997,9 @@ def _gen_fast_decoder(s: Struct, ns: dict) -> str:
             ind = "        "
         lines = _fast_check(f, x, k, ind)
         if not lines:
-            if f.kind == "struct":
-                lines = [f"{ind}{x} = _fd_{f.sub}({x})"]
-            elif f.kind == "optional":
-                lines = [f"{ind}if {x} is not None: {x} = _fd_{f.sub}({x})"]
-            elif f.kind == "list":
-                lines = [f"{ind}if type({x}) is not tuple or len({x}) > {k(f.max_items)}: raise F",
-                         f"{ind}{x} = tuple([_fd_{f.sub}(it) for it in {x}])"]
-            else:  # str with a pattern, tree: the reference checker (raises _Bad)
-                lines = [f"{ind}{x} = {k(_checker(f))}({x})"]
+            lines = _nested_lines(f, x, k, ind, "_fd_", "tuple([{}])")
+        if not lines:  # str with a pattern, tree: the reference checker (raises _Bad)
+            lines = [f"{ind}{x} = {k(_checker(f))}({x})"]
         body.extend(lines)
     twin = _mutable_twin(s.cls)
     if twin is not None:
@@ -1017,15 +1026,9 @@ def _gen_fast_encoder(s: Struct, ns: dict, top: MessageType | None) -> str:
         body.append(f"    {x} = o.{f.attr}")
         lines = _fast_check(f, x, k, "    ")
         if not lines:
-            if f.kind == "struct":
-                lines = [f"    {x} = _fe_{f.sub}({x})"]
-            elif f.kind == "optional":
-                lines = [f"    if {x} is not None: {x} = _fe_{f.sub}({x})"]
-            elif f.kind == "list":
-                lines = [f"    if type({x}) is not tuple or len({x}) > {k(f.max_items)}: raise F",
-                         f"    {x} = [_fe_{f.sub}(it) for it in {x}]"]
-            else:  # str with a pattern, tree: the reference checker; the value goes out as is
-                lines = [f"    {k(_checker(f))}({x})"]
+            lines = _nested_lines(f, x, k, "    ", "_fe_", "[{}]")
+        if not lines:  # str with a pattern, tree: the reference checker; the value goes out as is
+            lines = [f"    {k(_checker(f))}({x})"]
         body.extend(lines)
         items.append(f"{f.key!r}: {x}")
     body.append("    return {" + ", ".join(items) + "}")
