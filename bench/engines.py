@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default=str(REPO / "scenarios" / "paper_obstacles.toml"))
     p.add_argument("--duration", type=float, default=150.0, metavar="SECONDS", help="simulated (default 150)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--local-link", choices=zenoh_engine.LOCAL_LINKS, default="unix",
+                   help="how the spawned agents connect to the world (default unix)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
     args = p.parse_args(argv)
 
@@ -50,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
         ref = run_inproc(sc, Path(tmp) / "inproc", progress=False)
         inproc_total = time.perf_counter() - t0
         t0 = time.perf_counter()
-        ls = zenoh_engine.run(sc, Path(tmp) / "lockstep", engine="lockstep", progress=False)
+        ls = zenoh_engine.run(sc, Path(tmp) / "lockstep", engine="lockstep", progress=False,
+                              local_link=args.local_link)
         lockstep_total = time.perf_counter() - t0
     sim = ref["duration_s"]
     rtt = ls["tick_rtt_ms"]
@@ -61,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     if cpu.get("world") is not None and cpu.get("agents") is not None and cpu.get("n_agents") == n:
         non_ctrl = cpu["world"] + cpu["agents"] - n * ref["runtime_ms"]
     fig = {
-        "scenario": sc.name, "n_agents": sc.swarm.n, "duration_s": sim, "ticks": ref["ticks"],
+        "scenario": sc.name, "n_agents": sc.swarm.n, "local_link": args.local_link, "duration_s": sim, "ticks": ref["ticks"],
         "inproc_wall_s": ref["wall_s"], "inproc_x_realtime": sim / ref["wall_s"],
         "lockstep_wall_s": ls["wall_s"], "lockstep_x_realtime": sim / ls["wall_s"],
         "lockstep_startup_and_teardown_s": lockstep_total - ls["wall_s"],
@@ -74,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         "same_trajectory": ls["trajectory_sha256"] == ref["trajectory_sha256"],
         "unresponsive_ticks": ls["unresponsive_ticks"],
     }
-    print(f"{sc.name}: N = {sc.swarm.n}, {sim:g} s simulated ({ref['ticks']} ticks)")
+    print(f"{sc.name}: N = {sc.swarm.n}, {sim:g} s simulated ({ref['ticks']} ticks), agents on the "
+          f"{args.local_link} link")
     print(f"  inproc    wall {ref['wall_s']:7.2f} s   x{fig['inproc_x_realtime']:6.1f} real time   "
           f"controller {ref['runtime_ms']:.3f} ms/step")
     print(f"  lockstep  wall {ls['wall_s']:7.2f} s   x{fig['lockstep_x_realtime']:6.1f} real time   "

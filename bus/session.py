@@ -5,7 +5,8 @@ Layers, bottom up:
 * configuration: ``router_config`` (the world: router mode, listens), ``client_config``
   (agents, tools: client mode, connect), both with multicast and gossip scouting off and a
   short link lease (``lease_ms``, default 1000 ms) so that a frozen process is noticed
-  within about a second; ``free_port`` / ``loopback_endpoint`` for the launcher;
+  within about a second; ``free_port`` / ``loopback_endpoint`` for the launcher, and
+  ``unix_endpoint`` (a Unix-domain socket) for the agents it starts on its own host;
 * ``open_session``: a context manager, so sessions are always closed (an unclosed session
   with callback subscribers hangs the interpreter at exit);
 * publishers with the QoS of their traffic: ``command_publisher`` (congestion control
@@ -34,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import os
 import queue
 import re
 import socket
@@ -49,6 +51,7 @@ from bus.schema import encode
 __all__ = [
     "DEFAULT_LEASE_MS",
     "free_port",
+    "unix_endpoint",
     "loopback_endpoint",
     "check_endpoint",
     "router_config",
@@ -93,6 +96,20 @@ def loopback_endpoint(port: int) -> str:
     if type(port) is not int or not 0 < port < 65536:
         raise ValueError(f"port: expected int in 1 .. 65535, found {port!r}")
     return f"tcp/127.0.0.1:{port}"
+
+
+UNIX_PATH_MAX = 107  # sun_path is 108 bytes on Linux (104 on the BSDs and macOS), NUL included
+
+
+def unix_endpoint(path: str | os.PathLike) -> str:
+    """``"unixsock-stream/PATH"``: a Unix-domain stream socket, for sessions on one host
+    (the world's local agents). Cheaper per message than loopback TCP; ``ValueError``
+    when ``path`` is too long for a socket address."""
+    text = os.fspath(path)
+    if not text or len(os.fsencode(text)) > UNIX_PATH_MAX - 4:
+        raise ValueError(f"path: expected a socket path of 1 .. {UNIX_PATH_MAX - 4} bytes, found {text!r} "
+                         f"({len(os.fsencode(text))} bytes)")
+    return f"unixsock-stream/{text}"
 
 
 def check_endpoint(endpoint: object) -> str:

@@ -25,7 +25,7 @@ from world.recording import Recorder, trajectory_sha256, write_summary
 from world.scenario import Scenario, scenario_to_dict, seed_streams, digest
 from world.sim import World, controller_config
 
-__all__ = ["AgentPool", "InprocAgents", "run_loop", "run_inproc", "summarise", "with_compute_ms"]
+__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise", "with_compute_ms"]
 
 _DIAG_NAMES = tuple(f.name for f in dataclasses.fields(Diagnostics))
 _DIAG_GET = operator.attrgetter(*_DIAG_NAMES)
@@ -46,17 +46,41 @@ def with_compute_ms(d: Decision, ms: float) -> Decision:
 
 
 class AgentPool(Protocol):
-    """Where decisions come from. ``exchange`` gets tick k's observations (``None`` for
-    agents that cannot observe) and returns the decisions that arrived for tick k."""
+    """Where decisions come from, in two halves: ``send`` hands out tick k's observations
+    (``None`` for agents that cannot observe), ``collect`` returns the decisions that
+    arrived for tick k. Between the two the run loop records tick k - 1, so a pool whose
+    agents run elsewhere (``world.zenoh_engine``) has them computing meanwhile."""
 
     name: str
 
-    def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]: ...
+    def send(self, world: World, observations: list[Observation | None]) -> None: ...
+
+    def collect(self, world: World) -> dict[int, Decision]: ...
 
     def close(self) -> None: ...
 
 
-class InprocAgents:
+class ExchangePool:
+    """``send`` / ``collect`` for pools that produce tick k's decisions in one call,
+    ``exchange(world, observations)``: ``send`` keeps the observations, ``collect`` runs
+    ``exchange`` on them."""
+
+    _sent: list[Observation | None] | None = None
+
+    def send(self, world: World, observations: list[Observation | None]) -> None:
+        self._sent = observations
+
+    def collect(self, world: World) -> dict[int, Decision]:
+        observations, self._sent = self._sent, None
+        if observations is None:
+            raise RuntimeError("collect() without send(): the run loop sends every tick's observations first")
+        return self.exchange(world, observations)
+
+    def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]:
+        raise NotImplementedError
+
+
+class InprocAgents(ExchangePool):
     """All controllers in this process, called in agent order; compute time measured
     around each ``step`` (the controllers themselves read no clock)."""
 
@@ -130,32 +154,38 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
         rec.set_meta("engine", pool.name)
         rec.set_meta("controller", s.agent.controller)
         try:
+            if K:
+                pool.send(world, world.observe())
             for k in range(K):
-                obs = world.observe()
-                decisions = pool.exchange(world, obs)
+                decisions = pool.collect(world)
                 res = world.apply(decisions)
-                diags = [None if d is None else d.diagnostics for d in res.decisions]
-                rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
-                if res.events:
-                    rec.record_packet_events(res.events)
-                    for e in res.events:
-                        packets[e.kind] = packets.get(e.kind, 0) + 1
-                        if e.kind == "deliver":
-                            ages.append(e.age)
-                P[k], V[k], ALIVE[k] = res.p, res.v, res.alive
-                if None not in diags:  # every agent decided: one row assignment per array
-                    R[k] = [d.ratio for d in diags]
-                    A[k] = [d.area_m2 for d in diags]
-                    C[k] = [d.compute_ms for d in diags]
-                    S[k] = [d.slack for d in diags]
-                    AGE[k] = [d.info_age_s for d in diags]
-                else:
-                    for i, d in enumerate(diags):
-                        if d is not None:
-                            R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
-                            AGE[k, i] = d.info_age_s
-                        elif k:
-                            R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
+                try:
+                    if k + 1 < K:
+                        # tick k+1 goes out first: the agents compute it while tick k is recorded
+                        pool.send(world, world.observe())
+                finally:  # an abort while sending still records the tick that was applied
+                    diags = [None if d is None else d.diagnostics for d in res.decisions]
+                    rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
+                    if res.events:
+                        rec.record_packet_events(res.events)
+                        for e in res.events:
+                            packets[e.kind] = packets.get(e.kind, 0) + 1
+                            if e.kind == "deliver":
+                                ages.append(e.age)
+                    P[k], V[k], ALIVE[k] = res.p, res.v, res.alive
+                    if None not in diags:  # every agent decided: one row assignment per array
+                        R[k] = [d.ratio for d in diags]
+                        A[k] = [d.area_m2 for d in diags]
+                        C[k] = [d.compute_ms for d in diags]
+                        S[k] = [d.slack for d in diags]
+                        AGE[k] = [d.info_age_s for d in diags]
+                    else:
+                        for i, d in enumerate(diags):
+                            if d is not None:
+                                R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
+                                AGE[k, i] = d.info_age_s
+                            elif k:
+                                R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
                 if bar is not None and (k % 50 == 0 or k == K - 1):
                     live = R[k][ALIVE[k] & np.isfinite(R[k])]
                     online_cv = float(live.std() / live.mean()) if live.size and live.mean() else math.nan

@@ -9,10 +9,12 @@ the world's liveliness token, and waits until it has seen all N agent tokens. ``
 world`` is the same function with ``--agents external`` for agents started elsewhere.
 
 The world's loop is ``world.engine.run_loop`` (recording and summary are shared with
-``inproc``); the engines are ``AgentPool``s whose ``exchange`` waits in one place for
-everything the Zenoh threads hand over (commands and liveliness changes, in arrival order,
-through a ``bus.session.Mailbox``; no event loop: one thread hop per message) until the
-tick's commands are in:
+``inproc``); the engines are ``AgentPool``s: ``send`` publishes tick k's observations and
+``collect`` waits in one place for everything the Zenoh threads hand over (commands and
+liveliness changes, in arrival order, through a ``bus.session.Mailbox``; no event loop: one
+thread hop per message) until the tick's commands are in. The loop records tick k - 1
+between the two, while the agents compute. The agents this process spawns connect over a
+Unix-domain socket beside the TCP listener (``local_link="tcp"``: over ``listen``):
 
 * ``LockstepPool``: publish every live agent's observation, wait for every one of their
   commands for tick k (wall-clock deadline ``run.reply_timeout_s``; a late or missing agent
@@ -41,9 +43,11 @@ import math
 import os
 import re
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -66,9 +70,10 @@ from bus.session import (
     router_config,
     state_publisher,
     subscribe_into,
+    unix_endpoint,
     watch_liveliness_into,
 )
-from world.engine import run_loop
+from world.engine import ExchangePool, run_loop
 from world.errors import RecordingError
 from world.recording import RECORDING_FILE, write_summary
 from world.scenario import Scenario, digest, scenario_to_dict
@@ -78,6 +83,7 @@ __all__ = ["EngineError", "RunAborted", "run", "serve", "new_run_id", "agent_end
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S"]
 
 ENGINES = ("lockstep", "realtime")
+LOCAL_LINKS = ("unix", "tcp")
 DEFAULT_STARTUP_TIMEOUT_S = 30.0
 STOP_GRACE_S = 3.0
 MAX_REJECT_EXAMPLES = 5
@@ -199,7 +205,7 @@ class AgentProcesses:
 # --- the pools ----------------------------------------------------------------------------------
 
 
-class _ZenohPool:
+class _ZenohPool(ExchangePool):
     """What both engines share: the Zenoh threads -> this thread hand-off (``mail``: commands
     and liveliness events), presence from liveliness, the process-fault executor, command
     decoding with rejection counts."""
@@ -402,9 +408,6 @@ class _ZenohPool:
 
     # -- the run loop's side ---------------------------------------------------------------------
 
-    def exchange(self, world: World, observations) -> dict[int, Decision]:
-        raise NotImplementedError
-
     def close(self) -> None:
         pass
 
@@ -441,6 +444,8 @@ class LockstepPool(_ZenohPool):
         self.rtt_s: list[float] = []
         self.overhead_s: list[float] = []
         self.timeout_s = float(self.s.run.reply_timeout_s)
+        self.t_sent = 0.0
+        self.deadline = 0.0
 
     def on_cmd(self, d: Decision) -> None:
         if d.k == self.k and d.agent in self.expected:
@@ -458,7 +463,9 @@ class LockstepPool(_ZenohPool):
         if not alive and i is not None and i in self.expected:
             self.expected.discard(i)  # it will not answer; apply_live marks it dead
 
-    def exchange(self, world: World, observations) -> dict[int, Decision]:
+    def send(self, world: World, observations) -> None:
+        """Tick k's observations out to every live, present agent (in id order); the
+        replies are ``collect``'s."""
         self.pump()
         self.check_abort()
         self.sync_schedule(world, wait=True)
@@ -468,18 +475,23 @@ class LockstepPool(_ZenohPool):
             if not self.present[i]:
                 self.await_present(i, world)
         self.k = world.k
-        self.got = got = {}
+        self.got = {}
         expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
-        t0 = time.perf_counter()
+        self.t_sent = time.perf_counter()
         for i in sorted(expected):
             self.obs_pub[i].put(schema.encode(observations[i], validate=False))
-        deadline = time.monotonic() + self.timeout_s
+        self.deadline = time.monotonic() + self.timeout_s
+
+    def collect(self, world: World) -> dict[int, Decision]:
+        """Every expected command of tick k, or what came within ``reply_timeout_s``
+        (the others are counted unresponsive: the world brakes them)."""
+        got, expected, deadline = self.got, self.expected, self.deadline
         # on_live may shrink self.expected (an agent that left will not answer)
         while not expected <= got.keys() and self.abort is None and self.wait(deadline):
             pass
         self.check_abort()
         if expected and expected <= got.keys():
-            rtt = time.perf_counter() - t0
+            rtt = time.perf_counter() - self.t_sent
             self.rtt_s.append(rtt)
             ms = [d.diagnostics.compute_ms for d in got.values()]
             if all(math.isfinite(m) for m in ms):
@@ -637,8 +649,11 @@ def _cpu_per_tick(a, b, ticks: int) -> dict:
 def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
           listen: str | None = None, speed: float | None = None, run_id: str | None = None,
           spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
-          progress: bool | None = None, overwrite: bool = False) -> dict:
+          progress: bool | None = None, overwrite: bool = False, local_link: str = "unix") -> dict:
     """The world process of one Zenoh run (module docstring); returns the summary.
+
+    ``local_link``: how the agents this process spawns connect, ``"unix"`` (a Unix-domain
+    socket in a fresh temporary directory, the default) or ``"tcp"`` (``listen``).
 
     Everything runs on this (the main) thread: the run loop, and in each ``exchange`` the
     wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
@@ -659,8 +674,18 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
     n = scenario.swarm.n
     served = served_scenario(scenario, engine, speed)
     config = schema.encode(Config(run=run_id, digest=digest(served), scenario=scenario_to_dict(served)))
-    procs = AgentProcesses(run_id, agent_endpoint(listen), n, join_timeout_s=startup_timeout_s) \
-        if spawn_agents else None
+    if local_link not in LOCAL_LINKS:
+        raise ValueError(f"local_link: expected one of {', '.join(LOCAL_LINKS)}, found {local_link!r}")
+    listen_on = [listen]
+    sock_dir = None
+    if spawn_agents and local_link == "unix":
+        # the agents we start connect over a Unix-domain socket beside the TCP listener
+        # (bench/engines.py: cheaper per message than loopback TCP); tools and remote
+        # agents use ``listen``, and the router forwards between the two
+        sock_dir = tempfile.mkdtemp(prefix="auvswarm-")
+        listen_on.append(unix_endpoint(os.path.join(sock_dir, "world.sock")))
+    procs = AgentProcesses(run_id, listen_on[-1] if sock_dir else agent_endpoint(listen), n,
+                           join_timeout_s=startup_timeout_s) if spawn_agents else None
 
     abort: list[str] = []
     pool_ref: list[_ZenohPool] = []
@@ -680,25 +705,29 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
             for i in range(n):  # before our session opens: no fork with a session open
                 procs.spawn(i)
         try:
-            with open_session(router_config(listen=[listen])) as session:
+            with open_session(router_config(listen=listen_on)) as session:
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
-                                      progress=progress, overwrite=overwrite, digest_=digest(served))
+                                      progress=progress, overwrite=overwrite, digest_=digest(served),
+                                      link=(local_link if sock_dir else "tcp") if procs is not None else None)
         except EngineError:
             raise
         except Exception as exc:
             if type(exc).__name__ == "ZError":  # zenoh.ZError: bus does not re-export it
-                raise EngineError(f"--listen: cannot open a router session on {listen} ({exc})") from None
+                raise EngineError(f"--listen: cannot open a router session on {' and '.join(listen_on)} "
+                                  f"({exc})") from None
             raise
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if procs is not None:
             procs.stop_all()
+        if sock_dir is not None:
+            shutil.rmtree(sock_dir, ignore_errors=True)
 
 
 def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort, *, engine,
-                   speed, startup_timeout_s, progress, overwrite, digest_) -> dict:
+                   speed, startup_timeout_s, progress, overwrite, digest_, link) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
@@ -725,6 +754,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                     stop_pub.put(schema.encode(Stop(reason="aborted")))
     summary.update(pool.stats())
     summary["cpu_ms_per_tick"] = cpu
+    summary["agents_link"] = link  # how the spawned agents connected: "unix", "tcp"; None: external
     summary["agents_lost"] = sorted(set(summary.get("agents_lost", [])))
     write_summary(out_dir, summary)
     return summary
@@ -732,7 +762,8 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
 
 def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
         listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
-        spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S) -> dict:
+        spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
+        local_link: str = "unix") -> dict:
     """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
     with ``spawn_agents``); write the run directory; return the summary (summary.json plus
     the engine's counters: ``rejected_messages``, ``unresponsive_ticks``, ``tick_rtt_ms``...)."""
@@ -741,6 +772,6 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     try:
         return serve(scenario, out_dir, engine=engine, listen=listen, speed=speed, run_id=run_id,
                      spawn_agents=spawn_agents, startup_timeout_s=startup_timeout_s, progress=progress,
-                     overwrite=overwrite)
+                     overwrite=overwrite, local_link=local_link)
     except RunAborted as exc:
         raise KeyboardInterrupt(str(exc)) from None

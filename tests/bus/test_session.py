@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import shutil
+import tempfile
 import time
 
 import msgpack
@@ -76,6 +78,45 @@ async def test_pub_sub_round_trip_through_the_bridge():
             sub.close()
         with pytest.raises(S.SubscriptionClosed):
             await cmds.recv()
+
+
+def test_unix_endpoint_names_a_socket_path_and_refuses_one_too_long():
+    assert S.unix_endpoint("/run/x/world.sock") == "unixsock-stream//run/x/world.sock"
+    assert S.check_endpoint(S.unix_endpoint("/run/x/world.sock"))
+    long = "/" + "d" * 120 + "/world.sock"
+    with pytest.raises(ValueError, match=r"^path: expected a socket path of 1 \.\. 103 bytes, found '/d+/world.sock' "
+                                         r"\(132 bytes\)$"):
+        S.unix_endpoint(long)
+    with pytest.raises(ValueError, match=r"^path: expected a socket path"):
+        S.unix_endpoint("")
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+def test_router_forwards_between_a_unix_socket_client_and_a_tcp_client(tmp_path):
+    """The world's two listeners: local agents on the Unix socket, tools on TCP."""
+    tcp = S.loopback_endpoint(S.free_port())
+    sock_dir = tempfile.mkdtemp(prefix="auvswarm-test-")  # tmp_path may be too long for a socket
+    unix = S.unix_endpoint(os.path.join(sock_dir, "world.sock"))
+    k = RunKeys("ux")
+    try:
+        with S.open_session(S.router_config(listen=[tcp, unix])) as _world, \
+                S.open_session(S.client_config(connect=[unix]), retry_s=2.0) as agent, \
+                S.open_session(S.client_config(connect=[tcp]), retry_s=2.0) as tool:
+            assert os.path.exists(os.path.join(sock_dir, "world.sock"))
+            mail = S.Mailbox()
+            sub = S.subscribe_into(tool, k.cmd_all, mail)
+            pub = S.command_publisher(agent, k.cmd(1))
+            deadline = time.monotonic() + T
+            got: list = []
+            while not got and time.monotonic() < deadline:  # until the subscription has propagated
+                S.publish(pub, GOLDEN["cmd"])
+                got = mail.get(0.05)
+            assert got, "nothing reached the TCP client from the Unix-socket client"
+            assert got[0].key == k.cmd(1) and decode(got[0].payload) == GOLDEN["cmd"]
+            sub.close()
+    finally:
+        shutil.rmtree(sock_dir, ignore_errors=True)
 
 
 @pytest.mark.zenoh

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import pytest
 
 from tests.integration.conftest import OBSTACLES
+from world import zenoh_engine
 from world.engine import run_inproc
 from world.scenario import load_scenario
 
@@ -67,3 +71,24 @@ def test_channel_faults_and_the_robust_agent_stay_deterministic(launch, tmp_path
     assert s["corrupt_rejected"] == ref["corrupt_rejected"] > 0
     assert s["packets_delivered"] == ref["packets_delivered"]
     assert s["trajectory_sha256"] == ref["trajectory_sha256"]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("link", ["unix", "tcp"])
+def test_spawned_agents_on_either_local_link_equal_inproc_and_leave_no_socket(tmp_path, monkeypatch, link):
+    sock_root = tempfile.mkdtemp(prefix="auvswarm-t-")  # short: socket paths are limited to ~100 bytes
+    monkeypatch.setattr(tempfile, "tempdir", sock_root)
+    sc = load_scenario(OBSTACLES, [f"duration_s={DURATION}"])
+    ref = run_inproc(sc, tmp_path / "inproc", progress=False)
+    s = zenoh_engine.run(sc, tmp_path / link, engine="lockstep", progress=False, local_link=link)
+    assert s["agents_link"] == link
+    assert s["trajectory_sha256"] == ref["trajectory_sha256"]
+    assert s["unresponsive_ticks"] == {} and s["rejected_messages"] == 0
+    assert os.listdir(sock_root) == [], "the world's socket directory outlived the run"
+    os.rmdir(sock_root)
+
+
+def test_an_unknown_local_link_is_named(tmp_path):
+    sc = load_scenario(OBSTACLES, [f"duration_s={DURATION}"])
+    with pytest.raises(ValueError, match=r"^local_link: expected one of unix, tcp, found 'udp'$"):
+        zenoh_engine.run(sc, tmp_path / "x", engine="lockstep", progress=False, local_link="udp")

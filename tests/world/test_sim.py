@@ -140,3 +140,40 @@ def test_observations_match_a_direct_construction():
             seen += len(near)
         w.apply(pool.exchange(w, obs))
     assert seen  # some agent had an obstacle in range
+
+
+class _FailingSend(InprocAgents):
+    """The in-process pool, but sending tick ``fail_at``'s observations raises (as an abort
+    on a Zenoh engine does)."""
+
+    def __init__(self, scenario, fail_at: int):
+        super().__init__(scenario)
+        self.fail_at = fail_at
+        self.sent: list[int] = []
+
+    def send(self, world, observations):
+        if world.k == self.fail_at:
+            raise KeyboardInterrupt(f"abort at tick {world.k}")
+        self.sent.append(world.k)
+        super().send(world, observations)
+
+
+def test_run_loop_sends_each_tick_before_recording_the_previous_and_an_abort_loses_no_applied_tick(tmp_path):
+    from world.engine import run_loop
+
+    sc = _scenario("duration_s=2.0")
+    ref = load_run(_run(sc, tmp_path / "ref"))
+    pool = _FailingSend(sc, fail_at=7)
+    with pytest.raises(KeyboardInterrupt, match="abort at tick 7"):
+        run_loop(sc, pool, tmp_path / "aborted", progress=False)
+    assert pool.sent == list(range(7))
+    run = load_run(tmp_path / "aborted")
+    # ticks 0..6 were applied (tick 6 before tick 7's send failed): all of them recorded, as in the full run
+    assert run.k.tolist() == list(range(7))
+    np.testing.assert_array_equal(run.p, ref.p[:7])
+    np.testing.assert_array_equal(run.u, ref.u[:7])
+
+
+def _run(sc, out):
+    run_inproc(sc, out, progress=False)
+    return out
