@@ -28,7 +28,6 @@ import numpy as np
 from agent import coverage
 from agent.consensus import consensus_gradient
 from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
-from agent.safety import SafetyFilter
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
 
 __all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable"]
@@ -86,6 +85,12 @@ class Controller:
                 f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
                 f"found {config.agent.controller!r}"
             )
+        # Imported and loaded by the first controller, not with this module: the world process
+        # of the Zenoh engines imports it (world.engine) but runs no controller, so it needs
+        # neither osqp (agent.safety) nor numba (the coverage kernel).
+        from agent.safety import SafetyFilter
+
+        coverage.load_kernel()
         self.config = config
         self.kind = config.agent.controller
         self._rng = rng

@@ -17,10 +17,10 @@ the geometry.
 Speed: the quadrature, and the geometry of the convex cells (full mode without obstacles
 near the cell; sensing mode with equal radii and no obstacle near), run in one numba kernel
 (agent/_coverage_kernel.py, compiled once per checkout and cached in agent/__pycache__,
-loaded at import). Validation, the other cells' geometry and the results stay here; the
-numpy implementation is kept as the reference path (``_KERNEL = False`` or
-``AUVSWARM_COVERAGE_KERNEL=0``), and tests/agent/test_coverage_kernel.py compares the two on
-random cells to 1e-12.
+loaded when a controller is built, :func:`load_kernel`, or else by the first cell).
+Validation, the other cells' geometry and the results stay here; the numpy implementation
+is kept as the reference path (``_KERNEL = False`` or ``AUVSWARM_COVERAGE_KERNEL=0``), and
+tests/agent/test_coverage_kernel.py compares the two on random cells to 1e-12.
 
 Partition (Eq. 12-14, DESIGN section 4), ``mode="sensing"``::
 
@@ -63,7 +63,6 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
 import numpy as np
-from scipy.special import erf
 
 from agent.errors import CoverageError
 
@@ -190,6 +189,8 @@ class GaussianMixture:
 
         The paper's phi over (0, 0, 5000, 5000) gives 8,442,476.53 m^2.
         """
+        from scipy.special import erf  # not at import: the world process needs no scipy.special
+
         xmin, ymin, xmax, ymax = _check_domain(domain)
         sa = self._sqrt_a
         cx, cy = self.centers[:, 0], self.centers[:, 1]
@@ -833,6 +834,17 @@ def _kernel():
     return _kernel_fn
 
 
+def load_kernel() -> None:
+    """Load the numba kernel now, unless the numpy reference path is selected (``_KERNEL``).
+    Every controller does, when it is built (``agent.controllers.Controller``), so that no
+    control step compiles or loads it (a compile there would miss the lockstep reply
+    deadline: agents build their controller before they declare themselves alive); other
+    users load it with their first cell. A process that computes no cell (the world of the
+    Zenoh engines) does not import numba at all."""
+    if _KERNEL:
+        _kernel()
+
+
 class _compile_lock:
     """Exclusive flock on __pycache__/_coverage_kernel.lock next to the kernel (no lock where
     that is not possible: the compile is still safe, numba writes its cache atomically)."""
@@ -1250,6 +1262,8 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
     ∫∫ (x - p_x) e = ∮ e_y [(c_x - p_x) hs erf_x - e_x / (2 alpha)] dy and the same in y
     with dx (and the opposite sign); floor terms ∮ x^2 / 2 dy, -∮ y^2 / 2 dx.
     """
+    from scipy.special import erf  # the reference path only (the kernel uses math.erf)
+
     L = density._piece_m
     K = density._n_comp
     sa = density._sqrt_a
@@ -1395,9 +1409,3 @@ def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> Local
         boundary_force=force,
         _raw=(tuple(segs), tuple(arcs), m),
     )
-
-
-if _KERNEL:
-    # at import, not in an agent's first control step (a compile there would miss the
-    # lockstep reply deadline): agents import this module before they declare themselves alive
-    _kernel()
