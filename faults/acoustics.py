@@ -10,12 +10,15 @@ rate is 50 % at a modem's stated range (the notes' recommendation), and
 
 Units: frequency in kHz, distance in m, levels in dB (source level dB re 1 uPa at 1 m,
 noise PSD dB re 1 uPa^2/Hz), bandwidth in Hz.
+
+``scipy.special`` (erfc, erfcinv on arrays) is imported by the functions that need it, the
+packet-error paths of ``range_model = "snr"``: every process imports this module (with the
+scenario's channel parameters), few of them evaluate a bit error rate.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import erfc, erfcinv
 
 SPREADING_PRACTICAL = 1.5
 
@@ -75,6 +78,8 @@ def snr_db(distance_m, *, f_khz: float, source_level_db: float, bandwidth_hz: fl
 def bpsk_ber(snr_linear):
     """Coherent BPSK bit error probability 0.5 erfc(sqrt(snr)), snr as a linear ratio
     (taken as E_b/N_0: one bit per Hz of bandwidth; CHANNEL_NOTES)."""
+    from scipy.special import erfc
+
     return 0.5 * erfc(np.sqrt(np.maximum(np.asarray(snr_linear, dtype=float), 0.0)))
 
 
@@ -96,6 +101,8 @@ def per_at_snr_db(snr_db_value, bits):
 def snr_for_per_db(per: float, bits: int) -> float:
     """The SNR in dB at which a ``bits``-bit BPSK packet has error rate ``per`` (inverse
     of ``per_at_snr_db``): Pb = 1 - (1 - per)^(1/bits), snr = erfcinv(2 Pb)^2."""
+    from scipy.special import erfcinv
+
     pb = -np.expm1(np.log1p(-per) / bits)
     return float(10.0 * np.log10(erfcinv(2.0 * pb) ** 2))
 
@@ -131,6 +138,9 @@ class SnrPer:
 
     def __init__(self, *, f_khz: float, source_level_db: float, bandwidth_hz: float, shipping: float = 0.5,
                  wind_mps: float = 0.0, k: float = SPREADING_PRACTICAL, penalty_db: float = 0.0):
+        from scipy.special import erfc
+
+        self._erfc = erfc
         self.source_level_db = source_level_db
         self.penalty_db = penalty_db
         self._k10 = k * 10.0
@@ -147,6 +157,6 @@ class SnrPer:
     def per(self, distance_m, bits):
         """``per_at_snr_db(self.snr_db(distance_m), bits)``."""
         snr = 10.0 ** (self.snr_db(distance_m) / 10.0)
-        ber = 0.5 * erfc(np.sqrt(np.maximum(snr, 0.0)))
+        ber = 0.5 * self._erfc(np.sqrt(np.maximum(snr, 0.0)))
         ber = np.minimum(np.maximum(ber, 0.0), 1.0)
         return -np.expm1(bits * np.log1p(-ber))
