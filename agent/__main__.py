@@ -33,6 +33,10 @@ def _die_with_launcher_from_the_start() -> None:
 if __name__ == "__main__":
     _die_with_launcher_from_the_start()
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads; see world/cli.py
+    import atexit
+    import gc
+
+    atexit.register(gc.freeze)  # no garbage collection at exit (0.15 s of CPU), see world/cli.py
 
 import argparse  # noqa: E402
 

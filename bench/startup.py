@@ -9,14 +9,16 @@ interleaved in every repeat so that all of them see the same machine load:
 
 * ``python -c pass``: the interpreter's own start and exit, the baseline of the ratios;
 * ``agent imports``: ``import agent.node, agent.controllers, world.scenario, world.sim,
-  world.engine`` (every module an agent process imports), then exit;
+  world.engine`` (the modules an agent process imports), then exit; osqp and the numba
+  coverage kernel come with the first controller (``Controller.__init__``), so they count in
+  the next figure;
 * ``agent first step``: one agent from exec to its first control step, the way ``python -m
   agent`` gets there without the network: import ``agent.node``; decode the run's ``config``
   message (the scenario as the world serves it), parse it and check its digest;
   ``build_controller``; import ``world.engine`` (the node does, for the diagnostics); decode
   agent 0's observation of tick ``--tick`` of the paper's Experiment 3 (neighbour packets,
   an obstacle in range) and ``step`` it. The child writes a line when the step is done
-  ("ready"), then exits as the entry point does;
+  ("ready"), then exits as the entry point does (no garbage collection at exit);
 * ``world imports``: what ``auvswarm run --engine lockstep`` imports before it spawns its
   agents (``world.cli``, ``world.zenoh_engine``), then exit;
 * ``N agents at once``: ``--parallel`` first-step children started together, as the
@@ -54,8 +56,8 @@ WORLD_IMPORTS = "import world.cli, world.zenoh_engine"
 FIRST_STEP = """\
 import time
 t0 = time.perf_counter()
-import json
-import sys
+import atexit, gc, json, sys
+atexit.register(gc.freeze)  # as agent/__main__.py: no garbage collection at exit
 import agent.node
 from bus import schema
 t1 = time.perf_counter()

@@ -13,12 +13,21 @@ functions are what the tests call.
 
 from __future__ import annotations
 
+import atexit
+import gc
 import os
 
 # An entry point: pin OpenBLAS to one thread before numpy loads (unless the user chose). Every
 # matrix here is tiny, and a run is up to six processes on the cores; idle BLAS threads only
 # cost CPU (lockstep +9 % real-time factor with it, bench/engines.py).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# And skip the interpreter's last garbage collections at exit (gc.freeze: nothing left to
+# collect): with numba, osqp or matplotlib loaded they take 0.15-0.3 s per process, and the
+# launcher waits for its agents to exit (agent/__main__.py does the same). Registered before
+# the other imports, so it runs after their exit handlers (atexit is LIFO); what it skips are
+# finalizers of objects still in reference cycles at exit, which Python does not promise to
+# run anyway (files, sessions and recordings are closed explicitly).
+atexit.register(gc.freeze)
 
 import argparse
 import json
