@@ -127,7 +127,8 @@ async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
     deadline = time.monotonic() + opts.join_timeout_s
     while not stop.is_set():
         _check_parent(parent)
-        cm = open_session(client_config(connect=[opts.connect]))
+        # low latency where the world offers it (lockstep); else the default transport
+        cm = open_session(client_config(connect=[opts.connect], low_latency=True))
         try:
             session = await asyncio.to_thread(cm.__enter__)
             return cm, session

@@ -127,34 +127,47 @@ def _endpoints(name: str, endpoints: Sequence[str]) -> list[str]:
     return [check_endpoint(e) for e in endpoints]
 
 
-def _base(mode: str, lease_ms: int) -> zenoh.Config:
+def _base(mode: str, lease_ms: int, low_latency: bool) -> zenoh.Config:
     if type(lease_ms) is not int or lease_ms < 100:
         raise ValueError(f"lease_ms: expected int >= 100, found {lease_ms!r}")
+    if type(low_latency) is not bool:
+        raise ValueError(f"low_latency: expected a bool, found {low_latency!r}")
     cfg = zenoh.Config()
     cfg.insert_json5("mode", f'"{mode}"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
     cfg.insert_json5("scouting/delay", "0")  # else open() waits ~500 ms for scouting
     cfg.insert_json5("transport/link/tx/lease", str(lease_ms))
+    if low_latency:
+        # Zenoh's low-latency unicast transport: put() writes to the link in the calling
+        # thread (no transmission pipeline, no hop to a TX thread). It needs QoS off, so
+        # priorities and congestion control no longer apply on such links; a put blocks
+        # while the link's socket is full. Used where both ends ask for it, else the
+        # default transport (a tool with a default configuration still connects).
+        cfg.insert_json5("transport/unicast/lowlatency", "true")
+        cfg.insert_json5("transport/unicast/qos/enabled", "false")
     return cfg
 
 
 def router_config(*, listen: Sequence[str], connect: Sequence[str] = (),
-                  lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+                  lease_ms: int = DEFAULT_LEASE_MS, low_latency: bool = False) -> zenoh.Config:
     """The world's session: router mode listening on ``listen`` (e.g.
     ``[loopback_endpoint(port)]`` or ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally
-    also connecting to other routers; scouting off; link lease ``lease_ms``."""
-    cfg = _base("router", lease_ms)
+    also connecting to other routers; scouting off; link lease ``lease_ms``;
+    ``low_latency``: offer Zenoh's low-latency transport (see ``_base``)."""
+    cfg = _base("router", lease_ms, low_latency)
     cfg.insert_json5("listen/endpoints", _json_list(_endpoints("listen", listen)))
     if connect:
         cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
     return cfg
 
 
-def client_config(*, connect: Sequence[str], lease_ms: int = DEFAULT_LEASE_MS) -> zenoh.Config:
+def client_config(*, connect: Sequence[str], lease_ms: int = DEFAULT_LEASE_MS,
+                  low_latency: bool = False) -> zenoh.Config:
     """An agent's (or a tool's) session: client mode connecting to ``connect`` (the world's
-    endpoint, e.g. ``tcp/HOST:PORT``); scouting off; link lease ``lease_ms``."""
-    cfg = _base("client", lease_ms)
+    endpoint, e.g. ``tcp/HOST:PORT``); scouting off; link lease ``lease_ms``;
+    ``low_latency``: ask for Zenoh's low-latency transport (see ``_base``)."""
+    cfg = _base("client", lease_ms, low_latency)
     cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
     return cfg
 

@@ -705,7 +705,9 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
             for i in range(n):  # before our session opens: no fork with a session open
                 procs.spawn(i)
         try:
-            with open_session(router_config(listen=listen_on)) as session:
+            # lockstep: the low-latency transport (a put writes to the link in this thread);
+            # realtime keeps the pipeline, whose DROP congestion control sheds stale state
+            with open_session(router_config(listen=listen_on, low_latency=engine == "lockstep")) as session:
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
                                       progress=progress, overwrite=overwrite, digest_=digest(served),

@@ -80,6 +80,45 @@ async def test_pub_sub_round_trip_through_the_bridge():
             await cmds.recv()
 
 
+def test_low_latency_configs_turn_on_zenohs_low_latency_transport_and_qos_off():
+    for cfg in (S.router_config(listen=["tcp/127.0.0.1:1"], low_latency=True),
+                S.client_config(connect=["tcp/127.0.0.1:1"], low_latency=True)):
+        assert cfg.get_json("transport/unicast/lowlatency") == "true"
+        assert cfg.get_json("transport/unicast/qos/enabled") == "false"
+    default = S.client_config(connect=["tcp/127.0.0.1:1"])
+    assert default.get_json("transport/unicast/lowlatency") == "false"
+    with pytest.raises(ValueError, match=r"^low_latency: expected a bool, found 1$"):
+        S.router_config(listen=["tcp/127.0.0.1:1"], low_latency=1)
+
+
+@pytest.mark.zenoh
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("router_ll,client_ll", [(True, True), (True, False), (False, True)])
+def test_low_latency_and_default_sessions_talk_in_any_combination(router_ll, client_ll):
+    """A tool with a default configuration still connects to a low-latency world (the
+    transport is negotiated per link), and the other way round."""
+    ep = S.loopback_endpoint(S.free_port())
+    k = RunKeys("ll")
+    with S.open_session(S.router_config(listen=[ep], low_latency=router_ll)) as world, \
+            S.open_session(S.client_config(connect=[ep], low_latency=client_ll), retry_s=2.0) as agent:
+        mail = S.Mailbox()
+        sub = S.subscribe_into(world, k.cmd_all, mail)
+        pub = S.command_publisher(agent, k.cmd(2))
+        deadline = time.monotonic() + T
+        got: list = []
+        while not got and time.monotonic() < deadline:  # until the subscription has propagated
+            S.publish(pub, GOLDEN["cmd"])
+            got = mail.get(0.05)
+        assert got and decode(got[0].payload) == GOLDEN["cmd"]
+        for _ in range(20):  # then a burst, complete and in order
+            S.publish(pub, GOLDEN["cmd"])
+        n = 0
+        while n < 20 and time.monotonic() < deadline:
+            n += sum(1 for r in mail.get(0.1) if decode(r.payload) == GOLDEN["cmd"])
+        assert n >= 20
+        sub.close()
+
+
 def test_unix_endpoint_names_a_socket_path_and_refuses_one_too_long():
     assert S.unix_endpoint("/run/x/world.sock") == "unixsock-stream//run/x/world.sock"
     assert S.check_endpoint(S.unix_endpoint("/run/x/world.sock"))
