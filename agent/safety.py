@@ -57,6 +57,7 @@ import time
 from collections.abc import Hashable, Iterable
 from dataclasses import dataclass
 from types import SimpleNamespace
+from typing import NamedTuple
 
 import numpy as np
 import osqp
@@ -337,11 +338,11 @@ def braking_command(v_i, *, u_max: float, dt: float = 0.0) -> np.ndarray:
 # ----------------------------------------------------------------------------- result
 
 
-@dataclass(frozen=True, slots=True)
-class SafetyResult:
-    """Outcome of one ``SafetyFilter.filter`` call.
+class SafetyResult(NamedTuple):
+    """Outcome of one ``SafetyFilter.filter`` call (an immutable record).
 
-    ``u``: applied command (2,), m/s^2, inside the box. ``slack``: δ* >= 0 (m/s^2).
+    ``u``: applied command (2,), m/s^2, inside the box (``command``: the same as a float
+    pair). ``slack``: δ* >= 0 (m/s^2).
     ``active``: ((kind, id), ...) of the collision rows in the QP, kind "neighbour",
     "obstacle" or "boundary" (id "x_min", "x_max", "y_min", "y_max"); ``h``: their barrier
     values (m/s for neighbours, m for obstacles and edges), aligned.
@@ -351,11 +352,13 @@ class SafetyResult:
     ``solve_time_s``: wall time of update + solve. ``iterations``: OSQP iterations.
     ``fallback``: True if ``u`` is the braking fallback. ``truncated``: rows dropped because
     more were active than the fixed QP size (the least critical, largest h, are dropped).
-    ``rows``: the collision rows given to the QP (``A u + δ >= b``, aligned with ``active``);
-    ``velocity``: the hard velocity row (``A u >= b``).
+    ``rows``: the collision rows given to the QP (``A u + w δ >= b``, aligned with ``active``);
+    ``velocity``: the hard velocity row (``A u >= b``). ``u``, ``rows`` and ``velocity`` are
+    arrays built when read (from ``command``, ``qp_rows`` and ``velocity_row``, the floats the
+    filter computed with): a control step reads none of them.
     """
 
-    u: np.ndarray
+    command: tuple  # (u_x, u_y), m/s^2
     slack: float
     active: tuple
     h: tuple
@@ -368,8 +371,27 @@ class SafetyResult:
     exact: bool
     fallback: bool
     truncated: int
-    rows: Rows
-    velocity: Rows
+    qp_rows: tuple  # ((A_x, A_y, w, b, scale), ...) of the collision rows, aligned with ``active``
+    velocity_row: tuple  # (A_x, A_y, b, h)
+
+    @property
+    def u(self) -> np.ndarray:
+        u = np.array(self.command)
+        u.setflags(write=False)
+        return u
+
+    @property
+    def rows(self) -> Rows:
+        rows_c = self.qp_rows
+        if not rows_c:
+            return Rows(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
+        return Rows(np.array([r[:2] for r in rows_c]), np.array([r[3] for r in rows_c]), np.array(self.h),
+                    np.array([r[2] for r in rows_c]))
+
+    @property
+    def velocity(self) -> Rows:
+        avx, avy, bv, hv = self.velocity_row
+        return Rows(np.array(((avx, avy),)), np.array((bv,)), np.array((hv,)))
 
 
 # ----------------------------------------------------------------------------- validation
@@ -743,8 +765,31 @@ class SafetyFilter:
             ux, uy = _vec2(u_nom, "u_nom").tolist()
             px, py = _vec2(p, "p").tolist()
             vx, vy = _vec2(v, "v").tolist()
-        nbrs = self._parse_neighbours(neighbours)
-        obss = self._parse_obstacles(obstacles)
+        return self._filter(ux, uy, px, py, vx, vy, self._parse_neighbours(neighbours),
+                            self._parse_obstacles(obstacles))
+
+    def filter_floats(self, ux: float, uy: float, px: float, py: float, vx: float, vy: float,
+                      neighbours: list = (), obstacles: list = ()) -> SafetyResult:
+        """``filter`` for a caller that holds its input as plain floats (the controller): the
+        nominal command, own position and velocity as scalars, ``neighbours`` =
+        [(id, p_jx, p_jy, v_jx, v_jy, margin_m), ...] and ``obstacles`` =
+        [(id, c_x, c_y, radius), ...]. The same result as ``filter`` on the same values; input
+        that is not finite (margins and radii >= 0) with unique ids goes through ``filter``,
+        which raises ``SafetyError`` naming it."""
+        ok = math.isfinite(ux + uy + px + py + vx + vy)
+        for _, qx, qy, wx, wy, mj in neighbours:
+            ok = ok and mj >= 0.0 and math.isfinite(qx + qy + wx + wy + mj)
+        for _, cx, cy, r in obstacles:
+            ok = ok and r >= 0.0 and math.isfinite(cx + cy + r)
+        if not (ok and len({o[0] for o in neighbours}) == len(neighbours)
+                and len({o[0] for o in obstacles}) == len(obstacles)):
+            return self.filter((ux, uy), (px, py), (vx, vy), [(o[0], o[1:3], o[3:5], o[5]) for o in neighbours],
+                               [(o[0], o[1:3], o[3]) for o in obstacles])
+        return self._filter(ux, uy, px, py, vx, vy, neighbours, obstacles)
+
+    def _filter(self, ux, uy, px, py, vx, vy, nbrs, obss) -> SafetyResult:
+        """The body of ``filter``, on validated plain floats (the format of ``_parse_neighbours``
+        and ``_parse_obstacles``)."""
         u_max = self._u_max
 
         # Active sets with hysteresis (Sec. 3.2): a neighbour while its centre distance is
@@ -947,10 +992,11 @@ class SafetyFilter:
         # solution.
         recent = self._recent
         if recent:
-            index = {key: i for i, key in enumerate(keys)}
+            index = dict(zip(keys, range(len(keys))))
             for j, last in enumerate(recent):
-                S = sorted([index[key] for key in last if key in index])
-                if len(S) != len(last):
+                try:
+                    S = sorted([index[key] for key in last])
+                except KeyError:  # a row of that set is not in this step's QP
                     continue
                 xs = _kkt_exact(ux, uy, ip, rows, S)
                 if xs is not None:
@@ -1128,36 +1174,11 @@ class SafetyFilter:
             on = [i for i, lk in zip(on, lam) if lk > 1e-9 * max(1.0, float(np.abs(lam).max()))]
         return frozenset(keys[i] for i in on) if len(on) <= 3 else None
 
-    def _result(self, ux, uy, slack, kinds, rows_c, hs, vel, status, solver_status, dt_solve, iters, exact,
-                fallback, truncated) -> SafetyResult:
-        u = np.array((ux, uy))
-        u.setflags(write=False)
-        if rows_c:
-            A_c = np.array([r[:2] for r in rows_c])
-            b_c = np.array([r[3] for r in rows_c])
-            w_c = np.array([r[2] for r in rows_c])
-            h_c = np.array(hs)
-        else:
-            A_c = np.zeros((0, 2))
-            b_c = h_c = w_c = np.zeros(0)
-        avx, avy, bv, hv = vel
-        return SafetyResult(
-            u=u,
-            slack=slack,
-            active=tuple(kinds),
-            h=tuple(hs),
-            h_min=min(hs) if hs else math.inf,
-            h_velocity=hv,
-            status=status,
-            solver_status=solver_status,
-            solve_time_s=dt_solve,
-            iterations=iters,
-            exact=exact,
-            fallback=fallback,
-            truncated=truncated,
-            rows=Rows(A_c, b_c, h_c, w_c),
-            velocity=Rows(np.array(((avx, avy),)), np.array((bv,)), np.array((hv,))),
-        )
+    @staticmethod
+    def _result(ux, uy, slack, kinds, rows_c, hs, vel, status, solver_status, dt_solve, iters, exact, fallback,
+                truncated) -> SafetyResult:
+        return SafetyResult((ux, uy), slack, tuple(kinds), tuple(hs), min(hs) if hs else math.inf, vel[3], status,
+                            solver_status, dt_solve, iters, exact, fallback, truncated, tuple(rows_c), vel)
 
     def _check(self, status: str, x, rows, n) -> str | None:
         """None if the solution is acceptable, else the reason (for ``solver_status``)."""
