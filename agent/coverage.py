@@ -75,6 +75,7 @@ __all__ = [
     "Partition",
     "cost_gradient",
     "local_cell",
+    "local_cell_floats",
     "partition",
 ]
 
@@ -525,6 +526,64 @@ _NO_OBSTACLES = np.zeros((0, 3))
 _NO_OBSTACLES.setflags(write=False)
 
 
+def local_cell_floats(
+    px: float,
+    py: float,
+    r_i: float,
+    neighbour_positions: list,
+    neighbour_radii: list,
+    density: GaussianMixture,
+    domain: tuple,
+    mode: str = "sensing",
+    *,
+    obstacles: Sequence = (),
+) -> LocalCell:
+    """:func:`local_cell` for a caller that holds its input as plain floats (the controller):
+    ``p_i`` as ``px``, ``py`` (m), ``neighbour_positions`` a list of (x, y) float pairs (m),
+    ``neighbour_radii`` a list of floats (m), ``domain`` a tuple. The same cell as
+    ``local_cell`` on the same values, without its conversions between arrays and floats;
+    anything else (invalid input, obstacles, more than ``_VECTOR_NEIGHBOURS`` neighbours, a
+    domain not validated yet) goes through ``local_cell``, which raises ``CoverageError``
+    naming the offending argument."""
+    dom = _DOMAINS.get(domain) if type(domain) is tuple else None
+    m = len(neighbour_positions)
+    try:
+        px, py, r = float(px), float(py), float(r_i)
+    except (TypeError, ValueError):
+        dom = None
+    if (
+        dom is not None
+        and mode in MODES
+        and isinstance(density, GaussianMixture)
+        and dom[0] <= px <= dom[2]
+        and dom[1] <= py <= dom[3]
+        and math.isfinite(r)
+        and r > 0
+        and m <= _VECTOR_NEIGHBOURS
+        and len(neighbour_radii) == m
+        and type(obstacles) is tuple
+        and not obstacles
+    ):
+        if not m:
+            return _local_cell(None, r, _NO_POINTS, _NO_RADII, density, dom, mode, _NO_OBSTACLES,
+                               (px, py, [], []))
+        try:
+            # inf/nan propagate into the sums (an overflow of finite values only costs the checked path)
+            ok = math.isfinite(sum(map(sum, neighbour_positions)) + sum(neighbour_radii)) and min(neighbour_radii) > 0.0
+            pn = np.array(neighbour_positions, dtype=float)
+            rn = np.array(neighbour_radii, dtype=float)
+        except (TypeError, ValueError):
+            ok = False
+        if ok and pn.shape == (m, 2) and rn.shape == (m,):
+            return _local_cell(None, r, pn, rn, density, dom, mode, _NO_OBSTACLES,
+                               (px, py, neighbour_positions, neighbour_radii))
+    return local_cell([px, py], r_i, neighbour_positions, neighbour_radii, density, domain, mode, obstacles=obstacles)
+
+
+_NO_POINTS = np.zeros((0, 2))  # (writable: the kernel's argument type)
+_NO_RADII = np.zeros(0)
+
+
 def partition(
     positions,
     radii,
@@ -883,10 +942,11 @@ def _kernel_array(a):
 
 def _local_cell(p, r, pn, rn, density, dom, mode, obs, lists=None) -> LocalCell:
     """Oriented pieces of Omega_i, workload, area, centroid and forces (the one entry used by
-    ``local_cell``, ``partition`` and ``cost_gradient``): the numba kernel, with the Python
-    geometry (:func:`_geometry`) for the cells the kernel does not build itself; or, with
-    ``_KERNEL`` False, :func:`_local_cell_ref`. ``lists``: (px, py, pn.tolist(),
-    rn.tolist()) if the caller has them."""
+    ``local_cell``, ``local_cell_floats``, ``partition`` and ``cost_gradient``): the numba
+    kernel, with the Python geometry (:func:`_geometry`) for the cells the kernel does not
+    build itself; or, with ``_KERNEL`` False, :func:`_local_cell_ref`. ``lists``: (px, py,
+    pn.tolist(), rn.tolist()) if the caller has them (pairs may be tuples); ``p`` is then not
+    read (None)."""
     if not _KERNEL:
         return _local_cell_ref(p, r, pn, rn, density, dom, mode, obs, lists)
     if lists is None:
@@ -919,7 +979,7 @@ def _from_kernel(out, r, m, mode) -> LocalCell:
     _, mass, area, _, _, _, _, ns, na, ni, nn = out[:11].tolist()
     o = 11 + 2 * (m + 1) + 5 * int(ns) + 6 * int(na)
     if ni or nn:
-        idx = [int(v) for v in out[o:].tolist()]
+        idx = list(map(int, out[o:].tolist()))
         ni = int(ni)
         ignored, nbrs = tuple(idx[:ni]), tuple(idx[ni:])
     else:
