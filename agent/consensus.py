@@ -78,46 +78,64 @@ def consensus_gradient(cell: LocalCell, own_ratio: float, neighbour_ratios, neig
         raise CoverageError(f"bisector: expected one of {BISECTOR_FORCES} but found {bisector!r}")
     g = _radial_gradient_fast(cell, own_ratio, neighbour_ratios, neighbour_positions, target_ratio)
     if g is not None:
-        return g
-    # anything unusual (shapes, NaN): the checked path, which names the offending argument
+        return np.array(g)
+    return _radial_gradient_checked(cell, own_ratio, neighbour_ratios, neighbour_positions, target_ratio)
+
+
+def consensus_gradient_xy(cell: LocalCell, own_ratio: float, neighbour_ratios, neighbour_positions,
+                          target_ratio: float = 0.0, *, bisector: str = "exact") -> tuple[float, float]:
+    """:func:`consensus_gradient` as a pair of floats (the controller's per-step call)."""
+    if bisector == "radial":
+        g = _radial_gradient_fast(cell, own_ratio, neighbour_ratios, neighbour_positions, target_ratio)
+        if g is not None:
+            return g
+    gx, gy = consensus_gradient(cell, own_ratio, neighbour_ratios, neighbour_positions, target_ratio,
+                                bisector=bisector).tolist()
+    return gx, gy
+
+
+def _radial_gradient_checked(cell, own_ratio, neighbour_ratios, neighbour_positions, target_ratio):
+    """Anything unusual (shapes, NaN): ``radial_forces`` + ``LocalCell.gradient``, which name
+    the offending argument."""
     f = radial_forces(cell.boundary_force, cell.position, neighbour_positions)
     return replace(cell, boundary_force=f).gradient(own_ratio, neighbour_ratios, target_ratio)
 
 
 def _radial_gradient_fast(cell, own_ratio, neighbour_ratios, neighbour_positions, target_ratio):
-    """The radial gradient in plain floats (the per-step path), or None when an input needs
-    the checked path. Same formula as ``radial_forces`` + ``LocalCell.gradient``."""
+    """The radial gradient (gx, gy) in plain floats (the per-step path), or None when an input
+    needs the checked path. Same formula as ``radial_forces`` + ``LocalCell.gradient``."""
     f = cell.boundary_force
     m = len(f) - 1
     try:
         own = float(own_ratio)
         c = float(target_ratio)
-        rn = [float(x) for x in neighbour_ratios]
+        rn = list(map(float, neighbour_ratios))
         nbr = neighbour_positions.tolist() if isinstance(neighbour_positions, np.ndarray) else list(neighbour_positions)
     except (TypeError, ValueError):
         return None
     if len(rn) != m or len(nbr) != m or not (math.isfinite(own) and math.isfinite(c)):
         return None
     rows = f.tolist()
-    px, py = float(cell.position[0]), float(cell.position[1])
+    px, py = cell.position.tolist()
     gx = gy = 0.0
-    for j in range(m):
-        fx, fy = rows[j]
-        if fx == 0.0 and fy == 0.0:
-            if not math.isfinite(rn[j]):
+    try:
+        for j in range(m):
+            fx, fy = rows[j]
+            if fx == 0.0 and fy == 0.0:
+                if not math.isfinite(rn[j]):
+                    return None
+                continue
+            qx, qy = nbr[j]
+            dx, dy = float(qx) - px, float(qy) - py
+            d = math.hypot(dx, dy)
+            w = own - rn[j]
+            if not math.isfinite(w) or d == 0.0:
                 return None
-            continue
-        q = nbr[j]
-        if len(q) != 2:
-            return None
-        dx, dy = float(q[0]) - px, float(q[1]) - py
-        d = math.hypot(dx, dy)
-        w = own - rn[j]
-        if not math.isfinite(w) or d == 0.0:
-            return None
-        nx, ny = dx / d, dy / d
-        a = (fx * nx + fy * ny) * w
-        gx += a * nx
-        gy += a * ny
+            nx, ny = dx / d, dy / d
+            a = (fx * nx + fy * ny) * w
+            gx += a * nx
+            gy += a * ny
+    except (TypeError, ValueError):
+        return None
     fx, fy = rows[m]
-    return np.array([2.0 * (gx + (own - c) * fx), 2.0 * (gy + (own - c) * fy)])
+    return 2.0 * (gx + (own - c) * fx), 2.0 * (gy + (own - c) * fy)
