@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent import coverage
-from agent.consensus import consensus_gradient
+from agent.consensus import consensus_gradient_xy
 from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
 
@@ -103,6 +103,8 @@ class Controller:
         self._prev_ratio: tuple[float, float] | None = None
         self._unit = float(config.agent.workload_unit_m2)
         self._excl = tuple((o.center, o.radius_m) for o in config.workload_obstacles)
+        self._capability = float(config.vehicle.capability)  # as sent in every packet
+        self._r_sense = float(config.vehicle.r_sense_m)
 
     # -- helpers ----------------------------------------------------------------------
 
@@ -164,35 +166,30 @@ class Controller:
         a = cfg.agent
         veh = cfg.vehicle
         self._table.update(obs.inbox, cfg.agent_id)
-        # own state as plain floats (2-vectors: the same IEEE operations as numpy, less overhead)
+        # own state and neighbours as plain floats (2-vectors: the same IEEE operations as
+        # numpy, far fewer Python-level calls); the coverage and safety layers take them as is
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
         nbrs = self._neighbours(obs.t)
-        if nbrs:
-            nbr_p = np.array([q for _, q, _, _, _ in nbrs])
-            nbr_r = np.array([pk.r_sense_m for pk, _, _, _, _ in nbrs])
-            nbr_ratio = np.array([r for _, _, r, _, _ in nbrs])
-        else:
-            nbr_p = np.zeros((0, 2))
-            nbr_r = np.zeros(0)
-            nbr_ratio = np.zeros(0)
+        nbr_p = [q for _, q, _, _, _ in nbrs]
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
-        p_q = np.array([min(max(px, xmin), xmax), min(max(py, ymin), ymax)])
-        cell = coverage.local_cell(
-            p_q, veh.r_sense_m, nbr_p, nbr_r, cfg.density, cfg.domain, mode=cfg.mode,
+        cell = coverage.local_cell_floats(
+            min(max(px, xmin), xmax), min(max(py, ymin), ymax), veh.r_sense_m, nbr_p,
+            [pk.r_sense_m for pk, _, _, _, _ in nbrs], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
-        workload = cell.workload / self._unit
+        unit = self._unit
+        workload = cell.workload / unit
         ratio = workload / veh.capability
         perturbed = False
         grad_norm = 0.0
         kind = self.kind
         if kind == "proposed" or kind == "apf":
-            grad = consensus_gradient(cell, ratio, nbr_ratio, nbr_p, cfg.target_ratio,
-                                      bisector=a.bisector_force) / self._unit
-            gx, gy = grad.tolist()
+            gx, gy = consensus_gradient_xy(cell, ratio, [r for _, _, r, _, _ in nbrs], nbr_p, cfg.target_ratio,
+                                           bisector=a.bisector_force)
+            gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             kp, kd = a.kp, a.kd
             ux, uy = -kp * gx - kd * vx, -kp * gy - kd * vy  # Eq. 38
@@ -207,20 +204,20 @@ class Controller:
                 uy += a.perturb_mps2 * math.sin(theta)
                 perturbed = True
         else:
-            cx, cy = cell.centroid
-            ux = a.lloyd_kp * (float(cx) - px) - a.kd * vx
-            uy = a.lloyd_kp * (float(cy) - py) - a.kd * vy
+            cx, cy = cell.centroid.tolist()
+            ux = a.lloyd_kp * (cx - px) - a.kd * vx
+            uy = a.lloyd_kp * (cy - py) - a.kd * vy
 
         if kind == "apf":
             rx, ry = self._repulsion((px, py), nbrs, obs.obstacles)
             ux, uy = ux + rx, uy + ry
         if kind == "proposed" or kind == "cbf_only":
-            obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
-            neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m, _ in nbrs]
-            res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
+            obstacles = [(k, o.center[0], o.center[1], o.radius_m) for k, o in enumerate(obs.obstacles)]
+            neighbours = [(pk.sender, q[0], q[1], pk.v[0], pk.v[1], m) for pk, q, _, m, _ in nbrs]
+            res = self._filter.filter_floats(ux, uy, px, py, vx, vy, neighbours, obstacles)
         else:
-            res = self._filter.filter((ux, uy), (px, py), (vx, vy), (), ())
-        u0, u1 = res.u.tolist()
+            res = self._filter.filter_floats(ux, uy, px, py, vx, vy)
+        u0, u1 = res.command
 
         rate = 0.0
         t = float(obs.t)
@@ -231,7 +228,7 @@ class Controller:
         ratio = float(ratio)
         packet = Packet(
             sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
-            capability=float(veh.capability), r_sense_m=float(veh.r_sense_m),
+            capability=self._capability, r_sense_m=self._r_sense,
             workload=workload, ratio=ratio, ratio_rate=float(rate),
         )
         self._seq += 1
@@ -241,7 +238,7 @@ class Controller:
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
             perturbed=perturbed, n_neighbours=len(nbrs),
-            info_age_s=max((age for _, _, _, _, age in nbrs), default=0.0),
+            info_age_s=max([age for _, _, _, _, age in nbrs], default=0.0),
         )
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 

@@ -10,17 +10,22 @@ observation is fed, in the same run and interleaved, to
 * ``step``: the agent's controller (persistent OSQP problem, warm start), timed around
   ``Controller.step`` as the engine does;
 * ``generic step``: a twin controller whose safety QP is a fresh ``SafetyFilter`` (a new OSQP
-  setup) on every call, the same step otherwise.
+  setup) on every call, the same step otherwise;
+* ``cold step``: a third twin, the same as ``step``, timed right after a 16 MB numpy array was
+  written (``COLD_BYTES``), which evicts the per-core caches as the other processes do in the
+  multi-process engines (five agents on two cores). Its commands must equal ``step``'s bit
+  for bit.
 
-The QP is timed from the same calls: ``qp`` is ``SafetyResult.solve_time_s`` (the QP after the
-rows are built; ~0 when the nominal command is feasible), ``qp constrained`` the calls where it
-is not (answered by a recent active set or by OSQP), ``qp OSQP`` the calls where OSQP ran, and
-on exactly the constrained rows ``fresh OSQP`` (setup + solve, accurate settings) and
-``scipy SLSQP`` (``bench.safety``'s generic paths). The header counts the paths (nominal
-feasible / active set reused / OSQP) and the constrained calls whose solution is just the box
-projection of the nominal. ``--profile`` adds a cProfile of the timed steps and a breakdown
-into coverage (``local_cell`` + ``consensus_gradient``), safety (``SafetyFilter.filter``) and
-controller glue (the rest of ``step``).
+The QP is timed from the same calls (``SafetyFilter.filter_floats``, the controller's entry):
+``qp`` is ``SafetyResult.solve_time_s`` (the QP after the rows are built; ~0 when the nominal
+command is feasible), ``qp constrained`` the calls where it is not (answered by a recent active
+set or by OSQP), ``qp OSQP`` the calls where OSQP ran, and on exactly the constrained rows
+``fresh OSQP`` (setup + solve, accurate settings) and ``scipy SLSQP`` (``bench.safety``'s
+generic paths). The header counts the paths (nominal feasible / active set reused / OSQP) and
+the constrained calls whose solution is just the box projection of the nominal. ``--profile``
+adds a cProfile of the timed steps and a breakdown into coverage (``local_cell_floats`` +
+``consensus_gradient_xy``), safety (``SafetyFilter.filter_floats``) and controller glue (the
+rest of ``step``).
 
 Run: ``python -m bench.control [--controller proposed] [--warmup 50] [--ticks 200] [--profile]``.
 """
@@ -50,6 +55,7 @@ from world.sim import World, controller_config
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper_obstacles.toml"
 PAPER_MS = 0.71  # the paper's runtime per control step (MATLAB, Table 2)
 TARGET_MS = 0.3
+COLD_BYTES = 16 * 2**20  # written between the cold twin's steps (more than the per-core L2)
 
 
 @dataclass(frozen=True)
@@ -62,22 +68,22 @@ class BenchConfig:
 
 @contextlib.contextmanager
 def _recording_filter(log: list):
-    """Record (filter instance, inputs, result, wall time) of every ``SafetyFilter.filter``
-    call (the public method, patched on the class for the duration)."""
-    orig = SafetyFilter.filter
+    """Record (filter instance, nominal command, result, wall time) of every
+    ``SafetyFilter.filter_floats`` call (the controller's entry, patched on the class for the
+    duration)."""
+    orig = SafetyFilter.filter_floats
 
-    def filt(self, u_nom, p, v, neighbours=(), obstacles=()):
-        neighbours, obstacles = list(neighbours), list(obstacles)
+    def filt(self, ux, uy, px, py, vx, vy, neighbours=(), obstacles=()):
         t0 = time.perf_counter()
-        res = orig(self, u_nom, p, v, neighbours, obstacles)
-        log.append((self, np.array(u_nom, dtype=float), res, time.perf_counter() - t0))
+        res = orig(self, ux, uy, px, py, vx, vy, neighbours, obstacles)
+        log.append((self, np.array((ux, uy)), res, time.perf_counter() - t0))
         return res
 
-    SafetyFilter.filter = filt
+    SafetyFilter.filter_floats = filt
     try:
         yield
     finally:
-        SafetyFilter.filter = orig
+        SafetyFilter.filter_floats = orig
 
 
 class _FreshFilter:
@@ -87,9 +93,9 @@ class _FreshFilter:
         self.vehicle, self.safety = vehicle, safety
         self.fallbacks = 0
 
-    def filter(self, *args, **kwargs):
+    def filter_floats(self, *args, **kwargs):
         f = SafetyFilter(self.vehicle, self.safety)
-        res = f.filter(*args, **kwargs)
+        res = f.filter_floats(*args, **kwargs)
         self.fallbacks += f.fallbacks
         return res
 
@@ -122,6 +128,8 @@ def run(cfg: BenchConfig) -> dict:
     world = World(s)
     fast = _make(s, cfg.controller, generic=False)
     slow = _make(s, cfg.controller, generic=True)
+    cold = _make(s, cfg.controller, generic=False)
+    junk = np.zeros(COLD_BYTES // 8)
 
     def tick(timed: bool, acc: dict):
         obs = world.observe()
@@ -132,22 +140,30 @@ def run(cfg: BenchConfig) -> dict:
             if not timed:
                 decisions[i] = fast[i].step(o)
                 slow[i].step(o)
+                cold[i].step(o)
                 continue
             t0 = time.perf_counter()
             d = fast[i].step(o)
             t1 = time.perf_counter()
             dg = slow[i].step(o)
             t2 = time.perf_counter()
+            np.add(junk, 1.0, out=junk)  # evict the caches the steps above warmed
+            t3 = time.perf_counter()
+            dc = cold[i].step(o)
+            t4 = time.perf_counter()
             acc["step"].append(t1 - t0)
             acc["generic"].append(t2 - t1)
+            acc["cold"].append(t4 - t3)
             acc["du"] = max(acc["du"], float(np.abs(np.subtract(d.u, dg.u)).max()))
+            acc["cold_same"] = acc["cold_same"] and dc.u == d.u
             acc["active"].append(d.diagnostics.n_active)
             acc["nbrs"].append(d.diagnostics.n_neighbours)
             acc["fallbacks"] = max(acc["fallbacks"], d.diagnostics.fallbacks)
             decisions[i] = d
         world.apply(decisions)
 
-    acc = {"step": [], "generic": [], "du": 0.0, "active": [], "nbrs": [], "fallbacks": 0}
+    acc = {"step": [], "generic": [], "cold": [], "du": 0.0, "cold_same": True, "active": [], "nbrs": [],
+           "fallbacks": 0}
     for _ in range(cfg.warmup):
         tick(False, acc)
     speeds = np.linalg.norm(world.v, axis=1)
@@ -197,6 +213,8 @@ def run(cfg: BenchConfig) -> dict:
         "mean_active_rows": float(np.mean(acc["active"])),
         "step": _stats(acc["step"]),
         "generic_step": _stats(acc["generic"]),
+        "cold_step": _stats(acc["cold"]),
+        "cold_same": acc["cold_same"],
         "filter_call": _stats(filt_all),
         "qp": _stats(qp_all),
         "qp_constrained": _stats(qp_con),
@@ -242,12 +260,13 @@ def _profile(s, cfg: BenchConfig):
                         timer.append(time.perf_counter() - t0)
 
     # instrumented replay: coverage and safety wall times inside each step. Coverage is the
-    # partition (``local_cell``) and the consensus gradient (``consensus_gradient``, which calls
-    # ``LocalCell.gradient``); nested calls are counted once, by the outermost.
+    # partition (``local_cell_floats``) and the consensus gradient (``consensus_gradient_xy``,
+    # which may call ``LocalCell.gradient``); nested calls are counted once, by the outermost.
     parts = {"coverage": [], "safety": []}
     cur = {"coverage": 0.0, "safety": 0.0, "depth": 0}
-    orig_cell, orig_grad, orig_filter = coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter
-    orig_cons = controllers.consensus_gradient
+    orig_cell, orig_grad = coverage.local_cell_floats, coverage.LocalCell.gradient
+    orig_filter = SafetyFilter.filter_floats
+    orig_cons = controllers.consensus_gradient_xy
 
     def timed_coverage(fn):
         def wrapper(*a, **k):
@@ -273,8 +292,8 @@ def _profile(s, cfg: BenchConfig):
 
     steps = []
     gc.disable()
-    coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter = cell, grad, filt
-    controllers.consensus_gradient = cons
+    coverage.local_cell_floats, coverage.LocalCell.gradient, SafetyFilter.filter_floats = cell, grad, filt
+    controllers.consensus_gradient_xy = cons
     try:
         ctls2 = _make(s, cfg.controller, generic=False)
         for obs in snapshots:
@@ -288,8 +307,8 @@ def _profile(s, cfg: BenchConfig):
                 parts["coverage"].append(cur["coverage"])
                 parts["safety"].append(cur["safety"])
     finally:
-        coverage.local_cell, coverage.LocalCell.gradient, SafetyFilter.filter = orig_cell, orig_grad, orig_filter
-        controllers.consensus_gradient = orig_cons
+        coverage.local_cell_floats, coverage.LocalCell.gradient, SafetyFilter.filter_floats = orig_cell, orig_grad, orig_filter
+        controllers.consensus_gradient_xy = orig_cons
         gc.enable()
     st = np.asarray(steps)
     cov, saf = np.asarray(parts["coverage"]), np.asarray(parts["safety"])
@@ -335,7 +354,8 @@ def report(r: dict) -> str:
 
     row("control step (`Controller.step`)", "step", "step")
     row("control step, fresh OSQP setup per step", "generic_step", "step")
-    row("`SafetyFilter.filter` call", "filter_call", "filter_call")
+    row(f"control step, cold caches ({COLD_BYTES >> 20} MB written before it)", "cold_step", "step")
+    row("`SafetyFilter.filter_floats` call", "filter_call", "filter_call")
     row("QP (all calls)", "qp", "qp")
     row("QP (constrained: reused active set or OSQP)", "qp_constrained", "qp_constrained")
     row("QP (OSQP called: update + solve + KKT refinement)", "qp_osqp", "qp_constrained")
@@ -344,7 +364,8 @@ def report(r: dict) -> str:
     lines.append("")
     verdict = "meets" if med_step <= TARGET_MS * 1e3 else "misses"
     lines.append(f"median control step {med_step / 1e3:.3f} ms per agent: {verdict} the {TARGET_MS} ms target "
-                 f"(paper: {PAPER_MS} ms in MATLAB); max |u - u_generic| = {r['max_du_generic']:.1e} m/s^2")
+                 f"(paper: {PAPER_MS} ms in MATLAB); max |u - u_generic| = {r['max_du_generic']:.1e} m/s^2; "
+                 f"cold twin's commands {'identical' if r['cold_same'] else 'DIFFERENT'}")
     if "breakdown" in r:
         lines.append("")
         lines.append("| part of the step | median (us) | mean (us) | share of total |")

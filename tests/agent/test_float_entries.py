@@ -1,0 +1,186 @@
+"""The plain-float entries the controller calls per step, against the checked public ones.
+
+``coverage.local_cell_floats``, ``consensus.consensus_gradient_xy`` and
+``SafetyFilter.filter_floats`` take what the controller holds (floats, lists of pairs) instead
+of arrays. They must give the checked entries' results bit for bit (the trajectories depend on
+every bit), and hand anything they do not accept to the checked entry, so invalid input raises
+the same named error. ``SafetyResult`` builds its arrays when read: they must hold the floats
+the filter computed with.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from agent import coverage
+from agent.consensus import consensus_gradient, consensus_gradient_xy
+from agent.errors import CoverageError
+from agent.params import BISECTOR_FORCES, SafetyParams, VehicleParams
+from agent.safety import SafetyError, SafetyFilter
+
+DOM = (0.0, 0.0, 5000.0, 5000.0)
+PHI = coverage.GaussianMixture([(2500.0, 4000.0), (1200.0, 1200.0), (3800.0, 1200.0)])
+VP, SP = VehicleParams(), SafetyParams(dt_s=0.1)
+
+
+def same_cell(a, b):
+    assert a.workload == b.workload and a.area == b.area and a.radius_m == b.radius_m and a.mode == b.mode
+    assert a.neighbours == b.neighbours and a.ignored == b.ignored
+    for name in ("position", "centroid", "boundary_force"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    assert a.pieces == b.pieces
+
+
+def random_cells(seed, n=40):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        m = int(rng.integers(0, 7))
+        c = rng.uniform(500.0, 4500.0, 2)
+        p = c + rng.uniform(-400.0, 400.0, 2)
+        q = [tuple(c + rng.uniform(-900.0, 900.0, 2)) for _ in range(m)]
+        r = [float(rng.choice([600.0, 450.0, 800.0])) if rng.random() < 0.3 else 600.0 for _ in range(m)]
+        yield float(p[0]), float(p[1]), q, r
+
+
+@pytest.mark.parametrize("mode", coverage.MODES)
+@pytest.mark.parametrize("seed", [1, 2])
+def test_local_cell_floats_is_local_cell_bit_for_bit(mode, seed, monkeypatch):
+    cells = [(coverage.local_cell(np.array([px, py]), 600.0, np.array(q).reshape(-1, 2), np.array(r), PHI, DOM,
+                                  mode=mode), (px, py, 600.0, q, r)) for px, py, q, r in random_cells(seed)]
+    monkeypatch.setattr(coverage, "local_cell", None)  # these are all the plain path's
+    for want, args in cells:
+        same_cell(coverage.local_cell_floats(*args, PHI, DOM, mode=mode), want)
+
+
+def test_local_cell_floats_takes_the_checked_path_for_what_it_does_not_handle():
+    q, r = [(2400.0, 2500.0), (2600.0, 2520.0)], [600.0, 600.0]
+    obstacles = (((2500.0, 2800.0), 100.0),)
+    want = coverage.local_cell(np.array([2500.0, 2500.0]), 600.0, np.array(q), np.array(r), PHI, DOM, mode="full",
+                               obstacles=obstacles)
+    same_cell(coverage.local_cell_floats(2500.0, 2500.0, 600.0, q, r, PHI, DOM, mode="full", obstacles=obstacles), want)
+    # a domain given as a list, an int radius, a coincident neighbour
+    for args in ((2500, 2500.0, 600, q, r, PHI, list(DOM)), (2500.0, 2500.0, 600.0, q + [(2500.0, 2500.0)], r + [600.0], PHI, DOM)):
+        same_cell(coverage.local_cell_floats(*args, mode="sensing"),
+                  coverage.local_cell(np.array(args[:2], dtype=float), args[2], np.array(args[3]), np.array(args[4]),
+                                      *args[5:], mode="sensing"))
+
+
+BAD = [
+    (dict(px=math.nan), "p_i: expected finite values but found [nan, 1000.0]"),
+    (dict(px=-1.0), "p_i: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0) but found [-1.0, 1000.0] at index 0"),
+    (dict(r_i=0.0), "r_i: expected a finite number > 0 (m) but found 0.0"),
+    (dict(r_i=math.inf), "r_i: expected a finite number > 0 (m) but found inf"),
+    (dict(neighbour_positions=[(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)]), "neighbour_positions: expected shape (N, 2) but found shape (2, 3)"),
+    (dict(neighbour_positions=[(1.0, math.nan), (4.0, 5.0)]), "neighbour_positions: expected finite values"),
+    (dict(neighbour_radii=[500.0]), "neighbour_radii: expected shape (2,) but found shape (1,)"),
+    (dict(neighbour_radii=[500.0, -1.0]), "neighbour_radii: expected radii > 0 m but found [500.0, -1.0]"),
+    (dict(neighbour_radii=[500.0, math.inf]), "neighbour_radii: expected finite values but found [500.0, inf]"),
+    (dict(mode="sense"), "mode: expected one of 'sensing', 'full' but found 'sense'"),
+    (dict(density=None), "density: expected a GaussianMixture but found NoneType"),
+]
+
+
+@pytest.mark.parametrize("bad, message", BAD, ids=[m.split(":")[0] + str(k) for k, (_, m) in enumerate(BAD)])
+def test_local_cell_floats_bad_input_is_named_as_by_local_cell(bad, message):
+    args = dict(px=1000.0, py=1000.0, r_i=500.0, neighbour_positions=[(2000.0, 2000.0), (3000.0, 1000.0)],
+                neighbour_radii=[500.0, 500.0], density=PHI, domain=DOM, mode="sensing")
+    args.update(bad)
+    with pytest.raises(CoverageError, match="^" + re.escape(message)):
+        coverage.local_cell_floats(**args)
+
+
+@pytest.mark.parametrize("bisector", BISECTOR_FORCES)
+def test_consensus_gradient_xy_is_consensus_gradient(bisector):
+    rng = np.random.default_rng(3)
+    for px, py, q, r in random_cells(4, n=30):
+        cell = coverage.local_cell_floats(px, py, 600.0, q, r, PHI, DOM, mode="full")
+        ratios = rng.uniform(0.0, 1000.0, len(q)).tolist()
+        own, c = float(rng.uniform(0.0, 1000.0)), 900.0
+        want = consensus_gradient(cell, own, np.array(ratios), np.array(q).reshape(-1, 2), c, bisector=bisector)
+        got = consensus_gradient_xy(cell, own, ratios, q, c, bisector=bisector)
+        assert type(got) is tuple and np.array(got).tobytes() == want.tobytes()
+    with pytest.raises(CoverageError, match="neighbour_ratios|ratios"):
+        consensus_gradient_xy(cell, 1.0, [1.0] * (len(q) + 1), q, bisector=bisector)
+
+
+# ------------------------------------------------------------------ safety
+
+
+def filter_instances(seed, n=300):
+    """A random walk near three obstacles and the domain's edges, with neighbours in and out of
+    range (so the active sets, recent binding sets and OSQP warm start evolve)."""
+    rng = np.random.default_rng(seed)
+    obstacles = [("A", (2500.0, 3300.0), 300.0), ("B", (1800.0, 1900.0), 250.0), (7, (3200.0, 1900.0), 250.0)]
+    p = np.array([2500.0, 2700.0])
+    for _ in range(n):
+        p = np.clip(p + rng.normal(0.0, 150.0, 2), 100.0, 4900.0)
+        v = rng.normal(0.0, 2.5, 2)
+        u = rng.uniform(-2.5, 2.5, 2)
+        nbrs = [(j, p + rng.uniform(-500.0, 500.0, 2), rng.normal(0.0, 3.0, 2), float(rng.choice([0.0, 0.0, 12.5])))
+                for j in range(int(rng.integers(0, 6)))]
+        yield u, p.copy(), v, nbrs, obstacles
+
+
+def plain(u, p, v, nbrs, obstacles):
+    return (*map(float, u), *map(float, p), *map(float, v),
+            [(j, *map(float, q), *map(float, w), m) for j, q, w, m in nbrs],
+            [(k, *map(float, c), float(r)) for k, c, r in obstacles])
+
+
+@pytest.mark.parametrize("domain", [None, (0.0, 0.0, 5000.0, 5000.0)])
+def test_filter_floats_is_filter_bit_for_bit(domain):
+    checked, floats = SafetyFilter(VP, SP, domain=domain), SafetyFilter(VP, SP, domain=domain)
+    seen = set()
+    for u, p, v, nbrs, obstacles in filter_instances(5):
+        want = checked.filter(u, p, v, nbrs, obstacles)
+        got = floats.filter_floats(*plain(u, p, v, nbrs, obstacles))
+        seen.add(want.solver_status.split(" +")[0])
+        for name in want._fields:
+            if name != "solve_time_s":
+                assert getattr(got, name) == getattr(want, name), name
+        assert got.u.tobytes() == want.u.tobytes()
+    assert {"nominal feasible", "active set reused", "solved"} <= seen
+    if domain is not None:
+        assert floats.active_ids == checked.active_ids and floats._active_edge == checked._active_edge
+    assert (checked.solves, checked.reuses, checked.refinements) == (floats.solves, floats.reuses, floats.refinements)
+
+
+def test_filter_floats_bad_input_is_named_as_by_filter():
+    f = SafetyFilter(VP, SP)
+    good = (0.1, 0.2, 2500.0, 2500.0, 1.0, 0.0)
+    nbr = (1, 2600.0, 2500.0, 0.0, 0.0, 0.0)
+    for nbrs, obstacles, message in (
+        ([(1, 2600.0, math.nan, 0.0, 0.0, 0.0)], [], "neighbours[0].p_j: expected a finite array"),
+        ([(1, 2600.0, 2500.0, math.inf, 0.0, 0.0)], [], "neighbours[0].v_j: expected a finite array"),
+        ([(1, 2600.0, 2500.0, 0.0, 0.0, -1.0)], [], "neighbours[0].margin_m: expected a finite number >= 0"),
+        ([nbr, nbr], [], "neighbours[1]: expected unique ids but found 1 twice"),
+        ([], [(0, 2500.0, 2800.0, -5.0)], "obstacles[0].radius: expected a finite number >= 0"),
+        ([], [(0, 2500.0, 2800.0, 5.0), (0, 2000.0, 2800.0, 5.0)], "obstacles[1]: expected unique ids but found 0 twice"),
+    ):
+        with pytest.raises(SafetyError, match=re.escape(message)):
+            f.filter_floats(*good, nbrs, obstacles)
+    with pytest.raises(SafetyError, match=re.escape("v: expected a finite array of shape (2,)")):
+        f.filter_floats(0.1, 0.2, 2500.0, 2500.0, math.nan, 0.0)
+
+
+def test_result_arrays_hold_the_filters_floats():
+    f = SafetyFilter(VP, SP, domain=DOM)
+    u_nom, p, v = (1.4, 1.4), (2500.0, 3650.0), (0.0, -3.0)
+    res = f.filter(u_nom, p, v, [(1, (2560.0, 3600.0), (0.0, 0.0))], [("A", (2500.0, 3300.0), 300.0)])
+    assert res.solver_status != "nominal feasible" and len(res.active) == 2
+    assert res.u.tolist() == list(res.command) and not res.u.flags.writeable
+    assert res.rows.A.shape == (2, 2) and res.rows.b.shape == res.rows.h.shape == res.rows.w.shape == (2,)
+    assert res.rows.A.tolist() == [list(r[:2]) for r in res.qp_rows]
+    assert res.rows.b.tolist() == [r[3] for r in res.qp_rows] and res.rows.w.tolist() == [1.0, SP.static_slack_weight]
+    assert res.rows.h.tolist() == list(res.h) and res.h_min == min(res.h)
+    assert res.velocity.A.tolist() == [[-2.0 * v[0], -2.0 * v[1]]] and res.velocity.h.tolist() == [res.h_velocity]
+    assert np.all(res.rows.A @ res.u + res.rows.w * res.slack >= res.rows.b - 1e-9)
+    empty = f.filter((0.0, 0.0), (2500.0, 2500.0), (0.0, 0.0))
+    assert empty.active == () and empty.rows.A.shape == (0, 2) and empty.rows.w.shape == (0,)
+    with pytest.raises(AttributeError):
+        res.slack = 0.0
