@@ -22,6 +22,13 @@ import math
 
 import numba
 import numpy as np
+from numba.core.registry import cpu_target
+
+# numba's one-time set-up of its CPU target (its typing and lowering tables: ~0.2 s), which
+# the first load of a cached function would do otherwise: here, at import, so that it runs
+# before agent.coverage takes its compile lock, and agents starting together queue there
+# only for the load itself (~0.02 s) or a compile (bench/startup.py: five agents at once)
+cpu_target.target_context.refresh()
 
 # the same constants as agent.coverage (tests/agent/test_coverage_kernel.py checks them)
 GL_N = 8
