@@ -126,16 +126,20 @@ class Controller:
         timeout = a.neighbour_timeout_s
         horizon = a.predict_horizon_s
         out = []
+        # plain floats: the same IEEE operations as arrays; max(0.0, x) and min(x, y) spelled
+        # out in the builtins' order (x if x > 0.0 else 0.0, y if y < x else x)
         for pkt in self._table.packets():
-            age = max(0.0, t - pkt.t_sent)
+            age = t - pkt.t_sent
+            age = age if age > 0.0 else 0.0
             if robust and age > timeout:
                 self._table.forget(pkt.sender)
                 continue
-            h_ratio = min(age, horizon) if predict else 0.0
+            h_ratio = (horizon if horizon < age else age) if predict else 0.0
             h_pos = age if robust else h_ratio
             (px, py), (vx, vy) = pkt.p, pkt.v
-            p = (px + vx * h_pos, py + vy * h_pos)  # plain floats: the same IEEE operations as arrays
-            ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
+            p = (px + vx * h_pos, py + vy * h_pos)
+            ratio = pkt.ratio + pkt.ratio_rate * h_ratio
+            ratio = ratio if ratio > 0.0 else 0.0
             out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
         return out
 

@@ -149,37 +149,45 @@ class Rows:
 # ----------------------------------------------------------------------------- rows
 
 
-def _direction(dx: float, dy: float) -> tuple[float, float, float]:
-    """Distance and unit direction of (dx, dy); (1, 0) if (nearly) coincident."""
-    d = math.hypot(dx, dy)
-    if d < _DIR_EPS_M:
-        return d, 1.0, 0.0
-    return d, dx / d, dy / d
+# The scalar cores below run once per row and control step. They spell min / max out as
+# conditionals that compare in the builtins' order (max(a, b) is ``b if b > a else a``,
+# min(a, b) is ``b if b < a else a``): the same values, NaN included, without a call each.
 
 
 def _inter_auv_one(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1):
     """One inter-AUV row: (A_x, A_y, b, h, L_f h). Scalar core of Eq. 39-43 (see below)."""
-    d, nx, ny = _direction(dpx, dpy)
-    d_pos = max(d, _DIR_EPS_M)
+    d = math.hypot(dpx, dpy)
+    if d < _DIR_EPS_M:  # unit direction (1, 0) if (nearly) coincident; d_pos = max(d, _DIR_EPS_M)
+        nx, ny, d_pos = 1.0, 0.0, _DIR_EPS_M
+    else:
+        nx, ny, d_pos = dpx / d, dpy / d, d
     s = nx * dvx + ny * dvy  # range rate Δpᵀ Δv / d (m/s)
     gap = d - d_safe
     root = math.sqrt(u_max * abs(gap))
     h = (2.0 * root if gap >= 0.0 else -2.0 * root) + s
-    lfh = u_max * s / max(root, _ROOT_FLOOR * math.sqrt(u_max)) + (dvx * dvx + dvy * dvy - s * s) / d_pos
+    floor = _ROOT_FLOOR * math.sqrt(u_max)
+    lfh = u_max * s / (floor if floor > root else root) + (dvx * dvx + dvy * dvy - s * s) / d_pos
     cap = u_max * (abs(nx) + abs(ny))
-    b = min(max(-0.5 * (lfh + lambda1 * h), -cap), cap)
+    b = -0.5 * (lfh + lambda1 * h)
+    b = -cap if -cap > b else b  # b = min(max(b, -cap), cap)
+    b = cap if cap < b else b
     return nx, ny, b, h, lfh
 
 
 def _obstacle_one(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
     """One obstacle row: (A_x, A_y, b, h, L_f h, L_f^2 h). Scalar core of Eq. 44-46."""
-    d, nx, ny = _direction(dpx, dpy)
-    d_pos = max(d, _DIR_EPS_M)
+    d = math.hypot(dpx, dpy)
+    if d < _DIR_EPS_M:  # unit direction (1, 0) if (nearly) coincident; d_pos = max(d, _DIR_EPS_M)
+        nx, ny, d_pos = 1.0, 0.0, _DIR_EPS_M
+    else:
+        nx, ny, d_pos = dpx / d, dpy / d, d
     h = d - (radius + d_safe)
     lfh = nx * vx + ny * vy
     lf2h = (vx * vx + vy * vy - lfh * lfh) / d_pos
     cap = u_max * (abs(nx) + abs(ny))
-    b = min(max(-(lf2h + (k1 + k2) * lfh + k1 * k2 * h), -cap), cap)
+    b = -(lf2h + (k1 + k2) * lfh + k1 * k2 * h)
+    b = -cap if -cap > b else b  # b = min(max(b, -cap), cap)
+    b = cap if cap < b else b
     return nx, ny, b, h, lfh, lf2h
 
 
@@ -270,7 +278,9 @@ def _edge_one(nx, ny, dist, vx, vy, u_max, margin, k1, k2):
     h = dist - margin
     lfh = nx * vx + ny * vy
     cap = u_max * (abs(nx) + abs(ny))
-    b = min(max(-((k1 + k2) * lfh + k1 * k2 * h), -cap), cap)
+    b = -((k1 + k2) * lfh + k1 * k2 * h)
+    b = -cap if -cap > b else b  # b = min(max(b, -cap), cap), spelled out as above
+    b = cap if cap < b else b
     return nx, ny, b, h, lfh
 
 
@@ -320,9 +330,11 @@ def _velocity_one(vx, vy, v_max, u_max, lambda3, dt):
     h = v_max * v_max - (vx * vx + vy * vy)
     b_v = lambda3 * h
     if dt > 0.0:
-        b_v = min(b_v, h / dt - 2.0 * dt * u_max * u_max)
+        b_dt = h / dt - 2.0 * dt * u_max * u_max
+        b_v = b_dt if b_dt < b_v else b_v  # min(b_v, b_dt), spelled out as above
     cap = 2.0 * u_max * (abs(vx) + abs(vy))
-    b = min(-b_v, _VEL_CAP_FRACTION * cap)
+    b = _VEL_CAP_FRACTION * cap
+    b = b if b < -b_v else -b_v  # b = min(-b_v, _VEL_CAP_FRACTION * cap)
     return -2.0 * vx, -2.0 * vy, b, h
 
 

@@ -20,6 +20,7 @@ from agent import coverage
 from agent.consensus import consensus_gradient, consensus_gradient_xy
 from agent.errors import CoverageError
 from agent.params import BISECTOR_FORCES, SafetyParams, VehicleParams
+from agent import safety
 from agent.safety import SafetyError, SafetyFilter
 
 DOM = (0.0, 0.0, 5000.0, 5000.0)
@@ -184,3 +185,75 @@ def test_result_arrays_hold_the_filters_floats():
     assert empty.active == () and empty.rows.A.shape == (0, 2) and empty.rows.w.shape == (0,)
     with pytest.raises(AttributeError):
         res.slack = 0.0
+
+
+# the scalar cores as first written, with the min / max builtins (agent.safety spells them out)
+
+
+def _ref_direction(dx, dy):
+    d = math.hypot(dx, dy)
+    if d < safety._DIR_EPS_M:
+        return d, 1.0, 0.0
+    return d, dx / d, dy / d
+
+
+def _ref_inter_auv_one(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1):
+    d, nx, ny = _ref_direction(dpx, dpy)
+    d_pos = max(d, safety._DIR_EPS_M)
+    s = nx * dvx + ny * dvy
+    gap = d - d_safe
+    root = math.sqrt(u_max * abs(gap))
+    h = (2.0 * root if gap >= 0.0 else -2.0 * root) + s
+    lfh = u_max * s / max(root, safety._ROOT_FLOOR * math.sqrt(u_max)) + (dvx * dvx + dvy * dvy - s * s) / d_pos
+    cap = u_max * (abs(nx) + abs(ny))
+    return nx, ny, min(max(-0.5 * (lfh + lambda1 * h), -cap), cap), h, lfh
+
+
+def _ref_obstacle_one(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
+    d, nx, ny = _ref_direction(dpx, dpy)
+    d_pos = max(d, safety._DIR_EPS_M)
+    h = d - (radius + d_safe)
+    lfh = nx * vx + ny * vy
+    lf2h = (vx * vx + vy * vy - lfh * lfh) / d_pos
+    cap = u_max * (abs(nx) + abs(ny))
+    return nx, ny, min(max(-(lf2h + (k1 + k2) * lfh + k1 * k2 * h), -cap), cap), h, lfh, lf2h
+
+
+def _ref_edge_one(nx, ny, dist, vx, vy, u_max, margin, k1, k2):
+    h = dist - margin
+    lfh = nx * vx + ny * vy
+    cap = u_max * (abs(nx) + abs(ny))
+    return nx, ny, min(max(-((k1 + k2) * lfh + k1 * k2 * h), -cap), cap), h, lfh
+
+
+def _ref_velocity_one(vx, vy, v_max, u_max, lambda3, dt):
+    h = v_max * v_max - (vx * vx + vy * vy)
+    b_v = lambda3 * h
+    if dt > 0.0:
+        b_v = min(b_v, h / dt - 2.0 * dt * u_max * u_max)
+    cap = 2.0 * u_max * (abs(vx) + abs(vy))
+    return -2.0 * vx, -2.0 * vy, min(-b_v, safety._VEL_CAP_FRACTION * cap), h
+
+
+def _bits(t):
+    return np.array(t, dtype=float).tobytes()
+
+
+def test_scalar_row_cores_equal_their_min_max_formulation():
+    rng = np.random.default_rng(11)
+    special = [0.0, -0.0, 1e-12, -1e-12, 50.0, math.nan, math.inf, -math.inf]
+    for _ in range(3000):
+        x = rng.normal(0.0, 200.0, 4)
+        x[rng.random(4) < 0.15] = rng.choice(special)
+        w = rng.normal(0.0, 3.0, 4)
+        w[rng.random(4) < 0.1] = rng.choice(special)
+        d_safe = float(rng.choice([0.0, 50.0, 60.0, 500.0]))
+        args = (float(x[0]), float(x[1]), float(w[0]), float(w[1]))
+        assert _bits(safety._inter_auv_one(*args, 1.5, d_safe, 0.5)) == _bits(_ref_inter_auv_one(*args, 1.5, d_safe, 0.5))
+        ob = (*args, float(abs(x[2])), 1.5, d_safe, 0.5, 0.5)
+        assert _bits(safety._obstacle_one(*ob)) == _bits(_ref_obstacle_one(*ob))
+        ed = (1.0, 0.0, float(x[3]), float(w[2]), float(w[3]), 1.5, 10.0, 0.5, 0.5)
+        assert _bits(safety._edge_one(*ed)) == _bits(_ref_edge_one(*ed))
+        for dt in (0.0, 0.1):
+            ve = (float(w[0]), float(w[1]), 5.0, 1.5, 0.5, dt)
+            assert _bits(safety._velocity_one(*ve)) == _bits(_ref_velocity_one(*ve))
