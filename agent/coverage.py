@@ -546,9 +546,10 @@ def local_cell_floats(
     domain not validated yet) goes through ``local_cell``, which raises ``CoverageError``
     naming the offending argument."""
     dom = _DOMAINS.get(domain) if type(domain) is tuple else None
-    m = len(neighbour_positions)
     try:
         px, py, r = float(px), float(py), float(r_i)
+        m = len(neighbour_positions)
+        same_len = len(neighbour_radii) == m
     except (TypeError, ValueError):
         dom = None
     if (
@@ -560,7 +561,7 @@ def local_cell_floats(
         and math.isfinite(r)
         and r > 0
         and m <= _VECTOR_NEIGHBOURS
-        and len(neighbour_radii) == m
+        and same_len
         and type(obstacles) is tuple
         and not obstacles
     ):

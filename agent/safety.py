@@ -479,6 +479,17 @@ def _xy(x) -> tuple[float, float]:
     return a, b
 
 
+def _nested(items, name: str, n: int) -> list:
+    """``filter_floats``'s neighbours (n = 6) or obstacles (n = 4) in ``filter``'s format."""
+    out = []
+    for k, o in enumerate(items):
+        if not (type(o) in (tuple, list) and len(o) == n):
+            fields = "(id, p_jx, p_jy, v_jx, v_jy, margin_m)" if n == 6 else "(id, c_x, c_y, radius)"
+            raise SafetyError(f"{name}[{k}]: expected {fields} but found {o!r}")
+        out.append((o[0], o[1:3], o[3:5], o[5]) if n == 6 else (o[0], o[1:3], o[3]))
+    return out
+
+
 def _kkt_point(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
     """Equality-constrained minimiser of Eq. 50 with the rows ``S`` binding, and their
     multipliers: ``(x0, x1, x2, lam)`` or None if those rows are (nearly) dependent.
@@ -788,15 +799,20 @@ class SafetyFilter:
         [(id, c_x, c_y, radius), ...]. The same result as ``filter`` on the same values; input
         that is not finite (margins and radii >= 0) with unique ids goes through ``filter``,
         which raises ``SafetyError`` naming it."""
-        ok = math.isfinite(ux + uy + px + py + vx + vy)
-        for _, qx, qy, wx, wy, mj in neighbours:
-            ok = ok and mj >= 0.0 and math.isfinite(qx + qy + wx + wy + mj)
-        for _, cx, cy, r in obstacles:
-            ok = ok and r >= 0.0 and math.isfinite(cx + cy + r)
-        if not (ok and len({o[0] for o in neighbours}) == len(neighbours)
-                and len({o[0] for o in obstacles}) == len(obstacles)):
-            return self.filter((ux, uy), (px, py), (vx, vy), [(o[0], o[1:3], o[3:5], o[5]) for o in neighbours],
-                               [(o[0], o[1:3], o[3]) for o in obstacles])
+        try:
+            # inf/nan propagate into the sums (an overflow of finite values only costs the checks)
+            ok = math.isfinite(ux + uy + px + py + vx + vy)
+            for _, qx, qy, wx, wy, mj in neighbours:
+                ok = ok and mj >= 0.0 and math.isfinite(qx + qy + wx + wy + mj)
+            for _, cx, cy, r in obstacles:
+                ok = ok and r >= 0.0 and math.isfinite(cx + cy + r)
+            ok = (ok and len({o[0] for o in neighbours}) == len(neighbours)
+                  and len({o[0] for o in obstacles}) == len(obstacles))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            return self.filter((ux, uy), (px, py), (vx, vy), _nested(neighbours, "neighbours", 6),
+                               _nested(obstacles, "obstacles", 4))
         return self._filter(ux, uy, px, py, vx, vy, neighbours, obstacles)
 
     def _filter(self, ux, uy, px, py, vx, vy, nbrs, obss) -> SafetyResult:

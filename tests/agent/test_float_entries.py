@@ -167,6 +167,13 @@ def test_filter_floats_bad_input_is_named_as_by_filter():
             f.filter_floats(*good, nbrs, obstacles)
     with pytest.raises(SafetyError, match=re.escape("v: expected a finite array of shape (2,)")):
         f.filter_floats(0.1, 0.2, 2500.0, 2500.0, math.nan, 0.0)
+    with pytest.raises(SafetyError, match=re.escape("u_nom: expected a finite array of shape (2,)")):
+        f.filter_floats(None, 0.2, 2500.0, 2500.0, 0.0, 0.0)
+    with pytest.raises(SafetyError, match=re.escape("neighbours[1]: expected (id, p_jx, p_jy, v_jx, v_jy, margin_m) "
+                                                    "but found (2, (2600.0, 2500.0), (0.0, 0.0))")):
+        f.filter_floats(*good, [nbr, (2, (2600.0, 2500.0), (0.0, 0.0))])
+    with pytest.raises(SafetyError, match=re.escape("obstacles[0]: expected (id, c_x, c_y, radius) but found None")):
+        f.filter_floats(*good, [], [None])
 
 
 def test_result_arrays_hold_the_filters_floats():
