@@ -1,9 +1,11 @@
 """Benchmark: the lockstep Zenoh engine against the in-process engine (issue 5 item 5).
 
-    python bench/engines.py [--duration 150] [--scenario scenarios/paper_obstacles.toml]
+    python bench/engines.py [--duration SECONDS] [--scenario scenarios/paper_obstacles.toml]
+                            [--local-link unix|tcp]
 
-Runs the same scenario (default: the paper's Experiment 3, shortened to 150 s simulated;
-``--duration 1500`` for the full run) on ``inproc`` and on ``lockstep`` (this process is the
+Runs the same scenario (default: the paper's Experiment 3 over its whole 1500 s, about 40 s
+of wall time; ``--duration 150`` for its first 150 s, where the AUVs disperse and a control
+step costs the most) on ``inproc`` and on ``lockstep`` (this process is the
 world, N agent processes over Zenoh on loopback), checks that both give the same
 trajectory, and prints: wall time of the run loop (startup excluded, and the lockstep
 startup on its own), simulated seconds per wall second, the lockstep/inproc wall ratio,
@@ -32,6 +34,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from world.engine import run_inproc  # noqa: E402
+from world.errors import ScenarioError  # noqa: E402
 from world.scenario import load_scenario  # noqa: E402
 from world import zenoh_engine  # noqa: E402
 
@@ -39,14 +42,20 @@ from world import zenoh_engine  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default=str(REPO / "scenarios" / "paper_obstacles.toml"))
-    p.add_argument("--duration", type=float, default=150.0, metavar="SECONDS", help="simulated (default 150)")
+    p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                   help="simulated (default: the scenario's own duration)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--local-link", choices=zenoh_engine.LOCAL_LINKS, default="unix",
                    help="how the spawned agents connect to the world (default unix)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
     args = p.parse_args(argv)
 
-    sc = load_scenario(args.scenario, [*args.overrides, f"duration_s={args.duration!r}"])
+    try:
+        sc = load_scenario(args.scenario, [*args.overrides] +
+                           ([f"duration_s={args.duration!r}"] if args.duration is not None else []))
+    except (ScenarioError, OSError) as exc:
+        print(f"bench/engines.py: --scenario/--duration/--set: {exc}", file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory(prefix="bench-engines-") as tmp:
         t0 = time.perf_counter()
         ref = run_inproc(sc, Path(tmp) / "inproc", progress=False)
