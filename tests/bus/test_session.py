@@ -30,6 +30,17 @@ def router_and_client():
         yield ep, world, agent
 
 
+def publish_until_heard(pub, mail: S.Mailbox, msg) -> list:
+    """Publish ``msg`` every 50 ms until ``mail`` receives something (the subscription has
+    propagated) or ``T`` s pass; what arrived, or [] on timeout."""
+    deadline = time.monotonic() + T
+    got: list = []
+    while not got and time.monotonic() < deadline:
+        S.publish(pub, msg)
+        got = mail.get(0.05)
+    return got
+
+
 async def wait_alive(watch, *keys):
     """Wait until every token of ``keys`` has been seen alive."""
     missing = set(keys)
@@ -104,14 +115,11 @@ def test_low_latency_and_default_sessions_talk_in_any_combination(router_ll, cli
         mail = S.Mailbox()
         sub = S.subscribe_into(world, k.cmd_all, mail)
         pub = S.command_publisher(agent, k.cmd(2))
-        deadline = time.monotonic() + T
-        got: list = []
-        while not got and time.monotonic() < deadline:  # until the subscription has propagated
-            S.publish(pub, GOLDEN["cmd"])
-            got = mail.get(0.05)
+        got = publish_until_heard(pub, mail, GOLDEN["cmd"])
         assert got and decode(got[0].payload) == GOLDEN["cmd"]
-        for _ in range(20):  # then a burst, complete and in order
+        for _ in range(20):  # then a burst, complete
             S.publish(pub, GOLDEN["cmd"])
+        deadline = time.monotonic() + T
         n = 0
         while n < 20 and time.monotonic() < deadline:
             n += sum(1 for r in mail.get(0.1) if decode(r.payload) == GOLDEN["cmd"])
@@ -145,12 +153,7 @@ def test_router_forwards_between_a_unix_socket_client_and_a_tcp_client(tmp_path)
             assert os.path.exists(os.path.join(sock_dir, "world.sock"))
             mail = S.Mailbox()
             sub = S.subscribe_into(tool, k.cmd_all, mail)
-            pub = S.command_publisher(agent, k.cmd(1))
-            deadline = time.monotonic() + T
-            got: list = []
-            while not got and time.monotonic() < deadline:  # until the subscription has propagated
-                S.publish(pub, GOLDEN["cmd"])
-                got = mail.get(0.05)
+            got = publish_until_heard(S.command_publisher(agent, k.cmd(1)), mail, GOLDEN["cmd"])
             assert got, "nothing reached the TCP client from the Unix-socket client"
             assert got[0].key == k.cmd(1) and decode(got[0].payload) == GOLDEN["cmd"]
             sub.close()
