@@ -655,7 +655,7 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
     ``local_link``: how the agents this process spawns connect, ``"unix"`` (a Unix-domain
     socket in a fresh temporary directory, the default) or ``"tcp"`` (``listen``).
 
-    Everything runs on this (the main) thread: the run loop, and in each ``exchange`` the
+    Everything runs on this (the main) thread: the run loop, and in each ``collect`` the
     wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
     the pool's ``abort`` and wake that wait; the run stops at the next check (the tick in
     progress is not applied) and ``RunAborted`` is raised."""
@@ -679,9 +679,9 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
     listen_on = [listen]
     sock_dir = None
     if spawn_agents and local_link == "unix":
-        # the agents we start connect over a Unix-domain socket beside the TCP listener
-        # (bench/engines.py: cheaper per message than loopback TCP); tools and remote
-        # agents use ``listen``, and the router forwards between the two
+        # the agents we start connect over a Unix-domain socket beside the TCP listener (no
+        # port to expose; ``bench/engines.py --local-link`` compares the two); tools and
+        # remote agents use ``listen``, and the router forwards between the two
         sock_dir = tempfile.mkdtemp(prefix="auvswarm-")
         listen_on.append(unix_endpoint(os.path.join(sock_dir, "world.sock")))
     procs = AgentProcesses(run_id, listen_on[-1] if sock_dir else agent_endpoint(listen), n,
