@@ -143,6 +143,7 @@ def test_killed_writer_leaves_a_readable_recording(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+        proc.stdout.close()
     assert proc.returncode == -signal.SIGKILL
     run = load_run(tmp_path)
     assert not run.closed
