@@ -1,0 +1,58 @@
+"""Pinned behaviour: the trajectories of the four paper scenarios and the paper's main claim.
+
+``trajectory_sha256`` (world.recording) hashes every AUV's position and velocity at every
+tick, so any change to the controller, the channel, the dynamics or the seed streams that
+moves a single bit of one trajectory changes it. A commit that changes a pinned value must
+say why (a bug fixed) in its message; a refactor never does. The lockstep twin of the last
+pin (same run over real processes and Zenoh) is in tests/integration/test_pinned_lockstep.py.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from world.engine import run_inproc
+from world.scenario import load_scenario
+
+# first 300 ticks (30 s) of each paper scenario, in-process
+PINNED_300_TICKS = {
+    "paper_free": "bc9c93cb493961d338f702363762d8c2e2e1c08b8b5444d15bfef60a1ae9f272",
+    "paper_free_sensing": "de0c241b3a93a8d3799de06d41b53f9d4fa299456502ec548bd679bc0a5e78de",
+    "paper_obstacles": "30050e6844e669108a30e450eba11ca964ce333ef159758592e4efa2889376ea",
+    "paper_obstacles_sensing": "e704cc841d4506cdae839f8dcf368b630ae39f266e0467718b6e6da6a8c4487c",
+}
+
+# Experiment 3 under channel faults with the robust agent, 8 s (80 ticks)
+CHANNEL_FAULTS = [
+    "faults.channel.dropout=0.3", "faults.channel.burst_len=3.0", "faults.channel.latency_s=0.7",
+    "faults.channel.jitter_s=0.3", "faults.channel.duplicate=0.1", "faults.channel.corrupt=0.1",
+    "agent.robust=true", "duration_s=8",
+]
+PINNED_CHANNEL_FAULTS = "268888f7ce44c9f0771d061ec6815722ef37e1a89346bc9f9c351d596fd3a395"
+
+
+@pytest.mark.parametrize("name", sorted(PINNED_300_TICKS))
+def test_paper_scenario_trajectory_is_pinned(name, tmp_path):
+    s = load_scenario(f"scenarios/{name}.toml", ["duration_s=30", "run.record_packets=false"])
+    r = run_inproc(s, tmp_path / name, progress=False)
+    assert r["ticks"] == 300
+    assert r["trajectory_sha256"] == PINNED_300_TICKS[name]
+
+
+def test_channel_faults_with_the_robust_agent_are_pinned(tmp_path):
+    r = run_inproc(load_scenario("scenarios/paper_obstacles.toml", CHANNEL_FAULTS), tmp_path / "chan",
+                   progress=False)
+    assert r["ticks"] == 80 and r["corrupt_rejected"] > 0
+    assert r["trajectory_sha256"] == PINNED_CHANNEL_FAULTS
+
+
+def test_experiment1_converges_to_consensus(tmp_path):
+    """The paper's main claim (Sec. 5.1, Fig. 3a: the ratios agree "around t = 400 s"), bounded
+    for CI: Experiment 1 from the paper's start reaches workload-to-capability consensus (ccost_cv
+    below 1e-6; it is 2.3e-11 at 400 s and 6e-16 at 1500 s) with a convergence time under 400 s
+    and no violation. Fails if the proposed controller stops converging or converges slower."""
+    s = load_scenario("scenarios/paper_free.toml", ["duration_s=400", "run.record_packets=false"])
+    r = run_inproc(s, tmp_path / "exp1", progress=False)
+    assert r["ccost_cv"] < 1e-6, r["ccost_cv"]
+    assert r["ctime_s"] is not None and r["ctime_s"] < 400.0, r["ctime_s"]
+    assert r["violations"] == 0
