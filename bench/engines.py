@@ -1,4 +1,4 @@
-"""Benchmark: the lockstep Zenoh engine against the in-process engine (issue 5 item 5).
+"""Benchmark: the lockstep Zenoh engine against the in-process engine.
 
     python bench/engines.py [--duration SECONDS] [--scenario scenarios/paper_obstacles.toml]
                             [--local-link unix|tcp]
