@@ -1,18 +1,35 @@
-"""Scheduled process faults: kill, freeze, thaw, restart (issue 6; Jepsen's SIGKILL /
-SIGSTOP / SIGCONT, CHANNEL_NOTES).
+"""Process faults (kill, freeze, thaw, restart: Jepsen's SIGKILL / SIGSTOP / SIGCONT,
+docs/channel.md "Fault testing") and the one state machine every engine follows.
 
 Layers: ``ProcessFault`` (frozen, scenario entries ``faults.process[i]``) ->
 ``ProcessSchedule`` (validated, sorted, pure queries) -> ``ProcessState`` (pure
-transitions). The engines apply the state: a dead agent is not stepped and neither sends
-nor receives (``AcousticChannel.set_alive``); a frozen agent is not stepped and sends
-nothing, but is not dead (what happens to packets reaching a frozen agent is the engine's
-choice: a real modem buffers them); a restarted agent is a fresh process (new controller
-state, ``incarnation`` + 1) that rejoins the swarm. No randomness, no clock.
+transitions). No randomness, no clock.
 
-Per-agent state machine (anything else is a configuration error)::
+``RULES`` is the state machine: per action, the statuses it applies in, the status after,
+whether the agent is a new process (incarnation + 1: engines key a restarted agent's fresh
+RNG stream on it) and the effect an engine executes on the agent's process. Besides the
+scheduled actions, two are reported by an engine about a real process: ``"dead"`` (its
+liveliness token went without a scheduled kill: a crash, ``kill -9``) and ``"alive"`` (a
+new process of a dead agent joined)::
 
-    alive  --kill--> dead      alive  --freeze--> frozen    frozen --thaw--> alive
-    frozen --kill--> dead      any    --restart-> alive (incarnation + 1)
+    action    from                 to      new process   effect
+    kill      alive, frozen        dead                  kill      (SIGKILL)
+    freeze    alive                frozen                suspend   (SIGSTOP)
+    thaw      frozen               alive                 resume    (SIGCONT)
+    restart   alive, frozen, dead  alive   yes           respawn   (SIGKILL if running, a new process)
+    dead      alive                dead                  -         (reported)
+    alive     dead                 alive   yes           -         (reported: a join)
+
+``World.process`` (world/sim.py) applies every action through ``ProcessState.apply`` and
+queues the ``Transition``; the world does not step a dead or frozen agent, and a dead one
+neither sends nor receives (``AcousticChannel.set_alive``; packets reaching a frozen agent
+are the engine's choice: a real modem buffers them). The engines only execute effects:
+``_ZenohPool.execute`` (world/zenoh_engine.py: the signals, the respawn) and
+``InprocAgents`` (world/engine.py: a fresh controller on ``respawn``).
+
+Adding a process fault kind: a row of ``RULES``; if it does something new to a process, a
+new effect in ``_ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine
+must react).
 """
 
 from __future__ import annotations
@@ -24,17 +41,30 @@ from dataclasses import dataclass, field
 from faults._fields import validate_fields
 from faults.errors import FaultConfigError
 
-PROCESS_ACTIONS = ("kill", "freeze", "thaw", "restart")
 STATUSES = ("alive", "frozen", "dead")
 TIME_EPS_S = 1e-9
 
-# action -> {status before: status after}
-_TRANSITIONS = {
-    "kill": {"alive": "dead", "frozen": "dead"},
-    "freeze": {"alive": "frozen"},
-    "thaw": {"frozen": "alive"},
-    "restart": {"alive": "alive", "frozen": "alive", "dead": "alive"},
+
+@dataclass(frozen=True, slots=True)
+class Rule:
+    """One action of the state machine (module docstring)."""
+
+    before: tuple[str, ...]
+    after: str
+    new_process: bool
+    effect: str
+    scheduled: bool = True
+
+
+RULES = {
+    "kill": Rule(("alive", "frozen"), "dead", False, "kill"),
+    "freeze": Rule(("alive",), "frozen", False, "suspend"),
+    "thaw": Rule(("frozen",), "alive", False, "resume"),
+    "restart": Rule(STATUSES, "alive", True, "respawn"),
+    "dead": Rule(("alive",), "dead", False, "", scheduled=False),
+    "alive": Rule(("dead",), "alive", True, "", scheduled=False),
 }
+PROCESS_ACTIONS = tuple(a for a, rule in RULES.items() if rule.scheduled)
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,10 +77,21 @@ class ProcessFault:
 
 
 @dataclass(frozen=True, slots=True)
+class Transition:
+    """An applied action: the agent's status and incarnation after it, and the effect
+    (``Rule.effect``, ``""`` for none) the engine executes on the agent's process."""
+
+    agent: int
+    action: str
+    status: str
+    incarnation: int
+    effect: str
+
+
+@dataclass(frozen=True, slots=True)
 class ProcessState:
     """Status of every agent (``"alive"``, ``"frozen"`` or ``"dead"``) and its
-    incarnation (0 at start, + 1 per restart: engines can key a restarted agent's fresh
-    RNG spawn or sequence numbers on it)."""
+    incarnation (0 at start, + 1 per new process)."""
 
     status: tuple[str, ...]
     incarnation: tuple[int, ...]
@@ -70,23 +111,28 @@ class ProcessState:
     def is_dead(self, agent: int) -> bool:
         return self.status[agent] == "dead"
 
-    def can_apply(self, fault: ProcessFault) -> bool:
-        """Whether ``fault`` is a valid transition from this state."""
-        return self.status[fault.agent] in _TRANSITIONS[fault.action]
+    def allowed(self, agent: int, *, scheduled_only: bool = False) -> tuple[str, ...]:
+        """The actions that are valid transitions for ``agent`` now, in ``RULES`` order."""
+        return tuple(a for a, rule in RULES.items()
+                     if self.status[agent] in rule.before and (rule.scheduled or not scheduled_only))
 
-    def apply(self, fault: ProcessFault) -> "ProcessState":
-        """The state after ``fault`` (pure). Raises ``ValueError`` for an invalid
-        transition (``ProcessSchedule`` rules those out at construction)."""
-        before = self.status[fault.agent]
-        after = _TRANSITIONS[fault.action].get(before)
-        if after is None:
-            raise ValueError(f"agent {fault.agent}: cannot {fault.action} from status {before!r}")
-        status = list(self.status)
-        status[fault.agent] = after
-        inc = list(self.incarnation)
-        if fault.action == "restart":
-            inc[fault.agent] += 1
-        return ProcessState(tuple(status), tuple(inc))
+    def can_apply(self, agent: int, action: str) -> bool:
+        return action in RULES and self.status[agent] in RULES[action].before
+
+    def apply(self, agent: int, action: str) -> tuple["ProcessState", Transition]:
+        """The state after ``action`` on ``agent`` and the ``Transition`` (pure). Raises
+        ``ValueError`` for an invalid transition (``ProcessSchedule`` rules those out for
+        scheduled faults; engines ask ``can_apply`` before reporting)."""
+        if not self.can_apply(agent, action):
+            raise ValueError(f"action: expected one of {', '.join(map(repr, self.allowed(agent)))} for agent "
+                             f"{agent}, which is {self.status[agent]!r}, found {action!r}")
+        rule = RULES[action]
+        status, inc = list(self.status), list(self.incarnation)
+        status[agent] = rule.after
+        if rule.new_process:
+            inc[agent] += 1
+        return (ProcessState(tuple(status), tuple(inc)),
+                Transition(agent, action, rule.after, inc[agent], rule.effect))
 
 
 class ProcessSchedule:
@@ -105,7 +151,6 @@ class ProcessSchedule:
         self.n_agents = n_agents
         state = ProcessState.initial(n_agents)
         prev_t = -math.inf
-        checked = []
         for i, fault in enumerate(faults):
             where = f"{path}[{i}]"
             if not isinstance(fault, ProcessFault):
@@ -116,17 +161,13 @@ class ProcessSchedule:
             if fault.t_s < prev_t:
                 raise FaultConfigError(f"{where}.t_s", f"faults sorted by time (>= {prev_t:g}, the previous t_s)",
                                        fault.t_s)
-            if not state.can_apply(fault):
-                valid = [a for a, table in _TRANSITIONS.items() if state.status[fault.agent] in table]
-                raise FaultConfigError(
-                    f"{where}.action",
-                    f"one of {', '.join(repr(a) for a in valid)} for agent {fault.agent}, which is "
-                    f"{state.status[fault.agent]!r} at t = {fault.t_s:g} s",
-                    fault.action)
-            state = state.apply(fault)
+            if not state.can_apply(fault.agent, fault.action):
+                valid = ", ".join(map(repr, state.allowed(fault.agent, scheduled_only=True)))
+                raise FaultConfigError(f"{where}.action", f"one of {valid} for agent {fault.agent}, which is "
+                                       f"{state.status[fault.agent]!r} at t = {fault.t_s:g} s", fault.action)
+            state = state.apply(fault.agent, fault.action)[0]
             prev_t = fault.t_s
-            checked.append(fault)
-        self.faults: tuple[ProcessFault, ...] = tuple(checked)
+        self.faults: tuple[ProcessFault, ...] = tuple(faults)
 
     def due(self, t_prev: float | None, t_now: float) -> list[ProcessFault]:
         """Faults with t_prev < t_s <= t_now (s, 1e-9 s rounding slack), in schedule order.
@@ -145,5 +186,5 @@ class ProcessSchedule:
         for f in self.faults:
             if f.t_s > t + TIME_EPS_S:
                 break
-            state = state.apply(f)
+            state = state.apply(f.agent, f.action)[0]
         return state

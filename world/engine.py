@@ -91,7 +91,6 @@ class InprocAgents(ExchangePool):
         self._scenario = scenario
         self._streams = streams
         self._controllers = [self._make(i, 0) for i in range(scenario.swarm.n)]
-        self._incarnation = [0] * scenario.swarm.n
 
     def _make(self, i: int, incarnation: int):
         seq = self._streams.agents[i]
@@ -100,14 +99,13 @@ class InprocAgents(ExchangePool):
         return make_controller(controller_config(self._scenario, i), np.random.default_rng(seq))
 
     def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]:
+        for tr in world.take_transitions():
+            if tr.effect == "respawn":  # a fresh controller, as a new process would be
+                self._controllers[tr.agent] = self._make(tr.agent, tr.incarnation)
         out: dict[int, Decision] = {}
         for i, obs in enumerate(observations):
             if obs is None:
                 continue
-            if world.incarnation[i] != self._incarnation[i]:
-                # restarted process: a fresh controller, as a new process would be
-                self._incarnation[i] = world.incarnation[i]
-                self._controllers[i] = self._make(i, world.incarnation[i])
             t0 = time.perf_counter()
             d = self._controllers[i].step(obs)
             ms = (time.perf_counter() - t0) * 1e3

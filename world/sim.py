@@ -32,7 +32,7 @@ from agent.controllers import ControllerConfig
 from bus import schema
 from bus.messages import Decision, Observation, Obstacle, Packet
 from faults.channel import AcousticChannel, ChannelEvent
-from faults.process import ProcessSchedule
+from faults.process import ProcessSchedule, ProcessState, Transition
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
@@ -155,8 +155,8 @@ class World:
         self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
                                        step_s=self.dt)
         self.schedule = ProcessSchedule(s.faults.process, self.n)
-        self.status = ["alive"] * self.n
-        self.incarnation = [0] * self.n
+        self.processes = ProcessState.initial(self.n)
+        self._transitions: list[Transition] = []
         self.k = 0
         self._t_prev: float | None = None
         self._inbox: list[list[tuple[float, int, int, Packet]]] = [[] for _ in range(self.n)]
@@ -174,6 +174,15 @@ class World:
     def done(self) -> bool:
         return self.k >= self.n_ticks
 
+    @property
+    def status(self) -> tuple[str, ...]:
+        """Per agent "alive", "frozen" or "dead" (``faults.process``)."""
+        return self.processes.status
+
+    @property
+    def incarnation(self) -> tuple[int, ...]:
+        return self.processes.incarnation
+
     def alive_mask(self) -> np.ndarray:
         return np.array([st != "dead" for st in self.status])
 
@@ -181,30 +190,23 @@ class World:
 
     def _apply_process_faults(self, t: float) -> None:
         for f in self.schedule.due(self._t_prev, t):
-            before = self.status[f.agent]
-            if f.action == "kill":
-                self.status[f.agent] = "dead"
-            elif f.action == "freeze":
-                if before == "alive":
-                    self.status[f.agent] = "frozen"
-            elif f.action == "thaw":
-                if before == "frozen":
-                    self.status[f.agent] = "alive"
-            elif f.action == "restart":
-                self.status[f.agent] = "alive"
-                self.incarnation[f.agent] += 1
-            self.channel.set_alive(f.agent, self.status[f.agent] != "dead")
-            self.process_events.append((t, f.agent, f.action))
+            self.process(f.agent, f.action)
         self._t_prev = t
 
-    def mark(self, agent: int, status: str) -> None:
-        """Engines report what they saw of a real process: "alive", "frozen" or "dead"."""
-        if status not in ("alive", "frozen", "dead"):
-            raise ValueError(f"status: expected 'alive', 'frozen' or 'dead', found {status!r}")
-        if self.status[agent] != status:
-            self.process_events.append((self.t, agent, status))
-        self.status[agent] = status
-        self.channel.set_alive(agent, status != "dead")
+    def process(self, agent: int, action: str) -> Transition:
+        """Apply a scheduled fault or an engine's report ("dead", "alive") of a real process
+        through the state machine (``faults.process``); the channel follows liveness; the
+        transition is recorded and queued for the engine (``take_transitions``)."""
+        self.processes, tr = self.processes.apply(agent, action)
+        self.channel.set_alive(agent, tr.status != "dead")
+        self.process_events.append((self.t, agent, action))
+        self._transitions.append(tr)
+        return tr
+
+    def take_transitions(self) -> list[Transition]:
+        """The transitions since the last call: the engine executes their effects."""
+        out, self._transitions = self._transitions, []
+        return out
 
     def _deliver(self, t: float) -> None:
         deliveries, events = self.channel.deliver(t)

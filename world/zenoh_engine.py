@@ -28,10 +28,10 @@ Process faults. A scheduled ``faults.process`` entry is executed on the real pro
 SIGKILL, freeze -> SIGSTOP, thaw -> SIGCONT, restart -> SIGKILL (if running) and a new agent
 process with ``--incarnation``; lockstep waits for a restarted or thawed agent's token before
 it sends the next observation, so schedules stay deterministic. An unscheduled loss (the
-token disappears: a crash, ``kill -9``) -> ``World.mark(i, "dead")`` (failsafe braking, the
-channel stops delivering to and from it, neighbours time it out); a token that appears for a
-dead agent (``auvswarm agent --id K --join RUN --connect EP``) -> ``mark(i, "alive")`` and
-incarnation + 1.
+token disappears: a crash, ``kill -9``) -> ``World.process(i, "dead")`` (failsafe braking,
+the channel stops delivering to and from it, neighbours time it out); a token that appears
+for a dead agent (``auvswarm agent --id K --join RUN --connect EP``) -> ``process(i,
+"alive")``, incarnation + 1 (the state machine: ``faults.process``).
 
 No orphans: agents exit when the world's token disappears or their parent changes.
 """
@@ -227,8 +227,6 @@ class _ZenohPool(ExchangePool):
         self.frozen = [False] * self.n  # SIGSTOPped by us: its token may expire with the lease
         self.pending_live: list[tuple[int, bool]] = []
         self.abort: str | None = None
-        self.status = ["alive"] * self.n
-        self.inc = [0] * self.n
         self.rejected = 0
         self.reject_examples: list[str] = []
         self.unresponsive = [0] * self.n
@@ -320,66 +318,58 @@ class _ZenohPool(ExchangePool):
 
     # -- world state ----------------------------------------------------------------------------
 
-    def sync_schedule(self, world: World, *, wait: bool) -> None:
-        """Execute on the real processes what the world's fault schedule just did."""
-        for i in range(self.n):
-            st, inc = world.status[i], world.incarnation[i]
-            if inc != self.inc[i]:
-                self._restart(i, inc, wait=wait)
-            elif st != self.status[i] and self.procs is not None:
-                if st == "dead":
+    def execute(self, world: World, *, wait: bool) -> None:
+        """Execute on the real processes the effects of the world's process transitions
+        (``faults.process.RULES``)."""
+        for tr in world.take_transitions():
+            i = tr.agent
+            if self.procs is None or not tr.effect:
+                continue
+            if tr.effect == "kill":
+                self.expect_gone[i] = self.present[i]
+                self.procs.signal(i, signal.SIGKILL)
+            elif tr.effect == "suspend":
+                self.frozen[i] = True
+                self.procs.signal(i, signal.SIGSTOP)
+            elif tr.effect == "resume":
+                self.procs.signal(i, signal.SIGCONT)
+                if self.present[i] and not any(j == i for j, _ in self.pending_live):
+                    self.frozen[i] = False  # thawed within the lease: it never left
+            elif tr.effect == "respawn":
+                if self.procs.running(i):
                     self.expect_gone[i] = self.present[i]
                     self.procs.signal(i, signal.SIGKILL)
-                elif st == "frozen":
-                    self.frozen[i] = True
-                    self.procs.signal(i, signal.SIGSTOP)
-                elif st == "alive" and self.status[i] == "frozen":
-                    self.procs.signal(i, signal.SIGCONT)
-                    if self.present[i] and not any(j == i for j, _ in self.pending_live):
-                        self.frozen[i] = False  # thawed within the lease: it never left
-            self.status[i], self.inc[i] = st, inc
-
-    def _restart(self, i: int, inc: int, *, wait: bool) -> None:
-        if self.procs is None:
-            return
-        if self.procs.running(i):
-            self.expect_gone[i] = self.present[i]
-            self.procs.signal(i, signal.SIGKILL)
-            self.procs.procs[i].wait()  # SIGKILL: at once (the Zenoh threads keep queueing meanwhile)
-            if wait:
-                deadline = time.monotonic() + 2.0
-                while self.present[i] and self.wait(min(deadline, time.monotonic() + 0.05)):
-                    pass
-        self.present[i] = False
-        self.procs.spawn(i, inc)
+                    self.procs.procs[i].wait()  # SIGKILL: at once (the Zenoh threads keep queueing meanwhile)
+                    if wait:
+                        deadline = time.monotonic() + 2.0
+                        while self.present[i] and self.wait(min(deadline, time.monotonic() + 0.05)):
+                            pass
+                self.present[i] = False
+                self.procs.spawn(i, tr.incarnation)
+            else:
+                raise ValueError(f"effect: expected 'kill', 'suspend', 'resume' or 'respawn', found {tr.effect!r}")
 
     def apply_live(self, world: World) -> None:
-        """Liveliness changes -> world: an unexpected loss marks the agent dead; a token of a
-        dead agent is a join (alive, incarnation + 1). A frozen agent's token expires with
-        its lease: ignored (it comes back on thaw)."""
+        """Liveliness changes -> world reports: an unexpected loss of a live agent is
+        ``"dead"``, a token of a dead agent ``"alive"`` (a join: a new incarnation). A frozen
+        agent's token expires with its lease: ignored (it comes back on thaw)."""
         events, self.pending_live = self.pending_live, []
         for i, alive in events:
             if not alive:
                 if self.expect_gone[i]:
                     self.expect_gone[i] = False
-                    continue
-                if self.frozen[i] or self.present[i]:  # lease expiry of a frozen agent, or stale
-                    continue
-                if world.status[i] == "alive":
+                elif not (self.frozen[i] or self.present[i]) and world.processes.can_apply(i, "dead"):
+                    # (a frozen agent's lease expiry, or a stale event, is not a loss)
                     print(f"world: agent {i} lost at t = {world.t:.1f} s (liveliness token gone)",
                           file=sys.stderr, flush=True)
-                    world.mark(i, "dead")
-            elif world.status[i] != "dead":
-                if world.status[i] == "alive":
-                    self.frozen[i] = False
-            else:
-                world.mark(i, "alive")
-                world.incarnation[i] += 1
+                    world.process(i, "dead")
+            elif world.processes.can_apply(i, "alive"):
+                tr = world.process(i, "alive")
                 self.joins.append((world.t, i))
-                print(f"world: agent {i} rejoined at t = {world.t:.1f} s (incarnation {world.incarnation[i]})",
+                print(f"world: agent {i} rejoined at t = {world.t:.1f} s (incarnation {tr.incarnation})",
                       file=sys.stderr, flush=True)
-        for i in range(self.n):
-            self.status[i], self.inc[i] = world.status[i], world.incarnation[i]
+            elif world.status[i] == "alive":
+                self.frozen[i] = False
 
     def await_present(self, i: int, world: World) -> bool:
         """Lockstep: wait for a restarted or thawed agent's token (deterministic: the
@@ -402,8 +392,7 @@ class _ZenohPool(ExchangePool):
             f"no token within {self.startup_timeout_s:g} s"
         print(f"world: agent {i} did not (re)join at t = {world.t:.1f} s ({why}); marked dead",
               file=sys.stderr, flush=True)
-        world.mark(i, "dead")
-        self.status[i] = "dead"
+        world.process(i, "dead")
         return False
 
     # -- the run loop's side ---------------------------------------------------------------------
@@ -468,7 +457,7 @@ class LockstepPool(_ZenohPool):
         replies are ``collect``'s."""
         self.pump()
         self.check_abort()
-        self.sync_schedule(world, wait=True)
+        self.execute(world, wait=True)
         self.apply_live(world)
         need = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"]
         for i in need:
@@ -563,7 +552,7 @@ class RealtimePool(_ZenohPool):
     def exchange(self, world: World, observations) -> dict[int, Decision]:
         self._pace(world.k)
         self.check_abort()
-        self.sync_schedule(world, wait=False)
+        self.execute(world, wait=False)
         self.apply_live(world)
         for i in range(self.n):
             if world.incarnation[i] != self._current_inc[i] or world.status[i] == "dead":

@@ -1,4 +1,4 @@
-"""Tests of faults.process: validation, due(), and the state each action implies."""
+"""Tests of faults.process: validation, due(), the state machine and its transitions."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 
 from faults.errors import FaultConfigError
-from faults.process import ProcessFault, ProcessSchedule, ProcessState
+from faults.process import PROCESS_ACTIONS, RULES, ProcessFault, ProcessSchedule, ProcessState, Transition
 
 F = ProcessFault
 DT = 0.1
@@ -55,7 +55,7 @@ def test_state_machine_replays_due_faults():
     t_prev = None
     for k in range(10):
         for f in sched.due(t_prev, k * DT):
-            state = state.apply(f)
+            state = state.apply(f.agent, f.action)[0]
         assert state == sched.state_at(k * DT)
         t_prev = k * DT
 
@@ -85,8 +85,43 @@ def test_validation_names_the_field_the_expected_and_the_found_value(faults, mes
 
 
 def test_invalid_transition_in_apply_raises():
-    with pytest.raises(ValueError, match=r"^agent 0: cannot thaw from status 'alive'$"):
-        ProcessState.initial(1).apply(F(0.0, 0, "thaw"))
+    with pytest.raises(ValueError) as err:
+        ProcessState.initial(1).apply(0, "thaw")
+    assert str(err.value) == "action: expected one of 'kill', 'freeze', 'restart', 'dead' for agent 0, which is " \
+                             "'alive', found 'thaw'"
+    with pytest.raises(ValueError, match=r"^action: expected one of 'restart', 'alive' for agent 0, which is 'dead', "
+                                         r"found 'pause'$"):
+        ProcessState(("dead",), (0,)).apply(0, "pause")
+
+
+def test_transitions_name_the_status_the_incarnation_and_the_effect():
+    state = ProcessState.initial(2)
+    seen = []
+    for agent, action in [(0, "freeze"), (0, "thaw"), (0, "kill"), (0, "restart"), (1, "dead"), (1, "alive"),
+                          (1, "restart"), (1, "freeze"), (1, "restart")]:
+        state, tr = state.apply(agent, action)
+        assert isinstance(tr, Transition) and (tr.agent, tr.action) == (agent, action)
+        assert (tr.status, tr.incarnation) == (state.status[agent], state.incarnation[agent])
+        seen.append((tr.status, tr.incarnation, tr.effect))
+    assert seen == [("frozen", 0, "suspend"), ("alive", 0, "resume"), ("dead", 0, "kill"), ("alive", 1, "respawn"),
+                    ("dead", 0, ""), ("alive", 1, ""), ("alive", 2, "respawn"), ("frozen", 2, "suspend"),
+                    ("alive", 3, "respawn")]
+    assert state == ProcessState(("alive", "alive"), (1, 3))
+
+
+def test_allowed_lists_exactly_the_applicable_actions_and_restart_is_always_one():
+    for status in ("alive", "frozen", "dead"):
+        state = ProcessState((status,), (0,))
+        assert state.allowed(0) == tuple(a for a in RULES if state.can_apply(0, a))
+        assert "restart" in state.allowed(0, scheduled_only=True)
+        assert all(state.apply(0, a)[0].status[0] in ("alive", "frozen", "dead") for a in state.allowed(0))
+
+
+def test_reports_are_not_schedulable():
+    assert PROCESS_ACTIONS == ("kill", "freeze", "thaw", "restart")
+    with pytest.raises(FaultConfigError, match=r"^faults.process\[0\].action: expected one of 'kill', 'freeze', "
+                                               r"'thaw', 'restart', found 'dead'$"):
+        ProcessSchedule([F(1.0, 0, "dead")], 1)
 
 
 def test_custom_path_prefix():
