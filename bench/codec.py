@@ -8,10 +8,8 @@ with 4 inbox packets and 2 obstacles, a ``cmd`` with a packet and full diagnosti
 the reference paths they fall back to (``schema._encode_full`` / ``_decode_full``: the
 implementation before the fast paths, unchanged) and against plain ``msgpack``.
 
-Channel: one tick = ``deliver(t)`` + one ``send`` per agent (5 agents, every_step), by
-``AcousticChannel`` against ``tests.faults.reference_channel.ReferenceChannel`` (the
-implementation before the rewrite of ``send`` / ``deliver``; the same draws and events,
-checked by ``tests/faults/test_channel_reference.py``).
+Channel: one tick = ``deliver(t)`` + one ``send`` per agent (5 agents, every_step) of
+``AcousticChannel`` (``bench/against.py`` compares it with an earlier commit's).
 
 Every figure is the median over ``--repeats`` interleaved repeats (fast, reference, fast,
 ...), so that both sides see the same machine load; ratios are of those medians.
@@ -34,7 +32,6 @@ import numpy as np  # noqa: E402
 from bus import schema  # noqa: E402
 from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet  # noqa: E402
 from faults.channel import AcousticChannel, ChannelParams  # noqa: E402
-from tests.faults.reference_channel import ReferenceChannel  # noqa: E402
 
 
 def tick_messages():
@@ -127,14 +124,9 @@ def channel_tick_us(cls, params: ChannelParams, n: int, ticks: int) -> float:
 
 def channel(repeats: int, ticks: int, n: int = 5) -> None:
     print(f"\nchannel: median us per tick (deliver + {n} sends) over {repeats} interleaved repeats of {ticks} ticks")
-    print(f"{'':12s} {'fast':>8s} {'reference':>10s} {'ratio':>7s}")
     for name, params in CHANNELS.items():
-        a, b = [], []
-        for _ in range(repeats):
-            a.append(channel_tick_us(AcousticChannel, params, n, ticks))
-            b.append(channel_tick_us(ReferenceChannel, params, n, ticks))
-        fa, fb = statistics.median(a), statistics.median(b)
-        print(f"{name:12s} {fa:8.1f} {fb:10.1f} {fb / fa:6.2f}x")
+        us = statistics.median(channel_tick_us(AcousticChannel, params, n, ticks) for _ in range(repeats))
+        print(f"{name:12s} {us:8.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,11 +1,10 @@
 """Underwater acoustic link physics: absorption, path loss, noise, SNR, bit and packet errors.
 
-Pure functions of numbers or numpy arrays (they broadcast). The formulas and their
-constants are those collected in ``CHANNEL_NOTES.md`` ("Models worth implementing"):
-Thorp absorption, Stojanovic's path loss with practical spreading k = 1.5, Urick's
-four-component ambient noise, coherent BPSK bit errors and independent-bit packet errors.
-A nominal SNR is optimistic; ``snr_penalty_db`` calibrates a penalty so the packet error
-rate is 50 % at a modem's stated range (the notes' recommendation), and
+Pure functions of numbers or numpy arrays (they broadcast), with the formulas and
+constants of docs/channel.md "Models": Thorp absorption, Stojanovic's path loss with
+practical spreading k = 1.5, Urick's four-component ambient noise, coherent BPSK bit
+errors and independent-bit packet errors. A nominal SNR is optimistic; ``snr_penalty_db``
+calibrates a penalty so the packet error rate is 50 % at a modem's stated range, and
 ``logistic_per`` is the simpler cliff with the same 50 % point.
 
 Units: frequency in kHz, distance in m, levels in dB (source level dB re 1 uPa at 1 m,
@@ -24,7 +23,7 @@ SPREADING_PRACTICAL = 1.5
 
 
 def thorp_absorption_db_per_km(f_khz):
-    """Thorp's absorption coefficient 10 log a(f) in dB/km, f in kHz (CHANNEL_NOTES):
+    """Thorp's absorption coefficient 10 log a(f) in dB/km, f in kHz:
 
     0.11 f^2/(1+f^2) + 44 f^2/(4100+f^2) + 2.75e-4 f^2 + 0.003.
     """
@@ -37,7 +36,7 @@ def path_loss_db(distance_m, f_khz, k: float = SPREADING_PRACTICAL):
 
     ``l`` is the distance in m (reference 1 m; distances below 1 m are taken as 1 m so
     the loss is never negative), ``a(f)`` Thorp's absorption in dB/km, ``k`` the
-    spreading exponent (1 cylindrical, 2 spherical, 1.5 "practical"; CHANNEL_NOTES).
+    spreading exponent (1 cylindrical, 2 spherical, 1.5 "practical").
     """
     l = np.maximum(np.asarray(distance_m, dtype=float), 1.0)
     return k * 10.0 * np.log10(l) + (l / 1000.0) * thorp_absorption_db_per_km(f_khz)
@@ -46,7 +45,7 @@ def path_loss_db(distance_m, f_khz, k: float = SPREADING_PRACTICAL):
 def noise_psd_db(f_khz, shipping: float = 0.5, wind_mps: float = 0.0):
     """Urick's ambient noise power spectral density in dB re 1 uPa^2/Hz, f in kHz.
 
-    Sum, in linear power, of (CHANNEL_NOTES):
+    Sum, in linear power, of:
     turbulence 17 - 30 log f; shipping 40 + 20 (s - 0.5) + 26 log f - 60 log(f + 0.03)
     with shipping activity s in [0, 1]; wind 50 + 7.5 sqrt(w) + 20 log f - 40 log(f + 0.4)
     with wind speed w in m/s; thermal -15 + 20 log f.
@@ -64,7 +63,7 @@ def noise_psd_db(f_khz, shipping: float = 0.5, wind_mps: float = 0.0):
 def snr_db(distance_m, *, f_khz: float, source_level_db: float, bandwidth_hz: float,
            shipping: float = 0.5, wind_mps: float = 0.0, k: float = SPREADING_PRACTICAL,
            penalty_db: float = 0.0):
-    """Narrow-band SNR in dB at ``distance_m`` (CHANNEL_NOTES):
+    """Narrow-band SNR in dB at ``distance_m``:
 
     SNR = SL - 10 log A(l, f) - N(f) - 10 log B - penalty,
 
@@ -77,14 +76,14 @@ def snr_db(distance_m, *, f_khz: float, source_level_db: float, bandwidth_hz: fl
 
 def bpsk_ber(snr_linear):
     """Coherent BPSK bit error probability 0.5 erfc(sqrt(snr)), snr as a linear ratio
-    (taken as E_b/N_0: one bit per Hz of bandwidth; CHANNEL_NOTES)."""
+    (taken as E_b/N_0: one bit per Hz of bandwidth)."""
     from scipy.special import erfc
 
     return 0.5 * erfc(np.sqrt(np.maximum(np.asarray(snr_linear, dtype=float), 0.0)))
 
 
 def packet_error_rate(ber, bits):
-    """Packet error rate 1 - (1 - Pb)^bits for independent bit errors (CHANNEL_NOTES).
+    """Packet error rate 1 - (1 - Pb)^bits for independent bit errors.
 
     Computed as -expm1(bits log1p(-Pb)), accurate for tiny Pb.
     """
@@ -111,8 +110,8 @@ def snr_penalty_db(range_m: float, bits: int, *, f_khz: float, source_level_db: 
                    bandwidth_hz: float, shipping: float = 0.5, wind_mps: float = 0.0,
                    k: float = SPREADING_PRACTICAL) -> float:
     """Calibration penalty in dB such that a ``bits``-bit packet has PER = 0.5 at
-    ``range_m`` (CHANNEL_NOTES: "calibrate a penalty so PER is ~50 % at the modem's
-    stated range"). Negative if the nominal SNR is pessimistic."""
+    ``range_m`` (docs/channel.md "Models": the nominal SNR is optimistic). Negative if
+    the nominal SNR is pessimistic."""
     nominal = float(snr_db(range_m, f_khz=f_khz, source_level_db=source_level_db, bandwidth_hz=bandwidth_hz,
                            shipping=shipping, wind_mps=wind_mps, k=k))
     return nominal - snr_for_per_db(0.5, bits)
@@ -121,42 +120,6 @@ def snr_penalty_db(range_m: float, bits: int, *, f_khz: float, source_level_db: 
 def logistic_per(distance_m, range_m: float, width_m: float):
     """Logistic packet-loss cliff 1 / (1 + exp(-(d - range_m) / width_m)): PER = 0.5
     exactly at ``range_m``, 0.27 / 0.73 one ``width_m`` inside / outside
-    (CHANNEL_NOTES: "A steep logistic PER(range) is realistic")."""
+    (docs/channel.md "Real modems": loss against range is a cliff)."""
     x = (np.asarray(distance_m, dtype=float) - range_m) / width_m
     return 0.5 * (1.0 + np.tanh(0.5 * x))
-
-
-class SnrPer:
-    """``per_at_snr_db(snr_db(distance_m, ...), bits)`` for fixed link parameters, bit for
-    bit, at a fraction of the cost: the terms that depend only on the parameters (Thorp's
-    absorption, Urick's noise, the bandwidth term) are computed once by the functions above,
-    and the per-distance part runs the same numpy operations in the same order (``clip`` to
-    [0, 1] as ``minimum(maximum(.))``; ``log1p(-Pb)`` cannot divide by zero since
-    Pb <= 0.5, so ``packet_error_rate``'s error-state guard has nothing to do here).
-    ``faults.channel`` uses it for ``range_model = "snr"``; ``tests/faults`` checks it
-    against the composition of the functions."""
-
-    def __init__(self, *, f_khz: float, source_level_db: float, bandwidth_hz: float, shipping: float = 0.5,
-                 wind_mps: float = 0.0, k: float = SPREADING_PRACTICAL, penalty_db: float = 0.0):
-        from scipy.special import erfc
-
-        self._erfc = erfc
-        self.source_level_db = source_level_db
-        self.penalty_db = penalty_db
-        self._k10 = k * 10.0
-        self._absorption = thorp_absorption_db_per_km(f_khz)
-        self._noise = noise_psd_db(f_khz, shipping, wind_mps)
-        self._band = 10.0 * np.log10(bandwidth_hz)
-
-    def snr_db(self, distance_m):
-        """``snr_db(distance_m, ...)`` with this object's parameters."""
-        l = np.maximum(np.asarray(distance_m, dtype=float), 1.0)
-        loss = self._k10 * np.log10(l) + (l / 1000.0) * self._absorption
-        return self.source_level_db - loss - self._noise - self._band - self.penalty_db
-
-    def per(self, distance_m, bits):
-        """``per_at_snr_db(self.snr_db(distance_m), bits)``."""
-        snr = 10.0 ** (self.snr_db(distance_m) / 10.0)
-        ber = 0.5 * self._erfc(np.sqrt(np.maximum(snr, 0.0)))
-        ber = np.minimum(np.maximum(ber, 0.0), 1.0)
-        return -np.expm1(bits * np.log1p(-ber))

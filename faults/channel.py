@@ -1,4 +1,5 @@
-"""Acoustic channel between every sender-receiver pair (DESIGN section 3, CHANNEL_NOTES).
+"""Acoustic channel between every sender-receiver pair (docs/design.md §3; the models:
+docs/channel.md "Models").
 
 Layers: ``ChannelParams`` (frozen, scenario keys ``faults.channel.*``) -> validated by
 ``validate_channel_params`` -> one stateful but pure ``AcousticChannel`` per run, owned
@@ -18,19 +19,19 @@ observation of tick k+1, never of tick k (it is sent after tick k's inboxes were
 
 Geometry: every decision about a packet (range/SNR loss, propagation delay, partition) is
 taken once, at send time, from the true positions at send time of both the sender and
-the receiver (CHANNEL_NOTES: "use the sender's position at transmit time for the delay").
+the receiver (docs/channel.md "Models": the sender's position at transmit time).
 The receiver moves a few metres during a flight of a few seconds (v_max 5 m/s against
 1500 m/s), so its position at arrival is not needed. The only delivery-time check is
 liveness: a copy reaching a dead receiver is dropped with reason ``"dead_receiver"``.
 
 Random draws: each ``send`` draws exactly ``n_agents * DRAWS_PER_RECEIVER`` uniforms in
 one call, whatever the outcome, so the stream stays aligned across engines and
-parameter values; ``deliver`` draws nothing.
+parameter values; ``deliver`` draws nothing. Every event goes to the run's history, which
+``history_violations`` checks (docs/channel.md "Fault testing").
 """
 
 from __future__ import annotations
 
-import dataclasses
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -72,7 +73,7 @@ class PartitionWindow:
 
 @dataclass(frozen=True, slots=True)
 class ChannelParams:
-    """Acoustic channel between every sender-receiver pair (CHANNEL_NOTES).
+    """Acoustic channel between every sender-receiver pair (docs/channel.md "Models").
 
     All defaults give the paper's perfect channel: every packet delivered to every other
     agent at the next control step, no loss.
@@ -94,7 +95,7 @@ class ChannelParams:
     schedule: str = _f("every_step", "transmit schedule", "", choices=SCHEDULES)
     period_s: float = _f(0.0, "fixed transmit period for schedule='period'", "s", min=0.0)
     slot_s: float = _f(0.0, "TDMA slot length for schedule='tdma' (cycle = n_agents slots)", "s", min=0.0)
-    # --- added by the channel issue (defaults keep the perfect channel) ---
+    # --- the fault and range models' details (defaults keep the perfect channel) ---
     reorder_hold_s: float = _f(1.0, "a reordered copy is held back a uniform [0, reorder_hold_s] extra", "s", min=0.0)
     duplicate_delay_s: float = _f(0.5, "a duplicate arrives a uniform [0, duplicate_delay_s] after the original", "s", min=0.0)
     cliff_width_m: float = _f(50.0, "logistic cliff width for range_model='logistic'", "m", min=0.0, min_exclusive=True)
@@ -210,7 +211,7 @@ def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) 
     """Flip between 1 and ``max_flips`` bytes of ``data`` (XOR with non-zero masks at
     distinct positions), so the result always differs from a non-empty ``data``.
 
-    Like tc-netem's ``corrupt`` (CHANNEL_NOTES). Draws a fixed number of values from
+    Like tc-netem's ``corrupt`` (docs/channel.md "Fault testing"). Draws a fixed number of values from
     ``rng`` (1 + 2 ``max_flips``) whatever the data. Empty data is returned unchanged.
     """
     n_flips = int(rng.integers(1, max_flips + 1))
@@ -229,51 +230,10 @@ def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) 
     return bytes(out)
 
 
-# Uniform columns drawn per receiver row on every send.
-_U_LOSS, _U_RANGE, _U_JITTER, _U_REORDER, _U_HOLD, _U_CORRUPT, _U_DUP, _U_DUP_DELAY, \
-    _U_DUP_CORRUPT, _U_SEED, _U_DUP_SEED = range(11)
+# Uniforms drawn per receiver row on every send, in column order: loss (or the Gilbert-Elliott
+# step), range/snr cliff, jitter, reorder, hold, corrupt, duplicate, duplicate delay,
+# duplicate corrupt, corrupt seed, duplicate corrupt seed.
 DRAWS_PER_RECEIVER = 11
-
-
-def _positional_builder(cls: type):
-    """``cls(*all fields)`` for a frozen slots dataclass without ``__post_init__``, at a
-    fraction of the cost of its ``__init__`` (which sets each slot through
-    ``object.__setattr__``, the price of ``frozen``).
-
-    The object is made as an instance of a mutable twin class with the same ``__slots__``
-    (same memory layout), its slots are set by plain attribute stores, and its class is
-    then switched to ``cls`` (``__class__`` assignment, which Python allows between
-    layout-compatible classes and checks). The result is an ordinary, frozen ``cls``
-    instance with the same slot values as ``cls(...)``: equal, same hash, repr, pickling.
-    Should the switch ever be refused, each slot is set through its descriptor instead."""
-    fields = dataclasses.fields(cls)
-    if not (hasattr(cls, "__slots__") and cls.__dataclass_params__.frozen) or hasattr(cls, "__post_init__") \
-            or not all(f.init for f in fields) or tuple(cls.__slots__) != tuple(f.name for f in fields):
-        raise TypeError(f"{cls.__name__}: not a plain frozen slots dataclass")
-    names = [f.name for f in fields]
-    twin = type(f"_{cls.__name__}Twin", (), {"__slots__": tuple(names)})
-    ns: dict[str, Any] = {"NEW": object.__new__, "T": twin, "C": cls}
-    head = f"def build_{cls.__name__}({', '.join(names)}):"
-    try:
-        object.__new__(twin).__class__ = cls
-        lines = [head, "    o = NEW(T)", *(f"    o.{name} = {name}" for name in names), "    o.__class__ = C"]
-    except TypeError:  # pragma: no cover -- layouts always match for slots-only classes
-        lines = [head, "    o = NEW(C)"]
-        for i, name in enumerate(names):
-            ns[f"S{i}"] = cls.__dict__[name].__set__
-            lines.append(f"    S{i}(o, {name})")
-    lines.append("    return o")
-    exec(compile("\n".join(lines) + "\n", f"<faults.channel {cls.__name__} builder>", "exec"), ns)
-    return ns[f"build_{cls.__name__}"]
-
-
-_new_event = _positional_builder(ChannelEvent)
-_new_delivery = _positional_builder(Delivery)
-# ChannelEvent's defaults, as the objects they are (t_deliver: the very ``math.nan``, so
-# that equal histories compare equal whichever way an event was made).
-_EV_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ChannelEvent)}
-_NO_REASON, _NO_AGE, _NO_T_DELIVER, _NO_COPY = (_EV_DEFAULTS[k] for k in ("reason", "age", "t_deliver", "copy"))
-_SEED_SCALE = 2.0**53
 
 
 class AcousticChannel:
@@ -281,7 +241,7 @@ class AcousticChannel:
     geometry conventions).
 
     ``AcousticChannel(params, n_agents, rng, *, step_s=0.1)``: ``step_s`` is the control
-    period (DESIGN: dt = 0.1 s), used only by the ``"period"`` and ``"tdma"`` schedules to
+    period (dt = 0.1 s, docs/design.md §3), used only by the ``"period"`` and ``"tdma"`` schedules to
     give each transmit opportunity to exactly one tick.
 
     Loss per receiver copy, first reason wins: ``dead_sender``, ``dead_receiver``,
@@ -316,23 +276,20 @@ class AcousticChannel:
         p = params
         self._air_per_byte = 8.0 / p.bitrate_bps if p.bitrate_bps > 0 else 0.0
         self._inv_c = 1.0 / p.sound_speed_mps if p.propagation else 0.0
-        # Gilbert-Elliott (simple Gilbert: no loss in good, all lost in bad).
-        self._bursty = p.burst_len > 1.0 and p.dropout > 0.0
-        if self._bursty:
+        # Gilbert-Elliott (simple Gilbert: no loss in good, all lost in bad), one chain per
+        # ordered link, drawn from its stationary start; None: independent loss.
+        self._bad = None
+        if p.burst_len > 1.0 and p.dropout > 0.0:
             if p.dropout >= 1.0:
                 self._ge_r, self._ge_p = 0.0, 1.0
             else:
                 self._ge_r = 1.0 / p.burst_len  # bad -> good; mean burst 1/r
                 self._ge_p = p.dropout * self._ge_r / (1.0 - p.dropout)  # good -> bad
-            start = rng.random((n_agents, n_agents)) < p.dropout  # stationary start
-            self._bad = start.tolist()
-        else:
-            self._bad = None
+            self._bad = (rng.random((n_agents, n_agents)) < p.dropout).tolist()
         if p.range_model == "snr":
             self._snr_kw = dict(f_khz=p.freq_khz, source_level_db=p.source_level_db, bandwidth_hz=p.bandwidth_hz,
                                 shipping=p.shipping, wind_mps=p.wind_mps, k=p.spreading_k)
             self._snr_penalty_db = acoustics.snr_penalty_db(p.range_m, 8 * p.snr_ref_bytes, **self._snr_kw)
-            self._snr_model = acoustics.SnrPer(penalty_db=self._snr_penalty_db, **self._snr_kw)
         self._hard = p.range_m if (p.range_model == "hard" and p.range_m > 0.0) else math.inf
         # Partition windows as (t0, t1, group id per agent).
         self._windows = []
@@ -371,8 +328,7 @@ class AcousticChannel:
         goes to exactly one tick. Liveness is not considered here. Stateless and pure.
         """
         p = self.params
-        if type(agent) is not int or not 0 <= agent < self.n_agents:
-            self._check_agent(agent, "agent")
+        self._check_agent(agent, "agent")
         if p.schedule == "every_step":
             return True
         if p.schedule == "period":
@@ -380,9 +336,7 @@ class AcousticChannel:
         else:
             period, offset = p.slot_s * self.n_agents, p.slot_s * agent
         m = math.floor((t - offset + TIME_EPS_S) / period)
-        if m < 0:
-            return False
-        return offset + m * period > t - self.step_s + TIME_EPS_S
+        return m >= 0 and offset + m * period > t - self.step_s + TIME_EPS_S
 
     # ---- send / deliver ----------------------------------------------------------
     def send(self, packet: Any, size_bytes: int, t_send: float, positions) -> list[ChannelEvent]:
@@ -393,140 +347,99 @@ class AcousticChannel:
         ``"send"`` event followed by a ``"drop"`` event for each receiver that will not
         get it, in receiver order; surviving copies are scheduled for ``deliver``.
         """
-        n = self.n_agents
+        n, p = self.n_agents, self.params
         sender, seq = packet.sender, packet.seq
-        if type(sender) is not int or not 0 <= sender < n:
-            self._check_agent(sender, "packet.sender")
-        if type(size_bytes) is not int or size_bytes < 0:
-            if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
-                raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
+        self._check_agent(sender, "packet.sender")
+        if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
+            raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
         if not math.isfinite(t_send):
             raise ValueError(f"t_send: expected a finite time in s, found {t_send!r}")
         pos = np.asarray(positions, dtype=float)
         if pos.shape != (n, 2):
             raise ValueError(f"positions: expected shape ({n}, 2), found {pos.shape}")
-        p = self.params
         u = self._rng.random((n, DRAWS_PER_RECEIVER)).tolist()
         t_send = float(t_send)
-        events = [_new_event("send", t_send, sender, -1, seq, t_send, _NO_REASON, _NO_AGE, _NO_T_DELIVER,
-                             _NO_COPY, False, False)]
-
+        events = [ChannelEvent("send", t_send, sender, -1, seq, t_send)]
         pl = pos.tolist()
         sx, sy = pl[sender]
-        hypot = math.hypot
-        dist = [hypot(x - sx, y - sy) for x, y in pl]
+        dist = [math.hypot(x - sx, y - sy) for x, y in pl]
         per = None
         if p.range_model == "snr":
-            per = self._snr_model.per(dist, 8 * size_bytes).tolist()  # = per_at_snr_db(snr_db(dist))
+            snr = acoustics.snr_db(np.asarray(dist), penalty_db=self._snr_penalty_db, **self._snr_kw)
+            per = acoustics.per_at_snr_db(snr, 8 * size_bytes).tolist()
         elif p.range_model == "logistic":
             per = acoustics.logistic_per(np.asarray(dist), p.range_m, p.cliff_width_m).tolist()
-        hard = self._hard
-        gid = None
-        for t0, t1, g in self._windows:
-            if t0 <= t_send < t1:
-                gid = g
-                break
-        # accumulate in a fixed order (exact float reproducibility):
-        # t_deliver = t_send + (((fixed + d inv_c) + jitter u) [+ hold u])
+        group = next((g for t0, t1, g in self._windows if t0 <= t_send < t1), None)
         fixed = p.latency_s + (p.preamble_s + size_bytes * self._air_per_byte)
-        inv_c, jitter, dropout = self._inv_c, p.jitter_s, p.dropout
-        reorder, hold, corrupt, duplicate, dup_delay = (p.reorder, p.reorder_hold_s, p.corrupt, p.duplicate,
-                                                        p.duplicate_delay_s)
-        alive = self._alive
-        sender_alive = alive[sender]
-        bad = self._bad
-        if bad is not None:
-            bad_row, ge_r, ge_p = bad[sender], self._ge_r, self._ge_p
-        g_sender = gid[sender] if gid is not None else None
-        pending = self._pending
-        push = heapq.heappush
-        counter = self._counter
-        try:
-            for r in range(n):
-                if r == sender:
-                    continue
-                # the row's columns, in the order of the _U_* indices
-                u_loss, u_range, u_jitter, u_reorder, u_hold, u_corrupt, u_dup, u_dup_delay, u_dup_corrupt, \
-                    u_seed, u_dup_seed = u[r]
+        for r in range(n):
+            if r == sender:
+                continue
+            (u_loss, u_range, u_jitter, u_reorder, u_hold, u_corrupt, u_dup, u_dup_delay, u_dup_corrupt,
+             u_seed, u_dup_seed) = u[r]
+            if self._bad is not None:
                 # Gilbert-Elliott: this packet sees the link's current state, then it moves.
-                if bad is not None:
-                    burst = bad_row[r]
-                    bad_row[r] = (u_loss >= ge_r) if burst else (u_loss < ge_p)
-                    lost = False
-                else:
-                    burst = False
-                    lost = u_loss < dropout
-                d = dist[r]
-                if not sender_alive:
-                    reason = "dead_sender"
-                elif not alive[r]:
-                    reason = "dead_receiver"
-                elif gid is not None and gid[r] != g_sender:
-                    reason = "partition"
-                elif d > hard:
-                    reason = "range"
-                elif per is not None and u_range < per[r]:
-                    reason = "snr"
-                elif burst:
-                    reason = "burst"
-                elif lost:
-                    reason = "loss"
-                else:
-                    delay = fixed + d * inv_c + jitter * u_jitter
-                    reordered = u_reorder < reorder
-                    if reordered:
-                        delay += hold * u_hold
-                    t_del = t_send + delay
-                    counter += 1
-                    push(pending, (t_del, sender, seq, r, 0, counter, packet, t_send, u_corrupt < corrupt, reordered,
-                                   int(u_seed * _SEED_SCALE)))
-                    if u_dup < duplicate:
-                        counter += 1
-                        push(pending, (t_del + dup_delay * u_dup_delay, sender, seq, r, 1, counter, packet, t_send,
-                                       u_dup_corrupt < corrupt, reordered, int(u_dup_seed * _SEED_SCALE)))
-                    continue
-                events.append(_new_event("drop", t_send, sender, r, seq, t_send, reason, _NO_AGE, _NO_T_DELIVER,
-                                         _NO_COPY, False, False))
-        finally:
-            self._counter = counter
+                burst, lost = self._bad[sender][r], False
+                self._bad[sender][r] = (u_loss >= self._ge_r) if burst else (u_loss < self._ge_p)
+            else:
+                burst, lost = False, u_loss < p.dropout
+            if not self._alive[sender]:
+                reason = "dead_sender"
+            elif not self._alive[r]:
+                reason = "dead_receiver"
+            elif group is not None and group[r] != group[sender]:
+                reason = "partition"
+            elif dist[r] > self._hard:
+                reason = "range"
+            elif per is not None and u_range < per[r]:
+                reason = "snr"
+            elif burst:
+                reason = "burst"
+            elif lost:
+                reason = "loss"
+            else:
+                # accumulated in a fixed order (exact float reproducibility)
+                delay = fixed + dist[r] * self._inv_c + p.jitter_s * u_jitter
+                reordered = u_reorder < p.reorder
+                if reordered:
+                    delay += p.reorder_hold_s * u_hold
+                t_del = t_send + delay
+                self._schedule(t_del, sender, seq, r, 0, packet, t_send, u_corrupt < p.corrupt, reordered, u_seed)
+                if u_dup < p.duplicate:
+                    self._schedule(t_del + p.duplicate_delay_s * u_dup_delay, sender, seq, r, 1, packet, t_send,
+                                   u_dup_corrupt < p.corrupt, reordered, u_dup_seed)
+                continue
+            events.append(ChannelEvent("drop", t_send, sender, r, seq, t_send, reason))
         return events
 
     def deliver(self, t: float) -> tuple[list[Delivery], list[ChannelEvent]]:
         """Release every scheduled copy with t_deliver <= t (s, +1e-9 s rounding slack).
 
         Returns ``(deliveries, events)``: the deliveries sorted by (t_deliver, sender, seq,
-        receiver, copy) (DESIGN determinism rule; filter by receiver for the inboxes) and
-        one ``"deliver"`` or ``"drop"`` (``"dead_receiver"``) event per released copy, in
-        the same order. Draws no random numbers.
+        receiver, copy) (the determinism rule of docs/design.md §3; filter by receiver for
+        the inboxes) and one ``"deliver"`` or ``"drop"`` (``"dead_receiver"``) event per
+        released copy, in the same order. Draws no random numbers.
         """
-        pending = self._pending
-        limit = t + TIME_EPS_S
         deliveries: list[Delivery] = []
         events: list[ChannelEvent] = []
-        if not pending or not pending[0][0] <= limit:
-            return deliveries, events
-        alive = self._alive
-        pop = heapq.heappop
-        add_delivery, add_event = deliveries.append, events.append
-        while pending and pending[0][0] <= limit:
-            t_del, sender, seq, r, copy, _, packet, t_sent, corrupt, reordered, cseed = pop(pending)
+        while self._pending and self._pending[0][0] <= t + TIME_EPS_S:
+            t_del, sender, seq, r, copy, _, packet, t_sent, corrupt, reordered, cseed = heapq.heappop(self._pending)
             age = t - t_sent
-            if not alive[r]:
-                add_event(_new_event("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
-                                     corrupt, reordered))
+            if not self._alive[r]:
+                events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
+                                           corrupt, reordered))
                 continue
-            add_delivery(_new_delivery(r, sender, seq, packet, t_sent, t_del, age, corrupt, copy, reordered, cseed))
-            add_event(_new_event("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, corrupt, reordered))
+            deliveries.append(Delivery(r, sender, seq, packet, t_sent, t_del, age, corrupt, copy, reordered, cseed))
+            events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, corrupt, reordered))
         return deliveries, events
 
     # ---- internals ---------------------------------------------------------------
-    # A scheduled copy is the heap item (t_deliver, sender, seq, receiver, copy, counter,
-    # packet, t_sent, corrupt, reordered, corrupt_seed): ordered by its first six fields
-    # (the counter is unique, so the rest is never compared).
-    def _schedule(self, t_del, sender, seq, receiver, copy, packet, t_sent, corrupt, reordered, cseed) -> None:
+    def _schedule(self, t_del, sender, seq, receiver, copy, packet, t_sent, corrupt, reordered, u_seed) -> None:
+        """Push a copy: the heap item (t_deliver, sender, seq, receiver, copy, counter,
+        packet, t_sent, corrupt, reordered, corrupt_seed) is ordered by its first six fields
+        (the counter is unique, so the rest is never compared)."""
         self._counter += 1
-        heapq.heappush(self._pending, (t_del, sender, seq, receiver, copy, self._counter,
-                                       packet, t_sent, corrupt, reordered, cseed))
+        heapq.heappush(self._pending, (t_del, sender, seq, receiver, copy, self._counter, packet, t_sent, corrupt,
+                                       reordered, int(u_seed * 2.0**53)))
 
     def _check_agent(self, agent: int, name: str) -> None:
         if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < self.n_agents:

@@ -1,12 +1,14 @@
-"""Tests of faults.channel and faults.acoustics (issue 6 item 1).
+"""Tests of faults.channel and faults.acoustics.
 
 Statistical tests use fixed seeds and 4-sigma bounds, so they are deterministic; the
-bound is stated next to each one.
+bound is stated next to each one. The exact draws are pinned by the histories' digests
+(``PINNED_HISTORIES``) and, end to end, by tests/world/test_pinned.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 
 import numpy as np
@@ -33,8 +35,9 @@ def ring(n: int, radius: float = 500.0) -> np.ndarray:
     return np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
 
 
-def run_world(params: ChannelParams, n: int, ticks: int, seed: int, *, size: int = 64, kill=None):
-    """A minimal world loop following the timing convention; returns the full history."""
+def run_world(params: ChannelParams, n: int, ticks: int, seed, *, size: int = 64, kill=None):
+    """A minimal world loop following the timing convention (``seed``: an int or a
+    Generator); returns the channel, the full history and the inboxes."""
     ch = AcousticChannel(params, n, np.random.default_rng(seed), step_s=DT)
     history: list[ChannelEvent] = []
     inboxes: list[list[Delivery]] = []
@@ -78,6 +81,32 @@ def test_same_seed_same_history_and_first_difference_is_reported():
     assert {"burst", "snr", "partition", "dead_receiver"} <= reasons
     _, h3, _ = run_world(FAULTY, 5, 80, seed=8)
     assert h1 != h3
+
+
+def history_sha256(params: ChannelParams, n: int, ticks: int, seed: int, kill=None) -> str:
+    """sha256 of every event and every delivery (values, float reprs) of a ``run_world``."""
+    _, history, inboxes = run_world(params, n, ticks, seed, kill=kill)
+    rows = [dataclasses.astuple(e) for e in history]
+    rows += [(d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
+              d.corrupt_seed) for box in inboxes for d in box]
+    return hashlib.sha256(repr(rows).encode()).hexdigest()
+
+
+CLIFF_TDMA = ChannelParams(range_model="logistic", range_m=600.0, cliff_width_m=80.0, dropout=0.1, latency_s=0.15,
+                           jitter_s=0.1, duplicate=0.3, reorder=0.3, corrupt=0.2, schedule="tdma", slot_s=0.1)
+# Every random draw in the order of the module docstring: a change of either digest means
+# the channel's behaviour changed (a refactor keeps them; the implementation before the
+# rewrite for readability gave the same values)
+PINNED_HISTORIES = {
+    "faulty": (FAULTY, 5, "4127eab02fd71320589523bb6f07c6c01797a7517a05390b7795f9d77e1aa412"),
+    "cliff+tdma": (CLIFF_TDMA, 5, "ec8a2c7fe6431f9051bd443266bce4dde6444a27dcdf861b25118870dd787f55"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PINNED_HISTORIES))
+def test_history_is_pinned(name):
+    params, n, digest = PINNED_HISTORIES[name]
+    assert history_sha256(params, n, 120, seed=11, kill={30: (3, False), 50: (3, True), 70: (0, False)}) == digest
 
 
 def test_fixed_number_of_draws_per_send_whatever_the_outcome():
@@ -400,6 +429,18 @@ def test_bad_arguments_are_rejected_with_named_fields():
         ch.send(pkt(0, 0, 0.0), 10, 0.0, ring(2))
     with pytest.raises(ValueError, match=r"^size_bytes: expected an integer >= 0, found -1$"):
         ch.send(pkt(0, 0, 0.0), -1, 0.0, ring(3))
+    for sender in (True, -1):
+        with pytest.raises(ValueError, match=rf"^packet.sender: expected an agent index in \[0, 2\], found {sender}$"):
+            ch.send(pkt(sender, 0, 0.0), 10, 0.0, ring(3))
+    with pytest.raises(ValueError, match=r"^size_bytes: expected an integer >= 0, found 1.0$"):
+        ch.send(pkt(0, 0, 0.0), 1.0, 0.0, ring(3))
+    with pytest.raises(ValueError, match=r"^t_send: expected a finite time in s, found nan$"):
+        ch.send(pkt(0, 0, 0.0), 10, math.nan, ring(3))
+    with pytest.raises(ValueError, match=r"^agent: expected an agent index in \[0, 2\], found 3$"):
+        ch.may_transmit(3, 0.0)
+    assert ch.in_flight == 0  # nothing was scheduled by a rejected call
+    ch.send(pkt(np.int64(1), 0, 0.0), np.int32(10), 0.0, ring(3).tolist())  # numpy integers, nested lists
+    assert ch.in_flight == 2
     with pytest.raises(TypeError):
         ChannelParams(dropuot=0.1)  # misspelt keys are not ignored
     with pytest.raises(TypeError, match="rng: expected a numpy.random.Generator"):
@@ -501,6 +542,43 @@ def test_delay_and_ordering_invariants(latency, jitter, prop, bitrate, size, dro
         for r in range(n):
             if r != s:
                 assert ((s, seq, r) in outcome) != ((s, seq, r, 0) in seen)
+
+
+@settings(max_examples=40, deadline=None)
+@given(latency=st.floats(0.0, 0.5), jitter=st.floats(0.0, 0.5), prop=st.booleans(), dropout=st.floats(0.0, 0.4),
+       burst=st.sampled_from([1.0, 1.5, 4.0]), dup=st.floats(0.0, 1.0), reo=st.floats(0.0, 1.0),
+       corrupt=st.floats(0.0, 1.0), model=st.sampled_from(["none", "hard", "snr", "logistic"]),
+       cut=st.booleans(), n=st.integers(1, 6), seed=st.integers(0, 2**32 - 1))
+def test_random_faults_give_a_valid_history_with_only_the_configured_drop_reasons(
+        latency, jitter, prop, dropout, burst, dup, reo, corrupt, model, cut, n, seed):
+    if burst > 1.0:
+        dropout = min(dropout, burst / (1.0 + burst))
+    params = ChannelParams(latency_s=latency, jitter_s=jitter, propagation=prop, dropout=dropout, burst_len=burst,
+                           duplicate=dup, reorder=reo, corrupt=corrupt, range_model=model,
+                           range_m=0.0 if model == "none" else 800.0,
+                           partitions=(PartitionWindow(1.0, 2.0, ((0,),)),) if cut else ())
+    rng = np.random.default_rng(seed)
+    _, history, inboxes = run_world(params, n, 40, rng, kill={15: (n - 1, False), 25: (n - 1, True)})
+    assert history_violations(history) == []
+    delivered = [e for e in history if e.kind == "deliver"]
+    assert [(e.sender, e.seq, e.receiver, e.copy) for e in delivered] == \
+        [(d.sender, d.seq, d.receiver, d.copy) for box in inboxes for d in box]
+    bursty = burst > 1.0 and dropout > 0.0
+    allowed = {"dead_sender", "dead_receiver"}
+    allowed |= {"partition"} if cut and n > 1 else set()
+    allowed |= {"none": set(), "hard": {"range"}, "snr": {"snr"}, "logistic": {"snr"}}[model]
+    allowed |= ({"burst"} if bursty else {"loss"}) if dropout > 0.0 else set()
+    assert {e.reason for e in history if e.kind == "drop"} <= allowed
+    if not corrupt:
+        assert not any(d.corrupt for box in inboxes for d in box)
+    if not dup:
+        assert not any(d.copy for box in inboxes for d in box)
+    # the stream advanced by the fixed draws: the GE start, then n x 11 per send
+    ref = np.random.default_rng(seed)
+    if bursty:
+        ref.random((n, n))
+    ref.random((sum(e.kind == "send" for e in history), n, DRAWS_PER_RECEIVER))
+    assert rng.bit_generator.state == ref.bit_generator.state
 
 
 # ---- history checker -------------------------------------------------------------------
