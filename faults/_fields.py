@@ -14,20 +14,13 @@ import math
 from faults.errors import FaultConfigError
 
 _TYPE_NAMES = {"float": "a number", "int": "an integer", "bool": "a boolean", "str": "a string"}
+_TYPES = {"float": (int, float), "int": int, "bool": bool, "str": str}
 
 
 def _type_ok(annotation: str, value: object) -> bool:
-    if annotation == "bool":
-        return isinstance(value, bool)
-    if isinstance(value, bool):
-        return False
-    if annotation == "float":
-        return isinstance(value, (int, float))
-    if annotation == "int":
-        return isinstance(value, int)
-    if annotation == "str":
-        return isinstance(value, str)
-    return True
+    """``value`` fits ``annotation`` (a bool is not a number); other annotations: True."""
+    kind = _TYPES.get(annotation)
+    return kind is None or (isinstance(value, kind) and (annotation == "bool") == isinstance(value, bool))
 
 
 def validate_fields(obj: object, path: str) -> None:
@@ -48,17 +41,9 @@ def validate_fields(obj: object, path: str) -> None:
         if annotation in ("float", "int"):
             if not math.isfinite(value):
                 raise FaultConfigError(where, "a finite number", value)
-            if "min" in meta:
-                lo = meta["min"]
-                if meta.get("min_exclusive", False):
-                    if not value > lo:
-                        raise FaultConfigError(where, f"> {lo}", value)
-                elif not value >= lo:
-                    raise FaultConfigError(where, f">= {lo}", value)
-            if "max" in meta:
-                hi = meta["max"]
-                if meta.get("max_exclusive", False):
-                    if not value < hi:
-                        raise FaultConfigError(where, f"< {hi}", value)
-                elif not value <= hi:
-                    raise FaultConfigError(where, f"<= {hi}", value)
+            lo, lo_x = meta.get("min", -math.inf), meta.get("min_exclusive", False)
+            hi, hi_x = meta.get("max", math.inf), meta.get("max_exclusive", False)
+            if value < lo or (lo_x and value == lo):
+                raise FaultConfigError(where, f"{'>' if lo_x else '>='} {lo}", value)
+            if value > hi or (hi_x and value == hi):
+                raise FaultConfigError(where, f"{'<' if hi_x else '<='} {hi}", value)

@@ -18,11 +18,10 @@ with the paper's perfect channel (all delays 0) a packet sent at tick k is in th
 observation of tick k+1, never of tick k (it is sent after tick k's inboxes were built).
 
 Geometry: every decision about a packet (range/SNR loss, propagation delay, partition) is
-taken once, at send time, from the true positions at send time of both the sender and
-the receiver (docs/channel.md "Models": the sender's position at transmit time).
-The receiver moves a few metres during a flight of a few seconds (v_max 5 m/s against
-1500 m/s), so its position at arrival is not needed. The only delivery-time check is
-liveness: a copy reaching a dead receiver is dropped with reason ``"dead_receiver"``.
+taken once, from the true positions at send time of the sender and the receiver
+(docs/channel.md "Models"; a receiver moves a few metres during a flight of a few
+seconds). The only delivery-time check is liveness: a copy reaching a dead receiver is
+dropped with reason ``"dead_receiver"``.
 
 Random draws: each ``send`` draws exactly ``n_agents * DRAWS_PER_RECEIVER`` uniforms in
 one call, whatever the outcome, so the stream stays aligned across engines and
@@ -60,10 +59,9 @@ class PartitionWindow:
     """A network partition: during ``t_start_s <= t_send < t_end_s`` packets between
     agents in different groups are dropped (reason ``"partition"``).
 
-    ``groups`` is a tuple of disjoint tuples of agent indices; agents not listed form one
-    further implicit group ("the rest"). So ``groups = ((3,),)`` isolates agent 3 and
-    ``groups = ((0, 1), (2, 3, 4))`` splits a 5-swarm in two. Packets already in flight
-    when a window opens still arrive (the cut is decided at send time).
+    ``groups``: disjoint tuples of agent indices; the agents not listed form one more
+    group. ``((3,),)`` isolates agent 3, ``((0, 1), (2, 3, 4))`` splits a 5-swarm in two.
+    Packets in flight when a window opens still arrive (the cut is decided at send time).
     """
 
     t_start_s: float = _f(0.0, "window start (inclusive)", "s", min=0.0)
@@ -73,11 +71,9 @@ class PartitionWindow:
 
 @dataclass(frozen=True, slots=True)
 class ChannelParams:
-    """Acoustic channel between every sender-receiver pair (docs/channel.md "Models").
-
-    All defaults give the paper's perfect channel: every packet delivered to every other
-    agent at the next control step, no loss.
-    """
+    """Acoustic channel between every sender-receiver pair (docs/channel.md "Models"). The
+    defaults are the paper's perfect channel: every packet to every other agent at the
+    next control step, no loss."""
 
     sound_speed_mps: float = _f(1500.0, "propagation speed", "m/s", min=0.0, min_exclusive=True)
     propagation: bool = _f(False, "add the propagation delay distance (at send time) / sound speed")
@@ -120,14 +116,11 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
         raise FaultConfigError(f"{path}.slot_s", "> 0 with schedule = 'tdma'", p.slot_s)
     if p.range_model in ("snr", "logistic") and not p.range_m > 0.0:
         raise FaultConfigError(f"{path}.range_m", f"> 0 with range_model = {p.range_model!r}", p.range_m)
-    if p.burst_len > 1.0 and p.dropout < 1.0:
-        limit = p.burst_len / (1.0 + p.burst_len)
-        if p.dropout > limit:
-            raise FaultConfigError(
-                f"{path}.dropout",
-                f"<= burst_len / (1 + burst_len) = {limit:.6g} for Gilbert-Elliott bursts with burst_len = "
-                f"{p.burst_len:g} (a good run lasts at least one packet), or 1",
-                p.dropout)
+    limit = p.burst_len / (1.0 + p.burst_len)
+    if p.burst_len > 1.0 and limit < p.dropout < 1.0:
+        raise FaultConfigError(f"{path}.dropout", f"<= burst_len / (1 + burst_len) = {limit:.6g} for Gilbert-Elliott "
+                               f"bursts with burst_len = {p.burst_len:g} (a good run lasts at least one packet), or 1",
+                               p.dropout)
     if not isinstance(p.partitions, tuple):
         raise FaultConfigError(f"{path}.partitions", "a tuple of PartitionWindow", p.partitions)
     for w, win in enumerate(p.partitions):
@@ -219,14 +212,12 @@ def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) 
     masks = rng.integers(1, 256, size=max_flips)
     if not data:
         return data
+    flips: dict[int, int] = {}  # position -> mask, the first draw for a position wins
+    for p, mask in zip(pos[:n_flips].tolist(), masks[:n_flips].tolist()):
+        flips.setdefault(p, mask)
     out = bytearray(data)
-    done: set[int] = set()
-    for i in range(n_flips):
-        p = int(pos[i])
-        if p in done:
-            continue
-        done.add(p)
-        out[p] ^= int(masks[i])
+    for p, mask in flips.items():
+        out[p] ^= mask
     return bytes(out)
 
 
@@ -237,8 +228,7 @@ DRAWS_PER_RECEIVER = 11
 
 
 class AcousticChannel:
-    """The acoustic medium of one run (see the module docstring for the timing and
-    geometry conventions).
+    """The acoustic medium of one run (timing and geometry: the module docstring).
 
     ``AcousticChannel(params, n_agents, rng, *, step_s=0.1)``: ``step_s`` is the control
     period (dt = 0.1 s, docs/design.md §3), used only by the ``"period"`` and ``"tdma"`` schedules to
@@ -291,13 +281,11 @@ class AcousticChannel:
                                 shipping=p.shipping, wind_mps=p.wind_mps, k=p.spreading_k)
             self._snr_penalty_db = acoustics.snr_penalty_db(p.range_m, 8 * p.snr_ref_bytes, **self._snr_kw)
         self._hard = p.range_m if (p.range_model == "hard" and p.range_m > 0.0) else math.inf
-        # Partition windows as (t0, t1, group id per agent).
+        # Partition windows as (t0, t1, group id per agent; unlisted agents: len(groups)).
         self._windows = []
         for win in p.partitions:
-            gid = [len(win.groups)] * n_agents
-            for g, group in enumerate(win.groups):
-                for a in group:
-                    gid[a] = g
+            group_of = {a: g for g, group in enumerate(win.groups) for a in group}
+            gid = [group_of.get(a, len(win.groups)) for a in range(n_agents)]
             self._windows.append((win.t_start_s, win.t_end_s, gid))
 
     # ---- liveness ----------------------------------------------------------------
@@ -307,11 +295,6 @@ class AcousticChannel:
         send time and at delivery time (copies in flight when it dies are lost)."""
         self._check_agent(agent, "agent")
         self._alive[agent] = bool(alive)
-
-    def is_alive(self, agent: int) -> bool:
-        """Whether ``agent`` is currently marked alive."""
-        self._check_agent(agent, "agent")
-        return self._alive[agent]
 
     @property
     def in_flight(self) -> int:
@@ -448,49 +431,51 @@ class AcousticChannel:
 
 def history_violations(events) -> list[str]:
     """Check a channel history (``ChannelEvent``s in recorded order) against the model,
-    Jepsen style; returns human-readable violations (empty when the history is valid).
+    Jepsen style (docs/channel.md "Fault testing"); returns the violations, each worded
+    ``"event <i>.<field>: expected X, found Y"`` (empty when the history is valid).
 
     Invariants: times never go backwards; every deliver/drop follows the send of its
     packet (keyed by sender, seq, t_sent) and names another agent; each receiver copy
-    has at most one outcome, and receiver copy 0 of a packet at most one outcome overall
-    (dropped at send time, or later delivered / dropped); a duplicate (copy 1) only
-    exists for a copy 0 that was not dropped at send time; a delivery happens at or
-    after its t_deliver, which is not before t_sent; ``age = t - t_sent``. Copies still
-    in flight at the end of the history have no outcome yet, which is allowed.
+    has at most one outcome (copy 0: dropped at send time, or later delivered / dropped);
+    a duplicate (copy 1) only exists for a copy 0 that was not dropped at send time; a
+    delivery happens at or after its t_deliver, which is not before t_sent;
+    ``age = t - t_sent``. Copies still in flight at the end have no outcome yet.
     """
     out: list[str] = []
     sent: set[tuple] = set()
     outcome: dict[tuple, str] = {}
     t_last = -math.inf
+
+    def bad(i: int, name: str, expected: str, found) -> None:
+        out.append(f"event {i}.{name}: expected {expected}, found {found!r}")
+
     for i, e in enumerate(events):
         if e.kind not in EVENT_KINDS:
-            out.append(f"event {i}: unknown kind {e.kind!r}")
+            bad(i, "kind", "one of " + ", ".join(map(repr, EVENT_KINDS)), e.kind)
             continue
         if e.t < t_last - TIME_EPS_S:
-            out.append(f"event {i}: time goes backwards ({e.t} after {t_last})")
+            bad(i, "t", f">= {t_last} (the time of an earlier event)", e.t)
         t_last = max(t_last, e.t)
         pkt = (e.sender, e.seq, e.t_sent)
         if e.kind == "send":
             if pkt in sent:
-                out.append(f"event {i}: packet {pkt} sent twice")
+                bad(i, "seq", f"a packet not sent before (sender, seq, t_sent) = {pkt}", e.seq)
             sent.add(pkt)
             continue
         if pkt not in sent:
-            out.append(f"event {i}: {e.kind} of packet {pkt} that was never sent")
+            bad(i, "seq", f"a packet that was sent (never sent: {pkt})", e.seq)
         if e.receiver == e.sender:
-            out.append(f"event {i}: {e.kind} to the sender itself")
+            bad(i, "receiver", "an agent other than the sender", e.receiver)
         if abs(e.age - (e.t - e.t_sent)) > TIME_EPS_S:
-            out.append(f"event {i}: age {e.age} != t - t_sent = {e.t - e.t_sent}")
+            bad(i, "age", f"t - t_sent = {e.t - e.t_sent}", e.age)
         key = pkt + (e.receiver, e.copy)
         if key in outcome:
-            out.append(f"event {i}: second outcome for copy {key} (first: {outcome[key]})")
-        at_send = e.kind == "drop" and math.isnan(e.t_deliver)
-        outcome[key] = "drop at send" if at_send else e.kind
+            bad(i, "kind", f"no second outcome for copy {key} (first: {outcome[key]})", e.kind)
+        outcome[key] = "drop at send" if e.kind == "drop" and math.isnan(e.t_deliver) else e.kind
         if e.copy == 1 and outcome.get(pkt + (e.receiver, 0)) in (None, "drop at send"):
-            out.append(f"event {i}: duplicate of copy {pkt + (e.receiver, 0)} that was not scheduled")
-        if e.kind == "deliver":
-            if e.t < e.t_deliver - TIME_EPS_S:
-                out.append(f"event {i}: delivered at {e.t} before t_deliver {e.t_deliver}")
-            if e.t_deliver < e.t_sent - TIME_EPS_S:
-                out.append(f"event {i}: t_deliver {e.t_deliver} before t_sent {e.t_sent}")
+            bad(i, "copy", f"a duplicate of a scheduled copy 0 ({pkt + (e.receiver, 0)} was not)", e.copy)
+        if e.kind == "deliver" and e.t < e.t_deliver - TIME_EPS_S:
+            bad(i, "t", f">= t_deliver = {e.t_deliver} (not delivered before t_deliver)", e.t)
+        if e.kind == "deliver" and e.t_deliver < e.t_sent - TIME_EPS_S:
+            bad(i, "t_deliver", f">= t_sent = {e.t_sent}", e.t_deliver)
     return out

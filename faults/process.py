@@ -1,35 +1,21 @@
 """Process faults (kill, freeze, thaw, restart: Jepsen's SIGKILL / SIGSTOP / SIGCONT,
 docs/channel.md "Fault testing") and the one state machine every engine follows.
 
-Layers: ``ProcessFault`` (frozen, scenario entries ``faults.process[i]``) ->
-``ProcessSchedule`` (validated, sorted, pure queries) -> ``ProcessState`` (pure
-transitions). No randomness, no clock.
+``ProcessFault`` (scenario entries ``faults.process[i]``) -> ``ProcessSchedule`` (validated,
+sorted, pure queries) -> ``ProcessState.apply`` (pure transitions by ``RULES``: per action,
+the statuses it applies in, the status after, whether it makes a new process (incarnation
++ 1: engines key a restarted agent's RNG stream on it) and its effect on the agent's
+process). No randomness, no clock.
 
-``RULES`` is the state machine: per action, the statuses it applies in, the status after,
-whether the agent is a new process (incarnation + 1: engines key a restarted agent's fresh
-RNG stream on it) and the effect an engine executes on the agent's process. Besides the
-scheduled actions, two are reported by an engine about a real process: ``"dead"`` (its
-liveliness token went without a scheduled kill: a crash, ``kill -9``) and ``"alive"`` (a
-new process of a dead agent joined)::
-
-    action    from                 to      new process   effect
-    kill      alive, frozen        dead                  kill      (SIGKILL)
-    freeze    alive                frozen                suspend   (SIGSTOP)
-    thaw      frozen               alive                 resume    (SIGCONT)
-    restart   alive, frozen, dead  alive   yes           respawn   (SIGKILL if running, a new process)
-    dead      alive                dead                  -         (reported)
-    alive     dead                 alive   yes           -         (reported: a join)
-
-``World.process`` (world/sim.py) applies every action through ``ProcessState.apply`` and
-queues the ``Transition``; the world does not step a dead or frozen agent, and a dead one
-neither sends nor receives (``AcousticChannel.set_alive``; packets reaching a frozen agent
-are the engine's choice: a real modem buffers them). The engines only execute effects:
-``_ZenohPool.execute`` (world/zenoh_engine.py: the signals, the respawn) and
+``World.process`` (world/sim.py) applies the scheduled faults and the engines' reports about
+real processes, and queues the ``Transition``s; a dead or frozen agent is not stepped, a
+dead one neither sends nor receives (``AcousticChannel.set_alive``; packets reaching a
+frozen agent are the engine's choice: a real modem buffers them). The engines only execute
+effects: ``_ZenohPool.execute`` (world/zenoh_engine.py: the signals, the respawn) and
 ``InprocAgents`` (world/engine.py: a fresh controller on ``respawn``).
 
-Adding a process fault kind: a row of ``RULES``; if it does something new to a process, a
-new effect in ``_ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine
-must react).
+Adding a process fault kind: a row of ``RULES``; a new effect also needs its branch in
+``_ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine must react).
 """
 
 from __future__ import annotations
@@ -57,10 +43,12 @@ class Rule:
 
 
 RULES = {
-    "kill": Rule(("alive", "frozen"), "dead", False, "kill"),
-    "freeze": Rule(("alive",), "frozen", False, "suspend"),
-    "thaw": Rule(("frozen",), "alive", False, "resume"),
-    "restart": Rule(STATUSES, "alive", True, "respawn"),
+    "kill": Rule(("alive", "frozen"), "dead", False, "kill"),  # SIGKILL
+    "freeze": Rule(("alive",), "frozen", False, "suspend"),  # SIGSTOP
+    "thaw": Rule(("frozen",), "alive", False, "resume"),  # SIGCONT
+    "restart": Rule(STATUSES, "alive", True, "respawn"),  # SIGKILL if running, then a new process
+    # reports: the liveliness token went without a scheduled kill (a crash, kill -9); a new
+    # process of a dead agent joined
     "dead": Rule(("alive",), "dead", False, "", scheduled=False),
     "alive": Rule(("dead",), "alive", True, "", scheduled=False),
 }
@@ -100,16 +88,6 @@ class ProcessState:
     def initial(cls, n_agents: int) -> "ProcessState":
         """Every agent alive, incarnation 0."""
         return cls(("alive",) * n_agents, (0,) * n_agents)
-
-    def is_alive(self, agent: int) -> bool:
-        """Running and stepped (not frozen, not dead)."""
-        return self.status[agent] == "alive"
-
-    def is_frozen(self, agent: int) -> bool:
-        return self.status[agent] == "frozen"
-
-    def is_dead(self, agent: int) -> bool:
-        return self.status[agent] == "dead"
 
     def allowed(self, agent: int, *, scheduled_only: bool = False) -> tuple[str, ...]:
         """The actions that are valid transitions for ``agent`` now, in ``RULES`` order."""

@@ -402,7 +402,6 @@ def test_dead_receiver_gets_nothing_and_in_flight_copies_are_dropped():
     assert [(e.kind, e.receiver, e.seq, e.reason) for e in events] == [
         ("drop", 1, 0, "dead_receiver"), ("drop", 1, 1, "dead_receiver"), ("deliver", 2, 1, "")]
     assert events[0].age == 2.0 and events[0].t_deliver == 1.0
-    assert not ch.is_alive(1) and ch.is_alive(2)
 
 
 def test_dead_sender_reaches_nobody():
@@ -592,9 +591,17 @@ def test_history_checker_reports_tampering():
     _, history, _ = run_world(ChannelParams(latency_s=0.25), 3, 10, seed=0)
     deliver = next(i for i, e in enumerate(history) if e.kind == "deliver")
     e = history[deliver]
-    tampered = history + [e]
-    assert any("second outcome" in v for v in history_violations(tampered))
+    n = len(history)
+    assert f"event {n}.kind: expected no second outcome for copy {(e.sender, e.seq, e.t_sent, e.receiver, 0)} " \
+        "(first: deliver), found 'deliver'" in history_violations(history + [e])
     early = dataclasses.replace(e, t=e.t_deliver - 0.1, age=e.t_deliver - 0.1 - e.t_sent)
-    assert any("before t_deliver" in v for v in history_violations(history[:deliver] + [early]))
+    assert f"event {deliver}.t: expected >= t_deliver = {e.t_deliver} (not delivered before t_deliver), " \
+        f"found {early.t!r}" in history_violations(history[:deliver] + [early])
     orphan = dataclasses.replace(e, seq=999)
-    assert any("never sent" in v for v in history_violations(history + [orphan]))
+    assert f"event {n}.seq: expected a packet that was sent (never sent: {(e.sender, 999, e.t_sent)}), found 999" \
+        in history_violations(history + [orphan])
+    backwards = dataclasses.replace(history[0], t=-1.0, t_sent=-1.0)
+    assert history_violations(history + [backwards]) == [
+        f"event {n}.t: expected >= {history[-1].t} (the time of an earlier event), found -1.0"]
+    assert history_violations([dataclasses.replace(e, kind="lost")]) == [
+        "event 0.kind: expected one of 'send', 'deliver', 'drop', found 'lost'"]

@@ -38,13 +38,13 @@ def test_states_implied_by_the_actions():
                              F(5.0, 2, "freeze"), F(6.0, 2, "kill"), F(7.0, 0, "restart")], 3)
     assert sched.state_at(0.0) == ProcessState.initial(3)
     s = sched.state_at(1.5)
-    assert s.is_frozen(0) and not s.is_alive(0) and not s.is_dead(0)
-    assert sched.state_at(2.0).is_alive(0)
+    assert s.status[0] == "frozen"
+    assert sched.state_at(2.0).status[0] == "alive"
     s = sched.state_at(3.0)
-    assert s.is_dead(1) and s.incarnation == (0, 0, 0)
+    assert s.status[1] == "dead" and s.incarnation == (0, 0, 0)
     s = sched.state_at(4.0)
-    assert s.is_alive(1) and s.incarnation == (0, 1, 0)  # a fresh process rejoins
-    assert sched.state_at(5.5).is_frozen(2) and sched.state_at(6.0).is_dead(2)
+    assert s.status[1] == "alive" and s.incarnation == (0, 1, 0)  # a fresh process rejoins
+    assert sched.state_at(5.5).status[2] == "frozen" and sched.state_at(6.0).status[2] == "dead"
     end = sched.state_at(math.inf)
     assert end.status == ("alive", "alive", "dead") and end.incarnation == (1, 1, 0)
 
