@@ -127,3 +127,30 @@ def test_reports_are_not_schedulable():
 def test_custom_path_prefix():
     with pytest.raises(FaultConfigError, match=r"^scenario.process\[0\].agent"):
         ProcessSchedule([F(0.0, 9, "kill")], 2, path="scenario.process")
+
+
+def test_the_world_applies_faults_and_reports_through_the_state_machine_and_queues_the_effects():
+    from world.engine import InprocAgents
+    from world.scenario import load_scenario
+    from world.sim import World
+
+    faults = ('faults.process=[{t_s=0.0, agent=1, action="kill"}, {t_s=0.1, agent=1, action="restart"}, '
+              '{t_s=0.1, agent=2, action="freeze"}]')
+    s = load_scenario("scenarios/paper_free.toml", ["duration_s=1", faults])
+    w, pool = World(s), InprocAgents(s)
+    obs = w.observe()
+    assert obs[1] is None and w.status[1] == "dead"
+    assert [(tr.agent, tr.effect) for tr in w.take_transitions()] == [(1, "kill")] and w.take_transitions() == []
+    w.apply(pool.exchange(w, obs))
+    obs = w.observe()
+    assert obs[1] is not None and obs[2] is None and w.incarnation == (0, 1, 0, 0, 0)
+    before = pool._controllers[1]
+    decisions = pool.exchange(w, obs)  # executes the respawn: agent 1 gets a fresh controller
+    assert pool._controllers[1] is not before and sorted(decisions) == [0, 1, 3, 4]
+    with pytest.raises(ValueError, match=r"^action: expected one of 'kill', 'freeze', 'restart', 'dead' for agent 0, "
+                                         r"which is 'alive', found 'alive'$"):
+        w.process(0, "alive")
+    w.process(0, "dead")
+    assert w.process(0, "alive") == Transition(0, "alive", "alive", 1, "")  # a join: a new process, no effect
+    assert w.process_events == [(0.0, 1, "kill"), (0.1, 1, "restart"), (0.1, 2, "freeze"), (0.1, 0, "dead"),
+                                (0.1, 0, "alive")]
