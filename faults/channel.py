@@ -145,7 +145,9 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
                 seen[agent] = f"groups[{g}]"
 
 
-@dataclass(frozen=True, slots=True)
+# Events and deliveries are plain (not frozen) slots dataclasses: a frozen one's __init__
+# costs 5x as much (about 45 per tick for N = 5: a tenth of an in-process world tick).
+@dataclass(slots=True)
 class ChannelEvent:
     """One entry of the channel's history (Jepsen style: every send, delivery and drop).
 
@@ -171,7 +173,7 @@ class ChannelEvent:
     reordered: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Delivery:
     """A packet copy handed to ``receiver`` by ``deliver(t)``.
 
