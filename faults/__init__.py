@@ -4,6 +4,6 @@ the world and the engines apply them.
 - ``errors``    ``FaultConfigError(ValueError)``: "<field path>: expected X, found Y"
 - ``acoustics`` link physics: Thorp, Stojanovic path loss, Urick noise, SNR, BPSK, PER
 - ``channel``   ``ChannelParams`` and ``AcousticChannel`` (schedule, send, deliver, history)
-- ``process``   ``ProcessFault``, ``ProcessSchedule`` and ``ProcessState`` (kill, freeze,
-  thaw, restart)
+- ``process``   ``ProcessFault``, ``ProcessSchedule`` and the state machine every engine
+  follows (``RULES``, ``ProcessState.apply``: kill, freeze, thaw, restart, reports)
 """
