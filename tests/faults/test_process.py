@@ -1,4 +1,4 @@
-"""Tests of faults.process: validation, due(), and the state each action implies."""
+"""Tests of faults.process: validation, due(), the state machine and its transitions."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 
 from faults.errors import FaultConfigError
-from faults.process import ProcessFault, ProcessSchedule, ProcessState
+from faults.process import PROCESS_ACTIONS, RULES, ProcessFault, ProcessSchedule, ProcessState, Transition
 
 F = ProcessFault
 DT = 0.1
@@ -38,13 +38,13 @@ def test_states_implied_by_the_actions():
                              F(5.0, 2, "freeze"), F(6.0, 2, "kill"), F(7.0, 0, "restart")], 3)
     assert sched.state_at(0.0) == ProcessState.initial(3)
     s = sched.state_at(1.5)
-    assert s.is_frozen(0) and not s.is_alive(0) and not s.is_dead(0)
-    assert sched.state_at(2.0).is_alive(0)
+    assert s.status[0] == "frozen"
+    assert sched.state_at(2.0).status[0] == "alive"
     s = sched.state_at(3.0)
-    assert s.is_dead(1) and s.incarnation == (0, 0, 0)
+    assert s.status[1] == "dead" and s.incarnation == (0, 0, 0)
     s = sched.state_at(4.0)
-    assert s.is_alive(1) and s.incarnation == (0, 1, 0)  # a fresh process rejoins
-    assert sched.state_at(5.5).is_frozen(2) and sched.state_at(6.0).is_dead(2)
+    assert s.status[1] == "alive" and s.incarnation == (0, 1, 0)  # a fresh process rejoins
+    assert sched.state_at(5.5).status[2] == "frozen" and sched.state_at(6.0).status[2] == "dead"
     end = sched.state_at(math.inf)
     assert end.status == ("alive", "alive", "dead") and end.incarnation == (1, 1, 0)
 
@@ -55,7 +55,7 @@ def test_state_machine_replays_due_faults():
     t_prev = None
     for k in range(10):
         for f in sched.due(t_prev, k * DT):
-            state = state.apply(f)
+            state = state.apply(f.agent, f.action)[0]
         assert state == sched.state_at(k * DT)
         t_prev = k * DT
 
@@ -85,10 +85,72 @@ def test_validation_names_the_field_the_expected_and_the_found_value(faults, mes
 
 
 def test_invalid_transition_in_apply_raises():
-    with pytest.raises(ValueError, match=r"^agent 0: cannot thaw from status 'alive'$"):
-        ProcessState.initial(1).apply(F(0.0, 0, "thaw"))
+    with pytest.raises(ValueError) as err:
+        ProcessState.initial(1).apply(0, "thaw")
+    assert str(err.value) == "action: expected one of 'kill', 'freeze', 'restart', 'dead' for agent 0, which is " \
+                             "'alive', found 'thaw'"
+    with pytest.raises(ValueError, match=r"^action: expected one of 'restart', 'alive' for agent 0, which is 'dead', "
+                                         r"found 'pause'$"):
+        ProcessState(("dead",), (0,)).apply(0, "pause")
+
+
+def test_transitions_name_the_status_the_incarnation_and_the_effect():
+    state = ProcessState.initial(2)
+    seen = []
+    for agent, action in [(0, "freeze"), (0, "thaw"), (0, "kill"), (0, "restart"), (1, "dead"), (1, "alive"),
+                          (1, "restart"), (1, "freeze"), (1, "restart")]:
+        state, tr = state.apply(agent, action)
+        assert isinstance(tr, Transition) and (tr.agent, tr.action) == (agent, action)
+        assert (tr.status, tr.incarnation) == (state.status[agent], state.incarnation[agent])
+        seen.append((tr.status, tr.incarnation, tr.effect))
+    assert seen == [("frozen", 0, "suspend"), ("alive", 0, "resume"), ("dead", 0, "kill"), ("alive", 1, "respawn"),
+                    ("dead", 0, ""), ("alive", 1, ""), ("alive", 2, "respawn"), ("frozen", 2, "suspend"),
+                    ("alive", 3, "respawn")]
+    assert state == ProcessState(("alive", "alive"), (1, 3))
+
+
+def test_allowed_lists_exactly_the_applicable_actions_and_restart_is_always_one():
+    for status in ("alive", "frozen", "dead"):
+        state = ProcessState((status,), (0,))
+        assert state.allowed(0) == tuple(a for a in RULES if state.can_apply(0, a))
+        assert "restart" in state.allowed(0, scheduled_only=True)
+        assert all(state.apply(0, a)[0].status[0] in ("alive", "frozen", "dead") for a in state.allowed(0))
+
+
+def test_reports_are_not_schedulable():
+    assert PROCESS_ACTIONS == ("kill", "freeze", "thaw", "restart")
+    with pytest.raises(FaultConfigError, match=r"^faults.process\[0\].action: expected one of 'kill', 'freeze', "
+                                               r"'thaw', 'restart', found 'dead'$"):
+        ProcessSchedule([F(1.0, 0, "dead")], 1)
 
 
 def test_custom_path_prefix():
     with pytest.raises(FaultConfigError, match=r"^scenario.process\[0\].agent"):
         ProcessSchedule([F(0.0, 9, "kill")], 2, path="scenario.process")
+
+
+def test_the_world_applies_faults_and_reports_through_the_state_machine_and_queues_the_effects():
+    from world.engine import InprocAgents
+    from world.scenario import load_scenario
+    from world.sim import World
+
+    faults = ('faults.process=[{t_s=0.0, agent=1, action="kill"}, {t_s=0.1, agent=1, action="restart"}, '
+              '{t_s=0.1, agent=2, action="freeze"}]')
+    s = load_scenario("scenarios/paper_free.toml", ["duration_s=1", faults])
+    w, pool = World(s), InprocAgents(s)
+    obs = w.observe()
+    assert obs[1] is None and w.status[1] == "dead"
+    assert [(tr.agent, tr.effect) for tr in w.take_transitions()] == [(1, "kill")] and w.take_transitions() == []
+    w.apply(pool.exchange(w, obs))
+    obs = w.observe()
+    assert obs[1] is not None and obs[2] is None and w.incarnation == (0, 1, 0, 0, 0)
+    before = pool._controllers[1]
+    decisions = pool.exchange(w, obs)  # executes the respawn: agent 1 gets a fresh controller
+    assert pool._controllers[1] is not before and sorted(decisions) == [0, 1, 3, 4]
+    with pytest.raises(ValueError, match=r"^action: expected one of 'kill', 'freeze', 'restart', 'dead' for agent 0, "
+                                         r"which is 'alive', found 'alive'$"):
+        w.process(0, "alive")
+    w.process(0, "dead")
+    assert w.process(0, "alive") == Transition(0, "alive", "alive", 1, "")  # a join: a new process, no effect
+    assert w.process_events == [(0.0, 1, "kill"), (0.1, 1, "restart"), (0.1, 2, "freeze"), (0.1, 0, "dead"),
+                                (0.1, 0, "alive")]
