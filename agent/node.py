@@ -1,4 +1,4 @@
-"""The AUV process: bus in, controller step, bus out (DESIGN section 3; no math here).
+"""The AUV process: bus in, controller step, bus out (docs/design.md §3; no math here).
 
 Layers, outside in:
 
@@ -7,13 +7,14 @@ Layers, outside in:
   and runs :func:`run_agent` under ``asyncio.run``;
 * :func:`run_agent` opens a client session (always closed), fetches the run's ``config``
   from the world (a Zenoh query, so a restarted agent can join a running run with only
-  the run id and an endpoint), builds the controller, declares its subscribers, *then* its
-  liveliness token ``auvswarm/v1/<run>/alive/<id>`` (ZENOH_NOTES: a put sent before the
+  the run id and an endpoint): its ``agent.setup.AgentSetup``, checked against the
+  message's digest; builds the controller from it as ``inproc`` does, declares its
+  subscribers, *then* its liveliness token ``auvswarm/v1/<run>/alive/<id>`` (docs/zenoh.md: a put sent before the
   subscription has propagated is lost; the world sends only after it sees the token), and
   runs one ``asyncio.TaskGroup``:
 
-  - ``control``: decode each observation, ``Controller.step`` (timed: the controller reads no
-    clock), publish the command. Lockstep (``run.engine`` of the served scenario is not
+  - ``control``: decode each observation, ``agent.setup.step_timed`` (the controller reads
+    no clock), publish the command. Lockstep (the setup's ``engine`` is not
     ``"realtime"``): one command per observation, in order, on a control thread that blocks
     in a Zenoh FIFO channel (``bus.session.subscribe_blocking``): no Python on Zenoh's
     threads and no event-loop hop between an observation and its step, while the event loop
@@ -44,12 +45,12 @@ import threading
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
+from agent.setup import AgentSetup, SetupError, from_served, step_timed, tree_digest
 from bus import schema
 from bus.keys import RunKeys, check_agent_id, check_run_id
 from bus.messages import Bye, Config, Diagnostics, Hello, Observation, Stop
 from bus.session import (
+    SessionError,
     SubscriptionClosed,
     check_endpoint,
     client_config,
@@ -79,9 +80,8 @@ class AgentOptions:
     """One agent process.
 
     ``incarnation``: the restart count the world has for this agent (the launcher passes
-    it for scheduled restarts so the controller's RNG is ``seed_streams(s).agents[i]
-    .spawn(incarnation)[-1]``, as in ``InprocAgents``); ``None`` for a hand-started join,
-    which then uses incarnation 1. ``parent_pid``: exit when ``os.getppid()`` differs
+    it for scheduled restarts: ``AgentSetup.make_controller(incarnation)``, as in
+    ``InprocAgents``); ``None`` for a hand-started join, which then uses incarnation 1. ``parent_pid``: exit when ``os.getppid()`` differs
     (``None``: the parent at start). ``join_timeout_s``: how long to wait for the world
     (session, config, the world's token)."""
 
@@ -132,7 +132,7 @@ async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
         try:
             session = await asyncio.to_thread(cm.__enter__)
             return cm, session
-        except Exception as exc:  # zenoh.ZError: bus.session does not re-export the type
+        except SessionError as exc:
             cfg_error = exc
         if time.monotonic() >= deadline:
             raise AgentExit(EXIT_ERROR, f"cannot connect to {opts.connect} within {opts.join_timeout_s:g} s "
@@ -141,10 +141,8 @@ async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
     raise AgentExit(EXIT_OK, "signal")
 
 
-async def _fetch_config(session, opts: AgentOptions, keys: RunKeys, stop: asyncio.Event, parent: int):
-    """The world's ``config`` -> (Scenario, digest); retries until the join timeout."""
-    from world.scenario import digest, parse_scenario
-
+async def _fetch_config(session, opts: AgentOptions, keys: RunKeys, stop: asyncio.Event, parent: int) -> AgentSetup:
+    """This agent's setup out of the world's ``config``; retries until the join timeout."""
     deadline = time.monotonic() + opts.join_timeout_s
     while not stop.is_set():
         _check_parent(parent)
@@ -159,55 +157,31 @@ async def _fetch_config(session, opts: AgentOptions, keys: RunKeys, stop: asynci
                                             f"found {type(msg).__name__}")
             if msg.run != opts.run:
                 raise AgentExit(EXIT_ERROR, f"config.run: expected {opts.run!r}, found {msg.run!r}")
-            scenario = parse_scenario(msg.scenario, source=f"config of run {opts.run}")
-            if digest(scenario) != msg.digest:
-                raise AgentExit(EXIT_ERROR, f"config.digest: expected the digest of the served scenario "
-                                            f"{digest(scenario)[:12]}..., found {msg.digest[:12]}...")
-            return scenario, msg.digest
+            found = tree_digest(msg.setup)
+            if found != msg.digest:
+                raise AgentExit(EXIT_ERROR, f"config.digest: expected the digest of the served setup "
+                                            f"{found[:12]}..., found {msg.digest[:12]}...")
+            try:
+                return from_served(msg.setup, opts.agent_id)
+            except SetupError as exc:
+                raise AgentExit(EXIT_ERROR, f"config rejected: {exc}") from None
         if time.monotonic() >= deadline:
             raise AgentExit(EXIT_ERROR, f"no config for run {opts.run!r} at {keys.config} within "
                                         f"{opts.join_timeout_s:g} s (is the world running?)")
     raise AgentExit(EXIT_OK, "signal")
 
 
-def build_controller(scenario, agent_id: int, incarnation: int):
-    """The agent's controller with its own seeded RNG (``InprocAgents._make``)."""
-    from agent.controllers import make_controller
-    from world.scenario import seed_streams
-    from world.sim import controller_config
-
-    n = scenario.swarm.n
-    if agent_id >= n:
-        raise AgentExit(EXIT_ERROR, f"--id: expected an agent index in 0 .. {n - 1} for this run, found {agent_id}")
-    seq = seed_streams(scenario).agents[agent_id]
-    if incarnation:
-        seq = seq.spawn(incarnation)[-1]
-    config = controller_config(scenario, agent_id)
-    if scenario.run.engine == "realtime":
-        # Real time: a command computed from the observation of tick k applies one or more
-        # ticks later (the agent's timer is not the world's). Budget for that latency as the
-        # paper's Sec. 2.3.3 says, d_safe > v^2 / (2 a) + v_max tau_delay, for both vehicles.
-        extra = 2.0 * config.vehicle.v_max_mps * scenario.run.realtime_lag_s
-        config = dataclasses.replace(
-            config, safety=dataclasses.replace(config.safety, margin_m=config.safety.margin_m + extra))
-    return make_controller(config, np.random.default_rng(seq))
-
-
 class _Node:
     """The running agent: one controller, its subscriptions and publishers."""
 
-    def __init__(self, opts: AgentOptions, session, scenario, controller, keys: RunKeys):
-        from world.engine import with_compute_ms  # as InprocAgents does (the same diagnostics)
-
-        self._with_compute_ms = with_compute_ms
+    def __init__(self, opts: AgentOptions, session, setup: AgentSetup, keys: RunKeys):
         self.opts = opts
         self.id = opts.agent_id
         self.session = session
-        self.scenario = scenario
-        self.controller = controller
+        self.controller = setup.make_controller(opts.incarnation or 0)
         self.keys = keys
-        self.realtime = scenario.run.engine == "realtime"
-        self.period_s = scenario.dt_s / scenario.run.realtime_speed
+        self.realtime = setup.engine == "realtime"
+        self.period_s = setup.dt_s / setup.realtime_speed
         self.rejected = 0
         self.encode_errors = 0
         self.steps = 0
@@ -235,10 +209,7 @@ class _Node:
         return msg
 
     def step_and_publish(self, obs: Observation) -> None:
-        t0 = time.perf_counter()
-        d = self.controller.step(obs)
-        ms = (time.perf_counter() - t0) * 1e3
-        d = self._with_compute_ms(d, ms)
+        d = step_timed(self.controller, obs)
         self.steps += 1
         self.last_k = obs.k
         try:
@@ -249,11 +220,11 @@ class _Node:
             if self.encode_errors <= MAX_LOGGED_REJECTS:
                 _log(self.id, f"decision of tick {obs.k} not encodable ({exc}); sending it without diagnostics")
             try:
-                data = schema.encode(dataclasses.replace(d, diagnostics=Diagnostics(compute_ms=ms)))
+                data = schema.encode(dataclasses.replace(d, diagnostics=Diagnostics(compute_ms=d.diagnostics.compute_ms)))
             except schema.SchemaError as exc2:
                 _log(self.id, f"decision of tick {obs.k} dropped: {exc2}")
                 return
-        self.cmd_pub.put(data)
+        self.cmd_pub.put_bytes(data)
 
     def control_lockstep(self, obs_sub) -> None:
         """Lockstep, on the control thread: every observation in order, until ``obs_sub``
@@ -392,9 +363,8 @@ async def run_agent(opts: AgentOptions) -> int:
 
 
 async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event, parent: int) -> int:
-    scenario, _ = await _fetch_config(session, opts, keys, stop, parent)
-    controller = build_controller(scenario, opts.agent_id, opts.incarnation or 0)
-    node = _Node(opts, session, scenario, controller, keys)
+    setup = await _fetch_config(session, opts, keys, stop, parent)
+    node = _Node(opts, session, setup, keys)
     # subscribers first, then the token
     obs_sub = subscribe_latest(session, keys.obs(opts.agent_id)) if node.realtime else \
         subscribe_blocking(session, keys.obs(opts.agent_id))
@@ -403,8 +373,8 @@ async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event
     code = EXIT_OK
     try:
         with declare_alive(session, keys.alive(opts.agent_id)):
-            hello = command_publisher(session, keys.hello(opts.agent_id))
-            hello.put(schema.encode(Hello(agent=opts.agent_id, pid=os.getpid(), controller=scenario.agent.controller)))
+            command_publisher(session, keys.hello(opts.agent_id)).put(
+                Hello(agent=opts.agent_id, pid=os.getpid(), controller=setup.controller.agent.controller))
             try:
                 async with asyncio.TaskGroup() as tg:
                     tg.create_task(node.control_realtime(obs_sub) if node.realtime else
@@ -421,9 +391,8 @@ async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event
                 if code != EXIT_OK:
                     _log(opts.agent_id, reason)
             try:
-                bye = command_publisher(session, keys.bye(opts.agent_id))
-                bye.put(schema.encode(Bye(agent=opts.agent_id, reason=reason[:256])))
-            except Exception as exc:  # zenoh.ZError: the session may already be unusable
+                command_publisher(session, keys.bye(opts.agent_id)).put(Bye(agent=opts.agent_id, reason=reason[:256]))
+            except SessionError as exc:  # the session may already be unusable
                 _log(opts.agent_id, f"bye not sent ({exc})")
     finally:
         obs_sub.close()  # ends the control thread's recv()

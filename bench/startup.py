@@ -8,15 +8,14 @@ numba kernel's cache warm: this process loads it first), started one after the o
 interleaved in every repeat so that all of them see the same machine load:
 
 * ``python -c pass``: the interpreter's own start and exit, the baseline of the ratios;
-* ``agent imports``: ``import agent.node, agent.controllers, world.scenario, world.sim,
-  world.engine`` (the modules an agent process imports), then exit; osqp and the numba
+* ``agent imports``: ``import agent.node, agent.controllers`` (the modules an agent
+  process imports), then exit; osqp and the numba
   coverage kernel come with the first controller (``Controller.__init__``), so they count in
   the next figure;
 * ``agent first step``: one agent from exec to its first control step, the way ``python -m
   agent`` gets there without the network: import ``agent.node``; decode the run's ``config``
-  message (the scenario as the world serves it), parse it and check its digest;
-  ``build_controller``; import ``world.engine`` (the node does, for the diagnostics); decode
-  agent 0's observation of tick ``--tick`` of the paper's Experiment 3 (neighbour packets,
+  message (the agents' setups as the world serves them), check its digest and take agent
+  0's setup; ``make_controller``; decode agent 0's observation of tick ``--tick`` of the paper's Experiment 3 (neighbour packets,
   an obstacle in range) and ``step`` it. The child writes a line when the step is done
   ("ready"), then exits as the entry point does (no garbage collection at exit);
 * ``world imports``: what ``auvswarm run --engine lockstep`` imports before it spawns its
@@ -48,10 +47,10 @@ sys.path.insert(0, str(REPO))
 
 SCENARIO = REPO / "scenarios" / "paper_obstacles.toml"
 
-AGENT_IMPORTS = "import agent.node, agent.controllers, world.scenario, world.sim, world.engine"
+AGENT_IMPORTS = "import agent.node, agent.controllers"
 WORLD_IMPORTS = "import world.cli, world.zenoh_engine"
 
-# The agent's path to its first step (agent.node: _fetch_config, build_controller, _Node),
+# The agent's path to its first step (agent.node: _fetch_config, _Node),
 # timed by the child's own clock; argv: config message file, observation message file.
 FIRST_STEP = """\
 import time
@@ -61,18 +60,17 @@ atexit.register(gc.freeze)  # as agent/__main__.py: no garbage collection at exi
 import agent.node
 from bus import schema
 t1 = time.perf_counter()
-from world.scenario import digest, parse_scenario
+from agent.setup import from_served, tree_digest
 msg = schema.decode(open(sys.argv[1], "rb").read())
-scenario = parse_scenario(msg.scenario, source="bench")
-assert digest(scenario) == msg.digest
+assert tree_digest(msg.setup) == msg.digest
+setup = from_served(msg.setup, 0)
 t2 = time.perf_counter()
-controller = agent.node.build_controller(scenario, 0, 0)
-from world.engine import with_compute_ms
+controller = setup.make_controller(0)
 t3 = time.perf_counter()
 obs = schema.decode(open(sys.argv[2], "rb").read())
 decision = controller.step(obs)
 t4 = time.perf_counter()
-phases = {"import agent.node": t1 - t0, "config + scenario": t2 - t1, "build_controller": t3 - t2,
+phases = {"import agent.node": t1 - t0, "config + setup": t2 - t1, "make_controller": t3 - t2,
           "first step": t4 - t3}
 sys.stdout.write("ready " + json.dumps(phases) + chr(10))
 sys.stdout.flush()
@@ -82,11 +80,12 @@ sys.stdout.flush()
 def messages(tick: int, directory: Path) -> tuple[Path, Path]:
     """The ``config`` message of a run of the paper's Experiment 3 and agent 0's observation
     of tick ``tick`` (the world and the controllers of ``inproc`` up to there), as files."""
+    from agent.setup import served_tree, tree_digest
     from bus import schema
     from bus.messages import Config
     from world.engine import InprocAgents
-    from world.scenario import digest, load_scenario, scenario_to_dict
-    from world.sim import World
+    from world.scenario import load_scenario
+    from world.sim import World, agent_setups
 
     sc = load_scenario(SCENARIO)
     world = World(sc)
@@ -95,7 +94,8 @@ def messages(tick: int, directory: Path) -> tuple[Path, Path]:
         world.apply(agents.exchange(world, world.observe()))
     obs = world.observe()[0]
     cfg_path, obs_path = directory / "config.msgpack", directory / "obs.msgpack"
-    cfg_path.write_bytes(schema.encode(Config(run="bench-startup", digest=digest(sc), scenario=scenario_to_dict(sc))))
+    setup = served_tree(agent_setups(sc, "lockstep"))
+    cfg_path.write_bytes(schema.encode(Config(run="bench-startup", digest=tree_digest(setup), setup=setup)))
     obs_path.write_bytes(schema.encode(obs))
     return cfg_path, obs_path
 

@@ -46,7 +46,7 @@ class Obstacle:
 
 @dataclass(frozen=True, slots=True)
 class Observation:
-    """What agent ``agent`` knows at tick ``k`` (time ``t``): DESIGN section 3, step 1.
+    """What agent ``agent`` knows at tick ``k`` (time ``t``): docs/design.md §3, step 1.
 
     ``inbox`` holds the packets the acoustic channel delivered to this agent since its
     previous observation, sorted by (t_deliver, sender, seq).
@@ -97,7 +97,7 @@ class Decision:
     diagnostics: Diagnostics = field(default_factory=Diagnostics)
 
 
-# --- lifecycle (DESIGN section 6; bus/SCHEMA.md "Lifecycle") -----------------------------
+# --- lifecycle (docs/design.md §6; bus/SCHEMA.md "Lifecycle") ----------------------------
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,8 +112,8 @@ class Hello:
 
 @dataclass(frozen=True, slots=True)
 class Start:
-    """World -> agents: run ``run`` starts; ``digest`` identifies the resolved scenario
-    (agents compare it with the ``config`` they hold); ``t0`` is the simulated time of
+    """World -> agents: run ``run`` starts; ``digest`` is the ``config`` message's
+    (the digest of the served setup); ``t0`` is the simulated time of
     the first observation, s."""
 
     run: str
@@ -130,15 +130,16 @@ class Stop:
 
 @dataclass(frozen=True, slots=True)
 class Config:
-    """World -> agents: the resolved scenario of run ``run`` as a nested map of
-    TOML-safe values (str keys; str, int, float, bool, arrays and tables as values),
-    so that a restarted agent can join a running run. ``digest`` as in ``Start``.
+    """World -> agents: what every agent of run ``run`` needs (``agent.setup.served_tree``:
+    controller parameters, seed stream, engine and clock) as a nested map of msgpack-safe
+    values (str keys; str, int, float, bool, arrays and maps as values), so that a
+    restarted agent can join a running run. ``digest`` is ``agent.setup.tree_digest(setup)``.
 
     The decoder returns fresh ``dict`` / ``list`` objects; treat them as read-only."""
 
     run: str
     digest: str
-    scenario: dict = field(default_factory=dict)
+    setup: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)

@@ -302,7 +302,7 @@ _HELLO = (
 )
 
 _RUN = Field("run", "run", "str", "", "run id", pattern=RUN_ID_PATTERN)
-_DIGEST = Field("digest", "digest", "str", "", "scenario digest (e.g. sha256 hex)",
+_DIGEST = Field("digest", "digest", "str", "", "digest of the served setup (sha256 hex)",
                 min_len=1, max_len=128)
 
 _START = (
@@ -316,8 +316,8 @@ _STOP = (Field("reason", "reason", "str", "", 'why, e.g. "done", "aborted"', max
 _CONFIG = (
     _RUN,
     _DIGEST,
-    Field("scenario", "scenario", "tree", "", "resolved scenario: str keys, TOML-safe values "
-          "(str, int, float (no NaN), bool, arrays, tables)"),
+    Field("setup", "setup", "tree", "", "every agent's setup (agent.setup.served_tree): str keys, "
+          "values str, int, float (no NaN), bool, arrays, maps"),
 )
 
 _BYE = (
@@ -336,7 +336,7 @@ STRUCTS: dict[str, Struct] = {
         Struct("hello", Hello, _HELLO, "agent announces itself"),
         Struct("start", Start, _START, "run starts"),
         Struct("stop", Stop, _STOP, "run stops"),
-        Struct("config", Config, _CONFIG, "resolved scenario"),
+        Struct("config", Config, _CONFIG, "the agents' setup"),
         Struct("bye", Bye, _BYE, "agent leaves"),
     )
 }

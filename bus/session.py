@@ -1,4 +1,4 @@
-"""Zenoh sessions and the Zenoh -> asyncio bridge (DESIGN section 6, ZENOH_NOTES).
+"""Zenoh sessions and the Zenoh -> asyncio bridge (docs/design.md §6, docs/zenoh.md).
 
 Layers, bottom up:
 
@@ -9,9 +9,10 @@ Layers, bottom up:
   ``unix_endpoint`` (a Unix-domain socket) for the agents it starts on its own host;
 * ``open_session``: a context manager, so sessions are always closed (an unclosed session
   with callback subscribers hangs the interpreter at exit);
-* publishers with the QoS of their traffic: ``command_publisher`` (congestion control
-  BLOCK, priority REAL_TIME: commands, lockstep observations, lifecycle) and
-  ``state_publisher`` (DROP, DATA_HIGH: real-time state streams);
+* publishers (:class:`Publisher`: ``put(msg)``, ``put_bytes(data)``) with the QoS of their
+  traffic: ``command_publisher`` (congestion control BLOCK, priority REAL_TIME: commands,
+  lockstep observations, lifecycle) and ``state_publisher`` (DROP, DATA_HIGH: real-time
+  state streams);
 * the bridge: ``subscribe`` (every sample, in order), ``subscribe_latest`` (latest value per
   key), ``watch_liveliness``. Their Zenoh-thread callbacks only copy the bytes into a deque
   (or dict) and schedule one wake-up with ``loop.call_soon_threadsafe``; the event loop
@@ -28,6 +29,9 @@ Layers, bottom up:
 Order: a session's subscribers must be declared before its liveliness token, and a sender
 sends only after it has seen the receiver's token (a put sent before the remote
 subscription has propagated is lost).
+
+zenoh stays inside this module: no zenoh type is handed out, and a Zenoh failure to open a
+session or to put is raised as :class:`SessionError`.
 """
 
 from __future__ import annotations
@@ -56,10 +60,11 @@ __all__ = [
     "check_endpoint",
     "router_config",
     "client_config",
+    "SessionError",
     "open_session",
+    "Publisher",
     "command_publisher",
     "state_publisher",
-    "publish",
     "Received",
     "LivelinessEvent",
     "SubscriptionClosed",
@@ -176,11 +181,16 @@ def _json_list(items: list[str]) -> str:
     return "[" + ", ".join('"' + i.replace("\\", "\\\\").replace('"', '\\"') + '"' for i in items) + "]"
 
 
+class SessionError(RuntimeError):
+    """Zenoh could not open a session (no router at the endpoint, an address in use) or
+    could not send; the message carries Zenoh's reason."""
+
+
 @contextlib.contextmanager
 def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and always close it (``with open_session(cfg) as s:``).
 
-    A client whose router is not up yet fails at once (``zenoh.ZError``); ``retry_s`` > 0
+    A client whose router is not up yet fails at once (``SessionError``); ``retry_s`` > 0
     retries every 50 ms for that long first. Close sessions before the event loop closes;
     never ``fork`` while one is open."""
     deadline = time.monotonic() + retry_s
@@ -188,9 +198,9 @@ def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zeno
         try:
             session = zenoh.open(config)
             break
-        except zenoh.ZError:
+        except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                raise
+                raise SessionError(str(exc)) from None
             time.sleep(0.05)
     try:
         yield session
@@ -201,25 +211,41 @@ def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zeno
 # --- publishers -----------------------------------------------------------------------------
 
 
-def command_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+class Publisher:
+    """A declared publisher on ``key``: ``put(msg)`` encodes with ``bus.schema`` and returns
+    the payload size, ``put_bytes(data)`` sends bytes already encoded."""
+
+    __slots__ = ("key", "_pub")
+
+    def __init__(self, session: zenoh.Session, key: str, congestion, priority):
+        self.key = key
+        try:
+            self._pub = session.declare_publisher(key, congestion_control=congestion, priority=priority)
+        except zenoh.ZError as exc:
+            raise SessionError(f"publisher on {key}: {exc}") from None
+
+    def put(self, msg: Any) -> int:
+        data = encode(msg)
+        self.put_bytes(data)
+        return len(data)
+
+    def put_bytes(self, data: bytes) -> None:
+        try:
+            self._pub.put(data)
+        except zenoh.ZError as exc:
+            raise SessionError(f"put on {self.key}: {exc}") from None
+
+
+def command_publisher(session: zenoh.Session, key: str) -> Publisher:
     """Reliable control traffic (commands, lockstep observations, lifecycle): congestion
     control BLOCK, priority REAL_TIME (one priority, so these keep their order)."""
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                     priority=zenoh.Priority.REAL_TIME)
+    return Publisher(session, key, zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME)
 
 
-def state_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+def state_publisher(session: zenoh.Session, key: str) -> Publisher:
     """A state stream where only the latest value matters (real-time observations):
     congestion control DROP, priority DATA_HIGH. Pair with ``subscribe_latest``."""
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                     priority=zenoh.Priority.DATA_HIGH)
-
-
-def publish(publisher: zenoh.Publisher, msg: Any) -> int:
-    """``publisher.put(bus.schema.encode(msg))``; returns the payload size in bytes."""
-    data = encode(msg)
-    publisher.put(data)
-    return len(data)
+    return Publisher(session, key, zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH)
 
 
 # --- the asyncio bridge -----------------------------------------------------------------------
@@ -561,12 +587,12 @@ def subscribe_blocking(session: zenoh.Session, key_expr: str, *, capacity: int =
 
 
 @contextlib.contextmanager
-def declare_alive(session: zenoh.Session, key: str) -> Iterator[zenoh.LivelinessToken]:
+def declare_alive(session: zenoh.Session, key: str) -> Iterator[None]:
     """Hold a liveliness token on ``key`` for the ``with`` block (declare it after the
     subscribers). It also disappears when the session closes or the process dies."""
     token = session.liveliness().declare_token(key)
     try:
-        yield token
+        yield
     finally:
         with contextlib.suppress(zenoh.ZError):
             token.undeclare()

@@ -13,7 +13,7 @@ import sys
 import time
 
 from world.cli import _default_scenario, format_summary, load
-from world.errors import RecordingError, ScenarioError
+from world.errors import EngineError, RecordingError, ScenarioError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"world: scenario error: {exc}", file=sys.stderr)
         return 2
-    except (zenoh_engine.EngineError, RecordingError, ValueError) as exc:
+    except (EngineError, RecordingError, ValueError) as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -35,7 +35,7 @@ import sys
 import time
 from pathlib import Path
 
-from world.errors import ScenarioError
+from world.errors import EngineError, ScenarioError
 
 DEFAULT_SCENARIO = "scenarios/paper_obstacles.toml"
 ENGINE_CHOICES = ("inproc", "lockstep", "realtime")
@@ -297,12 +297,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("auvswarm: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:
-        engine_mod = sys.modules.get("world.zenoh_engine")
-        if engine_mod is not None and isinstance(exc, engine_mod.EngineError):
-            print(f"auvswarm: {exc}", file=sys.stderr)
-            return 1
-        raise
+    except EngineError as exc:
+        print(f"auvswarm: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -8,9 +8,7 @@ recording and the summary are the same code for all of them, which is what makes
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import operator
 import sys
 import time
 from pathlib import Path
@@ -18,32 +16,14 @@ from typing import Protocol
 
 import numpy as np
 
-from agent.controllers import make_controller
-from bus.messages import Decision, Diagnostics, Observation
+from agent.setup import step_timed
+from bus.messages import Decision, Observation
 from world import metrics as metrics_mod
 from world.recording import Recorder, trajectory_sha256, write_summary
-from world.scenario import Scenario, scenario_to_dict, seed_streams, digest
-from world.sim import World, controller_config
+from world.scenario import Scenario, scenario_to_dict, digest
+from world.sim import World, agent_setups
 
-__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise", "with_compute_ms"]
-
-_DIAG_NAMES = tuple(f.name for f in dataclasses.fields(Diagnostics))
-_DIAG_GET = operator.attrgetter(*_DIAG_NAMES)
-_I_MS = _DIAG_NAMES.index("compute_ms")
-_DECISION_NAMES = tuple(f.name for f in dataclasses.fields(Decision))
-_I_DIAG = _DECISION_NAMES.index("diagnostics")
-_DECISION_GET = operator.attrgetter(*_DECISION_NAMES)
-
-
-def with_compute_ms(d: Decision, ms: float) -> Decision:
-    """``d`` with ``diagnostics.compute_ms = ms`` (``dataclasses.replace`` twice, at half
-    the cost: positional constructors)."""
-    diag = list(_DIAG_GET(d.diagnostics))
-    diag[_I_MS] = ms
-    fields = list(_DECISION_GET(d))
-    fields[_I_DIAG] = Diagnostics(*diag)
-    return Decision(*fields)
-
+__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
 
 class AgentPool(Protocol):
     """Where decisions come from, in two halves: ``send`` hands out tick k's observations
@@ -87,17 +67,9 @@ class InprocAgents(ExchangePool):
     name = "inproc"
 
     def __init__(self, scenario: Scenario):
-        streams = seed_streams(scenario)
-        self._scenario = scenario
-        self._streams = streams
-        self._controllers = [self._make(i, 0) for i in range(scenario.swarm.n)]
+        self._setups = agent_setups(scenario, "inproc")
+        self._controllers = [a.make_controller() for a in self._setups]
         self._incarnation = [0] * scenario.swarm.n
-
-    def _make(self, i: int, incarnation: int):
-        seq = self._streams.agents[i]
-        if incarnation:
-            seq = seq.spawn(incarnation)[-1]
-        return make_controller(controller_config(self._scenario, i), np.random.default_rng(seq))
 
     def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]:
         out: dict[int, Decision] = {}
@@ -107,11 +79,8 @@ class InprocAgents(ExchangePool):
             if world.incarnation[i] != self._incarnation[i]:
                 # restarted process: a fresh controller, as a new process would be
                 self._incarnation[i] = world.incarnation[i]
-                self._controllers[i] = self._make(i, world.incarnation[i])
-            t0 = time.perf_counter()
-            d = self._controllers[i].step(obs)
-            ms = (time.perf_counter() - t0) * 1e3
-            out[i] = with_compute_ms(d, ms)
+                self._controllers[i] = self._setups[i].make_controller(world.incarnation[i])
+            out[i] = step_timed(self._controllers[i], obs)
         return out
 
     def close(self) -> None:
@@ -208,7 +177,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
 
 def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
               packets: dict, ages: np.ndarray, world: World, info_age: np.ndarray | None = None) -> dict:
-    """summary.json (issue 4 item 5): Table 2 metrics plus run facts."""
+    """summary.json: Table 2 metrics plus run facts."""
     oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
     orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
     m = metrics_mod.compute_metrics(t=T, p=P, ratios=R, obstacle_centers=oc, obstacle_radii=orad,

@@ -25,3 +25,8 @@ class ScenarioError(ValueError):
 class RecordingError(RuntimeError):
     """A run directory that cannot be written or read (e.g. a recording that already
     exists, or a file that is not an auvswarm recording)."""
+
+
+class EngineError(RuntimeError):
+    """A Zenoh run that cannot proceed (agents missing at startup, a dead process, a bad
+    endpoint); the message says what was expected and what was found."""

@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import math
 import operator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from agent import coverage
 from agent.controllers import ControllerConfig
+from agent.setup import AgentSetup
 from bus import schema
 from bus.messages import Decision, Observation, Obstacle, Packet
 from faults.channel import AcousticChannel, ChannelEvent
@@ -36,7 +37,7 @@ from faults.process import ProcessSchedule
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "FrameSizer", "controller_config", "density_of"]
+__all__ = ["World", "TickResult", "FrameSizer", "agent_setups", "controller_config", "density_of"]
 
 _INBOX_ORDER = operator.itemgetter(0, 1, 2)  # (t_deliver, sender, seq)
 
@@ -66,6 +67,26 @@ def controller_config(s: Scenario, i: int) -> ControllerConfig:
         target_ratio=target_ratio(s),
         workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
     )
+
+
+def agent_setups(s: Scenario, engine: str = "inproc", speed: float | None = None) -> list[AgentSetup]:
+    """What each agent gets from the world, for every engine (the ``config`` message carries
+    exactly this): its ``controller_config``, its seed stream ``seed_streams(s).agents[i]``,
+    the engine, dt and the realtime ``speed`` (default ``run.realtime_speed``).
+
+    Real time: a command computed from the observation of tick k applies one or more ticks
+    later (the agent's timer is not the world's). Each agent budgets for that latency as the
+    paper's Sec. 2.3.3 says, d_safe > v^2 / (2 a) + v_max tau_delay, for both vehicles: the
+    filter's margin grows by 2 v_max ``run.realtime_lag_s``."""
+    speed = s.run.realtime_speed if speed is None else float(speed)
+    out = []
+    for i, seq in enumerate(seed_streams(s).agents):
+        config = controller_config(s, i)
+        if engine == "realtime":
+            extra = 2.0 * config.vehicle.v_max_mps * s.run.realtime_lag_s
+            config = replace(config, safety=replace(config.safety, margin_m=config.safety.margin_m + extra))
+        out.append(AgentSetup(config, seq.entropy, tuple(seq.spawn_key), engine, float(s.dt_s), speed))
+    return out
 
 
 class FrameSizer:

@@ -1,4 +1,4 @@
-"""``auvswarm sweep``: a grid of runs (issue 6 item 4).
+"""``auvswarm sweep``: a grid of runs.
 
 The grid is the cartesian product of the ``--vary KEY=V1,V2,...`` values (in the order
 given) times the seeds ``seed_base .. seed_base + seeds - 1``. Every grid point is
@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from world.errors import ScenarioError
+from world.sweep_plots import MAIN_METRICS
 
 __all__ = ["GridPoint", "SweepResult", "build_grid", "format_value", "parse_vary", "parse_value",
            "split_values", "sweep", "MAIN_METRICS"]
@@ -47,9 +48,6 @@ JSON_FILE = "sweep.json"
 RUNS_DIR = "runs"
 FIGURES_DIR = "figures"
 
-# The metrics plotted against every varied key (all also in the CSV).
-MAIN_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost_cv", "ctime_s",
-                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s")
 
 # Summary keys that are not per-run scalars (lists) and stay out of the CSV.
 _NON_SCALAR = ("ratios_final", "areas_final", "agents_lost", "process_events")

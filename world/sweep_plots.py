@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["METRIC_LABELS", "LOG_METRICS", "metric_stats", "plot_metric", "plot_sweep"]
+__all__ = ["MAIN_METRICS", "METRIC_LABELS", "LOG_METRICS", "metric_stats", "plot_metric", "plot_sweep"]
 
 METRIC_LABELS = {
     "violations": "violations (ticks)",
@@ -43,6 +43,10 @@ METRIC_LABELS = {
 LOG_METRICS = frozenset({"ccost_cv", "ccost"})
 # line style and marker per line, so coinciding lines stay distinguishable
 _STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"), ("-", "v"), ("--", "P"))
+
+# The metrics plotted against every varied key (all also in the sweep's CSV).
+MAIN_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost_cv", "ctime_s",
+                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s")
 
 
 def _is_numeric(values: Sequence[Any]) -> bool:
@@ -213,8 +217,6 @@ def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from world.sweep import MAIN_METRICS
 
     metrics = list(metrics or MAIN_METRICS)
     out = Path(out_dir)

@@ -1,10 +1,11 @@
-"""The Zenoh engines (DESIGN section 3): ``lockstep`` and ``realtime``, and the launcher.
+"""The Zenoh engines (docs/design.md §3): ``lockstep`` and ``realtime``, and the launcher.
 
 Process layout. ``auvswarm run --engine lockstep|realtime`` (``run``) *is* the world
 process: it spawns the N agent processes (``python -m agent --id K --run RUN --connect EP
 --parent PID``, ``subprocess.Popen`` before its own session opens; later spawns, for
 scheduled restarts, are fork+exec in C, never a Python-level fork), then opens the
-router-mode session the agents connect to, serves the run's ``config`` (a queryable), holds
+router-mode session the agents connect to, serves the run's ``config`` (a queryable: every
+agent's ``world.sim.agent_setups``, as ``inproc`` builds its controllers from), holds
 the world's liveliness token, and waits until it has seen all N agent tokens. ``python -m
 world`` is the same function with ``--agents external`` for agents started elsewhere.
 
@@ -57,10 +58,12 @@ import numpy as np
 from bus import schema
 from bus.keys import RunKeys, check_run_id, parse_id
 from bus.messages import Config, Decision, Start, Stop
+from agent.setup import served_tree, tree_digest
 from bus.session import (
     ConfigServer,
     Mailbox,
     Received,
+    SessionError,
     command_publisher,
     declare_alive,
     free_port,
@@ -74,10 +77,10 @@ from bus.session import (
     watch_liveliness_into,
 )
 from world.engine import ExchangePool, run_loop
-from world.errors import RecordingError
+from world.errors import EngineError, RecordingError
 from world.recording import RECORDING_FILE, write_summary
-from world.scenario import Scenario, digest, scenario_to_dict
-from world.sim import World
+from world.scenario import Scenario
+from world.sim import World, agent_setups
 
 __all__ = ["EngineError", "RunAborted", "run", "serve", "new_run_id", "agent_endpoint", "AgentProcesses",
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S"]
@@ -87,11 +90,6 @@ LOCAL_LINKS = ("unix", "tcp")
 DEFAULT_STARTUP_TIMEOUT_S = 30.0
 STOP_GRACE_S = 3.0
 MAX_REJECT_EXAMPLES = 5
-
-
-class EngineError(RuntimeError):
-    """A Zenoh run that cannot proceed (agents missing at startup, a dead process, a bad
-    endpoint); the message says what was expected and what was found."""
 
 
 class RunAborted(EngineError):
@@ -117,11 +115,6 @@ def agent_endpoint(listen: str) -> str:
     if sep and host in ("[::]", "::"):
         return f"{proto}/[::1]:{port}"
     return listen
-
-
-def served_scenario(scenario: Scenario, engine: str, speed: float) -> Scenario:
-    """The scenario the agents get: ``run.engine`` and ``run.realtime_speed`` say how to run."""
-    return dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, engine=engine, realtime_speed=speed))
 
 
 # --- agent processes ----------------------------------------------------------------------------
@@ -479,7 +472,7 @@ class LockstepPool(_ZenohPool):
         expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
         self.t_sent = time.perf_counter()
         for i in sorted(expected):
-            self.obs_pub[i].put(schema.encode(observations[i], validate=False))
+            self.obs_pub[i].put_bytes(schema.encode(observations[i], validate=False))
         self.deadline = time.monotonic() + self.timeout_s
 
     def collect(self, world: World) -> dict[int, Decision]:
@@ -571,7 +564,7 @@ class RealtimePool(_ZenohPool):
                 self.held[i] = None  # an old process's command dies with it
         for i, o in enumerate(observations):
             if o is not None and world.status[i] == "alive" and self.present[i]:
-                self.obs_pub[i].put(schema.encode(o, validate=False))
+                self.obs_pub[i].put_bytes(schema.encode(o, validate=False))
         now = time.perf_counter()
         out: dict[int, Decision] = {}
         for i in range(self.n):
@@ -672,8 +665,9 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
         raise RecordingError(f"run_dir: expected a directory without a recording, found {RECORDING_FILE} "
                              f"in {Path(out_dir)}")
     n = scenario.swarm.n
-    served = served_scenario(scenario, engine, speed)
-    config = schema.encode(Config(run=run_id, digest=digest(served), scenario=scenario_to_dict(served)))
+    setup = served_tree(agent_setups(scenario, engine, speed))
+    setup_digest = tree_digest(setup)
+    config = schema.encode(Config(run=run_id, digest=setup_digest, setup=setup))
     if local_link not in LOCAL_LINKS:
         raise ValueError(f"local_link: expected one of {', '.join(LOCAL_LINKS)}, found {local_link!r}")
     listen_on = [listen]
@@ -710,15 +704,11 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
             with open_session(router_config(listen=listen_on, low_latency=engine == "lockstep")) as session:
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
-                                      progress=progress, overwrite=overwrite, digest_=digest(served),
+                                      progress=progress, overwrite=overwrite, digest_=setup_digest,
                                       link=(local_link if sock_dir else "tcp") if procs is not None else None)
-        except EngineError:
-            raise
-        except Exception as exc:
-            if type(exc).__name__ == "ZError":  # zenoh.ZError: bus does not re-export it
-                raise EngineError(f"--listen: cannot open a router session on {' and '.join(listen_on)} "
-                                  f"({exc})") from None
-            raise
+        except SessionError as exc:
+            raise EngineError(f"--listen: cannot open a router session on {' and '.join(listen_on)} "
+                              f"({exc})") from None
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -745,15 +735,15 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
         with declare_alive(session, keys.alive_world):
             try:
                 pool.wait_for_agents()
-                start_pub.put(schema.encode(Start(run=keys.run, digest=digest_, t0=0.0)))
+                start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
                 cpu0 = _cpu_now(procs)
                 summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite)
                 cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
-                stop_pub.put(schema.encode(Stop(reason="done")))
+                stop_pub.put(Stop(reason="done"))
                 stopped = True
             finally:
                 if not stopped:
-                    stop_pub.put(schema.encode(Stop(reason="aborted")))
+                    stop_pub.put(Stop(reason="aborted"))
     summary.update(pool.stats())
     summary["cpu_ms_per_tick"] = cpu
     summary["agents_link"] = link  # how the spawned agents connected: "unix", "tcp"; None: external

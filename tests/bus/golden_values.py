@@ -33,7 +33,7 @@ GOLDEN = {
     "hello": Hello(agent=3, pid=4242, controller="proposed"),
     "start": Start(run="exp3-seed0", digest="9f86d081884c7d65", t0=0.0),
     "stop": Stop(reason="done"),
-    "config": Config(run="exp3-seed0", digest="9f86d081884c7d65", scenario={
+    "config": Config(run="exp3-seed0", digest="9f86d081884c7d65", setup={
         "name": "paper_obstacles", "duration_s": 1500.0, "dt_s": 0.1, "n_agents": 5,
         "partition": {"mode": "full"},
         "agent": {"robust": False, "controller": "proposed"},

@@ -131,7 +131,7 @@ def test_nil_packet_in_cmd_means_no_packet():
 
 def test_config_tree_returns_fresh_dicts_and_lists():
     cfg = decode(golden_bytes("config"))
-    assert isinstance(cfg.scenario["vehicles"]["capability"], list)
+    assert isinstance(cfg.setup["vehicles"]["capability"], list)
     assert cfg == GOLDEN["config"]
 
 
@@ -202,17 +202,17 @@ ERRORS = [
     ("inbox not array", _mutated("obs", ["inbox"], {}), "obs.inbox: expected array, found map of 0 entries"),
     ("packet not map", _mutated("obs", ["inbox", 1], [1]), "obs.inbox[1]: expected map, found array of 1 item"),
     ("ext type", _mutated("obs", ["t"], msgpack.ExtType(5, b"x")), "obs.t: expected float64, found ext type 5"),
-    ("tree key", None, "config.scenario.agent: expected str keys, found key bin of 1 bytes"),
-    ("tree nil", _mutated("config", ["scenario", "agent", "robust"], None),
-     "config.scenario.agent.robust: expected str, int, float, bool, array or map, found nil"),
+    ("tree key", None, "config.setup.agent: expected str keys, found key bin of 1 bytes"),
+    ("tree nil", _mutated("config", ["setup", "agent", "robust"], None),
+     "config.setup.agent.robust: expected str, int, float, bool, array or map, found nil"),
     # non-finite
     ("nan", _mutated("obs", ["pos", 0], float("nan")), "obs.pos[0]: expected a finite float, found nan"),
     ("inf", _mutated("obs", ["inbox", 1, "T"], float("inf")),
      "obs.inbox[1].T: expected a finite float, found inf"),
     ("-inf h", _mutated("cmd", ["diag", "h"], float("-inf")),
      "cmd.diag.h: expected a finite or +inf float, found -inf"),
-    ("nan in tree", _mutated("config", ["scenario", "vehicles", "capability", 2], float("nan")),
-     "config.scenario.vehicles.capability[2]: expected a float that is not NaN, found nan"),
+    ("nan in tree", _mutated("config", ["setup", "vehicles", "capability", 2], float("nan")),
+     "config.setup.vehicles.capability[2]: expected a float that is not NaN, found nan"),
     # out of range
     ("negative radius", _mutated("obs", ["obst", 0, "r"], -1.0), "obs.obst[0].r: expected > 0, found -1.0"),
     ("zero capability", _mutated("packet", ["E"], 0.0), "packet.E: expected > 0, found 0.0"),
@@ -232,7 +232,7 @@ ERRORS = [
     # oversize
     ("oversize", b"\x00" * 70000, "message: expected at most 65536 bytes, found 70000"),
     ("too many packets", None, "obs.inbox: expected at most 256 items, found 257"),
-    ("deep tree", None, "config.scenario" + ".a" * 16 + ": expected nesting depth <= 16, found deeper"),
+    ("deep tree", None, "config.setup" + ".a" * 16 + ": expected nesting depth <= 16, found deeper"),
 ]
 
 
@@ -243,7 +243,7 @@ def _special(label):
         return golden_bytes("stop") + b"\x00"
     if label == "tree key":
         m = wire("config")
-        m["scenario"]["agent"][b"x"] = 1
+        m["setup"]["agent"][b"x"] = 1
         return pack(m)
     if label == "too many packets":
         m = wire("obs")
@@ -251,7 +251,7 @@ def _special(label):
         return pack(m)
     if label == "deep tree":
         m = wire("config")
-        node = m["scenario"]
+        node = m["setup"]
         for _ in range(16):
             node["a"] = {}
             node = node["a"]
@@ -293,15 +293,15 @@ def test_encode_validates():
         encode(Decision(k=0, agent=1, u=(0.0, 0.0), diagnostics=Diagnostics(qp_status="")))
     with pytest.raises(SchemaError, match=r"^message: expected a message \(.*\), found dict$"):
         encode({"type": "stop"})
-    with pytest.raises(SchemaError, match=r"^config\.scenario\.x: expected str, int, float, bool, "
+    with pytest.raises(SchemaError, match=r"^config\.setup\.x: expected str, int, float, bool, "
                                           r"array or map, found nil$"):
-        encode(Config(run="r", digest="d", scenario={"x": None}))
+        encode(Config(run="r", digest="d", setup={"x": None}))
 
 
 def test_encode_rejects_oversize_messages():
     pkt = GOLDEN["packet"]
     obs = Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(pkt,) * 256)
     assert len(encode(obs)) < schema.MAX_MESSAGE_BYTES  # 256 packets fit
-    big = Config(run="r", digest="d", scenario={f"k{i}": "x" * 4000 for i in range(20)})
+    big = Config(run="r", digest="d", setup={f"k{i}": "x" * 4000 for i in range(20)})
     with pytest.raises(SchemaError, match=r"^message: expected at most 65536 bytes, found \d+$"):
         encode(big)

@@ -36,7 +36,7 @@ def publish_until_heard(pub, mail: S.Mailbox, msg) -> list:
     deadline = time.monotonic() + T
     got: list = []
     while not got and time.monotonic() < deadline:
-        S.publish(pub, msg)
+        pub.put(msg)
         got = mail.get(0.05)
     return got
 
@@ -63,6 +63,24 @@ def test_configs_validate_their_options():
 
 
 @pytest.mark.zenoh
+def test_zenoh_failures_are_session_errors():
+    """No zenoh type leaves bus: a client with no router, and a router whose port is taken,
+    raise ``SessionError``; a publisher on a closed session too."""
+    ep = S.loopback_endpoint(S.free_port())
+    with pytest.raises(S.SessionError):
+        with S.open_session(S.client_config(connect=[ep])):
+            pass
+    with S.open_session(S.router_config(listen=[ep])) as world:
+        with pytest.raises(S.SessionError):
+            with S.open_session(S.router_config(listen=[ep])):
+                pass
+        pub = S.command_publisher(world, "auvswarm/v1/r/ctl/stop")
+        assert pub.put(Stop("x")) == len(encode(Stop("x")))
+    with pytest.raises(S.SessionError, match=r"auvswarm/v1/r/ctl/stop"):
+        S.command_publisher(world, "auvswarm/v1/r/ctl/stop")
+
+
+@pytest.mark.zenoh
 @pytest.mark.timeout(30)
 @pytest.mark.asyncio
 async def test_pub_sub_round_trip_through_the_bridge():
@@ -73,12 +91,12 @@ async def test_pub_sub_round_trip_through_the_bridge():
         obs_sub = S.subscribe(agent, k.obs(3))
         with S.declare_alive(agent, k.alive(3)):  # after the agent's subscribers
             await wait_alive(alive, k.alive(3))
-            S.publish(S.command_publisher(world, k.obs(3)), GOLDEN["obs"])
+            S.command_publisher(world, k.obs(3)).put(GOLDEN["obs"])
             got = await asyncio.wait_for(obs_sub.recv(), T)
             assert got.key == k.obs(3) and decode(got.payload) == GOLDEN["obs"]
             pub = S.command_publisher(agent, k.cmd(3))
             for _ in range(50):  # a burst arrives complete and in order
-                S.publish(pub, GOLDEN["cmd"])
+                pub.put(GOLDEN["cmd"])
             n = 0
             async for r in cmds:
                 assert r.key == k.cmd(3) and decode(r.payload) == GOLDEN["cmd"]
@@ -118,7 +136,7 @@ def test_low_latency_and_default_sessions_talk_in_any_combination(router_ll, cli
         got = publish_until_heard(pub, mail, GOLDEN["cmd"])
         assert got and decode(got[0].payload) == GOLDEN["cmd"]
         for _ in range(20):  # then a burst, complete
-            S.publish(pub, GOLDEN["cmd"])
+            pub.put(GOLDEN["cmd"])
         deadline = time.monotonic() + T
         n = 0
         while n < 20 and time.monotonic() < deadline:
@@ -173,8 +191,8 @@ async def test_two_runs_on_one_router_do_not_hear_each_other():
             alive = S.watch_liveliness(world, "auvswarm/v1/*/alive/*")
             with S.declare_alive(agent, a.alive(1)), S.declare_alive(other, b.alive(1)):
                 await wait_alive(alive, a.alive(1), b.alive(1))
-                S.publish(S.command_publisher(agent, a.hello(1)), Hello(1, os.getpid(), "lloyd"))
-                S.publish(S.command_publisher(other, b.hello(1)), Hello(1, os.getpid(), "apf"))
+                S.command_publisher(agent, a.hello(1)).put(Hello(1, os.getpid(), "lloyd"))
+                S.command_publisher(other, b.hello(1)).put(Hello(1, os.getpid(), "apf"))
                 ra = await asyncio.wait_for(sub_a.recv(), T)
                 rb = await asyncio.wait_for(sub_b.recv(), T)
                 assert decode(ra.payload).controller == "lloyd" and ra.key == a.hello(1)
@@ -221,7 +239,7 @@ async def test_latest_only_subscription_keeps_the_newest_value_per_key():
             pubs = {i: S.state_publisher(world, k.obs(i)) for i in (1, 2)}
             for seq in range(20):
                 for i, pub in pubs.items():
-                    pub.put(encode(Stop(f"{i}:{seq}")))
+                    pub.put_bytes(encode(Stop(f"{i}:{seq}")))
             for _ in range(200):  # until both final values have arrived
                 if latest.latest(k.obs(1)) and latest.latest(k.obs(2)) and \
                         decode(latest.latest(k.obs(1))).reason == "1:19" and \
@@ -274,7 +292,7 @@ def test_third_party_plain_session_decodes_per_the_document():
                 "obs": k.obs(3), "cmd": k.cmd(3), "packet": k.pkt(2), "hello": k.hello(3),
                 "start": k.start, "stop": k.stop, "config": k.config, "bye": k.bye(3)}.items()}
             for name, pub in pubs.items():
-                S.publish(pub, GOLDEN[name])
+                pub.put(GOLDEN[name])
             for _ in pubs:
                 sample = sub.recv()
                 m = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
@@ -289,7 +307,7 @@ def test_third_party_plain_session_decodes_per_the_document():
     assert obs["inbox"][0]["id"] == 2 and obs["inbox"][0]["R"] == 908.0
     assert obs["obst"][0] == {"c": [2500.0, 3300.0], "r": 300.0}
     assert by_type["cmd"][1]["u"] == [1.5, -0.25] and by_type["cmd"][1]["diag"]["qp"] == "solved"
-    assert by_type["config"][1]["scenario"]["n_agents"] == 5
+    assert by_type["config"][1]["setup"]["n_agents"] == 5
     assert by_type["stop"][1] == {"type": "stop", "v": 1, "reason": "done"}
 
 
@@ -330,16 +348,16 @@ def test_mailbox_subscriptions_deliver_commands_and_liveliness_in_order():
                 S.subscribe_into(world, k.cmd_all, mail, remote_only=True) as cmds:
             with S.declare_alive(agent, k.alive(2)):
                 assert _get_until(mail, 1) == [S.LivelinessEvent(k.alive(2), True)]
-                S.publish(S.command_publisher(world, k.cmd(2)), GOLDEN["cmd"])  # own put: ignored
+                S.command_publisher(world, k.cmd(2)).put(GOLDEN["cmd"])  # own put: ignored
                 pub = S.command_publisher(agent, k.cmd(2))
                 for _ in range(20):
-                    S.publish(pub, GOLDEN["cmd"])
+                    pub.put(GOLDEN["cmd"])
                 got = _get_until(mail, 20)
                 assert [type(r) for r in got] == [S.Received] * 20
                 assert all(r.key == k.cmd(2) and decode(r.payload) == GOLDEN["cmd"] for r in got)
             assert _get_until(mail, 1) == [S.LivelinessEvent(k.alive(2), False)]
             cmds.close()
-            S.publish(pub, GOLDEN["cmd"])
+            pub.put(GOLDEN["cmd"])
             time.sleep(0.2)
             assert mail.get() == []  # closed: nothing more
 
@@ -369,7 +387,7 @@ def test_blocking_subscription_hands_samples_to_a_thread_and_close_wakes_it():
             th.start()
             pub = S.command_publisher(world, k.obs(1))
             for _ in range(30):
-                S.publish(pub, GOLDEN["obs"])
+                pub.put(GOLDEN["obs"])
             deadline = time.monotonic() + T
             while len(got) < 30 and time.monotonic() < deadline:
                 time.sleep(0.01)

@@ -122,7 +122,7 @@ def test_malformed_commands_are_rejected_and_counted(launch, tmp_path):
             keys.cmd(2): schema.encode(Decision(k=0, agent=2, u=(1.5, 1.5))),  # a stale tick: dropped as late
         }
         for key, payload in bad.items():
-            command_publisher(session, key).put(payload)
+            command_publisher(session, key).put_bytes(payload)
         time.sleep(0.2)
     assert lx.wait(90) == 0, lx.stderr
     s = lx.summary()

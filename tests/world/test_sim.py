@@ -1,4 +1,4 @@
-"""The world transition and the in-process engine (DESIGN §3)."""
+"""The world transition and the in-process engine (docs/design.md §3)."""
 
 from __future__ import annotations
 
@@ -105,19 +105,6 @@ def test_frame_sizer_equals_the_encoded_frame_length():
                 dict(p=(1.0, float("inf")))):
         with pytest.raises(schema.SchemaError):  # an invalid packet is refused as before
             size(dataclasses.replace(ok, **bad))
-
-
-def test_with_compute_ms_equals_dataclasses_replace():
-    import dataclasses
-
-    from bus.messages import Decision, Diagnostics, Packet
-    from world.engine import with_compute_ms
-
-    pkt = Packet(sender=1, seq=2, t_sent=0.5, p=(1.0, 2.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
-                 workload=1.0, ratio=1.0)
-    d = Decision(k=3, agent=1, u=(0.5, -0.5), packet=pkt, diagnostics=Diagnostics(ratio=2.0, qp_status="solved"))
-    want = dataclasses.replace(d, diagnostics=dataclasses.replace(d.diagnostics, compute_ms=0.25))
-    assert with_compute_ms(d, 0.25) == want and d.diagnostics.compute_ms != 0.25
 
 
 def test_observations_match_a_direct_construction():

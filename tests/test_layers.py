@@ -1,0 +1,113 @@
+"""The package's layers point one way (docs/architecture.md): read from the source with ``ast``.
+
+Every ``import`` and ``from ... import`` of the package's modules counts, at module level
+and inside functions alike: ``agent`` imports nothing from ``world`` or ``faults``, only
+``bus`` imports zenoh or msgpack, and no module of the package reaches itself again
+through its imports (no cycle).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGES = ("agent", "bus", "world", "faults")
+
+
+def module_name(path: Path, root: Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imports_of(path: Path, root: Path = ROOT) -> set[str]:
+    """Every module named by an import statement anywhere in ``path`` (relative imports
+    resolved; ``from a import b`` counts as ``a`` and, when that is a module, ``a.b``)."""
+    name = module_name(path, root)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*up, base] if base else up)
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)
+    return out
+
+
+def graph(files: dict[str, Path], root: Path = ROOT) -> dict[str, set[str]]:
+    """module -> the package's modules it imports (a package import counts as its __init__)."""
+    return {m: {i for i in imports_of(p, root) if i in files and i != m} for m, p in files.items()}
+
+
+def find_cycle(edges: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle as a list of modules (first == last), or None."""
+    state: dict[str, int] = {}  # 1: on the stack, 2: done
+    stack: list[str] = []
+
+    def visit(m: str) -> list[str] | None:
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(edges[m]):
+            if state.get(n) == 1:
+                return stack[stack.index(n):] + [n]
+            if n not in state and (found := visit(n)):
+                return found
+        stack.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(edges):
+        if m not in state and (found := visit(m)):
+            return found
+    return None
+
+
+def package_files(root: Path = ROOT) -> dict[str, Path]:
+    return {module_name(p, root): p for pkg in PACKAGES for p in sorted((root / pkg).rglob("*.py"))}
+
+
+FILES = package_files()
+
+
+def _top(name: str) -> str:
+    return name.split(".")[0]
+
+
+@pytest.mark.parametrize("module", sorted(m for m in FILES if _top(m) == "agent"))
+def test_agent_imports_nothing_from_world_or_faults(module):
+    bad = sorted(i for i in imports_of(FILES[module]) if _top(i) in ("world", "faults"))
+    assert not bad, f"{module} imports {bad}"
+
+
+@pytest.mark.parametrize("lib", ["zenoh", "msgpack"])
+def test_only_bus_imports_the_wire_libraries(lib):
+    bad = sorted(m for m, p in FILES.items() if _top(m) != "bus" and any(_top(i) == lib for i in imports_of(p)))
+    assert not bad, f"{lib} imported outside bus/: {bad}"
+
+
+def test_no_import_cycle_among_the_package_modules():
+    assert find_cycle(graph(FILES)) is None, " -> ".join(find_cycle(graph(FILES)))
+
+
+def test_the_checks_see_a_function_level_cycle_and_a_forbidden_import(tmp_path):
+    """The checks themselves: a cycle through a function-level import, a relative import
+    and a forbidden import in a throwaway tree are found."""
+    for pkg in PACKAGES:
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "world" / "a.py").write_text("import math\n\ndef f():\n    from world.b import g\n")
+    (tmp_path / "world" / "b.py").write_text("from . import a\n")
+    (tmp_path / "agent" / "x.py").write_text("def f():\n    import zenoh\n    from world import a\n")
+    files = package_files(tmp_path)
+    assert find_cycle(graph(files, tmp_path)) in (["world.a", "world.b", "world.a"], ["world.b", "world.a", "world.b"])
+    assert {"zenoh", "world", "world.a"} <= imports_of(files["agent.x"], tmp_path)
+    assert find_cycle(graph({m: p for m, p in files.items() if m != "world.b"}, tmp_path)) is None
