@@ -269,17 +269,37 @@ class SubscriptionClosed(Exception):
     """``recv()`` on a closed subscription whose queue is empty."""
 
 
-class _Bridge:
+class _Declared:
+    """A declared Zenoh entity on ``key_expr``; ``close()`` (or ``with``) undeclares it once
+    (if its session is still open)."""
+
+    def __init__(self, key_expr: str, zobj: Any = None):
+        self.key_expr = key_expr
+        self._zobj = zobj
+
+    def close(self) -> None:
+        zobj, self._zobj = self._zobj, None
+        if zobj is not None:
+            with contextlib.suppress(zenoh.ZError):
+                zobj.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Bridge(_Declared):
     """Zenoh thread -> event loop hand-off: the callback stores, schedules at most one
     pending wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
 
     def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None):
-        self.key_expr = key_expr
+        super().__init__(key_expr)
         self._loop = loop or asyncio.get_running_loop()
         self._event = asyncio.Event()
         self._wake_pending = False
         self._closed = False
-        self._zobj: Any = None
 
     # Zenoh thread
     def _schedule(self) -> None:
@@ -327,19 +347,9 @@ class _Bridge:
 
     def close(self) -> None:
         """Undeclare the Zenoh entity (if its session is still open); wake waiters."""
-        if self._closed:
-            return
         self._closed = True
-        if self._zobj is not None:
-            with contextlib.suppress(zenoh.ZError):
-                self._zobj.undeclare()
+        super().close()
         self._event.set()
-
-    def __enter__(self) -> "_Bridge":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class Subscription(_Bridge):
@@ -490,26 +500,6 @@ class Mailbox:
         return self._q.qsize()
 
 
-class _Declared:
-    """A Zenoh subscriber feeding a ``Mailbox``; ``close()`` (or ``with``) undeclares."""
-
-    def __init__(self, key_expr: str):
-        self.key_expr = key_expr
-        self._zobj: Any = None
-
-    def close(self) -> None:
-        zobj, self._zobj = self._zobj, None
-        if zobj is not None:
-            with contextlib.suppress(zenoh.ZError):
-                zobj.undeclare()
-
-    def __enter__(self) -> "_Declared":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
 def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
                    remote_only: bool = False) -> _Declared:
     """Every sample on ``key_expr`` into ``mailbox`` as ``Received(key, payload)``; the
@@ -520,10 +510,8 @@ def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
         put(Received(str(sample.key_expr), sample.payload.to_bytes()))
 
-    sub = _Declared(key_expr)
     kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-    sub._zobj = session.declare_subscriber(key_expr, on_sample, **kw)
-    return sub
+    return _Declared(key_expr, session.declare_subscriber(key_expr, on_sample, **kw))
 
 
 def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
@@ -536,12 +524,10 @@ def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbo
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
         put(LivelinessEvent(str(sample.key_expr), sample.kind == kind_put))
 
-    sub = _Declared(key_expr)
-    sub._zobj = session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
-    return sub
+    return _Declared(key_expr, session.liveliness().declare_subscriber(key_expr, on_sample, history=history))
 
 
-class BlockingSubscription:
+class BlockingSubscription(_Declared):
     """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()``
     blocks (GIL released) until the next ``Received`` and raises ``SubscriptionClosed``
     once the subscription (or its session) is closed. No Python runs on Zenoh's threads:
@@ -550,32 +536,17 @@ class BlockingSubscription:
     another thread and wakes a blocked ``recv()``."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, capacity: int = 1024):
-        self.key_expr = key_expr
-        self._zobj = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        super().__init__(key_expr, session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity)))
         self._handler = self._zobj.handler  # recv on the handler: undeclare stays possible
-        self._closed = False
 
     def recv(self) -> Received:
-        if self._closed:
+        if self._zobj is None:
             raise SubscriptionClosed(self.key_expr)
         try:
             sample = self._handler.recv()
         except zenoh.ZError:  # "channel is empty and closed"
             raise SubscriptionClosed(self.key_expr) from None
         return Received(str(sample.key_expr), sample.payload.to_bytes())
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        with contextlib.suppress(zenoh.ZError):
-            self._zobj.undeclare()
-
-    def __enter__(self) -> "BlockingSubscription":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def subscribe_blocking(session: zenoh.Session, key_expr: str, *, capacity: int = 1024) -> BlockingSubscription:
@@ -598,28 +569,17 @@ def declare_alive(session: zenoh.Session, key: str) -> Iterator[None]:
             token.undeclare()
 
 
-class ConfigServer:
+class ConfigServer(_Declared):
     """Answer Zenoh queries on ``key`` with ``payload`` (the world serves the encoded
     ``config`` message so a restarted agent can fetch it). Set ``.payload`` to update;
     ``close()`` (or ``with``) undeclares."""
 
     def __init__(self, session: zenoh.Session, key: str, payload: bytes):
-        self.key = key
         self.payload = payload
-        self._q = session.declare_queryable(key, self._on_query)
+        super().__init__(key, session.declare_queryable(key, self._on_query))
 
     def _on_query(self, query: zenoh.Query) -> None:  # Zenoh thread
-        query.reply(self.key, self.payload)
-
-    def close(self) -> None:
-        with contextlib.suppress(zenoh.ZError):
-            self._q.undeclare()
-
-    def __enter__(self) -> "ConfigServer":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        query.reply(self.key_expr, self.payload)
 
 
 def _query_blocking(session: zenoh.Session, key: str, timeout_s: float) -> bytes | None:

@@ -64,16 +64,10 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
          seed: int | None = None, duration: float | None = None):
     """Load a scenario with the CLI's overrides applied (``--controller`` etc. are
     shorthands for ``--set agent.controller=...``)."""
-    from world.scenario import load_scenario
+    from world.scenario import load_scenario, shorthand_overrides
 
-    extra = list(overrides)
-    if controller is not None:
-        extra.append(f"agent.controller={json.dumps(controller)}")
-    if seed is not None:
-        extra.append(f"seed={int(seed)}")
-    if duration is not None:
-        extra.append(f"duration_s={float(duration)!r}")
-    return load_scenario(scenario_path, extra)
+    return load_scenario(scenario_path, shorthand_overrides(overrides, controller=controller, seed=seed,
+                                                            duration_s=duration))
 
 
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,

@@ -4,6 +4,11 @@ An engine is a way to get tick k's decisions from the agents: by function call
 (``InprocAgents``), or over Zenoh (``world.zenoh_engine``). The loop, the world, the
 recording and the summary are the same code for all of them, which is what makes
 ``inproc`` and ``lockstep`` produce identical trajectories.
+
+The world stays an object with a transition (``World.observe`` / ``World.apply``), not an
+explicit state and a pure ``step(state, decisions)``: the engines already meet it only
+through ``run_loop``, and its state (the channel's copies in flight and RNG, the fault
+schedule, the inboxes) would be copied every tick without one engine line saved.
 """
 
 from __future__ import annotations

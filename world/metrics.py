@@ -1,4 +1,4 @@
-"""Table 2 metrics from ground truth (Sec. 5.3, DESIGN section 4 "Metrics").
+"""Table 2 metrics from ground truth (Sec. 5.3, docs/design.md §4 "Metrics").
 
 Inputs are arrays over the whole run: times ``t`` (K,) in s, true positions ``p``
 (K, N, 2) in m, ratios R_i = T_i / E_i ``ratios`` (K, N) (Eq. 16, workload units),

@@ -726,51 +726,49 @@ def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
     return fig
 
 
-def fig_obstacle_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
-    """Fig. 8: minimum over the AUVs of the distance to the nearest obstacle surface (m),
-    per method, with the d_safe line. ``None`` when no run has obstacles."""
+def _min_distance_comparison(runs: Mapping[str, Run], *, skip, series, gid: str, ylabel: str,
+                             title: str) -> Figure | None:
+    """One minimum-distance series (m) per method, ``series(run)`` per tick, with the d_safe
+    line; ``None`` when ``skip`` holds for every run."""
     items = _ordered(runs)
-    if not any(_Facts(r).has_obstacles for _, r in items):
+    if all(skip(r) for _, r in items):
         return None
     with matplotlib.rc_context(_RC):
         fig = _new_fig((9.5, 5.4))
         ax = fig.add_subplot()
         for j, (key, run) in enumerate(items):
-            f = _Facts(run)
-            if not f.has_obstacles:
+            if skip(run):
                 continue
-            d = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r).min(axis=1)
-            tt, yy = decimate_min(run.t, np.maximum(d, 0.0))
-            ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"mod_{key}",
-                    label=f"{_label(key)} (min {max(0.0, float(np.min(d))):.2f} m)")
+            d = series(run)
+            tt, yy = decimate_min(run.t, d)
+            ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"{gid}_{key}",
+                    label=f"{_label(key)} (min {float(np.min(d)):.2f} m)")
         _time_axis_all(ax, items)
-        _distance_axes(ax, _Facts(items[0][1]), "min distance to obstacle surface (m)")
+        _distance_axes(ax, _Facts(items[0][1]), ylabel)
         ax.legend(loc="best")
-        ax.set_title(_comparison_title(items, "Fig. 8: minimum distance to static obstacles"))
+        ax.set_title(_comparison_title(items, title))
     return fig
+
+
+def fig_obstacle_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
+    """Fig. 8: minimum over the AUVs of the distance to the nearest obstacle surface (m),
+    per method, with the d_safe line. ``None`` when no run has obstacles."""
+
+    def series(run: Run) -> np.ndarray:
+        f = _Facts(run)
+        return np.maximum(metrics.obstacle_distance(run.p, f.obs_c, f.obs_r).min(axis=1), 0.0)
+
+    return _min_distance_comparison(runs, skip=lambda r: not _Facts(r).has_obstacles, series=series, gid="mod",
+                                    ylabel="min distance to obstacle surface (m)",
+                                    title="Fig. 8: minimum distance to static obstacles")
 
 
 def fig_auv_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
     """Fig. 9: minimum inter-AUV centre distance (m) per method with the d_safe line.
     ``None`` when every run has a single agent."""
-    items = _ordered(runs)
-    if all(r.n_agents < 2 for _, r in items):
-        return None
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
-        ax = fig.add_subplot()
-        for j, (key, run) in enumerate(items):
-            if run.n_agents < 2:
-                continue
-            d = metrics.pair_distance_min(run.p)
-            tt, yy = decimate_min(run.t, d)
-            ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"mad_{key}",
-                    label=f"{_label(key)} (min {float(np.min(d)):.2f} m)")
-        _time_axis_all(ax, items)
-        _distance_axes(ax, _Facts(items[0][1]), "minimum inter-AUV distance (m)")
-        ax.legend(loc="best")
-        ax.set_title(_comparison_title(items, "Fig. 9: minimum inter-agent distance"))
-    return fig
+    return _min_distance_comparison(runs, skip=lambda r: r.n_agents < 2, series=lambda r: metrics.pair_distance_min(r.p),
+                                    gid="mad", ylabel="minimum inter-AUV distance (m)",
+                                    title="Fig. 9: minimum inter-agent distance")
 
 
 def _grid_for(n: int):

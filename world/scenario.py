@@ -106,7 +106,7 @@ class Density:
 
 @dataclass(frozen=True, slots=True)
 class Partition:
-    """Partition model (Eq. 12-14, DESIGN section 4).
+    """Partition model (Eq. 12-14, docs/design.md §4).
 
     ``mode = "full"``: plain Voronoi partition of Q (what the paper's figures show);
     ``"sensing"``: cells limited to each agent's sensing disk. ``target_ratio`` is c of
@@ -536,6 +536,20 @@ def load_scenario(path: str | Path, overrides: typing.Sequence[str] = ()) -> Sce
 
 # ----------------------------------------------------------------------------- overrides
 
+def shorthand_overrides(overrides: typing.Sequence[str] = (), *, controller: str | None = None,
+                        seed: int | None = None, duration_s: float | None = None) -> list[str]:
+    """``overrides`` plus the command line's shorthands (``--controller``, ``--seed``,
+    ``--duration``) as the ``--set`` entries they stand for."""
+    extra = list(overrides)
+    if controller is not None:
+        extra.append(f"agent.controller={json.dumps(controller)}")
+    if seed is not None:
+        extra.append(f"seed={int(seed)}")
+    if duration_s is not None:
+        extra.append(f"duration_s={float(duration_s)!r}")
+    return extra
+
+
 def _parse_value(text: str) -> Any:
     try:
         return tomllib.loads(f"v = {text}")["v"]
@@ -840,7 +854,7 @@ def density_mass_m2(s: Scenario) -> float:
 
 
 def target_ratio(s: Scenario) -> float:
-    """The target ratio c of J = sum T^2/E - 2 c sum T (DESIGN section 4), in workload
+    """The target ratio c of J = sum T^2/E - 2 c sum T (docs/design.md §4), in workload
     units: ``partition.target_ratio`` if a number, else ("auto")
     density_mass_m2(s) / (sum E_i * agent.workload_unit_m2). With the paper's values
     this is R* = 908 (Fig. 3a)."""

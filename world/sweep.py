@@ -173,15 +173,6 @@ def _slug(params: Sequence[tuple[str, Any]], seed: int) -> str:
     return re.sub(r"[^A-Za-z0-9._=+-]+", "-", "_".join(parts))[:120]
 
 
-def _base_overrides(*, controller: str | None, duration_s: float | None, overrides: Sequence[str]) -> list[str]:
-    extra = list(overrides)
-    if controller is not None:
-        extra.append(f"agent.controller={json.dumps(controller)}")
-    if duration_s is not None:
-        extra.append(f"duration_s={float(duration_s)!r}")
-    return extra
-
-
 def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any]]], seeds: Sequence[int], *,
                controller: str | None = None, duration_s: float | None = None,
                overrides: Sequence[str] = ()) -> list[GridPoint]:
@@ -190,9 +181,9 @@ def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any
     first key slowest, then the seeds."""
     import itertools
 
-    from world.scenario import digest, load_scenario
+    from world.scenario import digest, load_scenario, shorthand_overrides
 
-    base = _base_overrides(controller=controller, duration_s=duration_s, overrides=overrides)
+    base = shorthand_overrides(overrides, controller=controller, duration_s=duration_s)
     keys = [k for k, _ in vary]
     combos = list(itertools.product(*[list(vs) for _, vs in vary])) if vary else [()]
     total = len(combos) * len(seeds)

@@ -1,4 +1,4 @@
-"""Lockstep over Zenoh equals inproc: same seed, same trajectory_sha256 (DESIGN section 3)."""
+"""Lockstep over Zenoh equals inproc: same seed, same trajectory_sha256 (docs/design.md §3)."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def test_scheduled_process_faults_stay_deterministic(launch, tmp_path):
 
 @pytest.mark.timeout(90)
 def test_channel_faults_and_the_robust_agent_stay_deterministic(launch, tmp_path):
-    """Issue 6 item 2: the same channel faults (bursty loss, latency, jitter, duplication,
+    """The same channel faults (bursty loss, latency, jitter, duplication,
     corruption) in lockstep give the inproc trajectory, with the robust agent."""
     sets = ["faults.channel.dropout=0.3", "faults.channel.burst_len=3.0", "faults.channel.latency_s=0.7",
             "faults.channel.jitter_s=0.3", "faults.channel.duplicate=0.1", "faults.channel.corrupt=0.1",

@@ -1,4 +1,4 @@
-"""Issue 5 item 5: a plain third-party Zenoh session (plain ``zenoh`` + plain ``msgpack``,
+"""A plain third-party Zenoh session (plain ``zenoh`` + plain ``msgpack``,
 no auvswarm code) connected to a real run's ``--listen`` endpoint sees the traffic and
 decodes every message per ``bus/SCHEMA.md``."""
 

@@ -1,4 +1,4 @@
-"""The robust agent (issue 6 item 3) against the paper's agent under stale information."""
+"""The robust agent against the paper's agent under stale information."""
 
 import math
 

@@ -248,7 +248,7 @@ def test_channel_partitions_parse_from_tables():
 def test_density_mass_and_auto_target_ratio():
     from world.scenario import density_mass_m2, target_ratio
     s = load_scenario(SCENARIOS / "paper_obstacles_sensing.toml")
-    assert density_mass_m2(s) == pytest.approx(8_442_476.53, abs=0.01)  # DESIGN section 4
+    assert density_mass_m2(s) == pytest.approx(8_442_476.53, abs=0.01)  # docs/design.md §4
     assert target_ratio(s) == pytest.approx(908.0, abs=0.01)            # Fig. 3a
     assert target_ratio(parse_scenario({"partition": {"target_ratio": 12}})) == 12.0
     # obstacle interiors excluded: the paper's three disks hold about 2.1e5 m^2 of phi

@@ -1,4 +1,4 @@
-"""``auvswarm sweep`` (issue 6 item 4): the grid, the CSV, resuming, determinism, up-front
+"""``auvswarm sweep``: the grid, the CSV, resuming, determinism, up-front
 validation, failed runs, and the figures. Real runs are 3 s of simulated time on 2
 spawn workers so the module stays well under a minute."""
 
