@@ -9,9 +9,9 @@ Layers, outside in:
   from the world (a Zenoh query, so a restarted agent can join a running run with only
   the run id and an endpoint): its ``agent.setup.AgentSetup``, checked against the
   message's digest; builds the controller from it as ``inproc`` does, declares its
-  subscribers, *then* its liveliness token ``auvswarm/v1/<run>/alive/<id>`` (docs/zenoh.md: a put sent before the
-  subscription has propagated is lost; the world sends only after it sees the token), and
-  runs one ``asyncio.TaskGroup``:
+  subscribers, *then* its liveliness token ``auvswarm/v1/<run>/alive/<id>`` (docs/zenoh.md:
+  a put sent before the subscription has propagated is lost; the world sends only after it
+  sees the token), and runs one ``asyncio.TaskGroup``:
 
   - ``control``: decode each observation, ``agent.setup.step_timed`` (the controller reads
     no clock), publish the command. Lockstep (the setup's ``engine`` is not

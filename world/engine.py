@@ -30,6 +30,7 @@ from world.sim import World, agent_setups
 
 __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
 
+
 class AgentPool(Protocol):
     """Where decisions come from, in two halves: ``send`` hands out tick k's observations
     (``None`` for agents that cannot observe), ``collect`` returns the decisions that

@@ -13,8 +13,8 @@ per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick 
 3. ``apply(decisions)``: the actuator box |u_x|, |u_y| <= u_max (Table 1) is applied by the
    world; an agent with no decision for tick k (dead, frozen, or late) gets the vehicle's
    failsafe, maximum braking within the box (like a link-loss failsafe, docs/channel.md
-   "Real modems"); packets go to the channel with the true positions at t_k; the exact zero-order-hold
-   double integrator (Eq. 10) advances the truth to t_{k+1}.
+   "Real modems"); packets go to the channel with the true positions at t_k; the exact
+   zero-order-hold double integrator (Eq. 10) advances the truth to t_{k+1}.
 
 Same seed, same scenario, same decisions: same result, whatever the engine.
 """

@@ -55,10 +55,10 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.setup import served_tree, tree_digest
 from bus import schema
 from bus.keys import RunKeys, check_run_id, parse_id
 from bus.messages import Config, Decision, Start, Stop
-from agent.setup import served_tree, tree_digest
 from bus.session import (
     ConfigServer,
     Mailbox,

@@ -150,3 +150,44 @@ def test_agent_without_world_exits_with_a_clear_error():
                         "--join-timeout", "1"], cwd=REPO, capture_output=True, text=True, timeout=20)
     assert p.returncode == 1
     assert f"agent 0: cannot connect to {ep} within 1 s" in p.stderr
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("agent_id,digest,message", [
+    (0, "0" * 64, "agent 0: config.digest: expected the digest of the served setup "),
+    (7, None, "agent 7: config rejected: config.setup.agents: expected a setup for agent 7, found 5 setups"),
+])
+def test_agent_refuses_a_bad_config_with_a_clear_error(agent_id, digest, message):
+    """The agent checks what the world serves: a digest that is not the served setup's, or
+    no setup for its id, ends it with exit code 1 and one line naming the field."""
+    from agent.setup import served_tree, tree_digest
+    from bus.keys import RunKeys
+    from bus.messages import Config
+    from bus.session import ConfigServer, router_config
+    from world.sim import agent_setups
+
+    keys, ep = RunKeys("badcfg"), f"tcp/127.0.0.1:{free_port()}"
+    setup = served_tree(agent_setups(load_scenario(OBSTACLES), "lockstep"))
+    config = schema.encode(Config(run=keys.run, digest=digest or tree_digest(setup), setup=setup))
+    with open_session(router_config(listen=[ep])) as session, ConfigServer(session, keys.config, config):
+        p = subprocess.run([sys.executable, "-m", "agent", "--id", str(agent_id), "--run", keys.run, "--connect", ep,
+                            "--join-timeout", "30"], cwd=REPO, capture_output=True, text=True, timeout=90)
+    assert p.returncode == 1, p.stderr
+    assert message in p.stderr
+
+
+@pytest.mark.timeout(120)
+def test_a_taken_listen_port_is_a_clear_engine_error(tmp_path):
+    """Zenoh's failure to listen reaches the CLI as ``EngineError`` (bus.session's
+    ``SessionError``, no zenoh type outside bus): exit code 1 and one line."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        ep = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        p = subprocess.run([sys.executable, "-m", "world.cli", "run", OBSTACLES, "--engine", "lockstep", "--duration",
+                            "1", "--listen", ep, "--out", str(tmp_path / "r"), "--no-figures"], cwd=REPO,
+                           capture_output=True, text=True, timeout=90)
+    assert p.returncode == 1, p.stderr
+    assert f"auvswarm: --listen: cannot open a router session on {ep}" in p.stderr
