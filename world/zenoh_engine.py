@@ -82,7 +82,7 @@ from world.recording import RECORDING_FILE, write_summary
 from world.scenario import Scenario
 from world.sim import World, agent_setups
 
-__all__ = ["EngineError", "RunAborted", "run", "serve", "new_run_id", "agent_endpoint", "AgentProcesses",
+__all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S"]
 
 ENGINES = ("lockstep", "realtime")
@@ -90,10 +90,6 @@ LOCAL_LINKS = ("unix", "tcp")
 DEFAULT_STARTUP_TIMEOUT_S = 30.0
 STOP_GRACE_S = 3.0
 MAX_REJECT_EXAMPLES = 5
-
-
-class RunAborted(EngineError):
-    """The world process got SIGINT/SIGTERM."""
 
 
 def new_run_id(scenario: Scenario) -> str:
@@ -309,7 +305,7 @@ class _ZenohPool(ExchangePool):
 
     def check_abort(self) -> None:
         if self.abort is not None:
-            raise RunAborted(f"aborted by {self.abort}")
+            raise KeyboardInterrupt(f"aborted by {self.abort}")
 
     # -- world state ----------------------------------------------------------------------------
 
@@ -639,11 +635,14 @@ def _cpu_per_tick(a, b, ticks: int) -> dict:
 # --- the world process --------------------------------------------------------------------------
 
 
-def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
-          listen: str | None = None, speed: float | None = None, run_id: str | None = None,
-          spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
-          progress: bool | None = None, overwrite: bool = False, local_link: str = "unix") -> dict:
-    """The world process of one Zenoh run (module docstring); returns the summary.
+def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
+        listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
+        spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
+        local_link: str = "unix") -> dict:
+    """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
+    with ``spawn_agents``; module docstring); write the run directory; return the summary
+    (summary.json plus the engine's counters: ``rejected_messages``, ``unresponsive_ticks``,
+    ``tick_rtt_ms``...).
 
     ``local_link``: how the agents this process spawns connect, ``"unix"`` (a Unix-domain
     socket in a fresh temporary directory, the default) or ``"tcp"`` (``listen``).
@@ -651,7 +650,9 @@ def serve(scenario: Scenario, out_dir: str | Path, *, engine: str,
     Everything runs on this (the main) thread: the run loop, and in each ``collect`` the
     wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
     the pool's ``abort`` and wake that wait; the run stops at the next check (the tick in
-    progress is not applied) and ``RunAborted`` is raised."""
+    progress is not applied) and ``KeyboardInterrupt`` is raised."""
+    if threading.current_thread() is not threading.main_thread():
+        raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     speed = float(scenario.run.realtime_speed if speed is None else speed)
@@ -751,19 +752,3 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
     write_summary(out_dir, summary)
     return summary
 
-
-def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
-        listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
-        spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
-        local_link: str = "unix") -> dict:
-    """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
-    with ``spawn_agents``); write the run directory; return the summary (summary.json plus
-    the engine's counters: ``rejected_messages``, ``unresponsive_ticks``, ``tick_rtt_ms``...)."""
-    if threading.current_thread() is not threading.main_thread():
-        raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
-    try:
-        return serve(scenario, out_dir, engine=engine, listen=listen, speed=speed, run_id=run_id,
-                     spawn_agents=spawn_agents, startup_timeout_s=startup_timeout_s, progress=progress,
-                     overwrite=overwrite, local_link=local_link)
-    except RunAborted as exc:
-        raise KeyboardInterrupt(str(exc)) from None
