@@ -1,4 +1,4 @@
-"""Zenoh sessions and the Zenoh -> asyncio bridge (DESIGN section 6, ZENOH_NOTES).
+"""Zenoh sessions and the Zenoh -> asyncio bridge (docs/design.md §6, docs/zenoh.md).
 
 Layers, bottom up:
 
@@ -9,9 +9,10 @@ Layers, bottom up:
   ``unix_endpoint`` (a Unix-domain socket) for the agents it starts on its own host;
 * ``open_session``: a context manager, so sessions are always closed (an unclosed session
   with callback subscribers hangs the interpreter at exit);
-* publishers with the QoS of their traffic: ``command_publisher`` (congestion control
-  BLOCK, priority REAL_TIME: commands, lockstep observations, lifecycle) and
-  ``state_publisher`` (DROP, DATA_HIGH: real-time state streams);
+* publishers (:class:`Publisher`: ``put(msg)``, ``put_bytes(data)``) with the QoS of their
+  traffic: ``command_publisher`` (congestion control BLOCK, priority REAL_TIME: commands,
+  lockstep observations, lifecycle) and ``state_publisher`` (DROP, DATA_HIGH: real-time
+  state streams);
 * the bridge: ``subscribe`` (every sample, in order), ``subscribe_latest`` (latest value per
   key), ``watch_liveliness``. Their Zenoh-thread callbacks only copy the bytes into a deque
   (or dict) and schedule one wake-up with ``loop.call_soon_threadsafe``; the event loop
@@ -28,6 +29,9 @@ Layers, bottom up:
 Order: a session's subscribers must be declared before its liveliness token, and a sender
 sends only after it has seen the receiver's token (a put sent before the remote
 subscription has propagated is lost).
+
+zenoh stays inside this module: no zenoh type is handed out, and a Zenoh failure to open a
+session or to put is raised as :class:`SessionError`.
 """
 
 from __future__ import annotations
@@ -56,10 +60,11 @@ __all__ = [
     "check_endpoint",
     "router_config",
     "client_config",
+    "SessionError",
     "open_session",
+    "Publisher",
     "command_publisher",
     "state_publisher",
-    "publish",
     "Received",
     "LivelinessEvent",
     "SubscriptionClosed",
@@ -176,11 +181,16 @@ def _json_list(items: list[str]) -> str:
     return "[" + ", ".join('"' + i.replace("\\", "\\\\").replace('"', '\\"') + '"' for i in items) + "]"
 
 
+class SessionError(RuntimeError):
+    """Zenoh could not open a session (no router at the endpoint, an address in use) or
+    could not send; the message carries Zenoh's reason."""
+
+
 @contextlib.contextmanager
 def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and always close it (``with open_session(cfg) as s:``).
 
-    A client whose router is not up yet fails at once (``zenoh.ZError``); ``retry_s`` > 0
+    A client whose router is not up yet fails at once (``SessionError``); ``retry_s`` > 0
     retries every 50 ms for that long first. Close sessions before the event loop closes;
     never ``fork`` while one is open."""
     deadline = time.monotonic() + retry_s
@@ -188,9 +198,9 @@ def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zeno
         try:
             session = zenoh.open(config)
             break
-        except zenoh.ZError:
+        except zenoh.ZError as exc:
             if time.monotonic() >= deadline:
-                raise
+                raise SessionError(str(exc)) from None
             time.sleep(0.05)
     try:
         yield session
@@ -201,25 +211,41 @@ def open_session(config: zenoh.Config, *, retry_s: float = 0.0) -> Iterator[zeno
 # --- publishers -----------------------------------------------------------------------------
 
 
-def command_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+class Publisher:
+    """A declared publisher on ``key``: ``put(msg)`` encodes with ``bus.schema`` and returns
+    the payload size, ``put_bytes(data)`` sends bytes already encoded."""
+
+    __slots__ = ("key", "_pub")
+
+    def __init__(self, session: zenoh.Session, key: str, congestion, priority):
+        self.key = key
+        try:
+            self._pub = session.declare_publisher(key, congestion_control=congestion, priority=priority)
+        except zenoh.ZError as exc:
+            raise SessionError(f"publisher on {key}: {exc}") from None
+
+    def put(self, msg: Any) -> int:
+        data = encode(msg)
+        self.put_bytes(data)
+        return len(data)
+
+    def put_bytes(self, data: bytes) -> None:
+        try:
+            self._pub.put(data)
+        except zenoh.ZError as exc:
+            raise SessionError(f"put on {self.key}: {exc}") from None
+
+
+def command_publisher(session: zenoh.Session, key: str) -> Publisher:
     """Reliable control traffic (commands, lockstep observations, lifecycle): congestion
     control BLOCK, priority REAL_TIME (one priority, so these keep their order)."""
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                     priority=zenoh.Priority.REAL_TIME)
+    return Publisher(session, key, zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME)
 
 
-def state_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+def state_publisher(session: zenoh.Session, key: str) -> Publisher:
     """A state stream where only the latest value matters (real-time observations):
     congestion control DROP, priority DATA_HIGH. Pair with ``subscribe_latest``."""
-    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
-                                     priority=zenoh.Priority.DATA_HIGH)
-
-
-def publish(publisher: zenoh.Publisher, msg: Any) -> int:
-    """``publisher.put(bus.schema.encode(msg))``; returns the payload size in bytes."""
-    data = encode(msg)
-    publisher.put(data)
-    return len(data)
+    return Publisher(session, key, zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH)
 
 
 # --- the asyncio bridge -----------------------------------------------------------------------
@@ -243,17 +269,37 @@ class SubscriptionClosed(Exception):
     """``recv()`` on a closed subscription whose queue is empty."""
 
 
-class _Bridge:
+class _Declared:
+    """A declared Zenoh entity on ``key_expr``; ``close()`` (or ``with``) undeclares it once
+    (if its session is still open)."""
+
+    def __init__(self, key_expr: str, zobj: Any = None):
+        self.key_expr = key_expr
+        self._zobj = zobj
+
+    def close(self) -> None:
+        zobj, self._zobj = self._zobj, None
+        if zobj is not None:
+            with contextlib.suppress(zenoh.ZError):
+                zobj.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Bridge(_Declared):
     """Zenoh thread -> event loop hand-off: the callback stores, schedules at most one
     pending wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
 
     def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None):
-        self.key_expr = key_expr
+        super().__init__(key_expr)
         self._loop = loop or asyncio.get_running_loop()
         self._event = asyncio.Event()
         self._wake_pending = False
         self._closed = False
-        self._zobj: Any = None
 
     # Zenoh thread
     def _schedule(self) -> None:
@@ -301,19 +347,9 @@ class _Bridge:
 
     def close(self) -> None:
         """Undeclare the Zenoh entity (if its session is still open); wake waiters."""
-        if self._closed:
-            return
         self._closed = True
-        if self._zobj is not None:
-            with contextlib.suppress(zenoh.ZError):
-                self._zobj.undeclare()
+        super().close()
         self._event.set()
-
-    def __enter__(self) -> "_Bridge":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class Subscription(_Bridge):
@@ -464,26 +500,6 @@ class Mailbox:
         return self._q.qsize()
 
 
-class _Declared:
-    """A Zenoh subscriber feeding a ``Mailbox``; ``close()`` (or ``with``) undeclares."""
-
-    def __init__(self, key_expr: str):
-        self.key_expr = key_expr
-        self._zobj: Any = None
-
-    def close(self) -> None:
-        zobj, self._zobj = self._zobj, None
-        if zobj is not None:
-            with contextlib.suppress(zenoh.ZError):
-                zobj.undeclare()
-
-    def __enter__(self) -> "_Declared":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
 def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
                    remote_only: bool = False) -> _Declared:
     """Every sample on ``key_expr`` into ``mailbox`` as ``Received(key, payload)``; the
@@ -494,10 +510,8 @@ def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
         put(Received(str(sample.key_expr), sample.payload.to_bytes()))
 
-    sub = _Declared(key_expr)
     kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-    sub._zobj = session.declare_subscriber(key_expr, on_sample, **kw)
-    return sub
+    return _Declared(key_expr, session.declare_subscriber(key_expr, on_sample, **kw))
 
 
 def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
@@ -510,12 +524,10 @@ def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbo
     def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
         put(LivelinessEvent(str(sample.key_expr), sample.kind == kind_put))
 
-    sub = _Declared(key_expr)
-    sub._zobj = session.liveliness().declare_subscriber(key_expr, on_sample, history=history)
-    return sub
+    return _Declared(key_expr, session.liveliness().declare_subscriber(key_expr, on_sample, history=history))
 
 
-class BlockingSubscription:
+class BlockingSubscription(_Declared):
     """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()``
     blocks (GIL released) until the next ``Received`` and raises ``SubscriptionClosed``
     once the subscription (or its session) is closed. No Python runs on Zenoh's threads:
@@ -524,32 +536,17 @@ class BlockingSubscription:
     another thread and wakes a blocked ``recv()``."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, capacity: int = 1024):
-        self.key_expr = key_expr
-        self._zobj = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity))
+        super().__init__(key_expr, session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity)))
         self._handler = self._zobj.handler  # recv on the handler: undeclare stays possible
-        self._closed = False
 
     def recv(self) -> Received:
-        if self._closed:
+        if self._zobj is None:
             raise SubscriptionClosed(self.key_expr)
         try:
             sample = self._handler.recv()
         except zenoh.ZError:  # "channel is empty and closed"
             raise SubscriptionClosed(self.key_expr) from None
         return Received(str(sample.key_expr), sample.payload.to_bytes())
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        with contextlib.suppress(zenoh.ZError):
-            self._zobj.undeclare()
-
-    def __enter__(self) -> "BlockingSubscription":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def subscribe_blocking(session: zenoh.Session, key_expr: str, *, capacity: int = 1024) -> BlockingSubscription:
@@ -561,39 +558,28 @@ def subscribe_blocking(session: zenoh.Session, key_expr: str, *, capacity: int =
 
 
 @contextlib.contextmanager
-def declare_alive(session: zenoh.Session, key: str) -> Iterator[zenoh.LivelinessToken]:
+def declare_alive(session: zenoh.Session, key: str) -> Iterator[None]:
     """Hold a liveliness token on ``key`` for the ``with`` block (declare it after the
     subscribers). It also disappears when the session closes or the process dies."""
     token = session.liveliness().declare_token(key)
     try:
-        yield token
+        yield
     finally:
         with contextlib.suppress(zenoh.ZError):
             token.undeclare()
 
 
-class ConfigServer:
+class ConfigServer(_Declared):
     """Answer Zenoh queries on ``key`` with ``payload`` (the world serves the encoded
     ``config`` message so a restarted agent can fetch it). Set ``.payload`` to update;
     ``close()`` (or ``with``) undeclares."""
 
     def __init__(self, session: zenoh.Session, key: str, payload: bytes):
-        self.key = key
         self.payload = payload
-        self._q = session.declare_queryable(key, self._on_query)
+        super().__init__(key, session.declare_queryable(key, self._on_query))
 
     def _on_query(self, query: zenoh.Query) -> None:  # Zenoh thread
-        query.reply(self.key, self.payload)
-
-    def close(self) -> None:
-        with contextlib.suppress(zenoh.ZError):
-            self._q.undeclare()
-
-    def __enter__(self) -> "ConfigServer":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        query.reply(self.key_expr, self.payload)
 
 
 def _query_blocking(session: zenoh.Session, key: str, timeout_s: float) -> bytes | None:

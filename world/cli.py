@@ -35,7 +35,7 @@ import sys
 import time
 from pathlib import Path
 
-from world.errors import ScenarioError
+from world.errors import EngineError, ScenarioError
 
 DEFAULT_SCENARIO = "scenarios/paper_obstacles.toml"
 ENGINE_CHOICES = ("inproc", "lockstep", "realtime")
@@ -64,16 +64,10 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
          seed: int | None = None, duration: float | None = None):
     """Load a scenario with the CLI's overrides applied (``--controller`` etc. are
     shorthands for ``--set agent.controller=...``)."""
-    from world.scenario import load_scenario
+    from world.scenario import load_scenario, shorthand_overrides
 
-    extra = list(overrides)
-    if controller is not None:
-        extra.append(f"agent.controller={json.dumps(controller)}")
-    if seed is not None:
-        extra.append(f"seed={int(seed)}")
-    if duration is not None:
-        extra.append(f"duration_s={float(duration)!r}")
-    return load_scenario(scenario_path, extra)
+    return load_scenario(scenario_path, shorthand_overrides(overrides, controller=controller, seed=seed,
+                                                            duration_s=duration))
 
 
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
@@ -297,12 +291,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("auvswarm: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:
-        engine_mod = sys.modules.get("world.zenoh_engine")
-        if engine_mod is not None and isinstance(exc, engine_mod.EngineError):
-            print(f"auvswarm: {exc}", file=sys.stderr)
-            return 1
-        raise
+    except EngineError as exc:
+        print(f"auvswarm: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The world: ground truth of one run and its transition (DESIGN §3).
+"""The world: ground truth of one run and its transition (docs/design.md §3).
 
 ``World`` owns the true states, the acoustic channel, the process-fault schedule and the
 per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick k
@@ -12,9 +12,9 @@ per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick 
 2. The engine gets a ``Decision`` from each agent (by function call or over Zenoh).
 3. ``apply(decisions)``: the actuator box |u_x|, |u_y| <= u_max (Table 1) is applied by the
    world; an agent with no decision for tick k (dead, frozen, or late) gets the vehicle's
-   failsafe, maximum braking within the box (like a link-loss failsafe, CHANNEL_NOTES);
-   packets go to the channel with the true positions at t_k; the exact zero-order-hold
-   double integrator (Eq. 10) advances the truth to t_{k+1}.
+   failsafe, maximum braking within the box (like a link-loss failsafe, docs/channel.md
+   "Real modems"); packets go to the channel with the true positions at t_k; the exact
+   zero-order-hold double integrator (Eq. 10) advances the truth to t_{k+1}.
 
 Same seed, same scenario, same decisions: same result, whatever the engine.
 """
@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import math
 import operator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from agent import coverage
 from agent.controllers import ControllerConfig
+from agent.setup import AgentSetup
 from bus import schema
 from bus.messages import Decision, Observation, Obstacle, Packet
 from faults.channel import AcousticChannel, ChannelEvent
@@ -36,7 +37,7 @@ from faults.process import ProcessSchedule, ProcessState, Transition
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "FrameSizer", "controller_config", "density_of"]
+__all__ = ["World", "TickResult", "FrameSizer", "agent_setups", "controller_config", "density_of"]
 
 _INBOX_ORDER = operator.itemgetter(0, 1, 2)  # (t_deliver, sender, seq)
 
@@ -66,6 +67,26 @@ def controller_config(s: Scenario, i: int) -> ControllerConfig:
         target_ratio=target_ratio(s),
         workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
     )
+
+
+def agent_setups(s: Scenario, engine: str = "inproc", speed: float | None = None) -> list[AgentSetup]:
+    """What each agent gets from the world, for every engine (the ``config`` message carries
+    exactly this): its ``controller_config``, its seed stream ``seed_streams(s).agents[i]``,
+    the engine, dt and the realtime ``speed`` (default ``run.realtime_speed``).
+
+    Real time: a command computed from the observation of tick k applies one or more ticks
+    later (the agent's timer is not the world's). Each agent budgets for that latency as the
+    paper's Sec. 2.3.3 says, d_safe > v^2 / (2 a) + v_max tau_delay, for both vehicles: the
+    filter's margin grows by 2 v_max ``run.realtime_lag_s``."""
+    speed = s.run.realtime_speed if speed is None else float(speed)
+    out = []
+    for i, seq in enumerate(seed_streams(s).agents):
+        config = controller_config(s, i)
+        if engine == "realtime":
+            extra = 2.0 * config.vehicle.v_max_mps * s.run.realtime_lag_s
+            config = replace(config, safety=replace(config.safety, margin_m=config.safety.margin_m + extra))
+        out.append(AgentSetup(config, seq.entropy, tuple(seq.spawn_key), engine, float(s.dt_s), speed))
+    return out
 
 
 class FrameSizer:

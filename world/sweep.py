@@ -1,4 +1,4 @@
-"""``auvswarm sweep``: a grid of runs (issue 6 item 4).
+"""``auvswarm sweep``: a grid of runs.
 
 The grid is the cartesian product of the ``--vary KEY=V1,V2,...`` values (in the order
 given) times the seeds ``seed_base .. seed_base + seeds - 1``. Every grid point is
@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from world.errors import ScenarioError
+from world.sweep_plots import MAIN_METRICS
 
 __all__ = ["GridPoint", "SweepResult", "build_grid", "format_value", "parse_vary", "parse_value",
            "split_values", "sweep", "MAIN_METRICS"]
@@ -47,9 +48,6 @@ JSON_FILE = "sweep.json"
 RUNS_DIR = "runs"
 FIGURES_DIR = "figures"
 
-# The metrics plotted against every varied key (all also in the CSV).
-MAIN_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost_cv", "ctime_s",
-                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s")
 
 # Summary keys that are not per-run scalars (lists) and stay out of the CSV.
 _NON_SCALAR = ("ratios_final", "areas_final", "agents_lost", "process_events")
@@ -175,15 +173,6 @@ def _slug(params: Sequence[tuple[str, Any]], seed: int) -> str:
     return re.sub(r"[^A-Za-z0-9._=+-]+", "-", "_".join(parts))[:120]
 
 
-def _base_overrides(*, controller: str | None, duration_s: float | None, overrides: Sequence[str]) -> list[str]:
-    extra = list(overrides)
-    if controller is not None:
-        extra.append(f"agent.controller={json.dumps(controller)}")
-    if duration_s is not None:
-        extra.append(f"duration_s={float(duration_s)!r}")
-    return extra
-
-
 def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any]]], seeds: Sequence[int], *,
                controller: str | None = None, duration_s: float | None = None,
                overrides: Sequence[str] = ()) -> list[GridPoint]:
@@ -192,9 +181,9 @@ def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any
     first key slowest, then the seeds."""
     import itertools
 
-    from world.scenario import digest, load_scenario
+    from world.scenario import digest, load_scenario, shorthand_overrides
 
-    base = _base_overrides(controller=controller, duration_s=duration_s, overrides=overrides)
+    base = shorthand_overrides(overrides, controller=controller, duration_s=duration_s)
     keys = [k for k, _ in vary]
     combos = list(itertools.product(*[list(vs) for _, vs in vary])) if vary else [()]
     total = len(combos) * len(seeds)
