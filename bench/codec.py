@@ -1,44 +1,34 @@
-"""Benchmark: per-message cost of ``bus.schema`` and per-tick cost of ``faults.channel``.
+"""Benchmark: per-message cost of ``bus.schema``, this tree against another (a baseline).
 
-    python bench/codec.py [--repeats 21] [--number 2000] [--ticks 400]
+    python bench/codec.py [--base /work/base] [--repeats 21] [--number 2000]
 
-Codec: encode / decode of the messages of every tick as the engines send them (an ``obs``
-with 4 inbox packets and 2 obstacles, a ``cmd`` with a packet and full diagnostics, a bare
-``packet``), by ``schema.encode`` / ``schema.decode`` (the compiled fast paths) against
-the reference paths they fall back to (``schema._encode_full`` / ``_decode_full``: the
-implementation before the fast paths, unchanged) and against plain ``msgpack``.
-
-Channel: one tick = ``deliver(t)`` + one ``send`` per agent (5 agents, every_step), by
-``AcousticChannel`` against ``tests.faults.reference_channel.ReferenceChannel`` (the
-implementation before the rewrite of ``send`` / ``deliver``; the same draws and events,
-checked by ``tests/faults/test_channel_reference.py``).
-
-Every figure is the median over ``--repeats`` interleaved repeats (fast, reference, fast,
-...), so that both sides see the same machine load; ratios are of those medians.
+The messages of every tick as the engines send them (an ``obs`` with 4 inbox packets and
+2 obstacles, a ``cmd`` with a packet and full diagnostics, a ``packet`` as an acoustic
+frame): ``schema.encode`` / ``schema.decode`` (``encode_frame`` / ``decode_frame``) and
+plain ``msgpack`` (the floor: no checks, no dataclasses). Each tree runs in its own
+process (``--worker``, the tree first on ``sys.path``); the parent alternates them
+(this tree, base, this tree, ...) so that both see the same machine load, and prints the
+median us per call over ``--repeats`` and the ratio this tree / base.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
-
-import msgpack  # noqa: E402
-import numpy as np  # noqa: E402
-
-from bus import schema  # noqa: E402
-from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet  # noqa: E402
-from faults.channel import AcousticChannel, ChannelParams  # noqa: E402
-from tests.faults.reference_channel import ReferenceChannel  # noqa: E402
 
 
 def tick_messages():
     """Messages shaped like those of a paper run (all plain floats, as the engines send)."""
+    from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet
+
     pk = tuple(Packet(sender=i, seq=190 + i, t_sent=19.0, p=(2585.19 + 37.1 * i, 2390.18 - 11.3 * i),
                       v=(-2.06, -2.4 + 0.3 * i), capability=1.0 + 0.5 * i, r_sense_m=600.0,
                       workload=926.02 * (i + 1), ratio=617.35 * (i + 1) / (1.0 + 0.5 * i),
@@ -54,100 +44,70 @@ def tick_messages():
     return {"obs": obs, "cmd": cmd, "packet": pk[0]}
 
 
-def _per_call_us(fn, number: int) -> float:
-    t0 = time.perf_counter()
-    for _ in range(number):
-        fn()
-    return (time.perf_counter() - t0) / number * 1e6
+def cases() -> dict:
+    """name -> zero-argument call, for the tree this process imported."""
+    import msgpack
 
+    from bus import schema
 
-def compare(cases: dict, repeats: int, number: int) -> dict[str, float]:
-    """Median us per call of each case, the cases interleaved in every repeat."""
-    samples: dict[str, list[float]] = {k: [] for k in cases}
-    for fn in cases.values():
-        fn()  # warm up
-    for _ in range(repeats):
-        for name, fn in cases.items():
-            samples[name].append(_per_call_us(fn, number))
-    return {k: statistics.median(v) for k, v in samples.items()}
-
-
-def codec(repeats: int, number: int) -> None:
-    print(f"codec: median us per call over {repeats} interleaved repeats of {number} calls")
-    print(f"{'':36s} {'fast':>8s} {'reference':>10s} {'ratio':>7s} {'msgpack':>8s} {'fast/msgpack':>12s}")
-    unpackb, packb = msgpack.unpackb, msgpack.packb
+    out = {}
     for name, msg in tick_messages().items():
-        data = schema.encode(msg)
-        wire = unpackb(data, raw=False, use_list=False)
-        assert schema.decode(data) == msg and schema._decode_full(data) == msg
-        assert schema._encode_full(msg) == data
-        m = compare({
-            "decode": lambda: schema.decode(data),
-            "decode_ref": lambda: schema._decode_full(data),
-            "unpackb": lambda: unpackb(data, raw=False, use_list=False),
-            "encode": lambda: schema.encode(msg),
-            "encode_ref": lambda: schema._encode_full(msg, True),
-            "encode_nv": lambda: schema.encode(msg, validate=False),
-            "encode_nv_ref": lambda: schema._encode_full(msg, False),
-            "packb": lambda: packb(wire, use_bin_type=True),
-        }, repeats, number)
-        label = f"{name} ({len(data)} B)"
-        for op, ref, raw in (("decode", "decode_ref", "unpackb"), ("encode", "encode_ref", "packb"),
-                             ("encode_nv", "encode_nv_ref", "packb")):
-            text = {"decode": "decode", "encode": "encode", "encode_nv": "encode validate=False"}[op]
-            print(f"{label + ' ' + text:36s} {m[op]:8.2f} {m[ref]:10.2f} {m[ref] / m[op]:6.2f}x "
-                  f"{m[raw]:8.2f} {m[op] / m[raw]:11.2f}x")
-            label = " " * len(label)
+        enc, dec = (schema.encode_frame, schema.decode_frame) if name == "packet" else (schema.encode, schema.decode)
+        data = enc(msg)
+        assert dec(data) == msg
+        body = data[:-4] if name == "packet" else data
+        wire = msgpack.unpackb(body, raw=False, use_list=False)
+        label = "packet frame" if name == "packet" else name
+        out[f"{label} decode"] = lambda dec=dec, data=data: dec(data)
+        out[f"{label} encode"] = lambda enc=enc, msg=msg: enc(msg)
+        out[f"{label} unpackb"] = lambda body=body: msgpack.unpackb(body, raw=False, use_list=False)
+        out[f"{label} packb"] = lambda wire=wire: msgpack.packb(wire, use_bin_type=True)
+    return out
 
 
-CHANNELS = {
-    "perfect": ChannelParams(),
-    "lossy": ChannelParams(propagation=True, bitrate_bps=4800.0, latency_s=0.5, jitter_s=0.2, dropout=0.3,
-                           duplicate=0.05, reorder=0.05, corrupt=0.01, range_model="hard", range_m=2500.0),
-    "snr+GE": ChannelParams(propagation=True, range_model="snr", range_m=2000.0, dropout=0.2, burst_len=3.0),
-}
+def worker(number: int) -> None:
+    """One repeat of every case in this process: prints {case: us per call} as JSON."""
+    out = {}
+    for name, fn in cases().items():
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        out[name] = (time.perf_counter() - t0) / number * 1e6
+    print(json.dumps(out))
 
 
-def channel_tick_us(cls, params: ChannelParams, n: int, ticks: int) -> float:
-    """us per tick of deliver + n sends (positions moving a little every tick, as in a run)."""
-    ch = cls(params, n, np.random.default_rng(0))
-    pos = np.random.default_rng(1).uniform(0, 3000, (n, 2))
-    step = np.random.default_rng(2).uniform(-0.3, 0.3, (n, 2))
-    pkts = [Packet(i, 0, 0.0, (0.0, 0.0), (0.0, 0.0), 1.0, 600.0, 1.0, 1.0) for i in range(n)]
-    t0 = time.perf_counter()
-    for k in range(ticks):
-        t = k * 0.1
-        ch.deliver(t)
-        for i in range(n):
-            if ch.may_transmit(i, t):
-                ch.send(pkts[i], 139, t, pos)
-        pos = pos + step
-    return (time.perf_counter() - t0) / ticks * 1e6
-
-
-def channel(repeats: int, ticks: int, n: int = 5) -> None:
-    print(f"\nchannel: median us per tick (deliver + {n} sends) over {repeats} interleaved repeats of {ticks} ticks")
-    print(f"{'':12s} {'fast':>8s} {'reference':>10s} {'ratio':>7s}")
-    for name, params in CHANNELS.items():
-        a, b = [], []
-        for _ in range(repeats):
-            a.append(channel_tick_us(AcousticChannel, params, n, ticks))
-            b.append(channel_tick_us(ReferenceChannel, params, n, ticks))
-        fa, fb = statistics.median(a), statistics.median(b)
-        print(f"{name:12s} {fa:8.1f} {fb:10.1f} {fb / fa:6.2f}x")
+def run(tree: Path, number: int) -> dict[str, float]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", "--number", str(number)],
+                         cwd=tree, env=env, capture_output=True, text=True, check=True)
+    return json.loads(res.stdout)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--base", type=Path, default=Path("/work/base"), help="the baseline tree")
     p.add_argument("--repeats", type=int, default=21)
-    p.add_argument("--number", type=int, default=2000, help="calls per codec repeat")
-    p.add_argument("--ticks", type=int, default=400, help="ticks per channel repeat")
-    p.add_argument("--only", choices=("codec", "channel"), default=None)
+    p.add_argument("--number", type=int, default=2000, help="calls per case and repeat")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.only in (None, "codec"):
-        codec(args.repeats, args.number)
-    if args.only in (None, "channel"):
-        channel(args.repeats, args.ticks)
+    if args.worker:
+        sys.path.insert(0, os.getcwd())
+        worker(args.number)
+        return 0
+    trees = {"this": REPO, "base": args.base.resolve()}
+    samples: dict[str, dict[str, list[float]]] = {t: {} for t in trees}
+    for _ in range(args.repeats):
+        for t, tree in trees.items():
+            for case, us in run(tree, args.number).items():
+                samples[t].setdefault(case, []).append(us)
+    med = {t: {c: statistics.median(v) for c, v in s.items()} for t, s in samples.items()}
+    print(f"codec: median us per call over {args.repeats} interleaved repeats of {args.number} calls "
+          f"(this tree: {REPO}, base: {trees['base']})")
+    print(f"{'':24s} {'this':>8s} {'base':>8s} {'this/base':>10s}")
+    for case in med["this"]:
+        a, b = med["this"][case], med["base"].get(case, float("nan"))
+        print(f"{case:24s} {a:8.2f} {b:8.2f} {a / b:9.2f}x")
     return 0
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from bus.schema import MAX_ID, RUN_ID_PATTERN
+from bus.messages import MAX_ID, RUN_ID_PATTERN
 
 ROOT = "auvswarm"
 LAYOUT_VERSION = "v1"

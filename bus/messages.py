@@ -1,8 +1,10 @@
 """Typed, frozen message types exchanged between the world and the agents.
 
 These are the domain values every layer shares. They are plain Python (floats, ints,
-tuples): no numpy, no msgpack, no zenoh. ``bus.schema`` maps them to and from bytes
-with strict validation; the controllers, the world and the channel use them directly.
+tuples): no numpy, no msgpack, no zenoh. Each field also declares its wire form
+(``wire``: the short msgpack key, the unit, the meaning and the checks), and ``MESSAGES``
+names the message types; ``bus.schema`` derives the codec and the tables of
+``bus/SCHEMA.md`` from these declarations alone.
 
 Vectors are ``(x, y)`` tuples of floats in metres (positions), m/s (velocities) and
 m/s^2 (accelerations). Times are simulated seconds.
@@ -10,9 +12,28 @@ m/s^2 (accelerations). Times are simulated seconds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
+from typing import Any, NamedTuple
 
 Vec2 = tuple[float, float]
+
+MAX_ID = 65535  # agent ids: 0 .. MAX_ID
+#: run ids: 1-64 chars, letters, digits, ``_ . -``, starting with a letter or digit.
+RUN_ID_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}"
+
+
+def wire(key: str, doc: str, unit: str = "", *, default: Any = MISSING, default_factory: Any = MISSING,
+         **checks: Any) -> Any:
+    """A message field: its msgpack ``key``, meaning ``doc`` and ``unit`` (for
+    ``bus/SCHEMA.md``) and its ``checks`` (the keyword fields of ``bus.schema.Field``:
+    ``lo``, ``lo_open``, ``hi``, ``inf_ok``, ``min_len``, ``max_len``, ``pattern``,
+    ``max_items``). A field with a default is optional on the wire."""
+    return field(default=default, default_factory=default_factory,
+                 metadata={"key": key, "doc": doc, "unit": unit, **checks})
+
+
+def _id(key: str, doc: str) -> Any:
+    return wire(key, doc, hi=MAX_ID)
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,41 +45,43 @@ class Packet:
     a sequence number and the send time (for age-of-information bookkeeping).
     """
 
-    sender: int
-    seq: int
-    t_sent: float
-    p: Vec2
-    v: Vec2
-    capability: float  # E_i, dimensionless (> 0)
-    r_sense_m: float  # r_i, m (> 0)
-    workload: float  # T_i, in the controller's workload unit
-    ratio: float  # R_i = T_i / E_i
-    ratio_rate: float = 0.0  # dR_i/dt over the sender's last control step, 1/s (for prediction)
+    sender: int = _id("id", "sender AUV id")
+    seq: int = wire("seq", "sender's packet counter")
+    t_sent: float = wire("ts", "simulated send time", "s", lo=0.0)
+    p: Vec2 = wire("pos", "sender position at t_sent", "m")
+    v: Vec2 = wire("vel", "sender velocity at t_sent", "m/s")
+    capability: float = wire("E", "capability E_i (Sec. 2.3.1)", "1", lo=0.0, lo_open=True)
+    r_sense_m: float = wire("r", "sensing radius r_i", "m", lo=0.0, lo_open=True)
+    workload: float = wire("T", "workload T_i (Eq. 15)", "workload unit", lo=0.0)
+    ratio: float = wire("R", "ratio R_i = T_i / E_i (Eq. 16)", "workload unit", lo=0.0)
+    ratio_rate: float = wire("dR", "dR_i/dt over the sender's last control step (receivers extrapolate R_i "
+                             "to the current time)", "workload unit/s", default=0.0)
 
 
 @dataclass(frozen=True, slots=True)
 class Obstacle:
     """A static circular obstacle (Sec. 5.2): centre in m, radius in m."""
 
-    center: Vec2
-    radius_m: float
+    center: Vec2 = wire("c", "centre", "m")
+    radius_m: float = wire("r", "radius", "m", lo=0.0, lo_open=True)
 
 
 @dataclass(frozen=True, slots=True)
 class Observation:
-    """What agent ``agent`` knows at tick ``k`` (time ``t``): DESIGN section 3, step 1.
+    """What agent ``agent`` knows at tick ``k`` (time ``t``): docs/design.md §3, step 1.
 
     ``inbox`` holds the packets the acoustic channel delivered to this agent since its
     previous observation, sorted by (t_deliver, sender, seq).
     """
 
-    k: int
-    t: float
-    agent: int
-    p: Vec2
-    v: Vec2
-    obstacles: tuple[Obstacle, ...] = ()
-    inbox: tuple[Packet, ...] = ()
+    k: int = wire("k", "tick index")
+    t: float = wire("t", "simulated time of tick k", "s", lo=0.0)
+    agent: int = _id("id", "receiving AUV id")
+    p: Vec2 = wire("pos", "own position (navigation)", "m")
+    v: Vec2 = wire("vel", "own velocity (navigation)", "m/s")
+    obstacles: tuple[Obstacle, ...] = wire("obst", "obstacles within sensing range", default=())
+    inbox: tuple[Packet, ...] = wire("inbox", "packets delivered since the previous observation, sorted by "
+                                     "(t_deliver, sender, seq)", default=())
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,19 +92,22 @@ class Diagnostics:
     Lloyd and APF). ``fallbacks`` counts the solver failures of this agent so far.
     """
 
-    workload: float = 0.0
-    ratio: float = 0.0
-    area_m2: float = 0.0
-    grad_norm: float = 0.0
-    slack: float = 0.0
-    h_min: float = float("inf")
-    n_active: int = 0
-    qp_status: str = "none"
-    fallbacks: int = 0
-    perturbed: bool = False
-    compute_ms: float = 0.0
-    n_neighbours: int = 0
-    info_age_s: float = 0.0  # age of the stalest neighbour packet used this step (s)
+    workload: float = wire("T", "workload T_i", "workload unit", default=0.0, lo=0.0)
+    ratio: float = wire("R", "ratio R_i", "workload unit", default=0.0, lo=0.0)
+    area_m2: float = wire("A", "cell area", "m^2", default=0.0, lo=0.0)
+    grad_norm: float = wire("g", "cost gradient norm", "1", default=0.0, lo=0.0)
+    slack: float = wire("s", "QP slack delta (solvers may report tiny negatives)", "1", default=0.0)
+    h_min: float = wire("h", "smallest barrier value (+inf: no active rows)", "1", default=float("inf"),
+                        inf_ok=True)
+    n_active: int = wire("na", "active safety rows", default=0)
+    qp_status: str = wire("qp", 'QP status, e.g. "solved", "solved inaccurate", "fallback", "none" (free text)',
+                          default="none", min_len=1, max_len=64)
+    fallbacks: int = wire("fb", "solver failures so far", default=0)
+    perturbed: bool = wire("pt", "deadlock perturbation applied (Remark 2)", default=False)
+    compute_ms: float = wire("ms", "controller compute time", "ms", default=0.0, lo=0.0)
+    n_neighbours: int = wire("nn", "neighbours in the partition", default=0)
+    info_age_s: float = wire("age", "age of the stalest neighbour packet used this step", "s", default=0.0,
+                             lo=0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,14 +116,18 @@ class Decision:
     transmits this step (``None`` when its transmit schedule does not allow one) and
     its diagnostics."""
 
-    k: int
-    agent: int
-    u: Vec2
-    packet: Packet | None = None
-    diagnostics: Diagnostics = field(default_factory=Diagnostics)
+    k: int = wire("k", "tick index this command answers")
+    agent: int = _id("id", "commanding AUV id")
+    u: Vec2 = wire("u", "commanded acceleration (the world clips to the box)", "m/s^2")
+    packet: Packet | None = wire("pkt", "packet transmitted this step (nil/absent: none)", default=None)
+    diagnostics: Diagnostics = wire("diag", "controller diagnostics (absent: defaults)",
+                                    default_factory=Diagnostics)
 
 
-# --- lifecycle (DESIGN section 6; bus/SCHEMA.md "Lifecycle") -----------------------------
+# --- lifecycle (docs/design.md §6; bus/SCHEMA.md §2) -------------------------------------
+
+_RUN = dict(key="run", doc="run id", pattern=RUN_ID_PATTERN)
+_DIGEST = dict(key="digest", doc="scenario digest (e.g. sha256 hex)", min_len=1, max_len=128)
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,9 +135,10 @@ class Hello:
     """Agent -> world: agent ``agent`` (OS process ``pid``, control law ``controller``)
     is up. Sent after the agent declared its subscribers and its liveliness token."""
 
-    agent: int
-    pid: int
-    controller: str
+    agent: int = _id("id", "AUV id")
+    pid: int = wire("pid", "OS process id", hi=2**32 - 1)
+    controller: str = wire("controller", "control law, e.g. proposed, lloyd, apf, cbf_only",
+                           pattern=r"[a-z][a-z0-9_]{0,31}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,16 +147,16 @@ class Start:
     (agents compare it with the ``config`` they hold); ``t0`` is the simulated time of
     the first observation, s."""
 
-    run: str
-    digest: str
-    t0: float = 0.0
+    run: str = wire(**_RUN)
+    digest: str = wire(**_DIGEST)
+    t0: float = wire("t0", "simulated time of the first observation", "s", default=0.0, lo=0.0)
 
 
 @dataclass(frozen=True, slots=True)
 class Stop:
     """World -> agents: the run is over (``reason``: e.g. "done", "aborted"); exit."""
 
-    reason: str
+    reason: str = wire("reason", 'why, e.g. "done", "aborted"', max_len=256)
 
 
 @dataclass(frozen=True, slots=True)
@@ -136,14 +167,41 @@ class Config:
 
     The decoder returns fresh ``dict`` / ``list`` objects; treat them as read-only."""
 
-    run: str
-    digest: str
-    scenario: dict = field(default_factory=dict)
+    run: str = wire(**_RUN)
+    digest: str = wire(**_DIGEST)
+    scenario: dict = wire("scenario", "resolved scenario: str keys, TOML-safe values (str, int, float "
+                          "(no NaN), bool, arrays, tables)")
 
 
 @dataclass(frozen=True, slots=True)
 class Bye:
     """Agent -> world: agent ``agent`` leaves cleanly (``reason``: e.g. "stop", "signal")."""
 
-    agent: int
-    reason: str = ""
+    agent: int = _id("id", "AUV id")
+    reason: str = wire("reason", 'why, e.g. "stop", "signal"', default="", max_len=256)
+
+
+class Message(NamedTuple):
+    """A message type: its class, schema version, Zenoh key (``bus.keys``) and direction."""
+
+    cls: type
+    version: int
+    key: str
+    doc: str
+
+
+#: Every message type by its wire name (``type``). Adding one: its dataclass above, with a
+#: ``wire`` declaration per field, an entry here and its key in ``bus/keys.py``.
+MESSAGES: dict[str, Message] = {
+    "obs": Message(Observation, 1, "auvswarm/v1/<run>/obs/<id>", "world -> agent <id>, every tick"),
+    "cmd": Message(Decision, 1, "auvswarm/v1/<run>/cmd/<id>", "agent <id> -> world, every tick"),
+    "packet": Message(Packet, 1, "auvswarm/v1/<run>/pkt/<id>", "one acoustic packet on its own (tools, channel taps)"),
+    "hello": Message(Hello, 1, "auvswarm/v1/<run>/ctl/hello/<id>", "agent -> world"),
+    "start": Message(Start, 1, "auvswarm/v1/<run>/ctl/start", "world -> agents"),
+    "stop": Message(Stop, 1, "auvswarm/v1/<run>/ctl/stop", "world -> agents"),
+    "config": Message(Config, 1, "auvswarm/v1/<run>/config", "world -> agents (also served to queries)"),
+    "bye": Message(Bye, 1, "auvswarm/v1/<run>/ctl/bye/<id>", "agent -> world"),
+}
+
+#: Names of the structs nested in messages (``bus/SCHEMA.md`` tables), beyond the messages.
+NESTED: dict[str, type] = {"obstacle": Obstacle, "diag": Diagnostics}

@@ -36,7 +36,7 @@ from faults.process import ProcessSchedule
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "FrameSizer", "controller_config", "density_of"]
+__all__ = ["World", "TickResult", "controller_config", "density_of"]
 
 _INBOX_ORDER = operator.itemgetter(0, 1, 2)  # (t_deliver, sender, seq)
 
@@ -66,53 +66,6 @@ def controller_config(s: Scenario, i: int) -> ControllerConfig:
         target_ratio=target_ratio(s),
         workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
     )
-
-
-class FrameSizer:
-    """``len(schema.encode_frame(packet))``, the air size of a packet, without encoding
-    every packet of every tick.
-
-    A packet whose fields pass the schema's rules (checked from the schema's own field
-    table: exact types, finite, bounds) encodes to a size that depends only on the msgpack
-    widths of its non-negative int fields (floats are always float64, vectors two of them):
-    that size is encoded once per width combination and remembered. Anything else
-    (another type, a value out of range, a schema with other kinds of fields) goes
-    through ``schema.encode_frame``, which raises ``SchemaError`` for an invalid packet."""
-
-    def __init__(self) -> None:
-        fields = schema.STRUCTS["packet"].fields
-        ok = all(f.kind in ("int", "float", "vec2") for f in fields) and \
-            all(f.lo is not None and f.lo >= 0 for f in fields if f.kind == "int")
-        self._plan = tuple((f.attr, f.kind, f.lo, f.lo_open, f.hi) for f in fields) if ok else None
-        self._memo: dict[tuple[int, ...], int] = {}
-
-    def __call__(self, pkt: Packet) -> int:
-        plan = self._plan
-        if plan is None or type(pkt) is not Packet:
-            return len(schema.encode_frame(pkt))
-        isfinite = math.isfinite
-        key: list[int] = []
-        for attr, kind, lo, lo_open, hi in plan:
-            x = getattr(pkt, attr)
-            if kind == "float":
-                if type(x) is not float or not isfinite(x) or (lo is not None and (x <= lo if lo_open else x < lo)) \
-                        or (hi is not None and x > hi):
-                    return len(schema.encode_frame(pkt))
-            elif kind == "int":
-                if type(x) is not int or x < lo or (hi is not None and x > hi):
-                    return len(schema.encode_frame(pkt))
-                key.append(0 if x < 0x80 else 1 if x < 0x100 else 2 if x < 0x10000 else 3 if x < 0x100000000 else 4)
-            else:  # vec2
-                if type(x) is not tuple or len(x) != 2:
-                    return len(schema.encode_frame(pkt))
-                a, b = x
-                if type(a) is not float or type(b) is not float or not (isfinite(a) and isfinite(b)):
-                    return len(schema.encode_frame(pkt))
-        k = tuple(key)
-        size = self._memo.get(k)
-        if size is None:
-            size = self._memo[k] = len(schema.encode_frame(pkt))
-        return size
 
 
 @dataclass
@@ -151,7 +104,6 @@ class World:
         self._obs_r = np.array([o.radius_m for o in self.obstacles], dtype=float)
         self._near_cache: list[tuple[list[bool], tuple[Obstacle, ...]]] = [([], ())] * self.n
         self._u_lim = [float(vp.u_max_mps2) for vp in self.vehicles]
-        self._frame_size = FrameSizer()
         self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
                                        step_s=self.dt)
         self.schedule = ProcessSchedule(s.faults.process, self.n)
@@ -294,8 +246,7 @@ class World:
                 continue
             if not self.channel.may_transmit(i, t):
                 continue
-            size = self._frame_size(d.packet)
-            events.extend(self.channel.send(d.packet, size, t, self.p))
+            events.extend(self.channel.send(d.packet, len(schema.encode_frame(d.packet)), t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)
         self.p, self.v = dynamics.step(self.p, self.v, u, self.dt)

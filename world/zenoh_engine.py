@@ -479,7 +479,7 @@ class LockstepPool(_ZenohPool):
         expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
         self.t_sent = time.perf_counter()
         for i in sorted(expected):
-            self.obs_pub[i].put(schema.encode(observations[i], validate=False))
+            self.obs_pub[i].put(schema.encode(observations[i]))
         self.deadline = time.monotonic() + self.timeout_s
 
     def collect(self, world: World) -> dict[int, Decision]:
@@ -571,7 +571,7 @@ class RealtimePool(_ZenohPool):
                 self.held[i] = None  # an old process's command dies with it
         for i, o in enumerate(observations):
             if o is not None and world.status[i] == "alive" and self.present[i]:
-                self.obs_pub[i].put(schema.encode(o, validate=False))
+                self.obs_pub[i].put(schema.encode(o))
         now = time.perf_counter()
         out: dict[int, Decision] = {}
         for i in range(self.n):

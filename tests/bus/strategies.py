@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
-from bus.schema import MESSAGES, STRUCTS, Field
+from bus.schema import STRUCTS, Field
 
 _MAX_ITEMS = 4  # keep generated lists short
 
@@ -57,4 +57,4 @@ def struct_strategy(name: str):
 
 
 def message_strategy(type_name: str):
-    return struct_strategy(MESSAGES[type_name].struct)
+    return struct_strategy(type_name)

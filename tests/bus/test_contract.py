@@ -52,7 +52,7 @@ def test_document_table_matches_code(name):
 def test_document_message_type_table_matches_code():
     rows = re.findall(r"^\| `(\w+)` \| (\d+) \| `(\w+)` \| `([^`]+)` \|", DOC, re.M)
     assert [(t, int(v), c, k) for t, v, c, k in rows] == [
-        (m.type, m.version, STRUCTS[m.struct].cls.__name__, m.key) for m in MESSAGES.values()]
+        (name, m.version, m.cls.__name__, m.key) for name, m in MESSAGES.items()]
 
 
 def test_document_keys_match_bus_keys():

@@ -1,4 +1,4 @@
-"""Fuzz ``bus.schema.decode`` (issue 6 item 5): 10^5 random and mutated messages.
+"""Fuzz ``bus.schema.decode``: 10^5 random and mutated messages.
 
 Nothing but ``SchemaError`` may escape; every message the decoder accepts must be valid
 (the validating encoder re-encodes it and it decodes to the same value); the mutations
@@ -60,7 +60,7 @@ _NESTED_OF = {"inbox": "packet", "pkt": "packet", "obst": "obstacle", "diag": "d
 def _struct_at(msg_type: str, path: tuple) -> str | None:
     """The struct whose map holds the last key of ``path`` (None: inside a config tree
     or a vector)."""
-    struct = MESSAGES[msg_type].struct
+    struct = msg_type
     for p in path[:-1]:
         if isinstance(p, int):
             continue

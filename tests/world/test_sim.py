@@ -78,35 +78,6 @@ def test_bad_fault_settings_name_the_key(bad, message):
     assert str(err.value) == message
 
 
-def test_frame_sizer_equals_the_encoded_frame_length():
-    import dataclasses
-
-    from hypothesis import given, settings, strategies as st
-
-    from bus import schema
-    from bus.messages import Packet
-    from tests.bus.strategies import struct_strategy
-    from world.sim import FrameSizer
-
-    size = FrameSizer()
-    edge = st.sampled_from([0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1])
-
-    @settings(max_examples=300, deadline=None)
-    @given(struct_strategy("packet"), edge, st.sampled_from([0, 1, 127, 128, 255, 256, 65535]))
-    def check(pkt, seq, sender):
-        for p in (pkt, dataclasses.replace(pkt, seq=seq, sender=sender)):
-            assert size(p) == len(schema.encode_frame(p))
-
-    check()
-    ok = Packet(sender=1, seq=2, t_sent=0.5, p=(1.0, 2.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
-                workload=1.0, ratio=1.0)
-    assert size(dataclasses.replace(ok, capability=2)) == len(schema.encode_frame(ok))  # int for a float
-    for bad in (dict(workload=float("nan")), dict(ratio=-1.0), dict(capability=0.0), dict(seq=-1),
-                dict(p=(1.0, float("inf")))):
-        with pytest.raises(schema.SchemaError):  # an invalid packet is refused as before
-            size(dataclasses.replace(ok, **bad))
-
-
 def test_with_compute_ms_equals_dataclasses_replace():
     import dataclasses
 
