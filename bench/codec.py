@@ -8,12 +8,19 @@ frame): ``schema.encode`` / ``schema.decode`` (``encode_frame`` / ``decode_frame
 plain ``msgpack`` (the floor: no checks, no dataclasses). Each tree runs in its own
 process (``--worker``, the tree first on ``sys.path``); the parent alternates them
 (this tree, base, this tree, ...) so that both see the same machine load, and prints the
-median us per call over ``--repeats`` and the ratio this tree / base.
+median CPU us per call (``time.process_time``: the figure a busy machine disturbs least)
+over ``--repeats`` and the ratio this tree / base.
+
+``--msgspec`` also times, in this tree's worker, msgspec (the alternative ``bus/schema.py``
+weighs): decoding into msgspec Structs built from ``bus.schema.STRUCTS`` (same keys,
+bounds and defaults; no ``type``/``v`` check), and that plus the conversion into the
+frozen ``bus.messages`` dataclasses the program uses (msgspec cannot rename dataclass fields).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -65,22 +72,85 @@ def cases() -> dict:
     return out
 
 
-def worker(number: int) -> None:
+def msgspec_cases() -> dict:
+    """name -> call: msgspec decoding of the tick's obs and cmd (``--msgspec``)."""
+    from typing import Annotated, Any, Optional
+
+    import msgspec
+
+    from bus import schema
+
+    big, made = sys.float_info.max, {}
+    finite = Annotated[float, msgspec.Meta(ge=-big, le=big)]
+
+    def typ(f):
+        if f.kind == "int":
+            return Annotated[int, msgspec.Meta(ge=int(f.lo), le=int(f.hi))]
+        if f.kind == "float":
+            low = {"gt": f.lo} if f.lo_open else {"ge": -big if f.lo is None else f.lo}
+            return Annotated[float, msgspec.Meta(**low, **({} if f.inf_ok else {"le": big}))]
+        if f.kind == "str":
+            rule = {"pattern": f"^(?:{f.pattern})\\Z"} if f.pattern else {"min_length": f.min_len, "max_length": f.max_len}
+            return Annotated[str, msgspec.Meta(**rule)]
+        if f.kind in ("struct", "optional", "list"):
+            sub = struct(f.sub)
+            return {"struct": sub, "optional": Optional[sub],
+                    "list": Annotated[tuple[sub, ...], msgspec.Meta(max_length=f.max_items)]}[f.kind]
+        return {"vec2": tuple[finite, finite], "bool": bool, "tree": dict[str, Any]}[f.kind]
+
+    def struct(name):
+        if name not in made:
+            s = schema.STRUCTS[name]
+            rows = []
+            for f, df in zip(s.fields, dataclasses.fields(s.cls)):
+                if f.required:
+                    default = msgspec.field(name=f.key)
+                elif f.kind == "struct":
+                    default = msgspec.field(name=f.key, default_factory=struct(f.sub))
+                else:
+                    default = msgspec.field(name=f.key, default=df.default)
+                rows.append((f.attr, typ(f), default))
+            made[name] = msgspec.defstruct(f"W{name}", rows, frozen=True)
+        return made[name]
+
+    def to_dataclass(w, name):
+        s, values = schema.STRUCTS[name], []
+        for f in s.fields:
+            x = getattr(w, f.attr)
+            if f.kind == "list":
+                x = tuple(to_dataclass(it, f.sub) for it in x)
+            elif f.sub and x is not None:
+                x = to_dataclass(x, f.sub)
+            values.append(x)
+        return s.cls(*values)
+
+    out = {}
+    for name, msg in tick_messages().items():
+        if name == "packet":
+            continue
+        dec, data = msgspec.msgpack.Decoder(struct(name)).decode, schema.encode(msg)
+        assert to_dataclass(dec(data), name) == msg
+        out[f"{name} msgspec Struct"] = lambda dec=dec, data=data: dec(data)
+        out[f"{name} msgspec+dataclass"] = lambda dec=dec, data=data, name=name: to_dataclass(dec(data), name)
+    return out
+
+
+def worker(number: int, with_msgspec: bool) -> None:
     """One repeat of every case in this process: prints {case: us per call} as JSON."""
     out = {}
-    for name, fn in cases().items():
+    for name, fn in {**cases(), **(msgspec_cases() if with_msgspec else {})}.items():
         fn()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(number):
             fn()
-        out[name] = (time.perf_counter() - t0) / number * 1e6
+        out[name] = (time.process_time() - t0) / number * 1e6
     print(json.dumps(out))
 
 
-def run(tree: Path, number: int) -> dict[str, float]:
+def run(tree: Path, number: int, with_msgspec: bool) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", "--number", str(number)],
-                         cwd=tree, env=env, capture_output=True, text=True, check=True)
+    res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", "--number", str(number)]
+                         + ["--msgspec"] * with_msgspec, cwd=tree, env=env, capture_output=True, text=True, check=True)
     return json.loads(res.stdout)
 
 
@@ -89,20 +159,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--base", type=Path, default=Path("/work/base"), help="the baseline tree")
     p.add_argument("--repeats", type=int, default=21)
     p.add_argument("--number", type=int, default=2000, help="calls per case and repeat")
+    p.add_argument("--msgspec", action="store_true", help="also time msgspec decoding (msgspec installed)")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         sys.path.insert(0, os.getcwd())
-        worker(args.number)
+        worker(args.number, args.msgspec)
         return 0
     trees = {"this": REPO, "base": args.base.resolve()}
     samples: dict[str, dict[str, list[float]]] = {t: {} for t in trees}
     for _ in range(args.repeats):
         for t, tree in trees.items():
-            for case, us in run(tree, args.number).items():
+            for case, us in run(tree, args.number, args.msgspec and t == "this").items():
                 samples[t].setdefault(case, []).append(us)
     med = {t: {c: statistics.median(v) for c, v in s.items()} for t, s in samples.items()}
-    print(f"codec: median us per call over {args.repeats} interleaved repeats of {args.number} calls "
+    print(f"codec: median CPU us per call over {args.repeats} interleaved repeats of {args.number} calls "
           f"(this tree: {REPO}, base: {trees['base']})")
     print(f"{'':24s} {'this':>8s} {'base':>8s} {'this/base':>10s}")
     for case in med["this"]:

@@ -1,22 +1,10 @@
-"""Zenoh key expressions of one run: ``auvswarm/v1/<run>/...`` (``bus/SCHEMA.md``, "Keys").
+"""Zenoh key expressions of one run: ``auvswarm/v1/<run>/...`` (table: ``bus/SCHEMA.md`` §2).
 
 ``v1`` is the version of this key layout (independent of the message versions). Every
 key of a run sits under its run id, so two runs on one router never hear each other.
-
-=========================================  ==========================  ======================
-key                                        message                     direction
-=========================================  ==========================  ======================
-``auvswarm/v1/<run>/obs/<id>``             ``obs``                     world -> agent <id>
-``auvswarm/v1/<run>/cmd/<id>``             ``cmd``                     agent <id> -> world
-``auvswarm/v1/<run>/pkt/<id>``             ``packet``                  tools / channel taps
-``auvswarm/v1/<run>/ctl/hello/<id>``       ``hello``                   agent -> world
-``auvswarm/v1/<run>/ctl/bye/<id>``         ``bye``                     agent -> world
-``auvswarm/v1/<run>/ctl/start``            ``start``                   world -> agents
-``auvswarm/v1/<run>/ctl/stop``             ``stop``                    world -> agents
-``auvswarm/v1/<run>/config``               ``config``                  world -> agents, query
-``auvswarm/v1/<run>/alive/<id>``           liveliness token            agent <id>
-``auvswarm/v1/<run>/alive/world``          liveliness token            world
-=========================================  ==========================  ======================
+Per-agent keys end in the agent id (``obs``, ``cmd``, ``pkt``, ``ctl/hello``, ``ctl/bye``,
+``alive``); the run-wide ones are ``ctl/start``, ``ctl/stop``, ``config`` and
+``alive/world``; the ``*_all`` members are the wildcard subscriptions.
 """
 
 from __future__ import annotations
@@ -48,10 +36,13 @@ def check_agent_id(agent: object) -> int:
     return agent
 
 
+def _per_agent(path: str):
+    return lambda self, agent: f"{self.prefix}/{path}/{check_agent_id(agent)}"
+
+
 @dataclass(frozen=True, slots=True)
 class RunKeys:
-    """The key expressions of run ``run``. ``RunKeys("r1").obs(3)`` ->
-    ``"auvswarm/v1/r1/obs/3"``; the ``*_all`` members are wildcard subscriptions."""
+    """The key expressions of run ``run``: ``RunKeys("r1").obs(3)`` -> ``"auvswarm/v1/r1/obs/3"``."""
 
     run: str
 
@@ -62,64 +53,22 @@ class RunKeys:
     def prefix(self) -> str:
         return f"{ROOT}/{LAYOUT_VERSION}/{self.run}"
 
-    def obs(self, agent: int) -> str:
-        return f"{self.prefix}/obs/{check_agent_id(agent)}"
-
-    def cmd(self, agent: int) -> str:
-        return f"{self.prefix}/cmd/{check_agent_id(agent)}"
-
-    def pkt(self, agent: int) -> str:
-        return f"{self.prefix}/pkt/{check_agent_id(agent)}"
-
-    def hello(self, agent: int) -> str:
-        return f"{self.prefix}/ctl/hello/{check_agent_id(agent)}"
-
-    def bye(self, agent: int) -> str:
-        return f"{self.prefix}/ctl/bye/{check_agent_id(agent)}"
-
-    def alive(self, agent: int) -> str:
-        return f"{self.prefix}/alive/{check_agent_id(agent)}"
-
-    @property
-    def alive_world(self) -> str:
-        return f"{self.prefix}/alive/world"
-
-    @property
-    def start(self) -> str:
-        return f"{self.prefix}/ctl/start"
-
-    @property
-    def stop(self) -> str:
-        return f"{self.prefix}/ctl/stop"
-
-    @property
-    def config(self) -> str:
-        return f"{self.prefix}/config"
-
-    # wildcard subscriptions
-    @property
-    def all(self) -> str:
-        return f"{self.prefix}/**"
-
-    @property
-    def obs_all(self) -> str:
-        return f"{self.prefix}/obs/*"
-
-    @property
-    def cmd_all(self) -> str:
-        return f"{self.prefix}/cmd/*"
-
-    @property
-    def pkt_all(self) -> str:
-        return f"{self.prefix}/pkt/*"
-
-    @property
-    def ctl_all(self) -> str:
-        return f"{self.prefix}/ctl/**"
-
-    @property
-    def alive_all(self) -> str:
-        return f"{self.prefix}/alive/*"
+    # per-agent keys: RunKeys(run).obs(3) -> ".../obs/3"
+    obs = _per_agent("obs")
+    cmd = _per_agent("cmd")
+    pkt = _per_agent("pkt")
+    hello = _per_agent("ctl/hello")
+    bye = _per_agent("ctl/bye")
+    alive = _per_agent("alive")
+    alive_world = property(lambda self: f"{self.prefix}/alive/world")
+    start = property(lambda self: f"{self.prefix}/ctl/start")
+    stop = property(lambda self: f"{self.prefix}/ctl/stop")
+    config = property(lambda self: f"{self.prefix}/config")
+    all = property(lambda self: f"{self.prefix}/**")
+    obs_all = property(lambda self: f"{self.prefix}/obs/*")
+    cmd_all = property(lambda self: f"{self.prefix}/cmd/*")
+    ctl_all = property(lambda self: f"{self.prefix}/ctl/**")
+    alive_all = property(lambda self: f"{self.prefix}/alive/*")
 
 
 def parse_id(key: str) -> int | None:

@@ -32,10 +32,6 @@ def wire(key: str, doc: str, unit: str = "", *, default: Any = MISSING, default_
                  metadata={"key": key, "doc": doc, "unit": unit, **checks})
 
 
-def _id(key: str, doc: str) -> Any:
-    return wire(key, doc, hi=MAX_ID)
-
-
 @dataclass(frozen=True, slots=True)
 class Packet:
     """One acoustic state packet, the exchanged set of Sec. 3.1.2.
@@ -45,7 +41,7 @@ class Packet:
     a sequence number and the send time (for age-of-information bookkeeping).
     """
 
-    sender: int = _id("id", "sender AUV id")
+    sender: int = wire("id", "sender AUV id", hi=MAX_ID)
     seq: int = wire("seq", "sender's packet counter")
     t_sent: float = wire("ts", "simulated send time", "s", lo=0.0)
     p: Vec2 = wire("pos", "sender position at t_sent", "m")
@@ -68,15 +64,11 @@ class Obstacle:
 
 @dataclass(frozen=True, slots=True)
 class Observation:
-    """What agent ``agent`` knows at tick ``k`` (time ``t``): docs/design.md §3, step 1.
-
-    ``inbox`` holds the packets the acoustic channel delivered to this agent since its
-    previous observation, sorted by (t_deliver, sender, seq).
-    """
+    """What agent ``agent`` knows at tick ``k`` (time ``t``): docs/design.md §3, step 1."""
 
     k: int = wire("k", "tick index")
     t: float = wire("t", "simulated time of tick k", "s", lo=0.0)
-    agent: int = _id("id", "receiving AUV id")
+    agent: int = wire("id", "receiving AUV id", hi=MAX_ID)
     p: Vec2 = wire("pos", "own position (navigation)", "m")
     v: Vec2 = wire("vel", "own velocity (navigation)", "m/s")
     obstacles: tuple[Obstacle, ...] = wire("obst", "obstacles within sensing range", default=())
@@ -86,11 +78,7 @@ class Observation:
 
 @dataclass(frozen=True, slots=True)
 class Diagnostics:
-    """Per-step controller diagnostics, recorded by the world.
-
-    ``qp_status`` is one of "solved", "solved_inaccurate", "fallback", "none" (no QP:
-    Lloyd and APF). ``fallbacks`` counts the solver failures of this agent so far.
-    """
+    """Per-step controller diagnostics, recorded by the world ("none": no QP, Lloyd and APF)."""
 
     workload: float = wire("T", "workload T_i", "workload unit", default=0.0, lo=0.0)
     ratio: float = wire("R", "ratio R_i", "workload unit", default=0.0, lo=0.0)
@@ -117,7 +105,7 @@ class Decision:
     its diagnostics."""
 
     k: int = wire("k", "tick index this command answers")
-    agent: int = _id("id", "commanding AUV id")
+    agent: int = wire("id", "commanding AUV id", hi=MAX_ID)
     u: Vec2 = wire("u", "commanded acceleration (the world clips to the box)", "m/s^2")
     packet: Packet | None = wire("pkt", "packet transmitted this step (nil/absent: none)", default=None)
     diagnostics: Diagnostics = wire("diag", "controller diagnostics (absent: defaults)",
@@ -135,7 +123,7 @@ class Hello:
     """Agent -> world: agent ``agent`` (OS process ``pid``, control law ``controller``)
     is up. Sent after the agent declared its subscribers and its liveliness token."""
 
-    agent: int = _id("id", "AUV id")
+    agent: int = wire("id", "AUV id", hi=MAX_ID)
     pid: int = wire("pid", "OS process id", hi=2**32 - 1)
     controller: str = wire("controller", "control law, e.g. proposed, lloyd, apf, cbf_only",
                            pattern=r"[a-z][a-z0-9_]{0,31}")
@@ -177,12 +165,11 @@ class Config:
 class Bye:
     """Agent -> world: agent ``agent`` leaves cleanly (``reason``: e.g. "stop", "signal")."""
 
-    agent: int = _id("id", "AUV id")
+    agent: int = wire("id", "AUV id", hi=MAX_ID)
     reason: str = wire("reason", 'why, e.g. "stop", "signal"', default="", max_len=256)
 
 
-class Message(NamedTuple):
-    """A message type: its class, schema version, Zenoh key (``bus.keys``) and direction."""
+class Message(NamedTuple):  # a message type: class, schema version, Zenoh key (bus.keys), direction
 
     cls: type
     version: int

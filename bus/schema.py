@@ -1,9 +1,5 @@
 """Wire schema: ``bus.messages`` values <-> msgpack bytes, with strict validation.
 
-Every message is one msgpack map holding ``type`` (str), ``v`` (int, the schema version
-of that type) and the type's fields under short keys. Nested values (packets inside an
-observation, obstacles, diagnostics) are maps of the same kind without ``type``/``v``.
-
 One declaration drives everything: the dataclasses of ``bus.messages`` (each field's
 ``wire`` metadata and type annotation) become ``STRUCTS`` (the field tables), from which
 this module builds one checker per field, one decoder and one encoder per struct, and the
@@ -11,27 +7,17 @@ tables of ``bus/SCHEMA.md`` (``python -m bus.schema --update bus/SCHEMA.md``). A
 message type touches ``bus/messages.py`` (its dataclass and its ``MESSAGES`` entry) and
 ``bus/keys.py`` (its key); nothing here.
 
-Decoding rules (normative text in ``bus/SCHEMA.md`` §3-4):
+The rules (``bus/SCHEMA.md`` §3-4): ``decode`` raises :class:`SchemaError` and nothing
+else, whatever the bytes, worded ``"<path>: expected X, found Y"`` with the path naming the
+field (``obs.inbox[2].pos[0]``); unknown keys are ignored, missing required ones are not;
+a bool is not an int, nor an integral float; float fields take float64, float32 and ints
+up to 2^53; floats are finite unless a field allows +inf (``diag.h``). ``encode`` applies
+the same checks to what it writes (numpy scalars and arrays converted first).
 
-* ``decode`` raises :class:`SchemaError` and nothing else, whatever the bytes. Its message
-  is ``"<path>: <what>"``, the path naming the field (``obs.inbox[2].pos[0]``), ``what``
-  saying what was expected and what was found.
-* Unknown extra keys are ignored (forward compatibility); missing required keys are not.
-* ``int`` fields accept msgpack integers only: a bool is *not* an int, a float is not one
-  even if integral. ``float`` fields accept float64, float32 and integers up to 2^53
-  (converted); never bools. Vectors are 2-element arrays of floats. ``bool`` fields accept
-  bools only.
-* Floats must be finite unless the field says ``+inf`` is allowed (``diag.h``); NaN never.
-* Limits: at most ``MAX_MESSAGE_BYTES`` per message, array lengths as in the tables,
-  strings as in the tables, config trees at most ``MAX_TREE_DEPTH`` deep.
-
-``encode`` applies the same field checks to the value it writes (numpy scalars and
-arrays are converted first), so it never emits what ``decode`` rejects.
-
-Why not msgspec (measured by ``bench/codec.py``'s author with msgspec 0.22): it decodes a
-tick's ``obs`` into its own Structs in 3.7 us, but it cannot rename the fields of a
-dataclass, so the frozen dataclasses every layer uses would need a second declaration
-and a conversion (17 us in all, as fast as this module); it accepts integers beyond 2^53
+msgspec 0.22 was measured as the alternative (``python bench/codec.py --msgspec``): it
+decodes a tick's ``obs`` into its own Structs about 4x faster, but it cannot rename the
+fields of a dataclass, so the frozen dataclasses every layer uses would need a second
+declaration and a conversion, which costs what it saves; and it accepts ints beyond 2^53
 in float fields (the contract rejects them) and its errors do not carry the found value.
 """
 
@@ -186,15 +172,13 @@ def _kind(tp: Any, names: dict[type, str]) -> tuple[str, str | None]:
         return _SCALARS[tp], None
     if tp in names:
         return "struct", names[tp]
-    args = typing.get_args(tp)
     if tp == tuple[float, float]:
         return "vec2", None
-    if typing.get_origin(tp) is tuple and len(args) == 2 and args[1] is Ellipsis and args[0] in names:
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is tuple and args[1:] == (Ellipsis,) and args[0] in names:
         return "list", names[args[0]]
-    if len(args) == 2 and type(None) in args:
-        inner = next(a for a in args if a is not type(None))
-        if inner in names:
-            return "optional", names[inner]
+    if len(args) == 2 and args[1] is type(None) and args[0] in names:
+        return "optional", names[args[0]]
     raise TypeError(f"wire type: expected int, float, str, bool, dict, Vec2, a message struct, "
                     f"tuple[struct, ...] or struct | None, found {tp!r}")
 
@@ -226,26 +210,23 @@ _TYPE_LIST = ", ".join(sorted(MESSAGES))
 
 def _float_checker(f: Field) -> Callable[[Any], float]:
     lo = -_FMAX if f.lo is None else float(f.lo)
+    lo = math.nextafter(lo, math.inf) if f.lo_open else lo  # x > lo is x >= the next float
     hi = (math.inf if f.inf_ok else _FMAX) if f.hi is None else float(f.hi)
-    lo_open = f.lo_open
     fin = "a finite or +inf float" if f.inf_ok else "a finite float"
 
     def check(x: Any) -> float:
-        if type(x) is float and (lo < x if lo_open else lo <= x) and x <= hi:  # NaN fails both
+        if type(x) is float and lo <= x <= hi:  # NaN fails
             return x
-        if type(x) is int:
-            if not -_BIG <= x <= _BIG:
-                raise _Bad(f"expected a float, found {_describe(x)} (beyond 2^53)")
-            x = float(x)
-        elif type(x) is not bool and isinstance(x, numbers.Real):  # numpy scalars, when encoding
-            x = float(x)
-        if type(x) is not float:
+        if type(x) is int and not -_BIG <= x <= _BIG:
+            raise _Bad(f"expected a float, found {_describe(x)} (beyond 2^53)")
+        if type(x) is bool or not isinstance(x, numbers.Real):  # ints and numpy scalars are converted
             raise _Bad(f"expected float64, found {_describe(x)}")
+        x = float(x)
         if not math.isfinite(x) and not (f.inf_ok and x == math.inf):
             raise _Bad(f"expected {fin}, found {x!r}")
-        if f.lo is not None and (x <= lo if lo_open else x < lo):
-            raise _Bad(f"expected {'>' if lo_open else '>='} {_num(lo)}, found {x!r}")
-        if f.hi is not None and x > hi:
+        if not lo <= x:
+            raise _Bad(f"expected {'>' if f.lo_open else '>='} {_num(f.lo)}, found {x!r}")
+        if not x <= hi:
             raise _Bad(f"expected <= {_num(hi)}, found {x!r}")
         return x
 
@@ -267,13 +248,18 @@ def _vec2(x: Any) -> tuple[float, float]:
         raise _Bad(f"expected array of 2 floats, found {_describe(x)}")
     if len(x) != 2:
         raise _Bad(f"expected array of 2 floats, found array of {len(x)} items")
+    return tuple(_each(_elem, x))
+
+
+def _each(check: Callable[[Any], Any], items: Any) -> list:
+    """``[check(x) for x in items]``, naming the index of the item that fails."""
     out = []
-    for i, e in enumerate(x):
+    for i, x in enumerate(items):
         try:
-            out.append(_elem(e))
-        except _Bad as err:
-            raise err.at(f"[{i}]") from None
-    return tuple(out)
+            out.append(check(x))
+        except _Bad as e:
+            raise e.at(f"[{i}]") from None
+    return out
 
 
 def _int_checker(f: Field) -> Callable[[Any], int]:
@@ -337,15 +323,7 @@ def _tree(x: Any) -> dict:
             raise _Bad(f"expected str, int, float, bool, array or map, found {_describe(x)}")
         if depth >= MAX_TREE_DEPTH:
             raise _Bad(f"expected nesting depth <= {MAX_TREE_DEPTH}, found deeper")
-        if t is dict:
-            return table(x, depth + 1)
-        out = []
-        for i, item in enumerate(x):
-            try:
-                out.append(value(item, depth + 1))
-            except _Bad as e:
-                raise e.at(f"[{i}]") from None
-        return out
+        return table(x, depth + 1) if t is dict else _each(lambda v: value(v, depth + 1), x)
 
     def table(m: dict, depth: int) -> dict:
         out = {}
@@ -366,14 +344,10 @@ def _tree(x: Any) -> dict:
 _SIMPLE_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*").fullmatch
 
 
+#: kind -> the check of a scalar, vector or tree field of that kind (same value on the wire)
 _CHECKERS: dict[str, Callable[[Field], Callable[[Any], Any]]] = {
     "int": _int_checker, "float": _float_checker, "str": _str_checker,
     "vec2": lambda f: _vec2, "bool": lambda f: _bool, "tree": lambda f: _tree}
-
-
-def _checker(f: Field) -> Callable[[Any], Any]:
-    """The check of a scalar, vector or tree field (its value is the same on the wire)."""
-    return _CHECKERS[f.kind](f)
 
 
 # --- one decoder and one encoder per struct ----------------------------------------------------
@@ -397,13 +371,7 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
             raise _Bad(f"expected array, found {_describe(x)}")
         if len(x) > n_max:
             raise _Bad(f"expected at most {n_max} items, found {len(x)}")
-        one, out = codecs[name], []
-        for i, it in enumerate(x):
-            try:
-                out.append(one(it))
-            except _Bad as e:
-                raise e.at(f"[{i}]") from None
-        return tuple(out)
+        return tuple(_each(codecs[name], x))
 
     return items
 
@@ -413,7 +381,7 @@ def _decoder(s: Struct) -> Callable[[Any], Any]:
     cls = s.cls
     rows = []
     for f, df in zip(s.fields, dataclasses.fields(cls)):
-        check = _nested(f, _DECODERS) if f.sub else _checker(f)
+        check = _nested(f, _DECODERS) if f.sub else _CHECKERS[f.kind](f)
         rows.append((f.key, check, df.default_factory if df.default_factory is not dataclasses.MISSING
                      else (lambda d=df.default: d) if not f.required else None))
 
@@ -440,7 +408,7 @@ def _decoder(s: Struct) -> Callable[[Any], Any]:
 def _encoder(s: Struct) -> Callable[[Any], dict]:
     """dataclass ``s.cls`` -> checked msgpack-ready map (every field, in table order)."""
     cls = s.cls
-    rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _checker(f), f) for f in s.fields)
+    rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _CHECKERS[f.kind](f), f) for f in s.fields)
 
     def encode_struct(obj: Any) -> dict:
         if type(obj) is not cls:
@@ -480,16 +448,21 @@ def _garbage(exc: Exception) -> str:
     return "a map key that is not str" if "map key" in text else "invalid msgpack"
 
 
+def _bytes(data: Any, path: str) -> bytes:
+    if type(data) is bytes:
+        return data
+    if isinstance(data, (bytearray, memoryview)):
+        return bytes(data)
+    raise SchemaError(path, f"expected bytes, found {_describe(data)}")
+
+
 def decode(data: bytes) -> Any:
     """Decode one message (``bytes``, ``bytearray`` or ``memoryview``) into its frozen
     dataclass (``Observation``, ``Decision``, ``Packet``, ``Hello``, ...).
 
     Raises ``SchemaError`` (and nothing else) naming the field path and what was wrong.
     """
-    if type(data) is not bytes:
-        if not isinstance(data, (bytearray, memoryview)):
-            raise SchemaError("message", f"expected bytes, found {_describe(data)}")
-        data = bytes(data)
+    data = _bytes(data, "message")
     if len(data) > MAX_MESSAGE_BYTES:
         raise SchemaError("message", f"expected at most {MAX_MESSAGE_BYTES} bytes, found {len(data)}")
     try:
@@ -551,10 +524,7 @@ def encode_frame(msg: Any) -> bytes:
 def decode_frame(data: bytes) -> Any:
     """Check a frame's CRC-32, then ``decode`` its message. A frame with flipped bytes is
     rejected with ``SchemaError`` at ``frame.crc`` (or ``frame`` when too short)."""
-    if type(data) is not bytes:
-        if not isinstance(data, (bytearray, memoryview)):
-            raise SchemaError("frame", f"expected bytes, found {_describe(data)}")
-        data = bytes(data)
+    data = _bytes(data, "frame")
     if len(data) <= FRAME_CRC_BYTES:
         raise SchemaError("frame", f"expected more than {FRAME_CRC_BYTES} bytes, found {len(data)}")
     body = data[:-FRAME_CRC_BYTES]
@@ -618,10 +588,9 @@ def update_doc(text: str) -> str:
 
 if __name__ == "__main__":  # python -m bus.schema [--update bus/SCHEMA.md]
     if sys.argv[1:2] == ["--update"]:
-        with open(sys.argv[2], encoding="utf-8") as fh:
-            doc = fh.read()
-        with open(sys.argv[2], "w", encoding="utf-8") as fh:
-            fh.write(update_doc(doc))
+        with open(sys.argv[2], "r+", encoding="utf-8") as fh:
+            doc = update_doc(fh.read())
+            fh.seek(0), fh.truncate(), fh.write(doc)
     else:
         for _name, _table in markdown_tables().items():
             print(f"<!-- fields:{_name} -->\n{_table}\n")
