@@ -1,10 +1,7 @@
 """Zenoh key expressions of one run: ``auvswarm/v1/<run>/...`` (table: ``bus/SCHEMA.md`` §2).
 
-``v1`` is the version of this key layout (independent of the message versions). Every
-key of a run sits under its run id, so two runs on one router never hear each other.
-Per-agent keys end in the agent id (``obs``, ``cmd``, ``pkt``, ``ctl/hello``, ``ctl/bye``,
-``alive``); the run-wide ones are ``ctl/start``, ``ctl/stop``, ``config`` and
-``alive/world``; the ``*_all`` members are the wildcard subscriptions.
+``v1`` is the version of this key layout (not of the messages). Every key of a run sits under
+its run id, so two runs on one router never hear each other; ``*_all`` are wildcards.
 """
 
 from __future__ import annotations

@@ -169,7 +169,8 @@ class Bye:
     reason: str = wire("reason", 'why, e.g. "stop", "signal"', default="", max_len=256)
 
 
-class Message(NamedTuple):  # a message type: class, schema version, Zenoh key (bus.keys), direction
+class Message(NamedTuple):
+    """A message type: its class, schema version, Zenoh key (``bus.keys``) and direction."""
 
     cls: type
     version: int

@@ -14,11 +14,11 @@ a bool is not an int, nor an integral float; float fields take float64, float32 
 up to 2^53; floats are finite unless a field allows +inf (``diag.h``). ``encode`` applies
 the same checks to what it writes (numpy scalars and arrays converted first).
 
-msgspec 0.22 was measured as the alternative (``python bench/codec.py --msgspec``): it
-decodes a tick's ``obs`` into its own Structs about 4x faster, but it cannot rename the
-fields of a dataclass, so the frozen dataclasses every layer uses would need a second
-declaration and a conversion, which costs what it saves; and it accepts ints beyond 2^53
-in float fields (the contract rejects them) and its errors do not carry the found value.
+msgspec 0.22 was measured as the alternative (``python bench/codec.py --msgspec``, CPU us
+per tick ``obs``: 2.0 into its own Structs, 14.5 with the conversion into these dataclasses,
+21 here): it cannot rename dataclass fields (a second declaration and a conversion), it
+accepts ints beyond 2^53 in float fields, its errors lack the found value, and it does
+not check what it encodes, so these checkers would stay beside it for errors and encode.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ class _Bad(Exception):
         self.what = what
         self.parts = list(parts)
 
-    def at(self, part: str) -> _Bad:
+    def at(self, part: str) -> _Bad:  # the path one level up
         self.parts.append(part)
         return self
 
@@ -93,11 +93,7 @@ def _describe(x: Any) -> str:
         return f"array of {len(x)} item{'' if len(x) == 1 else 's'}"
     if t is dict:
         return f"map of {len(x)} entr{'y' if len(x) == 1 else 'ies'}"
-    if t is msgpack.ExtType:
-        return f"ext type {x.code}"
-    if t is msgpack.Timestamp:
-        return "timestamp ext"
-    return t.__name__
+    return f"ext type {x.code}" if t is msgpack.ExtType else "timestamp ext" if t is msgpack.Timestamp else t.__name__
 
 
 def _num(x: float) -> str:
@@ -121,6 +117,7 @@ class Field:
     unit: str = ""
     doc: str = ""
     required: bool = True
+    default: Callable[[], Any] | None = None  # makes the default of an optional field
     lo: float | None = None  # int: default 0
     lo_open: bool = False
     hi: float | None = None  # int: default 2^63-1
@@ -137,23 +134,15 @@ class Field:
                 "list": f"array of map `{self.sub}`", "tree": "map (config tree)"}[self.kind]
 
     def range_text(self) -> str:
-        k = self.kind
-        if k == "int":
-            return f"{_num(self.lo)} .. {_num(self.hi)}"
-        if k == "float":
+        if self.kind == "float":
             parts = [] if self.lo is None else [f"{'>' if self.lo_open else '>='} {_num(self.lo)}"]
-            if self.hi is not None:
-                parts.append(f"<= {_num(self.hi)}")
+            parts += [] if self.hi is None else [f"<= {_num(self.hi)}"]
             return ", ".join(parts + ["finite or +inf" if self.inf_ok else "finite"])
-        if k == "vec2":
-            return "finite"
-        if k == "str":
+        if self.kind == "str":
             return f"`{self.pattern}`" if self.pattern else f"{self.min_len}..{self.max_len} chars"
-        if k == "list":
-            return f"<= {self.max_items} items"
-        if k == "tree":
-            return f"depth <= {MAX_TREE_DEPTH}, <= {MAX_TREE_NODES} values"
-        return "-"
+        return {"int": f"{_num(self.lo or 0)} .. {_num(self.hi or 0)}", "vec2": "finite",
+                "list": f"<= {self.max_items} items",
+                "tree": f"depth <= {MAX_TREE_DEPTH}, <= {MAX_TREE_NODES} values"}.get(self.kind, "-")
 
 
 @dataclass(frozen=True)
@@ -194,8 +183,10 @@ def _structs() -> dict[str, Struct]:
             kind, sub = _kind(hints[df.name], names)
             if kind == "int":
                 meta = {"lo": 0, "hi": MAX_INT64, **meta}
-            required = df.default is dataclasses.MISSING and df.default_factory is dataclasses.MISSING
-            fields.append(Field(meta.pop("key", df.name), df.name, kind, sub=sub, required=required, **meta))
+            default = None if df.default is dataclasses.MISSING else lambda d=df.default: d
+            default = default if df.default_factory is dataclasses.MISSING else df.default_factory
+            fields.append(Field(meta.pop("key", df.name), df.name, kind, sub=sub, required=default is None,
+                                default=default, **meta))
         out[name] = Struct(name, cls, tuple(fields))
     return out
 
@@ -379,11 +370,7 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
 def _decoder(s: Struct) -> Callable[[Any], Any]:
     """msgpack map -> dataclass ``s.cls`` (missing optional fields take their defaults)."""
     cls = s.cls
-    rows = []
-    for f, df in zip(s.fields, dataclasses.fields(cls)):
-        check = _nested(f, _DECODERS) if f.sub else _CHECKERS[f.kind](f)
-        rows.append((f.key, check, df.default_factory if df.default_factory is not dataclasses.MISSING
-                     else (lambda d=df.default: d) if not f.required else None))
+    rows = tuple((f.key, _nested(f, _DECODERS) if f.sub else _CHECKERS[f.kind](f), f.default) for f in s.fields)
 
     def decode_struct(m: Any) -> Any:
         if type(m) is not dict:
@@ -457,11 +444,8 @@ def _bytes(data: Any, path: str) -> bytes:
 
 
 def decode(data: bytes) -> Any:
-    """Decode one message (``bytes``, ``bytearray`` or ``memoryview``) into its frozen
-    dataclass (``Observation``, ``Decision``, ``Packet``, ``Hello``, ...).
-
-    Raises ``SchemaError`` (and nothing else) naming the field path and what was wrong.
-    """
+    """One message (``bytes``, ``bytearray`` or ``memoryview``) as its frozen dataclass
+    (``Observation``, ``Decision``, ...); ``SchemaError``, and nothing else, if it is invalid."""
     data = _bytes(data, "message")
     if len(data) > MAX_MESSAGE_BYTES:
         raise SchemaError("message", f"expected at most {MAX_MESSAGE_BYTES} bytes, found {len(data)}")
@@ -539,13 +523,10 @@ def decode_frame(data: bytes) -> Any:
 TABLE_HEADER = ("key", "field", "msgpack type", "unit", "range", "required", "default", "meaning")
 
 
-def _default_text(s: Struct, f: Field) -> str:
-    if f.required:
-        return "-"
-    df = next(d for d in dataclasses.fields(s.cls) if d.name == f.attr)
-    d = df.default
-    if d is dataclasses.MISSING:
-        return "all defaults"
+def _default_text(f: Field) -> str:
+    d = None if f.required else f.default()
+    if f.required or dataclasses.is_dataclass(d):
+        return "-" if f.required else "all defaults"
     if d is None or d == () or type(d) is bool:
         return {None: "nil", (): "[]", True: "true", False: "false"}[d]
     if d == math.inf:
@@ -557,7 +538,7 @@ def describe() -> dict[str, list[tuple[str, ...]]]:
     """The field tables: struct name -> rows of ``TABLE_HEADER`` strings (the source of the
     tables in ``bus/SCHEMA.md``)."""
     return {s.name: [(f.key, f.attr, f.msgpack_type(), f.unit or "-", f.range_text(), "yes" if f.required else "no",
-                      _default_text(s, f), f.doc) for f in s.fields] for s in STRUCTS.values()}
+                      _default_text(f), f.doc) for f in s.fields] for s in STRUCTS.values()}
 
 
 def markdown_tables() -> dict[str, str]:
