@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -305,3 +306,39 @@ def test_encode_rejects_oversize_messages():
     big = Config(run="r", digest="d", scenario={f"k{i}": "x" * 4000 for i in range(20)})
     with pytest.raises(SchemaError, match=r"^message: expected at most 65536 bytes, found \d+$"):
         encode(big)
+
+
+def test_encode_applies_the_decoders_checks_instead_of_converting():
+    pkt = GOLDEN["packet"]
+    for attrs, text in [
+        (dict(sender=1.5), "packet.id: expected int, found float 1.5"),
+        (dict(seq=True), "packet.seq: expected int, found bool True"),
+        (dict(capability=True), "packet.E: expected float64, found bool True"),
+        (dict(t_sent="4.1"), "packet.ts: expected float64, found str '4.1'"),
+        (dict(workload=2**60), "packet.T: expected a float, found int 1152921504606846976 (beyond 2^53)"),
+        (dict(p=b"ab"), "packet.pos: expected array of 2 floats, found bin of 2 bytes"),
+        (dict(v=(1.0, 2.0, 3.0)), "packet.vel: expected array of 2 floats, found array of 3 items"),
+    ]:
+        with pytest.raises(SchemaError) as info:
+            encode(dataclasses.replace(pkt, **attrs))
+        assert str(info.value) == text
+    with pytest.raises(SchemaError, match=r"^obs\.inbox: expected array, found str ''$"):
+        encode(dataclasses.replace(GOLDEN["obs"], inbox=""))
+
+
+def test_encode_converts_numpy_arrays_and_integers():
+    np = pytest.importorskip("numpy")
+    pkt = dataclasses.replace(GOLDEN["packet"], sender=np.int32(2), p=np.array([2510.5, 2388.25]),
+                              v=np.array([1.5, -0.75], dtype=np.float32))
+    assert encode(pkt) == golden_bytes("packet")
+
+
+def test_field_tables_come_from_the_message_declarations():
+    for name, s in schema.STRUCTS.items():
+        assert [f.attr for f in s.fields] == [f.name for f in dataclasses.fields(s.cls)]
+        for f, df in zip(s.fields, dataclasses.fields(s.cls)):
+            assert f.key == df.metadata["key"] and f.doc == df.metadata["doc"]
+    assert {f.key: f.kind for f in schema.STRUCTS["cmd"].fields} == {
+        "k": "int", "id": "int", "u": "vec2", "pkt": "optional", "diag": "struct"}
+    assert {f.key: (f.kind, f.sub, f.max_items) for f in schema.STRUCTS["obs"].fields if f.sub} == {
+        "obst": ("list", "obstacle", 256), "inbox": ("list", "packet", 256)}
