@@ -1,41 +1,41 @@
-"""Benchmark: per-message cost of ``bus.schema`` and per-tick cost of ``faults.channel``.
+"""Benchmark: per-message cost of ``bus.schema``, this tree against another (a baseline).
 
-    python bench/codec.py [--repeats 21] [--number 2000] [--ticks 400]
+    python bench/codec.py [--base /work/base] [--repeats 21] [--number 2000]
 
-Codec: encode / decode of the messages of every tick as the engines send them (an ``obs``
-with 4 inbox packets and 2 obstacles, a ``cmd`` with a packet and full diagnostics, a bare
-``packet``), by ``schema.encode`` / ``schema.decode`` (the compiled fast paths) against
-the reference paths they fall back to (``schema._encode_full`` / ``_decode_full``: the
-implementation before the fast paths, unchanged) and against plain ``msgpack``.
+The messages of every tick as the engines send them (an ``obs`` with 4 inbox packets and
+2 obstacles, a ``cmd`` with a packet and full diagnostics, a ``packet`` as an acoustic
+frame): ``schema.encode`` / ``schema.decode`` (``encode_frame`` / ``decode_frame``) and
+plain ``msgpack`` (the floor: no checks, no dataclasses). Each tree runs in its own
+process (``--worker``, the tree first on ``sys.path``); the parent alternates them
+(this tree, base, this tree, ...) so that both see the same machine load, and prints the
+median CPU us per call (``time.process_time``: the figure a busy machine disturbs least)
+over ``--repeats`` and the ratio this tree / base.
 
-Channel: one tick = ``deliver(t)`` + one ``send`` per agent (5 agents, every_step) of
-``AcousticChannel`` (``bench/against.py`` compares it with an earlier commit's).
-
-Every figure is the median over ``--repeats`` interleaved repeats (fast, reference, fast,
-...), so that both sides see the same machine load; ratios are of those medians.
+``--msgspec`` also times, in this tree's worker, msgspec (the alternative ``bus/schema.py``
+weighs): decoding into msgspec Structs built from ``bus.schema.STRUCTS`` (same keys,
+bounds and defaults; no ``type``/``v`` check), and that plus the conversion into the
+frozen ``bus.messages`` dataclasses the program uses (msgspec cannot rename dataclass fields).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
-
-import msgpack  # noqa: E402
-import numpy as np  # noqa: E402
-
-from bus import schema  # noqa: E402
-from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet  # noqa: E402
-from faults.channel import AcousticChannel, ChannelParams  # noqa: E402
 
 
 def tick_messages():
     """Messages shaped like those of a paper run (all plain floats, as the engines send)."""
+    from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet
+
     pk = tuple(Packet(sender=i, seq=190 + i, t_sent=19.0, p=(2585.19 + 37.1 * i, 2390.18 - 11.3 * i),
                       v=(-2.06, -2.4 + 0.3 * i), capability=1.0 + 0.5 * i, r_sense_m=600.0,
                       workload=926.02 * (i + 1), ratio=617.35 * (i + 1) / (1.0 + 0.5 * i),
@@ -51,95 +51,134 @@ def tick_messages():
     return {"obs": obs, "cmd": cmd, "packet": pk[0]}
 
 
-def _per_call_us(fn, number: int) -> float:
-    t0 = time.perf_counter()
-    for _ in range(number):
-        fn()
-    return (time.perf_counter() - t0) / number * 1e6
+def cases() -> dict:
+    """name -> zero-argument call, for the tree this process imported."""
+    import msgpack
 
+    from bus import schema
 
-def compare(cases: dict, repeats: int, number: int) -> dict[str, float]:
-    """Median us per call of each case, the cases interleaved in every repeat."""
-    samples: dict[str, list[float]] = {k: [] for k in cases}
-    for fn in cases.values():
-        fn()  # warm up
-    for _ in range(repeats):
-        for name, fn in cases.items():
-            samples[name].append(_per_call_us(fn, number))
-    return {k: statistics.median(v) for k, v in samples.items()}
-
-
-def codec(repeats: int, number: int) -> None:
-    print(f"codec: median us per call over {repeats} interleaved repeats of {number} calls")
-    print(f"{'':36s} {'fast':>8s} {'reference':>10s} {'ratio':>7s} {'msgpack':>8s} {'fast/msgpack':>12s}")
-    unpackb, packb = msgpack.unpackb, msgpack.packb
+    out = {}
     for name, msg in tick_messages().items():
-        data = schema.encode(msg)
-        wire = unpackb(data, raw=False, use_list=False)
-        assert schema.decode(data) == msg and schema._decode_full(data) == msg
-        assert schema._encode_full(msg) == data
-        m = compare({
-            "decode": lambda: schema.decode(data),
-            "decode_ref": lambda: schema._decode_full(data),
-            "unpackb": lambda: unpackb(data, raw=False, use_list=False),
-            "encode": lambda: schema.encode(msg),
-            "encode_ref": lambda: schema._encode_full(msg, True),
-            "encode_nv": lambda: schema.encode(msg, validate=False),
-            "encode_nv_ref": lambda: schema._encode_full(msg, False),
-            "packb": lambda: packb(wire, use_bin_type=True),
-        }, repeats, number)
-        label = f"{name} ({len(data)} B)"
-        for op, ref, raw in (("decode", "decode_ref", "unpackb"), ("encode", "encode_ref", "packb"),
-                             ("encode_nv", "encode_nv_ref", "packb")):
-            text = {"decode": "decode", "encode": "encode", "encode_nv": "encode validate=False"}[op]
-            print(f"{label + ' ' + text:36s} {m[op]:8.2f} {m[ref]:10.2f} {m[ref] / m[op]:6.2f}x "
-                  f"{m[raw]:8.2f} {m[op] / m[raw]:11.2f}x")
-            label = " " * len(label)
+        enc, dec = (schema.encode_frame, schema.decode_frame) if name == "packet" else (schema.encode, schema.decode)
+        data = enc(msg)
+        assert dec(data) == msg
+        body = data[:-4] if name == "packet" else data
+        wire = msgpack.unpackb(body, raw=False, use_list=False)
+        label = "packet frame" if name == "packet" else name
+        out[f"{label} decode"] = lambda dec=dec, data=data: dec(data)
+        out[f"{label} encode"] = lambda enc=enc, msg=msg: enc(msg)
+        out[f"{label} unpackb"] = lambda body=body: msgpack.unpackb(body, raw=False, use_list=False)
+        out[f"{label} packb"] = lambda wire=wire: msgpack.packb(wire, use_bin_type=True)
+    return out
 
 
-CHANNELS = {
-    "perfect": ChannelParams(),
-    "lossy": ChannelParams(propagation=True, bitrate_bps=4800.0, latency_s=0.5, jitter_s=0.2, dropout=0.3,
-                           duplicate=0.05, reorder=0.05, corrupt=0.01, range_model="hard", range_m=2500.0),
-    "snr+GE": ChannelParams(propagation=True, range_model="snr", range_m=2000.0, dropout=0.2, burst_len=3.0),
-}
+def msgspec_cases() -> dict:
+    """name -> call: msgspec decoding of the tick's obs and cmd (``--msgspec``)."""
+    from typing import Annotated, Any, Optional
+
+    import msgspec
+
+    from bus import schema
+
+    big, made = sys.float_info.max, {}
+    finite = Annotated[float, msgspec.Meta(ge=-big, le=big)]
+
+    def typ(f):
+        if f.kind == "int":
+            return Annotated[int, msgspec.Meta(ge=int(f.lo), le=int(f.hi))]
+        if f.kind == "float":
+            low = {"gt": f.lo} if f.lo_open else {"ge": -big if f.lo is None else f.lo}
+            return Annotated[float, msgspec.Meta(**low, **({} if f.inf_ok else {"le": big}))]
+        if f.kind == "str":
+            rule = {"pattern": f"^(?:{f.pattern})\\Z"} if f.pattern else {"min_length": f.min_len, "max_length": f.max_len}
+            return Annotated[str, msgspec.Meta(**rule)]
+        if f.kind in ("struct", "optional", "list"):
+            sub = struct(f.sub)
+            return {"struct": sub, "optional": Optional[sub],
+                    "list": Annotated[tuple[sub, ...], msgspec.Meta(max_length=f.max_items)]}[f.kind]
+        return {"vec2": tuple[finite, finite], "bool": bool, "tree": dict[str, Any]}[f.kind]
+
+    def struct(name):
+        if name not in made:
+            s = schema.STRUCTS[name]
+            rows = []
+            for f, df in zip(s.fields, dataclasses.fields(s.cls)):
+                if f.required:
+                    default = msgspec.field(name=f.key)
+                elif f.kind == "struct":
+                    default = msgspec.field(name=f.key, default_factory=struct(f.sub))
+                else:
+                    default = msgspec.field(name=f.key, default=df.default)
+                rows.append((f.attr, typ(f), default))
+            made[name] = msgspec.defstruct(f"W{name}", rows, frozen=True)
+        return made[name]
+
+    def to_dataclass(w, name):
+        s, values = schema.STRUCTS[name], []
+        for f in s.fields:
+            x = getattr(w, f.attr)
+            if f.kind == "list":
+                x = tuple(to_dataclass(it, f.sub) for it in x)
+            elif f.sub and x is not None:
+                x = to_dataclass(x, f.sub)
+            values.append(x)
+        return s.cls(*values)
+
+    out = {}
+    for name, msg in tick_messages().items():
+        if name == "packet":
+            continue
+        dec, data = msgspec.msgpack.Decoder(struct(name)).decode, schema.encode(msg)
+        assert to_dataclass(dec(data), name) == msg
+        out[f"{name} msgspec Struct"] = lambda dec=dec, data=data: dec(data)
+        out[f"{name} msgspec+dataclass"] = lambda dec=dec, data=data, name=name: to_dataclass(dec(data), name)
+    return out
 
 
-def channel_tick_us(cls, params: ChannelParams, n: int, ticks: int) -> float:
-    """us per tick of deliver + n sends (positions moving a little every tick, as in a run)."""
-    ch = cls(params, n, np.random.default_rng(0))
-    pos = np.random.default_rng(1).uniform(0, 3000, (n, 2))
-    step = np.random.default_rng(2).uniform(-0.3, 0.3, (n, 2))
-    pkts = [Packet(i, 0, 0.0, (0.0, 0.0), (0.0, 0.0), 1.0, 600.0, 1.0, 1.0) for i in range(n)]
-    t0 = time.perf_counter()
-    for k in range(ticks):
-        t = k * 0.1
-        ch.deliver(t)
-        for i in range(n):
-            if ch.may_transmit(i, t):
-                ch.send(pkts[i], 139, t, pos)
-        pos = pos + step
-    return (time.perf_counter() - t0) / ticks * 1e6
+def worker(number: int, with_msgspec: bool) -> None:
+    """One repeat of every case in this process: prints {case: us per call} as JSON."""
+    out = {}
+    for name, fn in {**cases(), **(msgspec_cases() if with_msgspec else {})}.items():
+        fn()
+        t0 = time.process_time()
+        for _ in range(number):
+            fn()
+        out[name] = (time.process_time() - t0) / number * 1e6
+    print(json.dumps(out))
 
 
-def channel(repeats: int, ticks: int, n: int = 5) -> None:
-    print(f"\nchannel: median us per tick (deliver + {n} sends) over {repeats} interleaved repeats of {ticks} ticks")
-    for name, params in CHANNELS.items():
-        us = statistics.median(channel_tick_us(AcousticChannel, params, n, ticks) for _ in range(repeats))
-        print(f"{name:12s} {us:8.1f}")
+def run(tree: Path, number: int, with_msgspec: bool) -> dict[str, float]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", "--number", str(number)]
+                         + ["--msgspec"] * with_msgspec, cwd=tree, env=env, capture_output=True, text=True, check=True)
+    return json.loads(res.stdout)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--base", type=Path, default=Path("/work/base"), help="the baseline tree")
     p.add_argument("--repeats", type=int, default=21)
-    p.add_argument("--number", type=int, default=2000, help="calls per codec repeat")
-    p.add_argument("--ticks", type=int, default=400, help="ticks per channel repeat")
-    p.add_argument("--only", choices=("codec", "channel"), default=None)
+    p.add_argument("--number", type=int, default=2000, help="calls per case and repeat")
+    p.add_argument("--msgspec", action="store_true", help="also time msgspec decoding (msgspec installed)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.only in (None, "codec"):
-        codec(args.repeats, args.number)
-    if args.only in (None, "channel"):
-        channel(args.repeats, args.ticks)
+    if args.worker:
+        sys.path.insert(0, os.getcwd())
+        worker(args.number, args.msgspec)
+        return 0
+    trees = {"this": REPO, "base": args.base.resolve()}
+    samples: dict[str, dict[str, list[float]]] = {t: {} for t in trees}
+    for _ in range(args.repeats):
+        for t, tree in trees.items():
+            for case, us in run(tree, args.number, args.msgspec and t == "this").items():
+                samples[t].setdefault(case, []).append(us)
+    med = {t: {c: statistics.median(v) for c, v in s.items()} for t, s in samples.items()}
+    print(f"codec: median CPU us per call over {args.repeats} interleaved repeats of {args.number} calls "
+          f"(this tree: {REPO}, base: {trees['base']})")
+    print(f"{'':24s} {'this':>8s} {'base':>8s} {'this/base':>10s}")
+    for case in med["this"]:
+        a, b = med["this"][case], med["base"].get(case, float("nan"))
+        print(f"{case:24s} {a:8.2f} {b:8.2f} {a / b:9.2f}x")
     return 0
 
 
