@@ -82,10 +82,16 @@ def _top(name: str) -> str:
     return name.split(".")[0]
 
 
-@pytest.mark.parametrize("module", sorted(m for m in FILES if _top(m) == "agent"))
-def test_agent_imports_nothing_from_world_or_faults(module):
-    bad = sorted(i for i in imports_of(FILES[module]) if _top(i) in ("world", "faults"))
-    assert not bad, f"{module} imports {bad}"
+# what each package may import of the others (docs/architecture.md, "Layers")
+ALLOWED = {"bus": {"bus"}, "faults": {"faults"}, "agent": {"agent", "bus"},
+           "world": {"world", "agent", "bus", "faults"}}
+
+
+@pytest.mark.parametrize("module", sorted(FILES))
+def test_each_package_imports_only_the_layers_below_it(module):
+    own = _top(module)
+    bad = sorted(i for i in imports_of(FILES[module]) if _top(i) in PACKAGES and _top(i) not in ALLOWED[own])
+    assert not bad, f"{module} imports {bad}: {own}/ may import only {sorted(ALLOWED[own])}"
 
 
 @pytest.mark.parametrize("lib", ["zenoh", "msgpack"])
