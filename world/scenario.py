@@ -233,16 +233,8 @@ def _show(value: Any, limit: int = 60) -> str:
     """A found value as the user wrote it (TOML spelling)."""
     if value is None:
         return "nothing"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, int):
-        return str(value)
+    if isinstance(value, (bool, int, float)):
+        return _toml_scalar(value)
     if isinstance(value, str):
         return repr(value)
     if isinstance(value, dict):
