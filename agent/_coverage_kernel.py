@@ -38,6 +38,7 @@ GL_W2 = _W * 0.5
 ARC_SUB_PER_RAD = 1.0 / 0.8
 MIN_PIECE_M = 1e-9
 COINCIDENT_M = 1e-9
+TEST_EPS_M = 1e-6  # offset of the membership test points either side of a piece
 TWO_PI = 2.0 * math.pi
 HEADER = 11  # status, workload, area, centroid x, y, p_i x, y, #segments, #arcs, #ignored, #neighbours
 
@@ -216,13 +217,362 @@ def _poly_edges(vx, vy, vl, n):
 
 
 @numba.njit(cache=True)
-def cell(code, px, py, r, xmin, ymin, xmax, ymax, pn, rn, obs, dens, segs_in, arcs_in):
-    """Agent i's cell: ``code`` 0 full mode, 1 sensing mode (geometry here), 2 the pieces
-    ``segs_in`` (S, 5) / ``arcs_in`` (A, 6) given (the format of coverage._integrate).
-    ``pn`` (M, 2), ``rn`` (M,) neighbours, ``obs`` (O, 3) obstacles, ``dens`` the density's
-    parameter vector (GaussianMixture._kparams). Returns [1.0] when the geometry needs the
-    general path, else one vector: HEADER values, force (M + 1, 2), segments, arcs, ignored
-    and neighbour indices (see coverage._from_kernel)."""
+def _poly_segments(vx, vy, vl, n):
+    """Polygon edges as curve rows (ax, ay, ux, uy, 0, length, label), unit direction u."""
+    rows = np.empty((n, 7))
+    c = 0
+    for k in range(n):
+        kb = k + 1 if k + 1 < n else 0
+        dx, dy = vx[kb] - vx[k], vy[kb] - vy[k]
+        ln = math.hypot(dx, dy)
+        if ln > MIN_PIECE_M:
+            rows[c, 0], rows[c, 1], rows[c, 2], rows[c, 3] = vx[k], vy[k], dx / ln, dy / ln
+            rows[c, 4], rows[c, 5], rows[c, 6] = 0.0, ln, vl[k]
+            c += 1
+    return rows[:c]
+
+
+@numba.njit(cache=True)
+def _member(x, y, dom, px, py, r2, nb, nb_r2, obs):
+    """Is (x, y) in Omega_i? Straight from the definition (Eq. 14); r2 = inf in full mode."""
+    if not (x >= dom[0] and x <= dom[2] and y >= dom[1] and y <= dom[3]):
+        return False
+    di = (x - px) ** 2 + (y - py) ** 2
+    if di > r2:
+        return False
+    for j in range(nb.shape[0]):
+        dj = (x - nb[j, 0]) ** 2 + (y - nb[j, 1]) ** 2
+        if not (di <= dj or dj > nb_r2[j]):
+            return False
+    for j in range(obs.shape[0]):
+        if (x - obs[j, 0]) ** 2 + (y - obs[j, 1]) ** 2 < obs[j, 2] ** 2:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _outside_slot(x, y, dom, nb, nb_r2, rel, obs, m):
+    """Slot of the owner of a point just outside an own arc: the closest neighbour whose disk
+    contains it, m (uncovered) if none, m + 1 (static) outside Q or inside an obstacle."""
+    if not (x >= dom[0] and x <= dom[2] and y >= dom[1] and y <= dom[3]):
+        return m + 1
+    for j in range(obs.shape[0]):
+        if (x - obs[j, 0]) ** 2 + (y - obs[j, 1]) ** 2 < obs[j, 2] ** 2:
+            return m + 1
+    best = np.inf
+    k = -1
+    for j in range(nb.shape[0]):
+        dj = (x - nb[j, 0]) ** 2 + (y - nb[j, 1]) ** 2
+        if dj <= nb_r2[j] and dj < best:
+            best, k = dj, j
+    return m if k < 0 else rel[k]
+
+
+@numba.njit(cache=True)
+def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
+    """General (non-convex) cell: split the candidate curves (``segs`` rows (ax, ay, ux, uy,
+    t0, t1, label), ``circ`` rows (cx, cy, rho, label), own circle first with label -1) at
+    their mutual intersections (and at the angles ``brk`` on the own circle, where the far
+    side changes owner), keep the sub-pieces with Omega_i on exactly one side (tested just
+    left and right of their midpoints), oriented counter-clockwise. Returns segment pieces
+    (x0, y0, x1, y1, slot) and arc pieces (cx, cy, rho, theta0, theta1, slot); slot: label
+    >= 0 a neighbour, m uncovered (own arcs), m + 1 static."""
+    S, K = segs.shape[0], circ.shape[0]
+    par = np.empty((S + K, 2 + 2 * S + 2 * K + brk.shape[0]))
+    cnt = np.full(S + K, 2)
+    for s in range(S):
+        par[s, 0], par[s, 1] = segs[s, 4], segs[s, 5]
+    for k in range(K):
+        par[S + k, 0], par[S + k, 1] = 0.0, TWO_PI
+    for s in range(S):  # seg-seg: A_s + t U_s = A_s' + t' U_s'
+        for q in range(S):
+            cr = segs[s, 2] * segs[q, 3] - segs[s, 3] * segs[q, 2]
+            if not abs(cr) > 1e-12:
+                continue
+            t = ((segs[q, 0] - segs[s, 0]) * segs[q, 3] - (segs[q, 1] - segs[s, 1]) * segs[q, 2]) / cr
+            if segs[s, 4] < t < segs[s, 5]:
+                par[s, cnt[s]] = t
+                cnt[s] += 1
+    tol_t = 4.0 * TEST_EPS_M
+    for s in range(S):  # seg-circle: |A + t U - C|^2 = rho^2
+        for k in range(K):
+            dx, dy = segs[s, 0] - circ[k, 0], segs[s, 1] - circ[k, 1]
+            b = segs[s, 2] * dx + segs[s, 3] * dy
+            disc = b * b - ((dx * dx + dy * dy) - circ[k, 2] ** 2)
+            # near-tangency (within the test offset) counts as a tangency: split there, or a
+            # test point straddling the circle misclassifies the piece
+            tang = tol_t * circ[k, 2]
+            if not disc > -tang:
+                continue
+            sq = math.sqrt(abs(disc)) if disc > tang else 0.0
+            for sgn in (-1.0, 1.0):
+                t = -b + sgn * sq
+                if segs[s, 4] < t < segs[s, 5]:
+                    par[s, cnt[s]] = t
+                    cnt[s] += 1
+                # on the circle keep every crossing of the segment's line
+                qx = segs[s, 0] + t * segs[s, 2] - circ[k, 0]
+                qy = segs[s, 1] + t * segs[s, 3] - circ[k, 1]
+                par[S + k, cnt[S + k]] = math.atan2(qy, qx) % TWO_PI
+                cnt[S + k] += 1
+    tol = 2.0 * TEST_EPS_M
+    for i in range(K):  # circle-circle
+        for j in range(K):
+            dx, dy = circ[j, 0] - circ[i, 0], circ[j, 1] - circ[i, 1]
+            d = math.sqrt(dx * dx + dy * dy)
+            ri, rj = circ[i, 2], circ[j, 2]
+            if not (d < ri + rj + tol and d > abs(ri - rj) - tol and d > 0):
+                continue
+            a = (d * d + ri**2 - rj**2) / (2.0 * d * ri)
+            if abs(d - (ri + rj)) < tol or abs(d - abs(ri - rj)) < tol:
+                half = 0.0 if a > 0 else math.pi
+            else:
+                half = math.acos(min(max(a, -1.0), 1.0))
+            base = math.atan2(dy, dx)
+            par[S + i, cnt[S + i]] = (base - half) % TWO_PI
+            par[S + i, cnt[S + i] + 1] = (base + half) % TWO_PI
+            cnt[S + i] += 2
+    for k in range(brk.shape[0]):
+        par[S, cnt[S]] = brk[k]
+        cnt[S] += 1
+    so = np.empty((par.shape[1] * S, 5))
+    ao = np.empty((par.shape[1] * K, 6))
+    ns = na = 0
+    for c in range(S + K):
+        v = np.sort(par[c, : cnt[c]])
+        for q in range(cnt[c] - 1):
+            lo, hi = v[q], v[q + 1]
+            mid = 0.5 * (lo + hi)
+            if c < S:
+                ln = hi - lo
+                tx, ty = segs[c, 2], segs[c, 3]
+                mx, my = segs[c, 0] + mid * tx, segs[c, 1] + mid * ty
+            else:
+                k = c - S
+                ln = (hi - lo) * circ[k, 2]
+                cs, sn = math.cos(mid), math.sin(mid)
+                tx, ty = -sn, cs
+                mx, my = circ[k, 0] + circ[k, 2] * cs, circ[k, 1] + circ[k, 2] * sn
+            lx, ly = mx - TEST_EPS_M * ty, my + TEST_EPS_M * tx
+            rx, ry = mx + TEST_EPS_M * ty, my - TEST_EPS_M * tx
+            left = _member(lx, ly, dom, px, py, r2, nb, nb_r2, obs)
+            if left == _member(rx, ry, dom, px, py, r2, nb, nb_r2, obs) or not ln > MIN_PIECE_M:
+                continue
+            s0, s1 = (lo, hi) if left else (hi, lo)
+            if c < S:
+                lab = segs[c, 6]
+                so[ns, 0], so[ns, 1] = segs[c, 0] + s0 * tx, segs[c, 1] + s0 * ty
+                so[ns, 2], so[ns, 3] = segs[c, 0] + s1 * tx, segs[c, 1] + s1 * ty
+                so[ns, 4] = lab if lab >= 0 else m + 1
+                ns += 1
+            else:
+                ao[na, 0], ao[na, 1], ao[na, 2], ao[na, 3], ao[na, 4] = circ[k, 0], circ[k, 1], circ[k, 2], s0, s1
+                if circ[k, 3] == -1.0:  # own arc: the owner of the far side (the out point)
+                    ox, oy = (rx, ry) if left else (lx, ly)
+                    ao[na, 5] = _outside_slot(ox, oy, dom, nb, nb_r2, rel, obs, m)
+                else:
+                    ao[na, 5] = m + 1
+                na += 1
+    return so[:ns], ao[:na]
+
+
+@numba.njit(cache=True)
+def _owner_switches(px, py, r, pn, rn, large):
+    """Angles (rad) on the own circle where it crosses the bisector of two neighbours j, k of
+    ``large`` (r > r_i) with overlapping disks: there the owner of an own arc's far side can
+    change."""
+    out = np.empty(max(len(large) * (len(large) - 1), 0))
+    c = 0
+    for a in range(len(large)):
+        j = large[a]
+        for k in large[a + 1 :]:
+            nx, ny = pn[k, 0] - pn[j, 0], pn[k, 1] - pn[j, 1]
+            d = math.hypot(nx, ny)
+            if d >= rn[j] + rn[k] or d < COINCIDENT_M:
+                continue
+            nx, ny = nx / d, ny / d
+            s0 = (0.5 * (pn[j, 0] + pn[k, 0]) - px) * nx + (0.5 * (pn[j, 1] + pn[k, 1]) - py) * ny
+            if abs(s0) >= r:
+                continue
+            half = math.sqrt(r * r - s0 * s0)
+            fx, fy = s0 * nx, s0 * ny
+            out[c] = math.atan2(fy + half * nx, fx - half * ny) % TWO_PI
+            out[c + 1] = math.atan2(fy - half * nx, fx + half * ny) % TWO_PI
+            c += 2
+    return out[:c]
+
+
+@numba.njit(cache=True)
+def _split_own_arcs(arcs, px, py, r, pn, rn, large, dom, nb, nb_r2, rel, obs, m):
+    """Own arcs of a convex cell split where the owner of the far side can change (the circles
+    of neighbours with r_j > r_i, their bisectors), each labelled with that owner."""
+    cuts = []
+    for k in large:
+        dx, dy = pn[k, 0] - px, pn[k, 1] - py
+        d = math.hypot(dx, dy)
+        if abs(r - rn[k]) < d < r + rn[k]:
+            half = math.acos(min(1.0, max(-1.0, (d * d + r * r - rn[k] * rn[k]) / (2.0 * d * r))))
+            base = math.atan2(dy, dx)
+            cuts.append(base - half)
+            cuts.append(base + half)
+    if len(large) > 1:
+        for a in _owner_switches(px, py, r, pn, rn, large):
+            cuts.append(a)
+    out = np.empty((arcs.shape[0] * (len(cuts) + 1), 6))
+    n = 0
+    rr = r + TEST_EPS_M
+    for q in range(arcs.shape[0]):
+        a0, a1 = arcs[q, 3], arcs[q, 4]
+        inner = np.empty(len(cuts))
+        for j in range(len(cuts)):
+            inner[j] = a0 + ((cuts[j] - a0) % TWO_PI)
+        bounds = [a0]
+        for c in np.sort(inner):
+            if a0 < c < a1:
+                bounds.append(c)
+        bounds.append(a1)
+        for j in range(len(bounds) - 1):
+            b0, b1 = bounds[j], bounds[j + 1]
+            if b1 - b0 > 1e-15:
+                mid = 0.5 * (b0 + b1)
+                slot = _outside_slot(px + rr * math.cos(mid), py + rr * math.sin(mid), dom, nb, nb_r2, rel, obs, m)
+                out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4], out[n, 5] = px, py, r, b0, b1, slot
+                n += 1
+    return out[:n]
+
+
+@numba.njit(cache=True)
+def _geometry(full, px, py, r, dom, pn, rn, obs, d2):
+    """Omega_i as pieces: segments (S, 5) (x0, y0, x1, y1, slot), arcs (A, 6) (cx, cy, rho,
+    theta0, theta1, slot). Convex cells (full mode; sensing mode with r_j >= r_i for every
+    relevant neighbour) clip a box by the bisectors (Sutherland-Hodgman), intersected with the
+    own disk in sensing mode; neighbours with r_j < r_i (their chord and circle bound the cell)
+    and obstacles near the cell go through :func:`_split`."""
+    m = pn.shape[0]
+    c2 = COINCIDENT_M**2
+    st = float(m + 1)  # label of static edges
+    xmin, ymin, xmax, ymax = dom[0], dom[1], dom[2], dom[3]
+    vx = np.empty(4)
+    vy = np.empty(4)
+    vl = np.full(4, st)
+    near = np.zeros(m, dtype=np.bool_)  # the neighbours the membership test needs
+    if full:
+        vx[0], vy[0], vx[1], vy[1], vx[2], vy[2], vx[3], vy[3] = xmin, ymin, xmax, ymin, xmax, ymax, xmin, ymax
+        n = 4
+        rho2 = 0.0
+        for k in range(n):
+            v = (vx[k] - px) ** 2 + (vy[k] - py) ** 2
+            if v > rho2:
+                rho2 = v
+        for k in _argsort(d2):
+            if d2[k] >= 4.0 * rho2:
+                break  # this and every farther neighbour's bisector misses the cell
+            if d2[k] < c2:
+                continue
+            near[k] = True
+            c, ox, oy, ol = _clip(vx, vy, vl, n, px, py, pn[k, 0], pn[k, 1], float(k))
+            if c >= 0:
+                vx, vy, vl, n = ox, oy, ol, c
+                rho2 = 0.0
+                for j in range(n):
+                    v = (vx[j] - px) ** 2 + (vy[j] - py) ** 2
+                    if v > rho2:
+                        rho2 = v
+        reach = math.sqrt(rho2)
+        small = [0][:0]
+        large = [0][:0]
+    else:
+        # start: domain ∩ (bounding box of C_i, 1 m margin); max/min as Python evaluates them
+        v = px - r - 1.0
+        bx0 = v if v > xmin else xmin
+        v = py - r - 1.0
+        by0 = v if v > ymin else ymin
+        v = px + r + 1.0
+        bx1 = v if v < xmax else xmax
+        v = py + r + 1.0
+        by1 = v if v < ymax else ymax
+        vx[0], vy[0], vx[1], vy[1], vx[2], vy[2], vx[3], vy[3] = bx0, by0, bx1, by0, bx1, by1, bx0, by1
+        n = 4
+        small = [0][:0]
+        large = [0][:0]
+        for k in range(m):
+            if not (c2 <= d2[k] < (r + rn[k]) ** 2):
+                continue
+            near[k] = True
+            if rn[k] >= r:
+                # r_j >= r_i: inside C_i the constraint H_ij ∪ C_j^c is just H_ij (convex)
+                c, ox, oy, ol = _clip(vx, vy, vl, n, px, py, pn[k, 0], pn[k, 1], float(k))
+                if c >= 0:
+                    vx, vy, vl, n = ox, oy, ol, c
+                if rn[k] > r:
+                    large.append(k)  # C_j splits own arcs where j covers their far side
+            else:
+                small.append(k)
+        reach = r
+    nobs = 0
+    for k in range(obs.shape[0]):
+        if math.hypot(obs[k, 0] - px, obs[k, 1] - py) < reach + obs[k, 2]:
+            nobs += 1
+    if full and nobs == 0:
+        return _poly_edges(vx, vy, vl, n), np.empty((0, 6))
+    rel = np.flatnonzero(near)
+    nb = np.empty((len(rel), 2))
+    nb_r2 = np.empty(len(rel))
+    for j in range(len(rel)):
+        nb[j, 0], nb[j, 1] = pn[rel[j], 0], pn[rel[j], 1]
+        nb_r2[j] = np.inf if full else rn[rel[j]] ** 2
+    ob = np.empty((nobs, 3))
+    j = 0
+    for k in range(obs.shape[0]):
+        if math.hypot(obs[k, 0] - px, obs[k, 1] - py) < reach + obs[k, 2]:
+            ob[j] = obs[k]
+            j += 1
+    r2 = np.inf if full else r * r
+    if not full and nobs == 0 and len(small) == 0:
+        segs, arcs = _poly_disk(vx, vy, vl, n, px, py, r, m)
+        if len(large):
+            arcs = _split_own_arcs(arcs, px, py, r, pn, rn, np.array(large), dom, nb, nb_r2, rel, ob, m)
+        return segs, arcs
+    poly = _poly_segments(vx, vy, vl, n)
+    segs = np.empty((poly.shape[0] + len(small), 7))
+    segs[: poly.shape[0]] = poly
+    ns = poly.shape[0]
+    circ = np.empty((1 + len(small) + len(large) + nobs, 4))
+    nc = 0
+    if full:
+        circ = circ[1:]
+    else:
+        circ[0, 0], circ[0, 1], circ[0, 2], circ[0, 3] = px, py, r, -1.0
+        nc = 1
+    for k in small:  # the chord of the bisector inside C_i, and C_j
+        qx, qy = pn[k, 0], pn[k, 1]
+        nx, ny = qx - px, qy - py
+        dk = math.hypot(nx, ny)
+        h2 = r * r - 0.25 * dk * dk
+        if h2 > 0.0:
+            h = math.sqrt(h2)
+            segs[ns, 0], segs[ns, 1], segs[ns, 2], segs[ns, 3] = 0.5 * (px + qx), 0.5 * (py + qy), -ny / dk, nx / dk
+            segs[ns, 4], segs[ns, 5], segs[ns, 6] = -h, h, k
+            ns += 1
+        circ[nc, 0], circ[nc, 1], circ[nc, 2], circ[nc, 3] = qx, qy, rn[k], -2.0
+        nc += 1
+    for k in large:
+        circ[nc, 0], circ[nc, 1], circ[nc, 2], circ[nc, 3] = pn[k, 0], pn[k, 1], rn[k], -2.0
+        nc += 1
+    for j in range(nobs):
+        circ[nc, 0], circ[nc, 1], circ[nc, 2], circ[nc, 3] = ob[j, 0], ob[j, 1], ob[j, 2], -2.0
+        nc += 1
+    brk = _owner_switches(px, py, r, pn, rn, np.array(large)) if len(large) > 1 else np.empty(0)
+    return _split(segs[:ns], circ, brk, dom, px, py, r2, nb, nb_r2, rel, ob, m)
+
+
+@numba.njit(cache=True)
+def cell(full, px, py, r, dom, pn, rn, obs, dens):
+    """Agent i's cell: ``full`` (plain Voronoi) or sensing mode (Eq. 12-14), ``dom`` the domain
+    (xmin, ymin, xmax, ymax), ``pn`` (M, 2), ``rn`` (M,) neighbours, ``obs`` (O, 3) obstacles, ``dens`` the
+    density's parameter vector (GaussianMixture._kparams). Returns one vector: HEADER values,
+    force (M + 1, 2), segments (S, 5), arcs (A, 6), ignored and neighbour indices (read by
+    ``coverage._from_kernel``)."""
     m = pn.shape[0]
     c2 = COINCIDENT_M**2
     d2 = np.empty(m)
@@ -231,66 +581,7 @@ def cell(code, px, py, r, xmin, ymin, xmax, ymax, pn, rn, obs, dens, segs_in, ar
         d2[k] = (pn[k, 0] - px) ** 2 + (pn[k, 1] - py) ** 2
         if d2[k] < c2:
             n_ign += 1
-    st = float(m + 1)  # label of static edges
-    if code == 2:
-        segs = segs_in
-        arcs = arcs_in
-    else:
-        vx = np.empty(4)
-        vy = np.empty(4)
-        vl = np.full(4, st)
-        if code == 0:
-            vx[0], vy[0], vx[1], vy[1], vx[2], vy[2], vx[3], vy[3] = xmin, ymin, xmax, ymin, xmax, ymax, xmin, ymax
-            n = 4
-            rho2 = 0.0
-            for k in range(n):
-                v = (vx[k] - px) ** 2 + (vy[k] - py) ** 2
-                if v > rho2:
-                    rho2 = v
-            order = _argsort(d2)
-            for k in order:
-                if d2[k] >= 4.0 * rho2:
-                    break  # this and every farther neighbour's bisector misses the cell
-                if d2[k] < c2:
-                    continue
-                c, ox, oy, ol = _clip(vx, vy, vl, n, px, py, pn[k, 0], pn[k, 1], float(k))
-                if c >= 0:
-                    vx, vy, vl, n = ox, oy, ol, c
-                    rho2 = 0.0
-                    for j in range(n):
-                        v = (vx[j] - px) ** 2 + (vy[j] - py) ** 2
-                        if v > rho2:
-                            rho2 = v
-            rho = math.sqrt(rho2)
-            for k in range(obs.shape[0]):
-                if math.hypot(obs[k, 0] - px, obs[k, 1] - py) < rho + obs[k, 2]:
-                    return np.ones(1)
-            segs = _poly_edges(vx, vy, vl, n)
-            arcs = np.empty((0, 6))
-        else:
-            # max(xmin, px - r - 1.0) etc. as Python evaluates them
-            v = px - r - 1.0
-            bx0 = v if v > xmin else xmin
-            v = py - r - 1.0
-            by0 = v if v > ymin else ymin
-            v = px + r + 1.0
-            bx1 = v if v < xmax else xmax
-            v = py + r + 1.0
-            by1 = v if v < ymax else ymax
-            vx[0], vy[0], vx[1], vy[1], vx[2], vy[2], vx[3], vy[3] = bx0, by0, bx1, by0, bx1, by1, bx0, by1
-            n = 4
-            for k in range(m):
-                if not (c2 <= d2[k] < (r + rn[k]) ** 2):
-                    continue
-                if rn[k] != r:
-                    return np.ones(1)  # r_j < r_i (not convex) or r_j > r_i (own arcs split)
-                c, ox, oy, ol = _clip(vx, vy, vl, n, px, py, pn[k, 0], pn[k, 1], float(k))
-                if c >= 0:
-                    vx, vy, vl, n = ox, oy, ol, c
-            for k in range(obs.shape[0]):
-                if math.hypot(obs[k, 0] - px, obs[k, 1] - py) < r + obs[k, 2]:
-                    return np.ones(1)
-            segs, arcs = _poly_disk(vx, vy, vl, n, px, py, r, m)
+    segs, arcs = _geometry(full, px, py, r, dom, pn, rn, obs, d2)
     # ---- quadrature (coverage._integrate)
     K = int(dens[0])
     sa, fl, alpha, L = dens[1], dens[2], dens[3], dens[4]

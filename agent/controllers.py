@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from agent import coverage
-from agent.consensus import consensus_gradient_xy
+from agent.consensus import consensus_gradient
 from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
 
@@ -179,8 +179,8 @@ class Controller:
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
-        cell = coverage.local_cell_floats(
-            min(max(px, xmin), xmax), min(max(py, ymin), ymax), veh.r_sense_m, nbr_p,
+        cell = coverage.local_cell(
+            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nbr_p,
             [pk.r_sense_m for pk, _, _, _, _ in nbrs], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
@@ -191,8 +191,8 @@ class Controller:
         grad_norm = 0.0
         kind = self.kind
         if kind == "proposed" or kind == "apf":
-            gx, gy = consensus_gradient_xy(cell, ratio, [r for _, _, r, _, _ in nbrs], nbr_p, cfg.target_ratio,
-                                           bisector=a.bisector_force)
+            gx, gy = consensus_gradient(cell, ratio, [r for _, _, r, _, _ in nbrs], cfg.target_ratio,
+                                        bisector=a.bisector_force)
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             kp, kd = a.kp, a.kd

@@ -1,7 +1,7 @@
 """Error classes of the ``agent`` package.
 
 Every class subclasses a builtin so callers can catch the builtin; messages name the
-argument, the expected value and the value found ("<arg>: expected X but found Y").
+argument, the expected value and the value found ("<arg>: expected X, found Y").
 """
 
 from __future__ import annotations

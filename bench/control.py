@@ -23,8 +23,8 @@ set or by OSQP), ``qp OSQP`` the calls where OSQP ran, and on exactly the constr
 ``fresh OSQP`` (setup + solve, accurate settings) and ``scipy SLSQP`` (``bench.safety``'s
 generic paths). The header counts the paths (nominal feasible / active set reused / OSQP) and
 the constrained calls whose solution is just the box projection of the nominal. ``--profile``
-adds a cProfile of the timed steps and a breakdown into coverage (``local_cell_floats`` +
-``consensus_gradient_xy``), safety (``SafetyFilter.filter_floats``) and controller glue (the
+adds a cProfile of the timed steps and a breakdown into coverage (``local_cell`` +
+``consensus_gradient``), safety (``SafetyFilter.filter_floats``) and controller glue (the
 rest of ``step``).
 
 Run: ``python -m bench.control [--controller proposed] [--warmup 50] [--ticks 200] [--profile]``.
@@ -260,13 +260,13 @@ def _profile(s, cfg: BenchConfig):
                         timer.append(time.perf_counter() - t0)
 
     # instrumented replay: coverage and safety wall times inside each step. Coverage is the
-    # partition (``local_cell_floats``) and the consensus gradient (``consensus_gradient_xy``,
-    # which may call ``LocalCell.gradient``); nested calls are counted once, by the outermost.
+    # partition (``local_cell``) and the consensus gradient (``consensus_gradient``); nested
+    # calls are counted once, by the outermost.
     parts = {"coverage": [], "safety": []}
     cur = {"coverage": 0.0, "safety": 0.0, "depth": 0}
-    orig_cell, orig_grad = coverage.local_cell_floats, coverage.LocalCell.gradient
+    orig_cell = coverage.local_cell
     orig_filter = SafetyFilter.filter_floats
-    orig_cons = controllers.consensus_gradient_xy
+    orig_cons = controllers.consensus_gradient
 
     def timed_coverage(fn):
         def wrapper(*a, **k):
@@ -281,7 +281,7 @@ def _profile(s, cfg: BenchConfig):
                 cur["depth"] = 0
         return wrapper
 
-    cell, grad, cons = timed_coverage(orig_cell), timed_coverage(orig_grad), timed_coverage(orig_cons)
+    cell, cons = timed_coverage(orig_cell), timed_coverage(orig_cons)
 
     def filt(self, *a, **k):
         t0 = time.perf_counter()
@@ -292,8 +292,8 @@ def _profile(s, cfg: BenchConfig):
 
     steps = []
     gc.disable()
-    coverage.local_cell_floats, coverage.LocalCell.gradient, SafetyFilter.filter_floats = cell, grad, filt
-    controllers.consensus_gradient_xy = cons
+    coverage.local_cell, SafetyFilter.filter_floats = cell, filt
+    controllers.consensus_gradient = cons
     try:
         ctls2 = _make(s, cfg.controller, generic=False)
         for obs in snapshots:
@@ -307,8 +307,8 @@ def _profile(s, cfg: BenchConfig):
                 parts["coverage"].append(cur["coverage"])
                 parts["safety"].append(cur["safety"])
     finally:
-        coverage.local_cell_floats, coverage.LocalCell.gradient, SafetyFilter.filter_floats = orig_cell, orig_grad, orig_filter
-        controllers.consensus_gradient_xy = orig_cons
+        coverage.local_cell, SafetyFilter.filter_floats = orig_cell, orig_filter
+        controllers.consensus_gradient = orig_cons
         gc.enable()
     st = np.asarray(steps)
     cov, saf = np.asarray(parts["coverage"]), np.asarray(parts["safety"])
