@@ -13,7 +13,7 @@ import re
 import numpy as np
 import pytest
 
-from agent.consensus import consensus_gradient, radial_forces
+from agent.consensus import consensus_gradient
 from agent.coverage import GaussianMixture, local_cell, partition
 from agent.errors import CoverageError
 from agent.params import BISECTOR_FORCES, AgentParams
@@ -34,6 +34,24 @@ def _line_mass(a, b):
     return 0.5 * np.linalg.norm(b - a) * float(WG @ phi)
 
 
+def _grad(*args, **kw):
+    """consensus_gradient's (gx, gy) as an array."""
+    return np.array(consensus_gradient(*args, **kw))
+
+
+def _rows(cell, bisector):
+    """The force rows the gradient uses, read back through it: R_i = 1, R_j = 0 for one j and 1
+    for the others, c = 1 gives 2 F_j; all ratios 1 and c = 0 gives 2 F_M (own arcs)."""
+    m = len(cell.boundary_force) - 1
+    rows = []
+    for j in range(m):
+        r = np.ones(m)
+        r[j] = 0.0
+        rows.append(_grad(cell, 1.0, r, 1.0, bisector=bisector) / 2.0)
+    rows.append(_grad(cell, 1.0, np.ones(m), 0.0, bisector=bisector) / 2.0)
+    return np.array(rows)
+
+
 def _cost_J(pos, mode="full"):
     T = partition(pos, RAD, PHI, DOMAIN, mode).workloads
     return float((T**2 / E).sum())
@@ -44,7 +62,7 @@ def test_radial_rows_are_half_the_bisector_mass_along_the_axis(mode):
     i = 3
     others = [0, 1, 2, 4]
     cell = local_cell(CLUSTER[i], 600.0, CLUSTER[others], RAD[others], PHI, DOMAIN, mode=mode)
-    f = radial_forces(cell.boundary_force, CLUSTER[i], CLUSTER[others])
+    f = _rows(cell, "radial")
     expect = np.zeros_like(f)
     for pc in cell.pieces:
         if pc.kind == "segment" and pc.owner >= 0:
@@ -63,8 +81,8 @@ def test_radial_and_exact_agree_along_every_pair_axis_and_with_finite_difference
     i = 1
     o = list(part.others[i])
     cell = part.cells[i]
-    g_ex = consensus_gradient(cell, R[i], R[o], CLUSTER[o], bisector="exact")
-    g_rad = consensus_gradient(cell, R[i], R[o], CLUSTER[o], bisector="radial")
+    g_ex = _grad(cell, R[i], R[o], bisector="exact")
+    g_rad = _grad(cell, R[i], R[o], bisector="radial")
     assert np.linalg.norm(g_ex - g_rad) > 0.1 * np.linalg.norm(g_ex)  # the rotation term matters here
     # pair by pair: a two-agent system has one bisector, so one axis to compare along
     pos2 = CLUSTER[[0, 1]]
@@ -72,8 +90,8 @@ def test_radial_and_exact_agree_along_every_pair_axis_and_with_finite_difference
     p2 = partition(pos2, RAD[:2], PHI, DOMAIN, "full")
     R2 = p2.workloads / E2
     n = (pos2[1] - pos2[0]) / np.linalg.norm(pos2[1] - pos2[0])
-    g2_ex = consensus_gradient(p2.cells[0], R2[0], R2[[1]], pos2[[1]], bisector="exact")
-    g2_rad = consensus_gradient(p2.cells[0], R2[0], R2[[1]], pos2[[1]], bisector="radial")
+    g2_ex = _grad(p2.cells[0], R2[0], R2[[1]], bisector="exact")
+    g2_rad = _grad(p2.cells[0], R2[0], R2[[1]], bisector="radial")
     h = 0.25
 
     def J2(p):
@@ -94,8 +112,8 @@ def test_readings_coincide_when_the_bisector_mass_is_symmetric_about_the_axis():
     pos = np.array([[2000.0, 2500.0], [3200.0, 2500.0]])
     part = partition(pos, RAD[:2], flat, DOMAIN, "full")
     R = part.workloads / E[:2]
-    g_ex = consensus_gradient(part.cells[0], R[0], R[[1]], pos[[1]], bisector="exact")
-    g_rad = consensus_gradient(part.cells[0], R[0], R[[1]], pos[[1]], bisector="radial")
+    g_ex = _grad(part.cells[0], R[0], R[[1]], bisector="exact")
+    g_rad = _grad(part.cells[0], R[0], R[[1]], bisector="radial")
     assert np.linalg.norm(g_ex) > 0.0
     np.testing.assert_allclose(g_rad, g_ex, rtol=1e-9, atol=1e-9 * np.linalg.norm(g_ex))
 
@@ -106,7 +124,7 @@ def test_radial_step_reduces_a_two_agent_imbalance():
     E2 = E[[0, 1]]
     p = partition(pos, RAD[:2], PHI, DOMAIN, "full")
     R = p.workloads / E2
-    g = np.array([consensus_gradient(p.cells[k], R[k], R[[1 - k]], pos[[1 - k]], bisector="radial")
+    g = np.array([_grad(p.cells[k], R[k], R[[1 - k]], bisector="radial")
                   for k in (0, 1)])
     step = 1.0 * g / np.abs(g).max()
     R_next = partition(pos - step, RAD[:2], PHI, DOMAIN, "full").workloads / E2
@@ -116,11 +134,8 @@ def test_radial_step_reduces_a_two_agent_imbalance():
 def test_bad_reading_and_bad_neighbour_rows_are_named():
     cell = local_cell(CLUSTER[0], 600.0, CLUSTER[1:], RAD[1:], PHI, DOMAIN, mode="full")
     with pytest.raises(CoverageError, match=re.escape(
-            "bisector: expected one of ('exact', 'radial') but found 'radail'")):
-        consensus_gradient(cell, 1.0, np.ones(4), CLUSTER[1:], bisector="radail")
-    with pytest.raises(CoverageError, match=re.escape(
-            "neighbour_positions: expected 4 rows (one per boundary_force row) but found 3")):
-        radial_forces(cell.boundary_force, CLUSTER[0], CLUSTER[1:4])
+            "bisector: expected one of ('exact', 'radial'), found 'radail'")):
+        _grad(cell, 1.0, np.ones(4), bisector="radail")
 
 
 def test_parameter_choices_and_default():
@@ -129,8 +144,9 @@ def test_parameter_choices_and_default():
 
 
 @pytest.mark.parametrize("seed", range(10))
-def test_per_step_radial_path_equals_the_checked_path(seed):
-    """consensus_gradient's plain-float path against radial_forces + LocalCell.gradient."""
+def test_radial_gradient_is_the_projected_boundary_forces(seed):
+    """The radial reading against its formula written here with numpy:
+    2 (sum_j (R_i - R_j) (F_j . n_ij) n_ij + (R_i - c) F_M); the exact one without the projection."""
     rng = np.random.default_rng(seed)
     pos = rng.uniform(500.0, 4500.0, (6, 2))
     radii = np.full(6, 600.0)
@@ -139,16 +155,20 @@ def test_per_step_radial_path_equals_the_checked_path(seed):
     cell = local_cell(pos[i], 600.0, pos[o], radii[o], PHI, DOMAIN, mode=mode)
     ratios = rng.uniform(0.0, 2000.0, 6)
     c = 908.0 if mode == "sensing" else 0.0
-    fast = consensus_gradient(cell, ratios[i], ratios[o], pos[o], c, bisector="radial")
-    f = radial_forces(cell.boundary_force, pos[i], pos[o])
-    from dataclasses import replace
-    ref = replace(cell, boundary_force=f).gradient(ratios[i], ratios[o], c)
-    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    f = cell.boundary_force
+    n = (pos[o] - pos[i]) / np.linalg.norm(pos[o] - pos[i], axis=1)[:, None]
+    w = ratios[i] - ratios[o]
+    ref = 2.0 * (((f[:-1] * n).sum(1) * w) @ n + (ratios[i] - c) * f[-1])
+    got = _grad(cell, ratios[i], ratios[o], c, bisector="radial")
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    ref_exact = 2.0 * (w @ f[:-1] + (ratios[i] - c) * f[-1])
+    got_exact = _grad(cell, ratios[i], ratios[o], c, bisector="exact")
+    np.testing.assert_allclose(got_exact, ref_exact, rtol=1e-12, atol=1e-12 * np.abs(ref_exact).max())
 
 
 def test_non_finite_ratio_is_named_on_the_radial_path():
     cell = local_cell(CLUSTER[0], 600.0, CLUSTER[1:], RAD[1:], PHI, DOMAIN, mode="full")
     with pytest.raises(CoverageError, match="ratios: expected finite values"):
-        consensus_gradient(cell, 1.0, [1.0, np.nan, 1.0, 1.0], CLUSTER[1:], bisector="radial")
+        _grad(cell, 1.0, [1.0, np.nan, 1.0, 1.0], bisector="radial")
     with pytest.raises(CoverageError, match=re.escape("neighbour_ratios: expected shape (4,)")):
-        consensus_gradient(cell, 1.0, [1.0, 1.0], CLUSTER[1:], bisector="radial")
+        _grad(cell, 1.0, [1.0, 1.0], bisector="radial")

@@ -62,7 +62,7 @@ def nominal_grad(i, pos, ratios, mode, c, bisector):
         return coverage.cost_gradient(i, pos, rad, ratios, DENS, DOM, mode, c)
     part = coverage.partition(pos, rad, DENS, DOM, mode)
     o = list(part.others[i])
-    return consensus_gradient(part.cells[i], ratios[i], np.asarray(ratios)[o], pos[o], c, bisector=bisector)
+    return np.array(consensus_gradient(part.cells[i], ratios[i], np.asarray(ratios)[o], c, bisector=bisector))
 
 
 def ctl(cfg, seed=0):

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.consensus import consensus_gradient as _consensus
 from agent.coverage import (
     COINCIDENT_M,
     GaussianMixture,
@@ -27,6 +28,12 @@ from agent.coverage import (
     partition,
 )
 from agent.errors import CoverageError
+
+
+def _grad(*args, **kw):
+    """The exact gradient (consensus_gradient's (gx, gy)) as an array."""
+    return np.array(_consensus(*args, **kw))
+
 
 DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
 PHI = GaussianMixture.paper()
@@ -300,7 +307,7 @@ def test_local_cell_is_what_partition_and_cost_gradient_use(mode):
         np.testing.assert_array_equal(cell.centroid, part.centroids[i])
         assert tuple(others[k] for k in cell.neighbours) == part.neighbours[i]
         np.testing.assert_array_equal(
-            cell.gradient(R[i], R[others], 5.0), cost_gradient(i, pos, rad, R, PHI, DOMAIN, mode, 5.0)
+            _grad(cell, R[i], R[others], 5.0), cost_gradient(i, pos, rad, R, PHI, DOMAIN, mode, 5.0)
         )
 
 
@@ -346,8 +353,8 @@ def test_coincident_agents_partition_raises():
     with pytest.raises(
         CoverageError,
         match=re.escape(
-            "positions: expected distinct agents (pairwise distance >= 1e-09 m) "
-            "but found agents 1 and 3 at distance 0 m"
+            "positions: expected distinct agents (pairwise distance >= 1e-09 m), "
+            "found agents 1 and 3 at distance 0 m"
         ),
     ):
         partition(pos, np.full(4, 500.0), PHI, DOMAIN)
@@ -361,7 +368,7 @@ def test_coincident_neighbour_is_ignored_by_local_cell(mode):
     alone = local_cell(p, 500.0, nb[1:], [500.0], PHI, DOMAIN, mode)
     assert cell.ignored == (0,)
     assert cell.workload == alone.workload
-    assert np.isfinite(cell.gradient(1.0, [1.0, 2.0])).all()
+    assert np.isfinite(_grad(cell, 1.0, [1.0, 2.0])).all()
 
 
 def test_empty_cell_centroid_is_own_position():
@@ -369,7 +376,7 @@ def test_empty_cell_centroid_is_own_position():
     cell = local_cell(p, 300.0, np.zeros((0, 2)), np.zeros(0), PHI, DOMAIN, obstacles=[((2000.0, 2000.0), 400.0)])
     assert cell.workload == 0.0 and cell.area == pytest.approx(0.0, abs=1e-6)
     np.testing.assert_array_equal(cell.centroid, p)
-    np.testing.assert_array_equal(cell.gradient(0.0, []), [0.0, 0.0])
+    np.testing.assert_array_equal(_grad(cell, 0.0, []), [0.0, 0.0])
 
 
 def test_agent_on_domain_corner():
@@ -383,26 +390,26 @@ POS = np.array([[1000.0, 1000.0], [2000.0, 2000.0], [3000.0, 1000.0]])
 RAD = np.array([500.0, 500.0, 500.0])
 
 BAD_PARTITION = [
-    (dict(positions=np.zeros((3, 3))), "positions: expected shape (N, 2) but found shape (3, 3)"),
-    (dict(positions=np.zeros(6)), "positions: expected shape (N, 2) but found shape (6,)"),
-    (dict(positions=np.zeros((0, 2))), "positions: expected at least one agent but found shape (0, 2)"),
-    (dict(positions=np.array([[1.0, 2.0], [np.nan, 3.0], [4.0, 5.0]])), "positions: expected finite values but found"),
-    (dict(positions=np.array([[1.0, 2.0], [np.inf, 3.0], [4.0, 5.0]])), "positions: expected finite values but found"),
+    (dict(positions=np.zeros((3, 3))), "positions: expected shape (N, 2), found shape (3, 3)"),
+    (dict(positions=np.zeros(6)), "positions: expected shape (N, 2), found shape (6,)"),
+    (dict(positions=np.zeros((0, 2))), "positions: expected at least one agent, found shape (0, 2)"),
+    (dict(positions=np.array([[1.0, 2.0], [np.nan, 3.0], [4.0, 5.0]])), "positions: expected finite values, found"),
+    (dict(positions=np.array([[1.0, 2.0], [np.inf, 3.0], [4.0, 5.0]])), "positions: expected finite values, found"),
     (
         dict(positions=np.array([[1.0, 2.0], [10.0, 20.0], [6000.0, 10.0]])),
-        "positions: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0) but found [6000.0, 10.0] at index 2",
+        "positions: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0), found [6000.0, 10.0] at index 2",
     ),
-    (dict(radii=np.array([500.0, 0.0, 500.0])), "radii: expected radii > 0 m but found [500.0, 0.0, 500.0]"),
-    (dict(radii=np.array([500.0, -1.0, 500.0])), "radii: expected radii > 0 m but found [500.0, -1.0, 500.0]"),
-    (dict(radii=np.array([500.0, 500.0])), "radii: expected shape (3,) but found shape (2,)"),
-    (dict(radii=np.array([500.0, np.nan, 500.0])), "radii: expected finite values but found [500.0, nan, 500.0]"),
-    (dict(mode="voronoi"), "mode: expected one of 'sensing', 'full' but found 'voronoi'"),
-    (dict(domain=(0.0, 0.0, -1.0, 5.0)), "domain: expected xmin < xmax and ymin < ymax but found (0.0, 0.0, -1.0, 5.0)"),
-    (dict(domain=(0.0, 0.0, 5.0)), "domain: expected (xmin, ymin, xmax, ymax) but found (0.0, 0.0, 5.0)"),
-    (dict(domain=(0.0, 0.0, np.inf, 5.0)), "domain: expected finite values but found (0.0, 0.0, inf, 5.0)"),
-    (dict(density=lambda q: 1.0), "density: expected a GaussianMixture but found function"),
-    (dict(obstacles=[((1.0, 2.0), -3.0)]), "obstacles: expected radius > 0 m but found ((1.0, 2.0), -3.0) at index 0"),
-    (dict(obstacles=[(1.0, 2.0)]), "obstacles: expected items ((x, y), radius) but found (1.0, 2.0) at index 0"),
+    (dict(radii=np.array([500.0, 0.0, 500.0])), "radii: expected radii > 0 m, found [500.0, 0.0, 500.0]"),
+    (dict(radii=np.array([500.0, -1.0, 500.0])), "radii: expected radii > 0 m, found [500.0, -1.0, 500.0]"),
+    (dict(radii=np.array([500.0, 500.0])), "radii: expected shape (3,), found shape (2,)"),
+    (dict(radii=np.array([500.0, np.nan, 500.0])), "radii: expected finite values, found [500.0, nan, 500.0]"),
+    (dict(mode="voronoi"), "mode: expected one of 'sensing', 'full', found 'voronoi'"),
+    (dict(domain=(0.0, 0.0, -1.0, 5.0)), "domain: expected xmin < xmax and ymin < ymax, found (0.0, 0.0, -1.0, 5.0)"),
+    (dict(domain=(0.0, 0.0, 5.0)), "domain: expected (xmin, ymin, xmax, ymax), found (0.0, 0.0, 5.0)"),
+    (dict(domain=(0.0, 0.0, np.inf, 5.0)), "domain: expected finite values, found (0.0, 0.0, inf, 5.0)"),
+    (dict(density=lambda q: 1.0), "density: expected a GaussianMixture, found function"),
+    (dict(obstacles=[((1.0, 2.0), -3.0)]), "obstacles: expected radius > 0 m, found ((1.0, 2.0), -3.0) at index 0"),
+    (dict(obstacles=[(1.0, 2.0)]), "obstacles: expected items ((x, y), radius), found (1.0, 2.0) at index 0"),
 ]
 
 
@@ -416,13 +423,13 @@ def test_partition_bad_input(bad, message):
 
 
 BAD_GRADIENT = [
-    (dict(i=3), "i: expected an agent index in [0, 3) but found 3"),
-    (dict(i=-1), "i: expected an agent index in [0, 3) but found -1"),
-    (dict(i=1.0), "i: expected an agent index in [0, 3) but found 1.0"),
-    (dict(ratios=np.ones(2)), "ratios: expected shape (3,) but found shape (2,)"),
-    (dict(ratios=np.array([1.0, np.nan, 1.0])), "ratios: expected finite values but found [1.0, nan, 1.0]"),
-    (dict(target_ratio=math.inf), "target_ratio: expected a finite number but found inf"),
-    (dict(mode="Full"), "mode: expected one of 'sensing', 'full' but found 'Full'"),
+    (dict(i=3), "i: expected an agent index in [0, 3), found 3"),
+    (dict(i=-1), "i: expected an agent index in [0, 3), found -1"),
+    (dict(i=1.0), "i: expected an agent index in [0, 3), found 1.0"),
+    (dict(ratios=np.ones(2)), "ratios: expected shape (3,), found shape (2,)"),
+    (dict(ratios=np.array([1.0, np.nan, 1.0])), "ratios: expected finite values, found [1.0, nan, 1.0]"),
+    (dict(target_ratio=math.inf), "target_ratio: expected a finite number, found inf"),
+    (dict(mode="Full"), "mode: expected one of 'sensing', 'full', found 'Full'"),
 ]
 
 
@@ -435,15 +442,15 @@ def test_cost_gradient_bad_input(bad, message):
 
 
 BAD_LOCAL = [
-    (dict(p_i=(1.0, 2.0, 3.0)), "p_i: expected shape (2,) but found shape (3,)"),
-    (dict(p_i=(np.nan, 2.0)), "p_i: expected finite values but found [nan, 2.0]"),
-    (dict(p_i=(-1.0, 2.0)), "p_i: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0) but found [-1.0, 2.0] at index 0"),
-    (dict(r_i=0.0), "r_i: expected a finite number > 0 (m) but found 0.0"),
-    (dict(r_i=math.nan), "r_i: expected a finite number > 0 (m) but found nan"),
-    (dict(neighbour_positions=np.zeros((2, 3))), "neighbour_positions: expected shape (N, 2) but found shape (2, 3)"),
-    (dict(neighbour_radii=[1.0]), "neighbour_radii: expected shape (2,) but found shape (1,)"),
-    (dict(neighbour_radii=[1.0, 0.0]), "neighbour_radii: expected radii > 0 m but found [1.0, 0.0]"),
-    (dict(mode="sense"), "mode: expected one of 'sensing', 'full' but found 'sense'"),
+    (dict(p_i=(1.0, 2.0, 3.0)), "p_i: expected shape (2,), found shape (3,)"),
+    (dict(p_i=(np.nan, 2.0)), "p_i: expected finite values, found [nan, 2.0]"),
+    (dict(p_i=(-1.0, 2.0)), "p_i: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0), found [-1.0, 2.0] at index 0"),
+    (dict(r_i=0.0), "r_i: expected a finite number > 0 (m), found 0.0"),
+    (dict(r_i=math.nan), "r_i: expected a finite number > 0 (m), found nan"),
+    (dict(neighbour_positions=np.zeros((2, 3))), "neighbour_positions: expected shape (N, 2), found shape (2, 3)"),
+    (dict(neighbour_radii=[1.0]), "neighbour_radii: expected shape (2,), found shape (1,)"),
+    (dict(neighbour_radii=[1.0, 0.0]), "neighbour_radii: expected radii > 0 m, found [1.0, 0.0]"),
+    (dict(mode="sense"), "mode: expected one of 'sensing', 'full', found 'sense'"),
 ]
 
 
@@ -457,18 +464,18 @@ def test_local_cell_bad_input(bad, message):
 
 def test_gradient_method_bad_input():
     cell = local_cell((1000.0, 1000.0), 500.0, POS[1:], RAD[1:], PHI, DOMAIN)
-    with pytest.raises(CoverageError, match=re.escape("neighbour_ratios: expected shape (2,) but found shape (3,)")):
-        cell.gradient(1.0, [1.0, 2.0, 3.0])
+    with pytest.raises(CoverageError, match=re.escape("neighbour_ratios: expected shape (2,), found shape (3,)")):
+        _grad(cell, 1.0, [1.0, 2.0, 3.0])
 
 
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(centers=[1.0, 2.0]), "centers: expected shape (K, 2) but found shape (2,)"),
-        (dict(centers=[(0.0, 0.0)], alpha=0.0), "alpha: expected a finite number > 0 but found 0.0"),
-        (dict(centers=[(0.0, 0.0)], floor=-1.0), "floor: expected a finite number >= 0 but found -1.0"),
-        (dict(centers=[(0.0, 0.0)], weights=[1.0, 2.0]), "weights: expected shape (1,) but found shape (2,)"),
-        (dict(centers=[(0.0, 0.0)], weights=[-1.0]), "weights: expected finite values >= 0 but found [-1.0]"),
+        (dict(centers=[1.0, 2.0]), "centers: expected shape (K, 2), found shape (2,)"),
+        (dict(centers=[(0.0, 0.0)], alpha=0.0), "alpha: expected a finite number > 0, found 0.0"),
+        (dict(centers=[(0.0, 0.0)], floor=-1.0), "floor: expected a finite number >= 0, found -1.0"),
+        (dict(centers=[(0.0, 0.0)], weights=[1.0, 2.0]), "weights: expected shape (1,), found shape (2,)"),
+        (dict(centers=[(0.0, 0.0)], weights=[-1.0]), "weights: expected finite values >= 0, found [-1.0]"),
     ],
 )
 def test_density_bad_input(kwargs, message):
@@ -554,8 +561,8 @@ def test_many_neighbours_take_the_vectorised_path_with_the_same_answer(mode):
         near = np.argsort(np.hypot(*(pos[others] - pos[i]).T))[:12]  # all that matter here
         few = local_cell(pos[i], rad[i], pos[others][near], rad[others][near], PHI, DOMAIN, mode)
         assert many.workload == pytest.approx(few.workload, rel=1e-12)
-        g_many = many.gradient(R[i], R[others], 300.0)
-        g_few = few.gradient(R[i], R[others][near], 300.0)
+        g_many = _grad(many, R[i], R[others], 300.0)
+        g_few = _grad(few, R[i], R[others][near], 300.0)
         np.testing.assert_allclose(g_many, g_few, rtol=1e-10, atol=1e-9)
 
 

@@ -1,7 +1,8 @@
-"""The numba kernel of agent.coverage (agent/_coverage_kernel.py) against the numpy reference
-path (``coverage._KERNEL = False``: :func:`coverage._local_cell_ref`, the Python geometry and
-the vectorised quadrature) on many random cells: both modes, obstacles, heterogeneous radii,
-many neighbours, coincident neighbours, agents on the domain border."""
+"""The numba kernel of agent.coverage (agent/_coverage_kernel.py, the package's only cell path)
+against the numpy reference (tests/agent/reference_coverage.py: the Python geometry and the
+vectorised quadrature) on many random cells: both modes, obstacles, heterogeneous radii
+(r_j < r_i: neighbour circles and chords; r_j > r_i: own arcs split), many neighbours,
+coincident neighbours, agents on the domain border."""
 
 from __future__ import annotations
 
@@ -11,26 +12,13 @@ import numpy as np
 import pytest
 
 import agent._coverage_kernel as K
-from agent import coverage
+from agent.consensus import consensus_gradient
 from agent.coverage import GaussianMixture, local_cell, partition
+from tests.agent import reference_coverage as ref
+from tests.agent.reference_coverage import reference_cell
 
 DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
 PHI = GaussianMixture.paper()
-
-
-@pytest.fixture(autouse=True)
-def _kernel_on(monkeypatch):
-    """The kernel side uses the kernel even when AUVSWARM_COVERAGE_KERNEL=0 is set."""
-    monkeypatch.setattr(coverage, "_KERNEL", True)
-
-
-def _reference(*args, **kw):
-    old = coverage._KERNEL
-    coverage._KERNEL = False
-    try:
-        return local_cell(*args, **kw)
-    finally:
-        coverage._KERNEL = old
 
 
 def _force_scale(cell, pn):
@@ -106,41 +94,56 @@ def _random_case(rng, k):
 @pytest.mark.parametrize("mode", ["sensing", "full"])
 def test_kernel_matches_reference_on_random_cells(mode):
     rng = np.random.default_rng(20261 if mode == "sensing" else 20262)
-    paths = {"kernel geometry": 0, "python geometry": 0}
-    fallback = coverage._geometry
-    calls = []
+    kinds = {"convex": 0, "unequal radii": 0, "obstacles": 0}
+    for k in range(240):
+        pos, rad, obstacles = _random_case(rng, k)
+        n = len(pos)
+        E = rng.uniform(1.0, 3.0, n)
+        for i in range(min(n, 3)):
+            o = np.delete(np.arange(n), i)
+            args = (pos[i], rad[i], pos[o], rad[o], PHI, DOMAIN, mode)
+            a = local_cell(*args, obstacles=obstacles)
+            b = reference_cell(*args, obstacles=obstacles)
+            tag = f"case {k} agent {i}"
+            _assert_same(a, b, tag, pos[o])
+            near = np.hypot(*(pos[o] - pos[i]).T) < rad[i] + rad[o]
+            if obstacles:
+                kinds["obstacles"] += 1
+            elif mode == "sensing" and (rad[o][near] != rad[i]).any():
+                kinds["unequal radii"] += 1
+            else:
+                kinds["convex"] += 1
+            ratios = rng.uniform(0.5, 2.0, n) * 1e5 / E
+            c = float(rng.uniform(0.0, 2e5))
+            ga = np.array(consensus_gradient(a, ratios[i], ratios[o], c, bisector="exact"))
+            f = b.boundary_force
+            gb = 2.0 * ((ratios[i] - ratios[o]) @ f[:-1] + (ratios[i] - c) * f[-1])
+            # relative to the size of the terms it sums (see _force_scale)
+            dr = np.abs(np.concatenate([ratios[i] - ratios[o], [ratios[i] - c]])).max()
+            size = 2.0 * dr * _force_scale(b, pos[o])
+            assert np.linalg.norm(ga - gb) <= 1e-12 * max(size, 1.0), tag
+    # every kind of cell is exercised
+    assert kinds["convex"] > 50 and kinds["obstacles"] > 100, kinds
+    assert mode == "full" or kinds["unequal radii"] > 20, kinds
 
-    def spy(*a, **kw):
-        calls.append(1)
-        return fallback(*a, **kw)
 
-    coverage._geometry = spy
-    try:
-        for k in range(240):
-            pos, rad, obstacles = _random_case(rng, k)
-            n = len(pos)
-            E = rng.uniform(1.0, 3.0, n)
-            for i in range(min(n, 3)):
-                o = np.delete(np.arange(n), i)
-                args = (pos[i], rad[i], pos[o], rad[o], PHI, DOMAIN, mode)
-                before = len(calls)
-                a = local_cell(*args, obstacles=obstacles)
-                paths["python geometry" if len(calls) > before else "kernel geometry"] += 1
-                b = _reference(*args, obstacles=obstacles)
-                tag = f"case {k} agent {i}"
-                _assert_same(a, b, tag, pos[o])
-                ratios = rng.uniform(0.5, 2.0, n) * 1e5 / E
-                c = float(rng.uniform(0.0, 2e5))
-                ga = a.gradient(ratios[i], ratios[o], c)
-                gb = b.gradient(ratios[i], ratios[o], c)
-                # relative to the size of the terms it sums (see _force_scale)
-                dr = np.abs(np.concatenate([ratios[i] - ratios[o], [ratios[i] - c]])).max()
-                size = 2.0 * dr * _force_scale(b, pos[o])
-                assert np.linalg.norm(ga - gb) <= 1e-12 * max(size, 1.0), tag
-    finally:
-        coverage._geometry = fallback
-    # both kernel paths are exercised: geometry in the kernel and pieces passed in
-    assert paths["kernel geometry"] > 100 and paths["python geometry"] > 100, paths
+def test_kernel_matches_reference_with_unequal_radii():
+    """Sensing mode, N = 5 at a paper-like start with radii 300-900 m: cells bounded by smaller
+    neighbours' circles and chords (r_j < r_i) and own arcs split by larger ones (r_j > r_i)."""
+    rng = np.random.default_rng(9)
+    split = chords = 0
+    for k in range(60):
+        pos = 2500.0 + rng.uniform(-500.0, 500.0, (5, 2))
+        rad = rng.uniform(300.0, 900.0, 5)
+        for i in range(5):
+            o = np.delete(np.arange(5), i)
+            a = local_cell(pos[i], rad[i], pos[o], rad[o], PHI, DOMAIN, "sensing")
+            b = reference_cell(pos[i], rad[i], pos[o], rad[o], PHI, DOMAIN, "sensing")
+            _assert_same(a, b, f"case {k} agent {i}", pos[o])
+            near = np.hypot(*(pos[o] - pos[i]).T) < rad[i] + rad[o]
+            chords += bool((rad[o][near] < rad[i]).any())
+            split += sum(pc.kind == "arc" and pc.owner >= 0 for pc in a.pieces)
+    assert chords > 100 and split > 50, (chords, split)
 
 
 @pytest.mark.parametrize("mode", ["sensing", "full"])
@@ -148,16 +151,13 @@ def test_partition_kernel_matches_reference(mode):
     rng = np.random.default_rng(7)
     pos = rng.uniform(0.0, 5000.0, (25, 2))
     rad = rng.uniform(400.0, 900.0, 25)
-    a = partition(pos, rad, PHI, DOMAIN, mode, obstacles=[((2500.0, 2500.0), 300.0)])
-    coverage._KERNEL = False
-    try:
-        b = partition(pos, rad, PHI, DOMAIN, mode, obstacles=[((2500.0, 2500.0), 300.0)])
-    finally:
-        coverage._KERNEL = True
-    np.testing.assert_allclose(a.workloads, b.workloads, rtol=1e-12)
-    np.testing.assert_allclose(a.areas, b.areas, rtol=1e-12)
-    np.testing.assert_allclose(a.centroids, b.centroids, rtol=1e-12)
-    assert a.neighbours == b.neighbours
+    obstacles = [((2500.0, 2500.0), 300.0)]
+    a = partition(pos, rad, PHI, DOMAIN, mode, obstacles=obstacles)
+    for i in range(25):
+        o = list(a.others[i])
+        b = reference_cell(pos[i], rad[i], pos[o], rad[o], PHI, DOMAIN, mode, obstacles=obstacles)
+        _assert_same(a.cells[i], b, f"agent {i}", pos[o])
+        assert a.neighbours[i] == tuple(o[k] for k in b.neighbours)
 
 
 def test_kernel_takes_any_array_layout():
@@ -174,18 +174,19 @@ def test_kernel_takes_any_array_layout():
         a = local_cell(p, 600.0, pn, rn, PHI, DOMAIN, mode)
         b = local_cell(p, 600.0, ro, np.ascontiguousarray(rn), PHI, DOMAIN, mode)
         _assert_same(a, b, mode, pn)
-        _assert_same(a, _reference(p, 600.0, pn, rn, PHI, DOMAIN, mode), mode, pn)
+        _assert_same(a, reference_cell(p, 600.0, pn, rn, PHI, DOMAIN, mode), mode, pn)
     assert len(K.cell.signatures) == 1, K.cell.signatures
 
 
-def test_kernel_constants_are_the_module_constants():
-    np.testing.assert_array_equal(K.GL_T, coverage._GL_T)
-    np.testing.assert_array_equal(K.GL_W2, coverage._GL_W2)
-    assert K.GL_N == coverage._GL_N
-    assert K.ARC_SUB_PER_RAD == coverage._ARC_SUB_PER_RAD
-    assert K.MIN_PIECE_M == coverage._MIN_PIECE_M
-    assert K.COINCIDENT_M == coverage.COINCIDENT_M
-    assert K.TWO_PI == coverage._TWO_PI
+def test_kernel_constants_are_the_reference_constants():
+    np.testing.assert_array_equal(K.GL_T, ref._GL_T)
+    np.testing.assert_array_equal(K.GL_W2, ref._GL_W2)
+    assert K.GL_N == ref._GL_N
+    assert K.ARC_SUB_PER_RAD == ref._ARC_SUB_PER_RAD
+    assert K.MIN_PIECE_M == ref._MIN_PIECE_M
+    assert K.TEST_EPS_M == ref._TEST_EPS_M
+    assert K.COINCIDENT_M == ref.COINCIDENT_M
+    assert K.TWO_PI == ref._TWO_PI
 
 
 def test_erf_is_exactly_one_beyond_six():
@@ -198,11 +199,12 @@ def test_erf_is_exactly_one_beyond_six():
 
 def test_gaussian_mixture_kernel_parameters():
     phi = GaussianMixture([(1.0, 2.0), (3.0, 4.0)], alpha=2e-5, floor=0.1, weights=[0.5, 2.0])
+    d = ref._Density(phi)
     v = phi._kparams
-    assert v[0] == 2 and v[1] == phi._sqrt_a and v[2] == phi.floor and v[3] == phi.alpha
-    assert v[4] == phi._piece_m and v[5] == phi._half_sqrt_pi_a and v[6] == 0.5 / phi.alpha
-    np.testing.assert_array_equal(v[7:9], phi._scaled_cx)
-    np.testing.assert_array_equal(v[9:11], phi._scaled_cy)
+    assert v[0] == 2 and v[1] == d._sqrt_a and v[2] == phi.floor and v[3] == phi.alpha
+    assert v[4] == d._piece_m and v[5] == d._half_sqrt_pi_a and v[6] == 0.5 / phi.alpha
+    np.testing.assert_array_equal(v[7:9], d._scaled_cx)
+    np.testing.assert_array_equal(v[9:11], d._scaled_cy)
     np.testing.assert_array_equal(v[11:13], phi.weights)
     np.testing.assert_array_equal(v[13:15], phi.centers[:, 0])
     np.testing.assert_array_equal(v[15:17], phi.centers[:, 1])

@@ -1,8 +1,8 @@
 """The plain-float entries the controller calls per step, against the checked public ones.
 
-``coverage.local_cell_floats``, ``consensus.consensus_gradient_xy`` and
-``SafetyFilter.filter_floats`` take what the controller holds (floats, lists of pairs) instead
-of arrays. They must give the checked entries' results bit for bit (the trajectories depend on
+``coverage.local_cell``, ``consensus.consensus_gradient`` and
+``SafetyFilter.filter_floats`` take what the controller holds (floats, lists of pairs) as well
+as arrays. They must give the checked entries' results bit for bit (the trajectories depend on
 every bit), and hand anything they do not accept to the checked entry, so invalid input raises
 the same named error. ``SafetyResult`` builds its arrays when read: they must hold the floats
 the filter computed with.
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agent import coverage
-from agent.consensus import consensus_gradient, consensus_gradient_xy
+from agent.consensus import consensus_gradient
 from agent.errors import CoverageError
 from agent.params import BISECTOR_FORCES, SafetyParams, VehicleParams
 from agent import safety
@@ -50,63 +50,63 @@ def random_cells(seed, n=40):
 
 @pytest.mark.parametrize("mode", coverage.MODES)
 @pytest.mark.parametrize("seed", [1, 2])
-def test_local_cell_floats_is_local_cell_bit_for_bit(mode, seed, monkeypatch):
-    cells = [(coverage.local_cell(np.array([px, py]), 600.0, np.array(q).reshape(-1, 2), np.array(r), PHI, DOM,
-                                  mode=mode), (px, py, 600.0, q, r)) for px, py, q, r in random_cells(seed)]
-    monkeypatch.setattr(coverage, "local_cell", None)  # these are all the plain path's
-    for want, args in cells:
-        same_cell(coverage.local_cell_floats(*args, PHI, DOM, mode=mode), want)
-
-
-def test_local_cell_floats_takes_the_checked_path_for_what_it_does_not_handle():
+def test_local_cell_takes_floats_and_lists_as_arrays_bit_for_bit(mode, seed):
+    """The controller passes (px, py), lists of pairs and of floats: the same cell as arrays."""
+    for px, py, q, r in random_cells(seed):
+        want = coverage.local_cell(np.array([px, py]), 600.0, np.array(q).reshape(-1, 2), np.array(r), PHI, DOM,
+                                   mode=mode)
+        same_cell(coverage.local_cell((px, py), 600.0, q, r, PHI, DOM, mode=mode), want)
+    # a domain given as a list, an int radius, a coincident neighbour, obstacles
     q, r = [(2400.0, 2500.0), (2600.0, 2520.0)], [600.0, 600.0]
     obstacles = (((2500.0, 2800.0), 100.0),)
-    want = coverage.local_cell(np.array([2500.0, 2500.0]), 600.0, np.array(q), np.array(r), PHI, DOM, mode="full",
-                               obstacles=obstacles)
-    same_cell(coverage.local_cell_floats(2500.0, 2500.0, 600.0, q, r, PHI, DOM, mode="full", obstacles=obstacles), want)
-    # a domain given as a list, an int radius, a coincident neighbour
-    for args in ((2500, 2500.0, 600, q, r, PHI, list(DOM)), (2500.0, 2500.0, 600.0, q + [(2500.0, 2500.0)], r + [600.0], PHI, DOM)):
-        same_cell(coverage.local_cell_floats(*args, mode="sensing"),
-                  coverage.local_cell(np.array(args[:2], dtype=float), args[2], np.array(args[3]), np.array(args[4]),
-                                      *args[5:], mode="sensing"))
+    for args in (((2500, 2500.0), 600, q, r, PHI, list(DOM)), ((2500.0, 2500.0), 600.0, q + [(2500.0, 2500.0)],
+                                                                 r + [600.0], PHI, DOM)):
+        same_cell(coverage.local_cell(*args, mode="sensing", obstacles=obstacles),
+                  coverage.local_cell(np.array(args[0], dtype=float), args[1], np.array(args[2]), np.array(args[3]),
+                                      *args[4:], mode="sensing", obstacles=obstacles))
 
 
 BAD = [
-    (dict(px=math.nan), "p_i: expected finite values but found [nan, 1000.0]"),
-    (dict(px=-1.0), "p_i: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0) but found [-1.0, 1000.0] at index 0"),
-    (dict(r_i=0.0), "r_i: expected a finite number > 0 (m) but found 0.0"),
-    (dict(r_i=math.inf), "r_i: expected a finite number > 0 (m) but found inf"),
-    (dict(neighbour_positions=[(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)]), "neighbour_positions: expected shape (N, 2) but found shape (2, 3)"),
+    (dict(p_i=(math.nan, 1000.0)), "p_i: expected finite values, found [nan, 1000.0]"),
+    (dict(p_i=(-1.0, 1000.0)), "p_i: expected points inside the domain (0.0, 0.0, 5000.0, 5000.0), found [-1.0, 1000.0] at index 0"),
+    (dict(p_i=(1.0, 2.0, 3.0)), "p_i: expected shape (2,), found shape (3,)"),
+    (dict(r_i=0.0), "r_i: expected a finite number > 0 (m), found 0.0"),
+    (dict(r_i=math.inf), "r_i: expected a finite number > 0 (m), found inf"),
+    (dict(neighbour_positions=[(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)]), "neighbour_positions: expected shape (N, 2), found shape (2, 3)"),
     (dict(neighbour_positions=[(1.0, math.nan), (4.0, 5.0)]), "neighbour_positions: expected finite values"),
-    (dict(neighbour_radii=[500.0]), "neighbour_radii: expected shape (2,) but found shape (1,)"),
-    (dict(neighbour_radii=[500.0, -1.0]), "neighbour_radii: expected radii > 0 m but found [500.0, -1.0]"),
-    (dict(neighbour_radii=[500.0, math.inf]), "neighbour_radii: expected finite values but found [500.0, inf]"),
-    (dict(mode="sense"), "mode: expected one of 'sensing', 'full' but found 'sense'"),
-    (dict(density=None), "density: expected a GaussianMixture but found NoneType"),
+    (dict(neighbour_radii=[500.0]), "neighbour_radii: expected shape (2,), found shape (1,)"),
+    (dict(neighbour_radii=[500.0, -1.0]), "neighbour_radii: expected radii > 0 m, found [500.0, -1.0]"),
+    (dict(neighbour_radii=[500.0, math.inf]), "neighbour_radii: expected finite values, found [500.0, inf]"),
+    (dict(neighbour_radii=[500.0, math.nan]), "neighbour_radii: expected finite values, found [500.0, nan]"),
+    (dict(mode="sense"), "mode: expected one of 'sensing', 'full', found 'sense'"),
+    (dict(density=None), "density: expected a GaussianMixture, found NoneType"),
+    (dict(obstacles=[((1.0, 2.0), math.nan)]), "obstacles: expected finite values, found ((1.0, 2.0), nan) at index 0"),
 ]
 
 
 @pytest.mark.parametrize("bad, message", BAD, ids=[m.split(":")[0] + str(k) for k, (_, m) in enumerate(BAD)])
-def test_local_cell_floats_bad_input_is_named_as_by_local_cell(bad, message):
-    args = dict(px=1000.0, py=1000.0, r_i=500.0, neighbour_positions=[(2000.0, 2000.0), (3000.0, 1000.0)],
+def test_local_cell_bad_plain_input_is_named(bad, message):
+    args = dict(p_i=(1000.0, 1000.0), r_i=500.0, neighbour_positions=[(2000.0, 2000.0), (3000.0, 1000.0)],
                 neighbour_radii=[500.0, 500.0], density=PHI, domain=DOM, mode="sensing")
     args.update(bad)
     with pytest.raises(CoverageError, match="^" + re.escape(message)):
-        coverage.local_cell_floats(**args)
+        coverage.local_cell(**args)
 
 
 @pytest.mark.parametrize("bisector", BISECTOR_FORCES)
-def test_consensus_gradient_xy_is_consensus_gradient(bisector):
+def test_consensus_gradient_takes_lists_and_arrays_alike(bisector):
     rng = np.random.default_rng(3)
     for px, py, q, r in random_cells(4, n=30):
-        cell = coverage.local_cell_floats(px, py, 600.0, q, r, PHI, DOM, mode="full")
+        cell = coverage.local_cell((px, py), 600.0, q, r, PHI, DOM, mode="full")
         ratios = rng.uniform(0.0, 1000.0, len(q)).tolist()
         own, c = float(rng.uniform(0.0, 1000.0)), 900.0
-        want = consensus_gradient(cell, own, np.array(ratios), np.array(q).reshape(-1, 2), c, bisector=bisector)
-        got = consensus_gradient_xy(cell, own, ratios, q, c, bisector=bisector)
-        assert type(got) is tuple and np.array(got).tobytes() == want.tobytes()
-    with pytest.raises(CoverageError, match="neighbour_ratios|ratios"):
-        consensus_gradient_xy(cell, 1.0, [1.0] * (len(q) + 1), q, bisector=bisector)
+        want = consensus_gradient(cell, np.float64(own), np.array(ratios), np.float64(c), bisector=bisector)
+        got = consensus_gradient(cell, own, ratios, c, bisector=bisector)
+        assert type(got) is tuple and got == want and all(type(v) is float for v in got)
+    with pytest.raises(CoverageError, match=re.escape(f"neighbour_ratios: expected shape ({len(q)},), found shape")):
+        consensus_gradient(cell, 1.0, [1.0] * (len(q) + 1), bisector=bisector)
+    with pytest.raises(CoverageError, match="ratios: expected finite values, found"):
+        consensus_gradient(cell, math.inf, [1.0] * len(q), bisector=bisector)
 
 
 # ------------------------------------------------------------------ safety
