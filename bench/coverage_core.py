@@ -1,12 +1,14 @@
-"""Benchmark of agent.coverage (issue 2 item 4).
+"""Benchmark of agent.coverage.
 
-Per-agent cost of cell + workload + gradient (``local_cell(...)`` then ``.gradient(...)``,
-the call a controller makes every tick) at the paper's N = 5 start, at N = 50 spread
-over the domain and at N = 200 spread over four times the area (the same density: the
-per-agent cost must not grow with N), both partition modes, against the paper's method (a 1 m grid) on the
-same workloads, all measured in this run; at N = 5 also the numpy reference path of
-agent.coverage (``coverage._KERNEL = False``, the implementation before the numba kernel)
-in the same run. Run: ``python bench/coverage_core.py [--no-reference]``.
+Per-agent cost of cell + workload + gradient (``local_cell(...)`` then
+``consensus_gradient(...)``, the calls a controller makes every tick) at the paper's N = 5
+start, at N = 50 spread over the domain and at N = 200 spread over four times the area (the
+same density: the per-agent cost must not grow with N), both partition modes, against the
+paper's method (a 1 m grid) on the same workloads, all measured in this run. At N = 5 also:
+unequal sensing radii (sensing mode, radii 300-900 m, the same positions; the ratio to the
+equal-radii case is printed), obstacles excluded from the cells (both modes), and the numpy
+reference of tests/agent/reference_coverage.py (the implementation before the numba kernel).
+Run: ``python bench/coverage_core.py [--no-reference]``.
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ if sys.path and Path(sys.path[0] or ".").resolve() == _HERE:
 else:
     sys.path.insert(0, str(_HERE.parent))  # from anywhere
 
-from agent import coverage  # noqa: E402
+from agent.consensus import consensus_gradient  # noqa: E402
 from agent.coverage import GaussianMixture, local_cell, partition  # noqa: E402
 
 DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
 E_TABLE1 = np.array([1.0, 1.5, 2.0, 2.5, 3.0])
+UNEQUAL_RADII = np.array([300.0, 450.0, 600.0, 750.0, 900.0])
+OBSTACLES = (((2500.0, 2800.0), 100.0), ((2250.0, 2300.0), 80.0), ((2750.0, 2350.0), 120.0))
 
 
 @dataclass(frozen=True)
@@ -39,7 +43,7 @@ class BenchConfig:
     repeats: int = 300  # timed rounds over all agents (N = 5); N = 50 uses repeats // 10
     grid_m: float = 1.0
     grid_runs: int = 1
-    reference: bool = True  # also time the numpy reference path (coverage._KERNEL = False)
+    reference: bool = True  # also time the numpy reference (tests/agent/reference_coverage.py)
 
 
 def paper_start(rng):
@@ -51,31 +55,25 @@ def spread(rng, n=50):
     return rng.uniform(0.0, 5000.0, (n, 2)), np.full(n, 600.0)
 
 
-def time_per_agent(pos, rad, phi, mode, repeats, c, domain=DOMAIN, kernel=True):
-    """(median, 10th percentile) wall time (us) of one agent's local_cell + gradient over
-    repeats x agents; the percentile is less sensitive to other load on the machine.
-    ``kernel`` False: the numpy reference path of agent.coverage."""
-    old = coverage._KERNEL
-    coverage._KERNEL = kernel
-    try:
-        return _time_per_agent(pos, rad, phi, mode, repeats, c, domain)
-    finally:
-        coverage._KERNEL = old
-
-
-def _time_per_agent(pos, rad, phi, mode, repeats, c, domain):
+def time_per_agent(pos, rad, phi, mode, repeats, c, domain=DOMAIN, obstacles=(), reference=False):
+    """(median, 10th percentile) wall time (us) of one agent's local_cell + consensus_gradient
+    over repeats x agents; the percentile is less sensitive to other load on the machine.
+    ``reference``: the numpy reference cell (tests/agent/reference_coverage.py) instead."""
     n = len(pos)
     E = np.resize(E_TABLE1, n)
-    R = partition(pos, rad, phi, domain, mode).workloads / E
+    R = partition(pos, rad, phi, domain, mode, obstacles=obstacles).workloads / E
     others = [np.delete(np.arange(n), i) for i in range(n)]
     args = [(pos[i], rad[i], pos[o], rad[o], R[i], R[o]) for i, o in enumerate(others)]
+    cell_fn = local_cell
+    if reference:
+        from tests.agent.reference_coverage import reference_cell as cell_fn
     samples = []
     clock = time.perf_counter
     for _ in range(repeats):
         for p, r, pn, rn, ri, ro in args:
             t0 = clock()
-            cell = local_cell(p, r, pn, rn, phi, domain, mode)
-            cell.gradient(ri, ro, c)
+            cell = cell_fn(p, r, pn, rn, phi, domain, mode, obstacles=obstacles)
+            consensus_gradient(cell, ri, ro, c, bisector="exact")
             samples.append(clock() - t0)
     return float(np.median(samples) * 1e6), float(np.percentile(samples, 10) * 1e6)
 
@@ -117,11 +115,11 @@ def main(config: BenchConfig) -> dict:
     rng_big = np.random.default_rng(config.seed + 1)
     c = phi.total_mass(DOMAIN) / E_TABLE1.sum()
     out = {}
-    print(f"agent.coverage benchmark (seed {config.seed}); per-agent median of local_cell + gradient")
+    print(f"agent.coverage benchmark (seed {config.seed}); per-agent median of local_cell + consensus_gradient")
     for mode in ("full", "sensing"):
         t5, t5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
         if config.reference:
-            r5, r5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c, kernel=False)
+            r5, r5_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c, reference=True)
         t50, t50_p10 = time_per_agent(pos50, rad50, phi, mode, max(3, config.repeats // 10), c)
         # flat in N: 4x the agents on 4x the area (same density) costs the same per agent
         big = (0.0, 0.0, 10000.0, 10000.0)
@@ -145,7 +143,7 @@ def main(config: BenchConfig) -> dict:
         ref = ""
         if config.reference:
             out[mode].update(n5_numpy_us=r5, n5_numpy_p10_us=r5_p10)
-            ref = f"(numpy reference path {r5:6.1f}, p10 {r5_p10:5.1f}: x{r5 / t5:.1f})   "
+            ref = f"(numpy reference {r5:6.1f}, p10 {r5_p10:5.1f}: x{r5 / t5:.1f})   "
         print(
             f"  {mode:8s} N=5: {t5:6.1f} us/agent (p10 {t5_p10:5.1f}) {ref}N=50: {t50:6.1f} us/agent (p10 {t50_p10:5.1f})   "
             f"N=200 on 4x the area: {t200:6.1f} us/agent (p10 {t200_p10:5.1f})   "
@@ -153,6 +151,18 @@ def main(config: BenchConfig) -> dict:
             f"{config.grid_m:g} m grid: {tgrid / 1e3:8.1f} ms/agent (max rel. error {err:.1e})   "
             f"speed-up x{tgrid / t5:,.0f}"
         )
+    # N = 5, the same positions: unequal radii (sensing mode) and obstacles excluded from the cells
+    eq, _ = time_per_agent(pos5, rad5, phi, "sensing", config.repeats, c)
+    un, un_p10 = time_per_agent(pos5, UNEQUAL_RADII, phi, "sensing", config.repeats, c)
+    out["unequal_radii"] = dict(n5_us=un, n5_p10_us=un_p10, equal_n5_us=eq, ratio=un / eq)
+    print(f"  sensing  N=5, radii {UNEQUAL_RADII.tolist()} m: {un:6.1f} us/agent (p10 {un_p10:5.1f}); "
+          f"equal radii (600 m) in the same run {eq:6.1f} us/agent: ratio x{un / eq:.2f}")
+    for mode in ("full", "sensing"):
+        t0, _ = time_per_agent(pos5, rad5, phi, mode, config.repeats, c)
+        to, to_p10 = time_per_agent(pos5, rad5, phi, mode, config.repeats, c, obstacles=OBSTACLES)
+        out[f"obstacles_{mode}"] = dict(n5_us=to, n5_p10_us=to_p10, no_obstacles_n5_us=t0, ratio=to / t0)
+        print(f"  {mode:8s} N=5, {len(OBSTACLES)} obstacles excluded from the cells: {to:6.1f} us/agent "
+              f"(p10 {to_p10:5.1f}); without, in the same run {t0:6.1f} us/agent: ratio x{to / t0:.2f}")
     return out
 
 
@@ -163,7 +173,7 @@ def _parse(argv=None) -> BenchConfig:
     ap.add_argument("--grid-m", type=float, default=BenchConfig.grid_m)
     ap.add_argument("--grid-runs", type=int, default=BenchConfig.grid_runs)
     ap.add_argument("--no-reference", dest="reference", action="store_false",
-                    help="do not time the numpy reference path")
+                    help="do not time the numpy reference")
     a = ap.parse_args(argv)
     return BenchConfig(seed=a.seed, repeats=a.repeats, grid_m=a.grid_m, grid_runs=a.grid_runs,
                        reference=a.reference)

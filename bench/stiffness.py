@@ -46,7 +46,7 @@ def nominal_field(s, pos: np.ndarray, bisector: str) -> np.ndarray:
     g = np.empty((n, 2))
     for i in range(n):
         o = list(part.others[i])
-        g[i] = consensus_gradient(part.cells[i], ratio[i], ratio[o], pos[o], c, bisector=bisector) / unit
+        g[i] = np.array(consensus_gradient(part.cells[i], ratio[i], ratio[o], c, bisector=bisector)) / unit
     return g
 
 
