@@ -1,19 +1,26 @@
-"""numba kernel of :mod:`agent.coverage` (imported lazily by ``coverage._kernel``).
+"""The implementation of :mod:`agent.coverage`'s cell (numba; imported lazily by ``coverage._kernel``).
 
-One entry point, :func:`cell`, compiled once per process (``cache=True``: the machine code
+One entry point, :func:`cell`, compiled once per checkout (``cache=True``: the machine code
 is stored next to this file in ``__pycache__`` and loaded by later processes; numba writes
-its cache files atomically, so processes compiling at the same time are safe). It does, with
-the same floating-point operations as the numpy reference path of ``agent.coverage``:
+its cache files atomically, so processes compiling at the same time are safe). Two stages:
 
-* the geometry of the convex cells: ``mode="full"`` without obstacles near the cell (domain
-  rectangle clipped by the bisectors of the nearest neighbours, Sutherland-Hodgman as
-  ``coverage._clip``) and ``mode="sensing"`` when every relevant neighbour has r_j = r_i and no
-  obstacle is near (clipped box ∩ own disk, as ``coverage._poly_disk``); any other cell
-  returns status 1 and ``coverage`` builds its pieces in Python (``coverage._geometry``);
-* the quadrature of ``coverage._integrate`` over all nodes of all pieces (exp, erf, moments,
-  boundary forces), for the pieces built here or passed in (``code`` 2).
+* geometry (:func:`_geometry`), the cell Omega_i of Eq. 12-14 as oriented pieces (segments,
+  arcs) labelled with the owner of their far side. Convex cells: the domain rectangle (full
+  mode) or the bounding box of C_i (sensing mode) clipped by the bisectors
+  (Sutherland-Hodgman, :func:`_clip`), intersected with the own disk in sensing mode
+  (:func:`_poly_disk`); neighbours with r_j > r_i split own arcs where they cover the far side
+  (:func:`_split_own_arcs`). Neighbours with r_j < r_i (their chord and circle bound the
+  cell: not convex) and obstacles near the cell go through :func:`_split`: every candidate
+  curve is cut at its intersections and the sub-pieces with Omega_i on exactly one side are
+  kept (membership straight from Eq. 14);
+* quadrature: Green's theorem over the pieces with Gauss-Legendre nodes, the Gaussian terms by
+  closed-form erf antiderivatives (Eq. 15-16: workload, area, centroid) and the boundary
+  forces F_Gamma of the gradient (docs/design.md §4, Eq. 30-37).
 
-Tested against the reference path on random cells (tests/agent/test_coverage_kernel.py).
+The paper's scenarios (equal radii, no obstacle excluded from the cells) take the convex
+paths only, whose floating-point operations the pinned trajectories depend on. Tested against
+the numpy reference tests/agent/reference_coverage.py on random cells (to 1e-12,
+tests/agent/test_coverage_kernel.py).
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from numba.core.registry import cpu_target
 # only for the load itself (~0.02 s) or a compile (bench/startup.py: five agents at once)
 cpu_target.target_context.refresh()
 
-# the same constants as agent.coverage (tests/agent/test_coverage_kernel.py checks them)
+# the reference's constants (tests/agent/test_coverage_kernel.py checks them)
 GL_N = 8
 _X, _W = np.polynomial.legendre.leggauss(GL_N)
 GL_T = (_X + 1.0) * 0.5
@@ -55,8 +62,9 @@ def _erf(z):
 
 @numba.njit(cache=True)
 def _clip(vx, vy, vl, n, px, py, qx, qy, label):
-    """coverage._clip on the polygon (vx, vy, vl)[:n]; returns (count, x, y, labels), count
-    -1 when the polygon is unchanged (no vertex on the far side)."""
+    """Sutherland-Hodgman: the polygon (vx, vy, vl)[:n] (CCW, edge labels vl) clipped to the
+    half-plane closer to p than to q, the new edge labelled ``label``; returns (count, x, y,
+    labels), count -1 when the polygon is unchanged (no vertex on the far side)."""
     nx, ny = qx - px, qy - py
     mx, my = 0.5 * (px + qx), 0.5 * (py + qy)
     off = mx * nx + my * ny
@@ -92,7 +100,9 @@ def _clip(vx, vy, vl, n, px, py, qx, qy, label):
 
 @numba.njit(cache=True)
 def _poly_disk(vx, vy, vl, nv, px, py, r, m):
-    """coverage._poly_disk: convex polygon ∩ disk(p, r) -> (segments (S, 5), arcs (A, 6))."""
+    """Convex polygon (CCW, containing p) ∩ disk(p, r) -> (segments (S, 5), own arcs (A, 6)
+    labelled m: uncovered far side). Events are driven by vertex insideness, so exits and
+    entries alternate even for tangencies and vertices on the circle."""
     r2 = r * r
     ins = np.empty(nv, dtype=np.bool_)
     all_in = True
@@ -572,7 +582,7 @@ def cell(full, px, py, r, dom, pn, rn, obs, dens):
     (xmin, ymin, xmax, ymax), ``pn`` (M, 2), ``rn`` (M,) neighbours, ``obs`` (O, 3) obstacles, ``dens`` the
     density's parameter vector (GaussianMixture._kparams). Returns one vector: HEADER values,
     force (M + 1, 2), segments (S, 5), arcs (A, 6), ignored and neighbour indices (read by
-    ``coverage._from_kernel``)."""
+    ``coverage._cell``)."""
     m = pn.shape[0]
     c2 = COINCIDENT_M**2
     d2 = np.empty(m)
@@ -582,7 +592,7 @@ def cell(full, px, py, r, dom, pn, rn, obs, dens):
         if d2[k] < c2:
             n_ign += 1
     segs, arcs = _geometry(full, px, py, r, dom, pn, rn, obs, d2)
-    # ---- quadrature (coverage._integrate)
+    # ---- quadrature
     K = int(dens[0])
     sa, fl, alpha, L = dens[1], dens[2], dens[3], dens[4]
     hs, inv2a = dens[5], dens[6]

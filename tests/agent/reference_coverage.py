@@ -569,7 +569,7 @@ def _nodes(ns):
 
 def _integrate(px, py, r, inv_d, m, density, segs, arcs, mode, ignored) -> RefCell:
     """Workload, area, centroid and boundary forces of the cell bounded by the oriented
-    pieces (Green's theorem, Eq. 15; F_Gamma of DESIGN §4).
+    pieces (Green's theorem, Eq. 15; F_Gamma of docs/design.md §4).
 
     ``segs``: (x0, y0, x1, y1, slot); ``arcs``: (cx, cy, rho, theta0, theta1, slot); slot
     j < m: the far side is neighbour j (moving piece), m: uncovered (own arcs), m + 1:

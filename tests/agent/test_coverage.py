@@ -1,4 +1,4 @@
-"""Tests of agent.coverage against an independent reference (Eq. 12-16, DESIGN §4).
+"""Tests of agent.coverage against an independent reference (Eq. 12-16, docs/design.md §4).
 
 The reference (``ref_cell``) shares no code with the product: ownership of a point is the
 definition itself (the closest agent among those whose sensing disk contains the point),
