@@ -345,6 +345,7 @@ def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
     for k in range(brk.shape[0]):
         par[S, cnt[S]] = brk[k]
         cnt[S] += 1
+    reach2 = (math.sqrt(r2) + 4.0 * TEST_EPS_M) ** 2  # inf in full mode
     so = np.empty((par.shape[1] * S, 5))
     ao = np.empty((par.shape[1] * K, 6))
     ns = na = 0
@@ -363,6 +364,8 @@ def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
                 cs, sn = math.cos(mid), math.sin(mid)
                 tx, ty = -sn, cs
                 mx, my = circ[k, 0] + circ[k, 2] * cs, circ[k, 1] + circ[k, 2] * sn
+            if (mx - px) ** 2 + (my - py) ** 2 > reach2:
+                continue  # both test points outside the own disk: not a boundary piece
             lx, ly = mx - TEST_EPS_M * ty, my + TEST_EPS_M * tx
             rx, ry = mx + TEST_EPS_M * ty, my - TEST_EPS_M * tx
             left = _member(lx, ly, dom, px, py, r2, nb, nb_r2, obs)
