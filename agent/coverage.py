@@ -333,9 +333,8 @@ def _check_radii(arg, value, n):
     a = _array(arg, value)
     if a.shape != (n,):
         raise _fail(arg, f"shape ({n},)", f"shape {a.shape}")
-    v = a.tolist()
-    if not all(0.0 < x < math.inf for x in v):
-        raise _fail(arg, "finite values" if not all(map(math.isfinite, v)) else "radii > 0 m", v)
+    if not ((a > 0.0) & (a < math.inf)).all():
+        raise _fail(arg, "finite values" if not np.isfinite(a).all() else "radii > 0 m", a.tolist())
     return a
 
 
