@@ -597,7 +597,7 @@ def cell(full, px, py, r, dom, pn, rn, obs, dens):
     segs, arcs = _geometry(full, px, py, r, dom, pn, rn, obs, d2)
     # ---- quadrature
     K = int(dens[0])
-    sa, fl, alpha, L = dens[1], dens[2], dens[3], dens[4]
+    sa, fl, L = dens[1], dens[2], dens[4]
     hs, inv2a = dens[5], dens[6]
     scx = dens[7 : 7 + K]
     scy = dens[7 + K : 7 + 2 * K]
