@@ -523,7 +523,7 @@ _kernel_fn = None
 def _kernel():
     """The compiled kernel, loaded by one call on a lone agent's cell: from numba's cache in
     agent/__pycache__ (~0.3 s with numba's start-up), or compiled and cached there once per
-    checkout (~10 s of CPU). Processes starting together (a swarm of agents) take turns under
+    checkout (~25 s of CPU). Processes starting together (a swarm of agents) take turns under
     a file lock, so one compiles and the others load its cache instead of all compiling."""
     global _kernel_fn
     if _kernel_fn is None:
