@@ -12,6 +12,7 @@ import argparse
 import sys
 import time
 
+from world import zenoh_engine
 from world.cli import _default_scenario, format_summary, load
 from world.errors import EngineError, RecordingError, ScenarioError
 
@@ -30,8 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", default=None, metavar="ENDPOINT", help="default tcp/127.0.0.1:<free port>")
     p.add_argument("--agents", choices=("spawn", "external"), default="spawn",
                    help="spawn the agent processes (default) or wait for agents started elsewhere")
-    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=float, default=30.0, metavar="SECONDS",
-                   help="how long to wait for all agents (default 30)")
+    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=float,
+                   default=zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S, metavar="SECONDS",
+                   help=f"how long to wait for all agents (default {zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S:g})")
     p.add_argument("--out", default=None, metavar="DIR")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
     return p
@@ -39,7 +41,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from world import zenoh_engine
 
     try:
         sc = load(args.scenario or _default_scenario(), overrides=args.overrides, controller=args.controller,

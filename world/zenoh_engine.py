@@ -87,7 +87,10 @@ __all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses
 
 ENGINES = ("lockstep", "realtime")
 LOCAL_LINKS = ("unix", "tcp")
-DEFAULT_STARTUP_TIMEOUT_S = 30.0
+# How long the world waits for every agent to declare itself alive. The first agent of a fresh
+# checkout compiles the coverage kernel (about 20 s of CPU, once; later processes load numba's
+# cache in about 1 s) while the others wait for it; a spawned agent that exits is reported at once.
+DEFAULT_STARTUP_TIMEOUT_S = 120.0
 STOP_GRACE_S = 3.0
 MAX_REJECT_EXAMPLES = 5
 
