@@ -87,7 +87,7 @@ class Controller:
             )
         # Imported and loaded by the first controller, not with this module: the world process
         # of the Zenoh engines imports it (world.engine) but runs no controller, so it needs
-        # neither osqp (agent.safety) nor numba (the coverage kernel).
+        # neither agent.safety nor numba (the coverage kernel).
         from agent.safety import SafetyFilter
 
         coverage.load_kernel()
@@ -216,11 +216,11 @@ class Controller:
             rx, ry = self._repulsion((px, py), nbrs, obs.obstacles)
             ux, uy = ux + rx, uy + ry
         if kind == "proposed" or kind == "cbf_only":
-            obstacles = [(k, o.center[0], o.center[1], o.radius_m) for k, o in enumerate(obs.obstacles)]
-            neighbours = [(pk.sender, q[0], q[1], pk.v[0], pk.v[1], m) for pk, q, _, m, _ in nbrs]
-            res = self._filter.filter_floats(ux, uy, px, py, vx, vy, neighbours, obstacles)
+            obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
+            neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m, _ in nbrs]
+            res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
-            res = self._filter.filter_floats(ux, uy, px, py, vx, vy)
+            res = self._filter.filter((ux, uy), (px, py), (vx, vy))
         u0, u1 = res.command
 
         rate = 0.0

@@ -1,14 +1,21 @@
-"""Benchmark: safety QP (Eq. 50) per call, persistent OSQP filter vs generic paths.
+"""Benchmark: the safety QP (Eq. 50) per call, the exact solver against OSQP and SLSQP.
 
 States: the paper's start configuration (5 AUVs uniformly within ±300 m of (2500, 2500),
 random headings at up to v_max, obstacles at (2500, 3300) r 300, (1800, 1900) r 250,
-(3200, 1900) r 250), nominal commands uniform in [-2, 2]^2 m/s^2 so that some calls are
-constrained. Measured in one run, on the same rows:
+(3200, 1900) r 250), nominal commands uniform in [-2, 2]^2 m/s^2 so that most calls are
+constrained. Measured in one run, on the same rows (those of ``SafetyFilter.filter``'s result):
 
-* ``filter``: ``SafetyFilter.filter`` (active sets, rows, update + solve), the whole call;
-* ``filter QP``: its ``solve_time_s`` (update + solve only);
-* ``fresh OSQP``: a new OSQP problem set up and solved per call (same rows, same settings);
+* ``filter``: ``SafetyFilter.filter`` (parsing, active sets, rows, QP), the whole call;
+* ``solve_qp``: the exact solver alone, without recent sets (every call searches);
+* ``OSQP persistent``: one OSQP problem set up once with a fixed sparsity pattern
+  (``MAX_ROWS`` collision slots, unused ones with zero coefficients and ``l = -inf``), updated
+  per call through its public API (``update(q=, l=, Ax=)``, ``solve``), warm-started,
+  ``OSQP_SETTINGS`` (eps 1e-4, polished), the solver's third variable σ = sqrt(p) δ;
+* ``OSQP fresh``: a new OSQP problem set up and solved per call (same settings);
 * ``SLSQP``: ``scipy.optimize.minimize(method="SLSQP")`` per call.
+
+Accuracy: the largest distance of each solver's (u, δ) from the exact solution, and OSQP's
+status counts (answers other than "solved" would need the braking fallback).
 
 Run: ``python -m bench.safety [--samples N] [--seed S]``.
 """
@@ -16,6 +23,7 @@ Run: ``python -m bench.safety [--samples N] [--seed S]``.
 from __future__ import annotations
 
 import argparse
+import collections
 import statistics
 import time
 
@@ -25,9 +33,12 @@ import scipy.sparse as sp
 from scipy.optimize import minimize
 
 from agent.params import SafetyParams, VehicleParams
-from agent.safety import OSQP_SETTINGS, SafetyFilter
+from agent.safety import SafetyFilter, solve_qp
 
 OBSTACLES = [("A", (2500.0, 3300.0), 300.0), ("B", (1800.0, 1900.0), 250.0), ("C", (3200.0, 1900.0), 250.0)]
+OSQP_SETTINGS = dict(verbose=False, eps_abs=1.0e-4, eps_rel=1.0e-4, polishing=True, polish_refine_iter=3,
+                     warm_starting=True, max_iter=4000)
+MAX_ROWS = 24  # collision slots of the persistent OSQP problem (max_neighbour_rows + max_obstacle_rows)
 
 
 def states(rng, samples, n_auv=5):
@@ -44,26 +55,80 @@ def states(rng, samples, n_auv=5):
 
 
 def rows_of(res, u_max):
-    n = len(res.rows.b)
+    """All rows of Eq. 50 for ``res`` as ``l <= G x <= u``, x = (u_x, u_y, δ)."""
+    r = res.rows
+    n = len(r.b)
     G = np.zeros((n + 4, 3))
-    G[:n, :2], G[:n, 2] = res.rows.A, 1.0
+    G[:n, :2], G[:n, 2] = r.A, r.w
     G[n, :2] = res.velocity.A[0]
     G[n + 1, 0] = G[n + 2, 1] = G[n + 3, 2] = 1.0
-    l = np.concatenate([res.rows.b, res.velocity.b, [-u_max, -u_max, 0.0]])
-    u = np.concatenate([np.full(n + 1, np.inf), [u_max, u_max, np.inf]])
-    return G, l, u
+    lo = np.concatenate([r.b, res.velocity.b, [-u_max, -u_max, 0.0]])
+    hi = np.concatenate([np.full(n + 1, np.inf), [u_max, u_max, np.inf]])
+    return G, lo, hi
 
 
-def fresh_osqp(u_nom, G, l, u, penalty):
+def qp_rows(G, lo, u_max):
+    """The rows in ``solve_qp``'s format (the box and δ >= 0 as rows)."""
+    n = len(G) - 4
+    rows = [(*G[i], lo[i], max(1.0, abs(lo[i]))) for i in range(n + 1)]
+    return rows + [(1.0, 0.0, 0.0, -u_max, max(1.0, u_max)), (-1.0, 0.0, 0.0, -u_max, max(1.0, u_max)),
+                   (0.0, 1.0, 0.0, -u_max, max(1.0, u_max)), (0.0, -1.0, 0.0, -u_max, max(1.0, u_max)),
+                   (0.0, 0.0, 1.0, 0.0, 1.0)]
+
+
+class PersistentOSQP:
+    """Eq. 50 on one OSQP problem with a fixed pattern, updated through the public API."""
+
+    def __init__(self, penalty: float, u_max: float):
+        m = MAX_ROWS
+        self.r_p = np.sqrt(penalty)
+        self.m = m
+        # rows: m collision slots, velocity, box x, box y, σ >= 0; A dense (fixed pattern, zeros kept)
+        self.A = np.zeros((m + 4, 3))
+        self.A[:m] = (np.sqrt(0.5), np.sqrt(0.5), 1.0 / self.r_p)
+        self.A[m, :2] = np.sqrt(0.5)
+        self.A[m + 1, 0] = self.A[m + 2, 1] = self.A[m + 3, 2] = 1.0
+        inf = osqp.constant("OSQP_INFTY")
+        self.inf = inf
+        self.lo = np.r_[np.full(m + 1, -inf), -u_max, -u_max, 0.0]
+        hi = np.r_[np.full(m + 1, inf), u_max, u_max, inf]
+        self.solver = osqp.OSQP()
+        k = m + 4  # every entry stored (CSC, column-major), so Ax = A.T.ravel() keeps the pattern
+        pattern = (np.tile(np.arange(k), 3), np.arange(0, 3 * k + 1, k))
+        self.solver.setup(sp.csc_matrix(2.0 * np.eye(3)), np.zeros(3),
+                          sp.csc_matrix((self.A.T.ravel(), *pattern), shape=(k, 3)), self.lo, hi, **OSQP_SETTINGS)
+        self.A[:] = 0.0
+        self.A[m + 1, 0] = self.A[m + 2, 1] = self.A[m + 3, 2] = 1.0
+
+    def solve(self, u_nom, G, lo):
+        n, m = len(G) - 4, self.m
+        A, l = self.A, self.lo
+        A[:m] = 0.0
+        l[:m] = -self.inf
+        A[:n, :2], A[:n, 2], l[:n] = G[:n, :2], G[:n, 2] / self.r_p, lo[:n]
+        nv = np.linalg.norm(G[n, :2])  # the velocity row as a unit normal
+        A[m, :2], l[m] = (G[n, :2] / nv, lo[n] / nv) if nv > 0 else (0.0, lo[n])
+        self.solver.update(q=np.r_[-2.0 * np.asarray(u_nom), 0.0], l=l, Ax=A.T.ravel())
+        res = self.solver.solve(raise_error=False)
+        x = None if res.x is None else np.r_[res.x[:2], res.x[2] / self.r_p]
+        return x, str(res.info.status)
+
+
+def fresh_osqp(u_nom, G, lo, hi, penalty):
     s = osqp.OSQP()
-    s.setup(sp.csc_matrix(np.diag([2.0, 2.0, 2.0 * penalty])), np.r_[-2 * u_nom, 0.0], sp.csc_matrix(G), l, u, **OSQP_SETTINGS)
-    return s.solve(raise_error=False).x
+    r_p = np.sqrt(penalty)
+    Gs = G.copy()
+    Gs[:, 2] /= r_p
+    s.setup(sp.csc_matrix(2.0 * np.eye(3)), np.r_[-2.0 * np.asarray(u_nom), 0.0], sp.csc_matrix(Gs), lo, hi,
+            **OSQP_SETTINGS)
+    x = s.solve(raise_error=False).x
+    return None if x is None else np.r_[x[:2], x[2] / r_p]
 
 
-def slsqp(u_nom, G, l, u, penalty):
-    fin = np.isfinite(u)
+def slsqp(u_nom, G, lo, hi, penalty):
+    fin = np.isfinite(hi)
     Gi = np.vstack([G, -G[fin]])
-    gi = np.concatenate([l, -u[fin]])
+    gi = np.concatenate([lo, -hi[fin]])
     return minimize(
         lambda x: (x[0] - u_nom[0]) ** 2 + (x[1] - u_nom[1]) ** 2 + penalty * x[2] ** 2,
         np.zeros(3) + [0, 0, 1.0],
@@ -76,52 +141,62 @@ def slsqp(u_nom, G, l, u, penalty):
 
 def run(samples: int, seed: int) -> dict:
     vp, spar = VehicleParams(), SafetyParams()
+    u_max, pen = vp.u_max_mps2, spar.slack_penalty
     rng = np.random.default_rng(seed)
     f = SafetyFilter(vp, spar)
-    data = states(rng, samples)
-    t_call, t_qp, t_qp_constrained, t_fresh, t_slsqp, err = [], [], [], [], [], []
-    for u_nom, p, v, nb in data:
+    persistent = PersistentOSQP(pen, u_max)
+    t = collections.defaultdict(list)
+    err = collections.defaultdict(list)
+    status = collections.Counter()
+    for u_nom, p, v, nb in states(rng, samples):
         t0 = time.perf_counter()
         res = f.filter(u_nom, p, v, nb, OBSTACLES)
-        t_call.append(time.perf_counter() - t0)
-        t_qp.append(res.solve_time_s)
-        if res.iterations == 0:
-            continue  # nominal feasible: the generic paths would be unfair to compare
-        t_qp_constrained.append(res.solve_time_s)
-        G, l, u = rows_of(res, vp.u_max_mps2)
+        t["filter"].append(time.perf_counter() - t0)
+        if res.solver_status == "nominal feasible":
+            continue  # the generic paths would be unfair to compare
+        exact = np.r_[res.u, res.slack]
+        G, lo, hi = rows_of(res, u_max)
+        rows = qp_rows(G, lo, u_max)
         t0 = time.perf_counter()
-        xf = fresh_osqp(u_nom, G, l, u, spar.slack_penalty)
-        t_fresh.append(time.perf_counter() - t0)
+        x, _, _, _ = solve_qp(u_nom[0], u_nom[1], pen, rows)
+        t["solve_qp"].append(time.perf_counter() - t0)
+        err["solve_qp"].append(float(np.abs(np.asarray(x) - exact).max()))
         t0 = time.perf_counter()
-        xs = slsqp(u_nom, G, l, u, spar.slack_penalty)
-        t_slsqp.append(time.perf_counter() - t0)
-        err.append(float(np.abs(xs[:2] - res.u).max()))
-    med = lambda xs: statistics.median(xs) * 1e6 if xs else float("nan")
-    return {
-        "samples": samples,
-        "constrained": len(t_qp_constrained),
-        "filter_call_us": med(t_call),
-        "filter_qp_us": med(t_qp),
-        "filter_qp_constrained_us": med(t_qp_constrained),
-        "fresh_osqp_us": med(t_fresh),
-        "slsqp_us": med(t_slsqp),
-        "max_abs_diff_vs_slsqp": max(err) if err else float("nan"),
-        "fallbacks": f.fallbacks,
-    }
+        x, st = persistent.solve(u_nom, G, lo)
+        t["osqp_persistent"].append(time.perf_counter() - t0)
+        status[st] += 1
+        if x is not None and st == "solved":
+            err["osqp_persistent"].append(float(np.abs(x - exact).max()))
+        t0 = time.perf_counter()
+        x = fresh_osqp(u_nom, G, lo, hi, pen)
+        t["osqp_fresh"].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        x = slsqp(u_nom, G, lo, hi, pen)
+        t["slsqp"].append(time.perf_counter() - t0)
+        err["slsqp"].append(float(np.abs(x - exact).max()))
+    return {"samples": samples, "constrained": len(t["solve_qp"]), "fallbacks": f.fallbacks,
+            "us": {k: statistics.median(v) * 1e6 for k, v in t.items()},
+            "err_max": {k: max(v) for k, v in err.items() if v},
+            "err_median": {k: statistics.median(v) for k, v in err.items() if v},
+            "osqp_status": dict(status)}
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=1)
-    r = run(ap.parse_args(argv).samples, ap.parse_args(argv).seed)
-    print(f"samples {r['samples']}, constrained (OSQP called) {r['constrained']}, fallbacks {r['fallbacks']}")
-    print(f"filter whole call (median)            {r['filter_call_us']:8.1f} us")
-    print(f"filter update+solve (median, all)     {r['filter_qp_us']:8.1f} us")
-    print(f"filter update+solve (median, constr.) {r['filter_qp_constrained_us']:8.1f} us")
-    print(f"fresh OSQP setup+solve (median)       {r['fresh_osqp_us']:8.1f} us  ratio {r['fresh_osqp_us'] / r['filter_qp_constrained_us']:.1f}x")
-    print(f"scipy SLSQP (median)                  {r['slsqp_us']:8.1f} us  ratio {r['slsqp_us'] / r['filter_qp_constrained_us']:.1f}x")
-    print(f"max |u_filter - u_SLSQP|              {r['max_abs_diff_vs_slsqp']:.1e} m/s^2")
+    a = ap.parse_args(argv)
+    r = run(a.samples, a.seed)
+    print(f"samples {r['samples']}, constrained {r['constrained']}, filter fallbacks {r['fallbacks']}; "
+          f"OSQP persistent statuses {r['osqp_status']}")
+    print("| path | median (us) | ratio to solve_qp | max |x - exact| | median |x - exact| |")
+    print("|---|---:|---:|---:|---:|")
+    for k, label in (("filter", "SafetyFilter.filter, whole call (all samples)"), ("solve_qp", "solve_qp, no recent sets"),
+                     ("osqp_persistent", "OSQP persistent, public update + solve"),
+                     ("osqp_fresh", "OSQP fresh setup + solve"), ("slsqp", "scipy SLSQP")):
+        e, em = r["err_max"].get(k), r["err_median"].get(k)
+        print(f"| {label} | {r['us'][k]:.1f} | {r['us'][k] / r['us']['solve_qp']:.1f}x | "
+              f"{'-' if e is None else f'{e:.1e}'} | {'-' if em is None else f'{em:.1e}'} |")
 
 
 if __name__ == "__main__":

@@ -114,7 +114,7 @@ def test_consensus_gradient_xy_is_consensus_gradient(bisector):
 
 def filter_instances(seed, n=300):
     """A random walk near three obstacles and the domain's edges, with neighbours in and out of
-    range (so the active sets, recent binding sets and OSQP warm start evolve)."""
+    range (so the active sets and the recent binding sets evolve)."""
     rng = np.random.default_rng(seed)
     obstacles = [("A", (2500.0, 3300.0), 300.0), ("B", (1800.0, 1900.0), 250.0), (7, (3200.0, 1900.0), 250.0)]
     p = np.array([2500.0, 2700.0])
@@ -127,53 +127,55 @@ def filter_instances(seed, n=300):
         yield u, p.copy(), v, nbrs, obstacles
 
 
-def plain(u, p, v, nbrs, obstacles):
-    return (*map(float, u), *map(float, p), *map(float, v),
-            [(j, *map(float, q), *map(float, w), m) for j, q, w, m in nbrs],
-            [(k, *map(float, c), float(r)) for k, c, r in obstacles])
+def as_tuples(u, p, v, nbrs, obstacles):
+    """The controller's format: plain floats in tuples."""
+    pair = lambda x: (float(x[0]), float(x[1]))
+    return (pair(u), pair(p), pair(v), [(j, pair(q), pair(w), m) for j, q, w, m in nbrs],
+            [(k, pair(c), float(r)) for k, c, r in obstacles])
+
+
+def as_lists(u, p, v, nbrs, obstacles):
+    return (list(u), list(p), list(v), [[j, list(q), list(w), m] for j, q, w, m in nbrs],
+            [[k, list(c), r] for k, c, r in obstacles])
 
 
 @pytest.mark.parametrize("domain", [None, (0.0, 0.0, 5000.0, 5000.0)])
-def test_filter_floats_is_filter_bit_for_bit(domain):
-    checked, floats = SafetyFilter(VP, SP, domain=domain), SafetyFilter(VP, SP, domain=domain)
+def test_filter_takes_tuples_lists_and_arrays_bit_for_bit(domain):
+    """``filter`` is the one entry: the controller's tuples of floats, lists and numpy arrays give
+    the same result, every field (but the wall time) equal, over a sequence that keeps each
+    filter's active sets and recent binding sets evolving."""
+    filters = [SafetyFilter(VP, SP, domain=domain) for _ in range(3)]
     seen = set()
-    for u, p, v, nbrs, obstacles in filter_instances(5):
-        want = checked.filter(u, p, v, nbrs, obstacles)
-        got = floats.filter_floats(*plain(u, p, v, nbrs, obstacles))
-        seen.add(want.solver_status.split(" +")[0])
-        for name in want._fields:
+    for args in filter_instances(5):
+        arrays, tuples, lists = (f.filter(*conv(*args)) for f, conv in
+                                 zip(filters, (lambda *a: a, as_tuples, as_lists)))
+        seen.add(arrays.solver_status)
+        for name in arrays._fields:
             if name != "solve_time_s":
-                assert getattr(got, name) == getattr(want, name), name
-        assert got.u.tobytes() == want.u.tobytes()
-    assert {"nominal feasible", "active set reused", "solved"} <= seen
-    if domain is not None:
-        assert floats.active_ids == checked.active_ids and floats._active_edge == checked._active_edge
-    assert (checked.solves, checked.reuses, checked.refinements) == (floats.solves, floats.reuses, floats.refinements)
+                assert getattr(tuples, name) == getattr(arrays, name) == getattr(lists, name), name
+    assert {"nominal feasible", "active set reused", "active-set search"} <= seen
+    assert len({(f.reuses, f.searches, f.truncations, f.fallbacks) for f in filters}) == 1
 
 
-def test_filter_floats_bad_input_is_named_as_by_filter():
+def test_filter_bad_controller_input_is_named():
     f = SafetyFilter(VP, SP)
-    good = (0.1, 0.2, 2500.0, 2500.0, 1.0, 0.0)
-    nbr = (1, 2600.0, 2500.0, 0.0, 0.0, 0.0)
+    good = ((0.1, 0.2), (2500.0, 2500.0), (1.0, 0.0))
+    nbr = (1, (2600.0, 2500.0), (0.0, 0.0), 0.0)
     for nbrs, obstacles, message in (
-        ([(1, 2600.0, math.nan, 0.0, 0.0, 0.0)], [], "neighbours[0].p_j: expected a finite array"),
-        ([(1, 2600.0, 2500.0, math.inf, 0.0, 0.0)], [], "neighbours[0].v_j: expected a finite array"),
-        ([(1, 2600.0, 2500.0, 0.0, 0.0, -1.0)], [], "neighbours[0].margin_m: expected a finite number >= 0"),
-        ([nbr, nbr], [], "neighbours[1]: expected unique ids but found 1 twice"),
-        ([], [(0, 2500.0, 2800.0, -5.0)], "obstacles[0].radius: expected a finite number >= 0"),
-        ([], [(0, 2500.0, 2800.0, 5.0), (0, 2000.0, 2800.0, 5.0)], "obstacles[1]: expected unique ids but found 0 twice"),
+        ([(1, (2600.0, math.nan), (0.0, 0.0), 0.0)], [], "neighbours[0].p_j: expected a finite (x, y) pair, found (2600.0, nan)"),
+        ([nbr, (2, (2600.0, 2500.0), (math.inf, 0.0), 0.0)], [], "neighbours[1].v_j: expected a finite (x, y) pair, found (inf, 0.0)"),
+        ([(1, (2600.0, 2500.0), (0.0, 0.0), math.nan)], [], "neighbours[0].margin_m: expected a finite number >= 0, found nan"),
+        ([nbr, nbr], [], "neighbours[1]: expected a unique id, found 1 twice"),
+        ([(1, 2600.0, 2500.0, 0.0, 0.0, 0.0)], [], "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m), "
+                                                   "found (1, 2600.0, 2500.0, 0.0, 0.0, 0.0)"),
+        ([], [(0, (2500.0, 2800.0), -5.0)], "obstacles[0].radius: expected a finite number >= 0, found -5.0"),
+        ([], [None], "obstacles[0]: expected (id, center, radius), found None"),
     ):
-        with pytest.raises(SafetyError, match=re.escape(message)):
-            f.filter_floats(*good, nbrs, obstacles)
-    with pytest.raises(SafetyError, match=re.escape("v: expected a finite array of shape (2,)")):
-        f.filter_floats(0.1, 0.2, 2500.0, 2500.0, math.nan, 0.0)
-    with pytest.raises(SafetyError, match=re.escape("u_nom: expected a finite array of shape (2,)")):
-        f.filter_floats(None, 0.2, 2500.0, 2500.0, 0.0, 0.0)
-    with pytest.raises(SafetyError, match=re.escape("neighbours[1]: expected (id, p_jx, p_jy, v_jx, v_jy, margin_m) "
-                                                    "but found (2, (2600.0, 2500.0), (0.0, 0.0))")):
-        f.filter_floats(*good, [nbr, (2, (2600.0, 2500.0), (0.0, 0.0))])
-    with pytest.raises(SafetyError, match=re.escape("obstacles[0]: expected (id, c_x, c_y, radius) but found None")):
-        f.filter_floats(*good, [], [None])
+        with pytest.raises(SafetyError) as info:
+            f.filter(*good, nbrs, obstacles)
+        assert str(info.value) == message
+    with pytest.raises(SafetyError, match=re.escape("v: expected a finite (x, y) pair, found (nan, 0.0)")):
+        f.filter((0.1, 0.2), (2500.0, 2500.0), (math.nan, 0.0))
 
 
 def test_result_arrays_hold_the_filters_floats():
@@ -192,75 +194,3 @@ def test_result_arrays_hold_the_filters_floats():
     assert empty.active == () and empty.rows.A.shape == (0, 2) and empty.rows.w.shape == (0,)
     with pytest.raises(AttributeError):
         res.slack = 0.0
-
-
-# the scalar cores as first written, with the min / max builtins (agent.safety spells them out)
-
-
-def _ref_direction(dx, dy):
-    d = math.hypot(dx, dy)
-    if d < safety._DIR_EPS_M:
-        return d, 1.0, 0.0
-    return d, dx / d, dy / d
-
-
-def _ref_inter_auv_one(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1):
-    d, nx, ny = _ref_direction(dpx, dpy)
-    d_pos = max(d, safety._DIR_EPS_M)
-    s = nx * dvx + ny * dvy
-    gap = d - d_safe
-    root = math.sqrt(u_max * abs(gap))
-    h = (2.0 * root if gap >= 0.0 else -2.0 * root) + s
-    lfh = u_max * s / max(root, safety._ROOT_FLOOR * math.sqrt(u_max)) + (dvx * dvx + dvy * dvy - s * s) / d_pos
-    cap = u_max * (abs(nx) + abs(ny))
-    return nx, ny, min(max(-0.5 * (lfh + lambda1 * h), -cap), cap), h, lfh
-
-
-def _ref_obstacle_one(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
-    d, nx, ny = _ref_direction(dpx, dpy)
-    d_pos = max(d, safety._DIR_EPS_M)
-    h = d - (radius + d_safe)
-    lfh = nx * vx + ny * vy
-    lf2h = (vx * vx + vy * vy - lfh * lfh) / d_pos
-    cap = u_max * (abs(nx) + abs(ny))
-    return nx, ny, min(max(-(lf2h + (k1 + k2) * lfh + k1 * k2 * h), -cap), cap), h, lfh, lf2h
-
-
-def _ref_edge_one(nx, ny, dist, vx, vy, u_max, margin, k1, k2):
-    h = dist - margin
-    lfh = nx * vx + ny * vy
-    cap = u_max * (abs(nx) + abs(ny))
-    return nx, ny, min(max(-((k1 + k2) * lfh + k1 * k2 * h), -cap), cap), h, lfh
-
-
-def _ref_velocity_one(vx, vy, v_max, u_max, lambda3, dt):
-    h = v_max * v_max - (vx * vx + vy * vy)
-    b_v = lambda3 * h
-    if dt > 0.0:
-        b_v = min(b_v, h / dt - 2.0 * dt * u_max * u_max)
-    cap = 2.0 * u_max * (abs(vx) + abs(vy))
-    return -2.0 * vx, -2.0 * vy, min(-b_v, safety._VEL_CAP_FRACTION * cap), h
-
-
-def _bits(t):
-    return np.array(t, dtype=float).tobytes()
-
-
-def test_scalar_row_cores_equal_their_min_max_formulation():
-    rng = np.random.default_rng(11)
-    special = [0.0, -0.0, 1e-12, -1e-12, 50.0, math.nan, math.inf, -math.inf]
-    for _ in range(3000):
-        x = rng.normal(0.0, 200.0, 4)
-        x[rng.random(4) < 0.15] = rng.choice(special)
-        w = rng.normal(0.0, 3.0, 4)
-        w[rng.random(4) < 0.1] = rng.choice(special)
-        d_safe = float(rng.choice([0.0, 50.0, 60.0, 500.0]))
-        args = (float(x[0]), float(x[1]), float(w[0]), float(w[1]))
-        assert _bits(safety._inter_auv_one(*args, 1.5, d_safe, 0.5)) == _bits(_ref_inter_auv_one(*args, 1.5, d_safe, 0.5))
-        ob = (*args, float(abs(x[2])), 1.5, d_safe, 0.5, 0.5)
-        assert _bits(safety._obstacle_one(*ob)) == _bits(_ref_obstacle_one(*ob))
-        ed = (1.0, 0.0, float(x[3]), float(w[2]), float(w[3]), 1.5, 10.0, 0.5, 0.5)
-        assert _bits(safety._edge_one(*ed)) == _bits(_ref_edge_one(*ed))
-        for dt in (0.0, 0.1):
-            ve = (float(w[0]), float(w[1]), 5.0, 1.5, 0.5, dt)
-            assert _bits(safety._velocity_one(*ve)) == _bits(_ref_velocity_one(*ve))

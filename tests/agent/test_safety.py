@@ -6,11 +6,11 @@ import json
 import math
 from dataclasses import replace
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from agent import safety
 from agent.params import SafetyParams, VehicleParams
 from agent.safety import (
     SafetyError,
@@ -191,10 +191,10 @@ def test_qp_matches_enumeration_on_random_instances():
         u_nom, p, v, nb, obs = random_instance(rng)
         res = f.filter(u_nom, p, v, nb, obs)
         ref = reference(u_nom, res)
-        np.testing.assert_allclose(np.r_[res.u, res.slack], ref, atol=1e-6)
-        assert not res.fallback and res.exact
+        np.testing.assert_allclose(np.r_[res.u, res.slack], ref, atol=1e-9)
+        assert not res.fallback and res.status == "solved"
         n_slack += ref[2] > 1e-6
-        n_active += res.status == "solved" and res.iterations > 0
+        n_active += res.solver_status != "nominal feasible"
     assert n_slack >= 10  # instances infeasible without slack are covered
     assert n_active >= 40
     assert f.fallbacks == 0
@@ -263,32 +263,44 @@ def test_truncation_keeps_most_critical_rows():
 
 
 def test_solver_failure_falls_back_to_braking_and_counts(monkeypatch):
+    """If no candidate active set passes the KKT check, the command is maximum braking in the
+    box, with status "fallback", the reason, and the counter; nothing is raised."""
     f = SafetyFilter(VP, SP)
     v = np.array([3.0, -4.0])
-    bad = SimpleNamespace(x=np.full(3, np.nan), info=SimpleNamespace(status="maximum iterations reached", iter=4000, status_polish=0))
-    monkeypatch.setattr(f._solver, "solve", lambda **kw: bad)
-    monkeypatch.setattr(f, "_refine", lambda *a: None)
+    monkeypatch.setattr(safety, "_kkt_exact", lambda *a: None)
     res = f.filter([1.5, 1.5], [0, 0], v, [(1, [80.0, 0.0], [-3.0, 0.0])], [])
     assert res.fallback and res.status == "fallback" and f.fallbacks == 1
-    assert res.solver_status == "maximum iterations reached"
+    assert res.solver_status.startswith("no active set passed the KKT check") and res.kkt_solves > 10
     np.testing.assert_allclose(res.u, braking_command(v, u_max=U_MAX, dt=SP.dt_s))
-    bad2 = SimpleNamespace(x=np.array([5.0, 0.0, 0.0]), info=SimpleNamespace(status="solved", iter=3, status_polish=1))
-    monkeypatch.setattr(f._solver, "solve", lambda **kw: bad2)
+    # the slack reported is the one the braking command needs on the collision rows
+    assert np.all(res.rows.A @ res.u + res.rows.w * res.slack >= res.rows.b - 1e-12)
+    monkeypatch.undo()
     res = f.filter([1.5, 1.5], [0, 0], v, [(1, [80.0, 0.0], [-3.0, 0.0])], [])
-    assert res.fallback and f.fallbacks == 2 and "box" in res.solver_status
+    assert not res.fallback and f.fallbacks == 1
 
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"u_nom": [np.nan, 0]}, "u_nom: expected a finite array of shape (2,) but found [nan, 0.0]"),
-        ({"p": [0, 0, 0]}, "p: expected a finite array of shape (2,) but found shape (3,)"),
-        ({"v": [np.inf, 0]}, "v: expected a finite array of shape (2,) but found [inf, 0.0]"),
-        ({"neighbours": [(1, [0, np.nan], [0, 0])]}, "neighbours[0].p_j: expected a finite array of shape (2,) but found [0.0, nan]"),
-        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m) but found (1, [0, 1])"),
-        ({"neighbours": [(1, [0, 1], [0, 0]), (1, [0, 2], [0, 0])]}, "neighbours[1]: expected unique ids but found 1 twice"),
-        ({"obstacles": [("o", [0, 0], -1.0)]}, "obstacles[0].radius: expected a finite number >= 0 but found -1.0"),
-        ({"obstacles": [("o", [0, 0, 1], 1.0)]}, "obstacles[0].center: expected a finite array of shape (2,) but found shape (3,)"),
+        ({"u_nom": [np.nan, 0]}, "u_nom: expected a finite (x, y) pair, found [nan, 0]"),
+        ({"u_nom": None}, "u_nom: expected a finite (x, y) pair, found None"),
+        ({"p": [0, 0, 0]}, "p: expected a finite (x, y) pair, found [0, 0, 0]"),
+        ({"p": np.zeros((2, 2))}, "p: expected a finite (x, y) pair, found [[0.0, 0.0], [0.0, 0.0]]"),
+        ({"p": "12"}, "p: expected a finite (x, y) pair, found '12'"),
+        ({"v": np.array([np.inf, 0])}, "v: expected a finite (x, y) pair, found [inf, 0.0]"),
+        ({"neighbours": [(1, [0, np.nan], [0, 0])]}, "neighbours[0].p_j: expected a finite (x, y) pair, found [0, nan]"),
+        ({"neighbours": [(1, [0, 1], [0, 0]), (2, [0, 1], ["a", 0])]},
+         "neighbours[1].v_j: expected a finite (x, y) pair, found ['a', 0]"),
+        ({"neighbours": [(1, [0, 1], [0, 0], -1.0)]}, "neighbours[0].margin_m: expected a finite number >= 0, found -1.0"),
+        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m), found (1, [0, 1])"),
+        ({"neighbours": [None]}, "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m), found None"),
+        ({"neighbours": [(1, [0, 1], [0, 0]), (1, [0, 2], [0, 0])]}, "neighbours[1]: expected a unique id, found 1 twice"),
+        ({"neighbours": [([1], [0, 1], [0, 0])]}, "neighbours[0]: expected a hashable id, found [1]"),
+        ({"obstacles": [("o", [0, 0], -1.0)]}, "obstacles[0].radius: expected a finite number >= 0, found -1.0"),
+        ({"obstacles": [("o", [0, 0], "r")]}, "obstacles[0].radius: expected a finite number >= 0, found 'r'"),
+        ({"obstacles": [("o", [0, 0, 1], 1.0)]}, "obstacles[0].center: expected a finite (x, y) pair, found [0, 0, 1]"),
+        ({"obstacles": [("o", [0, 0], 1.0), ("o", [5, 0], 1.0)]}, "obstacles[1]: expected a unique id, found 'o' twice"),
+        ({"obstacles": [("o", [0, 0])]}, "obstacles[0]: expected (id, center, radius), found ('o', [0, 0])"),
     ],
 )
 def test_invalid_input_raises_safety_error_naming_the_argument(kwargs, message):
@@ -377,8 +389,8 @@ def test_closed_loop_corner_between_obstacle_and_neighbour():
 
 
 def test_active_set_reuse_matches_a_fresh_solve_on_a_slowly_varying_sequence():
-    """Consecutive control steps reuse the previous active set (no OSQP call) only when its
-    KKT point is exact: every reused answer equals a fresh filter's answer."""
+    """Consecutive control steps reuse a recent active set (no search) only when its KKT point
+    is exact: every reused answer equals a fresh filter's answer."""
     from agent.params import SafetyParams, VehicleParams
 
     veh, saf = VehicleParams(), SafetyParams()

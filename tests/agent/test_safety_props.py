@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
+from unittest.mock import patch
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agent import safety
 from agent.params import SafetyParams, VehicleParams
 from agent.safety import SafetyFilter, inter_auv_rows, obstacle_rows
 
@@ -56,16 +57,12 @@ def test_qp_result_satisfies_every_row(state):
 
 
 @settings(max_examples=60, deadline=None)
-@given(states(), st.sampled_from(["nan", "status", "box"]))
-def test_fallback_never_raises_and_respects_box(state, failure):
+@given(states())
+def test_fallback_never_raises_and_respects_box(state):
     f = SafetyFilter(VP, SP)
-    x = {"nan": np.full(3, np.nan), "status": np.zeros(3), "box": np.array([9.0, 0.0, 0.0])}[failure]
-    status = "primal infeasible" if failure == "status" else "solved"
-    bad = SimpleNamespace(x=x, info=SimpleNamespace(status=status, iter=1, status_polish=1))
-    f._solver.solve = lambda **kw: bad
-    f._refine = lambda *a: None  # and the KKT refinement cannot rescue it
-    u_nom = np.array([4.0, 4.0])  # outside the box, so OSQP is always consulted
-    res = f.filter(u_nom, *state[1:])
+    u_nom = np.array([4.0, 4.0])  # outside the box, so the solver is always consulted
+    with patch.object(safety, "_kkt_exact", lambda *a: None):  # no candidate set passes
+        res = f.filter(u_nom, *state[1:])
     assert res.fallback and res.status == "fallback" and f.fallbacks == 1
     assert np.all(np.abs(res.u) <= U_MAX) and res.slack >= 0.0
     v = state[2]

@@ -49,6 +49,7 @@ def solve_enumeration(u_nom, A_c, b_c, A_v, b_v, u_max, penalty, *, feas_tol=1e-
             rhs = np.concatenate([-f, g[list(S)]])
             try:
                 sol = np.linalg.solve(K, rhs)
+                sol += np.linalg.solve(K, rhs - K @ sol)  # one step of iterative refinement
             except np.linalg.LinAlgError:
                 continue
             x = sol[:3]

@@ -18,8 +18,8 @@ from world.scenario import load_scenario
 PINNED_300_TICKS = {
     "paper_free": "bc9c93cb493961d338f702363762d8c2e2e1c08b8b5444d15bfef60a1ae9f272",
     "paper_free_sensing": "de0c241b3a93a8d3799de06d41b53f9d4fa299456502ec548bd679bc0a5e78de",
-    "paper_obstacles": "30050e6844e669108a30e450eba11ca964ce333ef159758592e4efa2889376ea",
-    "paper_obstacles_sensing": "e704cc841d4506cdae839f8dcf368b630ae39f266e0467718b6e6da6a8c4487c",
+    "paper_obstacles": "bc9c93cb493961d338f702363762d8c2e2e1c08b8b5444d15bfef60a1ae9f272",
+    "paper_obstacles_sensing": "de0c241b3a93a8d3799de06d41b53f9d4fa299456502ec548bd679bc0a5e78de",
 }
 
 # Experiment 3 under channel faults with the robust agent, 8 s (80 ticks)
@@ -28,7 +28,7 @@ CHANNEL_FAULTS = [
     "faults.channel.jitter_s=0.3", "faults.channel.duplicate=0.1", "faults.channel.corrupt=0.1",
     "agent.robust=true", "duration_s=8",
 ]
-PINNED_CHANNEL_FAULTS = "268888f7ce44c9f0771d061ec6815722ef37e1a89346bc9f9c351d596fd3a395"
+PINNED_CHANNEL_FAULTS = "1599c719adb7e3661ad06aa455c5a1d885386526b8c0e60302a7294f7a877107"
 
 
 @pytest.mark.parametrize("name", sorted(PINNED_300_TICKS))
