@@ -1,6 +1,6 @@
 """The four control laws of Sec. 5.3 behind one interface: ``step(observation) -> decision``.
 
-``proposed``  Eq. 38 nominal PD on the workload-consensus cost gradient (DESIGN §4), with the
+``proposed``  Eq. 38 nominal PD on the workload-consensus cost gradient (docs/design.md §4), with the
               deadlock perturbation of Remark 2, through the CBF-QP of Eq. 50.
 ``lloyd``     PD to the phi-weighted centroid of the cell; actuator box and velocity ZCBF
               only (no collision rows).
@@ -13,7 +13,7 @@ sender), the QP's warm start and active sets, and its own ``numpy.random.Generat
 no clock and does no I/O; the engine measures its compute time.
 
 Units: the controller measures workloads in units of ``AgentParams.workload_unit_m2``
-(T_i [unit] = T_i [m^2] / unit), so R_i = T_i / E_i is in the same unit and J (DESIGN §4) is
+(T_i [unit] = T_i [m^2] / unit), so R_i = T_i / E_i is in the same unit and J (docs/design.md §4) is
 ``sum T_k^2 / E_k - 2 c sum T_k`` in unit^2. Its gradient in unit^2/m is the coverage core's
 boundary formula (R in units, F in m) divided by the unit.
 """
@@ -113,7 +113,7 @@ class Controller:
         each known neighbour at observation time ``t``.
 
         A packet of age tau = t - t_sent describes the neighbour tau ago; with the paper's
-        perfect channel tau is one control step (DESIGN §3). ``predict`` extrapolates it to
+        perfect channel tau is one control step (docs/design.md §3). ``predict`` extrapolates it to
         ``t`` (first-order hold): p_j + v_j h and R_j + (dR_j/dt) h with h = min(tau,
         ``predict_horizon_s``); without it the last packet is used as is (the discrete
         consensus term then mixes R_i(t) with R_j(t - tau) and limit-cycles, see README).
@@ -126,20 +126,16 @@ class Controller:
         timeout = a.neighbour_timeout_s
         horizon = a.predict_horizon_s
         out = []
-        # plain floats: the same IEEE operations as arrays; max(0.0, x) and min(x, y) spelled
-        # out in the builtins' order (x if x > 0.0 else 0.0, y if y < x else x)
         for pkt in self._table.packets():
-            age = t - pkt.t_sent
-            age = age if age > 0.0 else 0.0
+            age = max(0.0, t - pkt.t_sent)
             if robust and age > timeout:
                 self._table.forget(pkt.sender)
                 continue
-            h_ratio = (horizon if horizon < age else age) if predict else 0.0
+            h_ratio = min(age, horizon) if predict else 0.0
             h_pos = age if robust else h_ratio
             (px, py), (vx, vy) = pkt.p, pkt.v
             p = (px + vx * h_pos, py + vy * h_pos)
-            ratio = pkt.ratio + pkt.ratio_rate * h_ratio
-            ratio = ratio if ratio > 0.0 else 0.0
+            ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
             out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
         return out
 
@@ -149,7 +145,7 @@ class Controller:
 
         The dead-reckoned position p_j + v_j tau is off by at most e_p = min(0.5 a tau^2,
         2 v_max tau) and the velocity by e_v = min(a tau, 2 v_max), a = sqrt(2) u_max the
-        largest acceleration inside the box (CHANNEL_NOTES, "Staleness margin"). A velocity
+        largest acceleration inside the box (docs/channel.md, "Staleness margin"). A velocity
         error e_v is absorbed by the braking barrier (Eq. 39) with e_v^2 / (4 u_max) of extra
         distance. Both agents reason about each other with equally old information, so the
         pair's margin is twice one agent's bound.

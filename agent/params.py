@@ -62,7 +62,7 @@ class AgentParams:
     bisector_force: str = _f("radial", "boundary velocity in the consensus gradient (Eq. 33): 'radial' = the bisector moves with the pair's midpoint (dq/dp_i = I/2), 'exact' = the true Voronoi boundary velocity incl. its rotation (agent/consensus.py)", "", choices=BISECTOR_FORCES)
     predict: bool = _f(True, "extrapolate neighbour packets to the observation time: p + v age, R + dR/dt age (horizon below)")
     predict_horizon_s: float = _f(1.0, "paper agent: longest age extrapolated (older packets are held at this horizon)", "s", min=0.0)
-    robust: bool = _f(False, "robust agent: staleness-aware neighbour model (issue 6)")
+    robust: bool = _f(False, "robust agent: staleness-aware neighbour model (docs/channel.md, \"Staleness margin\")")
     neighbour_timeout_s: float = _f(30.0, "robust agent drops neighbours silent this long", "s", min=0.0, min_exclusive=True)
     eps_v_mps: float = _f(0.05, "deadlock test: speed below this (Remark 2)", "m/s", min=0.0)
     eps_g: float = _f(1.0, "deadlock test: gradient norm above this (Remark 2)", "", min=0.0)
