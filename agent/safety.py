@@ -12,11 +12,11 @@ Table 1 once per control step.
 **Row sources.** The collision rows come from one table, ``_SOURCES``: each source names its
 kind (the first element of the keys in ``SafetyResult.active``), the pool of rows it draws from
 (``max_neighbour_rows``; or ``max_obstacle_rows`` for the static rows, obstacles first, the edges
-of Q in what they leave) and a function listing its candidates (id, activation distance, scalar
-row core, its arguments). One loop applies to all the activation with hysteresis (Sec. 3.2:
-active within R_s, released beyond R_s + ε_hys), the cap (the smallest h are kept) and the slack
-weight. Adding a CBF row kind: its scalar core and candidate function, one line in ``_SOURCES``
-(and a parameter of ``filter`` if it needs new input).
+of Q in what they leave) and a function giving the rows of its candidates that the activation
+rule keeps. One loop applies to all the activation with hysteresis (Sec. 3.2: active within R_s,
+released beyond R_s + ε_hys), the cap (the smallest h are kept) and the slack weight. Adding a
+CBF row kind: its scalar core and rows function, one line in ``_SOURCES`` (and a parameter of
+``filter`` if it needs new input).
 
 **Solver.** Eq. 50 has three variables x = (u_x, u_y, δ) and a strictly convex objective, so its
 optimum is the unique KKT point: the equality-constrained minimiser on its active set, at most
@@ -352,10 +352,8 @@ def _kkt_point(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
 
 
 def _vertex(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
-    """``_kkt_point`` for three rows that are nearly dependent in M but not in x (a static row,
-    slack weight w, shows its δ coefficient in M only as ip w^2): the vertex ``G_S x = g_S`` and
-    the multipliers of ``G_Sᵀ λ = H x + f``, by LU with one refinement step; None if ``G_S`` is
-    singular."""
+    """``_kkt_point`` for three rows nearly dependent in M but not in x (a static row's δ coefficient w
+    shows in M only as ip w^2): the vertex ``G_S x = g_S``, ``G_Sᵀ λ = H x + f`` by LU, None if singular."""
     G = np.array([rows[i][:3] for i in S])
     g = np.array([rows[i][3] for i in S])
     if not np.linalg.cond(G) < 1.0e12:
@@ -367,10 +365,8 @@ def _vertex(ux: float, uy: float, ip: float, rows: list, S) -> tuple | None:
 
 
 def _worst_row(rows: list, x0: float, x1: float, x2: float):
-    """Index of the row ``x`` violates most (relative residual) beyond the KKT tolerance, or
-    None if it satisfies every row. A row with slack weight w < 1 (static rows) is checked to w
-    times the tolerance, so the slack it implies (residual / w) is as accurate as an inter-AUV
-    row's."""
+    """Index of the row ``x`` violates most (relative residual) beyond the KKT tolerance, or None. A
+    static row (slack weight w < 1) is checked to w times it: its slack (residual / w) as accurate."""
     worst, worst_r = None, 0.0
     for i, (g0, g1, g2, g, s) in enumerate(rows):
         r = g0 * x0 + g1 * x1 + g2 * x2 - g
@@ -429,15 +425,19 @@ def solve_qp(ux: float, uy: float, penalty: float, rows: list, first=()) -> tupl
     if all(g0 * ux + g1 * uy >= g for g0, g1, _, g, _ in rows):  # the nominal is feasible (exactly)
         return (ux, uy, 0.0), (), "nominal feasible", 0
     ip, tried = 1.0 / penalty, set()
-    for how, sets in (("active set reused", first), ("active-set search", _search(ux, uy, ip, rows))):
-        for S in sets:
-            S = tuple(sorted(S))
-            if S in tried:
-                continue
+    for S in first:  # distinct sets
+        S = tuple(sorted(S))
+        tried.add(S)
+        x = _kkt_exact(ux, uy, ip, rows, S)
+        if x is not None:
+            return x, S, "active set reused", len(tried)
+    for S in _search(ux, uy, ip, rows):
+        S = tuple(sorted(S))
+        if S not in tried:
             tried.add(S)
             x = _kkt_exact(ux, uy, ip, rows, S)
             if x is not None:
-                return x, S, how, len(tried)
+                return x, S, "active-set search", len(tried)
     return None, None, f"no active set passed the KKT check ({len(tried)} tried)", len(tried)
 
 
@@ -498,10 +498,10 @@ def _pair(x, name: str, k: int = 0) -> tuple[float, float]:
     try:
         a, b = x
         a, b = float(a), float(b)
+        if math.isfinite(a) and math.isfinite(b) and type(x) is not str:
+            return a, b
     except (TypeError, ValueError):
-        a = b = math.nan
-    if math.isfinite(a) and math.isfinite(b) and not isinstance(x, str):
-        return a, b
+        pass
     raise SafetyError(f"{name.format(k)}: expected a finite (x, y) pair, found {_show(x)!r}")
 
 
@@ -509,10 +509,10 @@ def _length(x, name: str, k: int = 0) -> float:
     """A finite number >= 0 (m)."""
     try:
         y = float(x)
+        if math.isfinite(y) and y >= 0.0:
+            return y
     except (TypeError, ValueError):
-        y = math.nan
-    if math.isfinite(y) and y >= 0.0:
-        return y
+        pass
     raise SafetyError(f"{name.format(k)}: expected a finite number >= 0, found {_show(x)!r}")
 
 
@@ -550,37 +550,37 @@ def _parse_obstacles(obstacles) -> list:
 # ----------------------------------------------------------------------------- row sources
 
 
-def _neighbour_candidates(f, px, py, vx, vy, neighbours, obstacles):
-    return [(ident, math.hypot(qx - px, qy - py), _inter_auv_row,
-             (px - qx, py - qy, vx - wx, vy - wy, f._u_max, f._d_safe + margin, f.safety.lambda1))
-            for ident, qx, qy, wx, wy, margin in neighbours]
+def _neighbour_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
+    u_max, d_safe, lambda1 = f._u_max, f._d_safe, f.safety.lambda1
+    return [(ident, *_inter_auv_row(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + margin, lambda1)[:4])
+            for ident, qx, qy, wx, wy, margin in neighbours if keep(ident, math.hypot(qx - px, qy - py))]
 
 
-def _obstacle_candidates(f, px, py, vx, vy, neighbours, obstacles):
-    return [(ident, math.hypot(cx - px, cy - py) - r, _obstacle_row,
-             (px - cx, py - cy, vx, vy, r, f._u_max, f._d_safe, f.safety.k1, f.safety.k2))
-            for ident, cx, cy, r in obstacles]
+def _obstacle_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
+    u_max, d_safe, k1, k2 = f._u_max, f._d_safe, f.safety.k1, f.safety.k2
+    return [(ident, *_obstacle_row(px - cx, py - cy, vx, vy, r, u_max, d_safe, k1, k2)[:4])
+            for ident, cx, cy, r in obstacles if keep(ident, math.hypot(cx - px, cy - py) - r)]
 
 
-def _edge_candidates(f, px, py, vx, vy, neighbours, obstacles):
+def _edge_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
     if f._domain is None:
         return []
-    sp = f.safety
-    return [(ident, dist, _edge_row, (nx, ny, dist, vx, vy, f._u_max, sp.margin_m, sp.k1, sp.k2))
-            for (ident, nx, ny), dist in zip(_EDGES, _edge_distances(px, py, f._domain))]
+    u_max, margin, k1, k2 = f._u_max, f.safety.margin_m, f.safety.k1, f.safety.k2
+    return [(ident, *_edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2)[:4])
+            for (ident, nx, ny), dist in zip(_EDGES, _edge_distances(px, py, f._domain)) if keep(ident, dist)]
 
 
 class _Source(NamedTuple):
     kind: str  # the kind in SafetyResult.active
     pool: str  # "neighbour": max_neighbour_rows slots; "static": max_obstacle_rows, slack weight w
-    candidates: Callable  # (filter, px, py, vx, vy, neighbours, obstacles) -> [(id, dist, core, args)]
+    rows: Callable  # (filter, keep, px, py, vx, vy, neighbours, obstacles) -> [(id, A_x, A_y, b, h), ...]
 
 
 #: The collision rows of Eq. 50, in QP order (module docstring, "Row sources").
 _SOURCES = (
-    _Source("neighbour", "neighbour", _neighbour_candidates),  # Eq. 39-43
-    _Source("obstacle", "static", _obstacle_candidates),  # Eq. 44-46
-    _Source("boundary", "static", _edge_candidates),  # Eq. 44-46 on the edges of Q
+    _Source("neighbour", "neighbour", _neighbour_rows),  # Eq. 39-43
+    _Source("obstacle", "static", _obstacle_rows),  # Eq. 44-46
+    _Source("boundary", "static", _edge_rows),  # Eq. 44-46 on the edges of Q
 )
 
 
@@ -588,14 +588,11 @@ _SOURCES = (
 
 
 class SafetyFilter:
-    """One agent's CBF-QP safety filter (Eq. 50): its active sets (hysteresis, Sec. 3.2), its
-    recent binding sets (tried first by ``solve_qp``) and its counters ``fallbacks``,
-    ``truncations`` (rows dropped by the caps), ``reuses`` (answers from a recent set) and
-    ``searches`` (answers from the active-set search). ``reset`` forgets the active sets.
-
-    QP rows: the collision rows ``A u + w δ >= b`` (``_SOURCES``), the hard velocity row, the
-    box ``-u_max <= u_x, u_y <= u_max`` (Table 1, per axis) and ``δ >= 0``.
-    """
+    """One agent's CBF-QP safety filter (Eq. 50): its active sets (hysteresis, Sec. 3.2), its recent
+    binding sets (tried first by ``solve_qp``), counters ``fallbacks``, ``truncations`` (rows dropped by
+    the caps), ``reuses`` (answers from a recent set), ``searches``. ``reset`` forgets the active sets.
+    QP rows: the collision rows ``A u + w δ >= b`` (``_SOURCES``), the hard velocity row, the box
+    ``-u_max <= u_x, u_y <= u_max`` (Table 1, per axis) and ``δ >= 0``."""
 
     def __init__(self, vehicle: VehicleParams, safety: SafetyParams, *, domain=None):
         if not isinstance(vehicle, VehicleParams):
@@ -628,6 +625,14 @@ class SafetyFilter:
         self._recent: list[frozenset] = []  # the last distinct binding sets (row keys), most recent first
         self.fallbacks = self.truncations = self.reuses = self.searches = 0
 
+    def _recent_sets(self, keys: list):  # the recent binding sets as indices into this step's rows
+        index = {key: i for i, key in enumerate(keys)}
+        for last in self._recent:
+            try:
+                yield [index[key] for key in last]
+            except KeyError:
+                continue
+
     def reset(self) -> None:
         """Forget the active sets (counters are kept)."""
         for active in self._active.values():
@@ -649,20 +654,18 @@ class SafetyFilter:
         hs: list = []
         truncated = 0
         left = dict(self._slots)
-        for src in _SOURCES:
-            active, sel = self._active[src.kind], []
-            for ident, dist, core, args in src.candidates(self, px, py, vx, vy, nbrs, obss):
-                if dist <= r_on or (dist <= r_off and ident in active):
-                    ax, ay, b, h = core(*args)[:4]
-                    sel.append((ident, ax, ay, b, h))
-            self._active[src.kind] = {s[0] for s in sel}
-            if len(sel) > left[src.pool]:  # keep the most critical (smallest h), stable
-                truncated += len(sel) - left[src.pool]
-                sel = sorted(sel, key=lambda s: s[4])[:left[src.pool]]
-            left[src.pool] -= len(sel)
-            w = self._weight[src.pool]
+        for kind, pool, source in _SOURCES:
+            active = self._active[kind]  # activation with hysteresis (Sec. 3.2), the same for every kind
+            sel = source(self, lambda ident, dist: dist <= r_on or (dist <= r_off and ident in active),
+                         px, py, vx, vy, nbrs, obss)
+            self._active[kind] = {s[0] for s in sel}
+            if len(sel) > left[pool]:  # keep the most critical (smallest h), stable
+                truncated += len(sel) - left[pool]
+                sel = sorted(sel, key=lambda s: s[4])[:left[pool]]
+            left[pool] -= len(sel)
+            w = self._weight[pool]
             for ident, ax, ay, b, h in sel:
-                keys.append((src.kind, ident))
+                keys.append((kind, ident))
                 rows.append((ax, ay, w, b, max(1.0, abs(b))))
                 hs.append(h)
         self.truncations += truncated
@@ -671,9 +674,7 @@ class SafetyFilter:
 
         t0 = time.perf_counter()
         qp = rows + [(vel[0], vel[1], 0.0, vel[2], max(1.0, abs(vel[2]))), *self._box_rows]
-        index = {key: i for i, key in enumerate(keys + _FIXED_ROW_KEYS)}
-        first = ([index[key] for key in last] for last in self._recent if all(key in index for key in last))
-        x, S, how, tried = solve_qp(ux, uy, sp.slack_penalty, qp, first)
+        x, S, how, tried = solve_qp(ux, uy, sp.slack_penalty, qp, self._recent_sets(keys + _FIXED_ROW_KEYS))
         if x is None:
             self.fallbacks += 1
             ub = braking_command((vx, vy), u_max=self._u_max, dt=sp.dt_s).tolist()
