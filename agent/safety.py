@@ -486,11 +486,8 @@ class SafetyResult(NamedTuple):
 # ----------------------------------------------------------------------------- input
 
 
-def _show(x):
+def _show(x):  # the found value in an error message; the field names below are format strings (item index)
     return x.tolist() if isinstance(x, np.ndarray) else x
-
-
-# The field names below are format strings, filled with the item's index only on an error.
 
 
 def _pair(x, name: str, k: int = 0) -> tuple[float, float]:
@@ -622,16 +619,18 @@ class SafetyFilter:
         self._box_rows = ((1.0, 0.0, 0.0, -um, s_um), (-1.0, 0.0, 0.0, -um, s_um), (0.0, 1.0, 0.0, -um, s_um),
                           (0.0, -1.0, 0.0, -um, s_um), (0.0, 0.0, 1.0, 0.0, 1.0))
         self._active: dict[str, set] = {src.kind: set() for src in _SOURCES}
-        self._recent: list[frozenset] = []  # the last distinct binding sets (row keys), most recent first
+        self._recent: list[frozenset] = []  # the last distinct binding sets (row keys), most recently used first
         self.fallbacks = self.truncations = self.reuses = self.searches = 0
 
-    def _recent_sets(self, keys: list):  # the recent binding sets as indices into this step's rows
+    def _recent_sets(self, keys: list):  # the recent sets as row indices; _last_recent: the one reused
         index = {key: i for i, key in enumerate(keys)}
-        for last in self._recent:
+        for j, last in enumerate(self._recent):
             try:
-                yield [index[key] for key in last]
-            except KeyError:
+                S = [index[key] for key in last]
+            except KeyError:  # a row of that set is not in this step's QP
                 continue
+            self._last_recent = j
+            yield S
 
     def reset(self) -> None:
         """Forget the active sets (counters are kept)."""
@@ -680,15 +679,14 @@ class SafetyFilter:
             ub = braking_command((vx, vy), u_max=self._u_max, dt=sp.dt_s).tolist()
             slack = max([(b - a0 * ub[0] - a1 * ub[1]) / w for a0, a1, w, b, _ in rows], default=0.0)
             x = (ub[0], ub[1], slack)
-        elif S:  # remembered: the reused set, or the rows binding at x (zero multipliers included)
-            if how == "active set reused":
-                self.reuses += 1
-            else:
-                self.searches += 1
-                B = [i for i, (g0, g1, g2, g, sc) in enumerate(qp)
-                     if g0 * x[0] + g1 * x[1] + g2 * x[2] - g <= _ACTIVE_TOL * sc]
-                S = B if len(B) <= 3 else S
-            on = frozenset((keys + _FIXED_ROW_KEYS)[i] for i in S)
+        elif how == "active set reused":  # the recent sets, most recently used first
+            self.reuses += 1
+            self._recent.insert(0, self._recent.pop(self._last_recent))
+        elif S:  # a new recent set: the rows binding at x (zero multipliers included), or S if more than 3
+            self.searches += 1
+            B = [i for i, (g0, g1, g2, g, sc) in enumerate(qp)
+                 if g0 * x[0] + g1 * x[1] + g2 * x[2] - g <= _ACTIVE_TOL * sc]
+            on = frozenset((keys + _FIXED_ROW_KEYS)[i] for i in (B if len(B) <= 3 else S))
             if on in self._recent:
                 self._recent.remove(on)
             self._recent.insert(0, on)
