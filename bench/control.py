@@ -125,7 +125,8 @@ def main(argv=None) -> None:
         print(json.dumps(r))
         return
     print(f"{r['steps']} agent-steps at the paper's start{' (cold caches)' if a.cold else ''}: median control "
-          f"step {r['step_us']:.1f} us ({r['step_cpu_us']:.1f} us CPU time), median safety filter call ({r['entry']}) {r['filter_us']:.1f} us")
+          f"step {r['step_us']:.1f} us ({r['step_cpu_us']:.1f} us CPU time), median safety filter call "
+          f"({r['entry']}) {r['filter_us']:.1f} us")
 
 
 if __name__ == "__main__":

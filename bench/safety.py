@@ -14,8 +14,9 @@ constrained. Measured in one run, on the same rows (those of ``SafetyFilter.filt
 * ``OSQP fresh``: a new OSQP problem set up and solved per call (same settings);
 * ``SLSQP``: ``scipy.optimize.minimize(method="SLSQP")`` per call.
 
-Accuracy: the largest distance of each solver's (u, δ) from the exact solution, and OSQP's
-status counts (answers other than "solved" would need the braking fallback).
+Accuracy: the largest distance of each solver's (u, δ) from the filter's (exact: checked against
+active-set enumeration in tests/agent/test_safety*.py), and OSQP's status counts (answers other
+than "solved" would need the braking fallback).
 
 Run: ``python -m bench.safety [--samples N] [--seed S]``.
 """
