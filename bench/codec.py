@@ -1,6 +1,8 @@
 """Benchmark: per-message cost of ``bus.schema``, this tree against another (a baseline).
 
-    python bench/codec.py [--base /work/base] [--repeats 21] [--number 2000]
+    python bench/codec.py --base DIR [--repeats 21] [--number 2000]
+
+``DIR`` is a checkout of the commit to compare with (e.g. ``git worktree add DIR REV``).
 
 The messages of every tick as the engines send them (an ``obs`` with 4 inbox packets and
 2 obstacles, a ``cmd`` with a packet and full diagnostics, a ``packet`` as an acoustic
@@ -156,7 +158,7 @@ def run(tree: Path, number: int, with_msgspec: bool) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--base", type=Path, default=Path("/work/base"), help="the baseline tree")
+    p.add_argument("--base", type=Path, required=True, help="a checkout of the baseline commit")
     p.add_argument("--repeats", type=int, default=21)
     p.add_argument("--number", type=int, default=2000, help="calls per case and repeat")
     p.add_argument("--msgspec", action="store_true", help="also time msgspec decoding (msgspec installed)")

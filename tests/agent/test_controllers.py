@@ -1,10 +1,10 @@
-"""The four control laws behind ``Controller.step(obs) -> Decision`` (issue 3 item 2).
+"""The four control laws behind ``Controller.step(obs) -> Decision``.
 
 Interface and purity for every kind, the semantics of each nominal law (Eq. 38 against the
 coverage core's gradient, Lloyd's centroid, APF repulsion, Remark 2's perturbation), and
 closed loops on the exact zero-order-hold double integrator of ``world.dynamics`` at
 dt = 0.1 s. Only the behaviour named in the module docstring of ``agent.controllers`` and in
-DESIGN §4 is tested, not the internals.
+docs/design.md §4 is tested, not the internals.
 """
 
 from __future__ import annotations
@@ -421,7 +421,7 @@ def assert_kinematics(V, U):
 
 # A density peak behind an obstacle: in "sensing" mode with a target ratio c above the
 # agent's ratio, the coverage objective pulls the agent toward the dense arcs, straight at
-# the obstacle (DESIGN §4); Lloyd's centroid pulls the same way.
+# the obstacle (docs/design.md §4); Lloyd's centroid pulls the same way.
 PEAK_BEHIND = coverage.GaussianMixture(np.array([[2000.0, 1520.0]]), alpha=1e-5, floor=0.05)
 OBSTACLE = Obstacle((1400.0, 1500.0), 200.0)
 
@@ -448,7 +448,7 @@ def test_closed_loop_lloyd_runs_into_the_obstacle():
 
 
 # Two AUVs with the paper's V_c (c = 0) on sensing-limited cells: the objective shrinks the
-# uncovered-arc term by overlapping, so the AUVs crowd (DESIGN §4, "a correction") and are
+# uncovered-arc term by overlapping, so the AUVs crowd (docs/design.md §4, "a sign correction") and are
 # pulled into each other. The proposed nominal without the CBF (APF with zero repulsion)
 # shows that; the proposed controller keeps d_safe.
 CROWD = coverage.GaussianMixture(np.array([[1500.0, 1500.0]]), alpha=1e-5, floor=0.3)
