@@ -620,16 +620,26 @@ class SafetyFilter:
                           (0.0, -1.0, 0.0, -um, s_um), (0.0, 0.0, 1.0, 0.0, 1.0))
         self._active: dict[str, set] = {src.kind: set() for src in _SOURCES}
         self._recent: list[frozenset] = []  # the last distinct binding sets (row keys), most recently used first
+        self._used: tuple = (None, None)  # the binding sets of the step before last and of the last (None: none)
         self.fallbacks = self.truncations = self.reuses = self.searches = 0
 
-    def _recent_sets(self, keys: list):  # the recent sets as row indices; _last_recent: the one reused
+    def _recent_sets(self, keys: list):
+        """The recent sets as row indices: the one of two steps ago first, then the others most
+        recently used first; ``_last_recent``: the one yielded last. Two steps ago is also the last
+        step's set when the binding set does not change, and the right one when it alternates
+        between two from one step to the next (three calls in four at the paper's start, where the
+        most recently used one first cost a second KKT solve in each of them)."""
         index = {key: i for i, key in enumerate(keys)}
-        for j, last in enumerate(self._recent):
+        two_back = self._used[0]
+        order = self._recent
+        if two_back in order:
+            order = [two_back] + [last for last in order if last != two_back]
+        for last in order:
             try:
                 S = [index[key] for key in last]
             except KeyError:  # a row of that set is not in this step's QP
                 continue
-            self._last_recent = j
+            self._last_recent = last
             yield S
 
     def reset(self) -> None:
@@ -673,7 +683,9 @@ class SafetyFilter:
 
         t0 = time.perf_counter()
         qp = rows + [(vel[0], vel[1], 0.0, vel[2], max(1.0, abs(vel[2]))), *self._box_rows]
-        x, S, how, tried = solve_qp(ux, uy, sp.slack_penalty, qp, self._recent_sets(keys + _FIXED_ROW_KEYS))
+        all_keys = keys + _FIXED_ROW_KEYS
+        x, S, how, tried = solve_qp(ux, uy, sp.slack_penalty, qp, self._recent_sets(all_keys))
+        used = None
         if x is None:
             self.fallbacks += 1
             ub = braking_command((vx, vy), u_max=self._u_max, dt=sp.dt_s).tolist()
@@ -681,16 +693,19 @@ class SafetyFilter:
             x = (ub[0], ub[1], slack)
         elif how == "active set reused":  # the recent sets, most recently used first
             self.reuses += 1
-            self._recent.insert(0, self._recent.pop(self._last_recent))
+            used = self._last_recent
+            self._recent.remove(used)
+            self._recent.insert(0, used)
         elif S:  # a new recent set: the rows binding at x (zero multipliers included), or S if more than 3
             self.searches += 1
             B = [i for i, (g0, g1, g2, g, sc) in enumerate(qp)
                  if g0 * x[0] + g1 * x[1] + g2 * x[2] - g <= _ACTIVE_TOL * sc]
-            on = frozenset((keys + _FIXED_ROW_KEYS)[i] for i in (B if len(B) <= 3 else S))
-            if on in self._recent:
-                self._recent.remove(on)
-            self._recent.insert(0, on)
+            used = frozenset(all_keys[i] for i in (B if len(B) <= 3 else S))
+            if used in self._recent:
+                self._recent.remove(used)
+            self._recent.insert(0, used)
             del self._recent[_RECENT_SETS:]
+        self._used = (self._used[1], used)
         u_max = self._u_max
         return SafetyResult((min(max(x[0], -u_max), u_max), min(max(x[1], -u_max), u_max)), max(x[2], 0.0),
                             tuple(keys), tuple(hs), min(hs, default=math.inf), vel[3],
