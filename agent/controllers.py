@@ -21,7 +21,7 @@ boundary formula (R in units, F in m) divided by the unit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -57,9 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench/engines.py: --scenario/--duration/--set: {exc}", file=sys.stderr)
         return 2
     with tempfile.TemporaryDirectory(prefix="bench-engines-") as tmp:
-        t0 = time.perf_counter()
         ref = run_inproc(sc, Path(tmp) / "inproc", progress=False)
-        inproc_total = time.perf_counter() - t0
         t0 = time.perf_counter()
         ls = zenoh_engine.run(sc, Path(tmp) / "lockstep", engine="lockstep", progress=False,
                               local_link=args.local_link)

@@ -22,7 +22,6 @@ from agent.coverage import (
     COINCIDENT_M,
     GaussianMixture,
     LocalCell,
-    Partition,
     cost_gradient,
     local_cell,
     partition,

@@ -1,5 +1,4 @@
 import dataclasses
-import math
 import tomllib
 from pathlib import Path
 
@@ -9,7 +8,7 @@ import pytest
 from agent.params import AgentParams, VehicleParams
 from world.errors import ScenarioError
 from world.scenario import (
-    Scenario, apply_override, digest, dumps_toml, initial_state, load_scenario, parse_scenario,
+    apply_override, digest, dumps_toml, initial_state, load_scenario, parse_scenario,
     scenario_to_dict, seed_streams, vehicle_params,
 )
 

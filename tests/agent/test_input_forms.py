@@ -1,11 +1,8 @@
-"""The plain-float entries the controller calls per step, against the checked public ones.
-
-``coverage.local_cell``, ``consensus.consensus_gradient`` and
-``SafetyFilter.filter_floats`` take what the controller holds (floats, lists of pairs) as well
-as arrays. They must give the checked entries' results bit for bit (the trajectories depend on
-every bit), and hand anything they do not accept to the checked entry, so invalid input raises
-the same named error. ``SafetyResult`` builds its arrays when read: they must hold the floats
-the filter computed with.
+"""The one entry of each layer takes what the controller holds (floats, tuples, lists of pairs)
+and arrays alike: ``coverage.local_cell``, ``consensus.consensus_gradient`` and
+``SafetyFilter.filter`` give the same results bit for bit for every form (the trajectories
+depend on every bit), and name invalid input in the controller's forms too. ``SafetyResult``
+builds its arrays when read: they must hold the floats the filter computed with.
 """
 
 from __future__ import annotations
@@ -20,7 +17,6 @@ from agent import coverage
 from agent.consensus import consensus_gradient
 from agent.errors import CoverageError
 from agent.params import BISECTOR_FORCES, SafetyParams, VehicleParams
-from agent import safety
 from agent.safety import SafetyError, SafetyFilter
 
 DOM = (0.0, 0.0, 5000.0, 5000.0)
