@@ -1,22 +1,19 @@
-"""Benchmark: per-message cost of ``bus.schema``, this tree against another (a baseline).
+"""Benchmark: per-message cost of ``bus.schema`` on the messages of one tick.
 
-    python bench/codec.py --base DIR [--repeats 21] [--number 2000]
-
-``DIR`` is a checkout of the commit to compare with (e.g. ``git worktree add DIR REV``).
+    python bench/codec.py [--repeats 21] [--number 2000] [--msgspec] [--json FILE]
 
 The messages of every tick as the engines send them (an ``obs`` with 4 inbox packets and
 2 obstacles, a ``cmd`` with a packet and full diagnostics, a ``packet`` as an acoustic
-frame): ``schema.encode`` / ``schema.decode`` (``encode_frame`` / ``decode_frame``) and
-plain ``msgpack`` (the floor: no checks, no dataclasses). Each tree runs in its own
-process (``--worker``, the tree first on ``sys.path``); the parent alternates them
-(this tree, base, this tree, ...) so that both see the same machine load, and prints the
-median CPU us per call (``time.process_time``: the figure a busy machine disturbs least)
-over ``--repeats`` and the ratio this tree / base.
+frame): ``schema.encode`` / ``schema.decode`` (``encode_frame`` / ``decode_frame``), and plain
+``msgpack`` on the same bytes as the baseline of the same run (the floor: no checks, no
+dataclasses). Printed: the median CPU us per call (``time.process_time``: the figure a busy
+machine disturbs least) over ``--repeats`` of ``--number`` calls, and the ratio to plain msgpack.
+``python bench/against.py REV -- bench/codec.py`` compares with an earlier commit.
 
-``--msgspec`` also times, in this tree's worker, msgspec (the alternative ``bus/schema.py``
-weighs): decoding into msgspec Structs built from ``bus.schema.STRUCTS`` (same keys,
-bounds and defaults; no ``type``/``v`` check), and that plus the conversion into the
-frozen ``bus.messages`` dataclasses the program uses (msgspec cannot rename dataclass fields).
+``--msgspec`` also times msgspec (the alternative ``bus/schema.py`` weighs): decoding into
+msgspec Structs built from ``bus.schema.STRUCTS`` (same keys, bounds and defaults; no
+``type``/``v`` check), and that plus the conversion into the frozen ``bus.messages``
+dataclasses the program uses (msgspec cannot rename dataclass fields).
 """
 
 from __future__ import annotations
@@ -24,14 +21,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
 
 
 def tick_messages():
@@ -137,50 +133,35 @@ def msgspec_cases() -> dict:
     return out
 
 
-def worker(number: int, with_msgspec: bool) -> None:
-    """One repeat of every case in this process: prints {case: us per call} as JSON."""
-    out = {}
-    for name, fn in {**cases(), **(msgspec_cases() if with_msgspec else {})}.items():
-        fn()
-        t0 = time.process_time()
-        for _ in range(number):
-            fn()
-        out[name] = (time.process_time() - t0) / number * 1e6
-    print(json.dumps(out))
-
-
-def run(tree: Path, number: int, with_msgspec: bool) -> dict[str, float]:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", "--number", str(number)]
-                         + ["--msgspec"] * with_msgspec, cwd=tree, env=env, capture_output=True, text=True, check=True)
-    return json.loads(res.stdout)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--base", type=Path, required=True, help="a checkout of the baseline commit")
     p.add_argument("--repeats", type=int, default=21)
     p.add_argument("--number", type=int, default=2000, help="calls per case and repeat")
     p.add_argument("--msgspec", action="store_true", help="also time msgspec decoding (msgspec installed)")
-    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
     args = p.parse_args(argv)
-    if args.worker:
-        sys.path.insert(0, os.getcwd())
-        worker(args.number, args.msgspec)
-        return 0
-    trees = {"this": REPO, "base": args.base.resolve()}
-    samples: dict[str, dict[str, list[float]]] = {t: {} for t in trees}
+    if args.repeats < 1 or args.number < 1:
+        print(f"bench/codec.py: --repeats/--number: expected >= 1, found {args.repeats}/{args.number}",
+              file=sys.stderr)
+        return 2
+    calls = {**cases(), **(msgspec_cases() if args.msgspec else {})}
+    samples: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(args.repeats):
-        for t, tree in trees.items():
-            for case, us in run(tree, args.number, args.msgspec and t == "this").items():
-                samples[t].setdefault(case, []).append(us)
-    med = {t: {c: statistics.median(v) for c, v in s.items()} for t, s in samples.items()}
-    print(f"codec: median CPU us per call over {args.repeats} interleaved repeats of {args.number} calls "
-          f"(this tree: {REPO}, base: {trees['base']})")
-    print(f"{'':24s} {'this':>8s} {'base':>8s} {'this/base':>10s}")
-    for case in med["this"]:
-        a, b = med["this"][case], med["base"].get(case, float("nan"))
-        print(f"{case:24s} {a:8.2f} {b:8.2f} {a / b:9.2f}x")
+        for name, fn in calls.items():  # interleaved: every case sees the same load
+            fn()
+            t0 = time.process_time()
+            for _ in range(args.number):
+                fn()
+            samples[name].append((time.process_time() - t0) / args.number * 1e6)
+    med = {name: statistics.median(v) for name, v in samples.items()}
+    print(f"codec: median CPU us per call over {args.repeats} repeats of {args.number} calls")
+    for name, us in med.items():
+        label, _, op = name.rpartition(" ")
+        floor = med.get(f"{label} {'unpackb' if op == 'decode' else 'packb'}")
+        ratio = f"  x{us / floor:.2f} plain msgpack" if floor and op in ("decode", "encode") else ""
+        print(f"  {name:28s} {us:8.2f}{ratio}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(med, indent=2) + "\n", encoding="utf-8")
     return 0
 
 
