@@ -227,19 +227,31 @@ def _poly_edges(vx, vy, vl, n):
 
 
 @numba.njit(cache=True)
-def _poly_segments(vx, vy, vl, n):
-    """Polygon edges as curve rows (ax, ay, ux, uy, 0, length, label), unit direction u."""
+def _poly_segments(vx, vy, vl, n, px, py, reach):
+    """Polygon edges as curve rows (ax, ay, ux, uy, 0, length, label), unit direction u;
+    only those that pass within ``reach`` of p."""
     rows = np.empty((n, 7))
     c = 0
     for k in range(n):
         kb = k + 1 if k + 1 < n else 0
         dx, dy = vx[kb] - vx[k], vy[kb] - vy[k]
         ln = math.hypot(dx, dy)
-        if ln > MIN_PIECE_M:
+        if ln > MIN_PIECE_M and _segment_distance(vx[k], vy[k], dx, dy, ln, px, py) < reach:
             rows[c, 0], rows[c, 1], rows[c, 2], rows[c, 3] = vx[k], vy[k], dx / ln, dy / ln
             rows[c, 4], rows[c, 5], rows[c, 6] = 0.0, ln, vl[k]
             c += 1
     return rows[:c]
+
+
+@numba.njit(cache=True)
+def _segment_distance(ax, ay, dx, dy, ln, px, py):
+    """Distance from p to the segment from a along (dx, dy) of length ln > 0."""
+    t = ((px - ax) * dx + (py - ay) * dy) / (ln * ln)
+    if t < 0.0:
+        t = 0.0
+    if t > 1.0:
+        t = 1.0
+    return math.hypot(ax + t * dx - px, ay + t * dy - py)
 
 
 @numba.njit(cache=True)
@@ -294,16 +306,22 @@ def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
         par[s, 0], par[s, 1] = segs[s, 4], segs[s, 5]
     for k in range(K):
         par[S + k, 0], par[S + k, 1] = 0.0, TWO_PI
+    # Membership changes across a curve only on the curve itself (a chord is its bisector
+    # within C_i, a polygon edge its half-plane's boundary within the convex polygon), so a
+    # crossing of the line beyond the segment's ends (by more than the test offset) splits
+    # nothing: only crossings within the segments are breakpoints.
+    tol_t = 4.0 * TEST_EPS_M
     for s in range(S):  # seg-seg: A_s + t U_s = A_s' + t' U_s'
         for q in range(S):
             cr = segs[s, 2] * segs[q, 3] - segs[s, 3] * segs[q, 2]
             if not abs(cr) > 1e-12:
                 continue
-            t = ((segs[q, 0] - segs[s, 0]) * segs[q, 3] - (segs[q, 1] - segs[s, 1]) * segs[q, 2]) / cr
-            if segs[s, 4] < t < segs[s, 5]:
+            dx, dy = segs[q, 0] - segs[s, 0], segs[q, 1] - segs[s, 1]
+            t = (dx * segs[q, 3] - dy * segs[q, 2]) / cr
+            tq = (dx * segs[s, 3] - dy * segs[s, 2]) / cr
+            if segs[s, 4] < t < segs[s, 5] and segs[q, 4] - tol_t < tq < segs[q, 5] + tol_t:
                 par[s, cnt[s]] = t
                 cnt[s] += 1
-    tol_t = 4.0 * TEST_EPS_M
     for s in range(S):  # seg-circle: |A + t U - C|^2 = rho^2
         for k in range(K):
             dx, dy = segs[s, 0] - circ[k, 0], segs[s, 1] - circ[k, 1]
@@ -320,7 +338,8 @@ def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
                 if segs[s, 4] < t < segs[s, 5]:
                     par[s, cnt[s]] = t
                     cnt[s] += 1
-                # on the circle keep every crossing of the segment's line
+                if not segs[s, 4] - tol_t < t < segs[s, 5] + tol_t:
+                    continue  # on the circle: the crossings within the segment (and at its ends)
                 qx = segs[s, 0] + t * segs[s, 2] - circ[k, 0]
                 qy = segs[s, 1] + t * segs[s, 3] - circ[k, 1]
                 par[S + k, cnt[S + k]] = math.atan2(qy, qx) % TWO_PI
@@ -351,6 +370,8 @@ def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
     ns = na = 0
     for c in range(S + K):
         v = np.sort(par[c, : cnt[c]])
+        last_hi, last_left, last_slot = np.nan, False, -1.0  # the curve's last kept piece
+        so_s0 = so_s1 = 0.0
         for q in range(cnt[c] - 1):
             lo, hi = v[q], v[q + 1]
             mid = 0.5 * (lo + hi)
@@ -371,20 +392,39 @@ def _split(segs, circ, brk, dom, px, py, r2, nb, nb_r2, rel, obs, m):
             left = _member(lx, ly, dom, px, py, r2, nb, nb_r2, obs)
             if left == _member(rx, ry, dom, px, py, r2, nb, nb_r2, obs) or not ln > MIN_PIECE_M:
                 continue
-            s0, s1 = (lo, hi) if left else (hi, lo)
             if c < S:
                 lab = segs[c, 6]
+                slot = lab if lab >= 0 else m + 1
+            elif circ[k, 3] == -1.0:  # own arc: the owner of the far side (the out point)
+                ox, oy = (rx, ry) if left else (lx, ly)
+                slot = float(_outside_slot(ox, oy, dom, nb, nb_r2, rel, obs, m))
+            else:
+                slot = m + 1
+            # continues the curve's last kept piece (same side, same owner): one piece
+            merge = lo == last_hi and left == last_left and slot == last_slot
+            last_hi, last_left, last_slot = hi, left, slot
+            s0, s1 = (lo, hi) if left else (hi, lo)
+            if c < S:
+                if merge:
+                    ns -= 1
+                    if left:
+                        s0 = so_s0
+                    else:
+                        s1 = so_s1
+                so_s0, so_s1 = s0, s1
                 so[ns, 0], so[ns, 1] = segs[c, 0] + s0 * tx, segs[c, 1] + s0 * ty
                 so[ns, 2], so[ns, 3] = segs[c, 0] + s1 * tx, segs[c, 1] + s1 * ty
-                so[ns, 4] = lab if lab >= 0 else m + 1
+                so[ns, 4] = slot
                 ns += 1
             else:
+                if merge:
+                    na -= 1
+                    if left:
+                        s0 = ao[na, 3]
+                    else:
+                        s1 = ao[na, 4]
                 ao[na, 0], ao[na, 1], ao[na, 2], ao[na, 3], ao[na, 4] = circ[k, 0], circ[k, 1], circ[k, 2], s0, s1
-                if circ[k, 3] == -1.0:  # own arc: the owner of the far side (the out point)
-                    ox, oy = (rx, ry) if left else (lx, ly)
-                    ao[na, 5] = _outside_slot(ox, oy, dom, nb, nb_r2, rel, obs, m)
-                else:
-                    ao[na, 5] = m + 1
+                ao[na, 5] = slot
                 na += 1
     return so[:ns], ao[:na]
 
@@ -449,6 +489,9 @@ def _split_own_arcs(arcs, px, py, r, pn, rn, large, dom, nb, nb_r2, rel, obs, m)
             if b1 - b0 > 1e-15:
                 mid = 0.5 * (b0 + b1)
                 slot = _outside_slot(px + rr * math.cos(mid), py + rr * math.sin(mid), dom, nb, nb_r2, rel, obs, m)
+                if j > 0 and n > 0 and out[n - 1, 4] == b0 and out[n - 1, 5] == slot:
+                    out[n - 1, 4] = b1  # the same owner as the last sub-arc: one arc
+                    continue
                 out[n, 0], out[n, 1], out[n, 2], out[n, 3], out[n, 4], out[n, 5] = px, py, r, b0, b1, slot
                 n += 1
     return out[:n]
@@ -546,7 +589,8 @@ def _geometry(full, px, py, r, dom, pn, rn, obs, d2):
         if len(large):
             arcs = _split_own_arcs(arcs, px, py, r, pn, rn, np.array(large), dom, nb, nb_r2, rel, ob, m)
         return segs, arcs
-    poly = _poly_segments(vx, vy, vl, n)
+    # in sensing mode an edge farther than r from p_i (the box's margin edges) bounds nothing
+    poly = _poly_segments(vx, vy, vl, n, px, py, np.inf if full else r + 4.0 * TEST_EPS_M)
     segs = np.empty((poly.shape[0] + len(small), 7))
     segs[: poly.shape[0]] = poly
     ns = poly.shape[0]

@@ -471,19 +471,22 @@ def _split_own_arcs(arcs, px, py, r, pn, rn, large, ctx, rel_idx, m):
     if len(large) > 1:
         cuts += _owner_switches(px, py, r, pn, rn, large).tolist()
     pieces = []
-    for cx, cy, rho, a0, a1, _ in arcs:
+    for q, (cx, cy, rho, a0, a1, _) in enumerate(arcs):
         inner = sorted(a0 + ((c - a0) % _TWO_PI) for c in cuts)
         bounds = [a0] + [c for c in inner if a0 < c < a1] + [a1]
         for b0, b1 in zip(bounds[:-1], bounds[1:]):
             if b1 - b0 > 1e-15:
-                pieces.append((b0, b1))
+                pieces.append((q, b0, b1))
     if not pieces:
         return []
-    mids = np.array([0.5 * (b0 + b1) for b0, b1 in pieces])
+    mids = np.array([0.5 * (b0 + b1) for _, b0, b1 in pieces])
     rr = r + _TEST_EPS_M
     X = np.column_stack([px + rr * np.cos(mids), py + rr * np.sin(mids)])
     owner = _outside_owner(X, ctx, rel_idx).tolist()
-    return [(px, py, r, b0, b1, m if o == UNCOVERED else (m + 1 if o == STATIC else o)) for (b0, b1), o in zip(pieces, owner)]
+    slot = [m if o == UNCOVERED else (m + 1 if o == STATIC else o) for o in owner]
+    # sub-arcs of one arc (the arc's index stands for its curve) with the same owner: one arc
+    rows = np.array([(q, 0.0, 0.0, b0, b1, 0.0) for q, b0, b1 in pieces])
+    return [(px, py, r, b0, b1, int(k)) for _, _, _, b0, b1, k in _merge(rows, slot).tolist()]
 
 
 def _general(segs, circ, ctx, own_breaks, rel_idx, m):
@@ -491,19 +494,38 @@ def _general(segs, circ, ctx, own_breaks, rel_idx, m):
     :func:`_integrate`; own arcs labelled with the owner of their far side."""
     seg_arr = np.array(segs, dtype=float).reshape(-1, 7)
     seg_rows, _, arc_rows, arc_out = _split(seg_arr, circ, ctx, own_breaks)
+    lab = seg_rows[:, 6].astype(int)
+    seg_rows = _merge(seg_rows, np.where(lab >= 0, lab, m + 1))
     a, u, s0, s1 = seg_rows[:, 0:2], seg_rows[:, 2:4], seg_rows[:, 4:5], seg_rows[:, 5:6]
     p0, p1 = a + s0 * u, a + s1 * u
-    lab = seg_rows[:, 6].astype(int)
-    lab = np.where(lab >= 0, lab, m + 1)
-    segs_out = [(x0, y0, x1, y1, int(k)) for (x0, y0), (x1, y1), k in zip(p0.tolist(), p1.tolist(), lab.tolist())]
+    segs_out = [(x0, y0, x1, y1, int(k)) for (x0, y0), (x1, y1), k in zip(p0.tolist(), p1.tolist(), seg_rows[:, 6].tolist())]
     alab = arc_rows[:, 5].astype(int)
     slot = np.full(len(arc_rows), m + 1, dtype=int)
     own = alab == _OWN
     if own.any():
         o = _outside_owner(arc_out[own], ctx, rel_idx)
         slot[own] = np.where(o == UNCOVERED, m, np.where(o == STATIC, m + 1, o))
-    arcs_out = [tuple(row[:5]) + (k,) for row, k in zip(arc_rows.tolist(), slot.tolist())]
+    arcs_out = [tuple(row[:5]) + (int(row[5]),) for row in _merge(arc_rows, slot).tolist()]
     return segs_out, arcs_out
+
+
+def _merge(rows, slot):
+    """Consecutive sub-pieces of one curve (rows (the curve's values, s_start, s_end, label) in
+    the order of their parameter) that continue each other with the same owner ``slot`` on
+    the far side are one piece; the label column becomes the slot."""
+    w = rows.shape[1]
+    out = []
+    last = None  # (curve, upper parameter, orientation, slot) of the last piece
+    for row, k in zip(rows.tolist(), np.asarray(slot).tolist()):
+        curve, s0, s1 = tuple(row[: w - 3]), row[w - 3], row[w - 2]
+        ccw = s0 <= s1
+        lo, hi = (s0, s1) if ccw else (s1, s0)
+        if last is not None and last[0] == curve and last[1] == lo and last[2] == ccw and last[3] == k:
+            out[-1][w - 2 if ccw else w - 3] = s1 if ccw else s0
+        else:
+            out.append(list(curve) + [s0, s1, k])
+        last = (curve, hi, ccw, k)
+    return np.array(out, dtype=float).reshape(-1, w)
 
 
 def _owner_switches(px, py, r, pn, rn, large):
