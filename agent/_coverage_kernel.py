@@ -629,8 +629,13 @@ def cell(full, px, py, r, dom, pn, rn, obs, dens):
     (xmin, ymin, xmax, ymax), ``pn`` (M, 2), ``rn`` (M,) neighbours, ``obs`` (O, 3) obstacles, ``dens`` the
     density's parameter vector (GaussianMixture._kparams). Returns one vector: HEADER values,
     force (M + 1, 2), segments (S, 5), arcs (A, 6), ignored and neighbour indices (read by
-    ``coverage._cell``)."""
+    ``coverage._cell``); status 1 (header[0]) with header[1] = k: neighbour k is invalid."""
     m = pn.shape[0]
+    for k in range(m):  # the neighbours' values (their shapes are checked by the caller)
+        if not (math.isfinite(pn[k, 0]) and math.isfinite(pn[k, 1]) and rn[k] > 0.0 and rn[k] < np.inf):
+            bad = np.zeros(HEADER)
+            bad[0], bad[1] = 1.0, k  # status 1: neighbour k has a non-finite position or radius <= 0
+            return bad
     c2 = COINCIDENT_M**2
     d2 = np.empty(m)
     n_ign = 0

@@ -318,22 +318,24 @@ def _array(arg, value):
         raise _fail(arg, "numbers", repr(value)) from None
 
 
-def _check_points(arg, value, n=None, empty_ok=False):
+def _check_points(arg, value, n=None, empty_ok=False, values=True):
+    """(N, 2) float64 array; ``values``: finite (``local_cell`` leaves that to the kernel)."""
     a = _array(arg, value)
     if empty_ok and a.size == 0:
         a = a.reshape(0, 2)
     if a.ndim != 2 or a.shape[1] != 2 or (n is not None and len(a) != n):
         raise _fail(arg, "shape (N, 2)" if n is None else f"shape ({n}, 2)", f"shape {a.shape}")
-    if not np.isfinite(a).all():
+    if values and not np.isfinite(a).all():
         raise _fail(arg, "finite values", a.tolist())
     return a
 
 
-def _check_radii(arg, value, n):
+def _check_radii(arg, value, n, values=True):
+    """(n,) float64 array; ``values``: finite and > 0 (``local_cell`` leaves that to the kernel)."""
     a = _array(arg, value)
     if a.shape != (n,):
         raise _fail(arg, f"shape ({n},)", f"shape {a.shape}")
-    if not ((a > 0.0) & (a < math.inf)).all():
+    if values and not ((a > 0.0) & (a < math.inf)).all():
         raise _fail(arg, "finite values" if not np.isfinite(a).all() else "radii > 0 m", a.tolist())
     return a
 
@@ -424,8 +426,9 @@ def local_cell(
         raise _fail("r_i", "a number > 0 (m)", repr(r_i)) from None
     if not (math.isfinite(r) and r > 0):
         raise _fail("r_i", "a finite number > 0 (m)", r_i)
-    pn = _check_points("neighbour_positions", neighbour_positions, empty_ok=True)
-    rn = _check_radii("neighbour_radii", neighbour_radii, len(pn))
+    # shapes here, values in the kernel's first pass over the neighbours (_cell reports them)
+    pn = _check_points("neighbour_positions", neighbour_positions, empty_ok=True, values=False)
+    rn = _check_radii("neighbour_radii", neighbour_radii, len(pn), values=False)
     return _cell(px, py, r, pn, rn, density, dom, mode, _check_obstacles(obstacles))
 
 
@@ -581,6 +584,10 @@ def _cell(px, py, r, pn, rn, density, dom, mode, obs) -> LocalCell:
     #neighbours), force (m + 1, 2), pieces, ignored and neighbour indices; position, centroid
     and force are read-only views of it."""
     out = (_kernel_fn or _kernel())(mode == "full", px, py, r, dom, pn, rn, obs, density._kparams)
+    if out[0] != 0.0:  # an invalid neighbour (only local_cell's input can have one): name it
+        _check_points("neighbour_positions", pn)
+        _check_radii("neighbour_radii", rn, len(pn))
+        raise _fail("neighbour_positions", "finite values", pn.tolist())  # not reached
     out.setflags(write=False)
     pn.setflags(write=False)
     m = len(pn)
