@@ -22,6 +22,14 @@ PINNED_300_TICKS = {
     "paper_obstacles_sensing": "de0c241b3a93a8d3799de06d41b53f9d4fa299456502ec548bd679bc0a5e78de",
 }
 
+# first 1000 ticks (100 s) of the obstacle scenarios: in the first 300 no obstacle row changes
+# a command (those pins equal the obstacle-free ones); from tick 798 (sensing: 799) the obstacle
+# rows bend the trajectories away from the obstacle-free runs, so these pins hold the HOCBF rows
+PINNED_OBSTACLES_1000_TICKS = {
+    "paper_obstacles": "e9acf0fc7003e9d1e74ec6b6df5c57e1efaa6fbdae07325259bb2cf4bbe33362",
+    "paper_obstacles_sensing": "42867d8a5f2e8d776cd8498c4b00a82fc35033a6abfc855f570aed8b08db58ae",
+}
+
 # Experiment 3 under channel faults with the robust agent, 8 s (80 ticks)
 CHANNEL_FAULTS = [
     "faults.channel.dropout=0.3", "faults.channel.burst_len=3.0", "faults.channel.latency_s=0.7",
@@ -37,6 +45,14 @@ def test_paper_scenario_trajectory_is_pinned(name, tmp_path):
     r = run_inproc(s, tmp_path / name, progress=False)
     assert r["ticks"] == 300
     assert r["trajectory_sha256"] == PINNED_300_TICKS[name]
+
+
+@pytest.mark.parametrize("name", sorted(PINNED_OBSTACLES_1000_TICKS))
+def test_obstacle_rows_are_pinned(name, tmp_path):
+    s = load_scenario(f"scenarios/{name}.toml", ["duration_s=100", "run.record_packets=false"])
+    r = run_inproc(s, tmp_path / name, progress=False)
+    assert r["ticks"] == 1000 and r["violations"] == 0
+    assert r["trajectory_sha256"] == PINNED_OBSTACLES_1000_TICKS[name]
 
 
 def test_channel_faults_with_the_robust_agent_are_pinned(tmp_path):
