@@ -137,9 +137,10 @@ class Swarm:
 
     Start: if ``positions_m`` is given, those; otherwise uniform in the square
     ``start_center_m`` +- ``start_half_width_m`` (default centre: the domain centre),
-    drawn from the start-position seed stream, each agent redrawn until it is more
-    than d_safe from the agents placed before it and more than d_safe from every
-    obstacle surface. Initial velocities are zero.
+    drawn from the start-position seed stream, each agent redrawn until it is in the
+    safe set the safety layer assumes (``initial_state``: d_safe + margin from the agents
+    placed before it and from every obstacle surface, margin inside Q); explicit
+    positions are checked against the same set. Initial velocities are zero.
     """
 
     n: int = _f(5, "number of AUVs N", "", min=1)
@@ -475,12 +476,18 @@ def _check_cross(s: Scenario) -> None:
         for i, p in enumerate(w.positions_m):
             if not inside(p):
                 raise err(f"swarm.positions_m[{i}]", dom, list(p))
+        pos = np.asarray(w.positions_m, dtype=np.float64)
+        for i in range(n):  # the start in the safe set (the CBF guarantee assumes it)
+            conflict = _start_conflict(s, pos, i)
+            if conflict is not None:
+                raise err(f"swarm.positions_m[{i}]", *conflict)
     else:
         c = w.start_center_m if w.start_center_m is not None else (0.5 * (x0 + x1), 0.5 * (y0 + y1))
         h = w.start_half_width_m
         if not (inside((c[0] - h, c[1] - h)) and inside((c[0] + h, c[1] + h))):
             raise err("swarm.start_center_m", f"a start square (centre +- swarm.start_half_width_m = {_num(h)}) inside the domain "
                            f"[{_num(x0)}, {_num(x1)}] x [{_num(y0)}, {_num(y1)}]", list(c))
+        initial_state(s)  # a random start that cannot be drawn in the safe set is an error here, not at run time
     for i, pf in enumerate(s.faults.process):
         if pf.agent >= n:
             raise err(f"faults.process[{i}].agent", f"an agent index in [0, {n - 1}]", pf.agent)
@@ -755,15 +762,52 @@ def seed_streams(s: Scenario) -> SeedStreams:
 MAX_START_DRAWS = 10_000
 
 
-def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Initial positions (N, 2) in m and velocities (N, 2) in m/s (zero).
+def start_clearance(s: Scenario) -> float:
+    """The least distance (m) between two AUVs, and between an AUV and an obstacle surface, in
+    the safe set the safety layer assumes at t = 0: ``safety.d_safe_m + safety.margin_m``, the
+    threshold of the filter's inter-AUV ZCBF (Eq. 39, h_ij >= 0 at zero relative velocity) and of
+    its obstacle HOCBF (Eq. 44-46, h_io >= 0 and, with zero velocity, psi_1 = L_f h_io + k1 h_io
+    >= 0); docs/design.md §4. The CBF guarantee (forward invariance) holds from a start inside it."""
+    return s.safety.d_safe_m + s.safety.margin_m
 
-    Explicit ``swarm.positions_m`` are used as given. Otherwise agent i (in index
-    order) is drawn uniformly from the start square with the generator of the
-    ``start`` seed stream (x then y), and redrawn until it is more than
-    ``swarm.start_min_separation_m`` (default ``safety.d_safe_m``) from every agent placed
-    before it and its distance to every
-    obstacle surface (||p - p_o|| - r_o) exceeds ``safety.d_safe_m``.
+
+def _start_conflict(s: Scenario, p: np.ndarray, i: int) -> tuple[str, str] | None:
+    """Why start position ``p[i]`` is outside the safe set, as (expected, found),
+    given ``p[:i]`` placed before it; ``None`` if it is inside. The rules, with zero initial
+    velocity (the velocity ZCBF of Eq. 47-49 then holds, h_v = v_max^2 > 0): at least
+    :func:`start_clearance` from every AUV placed before it and from every obstacle surface, and,
+    with ``safety.keep_in_domain``, at least ``safety.margin_m`` inside every edge of Q (the edge
+    HOCBF's h_e >= 0)."""
+    need = start_clearance(s)
+    what = f"at least safety.d_safe_m + safety.margin_m = {_num(need)} m"
+    q = p[i]
+    for j in range(i):
+        d = float(np.hypot(*(q - p[j])))
+        if d < need:
+            return f"{what} from swarm.positions_m[{j}]", f"{d:.4g} m"
+    for k, o in enumerate(s.obstacles):
+        d = float(np.hypot(q[0] - o.center_m[0], q[1] - o.center_m[1])) - o.radius_m
+        if d < need:
+            inside = " (inside it)" if d < 0 else ""
+            return f"{what} from the surface of obstacles[{k}]", f"{d:.4g} m{inside}"
+    if s.safety.keep_in_domain:
+        x0, y0, x1, y1 = s.domain.bounds_m
+        for name, d in (("x_min", q[0] - x0), ("x_max", x1 - q[0]), ("y_min", q[1] - y0), ("y_max", y1 - q[1])):
+            if d < s.safety.margin_m:
+                return (f"at least safety.margin_m = {_num(s.safety.margin_m)} m inside the domain edge {name} "
+                        f"(safety.keep_in_domain = true)", f"{d:.4g} m")
+    return None
+
+
+def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Initial positions (N, 2) in m and velocities (N, 2) in m/s (zero), in the safe set
+    of the safety layer (:func:`_start_conflict`).
+
+    Explicit ``swarm.positions_m`` are used as given (the scenario's validation has checked
+    them). Otherwise agent i (in index order) is drawn uniformly from the start square with
+    the generator of the ``start`` seed stream (x then y), and redrawn until it is at least
+    ``swarm.start_min_separation_m`` from every agent placed before it and inside the safe
+    set; at most ``MAX_START_DRAWS`` draws per agent, then a :class:`ScenarioError`.
     """
     n = s.swarm.n
     v = np.zeros((n, 2))
@@ -773,24 +817,19 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
     c = np.asarray(s.swarm.start_center_m if s.swarm.start_center_m is not None
                    else (0.5 * (x0 + x1), 0.5 * (y0 + y1)), dtype=np.float64)
     h = s.swarm.start_half_width_m
-    d = s.safety.d_safe_m
-    sep = d if s.swarm.start_min_separation_m is None else max(d, s.swarm.start_min_separation_m)
-    oc = np.asarray([o.center_m for o in s.obstacles], dtype=np.float64).reshape(-1, 2)
-    orad = np.asarray([o.radius_m for o in s.obstacles], dtype=np.float64)
+    sep = s.safety.d_safe_m if s.swarm.start_min_separation_m is None else s.swarm.start_min_separation_m
     rng = np.random.default_rng(seed_streams(s).start)
     p = np.zeros((n, 2))
     for i in range(n):
         for _ in range(MAX_START_DRAWS):
-            q = c + rng.uniform(-h, h, size=2)
-            ok_agents = i == 0 or bool(np.all(np.hypot(*(p[:i] - q).T) > sep))
-            ok_obst = orad.size == 0 or bool(np.all(np.hypot(*(oc - q).T) - orad > d))
-            if ok_agents and ok_obst:
-                p[i] = q
+            p[i] = c + rng.uniform(-h, h, size=2)
+            if (i == 0 or bool(np.all(np.hypot(*(p[:i] - p[i]).T) > sep))) and _start_conflict(s, p, i) is None:
                 break
         else:
             raise ScenarioError(
                 f"swarm.start_half_width_m: expected a start square with room for {n} agents "
-                f"{_num(sep)} m apart and clear of the obstacles, found none after {MAX_START_DRAWS} draws "
+                f"{_num(max(sep, start_clearance(s)))} m apart and {_num(start_clearance(s))} m clear of the "
+                f"obstacles (safety.d_safe_m + safety.margin_m), found none after {MAX_START_DRAWS} draws "
                 f"for agent {i}", key="swarm.start_half_width_m")
     return p, v
 

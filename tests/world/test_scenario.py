@@ -161,14 +161,14 @@ def test_paper_obstacles_matches_table1():
 
 
 def test_round_trip_with_optional_and_per_agent_fields():
-    s = parse_scenario({"swarm": {"n": 2, "capability": [1, 2], "positions_m": [[10, 10], [20, 20]],
+    s = parse_scenario({"swarm": {"n": 2, "capability": [1, 2], "positions_m": [[100, 100], [200, 200]],
                                   "u_max_mps2": [1.0, 2.0]},
                         "partition": {"target_ratio": 3},
                         "faults": {"process": [{"t_s": 5, "agent": 1, "action": "freeze"}]}})
     assert parse_scenario(scenario_to_dict(s)) == s
     assert parse_scenario(tomllib.loads(dumps_toml(scenario_to_dict(s)))) == s
     p, _ = initial_state(s)
-    np.testing.assert_array_equal(p, [[10, 10], [20, 20]])
+    np.testing.assert_array_equal(p, [[100, 100], [200, 200]])
 
 
 def test_start_positions_deterministic_and_clear():
@@ -189,9 +189,60 @@ def test_start_positions_deterministic_and_clear():
 
 
 def test_impossible_start_is_an_error():
-    s = parse_scenario({"swarm": {"start_half_width_m": 10.0}})
-    with pytest.raises(ScenarioError, match=r"^swarm\.start_half_width_m: expected a start square with room"):
-        initial_state(s)
+    """A random start that cannot be drawn in the safe set within MAX_START_DRAWS tries per
+    agent is a scenario error when the scenario is loaded, not a run that starts in violation."""
+    assert err({"swarm": {"start_half_width_m": 10.0}}) == (
+        "swarm.start_half_width_m: expected a start square with room for 5 agents 51 m apart and 51 m clear of "
+        "the obstacles (safety.d_safe_m + safety.margin_m), found none after 10000 draws for agent 1")
+    # a square that holds the agents but lies in an obstacle's margin
+    assert err({"swarm": {"start_half_width_m": 100.0, "start_center_m": [1000, 1000]},
+                "obstacles": [{"center_m": [1000, 1000], "radius_m": 200}]}).endswith("draws for agent 0")
+
+
+TWO = {"n": 2, "capability": [1, 2]}
+NEED = "at least safety.d_safe_m + safety.margin_m = 51 m"
+
+
+@pytest.mark.parametrize("mapping, message", [
+    ({"swarm": {**TWO, "positions_m": [[1000, 1000], [1020, 1000]]}},  # closer than d_safe
+     f"swarm.positions_m[1]: expected {NEED} from swarm.positions_m[0], found 20 m"),
+    ({"swarm": {**TWO, "positions_m": [[1000, 1000], [1000, 1000]]}},  # the same point
+     f"swarm.positions_m[1]: expected {NEED} from swarm.positions_m[0], found 0 m"),
+    ({"swarm": {**TWO, "positions_m": [[1000, 1000], [1050.5, 1000]]}},  # outside d_safe, inside the filter's margin
+     f"swarm.positions_m[1]: expected {NEED} from swarm.positions_m[0], found 50.5 m"),
+    ({"swarm": {**TWO, "positions_m": [[3000, 3000], [2500, 3400]]},  # inside an obstacle
+      "obstacles": [{"center_m": [2500, 3300], "radius_m": 300}]},
+     f"swarm.positions_m[1]: expected {NEED} from the surface of obstacles[0], found -200 m (inside it)"),
+    ({"swarm": {**TWO, "positions_m": [[2500, 3640], [1000, 1000]]},  # in the obstacle's 50 m margin
+      "obstacles": [{"center_m": [2500, 3300], "radius_m": 300}]},
+     f"swarm.positions_m[0]: expected {NEED} from the surface of obstacles[0], found 40 m"),
+    ({"swarm": {**TWO, "positions_m": [[1000, 1000], [4999.5, 1000]]}},  # on the edge of Q
+     "swarm.positions_m[1]: expected at least safety.margin_m = 1 m inside the domain edge x_max "
+     "(safety.keep_in_domain = true), found 0.5 m"),
+    ({"swarm": {**TWO, "positions_m": [[1000, 1000], [1040, 1000]]}, "safety": {"d_safe_m": 30, "margin_m": 2}},
+     None),  # the thresholds follow the scenario's safety section
+])
+def test_explicit_start_outside_the_safe_set_is_an_error(mapping, message):
+    if message is None:
+        np.testing.assert_array_equal(initial_state(parse_scenario(mapping))[0], [[1000, 1000], [1040, 1000]])
+    else:
+        assert err(mapping) == message
+
+
+def test_drawn_starts_are_in_the_safe_set():
+    """Seeds 1-40 of Experiment 3: every drawn start is 51 m from the others and from every
+    obstacle surface (the set the explicit positions are checked against)."""
+    base = scenario_to_dict(load_scenario(SCENARIOS / "paper_obstacles.toml"))
+    for seed in range(1, 41):
+        s = parse_scenario({**base, "seed": seed})
+        p, v = initial_state(s)
+        assert not v.any()
+        d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
+        assert d[np.triu_indices(5, 1)].min() >= 51.0
+        for o in s.obstacles:
+            assert (np.hypot(*(p - o.center_m).T) - o.radius_m).min() >= 51.0
+        swarm = {k: v for k, v in base["swarm"].items() if k != "start_center_m"}
+        parse_scenario({**base, "swarm": {**swarm, "positions_m": p.tolist()}})  # accepted as explicit
 
 
 def test_seed_streams_layout():
