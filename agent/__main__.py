@@ -38,13 +38,12 @@ if __name__ == "__main__":
 
     atexit.register(gc.freeze)  # no garbage collection at exit (0.15 s of CPU), see world/cli.py
 
-import argparse  # noqa: E402
-
+from agent.cliargs import ArgParser  # noqa: E402
 from agent.node import add_arguments, main, options_from_args  # noqa: E402
 
 
 def cli(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agent", description="One AUV process of an auvswarm run.")
+    p = ArgParser(prog="python -m agent", description="One AUV process of an auvswarm run.")
     add_arguments(p)
     args = p.parse_args(argv)
     try:

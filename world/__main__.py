@@ -8,30 +8,31 @@ with ``--listen tcp/0.0.0.0:PORT``)."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
+from agent.cliargs import EXIT_USAGE, ArgParser, checked, integer, number
 from world import zenoh_engine
-from world.cli import _default_scenario, format_summary, load
+from world.cli import _default_scenario, _endpoint, _run_id, _unexpected, format_summary, load
 from world.errors import EngineError, RecordingError, ScenarioError
+from world.recording import check_new_run_dir
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m world", description="The world process of a Zenoh run.")
+def build_parser() -> ArgParser:
+    p = ArgParser(prog="python -m world", description="The world process of a Zenoh run.")
     p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default the paper's Exp. 3)")
     p.add_argument("--engine", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--speed", type=float, default=None, metavar="X",
+    p.add_argument("--speed", type=number(0), default=None, metavar="X",
                    help="realtime: simulated seconds per wall second (default run.realtime_speed)")
     p.add_argument("--controller", default=None)
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    p.add_argument("--seed", type=integer(0), default=None)
+    p.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--run", dest="run_id", default=None, metavar="RUN", help="run id (default <scenario>-<random>)")
-    p.add_argument("--listen", default=None, metavar="ENDPOINT", help="default tcp/127.0.0.1:<free port>")
+    p.add_argument("--run", dest="run_id", type=checked(_run_id), default=None, metavar="RUN", help="run id (default <scenario>-<random>)")
+    p.add_argument("--listen", type=checked(_endpoint), default=None, metavar="ENDPOINT", help="default tcp/127.0.0.1:<free port>")
     p.add_argument("--agents", choices=("spawn", "external"), default="spawn",
                    help="spawn the agent processes (default) or wait for agents started elsewhere")
-    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=float,
+    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=number(0),
                    default=zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S, metavar="SECONDS",
                    help=f"how long to wait for all agents (default {zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S:g})")
     p.add_argument("--out", default=None, metavar="DIR")
@@ -46,18 +47,24 @@ def main(argv: list[str] | None = None) -> int:
         sc = load(args.scenario or _default_scenario(), overrides=args.overrides, controller=args.controller,
                   seed=args.seed, duration=args.duration)
         out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        check_new_run_dir(out, overwrite=args.overwrite, name="--out")
         summary = zenoh_engine.run(sc, out, engine=args.engine, listen=args.listen, speed=args.speed,
                                    run_id=args.run_id, spawn_agents=args.agents == "spawn",
                                    startup_timeout_s=args.startup_timeout_s, overwrite=args.overwrite)
     except ScenarioError as exc:
         print(f"world: scenario error: {exc}", file=sys.stderr)
-        return 2
-    except (EngineError, RecordingError, ValueError) as exc:
+        return EXIT_USAGE
+    except RecordingError as exc:  # --out
+        print(f"world: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except EngineError as exc:
         print(f"world: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("world: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # one line (exit 1), see world.cli.main
+        return _unexpected(exc, "world")
     print(format_summary(summary))
     print(f"run directory: {out}")
     return 0

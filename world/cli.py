@@ -35,7 +35,8 @@ import sys
 import time
 from pathlib import Path
 
-from world.errors import EngineError, ScenarioError
+from agent.cliargs import EXIT_USAGE, ArgParser, checked, integer, number
+from world.errors import EngineError, RecordingError, ScenarioError
 
 DEFAULT_SCENARIO = "scenarios/paper_obstacles.toml"
 ENGINE_CHOICES = ("inproc", "lockstep", "realtime")
@@ -169,8 +170,20 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
     return summaries
 
 
+def _endpoint(text: str) -> str:
+    from bus.session import check_endpoint  # imports zenoh: only when the argument is given
+
+    return check_endpoint(text)
+
+
+def _run_id(text: str) -> str:
+    from bus.keys import check_run_id
+
+    return check_run_id(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="auvswarm", description="Heterogeneous AUV swarm coverage with CBF safety "
+    p = ArgParser(prog="auvswarm", description="Heterogeneous AUV swarm coverage with CBF safety "
                                 "(Mao et al. 2026), one process per vehicle over Eclipse Zenoh.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -180,17 +193,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep (default: one process per AUV over Zenoh, deterministic), realtime "
                         "(wall clock), inproc (one process, function calls)")
     r.add_argument("--controller", choices=CONTROLLERS, default=None)
-    r.add_argument("--seed", type=int, default=None)
-    r.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    r.add_argument("--seed", type=integer(0), default=None)
+    r.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. --set faults.channel.dropout=0.3 (repeatable)")
     r.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/<scenario>-<time>)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
-    r.add_argument("--listen", default=None, metavar="ENDPOINT",
+    r.add_argument("--listen", type=checked(_endpoint), default=None, metavar="ENDPOINT",
                    help="Zenoh engines: the world's listen endpoint, e.g. tcp/0.0.0.0:7447")
-    r.add_argument("--speed", type=float, default=None, metavar="X",
+    r.add_argument("--speed", type=number(0), default=None, metavar="X",
                    help="realtime engine: simulated seconds per wall second (default run.realtime_speed)")
-    r.add_argument("--run-id", default=None, metavar="RUN",
+    r.add_argument("--run-id", type=checked(_run_id), default=None, metavar="RUN",
                    help="Zenoh engines: the run id in the key expressions (default <scenario>-<random>)")
 
     a = sub.add_parser("agent", help="one AUV process; --join RUN rejoins a running run")
@@ -200,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("table2", help="the four methods on Experiment 3, beside the paper's Table 2")
     t.add_argument("--engine", choices=ENGINE_CHOICES, default="inproc")
-    t.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    t.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     t.add_argument("--scenario", default=None)
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     t.add_argument("--out", default="runs/table2", metavar="DIR")
@@ -214,13 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--vary", action="append", default=[], required=True, metavar="KEY=V1,V2,...",
                     help="a scenario key and its values (TOML values), e.g. faults.channel.dropout=0,0.4,0.8 "
                          "or agent.robust=false,true (repeatable: the grid is the cartesian product)")
-    sw.add_argument("--seeds", type=_positive_int, required=True, metavar="N", help="seeds per grid point")
-    sw.add_argument("--seed-base", type=int, default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
+    sw.add_argument("--seeds", type=integer(1), required=True, metavar="N", help="seeds per grid point")
+    sw.add_argument("--seed-base", type=integer(0), default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
     sw.add_argument("--controller", choices=CONTROLLERS, default=None)
-    sw.add_argument("--duration", type=float, default=None, metavar="SECONDS")
+    sw.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key at every grid point (repeatable)")
-    sw.add_argument("--jobs", type=_positive_int, default=None, metavar="J",
+    sw.add_argument("--jobs", type=integer(1), default=None, metavar="J",
                     help="worker processes (default: the usable cores)")
     sw.add_argument("--out", required=True, metavar="DIR",
                     help="sweep directory (sweep.csv, sweep.json, runs/, figures/); rerun to resume")
@@ -228,17 +241,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {v}")
-    return v
+def _oneline(exc: BaseException) -> str:
+    """An unexpected exception as one line (``AUVSWARM_TRACEBACK=1`` shows the traceback)."""
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    return f"{type(exc).__name__}: {exc}"
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``auvswarm`` command; returns the exit code: 0, 2 for bad input (usage, scenario,
+    files, ``--out``: one line naming what is wrong, ``ArgParser``), 1 when a run that started
+    fails (an ``EngineError``, a failed sweep point, an unexpected error, also one line),
+    130 when interrupted."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -247,6 +261,12 @@ def main(argv: list[str] | None = None) -> int:
             sc = load(path, overrides=args.overrides, controller=args.controller, seed=args.seed,
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+            if args.engine == "inproc" and (args.listen or args.speed or args.run_id):
+                parser.error(f"--listen, --speed, --run-id: expected only with --engine lockstep or realtime, "
+                             f"found --engine inproc")
+            from world.recording import check_new_run_dir
+
+            check_new_run_dir(out, name="--out")
             summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
                           speed=args.speed, run_id=args.run_id)
             print(format_summary(summary))
@@ -284,16 +304,31 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except ScenarioError as exc:
         print(f"auvswarm: scenario error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, IsADirectoryError) as exc:
+        return EXIT_USAGE
+    except RecordingError as exc:  # --out, RUN_DIR
         print(f"auvswarm: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except OSError as exc:
+        if exc.filename is None:  # not a file the user named
+            return _unexpected(exc)
+        print(f"auvswarm: {_oneline(exc)}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("auvswarm: interrupted", file=sys.stderr)
         return 130
     except EngineError as exc:
         print(f"auvswarm: {exc}", file=sys.stderr)
         return 1
+    except Exception as exc:  # a bug: still one line, unless asked for the traceback
+        return _unexpected(exc)
+
+
+def _unexpected(exc: Exception, prog: str = "auvswarm") -> int:
+    """An exception nobody expected (a bug) as one line and exit code 1."""
+    if os.environ.get("AUVSWARM_TRACEBACK"):
+        raise exc
+    print(f"{prog}: unexpected error (AUVSWARM_TRACEBACK=1 shows where): {_oneline(exc)}", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

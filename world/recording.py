@@ -53,7 +53,7 @@ from world.errors import RecordingError
 from world.scenario import dumps_toml
 
 __all__ = [
-    "Recorder", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
+    "Recorder", "check_new_run_dir", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
     "DIAG_FIELDS", "PACKET_FIELDS", "RECORDING_FILE", "SCENARIO_FILE", "SUMMARY_FILE",
 ]
 
@@ -115,6 +115,17 @@ def _json_safe(x: Any) -> Any:
     return _plain(x)
 
 
+def check_new_run_dir(run_dir: str | Path, *, overwrite: bool = False, name: str = "run_dir") -> None:
+    """Raise :class:`RecordingError` (naming the argument ``name``) unless ``run_dir`` can take a
+    new recording: it holds none (or ``overwrite``) and is not a file. The one check of the
+    recorder, run before it by the launchers (before any process starts) and the CLI (``--out``)."""
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RecordingError(f"{name}: expected a directory, found a file {run_dir}")
+    if (run_dir / RECORDING_FILE).exists() and not overwrite:
+        raise RecordingError(f"{name}: expected a directory without a recording, found {RECORDING_FILE} in {run_dir}")
+
+
 class Recorder:
     """Append-only writer of one run directory (see the module docstring).
 
@@ -136,12 +147,10 @@ class Recorder:
         self.n_agents = n_agents
         self.flush_every_s = float(flush_every_s)
         self.record_packets = bool(record_packets)
+        check_new_run_dir(self.run_dir, overwrite=overwrite)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         db = self.run_dir / RECORDING_FILE
         if db.exists():
-            if not overwrite:
-                raise RecordingError(f"run_dir: expected a directory without a recording, "
-                                     f"found {RECORDING_FILE} in {self.run_dir}")
             for suffix in ("", "-wal", "-shm"):
                 Path(str(db) + suffix).unlink(missing_ok=True)
             (self.run_dir / SUMMARY_FILE).unlink(missing_ok=True)

@@ -524,6 +524,9 @@ def load_scenario(path: str | Path, overrides: typing.Sequence[str] = ()) -> Sce
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path.name}: expected valid TOML, found a syntax error ({exc})",
                             source=str(path)) from exc
+    except OSError as exc:  # missing, a directory, unreadable
+        raise ScenarioError(f"{path}: expected a readable scenario file, found {(exc.strerror or str(exc)).lower()}",
+                            source=str(path)) from None
     for text in overrides:
         try:
             mapping = apply_override(mapping, text)

@@ -77,8 +77,8 @@ from bus.session import (
     watch_liveliness_into,
 )
 from world.engine import ExchangePool, run_loop
-from world.errors import EngineError, RecordingError
-from world.recording import RECORDING_FILE, write_summary
+from world.errors import EngineError
+from world.recording import check_new_run_dir, write_summary
 from world.scenario import Scenario
 from world.sim import World, agent_setups
 
@@ -653,10 +653,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     run_id = check_run_id(run_id) if run_id is not None else new_run_id(scenario)
     listen = check_endpoint(listen) if listen is not None else loopback_endpoint(free_port())
     keys = RunKeys(run_id)
-    db = Path(out_dir) / RECORDING_FILE
-    if db.exists() and not overwrite:  # the Recorder's check, before any process starts
-        raise RecordingError(f"run_dir: expected a directory without a recording, found {RECORDING_FILE} "
-                             f"in {Path(out_dir)}")
+    check_new_run_dir(out_dir, overwrite=overwrite)  # the Recorder's check, before any process starts
     n = scenario.swarm.n
     setup = served_tree(agent_setups(scenario, engine, speed))
     setup_digest = tree_digest(setup)

@@ -164,7 +164,7 @@ def test_failed_run_is_a_row_and_the_exit_code_is_nonzero(tmp_path, capsys):
     assert "sweep: 2 runs (1 ran, 0 reused, 1 failed)" in captured.out
     ok, bad = read_csv(out / "sweep.csv")
     assert ok["status"] == "ran" and ok["violations"] is not None
-    assert bad["status"] == "error" and bad["error"].startswith("FileExistsError")
+    assert bad["status"] == "error" and bad["error"].startswith("RecordingError: run_dir: expected a directory, found a file")
     assert bad["faults.channel.dropout"] == 0.5 and bad["violations"] is None
 
 

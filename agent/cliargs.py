@@ -1,0 +1,106 @@
+"""Command-line parsing shared by the entry points (``python -m agent``, ``auvswarm``,
+``python -m world``): bad input is one line naming the argument, the expected and the
+found value, and exit code 2; never a usage dump or a traceback.
+
+``ArgParser`` is ``argparse.ArgumentParser`` with that ``error``; its subparsers inherit it.
+The value types (``integer``, ``number``, ``checked``) word their failures
+``expected X, found Y`` (argparse keeps an ``ArgumentTypeError``'s text and prefixes the
+argument's name).
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import math
+import re
+import sys
+from collections.abc import Callable
+from typing import NoReturn
+
+__all__ = ["ArgParser", "integer", "number", "checked", "EXIT_USAGE"]
+
+EXIT_USAGE = 2  # bad input: the command cannot start as given
+
+_CHOICE = re.compile(r"^argument (?P<arg>.+?): invalid choice: (?P<found>.+?) \(choose from (?P<choices>.+)\)$")
+_REQUIRED = re.compile(r"^the following arguments are required: (?P<args>.+)$")
+_UNKNOWN = re.compile(r"^unrecognized arguments: (?P<args>.+)$")
+_BAD_TYPE = re.compile(r"^argument (?P<arg>.+?): invalid (?P<type>\w+) value: (?P<found>.+)$")
+_NOUN = {"int": "an integer", "float": "a number"}
+_ONE = re.compile(r"^argument (?P<arg>.+?): expected (?P<what>one argument|at least one argument)$")
+
+
+def _reword(message: str, prog: str) -> str:
+    """argparse's own messages in the ``<field>: expected X, found Y`` form."""
+    if m := _CHOICE.match(message):
+        choices = [c.strip().strip("'") for c in m["choices"].split(",")]
+        found = m["found"].strip("'")
+        close = difflib.get_close_matches(found, choices, n=1, cutoff=0.6)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        return f"{m['arg']}: expected one of {', '.join(choices)}, found {found!r}{hint}"
+    if m := _REQUIRED.match(message):
+        return f"{m['args']}: expected a value (required), found nothing"
+    if m := _UNKNOWN.match(message):
+        return f"{m['args']}: expected an argument of {prog} (see {prog} --help), found an unknown one"
+    if m := _BAD_TYPE.match(message):
+        return f"{m['arg']}: expected {_NOUN.get(m['type'], m['type'])}, found {m['found']}"
+    if m := _ONE.match(message):
+        return f"{m['arg']}: expected a value, found nothing"
+    return message.removeprefix("argument ")
+
+
+class ArgParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: {_reword(message, self.prog)}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def integer(lo: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer (>= ``lo``)."""
+    want = "an integer" if lo is None else f"an integer >= {lo}"
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {want}, found {text!r}") from None
+        if lo is not None and v < lo:
+            raise argparse.ArgumentTypeError(f"expected {want}, found {v}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def number(lo: float | None = None, *, exclusive: bool = True) -> Callable[[str], float]:
+    """An argparse type: a finite number (> ``lo``, or >= with ``exclusive=False``)."""
+    want = "a finite number" + ("" if lo is None else f" {'>' if exclusive else '>='} {lo:g}")
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {want}, found {text!r}") from None
+        if not math.isfinite(v) or (lo is not None and (v < lo or (exclusive and v == lo))):
+            raise argparse.ArgumentTypeError(f"expected {want}, found {text}")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+def checked(check: Callable[[str], str]) -> Callable[[str], str]:
+    """An argparse type from a validator that raises ``ValueError`` worded ``<what>: expected
+    X, found Y`` (``bus.keys.check_endpoint``, ``check_run_id``): its ``expected ...`` part."""
+
+    def parse(text: str) -> str:
+        try:
+            return check(text)
+        except ValueError as exc:
+            msg = str(exc)
+            raise argparse.ArgumentTypeError(msg[msg.find("expected"):] if "expected" in msg else msg) from None
+
+    parse.__name__ = getattr(check, "__name__", "value")
+    return parse

@@ -1,0 +1,141 @@
+"""Every error path of the command line is one line naming what is wrong, exit code 2, and no
+traceback: ``auvswarm`` (world/cli.py), ``python -m world`` and ``python -m agent``.
+
+Most cases call the entry points' ``main`` in this process (the same parser, the same
+handlers); a few run real subprocesses, which also cover the interpreter's exit path."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from world.__main__ import main as world_main
+from world.cli import main as cli_main
+
+REPO = Path(__file__).resolve().parents[2]
+OBSTACLES = str(REPO / "scenarios" / "paper_obstacles.toml")
+
+
+def call(main, argv, capsys) -> tuple[int, str]:
+    """(exit code, stdout + stderr) of ``main(argv)``; a ``SystemExit`` from the parser counts."""
+    try:
+        rc = main(argv)
+    except SystemExit as exc:
+        rc = exc.code
+    captured = capsys.readouterr()
+    return rc, captured.out + captured.err
+
+
+def assert_one_line(rc: int, text: str, *needles: str) -> None:
+    assert "Traceback" not in text, text
+    assert rc == 2, text
+    lines = text.strip().splitlines()
+    assert len(lines) == 1, text
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    """A run directory that already holds a recording (one tick of Experiment 3)."""
+    out = tmp_path_factory.mktemp("cli") / "done"
+    assert cli_main(["run", OBSTACLES, "--engine", "inproc", "--duration", "0.1", "--no-figures",
+                     "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def bad_toml(tmp_path) -> str:
+    f = tmp_path / "bad.toml"
+    f.write_text("[swarm\nn = 3\n")
+    return str(f)
+
+
+RUN = ["run", OBSTACLES, "--engine", "inproc", "--no-figures"]
+
+CASES = [  # (argv, the field the line must name, more text it must hold)
+    (RUN + ["--set", "agent.kpp=1"], "agent.kpp", "did you mean 'kp'?"),
+    (RUN + ["--set", "agent.kp=fast"], "agent.kp", "found 'fast'"),
+    (RUN + ["--set", "agent.kp=nan"], "agent.kp", "found nan"),
+    (RUN + ["--set", "faults.channel.dropout=1.5"], "faults.channel.dropout", "expected a number in [0, 1], found 1.5"),
+    (RUN + ["--set", "agent.kp"], "--set", "expected KEY=VALUE"),
+    (RUN + ["--seed", "abc"], "--seed", "expected an integer >= 0, found 'abc'"),
+    (RUN + ["--duration", "nan"], "--duration", "expected a finite number > 0, found nan"),
+    (RUN + ["--duration", "-5"], "--duration", "found -5"),
+    (["run", "--engine", "warp"], "--engine", "expected one of inproc, lockstep, realtime, found 'warp'"),
+    (["run", "--controler", "lloyd"], "--controler", "unknown"),
+    (["run", "--engine", "lockstep", "--speed", "0"], "--speed", "expected a finite number > 0, found 0"),
+    (["run", "--listen", "7447"], "--listen", "expected PROTO/ADDRESS"),
+    (["run", "--run-id", "a b"], "--run-id", "found 'a b'"),
+    (RUN + ["--listen", "tcp/127.0.0.1:7447"], "--listen", "found --engine inproc"),
+    (["run", "no/such/scenario.toml"], "no/such/scenario.toml", "expected a readable scenario file"),
+    (["rn"], "COMMAND", "did you mean 'run'?"),
+    (["sweep", OBSTACLES, "--vary", "agent.kp=1", "--seeds", "0", "--out", "x"], "--seeds", "found 0"),
+    (["sweep", OBSTACLES, "--vary", "agent.kp=1", "--seeds", "1"], "--out", "required"),
+    (["sweep", OBSTACLES, "--vary", "agent.kp", "--seeds", "1", "--out", "x"], "--vary", "expected KEY=V1,V2,..."),
+    (["sweep", OBSTACLES, "--vary", "agent.kp=1,x", "--seeds", "1", "--out", "x"], "agent.kp", "found 'x'"),
+    (["table2", "--duration", "0"], "--duration", "found 0"),
+    (["plot", "no/such/run"], "run_dir", "expected a directory with recording.sqlite"),
+    (["agent", "--id", "-1", "--run", "r", "--connect", "tcp/127.0.0.1:7447"], "agent id", "found -1"),
+    (["agent", "--id", "x", "--run", "r", "--connect", "tcp/127.0.0.1:7447"], "--id", "expected an integer, found 'x'"),
+    (["agent", "--id", "0", "--run", "r", "--connect", "nowhere"], "endpoint", "found 'nowhere'"),
+    (["agent", "--id", "0", "--connect", "tcp/127.0.0.1:7447"], "--run --join", "required"),
+]
+
+
+@pytest.mark.parametrize("argv, field, text", CASES, ids=[" ".join(c[0][-2:]) for c in CASES])
+def test_bad_input_is_one_line_and_exit_2(argv, field, text, capsys):
+    rc, out = call(cli_main, argv, capsys)
+    assert_one_line(rc, out, field, text)
+
+
+def test_bad_toml_and_an_existing_recording(bad_toml, recorded, capsys, tmp_path):
+    two = tmp_path / "two.toml"
+    two.write_text("[swarm]\nn = 2\ncapability = [1, 2]\n")
+    rc, out = call(cli_main, ["run", str(two), "--engine", "inproc", "--set", "swarm.positions_m=[[2500, 2500], "
+                              "[2520, 2500]]"], capsys)
+    assert_one_line(rc, out, "swarm.positions_m[1]: expected at least safety.d_safe_m + safety.margin_m = 51 m from "
+                    "swarm.positions_m[0], found 20 m")
+    rc, out = call(cli_main, ["run", bad_toml, "--engine", "inproc"], capsys)
+    assert_one_line(rc, out, "bad.toml: expected valid TOML, found a syntax error")
+    rc, out = call(cli_main, RUN + ["--duration", "0.1", "--out", str(recorded)], capsys)
+    assert_one_line(rc, out, "--out: expected a directory without a recording, found recording.sqlite")
+    (recorded / "corrupt").mkdir(exist_ok=True)
+    (recorded / "corrupt" / "recording.sqlite").write_bytes(b"not a database at all" * 100)
+    rc, out = call(cli_main, ["plot", str(recorded / "corrupt")], capsys)
+    assert_one_line(rc, out, "expected an auvswarm recording")
+    rc, out = call(cli_main, ["sweep", OBSTACLES, "--vary", "agent.kp=1", "--seeds", "1", "--duration", "0.1",
+                              "--out", str(recorded / "recording.sqlite")], capsys)
+    assert_one_line(rc, out, "recording.sqlite")
+
+
+def test_world_process_bad_input(recorded, capsys):
+    """``python -m world``: the same rules (it never starts a process for bad input)."""
+    for argv, needles in [
+        (["--set", "safety.d_safe_m=-1"], ("safety.d_safe_m", "found -1")),
+        (["--startup-timeout", "0"], ("--startup-timeout", "found 0")),
+        (["--agents", "some"], ("--agents", "found 'some'")),
+        (["--out", str(recorded)], ("--out: expected a directory without a recording",)),
+    ]:
+        rc, out = call(world_main, [OBSTACLES, *argv], capsys)
+        assert_one_line(rc, out, *needles)
+
+
+@pytest.mark.timeout(120)
+def test_real_processes_print_no_traceback(recorded, bad_toml):
+    """Four real processes: the entry points' own interpreter exit, stdout and stderr together."""
+    cases = [
+        ([sys.executable, "-m", "world.cli", "run", OBSTACLES, "--engine", "inproc", "--duration", "0.1",
+          "--no-figures", "--out", str(recorded)], ["--out: expected a directory without a recording"]),
+        ([sys.executable, "-m", "world.cli", "run", bad_toml], ["bad.toml: expected valid TOML"]),
+        ([sys.executable, "-m", "world", OBSTACLES, "--set", "faults.channel.latency_s=nan"],
+         ["faults.channel.latency_s", "found nan"]),
+        ([sys.executable, "-m", "agent", "--id", "0", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--join-timeout",
+          "-1"], ["join_timeout_s", "found -1"]),
+    ]
+    for argv, needles in cases:
+        p = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert_one_line(p.returncode, p.stdout + p.stderr, *needles)
