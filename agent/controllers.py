@@ -30,7 +30,7 @@ from agent.consensus import consensus_gradient
 from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable"]
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "nominal_command"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +47,55 @@ class ControllerConfig:
     mode: str = "full"
     target_ratio: float = 0.0  # c, in workload units
     workload_obstacles: tuple[Obstacle, ...] = ()  # obstacle interiors excluded from Q
+
+
+def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, veh: VehicleParams,
+                    reference: tuple[float, float] | None = None, dt: float = 0.0
+                    ) -> tuple[float, float, tuple[float, float] | None]:
+    """The nominal command (m/s^2) for the cost gradient ``(gx, gy)`` (unit^2/m) at velocity
+    ``(vx, vy)`` (m/s), by ``a.nominal``; returns (u_x, u_y, the new reference).
+
+    ``"paper"``: Eq. 38, u = -k_p grad J - k_d v (no reference: ``None``).
+
+    ``"smooth"``: Eq. 38 read as a velocity-reference PD. Eq. 38 is k_d (w - v) with
+    w = -(k_p / k_d) grad J, the velocity at which it commands nothing. The smooth law tracks
+    a reference v_r instead of w: w bounded in norm by v_ref = ``smooth_speed_fraction``
+    v_max, and v_r moved toward it by at most u_max ``dt`` per step (``reference`` is the
+    last step's v_r, ``dt`` the time since it; the first step starts from v_r = v). The
+    command u = k_d (v_r - v) is scaled into the actuator box, u <- u min(1, u_max /
+    max(|u_x|, |u_y|)) (direction kept). Where ||w|| <= v_ref, w moves by less than u_max dt
+    per step and u is inside the box (near the balanced state) this is Eq. 38 exactly.
+    Elsewhere the nominal is rate-bounded whatever the gradient does: one step moves v_r by
+    at most u_max dt and v by at most sqrt(2) u_max dt (the applied command is in the box),
+    so k_d (v_r - v) moves by at most k_d (1 + sqrt 2) u_max dt, and the scaling onto the box
+    (a radial retraction onto a square, Lipschitz constant at most 2 sqrt 2) by at most
+    2 sqrt 2 k_d (1 + sqrt 2) u_max dt: 1.02 m/s^2 with the paper's values, less than the
+    2 u_max f = 2 m/s^2 of a full-box reversal (world.metrics). In the transit the vehicle
+    settles at v_r (u -> 0) below the speed limit, so the velocity row of Eq. 48 is not driven
+    on and off. Needs k_d > 0 (the scenario checks it). The safety rows are the same for both
+    nominals (docs/design.md §4); the QP only sees another u_nom.
+    """
+    kp, kd = a.kp, a.kd
+    if a.nominal != "smooth":
+        return -kp * gx - kd * vx, -kp * gy - kd * vy, None  # Eq. 38
+    wx, wy = -(kp / kd) * gx, -(kp / kd) * gy
+    w = math.hypot(wx, wy)
+    v_ref = a.smooth_speed_fraction * veh.v_max_mps
+    if w > v_ref:
+        wx, wy = wx * (v_ref / w), wy * (v_ref / w)
+    rx, ry = (vx, vy) if reference is None else reference
+    step = veh.u_max_mps2 * dt
+    dx, dy = wx - rx, wy - ry
+    dn = math.hypot(dx, dy)
+    if dn > step:
+        rx, ry = rx + dx * (step / dn), ry + dy * (step / dn)
+    else:
+        rx, ry = wx, wy
+    ux, uy = kd * (rx - vx), kd * (ry - vy)
+    big = max(abs(ux), abs(uy))
+    if big > veh.u_max_mps2:
+        ux, uy = ux * (veh.u_max_mps2 / big), uy * (veh.u_max_mps2 / big)
+    return ux, uy, (rx, ry)
 
 
 class NeighbourTable:
@@ -101,6 +150,7 @@ class Controller:
         self._filter = SafetyFilter(config.vehicle, config.safety, domain=config.domain if keep_in else None)
         self._seq = 0
         self._prev_ratio: tuple[float, float] | None = None
+        self._reference: tuple[float, tuple[float, float]] | None = None  # (t, v_r) of the smooth nominal
         self._unit = float(config.agent.workload_unit_m2)
         self._excl = tuple((o.center, o.radius_m) for o in config.workload_obstacles)
         self._capability = float(config.vehicle.capability)  # as sent in every packet
@@ -191,8 +241,10 @@ class Controller:
                                         bisector=a.bisector_force)
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
-            kp, kd = a.kp, a.kd
-            ux, uy = -kp * gx - kd * vx, -kp * gy - kd * vy  # Eq. 38
+            prev = self._reference
+            ux, uy, ref = nominal_command(gx, gy, vx, vy, a, veh, None if prev is None else prev[1],
+                                          0.0 if prev is None else float(obs.t) - prev[0])  # Eq. 38
+            self._reference = None if ref is None else (float(obs.t), ref)
             if (
                 kind == "proposed"
                 and math.hypot(vx, vy) < a.eps_v_mps

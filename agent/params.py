@@ -44,6 +44,7 @@ class SafetyParams:
 
 CONTROLLER_KINDS = ("proposed", "lloyd", "apf", "cbf_only")
 BISECTOR_FORCES = ("exact", "radial")  # readings of Eq. 33, see agent/consensus.py
+NOMINALS = ("paper", "smooth")  # the nominal law of Eq. 38 or its velocity-reference form, agent/controllers.py
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,3 +71,9 @@ class AgentParams:
     apf_gain: float = _f(2.0e5, "APF repulsion gain (Sec. 5.3 b)", "m^3/s^2", min=0.0)
     apf_range_m: float = _f(150.0, "APF influence distance beyond d_safe", "m", min=0.0)
     lloyd_kp: float = _f(0.5, "Lloyd / CBF-only PD gain to the centroid", "1/s^2", min=0.0)
+    nominal: str = _f("paper", "nominal command of proposed and apf: 'paper' = Eq. 38 as printed, 'smooth' = Eq. 38 "
+                      "as a velocity-reference PD, its desired velocity -(k_p/k_d) grad J bounded by "
+                      "smooth_speed_fraction v_max, the command scaled into the box (agent/controllers.py)", "",
+                      choices=NOMINALS)
+    smooth_speed_fraction: float = _f(0.95, "smooth nominal: bound of the desired speed as a fraction of v_max", "",
+                                      min=0.0, min_exclusive=True, max=1.0)

@@ -6,7 +6,7 @@ functions are what the tests call.
                  [--speed X] [--run-id RUN]
     auvswarm agent --id K --join RUN --connect ENDPOINT
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
-    auvswarm plot RUN_DIR [RUN_DIR ...]
+    auvswarm plot RUN_DIR [RUN_DIR ...] [--inputs FILE]
     auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
                    [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] --out DIR
 """
@@ -93,11 +93,17 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
     return summary
 
 
-def plot_dirs(run_dirs: list[str | Path]) -> list[Path]:
-    """Figures of each run into RUN_DIR/figures/."""
+def plot_dirs(run_dirs: list[str | Path], inputs: str | Path | None = None) -> list[Path]:
+    """Figures of each run into RUN_DIR/figures/; with ``inputs``, only the applied commands
+    of the runs side by side into that file (``plots.fig_inputs_comparison``)."""
     from world import plots
     from world.recording import load_run
 
+    if inputs is not None:
+        path = Path(inputs)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
+        return [path]
     out: list[Path] = []
     for d in run_dirs:
         out.extend(plots.plot_run(load_run(d), Path(d) / "figures"))
@@ -127,7 +133,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
     """Our Table 2 beside the paper's."""
     cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
             ("MOD (m)", "mod_m", 2), ("MAD (m)", "mad_m", 2), ("Vio.", "violations", 0),
-            ("Runtime (ms)", "runtime_ms", 3)]
+            ("Runtime (ms)", "runtime_ms", 3), ("TV(u) (m/s^3)", "input_tv_mps3", 2)]
     head = f"{'Method':<16}{'':<7}" + "".join(f"{c[0]:>13}" for c in cols)
     lines = [head, "-" * len(head)]
     for key, s in summaries.items():
@@ -221,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="figures from recordings")
     pl.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    pl.add_argument("--inputs", default=None, metavar="FILE",
+                    help="instead: the applied commands of the runs side by side, into FILE (PNG)")
 
     sw = sub.add_parser("sweep", help="a grid of runs (varied keys x seeds) in parallel; CSV and plots")
     sw.add_argument("scenario", help="scenario TOML")
@@ -287,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(str(exc))
             return agent_main(opts, join=join)
         if args.command == "plot":
-            for f in plot_dirs(args.run_dirs):
+            for f in plot_dirs(args.run_dirs, inputs=args.inputs):
                 print(f)
             return 0
         if args.command == "sweep":

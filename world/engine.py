@@ -110,6 +110,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
     n, K = world.n, world.n_ticks
     P = np.empty((K, n, 2))
     V = np.empty((K, n, 2))
+    U = np.empty((K, n, 2))
     R = np.full((K, n), np.nan)
     A = np.full((K, n), np.nan)
     C = np.full((K, n), np.nan)
@@ -145,7 +146,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                             packets[e.kind] = packets.get(e.kind, 0) + 1
                             if e.kind == "deliver":
                                 ages.append(e.age)
-                    P[k], V[k], ALIVE[k] = res.p, res.v, res.alive
+                    P[k], V[k], U[k], ALIVE[k] = res.p, res.v, res.u, res.alive
                     if None not in diags:  # every agent decided: one row assignment per array
                         R[k] = [d.ratio for d in diags]
                         A[k] = [d.area_m2 for d in diags]
@@ -173,19 +174,22 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
             pool.close()
         wall = time.perf_counter() - wall0
         summary = summarise(s, pool.name, T, P, V, R, A, C, S, ALIVE, wall_s=wall,
-                            packets=packets, ages=np.array(ages), world=world, info_age=AGE)
+                            packets=packets, ages=np.array(ages), world=world, info_age=AGE, u=U)
         rec.set_meta("summary", summary)
     write_summary(out_dir, summary)
     return summary
 
 
 def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
-              packets: dict, ages: np.ndarray, world: World, info_age: np.ndarray | None = None) -> dict:
-    """summary.json: Table 2 metrics plus run facts."""
+              packets: dict, ages: np.ndarray, world: World, info_age: np.ndarray | None = None,
+              u: np.ndarray | None = None) -> dict:
+    """summary.json: Table 2 metrics plus run facts; ``u`` (K, N, 2): the applied commands
+    (the input metrics, world.metrics)."""
     oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
     orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
     m = metrics_mod.compute_metrics(t=T, p=P, ratios=R, obstacle_centers=oc, obstacle_radii=orad,
-                                    d_safe_m=s.safety.d_safe_m, compute_ms=C, alive=ALIVE)
+                                    d_safe_m=s.safety.d_safe_m, compute_ms=C, alive=ALIVE, u=u, dt_s=s.dt_s,
+                                    u_max=s.per_agent("u_max_mps2"))
     sent = packets.get("send", 0)
     delivered = packets.get("deliver", 0)
     n = s.swarm.n

@@ -24,6 +24,12 @@ mask (K, N). Definitions:
   kinds of tick separately (a tick may count in both; ``violations`` counts it once).
 - **Runtime** = mean controller compute time per agent per control step (ms), over
   the (tick, agent) entries where the agent was alive and the value is finite.
+- **Inputs** (from the applied commands u (K, N, 2) in m/s^2, the world's, failsafe included;
+  ``None`` without them): ``input_tv_mps3`` = mean over agents and ticks k >= 1 of
+  ||u_k - u_{k-1}|| / dt (m/s^3; a constant command has 0); ``input_reversals`` = number of
+  ticks k >= 1 at which some agent reverses a near-full-box command on some axis: u_{k-1,c}
+  > f u_max and u_{k,c} < -f u_max, or the mirror, f = ``REVERSAL_FRACTION`` = 2/3 (1 m/s^2 of
+  the paper's 1.5); ``input_energy`` = mean over agents and ticks of ||u_k||^2 (m^2/s^4).
 
 Distances count every body, dead or alive (a killed process's vehicle is still in
 the water); ratio statistics use live agents only.
@@ -38,10 +44,11 @@ import numpy as np
 
 __all__ = [
     "Metrics", "compute_metrics", "ratio_spread", "ctime", "pair_distance_min",
-    "obstacle_distance", "OnlineMetrics", "CTIME_CV_THRESHOLD",
+    "obstacle_distance", "OnlineMetrics", "CTIME_CV_THRESHOLD", "input_metrics", "REVERSAL_FRACTION",
 ]
 
 CTIME_CV_THRESHOLD = 1e-2
+REVERSAL_FRACTION = 2.0 / 3.0  # of u_max: a reversal goes from beyond +f u_max to beyond -f u_max on one axis
 _CHUNK = 1 << 21  # elements per chunk for the pairwise distances
 
 
@@ -59,6 +66,9 @@ class Metrics:
     violations_auv: int
     violations_obstacle: int
     runtime_ms: float | None
+    input_tv_mps3: float | None = None
+    input_reversals: int | None = None
+    input_energy: float | None = None
 
     def as_dict(self) -> dict:
         """JSON-safe dict (None for undefined values)."""
@@ -129,17 +139,43 @@ def obstacle_distance(p: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> 
     return out
 
 
+def _reversing(prev: np.ndarray, cur: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    """Per tick pair: does some agent reverse a near-full-box command on some axis? ``prev``,
+    ``cur`` (..., N, 2), ``lim`` (N, 1) = f u_max."""
+    flip = ((prev > lim) & (cur < -lim)) | ((prev < -lim) & (cur > lim))
+    return flip.any(axis=(-1, -2))
+
+
+def input_metrics(u: np.ndarray, dt_s: float, u_max) -> dict:
+    """``input_tv_mps3``, ``input_reversals`` and ``input_energy`` (module docstring) of the
+    applied commands ``u`` (K, N, 2) in m/s^2, the step ``dt_s`` (s) and the box ``u_max``
+    (m/s^2, a number or one per agent)."""
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim != 3 or u.shape[-1] != 2:
+        raise ValueError(f"u: expected shape (K, N, 2), found {u.shape}")
+    k, n = u.shape[:2]
+    lim = REVERSAL_FRACTION * np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n,))[:, None]
+    if k == 0 or n == 0:
+        return {"input_tv_mps3": None, "input_reversals": 0, "input_energy": None}
+    du = np.diff(u, axis=0)
+    tv = float(np.sqrt(np.einsum("knc,knc->kn", du, du)).mean() / dt_s) if k > 1 else None
+    return {"input_tv_mps3": tv, "input_reversals": int(np.count_nonzero(_reversing(u[:-1], u[1:], lim))),
+            "input_energy": float(np.einsum("knc,knc->kn", u, u).mean())}
+
+
 def compute_metrics(*, t: np.ndarray, p: np.ndarray, ratios: np.ndarray,
                     obstacle_centers: np.ndarray | None = None,
                     obstacle_radii: np.ndarray | None = None,
                     d_safe_m: float, compute_ms: np.ndarray | None = None,
                     alive: np.ndarray | None = None,
-                    ctime_threshold: float = CTIME_CV_THRESHOLD) -> Metrics:
+                    ctime_threshold: float = CTIME_CV_THRESHOLD, u: np.ndarray | None = None,
+                    dt_s: float | None = None, u_max=None) -> Metrics:
     """Table 2 metrics of a run (definitions in the module docstring).
 
     ``t`` (K,) s; ``p`` (K, N, 2) m; ``ratios`` (K, N); ``obstacle_centers`` (M, 2) m,
     ``obstacle_radii`` (M,) m; ``d_safe_m`` the threshold (m); ``compute_ms`` (K, N)
-    ms; ``alive`` (K, N) bool.
+    ms; ``alive`` (K, N) bool; the applied commands ``u`` (K, N, 2) m/s^2 with the step
+    ``dt_s`` and the box ``u_max`` for the input metrics.
     """
     t = np.asarray(t, dtype=np.float64)
     p = np.asarray(p, dtype=np.float64)
@@ -164,7 +200,8 @@ def compute_metrics(*, t: np.ndarray, p: np.ndarray, ratios: np.ndarray,
         mask = np.isfinite(c) if alive_a is None else (np.isfinite(c) & alive_a)
         runtime = float(c[mask].mean()) if mask.any() else None
     mod_signed = float(obs.min())
-    return Metrics(
+    inputs = {} if u is None else input_metrics(u, dt_s, u_max)
+    return Metrics(**inputs,
         ccost=_none_if_nan(std[-1]),
         ccost_cv=_none_if_nan(cv[-1]),
         ctime_s=ctime(t, cv, threshold=ctime_threshold),
@@ -185,7 +222,8 @@ class OnlineMetrics:
     over the ticks seen."""
 
     def __init__(self, *, obstacle_centers=None, obstacle_radii=None,
-                 d_safe_m: float, ctime_threshold: float = CTIME_CV_THRESHOLD):
+                 d_safe_m: float, ctime_threshold: float = CTIME_CV_THRESHOLD, dt_s: float | None = None,
+                 u_max=None):
         self._c = np.asarray([] if obstacle_centers is None else obstacle_centers, dtype=np.float64).reshape(-1, 2)
         self._r = np.asarray([] if obstacle_radii is None else obstacle_radii, dtype=np.float64).reshape(-1)
         self._d = float(d_safe_m)
@@ -199,11 +237,28 @@ class OnlineMetrics:
         self._rt_sum = 0.0
         self._rt_n = 0
         self.ticks = 0
+        self._dt, self._u_max = dt_s, u_max
+        self._u_prev: np.ndarray | None = None
+        self._tv_sum = self._energy_sum = 0.0
+        self._reversals = 0
+        self._u_ticks = 0
 
     def update(self, t: float, p: np.ndarray, ratios: np.ndarray, *,
-               compute_ms: np.ndarray | None = None, alive: np.ndarray | None = None) -> None:
+               compute_ms: np.ndarray | None = None, alive: np.ndarray | None = None,
+               u: np.ndarray | None = None) -> None:
         """Add one tick: time ``t`` (s), positions (N, 2), ratios (N,), compute (N,) ms,
-        alive (N,) bool."""
+        alive (N,) bool, applied commands ``u`` (N, 2) m/s^2 (every tick or none)."""
+        if u is not None:
+            u = np.asarray(u, dtype=np.float64)
+            n = u.shape[0]
+            self._energy_sum += float(np.einsum("nc,nc->", u, u)) / n
+            if self._u_prev is not None:
+                du = u - self._u_prev
+                self._tv_sum += float(np.sqrt(np.einsum("nc,nc->n", du, du)).mean()) / self._dt
+                lim = REVERSAL_FRACTION * np.broadcast_to(np.asarray(self._u_max, dtype=np.float64), (n,))[:, None]
+                self._reversals += bool(_reversing(self._u_prev, u, lim))
+            self._u_prev = u
+            self._u_ticks += 1
         p = np.asarray(p, dtype=np.float64)[None]
         std, cv = ratio_spread(np.asarray(ratios, dtype=np.float64)[None],
                                None if alive is None else np.asarray(alive, dtype=bool)[None])
@@ -238,4 +293,7 @@ class OnlineMetrics:
             mod_signed_m=_none_if_nan(self._obs), mad_m=_none_if_nan(self._pair),
             violations=int(self._v), violations_auv=int(self._va), violations_obstacle=int(self._vo),
             runtime_ms=(self._rt_sum / self._rt_n) if self._rt_n else None,
+            **({} if not self._u_ticks else {
+                "input_tv_mps3": self._tv_sum / (self._u_ticks - 1) if self._u_ticks > 1 else None,
+                "input_reversals": self._reversals, "input_energy": self._energy_sum / self._u_ticks}),
         )

@@ -16,6 +16,8 @@ Figures and file names (``NN`` follows the paper's numbering)::
                      fig06_obstacle_distance.png   (only with obstacles)
                      fig09_min_auv_distance.png    (only with N >= 2)
                      fig07_cost.png
+    fig_inputs_comparison: the applied commands of several runs side by side (``auvswarm plot
+                     RUN_DIR ... --inputs FILE``: the two nominals of agent/controllers.py)
     plot_comparison: fig07_cost_comparison.png
                      fig08_obstacle_distance_comparison.png   (only with obstacles)
                      fig09_auv_distance_comparison.png        (only with N >= 2)
@@ -63,7 +65,7 @@ __all__ = [
     "plot_run", "plot_comparison",
     "fig_trajectories", "fig_state", "fig_obstacle_distance", "fig_min_auv_distance", "fig_cost",
     "fig_cost_comparison", "fig_obstacle_distance_comparison", "fig_auv_distance_comparison",
-    "fig_trajectories_comparison", "fig_ratios_comparison",
+    "fig_trajectories_comparison", "fig_ratios_comparison", "fig_inputs_comparison",
     "decimate_min", "decimate_envelope", "METHOD_LABELS", "METHOD_ORDER", "DPI",
 ]
 
@@ -830,6 +832,71 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
             ax.set_visible(False)
         fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
         fig.suptitle(_comparison_title(items, "Fig. 11: workload-to-capability ratio $R_i$ evolution"))
+    return fig
+
+
+def _nominal_label(run: Run) -> str:
+    s = run.scenario or {}
+    a = s.get("agent", {})
+    return f"{a.get('controller', 'proposed')}, nominal {a.get('nominal', 'paper')!r}"
+
+
+def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, float] = (60.0, 75.0)) -> Figure:
+    """The applied commands u_x, u_y (m/s^2) of each run, one column per run: the whole run
+    (min/max envelope, so chattering shows as a filled band) and every tick of u_x over
+    ``zoom_s``; each column's title gives the input metrics of world.metrics (mean
+    |du|/dt, full-box reversals). ``runs``: label -> run, or a list of runs (labelled by
+    their controller and ``agent.nominal``)."""
+    if isinstance(runs, Mapping):
+        items = [(k, _as_run(r)) for k, r in runs.items()]
+    else:
+        items = []
+        for r in runs:
+            r = _as_run(r)
+            label = _nominal_label(r)
+            items.append((label if label not in dict(items) else f"{label} ({r.run_dir.name})", r))
+    if not items:
+        raise ValueError("runs: expected at least one run, found none")
+    with matplotlib.rc_context(_RC):
+        fig = _new_fig((5.6 * len(items), 9.0))
+        axs = np.array(fig.subplots(3, len(items), squeeze=False))
+        handles = labels = None
+        for j, (key, run) in enumerate(items):
+            f = _Facts(run)
+            cols = _colors(f.n)
+            alive = _alive(run)
+            dt = float(run.t[1] - run.t[0]) if run.n_ticks > 1 else 0.1
+            m = metrics.input_metrics(run.u, dt, f.u_max)
+            tv = "N/A" if m["input_tv_mps3"] is None else f"{m['input_tv_mps3']:.3g}"
+            for row, comp, name in ((0, 0, "x"), (1, 1, "y")):
+                ax = axs[row, j]
+                for i in range(f.n):
+                    _plot_series(ax, run.t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.7,
+                                 label=_agent_label(f, i))
+                ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
+                _time_axis(ax, run.t)
+            sel = (run.t >= zoom_s[0]) & (run.t <= zoom_s[1])
+            ax = axs[2, j]
+            for i in range(f.n):
+                ax.plot(run.t[sel], np.where(alive[sel, i], run.u[sel, i, 0], np.nan), color=cols[i], lw=0.9,
+                        marker=".", ms=2.5)
+            ax.set_ylabel(r"$u_x$ (m/s$^2$), every tick")
+            if sel.any():
+                ax.set_xlim(run.t[sel][0], run.t[sel][-1])
+            for row in range(3):
+                ax = axs[row, j]
+                um = float(np.max(f.u_max))
+                for sgn in (1, -1):
+                    ax.axhline(sgn * um, color="red", ls="--", lw=1.1, gid="u_max_box", zorder=6)
+                ax.set_ylim(-1.25 * um, 1.25 * um)
+                ax.set_xlabel("time (s)")
+                ax.grid(alpha=0.3)
+            axs[0, j].set_title(f"({chr(97 + j)}) {key}\nmean |du|/dt {tv} m/s$^3$, "
+                                f"{m['input_reversals']} full-box reversals")
+            if handles is None:
+                handles, labels = axs[0, j].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
+        fig.suptitle(f"Applied commands u, {_Facts(items[0][1]).name} (red: the actuator box)")
     return fig
 
 

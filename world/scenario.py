@@ -460,6 +460,9 @@ def _check_cross(s: Scenario) -> None:
     if s.safety.dt_s != 0.0 and abs(s.safety.dt_s - s.dt_s) > 1e-12:
         raise err("safety.dt_s", f"0 (continuous-time velocity row) or the control step dt_s = {_num(s.dt_s)}",
                   s.safety.dt_s)
+    if s.agent.nominal == "smooth" and s.agent.kd <= 0.0:
+        raise err("agent.kd", "a number > 0 with agent.nominal = 'smooth' (its velocity reference is -(kp/kd) grad J)",
+                  s.agent.kd)
     w = s.swarm
     n = w.n
     if len(w.capability) != n:

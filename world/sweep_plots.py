@@ -39,6 +39,9 @@ METRIC_LABELS = {
     "info_age_max_s": "age of the stalest neighbour info (s, max)",
     "ccost": "CCost (std of R)",
     "runtime_ms": "runtime (ms/step)",
+    "input_tv_mps3": "input variation mean |du|/dt (m/s^3)",
+    "input_reversals": "full-box input reversals (ticks)",
+    "input_energy": "input energy mean |u|^2 (m^2/s^4)",
 }
 LOG_METRICS = frozenset({"ccost_cv", "ccost"})
 # line style and marker per line, so coinciding lines stay distinguishable
@@ -46,7 +49,7 @@ _STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"), ("-", "v"), ("--", 
 
 # The metrics plotted against every varied key (all also in the sweep's CSV).
 MAIN_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost_cv", "ctime_s",
-                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s")
+                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s", "input_tv_mps3")
 
 
 def _is_numeric(values: Sequence[Any]) -> bool:

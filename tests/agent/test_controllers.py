@@ -21,7 +21,7 @@ import pytest
 
 from agent import coverage
 from agent.consensus import consensus_gradient
-from agent.controllers import ControllerConfig, make_controller
+from agent.controllers import ControllerConfig, make_controller, nominal_command
 from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
 from world import dynamics
@@ -387,6 +387,68 @@ def test_deadlock_perturbation_is_seeded():
     assert kicks(7, 0) == kicks(7, 4)  # the generator is drawn only when the perturbation fires
     assert kicks(7, 0) != kicks(8, 0)
     assert len({u for u in kicks(7, 0)}) == 3  # fresh direction each step
+
+
+# ----------------------------------------------------------------------------- the smooth nominal
+
+SMOOTH = AgentParams(nominal="smooth")
+V_REF = SMOOTH.smooth_speed_fraction * V_MAX
+STEP_BOUND = 2.0 * math.sqrt(2.0) * SMOOTH.kd * (1.0 + math.sqrt(2.0)) * U_MAX * DT  # agent.controllers docstring
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_smooth_nominal_is_bounded_by_the_box_and_the_speed_limit(seed):
+    """Adversarial gradients (10^5 times the box, the direction redrawn every step, or flipped,
+    or small): the smooth nominal stays in the box, its reference within the speed bound, the
+    vehicle driven by it alone (exact ZOH) within that bound, and one step changes it by at most
+    the docstring's bound, less than a full-box reversal (2 m/s^2)."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(-1.0, 1.0, 2) * V_REF / math.sqrt(2.0)
+    ref, prev = None, None
+    for k in range(3000):
+        mode = (k // 300) % 3
+        if mode == 0:
+            g = rng.normal(size=2) * 1e5
+        elif mode == 1:
+            g = np.array([1e5, -2e5]) * (1 if k % 2 else -1)
+        else:
+            g = rng.normal(size=2) * 1e-2
+        ux, uy, ref = nominal_command(g[0], g[1], v[0], v[1], SMOOTH, VehicleParams(), ref, DT)
+        assert max(abs(ux), abs(uy)) <= U_MAX * (1 + 1e-12)
+        assert math.hypot(*ref) <= V_REF * (1 + 1e-12)
+        if prev is not None:
+            assert math.hypot(ux - prev[0], uy - prev[1]) <= STEP_BOUND * (1 + 1e-9)
+        prev = (ux, uy)
+        v = v + DT * np.array([ux, uy])
+        assert np.linalg.norm(v) <= V_REF * (1 + 1e-9)
+    assert STEP_BOUND < 2.0 * (2.0 / 3.0) * U_MAX
+
+
+def test_smooth_nominal_is_eq38_near_the_balanced_state():
+    """Where the PD's own reference -(k_p/k_d) grad J is below the speed bound and moves slowly,
+    and the command is inside the box, the smooth nominal is Eq. 38."""
+    g, v = (0.8, -0.5), (0.3, 0.2)
+    w = (-SMOOTH.kp / SMOOTH.kd * g[0], -SMOOTH.kp / SMOOTH.kd * g[1])
+    ux, uy, ref = nominal_command(*g, *v, SMOOTH, VehicleParams(), w, DT)
+    assert (ux, uy) == pytest.approx((-SMOOTH.kp * g[0] - SMOOTH.kd * v[0], -SMOOTH.kp * g[1] - SMOOTH.kd * v[1]),
+                                     abs=1e-15)
+    assert ref == pytest.approx(w)
+    paper = nominal_command(*g, *v, AgentParams(), None, DT)
+    assert paper == (-0.5 * g[0] - 1.0 * v[0], -0.5 * g[1] - 1.0 * v[1], None)
+
+
+def test_smooth_nominal_through_the_controller_keeps_d_safe_without_reversals():
+    """The crowding pair below with the smooth nominal: the same safety rows keep d_safe, and
+    no command reverses across the box (world.metrics's definition) in the closed loop."""
+    from world.metrics import input_metrics
+
+    d, V, U = _crowd("proposed", nominal="smooth")
+    assert d.min() >= D_SAFE
+    assert_kinematics(V, U)
+    m = input_metrics(U, DT, U_MAX)
+    assert m["input_reversals"] == 0
+    d_paper, _, U_paper = _crowd("proposed")
+    assert m["input_tv_mps3"] < input_metrics(U_paper, DT, U_MAX)["input_tv_mps3"]
 
 
 # ----------------------------------------------------------------------------- closed loop

@@ -38,3 +38,28 @@ def test_experiment3_safety_of_the_four_methods(tmp_path):
     if FULL:
         # CBF-only keeps Lloyd's unbalanced ratios (Table 2: 396.41 on R = 908)
         assert res["cbf_only"]["ccost_cv"] > 0.3
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800 if FULL else 300)
+def test_smooth_nominal_converges_without_chatter(tmp_path):
+    """``agent.nominal = "smooth"`` (agent/controllers.py) in the closed loop of the world:
+    Experiment 1 from the paper's start balances the ratios (cv 1.4e-15 at 500 s, CTime 412 s
+    against the paper nominal's 357 s) with no full-box reversal and no violation; the paper
+    nominal's mean |du|/dt is 6.9 m/s^3 on the same run. The full version runs Experiment 3 to
+    1500 s for both nominals and checks the README's targets."""
+    s = load_scenario("scenarios/paper_free.toml", ["agent.nominal=smooth", "duration_s=500",
+                                                    "run.record_packets=false"])
+    r = run_inproc(s, tmp_path / "exp1", progress=False)
+    assert r["ccost_cv"] < 1e-6 and r["ctime_s"] is not None and r["ctime_s"] < 460.0, (r["ccost_cv"], r["ctime_s"])
+    assert r["violations"] == 0 and r["input_reversals"] == 0
+    assert r["input_tv_mps3"] < 0.1, r["input_tv_mps3"]
+    if FULL:
+        runs = {}
+        for nominal in ("paper", "smooth"):
+            s = load_scenario("scenarios/paper_obstacles.toml", [f"agent.nominal={nominal}", "run.record_packets=false"])
+            runs[nominal] = run_inproc(s, tmp_path / nominal, progress=False)
+        paper, smooth = runs["paper"], runs["smooth"]
+        assert smooth["input_tv_mps3"] <= 0.1 * paper["input_tv_mps3"]
+        assert smooth["input_reversals"] == 0 and smooth["violations"] == 0
+        assert smooth["ctime_s"] <= 1.2 * paper["ctime_s"] and smooth["ccost_cv"] <= 1e-2

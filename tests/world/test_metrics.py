@@ -3,7 +3,9 @@ import time
 import numpy as np
 import pytest
 
-from world.metrics import OnlineMetrics, compute_metrics, ctime, obstacle_distance, pair_distance_min, ratio_spread
+from world.metrics import (
+    OnlineMetrics, compute_metrics, ctime, input_metrics, obstacle_distance, pair_distance_min, ratio_spread,
+)
 
 
 def test_ratio_spread_is_population_std():
@@ -89,14 +91,65 @@ def test_online_equals_batch():
     compute = rng.uniform(0.1, 1.0, (K, N))
     alive = np.ones((K, N), dtype=bool)
     alive[100:150, 2] = False
+    u = rng.choice([-1.5, -0.5, 0.5, 1.5], size=(K, N, 2))
     kw = dict(obstacle_centers=[[400.0, 400.0], [700.0, 600.0]], obstacle_radii=[50.0, 80.0], d_safe_m=50.0)
-    batch = compute_metrics(t=t, p=p, ratios=ratios, compute_ms=compute, alive=alive, **kw)
-    online = OnlineMetrics(**kw)
+    batch = compute_metrics(t=t, p=p, ratios=ratios, compute_ms=compute, alive=alive, u=u, dt_s=0.1,
+                            u_max=[1.5, 1.5, 1.5, 0.6], **kw)
+    assert batch.input_reversals > 0 and batch.input_tv_mps3 > 0
+    online = OnlineMetrics(dt_s=0.1, u_max=[1.5, 1.5, 1.5, 0.6], **kw)
     for k in range(K):
-        online.update(t[k], p[k], ratios[k], compute_ms=compute[k], alive=alive[k])
+        online.update(t[k], p[k], ratios[k], compute_ms=compute[k], alive=alive[k], u=u[k])
     res = online.result()
     for name, value in batch.as_dict().items():
         assert getattr(res, name) == pytest.approx(value), name
+
+
+# ----------------------------------------------------------------------------- input metrics
+
+def test_constant_command_has_no_variation_and_no_reversal():
+    u = np.broadcast_to([1.5, -1.5], (50, 3, 2))
+    m = input_metrics(u, 0.1, 1.5)
+    assert m == {"input_tv_mps3": 0.0, "input_reversals": 0, "input_energy": pytest.approx(4.5)}
+
+
+def test_alternating_box_command():
+    """Agent 0 flips between the corners (1.5, 1.5) and (-1.5, -1.5) every tick, agent 1 holds
+    still: |du| = 3 sqrt 2 per tick for one agent in two, so tv = 3 sqrt 2 / 0.1 / 2; every
+    tick after the first is a reversal; energy = (4.5 + 0) / 2."""
+    K = 11
+    u = np.zeros((K, 2, 2))
+    u[:, 0, :] = np.where(np.arange(K) % 2 == 0, 1.5, -1.5)[:, None]
+    m = input_metrics(u, 0.1, 1.5)
+    assert m["input_tv_mps3"] == pytest.approx(3.0 * np.sqrt(2.0) / 0.1 / 2.0)
+    assert m["input_reversals"] == K - 1
+    assert m["input_energy"] == pytest.approx(4.5 / 2.0)
+
+
+@pytest.mark.parametrize("a, b, u_max, reversal", [
+    (1.01, -1.01, 1.5, True),    # beyond 2/3 u_max = 1 on both sides
+    (0.99, -1.5, 1.5, False),    # starts inside the band: not near-full-box
+    (1.5, -0.99, 1.5, False),
+    (-1.2, 1.2, 1.5, True),      # the mirror
+    (0.5, -0.5, 0.6, True),      # per agent u_max: 2/3 of 0.6 = 0.4
+    (1.5, 1.5, 1.5, False),
+])
+def test_reversal_definition(a, b, u_max, reversal):
+    u = np.array([[[0.0, a]], [[0.0, b]]])  # one agent, the y axis
+    assert input_metrics(u, 0.1, [u_max])["input_reversals"] == int(reversal)
+
+
+def test_input_metrics_in_the_summary(tmp_path):
+    """summary.json carries the three input metrics of the applied commands."""
+    from world.engine import run_inproc
+    from world.recording import load_run
+    from world.scenario import load_scenario
+
+    s = load_scenario("scenarios/paper_free.toml", ["duration_s=3", "run.record_packets=false"])
+    r = run_inproc(s, tmp_path / "run", progress=False)
+    rec = load_run(tmp_path / "run")
+    expected = input_metrics(rec.u, s.dt_s, 1.5)
+    assert {k: r[k] for k in expected} == pytest.approx(expected)
+    assert r["input_tv_mps3"] > 0 and r["input_energy"] > 0
 
 
 def test_vectorised_speed():

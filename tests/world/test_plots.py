@@ -303,3 +303,22 @@ def test_trajectories_draw_the_path_and_the_final_voronoi_partition(obstacle_run
     # obstacles: grey discs plus the dashed d_safe ring
     rings = sorted(pt.radius for pt in ax.patches if pt.get_linestyle() == "--")
     assert rings == [300.0, 300.0, 350.0]
+
+
+def test_inputs_comparison_side_by_side(obstacle_run, free_run, tmp_path):
+    """``auvswarm plot A B --inputs FILE``: one column per run, its title carrying the run's
+    input metrics (world.metrics), the box drawn at u_max in every panel."""
+    from world import metrics
+    from world.cli import main as cli_main
+
+    fig = plots.fig_inputs_comparison({"first": obstacle_run, "second": free_run})
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    for key, run in (("first", obstacle_run), ("second", free_run)):
+        m = metrics.input_metrics(run.u, 0.1, 1.5)
+        assert any(t.startswith(f"({'a' if key == 'first' else 'b'}) {key}") and
+                   f"{m['input_reversals']} full-box reversals" in t for t in titles), titles
+    boxes = [ln for ax in fig.axes for ln in ax.get_lines() if ln.get_gid() == "u_max_box"]
+    assert len(boxes) == 2 * 3 * 2 and {abs(ln.get_ydata()[0]) for ln in boxes} == {1.5}
+    out = tmp_path / "inputs.png"
+    assert cli_main(["plot", str(obstacle_run.run_dir), str(free_run.run_dir), "--inputs", str(out)]) == 0
+    assert _png_size(out)[0] > 1000
