@@ -30,7 +30,7 @@ from agent.consensus import consensus_gradient
 from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "nominal_command"]
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "nominal_command", "REFERENCE_RATE"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,6 +49,13 @@ class ControllerConfig:
     workload_obstacles: tuple[Obstacle, ...] = ()  # obstacle interiors excluded from Q
 
 
+REFERENCE_RATE = 3.0
+"""The smooth nominal's reference moves by at most this many u_max per second: fast enough to
+follow a gradient that stale neighbour information makes jump (at 1 u_max the reference lags
+and the swarm limit-cycles under 80 % dropout, ``python -m bench.nominal``), slow enough that
+one step can never reverse the command across the box (the bound in ``nominal_command``)."""
+
+
 def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, veh: VehicleParams,
                     reference: tuple[float, float] | None = None, dt: float = 0.0
                     ) -> tuple[float, float, tuple[float, float] | None]:
@@ -60,17 +67,17 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
     ``"smooth"``: Eq. 38 read as a velocity-reference PD. Eq. 38 is k_d (w - v) with
     w = -(k_p / k_d) grad J, the velocity at which it commands nothing. The smooth law tracks
     a reference v_r instead of w: w bounded in norm by v_ref = ``smooth_speed_fraction``
-    v_max, and v_r moved toward it by at most u_max ``dt`` per step (``reference`` is the
-    last step's v_r, ``dt`` the time since it; the first step starts from v_r = v). The
-    command u = k_d (v_r - v) is scaled into the actuator box, u <- u min(1, u_max /
-    max(|u_x|, |u_y|)) (direction kept). Where ||w|| <= v_ref, w moves by less than u_max dt
-    per step and u is inside the box (near the balanced state) this is Eq. 38 exactly.
-    Elsewhere the nominal is rate-bounded whatever the gradient does: one step moves v_r by
-    at most u_max dt and v by at most sqrt(2) u_max dt (the applied command is in the box),
-    so k_d (v_r - v) moves by at most k_d (1 + sqrt 2) u_max dt, and the scaling onto the box
-    (a radial retraction onto a square, Lipschitz constant at most 2 sqrt 2) by at most
-    2 sqrt 2 k_d (1 + sqrt 2) u_max dt: 1.02 m/s^2 with the paper's values, less than the
-    2 u_max f = 2 m/s^2 of a full-box reversal (world.metrics). In the transit the vehicle
+    v_max, and v_r moved toward it by at most a_r ``dt`` per step, a_r = ``REFERENCE_RATE``
+    u_max (``reference`` is the last step's v_r, ``dt`` the time since it; the first step
+    starts from v_r = v). The command u = k_d (v_r - v) is scaled into the actuator box,
+    u <- u min(1, u_max / max(|u_x|, |u_y|)) (direction kept). Where ||w|| <= v_ref, w moves
+    by less than a_r dt per step and u is inside the box (near the balanced state) this is
+    Eq. 38 exactly. Elsewhere the nominal is rate-bounded whatever the gradient does: one
+    step moves v_r by at most a_r dt and v by at most sqrt(2) u_max dt (the applied command
+    is in the box), so k_d (v_r - v) moves by at most k_d (a_r + sqrt(2) u_max) dt, and the
+    scaling onto the box (a radial retraction onto a square, Lipschitz constant at most
+    2 sqrt 2) by at most 2 sqrt 2 k_d (a_r + sqrt(2) u_max) dt: 1.87 m/s^2 with the paper's
+    values, less than the 2 f u_max = 2 m/s^2 of a full-box reversal (world.metrics). In the transit the vehicle
     settles at v_r (u -> 0) below the speed limit, so the velocity row of Eq. 48 is not driven
     on and off. Needs k_d > 0 (the scenario checks it). The safety rows are the same for both
     nominals (docs/design.md §4); the QP only sees another u_nom.
@@ -84,7 +91,7 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
     if w > v_ref:
         wx, wy = wx * (v_ref / w), wy * (v_ref / w)
     rx, ry = (vx, vy) if reference is None else reference
-    step = veh.u_max_mps2 * dt
+    step = REFERENCE_RATE * veh.u_max_mps2 * dt
     dx, dy = wx - rx, wy - ry
     dn = math.hypot(dx, dy)
     if dn > step:

@@ -9,10 +9,11 @@ variant's state) in the worker process:
 
 - ``paper``: Eq. 38, u = -k_p grad J - k_d v (``agent.nominal = "paper"``);
 - ``smooth``: the shipped velocity-reference PD (``agent.nominal = "smooth"``, desired speed
-  0.95 v_max, reference rate-limited to u_max; agent/controllers.py);
+  0.95 v_max, reference rate-limited to 3 u_max; agent/controllers.py);
 - ``smooth-0.9``, ``smooth-1.0``: the same with the desired speed at 0.9 v_max and at v_max
   (``agent.smooth_speed_fraction``);
 - ``vref-no-rate``: the bounded velocity reference (0.95 v_max) without the rate limit, v_r = w;
+- ``smooth-rate-1``: the smooth law with the reference rate-limited at u_max (not 3 u_max);
 - ``normalised``: the gradient normalised and saturated, u = -u_max g/||g|| min(1, k_p ||g|| /
   u_max) - k_d v;
 - ``lowpass``: Eq. 38 through a first-order low-pass, time constant 1 s;
@@ -50,6 +51,7 @@ VARIANTS = {
     "smooth-0.9": (("agent.nominal=smooth", "agent.smooth_speed_fraction=0.9"), None),
     "smooth-1.0": (("agent.nominal=smooth", "agent.smooth_speed_fraction=1.0"), None),
     "vref-no-rate": ((), "vref_no_rate"),
+    "smooth-rate-1": ((), "smooth_rate_1"),
     "normalised": ((), "normalised"),
     "lowpass": ((), "lowpass"),
     "rate-penalty": ((f"safety.slack_penalty={1e4 / (1 + RHO)!r}",), "rate_penalty"),
@@ -66,6 +68,23 @@ def vref_no_rate(gx, gy, vx, vy, a, veh, reference=None, dt=0.0):
     if big > veh.u_max_mps2:
         ux, uy = ux * veh.u_max_mps2 / big, uy * veh.u_max_mps2 / big
     return ux, uy, None
+
+
+def smooth_rate_1(gx, gy, vx, vy, a, veh, reference=None, dt=0.0):
+    """The smooth law with its reference rate-limited at u_max instead of REFERENCE_RATE u_max."""
+    wx, wy = -(a.kp / a.kd) * gx, -(a.kp / a.kd) * gy
+    w, v_ref = math.hypot(wx, wy), a.smooth_speed_fraction * veh.v_max_mps
+    if w > v_ref:
+        wx, wy = wx * v_ref / w, wy * v_ref / w
+    rx, ry = (vx, vy) if reference is None else reference
+    step, dx, dy = veh.u_max_mps2 * dt, wx - rx, wy - ry
+    dn = math.hypot(dx, dy)
+    rx, ry = (rx + dx * step / dn, ry + dy * step / dn) if dn > step else (wx, wy)
+    ux, uy = a.kd * (rx - vx), a.kd * (ry - vy)
+    big = max(abs(ux), abs(uy))
+    if big > veh.u_max_mps2:
+        ux, uy = ux * veh.u_max_mps2 / big, uy * veh.u_max_mps2 / big
+    return ux, uy, (rx, ry)
 
 
 def normalised(gx, gy, vx, vy, a, veh, reference=None, dt=0.0):

@@ -21,7 +21,7 @@ import pytest
 
 from agent import coverage
 from agent.consensus import consensus_gradient
-from agent.controllers import ControllerConfig, make_controller, nominal_command
+from agent.controllers import REFERENCE_RATE, ControllerConfig, make_controller, nominal_command
 from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
 from world import dynamics
@@ -393,7 +393,7 @@ def test_deadlock_perturbation_is_seeded():
 
 SMOOTH = AgentParams(nominal="smooth")
 V_REF = SMOOTH.smooth_speed_fraction * V_MAX
-STEP_BOUND = 2.0 * math.sqrt(2.0) * SMOOTH.kd * (1.0 + math.sqrt(2.0)) * U_MAX * DT  # agent.controllers docstring
+STEP_BOUND = 2.0 * math.sqrt(2.0) * SMOOTH.kd * (REFERENCE_RATE + math.sqrt(2.0)) * U_MAX * DT  # its docstring
 
 
 @pytest.mark.parametrize("seed", range(5))
