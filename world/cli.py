@@ -133,7 +133,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
     """Our Table 2 beside the paper's."""
     cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
             ("MOD (m)", "mod_m", 2), ("MAD (m)", "mad_m", 2), ("Vio.", "violations", 0),
-            ("Runtime (ms)", "runtime_ms", 3), ("TV(u) (m/s^3)", "input_tv_mps3", 2)]
+            ("Runtime (ms)", "runtime_ms", 3), ("TV(u) m/s^3", "input_tv_mps3", 2)]
     head = f"{'Method':<16}{'':<7}" + "".join(f"{c[0]:>13}" for c in cols)
     lines = [head, "-" * len(head)]
     for key, s in summaries.items():
@@ -269,9 +269,10 @@ def main(argv: list[str] | None = None) -> int:
             sc = load(path, overrides=args.overrides, controller=args.controller, seed=args.seed,
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            if args.engine == "inproc" and (args.listen or args.speed or args.run_id):
-                parser.error(f"--listen, --speed, --run-id: expected only with --engine lockstep or realtime, "
-                             f"found --engine inproc")
+            zenoh_only = [f"--{k.replace('_', '-')}" for k in ("listen", "speed", "run_id") if getattr(args, k)]
+            if args.engine == "inproc" and zenoh_only:
+                parser.error(f"{', '.join(zenoh_only)}: expected only with --engine lockstep or realtime, "
+                             "found --engine inproc")
             from world.recording import check_new_run_dir
 
             check_new_run_dir(out, name="--out")

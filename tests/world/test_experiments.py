@@ -44,9 +44,9 @@ def test_experiment3_safety_of_the_four_methods(tmp_path):
 @pytest.mark.timeout(1800 if FULL else 300)
 def test_smooth_nominal_converges_without_chatter(tmp_path):
     """``agent.nominal = "smooth"`` (agent/controllers.py) in the closed loop of the world:
-    Experiment 1 from the paper's start balances the ratios (cv 1.4e-15 at 500 s, CTime 412 s
-    against the paper nominal's 357 s) with no full-box reversal and no violation; the paper
-    nominal's mean |du|/dt is 6.9 m/s^3 on the same run. The full version runs Experiment 3 to
+    Experiment 1 from the paper's start balances the ratios (CTime 390 s against the paper
+    nominal's 357 s, README) with no full-box reversal and no violation; the paper nominal's
+    mean |du|/dt is 6.9 m/s^3 over 1500 s of the same run (the smooth one's 0.012). The full version runs Experiment 3 to
     1500 s for both nominals and checks the README's targets."""
     s = load_scenario("scenarios/paper_free.toml", ["agent.nominal=smooth", "duration_s=500",
                                                     "run.record_packets=false"])
