@@ -171,7 +171,9 @@ def _poly_disk(vx, vy, vl, nv, px, py, r, m):
         lo, hi = 1, ne - 1
     n_ev = hi - lo
     if n_ev == 0:
-        if all_in:
+        # no crossing: the polygon inside the closed disk (it kept edges; vertices may lie on
+        # the circle, where an exit and a re-entry cancelled) or the disk inside the polygon
+        if all_in or ns > 0:
             return segs[:ns], np.empty((0, 6))
         arcs = np.empty((1, 6))
         arcs[0, 0], arcs[0, 1], arcs[0, 2], arcs[0, 3], arcs[0, 4], arcs[0, 5] = px, py, r, 0.0, TWO_PI, m

@@ -432,7 +432,9 @@ def _poly_disk(poly, px, py, r, m):
     if len(events) >= 2 and events[-1][0] and not events[0][0] and events[-1][2:] == events[0][2:]:
         events = events[1:-1]
     if not events:
-        if all(ins):
+        # no crossing: the polygon inside the closed disk (it kept edges; vertices may lie on
+        # the circle, where an exit and a re-entry cancelled) or the disk inside the polygon
+        if all(ins) or segs:
             return segs, []
         return [], [(px, py, r, 0.0, _TWO_PI, m)]
     arcs = []

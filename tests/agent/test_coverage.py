@@ -223,6 +223,21 @@ def test_isolated_agent_is_its_disk():
     np.testing.assert_allclose(cell.centroid, (2500.0, 2500.0), atol=1e-8)
 
 
+def test_cell_whose_vertices_lie_on_its_circle():
+    """The clipped polygon touches the own circle only at vertices (an agent in the corner of Q,
+    the bisector through the points where its circle meets the edges): the cell is the
+    polygon, not the disk (found by hypothesis: the cells' areas summed to 14994 m^2 for a
+    union of 8390 m^2)."""
+    pos, rad = np.array([[0.0, 0.0], [50.0, 50.0]]), np.array([50.0, 50.0])
+    cell = local_cell(pos[0], 50.0, pos[1:], rad[1:], PHI, DOMAIN)
+    assert cell.area == pytest.approx(1250.0, rel=1e-12)  # the triangle (0, 0), (50, 0), (0, 50)
+    assert [p.kind for p in cell.pieces] == ["segment"] * 3
+    part = partition(pos, rad, PHI, DOMAIN, "sensing")
+    # the quarter disk in Q, the whole second disk, less their lens (d = r sqrt 2: pi r^2 / 2 - r^2)
+    union = 0.25 * math.pi * 50.0**2 + math.pi * 50.0**2 - (0.5 * math.pi * 50.0**2 - 50.0**2)
+    assert part.covered_area == pytest.approx(union, rel=1e-12)
+
+
 def test_equal_radii_sensing_cell_is_voronoi_cell_in_disk():
     pos, rad = paper_start()
     sens = partition(pos, rad, PHI, DOMAIN, "sensing")
