@@ -5,7 +5,9 @@ Layers, outside in:
 * ``python -m agent`` / ``auvswarm agent`` parse the command line into :class:`AgentOptions`
   and call :func:`main`, which asks the kernel to kill the process with its parent (Linux)
   and runs :func:`run_agent` under ``asyncio.run``;
-* :func:`run_agent` opens a client session (always closed), fetches the run's ``config``
+* :func:`run_agent` opens a client session (always closed) with its run identity
+  (``--credentials FILE``: ``bus.credentials``; the world admits no one without one),
+  fetches the run's ``config``
   from the world (a Zenoh query, so a restarted agent can join a running run with only
   the run id and an endpoint): its ``agent.setup.AgentSetup``, checked against the
   message's digest; builds the controller from it as ``inproc`` does, declares its
@@ -36,6 +38,7 @@ Exit codes: 0 stop or signal, 1 startup/config error, 3 world or parent lost.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import dataclasses
 import os
@@ -47,6 +50,7 @@ from dataclasses import dataclass
 
 from agent.setup import AgentSetup, SetupError, from_served, step_timed, tree_digest
 from bus import schema
+from bus.credentials import CredentialsError, Identity, load_identity
 from bus.keys import RunKeys, check_agent_id, check_run_id
 from bus.messages import Bye, Config, Diagnostics, Hello, Observation, Stop
 from bus.session import (
@@ -83,11 +87,14 @@ class AgentOptions:
     it for scheduled restarts: ``AgentSetup.make_controller(incarnation)``, as in
     ``InprocAgents``); ``None`` for a hand-started join, which then uses incarnation 1. ``parent_pid``: exit when ``os.getppid()`` differs
     (``None``: the parent at start). ``join_timeout_s``: how long to wait for the world
-    (session, config, the world's token)."""
+    (session, config, the world's token). ``identity``: this agent's credentials of the run
+    (``bus.credentials.load_identity``); ``None`` only against the benchmark's open world
+    (``bench/engines.py``, ``--no-credentials-for-benchmark``)."""
 
     agent_id: int
     run: str
     connect: str
+    identity: Identity | None
     incarnation: int | None = None
     parent_pid: int | None = None
     join_timeout_s: float = 20.0
@@ -96,6 +103,12 @@ class AgentOptions:
         check_agent_id(self.agent_id)
         check_run_id(self.run)
         check_endpoint(self.connect)
+        ident = self.identity
+        if ident is not None and not isinstance(ident, Identity):
+            raise ValueError(f"identity: expected a bus.credentials.Identity or None, found {type(ident).__name__}")
+        if ident is not None and (ident.role, ident.agent, ident.run) != ("agent", self.agent_id, self.run):
+            raise ValueError(f"--credentials: expected the credentials of agent {self.agent_id} of run {self.run!r}, "
+                             f"found those of {ident.describe()}")
         if self.incarnation is not None and (type(self.incarnation) is not int or self.incarnation < 0):
             raise ValueError(f"incarnation: expected int >= 0, found {self.incarnation!r}")
         if not self.join_timeout_s > 0:
@@ -128,7 +141,7 @@ async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
     while not stop.is_set():
         _check_parent(parent)
         # low latency where the world offers it (lockstep); else the default transport
-        cm = open_session(client_config(connect=[opts.connect], low_latency=True))
+        cm = open_session(client_config(connect=[opts.connect], identity=opts.identity, low_latency=True))
         try:
             session = await asyncio.to_thread(cm.__enter__)
             return cm, session
@@ -136,7 +149,8 @@ async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
             cfg_error = exc
         if time.monotonic() >= deadline:
             raise AgentExit(EXIT_ERROR, f"cannot connect to {opts.connect} within {opts.join_timeout_s:g} s "
-                                        f"({cfg_error})")
+                                        f"as {opts.identity.user if opts.identity else 'nobody'} (no world "
+                                        f"there, or it refused these credentials; {cfg_error})")
         await asyncio.sleep(0.1)
     raise AgentExit(EXIT_OK, "signal")
 
@@ -436,6 +450,12 @@ def add_arguments(p) -> None:
     g.add_argument("--run", default=None, metavar="RUN", help="run id")
     g.add_argument("--join", default=None, metavar="RUN", help="join the running run RUN (a restarted agent)")
     p.add_argument("--connect", required=True, metavar="ENDPOINT", help="the world's endpoint, e.g. tcp/HOST:PORT")
+    c = p.add_mutually_exclusive_group(required=True)
+    c.add_argument("--credentials", metavar="FILE",
+                   help="this agent's join file of the run (agent-K.json, written by the world's --credentials DIR)")
+    # only for bench/engines.py's measurement of what security costs: a world without authentication
+    c.add_argument("--no-credentials-for-benchmark", dest="no_credentials", action="store_true",
+                   help=argparse.SUPPRESS)
     p.add_argument("--incarnation", type=int, default=None, metavar="N",
                    help="restart count (seeds the controller's RNG; default 0, or 1 with --join)")
     p.add_argument("--parent", dest="parent_pid", type=int, default=None, metavar="PID",
@@ -447,6 +467,10 @@ def add_arguments(p) -> None:
 def options_from_args(args) -> tuple[AgentOptions, bool]:
     """``argparse`` namespace -> (AgentOptions, join)."""
     run = args.run if args.run is not None else args.join
-    opts = AgentOptions(agent_id=args.agent_id, run=run, connect=args.connect, incarnation=args.incarnation,
-                        parent_pid=args.parent_pid, join_timeout_s=args.join_timeout_s)
+    try:
+        identity = None if args.no_credentials else load_identity(args.credentials)
+    except CredentialsError as exc:
+        raise ValueError(f"--{exc}") from None
+    opts = AgentOptions(agent_id=args.agent_id, run=run, connect=args.connect, identity=identity,
+                        incarnation=args.incarnation, parent_pid=args.parent_pid, join_timeout_s=args.join_timeout_s)
     return opts, args.join is not None

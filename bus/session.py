@@ -7,6 +7,13 @@ Layers, bottom up:
   short link lease (``lease_ms``, default 1000 ms) so that a frozen process is noticed
   within about a second; ``free_port`` / ``loopback_endpoint`` for the launcher, and
   ``unix_endpoint`` (a Unix-domain socket) for the agents it starts on its own host;
+* security (README *Security*, docs/zenoh.md "Access control"): the router authenticates
+  every session with a user name and password (``transport/auth/usrpwd``, the run's
+  identities of ``bus.credentials``), optionally over mutual TLS, and authorises each
+  identity with ``run_access_control`` (default deny: agent k only its own keys, the
+  observer reads, the world everything of its run). ``router_config(auth=RouterAuth(...))``
+  and ``client_config(identity=...)``; ``auth=None`` / ``identity=None`` must be spelled out
+  (an open router only measures what security costs, ``bench/engines.py``);
 * ``open_session``: a context manager, so sessions are always closed (an unclosed session
   with callback subscribers hangs the interpreter at exit);
 * publishers (:class:`Publisher`: ``put(msg)``, ``put_bytes(data)``) with the QoS of their
@@ -37,8 +44,10 @@ session or to put is raised as :class:`SessionError`.
 from __future__ import annotations
 
 import asyncio
+import base64
 import collections
 import contextlib
+import json
 import os
 import queue
 import re
@@ -46,10 +55,13 @@ import socket
 import threading
 import time
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import zenoh
 
+from bus.credentials import Identity, user_name
+from bus.keys import RunKeys
 from bus.schema import encode
 
 __all__ = [
@@ -58,6 +70,8 @@ __all__ = [
     "unix_endpoint",
     "loopback_endpoint",
     "check_endpoint",
+    "RouterAuth",
+    "run_access_control",
     "router_config",
     "client_config",
     "SessionError",
@@ -154,26 +168,172 @@ def _base(mode: str, lease_ms: int, low_latency: bool) -> zenoh.Config:
     return cfg
 
 
-def router_config(*, listen: Sequence[str], connect: Sequence[str] = (),
+# --- security --------------------------------------------------------------------------------
+
+# What each identity may do (README *Security*). Zenoh's access control sees a message at the
+# router as "ingress" (from that client) or "egress" (to it); rules name the message kinds.
+_AGENT_PUBLISHES = ("cmd", "pkt", "ctl/hello", "ctl/bye")
+
+
+def _allow(rule_id: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": key_exprs}
+
+
+def run_access_control(run: str, n: int, *, tls: bool = False) -> dict:
+    """Zenoh's ``access_control`` for run ``run`` with agents 0 .. n-1 (default deny;
+    keys of other runs are out of everyone's reach):
+
+    * agent k: puts on ``cmd/k``, ``pkt/k``, ``ctl/hello/k``, ``ctl/bye/k``; its liveliness
+      token ``alive/k``; subscribes to ``obs/k``, ``ctl/start``, ``ctl/stop``, ``config``;
+      queries ``config``; watches the world's token ``alive/world``; receives exactly those
+      (and the run's subscriber declarations, without which its publishers stay silent);
+    * observer: subscribes to, queries and watches every key of the run; publishes nothing;
+    * world: everything in its run.
+
+    Subjects are the identities' user names (``transport/auth/usrpwd``); with ``tls`` a link
+    of the TLS listener must also present the certificate whose common name is that user
+    (a password with another identity's certificate matches nobody), while the local
+    Unix-socket link (a 0700 directory) goes by the user name alone."""
+    keys = RunKeys(run)
+    if type(n) is not int or n < 1:
+        raise ValueError(f"n: expected int >= 1, found {n!r}")
+    p = keys.prefix
+    rules: list[dict] = []
+    subjects: list[dict] = []
+    policies: list[dict] = []
+
+    def subject(user: str) -> list[str]:
+        if not tls:
+            subjects.append({"id": f"{user}", "usernames": [user]})
+            return [user]
+        subjects.append({"id": f"{user}@tls", "usernames": [user], "cert_common_names": [user],
+                         "link_protocols": ["tls"]})
+        subjects.append({"id": f"{user}@unix", "usernames": [user], "link_protocols": ["unixsock-stream"]})
+        return [f"{user}@tls", f"{user}@unix"]
+
+    def policy(user: str, own: list[dict]) -> None:
+        rules.extend(own)
+        policies.append({"id": user, "rules": [r["id"] for r in own], "subjects": subject(user)})
+
+    for k in range(n):
+        u = user_name("agent", k)
+        reads = [keys.obs(k), keys.start, keys.stop, keys.config]
+        policy(u, [
+            _allow(f"{u}.put", ["put"], "ingress", [f"{p}/{what}/{k}" for what in _AGENT_PUBLISHES]),
+            # a client publisher sends only while it knows of a matching subscriber: the agent
+            # learns which key expressions the run subscribes to (never their data)
+            _allow(f"{u}.learn", ["declare_subscriber"], "egress", [keys.all]),
+            _allow(f"{u}.token", ["liveliness_token"], "ingress", [keys.alive(k)]),
+            _allow(f"{u}.subscribe", ["declare_subscriber"], "ingress", reads),
+            _allow(f"{u}.receive", ["put"], "egress", reads),
+            _allow(f"{u}.query", ["query"], "ingress", [keys.config]),
+            _allow(f"{u}.reply", ["reply"], "egress", [keys.config]),
+            _allow(f"{u}.watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", [keys.alive_world]),
+            _allow(f"{u}.world_token", ["liveliness_token"], "egress", [keys.alive_world]),
+        ])
+    policy("observer", [
+        _allow("observer.subscribe", ["declare_subscriber", "query", "declare_liveliness_subscriber",
+                                      "liveliness_query"], "ingress", [keys.all]),
+        _allow("observer.receive", ["put", "reply", "liveliness_token"], "egress", [keys.all]),
+    ])
+    everything = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                  "liveliness_query", "declare_liveliness_subscriber"]
+    policy("world", [_allow(f"world.{flow}", everything, flow, [keys.all]) for flow in ("ingress", "egress")])
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+@dataclass(frozen=True, slots=True)
+class RouterAuth:
+    """What the world's router needs to admit a run's identities: its own ``world``
+    identity (user and password; with TLS its certificate and the client CA), the path of
+    the ``user:password`` dictionary of every identity (mode 0600, ``bus.credentials``), and
+    the access rules (``run_access_control``)."""
+
+    world: Identity
+    dictionary_file: str
+    access_control: dict
+
+
+def _b64(pem: str) -> str:
+    return base64.b64encode(pem.encode("ascii")).decode("ascii")
+
+
+def _insert_tls(cfg: zenoh.Config, identity: Identity, *, listening: bool) -> None:
+    t = identity.tls
+    side = "listen" if listening else "connect"
+    tls = {"root_ca_certificate_base64": _b64(t.ca), f"{side}_private_key_base64": _b64(t.key),
+           f"{side}_certificate_base64": _b64(t.cert), "enable_mtls": True}
+    if not listening:
+        # the world CA signs only the world's certificate (bus.credentials): whatever it
+        # vouches for is this run's world, on whichever address it runs
+        tls["verify_name_on_connect"] = False
+    cfg.insert_json5("transport/link/tls", json.dumps(tls))
+
+
+def _insert_user(cfg: zenoh.Config, identity: Identity, dictionary_file: str | None = None) -> None:
+    usrpwd = {"user": identity.user, "password": identity.password}
+    if dictionary_file is not None:
+        usrpwd["dictionary_file"] = os.fspath(dictionary_file)
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+
+
+def _check_tls_endpoints(name: str, endpoints: list[str], tls: bool) -> None:
+    for e in endpoints:
+        proto = e.partition("/")[0]
+        if tls and proto not in ("tls", "unixsock-stream"):
+            raise ValueError(f"{name}: expected tls/HOST:PORT endpoints with TLS credentials, found {e!r}")
+        if not tls and proto == "tls":
+            raise ValueError(f"{name}: expected TLS credentials for the endpoint {e!r}, found credentials without TLS")
+
+
+def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Sequence[str] = (),
                   lease_ms: int = DEFAULT_LEASE_MS, low_latency: bool = False) -> zenoh.Config:
     """The world's session: router mode listening on ``listen`` (e.g.
     ``[loopback_endpoint(port)]`` or ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally
     also connecting to other routers; scouting off; link lease ``lease_ms``;
-    ``low_latency``: offer Zenoh's low-latency transport (see ``_base``)."""
+    ``low_latency``: offer Zenoh's low-latency transport (see ``_base``).
+
+    ``auth``: authenticate and authorise every session (``RouterAuth``; with a TLS world
+    identity the ``tls/...`` endpoints require mutual TLS). ``None`` admits anyone to
+    anything: only for measuring what security costs."""
     cfg = _base("router", lease_ms, low_latency)
-    cfg.insert_json5("listen/endpoints", _json_list(_endpoints("listen", listen)))
+    listen = _endpoints("listen", listen)
+    if auth is not None:
+        if not isinstance(auth, RouterAuth):
+            raise ValueError(f"auth: expected a RouterAuth or None, found {type(auth).__name__}")
+        if auth.world.role != "world":
+            raise ValueError(f"auth.world: expected the world's identity, found {auth.world.describe()}")
+        _check_tls_endpoints("listen", listen, auth.world.tls is not None)
+        _insert_user(cfg, auth.world, auth.dictionary_file)
+        if auth.world.tls is not None:
+            _insert_tls(cfg, auth.world, listening=True)
+        cfg.insert_json5("access_control", json.dumps(auth.access_control))
+    cfg.insert_json5("listen/endpoints", _json_list(listen))
     if connect:
         cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
     return cfg
 
 
-def client_config(*, connect: Sequence[str], lease_ms: int = DEFAULT_LEASE_MS,
+def client_config(*, connect: Sequence[str], identity: Identity | None, lease_ms: int = DEFAULT_LEASE_MS,
                   low_latency: bool = False) -> zenoh.Config:
     """An agent's (or a tool's) session: client mode connecting to ``connect`` (the world's
     endpoint, e.g. ``tcp/HOST:PORT``); scouting off; link lease ``lease_ms``;
-    ``low_latency``: ask for Zenoh's low-latency transport (see ``_base``)."""
+    ``low_latency``: ask for Zenoh's low-latency transport (see ``_base``).
+
+    ``identity``: the run identity to log in with (``bus.credentials.load_identity``; with
+    TLS material the session presents its certificate and trusts only the run's world CA);
+    ``None``: no credentials (refused by an auvswarm world)."""
     cfg = _base("client", lease_ms, low_latency)
-    cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
+    connect = _endpoints("connect", connect)
+    if identity is not None:
+        if not isinstance(identity, Identity):
+            raise ValueError(f"identity: expected a bus.credentials.Identity or None, found {type(identity).__name__}")
+        _check_tls_endpoints("connect", connect, identity.tls is not None)
+        _insert_user(cfg, identity)
+        if identity.tls is not None:
+            _insert_tls(cfg, identity, listening=False)
+    cfg.insert_json5("connect/endpoints", _json_list(connect))
     return cfg
 
 
@@ -461,15 +621,38 @@ class Mailbox:
     ``LivelinessEvent`` items fed by ``subscribe_into`` / ``watch_liveliness_into`` (any
     number of them), in arrival order.
 
-    ``put`` and ``wake`` may be called from any thread and from signal handlers (the queue
-    is a ``queue.SimpleQueue``, whose ``put`` is reentrant); ``get`` belongs to one thread."""
+    ``max_pending_per_key``: at most that many ``Received`` items of one key wait at a time;
+    more are dropped on arrival and counted in ``dropped`` (per key): a flood on one key
+    costs the Zenoh thread a count and nothing else, and memory stays bounded. ``None``: no
+    bound.
+
+    ``put`` and ``wake`` may be called from any thread; ``wake`` also from signal handlers
+    (the queue is a ``queue.SimpleQueue``, whose ``put`` is reentrant); ``get`` belongs to one
+    thread."""
 
     _WAKE = object()
 
-    def __init__(self) -> None:
+    def __init__(self, max_pending_per_key: int | None = None) -> None:
+        if max_pending_per_key is not None and (type(max_pending_per_key) is not int or max_pending_per_key < 1):
+            raise ValueError(f"max_pending_per_key: expected int >= 1 or None, found {max_pending_per_key!r}")
         self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._limit = max_pending_per_key
+        self._lock = threading.Lock()
+        self._pending: dict[str, int] = {}
+        self.dropped: dict[str, int] = {}
+        self.dropped_total = 0
 
     def put(self, item: Any) -> None:
+        limit = self._limit
+        if limit is not None and type(item) is Received:
+            key = item.key
+            with self._lock:
+                n = self._pending.get(key, 0)
+                if n >= limit:
+                    self.dropped[key] = self.dropped.get(key, 0) + 1
+                    self.dropped_total += 1
+                    return
+                self._pending[key] = n + 1
         self._q.put(item)
 
     def wake(self) -> None:
@@ -492,9 +675,20 @@ class Mailbox:
             try:
                 item = q.get_nowait()
             except queue.Empty:
-                return out
+                break
             if item is not self._WAKE:
                 out.append(item)
+        if self._limit is not None and out:
+            with self._lock:
+                pending = self._pending
+                for item in out:
+                    if type(item) is Received:
+                        n = pending[item.key] - 1
+                        if n:
+                            pending[item.key] = n
+                        else:
+                            del pending[item.key]
+        return out
 
     def __len__(self) -> int:
         return self._q.qsize()

@@ -3,8 +3,8 @@ run (router-mode session, the truth, the acoustic channel, the recording).
 
 By default it also launches its N agents (``--agents spawn``, the same as ``auvswarm run
 --engine lockstep|realtime``); with ``--agents external`` it waits for agents started
-elsewhere (``auvswarm agent --id K --run RUN --connect tcp/HOST:PORT``, e.g. on other hosts
-with ``--listen tcp/0.0.0.0:PORT``)."""
+elsewhere (``auvswarm agent --id K --run RUN --connect tcp/HOST:PORT --credentials
+agent-K.json``, e.g. on other hosts with ``--listen tcp/0.0.0.0:PORT --credentials DIR``)."""
 
 from __future__ import annotations
 
@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--run", dest="run_id", default=None, metavar="RUN", help="run id (default <scenario>-<random>)")
     p.add_argument("--listen", default=None, metavar="ENDPOINT", help="default tcp/127.0.0.1:<free port>")
+    p.add_argument("--tls", action="store_true", help="mutual TLS with certificates of a run CA (--listen tls/...)")
+    p.add_argument("--credentials", dest="credentials_dir", default=None, metavar="DIR",
+                   help="write the join files of the run's agents and observer to DIR (mode 0700)")
     p.add_argument("--agents", choices=("spawn", "external"), default="spawn",
                    help="spawn the agent processes (default) or wait for agents started elsewhere")
     p.add_argument("--startup-timeout", dest="startup_timeout_s", type=float,
@@ -48,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
         summary = zenoh_engine.run(sc, out, engine=args.engine, listen=args.listen, speed=args.speed,
                                    run_id=args.run_id, spawn_agents=args.agents == "spawn",
-                                   startup_timeout_s=args.startup_timeout_s, overwrite=args.overwrite)
+                                   startup_timeout_s=args.startup_timeout_s, overwrite=args.overwrite,
+                                   tls=args.tls, credentials_dir=args.credentials_dir)
     except ScenarioError as exc:
         print(f"world: scenario error: {exc}", file=sys.stderr)
         return 2

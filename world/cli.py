@@ -3,8 +3,8 @@ functions are what the tests call.
 
     auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
                  [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
-                 [--speed X] [--run-id RUN]
-    auvswarm agent --id K --join RUN --connect ENDPOINT
+                 [--speed X] [--run-id RUN] [--tls] [--credentials DIR]
+    auvswarm agent --id K --join RUN --connect ENDPOINT --credentials FILE
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
     auvswarm plot RUN_DIR [RUN_DIR ...]
     auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
@@ -72,10 +72,11 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
 
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         progress: bool | None = None, listen: str | None = None, overwrite: bool = False,
-        speed: float | None = None, run_id: str | None = None) -> dict:
+        speed: float | None = None, run_id: str | None = None, tls: bool = False,
+        credentials_dir: str | None = None) -> dict:
     """Run one scenario on ``engine``; write the run directory; return the summary.
-    ``listen``, ``speed`` (realtime: simulated s per wall s) and ``run_id`` are for the
-    Zenoh engines."""
+    ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
+    ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines."""
     if engine == "inproc":
         from world.engine import run_inproc
 
@@ -84,7 +85,8 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         from world import zenoh_engine
 
         summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
-                                   overwrite=overwrite, speed=speed, run_id=run_id)
+                                   overwrite=overwrite, speed=speed, run_id=run_id, tls=tls,
+                                   credentials_dir=credentials_dir)
     else:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
     if figures:
@@ -192,6 +194,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime engine: simulated seconds per wall second (default run.realtime_speed)")
     r.add_argument("--run-id", default=None, metavar="RUN",
                    help="Zenoh engines: the run id in the key expressions (default <scenario>-<random>)")
+    r.add_argument("--tls", action="store_true",
+                   help="Zenoh engines: mutual TLS with certificates of a run CA (--listen tls/HOST:PORT)")
+    r.add_argument("--credentials", dest="credentials_dir", default=None, metavar="DIR",
+                   help="Zenoh engines: write join files for remote agents and observers to DIR "
+                        "(agent-K.json, observer.json; mode 0700)")
 
     a = sub.add_parser("agent", help="one AUV process; --join RUN rejoins a running run")
     from agent.node import add_arguments as _agent_arguments
@@ -248,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
             summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
-                          speed=args.speed, run_id=args.run_id)
+                          speed=args.speed, run_id=args.run_id, tls=args.tls,
+                          credentials_dir=args.credentials_dir)
             print(format_summary(summary))
             print(f"run directory: {out}")
             return 0

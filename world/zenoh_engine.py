@@ -1,8 +1,10 @@
 """The Zenoh engines (docs/design.md §3): ``lockstep`` and ``realtime``, and the launcher.
 
 Process layout. ``auvswarm run --engine lockstep|realtime`` (``run``) *is* the world
-process: it spawns the N agent processes (``python -m agent --id K --run RUN --connect EP
---parent PID``, ``subprocess.Popen`` before its own session opens; later spawns, for
+process: it makes the run's identities (``bus.credentials``: one per agent, the world's, a
+read-only observer's) in a private temporary directory (0700, files 0600), spawns the N
+agent processes (``python -m agent --id K --run RUN --connect EP --credentials FILE --parent
+PID``, ``subprocess.Popen`` before its own session opens; later spawns, for
 scheduled restarts, are fork+exec in C, never a Python-level fork), then opens the
 router-mode session the agents connect to, serves the run's ``config`` (a queryable: every
 agent's ``world.sim.agent_setups``, as ``inproc`` builds its controllers from), holds
@@ -34,11 +36,24 @@ the channel stops delivering to and from it, neighbours time it out); a token th
 for a dead agent (``auvswarm agent --id K --join RUN --connect EP``) -> ``process(i,
 "alive")``, incarnation + 1 (the state machine: ``faults.process``).
 
+Security (README *Security*). The router admits only the run's identities (user and
+password; ``tls``: mutual TLS on the ``tls/`` listener too) and lets each do only what
+``bus.session.run_access_control`` allows. ``credentials_dir`` also writes the join files for
+remote agents and observers. Behind that, the world checks every command against its key and
+the tick (``_ZenohPool.decode_cmd``, ``on_cmd``): a command whose ``id`` or packet ``sender`` is
+not its key's agent, for a tick that is not current, a second one for the same tick, are
+rejected and counted by reason (``rejected_by_reason``), never applied. A flood on one key is
+bounded twice: at most ``MAX_PENDING_PER_KEY`` messages of a key wait in the mailbox (more are
+dropped by the Zenoh thread), and at most ``MAX_MESSAGES_PER_TICK`` of an agent are decoded per
+tick; the rest is dropped unread, counted as ``flood``, and lockstep does not wait for that
+agent in that tick (failsafe unless its command was already in).
+
 No orphans: agents exit when the world's token disappears or their parent changes.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import os
@@ -57,12 +72,14 @@ import numpy as np
 
 from agent.setup import served_tree, tree_digest
 from bus import schema
+from bus.credentials import CredentialsError, RunCredentials, user_name, write_private
 from bus.keys import RunKeys, check_run_id, parse_id
 from bus.messages import Config, Decision, Start, Stop
 from bus.session import (
     ConfigServer,
     Mailbox,
     Received,
+    RouterAuth,
     SessionError,
     command_publisher,
     declare_alive,
@@ -71,6 +88,7 @@ from bus.session import (
     check_endpoint,
     open_session,
     router_config,
+    run_access_control,
     state_publisher,
     subscribe_into,
     unix_endpoint,
@@ -93,6 +111,13 @@ LOCAL_LINKS = ("unix", "tcp")
 DEFAULT_STARTUP_TIMEOUT_S = 120.0
 STOP_GRACE_S = 3.0
 MAX_REJECT_EXAMPLES = 5
+# Flood bounds (module docstring): an honest agent sends one command per tick (a late one
+# now and then after a stall).
+MAX_PENDING_PER_KEY = 64
+MAX_MESSAGES_PER_TICK = 16
+#: Why a command was rejected (``rejected_by_reason`` in the summary).
+REJECT_REASONS = ("undecodable", "not_a_cmd", "unknown_agent", "id_mismatch", "packet_sender", "stale_tick",
+                  "future_tick", "duplicate_tick", "unsolicited", "flood")
 
 
 def new_run_id(scenario: Scenario) -> str:
@@ -101,6 +126,12 @@ def new_run_id(scenario: Scenario) -> str:
     if not base[0].isalnum():
         base = "r" + base
     return check_run_id(f"{base}-{secrets.token_hex(4)}")
+
+
+def default_listen(tls: bool) -> str:
+    """``tcp/127.0.0.1:<free port>`` (``tls/...`` with ``tls``)."""
+    ep = loopback_endpoint(free_port())
+    return "tls/" + ep.partition("/")[2] if tls else ep
 
 
 def agent_endpoint(listen: str) -> str:
@@ -123,16 +154,20 @@ class AgentProcesses:
     """The agent processes this world started: spawn, signal, reap. Agents share the
     launcher's process group (Ctrl-C reaches them too) and are told its pid (``--parent``)."""
 
-    def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float):
+    def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float,
+                 credentials: dict[int, Path] | None):
         self.run_id = run_id
         self.endpoint = endpoint
         self.n = n
+        self.credentials = credentials  # agent id -> its identity file (private directory); None: benchmark
         self.join_timeout_s = join_timeout_s
         self.procs: dict[int, subprocess.Popen] = {}
         self.old: list[subprocess.Popen] = []
 
     def command(self, i: int, incarnation: int = 0) -> list[str]:
         cmd = [sys.executable, "-m", "agent", "--id", str(i), "--run", self.run_id, "--connect", self.endpoint,
+               *(["--credentials", str(self.credentials[i])] if self.credentials is not None else
+                 ["--no-credentials-for-benchmark"]),
                "--parent", str(os.getpid()), "--join-timeout", f"{self.join_timeout_s:g}"]
         if incarnation:
             cmd += ["--incarnation", str(incarnation)]
@@ -219,26 +254,66 @@ class _ZenohPool(ExchangePool):
         self.frozen = [False] * self.n  # SIGSTOPped by us: its token may expire with the lease
         self.pending_live: list[tuple[int, bool]] = []
         self.abort: str | None = None
-        self.rejected = 0
+        self.rejected: collections.Counter[str] = collections.Counter()
         self.reject_examples: list[str] = []
         self.unresponsive = [0] * self.n
         self.commands = 0
-        self.late = 0
         self.joins: list[tuple[float, int]] = []
+        self.tick_messages = [0] * self.n  # messages of each agent this tick (MAX_MESSAGES_PER_TICK)
+        self.flooded: set[int] = set()  # agents past the bound this tick
+        self.flood_ticks = [0] * self.n
+        self._dropped_seen: dict[str, int] = {}
 
     # -- the hand-off --------------------------------------------------------------------------
 
+    def new_tick(self) -> None:
+        """Reset the per-tick message counts (``MAX_MESSAGES_PER_TICK``)."""
+        self.tick_messages = [0] * self.n
+        self.flooded = set()
+
     def pump(self, timeout: float | None = 0.0) -> None:
         """Handle everything the Zenoh threads queued, waiting up to ``timeout`` s for the
-        first item (0: do not wait). Commands are decoded here, not on Zenoh's threads."""
-        for item in self.mail.get(timeout):
+        first item (0: do not wait). Commands are decoded here, not on Zenoh's threads; past
+        ``MAX_MESSAGES_PER_TICK`` an agent's messages are dropped unread."""
+        items = self.mail.get(timeout)
+        if self.mail.dropped_total != sum(self._dropped_seen.values()):
+            self._count_mailbox_drops()
+        counts, n = self.tick_messages, self.n
+        for item in items:
             if type(item) is Received:
+                i = parse_id(item.key)
+                if i is not None and i < n:
+                    if counts[i] >= MAX_MESSAGES_PER_TICK:
+                        self.rejected["flood"] += 1
+                        self.mark_flooded(i)
+                        continue
+                    counts[i] += 1
                 d = self.decode_cmd(item.key, item.payload)
                 if d is not None:
                     self.commands += 1
                     self.on_cmd(d)
             else:  # LivelinessEvent
                 self.on_live(item.key, item.alive)
+
+    def _count_mailbox_drops(self) -> None:
+        for key, count in list(self.mail.dropped.items()):
+            new = count - self._dropped_seen.get(key, 0)
+            if new:
+                self._dropped_seen[key] = count
+                self.rejected["flood"] += new
+                i = parse_id(key)
+                if i is not None and i < self.n:
+                    self.mark_flooded(i)
+
+    def mark_flooded(self, i: int) -> None:
+        """Agent ``i`` sent more than the bounds allow this tick: not waited for any more."""
+        if i in self.flooded:
+            return
+        self.flooded.add(i)
+        self.flood_ticks[i] += 1
+        if self.flood_ticks[i] <= 3:
+            print(f"world: agent {i} flooded {self.keys.cmd(i)} (more than {MAX_MESSAGES_PER_TICK} messages in a "
+                  f"tick): the rest of the tick's messages dropped unread", file=sys.stderr, flush=True)
 
     def wait(self, deadline: float) -> bool:
         """``pump`` once, waiting until ``deadline`` (``time.monotonic()``) at most; False
@@ -247,27 +322,35 @@ class _ZenohPool(ExchangePool):
         self.pump(remaining if remaining > 0 else 0.0)
         return remaining > 0
 
-    def reject(self, what: str) -> None:
-        self.rejected += 1
+    def reject(self, reason: str, what: str) -> None:
+        """Count a rejected message under ``reason`` (``REJECT_REASONS``); the first few are
+        printed and kept in ``rejected_examples``."""
+        self.rejected[reason] += 1
         if len(self.reject_examples) < MAX_REJECT_EXAMPLES:
-            self.reject_examples.append(what)
-            print(f"world: command rejected: {what}", file=sys.stderr, flush=True)
+            self.reject_examples.append(f"{reason}: {what}")
+            print(f"world: command rejected ({reason}): {what}", file=sys.stderr, flush=True)
 
     def decode_cmd(self, key: str, payload: bytes) -> Decision | None:
+        """The command on ``key`` if its body agrees with the key: a ``cmd`` message whose
+        ``id``, and whose packet's ``sender``, are the key's agent; else rejected (None)."""
         i = parse_id(key)
         if i is None or i >= self.n:
-            self.reject(f"key: expected {self.keys.prefix}/cmd/<id in 0 .. {self.n - 1}>, found {key!r}")
+            self.reject("unknown_agent", f"key: expected {self.keys.prefix}/cmd/<id in 0 .. {self.n - 1}>, "
+                                         f"found {key!r}")
             return None
         try:
             d = schema.decode(payload)
         except schema.SchemaError as exc:
-            self.reject(f"{key}: {exc}")
+            self.reject("undecodable", f"{key}: {exc}")
             return None
         if not isinstance(d, Decision):
-            self.reject(f"{key}: expected a cmd message, found {type(d).__name__}")
+            self.reject("not_a_cmd", f"{key}: expected a cmd message, found {type(d).__name__}")
             return None
         if d.agent != i:
-            self.reject(f"{key}: cmd.id: expected {i} (the key's id), found {d.agent}")
+            self.reject("id_mismatch", f"{key}: cmd.id: expected {i} (the key's id), found {d.agent}")
+            return None
+        if d.packet is not None and d.packet.sender != i:
+            self.reject("packet_sender", f"{key}: cmd.pkt.id: expected {i} (the key's id), found {d.packet.sender}")
             return None
         return d
 
@@ -396,10 +479,11 @@ class _ZenohPool(ExchangePool):
         return {
             "run_id": self.keys.run,
             "commands_received": self.commands,
-            "rejected_messages": self.rejected,
+            "rejected_messages": sum(self.rejected.values()),
+            "rejected_by_reason": {r: self.rejected[r] for r in REJECT_REASONS if self.rejected[r]},
             "rejected_examples": list(self.reject_examples),
+            "flood_ticks": {str(i): c for i, c in enumerate(self.flood_ticks) if c},
             "unresponsive_ticks": {str(i): c for i, c in enumerate(self.unresponsive) if c},
-            "late_replies": self.late,
             "joins": [[t, i] for t, i in self.joins],
         }
 
@@ -429,14 +513,19 @@ class LockstepPool(_ZenohPool):
         self.deadline = 0.0
 
     def on_cmd(self, d: Decision) -> None:
-        if d.k == self.k and d.agent in self.expected:
-            if d.agent not in self.got:
-                self.got[d.agent] = d
-            return
-        if d.k <= self.k:
-            self.late += 1
+        """Keep agent i's first command for the current tick k; anything else is rejected."""
+        i = d.agent
+        if d.k == self.k:
+            if i in self.got:
+                self.reject("duplicate_tick", f"cmd/{i}: a second cmd for tick {d.k}")
+            elif i in self.expected:
+                self.got[i] = d
+            else:
+                self.reject("unsolicited", f"cmd/{i}: no observation of tick {d.k} was sent to agent {i}")
+        elif d.k < self.k:
+            self.reject("stale_tick", f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
         else:
-            self.reject(f"cmd/{d.agent}: cmd.k: expected at most {self.k} (the current tick), found {d.k}")
+            self.reject("future_tick", f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
 
     def on_live(self, key: str, alive: bool) -> None:
         super().on_live(key, alive)
@@ -456,6 +545,7 @@ class LockstepPool(_ZenohPool):
             if not self.present[i]:
                 self.await_present(i, world)
         self.k = world.k
+        self.new_tick()
         self.got = {}
         expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
         self.t_sent = time.perf_counter()
@@ -466,9 +556,10 @@ class LockstepPool(_ZenohPool):
     def collect(self, world: World) -> dict[int, Decision]:
         """Every expected command of tick k, or what came within ``reply_timeout_s``
         (the others are counted unresponsive: the world brakes them)."""
-        got, expected, deadline = self.got, self.expected, self.deadline
-        # on_live may shrink self.expected (an agent that left will not answer)
-        while not expected <= got.keys() and self.abort is None and self.wait(deadline):
+        got, expected, deadline, flooded = self.got, self.expected, self.deadline, self.flooded
+        # on_live may shrink self.expected (an agent that left will not answer); a flooding
+        # agent is not waited for (it loses the tick)
+        while not (expected - flooded) <= got.keys() and self.abort is None and self.wait(deadline):
             pass
         self.check_abort()
         if expected and expected <= got.keys():
@@ -481,7 +572,7 @@ class LockstepPool(_ZenohPool):
                 self.overhead_s.append(max(0.0, rtt - max(ms) * 1e-3))
         for i in sorted(self.expected - self.got.keys()):
             self.unresponsive[i] += 1
-            if self.unresponsive[i] <= 3:
+            if self.unresponsive[i] <= 3 and i not in self.flooded:
                 print(f"world: agent {i} unresponsive at tick {self.k} (no command within "
                       f"{self.timeout_s:g} s): failsafe", file=sys.stderr, flush=True)
         got = {i: d for i, d in self.got.items() if i in self.expected}
@@ -515,12 +606,23 @@ class RealtimePool(_ZenohPool):
         self.stale_ticks = 0
         self.lag_ticks: list[int] = []
         self._current_inc = [0] * self.n
+        self.sent_k = -1  # the last tick whose observations went out
 
     def on_cmd(self, d: Decision) -> None:
+        """Hold agent i's newest command; one for a tick not yet observed, an older or a
+        second one for the held tick is rejected."""
         i = d.agent
+        if d.k > self.sent_k:
+            self.reject("future_tick", f"cmd/{i}: cmd.k: expected at most {self.sent_k} (the last observed tick), "
+                                       f"found {d.k}")
+            return
         h = self.held[i]
-        if h is not None and d.k < h[0].k and h[2] == self._current_inc[i]:
-            self.late += 1
+        if h is not None and h[2] == self._current_inc[i] and d.k <= h[0].k:
+            if d.k == h[0].k:
+                self.reject("duplicate_tick", f"cmd/{i}: a second cmd for tick {d.k}")
+            else:
+                self.reject("stale_tick", f"cmd/{i}: cmd.k: expected more than {h[0].k} (the held command's), "
+                                          f"found {d.k}")
             return
         self.held[i] = (d, time.perf_counter(), self._current_inc[i])
         self.fresh[i] = True
@@ -543,6 +645,7 @@ class RealtimePool(_ZenohPool):
 
     def exchange(self, world: World, observations) -> dict[int, Decision]:
         self._pace(world.k)
+        self.new_tick()
         self.check_abort()
         self.execute(world, wait=False)
         self.apply_live(world)
@@ -553,6 +656,7 @@ class RealtimePool(_ZenohPool):
         for i, o in enumerate(observations):
             if o is not None and world.status[i] == "alive" and self.present[i]:
                 self.obs_pub[i].put_bytes(schema.encode(o))
+        self.sent_k = world.k
         now = time.perf_counter()
         out: dict[int, Decision] = {}
         for i in range(self.n):
@@ -630,7 +734,8 @@ def _cpu_per_tick(a, b, ticks: int) -> dict:
 def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
         listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
         spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
-        local_link: str = "unix") -> dict:
+        local_link: str = "unix", tls: bool = False, credentials_dir: str | Path | None = None,
+        insecure_for_benchmark: bool = False) -> dict:
     """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
     with ``spawn_agents``; module docstring); write the run directory; return the summary
     (summary.json plus the engine's counters: ``rejected_messages``, ``unresponsive_ticks``,
@@ -638,6 +743,13 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
 
     ``local_link``: how the agents this process spawns connect, ``"unix"`` (a Unix-domain
     socket in a fresh temporary directory, the default) or ``"tcp"`` (``listen``).
+
+    Security (module docstring): the router always authenticates and authorises; ``tls``:
+    mutual TLS with run CAs on ``listen`` (a ``tls/HOST:PORT`` endpoint; default
+    ``tls/127.0.0.1:<free port>``); ``credentials_dir``: also write the join files for remote
+    agents and observers there (``agent-<k>.json``, ``observer.json``; a 0700 directory).
+    ``insecure_for_benchmark``: no authentication and no access control, only for measuring
+    what they cost (``bench/engines.py``).
 
     Everything runs on this (the main) thread: the run loop, and in each ``collect`` the
     wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
@@ -651,7 +763,12 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     if not (math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed: expected a finite number > 0, found {speed!r}")
     run_id = check_run_id(run_id) if run_id is not None else new_run_id(scenario)
-    listen = check_endpoint(listen) if listen is not None else loopback_endpoint(free_port())
+    listen = check_endpoint(listen) if listen is not None else default_listen(tls)
+    if insecure_for_benchmark and (tls or credentials_dir is not None):
+        raise ValueError("insecure_for_benchmark: expected no tls and no credentials_dir with it, found them")
+    if tls != listen.startswith("tls/"):
+        raise EngineError(f"--listen: expected a tls/HOST:PORT endpoint with --tls, found {listen!r}" if tls else
+                          f"--listen: expected --tls with a tls/ endpoint, found {listen!r} without it")
     keys = RunKeys(run_id)
     db = Path(out_dir) / RECORDING_FILE
     if db.exists() and not overwrite:  # the Recorder's check, before any process starts
@@ -664,19 +781,37 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     if local_link not in LOCAL_LINKS:
         raise ValueError(f"local_link: expected one of {', '.join(LOCAL_LINKS)}, found {local_link!r}")
     listen_on = [listen]
-    sock_dir = None
-    if spawn_agents and local_link == "unix":
+    # the run's private directory (mkdtemp: mode 0700): the identities of the agents we
+    # spawn, the router's password dictionary and the agents' socket; removed at the end
+    private = tempfile.mkdtemp(prefix="auvswarm-")
+    try:
+        creds = RunCredentials.make(run_id, n, tls=tls)
+        files = creds.write_join_files(private)
+        agent_files = {k: files[user_name("agent", k)] for k in range(n)}
+        dictionary = write_private(os.path.join(private, "users.txt"), creds.dictionary())
+        if credentials_dir is not None:
+            written = creds.write_join_files(credentials_dir)
+            print(f"world: join files for run {run_id} in {credentials_dir}: "
+                  f"{', '.join(p.name for p in written.values())}", file=sys.stderr, flush=True)
+    except CredentialsError as exc:
+        shutil.rmtree(private, ignore_errors=True)
+        raise EngineError(f"--{exc}") from None
+    auth = None if insecure_for_benchmark else \
+        RouterAuth(world=creds.world, dictionary_file=str(dictionary),
+                   access_control=run_access_control(run_id, n, tls=tls))
+    unix = spawn_agents and local_link == "unix"
+    if unix:
         # the agents we start connect over a Unix-domain socket beside the TCP listener (no
         # port to expose; ``bench/engines.py --local-link`` compares the two); tools and
         # remote agents use ``listen``, and the router forwards between the two
-        sock_dir = tempfile.mkdtemp(prefix="auvswarm-")
-        listen_on.append(unix_endpoint(os.path.join(sock_dir, "world.sock")))
-    procs = AgentProcesses(run_id, listen_on[-1] if sock_dir else agent_endpoint(listen), n,
-                           join_timeout_s=startup_timeout_s) if spawn_agents else None
+        listen_on.append(unix_endpoint(os.path.join(private, "world.sock")))
+    procs = AgentProcesses(run_id, listen_on[-1] if unix else agent_endpoint(listen), n,
+                           join_timeout_s=startup_timeout_s, credentials=None if auth is None else agent_files) \
+        if spawn_agents else None
 
     abort: list[str] = []
     pool_ref: list[_ZenohPool] = []
-    mail = Mailbox()
+    mail = Mailbox(max_pending_per_key=MAX_PENDING_PER_KEY)
 
     def on_signal(signum: int, frame) -> None:  # main thread, between two bytecodes
         name = signal.Signals(signum).name
@@ -686,7 +821,9 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
         mail.wake()  # reentrant: safe in a signal handler
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    print(f"world: run {run_id} ({engine}, {n} agents) listening on {listen}", file=sys.stderr, flush=True)
+    mode = "NO authentication (benchmark)" if auth is None else "mutual TLS + passwords" if tls else "passwords"
+    print(f"world: run {run_id} ({engine}, {n} agents) listening on {listen} ({mode}, access control "
+          f"{'off' if auth is None else 'on'})", file=sys.stderr, flush=True)
     try:
         if procs is not None:
             for i in range(n):  # before our session opens: no fork with a session open
@@ -694,11 +831,12 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
         try:
             # lockstep: the low-latency transport (a put writes to the link in this thread);
             # realtime keeps the pipeline, whose DROP congestion control sheds stale state
-            with open_session(router_config(listen=listen_on, low_latency=engine == "lockstep")) as session:
+            with open_session(router_config(listen=listen_on, auth=auth, low_latency=engine == "lockstep")) as session:
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
                                       progress=progress, overwrite=overwrite, digest_=setup_digest,
-                                      link=(local_link if sock_dir else "tcp") if procs is not None else None)
+                                      link=(local_link if unix else "tcp") if procs is not None else None,
+                                      security="none" if auth is None else "tls" if tls else "usrpwd")
         except SessionError as exc:
             raise EngineError(f"--listen: cannot open a router session on {' and '.join(listen_on)} "
                               f"({exc})") from None
@@ -707,12 +845,11 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
             signal.signal(sig, handler)
         if procs is not None:
             procs.stop_all()
-        if sock_dir is not None:
-            shutil.rmtree(sock_dir, ignore_errors=True)
+        shutil.rmtree(private, ignore_errors=True)
 
 
 def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort, *, engine,
-                   speed, startup_timeout_s, progress, overwrite, digest_, link) -> dict:
+                   speed, startup_timeout_s, progress, overwrite, digest_, link, security) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
@@ -740,6 +877,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
     summary.update(pool.stats())
     summary["cpu_ms_per_tick"] = cpu
     summary["agents_link"] = link  # how the spawned agents connected: "unix", "tcp"; None: external
+    summary["security"] = security  # "usrpwd", "tls"; "none" only in the benchmark's comparison
     summary["agents_lost"] = sorted(set(summary.get("agents_lost", [])))
     write_summary(out_dir, summary)
     return summary

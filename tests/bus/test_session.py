@@ -1,4 +1,6 @@
-"""``bus.session`` over real Zenoh sessions on loopback."""
+"""``bus.session`` over real Zenoh sessions on loopback: the bridge's mechanics, on routers
+opened without authentication (``auth=None``, spelled out); what the run's credentials and
+access rules allow is tests/bus/test_access.py's."""
 
 from __future__ import annotations
 
@@ -25,8 +27,8 @@ T = 5.0  # seconds: per-await timeout
 @contextlib.contextmanager
 def router_and_client():
     ep = S.loopback_endpoint(S.free_port())
-    with S.open_session(S.router_config(listen=[ep])) as world, \
-            S.open_session(S.client_config(connect=[ep]), retry_s=2.0) as agent:
+    with S.open_session(S.router_config(listen=[ep], auth=None)) as world, \
+            S.open_session(S.client_config(connect=[ep], identity=None), retry_s=2.0) as agent:
         yield ep, world, agent
 
 
@@ -52,11 +54,11 @@ async def wait_alive(watch, *keys):
 
 def test_configs_validate_their_options():
     with pytest.raises(ValueError, match=r"^endpoint: expected PROTO/ADDRESS .*, found '127.0.0.1:7447'$"):
-        S.router_config(listen=["127.0.0.1:7447"])
+        S.router_config(listen=["127.0.0.1:7447"], auth=None)
     with pytest.raises(ValueError, match=r"^connect: expected a non-empty sequence of endpoints, found 'tcp/x:1'$"):
-        S.client_config(connect="tcp/x:1")
+        S.client_config(connect="tcp/x:1", identity=None)
     with pytest.raises(ValueError, match=r"^lease_ms: expected int >= 100, found 10$"):
-        S.client_config(connect=["tcp/127.0.0.1:1"], lease_ms=10)
+        S.client_config(connect=["tcp/127.0.0.1:1"], identity=None, lease_ms=10)
     with pytest.raises(ValueError, match=r"^port: expected int in 1 \.\. 65535, found 0$"):
         S.loopback_endpoint(0)
     assert S.check_endpoint("tcp/0.0.0.0:7447") == "tcp/0.0.0.0:7447"
@@ -68,11 +70,11 @@ def test_zenoh_failures_are_session_errors():
     raise ``SessionError``; a publisher on a closed session too."""
     ep = S.loopback_endpoint(S.free_port())
     with pytest.raises(S.SessionError):
-        with S.open_session(S.client_config(connect=[ep])):
+        with S.open_session(S.client_config(connect=[ep], identity=None)):
             pass
-    with S.open_session(S.router_config(listen=[ep])) as world:
+    with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
         with pytest.raises(S.SessionError):
-            with S.open_session(S.router_config(listen=[ep])):
+            with S.open_session(S.router_config(listen=[ep], auth=None)):
                 pass
         pub = S.command_publisher(world, "auvswarm/v1/r/ctl/stop")
         assert pub.put(Stop("x")) == len(encode(Stop("x")))
@@ -110,14 +112,14 @@ async def test_pub_sub_round_trip_through_the_bridge():
 
 
 def test_low_latency_configs_turn_on_zenohs_low_latency_transport_and_qos_off():
-    for cfg in (S.router_config(listen=["tcp/127.0.0.1:1"], low_latency=True),
-                S.client_config(connect=["tcp/127.0.0.1:1"], low_latency=True)):
+    for cfg in (S.router_config(listen=["tcp/127.0.0.1:1"], auth=None, low_latency=True),
+                S.client_config(connect=["tcp/127.0.0.1:1"], identity=None, low_latency=True)):
         assert cfg.get_json("transport/unicast/lowlatency") == "true"
         assert cfg.get_json("transport/unicast/qos/enabled") == "false"
-    default = S.client_config(connect=["tcp/127.0.0.1:1"])
+    default = S.client_config(connect=["tcp/127.0.0.1:1"], identity=None)
     assert default.get_json("transport/unicast/lowlatency") == "false"
     with pytest.raises(ValueError, match=r"^low_latency: expected a bool, found 1$"):
-        S.router_config(listen=["tcp/127.0.0.1:1"], low_latency=1)
+        S.router_config(listen=["tcp/127.0.0.1:1"], auth=None, low_latency=1)
 
 
 @pytest.mark.zenoh
@@ -128,8 +130,8 @@ def test_low_latency_and_default_sessions_talk_in_any_combination(router_ll, cli
     transport is negotiated per link), and the other way round."""
     ep = S.loopback_endpoint(S.free_port())
     k = RunKeys("ll")
-    with S.open_session(S.router_config(listen=[ep], low_latency=router_ll)) as world, \
-            S.open_session(S.client_config(connect=[ep], low_latency=client_ll), retry_s=2.0) as agent:
+    with S.open_session(S.router_config(listen=[ep], auth=None, low_latency=router_ll)) as world, \
+            S.open_session(S.client_config(connect=[ep], identity=None, low_latency=client_ll), retry_s=2.0) as agent:
         mail = S.Mailbox()
         sub = S.subscribe_into(world, k.cmd_all, mail)
         pub = S.command_publisher(agent, k.cmd(2))
@@ -165,9 +167,9 @@ def test_router_forwards_between_a_unix_socket_client_and_a_tcp_client(tmp_path)
     unix = S.unix_endpoint(os.path.join(sock_dir, "world.sock"))
     k = RunKeys("ux")
     try:
-        with S.open_session(S.router_config(listen=[tcp, unix])) as _world, \
-                S.open_session(S.client_config(connect=[unix]), retry_s=2.0) as agent, \
-                S.open_session(S.client_config(connect=[tcp]), retry_s=2.0) as tool:
+        with S.open_session(S.router_config(listen=[tcp, unix], auth=None)) as _world, \
+                S.open_session(S.client_config(connect=[unix], identity=None), retry_s=2.0) as agent, \
+                S.open_session(S.client_config(connect=[tcp], identity=None), retry_s=2.0) as tool:
             assert os.path.exists(os.path.join(sock_dir, "world.sock"))
             mail = S.Mailbox()
             sub = S.subscribe_into(tool, k.cmd_all, mail)
@@ -185,7 +187,7 @@ def test_router_forwards_between_a_unix_socket_client_and_a_tcp_client(tmp_path)
 async def test_two_runs_on_one_router_do_not_hear_each_other():
     a, b = RunKeys("run-a"), RunKeys("run-b")
     with router_and_client() as (ep, world, agent):
-        with S.open_session(S.client_config(connect=[ep])) as other:
+        with S.open_session(S.client_config(connect=[ep], identity=None)) as other:
             sub_a = S.subscribe(world, a.all)
             sub_b = S.subscribe(world, b.all)
             alive = S.watch_liveliness(world, "auvswarm/v1/*/alive/*")
@@ -209,16 +211,16 @@ async def test_two_runs_on_one_router_do_not_hear_each_other():
 async def test_liveliness_token_disappears_when_the_client_session_closes():
     k = RunKeys("live")
     ep = S.loopback_endpoint(S.free_port())
-    with S.open_session(S.router_config(listen=[ep])) as world:
+    with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
         alive = S.watch_liveliness(world, k.alive_all)
-        with S.open_session(S.client_config(connect=[ep])) as agent:
+        with S.open_session(S.client_config(connect=[ep], identity=None)) as agent:
             agent.liveliness().declare_token(k.alive(5))  # never undeclared: the close drops it
             ev = await asyncio.wait_for(alive.recv(), T)
             assert ev == S.LivelinessEvent(k.alive(5), True)
         ev = await asyncio.wait_for(alive.recv(), T)
         assert ev == S.LivelinessEvent(k.alive(5), False)
         # history: a watcher declared later sees tokens already alive
-        with S.open_session(S.client_config(connect=[ep])) as agent, \
+        with S.open_session(S.client_config(connect=[ep], identity=None)) as agent, \
                 S.declare_alive(agent, k.alive(6)):
             await asyncio.sleep(0.2)
             with S.watch_liveliness(world, k.alive_all) as late:
@@ -273,7 +275,7 @@ def test_third_party_plain_session_decodes_per_the_document():
     """A tool with plain zenoh + plain msgpack (no bus code) sees and decodes the traffic."""
     k = RunKeys("third")
     ep = S.loopback_endpoint(S.free_port())
-    with S.open_session(S.router_config(listen=[ep])) as world:
+    with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
         # --- the third party: only zenoh and msgpack from here ...
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')

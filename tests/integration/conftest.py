@@ -65,16 +65,20 @@ def wait_for(pred, timeout_s: float, what: str, interval_s: float = 0.05):
 
 
 class Launcher:
-    """``python -m world.cli run ...`` (the ``auvswarm run`` launcher) as a subprocess."""
+    """``python -m world.cli run ...`` (the ``auvswarm run`` launcher) as a subprocess; with
+    ``port`` it listens on loopback TCP (``tls/`` with ``--tls`` among the args) and writes the
+    run's join files to ``credentials`` (``identity(name)`` reads one once it is there)."""
 
     def __init__(self, args: list[str], out: Path, run_id: str, port: int | None):
         self.out = out
         self.run_id = run_id
-        self.endpoint = f"tcp/127.0.0.1:{port}" if port else None
+        proto = "tls" if "--tls" in args else "tcp"
+        self.endpoint = f"{proto}/127.0.0.1:{port}" if port else None
+        self.credentials = out.parent / f"{out.name}-credentials"
         cmd = [sys.executable, "-m", "world.cli", "run", *args, "--out", str(out), "--no-figures",
                "--run-id", run_id]
         if port:
-            cmd += ["--listen", self.endpoint]
+            cmd += ["--listen", self.endpoint, "--credentials", str(self.credentials)]
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      stdin=subprocess.DEVNULL, start_new_session=True, text=True)
         self.stdout = self.stderr = ""
@@ -87,6 +91,18 @@ class Launcher:
             self.stdout, self.stderr = self.proc.communicate()
             raise AssertionError(f"launcher did not finish within {timeout_s} s; stderr:\n{self.stderr}")
         return self.proc.returncode
+
+    def identity_file(self, name: str, timeout_s: float = 30.0) -> Path:
+        """The join file ``name`` (``agent-1``, ``observer``) once the world has written it."""
+        path = self.credentials / f"{name}.json"
+        wait_for(lambda: path.exists() or self.proc.poll() is not None, timeout_s, f"{path.name}")
+        assert path.exists(), f"launcher exited before writing {path}"
+        return path
+
+    def identity(self, name: str):
+        from bus.credentials import load_identity
+
+        return load_identity(self.identity_file(name))
 
     def summary(self) -> dict:
         return json.loads((self.out / "summary.json").read_text())

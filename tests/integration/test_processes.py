@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -87,7 +88,8 @@ def test_killed_agent_rejoins_with_auvswarm_agent_join(launch):
     wait_for(lambda: not pid_running(pids[1]), 30.0, "agent 1 to die")
     time.sleep(0.3)  # let the world notice the loss first
     joiner = subprocess.Popen([sys.executable, "-m", "world.cli", "agent", "--id", "1", "--join", lx.run_id,
-                               "--connect", lx.endpoint], cwd=REPO, stdin=subprocess.DEVNULL,
+                               "--connect", lx.endpoint, "--credentials", str(lx.identity_file("agent-1"))],
+                              cwd=REPO, stdin=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         assert lx.wait(90) == 0, lx.stderr
@@ -106,29 +108,41 @@ def test_killed_agent_rejoins_with_auvswarm_agent_join(launch):
 
 @pytest.mark.timeout(180)
 def test_malformed_commands_are_rejected_and_counted(launch, tmp_path):
-    duration = "30"
+    """Each agent's own credentials, its own key, a body that contradicts it (the router lets
+    them through: the world's checks reject them, counted by reason, never applied)."""
+    duration = "60"
     lx = launch("bad", OBSTACLES, "--engine", "lockstep", "--duration", duration, port=True)
     _started(lx)
     from bus.keys import RunKeys
+    from bus.messages import Packet
 
     keys = RunKeys(lx.run_id)
-    with open_session(client_config(connect=[lx.endpoint]), retry_s=5) as session:
-        time.sleep(0.5)  # past tick 0, so that the stale command below is stale
-        bad = {
-            keys.cmd(0): b"\xc1 not msgpack",
-            keys.cmd(1): schema.encode(Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0))),
-            keys.cmd(3): schema.encode(Decision(k=1, agent=2, u=(1.0, 1.0))),  # id differs from the key's
-            keys.prefix + "/cmd/99": schema.encode(Decision(k=1, agent=99, u=(1.0, 1.0))),
-            keys.cmd(2): schema.encode(Decision(k=0, agent=2, u=(1.5, 1.5))),  # a stale tick: dropped as late
-        }
-        for key, payload in bad.items():
-            command_publisher(session, key).put_bytes(payload)
+    spoofed = Packet(sender=0, seq=0, t_sent=0.1, p=(10.0, 10.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
+                     workload=1.0, ratio=1.0)
+    bad = {
+        0: (keys.cmd(0), b"\xc1 not msgpack"),
+        1: (keys.cmd(1), schema.encode(Observation(k=0, t=0.0, agent=1, p=(0.0, 0.0), v=(0.0, 0.0)))),
+        3: (keys.cmd(3), schema.encode(Decision(k=1, agent=2, u=(1.0, 1.0)))),  # id differs from the key's
+        2: (keys.cmd(2), schema.encode(Decision(k=0, agent=2, u=(1.5, 1.5)))),  # a stale tick
+        4: (keys.cmd(4), schema.encode(Decision(k=10**6, agent=4, u=(1.5, 1.5), packet=spoofed))),  # not its packet
+    }
+    with contextlib.ExitStack() as stack:
+        sessions = {i: stack.enter_context(open_session(client_config(
+            connect=[lx.endpoint], identity=lx.identity(f"agent-{i}")), retry_s=5)) for i in bad}
+        pubs = {i: (command_publisher(sessions[i], key), command_publisher(sessions[i], keys.prefix + "/cmd/99"))
+                for i, (key, _) in bad.items()}
+        time.sleep(0.5)  # past tick 0, so that the stale command above is stale
+        for i, (_, payload) in bad.items():
+            pubs[i][0].put_bytes(payload)
+            pubs[i][1].put_bytes(payload)  # not its key: never arrives
         time.sleep(0.2)
     assert lx.wait(90) == 0, lx.stderr
     s = lx.summary()
-    assert s["rejected_messages"] == 4, s["rejected_examples"]
-    assert s["late_replies"] >= 1
+    assert s["rejected_by_reason"] == {"undecodable": 1, "not_a_cmd": 1, "id_mismatch": 1, "packet_sender": 1,
+                                       "stale_tick": 1}, s["rejected_examples"]
+    assert s["rejected_messages"] == 5
     assert any("cmd.id: expected 3" in e for e in s["rejected_examples"])
+    assert any("cmd.pkt.id: expected 4 (the key's id), found 0" in e for e in s["rejected_examples"])
     # and nothing of it reached the truth
     ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={duration}"]), tmp_path / "inproc", progress=False)
     assert s["trajectory_sha256"] == ref["trajectory_sha256"]
@@ -144,12 +158,16 @@ def test_missing_agents_give_a_clear_startup_error(tmp_path):
 
 
 @pytest.mark.timeout(30)
-def test_agent_without_world_exits_with_a_clear_error():
+def test_agent_without_world_exits_with_a_clear_error(tmp_path):
+    from bus.credentials import RunCredentials
+
+    files = RunCredentials.make("nowhere", 1).write_join_files(tmp_path / "creds")
     ep = f"tcp/127.0.0.1:{free_port()}"
     p = subprocess.run([sys.executable, "-m", "agent", "--id", "0", "--run", "nowhere", "--connect", ep,
-                        "--join-timeout", "1"], cwd=REPO, capture_output=True, text=True, timeout=20)
+                        "--credentials", str(files["agent-0"]), "--join-timeout", "1"], cwd=REPO,
+                       capture_output=True, text=True, timeout=20)
     assert p.returncode == 1
-    assert f"agent 0: cannot connect to {ep} within 1 s" in p.stderr
+    assert f"agent 0: cannot connect to {ep} within 1 s as agent-0" in p.stderr
 
 
 @pytest.mark.timeout(120)
@@ -157,21 +175,27 @@ def test_agent_without_world_exits_with_a_clear_error():
     (0, "0" * 64, "agent 0: config.digest: expected the digest of the served setup "),
     (7, None, "agent 7: config rejected: config.setup.agents: expected a setup for agent 7, found 5 setups"),
 ])
-def test_agent_refuses_a_bad_config_with_a_clear_error(agent_id, digest, message):
+def test_agent_refuses_a_bad_config_with_a_clear_error(agent_id, digest, message, tmp_path):
     """The agent checks what the world serves: a digest that is not the served setup's, or
     no setup for its id, ends it with exit code 1 and one line naming the field."""
     from agent.setup import served_tree, tree_digest
+    from bus.credentials import RunCredentials, write_private
     from bus.keys import RunKeys
     from bus.messages import Config
-    from bus.session import ConfigServer, router_config
+    from bus.session import ConfigServer, RouterAuth, router_config, run_access_control
     from world.sim import agent_setups
 
     keys, ep = RunKeys("badcfg"), f"tcp/127.0.0.1:{free_port()}"
+    creds = RunCredentials.make(keys.run, 8)
+    files = creds.write_join_files(tmp_path / "creds")
+    auth = RouterAuth(creds.world, str(write_private(tmp_path / "users.txt", creds.dictionary())),
+                      run_access_control(keys.run, 8))
     setup = served_tree(agent_setups(load_scenario(OBSTACLES), "lockstep"))
     config = schema.encode(Config(run=keys.run, digest=digest or tree_digest(setup), setup=setup))
-    with open_session(router_config(listen=[ep])) as session, ConfigServer(session, keys.config, config):
+    with open_session(router_config(listen=[ep], auth=auth)) as session, ConfigServer(session, keys.config, config):
         p = subprocess.run([sys.executable, "-m", "agent", "--id", str(agent_id), "--run", keys.run, "--connect", ep,
-                            "--join-timeout", "30"], cwd=REPO, capture_output=True, text=True, timeout=90)
+                            "--credentials", str(files[f"agent-{agent_id}"]), "--join-timeout", "30"], cwd=REPO,
+                           capture_output=True, text=True, timeout=90)
     assert p.returncode == 1, p.stderr
     assert message in p.stderr
 

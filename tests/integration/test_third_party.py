@@ -1,9 +1,11 @@
-"""A plain third-party Zenoh session (plain ``zenoh`` + plain ``msgpack``,
-no auvswarm code) connected to a real run's ``--listen`` endpoint sees the traffic and
-decodes every message per ``bus/SCHEMA.md``."""
+"""A plain third-party Zenoh session (plain ``zenoh`` + plain ``msgpack`` + ``json``, no auvswarm
+code) logged in with the run's observer identity (``observer.json`` of ``--credentials DIR``)
+on a real run's ``--listen`` endpoint sees every message type of the run and decodes it per
+``bus/SCHEMA.md``; what it publishes goes nowhere (README *Security*)."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import msgpack
@@ -15,35 +17,60 @@ from tests.integration.conftest import OBSTACLES
 pytestmark = pytest.mark.zenoh
 
 
-@pytest.mark.timeout(90)
-def test_plain_zenoh_tool_on_listen_decodes_all_traffic(launch):
-    lx = launch("spy", OBSTACLES, "--engine", "lockstep", "--duration", "30", port=True)
+def observer_session(endpoint: str, observer_file, deadline_s: float, alive):
+    """The README's recipe: a client session with the observer's user and password."""
+    ident = json.loads(observer_file.read_text())
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", f'["{lx.endpoint}"]')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    deadline = time.monotonic() + 30
-    session = None
-    while session is None:  # the world opens its router once its agents are spawned
+    conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": ident["user"], "password": ident["password"]}))
+    deadline = time.monotonic() + deadline_s
+    while True:  # the world opens its router once its agents are spawned
         try:
-            session = zenoh.open(conf)
+            return ident, zenoh.open(conf)
         except Exception:  # zenoh raises its own error type when the router is not up yet
-            if time.monotonic() > deadline or lx.proc.poll() is not None:
+            if time.monotonic() > deadline or not alive():
                 raise
             time.sleep(0.05)
+
+
+@pytest.mark.timeout(120)
+def test_observer_tool_on_listen_decodes_all_traffic_and_cannot_publish(launch, tmp_path):
+    from world.engine import run_inproc
+    from world.scenario import load_scenario
+
+    duration = "30"
+    lx = launch("spy", OBSTACLES, "--engine", "lockstep", "--duration", duration, port=True)
+    ident, session = observer_session(lx.endpoint, lx.identity_file("observer"), 30, lambda: lx.proc.poll() is None)
+    prefix = f"auvswarm/v1/{ident['run']}/"
     with session:
         raw: list[tuple[str, bytes]] = []
         sub = session.declare_subscriber(
-            "auvswarm/**", lambda sample: raw.append((str(sample.key_expr), sample.payload.to_bytes())))
-        assert lx.wait(60) == 0, lx.stderr
+            prefix + "**", lambda sample: raw.append((str(sample.key_expr), sample.payload.to_bytes())))
+        tokens: list[str] = []
+        live = session.liveliness().declare_subscriber(prefix + "alive/*", lambda s: tokens.append(str(s.key_expr)),
+                                                       history=True)
+        config = [r.ok.payload.to_bytes() for r in session.get(prefix + "config", timeout=10) if r.ok is not None]
+        # what a read-only identity sends is dropped by the router: a command, a stop, a packet
+        fake_cmd = msgpack.packb({"type": "cmd", "v": 1, "k": 1, "id": 0, "u": [0.3, 0.3]})
+        pubs = [session.declare_publisher(prefix + key) for key in ("cmd/0", "ctl/stop", "pkt/0")]
+        for _ in range(100):
+            for pub in pubs:
+                pub.put(fake_cmd if "cmd" in str(pub.key_expr) else msgpack.packb({"type": "stop", "v": 1, "reason": "x"}))
+            time.sleep(0.01)
+        assert lx.wait(90) == 0, lx.stderr
         time.sleep(0.2)
         sub.undeclare()
-    seen = [(key, msgpack.unpackb(data, raw=False)) for key, data in raw]
+        live.undeclare()
+    seen = [(key, msgpack.unpackb(data, raw=False)) for key, data in raw if data not in (fake_cmd,)]
+    seen = [(k, m) for k, m in seen if not (m["type"] == "stop" and m.get("reason") == "x")]  # its own, local
     assert seen, "the tool received nothing"
-    prefix = f"auvswarm/v1/{lx.run_id}/"
     assert all(key.startswith(prefix) for key, _ in seen)
     types = {m["type"] for _, m in seen}
-    assert {"obs", "cmd"} <= types, types
+    assert {"obs", "cmd", "hello", "start", "stop", "bye"} <= types, types
+    assert len(config) == 1 and msgpack.unpackb(config[0])["type"] == "config"
+    assert prefix + "alive/world" in tokens and prefix + "alive/0" in tokens
     for key, m in seen:
         assert m["v"] == 1
         if m["type"] == "obs":
@@ -58,3 +85,8 @@ def test_plain_zenoh_tool_on_listen_decodes_all_traffic(launch):
     n_obs = sum(1 for _, m in seen if m["type"] == "obs")
     # the tool joined before the first tick: it saw every observation of the run
     assert n_obs == summary["ticks"] * summary["n_agents"], (n_obs, summary["ticks"])
+    assert [m["reason"] for _, m in seen if m["type"] == "stop"] == ["done"]
+    # and nothing it sent reached the world
+    assert summary["rejected_messages"] == 0 and summary["unresponsive_ticks"] == {}
+    ref = run_inproc(load_scenario(OBSTACLES, [f"duration_s={duration}"]), tmp_path / "inproc", progress=False)
+    assert summary["trajectory_sha256"] == ref["trajectory_sha256"]
