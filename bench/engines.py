@@ -1,7 +1,7 @@
 """Benchmark: the lockstep Zenoh engine against the in-process engine.
 
     python bench/engines.py [--duration SECONDS] [--scenario scenarios/paper_obstacles.toml]
-                            [--local-link unix|tcp]
+                            [--local-link unix|tcp] [--rounds R]
 
 Runs the same scenario (default: the paper's Experiment 3 over its whole 1500 s, about 40 s
 of wall time; ``--duration 150`` for its first 150 s, where the AUVs disperse and a control
@@ -19,6 +19,12 @@ controller step). Target: lockstep >= 50x real time for N = 5.
 
 On a machine with fewer cores than agents the agents' compute times include waiting for a
 core (``controller ms/step`` is larger in lockstep than in inproc); the CPU figures do not.
+
+The cost of security: every round also runs the same lockstep run on a world without
+authentication and access control (``zenoh_engine.run(insecure_for_benchmark=True)``, the
+only way to get one; agents connect without credentials), the two interleaved over
+``--rounds`` rounds, and prints the real-time factor and tick round trip of each (medians)
+and their ratio (secured / open; 1 = free).
 """
 
 from __future__ import annotations
@@ -47,8 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--local-link", choices=zenoh_engine.LOCAL_LINKS, default="unix",
                    help="how the spawned agents connect to the world (default unix)")
+    p.add_argument("--rounds", type=int, default=1, metavar="R",
+                   help="rounds of (secured, open) lockstep runs, interleaved (default 1)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the figures as JSON")
     args = p.parse_args(argv)
+    if args.rounds < 1:
+        print(f"bench/engines.py: --rounds: expected an integer >= 1, found {args.rounds}", file=sys.stderr)
+        return 2
 
     try:
         sc = load_scenario(args.scenario, [*args.overrides] +
@@ -56,12 +67,21 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, OSError) as exc:
         print(f"bench/engines.py: --scenario/--duration/--set: {exc}", file=sys.stderr)
         return 2
+    secured: list[dict] = []
+    open_: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="bench-engines-") as tmp:
         ref = run_inproc(sc, Path(tmp) / "inproc", progress=False)
-        t0 = time.perf_counter()
-        ls = zenoh_engine.run(sc, Path(tmp) / "lockstep", engine="lockstep", progress=False,
-                              local_link=args.local_link)
-        lockstep_total = time.perf_counter() - t0
+        for r in range(args.rounds):
+            order = [False, True] if r % 2 == 0 else [True, False]
+            for insecure in order:
+                t0 = time.perf_counter()
+                out = zenoh_engine.run(sc, Path(tmp) / f"lockstep-{r}-{int(insecure)}", engine="lockstep",
+                                       progress=False, local_link=args.local_link,
+                                       insecure_for_benchmark=insecure)
+                out["_total_s"] = time.perf_counter() - t0
+                (open_ if insecure else secured).append(out)
+        ls = sorted(secured, key=lambda x: x["wall_s"])[len(secured) // 2]  # the median secured run
+        lockstep_total = ls["_total_s"]
     sim = ref["duration_s"]
     rtt = ls["tick_rtt_ms"]
     ovh = ls.get("tick_overhead_ms") or {}
@@ -81,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_ms_per_tick": cpu,
         "non_controller_cpu_ms_per_tick": non_ctrl,
         "controller_ms_inproc": ref["runtime_ms"], "controller_ms_lockstep": ls["runtime_ms"],
-        "same_trajectory": ls["trajectory_sha256"] == ref["trajectory_sha256"],
+        "same_trajectory": all(x["trajectory_sha256"] == ref["trajectory_sha256"] for x in secured + open_),
         "unresponsive_ticks": ls["unresponsive_ticks"],
+        "security": _security_cost(sim, secured, open_),
     }
     print(f"{sc.name}: N = {sc.swarm.n}, {sim:g} s simulated ({ref['ticks']} ticks), agents on the "
           f"{args.local_link} link")
@@ -101,9 +122,35 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  lockstep CPU per tick: world {cpu['world']:.2f} ms, {n} agents {agents} ms{extra}")
     print(f"  same trajectory_sha256: {fig['same_trajectory']}; target lockstep >= 50x real time: "
           f"{'met' if fig['lockstep_x_realtime'] >= 50 else 'NOT met'}")
+    sec = fig["security"]
+    print(f"  cost of security ({args.rounds} round(s), medians; lockstep with passwords + access control "
+          f"against the same world open):")
+    print(f"    secured x{sec['secured_x_realtime']:6.1f} real time, tick round trip p50 {sec['secured_rtt_p50_ms']:.2f} ms")
+    print(f"    open    x{sec['open_x_realtime']:6.1f} real time, tick round trip p50 {sec['open_rtt_p50_ms']:.2f} ms")
+    print(f"    real-time factor secured / open: {sec['x_realtime_ratio']:.3f}; round trip secured / open: "
+          f"{sec['rtt_p50_ratio']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
     return 0 if fig["same_trajectory"] else 1
+
+
+def _median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    m = len(xs) // 2
+    return xs[m] if len(xs) % 2 else 0.5 * (xs[m - 1] + xs[m])
+
+
+def _security_cost(sim: float, secured: list[dict], open_: list[dict]) -> dict:
+    """Medians of the secured and the open lockstep runs and their ratios."""
+    sx = _median([sim / x["wall_s"] for x in secured])
+    ox = _median([sim / x["wall_s"] for x in open_])
+    sr = _median([x["tick_rtt_ms"]["p50"] for x in secured])
+    orr = _median([x["tick_rtt_ms"]["p50"] for x in open_])
+    return {"rounds": len(secured), "secured_x_realtime": sx, "open_x_realtime": ox, "x_realtime_ratio": sx / ox,
+            "secured_rtt_p50_ms": sr, "open_rtt_p50_ms": orr, "rtt_p50_ratio": sr / orr,
+            "secured_x_realtime_all": [sim / x["wall_s"] for x in secured],
+            "open_x_realtime_all": [sim / x["wall_s"] for x in open_],
+            "security": sorted({x["security"] for x in secured}) + sorted({x["security"] for x in open_})}
 
 
 if __name__ == "__main__":
