@@ -232,3 +232,38 @@ def test_a_flood_on_an_agents_own_key_neither_stalls_the_world_nor_grows_its_mem
     assert s["rejected_by_reason"].get("flood", 0) + s["rejected_by_reason"].get("stale_tick", 0) >= 10_000, facts
     assert len(rss) >= 3 and max(rss) - rss[0] < 100, facts
     assert s["wall_s"] < 200, facts
+
+
+def test_security_options_that_do_not_fit_are_named_before_anything_starts(tmp_path):
+    from world import zenoh_engine
+    from world.errors import EngineError
+
+    sc = load_scenario(OBSTACLES, ["duration_s=1"])
+    with pytest.raises(EngineError, match=r"^--listen: expected a tls/HOST:PORT endpoint with --tls, "
+                                          r"found 'tcp/127.0.0.1:7447'$"):
+        zenoh_engine.run(sc, tmp_path / "a", engine="lockstep", tls=True, listen="tcp/127.0.0.1:7447")
+    with pytest.raises(EngineError, match=r"^--listen: expected --tls with a tls/ endpoint, found "):
+        zenoh_engine.run(sc, tmp_path / "b", engine="lockstep", listen="tls/127.0.0.1:7447")
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o755)
+    with pytest.raises(EngineError, match=r"^--credentials: expected a directory only its owner can read \(mode "
+                                          r"0700\), found mode 0755: "):
+        zenoh_engine.run(sc, tmp_path / "c", engine="lockstep", credentials_dir=shared)
+    assert not any(shared.iterdir()) and not (tmp_path / "c").exists()
+
+
+@pytest.mark.timeout(60)
+def test_an_agent_refuses_another_agents_credentials(tmp_path):
+    import subprocess
+    import sys
+
+    from bus.credentials import RunCredentials
+    from tests.integration.conftest import REPO
+
+    files = RunCredentials.make("r", 3).write_join_files(tmp_path / "join")
+    p = subprocess.run([sys.executable, "-m", "agent", "--id", "2", "--run", "r", "--connect", "tcp/127.0.0.1:1",
+                        "--credentials", str(files["agent-1"])], cwd=REPO, capture_output=True, text=True, timeout=50)
+    assert p.returncode == 2, p.stderr
+    assert "--credentials: expected the credentials of agent 2 of run 'r', found those of agent 1 of run 'r'" in p.stderr
+    assert "Traceback" not in p.stderr
