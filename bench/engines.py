@@ -24,12 +24,14 @@ The cost of security: every round also runs the same lockstep run on a world wit
 authentication and access control (``zenoh_engine.run(insecure_for_benchmark=True)``, the
 only way to get one; agents connect without credentials), the two interleaved over
 ``--rounds`` rounds, and prints the real-time factor and tick round trip of each (medians)
-and their ratio (secured / open; 1 = free).
+and the world's CPU per tick (where the router checks the rules), and their ratios
+(secured / open; 1 = free).
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 import tempfile
@@ -43,6 +45,9 @@ from world.engine import run_inproc  # noqa: E402
 from world.errors import ScenarioError  # noqa: E402
 from world.scenario import load_scenario  # noqa: E402
 from world import zenoh_engine  # noqa: E402
+
+# bench/against.py runs this script on older trees too, whose worlds cannot be opened
+CAN_OPEN = "insecure_for_benchmark" in inspect.signature(zenoh_engine.run).parameters
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,12 +77,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-engines-") as tmp:
         ref = run_inproc(sc, Path(tmp) / "inproc", progress=False)
         for r in range(args.rounds):
-            order = [False, True] if r % 2 == 0 else [True, False]
+            order = ([False, True] if r % 2 == 0 else [True, False]) if CAN_OPEN else [False]
             for insecure in order:
                 t0 = time.perf_counter()
+                kw = {"insecure_for_benchmark": insecure} if CAN_OPEN else {}
                 out = zenoh_engine.run(sc, Path(tmp) / f"lockstep-{r}-{int(insecure)}", engine="lockstep",
-                                       progress=False, local_link=args.local_link,
-                                       insecure_for_benchmark=insecure)
+                                       progress=False, local_link=args.local_link, **kw)
                 out["_total_s"] = time.perf_counter() - t0
                 (open_ if insecure else secured).append(out)
         ls = sorted(secured, key=lambda x: x["wall_s"])[len(secured) // 2]  # the median secured run
@@ -103,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         "controller_ms_inproc": ref["runtime_ms"], "controller_ms_lockstep": ls["runtime_ms"],
         "same_trajectory": all(x["trajectory_sha256"] == ref["trajectory_sha256"] for x in secured + open_),
         "unresponsive_ticks": ls["unresponsive_ticks"],
-        "security": _security_cost(sim, secured, open_),
+        "security": _security_cost(sim, secured, open_) if open_ else None,
     }
     print(f"{sc.name}: N = {sc.swarm.n}, {sim:g} s simulated ({ref['ticks']} ticks), agents on the "
           f"{args.local_link} link")
@@ -123,12 +128,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  same trajectory_sha256: {fig['same_trajectory']}; target lockstep >= 50x real time: "
           f"{'met' if fig['lockstep_x_realtime'] >= 50 else 'NOT met'}")
     sec = fig["security"]
-    print(f"  cost of security ({args.rounds} round(s), medians; lockstep with passwords + access control "
-          f"against the same world open):")
-    print(f"    secured x{sec['secured_x_realtime']:6.1f} real time, tick round trip p50 {sec['secured_rtt_p50_ms']:.2f} ms")
-    print(f"    open    x{sec['open_x_realtime']:6.1f} real time, tick round trip p50 {sec['open_rtt_p50_ms']:.2f} ms")
-    print(f"    real-time factor secured / open: {sec['x_realtime_ratio']:.3f}; round trip secured / open: "
-          f"{sec['rtt_p50_ratio']:.3f}")
+    if sec is None:
+        print("  cost of security: not measured (this tree's world cannot be opened)")
+    else:
+        print(f"  cost of security ({args.rounds} round(s), medians; lockstep with passwords + access control "
+              f"against the same world open):")
+        for name in ("secured", "open"):
+            print(f"    {name:<8}x{sec[name + '_x_realtime']:6.1f} real time, tick round trip p50 "
+                  f"{sec[name + '_rtt_p50_ms']:.2f} ms, world CPU {sec[name + '_world_cpu_ms_per_tick']:.2f} ms/tick")
+        print(f"    secured / open: real-time factor {sec['x_realtime_ratio']:.3f}, round trip "
+              f"{sec['rtt_p50_ratio']:.3f}, world CPU {sec['world_cpu_ratio']:.3f}")
     if args.json:
         Path(args.json).write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
     return 0 if fig["same_trajectory"] else 1
@@ -146,11 +155,14 @@ def _security_cost(sim: float, secured: list[dict], open_: list[dict]) -> dict:
     ox = _median([sim / x["wall_s"] for x in open_])
     sr = _median([x["tick_rtt_ms"]["p50"] for x in secured])
     orr = _median([x["tick_rtt_ms"]["p50"] for x in open_])
+    sc = _median([x["cpu_ms_per_tick"]["world"] for x in secured])
+    oc = _median([x["cpu_ms_per_tick"]["world"] for x in open_])
     return {"rounds": len(secured), "secured_x_realtime": sx, "open_x_realtime": ox, "x_realtime_ratio": sx / ox,
             "secured_rtt_p50_ms": sr, "open_rtt_p50_ms": orr, "rtt_p50_ratio": sr / orr,
+            "secured_world_cpu_ms_per_tick": sc, "open_world_cpu_ms_per_tick": oc, "world_cpu_ratio": sc / oc,
             "secured_x_realtime_all": [sim / x["wall_s"] for x in secured],
             "open_x_realtime_all": [sim / x["wall_s"] for x in open_],
-            "security": sorted({x["security"] for x in secured}) + sorted({x["security"] for x in open_})}
+            "modes": sorted({x.get("security") for x in secured}) + sorted({x.get("security") for x in open_})}
 
 
 if __name__ == "__main__":
