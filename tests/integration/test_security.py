@@ -226,6 +226,7 @@ def test_a_flood_on_an_agents_own_key_neither_stalls_the_world_nor_grows_its_mem
     s = lx.summary()
     facts = {k: s[k] for k in ("wall_s", "rejected_by_reason", "unresponsive_ticks", "flood_ticks")}
     facts.update(sent=sent[0], rss_mb=(min(rss, default=None), max(rss, default=None)))
+    print(f"flood: {facts}")  # pytest -s shows the figures (README *Security*)
     assert s["ticks"] == 400
     assert sent[0] >= 20_000, facts
     assert set(s["unresponsive_ticks"]) <= {"1"}, facts  # only the flooder's own vehicle may brake
