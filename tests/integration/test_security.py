@@ -137,6 +137,9 @@ def test_the_intruder_experiment_finds_a_closed_run(launch, tmp_path):
     finally:
         intruder.close()
     s = lx.summary()
+    print(f"intruder: heard {intruder.heard}, answered {intruder.answered}, put {intruder.spoofs_on_own_key} spoofed "
+          f"commands on its own key; violations {s['violations']}, MAD {s['mad_m']:.1f} m, rejected "
+          f"{s['rejected_by_reason']}, undisturbed trajectory {s['trajectory_sha256'] == ref['trajectory_sha256']}")
     assert intruder.heard == 0 and intruder.answered == 0
     assert intruder.spoofs_on_own_key > 0
     assert s["violations"] == 0 and s["unresponsive_ticks"] == {}
