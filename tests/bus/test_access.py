@@ -102,6 +102,10 @@ def test_every_security_config_is_accepted_by_zenoh(tmp_path):
     with pytest.raises(ValueError, match=r"^listen: expected tls/HOST:PORT endpoints with TLS credentials, "
                                          r"found 'tcp/127.0.0.1:1'$"):
         S.router_config(listen=["tcp/127.0.0.1:1"], auth=auth)
+    with pytest.raises(TypeError, match="auth"):  # an open router is never the default: auth=None is spelled out
+        S.router_config(listen=["tcp/127.0.0.1:1"])
+    with pytest.raises(TypeError, match="identity"):
+        S.client_config(connect=["tcp/127.0.0.1:1"])
     plain = RunCredentials.make(RUN, 1).agents[0]
     with pytest.raises(ValueError, match=r"^connect: expected TLS credentials for the endpoint 'tls/127.0.0.1:1', "
                                          r"found credentials without TLS$"):
