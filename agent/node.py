@@ -450,7 +450,7 @@ def add_arguments(p) -> None:
     g.add_argument("--run", default=None, metavar="RUN", help="run id")
     g.add_argument("--join", default=None, metavar="RUN", help="join the running run RUN (a restarted agent)")
     p.add_argument("--connect", required=True, metavar="ENDPOINT", help="the world's endpoint, e.g. tcp/HOST:PORT")
-    c = p.add_mutually_exclusive_group(required=True)
+    c = p.add_mutually_exclusive_group()
     c.add_argument("--credentials", metavar="FILE",
                    help="this agent's join file of the run (agent-K.json, written by the world's --credentials DIR)")
     # only for bench/engines.py's measurement of what security costs: a world without authentication
@@ -467,6 +467,9 @@ def add_arguments(p) -> None:
 def options_from_args(args) -> tuple[AgentOptions, bool]:
     """``argparse`` namespace -> (AgentOptions, join)."""
     run = args.run if args.run is not None else args.join
+    if args.credentials is None and not args.no_credentials:
+        raise ValueError("--credentials: expected this agent's join file of the run (agent-K.json, from the world's "
+                         "--credentials DIR), found none")
     try:
         identity = None if args.no_credentials else load_identity(args.credentials)
     except CredentialsError as exc:

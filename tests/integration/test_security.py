@@ -271,3 +271,6 @@ def test_an_agent_refuses_another_agents_credentials(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "--credentials: expected the credentials of agent 2 of run 'r', found those of agent 1 of run 'r'" in p.stderr
     assert "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "agent", "--id", "2", "--run", "r", "--connect", "tcp/127.0.0.1:1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=50)
+    assert p.returncode == 2 and "--credentials: expected this agent's join file of the run" in p.stderr, p.stderr
