@@ -467,6 +467,9 @@ def add_arguments(p) -> None:
 def options_from_args(args) -> tuple[AgentOptions, bool]:
     """``argparse`` namespace -> (AgentOptions, join)."""
     run = args.run if args.run is not None else args.join
+    # the other options first (AgentOptions checks them), then the join file that must match them
+    opts = AgentOptions(agent_id=args.agent_id, run=run, connect=args.connect, identity=None,
+                        incarnation=args.incarnation, parent_pid=args.parent_pid, join_timeout_s=args.join_timeout_s)
     if args.credentials is None and not args.no_credentials:
         raise ValueError("--credentials: expected this agent's join file of the run (agent-K.json, from the world's "
                          "--credentials DIR), found none")
@@ -474,6 +477,4 @@ def options_from_args(args) -> tuple[AgentOptions, bool]:
         identity = None if args.no_credentials else load_identity(args.credentials)
     except CredentialsError as exc:
         raise ValueError(f"--{exc}") from None
-    opts = AgentOptions(agent_id=args.agent_id, run=run, connect=args.connect, identity=identity,
-                        incarnation=args.incarnation, parent_pid=args.parent_pid, join_timeout_s=args.join_timeout_s)
-    return opts, args.join is not None
+    return dataclasses.replace(opts, identity=identity), args.join is not None
