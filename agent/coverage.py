@@ -260,6 +260,20 @@ class LocalCell:
             ))
         return tuple(out)
 
+    def polylines(self, points_per_rad: float = 40.0) -> list:
+        """The boundary as polylines, one (M, 2) array (m) per piece: a segment's two ends, an
+        arc sampled with ``points_per_rad`` points per radian (at least 8): for figures and
+        the viewer (world/plots.py, world/viewer.py)."""
+        out = []
+        for pc in self.pieces:
+            if pc.kind == "segment":
+                out.append(np.array([pc.start, pc.end]))
+            else:
+                th = np.linspace(pc.theta0, pc.theta1, max(8, int(abs(pc.theta1 - pc.theta0) * points_per_rad)))
+                cx, cy = pc.center
+                out.append(np.column_stack([cx + pc.radius * np.cos(th), cy + pc.radius * np.sin(th)]))
+        return out
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Partition:

@@ -3,7 +3,9 @@ functions are what the tests call.
 
     auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
                  [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
-                 [--speed X] [--run-id RUN]
+                 [--speed X] [--run-id RUN] [--foxglove [HOST:]PORT]
+    auvswarm export RUN_DIR --mcap FILE [--overwrite]
+    auvswarm watch --connect ENDPOINT --foxglove [HOST:]PORT [--run RUN] [--credentials FILE]
     auvswarm agent --id K --join RUN --connect ENDPOINT
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
     auvswarm plot RUN_DIR [RUN_DIR ...]
@@ -73,21 +75,30 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
 
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         progress: bool | None = None, listen: str | None = None, overwrite: bool = False,
-        speed: float | None = None, run_id: str | None = None) -> dict:
+        speed: float | None = None, run_id: str | None = None, foxglove: tuple[str, int] | None = None) -> dict:
     """Run one scenario on ``engine``; write the run directory; return the summary.
     ``listen``, ``speed`` (realtime: simulated s per wall s) and ``run_id`` are for the
-    Zenoh engines."""
-    if engine == "inproc":
-        from world.engine import run_inproc
-
-        summary = run_inproc(scenario, out_dir, progress=progress, overwrite=overwrite)
-    elif engine in ("lockstep", "realtime"):
-        from world import zenoh_engine
-
-        summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
-                                   overwrite=overwrite, speed=speed, run_id=run_id)
-    else:
+    Zenoh engines; ``foxglove`` (host, port) serves the live view (world/viewer.py)."""
+    if engine not in ENGINE_CHOICES:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
+    view = None
+    if foxglove is not None:
+        from world.viewer import live_view
+
+        view = live_view(scenario, foxglove)
+    try:
+        if engine == "inproc":
+            from world.engine import run_inproc
+
+            summary = run_inproc(scenario, out_dir, progress=progress, overwrite=overwrite, view=view)
+        else:
+            from world import zenoh_engine
+
+            summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
+                                       overwrite=overwrite, speed=speed, run_id=run_id, view=view)
+    finally:
+        if view is not None:
+            view.close()
     if figures:
         plot_dirs([out_dir])
     return summary
@@ -182,6 +193,18 @@ def _run_id(text: str) -> str:
     return check_run_id(text)
 
 
+def _hostport(text: str) -> tuple[str, int]:
+    from world.viewer import parse_hostport
+
+    return parse_hostport(text)
+
+
+def _credentials(text: str) -> str:
+    from world.viewer import check_credentials
+
+    return check_credentials(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = ArgParser(prog="auvswarm", description="Heterogeneous AUV swarm coverage with CBF safety "
                                 "(Mao et al. 2026), one process per vehicle over Eclipse Zenoh.")
@@ -205,6 +228,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime engine: simulated seconds per wall second (default run.realtime_speed)")
     r.add_argument("--run-id", type=checked(_run_id), default=None, metavar="RUN",
                    help="Zenoh engines: the run id in the key expressions (default <scenario>-<random>)")
+    r.add_argument("--foxglove", type=checked(_hostport), default=None, metavar="[HOST:]PORT",
+                   help="serve the live view to Foxglove / Lichtblick on ws://HOST:PORT (host default 127.0.0.1; "
+                        "the server has no authentication)")
+
+    ex = sub.add_parser("export", help="a recording as an MCAP file for Foxglove / Lichtblick")
+    ex.add_argument("run_dir", metavar="RUN_DIR")
+    ex.add_argument("--mcap", required=True, metavar="FILE", help="the MCAP file to write")
+    ex.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+
+    w = sub.add_parser("watch", help="a Zenoh observer of a run (on this or another host) serving its live view")
+    w.add_argument("--connect", type=checked(_endpoint), required=True, metavar="ENDPOINT",
+                   help="the world's Zenoh endpoint, e.g. tcp/HOST:7447 (its --listen)")
+    w.add_argument("--foxglove", type=checked(_hostport), required=True, metavar="[HOST:]PORT",
+                   help="serve the live view on ws://HOST:PORT (host default 127.0.0.1; no authentication)")
+    w.add_argument("--run", type=checked(_run_id), default=None, metavar="RUN",
+                   help="the run id (default: the first run whose world is alive on ENDPOINT)")
+    w.add_argument("--credentials", type=checked(_credentials), default=None, metavar="FILE",
+                   help="the run's observer credentials file, for an authenticated run")
+    w.add_argument("--timeout", type=number(0), default=30.0, metavar="SECONDS",
+                   help="how long to wait for a run to appear (default 30)")
 
     a = sub.add_parser("agent", help="one AUV process; --join RUN rejoins a running run")
     from agent.node import add_arguments as _agent_arguments
@@ -268,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
 
             check_new_run_dir(out, name="--out")
             summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
-                          speed=args.speed, run_id=args.run_id)
+                          speed=args.speed, run_id=args.run_id, foxglove=args.foxglove)
             print(format_summary(summary))
             print(f"run directory: {out}")
             return 0
@@ -286,6 +329,19 @@ def main(argv: list[str] | None = None) -> int:
             except ValueError as exc:
                 parser.error(str(exc))
             return agent_main(opts, join=join)
+        if args.command == "export":
+            from world.viewer import export_mcap
+
+            res = export_mcap(args.run_dir, args.mcap, overwrite=args.overwrite)
+            print(f"written: {res['path']} ({res['ticks']} ticks, {res['bytes'] / 1e6:.1f} MB)")
+            return 0
+        if args.command == "watch":
+            from world.viewer import watch
+
+            res = watch(args.connect, args.foxglove, run=args.run, credentials=args.credentials,
+                        timeout_s=args.timeout)
+            print(f"watched run {res['run']}: {res['frames']} ticks")
+            return 0
         if args.command == "plot":
             for f in plot_dirs(args.run_dirs):
                 print(f)

@@ -102,9 +102,10 @@ def _progress(total: int, enabled: bool | None):
 
 
 def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
-             progress: bool | None = None, overwrite: bool = False) -> dict:
+             progress: bool | None = None, overwrite: bool = False, view=None) -> dict:
     """Run ``scenario`` to its end with decisions from ``pool``; write the run directory
-    (resolved scenario, recording, summary.json) and return the summary."""
+    (resolved scenario, recording, summary.json) and return the summary. ``view``
+    (``world.viewer.LiveView``) is shown every tick after it is recorded."""
     s = scenario
     world = World(s)
     n, K = world.n, world.n_ticks
@@ -159,6 +160,8 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                                 AGE[k, i] = d.info_age_s
                             elif k:
                                 R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
+                if view is not None:
+                    view.tick(world, res)
                 if bar is not None and (k % 50 == 0 or k == K - 1):
                     live = R[k][ALIVE[k] & np.isfinite(R[k])]
                     online_cv = float(live.std() / live.mean()) if live.size and live.mean() else math.nan
@@ -230,6 +233,6 @@ def _finite_stat(x: np.ndarray | None, fn) -> float | None:
 
 
 def run_inproc(scenario: Scenario, out_dir: str | Path, *, progress: bool | None = None,
-               overwrite: bool = False) -> dict:
+               overwrite: bool = False, view=None) -> dict:
     """The in-process engine: the fast path for tests and sweeps."""
-    return run_loop(scenario, InprocAgents(scenario), out_dir, progress=progress, overwrite=overwrite)
+    return run_loop(scenario, InprocAgents(scenario), out_dir, progress=progress, overwrite=overwrite, view=view)

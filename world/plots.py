@@ -318,16 +318,7 @@ def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.n
         warnings.warn(f"partition at the final positions failed ({type(exc).__name__}: {exc}); "
                       f"drawing the rasterised partition instead", RuntimeWarning, stacklevel=3)
         return None
-    lines = []
-    for cell in part.cells:
-        for pc in cell.pieces:
-            if pc.kind == "segment":
-                lines.append(np.array([pc.start, pc.end]))
-            else:
-                th = np.linspace(pc.theta0, pc.theta1, max(8, int(abs(pc.theta1 - pc.theta0) * 40)))
-                cx, cy = pc.center
-                lines.append(np.column_stack([cx + pc.radius * np.cos(th), cy + pc.radius * np.sin(th)]))
-    return lines
+    return [line for cell in part.cells for line in cell.polylines()]
 
 
 def _owner_raster(f: _Facts, pos: np.ndarray, radii: np.ndarray, n: int = RASTER_N):

@@ -630,7 +630,7 @@ def _cpu_per_tick(a, b, ticks: int) -> dict:
 def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
         listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
         spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
-        local_link: str = "unix") -> dict:
+        local_link: str = "unix", view=None) -> dict:
     """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
     with ``spawn_agents``; module docstring); write the run directory; return the summary
     (summary.json plus the engine's counters: ``rejected_messages``, ``unresponsive_ticks``,
@@ -694,7 +694,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
             with open_session(router_config(listen=listen_on, low_latency=engine == "lockstep")) as session:
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
-                                      progress=progress, overwrite=overwrite, digest_=setup_digest,
+                                      progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,
                                       link=(local_link if sock_dir else "tcp") if procs is not None else None)
         except SessionError as exc:
             raise EngineError(f"--listen: cannot open a router session on {' and '.join(listen_on)} "
@@ -709,7 +709,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
 
 
 def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort, *, engine,
-                   speed, startup_timeout_s, progress, overwrite, digest_, link) -> dict:
+                   speed, startup_timeout_s, progress, overwrite, digest_, link, view=None) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
@@ -727,7 +727,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                 pool.wait_for_agents()
                 start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
                 cpu0 = _cpu_now(procs)
-                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite)
+                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite, view=view)
                 cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
                 stop_pub.put(Stop(reason="done"))
                 stopped = True

@@ -83,6 +83,16 @@ CASES = [  # (argv, the field the line must name, more text it must hold)
     (["agent", "--id", "x", "--run", "r", "--connect", "tcp/127.0.0.1:7447"], "--id", "expected an integer, found 'x'"),
     (["agent", "--id", "0", "--run", "r", "--connect", "nowhere"], "endpoint", "found 'nowhere'"),
     (["agent", "--id", "0", "--connect", "tcp/127.0.0.1:7447"], "--run --join", "required"),
+    (RUN + ["--foxglove", "abc"], "--foxglove", "expected PORT or HOST:PORT with a port in 0 .. 65535, found 'abc'"),
+    (RUN + ["--foxglove", "127.0.0.1:99999"], "--foxglove", "found '127.0.0.1:99999'"),
+    (["export", "no/such/run", "--mcap", "x.mcap"], "run_dir", "expected a directory with recording.sqlite"),
+    (["export", "no/such/run"], "--mcap", "required"),
+    (["watch", "--foxglove", "8765"], "--connect", "required"),
+    (["watch", "--connect", "nowhere", "--foxglove", "8765"], "--connect", "found 'nowhere'"),
+    (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "x"], "--foxglove", "found 'x'"),
+    (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--run", "a b"], "--run", "found 'a b'"),
+    (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--credentials", "observer.json"],
+     "--credentials", "found 'observer.json'"),
 ]
 
 
