@@ -695,55 +695,92 @@ def _observer_config(connect: str, credentials: str | None):
 
 class _Assembler:
     """Frames from a run's traffic (docs/design.md §3): tick k's ``obs/<i>`` (true state,
-    inbox: the deliveries) and ``cmd/<i>`` (command, diagnostics); frame k is complete when
-    the first observation of tick k + 1 arrives (lockstep sends them after every command
-    of tick k), or at the run's ``stop``."""
+    inbox: the deliveries) and ``cmd/<i>`` (command, diagnostics). The two reach the
+    observer by different routes through the router (the world's observations at priority
+    REAL_TIME, the agents' commands from their low-latency links, QoS off, at the default
+    priority), so a command of tick k may come before its observations or several ticks
+    after them. Frame k is complete once every agent observed at tick k has answered and
+    tick k + 1 has been observed, or at the latest ``hold_s`` of wall time after its first
+    observation (the real-time engine's agents do not answer every tick; each command
+    counts for the tick it names). Until the first complete tick, incomplete ones are
+    dropped: they were under way while the observer's subscriptions reached the agents."""
 
-    def __init__(self, n: int, u_max: np.ndarray, obstacles: Sequence = ()):
+    def __init__(self, n: int, u_max: np.ndarray, obstacles: Sequence = (), hold_s: float = 1.0):
         self.n = n
+        self.hold_s = float(hold_s)
         self.u_max = u_max
-        self.k: int | None = None
-        self.t = 0.0
-        self.p = np.full((n, 2), np.nan)
+        self.ticks: dict[int, dict] = {}
+        self.p = np.full((n, 2), np.nan)  # last known states, for agents without an observation
         self.v = np.zeros((n, 2))
-        self.u = np.zeros((n, 2))
-        self.alive = np.zeros(n, dtype=bool)
-        self.diag: dict[str, list] = {name: [None] * n for name in _DIAG_NAMES}
-        self.packets: list = []
+        self.gone: set[int] = set()
         self.events: list = []
+        self.t = 0.0
+        self.done = -1  # the last tick shown
+        self.observed = -1  # the newest tick observed
+        self.shown = False
         self.obstacles: dict = {(tuple(c), float(r)): True for c, r in obstacles}
 
-    def on_obs(self, o) -> Frame | None:
-        out = None
-        if self.k is not None and o.k > self.k:
-            out = self.frame()
-        if self.k is None or o.k > self.k:
-            self.k, self.t = o.k, o.t
-        if o.k == self.k:
-            i = o.agent
-            self.p[i] = o.p
-            self.v[i] = o.v
-            self.alive[i] = True
-            for pk in o.inbox:
-                self.packets.append(("deliver", o.t, pk.sender, i, pk.seq, "", o.t - pk.t_sent))
-            for ob in o.obstacles:
-                self.obstacles[(ob.center, ob.radius_m)] = True
-        return out
+    def _tick(self, k: int) -> dict:
+        tk = self.ticks.get(k)
+        if tk is None:
+            tk = self.ticks[k] = {"t": None, "p": {}, "v": {}, "u": {}, "diag": {}, "packets": [],
+                                  "wall": time.monotonic()}
+        return tk
+
+    def on_obs(self, o) -> None:
+        if o.k <= self.done:
+            return
+        tk = self._tick(o.k)
+        tk["t"] = o.t
+        self.observed = max(self.observed, o.k)
+        i = o.agent
+        tk["p"][i], tk["v"][i] = o.p, o.v
+        self.gone.discard(i)
+        for pk in o.inbox:
+            tk["packets"].append(("deliver", o.t, pk.sender, i, pk.seq, "", o.t - pk.t_sent))
+        for ob in o.obstacles:
+            self.obstacles[(tuple(ob.center), float(ob.radius_m))] = True
 
     def on_cmd(self, d) -> None:
-        i = d.agent
-        if not 0 <= i < self.n or (self.k is not None and d.k < self.k):
-            return
-        self.u[i] = clip_box(np.array([d.u]), self.u_max[i])[0]  # the world's actuator box
-        g = d.diagnostics
-        for name in _DIAG_NAMES:
-            self.diag[name][i] = getattr(g, name)
+        if d.k > self.done and 0 <= d.agent < self.n:
+            tk = self._tick(d.k)
+            tk["u"][d.agent] = clip_box(np.array([d.u]), self.u_max[d.agent])[0]  # the world's actuator box
+            tk["diag"][d.agent] = d.diagnostics
 
-    def frame(self) -> Frame:
-        f = Frame(self.k, self.t, self.p.copy(), self.v.copy(), self.u.copy(), self.alive.copy(),
-                  {k: list(v) for k, v in self.diag.items()}, self.packets, self.events)
-        self.packets, self.events = [], []
-        self.diag = {name: [None] * self.n for name in _DIAG_NAMES}
+    def ready(self, flush: bool = False) -> list[Frame]:
+        """The frames now complete (call it after handling everything that has arrived)."""
+        out = []
+        while self.ticks:
+            k = min(self.ticks)
+            tk = self.ticks[k]
+            answered = bool(tk["p"]) and tk["p"].keys() <= tk["u"].keys()
+            late = time.monotonic() - tk["wall"] > self.hold_s
+            if not (flush or (self.observed >= k + 1 and (answered or late))):
+                break
+            self.done = k
+            tk = self.ticks.pop(k)
+            if tk["t"] is not None and (answered or self.shown):  # (commands only: its observations came first)
+                self.shown = True
+                out.append(self._frame(k, tk))
+        return out
+
+    def _frame(self, k: int, tk: dict) -> Frame:
+        n = self.n
+        alive = np.zeros(n, dtype=bool)
+        u = np.zeros((n, 2))
+        diag: dict[str, list] = {name: [None] * n for name in _DIAG_NAMES}
+        for i in range(n):
+            if i in tk["p"]:
+                self.p[i], self.v[i] = tk["p"][i], tk["v"][i]
+                alive[i] = i not in self.gone
+            if i in tk["u"]:
+                u[i] = tk["u"][i]
+                g = tk["diag"][i]
+                for name in _DIAG_NAMES:
+                    diag[name][i] = getattr(g, name)
+        self.t = tk["t"]
+        f = Frame(k, tk["t"], self.p.copy(), self.v.copy(), u, alive, diag, tk["packets"], self.events)
+        self.events = []
         return f
 
 
@@ -819,23 +856,21 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
                     if who == "world":
                         done = done or not it.alive
                     elif who.isdigit() and int(who) < n:
-                        if asm.k is not None:
-                            asm.events.append((asm.t, int(who), "joined" if it.alive else "left"))
+                        asm.events.append((asm.t, int(who), "joined" if it.alive else "left"))
                         if not it.alive:
-                            asm.alive[int(who)] = False
+                            asm.gone.add(int(who))
                     continue
                 try:
                     msg = schema.decode(it.payload)
                 except schema.SchemaError:
                     continue
                 if isinstance(msg, Observation):
-                    f = asm.on_obs(msg)
-                    if f is not None:
-                        frames += _show(view, asm, f)
+                    asm.on_obs(msg)
                 elif isinstance(msg, Decision):
                     asm.on_cmd(msg)
                 elif isinstance(msg, Stop):
                     done = True
+            frames += _show(view, asm, asm.ready())  # after all that has arrived (_Assembler)
             if done:
                 break
             items = mail.get(0.2)
@@ -843,8 +878,7 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
                 last = time.monotonic()
             elif time.monotonic() - last > timeout_s:
                 raise EngineError(f"--connect: expected the traffic of run {run!r}, found none for {timeout_s:g} s")
-        if asm.k is not None:
-            frames += _show(view, asm, asm.frame())
+        frames += _show(view, asm, asm.ready(flush=True))
         return {"run": run, "frames": frames}
     finally:
         if view is not None:
@@ -854,11 +888,12 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
         session_cm.__exit__(None, None, None)
 
 
-def _show(view: LiveView, asm: _Assembler, f: Frame) -> int:
+def _show(view: LiveView, asm: _Assembler, frames: list[Frame]) -> int:
     if len(asm.obstacles) != len(view.view.spec.obstacles):
         view.view.set_obstacles([(tuple(c), r) for c, r in asm.obstacles])
         view.listener.static_due = True
-    view.view.track(f.t, f.p)
-    if view.listener.count:
-        view.show(f)
-    return 1
+    for f in frames:
+        view.view.track(f.t, f.p)
+        if view.listener.count:
+            view.show(f)
+    return len(frames)
