@@ -255,6 +255,8 @@ class View:
         self._trail_slot = -1
         self._mad = math.inf
         self._mod = math.inf
+        self._unfolded: list = []
+        self._last_stamp: tuple = (None, None)
         self._oc = np.array([c for c, _ in spec.obstacles], dtype=float).reshape(-1, 2)
         self._or = np.array([r for _, r in spec.obstacles], dtype=float)
         self.cell_failures = 0
@@ -268,26 +270,39 @@ class View:
     # -- always, every tick (cheap) ---------------------------------------------------
 
     def track(self, t: float, p: np.ndarray) -> None:
-        """Trails and the running MAD / MOD: every tick, whether or not it is published."""
-        n = self.spec.n
-        if n > 1:
-            d = p[:, None, :] - p[None, :, :]
-            d2 = (d * d).sum(-1)
-            d2[np.diag_indices(n)] = np.inf
-            self._mad = min(self._mad, math.sqrt(float(d2.min())))
-        if len(self._or):
-            self._mod = min(self._mod, float(metrics.obstacle_distance(p, self._oc, self._or).min()))
+        """Trails and the running MAD / MOD: every tick, whether or not it is published. The
+        positions are kept (``p`` is not copied: pass a fresh array) and folded into MAD / MOD
+        in batches with ``world.metrics`` (about 1 us per tick when nobody watches)."""
+        self._unfolded.append(p)
+        if len(self._unfolded) >= 4096:
+            self._fold()
         slot = int(math.floor(t / self._trail_every + 1e-9))
         if slot != self._trail_slot:
             self._trail_slot = slot
             for i, tr in enumerate(self._trails):
                 tr.append((float(p[i, 0]), float(p[i, 1])))
 
+    def _fold(self) -> None:
+        if not self._unfolded:
+            return
+        P = np.asarray(self._unfolded, dtype=float)
+        self._unfolded = []
+        if self.spec.n > 1:
+            self._mad = min(self._mad, float(metrics.pair_distance_min(P).min()))
+        if len(self._or):
+            self._mod = min(self._mod, float(metrics.obstacle_distance(P, self._oc, self._or).min()))
+
     # -- messages ---------------------------------------------------------------------
 
     def _stamp(self, t: float):
+        """(log time in ns, foxglove Timestamp) of simulated time ``t``; the last one is kept
+        (a tick's events mostly share its time)."""
+        if t == self._last_stamp[0]:
+            return self._last_stamp[1]
         ns = int(round(t * 1e9))
-        return ns, self._fg.messages.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+        out = ns, self._fg.messages.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+        self._last_stamp = (t, out)
+        return out
 
     def publish_static(self, t: float = 0.0) -> None:
         ns, ts = self._stamp(t)
@@ -314,6 +329,7 @@ class View:
                     timestamp=ts, type=self._fg.messages.SceneEntityDeletionType.All)],
                 entities=agent_entities(self.spec, ts, f, cells, self._trails)), log_time=ns)
         if series:
+            self._fold()
             ratios = np.array([np.nan if r is None else r for r in f.diag.get("ratio", [None] * n)], dtype=float)
             std, cv = metrics.ratio_spread(ratios, alive)
             live = ratios[alive & np.isfinite(ratios)]

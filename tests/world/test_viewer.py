@@ -177,3 +177,17 @@ def test_hostport(text, want):
 def test_hostport_rejects(text):
     with pytest.raises(ValueError, match="--foxglove: expected PORT or HOST:PORT"):
         parse_hostport(text)
+
+
+def test_render_draws_the_scenes_from_the_messages(exported, tmp_path):
+    """docs/render_mcap.py (the README's picture) reads what it draws from the file alone."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("render_mcap", REPO / "docs" / "render_mcap.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    run, mcap = exported
+    static, scenes, swarm = mod.read_scenes(mcap, ["first", "last"])
+    assert [lt for lt, _ in scenes] == [round(run.t[0] * 1e9), round(run.t[-1] * 1e9)]
+    out = mod.render(mcap, tmp_path / "scenes.png")
+    assert out.stat().st_size > 10_000
