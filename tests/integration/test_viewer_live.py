@@ -154,3 +154,11 @@ def test_watch_observes_a_lockstep_run_over_zenoh(tmp_path, procs):
     static = got["messages"]["/scene/static"]
     assert static and got["messages"]["/scene"]
     assert np.all(np.diff([r["t"] for r in rows]) > 0)
+
+
+@pytest.mark.timeout(60)
+def test_watch_without_a_world_is_one_line_and_exit_1():
+    p = _start(["watch", "--connect", f"tcp/127.0.0.1:{free_port()}", "--foxglove", "0", "--timeout", "1"])
+    rc, out, err = _finish(p, 40)
+    assert rc == 1 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("auvswarm: --connect: cannot open a Zenoh session to tcp/127.0.0.1:")

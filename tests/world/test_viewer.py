@@ -191,3 +191,17 @@ def test_render_draws_the_scenes_from_the_messages(exported, tmp_path):
     assert [lt for lt, _ in scenes] == [round(run.t[0] * 1e9), round(run.t[-1] * 1e9)]
     out = mod.render(mcap, tmp_path / "scenes.png")
     assert out.stat().st_size > 10_000
+
+
+def test_a_taken_port_is_one_line_and_exit_1(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        rc = main(["run", str(OBSTACLES), "--engine", "inproc", "--duration", "0.1", "--no-figures",
+                   "--out", str(tmp_path / "run"), "--foxglove", str(port)])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.count("\n") == 1 and f"--foxglove: cannot serve on 127.0.0.1:{port}" in err
+    assert not (tmp_path / "run").exists()  # refused before the run started
