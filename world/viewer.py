@@ -603,7 +603,8 @@ class _Subscribers:
 class LiveView:
     """A Foxglove WebSocket server showing a running world (``world.engine.run_loop`` calls
     :meth:`tick` after each recorded tick). With no client subscribed a tick costs the
-    trail sampling only; with one, every tick's series and logs, and a scene (with the true
+    trail and MAD/MOD bookkeeping only (``View.track``); process events wait for the first
+    client; with one, every tick's series and logs, and a scene (with the true
     partition) at most every ``scene_period_s`` of wall time."""
 
     def __init__(self, spec: ViewSpec, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
