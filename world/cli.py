@@ -3,12 +3,12 @@ functions are what the tests call.
 
     auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
                  [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
-                 [--speed X] [--run-id RUN] [--foxglove [HOST:]PORT]
+                 [--speed X] [--run-id RUN] [--tls] [--credentials DIR] [--foxglove [HOST:]PORT]
     auvswarm export RUN_DIR --mcap FILE [--overwrite]
     auvswarm watch --connect ENDPOINT --foxglove [HOST:]PORT [--run RUN] [--credentials FILE]
-    auvswarm agent --id K --join RUN --connect ENDPOINT
+    auvswarm agent --id K --join RUN --connect ENDPOINT --credentials FILE
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
-    auvswarm plot RUN_DIR [RUN_DIR ...]
+    auvswarm plot RUN_DIR [RUN_DIR ...] [--inputs FILE]
     auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
                    [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] --out DIR
 """
@@ -75,10 +75,12 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
 
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         progress: bool | None = None, listen: str | None = None, overwrite: bool = False,
-        speed: float | None = None, run_id: str | None = None, foxglove: tuple[str, int] | None = None) -> dict:
+        speed: float | None = None, run_id: str | None = None, tls: bool = False,
+        credentials_dir: str | None = None, foxglove: tuple[str, int] | None = None) -> dict:
     """Run one scenario on ``engine``; write the run directory; return the summary.
-    ``listen``, ``speed`` (realtime: simulated s per wall s) and ``run_id`` are for the
-    Zenoh engines; ``foxglove`` (host, port) serves the live view (world/viewer.py)."""
+    ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
+    ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines;
+    ``foxglove`` (host, port) serves the live view (world/viewer.py)."""
     if engine not in ENGINE_CHOICES:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
     view = None
@@ -95,7 +97,8 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
             from world import zenoh_engine
 
             summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
-                                       overwrite=overwrite, speed=speed, run_id=run_id, view=view)
+                                       overwrite=overwrite, speed=speed, run_id=run_id, tls=tls,
+                                       credentials_dir=credentials_dir, view=view)
     finally:
         if view is not None:
             view.close()
@@ -104,11 +107,17 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
     return summary
 
 
-def plot_dirs(run_dirs: list[str | Path]) -> list[Path]:
-    """Figures of each run into RUN_DIR/figures/."""
+def plot_dirs(run_dirs: list[str | Path], inputs: str | Path | None = None) -> list[Path]:
+    """Figures of each run into RUN_DIR/figures/; with ``inputs``, only the applied commands
+    of the runs side by side into that file (``plots.fig_inputs_comparison``)."""
     from world import plots
     from world.recording import load_run
 
+    if inputs is not None:
+        path = Path(inputs)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
+        return [path]
     out: list[Path] = []
     for d in run_dirs:
         out.extend(plots.plot_run(load_run(d), Path(d) / "figures"))
@@ -138,7 +147,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
     """Our Table 2 beside the paper's."""
     cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
             ("MOD (m)", "mod_m", 2), ("MAD (m)", "mad_m", 2), ("Vio.", "violations", 0),
-            ("Runtime (ms)", "runtime_ms", 3)]
+            ("Runtime (ms)", "runtime_ms", 3), ("TV(u) m/s^3", "input_tv_mps3", 2)]
     head = f"{'Method':<16}{'':<7}" + "".join(f"{c[0]:>13}" for c in cols)
     lines = [head, "-" * len(head)]
     for key, s in summaries.items():
@@ -199,7 +208,7 @@ def _hostport(text: str) -> tuple[str, int]:
     return parse_hostport(text)
 
 
-def _credentials(text: str) -> str:
+def _credentials(text: str):
     from world.viewer import check_credentials
 
     return check_credentials(text)
@@ -228,6 +237,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime engine: simulated seconds per wall second (default run.realtime_speed)")
     r.add_argument("--run-id", type=checked(_run_id), default=None, metavar="RUN",
                    help="Zenoh engines: the run id in the key expressions (default <scenario>-<random>)")
+    r.add_argument("--tls", action="store_true",
+                   help="Zenoh engines: mutual TLS with certificates of a run CA (--listen tls/HOST:PORT)")
+    r.add_argument("--credentials", dest="credentials_dir", default=None, metavar="DIR",
+                   help="Zenoh engines: write join files for remote agents and observers to DIR "
+                        "(agent-K.json, observer.json; mode 0700)")
     r.add_argument("--foxglove", type=checked(_hostport), default=None, metavar="[HOST:]PORT",
                    help="serve the live view to Foxglove / Lichtblick on ws://HOST:PORT (host default 127.0.0.1; "
                         "the server has no authentication)")
@@ -245,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--run", type=checked(_run_id), default=None, metavar="RUN",
                    help="the run id (default: the first run whose world is alive on ENDPOINT)")
     w.add_argument("--credentials", type=checked(_credentials), default=None, metavar="FILE",
-                   help="the run's observer credentials file, for an authenticated run")
+                   help="the run's observer identity (join/observer.json of auvswarm run --credentials join/)")
     w.add_argument("--timeout", type=number(0), default=30.0, metavar="SECONDS",
                    help="how long to wait for a run to appear (default 30)")
 
@@ -264,6 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="figures from recordings")
     pl.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    pl.add_argument("--inputs", default=None, metavar="FILE",
+                    help="instead: the applied commands of the runs side by side, into FILE (PNG)")
 
     sw = sub.add_parser("sweep", help="a grid of runs (varied keys x seeds) in parallel; CSV and plots")
     sw.add_argument("scenario", help="scenario TOML")
@@ -304,14 +320,16 @@ def main(argv: list[str] | None = None) -> int:
             sc = load(path, overrides=args.overrides, controller=args.controller, seed=args.seed,
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-            if args.engine == "inproc" and (args.listen or args.speed or args.run_id):
-                parser.error(f"--listen, --speed, --run-id: expected only with --engine lockstep or realtime, "
-                             f"found --engine inproc")
+            zenoh_only = [f"--{k.replace('_', '-')}" for k in ("listen", "speed", "run_id") if getattr(args, k)]
+            if args.engine == "inproc" and zenoh_only:
+                parser.error(f"{', '.join(zenoh_only)}: expected only with --engine lockstep or realtime, "
+                             "found --engine inproc")
             from world.recording import check_new_run_dir
 
             check_new_run_dir(out, name="--out")
             summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
-                          speed=args.speed, run_id=args.run_id, foxglove=args.foxglove)
+                          speed=args.speed, run_id=args.run_id, tls=args.tls,
+                          credentials_dir=args.credentials_dir, foxglove=args.foxglove)
             print(format_summary(summary))
             print(f"run directory: {out}")
             return 0
@@ -338,12 +356,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "watch":
             from world.viewer import watch
 
+            if args.credentials is not None and args.run not in (None, args.credentials.run):
+                parser.error(f"--run: expected the run of --credentials, {args.credentials.run!r}, found {args.run!r}")
+
             res = watch(args.connect, args.foxglove, run=args.run, credentials=args.credentials,
                         timeout_s=args.timeout)
             print(f"watched run {res['run']}: {res['frames']} ticks")
             return 0
         if args.command == "plot":
-            for f in plot_dirs(args.run_dirs):
+            for f in plot_dirs(args.run_dirs, inputs=args.inputs):
                 print(f)
             return 0
         if args.command == "sweep":

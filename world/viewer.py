@@ -694,20 +694,24 @@ def layout(n: int = 5) -> str:
 
 # ----------------------------------------------------------------------------- a Zenoh observer
 
-def check_credentials(path: str) -> str:
-    """``--credentials FILE``: the run's observer identity. Runs of this version are not
-    authenticated (bus/session.py has no identities), so a file is refused, not ignored."""
-    raise ValueError(f"--credentials: expected no credentials file (runs of this version are not "
-                     f"authenticated), found {path!r}")
+def check_credentials(path: str):
+    """``--credentials FILE``: the run's observer identity (``bus.credentials``: the
+    ``join/observer.json`` of ``auvswarm run --credentials join/``); ``ValueError`` naming
+    what is wrong. Returns the identity."""
+    from bus.credentials import load_identity
+
+    ident = load_identity(path)
+    if ident.role != "observer":
+        raise ValueError(f"--credentials: expected the observer's identity, found {ident.describe()}")
+    return ident
 
 
-def _observer_config(connect: str, credentials: str | None):
-    """The observer's Zenoh client configuration (with its identity, ``check_credentials``)."""
+def _observer_config(connect: str, identity):
+    """The observer's Zenoh client configuration, logged in as ``identity`` (``None``: no
+    credentials, which an auvswarm world refuses)."""
     from bus.session import client_config
 
-    if credentials is not None:
-        check_credentials(credentials)
-    return client_config(connect=[connect])
+    return client_config(connect=[connect], identity=identity)
 
 
 class _Assembler:
@@ -801,13 +805,14 @@ class _Assembler:
         return f
 
 
-def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, credentials: str | None = None,
+def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, credentials=None,
           timeout_s: float = 30.0, on_ready=None) -> dict:
     """Observe a run over Zenoh (a client of the world's router at ``connect``: it subscribes
     to the run's ``obs``, ``cmd``, ``ctl/stop`` and liveliness keys and publishes nothing)
     and serve its live view on ``hostport``, until the run stops or its world disappears.
-    ``run``: the run id (default: the first run whose world token is alive). Returns the run
-    id and the number of ticks shown."""
+    ``run``: the run id (default: the identity's run, else the first run whose world token
+    is alive); ``credentials``: the observer's identity file (or a loaded
+    ``bus.credentials.Identity``). Returns the run id and the number of ticks shown."""
     import asyncio
 
     from agent.setup import from_served
@@ -818,13 +823,19 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
                              subscribe_into, watch_liveliness_into)
     from world.errors import EngineError
 
-    cfg = _observer_config(connect, credentials)
+    identity = check_credentials(credentials) if isinstance(credentials, (str, Path)) else credentials
+    if identity is not None:
+        if run is not None and run != identity.run:
+            raise ValueError(f"--run: expected the run of the credentials, {identity.run!r}, found {run!r}")
+        run = identity.run
+    cfg = _observer_config(connect, identity)
     mail = Mailbox()
     try:
         session_cm = open_session(cfg, retry_s=timeout_s)
         session = session_cm.__enter__()
     except SessionError as exc:
-        raise EngineError(f"--connect: cannot open a Zenoh session to {connect} ({exc})") from None
+        hint = "" if identity is not None else "; an auvswarm run admits the observer with --credentials FILE"
+        raise EngineError(f"--connect: cannot open a Zenoh session to {connect} ({exc}{hint})") from None
     subs = []
     view = None
     try:

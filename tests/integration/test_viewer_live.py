@@ -131,10 +131,16 @@ def test_watch_observes_a_lockstep_run_over_zenoh(tmp_path, procs):
     endpoint = f"tcp/127.0.0.1:{zport}"
     run_id = f"t-watch-{os.getpid()}"
     out = tmp_path / "run"
+    join = tmp_path / "join"
     world = _start(["run", OBSTACLES, "--engine", "lockstep", "--duration", "150", "--no-figures", "--out", str(out),
-                    "--listen", endpoint, "--run-id", run_id])
+                    "--listen", endpoint, "--run-id", run_id, "--credentials", str(join)])
     procs.append(world)
-    watcher = _start(["watch", "--connect", endpoint, "--foxglove", f"127.0.0.1:{fport}", "--timeout", "60"])
+    deadline = time.monotonic() + 60
+    while not (join / "observer.json").exists():  # written before the world's router opens
+        assert time.monotonic() < deadline and world.poll() is None, "no observer.json"
+        time.sleep(0.02)
+    watcher = _start(["watch", "--connect", endpoint, "--foxglove", f"127.0.0.1:{fport}", "--timeout", "60",
+                      "--credentials", str(join / "observer.json")])
     procs.append(watcher)
     got = asyncio.run(_client(fport, WANT, timeout_s=90))
     rc, _, err = _finish(world, 150)

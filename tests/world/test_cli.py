@@ -92,7 +92,7 @@ CASES = [  # (argv, the field the line must name, more text it must hold)
     (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "x"], "--foxglove", "found 'x'"),
     (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--run", "a b"], "--run", "found 'a b'"),
     (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--credentials", "observer.json"],
-     "--credentials", "found 'observer.json'"),
+     "--credentials", "expected a readable credentials file"),
 ]
 
 
