@@ -149,3 +149,14 @@ def test_real_processes_print_no_traceback(recorded, bad_toml):
     for argv, needles in cases:
         p = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
         assert_one_line(p.returncode, p.stdout + p.stderr, *needles)
+
+
+def test_watch_takes_only_the_observer_identity_of_its_run(tmp_path, capsys):
+    from bus.credentials import RunCredentials
+
+    RunCredentials.make("r1", 2).write_join_files(tmp_path / "join")
+    base = ["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--credentials"]
+    rc, out = call(cli_main, base + [str(tmp_path / "join" / "agent-0.json")], capsys)
+    assert_one_line(rc, out, "--credentials", "expected the observer's identity, found agent 0 of run 'r1'")
+    rc, out = call(cli_main, base + [str(tmp_path / "join" / "observer.json"), "--run", "r2"], capsys)
+    assert_one_line(rc, out, "--run", "expected the run of --credentials, 'r1', found 'r2'")
