@@ -735,7 +735,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
         listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
         spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         local_link: str = "unix", tls: bool = False, credentials_dir: str | Path | None = None,
-        insecure_for_benchmark: bool = False) -> dict:
+        insecure_for_benchmark: bool = False, view=None) -> dict:
     """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
     with ``spawn_agents``; module docstring); write the run directory; return the summary
     (summary.json plus the engine's counters: ``rejected_messages``, ``unresponsive_ticks``,
@@ -831,7 +831,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
             with open_session(router_config(listen=listen_on, auth=auth, low_latency=engine == "lockstep")) as session:
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
-                                      progress=progress, overwrite=overwrite, digest_=setup_digest,
+                                      progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,
                                       link=(local_link if unix else "tcp") if procs is not None else None,
                                       security="none" if auth is None else "tls" if tls else "usrpwd")
         except SessionError as exc:
@@ -846,7 +846,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
 
 
 def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort, *, engine,
-                   speed, startup_timeout_s, progress, overwrite, digest_, link, security) -> dict:
+                   speed, startup_timeout_s, progress, overwrite, digest_, link, security, view=None) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
@@ -864,7 +864,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                 pool.wait_for_agents()
                 start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
                 cpu0 = _cpu_now(procs)
-                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite)
+                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite, view=view)
                 cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
                 stop_pub.put(Stop(reason="done"))
                 stopped = True

@@ -83,6 +83,16 @@ CASES = [  # (argv, the field the line must name, more text it must hold)
     (["agent", "--id", "x", "--run", "r", "--connect", "tcp/127.0.0.1:7447"], "--id", "expected an integer, found 'x'"),
     (["agent", "--id", "0", "--run", "r", "--connect", "nowhere"], "endpoint", "found 'nowhere'"),
     (["agent", "--id", "0", "--connect", "tcp/127.0.0.1:7447"], "--run --join", "required"),
+    (RUN + ["--foxglove", "abc"], "--foxglove", "expected PORT or HOST:PORT with a port in 0 .. 65535, found 'abc'"),
+    (RUN + ["--foxglove", "127.0.0.1:99999"], "--foxglove", "found '127.0.0.1:99999'"),
+    (["export", "no/such/run", "--mcap", "x.mcap"], "run_dir", "expected a directory with recording.sqlite"),
+    (["export", "no/such/run"], "--mcap", "required"),
+    (["watch", "--foxglove", "8765"], "--connect", "required"),
+    (["watch", "--connect", "nowhere", "--foxglove", "8765"], "--connect", "found 'nowhere'"),
+    (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "x"], "--foxglove", "found 'x'"),
+    (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--run", "a b"], "--run", "found 'a b'"),
+    (["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--credentials", "observer.json"],
+     "--credentials", "expected a readable credentials file"),
 ]
 
 
@@ -139,3 +149,14 @@ def test_real_processes_print_no_traceback(recorded, bad_toml):
     for argv, needles in cases:
         p = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=60)
         assert_one_line(p.returncode, p.stdout + p.stderr, *needles)
+
+
+def test_watch_takes_only_the_observer_identity_of_its_run(tmp_path, capsys):
+    from bus.credentials import RunCredentials
+
+    RunCredentials.make("r1", 2).write_join_files(tmp_path / "join")
+    base = ["watch", "--connect", "tcp/127.0.0.1:7447", "--foxglove", "0", "--credentials"]
+    rc, out = call(cli_main, base + [str(tmp_path / "join" / "agent-0.json")], capsys)
+    assert_one_line(rc, out, "--credentials", "expected the observer's identity, found agent 0 of run 'r1'")
+    rc, out = call(cli_main, base + [str(tmp_path / "join" / "observer.json"), "--run", "r2"], capsys)
+    assert_one_line(rc, out, "--run", "expected the run of --credentials, 'r1', found 'r2'")
