@@ -27,10 +27,10 @@ import numpy as np
 
 from agent import coverage
 from agent.consensus import consensus_gradient
-from agent.params import AgentParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
+from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable"]
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +47,35 @@ class ControllerConfig:
     mode: str = "full"
     target_ratio: float = 0.0  # c, in workload units
     workload_obstacles: tuple[Obstacle, ...] = ()  # obstacle interiors excluded from Q
+    failsafe: FailsafeParams = FailsafeParams()  # the engine's failsafe contract (README "The failsafe")
+
+
+def failsafe_envelope(p, v, t_free: float, fs: FailsafeParams) -> tuple[tuple[float, float], float]:
+    """A disc (centre (m), radius (m)) holding every position, from now on, of a vehicle in
+    state (``p``, ``v``) that flies any command inside its box for at most ``t_free`` s and then
+    follows the failsafe contract (``FailsafeParams``: per-axis braking to a stop, held).
+
+    Per axis (the box and the failsafe act on each axis alone): the largest coordinate ever
+    reached is max(x0, x_T + max(w_T, 0)^2 / (2 u_b)), x_T = x0 + v0 T + u T^2 / 2 and
+    w_T = v0 + u T after full thrust (u = ``u_max_mps2``; the stop point x + w|w| / (2 u_b)
+    increases with both x and w, which full thrust maximises together; before T the position
+    is convex in t under full thrust, so at most at an end), then braking at u_b =
+    ``u_brake_mps2``; the smallest likewise. The zero-order hold's last braking step goes at
+    most u step_s^2 / 8 beyond the continuous stop. The disc is the circle around the
+    rectangle of both axes' intervals (centre: near the predicted stop point)."""
+    T = max(0.0, float(t_free))
+    u, ub = fs.u_max_mps2, fs.u_brake_mps2
+    pad = u * fs.step_s * fs.step_s / 8.0
+    lo_hi = []
+    for x0, v0 in ((float(p[0]), float(v[0])), (float(p[1]), float(v[1]))):
+        w_hi, w_lo = v0 + u * T, v0 - u * T
+        hi = x0 + v0 * T + 0.5 * u * T * T + max(w_hi, 0.0) ** 2 / (2.0 * ub)
+        lo = x0 + v0 * T - 0.5 * u * T * T - max(-w_lo, 0.0) ** 2 / (2.0 * ub)
+        lo, hi = min(x0, lo) - pad, max(x0, hi) + pad
+        lo_hi.append((lo, hi))
+    (x_lo, x_hi), (y_lo, y_hi) = lo_hi
+    r = 0.5 * math.hypot(x_hi - x_lo, y_hi - y_lo)
+    return (0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)), r * (1.0 + 1e-12) + 1e-9
 
 
 class NeighbourTable:
@@ -54,23 +83,32 @@ class NeighbourTable:
 
     The paper's agent (``robust = false``) trusts the last packet as if it were current.
     The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
-    ``p_j(t) = p_j + v_j (t - t_sent)``, and drops neighbours silent for longer than
-    ``neighbour_timeout_s``; ``age`` feeds the staleness margin of the barrier.
+    ``p_j(t) = p_j + v_j (t - t_sent)``; ``age`` feeds the staleness margin of the barrier;
+    a neighbour silent for longer than ``neighbour_timeout_s`` becomes a static obstacle, its
+    failsafe envelope (``failsafe_envelope``, from the packet and its receipt time).
     """
 
     def __init__(self) -> None:
         self._latest: dict[int, Packet] = {}
+        self._received: dict[int, float] = {}
 
-    def update(self, inbox: tuple[Packet, ...], own_id: int) -> None:
+    def update(self, inbox: tuple[Packet, ...], own_id: int, t: float) -> None:
+        """Keep each sender's newest packet and the observation time ``t`` it came with."""
         for pkt in inbox:
             if pkt.sender == own_id:
                 continue
             old = self._latest.get(pkt.sender)
             if old is None or (pkt.t_sent, pkt.seq) > (old.t_sent, old.seq):
                 self._latest[pkt.sender] = pkt
+                self._received[pkt.sender] = t
+
+    def received(self, sender: int) -> float:
+        """The observation time the sender's latest packet arrived with."""
+        return self._received[sender]
 
     def forget(self, sender: int) -> None:
         self._latest.pop(sender, None)
+        self._received.pop(sender, None)
 
     def packets(self) -> list[Packet]:
         return [self._latest[s] for s in sorted(self._latest)]
@@ -95,6 +133,7 @@ class Controller:
         self.kind = config.agent.controller
         self._rng = rng
         self._table = NeighbourTable()
+        self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
         # The mission space Q is a safe set of the controllers with the safety layer; Lloyd and
         # APF keep only the box and the velocity row (Sec. 5.3).
         keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
@@ -117,8 +156,11 @@ class Controller:
         ``t`` (first-order hold): p_j + v_j h and R_j + (dR_j/dt) h with h = min(tau,
         ``predict_horizon_s``); without it the last packet is used as is (the discrete
         consensus term then mixes R_i(t) with R_j(t - tau) and limit-cycles, see README).
-        The robust agent dead-reckons the position over the whole age, drops neighbours
-        silent for longer than ``neighbour_timeout_s`` and returns a staleness margin.
+        The robust agent dead-reckons the position over the whole age and returns a staleness
+        margin; a neighbour silent for longer than ``neighbour_timeout_s`` leaves this list (the
+        partition and the consensus go on without it) for ``self.stopped``: (sender, centre,
+        radius) of its failsafe envelope, a static obstacle of the safety filter until it is
+        heard again (``silent_envelope``).
         """
         a = self.config.agent
         predict = a.predict or a.robust
@@ -126,10 +168,11 @@ class Controller:
         timeout = a.neighbour_timeout_s
         horizon = a.predict_horizon_s
         out = []
+        stopped = []
         for pkt in self._table.packets():
             age = max(0.0, t - pkt.t_sent)
             if robust and age > timeout:
-                self._table.forget(pkt.sender)
+                stopped.append((pkt.sender, *self.silent_envelope(pkt)))
                 continue
             h_ratio = min(age, horizon) if predict else 0.0
             h_pos = age if robust else h_ratio
@@ -137,7 +180,20 @@ class Controller:
             p = (px + vx * h_pos, py + vy * h_pos)
             ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
             out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
+        self.stopped = stopped
         return out
+
+    def silent_envelope(self, pkt: Packet) -> tuple[tuple[float, float], float]:
+        """Where neighbour ``pkt.sender`` can be from now on if it fell silent after ``pkt``:
+        its failsafe envelope (``failsafe_envelope``). The contract (``FailsafeParams``) bounds
+        its free flight: the packet left with the command's first tick t_a >= t_sent and reached
+        us one tick later at the earliest (t_received >= t_a + step_s), and the command was flown
+        for at most ``hold_s`` from t_a, so T <= t_received - step_s - t_sent + hold_s. That
+        holds if ``pkt`` was the last packet it sent (a vehicle alive but unheard is not bound
+        by it: before ``neighbour_timeout_s`` the staleness margin covers that case)."""
+        fs = self.config.failsafe
+        t_free = max(0.0, self._table.received(pkt.sender) - fs.step_s - pkt.t_sent) + fs.hold_s
+        return failsafe_envelope(pkt.p, pkt.v, t_free, fs)
 
     def staleness_margin(self, age: float) -> float:
         """Robust agent: distance by which the inter-AUV barrier is inflated for a neighbour
@@ -165,7 +221,7 @@ class Controller:
         cfg = self.config
         a = cfg.agent
         veh = cfg.vehicle
-        self._table.update(obs.inbox, cfg.agent_id)
+        self._table.update(obs.inbox, cfg.agent_id, float(obs.t))
         # own state and neighbours as plain floats (2-vectors: the same IEEE operations as
         # numpy, far fewer Python-level calls); the coverage and safety layers take them as is
         px, py = float(obs.p[0]), float(obs.p[1])
@@ -213,6 +269,9 @@ class Controller:
             ux, uy = ux + rx, uy + ry
         if kind == "proposed" or kind == "cbf_only":
             obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
+            # neighbours presumed stopped: their whole failsafe envelope is an obstacle (full
+            # responsibility, Eq. 44-46; the inter-AUV row's half-and-half split needs a partner)
+            obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
             neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m, _ in nbrs]
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:

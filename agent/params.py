@@ -42,6 +42,21 @@ class SafetyParams:
     margin_m: float = _f(1.0, "inflation of d_safe inside the filter only (metrics keep d_safe): the one-step relative kinematic bound 2 v_max dt, absorbing ZOH sampling and the finite slack penalty", "m", min=0.0)
 
 
+@dataclass(frozen=True, slots=True)
+class FailsafeParams:
+    """The failsafe contract of the run's engine, which every agent may rely on (README "The
+    failsafe", bus/SCHEMA.md §9): a vehicle flies a command for at most ``hold_s`` from the tick
+    the world first applies it; from then on, until a new command arrives, it brakes at full
+    box authority, ``clip(-v / step_s, -u_max, u_max)`` per axis (``agent.safety.braking_command``),
+    to a stop, and holds station. Set by the world (``world.sim.agent_setups``), not a scenario
+    section."""
+
+    hold_s: float = _f(0.1, "longest a command is flown from the tick it first applies (inproc, lockstep: one control step; realtime: run.failsafe_hold_s)", "s", min=0.0, min_exclusive=True)
+    step_s: float = _f(0.1, "the world's tick: the zero-order hold of every command, the failsafe's included", "s", min=0.0, min_exclusive=True)
+    u_max_mps2: float = _f(1.5, "largest actuator limit per axis in the swarm (free flight before the failsafe)", "m/s^2", min=0.0, min_exclusive=True)
+    u_brake_mps2: float = _f(1.5, "smallest actuator limit per axis in the swarm (the failsafe's braking)", "m/s^2", min=0.0, min_exclusive=True)
+
+
 CONTROLLER_KINDS = ("proposed", "lloyd", "apf", "cbf_only")
 BISECTOR_FORCES = ("exact", "radial")  # readings of Eq. 33, see agent/consensus.py
 
@@ -63,7 +78,7 @@ class AgentParams:
     predict: bool = _f(True, "extrapolate neighbour packets to the observation time: p + v age, R + dR/dt age (horizon below)")
     predict_horizon_s: float = _f(1.0, "paper agent: longest age extrapolated (older packets are held at this horizon)", "s", min=0.0)
     robust: bool = _f(False, "robust agent: staleness-aware neighbour model (docs/channel.md, \"Staleness margin\")")
-    neighbour_timeout_s: float = _f(30.0, "robust agent drops neighbours silent this long", "s", min=0.0, min_exclusive=True)
+    neighbour_timeout_s: float = _f(30.0, "robust agent: a neighbour silent this long is presumed stopped by its failsafe and kept as a static obstacle (its failsafe envelope) until heard again", "s", min=0.0, min_exclusive=True)
     eps_v_mps: float = _f(0.05, "deadlock test: speed below this (Remark 2)", "m/s", min=0.0)
     eps_g: float = _f(1.0, "deadlock test: gradient norm above this (Remark 2)", "", min=0.0)
     perturb_mps2: float = _f(0.2, "deadlock perturbation magnitude (Remark 2)", "m/s^2", min=0.0)

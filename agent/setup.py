@@ -25,12 +25,12 @@ import numpy as np
 
 from agent import coverage
 from agent.controllers import Controller, ControllerConfig, make_controller
-from agent.params import AgentParams, SafetyParams, VehicleParams
+from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle
 
 __all__ = ["AgentSetup", "SetupError", "served_tree", "from_served", "tree_digest", "step_timed"]
 
-_PARAMS = {"vehicle": VehicleParams, "agent": AgentParams, "safety": SafetyParams}
+_PARAMS = {"vehicle": VehicleParams, "agent": AgentParams, "safety": SafetyParams, "failsafe": FailsafeParams}
 _TOP = ("agent_id", *_PARAMS, "density", "domain", "mode", "target_ratio", "workload_obstacles",
         "seed_entropy", "seed_spawn_key", "engine", "dt_s", "realtime_speed")
 

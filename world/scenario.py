@@ -175,6 +175,10 @@ class RunOptions:
                                min=0.0, min_exclusive=True)
     reply_timeout_s: float = _f(5.0, "lockstep engine: wall-clock deadline for a reply", "s",
                                 min=0.0, min_exclusive=True)
+    failsafe_hold_s: float = _f(0.2, "realtime engine: longest a command is flown (simulated, whole control "
+                                "steps, at least one) from the tick it first applies; then the failsafe brakes the "
+                                "vehicle until a new command arrives (README \"The failsafe\")", "s",
+                                min=0.0, min_exclusive=True)
     realtime_lag_s: float = _f(0.5, "realtime engine: command latency (simulated) the agents budget for; "
                                "d_safe is inflated by 2 v_max times this (Sec. 2.3.3: d_safe > ... + v_max tau_delay)",
                                "s", min=0.0)
@@ -459,6 +463,8 @@ def _check_cross(s: Scenario) -> None:
     if s.safety.dt_s != 0.0 and abs(s.safety.dt_s - s.dt_s) > 1e-12:
         raise err("safety.dt_s", f"0 (continuous-time velocity row) or the control step dt_s = {_num(s.dt_s)}",
                   s.safety.dt_s)
+    if s.run.failsafe_hold_s < s.dt_s - 1e-12:
+        raise err("run.failsafe_hold_s", f"at least one control step, dt_s = {_num(s.dt_s)}", s.run.failsafe_hold_s)
     w = s.swarm
     n = w.n
     if len(w.capability) != n:

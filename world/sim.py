@@ -12,8 +12,8 @@ per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick 
 2. The engine gets a ``Decision`` from each agent (by function call or over Zenoh).
 3. ``apply(decisions)``: the actuator box |u_x|, |u_y| <= u_max (Table 1) is applied by the
    world; an agent with no decision for tick k (dead, frozen, or late) gets the vehicle's
-   failsafe, maximum braking within the box (like a link-loss failsafe, docs/channel.md
-   "Real modems"); packets go to the channel with the true positions at t_k; the exact
+   failsafe, maximum braking within the box to a stop (like a link-loss failsafe,
+   docs/channel.md "Real modems"; the contract: README "The failsafe", ``failsafe_params``); packets go to the channel with the true positions at t_k; the exact
    zero-order-hold double integrator (Eq. 10) advances the truth to t_{k+1}.
 
 Same seed, same scenario, same decisions: same result, whatever the engine.
@@ -29,6 +29,8 @@ import numpy as np
 
 from agent import coverage
 from agent.controllers import ControllerConfig
+from agent.params import FailsafeParams
+from agent.safety import braking_command
 from agent.setup import AgentSetup
 from bus import schema
 from bus.messages import Decision, Observation, Obstacle, Packet
@@ -37,7 +39,8 @@ from faults.process import ProcessSchedule, ProcessState, Transition
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "agent_setups", "controller_config", "density_of"]
+__all__ = ["World", "TickResult", "agent_setups", "controller_config", "density_of", "failsafe_params",
+           "failsafe_hold_steps"]
 
 _INBOX_ORDER = operator.itemgetter(0, 1, 2)  # (t_deliver, sender, seq)
 
@@ -54,8 +57,24 @@ def _obstacles(s: Scenario) -> tuple[Obstacle, ...]:
                  for o in s.obstacles)
 
 
-def controller_config(s: Scenario, i: int) -> ControllerConfig:
-    """Agent ``i``'s a-priori knowledge: its vehicle, the swarm parameters, the stored map."""
+def failsafe_params(s: Scenario, engine: str = "inproc") -> FailsafeParams:
+    """The failsafe contract of ``engine`` (README "The failsafe"): a command is flown for at
+    most one control step (inproc, lockstep) or ``failsafe_hold_steps`` steps (realtime) from
+    the tick it first applies, then the vehicle brakes (``World.apply``)."""
+    dt = float(s.dt_s)
+    u = [vehicle_params(s, i).u_max_mps2 for i in range(s.swarm.n)]
+    hold = failsafe_hold_steps(s) * dt if engine == "realtime" else dt
+    return FailsafeParams(hold_s=hold, step_s=dt, u_max_mps2=max(u), u_brake_mps2=min(u))
+
+
+def failsafe_hold_steps(s: Scenario) -> int:
+    """``run.failsafe_hold_s`` in control steps (at least one)."""
+    return max(1, int(math.floor(s.run.failsafe_hold_s / s.dt_s + 1e-9)))
+
+
+def controller_config(s: Scenario, i: int, engine: str = "inproc") -> ControllerConfig:
+    """Agent ``i``'s a-priori knowledge: its vehicle, the swarm parameters, the stored map,
+    the engine's failsafe contract."""
     return ControllerConfig(
         agent_id=i,
         vehicle=vehicle_params(s, i),
@@ -66,6 +85,7 @@ def controller_config(s: Scenario, i: int) -> ControllerConfig:
         mode=s.partition.mode,
         target_ratio=target_ratio(s),
         workload_obstacles=() if s.partition.obstacles_in_workload else _obstacles(s),
+        failsafe=failsafe_params(s, engine),
     )
 
 
@@ -81,7 +101,7 @@ def agent_setups(s: Scenario, engine: str = "inproc", speed: float | None = None
     speed = s.run.realtime_speed if speed is None else float(speed)
     out = []
     for i, seq in enumerate(seed_streams(s).agents):
-        config = controller_config(s, i)
+        config = controller_config(s, i, engine)
         if engine == "realtime":
             extra = 2.0 * config.vehicle.v_max_mps * s.run.realtime_lag_s
             config = replace(config, safety=replace(config.safety, margin_m=config.safety.margin_m + extra))
@@ -257,8 +277,9 @@ class World:
             if d is not None and st == "alive" and d.k == self.k:
                 used[i] = d
             else:
-                # failsafe: maximum braking within the box
-                ux, uy = -vl[i][0] / dt, -vl[i][1] / dt
+                # the failsafe (README "The failsafe"): full box authority against the velocity
+                # per axis, to a stop, then station held; the same law as the filter's fallback
+                ux, uy = braking_command(vl[i], u_max=self._u_lim[i], dt=dt).tolist()
             lim = self._u_lim[i]  # the actuator box (finite values: as dynamics.clip_box)
             rows.append((min(max(float(ux), -lim), lim), min(max(float(uy), -lim), lim)))
         u = np.array(rows, dtype=np.float64)

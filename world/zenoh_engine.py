@@ -23,7 +23,8 @@ Unix-domain socket beside the TCP listener (``local_link="tcp"``: over ``listen`
   No wall clock enters any decision otherwise, so a run equals ``inproc`` with the same seed.
 * ``RealtimePool``: tick k at wall time ``k dt / speed``; publish the observations (latest-only
   streams), apply the latest command of each agent (zero-order hold: a command is used
-  until the next one arrives; its packet is sent once), never wait.
+  until the next one arrives, for at most ``run.failsafe_hold_s`` of simulated time from
+  the tick it first applies, then the world's failsafe; its packet is sent once), never wait.
 
 Process faults. A scheduled ``faults.process`` entry is executed on the real process: kill ->
 SIGKILL, freeze -> SIGSTOP, thaw -> SIGCONT, restart -> SIGKILL (if running) and a new agent
@@ -80,7 +81,7 @@ from world.engine import ExchangePool, run_loop
 from world.errors import EngineError, RecordingError
 from world.recording import RECORDING_FILE, write_summary
 from world.scenario import Scenario
-from world.sim import World, agent_setups
+from world.sim import World, agent_setups, failsafe_hold_steps
 
 __all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S"]
@@ -505,7 +506,8 @@ class RealtimePool(_ZenohPool):
         super().__init__(*args, obs_publisher=state_publisher, **kw)
         self.speed = float(speed)
         self.period_s = self.s.dt_s / self.speed
-        self.hold_limit_s = float(self.s.run.reply_timeout_s)
+        self.hold_ticks = failsafe_hold_steps(self.s)  # the failsafe contract (README "The failsafe")
+        self.first_k = [0] * self.n  # the tick each agent's held command first applied
         self.wall0: float | None = None
         self.held: list[tuple[Decision, float, int] | None] = [None] * self.n  # (cmd, arrival, incarnation)
         self.fresh = [False] * self.n
@@ -553,21 +555,20 @@ class RealtimePool(_ZenohPool):
         for i, o in enumerate(observations):
             if o is not None and world.status[i] == "alive" and self.present[i]:
                 self.obs_pub[i].put_bytes(schema.encode(o))
-        now = time.perf_counter()
         out: dict[int, Decision] = {}
         for i in range(self.n):
             h = self.held[i]
             if h is None or world.status[i] != "alive" or h[2] != world.incarnation[i]:
                 continue
-            d, arrived, _ = h
-            if now - arrived > self.hold_limit_s:
-                self.stale_ticks += 1
-                self.unresponsive[i] += 1
-                continue
+            d = h[0]
             if self.fresh[i]:
                 self.fresh[i] = False
+                self.first_k[i] = world.k
                 self.lag_ticks.append(world.k - d.k)
                 out[i] = dataclasses.replace(d, k=world.k)
+            elif world.k - self.first_k[i] >= self.hold_ticks:
+                self.stale_ticks += 1  # held for the contract's hold: World.apply's failsafe
+                self.unresponsive[i] += 1
             else:
                 self.held_ticks += 1
                 out[i] = dataclasses.replace(d, k=world.k, packet=None)  # the packet went out once

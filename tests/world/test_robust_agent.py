@@ -46,7 +46,8 @@ def test_robust_agent_drops_silent_neighbours_and_dead_reckons():
     believed = ctl._neighbours(4.0)  # the packet is 4 s old: dead-reckoned over the whole age
     assert believed[0][1] == pytest.approx([2604.0, 2500.0])
     d = ctl.step(Observation(k=1, t=10.5, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
-    assert d.diagnostics.n_neighbours == 0  # silent for 10.5 s > 10 s timeout
+    assert d.diagnostics.n_neighbours == 0  # silent for 10.5 s > 10 s timeout: out of the partition
+    assert [j for j, _, _ in ctl.stopped] == [1]  # but kept as a static obstacle (tests/world/test_failsafe.py)
     paper, _ = _controller(False)
     paper.step(obs)
     assert paper._neighbours(4.0)[0][1] == pytest.approx([2601.0, 2500.0])  # horizon 1 s
