@@ -62,6 +62,9 @@ class ProcessFault:
     t_s: float = field(default=0.0, metadata={"doc": "when", "unit": "s", "min": 0.0})
     agent: int = field(default=0, metadata={"doc": "agent index", "min": 0})
     action: str = field(default="kill", metadata={"doc": "what", "choices": PROCESS_ACTIONS})
+    for_s: float = field(default=0.0, metadata={"doc": "freeze only: thaw this long after t_s (0: until a thaw "
+                                                       "entry), so that one entry is one fault", "unit": "s",
+                                                "min": 0.0})
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,9 +121,11 @@ class ProcessSchedule:
 
     Validation (``FaultConfigError`` naming ``<path>[i].<field>``, expected and found):
     each entry a ``ProcessFault`` with finite ``t_s >= 0``, ``agent`` in [0, n_agents),
-    ``action`` in ``PROCESS_ACTIONS``; times non-decreasing (faults at equal times apply
-    in the given order); every action a valid transition from the state the earlier
-    faults lead to (e.g. no thaw of an agent that is not frozen).
+    ``action`` in ``PROCESS_ACTIONS``, ``for_s`` 0 unless the action is a freeze; times
+    non-decreasing (faults at equal times apply in the given order); every action a valid
+    transition from the state the earlier faults lead to (e.g. no thaw of an agent that is
+    not frozen). A freeze with ``for_s > 0`` is the freeze and a thaw at ``t_s + for_s``
+    (``faults``: the expanded schedule, sorted by time, stable).
     """
 
     def __init__(self, faults: Sequence[ProcessFault], n_agents: int, *, path: str = "faults.process") -> None:
@@ -129,23 +134,33 @@ class ProcessSchedule:
         self.n_agents = n_agents
         state = ProcessState.initial(n_agents)
         prev_t = -math.inf
+        expanded: list[tuple[float, int, ProcessFault, str, str]] = []  # (t, order, fault, where, key)
         for i, fault in enumerate(faults):
             where = f"{path}[{i}]"
             if not isinstance(fault, ProcessFault):
                 raise FaultConfigError(where, "a ProcessFault", fault)
             validate_fields(fault, where)
-            if fault.agent >= n_agents:
-                raise FaultConfigError(f"{where}.agent", f"an agent index in [0, {n_agents - 1}]", fault.agent)
+            if fault.for_s and fault.action != "freeze":
+                raise FaultConfigError(f"{where}.for_s", f"0 for action {fault.action!r} (a duration is a freeze's)",
+                                       fault.for_s)
             if fault.t_s < prev_t:
                 raise FaultConfigError(f"{where}.t_s", f"faults sorted by time (>= {prev_t:g}, the previous t_s)",
                                        fault.t_s)
+            prev_t = fault.t_s
+            expanded.append((fault.t_s, len(expanded), fault, where, f"{where}.action"))
+            if fault.for_s:
+                thaw = ProcessFault(t_s=fault.t_s + fault.for_s, agent=fault.agent, action="thaw")
+                expanded.append((thaw.t_s, len(expanded), thaw, where, f"{where}.for_s (its thaw)"))
+        expanded.sort(key=lambda e: (e[0], e[1]))
+        for _, _, fault, where, action_key in expanded:
+            if fault.agent >= n_agents:
+                raise FaultConfigError(f"{where}.agent", f"an agent index in [0, {n_agents - 1}]", fault.agent)
             if not state.can_apply(fault.agent, fault.action):
                 valid = ", ".join(map(repr, state.allowed(fault.agent, scheduled_only=True)))
-                raise FaultConfigError(f"{where}.action", f"one of {valid} for agent {fault.agent}, which is "
+                raise FaultConfigError(action_key, f"one of {valid} for agent {fault.agent}, which is "
                                        f"{state.status[fault.agent]!r} at t = {fault.t_s:g} s", fault.action)
             state = state.apply(fault.agent, fault.action)[0]
-            prev_t = fault.t_s
-        self.faults: tuple[ProcessFault, ...] = tuple(faults)
+        self.faults: tuple[ProcessFault, ...] = tuple(e[2] for e in expanded)
 
     def due(self, t_prev: float | None, t_now: float) -> list[ProcessFault]:
         """Faults with t_prev < t_s <= t_now (s, 1e-9 s rounding slack), in schedule order.

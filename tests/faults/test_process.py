@@ -154,3 +154,24 @@ def test_the_world_applies_faults_and_reports_through_the_state_machine_and_queu
     assert w.process(0, "alive") == Transition(0, "alive", "alive", 1, "")  # a join: a new process, no effect
     assert w.process_events == [(0.0, 1, "kill"), (0.1, 1, "restart"), (0.1, 2, "freeze"), (0.1, 0, "dead"),
                                 (0.1, 0, "alive")]
+
+
+def test_a_freeze_for_a_duration_is_a_freeze_and_a_thaw():
+    sched = ProcessSchedule([F(5.0, 1, "freeze", for_s=20.0), F(10.0, 0, "kill")], 3)
+    assert sched.faults == (F(5.0, 1, "freeze", for_s=20.0), F(10.0, 0, "kill"), F(25.0, 1, "thaw"))
+    assert sched.state_at(24.9).status == ("dead", "frozen", "alive")
+    assert sched.state_at(25.0).status == ("dead", "alive", "alive")
+
+
+@pytest.mark.parametrize("faults, message", [
+    ([F(1.0, 0, "kill", for_s=5.0)], "faults.process[0].for_s: expected 0 for action 'kill' (a duration is a "
+                                     "freeze's), found 5.0"),
+    ([F(1.0, 0, "freeze", for_s=-1.0)], "faults.process[0].for_s: expected >= 0.0, found -1.0"),
+    ([F(1.0, 0, "freeze", for_s=5.0), F(2.0, 0, "kill")],
+     "faults.process[0].for_s (its thaw): expected one of 'restart' for agent 0, which is 'dead' at t = 6 s, "
+     "found 'thaw'"),
+])
+def test_a_freeze_duration_is_validated(faults, message):
+    with pytest.raises(FaultConfigError) as err:
+        ProcessSchedule(faults, 3)
+    assert str(err.value) == message

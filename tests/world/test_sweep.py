@@ -217,3 +217,16 @@ def test_plot_sweep_numeric_and_categorical(tmp_path):
         [f"{m}_vs_{k}.png" for k in ("faults.channel.dropout", ROBUST) for m in ("violations", "ccost_cv", "ctime_s")]
         + ["overview_faults.channel.dropout.png", f"overview_{ROBUST}.png"])
     assert plot_sweep([], ["x"], tmp_path / "none") == []
+
+
+def test_one_process_fault_is_swept_by_its_fields():
+    """``faults.process.0.<field>`` sets the one fault of a sweep point (the array entry is made
+    on first use), so a grid of actions x agents x times x freeze durations is a product."""
+    from world.scenario import load_scenario
+
+    grid = build_grid(SCENARIO, parse_vary(["faults.process.0.agent=1,4", "faults.process.0.for_s=5,20"]), [1],
+                      duration_s=DURATION, overrides=["faults.process.0.action=freeze", "faults.process.0.t_s=3"])
+    faults = [load_scenario(SCENARIO, p.overrides).faults.process for p in grid]
+    assert [(f[0].agent, f[0].for_s, f[0].action, f[0].t_s) for f in faults] == [
+        (1, 5.0, "freeze", 3.0), (1, 20.0, "freeze", 3.0), (4, 5.0, "freeze", 3.0), (4, 20.0, "freeze", 3.0)]
+    assert len({p.digest for p in grid}) == 4
