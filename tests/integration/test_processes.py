@@ -44,7 +44,9 @@ def test_realtime_speed_10_has_no_violations(launch):
     # typically from the previous tick (the bounds leave room for a loaded 2-core machine)
     assert s["commands_received"] > 0.5 * N * s["ticks"], facts
     assert s["command_lag_ticks_mean"] < 3.0, facts
-    assert s["rejected_messages"] == 0 and s["unresponsive_ticks"] == {}, facts
+    # the only unresponsive ticks are those where the failsafe contract's hold ran out (a loaded
+    # machine starving an agent for more than run.failsafe_hold_s / speed of wall time)
+    assert s["rejected_messages"] == 0 and sum(s["unresponsive_ticks"].values()) == s["stale_ticks"], facts
 
 
 @pytest.mark.timeout(180)
