@@ -53,7 +53,8 @@ class ControllerConfig:
 def failsafe_envelope(p, v, t_free: float, fs: FailsafeParams) -> tuple[tuple[float, float], float]:
     """A disc (centre (m), radius (m)) holding every position, from now on, of a vehicle in
     state (``p``, ``v``) that flies any command inside its box for at most ``t_free`` s and then
-    follows the failsafe contract (``FailsafeParams``: per-axis braking to a stop, held).
+    follows the failsafe contract (``FailsafeParams``: per-axis braking to a stop, held), under
+    the zero-order-hold double integrator of Eq. 10 and the box of Table 1.
 
     Per axis (the box and the failsafe act on each axis alone): the largest coordinate ever
     reached is max(x0, x_T + max(w_T, 0)^2 / (2 u_b)), x_T = x0 + v0 T + u T^2 / 2 and
@@ -105,10 +106,6 @@ class NeighbourTable:
     def received(self, sender: int) -> float:
         """The observation time the sender's latest packet arrived with."""
         return self._received[sender]
-
-    def forget(self, sender: int) -> None:
-        self._latest.pop(sender, None)
-        self._received.pop(sender, None)
 
     def packets(self) -> list[Packet]:
         return [self._latest[s] for s in sorted(self._latest)]
