@@ -23,14 +23,30 @@ pytestmark = pytest.mark.zenoh
 N = 5
 
 
+def assert_inside_envelope(run, agent: int, fs) -> None:
+    """From the state its last packet carried on, the vehicle stays inside the failsafe
+    envelope of that packet, received at the earliest delivery to any other vehicle."""
+    pk = run.packets
+    sent = pk[(pk["kind"] == "send") & (pk["sender"] == agent)]
+    last = sent[np.argmax(sent["t"])]
+    got = pk[(pk["kind"] == "deliver") & (pk["sender"] == agent) & (pk["seq"] == last["seq"])]
+    k0 = int(round(last["t_sent"] / fs.step_s))
+    t_free = got["t"].min() - fs.step_s - last["t_sent"] + fs.hold_s
+    (cx, cy), r = failsafe_envelope(run.p[k0, agent], run.v[k0, agent], t_free, fs)
+    d = np.hypot(run.p[k0:, agent, 0] - cx, run.p[k0:, agent, 1] - cy)
+    assert d.max() <= r, (d.max(), r)
+    assert np.hypot(*run.v[k0, agent]) > 0.5  # it was moving: the envelope is not a point
+
+
 @pytest.mark.timeout(180)
 def test_lockstep_brakes_a_killed_agents_vehicle_from_the_next_step(launch):
-    lx = launch("ls-kill", OBSTACLES, "--engine", "lockstep", "--duration", "20", "--set", "run.record_packets=false",
+    lx = launch("ls-kill", OBSTACLES, "--engine", "lockstep", "--duration", "20",
                 "--set", 'faults.process=[{t_s = 5.0, agent = 2, action = "kill"}]')
     assert lx.wait(120) == 0, lx.stderr
     run = load_run(lx.out)
     assert np.all(np.isfinite(run.diag["compute_ms"][:50, 2])) and np.all(np.isnan(run.diag["compute_ms"][50:, 2]))
     assert_failsafe_from(run, 2, 50)
+    assert_inside_envelope(run, 2, failsafe_params(load_scenario(OBSTACLES), "lockstep"))
     assert lx.summary()["agents_lost"] == [2]
 
 
@@ -64,15 +80,7 @@ def test_realtime_holds_a_silent_agents_command_only_for_the_stated_hold(launch)
     flown = int(np.sum(ms[:k_f] == ms[k_f - 1]))
     assert 1 <= flown <= round(fs.hold_s / s.dt_s), flown
     assert_failsafe_from(run, 2, k_f)
-    # the envelope of the last packet that reached anyone holds the vehicle from then on
-    pk = run.packets
-    sent = pk[(pk["kind"] == "send") & (pk["sender"] == 2)]
-    last = sent[np.argmax(sent["t"])]
-    got = pk[(pk["kind"] == "deliver") & (pk["sender"] == 2) & (pk["seq"] == last["seq"])]
-    k0 = int(round(last["t_sent"] / s.dt_s))
-    (cx, cy), r = failsafe_envelope(run.p[k0, 2], run.v[k0, 2], got["t"].min() - fs.step_s - last["t_sent"] + fs.hold_s, fs)
-    d = np.hypot(run.p[k0:, 2, 0] - cx, run.p[k0:, 2, 1] - cy)
-    assert d.max() <= r, (d.max(), r)
+    assert_inside_envelope(run, 2, fs)
 
 
 @pytest.mark.timeout(240)
