@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +22,11 @@ KINDS = ("kill", "freeze 5 s", "freeze 20 s", "freeze 60 s", "restart")
 AGENTS = ((False, "paper"), (True, "robust"))
 
 
-def _kind(row: dict) -> str:
-    action = row["faults.process.0.action"]
-    if action == "freeze":
-        return f"freeze {float(row['faults.process.0.for_s']):g} s"
-    return action
+def _fault(run_dir: Path) -> dict:
+    """The run's one process fault, from its resolved scenario (varied or ``--set`` alike)."""
+    with (run_dir / "scenario.toml").open("rb") as fh:
+        [fault] = tomllib.load(fh)["faults"]["process"]
+    return fault
 
 
 def load(dirs: list[str]) -> list[dict]:
@@ -33,7 +34,9 @@ def load(dirs: list[str]) -> list[dict]:
     for d in dirs:
         for r in read_csv(Path(d) / "sweep.csv"):
             if r["status"] in ("ran", "reused"):
-                r["kind"] = _kind(r)
+                f = _fault(Path(d) / r["run_dir"])
+                r.update({f"faults.process.0.{k}": v for k, v in f.items()})
+                r["kind"] = f"freeze {float(f['for_s']):g} s" if f["action"] == "freeze" else f["action"]
                 rows.append(r)
     return rows
 
@@ -97,7 +100,7 @@ def figure(rows: list[dict], path: Path) -> None:
         ax.set_xticks(range(len(times)), [f"{t:g}" for t in times])
         ax.set_yticks(range(len(kinds)), kinds)
         ax.set_xlabel("fault time t (s)")
-        ax.set_title(f"{name} agent: AUV-AUV violation ticks\n(sum over the faulted AUV; runs with any)")
+        ax.set_title(f"{name} agent: AUV-AUV violation ticks\n(sum over the 5 AUVs faulted in turn; runs with any)")
     fig.colorbar(im, ax=axes, label="log10(1 + ticks)")
     fig.suptitle("Experiment 3, one process fault per run (inproc)")
     path.parent.mkdir(parents=True, exist_ok=True)
