@@ -157,21 +157,23 @@ def test_a_tls_run_admits_only_its_certificates_and_rejects_a_spoofed_packet(lau
     a1, ob = lx.identity("agent-1"), lx.identity("observer")
     assert lx.endpoint.startswith("tls/") and a1.tls is not None
     started(lx)
-    plain = Identity(a1.run, "agent", 1, "agent-1", a1.password)  # the right password, no certificate
-    for conf in (plain_client(lx.endpoint), plain_client(lx.endpoint, "agent-1", a1.password),
-                 plain_client(lx.endpoint.replace("tls/", "tcp/"), "agent-1", a1.password)):
-        assert refused(conf)
-    with pytest.raises(ValueError, match=r"^connect: expected TLS credentials"):
-        client_config(connect=[lx.endpoint], identity=plain)
-    forged = dataclasses.replace(a1, password="x" * 32)
-    with pytest.raises(SessionError):
-        with open_session(client_config(connect=[lx.endpoint], identity=forged)):
-            pass
     got: list[str] = []
+    # the tap and the intruder first, while the agents are still starting (a 20 s lockstep run
+    # ticks through in well under a second), then the refusals, while the run goes on
     with open_session(client_config(connect=[lx.endpoint], identity=ob)) as tap:
         sub = tap.declare_subscriber(RunKeys(lx.run_id).all, lambda smp: got.append(str(smp.key_expr)))
         intruder = Intruder(lx.endpoint, a1, RunKeys(lx.run_id))
         try:
+            plain = Identity(a1.run, "agent", 1, "agent-1", a1.password)  # the right password, no certificate
+            for conf in (plain_client(lx.endpoint), plain_client(lx.endpoint, "agent-1", a1.password),
+                         plain_client(lx.endpoint.replace("tls/", "tcp/"), "agent-1", a1.password)):
+                assert refused(conf)
+            with pytest.raises(ValueError, match=r"^connect: expected TLS credentials"):
+                client_config(connect=[lx.endpoint], identity=plain)
+            forged = dataclasses.replace(a1, password="x" * 32)
+            with pytest.raises(SessionError):
+                with open_session(client_config(connect=[lx.endpoint], identity=forged)):
+                    pass
             assert lx.wait(200) == 0, lx.stderr
         finally:
             intruder.close()
