@@ -282,13 +282,13 @@ class Controller:
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
         nbrs = self._neighbours(obs.t)
-        nbr_p = [q for _, q, _, _, _ in nbrs]
+        pkts, nbr_p, nbr_ratios, margins, ages = zip(*nbrs) if nbrs else ((),) * 5
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
             (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nbr_p,
-            [pk.r_sense_m for pk, _, _, _, _ in nbrs], cfg.density, cfg.domain, mode=cfg.mode,
+            [pk.r_sense_m for pk in pkts], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -298,7 +298,7 @@ class Controller:
         grad_norm = 0.0
         kind = self.kind
         if kind == "proposed" or kind == "apf":
-            gx, gy = consensus_gradient(cell, ratio, [r for _, _, r, _, _ in nbrs], cfg.target_ratio,
+            gx, gy = consensus_gradient(cell, ratio, nbr_ratios, cfg.target_ratio,
                                         bisector=a.bisector_force)
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
@@ -329,7 +329,7 @@ class Controller:
             # neighbours presumed stopped: their whole failsafe envelope is an obstacle (full
             # responsibility, Eq. 44-46; the inter-AUV row's half-and-half split needs a partner)
             obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
-            neighbours = [(pk.sender, q, pk.v, m) for pk, q, _, m, _ in nbrs]
+            neighbours = [(pk.sender, q, pk.v, m) for pk, q, m in zip(pkts, nbr_p, margins)]
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
@@ -354,7 +354,7 @@ class Controller:
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
             perturbed=perturbed, n_neighbours=len(nbrs),
-            info_age_s=max([age for _, _, _, _, age in nbrs], default=0.0),
+            info_age_s=max(ages, default=0.0),
         )
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 

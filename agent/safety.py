@@ -629,15 +629,14 @@ class SafetyFilter:
         step's set when the binding set does not change, and the right one when it alternates
         between two from one step to the next (three calls in four at the paper's start, where the
         most recently used one first cost a second KKT solve in each of them)."""
-        index = {key: i for i, key in enumerate(keys)}
         two_back = self._used[0]
         order = self._recent
         if two_back in order:
             order = [two_back] + [last for last in order if last != two_back]
         for last in order:
             try:
-                S = [index[key] for key in last]
-            except KeyError:  # a row of that set is not in this step's QP
+                S = [keys.index(key) for key in last]
+            except ValueError:  # a row of that set is not in this step's QP
                 continue
             self._last_recent = last
             yield S
