@@ -140,12 +140,18 @@ def test_the_envelope_is_a_stopping_disc():
 # --- the robust agent ----------------------------------------------------------------------------
 
 
-def test_a_silent_neighbour_becomes_its_envelope_and_comes_back_when_heard():
-    s = _scenario("agent.robust=true", "agent.neighbour_timeout_s=10")
+def _heard_once(robust: bool):
+    """Agent 0's controller after one step in which it heard AUV 1 (200 m away, 2 m/s toward it)."""
+    s = _scenario(f"agent.robust={str(robust).lower()}", "agent.neighbour_timeout_s=10")
     ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
     pkt = Packet(sender=1, seq=0, t_sent=0.0, p=(2600.0, 2500.0), v=(-2.0, 0.0), capability=1.5, r_sense_m=600.0,
                  workload=500.0, ratio=333.0)
     ctl.step(Observation(k=1, t=0.1, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0), inbox=(pkt,)))
+    return ctl, pkt
+
+
+def test_a_silent_neighbour_becomes_its_envelope_and_comes_back_when_heard():
+    ctl, pkt = _heard_once(robust=True)
     assert ctl.stopped == []
     d = ctl.step(Observation(k=101, t=10.1 + 1e-9, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
     assert d.diagnostics.n_neighbours == 0  # out of the partition and the consensus
@@ -164,11 +170,7 @@ def test_a_silent_neighbour_becomes_its_envelope_and_comes_back_when_heard():
 
 
 def test_the_paper_agent_keeps_the_paper_model():
-    s = _scenario("agent.robust=false", "agent.neighbour_timeout_s=10")
-    ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
-    pkt = Packet(sender=1, seq=0, t_sent=0.0, p=(2600.0, 2500.0), v=(-2.0, 0.0), capability=1.5, r_sense_m=600.0,
-                 workload=500.0, ratio=333.0)
-    ctl.step(Observation(k=1, t=0.1, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0), inbox=(pkt,)))
+    ctl, _ = _heard_once(robust=False)
     d = ctl.step(Observation(k=500, t=50.0, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
     assert ctl.stopped == [] and d.diagnostics.n_neighbours == 1
 
