@@ -329,7 +329,9 @@ class Controller:
             # neighbours presumed stopped: their whole failsafe envelope is an obstacle (full
             # responsibility, Eq. 44-46; the inter-AUV row's half-and-half split needs a partner)
             obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
-            neighbours = [(pk.sender, q, pk.v, m) for pk, q, m in zip(pkts, nbr_p, margins)]
+            # r_j from the packet (who cannot see us leaves us the whole row); u_max_j: the packet
+            # has none and the setup holds only the own vehicle, so the own (half and half)
+            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m) for pk, q, m in zip(pkts, nbr_p, margins)]
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))

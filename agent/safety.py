@@ -2,7 +2,8 @@
 
 Every row is written ``A @ u >= b`` (``A`` of shape (2,), ``u`` the commanded acceleration,
 m/s^2) and carries its barrier value ``h``. The rows are generated here and nowhere else:
-``inter_auv_rows`` (ZCBF h_ij, Eq. 39-43, the half-and-half split of Eq. 42), ``obstacle_rows``
+``inter_auv_rows`` (ZCBF h_ij, Eq. 39-43, the pair's constraint split by braking
+authority, ``braking_split``; half and half, Eq. 42, for equal bounds), ``obstacle_rows``
 (HOCBF h_io, Eq. 44-46, surface clearance, docs/design.md §4), ``boundary_rows`` (the HOCBF of
 Eq. 44-46 on each edge of the mission space Q: the paper's Q is bounded, Sec. 2.3.1, but it
 states no row for it) and ``velocity_row`` (ZCBF h_v, Eq. 47-49; the paper's ``A_v u <= b_v``
@@ -81,7 +82,7 @@ import numpy as np
 from agent.params import SafetyParams, VehicleParams
 
 __all__ = ["SafetyError", "Rows", "SafetyResult", "SafetyFilter", "solve_qp", "inter_auv_barrier", "inter_auv_rows",
-           "obstacle_barrier", "obstacle_rows", "velocity_row", "boundary_rows", "braking_command"]
+           "braking_split", "obstacle_barrier", "obstacle_rows", "velocity_row", "boundary_rows", "braking_command"]
 
 _GAP_FLOOR_M = 1.0e-9  # floor on |d - d_safe| inside L_f h_ij (m)
 _ROOT_FLOOR = math.sqrt(_GAP_FLOOR_M)
@@ -122,17 +123,38 @@ def _direction(dx: float, dy: float) -> tuple[float, float, float]:
     return d, dx / d, dy / d
 
 
-def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1):
-    """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp = (dpx, dpy), Δv = (dvx, dvy):
-    Eq. 39-43, see ``inter_auv_barrier`` and ``inter_auv_rows``."""
+def braking_split(u_i: float, u_j: float, seen: bool = True) -> tuple[float, float]:
+    """(ū, share) of the pair (i, j) for agent i: the braking bound ū of its barrier h_ij (Eq. 39
+    with ū for u_max, m/s^2) and the share of the pair's constraint (Eq. 41) it takes (Eq. 42-43
+    with ``share`` for 1/2), after Wang, Ames and Egerstedt (IEEE T-RO 2017).
+
+    Eq. 39, ``2 sqrt(u_max (d - d_s)) = sqrt(2 (u_max + u_max)(d - d_s))``, is the closing speed
+    the pair can still cancel within the gap d - d_s when *both* brake at u_max along Δp: the
+    relative deceleration is the sum of the two bounds. With bounds u_i, u_j it is u_i + u_j,
+    so ū = (u_i + u_j) / 2, and Eq. 41 is split in proportion to authority,
+    ``share = u_i / (u_i + u_j)``: i's row A u_i >= -share (L_f h + λ1 h) and j's
+    A_ji u_j >= -(1 - share) (L_f h + λ1 h) (A_ji = -A_ij, the same h_ij) add up to Eq. 41, and
+    each vehicle's demand is its own fraction of the relative braking. ``seen = False`` (j cannot
+    see i, d > r_j): j does not brake for i, so i takes the whole constraint (share 1) with the
+    relative deceleration it alone delivers, u_i: ū = u_i / 2. Equal bounds, both seeing:
+    ū = u_i and share = 1/2 exactly (Eq. 39, 42 as printed, bit for bit)."""
+    if not seen:
+        return 0.5 * u_i, 1.0
+    return 0.5 * (u_i + u_j), u_i / (u_i + u_j)
+
+
+def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1, u_bar, share):
+    """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp = (dpx, dpy), Δv = (dvx, dvy): Eq. 39-43
+    with the braking bound ``u_bar`` in h_ij and ``share`` of Eq. 41 (``braking_split``); ``u_max``
+    (own box) clips b. See ``inter_auv_barrier`` and ``inter_auv_rows``."""
     d, nx, ny = _direction(dpx, dpy)
     s = nx * dvx + ny * dvy  # range rate Δpᵀ Δv / d (m/s)
     gap = d - d_safe
-    root = math.sqrt(u_max * abs(gap))
+    root = math.sqrt(u_bar * abs(gap))
     h = (2.0 * root if gap >= 0.0 else -2.0 * root) + s  # Eq. 39, extended for d < d_safe
-    lfh = u_max * s / max(root, _ROOT_FLOOR * math.sqrt(u_max)) + (dvx * dvx + dvy * dvy - s * s) / max(d, _DIR_EPS_M)
+    lfh = u_bar * s / max(root, _ROOT_FLOOR * math.sqrt(u_bar)) + (dvx * dvx + dvy * dvy - s * s) / max(d, _DIR_EPS_M)
     cap = u_max * (abs(nx) + abs(ny))
-    return nx, ny, min(max(-0.5 * (lfh + lambda1 * h), -cap), cap), h, lfh  # Eq. 43
+    return nx, ny, min(max(-share * (lfh + lambda1 * h), -cap), cap), h, lfh  # Eq. 43
 
 
 def _obstacle_row(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
@@ -187,23 +209,34 @@ def inter_auv_barrier(dp, dv, *, u_max: float, d_safe: float) -> tuple[np.ndarra
     ``L_f h = u_max Δpᵀ Δv / (sqrt(u_max (d - d_s)) d) + ||Δv||^2 / d - (Δpᵀ Δv)^2 / d^3``, for
     ``dp = p_i - p_j`` (m) and ``dv = v_i - v_j`` (m/s) of shape (n, 2); extended to d <= d_s as
     the module docstring says, always finite."""
-    out = [_inter_auv_row(a[0], a[1], w[0], w[1], u_max, d_safe, 0.0) for a, w in zip(_points(dp), _points(dv))]
+    out = [_inter_auv_row(a[0], a[1], w[0], w[1], u_max, d_safe, 0.0, u_max, 0.5)
+           for a, w in zip(_points(dp), _points(dv))]
     return np.array([o[3] for o in out]), np.array([o[4] for o in out])
 
 
-def inter_auv_rows(p_i, v_i, p_j, v_j, *, u_max: float, d_safe, lambda1: float) -> Rows:
-    """Inter-AUV ZCBF rows (Eq. 39-43, the split of Eq. 42) for own ``p_i`` (m), ``v_i`` (m/s) and
-    neighbours ``p_j``, ``v_j`` of shape (n, 2): ``A_ij = Δpᵀ / ||Δp||``, ``b_ij = -(L_f h + λ1 h) / 2``
-    (Eq. 43) clipped to ``±u_max ||A||_1``, ``h`` = h_ij (m/s). ``d_safe`` (m): one number or one
-    per neighbour (the robust agent inflates each by its staleness margin)."""
+def _per_neighbour(x, n: int, name: str) -> list:
+    X = np.asarray(x, dtype=float).reshape(-1).tolist()
+    X = X * n if np.ndim(x) == 0 else X
+    if len(X) != n:
+        raise SafetyError(f"{name}: expected a number or {n} values (one per neighbour), found {len(X)}")
+    return X
+
+
+def inter_auv_rows(p_i, v_i, p_j, v_j, *, u_max: float, d_safe, lambda1: float, u_max_j=None, seen=True) -> Rows:
+    """Inter-AUV ZCBF rows (Eq. 39-43) for own ``p_i`` (m), ``v_i`` (m/s) and neighbours ``p_j``,
+    ``v_j`` of shape (n, 2): ``A_ij = Δpᵀ / ||Δp||``, ``b_ij = -share (L_f h + λ1 h)`` (Eq. 43;
+    ``braking_split``: share = u_max / (u_max + u_max_j), 1 where the neighbour cannot see i,
+    h_ij with ū for u_max) clipped to ``±u_max ||A||_1``, ``h`` = h_ij (m/s). ``d_safe`` (m),
+    ``u_max_j`` (m/s^2, None: ``u_max``, the half-and-half split of Eq. 42) and ``seen`` (bool): one
+    value or one per neighbour (the robust agent inflates each d_safe by its staleness margin)."""
     (px, py), (vx, vy) = _points(p_i)[0], _points(v_i)[0]
     P, V = _points(p_j), _points(v_j)
-    D = np.asarray(d_safe, dtype=float).reshape(-1).tolist()
-    D = D * len(P) if np.ndim(d_safe) == 0 else D
-    if len(D) != len(P):
-        raise SafetyError(f"d_safe: expected a number or {len(P)} values (one per neighbour), found {len(D)}")
-    return _as_rows([_inter_auv_row(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, d, lambda1)
-                     for q, w, d in zip(P, V, D)])
+    D = _per_neighbour(d_safe, len(P), "d_safe")
+    Uj = _per_neighbour(u_max if u_max_j is None else u_max_j, len(P), "u_max_j")
+    S = _per_neighbour(seen, len(P), "seen")
+    return _as_rows([_inter_auv_row(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, d, lambda1,
+                                    *braking_split(u_max, uj, bool(sn)))
+                     for q, w, d, uj, sn in zip(P, V, D, Uj, S)])
 
 
 def obstacle_barrier(p_i, v_i, centers, radii, *, d_safe: float):
@@ -529,11 +562,27 @@ def _items(items, name: str, fields: str, sizes: tuple) -> list:
     return items
 
 
+def _positive(x, name: str, k: int) -> float:
+    """A number > 0 (``inf`` allowed)."""
+    try:
+        y = float(x)
+        if y > 0.0 and not math.isnan(y):
+            return y
+    except (TypeError, ValueError):
+        pass
+    raise SafetyError(f"{name.format(k)}: expected a number > 0, found {_show(x)!r}")
+
+
 def _parse_neighbours(neighbours) -> list:
-    """[(id, p_jx, p_jy, v_jx, v_jy, margin_m), ...] from [(id, p_j, v_j[, margin_m]), ...]."""
-    items = _items(neighbours, "neighbours", "(id, p_j, v_j) or (id, p_j, v_j, margin_m)", (3, 4))
+    """[(id, p_jx, p_jy, v_jx, v_jy, margin_m, r_j, u_max_j), ...] from
+    [(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), ...]; r_j defaults to inf (j sees i),
+    u_max_j to None (the own u_max)."""
+    items = _items(neighbours, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
+    n = len
     return [(item[0], *_pair(item[1], "neighbours[{}].p_j", k), *_pair(item[2], "neighbours[{}].v_j", k),
-             _length(item[3], "neighbours[{}].margin_m", k) if len(item) == 4 else 0.0)
+             _length(item[3], "neighbours[{}].margin_m", k) if n(item) >= 4 else 0.0,
+             _positive(item[4], "neighbours[{}].r_j", k) if n(item) >= 5 else math.inf,
+             _positive(item[5], "neighbours[{}].u_max_j", k) if n(item) == 6 and item[5] is not None else None)
             for k, item in enumerate(items)]
 
 
@@ -548,9 +597,23 @@ def _parse_obstacles(obstacles) -> list:
 
 
 def _neighbour_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
-    u_max, d_safe, lambda1 = f._u_max, f._d_safe, f.safety.lambda1
-    return [(ident, *_inter_auv_row(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + margin, lambda1)[:4])
-            for ident, qx, qy, wx, wy, margin in neighbours if keep(ident, math.hypot(qx - px, qy - py))]
+    """Eq. 39-43 with ``braking_split``. Whether j sees i is i's copy of j's activation rule on
+    its own view of the distance (Sec. 3.2: within r_j, kept up to r_j + ε_hys once seen); with
+    equal radii it is i's own activation, so the split stays half and half there."""
+    u_max, d_safe, lambda1, eps = f._u_max, f._d_safe, f.safety.lambda1, f._eps_hys
+    seen_by, was = set(), f._seen_by
+    out = []
+    for ident, qx, qy, wx, wy, margin, r_j, u_j in neighbours:
+        d = math.hypot(qx - px, qy - py)
+        seen = d <= r_j or (d <= r_j + eps and ident in was)
+        if seen:
+            seen_by.add(ident)
+        if keep(ident, d):
+            split = braking_split(u_max, u_max if u_j is None else u_j, seen)
+            out.append((ident, *_inter_auv_row(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + margin,
+                                               lambda1, *split)[:4]))
+    f._seen_by = seen_by
+    return out
 
 
 def _obstacle_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
@@ -599,7 +662,8 @@ class SafetyFilter:
         self.vehicle, self.safety = vehicle, safety
         self._u_max = float(vehicle.u_max_mps2)
         self._r_on = float(vehicle.r_sense_m)
-        self._r_off = self._r_on + float(safety.eps_hys_m)
+        self._eps_hys = float(safety.eps_hys_m)
+        self._r_off = self._r_on + self._eps_hys
         self._d_safe = float(safety.d_safe_m) + float(safety.margin_m)
         self._slots = {"neighbour": int(safety.max_neighbour_rows), "static": int(safety.max_obstacle_rows)}
         self._weight = {"neighbour": 1.0, "static": float(safety.static_slack_weight)}
@@ -619,6 +683,7 @@ class SafetyFilter:
         self._box_rows = ((1.0, 0.0, 0.0, -um, s_um), (-1.0, 0.0, 0.0, -um, s_um), (0.0, 1.0, 0.0, -um, s_um),
                           (0.0, -1.0, 0.0, -um, s_um), (0.0, 0.0, 1.0, 0.0, 1.0))
         self._active: dict[str, set] = {src.kind: set() for src in _SOURCES}
+        self._seen_by: set = set()  # neighbours that see this agent, by its copy of their rule (_neighbour_rows)
         self._recent: list[frozenset] = []  # the last distinct binding sets (row keys), most recently used first
         self._used: tuple = (None, None)  # the binding sets of the step before last and of the last (None: none)
         self.fallbacks = self.truncations = self.reuses = self.searches = 0
@@ -645,11 +710,14 @@ class SafetyFilter:
         """Forget the active sets (counters are kept)."""
         for active in self._active.values():
             active.clear()
+        self._seen_by = set()
 
     def filter(self, u_nom, p, v, neighbours=(), obstacles=()) -> SafetyResult:
         """Eq. 50 for the nominal ``u_nom`` (m/s^2) at own ``p`` (m), ``v`` (m/s), each a pair
-        (tuple, list or array), ``neighbours`` = [(id, p_j, v_j[, margin_m]), ...] (margin_m
-        inflates d_safe for that row) and ``obstacles`` = [(id, center (m), radius (m)), ...].
+        (tuple, list or array), ``neighbours`` = [(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), ...]
+        (margin_m inflates d_safe for that row; r_j (m), the neighbour's sensing radius, default
+        inf; u_max_j (m/s^2), its braking bound, default None: the own; ``braking_split``) and
+        ``obstacles`` = [(id, center (m), radius (m)), ...].
         ``SafetyError`` naming the field for invalid input; the fallback if the solver fails."""
         ux, uy = _pair(u_nom, "u_nom")
         px, py = _pair(p, "p")

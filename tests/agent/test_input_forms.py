@@ -162,8 +162,11 @@ def test_filter_bad_controller_input_is_named():
         ([nbr, (2, (2600.0, 2500.0), (math.inf, 0.0), 0.0)], [], "neighbours[1].v_j: expected a finite (x, y) pair, found (inf, 0.0)"),
         ([(1, (2600.0, 2500.0), (0.0, 0.0), math.nan)], [], "neighbours[0].margin_m: expected a finite number >= 0, found nan"),
         ([nbr, nbr], [], "neighbours[1]: expected a unique id, found 1 twice"),
-        ([(1, 2600.0, 2500.0, 0.0, 0.0, 0.0)], [], "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m), "
-                                                   "found (1, 2600.0, 2500.0, 0.0, 0.0, 0.0)"),
+        ([(1, (2600.0, 2500.0), (0.0, 0.0), 0.0, 0.0)], [], "neighbours[0].r_j: expected a number > 0, found 0.0"),
+        ([(1, (2600.0, 2500.0), (0.0, 0.0), 0.0, 600.0, "x")], [],
+         "neighbours[0].u_max_j: expected a number > 0, found 'x'"),
+        ([(1, 2600.0, 2500.0, 0.0, 0.0, 0.0, 0.0)], [], "neighbours[0]: expected (id, p_j, v_j[, margin_m[, r_j[, "
+                                                        "u_max_j]]]), found (1, 2600.0, 2500.0, 0.0, 0.0, 0.0, 0.0)"),
         ([], [(0, (2500.0, 2800.0), -5.0)], "obstacles[0].radius: expected a finite number >= 0, found -5.0"),
         ([], [None], "obstacles[0]: expected (id, center, radius), found None"),
     ):

@@ -16,6 +16,7 @@ from agent.safety import (
     SafetyError,
     SafetyFilter,
     braking_command,
+    braking_split,
     inter_auv_barrier,
     inter_auv_rows,
     obstacle_barrier,
@@ -292,8 +293,8 @@ def test_solver_failure_falls_back_to_braking_and_counts(monkeypatch):
         ({"neighbours": [(1, [0, 1], [0, 0]), (2, [0, 1], ["a", 0])]},
          "neighbours[1].v_j: expected a finite (x, y) pair, found ['a', 0]"),
         ({"neighbours": [(1, [0, 1], [0, 0], -1.0)]}, "neighbours[0].margin_m: expected a finite number >= 0, found -1.0"),
-        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m), found (1, [0, 1])"),
-        ({"neighbours": [None]}, "neighbours[0]: expected (id, p_j, v_j) or (id, p_j, v_j, margin_m), found None"),
+        ({"neighbours": [(1, [0, 1])]}, "neighbours[0]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found (1, [0, 1])"),
+        ({"neighbours": [None]}, "neighbours[0]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found None"),
         ({"neighbours": [(1, [0, 1], [0, 0]), (1, [0, 2], [0, 0])]}, "neighbours[1]: expected a unique id, found 1 twice"),
         ({"neighbours": [([1], [0, 1], [0, 0])]}, "neighbours[0]: expected a hashable id, found [1]"),
         ({"obstacles": [("o", [0, 0], -1.0)]}, "obstacles[0].radius: expected a finite number >= 0, found -1.0"),
@@ -326,25 +327,30 @@ def pd_nominal(p, v, goal):
     return np.clip(0.5 * (goal - p) - 1.0 * v, -U_MAX, U_MAX)
 
 
-def closed_loop(P, V, goals, obstacles, steps, *, use_filter=True):
-    """Exact ZOH double integrator at dt = 0.1 s; returns the worst true distances."""
+def closed_loop(P, V, goals, obstacles, steps, *, use_filter=True, vehicles=None, tell=False):
+    """Exact ZOH double integrator at dt = 0.1 s; returns the worst true distances. ``vehicles``:
+    one VehicleParams per agent (default VP); ``tell``: each neighbour row carries the neighbour's
+    r_sense_m and u_max_mps2 (what the filter's neighbour input can take)."""
     P, V, goals = np.array(P, float), np.array(V, float), np.array(goals, float)
     n = len(P)
-    filters = [SafetyFilter(VP, SP) for _ in range(n)]
+    vehicles = vehicles or [VP] * n
+    filters = [SafetyFilter(vp, SP) for vp in vehicles]
+    extra = [(vp.r_sense_m, vp.u_max_mps2) if tell else () for vp in vehicles]
     obs = [(k, c, r) for k, (c, r) in enumerate(obstacles)]
     worst = {"auv": math.inf, "obstacle": math.inf, "speed": 0.0, "u": 0.0, "fallbacks": 0}
     for _ in range(steps):
         U = np.empty((n, 2))
         for i in range(n):
             u_nom = pd_nominal(P[i], V[i], goals[i])
+            u_nom = np.clip(u_nom, -vehicles[i].u_max_mps2, vehicles[i].u_max_mps2)
             if use_filter:
-                nb = [(j, P[j], V[j]) for j in range(n) if j != i]
+                nb = [(j, P[j], V[j], *((0.0, *extra[j]) if tell else ())) for j in range(n) if j != i]
                 res = filters[i].filter(u_nom, P[i], V[i], nb, obs)
                 U[i] = res.u
                 worst["fallbacks"] += res.fallback
             else:
                 U[i] = u_nom  # box only
-        worst["u"] = max(worst["u"], float(np.abs(U).max()))
+        worst["u"] = max(worst["u"], max(float(np.abs(U[i]).max()) / vehicles[i].u_max_mps2 * U_MAX for i in range(n)))
         P = P + V * DT + 0.5 * U * DT**2
         V = V + U * DT
         for i in range(n):
@@ -411,3 +417,77 @@ def test_active_set_reuse_matches_a_fresh_solve_on_a_slowly_varying_sequence():
         p = p + v * 0.1 + 0.5 * np.asarray(got.u) * 0.01
         v = v + np.asarray(got.u) * 0.1
     assert warm.reuses > 50
+
+
+# ----------------------------------------------------------------------------- braking authority
+
+
+def test_braking_split_shares_the_pair_constraint_by_authority():
+    assert braking_split(1.5, 1.5) == (1.5, 0.5)  # Eq. 39, 42 as printed
+    u_bar, share = braking_split(1.0, 2.0)
+    assert u_bar == 1.5 and share == pytest.approx(1.0 / 3.0, abs=1e-15)
+    u_bar_j, share_j = braking_split(2.0, 1.0)
+    assert u_bar_j == u_bar and share + share_j == pytest.approx(1.0, abs=1e-15)  # the same h_ij, Eq. 41 whole
+    assert braking_split(1.0, 2.0, seen=False) == (0.5, 1.0)  # alone: all of it, own braking only
+    # both rows together are Eq. 41 for the pair's barrier: A u_i - A u_j >= -(L_f h + λ1 h)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        p_i, v_i, p_j, v_j = random_pair(rng)
+        ri = inter_auv_rows(p_i, v_i, p_j[None], v_j[None], u_max=1.0, u_max_j=2.0, d_safe=D_S, lambda1=SP.lambda1)
+        rj = inter_auv_rows(p_j, v_j, p_i[None], v_i[None], u_max=2.0, u_max_j=1.0, d_safe=D_S, lambda1=SP.lambda1)
+        h, lfh = inter_auv_barrier((p_i - p_j)[None], (v_i - v_j)[None], u_max=1.5, d_safe=D_S)
+        whole = -(lfh[0] + SP.lambda1 * h[0])
+        assert ri.h[0] == pytest.approx(h[0], rel=1e-12) and rj.h[0] == pytest.approx(h[0], rel=1e-12)
+        if abs(whole) < 1.0:  # away from the b clip of either row
+            assert ri.b[0] + rj.b[0] == pytest.approx(whole, rel=1e-12, abs=1e-12)
+            assert ri.b[0] == pytest.approx(whole / 3.0, rel=1e-12, abs=1e-12)
+
+
+def test_equal_authority_rows_are_the_papers_bit_for_bit():
+    rng = np.random.default_rng(3)
+    p_i, v_i, p_j, v_j = random_pair(rng)
+    a = inter_auv_rows(p_i, v_i, p_j[None], v_j[None], u_max=U_MAX, d_safe=D_S, lambda1=SP.lambda1)
+    b = inter_auv_rows(p_i, v_i, p_j[None], v_j[None], u_max=U_MAX, u_max_j=U_MAX, d_safe=D_S, lambda1=SP.lambda1)
+    assert a.b.tolist() == b.b.tolist() and a.h.tolist() == b.h.tolist()
+    h, lfh = inter_auv_barrier((p_i - p_j)[None], (v_i - v_j)[None], u_max=U_MAX, d_safe=D_S)
+    assert a.b[0] == min(max(-0.5 * (lfh[0] + SP.lambda1 * h[0]), -U_MAX * np.abs(a.A[0]).sum()),
+                         U_MAX * np.abs(a.A[0]).sum())
+
+
+def test_unseen_neighbour_leaves_the_whole_row_with_hysteresis():
+    f = SafetyFilter(VP, SP)  # r_i = 600 m: every distance below is in i's active set
+    p, v, v_j = (0.0, 0.0), (5.0, 0.0), (-5.0, 0.0)
+
+    def b_at(d, r_j):
+        return f.filter((0.0, 0.0), p, v, [(1, (d, 0.0), v_j, 0.0, r_j)]).rows.b[0]
+
+    def expected(d, seen):
+        return inter_auv_rows(p, v, [[d, 0.0]], [v_j], u_max=U_MAX, d_safe=SP.d_safe_m + SP.margin_m,
+                              lambda1=SP.lambda1, seen=seen).b[0]
+
+    assert expected(100.3, False) != expected(100.3, True)  # the case tells the two apart
+    assert b_at(100.3, 99.0) == expected(100.3, False)  # j cannot see i: i takes the whole row
+    assert b_at(100.0, 100.0) == expected(100.0, True)  # j sees i: shared
+    assert b_at(100.3, 100.0) == expected(100.3, True)  # ... and keeps it up to r_j + ε_hys
+    assert b_at(100.6, 100.0) == expected(100.6, False)  # released beyond
+    assert b_at(100.3, 100.0) == expected(100.3, False)  # not seen again until within r_j
+    b_at(100.0, 100.0)
+    f.reset()
+    assert b_at(100.3, 100.0) == expected(100.3, False)
+
+
+def test_closed_loop_unequal_radii_head_on_stays_safe():
+    # i sees j from 600 m, j sees i only from 55 m, closer than both can stop from 10 m/s closing
+    # with i braking for half the pair: i must take the whole row until j sees it
+    vehicles = [replace(VP, r_sense_m=600.0), replace(VP, r_sense_m=55.0)]
+    args = ([[0, 0], [800, 0]], [[V_MAX, 0], [-V_MAX, 0]], [[2000, 0], [-1200, 0]], [], 1200)
+    assert_safe(closed_loop(*args, vehicles=vehicles, tell=True))
+    assert closed_loop(*args, vehicles=vehicles)["auv"] < D_S  # the half-and-half split of Eq. 42
+
+
+def test_closed_loop_one_and_two_mps2_head_on_stays_safe():
+    vehicles = [replace(VP, u_max_mps2=1.0), replace(VP, u_max_mps2=2.0)]
+    for tell in (True, False):  # neighbour bounds known; or each assumes its own (the controllers today)
+        w = closed_loop([[0, 0], [800, 0]], [[V_MAX, 0], [-V_MAX, 0]], [[2000, 0], [-1200, 0]], [], 1200,
+                        vehicles=vehicles, tell=tell)
+        assert_safe(w)
