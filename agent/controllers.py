@@ -327,7 +327,7 @@ class Controller:
         if kind == "proposed" or kind == "cbf_only":
             obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
             # neighbours presumed stopped: their whole failsafe envelope is an obstacle (full
-            # responsibility, Eq. 44-46; the inter-AUV row's half-and-half split needs a partner)
+            # responsibility, Eq. 44-46; the inter-AUV row's split needs a partner)
             obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j: the packet
             # has none and the setup holds only the own vehicle, so the own (half and half)
