@@ -609,7 +609,8 @@ def _neighbour_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
         if seen:
             seen_by.add(ident)
         if keep(ident, d):
-            split = braking_split(u_max, u_max if u_j is None else u_j, seen)
+            # (u_max, 0.5) is braking_split's exact value for equal bounds, both seeing (Eq. 39, 42)
+            split = (u_max, 0.5) if seen and u_j is None else braking_split(u_max, u_max if u_j is None else u_j, seen)
             out.append((ident, *_inter_auv_row(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + margin,
                                                lambda1, *split)[:4]))
     f._seen_by = seen_by
