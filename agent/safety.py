@@ -578,11 +578,10 @@ def _parse_neighbours(neighbours) -> list:
     [(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), ...]; r_j defaults to inf (j sees i),
     u_max_j to None (the own u_max)."""
     items = _items(neighbours, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
-    n = len
     return [(item[0], *_pair(item[1], "neighbours[{}].p_j", k), *_pair(item[2], "neighbours[{}].v_j", k),
-             _length(item[3], "neighbours[{}].margin_m", k) if n(item) >= 4 else 0.0,
-             _positive(item[4], "neighbours[{}].r_j", k) if n(item) >= 5 else math.inf,
-             _positive(item[5], "neighbours[{}].u_max_j", k) if n(item) == 6 and item[5] is not None else None)
+             _length(item[3], "neighbours[{}].margin_m", k) if len(item) >= 4 else 0.0,
+             _positive(item[4], "neighbours[{}].r_j", k) if len(item) >= 5 else math.inf,
+             _positive(item[5], "neighbours[{}].u_max_j", k) if len(item) == 6 and item[5] is not None else None)
             for k, item in enumerate(items)]
 
 
@@ -609,8 +608,7 @@ def _neighbour_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
         if seen:
             seen_by.add(ident)
         if keep(ident, d):
-            # (u_max, 0.5) is braking_split's exact value for equal bounds, both seeing (Eq. 39, 42)
-            split = (u_max, 0.5) if seen and u_j is None else braking_split(u_max, u_max if u_j is None else u_j, seen)
+            split = braking_split(u_max, u_max if u_j is None else u_j, seen)
             out.append((ident, *_inter_auv_row(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + margin,
                                                lambda1, *split)[:4]))
     f._seen_by = seen_by

@@ -62,7 +62,7 @@ async def _client(port: int) -> None:
 
 def _one(way: str, engine: str, duration: float) -> dict:
     from bus.session import free_port
-    from world.cli import load, run
+    from world.cli import load
     from world.viewer import LiveView, ViewSpec
 
     sc = load(str(REPO / "scenarios" / "paper_obstacles.toml"), overrides=[], duration=duration)

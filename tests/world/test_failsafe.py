@@ -102,7 +102,7 @@ def test_the_envelope_holds_every_position_of_a_vehicle_that_falls_silent(engine
     fs = failsafe_params(s, engine)
     world = World(s)
     ctl = make_controller(controller_config(s, 1, engine), np.random.default_rng(1))
-    dt, u_max, v_max = s.dt_s, s.swarm.u_max_mps2, s.swarm.v_max_mps
+    dt, v_max = s.dt_s, s.swarm.v_max_mps
     hold = round(fs.hold_s / dt)
     rng = np.random.default_rng(16)
     worst = 0.0
