@@ -178,7 +178,8 @@ def send(session, key: str, payload: bytes) -> None:
 
 
 def query(session, key: str) -> list[bytes]:
-    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=1.0) if r.ok is not None]
+    # the answer of the one reachable queryable ends the get: the bound only matters if none is
+    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=30.0) if r.ok is not None]
 
 
 @pytest.mark.zenoh

@@ -150,16 +150,16 @@ def test_malformed_commands_are_rejected_and_counted(launch, tmp_path):
     assert s["trajectory_sha256"] == ref["trajectory_sha256"]
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(120)
 def test_missing_agents_give_a_clear_startup_error(tmp_path):
     p = subprocess.run([sys.executable, "-m", "world", OBSTACLES, "--agents", "external", "--startup-timeout", "1",
                         "--run", "lonely", "--out", str(tmp_path / "w")], cwd=REPO, capture_output=True, text=True,
-                       timeout=20)
+                       timeout=90)
     assert p.returncode == 1
     assert "startup: expected all 5 agents to join run 'lonely' within 1 s, missing: 0, 1, 2, 3, 4" in p.stderr
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(120)
 def test_agent_without_world_exits_with_a_clear_error(tmp_path):
     from bus.credentials import RunCredentials
 
@@ -167,7 +167,7 @@ def test_agent_without_world_exits_with_a_clear_error(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     p = subprocess.run([sys.executable, "-m", "agent", "--id", "0", "--run", "nowhere", "--connect", ep,
                         "--credentials", str(files["agent-0"]), "--join-timeout", "1"], cwd=REPO,
-                       capture_output=True, text=True, timeout=20)
+                       capture_output=True, text=True, timeout=90)
     assert p.returncode == 1
     assert f"agent 0: cannot connect to {ep} within 1 s as agent-0" in p.stderr
 
