@@ -98,6 +98,15 @@ __all__ = [
 ]
 
 DEFAULT_LEASE_MS = 1000
+# Many clients joining at once (docs/zenoh.md "Many agents"): Zenoh's router defaults are
+# accept_pending 100 handshakes in progress, max_sessions 1000 and 10 s to accept / open a
+# link; a swarm of 100+ agents starting together on a loaded machine needs more of each
+# (ROS 2's rmw_zenoh router: 10000 / 10000 / 60 s / 60 s). Only the run's identities get
+# past the handshake (README *Security*), so the bounds limit half-open links, not members.
+ROUTER_ACCEPT_PENDING = 1024
+ROUTER_MAX_SESSIONS = 10000
+ACCEPT_TIMEOUT_MS = 60000
+OPEN_TIMEOUT_MS = 60000
 _ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/[^\s]+")
 
 
@@ -310,6 +319,10 @@ def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Se
             _insert_tls(cfg, auth.world, listening=True)
         cfg.insert_json5("access_control", json.dumps(auth.access_control))
     cfg.insert_json5("listen/endpoints", _json_list(listen))
+    cfg.insert_json5("transport/unicast/accept_pending", str(ROUTER_ACCEPT_PENDING))
+    cfg.insert_json5("transport/unicast/max_sessions", str(ROUTER_MAX_SESSIONS))
+    cfg.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
+    cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))
     if connect:
         cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
     return cfg
@@ -334,6 +347,7 @@ def client_config(*, connect: Sequence[str], identity: Identity | None, lease_ms
         if identity.tls is not None:
             _insert_tls(cfg, identity, listening=False)
     cfg.insert_json5("connect/endpoints", _json_list(connect))
+    cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))  # a loaded router (above)
     return cfg
 
 

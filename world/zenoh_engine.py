@@ -3,9 +3,10 @@
 Process layout. ``auvswarm run --engine lockstep|realtime`` (``run``) *is* the world
 process: it makes the run's identities (``bus.credentials``: one per agent, the world's, a
 read-only observer's) in a private temporary directory (0700, files 0600), spawns the N
-agent processes (``python -m agent --id K --run RUN --connect EP --credentials FILE --parent
-PID``, ``subprocess.Popen`` before its own session opens; later spawns, for
-scheduled restarts, are fork+exec in C, never a Python-level fork), then opens the
+agent processes (each runs ``python -m agent --id K --run RUN --connect EP --credentials FILE
+--parent PID``, forked by one launcher process, ``agent.launcher``, that this process starts
+with ``subprocess.Popen`` before its own session opens and that serves the later spawns of
+scheduled restarts too: the world itself never forks), then opens the
 router-mode session the agents connect to, serves the run's ``config`` (a queryable: every
 agent's ``world.sim.agent_setups``, as ``inproc`` builds its controllers from), holds
 the world's liveliness token, and waits until it has seen all N agent tokens. ``python -m
@@ -71,6 +72,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.launcher import Child, Launcher, LauncherError
 from agent.setup import served_tree, tree_digest
 from bus import schema
 from bus.credentials import CredentialsError, RunCredentials, user_name, write_private
@@ -152,8 +154,12 @@ def agent_endpoint(listen: str) -> str:
 
 
 class AgentProcesses:
-    """The agent processes this world started: spawn, signal, reap. Agents share the
-    launcher's process group (Ctrl-C reaches them too) and are told its pid (``--parent``)."""
+    """The agent processes this world started: spawn, signal, reap. They are forked by one
+    launcher process (``agent.launcher``: the agent's modules imported once, before any
+    Zenoh session exists; started by ``start``, before the world's own session opens),
+    share its process group (Ctrl-C reaches them too) and are told its pid (``--parent``):
+    they exit when it does, and it exits with the world. A launcher that dies fails the run
+    (``check``: ``EngineError``)."""
 
     def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float,
                  credentials: dict[int, Path] | None):
@@ -162,26 +168,53 @@ class AgentProcesses:
         self.n = n
         self.credentials = credentials  # agent id -> its identity file (private directory); None: benchmark
         self.join_timeout_s = join_timeout_s
-        self.procs: dict[int, subprocess.Popen] = {}
-        self.old: list[subprocess.Popen] = []
+        self.procs: dict[int, Child] = {}
+        self.old: list[Child] = []
+        self.launcher: Launcher | None = None
 
     def command(self, i: int, incarnation: int = 0) -> list[str]:
-        cmd = [sys.executable, "-m", "agent", "--id", str(i), "--run", self.run_id, "--connect", self.endpoint,
+        """Agent ``i``'s arguments of ``python -m agent`` (a file path, never a password)."""
+        cmd = ["--id", str(i), "--run", self.run_id, "--connect", self.endpoint,
                *(["--credentials", str(self.credentials[i])] if self.credentials is not None else
                  ["--no-credentials-for-benchmark"]),
-               "--parent", str(os.getpid()), "--join-timeout", f"{self.join_timeout_s:g}"]
+               "--parent", str(self.launcher.pid), "--join-timeout", f"{self.join_timeout_s:g}"]
         if incarnation:
             cmd += ["--incarnation", str(incarnation)]
         return cmd
 
-    def spawn(self, i: int, incarnation: int = 0) -> subprocess.Popen:
+    def start(self, ids: list[int]) -> None:
+        """Start the launcher and agents ``ids`` (incarnation 0)."""
+        if self.launcher is None:
+            self.launcher = Launcher(self.run_id, ready_timeout_s=self.join_timeout_s)
+        for i, c in zip(ids, self._launch([(self.command(i), f"agent-{i}") for i in ids])):
+            self.procs[i] = c
+
+    def _launch(self, requests):
+        try:
+            return self.launcher.spawn_many(requests)
+        except LauncherError as exc:
+            raise EngineError(str(exc)) from None
+
+    def spawn(self, i: int, incarnation: int = 0) -> Child:
         old = self.procs.get(i)
         if old is not None:
             self.old.append(old)
-        p = subprocess.Popen(self.command(i, incarnation), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                             close_fds=True)
-        self.procs[i] = p
+        if self.launcher is None:
+            self.launcher = Launcher(self.run_id, ready_timeout_s=self.join_timeout_s)
+        p = self.procs[i] = self._launch([(self.command(i, incarnation), f"agent-{i}")])[0]
         return p
+
+    def check(self) -> None:
+        """``EngineError`` when the launcher is gone (its agents went with it)."""
+        if self.launcher is not None:
+            try:
+                self.launcher.check()
+            except LauncherError as exc:
+                raise EngineError(str(exc)) from None
+
+    def pids(self) -> list[int]:
+        """The launcher's and every agent's pid (``_pss_mb``)."""
+        return ([self.launcher.pid] if self.launcher is not None else []) + [p.pid for p in self.procs.values()]
 
     def running(self, i: int) -> bool:
         p = self.procs.get(i)
@@ -226,8 +259,10 @@ class AgentProcesses:
                 except subprocess.TimeoutExpired:
                     pass
             if all(p.poll() is not None for p in procs):
-                return
+                break
             deadline = time.monotonic() + 1.0
+        if self.launcher is not None:
+            self.launcher.close()
 
 
 # --- the pools ----------------------------------------------------------------------------------
@@ -377,6 +412,7 @@ class _ZenohPool(ExchangePool):
             if not missing:
                 return
             if self.procs is not None:
+                self.procs.check()
                 dead = [(i, self.procs.exit_code(i)) for i in missing if self.procs.exit_code(i) is not None]
                 if dead:
                     raise EngineError("startup: agent process " + ", ".join(
@@ -397,6 +433,8 @@ class _ZenohPool(ExchangePool):
     def execute(self, world: World, *, wait: bool) -> None:
         """Execute on the real processes the effects of the world's process transitions
         (``faults.process.RULES``)."""
+        if self.procs is not None:
+            self.procs.check()  # a dead launcher fails the run (its agents died with it)
         for tr in world.take_transitions():
             i = tr.agent
             if self.procs is None or not tr.effect:
@@ -707,6 +745,38 @@ def _proc_cpu_s(pid: int) -> float | None:
         return None
 
 
+def _pss_kb(pid: int) -> dict[str, int] | None:
+    """Proportional set size (a page shared by k processes counts 1/k in each) and the
+    private (unshared) part of process ``pid``, in kB, from /proc/PID/smaps_rollup; None
+    where there is none."""
+    try:
+        with open(f"/proc/{pid}/smaps_rollup", "rb") as f:
+            rows = dict(line.split(b":", 1) for line in f.read().splitlines()[1:] if b":" in line)
+        kb = {k.decode(): int(v.split()[0]) for k, v in rows.items()}
+        return {"pss": kb["Pss"], "private": kb["Private_Clean"] + kb["Private_Dirty"], "rss": kb["Rss"]}
+    except (OSError, KeyError, ValueError, IndexError):
+        return None
+
+
+def _memory_mb(procs: AgentProcesses | None) -> dict | None:
+    """The run's memory now: PSS of this (the world) process, of the launcher and of the
+    running agents (sum and mean), the agents' private memory (mean) and the total PSS (MB)."""
+    world = _pss_kb(os.getpid())
+    if world is None:
+        return None
+    launcher = _pss_kb(procs.launcher.pid) if procs is not None and procs.launcher is not None else None
+    agents = [m for p in (procs.procs.values() if procs is not None else ()) if p.poll() is None
+              and (m := _pss_kb(p.pid)) is not None]
+    mb = 1.0 / 1024
+    out = {"world_pss": world["pss"] * mb, "launcher_pss": launcher["pss"] * mb if launcher else None,
+           "agents_pss": sum(a["pss"] for a in agents) * mb, "n_agents": len(agents),
+           "agent_pss_mean": sum(a["pss"] for a in agents) * mb / len(agents) if agents else None,
+           "agent_private_mean": sum(a["private"] for a in agents) * mb / len(agents) if agents else None,
+           "agent_rss_mean": sum(a["rss"] for a in agents) * mb / len(agents) if agents else None}
+    out["total_pss"] = out["world_pss"] + (out["launcher_pss"] or 0.0) + out["agents_pss"]
+    return out
+
+
 def _cpu_now(procs: AgentProcesses | None) -> tuple[float, dict[int, float]]:
     agents: dict[int, float] = {}
     if procs is not None:
@@ -756,6 +826,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
     the pool's ``abort`` and wake that wait; the run stops at the next check (the tick in
     progress is not applied) and ``KeyboardInterrupt`` is raised."""
+    t_start = time.perf_counter()  # summary["startup_s"]: to the first tick
     if threading.current_thread() is not threading.main_thread():
         raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
     if engine not in ENGINES:
@@ -824,8 +895,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
           f"{'off' if auth is None else 'on'})", file=sys.stderr, flush=True)
     try:
         if procs is not None:
-            for i in range(n):  # before our session opens: no fork with a session open
-                procs.spawn(i)
+            procs.start(list(range(n)))  # the launcher before our session opens (agent.launcher)
         try:
             # lockstep: the low-latency transport (a put writes to the link in this thread);
             # realtime keeps the pipeline, whose DROP congestion control sheds stale state
@@ -833,6 +903,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
                                       progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,
+                                      t_start=t_start,
                                       link=(local_link if unix else "tcp") if procs is not None else None,
                                       security="none" if auth is None else "tls" if tls else "usrpwd")
         except SessionError as exc:
@@ -847,7 +918,8 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
 
 
 def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort, *, engine,
-                   speed, startup_timeout_s, progress, overwrite, digest_, link, security, view=None) -> dict:
+                   speed, startup_timeout_s, progress, overwrite, digest_, link, security, view=None,
+                   t_start: float | None = None) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
@@ -863,10 +935,12 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
         with declare_alive(session, keys.alive_world):
             try:
                 pool.wait_for_agents()
+                startup_s = None if t_start is None else time.perf_counter() - t_start
                 start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
                 cpu0 = _cpu_now(procs)
                 summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite, view=view)
                 cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
+                memory = _memory_mb(procs)  # the agents still run: before stop
                 stop_pub.put(Stop(reason="done"))
                 stopped = True
             finally:
@@ -874,6 +948,9 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                     stop_pub.put(Stop(reason="aborted"))
     summary.update(pool.stats())
     summary["cpu_ms_per_tick"] = cpu
+    summary["startup_s"] = startup_s  # run() to all agents joined (launcher, imports, sessions, configs)
+    summary["launcher_ready_s"] = procs.launcher.ready_s if procs is not None and procs.launcher else None
+    summary["memory_mb"] = memory
     summary["agents_link"] = link  # how the spawned agents connected: "unix", "tcp"; None: external
     summary["security"] = security  # "usrpwd", "tls"; "none" only in the benchmark's comparison
     summary["agents_lost"] = sorted(set(summary.get("agents_lost", [])))

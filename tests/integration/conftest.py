@@ -36,20 +36,33 @@ def pid_running(pid: int) -> bool:
 
 
 def agent_pids(run_id: str) -> dict[int, int]:
-    """{agent id: pid} of the running ``python -m agent ... --run RUN_ID`` processes."""
+    """{agent id: pid} of the running agent processes of run ``run_id``: the children named
+    ``agent-K`` of its launcher (``python -m agent.launcher ... --run RUN_ID``), and any
+    ``python -m agent ... --run RUN_ID`` started by hand."""
     out: dict[int, int] = {}
+    launchers: set[int] = set()
+    procs: list[tuple[int, list[str], int, str]] = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
             argv = (d / "cmdline").read_bytes().split(b"\0")
+            stat = (d / "stat").read_text()
+            comm = (d / "comm").read_text().strip()
         except OSError:
             continue
         args = [a.decode(errors="replace") for a in argv if a]
-        if "-m" in args and "agent" in args and run_id in args and "--id" in args:
-            if not pid_running(int(d.name)):
-                continue
-            out[int(args[args.index("--id") + 1])] = int(d.name)
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        procs.append((int(d.name), args, ppid, comm))
+        if "-m" in args and "agent.launcher" in args and run_id in args:
+            launchers.add(int(d.name))
+    for pid, args, ppid, comm in procs:
+        if not pid_running(pid):
+            continue
+        if ppid in launchers and comm.startswith("agent-") and comm[6:].isdigit():
+            out[int(comm[6:])] = pid
+        elif "-m" in args and "agent" in args and run_id in args and "--id" in args:
+            out[int(args[args.index("--id") + 1])] = pid
     return out
 
 
