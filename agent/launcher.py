@@ -105,6 +105,7 @@ def _child(argv: list[str], name: str, wake_fds: tuple[int, int]) -> None:
     """The forked child: an agent process running ``python -m agent ARGV``. Never returns."""
     code = 1
     try:
+        _prctl(_PR_SET_NAME, name.encode()[:15])
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
@@ -115,7 +116,6 @@ def _child(argv: list[str], name: str, wake_fds: tuple[int, int]) -> None:
         os.dup2(null, 0)
         os.dup2(null, 1)  # the protocol stays the launcher's
         os.close(null)
-        _prctl(_PR_SET_NAME, name.encode()[:15])
         from agent.__main__ import cli
 
         code = cli(argv)

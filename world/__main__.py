@@ -35,9 +35,9 @@ def build_parser() -> ArgParser:
                    help="write the join files of the run's agents and observer to DIR (mode 0700)")
     p.add_argument("--agents", choices=("spawn", "external"), default="spawn",
                    help="spawn the agent processes (default) or wait for agents started elsewhere")
-    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=number(0),
-                   default=zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S, metavar="SECONDS",
-                   help=f"how long to wait for all agents (default {zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S:g})")
+    p.add_argument("--startup-timeout", dest="startup_timeout_s", type=number(0), default=None, metavar="SECONDS",
+                   help=f"how long to wait for all agents (default {zenoh_engine.DEFAULT_STARTUP_TIMEOUT_S:g} s + "
+                        f"{zenoh_engine.STARTUP_TIMEOUT_PER_AGENT_S:g} s per agent)")
     p.add_argument("--out", default=None, metavar="DIR")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
     return p

@@ -104,14 +104,25 @@ from world.scenario import Scenario
 from world.sim import World, agent_setups, failsafe_hold_steps
 
 __all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
-           "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S"]
+           "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S", "startup_timeout"]
 
 ENGINES = ("lockstep", "realtime")
 LOCAL_LINKS = ("unix", "tcp")
-# How long the world waits for every agent to declare itself alive. The first agent of a fresh
-# checkout compiles the coverage kernel (about 20 s of CPU, once; later processes load numba's
-# cache in about 1 s) while the others wait for it; a spawned agent that exits is reported at once.
+# How long the world waits for every agent to declare itself alive. On a fresh checkout the
+# launcher (agent.launcher) compiles the coverage kernel first (about 20 s of CPU, once; later it
+# loads numba's cache in about 1 s); a spawned agent that exits is reported at once.
 DEFAULT_STARTUP_TIMEOUT_S = 120.0
+# ...plus this much per agent: the launcher forks them one after the other and each then opens
+# its session, fetches its config and builds its controller on the same cores (README
+# "Scaling": about 0.1 s of start-up per agent at N = 100 on 2 cores; 5x that as margin).
+STARTUP_TIMEOUT_PER_AGENT_S = 0.5
+
+
+def startup_timeout(n: int) -> float:
+    """The default start-up timeout of an N-agent run (s)."""
+    return DEFAULT_STARTUP_TIMEOUT_S + STARTUP_TIMEOUT_PER_AGENT_S * n
+
+
 STOP_GRACE_S = 3.0
 MAX_REJECT_EXAMPLES = 5
 # Flood bounds (module docstring): an honest agent sends one command per tick (a late one
@@ -804,7 +815,7 @@ def _cpu_per_tick(a, b, ticks: int) -> dict:
 
 def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool | None = None,
         listen: str | None = None, overwrite: bool = False, speed: float | None = None, run_id: str | None = None,
-        spawn_agents: bool = True, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
+        spawn_agents: bool = True, startup_timeout_s: float | None = None,
         local_link: str = "unix", tls: bool = False, credentials_dir: str | Path | None = None,
         insecure_for_benchmark: bool = False, view=None) -> dict:
     """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
@@ -842,6 +853,8 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
         raise EngineError(f"--listen: expected a tls/HOST:PORT endpoint with --tls, found {listen!r}" if tls else
                           f"--listen: expected --tls with a tls/ endpoint, found {listen!r} without it")
     keys = RunKeys(run_id)
+    if startup_timeout_s is None:
+        startup_timeout_s = startup_timeout(scenario.swarm.n)
     check_new_run_dir(out_dir, overwrite=overwrite)  # the Recorder's check, before any process starts
     n = scenario.swarm.n
     setup = served_tree(agent_setups(scenario, engine, speed))
