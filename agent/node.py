@@ -137,16 +137,22 @@ async def _open(opts: AgentOptions, stop: asyncio.Event, parent: int):
     """Enter ``open_session`` in a worker thread, retrying every 0.1 s until the world's
     router accepts (it may still be starting) or the join timeout passes."""
     cfg_error: Exception | None = None
+    first_error: Exception | None = None
+    attempts = 0
     deadline = time.monotonic() + opts.join_timeout_s
     while not stop.is_set():
         _check_parent(parent)
         # low latency where the world offers it (lockstep); else the default transport
         cm = open_session(client_config(connect=[opts.connect], identity=opts.identity, low_latency=True))
+        attempts += 1
         try:
             session = await asyncio.to_thread(cm.__enter__)
+            if attempts > 1:  # a world still starting, or a refused handshake: say so (docs/zenoh.md)
+                _log(opts.agent_id, f"session opened at attempt {attempts} (the first failed: {first_error})")
             return cm, session
         except SessionError as exc:
             cfg_error = exc
+            first_error = first_error or exc
         if time.monotonic() >= deadline:
             raise AgentExit(EXIT_ERROR, f"cannot connect to {opts.connect} within {opts.join_timeout_s:g} s "
                                         f"as {opts.identity.user if opts.identity else 'nobody'} (no world "

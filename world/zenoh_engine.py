@@ -193,10 +193,15 @@ class AgentProcesses:
             cmd += ["--incarnation", str(incarnation)]
         return cmd
 
-    def start(self, ids: list[int]) -> None:
-        """Start the launcher and agents ``ids`` (incarnation 0)."""
+    def start_launcher(self) -> None:
+        """Start the launcher process (``subprocess``: fork+exec in C); it imports while the
+        world opens its session."""
         if self.launcher is None:
             self.launcher = Launcher(self.run_id, ready_timeout_s=self.join_timeout_s)
+
+    def start(self, ids: list[int]) -> None:
+        """Agents ``ids`` (incarnation 0), once the launcher is ready."""
+        self.start_launcher()
         for i, c in zip(ids, self._launch([(self.command(i), f"agent-{i}") for i in ids])):
             self.procs[i] = c
 
@@ -210,8 +215,7 @@ class AgentProcesses:
         old = self.procs.get(i)
         if old is not None:
             self.old.append(old)
-        if self.launcher is None:
-            self.launcher = Launcher(self.run_id, ready_timeout_s=self.join_timeout_s)
+        self.start_launcher()
         p = self.procs[i] = self._launch([(self.command(i, incarnation), f"agent-{i}")])[0]
         return p
 
@@ -908,11 +912,15 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
           f"{'off' if auth is None else 'on'})", file=sys.stderr, flush=True)
     try:
         if procs is not None:
-            procs.start(list(range(n)))  # the launcher before our session opens (agent.launcher)
+            procs.start_launcher()  # it imports the agent's modules while our session opens
         try:
             # lockstep: the low-latency transport (a put writes to the link in this thread);
             # realtime keeps the pipeline, whose DROP congestion control sheds stale state
             with open_session(router_config(listen=listen_on, auth=auth, low_latency=engine == "lockstep")) as session:
+                if procs is not None:
+                    # the router listens: every agent's first connection attempt is answered
+                    # (the launcher forks them; this process never forks)
+                    procs.start(list(range(n)))
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
                                       progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,

@@ -109,8 +109,9 @@ def test_many_agents_join_and_lockstep_equals_inproc(launch, tmp_path, n):
     assert s["violations"] == 0
     assert s["unresponsive_ticks"] == {} and s["rejected_messages"] == 0, lx.stderr[-3000:]
     assert s["agents_lost"] == [] and s["joins"] == []
-    # every agent joined at its first attempt: no agent reported a refused or failed session
-    assert "cannot connect" not in lx.stderr and "agent " not in lx.stderr.replace("agents", ""), lx.stderr[-3000:]
+    # every agent joined at its first attempt (agent.node logs a repeated one) and said nothing else
+    agent_lines = [line for line in lx.stderr.splitlines() if line.startswith("agent ")]
+    assert agent_lines == [], agent_lines[:5]
     assert s["trajectory_sha256"] == ref["trajectory_sha256"], "lockstep differs from inproc"
     mem = s["memory_mb"]
     assert mem["n_agents"] == n and mem["total_pss"] > 0
