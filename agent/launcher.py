@@ -7,7 +7,8 @@ its first control step importing numpy, scipy, osqp and zenoh and loading the nu
 kernel from its cache (``bench/startup.py``: about 0.7 s of CPU each); N agents started
 together pay it N times on the same cores. The launcher pays it once: ``python -m
 agent.launcher --parent WORLD_PID --run RUN`` imports ``agent.__main__`` (``agent.node``,
-``bus.session``), ``agent.controllers``, osqp and scipy.sparse, loads the kernel
+``bus.session``), ``agent.controllers``, ``agent.safety``, osqp and scipy.sparse (every module
+an agent process imports), loads the kernel
 (``agent.coverage.load_kernel``), freezes the garbage collector's heap (``gc.freeze``: the
 children's collections do not write to the shared pages) and then forks on request. A child
 runs ``agent.__main__.cli(argv)`` exactly as ``python -m agent ARGV`` would and leaves with
@@ -88,8 +89,11 @@ def preload() -> None:
     import scipy.sparse  # noqa: F401  (the safety filter's QP matrices)
     import osqp  # noqa: F401
 
+    import concurrent.futures.thread  # noqa: F401  (asyncio.to_thread's pool, agent.node)
+
     import agent.__main__  # noqa: F401  (agent.node, bus.session, zenoh)
     import agent.controllers  # noqa: F401
+    import agent.safety  # noqa: F401  (imported by the first Controller)
     from agent import coverage
 
     coverage.load_kernel()

@@ -95,7 +95,9 @@ def run_once(scenario: Path, n: int, engine: str, duration_s: float, out: Path, 
         "startup_s": s.get("startup_s"), "launcher_ready_s": s.get("launcher_ready_s"),
         "command_wall_s": wall, "total_pss_mb": mem.get("total_pss"), "memory_mb": mem or None,
         "unresponsive_ticks": sum((s.get("unresponsive_ticks") or {}).values()),
-        "rejected_messages": s.get("rejected_messages", 0),
+        "rejected_messages": s.get("rejected_messages", 0), "agents_lost": s.get("agents_lost", []),
+        # what the world and the agents said on the way (lost or unresponsive agents, late joins)
+        "stderr": [line for line in p.stderr.splitlines() if line.startswith(("world: agent", "agent "))][:20],
     }
 
 
@@ -196,6 +198,10 @@ def main(argv: list[str] | None = None) -> int:
             for engine in engines:
                 r = run_once(scenario, n, engine, args.duration, Path(tmp) / f"{engine}-{n}", args.timeout)
                 rows.append(r)
+                if engine == "inproc":
+                    print(f"N = {n:3d} {engine:8s}: rtf {r['rtf']:6.2f}x  loop {r['loop_ms_per_tick']:7.1f} ms/tick  "
+                          f"violations {r['violations']}  (command {r['command_wall_s']:.1f} s)", flush=True)
+                    continue
                 print(f"N = {n:3d} {engine:8s}: rtf {r['rtf']:6.2f}x  world CPU {r['world_cpu_ms'] or 0:7.1f} ms/tick  "
                       f"agents CPU {r['agents_cpu_ms'] or 0:7.1f} ms/tick  rtt p50/p99 {r['rtt_p50_ms'] or 0:6.1f} / "
                       f"{r['rtt_p99_ms'] or 0:6.1f} ms  start-up {r['startup_s'] or 0:5.1f} s  "

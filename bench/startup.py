@@ -20,8 +20,11 @@ interleaved in every repeat so that all of them see the same machine load:
   ("ready"), then exits as the entry point does (no garbage collection at exit);
 * ``world imports``: what ``auvswarm run --engine lockstep`` imports before it spawns its
   agents (``world.cli``, ``world.zenoh_engine``), then exit;
-* ``N agents at once``: ``--parallel`` first-step children started together, as the
-  launcher starts a swarm (wall until the last is ready / has exited, CPU of all).
+* ``N agents at once``: ``--parallel`` first-step children started together as separate
+  interpreters (wall until the last is ready / has exited, CPU of all);
+* ``N agents forked``: the same N first steps forked from one launcher, the way the Zenoh
+  engines start a swarm (``agent.launcher``: ``preload``, ``gc.freeze``, then one ``fork``
+  per agent; wall and CPU include the launcher's own imports).
 
 Prints, per case, the medians over ``--repeats`` of the wall time from exec to "ready" (where
 there is one) and to exit, and of the CPU time (user + system, from the child's rusage),
@@ -77,6 +80,29 @@ sys.stdout.flush()
 """
 
 
+# The launcher's way (agent.launcher.serve): import once, then fork one first step per agent;
+# argv: config message file, observation message file, N.
+FORKED = """\
+import gc, os, sys
+from agent.launcher import preload
+preload()
+gc.collect()
+gc.freeze()
+code = compile(sys.argv[4], "first-step", "exec")
+pids = []
+for _ in range(int(sys.argv[3])):
+    pid = os.fork()
+    if pid == 0:
+        exec(code, {"__name__": "first_step"})
+        os._exit(0)
+    pids.append(pid)
+for pid in pids:
+    _, status = os.waitpid(pid, 0)
+    if status:
+        sys.exit(1)
+"""
+
+
 def messages(tick: int, directory: Path) -> tuple[Path, Path]:
     """The ``config`` message of a run of the paper's Experiment 3 and agent 0's observation
     of tick ``tick`` (the world and the controllers of ``inproc`` up to there), as files."""
@@ -119,14 +145,16 @@ def launch(argv: list[str], n: int = 1) -> dict:
     env = _env()
     cpu0 = _cpu_children()
     t0 = time.perf_counter()
+    forked = argv[:2] == ["-c", FORKED]
     procs = [subprocess.Popen([sys.executable, *argv], cwd=REPO, env=env, stdin=subprocess.DEVNULL,
-                              stdout=subprocess.PIPE, text=True) for _ in range(n)]
+                              stdout=subprocess.PIPE, text=True) for _ in range(1 if forked else n)]
     phases, ready = [], None
     for p in procs:
-        line = p.stdout.readline()
-        if line.startswith("ready "):
-            phases.append(json.loads(line[6:]))
-            ready = time.perf_counter() - t0
+        for _ in range(n if forked else 1):
+            line = p.stdout.readline()
+            if line.startswith("ready "):
+                phases.append(json.loads(line[6:]))
+                ready = time.perf_counter() - t0
     for p in procs:
         p.stdout.read()
         if p.wait() != 0:
@@ -153,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         }
         if args.parallel:
             cases[f"{args.parallel} agents at once"] = (first, args.parallel)
+            cases[f"{args.parallel} agents forked"] = (["-c", FORKED, str(cfg), str(obs), str(args.parallel),
+                                                        FIRST_STEP], args.parallel)
         launch(*cases["agent first step"])  # warm up (file cache, numba index)
         samples: dict[str, list[dict]] = {k: [] for k in cases}
         for _ in range(args.repeats):
@@ -173,11 +203,15 @@ def main(argv: list[str] | None = None) -> int:
         fig["cases"][name] = {"ready_s": r, "exit_s": e, "cpu_s": c}
         ready = f"{r:8.3f}s {r / base['exit']:6.1f}x" if r is not None else f"{'':9s} {'':7s}"
         print(f"{name:22s} {ready} {e:8.3f}s {e / base['exit']:6.1f}x {c:8.3f}s {c / base['cpu']:6.1f}x")
-    ph = [s["phases"][0] for s in samples["agent first step"]]
-    split = {k: statistics.median(d[k] for d in ph) for k in ph[0]}
-    fig["first_step_phases_s"] = split
-    print("agent first step, by the child's clock: "
-          + ", ".join(f"{k} {v * 1e3:.0f} ms" if v >= 0.01 else f"{k} {v * 1e3:.1f} ms" for k, v in split.items()))
+    rows = [("agent first step", "first_step_phases_s")]
+    if args.parallel:
+        rows.append((f"{args.parallel} agents forked", "forked_first_step_phases_s"))
+    for name, key in rows:
+        ph = [d for s in samples[name] for d in s["phases"]]
+        split = {k: statistics.median(d[k] for d in ph) for k in ph[0]}
+        fig[key] = split
+        print(f"{name}, by the child's clock (median per agent): "
+              + ", ".join(f"{k} {v * 1e3:.0f} ms" if v >= 0.01 else f"{k} {v * 1e3:.1f} ms" for k, v in split.items()))
     if sys.flags.dont_write_bytecode:
         print("note: PYTHONDONTWRITEBYTECODE is set: every child compiles this checkout's modules from source")
     if args.json:
