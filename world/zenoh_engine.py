@@ -742,6 +742,7 @@ class RealtimePool(_ZenohPool):
             "stale_ticks": self.stale_ticks,
             "command_lag_ticks_mean": float(lag.mean()) if lag.size else None,
             "command_lag_ticks_max": int(lag.max()) if lag.size else None,
+            "command_lag_ticks_p99": float(np.percentile(lag, 99)) if lag.size else None,
         })
         return out
 
