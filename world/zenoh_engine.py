@@ -166,8 +166,9 @@ def agent_endpoint(listen: str) -> str:
 
 class AgentProcesses:
     """The agent processes this world started: spawn, signal, reap. They are forked by one
-    launcher process (``agent.launcher``: the agent's modules imported once, before any
-    Zenoh session exists; started by ``start``, before the world's own session opens),
+    launcher process (``agent.launcher``: the agent's modules imported once, no Zenoh
+    session in it; ``start_launcher`` before the world's own session opens, ``start`` once
+    the world's router listens),
     share its process group (Ctrl-C reaches them too) and are told its pid (``--parent``):
     they exit when it does, and it exits with the world. A launcher that dies fails the run
     (``check``: ``EngineError``)."""
@@ -226,10 +227,6 @@ class AgentProcesses:
                 self.launcher.check()
             except LauncherError as exc:
                 raise EngineError(str(exc)) from None
-
-    def pids(self) -> list[int]:
-        """The launcher's and every agent's pid (``_pss_mb``)."""
-        return ([self.launcher.pid] if self.launcher is not None else []) + [p.pid for p in self.procs.values()]
 
     def running(self, i: int) -> bool:
         p = self.procs.get(i)
