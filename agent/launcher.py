@@ -127,6 +127,8 @@ def _child(argv: list[str], name: str, wake_fds: tuple[int, int]) -> None:
         code = exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 1
         if not isinstance(exc.code, int) and exc.code is not None:
             print(exc.code, file=sys.stderr)
+    except KeyboardInterrupt:  # Ctrl-C before the agent's own handlers: quietly, as SIGINT
+        code = 130
     except BaseException:  # a bug: the traceback, as python -m agent would print it
         import traceback
 

@@ -915,10 +915,6 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
             # lockstep: the low-latency transport (a put writes to the link in this thread);
             # realtime keeps the pipeline, whose DROP congestion control sheds stale state
             with open_session(router_config(listen=listen_on, auth=auth, low_latency=engine == "lockstep")) as session:
-                if procs is not None:
-                    # the router listens: every agent's first connection attempt is answered
-                    # (the launcher forks them; this process never forks)
-                    procs.start(list(range(n)))
                 return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
                                       engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
                                       progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,
@@ -953,6 +949,10 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
     with ConfigServer(session, keys.config, config), live_sub, cmd_sub:
         with declare_alive(session, keys.alive_world):
             try:
+                if procs is not None:
+                    # the router listens and serves the config: every agent's first connection
+                    # attempt and config query are answered (the launcher forks; we never do)
+                    procs.start(list(range(scenario.swarm.n)))
                 pool.wait_for_agents()
                 startup_s = None if t_start is None else time.perf_counter() - t_start
                 start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
