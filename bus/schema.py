@@ -38,7 +38,7 @@ import msgpack
 
 from bus.messages import MAX_ID, MESSAGES, NESTED, RUN_ID_PATTERN, Message
 
-__all__ = ["SchemaError", "encode", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
+__all__ = ["SchemaError", "encode", "encode_many", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
            "STRUCTS", "MAX_ID", "MAX_MESSAGE_BYTES", "RUN_ID_PATTERN", "describe", "markdown_tables"]
 
 MAX_MESSAGE_BYTES = 64 * 1024
@@ -392,19 +392,48 @@ def _decoder(s: Struct) -> Callable[[Any], Any]:
     return decode_struct
 
 
-def _encoder(s: Struct) -> Callable[[Any], dict]:
-    """dataclass ``s.cls`` -> checked msgpack-ready map (every field, in table order)."""
+class _Spliced(list):
+    """Internal: a list field's items, each already packed (``encode_many``), packed as an
+    array of them: the bytes are those of packing the items' maps in place."""
+
+
+def _encoder(s: Struct) -> Callable[..., dict]:
+    """dataclass ``s.cls`` -> checked msgpack-ready map (every field, in table order).
+
+    ``memo`` (``encode_many``): a list field's items are packed once per object, keyed by
+    ``id`` (the caller keeps them alive), and the field becomes a ``_Spliced`` of their bytes."""
     cls = s.cls
     rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _CHECKERS[f.kind](f), f) for f in s.fields)
+    listed = {f.attr: (f.sub, f.max_items) for f in s.fields if f.kind == "list"}
 
-    def encode_struct(obj: Any) -> dict:
+    def spliced(x: Any, name: str, n_max: int, memo: dict[int, bytes]) -> _Spliced:
+        if type(x) is not tuple and type(x) is not list:
+            raise _Bad(f"expected array, found {_describe(x)}")
+        if len(x) > n_max:
+            raise _Bad(f"expected at most {n_max} items, found {len(x)}")
+        out = _Spliced()
+        enc = _ENCODERS[name]
+        for i, item in enumerate(x):
+            b = memo.get(id(item))
+            if b is None:
+                try:
+                    b = memo[id(item)] = _PACK(enc(item))
+                except _Bad as e:
+                    raise e.at(f"[{i}]") from None
+            out.append(b)
+        return out
+
+    def encode_struct(obj: Any, memo: dict[int, bytes] | None = None) -> dict:
         if type(obj) is not cls:
             raise _Bad(f"expected {cls.__name__}, found {type(obj).__name__}")
         out = {}
         for key, attr, check, f in rows:
             x = getattr(obj, attr)
             try:
-                out[key] = check(x)
+                if memo is not None and attr in listed:
+                    out[key] = spliced(x, *listed[attr], memo)
+                else:
+                    out[key] = check(x)
             except _Bad as e:
                 raise e.at(f".{key}") from None
             except (TypeError, ValueError, OverflowError):  # e.g. float() of a huge numpy value
@@ -476,22 +505,48 @@ def decode(data: bytes) -> Any:
         raise SchemaError(name + "".join(reversed(e.parts)), e.what) from None
 
 
-_PACK = msgpack.Packer(use_bin_type=True, use_single_float=False).pack
+_PACKER = msgpack.Packer(use_bin_type=True, use_single_float=False)
+_PACK = _PACKER.pack
 
 
 def encode(msg: Any) -> bytes:
     """Encode a message dataclass into msgpack bytes (float64 vectors, every field in
     the order of ``bus/SCHEMA.md``), checked by the decoder's rules: ``SchemaError``."""
+    return _encode(msg, None)
+
+
+def encode_many(msgs: typing.Sequence[Any]) -> list[bytes]:
+    """``[encode(m) for m in msgs]``, byte for byte, with each nested item of a list field
+    (an ``obs``'s inbox packets and obstacles) checked and packed once per object and its
+    bytes reused in every message that carries it: one tick's observations share the
+    packets the channel delivered, so their encoding costs O(N) checks, not O(N^2)."""
+    memo: dict[int, bytes] = {}
+    return [_encode(m, memo) for m in msgs]
+
+
+def _encode(msg: Any, memo: dict[int, bytes] | None) -> bytes:
     found = _BY_CLASS.get(type(msg))
     if found is None:
         raise SchemaError("message", f"expected a message ({', '.join(c.__name__ for c in _BY_CLASS)}),"
                                      f" found {type(msg).__name__}")
     name, m = found
     try:
-        body = _ENCODERS[name](msg)
+        body = _ENCODERS[name](msg, memo)
     except _Bad as e:
         raise SchemaError(name + "".join(reversed(e.parts)), e.what) from None
-    data = _PACK({"type": name, "v": m.version, **body})
+    top = {"type": name, "v": m.version, **body}
+    if memo is None:
+        data = _PACK(top)
+    else:  # a map is its header and its packed keys and values, in order
+        parts = [_PACKER.pack_map_header(len(top))]
+        for key, x in top.items():
+            parts.append(_PACK(key))
+            if type(x) is _Spliced:
+                parts.append(_PACKER.pack_array_header(len(x)))
+                parts.extend(x)
+            else:
+                parts.append(_PACK(x))
+        data = b"".join(parts)
     if len(data) > MAX_MESSAGE_BYTES:
         raise SchemaError("message", f"expected at most {MAX_MESSAGE_BYTES} bytes, found {len(data)}")
     return data

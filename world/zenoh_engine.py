@@ -550,8 +550,9 @@ class LockstepPool(_ZenohPool):
         self.got = {}
         expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
         self.t_sent = time.perf_counter()
-        for i in sorted(expected):
-            self.obs_pub[i].put_bytes(schema.encode(observations[i]))
+        order = sorted(expected)
+        for i, data in zip(order, schema.encode_many([observations[i] for i in order])):
+            self.obs_pub[i].put_bytes(data)
         self.deadline = time.monotonic() + self.timeout_s
 
     def collect(self, world: World) -> dict[int, Decision]:
@@ -655,9 +656,10 @@ class RealtimePool(_ZenohPool):
             if world.incarnation[i] != self._current_inc[i] or world.status[i] == "dead":
                 self._current_inc[i] = world.incarnation[i]
                 self.held[i] = None  # an old process's command dies with it
-        for i, o in enumerate(observations):
-            if o is not None and world.status[i] == "alive" and self.present[i]:
-                self.obs_pub[i].put_bytes(schema.encode(o))
+        order = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"
+                 and self.present[i]]
+        for i, data in zip(order, schema.encode_many([observations[i] for i in order])):
+            self.obs_pub[i].put_bytes(data)
         self.sent_k = world.k
         out: dict[int, Decision] = {}
         for i in range(self.n):
