@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -202,6 +203,34 @@ class Delivery:
         return corrupt_bytes(data, np.random.default_rng(self.corrupt_seed))
 
 
+@dataclass(slots=True)
+class DeliveryBatch:
+    """The copies of one packet released by one ``deliver_batches(t)`` with one t_deliver: a
+    ``Delivery`` per entry of ``receivers`` (ascending, then by copy), the other columns
+    aligned with it (``copies`` None: all originals)."""
+
+    sender: int
+    seq: int
+    packet: Any
+    t_sent: float
+    t_deliver: float
+    age: float
+    receivers: list[int]
+    copies: list[int] | None
+    corrupt: list[bool]
+    reordered: list[bool]
+    seeds: list[int]
+
+    def delivery(self, j: int) -> Delivery:
+        """Entry ``j`` as a ``Delivery``."""
+        return Delivery(self.receivers[j], self.sender, self.seq, self.packet, self.t_sent, self.t_deliver, self.age,
+                        self.corrupt[j], 0 if self.copies is None else self.copies[j], self.reordered[j],
+                        self.seeds[j])
+
+    def deliveries(self) -> list[Delivery]:
+        return [self.delivery(j) for j in range(len(self.receivers))]
+
+
 def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) -> bytes:
     """Flip between 1 and ``max_flips`` bytes of ``data`` (XOR with non-zero masks at
     distinct positions), so the result always differs from a non-empty ``data``.
@@ -227,6 +256,9 @@ def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) 
 # step), range/snr cliff, jitter, reorder, hold, corrupt, duplicate, duplicate delay,
 # duplicate corrupt, corrupt seed, duplicate corrupt seed.
 DRAWS_PER_RECEIVER = 11
+_DEAD_SENDER, _DEAD_RECEIVER, _PARTITION, _RANGE, _SNR, _BURST, _LOSS = range(len(DROP_REASONS))
+_SELF = -2  # the sender's own row: no outcome
+_ROW_ORDER = operator.itemgetter(0, 1, 2)  # (receiver, copy, counter) of ``AcousticChannel._rows``
 
 
 class AcousticChannel:
@@ -262,9 +294,10 @@ class AcousticChannel:
         self.n_agents = n_agents
         self.step_s = float(step_s)
         self._rng = rng
-        self._alive = [True] * n_agents
-        self._pending: list[tuple] = []
+        self._alive = np.ones(n_agents, dtype=bool)
+        self._pending: list[tuple] = []  # heap of batches (``_push``)
         self._counter = 0
+        self._in_flight = 0
         p = params
         self._air_per_byte = 8.0 / p.bitrate_bps if p.bitrate_bps > 0 else 0.0
         self._inv_c = 1.0 / p.sound_speed_mps if p.propagation else 0.0
@@ -277,17 +310,20 @@ class AcousticChannel:
             else:
                 self._ge_r = 1.0 / p.burst_len  # bad -> good; mean burst 1/r
                 self._ge_p = p.dropout * self._ge_r / (1.0 - p.dropout)  # good -> bad
-            self._bad = (rng.random((n_agents, n_agents)) < p.dropout).tolist()
+            self._bad = rng.random((n_agents, n_agents)) < p.dropout
         if p.range_model == "snr":
             self._snr_kw = dict(f_khz=p.freq_khz, source_level_db=p.source_level_db, bandwidth_hz=p.bandwidth_hz,
                                 shipping=p.shipping, wind_mps=p.wind_mps, k=p.spreading_k)
             self._snr_penalty_db = acoustics.snr_penalty_db(p.range_m, 8 * p.snr_ref_bytes, **self._snr_kw)
         self._hard = p.range_m if (p.range_model == "hard" and p.range_m > 0.0) else math.inf
+        # every distance exactly (math.hypot) when a delay or a PER depends on its value;
+        # a hard cutoff alone needs only which side of range_m each receiver is on
+        self._exact_dist = p.propagation or p.range_model in ("snr", "logistic")
         # Partition windows as (t0, t1, group id per agent; unlisted agents: len(groups)).
         self._windows = []
         for win in p.partitions:
             group_of = {a: g for g, group in enumerate(win.groups) for a in group}
-            gid = [group_of.get(a, len(win.groups)) for a in range(n_agents)]
+            gid = np.array([group_of.get(a, len(win.groups)) for a in range(n_agents)])
             self._windows.append((win.t_start_s, win.t_end_s, gid))
 
     # ---- liveness ----------------------------------------------------------------
@@ -301,7 +337,7 @@ class AcousticChannel:
     @property
     def in_flight(self) -> int:
         """Number of scheduled copies not yet delivered (the history's open operations)."""
-        return len(self._pending)
+        return self._in_flight
 
     # ---- schedule ----------------------------------------------------------------
     def may_transmit(self, agent: int, t: float) -> bool:
@@ -331,6 +367,12 @@ class AcousticChannel:
         ``positions`` the (n_agents, 2) true positions in m at ``t_send``. Returns the
         ``"send"`` event followed by a ``"drop"`` event for each receiver that will not
         get it, in receiver order; surviving copies are scheduled for ``deliver``.
+
+        Every receiver's decision is taken at once (numpy over the receiver rows of this
+        send's ``DRAWS_PER_RECEIVER`` uniforms, the same draws and comparisons as one receiver
+        at a time: ``tests/faults/reference_channel.py`` is that form, and the tests hold the
+        two equal event for event). Every receiver gets an outcome, a drop being an event of
+        the history, so no receiver is skipped (a spatial index would save nothing).
         """
         n, p = self.n_agents, self.params
         sender, seq = packet.sender, packet.seq
@@ -342,58 +384,52 @@ class AcousticChannel:
         pos = np.asarray(positions, dtype=float)
         if pos.shape != (n, 2):
             raise ValueError(f"positions: expected shape ({n}, 2), found {pos.shape}")
-        u = self._rng.random((n, DRAWS_PER_RECEIVER)).tolist()
+        u = self._rng.random((n, DRAWS_PER_RECEIVER))
         t_send = float(t_send)
         events = [ChannelEvent("send", t_send, sender, -1, seq, t_send)]
-        pl = pos.tolist()
-        sx, sy = pl[sender]
-        dist = [math.hypot(x - sx, y - sy) for x, y in pl]
-        per = None
-        if p.range_model == "snr":
-            snr = acoustics.snr_db(np.asarray(dist), penalty_db=self._snr_penalty_db, **self._snr_kw)
-            per = acoustics.per_at_snr_db(snr, 8 * size_bytes).tolist()
-        elif p.range_model == "logistic":
-            per = acoustics.logistic_per(np.asarray(dist), p.range_m, p.cliff_width_m).tolist()
+        # the drop reason per receiver (index into DROP_REASONS, -1: delivered), the lowest
+        # priority first so that the first reason of the chain in the class docstring wins
+        reason = np.full(n, -1, dtype=np.int8)
+        if self._bad is not None:
+            # Gilbert-Elliott: this packet sees the link's current state, then it moves.
+            row = self._bad[sender]
+            burst = row.copy()
+            moved = np.where(burst, u[:, 0] >= self._ge_r, u[:, 0] < self._ge_p)
+            moved[sender] = row[sender]
+            self._bad[sender] = moved
+            reason[burst] = _BURST
+        else:
+            reason[u[:, 0] < p.dropout] = _LOSS
+        dist = None
+        if self._exact_dist:
+            pl = pos.tolist()
+            sx, sy = pl[sender]
+            dist = np.array([math.hypot(x - sx, y - sy) for x, y in pl])
+            per = None
+            if p.range_model == "snr":
+                snr = acoustics.snr_db(dist, penalty_db=self._snr_penalty_db, **self._snr_kw)
+                per = acoustics.per_at_snr_db(snr, 8 * size_bytes)
+            elif p.range_model == "logistic":
+                per = acoustics.logistic_per(dist, p.range_m, p.cliff_width_m)
+            if per is not None:
+                reason[u[:, 1] < per] = _SNR
+            reason[dist > self._hard] = _RANGE
+        elif self._hard < math.inf:
+            reason[self._beyond(pos, sender)] = _RANGE
         group = next((g for t0, t1, g in self._windows if t0 <= t_send < t1), None)
-        fixed = p.latency_s + (p.preamble_s + size_bytes * self._air_per_byte)
-        for r in range(n):
-            if r == sender:
-                continue
-            (u_loss, u_range, u_jitter, u_reorder, u_hold, u_corrupt, u_dup, u_dup_delay, u_dup_corrupt,
-             u_seed, u_dup_seed) = u[r]
-            if self._bad is not None:
-                # Gilbert-Elliott: this packet sees the link's current state, then it moves.
-                burst, lost = self._bad[sender][r], False
-                self._bad[sender][r] = (u_loss >= self._ge_r) if burst else (u_loss < self._ge_p)
-            else:
-                burst, lost = False, u_loss < p.dropout
-            if not self._alive[sender]:
-                reason = "dead_sender"
-            elif not self._alive[r]:
-                reason = "dead_receiver"
-            elif group is not None and group[r] != group[sender]:
-                reason = "partition"
-            elif dist[r] > self._hard:
-                reason = "range"
-            elif per is not None and u_range < per[r]:
-                reason = "snr"
-            elif burst:
-                reason = "burst"
-            elif lost:
-                reason = "loss"
-            else:
-                # accumulated in a fixed order (exact float reproducibility)
-                delay = fixed + dist[r] * self._inv_c + p.jitter_s * u_jitter
-                reordered = u_reorder < p.reorder
-                if reordered:
-                    delay += p.reorder_hold_s * u_hold
-                t_del = t_send + delay
-                self._schedule(t_del, sender, seq, r, 0, packet, t_send, u_corrupt < p.corrupt, reordered, u_seed)
-                if u_dup < p.duplicate:
-                    self._schedule(t_del + p.duplicate_delay_s * u_dup_delay, sender, seq, r, 1, packet, t_send,
-                                   u_dup_corrupt < p.corrupt, reordered, u_dup_seed)
-                continue
-            events.append(ChannelEvent("drop", t_send, sender, r, seq, t_send, reason))
+        if group is not None:
+            reason[group != group[sender]] = _PARTITION
+        reason[~self._alive] = _DEAD_RECEIVER
+        if not self._alive[sender]:
+            reason[:] = _DEAD_SENDER
+        reason[sender] = _SELF
+        dropped = np.flatnonzero(reason >= 0)
+        if dropped.size:
+            events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
+                           for r, c in zip(dropped.tolist(), reason[dropped].tolist())])
+        keep = np.flatnonzero(reason == -1)
+        if keep.size:
+            self._schedule(keep, u[keep], dist, size_bytes, packet, t_send)
         return events
 
     def deliver(self, t: float) -> tuple[list[Delivery], list[ChannelEvent]]:
@@ -404,27 +440,127 @@ class AcousticChannel:
         the inboxes) and one ``"deliver"`` or ``"drop"`` (``"dead_receiver"``) event per
         released copy, in the same order. Draws no random numbers.
         """
-        deliveries: list[Delivery] = []
+        batches, events = self.deliver_batches(t)
+        return [d for b in batches for d in b.deliveries()], events
+
+    def deliver_batches(self, t: float) -> tuple[list[DeliveryBatch], list[ChannelEvent]]:
+        """``deliver(t)`` with the deliveries grouped by packet: one ``DeliveryBatch`` per run
+        of copies sharing (t_deliver, sender, seq), in ``deliver``'s order (the world fills the
+        inboxes from them without a ``Delivery`` per copy). Same events, same state change."""
+        batches: list[DeliveryBatch] = []
         events: list[ChannelEvent] = []
-        while self._pending and self._pending[0][0] <= t + TIME_EPS_S:
-            t_del, sender, seq, r, copy, _, packet, t_sent, corrupt, reordered, cseed = heapq.heappop(self._pending)
+        pending = self._pending
+        if not pending or pending[0][0] > t + TIME_EPS_S:
+            return batches, events
+        alive = self._alive.tolist()
+        while pending and pending[0][0] <= t + TIME_EPS_S:
+            item = heapq.heappop(pending)
+            t_del, sender, seq, _, receivers, copies, corrupt, reordered, seeds, packet, t_sent = item
+            if pending and pending[0][:3] == item[:3]:
+                # copies of another packet with the same (t_deliver, sender, seq) (a sender
+                # that reuses a seq): one merged batch, in (receiver, copy, push) order
+                rows = self._rows(item)
+                while pending and pending[0][:3] == item[:3]:
+                    rows += self._rows(heapq.heappop(pending))
+                rows.sort(key=_ROW_ORDER)
+                receivers, copies, _, corrupt, reordered, seeds = (list(c) for c in zip(*rows))
+            self._in_flight -= len(receivers)
             age = t - t_sent
-            if not self._alive[r]:
-                events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
-                                           corrupt, reordered))
+            if copies is None and not any(corrupt) and not any(reordered) and all([alive[r] for r in receivers]):
+                # one packet to every receiver, no flags: the common batch (perfect channel, latency)
+                batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
+                                             reordered, seeds))
+                events.extend([ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del)
+                               for r in receivers])
                 continue
-            deliveries.append(Delivery(r, sender, seq, packet, t_sent, t_del, age, corrupt, copy, reordered, cseed))
-            events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, corrupt, reordered))
-        return deliveries, events
+            if copies is None:
+                copies = [0] * len(receivers)
+            kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
+            for r, copy, bad, held, cs in zip(receivers, copies, corrupt, reordered, seeds):
+                if not alive[r]:
+                    events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
+                                               bad, held))
+                    continue
+                for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
+                                  (r, copy, bad, held, cs)):
+                    col.append(x)
+                events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad, held))
+            if kept.receivers:
+                batches.append(kept)
+        return batches, events
 
     # ---- internals ---------------------------------------------------------------
-    def _schedule(self, t_del, sender, seq, receiver, copy, packet, t_sent, corrupt, reordered, u_seed) -> None:
-        """Push a copy: the heap item (t_deliver, sender, seq, receiver, copy, counter,
-        packet, t_sent, corrupt, reordered, corrupt_seed) is ordered by its first six fields
-        (the counter is unique, so the rest is never compared)."""
+    def _beyond(self, pos: np.ndarray, sender: int) -> np.ndarray:
+        """Receivers farther than the hard cutoff from ``sender``: squared distances against
+        range_m^2, and ``math.hypot`` (what the delay and PER use) for the pairs within a
+        relative 1e-9 of the boundary, where float rounding could decide."""
+        d = pos - pos[sender]
+        d2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        h2 = self._hard * self._hard
+        out = d2 > h2
+        sx, sy = pos[sender].tolist()
+        for r in np.flatnonzero(np.abs(d2 - h2) <= 1e-9 * h2).tolist():
+            x, y = pos[r].tolist()
+            out[r] = math.hypot(x - sx, y - sy) > self._hard
+        return out
+
+    def _schedule(self, keep: np.ndarray, u: np.ndarray, dist, size_bytes: int, packet: Any, t_send: float) -> None:
+        """Schedule the copies of ``packet`` for the receivers ``keep`` (ascending; ``u``
+        their rows of draws, ``dist`` every distance or None when no delay depends on it).
+
+        The delay is accumulated in a fixed order (exact float reproducibility), as in the
+        class docstring. The copies go to the heap in batches, one per t_deliver, each in
+        (receiver, copy) order: the heap item (t_deliver, sender, seq, counter, receivers,
+        copies (None: all 0), corrupt, reordered, corrupt seeds, packet, t_sent) is ordered by
+        its first four fields (the counter is unique and grows with every batch), so the
+        deliveries come out in (t_deliver, sender, seq, receiver, copy) order."""
+        p = self.params
+        fixed = p.latency_s + (p.preamble_s + size_bytes * self._air_per_byte)
+        if dist is not None:
+            delay = fixed + dist[keep] * self._inv_c + p.jitter_s * u[:, 2]
+        else:  # fixed + dist * 0.0 == fixed for every finite distance
+            delay = fixed + p.jitter_s * u[:, 2]
+        reordered = u[:, 3] < p.reorder
+        if reordered.any():
+            delay = np.where(reordered, delay + p.reorder_hold_s * u[:, 4], delay)
+        t_del = t_send + delay
+        corrupt = u[:, 5] < p.corrupt
+        dup = u[:, 6] < p.duplicate
+        seeds = (u[:, 9] * 2.0**53).astype(np.int64)
+        sender, seq = packet.sender, packet.seq
+        receivers = keep.tolist()
+        if not dup.any() and bool((t_del == t_del[0]).all()):
+            self._push(float(t_del[0]), sender, seq, receivers, None, corrupt.tolist(), reordered.tolist(),
+                       seeds.tolist(), packet, t_send)
+            return
+        t_dup = (t_del + p.duplicate_delay_s * u[:, 7]).tolist()
+        dup_corrupt = (u[:, 8] < p.corrupt).tolist()
+        dup_seeds = (u[:, 10] * 2.0**53).astype(np.int64).tolist()
+        groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
+        for j, (r, td, bad, held, cs, d) in enumerate(zip(receivers, t_del.tolist(), corrupt.tolist(),
+                                                           reordered.tolist(), seeds.tolist(), dup.tolist())):
+            g = groups.setdefault(td, [[], [], [], [], []])
+            for col, x in zip(g, (r, 0, bad, held, cs)):
+                col.append(x)
+            if d:
+                g = groups.setdefault(t_dup[j], [[], [], [], [], []])
+                for col, x in zip(g, (r, 1, dup_corrupt[j], held, dup_seeds[j])):
+                    col.append(x)
+        for td, (rs, copies, bad, held, cs) in groups.items():
+            self._push(td, sender, seq, rs, copies, bad, held, cs, packet, t_send)
+
+    def _push(self, t_del, sender, seq, receivers, copies, corrupt, reordered, seeds, packet, t_sent) -> None:
         self._counter += 1
-        heapq.heappush(self._pending, (t_del, sender, seq, receiver, copy, self._counter, packet, t_sent, corrupt,
-                                       reordered, int(u_seed * 2.0**53)))
+        self._in_flight += len(receivers)
+        heapq.heappush(self._pending, (t_del, sender, seq, self._counter, receivers, copies, corrupt, reordered,
+                                       seeds, packet, t_sent))
+
+    @staticmethod
+    def _rows(item: tuple) -> list[tuple]:
+        """A batch as (receiver, copy, counter, corrupt, reordered, seed) rows."""
+        _, _, _, counter, receivers, copies, corrupt, reordered, seeds, _, _ = item
+        copies = [0] * len(receivers) if copies is None else copies
+        return [(r, c, counter, b, h, s) for r, c, b, h, s in zip(receivers, copies, corrupt, reordered, seeds)]
 
     def _check_agent(self, agent: int, name: str) -> None:
         if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < self.n_agents:

@@ -22,7 +22,6 @@ Same seed, same scenario, same decisions: same result, whatever the engine.
 from __future__ import annotations
 
 import math
-import operator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -41,9 +40,6 @@ from world.scenario import Scenario, initial_state, seed_streams, target_ratio, 
 
 __all__ = ["World", "TickResult", "agent_setups", "controller_config", "density_of", "failsafe_params",
            "failsafe_hold_steps"]
-
-_INBOX_ORDER = operator.itemgetter(0, 1, 2)  # (t_deliver, sender, seq)
-
 
 def density_of(s: Scenario) -> coverage.GaussianMixture:
     """The scenario's density phi (Sec. 5)."""
@@ -152,7 +148,7 @@ class World:
         self._transitions: list[Transition] = []
         self.k = 0
         self._t_prev: float | None = None
-        self._inbox: list[list[tuple[float, int, int, Packet]]] = [[] for _ in range(self.n)]
+        self._inbox: list[list[Packet]] = [[] for _ in range(self.n)]
         self._pending_events: list[ChannelEvent] = []
         self.rejected_corrupt = 0
         self.nonfinite_commands = 0
@@ -202,21 +198,29 @@ class World:
         return out
 
     def _deliver(self, t: float) -> None:
-        deliveries, events = self.channel.deliver(t)
+        batches, events = self.channel.deliver_batches(t)
         self._pending_events.extend(events)
-        for d in deliveries:
-            pkt = d.packet
-            if d.corrupt:
-                data = d.corrupted(schema.encode_frame(pkt))
-                try:
-                    pkt = schema.decode_frame(data)
-                except schema.SchemaError:
-                    self.rejected_corrupt += 1
-                    continue
-                if not isinstance(pkt, Packet):
-                    self.rejected_corrupt += 1
-                    continue
-            self._inbox[d.receiver].append((d.t_deliver, d.sender, d.seq, pkt))
+        inbox = self._inbox
+        for b in batches:
+            pkt = b.packet
+            if not any(b.corrupt):
+                for r in b.receivers:
+                    inbox[r].append(pkt)
+                continue
+            for j, r in enumerate(b.receivers):
+                if b.corrupt[j]:
+                    data = b.delivery(j).corrupted(schema.encode_frame(pkt))
+                    try:
+                        got = schema.decode_frame(data)
+                    except schema.SchemaError:
+                        self.rejected_corrupt += 1
+                        continue
+                    if not isinstance(got, Packet):
+                        self.rejected_corrupt += 1
+                        continue
+                    inbox[r].append(got)
+                else:
+                    inbox[r].append(pkt)
 
     def _near_obstacles(self) -> list[tuple[Obstacle, ...]]:
         """Per agent, the obstacles whose surface is within its sensing radius (one numpy
@@ -249,10 +253,9 @@ class World:
             if st != "alive":
                 out.append(None)
                 continue
-            box = boxes[i]
-            if len(box) > 1:
-                box.sort(key=_INBOX_ORDER)
-            out.append(Observation(k, t, i, tuple(pl[i]), tuple(vl[i]), near[i], tuple([e[3] for e in box])))
+            # the inbox is in (t_deliver, sender, seq) order already: deliver_batches releases
+            # the copies in (t_deliver, sender, seq, receiver, copy) order
+            out.append(Observation(k, t, i, tuple(pl[i]), tuple(vl[i]), near[i], tuple(boxes[i])))
         return out
 
     # -- 3. transition -------------------------------------------------------------------

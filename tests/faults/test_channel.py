@@ -605,3 +605,94 @@ def test_history_checker_reports_tampering():
         f"event {n}.t: expected >= {history[-1].t} (the time of an earlier event), found -1.0"]
     assert history_violations([dataclasses.replace(e, kind="lost")]) == [
         "event 0.kind: expected one of 'send', 'deliver', 'drop', found 'lost'"]
+
+
+# ---- the vectorised channel equals the one-receiver-at-a-time reference -------------------
+
+def _trace(ch, script, n: int) -> list:
+    """Run ``script`` ((kind, args) steps) on ``ch``; every event and delivery as reprs."""
+    out = []
+    for kind, args in script:
+        if kind == "alive":
+            ch.set_alive(*args)
+        elif kind == "send":
+            sender, seq, t, size, pos = args
+            out += [repr(dataclasses.astuple(e)) for e in ch.send(pkt(sender, seq, t), size, t, pos)]
+        else:
+            got, events = ch.deliver(args)
+            out += [repr(dataclasses.astuple(e)) for e in events]
+            out += [repr((d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
+                          d.corrupt_seed, d.packet.seq)) for d in got]
+        out.append(ch.in_flight)
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(latency=st.sampled_from([0.0, 0.1, 0.35]), jitter=st.sampled_from([0.0, 0.3]), prop=st.booleans(),
+       bitrate=st.sampled_from([0.0, 4800.0]), dropout=st.sampled_from([0.0, 0.2, 1.0]),
+       burst=st.sampled_from([1.0, 3.0]), dup=st.sampled_from([0.0, 0.5, 1.0]),
+       dup_delay=st.sampled_from([0.0, 0.5]), reo=st.sampled_from([0.0, 0.4]), corrupt=st.sampled_from([0.0, 0.3]),
+       model=st.sampled_from(["none", "hard", "snr", "logistic"]), cut=st.booleans(), n=st.integers(1, 7),
+       steps=st.lists(st.tuples(st.sampled_from(["send", "send", "send", "deliver", "alive"]), st.integers(0, 6),
+                                st.integers(0, 3), st.integers(0, 200)), max_size=40),
+       seed=st.integers(0, 2**32 - 1))
+def test_vectorised_channel_equals_the_reference_event_for_event(latency, jitter, prop, bitrate, dropout, burst, dup,
+                                                                 dup_delay, reo, corrupt, model, cut, n, steps, seed):
+    """Every event, every delivery and the random stream of ``AcousticChannel`` against the
+    scalar ``tests/faults/reference_channel.py``: ties in t_deliver (zero delays, a zero
+    duplicate delay, a sender reusing a seq), receivers exactly on the hard cutoff, kills."""
+    from tests.faults.reference_channel import ReferenceChannel
+
+    if burst > 1.0 and dropout < 1.0:
+        dropout = min(dropout, burst / (1.0 + burst))
+    params = ChannelParams(latency_s=latency, jitter_s=jitter, propagation=prop, bitrate_bps=bitrate, dropout=dropout,
+                           burst_len=burst, duplicate=dup, duplicate_delay_s=dup_delay, reorder=reo, corrupt=corrupt,
+                           range_model=model, range_m=0.0 if model == "none" else 500.0,
+                           partitions=(PartitionWindow(0.5, 2.0, ((0, n - 1),)),) if cut and n > 1 else ())
+    pos = ring(n)  # radius 500: the receiver opposite agent 0 is at 1000 m, on the ring's chord lengths
+    pos[n // 2] = pos[0] + (500.0, 0.0)  # one receiver exactly on the 500 m cutoff of agent 0
+    script, t = [], 0.0
+    for kind, a, b, c in steps:
+        if kind == "send":
+            script.append(("send", (a % n, b, t, c, pos + 0.01 * c)))  # seq b: reused by design
+        elif kind == "deliver":
+            t += 0.05 * (b + 1)
+            script.append(("deliver", t))
+        else:
+            script.append(("alive", (a % n, bool(b % 2))))
+    script.append(("deliver", t + 100.0))
+    rng_new, rng_ref = np.random.default_rng(seed), np.random.default_rng(seed)
+    new = _trace(AcousticChannel(params, n, rng_new, step_s=DT), script, n)
+    ref = _trace(ReferenceChannel(params, n, rng_ref, step_s=DT), script, n)
+    assert new == ref, first_difference(new, ref)
+    assert rng_new.bit_generator.state == rng_ref.bit_generator.state
+
+
+@pytest.mark.parametrize("params", [ChannelParams(), ChannelParams(duplicate=1.0, duplicate_delay_s=0.0, corrupt=0.5),
+                                    ChannelParams(latency_s=0.2, reorder=0.5, reorder_hold_s=0.0)])
+def test_ties_in_t_deliver_come_out_in_receiver_copy_send_order_as_the_reference(params):
+    """Two sends of one (sender, seq) at one time, and duplicates with no extra delay: copies
+    with equal (t_deliver, sender, seq) interleave by receiver, then copy, then send."""
+    from tests.faults.reference_channel import ReferenceChannel
+
+    n = 5
+    script = [("send", (1, 0, 0.0, 10, ring(n))), ("send", (1, 0, 0.0, 10, ring(n))),
+              ("send", (2, 0, 0.0, 10, ring(n))), ("alive", (3, False)), ("send", (1, 0, 0.0, 10, ring(n))),
+              ("deliver", 1.0)]
+    new = _trace(AcousticChannel(params, n, np.random.default_rng(5)), script, n)
+    ref = _trace(ReferenceChannel(params, n, np.random.default_rng(5)), script, n)
+    assert new == ref, first_difference(new, ref)
+
+
+def test_hard_cutoff_near_the_boundary_is_decided_by_hypot():
+    """The squared-distance test of the hard cutoff defers to ``math.hypot`` (what the
+    reference and the delays use) near range_m: points within a few ulps of the circle."""
+    rng = np.random.default_rng(1)
+    r_m = 1000.0
+    a = rng.uniform(0.0, 2.0 * np.pi, 400)
+    rad = r_m * (1.0 + rng.integers(-4, 5, 400) * 2.0**-52)
+    pos = np.concatenate([[[0.0, 0.0]], np.stack([rad * np.cos(a), rad * np.sin(a)], axis=1)])
+    ch = AcousticChannel(ChannelParams(range_model="hard", range_m=r_m), len(pos), np.random.default_rng(0))
+    want = np.array([math.hypot(x, y) > r_m for x, y in pos.tolist()])
+    assert want.any() and not want.all()
+    assert (ch._beyond(pos, 0) == want).all()
