@@ -13,7 +13,9 @@ schedule, the inboxes) would be copied every tick without one engine line saved.
 
 from __future__ import annotations
 
+import collections
 import math
+import operator
 import sys
 import time
 from pathlib import Path
@@ -29,6 +31,8 @@ from world.scenario import Scenario, scenario_to_dict, digest
 from world.sim import World, agent_setups
 
 __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
+
+_KIND = operator.attrgetter("kind")
 
 
 class AgentPool(Protocol):
@@ -143,10 +147,9 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                     rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
                     if res.events:
                         rec.record_packet_events(res.events)
-                        for e in res.events:
-                            packets[e.kind] = packets.get(e.kind, 0) + 1
-                            if e.kind == "deliver":
-                                ages.append(e.age)
+                        for kind, count in collections.Counter(map(_KIND, res.events)).items():
+                            packets[kind] = packets.get(kind, 0) + count
+                        ages.extend([e.age for e in res.events if e.kind == "deliver"])
                     P[k], V[k], U[k], ALIVE[k] = res.p, res.v, res.u, res.alive
                     if None not in diags:  # every agent decided: one row assignment per array
                         R[k] = [d.ratio for d in diags]

@@ -227,6 +227,9 @@ class Recorder:
         if not self.record_packets:
             return
         get = _PACKET_GET
+        if type(events) is list and all([type(e) is ChannelEvent for e in events]):
+            self._packets.extend(map(get, events))  # the run loop's case, one C-level pass
+            return
         for e in events:
             if type(e) is ChannelEvent:  # fast path (plain Python values by construction)
                 row = get(e)
