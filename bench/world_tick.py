@@ -15,7 +15,9 @@ controllers do, so the channel carries N (N - 1) copies per tick as in a real ru
 For each N the scenario gets ``swarm.n = N``, an N-entry ``swarm.capability`` (1.0, 1.5, ...,
 3.0 repeated, Table 1's values), and a start square wide enough for N AUVs 51 m apart
 (half width max(300, 50 sqrt(N)) m). Printed per N: the world CPU per tick (``time.process_time``,
-median over ``--rounds``; the N values alternate within a round), the part of it spent
+median over ``--rounds``; the N values alternate within a round; the tick loop only, from the
+first observations to the last tick: not the world's set-up, the summary, nor the recorder's last
+flush, a share of the rows that is the same for every N), the part of it spent
 encoding observations, and the ratio to the smallest N; then the growth exponent b of
 world ms ~ N^b (least squares on log-log). ``python bench/against.py REV -- bench/world_tick.py``
 compares with an earlier commit.
@@ -63,10 +65,13 @@ class StandInAgents:
         self.encode_many = _encoder()
         self.agent_s = 0.0
         self.encode_s = 0.0
+        self.loop_s = None  # CPU from the first observations out to close(): the tick loop
         self._obs = None
 
     def send(self, world, observations) -> None:
         t0 = time.process_time()
+        if self.loop_s is None:
+            self.loop_s = -t0
         live = [o for o in observations if o is not None]
         self.encode_many(live)
         self.encode_s += time.process_time() - t0
@@ -95,7 +100,8 @@ class StandInAgents:
         return out
 
     def close(self) -> None:
-        pass
+        if self.loop_s is not None:
+            self.loop_s += time.process_time()
 
 
 def scenario_for(path: str, n: int, duration: float, overrides: list[str]):
@@ -107,11 +113,9 @@ def scenario_for(path: str, n: int, duration: float, overrides: list[str]):
 
 def measure(sc, tmp: Path, tag: str) -> dict:
     pool = StandInAgents(sc.swarm.n)
-    t0 = time.process_time()
     summary = run_loop(sc, pool, tmp / tag, progress=False)
-    total = time.process_time() - t0
     ticks = summary["ticks"]
-    return {"world_ms": (total - pool.agent_s) / ticks * 1e3, "encode_ms": pool.encode_s / ticks * 1e3,
+    return {"world_ms": (pool.loop_s - pool.agent_s) / ticks * 1e3, "encode_ms": pool.encode_s / ticks * 1e3,
             "sha": summary["trajectory_sha256"], "delivered": summary["packets_delivered"]}
 
 

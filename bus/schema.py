@@ -411,16 +411,15 @@ def _encoder(s: Struct) -> Callable[..., dict]:
             raise _Bad(f"expected array, found {_describe(x)}")
         if len(x) > n_max:
             raise _Bad(f"expected at most {n_max} items, found {len(x)}")
-        out = _Spliced()
-        enc = _ENCODERS[name]
-        for i, item in enumerate(x):
-            b = memo.get(id(item))
-            if b is None:
-                try:
-                    b = memo[id(item)] = _PACK(enc(item))
-                except _Bad as e:
-                    raise e.at(f"[{i}]") from None
-            out.append(b)
+        out = _Spliced(map(memo.get, map(id, x)))
+        if None in out:  # items not seen before: check and pack them
+            enc = _ENCODERS[name]
+            for i, item in enumerate(x):
+                if out[i] is None:
+                    try:
+                        out[i] = memo[id(item)] = _PACK(enc(item))
+                    except _Bad as e:
+                        raise e.at(f"[{i}]") from None
         return out
 
     def encode_struct(obj: Any, memo: dict[int, bytes] | None = None) -> dict:

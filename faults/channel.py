@@ -367,69 +367,93 @@ class AcousticChannel:
         ``positions`` the (n_agents, 2) true positions in m at ``t_send``. Returns the
         ``"send"`` event followed by a ``"drop"`` event for each receiver that will not
         get it, in receiver order; surviving copies are scheduled for ``deliver``.
+        """
+        return self.send_many([packet], [size_bytes], t_send, positions)
 
-        Every receiver's decision is taken at once (numpy over the receiver rows of this
-        send's ``DRAWS_PER_RECEIVER`` uniforms, the same draws and comparisons as one receiver
-        at a time: ``tests/faults/reference_channel.py`` is that form, and the tests hold the
-        two equal event for event). Every receiver gets an outcome, a drop being an event of
-        the history, so no receiver is skipped (a spatial index would save nothing).
+    def send_many(self, packets, sizes, t_send: float, positions) -> list[ChannelEvent]:
+        """``send`` of each of ``packets`` (with its encoded size in ``sizes``) in turn, all at
+        ``t_send`` from the same ``positions``: the events of one ``send`` after another.
+
+        Every (sender, receiver) decision is taken at once (numpy over the receiver rows of
+        the senders' ``DRAWS_PER_RECEIVER`` uniforms, drawn in one call: the same stream as one
+        call per send; the same comparisons as one receiver at a time, which
+        ``tests/faults/reference_channel.py`` is, held equal event for event by the tests).
+        Every receiver gets an outcome, a drop being an event of the history, so no receiver
+        is skipped (a spatial index would save nothing). The arguments are checked before
+        anything is drawn.
         """
         n, p = self.n_agents, self.params
-        sender, seq = packet.sender, packet.seq
-        self._check_agent(sender, "packet.sender")
-        if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
-            raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
+        senders, seqs = [], []
+        for packet, size_bytes in zip(packets, sizes, strict=True):
+            self._check_agent(packet.sender, "packet.sender")
+            if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
+                raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
+            senders.append(int(packet.sender))
+            seqs.append(packet.seq)
         if not math.isfinite(t_send):
             raise ValueError(f"t_send: expected a finite time in s, found {t_send!r}")
         pos = np.asarray(positions, dtype=float)
         if pos.shape != (n, 2):
             raise ValueError(f"positions: expected shape ({n}, 2), found {pos.shape}")
-        u = self._rng.random((n, DRAWS_PER_RECEIVER))
+        m = len(senders)
+        if not m:
+            return []
+        if self._bad is not None and len(set(senders)) < m:
+            # one link's Gilbert-Elliott chain moved twice in one call: one send after another
+            return [e for pk, sz in zip(packets, sizes) for e in self.send_many([pk], [sz], t_send, pos)]
         t_send = float(t_send)
-        events = [ChannelEvent("send", t_send, sender, -1, seq, t_send)]
-        # the drop reason per receiver (index into DROP_REASONS, -1: delivered), the lowest
-        # priority first so that the first reason of the chain in the class docstring wins
-        reason = np.full(n, -1, dtype=np.int8)
+        S = np.array(senders)
+        rows = np.arange(m)
+        u = self._rng.random((m, n, DRAWS_PER_RECEIVER))
+        # the drop reason per (sender, receiver) (index into DROP_REASONS, -1: delivered), the
+        # lowest priority first so that the first reason of the chain in the class docstring wins
+        reason = np.full((m, n), -1, dtype=np.int8)
         if self._bad is not None:
             # Gilbert-Elliott: this packet sees the link's current state, then it moves.
-            row = self._bad[sender]
-            burst = row.copy()
-            moved = np.where(burst, u[:, 0] >= self._ge_r, u[:, 0] < self._ge_p)
-            moved[sender] = row[sender]
-            self._bad[sender] = moved
+            burst = self._bad[S]
+            moved = np.where(burst, u[:, :, 0] >= self._ge_r, u[:, :, 0] < self._ge_p)
+            moved[rows, S] = burst[rows, S]
+            self._bad[S] = moved
             reason[burst] = _BURST
         else:
-            reason[u[:, 0] < p.dropout] = _LOSS
+            reason[u[:, :, 0] < p.dropout] = _LOSS
         dist = None
         if self._exact_dist:
             pl = pos.tolist()
-            sx, sy = pl[sender]
-            dist = np.array([math.hypot(x - sx, y - sy) for x, y in pl])
-            per = None
-            if p.range_model == "snr":
-                snr = acoustics.snr_db(dist, penalty_db=self._snr_penalty_db, **self._snr_kw)
-                per = acoustics.per_at_snr_db(snr, 8 * size_bytes)
-            elif p.range_model == "logistic":
-                per = acoustics.logistic_per(dist, p.range_m, p.cliff_width_m)
-            if per is not None:
-                reason[u[:, 1] < per] = _SNR
+            dist = np.array([[math.hypot(x - sx, y - sy) for x, y in pl] for sx, sy in (pl[s] for s in senders)])
+            if p.range_model in ("snr", "logistic"):
+                for i, size_bytes in enumerate(sizes):  # one row at a time: the transcendental
+                    if p.range_model == "snr":          # functions see the arrays they always saw
+                        snr = acoustics.snr_db(dist[i], penalty_db=self._snr_penalty_db, **self._snr_kw)
+                        per = acoustics.per_at_snr_db(snr, 8 * size_bytes)
+                    else:
+                        per = acoustics.logistic_per(dist[i], p.range_m, p.cliff_width_m)
+                    reason[i, u[i, :, 1] < per] = _SNR
             reason[dist > self._hard] = _RANGE
         elif self._hard < math.inf:
-            reason[self._beyond(pos, sender)] = _RANGE
+            reason[self._beyond(pos, S)] = _RANGE
         group = next((g for t0, t1, g in self._windows if t0 <= t_send < t1), None)
         if group is not None:
-            reason[group != group[sender]] = _PARTITION
-        reason[~self._alive] = _DEAD_RECEIVER
-        if not self._alive[sender]:
-            reason[:] = _DEAD_SENDER
-        reason[sender] = _SELF
-        dropped = np.flatnonzero(reason >= 0)
-        if dropped.size:
-            events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
-                           for r, c in zip(dropped.tolist(), reason[dropped].tolist())])
-        keep = np.flatnonzero(reason == -1)
-        if keep.size:
-            self._schedule(keep, u[keep], dist, size_bytes, packet, t_send)
+            reason[group[None, :] != group[S][:, None]] = _PARTITION
+        reason[:, ~self._alive] = _DEAD_RECEIVER
+        reason[~self._alive[S]] = _DEAD_SENDER
+        reason[rows, S] = _SELF
+        # the drops, row by row in receiver order (np.nonzero is row-major)
+        d_row, d_col = np.nonzero(reason >= 0)
+        d_code = reason[d_row, d_col].tolist()
+        ends = np.cumsum(np.bincount(d_row, minlength=m)).tolist()
+        d_col = d_col.tolist()
+        events: list[ChannelEvent] = []
+        start = 0
+        for i, (sender, seq, end) in enumerate(zip(senders, seqs, ends)):
+            events.append(ChannelEvent("send", t_send, sender, -1, seq, t_send))
+            if end > start:
+                events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
+                               for r, c in zip(d_col[start:end], d_code[start:end])])
+            start = end
+        keep = reason == -1
+        if keep.any():
+            self._schedule(keep, u, dist, sizes, packets, t_send)
         return events
 
     def deliver(self, t: float) -> tuple[list[Delivery], list[ChannelEvent]]:
@@ -490,64 +514,80 @@ class AcousticChannel:
         return batches, events
 
     # ---- internals ---------------------------------------------------------------
-    def _beyond(self, pos: np.ndarray, sender: int) -> np.ndarray:
-        """Receivers farther than the hard cutoff from ``sender``: squared distances against
+    def _beyond(self, pos: np.ndarray, senders: np.ndarray) -> np.ndarray:
+        """(senders, receivers): farther than the hard cutoff. Squared distances against
         range_m^2, and ``math.hypot`` (what the delay and PER use) for the pairs within a
         relative 1e-9 of the boundary, where float rounding could decide."""
-        d = pos - pos[sender]
-        d2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        d = pos[None, :, :] - pos[senders][:, None, :]
+        d2 = d[:, :, 0] * d[:, :, 0] + d[:, :, 1] * d[:, :, 1]
         h2 = self._hard * self._hard
         out = d2 > h2
-        sx, sy = pos[sender].tolist()
-        for r in np.flatnonzero(np.abs(d2 - h2) <= 1e-9 * h2).tolist():
-            x, y = pos[r].tolist()
-            out[r] = math.hypot(x - sx, y - sy) > self._hard
+        pl = pos.tolist()
+        for i, r in zip(*(a.tolist() for a in np.nonzero(np.abs(d2 - h2) <= 1e-9 * h2))):
+            (sx, sy), (x, y) = pl[senders[i]], pl[r]
+            out[i, r] = math.hypot(x - sx, y - sy) > self._hard
         return out
 
-    def _schedule(self, keep: np.ndarray, u: np.ndarray, dist, size_bytes: int, packet: Any, t_send: float) -> None:
-        """Schedule the copies of ``packet`` for the receivers ``keep`` (ascending; ``u``
-        their rows of draws, ``dist`` every distance or None when no delay depends on it).
+    def _schedule(self, keep: np.ndarray, u: np.ndarray, dist, sizes, packets, t_send: float) -> None:
+        """Schedule the copies of each of ``packets`` (row i) for the receivers ``keep[i]``
+        (``u`` the draws, ``dist`` every distance or None when no delay depends on it).
 
         The delay is accumulated in a fixed order (exact float reproducibility), as in the
-        class docstring. The copies go to the heap in batches, one per t_deliver, each in
-        (receiver, copy) order: the heap item (t_deliver, sender, seq, counter, receivers,
-        copies (None: all 0), corrupt, reordered, corrupt seeds, packet, t_sent) is ordered by
-        its first four fields (the counter is unique and grows with every batch), so the
-        deliveries come out in (t_deliver, sender, seq, receiver, copy) order."""
+        class docstring. The copies go to the heap in batches, one per packet and t_deliver,
+        each in (receiver, copy) order: the heap item (t_deliver, sender, seq, counter,
+        receivers, copies (None: all 0), corrupt, reordered, corrupt seeds, packet, t_sent) is
+        ordered by its first four fields (the counter is unique and grows with every batch,
+        packet after packet), so the deliveries come out in (t_deliver, sender, seq, receiver,
+        copy) order."""
         p = self.params
-        fixed = p.latency_s + (p.preamble_s + size_bytes * self._air_per_byte)
+        fixed = p.latency_s + (p.preamble_s + np.asarray(sizes, dtype=np.int64) * self._air_per_byte)
         if dist is not None:
-            delay = fixed + dist[keep] * self._inv_c + p.jitter_s * u[:, 2]
+            delay = fixed[:, None] + dist * self._inv_c + p.jitter_s * u[:, :, 2]
         else:  # fixed + dist * 0.0 == fixed for every finite distance
-            delay = fixed + p.jitter_s * u[:, 2]
-        reordered = u[:, 3] < p.reorder
+            delay = fixed[:, None] + p.jitter_s * u[:, :, 2]
+        reordered = u[:, :, 3] < p.reorder
         if reordered.any():
-            delay = np.where(reordered, delay + p.reorder_hold_s * u[:, 4], delay)
+            delay = np.where(reordered, delay + p.reorder_hold_s * u[:, :, 4], delay)
         t_del = t_send + delay
-        corrupt = u[:, 5] < p.corrupt
-        dup = u[:, 6] < p.duplicate
-        seeds = (u[:, 9] * 2.0**53).astype(np.int64)
-        sender, seq = packet.sender, packet.seq
-        receivers = keep.tolist()
-        if not dup.any() and bool((t_del == t_del[0]).all()):
-            self._push(float(t_del[0]), sender, seq, receivers, None, corrupt.tolist(), reordered.tolist(),
-                       seeds.tolist(), packet, t_send)
-            return
-        t_dup = (t_del + p.duplicate_delay_s * u[:, 7]).tolist()
-        dup_corrupt = (u[:, 8] < p.corrupt).tolist()
-        dup_seeds = (u[:, 10] * 2.0**53).astype(np.int64).tolist()
-        groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
-        for j, (r, td, bad, held, cs, d) in enumerate(zip(receivers, t_del.tolist(), corrupt.tolist(),
-                                                           reordered.tolist(), seeds.tolist(), dup.tolist())):
-            g = groups.setdefault(td, [[], [], [], [], []])
-            for col, x in zip(g, (r, 0, bad, held, cs)):
-                col.append(x)
-            if d:
-                g = groups.setdefault(t_dup[j], [[], [], [], [], []])
-                for col, x in zip(g, (r, 1, dup_corrupt[j], held, dup_seeds[j])):
+        dup = (u[:, :, 6] < p.duplicate) & keep
+        # the rows whose copies are all originals with one t_deliver: one batch each
+        lo = np.where(keep, t_del, np.inf).min(axis=1)
+        hi = np.where(keep, t_del, -np.inf).max(axis=1)
+        simple = ((lo == hi) & ~dup.any(axis=1)).tolist()
+        k_row, k_col = np.nonzero(keep)
+        ends = np.cumsum(np.bincount(k_row, minlength=len(packets))).tolist()
+        cols = k_col.tolist()
+        corrupt = (u[k_row, k_col, 5] < p.corrupt).tolist()
+        held = reordered[k_row, k_col].tolist()
+        seeds = (u[k_row, k_col, 9] * 2.0**53).astype(np.int64).tolist()
+        lo = lo.tolist()
+        start = 0
+        for i, (packet, end) in enumerate(zip(packets, ends)):
+            if end == start:
+                continue
+            sl = slice(start, end)
+            start = end
+            if simple[i]:
+                self._push(lo[i], packet.sender, packet.seq, cols[sl], None, corrupt[sl], held[sl], seeds[sl],
+                           packet, t_send)
+                continue
+            ks = np.array(cols[sl])
+            ui = u[i, ks]
+            t_dup = (t_del[i, ks] + p.duplicate_delay_s * ui[:, 7]).tolist()
+            dup_corrupt = (ui[:, 8] < p.corrupt).tolist()
+            dup_seeds = (ui[:, 10] * 2.0**53).astype(np.int64).tolist()
+            groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
+            for j, (r, td, bad, h, cs, d) in enumerate(zip(cols[sl], t_del[i, ks].tolist(), corrupt[sl], held[sl],
+                                                           seeds[sl], dup[i, ks].tolist())):
+                g = groups.setdefault(td, [[], [], [], [], []])
+                for col, x in zip(g, (r, 0, bad, h, cs)):
                     col.append(x)
-        for td, (rs, copies, bad, held, cs) in groups.items():
-            self._push(td, sender, seq, rs, copies, bad, held, cs, packet, t_send)
+                if d:
+                    g = groups.setdefault(t_dup[j], [[], [], [], [], []])
+                    for col, x in zip(g, (r, 1, dup_corrupt[j], h, dup_seeds[j])):
+                        col.append(x)
+            for td, (rs, copies, bad, h, cs) in groups.items():
+                self._push(td, packet.sender, packet.seq, rs, copies, bad, h, cs, packet, t_send)
 
     def _push(self, t_del, sender, seq, receivers, copies, corrupt, reordered, seeds, packet, t_sent) -> None:
         self._counter += 1

@@ -288,12 +288,10 @@ class World:
         u = np.array(rows, dtype=np.float64)
         events = self._pending_events
         self._pending_events = []
-        for i, d in enumerate(used):
-            if d is None or d.packet is None:
-                continue
-            if not self.channel.may_transmit(i, t):
-                continue
-            events.extend(self.channel.send(d.packet, len(schema.encode_frame(d.packet)), t, self.p))
+        out = [d.packet for i, d in enumerate(used)
+               if d is not None and d.packet is not None and self.channel.may_transmit(i, t)]
+        if out:
+            events.extend(self.channel.send_many(out, [len(schema.encode_frame(pk)) for pk in out], t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)
         self.p, self.v = dynamics.step(self.p, self.v, u, self.dt)

@@ -618,6 +618,14 @@ def _trace(ch, script, n: int) -> list:
         elif kind == "send":
             sender, seq, t, size, pos = args
             out += [repr(dataclasses.astuple(e)) for e in ch.send(pkt(sender, seq, t), size, t, pos)]
+        elif kind == "send_many":  # the reference has no send_many: one send after another
+            sends, t, pos = args
+            many = getattr(ch, "send_many", None)
+            if many is not None:
+                events = many([pkt(s, q, t) for s, q, _ in sends], [z for _, _, z in sends], t, pos)
+            else:
+                events = [e for s, q, z in sends for e in ch.send(pkt(s, q, t), z, t, pos)]
+            out += [repr(dataclasses.astuple(e)) for e in events]
         else:
             got, events = ch.deliver(args)
             out += [repr(dataclasses.astuple(e)) for e in events]
@@ -633,7 +641,7 @@ def _trace(ch, script, n: int) -> list:
        burst=st.sampled_from([1.0, 3.0]), dup=st.sampled_from([0.0, 0.5, 1.0]),
        dup_delay=st.sampled_from([0.0, 0.5]), reo=st.sampled_from([0.0, 0.4]), corrupt=st.sampled_from([0.0, 0.3]),
        model=st.sampled_from(["none", "hard", "snr", "logistic"]), cut=st.booleans(), n=st.integers(1, 7),
-       steps=st.lists(st.tuples(st.sampled_from(["send", "send", "send", "deliver", "alive"]), st.integers(0, 6),
+       steps=st.lists(st.tuples(st.sampled_from(["send", "send", "send_many", "deliver", "alive"]), st.integers(0, 6),
                                 st.integers(0, 3), st.integers(0, 200)), max_size=40),
        seed=st.integers(0, 2**32 - 1))
 def test_vectorised_channel_equals_the_reference_event_for_event(latency, jitter, prop, bitrate, dropout, burst, dup,
@@ -655,6 +663,9 @@ def test_vectorised_channel_equals_the_reference_event_for_event(latency, jitter
     for kind, a, b, c in steps:
         if kind == "send":
             script.append(("send", (a % n, b, t, c, pos + 0.01 * c)))  # seq b: reused by design
+        elif kind == "send_many":  # a tick's packets at once; a sender twice when a > 3
+            sends = [(s, b, c + s) for s in range(n) if (s + c) % 3] + ([(0, b + 1, c)] if a > 3 else [])
+            script.append(("send_many", (sends, t, pos + 0.01 * c)))
         elif kind == "deliver":
             t += 0.05 * (b + 1)
             script.append(("deliver", t))
@@ -678,7 +689,7 @@ def test_ties_in_t_deliver_come_out_in_receiver_copy_send_order_as_the_reference
     n = 5
     script = [("send", (1, 0, 0.0, 10, ring(n))), ("send", (1, 0, 0.0, 10, ring(n))),
               ("send", (2, 0, 0.0, 10, ring(n))), ("alive", (3, False)), ("send", (1, 0, 0.0, 10, ring(n))),
-              ("deliver", 1.0)]
+              ("send_many", ([(1, 0, 10), (0, 0, 10), (1, 0, 10), (4, 2, 30)], 0.0, ring(n))), ("deliver", 1.0)]
     new = _trace(AcousticChannel(params, n, np.random.default_rng(5)), script, n)
     ref = _trace(ReferenceChannel(params, n, np.random.default_rng(5)), script, n)
     assert new == ref, first_difference(new, ref)
@@ -695,4 +706,4 @@ def test_hard_cutoff_near_the_boundary_is_decided_by_hypot():
     ch = AcousticChannel(ChannelParams(range_model="hard", range_m=r_m), len(pos), np.random.default_rng(0))
     want = np.array([math.hypot(x, y) > r_m for x, y in pos.tolist()])
     assert want.any() and not want.all()
-    assert (ch._beyond(pos, 0) == want).all()
+    assert (ch._beyond(pos, np.array([0])) == want).all()
