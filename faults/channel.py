@@ -12,6 +12,7 @@ Timing convention (the world's tick loop, dt = ``step_s``)::
         deliveries, events = channel.deliver(t_k)      # -> inboxes of tick k
         ... agents decide; for each agent i allowed by channel.may_transmit(i, t_k):
         events += channel.send(packet_i, len(encoded_i), t_k, true_positions_at_t_k)
+        (or all of them in one channel.send_many, as the world does: the same events)
 
 ``deliver(t)`` releases every copy with t_deliver <= t (+1e-9 s for float rounding), so
 with the paper's perfect channel (all delays 0) a packet sent at tick k is in the
@@ -25,7 +26,8 @@ dropped with reason ``"dead_receiver"``.
 
 Random draws: each ``send`` draws exactly ``n_agents * DRAWS_PER_RECEIVER`` uniforms in
 one call, whatever the outcome, so the stream stays aligned across engines and
-parameter values; ``deliver`` draws nothing. Every event goes to the run's history, which
+parameter values (``send_many`` of m packets draws the m blocks in one call: the same
+stream); ``deliver`` draws nothing. Every event goes to the run's history, which
 ``history_violations`` checks (docs/channel.md "Fault testing").
 """
 
