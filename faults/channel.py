@@ -37,7 +37,7 @@ import heapq
 import math
 import operator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -148,10 +148,11 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
                 seen[agent] = f"groups[{g}]"
 
 
-# Events and deliveries are plain (not frozen) slots dataclasses: a frozen one's __init__
-# costs 5x as much (about 45 per tick for N = 5: a tenth of an in-process world tick).
-@dataclass(slots=True)
-class ChannelEvent:
+# An event is a NamedTuple: it is made once per receiver copy (N (N - 1) per tick) and the
+# recorder stores it as the row it already is (world/recording.py); a slots dataclass cost
+# 1.5x to make and as much again to turn into a row. Deliveries are plain (not frozen) slots
+# dataclasses: a frozen one's __init__ costs 5x as much.
+class ChannelEvent(NamedTuple):
     """One entry of the channel's history (Jepsen style: every send, delivery and drop).
 
     ``kind``: ``"send"`` (one per packet, ``receiver = -1``), ``"deliver"`` (one per copy

@@ -68,10 +68,9 @@ _DIAG_HINTS = typing.get_type_hints(Diagnostics)
 DIAG_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Diagnostics))
 STATE_FIELDS = ("x", "y", "vx", "vy", "ux", "uy")
 _EVENT_HINTS = typing.get_type_hints(ChannelEvent)
-PACKET_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(ChannelEvent))
+PACKET_FIELDS: tuple[str, ...] = ChannelEvent._fields
 _PACKET_TYPES = {name: _EVENT_HINTS[name] for name in PACKET_FIELDS}
 _DIAG_GET = operator.attrgetter(*DIAG_FIELDS)
-_PACKET_GET = operator.attrgetter(*PACKET_FIELDS)
 _DIAG_NONE = (None,) * len(DIAG_FIELDS)
 
 
@@ -226,13 +225,12 @@ class Recorder:
         self._check_open()
         if not self.record_packets:
             return
-        get = _PACKET_GET
         if type(events) is list and all([type(e) is ChannelEvent for e in events]):
-            self._packets.extend(map(get, events))  # the run loop's case, one C-level pass
+            self._packets.extend(events)  # the run loop's case: each event is its row already
             return
         for e in events:
             if type(e) is ChannelEvent:  # fast path (plain Python values by construction)
-                row = get(e)
+                row = e
             elif isinstance(e, dict):
                 row = tuple(_py(e.get(name)) for name in PACKET_FIELDS)
             else:

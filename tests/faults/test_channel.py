@@ -86,7 +86,7 @@ def test_same_seed_same_history_and_first_difference_is_reported():
 def history_sha256(params: ChannelParams, n: int, ticks: int, seed: int, kill=None) -> str:
     """sha256 of every event and every delivery (values, float reprs) of a ``run_world``."""
     _, history, inboxes = run_world(params, n, ticks, seed, kill=kill)
-    rows = [dataclasses.astuple(e) for e in history]
+    rows = [tuple(e) for e in history]
     rows += [(d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
               d.corrupt_seed) for box in inboxes for d in box]
     return hashlib.sha256(repr(rows).encode()).hexdigest()
@@ -594,16 +594,16 @@ def test_history_checker_reports_tampering():
     n = len(history)
     assert f"event {n}.kind: expected no second outcome for copy {(e.sender, e.seq, e.t_sent, e.receiver, 0)} " \
         "(first: deliver), found 'deliver'" in history_violations(history + [e])
-    early = dataclasses.replace(e, t=e.t_deliver - 0.1, age=e.t_deliver - 0.1 - e.t_sent)
+    early = e._replace(t=e.t_deliver - 0.1, age=e.t_deliver - 0.1 - e.t_sent)
     assert f"event {deliver}.t: expected >= t_deliver = {e.t_deliver} (not delivered before t_deliver), " \
         f"found {early.t!r}" in history_violations(history[:deliver] + [early])
-    orphan = dataclasses.replace(e, seq=999)
+    orphan = e._replace(seq=999)
     assert f"event {n}.seq: expected a packet that was sent (never sent: {(e.sender, 999, e.t_sent)}), found 999" \
         in history_violations(history + [orphan])
-    backwards = dataclasses.replace(history[0], t=-1.0, t_sent=-1.0)
+    backwards = history[0]._replace(t=-1.0, t_sent=-1.0)
     assert history_violations(history + [backwards]) == [
         f"event {n}.t: expected >= {history[-1].t} (the time of an earlier event), found -1.0"]
-    assert history_violations([dataclasses.replace(e, kind="lost")]) == [
+    assert history_violations([e._replace(kind="lost")]) == [
         "event 0.kind: expected one of 'send', 'deliver', 'drop', found 'lost'"]
 
 
@@ -617,7 +617,7 @@ def _trace(ch, script, n: int) -> list:
             ch.set_alive(*args)
         elif kind == "send":
             sender, seq, t, size, pos = args
-            out += [repr(dataclasses.astuple(e)) for e in ch.send(pkt(sender, seq, t), size, t, pos)]
+            out += [repr(tuple(e)) for e in ch.send(pkt(sender, seq, t), size, t, pos)]
         elif kind == "send_many":  # the reference has no send_many: one send after another
             sends, t, pos = args
             many = getattr(ch, "send_many", None)
@@ -625,10 +625,10 @@ def _trace(ch, script, n: int) -> list:
                 events = many([pkt(s, q, t) for s, q, _ in sends], [z for _, _, z in sends], t, pos)
             else:
                 events = [e for s, q, z in sends for e in ch.send(pkt(s, q, t), z, t, pos)]
-            out += [repr(dataclasses.astuple(e)) for e in events]
+            out += [repr(tuple(e)) for e in events]
         else:
             got, events = ch.deliver(args)
-            out += [repr(dataclasses.astuple(e)) for e in events]
+            out += [repr(tuple(e)) for e in events]
             out += [repr((d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
                           d.corrupt_seed, d.packet.seq)) for d in got]
         out.append(ch.in_flight)
