@@ -298,6 +298,8 @@ class AcousticChannel:
         self.step_s = float(step_s)
         self._rng = rng
         self._alive = np.ones(n_agents, dtype=bool)
+        self._all_alive = True
+        self._not_self = ~np.eye(n_agents, dtype=bool)  # [sender, receiver]: a receiver of sender's packets
         self._pending: list[tuple] = []  # heap of batches (``_push``)
         self._counter = 0
         self._in_flight = 0
@@ -336,6 +338,7 @@ class AcousticChannel:
         send time and at delivery time (copies in flight when it dies are lost)."""
         self._check_agent(agent, "agent")
         self._alive[agent] = bool(alive)
+        self._all_alive = bool(self._alive.all())
 
     @property
     def in_flight(self) -> int:
@@ -409,8 +412,12 @@ class AcousticChannel:
         rows = np.arange(m)
         u = self._rng.random((m, n, DRAWS_PER_RECEIVER))
         # the drop reason per (sender, receiver) (index into DROP_REASONS, -1: delivered), the
-        # lowest priority first so that the first reason of the chain in the class docstring wins
+        # lowest priority first so that the first reason of the chain in the class docstring wins;
+        # a rule at its neutral value (dropout 0, no cutoff, all alive, ...) drops nobody and is
+        # skipped (a uniform is never < 0)
         reason = np.full((m, n), -1, dtype=np.int8)
+        cut = self._bad is not None or p.dropout > 0.0 or self._exact_dist or self._hard < math.inf \
+            or not self._all_alive
         if self._bad is not None:
             # Gilbert-Elliott: this packet sees the link's current state, then it moves.
             burst = self._bad[S]
@@ -418,7 +425,7 @@ class AcousticChannel:
             moved[rows, S] = burst[rows, S]
             self._bad[S] = moved
             reason[burst] = _BURST
-        else:
+        elif p.dropout > 0.0:
             reason[u[:, :, 0] < p.dropout] = _LOSS
         dist = None
         if self._exact_dist:
@@ -438,8 +445,13 @@ class AcousticChannel:
         group = next((g for t0, t1, g in self._windows if t0 <= t_send < t1), None)
         if group is not None:
             reason[group[None, :] != group[S][:, None]] = _PARTITION
-        reason[:, ~self._alive] = _DEAD_RECEIVER
-        reason[~self._alive[S]] = _DEAD_SENDER
+            cut = True
+        if not cut:  # every receiver gets every packet
+            self._schedule(self._not_self[S], u, None, sizes, packets, t_send)
+            return [ChannelEvent("send", t_send, sender, -1, seq, t_send) for sender, seq in zip(senders, seqs)]
+        if not self._all_alive:
+            reason[:, ~self._alive] = _DEAD_RECEIVER
+            reason[~self._alive[S]] = _DEAD_SENDER
         reason[rows, S] = _SELF
         # the drops, row by row in receiver order (np.nonzero is row-major)
         d_row, d_col = np.nonzero(reason >= 0)
@@ -543,27 +555,39 @@ class AcousticChannel:
         packet after packet), so the deliveries come out in (t_deliver, sender, seq, receiver,
         copy) order."""
         p = self.params
+        m = len(packets)
         fixed = p.latency_s + (p.preamble_s + np.asarray(sizes, dtype=np.int64) * self._air_per_byte)
+        # fixed + dist * 0.0 + 0.0 * u == fixed for every finite distance and draw: without a
+        # jitter or a distance term every copy of row i has delay fixed[i] (delay None)
+        delay = None
         if dist is not None:
             delay = fixed[:, None] + dist * self._inv_c + p.jitter_s * u[:, :, 2]
-        else:  # fixed + dist * 0.0 == fixed for every finite distance
+        elif p.jitter_s:
             delay = fixed[:, None] + p.jitter_s * u[:, :, 2]
-        reordered = u[:, :, 3] < p.reorder
-        if reordered.any():
-            delay = np.where(reordered, delay + p.reorder_hold_s * u[:, :, 4], delay)
-        t_del = t_send + delay
-        dup = (u[:, :, 6] < p.duplicate) & keep
-        # the rows whose copies are all originals with one t_deliver: one batch each
-        lo = np.where(keep, t_del, np.inf).min(axis=1)
-        hi = np.where(keep, t_del, -np.inf).max(axis=1)
-        simple = ((lo == hi) & ~dup.any(axis=1)).tolist()
+        reordered = None
+        if p.reorder > 0.0:
+            reordered = u[:, :, 3] < p.reorder
+            if reordered.any():
+                base = np.broadcast_to(fixed[:, None], u.shape[:2]) if delay is None else delay
+                delay = np.where(reordered, base + p.reorder_hold_s * u[:, :, 4], base)
+        dup = (u[:, :, 6] < p.duplicate) & keep if p.duplicate > 0.0 else None
+        if delay is None:
+            lo = (t_send + fixed).tolist()
+            t_del = np.broadcast_to((t_send + fixed)[:, None], u.shape[:2])
+            simple = [True] * m if dup is None else (~dup.any(axis=1)).tolist()
+        else:
+            t_del = t_send + delay
+            # the rows whose copies are all originals with one t_deliver: one batch each
+            lo = np.where(keep, t_del, np.inf).min(axis=1)
+            hi = np.where(keep, t_del, -np.inf).max(axis=1)
+            simple = (lo == hi) if dup is None else ((lo == hi) & ~dup.any(axis=1))
+            simple, lo = simple.tolist(), lo.tolist()
         k_row, k_col = np.nonzero(keep)
-        ends = np.cumsum(np.bincount(k_row, minlength=len(packets))).tolist()
+        ends = np.cumsum(np.bincount(k_row, minlength=m)).tolist()
         cols = k_col.tolist()
-        corrupt = (u[k_row, k_col, 5] < p.corrupt).tolist()
-        held = reordered[k_row, k_col].tolist()
+        corrupt = (u[k_row, k_col, 5] < p.corrupt).tolist() if p.corrupt > 0.0 else [False] * len(cols)
+        held = reordered[k_row, k_col].tolist() if reordered is not None else [False] * len(cols)
         seeds = (u[k_row, k_col, 9] * 2.0**53).astype(np.int64).tolist()
-        lo = lo.tolist()
         start = 0
         for i, (packet, end) in enumerate(zip(packets, ends)):
             if end == start:
@@ -579,9 +603,10 @@ class AcousticChannel:
             t_dup = (t_del[i, ks] + p.duplicate_delay_s * ui[:, 7]).tolist()
             dup_corrupt = (ui[:, 8] < p.corrupt).tolist()
             dup_seeds = (ui[:, 10] * 2.0**53).astype(np.int64).tolist()
+            dups = [False] * len(ks) if dup is None else dup[i, ks].tolist()
             groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
             for j, (r, td, bad, h, cs, d) in enumerate(zip(cols[sl], t_del[i, ks].tolist(), corrupt[sl], held[sl],
-                                                           seeds[sl], dup[i, ks].tolist())):
+                                                           seeds[sl], dups)):
                 g = groups.setdefault(td, [[], [], [], [], []])
                 for col, x in zip(g, (r, 0, bad, h, cs)):
                     col.append(x)
