@@ -12,6 +12,7 @@ Timing convention (the world's tick loop, dt = ``step_s``)::
         deliveries, events = channel.deliver(t_k)      # -> inboxes of tick k
         ... agents decide; for each agent i allowed by channel.may_transmit(i, t_k):
         events += channel.send(packet_i, len(encoded_i), t_k, true_positions_at_t_k)
+        (or all of them in one channel.send_many, as the world does: the same events)
 
 ``deliver(t)`` releases every copy with t_deliver <= t (+1e-9 s for float rounding), so
 with the paper's perfect channel (all delays 0) a packet sent at tick k is in the
@@ -25,7 +26,8 @@ dropped with reason ``"dead_receiver"``.
 
 Random draws: each ``send`` draws exactly ``n_agents * DRAWS_PER_RECEIVER`` uniforms in
 one call, whatever the outcome, so the stream stays aligned across engines and
-parameter values; ``deliver`` draws nothing. Every event goes to the run's history, which
+parameter values (``send_many`` of m packets draws the m blocks in one call: the same
+stream); ``deliver`` draws nothing. Every event goes to the run's history, which
 ``history_violations`` checks (docs/channel.md "Fault testing").
 """
 
@@ -33,8 +35,9 @@ from __future__ import annotations
 
 import heapq
 import math
+import operator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -145,10 +148,11 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
                 seen[agent] = f"groups[{g}]"
 
 
-# Events and deliveries are plain (not frozen) slots dataclasses: a frozen one's __init__
-# costs 5x as much (about 45 per tick for N = 5: a tenth of an in-process world tick).
-@dataclass(slots=True)
-class ChannelEvent:
+# An event is a NamedTuple: it is made once per receiver copy (N (N - 1) per tick) and the
+# recorder stores it as the row it already is (world/recording.py); a slots dataclass cost
+# 1.5x to make and as much again to turn into a row. Deliveries are plain (not frozen) slots
+# dataclasses: a frozen one's __init__ costs 5x as much.
+class ChannelEvent(NamedTuple):
     """One entry of the channel's history (Jepsen style: every send, delivery and drop).
 
     ``kind``: ``"send"`` (one per packet, ``receiver = -1``), ``"deliver"`` (one per copy
@@ -202,6 +206,34 @@ class Delivery:
         return corrupt_bytes(data, np.random.default_rng(self.corrupt_seed))
 
 
+@dataclass(slots=True)
+class DeliveryBatch:
+    """The copies of one packet released by one ``deliver_batches(t)`` with one t_deliver: a
+    ``Delivery`` per entry of ``receivers`` (ascending, then by copy), the other columns
+    aligned with it (``copies`` None: all originals)."""
+
+    sender: int
+    seq: int
+    packet: Any
+    t_sent: float
+    t_deliver: float
+    age: float
+    receivers: list[int]
+    copies: list[int] | None
+    corrupt: list[bool]
+    reordered: list[bool]
+    seeds: list[int]
+
+    def delivery(self, j: int) -> Delivery:
+        """Entry ``j`` as a ``Delivery``."""
+        return Delivery(self.receivers[j], self.sender, self.seq, self.packet, self.t_sent, self.t_deliver, self.age,
+                        self.corrupt[j], 0 if self.copies is None else self.copies[j], self.reordered[j],
+                        self.seeds[j])
+
+    def deliveries(self) -> list[Delivery]:
+        return [self.delivery(j) for j in range(len(self.receivers))]
+
+
 def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) -> bytes:
     """Flip between 1 and ``max_flips`` bytes of ``data`` (XOR with non-zero masks at
     distinct positions), so the result always differs from a non-empty ``data``.
@@ -227,6 +259,9 @@ def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) 
 # step), range/snr cliff, jitter, reorder, hold, corrupt, duplicate, duplicate delay,
 # duplicate corrupt, corrupt seed, duplicate corrupt seed.
 DRAWS_PER_RECEIVER = 11
+_DEAD_SENDER, _DEAD_RECEIVER, _PARTITION, _RANGE, _SNR, _BURST, _LOSS = range(len(DROP_REASONS))
+_SELF = -2  # the sender's own row: no outcome
+_ROW_ORDER = operator.itemgetter(0, 1, 2)  # (receiver, copy, counter) of ``AcousticChannel._rows``
 
 
 class AcousticChannel:
@@ -262,9 +297,12 @@ class AcousticChannel:
         self.n_agents = n_agents
         self.step_s = float(step_s)
         self._rng = rng
-        self._alive = [True] * n_agents
-        self._pending: list[tuple] = []
+        self._alive = np.ones(n_agents, dtype=bool)
+        self._all_alive = True
+        self._not_self = ~np.eye(n_agents, dtype=bool)  # [sender, receiver]: a receiver of sender's packets
+        self._pending: list[tuple] = []  # heap of batches (``_push``)
         self._counter = 0
+        self._in_flight = 0
         p = params
         self._air_per_byte = 8.0 / p.bitrate_bps if p.bitrate_bps > 0 else 0.0
         self._inv_c = 1.0 / p.sound_speed_mps if p.propagation else 0.0
@@ -277,17 +315,20 @@ class AcousticChannel:
             else:
                 self._ge_r = 1.0 / p.burst_len  # bad -> good; mean burst 1/r
                 self._ge_p = p.dropout * self._ge_r / (1.0 - p.dropout)  # good -> bad
-            self._bad = (rng.random((n_agents, n_agents)) < p.dropout).tolist()
+            self._bad = rng.random((n_agents, n_agents)) < p.dropout
         if p.range_model == "snr":
             self._snr_kw = dict(f_khz=p.freq_khz, source_level_db=p.source_level_db, bandwidth_hz=p.bandwidth_hz,
                                 shipping=p.shipping, wind_mps=p.wind_mps, k=p.spreading_k)
             self._snr_penalty_db = acoustics.snr_penalty_db(p.range_m, 8 * p.snr_ref_bytes, **self._snr_kw)
         self._hard = p.range_m if (p.range_model == "hard" and p.range_m > 0.0) else math.inf
+        # every distance exactly (math.hypot) when a delay or a PER depends on its value;
+        # a hard cutoff alone needs only which side of range_m each receiver is on
+        self._exact_dist = p.propagation or p.range_model in ("snr", "logistic")
         # Partition windows as (t0, t1, group id per agent; unlisted agents: len(groups)).
         self._windows = []
         for win in p.partitions:
             group_of = {a: g for g, group in enumerate(win.groups) for a in group}
-            gid = [group_of.get(a, len(win.groups)) for a in range(n_agents)]
+            gid = np.array([group_of.get(a, len(win.groups)) for a in range(n_agents)])
             self._windows.append((win.t_start_s, win.t_end_s, gid))
 
     # ---- liveness ----------------------------------------------------------------
@@ -297,11 +338,12 @@ class AcousticChannel:
         send time and at delivery time (copies in flight when it dies are lost)."""
         self._check_agent(agent, "agent")
         self._alive[agent] = bool(alive)
+        self._all_alive = bool(self._alive.all())
 
     @property
     def in_flight(self) -> int:
         """Number of scheduled copies not yet delivered (the history's open operations)."""
-        return len(self._pending)
+        return self._in_flight
 
     # ---- schedule ----------------------------------------------------------------
     def may_transmit(self, agent: int, t: float) -> bool:
@@ -332,68 +374,101 @@ class AcousticChannel:
         ``"send"`` event followed by a ``"drop"`` event for each receiver that will not
         get it, in receiver order; surviving copies are scheduled for ``deliver``.
         """
+        return self.send_many([packet], [size_bytes], t_send, positions)
+
+    def send_many(self, packets, sizes, t_send: float, positions) -> list[ChannelEvent]:
+        """``send`` of each of ``packets`` (with its encoded size in ``sizes``) in turn, all at
+        ``t_send`` from the same ``positions``: the events of one ``send`` after another.
+
+        Every (sender, receiver) decision is taken at once (numpy over the receiver rows of
+        the senders' ``DRAWS_PER_RECEIVER`` uniforms, drawn in one call: the same stream as one
+        call per send; the same comparisons as one receiver at a time, which
+        ``tests/faults/reference_channel.py`` is, held equal event for event by the tests).
+        Every receiver gets an outcome, a drop being an event of the history, so no receiver
+        is skipped (a spatial index would save nothing). The arguments are checked before
+        anything is drawn.
+        """
         n, p = self.n_agents, self.params
-        sender, seq = packet.sender, packet.seq
-        self._check_agent(sender, "packet.sender")
-        if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
-            raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
+        senders, seqs = [], []
+        for packet, size_bytes in zip(packets, sizes, strict=True):
+            self._check_agent(packet.sender, "packet.sender")
+            if isinstance(size_bytes, bool) or not isinstance(size_bytes, (int, np.integer)) or size_bytes < 0:
+                raise ValueError(f"size_bytes: expected an integer >= 0, found {size_bytes!r}")
+            senders.append(int(packet.sender))
+            seqs.append(packet.seq)
         if not math.isfinite(t_send):
             raise ValueError(f"t_send: expected a finite time in s, found {t_send!r}")
         pos = np.asarray(positions, dtype=float)
         if pos.shape != (n, 2):
             raise ValueError(f"positions: expected shape ({n}, 2), found {pos.shape}")
-        u = self._rng.random((n, DRAWS_PER_RECEIVER)).tolist()
+        m = len(senders)
+        if not m:
+            return []
+        if self._bad is not None and len(set(senders)) < m:
+            # one link's Gilbert-Elliott chain moved twice in one call: one send after another
+            return [e for pk, sz in zip(packets, sizes) for e in self.send_many([pk], [sz], t_send, pos)]
         t_send = float(t_send)
-        events = [ChannelEvent("send", t_send, sender, -1, seq, t_send)]
-        pl = pos.tolist()
-        sx, sy = pl[sender]
-        dist = [math.hypot(x - sx, y - sy) for x, y in pl]
-        per = None
-        if p.range_model == "snr":
-            snr = acoustics.snr_db(np.asarray(dist), penalty_db=self._snr_penalty_db, **self._snr_kw)
-            per = acoustics.per_at_snr_db(snr, 8 * size_bytes).tolist()
-        elif p.range_model == "logistic":
-            per = acoustics.logistic_per(np.asarray(dist), p.range_m, p.cliff_width_m).tolist()
+        S = np.array(senders)
+        rows = np.arange(m)
+        u = self._rng.random((m, n, DRAWS_PER_RECEIVER))
+        # the drop reason per (sender, receiver) (index into DROP_REASONS, -1: delivered), the
+        # lowest priority first so that the first reason of the chain in the class docstring wins;
+        # a rule at its neutral value (dropout 0, no cutoff, all alive, ...) drops nobody and is
+        # skipped (a uniform is never < 0)
+        reason = np.full((m, n), -1, dtype=np.int8)
+        cut = self._bad is not None or p.dropout > 0.0 or self._exact_dist or self._hard < math.inf \
+            or not self._all_alive
+        if self._bad is not None:
+            # Gilbert-Elliott: this packet sees the link's current state, then it moves.
+            burst = self._bad[S]
+            moved = np.where(burst, u[:, :, 0] >= self._ge_r, u[:, :, 0] < self._ge_p)
+            moved[rows, S] = burst[rows, S]
+            self._bad[S] = moved
+            reason[burst] = _BURST
+        elif p.dropout > 0.0:
+            reason[u[:, :, 0] < p.dropout] = _LOSS
+        dist = None
+        if self._exact_dist:
+            pl = pos.tolist()
+            dist = np.array([[math.hypot(x - sx, y - sy) for x, y in pl] for sx, sy in (pl[s] for s in senders)])
+            if p.range_model in ("snr", "logistic"):
+                for i, size_bytes in enumerate(sizes):  # one row at a time: the transcendental
+                    if p.range_model == "snr":          # functions see the arrays they always saw
+                        snr = acoustics.snr_db(dist[i], penalty_db=self._snr_penalty_db, **self._snr_kw)
+                        per = acoustics.per_at_snr_db(snr, 8 * size_bytes)
+                    else:
+                        per = acoustics.logistic_per(dist[i], p.range_m, p.cliff_width_m)
+                    reason[i, u[i, :, 1] < per] = _SNR
+            reason[dist > self._hard] = _RANGE
+        elif self._hard < math.inf:
+            reason[self._beyond(pos, S)] = _RANGE
         group = next((g for t0, t1, g in self._windows if t0 <= t_send < t1), None)
-        fixed = p.latency_s + (p.preamble_s + size_bytes * self._air_per_byte)
-        for r in range(n):
-            if r == sender:
-                continue
-            (u_loss, u_range, u_jitter, u_reorder, u_hold, u_corrupt, u_dup, u_dup_delay, u_dup_corrupt,
-             u_seed, u_dup_seed) = u[r]
-            if self._bad is not None:
-                # Gilbert-Elliott: this packet sees the link's current state, then it moves.
-                burst, lost = self._bad[sender][r], False
-                self._bad[sender][r] = (u_loss >= self._ge_r) if burst else (u_loss < self._ge_p)
-            else:
-                burst, lost = False, u_loss < p.dropout
-            if not self._alive[sender]:
-                reason = "dead_sender"
-            elif not self._alive[r]:
-                reason = "dead_receiver"
-            elif group is not None and group[r] != group[sender]:
-                reason = "partition"
-            elif dist[r] > self._hard:
-                reason = "range"
-            elif per is not None and u_range < per[r]:
-                reason = "snr"
-            elif burst:
-                reason = "burst"
-            elif lost:
-                reason = "loss"
-            else:
-                # accumulated in a fixed order (exact float reproducibility)
-                delay = fixed + dist[r] * self._inv_c + p.jitter_s * u_jitter
-                reordered = u_reorder < p.reorder
-                if reordered:
-                    delay += p.reorder_hold_s * u_hold
-                t_del = t_send + delay
-                self._schedule(t_del, sender, seq, r, 0, packet, t_send, u_corrupt < p.corrupt, reordered, u_seed)
-                if u_dup < p.duplicate:
-                    self._schedule(t_del + p.duplicate_delay_s * u_dup_delay, sender, seq, r, 1, packet, t_send,
-                                   u_dup_corrupt < p.corrupt, reordered, u_dup_seed)
-                continue
-            events.append(ChannelEvent("drop", t_send, sender, r, seq, t_send, reason))
+        if group is not None:
+            reason[group[None, :] != group[S][:, None]] = _PARTITION
+            cut = True
+        if not cut:  # every receiver gets every packet
+            self._schedule(self._not_self[S], u, None, sizes, packets, t_send)
+            return [ChannelEvent("send", t_send, sender, -1, seq, t_send) for sender, seq in zip(senders, seqs)]
+        if not self._all_alive:
+            reason[:, ~self._alive] = _DEAD_RECEIVER
+            reason[~self._alive[S]] = _DEAD_SENDER
+        reason[rows, S] = _SELF
+        # the drops, row by row in receiver order (np.nonzero is row-major)
+        d_row, d_col = np.nonzero(reason >= 0)
+        d_code = reason[d_row, d_col].tolist()
+        ends = np.cumsum(np.bincount(d_row, minlength=m)).tolist()
+        d_col = d_col.tolist()
+        events: list[ChannelEvent] = []
+        start = 0
+        for i, (sender, seq, end) in enumerate(zip(senders, seqs, ends)):
+            events.append(ChannelEvent("send", t_send, sender, -1, seq, t_send))
+            if end > start:
+                events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
+                               for r, c in zip(d_col[start:end], d_code[start:end])])
+            start = end
+        keep = reason == -1
+        if keep.any():
+            self._schedule(keep, u, dist, sizes, packets, t_send)
         return events
 
     def deliver(self, t: float) -> tuple[list[Delivery], list[ChannelEvent]]:
@@ -404,27 +479,156 @@ class AcousticChannel:
         the inboxes) and one ``"deliver"`` or ``"drop"`` (``"dead_receiver"``) event per
         released copy, in the same order. Draws no random numbers.
         """
-        deliveries: list[Delivery] = []
+        batches, events = self.deliver_batches(t)
+        return [d for b in batches for d in b.deliveries()], events
+
+    def deliver_batches(self, t: float) -> tuple[list[DeliveryBatch], list[ChannelEvent]]:
+        """``deliver(t)`` with the deliveries grouped by packet: one ``DeliveryBatch`` per run
+        of copies sharing (t_deliver, sender, seq), in ``deliver``'s order (the world fills the
+        inboxes from them without a ``Delivery`` per copy). Same events, same state change."""
+        batches: list[DeliveryBatch] = []
         events: list[ChannelEvent] = []
-        while self._pending and self._pending[0][0] <= t + TIME_EPS_S:
-            t_del, sender, seq, r, copy, _, packet, t_sent, corrupt, reordered, cseed = heapq.heappop(self._pending)
+        pending = self._pending
+        if not pending or pending[0][0] > t + TIME_EPS_S:
+            return batches, events
+        alive = self._alive.tolist()
+        while pending and pending[0][0] <= t + TIME_EPS_S:
+            item = heapq.heappop(pending)
+            t_del, sender, seq, _, receivers, copies, corrupt, reordered, seeds, packet, t_sent = item
+            if pending and pending[0][:3] == item[:3]:
+                # copies of another packet with the same (t_deliver, sender, seq) (a sender
+                # that reuses a seq): one merged batch, in (receiver, copy, push) order
+                rows = self._rows(item)
+                while pending and pending[0][:3] == item[:3]:
+                    rows += self._rows(heapq.heappop(pending))
+                rows.sort(key=_ROW_ORDER)
+                receivers, copies, _, corrupt, reordered, seeds = (list(c) for c in zip(*rows))
+            self._in_flight -= len(receivers)
             age = t - t_sent
-            if not self._alive[r]:
-                events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
-                                           corrupt, reordered))
+            if copies is None and not any(corrupt) and not any(reordered) and all([alive[r] for r in receivers]):
+                # one packet to every receiver, no flags: the common batch (perfect channel, latency)
+                batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
+                                             reordered, seeds))
+                events.extend([ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del)
+                               for r in receivers])
                 continue
-            deliveries.append(Delivery(r, sender, seq, packet, t_sent, t_del, age, corrupt, copy, reordered, cseed))
-            events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, corrupt, reordered))
-        return deliveries, events
+            if copies is None:
+                copies = [0] * len(receivers)
+            kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
+            for r, copy, bad, held, cs in zip(receivers, copies, corrupt, reordered, seeds):
+                if not alive[r]:
+                    events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
+                                               bad, held))
+                    continue
+                for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
+                                  (r, copy, bad, held, cs)):
+                    col.append(x)
+                events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad, held))
+            if kept.receivers:
+                batches.append(kept)
+        return batches, events
 
     # ---- internals ---------------------------------------------------------------
-    def _schedule(self, t_del, sender, seq, receiver, copy, packet, t_sent, corrupt, reordered, u_seed) -> None:
-        """Push a copy: the heap item (t_deliver, sender, seq, receiver, copy, counter,
-        packet, t_sent, corrupt, reordered, corrupt_seed) is ordered by its first six fields
-        (the counter is unique, so the rest is never compared)."""
+    def _beyond(self, pos: np.ndarray, senders: np.ndarray) -> np.ndarray:
+        """(senders, receivers): farther than the hard cutoff. Squared distances against
+        range_m^2, and ``math.hypot`` (what the delay and PER use) for the pairs within a
+        relative 1e-9 of the boundary, where float rounding could decide."""
+        d = pos[None, :, :] - pos[senders][:, None, :]
+        d2 = d[:, :, 0] * d[:, :, 0] + d[:, :, 1] * d[:, :, 1]
+        h2 = self._hard * self._hard
+        out = d2 > h2
+        pl = pos.tolist()
+        for i, r in zip(*(a.tolist() for a in np.nonzero(np.abs(d2 - h2) <= 1e-9 * h2))):
+            (sx, sy), (x, y) = pl[senders[i]], pl[r]
+            out[i, r] = math.hypot(x - sx, y - sy) > self._hard
+        return out
+
+    def _schedule(self, keep: np.ndarray, u: np.ndarray, dist, sizes, packets, t_send: float) -> None:
+        """Schedule the copies of each of ``packets`` (row i) for the receivers ``keep[i]``
+        (``u`` the draws, ``dist`` every distance or None when no delay depends on it).
+
+        The delay is accumulated in a fixed order (exact float reproducibility), as in the
+        class docstring. The copies go to the heap in batches, one per packet and t_deliver,
+        each in (receiver, copy) order: the heap item (t_deliver, sender, seq, counter,
+        receivers, copies (None: all 0), corrupt, reordered, corrupt seeds, packet, t_sent) is
+        ordered by its first four fields (the counter is unique and grows with every batch,
+        packet after packet), so the deliveries come out in (t_deliver, sender, seq, receiver,
+        copy) order."""
+        p = self.params
+        m = len(packets)
+        fixed = p.latency_s + (p.preamble_s + np.asarray(sizes, dtype=np.int64) * self._air_per_byte)
+        # fixed + dist * 0.0 + 0.0 * u == fixed for every finite distance and draw: without a
+        # jitter or a distance term every copy of row i has delay fixed[i] (delay None)
+        delay = None
+        if dist is not None:
+            delay = fixed[:, None] + dist * self._inv_c + p.jitter_s * u[:, :, 2]
+        elif p.jitter_s:
+            delay = fixed[:, None] + p.jitter_s * u[:, :, 2]
+        reordered = None
+        if p.reorder > 0.0:
+            reordered = u[:, :, 3] < p.reorder
+            if reordered.any():
+                base = np.broadcast_to(fixed[:, None], u.shape[:2]) if delay is None else delay
+                delay = np.where(reordered, base + p.reorder_hold_s * u[:, :, 4], base)
+        dup = (u[:, :, 6] < p.duplicate) & keep if p.duplicate > 0.0 else None
+        if delay is None:
+            lo = (t_send + fixed).tolist()
+            t_del = np.broadcast_to((t_send + fixed)[:, None], u.shape[:2])
+            simple = [True] * m if dup is None else (~dup.any(axis=1)).tolist()
+        else:
+            t_del = t_send + delay
+            # the rows whose copies are all originals with one t_deliver: one batch each
+            lo = np.where(keep, t_del, np.inf).min(axis=1)
+            hi = np.where(keep, t_del, -np.inf).max(axis=1)
+            simple = (lo == hi) if dup is None else ((lo == hi) & ~dup.any(axis=1))
+            simple, lo = simple.tolist(), lo.tolist()
+        k_row, k_col = np.nonzero(keep)
+        ends = np.cumsum(np.bincount(k_row, minlength=m)).tolist()
+        cols = k_col.tolist()
+        corrupt = (u[k_row, k_col, 5] < p.corrupt).tolist() if p.corrupt > 0.0 else [False] * len(cols)
+        held = reordered[k_row, k_col].tolist() if reordered is not None else [False] * len(cols)
+        seeds = (u[k_row, k_col, 9] * 2.0**53).astype(np.int64).tolist()
+        start = 0
+        for i, (packet, end) in enumerate(zip(packets, ends)):
+            if end == start:
+                continue
+            sl = slice(start, end)
+            start = end
+            if simple[i]:
+                self._push(lo[i], packet.sender, packet.seq, cols[sl], None, corrupt[sl], held[sl], seeds[sl],
+                           packet, t_send)
+                continue
+            ks = np.array(cols[sl])
+            ui = u[i, ks]
+            t_dup = (t_del[i, ks] + p.duplicate_delay_s * ui[:, 7]).tolist()
+            dup_corrupt = (ui[:, 8] < p.corrupt).tolist()
+            dup_seeds = (ui[:, 10] * 2.0**53).astype(np.int64).tolist()
+            dups = [False] * len(ks) if dup is None else dup[i, ks].tolist()
+            groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
+            for j, (r, td, bad, h, cs, d) in enumerate(zip(cols[sl], t_del[i, ks].tolist(), corrupt[sl], held[sl],
+                                                           seeds[sl], dups)):
+                g = groups.setdefault(td, [[], [], [], [], []])
+                for col, x in zip(g, (r, 0, bad, h, cs)):
+                    col.append(x)
+                if d:
+                    g = groups.setdefault(t_dup[j], [[], [], [], [], []])
+                    for col, x in zip(g, (r, 1, dup_corrupt[j], h, dup_seeds[j])):
+                        col.append(x)
+            for td, (rs, copies, bad, h, cs) in groups.items():
+                self._push(td, packet.sender, packet.seq, rs, copies, bad, h, cs, packet, t_send)
+
+    def _push(self, t_del, sender, seq, receivers, copies, corrupt, reordered, seeds, packet, t_sent) -> None:
         self._counter += 1
-        heapq.heappush(self._pending, (t_del, sender, seq, receiver, copy, self._counter, packet, t_sent, corrupt,
-                                       reordered, int(u_seed * 2.0**53)))
+        self._in_flight += len(receivers)
+        heapq.heappush(self._pending, (t_del, sender, seq, self._counter, receivers, copies, corrupt, reordered,
+                                       seeds, packet, t_sent))
+
+    @staticmethod
+    def _rows(item: tuple) -> list[tuple]:
+        """A batch as (receiver, copy, counter, corrupt, reordered, seed) rows."""
+        _, _, _, counter, receivers, copies, corrupt, reordered, seeds, _, _ = item
+        copies = [0] * len(receivers) if copies is None else copies
+        return [(r, c, counter, b, h, s) for r, c, b, h, s in zip(receivers, copies, corrupt, reordered, seeds)]
 
     def _check_agent(self, agent: int, name: str) -> None:
         if isinstance(agent, bool) or not isinstance(agent, (int, np.integer)) or not 0 <= agent < self.n_agents:
