@@ -178,8 +178,11 @@ def send(session, key: str, payload: bytes) -> None:
 
 
 def query(session, key: str) -> list[bytes]:
-    # the answer of the one reachable queryable ends the get: the bound only matters if none is
-    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=30.0) if r.ok is not None]
+    # the answer of the one reachable queryable ends the get: the bound only matters if none is.
+    # Remote queryables only: a session's own queryable (the agent's forged one below) answers
+    # its own gets inside the session, never over the router, which is what is under test
+    return [r.ok.payload.to_bytes() for r in session.get(key, timeout=30.0, allowed_destination=zenoh.Locality.REMOTE)
+            if r.ok is not None]
 
 
 @pytest.mark.zenoh
