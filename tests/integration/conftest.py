@@ -35,11 +35,12 @@ def pid_running(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
-def agent_pids(run_id: str) -> dict[int, int]:
+def agent_pids(run_id: str, *, launcher: bool = False) -> dict:
     """{agent id: pid} of the running agent processes of run ``run_id``: the children named
     ``agent-K`` of its launcher (``python -m agent.launcher ... --run RUN_ID``), and any
-    ``python -m agent ... --run RUN_ID`` started by hand."""
-    out: dict[int, int] = {}
+    ``python -m agent ... --run RUN_ID`` started by hand; ``launcher``: the launcher's own
+    pid as well, under the key ``"launcher"``."""
+    out: dict = {}
     launchers: set[int] = set()
     procs: list[tuple[int, list[str], int, str]] = []
     for d in Path("/proc").iterdir():
@@ -63,6 +64,8 @@ def agent_pids(run_id: str) -> dict[int, int]:
             out[int(comm[6:])] = pid
         elif "-m" in args and "agent" in args and run_id in args and "--id" in args:
             out[int(args[args.index("--id") + 1])] = pid
+    if launcher:
+        out.update(("launcher", pid) for pid in launchers if pid_running(pid))
     return out
 
 

@@ -71,13 +71,16 @@ def test_launcher_sigkill_leaves_no_orphans(launch, when):
     lx = launch(f"orphans-{when}", OBSTACLES, "--engine", "lockstep", "--duration", "1500")
     if when == "running":
         pids = _started(lx)
-    else:  # agents still importing, connecting or fetching the config
-        pids = wait_for(lambda: p if len(p := agent_pids(lx.run_id)) == N else None, 30.0, "5 agent processes")
+    else:  # the agent launcher still importing, or agents forking, connecting or fetching the config
+        pids = wait_for(lambda: p if "launcher" in (p := agent_pids(lx.run_id, launcher=True)) else None,
+                        30.0, "the agent launcher")
         assert not (lx.out / "recording.sqlite").exists()
-    os.kill(lx.proc.pid, signal.SIGKILL)  # the launcher (= world) only, not its group
-    # the agents go at once (PR_SET_PDEATHSIG and the world's liveliness token); the bound is
-    # generous so that a loaded machine does not fail the test
-    wait_for(lambda: not any(pid_running(p) for p in pids.values()), 30.0, f"agents {pids} to exit")
+    os.kill(lx.proc.pid, signal.SIGKILL)  # the world (auvswarm run) only, not its group
+    # the agent launcher and the agents go at once (PR_SET_PDEATHSIG and the world's liveliness
+    # token), also those forked after the pids above were read; the bound is generous so that a
+    # loaded machine does not fail the test
+    wait_for(lambda: not any(pid_running(p) for p in pids.values()) and not agent_pids(lx.run_id, launcher=True),
+             30.0, f"agents {pids} to exit")
 
 
 @pytest.mark.timeout(180)
