@@ -24,7 +24,16 @@ value; unknown keys get a "did you mean" suggestion.
 Seeds: :func:`seed_streams` spawns the run's ``numpy.random.SeedSequence(seed)``
 into 4 children, in this order: ``[0]`` start positions, ``[1]`` acoustic channel,
 ``[2]`` process faults, ``[3]`` agents; child ``[3]`` is spawned again into N
-children, one per agent (agent i gets ``agents[i]``).
+children, one per agent (agent i gets ``agents[i]``). A fifth child ``[4]`` (spawn key
+``(4,)``, so the first four are the same with or without it) draws the per-agent swarm
+lists given as a seeded distribution (:func:`per_agent_values`), one grandchild per key in
+the order of ``PER_AGENT_KEYS``.
+
+Per-agent lists (``swarm.capability``, ``r_sense_m``, ``v_max_mps``, ``u_max_mps2``):
+besides a number (not ``capability``) or a list of N, a one-key table resolved to N values
+before validation (:func:`per_agent_values`): ``{pattern = [...]}`` cycled to N,
+``{linspace = [a, b]}`` N evenly spaced values, ``{uniform = [low, high]}`` and
+``{choice = [...]}`` N seeded draws. The resolved scenario holds the N values.
 """
 
 from __future__ import annotations
@@ -53,7 +62,8 @@ __all__ = [
     "Scenario", "Domain", "Density", "Partition", "ObstacleSpec", "Swarm", "Faults", "RunOptions",
     "load_scenario", "parse_scenario", "apply_override", "scenario_to_dict", "dumps_toml",
     "digest", "vehicle_params", "initial_state", "seed_streams", "SeedStreams", "ENGINES",
-    "obstacle_arrays", "density_mass_m2", "target_ratio",
+    "obstacle_arrays", "density_mass_m2", "target_ratio", "per_agent_values", "PER_AGENT_KEYS",
+    "PER_AGENT_FORMS", "start_capacity",
 ]
 
 
@@ -71,7 +81,7 @@ def _vehicle_meta(name: str) -> dict:
 
 def _per_agent(name: str, default):
     meta = _vehicle_meta(name)
-    meta["doc"] = meta.get("doc", "") + " (a number for all agents or a list of N)"
+    meta["doc"] = meta.get("doc", "") + " (a number for all agents, a list of N or a per-agent form)"
     return field(default=default, metadata=meta)
 
 
@@ -146,7 +156,7 @@ class Swarm:
     n: int = _f(5, "number of AUVs N", "", min=1)
     capability: tuple[float, ...] = field(
         default=(1.0, 1.5, 2.0, 2.5, 3.0),
-        metadata={**_vehicle_meta("capability"), "doc": "capabilities E_i, one per agent"})
+        metadata={**_vehicle_meta("capability"), "doc": "capabilities E_i, one per agent (a list of N or a per-agent form)"})
     r_sense_m: float | tuple[float, ...] = _per_agent("r_sense_m", 600.0)
     v_max_mps: float | tuple[float, ...] = _per_agent("v_max_mps", 5.0)
     u_max_mps2: float | tuple[float, ...] = _per_agent("u_max_mps2", 1.5)
@@ -508,6 +518,77 @@ def _check_cross(s: Scenario) -> None:
         raise ScenarioError(str(exc), key=exc.path) from exc
 
 
+# ----------------------------------------------------------------------------- per-agent forms
+
+PER_AGENT_KEYS = ("capability", "r_sense_m", "v_max_mps", "u_max_mps2")  # also the order of their seed streams
+PER_AGENT_FORMS = ("pattern", "linspace", "uniform", "choice")
+_FORMS_TEXT = "{pattern = [...]}, {linspace = [a, b]}, {uniform = [low, high]}, {choice = [...]}"
+_PARAMS_STREAM = 4  # the root SeedSequence's child for the per-agent draws (module docstring)
+
+
+def per_agent_stream(seed: int, key: str) -> np.random.SeedSequence:
+    """The seed stream of the per-agent draws of ``swarm.<key>``: child ``[4]`` of
+    ``SeedSequence(seed)``, then its child ``PER_AGENT_KEYS.index(key)`` (one per key, so a
+    draw of one key never moves another's)."""
+    root = np.random.SeedSequence(seed, spawn_key=(_PARAMS_STREAM,))
+    return root.spawn(len(PER_AGENT_KEYS))[PER_AGENT_KEYS.index(key)]
+
+
+def per_agent_values(spec: dict, n: int, seed: int, key: str) -> tuple[float, ...]:
+    """The N values of the per-agent form ``spec`` for ``swarm.<key>``: ``{pattern = [v, ...]}``
+    cycled to N (agent i gets v[i mod len]); ``{linspace = [a, b]}`` N evenly spaced values
+    from a to b (both included; N = 1: a); ``{uniform = [low, high]}`` N draws uniform in
+    [low, high); ``{choice = [v, ...]}`` N draws from the list with replacement. The draws
+    come from :func:`per_agent_stream`. Every given number is checked against the key's
+    limits (those of ``VehicleParams``), so every resolved value is inside them."""
+    path = f"swarm.{key}"
+    meta = dict(Swarm.__dataclass_fields__[key].metadata)
+    if len(spec) != 1 or next(iter(spec)) not in PER_AGENT_FORMS:
+        try:
+            found = _toml_scalar(spec)
+        except TypeError:  # a TOML date or time inside
+            found = _show(spec)
+        raise ScenarioError(f"{path}: expected a list of {n} values or one table of {_FORMS_TEXT}, found "
+                            f"{found if len(found) <= 60 else found[:56] + ' ...}'}", key=path)
+    form, value = next(iter(spec.items()))
+    where = f"{path}.{form}"
+    if form in ("pattern", "choice"):
+        values = _parse(tuple[float, ...], value, where, meta)
+        if not values:
+            raise ScenarioError(f"{where}: expected a non-empty list of {_describe(float, meta, plural=True)}, "
+                                f"found []", key=where)
+        if form == "pattern":
+            return tuple(values[i % len(values)] for i in range(n))
+        picks = np.random.default_rng(per_agent_stream(seed, key)).integers(0, len(values), size=n)
+        return tuple(values[int(j)] for j in picks)
+    lo, hi = _parse(tuple[float, float], value, where, meta)
+    if form == "linspace":
+        return tuple(float(x) for x in np.linspace(lo, hi, n))
+    if lo > hi:
+        raise ScenarioError(f"{where}: expected [low, high] with low <= high, found {_show(value)}", key=where)
+    return tuple(float(x) for x in np.random.default_rng(per_agent_stream(seed, key)).uniform(lo, hi, size=n))
+
+
+def _resolve_per_agent_forms(mapping: dict) -> dict:
+    """``mapping`` with every per-agent form under ``swarm`` replaced by its N values (a copy;
+    ``mapping`` itself if there is none). ``swarm.n`` and ``seed`` are read (and validated)
+    first, as the parser would."""
+    swarm = mapping.get("swarm")
+    if not isinstance(swarm, dict) or not any(isinstance(swarm.get(k), dict) for k in PER_AGENT_KEYS):
+        return mapping
+
+    def scalar(fields: dict, table: dict, name: str, path: str) -> int:
+        f = fields[name]
+        return _parse(int, table.get(name, f.default), path, dict(f.metadata))
+
+    n = scalar(Swarm.__dataclass_fields__, swarm, "n", "swarm.n")
+    seed = scalar(Scenario.__dataclass_fields__, mapping, "seed", "seed")
+    out = dict(mapping)
+    out["swarm"] = {k: (list(per_agent_values(v, n, seed, k)) if k in PER_AGENT_KEYS and isinstance(v, dict) else v)
+                    for k, v in swarm.items()}
+    return out
+
+
 def parse_scenario(mapping: dict, *, source: str | None = None) -> Scenario:
     """Validate a TOML-like mapping into a :class:`Scenario`.
 
@@ -517,7 +598,7 @@ def parse_scenario(mapping: dict, *, source: str | None = None) -> Scenario:
     if not isinstance(mapping, dict):
         raise ScenarioError(f"scenario: expected a table, found {_show(mapping)}", source=source)
     try:
-        return _parse_dataclass(Scenario, mapping, "")
+        return _parse_dataclass(Scenario, _resolve_per_agent_forms(mapping), "")
     except ScenarioError as err:
         err.source = source
         raise
@@ -830,6 +911,13 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
                    else (0.5 * (x0 + x1), 0.5 * (y0 + y1)), dtype=np.float64)
     h = s.swarm.start_half_width_m
     sep = s.safety.d_safe_m if s.swarm.start_min_separation_m is None else s.swarm.start_min_separation_m
+    apart = max(sep, start_clearance(s))
+    if n > start_capacity(2.0 * h, apart):
+        raise ScenarioError(
+            f"swarm.start_half_width_m: expected a start square that can hold swarm.n = {n} agents "
+            f"{_num(apart)} m apart (half width >= {_start_half_width(n, apart, RSA_FILL):.0f} m for a random start; "
+            f"no placement fits below {_start_half_width(n, apart, None):.0f} m), found {_num(h)}",
+            key="swarm.start_half_width_m")
     rng = np.random.default_rng(seed_streams(s).start)
     p = np.zeros((n, 2))
     for i in range(n):
@@ -840,10 +928,39 @@ def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
         else:
             raise ScenarioError(
                 f"swarm.start_half_width_m: expected a start square with room for {n} agents "
-                f"{_num(max(sep, start_clearance(s)))} m apart and {_num(start_clearance(s))} m clear of the "
-                f"obstacles (safety.d_safe_m + safety.margin_m), found none after {MAX_START_DRAWS} draws "
-                f"for agent {i}", key="swarm.start_half_width_m")
+                f"{_num(apart)} m apart and {_num(start_clearance(s))} m clear of the "
+                f"obstacles (safety.d_safe_m + safety.margin_m; a random start of {n} agents wants a half width "
+                f">= {_start_half_width(n, apart, RSA_FILL):.0f} m without obstacles), found none after "
+                f"{MAX_START_DRAWS} draws for agent {i}", key="swarm.start_half_width_m")
     return p, v
+
+
+# The largest share of a square that disks of diameter ``apart`` around randomly drawn, redrawn
+# centres fill before the draws stall: random sequential adsorption jams at about 0.547 of
+# the area; the start's rule of MAX_START_DRAWS draws per agent fails a little below it.
+RSA_FILL = 0.45
+
+
+def start_capacity(side_m: float, apart_m: float) -> float:
+    """An upper bound on how many points at least ``apart_m`` apart fit in a square of side
+    ``side_m`` (Oler's inequality for a convex region of area A and perimeter P:
+    N <= 2/sqrt(3) A/d^2 + P/(2d) + 1). A start square below it cannot hold N agents."""
+    if apart_m <= 0.0:
+        return math.inf
+    x = side_m / apart_m
+    return 2.0 / math.sqrt(3.0) * x * x + 2.0 * x + 1.0
+
+
+def _start_half_width(n: int, apart_m: float, fill: float | None) -> float:
+    """The least half width of a start square for ``n`` agents ``apart_m`` apart: ``fill``
+    None: where :func:`start_capacity` reaches n; else where the disks of diameter apart_m
+    cover ``fill`` of the square grown by apart_m (a random start's practical limit)."""
+    if fill is None:
+        a = 2.0 / math.sqrt(3.0)
+        x = (-2.0 + math.sqrt(4.0 - 4.0 * a * (1.0 - n))) / (2.0 * a)
+        return 0.5 * x * apart_m
+    side = math.sqrt(n * math.pi * apart_m ** 2 / 4.0 / fill) - apart_m
+    return max(0.0, 0.5 * side)
 
 
 def obstacle_arrays(s: Scenario) -> tuple[np.ndarray, np.ndarray]:

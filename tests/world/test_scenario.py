@@ -191,9 +191,14 @@ def test_start_positions_deterministic_and_clear():
 def test_impossible_start_is_an_error():
     """A random start that cannot be drawn in the safe set within MAX_START_DRAWS tries per
     agent is a scenario error when the scenario is loaded, not a run that starts in violation."""
-    assert err({"swarm": {"start_half_width_m": 10.0}}) == (
+    assert err({"swarm": {"start_half_width_m": 35.0}}) == (
         "swarm.start_half_width_m: expected a start square with room for 5 agents 51 m apart and 51 m clear of "
-        "the obstacles (safety.d_safe_m + safety.margin_m), found none after 10000 draws for agent 1")
+        "the obstacles (safety.d_safe_m + safety.margin_m; a random start of 5 agents wants a half width >= 50 m "
+        "without obstacles), found none after 10000 draws for agent 3")
+    # a square below the packing bound fails at once, with the least half width that could work
+    assert err({"swarm": {"start_half_width_m": 10.0}}) == (
+        "swarm.start_half_width_m: expected a start square that can hold swarm.n = 5 agents 51 m apart (half "
+        "width >= 50 m for a random start; no placement fits below 30 m), found 10")
     # a square that holds the agents but lies in an obstacle's margin
     assert err({"swarm": {"start_half_width_m": 100.0, "start_center_m": [1000, 1000]},
                 "obstacles": [{"center_m": [1000, 1000], "radius_m": 200}]}).endswith("draws for agent 0")
@@ -304,3 +309,97 @@ def test_density_mass_and_auto_target_ratio():
     # obstacle interiors excluded: the paper's three disks hold about 2.1e5 m^2 of phi
     ex = parse_scenario({**scenario_to_dict(s), "partition": {"obstacles_in_workload": False}})
     assert density_mass_m2(ex) == pytest.approx(8_442_476.53 - 209_550.4, rel=1e-5)
+
+
+# ----------------------------------------------------------------------------- per-agent forms
+
+def swarm_of(**swarm):
+    return parse_scenario({"swarm": swarm}).swarm
+
+
+def test_per_agent_pattern_and_linspace():
+    w = swarm_of(n=7, capability={"pattern": [1, 1.5, 2]}, r_sense_m={"linspace": [300, 900]})
+    assert w.capability == (1.0, 1.5, 2.0, 1.0, 1.5, 2.0, 1.0)
+    assert w.r_sense_m == (300.0, 400.0, 500.0, 600.0, 700.0, 800.0, 900.0)
+    assert swarm_of(n=1, capability={"linspace": [2, 3]}).capability == (2.0,)
+    # the paper's five as a pattern: the same scenario (same digest) as the explicit list
+    paper = load_scenario(SCENARIOS / "paper_free.toml")
+    same = load_scenario(SCENARIOS / "paper_free.toml", ["swarm.capability={pattern = [1, 1.5, 2, 2.5, 3]}"])
+    assert same == paper and digest(same) == digest(paper)
+
+
+def test_per_agent_draws_are_seeded_and_in_range():
+    m = {"seed": 7, "swarm": {"n": 40, "capability": {"uniform": [1, 3]}, "v_max_mps": {"choice": [4, 5, 6]}}}
+    a, b = parse_scenario(m), parse_scenario(m)
+    assert a == b
+    cap = np.asarray(a.swarm.capability)
+    assert cap.shape == (40,) and np.all((cap >= 1) & (cap < 3)) and np.unique(cap).size == 40
+    assert set(a.swarm.v_max_mps) == {4.0, 5.0, 6.0}
+    c = parse_scenario({**m, "seed": 8})
+    assert c.swarm.capability != a.swarm.capability and c.swarm.v_max_mps != a.swarm.v_max_mps
+    # each key has its own stream: a second drawn key leaves the first key's draws alone
+    alone = parse_scenario({"seed": 7, "swarm": {"n": 40, "capability": {"uniform": [1, 3]}}})
+    assert alone.swarm.capability == a.swarm.capability
+    # the draws are those of the documented stream (child 4 of the run's SeedSequence, then the key's child)
+    rng = np.random.default_rng(np.random.SeedSequence(7).spawn(5)[4].spawn(4)[0])
+    np.testing.assert_array_equal(cap, rng.uniform(1, 3, size=40))
+    # the resolved scenario holds the values: written out and read back, it is the same run
+    assert parse_scenario(scenario_to_dict(a)) == a
+    assert parse_scenario(tomllib.loads(dumps_toml(scenario_to_dict(a)))) == a
+
+
+def test_per_agent_stream_leaves_the_other_streams_alone():
+    """The draws use a fifth child of the run's SeedSequence: the first four (start, channel,
+    process, agents) are the same as without it, so the start positions do not move."""
+    s = parse_scenario({"seed": 3, "swarm": {"capability": {"uniform": [1, 3]}}})
+    streams = seed_streams(s)
+    five = np.random.SeedSequence(3).spawn(5)
+    for got, want in zip((streams.start, streams.channel, streams.process), five[:3]):
+        assert got.generate_state(4).tolist() == want.generate_state(4).tolist()
+    plain = parse_scenario({"seed": 3, "swarm": {"capability": list(s.swarm.capability)}})
+    np.testing.assert_array_equal(initial_state(s)[0], initial_state(plain)[0])
+
+
+@pytest.mark.parametrize("swarm, message", [
+    ({"capability": {"gauss": [1, 3]}},
+     "swarm.capability: expected a list of 5 values or one table of {pattern = [...]}, {linspace = [a, b]}, "
+     "{uniform = [low, high]}, {choice = [...]}, found {gauss = [1, 3]}"),
+    ({"capability": {"uniform": [1, 3], "pattern": [1]}},
+     "swarm.capability: expected a list of 5 values or one table of {pattern = [...]}, {linspace = [a, b]}, "
+     "{uniform = [low, high]}, {choice = [...]}, found {uniform = [1, 3], pattern = [1]}"),
+    ({"capability": {"uniform": [1, 3, 4]}}, "swarm.capability.uniform: expected a list of 2 finite numbers > 0, "
+                                             "found [1, 3, 4]"),
+    ({"capability": {"uniform": [1, float("nan")]}}, "swarm.capability.uniform[1]: expected a finite number > 0, "
+                                                     "found nan"),
+    ({"capability": {"uniform": [3, 1]}}, "swarm.capability.uniform: expected [low, high] with low <= high, "
+                                          "found [3, 1]"),
+    ({"capability": {"pattern": []}}, "swarm.capability.pattern: expected a non-empty list of finite numbers > 0, "
+                                      "found []"),
+    ({"capability": {"pattern": [1, -2]}}, "swarm.capability.pattern[1]: expected a finite number > 0, found -2"),
+    ({"capability": {"choice": "a"}}, "swarm.capability.choice: expected a list of finite numbers > 0, found 'a'"),
+    ({"v_max_mps": {"linspace": [0, 3]}}, "swarm.v_max_mps.linspace[0]: expected a finite number > 0, found 0"),
+    ({"r_sense_m": {"choice": [300, True]}}, "swarm.r_sense_m.choice[1]: expected a finite number > 0, found true"),
+    ({"n": 0, "capability": {"pattern": [1]}}, "swarm.n: expected an integer >= 1, found 0"),
+])
+def test_per_agent_form_errors(swarm, message):
+    assert err({"swarm": swarm}) == message
+
+
+def test_per_agent_form_from_the_command_line(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text('[swarm]\nn = 12\ncapability = { pattern = [1, 2, 3] }\n')
+    s = load_scenario(f, ["swarm.n=20", "swarm.start_half_width_m=400"])
+    assert s.swarm.capability == (1.0, 2.0, 3.0) * 6 + (1.0, 2.0)
+    s = load_scenario(f, ["swarm.capability={linspace = [1, 3]}", "swarm.n=3"])
+    assert s.swarm.capability == (1.0, 2.0, 3.0)
+
+
+def test_start_of_a_hundred():
+    """N = 100 at d_safe 50: a random start needs room (the packing bound and the draw rule)."""
+    s = parse_scenario({"swarm": {"n": 100, "capability": {"pattern": [1, 2]}, "start_half_width_m": 320}})
+    p, _ = initial_state(s)
+    d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))[np.triu_indices(100, 1)]
+    assert d.min() >= 51.0 and np.all(np.abs(p - 2500.0) <= 320.0)
+    assert err({"swarm": {"n": 100, "capability": {"pattern": [1, 2]}, "start_half_width_m": 200}}) == (
+        "swarm.start_half_width_m: expected a start square that can hold swarm.n = 100 agents 51 m apart (half "
+        "width >= 311 m for a random start; no placement fits below 215 m), found 200")
