@@ -145,7 +145,7 @@ def test_shipped_scenarios_load_and_round_trip(path):
     assert parse_scenario(tomllib.loads(dumps_toml(d))) == s
     assert digest(parse_scenario(d)) == digest(s)
     p, v = initial_state(s)
-    assert p.shape == (5, 2) and not v.any()
+    assert p.shape == (s.swarm.n, 2) and not v.any()
 
 
 def test_paper_obstacles_matches_table1():
@@ -403,3 +403,15 @@ def test_start_of_a_hundred():
     assert err({"swarm": {"n": 100, "capability": {"pattern": [1, 2]}, "start_half_width_m": 200}}) == (
         "swarm.start_half_width_m: expected a start square that can hold swarm.n = 100 agents 51 m apart (half "
         "width >= 311 m for a random start; no placement fits below 215 m), found 200")
+
+
+def test_swarm_100_loads_and_runs(tmp_path):
+    """scenarios/swarm_100.toml: 100 AUVs from the pattern form, a random start that fits, and
+    5 s simulated on the in-process engine without a violation."""
+    from world.engine import run_inproc
+
+    s = load_scenario(SCENARIOS / "swarm_100.toml", ["duration_s=5.0"])
+    assert s.swarm.n == 100 and s.swarm.capability[:6] == (1.0, 1.5, 2.0, 2.5, 3.0, 1.0)
+    r = run_inproc(s, tmp_path / "run", progress=False)
+    assert r["violations"] == 0 and r["mad_m"] >= 51.0
+    assert len(r["ratios_final"]) == 100
