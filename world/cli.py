@@ -10,7 +10,8 @@ functions are what the tests call.
     auvswarm table2 [--engine E] [--duration S] [--out DIR]
     auvswarm plot RUN_DIR [RUN_DIR ...] [--inputs FILE]
     auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
-                   [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] --out DIR
+                   [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] [--dask ADDRESS]
+                   --out DIR
 """
 
 from __future__ import annotations
@@ -294,6 +295,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key at every grid point (repeatable)")
     sw.add_argument("--jobs", type=integer(1), default=None, metavar="J",
                     help="worker processes (default: the usable cores)")
+    from world.sweep import check_dask_address
+
+    sw.add_argument("--dask", type=checked(check_dask_address), default=None, metavar="ADDRESS",
+                    help="run the grid on a Dask cluster: its scheduler (tls://HOST:8786, TLS from Dask's "
+                         "configuration) or 'local' (a LocalCluster of --jobs workers on 127.0.0.1, temporary TLS)")
     sw.add_argument("--out", required=True, metavar="DIR",
                     help="sweep directory (sweep.csv, sweep.json, runs/, figures/); rerun to resume")
     sw.add_argument("--no-figures", action="store_true", help="skip the figures")
@@ -372,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
 
             res = sweep(args.scenario, vary=args.vary, seeds=args.seeds, seed_base=args.seed_base,
                         controller=args.controller, duration_s=args.duration, overrides=args.overrides,
-                        jobs=args.jobs, out_dir=args.out, figures=not args.no_figures)
+                        jobs=args.jobs, out_dir=args.out, figures=not args.no_figures, dask=args.dask)
             print(f"sweep: {len(res.points)} runs ({res.ran} ran, {res.reused} reused, {res.failed} failed) "
                   f"in {res.wall_s:.1f} s")
             print(f"written: {res.csv_path}, {res.json_path}" + (f", {args.out}/figures/" if res.figures else ""))

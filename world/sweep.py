@@ -18,6 +18,17 @@ digest of its grid point is not rerun; its row comes from that summary. A run th
 raises in its worker becomes a row with status ``error`` and the message in ``error``;
 the sweep carries on and reports the failures at the end.
 
+On a Dask cluster (``dask="tls://SCHEDULER:8786"``, or ``"local"`` for a LocalCluster of
+``jobs`` worker processes that this process starts, bound to 127.0.0.1 with temporary mutual
+TLS credentials that only it and its workers hold) the same tasks go to the cluster's workers
+through ``distributed``'s ``concurrent.futures`` executor: the same rows, the same CSV. A
+worker that dies under a run fails that run's row (``KilledWorker``, after the scheduler's
+``allowed-failures`` retries); no worker for ``DASK_NO_WORKER_S`` fails the rows still waiting,
+so a sweep never hangs on an empty cluster. The workers need this package installed and write
+the run directories to ``OUT`` (absolute), so ``OUT`` must be on a filesystem they share; the
+client writes the ``summary.json`` of every returned run that it does not see there, so a
+rerun resumes either way.
+
 This module stays light at import time (no numpy): spawn workers import it first and
 pin the numeric libraries to one thread each before numpy loads.
 """
@@ -40,8 +51,8 @@ from typing import Any
 from world.errors import ScenarioError
 from world.sweep_plots import MAIN_METRICS
 
-__all__ = ["GridPoint", "SweepResult", "build_grid", "format_value", "parse_vary", "parse_value",
-           "split_values", "sweep", "MAIN_METRICS"]
+__all__ = ["GridPoint", "SweepResult", "build_grid", "check_dask_address", "format_value", "parse_vary",
+           "parse_value", "split_values", "sweep", "MAIN_METRICS"]
 
 CSV_FILE = "sweep.csv"
 JSON_FILE = "sweep.json"
@@ -56,6 +67,8 @@ _LEAD_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost",
                  "mod_m", "mad_m", "runtime_ms", "input_tv_mps3", "input_reversals", "input_energy", "delivery_ratio", "packet_age_mean_s",
                  "packet_age_max_s", "info_age_mean_s", "info_age_max_s", "wall_s")
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+DASK_NO_WORKER_S = 300.0  # a Dask sweep with pending runs and no worker for this long fails them
+_WATCH_S = 2.0  # how often a Dask sweep looks at its cluster while it waits
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -355,7 +368,7 @@ def _reusable(out: Path, point: GridPoint) -> dict | None:
 def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str, Sequence[Any]]], seeds: int,
           out_dir: str | Path, seed_base: int = 1, controller: str | None = None,
           duration_s: float | None = None, overrides: Sequence[str] = (), jobs: int | None = None,
-          progress: bool | None = None, figures: bool = True,
+          progress: bool | None = None, figures: bool = True, dask: str | None = None,
           log: Callable[[str], None] | None = None) -> SweepResult:
     """Run the grid ``vary`` x seeds of ``scenario_path`` in a spawn process pool.
 
@@ -364,7 +377,10 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
     ``controller`` / ``duration_s`` / ``overrides`` apply to every point (``--set``
     first, then the varied keys, then the seed). ``jobs``: worker processes (default:
     the usable cores). ``progress``: a tqdm bar over runs (default: when stderr is a
-    terminal). Raises :class:`ScenarioError` before any run if a grid point is invalid;
+    terminal). ``dask``: run on a Dask cluster instead of the local pool, the scheduler's
+    address (``tls://HOST:8786``; TLS credentials from Dask's configuration) or ``"local"``
+    (a LocalCluster of ``jobs`` worker processes on 127.0.0.1 with temporary TLS; module
+    docstring). Raises :class:`ScenarioError` before any run if a grid point is invalid;
     a run that fails is a row with status ``error`` (see ``SweepResult.failed``).
     """
     t0 = time.perf_counter()
@@ -374,6 +390,8 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
         raise ValueError(f"seed_base: expected an integer >= 0, found {seed_base!r}")
     if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
         raise ValueError(f"jobs: expected an integer >= 1 or None, found {jobs!r}")
+    if dask is not None:
+        check_dask_address(dask)
     if vary and all(isinstance(v, str) for v in vary):
         grid_vary = parse_vary(list(vary))  # type: ignore[arg-type]
     else:
@@ -434,7 +452,7 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
     failed = 0
     try:
         if todo:
-            failed = _execute(todo, out, scenario_path, n_jobs, rows, sink, bar, say)
+            failed = _execute(todo, out, scenario_path, n_jobs, rows, sink, bar, say, dask)
     finally:
         if bar is not None:
             bar.close()
@@ -465,26 +483,36 @@ def _title(scenario_path: str, controller: str | None, duration_s: float | None,
 
 
 def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
-             rows: dict[int, dict], sink: _CsvSink, bar, say) -> int:
-    """Run ``todo`` in a spawn pool; fill ``rows`` as runs complete; return the number
-    of failed runs."""
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+             rows: dict[int, dict], sink: _CsvSink, bar, say, dask: str | None = None) -> int:
+    """Run ``todo`` in a spawn pool or on a Dask cluster; fill ``rows`` as runs complete;
+    return the number of failed runs."""
+    from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 
     failed = 0
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx, initializer=_init_worker) as pool:
-        futures = {pool.submit(_run_point, scenario_path, p.overrides, str(out / p.run_dir)): p
-                   for p in todo}
+    base = out.resolve()
+    with (_local_pool(n_jobs) if dask is None else _dask_pool(dask, n_jobs, say)) as (pool, stalled, stop):
+        futures = {pool.submit(_run_point, scenario_path, p.overrides, str(base / p.run_dir)): p for p in todo}
         pending = set(futures)
         try:
             while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                done, pending = wait(pending, timeout=_WATCH_S if dask is not None else None,
+                                     return_when=FIRST_COMPLETED)
+                reason = stalled() if not done else None
+                if reason is not None:  # nothing can run them: each waiting run is a failed row
+                    done, pending = pending, set()
                 for fut in sorted(done, key=lambda f: futures[f].index):
                     p = futures[fut]
                     try:
+                        if reason is not None:
+                            fut.cancel()
+                            raise _Stalled(reason)
                         summary = fut.result()
+                    except _Stalled as exc:
+                        failed += 1
+                        summary = None
+                        rows[p.index] = _row(p, status="error", error=str(exc))
+                        say(f"sweep: run {p.run_dir} failed: {exc}")
                     except BrokenProcessPool as exc:
                         failed += 1
                         summary = None
@@ -496,6 +524,7 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
                         rows[p.index] = _row(p, status="error", error=f"{type(exc).__name__}: {exc}")
                         say(f"sweep: run {p.run_dir} failed: {type(exc).__name__}: {exc}")
                     else:
+                        _keep_summary(base / p.run_dir, summary)
                         rows[p.index] = _row(p, status="ran", summary=summary)
                     sink.add(rows[p.index], summary)
                     if bar is not None:
@@ -503,10 +532,115 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
         except BaseException:
             # interrupted: stop the workers now rather than wait for their runs; the rows
             # so far are in sweep.csv and a rerun resumes
-            pool.shutdown(wait=False, cancel_futures=True)
-            _terminate_workers(pool)
+            stop()
             raise
     return failed
+
+
+class _Stalled(Exception):
+    """The waiting runs of a Dask sweep cannot run (its message: the row's error)."""
+
+
+def _keep_summary(run_dir: Path, summary: dict) -> None:
+    """``run_dir/summary.json`` as the worker returned it, if the worker's copy is not visible
+    here (a Dask worker on another filesystem), so that a rerun resumes."""
+    from world.recording import SUMMARY_FILE, write_summary
+
+    if not (run_dir / SUMMARY_FILE).exists():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_summary(run_dir, summary)
+
+
+class _local_pool:
+    """The spawn process pool as ``(executor, stalled, stop)``: never stalled (a dead
+    worker breaks the pool, whose futures then fail)."""
+
+    def __init__(self, n_jobs: int):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_init_worker)
+
+    def __enter__(self):
+        return self.pool, lambda: None, self._stop
+
+    def _stop(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        _terminate_workers(self.pool)
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(wait=True)
+
+
+def check_dask_address(address: str) -> str:
+    """``address`` if it is ``"local"`` or a scheduler address ``tls://HOST:PORT`` /
+    ``tcp://HOST:PORT``; else a ``ValueError`` worded ``--dask: expected X, found Y``."""
+    if not isinstance(address, str) or not (address == "local" or re.fullmatch(r"(tcp|tls)://\S+:\d+", address)):
+        raise ValueError(f"--dask: expected 'local' or a scheduler address tls://HOST:PORT (or tcp://), "
+                         f"found {address!r}")
+    return address
+
+
+class _dask_pool:
+    """A Dask client as ``(executor, stalled, stop)``, connected to ``address`` or to a
+    LocalCluster it starts (``"local"``: ``n_jobs`` single-threaded worker processes, scheduler
+    and workers on 127.0.0.1 only, no dashboard, mutual TLS with temporary credentials held in
+    this process and passed to its workers, so no other process can submit work to it)."""
+
+    def __init__(self, address: str, n_jobs: int, say):
+        try:
+            from distributed import Client, LocalCluster, Security
+        except ImportError:
+            raise RuntimeError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
+                               "found it missing") from None
+        self.cluster = None
+        if address == "local":
+            self.cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                        dashboard_address=None, security=Security.temporary())
+            self.client = Client(self.cluster, security=self.cluster.security)
+            say(f"sweep: Dask LocalCluster at {self.cluster.scheduler_address} ({n_jobs} worker processes)")
+        else:
+            if address.startswith("tcp://") and not re.match(r"tcp://(127\.|localhost:|\[::1\])", address):
+                say(f"sweep: {address} is plain TCP (no encryption, no authentication); use tls:// "
+                    f"(README \"Sweeps on a cluster\")")
+            self.client = Client(address, timeout="30s")
+            say(f"sweep: on the Dask cluster at {address} "
+                f"({len(self.client.scheduler_info().get('workers', {}))} workers now)")
+        self.executor = self.client.get_executor(pure=False)
+        self._no_worker_since: float | None = None
+
+    def __enter__(self):
+        return self.executor, self._stalled, self._stop
+
+    def _stalled(self) -> str | None:
+        """Why the waiting runs cannot run (the client lost its scheduler, or no worker for
+        DASK_NO_WORKER_S), or None."""
+        if self.client.status == "connecting":  # reconnecting (bounded by the client's timeout, then "closed")
+            return None
+        if self.client.status != "running":
+            return f"DaskError: the client lost the scheduler (status {self.client.status!r})"
+        n = len(self.client.scheduler_info().get("workers", {}))
+        now = time.monotonic()
+        if n:
+            self._no_worker_since = None
+            return None
+        if self._no_worker_since is None:
+            self._no_worker_since = now
+        if now - self._no_worker_since >= DASK_NO_WORKER_S:
+            return f"DaskError: no worker on the cluster for {DASK_NO_WORKER_S:g} s"
+        return None
+
+    def _stop(self) -> None:
+        self.executor.shutdown(wait=False)
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.executor.shutdown(wait=exc[0] is None)
+        finally:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
 
 
 def _terminate_workers(pool) -> None:

@@ -230,3 +230,107 @@ def test_one_process_fault_is_swept_by_its_fields():
     assert [(f[0].agent, f[0].for_s, f[0].action, f[0].t_s) for f in faults] == [
         (1, 5.0, "freeze", 3.0), (1, 20.0, "freeze", 3.0), (4, 5.0, "freeze", 3.0), (4, 20.0, "freeze", 3.0)]
     assert len({p.digest for p in grid}) == 4
+
+
+# ----------------------------------------------------------------------------- Dask
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A real dask.distributed LocalCluster: two single-threaded worker processes on
+    127.0.0.1, and no retry of a task whose worker died (so a killed worker fails its run)."""
+    dask = pytest.importorskip("dask")
+    distributed = pytest.importorskip("distributed")
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                      dashboard_address=None)
+    try:
+        yield lc
+    finally:
+        lc.close()
+
+
+def _comparable(rows):
+    """The rows without what depends on the machine or the executor (timings)."""
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "runtime_ms", "realtime_factor", "status")} for r in rows]
+
+
+def test_dask_cluster_gives_the_same_rows(first, cluster, tmp_path):
+    """The same grid on a Dask cluster: the same rows (every metric, every trajectory hash) in
+    the same resumable sweep.csv as the local pool's; rerun, nothing runs again."""
+    said: list[str] = []
+    res = sweep(SCENARIO, vary=[f"{ROBUST}=false,true"], seeds=2, duration_s=DURATION, out_dir=tmp_path,
+                progress=False, figures=False, dask=cluster.scheduler_address, log=said.append)
+    assert (res.ran, res.failed) == (4, 0)
+    assert said[0] == f"sweep: on the Dask cluster at {cluster.scheduler_address} (2 workers now)"
+    assert _comparable(read_csv(res.csv_path)) == _comparable(read_csv(first.csv_path))
+    again = sweep(SCENARIO, vary=[f"{ROBUST}=false,true"], seeds=2, duration_s=DURATION, out_dir=tmp_path,
+                  progress=False, figures=False, dask=cluster.scheduler_address, log=lambda m: None)
+    assert (again.ran, again.reused) == (0, 4)
+
+
+def test_dask_dead_worker_is_an_error_row(cluster, tmp_path):
+    """A worker killed (SIGKILL) under a run: that run is a row with status error (KilledWorker),
+    the other run completes; no hang."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from distributed import Client
+
+    killed: list[str] = []
+
+    def kill_one():
+        with Client(cluster.scheduler_address) as c:
+            end = time.monotonic() + 120
+            while time.monotonic() < end:
+                busy = [w for w, keys in c.processing().items() if keys]
+                if busy:
+                    pid = c.run(os.getpid, workers=[busy[0]])[busy[0]]
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(busy[0])
+                    return
+                time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_one, daemon=True)
+    killer.start()
+    res = sweep(SCENARIO, vary=["faults.channel.dropout=0.0,0.5"], seeds=1, duration_s=150.0, out_dir=tmp_path,
+                progress=False, figures=False, dask=cluster.scheduler_address, log=lambda m: None)
+    killer.join(timeout=60)
+    assert killed
+    statuses = sorted(r["status"] for r in read_csv(res.csv_path))
+    assert statuses == ["error", "ran"] and res.failed == 1
+    (bad,) = [r for r in res.rows if r["status"] == "error"]
+    assert bad["error"].startswith("KilledWorker") and bad.get("violations") is None
+
+
+def test_dask_without_workers_fails_the_rows(tmp_path, monkeypatch):
+    """A cluster with no worker: the waiting runs become error rows after DASK_NO_WORKER_S."""
+    distributed = pytest.importorskip("distributed")
+    import world.sweep as sweep_module
+
+    monkeypatch.setattr(sweep_module, "DASK_NO_WORKER_S", 1.0)
+    monkeypatch.setattr(sweep_module, "_WATCH_S", 0.2)
+    with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1", dashboard_address=None) as lc:
+        res = sweep(SCENARIO, vary=[f"{ROBUST}=false,true"], seeds=1, duration_s=DURATION, out_dir=tmp_path,
+                    progress=False, figures=False, dask=lc.scheduler_address, log=lambda m: None)
+    assert res.failed == 2
+    assert [r["error"] for r in read_csv(res.csv_path)] == ["DaskError: no worker on the cluster for 1 s"] * 2
+
+
+def test_dask_local_cluster_is_local_and_tls(tmp_path):
+    """``dask="local"`` starts its own LocalCluster: bound to 127.0.0.1, TLS only."""
+    pytest.importorskip("distributed")
+    said: list[str] = []
+    res = sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, duration_s=DURATION, out_dir=tmp_path, jobs=1,
+                progress=False, figures=False, dask="local", log=said.append)
+    assert res.ran == 1 and res.rows[0]["violations"] == 0
+    assert said[0].startswith("sweep: Dask LocalCluster at tls://127.0.0.1:") and said[0].endswith("(1 worker processes)")
+
+
+def test_bad_dask_address_is_one_line(capsys):
+    with pytest.raises(SystemExit) as info:
+        cli_main(["sweep", SCENARIO, "--vary", f"{ROBUST}=true", "--seeds", "1", "--out", "x", "--dask", "scheduler"])
+    assert info.value.code == 2
+    assert capsys.readouterr().err.strip() == ("auvswarm sweep: --dask: expected 'local' or a scheduler address "
+                                               "tls://HOST:PORT (or tcp://), found 'scheduler'")
