@@ -590,14 +590,20 @@ class _dask_pool:
 
     def __init__(self, address: str, n_jobs: int, say):
         try:
+            import dask
             from distributed import Client, LocalCluster, Security
         except ImportError:
             raise RuntimeError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
                                "found it missing") from None
         self.cluster = None
         if address == "local":
-            self.cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                        dashboard_address=None, security=Security.temporary())
+            # the scheduler and each worker also listen for HTTP (on 127.0.0.1, without TLS): only
+            # the health route there (no pages of tasks, workers or logs, no metrics)
+            with dask.config.set({"distributed.scheduler.http.routes": ["distributed.http.health"],
+                                  "distributed.worker.http.routes": ["distributed.http.health"]}):
+                self.cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
+                                            host="127.0.0.1", dashboard_address=None,
+                                            security=Security.temporary())
             self.client = Client(self.cluster, security=self.cluster.security)
             say(f"sweep: Dask LocalCluster at {self.cluster.scheduler_address} ({n_jobs} worker processes)")
         else:

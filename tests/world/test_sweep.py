@@ -319,8 +319,34 @@ def test_dask_without_workers_fails_the_rows(tmp_path, monkeypatch):
 
 
 def test_dask_local_cluster_is_local_and_tls(tmp_path):
-    """``dask="local"`` starts its own LocalCluster: bound to 127.0.0.1, TLS only."""
-    pytest.importorskip("distributed")
+    """``dask="local"`` starts its own LocalCluster: every socket on 127.0.0.1, the scheduler
+    and workers on TLS only (a plain client is refused), the HTTP listeners without pages."""
+    import urllib.error
+    import urllib.request
+
+    distributed = pytest.importorskip("distributed")
+    psutil = pytest.importorskip("psutil")
+    from world.sweep import _dask_pool
+
+    with _dask_pool("local", 1, lambda m: None) as (executor, _, _):
+        client = executor._client
+        addr = client.scheduler.address
+        assert addr.startswith("tls://127.0.0.1:")
+        assert all(w.startswith("tls://127.0.0.1:") for w in client.scheduler_info()["workers"])
+        with pytest.raises(Exception):
+            distributed.Client(addr, timeout="3s")
+        listening = [c.laddr for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN]
+        assert listening and all(ip == "127.0.0.1" for ip, _ in listening)
+        answers = []
+        for ip, port in listening:  # the TLS listeners drop a plain request; the HTTP ones have no pages
+            try:
+                urllib.request.urlopen(f"http://{ip}:{port}/info/main/workers.html", timeout=10)
+                answers.append(200)
+            except urllib.error.HTTPError as exc:
+                answers.append(exc.code)
+            except (ConnectionError, urllib.error.URLError):
+                answers.append("dropped")
+        assert 404 in answers and 200 not in answers and set(answers) <= {404, "dropped"}
     said: list[str] = []
     res = sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, duration_s=DURATION, out_dir=tmp_path, jobs=1,
                 progress=False, figures=False, dask="local", log=said.append)
