@@ -123,8 +123,16 @@ def format_value(v: Any) -> str:
 
 
 def _override_text(v: Any) -> str:
-    """``v`` spelled as a TOML value for an override (strings quoted)."""
-    return json.dumps(v) if isinstance(v, str) else format_value(v)
+    """``v`` spelled as a TOML value for an override (strings quoted, tables inline, e.g. a
+    per-agent form ``{pattern = [1, 2]}``)."""
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k if re.fullmatch(r'[A-Za-z0-9_-]+', k) else json.dumps(k)} = {_override_text(x)}"
+                               for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_override_text(x) for x in v) + "]"
+    return format_value(v)
 
 
 def parse_vary(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:

@@ -52,6 +52,18 @@ def test_parse_vary_types_and_errors():
         parse_vary(["seed=1,2"])
 
 
+def test_a_per_agent_form_can_be_varied():
+    """A table value (a per-agent form) is passed on as an inline TOML table: the swarm size
+    and the form vary together."""
+    from world.scenario import load_scenario
+
+    vary = parse_vary(["swarm.capability={pattern = [1, 2]},{linspace = [1, 3]}", "swarm.n=3,4"])
+    grid = build_grid(SCENARIO, vary, [1], duration_s=DURATION)
+    caps = [load_scenario(SCENARIO, p.overrides).swarm.capability for p in grid]
+    assert caps[:3] == [(1.0, 2.0, 1.0), (1.0, 2.0, 1.0, 2.0), (1.0, 2.0, 3.0)]
+    assert caps[3] == pytest.approx((1.0, 5 / 3, 7 / 3, 3.0), abs=1e-15)
+
+
 def test_unknown_keyword_argument_raises(tmp_path):
     with pytest.raises(TypeError, match="duration"):
         sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, duration=3.0, out_dir=tmp_path)  # type: ignore[call-arg]
