@@ -495,7 +495,6 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
     """Run ``todo`` in a spawn pool or on a Dask cluster; fill ``rows`` as runs complete;
     return the number of failed runs."""
     from concurrent.futures import FIRST_COMPLETED, wait
-    from concurrent.futures.process import BrokenProcessPool
 
     failed = 0
     base = out.resolve()
@@ -511,29 +510,16 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
                     done, pending = pending, set()
                 for fut in sorted(done, key=lambda f: futures[f].index):
                     p = futures[fut]
-                    try:
-                        if reason is not None:
-                            fut.cancel()
-                            raise _Stalled(reason)
-                        summary = fut.result()
-                    except _Stalled as exc:
-                        failed += 1
-                        summary = None
-                        rows[p.index] = _row(p, status="error", error=str(exc))
-                        say(f"sweep: run {p.run_dir} failed: {exc}")
-                    except BrokenProcessPool as exc:
-                        failed += 1
-                        summary = None
-                        rows[p.index] = _row(p, status="error",
-                                             error=f"BrokenProcessPool: a worker process died ({exc})")
-                    except Exception as exc:  # the worker's exception, recorded as the row's error
-                        failed += 1
-                        summary = None
-                        rows[p.index] = _row(p, status="error", error=f"{type(exc).__name__}: {exc}")
-                        say(f"sweep: run {p.run_dir} failed: {type(exc).__name__}: {exc}")
-                    else:
+                    if reason is not None:
+                        fut.cancel()
+                    summary, error = (None, reason) if reason is not None else _outcome(fut)
+                    if error is None:
                         _keep_summary(base / p.run_dir, summary)
                         rows[p.index] = _row(p, status="ran", summary=summary)
+                    else:
+                        failed += 1
+                        rows[p.index] = _row(p, status="error", error=error)
+                        say(f"sweep: run {p.run_dir} failed: {error}")
                     sink.add(rows[p.index], summary)
                     if bar is not None:
                         bar.update(1)
@@ -545,8 +531,16 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
     return failed
 
 
-class _Stalled(Exception):
-    """The waiting runs of a Dask sweep cannot run (its message: the row's error)."""
+def _outcome(fut) -> tuple[dict | None, str | None]:
+    """(summary, None) of a finished run, or (None, the row's error)."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        return fut.result(), None
+    except BrokenProcessPool as exc:
+        return None, f"BrokenProcessPool: a worker process died ({exc})"
+    except Exception as exc:  # the worker's exception (or KilledWorker, CancelledError), the row's error
+        return None, f"{type(exc).__name__}: {exc}"
 
 
 def _keep_summary(run_dir: Path, summary: dict) -> None:

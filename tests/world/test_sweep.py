@@ -340,6 +340,10 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
     psutil = pytest.importorskip("psutil")
     from world.sweep import _dask_pool
 
+    def listeners():
+        return {c.laddr for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN}
+
+    before = listeners()  # another test's cluster may live in this process
     with _dask_pool("local", 1, lambda m: None) as (executor, _, _):
         client = executor._client
         addr = client.scheduler.address
@@ -347,7 +351,7 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
         assert all(w.startswith("tls://127.0.0.1:") for w in client.scheduler_info()["workers"])
         with pytest.raises(Exception):
             distributed.Client(addr, timeout="3s")
-        listening = [c.laddr for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN]
+        listening = sorted(listeners() - before)
         assert listening and all(ip == "127.0.0.1" for ip, _ in listening)
         answers = []
         for ip, port in listening:  # the TLS listeners drop a plain request; the HTTP ones have no pages
