@@ -29,4 +29,5 @@ class RecordingError(RuntimeError):
 
 class EngineError(RuntimeError):
     """A Zenoh run that cannot proceed (agents missing at startup, a dead process, a bad
-    endpoint); the message says what was expected and what was found."""
+    endpoint), or a sweep whose Dask cluster cannot be reached; the message says what was
+    expected and what was found."""

@@ -48,7 +48,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from world.errors import ScenarioError
+from world.errors import EngineError, ScenarioError
 from world.sweep_plots import MAIN_METRICS
 
 __all__ = ["GridPoint", "SweepResult", "build_grid", "check_dask_address", "format_value", "parse_vary",
@@ -69,6 +69,7 @@ _LEAD_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost",
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 DASK_NO_WORKER_S = 300.0  # a Dask sweep with pending runs and no worker for this long fails them
 _WATCH_S = 2.0  # how often a Dask sweep looks at its cluster while it waits
+DASK_CONNECT_S = 30.0  # how long a Dask sweep tries to reach its scheduler
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -595,8 +596,8 @@ class _dask_pool:
             import dask
             from distributed import Client, LocalCluster, Security
         except ImportError:
-            raise RuntimeError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
-                               "found it missing") from None
+            raise EngineError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
+                              "found it missing") from None
         self.cluster = None
         if address == "local":
             # the scheduler and each worker also listen for HTTP (on 127.0.0.1, without TLS): only
@@ -612,7 +613,10 @@ class _dask_pool:
             if address.startswith("tcp://") and not re.match(r"tcp://(127\.|localhost:|\[::1\])", address):
                 say(f"sweep: {address} is plain TCP (no encryption, no authentication); use tls:// "
                     f"(README \"Sweeps on a cluster\")")
-            self.client = Client(address, timeout="30s")
+            try:
+                self.client = Client(address, timeout=f"{DASK_CONNECT_S:g}s")
+            except OSError as exc:
+                raise EngineError(f"--dask: expected a Dask scheduler at {address}, found none ({exc})") from None
             say(f"sweep: on the Dask cluster at {address} "
                 f"({len(self.client.scheduler_info().get('workers', {}))} workers now)")
         self.executor = self.client.get_executor(pure=False)

@@ -370,6 +370,17 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
     assert said[0].startswith("sweep: Dask LocalCluster at tls://127.0.0.1:") and said[0].endswith("(1 worker processes)")
 
 
+def test_unreachable_scheduler_is_an_engine_error(tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    import world.sweep as sweep_module
+    from world.errors import EngineError
+
+    monkeypatch.setattr(sweep_module, "DASK_CONNECT_S", 2.0)
+    with pytest.raises(EngineError, match=r"^--dask: expected a Dask scheduler at tcp://127\.0\.0\.1:1, found none "):
+        sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, duration_s=DURATION, out_dir=tmp_path, progress=False,
+              figures=False, dask="tcp://127.0.0.1:1", log=lambda m: None)
+
+
 def test_bad_dask_address_is_one_line(capsys):
     with pytest.raises(SystemExit) as info:
         cli_main(["sweep", SCENARIO, "--vary", f"{ROBUST}=true", "--seeds", "1", "--out", "x", "--dask", "scheduler"])
