@@ -1,6 +1,8 @@
 """``auvswarm sweep``: the grid, the CSV, resuming, determinism, up-front
 validation, failed runs, and the figures. Real runs are 3 s of simulated time on 2
-spawn workers so the module stays well under a minute."""
+spawn workers so the module stays well under a minute; the Dask path runs on real
+``dask.distributed`` LocalClusters with worker processes (dask and distributed are in
+the test extra)."""
 
 from __future__ import annotations
 
@@ -250,8 +252,8 @@ def test_one_process_fault_is_swept_by_its_fields():
 def cluster():
     """A real dask.distributed LocalCluster: two single-threaded worker processes on
     127.0.0.1, and no retry of a task whose worker died (so a killed worker fails its run)."""
-    dask = pytest.importorskip("dask")
-    distributed = pytest.importorskip("distributed")
+    import dask
+    import distributed
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None)
@@ -318,7 +320,7 @@ def test_dask_dead_worker_is_an_error_row(cluster, tmp_path):
 
 def test_dask_without_workers_fails_the_rows(tmp_path, monkeypatch):
     """A cluster with no worker: the waiting runs become error rows after DASK_NO_WORKER_S."""
-    distributed = pytest.importorskip("distributed")
+    import distributed
     import world.sweep as sweep_module
 
     monkeypatch.setattr(sweep_module, "DASK_NO_WORKER_S", 1.0)
@@ -336,8 +338,8 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
     import urllib.error
     import urllib.request
 
-    distributed = pytest.importorskip("distributed")
-    psutil = pytest.importorskip("psutil")
+    import distributed
+    import psutil
     from world.sweep import _dask_pool
 
     def listeners():
@@ -371,7 +373,6 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
 
 
 def test_unreachable_scheduler_is_an_engine_error(tmp_path, monkeypatch):
-    pytest.importorskip("distributed")
     import world.sweep as sweep_module
     from world.errors import EngineError
 
