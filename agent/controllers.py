@@ -28,7 +28,7 @@ import numpy as np
 from agent import coverage
 from agent.consensus import consensus_gradient
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
-from bus.messages import Decision, Diagnostics, Obstacle, Observation, Packet
+from bus.messages import Decision, Diagnostics, NeighbourState, Obstacle, Observation, Packet
 
 __all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
            "nominal_command", "REFERENCE_RATE"]
@@ -137,35 +137,75 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
 
 
 class NeighbourTable:
-    """Latest packet per sender, with the tick time it was received.
+    """Latest state per agent, with the tick time it was received.
 
     The paper's agent (``robust = false``) trusts the last packet as if it were current.
     The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
     ``p_j(t) = p_j + v_j (t - t_sent)``; ``age`` feeds the staleness margin of the barrier;
     a neighbour silent for longer than ``neighbour_timeout_s`` becomes a static obstacle, its
     failsafe envelope (``failsafe_envelope``, from the packet and its receipt time).
+
+    Relay (``agent.relay``): the entries of a packet's ``relay`` digest compete with direct
+    packets on the same terms. Per agent the table keeps the freshest state, by the subject's
+    own (send time, seq), whether heard directly or relayed; a relayed entry is aged from its
+    original send time like any other, so relaying never makes a state look younger, and it
+    never replaces a fresher state (a direct one included). The own id is never accepted,
+    nor a relayed state sent after the observation time (no one can have heard it yet).
     """
 
     def __init__(self) -> None:
-        self._latest: dict[int, Packet] = {}
+        self._latest: dict[int, NeighbourState] = {}
         self._received: dict[int, float] = {}
 
-    def update(self, inbox: tuple[Packet, ...], own_id: int, t: float) -> None:
-        """Keep each sender's newest packet and the observation time ``t`` it came with."""
+    def update(self, inbox: tuple[Packet, ...], own_id: int, t: float, relay: bool = False) -> None:
+        """Keep each agent's newest state and the observation time ``t`` it came with;
+        ``relay``: the packets' relayed entries too."""
+        latest = self._latest
         for pkt in inbox:
             if pkt.sender == own_id:
                 continue
-            old = self._latest.get(pkt.sender)
+            old = latest.get(pkt.sender)
             if old is None or (pkt.t_sent, pkt.seq) > (old.t_sent, old.seq):
-                self._latest[pkt.sender] = pkt
+                latest[pkt.sender] = pkt
                 self._received[pkt.sender] = t
+        if relay:
+            for pkt in inbox:
+                for st in pkt.relay:
+                    j = st.sender
+                    if j == own_id or st.t_sent > t:
+                        continue
+                    old = latest.get(j)
+                    if old is None or (st.t_sent, st.seq) > (old.t_sent, old.seq):
+                        latest[j] = st
+                        self._received[j] = t
 
     def received(self, sender: int) -> float:
-        """The observation time the sender's latest packet arrived with."""
+        """The observation time the sender's latest state arrived with."""
         return self._received[sender]
 
-    def packets(self) -> list[Packet]:
+    def packets(self) -> list[NeighbourState]:
         return [self._latest[s] for s in sorted(self._latest)]
+
+    def digest(self, n_max: int) -> tuple[NeighbourState, ...]:
+        """The relay digest of this table: at most ``n_max`` states, each as its subject sent
+        it (no nested relay), the freshest first (latest send time, then lowest id), in id order.
+
+        Why the freshest: the staleness margin a receiver adds grows with the square of the
+        age (``Controller.staleness_margin``), so a fresh state is the one it can use with the
+        least inflation, and the freshest states are also those that carry news (an old one has
+        most likely reached the receiver already on another path)."""
+        states = list(self._latest.values())
+        if len(states) > n_max:
+            states.sort(key=lambda s: (-s.t_sent, s.sender))
+            states = states[:n_max]
+        out = []
+        for s in sorted(states, key=lambda s: s.sender):
+            if type(s) is not NeighbourState:
+                s = NeighbourState(sender=s.sender, seq=s.seq, t_sent=s.t_sent, p=s.p, v=s.v,
+                                   capability=s.capability, r_sense_m=s.r_sense_m, workload=s.workload,
+                                   ratio=s.ratio, ratio_rate=s.ratio_rate, u_max_mps2=s.u_max_mps2)
+            out.append(s)
+        return tuple(out)
 
 
 class Controller:
@@ -276,7 +316,7 @@ class Controller:
         cfg = self.config
         a = cfg.agent
         veh = cfg.vehicle
-        self._table.update(obs.inbox, cfg.agent_id, float(obs.t))
+        self._table.update(obs.inbox, cfg.agent_id, float(obs.t), a.relay)
         # own state and neighbours as plain floats (2-vectors: the same IEEE operations as
         # numpy, far fewer Python-level calls); the coverage and safety layers take them as is
         px, py = float(obs.p[0]), float(obs.p[1])
@@ -329,9 +369,11 @@ class Controller:
             # neighbours presumed stopped: their whole failsafe envelope is an obstacle (full
             # responsibility, Eq. 44-46; the inter-AUV row's split needs a partner)
             obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
-            # r_j from the packet (who cannot see us leaves us the whole row); u_max_j: the packet
-            # has none and the setup holds only the own vehicle, so the own (half and half)
-            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m) for pk, q, m in zip(pkts, nbr_p, margins)]
+            # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
+            # packet where the sender sent it (agent.relay), else the own (half and half)
+            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m, pk.u_max_mps2 or None)
+                          for pk, q, m in zip(pkts, nbr_p, margins)] if a.relay else \
+                [(pk.sender, q, pk.v, m, pk.r_sense_m) for pk, q, m in zip(pkts, nbr_p, margins)]
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
@@ -348,6 +390,11 @@ class Controller:
             sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
             capability=self._capability, r_sense_m=self._r_sense,
             workload=workload, ratio=ratio, ratio_rate=float(rate),
+        ) if not a.relay else Packet(
+            sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
+            capability=self._capability, r_sense_m=self._r_sense,
+            workload=workload, ratio=ratio, ratio_rate=float(rate), u_max_mps2=float(veh.u_max_mps2),
+            relay=self._table.digest(a.relay_max_entries),
         )
         self._seq += 1
         self._prev_ratio = (t, ratio)

@@ -33,12 +33,15 @@ def wire(key: str, doc: str, unit: str = "", *, default: Any = MISSING, default_
 
 
 @dataclass(frozen=True, slots=True)
-class Packet:
-    """One acoustic state packet, the exchanged set of Sec. 3.1.2.
+class NeighbourState:
+    """What one agent tells the others about itself: the exchanged set of Sec. 3.1.2.
 
     The paper exchanges {p_i, v_i, E_i, T_i}; we add the sender's sensing radius r_i
     (needed by the modified partition, Eq. 12-14), its ratio R_i = T_i / E_i (Eq. 16),
-    a sequence number and the send time (for age-of-information bookkeeping).
+    a sequence number and the send time (for age-of-information bookkeeping), and, with
+    ``agent.relay``, its actuator bound (the braking split of Eq. 41-42, docs/design.md §4).
+    A ``Packet`` is this state plus the relayed states of others; a relayed entry is this
+    state as its subject sent it (``t_sent``: the subject's own send time, never the relay's).
     """
 
     sender: int = wire("id", "sender AUV id", hi=MAX_ID)
@@ -52,6 +55,19 @@ class Packet:
     ratio: float = wire("R", "ratio R_i = T_i / E_i (Eq. 16)", "workload unit", lo=0.0)
     ratio_rate: float = wire("dR", "dR_i/dt over the sender's last control step (receivers extrapolate R_i "
                              "to the current time)", "workload unit/s", default=0.0)
+    u_max_mps2: float = wire("um", "sender's actuator limit per axis (0: not sent, receivers assume their own); "
+                             "omitted when 0", "m/s^2", default=0.0, lo=0.0, omit_default=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Packet(NeighbourState):
+    """One acoustic state packet: the sender's ``NeighbourState`` and, with ``agent.relay``,
+    a bounded digest of the freshest states it holds of other agents (``relay``, each entry
+    as its subject sent it), so that state travels beyond one acoustic hop."""
+
+    relay: tuple[NeighbourState, ...] = wire("rl", "relayed states of other agents, each with its subject's "
+                                             "own seq and send time (agent.relay); omitted when empty",
+                                             default=(), omit_default=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,4 +209,4 @@ MESSAGES: dict[str, Message] = {
 }
 
 #: Names of the structs nested in messages (``bus/SCHEMA.md`` tables), beyond the messages.
-NESTED: dict[str, type] = {"obstacle": Obstacle, "diag": Diagnostics}
+NESTED: dict[str, type] = {"state": NeighbourState, "obstacle": Obstacle, "diag": Diagnostics}

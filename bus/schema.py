@@ -38,10 +38,13 @@ import msgpack
 
 from bus.messages import MAX_ID, MESSAGES, NESTED, RUN_ID_PATTERN, Message
 
-__all__ = ["SchemaError", "encode", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
+__all__ = ["SchemaError", "encode", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES", "MAX_STATE_BYTES",
            "STRUCTS", "MAX_ID", "MAX_MESSAGE_BYTES", "RUN_ID_PATTERN", "describe", "markdown_tables"]
 
 MAX_MESSAGE_BYTES = 64 * 1024
+#: bytes of one ``state`` map at most (the largest id and seq, float64 everywhere, ``um`` set):
+#: an entry of ``packet.rl`` costs at most this much (tests/bus/test_schema.py measures it)
+MAX_STATE_BYTES = 150
 MAX_INT64 = 2**63 - 1
 MAX_TREE_DEPTH = 16
 MAX_TREE_NODES = 4096
@@ -127,6 +130,7 @@ class Field:
     max_len: int = 4096  # str: max characters
     min_len: int = 0  # str
     pattern: str | None = None  # str: full-match regex
+    omit_default: bool = False  # the encoder leaves the field out when it holds its default
 
     def msgpack_type(self) -> str:
         return {"int": "int", "float": "float64", "vec2": "array[2] of float64", "str": "str", "bool": "bool",
@@ -393,16 +397,20 @@ def _decoder(s: Struct) -> Callable[[Any], Any]:
 
 
 def _encoder(s: Struct) -> Callable[[Any], dict]:
-    """dataclass ``s.cls`` -> checked msgpack-ready map (every field, in table order)."""
+    """dataclass ``s.cls`` -> checked msgpack-ready map (every field in table order, but an
+    ``omit_default`` field that holds its default)."""
     cls = s.cls
-    rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _CHECKERS[f.kind](f), f) for f in s.fields)
+    rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _CHECKERS[f.kind](f), f,
+                  f.default() if f.omit_default else _MISSING) for f in s.fields)
 
     def encode_struct(obj: Any) -> dict:
         if type(obj) is not cls:
             raise _Bad(f"expected {cls.__name__}, found {type(obj).__name__}")
         out = {}
-        for key, attr, check, f in rows:
+        for key, attr, check, f, omit in rows:
             x = getattr(obj, attr)
+            if x is omit or (omit is not _MISSING and type(x) is type(omit) and x == omit):
+                continue  # an omit_default field at its default: not written (bus/SCHEMA.md §3)
             try:
                 out[key] = check(x)
             except _Bad as e:

@@ -467,6 +467,13 @@ def _check_cross(s: Scenario) -> None:
     if s.agent.nominal == "smooth" and s.agent.kd <= 0.0:
         raise err("agent.kd", "a number > 0 with agent.nominal = 'smooth' (its velocity reference is -(kp/kd) grad J)",
                   s.agent.kd)
+    if s.agent.relay:  # an observation carries up to n - 1 relaying packets and must fit one message
+        from bus.schema import MAX_MESSAGE_BYTES, MAX_STATE_BYTES
+        fit = (MAX_MESSAGE_BYTES - 1024) // (max(s.swarm.n - 1, 1) * MAX_STATE_BYTES) - 1
+        if s.agent.relay_max_entries > fit:
+            raise err("agent.relay_max_entries", f"at most {fit} with swarm.n = {s.swarm.n} (an observation of "
+                      f"n - 1 packets of 1 + relay_max_entries states of <= {MAX_STATE_BYTES} bytes must fit "
+                      f"{MAX_MESSAGE_BYTES} bytes)", s.agent.relay_max_entries)
     if s.run.failsafe_hold_s < s.dt_s - 1e-12:
         raise err("run.failsafe_hold_s", f"at least one control step, dt_s = {_num(s.dt_s)}", s.run.failsafe_hold_s)
     w = s.swarm

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from bus.messages import (
-    Bye, Config, Decision, Diagnostics, Hello, Observation, Obstacle, Packet, Start, Stop,
+    Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop,
 )
 
 PACKET = Packet(sender=2, seq=41, t_sent=4.1, p=(2510.5, 2388.25), v=(1.5, -0.75),
@@ -41,6 +41,20 @@ GOLDEN = {
         "obstacles": [{"center": [2500.0, 3300.0], "radius_m": 300.0}],
     }),
     "bye": Bye(agent=3, reason="stop"),
+}
+
+
+#: Further vectors of a message type, beyond one per type: ``<name>.{msgpack,json}`` likewise.
+#: ``packet_relay``: agent 2's packet with agent.relay (its u_max and two relayed states, each
+#: with its subject's own seq and send time); a decoder without the relay fields reads
+#: ``PACKET`` out of it.
+GOLDEN_EXTRA = {
+    "packet_relay": dataclasses.replace(PACKET, u_max_mps2=1.5, relay=(
+        NeighbourState(sender=0, seq=39, t_sent=3.9, p=(2100.0, 2750.5), v=(0.25, 1.0), capability=1.0,
+                       r_sense_m=600.0, workload=908.0, ratio=908.0, ratio_rate=-0.5, u_max_mps2=1.5),
+        NeighbourState(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0), capability=2.5,
+                       r_sense_m=600.0, workload=2270.0, ratio=908.0, u_max_mps2=1.0),
+    )),
 }
 
 

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from bus import schema
 from bus.messages import Config, Decision, Diagnostics, Observation, Packet, Stop
 from bus.schema import MESSAGES, SchemaError, decode, encode
-from tests.bus.golden_values import GOLDEN, to_plain
+from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET, to_plain
 from tests.bus.strategies import message_strategy
 
 GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
@@ -45,8 +45,8 @@ def rejects(data: bytes) -> str:
 
 def test_every_message_type_has_a_golden_vector():
     assert sorted(GOLDEN) == TYPES
-    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.msgpack")) == TYPES
-    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.json")) == TYPES
+    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.msgpack")) == sorted(TYPES + list(GOLDEN_EXTRA))
+    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.json")) == sorted(TYPES + list(GOLDEN_EXTRA))
 
 
 @pytest.mark.parametrize("name", TYPES)
@@ -73,6 +73,71 @@ def test_golden_json_matches_bytes_and_value(name):
 def test_golden_bytes_are_plain_msgpack_maps_with_type_and_version(name):
     m = wire(name)
     assert m["type"] == name and m["v"] == MESSAGES[name].version
+
+
+# --- the relay fields of packet (bus/SCHEMA.md §6, "Relay") ------------------------------
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_EXTRA))
+def test_extra_golden_vectors_encode_and_decode(name):
+    doc = json.loads((GOLDEN_DIR / f"{name}.json").read_text())
+    assert encode(GOLDEN_EXTRA[name]) == golden_bytes(name) == bytes.fromhex(doc["hex"])
+    assert decode(golden_bytes(name)) == GOLDEN_EXTRA[name]
+    assert to_plain(GOLDEN_EXTRA[name]) == doc["value"]
+
+
+def test_packet_without_relay_encodes_as_before_the_relay_fields():
+    """um = 0 and rl = () are left out: the golden packet (older than the relay fields) is
+    byte for byte what the encoder writes, and the relay vector's map has exactly two keys more."""
+    assert encode(PACKET) == golden_bytes("packet")
+    assert "um" not in wire("packet") and "rl" not in wire("packet")
+    old, new = wire("packet"), wire("packet_relay")
+    assert set(new) - set(old) == {"um", "rl"}
+    assert {k: new[k] for k in old} == old
+    assert [e["id"] for e in new["rl"]] == [0, 4] and [e["ts"] for e in new["rl"]] == [3.9, 4.0]
+
+
+def test_a_decoder_without_the_relay_fields_accepts_a_relay_packet():
+    """The decoder built from the packet's field table as it was before the relay fields (the
+    same table minus um and rl: what an old decoder knows) reads the sender's own state out of
+    the relay packet, ignoring the new keys (bus/SCHEMA.md §5)."""
+    new = schema.STRUCTS["packet"]
+    old_fields = tuple(f for f in new.fields if f.key not in ("um", "rl"))
+    assert [f.key for f in old_fields] == ["id", "seq", "ts", "pos", "vel", "E", "r", "T", "R", "dR"]
+    old_cls = dataclasses.make_dataclass("OldPacket", [f.attr for f in old_fields], frozen=True)
+    old_decode = schema._decoder(schema.Struct("packet", old_cls, old_fields))
+    got = old_decode(wire("packet_relay"))
+    assert got == old_decode(wire("packet"))
+    assert dataclasses.asdict(got) == {f.attr: getattr(PACKET, f.attr) for f in old_fields}
+
+
+def test_relay_entries_are_checked_like_the_packet():
+    m = wire("packet_relay")
+    m["rl"][1]["id"] = 70000
+    assert rejects(pack(m)) == "packet.rl[1].id: expected int in 0 .. 65535, found 70000"
+    m = wire("packet_relay")
+    m["rl"][0]["E"] = 0.0
+    assert rejects(pack(m)) == "packet.rl[0].E: expected > 0, found 0.0"
+    m = wire("packet_relay")
+    m["um"] = -1.0
+    assert rejects(pack(m)) == "packet.um: expected >= 0, found -1.0"
+    m = wire("packet_relay")
+    del m["rl"][0]["ts"]
+    assert rejects(pack(m)) == "packet.rl[0].ts: missing required field"
+    with pytest.raises(SchemaError, match=r"packet\.rl\[0\]: expected NeighbourState, found Packet"):
+        encode(dataclasses.replace(PACKET, relay=(PACKET,)))
+
+
+def test_worst_case_state_fits_the_documented_bound():
+    """schema.MAX_STATE_BYTES bounds one relayed state whatever its values (the largest ints,
+    float64 everywhere), which the scenario's relay check relies on."""
+    big = GOLDEN_EXTRA["packet_relay"].relay[0]
+    big = dataclasses.replace(big, sender=65535, seq=2**63 - 1)
+    one = len(encode(dataclasses.replace(PACKET, relay=(big,))))
+    two = len(encode(dataclasses.replace(PACKET, relay=(big, big))))
+    assert two - one <= schema.MAX_STATE_BYTES
+    assert len(encode(dataclasses.replace(PACKET, sender=65535, seq=2**63 - 1, u_max_mps2=1.5))) \
+        <= schema.MAX_STATE_BYTES + 16  # + "type" and "v"
 
 
 # --- round trips ---------------------------------------------------------------------------
