@@ -177,24 +177,34 @@ class NeighbourTable:
                     old = latest.get(j)
                     if old is None or (st.t_sent, st.seq) > (old.t_sent, old.seq):
                         latest[j] = st
-                        self._received[j] = t
+                        # the relay held it at its own send time, so it first arrived by then
+                        # (the failsafe bound of silent_envelope; our t is later still)
+                        self._received[j] = pkt.t_sent
 
     def received(self, sender: int) -> float:
-        """The observation time the sender's latest state arrived with."""
+        """The observation time the sender's latest state arrived with (a relayed state: the
+        relaying packet's send time, when the relay already held it)."""
         return self._received[sender]
 
     def packets(self) -> list[NeighbourState]:
         return [self._latest[s] for s in sorted(self._latest)]
 
-    def digest(self, n_max: int) -> tuple[NeighbourState, ...]:
-        """The relay digest of this table: at most ``n_max`` states, each as its subject sent
-        it (no nested relay), the freshest first (latest send time, then lowest id), in id order.
+    def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
+        """The relay digest of this table at time ``t``: at most ``n_max`` of the states at most
+        ``max_age`` s old, each as its subject sent it (no nested relay), the freshest first
+        (latest send time, then lowest id), in id order.
+
+        Why an age limit: a state relayed on and on would circulate long after its subject went
+        out of reach (the graph of acoustic links split), each receiver taking it for news; its
+        staleness margin and, once timed out, its failsafe envelope (which grows with the time
+        between its send time and its receipt) would then block the receivers' QPs for nothing.
 
         Why the freshest: the staleness margin a receiver adds grows with the square of the
         age (``Controller.staleness_margin``), so a fresh state is the one it can use with the
         least inflation, and the freshest states are also those that carry news (an old one has
         most likely reached the receiver already on another path)."""
-        states = list(self._latest.values())
+        oldest = t - max_age
+        states = [s for s in self._latest.values() if s.t_sent >= oldest]
         if len(states) > n_max:
             states.sort(key=lambda s: (-s.t_sent, s.sender))
             states = states[:n_max]
@@ -394,7 +404,7 @@ class Controller:
             sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
             capability=self._capability, r_sense_m=self._r_sense,
             workload=workload, ratio=ratio, ratio_rate=float(rate), u_max_mps2=float(veh.u_max_mps2),
-            relay=self._table.digest(a.relay_max_entries),
+            relay=self._table.digest(a.relay_max_entries, t, a.relay_max_age_s),
         )
         self._seq += 1
         self._prev_ratio = (t, ratio)

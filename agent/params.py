@@ -82,6 +82,7 @@ class AgentParams:
     neighbour_timeout_s: float = _f(30.0, "robust agent: a neighbour silent this long is presumed stopped by its failsafe and kept as a static obstacle (its failsafe envelope) until heard again", "s", min=0.0, min_exclusive=True)
     relay: bool = _f(False, "relayed neighbour state: every packet also carries the freshest states this agent holds of others (each with its subject's own send time) and its u_max; receivers keep per agent the freshest entry heard directly or relayed (agent/controllers.py, NeighbourTable)")
     relay_max_entries: int = _f(8, "relay: most relayed states per packet; over the bound the freshest (smallest age, then lowest id) go", "", min=1, max=64)
+    relay_max_age_s: float = _f(5.0, "relay: states older than this are not relayed on (they stay in the own table); a state stops circulating this long after its subject went out of reach", "s", min=0.0, min_exclusive=True)
     eps_v_mps: float = _f(0.05, "deadlock test: speed below this (Remark 2)", "m/s", min=0.0)
     eps_g: float = _f(1.0, "deadlock test: gradient norm above this (Remark 2)", "", min=0.0)
     perturb_mps2: float = _f(0.2, "deadlock perturbation magnitude (Remark 2)", "m/s^2", min=0.0)

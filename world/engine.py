@@ -26,7 +26,7 @@ from bus.messages import Decision, Observation
 from world import metrics as metrics_mod
 from world.recording import Recorder, trajectory_sha256, write_summary
 from world.scenario import Scenario, scenario_to_dict, digest
-from world.sim import World, agent_setups
+from world.sim import World, agent_setups, density_of
 
 __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
 
@@ -216,17 +216,27 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
         "packets_sent": sent,
         "packets_delivered": delivered,
         "delivery_ratio": (delivered / possible) if possible else None,
+        "packet_bytes_mean": (world.packet_bytes / sent) if sent else None,
         "packet_age_mean_s": float(ages.mean()) if ages.size else None,
         "packet_age_max_s": float(ages.max()) if ages.size else None,
         # age of information: per agent step, the age of the stalest neighbour packet it used
         "info_age_mean_s": _finite_stat(info_age, np.mean),
         "info_age_max_s": _finite_stat(info_age, np.max),
+        "coverage_sensed": _sensed(s, P[-1], ALIVE[-1]) if len(T) else None,
         "corrupt_rejected": world.rejected_corrupt,
         "nonfinite_commands": world.nonfinite_commands,
         "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
         "process_events": [[t, a, act] for t, a, act in world.process_events],
     }
     return out
+
+
+def _sensed(s: Scenario, p: np.ndarray, alive: np.ndarray) -> float | None:
+    """Sensed coverage at the last tick (``world.metrics.sensed_fraction``, live agents)."""
+    holes = () if s.partition.obstacles_in_workload else [(o.center_m, o.radius_m) for o in s.obstacles]
+    q, w = metrics_mod.coverage_grid(density_of(s), s.domain.bounds_m, holes)
+    r = np.broadcast_to(np.asarray(s.per_agent("r_sense_m"), dtype=np.float64), (s.swarm.n,))
+    return metrics_mod._none_if_nan(metrics_mod.sensed_fraction(p[alive], r[alive], q, w))
 
 
 def _finite_stat(x: np.ndarray | None, fn) -> float | None:

@@ -31,6 +31,14 @@ mask (K, N). Definitions:
   > f u_max and u_{k,c} < -f u_max, or the mirror, f = ``REVERSAL_FRACTION`` = 2/3 (1 m/s^2 of
   the paper's 1.5); ``input_energy`` = mean over agents and ticks of ||u_k||^2 (m^2/s^4).
 
+- **Sensed coverage** ``coverage_sensed`` (``sensed_fraction``) = the fraction of the
+  integral of phi over Q (less the obstacle interiors where they are not workload) that lies
+  within the sensing radius r_i of some live agent at the last tick, on a midpoint grid of
+  ``COVERAGE_GRID`` x ``COVERAGE_GRID`` cells. In the ``sensing`` partition this is the
+  fraction inside the union of the cells (Eq. 12-14: every cell lies in its agent's disc, and a
+  point of a disc belongs to some cell whatever the agents believe of each other); in the
+  ``full`` partition the cells cover Q and it is the share of the density some vehicle senses.
+
 Distances count every body, dead or alive (a killed process's vehicle is still in
 the water); ratio statistics use live agents only.
 """
@@ -45,11 +53,41 @@ import numpy as np
 __all__ = [
     "Metrics", "compute_metrics", "ratio_spread", "ctime", "pair_distance_min",
     "obstacle_distance", "OnlineMetrics", "CTIME_CV_THRESHOLD", "input_metrics", "REVERSAL_FRACTION",
+    "sensed_fraction", "coverage_grid", "COVERAGE_GRID",
 ]
 
 CTIME_CV_THRESHOLD = 1e-2
 REVERSAL_FRACTION = 2.0 / 3.0  # of u_max: a reversal goes from beyond +f u_max to beyond -f u_max on one axis
 _CHUNK = 1 << 21  # elements per chunk for the pairwise distances
+COVERAGE_GRID = 200  # cells per side of the sensed-coverage grid (25 m on the paper's 5 km square)
+
+
+def coverage_grid(density, bounds, holes=(), n: int = COVERAGE_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoints (M, 2) in m of an ``n`` x ``n`` grid over ``bounds`` (x0, y0, x1, y1) and their
+    weights phi(q) dA, 0 inside the ``holes`` [(centre, radius), ...] (obstacle interiors
+    that are not workload); ``density`` is vectorised over (..., 2) (``agent.coverage.GaussianMixture``)."""
+    x0, y0, x1, y1 = bounds
+    hx, hy = (x1 - x0) / n, (y1 - y0) / n
+    xs, ys = np.meshgrid(x0 + hx * (np.arange(n) + 0.5), y0 + hy * (np.arange(n) + 0.5), indexing="ij")
+    q = np.stack([xs.ravel(), ys.ravel()], axis=1)
+    w = np.asarray(density(q), dtype=np.float64) * (hx * hy)
+    for c, r in holes:
+        w[np.hypot(q[:, 0] - c[0], q[:, 1] - c[1]) < r] = 0.0
+    return q, w
+
+
+def sensed_fraction(p: np.ndarray, r_sense, points: np.ndarray, weights: np.ndarray) -> float:
+    """Sensed coverage (module docstring): the share of ``weights`` (M,) at ``points`` (M, 2)
+    within ``r_sense`` (m, a number or one per agent) of some position of ``p`` (N, 2), m."""
+    p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
+    r = np.broadcast_to(np.asarray(r_sense, dtype=np.float64), (p.shape[0],))
+    total = float(weights.sum())
+    if total <= 0.0:
+        return math.nan
+    seen = np.zeros(points.shape[0], dtype=bool)
+    for (px, py), ri in zip(p, r):
+        seen |= (points[:, 0] - px) ** 2 + (points[:, 1] - py) ** 2 <= ri * ri
+    return float(weights[seen].sum()) / total
 
 
 @dataclass(frozen=True)

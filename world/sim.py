@@ -156,6 +156,7 @@ class World:
         self._pending_events: list[ChannelEvent] = []
         self.rejected_corrupt = 0
         self.nonfinite_commands = 0
+        self.packet_bytes = 0  # bytes of every frame sent (bus/SCHEMA.md §8)
         self.process_events: list[tuple[float, int, str]] = []
 
     @property
@@ -290,7 +291,9 @@ class World:
                 continue
             if not self.channel.may_transmit(i, t):
                 continue
-            events.extend(self.channel.send(d.packet, len(schema.encode_frame(d.packet)), t, self.p))
+            size = len(schema.encode_frame(d.packet))
+            self.packet_bytes += size  # the frames put on the air (summary: packet_bytes_mean)
+            events.extend(self.channel.send(d.packet, size, t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)
         self.p, self.v = dynamics.step(self.p, self.v, u, self.dt)

@@ -54,7 +54,7 @@ _NON_SCALAR = ("ratios_final", "areas_final", "agents_lost", "process_events")
 # Summary keys written right after the grid columns, in this order.
 _LEAD_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost", "ccost_cv", "ctime_s",
                  "mod_m", "mad_m", "runtime_ms", "input_tv_mps3", "input_reversals", "input_energy", "delivery_ratio", "packet_age_mean_s",
-                 "packet_age_max_s", "info_age_mean_s", "info_age_max_s", "wall_s")
+                 "packet_age_max_s", "info_age_mean_s", "info_age_max_s", "coverage_sensed", "packet_bytes_mean", "wall_s")
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 

@@ -42,6 +42,8 @@ METRIC_LABELS = {
     "input_tv_mps3": "input variation mean |du|/dt (m/s^3)",
     "input_reversals": "full-box input reversals (ticks)",
     "input_energy": "input energy mean |u|^2 (m^2/s^4)",
+    "coverage_sensed": "sensed coverage: share of phi within r_i (final)",
+    "packet_bytes_mean": "bytes per packet (frame, mean)",
 }
 LOG_METRICS = frozenset({"ccost_cv", "ccost"})
 # line style and marker per line, so coinciding lines stay distinguishable
@@ -49,7 +51,8 @@ _STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"), ("-", "v"), ("--", 
 
 # The metrics plotted against every varied key (all also in the sweep's CSV).
 MAIN_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost_cv", "ctime_s",
-                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s", "input_tv_mps3")
+                "mod_m", "mad_m", "delivery_ratio", "info_age_mean_s", "info_age_max_s", "coverage_sensed",
+                "packet_bytes_mean", "input_tv_mps3")
 
 
 def _is_numeric(values: Sequence[Any]) -> bool:

@@ -40,7 +40,9 @@ def test_freshest_wins_whether_direct_or_relayed():
     tab.update((packet(2, 5.2, relay=[state(1, 5.1), state(3, 4.4)]),), own_id=0, t=5.3, relay=True)
     assert held(tab) == {1: 5.1, 2: 5.2, 3: 4.5}
     assert type(tab.packets()[0]) is NeighbourState and type(tab.packets()[1]) is Packet
-    assert tab.received(1) == 5.3 and tab.received(3) == 5.1
+    # received: a direct state at the observation time; a relayed one at the relay's send time,
+    # when the relay already held it (the tighter bound of the failsafe envelope)
+    assert tab.received(1) == 5.2 and tab.received(3) == 5.0 and tab.received(2) == 5.3
 
 
 def test_a_relayed_state_never_overrides_a_fresher_direct_one():
@@ -95,7 +97,7 @@ def test_random_merges_keep_one_entry_per_id_ages_never_decrease_and_digests_are
                 assert s.t_sent >= last_ts.get(s.sender, -1.0) and t - s.t_sent >= 0.0
                 last_ts[s.sender] = s.t_sent
             n_max = rng.randint(1, 8)
-            dig = tab.digest(n_max)
+            dig = tab.digest(n_max, t, 100.0)
             ids = [s.sender for s in dig]
             assert len(dig) == min(n_max, len(got)) and ids == sorted(set(ids))
             assert all(type(s) is NeighbourState for s in dig)
@@ -108,11 +110,37 @@ def test_digest_keeps_each_state_as_its_subject_sent_it():
     tab = NeighbourTable()
     pk = replace(packet(1, 2.0, relay=[state(2, 1.5)], p=(10.0, 20.0), v=(1.0, -1.0)), u_max_mps2=1.25)
     tab.update((pk,), own_id=0, t=2.1, relay=True)
-    d = {s.sender: s for s in tab.digest(8)}
+    d = {s.sender: s for s in tab.digest(8, 2.1, 5.0)}
     assert d[2] == state(2, 1.5)
     one = d[1]
     assert (one.seq, one.t_sent, one.p, one.v, one.u_max_mps2) == (pk.seq, 2.0, (10.0, 20.0), (1.0, -1.0), 1.25)
     assert not hasattr(one, "relay")  # no nested relay: a state map, not a packet
+
+
+def test_digest_leaves_out_states_older_than_relay_max_age():
+    tab = NeighbourTable()
+    tab.update((packet(1, 20.0, relay=[state(2, 15.0), state(3, 14.9), state(4, 19.0)]),), own_id=0, t=20.1,
+               relay=True)
+    assert held(tab) == {1: 20.0, 2: 15.0, 3: 14.9, 4: 19.0}  # kept for the own use
+    assert [s.sender for s in tab.digest(8, 20.0, 5.0)] == [1, 2, 4]
+    assert [s.sender for s in tab.digest(8, 25.0, 5.0)] == [1]
+    assert tab.digest(8, 40.0, 5.0) == ()
+
+
+def test_a_relayed_state_that_times_out_gets_the_envelope_of_its_relay_time():
+    """A state first relayed 4 s after it was sent and then never heard again: after the
+    timeout its failsafe envelope bounds the free flight by the relay's send time (4 s + hold),
+    not by the receipt time: the relay held the state by then."""
+    ctl, s = _controller("agent.relay=true", "agent.neighbour_timeout_s=10")
+    far = state(2, 6.0, p=(2450.0, 2700.0), v=(1.0, 0.5))
+    ctl.step(Observation(k=101, t=10.1, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0),
+                         inbox=(packet(1, 10.0, relay=[far], p=(2700.0, 2500.0)),)))
+    ctl.step(Observation(k=205, t=20.5, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
+    stopped = {j: (c, r) for j, c, r in ctl.stopped}
+    fs = ctl.config.failsafe
+    assert set(stopped) == {1, 2}
+    from agent.controllers import failsafe_envelope
+    assert stopped[2] == failsafe_envelope(far.p, far.v, 10.0 - fs.step_s - 6.0 + fs.hold_s, fs)
 
 
 def _controller(*sets):

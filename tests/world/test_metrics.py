@@ -167,3 +167,40 @@ def test_distance_helpers_shapes():
     p = np.zeros((3, 4, 2))
     assert pair_distance_min(p).shape == (3,)
     assert obstacle_distance(p, np.zeros((0, 2)), np.zeros(0)).shape == (3, 4)
+
+
+def test_sensed_fraction_on_a_uniform_density():
+    """Uniform phi on a 1000 m square: the share is the area of the discs' union inside it."""
+    from world.metrics import coverage_grid, sensed_fraction
+
+    flat = lambda q: np.ones(q.shape[:-1])  # noqa: E731
+    q, w = coverage_grid(flat, (0.0, 0.0, 1000.0, 1000.0), n=400)
+    assert w.sum() == pytest.approx(1e6)
+    one = sensed_fraction([[500.0, 500.0]], 300.0, q, w)
+    assert one == pytest.approx(np.pi * 0.09, rel=2e-3)
+    # two disjoint discs of the same radius: twice; the same disc twice: once
+    assert sensed_fraction([[250.0, 250.0], [750.0, 750.0]], 200.0, q, w) == pytest.approx(2 * np.pi * 0.04, rel=3e-3)
+    assert sensed_fraction([[500.0, 500.0], [500.0, 500.0]], 300.0, q, w) == one
+    # one radius per agent; a disc that covers the square; no agent
+    assert sensed_fraction([[500.0, 500.0], [0.0, 0.0]], [300.0, 1.0], q, w) == pytest.approx(one, rel=1e-3)
+    assert sensed_fraction([[500.0, 500.0]], 800.0, q, w) == 1.0
+    assert sensed_fraction(np.zeros((0, 2)), 300.0, q, w) == 0.0
+    # a hole (an obstacle interior that is not workload) leaves the total and the sensed part
+    qh, wh = coverage_grid(flat, (0.0, 0.0, 1000.0, 1000.0), [((500.0, 500.0), 100.0)], n=400)
+    assert wh.sum() == pytest.approx(1e6 - np.pi * 1e4, rel=2e-3)
+    assert sensed_fraction([[500.0, 500.0]], 100.0, qh, wh) == pytest.approx(0.0, abs=1e-3)
+
+
+def test_summary_has_sensed_coverage_and_bytes_per_packet(tmp_path):
+    from world.engine import run_inproc
+    from world.scenario import load_scenario
+
+    s = load_scenario("scenarios/paper_obstacles_sensing.toml", ["duration_s=1.0", "run.record_packets=false"])
+    out = run_inproc(s, tmp_path / "a", progress=False)
+    assert 0.0 < out["coverage_sensed"] < 1.0
+    assert out["packet_bytes_mean"] == pytest.approx(143.0, abs=6.0)  # 139-byte maps + the 4-byte CRC
+    s = load_scenario("scenarios/paper_obstacles_sensing.toml", ["duration_s=1.0", "run.record_packets=false",
+                                                                 "agent.relay=true"])
+    relay = run_inproc(s, tmp_path / "b", progress=False)
+    # four relayed states of about 130 bytes each (after the first tick) and the sender's u_max
+    assert out["packet_bytes_mean"] + 400.0 < relay["packet_bytes_mean"] < out["packet_bytes_mean"] + 4 * 150 + 16
