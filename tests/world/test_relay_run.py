@@ -1,0 +1,47 @@
+"""Relayed neighbour state in closed loop (Experiment 3, the robust agent, a hard acoustic range)."""
+
+from __future__ import annotations
+
+import pytest
+
+from world.engine import run_inproc
+from world.scenario import load_scenario
+
+EXP3 = "scenarios/paper_obstacles.toml"
+
+
+def _run(tmp_path, name, *sets):
+    s = load_scenario(EXP3, ["agent.robust=true", "faults.channel.range_model=hard", "run.record_packets=false",
+                             *sets])
+    return run_inproc(s, tmp_path / name, progress=False)
+
+
+def test_relay_keeps_everyone_informed_while_the_graph_is_connected(tmp_path):
+    """200 s at a 600 m range: the start spreads beyond one acoustic hop within the first
+    minutes. With relay the stalest state an agent uses is younger on average than without
+    (states hop instead of waiting for a direct packet; measured 5.0 s against 6.8 s: once the
+    graph splits both age to the 30 s timeout), at 4 relayed states per packet, and no distance
+    goes below d_safe. A packet carries up to 4 relayed states (fewer once some are older than
+    relay_max_age_s): 543 bytes on average against 145."""
+    off = _run(tmp_path, "off", "faults.channel.range_m=600", "duration_s=200")
+    on = _run(tmp_path, "on", "faults.channel.range_m=600", "duration_s=200", "agent.relay=true")
+    for r in (off, on):
+        assert r["violations"] == 0 and r["mad_m"] >= 50.0
+    assert on["delivery_ratio"] < 0.9  # the range does cut links
+    assert on["info_age_mean_s"] < 0.85 * off["info_age_mean_s"]
+    assert off["packet_bytes_mean"] + 2 * 120 < on["packet_bytes_mean"] < off["packet_bytes_mean"] + 4 * 150 + 16
+
+
+@pytest.mark.slow
+def test_relay_restores_consensus_where_the_graph_stays_connected(tmp_path):
+    """Experiment 3, 1500 s, 2000 m hard range: the perfect channel's equilibrium is connected
+    within 2000 m (its longest spanning-tree edge is 1609 m), so with relay every agent knows
+    every other through at most a few hops and the ratios balance as with the perfect channel;
+    without relay they do not. At 1000 m the equilibrium's graph is split: relay keeps the run
+    safe but cannot balance it (README, "Acoustic range")."""
+    on = _run(tmp_path, "on", "faults.channel.range_m=2000", "agent.relay=true")
+    off = _run(tmp_path, "off", "faults.channel.range_m=2000")
+    assert on["violations"] == 0 and on["ccost_cv"] <= 1e-2 and on["ctime_s"] is not None
+    assert off["ccost_cv"] > 1e-2
+    short = _run(tmp_path, "short", "faults.channel.range_m=1000", "agent.relay=true")
+    assert short["violations"] == 0
