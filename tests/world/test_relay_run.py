@@ -45,3 +45,16 @@ def test_relay_restores_consensus_where_the_graph_stays_connected(tmp_path):
     assert off["ccost_cv"] > 1e-2
     short = _run(tmp_path, "short", "faults.channel.range_m=1000", "agent.relay=true")
     assert short["violations"] == 0
+
+
+def test_the_channel_charges_the_relay_digest_air_time(tmp_path):
+    """bitrate_bps: a delivered copy's age is the air time of its own frame (8 size / bitrate)
+    rounded up to the next tick; 1200 bit/s makes a plain 145-byte frame take 0.97 s (age
+    1.0 s) and a relay frame with four states (about 670 bytes) 4.5 s."""
+    sets = ["faults.channel.bitrate_bps=1200", "duration_s=20", "faults.channel.range_model=none"]
+    plain = _run(tmp_path, "plain", *sets)
+    relay = _run(tmp_path, "relay", *sets, "agent.relay=true")
+    assert plain["packet_age_max_s"] == pytest.approx(1.0, abs=0.05)
+    air = 8.0 * relay["packet_bytes_mean"] / 1200.0
+    assert relay["packet_age_mean_s"] == pytest.approx(air, abs=0.6)
+    assert relay["packet_age_max_s"] > 3.5
