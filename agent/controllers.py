@@ -20,6 +20,7 @@ boundary formula (R in units, F in m) divided by the unit.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -400,12 +401,10 @@ class Controller:
             sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
             capability=self._capability, r_sense_m=self._r_sense,
             workload=workload, ratio=ratio, ratio_rate=float(rate),
-        ) if not a.relay else Packet(
-            sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
-            capability=self._capability, r_sense_m=self._r_sense,
-            workload=workload, ratio=ratio, ratio_rate=float(rate), u_max_mps2=float(veh.u_max_mps2),
-            relay=self._table.digest(a.relay_max_entries, t, a.relay_max_age_s),
         )
+        if a.relay:  # the own u_max and the digest of the freshest states held (NeighbourTable.digest)
+            packet = dataclasses.replace(packet, u_max_mps2=float(veh.u_max_mps2),
+                                         relay=self._table.digest(a.relay_max_entries, t, a.relay_max_age_s))
         self._seq += 1
         self._prev_ratio = (t, ratio)
         diag = Diagnostics(
