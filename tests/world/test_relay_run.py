@@ -34,17 +34,19 @@ def test_relay_keeps_everyone_informed_while_the_graph_is_connected(tmp_path):
 
 @pytest.mark.slow
 def test_relay_restores_consensus_where_the_graph_stays_connected(tmp_path):
-    """Experiment 3, 1500 s, 2000 m hard range: the perfect channel's equilibrium is connected
-    within 2000 m (its longest spanning-tree edge is 1609 m), so with relay every agent knows
-    every other through at most a few hops and the ratios balance as with the perfect channel;
-    without relay they do not. At 1000 m the equilibrium's graph is split: relay keeps the run
-    safe but cannot balance it (README, "Acoustic range")."""
+    """Experiment 3 (seed 1), 1500 s, 2000 m hard range: with relay every agent knows every
+    other through a hop or two and the run is the perfect channel's to the digits that matter
+    (ccost_cv 8.0e-16, CTime 381 s against 9.6e-16, 382 s); without relay an agent partitions
+    with neighbours it has not heard for up to 30 s and the ratios balance only at the very end
+    (9.4e-3 at CTime 1490 s). At 1000 m the perfect channel's equilibrium is itself split
+    (its longest spanning-tree edge is 1609 m): relay keeps the run safe and halves the spread
+    (0.13 against 0.25) but cannot balance it (README, "Acoustic range and relayed state")."""
     on = _run(tmp_path, "on", "faults.channel.range_m=2000", "agent.relay=true")
     off = _run(tmp_path, "off", "faults.channel.range_m=2000")
-    assert on["violations"] == 0 and on["ccost_cv"] <= 1e-2 and on["ctime_s"] is not None
-    assert off["ccost_cv"] > 1e-2
+    assert on["violations"] == 0 and on["ccost_cv"] <= 1e-12 and on["ctime_s"] <= 400.0
+    assert off["ccost_cv"] > 1e-3 and off["ctime_s"] > on["ctime_s"] + 600.0
     short = _run(tmp_path, "short", "faults.channel.range_m=1000", "agent.relay=true")
-    assert short["violations"] == 0
+    assert short["violations"] == 0 and short["ccost_cv"] < 0.2
 
 
 def test_the_channel_charges_the_relay_digest_air_time(tmp_path):
