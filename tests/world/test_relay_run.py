@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from world.engine import run_inproc
 from world.scenario import load_scenario
 
 EXP3 = "scenarios/paper_obstacles.toml"
+FULL = os.environ.get("AUVSWARM_FULL") == "1"  # the experiment-scale check below; its bounded variant is the first test
 
 
 def _run(tmp_path, name, *sets):
@@ -33,6 +36,7 @@ def test_relay_keeps_everyone_informed_while_the_graph_is_connected(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not FULL, reason="three 1500 s runs: AUVSWARM_FULL=1")
 def test_relay_restores_consensus_where_the_graph_stays_connected(tmp_path):
     """Experiment 3 (seed 1), 1500 s, 2000 m hard range: with relay every agent knows every
     other through a hop or two and the run is the perfect channel's to the digits that matter
