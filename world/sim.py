@@ -152,6 +152,7 @@ class World:
         self._pending_events: list[ChannelEvent] = []
         self.rejected_corrupt = 0
         self.nonfinite_commands = 0
+        self.packet_bytes = 0  # bytes of every frame sent (bus/SCHEMA.md §8)
         self.process_events: list[tuple[float, int, str]] = []
 
     @property
@@ -291,7 +292,9 @@ class World:
         out = [d.packet for i, d in enumerate(used)
                if d is not None and d.packet is not None and self.channel.may_transmit(i, t)]
         if out:
-            events.extend(self.channel.send_many(out, [len(schema.encode_frame(pk)) for pk in out], t, self.p))
+            sizes = [len(schema.encode_frame(pk)) for pk in out]
+            self.packet_bytes += sum(sizes)  # the frames put on the air (summary: packet_bytes_mean)
+            events.extend(self.channel.send_many(out, sizes, t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)
         self.p, self.v = dynamics.step(self.p, self.v, u, self.dt)

@@ -65,7 +65,7 @@ _NON_SCALAR = ("ratios_final", "areas_final", "agents_lost", "process_events")
 # Summary keys written right after the grid columns, in this order.
 _LEAD_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost", "ccost_cv", "ctime_s",
                  "mod_m", "mad_m", "runtime_ms", "input_tv_mps3", "input_reversals", "input_energy", "delivery_ratio", "packet_age_mean_s",
-                 "packet_age_max_s", "info_age_mean_s", "info_age_max_s", "wall_s")
+                 "packet_age_max_s", "info_age_mean_s", "info_age_max_s", "coverage_sensed", "packet_bytes_mean", "wall_s")
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 DASK_NO_WORKER_S = 300.0  # a Dask sweep with pending runs and no worker for this long fails them
 _WATCH_S = 2.0  # how often a Dask sweep looks at its cluster while it waits
