@@ -6,9 +6,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import subprocess
-import sys
-import time
 
 import pytest
 
