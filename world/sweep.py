@@ -11,7 +11,7 @@ process pool (one in-process engine run per task, figures off), each into
     sweep.csv        one row per run, appended and flushed as runs complete, rewritten
                      sorted by grid index at the end
     runs/NNNN-.../   the run directories (scenario.toml, recording.sqlite, summary.json)
-    figures/         metric vs varied key (``world.sweep_plots``)
+    figures/         metric vs varied key; with 10+ seeds the histograms over the seeds (``world.sweep_plots``)
 
 Resuming: a run whose directory already holds a ``summary.json`` with the scenario
 digest of its grid point is not rerun; its row comes from that summary. A run that

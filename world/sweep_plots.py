@@ -12,6 +12,8 @@ are left out; a point that lost seeds that way is annotated with the count.
 
     <metric>_vs_<key>.png   one metric against one key
     overview_<key>.png      all main metrics against one key, one panel each
+    distributions.png       with at least ``MIN_SEEDS_FOR_HISTOGRAMS`` seeds: each main metric's
+                            histogram over the seeds, one per grid point (a Monte-Carlo study)
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["MAIN_METRICS", "METRIC_LABELS", "LOG_METRICS", "metric_stats", "plot_metric", "plot_sweep"]
+__all__ = ["MAIN_METRICS", "METRIC_LABELS", "LOG_METRICS", "MIN_SEEDS_FOR_HISTOGRAMS", "metric_stats",
+           "distribution_groups", "plot_metric", "plot_distributions", "plot_sweep"]
 
 METRIC_LABELS = {
     "violations": "violations (ticks)",
@@ -46,6 +49,7 @@ METRIC_LABELS = {
     "packet_bytes_mean": "bytes per packet (frame, mean)",
 }
 LOG_METRICS = frozenset({"ccost_cv", "ccost"})
+MIN_SEEDS_FOR_HISTOGRAMS = 10  # fewer seeds per grid point: the bands of the overview say it all
 # line style and marker per line, so coinciding lines stay distinguishable
 _STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"), ("-", "v"), ("--", "P"))
 
@@ -108,6 +112,19 @@ def metric_stats(rows: Sequence[dict], key: str, metric: str, keys: Sequence[str
                                "n": len(vals), "missing": len(sel) - len(vals)}))
         lines[combo] = series
     return lines
+
+
+def distribution_groups(rows: Sequence[dict], keys: Sequence[str], metric: str) -> dict:
+    """``{grid point: sorted finite values of metric}`` over the successful rows, a grid point
+    being the tuple of (key, value) of every varied key (first-seen order); ``n/a`` values
+    (e.g. CTime never reached) are left out."""
+    out: dict[tuple, list] = {}
+    for r in ok_rows(rows):
+        v = _finite(r.get(metric))
+        vals = out.setdefault(tuple((k, r[k]) for k in keys), [])
+        if v is not None:
+            vals.append(v)
+    return {point: sorted(vals) for point, vals in out.items()}
 
 
 def _quantile(sorted_vals: Sequence[float], q: float) -> float:
@@ -215,6 +232,55 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", name)
 
 
+def plot_distributions(rows: Sequence[dict], keys: Sequence[str], path: str | Path, *,
+                       metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> Path:
+    """One panel per metric: the histogram over the seeds of each grid point (step outlines,
+    shared bins; log-spaced bins for ``LOG_METRICS``), with the count of n/a runs in the legend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    metrics = list(metrics or MAIN_METRICS)
+    ncol = 3
+    nrow = math.ceil(len(metrics) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.1 * nrow), layout="constrained", squeeze=False)
+    for ax, metric in zip(axes.flat, metrics):
+        groups = distribution_groups(rows, keys, metric)
+        every = [v for vals in groups.values() for v in vals]
+        log = metric in LOG_METRICS and every and min(every) > 0
+        if not every:
+            bins = 1
+        elif log:
+            bins = np.geomspace(min(every), max(every) * 1.0001, 25)
+        elif max(every) > min(every):
+            bins = np.linspace(min(every), max(every), 25)
+        else:
+            bins = np.array([min(every) - 0.5, min(every) + 0.5])
+        for i, (point, vals) in enumerate(groups.items()):
+            n_all = len([r for r in ok_rows(rows) if tuple((k, r[k]) for k in keys) == point])
+            label = _line_name(point) + (f" ({n_all - len(vals)} n/a)" if n_all > len(vals) else "")
+            if vals:
+                ax.hist(vals, bins=bins, histtype="step", linewidth=1.4, linestyle=_STYLES[i % len(_STYLES)][0],
+                        label=label)
+        if log:
+            ax.set_xscale("log")
+        ax.set_xlabel(METRIC_LABELS.get(metric, metric), fontsize=9)
+        ax.set_ylabel("runs", fontsize=9)
+        ax.grid(True, alpha=0.3)
+        if groups:
+            ax.legend(fontsize=7, framealpha=0.85)
+    for ax in list(axes.flat)[len(metrics):]:
+        ax.set_visible(False)
+    seeds = len({r.get("seed") for r in rows})
+    fig.suptitle(f"{title + ' — ' if title else ''}distributions over {seeds} seeds per grid point", fontsize=10)
+    p = Path(path)
+    fig.savefig(p, dpi=dpi)
+    plt.close(fig)
+    return p
+
+
 def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *,
                metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> list[Path]:
     """Write ``<metric>_vs_<key>.png`` for each varied key and metric, and one
@@ -255,4 +321,6 @@ def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *
         fig.savefig(p, dpi=dpi)
         plt.close(fig)
         paths.append(p)
+    if seeds >= MIN_SEEDS_FOR_HISTOGRAMS:
+        paths.append(plot_distributions(rows, keys, out / "distributions.png", metrics=metrics, title=title))
     return paths

@@ -15,7 +15,7 @@ import pytest
 from world.cli import main as cli_main
 from world.errors import ScenarioError
 from world.sweep import (MAIN_METRICS, _CsvSink, build_grid, parse_vary, read_csv, split_values, sweep)
-from world.sweep_plots import metric_stats, plot_sweep
+from world.sweep_plots import MIN_SEEDS_FOR_HISTOGRAMS, distribution_groups, metric_stats, plot_sweep
 
 SCENARIO = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper_obstacles.toml")
 DURATION = 3.0
@@ -231,6 +231,24 @@ def test_plot_sweep_numeric_and_categorical(tmp_path):
         [f"{m}_vs_{k}.png" for k in ("faults.channel.dropout", ROBUST) for m in ("violations", "ccost_cv", "ctime_s")]
         + ["overview_faults.channel.dropout.png", f"overview_{ROBUST}.png"])
     assert plot_sweep([], ["x"], tmp_path / "none") == []
+
+
+def test_distributions_per_grid_point_and_their_figure(tmp_path):
+    """A Monte-Carlo sweep (one key, many seeds): each grid point's finite values, sorted, the
+    n/a and error rows left out; ``distributions.png`` only from MIN_SEEDS_FOR_HISTOGRAMS seeds on."""
+    n = MIN_SEEDS_FOR_HISTOGRAMS
+    rows = [{"index": i, "agent.nominal": nom, "seed": s, "status": "ran", "violations": 0,
+             "ctime_s": None if s == 1 and nom == "smooth" else 100.0 * s + (nom == "smooth"),
+             "ccost_cv": 10.0 ** -s} for i, (nom, s) in enumerate((nom, s) for nom in ("paper", "smooth")
+                                                                   for s in range(1, n + 1))]
+    rows[-1] = {**rows[-1], "status": "error", "ctime_s": None}
+    g = distribution_groups(rows, ["agent.nominal"], "ctime_s")
+    assert g == {(("agent.nominal", "paper"),): [100.0 * s for s in range(1, n + 1)],
+                 (("agent.nominal", "smooth"),): [100.0 * s + 1 for s in range(2, n)]}
+    names = {p.name for p in plot_sweep(rows, ["agent.nominal"], tmp_path, metrics=["ctime_s", "ccost_cv"])}
+    assert "distributions.png" in names and (tmp_path / "distributions.png").read_bytes()[:4] == b"\x89PNG"
+    fewer = [r for r in rows if r["seed"] < n]
+    assert "distributions.png" not in {p.name for p in plot_sweep(fewer, ["agent.nominal"], tmp_path / "few")}
 
 
 def test_one_process_fault_is_swept_by_its_fields():
