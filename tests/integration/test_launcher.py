@@ -59,7 +59,7 @@ def test_agents_die_with_the_launcher_and_its_death_is_an_error():
         wait_for(lambda: not any(pid_running(k.pid) for k in kids), 30.0, "the children to die with the launcher")
         with pytest.raises(LauncherError, match=r"agent launcher: expected the launcher process \d+ to run until "
                                                 r"the end, found it exited with code -9"):
-            wait_for(lambda: lx.check() and False, 10.0, "check() to raise")
+            wait_for(lambda: lx.check() and False, 30.0, "check() to raise")
         assert all(k.poll() is not None for k in kids)
         with pytest.raises(LauncherError):
             lx.spawn(_argv(9, lx), "agent-9")

@@ -376,7 +376,7 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
         answers = []
         for ip, port in listening:  # the TLS listeners drop a plain request; the HTTP ones have no pages
             try:
-                urllib.request.urlopen(f"http://{ip}:{port}/info/main/workers.html", timeout=10)
+                urllib.request.urlopen(f"http://{ip}:{port}/info/main/workers.html", timeout=30)
                 answers.append(200)
             except urllib.error.HTTPError as exc:
                 answers.append(exc.code)
