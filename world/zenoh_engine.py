@@ -939,6 +939,9 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                    t_start: float | None = None) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
+    # the config first: the router listens from its open on, so a tool connecting at once
+    # finds the queryable as soon as possible (it still queries until answered: README *Security*)
+    config_server = ConfigServer(session, keys.config, config)
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
     cmd_sub = subscribe_into(session, keys.cmd_all, mail, remote_only=True)
     stop_pub = command_publisher(session, keys.stop)
@@ -948,7 +951,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
     if abort:
         pool.abort = abort[0]
     stopped = False
-    with ConfigServer(session, keys.config, config), live_sub, cmd_sub:
+    with config_server, live_sub, cmd_sub:
         with declare_alive(session, keys.alive_world):
             try:
                 if procs is not None:

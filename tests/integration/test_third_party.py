@@ -51,7 +51,11 @@ def test_observer_tool_on_listen_decodes_all_traffic_and_cannot_publish(launch, 
         tokens: list[str] = []
         live = session.liveliness().declare_subscriber(prefix + "alive/*", lambda s: tokens.append(str(s.key_expr)),
                                                        history=True)
-        config = [r.ok.payload.to_bytes() for r in session.get(prefix + "config", timeout=30) if r.ok is not None]
+        config: list[bytes] = []
+        deadline = time.monotonic() + 30.0
+        while not config and time.monotonic() < deadline:  # a tool that connects as the router opens
+            config = [r.ok.payload.to_bytes() for r in session.get(prefix + "config", timeout=30) if r.ok is not None]
+            time.sleep(0.0 if config else 0.05)  # may come before the world's config queryable: it asks again
         # what a read-only identity sends is dropped by the router: a command, a stop, a packet
         fake_cmd = msgpack.packb({"type": "cmd", "v": 1, "k": 1, "id": 0, "u": [0.3, 0.3]})
         pubs = [session.declare_publisher(prefix + key) for key in ("cmd/0", "ctl/stop", "pkt/0")]
