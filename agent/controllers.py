@@ -159,6 +159,13 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
     settles at v_r (u -> 0) below the speed limit, so the velocity row of Eq. 48 is not driven
     on and off. Needs k_d > 0 (the scenario checks it). The safety rows are the same for both
     nominals (docs/design.md §4); the QP only sees another u_nom.
+
+    ``smooth_antiwindup`` (``Controller.step``): after the filter, v_r += (u - u_nom) / k_d, the
+    back-calculation of anti-windup. Where the filter overrides the nominal for a while (a row
+    pushing away from a stale neighbour), v_r would otherwise stay where the gradient wants it
+    while v is pushed elsewhere, and when the row lets go the nominal k_d (v_r - v) would jump to
+    the opposite side of the box; taken up, the next nominal starts from the applied command and
+    the bound above holds across the release. Where the filter changes nothing, v_r is unchanged.
     """
     kp, kd = a.kp, a.kd
     if a.nominal != "smooth":
@@ -445,6 +452,9 @@ class Controller:
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
         u0, u1 = res.command
+        if self._reference is not None and a.nominal == "smooth" and a.smooth_antiwindup:  # nominal_command
+            t_r, (rx, ry) = self._reference
+            self._reference = (t_r, (rx + (u0 - ux) / a.kd, ry + (u1 - uy) / a.kd))
 
         rate = 0.0
         t = float(obs.t)

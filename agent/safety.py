@@ -65,6 +65,15 @@ Conventions where the paper leaves a gap (all conservative):
   largest ``A @ u`` the box can deliver: below, nothing changes (every box command satisfies the
   row); above, an unattainable demand (L_f h -> -inf as d -> d_safe+ while closing) becomes "push
   at full power along A", which keeps the shared slack δ from growing without bound.
+  With ``safety.push_limit = "ray"``, where the velocity row excludes that corner (the vehicle
+  already moves along A near its speed bound), ``b`` is clipped further, to the largest push
+  along A itself that the box and the velocity row allow (``_ray_limit``; at least 0). With the
+  corner as demand, such a row is unattainable, the slack takes it, and the QP then buys A u by
+  sliding along the velocity row to a box corner: at an angle θ between A and -v the sideways
+  gain is sin θ per m/s^2 against a slack cost of weight p = 10^4, so the optimum sits on the
+  corner on the side of sgn θ, and the sideways step turns v past A within one tick: the
+  command flips between two corners every tick. Clipped to the ray, the row can be met exactly
+  near alpha A, and the command is the projection of u_nom onto a set that moves continuously.
 * **Sampled data.** The rows are continuous-time; the world applies them with a zero-order hold
   over ``dt_s``. The velocity row is tightened to the exact one-step condition (``velocity_row``)
   and the collision thresholds are inflated by ``margin_m`` (``SafetyParams``).
@@ -218,6 +227,22 @@ def _velocity_row(vx, vy, v_max, u_max, lambda3, dt):
 
 
 _EDGES = (("x_min", 1.0, 0.0), ("x_max", -1.0, 0.0), ("y_min", 0.0, 1.0), ("y_max", 0.0, -1.0))
+
+
+def _ray_limit(ax: float, ay: float, b: float, vel: tuple, u_max: float) -> float:
+    """``b`` of a collision row (A = (``ax``, ``ay``), unit) under ``safety.push_limit = "ray"``:
+    unchanged unless the velocity row ``vel`` = (c_x, c_y, b_v, h_v), c u >= b_v, excludes the
+    box corner u_max (sgn A_x, sgn A_y) that delivers A u = u_max ||A||_1; then at most the
+    largest alpha >= 0 with alpha A inside the box (alpha <= u_max / ||A||_inf) and the velocity
+    row (alpha c A >= b_v). See the module docstring, "b clipping"."""
+    cx, cy, bv = vel[0], vel[1], vel[2]
+    if b <= 0.0 or cx * math.copysign(u_max, ax) + cy * math.copysign(u_max, ay) >= bv:
+        return b
+    alpha = u_max / max(abs(ax), abs(ay))
+    ca = cx * ax + cy * ay
+    if ca < 0.0:
+        alpha = min(alpha, bv / ca)
+    return min(b, max(alpha, 0.0))
 
 
 def _edge_distances(px: float, py: float, domain) -> tuple:
@@ -844,6 +869,9 @@ class SafetyFilter:
         links: list = []  # (id, row, h) of the link rows
         truncated = 0
         left = dict(self._slots)
+        sp = self.safety
+        vel = _velocity_row(vx, vy, self.vehicle.v_max_mps, self._u_max, sp.lambda3, sp.dt_s)
+        ray = sp.push_limit == "ray"
         for kind, pool, source in _SOURCES:
             active = self._active[kind]  # activation with hysteresis (Sec. 3.2), the same for every kind
             sel = source(self, lambda ident, dist: dist <= r_on or (dist <= r_off and ident in active),
@@ -858,12 +886,12 @@ class SafetyFilter:
                 if pool == "link":
                     links.append((ident, (ax, ay, w, b, max(1.0, abs(b))), h))
                     continue
+                if ray:
+                    b = _ray_limit(ax, ay, b, vel, self._u_max)
                 keys.append((kind, ident))
                 rows.append((ax, ay, w, b, max(1.0, abs(b))))
                 hs.append(h)
         self.truncations += truncated
-        sp = self.safety
-        vel = _velocity_row(vx, vy, self.vehicle.v_max_mps, self._u_max, sp.lambda3, sp.dt_s)
 
         t0 = time.perf_counter()
         vel_row = (vel[0], vel[1], 0.0, vel[2], max(1.0, abs(vel[2])))

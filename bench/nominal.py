@@ -2,16 +2,21 @@
 Eq. 38 and the alternatives a control engineer would consider, on one scenario (default the
 paper's Experiment 3, the full run, in-process).
 
-Every variant changes only u_nom, the command the CBF-QP of Eq. 50 starts from; the safety rows
-are the same (agent/safety.py). The variants other than the two shipped ones are substituted
+Every variant but ``smooth-ray`` changes only u_nom, the command the CBF-QP of Eq. 50 starts from;
+the safety rows are the same (agent/safety.py). The variants not selected by keys are substituted
 for ``agent.controllers.nominal_command`` (same signature, its ``reference`` slot carries the
 variant's state) in the worker process:
 
 - ``paper``: Eq. 38, u = -k_p grad J - k_d v (``agent.nominal = "paper"``);
 - ``smooth``: the shipped velocity-reference PD (``agent.nominal = "smooth"``, desired speed
-  0.95 v_max, inside the stopping bound at 0.5 u_max, reference rate-limited to 3 u_max;
-  agent/controllers.py);
+  0.95 v_max, inside the stopping bound at 0.5 u_max, reference rate-limited to 3 u_max and
+  taking up the filter's override; agent/controllers.py);
 - ``smooth-no-stop``: the same without the stopping bound (``agent.smooth_stop_fraction = 0``);
+- ``smooth-no-antiwindup``: the same with the reference ignoring the filter's override
+  (``agent.smooth_antiwindup = false``);
+- ``smooth-ray``: the same with the safety filter's ray limit on unattainable rows
+  (``safety.push_limit = "ray"``; the one variant that changes the QP's rows, only where the
+  velocity row cuts off the box corner a row asks for);
 - ``smooth-0.9``, ``smooth-1.0``: the same with the desired speed at 0.9 v_max and at v_max
   (``agent.smooth_speed_fraction``);
 - the substituted variants below take no stopping bound (their ``limits`` argument is ignored);
@@ -52,6 +57,8 @@ VARIANTS = {
     "paper": ((), None),
     "smooth": (("agent.nominal=smooth",), None),
     "smooth-no-stop": (("agent.nominal=smooth", "agent.smooth_stop_fraction=0"), None),
+    "smooth-no-antiwindup": (("agent.nominal=smooth", "agent.smooth_antiwindup=false"), None),
+    "smooth-ray": (("agent.nominal=smooth", "safety.push_limit=ray"), None),
     "smooth-0.9": (("agent.nominal=smooth", "agent.smooth_speed_fraction=0.9"), None),
     "smooth-1.0": (("agent.nominal=smooth", "agent.smooth_speed_fraction=1.0"), None),
     "vref-no-rate": ((), "vref_no_rate"),

@@ -242,6 +242,41 @@ def write_golden():  # pragma: no cover - run by hand to regenerate
 # ----------------------------------------------------------------------------- filter behaviour
 
 
+def test_push_limit_ray_keeps_an_unattainable_row_from_flipping_the_command():
+    """A neighbour 40 m behind (inside d_safe: the row demands what only the box corner gives), both at 4.5 m/s
+    away from it, so the velocity row cuts off the box corner the push asks for. With the corner
+    as demand the slack takes the row and the command sits on the box corner on the side of the
+    angle between v and A: a turn of v by 0.004 rad flips it across the box. With
+    ``push_limit = "ray"`` the demand is the largest push along A that the box and the velocity
+    row allow; the row is met (the slack only of order 1/p) and the command moves by less than
+    0.05 m/s^2."""
+    phi = math.radians(30.0)
+    A = np.array([math.cos(phi), math.sin(phi)])
+    out = {}
+    for limit in ("corner", "ray"):
+        for th in (-0.002, 0.002):
+            f = SafetyFilter(VP, replace(SP, push_limit=limit))
+            v = 4.5 * np.array([math.cos(phi + th), math.sin(phi + th)])
+            res = f.filter(-0.5 * v / 4.5, (0.0, 0.0), v, [(1, -40.0 * A, v)])
+            out[limit, th] = res
+    corner = [out["corner", th] for th in (-0.002, 0.002)]
+    assert all(2.0 < r.qp_rows[0][3] <= U_MAX * (abs(A[0]) + abs(A[1])) for r in corner)  # only the corner gives it
+    assert all(r.slack > 1.0 for r in corner)
+    assert abs(corner[0].command[1] - corner[1].command[1]) == pytest.approx(2 * U_MAX)  # corner to corner
+    ray = [out["ray", th] for th in (-0.002, 0.002)]
+    for r in ray:
+        alpha = r.qp_rows[0][3]  # the ray's push: alpha A in the box and on the velocity row
+        cx, cy, bv, _ = r.velocity_row
+        assert 0.0 < alpha < U_MAX and alpha * (cx * r.qp_rows[0][0] + cy * r.qp_rows[0][1]) == pytest.approx(bv)
+        assert r.slack < 1e-3 and np.dot(r.command, r.qp_rows[0][:2]) + r.slack >= alpha - 1e-9  # met, up to 1/p
+    assert np.abs(np.subtract(ray[0].command, ray[1].command)).max() < 0.05
+    # where the velocity row leaves the corner alone, "ray" changes nothing
+    v = np.array([0.5, 0.0])
+    a, b = (SafetyFilter(VP, replace(SP, push_limit=lim)).filter((0.0, 0.0), (0.0, 0.0), v, [(1, (-40.0, 0.0), v)])
+            for lim in ("corner", "ray"))
+    assert a.command == b.command and a.qp_rows == b.qp_rows
+
+
 def test_hysteresis_on_neighbours_and_obstacles():
     f = SafetyFilter(VP, SP)
     R = VP.r_sense_m

@@ -82,3 +82,25 @@ def test_smooth_nominal_stops_short_of_a_squeeze(tmp_path):
     assert out[0.0]["violations"] > 0 and out[0.0]["mad_m"] < 50.0, out[0.0]["mad_m"]
     assert out[0.5]["violations"] == 0 and out[0.5]["mad_m"] >= 50.0, out[0.5]["mad_m"]
     assert out[0.5]["slack_max"] < 0.1, out[0.5]["slack_max"]
+
+
+def test_antiwindup_and_ray_limit_remove_the_robust_agents_reversals(tmp_path):
+    """Experiment 3, smooth nominal, robust agent, 80 % dropout, first 330 s (README, "Commands a
+    thruster can follow", faults). Two causes of reversals, one remedy each: at t ~ 101-103 s
+    stale neighbours' rows let go after a run of losses while the reference sits on the other
+    side of the box (anti-windup, ``agent.smooth_antiwindup``, removes them); at t ~ 328 s AUV 0
+    moves away from a stale neighbour near its speed bound, the inflated row is unattainable and
+    the command flips between box corners (the ray limit, ``safety.push_limit = "ray"``, removes
+    them). Only with both does no command reverse; no pair comes inside d_safe in any."""
+    out = {}
+    for aw in (False, True):
+        for limit in ("corner", "ray"):
+            s = load_scenario("scenarios/paper_obstacles.toml", [
+                "agent.nominal=smooth", "agent.robust=true", "faults.channel.dropout=0.8", "duration_s=330",
+                "run.record_packets=false", f"agent.smooth_antiwindup={str(aw).lower()}",
+                f"safety.push_limit={limit}"])
+            out[aw, limit] = run_inproc(s, tmp_path / f"{aw}-{limit}", progress=False)
+    rev = {key: r["input_reversals"] for key, r in out.items()}
+    assert rev[False, "corner"] > 0 and rev[False, "ray"] > 0 and rev[True, "corner"] > 0, rev
+    assert rev[True, "ray"] == 0, rev
+    assert all(r["violations"] == 0 and r["mad_m"] >= 50.0 for r in out.values())
