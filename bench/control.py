@@ -1,8 +1,10 @@
 """Benchmark: the whole control step per agent (``Controller.step``: partition, gradient, QP) and
-its safety-filter call, at the paper's start configuration.
+its safety-filter call, at a scenario's start configuration.
 
-Scenario ``scenarios/paper_obstacles.toml`` (N = 5 within +-300 m of (2500, 2500), three
-obstacles, Table 1 parameters), run by the in-process engine (``world.engine.run_inproc``, the
+Scenario ``--scenario`` (default ``scenarios/paper_obstacles.toml``: N = 5 within +-300 m of
+(2500, 2500), three obstacles, Table 1 parameters; ``scenarios/swarm_100.toml``: N = 100 within
++-400 m of (5000, 5000), about 80 neighbours within R_s each; a relative path is taken in the
+measured tree, so ``bench/against.py`` runs each tree's own file), run by the in-process engine (``world.engine.run_inproc``, the
 paper's perfect channel) for ``--warmup`` + ``--ticks`` ticks; every ``Controller.step`` of the
 last ``--ticks`` ticks is timed (``time.perf_counter`` around the call, as the engine does), and
 the safety filter's call inside it. ``--cold``: 16 MB (``COLD_BYTES``) are written before each
@@ -15,7 +17,7 @@ commit in the same session (interleaved rounds, medians, ratios). The script use
 points both trees have (``load_scenario``, ``run_inproc``, ``Controller.step``, the filter's
 ``filter_floats`` or ``filter``).
 
-Run: ``python -m bench.control [--warmup 50] [--ticks 200] [--json FILE]``.
+Run: ``python -m bench.control [--scenario FILE] [--warmup 50] [--ticks 200] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from pathlib import Path
 COLD_BYTES = 16 * 2**20  # written before each cold step (more than the per-core L2)
 
 
-def measure(tree: Path, warmup: int, ticks: int, cold: bool) -> dict:
+def measure(tree: Path, scenario: Path, warmup: int, ticks: int, cold: bool) -> dict:
     """Median control step and filter call (us) of the tree on ``sys.path``."""
     import numpy as np
 
@@ -42,7 +44,8 @@ def measure(tree: Path, warmup: int, ticks: int, cold: bool) -> dict:
     orig_step, orig_filter = controllers.Controller.step, getattr(safety.SafetyFilter, entry)
     steps, cpu, calls, state = [], [], [], {"n": 0, "timed": False}
     junk = np.zeros(COLD_BYTES // 8)
-    n_agents = 5
+    s = load_scenario(tree / scenario, [f"duration_s={(warmup + ticks) / 10.0}", "run.record_packets=false"])
+    n_agents = s.swarm.n
 
     def step(self, obs):
         state["timed"] = state["n"] >= warmup * n_agents
@@ -64,9 +67,6 @@ def measure(tree: Path, warmup: int, ticks: int, cold: bool) -> dict:
             calls.append(time.perf_counter() - t0)
         return out
 
-    s = load_scenario(tree / "scenarios" / "paper_obstacles.toml",
-                      [f"duration_s={(warmup + ticks) / 10.0}", "run.record_packets=false"])
-    n_agents = s.swarm.n
     controllers.Controller.step, orig = step, controllers.Controller.step
     setattr(safety.SafetyFilter, entry, filt)
     try:
@@ -82,6 +82,8 @@ def measure(tree: Path, warmup: int, ticks: int, cold: bool) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", type=Path, default=Path("scenarios/paper_obstacles.toml"),
+                    help="the scenario (default scenarios/paper_obstacles.toml; relative: in the measured tree)")
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--ticks", type=int, default=200)
     ap.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
@@ -89,8 +91,8 @@ def main(argv=None) -> None:
     tree = Path(__file__).resolve().parents[1]
     figures = {}
     for variant in ("warm", "cold"):
-        r = figures[variant] = measure(tree, a.warmup, a.ticks, variant == "cold")
-        print(f"{r.pop('steps')} agent-steps at the paper's start ({variant} caches): median control step "
+        r = figures[variant] = measure(tree, a.scenario, a.warmup, a.ticks, variant == "cold")
+        print(f"{r.pop('steps')} agent-steps at the start of {a.scenario.stem} ({variant} caches): median control step "
               f"{r['step_us']:.1f} us ({r['step_cpu_us']:.1f} us CPU time), median safety filter call "
               f"({r.pop('entry')}) {r['filter_us']:.1f} us")
     if a.json is not None:
