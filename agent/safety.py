@@ -83,6 +83,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -127,10 +128,11 @@ class Rows:
 # ----------------------------------------------------------------------------- rows
 
 
-def _direction(dx: float, dy: float) -> tuple[float, float, float]:
-    """(d, n_x, n_y): the length of (dx, dy) and its unit direction, (1, 0) when d < ``_DIR_EPS_M``
-    (coincident points; the callers divide by ``max(d, _DIR_EPS_M)``)."""
-    d = math.hypot(dx, dy)
+def _direction(dx: float, dy: float, d: float | None = None) -> tuple[float, float, float]:
+    """(d, n_x, n_y): the length of (dx, dy) (``d`` if the caller has it) and its unit direction,
+    (1, 0) when d < ``_DIR_EPS_M`` (coincident points; the callers divide by ``max(d, _DIR_EPS_M)``)."""
+    if d is None:
+        d = math.hypot(dx, dy)
     if d < _DIR_EPS_M:
         return d, 1.0, 0.0
     return d, dx / d, dy / d
@@ -159,15 +161,28 @@ def braking_split(u_i: float, u_j: float, seen: bool = True) -> tuple[float, flo
 def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1, u_bar, share):
     """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp = (dpx, dpy), Δv = (dvx, dvy): Eq. 39-43
     with the braking bound ``u_bar`` in h_ij and ``share`` of Eq. 41 (``braking_split``); ``u_max``
-    (own box) clips b. See ``inter_auv_barrier`` and ``inter_auv_rows``."""
+    (own box) clips b. See ``inter_auv_barrier`` and ``inter_auv_rows``. In two parts, h
+    (``_inter_auv_h``) and b (``_inter_auv_b``): the filter computes b only for the rows its cap keeps."""
     d, nx, ny = _direction(dpx, dpy)
-    s = nx * dvx + ny * dvy  # range rate Δpᵀ Δv / d (m/s)
+    h, s, root = _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar)
+    b, lfh = _inter_auv_b(u_max, lambda1, d, nx, ny, dvx, dvy, s, root, h, u_bar, share)
+    return nx, ny, b, h, lfh
+
+
+def _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar):
+    """(h_ij, s, sqrt(ū |d - d_s|)) of Eq. 39 at distance ``d`` along the unit normal (nx, ny)
+    (``_direction``), s = Δpᵀ Δv / d the range rate (m/s)."""
+    s = nx * dvx + ny * dvy
     gap = d - d_safe
     root = math.sqrt(u_bar * abs(gap))
-    h = (2.0 * root if gap >= 0.0 else -2.0 * root) + s  # Eq. 39, extended for d < d_safe
+    return (2.0 * root if gap >= 0.0 else -2.0 * root) + s, s, root  # Eq. 39, extended for d < d_safe
+
+
+def _inter_auv_b(u_max, lambda1, d, nx, ny, dvx, dvy, s, root, h, u_bar, share):
+    """(b, L_f h_ij) of Eq. 43 from ``_inter_auv_h``'s parts, b clipped to ±u_max ||A||_1."""
     lfh = u_bar * s / max(root, _ROOT_FLOOR * math.sqrt(u_bar)) + (dvx * dvx + dvy * dvy - s * s) / max(d, _DIR_EPS_M)
     cap = u_max * (abs(nx) + abs(ny))
-    return nx, ny, min(max(-share * (lfh + lambda1 * h), -cap), cap), h, lfh  # Eq. 43
+    return min(max(-share * (lfh + lambda1 * h), -cap), cap), lfh
 
 
 def _link_row(dpx, dpy, dvx, dvy, u_max, link_range, lambda1, u_bar, share):
@@ -678,28 +693,42 @@ def _parse_obstacles(obstacles) -> list:
 
 
 def _neighbour_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
-    """Eq. 39-43 with ``braking_split``. Whether j sees i is i's copy of j's activation rule on
+    """Eq. 39-43 with ``braking_split``: h for every neighbour the activation keeps, b for those
+    the cap keeps (``_neighbour_row``). Whether j sees i is i's copy of j's activation rule on
     its own view of the distance (Sec. 3.2: within r_j, kept up to r_j + ε_hys once seen); with
     equal radii it is i's own activation, so the split stays half and half there."""
-    u_max, d_safe, lambda1, eps = f._u_max, f._d_safe, f.safety.lambda1, f._eps_hys
+    u_max, d_safe, eps = f._u_max, f._d_safe, f._eps_hys
     seen_by, was = set(), f._seen_by
     out = []
     for ident, qx, qy, wx, wy, margin, r_j, u_j in neighbours:
-        d = math.hypot(qx - px, qy - py)
+        dx, dy = px - qx, py - qy
+        d = math.hypot(dx, dy)
         seen = d <= r_j or (d <= r_j + eps and ident in was)
         if seen:
             seen_by.add(ident)
         if keep(ident, d):
-            split = braking_split(u_max, u_max if u_j is None else u_j, seen)
-            out.append((ident, *_inter_auv_row(px - qx, py - qy, vx - wx, vy - wy, u_max, d_safe + margin,
-                                               lambda1, *split)[:4]))
+            u_bar, share = braking_split(u_max, u_max if u_j is None else u_j, seen)
+            _, nx, ny = _direction(dx, dy, d)
+            dvx, dvy = vx - wx, vy - wy
+            h, s, root = _inter_auv_h(d, nx, ny, dvx, dvy, d_safe + margin, u_bar)
+            out.append((ident, h, (d, nx, ny, dvx, dvy, s, root, h, u_bar, share)))
     f._seen_by = seen_by
     return out
 
 
+def _neighbour_row(f, part):
+    """The row (A_x, A_y, b) of a kept neighbour from ``_neighbour_rows``' part (Eq. 43)."""
+    return part[1], part[2], _inter_auv_b(f._u_max, f.safety.lambda1, *part)[0]
+
+
+def _ready(ident, row) -> tuple:
+    """The candidate (id, h, (A_x, A_y, b)) of a scalar core's row (A_x, A_y, b, h, ...)."""
+    return ident, row[3], row[:3]
+
+
 def _obstacle_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
     u_max, d_safe, k1, k2 = f._u_max, f._d_safe, f.safety.k1, f.safety.k2
-    return [(ident, *_obstacle_row(px - cx, py - cy, vx, vy, r, u_max, d_safe, k1, k2)[:4])
+    return [_ready(ident, _obstacle_row(px - cx, py - cy, vx, vy, r, u_max, d_safe, k1, k2))
             for ident, cx, cy, r in obstacles if keep(ident, math.hypot(cx - px, cy - py) - r)]
 
 
@@ -707,7 +736,7 @@ def _edge_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
     if f._domain is None:
         return []
     u_max, margin, k1, k2 = f._u_max, f.safety.margin_m, f.safety.k1, f.safety.k2
-    return [(ident, *_edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2)[:4])
+    return [_ready(ident, _edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2))
             for (ident, nx, ny), dist in zip(_EDGES, _edge_distances(px, py, f._domain)) if keep(ident, dist)]
 
 
@@ -731,20 +760,24 @@ def _link_rows(f, keep, px, py, vx, vy, neighbours, obstacles):
         mine = {j for e in f._tree if SELF in e for j in e if j != SELF}
     u_max, link_range, lambda1 = f._u_max, f._link_range, f.safety.lambda1
     u_bar, share = braking_split(u_max, u_max, False)  # each end keeps the link alone (link_rows)
-    return [(ident, *_link_row(px - qx, py - qy, vx - wx, vy - wy, u_max, link_range, lambda1, u_bar, share)[:4])
+    return [_ready(ident, _link_row(px - qx, py - qy, vx - wx, vy - wy, u_max, link_range, lambda1, u_bar, share))
             for ident, qx, qy, wx, wy, *_ in neighbours if ident in mine]
+
+
+_by_h = operator.itemgetter(1)  # a candidate's h: the caps keep the smallest
 
 
 class _Source(NamedTuple):
     kind: str  # the kind in SafetyResult.active (link rows: SafetyResult.links)
     pool: str  # "neighbour": max_neighbour_rows slots; "static": max_obstacle_rows, slack weight w;
     # "link": max_link_rows, a QP of their own below Eq. 50 (module docstring, "Link rows")
-    rows: Callable  # (filter, keep, px, py, vx, vy, neighbours, obstacles) -> [(id, A_x, A_y, b, h), ...]
+    rows: Callable  # (filter, keep, px, py, vx, vy, neighbours, obstacles) -> [(id, h, part), ...]
+    row: Callable | None = None  # (filter, part) -> (A_x, A_y, b) of a row the cap keeps; None: part is that row
 
 
 #: The collision rows of Eq. 50, in QP order (module docstring, "Row sources").
 _SOURCES = (
-    _Source("neighbour", "neighbour", _neighbour_rows),  # Eq. 39-43
+    _Source("neighbour", "neighbour", _neighbour_rows, _neighbour_row),  # Eq. 39-43
     _Source("obstacle", "static", _obstacle_rows),  # Eq. 44-46
     _Source("boundary", "static", _edge_rows),  # Eq. 44-46 on the edges of Q
     _Source("link", "link", _link_rows),  # connectivity maintenance, Eq. 39 reversed (beyond the paper)
@@ -844,17 +877,18 @@ class SafetyFilter:
         links: list = []  # (id, row, h) of the link rows
         truncated = 0
         left = dict(self._slots)
-        for kind, pool, source in _SOURCES:
+        for kind, pool, source, finish in _SOURCES:
             active = self._active[kind]  # activation with hysteresis (Sec. 3.2), the same for every kind
             sel = source(self, lambda ident, dist: dist <= r_on or (dist <= r_off and ident in active),
                          px, py, vx, vy, nbrs, obss)
             self._active[kind] = {s[0] for s in sel}
             if len(sel) > left[pool]:  # keep the most critical (smallest h), stable
                 truncated += len(sel) - left[pool]
-                sel = sorted(sel, key=lambda s: s[4])[:left[pool]]
+                sel = sorted(sel, key=_by_h)[:left[pool]]
             left[pool] -= len(sel)
             w = self._weight[pool]
-            for ident, ax, ay, b, h in sel:
+            for ident, h, part in sel:
+                ax, ay, b = part if finish is None else finish(self, part)
                 if pool == "link":
                     links.append((ident, (ax, ay, w, b, max(1.0, abs(b))), h))
                     continue
