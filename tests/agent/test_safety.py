@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import namedtuple
 from dataclasses import replace
 from pathlib import Path
 
@@ -310,6 +311,56 @@ def test_invalid_input_raises_safety_error_naming_the_argument(kwargs, message):
         SafetyFilter(VP, SP).filter(**args)
     assert str(info.value) == message
     assert isinstance(info.value, ValueError)
+
+
+GOOD6 = (1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None)  # the controller's six-field form
+Six = namedtuple("Six", "i p v m r u")  # not a tuple or list: no item of the filter's input
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        ((1, (0.0, np.nan), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1].p_j: expected a finite (x, y) pair, found (0.0, nan)"),
+        ((1, "12", (0.0, 0.0), 0.0, 600.0, None), "neighbours[1].p_j: expected a finite (x, y) pair, found '12'"),
+        ((1, (0.0, 1.0), "00", 0.0, 600.0, None), "neighbours[1].v_j: expected a finite (x, y) pair, found '00'"),
+        ((1, (0.0, 1.0), (0.0, -np.inf), 0.0, 600.0, None), "neighbours[1].v_j: expected a finite (x, y) pair, found (0.0, -inf)"),
+        ((1, (0.0, 1.0), (0.0, 0.0), -1.0, 600.0, None), "neighbours[1].margin_m: expected a finite number >= 0, found -1.0"),
+        ((1, (0.0, 1.0), (0.0, 0.0), np.inf, 600.0, None), "neighbours[1].margin_m: expected a finite number >= 0, found inf"),
+        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, np.nan, None), "neighbours[1].r_j: expected a number > 0, found nan"),
+        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 0, None), "neighbours[1].r_j: expected a number > 0, found 0"),
+        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, 0.0), "neighbours[1].u_max_j: expected a number > 0, found 0.0"),
+        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, "x"), "neighbours[1].u_max_j: expected a number > 0, found 'x'"),
+        ((0, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1]: expected a unique id, found 0 twice"),
+        (([1], (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1]: expected a hashable id, found [1]"),
+        ("abcdef", "neighbours[1]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found 'abcdef'"),
+        (Six(1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None),
+         "neighbours[1]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found Six(i=1, p=(0.0, 1.0), v=(0.0, 0.0), "
+         "m=0.0, r=600.0, u=None)"),
+    ],
+)
+def test_six_field_neighbours_checked_at_once_name_the_same_field(bad, message):
+    """The controller's six-field form is checked in one pass (``_neighbours_at_once``); a bad
+    item is named exactly as item by item."""
+    good = (0, (100.0, 0.0), (0.0, 0.0), 0.0, 600.0, 1.5)
+    assert safety._neighbours_at_once([good, GOOD6]) is not None  # the fast path is taken for good input
+    assert safety._neighbours_at_once([good, bad]) is None
+    with pytest.raises(SafetyError) as info:
+        SafetyFilter(VP, SP).filter([0, 0], [0, 0], [0, 0], [good, bad])
+    assert str(info.value) == message
+
+
+def test_six_field_neighbours_at_once_equal_item_by_item():
+    """Where the one-pass check accepts, its result is the item-by-item one, bit for bit, types
+    included; where it doubts (here: a sum of finite coordinates that overflows) the item-by-item
+    path accepts; numpy pairs and ints are converted as by ``float``."""
+    items = [(0, np.array([1.0, -0.0]), [2, 3], 0.5, math.inf, None), (1, (1e308, 1e308), (1e308, 0.0), 0.0, 1.0, 2),
+             ("a", (True, 1.5), (np.float32(0.1), 0.0), 0, 600, 1.5)]
+    assert safety._neighbours_at_once(items) is None  # 1e308 + 1e308 overflows: doubted
+    assert repr(safety._parse_neighbours(items)) == repr(safety._neighbours_by_item(items))
+    del items[1]
+    fast = safety._neighbours_at_once(items)
+    assert fast is not None and repr(fast) == repr(safety._neighbours_by_item(items))
+    assert all(type(x) is float for row in fast for x in row[1:7])
 
 
 def test_unknown_keyword_raises():
