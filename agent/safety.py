@@ -15,11 +15,17 @@ swarm's spanning tree within a range: the braking barrier of Eq. 39 reversed.
 **Row sources.** The collision rows come from one table, ``_SOURCES``: each source names its
 kind (the first element of the keys in ``SafetyResult.active``), the pool of rows it draws from
 (``max_neighbour_rows``; or ``max_obstacle_rows`` for the static rows, obstacles first, the edges
-of Q in what they leave) and a function giving the rows of its candidates that the activation
-rule keeps. One loop applies to all the activation with hysteresis (Sec. 3.2: active within R_s,
+of Q in what they leave), a function giving the candidates that the activation rule keeps, each
+with its h, and, where the rest of a row costs more than its h, a function giving the row of a
+candidate the cap keeps (the inter-AUV rows: at N = 100 some 80 neighbours within R_s, 16 rows
+kept). One loop applies to all the activation with hysteresis (Sec. 3.2: active within R_s,
 released beyond R_s + ε_hys), the cap (the smallest h are kept) and the slack weight. Adding a
 CBF row kind: its scalar core and rows function, one line in ``_SOURCES`` (and a parameter of
 ``filter`` if it needs new input).
+
+**Input.** ``filter`` checks every argument and names the bad field (``SafetyError``). The
+neighbours in the controller's form, six fields each, are converted in one pass and checked at
+once; only where that check doubts are they checked item by item, which names the field.
 
 **Link rows, a lower priority** (pool ``"link"``): the rows of connectivity maintenance are not
 in Eq. 50. Eq. 50 is solved first as without them; where its command breaks a link row, the
