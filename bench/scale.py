@@ -5,7 +5,8 @@
 
 For each N, one ``auvswarm run`` of the scenario per engine, each a fresh process as a user
 starts it (``python -m world.cli run ... --no-figures``), with ``--set swarm.n=N``, an
-N-entry ``swarm.capability`` list (the scenario's list repeated) and the start square widened
+N-entry ``swarm.capability`` list (the scenario's list repeated; a per-agent form such as
+``{pattern = [...]}`` as it is) and the start square widened
 with N (``swarm.start_half_width_m`` = the scenario's x sqrt(N / N0), N0 its own N, so the
 area per vehicle stays that of the scenario: N AUVs at least ``safety.d_safe_m`` apart
 fit). Read from each run's summary.json (``world.zenoh_engine.run`` measures them):
@@ -62,9 +63,12 @@ def overrides(scenario: Path, n: int, duration_s: float) -> list[str]:
     swarm = sc.get("swarm", {})
     n0 = int(swarm.get("n", 5))
     caps = swarm.get("capability", [1.0])
-    caps = caps if isinstance(caps, list) else [caps]
+    caps = caps if isinstance(caps, (list, dict)) else [caps]
     h0 = float(swarm.get("start_half_width_m", 300.0))
-    cap = "[" + ",".join(repr(float(caps[i % len(caps)])) for i in range(n)) + "]"
+    if isinstance(caps, dict):  # a per-agent form (pattern, uniform, ...) covers every N as it is
+        cap = "{" + ", ".join(f"{k} = {json.dumps(v)}" for k, v in caps.items()) + "}"
+    else:
+        cap = "[" + ",".join(repr(float(caps[i % len(caps)])) for i in range(n)) + "]"
     return [f"duration_s={float(duration_s)!r}", f"swarm.n={n}", f"swarm.capability={cap}",
             f"swarm.start_half_width_m={h0 * math.sqrt(max(n, n0) / n0):.1f}"]
 
