@@ -325,15 +325,17 @@ class Controller:
         out = []
         stopped = []
         for pkt in self._table.packets():
-            age = max(0.0, t - pkt.t_sent)
+            age = t - pkt.t_sent
+            age = age if age > 0.0 else 0.0  # max(0.0, age) without the call (this loop runs N - 1 times a step)
             if robust and age > timeout:
                 stopped.append((pkt.sender, *self.silent_envelope(pkt)))
                 continue
-            h_ratio = min(age, horizon) if predict else 0.0
+            h_ratio = (horizon if horizon < age else age) if predict else 0.0
             h_pos = age if robust else h_ratio
             (px, py), (vx, vy) = pkt.p, pkt.v
             p = (px + vx * h_pos, py + vy * h_pos)
-            ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
+            ratio = pkt.ratio + pkt.ratio_rate * h_ratio
+            ratio = ratio if ratio > 0.0 else 0.0
             out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
         self.stopped = stopped
         return out
