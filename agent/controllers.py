@@ -332,15 +332,17 @@ class Controller:
         out = []
         stopped = []
         for pkt in self._table.packets():
-            age = max(0.0, t - pkt.t_sent)
+            age = t - pkt.t_sent
+            age = age if age > 0.0 else 0.0  # max(0.0, age) without the call (this loop runs N - 1 times a step)
             if robust and age > timeout:
                 stopped.append((pkt.sender, *self.silent_envelope(pkt)))
                 continue
-            h_ratio = min(age, horizon) if predict else 0.0
+            h_ratio = (horizon if horizon < age else age) if predict else 0.0
             h_pos = age if robust else h_ratio
             (px, py), (vx, vy) = pkt.p, pkt.v
             p = (px + vx * h_pos, py + vy * h_pos)
-            ratio = max(0.0, pkt.ratio + pkt.ratio_rate * h_ratio)
+            ratio = pkt.ratio + pkt.ratio_rate * h_ratio
+            ratio = ratio if ratio > 0.0 else 0.0
             out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
         self.stopped = stopped
         return out
@@ -444,10 +446,11 @@ class Controller:
             # responsibility, Eq. 44-46; the inter-AUV row's split needs a partner)
             obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
-            # packet where the sender sent it (agent.relay), else the own (half and half)
-            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m, pk.u_max_mps2 or None)
-                          for pk, q, m in zip(pkts, nbr_p, margins)] if a.relay else \
-                [(pk.sender, q, pk.v, m, pk.r_sense_m) for pk, q, m in zip(pkts, nbr_p, margins)]
+            # packet where the sender sent it (agent.relay), else None: the own (half and half).
+            # All six fields: the filter's one-pass check (agent.safety._parse_neighbours)
+            relay = a.relay
+            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m, (pk.u_max_mps2 or None) if relay else None)
+                          for pk, q, m in zip(pkts, nbr_p, margins)]
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
