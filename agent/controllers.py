@@ -446,8 +446,7 @@ class Controller:
             # responsibility, Eq. 44-46; the inter-AUV row's split needs a partner)
             obstacles += [(("auv", j), c, r) for j, c, r in self.stopped]
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
-            # packet where the sender sent it (agent.relay), else None: the own (half and half).
-            # All six fields: the filter's one-pass check (agent.safety._parse_neighbours)
+            # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
             neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m, (pk.u_max_mps2 or None) if relay else None)
                           for pk, q, m in zip(pkts, nbr_p, margins)]

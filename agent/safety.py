@@ -23,10 +23,6 @@ released beyond R_s + ε_hys), the cap (the smallest h are kept) and the slack w
 CBF row kind: its scalar core and rows function, one line in ``_SOURCES`` (and a parameter of
 ``filter`` if it needs new input).
 
-**Input.** ``filter`` checks every argument and names the bad field (``SafetyError``). The
-neighbours in the controller's form, six fields each, are converted in one pass and checked at
-once; only where that check doubts are they checked item by item, which names the field.
-
 **Link rows, a lower priority** (pool ``"link"``): the rows of connectivity maintenance are not
 in Eq. 50. Eq. 50 is solved first as without them; where its command breaks a link row, the
 link rows are solved in a QP of the same form (their own slack δ_l, weight 1, the hard velocity
@@ -674,14 +670,11 @@ def _length(x, name: str, k: int = 0) -> float:
     raise SafetyError(f"{name.format(k)}: expected a finite number >= 0, found {_show(x)!r}")
 
 
-_SEQUENCES = (tuple, list)  # the item types of the filter's neighbour and obstacle lists
-
-
 def _items(items, name: str, fields: str, sizes: tuple) -> list:
     """The items as a list, each a tuple or list of one of ``sizes``, with unique ids (item[0])."""
     items, seen = list(items), set()
     for k, item in enumerate(items):
-        if type(item) not in _SEQUENCES or len(item) not in sizes:
+        if type(item) not in (tuple, list) or len(item) not in sizes:
             raise SafetyError(f"{name}[{k}]: expected {fields}, found {item!r}")
         try:
             repeated = item[0] in seen
@@ -707,38 +700,8 @@ def _positive(x, name: str, k: int) -> float:
 def _parse_neighbours(neighbours) -> list:
     """[(id, p_jx, p_jy, v_jx, v_jy, margin_m, r_j, u_max_j), ...] from
     [(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), ...]; r_j defaults to inf (j sees i),
-    u_max_j to None (the own u_max). Items of all six fields (the controller's form) are checked
-    at once (``_neighbours_at_once``); any other form, and any doubt, item by item
-    (``_neighbours_by_item``), which names the field."""
-    items = list(neighbours)
-    out = _neighbours_at_once(items)
-    return _neighbours_by_item(items) if out is None else out
-
-
-def _neighbours_at_once(items: list) -> list | None:
-    """``_neighbours_by_item(items)`` for a list of six-field items, converted in one pass and
-    checked in three, or None (not all six fields, or a check failed: an error or a value this
-    path doubts, which the item-by-item path then names or accepts). Never accepts more than
-    the item-by-item path: the same float conversions, the item and pair types it admits (a
-    str is no pair), unique hashable ids, finite positions, velocities and margins >= 0 (their
-    sum is finite; an overflowing sum of finite terms is doubted), r_j > 0 and u_max_j > 0 or None."""
-    try:
-        out = [(i, float(px), float(py), float(wx), float(wy), float(m), float(r), None if u is None else float(u))
-               for i, (px, py), (wx, wy), m, r, u in items]
-        if (all(t in _SEQUENCES and tp is not str and tv is not str
-                for t, tp, tv in {(type(it), type(it[1]), type(it[2])) for it in items})
-                and len({o[0] for o in out}) == len(out)
-                and all(math.isfinite(a + b + c + d + m) and m >= 0.0 and r > 0.0 and (u is None or u > 0.0)
-                        for _, a, b, c, d, m, r, u in out)):
-            return out
-    except Exception:  # whatever it was, the item-by-item path raises it with the field's name
-        pass
-    return None
-
-
-def _neighbours_by_item(items: list) -> list:
-    """``_parse_neighbours``, one item and one field at a time: ``SafetyError`` naming the first bad one."""
-    items = _items(items, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
+    u_max_j to None (the own u_max)."""
+    items = _items(neighbours, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
     return [(item[0], *_pair(item[1], "neighbours[{}].p_j", k), *_pair(item[2], "neighbours[{}].v_j", k),
              _length(item[3], "neighbours[{}].margin_m", k) if len(item) >= 4 else 0.0,
              _positive(item[4], "neighbours[{}].r_j", k) if len(item) >= 5 else math.inf,

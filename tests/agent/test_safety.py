@@ -348,7 +348,6 @@ def test_invalid_input_raises_safety_error_naming_the_argument(kwargs, message):
     assert isinstance(info.value, ValueError)
 
 
-GOOD6 = (1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None)  # the controller's six-field form
 Six = namedtuple("Six", "i p v m r u")  # not a tuple or list: no item of the filter's input
 
 
@@ -373,29 +372,12 @@ Six = namedtuple("Six", "i p v m r u")  # not a tuple or list: no item of the fi
          "m=0.0, r=600.0, u=None)"),
     ],
 )
-def test_six_field_neighbours_checked_at_once_name_the_same_field(bad, message):
-    """The controller's six-field form is checked in one pass (``_neighbours_at_once``); a bad
-    item is named exactly as item by item."""
+def test_six_field_neighbours_name_the_bad_field(bad, message):
+    """A bad item of the controller's six-field form is named with its field."""
     good = (0, (100.0, 0.0), (0.0, 0.0), 0.0, 600.0, 1.5)
-    assert safety._neighbours_at_once([good, GOOD6]) is not None  # the fast path is taken for good input
-    assert safety._neighbours_at_once([good, bad]) is None
     with pytest.raises(SafetyError) as info:
         SafetyFilter(VP, SP).filter([0, 0], [0, 0], [0, 0], [good, bad])
     assert str(info.value) == message
-
-
-def test_six_field_neighbours_at_once_equal_item_by_item():
-    """Where the one-pass check accepts, its result is the item-by-item one, bit for bit, types
-    included; where it doubts (here: a sum of finite coordinates that overflows) the item-by-item
-    path accepts; numpy pairs and ints are converted as by ``float``."""
-    items = [(0, np.array([1.0, -0.0]), [2, 3], 0.5, math.inf, None), (1, (1e308, 1e308), (1e308, 0.0), 0.0, 1.0, 2),
-             ("a", (True, 1.5), (np.float32(0.1), 0.0), 0, 600, 1.5)]
-    assert safety._neighbours_at_once(items) is None  # 1e308 + 1e308 overflows: doubted
-    assert repr(safety._parse_neighbours(items)) == repr(safety._neighbours_by_item(items))
-    del items[1]
-    fast = safety._neighbours_at_once(items)
-    assert fast is not None and repr(fast) == repr(safety._neighbours_by_item(items))
-    assert all(type(x) is float for row in fast for x in row[1:7])
 
 
 def test_unknown_keyword_raises():

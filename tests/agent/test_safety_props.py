@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-from typing import NamedTuple
 from unittest.mock import patch
 
 import numpy as np
@@ -84,50 +82,3 @@ def test_rows_are_finite_unit_and_clipped(p, v, nbs, obs):
         assert np.all(np.isfinite(r.A)) and np.all(np.isfinite(r.b)) and np.all(np.isfinite(r.h))
         np.testing.assert_allclose(np.linalg.norm(r.A, axis=1), 1.0, rtol=1e-12)
         assert np.all(np.abs(r.b) <= U_MAX * np.abs(r.A).sum(axis=1) + 1e-12)
-
-
-_odd = st.sampled_from([math.nan, math.inf, -math.inf, -1.0, -0.0, 0, 0.0, 1, True, "1", "x", "12", None, 1e308,
-                        np.float64(2.5), np.nan, [1.0], [1.0, 2.0], (1.0, 2.0, 3.0), np.array([1.0, 2.0]), [0]])
-_fine = st.floats(-1e4, 1e4, allow_nan=False)
-
-
-class _Six(NamedTuple):  # an item type the filter does not take (a tuple or list only)
-    i: object
-    p: object
-    v: object
-    m: object
-    r: object
-    u: object
-
-
-@st.composite
-def _neighbour_items(draw):
-    """Six-field neighbour items, all valid but for at most one field, or one coordinate of a
-    pair, of one item, or that item's type."""
-    items = [(k, (draw(_fine), draw(_fine)), (draw(_fine), draw(_fine)), draw(st.floats(0.0, 100.0)),
-              draw(st.sampled_from([600.0, math.inf, 1.0])), draw(st.sampled_from([None, 1.5, 3.0])))
-             for k in range(draw(st.integers(1, 3)))]
-    k, field = draw(st.integers(0, len(items) - 1)), draw(st.integers(0, 12))
-    item = list(items[k])
-    if field < 6:  # a field
-        item[field] = draw(_odd)
-    elif field < 10:  # a coordinate of p_j or v_j
-        pair = list(item[1 + (field - 6) // 2])
-        pair[field % 2] = draw(_odd)
-        item[1 + (field - 6) // 2] = tuple(pair)
-    items[k] = {10: list, 11: lambda x: _Six(*x), 12: lambda x: "abcdef"}.get(field, tuple)(item)
-    return items
-
-
-@settings(max_examples=300, deadline=None)
-@given(_neighbour_items())
-def test_neighbours_checked_at_once_never_accept_more_than_item_by_item(items):
-    """The one-pass check of six-field neighbours (``_neighbours_at_once``) returns the item-by-item
-    result exactly, or None; never a result where the item-by-item path raises."""
-    fast = safety._neighbours_at_once(items)
-    try:
-        slow = safety._neighbours_by_item(items)
-    except safety.SafetyError:
-        assert fast is None
-        return
-    assert fast is None or repr(fast) == repr(slow)
