@@ -29,7 +29,7 @@ import numpy as np
 from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
-from bus.messages import Decision, Diagnostics, NeighbourState, Obstacle, Observation, Packet
+from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
 
 __all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
            "nominal_command", "stopping_limits", "REFERENCE_RATE"]
@@ -213,7 +213,7 @@ class NeighbourTable:
         self._latest: dict[int, NeighbourState] = {}
         self._received: dict[int, float] = {}
 
-    def update(self, inbox: tuple[Packet, ...], own_id: int, t: float, relay: bool = False) -> None:
+    def update(self, inbox: tuple[InboxPacket, ...], own_id: int, t: float, relay: bool = False) -> None:
         """Keep each agent's newest state and the observation time ``t`` it came with;
         ``relay``: the packets' relayed entries too."""
         latest = self._latest
@@ -309,7 +309,7 @@ class Controller:
 
     # -- helpers ----------------------------------------------------------------------
 
-    def _neighbours(self, t: float) -> list[tuple[Packet, tuple[float, float], float, float, float]]:
+    def _neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
         """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
         each known neighbour at observation time ``t``.
 
@@ -347,7 +347,7 @@ class Controller:
         self.stopped = stopped
         return out
 
-    def silent_envelope(self, pkt: Packet) -> tuple[tuple[float, float], float]:
+    def silent_envelope(self, pkt: InboxPacket) -> tuple[tuple[float, float], float]:
         """Where neighbour ``pkt.sender`` can be from now on if it fell silent after ``pkt``:
         its failsafe envelope (``failsafe_envelope``). The contract (``FailsafeParams``) bounds
         its free flight: the packet left with the command's first tick t_a >= t_sent and reached

@@ -33,7 +33,10 @@ sys.path.insert(0, str(REPO))
 
 def tick_messages():
     """Messages shaped like those of a paper run (all plain floats, as the engines send)."""
+    from bus import messages
     from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet
+
+    inbox = getattr(messages, "inbox_of", tuple)  # the inbox's entries (named tuples since obs v2)
 
     pk = tuple(Packet(sender=i, seq=190 + i, t_sent=19.0, p=(2585.19 + 37.1 * i, 2390.18 - 11.3 * i),
                       v=(-2.06, -2.4 + 0.3 * i), capability=1.0 + 0.5 * i, r_sense_m=600.0,
@@ -42,7 +45,7 @@ def tick_messages():
                for i in range(5))
     obs = Observation(k=191, t=19.1, agent=0, p=(2621.57, 2302.55), v=(2.55, -2.07),
                       obstacles=(Obstacle((3200.0, 1900.0), 250.0), Obstacle((2000.0, 2600.0), 300.0)),
-                      inbox=pk[1:])
+                      inbox=inbox(pk[1:]))
     diag = Diagnostics(workload=2466.70, ratio=2466.70, area_m2=6597838.02, grad_norm=2303.14, slack=0.0,
                        h_min=17.68, n_active=5, qp_status="solved", fallbacks=0, perturbed=False,
                        compute_ms=0.1749, n_neighbours=4, info_age_s=0.1)
@@ -53,7 +56,7 @@ def tick_messages():
                         v=(-2.06 + 0.01 * i, -2.4 + 0.02 * i), capability=1.0 + 0.5 * (i % 5), r_sense_m=600.0,
                         workload=926.02 + i, ratio=617.35 + 3.1 * i, ratio_rate=-38.83 + i)
                  for i in range(1, 100))
-    obs100 = Observation(k=191, t=19.1, agent=0, p=(4561.0, 4562.0), v=(2.55, -2.07), obstacles=(), inbox=pk99)
+    obs100 = Observation(k=191, t=19.1, agent=0, p=(4561.0, 4562.0), v=(2.55, -2.07), obstacles=(), inbox=inbox(pk99))
     return {"obs": obs, "cmd": cmd, "packet": pk[0], "obs100": obs100}
 
 

@@ -13,6 +13,7 @@ m/s^2 (accelerations). Times are simulated seconds.
 from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, field
+from operator import attrgetter
 from typing import Any, NamedTuple
 
 Vec2 = tuple[float, float]
@@ -70,6 +71,42 @@ class Packet(NeighbourState):
                                              default=(), omit_default=True)
 
 
+def _row_type(name: str, cls: type, doc: str) -> type:
+    """A named tuple with the fields of dataclass ``cls``, in its order (one declaration)."""
+    row = NamedTuple(name, [(f, "Any") for f in cls.__dataclass_fields__])
+    row.__doc__ = doc
+    return row
+
+
+#: A relayed state inside an inbox entry: a ``NeighbourState``'s fields as a named tuple.
+StateRow = _row_type("StateRow", NeighbourState, "A NeighbourState's fields as a named tuple (an inbox entry's relay).")
+
+#: One packet of an ``Observation.inbox``: a ``Packet``'s fields as a named tuple (``relay``: a
+#: tuple of ``StateRow``). The inbox travels in columns (bus/SCHEMA.md, "The inbox"), and the
+#: receiver's entries are built from them without a Python object per field: at N = 100 an
+#: observation carries 99 packets. Attribute access is that of ``Packet``.
+InboxPacket = _row_type("InboxPacket", Packet, "A Packet's fields as a named tuple (an Observation.inbox entry).")
+
+_new_state_row = StateRow._make
+_new_inbox_packet = InboxPacket._make
+_state_fields = attrgetter(*StateRow._fields)
+#: the row type of each struct that travels in columns, by its struct name (``bus.schema``)
+ROWS: dict[type, str] = {InboxPacket: "packet", StateRow: "state"}
+
+
+def inbox_entry(pkt: Packet | InboxPacket) -> InboxPacket:
+    """``pkt`` as an inbox entry (the world delivers ``Packet`` objects; tests build them)."""
+    if type(pkt) is InboxPacket:
+        return pkt
+    relay = tuple(st if type(st) is StateRow else _new_state_row(_state_fields(st)) for st in pkt.relay)
+    return _new_inbox_packet((*_state_fields(pkt), relay))
+
+
+def inbox_of(packets) -> tuple[InboxPacket, ...]:
+    """An ``Observation.inbox`` of these packets (``Packet`` or ``InboxPacket``), in order."""
+    return tuple(map(inbox_entry, packets))
+
+
 @dataclass(frozen=True, slots=True)
 class Obstacle:
     """A static circular obstacle (Sec. 5.2): centre in m, radius in m."""
@@ -88,8 +125,9 @@ class Observation:
     p: Vec2 = wire("pos", "own position (navigation)", "m")
     v: Vec2 = wire("vel", "own velocity (navigation)", "m/s")
     obstacles: tuple[Obstacle, ...] = wire("obst", "obstacles within sensing range", default=())
-    inbox: tuple[Packet, ...] = wire("inbox", "packets delivered since the previous observation, sorted by "
-                                     "(t_deliver, sender, seq)", default=())
+    inbox: tuple[InboxPacket, ...] = wire("inbox", "packets delivered since the previous observation, sorted by "
+                                          "(t_deliver, sender, seq); in columns (bus/SCHEMA.md, \"The inbox\"); "
+                                          "omitted when empty", default=(), omit_default=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,7 +236,7 @@ class Message(NamedTuple):
 #: Every message type by its wire name (``type``). Adding one: its dataclass above, with a
 #: ``wire`` declaration per field, an entry here and its key in ``bus/keys.py``.
 MESSAGES: dict[str, Message] = {
-    "obs": Message(Observation, 1, "auvswarm/v1/<run>/obs/<id>", "world -> agent <id>, every tick"),
+    "obs": Message(Observation, 2, "auvswarm/v1/<run>/obs/<id>", "world -> agent <id>, every tick"),
     "cmd": Message(Decision, 1, "auvswarm/v1/<run>/cmd/<id>", "agent <id> -> world, every tick"),
     "packet": Message(Packet, 1, "auvswarm/v1/<run>/pkt/<id>", "one acoustic packet on its own (tools, channel taps)"),
     "hello": Message(Hello, 1, "auvswarm/v1/<run>/ctl/hello/<id>", "agent -> world"),

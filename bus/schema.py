@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import itertools
 import math
 import numbers
 import re
@@ -38,7 +39,7 @@ from typing import Any, Callable
 
 import msgpack
 
-from bus.messages import MAX_ID, MESSAGES, NESTED, RUN_ID_PATTERN, Message
+from bus.messages import MAX_ID, MESSAGES, NESTED, ROWS, RUN_ID_PATTERN, Message
 
 __all__ = ["SchemaError", "encode", "encode_many", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
            "MAX_STATE_BYTES",
@@ -114,7 +115,7 @@ def _num(x: float) -> str:
 @dataclass(frozen=True)
 class Field:
     """One field of a struct: wire ``key``, dataclass attribute ``attr``, ``kind`` (one of
-    int, float, vec2, str, bool, struct, list, optional, tree, from the annotation), the
+    int, float, vec2, str, bool, struct, list, optional, tree, columns, from the annotation), the
     checks declared with ``bus.messages.wire`` and the defaults of each kind below."""
 
     key: str
@@ -138,7 +139,8 @@ class Field:
     def msgpack_type(self) -> str:
         return {"int": "int", "float": "float64", "vec2": "array[2] of float64", "str": "str", "bool": "bool",
                 "struct": f"map `{self.sub}`", "optional": f"map `{self.sub}` or nil",
-                "list": f"array of map `{self.sub}`", "tree": "map (config tree)"}[self.kind]
+                "list": f"array of map `{self.sub}`", "tree": "map (config tree)",
+                "columns": f"map of columns of `{self.sub}` (bus/SCHEMA.md, \"The inbox\")"}[self.kind]
 
     def range_text(self) -> str:
         if self.kind == "float":
@@ -148,7 +150,7 @@ class Field:
         if self.kind == "str":
             return f"`{self.pattern}`" if self.pattern else f"{self.min_len}..{self.max_len} chars"
         return {"int": f"{_num(self.lo or 0)} .. {_num(self.hi or 0)}", "vec2": "finite",
-                "list": f"<= {self.max_items} items",
+                "list": f"<= {self.max_items} items", "columns": f"<= {self.max_items} rows",
                 "tree": f"depth <= {MAX_TREE_DEPTH}, <= {MAX_TREE_NODES} values"}.get(self.kind, "-")
 
 
@@ -173,10 +175,12 @@ def _kind(tp: Any, names: dict[type, str]) -> tuple[str, str | None]:
     args = typing.get_args(tp)
     if typing.get_origin(tp) is tuple and args[1:] == (Ellipsis,) and args[0] in names:
         return "list", names[args[0]]
+    if typing.get_origin(tp) is tuple and args[1:] == (Ellipsis,) and args[0] in ROWS:
+        return "columns", ROWS[args[0]]
     if len(args) == 2 and args[1] is type(None) and args[0] in names:
         return "optional", names[args[0]]
     raise TypeError(f"wire type: expected int, float, str, bool, dict, Vec2, a message struct, "
-                    f"tuple[struct, ...] or struct | None, found {tp!r}")
+                    f"tuple[struct, ...], tuple[row, ...] (bus.messages.ROWS) or struct | None, found {tp!r}")
 
 
 def _structs() -> dict[str, Struct]:
@@ -359,6 +363,9 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
     """The decoder (``codecs`` = ``_DECODERS``) or encoder (``_ENCODERS``) of a struct,
     optional or list field; structs may refer to structs defined after them."""
     name, n_max = f.sub, f.max_items
+    if f.kind == "columns":
+        codec = _Columns(STRUCTS[name], n_max)
+        return codec.decode if codecs is _DECODERS else codec.encode
     if f.kind == "struct":
         return lambda x: codecs[name](x)
     if f.kind == "optional":
@@ -372,6 +379,210 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
         return tuple(_each(codecs[name], x))
 
     return items
+
+
+class _Columns:
+    """The codec of a ``columns`` field (``obs.inbox``; bus/SCHEMA.md, "The inbox"): rows of
+    struct ``s`` (``bus.messages.ROWS``: named tuples of its fields) as one map with the row
+    count under ``n`` and, per scalar field, a bin of its n values under the field's key
+    (int: int64, float: float64, vec2: 2n float64, x then y per row, all little-endian).
+    A list field of ``s`` (a packet's ``rl``) becomes a nested map of the same form for the
+    items of all rows together, with ``of``: the row that holds each item (nondecreasing).
+
+    Every value gets its field's checks. A column is accepted in C-level passes (``struct``,
+    then ``sum``, ``min`` and ``max``: NaN and inf make the sum non-finite); a column that
+    fails them goes value by value through the field's checker, which names the first bad
+    value as in the map form (``obs.inbox[3].ts``) with its own words (or finds none: a sum
+    that overflows). Encoding takes values by type as the checkers do (a value that is not
+    already a float, or an int in an int field, goes through the checker)."""
+
+    def __init__(self, s: Struct, n_max: int, of: bool = False):
+        self.row = next(r for r, name in ROWS.items() if name == s.name)
+        self.n_max = n_max
+        self.cols = []
+        self.sub: tuple[str, _Columns] | None = None
+        for f in s.fields:
+            if f.kind == "list":
+                if self.sub is not None or f.sub not in ROWS.values():
+                    raise TypeError(f"{s.name}.{f.key}: columns hold one list field of a row struct")
+                self.sub = (f.key, _Columns(STRUCTS[f.sub], f.max_items, of=True))
+            elif f.kind in ("int", "float", "vec2"):
+                lo, hi = (f.lo, f.hi) if f.kind == "int" else _bounds(f)[1:] if f.kind == "float" else (-_FMAX, _FMAX)
+                self.cols.append((f.key, f.kind, "q" if f.kind == "int" else "d", lo, hi,
+                                  _elem if f.kind == "vec2" else _CHECKERS[f.kind](f)))
+            else:
+                raise TypeError(f"{s.name}.{f.key}: a {f.kind} field cannot travel in columns")
+
+    @staticmethod
+    def _in_range(vals: Any, kind: str, lo: Any, hi: Any) -> bool:
+        """Every value within [lo, hi] (floats: and finite, +inf only where hi is)."""
+        if not vals:
+            return True
+        if kind != "int" and not math.isfinite(sum(vals)) and hi != math.inf:
+            return False
+        return lo <= min(vals) and max(vals) <= hi
+
+    @staticmethod
+    def _culprit(vals: Any, kind: str, key: str, check: Callable[[Any], Any]) -> None:
+        """Raise the field checker's error for the first bad value, if any."""
+        for i, v in enumerate(vals):
+            try:
+                check(v)
+            except _Bad as e:
+                if kind == "vec2":
+                    raise e.at(f"[{i % 2}]").at(f".{key}").at(f"[{i // 2}]") from None
+                raise e.at(f".{key}").at(f"[{i}]") from None
+
+    # -- decode -----------------------------------------------------------------------------
+
+    def _count(self, m: Any) -> int:
+        if type(m) is not dict:
+            raise _Bad(f"expected map, found {_describe(m)}")
+        n = m.get("n", _MISSING)
+        if n is _MISSING:
+            raise _Bad("missing required field", ".n")
+        if type(n) is not int or n < 0:
+            raise _Bad(f"expected int >= 0, found {_describe(n)}", ".n")
+        if n > self.n_max:
+            raise _Bad(f"expected at most {self.n_max} items, found {n}")
+        return n
+
+    @staticmethod
+    def _unpack(m: dict, key: str, code: str, n: int) -> tuple:
+        x = m.get(key, _MISSING)
+        if x is _MISSING:
+            raise _Bad("missing required field", f".{key}")
+        if type(x) is not bytes:
+            raise _Bad(f"expected bin, found {_describe(x)}", f".{key}")
+        if len(x) != 8 * n:
+            what = "int64" if code == "q" else "float64"
+            raise _Bad(f"expected bin of {8 * n} bytes ({n} x {what}), found bin of {len(x)} bytes", f".{key}")
+        return struct.unpack(f"<{n}{code}", x)
+
+    def _columns(self, m: Any) -> tuple[int, list]:
+        """(n, the values column by column, a vec2 column as (x, y) tuples)."""
+        n = self._count(m)
+        out = []
+        for key, kind, code, lo, hi, check in self.cols:
+            vals = self._unpack(m, key, code, 2 * n if kind == "vec2" else n)
+            if not self._in_range(vals, kind, lo, hi):
+                self._culprit(vals, kind, key, check)
+            out.append(list(zip(vals[0::2], vals[1::2])) if kind == "vec2" else vals)
+        return n, out
+
+    def decode(self, m: Any) -> tuple:
+        n, cols = self._columns(m)
+        if self.sub is not None:
+            cols.append(self._decode_sub(m, n))
+        return tuple(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols))) if n else ()
+
+    def _decode_sub(self, m: dict, n: int) -> Any:
+        key, sub = self.sub
+        x = m.get(key, _MISSING)
+        if x is _MISSING:
+            return itertools.repeat((), n)
+        try:
+            k, cols = sub._columns(x)
+            of = self._unpack(x, "of", "q", k)
+        except _Bad as e:
+            raise e.at(f".{key}") from None
+        for j, i in enumerate(of):
+            if not (0 <= i < n and (j == 0 or i >= of[j - 1])):
+                raise _Bad(f"expected nondecreasing row indices in 0 .. {n - 1}, found {_describe(i)}",
+                           f".{key}.of[{j}]")
+        rows = list(map(tuple.__new__, itertools.repeat(sub.row, k), zip(*cols)))
+        out = [()] * n
+        for i, group in itertools.groupby(range(k), of.__getitem__):
+            idx = list(group)
+            if len(idx) > sub.n_max:
+                raise _Bad(f"expected at most {sub.n_max} items, found {len(idx)}", f"[{i}].{key}")
+            out[i] = tuple(rows[idx[0]:idx[-1] + 1])
+        return out
+
+    # -- encode -----------------------------------------------------------------------------
+
+    def encode(self, x: Any, memo: dict[int, Any] | None = None) -> dict:
+        """The columns map of rows ``x``. ``memo`` (``encode_many``): each row without list
+        items is checked and packed once per object (keyed by ``id``: the caller keeps the
+        rows alive), and a message's column is the join of its rows' pieces."""
+        if type(x) is not tuple and type(x) is not list:
+            raise _Bad(f"expected array, found {_describe(x)}")
+        if len(x) > self.n_max:
+            raise _Bad(f"expected at most {self.n_max} items, found {len(x)}")
+        rows = [r if type(r) is self.row else self._row(r, i) for i, r in enumerate(x)]
+        if memo is None or (self.sub is not None and any(r[-1] for r in rows)):
+            return self._encode_rows(rows)
+        pieces = []
+        for i, r in enumerate(rows):
+            got = memo.get(id(r))
+            if got is None:
+                try:
+                    enc = self._encode_rows([r])
+                except _Bad as e:
+                    e.parts[-1] = f"[{i}]"
+                    raise
+                got = memo[id(r)] = tuple(enc[c[0]] for c in self.cols)
+            pieces.append(got)
+        out: dict[str, Any] = {"n": len(rows)}
+        for c, col in enumerate(self.cols):
+            out[col[0]] = b"".join([p[c] for p in pieces])
+        return out
+
+    def _row(self, r: Any, i: int) -> tuple:
+        try:
+            return tuple.__new__(self.row, [getattr(r, f) for f in self.row._fields])
+        except AttributeError:
+            raise _Bad(f"expected a {self.row.__name__} (or an object with its fields), found "
+                       f"{_describe(r)}", f"[{i}]") from None
+
+    def _encode_rows(self, rows: list) -> dict:
+        n = len(rows)
+        out: dict[str, Any] = {"n": n}
+        cols = list(zip(*rows)) if n else [()] * (len(self.cols) + (self.sub is not None))
+        for (key, kind, code, lo, hi, check), col in zip(self.cols, cols):
+            if kind == "vec2":
+                vals = []
+                for i, p in enumerate(col):
+                    try:
+                        vals.extend(_vec2(p))
+                    except _Bad as e:
+                        raise e.at(f".{key}").at(f"[{i}]") from None
+            elif all(type(v) is (int if kind == "int" else float) for v in col):
+                vals = col
+            else:  # numpy scalars, ints in a float field, wrong types: the field's checker
+                vals = []
+                for i, v in enumerate(col):
+                    try:
+                        vals.append(check(v))
+                    except _Bad as e:
+                        raise e.at(f".{key}").at(f"[{i}]") from None
+            if not self._in_range(vals, kind, lo, hi):
+                self._culprit(vals, kind, key, check)
+            out[key] = struct.pack(f"<{len(vals)}{code}", *vals)
+        if self.sub is not None:
+            key, sub = self.sub
+            items, of = [], []
+            for i, rl in enumerate(cols[-1]):
+                if type(rl) is not tuple and type(rl) is not list:
+                    raise _Bad(f"expected array, found {_describe(rl)}", f"[{i}].{key}")
+                if len(rl) > sub.n_max:
+                    raise _Bad(f"expected at most {sub.n_max} items, found {len(rl)}", f"[{i}].{key}")
+                for j, st in enumerate(rl):
+                    try:
+                        items.append(st if type(st) is sub.row else sub._row(st, j))
+                    except _Bad as e:
+                        raise e.at(f"[{i}].{key}") from None
+                of.extend([i] * len(rl))
+            if items:
+                try:
+                    enc = sub._encode_rows(items)
+                except _Bad as e:  # name the item by its row and its place in that row's list
+                    j = int(e.parts[-1][1:-1])
+                    e.parts[-1] = f"[{j - of.index(of[j])}]"
+                    raise e.at(f".{key}").at(f"[{of[j]}]") from None
+                enc["of"] = struct.pack(f"<{len(of)}q", *of)
+                out[key] = enc
+        return out
 
 
 class _NoFastPath:
@@ -454,6 +665,7 @@ def _encoder(s: Struct) -> Callable[..., dict]:
     rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _CHECKERS[f.kind](f), f,
                   f.default() if f.omit_default else _MISSING) for f in s.fields)
     listed = {f.attr: (f.sub, f.max_items) for f in s.fields if f.kind == "list"}
+    columns = {f.attr: row[2] for f, row in zip(s.fields, rows) if f.kind == "columns"}
 
     def spliced(x: Any, name: str, n_max: int, memo: dict[int, bytes]) -> _Spliced:
         if type(x) is not tuple and type(x) is not list:
@@ -482,6 +694,8 @@ def _encoder(s: Struct) -> Callable[..., dict]:
             try:
                 if memo is not None and attr in listed:
                     out[key] = spliced(x, *listed[attr], memo)
+                elif memo is not None and attr in columns:
+                    out[key] = columns[attr](x, memo)
                 else:
                     out[key] = check(x)
             except _Bad as e:

@@ -32,7 +32,7 @@ from agent.params import FailsafeParams
 from agent.safety import braking_command
 from agent.setup import AgentSetup
 from bus import schema
-from bus.messages import Decision, Observation, Obstacle, Packet
+from bus.messages import Decision, InboxPacket, Observation, Obstacle, Packet, inbox_entry
 from faults.channel import AcousticChannel, ChannelEvent
 from faults.process import ProcessSchedule, ProcessState, Transition
 from world import dynamics
@@ -148,7 +148,7 @@ class World:
         self._transitions: list[Transition] = []
         self.k = 0
         self._t_prev: float | None = None
-        self._inbox: list[list[Packet]] = [[] for _ in range(self.n)]
+        self._inbox: list[list[InboxPacket]] = [[] for _ in range(self.n)]
         self._pending_events: list[ChannelEvent] = []
         self.rejected_corrupt = 0
         self.nonfinite_commands = 0
@@ -203,14 +203,14 @@ class World:
         self._pending_events.extend(events)
         inbox = self._inbox
         for b in batches:
-            pkt = b.packet
+            pkt = inbox_entry(b.packet)  # once per packet: every receiver's inbox shares it
             if not any(b.corrupt):
                 for r in b.receivers:
                     inbox[r].append(pkt)
                 continue
             for j, r in enumerate(b.receivers):
                 if b.corrupt[j]:
-                    data = b.delivery(j).corrupted(schema.encode_frame(pkt))
+                    data = b.delivery(j).corrupted(schema.encode_frame(b.packet))
                     try:
                         got = schema.decode_frame(data)
                     except schema.SchemaError:
@@ -219,7 +219,7 @@ class World:
                     if not isinstance(got, Packet):
                         self.rejected_corrupt += 1
                         continue
-                    inbox[r].append(got)
+                    inbox[r].append(inbox_entry(got))
                 else:
                     inbox[r].append(pkt)
 
