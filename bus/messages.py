@@ -82,7 +82,7 @@ def _row_type(name: str, cls: type, doc: str) -> type:
 StateRow = _row_type("StateRow", NeighbourState, "A NeighbourState's fields as a named tuple (an inbox entry's relay).")
 
 #: One packet of an ``Observation.inbox``: a ``Packet``'s fields as a named tuple (``relay``: a
-#: tuple of ``StateRow``). The inbox travels in columns (bus/SCHEMA.md, "The inbox"), and the
+#: tuple of ``StateRow``). The inbox travels as one bin of records (bus/SCHEMA.md, "The inbox"), and the
 #: receiver's entries are built from them without a Python object per field: at N = 100 an
 #: observation carries 99 packets. Attribute access is that of ``Packet``.
 InboxPacket = _row_type("InboxPacket", Packet, "A Packet's fields as a named tuple (an Observation.inbox entry).")
@@ -90,7 +90,7 @@ InboxPacket = _row_type("InboxPacket", Packet, "A Packet's fields as a named tup
 _new_state_row = StateRow._make
 _new_inbox_packet = InboxPacket._make
 _state_fields = attrgetter(*StateRow._fields)
-#: the row type of each struct that travels in columns, by its struct name (``bus.schema``)
+#: the row type of each struct that travels as records, by its struct name (``bus.schema``)
 ROWS: dict[type, str] = {InboxPacket: "packet", StateRow: "state"}
 
 
@@ -126,7 +126,7 @@ class Observation:
     v: Vec2 = wire("vel", "own velocity (navigation)", "m/s")
     obstacles: tuple[Obstacle, ...] = wire("obst", "obstacles within sensing range", default=())
     inbox: tuple[InboxPacket, ...] = wire("inbox", "packets delivered since the previous observation, sorted by "
-                                          "(t_deliver, sender, seq); in columns (bus/SCHEMA.md, \"The inbox\"); "
+                                          "(t_deliver, sender, seq); as records (bus/SCHEMA.md, \"The inbox\"); "
                                           "omitted when empty", default=(), omit_default=True)
 
 

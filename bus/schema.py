@@ -28,6 +28,7 @@ import inspect
 import itertools
 import math
 import numbers
+import operator
 import re
 import struct
 import sys
@@ -115,7 +116,7 @@ def _num(x: float) -> str:
 @dataclass(frozen=True)
 class Field:
     """One field of a struct: wire ``key``, dataclass attribute ``attr``, ``kind`` (one of
-    int, float, vec2, str, bool, struct, list, optional, tree, columns, from the annotation), the
+    int, float, vec2, str, bool, struct, list, optional, tree, records, from the annotation), the
     checks declared with ``bus.messages.wire`` and the defaults of each kind below."""
 
     key: str
@@ -140,7 +141,7 @@ class Field:
         return {"int": "int", "float": "float64", "vec2": "array[2] of float64", "str": "str", "bool": "bool",
                 "struct": f"map `{self.sub}`", "optional": f"map `{self.sub}` or nil",
                 "list": f"array of map `{self.sub}`", "tree": "map (config tree)",
-                "columns": f"map of columns of `{self.sub}` (bus/SCHEMA.md, \"The inbox\")"}[self.kind]
+                "records": f"map of records of `{self.sub}` (bus/SCHEMA.md, \"The inbox\")"}[self.kind]
 
     def range_text(self) -> str:
         if self.kind == "float":
@@ -150,7 +151,7 @@ class Field:
         if self.kind == "str":
             return f"`{self.pattern}`" if self.pattern else f"{self.min_len}..{self.max_len} chars"
         return {"int": f"{_num(self.lo or 0)} .. {_num(self.hi or 0)}", "vec2": "finite",
-                "list": f"<= {self.max_items} items", "columns": f"<= {self.max_items} rows",
+                "list": f"<= {self.max_items} items", "records": f"<= {self.max_items} records",
                 "tree": f"depth <= {MAX_TREE_DEPTH}, <= {MAX_TREE_NODES} values"}.get(self.kind, "-")
 
 
@@ -176,7 +177,7 @@ def _kind(tp: Any, names: dict[type, str]) -> tuple[str, str | None]:
     if typing.get_origin(tp) is tuple and args[1:] == (Ellipsis,) and args[0] in names:
         return "list", names[args[0]]
     if typing.get_origin(tp) is tuple and args[1:] == (Ellipsis,) and args[0] in ROWS:
-        return "columns", ROWS[args[0]]
+        return "records", ROWS[args[0]]
     if len(args) == 2 and args[1] is type(None) and args[0] in names:
         return "optional", names[args[0]]
     raise TypeError(f"wire type: expected int, float, str, bool, dict, Vec2, a message struct, "
@@ -363,8 +364,8 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
     """The decoder (``codecs`` = ``_DECODERS``) or encoder (``_ENCODERS``) of a struct,
     optional or list field; structs may refer to structs defined after them."""
     name, n_max = f.sub, f.max_items
-    if f.kind == "columns":
-        codec = _Columns(STRUCTS[name], n_max)
+    if f.kind == "records":
+        codec = _Records(STRUCTS[name], n_max)
         return codec.decode if codecs is _DECODERS else codec.encode
     if f.kind == "struct":
         return lambda x: codecs[name](x)
@@ -381,61 +382,81 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
     return items
 
 
-class _Columns:
-    """The codec of a ``columns`` field (``obs.inbox``; bus/SCHEMA.md, "The inbox"): rows of
-    struct ``s`` (``bus.messages.ROWS``: named tuples of its fields) as one map with the row
-    count under ``n`` and, per scalar field, a bin of its n values under the field's key
-    (int: int64, float: float64, vec2: 2n float64, x then y per row, all little-endian).
-    A list field of ``s`` (a packet's ``rl``) becomes a nested map of the same form for the
-    items of all rows together, with ``of``: the row that holds each item (nondecreasing).
+_LAST = operator.itemgetter(-1)
 
-    Every value gets its field's checks. A column is accepted in C-level passes (``struct``,
-    then ``sum``, ``min`` and ``max``: NaN and inf make the sum non-finite); a column that
-    fails them goes value by value through the field's checker, which names the first bad
-    value as in the map form (``obs.inbox[3].ts``) with its own words (or finds none: a sum
-    that overflows). Encoding takes values by type as the checkers do (a value that is not
-    already a float, or an int in an int field, goes through the checker)."""
+
+class _Records:
+    """The codec of a ``records`` field (``obs.inbox``; bus/SCHEMA.md, "The inbox"): rows of
+    struct ``s`` (``bus.messages.ROWS``: named tuples of its fields) as one map, ``n`` the row
+    count and ``rows`` one bin of n fixed-size records, each the struct's scalar fields in
+    table order as little-endian 8-byte words (int: int64, float: float64, vec2: two float64,
+    x then y): a numpy structured array, or ``struct`` format ``self.record`` n times. A list
+    field of ``s`` (a packet's ``rl``) becomes a nested map of the same form for the items of
+    all rows together, each record led by ``of``, the int64 index of the row that holds it
+    (nondecreasing).
+
+    Every value gets its field's checks. A column (one field of every record) is accepted
+    in C-level passes (a slice of the unpacked words, then ``sum``, ``min`` and ``max``: NaN
+    and inf make the sum non-finite); a column that fails them goes value by value through
+    the field's checker, which names the first bad value as in a map of fields
+    (``obs.inbox[3].ts``) with its own words (or finds none: a sum that overflowed).
+    Encoding takes values by type as the checkers do (a value that is not already a float,
+    or an int in an int field, goes through the checker)."""
 
     def __init__(self, s: Struct, n_max: int, of: bool = False):
         self.row = next(r for r, name in ROWS.items() if name == s.name)
         self.n_max = n_max
-        self.cols = []
-        self.sub: tuple[str, _Columns] | None = None
+        self.of = of
+        self.cols = []  # (key, kind, first word, lo, hi, check)
+        self.sub: tuple[str, _Records] | None = None
+        word = 1 if of else 0
+        codes = ["q"] if of else []
         for f in s.fields:
             if f.kind == "list":
                 if self.sub is not None or f.sub not in ROWS.values():
-                    raise TypeError(f"{s.name}.{f.key}: columns hold one list field of a row struct")
-                self.sub = (f.key, _Columns(STRUCTS[f.sub], f.max_items, of=True))
+                    raise TypeError(f"{s.name}.{f.key}: records hold one list field of a row struct")
+                self.sub = (f.key, _Records(STRUCTS[f.sub], f.max_items, of=True))
             elif f.kind in ("int", "float", "vec2"):
                 lo, hi = (f.lo, f.hi) if f.kind == "int" else _bounds(f)[1:] if f.kind == "float" else (-_FMAX, _FMAX)
-                self.cols.append((f.key, f.kind, "q" if f.kind == "int" else "d", lo, hi,
-                                  _elem if f.kind == "vec2" else _CHECKERS[f.kind](f)))
+                self.cols.append((f.key, f.kind, word, lo, hi, _elem if f.kind == "vec2" else _CHECKERS[f.kind](f)))
+                codes.append({"int": "q", "float": "d", "vec2": "dd"}[f.kind])
+                word += 2 if f.kind == "vec2" else 1
             else:
-                raise TypeError(f"{s.name}.{f.key}: a {f.kind} field cannot travel in columns")
+                raise TypeError(f"{s.name}.{f.key}: a {f.kind} field cannot travel in records")
+        self.words = word
+        self.record = "".join(codes)  # one record, without the byte-order prefix
+        self._packers: dict[int, struct.Struct] = {}
+
+    def _packer(self, n: int) -> struct.Struct:
+        p = self._packers.get(n)
+        if p is None:
+            p = self._packers[n] = struct.Struct("<" + self.record * n)
+        return p
 
     @staticmethod
     def _in_range(vals: Any, kind: str, lo: Any, hi: Any) -> bool:
         """Every value within [lo, hi] (floats: and finite, +inf only where hi is)."""
         if not vals:
             return True
-        if kind != "int" and not math.isfinite(sum(vals)) and hi != math.inf:
+        if kind != "int" and hi != math.inf and not math.isfinite(sum(vals)):
             return False
         return lo <= min(vals) and max(vals) <= hi
 
     @staticmethod
-    def _culprit(vals: Any, kind: str, key: str, check: Callable[[Any], Any]) -> None:
+    def _culprit(vals: Any, key: str, check: Callable[[Any], Any], axis: int | None = None) -> None:
         """Raise the field checker's error for the first bad value, if any."""
         for i, v in enumerate(vals):
             try:
                 check(v)
             except _Bad as e:
-                if kind == "vec2":
-                    raise e.at(f"[{i % 2}]").at(f".{key}").at(f"[{i // 2}]") from None
+                if axis is not None:
+                    e.at(f"[{axis}]")
                 raise e.at(f".{key}").at(f"[{i}]") from None
 
     # -- decode -----------------------------------------------------------------------------
 
-    def _count(self, m: Any) -> int:
+    def _words(self, m: Any) -> tuple[int, tuple]:
+        """(n, the unpacked words of the n records) of a records map."""
         if type(m) is not dict:
             raise _Bad(f"expected map, found {_describe(m)}")
         n = m.get("n", _MISSING)
@@ -445,33 +466,36 @@ class _Columns:
             raise _Bad(f"expected int >= 0, found {_describe(n)}", ".n")
         if n > self.n_max:
             raise _Bad(f"expected at most {self.n_max} items, found {n}")
-        return n
-
-    @staticmethod
-    def _unpack(m: dict, key: str, code: str, n: int) -> tuple:
-        x = m.get(key, _MISSING)
+        x = m.get("rows", _MISSING)
         if x is _MISSING:
-            raise _Bad("missing required field", f".{key}")
+            raise _Bad("missing required field", ".rows")
         if type(x) is not bytes:
-            raise _Bad(f"expected bin, found {_describe(x)}", f".{key}")
-        if len(x) != 8 * n:
-            what = "int64" if code == "q" else "float64"
-            raise _Bad(f"expected bin of {8 * n} bytes ({n} x {what}), found bin of {len(x)} bytes", f".{key}")
-        return struct.unpack(f"<{n}{code}", x)
+            raise _Bad(f"expected bin, found {_describe(x)}", ".rows")
+        if len(x) != 8 * self.words * n:
+            raise _Bad(f"expected bin of {8 * self.words * n} bytes ({n} records of {8 * self.words} bytes), "
+                       f"found bin of {len(x)} bytes", ".rows")
+        return n, self._packer(n).unpack(x)
 
-    def _columns(self, m: Any) -> tuple[int, list]:
-        """(n, the values column by column, a vec2 column as (x, y) tuples)."""
-        n = self._count(m)
+    def _columns(self, n: int, words: tuple) -> list:
+        """The checked values field by field (a vec2 field as (x, y) tuples)."""
+        w = self.words
         out = []
-        for key, kind, code, lo, hi, check in self.cols:
-            vals = self._unpack(m, key, code, 2 * n if kind == "vec2" else n)
-            if not self._in_range(vals, kind, lo, hi):
-                self._culprit(vals, kind, key, check)
-            out.append(list(zip(vals[0::2], vals[1::2])) if kind == "vec2" else vals)
-        return n, out
+        for key, kind, first, lo, hi, check in self.cols:
+            col = words[first::w]
+            if kind == "vec2":
+                ys = words[first + 1::w]
+                for axis, vals in ((0, col), (1, ys)):
+                    if not self._in_range(vals, kind, lo, hi):
+                        self._culprit(vals, key, check, axis)
+                col = list(zip(col, ys))
+            elif not self._in_range(col, kind, lo, hi):
+                self._culprit(col, key, check)
+            out.append(col)
+        return out
 
     def decode(self, m: Any) -> tuple:
-        n, cols = self._columns(m)
+        n, words = self._words(m)
+        cols = self._columns(n, words)
         if self.sub is not None:
             cols.append(self._decode_sub(m, n))
         return tuple(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols))) if n else ()
@@ -482,51 +506,54 @@ class _Columns:
         if x is _MISSING:
             return itertools.repeat((), n)
         try:
-            k, cols = sub._columns(x)
-            of = self._unpack(x, "of", "q", k)
+            k, words = sub._words(x)
+            cols = sub._columns(k, words)
         except _Bad as e:
             raise e.at(f".{key}") from None
+        of = words[0::sub.words]
         for j, i in enumerate(of):
             if not (0 <= i < n and (j == 0 or i >= of[j - 1])):
                 raise _Bad(f"expected nondecreasing row indices in 0 .. {n - 1}, found {_describe(i)}",
-                           f".{key}.of[{j}]")
+                           f".{key}[{j}].of")
         rows = list(map(tuple.__new__, itertools.repeat(sub.row, k), zip(*cols)))
         out = [()] * n
-        for i, group in itertools.groupby(range(k), of.__getitem__):
-            idx = list(group)
-            if len(idx) > sub.n_max:
-                raise _Bad(f"expected at most {sub.n_max} items, found {len(idx)}", f"[{i}].{key}")
-            out[i] = tuple(rows[idx[0]:idx[-1] + 1])
+        j = 0
+        for i, group in itertools.groupby(of):
+            c = len(list(group))
+            if c > sub.n_max:
+                raise _Bad(f"expected at most {sub.n_max} items, found {c}", f"[{i}].{key}")
+            out[i] = tuple(rows[j:j + c])
+            j += c
         return out
 
     # -- encode -----------------------------------------------------------------------------
 
     def encode(self, x: Any, memo: dict[int, Any] | None = None) -> dict:
-        """The columns map of rows ``x``. ``memo`` (``encode_many``): each row without list
+        """The records map of rows ``x``. ``memo`` (``encode_many``): a row without list
         items is checked and packed once per object (keyed by ``id``: the caller keeps the
-        rows alive), and a message's column is the join of its rows' pieces."""
+        rows alive), and a message's ``rows`` is the join of its rows' records."""
         if type(x) is not tuple and type(x) is not list:
             raise _Bad(f"expected array, found {_describe(x)}")
         if len(x) > self.n_max:
             raise _Bad(f"expected at most {self.n_max} items, found {len(x)}")
-        rows = [r if type(r) is self.row else self._row(r, i) for i, r in enumerate(x)]
-        if memo is None or (self.sub is not None and any(r[-1] for r in rows)):
+        row = self.row
+        rows = x if set(map(type, x)) <= {row} else [r if type(r) is row else self._row(r, i)
+                                                     for i, r in enumerate(x)]
+        if memo is None or (self.sub is not None and any(map(_LAST, rows))):
             return self._encode_rows(rows)
-        pieces = []
-        for i, r in enumerate(rows):
-            got = memo.get(id(r))
-            if got is None:
-                try:
-                    enc = self._encode_rows([r])
-                except _Bad as e:
-                    e.parts[-1] = f"[{i}]"
-                    raise
-                got = memo[id(r)] = tuple(enc[c[0]] for c in self.cols)
-            pieces.append(got)
-        out: dict[str, Any] = {"n": len(rows)}
-        for c, col in enumerate(self.cols):
-            out[col[0]] = b"".join([p[c] for p in pieces])
-        return out
+        ids = list(map(id, rows))
+        if not all(map(memo.__contains__, ids)):
+            # the rows not seen before, checked and packed together; then each one's record
+            new = [i for i, key in enumerate(ids) if key not in memo]
+            try:
+                data = self._encode_rows([rows[i] for i in new])["rows"]
+            except _Bad as e:
+                e.parts[-1] = f"[{new[int(e.parts[-1][1:-1])]}]"
+                raise
+            size = 8 * self.words
+            for j, i in enumerate(new):
+                memo[ids[i]] = data[j * size:(j + 1) * size]
+        return {"n": len(rows), "rows": b"".join(map(memo.__getitem__, ids))}
 
     def _row(self, r: Any, i: int) -> tuple:
         try:
@@ -535,19 +562,24 @@ class _Columns:
             raise _Bad(f"expected a {self.row.__name__} (or an object with its fields), found "
                        f"{_describe(r)}", f"[{i}]") from None
 
-    def _encode_rows(self, rows: list) -> dict:
+    def _encode_rows(self, rows: list, of: list[int] | None = None) -> dict:
         n = len(rows)
-        out: dict[str, Any] = {"n": n}
         cols = list(zip(*rows)) if n else [()] * (len(self.cols) + (self.sub is not None))
-        for (key, kind, code, lo, hi, check), col in zip(self.cols, cols):
+        words = [of] if self.of else []
+        for (key, kind, first, lo, hi, check), col in zip(self.cols, cols):
             if kind == "vec2":
                 vals = []
                 for i, p in enumerate(col):
                     try:
-                        vals.extend(_vec2(p))
+                        vals.append(_vec2(p))
                     except _Bad as e:
                         raise e.at(f".{key}").at(f"[{i}]") from None
-            elif all(type(v) is (int if kind == "int" else float) for v in col):
+                for axis, axis_vals in enumerate(zip(*vals) if vals else ((), ())):
+                    if not self._in_range(axis_vals, kind, lo, hi):
+                        self._culprit(axis_vals, key, check, axis)
+                    words.append(axis_vals)
+                continue
+            if all(type(v) is (int if kind == "int" else float) for v in col):
                 vals = col
             else:  # numpy scalars, ints in a float field, wrong types: the field's checker
                 vals = []
@@ -557,11 +589,12 @@ class _Columns:
                     except _Bad as e:
                         raise e.at(f".{key}").at(f"[{i}]") from None
             if not self._in_range(vals, kind, lo, hi):
-                self._culprit(vals, kind, key, check)
-            out[key] = struct.pack(f"<{len(vals)}{code}", *vals)
+                self._culprit(vals, key, check)
+            words.append(vals)
+        out: dict[str, Any] = {"n": n, "rows": self._packer(n).pack(*itertools.chain.from_iterable(zip(*words)))}
         if self.sub is not None:
             key, sub = self.sub
-            items, of = [], []
+            items, owner = [], []
             for i, rl in enumerate(cols[-1]):
                 if type(rl) is not tuple and type(rl) is not list:
                     raise _Bad(f"expected array, found {_describe(rl)}", f"[{i}].{key}")
@@ -572,16 +605,14 @@ class _Columns:
                         items.append(st if type(st) is sub.row else sub._row(st, j))
                     except _Bad as e:
                         raise e.at(f"[{i}].{key}") from None
-                of.extend([i] * len(rl))
+                owner.extend([i] * len(rl))
             if items:
                 try:
-                    enc = sub._encode_rows(items)
+                    out[key] = sub._encode_rows(items, owner)
                 except _Bad as e:  # name the item by its row and its place in that row's list
                     j = int(e.parts[-1][1:-1])
-                    e.parts[-1] = f"[{j - of.index(of[j])}]"
-                    raise e.at(f".{key}").at(f"[{of[j]}]") from None
-                enc["of"] = struct.pack(f"<{len(of)}q", *of)
-                out[key] = enc
+                    e.parts[-1] = f"[{j - owner.index(owner[j])}]"
+                    raise e.at(f".{key}").at(f"[{owner[j]}]") from None
         return out
 
 
@@ -665,7 +696,7 @@ def _encoder(s: Struct) -> Callable[..., dict]:
     rows = tuple((f.key, f.attr, _nested(f, _ENCODERS) if f.sub else _CHECKERS[f.kind](f), f,
                   f.default() if f.omit_default else _MISSING) for f in s.fields)
     listed = {f.attr: (f.sub, f.max_items) for f in s.fields if f.kind == "list"}
-    columns = {f.attr: row[2] for f, row in zip(s.fields, rows) if f.kind == "columns"}
+    records = {f.attr: row[2] for f, row in zip(s.fields, rows) if f.kind == "records"}
 
     def spliced(x: Any, name: str, n_max: int, memo: dict[int, bytes]) -> _Spliced:
         if type(x) is not tuple and type(x) is not list:
@@ -694,8 +725,8 @@ def _encoder(s: Struct) -> Callable[..., dict]:
             try:
                 if memo is not None and attr in listed:
                     out[key] = spliced(x, *listed[attr], memo)
-                elif memo is not None and attr in columns:
-                    out[key] = columns[attr](x, memo)
+                elif memo is not None and attr in records:
+                    out[key] = records[attr](x, memo)
                 else:
                     out[key] = check(x)
             except _Bad as e:
