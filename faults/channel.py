@@ -33,7 +33,9 @@ stream); ``deliver`` draws nothing. Every event goes to the run's history, which
 
 from __future__ import annotations
 
+import functools
 import heapq
+import itertools
 import math
 import operator
 from dataclasses import dataclass, field
@@ -175,6 +177,19 @@ class ChannelEvent(NamedTuple):
     copy: int = 0
     corrupt: bool = False
     reordered: bool = False
+
+
+_new_event = functools.partial(tuple.__new__, ChannelEvent)
+
+
+def _deliveries(t: float, sender: int, receivers: list[int], seq: int, t_sent: float, age: float,
+                t_del: float) -> map:
+    """The ``"deliver"`` events of one packet's unflagged copies, built in C (the common batch:
+    at N = 100 the world makes N^2 of them per tick, and ``ChannelEvent(...)`` costs a Python
+    call each)."""
+    rep = itertools.repeat
+    return map(_new_event, zip(rep("deliver"), rep(t), rep(sender), receivers, rep(seq), rep(t_sent), rep(""),
+                               rep(age), rep(t_del), rep(0), rep(False), rep(False)))
 
 
 @dataclass(slots=True)
@@ -509,8 +524,7 @@ class AcousticChannel:
                 # one packet to every receiver, no flags: the common batch (perfect channel, latency)
                 batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
                                              reordered, seeds))
-                events.extend([ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del)
-                               for r in receivers])
+                events.extend(_deliveries(t, sender, receivers, seq, t_sent, age, t_del))
                 continue
             if copies is None:
                 copies = [0] * len(receivers)
