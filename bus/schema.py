@@ -541,19 +541,23 @@ class _Records:
                                                      for i, r in enumerate(x)]
         if memo is None or (self.sub is not None and any(map(_LAST, rows))):
             return self._encode_rows(rows)
-        ids = list(map(id, rows))
-        if not all(map(memo.__contains__, ids)):
+        seen = memo.get(self)  # this field's own table: a row's record, never a list item's bytes
+        if seen is None:
+            seen = memo[self] = {}
+        ids = list(map(id, x))  # the caller's objects (a row converted from a Packet is a temporary)
+        if not all(map(seen.__contains__, ids)):
             # the rows not seen before, checked and packed together; then each one's record
-            new = [i for i, key in enumerate(ids) if key not in memo]
+            new = [i for i, key in enumerate(ids) if key not in seen]
             try:
                 data = self._encode_rows([rows[i] for i in new])["rows"]
-            except _Bad as e:
-                e.parts[-1] = f"[{new[int(e.parts[-1][1:-1])]}]"
+            except _Bad as e:  # the path starts at the index among the new rows: renumber it
+                head, _, tail = e.parts[-1][1:].partition("]")
+                e.parts[-1] = f"[{new[int(head)]}]{tail}"
                 raise
             size = 8 * self.words
             for j, i in enumerate(new):
-                memo[ids[i]] = data[j * size:(j + 1) * size]
-        return {"n": len(rows), "rows": b"".join(map(memo.__getitem__, ids))}
+                seen[ids[i]] = data[j * size:(j + 1) * size]
+        return {"n": len(rows), "rows": b"".join(map(seen.__getitem__, ids))}
 
     def _row(self, r: Any, i: int) -> tuple:
         try:
