@@ -383,6 +383,7 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
 
 
 _LAST = operator.itemgetter(-1)
+_TUPLE, _TWO, _FLOAT, _INT = {tuple}, {2}, {float}, {int}
 
 
 class _Records:
@@ -572,18 +573,21 @@ class _Records:
         words = [of] if self.of else []
         for (key, kind, first, lo, hi, check), col in zip(self.cols, cols):
             if kind == "vec2":
-                vals = []
-                for i, p in enumerate(col):
-                    try:
-                        vals.append(_vec2(p))
-                    except _Bad as e:
-                        raise e.at(f".{key}").at(f"[{i}]") from None
-                for axis, axis_vals in enumerate(zip(*vals) if vals else ((), ())):
+                axes = list(zip(*col)) if set(map(type, col)) == _TUPLE and set(map(len, col)) == _TWO else None
+                if axes is None or not set(map(type, axes[0])) | set(map(type, axes[1])) <= _FLOAT:
+                    vals = []  # not (float, float) tuples throughout: each through the checker
+                    for i, p in enumerate(col):
+                        try:
+                            vals.append(_vec2(p))
+                        except _Bad as e:
+                            raise e.at(f".{key}").at(f"[{i}]") from None
+                    axes = list(zip(*vals)) if vals else [(), ()]
+                for axis, axis_vals in enumerate(axes):
                     if not self._in_range(axis_vals, kind, lo, hi):
                         self._culprit(axis_vals, key, check, axis)
                     words.append(axis_vals)
                 continue
-            if all(type(v) is (int if kind == "int" else float) for v in col):
+            if set(map(type, col)) <= (_INT if kind == "int" else _FLOAT):
                 vals = col
             else:  # numpy scalars, ints in a float field, wrong types: the field's checker
                 vals = []
