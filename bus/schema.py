@@ -435,7 +435,9 @@ class _Columns:
 
     # -- decode -----------------------------------------------------------------------------
 
-    def _count(self, m: Any) -> int:
+    def _count(self, m: Any, n_max: int | None = None) -> int:
+        """The row count ``n`` of columns map ``m``, at most ``n_max`` (default: the field's)."""
+        n_max = self.n_max if n_max is None else n_max
         if type(m) is not dict:
             raise _Bad(f"expected map, found {_describe(m)}")
         n = m.get("n", _MISSING)
@@ -443,8 +445,8 @@ class _Columns:
             raise _Bad("missing required field", ".n")
         if type(n) is not int or n < 0:
             raise _Bad(f"expected int >= 0, found {_describe(n)}", ".n")
-        if n > self.n_max:
-            raise _Bad(f"expected at most {self.n_max} items, found {n}")
+        if n > n_max:
+            raise _Bad(f"expected at most {n_max} items, found {n}")
         return n
 
     @staticmethod
@@ -459,19 +461,19 @@ class _Columns:
             raise _Bad(f"expected bin of {8 * n} bytes ({n} x {what}), found bin of {len(x)} bytes", f".{key}")
         return struct.unpack(f"<{n}{code}", x)
 
-    def _columns(self, m: Any) -> tuple[int, list]:
-        """(n, the values column by column, a vec2 column as (x, y) tuples)."""
-        n = self._count(m)
+    def _columns(self, m: dict, n: int) -> list:
+        """The values of the n rows of ``m``, column by column (a vec2 column as (x, y) tuples)."""
         out = []
         for key, kind, code, lo, hi, check in self.cols:
             vals = self._unpack(m, key, code, 2 * n if kind == "vec2" else n)
             if not self._in_range(vals, kind, lo, hi):
                 self._culprit(vals, kind, key, check)
             out.append(list(zip(vals[0::2], vals[1::2])) if kind == "vec2" else vals)
-        return n, out
+        return out
 
     def decode(self, m: Any) -> tuple:
-        n, cols = self._columns(m)
+        n = self._count(m)
+        cols = self._columns(m, n)
         if self.sub is not None:
             cols.append(self._decode_sub(m, n))
         return tuple(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols))) if n else ()
@@ -481,23 +483,36 @@ class _Columns:
         x = m.get(key, _MISSING)
         if x is _MISSING:
             return itertools.repeat((), n)
-        try:
-            k, cols = sub._columns(x)
+        try:  # each of the n rows holds at most sub.n_max items
+            k = sub._count(x, n * sub.n_max)
             of = self._unpack(x, "of", "q", k)
         except _Bad as e:
             raise e.at(f".{key}") from None
         for j, i in enumerate(of):
             if not (0 <= i < n and (j == 0 or i >= of[j - 1])):
-                raise _Bad(f"expected nondecreasing row indices in 0 .. {n - 1}, found {_describe(i)}",
-                           f".{key}.of[{j}]")
-        rows = list(map(tuple.__new__, itertools.repeat(sub.row, k), zip(*cols)))
-        out = [()] * n
+                raise _Bad(f"expected nondecreasing row indices in 0 .. {n - 1}, found {i}", f".{key}.of[{j}]")
+        spans = []
         for i, group in itertools.groupby(range(k), of.__getitem__):
             idx = list(group)
             if len(idx) > sub.n_max:
                 raise _Bad(f"expected at most {sub.n_max} items, found {len(idx)}", f"[{i}].{key}")
-            out[i] = tuple(rows[idx[0]:idx[-1] + 1])
+            spans.append((i, idx[0], idx[-1] + 1))
+        try:
+            cols = sub._columns(x, k)
+        except _Bad as e:
+            raise self._item_error(e, of) if e.parts[-1].startswith("[") else e.at(f".{key}") from None
+        rows = list(map(tuple.__new__, itertools.repeat(sub.row, k), zip(*cols)))
+        out = [()] * n
+        for i, a, b in spans:
+            out[i] = tuple(rows[a:b])
         return out
+
+    def _item_error(self, e: _Bad, of: typing.Sequence[int]) -> _Bad:
+        """Error ``e`` of item j of the list columns, renamed by its row and its place in that
+        row's list (``[i].rl[k]``, as in the map form); ``of``: the row of each item."""
+        j = int(e.parts[-1][1:-1])
+        e.parts[-1] = f"[{j - of.index(of[j])}]"
+        return e.at(f".{self.sub[0]}").at(f"[{of[j]}]")
 
     # -- encode -----------------------------------------------------------------------------
 
@@ -513,15 +528,15 @@ class _Columns:
         if memo is None or (self.sub is not None and any(r[-1] for r in rows)):
             return self._encode_rows(rows)
         pieces = []
-        for i, r in enumerate(rows):
-            got = memo.get(id(r))
+        for i, r in enumerate(rows):  # keyed by the caller's object: a converted row is a temporary
+            got = memo.get(id(x[i]))
             if got is None:
                 try:
                     enc = self._encode_rows([r])
                 except _Bad as e:
                     e.parts[-1] = f"[{i}]"
                     raise
-                got = memo[id(r)] = tuple(enc[c[0]] for c in self.cols)
+                got = memo[id(x[i])] = tuple(enc[c[0]] for c in self.cols)
             pieces.append(got)
         out: dict[str, Any] = {"n": len(rows)}
         for c, col in enumerate(self.cols):
@@ -576,10 +591,8 @@ class _Columns:
             if items:
                 try:
                     enc = sub._encode_rows(items)
-                except _Bad as e:  # name the item by its row and its place in that row's list
-                    j = int(e.parts[-1][1:-1])
-                    e.parts[-1] = f"[{j - of.index(of[j])}]"
-                    raise e.at(f".{key}").at(f"[{of[j]}]") from None
+                except _Bad as e:
+                    raise self._item_error(e, of) from None
                 enc["of"] = struct.pack(f"<{len(of)}q", *of)
                 out[key] = enc
         return out
