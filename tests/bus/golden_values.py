@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from bus.messages import (
-    Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop,
+    Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop, inbox_of,
 )
 
 PACKET = Packet(sender=2, seq=41, t_sent=4.1, p=(2510.5, 2388.25), v=(1.5, -0.75),
@@ -20,9 +20,9 @@ GOLDEN = {
     "obs": Observation(
         k=42, t=4.2, agent=3, p=(2400.0, 2650.5), v=(-0.5, 1.25),
         obstacles=(Obstacle(center=(2500.0, 3300.0), radius_m=300.0),),
-        inbox=(PACKET,
-               Packet(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0),
-                      capability=2.5, r_sense_m=600.0, workload=2270.0, ratio=908.0)),
+        inbox=inbox_of((PACKET,
+                        Packet(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0),
+                               capability=2.5, r_sense_m=600.0, workload=2270.0, ratio=908.0))),
     ),
     "cmd": Decision(
         k=42, agent=3, u=(1.5, -0.25), packet=dataclasses.replace(PACKET, sender=3, seq=42),
@@ -47,7 +47,8 @@ GOLDEN = {
 #: Further vectors of a message type, beyond one per type: ``<name>.{msgpack,json}`` likewise.
 #: ``packet_relay``: agent 2's packet with agent.relay (its u_max and two relayed states, each
 #: with its subject's own seq and send time); a decoder without the relay fields reads
-#: ``PACKET`` out of it.
+#: ``PACKET`` out of it. ``obs_relay``: an observation of three packets whose first and third
+#: carry relay digests (one and two states: the inbox's ``rl`` columns with ``of`` = 0, 2, 2).
 GOLDEN_EXTRA = {
     "packet_relay": dataclasses.replace(PACKET, u_max_mps2=1.5, relay=(
         NeighbourState(sender=0, seq=39, t_sent=3.9, p=(2100.0, 2750.5), v=(0.25, 1.0), capability=1.0,
@@ -56,13 +57,24 @@ GOLDEN_EXTRA = {
                        r_sense_m=600.0, workload=2270.0, ratio=908.0, u_max_mps2=1.0),
     )),
 }
+_RELAY = GOLDEN_EXTRA["packet_relay"]
+GOLDEN_EXTRA["obs_relay"] = Observation(
+    k=42, t=4.2, agent=3, p=(2400.0, 2650.5), v=(-0.5, 1.25),
+    inbox=inbox_of((dataclasses.replace(_RELAY, relay=_RELAY.relay[:1]),
+                    Packet(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0), capability=2.5,
+                           r_sense_m=600.0, workload=2270.0, ratio=908.0, u_max_mps2=1.0),
+                    dataclasses.replace(PACKET, sender=1, seq=38, t_sent=3.8, p=(2200.0, 2500.0), ratio_rate=0.25,
+                                        u_max_mps2=1.5, relay=_RELAY.relay))),
+)
 
 
 def to_plain(value):
-    """A message as JSON-able plain data: dataclasses -> dicts of their attributes,
-    tuples -> lists."""
+    """A message as JSON-able plain data: dataclasses and the inbox's rows (named tuples:
+    ``bus.messages.InboxPacket``, ``StateRow``) -> dicts of their attributes, tuples -> lists."""
     if dataclasses.is_dataclass(value):
         return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple) and hasattr(value, "_fields"):
+        return {name: to_plain(x) for name, x in zip(value._fields, value)}
     if isinstance(value, (tuple, list)):
         return [to_plain(v) for v in value]
     if isinstance(value, dict):

@@ -25,7 +25,10 @@ GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
 N = int(os.environ.get("AUVSWARM_FUZZ_N", "100000"))
 SEED = 20260512
 
-GOLDEN = {name: (GOLDEN_DIR / f"{name}.msgpack").read_bytes() for name in sorted(MESSAGES)}
+#: the corpus: every type's golden vector, and the relay vectors (the packet's ``rl`` list and
+#: the inbox's ``rl`` columns); ``TYPE_OF``: the message type of each
+TYPE_OF = {name: name for name in MESSAGES} | {"packet_relay": "packet", "obs_relay": "obs"}
+GOLDEN = {name: (GOLDEN_DIR / f"{name}.msgpack").read_bytes() for name in sorted(TYPE_OF)}
 
 _WEIRD = [None, True, False, 0, -1, 1, 2**63, 2**64 - 1, -(2**63), 2**53 + 1, 1.5, -0.0,
           math.nan, math.inf, -math.inf, 1e308, 5e-324, "", "x", "proposed", "a" * 300,
@@ -49,23 +52,30 @@ def _paths(node, prefix=()):
 
 
 def _required_keys():
-    """Wire keys that are required in some struct, by struct name (plus type/v)."""
-    return {name: {f.key for f in s.fields if f.required} for name, s in STRUCTS.items()}
+    """Wire keys that are required in some struct, by struct name (plus type/v). In the
+    inbox's columns (bus/SCHEMA.md, "The inbox") ``n`` and every scalar column are required,
+    optional fields too; the relay's columns also need ``of``; ``rl`` itself is optional."""
+    out = {name: {f.key for f in s.fields if f.required} for name, s in STRUCTS.items()}
+    scalar = {f.key for f in STRUCTS["packet"].fields if f.kind in ("int", "float", "vec2")}
+    out["inbox"] = {"n"} | scalar
+    out["inbox.rl"] = {"n", "of"} | scalar
+    return out
 
 
 REQUIRED = _required_keys()
-_NESTED_OF = {"inbox": "packet", "pkt": "packet", "obst": "obstacle", "diag": "diag"}
+_NESTED_OF = {("obs", "inbox"): "inbox", ("inbox", "rl"): "inbox.rl", ("cmd", "pkt"): "packet",
+              ("obs", "obst"): "obstacle", ("cmd", "diag"): "diag", ("packet", "rl"): "state"}
 
 
 def _struct_at(msg_type: str, path: tuple) -> str | None:
-    """The struct whose map holds the last key of ``path`` (None: inside a config tree
-    or a vector)."""
+    """The struct (or columns map) whose map holds the last key of ``path`` (None: inside
+    a config tree or a vector)."""
     struct = msg_type
     for p in path[:-1]:
         if isinstance(p, int):
             continue
-        if p in _NESTED_OF and struct in ("obs", "cmd"):
-            struct = _NESTED_OF[p]
+        if (struct, p) in _NESTED_OF:
+            struct = _NESTED_OF[struct, p]
         else:
             return None
     return struct
@@ -109,7 +119,7 @@ class Fuzzer:
         r = self.rng
         c = int(r.integers(0, 100))
         name = self.names[int(r.integers(len(self.names)))]
-        g = GOLDEN[name]
+        g, msg_type = GOLDEN[name], TYPE_OF[name]
         if c < 15:
             return "random bytes", r.bytes(int(r.integers(0, 400))), "maybe"
         if c < 25:
@@ -133,7 +143,7 @@ class Fuzzer:
         if c < 70:
             v = self.value()
             if r.integers(2):  # a map that looks like a message
-                v = {"type": name, "v": 1, **(v if isinstance(v, dict) else {"x": v})}
+                v = {"type": msg_type, "v": MESSAGES[msg_type].version, **(v if isinstance(v, dict) else {"x": v})}
             return "random structures", msgpack.packb(v, use_bin_type=True), "maybe"
         # structural mutations of a golden message
         w = msgpack.unpackb(g, raw=False)
@@ -145,7 +155,7 @@ class Fuzzer:
         last = path[-1]
         op = int(r.integers(3))
         if op == 0 and isinstance(node, dict):
-            struct = _struct_at(name, path)
+            struct = _struct_at(msg_type, path)
             del node[last]
             if last in ("type", "v") and len(path) == 1:
                 expect = "reject"
@@ -154,7 +164,7 @@ class Fuzzer:
             else:
                 expect = "reject" if last in REQUIRED[struct] else "accept"
             return "field deleted", msgpack.packb(w, use_bin_type=True), expect
-        if op == 1 and isinstance(node, dict) and _struct_at(name, path) is not None:
+        if op == 1 and isinstance(node, dict) and _struct_at(msg_type, path) is not None:
             node["zz_" + str(int(r.integers(1000)))] = self.value()
             return "extra field", msgpack.packb(w, use_bin_type=True), "accept"
         node[last] = self.value()

@@ -13,8 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bus import schema
-from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop
+from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop, inbox_of
 from bus.schema import MESSAGES, SchemaError, decode, encode
+from tests.bus import columns
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET, to_plain
 from tests.bus.strategies import message_strategy
 
@@ -168,10 +169,11 @@ def test_encode_many_gives_the_bytes_of_encode(name):
 
 
 def test_encode_many_shares_items_between_messages_byte_for_byte():
-    """One tick's observations share the delivered packets (and obstacles): each is packed
-    once and its bytes spliced into every observation; the result is ``encode``'s."""
-    pk = [Packet(sender=i, seq=7 + i, t_sent=0.7, p=(10.0 * i, -3.5), v=(0.25, -1.0), capability=1.0 + i,
-                 r_sense_m=600.0, workload=12.5 * i, ratio=3.0, ratio_rate=-0.5) for i in range(40)]
+    """One tick's observations share the delivered packets (inbox rows) and obstacles: each
+    is checked and packed once and its bytes joined into every observation; the result is
+    ``encode``'s."""
+    pk = inbox_of(Packet(sender=i, seq=7 + i, t_sent=0.7, p=(10.0 * i, -3.5), v=(0.25, -1.0), capability=1.0 + i,
+                         r_sense_m=600.0, workload=12.5 * i, ratio=3.0, ratio_rate=-0.5) for i in range(40))
     ob = Obstacle(center=(5.0, 6.0), radius_m=2.0)
     obs = [Observation(k=7, t=0.7, agent=i, p=(1.0, 2.0), v=(0.0, 0.0), obstacles=(ob,) * (i % 3),
                        inbox=tuple(p for p in pk if p.sender != i)) for i in range(40)]
@@ -208,9 +210,12 @@ def test_optional_fields_take_their_defaults_when_absent():
 def test_unknown_fields_are_tolerated_at_every_level():
     m = wire("obs")
     m["future"] = {"x": [1, 2, 3]}
-    m["inbox"][0]["snr_db"] = 12.5
+    m["inbox"]["snr_db"] = columns.pack_values("snr_db", [12.5, 9.0], "d")  # an unknown column
     m["obst"][0]["kind"] = "rock"
     assert decode(pack(m)) == GOLDEN["obs"]
+    m = wire("obs_relay")
+    m["inbox"]["rl"]["hops"] = [1, 1, 2]
+    assert decode(pack(m)) == GOLDEN_EXTRA["obs_relay"]
 
 
 def test_float_fields_accept_integers_and_float32():
@@ -270,6 +275,14 @@ def _mutated(name, path, value=..., delete=False):
     return pack(m)
 
 
+def _cell(name, key, row, value, axis=None, rl=False):
+    """The golden message ``name`` with one value of its inbox's column ``key`` (of the relay
+    columns with ``rl``) replaced, packed."""
+    m = wire(name)
+    columns.set_value(m["inbox"]["rl"] if rl else m["inbox"], key, row, value, axis)
+    return pack(m)
+
+
 ERRORS = [
     # garbage
     ("garbage", b"\xc1", "message: expected one msgpack map, found invalid msgpack"),
@@ -285,12 +298,13 @@ ERRORS = [
     ("unknown type", pack({"type": "foo", "v": 1}),
      "message.type: expected one of bye, cmd, config, hello, obs, packet, start, stop, found str 'foo'"),
     ("no version", _mutated("obs", ["v"], delete=True), "obs.v: missing required field"),
-    ("bad version", _mutated("obs", ["v"], 2), "obs.v: expected supported version 1, found 2"),
+    ("old version", _mutated("obs", ["v"], 1), "obs.v: expected supported version 2, found 1"),
+    ("bad version", _mutated("cmd", ["v"], 2), "cmd.v: expected supported version 1, found 2"),
     ("bool version", _mutated("obs", ["v"], True), "obs.v: expected int, found bool True"),
     # missing fields
     ("missing k", _mutated("obs", ["k"], delete=True), "obs.k: missing required field"),
-    ("missing nested", _mutated("obs", ["inbox", 1, "ts"], delete=True),
-     "obs.inbox[1].ts: missing required field"),
+    ("missing nested", _mutated("obs", ["obst", 0, "r"], delete=True), "obs.obst[0].r: missing required field"),
+    ("missing column", _mutated("obs", ["inbox", "ts"], delete=True), "obs.inbox.ts: missing required field"),
     ("missing cmd.u", _mutated("cmd", ["u"], delete=True), "cmd.u: missing required field"),
     # wrong types
     ("bool for int", _mutated("obs", ["k"], True), "obs.k: expected int, found bool True"),
@@ -301,20 +315,21 @@ ERRORS = [
      "obs.pos: expected array of 2 floats, found array of 3 items"),
     ("vec not array", _mutated("cmd", ["u"], {"x": 1.0}),
      "cmd.u: expected array of 2 floats, found map of 1 entry"),
-    ("vec element", _mutated("obs", ["inbox", 0, "vel"], [0.0, None]),
-     "obs.inbox[0].vel[1]: expected float64, found nil"),
+    ("vec element", _mutated("obs", ["obst", 0, "c"], [0.0, None]), "obs.obst[0].c[1]: expected float64, found nil"),
     ("bin for str", _mutated("stop", ["reason"], b"done"), "stop.reason: expected str, found bin of 4 bytes"),
     ("int for bool", _mutated("cmd", ["diag", "pt"], 1), "cmd.diag.pt: expected bool, found int 1"),
-    ("inbox not array", _mutated("obs", ["inbox"], {}), "obs.inbox: expected array, found map of 0 entries"),
-    ("packet not map", _mutated("obs", ["inbox", 1], [1]), "obs.inbox[1]: expected map, found array of 1 item"),
+    ("inbox not map", _mutated("obs", ["inbox"], []), "obs.inbox: expected map, found array of 0 items"),
+    ("column not bin", _mutated("obs", ["inbox", "ts"], [4.1, 4.0]),
+     "obs.inbox.ts: expected bin, found array of 2 items"),
     ("ext type", _mutated("obs", ["t"], msgpack.ExtType(5, b"x")), "obs.t: expected float64, found ext type 5"),
     ("tree key", None, "config.setup.agent: expected str keys, found key bin of 1 bytes"),
     ("tree nil", _mutated("config", ["setup", "agent", "robust"], None),
      "config.setup.agent.robust: expected str, int, float, bool, array or map, found nil"),
     # non-finite
     ("nan", _mutated("obs", ["pos", 0], float("nan")), "obs.pos[0]: expected a finite float, found nan"),
-    ("inf", _mutated("obs", ["inbox", 1, "T"], float("inf")),
-     "obs.inbox[1].T: expected a finite float, found inf"),
+    ("inf", _cell("obs", "T", 1, float("inf")), "obs.inbox[1].T: expected a finite float, found inf"),
+    ("nan in column", _cell("obs", "vel", 0, float("nan"), axis=1),
+     "obs.inbox[0].vel[1]: expected a finite float, found nan"),
     ("-inf h", _mutated("cmd", ["diag", "h"], float("-inf")),
      "cmd.diag.h: expected a finite or +inf float, found -inf"),
     ("nan in tree", _mutated("config", ["setup", "vehicles", "capability", 2], float("nan")),
@@ -322,8 +337,8 @@ ERRORS = [
     # out of range
     ("negative radius", _mutated("obs", ["obst", 0, "r"], -1.0), "obs.obst[0].r: expected > 0, found -1.0"),
     ("zero capability", _mutated("packet", ["E"], 0.0), "packet.E: expected > 0, found 0.0"),
-    ("negative seq", _mutated("obs", ["inbox", 0, "seq"], -1),
-     "obs.inbox[0].seq: expected int in 0 .. 2^63-1, found -1"),
+    ("negative seq", _cell("obs", "seq", 0, -1), "obs.inbox[0].seq: expected int in 0 .. 2^63-1, found -1"),
+    ("relayed range", _cell("obs_relay", "E", 2, 0.0, rl=True), "obs.inbox[2].rl[1].E: expected > 0, found 0.0"),
     ("huge int", _mutated("packet", ["seq"], 2**64 - 1),
      "packet.seq: expected int in 0 .. 2^63-1, found 18446744073709551615"),
     ("id range", _mutated("cmd", ["id"], 70000), "cmd.id: expected int in 0 .. 65535, found 70000"),
@@ -353,7 +368,7 @@ def _special(label):
         return pack(m)
     if label == "too many packets":
         m = wire("obs")
-        m["inbox"] = [m["inbox"][0]] * 257
+        m["inbox"] = columns.replicate(m["inbox"], 257)
         return pack(m)
     if label == "deep tree":
         m = wire("config")
@@ -374,8 +389,12 @@ def test_error_text(label, data, text):
 
 def test_schema_error_is_a_value_error_with_the_path():
     with pytest.raises(ValueError) as info:
-        decode(_mutated("obs", ["inbox", 1, "pos"], delete=True))
-    assert info.value.path == "obs.inbox[1].pos"
+        decode(_cell("obs", "pos", 1, float("nan"), axis=0))
+    assert info.value.path == "obs.inbox[1].pos[0]"
+    assert info.value.what == "expected a finite float, found nan"
+    with pytest.raises(ValueError) as info:
+        decode(_mutated("obs", ["inbox", "pos"], delete=True))
+    assert info.value.path == "obs.inbox.pos"
     assert info.value.what == "missing required field"
 
 
@@ -446,4 +465,4 @@ def test_field_tables_come_from_the_message_declarations():
     assert {f.key: f.kind for f in schema.STRUCTS["cmd"].fields} == {
         "k": "int", "id": "int", "u": "vec2", "pkt": "optional", "diag": "struct"}
     assert {f.key: (f.kind, f.sub, f.max_items) for f in schema.STRUCTS["obs"].fields if f.sub} == {
-        "obst": ("list", "obstacle", 256), "inbox": ("list", "packet", 256)}
+        "obst": ("list", "obstacle", 256), "inbox": ("columns", "packet", 256)}

@@ -1,0 +1,382 @@
+"""The columnar ``obs.inbox`` (obs v2; bus/SCHEMA.md, "The inbox"): layout, omission, the
+checks of every column named by row and field, the relay columns (``rl``, ``of``), and
+``encode`` / ``encode_many`` on rows, ``Packet`` objects and numpy scalars."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import struct
+
+import msgpack
+import numpy as np
+import pytest
+
+from bus import schema
+from bus.messages import InboxPacket, NeighbourState, Observation, Packet, StateRow, inbox_entry, inbox_of
+from bus.schema import SchemaError, decode, encode
+from tests.bus import columns
+from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET
+
+GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def rejects(data: bytes) -> str:
+    with pytest.raises(SchemaError) as info:
+        decode(data)
+    return str(info.value)
+
+
+def encode_error(msg) -> str:
+    with pytest.raises(SchemaError) as info:
+        encode(msg)
+    return str(info.value)
+
+
+def state(i: int, **kw) -> NeighbourState:
+    base = dict(sender=i, seq=100 + i, t_sent=0.1 * i, p=(10.0 * i, -2.0 * i), v=(0.5, -0.25 * i),
+                capability=1.0 + i, r_sense_m=600.0, workload=50.0 * i, ratio=50.0 * i / (1.0 + i),
+                ratio_rate=-0.125 * i)
+    return NeighbourState(**{**base, **kw})
+
+
+def packet(i: int, relay=(), **kw) -> Packet:
+    return Packet(**{**dataclasses.asdict(state(i)), **kw}, relay=tuple(relay))
+
+
+def obs_of(inbox, agent: int = 0) -> Observation:
+    return Observation(k=7, t=0.7, agent=agent, p=(1.0, 2.0), v=(0.0, 0.5), inbox=tuple(inbox))
+
+
+def wire_of(o: Observation) -> dict:
+    return msgpack.unpackb(encode(o), raw=False)
+
+
+#: a five-row inbox, rows 1 and 3 relaying (one state and two): of = 1, 3, 3
+RELAY5 = obs_of(inbox_of([packet(1), packet(2, relay=[state(7)]), packet(3), packet(4, relay=[state(8), state(9)]),
+                          packet(5)]))
+
+
+# --- the layout (bus/SCHEMA.md, "The inbox") -----------------------------------------------
+
+
+def test_layout_is_n_then_one_little_endian_bin_per_field():
+    inbox = msgpack.unpackb((GOLDEN_DIR / "obs.msgpack").read_bytes())["inbox"]
+    fields = [f for f in schema.STRUCTS["packet"].fields if f.kind != "list"]
+    assert list(inbox) == ["n"] + [f.key for f in fields]  # table order, "rl" omitted: no relay
+    assert inbox["n"] == 2
+    rows = GOLDEN["obs"].inbox
+    for f in fields:
+        code = "<2q" if f.kind == "int" else "<4d" if f.kind == "vec2" else "<2d"
+        want = [x for r in rows for x in (getattr(r, f.attr) if f.kind == "vec2" else (getattr(r, f.attr),))]
+        assert list(struct.unpack(code, inbox[f.key])) == want, f.key  # vec2: x then y, row by row
+    assert struct.unpack("<2q", inbox["id"]) == (2, 4) and struct.unpack("<4d", inbox["pos"]) == (
+        2510.5, 2388.25, 2300.0, 2300.0)
+
+
+def test_relay_columns_hold_every_rows_entries_with_their_row_in_of():
+    m = wire_of(RELAY5)["inbox"]
+    rl = m["rl"]
+    assert rl["n"] == 3 and columns.values(rl, "of") == [1, 3, 3]
+    assert columns.values(rl, "id") == [7, 8, 9] and columns.values(rl, "pos") == [70.0, -14.0, 80.0, -16.0,
+                                                                                   90.0, -18.0]
+    assert set(rl) == {"n", "of"} | {f.key for f in schema.STRUCTS["state"].fields}
+    got = decode(encode(RELAY5))
+    assert got == RELAY5
+    assert [len(r.relay) for r in got.inbox] == [0, 1, 0, 2, 0]
+    assert type(got.inbox[3]) is InboxPacket and type(got.inbox[3].relay[1]) is StateRow
+    assert got.inbox[3].relay[1].sender == 9 and got.inbox[3].relay[1].p == (90.0, -18.0)
+
+
+def test_empty_inbox_is_omitted_and_an_empty_relay_too():
+    assert "inbox" not in wire_of(obs_of([]))
+    assert decode(encode(obs_of([]))).inbox == ()
+    assert "rl" not in wire_of(obs_of(inbox_of([packet(1), packet(2)])))["inbox"]
+    # what a decoder accepts beyond what auvswarm writes: n = 0 with empty columns, an empty rl
+    m = wire_of(obs_of(inbox_of([packet(1)])))
+    m["inbox"] = columns.replicate(m["inbox"], 0)
+    assert decode(pack(m)).inbox == ()
+    m = wire_of(RELAY5)
+    m["inbox"]["rl"] = {**columns.replicate(m["inbox"]["rl"], 0), "of": b""}
+    assert [r.relay for r in decode(pack(m)).inbox] == [()] * 5
+
+
+def test_decoded_rows_read_like_packets():
+    got = decode(encode(GOLDEN["obs"])).inbox[0]
+    assert isinstance(got, tuple) and got._fields == tuple(Packet.__dataclass_fields__)
+    for f in Packet.__dataclass_fields__:
+        assert getattr(got, f) == getattr(PACKET, f), f
+    assert type(got.t_sent) is float and type(got.sender) is int and type(got.p) is tuple
+
+
+def test_packets_encode_as_their_inbox_rows():
+    pk = [packet(1), packet(2, relay=[state(7), state(8)], u_max_mps2=1.5), packet(3)]
+    rows = inbox_of(pk)
+    assert all(type(r) is InboxPacket for r in rows) and type(rows[1].relay[0]) is StateRow
+    assert inbox_entry(rows[1]) is rows[1]
+    assert encode(obs_of(pk)) == encode(obs_of(rows))
+    assert decode(encode(obs_of(pk))) == obs_of(rows)
+    # a row whose relay holds NeighbourState objects (not yet StateRow) is the same too
+    mixed = rows[1]._replace(relay=(state(7), state(8)))
+    assert encode(obs_of([rows[0], mixed, rows[2]])) == encode(obs_of(rows))
+
+
+# --- structure errors ----------------------------------------------------------------------
+
+
+def test_structure_errors_name_the_column():
+    def with_inbox(change):
+        m = wire_of(RELAY5)
+        change(m["inbox"])
+        return rejects(pack(m))
+
+    assert with_inbox(lambda c: c.pop("n")) == "obs.inbox.n: missing required field"
+    assert with_inbox(lambda c: c.update(n=True)) == "obs.inbox.n: expected int >= 0, found bool True"
+    assert with_inbox(lambda c: c.update(n=-1)) == "obs.inbox.n: expected int >= 0, found int -1"
+    assert with_inbox(lambda c: c.update(n=5.0)) == "obs.inbox.n: expected int >= 0, found float 5.0"
+    assert with_inbox(lambda c: c.update(n=4)) == \
+        "obs.inbox.id: expected bin of 32 bytes (4 x int64), found bin of 40 bytes"
+    assert with_inbox(lambda c: c.update(ts=b"\x00" * 100)) == \
+        "obs.inbox.ts: expected bin of 40 bytes (5 x float64), found bin of 100 bytes"
+    assert with_inbox(lambda c: c.update(pos=c["pos"][:40])) == \
+        "obs.inbox.pos: expected bin of 80 bytes (10 x float64), found bin of 40 bytes"
+    assert with_inbox(lambda c: c.pop("um")) == "obs.inbox.um: missing required field"  # optional fields too
+    assert with_inbox(lambda c: c.update(E="x")) == "obs.inbox.E: expected bin, found str 'x'"
+    assert with_inbox(lambda c: c.update(E=[1.0] * 5)) == "obs.inbox.E: expected bin, found array of 5 items"
+    assert with_inbox(lambda c: c.update(seq=7)) == "obs.inbox.seq: expected bin, found int 7"
+    assert with_inbox(lambda c: c.update(seq=None)) == "obs.inbox.seq: expected bin, found nil"
+    assert with_inbox(lambda c: c["rl"].pop("of")) == "obs.inbox.rl.of: missing required field"
+    assert with_inbox(lambda c: c["rl"].pop("E")) == "obs.inbox.rl.E: missing required field"
+    assert with_inbox(lambda c: c["rl"].update(of=b"\x00" * 16)) == \
+        "obs.inbox.rl.of: expected bin of 24 bytes (3 x int64), found bin of 16 bytes"
+    assert with_inbox(lambda c: c.update(rl=[1])) == "obs.inbox.rl: expected map, found array of 1 item"
+
+
+def test_a_99_row_inbox_names_the_expected_length():
+    m = wire_of(obs_of(inbox_of(packet(i) for i in range(1, 100))))
+    m["inbox"]["ts"] = b"\x00" * 100
+    assert rejects(pack(m)) == "obs.inbox.ts: expected bin of 792 bytes (99 x float64), found bin of 100 bytes"
+
+
+def test_row_count_is_bounded_before_the_columns_are_read():
+    m = wire_of(obs_of(inbox_of([packet(1)])))
+    m["inbox"]["n"] = 257  # the columns still hold one row: the count is checked first
+    assert rejects(pack(m)) == "obs.inbox: expected at most 256 items, found 257"
+    m["inbox"] = columns.replicate(m["inbox"], 256)
+    assert len(decode(pack(m)).inbox) == 256
+    with pytest.raises(SchemaError, match=r"^obs\.inbox: expected at most 256 items, found 257$"):
+        encode(obs_of(inbox_of([packet(1)]) * 257))
+
+
+# --- value errors, named by row and field --------------------------------------------------
+
+
+@pytest.mark.parametrize("key,row,value,axis,text", [
+    ("id", 1, 70000, None, "obs.inbox[1].id: expected int in 0 .. 65535, found 70000"),
+    ("id", 4, -1, None, "obs.inbox[4].id: expected int in 0 .. 65535, found -1"),
+    ("seq", 2, -(2**63), None, "obs.inbox[2].seq: expected int in 0 .. 2^63-1, found -9223372036854775808"),
+    ("ts", 3, -1.0, None, "obs.inbox[3].ts: expected >= 0, found -1.0"),
+    ("ts", 0, math.nan, None, "obs.inbox[0].ts: expected a finite float, found nan"),
+    ("E", 1, 0.0, None, "obs.inbox[1].E: expected > 0, found 0.0"),
+    ("E", 2, -math.inf, None, "obs.inbox[2].E: expected a finite float, found -inf"),
+    ("R", 4, math.inf, None, "obs.inbox[4].R: expected a finite float, found inf"),
+    ("dR", 1, math.nan, None, "obs.inbox[1].dR: expected a finite float, found nan"),
+    ("um", 0, -0.5, None, "obs.inbox[0].um: expected >= 0, found -0.5"),
+    ("pos", 1, math.nan, 1, "obs.inbox[1].pos[1]: expected a finite float, found nan"),
+    ("pos", 4, math.inf, 0, "obs.inbox[4].pos[0]: expected a finite float, found inf"),
+    ("vel", 2, -math.inf, 1, "obs.inbox[2].vel[1]: expected a finite float, found -inf"),
+])
+def test_a_bad_value_is_named_by_its_row_and_field(key, row, value, axis, text):
+    m = wire_of(RELAY5)
+    columns.set_value(m["inbox"], key, row, value, axis)
+    assert rejects(pack(m)) == text
+
+
+def test_the_first_bad_value_is_named():
+    m = wire_of(RELAY5)
+    for row in (3, 1, 4):
+        columns.set_value(m["inbox"], "T", row, -2.0 * row)
+    assert rejects(pack(m)) == "obs.inbox[1].T: expected >= 0, found -2.0"
+    m = wire_of(RELAY5)
+    columns.set_value(m["inbox"], "vel", 2, math.nan, 1)
+    columns.set_value(m["inbox"], "vel", 3, math.nan, 0)
+    assert rejects(pack(m)) == "obs.inbox[2].vel[1]: expected a finite float, found nan"
+
+
+def test_finite_values_whose_sum_overflows_are_accepted():
+    """The column passes are C-level sums and extremes; finite values that overflow the sum
+    are still valid (the per-value check finds nothing)."""
+    big = obs_of(inbox_of([packet(1, p=(1e308, -1e308)), packet(2, p=(1.7e308, -1.7e308))]))
+    assert decode(encode(big)) == big
+    m = wire_of(big)
+    columns.set_value(m["inbox"], "T", 0, 1.5e308)
+    columns.set_value(m["inbox"], "T", 1, 1.5e308)
+    assert [r.workload for r in decode(pack(m)).inbox] == [1.5e308, 1.5e308]
+
+
+def test_int_columns_take_the_full_range_of_their_fields():
+    o = obs_of(inbox_of([packet(0, sender=65535, seq=2**63 - 1), packet(1, sender=0, seq=0)]))
+    assert decode(encode(o)) == o
+
+
+# --- the relay columns ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("of,text", [
+    ([1, 3, 9], "obs.inbox.rl.of[2]: expected nondecreasing row indices in 0 .. 4, found 9"),
+    ([1, 5, 5], "obs.inbox.rl.of[1]: expected nondecreasing row indices in 0 .. 4, found 5"),
+    ([-1, 3, 3], "obs.inbox.rl.of[0]: expected nondecreasing row indices in 0 .. 4, found -1"),
+    ([3, 1, 3], "obs.inbox.rl.of[1]: expected nondecreasing row indices in 0 .. 4, found 1"),
+])
+def test_relay_rows_must_be_in_range_and_nondecreasing(of, text):
+    m = wire_of(RELAY5)
+    m["inbox"]["rl"]["of"] = columns.pack_values("of", of)
+    assert rejects(pack(m)) == text
+
+
+def test_relay_rows_may_be_any_nondecreasing_assignment():
+    m = wire_of(RELAY5)
+    m["inbox"]["rl"]["of"] = columns.pack_values("of", [0, 0, 4])
+    got = decode(pack(m))
+    assert [[s.sender for s in r.relay] for r in got.inbox] == [[7, 8], [], [], [], [9]]
+
+
+@pytest.mark.parametrize("key,item,value,axis,text", [
+    ("E", 0, -1.0, None, "obs.inbox[1].rl[0].E: expected > 0, found -1.0"),
+    ("E", 2, -1.0, None, "obs.inbox[3].rl[1].E: expected > 0, found -1.0"),
+    ("id", 1, 65536, None, "obs.inbox[3].rl[0].id: expected int in 0 .. 65535, found 65536"),
+    ("ts", 2, math.nan, None, "obs.inbox[3].rl[1].ts: expected a finite float, found nan"),
+    ("pos", 2, math.inf, 1, "obs.inbox[3].rl[1].pos[1]: expected a finite float, found inf"),
+])
+def test_an_error_inside_a_relayed_entry_is_named_by_its_row_and_place(key, item, value, axis, text):
+    m = wire_of(RELAY5)
+    columns.set_value(m["inbox"]["rl"], key, item, value, axis)
+    assert rejects(pack(m)) == text
+
+
+def test_relay_count_per_row_and_in_all():
+    two = obs_of(inbox_of([packet(1), packet(2)]))
+    m = wire_of(two)
+    one = wire_of(obs_of(inbox_of([packet(2, relay=[state(9)])])))["inbox"]["rl"]
+    m["inbox"]["rl"] = {**columns.replicate(one, 257), "of": columns.pack_values("of", [0] * 257)}
+    assert rejects(pack(m)) == "obs.inbox[0].rl: expected at most 256 items, found 257"
+    m["inbox"]["rl"]["of"] = columns.pack_values("of", [0] * 128 + [1] * 129)  # 257 in all, <= 256 a row
+    got = decode(pack(m))
+    assert [len(r.relay) for r in got.inbox] == [128, 129]
+    m["inbox"]["rl"]["n"] = 513  # more than 2 rows x 256: refused before the columns are read
+    assert rejects(pack(m)) == "obs.inbox.rl: expected at most 512 items, found 513"
+
+
+def test_more_relayed_states_in_all_than_one_row_may_hold_round_trip():
+    """Nine rows of 40 relayed states (as a scenario's relay bound allows at N = 10): the
+    decoder takes what the encoder writes."""
+    o = obs_of(inbox_of(packet(100 + j, relay=[state(i) for i in range(40)]) for j in range(9)))
+    data = encode(o)
+    assert msgpack.unpackb(data)["inbox"]["rl"]["n"] == 360
+    assert decode(data) == o
+
+
+def test_encode_names_relay_errors_by_row_and_place():
+    good = [packet(1), packet(2, relay=[state(7)]), packet(3, relay=[state(8), state(9, capability=-1.0)])]
+    assert encode_error(obs_of(good)) == "obs.inbox[2].rl[1].E: expected > 0, found -1.0"
+    assert encode_error(obs_of([packet(1, relay=[state(2)] * 257)])) == \
+        "obs.inbox[0].rl: expected at most 256 items, found 257"
+    assert encode_error(obs_of([packet(1)]).__class__(
+        k=0, t=0.0, agent=0, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(inbox_entry(packet(1))._replace(relay=None),))) == \
+        "obs.inbox[0].rl: expected array, found nil"
+    assert encode_error(obs_of([packet(1, relay=[(1, 2)])])).startswith("obs.inbox[0].rl[0]: expected a StateRow")
+
+
+# --- encode: value types as the field checkers take them -----------------------------------
+
+
+def test_numpy_scalars_and_ints_in_float_columns_are_accepted():
+    row = GOLDEN["obs"].inbox[0]
+    conv = row._replace(sender=np.int64(2), seq=np.uint16(41), t_sent=np.float64(4.1), capability=np.float32(1.5),
+                        r_sense_m=600, workload=1362, ratio=np.int32(908), p=np.array([2510.5, 2388.25]),
+                        v=(np.float64(1.5), -0.75))
+    o = dataclasses.replace(GOLDEN["obs"], inbox=(conv, GOLDEN["obs"].inbox[1]))
+    assert encode(o) == (GOLDEN_DIR / "obs.msgpack").read_bytes()
+    assert schema.encode_many([o, o]) == [encode(o)] * 2
+
+
+@pytest.mark.parametrize("attrs,text", [
+    (dict(capability=True), "obs.inbox[0].E: expected float64, found bool True"),
+    (dict(sender=True), "obs.inbox[0].id: expected int, found bool True"),
+    (dict(p=(True, 0.0)), "obs.inbox[0].pos[0]: expected float64, found bool True"),
+    (dict(sender=2.0), "obs.inbox[0].id: expected int, found float 2.0"),
+    (dict(workload=2**60), "obs.inbox[0].T: expected a float, found int 1152921504606846976 (beyond 2^53)"),
+    (dict(ratio="908"), "obs.inbox[0].R: expected float64, found str '908'"),
+    (dict(v=(1.0, 2.0, 3.0)), "obs.inbox[0].vel: expected array of 2 floats, found array of 3 items"),
+    (dict(t_sent=-0.5), "obs.inbox[0].ts: expected >= 0, found -0.5"),
+])
+def test_encode_refuses_what_the_checkers_refuse(attrs, text):
+    o = obs_of([packet(1), packet(2)])
+    bad = o.inbox[0].__class__(**{**{f: getattr(o.inbox[0], f) for f in Packet.__dataclass_fields__}, **attrs})
+    assert encode_error(obs_of([bad, packet(2)])) == text
+    assert encode_error(obs_of(inbox_of([packet(1)]) + (inbox_entry(packet(2))._replace(**attrs),))) == \
+        text.replace("inbox[0]", "inbox[1]")
+
+
+def test_numpy_bools_are_refused_too():
+    assert encode_error(obs_of([packet(1, seq=np.bool_(False))])).startswith("obs.inbox[0].seq: expected int, found ")
+    assert encode_error(obs_of([packet(1, workload=np.bool_(True))])).startswith(
+        "obs.inbox[0].T: expected float64, found ")
+
+
+def test_a_relayed_state_gets_the_same_checks():
+    assert encode_error(obs_of([packet(1, relay=[state(2, capability=True)])])) == \
+        "obs.inbox[0].rl[0].E: expected float64, found bool True"
+    conv = obs_of([packet(1, relay=[state(2, capability=np.float64(3.0), workload=100)])])
+    assert decode(encode(conv)) == obs_of(inbox_of([packet(1, relay=[state(2, workload=100.0)])]))
+
+
+def test_a_row_that_is_not_a_packet_is_refused():
+    assert encode_error(obs_of([packet(1), (1, 2, 3)])).startswith("obs.inbox[1]: expected a InboxPacket")
+
+
+# --- encode_many ---------------------------------------------------------------------------
+
+
+def test_encode_many_is_encode_with_shared_and_relay_rows():
+    """One tick: the rows shared between observations (some relaying) are checked and packed
+    once; every message's bytes are encode's."""
+    rows = inbox_of([packet(i, relay=[state((i + k) % 30) for k in range(i % 4)]) for i in range(30)])
+    obs = [obs_of([r for r in rows if r.sender != a and (r.sender + a) % 3], agent=a) for a in range(30)]
+    obs.append(obs_of([], agent=30))
+    out = schema.encode_many(obs)
+    assert out == [encode(o) for o in obs]
+    assert [decode(b) for b in out] == obs
+    plain = [obs_of([r._replace(relay=()) for r in o.inbox], agent=o.agent) for o in obs]  # no relay at all
+    assert schema.encode_many(plain) == [encode(o) for o in plain]
+
+
+def test_encode_many_of_packet_objects_is_encode():
+    """Packets (not rows) are converted message by message: a converted row is a temporary,
+    so what is packed once is keyed by the caller's packet, never by the temporary."""
+    obs = [obs_of([packet(10 * j + i) for i in range(3)], agent=j) for j in range(6)]
+    shared = [packet(i) for i in range(5)]
+    obs += [obs_of(shared[a:], agent=a) for a in range(5)]
+    out = schema.encode_many(obs)
+    assert out == [encode(o) for o in obs]
+    assert [[r.sender for r in decode(b).inbox] for b in out[:3]] == [[0, 1, 2], [10, 11, 12], [20, 21, 22]]
+
+
+def test_encode_many_names_a_bad_row_by_its_place_in_each_message():
+    good, bad = inbox_of([packet(1), packet(2, p=(math.nan, 0.0))])
+    with pytest.raises(SchemaError, match=r"^obs\.inbox\[2\]\.pos\[0\]: expected a finite float, found nan$"):
+        schema.encode_many([obs_of([good]), obs_of([good, good, bad])])
+    with pytest.raises(SchemaError, match=r"^obs\.inbox\[0\]\.pos\[0\]: expected a finite float, found nan$"):
+        schema.encode_many([obs_of([good]), obs_of([bad, good])])
+
+
+def test_golden_relay_observation_layout():
+    m = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
+    assert m["v"] == 2 and "obst" in m and m["inbox"]["n"] == 3
+    assert columns.values(m["inbox"]["rl"], "of") == [0, 2, 2]
+    assert decode((GOLDEN_DIR / "obs_relay.msgpack").read_bytes()) == GOLDEN_EXTRA["obs_relay"]
