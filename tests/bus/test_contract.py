@@ -11,6 +11,7 @@ import pytest
 from bus import schema
 from bus.keys import RunKeys
 from bus.schema import MESSAGES, STRUCTS, TABLE_HEADER, SchemaError, decode, describe
+from tests.bus import columns
 
 DOC = (pathlib.Path(schema.__file__).with_name("SCHEMA.md")).read_text()
 GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
@@ -77,6 +78,48 @@ def test_worked_example_annotation_covers_every_byte():
     assert bytes.fromhex(text) == (GOLDEN_DIR / "packet.msgpack").read_bytes()
 
 
+def _golden_obs(name: str) -> dict:
+    return msgpack.unpackb((GOLDEN_DIR / f"{name}.msgpack").read_bytes(), raw=False)
+
+
+def test_inbox_worked_example_is_the_golden_obs_inbox_byte_for_byte():
+    block = re.search(r"<!-- golden:obs\.inbox -->\n```\n(.*?)```", DOC, re.S).group(1)
+    text = "".join(line.split("#")[0] for line in block.splitlines())
+    inbox = _golden_obs("obs")["inbox"]
+    assert bytes.fromhex(text) == msgpack.packb(inbox, use_bin_type=True)
+    assert f"{len(bytes.fromhex(text))} of its {len((GOLDEN_DIR / 'obs.msgpack').read_bytes())} bytes" in DOC
+
+
+def test_relay_columns_example_is_the_golden_obs_relay_inbox():
+    block = re.search(r"<!-- golden:obs_relay\.inbox -->\n```\n(.*?)\n```", DOC, re.S).group(1)
+    assert block == columns.render(_golden_obs("obs_relay")["inbox"])
+
+
+def doc_inbox_decoder():
+    """The document's plain-msgpack inbox decoder (the ``<!-- decoder:inbox -->`` block), run
+    without auvswarm code: its namespace."""
+    return columns.doc_decoder(DOC)
+
+
+@pytest.mark.parametrize("name", ["obs", "obs_relay"])
+def test_documented_decoder_reads_the_golden_inboxes(name):
+    """The document's sketch with plain msgpack and struct gives the packets ``decode`` gives."""
+    got = doc_inbox_decoder()["inbox_packets"](_golden_obs(name))
+    want = decode((GOLDEN_DIR / f"{name}.msgpack").read_bytes()).inbox
+    keys = {f.attr: f.key for f in STRUCTS["packet"].fields}
+
+    def plain(row):
+        return {keys[a]: [plain(s) for s in x] if a == "relay" else list(x) if a in ("p", "v") else x
+                for a, x in zip(row._fields, row)}
+
+    assert got == [plain(r) for r in want]
+    assert name != "obs_relay" or [len(p["rl"]) for p in got] == [1, 0, 2]
+
+
+def test_documented_decoder_reads_an_absent_inbox_as_empty():
+    assert doc_inbox_decoder()["inbox_packets"]({"type": "obs", "v": 2}) == []
+
+
 def _doc_error_rows():
     section = DOC.split("## 4.")[1].split("## 5.")[0]
     return re.findall(r"^\| ([a-z -]+) \| `([^`]+)` \|$", section, re.M)
@@ -94,9 +137,9 @@ def _example_input(problem: str) -> bytes:
     if problem == "unknown type":
         return pk({"type": "foo"})
     if problem == "version":
-        return pk({**obs, "v": 2})
+        return pk({**obs, "v": 1})
     if problem == "missing field":
-        del obs["inbox"][1]["ts"]
+        del obs["inbox"]["ts"]
     elif problem == "wrong type":
         obs["k"] = True
     elif problem == "non-finite":
@@ -106,7 +149,19 @@ def _example_input(problem: str) -> bytes:
     elif problem == "oversize":
         return b"\x00" * 70000
     elif problem == "too many items":
-        obs["inbox"] = obs["inbox"][:1] * 257
+        obs["inbox"] = columns.replicate(obs["inbox"], 257)
+    elif problem == "column not bin":
+        obs["inbox"]["ts"] = [4.1, 4.0]
+    elif problem == "column length":
+        obs["inbox"]["ts"] = b"\x00" * 100
+    elif problem == "column value":
+        columns.set_value(obs["inbox"], "pos", 1, float("nan"), axis=1)
+    elif problem == "relay rows":
+        obs = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
+        columns.set_value(obs["inbox"]["rl"], "of", 2, 9)
+    elif problem == "relayed value":
+        obs = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
+        columns.set_value(obs["inbox"]["rl"], "E", 2, -1.0)
     else:
         raise KeyError(problem)
     return pk(obs)
@@ -114,7 +169,7 @@ def _example_input(problem: str) -> bytes:
 
 def test_documented_error_texts_are_the_real_ones():
     rows = _doc_error_rows()
-    assert len(rows) == 11
+    assert len(rows) == 16
     for problem, text in rows:
         with pytest.raises(SchemaError) as info:
             decode(_example_input(problem))

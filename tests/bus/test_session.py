@@ -19,6 +19,7 @@ from bus import session as S
 from bus.keys import RunKeys
 from bus.messages import Hello, Stop
 from bus.schema import decode, encode
+from tests.bus.columns import doc_decoder
 from tests.bus.golden_values import GOLDEN
 
 T = 5.0  # seconds: per-await timeout
@@ -243,7 +244,8 @@ async def test_config_is_served_to_queries():
 @pytest.mark.zenoh
 @pytest.mark.timeout(30)
 def test_third_party_plain_session_decodes_per_the_document():
-    """A tool with plain zenoh + plain msgpack (no bus code) sees and decodes the traffic."""
+    """A tool with plain zenoh + plain msgpack (no bus code) sees and decodes the traffic; the
+    inbox's columns with the document's plain-msgpack + struct decoder (bus/SCHEMA.md, "The inbox")."""
     k = RunKeys("third")
     ep = S.loopback_endpoint(S.free_port())
     with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
@@ -275,9 +277,11 @@ def test_third_party_plain_session_decodes_per_the_document():
     by_type = {m["type"]: (key, m) for key, m in seen}
     assert sorted(by_type) == sorted(pubs)
     key, obs = by_type["obs"]
-    assert key == "auvswarm/v1/third/obs/3" and obs["v"] == 1
+    assert key == "auvswarm/v1/third/obs/3" and obs["v"] == 2
     assert obs["k"] == 42 and obs["id"] == 3 and obs["pos"] == [2400.0, 2650.5]
-    assert obs["inbox"][0]["id"] == 2 and obs["inbox"][0]["R"] == 908.0
+    inbox = doc_decoder()["inbox_packets"](obs)
+    assert [p["id"] for p in inbox] == [2, 4] and [p["R"] for p in inbox] == [908.0, 908.0]
+    assert inbox[0]["pos"] == [2510.5, 2388.25] and inbox[1]["E"] == 2.5 and inbox[1]["rl"] == []
     assert obs["obst"][0] == {"c": [2500.0, 3300.0], "r": 300.0}
     assert by_type["cmd"][1]["u"] == [1.5, -0.25] and by_type["cmd"][1]["diag"]["qp"] == "solved"
     assert by_type["config"][1]["setup"]["n_agents"] == 5
