@@ -1,20 +1,26 @@
 """A plain third-party Zenoh session (plain ``zenoh`` + plain ``msgpack`` + ``json``, no auvswarm
 code) logged in with the run's observer identity (``observer.json`` of ``--credentials DIR``)
 on a real run's ``--listen`` endpoint sees every message type of the run and decodes it per
-``bus/SCHEMA.md``; what it publishes goes nowhere (README *Security*)."""
+``bus/SCHEMA.md`` (the observations' columnar inbox with the document's own plain msgpack +
+struct decoder, "The inbox"); what it publishes goes nowhere (README *Security*)."""
 
 from __future__ import annotations
 
 import json
+import math
 import time
 
 import msgpack
 import pytest
 import zenoh
 
+from tests.bus.columns import doc_decoder
 from tests.integration.conftest import OBSTACLES
 
 pytestmark = pytest.mark.zenoh
+
+#: bus/SCHEMA.md §6: obs is at version 2, every other message type at version 1
+VERSIONS = {"obs": 2}
 
 
 def observer_session(endpoint: str, observer_file, deadline_s: float, alive):
@@ -75,13 +81,20 @@ def test_observer_tool_on_listen_decodes_all_traffic_and_cannot_publish(launch, 
     assert {"obs", "cmd", "hello", "start", "stop", "bye"} <= types, types
     assert len(config) == 1 and msgpack.unpackb(config[0])["type"] == "config"
     assert prefix + "alive/world" in tokens and prefix + "alive/0" in tokens
+    inbox_packets = doc_decoder()["inbox_packets"]
+    n_packets = 0
     for key, m in seen:
-        assert m["v"] == 1
+        assert m["v"] == VERSIONS.get(m["type"], 1), m["type"]
         if m["type"] == "obs":
             assert key == prefix + f"obs/{m['id']}"
             assert len(m["pos"]) == 2 and len(m["vel"]) == 2 and isinstance(m["k"], int)
-            for pkt in m.get("inbox", []):
-                assert {"id", "seq", "ts", "pos", "vel", "E", "r", "T", "R"} <= set(pkt)
+            assert "inbox" not in m or (type(m["inbox"]) is dict and m["inbox"]["n"] > 0)  # omitted when empty
+            packets = inbox_packets(m)
+            for pkt in packets:
+                assert {"id", "seq", "ts", "pos", "vel", "E", "r", "T", "R", "dR", "um", "rl"} <= set(pkt)
+                assert pkt["id"] != m["id"] and 0 <= pkt["ts"] <= m["t"] and pkt["E"] > 0
+                assert all(math.isfinite(x) for x in pkt["pos"] + pkt["vel"]) and len(pkt["pos"]) == 2
+            n_packets += len(packets)
         elif m["type"] == "cmd":
             assert key == prefix + f"cmd/{m['id']}"
             assert len(m["u"]) == 2
@@ -89,6 +102,7 @@ def test_observer_tool_on_listen_decodes_all_traffic_and_cannot_publish(launch, 
     n_obs = sum(1 for _, m in seen if m["type"] == "obs")
     # the tool joined before the first tick: it saw every observation of the run
     assert n_obs == summary["ticks"] * summary["n_agents"], (n_obs, summary["ticks"])
+    assert n_packets > 0, "no observation carried a packet"
     assert [m["reason"] for _, m in seen if m["type"] == "stop"] == ["done"]
     # and nothing it sent reached the world
     assert summary["rejected_messages"] == 0 and summary["unresponsive_ticks"] == {}
