@@ -14,7 +14,8 @@ machine disturbs least) over ``--repeats`` of ``--number`` calls, and the ratio 
 ``--msgspec`` also times msgspec (the alternative ``bus/schema.py`` weighs): decoding into
 msgspec Structs built from ``bus.schema.STRUCTS`` (same keys, bounds and defaults; no
 ``type``/``v`` check), and that plus the conversion into the frozen ``bus.messages``
-dataclasses the program uses (msgspec cannot rename dataclass fields).
+dataclasses the program uses (msgspec cannot rename dataclass fields). Only ``cmd`` since
+obs v2: msgspec Structs cannot express the inbox's columns (bus/SCHEMA.md, "The inbox").
 """
 
 from __future__ import annotations
@@ -134,13 +135,14 @@ def msgspec_cases() -> dict:
         return s.cls(*values)
 
     out = {}
-    for name, msg in tick_messages().items():
-        if name == "packet":
+    for label, msg in tick_messages().items():
+        name = next(n for n, m in schema.MESSAGES.items() if m.cls is type(msg))
+        if label == "packet" or any(f.kind == "columns" for f in schema.STRUCTS[name].fields):
             continue
         dec, data = msgspec.msgpack.Decoder(struct(name)).decode, schema.encode(msg)
         assert to_dataclass(dec(data), name) == msg
-        out[f"{name} msgspec Struct"] = lambda dec=dec, data=data: dec(data)
-        out[f"{name} msgspec+dataclass"] = lambda dec=dec, data=data, name=name: to_dataclass(dec(data), name)
+        out[f"{label} msgspec Struct"] = lambda dec=dec, data=data: dec(data)
+        out[f"{label} msgspec+dataclass"] = lambda dec=dec, data=data, name=name: to_dataclass(dec(data), name)
     return out
 
 
