@@ -527,16 +527,18 @@ class _Columns:
         rows = [r if type(r) is self.row else self._row(r, i) for i, r in enumerate(x)]
         if memo is None or (self.sub is not None and any(r[-1] for r in rows)):
             return self._encode_rows(rows)
-        pieces = []
+        pieces, seen = [], memo.get(self)  # this field's own table: a row's pieces, never a list item's bytes
+        if seen is None:
+            seen = memo[self] = {}
         for i, r in enumerate(rows):  # keyed by the caller's object: a converted row is a temporary
-            got = memo.get(id(x[i]))
+            got = seen.get(id(x[i]))
             if got is None:
                 try:
                     enc = self._encode_rows([r])
-                except _Bad as e:
-                    e.parts[-1] = f"[{i}]"
+                except _Bad as e:  # the path of the one-row encoding starts with "[0]"
+                    e.parts[-1] = f"[{i}]{e.parts[-1][3:]}"
                     raise
-                got = memo[id(x[i])] = tuple(enc[c[0]] for c in self.cols)
+                got = seen[id(x[i])] = tuple(enc[c[0]] for c in self.cols)
             pieces.append(got)
         out: dict[str, Any] = {"n": len(rows)}
         for c, col in enumerate(self.cols):
