@@ -38,6 +38,17 @@ def encode_error(msg) -> str:
     return str(info.value)
 
 
+def encode_many_error(*msgs) -> str:
+    """``encode_many``'s error for ``msgs`` (whose last message is bad and the others fine): it
+    must be ``encode``'s for the bad one."""
+    for m in msgs[:-1]:
+        encode(m)
+    with pytest.raises(SchemaError) as info:
+        schema.encode_many(msgs)
+    assert str(info.value) == encode_error(msgs[-1])
+    return str(info.value)
+
+
 def state(i: int, **kw) -> NeighbourState:
     base = dict(sender=i, seq=100 + i, t_sent=0.1 * i, p=(10.0 * i, -2.0 * i), v=(0.5, -0.25 * i),
                 capability=1.0 + i, r_sense_m=600.0, workload=50.0 * i, ratio=50.0 * i / (1.0 + i),
@@ -319,8 +330,10 @@ def test_encode_refuses_what_the_checkers_refuse(attrs, text):
     o = obs_of([packet(1), packet(2)])
     bad = o.inbox[0].__class__(**{**{f: getattr(o.inbox[0], f) for f in Packet.__dataclass_fields__}, **attrs})
     assert encode_error(obs_of([bad, packet(2)])) == text
-    assert encode_error(obs_of(inbox_of([packet(1)]) + (inbox_entry(packet(2))._replace(**attrs),))) == \
-        text.replace("inbox[0]", "inbox[1]")
+    row = inbox_entry(packet(2))._replace(**attrs)
+    assert encode_error(obs_of(inbox_of([packet(1)]) + (row,))) == text.replace("inbox[0]", "inbox[1]")
+    good = inbox_entry(packet(1))
+    assert encode_many_error(obs_of([good]), obs_of([good, row])) == text.replace("inbox[0]", "inbox[1]")
 
 
 def test_numpy_bools_are_refused_too():
@@ -365,6 +378,25 @@ def test_encode_many_of_packet_objects_is_encode():
     out = schema.encode_many(obs)
     assert out == [encode(o) for o in obs]
     assert [[r.sender for r in decode(b).inbox] for b in out[:3]] == [[0, 1, 2], [10, 11, 12], [20, 21, 22]]
+
+
+def test_encode_many_errors_are_encodes_for_bad_relays():
+    row = inbox_entry(packet(1))
+    for relay, text in [(None, "expected array, found nil"), ("", "expected array, found str ''"),
+                        (0, "expected array, found int 0")]:
+        assert encode_many_error(obs_of([row]), obs_of([row, row._replace(relay=relay)])) == \
+            f"obs.inbox[1].rl: {text}"
+    bad = packet(2, relay=[state(3), state(4, r_sense_m=0.0)])
+    assert encode_many_error(obs_of([row]), obs_of([row, packet(3), bad])) == \
+        "obs.inbox[2].rl[1].r: expected > 0, found 0.0"
+
+
+def test_encode_many_keeps_inbox_rows_and_obstacles_apart():
+    """A row packed for one observation's inbox and (wrongly) given as another's obstacle is
+    refused as encode refuses it, not spliced as an obstacle's bytes."""
+    row = inbox_entry(packet(1))
+    wrong = Observation(k=7, t=0.7, agent=1, p=(1.0, 2.0), v=(0.0, 0.5), obstacles=(row,))
+    assert encode_many_error(obs_of([row]), wrong) == "obs.obst[0]: expected Obstacle, found InboxPacket"
 
 
 def test_encode_many_names_a_bad_row_by_its_place_in_each_message():
