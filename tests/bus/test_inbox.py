@@ -12,12 +12,15 @@ import struct
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bus import schema
 from bus.messages import InboxPacket, NeighbourState, Observation, Packet, StateRow, inbox_entry, inbox_of
 from bus.schema import SchemaError, decode, encode
 from tests.bus import columns
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET
+from tests.bus.strategies import struct_strategy
 
 GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
 
@@ -412,3 +415,41 @@ def test_golden_relay_observation_layout():
     assert m["v"] == 2 and "obst" in m and m["inbox"]["n"] == 3
     assert columns.values(m["inbox"]["rl"], "of") == [0, 2, 2]
     assert decode((GOLDEN_DIR / "obs_relay.msgpack").read_bytes()) == GOLDEN_EXTRA["obs_relay"]
+
+
+def _bad_value_cases():
+    """(key, kind, relay?) for every column of the inbox and of its relay."""
+    out = []
+    for rl, struct_name in ((False, "packet"), (True, "state")):
+        out += [(f.key, f.kind, rl) for f in schema.STRUCTS[struct_name].fields if f.kind in ("int", "float", "vec2")]
+    return out
+
+
+@pytest.mark.parametrize("key,kind,rl", _bad_value_cases())
+def test_every_column_names_every_row(key, kind, rl):
+    """Each value of each column, made bad on its own, is named by its row (a relayed entry:
+    its row and place) and its field (a vec2: and its axis)."""
+    places = [(1, 0), (3, 0), (3, 1)] if rl else [(i, None) for i in range(5)]  # RELAY5: of = 1, 3, 3
+    for item, (row, place) in enumerate(places):
+        for axis in ((0, 1) if kind == "vec2" else (None,)):
+            m = wire_of(RELAY5)
+            target = m["inbox"]["rl"] if rl else m["inbox"]
+            columns.set_value(target, key, item, -1 if kind == "int" else math.nan, axis)
+            path = f"obs.inbox[{row}]" + (f".rl[{place}]" if rl else "") + f".{key}" + (
+                f"[{axis}]" if axis is not None else "")
+            what = "expected int in 0 .. " if kind == "int" else "expected a finite float, found nan"
+            got = rejects(pack(m))
+            assert got.startswith(f"{path}: {what}"), got
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(struct_strategy("packet"), min_size=1, max_size=6),
+       st.lists(st.lists(st.integers(0, 5), max_size=8), max_size=5), st.booleans())
+def test_encode_many_with_shared_rows_is_encode_property(pool, picks, as_rows):
+    """Observations drawing packets (with or without relays; as rows or as ``Packet``
+    objects) from one pool, some twice."""
+    pool = inbox_of(pool) if as_rows else pool
+    obs = [obs_of([pool[i % len(pool)] for i in pick], agent=a) for a, pick in enumerate(picks)]
+    out = schema.encode_many(obs)
+    assert out == [encode(o) for o in obs]
+    assert [decode(b) for b in out] == [dataclasses.replace(o, inbox=inbox_of(o.inbox)) for o in obs]
