@@ -456,8 +456,10 @@ class _Records:
 
     # -- decode -----------------------------------------------------------------------------
 
-    def _words(self, m: Any) -> tuple[int, tuple]:
-        """(n, the unpacked words of the n records) of a records map."""
+    def _words(self, m: Any, n_max: int | None = None) -> tuple[int, tuple]:
+        """(n, the unpacked words of the n records) of a records map of at most ``n_max``
+        records (default: the field's)."""
+        n_max = self.n_max if n_max is None else n_max
         if type(m) is not dict:
             raise _Bad(f"expected map, found {_describe(m)}")
         n = m.get("n", _MISSING)
@@ -465,8 +467,8 @@ class _Records:
             raise _Bad("missing required field", ".n")
         if type(n) is not int or n < 0:
             raise _Bad(f"expected int >= 0, found {_describe(n)}", ".n")
-        if n > self.n_max:
-            raise _Bad(f"expected at most {self.n_max} items, found {n}")
+        if n > n_max:
+            raise _Bad(f"expected at most {n_max} items, found {n}")
         x = m.get("rows", _MISSING)
         if x is _MISSING:
             raise _Bad("missing required field", ".rows")
@@ -506,26 +508,40 @@ class _Records:
         x = m.get(key, _MISSING)
         if x is _MISSING:
             return itertools.repeat((), n)
-        try:
-            k, words = sub._words(x)
-            cols = sub._columns(k, words)
+        try:  # each of the n rows holds at most sub.n_max items
+            k, words = sub._words(x, n * sub.n_max)
         except _Bad as e:
             raise e.at(f".{key}") from None
         of = words[0::sub.words]
         for j, i in enumerate(of):
             if not (0 <= i < n and (j == 0 or i >= of[j - 1])):
-                raise _Bad(f"expected nondecreasing row indices in 0 .. {n - 1}, found {_describe(i)}",
-                           f".{key}[{j}].of")
-        rows = list(map(tuple.__new__, itertools.repeat(sub.row, k), zip(*cols)))
-        out = [()] * n
+                raise _Bad(f"expected nondecreasing row indices in 0 .. {n - 1}, found {i}", f".{key}[{j}].of")
+        spans = []
         j = 0
         for i, group in itertools.groupby(of):
             c = len(list(group))
             if c > sub.n_max:
                 raise _Bad(f"expected at most {sub.n_max} items, found {c}", f"[{i}].{key}")
-            out[i] = tuple(rows[j:j + c])
+            spans.append((i, j, j + c))
             j += c
+        try:
+            cols = sub._columns(k, words)
+        except _Bad as e:
+            raise self._item_error(e, of) from None
+        rows = list(map(tuple.__new__, itertools.repeat(sub.row, k), zip(*cols)))
+        out = [()] * n
+        for i, a, b in spans:
+            out[i] = tuple(rows[a:b])
         return out
+
+    def _item_error(self, e: _Bad, of: typing.Sequence[int]) -> _Bad:
+        """Error ``e`` of item j of the list's records (path ``[j]...``), renamed by its row and
+        its place in that row's list (``[i].rl[k]``, as in a map of fields); ``of``: each
+        item's row."""
+        head, _, tail = e.parts[-1][1:].partition("]")
+        j = int(head)
+        e.parts[-1] = f"[{j - of.index(of[j])}]{tail}"
+        return e.at(f".{self.sub[0]}").at(f"[{of[j]}]")
 
     # -- encode -----------------------------------------------------------------------------
 
@@ -617,10 +633,8 @@ class _Records:
             if items:
                 try:
                     out[key] = sub._encode_rows(items, owner)
-                except _Bad as e:  # name the item by its row and its place in that row's list
-                    j = int(e.parts[-1][1:-1])
-                    e.parts[-1] = f"[{j - owner.index(owner[j])}]"
-                    raise e.at(f".{key}").at(f"[{owner[j]}]") from None
+                except _Bad as e:
+                    raise self._item_error(e, owner) from None
         return out
 
 
