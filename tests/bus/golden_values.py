@@ -48,7 +48,7 @@ GOLDEN = {
 #: ``packet_relay``: agent 2's packet with agent.relay (its u_max and two relayed states, each
 #: with its subject's own seq and send time); a decoder without the relay fields reads
 #: ``PACKET`` out of it. ``obs_relay``: an observation of three packets whose first and third
-#: carry relay digests (one and two states: the inbox's ``rl`` columns with ``of`` = 0, 2, 2).
+#: carry relay digests (one and two states: the inbox's ``rl`` records with ``of`` = 0, 2, 2).
 GOLDEN_EXTRA = {
     "packet_relay": dataclasses.replace(PACKET, u_max_mps2=1.5, relay=(
         NeighbourState(sender=0, seq=39, t_sent=3.9, p=(2100.0, 2750.5), v=(0.25, 1.0), capability=1.0,

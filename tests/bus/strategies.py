@@ -47,7 +47,7 @@ def field_strategy(f: Field):
         return st.one_of(st.none(), struct_strategy(f.sub))
     if k == "list":
         return st.lists(struct_strategy(f.sub), max_size=_MAX_ITEMS).map(tuple)
-    if k == "columns":  # rows (bus.messages.ROWS) made from the struct's dataclass values
+    if k == "records":  # rows (bus.messages.ROWS) made from the struct's dataclass values
         return st.lists(struct_strategy(f.sub).map(inbox_entry), max_size=_MAX_ITEMS).map(tuple)
     if k == "tree":
         return st.dictionaries(st.text(min_size=1, max_size=8), _tree, max_size=4)

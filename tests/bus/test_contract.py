@@ -11,7 +11,7 @@ import pytest
 from bus import schema
 from bus.keys import RunKeys
 from bus.schema import MESSAGES, STRUCTS, TABLE_HEADER, SchemaError, decode, describe
-from tests.bus import columns
+from tests.bus import records
 
 DOC = (pathlib.Path(schema.__file__).with_name("SCHEMA.md")).read_text()
 GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")

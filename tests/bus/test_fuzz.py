@@ -26,7 +26,7 @@ N = int(os.environ.get("AUVSWARM_FUZZ_N", "100000"))
 SEED = 20260512
 
 #: the corpus: every type's golden vector, and the relay vectors (the packet's ``rl`` list and
-#: the inbox's ``rl`` columns); ``TYPE_OF``: the message type of each
+#: the inbox's ``rl`` records); ``TYPE_OF``: the message type of each
 TYPE_OF = {name: name for name in MESSAGES} | {"packet_relay": "packet", "obs_relay": "obs"}
 GOLDEN = {name: (GOLDEN_DIR / f"{name}.msgpack").read_bytes() for name in sorted(TYPE_OF)}
 
@@ -52,13 +52,12 @@ def _paths(node, prefix=()):
 
 
 def _required_keys():
-    """Wire keys that are required in some struct, by struct name (plus type/v). In the
-    inbox's columns (bus/SCHEMA.md, "The inbox") ``n`` and every scalar column are required,
-    optional fields too; the relay's columns also need ``of``; ``rl`` itself is optional."""
+    """Wire keys that are required in some struct, by struct name (plus type/v). A records
+    map (the inbox and its relay; bus/SCHEMA.md, "The inbox") requires ``n`` and ``rows``;
+    ``rl`` itself is optional."""
     out = {name: {f.key for f in s.fields if f.required} for name, s in STRUCTS.items()}
-    scalar = {f.key for f in STRUCTS["packet"].fields if f.kind in ("int", "float", "vec2")}
-    out["inbox"] = {"n"} | scalar
-    out["inbox.rl"] = {"n", "of"} | scalar
+    out["inbox"] = {"n", "rows"}
+    out["inbox.rl"] = {"n", "rows"}
     return out
 
 
@@ -68,7 +67,7 @@ _NESTED_OF = {("obs", "inbox"): "inbox", ("inbox", "rl"): "inbox.rl", ("cmd", "p
 
 
 def _struct_at(msg_type: str, path: tuple) -> str | None:
-    """The struct (or columns map) whose map holds the last key of ``path`` (None: inside
+    """The struct (or records map) whose map holds the last key of ``path`` (None: inside
     a config tree or a vector)."""
     struct = msg_type
     for p in path[:-1]:

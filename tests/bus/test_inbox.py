@@ -1,6 +1,7 @@
-"""The columnar ``obs.inbox`` (obs v2; bus/SCHEMA.md, "The inbox"): layout, omission, the
-checks of every column named by row and field, the relay columns (``rl``, ``of``), and
-``encode`` / ``encode_many`` on rows, ``Packet`` objects and numpy scalars."""
+"""The ``obs.inbox`` records (obs v2; bus/SCHEMA.md, "The inbox"): layout, omission, the
+checks of every field of every record named by row and field, the relay records (``rl``,
+led by ``of``), and ``encode`` / ``encode_many`` on rows, ``Packet`` objects and numpy
+scalars."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from hypothesis import strategies as st
 from bus import schema
 from bus.messages import InboxPacket, NeighbourState, Observation, Packet, StateRow, inbox_entry, inbox_of
 from bus.schema import SchemaError, decode, encode
-from tests.bus import columns
+from tests.bus import records
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET
 from tests.bus.strategies import struct_strategy
 
@@ -79,27 +80,36 @@ RELAY5 = obs_of(inbox_of([packet(1), packet(2, relay=[state(7)]), packet(3), pac
 # --- the layout (bus/SCHEMA.md, "The inbox") -----------------------------------------------
 
 
-def test_layout_is_n_then_one_little_endian_bin_per_field():
+def test_layout_is_n_then_one_bin_of_little_endian_records():
     inbox = msgpack.unpackb((GOLDEN_DIR / "obs.msgpack").read_bytes())["inbox"]
+    assert list(inbox) == ["n", "rows"]  # "rl" omitted: no relay
+    assert inbox["n"] == 2 and len(inbox["rows"]) == 2 * 104
     fields = [f for f in schema.STRUCTS["packet"].fields if f.kind != "list"]
-    assert list(inbox) == ["n"] + [f.key for f in fields]  # table order, "rl" omitted: no relay
-    assert inbox["n"] == 2
     rows = GOLDEN["obs"].inbox
-    for f in fields:
-        code = "<2q" if f.kind == "int" else "<4d" if f.kind == "vec2" else "<2d"
-        want = [x for r in rows for x in (getattr(r, f.attr) if f.kind == "vec2" else (getattr(r, f.attr),))]
-        assert list(struct.unpack(code, inbox[f.key])) == want, f.key  # vec2: x then y, row by row
-    assert struct.unpack("<2q", inbox["id"]) == (2, 4) and struct.unpack("<4d", inbox["pos"]) == (
-        2510.5, 2388.25, 2300.0, 2300.0)
+    # a record: the packet table's scalar fields in table order, int64 / float64 / 2 x float64
+    want = [x for r in rows for f in fields
+            for x in (getattr(r, f.attr) if f.kind == "vec2" else (getattr(r, f.attr),))]
+    assert list(struct.unpack("<" + "qqddddddddddd" * 2, inbox["rows"])) == want
+    assert struct.unpack_from("<qq", inbox["rows"], 104) == (4, 40)  # row 1 starts at byte 104
+    assert struct.unpack_from("<2d", inbox["rows"], 24) == (2510.5, 2388.25)  # row 0's pos, x then y
+    dtype = np.dtype([("id", "<i8"), ("seq", "<i8"), ("ts", "<f8"), ("pos", "<f8", (2,)), ("vel", "<f8", (2,)),
+                      ("E", "<f8"), ("r", "<f8"), ("T", "<f8"), ("R", "<f8"), ("dR", "<f8"), ("um", "<f8")])
+    a = np.frombuffer(inbox["rows"], dtype)
+    assert dtype.itemsize == 104 and a["id"].tolist() == [2, 4] and a["pos"].tolist() == [[2510.5, 2388.25],
+                                                                                        [2300.0, 2300.0]]
+    assert a["T"].tolist() == [r.workload for r in rows]
 
 
-def test_relay_columns_hold_every_rows_entries_with_their_row_in_of():
+def test_relay_records_hold_every_rows_entries_led_by_their_row_in_of():
     m = wire_of(RELAY5)["inbox"]
     rl = m["rl"]
-    assert rl["n"] == 3 and columns.values(rl, "of") == [1, 3, 3]
-    assert columns.values(rl, "id") == [7, 8, 9] and columns.values(rl, "pos") == [70.0, -14.0, 80.0, -16.0,
-                                                                                   90.0, -18.0]
-    assert set(rl) == {"n", "of"} | {f.key for f in schema.STRUCTS["state"].fields}
+    assert set(rl) == {"n", "rows"} and rl["n"] == 3 and len(rl["rows"]) == 3 * 112
+    assert records.values(rl, "of") == [1, 3, 3]
+    assert records.values(rl, "id") == [7, 8, 9] and records.values(rl, "pos") == [[70.0, -14.0], [80.0, -16.0],
+                                                                                   [90.0, -18.0]]
+    # a relay record: of, then the state table's fields in table order (14 words)
+    assert [k for k, _ in records.RELAY] == ["of"] + [f.key for f in schema.STRUCTS["state"].fields]
+    assert struct.unpack_from("<qqq", rl["rows"], 112) == (3, 8, 108)  # entry 1: of, id, seq
     got = decode(encode(RELAY5))
     assert got == RELAY5
     assert [len(r.relay) for r in got.inbox] == [0, 1, 0, 2, 0]
@@ -111,12 +121,12 @@ def test_empty_inbox_is_omitted_and_an_empty_relay_too():
     assert "inbox" not in wire_of(obs_of([]))
     assert decode(encode(obs_of([]))).inbox == ()
     assert "rl" not in wire_of(obs_of(inbox_of([packet(1), packet(2)])))["inbox"]
-    # what a decoder accepts beyond what auvswarm writes: n = 0 with empty columns, an empty rl
+    # what a decoder accepts beyond what auvswarm writes: n = 0 with an empty bin, an empty rl
     m = wire_of(obs_of(inbox_of([packet(1)])))
-    m["inbox"] = columns.replicate(m["inbox"], 0)
-    assert decode(pack(m)).inbox == ()
+    m["inbox"] = records.replicate(m["inbox"], 0)
+    assert m["inbox"] == {"n": 0, "rows": b""} and decode(pack(m)).inbox == ()
     m = wire_of(RELAY5)
-    m["inbox"]["rl"] = {**columns.replicate(m["inbox"]["rl"], 0), "of": b""}
+    m["inbox"]["rl"] = {"n": 0, "rows": b""}
     assert [r.relay for r in decode(pack(m)).inbox] == [()] * 5
 
 
@@ -143,45 +153,53 @@ def test_packets_encode_as_their_inbox_rows():
 # --- structure errors ----------------------------------------------------------------------
 
 
-def test_structure_errors_name_the_column():
+def test_structure_errors_name_n_rows_or_rl():
     def with_inbox(change):
         m = wire_of(RELAY5)
         change(m["inbox"])
         return rejects(pack(m))
 
     assert with_inbox(lambda c: c.pop("n")) == "obs.inbox.n: missing required field"
+    assert with_inbox(lambda c: c.clear()) == "obs.inbox.n: missing required field"
     assert with_inbox(lambda c: c.update(n=True)) == "obs.inbox.n: expected int >= 0, found bool True"
     assert with_inbox(lambda c: c.update(n=-1)) == "obs.inbox.n: expected int >= 0, found int -1"
     assert with_inbox(lambda c: c.update(n=5.0)) == "obs.inbox.n: expected int >= 0, found float 5.0"
     assert with_inbox(lambda c: c.update(n=4)) == \
-        "obs.inbox.id: expected bin of 32 bytes (4 x int64), found bin of 40 bytes"
-    assert with_inbox(lambda c: c.update(ts=b"\x00" * 100)) == \
-        "obs.inbox.ts: expected bin of 40 bytes (5 x float64), found bin of 100 bytes"
-    assert with_inbox(lambda c: c.update(pos=c["pos"][:40])) == \
-        "obs.inbox.pos: expected bin of 80 bytes (10 x float64), found bin of 40 bytes"
-    assert with_inbox(lambda c: c.pop("um")) == "obs.inbox.um: missing required field"  # optional fields too
-    assert with_inbox(lambda c: c.update(E="x")) == "obs.inbox.E: expected bin, found str 'x'"
-    assert with_inbox(lambda c: c.update(E=[1.0] * 5)) == "obs.inbox.E: expected bin, found array of 5 items"
-    assert with_inbox(lambda c: c.update(seq=7)) == "obs.inbox.seq: expected bin, found int 7"
-    assert with_inbox(lambda c: c.update(seq=None)) == "obs.inbox.seq: expected bin, found nil"
-    assert with_inbox(lambda c: c["rl"].pop("of")) == "obs.inbox.rl.of: missing required field"
-    assert with_inbox(lambda c: c["rl"].pop("E")) == "obs.inbox.rl.E: missing required field"
-    assert with_inbox(lambda c: c["rl"].update(of=b"\x00" * 16)) == \
-        "obs.inbox.rl.of: expected bin of 24 bytes (3 x int64), found bin of 16 bytes"
+        "obs.inbox.rows: expected bin of 416 bytes (4 records of 104 bytes), found bin of 520 bytes"
+    assert with_inbox(lambda c: c.update(rows=b"\x00" * 100)) == \
+        "obs.inbox.rows: expected bin of 520 bytes (5 records of 104 bytes), found bin of 100 bytes"
+    assert with_inbox(lambda c: c.update(rows=c["rows"][:-8])) == \
+        "obs.inbox.rows: expected bin of 520 bytes (5 records of 104 bytes), found bin of 512 bytes"
+    assert with_inbox(lambda c: c.pop("rows")) == "obs.inbox.rows: missing required field"
+    assert with_inbox(lambda c: c.update(rows="x")) == "obs.inbox.rows: expected bin, found str 'x'"
+    assert with_inbox(lambda c: c.update(rows=[1.0] * 5)) == "obs.inbox.rows: expected bin, found array of 5 items"
+    assert with_inbox(lambda c: c.update(rows=7)) == "obs.inbox.rows: expected bin, found int 7"
+    assert with_inbox(lambda c: c.update(rows=None)) == "obs.inbox.rows: expected bin, found nil"
+    assert with_inbox(lambda c: c["rl"].pop("n")) == "obs.inbox.rl.n: missing required field"
+    assert with_inbox(lambda c: c["rl"].pop("rows")) == "obs.inbox.rl.rows: missing required field"
+    assert with_inbox(lambda c: c["rl"].update(n=2)) == \
+        "obs.inbox.rl.rows: expected bin of 224 bytes (2 records of 112 bytes), found bin of 336 bytes"
+    assert with_inbox(lambda c: c["rl"].update(rows=c["rl"]["rows"][:-8])) == \
+        "obs.inbox.rl.rows: expected bin of 336 bytes (3 records of 112 bytes), found bin of 328 bytes"
     assert with_inbox(lambda c: c.update(rl=[1])) == "obs.inbox.rl: expected map, found array of 1 item"
+    m = wire_of(RELAY5)
+    m["inbox"] = [1]
+    assert rejects(pack(m)) == "obs.inbox: expected map, found array of 1 item"
 
 
 def test_a_99_row_inbox_names_the_expected_length():
     m = wire_of(obs_of(inbox_of(packet(i) for i in range(1, 100))))
-    m["inbox"]["ts"] = b"\x00" * 100
-    assert rejects(pack(m)) == "obs.inbox.ts: expected bin of 792 bytes (99 x float64), found bin of 100 bytes"
+    assert len(m["inbox"]["rows"]) == 99 * 104
+    m["inbox"]["rows"] = b"\x00" * 100
+    assert rejects(pack(m)) == \
+        "obs.inbox.rows: expected bin of 10296 bytes (99 records of 104 bytes), found bin of 100 bytes"
 
 
-def test_row_count_is_bounded_before_the_columns_are_read():
+def test_row_count_is_bounded_before_the_records_are_read():
     m = wire_of(obs_of(inbox_of([packet(1)])))
-    m["inbox"]["n"] = 257  # the columns still hold one row: the count is checked first
+    m["inbox"]["n"] = 257  # the bin still holds one record: the count is checked first
     assert rejects(pack(m)) == "obs.inbox: expected at most 256 items, found 257"
-    m["inbox"] = columns.replicate(m["inbox"], 256)
+    m["inbox"] = records.replicate(m["inbox"], 256)
     assert len(decode(pack(m)).inbox) == 256
     with pytest.raises(SchemaError, match=r"^obs\.inbox: expected at most 256 items, found 257$"):
         encode(obs_of(inbox_of([packet(1)]) * 257))
@@ -207,55 +225,69 @@ def test_row_count_is_bounded_before_the_columns_are_read():
 ])
 def test_a_bad_value_is_named_by_its_row_and_field(key, row, value, axis, text):
     m = wire_of(RELAY5)
-    columns.set_value(m["inbox"], key, row, value, axis)
+    records.set_value(m["inbox"], key, row, value, axis)
     assert rejects(pack(m)) == text
 
 
 def test_the_first_bad_value_is_named():
     m = wire_of(RELAY5)
     for row in (3, 1, 4):
-        columns.set_value(m["inbox"], "T", row, -2.0 * row)
+        records.set_value(m["inbox"], "T", row, -2.0 * row)
     assert rejects(pack(m)) == "obs.inbox[1].T: expected >= 0, found -2.0"
+    # field by field in the record's order, row by row within a field: ts (a later row) before T
     m = wire_of(RELAY5)
-    columns.set_value(m["inbox"], "vel", 2, math.nan, 1)
-    columns.set_value(m["inbox"], "vel", 3, math.nan, 0)
-    assert rejects(pack(m)) == "obs.inbox[2].vel[1]: expected a finite float, found nan"
+    records.set_value(m["inbox"], "T", 1, -1.0)
+    records.set_value(m["inbox"], "ts", 3, -1.0)
+    assert rejects(pack(m)) == "obs.inbox[3].ts: expected >= 0, found -1.0"
+    # a vec2: its x of every row before its y
+    m = wire_of(RELAY5)
+    records.set_value(m["inbox"], "vel", 2, math.nan, 1)
+    records.set_value(m["inbox"], "vel", 3, math.nan, 0)
+    assert rejects(pack(m)) == "obs.inbox[3].vel[0]: expected a finite float, found nan"
+    # the inbox's records before the relay's; of before the relay's values
+    m = wire_of(RELAY5)
+    records.set_value(m["inbox"]["rl"], "E", 0, -1.0)
+    records.set_value(m["inbox"], "um", 4, -1.0)
+    assert rejects(pack(m)) == "obs.inbox[4].um: expected >= 0, found -1.0"
+    records.set_value(m["inbox"], "um", 4, 0.0)
+    records.set_value(m["inbox"]["rl"], "of", 2, 9)
+    assert rejects(pack(m)) == "obs.inbox.rl[2].of: expected nondecreasing row indices in 0 .. 4, found 9"
 
 
 def test_finite_values_whose_sum_overflows_are_accepted():
-    """The column passes are C-level sums and extremes; finite values that overflow the sum
-    are still valid (the per-value check finds nothing)."""
+    """A field's pass over all records is a C-level sum and extremes; finite values that
+    overflow the sum are still valid (the per-value check finds nothing)."""
     big = obs_of(inbox_of([packet(1, p=(1e308, -1e308)), packet(2, p=(1.7e308, -1.7e308))]))
     assert decode(encode(big)) == big
     m = wire_of(big)
-    columns.set_value(m["inbox"], "T", 0, 1.5e308)
-    columns.set_value(m["inbox"], "T", 1, 1.5e308)
+    records.set_value(m["inbox"], "T", 0, 1.5e308)
+    records.set_value(m["inbox"], "T", 1, 1.5e308)
     assert [r.workload for r in decode(pack(m)).inbox] == [1.5e308, 1.5e308]
 
 
-def test_int_columns_take_the_full_range_of_their_fields():
+def test_int_fields_take_their_full_range():
     o = obs_of(inbox_of([packet(0, sender=65535, seq=2**63 - 1), packet(1, sender=0, seq=0)]))
     assert decode(encode(o)) == o
 
 
-# --- the relay columns ---------------------------------------------------------------------
+# --- the relay records ---------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("of,text", [
-    ([1, 3, 9], "obs.inbox.rl.of[2]: expected nondecreasing row indices in 0 .. 4, found 9"),
-    ([1, 5, 5], "obs.inbox.rl.of[1]: expected nondecreasing row indices in 0 .. 4, found 5"),
-    ([-1, 3, 3], "obs.inbox.rl.of[0]: expected nondecreasing row indices in 0 .. 4, found -1"),
-    ([3, 1, 3], "obs.inbox.rl.of[1]: expected nondecreasing row indices in 0 .. 4, found 1"),
+    ([1, 3, 9], "obs.inbox.rl[2].of: expected nondecreasing row indices in 0 .. 4, found 9"),
+    ([1, 5, 5], "obs.inbox.rl[1].of: expected nondecreasing row indices in 0 .. 4, found 5"),
+    ([-1, 3, 3], "obs.inbox.rl[0].of: expected nondecreasing row indices in 0 .. 4, found -1"),
+    ([3, 1, 3], "obs.inbox.rl[1].of: expected nondecreasing row indices in 0 .. 4, found 1"),
 ])
 def test_relay_rows_must_be_in_range_and_nondecreasing(of, text):
     m = wire_of(RELAY5)
-    m["inbox"]["rl"]["of"] = columns.pack_values("of", of)
+    records.set_of(m["inbox"]["rl"], of)
     assert rejects(pack(m)) == text
 
 
 def test_relay_rows_may_be_any_nondecreasing_assignment():
     m = wire_of(RELAY5)
-    m["inbox"]["rl"]["of"] = columns.pack_values("of", [0, 0, 4])
+    records.set_of(m["inbox"]["rl"], [0, 0, 4])
     got = decode(pack(m))
     assert [[s.sender for s in r.relay] for r in got.inbox] == [[7, 8], [], [], [], [9]]
 
@@ -269,7 +301,7 @@ def test_relay_rows_may_be_any_nondecreasing_assignment():
 ])
 def test_an_error_inside_a_relayed_entry_is_named_by_its_row_and_place(key, item, value, axis, text):
     m = wire_of(RELAY5)
-    columns.set_value(m["inbox"]["rl"], key, item, value, axis)
+    records.set_value(m["inbox"]["rl"], key, item, value, axis)
     assert rejects(pack(m)) == text
 
 
@@ -277,12 +309,12 @@ def test_relay_count_per_row_and_in_all():
     two = obs_of(inbox_of([packet(1), packet(2)]))
     m = wire_of(two)
     one = wire_of(obs_of(inbox_of([packet(2, relay=[state(9)])])))["inbox"]["rl"]
-    m["inbox"]["rl"] = {**columns.replicate(one, 257), "of": columns.pack_values("of", [0] * 257)}
+    m["inbox"]["rl"] = records.set_of(records.replicate(one, 257), [0] * 257)
     assert rejects(pack(m)) == "obs.inbox[0].rl: expected at most 256 items, found 257"
-    m["inbox"]["rl"]["of"] = columns.pack_values("of", [0] * 128 + [1] * 129)  # 257 in all, <= 256 a row
+    records.set_of(m["inbox"]["rl"], [0] * 128 + [1] * 129)  # 257 in all, <= 256 a row
     got = decode(pack(m))
     assert [len(r.relay) for r in got.inbox] == [128, 129]
-    m["inbox"]["rl"]["n"] = 513  # more than 2 rows x 256: refused before the columns are read
+    m["inbox"]["rl"]["n"] = 513  # more than 2 rows x 256: refused before the records are read
     assert rejects(pack(m)) == "obs.inbox.rl: expected at most 512 items, found 513"
 
 
@@ -309,7 +341,7 @@ def test_encode_names_relay_errors_by_row_and_place():
 # --- encode: value types as the field checkers take them -----------------------------------
 
 
-def test_numpy_scalars_and_ints_in_float_columns_are_accepted():
+def test_numpy_scalars_and_ints_in_float_fields_are_accepted():
     row = GOLDEN["obs"].inbox[0]
     conv = row._replace(sender=np.int64(2), seq=np.uint16(41), t_sent=np.float64(4.1), capability=np.float32(1.5),
                         r_sense_m=600, workload=1362, ratio=np.int32(908), p=np.array([2510.5, 2388.25]),
@@ -413,12 +445,12 @@ def test_encode_many_names_a_bad_row_by_its_place_in_each_message():
 def test_golden_relay_observation_layout():
     m = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
     assert m["v"] == 2 and "obst" in m and m["inbox"]["n"] == 3
-    assert columns.values(m["inbox"]["rl"], "of") == [0, 2, 2]
+    assert records.values(m["inbox"]["rl"], "of") == [0, 2, 2]
     assert decode((GOLDEN_DIR / "obs_relay.msgpack").read_bytes()) == GOLDEN_EXTRA["obs_relay"]
 
 
 def _bad_value_cases():
-    """(key, kind, relay?) for every column of the inbox and of its relay."""
+    """(key, kind, relay?) for every field of the inbox's records and of its relay's."""
     out = []
     for rl, struct_name in ((False, "packet"), (True, "state")):
         out += [(f.key, f.kind, rl) for f in schema.STRUCTS[struct_name].fields if f.kind in ("int", "float", "vec2")]
@@ -426,15 +458,15 @@ def _bad_value_cases():
 
 
 @pytest.mark.parametrize("key,kind,rl", _bad_value_cases())
-def test_every_column_names_every_row(key, kind, rl):
-    """Each value of each column, made bad on its own, is named by its row (a relayed entry:
+def test_every_field_names_every_row(key, kind, rl):
+    """Each value of each field of each record, made bad on its own, is named by its row (a relayed entry:
     its row and place) and its field (a vec2: and its axis)."""
     places = [(1, 0), (3, 0), (3, 1)] if rl else [(i, None) for i in range(5)]  # RELAY5: of = 1, 3, 3
     for item, (row, place) in enumerate(places):
         for axis in ((0, 1) if kind == "vec2" else (None,)):
             m = wire_of(RELAY5)
             target = m["inbox"]["rl"] if rl else m["inbox"]
-            columns.set_value(target, key, item, -1 if kind == "int" else math.nan, axis)
+            records.set_value(target, key, item, -1 if kind == "int" else math.nan, axis)
             path = f"obs.inbox[{row}]" + (f".rl[{place}]" if rl else "") + f".{key}" + (
                 f"[{axis}]" if axis is not None else "")
             what = "expected int in 0 .. " if kind == "int" else "expected a finite float, found nan"

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from bus import schema
 from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop, inbox_of
 from bus.schema import MESSAGES, SchemaError, decode, encode
-from tests.bus import columns
+from tests.bus import records
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET, to_plain
 from tests.bus.strategies import message_strategy
 
@@ -210,11 +210,12 @@ def test_optional_fields_take_their_defaults_when_absent():
 def test_unknown_fields_are_tolerated_at_every_level():
     m = wire("obs")
     m["future"] = {"x": [1, 2, 3]}
-    m["inbox"]["snr_db"] = columns.pack_values("snr_db", [12.5, 9.0], "d")  # an unknown column
+    m["inbox"]["snr_db"] = b"\x00" * 16  # an unknown key beside n and rows (a bin of its own)
     m["obst"][0]["kind"] = "rock"
     assert decode(pack(m)) == GOLDEN["obs"]
     m = wire("obs_relay")
     m["inbox"]["rl"]["hops"] = [1, 1, 2]
+    m["inbox"]["ts"] = b"\x00" * 24  # a key of a packet's field is unknown in the records map
     assert decode(pack(m)) == GOLDEN_EXTRA["obs_relay"]
 
 
@@ -276,10 +277,10 @@ def _mutated(name, path, value=..., delete=False):
 
 
 def _cell(name, key, row, value, axis=None, rl=False):
-    """The golden message ``name`` with one value of its inbox's column ``key`` (of the relay
-    columns with ``rl``) replaced, packed."""
+    """The golden message ``name`` with field ``key`` of its inbox's record ``row`` (of the
+    relay's records with ``rl``) replaced, packed."""
     m = wire(name)
-    columns.set_value(m["inbox"]["rl"] if rl else m["inbox"], key, row, value, axis)
+    records.set_value(m["inbox"]["rl"] if rl else m["inbox"], key, row, value, axis)
     return pack(m)
 
 
@@ -304,7 +305,8 @@ ERRORS = [
     # missing fields
     ("missing k", _mutated("obs", ["k"], delete=True), "obs.k: missing required field"),
     ("missing nested", _mutated("obs", ["obst", 0, "r"], delete=True), "obs.obst[0].r: missing required field"),
-    ("missing column", _mutated("obs", ["inbox", "ts"], delete=True), "obs.inbox.ts: missing required field"),
+    ("missing rows", _mutated("obs", ["inbox", "rows"], delete=True), "obs.inbox.rows: missing required field"),
+    ("missing n", _mutated("obs", ["inbox", "n"], delete=True), "obs.inbox.n: missing required field"),
     ("missing cmd.u", _mutated("cmd", ["u"], delete=True), "cmd.u: missing required field"),
     # wrong types
     ("bool for int", _mutated("obs", ["k"], True), "obs.k: expected int, found bool True"),
@@ -319,8 +321,10 @@ ERRORS = [
     ("bin for str", _mutated("stop", ["reason"], b"done"), "stop.reason: expected str, found bin of 4 bytes"),
     ("int for bool", _mutated("cmd", ["diag", "pt"], 1), "cmd.diag.pt: expected bool, found int 1"),
     ("inbox not map", _mutated("obs", ["inbox"], []), "obs.inbox: expected map, found array of 0 items"),
-    ("column not bin", _mutated("obs", ["inbox", "ts"], [4.1, 4.0]),
-     "obs.inbox.ts: expected bin, found array of 2 items"),
+    ("rows not bin", _mutated("obs", ["inbox", "rows"], [4.1, 4.0]),
+     "obs.inbox.rows: expected bin, found array of 2 items"),
+    ("rows length", _mutated("obs", ["inbox", "rows"], b"\x00" * 200),
+     "obs.inbox.rows: expected bin of 208 bytes (2 records of 104 bytes), found bin of 200 bytes"),
     ("ext type", _mutated("obs", ["t"], msgpack.ExtType(5, b"x")), "obs.t: expected float64, found ext type 5"),
     ("tree key", None, "config.setup.agent: expected str keys, found key bin of 1 bytes"),
     ("tree nil", _mutated("config", ["setup", "agent", "robust"], None),
@@ -328,7 +332,7 @@ ERRORS = [
     # non-finite
     ("nan", _mutated("obs", ["pos", 0], float("nan")), "obs.pos[0]: expected a finite float, found nan"),
     ("inf", _cell("obs", "T", 1, float("inf")), "obs.inbox[1].T: expected a finite float, found inf"),
-    ("nan in column", _cell("obs", "vel", 0, float("nan"), axis=1),
+    ("nan in a record", _cell("obs", "vel", 0, float("nan"), axis=1),
      "obs.inbox[0].vel[1]: expected a finite float, found nan"),
     ("-inf h", _mutated("cmd", ["diag", "h"], float("-inf")),
      "cmd.diag.h: expected a finite or +inf float, found -inf"),
@@ -368,7 +372,7 @@ def _special(label):
         return pack(m)
     if label == "too many packets":
         m = wire("obs")
-        m["inbox"] = columns.replicate(m["inbox"], 257)
+        m["inbox"] = records.replicate(m["inbox"], 257)
         return pack(m)
     if label == "deep tree":
         m = wire("config")
@@ -393,8 +397,8 @@ def test_schema_error_is_a_value_error_with_the_path():
     assert info.value.path == "obs.inbox[1].pos[0]"
     assert info.value.what == "expected a finite float, found nan"
     with pytest.raises(ValueError) as info:
-        decode(_mutated("obs", ["inbox", "pos"], delete=True))
-    assert info.value.path == "obs.inbox.pos"
+        decode(_mutated("obs", ["inbox", "rows"], delete=True))
+    assert info.value.path == "obs.inbox.rows"
     assert info.value.what == "missing required field"
 
 
@@ -465,4 +469,4 @@ def test_field_tables_come_from_the_message_declarations():
     assert {f.key: f.kind for f in schema.STRUCTS["cmd"].fields} == {
         "k": "int", "id": "int", "u": "vec2", "pkt": "optional", "diag": "struct"}
     assert {f.key: (f.kind, f.sub, f.max_items) for f in schema.STRUCTS["obs"].fields if f.sub} == {
-        "obst": ("list", "obstacle", 256), "inbox": ("columns", "packet", 256)}
+        "obst": ("list", "obstacle", 256), "inbox": ("records", "packet", 256)}

@@ -19,7 +19,7 @@ from bus import session as S
 from bus.keys import RunKeys
 from bus.messages import Hello, Stop
 from bus.schema import decode, encode
-from tests.bus.columns import doc_decoder
+from tests.bus.records import doc_decoder
 from tests.bus.golden_values import GOLDEN
 
 T = 5.0  # seconds: per-await timeout
@@ -245,7 +245,7 @@ async def test_config_is_served_to_queries():
 @pytest.mark.timeout(30)
 def test_third_party_plain_session_decodes_per_the_document():
     """A tool with plain zenoh + plain msgpack (no bus code) sees and decodes the traffic; the
-    inbox's columns with the document's plain-msgpack + struct decoder (bus/SCHEMA.md, "The inbox")."""
+    inbox's records with the document's plain-msgpack + struct decoder (bus/SCHEMA.md, "The inbox")."""
     k = RunKeys("third")
     ep = S.loopback_endpoint(S.free_port())
     with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
