@@ -90,15 +90,47 @@ def test_inbox_worked_example_is_the_golden_obs_inbox_byte_for_byte():
     assert f"{len(bytes.fromhex(text))} of its {len((GOLDEN_DIR / 'obs.msgpack').read_bytes())} bytes" in DOC
 
 
-def test_relay_columns_example_is_the_golden_obs_relay_inbox():
+def test_relay_records_example_is_the_golden_obs_relay_inbox():
     block = re.search(r"<!-- golden:obs_relay\.inbox -->\n```\n(.*?)\n```", DOC, re.S).group(1)
-    assert block == columns.render(_golden_obs("obs_relay")["inbox"])
+    assert block == records.render(_golden_obs("obs_relay")["inbox"])
+
+
+def test_layout_table_gives_every_word_of_a_record():
+    """The document's table of a record's words: the packet table's scalar fields in table
+    order, their offsets and types, 104 bytes in all."""
+    section = DOC.split("<!-- layout:inbox -->")[1]
+    rows = re.findall(r"^\| ([\d, ]+) \| ([\d, ]+) \| (\w+) \| ([\w ,]+) \|$", section.split("\n\n")[0], re.M)
+    want = []
+    for key, kind in records.ROW:
+        first = sum(2 if k == "vec2" else 1 for _, k in records.ROW[:records.ROW.index((key, kind))])
+        words = [first, first + 1] if kind == "vec2" else [first]
+        typ = "float64 x, y" if kind == "vec2" else "int64" if kind == "int" else "float64"
+        want.append((", ".join(map(str, words)), ", ".join(str(8 * w) for w in words), key, typ))
+    assert rows == want
+    assert records.ROW_BYTES == 104 and records.RELAY_BYTES == 112
+    assert f'`"<" + "{records.ROW_FORMAT}" * n`' in DOC and f'`"{records.RELAY_FORMAT}"` per entry' in DOC
+
+
+def test_documented_numpy_dtypes_read_the_golden_inboxes():
+    np = pytest.importorskip("numpy")
+    block = re.search(r"<!-- dtype:inbox -->\n```python\n(.*?)```", DOC, re.S).group(1)
+    ns: dict = {}
+    exec(compile(block, "bus/SCHEMA.md (dtype:inbox)", "exec"), ns)
+    assert ns["PACKET"].itemsize == 104 and ns["RELAY"].itemsize == 112
+    packets, relayed = ns["inbox_arrays"](_golden_obs("obs_relay"))
+    want = decode((GOLDEN_DIR / "obs_relay.msgpack").read_bytes()).inbox
+    assert packets["id"].tolist() == [r.sender for r in want]
+    assert packets["pos"].tolist() == [list(r.p) for r in want] and packets["T"].tolist() == [r.workload for r in want]
+    assert relayed["of"].tolist() == [0, 2, 2]
+    assert relayed["id"].tolist() == [s.sender for r in want for s in r.relay]
+    assert relayed["dR"].tolist() == [s.ratio_rate for r in want for s in r.relay]
+    assert np.array_equal(ns["inbox_arrays"]({"type": "obs", "v": 2})[0], np.zeros(0, ns["PACKET"]))
 
 
 def doc_inbox_decoder():
     """The document's plain-msgpack inbox decoder (the ``<!-- decoder:inbox -->`` block), run
     without auvswarm code: its namespace."""
-    return columns.doc_decoder(DOC)
+    return records.doc_decoder(DOC)
 
 
 @pytest.mark.parametrize("name", ["obs", "obs_relay"])
@@ -139,7 +171,7 @@ def _example_input(problem: str) -> bytes:
     if problem == "version":
         return pk({**obs, "v": 1})
     if problem == "missing field":
-        del obs["inbox"]["ts"]
+        del obs["inbox"]["rows"]
     elif problem == "wrong type":
         obs["k"] = True
     elif problem == "non-finite":
@@ -149,19 +181,19 @@ def _example_input(problem: str) -> bytes:
     elif problem == "oversize":
         return b"\x00" * 70000
     elif problem == "too many items":
-        obs["inbox"] = columns.replicate(obs["inbox"], 257)
-    elif problem == "column not bin":
-        obs["inbox"]["ts"] = [4.1, 4.0]
-    elif problem == "column length":
-        obs["inbox"]["ts"] = b"\x00" * 100
-    elif problem == "column value":
-        columns.set_value(obs["inbox"], "pos", 1, float("nan"), axis=1)
+        obs["inbox"] = records.replicate(obs["inbox"], 257)
+    elif problem == "rows not bin":
+        obs["inbox"]["rows"] = [4.1, 4.0]
+    elif problem == "rows length":
+        obs["inbox"]["rows"] = obs["inbox"]["rows"][:200]
+    elif problem == "record value":
+        records.set_value(obs["inbox"], "pos", 1, float("nan"), axis=1)
     elif problem == "relay rows":
         obs = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
-        columns.set_value(obs["inbox"]["rl"], "of", 2, 9)
+        records.set_value(obs["inbox"]["rl"], "of", 2, 0)
     elif problem == "relayed value":
         obs = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
-        columns.set_value(obs["inbox"]["rl"], "E", 2, -1.0)
+        records.set_value(obs["inbox"]["rl"], "E", 2, -1.0)
     else:
         raise KeyError(problem)
     return pk(obs)

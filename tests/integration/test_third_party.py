@@ -1,7 +1,7 @@
 """A plain third-party Zenoh session (plain ``zenoh`` + plain ``msgpack`` + ``json``, no auvswarm
 code) logged in with the run's observer identity (``observer.json`` of ``--credentials DIR``)
 on a real run's ``--listen`` endpoint sees every message type of the run and decodes it per
-``bus/SCHEMA.md`` (the observations' columnar inbox with the document's own plain msgpack +
+``bus/SCHEMA.md`` (the observations' inbox records with the document's own plain msgpack +
 struct decoder, "The inbox"); what it publishes goes nowhere (README *Security*)."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import msgpack
 import pytest
 import zenoh
 
-from tests.bus.columns import doc_decoder
+from tests.bus.records import doc_decoder
 from tests.integration.conftest import OBSTACLES
 
 pytestmark = pytest.mark.zenoh
@@ -89,6 +89,10 @@ def test_observer_tool_on_listen_decodes_all_traffic_and_cannot_publish(launch, 
             assert key == prefix + f"obs/{m['id']}"
             assert len(m["pos"]) == 2 and len(m["vel"]) == 2 and isinstance(m["k"], int)
             assert "inbox" not in m or (type(m["inbox"]) is dict and m["inbox"]["n"] > 0)  # omitted when empty
+            # records of 104 bytes (bus/SCHEMA.md, "The inbox"), relayed entries of 112
+            inbox = m.get("inbox", {"n": 0, "rows": b""})
+            assert len(inbox["rows"]) == 104 * inbox["n"]
+            assert "rl" not in inbox or len(inbox["rl"]["rows"]) == 112 * inbox["rl"]["n"]
             packets = inbox_packets(m)
             for pkt in packets:
                 assert {"id", "seq", "ts", "pos", "vel", "E", "r", "T", "R", "dR", "um", "rl"} <= set(pkt)
