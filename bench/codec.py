@@ -15,7 +15,7 @@ machine disturbs least) over ``--repeats`` of ``--number`` calls, and the ratio 
 msgspec Structs built from ``bus.schema.STRUCTS`` (same keys, bounds and defaults; no
 ``type``/``v`` check), and that plus the conversion into the frozen ``bus.messages``
 dataclasses the program uses (msgspec cannot rename dataclass fields). Only ``cmd`` since
-obs v2: msgspec Structs cannot express the inbox's columns (bus/SCHEMA.md, "The inbox").
+obs v2: msgspec Structs cannot express the inbox's records (bus/SCHEMA.md, "The inbox").
 """
 
 from __future__ import annotations
@@ -137,7 +137,7 @@ def msgspec_cases() -> dict:
     out = {}
     for label, msg in tick_messages().items():
         name = next(n for n, m in schema.MESSAGES.items() if m.cls is type(msg))
-        if label == "packet" or any(f.kind == "columns" for f in schema.STRUCTS[name].fields):
+        if label == "packet" or any(f.kind == "records" for f in schema.STRUCTS[name].fields):
             continue
         dec, data = msgspec.msgpack.Decoder(struct(name)).decode, schema.encode(msg)
         assert to_dataclass(dec(data), name) == msg
