@@ -480,20 +480,22 @@ class _Records:
         return n, self._packer(n).unpack(x)
 
     def _columns(self, n: int, words: tuple) -> list:
-        """The checked values field by field (a vec2 field as (x, y) tuples)."""
+        """The checked values field by field (a vec2 field as (x, y) tuples). One sum over
+        all the words tells that every float is finite (ints are); then only the bounds a
+        field has beyond finite are compared. Where the sum is not finite, each field is
+        checked in full (``_in_range``)."""
         w = self.words
+        finite = not words or math.isfinite(sum(words))
         out = []
         for key, kind, first, lo, hi, check in self.cols:
             col = words[first::w]
-            if kind == "vec2":
-                ys = words[first + 1::w]
-                for axis, vals in ((0, col), (1, ys)):
-                    if not self._in_range(vals, kind, lo, hi):
-                        self._culprit(vals, key, check, axis)
-                col = list(zip(col, ys))
-            elif not self._in_range(col, kind, lo, hi):
-                self._culprit(col, key, check)
-            out.append(col)
+            axes = (col, words[first + 1::w]) if kind == "vec2" else (col,)
+            for axis, vals in enumerate(axes):
+                if finite and vals and (lo == -_FMAX or lo <= min(vals)) and (hi == _FMAX or max(vals) <= hi):
+                    continue
+                if not self._in_range(vals, kind, lo, hi):
+                    self._culprit(vals, key, check, axis if kind == "vec2" else None)
+            out.append(list(zip(*axes)) if kind == "vec2" else col)
         return out
 
     def decode(self, m: Any) -> tuple:
