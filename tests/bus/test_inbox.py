@@ -22,18 +22,9 @@ from bus.schema import SchemaError, decode, encode
 from tests.bus import records
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET
 from tests.bus.strategies import struct_strategy
+from tests.bus.test_schema import pack, rejects
 
 GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
-
-
-def pack(obj) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
-
-
-def rejects(data: bytes) -> str:
-    with pytest.raises(SchemaError) as info:
-        decode(data)
-    return str(info.value)
 
 
 def encode_error(msg) -> str:
