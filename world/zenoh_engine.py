@@ -289,6 +289,7 @@ class AgentProcesses:
             deadline = time.monotonic() + 1.0
         if self.launcher is not None:
             self.launcher.close()
+            self.launcher = None  # a second stop_all (the run's last finally) only reaps
 
 
 # --- the pools ----------------------------------------------------------------------------------
@@ -932,12 +933,16 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
             # lockstep: the low-latency transport (a put writes to the link in this thread);
             # realtime keeps the pipeline, whose DROP congestion control sheds stale state
             with open_session(router_config(listen=listen_on, auth=auth, low_latency=engine == "lockstep")) as session:
-                return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
-                                      engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
-                                      progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,
-                                      t_start=t_start,
-                                      link=(local_link if unix else "tcp") if procs is not None else None,
-                                      security="none" if auth is None else "tls" if tls else "usrpwd")
+                try:
+                    return _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_ref, abort,
+                                          engine=engine, speed=speed, startup_timeout_s=startup_timeout_s,
+                                          progress=progress, overwrite=overwrite, digest_=setup_digest, view=view,
+                                          t_start=t_start,
+                                          link=(local_link if unix else "tcp") if procs is not None else None,
+                                          security="none" if auth is None else "tls" if tls else "usrpwd")
+                finally:
+                    if procs is not None:  # while the router still routes: the agents' bye reaches observers
+                        procs.stop_all()
         except SessionError as exc:
             raise EngineError(f"--listen: cannot open a router session on {' and '.join(listen_on)} "
                               f"({exc})") from None
