@@ -396,13 +396,14 @@ class _Records:
     all rows together, each record led by ``of``, the int64 index of the row that holds it
     (nondecreasing).
 
-    Every value gets its field's checks. A column (one field of every record) is accepted
-    in C-level passes (a slice of the unpacked words, then ``sum``, ``min`` and ``max``: NaN
-    and inf make the sum non-finite); a column that fails them goes value by value through
-    the field's checker, which names the first bad value as in a map of fields
-    (``obs.inbox[3].ts``) with its own words (or finds none: a sum that overflowed).
-    Encoding takes values by type as the checkers do (a value that is not already a float,
-    or an int in an int field, goes through the checker)."""
+    Every value gets its field's checks, in C-level passes. Decoding: one ``sum`` over all
+    the unpacked words (NaN and inf make it non-finite; ints are finite), then per field
+    (a slice of the words) ``min`` / ``max`` against the bounds it has beyond finite.
+    Encoding: per field ``sum``, ``min`` and ``max`` (``_in_range``), after its values were
+    taken by type as the checkers take them (a value that is not already a float, or an int
+    in an int field, goes through the checker). A field that fails its passes goes value by
+    value through its checker, which names the first bad value as in a map of fields
+    (``obs.inbox[3].ts``) with its own words (or finds none: a sum that overflowed)."""
 
     def __init__(self, s: Struct, n_max: int, of: bool = False):
         self.row = next(r for r, name in ROWS.items() if name == s.name)
@@ -482,8 +483,8 @@ class _Records:
     def _columns(self, n: int, words: tuple) -> list:
         """The checked values field by field (a vec2 field as (x, y) tuples). One sum over
         all the words tells that every float is finite (ints are); then only the bounds a
-        field has beyond finite are compared. Where the sum is not finite, each field is
-        checked in full (``_in_range``)."""
+        field has beyond finite are compared. Where the sum is not finite, or a bound fails,
+        the field's values go through its checker (``_culprit``)."""
         w = self.words
         finite = not words or math.isfinite(sum(words))
         out = []
@@ -491,10 +492,9 @@ class _Records:
             col = words[first::w]
             axes = (col, words[first + 1::w]) if kind == "vec2" else (col,)
             for axis, vals in enumerate(axes):
-                if finite and vals and (lo == -_FMAX or lo <= min(vals)) and (hi == _FMAX or max(vals) <= hi):
+                if not vals or finite and (lo == -_FMAX or lo <= min(vals)) and (hi == _FMAX or max(vals) <= hi):
                     continue
-                if not self._in_range(vals, kind, lo, hi):
-                    self._culprit(vals, key, check, axis if kind == "vec2" else None)
+                self._culprit(vals, key, check, axis if kind == "vec2" else None)
             out.append(list(zip(*axes)) if kind == "vec2" else col)
         return out
 
