@@ -87,19 +87,23 @@ StateRow = _row_type("StateRow", NeighbourState, "A NeighbourState's fields as a
 #: observation carries 99 packets. Attribute access is that of ``Packet``.
 InboxPacket = _row_type("InboxPacket", Packet, "A Packet's fields as a named tuple (an Observation.inbox entry).")
 
-_new_state_row = StateRow._make
-_new_inbox_packet = InboxPacket._make
-_state_fields = attrgetter(*StateRow._fields)
 #: the row type of each struct that travels as records, by its struct name (``bus.schema``)
 ROWS: dict[type, str] = {InboxPacket: "packet", StateRow: "state"}
+_FIELDS = {row: attrgetter(*row._fields) for row in ROWS}
+
+
+def as_row(row: type, obj: Any) -> tuple:
+    """``obj`` (a dataclass or any object with the fields of ``row``, one of ``ROWS``) as a
+    ``row``, its fields taken as they are; ``AttributeError`` naming a missing one."""
+    return obj if type(obj) is row else tuple.__new__(row, _FIELDS[row](obj))
 
 
 def inbox_entry(pkt: Packet | InboxPacket) -> InboxPacket:
-    """``pkt`` as an inbox entry (the world delivers ``Packet`` objects; tests build them)."""
+    """``pkt`` as an inbox entry, its relay as ``StateRow`` (the world delivers ``Packet``
+    objects; tests build them)."""
     if type(pkt) is InboxPacket:
         return pkt
-    relay = tuple(st if type(st) is StateRow else _new_state_row(_state_fields(st)) for st in pkt.relay)
-    return _new_inbox_packet((*_state_fields(pkt), relay))
+    return as_row(InboxPacket, pkt)._replace(relay=tuple(as_row(StateRow, st) for st in pkt.relay))
 
 
 def inbox_of(packets) -> tuple[InboxPacket, ...]:

@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 import msgpack
 
-from bus.messages import MAX_ID, MESSAGES, NESTED, ROWS, RUN_ID_PATTERN, Message
+from bus.messages import MAX_ID, MESSAGES, NESTED, ROWS, RUN_ID_PATTERN, Message, as_row
 
 __all__ = ["SchemaError", "encode", "encode_many", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
            "MAX_STATE_BYTES",
@@ -580,7 +580,7 @@ class _Records:
 
     def _row(self, r: Any, i: int) -> tuple:
         try:
-            return tuple.__new__(self.row, [getattr(r, f) for f in self.row._fields])
+            return as_row(self.row, r)
         except AttributeError:
             raise _Bad(f"expected a {self.row.__name__} (or an object with its fields), found "
                        f"{_describe(r)}", f"[{i}]") from None
