@@ -700,13 +700,57 @@ def _positive(x, name: str, k: int) -> float:
 def _parse_neighbours(neighbours) -> list:
     """[(id, p_jx, p_jy, v_jx, v_jy, margin_m, r_j, u_max_j), ...] from
     [(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), ...]; r_j defaults to inf (j sees i),
-    u_max_j to None (the own u_max)."""
+    u_max_j to None (the own u_max). The controller's form is checked by columns
+    (``_neighbour_columns``); anything else, or any value it cannot pass, goes item by item,
+    which names the first bad field."""
+    fast = _neighbour_columns(neighbours)
+    return fast if fast is not None else _neighbour_items(neighbours)
+
+
+def _neighbour_items(neighbours) -> list:
+    """``_parse_neighbours`` item by item: every form, and the error naming the first bad field."""
     items = _items(neighbours, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
     return [(item[0], *_pair(item[1], "neighbours[{}].p_j", k), *_pair(item[2], "neighbours[{}].v_j", k),
              _length(item[3], "neighbours[{}].margin_m", k) if len(item) >= 4 else 0.0,
              _positive(item[4], "neighbours[{}].r_j", k) if len(item) >= 5 else math.inf,
              _positive(item[5], "neighbours[{}].u_max_j", k) if len(item) == 6 and item[5] is not None else None)
             for k, item in enumerate(items)]
+
+
+def _neighbour_columns(neighbours) -> list | None:
+    """``_parse_neighbours`` of full items (tuples or lists of six) whose every value passes,
+    checked by columns in C: at N = 100 some 99 neighbours a step, where the item-by-item
+    checks cost a third of the filter call (``python -m bench.control --scenario
+    scenarios/swarm_100.toml``). One sum over the positions, velocities and margins is finite
+    only if each of them is a finite number (a sum overflowing to inf just takes the item path);
+    then the margins' minimum, the radii (> 0, inf allowed: their sum is NaN if one is NaN) and
+    the braking bounds given. None: the item path decides (and raises). The values are kept as
+    given (a number that is not a float computes as its float)."""
+    n = len(neighbours)
+    try:
+        if not n or not set(map(type, neighbours)) <= _SEQUENCES or set(map(len, neighbours)) != _SIX:
+            return None if n else []
+        ids, ps, vs, ms, rs, us = zip(*neighbours)
+        if set(map(len, ps)) != _TWO or set(map(len, vs)) != _TWO or len(set(ids)) != n:
+            return None
+        xs, ys = zip(*ps)
+        wxs, wys = zip(*vs)
+        if not math.isfinite(sum(xs) + sum(ys) + sum(wxs) + sum(wys) + sum(ms)) or min(ms) < 0.0:
+            return None
+        total = sum(rs)
+        if total != total or not min(rs) > 0.0:
+            return None
+        if us.count(None) != n:
+            given = [u for u in us if u is not None]
+            total = sum(given)
+            if total != total or not min(given) > 0.0:
+                return None
+    except (TypeError, ValueError):
+        return None
+    return list(zip(ids, xs, ys, wxs, wys, ms, rs, us))
+
+
+_SEQUENCES, _SIX, _TWO = frozenset((tuple, list)), {6}, {2}
 
 
 def _parse_obstacles(obstacles) -> list:

@@ -351,33 +351,72 @@ def test_invalid_input_raises_safety_error_naming_the_argument(kwargs, message):
 Six = namedtuple("Six", "i p v m r u")  # not a tuple or list: no item of the filter's input
 
 
-@pytest.mark.parametrize(
-    ("bad", "message"),
-    [
-        ((1, (0.0, np.nan), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1].p_j: expected a finite (x, y) pair, found (0.0, nan)"),
-        ((1, "12", (0.0, 0.0), 0.0, 600.0, None), "neighbours[1].p_j: expected a finite (x, y) pair, found '12'"),
-        ((1, (0.0, 1.0), "00", 0.0, 600.0, None), "neighbours[1].v_j: expected a finite (x, y) pair, found '00'"),
-        ((1, (0.0, 1.0), (0.0, -np.inf), 0.0, 600.0, None), "neighbours[1].v_j: expected a finite (x, y) pair, found (0.0, -inf)"),
-        ((1, (0.0, 1.0), (0.0, 0.0), -1.0, 600.0, None), "neighbours[1].margin_m: expected a finite number >= 0, found -1.0"),
-        ((1, (0.0, 1.0), (0.0, 0.0), np.inf, 600.0, None), "neighbours[1].margin_m: expected a finite number >= 0, found inf"),
-        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, np.nan, None), "neighbours[1].r_j: expected a number > 0, found nan"),
-        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 0, None), "neighbours[1].r_j: expected a number > 0, found 0"),
-        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, 0.0), "neighbours[1].u_max_j: expected a number > 0, found 0.0"),
-        ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, "x"), "neighbours[1].u_max_j: expected a number > 0, found 'x'"),
-        ((0, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1]: expected a unique id, found 0 twice"),
-        (([1], (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1]: expected a hashable id, found [1]"),
-        ("abcdef", "neighbours[1]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found 'abcdef'"),
-        (Six(1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None),
-         "neighbours[1]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found Six(i=1, p=(0.0, 1.0), v=(0.0, 0.0), "
-         "m=0.0, r=600.0, u=None)"),
-    ],
-)
+_SIX_FIELD_CASES = [
+    ((1, (0.0, np.nan), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1].p_j: expected a finite (x, y) pair, found (0.0, nan)"),
+    ((1, "12", (0.0, 0.0), 0.0, 600.0, None), "neighbours[1].p_j: expected a finite (x, y) pair, found '12'"),
+    ((1, (0.0, 1.0), "00", 0.0, 600.0, None), "neighbours[1].v_j: expected a finite (x, y) pair, found '00'"),
+    ((1, (0.0, 1.0), (0.0, -np.inf), 0.0, 600.0, None), "neighbours[1].v_j: expected a finite (x, y) pair, found (0.0, -inf)"),
+    ((1, (0.0, 1.0), (0.0, 0.0), -1.0, 600.0, None), "neighbours[1].margin_m: expected a finite number >= 0, found -1.0"),
+    ((1, (0.0, 1.0), (0.0, 0.0), np.inf, 600.0, None), "neighbours[1].margin_m: expected a finite number >= 0, found inf"),
+    ((1, (0.0, 1.0), (0.0, 0.0), 0.0, np.nan, None), "neighbours[1].r_j: expected a number > 0, found nan"),
+    ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 0, None), "neighbours[1].r_j: expected a number > 0, found 0"),
+    ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, 0.0), "neighbours[1].u_max_j: expected a number > 0, found 0.0"),
+    ((1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, "x"), "neighbours[1].u_max_j: expected a number > 0, found 'x'"),
+    ((0, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1]: expected a unique id, found 0 twice"),
+    (([1], (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None), "neighbours[1]: expected a hashable id, found [1]"),
+    ("abcdef", "neighbours[1]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found 'abcdef'"),
+    (Six(1, (0.0, 1.0), (0.0, 0.0), 0.0, 600.0, None),
+     "neighbours[1]: expected (id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), found Six(i=1, p=(0.0, 1.0), v=(0.0, 0.0), "
+     "m=0.0, r=600.0, u=None)"),
+]
+
+
+@pytest.mark.parametrize(("bad", "message"), _SIX_FIELD_CASES)
 def test_six_field_neighbours_name_the_bad_field(bad, message):
     """A bad item of the controller's six-field form is named with its field."""
     good = (0, (100.0, 0.0), (0.0, 0.0), 0.0, 600.0, 1.5)
     with pytest.raises(SafetyError) as info:
         SafetyFilter(VP, SP).filter([0, 0], [0, 0], [0, 0], [good, bad])
     assert str(info.value) == message
+
+
+@pytest.mark.parametrize("bad", [bad for bad, _ in _SIX_FIELD_CASES])
+def test_column_check_hands_every_bad_item_to_the_item_path(bad):
+    """The column check (``_neighbour_columns``) passes no list with a bad item: it returns None and the
+    item path names the field (the test above); also for a bad item first, last or in the middle."""
+    good = [(k, (100.0 * k + 50.0, 0.0), (0.0, 0.0), 0.0, 600.0, 1.5) for k in (0, 2, 3, 4)]  # id 0: the repeated-id case
+    for nbrs in ([bad] + good, good[:2] + [bad] + good[2:], good + [bad]):
+        assert safety._neighbour_columns(nbrs) is None
+
+
+def test_column_check_equals_the_item_path_on_valid_input():
+    """Every list of full items the column check passes gives what the item path gives, value for value
+    (a number that is not a float stays as given: it computes as its float); numbers that are not floats, arrays, lists, inf radii, given and absent u_max_j."""
+    rng = np.random.default_rng(7)
+    forms = [
+        lambda x, y: (x, y), lambda x, y: [x, y], lambda x, y: np.array([x, y]),
+    ]
+    for trial in range(200):
+        n = int(rng.integers(1, 30))
+        nbrs = []
+        for k in rng.permutation(100)[:n].tolist():
+            p, v = rng.normal(0.0, 1000.0, 2).tolist(), rng.normal(0.0, 3.0, 2).tolist()
+            form = forms[int(rng.integers(len(forms)))]
+            r = [600.0, math.inf, 450, 1e-3][int(rng.integers(4))]
+            u = [None, 1.5, 2][int(rng.integers(3))] if trial % 2 else None
+            item = (k, form(*p), form(*v), [0.0, 12.5, 3][int(rng.integers(3))], r, u)
+            nbrs.append(item if rng.random() < 0.5 else list(item))
+        fast = safety._neighbour_columns(nbrs)
+        assert fast is not None
+        slow = safety._neighbour_items(nbrs)
+        assert len(fast) == len(slow)
+        for a, b in zip(fast, slow):
+            assert a == b
+    assert safety._neighbour_columns([]) == [] == safety._neighbour_items([])
+    # a sum overflowing to inf is no error: the item path takes it
+    big = [(0, (1e308, 0.0), (0.0, 0.0), 0.0, 600.0, None), (1, (1e308, 0.0), (0.0, 0.0), 0.0, 600.0, None)]
+    assert safety._neighbour_columns(big) is None
+    assert safety._parse_neighbours(big) == safety._neighbour_items(big)
 
 
 def test_unknown_keyword_raises():
