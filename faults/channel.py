@@ -27,8 +27,16 @@ dropped with reason ``"dead_receiver"``.
 Random draws: each ``send`` draws exactly ``n_agents * DRAWS_PER_RECEIVER`` uniforms in
 one call, whatever the outcome, so the stream stays aligned across engines and
 parameter values (``send_many`` of m packets draws the m blocks in one call: the same
-stream); ``deliver`` draws nothing. Every event goes to the run's history, which
-``history_violations`` checks (docs/channel.md "Fault testing").
+stream); ``deliver`` draws nothing.
+
+History and tallies: with ``history=True`` (the default) ``send`` / ``send_many`` /
+``deliver`` return every event of the run's history (``ChannelEvent``, one per send and per
+receiver copy), which ``history_violations`` checks (docs/channel.md "Fault testing"); with
+``history=False`` they return no events and build none. Either way ``AcousticChannel.tally``
+(a ``ChannelTally``) counts the events that history holds, per batch of copies rather than per
+copy: the world's summary reads its packet counts and ages from there, and turns the history
+on only for a consumer of the events (the recorder with ``run.record_packets``, a live view).
+Events or not, the draws, the deliveries and the state are the same.
 """
 
 from __future__ import annotations
@@ -182,6 +190,45 @@ class ChannelEvent(NamedTuple):
 _new_event = functools.partial(tuple.__new__, ChannelEvent)
 
 
+@dataclass(slots=True)
+class ChannelTally:
+    """The counts of a channel's history, kept whether or not its events are built
+    (``AcousticChannel.history``): ``sent`` packets (its ``"send"`` events), ``delivered``
+    copies (``"deliver"``), ``dropped`` copies per reason (``"drop"``, keyed by
+    ``DROP_REASONS``), and the delivered copies' ages as ``ages`` {age in s: copies}. The
+    channel adds a batch at once: a packet's copies released by one ``deliver(t)`` share one
+    age ``t - t_sent``, so k of them add k to one entry. ``age_mean`` and ``age_max`` follow
+    exactly from ``ages``."""
+
+    sent: int = 0
+    delivered: int = 0
+    dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DROP_REASONS, 0))
+    ages: dict[float, int] = field(default_factory=dict)
+
+    def counts(self) -> dict[str, int]:
+        """Events per kind (``"send"``, ``"deliver"``, ``"drop"``), as counting the history's
+        ``kind`` fields would give them."""
+        return {"send": self.sent, "deliver": self.delivered, "drop": sum(self.dropped.values())}
+
+    def age_mean(self) -> float | None:
+        """Mean age (s) of the delivered copies, None without any: the exact sum of every
+        copy's age (each float an integer multiple of 2^-1074, so the sum is an exact integer
+        in those units) divided by their count with one rounding (Python's int / int is
+        correctly rounded). It does not depend on the order or grouping of the copies."""
+        if not self.ages:
+            return None
+        total = count = 0
+        for age, k in self.ages.items():
+            num, den = age.as_integer_ratio()  # den = 2^e, e <= 1074
+            total += num * k * ((1 << 1074) // den)
+            count += k
+        return total / (count << 1074)
+
+    def age_max(self) -> float | None:
+        """Largest age (s) of a delivered copy, None without any."""
+        return float(max(self.ages)) if self.ages else None
+
+
 def _deliveries(t: float, sender: int, receivers: list[int], seq: int, t_sent: float, age: float,
                 t_del: float) -> map:
     """The ``"deliver"`` events of one packet's unflagged copies, built in C (the common batch:
@@ -297,10 +344,15 @@ class AcousticChannel:
 
     and, with probability ``duplicate``, a second copy at t_deliver + U[0, duplicate_delay_s].
     Each copy is independently corrupt with probability ``corrupt``.
+
+    ``history``: whether ``send`` / ``send_many`` / ``deliver`` / ``deliver_batches`` build
+    and return the events (``ChannelEvent``); without it they return empty event lists and the
+    history is known only by its counts, ``tally`` (module docstring, "History and tallies").
+    The attribute may be switched at any time; the tally is kept either way.
     """
 
     def __init__(self, params: ChannelParams, n_agents: int, rng: np.random.Generator, *,
-                 step_s: float = 0.1) -> None:
+                 step_s: float = 0.1, history: bool = True) -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
             raise FaultConfigError("n_agents", "an integer >= 1", n_agents)
         if not isinstance(rng, np.random.Generator):
@@ -311,6 +363,8 @@ class AcousticChannel:
         self.params = params
         self.n_agents = n_agents
         self.step_s = float(step_s)
+        self.history = bool(history)
+        self.tally = ChannelTally()
         self._rng = rng
         self._alive = np.ones(n_agents, dtype=bool)
         self._all_alive = True
@@ -387,7 +441,8 @@ class AcousticChannel:
         ``size_bytes`` is the encoded size (air time), ``t_send`` the send time in s,
         ``positions`` the (n_agents, 2) true positions in m at ``t_send``. Returns the
         ``"send"`` event followed by a ``"drop"`` event for each receiver that will not
-        get it, in receiver order; surviving copies are scheduled for ``deliver``.
+        get it, in receiver order (no events without ``history``; ``tally`` counts them either
+        way); surviving copies are scheduled for ``deliver``.
         """
         return self.send_many([packet], [size_bytes], t_send, positions)
 
@@ -461,26 +516,37 @@ class AcousticChannel:
         if group is not None:
             reason[group[None, :] != group[S][:, None]] = _PARTITION
             cut = True
+        self.tally.sent += m
         if not cut:  # every receiver gets every packet
             self._schedule(self._not_self[S], u, None, sizes, packets, t_send)
+            if not self.history:
+                return []
             return [ChannelEvent("send", t_send, sender, -1, seq, t_send) for sender, seq in zip(senders, seqs)]
         if not self._all_alive:
             reason[:, ~self._alive] = _DEAD_RECEIVER
             reason[~self._alive[S]] = _DEAD_SENDER
         reason[rows, S] = _SELF
-        # the drops, row by row in receiver order (np.nonzero is row-major)
-        d_row, d_col = np.nonzero(reason >= 0)
-        d_code = reason[d_row, d_col].tolist()
-        ends = np.cumsum(np.bincount(d_row, minlength=m)).tolist()
-        d_col = d_col.tolist()
         events: list[ChannelEvent] = []
-        start = 0
-        for i, (sender, seq, end) in enumerate(zip(senders, seqs, ends)):
-            events.append(ChannelEvent("send", t_send, sender, -1, seq, t_send))
-            if end > start:
-                events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
-                               for r, c in zip(d_col[start:end], d_code[start:end])])
-            start = end
+        if self.history:
+            # the drops, row by row in receiver order (np.nonzero is row-major)
+            d_row, d_col = np.nonzero(reason >= 0)
+            codes = reason[d_row, d_col]
+            d_code = codes.tolist()
+            ends = np.cumsum(np.bincount(d_row, minlength=m)).tolist()
+            d_col = d_col.tolist()
+            start = 0
+            for i, (sender, seq, end) in enumerate(zip(senders, seqs, ends)):
+                events.append(ChannelEvent("send", t_send, sender, -1, seq, t_send))
+                if end > start:
+                    events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
+                                   for r, c in zip(d_col[start:end], d_code[start:end])])
+                start = end
+        else:
+            codes = reason[reason >= 0]
+        dropped = self.tally.dropped
+        for c, count in enumerate(np.bincount(codes, minlength=len(DROP_REASONS)).tolist()):
+            if count:
+                dropped[DROP_REASONS[c]] += count
         keep = reason == -1
         if keep.any():
             self._schedule(keep, u, dist, sizes, packets, t_send)
@@ -492,7 +558,8 @@ class AcousticChannel:
         Returns ``(deliveries, events)``: the deliveries sorted by (t_deliver, sender, seq,
         receiver, copy) (the determinism rule of docs/design.md §3; filter by receiver for
         the inboxes) and one ``"deliver"`` or ``"drop"`` (``"dead_receiver"``) event per
-        released copy, in the same order. Draws no random numbers.
+        released copy, in the same order (none without ``history``; ``tally`` counts them
+        either way). Draws no random numbers.
         """
         batches, events = self.deliver_batches(t)
         return [d for b in batches for d in b.deliveries()], events
@@ -507,6 +574,9 @@ class AcousticChannel:
         if not pending or pending[0][0] > t + TIME_EPS_S:
             return batches, events
         alive = self._alive.tolist()
+        history = self.history
+        tally = self.tally
+        ages = tally.ages  # a batch's copies share one age: k copies add k to its entry
         while pending and pending[0][0] <= t + TIME_EPS_S:
             item = heapq.heappop(pending)
             t_del, sender, seq, _, receivers, copies, corrupt, reordered, seeds, packet, t_sent = item
@@ -524,22 +594,33 @@ class AcousticChannel:
                 # one packet to every receiver, no flags: the common batch (perfect channel, latency)
                 batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
                                              reordered, seeds))
-                events.extend(_deliveries(t, sender, receivers, seq, t_sent, age, t_del))
+                k = len(receivers)
+                tally.delivered += k
+                ages[age] = ages.get(age, 0) + k
+                if history:
+                    events.extend(_deliveries(t, sender, receivers, seq, t_sent, age, t_del))
                 continue
             if copies is None:
                 copies = [0] * len(receivers)
             kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
             for r, copy, bad, held, cs in zip(receivers, copies, corrupt, reordered, seeds):
                 if not alive[r]:
-                    events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del, copy,
-                                               bad, held))
+                    tally.dropped["dead_receiver"] += 1
+                    if history:
+                        events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del,
+                                                   copy, bad, held))
                     continue
                 for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
                                   (r, copy, bad, held, cs)):
                     col.append(x)
-                events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad, held))
+                if history:
+                    events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad,
+                                               held))
             if kept.receivers:
                 batches.append(kept)
+                k = len(kept.receivers)
+                tally.delivered += k
+                ages[age] = ages.get(age, 0) + k
         return batches, events
 
     # ---- internals ---------------------------------------------------------------

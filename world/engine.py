@@ -13,9 +13,7 @@ schedule, the inboxes) would be copied every tick without one engine line saved.
 
 from __future__ import annotations
 
-import collections
 import math
-import operator
 import sys
 import time
 from pathlib import Path
@@ -31,8 +29,6 @@ from world.scenario import Scenario, scenario_to_dict, digest
 from world.sim import World, agent_setups, density_of
 
 __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
-
-_KIND = operator.attrgetter("kind")
 
 
 class AgentPool(Protocol):
@@ -109,9 +105,11 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
              progress: bool | None = None, overwrite: bool = False, view=None) -> dict:
     """Run ``scenario`` to its end with decisions from ``pool``; write the run directory
     (resolved scenario, recording, summary.json) and return the summary. ``view``
-    (``world.viewer.LiveView``) is shown every tick after it is recorded."""
+    (``world.viewer.LiveView``) is shown every tick after it is recorded. The channel builds
+    its event history for the recorder (``run.record_packets``) or the view only; the
+    summary's packet counts and ages come from its tally (``faults.channel.ChannelTally``)."""
     s = scenario
-    world = World(s)
+    world = World(s, history=s.run.record_packets or view is not None)
     n, K = world.n, world.n_ticks
     P = np.empty((K, n, 2))
     V = np.empty((K, n, 2))
@@ -126,8 +124,6 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
     bar = _progress(K, progress)
     online_cv = math.nan
     wall0 = time.perf_counter()
-    packets = {"send": 0, "deliver": 0, "drop": 0}
-    ages: list[float] = []
     with Recorder(out_dir, scenario_to_dict(s), n, flush_every_s=s.run.flush_every_s,
                   overwrite=overwrite, record_packets=s.run.record_packets) as rec:
         rec.set_meta("engine", pool.name)
@@ -147,9 +143,6 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                     rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
                     if res.events:
                         rec.record_packet_events(res.events)
-                        for kind, count in collections.Counter(map(_KIND, res.events)).items():
-                            packets[kind] = packets.get(kind, 0) + count
-                        ages.extend([e.age for e in res.events if e.kind == "deliver"])
                     P[k], V[k], U[k], ALIVE[k] = res.p, res.v, res.u, res.alive
                     if None not in diags:  # every agent decided: one row assignment per array
                         R[k] = [d.ratio for d in diags]
@@ -179,25 +172,26 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
                 bar.close()
             pool.close()
         wall = time.perf_counter() - wall0
-        summary = summarise(s, pool.name, T, P, V, R, A, C, S, ALIVE, wall_s=wall,
-                            packets=packets, ages=np.array(ages), world=world, info_age=AGE, u=U)
+        summary = summarise(s, pool.name, T, P, V, R, A, C, S, ALIVE, wall_s=wall, world=world, info_age=AGE,
+                            u=U)
         rec.set_meta("summary", summary)
     write_summary(out_dir, summary)
     return summary
 
 
 def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
-              packets: dict, ages: np.ndarray, world: World, info_age: np.ndarray | None = None,
-              u: np.ndarray | None = None) -> dict:
+              world: World, info_age: np.ndarray | None = None, u: np.ndarray | None = None) -> dict:
     """summary.json: Table 2 metrics plus run facts; ``u`` (K, N, 2): the applied commands
-    (the input metrics, world.metrics)."""
+    (the input metrics, world.metrics). The packet figures are the channel's tally
+    (``world.channel.tally``): counts per event kind, and the delivered copies' mean age
+    (correctly rounded from the exact sum, ``ChannelTally.age_mean``) and maximum age."""
     oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
     orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
     m = metrics_mod.compute_metrics(t=T, p=P, ratios=R, obstacle_centers=oc, obstacle_radii=orad,
                                     d_safe_m=s.safety.d_safe_m, compute_ms=C, alive=ALIVE, u=u, dt_s=s.dt_s,
                                     u_max=s.per_agent("u_max_mps2"))
-    sent = packets.get("send", 0)
-    delivered = packets.get("deliver", 0)
+    tally = world.channel.tally
+    sent, delivered = tally.sent, tally.delivered
     n = s.swarm.n
     possible = sent * (n - 1)
     out = {
@@ -220,8 +214,8 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
         "packets_delivered": delivered,
         "delivery_ratio": (delivered / possible) if possible else None,
         "packet_bytes_mean": (world.packet_bytes / sent) if sent else None,
-        "packet_age_mean_s": float(ages.mean()) if ages.size else None,
-        "packet_age_max_s": float(ages.max()) if ages.size else None,
+        "packet_age_mean_s": tally.age_mean(),
+        "packet_age_max_s": tally.age_max(),
         # age of information: per agent step, the age of the stalest neighbour packet it used
         "info_age_mean_s": _finite_stat(info_age, np.mean),
         "info_age_max_s": _finite_stat(info_age, np.max),

@@ -117,13 +117,18 @@ class TickResult:
     u: np.ndarray
     decisions: list[Decision | None]
     alive: np.ndarray
-    events: list[ChannelEvent] = field(default_factory=list)
+    events: list[ChannelEvent] = field(default_factory=list)  # empty without the channel's history
 
 
 class World:
-    """Ground truth and its transition for one scenario (module docstring)."""
+    """Ground truth and its transition for one scenario (module docstring).
 
-    def __init__(self, scenario: Scenario):
+    ``history``: whether the channel builds its event history (``AcousticChannel.history``,
+    the events of ``TickResult.events``); default ``run.record_packets``, the recorder being
+    its consumer (the run loop also turns it on for a live view). The packet counts and ages
+    of the summary come from ``channel.tally`` either way."""
+
+    def __init__(self, scenario: Scenario, *, history: bool | None = None):
         s = scenario
         self.scenario = s
         self.n = s.swarm.n
@@ -142,7 +147,8 @@ class World:
         self._near_cache: list[tuple[list[bool], tuple[Obstacle, ...]]] = [([], ())] * self.n
         self._u_lim = [float(vp.u_max_mps2) for vp in self.vehicles]
         self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
-                                       step_s=self.dt)
+                                       step_s=self.dt,
+                                       history=s.run.record_packets if history is None else history)
         self.schedule = ProcessSchedule(s.faults.process, self.n)
         self.processes = ProcessState.initial(self.n)
         self._transitions: list[Transition] = []

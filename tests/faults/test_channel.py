@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+from collections import Counter
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -18,7 +20,7 @@ from hypothesis import strategies as st
 
 from bus.messages import Packet
 from faults import acoustics
-from faults.channel import (DRAWS_PER_RECEIVER, AcousticChannel, ChannelEvent, ChannelParams, Delivery,
+from faults.channel import (DRAWS_PER_RECEIVER, AcousticChannel, ChannelEvent, ChannelParams, ChannelTally, Delivery,
                             PartitionWindow, corrupt_bytes, history_violations)
 from faults.errors import FaultConfigError
 
@@ -35,10 +37,10 @@ def ring(n: int, radius: float = 500.0) -> np.ndarray:
     return np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
 
 
-def run_world(params: ChannelParams, n: int, ticks: int, seed, *, size: int = 64, kill=None):
+def run_world(params: ChannelParams, n: int, ticks: int, seed, *, size: int = 64, kill=None, history: bool = True):
     """A minimal world loop following the timing convention (``seed``: an int or a
     Generator); returns the channel, the full history and the inboxes."""
-    ch = AcousticChannel(params, n, np.random.default_rng(seed), step_s=DT)
+    ch = AcousticChannel(params, n, np.random.default_rng(seed), step_s=DT, history=history)
     history: list[ChannelEvent] = []
     inboxes: list[list[Delivery]] = []
     for k in range(ticks):
@@ -609,15 +611,17 @@ def test_history_checker_reports_tampering():
 
 # ---- the vectorised channel equals the one-receiver-at-a-time reference -------------------
 
-def _trace(ch, script, n: int) -> list:
-    """Run ``script`` ((kind, args) steps) on ``ch``; every event and delivery as reprs."""
+def _replay(ch, script) -> list[tuple[list, list, int]]:
+    """Run ``script`` ((kind, args) steps) on ``ch``; per step its events, its deliveries (as
+    tuples) and the copies in flight after it."""
     out = []
     for kind, args in script:
+        events, got = [], []
         if kind == "alive":
             ch.set_alive(*args)
         elif kind == "send":
             sender, seq, t, size, pos = args
-            out += [repr(tuple(e)) for e in ch.send(pkt(sender, seq, t), size, t, pos)]
+            events = ch.send(pkt(sender, seq, t), size, t, pos)
         elif kind == "send_many":  # the reference has no send_many: one send after another
             sends, t, pos = args
             many = getattr(ch, "send_many", None)
@@ -625,32 +629,37 @@ def _trace(ch, script, n: int) -> list:
                 events = many([pkt(s, q, t) for s, q, _ in sends], [z for _, _, z in sends], t, pos)
             else:
                 events = [e for s, q, z in sends for e in ch.send(pkt(s, q, t), z, t, pos)]
-            out += [repr(tuple(e)) for e in events]
         else:
-            got, events = ch.deliver(args)
-            out += [repr(tuple(e)) for e in events]
-            out += [repr((d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
-                          d.corrupt_seed, d.packet.seq)) for d in got]
-        out.append(ch.in_flight)
+            delivered, events = ch.deliver(args)
+            got = [(d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
+                    d.corrupt_seed, d.packet.seq) for d in delivered]
+        out.append((list(events), got, ch.in_flight))
     return out
 
 
-@settings(max_examples=150, deadline=None)
-@given(latency=st.sampled_from([0.0, 0.1, 0.35]), jitter=st.sampled_from([0.0, 0.3]), prop=st.booleans(),
-       bitrate=st.sampled_from([0.0, 4800.0]), dropout=st.sampled_from([0.0, 0.2, 1.0]),
-       burst=st.sampled_from([1.0, 3.0]), dup=st.sampled_from([0.0, 0.5, 1.0]),
-       dup_delay=st.sampled_from([0.0, 0.5]), reo=st.sampled_from([0.0, 0.4]), corrupt=st.sampled_from([0.0, 0.3]),
-       model=st.sampled_from(["none", "hard", "snr", "logistic"]), cut=st.booleans(), n=st.integers(1, 7),
-       steps=st.lists(st.tuples(st.sampled_from(["send", "send", "send_many", "deliver", "alive"]), st.integers(0, 6),
-                                st.integers(0, 3), st.integers(0, 200)), max_size=40),
-       seed=st.integers(0, 2**32 - 1))
-def test_vectorised_channel_equals_the_reference_event_for_event(latency, jitter, prop, bitrate, dropout, burst, dup,
-                                                                 dup_delay, reo, corrupt, model, cut, n, steps, seed):
-    """Every event, every delivery and the random stream of ``AcousticChannel`` against the
-    scalar ``tests/faults/reference_channel.py``: ties in t_deliver (zero delays, a zero
-    duplicate delay, a sender reusing a seq), receivers exactly on the hard cutoff, kills."""
-    from tests.faults.reference_channel import ReferenceChannel
+def _trace(ch, script, n: int) -> list:
+    """Run ``script`` on ``ch``; every event and delivery as reprs, in order."""
+    out = []
+    for events, got, in_flight in _replay(ch, script):
+        out += [repr(tuple(e)) for e in events]
+        out += [repr(d) for d in got]
+        out.append(in_flight)
+    return out
 
+
+SCRIPTED = dict(
+    latency=st.sampled_from([0.0, 0.1, 0.35]), jitter=st.sampled_from([0.0, 0.3]), prop=st.booleans(),
+    bitrate=st.sampled_from([0.0, 4800.0]), dropout=st.sampled_from([0.0, 0.2, 1.0]),
+    burst=st.sampled_from([1.0, 3.0]), dup=st.sampled_from([0.0, 0.5, 1.0]),
+    dup_delay=st.sampled_from([0.0, 0.5]), reo=st.sampled_from([0.0, 0.4]), corrupt=st.sampled_from([0.0, 0.3]),
+    model=st.sampled_from(["none", "hard", "snr", "logistic"]), cut=st.booleans(), n=st.integers(1, 7),
+    steps=st.lists(st.tuples(st.sampled_from(["send", "send", "send_many", "deliver", "alive"]), st.integers(0, 6),
+                             st.integers(0, 3), st.integers(0, 200)), max_size=40),
+    seed=st.integers(0, 2**32 - 1))
+
+
+def _scripted(latency, jitter, prop, bitrate, dropout, burst, dup, dup_delay, reo, corrupt, model, cut, n, steps):
+    """The channel parameters and the script of ``SCRIPTED``'s draws."""
     if burst > 1.0 and dropout < 1.0:
         dropout = min(dropout, burst / (1.0 + burst))
     params = ChannelParams(latency_s=latency, jitter_s=jitter, propagation=prop, bitrate_bps=bitrate, dropout=dropout,
@@ -672,6 +681,19 @@ def test_vectorised_channel_equals_the_reference_event_for_event(latency, jitter
         else:
             script.append(("alive", (a % n, bool(b % 2))))
     script.append(("deliver", t + 100.0))
+    return params, script
+
+
+@settings(max_examples=150, deadline=None)
+@given(**SCRIPTED)
+def test_vectorised_channel_equals_the_reference_event_for_event(seed, **kw):
+    """Every event, every delivery and the random stream of ``AcousticChannel`` against the
+    scalar ``tests/faults/reference_channel.py``: ties in t_deliver (zero delays, a zero
+    duplicate delay, a sender reusing a seq), receivers exactly on the hard cutoff, kills."""
+    from tests.faults.reference_channel import ReferenceChannel
+
+    params, script = _scripted(**kw)
+    n = kw["n"]
     rng_new, rng_ref = np.random.default_rng(seed), np.random.default_rng(seed)
     new = _trace(AcousticChannel(params, n, rng_new, step_s=DT), script, n)
     ref = _trace(ReferenceChannel(params, n, rng_ref, step_s=DT), script, n)
@@ -693,6 +715,72 @@ def test_ties_in_t_deliver_come_out_in_receiver_copy_send_order_as_the_reference
     new = _trace(AcousticChannel(params, n, np.random.default_rng(5)), script, n)
     ref = _trace(ReferenceChannel(params, n, np.random.default_rng(5)), script, n)
     assert new == ref, first_difference(new, ref)
+
+
+# ---- the tally: the history's counts without its events -----------------------------------
+
+def _counted(history) -> dict:
+    """What the tally must hold, counted from a history one event at a time."""
+    kinds = Counter(e.kind for e in history)
+    ages = [e.age for e in history if e.kind == "deliver"]
+    return {"counts": {k: kinds[k] for k in ("send", "deliver", "drop")},
+            "dropped": dict(Counter(e.reason for e in history if e.kind == "drop")),
+            "ages": dict(Counter(ages)),
+            "age_mean": float(sum(map(Fraction, ages), Fraction(0)) / len(ages)) if ages else None,
+            "age_max": max(ages) if ages else None}
+
+
+def _tallied(tally: ChannelTally) -> dict:
+    return {"counts": tally.counts(), "dropped": {r: c for r, c in tally.dropped.items() if c},
+            "ages": tally.ages, "age_mean": tally.age_mean(), "age_max": tally.age_max()}
+
+
+def test_the_tally_counts_the_history_and_is_the_same_without_it():
+    """Every fault at once (bursty loss, snr range, a partition, delays with jitter,
+    duplicates, reordering, corruption, a receiver dead with copies in flight): the tally equals
+    the counts of the history; a channel without history returns no events and ends with the
+    same tally, the same deliveries, the same copies in flight and the same random stream."""
+    kill = {30: (3, False), 50: (3, True)}
+    rng_on, rng_off = np.random.default_rng(11), np.random.default_rng(11)
+    on, history, inboxes_on = run_world(FAULTY, 5, 80, rng_on, kill=kill)
+    off, nothing, inboxes_off = run_world(FAULTY, 5, 80, rng_off, kill=kill, history=False)
+    want = _counted(history)
+    assert _tallied(on.tally) == want
+    assert nothing == [] and off.tally == on.tally
+    assert inboxes_off == inboxes_on and off.in_flight == on.in_flight > 0
+    assert rng_off.bit_generator.state == rng_on.bit_generator.state
+    # the faults did act: every drop reason of the scenario, dead receivers at delivery time too
+    assert set(want["dropped"]) == {"burst", "snr", "partition", "dead_receiver", "dead_sender"}
+    assert any(e.reason == "dead_receiver" and not math.isnan(e.t_deliver) for e in history)
+    assert any(d.copy for box in inboxes_on for d in box) and any(d.corrupt for box in inboxes_on for d in box)
+    assert any(d.reordered for box in inboxes_on for d in box) and len(want["ages"]) > 10
+
+
+@settings(max_examples=60, deadline=None)
+@given(**SCRIPTED)
+def test_the_tally_counts_every_scripted_history(seed, **kw):
+    """The scripts of the reference test (ties, reused seqs, hard cutoffs, kills, one sender
+    twice in a ``send_many``): tally = the history's counts, with and without history."""
+    params, script = _scripted(**kw)
+    on = AcousticChannel(params, kw["n"], np.random.default_rng(seed), step_s=DT)
+    off = AcousticChannel(params, kw["n"], np.random.default_rng(seed), step_s=DT, history=False)
+    steps_on, steps_off = _replay(on, script), _replay(off, script)
+    assert _tallied(on.tally) == _counted([e for events, _, _ in steps_on for e in events])
+    assert off.tally == on.tally
+    assert all(events == [] for events, _, _ in steps_off)
+    assert [step[1:] for step in steps_off] == [step[1:] for step in steps_on]
+
+
+@settings(max_examples=200, deadline=None)
+@given(ages=st.dictionaries(st.floats(0.0, 1e4, allow_subnormal=True), st.integers(1, 10**7), max_size=30))
+def test_the_tally_mean_age_is_the_exact_mean_rounded_once(ages):
+    """``age_mean`` is the exact mean of the copies' ages rounded once (a float sum of ten
+    copies of 0.1 divided by ten is 0.09999999999999999; the mean is 0.1)."""
+    t = ChannelTally(ages=dict(ages))
+    total = sum((Fraction(a) * k for a, k in ages.items()), Fraction(0))
+    assert t.age_mean() == (float(total / sum(ages.values())) if ages else None)
+    assert t.age_max() == (max(ages) if ages else None)
+    assert ChannelTally(ages={0.1: 10}).age_mean() == 0.1 != sum([0.1] * 10) / 10
 
 
 def test_hard_cutoff_near_the_boundary_is_decided_by_hypot():

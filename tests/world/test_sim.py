@@ -66,6 +66,61 @@ def test_corrupted_frames_are_all_rejected_and_counted(tmp_path):
     assert out["corrupt_rejected"] == out["packets_delivered"]
 
 
+PACKET_FIGURES = ("packets_sent", "packets_delivered", "delivery_ratio", "packet_bytes_mean", "packet_age_mean_s",
+                  "packet_age_max_s", "corrupt_rejected", "trajectory_sha256")
+
+
+def test_the_packet_figures_are_the_same_with_and_without_the_recorded_history(tmp_path):
+    """Loss, latency with jitter, duplicates, reordering, corruption and a killed agent (its
+    copies dropped at send time and in flight): summary.json's packet figures come from the
+    channel's tally, so they do not depend on whether the history was built, and they equal the
+    counts and ages of the recorded history."""
+    import json
+    from fractions import Fraction
+
+    faults = ["faults.channel.dropout=0.3", "faults.channel.latency_s=0.4", "faults.channel.jitter_s=0.3",
+              "faults.channel.duplicate=0.1", "faults.channel.reorder=0.2", "faults.channel.corrupt=0.05",
+              'faults.process=[{t_s = 4.0, agent = 2, action = "kill"}]', "agent.robust=true", "duration_s=8.0"]
+    got = {}
+    for rec in ("true", "false"):
+        run_inproc(_scenario(*faults, f"run.record_packets={rec}"), tmp_path / rec, progress=False)
+        summary = json.loads((tmp_path / rec / "summary.json").read_text())
+        got[rec] = {k: summary[k] for k in PACKET_FIGURES}
+    assert got["false"] == got["true"]
+    assert 0.3 < got["true"]["delivery_ratio"] < 0.7 and got["true"]["packet_age_max_s"] > 0.7
+    pk = load_run(tmp_path / "true").packets
+    assert load_run(tmp_path / "false").packets.size == 0
+    assert got["true"]["packets_sent"] == int((pk["kind"] == "send").sum())
+    assert got["true"]["packets_delivered"] == int((pk["kind"] == "deliver").sum())
+    ages = pk["age"][pk["kind"] == "deliver"].tolist()
+    assert got["true"]["packet_age_mean_s"] == float(sum(map(Fraction, ages), Fraction(0)) / len(ages))
+    assert got["true"]["packet_age_max_s"] == max(ages)
+    dead = pk[pk["reason"] == "dead_receiver"]
+    assert (pk["reason"] == "loss").any() and np.isnan(dead["t_deliver"]).any() and np.isfinite(dead["t_deliver"]).any()
+
+
+def test_the_channel_history_is_built_for_the_recorder_or_a_live_view_only(tmp_path):
+    from world.engine import run_loop
+
+    w = World(_scenario("run.record_packets=false"))
+    pool = InprocAgents(w.scenario)
+    w.apply(pool.exchange(w, w.observe()))
+    assert not w.channel.history and w.apply(pool.exchange(w, w.observe())).events == []
+    assert w.channel.tally.sent == 10 and w.channel.tally.delivered == 20
+    assert World(_scenario()).channel.history
+
+    class View:  # what run_loop hands a live view (world.viewer.LiveView.tick)
+        kinds: set = set()
+
+        def tick(self, world, res):
+            self.kinds |= {e.kind for e in res.events}
+
+    view = View()
+    sc = _scenario("run.record_packets=false", "duration_s=0.5")
+    run_loop(sc, InprocAgents(sc), tmp_path / "view", progress=False, view=view)
+    assert view.kinds == {"send", "deliver"} and load_run(tmp_path / "view").packets.size == 0
+
+
 @pytest.mark.parametrize("bad, message", [
     ("faults.channel.corrupt=2.0", "faults.channel.corrupt: expected a number in [0, 1], found 2.0"),
     ("agent.predict_horizon_s=-1.0", "agent.predict_horizon_s: expected a finite number >= 0, found -1.0"),
