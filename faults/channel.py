@@ -574,6 +574,8 @@ class AcousticChannel:
         if not pending or pending[0][0] > t + TIME_EPS_S:
             return batches, events
         alive = self._alive.tolist()
+        all_alive = self._all_alive
+        plain = not (self.params.corrupt > 0.0 or self.params.reorder > 0.0)  # no copy is ever flagged
         history = self.history
         tally = self.tally
         ages = tally.ages  # a batch's copies share one age: k copies add k to its entry
@@ -590,7 +592,8 @@ class AcousticChannel:
                 receivers, copies, _, corrupt, reordered, seeds = (list(c) for c in zip(*rows))
             self._in_flight -= len(receivers)
             age = t - t_sent
-            if copies is None and not any(corrupt) and not any(reordered) and all([alive[r] for r in receivers]):
+            if copies is None and (plain or not (any(corrupt) or any(reordered))) \
+                    and (all_alive or all([alive[r] for r in receivers])):
                 # one packet to every receiver, no flags: the common batch (perfect channel, latency)
                 batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
                                              reordered, seeds))
