@@ -39,10 +39,11 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import msgpack
+import numpy as np
 
 from bus.messages import MAX_ID, MESSAGES, NESTED, ROWS, RUN_ID_PATTERN, Message, as_row
 
-__all__ = ["SchemaError", "encode", "encode_many", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
+__all__ = ["SchemaError", "Inbox", "inbox_columns", "PACKET_DTYPE", "encode", "encode_many", "decode", "encode_frame", "decode_frame", "FRAME_CRC_BYTES", "MESSAGES",
            "MAX_STATE_BYTES",
            "STRUCTS", "MAX_ID", "MAX_MESSAGE_BYTES", "RUN_ID_PATTERN", "describe", "markdown_tables"]
 
@@ -428,6 +429,24 @@ class _Records:
         self.words = word
         self.record = "".join(codes)  # one record, without the byte-order prefix
         self._packers: dict[int, struct.Struct] = {}
+        # the records as a numpy structured array (bus/SCHEMA.md, "The inbox": the dtype), and
+        # the bounds of every word for the vectorised checks of ``_array``
+        self.dtype = np.dtype(([("of", "<i8")] if of else []) + [
+            (key, "<i8") if kind == "int" else (key, "<f8", (2,)) if kind == "vec2" else (key, "<f8")
+            for key, kind, *_ in self.cols])
+        ints, floats, f_lo, f_hi, i_lo, i_hi = [], [], [], [], [], []
+        for key, kind, first, lo, hi, _check in self.cols:
+            for w in range(first, first + (2 if kind == "vec2" else 1)):
+                if kind == "int":
+                    ints.append(w), i_lo.append(lo), i_hi.append(hi)
+                else:
+                    floats.append(w), f_lo.append(lo), f_hi.append(hi)
+        # a contiguous run of words is a slice (a view); otherwise an index array (a copy)
+        self._ints = slice(ints[0], ints[-1] + 1) if ints == list(range(ints[0], ints[-1] + 1)) else np.array(ints)
+        self._floats = (slice(floats[0], floats[-1] + 1) if floats == list(range(floats[0], floats[-1] + 1))
+                        else np.array(floats))
+        self._i_lo, self._i_hi = np.array(i_lo, np.int64), np.array(i_hi, np.int64)
+        self._f_lo, self._f_hi = np.array(f_lo), np.array(f_hi)
 
     def _packer(self, n: int) -> struct.Struct:
         p = self._packers.get(n)
@@ -460,6 +479,12 @@ class _Records:
     def _words(self, m: Any, n_max: int | None = None) -> tuple[int, tuple]:
         """(n, the unpacked words of the n records) of a records map of at most ``n_max``
         records (default: the field's)."""
+        n, x = self._bin(m, n_max)
+        return n, self._packer(n).unpack(x)
+
+    def _bin(self, m: Any, n_max: int | None = None) -> tuple[int, bytes]:
+        """(n, the bin of the n records) of a records map of at most ``n_max`` records
+        (default: the field's), its structure checked."""
         n_max = self.n_max if n_max is None else n_max
         if type(m) is not dict:
             raise _Bad(f"expected map, found {_describe(m)}")
@@ -478,7 +503,7 @@ class _Records:
         if len(x) != 8 * self.words * n:
             raise _Bad(f"expected bin of {8 * self.words * n} bytes ({n} records of {8 * self.words} bytes), "
                        f"found bin of {len(x)} bytes", ".rows")
-        return n, self._packer(n).unpack(x)
+        return n, x
 
     def _columns(self, n: int, words: tuple) -> list:
         """The checked values field by field (a vec2 field as (x, y) tuples). One sum over
@@ -498,12 +523,67 @@ class _Records:
             out.append(list(zip(*axes)) if kind == "vec2" else col)
         return out
 
-    def decode(self, m: Any) -> tuple:
-        n, words = self._words(m)
-        cols = self._columns(n, words)
+    def decode(self, m: Any) -> Inbox | tuple:
+        """The rows of records map ``m`` as an ``Inbox`` (its structured array checked by
+        ``_array``; the rows made on demand), ``()`` when empty. Where the vectorised checks
+        fail, the rows are decoded value by value first (``_rows``), which raises the error
+        naming the first bad value (or finds none: a value the checks flag that the checkers
+        pass); the list field (``rl``) always goes through ``_decode_sub``."""
+        n, x = self._bin(m)
+        if not n:
+            if self.sub is not None and self.sub[0] in m:
+                self._decode_sub(m, n)  # its errors (an entry naming a row of none)
+            return ()
+        a = np.frombuffer(x, self.dtype)
+        if not self._array(n, x):
+            rows = self._rows(n, x, m)
+            return Inbox(a, self._relay_of(rows), lambda: rows)
+        sub = None
+        if self.sub is not None and self.sub[0] in m:
+            sub = self._decode_sub(m, n)
+        return Inbox(a, sub, lambda: self._rows(n, x, m, sub))
+
+    def _array(self, n: int, x: bytes) -> bool:
+        """Whether every value of the n records in ``x`` passes its field's checks: one
+        comparison of every float word with its bounds (NaN fails it; +-inf fails the finite
+        bound) and one of every int word, over the n x words matrix."""
+        w = self.words
+        f = np.frombuffer(x, "<f8").reshape(n, w)[:, self._floats]
+        if not ((f >= self._f_lo) & (f <= self._f_hi)).all():
+            return False
+        i = np.frombuffer(x, "<i8").reshape(n, w)[:, self._ints]
+        return bool(((i >= self._i_lo) & (i <= self._i_hi)).all())
+
+    def _rows(self, n: int, x: bytes, m: dict, sub: Any = None) -> tuple:
+        """The rows, value by value (each through its checker where the passes flag it)."""
+        cols = self._columns(n, self._packer(n).unpack(x))
         if self.sub is not None:
-            cols.append(self._decode_sub(m, n))
-        return tuple(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols))) if n else ()
+            cols.append(self._decode_sub(m, n) if sub is None else sub)
+        return tuple(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols)))
+
+    def _relay_of(self, rows: tuple) -> list | None:
+        if self.sub is None:
+            return None
+        out = list(map(_LAST, rows))
+        return out if any(out) else None
+
+    def columns(self, rows: Any) -> tuple[np.ndarray, list | None]:
+        """(structured array, each row's list items or None when none has any) of rows that
+        were not decoded (the in-process engine's ``InboxPacket`` rows, ``Packet`` objects):
+        packed to records as the encoder packs them, without its checks (the world built them)."""
+        if type(rows) is Inbox:
+            return rows.array, rows.relay
+        n = len(rows)
+        if not n:
+            return np.zeros(0, self.dtype), None
+        row = self.row
+        rows = rows if set(map(type, rows)) <= {row} else [as_row(row, r) for r in rows]
+        cols = list(zip(*rows))
+        words = []
+        for (key, kind, *_), col in zip(self.cols, cols):
+            words.extend(zip(*col) if kind == "vec2" else (col,))
+        a = np.frombuffer(self._packer(n).pack(*itertools.chain.from_iterable(zip(*words))), self.dtype)
+        return a, (self._relay_of(rows) if self.sub is not None else None)
 
     def _decode_sub(self, m: dict, n: int) -> Any:
         key, sub = self.sub
@@ -551,6 +631,8 @@ class _Records:
         """The records map of rows ``x``. ``memo`` (``encode_many``): a row without list
         items is checked and packed once per object (keyed by ``id``: the caller keeps the
         rows alive), and a message's ``rows`` is the join of its rows' records."""
+        if type(x) is Inbox:
+            x = x.rows()
         if type(x) is not tuple and type(x) is not list:
             raise _Bad(f"expected array, found {_describe(x)}")
         if len(x) > self.n_max:
@@ -638,6 +720,46 @@ class _Records:
                 except _Bad as e:
                     raise self._item_error(e, owner) from None
         return out
+
+
+class Inbox(typing.Sequence):
+    """A decoded ``obs.inbox``: ``array``, the records as a read-only numpy structured array
+    (``PACKET_DTYPE``, bus/SCHEMA.md "The inbox"; zero copy of the message's bin), ``relay``
+    each row's relayed entries (tuples of ``StateRow``) or None when no row relays, and the
+    row API of the tuple of ``InboxPacket`` it stands for (``len``, indexing, iteration,
+    equality with a tuple of rows), the rows made on first use."""
+
+    __slots__ = ("array", "relay", "_rows", "_make")
+
+    def __init__(self, array: np.ndarray, relay: list | None, make_rows: Callable[[], tuple]):
+        self.array, self.relay = array, relay
+        self._rows, self._make = None, make_rows
+
+    def rows(self) -> tuple:
+        if self._rows is None:
+            self._rows, self._make = self._make(), None
+        return self._rows
+
+    def __len__(self) -> int:
+        return len(self.array)
+
+    def __getitem__(self, i: Any) -> Any:
+        return self.rows()[i]
+
+    def __iter__(self):
+        return iter(self.rows())
+
+    def __eq__(self, other: Any) -> bool:
+        if type(other) is Inbox:
+            other = other.rows()
+        if type(other) is tuple or type(other) is list:
+            return self.rows() == tuple(other)
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"Inbox({self.rows()!r})"
 
 
 class _NoFastPath:
@@ -765,6 +887,16 @@ def _encoder(s: Struct) -> Callable[..., dict]:
 for _s in STRUCTS.values():
     _DECODERS[_s.name] = _decoder(_s)
     _ENCODERS[_s.name] = _encoder(_s)
+_INBOX = _Records(STRUCTS["packet"], 256)
+#: the numpy dtype of an inbox record (bus/SCHEMA.md, "The inbox")
+PACKET_DTYPE = _INBOX.dtype
+
+
+def inbox_columns(inbox: Any) -> tuple[np.ndarray, list | None]:
+    """An ``Observation.inbox`` (a decoded ``Inbox``, or a tuple of rows or ``Packet`` objects
+    as the in-process engine and the tests hand it) as (structured array of ``PACKET_DTYPE``,
+    each row's relayed entries or None when no row relays)."""
+    return _INBOX.columns(inbox)
 _BY_CLASS: dict[type, tuple[str, Message]] = {m.cls: (name, m) for name, m in MESSAGES.items()}
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from bus.schema import Inbox
 from bus.messages import (
     Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop, inbox_of,
 )
@@ -75,7 +76,7 @@ def to_plain(value):
         return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, tuple) and hasattr(value, "_fields"):
         return {name: to_plain(x) for name, x in zip(value._fields, value)}
-    if isinstance(value, (tuple, list)):
+    if isinstance(value, (tuple, list, Inbox)):  # a decoded inbox: its rows
         return [to_plain(v) for v in value]
     if isinstance(value, dict):
         return {k: to_plain(v) for k, v in value.items()}
