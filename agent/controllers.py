@@ -30,8 +30,9 @@ from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
+from bus.schema import PACKET_DTYPE, inbox_columns
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "NeighbourColumns", "failsafe_envelope",
            "nominal_command", "stopping_limits", "REFERENCE_RATE"]
 
 
@@ -274,6 +275,104 @@ class NeighbourTable:
         return tuple(out)
 
 
+def _states(r: np.ndarray) -> list[NeighbourState]:
+    """Records ``r`` (``PACKET_DTYPE``) as ``NeighbourState`` objects of Python values."""
+    if not len(r):
+        return []
+    cols = [r[k].tolist() for k in PACKET_DTYPE.names]
+    cols[3], cols[4] = list(map(tuple, cols[3])), list(map(tuple, cols[4]))
+    return list(map(NeighbourState, *cols))
+
+
+class NeighbourColumns:
+    """``NeighbourTable``'s rules (the freshest state per agent by (t_sent, seq), strict >,
+    the first of equal keys winning; the own id never; with ``relay`` the relayed entries
+    compete, received at their relay's send time) on columns: ``rec`` holds agent j's latest
+    record (``PACKET_DTYPE``, bus/SCHEMA.md "The inbox") at index j, ``have[j]`` whether there
+    is one, ``recv[j]`` the time it arrived. A direct inbox is merged by vectorised
+    comparisons; relayed entries one by one (prototype)."""
+
+    def __init__(self) -> None:
+        self.rec = np.zeros(0, PACKET_DTYPE)
+        self.have = np.zeros(0, bool)
+        self.recv = np.zeros(0)
+
+    def _grow(self, size: int) -> None:
+        old = len(self.rec)
+        if size <= old:
+            return
+        size = max(size, 2 * old, 16)
+        rec, have, recv = np.zeros(size, PACKET_DTYPE), np.zeros(size, bool), np.zeros(size)
+        rec[:old], have[:old], recv[:old] = self.rec, self.have, self.recv
+        self.rec, self.have, self.recv = rec, have, recv
+
+    def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
+        """``NeighbourTable.update`` on columns."""
+        full, relays = inbox_columns(inbox)
+        a = full
+        if len(a):
+            s = a["id"]
+            if (s == own_id).any():
+                a = a[s != own_id]
+                s = a["id"]
+            if len(a) > 1:  # the freshest per sender, the first of equal keys (lexsort is stable)
+                order = np.lexsort((-a["seq"], -a["ts"], s))
+                ss = s[order]
+                first = np.empty(len(ss), bool)
+                first[0] = True
+                np.not_equal(ss[1:], ss[:-1], out=first[1:])
+                if not first.all():
+                    a = a[order[first]]
+                    s = a["id"]
+            if len(a):
+                self._grow(int(s.max()) + 1)
+                old = self.rec[s]
+                ts, o_ts = a["ts"], old["ts"]
+                new = ~self.have[s] | (ts > o_ts) | ((ts == o_ts) & (a["seq"] > old["seq"]))
+                if new.all():
+                    self.rec[s], self.have[s], self.recv[s] = a, True, t
+                elif new.any():
+                    j = s[new]
+                    self.rec[j], self.have[j], self.recv[j] = a[new], True, t
+        if relay and relays:
+            for t_relay, rl in zip(full["ts"].tolist(), relays):
+                for st in rl:
+                    j = st.sender
+                    if j == own_id or st.t_sent > t:
+                        continue
+                    self._grow(j + 1)
+                    if not self.have[j] or (st.t_sent, st.seq) > (float(self.rec["ts"][j]), int(self.rec["seq"][j])):
+                        self.rec[j] = (st.sender, st.seq, st.t_sent, st.p, st.v, st.capability, st.r_sense_m,
+                                       st.workload, st.ratio, st.ratio_rate, st.u_max_mps2)
+                        self.have[j] = True
+                        self.recv[j] = t_relay
+
+    def received(self, sender: int) -> float:
+        return float(self.recv[sender])
+
+    def packets(self) -> list[NeighbourState]:
+        return _states(self.rec[np.flatnonzero(self.have)])
+
+    def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
+        """``NeighbourTable.digest`` on columns."""
+        js = np.flatnonzero(self.have)
+        ts = self.rec["ts"][js]
+        keep = ts >= t - max_age
+        js, ts = js[keep], ts[keep]
+        if len(js) > n_max:
+            js = np.sort(js[np.lexsort((js, -ts))[:n_max]])
+        return tuple(_states(self.rec[js]))
+
+
+class _Nbrs:
+    """The neighbours of one step as columns (``Controller._neighbour_columns``)."""
+
+    __slots__ = ("rec", "p", "ratio", "margin", "age")
+
+    def __init__(self, rec, p, ratio, margin, age):
+        self.rec, self.p, self.ratio, self.margin, self.age = rec, p, ratio, margin, age
+
+
 class Controller:
     """One agent's control law; ``step(obs) -> Decision`` (pure apart from its own state)."""
 
@@ -292,7 +391,7 @@ class Controller:
         self.config = config
         self.kind = config.agent.controller
         self._rng = rng
-        self._table = NeighbourTable()
+        self._table = NeighbourColumns()
         self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
         # The mission space Q is a safe set of the controllers with the safety layer; Lloyd and
         # APF keep only the box and the velocity row (Sec. 5.3).
@@ -309,7 +408,45 @@ class Controller:
 
     # -- helpers ----------------------------------------------------------------------
 
-    def _neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
+    def _neighbours(self, t: float) -> list[tuple[NeighbourState, tuple[float, float], float, float, float]]:
+        """``_neighbour_columns`` as rows: (state, believed position, ratio, margin, age)."""
+        nb = self._neighbour_columns(t)
+        return list(zip(_states(nb.rec), map(tuple, nb.p.tolist()), nb.ratio.tolist(), nb.margin.tolist(),
+                        nb.age.tolist()))
+
+    def _neighbour_columns(self, t: float) -> _Nbrs:
+        """``_scalar_neighbours`` on the table's columns, every value by the same IEEE operations
+        in the same order (the trajectories are bit for bit those of the scalar code)."""
+        a = self.config.agent
+        predict = a.predict or a.robust
+        robust = a.robust
+        tab = self._table
+        r = tab.rec[np.flatnonzero(tab.have)]
+        age = t - r["ts"]
+        age = np.where(age > 0.0, age, 0.0)
+        stopped = []
+        if robust:
+            out = age > a.neighbour_timeout_s
+            if out.any():
+                stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(r[out])]
+                r, age = r[~out], age[~out]
+        self.stopped = stopped
+        h_ratio = np.where(a.predict_horizon_s < age, a.predict_horizon_s, age) if predict else 0.0
+        h_pos = age if robust else h_ratio
+        p = r["pos"] + r["vel"] * (h_pos[:, None] if predict else h_pos)
+        ratio = r["R"] + r["dR"] * h_ratio
+        ratio = np.where(ratio > 0.0, ratio, 0.0)
+        if robust:
+            veh = self.config.vehicle
+            acc = math.sqrt(2.0) * veh.u_max_mps2
+            e_p = np.minimum(0.5 * acc * age * age, 2.0 * veh.v_max_mps * age)
+            e_v = np.minimum(acc * age, 2.0 * veh.v_max_mps)
+            margin = np.where(age > 0.0, 2.0 * (e_p + e_v * e_v / (4.0 * veh.u_max_mps2)), 0.0)
+        else:
+            margin = np.zeros(len(r))
+        return _Nbrs(r, p, ratio, margin, age)
+
+    def _scalar_neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
         """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
         each known neighbour at observation time ``t``.
 
@@ -390,14 +527,18 @@ class Controller:
         # numpy, far fewer Python-level calls); the coverage and safety layers take them as is
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
-        nbrs = self._neighbours(obs.t)
-        pkts, nbr_p, nbr_ratios, margins, ages = zip(*nbrs) if nbrs else ((),) * 5
+        nb = self._neighbour_columns(obs.t)
+        rec = nb.rec
+        n_nbrs = len(rec)
+        nbr_p = list(map(tuple, nb.p.tolist()))
+        nbr_ratios = nb.ratio.tolist()
+        margins = nb.margin.tolist()
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
-            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nbr_p,
-            [pk.r_sense_m for pk in pkts], cfg.density, cfg.domain, mode=cfg.mode,
+            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p.reshape(n_nbrs, 2),
+            rec["r"], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -412,7 +553,7 @@ class Controller:
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (README "Larger swarms")
-                sig = 2.0 * a.kp * stiffness(cell, veh.capability, [pk.capability for pk in pkts],
+                sig = 2.0 * a.kp * stiffness(cell, veh.capability, rec["E"].tolist(),
                                              bisector=a.bisector_force) / (unit * unit)
                 if sig > a.stiffness_cap:
                     gx, gy = gx * (a.stiffness_cap / sig), gy * (a.stiffness_cap / sig)
@@ -438,7 +579,7 @@ class Controller:
             uy = a.lloyd_kp * (cy - py) - a.kd * vy
 
         if kind == "apf":
-            rx, ry = self._repulsion((px, py), nbrs, obs.obstacles)
+            rx, ry = self._repulsion((px, py), [(None, q, None, None, None) for q in nbr_p], obs.obstacles)
             ux, uy = ux + rx, uy + ry
         if kind == "proposed" or kind == "cbf_only":
             obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
@@ -448,8 +589,9 @@ class Controller:
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
-            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m, (pk.u_max_mps2 or None) if relay else None)
-                          for pk, q, m in zip(pkts, nbr_p, margins)]
+            um = [u or None for u in rec["um"].tolist()] if relay else [None] * n_nbrs
+            neighbours = list(zip(rec["id"].tolist(), nbr_p, map(tuple, rec["vel"].tolist()), margins,
+                                  rec["r"].tolist(), um))
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
@@ -479,8 +621,8 @@ class Controller:
             workload=workload, ratio=ratio, area_m2=float(cell.area),
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
-            perturbed=perturbed, n_neighbours=len(nbrs),
-            info_age_s=max(ages, default=0.0),
+            perturbed=perturbed, n_neighbours=n_nbrs,
+            info_age_s=float(nb.age.max()) if n_nbrs else 0.0,
         )
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 
