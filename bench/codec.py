@@ -76,6 +76,8 @@ def cases() -> dict:
         wire = msgpack.unpackb(body, raw=False, use_list=False)
         label = "packet frame" if name == "packet" else name
         out[f"{label} decode"] = lambda dec=dec, data=data: dec(data)
+        if name == "obs100":  # the decode and every inbox row as an object (what a per-row consumer pays)
+            out[f"{label} decode+rows"] = lambda dec=dec, data=data: tuple(dec(data).inbox)
         out[f"{label} encode"] = lambda enc=enc, msg=msg: enc(msg)
         out[f"{label} unpackb"] = lambda body=body: msgpack.unpackb(body, raw=False, use_list=False)
         out[f"{label} packb"] = lambda wire=wire: msgpack.packb(wire, use_bin_type=True)
