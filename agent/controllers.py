@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -275,65 +276,75 @@ class NeighbourTable:
         return tuple(out)
 
 
-def _states(r: np.ndarray) -> list[NeighbourState]:
-    """Records ``r`` (``PACKET_DTYPE``) as ``NeighbourState`` objects of Python values."""
-    if not len(r):
+#: the words of an inbox record (bus/SCHEMA.md, "The inbox"): id, seq (int64), then float64
+_WORDS = PACKET_DTYPE.itemsize // 8
+_ID, _SEQ, _TS, _POS, _VEL, _E, _R, _RATIO, _DRATIO, _UM = (
+    PACKET_DTYPE.fields[k][1] // 8 for k in ("id", "seq", "ts", "pos", "vel", "E", "r", "R", "dR", "um"))
+_RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind == "i" else
+                                      "d" * (PACKET_DTYPE.fields[k][0].itemsize // 8) for k in PACKET_DTYPE.names))
+
+
+def _states(w: np.ndarray) -> list[NeighbourState]:
+    """Records as an int64 word matrix ``w`` (one record a row) as ``NeighbourState`` objects of
+    Python values."""
+    if not len(w):
         return []
-    cols = [r[k].tolist() for k in PACKET_DTYPE.names]
-    cols[3], cols[4] = list(map(tuple, cols[3])), list(map(tuple, cols[4]))
-    return list(map(NeighbourState, *cols))
+    f = w.view(np.float64)
+    return list(map(NeighbourState, w[:, _ID].tolist(), w[:, _SEQ].tolist(), f[:, _TS].tolist(),
+                    map(tuple, f[:, _POS:_POS + 2].tolist()), map(tuple, f[:, _VEL:_VEL + 2].tolist()),
+                    *f[:, _E:_WORDS].T.tolist()))
 
 
 class NeighbourColumns:
     """``NeighbourTable``'s rules (the freshest state per agent by (t_sent, seq), strict >,
     the first of equal keys winning; the own id never; with ``relay`` the relayed entries
-    compete, received at their relay's send time) on columns: ``rec`` holds agent j's latest
-    record (``PACKET_DTYPE``, bus/SCHEMA.md "The inbox") at index j, ``have[j]`` whether there
-    is one, ``recv[j]`` the time it arrived. A direct inbox is merged by vectorised
-    comparisons; relayed entries one by one (prototype)."""
+    compete, received at their relay's send time) on columns: row j of ``w`` holds agent j's
+    latest record (its 13 words as int64; ``f`` the same memory as float64; bus/SCHEMA.md "The
+    inbox"), ``have[j]`` whether there is one, ``recv[j]`` the time it arrived. A direct inbox is
+    merged by vectorised comparisons; relayed entries one by one (prototype)."""
 
     def __init__(self) -> None:
-        self.rec = np.zeros(0, PACKET_DTYPE)
+        self.w = np.zeros((0, _WORDS), np.int64)
+        self.f = self.w.view(np.float64)
         self.have = np.zeros(0, bool)
         self.recv = np.zeros(0)
 
     def _grow(self, size: int) -> None:
-        old = len(self.rec)
+        old = len(self.w)
         if size <= old:
             return
         size = max(size, 2 * old, 16)
-        rec, have, recv = np.zeros(size, PACKET_DTYPE), np.zeros(size, bool), np.zeros(size)
-        rec[:old], have[:old], recv[:old] = self.rec, self.have, self.recv
-        self.rec, self.have, self.recv = rec, have, recv
+        w, have, recv = np.zeros((size, _WORDS), np.int64), np.zeros(size, bool), np.zeros(size)
+        w[:old], have[:old], recv[:old] = self.w, self.have, self.recv
+        self.w, self.f, self.have, self.recv = w, w.view(np.float64), have, recv
 
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
         """``NeighbourTable.update`` on columns."""
         full, relays = inbox_columns(inbox)
-        a = full
+        a = full.view(np.int64).reshape(len(full), _WORDS)
         if len(a):
-            s = a["id"]
+            s = a[:, _ID]
             if (s == own_id).any():
                 a = a[s != own_id]
-                s = a["id"]
+                s = a[:, _ID]
             if len(a) > 1:  # the freshest per sender, the first of equal keys (lexsort is stable)
-                order = np.lexsort((-a["seq"], -a["ts"], s))
+                order = np.lexsort((-a[:, _SEQ], -a.view(np.float64)[:, _TS], s))
                 ss = s[order]
                 first = np.empty(len(ss), bool)
                 first[0] = True
                 np.not_equal(ss[1:], ss[:-1], out=first[1:])
                 if not first.all():
                     a = a[order[first]]
-                    s = a["id"]
+                    s = a[:, _ID]
             if len(a):
                 self._grow(int(s.max()) + 1)
-                old = self.rec[s]
-                ts, o_ts = a["ts"], old["ts"]
-                new = ~self.have[s] | (ts > o_ts) | ((ts == o_ts) & (a["seq"] > old["seq"]))
+                ts, o_ts = a.view(np.float64)[:, _TS], self.f[s, _TS]
+                new = ~self.have[s] | (ts > o_ts) | ((ts == o_ts) & (a[:, _SEQ] > self.w[s, _SEQ]))
                 if new.all():
-                    self.rec[s], self.have[s], self.recv[s] = a, True, t
+                    self.w[s], self.have[s], self.recv[s] = a, True, t
                 elif new.any():
                     j = s[new]
-                    self.rec[j], self.have[j], self.recv[j] = a[new], True, t
+                    self.w[j], self.have[j], self.recv[j] = a[new], True, t
         if relay and relays:
             for t_relay, rl in zip(full["ts"].tolist(), relays):
                 for st in rl:
@@ -341,9 +352,10 @@ class NeighbourColumns:
                     if j == own_id or st.t_sent > t:
                         continue
                     self._grow(j + 1)
-                    if not self.have[j] or (st.t_sent, st.seq) > (float(self.rec["ts"][j]), int(self.rec["seq"][j])):
-                        self.rec[j] = (st.sender, st.seq, st.t_sent, st.p, st.v, st.capability, st.r_sense_m,
-                                       st.workload, st.ratio, st.ratio_rate, st.u_max_mps2)
+                    if not self.have[j] or (st.t_sent, st.seq) > (float(self.f[j, _TS]), int(self.w[j, _SEQ])):
+                        self.w[j] = np.frombuffer(_RECORD.pack(
+                            st.sender, st.seq, st.t_sent, *st.p, *st.v, st.capability, st.r_sense_m, st.workload,
+                            st.ratio, st.ratio_rate, st.u_max_mps2), np.int64)
                         self.have[j] = True
                         self.recv[j] = t_relay
 
@@ -351,26 +363,28 @@ class NeighbourColumns:
         return float(self.recv[sender])
 
     def packets(self) -> list[NeighbourState]:
-        return _states(self.rec[np.flatnonzero(self.have)])
+        return _states(self.w[np.flatnonzero(self.have)])
 
     def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
         """``NeighbourTable.digest`` on columns."""
         js = np.flatnonzero(self.have)
-        ts = self.rec["ts"][js]
+        ts = self.f[js, _TS]
         keep = ts >= t - max_age
         js, ts = js[keep], ts[keep]
         if len(js) > n_max:
             js = np.sort(js[np.lexsort((js, -ts))[:n_max]])
-        return tuple(_states(self.rec[js]))
+        return tuple(_states(self.w[js]))
 
 
 class _Nbrs:
-    """The neighbours of one step as columns (``Controller._neighbour_columns``)."""
+    """The neighbours of one step as columns (``Controller._neighbour_columns``): ``w`` / ``f``
+    their records (int64 / float64 views of one word matrix), ``p`` the believed positions
+    (M, 2), ``ratio``, ``margin``, ``age`` (M,)."""
 
-    __slots__ = ("rec", "p", "ratio", "margin", "age")
+    __slots__ = ("w", "f", "p", "ratio", "margin", "age")
 
-    def __init__(self, rec, p, ratio, margin, age):
-        self.rec, self.p, self.ratio, self.margin, self.age = rec, p, ratio, margin, age
+    def __init__(self, w, p, ratio, margin, age):
+        self.w, self.f, self.p, self.ratio, self.margin, self.age = w, w.view(np.float64), p, ratio, margin, age
 
 
 class Controller:
@@ -411,7 +425,7 @@ class Controller:
     def _neighbours(self, t: float) -> list[tuple[NeighbourState, tuple[float, float], float, float, float]]:
         """``_neighbour_columns`` as rows: (state, believed position, ratio, margin, age)."""
         nb = self._neighbour_columns(t)
-        return list(zip(_states(nb.rec), map(tuple, nb.p.tolist()), nb.ratio.tolist(), nb.margin.tolist(),
+        return list(zip(_states(nb.w), map(tuple, nb.p.tolist()), nb.ratio.tolist(), nb.margin.tolist(),
                         nb.age.tolist()))
 
     def _neighbour_columns(self, t: float) -> _Nbrs:
@@ -421,8 +435,8 @@ class Controller:
         predict = a.predict or a.robust
         robust = a.robust
         tab = self._table
-        r = tab.rec[np.flatnonzero(tab.have)]
-        age = t - r["ts"]
+        r = tab.w[np.flatnonzero(tab.have)]
+        age = t - r.view(np.float64)[:, _TS]
         age = np.where(age > 0.0, age, 0.0)
         stopped = []
         if robust:
@@ -431,10 +445,11 @@ class Controller:
                 stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(r[out])]
                 r, age = r[~out], age[~out]
         self.stopped = stopped
+        f = r.view(np.float64)
         h_ratio = np.where(a.predict_horizon_s < age, a.predict_horizon_s, age) if predict else 0.0
         h_pos = age if robust else h_ratio
-        p = r["pos"] + r["vel"] * (h_pos[:, None] if predict else h_pos)
-        ratio = r["R"] + r["dR"] * h_ratio
+        p = f[:, _POS:_POS + 2] + f[:, _VEL:_VEL + 2] * (h_pos[:, None] if predict else h_pos)
+        ratio = f[:, _RATIO] + f[:, _DRATIO] * h_ratio
         ratio = np.where(ratio > 0.0, ratio, 0.0)
         if robust:
             veh = self.config.vehicle
@@ -528,7 +543,7 @@ class Controller:
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
         nb = self._neighbour_columns(obs.t)
-        rec = nb.rec
+        rec = nb.f
         n_nbrs = len(rec)
         nbr_p = list(map(tuple, nb.p.tolist()))
         nbr_ratios = nb.ratio.tolist()
@@ -537,8 +552,8 @@ class Controller:
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
-            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p.reshape(n_nbrs, 2),
-            rec["r"], cfg.density, cfg.domain, mode=cfg.mode,
+            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p,
+            rec[:, _R], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -553,7 +568,7 @@ class Controller:
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (README "Larger swarms")
-                sig = 2.0 * a.kp * stiffness(cell, veh.capability, rec["E"].tolist(),
+                sig = 2.0 * a.kp * stiffness(cell, veh.capability, rec[:, _E].tolist(),
                                              bisector=a.bisector_force) / (unit * unit)
                 if sig > a.stiffness_cap:
                     gx, gy = gx * (a.stiffness_cap / sig), gy * (a.stiffness_cap / sig)
@@ -589,9 +604,9 @@ class Controller:
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
-            um = [u or None for u in rec["um"].tolist()] if relay else [None] * n_nbrs
-            neighbours = list(zip(rec["id"].tolist(), nbr_p, map(tuple, rec["vel"].tolist()), margins,
-                                  rec["r"].tolist(), um))
+            um = [u or None for u in rec[:, _UM].tolist()] if relay else [None] * n_nbrs
+            neighbours = list(zip(nb.w[:, _ID].tolist(), nbr_p, map(tuple, rec[:, _VEL:_VEL + 2].tolist()), margins,
+                                  rec[:, _R].tolist(), um))
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))

@@ -384,6 +384,7 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
 
 
 _LAST = operator.itemgetter(-1)
+_MEMO_MAX = 8192  # rows whose records _Records.columns keeps (a few ticks of a swarm of 100 under faults)
 _TUPLE, _TWO, _FLOAT, _INT = {tuple}, {2}, {float}, {int}
 
 
@@ -429,6 +430,7 @@ class _Records:
         self.words = word
         self.record = "".join(codes)  # one record, without the byte-order prefix
         self._packers: dict[int, struct.Struct] = {}
+        self._memo: dict[int, tuple[Any, bytes, Any]] = {}  # columns: id -> (row, its record, its list items)
         # the records as a numpy structured array (bus/SCHEMA.md, "The inbox": the dtype), and
         # the bounds of every word for the vectorised checks of ``_array``
         self.dtype = np.dtype(([("of", "<i8")] if of else []) + [
@@ -570,20 +572,39 @@ class _Records:
     def columns(self, rows: Any) -> tuple[np.ndarray, list | None]:
         """(structured array, each row's list items or None when none has any) of rows that
         were not decoded (the in-process engine's ``InboxPacket`` rows, ``Packet`` objects):
-        packed to records as the encoder packs them, without its checks (the world built them)."""
+        packed to records as the encoder packs them, without its checks (the world built them).
+
+        In one process the inboxes of a tick share their row objects (the in-process engine:
+        one object per packet, docs/architecture.md "One tick"), so each object's record is
+        packed once and kept with the object (``_memo``, by identity: the object stays alive
+        while its entry does; rows are immutable), and an inbox is the join of its records."""
         if type(rows) is Inbox:
             return rows.array, rows.relay
         n = len(rows)
         if not n:
             return np.zeros(0, self.dtype), None
-        row = self.row
-        rows = rows if set(map(type, rows)) <= {row} else [as_row(row, r) for r in rows]
-        cols = list(zip(*rows))
-        words = []
-        for (key, kind, *_), col in zip(self.cols, cols):
-            words.extend(zip(*col) if kind == "vec2" else (col,))
-        a = np.frombuffer(self._packer(n).pack(*itertools.chain.from_iterable(zip(*words))), self.dtype)
-        return a, (self._relay_of(rows) if self.sub is not None else None)
+        memo = self._memo
+        if len(memo) > _MEMO_MAX:
+            memo.clear()
+        get = memo.get
+        found = list(map(get, map(id, rows)))
+        if None in found:
+            new = [r for r, f in zip(rows, found) if f is None]
+            conv = [r if type(r) is self.row else as_row(self.row, r) for r in new]
+            cols = list(zip(*conv))
+            words = []
+            for (key, kind, *_), col in zip(self.cols, cols):
+                words.extend(zip(*col) if kind == "vec2" else (col,))
+            data = self._packer(len(new)).pack(*itertools.chain.from_iterable(zip(*words)))
+            size = 8 * self.words
+            for j, (r, c) in enumerate(zip(new, conv)):
+                memo[id(r)] = (r, data[j * size:(j + 1) * size], c[-1] if self.sub is not None else ())
+            found = list(map(get, map(id, rows)))
+        a = np.frombuffer(b"".join([f[1] for f in found]), self.dtype)
+        if self.sub is None:
+            return a, None
+        relay = [f[2] for f in found]
+        return a, (relay if any(relay) else None)
 
     def _decode_sub(self, m: dict, n: int) -> Any:
         key, sub = self.sub
