@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import struct
 from dataclasses import dataclass
 
@@ -284,6 +285,33 @@ _RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind
                                       "d" * (PACKET_DTYPE.fields[k][0].itemsize // 8) for k in PACKET_DTYPE.names))
 
 
+_kernel_mod = None
+
+
+def _neighbour_kernel():
+    """agent/_neighbour_kernel.py, its two functions loaded (from numba's cache in
+    agent/__pycache__) or compiled and cached there once per checkout, by one call each on the
+    argument types of the control step, under the coverage kernel's compile lock
+    (``coverage._compile_lock``: agents starting together take turns, one compiles). Imported
+    by the first table, not with this module (the world process of the Zenoh engines imports
+    this module but runs no controller, and needs no numba)."""
+    global _kernel_mod
+    if _kernel_mod is None:
+        from agent import _neighbour_kernel as k
+
+        w, have, recv = np.zeros((1, _WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
+        with coverage._compile_lock(os.path.dirname(k.__file__)):
+            k.merge(w, have, recv, _readonly(np.zeros(_WORDS, np.int64)), 0, 0.0, _ID, _SEQ, _TS, _WORDS)
+            k.beliefs(w, have, 0.0, True, True, 1.0, 1.0, 1.0, 1.0, 1.0, _TS, _POS, _VEL, _RATIO, _DRATIO, _R)
+        _kernel_mod = k
+    return _kernel_mod
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 def _states(w: np.ndarray) -> list[NeighbourState]:
     """Records as an int64 word matrix ``w`` (one record a row) as ``NeighbourState`` objects of
     Python values."""
@@ -301,13 +329,15 @@ class NeighbourColumns:
     compete, received at their relay's send time) on columns: row j of ``w`` holds agent j's
     latest record (its 13 words as int64; ``f`` the same memory as float64; bus/SCHEMA.md "The
     inbox"), ``have[j]`` whether there is one, ``recv[j]`` the time it arrived. A direct inbox is
-    merged by vectorised comparisons; relayed entries one by one (prototype)."""
+    merged by one call of the numba kernel (agent/_neighbour_kernel.py ``merge``); relayed
+    entries one by one."""
 
     def __init__(self) -> None:
-        self.w = np.zeros((0, _WORDS), np.int64)
+        self._kernel = _neighbour_kernel()
+        self.w = np.zeros((16, _WORDS), np.int64)
         self.f = self.w.view(np.float64)
-        self.have = np.zeros(0, bool)
-        self.recv = np.zeros(0)
+        self.have = np.zeros(16, bool)
+        self.recv = np.zeros(16)
 
     def _grow(self, size: int) -> None:
         old = len(self.w)
@@ -321,30 +351,14 @@ class NeighbourColumns:
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
         """``NeighbourTable.update`` on columns."""
         full, relays = inbox_columns(inbox)
-        a = full.view(np.int64).reshape(len(full), _WORDS)
-        if len(a):
-            s = a[:, _ID]
-            if (s == own_id).any():
-                a = a[s != own_id]
-                s = a[:, _ID]
-            if len(a) > 1:  # the freshest per sender, the first of equal keys (lexsort is stable)
-                order = np.lexsort((-a[:, _SEQ], -a.view(np.float64)[:, _TS], s))
-                ss = s[order]
-                first = np.empty(len(ss), bool)
-                first[0] = True
-                np.not_equal(ss[1:], ss[:-1], out=first[1:])
-                if not first.all():
-                    a = a[order[first]]
-                    s = a[:, _ID]
-            if len(a):
-                self._grow(int(s.max()) + 1)
-                ts, o_ts = a.view(np.float64)[:, _TS], self.f[s, _TS]
-                new = ~self.have[s] | (ts > o_ts) | ((ts == o_ts) & (a[:, _SEQ] > self.w[s, _SEQ]))
-                if new.all():
-                    self.w[s], self.have[s], self.recv[s] = a, True, t
-                elif new.any():
-                    j = s[new]
-                    self.w[j], self.have[j], self.recv[j] = a[new], True, t
+        if len(full):
+            # the records' words, one int64 vector (read-only, as the kernel was compiled for)
+            a = full.view(np.int64) if not full.flags.writeable else _readonly(full.view(np.int64))
+            merge = self._kernel.merge
+            need = merge(self.w, self.have, self.recv, a, own_id, t, _ID, _SEQ, _TS, _WORDS)
+            if need:
+                self._grow(need)
+                merge(self.w, self.have, self.recv, a, own_id, t, _ID, _SEQ, _TS, _WORDS)
         if relay and relays:
             for t_relay, rl in zip(full["ts"].tolist(), relays):
                 for st in rl:
@@ -379,12 +393,13 @@ class NeighbourColumns:
 class _Nbrs:
     """The neighbours of one step as columns (``Controller._neighbour_columns``): ``w`` / ``f``
     their records (int64 / float64 views of one word matrix), ``p`` the believed positions
-    (M, 2), ``ratio``, ``margin``, ``age`` (M,)."""
+    (M, 2), ``ratio``, ``margin``, ``age``, ``r_sense`` (M,) (rows of one (4, M) array)."""
 
-    __slots__ = ("w", "f", "p", "ratio", "margin", "age")
+    __slots__ = ("w", "f", "p", "ratio", "margin", "age", "r_sense")
 
-    def __init__(self, w, p, ratio, margin, age):
-        self.w, self.f, self.p, self.ratio, self.margin, self.age = w, w.view(np.float64), p, ratio, margin, age
+    def __init__(self, w, p, cols):
+        self.w, self.f, self.p = w, w.view(np.float64), p
+        self.ratio, self.margin, self.age, self.r_sense = cols
 
 
 class Controller:
@@ -432,34 +447,13 @@ class Controller:
         """``_scalar_neighbours`` on the table's columns, every value by the same IEEE operations
         in the same order (the trajectories are bit for bit those of the scalar code)."""
         a = self.config.agent
-        predict = a.predict or a.robust
-        robust = a.robust
+        veh = self.config.vehicle
         tab = self._table
-        r = tab.w[np.flatnonzero(tab.have)]
-        age = t - r.view(np.float64)[:, _TS]
-        age = np.where(age > 0.0, age, 0.0)
-        stopped = []
-        if robust:
-            out = age > a.neighbour_timeout_s
-            if out.any():
-                stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(r[out])]
-                r, age = r[~out], age[~out]
-        self.stopped = stopped
-        f = r.view(np.float64)
-        h_ratio = np.where(a.predict_horizon_s < age, a.predict_horizon_s, age) if predict else 0.0
-        h_pos = age if robust else h_ratio
-        p = f[:, _POS:_POS + 2] + f[:, _VEL:_VEL + 2] * (h_pos[:, None] if predict else h_pos)
-        ratio = f[:, _RATIO] + f[:, _DRATIO] * h_ratio
-        ratio = np.where(ratio > 0.0, ratio, 0.0)
-        if robust:
-            veh = self.config.vehicle
-            acc = math.sqrt(2.0) * veh.u_max_mps2
-            e_p = np.minimum(0.5 * acc * age * age, 2.0 * veh.v_max_mps * age)
-            e_v = np.minimum(acc * age, 2.0 * veh.v_max_mps)
-            margin = np.where(age > 0.0, 2.0 * (e_p + e_v * e_v / (4.0 * veh.u_max_mps2)), 0.0)
-        else:
-            margin = np.zeros(len(r))
-        return _Nbrs(r, p, ratio, margin, age)
+        r, p, cols, out = tab._kernel.beliefs(
+            tab.w, tab.have, t, a.predict or a.robust, a.robust, a.predict_horizon_s, a.neighbour_timeout_s,
+            math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps, veh.u_max_mps2, _TS, _POS, _VEL, _RATIO, _DRATIO, _R)
+        self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
+        return _Nbrs(r, p, cols)
 
     def _scalar_neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
         """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
@@ -553,7 +547,7 @@ class Controller:
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
             (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p,
-            rec[:, _R], cfg.density, cfg.domain, mode=cfg.mode,
+            nb.r_sense, cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -606,7 +600,7 @@ class Controller:
             relay = a.relay
             um = [u or None for u in rec[:, _UM].tolist()] if relay else [None] * n_nbrs
             neighbours = list(zip(nb.w[:, _ID].tolist(), nbr_p, map(tuple, rec[:, _VEL:_VEL + 2].tolist()), margins,
-                                  rec[:, _R].tolist(), um))
+                                  nb.r_sense.tolist(), um))
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))

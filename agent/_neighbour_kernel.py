@@ -1,0 +1,116 @@
+"""The implementation of :class:`agent.controllers.NeighbourColumns`'s merge and of
+``Controller._neighbour_columns``'s beliefs (numba; imported lazily by
+``agent.controllers._neighbour_kernel``).
+
+Two entry points, :func:`merge` and :func:`beliefs`, one call each per control step (the
+numpy version of the same rules took some 50 small numpy calls a step, a fixed cost that
+made a step of a swarm of 5 slower than the scalar table). Compiled once per checkout
+(``cache=True``: the machine code is stored next to this file in ``__pycache__``, like
+agent/_coverage_kernel.py) under the same compile lock. No ``fastmath``: every value is the
+IEEE double operation of the scalar reference (``NeighbourTable``,
+``Controller._scalar_neighbours``, ``Controller.staleness_margin``) in the same order, so the
+trajectories are bit for bit those of the scalar code (tests/agent/test_columns.py).
+
+The records are the words of bus/SCHEMA.md "The inbox" as int64 (the float words
+reinterpreted bit for bit by a float64 view); the word offsets are passed in by the caller, which
+takes them from the schema's dtype.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def merge(w, have, recv, a, own_id, t, c_id, c_seq, c_ts, nw):
+    """Merge the inbox records ``a`` (n records of ``nw`` words, one int64 vector) into the table (``w`` rows by sender,
+    ``have``, ``recv``): per sender the freshest by (t_sent, seq), strictly greater replacing
+    (so the first of equal keys wins), the own id never, received at ``t``. Returns 0, or,
+    changing nothing, the table size a sender id needs (the caller grows the table and calls
+    again)."""
+    n = a.shape[0] // nw
+    size = w.shape[0]
+    need = 0
+    for k in range(n):
+        j = a[k * nw + c_id]
+        if j >= size and j + 1 > need:
+            need = j + 1
+    if need:
+        return need
+    wf = w.view(np.float64)
+    af = a.view(np.float64)
+    for k in range(n):
+        j = a[k * nw + c_id]
+        if j == own_id:
+            continue
+        ts = af[k * nw + c_ts]
+        if have[j]:
+            o_ts = wf[j, c_ts]
+            if not (ts > o_ts or (ts == o_ts and a[k * nw + c_seq] > w[j, c_seq])):
+                continue
+        for c in range(nw):
+            w[j, c] = a[k * nw + c]
+        have[j] = True
+        recv[j] = t
+    return 0
+
+
+@numba.njit(cache=True)
+def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_ts, c_pos, c_vel, c_ratio, c_dratio,
+            c_r):
+    """The beliefs about the held neighbours at time ``t`` (``Controller._scalar_neighbours``):
+    returns (r, p, cols, out): ``r`` the records of the neighbours in the partition (M x words,
+    by sender id), ``p`` their believed positions (M x 2), ``cols`` (4 x M) their believed
+    ratios, staleness margins, ages and sensing radii: age
+    ``t - t_sent`` clipped at 0, the first-order hold over min(age, ``horizon``) (``predict``;
+    the position over the whole age with ``robust``), the ratio clipped at 0 (-0.0 becomes
+    0.0, as ``x if x > 0.0 else 0.0``), the staleness margin (``robust``; acc = sqrt(2) u_max);
+    ``out`` the row indices of the neighbours silent for longer than ``timeout`` (``robust``)."""
+    size = w.shape[0]
+    wf = w.view(np.float64)
+    idx = np.empty(size, np.int64)
+    ages = np.empty(size)
+    m = 0
+    n_out = 0
+    for j in range(size):
+        if not have[j]:
+            continue
+        age = t - wf[j, c_ts]
+        age = age if age > 0.0 else 0.0
+        if robust and age > timeout:
+            n_out += 1
+            idx[size - n_out] = j  # the silent ones from the end
+            continue
+        idx[m] = j
+        ages[m] = age
+        m += 1
+    r = np.empty((m, w.shape[1]), np.int64)
+    p = np.empty((m, 2))
+    cols = np.empty((4, m))
+    for k in range(m):
+        j = idx[k]
+        age = ages[k]
+        for c in range(w.shape[1]):
+            r[k, c] = w[j, c]
+        if predict:
+            h_ratio = horizon if horizon < age else age
+        else:
+            h_ratio = 0.0
+        h_pos = age if robust else h_ratio
+        p[k, 0] = wf[j, c_pos] + wf[j, c_vel] * h_pos
+        p[k, 1] = wf[j, c_pos + 1] + wf[j, c_vel + 1] * h_pos
+        ratio = wf[j, c_ratio] + wf[j, c_dratio] * h_ratio
+        cols[0, k] = ratio if ratio > 0.0 else 0.0
+        if robust and age > 0.0:  # Controller.staleness_margin
+            e_p = min(0.5 * acc * age * age, 2.0 * v_max * age)
+            e_v = min(acc * age, 2.0 * v_max)
+            cols[1, k] = 2.0 * (e_p + e_v * e_v / (4.0 * u_max))
+        else:
+            cols[1, k] = 0.0
+        cols[2, k] = age
+        cols[3, k] = wf[j, c_r]
+    out = np.empty(n_out, np.int64)
+    for k in range(n_out):
+        out[k] = idx[size - 1 - k]
+    return r, p, cols, out
