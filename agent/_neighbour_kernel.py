@@ -57,12 +57,13 @@ def merge(w, have, recv, a, own_id, t, c_id, c_seq, c_ts, nw):
 
 
 @numba.njit(cache=True)
-def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_ts, c_pos, c_vel, c_ratio, c_dratio,
-            c_r):
+def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_id, c_ts, c_pos, c_vel, c_e, c_r,
+            c_ratio, c_dratio, c_um):
     """The beliefs about the held neighbours at time ``t`` (``Controller._scalar_neighbours``):
     returns (r, p, cols, out): ``r`` the records of the neighbours in the partition (M x words,
-    by sender id), ``p`` their believed positions (M x 2), ``cols`` (4 x M) their believed
-    ratios, staleness margins, ages and sensing radii: age
+    by sender id), ``p`` their believed positions (M x 2), ``cols`` (9 x M) their believed
+    ratios, staleness margins, ages, then their records' sensing radii, capabilities, velocity
+    x, y, u_max and ids (as floats: exact below 2^53), one ``tolist`` for all: age
     ``t - t_sent`` clipped at 0, the first-order hold over min(age, ``horizon``) (``predict``;
     the position over the whole age with ``robust``), the ratio clipped at 0 (-0.0 becomes
     0.0, as ``x if x > 0.0 else 0.0``), the staleness margin (``robust``; acc = sqrt(2) u_max);
@@ -87,7 +88,7 @@ def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_
         m += 1
     r = np.empty((m, w.shape[1]), np.int64)
     p = np.empty((m, 2))
-    cols = np.empty((4, m))
+    cols = np.empty((9, m))
     for k in range(m):
         j = idx[k]
         age = ages[k]
@@ -110,6 +111,11 @@ def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_
             cols[1, k] = 0.0
         cols[2, k] = age
         cols[3, k] = wf[j, c_r]
+        cols[4, k] = wf[j, c_e]
+        cols[5, k] = wf[j, c_vel]
+        cols[6, k] = wf[j, c_vel + 1]
+        cols[7, k] = wf[j, c_um]
+        cols[8, k] = w[j, c_id]
     out = np.empty(n_out, np.int64)
     for k in range(n_out):
         out[k] = idx[size - 1 - k]

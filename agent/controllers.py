@@ -32,7 +32,7 @@ from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
-from bus.schema import PACKET_DTYPE, inbox_columns
+from bus.schema import PACKET_DTYPE, Inbox, inbox_columns
 
 __all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "NeighbourColumns", "failsafe_envelope",
            "nominal_command", "stopping_limits", "REFERENCE_RATE"]
@@ -285,6 +285,7 @@ _RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind
                                       "d" * (PACKET_DTYPE.fields[k][0].itemsize // 8) for k in PACKET_DTYPE.names))
 
 
+_BELIEF_WORDS = (_ID, _TS, _POS, _VEL, _E, _R, _RATIO, _DRATIO, _UM)  # the kernel's beliefs reads these
 _kernel_mod = None
 
 
@@ -302,7 +303,7 @@ def _neighbour_kernel():
         w, have, recv = np.zeros((1, _WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
         with coverage._compile_lock(os.path.dirname(k.__file__)):
             k.merge(w, have, recv, _readonly(np.zeros(_WORDS, np.int64)), 0, 0.0, _ID, _SEQ, _TS, _WORDS)
-            k.beliefs(w, have, 0.0, True, True, 1.0, 1.0, 1.0, 1.0, 1.0, _TS, _POS, _VEL, _RATIO, _DRATIO, _R)
+            k.beliefs(w, have, 0.0, True, True, 1.0, 1.0, 1.0, 1.0, 1.0, *_BELIEF_WORDS)
         _kernel_mod = k
     return _kernel_mod
 
@@ -350,7 +351,7 @@ class NeighbourColumns:
 
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
         """``NeighbourTable.update`` on columns."""
-        full, relays = inbox_columns(inbox)
+        full, relays = (inbox.array, inbox.relay) if type(inbox) is Inbox else inbox_columns(inbox)
         if len(full):
             # the records' words, one int64 vector (read-only, as the kernel was compiled for)
             a = full.view(np.int64) if not full.flags.writeable else _readonly(full.view(np.int64))
@@ -391,15 +392,15 @@ class NeighbourColumns:
 
 
 class _Nbrs:
-    """The neighbours of one step as columns (``Controller._neighbour_columns``): ``w`` / ``f``
-    their records (int64 / float64 views of one word matrix), ``p`` the believed positions
-    (M, 2), ``ratio``, ``margin``, ``age``, ``r_sense`` (M,) (rows of one (4, M) array)."""
+    """The neighbours of one step as columns (``Controller._neighbour_columns``; the kernel's
+    ``beliefs``): ``w`` their records (int64 words by sender id), ``p`` the believed positions
+    (M, 2), ``cols`` (9, M): believed ratio, staleness margin, age, then r_sense, capability,
+    v x, y, u_max and id of the records."""
 
-    __slots__ = ("w", "f", "p", "ratio", "margin", "age", "r_sense")
+    __slots__ = ("w", "p", "cols")
 
     def __init__(self, w, p, cols):
-        self.w, self.f, self.p = w, w.view(np.float64), p
-        self.ratio, self.margin, self.age, self.r_sense = cols
+        self.w, self.p, self.cols = w, p, cols
 
 
 class Controller:
@@ -440,8 +441,7 @@ class Controller:
     def _neighbours(self, t: float) -> list[tuple[NeighbourState, tuple[float, float], float, float, float]]:
         """``_neighbour_columns`` as rows: (state, believed position, ratio, margin, age)."""
         nb = self._neighbour_columns(t)
-        return list(zip(_states(nb.w), map(tuple, nb.p.tolist()), nb.ratio.tolist(), nb.margin.tolist(),
-                        nb.age.tolist()))
+        return list(zip(_states(nb.w), map(tuple, nb.p.tolist()), *nb.cols[:3].tolist()))
 
     def _neighbour_columns(self, t: float) -> _Nbrs:
         """``_scalar_neighbours`` on the table's columns, every value by the same IEEE operations
@@ -451,7 +451,7 @@ class Controller:
         tab = self._table
         r, p, cols, out = tab._kernel.beliefs(
             tab.w, tab.have, t, a.predict or a.robust, a.robust, a.predict_horizon_s, a.neighbour_timeout_s,
-            math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps, veh.u_max_mps2, _TS, _POS, _VEL, _RATIO, _DRATIO, _R)
+            math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps, veh.u_max_mps2, *_BELIEF_WORDS)
         self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
         return _Nbrs(r, p, cols)
 
@@ -537,17 +537,15 @@ class Controller:
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
         nb = self._neighbour_columns(obs.t)
-        rec = nb.f
-        n_nbrs = len(rec)
+        n_nbrs = len(nb.w)
         nbr_p = list(map(tuple, nb.p.tolist()))
-        nbr_ratios = nb.ratio.tolist()
-        margins = nb.margin.tolist()
+        nbr_ratios, margins, ages, radii, capabilities, nvx, nvy, nbr_um, ids = nb.cols.tolist()
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
             (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p,
-            nb.r_sense, cfg.density, cfg.domain, mode=cfg.mode,
+            nb.cols[3], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -562,7 +560,7 @@ class Controller:
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (README "Larger swarms")
-                sig = 2.0 * a.kp * stiffness(cell, veh.capability, rec[:, _E].tolist(),
+                sig = 2.0 * a.kp * stiffness(cell, veh.capability, capabilities,
                                              bisector=a.bisector_force) / (unit * unit)
                 if sig > a.stiffness_cap:
                     gx, gy = gx * (a.stiffness_cap / sig), gy * (a.stiffness_cap / sig)
@@ -598,9 +596,8 @@ class Controller:
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
-            um = [u or None for u in rec[:, _UM].tolist()] if relay else [None] * n_nbrs
-            neighbours = list(zip(nb.w[:, _ID].tolist(), nbr_p, map(tuple, rec[:, _VEL:_VEL + 2].tolist()), margins,
-                                  nb.r_sense.tolist(), um))
+            um = [u or None for u in nbr_um] if relay else [None] * n_nbrs
+            neighbours = list(zip(map(int, ids), nbr_p, zip(nvx, nvy), margins, radii, um))
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
@@ -631,7 +628,7 @@ class Controller:
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
             perturbed=perturbed, n_neighbours=n_nbrs,
-            info_age_s=float(nb.age.max()) if n_nbrs else 0.0,
+            info_age_s=max(ages, default=0.0),
         )
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 
