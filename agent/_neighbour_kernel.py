@@ -12,8 +12,11 @@ IEEE double operation of the scalar reference (``NeighbourTable``,
 trajectories are bit for bit those of the scalar code (tests/agent/test_columns.py).
 
 The records are the words of bus/SCHEMA.md "The inbox" as int64 (the float words
-reinterpreted bit for bit by a float64 view); the word offsets are passed in by the caller, which
-takes them from the schema's dtype.
+reinterpreted bit for bit by a float64 view). Their offsets are constants here (compiled in:
+fewer arguments, a cheaper call), written out rather than read from ``bus.schema`` because
+numba's cache does not see a change of another module's value; ``agent.controllers`` checks
+them against ``bus.schema.PACKET_DTYPE`` when it loads this module, so a change of the record
+fails there, loudly, until the constants (and with them this file, the cache key) change too.
 """
 
 from __future__ import annotations
@@ -21,19 +24,26 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+#: the word offsets of an inbox record (bus/SCHEMA.md "The inbox"): id, seq, t_sent, p (2),
+#: v (2), E, r_sense, T, R, dR/dt, u_max; and its number of words
+ID, SEQ, TS, POS, VEL, E, R, T, RATIO, DRATIO, UM, WORDS = 0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 12, 13
+#: the entries of ``beliefs``'s parameter vector (``Controller``'s, made once)
+P_PREDICT, P_ROBUST, P_HORIZON, P_TIMEOUT, P_ACC, P_VMAX, P_UMAX, N_PARAMS = range(8)
+
 
 @numba.njit(cache=True)
-def merge(w, have, recv, a, own_id, t, c_id, c_seq, c_ts, nw):
-    """Merge the inbox records ``a`` (n records of ``nw`` words, one int64 vector) into the table (``w`` rows by sender,
+def merge(w, have, recv, a, own_id, t):
+    """Merge the inbox records ``a`` (n records of ``WORDS`` words, one int64 vector) into the table (``w`` rows by sender,
     ``have``, ``recv``): per sender the freshest by (t_sent, seq), strictly greater replacing
     (so the first of equal keys wins), the own id never, received at ``t``. Returns 0, or,
     changing nothing, the table size a sender id needs (the caller grows the table and calls
     again)."""
+    nw = WORDS
     n = a.shape[0] // nw
     size = w.shape[0]
     need = 0
     for k in range(n):
-        j = a[k * nw + c_id]
+        j = a[k * nw + ID]
         if j >= size and j + 1 > need:
             need = j + 1
     if need:
@@ -41,13 +51,13 @@ def merge(w, have, recv, a, own_id, t, c_id, c_seq, c_ts, nw):
     wf = w.view(np.float64)
     af = a.view(np.float64)
     for k in range(n):
-        j = a[k * nw + c_id]
+        j = a[k * nw + ID]
         if j == own_id:
             continue
-        ts = af[k * nw + c_ts]
+        ts = af[k * nw + TS]
         if have[j]:
-            o_ts = wf[j, c_ts]
-            if not (ts > o_ts or (ts == o_ts and a[k * nw + c_seq] > w[j, c_seq])):
+            o_ts = wf[j, TS]
+            if not (ts > o_ts or (ts == o_ts and a[k * nw + SEQ] > w[j, SEQ])):
                 continue
         for c in range(nw):
             w[j, c] = a[k * nw + c]
@@ -57,8 +67,7 @@ def merge(w, have, recv, a, own_id, t, c_id, c_seq, c_ts, nw):
 
 
 @numba.njit(cache=True)
-def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_id, c_ts, c_pos, c_vel, c_e, c_r,
-            c_ratio, c_dratio, c_um):
+def beliefs(w, have, t, params):
     """The beliefs about the held neighbours at time ``t`` (``Controller._scalar_neighbours``):
     returns (r, p, cols, out): ``r`` the records of the neighbours in the partition (M x words,
     by sender id), ``p`` their believed positions (M x 2), ``cols`` (9 x M) their believed
@@ -67,7 +76,13 @@ def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_
     ``t - t_sent`` clipped at 0, the first-order hold over min(age, ``horizon``) (``predict``;
     the position over the whole age with ``robust``), the ratio clipped at 0 (-0.0 becomes
     0.0, as ``x if x > 0.0 else 0.0``), the staleness margin (``robust``; acc = sqrt(2) u_max);
-    ``out`` the row indices of the neighbours silent for longer than ``timeout`` (``robust``)."""
+    ``out`` the row indices of the neighbours silent for longer than ``timeout`` (``robust``).
+    ``params`` (``P_*``): predict and robust (1.0 or 0.0), horizon, timeout (s), acc, v_max,
+    u_max (the vehicle's)."""
+    predict = params[P_PREDICT] != 0.0
+    robust = params[P_ROBUST] != 0.0
+    horizon, timeout = params[P_HORIZON], params[P_TIMEOUT]
+    acc, v_max, u_max = params[P_ACC], params[P_VMAX], params[P_UMAX]
     size = w.shape[0]
     wf = w.view(np.float64)
     idx = np.empty(size, np.int64)
@@ -77,7 +92,7 @@ def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_
     for j in range(size):
         if not have[j]:
             continue
-        age = t - wf[j, c_ts]
+        age = t - wf[j, TS]
         age = age if age > 0.0 else 0.0
         if robust and age > timeout:
             n_out += 1
@@ -99,9 +114,9 @@ def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_
         else:
             h_ratio = 0.0
         h_pos = age if robust else h_ratio
-        p[k, 0] = wf[j, c_pos] + wf[j, c_vel] * h_pos
-        p[k, 1] = wf[j, c_pos + 1] + wf[j, c_vel + 1] * h_pos
-        ratio = wf[j, c_ratio] + wf[j, c_dratio] * h_ratio
+        p[k, 0] = wf[j, POS] + wf[j, VEL] * h_pos
+        p[k, 1] = wf[j, POS + 1] + wf[j, VEL + 1] * h_pos
+        ratio = wf[j, RATIO] + wf[j, DRATIO] * h_ratio
         cols[0, k] = ratio if ratio > 0.0 else 0.0
         if robust and age > 0.0:  # Controller.staleness_margin
             e_p = min(0.5 * acc * age * age, 2.0 * v_max * age)
@@ -110,12 +125,12 @@ def beliefs(w, have, t, predict, robust, horizon, timeout, acc, v_max, u_max, c_
         else:
             cols[1, k] = 0.0
         cols[2, k] = age
-        cols[3, k] = wf[j, c_r]
-        cols[4, k] = wf[j, c_e]
-        cols[5, k] = wf[j, c_vel]
-        cols[6, k] = wf[j, c_vel + 1]
-        cols[7, k] = wf[j, c_um]
-        cols[8, k] = w[j, c_id]
+        cols[3, k] = wf[j, R]
+        cols[4, k] = wf[j, E]
+        cols[5, k] = wf[j, VEL]
+        cols[6, k] = wf[j, VEL + 1]
+        cols[7, k] = wf[j, UM]
+        cols[8, k] = w[j, ID]
     out = np.empty(n_out, np.int64)
     for k in range(n_out):
         out[k] = idx[size - 1 - k]

@@ -285,25 +285,29 @@ _RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind
                                       "d" * (PACKET_DTYPE.fields[k][0].itemsize // 8) for k in PACKET_DTYPE.names))
 
 
-_BELIEF_WORDS = (_ID, _TS, _POS, _VEL, _E, _R, _RATIO, _DRATIO, _UM)  # the kernel's beliefs reads these
 _kernel_mod = None
 
 
 def _neighbour_kernel():
-    """agent/_neighbour_kernel.py, its two functions loaded (from numba's cache in
-    agent/__pycache__) or compiled and cached there once per checkout, by one call each on the
-    argument types of the control step, under the coverage kernel's compile lock
-    (``coverage._compile_lock``: agents starting together take turns, one compiles). Imported
-    by the first table, not with this module (the world process of the Zenoh engines imports
-    this module but runs no controller, and needs no numba)."""
+    """agent/_neighbour_kernel.py, its record offsets checked against the schema's, its two
+    functions loaded (from numba's cache in agent/__pycache__) or compiled and cached there
+    once per checkout, by one call each on the argument types of the control step, under the
+    coverage kernel's compile lock (``coverage._compile_lock``: agents starting together take
+    turns, one compiles). Imported by the first table, not with this module (the world process
+    of the Zenoh engines imports this module but runs no controller, and needs no numba)."""
     global _kernel_mod
     if _kernel_mod is None:
         from agent import _neighbour_kernel as k
 
+        got = (k.ID, k.SEQ, k.TS, k.POS, k.VEL, k.E, k.R, k.T, k.RATIO, k.DRATIO, k.UM, k.WORDS)
+        want = tuple(PACKET_DTYPE.fields[f][1] // 8 for f in PACKET_DTYPE.names) + (_WORDS,)
+        if got != want:
+            raise RuntimeError(f"agent/_neighbour_kernel.py record offsets: expected {want} "
+                               f"(bus.schema.PACKET_DTYPE), found {got}")
         w, have, recv = np.zeros((1, _WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
         with coverage._compile_lock(os.path.dirname(k.__file__)):
-            k.merge(w, have, recv, _readonly(np.zeros(_WORDS, np.int64)), 0, 0.0, _ID, _SEQ, _TS, _WORDS)
-            k.beliefs(w, have, 0.0, True, True, 1.0, 1.0, 1.0, 1.0, 1.0, *_BELIEF_WORDS)
+            k.merge(w, have, recv, _readonly(np.zeros(_WORDS, np.int64)), 0, 0.0)
+            k.beliefs(w, have, 0.0, np.zeros(k.N_PARAMS))
         _kernel_mod = k
     return _kernel_mod
 
@@ -356,10 +360,10 @@ class NeighbourColumns:
             # the records' words, one int64 vector (read-only, as the kernel was compiled for)
             a = full.view(np.int64) if not full.flags.writeable else _readonly(full.view(np.int64))
             merge = self._kernel.merge
-            need = merge(self.w, self.have, self.recv, a, own_id, t, _ID, _SEQ, _TS, _WORDS)
+            need = merge(self.w, self.have, self.recv, a, own_id, t)
             if need:
                 self._grow(need)
-                merge(self.w, self.have, self.recv, a, own_id, t, _ID, _SEQ, _TS, _WORDS)
+                merge(self.w, self.have, self.recv, a, own_id, t)
         if relay and relays:
             for t_relay, rl in zip(full["ts"].tolist(), relays):
                 for st in rl:
@@ -422,6 +426,12 @@ class Controller:
         self.kind = config.agent.controller
         self._rng = rng
         self._table = NeighbourColumns()
+        # the kernel's beliefs parameters (agent/_neighbour_kernel.py P_*: predict, robust,
+        # horizon, timeout, acc = sqrt(2) u_max as staleness_margin has it, v_max, u_max)
+        a, veh = config.agent, config.vehicle
+        self._belief_params = np.array([float(a.predict or a.robust), float(a.robust), a.predict_horizon_s,
+                                        a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
+                                        veh.u_max_mps2], np.float64)
         self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
         # The mission space Q is a safe set of the controllers with the safety layer; Lloyd and
         # APF keep only the box and the velocity row (Sec. 5.3).
@@ -446,12 +456,8 @@ class Controller:
     def _neighbour_columns(self, t: float) -> _Nbrs:
         """``_scalar_neighbours`` on the table's columns, every value by the same IEEE operations
         in the same order (the trajectories are bit for bit those of the scalar code)."""
-        a = self.config.agent
-        veh = self.config.vehicle
         tab = self._table
-        r, p, cols, out = tab._kernel.beliefs(
-            tab.w, tab.have, t, a.predict or a.robust, a.robust, a.predict_horizon_s, a.neighbour_timeout_s,
-            math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps, veh.u_max_mps2, *_BELIEF_WORDS)
+        r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
         self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
         return _Nbrs(r, p, cols)
 
