@@ -355,17 +355,21 @@ class NeighbourColumns:
 
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
         """``NeighbourTable.update`` on columns."""
-        full, relays = (inbox.array, inbox.relay) if type(inbox) is Inbox else inbox_columns(inbox)
-        if len(full):
-            # the records' words, one int64 vector (read-only, as the kernel was compiled for)
-            a = full.view(np.int64) if not full.flags.writeable else _readonly(full.view(np.int64))
+        if type(inbox) is Inbox:  # decoded: its words as the kernel reads them (read-only int64)
+            a, relays = inbox.words, inbox.relay
+        else:
+            full, relays = inbox_columns(inbox)
+            a = full.view(np.int64)
+            if a.flags.writeable:  # the kernel is compiled for read-only words (a decoded inbox's)
+                a = _readonly(a.copy())
+        if len(a):
             merge = self._kernel.merge
             need = merge(self.w, self.have, self.recv, a, own_id, t)
             if need:
                 self._grow(need)
                 merge(self.w, self.have, self.recv, a, own_id, t)
         if relay and relays:
-            for t_relay, rl in zip(full["ts"].tolist(), relays):
+            for t_relay, rl in zip(a.view(np.float64)[_TS::_WORDS].tolist(), relays):
                 for st in rl:
                     j = st.sender
                     if j == own_id or st.t_sent > t:

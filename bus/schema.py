@@ -536,24 +536,24 @@ class _Records:
             if self.sub is not None and self.sub[0] in m:
                 self._decode_sub(m, n)  # its errors (an entry naming a row of none)
             return ()
-        a = np.frombuffer(x, self.dtype)
-        if not self._array(n, x):
+        a = np.frombuffer(x, "<i8")
+        if not self._array(n, a):
             rows = self._rows(n, x, m)
-            return Inbox(a, self._relay_of(rows), lambda: rows)
+            return Inbox(a, n, self.dtype, self._relay_of(rows), lambda: rows)
         sub = None
         if self.sub is not None and self.sub[0] in m:
             sub = self._decode_sub(m, n)
-        return Inbox(a, sub, lambda: self._rows(n, x, m, sub))
+        return Inbox(a, n, self.dtype, sub, lambda: self._rows(n, x, m, sub))
 
-    def _array(self, n: int, x: bytes) -> bool:
-        """Whether every value of the n records in ``x`` passes its field's checks: one
-        comparison of every float word with its bounds (NaN fails it; +-inf fails the finite
-        bound) and one of every int word, over the n x words matrix."""
-        w = self.words
-        f = np.frombuffer(x, "<f8").reshape(n, w)[:, self._floats]
+    def _array(self, n: int, a: np.ndarray) -> bool:
+        """Whether every value of the n records (their words ``a``, int64) passes its field's
+        checks: one comparison of every float word with its bounds (NaN fails it; +-inf fails
+        the finite bound) and one of every int word, over the n x words matrix."""
+        a = a.reshape(n, self.words)
+        f = a.view("<f8")[:, self._floats]
         if not ((f >= self._f_lo) & (f <= self._f_hi)).all():
             return False
-        i = np.frombuffer(x, "<i8").reshape(n, w)[:, self._ints]
+        i = a[:, self._ints]
         return bool(((i >= self._i_lo) & (i <= self._i_hi)).all())
 
     def _rows(self, n: int, x: bytes, m: dict, sub: Any = None) -> tuple:
@@ -744,17 +744,24 @@ class _Records:
 
 
 class Inbox(typing.Sequence):
-    """A decoded ``obs.inbox``: ``array``, the records as a read-only numpy structured array
-    (``PACKET_DTYPE``, bus/SCHEMA.md "The inbox"; zero copy of the message's bin), ``relay``
-    each row's relayed entries (tuples of ``StateRow``) or None when no row relays, and the
-    row API of the tuple of ``InboxPacket`` it stands for (``len``, indexing, iteration,
-    equality with a tuple of rows), the rows made on first use."""
+    """A decoded ``obs.inbox``: ``words``, its records' words as one read-only int64 vector
+    (bus/SCHEMA.md "The inbox": n records of 13 words, the float words as their bits; zero copy
+    of the message's bin, the form the agent's neighbour kernel reads), ``array`` the same
+    memory as a numpy structured array (``PACKET_DTYPE``, made on use), ``relay`` each row's
+    relayed entries (tuples of ``StateRow``) or None when no row relays, and the row API of the
+    tuple of ``InboxPacket`` it stands for (``len``, indexing, iteration, equality with a tuple
+    of rows), the rows made on first use."""
 
-    __slots__ = ("array", "relay", "_rows", "_make")
+    __slots__ = ("words", "relay", "_n", "_dtype", "_rows", "_make")
 
-    def __init__(self, array: np.ndarray, relay: list | None, make_rows: Callable[[], tuple]):
-        self.array, self.relay = array, relay
+    def __init__(self, words: np.ndarray, n: int, dtype: np.dtype, relay: list | None,
+                 make_rows: Callable[[], tuple]):
+        self.words, self._n, self._dtype, self.relay = words, n, dtype, relay
         self._rows, self._make = None, make_rows
+
+    @property
+    def array(self) -> np.ndarray:
+        return self.words.view(self._dtype)
 
     def rows(self) -> tuple:
         if self._rows is None:
@@ -762,7 +769,7 @@ class Inbox(typing.Sequence):
         return self._rows
 
     def __len__(self) -> int:
-        return len(self.array)
+        return self._n
 
     def __getitem__(self, i: Any) -> Any:
         return self.rows()[i]
