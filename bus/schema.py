@@ -384,6 +384,7 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
 
 
 _LAST = operator.itemgetter(-1)
+_SCALAR_MAX = 8  # Records.decode checks at most this many records value by value (_columns), more by _array
 _MEMO_MAX = 8192  # rows whose records _Records.columns keeps (a few ticks of a swarm of 100 under faults)
 _TUPLE, _TWO, _FLOAT, _INT = {tuple}, {2}, {float}, {int}
 
@@ -526,8 +527,10 @@ class _Records:
         return out
 
     def decode(self, m: Any) -> Inbox | tuple:
-        """The rows of records map ``m`` as an ``Inbox`` (its structured array checked by
-        ``_array``; the rows made on demand), ``()`` when empty. Where the vectorised checks
+        """The rows of records map ``m`` as an ``Inbox`` (its words checked by ``_array``, or
+        value by value by ``_columns`` when there are at most ``_SCALAR_MAX`` records: fewer
+        calls than _array's dozen numpy ones, which cost most with cold caches, as in an agent
+        process; the rows made on demand), ``()`` when empty. Where the vectorised checks
         fail, the rows are decoded value by value first (``_rows``), which raises the error
         naming the first bad value (or finds none: a value the checks flag that the checkers
         pass); the list field (``rl``) always goes through ``_decode_sub``."""
@@ -537,7 +540,9 @@ class _Records:
                 self._decode_sub(m, n)  # its errors (an entry naming a row of none)
             return ()
         a = np.frombuffer(x, "<i8")
-        if not self._array(n, a):
+        if n <= _SCALAR_MAX:  # a few records: checked value by value (raising naming the first bad one)
+            self._columns(n, self._packer(n).unpack(x))
+        elif not self._array(n, a):
             rows = self._rows(n, x, m)
             return Inbox(a, n, self.dtype, self._relay_of(rows), lambda: rows)
         sub = None
