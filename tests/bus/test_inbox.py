@@ -199,6 +199,15 @@ def test_row_count_is_bounded_before_the_records_are_read():
 # --- value errors, named by row and field --------------------------------------------------
 
 
+@pytest.fixture(params=["by value", "by array"])
+def both_checks(request, monkeypatch):
+    """The value errors through either check of the decoder: a few records value by value
+    (``_columns``), more by ``_array`` (forced here for RELAY5's five records)."""
+    if request.param == "by array":
+        monkeypatch.setattr(schema, "_SCALAR_MAX", 0)
+    return request.param
+
+
 @pytest.mark.parametrize("key,row,value,axis,text", [
     ("id", 1, 70000, None, "obs.inbox[1].id: expected int in 0 .. 65535, found 70000"),
     ("id", 4, -1, None, "obs.inbox[4].id: expected int in 0 .. 65535, found -1"),
@@ -214,13 +223,13 @@ def test_row_count_is_bounded_before_the_records_are_read():
     ("pos", 4, math.inf, 0, "obs.inbox[4].pos[0]: expected a finite float, found inf"),
     ("vel", 2, -math.inf, 1, "obs.inbox[2].vel[1]: expected a finite float, found -inf"),
 ])
-def test_a_bad_value_is_named_by_its_row_and_field(key, row, value, axis, text):
+def test_a_bad_value_is_named_by_its_row_and_field(key, row, value, axis, text, both_checks):
     m = wire_of(RELAY5)
     records.set_value(m["inbox"], key, row, value, axis)
     assert rejects(pack(m)) == text
 
 
-def test_the_first_bad_value_is_named():
+def test_the_first_bad_value_is_named(both_checks):
     m = wire_of(RELAY5)
     for row in (3, 1, 4):
         records.set_value(m["inbox"], "T", row, -2.0 * row)
@@ -449,7 +458,7 @@ def _bad_value_cases():
 
 
 @pytest.mark.parametrize("key,kind,rl", _bad_value_cases())
-def test_every_field_names_every_row(key, kind, rl):
+def test_every_field_names_every_row(key, kind, rl, both_checks):
     """Each value of each field of each record, made bad on its own, is named by its row (a relayed entry:
     its row and place) and its field (a vec2: and its axis)."""
     places = [(1, 0), (3, 0), (3, 1)] if rl else [(i, None) for i in range(5)]  # RELAY5: of = 1, 3, 3
