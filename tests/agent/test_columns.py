@@ -87,3 +87,31 @@ def test_vectorised_beliefs_are_bit_for_bit_the_scalar_ones(sets):
         # floats compared by their bits: -0.0 != 0.0 here
         assert [(_plain(a), *np.array([*q, r, m, g]).tobytes().hex().split()) for a, q, r, m, g in got] == \
                [(_plain(a), *np.array([*q, r, m, g]).tobytes().hex().split()) for a, q, r, m, g in want]
+
+
+def test_the_table_grows_for_large_ids_and_keeps_what_it_held():
+    """Ids beyond the table's rows (16 at first) grow it (the kernel asks for the size, changing
+    nothing, and the merge is called again); the states held before stay."""
+    rng = random.Random(3)
+    ref, col = NeighbourTable(), NeighbourColumns()
+    t = 0.0
+    for k, ids in enumerate([(1, 5), (3, 40), (300, 2, 40), (1000, 7), (5, 65535)]):
+        t = round(t + 0.1, 1)
+        inbox = [Packet(**{f: getattr(st, f) for f in NeighbourState.__slots__})
+                 for st in (_state(rng, j, t) for j in ids)]
+        ref.update(inbox_of(inbox), 0, t)
+        col.update(_form(inbox, k % 3), 0, t)
+        assert [_plain(s) for s in col.packets()] == [_plain(s) for s in ref.packets()]
+        assert [col.received(s.sender) for s in col.packets()] == [ref.received(s.sender) for s in ref.packets()]
+    assert len(col.w) > 65535
+
+
+def test_the_kernel_refuses_a_record_layout_it_was_not_written_for(monkeypatch):
+    from agent import _neighbour_kernel, controllers
+
+    monkeypatch.setattr(controllers, "_kernel_mod", None)
+    monkeypatch.setattr(_neighbour_kernel, "UM", 11)
+    with pytest.raises(RuntimeError, match=r"^agent/_neighbour_kernel\.py record offsets: expected "
+                                           r"\(0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 12, 13\) \(bus\.schema\.PACKET_DTYPE\), "
+                                           r"found \(0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 11, 13\)$"):
+        controllers._neighbour_kernel()
