@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,8 +32,9 @@ from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
+from bus.schema import PACKET_DTYPE, Inbox, inbox_columns
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "NeighbourColumns", "failsafe_envelope",
            "nominal_command", "stopping_limits", "REFERENCE_RATE"]
 
 
@@ -274,6 +277,140 @@ class NeighbourTable:
         return tuple(out)
 
 
+#: the words of an inbox record (bus/SCHEMA.md, "The inbox"): id, seq (int64), then float64
+_WORDS = PACKET_DTYPE.itemsize // 8
+_ID, _SEQ, _TS, _POS, _VEL, _E, _R, _RATIO, _DRATIO, _UM = (
+    PACKET_DTYPE.fields[k][1] // 8 for k in ("id", "seq", "ts", "pos", "vel", "E", "r", "R", "dR", "um"))
+_RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind == "i" else
+                                      "d" * (PACKET_DTYPE.fields[k][0].itemsize // 8) for k in PACKET_DTYPE.names))
+
+
+_kernel_mod = None
+
+
+def _neighbour_kernel():
+    """agent/_neighbour_kernel.py, its record offsets checked against the schema's, its two
+    functions loaded (from numba's cache in agent/__pycache__) or compiled and cached there
+    once per checkout, by one call each on the argument types of the control step, under the
+    coverage kernel's compile lock (``coverage._compile_lock``: agents starting together take
+    turns, one compiles). Imported by the first table, not with this module (the world process
+    of the Zenoh engines imports this module but runs no controller, and needs no numba)."""
+    global _kernel_mod
+    if _kernel_mod is None:
+        from agent import _neighbour_kernel as k
+
+        got = (k.ID, k.SEQ, k.TS, k.POS, k.VEL, k.E, k.R, k.T, k.RATIO, k.DRATIO, k.UM, k.WORDS)
+        want = tuple(PACKET_DTYPE.fields[f][1] // 8 for f in PACKET_DTYPE.names) + (_WORDS,)
+        if got != want:
+            raise RuntimeError(f"agent/_neighbour_kernel.py record offsets: expected {want} "
+                               f"(bus.schema.PACKET_DTYPE), found {got}")
+        w, have, recv = np.zeros((1, _WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
+        with coverage._compile_lock(os.path.dirname(k.__file__)):
+            k.merge(w, have, recv, _readonly(np.zeros(_WORDS, np.int64)), 0, 0.0)
+            k.beliefs(w, have, 0.0, np.zeros(k.N_PARAMS))
+        _kernel_mod = k
+    return _kernel_mod
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+def _states(w: np.ndarray) -> list[NeighbourState]:
+    """Records as an int64 word matrix ``w`` (one record a row) as ``NeighbourState`` objects of
+    Python values."""
+    if not len(w):
+        return []
+    f = w.view(np.float64)
+    return list(map(NeighbourState, w[:, _ID].tolist(), w[:, _SEQ].tolist(), f[:, _TS].tolist(),
+                    map(tuple, f[:, _POS:_POS + 2].tolist()), map(tuple, f[:, _VEL:_VEL + 2].tolist()),
+                    *f[:, _E:_WORDS].T.tolist()))
+
+
+class NeighbourColumns:
+    """``NeighbourTable``'s rules (the freshest state per agent by (t_sent, seq), strict >,
+    the first of equal keys winning; the own id never; with ``relay`` the relayed entries
+    compete, received at their relay's send time) on columns: row j of ``w`` holds agent j's
+    latest record (its 13 words as int64; ``f`` the same memory as float64; bus/SCHEMA.md "The
+    inbox"), ``have[j]`` whether there is one, ``recv[j]`` the time it arrived. A direct inbox is
+    merged by one call of the numba kernel (agent/_neighbour_kernel.py ``merge``); relayed
+    entries one by one."""
+
+    def __init__(self) -> None:
+        self._kernel = _neighbour_kernel()
+        self.w = np.zeros((16, _WORDS), np.int64)
+        self.f = self.w.view(np.float64)
+        self.have = np.zeros(16, bool)
+        self.recv = np.zeros(16)
+
+    def _grow(self, size: int) -> None:
+        old = len(self.w)
+        if size <= old:
+            return
+        size = max(size, 2 * old, 16)
+        w, have, recv = np.zeros((size, _WORDS), np.int64), np.zeros(size, bool), np.zeros(size)
+        w[:old], have[:old], recv[:old] = self.w, self.have, self.recv
+        self.w, self.f, self.have, self.recv = w, w.view(np.float64), have, recv
+
+    def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
+        """``NeighbourTable.update`` on columns."""
+        if type(inbox) is Inbox:  # decoded: its words as the kernel reads them (read-only int64)
+            a, relays = inbox.words, inbox.relay
+        else:
+            full, relays = inbox_columns(inbox)
+            a = full.view(np.int64)
+            if a.flags.writeable:  # the kernel is compiled for read-only words (a decoded inbox's)
+                a = _readonly(a.copy())
+        if len(a):
+            merge = self._kernel.merge
+            need = merge(self.w, self.have, self.recv, a, own_id, t)
+            if need:
+                self._grow(need)
+                merge(self.w, self.have, self.recv, a, own_id, t)
+        if relay and relays:
+            for t_relay, rl in zip(a.view(np.float64)[_TS::_WORDS].tolist(), relays):
+                for st in rl:
+                    j = st.sender
+                    if j == own_id or st.t_sent > t:
+                        continue
+                    self._grow(j + 1)
+                    if not self.have[j] or (st.t_sent, st.seq) > (float(self.f[j, _TS]), int(self.w[j, _SEQ])):
+                        self.w[j] = np.frombuffer(_RECORD.pack(
+                            st.sender, st.seq, st.t_sent, *st.p, *st.v, st.capability, st.r_sense_m, st.workload,
+                            st.ratio, st.ratio_rate, st.u_max_mps2), np.int64)
+                        self.have[j] = True
+                        self.recv[j] = t_relay
+
+    def received(self, sender: int) -> float:
+        return float(self.recv[sender])
+
+    def packets(self) -> list[NeighbourState]:
+        return _states(self.w[np.flatnonzero(self.have)])
+
+    def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
+        """``NeighbourTable.digest`` on columns."""
+        js = np.flatnonzero(self.have)
+        ts = self.f[js, _TS]
+        keep = ts >= t - max_age
+        js, ts = js[keep], ts[keep]
+        if len(js) > n_max:
+            js = np.sort(js[np.lexsort((js, -ts))[:n_max]])
+        return tuple(_states(self.w[js]))
+
+
+class _Nbrs:
+    """The neighbours of one step as columns (``Controller._neighbour_columns``; the kernel's
+    ``beliefs``): ``w`` their records (int64 words by sender id), ``p`` the believed positions
+    (M, 2), ``cols`` (9, M): believed ratio, staleness margin, age, then r_sense, capability,
+    v x, y, u_max and id of the records."""
+
+    __slots__ = ("w", "p", "cols")
+
+    def __init__(self, w, p, cols):
+        self.w, self.p, self.cols = w, p, cols
+
+
 class Controller:
     """One agent's control law; ``step(obs) -> Decision`` (pure apart from its own state)."""
 
@@ -292,7 +429,13 @@ class Controller:
         self.config = config
         self.kind = config.agent.controller
         self._rng = rng
-        self._table = NeighbourTable()
+        self._table = NeighbourColumns()
+        # the kernel's beliefs parameters (agent/_neighbour_kernel.py P_*: predict, robust,
+        # horizon, timeout, acc = sqrt(2) u_max as staleness_margin has it, v_max, u_max)
+        a, veh = config.agent, config.vehicle
+        self._belief_params = np.array([float(a.predict or a.robust), float(a.robust), a.predict_horizon_s,
+                                        a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
+                                        veh.u_max_mps2], np.float64)
         self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
         # The mission space Q is a safe set of the controllers with the safety layer; Lloyd and
         # APF keep only the box and the velocity row (Sec. 5.3).
@@ -309,7 +452,20 @@ class Controller:
 
     # -- helpers ----------------------------------------------------------------------
 
-    def _neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
+    def _neighbours(self, t: float) -> list[tuple[NeighbourState, tuple[float, float], float, float, float]]:
+        """``_neighbour_columns`` as rows: (state, believed position, ratio, margin, age)."""
+        nb = self._neighbour_columns(t)
+        return list(zip(_states(nb.w), map(tuple, nb.p.tolist()), *nb.cols[:3].tolist()))
+
+    def _neighbour_columns(self, t: float) -> _Nbrs:
+        """``_scalar_neighbours`` on the table's columns, every value by the same IEEE operations
+        in the same order (the trajectories are bit for bit those of the scalar code)."""
+        tab = self._table
+        r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
+        self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
+        return _Nbrs(r, p, cols)
+
+    def _scalar_neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
         """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
         each known neighbour at observation time ``t``.
 
@@ -390,14 +546,16 @@ class Controller:
         # numpy, far fewer Python-level calls); the coverage and safety layers take them as is
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
-        nbrs = self._neighbours(obs.t)
-        pkts, nbr_p, nbr_ratios, margins, ages = zip(*nbrs) if nbrs else ((),) * 5
+        nb = self._neighbour_columns(obs.t)
+        n_nbrs = len(nb.w)
+        nbr_p = list(map(tuple, nb.p.tolist()))
+        nbr_ratios, margins, ages, radii, capabilities, nvx, nvy, nbr_um, ids = nb.cols.tolist()
         # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
         # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
-            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nbr_p,
-            [pk.r_sense_m for pk in pkts], cfg.density, cfg.domain, mode=cfg.mode,
+            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p,
+            nb.cols[3], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -412,7 +570,7 @@ class Controller:
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (README "Larger swarms")
-                sig = 2.0 * a.kp * stiffness(cell, veh.capability, [pk.capability for pk in pkts],
+                sig = 2.0 * a.kp * stiffness(cell, veh.capability, capabilities,
                                              bisector=a.bisector_force) / (unit * unit)
                 if sig > a.stiffness_cap:
                     gx, gy = gx * (a.stiffness_cap / sig), gy * (a.stiffness_cap / sig)
@@ -438,7 +596,7 @@ class Controller:
             uy = a.lloyd_kp * (cy - py) - a.kd * vy
 
         if kind == "apf":
-            rx, ry = self._repulsion((px, py), nbrs, obs.obstacles)
+            rx, ry = self._repulsion((px, py), [(None, q, None, None, None) for q in nbr_p], obs.obstacles)
             ux, uy = ux + rx, uy + ry
         if kind == "proposed" or kind == "cbf_only":
             obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
@@ -448,8 +606,8 @@ class Controller:
             # r_j from the packet (who cannot see us leaves us the whole row); u_max_j from the
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
-            neighbours = [(pk.sender, q, pk.v, m, pk.r_sense_m, (pk.u_max_mps2 or None) if relay else None)
-                          for pk, q, m in zip(pkts, nbr_p, margins)]
+            um = [u or None for u in nbr_um] if relay else [None] * n_nbrs
+            neighbours = list(zip(map(int, ids), nbr_p, zip(nvx, nvy), margins, radii, um))
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
@@ -479,7 +637,7 @@ class Controller:
             workload=workload, ratio=ratio, area_m2=float(cell.area),
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
             n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
-            perturbed=perturbed, n_neighbours=len(nbrs),
+            perturbed=perturbed, n_neighbours=n_nbrs,
             info_age_s=max(ages, default=0.0),
         )
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
