@@ -1,4 +1,4 @@
-"""The implementation of :class:`agent.controllers.NeighbourColumns`'s merge and of
+"""The implementation of :class:`agent.controllers.NeighbourTable`'s merge and of
 ``Controller._neighbour_columns``'s beliefs (numba; imported lazily by
 ``agent.controllers._neighbour_kernel``).
 
@@ -7,9 +7,10 @@ numpy version of the same rules took some 50 small numpy calls a step, a fixed c
 made a step of a swarm of 5 slower than the scalar table). Compiled once per checkout
 (``cache=True``: the machine code is stored next to this file in ``__pycache__``, like
 agent/_coverage_kernel.py) under the same compile lock. No ``fastmath``: every value is the
-IEEE double operation of the scalar reference (``NeighbourTable``,
-``Controller._scalar_neighbours``, ``Controller.staleness_margin``) in the same order, so the
-trajectories are bit for bit those of the scalar code (tests/agent/test_columns.py).
+IEEE double operation of the scalar reference (tests/agent/reference_neighbours.py: the
+table, the beliefs and the staleness margin one packet at a time, the code before this kernel)
+in the same order, so the trajectories are bit for bit those of the scalar code
+(tests/agent/test_columns.py).
 
 The records are the words of bus/SCHEMA.md "The inbox" as int64 (the float words
 reinterpreted bit for bit by a float64 view). Their offsets are constants here (compiled in:
@@ -68,7 +69,7 @@ def merge(w, have, recv, a, own_id, t):
 
 @numba.njit(cache=True)
 def beliefs(w, have, t, params):
-    """The beliefs about the held neighbours at time ``t`` (``Controller._scalar_neighbours``):
+    """The beliefs about the held neighbours at time ``t`` (``Controller._neighbour_columns``):
     returns (r, p, cols, out): ``r`` the records of the neighbours in the partition (M x words,
     by sender id), ``p`` their believed positions (M x 2), ``cols`` (9 x M) their believed
     ratios, staleness margins, ages, then their records' sensing radii, capabilities, velocity
@@ -78,7 +79,15 @@ def beliefs(w, have, t, params):
     0.0, as ``x if x > 0.0 else 0.0``), the staleness margin (``robust``; acc = sqrt(2) u_max);
     ``out`` the row indices of the neighbours silent for longer than ``timeout`` (``robust``).
     ``params`` (``P_*``): predict and robust (1.0 or 0.0), horizon, timeout (s), acc, v_max,
-    u_max (the vehicle's)."""
+    u_max (the vehicle's).
+
+    The staleness margin (robust agent; 0 for the paper's): the distance by which the inter-AUV
+    barrier is inflated for a neighbour whose information is ``age`` s old. The dead-reckoned
+    position p_j + v_j tau is off by at most e_p = min(0.5 a tau^2, 2 v_max tau) and the
+    velocity by e_v = min(a tau, 2 v_max), a = sqrt(2) u_max the largest acceleration inside
+    the box (docs/channel.md, "Staleness margin"). A velocity error e_v is absorbed by the
+    braking barrier (Eq. 39) with e_v^2 / (4 u_max) of extra distance. Both agents reason about
+    each other with equally old information, so the pair's margin is twice one agent's bound."""
     predict = params[P_PREDICT] != 0.0
     robust = params[P_ROBUST] != 0.0
     horizon, timeout = params[P_HORIZON], params[P_TIMEOUT]
@@ -118,7 +127,7 @@ def beliefs(w, have, t, params):
         p[k, 1] = wf[j, POS + 1] + wf[j, VEL + 1] * h_pos
         ratio = wf[j, RATIO] + wf[j, DRATIO] * h_ratio
         cols[0, k] = ratio if ratio > 0.0 else 0.0
-        if robust and age > 0.0:  # Controller.staleness_margin
+        if robust and age > 0.0:  # the staleness margin (docstring)
             e_p = min(0.5 * acc * age * age, 2.0 * v_max * age)
             e_v = min(acc * age, 2.0 * v_max)
             cols[1, k] = 2.0 * (e_p + e_v * e_v / (4.0 * u_max))

@@ -34,7 +34,7 @@ from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParam
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
 from bus.schema import PACKET_DTYPE, Inbox, inbox_columns
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "NeighbourColumns", "failsafe_envelope",
+__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
            "nominal_command", "stopping_limits", "REFERENCE_RATE"]
 
 
@@ -195,88 +195,6 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
     return ux, uy, (rx, ry)
 
 
-class NeighbourTable:
-    """Latest state per agent, with the tick time it was received.
-
-    The paper's agent (``robust = false``) trusts the last packet as if it were current.
-    The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
-    ``p_j(t) = p_j + v_j (t - t_sent)``; ``age`` feeds the staleness margin of the barrier;
-    a neighbour silent for longer than ``neighbour_timeout_s`` becomes a static obstacle, its
-    failsafe envelope (``failsafe_envelope``, from the packet and its receipt time).
-
-    Relay (``agent.relay``): the entries of a packet's ``relay`` digest compete with direct
-    packets on the same terms. Per agent the table keeps the freshest state, by the subject's
-    own (send time, seq), whether heard directly or relayed; a relayed entry is aged from its
-    original send time like any other, so relaying never makes a state look younger, and it
-    never replaces a fresher state (a direct one included). The own id is never accepted,
-    nor a relayed state sent after the observation time (no one can have heard it yet).
-    """
-
-    def __init__(self) -> None:
-        self._latest: dict[int, NeighbourState] = {}
-        self._received: dict[int, float] = {}
-
-    def update(self, inbox: tuple[InboxPacket, ...], own_id: int, t: float, relay: bool = False) -> None:
-        """Keep each agent's newest state and the observation time ``t`` it came with;
-        ``relay``: the packets' relayed entries too."""
-        latest = self._latest
-        for pkt in inbox:
-            if pkt.sender == own_id:
-                continue
-            old = latest.get(pkt.sender)
-            if old is None or (pkt.t_sent, pkt.seq) > (old.t_sent, old.seq):
-                latest[pkt.sender] = pkt
-                self._received[pkt.sender] = t
-        if relay:
-            for pkt in inbox:
-                for st in pkt.relay:
-                    j = st.sender
-                    if j == own_id or st.t_sent > t:
-                        continue
-                    old = latest.get(j)
-                    if old is None or (st.t_sent, st.seq) > (old.t_sent, old.seq):
-                        latest[j] = st
-                        # the relay held it at its own send time, so it first arrived by then
-                        # (the failsafe bound of silent_envelope; our t is later still)
-                        self._received[j] = pkt.t_sent
-
-    def received(self, sender: int) -> float:
-        """The observation time the sender's latest state arrived with (a relayed state: the
-        relaying packet's send time, when the relay already held it)."""
-        return self._received[sender]
-
-    def packets(self) -> list[NeighbourState]:
-        return [self._latest[s] for s in sorted(self._latest)]
-
-    def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
-        """The relay digest of this table at time ``t``: at most ``n_max`` of the states at most
-        ``max_age`` s old, each as its subject sent it (no nested relay), the freshest first
-        (latest send time, then lowest id), in id order.
-
-        Why an age limit: a state relayed on and on would circulate long after its subject went
-        out of reach (the graph of acoustic links split), each receiver taking it for news; its
-        staleness margin and, once timed out, its failsafe envelope (which grows with the time
-        between its send time and its receipt) would then block the receivers' QPs for nothing.
-
-        Why the freshest: the staleness margin a receiver adds grows with the square of the
-        age (``Controller.staleness_margin``), so a fresh state is the one it can use with the
-        least inflation, and the freshest states are also those that carry news (an old one has
-        most likely reached the receiver already on another path)."""
-        oldest = t - max_age
-        states = [s for s in self._latest.values() if s.t_sent >= oldest]
-        if len(states) > n_max:
-            states.sort(key=lambda s: (-s.t_sent, s.sender))
-            states = states[:n_max]
-        out = []
-        for s in sorted(states, key=lambda s: s.sender):
-            if type(s) is not NeighbourState:
-                s = NeighbourState(sender=s.sender, seq=s.seq, t_sent=s.t_sent, p=s.p, v=s.v,
-                                   capability=s.capability, r_sense_m=s.r_sense_m, workload=s.workload,
-                                   ratio=s.ratio, ratio_rate=s.ratio_rate, u_max_mps2=s.u_max_mps2)
-            out.append(s)
-        return tuple(out)
-
-
 #: the words of an inbox record (bus/SCHEMA.md, "The inbox"): id, seq (int64), then float64
 _WORDS = PACKET_DTYPE.itemsize // 8
 _ID, _SEQ, _TS, _POS, _VEL, _E, _R, _RATIO, _DRATIO, _UM = (
@@ -328,14 +246,29 @@ def _states(w: np.ndarray) -> list[NeighbourState]:
                     *f[:, _E:_WORDS].T.tolist()))
 
 
-class NeighbourColumns:
-    """``NeighbourTable``'s rules (the freshest state per agent by (t_sent, seq), strict >,
-    the first of equal keys winning; the own id never; with ``relay`` the relayed entries
-    compete, received at their relay's send time) on columns: row j of ``w`` holds agent j's
-    latest record (its 13 words as int64; ``f`` the same memory as float64; bus/SCHEMA.md "The
-    inbox"), ``have[j]`` whether there is one, ``recv[j]`` the time it arrived. A direct inbox is
-    merged by one call of the numba kernel (agent/_neighbour_kernel.py ``merge``); relayed
-    entries one by one."""
+class NeighbourTable:
+    """Latest state per agent, with the tick time it was received.
+
+    The paper's agent (``robust = false``) trusts the last packet as if it were current.
+    The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
+    ``p_j(t) = p_j + v_j (t - t_sent)``; ``age`` feeds the staleness margin of the barrier;
+    a neighbour silent for longer than ``neighbour_timeout_s`` becomes a static obstacle, its
+    failsafe envelope (``failsafe_envelope``, from the packet and its receipt time).
+
+    Relay (``agent.relay``): the entries of a packet's ``relay`` digest compete with direct
+    packets on the same terms. Per agent the table keeps the freshest state, by the subject's
+    own (send time, seq), strictly newer replacing (of equal keys the first heard stays),
+    whether heard directly or relayed; a relayed entry is aged from its original send time
+    like any other, so relaying never makes a state look younger, and it never replaces a
+    fresher state (a direct one included). The own id is never accepted, nor a relayed state
+    sent after the observation time (no one can have heard it yet).
+
+    On columns: row j of ``w`` holds agent j's latest record (its 13 words as int64, ``f`` the
+    same memory as float64; bus/SCHEMA.md "The inbox"), ``have[j]`` whether there is one,
+    ``recv[j]`` the time it arrived. A direct inbox is merged by one call of the numba kernel
+    (agent/_neighbour_kernel.py ``merge``), relayed entries one by one. The scalar reference
+    of these rules is tests/agent/reference_neighbours.py (tests/agent/test_columns.py holds
+    the table to it)."""
 
     def __init__(self) -> None:
         self._kernel = _neighbour_kernel()
@@ -354,7 +287,8 @@ class NeighbourColumns:
         self.w, self.f, self.have, self.recv = w, w.view(np.float64), have, recv
 
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
-        """``NeighbourTable.update`` on columns."""
+        """Keep each agent's newest state and the observation time ``t`` it came with;
+        ``relay``: the packets' relayed entries too."""
         if type(inbox) is Inbox:  # decoded: its words as the kernel reads them (read-only int64)
             a, relays = inbox.words, inbox.relay
         else:
@@ -389,7 +323,19 @@ class NeighbourColumns:
         return _states(self.w[np.flatnonzero(self.have)])
 
     def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
-        """``NeighbourTable.digest`` on columns."""
+        """The relay digest of this table at time ``t``: at most ``n_max`` of the states at most
+        ``max_age`` s old, each as its subject sent it (no nested relay), the freshest first
+        (latest send time, then lowest id), in id order.
+
+        Why an age limit: a state relayed on and on would circulate long after its subject went
+        out of reach (the graph of acoustic links split), each receiver taking it for news; its
+        staleness margin and, once timed out, its failsafe envelope (which grows with the time
+        between its send time and its receipt) would then block the receivers' QPs for nothing.
+
+        Why the freshest: the staleness margin a receiver adds grows with the square of the
+        age (agent/_neighbour_kernel.py ``beliefs``), so a fresh state is the one it can use with
+        the least inflation, and the freshest states are also those that carry news (an old one
+        has most likely reached the receiver already on another path)."""
         js = np.flatnonzero(self.have)
         ts = self.f[js, _TS]
         keep = ts >= t - max_age
@@ -429,9 +375,9 @@ class Controller:
         self.config = config
         self.kind = config.agent.controller
         self._rng = rng
-        self._table = NeighbourColumns()
+        self._table = NeighbourTable()
         # the kernel's beliefs parameters (agent/_neighbour_kernel.py P_*: predict, robust,
-        # horizon, timeout, acc = sqrt(2) u_max as staleness_margin has it, v_max, u_max)
+        # horizon, timeout, acc = sqrt(2) u_max (the staleness margin's), v_max, u_max)
         a, veh = config.agent, config.vehicle
         self._belief_params = np.array([float(a.predict or a.robust), float(a.robust), a.predict_horizon_s,
                                         a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
@@ -453,55 +399,30 @@ class Controller:
     # -- helpers ----------------------------------------------------------------------
 
     def _neighbours(self, t: float) -> list[tuple[NeighbourState, tuple[float, float], float, float, float]]:
-        """``_neighbour_columns`` as rows: (state, believed position, ratio, margin, age)."""
+        """``_neighbour_columns`` as rows (state, believed position, ratio, margin, age), for
+        inspection (the step reads the columns)."""
         nb = self._neighbour_columns(t)
         return list(zip(_states(nb.w), map(tuple, nb.p.tolist()), *nb.cols[:3].tolist()))
 
     def _neighbour_columns(self, t: float) -> _Nbrs:
-        """``_scalar_neighbours`` on the table's columns, every value by the same IEEE operations
-        in the same order (the trajectories are bit for bit those of the scalar code)."""
-        tab = self._table
-        r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
-        self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
-        return _Nbrs(r, p, cols)
-
-    def _scalar_neighbours(self, t: float) -> list[tuple[InboxPacket, tuple[float, float], float, float, float]]:
-        """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
-        each known neighbour at observation time ``t``.
+        """The beliefs about each known neighbour at observation time ``t``: believed position
+        (m), believed ratio, staleness margin (m) and age (s), with the records they come from.
 
         A packet of age tau = t - t_sent describes the neighbour tau ago; with the paper's
         perfect channel tau is one control step (docs/design.md §3). ``predict`` extrapolates it to
         ``t`` (first-order hold): p_j + v_j h and R_j + (dR_j/dt) h with h = min(tau,
         ``predict_horizon_s``); without it the last packet is used as is (the discrete
         consensus term then mixes R_i(t) with R_j(t - tau) and limit-cycles, see README).
-        The robust agent dead-reckons the position over the whole age and returns a staleness
-        margin; a neighbour silent for longer than ``neighbour_timeout_s`` leaves this list (the
-        partition and the consensus go on without it) for ``self.stopped``: (sender, centre,
-        radius) of its failsafe envelope, a static obstacle of the safety filter until it is
-        heard again (``silent_envelope``).
-        """
-        a = self.config.agent
-        predict = a.predict or a.robust
-        robust = a.robust
-        timeout = a.neighbour_timeout_s
-        horizon = a.predict_horizon_s
-        out = []
-        stopped = []
-        for pkt in self._table.packets():
-            age = t - pkt.t_sent
-            age = age if age > 0.0 else 0.0  # max(0.0, age) without the call (this loop runs N - 1 times a step)
-            if robust and age > timeout:
-                stopped.append((pkt.sender, *self.silent_envelope(pkt)))
-                continue
-            h_ratio = (horizon if horizon < age else age) if predict else 0.0
-            h_pos = age if robust else h_ratio
-            (px, py), (vx, vy) = pkt.p, pkt.v
-            p = (px + vx * h_pos, py + vy * h_pos)
-            ratio = pkt.ratio + pkt.ratio_rate * h_ratio
-            ratio = ratio if ratio > 0.0 else 0.0
-            out.append((pkt, p, ratio, self.staleness_margin(age) if robust else 0.0, age))
-        self.stopped = stopped
-        return out
+        The robust agent dead-reckons the position over the whole age and inflates the barrier
+        by a staleness margin (agent/_neighbour_kernel.py ``beliefs``); a neighbour silent for
+        longer than ``neighbour_timeout_s`` leaves the list (the partition and the consensus go
+        on without it) for ``self.stopped``: (sender, centre, radius) of its failsafe envelope,
+        a static obstacle of the safety filter until it is heard again (``silent_envelope``).
+        One call of the numba kernel; its scalar reference is tests/agent/reference_neighbours.py."""
+        tab = self._table
+        r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
+        self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
+        return _Nbrs(r, p, cols)
 
     def silent_envelope(self, pkt: InboxPacket) -> tuple[tuple[float, float], float]:
         """Where neighbour ``pkt.sender`` can be from now on if it fell silent after ``pkt``:
@@ -514,25 +435,6 @@ class Controller:
         fs = self.config.failsafe
         t_free = max(0.0, self._table.received(pkt.sender) - fs.step_s - pkt.t_sent) + fs.hold_s
         return failsafe_envelope(pkt.p, pkt.v, t_free, fs)
-
-    def staleness_margin(self, age: float) -> float:
-        """Robust agent: distance by which the inter-AUV barrier is inflated for a neighbour
-        whose information is ``age`` s old (0 for the paper's agent).
-
-        The dead-reckoned position p_j + v_j tau is off by at most e_p = min(0.5 a tau^2,
-        2 v_max tau) and the velocity by e_v = min(a tau, 2 v_max), a = sqrt(2) u_max the
-        largest acceleration inside the box (docs/channel.md, "Staleness margin"). A velocity
-        error e_v is absorbed by the braking barrier (Eq. 39) with e_v^2 / (4 u_max) of extra
-        distance. Both agents reason about each other with equally old information, so the
-        pair's margin is twice one agent's bound.
-        """
-        if not self.config.agent.robust or age <= 0.0:
-            return 0.0
-        veh = self.config.vehicle
-        acc = math.sqrt(2.0) * veh.u_max_mps2
-        e_p = min(0.5 * acc * age * age, 2.0 * veh.v_max_mps * age)
-        e_v = min(acc * age, 2.0 * veh.v_max_mps)
-        return 2.0 * (e_p + e_v * e_v / (4.0 * veh.u_max_mps2))
 
     # -- the step ---------------------------------------------------------------------
 
@@ -596,7 +498,7 @@ class Controller:
             uy = a.lloyd_kp * (cy - py) - a.kd * vy
 
         if kind == "apf":
-            rx, ry = self._repulsion((px, py), [(None, q, None, None, None) for q in nbr_p], obs.obstacles)
+            rx, ry = self._repulsion((px, py), nbr_p, obs.obstacles)
             ux, uy = ux + rx, uy + ry
         if kind == "proposed" or kind == "cbf_only":
             obstacles = [(k, o.center, o.radius_m) for k, o in enumerate(obs.obstacles)]
@@ -661,7 +563,7 @@ class Controller:
         decel = self.config.agent.smooth_stop_fraction * self.config.vehicle.u_max_mps2
         return stopping_limits(px, py, nbrs, obst, edges, decel)
 
-    def _repulsion(self, p: tuple[float, float], nbrs, obstacles: tuple[Obstacle, ...]) -> tuple[float, float]:
+    def _repulsion(self, p: tuple[float, float], nbr_p, obstacles: tuple[Obstacle, ...]) -> tuple[float, float]:
         """APF repulsion (Sec. 5.3 b), the classic Khatib field on the clearance rho beyond the
         safety threshold: u_rep = k (1/rho - 1/rho0) / rho^2 * n for rho < rho0, where n is the
         unit vector away from the neighbour or obstacle centre, rho = d - r - d_safe (d the
@@ -671,7 +573,7 @@ class Controller:
         d_safe = self.config.safety.d_safe_m
         px, py = p
         ox = oy = 0.0
-        sources = [(q, 0.0) for _, q, _, _, _ in nbrs] + [(o.center, o.radius_m) for o in obstacles]
+        sources = [(q, 0.0) for q in nbr_p] + [(o.center, o.radius_m) for o in obstacles]
         for (cx, cy), r in sources:
             dx, dy = px - cx, py - cy
             d = math.hypot(dx, dy)

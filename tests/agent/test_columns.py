@@ -1,6 +1,6 @@
-"""The columnar neighbour table (``NeighbourColumns``) and the vectorised neighbour beliefs
-(``Controller._neighbour_columns``) against the scalar reference (``NeighbourTable``,
-``Controller._scalar_neighbours``): the same states held and received, the same digests, and
+"""The controller's neighbour table on columns (``NeighbourTable``, its merge in the numba
+kernel) and its beliefs (``Controller._neighbour_columns``) against the scalar reference
+(tests/agent/reference_neighbours.py: ``ReferenceTable``, ``reference_beliefs``): the same states held and received, the same digests, and
 bit for bit the same beliefs (positions, ratios with -0.0 kept, margins, ages), on random
 inboxes with duplicates, equal keys, the own id and relayed entries, given as rows, as
 ``Packet`` objects and as a decoded inbox (bus/SCHEMA.md, "The inbox")."""
@@ -12,11 +12,12 @@ import random
 import numpy as np
 import pytest
 
-from agent.controllers import NeighbourColumns, NeighbourTable, make_controller
+from agent.controllers import NeighbourTable, make_controller
 from bus import schema
 from bus.messages import NeighbourState, Observation, Packet, inbox_of
 from world.scenario import load_scenario
 from world.sim import controller_config
+from tests.agent.reference_neighbours import ReferenceTable, reference_beliefs
 
 
 def _state(rng: random.Random, j: int, t: float) -> NeighbourState:
@@ -56,7 +57,7 @@ def _plain(s) -> tuple:
 def test_columns_hold_what_the_scalar_table_holds(relay):
     rng = random.Random(11)
     for trial in range(20):
-        ref, col = NeighbourTable(), NeighbourColumns()
+        ref, col = ReferenceTable(), NeighbourTable()
         t = 0.0
         for k in range(25):
             t = round(t + 0.1, 1)
@@ -82,8 +83,8 @@ def test_vectorised_beliefs_are_bit_for_bit_the_scalar_ones(sets):
         ctl._table.update(_form(_inbox(rng, t, s.agent.relay), k % 3), 0, t, s.agent.relay)
         got = ctl._neighbours(t)
         stopped = ctl.stopped
-        want = ctl._scalar_neighbours(t)
-        assert ctl.stopped == stopped
+        want, want_stopped = reference_beliefs(ctl, t)
+        assert stopped == want_stopped
         # floats compared by their bits: -0.0 != 0.0 here
         assert [(_plain(a), *np.array([*q, r, m, g]).tobytes().hex().split()) for a, q, r, m, g in got] == \
                [(_plain(a), *np.array([*q, r, m, g]).tobytes().hex().split()) for a, q, r, m, g in want]
@@ -93,7 +94,7 @@ def test_the_table_grows_for_large_ids_and_keeps_what_it_held():
     """Ids beyond the table's rows (16 at first) grow it (the kernel asks for the size, changing
     nothing, and the merge is called again); the states held before stay."""
     rng = random.Random(3)
-    ref, col = NeighbourTable(), NeighbourColumns()
+    ref, col = ReferenceTable(), NeighbourTable()
     t = 0.0
     for k, ids in enumerate([(1, 5), (3, 40), (300, 2, 40), (1000, 7), (5, 65535)]):
         t = round(t + 0.1, 1)

@@ -15,6 +15,7 @@ from bus import schema
 from bus.messages import NeighbourState, Observation, Packet
 from world.scenario import load_scenario
 from world.sim import controller_config
+from tests.agent.reference_neighbours import staleness_margin
 
 
 def state(j, t_sent, seq=None, p=(0.0, 0.0), v=(0.0, 0.0)) -> NeighbourState:
@@ -39,7 +40,7 @@ def test_freshest_wins_whether_direct_or_relayed():
     # a fresher relayed state of 1 (through 2) replaces the direct one; an older one of 3 does not
     tab.update((packet(2, 5.2, relay=[state(1, 5.1), state(3, 4.4)]),), own_id=0, t=5.3, relay=True)
     assert held(tab) == {1: 5.1, 2: 5.2, 3: 4.5}
-    assert type(tab.packets()[0]) is NeighbourState and type(tab.packets()[1]) is Packet
+    assert tab.packets()[0] == state(1, 5.1)  # the relayed state itself (the table holds values)
     # received: a direct state at the observation time; a relayed one at the relay's send time,
     # when the relay already held it (the tighter bound of the failsafe envelope)
     assert tab.received(1) == 5.2 and tab.received(3) == 5.0 and tab.received(2) == 5.3
@@ -52,7 +53,8 @@ def test_a_relayed_state_never_overrides_a_fresher_direct_one():
     tab.update((packet(2, 9.0, relay=[state(1, 8.0)]), direct, packet(3, 9.0, relay=[state(1, 8.9)])),
                own_id=0, t=9.1, relay=True)
     tab.update((packet(4, 9.1, relay=[state(1, 7.0), state(1, 9.0, seq=direct.seq)]),), own_id=0, t=9.2, relay=True)
-    assert tab.packets()[0] is direct and tab.received(1) == 9.1
+    assert tab.packets()[0] == NeighbourState(**{f: getattr(direct, f) for f in NeighbourState.__slots__})
+    assert tab.received(1) == 9.1
 
 
 def test_own_id_and_states_from_the_future_are_never_accepted_from_a_relay():
@@ -161,7 +163,7 @@ def test_the_robust_agent_ages_a_relayed_state_from_its_original_send_time():
     q, m, age = nb[2]
     assert age == pytest.approx(3.1)
     assert q == pytest.approx((2450.0 + 3.1, 2700.0 + 0.5 * 3.1))
-    assert m == ctl.staleness_margin(age) > 0.0
+    assert m == staleness_margin(ctl.config, age) > 0.0
     assert d.diagnostics.info_age_s == pytest.approx(3.1) and d.diagnostics.n_neighbours == 2
     # the same state heard directly, as old, gives the same belief
     direct, _ = _controller("agent.relay=true")

@@ -24,17 +24,29 @@ def _packet(sender, t_sent, p, v=(0.0, 0.0)):
 
 
 def test_staleness_margin_formula():
-    ctl, s = _controller(True)
+    """The margin the robust agent's beliefs carry for a neighbour whose packet is tau old
+    (agent/_neighbour_kernel.py ``beliefs``), against the formula of docs/channel.md
+    "Staleness margin"; nondecreasing in the age; 0 for the paper's agent."""
+    ctl, s = _controller(True, neighbour_timeout_s=100.0)
     u, vmax = s.swarm.u_max_mps2, s.swarm.v_max_mps
     a = math.sqrt(2.0) * u
+    ctl.step(Observation(k=0, t=0.0, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0),
+                         inbox=(_packet(1, 0.0, (2600.0, 2500.0)),)))
+
+    def margin(c, tau):
+        (row,) = c._neighbours(tau)
+        return row[3]
+
     for tau in (0.1, 1.0, 5.0, 60.0):
         e_p = min(0.5 * a * tau * tau, 2 * vmax * tau)
         e_v = min(a * tau, 2 * vmax)
-        assert ctl.staleness_margin(tau) == pytest.approx(2 * (e_p + e_v ** 2 / (4 * u)), rel=1e-12)
-    margins = [ctl.staleness_margin(t) for t in np.linspace(0, 30, 61)]
+        assert margin(ctl, tau) == pytest.approx(2 * (e_p + e_v ** 2 / (4 * u)), rel=1e-12)
+    margins = [margin(ctl, t) for t in np.linspace(0, 30, 61)]
     assert margins[0] == 0.0 and all(b >= a_ for a_, b in zip(margins, margins[1:]))
     paper, _ = _controller(False)
-    assert paper.staleness_margin(5.0) == 0.0
+    paper.step(Observation(k=0, t=0.0, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0),
+                           inbox=(_packet(1, 0.0, (2600.0, 2500.0)),)))
+    assert margin(paper, 5.0) == 0.0
 
 
 def test_robust_agent_drops_silent_neighbours_and_dead_reckons():
