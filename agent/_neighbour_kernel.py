@@ -1,6 +1,6 @@
 """The implementation of :class:`agent.controllers.NeighbourTable`'s merge and of
 ``Controller._neighbour_columns``'s beliefs (numba; imported lazily by
-``agent.controllers._neighbour_kernel``).
+``agent.controllers.neighbour_kernel``).
 
 Two entry points, :func:`merge` and :func:`beliefs`, one call each per control step (the
 numpy version of the same rules took some 50 small numpy calls a step, a fixed cost that

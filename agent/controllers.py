@@ -206,7 +206,7 @@ _RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind
 _kernel_mod = None
 
 
-def _neighbour_kernel():
+def neighbour_kernel():
     """agent/_neighbour_kernel.py, its record offsets checked against the schema's, its two
     functions loaded (from numba's cache in agent/__pycache__) or compiled and cached there
     once per checkout, by one call each on the argument types of the control step, under the
@@ -271,7 +271,7 @@ class NeighbourTable:
     the table to it)."""
 
     def __init__(self) -> None:
-        self._kernel = _neighbour_kernel()
+        self._kernel = neighbour_kernel()
         self.w = np.zeros((16, _WORDS), np.int64)
         self.f = self.w.view(np.float64)
         self.have = np.zeros(16, bool)

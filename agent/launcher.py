@@ -83,8 +83,8 @@ def _threads() -> int:
 
 
 def preload() -> None:
-    """Import what every agent process imports and load the coverage kernel (compiled
-    once per checkout, cached in agent/__pycache__)."""
+    """Import what every agent process imports and load the coverage and neighbour kernels
+    (compiled once per checkout, cached in agent/__pycache__)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads (world/cli.py)
     import scipy.sparse  # noqa: F401  (the safety filter's QP matrices)
     import osqp  # noqa: F401
@@ -92,11 +92,11 @@ def preload() -> None:
     import concurrent.futures.thread  # noqa: F401  (asyncio.to_thread's pool, agent.node)
 
     import agent.__main__  # noqa: F401  (agent.node, bus.session, zenoh)
-    import agent.controllers  # noqa: F401
     import agent.safety  # noqa: F401  (imported by the first Controller)
-    from agent import coverage
+    from agent import controllers, coverage
 
     coverage.load_kernel()
+    controllers.neighbour_kernel()
 
 
 def _write(line: str) -> None:

@@ -115,4 +115,4 @@ def test_the_kernel_refuses_a_record_layout_it_was_not_written_for(monkeypatch):
     with pytest.raises(RuntimeError, match=r"^agent/_neighbour_kernel\.py record offsets: expected "
                                            r"\(0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 12, 13\) \(bus\.schema\.PACKET_DTYPE\), "
                                            r"found \(0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 11, 13\)$"):
-        controllers._neighbour_kernel()
+        controllers.neighbour_kernel()
