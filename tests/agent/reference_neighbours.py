@@ -11,21 +11,8 @@ from bus.messages import InboxPacket, NeighbourState
 
 
 class ReferenceTable:
-    """Latest state per agent, with the tick time it was received.
-
-    The paper's agent (``robust = false``) trusts the last packet as if it were current.
-    The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
-    ``p_j(t) = p_j + v_j (t - t_sent)``; ``age`` feeds the staleness margin of the barrier;
-    a neighbour silent for longer than ``neighbour_timeout_s`` becomes a static obstacle, its
-    failsafe envelope (``failsafe_envelope``, from the packet and its receipt time).
-
-    Relay (``agent.relay``): the entries of a packet's ``relay`` digest compete with direct
-    packets on the same terms. Per agent the table keeps the freshest state, by the subject's
-    own (send time, seq), whether heard directly or relayed; a relayed entry is aged from its
-    original send time like any other, so relaying never makes a state look younger, and it
-    never replaces a fresher state (a direct one included). The own id is never accepted,
-    nor a relayed state sent after the observation time (no one can have heard it yet).
-    """
+    """``agent.controllers.NeighbourTable``'s rules (its docstring) one packet at a time: a dict of
+    the latest state per agent and one of the time it was received."""
 
     def __init__(self) -> None:
         self._latest: dict[int, NeighbourState] = {}
@@ -64,19 +51,7 @@ class ReferenceTable:
         return [self._latest[s] for s in sorted(self._latest)]
 
     def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
-        """The relay digest of this table at time ``t``: at most ``n_max`` of the states at most
-        ``max_age`` s old, each as its subject sent it (no nested relay), the freshest first
-        (latest send time, then lowest id), in id order.
-
-        Why an age limit: a state relayed on and on would circulate long after its subject went
-        out of reach (the graph of acoustic links split), each receiver taking it for news; its
-        staleness margin and, once timed out, its failsafe envelope (which grows with the time
-        between its send time and its receipt) would then block the receivers' QPs for nothing.
-
-        Why the freshest: the staleness margin a receiver adds grows with the square of the
-        age (``Controller.staleness_margin``), so a fresh state is the one it can use with the
-        least inflation, and the freshest states are also those that carry news (an old one has
-        most likely reached the receiver already on another path)."""
+        """``NeighbourTable.digest`` (its docstring) over the dicts."""
         oldest = t - max_age
         states = [s for s in self._latest.values() if s.t_sent >= oldest]
         if len(states) > n_max:
@@ -93,20 +68,9 @@ class ReferenceTable:
 
 
 def reference_beliefs(ctl, t: float) -> tuple[list, list]:
-    """(packet, believed position (m), believed ratio, staleness margin (m), age (s)) for
-    each known neighbour at observation time ``t``.
-
-    A packet of age tau = t - t_sent describes the neighbour tau ago; with the paper's
-    perfect channel tau is one control step (docs/design.md §3). ``predict`` extrapolates it to
-    ``t`` (first-order hold): p_j + v_j h and R_j + (dR_j/dt) h with h = min(tau,
-    ``predict_horizon_s``); without it the last packet is used as is (the discrete
-    consensus term then mixes R_i(t) with R_j(t - tau) and limit-cycles, see README).
-    The robust agent dead-reckons the position over the whole age and returns a staleness
-    margin; a neighbour silent for longer than ``neighbour_timeout_s`` leaves this list (the
-    partition and the consensus go on without it) for ``stopped``: (sender, centre,
-    radius) of its failsafe envelope, a static obstacle of the safety filter until it is
-    heard again (``silent_envelope``).
-    """
+    """(rows, stopped): ``Controller._neighbour_columns`` (its docstring) one packet at a time
+    over ``ctl``'s table: rows (state, believed position (m), believed ratio, staleness margin
+    (m), age (s)) and ``stopped`` (sender, centre, radius) of the neighbours timed out."""
     a = ctl.config.agent
     predict = a.predict or a.robust
     robust = a.robust
