@@ -577,7 +577,7 @@ class _Records:
     def columns(self, rows: Any) -> tuple[np.ndarray, list | None]:
         """(structured array, each row's list items or None when none has any) of rows that
         were not decoded (the in-process engine's ``InboxPacket`` rows, ``Packet`` objects):
-        packed to records as the encoder packs them, without its checks (the world built them).
+        the encoder's records of them (``_encode_rows``).
 
         In one process the inboxes of a tick share their row objects (the in-process engine:
         one object per packet, docs/architecture.md "One tick"), so each object's record is
@@ -596,11 +596,7 @@ class _Records:
         if None in found:
             new = [r for r, f in zip(rows, found) if f is None]
             conv = [r if type(r) is self.row else as_row(self.row, r) for r in new]
-            cols = list(zip(*conv))
-            words = []
-            for (key, kind, *_), col in zip(self.cols, cols):
-                words.extend(zip(*col) if kind == "vec2" else (col,))
-            data = self._packer(len(new)).pack(*itertools.chain.from_iterable(zip(*words)))
+            data = self._encode_rows(conv)["rows"]  # the encoder's records
             size = 8 * self.words
             for j, (r, c) in enumerate(zip(new, conv)):
                 memo[id(r)] = (r, data[j * size:(j + 1) * size], c[-1] if self.sub is not None else ())
