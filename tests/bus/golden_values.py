@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from bus.schema import Inbox
+from bus.inbox import Inbox
 from bus.messages import (
     Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop, inbox_of,
 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from hypothesis import strategies as st
 
 from bus.messages import inbox_entry
-from bus.schema import STRUCTS, Field
+from bus.fields import STRUCTS, Field
 
 _MAX_ITEMS = 4  # keep generated lists short
 

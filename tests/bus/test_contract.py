@@ -8,9 +8,10 @@ import re
 import msgpack
 import pytest
 
-from bus import schema
+from bus import fields, schema, schemadoc
 from bus.keys import RunKeys
-from bus.schema import MESSAGES, STRUCTS, TABLE_HEADER, SchemaError, decode, describe
+from bus.schema import MESSAGES, STRUCTS, SchemaError, decode
+from bus.schemadoc import TABLE_HEADER, describe
 from tests.bus import records
 
 DOC = (pathlib.Path(schema.__file__).with_name("SCHEMA.md")).read_text()
@@ -210,9 +211,9 @@ def test_documented_error_texts_are_the_real_ones():
 
 def test_documented_limits_are_the_code_limits():
     assert f"at most {schema.MAX_MESSAGE_BYTES} bytes" in DOC
-    assert f"at most {schema.MAX_TREE_DEPTH} levels deep with at most {schema.MAX_TREE_NODES} values" in DOC
+    assert f"at most {fields.MAX_TREE_DEPTH} levels deep with at most {fields.MAX_TREE_NODES} values" in DOC
     assert schema.RUN_ID_PATTERN in DOC
 
 
 def test_update_doc_is_a_fixed_point_of_the_committed_document():
-    assert schema.update_doc(DOC) == DOC
+    assert schemadoc.update_doc(DOC) == DOC

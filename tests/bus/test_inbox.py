@@ -1,7 +1,7 @@
 """The ``obs.inbox`` records (obs v2; bus/SCHEMA.md, "The inbox"): layout, omission, the
 checks of every field of every record named by row and field, the relay records (``rl``,
-led by ``of``), and ``encode`` / ``encode_many`` on rows, ``Packet`` objects and numpy
-scalars."""
+led by ``of``), ``encode`` on rows, ``Packet`` objects and numpy scalars, and ``bus.inbox.Inbox``
+(``of``, ``join``, ``each``: the world's records) encoding as the rows it holds."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bus import schema
+from bus.inbox import Inbox
 from bus.messages import InboxPacket, NeighbourState, Observation, Packet, StateRow, inbox_entry, inbox_of
 from bus.schema import SchemaError, decode, encode
 from tests.bus import records
@@ -33,14 +34,11 @@ def encode_error(msg) -> str:
     return str(info.value)
 
 
-def encode_many_error(*msgs) -> str:
-    """``encode_many``'s error for ``msgs`` (whose last message is bad and the others fine): it
-    must be ``encode``'s for the bad one."""
-    for m in msgs[:-1]:
-        encode(m)
+def inbox_error(rows) -> str:
+    """``Inbox.of``'s error for ``rows``: ``encode``'s for an observation of them, at ``inbox``."""
     with pytest.raises(SchemaError) as info:
-        schema.encode_many(msgs)
-    assert str(info.value) == encode_error(msgs[-1])
+        Inbox.of(rows)
+    assert "obs." + str(info.value) == encode_error(obs_of(rows))
     return str(info.value)
 
 
@@ -199,15 +197,6 @@ def test_row_count_is_bounded_before_the_records_are_read():
 # --- value errors, named by row and field --------------------------------------------------
 
 
-@pytest.fixture(params=["by value", "by array"])
-def both_checks(request, monkeypatch):
-    """The value errors through either check of the decoder: a few records value by value
-    (``_columns``), more by ``_array`` (forced here for RELAY5's five records)."""
-    if request.param == "by array":
-        monkeypatch.setattr(schema, "_SCALAR_MAX", 0)
-    return request.param
-
-
 @pytest.mark.parametrize("key,row,value,axis,text", [
     ("id", 1, 70000, None, "obs.inbox[1].id: expected int in 0 .. 65535, found 70000"),
     ("id", 4, -1, None, "obs.inbox[4].id: expected int in 0 .. 65535, found -1"),
@@ -223,13 +212,13 @@ def both_checks(request, monkeypatch):
     ("pos", 4, math.inf, 0, "obs.inbox[4].pos[0]: expected a finite float, found inf"),
     ("vel", 2, -math.inf, 1, "obs.inbox[2].vel[1]: expected a finite float, found -inf"),
 ])
-def test_a_bad_value_is_named_by_its_row_and_field(key, row, value, axis, text, both_checks):
+def test_a_bad_value_is_named_by_its_row_and_field(key, row, value, axis, text):
     m = wire_of(RELAY5)
     records.set_value(m["inbox"], key, row, value, axis)
     assert rejects(pack(m)) == text
 
 
-def test_the_first_bad_value_is_named(both_checks):
+def test_the_first_bad_value_is_named():
     m = wire_of(RELAY5)
     for row in (3, 1, 4):
         records.set_value(m["inbox"], "T", row, -2.0 * row)
@@ -348,7 +337,7 @@ def test_numpy_scalars_and_ints_in_float_fields_are_accepted():
                         v=(np.float64(1.5), -0.75))
     o = dataclasses.replace(GOLDEN["obs"], inbox=(conv, GOLDEN["obs"].inbox[1]))
     assert encode(o) == (GOLDEN_DIR / "obs.msgpack").read_bytes()
-    assert schema.encode_many([o, o]) == [encode(o)] * 2
+    assert encode(dataclasses.replace(o, inbox=Inbox.of(o.inbox))) == encode(o)
 
 
 @pytest.mark.parametrize("attrs,text", [
@@ -367,8 +356,7 @@ def test_encode_refuses_what_the_checkers_refuse(attrs, text):
     assert encode_error(obs_of([bad, packet(2)])) == text
     row = inbox_entry(packet(2))._replace(**attrs)
     assert encode_error(obs_of(inbox_of([packet(1)]) + (row,))) == text.replace("inbox[0]", "inbox[1]")
-    good = inbox_entry(packet(1))
-    assert encode_many_error(obs_of([good]), obs_of([good, row])) == text.replace("inbox[0]", "inbox[1]")
+    assert inbox_error([packet(1), row]) == text.replace("obs.inbox[0]", "inbox[1]")
 
 
 def test_numpy_bools_are_refused_too():
@@ -388,58 +376,41 @@ def test_a_row_that_is_not_a_packet_is_refused():
     assert encode_error(obs_of([packet(1), (1, 2, 3)])).startswith("obs.inbox[1]: expected a InboxPacket")
 
 
-# --- encode_many ---------------------------------------------------------------------------
+# --- Inbox: of, join, each ------------------------------------------------------------------
 
 
-def test_encode_many_is_encode_with_shared_and_relay_rows():
-    """One tick: the rows shared between observations (some relaying) are checked and packed
-    once; every message's bytes are encode's."""
+def test_an_inbox_encodes_as_its_rows_and_joins_as_their_concatenation():
+    """The world's path: each packet's record made once (``Inbox.of(...).each()``), a receiver's
+    inbox the join of its copies; the bytes are those of encoding the rows, relays included."""
     rows = inbox_of([packet(i, relay=[state((i + k) % 30) for k in range(i % 4)]) for i in range(30)])
-    obs = [obs_of([r for r in rows if r.sender != a and (r.sender + a) % 3], agent=a) for a in range(30)]
-    obs.append(obs_of([], agent=30))
-    out = schema.encode_many(obs)
-    assert out == [encode(o) for o in obs]
-    assert [decode(b) for b in out] == obs
-    plain = [obs_of([r._replace(relay=()) for r in o.inbox], agent=o.agent) for o in obs]  # no relay at all
-    assert schema.encode_many(plain) == [encode(o) for o in plain]
+    records_ = Inbox.of(rows).each()
+    assert [len(r) for r in records_] == [1] * 30 and [r.rows() for r in records_] == [(r,) for r in rows]
+    for a in range(30):
+        pick = [i for i, r in enumerate(rows) if r.sender != a and (r.sender + a) % 3]
+        joined = Inbox.join([records_[i] for i in pick]) if pick else ()
+        o, want = obs_of(joined, agent=a), obs_of([rows[i] for i in pick], agent=a)
+        assert encode(o) == encode(want) and decode(encode(o)) == want and o.inbox == want.inbox
+    plain = Inbox.of([r._replace(relay=()) for r in rows])
+    assert plain.relay is None and Inbox.join(plain.each()).data == plain.data
 
 
-def test_encode_many_of_packet_objects_is_encode():
-    """Packets (not rows) are converted message by message: a converted row is a temporary,
-    so what is packed once is keyed by the caller's packet, never by the temporary."""
-    obs = [obs_of([packet(10 * j + i) for i in range(3)], agent=j) for j in range(6)]
-    shared = [packet(i) for i in range(5)]
-    obs += [obs_of(shared[a:], agent=a) for a in range(5)]
-    out = schema.encode_many(obs)
-    assert out == [encode(o) for o in obs]
-    assert [[r.sender for r in decode(b).inbox] for b in out[:3]] == [[0, 1, 2], [10, 11, 12], [20, 21, 22]]
+def test_an_inbox_of_packet_objects_is_that_of_their_rows():
+    pk = [packet(i, relay=[state(7)] if i == 2 else ()) for i in range(5)]
+    got = Inbox.of(pk)
+    assert got == inbox_of(pk) and got.data == Inbox.of(inbox_of(pk)).data
+    assert got.array["id"].tolist() == [0, 1, 2, 3, 4] and got.relay[2] == (inbox_entry(pk[2]).relay[0],)
+    assert not got.words.flags.writeable
 
 
-def test_encode_many_errors_are_encodes_for_bad_relays():
+def test_inbox_of_names_bad_relays_as_encode_does():
     row = inbox_entry(packet(1))
     for relay, text in [(None, "expected array, found nil"), ("", "expected array, found str ''"),
                         (0, "expected array, found int 0")]:
-        assert encode_many_error(obs_of([row]), obs_of([row, row._replace(relay=relay)])) == \
-            f"obs.inbox[1].rl: {text}"
+        assert inbox_error([row, row._replace(relay=relay)]) == f"inbox[1].rl: {text}"
     bad = packet(2, relay=[state(3), state(4, r_sense_m=0.0)])
-    assert encode_many_error(obs_of([row]), obs_of([row, packet(3), bad])) == \
-        "obs.inbox[2].rl[1].r: expected > 0, found 0.0"
-
-
-def test_encode_many_keeps_inbox_rows_and_obstacles_apart():
-    """A row packed for one observation's inbox and (wrongly) given as another's obstacle is
-    refused as encode refuses it, not spliced as an obstacle's bytes."""
-    row = inbox_entry(packet(1))
-    wrong = Observation(k=7, t=0.7, agent=1, p=(1.0, 2.0), v=(0.0, 0.5), obstacles=(row,))
-    assert encode_many_error(obs_of([row]), wrong) == "obs.obst[0]: expected Obstacle, found InboxPacket"
-
-
-def test_encode_many_names_a_bad_row_by_its_place_in_each_message():
-    good, bad = inbox_of([packet(1), packet(2, p=(math.nan, 0.0))])
-    with pytest.raises(SchemaError, match=r"^obs\.inbox\[2\]\.pos\[0\]: expected a finite float, found nan$"):
-        schema.encode_many([obs_of([good]), obs_of([good, good, bad])])
-    with pytest.raises(SchemaError, match=r"^obs\.inbox\[0\]\.pos\[0\]: expected a finite float, found nan$"):
-        schema.encode_many([obs_of([good]), obs_of([bad, good])])
+    assert inbox_error([row, packet(3), bad]) == "inbox[2].rl[1].r: expected > 0, found 0.0"
+    good, worse = inbox_of([packet(1), packet(2, p=(math.nan, 0.0))])
+    assert inbox_error([good, good, worse]) == "inbox[2].pos[0]: expected a finite float, found nan"
 
 
 def test_golden_relay_observation_layout():
@@ -458,7 +429,7 @@ def _bad_value_cases():
 
 
 @pytest.mark.parametrize("key,kind,rl", _bad_value_cases())
-def test_every_field_names_every_row(key, kind, rl, both_checks):
+def test_every_field_names_every_row(key, kind, rl):
     """Each value of each field of each record, made bad on its own, is named by its row (a relayed entry:
     its row and place) and its field (a vec2: and its axis)."""
     places = [(1, 0), (3, 0), (3, 1)] if rl else [(i, None) for i in range(5)]  # RELAY5: of = 1, 3, 3
@@ -477,11 +448,13 @@ def test_every_field_names_every_row(key, kind, rl, both_checks):
 @settings(max_examples=40, deadline=None)
 @given(st.lists(struct_strategy("packet"), min_size=1, max_size=6),
        st.lists(st.lists(st.integers(0, 5), max_size=8), max_size=5), st.booleans())
-def test_encode_many_with_shared_rows_is_encode_property(pool, picks, as_rows):
+def test_joined_records_encode_as_their_rows_property(pool, picks, as_rows):
     """Observations drawing packets (with or without relays; as rows or as ``Packet``
-    objects) from one pool, some twice."""
+    objects) from one pool, some twice, as the world joins their records."""
     pool = inbox_of(pool) if as_rows else pool
-    obs = [obs_of([pool[i % len(pool)] for i in pick], agent=a) for a, pick in enumerate(picks)]
-    out = schema.encode_many(obs)
-    assert out == [encode(o) for o in obs]
-    assert [decode(b) for b in out] == [dataclasses.replace(o, inbox=inbox_of(o.inbox)) for o in obs]
+    each = Inbox.of(pool).each()
+    for a, pick in enumerate(picks):
+        want = obs_of([pool[i % len(pool)] for i in pick], agent=a)
+        got = obs_of(Inbox.join([each[i % len(pool)] for i in pick]) if pick else (), agent=a)
+        assert encode(got) == encode(want)
+        assert decode(encode(got)) == dataclasses.replace(want, inbox=inbox_of(want.inbox))

@@ -107,7 +107,7 @@ def test_a_decoder_without_the_relay_fields_accepts_a_relay_packet():
     old_fields = tuple(f for f in new.fields if f.key not in ("um", "rl"))
     assert [f.key for f in old_fields] == ["id", "seq", "ts", "pos", "vel", "E", "r", "T", "R", "dR"]
     old_cls = dataclasses.make_dataclass("OldPacket", [f.attr for f in old_fields], frozen=True)
-    old_decode = schema._decoder(schema.Struct("packet", old_cls, old_fields))
+    old_decode = schema.decoder(schema.Struct("packet", old_cls, old_fields))
     got = old_decode(wire("packet_relay"))
     assert got == old_decode(wire("packet"))
     assert dataclasses.asdict(got) == {f.attr: getattr(PACKET, f.attr) for f in old_fields}
@@ -158,43 +158,18 @@ def test_round_trip_property(name):
 
 
 
-@pytest.mark.parametrize("name", TYPES)
-def test_encode_many_gives_the_bytes_of_encode(name):
-    @settings(max_examples=30, deadline=None)
-    @given(st.lists(message_strategy(name), max_size=4))
-    def check(msgs):
-        assert schema.encode_many(msgs) == [encode(m) for m in msgs]
-
-    check()
-
-
-def test_encode_many_shares_items_between_messages_byte_for_byte():
-    """One tick's observations share the delivered packets (inbox rows) and obstacles: each
-    is checked and packed once and its bytes joined into every observation; the result is
-    ``encode``'s."""
-    pk = inbox_of(Packet(sender=i, seq=7 + i, t_sent=0.7, p=(10.0 * i, -3.5), v=(0.25, -1.0), capability=1.0 + i,
-                         r_sense_m=600.0, workload=12.5 * i, ratio=3.0, ratio_rate=-0.5) for i in range(40))
-    ob = Obstacle(center=(5.0, 6.0), radius_m=2.0)
-    obs = [Observation(k=7, t=0.7, agent=i, p=(1.0, 2.0), v=(0.0, 0.0), obstacles=(ob,) * (i % 3),
-                       inbox=tuple(p for p in pk if p.sender != i)) for i in range(40)]
-    obs.append(Observation(k=7, t=0.7, agent=40, p=(1.0, 2.0), v=(0.0, 0.0)))  # an empty inbox
-    out = schema.encode_many(obs)
-    assert out == [encode(o) for o in obs]
-    assert [decode(b) for b in out] == obs
-
-
-def test_encode_many_errors_are_encodes():
+def test_encode_errors_name_the_field():
     good = Packet(sender=0, seq=0, t_sent=0.0, p=(0.0, 0.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
                   workload=0.0, ratio=0.0)
     bad = dataclasses.replace(good, sender=1, p=(float("nan"), 0.0))
     ok = Observation(k=0, t=0.0, agent=2, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(good,))
     obs = Observation(k=0, t=0.0, agent=2, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(good, bad))
     with pytest.raises(SchemaError, match=r"^obs\.inbox\[1\]\.pos\[0\]: expected a finite float, found nan$"):
-        schema.encode_many([ok, obs])
+        encode(obs)
     with pytest.raises(SchemaError, match=r"^obs\.inbox: expected array, found nil$"):
-        schema.encode_many([ok, dataclasses.replace(ok, inbox=None)])
+        encode(dataclasses.replace(ok, inbox=None))
     with pytest.raises(SchemaError, match=r"^message: expected a message \(.*\), found dict$"):
-        schema.encode_many([ok, {"type": "stop"}])
+        encode({"type": "stop"})
 
 
 def test_optional_fields_take_their_defaults_when_absent():
