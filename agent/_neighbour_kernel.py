@@ -12,12 +12,13 @@ table, the beliefs and the staleness margin one packet at a time, the code befor
 in the same order, so the trajectories are bit for bit those of the scalar code
 (tests/agent/test_columns.py).
 
-The records are the words of bus/SCHEMA.md "The inbox" as int64 (the float words
-reinterpreted bit for bit by a float64 view). Their offsets are constants here (compiled in:
-fewer arguments, a cheaper call), written out rather than read from ``bus.schema`` because
-numba's cache does not see a change of another module's value; ``agent.controllers`` checks
-them against ``bus.schema.PACKET_DTYPE`` when it loads this module, so a change of the record
-fails there, loudly, until the constants (and with them this file, the cache key) change too.
+The table is the agent's own: one row per sender, one int64 column per entry of ``COLUMNS``
+(the float ones by their bits, read through a float64 view), declared here so that its
+offsets are compiled in (fewer arguments, a cheaper call) and a change of them changes this
+file, numba's cache key. ``merge`` fills it from the inbox's records through ``src``, the
+record word of each column, which ``agent.controllers`` takes by attribute name from the
+public record declaration (``bus.inbox.PACKET_RECORD.word``): the wire's layout reaches this
+code only as that argument.
 """
 
 from __future__ import annotations
@@ -25,26 +26,29 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-#: the word offsets of an inbox record (bus/SCHEMA.md "The inbox"): id, seq, t_sent, p (2),
-#: v (2), E, r_sense, T, R, dR/dt, u_max; and its number of words
-ID, SEQ, TS, POS, VEL, E, R, T, RATIO, DRATIO, UM, WORDS = 0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 12, 13
+#: the table's columns: the ``NeighbourState`` attribute each holds (a vector's x, then y)
+COLUMNS = ("sender", "seq", "t_sent", "p", "p", "v", "v", "capability", "r_sense_m", "workload", "ratio",
+           "ratio_rate", "u_max_mps2")
+ID, SEQ, TS, POS, VEL, E, R, T, RATIO, DRATIO, UM = (COLUMNS.index(a) for a in (
+    "sender", "seq", "t_sent", "p", "v", "capability", "r_sense_m", "workload", "ratio", "ratio_rate", "u_max_mps2"))
+WORDS = len(COLUMNS)
 #: the entries of ``beliefs``'s parameter vector (``Controller``'s, made once)
 P_PREDICT, P_ROBUST, P_HORIZON, P_TIMEOUT, P_ACC, P_VMAX, P_UMAX, N_PARAMS = range(8)
 
 
 @numba.njit(cache=True)
-def merge(w, have, recv, a, own_id, t):
-    """Merge the inbox records ``a`` (n records of ``WORDS`` words, one int64 vector) into the table (``w`` rows by sender,
-    ``have``, ``recv``): per sender the freshest by (t_sent, seq), strictly greater replacing
-    (so the first of equal keys wins), the own id never, received at ``t``. Returns 0, or,
-    changing nothing, the table size a sender id needs (the caller grows the table and calls
-    again)."""
-    nw = WORDS
+def merge(w, have, recv, a, nw, src, own_id, t):
+    """Merge the inbox records ``a`` (n records of ``nw`` words, one int64 vector; column c of
+    the table is word ``src[c]`` of a record) into the table (``w`` rows by sender, ``have``,
+    ``recv``): per sender the freshest by (t_sent, seq), strictly greater replacing (so the
+    first of equal keys wins), the own id never, received at ``t``. Returns 0, or, changing
+    nothing, the table size a sender id needs (the caller grows the table and calls again)."""
     n = a.shape[0] // nw
     size = w.shape[0]
+    s_id, s_seq, s_ts = src[ID], src[SEQ], src[TS]
     need = 0
     for k in range(n):
-        j = a[k * nw + ID]
+        j = a[k * nw + s_id]
         if j >= size and j + 1 > need:
             need = j + 1
     if need:
@@ -52,16 +56,16 @@ def merge(w, have, recv, a, own_id, t):
     wf = w.view(np.float64)
     af = a.view(np.float64)
     for k in range(n):
-        j = a[k * nw + ID]
+        j = a[k * nw + s_id]
         if j == own_id:
             continue
-        ts = af[k * nw + TS]
+        ts = af[k * nw + s_ts]
         if have[j]:
             o_ts = wf[j, TS]
-            if not (ts > o_ts or (ts == o_ts and a[k * nw + SEQ] > w[j, SEQ])):
+            if not (ts > o_ts or (ts == o_ts and a[k * nw + s_seq] > w[j, SEQ])):
                 continue
-        for c in range(nw):
-            w[j, c] = a[k * nw + c]
+        for c in range(WORDS):
+            w[j, c] = a[k * nw + src[c]]
         have[j] = True
         recv[j] = t
     return 0

@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +31,7 @@ from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams, CONTROLLER_KINDS
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
-from bus.schema import PACKET_DTYPE, Inbox, inbox_columns
+from bus.inbox import PACKET_RECORD, Inbox
 
 __all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
            "nominal_command", "stopping_limits", "REFERENCE_RATE"]
@@ -195,55 +194,32 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
     return ux, uy, (rx, ry)
 
 
-#: the words of an inbox record (bus/SCHEMA.md, "The inbox"): id, seq (int64), then float64
-_WORDS = PACKET_DTYPE.itemsize // 8
-_ID, _SEQ, _TS, _POS, _VEL, _E, _R, _RATIO, _DRATIO, _UM = (
-    PACKET_DTYPE.fields[k][1] // 8 for k in ("id", "seq", "ts", "pos", "vel", "E", "r", "R", "dR", "um"))
-_RECORD = struct.Struct("<" + "".join("q" if PACKET_DTYPE.fields[k][0].base.kind == "i" else
-                                      "d" * (PACKET_DTYPE.fields[k][0].itemsize // 8) for k in PACKET_DTYPE.names))
-
-
 _kernel_mod = None
 
 
 def neighbour_kernel():
-    """agent/_neighbour_kernel.py, its record offsets checked against the schema's, its two
-    functions loaded (from numba's cache in agent/__pycache__) or compiled and cached there
-    once per checkout, by one call each on the argument types of the control step, under the
-    coverage kernel's compile lock (``coverage._compile_lock``: agents starting together take
-    turns, one compiles). Imported by the first table, not with this module (the world process
-    of the Zenoh engines imports this module but runs no controller, and needs no numba)."""
+    """agent/_neighbour_kernel.py, its two functions loaded (from numba's cache in
+    agent/__pycache__) or compiled and cached there once per checkout, by one call each on the
+    argument types of the control step, under the coverage kernel's compile lock
+    (``coverage._compile_lock``: agents starting together take turns, one compiles). Imported by
+    the first table, not with this module (the world process of the Zenoh engines imports this
+    module but runs no controller, and needs no numba)."""
     global _kernel_mod
     if _kernel_mod is None:
         from agent import _neighbour_kernel as k
 
-        got = (k.ID, k.SEQ, k.TS, k.POS, k.VEL, k.E, k.R, k.T, k.RATIO, k.DRATIO, k.UM, k.WORDS)
-        want = tuple(PACKET_DTYPE.fields[f][1] // 8 for f in PACKET_DTYPE.names) + (_WORDS,)
-        if got != want:
-            raise RuntimeError(f"agent/_neighbour_kernel.py record offsets: expected {want} "
-                               f"(bus.schema.PACKET_DTYPE), found {got}")
-        w, have, recv = np.zeros((1, _WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
+        w, have, recv = np.zeros((1, k.WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
         with coverage._compile_lock(os.path.dirname(k.__file__)):
-            k.merge(w, have, recv, _readonly(np.zeros(_WORDS, np.int64)), 0, 0.0)
+            k.merge(w, have, recv, Inbox.of(()).words, PACKET_RECORD.words, record_source(k.COLUMNS), 0, 0.0)
             k.beliefs(w, have, 0.0, np.zeros(k.N_PARAMS))
         _kernel_mod = k
     return _kernel_mod
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a
-
-
-def _states(w: np.ndarray) -> list[NeighbourState]:
-    """Records as an int64 word matrix ``w`` (one record a row) as ``NeighbourState`` objects of
-    Python values."""
-    if not len(w):
-        return []
-    f = w.view(np.float64)
-    return list(map(NeighbourState, w[:, _ID].tolist(), w[:, _SEQ].tolist(), f[:, _TS].tolist(),
-                    map(tuple, f[:, _POS:_POS + 2].tolist()), map(tuple, f[:, _VEL:_VEL + 2].tolist()),
-                    *f[:, _E:_WORDS].T.tolist()))
+def record_source(columns: tuple[str, ...]) -> np.ndarray:
+    """The inbox record's word (``bus.inbox.PACKET_RECORD``) of each table column (the
+    attribute it holds; a repeated attribute: a vector's next component)."""
+    return np.array([PACKET_RECORD.word[a] + columns[:c].count(a) for c, a in enumerate(columns)], np.int64)
 
 
 class NeighbourTable:
@@ -263,16 +239,18 @@ class NeighbourTable:
     fresher state (a direct one included). The own id is never accepted, nor a relayed state
     sent after the observation time (no one can have heard it yet).
 
-    On columns: row j of ``w`` holds agent j's latest record (its 13 words as int64, ``f`` the
-    same memory as float64; bus/SCHEMA.md "The inbox"), ``have[j]`` whether there is one,
-    ``recv[j]`` the time it arrived. A direct inbox is merged by one call of the numba kernel
-    (agent/_neighbour_kernel.py ``merge``), relayed entries one by one. The scalar reference
+    On columns: row j of ``w`` holds agent j's latest state in the table's own layout
+    (agent/_neighbour_kernel.py ``COLUMNS``, int64, ``f`` the same memory as float64),
+    ``have[j]`` whether there is one, ``recv[j]`` the time it arrived. A direct inbox is merged
+    by one call of the numba kernel (``merge``, each column taken from the inbox record's word
+    of the same attribute: ``record_source``), relayed entries one by one. The scalar reference
     of these rules is tests/agent/reference_neighbours.py (tests/agent/test_columns.py holds
     the table to it)."""
 
     def __init__(self) -> None:
-        self._kernel = neighbour_kernel()
-        self.w = np.zeros((16, _WORDS), np.int64)
+        self._kernel = k = neighbour_kernel()
+        self._src = record_source(k.COLUMNS)
+        self.w = np.zeros((16, k.WORDS), np.int64)
         self.f = self.w.view(np.float64)
         self.have = np.zeros(16, bool)
         self.recv = np.zeros(16)
@@ -282,37 +260,32 @@ class NeighbourTable:
         if size <= old:
             return
         size = max(size, 2 * old, 16)
-        w, have, recv = np.zeros((size, _WORDS), np.int64), np.zeros(size, bool), np.zeros(size)
+        w, have, recv = np.zeros((size, self.w.shape[1]), np.int64), np.zeros(size, bool), np.zeros(size)
         w[:old], have[:old], recv[:old] = self.w, self.have, self.recv
         self.w, self.f, self.have, self.recv = w, w.view(np.float64), have, recv
 
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
         """Keep each agent's newest state and the observation time ``t`` it came with;
-        ``relay``: the packets' relayed entries too."""
-        if type(inbox) is Inbox:  # decoded: its words as the kernel reads them (read-only int64)
-            a, relays = inbox.words, inbox.relay
-        else:
-            full, relays = inbox_columns(inbox)
-            a = full.view(np.int64)
-            if a.flags.writeable:  # the kernel is compiled for read-only words (a decoded inbox's)
-                a = _readonly(a.copy())
+        ``relay``: the packets' relayed entries too. ``inbox``: a ``bus.inbox.Inbox`` (as the
+        decoder and the world make it), or what ``Inbox.of`` takes."""
+        inbox = Inbox.of(inbox)
+        a, nw, src = inbox.words, PACKET_RECORD.words, self._src
         if len(a):
             merge = self._kernel.merge
-            need = merge(self.w, self.have, self.recv, a, own_id, t)
+            need = merge(self.w, self.have, self.recv, a, nw, src, own_id, t)
             if need:
                 self._grow(need)
-                merge(self.w, self.have, self.recv, a, own_id, t)
-        if relay and relays:
-            for t_relay, rl in zip(a.view(np.float64)[_TS::_WORDS].tolist(), relays):
+                merge(self.w, self.have, self.recv, a, nw, src, own_id, t)
+        if relay and inbox.relay:
+            k = self._kernel
+            for t_relay, rl in zip(a.view(np.float64)[src[k.TS]::nw].tolist(), inbox.relay):
                 for st in rl:
                     j = st.sender
                     if j == own_id or st.t_sent > t:
                         continue
                     self._grow(j + 1)
-                    if not self.have[j] or (st.t_sent, st.seq) > (float(self.f[j, _TS]), int(self.w[j, _SEQ])):
-                        self.w[j] = np.frombuffer(_RECORD.pack(
-                            st.sender, st.seq, st.t_sent, *st.p, *st.v, st.capability, st.r_sense_m, st.workload,
-                            st.ratio, st.ratio_rate, st.u_max_mps2), np.int64)
+                    if not self.have[j] or (st.t_sent, st.seq) > (float(self.f[j, k.TS]), int(self.w[j, k.SEQ])):
+                        self.w[j] = np.frombuffer(PACKET_RECORD.pack((st,)), np.int64)[src]
                         self.have[j] = True
                         self.recv[j] = t_relay
 
@@ -320,7 +293,18 @@ class NeighbourTable:
         return float(self.recv[sender])
 
     def packets(self) -> list[NeighbourState]:
-        return _states(self.w[np.flatnonzero(self.have)])
+        return self.states(self.w[np.flatnonzero(self.have)])
+
+    def states(self, w: np.ndarray) -> list[NeighbourState]:
+        """Rows ``w`` of the table (or of ``beliefs``'s records) as ``NeighbourState`` objects of
+        Python values (the table's columns in the order of its fields)."""
+        if not len(w):
+            return []
+        k = self._kernel
+        f = w.view(np.float64)
+        return list(map(NeighbourState, w[:, k.ID].tolist(), w[:, k.SEQ].tolist(), f[:, k.TS].tolist(),
+                        map(tuple, f[:, k.POS:k.POS + 2].tolist()), map(tuple, f[:, k.VEL:k.VEL + 2].tolist()),
+                        *f[:, k.E:k.WORDS].T.tolist()))
 
     def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
         """The relay digest of this table at time ``t``: at most ``n_max`` of the states at most
@@ -337,12 +321,12 @@ class NeighbourTable:
         the least inflation, and the freshest states are also those that carry news (an old one
         has most likely reached the receiver already on another path)."""
         js = np.flatnonzero(self.have)
-        ts = self.f[js, _TS]
+        ts = self.f[js, self._kernel.TS]
         keep = ts >= t - max_age
         js, ts = js[keep], ts[keep]
         if len(js) > n_max:
             js = np.sort(js[np.lexsort((js, -ts))[:n_max]])
-        return tuple(_states(self.w[js]))
+        return tuple(self.states(self.w[js]))
 
 
 class _Nbrs:
@@ -402,7 +386,7 @@ class Controller:
         """``_neighbour_columns`` as rows (state, believed position, ratio, margin, age), for
         inspection (the step reads the columns)."""
         nb = self._neighbour_columns(t)
-        return list(zip(_states(nb.w), map(tuple, nb.p.tolist()), *nb.cols[:3].tolist()))
+        return list(zip(self._table.states(nb.w), map(tuple, nb.p.tolist()), *nb.cols[:3].tolist()))
 
     def _neighbour_columns(self, t: float) -> _Nbrs:
         """The beliefs about each known neighbour at observation time ``t``: believed position
@@ -421,7 +405,7 @@ class Controller:
         One call of the numba kernel; its scalar reference is tests/agent/reference_neighbours.py."""
         tab = self._table
         r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
-        self.stopped = [(st.sender, *self.silent_envelope(st)) for st in _states(tab.w[out])] if len(out) else []
+        self.stopped = [(st.sender, *self.silent_envelope(st)) for st in tab.states(tab.w[out])] if len(out) else []
         return _Nbrs(r, p, cols)
 
     def silent_envelope(self, pkt: InboxPacket) -> tuple[tuple[float, float], float]:

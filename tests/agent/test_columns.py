@@ -107,12 +107,14 @@ def test_the_table_grows_for_large_ids_and_keeps_what_it_held():
     assert len(col.w) > 65535
 
 
-def test_the_kernel_refuses_a_record_layout_it_was_not_written_for(monkeypatch):
-    from agent import _neighbour_kernel, controllers
+def test_the_table_takes_each_column_from_the_record_word_of_its_attribute():
+    """The table's own layout (agent/_neighbour_kernel.py ``COLUMNS``) is filled from the inbox's
+    records by attribute name (``record_source``, from ``bus.inbox.PACKET_RECORD``)."""
+    from agent import _neighbour_kernel as k
+    from agent.controllers import record_source
+    from bus.inbox import PACKET_RECORD
 
-    monkeypatch.setattr(controllers, "_kernel_mod", None)
-    monkeypatch.setattr(_neighbour_kernel, "UM", 11)
-    with pytest.raises(RuntimeError, match=r"^agent/_neighbour_kernel\.py record offsets: expected "
-                                           r"\(0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 12, 13\) \(bus\.schema\.PACKET_DTYPE\), "
-                                           r"found \(0, 1, 2, 3, 5, 7, 8, 9, 10, 11, 11, 13\)$"):
-        controllers.neighbour_kernel()
+    src = record_source(k.COLUMNS).tolist()
+    assert src == [PACKET_RECORD.word[a] + (1 if a in k.COLUMNS[:c] else 0) for c, a in enumerate(k.COLUMNS)]
+    assert sorted(src) == list(range(PACKET_RECORD.words))
+    assert src[k.TS] == PACKET_RECORD.word["t_sent"] and src[k.VEL + 1] == PACKET_RECORD.word["v"] + 1
