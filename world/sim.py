@@ -5,15 +5,17 @@ per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick 
 (t_k = k dt):
 
 1. ``observe()``: apply the process faults due in (t_{k-1}, t_k], release the channel's
-   copies with t_deliver <= t_k into the receivers' inboxes (corrupt copies are encoded,
-   corrupted and decoded: the decoder rejects them and the world counts them), and build
-   one ``Observation`` per live, responsive agent (own state, obstacles within sensing
-   range, inbox sorted by (t_deliver, sender, seq)).
+   copies with t_deliver <= t_k into the receivers' inboxes (a copy is its packet's inbox
+   record, ``Sent.record``; corrupt copies are encoded, corrupted and decoded: the decoder
+   rejects them and the world counts them), and build one ``Observation`` per live,
+   responsive agent (own state, obstacles within sensing range, inbox sorted by (t_deliver,
+   sender, seq): the join of its copies' records, a ``bus.inbox.Inbox``).
 2. The engine gets a ``Decision`` from each agent (by function call or over Zenoh).
 3. ``apply(decisions)``: the actuator box |u_x|, |u_y| <= u_max (Table 1) is applied by the
    world; an agent with no decision for tick k (dead, frozen, or late) gets the vehicle's
    failsafe, maximum braking within the box to a stop (like a link-loss failsafe,
-   docs/channel.md "Real modems"; the contract: README "The failsafe", ``failsafe_params``); packets go to the channel with the true positions at t_k; the exact
+   docs/channel.md "Real modems"; the contract: README "The failsafe", ``failsafe_params``); packets go to the channel with the true positions at t_k, each with its inbox record
+   (``Sent``: checked and packed once, for every copy); the exact
    zero-order-hold double integrator (Eq. 10) advances the truth to t_{k+1}.
 
 Same seed, same scenario, same decisions: same result, whatever the engine.
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,14 +35,26 @@ from agent.params import FailsafeParams
 from agent.safety import braking_command
 from agent.setup import AgentSetup
 from bus import schema
-from bus.messages import Decision, InboxPacket, Observation, Obstacle, Packet, inbox_entry
+from bus.inbox import Inbox
+from bus.messages import Decision, Observation, Obstacle, Packet
 from faults.channel import AcousticChannel, ChannelEvent
 from faults.process import ProcessSchedule, ProcessState, Transition
 from world import dynamics
 from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
-__all__ = ["World", "TickResult", "agent_setups", "controller_config", "density_of", "failsafe_params",
+__all__ = ["World", "TickResult", "Sent", "agent_setups", "controller_config", "density_of", "failsafe_params",
            "failsafe_hold_steps"]
+
+class Sent(NamedTuple):
+    """A packet on the air as the world hands it to the channel (which reads ``sender`` and
+    ``seq``): the ``Packet`` and its inbox record, made once when it is sent and shared by every
+    inbox that gets a copy (bus/SCHEMA.md, "The inbox")."""
+
+    sender: int
+    seq: int
+    packet: Packet
+    record: Inbox
+
 
 def density_of(s: Scenario) -> coverage.GaussianMixture:
     """The scenario's density phi (Sec. 5)."""
@@ -154,7 +169,7 @@ class World:
         self._transitions: list[Transition] = []
         self.k = 0
         self._t_prev: float | None = None
-        self._inbox: list[list[InboxPacket]] = [[] for _ in range(self.n)]
+        self._inbox: list[list[Inbox]] = [[] for _ in range(self.n)]
         self._pending_events: list[ChannelEvent] = []
         self.rejected_corrupt = 0
         self.nonfinite_commands = 0
@@ -209,14 +224,14 @@ class World:
         self._pending_events.extend(events)
         inbox = self._inbox
         for b in batches:
-            pkt = inbox_entry(b.packet)  # once per packet: every receiver's inbox shares it
+            sent = b.packet
             if not any(b.corrupt):
                 for r in b.receivers:
-                    inbox[r].append(pkt)
+                    inbox[r].append(sent.record)
                 continue
             for j, r in enumerate(b.receivers):
                 if b.corrupt[j]:
-                    data = b.delivery(j).corrupted(schema.encode_frame(b.packet))
+                    data = b.delivery(j).corrupted(schema.encode_frame(sent.packet))
                     try:
                         got = schema.decode_frame(data)
                     except schema.SchemaError:
@@ -225,9 +240,9 @@ class World:
                     if not isinstance(got, Packet):
                         self.rejected_corrupt += 1
                         continue
-                    inbox[r].append(inbox_entry(got))
+                    inbox[r].append(Inbox.of((got,)))
                 else:
-                    inbox[r].append(pkt)
+                    inbox[r].append(sent.record)
 
     def _near_obstacles(self) -> list[tuple[Obstacle, ...]]:
         """Per agent, the obstacles whose surface is within its sensing radius (one numpy
@@ -262,7 +277,7 @@ class World:
                 continue
             # the inbox is in (t_deliver, sender, seq) order already: deliver_batches releases
             # the copies in (t_deliver, sender, seq, receiver, copy) order
-            out.append(Observation(k, t, i, tuple(pl[i]), tuple(vl[i]), near[i], tuple(boxes[i])))
+            out.append(Observation(k, t, i, tuple(pl[i]), tuple(vl[i]), near[i], Inbox.join(boxes[i]) if boxes[i] else ()))
         return out
 
     # -- 3. transition -------------------------------------------------------------------
@@ -300,7 +315,8 @@ class World:
         if out:
             sizes = [len(schema.encode_frame(pk)) for pk in out]
             self.packet_bytes += sum(sizes)  # the frames put on the air (summary: packet_bytes_mean)
-            events.extend(self.channel.send_many(out, sizes, t, self.p))
+            sent = [Sent(pk.sender, pk.seq, pk, rec) for pk, rec in zip(out, Inbox.of(out).each())]
+            events.extend(self.channel.send_many(sent, sizes, t, self.p))
         res = TickResult(k=self.k, t=t, p=self.p.copy(), v=self.v.copy(), u=u, decisions=used,
                          alive=self.alive_mask(), events=events)
         self.p, self.v = dynamics.step(self.p, self.v, u, self.dt)

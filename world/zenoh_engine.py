@@ -616,7 +616,7 @@ class LockstepPool(_ZenohPool):
         expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
         self.t_sent = time.perf_counter()
         order = sorted(expected)
-        for i, data in zip(order, schema.encode_many([observations[i] for i in order])):
+        for i, data in zip(order, [schema.encode(observations[i]) for i in order]):
             self.obs_pub[i].put_bytes(data)
         self.deadline = time.monotonic() + self.timeout_s
 
@@ -724,7 +724,7 @@ class RealtimePool(_ZenohPool):
                 self.held[i] = None  # an old process's command dies with it
         order = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"
                  and self.present[i]]
-        for i, data in zip(order, schema.encode_many([observations[i] for i in order])):
+        for i, data in zip(order, [schema.encode(observations[i]) for i in order]):
             self.obs_pub[i].put_bytes(data)
         self.sent_k = world.k
         out: dict[int, Decision] = {}
