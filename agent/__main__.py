@@ -32,11 +32,11 @@ def _die_with_launcher_from_the_start() -> None:
 
 if __name__ == "__main__":
     _die_with_launcher_from_the_start()
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads; see world/cli.py
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads; see world/tools/cli.py
     import atexit
     import gc
 
-    atexit.register(gc.freeze)  # no garbage collection at exit (0.15 s of CPU), see world/cli.py
+    atexit.register(gc.freeze)  # no garbage collection at exit (0.15 s of CPU), see world/tools/cli.py
 
 from agent.cliargs import ArgParser  # noqa: E402
 from agent.node import add_arguments, main, options_from_args  # noqa: E402

@@ -158,7 +158,7 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
     is in the box), so k_d (v_r - v) moves by at most k_d (a_r + sqrt(2) u_max) dt, and the
     scaling onto the box (a radial retraction onto a square, Lipschitz constant at most
     2 sqrt 2) by at most 2 sqrt 2 k_d (a_r + sqrt(2) u_max) dt: 1.87 m/s^2 with the paper's
-    values, less than the 2 f u_max = 2 m/s^2 of a full-box reversal (world.metrics). In the transit the vehicle
+    values, less than the 2 f u_max = 2 m/s^2 of a full-box reversal (world.truth.metrics). In the transit the vehicle
     settles at v_r (u -> 0) below the speed limit, so the velocity row of Eq. 48 is not driven
     on and off. Needs k_d > 0 (the scenario checks it). The safety rows are the same for both
     nominals (docs/design.md §4); the QP only sees another u_nom.
@@ -367,7 +367,7 @@ class Controller:
                 f"found {config.agent.controller!r}"
             )
         # Imported and loaded by the first controller, not with this module: the world process
-        # of the Zenoh engines imports it (world.engine) but runs no controller, so it needs
+        # of the Zenoh engines imports it (world.truth.loop) but runs no controller, so it needs
         # neither agent.safety nor numba (the coverage kernel).
         from agent.safety import SafetyFilter
 

@@ -85,7 +85,7 @@ def _threads() -> int:
 def preload() -> None:
     """Import what every agent process imports and load the coverage and neighbour kernels
     (compiled once per checkout, cached in agent/__pycache__)."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads (world/cli.py)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads (world/tools/cli.py)
     import scipy.sparse  # noqa: F401  (the safety filter's QP matrices)
     import osqp  # noqa: F401
 

@@ -1,6 +1,6 @@
 """Frozen parameter dataclasses of one AUV and its controller (Table 1 defaults).
 
-Field metadata drives validation in ``world.scenario``: ``min`` / ``max`` (inclusive
+Field metadata drives validation in ``world.truth.scenario``: ``min`` / ``max`` (inclusive
 unless ``min_exclusive`` / ``max_exclusive``), ``choices``, ``unit`` and ``doc``.
 """
 
@@ -53,7 +53,7 @@ class FailsafeParams:
     failsafe", bus/SCHEMA.md §9): a vehicle flies a command for at most ``hold_s`` from the tick
     the world first applies it; from then on, until a new command arrives, it brakes at full
     box authority, ``clip(-v / step_s, -u_max, u_max)`` per axis (``agent.safety.braking_command``),
-    to a stop, and holds station. Set by the world (``world.sim.agent_setups``), not a scenario
+    to a stop, and holds station. Set by the world (``world.truth.sim.agent_setups``), not a scenario
     section."""
 
     hold_s: float = _f(0.1, "longest a command is flown from the tick it first applies (inproc, lockstep: one control step; realtime: run.failsafe_hold_s)", "s", min=0.0, min_exclusive=True)

@@ -1,6 +1,6 @@
 """What one agent needs from the world, and how an engine steps it (docs/architecture.md).
 
-The world builds one :class:`AgentSetup` per agent (``world.sim.agent_setups``): the
+The world builds one :class:`AgentSetup` per agent (``world.truth.sim.agent_setups``): the
 controller's a-priori knowledge (``ControllerConfig``: vehicle, swarm parameters, the stored
 map), its seed stream, and how the run is clocked. The in-process engine makes its
 controllers from these objects; the Zenoh engines serve the same objects in the ``config``

@@ -56,9 +56,9 @@ def graph_stats(p: np.ndarray, t: np.ndarray, range_m: float, every_s: float = 1
 
 
 def run_one(sets: list[str], out: Path, range_m: float) -> dict:
-    from world.engine import run_inproc
-    from world.recording import load_run
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.recording import load_run
+    from world.truth.scenario import load_scenario
 
     s = load_scenario(SCENARIO, ["agent.robust=true", "agent.relay=true", "faults.channel.range_model=hard",
                                  f"faults.channel.range_m={range_m:g}", "run.record_packets=false", *sets])
@@ -74,8 +74,8 @@ def balanced(link_m: float, starts: int, seed: int, tree_of: Path | None = None)
 
     from agent import coverage
     from bench.stiffness import critical_gain, jacobian, spectral_radius
-    from world.scenario import load_scenario, vehicle_params
-    from world.sim import density_of
+    from world.truth.scenario import load_scenario, vehicle_params
+    from world.truth.sim import density_of
 
     s = load_scenario(SCENARIO)
     n = s.swarm.n
@@ -87,7 +87,7 @@ def balanced(link_m: float, starts: int, seed: int, tree_of: Path | None = None)
     edge = s.safety.margin_m  # the boundary rows keep an AUV this far inside Q
     iu = np.triu_indices(n, 1)
     if tree_of is not None:
-        from world.recording import load_run
+        from world.truth.recording import load_run
         last = load_run(tree_of).p[-1]
         iu = tuple(np.array(e) for e in zip(*sorted(tuple(sorted(e)) for e in spanning_tree(range(n), last))))
 

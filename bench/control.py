@@ -4,7 +4,7 @@ its safety-filter call, at a scenario's start configuration.
 Scenario ``--scenario`` (default ``scenarios/paper_obstacles.toml``: N = 5 within +-300 m of
 (2500, 2500), three obstacles, Table 1 parameters; ``scenarios/swarm_100.toml``: N = 100 within
 +-400 m of (5000, 5000), about 80 neighbours within R_s each; a relative path is taken in the
-measured tree, so ``bench/against.py`` runs each tree's own file), run by the in-process engine (``world.engine.run_inproc``, the
+measured tree, so ``bench/against.py`` runs each tree's own file), run by the in-process engine (``world.truth.loop.run_inproc``, the
 paper's perfect channel) for ``--warmup`` + ``--ticks`` ticks; every ``Controller.step`` of the
 last ``--ticks`` ticks is timed (``time.perf_counter`` around the call, as the engine does), and
 the safety filter's call inside it. ``--cold``: 16 MB (``COLD_BYTES``) are written before each
@@ -45,8 +45,8 @@ def measure(tree: Path, scenario: Path, warmup: int, ticks: int, cold: bool, wir
 
     from agent import controllers, safety
     from bus import schema
-    from world.engine import run_inproc
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import load_scenario
 
     entry = "filter_floats" if hasattr(safety.SafetyFilter, "filter_floats") else "filter"
     orig_step, orig_filter = controllers.Controller.step, getattr(safety.SafetyFilter, entry)

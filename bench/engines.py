@@ -41,9 +41,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from world.engine import run_inproc  # noqa: E402
+from world.truth.loop import run_inproc  # noqa: E402
 from world.errors import ScenarioError  # noqa: E402
-from world.scenario import load_scenario  # noqa: E402
+from world.truth.scenario import load_scenario  # noqa: E402
 from world import zenoh_engine  # noqa: E402
 
 # bench/against.py runs this script on older trees too, whose worlds cannot be opened

@@ -27,8 +27,8 @@ def cases(sizes: list[int]) -> dict:
     from agent.controllers import make_controller
     from bus import schema
     from bus.messages import Observation, Packet, inbox_of
-    from world.scenario import load_scenario
-    from world.sim import controller_config
+    from world.truth.scenario import load_scenario
+    from world.truth.sim import controller_config
 
     s = load_scenario(REPO / "scenarios/swarm_100.toml", ["agent.robust=true"])
     out = {}

@@ -32,7 +32,7 @@ variant's state) in the worker process:
   agent's last command).
 
 Run: ``python -m bench.nominal [SCENARIO] [--variants a,b,...] [--duration S] [--jobs J] [--json FILE]``;
-prints one row per variant: the input metrics of world.metrics, CTime, ccost_cv, violations,
+prints one row per variant: the input metrics of world.truth.metrics, CTime, ccost_cv, violations,
 MAD, MOD, the largest slack.
 """
 
@@ -141,8 +141,8 @@ def run_variant(args: tuple[str, str, tuple[str, ...], float | None]) -> dict:
     variant, scenario, overrides, duration = args
     sets, substitute = VARIANTS[variant]
     _install(substitute)
-    from world.engine import run_inproc
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import load_scenario
 
     extra = [*overrides, *sets, "run.record_packets=false"] + ([] if duration is None else [f"duration_s={duration!r}"])
     s = load_scenario(scenario, extra)

@@ -1,6 +1,6 @@
 """The README's process-fault table and figure ("Process faults" under "Results") from the sweeps
 of one scheduled fault (``faults.process.0.*``: kill, freeze for 5 / 20 / 60 s, restart; each
-AUV; several fault times; both agents). Reads each sweep's ``sweep.csv`` (world/sweep.py),
+AUV; several fault times; both agents). Reads each sweep's ``sweep.csv`` (world/tools/sweep.py),
 prints a Markdown table per fault and agent and writes a heat map of the AUV-AUV violation
 ticks (fault kind x fault time, summed over the AUVs) for each agent.
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from world.sweep import read_csv
+from world.tools.sweep import read_csv
 
 KINDS = ("kill", "freeze 5 s", "freeze 20 s", "freeze 60 s", "restart")
 AGENTS = ((False, "paper"), (True, "robust"))

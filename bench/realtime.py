@@ -4,7 +4,7 @@
                              [--sample 10] [--set KEY=VALUE ...] [--json FILE]
 
 One ``auvswarm run SCENARIO --engine realtime --speed S --duration D`` as a user starts it (a
-fresh ``python -m world.cli`` process), and while it runs, a sample of ``--sample`` wall
+fresh ``python -m world.tools.cli`` process), and while it runs, a sample of ``--sample`` wall
 seconds from the middle of the run loop of every thread of the agent processes (named
 ``agent-K``) and of the world process, from /proc/PID/task/TID/{stat,status}:
 
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp:
         out = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "world.cli", "run", args.scenario, "--engine", "realtime", "--speed",
+        cmd = [sys.executable, "-m", "world.tools.cli", "run", args.scenario, "--engine", "realtime", "--speed",
                repr(args.speed), "--duration", repr(args.duration), "--out", str(out), "--no-figures"]
         for s in args.sets:
             cmd += ["--set", s]

@@ -4,12 +4,12 @@
                           [--scenario scenarios/paper_free.toml] [--json FILE] [--plot docs/figures/scale.png]
 
 For each N, one ``auvswarm run`` of the scenario per engine, each a fresh process as a user
-starts it (``python -m world.cli run ... --no-figures``), with ``--set swarm.n=N``, an
+starts it (``python -m world.tools.cli run ... --no-figures``), with ``--set swarm.n=N``, an
 N-entry ``swarm.capability`` list (the scenario's list repeated; a per-agent form such as
 ``{pattern = [...]}`` as it is) and the start square widened
 with N (``swarm.start_half_width_m`` = the scenario's x sqrt(N / N0), N0 its own N, so the
 area per vehicle stays that of the scenario: N AUVs at least ``safety.d_safe_m`` apart
-fit). Read from each run's summary.json (``world.zenoh_engine.run`` measures them):
+fit). Read from each run's summary.json (``world.engines.zenoh_engine.run`` measures them):
 
 * real-time factor: simulated seconds per wall second of the run loop;
 * world CPU per tick (the world process: run loop, channel, Zenoh threads) and agents' CPU
@@ -74,7 +74,7 @@ def overrides(scenario: Path, n: int, duration_s: float) -> list[str]:
 
 
 def run_once(scenario: Path, n: int, engine: str, duration_s: float, out: Path, timeout_s: float) -> dict:
-    cmd = [sys.executable, "-m", "world.cli", "run", str(scenario), "--engine", engine, "--out", str(out),
+    cmd = [sys.executable, "-m", "world.tools.cli", "run", str(scenario), "--engine", engine, "--out", str(out),
            "--no-figures"]
     for o in overrides(scenario, n, duration_s):
         cmd += ["--set", o]

@@ -19,7 +19,7 @@ interleaved in every repeat so that all of them see the same machine load:
   an obstacle in range) and ``step`` it. The child writes a line when the step is done
   ("ready"), then exits as the entry point does (no garbage collection at exit);
 * ``world imports``: what ``auvswarm run --engine lockstep`` imports before it spawns its
-  agents (``world.cli``, ``world.zenoh_engine``), then exit;
+  agents (``world.tools.cli``, ``world.engines.zenoh_engine``), then exit;
 * ``N agents at once``: ``--parallel`` first-step children started together as separate
   interpreters (wall until the last is ready / has exited, CPU of all);
 * ``N agents forked``: the same N first steps forked from one launcher, the way the Zenoh
@@ -51,7 +51,7 @@ sys.path.insert(0, str(REPO))
 SCENARIO = REPO / "scenarios" / "paper_obstacles.toml"
 
 AGENT_IMPORTS = "import agent.node, agent.controllers"
-WORLD_IMPORTS = "import world.cli, world.zenoh_engine"
+WORLD_IMPORTS = "import world.tools.cli, world.engines.zenoh_engine"
 
 # The agent's path to its first step (agent.node: _fetch_config, _Node),
 # timed by the child's own clock; argv: config message file, observation message file.
@@ -109,9 +109,9 @@ def messages(tick: int, directory: Path) -> tuple[Path, Path]:
     from agent.setup import served_tree, tree_digest
     from bus import schema
     from bus.messages import Config
-    from world.engine import InprocAgents
-    from world.scenario import load_scenario
-    from world.sim import World, agent_setups
+    from world.truth.loop import InprocAgents
+    from world.truth.scenario import load_scenario
+    from world.truth.sim import World, agent_setups
 
     sc = load_scenario(SCENARIO)
     world = World(sc)

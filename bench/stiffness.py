@@ -36,8 +36,8 @@ import numpy as np
 from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.params import BISECTOR_FORCES
-from world.scenario import initial_state, load_scenario, target_ratio, vehicle_params
-from world.sim import _obstacles, density_of
+from world.truth.scenario import initial_state, load_scenario, target_ratio, vehicle_params
+from world.truth.sim import _obstacles, density_of
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper_obstacles.toml"
 
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
     s = load_scenario(args.scenario, args.overrides)
     configs = [("start of " + s.name, initial_state(s)[0])]
     if args.run:
-        from world.recording import load_run
+        from world.truth.recording import load_run
         for d in args.run:
             r = load_run(d)
             reading = r.scenario.get("agent", {}).get("bisector_force", "?")

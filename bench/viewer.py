@@ -1,4 +1,4 @@
-"""What the live view costs a run (world/viewer.py, README *Viewing a run*).
+"""What the live view costs a run (world/tools/viewer.py, README *Viewing a run*).
 
 The same run (Experiment 3, seed 1, the first ``--duration`` seconds) three ways, in
 interleaved rounds: without ``--foxglove`` (baseline), with the Foxglove server up and no
@@ -62,8 +62,8 @@ async def _client(port: int) -> None:
 
 def _one(way: str, engine: str, duration: float) -> dict:
     from bus.session import free_port
-    from world.cli import load
-    from world.viewer import LiveView, ViewSpec
+    from world.tools.cli import load
+    from world.tools.viewer import LiveView, ViewSpec
 
     sc = load(str(REPO / "scenarios" / "paper_obstacles.toml"), overrides=[], duration=duration)
     view = client = None
@@ -82,11 +82,11 @@ def _one(way: str, engine: str, duration: float) -> dict:
         wall0, cpu0 = time.perf_counter(), time.process_time()
         try:
             if engine == "inproc":
-                from world.engine import run_inproc
+                from world.truth.loop import run_inproc
 
                 run_inproc(sc, Path(tmp) / "run", progress=False, view=view)
             else:
-                from world import zenoh_engine
+                from world.engines import zenoh_engine
 
                 zenoh_engine.run(sc, Path(tmp) / "run", engine=engine, progress=False, view=view)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0

@@ -5,7 +5,7 @@
 
 What the world process of a lockstep run does per tick, isolated from the agents' controllers
 and the Zenoh transport (``bench/scale.py`` measures those, over real processes): the run loop
-(``world.engine.run_loop``: ``World.observe``, ``World.apply`` with the acoustic channel, the
+(``world.truth.loop.run_loop``: ``World.observe``, ``World.apply`` with the acoustic channel, the
 recorder with every packet event, the summary), plus the lockstep engine's codec work, every
 observation encoded (``bus.schema``) and every command decoded. The agents are stand-ins that
 cost next to nothing and are timed apart (their CPU is subtracted): each answers its
@@ -39,9 +39,9 @@ sys.path.insert(0, str(REPO))
 
 from bus import schema  # noqa: E402
 from bus.messages import Decision, Diagnostics, Packet  # noqa: E402
-from world.engine import run_loop  # noqa: E402
+from world.truth.loop import run_loop  # noqa: E402
 from world.errors import ScenarioError  # noqa: E402
-from world.scenario import load_scenario  # noqa: E402
+from world.truth.scenario import load_scenario  # noqa: E402
 
 CAPABILITIES = (1.0, 1.5, 2.0, 2.5, 3.0)
 

@@ -1,6 +1,6 @@
 """Validation of frozen parameter dataclasses from their field metadata.
 
-The metadata convention is shared with ``agent.params`` / ``world.scenario``: ``min`` /
+The metadata convention is shared with ``agent.params`` / ``world.truth.scenario``: ``min`` /
 ``max`` (inclusive unless ``min_exclusive`` / ``max_exclusive``), ``choices``. Types are
 taken from the (string) annotations ``float``, ``int``, ``bool`` and ``str``; other
 annotations are checked by the owning module.

@@ -159,7 +159,7 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
 
 
 # An event is a NamedTuple: it is made once per receiver copy (N (N - 1) per tick) and the
-# recorder stores it as the row it already is (world/recording.py); a slots dataclass cost
+# recorder stores it as the row it already is (world/truth/recording.py); a slots dataclass cost
 # 1.5x to make and as much again to turn into a row. Deliveries are plain (not frozen) slots
 # dataclasses: a frozen one's __init__ costs 5x as much.
 class ChannelEvent(NamedTuple):

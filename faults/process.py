@@ -7,12 +7,12 @@ the statuses it applies in, the status after, whether it makes a new process (in
 + 1: engines key a restarted agent's RNG stream on it) and its effect on the agent's
 process). No randomness, no clock.
 
-``World.process`` (world/sim.py) applies the scheduled faults and the engines' reports about
+``World.process`` (world/truth/sim.py) applies the scheduled faults and the engines' reports about
 real processes, and queues the ``Transition``s; a dead or frozen agent is not stepped, a
 dead one neither sends nor receives (``AcousticChannel.set_alive``; packets reaching a
 frozen agent are the engine's choice: a real modem buffers them). The engines only execute
-effects: ``_ZenohPool.execute`` (world/zenoh_engine.py: the signals, the respawn) and
-``InprocAgents`` (world/engine.py: a fresh controller on ``respawn``).
+effects: ``_ZenohPool.execute`` (world/engines/zenoh_engine.py: the signals, the respawn) and
+``InprocAgents`` (world/truth/loop.py: a fresh controller on ``respawn``).
 
 Adding a process fault kind: a row of ``RULES``; a new effect also needs its branch in
 ``_ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine must react).

@@ -94,6 +94,18 @@ def test_each_package_imports_only_the_layers_below_it(module):
     assert not bad, f"{module} imports {bad}: {own}/ may import only {sorted(ALLOWED[own])}"
 
 
+# inside world/, the rooms point one way too: the truth (scenario, sim, dynamics, metrics, the
+# run loop, the recording) imports neither the engines nor the tools; the engines no tool
+WORLD_ROOMS = {"world.truth": {"world.engines", "world.tools"}, "world.engines": {"world.tools"}}
+
+
+@pytest.mark.parametrize("module", sorted(m for m in FILES if m.startswith(tuple(WORLD_ROOMS))))
+def test_the_truth_imports_no_engine_or_tool(module):
+    room = next(r for r in WORLD_ROOMS if module == r or module.startswith(r + "."))
+    bad = sorted(i for i in imports_of(FILES[module]) if i.startswith(tuple(WORLD_ROOMS[room])))
+    assert not bad, f"{module} imports {bad}: {room} may not import {sorted(WORLD_ROOMS[room])}"
+
+
 @pytest.mark.parametrize("lib", ["zenoh", "msgpack"])
 def test_only_bus_imports_the_wire_libraries(lib):
     bad = sorted(m for m, p in FILES.items() if _top(m) != "bus" and any(_top(i) == lib for i in imports_of(p)))

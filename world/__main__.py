@@ -12,10 +12,10 @@ import sys
 import time
 
 from agent.cliargs import EXIT_USAGE, ArgParser, checked, integer, number
-from world import zenoh_engine
-from world.cli import _default_scenario, _endpoint, _run_id, _unexpected, format_summary, load
+from world.engines import zenoh_engine
+from world.tools.cli import _default_scenario, _endpoint, _run_id, _unexpected, format_summary, load
 from world.errors import EngineError, RecordingError, ScenarioError
-from world.recording import check_new_run_dir
+from world.truth.recording import check_new_run_dir
 
 
 def build_parser() -> ArgParser:
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("world: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # one line (exit 1), see world.cli.main
+    except Exception as exc:  # one line (exit 1), see world.tools.cli.main
         return _unexpected(exc, "world")
     print(format_summary(summary))
     print(f"run directory: {out}")

@@ -15,8 +15,8 @@ import pytest
 from agent.controllers import NeighbourTable, make_controller
 from bus import schema
 from bus.messages import NeighbourState, Observation, Packet, inbox_of
-from world.scenario import load_scenario
-from world.sim import controller_config
+from world.truth.scenario import load_scenario
+from world.truth.sim import controller_config
 from tests.agent.reference_neighbours import ReferenceTable, reference_beliefs
 
 

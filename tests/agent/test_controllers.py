@@ -2,7 +2,7 @@
 
 Interface and purity for every kind, the semantics of each nominal law (Eq. 38 against the
 coverage core's gradient, Lloyd's centroid, APF repulsion, Remark 2's perturbation), and
-closed loops on the exact zero-order-hold double integrator of ``world.dynamics`` at
+closed loops on the exact zero-order-hold double integrator of ``world.truth.dynamics`` at
 dt = 0.1 s. Only the behaviour named in the module docstring of ``agent.controllers`` and in
 docs/design.md §4 is tested, not the internals.
 """
@@ -24,7 +24,7 @@ from agent.consensus import consensus_gradient, stiffness
 from agent.controllers import REFERENCE_RATE, ControllerConfig, make_controller, nominal_command, stopping_limits
 from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
-from world import dynamics
+from world.truth import dynamics
 
 DT = 0.1
 D_SAFE = 50.0
@@ -459,8 +459,8 @@ def test_smooth_nominal_is_eq38_near_the_balanced_state():
 
 def test_smooth_nominal_through_the_controller_keeps_d_safe_without_reversals():
     """The crowding pair below with the smooth nominal: the same safety rows keep d_safe, and
-    no command reverses across the box (world.metrics's definition) in the closed loop."""
-    from world.metrics import input_metrics
+    no command reverses across the box (world.truth.metrics's definition) in the closed loop."""
+    from world.truth.metrics import input_metrics
 
     d, V, U = _crowd("proposed", nominal="smooth")
     assert d.min() >= D_SAFE
@@ -475,7 +475,7 @@ def test_smooth_nominal_through_the_controller_keeps_d_safe_without_reversals():
 
 
 def closed_loop(cfgs, p0, v0=None, obstacles=(), ticks=1000, seed=0):
-    """Real controllers on the exact ZOH double integrator (world.dynamics), the paper's
+    """Real controllers on the exact ZOH double integrator (world.truth.dynamics), the paper's
     perfect channel (every packet delivered at the next tick). Returns the trajectory
     P (ticks+1, N, 2), V, and the commands U (ticks, N, 2)."""
     n = len(cfgs)

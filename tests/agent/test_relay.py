@@ -13,8 +13,8 @@ import pytest
 from agent.controllers import NeighbourTable, make_controller
 from bus import schema
 from bus.messages import NeighbourState, Observation, Packet
-from world.scenario import load_scenario
-from world.sim import controller_config
+from world.truth.scenario import load_scenario
+from world.truth.sim import controller_config
 from tests.agent.reference_neighbours import staleness_margin
 
 

@@ -130,9 +130,9 @@ def test_custom_path_prefix():
 
 
 def test_the_world_applies_faults_and_reports_through_the_state_machine_and_queues_the_effects():
-    from world.engine import InprocAgents
-    from world.scenario import load_scenario
-    from world.sim import World
+    from world.truth.loop import InprocAgents
+    from world.truth.scenario import load_scenario
+    from world.truth.sim import World
 
     faults = ('faults.process=[{t_s=0.0, agent=1, action="kill"}, {t_s=0.1, agent=1, action="restart"}, '
               '{t_s=0.1, agent=2, action="freeze"}]')

@@ -81,7 +81,7 @@ def wait_for(pred, timeout_s: float, what: str, interval_s: float = 0.05):
 
 
 class Launcher:
-    """``python -m world.cli run ...`` (the ``auvswarm run`` launcher) as a subprocess; with
+    """``python -m world.tools.cli run ...`` (the ``auvswarm run`` launcher) as a subprocess; with
     ``port`` it listens on loopback TCP (``tls/`` with ``--tls`` among the args) and writes the
     run's join files to ``credentials`` (``identity(name)`` reads one once it is there)."""
 
@@ -91,7 +91,7 @@ class Launcher:
         proto = "tls" if "--tls" in args else "tcp"
         self.endpoint = f"{proto}/127.0.0.1:{port}" if port else None
         self.credentials = out.parent / f"{out.name}-credentials"
-        cmd = [sys.executable, "-m", "world.cli", "run", *args, "--out", str(out), "--no-figures",
+        cmd = [sys.executable, "-m", "world.tools.cli", "run", *args, "--out", str(out), "--no-figures",
                "--run-id", run_id]
         if port:
             cmd += ["--listen", self.endpoint, "--credentials", str(self.credentials)]

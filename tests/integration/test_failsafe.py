@@ -15,9 +15,9 @@ import pytest
 from agent.controllers import failsafe_envelope
 from tests.integration.conftest import OBSTACLES, agent_pids, wait_for
 from tests.world.test_failsafe import assert_failsafe_from
-from world.recording import load_run
-from world.scenario import load_scenario
-from world.sim import failsafe_params
+from world.truth.recording import load_run
+from world.truth.scenario import load_scenario
+from world.truth.sim import failsafe_params
 
 pytestmark = pytest.mark.zenoh
 N = 5

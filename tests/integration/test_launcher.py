@@ -11,8 +11,8 @@ import pytest
 
 from agent.launcher import Launcher, LauncherError
 from tests.integration.conftest import REPO, agent_pids, pid_running, wait_for
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 

@@ -8,9 +8,9 @@ import tempfile
 import pytest
 
 from tests.integration.conftest import OBSTACLES
-from world import zenoh_engine
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.engines import zenoh_engine
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 

@@ -15,8 +15,8 @@ from bus import schema
 from bus.messages import Decision, Observation
 from bus.session import client_config, command_publisher, free_port, open_session
 from tests.integration.conftest import OBSTACLES, REPO, agent_pids, pid_running, wait_for
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 N = 5
@@ -92,7 +92,7 @@ def test_killed_agent_rejoins_with_auvswarm_agent_join(launch):
     os.kill(pids[1], signal.SIGKILL)
     wait_for(lambda: not pid_running(pids[1]), 30.0, "agent 1 to die")
     time.sleep(0.3)  # let the world notice the loss first
-    joiner = subprocess.Popen([sys.executable, "-m", "world.cli", "agent", "--id", "1", "--join", lx.run_id,
+    joiner = subprocess.Popen([sys.executable, "-m", "world.tools.cli", "agent", "--id", "1", "--join", lx.run_id,
                                "--connect", lx.endpoint, "--credentials", str(lx.identity_file("agent-1"))],
                               cwd=REPO, stdin=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -188,7 +188,7 @@ def test_agent_refuses_a_bad_config_with_a_clear_error(agent_id, digest, message
     from bus.keys import RunKeys
     from bus.messages import Config
     from bus.session import ConfigServer, RouterAuth, router_config, run_access_control
-    from world.sim import agent_setups
+    from world.truth.sim import agent_setups
 
     keys, ep = RunKeys("badcfg"), f"tcp/127.0.0.1:{free_port()}"
     creds = RunCredentials.make(keys.run, 8)
@@ -215,7 +215,7 @@ def test_a_taken_listen_port_is_a_clear_engine_error(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         ep = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
-        p = subprocess.run([sys.executable, "-m", "world.cli", "run", OBSTACLES, "--engine", "lockstep", "--duration",
+        p = subprocess.run([sys.executable, "-m", "world.tools.cli", "run", OBSTACLES, "--engine", "lockstep", "--duration",
                             "1", "--listen", ep, "--out", str(tmp_path / "r"), "--no-figures"], cwd=REPO,
                            capture_output=True, text=True, timeout=90)
     assert p.returncode == 1, p.stderr

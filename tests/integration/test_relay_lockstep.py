@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 
 from tests.integration.conftest import OBSTACLES
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 

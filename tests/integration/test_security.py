@@ -22,8 +22,8 @@ from bus.keys import RunKeys
 from bus.messages import Decision, Packet
 from bus.session import SessionError, client_config, command_publisher, open_session
 from tests.integration.conftest import OBSTACLES, wait_for
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 pytestmark = pytest.mark.zenoh
 FULL = os.environ.get("AUVSWARM_FULL") == "1"
@@ -241,7 +241,7 @@ def test_a_flood_on_an_agents_own_key_neither_stalls_the_world_nor_grows_its_mem
 
 
 def test_security_options_that_do_not_fit_are_named_before_anything_starts(tmp_path):
-    from world import zenoh_engine
+    from world.engines import zenoh_engine
     from world.errors import EngineError
 
     sc = load_scenario(OBSTACLES, ["duration_s=1"])

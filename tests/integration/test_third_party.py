@@ -43,8 +43,8 @@ def observer_session(endpoint: str, observer_file, deadline_s: float, alive):
 
 @pytest.mark.timeout(120)
 def test_observer_tool_on_listen_decodes_all_traffic_and_cannot_publish(launch, tmp_path):
-    from world.engine import run_inproc
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import load_scenario
 
     duration = "30"
     lx = launch("spy", OBSTACLES, "--engine", "lockstep", "--duration", duration, port=True)

@@ -18,7 +18,7 @@ import websockets
 
 from bus.session import free_port
 from tests.integration.conftest import OBSTACLES, REPO
-from world.recording import load_run
+from world.truth.recording import load_run
 
 pytestmark = pytest.mark.zenoh
 
@@ -66,7 +66,7 @@ async def _client(port: int, want: dict[str, int], timeout_s: float) -> dict:
 
 
 def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "world.cli", *args], cwd=REPO, stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "world.tools.cli", *args], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, start_new_session=True, text=True)
 
 

@@ -1,5 +1,5 @@
 """Every error path of the command line is one line naming what is wrong, exit code 2, and no
-traceback: ``auvswarm`` (world/cli.py), ``python -m world`` and ``python -m agent``.
+traceback: ``auvswarm`` (world/tools/cli.py), ``python -m world`` and ``python -m agent``.
 
 Most cases call the entry points' ``main`` in this process (the same parser, the same
 handlers); a few run real subprocesses, which also cover the interpreter's exit path."""
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from world.__main__ import main as world_main
-from world.cli import main as cli_main
+from world.tools.cli import main as cli_main
 
 REPO = Path(__file__).resolve().parents[2]
 OBSTACLES = str(REPO / "scenarios" / "paper_obstacles.toml")
@@ -138,9 +138,9 @@ def test_world_process_bad_input(recorded, capsys):
 def test_real_processes_print_no_traceback(recorded, bad_toml):
     """Four real processes: the entry points' own interpreter exit, stdout and stderr together."""
     cases = [
-        ([sys.executable, "-m", "world.cli", "run", OBSTACLES, "--engine", "inproc", "--duration", "0.1",
+        ([sys.executable, "-m", "world.tools.cli", "run", OBSTACLES, "--engine", "inproc", "--duration", "0.1",
           "--no-figures", "--out", str(recorded)], ["--out: expected a directory without a recording"]),
-        ([sys.executable, "-m", "world.cli", "run", bad_toml], ["bad.toml: expected valid TOML"]),
+        ([sys.executable, "-m", "world.tools.cli", "run", bad_toml], ["bad.toml: expected valid TOML"]),
         ([sys.executable, "-m", "world", OBSTACLES, "--set", "faults.channel.latency_s=nan"],
          ["faults.channel.latency_s", "found nan"]),
         ([sys.executable, "-m", "agent", "--id", "0", "--run", "r", "--connect", "tcp/127.0.0.1:1", "--join-timeout",

@@ -1,4 +1,4 @@
-"""The world's checks of what arrives on ``cmd/<id>`` (world.zenoh_engine, README *Security*),
+"""The world's checks of what arrives on ``cmd/<id>`` (world.engines.zenoh_engine, README *Security*),
 without a network: the pools' decode, tick and flood rules fed through a real
 ``bus.session.Mailbox``, their publishers replaced by a recorder."""
 
@@ -13,7 +13,7 @@ from bus.keys import RunKeys
 from bus.messages import Decision, Packet
 from bus.session import Mailbox, Received
 from world import zenoh_engine as Z
-from world.scenario import load_scenario
+from world.truth.scenario import load_scenario
 
 KEYS = RunKeys("checks")
 OBSTACLES = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper_obstacles.toml")

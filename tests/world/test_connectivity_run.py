@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from world.engine import run_inproc
+from world.truth.loop import run_inproc
 from world.errors import ScenarioError
-from world.recording import load_run
-from world.scenario import load_scenario
+from world.truth.recording import load_run
+from world.truth.scenario import load_scenario
 
 EXP3 = "scenarios/paper_obstacles.toml"
 

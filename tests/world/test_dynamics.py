@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from world.dynamics import clip_box, step
+from world.truth.dynamics import clip_box, step
 
 finite = st.floats(-100, 100, allow_nan=False)
 

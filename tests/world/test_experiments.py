@@ -10,8 +10,8 @@ import os
 
 import pytest
 
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 FULL = os.environ.get("AUVSWARM_FULL") == "1"
 DURATION_S = 1500.0 if FULL else 150.0

@@ -14,11 +14,11 @@ from agent.controllers import failsafe_envelope, make_controller
 from agent.params import FailsafeParams
 from agent.safety import braking_command
 from bus.messages import Decision, Observation, Packet
-from world.engine import run_inproc
+from world.truth.loop import run_inproc
 from world.errors import ScenarioError
-from world.recording import load_run
-from world.scenario import load_scenario
-from world.sim import World, agent_setups, controller_config, failsafe_params
+from world.truth.recording import load_run
+from world.truth.scenario import load_scenario
+from world.truth.sim import World, agent_setups, controller_config, failsafe_params
 
 EXP3 = "scenarios/paper_obstacles.toml"
 

@@ -3,7 +3,7 @@ import time
 import numpy as np
 import pytest
 
-from world.metrics import (
+from world.truth.metrics import (
     OnlineMetrics, compute_metrics, ctime, input_metrics, obstacle_distance, pair_distance_min, ratio_spread,
 )
 
@@ -140,9 +140,9 @@ def test_reversal_definition(a, b, u_max, reversal):
 
 def test_input_metrics_in_the_summary(tmp_path):
     """summary.json carries the three input metrics of the applied commands."""
-    from world.engine import run_inproc
-    from world.recording import load_run
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.recording import load_run
+    from world.truth.scenario import load_scenario
 
     s = load_scenario("scenarios/paper_free.toml", ["duration_s=3", "run.record_packets=false"])
     r = run_inproc(s, tmp_path / "run", progress=False)
@@ -171,7 +171,7 @@ def test_distance_helpers_shapes():
 
 def test_sensed_fraction_on_a_uniform_density():
     """Uniform phi on a 1000 m square: the share is the area of the discs' union inside it."""
-    from world.metrics import coverage_grid, sensed_fraction
+    from world.truth.metrics import coverage_grid, sensed_fraction
 
     flat = lambda q: np.ones(q.shape[:-1])  # noqa: E731
     q, w = coverage_grid(flat, (0.0, 0.0, 1000.0, 1000.0), n=400)
@@ -192,8 +192,8 @@ def test_sensed_fraction_on_a_uniform_density():
 
 
 def test_summary_has_sensed_coverage_and_bytes_per_packet(tmp_path):
-    from world.engine import run_inproc
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import load_scenario
 
     s = load_scenario("scenarios/paper_obstacles_sensing.toml", ["duration_s=1.0", "run.record_packets=false"])
     out = run_inproc(s, tmp_path / "a", progress=False)

@@ -1,6 +1,6 @@
 """Pinned behaviour: the trajectories of the four paper scenarios and the paper's main claim.
 
-``trajectory_sha256`` (world.recording) hashes every AUV's position and velocity at every
+``trajectory_sha256`` (world.truth.recording) hashes every AUV's position and velocity at every
 tick, so any change to the controller, the channel, the dynamics or the seed streams that
 moves a single bit of one trajectory changes it. A commit that changes a pinned value must
 say why (a bug fixed) in its message; a refactor never does. The lockstep twin of the last
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import pytest
 
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 # first 300 ticks (30 s) of each paper scenario, in-process
 PINNED_300_TICKS = {

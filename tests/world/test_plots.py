@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from world import metrics
-from world import plots
-from world.recording import Recorder, load_run
-from world.scenario import parse_scenario, scenario_to_dict
+from world.truth import metrics
+from world.tools import plots
+from world.truth.recording import Recorder, load_run
+from world.truth.scenario import parse_scenario, scenario_to_dict
 
 PAPER_OBSTACLES = [{"center_m": [2500.0, 3300.0], "radius_m": 300.0},
                    {"center_m": [1800.0, 1900.0], "radius_m": 250.0},
@@ -307,9 +307,9 @@ def test_trajectories_draw_the_path_and_the_final_voronoi_partition(obstacle_run
 
 def test_inputs_comparison_side_by_side(obstacle_run, free_run, tmp_path):
     """``auvswarm plot A B --inputs FILE``: one column per run, its title carrying the run's
-    input metrics (world.metrics), the box drawn at u_max in every panel."""
-    from world import metrics
-    from world.cli import main as cli_main
+    input metrics (world.truth.metrics), the box drawn at u_max in every panel."""
+    from world.truth import metrics
+    from world.tools.cli import main as cli_main
 
     fig = plots.fig_inputs_comparison({"first": obstacle_run, "second": free_run})
     titles = [ax.get_title() for ax in fig.axes if ax.get_title()]

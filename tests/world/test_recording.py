@@ -17,10 +17,10 @@ import pytest
 from bus.messages import Diagnostics
 from faults.channel import ChannelEvent
 from world.errors import RecordingError
-from world.recording import (
+from world.truth.recording import (
     DIAG_FIELDS, RECORDING_FILE, Recorder, load_run, read_summary, trajectory_sha256, write_summary,
 )
-from world.scenario import parse_scenario, scenario_to_dict
+from world.truth.scenario import parse_scenario, scenario_to_dict
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -120,7 +120,7 @@ def test_unclosed_recording_is_readable_up_to_last_commit(tmp_path):
 WRITER = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from world.recording import Recorder
+    from world.truth.recording import Recorder
     rec = Recorder(sys.argv[1], {"name": "killed"}, 2, flush_every_s=1.0)
     p = np.zeros((2, 2))
     for k in range(35):

@@ -6,8 +6,8 @@ import os
 
 import pytest
 
-from world.engine import run_inproc
-from world.scenario import load_scenario
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
 
 EXP3 = "scenarios/paper_obstacles.toml"
 FULL = os.environ.get("AUVSWARM_FULL") == "1"  # the experiment-scale check below; its bounded variant is the first test

@@ -7,9 +7,9 @@ import pytest
 
 from agent.controllers import make_controller
 from bus.messages import Observation, Packet
-from world.engine import run_inproc
-from world.scenario import load_scenario
-from world.sim import controller_config
+from world.truth.loop import run_inproc
+from world.truth.scenario import load_scenario
+from world.truth.sim import controller_config
 
 
 def _controller(robust: bool, **agent):
@@ -83,7 +83,7 @@ def test_robust_agent_keeps_separation_under_latency_where_the_paper_agent_does_
 
 def test_a_nonfinite_command_brakes_the_vehicle_and_is_counted():
     from bus.messages import Decision
-    from world.sim import World
+    from world.truth.sim import World
 
     s = load_scenario("scenarios/paper_obstacles.toml", ["duration_s=1.0"])
     w = World(s)

@@ -7,7 +7,7 @@ import pytest
 
 from agent.params import AgentParams, VehicleParams
 from world.errors import ScenarioError
-from world.scenario import (
+from world.truth.scenario import (
     apply_override, digest, dumps_toml, initial_state, load_scenario, parse_scenario,
     scenario_to_dict, seed_streams, vehicle_params,
 )
@@ -301,7 +301,7 @@ def test_channel_partitions_parse_from_tables():
 
 
 def test_density_mass_and_auto_target_ratio():
-    from world.scenario import density_mass_m2, target_ratio
+    from world.truth.scenario import density_mass_m2, target_ratio
     s = load_scenario(SCENARIOS / "paper_obstacles_sensing.toml")
     assert density_mass_m2(s) == pytest.approx(8_442_476.53, abs=0.01)  # docs/design.md §4
     assert target_ratio(s) == pytest.approx(908.0, abs=0.01)            # Fig. 3a
@@ -408,7 +408,7 @@ def test_start_of_a_hundred():
 def test_swarm_100_loads_and_runs(tmp_path):
     """scenarios/swarm_100.toml: 100 AUVs from the pattern form, a random start that fits, and
     5 s simulated on the in-process engine without a violation."""
-    from world.engine import run_inproc
+    from world.truth.loop import run_inproc
 
     s = load_scenario(SCENARIOS / "swarm_100.toml", ["duration_s=5.0"])
     assert s.swarm.n == 100 and s.swarm.capability[:6] == (1.0, 1.5, 2.0, 2.5, 3.0, 1.0)

@@ -1,4 +1,4 @@
-"""What the world serves an agent (``world.sim.agent_setups``, ``agent.setup``): the agent
+"""What the world serves an agent (``world.truth.sim.agent_setups``, ``agent.setup``): the agent
 process rebuilds exactly the controllers ``inproc`` steps, and refuses a bad config."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 from agent.setup import SetupError, from_served, served_tree, step_timed, tree_digest
 from bus import schema
 from bus.messages import Config
-from world.scenario import load_scenario, seed_streams
-from world.sim import World, agent_setups
+from world.truth.scenario import load_scenario, seed_streams
+from world.truth.sim import World, agent_setups
 
 
 def _scenario(*overrides: str):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from world.engine import InprocAgents, run_inproc
-from world.recording import load_run
-from world.scenario import load_scenario
-from world.sim import World
+from world.truth.loop import InprocAgents, run_inproc
+from world.truth.recording import load_run
+from world.truth.scenario import load_scenario
+from world.truth.sim import World
 
 SUMMARY_KEYS = {"engine", "controller", "seed", "ccost", "ccost_cv", "ctime_s", "mod_m", "mad_m", "violations",
                 "runtime_ms", "ratios_final", "areas_final", "slack_max", "trajectory_sha256"}
@@ -100,7 +100,7 @@ def test_the_packet_figures_are_the_same_with_and_without_the_recorded_history(t
 
 
 def test_the_channel_history_is_built_for_the_recorder_or_a_live_view_only(tmp_path):
-    from world.engine import run_loop
+    from world.truth.loop import run_loop
 
     w = World(_scenario("run.record_packets=false"))
     pool = InprocAgents(w.scenario)
@@ -109,7 +109,7 @@ def test_the_channel_history_is_built_for_the_recorder_or_a_live_view_only(tmp_p
     assert w.channel.tally.sent == 10 and w.channel.tally.delivered == 20
     assert World(_scenario()).channel.history
 
-    class View:  # what run_loop hands a live view (world.viewer.LiveView.tick)
+    class View:  # what run_loop hands a live view (world.tools.viewer.LiveView.tick)
         kinds: set = set()
 
         def tick(self, world, res):
@@ -174,7 +174,7 @@ class _FailingSend(InprocAgents):
 
 
 def test_run_loop_sends_each_tick_before_recording_the_previous_and_an_abort_loses_no_applied_tick(tmp_path):
-    from world.engine import run_loop
+    from world.truth.loop import run_loop
 
     sc = _scenario("duration_s=2.0")
     ref = load_run(_run(sc, tmp_path / "ref"))

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from world.cli import main as cli_main
+from world.tools.cli import main as cli_main
 from world.errors import ScenarioError
-from world.sweep import (MAIN_METRICS, _CsvSink, build_grid, parse_vary, read_csv, split_values, sweep)
-from world.sweep_plots import MIN_SEEDS_FOR_HISTOGRAMS, distribution_groups, metric_stats, plot_sweep
+from world.tools.sweep import (MAIN_METRICS, _CsvSink, build_grid, parse_vary, read_csv, split_values, sweep)
+from world.tools.sweep_plots import MIN_SEEDS_FOR_HISTOGRAMS, distribution_groups, metric_stats, plot_sweep
 
 SCENARIO = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper_obstacles.toml")
 DURATION = 3.0
@@ -57,7 +57,7 @@ def test_parse_vary_types_and_errors():
 def test_a_per_agent_form_can_be_varied():
     """A table value (a per-agent form) is passed on as an inline TOML table: the swarm size
     and the form vary together."""
-    from world.scenario import load_scenario
+    from world.truth.scenario import load_scenario
 
     vary = parse_vary(["swarm.capability={pattern = [1, 2]},{linspace = [1, 3]}", "swarm.n=3,4"])
     grid = build_grid(SCENARIO, vary, [1], duration_s=DURATION)
@@ -254,7 +254,7 @@ def test_distributions_per_grid_point_and_their_figure(tmp_path):
 def test_one_process_fault_is_swept_by_its_fields():
     """``faults.process.0.<field>`` sets the one fault of a sweep point (the array entry is made
     on first use), so a grid of actions x agents x times x freeze durations is a product."""
-    from world.scenario import load_scenario
+    from world.truth.scenario import load_scenario
 
     grid = build_grid(SCENARIO, parse_vary(["faults.process.0.agent=1,4", "faults.process.0.for_s=5,20"]), [1],
                       duration_s=DURATION, overrides=["faults.process.0.action=freeze", "faults.process.0.t_s=3"])
@@ -339,7 +339,7 @@ def test_dask_dead_worker_is_an_error_row(cluster, tmp_path):
 def test_dask_without_workers_fails_the_rows(tmp_path, monkeypatch):
     """A cluster with no worker: the waiting runs become error rows after DASK_NO_WORKER_S."""
     import distributed
-    import world.sweep as sweep_module
+    import world.tools.sweep as sweep_module
 
     monkeypatch.setattr(sweep_module, "DASK_NO_WORKER_S", 1.0)
     monkeypatch.setattr(sweep_module, "_WATCH_S", 0.2)
@@ -358,7 +358,7 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
 
     import distributed
     import psutil
-    from world.sweep import _dask_pool
+    from world.tools.sweep import _dask_pool
 
     def listeners():
         return {c.laddr for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN}
@@ -391,7 +391,7 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
 
 
 def test_unreachable_scheduler_is_an_engine_error(tmp_path, monkeypatch):
-    import world.sweep as sweep_module
+    import world.tools.sweep as sweep_module
     from world.errors import EngineError
 
     monkeypatch.setattr(sweep_module, "DASK_CONNECT_S", 2.0)

@@ -14,12 +14,12 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from agent import coverage
-from world import metrics
-from world.cli import main
-from world.recording import load_run
-from world.scenario import load_scenario
-from world.sim import density_of
-from world.viewer import AGENT_FIELDS, SWARM_FIELDS, layout, parse_hostport
+from world.truth import metrics
+from world.tools.cli import main
+from world.truth.recording import load_run
+from world.truth.scenario import load_scenario
+from world.truth.sim import density_of
+from world.tools.viewer import AGENT_FIELDS, SWARM_FIELDS, layout, parse_hostport
 
 REPO = Path(__file__).resolve().parents[2]
 OBSTACLES = REPO / "scenarios" / "paper_obstacles.toml"

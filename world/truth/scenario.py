@@ -185,7 +185,7 @@ class RunOptions:
     realtime_speed: float = _f(1.0, "realtime engine: simulated seconds per wall second", "",
                                min=0.0, min_exclusive=True)
     reply_timeout_s: float | None = _f(None, "lockstep engine: wall-clock deadline for a reply (default: "
-                                       "max(5, 0.1 swarm.n) s, world.zenoh_engine.reply_timeout)", "s",
+                                       "max(5, 0.1 swarm.n) s, world.engines.zenoh_engine.reply_timeout)", "s",
                                        min=0.0, min_exclusive=True)
     failsafe_hold_s: float = _f(0.2, "realtime engine: longest a command is flown (simulated, whole control "
                                 "steps, at least one) from the tick it first applies; then the failsafe brakes the "

@@ -8,11 +8,11 @@ agent processes (each runs ``python -m agent --id K --run RUN --connect EP --cre
 with ``subprocess.Popen`` before its own session opens and that serves the later spawns of
 scheduled restarts too: the world itself never forks), then opens the
 router-mode session the agents connect to, serves the run's ``config`` (a queryable: every
-agent's ``world.sim.agent_setups``, as ``inproc`` builds its controllers from), holds
+agent's ``world.truth.sim.agent_setups``, as ``inproc`` builds its controllers from), holds
 the world's liveliness token, and waits until it has seen all N agent tokens. ``python -m
 world`` is the same function with ``--agents external`` for agents started elsewhere.
 
-The world's loop is ``world.engine.run_loop`` (recording and summary are shared with
+The world's loop is ``world.truth.loop.run_loop`` (recording and summary are shared with
 ``inproc``); the engines are ``AgentPool``s: ``send`` publishes tick k's observations and
 ``collect`` waits in one place for everything the Zenoh threads hand over (commands and
 liveliness changes, in arrival order, through a ``bus.session.Mailbox``; no event loop: one
@@ -97,11 +97,11 @@ from bus.session import (
     unix_endpoint,
     watch_liveliness_into,
 )
-from world.engine import ExchangePool, run_loop
+from world.truth.loop import ExchangePool, run_loop
 from world.errors import EngineError
-from world.recording import check_new_run_dir, write_summary
-from world.scenario import Scenario
-from world.sim import World, agent_setups, failsafe_hold_steps
+from world.truth.recording import check_new_run_dir, write_summary
+from world.truth.scenario import Scenario
+from world.truth.sim import World, agent_setups, failsafe_hold_steps
 
 __all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S", "startup_timeout", "reply_timeout"]

@@ -50,7 +50,7 @@ import numpy as np
 from bus.messages import Diagnostics
 from faults.channel import ChannelEvent
 from world.errors import RecordingError
-from world.scenario import dumps_toml
+from world.truth.scenario import dumps_toml
 
 __all__ = [
     "Recorder", "check_new_run_dir", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",

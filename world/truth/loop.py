@@ -1,7 +1,7 @@
 """The run loop shared by every engine, and the in-process engine.
 
 An engine is a way to get tick k's decisions from the agents: by function call
-(``InprocAgents``), or over Zenoh (``world.zenoh_engine``). The loop, the world, the
+(``InprocAgents``), or over Zenoh (``world.engines.zenoh_engine``). The loop, the world, the
 recording and the summary are the same code for all of them, which is what makes
 ``inproc`` and ``lockstep`` produce identical trajectories.
 
@@ -23,10 +23,10 @@ import numpy as np
 
 from agent.setup import step_timed
 from bus.messages import Decision, Observation
-from world import metrics as metrics_mod
-from world.recording import Recorder, trajectory_sha256, write_summary
-from world.scenario import Scenario, scenario_to_dict, digest
-from world.sim import World, agent_setups, density_of
+from world.truth import metrics as metrics_mod
+from world.truth.recording import Recorder, trajectory_sha256, write_summary
+from world.truth.scenario import Scenario, scenario_to_dict, digest
+from world.truth.sim import World, agent_setups, density_of
 
 __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
 
@@ -35,7 +35,7 @@ class AgentPool(Protocol):
     """Where decisions come from, in two halves: ``send`` hands out tick k's observations
     (``None`` for agents that cannot observe), ``collect`` returns the decisions that
     arrived for tick k. Between the two the run loop records tick k - 1, so a pool whose
-    agents run elsewhere (``world.zenoh_engine``) has them computing meanwhile."""
+    agents run elsewhere (``world.engines.zenoh_engine``) has them computing meanwhile."""
 
     name: str
 
@@ -105,7 +105,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
              progress: bool | None = None, overwrite: bool = False, view=None) -> dict:
     """Run ``scenario`` to its end with decisions from ``pool``; write the run directory
     (resolved scenario, recording, summary.json) and return the summary. ``view``
-    (``world.viewer.LiveView``) is shown every tick after it is recorded. The channel builds
+    (``world.tools.viewer.LiveView``) is shown every tick after it is recorded. The channel builds
     its event history for the recorder (``run.record_packets``) or the view only; the
     summary's packet counts and ages come from its tally (``faults.channel.ChannelTally``)."""
     s = scenario
@@ -182,7 +182,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
 def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
               world: World, info_age: np.ndarray | None = None, u: np.ndarray | None = None) -> dict:
     """summary.json: Table 2 metrics plus run facts; ``u`` (K, N, 2): the applied commands
-    (the input metrics, world.metrics). The packet figures are the channel's tally
+    (the input metrics, world.truth.metrics). The packet figures are the channel's tally
     (``world.channel.tally``): counts per event kind, and the delivered copies' mean age
     (correctly rounded from the exact sum, ``ChannelTally.age_mean``) and maximum age."""
     oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
@@ -229,7 +229,7 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
 
 
 def _sensed(s: Scenario, p: np.ndarray, alive: np.ndarray) -> float | None:
-    """Sensed coverage at the last tick (``world.metrics.sensed_fraction``, live agents)."""
+    """Sensed coverage at the last tick (``world.truth.metrics.sensed_fraction``, live agents)."""
     holes = () if s.partition.obstacles_in_workload else [(o.center_m, o.radius_m) for o in s.obstacles]
     q, w = metrics_mod.coverage_grid(density_of(s), s.domain.bounds_m, holes)
     r = np.broadcast_to(np.asarray(s.per_agent("r_sense_m"), dtype=np.float64), (s.swarm.n,))

@@ -1,9 +1,9 @@
 """The paper's figures (Sec. 5, Figures 2-11) from run recordings.
 
-Pure functions of loaded runs (:func:`world.recording.load_run`): nothing here runs
+Pure functions of loaded runs (:func:`world.truth.recording.load_run`): nothing here runs
 inside the simulator, and nothing here changes a run. Two layers:
 
-* ``fig_*`` builders take a :class:`~world.recording.Run` (or a dict of runs) and
+* ``fig_*`` builders take a :class:`~world.truth.recording.Run` (or a dict of runs) and
   return a :class:`matplotlib.figure.Figure` (``None`` when the figure does not apply,
   e.g. obstacle distances of a run without obstacles). Tests inspect these.
 * :func:`plot_run` and :func:`plot_comparison` build the figures and save them as PNG
@@ -32,7 +32,7 @@ keep every ``stride``-th point plus the last one.
 
 Dead agents (``alive`` False): their diagnostic curves stop (NaN), their bodies'
 distance curves and trajectories continue in grey (a killed process's vehicle is
-still in the water, as in :mod:`world.metrics`), and a grey cross marks the death.
+still in the water, as in :mod:`world.truth.metrics`), and a grey cross marks the death.
 
 The backend: figures are built with :class:`matplotlib.figure.Figure` directly (no
 pyplot state, nothing to close); importing this module selects the non-interactive
@@ -58,8 +58,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
-from world import metrics
-from world.recording import Run, load_run
+from world.truth import metrics
+from world.truth.recording import Run, load_run
 
 __all__ = [
     "plot_run", "plot_comparison",
@@ -150,7 +150,7 @@ def _as_run(run) -> Run:
         return run
     if isinstance(run, (str, Path)):
         return load_run(run)
-    raise TypeError(f"run: expected a world.recording.Run or a run directory, found {type(run).__name__}")
+    raise TypeError(f"run: expected a world.truth.recording.Run or a run directory, found {type(run).__name__}")
 
 
 def _per_agent(value, n: int, default: float) -> np.ndarray:
@@ -835,7 +835,7 @@ def _nominal_label(run: Run) -> str:
 def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, float] = (60.0, 75.0)) -> Figure:
     """The applied commands u_x, u_y (m/s^2) of each run, one column per run: the whole run
     (min/max envelope, so chattering shows as a filled band) and every tick of u_x over
-    ``zoom_s``; each column's title gives the input metrics of world.metrics (mean
+    ``zoom_s``; each column's title gives the input metrics of world.truth.metrics (mean
     |du|/dt, full-box reversals). ``runs``: label -> run, or a list of runs (labelled by
     their controller and ``agent.nominal``)."""
     if isinstance(runs, Mapping):

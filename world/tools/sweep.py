@@ -11,7 +11,7 @@ process pool (one in-process engine run per task, figures off), each into
     sweep.csv        one row per run, appended and flushed as runs complete, rewritten
                      sorted by grid index at the end
     runs/NNNN-.../   the run directories (scenario.toml, recording.sqlite, summary.json)
-    figures/         metric vs varied key; with 10+ seeds the histograms over the seeds (``world.sweep_plots``)
+    figures/         metric vs varied key; with 10+ seeds the histograms over the seeds (``world.tools.sweep_plots``)
 
 Resuming: a run whose directory already holds a ``summary.json`` with the scenario
 digest of its grid point is not rerun; its row comes from that summary. A run that
@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from world.errors import EngineError, ScenarioError
-from world.sweep_plots import MAIN_METRICS
+from world.tools.sweep_plots import MAIN_METRICS
 
 __all__ = ["GridPoint", "SweepResult", "build_grid", "check_dask_address", "format_value", "parse_vary",
            "parse_value", "split_values", "sweep", "MAIN_METRICS"]
@@ -203,7 +203,7 @@ def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any
     first key slowest, then the seeds."""
     import itertools
 
-    from world.scenario import digest, load_scenario, shorthand_overrides
+    from world.truth.scenario import digest, load_scenario, shorthand_overrides
 
     base = shorthand_overrides(overrides, controller=controller, duration_s=duration_s)
     keys = [k for k, _ in vary]
@@ -234,8 +234,8 @@ def _init_worker() -> None:
 def _run_point(scenario_path: str, overrides: tuple[str, ...], run_dir: str) -> dict:
     """Worker: load the grid point and run it on the in-process engine (no progress
     bar, no figures)."""
-    from world.engine import run_inproc
-    from world.scenario import load_scenario
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import load_scenario
 
     return run_inproc(load_scenario(scenario_path, overrides), run_dir, progress=False, overwrite=True)
 
@@ -470,7 +470,7 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
     write_csv(csv_path, ordered, keys)
     figs: list[Path] = []
     if figures:
-        from world.sweep_plots import plot_sweep
+        from world.tools.sweep_plots import plot_sweep
 
         figs = plot_sweep(ordered, keys, out / FIGURES_DIR,
                           title=_title(scenario_path, controller, duration_s, len(seed_list)))
@@ -547,7 +547,7 @@ def _outcome(fut) -> tuple[dict | None, str | None]:
 def _keep_summary(run_dir: Path, summary: dict) -> None:
     """``run_dir/summary.json`` as the worker returned it, if the worker's copy is not visible
     here (a Dask worker on another filesystem), so that a rerun resumes."""
-    from world.recording import SUMMARY_FILE, write_summary
+    from world.truth.recording import SUMMARY_FILE, write_summary
 
     if not (run_dir / SUMMARY_FILE).exists():
         run_dir.mkdir(parents=True, exist_ok=True)

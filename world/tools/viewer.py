@@ -15,13 +15,13 @@ the channel's and the processes' events), turned into messages by one :class:`Vi
 * ``/agent/<i>`` (JSON with a JSON schema, ``auvswarm.AgentState``): R_i, T_i (Eq. 15-16),
   the cell area, u, the QP slack (Eq. 50), h_min, the packet age, distances;
 * ``/swarm`` (JSON, ``auvswarm.SwarmState``): ccost_cv and its log10, MAD, MOD and the
-  current distances against d_safe (Table 2 metrics, ``world.metrics``);
+  current distances against d_safe (Table 2 metrics, ``world.truth.metrics``);
 * ``/channel`` and ``/events`` (``foxglove.Log``): packet deliveries and drops with their
   reason (docs/channel.md), process events (kills, freezes, restarts, deaths, joins).
 
 Timestamps are simulated time (t = 0 at the epoch). The sinks: an MCAP file
-(:func:`export_mcap`, from ``world.recording.load_run``), the Foxglove WebSocket server of a
-running world (:class:`LiveView`, fed by ``world.engine.run_loop`` every tick) and the one of
+(:func:`export_mcap`, from ``world.truth.recording.load_run``), the Foxglove WebSocket server of a
+running world (:class:`LiveView`, fed by ``world.truth.loop.run_loop`` every tick) and the one of
 a Zenoh observer (:func:`watch`, frames rebuilt from the run's ``obs`` and ``cmd`` traffic).
 The live server binds to loopback unless told otherwise: the Foxglove WebSocket protocol has
 no authentication.
@@ -42,8 +42,8 @@ import numpy as np
 
 from agent import coverage
 from agent.errors import CoverageError
-from world import metrics
-from world.dynamics import clip_box
+from world.truth import metrics
+from world.truth.dynamics import clip_box
 
 __all__ = [
     "AGENT_FIELDS", "SWARM_FIELDS", "STATIC_TOPIC", "SCENE_TOPIC", "SWARM_TOPIC", "CHANNEL_TOPIC", "EVENTS_TOPIC",
@@ -141,7 +141,7 @@ class ViewSpec:
     @classmethod
     def from_configs(cls, configs: Sequence, dt_s: float, obstacles: Sequence = ()) -> "ViewSpec":
         """From the agents' ``agent.controllers.ControllerConfig`` (what a world builds with
-        ``world.sim.controller_config``, and what a served ``config`` message holds)."""
+        ``world.truth.sim.controller_config``, and what a served ``config`` message holds)."""
         c0 = configs[0]
         wob = tuple(((float(o.center[0]), float(o.center[1])), float(o.radius_m)) for o in c0.workload_obstacles)
         return cls(
@@ -154,7 +154,7 @@ class ViewSpec:
 
     @classmethod
     def from_scenario(cls, s) -> "ViewSpec":
-        from world.sim import controller_config
+        from world.truth.sim import controller_config
 
         return cls.from_configs([controller_config(s, i) for i in range(s.swarm.n)], s.dt_s,
                                 [(tuple(o.center_m), o.radius_m) for o in s.obstacles])
@@ -179,7 +179,7 @@ class Frame:
 
 
 def frame_from_tick(res, events: Sequence = ()) -> Frame:
-    """A frame from ``world.sim.TickResult`` (the run loop's tick) and the process events
+    """A frame from ``world.truth.sim.TickResult`` (the run loop's tick) and the process events
     that happened since the last frame."""
     n = len(res.decisions)
     diag: dict[str, list] = {name: [None] * n for name in _DIAG_NAMES}
@@ -193,7 +193,7 @@ def frame_from_tick(res, events: Sequence = ()) -> Frame:
 
 
 def frames_from_run(run) -> Iterator[Frame]:
-    """One frame per recorded tick of a ``world.recording.Run``."""
+    """One frame per recorded tick of a ``world.truth.recording.Run``."""
     K = run.n_ticks
     pk = run.packets
     pk = pk[pk["kind"] != "send"] if len(pk) else pk
@@ -272,7 +272,7 @@ class View:
     def track(self, t: float, p: np.ndarray) -> None:
         """Trails and the running MAD / MOD: every tick, whether or not it is published. The
         positions are kept (``p`` is not copied: pass a fresh array) and folded into MAD / MOD
-        in batches with ``world.metrics`` (about 1 us per tick when nobody watches)."""
+        in batches with ``world.truth.metrics`` (about 1 us per tick when nobody watches)."""
         self._unfolded.append(p)
         if len(self._unfolded) >= 4096:
             self._fold()
@@ -532,8 +532,8 @@ def export_mcap(run_dir: str | Path, path: str | Path, *, overwrite: bool = Fals
     import foxglove
     from foxglove.mcap import MCAPWriteOptions
 
-    from world.recording import load_run
-    from world.scenario import parse_scenario
+    from world.truth.recording import load_run
+    from world.truth.scenario import parse_scenario
 
     run = load_run(run_dir)
     spec = ViewSpec.from_scenario(parse_scenario(run.scenario, source=str(run_dir)))
@@ -601,7 +601,7 @@ class _Subscribers:
 
 
 class LiveView:
-    """A Foxglove WebSocket server showing a running world (``world.engine.run_loop`` calls
+    """A Foxglove WebSocket server showing a running world (``world.truth.loop.run_loop`` calls
     :meth:`tick` after each recorded tick). With no client subscribed a tick costs the
     trail and MAD/MOD bookkeeping only (``View.track``); process events wait for the first
     client; with one, every tick's series and logs, and a scene (with the true

@@ -35,8 +35,8 @@ from bus import schema
 from bus.messages import Decision, InboxPacket, Observation, Obstacle, Packet, inbox_entry
 from faults.channel import AcousticChannel, ChannelEvent
 from faults.process import ProcessSchedule, ProcessState, Transition
-from world import dynamics
-from world.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
+from world.truth import dynamics
+from world.truth.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
 
 __all__ = ["World", "TickResult", "agent_setups", "controller_config", "density_of", "failsafe_params",
            "failsafe_hold_steps"]

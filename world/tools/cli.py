@@ -60,7 +60,7 @@ def _default_scenario() -> str:
     here = Path(DEFAULT_SCENARIO)
     if here.exists():
         return str(here)
-    repo = Path(__file__).resolve().parent.parent / DEFAULT_SCENARIO
+    repo = Path(__file__).resolve().parents[2] / DEFAULT_SCENARIO
     return str(repo)
 
 
@@ -68,7 +68,7 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
          seed: int | None = None, duration: float | None = None):
     """Load a scenario with the CLI's overrides applied (``--controller`` etc. are
     shorthands for ``--set agent.controller=...``)."""
-    from world.scenario import load_scenario, shorthand_overrides
+    from world.truth.scenario import load_scenario, shorthand_overrides
 
     return load_scenario(scenario_path, shorthand_overrides(overrides, controller=controller, seed=seed,
                                                             duration_s=duration))
@@ -81,21 +81,21 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
     """Run one scenario on ``engine``; write the run directory; return the summary.
     ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
     ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines;
-    ``foxglove`` (host, port) serves the live view (world/viewer.py)."""
+    ``foxglove`` (host, port) serves the live view (world/tools/viewer.py)."""
     if engine not in ENGINE_CHOICES:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
     view = None
     if foxglove is not None:
-        from world.viewer import live_view
+        from world.tools.viewer import live_view
 
         view = live_view(scenario, foxglove)
     try:
         if engine == "inproc":
-            from world.engine import run_inproc
+            from world.truth.loop import run_inproc
 
             summary = run_inproc(scenario, out_dir, progress=progress, overwrite=overwrite, view=view)
         else:
-            from world import zenoh_engine
+            from world.engines import zenoh_engine
 
             summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
                                        overwrite=overwrite, speed=speed, run_id=run_id, tls=tls,
@@ -111,8 +111,8 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
 def plot_dirs(run_dirs: list[str | Path], inputs: str | Path | None = None) -> list[Path]:
     """Figures of each run into RUN_DIR/figures/; with ``inputs``, only the applied commands
     of the runs side by side into that file (``plots.fig_inputs_comparison``)."""
-    from world import plots
-    from world.recording import load_run
+    from world.tools import plots
+    from world.truth.recording import load_run
 
     if inputs is not None:
         path = Path(inputs)
@@ -181,8 +181,8 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
     (out / "table2.txt").write_text(text + "\n", encoding="utf-8")
     (out / "table2.json").write_text(json.dumps(summaries, indent=2) + "\n", encoding="utf-8")
     if figures:
-        from world import plots
-        from world.recording import load_run
+        from world.tools import plots
+        from world.truth.recording import load_run
 
         runs = {m: load_run(out / m) for m in CONTROLLERS}
         plots.plot_comparison(runs, out / "figures")
@@ -204,13 +204,13 @@ def _run_id(text: str) -> str:
 
 
 def _hostport(text: str) -> tuple[str, int]:
-    from world.viewer import parse_hostport
+    from world.tools.viewer import parse_hostport
 
     return parse_hostport(text)
 
 
 def _credentials(text: str):
-    from world.viewer import check_credentials
+    from world.tools.viewer import check_credentials
 
     return check_credentials(text)
 
@@ -295,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key at every grid point (repeatable)")
     sw.add_argument("--jobs", type=integer(1), default=None, metavar="J",
                     help="worker processes (default: the usable cores)")
-    from world.sweep import check_dask_address
+    from world.tools.sweep import check_dask_address
 
     sw.add_argument("--dask", type=checked(check_dask_address), default=None, metavar="ADDRESS",
                     help="run the grid on a Dask cluster: its scheduler (tls://HOST:8786, TLS from Dask's "
@@ -330,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.engine == "inproc" and zenoh_only:
                 parser.error(f"{', '.join(zenoh_only)}: expected only with --engine lockstep or realtime, "
                              "found --engine inproc")
-            from world.recording import check_new_run_dir
+            from world.truth.recording import check_new_run_dir
 
             check_new_run_dir(out, name="--out")
             summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
@@ -354,13 +354,13 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(str(exc))
             return agent_main(opts, join=join)
         if args.command == "export":
-            from world.viewer import export_mcap
+            from world.tools.viewer import export_mcap
 
             res = export_mcap(args.run_dir, args.mcap, overwrite=args.overwrite)
             print(f"written: {res['path']} ({res['ticks']} ticks, {res['bytes'] / 1e6:.1f} MB)")
             return 0
         if args.command == "watch":
-            from world.viewer import watch
+            from world.tools.viewer import watch
 
             if args.credentials is not None and args.run not in (None, args.credentials.run):
                 parser.error(f"--run: expected the run of --credentials, {args.credentials.run!r}, found {args.run!r}")
@@ -374,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f)
             return 0
         if args.command == "sweep":
-            from world.sweep import sweep
+            from world.tools.sweep import sweep
 
             res = sweep(args.scenario, vary=args.vary, seeds=args.seeds, seed_base=args.seed_base,
                         controller=args.controller, duration_s=args.duration, overrides=args.overrides,
