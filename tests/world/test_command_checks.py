@@ -12,7 +12,7 @@ from bus import schema
 from bus.keys import RunKeys
 from bus.messages import Decision, Packet
 from bus.session import Mailbox, Received
-from world import zenoh_engine as Z
+from world.engines import zenoh_engine as Z
 from world.truth.scenario import load_scenario
 
 KEYS = RunKeys("checks")
