@@ -14,10 +14,9 @@ whatever the bytes, worded ``"<path>: expected X, found Y"`` with the path namin
 (``obs.inbox[2].pos[0]``); unknown keys are ignored, missing required ones are not. ``encode``
 applies the same checks to what it writes (numpy scalars and arrays converted first).
 
-msgspec 0.22 was measured as the alternative (``python bench/codec.py --msgspec``): it cannot
-rename dataclass fields (a second declaration and a conversion), it accepts ints beyond 2^53 in
-float fields, its errors lack the found value, and it does not check what it encodes, so these
-checkers would stay beside it for errors and encode.
+Why not msgspec: it cannot rename dataclass fields (a second declaration), it accepts ints
+beyond 2^53 in float fields, its errors lack the found value, and it does not check what it
+encodes (``python bench/codec.py --msgspec``).
 """
 
 from __future__ import annotations
@@ -82,13 +81,13 @@ def _setter(cls: type, attr: str) -> Callable[[Any, Any], None]:
     return lambda obj, x: osa(obj, attr, x)
 
 
-def _decoder(s: Struct) -> Callable[[Any], Any]:
-    """msgpack map -> dataclass ``s.cls`` (missing optional fields take their defaults).
+def decoder(s: Struct) -> Callable[[Any], Any]:
+    """msgpack map -> dataclass ``s.cls`` (missing optional fields take their defaults; ``Bad``
+    for an invalid map).
 
     The message classes are frozen, slotted dataclasses without ``__post_init__``
     (``bus.messages``), so the decoder fills a new instance's slots directly, as its
-    ``__init__`` would, without its ``object.__setattr__`` call per field: an observation at
-    N = 100 decodes 99 packets of 12 fields (``bench/codec.py``, ``obs100``)."""
+    ``__init__`` would, without its ``object.__setattr__`` call per field."""
     cls = s.cls
     if hasattr(cls, "__post_init__"):
         raise TypeError(f"{cls.__name__}: expected a dataclass without __post_init__ (bus.messages)")
@@ -145,22 +144,8 @@ def _encoder(s: Struct) -> Callable[[Any], dict]:
     return encode_struct
 
 
-def decoder(s: Struct) -> Callable[[Any], Any]:
-    """The decoder of struct ``s`` (a msgpack map -> ``s.cls``), raising ``SchemaError`` at
-    ``s.name``."""
-    dec = _decoder(s)
-
-    def decode_struct(m: Any) -> Any:
-        try:
-            return dec(m)
-        except Bad as e:
-            raise SchemaError(s.name + "".join(reversed(e.parts)), e.what) from None
-
-    return decode_struct
-
-
 for _s in STRUCTS.values():
-    _DECODERS[_s.name] = _decoder(_s)
+    _DECODERS[_s.name] = decoder(_s)
     _ENCODERS[_s.name] = _encoder(_s)
 _BY_CLASS: dict[type, tuple[str, Message]] = {m.cls: (name, m) for name, m in MESSAGES.items()}
 

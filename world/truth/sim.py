@@ -46,9 +46,8 @@ __all__ = ["World", "TickResult", "Sent", "agent_setups", "controller_config", "
            "failsafe_hold_steps"]
 
 class Sent(NamedTuple):
-    """A packet on the air as the world hands it to the channel (which reads ``sender`` and
-    ``seq``): the ``Packet`` and its inbox record, made once when it is sent and shared by every
-    inbox that gets a copy (bus/SCHEMA.md, "The inbox")."""
+    """A packet as the world hands it to the channel (which reads ``sender`` and ``seq``) with
+    its inbox record, made once when sent and shared by every inbox that gets a copy."""
 
     sender: int
     seq: int
