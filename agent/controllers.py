@@ -509,7 +509,9 @@ class Controller:
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
             um = [u or None for u in nbr_um] if relay else [None] * n_nbrs
-            neighbours = list(zip(map(int, ids), nbr_p, zip(nvx, nvy), margins, radii, um))
+            from agent.safety import Neighbours  # loaded with SafetyFilter (__init__)
+
+            neighbours = Neighbours(map(int, ids), *nb.p.T.tolist(), nvx, nvy, margins, radii, um)
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))

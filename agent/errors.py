@@ -9,3 +9,8 @@ from __future__ import annotations
 
 class CoverageError(ValueError):
     """Bad input to ``agent.coverage`` (shape, NaN/inf, radius, domain, mode, coincident agents)."""
+
+
+class SafetyError(ValueError):
+    """Bad input to the safety layer (``agent.safety.SafetyFilter``, the row functions of ``agent.cbf``);
+    the message names the argument or field, the expected and the found value."""

@@ -3,12 +3,12 @@ forks one child per agent (docs/architecture.md "Processes", docs/zenoh.md "Shut
 processes").
 
 Why. An agent process started with ``python -m agent`` spends most of its start-up before
-its first control step importing numpy, scipy, osqp and zenoh and loading the numba coverage
+its first control step importing numpy, daqp and zenoh and loading the numba coverage
 kernel from its cache (``bench/startup.py``: about 0.7 s of CPU each); N agents started
 together pay it N times on the same cores. The launcher pays it once: ``python -m
 agent.launcher --parent WORLD_PID --run RUN`` imports ``agent.__main__`` (``agent.node``,
-``bus.session``), ``agent.controllers``, ``agent.safety``, osqp and scipy.sparse (every module
-an agent process imports), loads the kernel
+``bus.session``), ``agent.controllers`` and ``agent.safety`` (with daqp, the QP solver of
+``agent.qp``: every module an agent process imports), loads the kernel
 (``agent.coverage.load_kernel``), freezes the garbage collector's heap (``gc.freeze``: the
 children's collections do not write to the shared pages) and then forks on request. A child
 runs ``agent.__main__.cli(argv)`` exactly as ``python -m agent ARGV`` would and leaves with
@@ -86,13 +86,10 @@ def preload() -> None:
     """Import what every agent process imports and load the coverage and neighbour kernels
     (compiled once per checkout, cached in agent/__pycache__)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads (world/cli.py)
-    import scipy.sparse  # noqa: F401  (the safety filter's QP matrices)
-    import osqp  # noqa: F401
-
     import concurrent.futures.thread  # noqa: F401  (asyncio.to_thread's pool, agent.node)
 
     import agent.__main__  # noqa: F401  (agent.node, bus.session, zenoh)
-    import agent.safety  # noqa: F401  (imported by the first Controller)
+    import agent.safety  # noqa: F401  (imported by the first Controller; agent.qp, daqp)
     from agent import controllers, coverage
 
     coverage.load_kernel()

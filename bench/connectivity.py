@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.safety import spanning_tree
+from agent.cbf import spanning_tree
 
 SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "paper_obstacles.toml"
 

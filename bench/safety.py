@@ -1,4 +1,4 @@
-"""Benchmark: the safety QP (Eq. 50) per call, the exact solver against OSQP and SLSQP.
+"""Benchmark: the safety QP (Eq. 50) per call, the filter's solver (DAQP) against OSQP and SLSQP.
 
 States: the paper's start configuration (5 AUVs uniformly within ±300 m of (2500, 2500),
 random headings at up to v_max, obstacles at (2500, 3300) r 300, (1800, 1900) r 250,
@@ -6,7 +6,7 @@ random headings at up to v_max, obstacles at (2500, 3300) r 300, (1800, 1900) r 
 constrained. Measured in one run, on the same rows (those of ``SafetyFilter.filter``'s result):
 
 * ``filter``: ``SafetyFilter.filter`` (parsing, active sets, rows, QP), the whole call;
-* ``solve_qp``: the exact solver alone, without recent sets (every call searches);
+* ``solve_qp``: the filter's solver alone (``agent.qp.SlackQP.solve``, DAQP);
 * ``OSQP persistent``: one OSQP problem set up once with a fixed sparsity pattern
   (``MAX_ROWS`` collision slots, unused ones with zero coefficients and ``l = -inf``), updated
   per call through its public API (``update(q=, l=, Ax=)``, ``solve``), warm-started,
@@ -15,7 +15,7 @@ constrained. Measured in one run, on the same rows (those of ``SafetyFilter.filt
 * ``SLSQP``: ``scipy.optimize.minimize(method="SLSQP")`` per call.
 
 Accuracy: the largest distance of each solver's (u, δ) from the filter's (exact: checked against
-active-set enumeration in tests/agent/test_safety*.py), and OSQP's status counts (answers other
+active-set enumeration in tests/agent/test_qp.py), and OSQP's status counts (answers other
 than "solved" would need the braking fallback).
 
 Run: ``python -m bench.safety [--samples N] [--seed S]``.
@@ -34,7 +34,8 @@ import scipy.sparse as sp
 from scipy.optimize import minimize
 
 from agent.params import SafetyParams, VehicleParams
-from agent.safety import SafetyFilter, solve_qp
+from agent.qp import SlackQP
+from agent.safety import SafetyFilter
 
 OBSTACLES = [("A", (2500.0, 3300.0), 300.0), ("B", (1800.0, 1900.0), 250.0), ("C", (3200.0, 1900.0), 250.0)]
 OSQP_SETTINGS = dict(verbose=False, eps_abs=1.0e-4, eps_rel=1.0e-4, polishing=True, polish_refine_iter=3,
@@ -68,13 +69,9 @@ def rows_of(res, u_max):
     return G, lo, hi
 
 
-def qp_rows(G, lo, u_max):
-    """The rows in ``solve_qp``'s format (the box and δ >= 0 as rows)."""
-    n = len(G) - 4
-    rows = [(*G[i], lo[i], max(1.0, abs(lo[i]))) for i in range(n + 1)]
-    return rows + [(1.0, 0.0, 0.0, -u_max, max(1.0, u_max)), (-1.0, 0.0, 0.0, -u_max, max(1.0, u_max)),
-                   (0.0, 1.0, 0.0, -u_max, max(1.0, u_max)), (0.0, -1.0, 0.0, -u_max, max(1.0, u_max)),
-                   (0.0, 0.0, 1.0, 0.0, 1.0)]
+def qp_rows(G, lo):
+    """The rows in ``SlackQP.solve``'s format (the box and δ >= 0 are its bounds)."""
+    return [(*map(float, G[i]), float(lo[i])) for i in range(len(G) - 3)]
 
 
 class PersistentOSQP:
@@ -145,6 +142,7 @@ def run(samples: int, seed: int) -> dict:
     u_max, pen = vp.u_max_mps2, spar.slack_penalty
     rng = np.random.default_rng(seed)
     f = SafetyFilter(vp, spar)
+    qp = SlackQP(pen, u_max)
     persistent = PersistentOSQP(pen, u_max)
     t = collections.defaultdict(list)
     err = collections.defaultdict(list)
@@ -157,9 +155,9 @@ def run(samples: int, seed: int) -> dict:
             continue  # the generic paths would be unfair to compare
         exact = np.r_[res.u, res.slack]
         G, lo, hi = rows_of(res, u_max)
-        rows = qp_rows(G, lo, u_max)
+        rows = qp_rows(G, lo)
         t0 = time.perf_counter()
-        x, _, _, _ = solve_qp(u_nom[0], u_nom[1], pen, rows)
+        x = qp.solve(u_nom[0], u_nom[1], rows).x
         t["solve_qp"].append(time.perf_counter() - t0)
         err["solve_qp"].append(float(np.abs(np.asarray(x) - exact).max()))
         t0 = time.perf_counter()
@@ -192,7 +190,7 @@ def main(argv=None) -> None:
           f"OSQP persistent statuses {r['osqp_status']}")
     print("| path | median (us) | ratio to solve_qp | max |x - exact| | median |x - exact| |")
     print("|---|---:|---:|---:|---:|")
-    for k, label in (("filter", "SafetyFilter.filter, whole call (all samples)"), ("solve_qp", "solve_qp, no recent sets"),
+    for k, label in (("filter", "SafetyFilter.filter, whole call (all samples)"), ("solve_qp", "SlackQP.solve (DAQP)"),
                      ("osqp_persistent", "OSQP persistent, public update + solve"),
                      ("osqp_fresh", "OSQP fresh setup + solve"), ("slsqp", "scipy SLSQP")):
         e, em = r["err_max"].get(k), r["err_median"].get(k)

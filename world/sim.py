@@ -29,7 +29,7 @@ import numpy as np
 from agent import coverage
 from agent.controllers import ControllerConfig
 from agent.params import FailsafeParams
-from agent.safety import braking_command
+from agent.qp import braking_command
 from agent.setup import AgentSetup
 from bus import schema
 from bus.messages import Decision, InboxPacket, Observation, Obstacle, Packet, inbox_entry

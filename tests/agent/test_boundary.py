@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from agent.params import SafetyParams, VehicleParams
-from agent.safety import SafetyError, SafetyFilter, boundary_rows
+from agent.cbf import boundary_rows
+from agent.safety import SafetyError, SafetyFilter
 
 VP = VehicleParams()
 SP = SafetyParams()

@@ -110,7 +110,7 @@ def test_consensus_gradient_takes_lists_and_arrays_alike(bisector):
 
 def filter_instances(seed, n=300):
     """A random walk near three obstacles and the domain's edges, with neighbours in and out of
-    range (so the active sets and the recent binding sets evolve)."""
+    range (so the active sets evolve)."""
     rng = np.random.default_rng(seed)
     obstacles = [("A", (2500.0, 3300.0), 300.0), ("B", (1800.0, 1900.0), 250.0), (7, (3200.0, 1900.0), 250.0)]
     p = np.array([2500.0, 2700.0])
@@ -139,7 +139,7 @@ def as_lists(u, p, v, nbrs, obstacles):
 def test_filter_takes_tuples_lists_and_arrays_bit_for_bit(domain):
     """``filter`` is the one entry: the controller's tuples of floats, lists and numpy arrays give
     the same result, every field (but the wall time) equal, over a sequence that keeps each
-    filter's active sets and recent binding sets evolving."""
+    filter's active sets evolving."""
     filters = [SafetyFilter(VP, SP, domain=domain) for _ in range(3)]
     seen = set()
     for args in filter_instances(5):
@@ -149,8 +149,8 @@ def test_filter_takes_tuples_lists_and_arrays_bit_for_bit(domain):
         for name in arrays._fields:
             if name != "solve_time_s":
                 assert getattr(tuples, name) == getattr(arrays, name) == getattr(lists, name), name
-    assert {"nominal feasible", "active set reused", "active-set search"} <= seen
-    assert len({(f.reuses, f.searches, f.truncations, f.fallbacks) for f in filters}) == 1
+    assert {"nominal feasible", "solved"} <= seen
+    assert len({(f.truncations, f.fallbacks) for f in filters}) == 1
 
 
 def test_filter_bad_controller_input_is_named():

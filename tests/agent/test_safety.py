@@ -11,19 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent import safety
+from agent import qp
+from agent.cbf import braking_split, inter_auv_barrier, inter_auv_rows, obstacle_barrier, obstacle_rows, velocity_row
 from agent.params import SafetyParams, VehicleParams
-from agent.safety import (
-    SafetyError,
-    SafetyFilter,
-    braking_command,
-    braking_split,
-    inter_auv_barrier,
-    inter_auv_rows,
-    obstacle_barrier,
-    obstacle_rows,
-    velocity_row,
-)
+from agent.qp import braking_command
+from agent.safety import Neighbours, SafetyError, SafetyFilter
 from tests.agent.test_safety_reference import solve_enumeration
 
 VP = VehicleParams()
@@ -300,14 +292,14 @@ def test_truncation_keeps_most_critical_rows():
 
 
 def test_solver_failure_falls_back_to_braking_and_counts(monkeypatch):
-    """If no candidate active set passes the KKT check, the command is maximum braking in the
-    box, with status "fallback", the reason, and the counter; nothing is raised."""
+    """If the solver reports no optimum, the command is maximum braking in the box, with status
+    "fallback", the reason, and the counter; nothing is raised."""
     f = SafetyFilter(VP, SP)
     v = np.array([3.0, -4.0])
-    monkeypatch.setattr(safety, "_kkt_exact", lambda *a: None)
+    monkeypatch.setattr(qp.daqp, "solve", lambda *a, **k: (None, None, -4, {"iterations": 10000}))
     res = f.filter([1.5, 1.5], [0, 0], v, [(1, [80.0, 0.0], [-3.0, 0.0])], [])
     assert res.fallback and res.status == "fallback" and f.fallbacks == 1
-    assert res.solver_status.startswith("no active set passed the KKT check") and res.kkt_solves > 10
+    assert res.solver_status == "DAQP exit flag -4 (iteration limit)" and res.iterations == 10000
     np.testing.assert_allclose(res.u, braking_command(v, u_max=U_MAX, dt=SP.dt_s))
     # the slack reported is the one the braking command needs on the collision rows
     assert np.all(res.rows.A @ res.u + res.rows.w * res.slack >= res.rows.b - 1e-12)
@@ -380,43 +372,33 @@ def test_six_field_neighbours_name_the_bad_field(bad, message):
     assert str(info.value) == message
 
 
-@pytest.mark.parametrize("bad", [bad for bad, _ in _SIX_FIELD_CASES])
-def test_column_check_hands_every_bad_item_to_the_item_path(bad):
-    """The column check (``_neighbour_columns``) passes no list with a bad item: it returns None and the
-    item path names the field (the test above); also for a bad item first, last or in the middle."""
-    good = [(k, (100.0 * k + 50.0, 0.0), (0.0, 0.0), 0.0, 600.0, 1.5) for k in (0, 2, 3, 4)]  # id 0: the repeated-id case
-    for nbrs in ([bad] + good, good[:2] + [bad] + good[2:], good + [bad]):
-        assert safety._neighbour_columns(nbrs) is None
-
-
-def test_column_check_equals_the_item_path_on_valid_input():
-    """Every list of full items the column check passes gives what the item path gives, value for value
-    (a number that is not a float stays as given: it computes as its float); numbers that are not floats, arrays, lists, inf radii, given and absent u_max_j."""
+def test_neighbours_columns_equal_the_checked_items():
+    """``Neighbours`` (the controller's columns, taken as they are) and the same neighbours as items
+    of every form (checked) give the same result, every field but the wall time, over a sequence
+    that keeps the active sets evolving; numbers that are not floats, arrays, lists, inf radii,
+    given and absent u_max_j."""
     rng = np.random.default_rng(7)
-    forms = [
-        lambda x, y: (x, y), lambda x, y: [x, y], lambda x, y: np.array([x, y]),
-    ]
+    forms = [lambda x, y: (x, y), lambda x, y: [x, y], lambda x, y: np.array([x, y])]
+    cols_f, items_f = SafetyFilter(VP, SP), SafetyFilter(VP, SP)
     for trial in range(200):
-        n = int(rng.integers(1, 30))
-        nbrs = []
-        for k in rng.permutation(100)[:n].tolist():
-            p, v = rng.normal(0.0, 1000.0, 2).tolist(), rng.normal(0.0, 3.0, 2).tolist()
+        n = int(rng.integers(0, 12))
+        ids = rng.permutation(100)[:n].tolist()
+        P, V = rng.normal(0.0, 300.0, (n, 2)).tolist(), rng.normal(0.0, 3.0, (n, 2)).tolist()
+        M = [[0.0, 12.5, 3][int(rng.integers(3))] for _ in range(n)]
+        R = [[600.0, math.inf, 450, 1e-3][int(rng.integers(4))] for _ in range(n)]
+        U = [[None, 1.5, 2][int(rng.integers(3))] if trial % 2 else None for _ in range(n)]
+        items = []
+        for k, p, v, m, r, u in zip(ids, P, V, M, R, U):
             form = forms[int(rng.integers(len(forms)))]
-            r = [600.0, math.inf, 450, 1e-3][int(rng.integers(4))]
-            u = [None, 1.5, 2][int(rng.integers(3))] if trial % 2 else None
-            item = (k, form(*p), form(*v), [0.0, 12.5, 3][int(rng.integers(3))], r, u)
-            nbrs.append(item if rng.random() < 0.5 else list(item))
-        fast = safety._neighbour_columns(nbrs)
-        assert fast is not None
-        slow = safety._neighbour_items(nbrs)
-        assert len(fast) == len(slow)
-        for a, b in zip(fast, slow):
-            assert a == b
-    assert safety._neighbour_columns([]) == [] == safety._neighbour_items([])
-    # a sum overflowing to inf is no error: the item path takes it
-    big = [(0, (1e308, 0.0), (0.0, 0.0), 0.0, 600.0, None), (1, (1e308, 0.0), (0.0, 0.0), 0.0, 600.0, None)]
-    assert safety._neighbour_columns(big) is None
-    assert safety._parse_neighbours(big) == safety._neighbour_items(big)
+            item = (k, form(*p), form(*v), m, r, u)
+            items.append(item if rng.random() < 0.5 else list(item))
+        cols = Neighbours(ids, [p[0] for p in P], [p[1] for p in P], [v[0] for v in V], [v[1] for v in V],
+                          [float(m) for m in M], [float(r) for r in R], [None if u is None else float(u) for u in U])
+        u_nom, p0, v0 = rng.uniform(-2, 2, 2).tolist(), [0.0, 0.0], rng.normal(0.0, 2.0, 2).tolist()
+        a, b = cols_f.filter(u_nom, p0, v0, cols), items_f.filter(u_nom, p0, v0, items)
+        for name in a._fields:
+            if name != "solve_time_s":
+                assert getattr(a, name) == getattr(b, name), name
 
 
 def test_unknown_keyword_raises():
@@ -501,9 +483,10 @@ def test_closed_loop_corner_between_obstacle_and_neighbour():
     assert_safe(w)
 
 
-def test_active_set_reuse_matches_a_fresh_solve_on_a_slowly_varying_sequence():
-    """Consecutive control steps reuse a recent active set (no search) only when its KKT point
-    is exact: every reused answer equals a fresh filter's answer."""
+def test_a_filter_with_history_matches_a_fresh_solve_on_a_slowly_varying_sequence():
+    """A filter's answer depends on its input only (activation hysteresis aside, which this
+    sequence does not reach): every answer of a filter that has seen the earlier steps equals a
+    fresh filter's answer."""
     from agent.params import SafetyParams, VehicleParams
 
     veh, saf = VehicleParams(), SafetyParams()
@@ -523,7 +506,6 @@ def test_active_set_reuse_matches_a_fresh_solve_on_a_slowly_varying_sequence():
         assert got.slack == pytest.approx(ref.slack, abs=1e-7)
         p = p + v * 0.1 + 0.5 * np.asarray(got.u) * 0.01
         v = v + np.asarray(got.u) * 0.1
-    assert warm.reuses > 50
 
 
 # ----------------------------------------------------------------------------- braking authority

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from agent.params import SafetyParams, VehicleParams
-from agent.safety import SELF, SafetyFilter, link_rows, spanning_tree
+from agent.cbf import link_rows, spanning_tree
+from agent.safety import SELF, SafetyFilter
 
 VP = VehicleParams()
 SP = SafetyParams()
@@ -179,7 +180,7 @@ def test_collision_row_keeps_priority_over_a_link_row():
     res = f.filter((0.0, 0.0), p, v, [close, partner])
     assert res.links == (1, 2) and res.link_h[1] < 0.0
     assert 0.0 <= res.slack < 1e-3
-    (ax, ay, w, b, _), = [r for k, r in zip(res.active, res.qp_rows) if k == ("neighbour", 1)]
+    (ax, ay, w, b), = [r for k, r in zip(res.active, res.qp_rows) if k == ("neighbour", 1)]
     assert ax * res.command[0] + ay * res.command[1] + w * res.slack >= b - 1e-12  # the collision row holds
     link = link_rows(p, v, [partner[1]], [partner[2]], u_max=U_MAX, link_range=R, lambda1=LAM)
     assert link.A[0] @ res.command < link.b[0] - 0.1  # the link row gave way

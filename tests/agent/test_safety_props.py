@@ -8,9 +8,10 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agent import safety
+from agent import qp
+from agent.cbf import inter_auv_rows, obstacle_rows
 from agent.params import SafetyParams, VehicleParams
-from agent.safety import SafetyFilter, inter_auv_rows, obstacle_rows
+from agent.safety import SafetyFilter
 
 VP, SP = VehicleParams(), SafetyParams()
 U_MAX, V_MAX = VP.u_max_mps2, VP.v_max_mps
@@ -61,7 +62,7 @@ def test_qp_result_satisfies_every_row(state):
 def test_fallback_never_raises_and_respects_box(state):
     f = SafetyFilter(VP, SP)
     u_nom = np.array([4.0, 4.0])  # outside the box, so the solver is always consulted
-    with patch.object(safety, "_kkt_exact", lambda *a: None):  # no candidate set passes
+    with patch.object(qp.daqp, "solve", lambda *a, **k: (None, None, -2, {"iterations": 3})):  # the solver fails
         res = f.filter(u_nom, *state[1:])
     assert res.fallback and res.status == "fallback" and f.fallbacks == 1
     assert np.all(np.abs(res.u) <= U_MAX) and res.slack >= 0.0

@@ -12,7 +12,7 @@ import pytest
 
 from agent.controllers import failsafe_envelope, make_controller
 from agent.params import FailsafeParams
-from agent.safety import braking_command
+from agent.qp import braking_command
 from bus.messages import Decision, Observation, Packet
 from world.engine import run_inproc
 from world.errors import ScenarioError
