@@ -38,7 +38,7 @@ class SafetyParams:
     max_obstacle_rows: int = _f(8, "fixed QP size: obstacle rows", "", min=0)
     dt_s: float = _f(0.1, "control interval of the zero-order hold; tightens the velocity row to the exact one-step bound (0: the paper's continuous-time row)", "s", min=0.0)
     static_slack_weight: float = _f(0.01, "weight w of the slack on static rows (obstacles, edges of Q): A u + w δ >= b, so relaxing them costs 1/w^2 times more than relaxing an inter-AUV row (Eq. 50 has one δ for all)", "", min=0.0, min_exclusive=True, max=1.0)
-    push_limit: str = _f("corner", "largest demand b of a collision row: 'corner' = u_max ||A||_1, what the box's corner gives along A (agent/safety.py, \"b clipping\"); 'ray' = the same, except where the velocity row (Eq. 48) cuts that corner off: then the largest push along A itself that the box and the velocity row allow, so that an unattainable row is not traded for a sideways jump between the box's corners (README \"Commands a thruster can follow\")", "", choices=("corner", "ray"))
+    push_limit: str = _f("corner", "largest demand b of a collision row: 'corner' = u_max ||A||_1, what the box's corner gives along A (agent/cbf.py, \"b clipping\"); 'ray' = the same, except where the velocity row (Eq. 48) cuts that corner off: then the largest push along A itself that the box and the velocity row allow, so that an unattainable row is not traded for a sideways jump between the box's corners (README \"Commands a thruster can follow\")", "", choices=("corner", "ray"))
     keep_in_domain: bool = _f(True, "HOCBF rows (Eq. 44-46) on the edges of Q keep the AUV inside the mission space (proposed, cbf_only)")
     margin_m: float = _f(1.0, "inflation of d_safe inside the filter only (metrics keep d_safe): the one-step relative kinematic bound 2 v_max dt, absorbing ZOH sampling and the finite slack penalty", "m", min=0.0)
     link_range_m: float = _f(0.0, "connectivity maintenance (beyond the paper; docs/design.md §4): each agent keeps its links of the spanning tree of the positions it knows (own, direct, relayed) no longer than this, by ZCBF link rows of lower priority than every collision row; set it below the acoustic range by a margin; 0: off", "m", min=0.0)
@@ -52,7 +52,7 @@ class FailsafeParams:
     """The failsafe contract of the run's engine, which every agent may rely on (README "The
     failsafe", bus/SCHEMA.md §9): a vehicle flies a command for at most ``hold_s`` from the tick
     the world first applies it; from then on, until a new command arrives, it brakes at full
-    box authority, ``clip(-v / step_s, -u_max, u_max)`` per axis (``agent.safety.braking_command``),
+    box authority, ``clip(-v / step_s, -u_max, u_max)`` per axis (``agent.qp.braking_command``),
     to a stop, and holds station. Set by the world (``world.sim.agent_setups``), not a scenario
     section."""
 
