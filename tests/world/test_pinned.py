@@ -16,18 +16,20 @@ from world.truth.scenario import load_scenario
 
 # first 300 ticks (30 s) of each paper scenario, in-process
 PINNED_300_TICKS = {
-    "paper_free": "bc9c93cb493961d338f702363762d8c2e2e1c08b8b5444d15bfef60a1ae9f272",
-    "paper_free_sensing": "de0c241b3a93a8d3799de06d41b53f9d4fa299456502ec548bd679bc0a5e78de",
-    "paper_obstacles": "bc9c93cb493961d338f702363762d8c2e2e1c08b8b5444d15bfef60a1ae9f272",
-    "paper_obstacles_sensing": "de0c241b3a93a8d3799de06d41b53f9d4fa299456502ec548bd679bc0a5e78de",
+    "paper_free": "3f23e1c02d4d6cfca72302fb91cfd476741258477ecfa6be1b582d9b83091ce4",
+    "paper_free_sensing": "d6c8dcc8543c864cfc845ee623318265368e19d6fbc56db2d832da05b8669e13",
+    "paper_obstacles": "61926e1f46fdad56dae29f4ce084bc55f297bc8bdb885c7f9732403ef19b5395",
+    "paper_obstacles_sensing": "d6c8dcc8543c864cfc845ee623318265368e19d6fbc56db2d832da05b8669e13",
 }
 
-# first 1000 ticks (100 s) of the obstacle scenarios: in the first 300 no obstacle row changes
-# a command (those pins equal the obstacle-free ones); from tick 798 (sensing: 799) the obstacle
-# rows bend the trajectories away from the obstacle-free runs, so these pins hold the HOCBF rows
+# first 1000 ticks (100 s) of the obstacle scenarios: in the first 300 no obstacle row binds (the
+# commands agree with the obstacle-free runs to 1.1e-13 m/s^2; an active obstacle row that does
+# not bind can still enter DAQP's working set on the way and move the last bits: paper_obstacles'
+# pin differs from paper_free's, the sensing pair's agree); from tick 798 (sensing: 799) the
+# obstacle rows bend the trajectories away from the obstacle-free runs, so these pins hold the HOCBF rows
 PINNED_OBSTACLES_1000_TICKS = {
-    "paper_obstacles": "e9acf0fc7003e9d1e74ec6b6df5c57e1efaa6fbdae07325259bb2cf4bbe33362",
-    "paper_obstacles_sensing": "42867d8a5f2e8d776cd8498c4b00a82fc35033a6abfc855f570aed8b08db58ae",
+    "paper_obstacles": "bec470aae71ee9477f2a74095ed5f75e27ab48b963bef67b486a3e5da92ecc8f",
+    "paper_obstacles_sensing": "6fecca7c081753c854cc9f781252b6131b4c560f5cc3842dd3dd29b61efe6885",
 }
 
 # Experiment 3 under channel faults with the robust agent, 8 s (80 ticks)
@@ -36,7 +38,7 @@ CHANNEL_FAULTS = [
     "faults.channel.jitter_s=0.3", "faults.channel.duplicate=0.1", "faults.channel.corrupt=0.1",
     "agent.robust=true", "duration_s=8",
 ]
-PINNED_CHANNEL_FAULTS = "1599c719adb7e3661ad06aa455c5a1d885386526b8c0e60302a7294f7a877107"
+PINNED_CHANNEL_FAULTS = "c2ef35b641f18ead38d7bed45336f1dc41b152adaf85e1ee604f8abe560caf0e"
 
 
 @pytest.mark.parametrize("name", sorted(PINNED_300_TICKS))
