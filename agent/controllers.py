@@ -369,7 +369,7 @@ class Controller:
         # Imported and loaded by the first controller, not with this module: the world process
         # of the Zenoh engines imports it (world.truth.loop) but runs no controller, so it needs
         # neither agent.safety nor numba (the coverage kernel).
-        from agent.safety import SafetyFilter
+        from agent.safety import Neighbours, SafetyFilter
 
         coverage.load_kernel()
         self.config = config
@@ -387,6 +387,7 @@ class Controller:
         # APF keep only the box and the velocity row (Sec. 5.3).
         keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
         self._filter = SafetyFilter(config.vehicle, config.safety, domain=config.domain if keep_in else None)
+        self._Neighbours = Neighbours  # the filter's input form (step)
         self._keep_in = keep_in
         self._seq = 0
         self._prev_ratio: tuple[float, float] | None = None
@@ -509,9 +510,7 @@ class Controller:
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
             um = [u or None for u in nbr_um] if relay else [None] * n_nbrs
-            from agent.safety import Neighbours  # loaded with SafetyFilter (__init__)
-
-            neighbours = Neighbours(map(int, ids), *nb.p.T.tolist(), nvx, nvy, margins, radii, um)
+            neighbours = self._Neighbours(map(int, ids), *nb.p.T.tolist(), nvx, nvy, margins, radii, um)
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
