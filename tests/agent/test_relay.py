@@ -207,13 +207,13 @@ def test_relay_max_entries_is_checked_against_the_message_limit():
 
 def test_the_packets_u_max_reaches_the_braking_split(monkeypatch):
     """With relay a packet carries its sender's u_max, and the safety filter gets it as u_max_j
-    (agent.safety.braking_split); a packet without it (0) leaves the own bound."""
+    (agent.cbf.braking_split); a packet without it (0) leaves the own bound."""
     ctl, s = _controller("agent.relay=true")
     seen = []
     orig = ctl._filter.filter
-    monkeypatch.setattr(ctl._filter, "filter", lambda u, p, v, nb=(), ob=(): seen.append(list(nb)) or orig(u, p, v, nb, ob))
+    monkeypatch.setattr(ctl._filter, "filter", lambda u, p, v, nb=(), ob=(): seen.append(nb.items) or orig(u, p, v, nb, ob))
     near = replace(packet(1, 10.0, p=(2480.0, 2500.0)), u_max_mps2=0.75)
     ctl.step(Observation(k=101, t=10.1, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0),
                          inbox=(near, packet(2, 10.0, p=(2400.0, 2600.0)))))
-    assert [(n[0], n[5]) for n in seen[-1]] == [(1, 0.75), (2, None)]
+    assert [(n[0], n[7]) for n in seen[-1]] == [(1, 0.75), (2, None)]  # Neighbours: (id, x, y, vx, vy, margin, r, u_max)
 
