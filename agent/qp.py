@@ -13,8 +13,10 @@ factorisation), and it finishes in a number of iterations bounded by the number 
 practice. The box and δ >= 0 are its simple bounds, the rows its general constraints.
 ``python -m bench.qp`` measures it against the exact enumeration-based active-set solver of
 tests/agent/reference_qp.py on random feasible instances of this form at 8, 16 and 32 rows and on
-the QPs of the paper's start states (``bench.safety``): the same optimum to rounding, two orders
-of magnitude faster, with a worst case that grows with the rows only linearly.
+the QPs of the paper's start states (``bench.safety``): the same optimum to 3e-13, no failure;
+at 32 rows a median of 117 us against 17.5 ms and a p99 of 211 us against 55 ms (the reference's
+fallback tries every set of at most three rows, rows^3); on the paper's start states, where most
+QPs bind one or two rows, about equal (median 20.5 against 18.9 us, p99 57 against 66 us).
 
 ``PRIMAL_TOL`` is DAQP's feasibility tolerance: a row violated by less is taken as met, so the
 optimum is exact to about that (1e-9 in the tests, against enumeration); DAQP's default, 1e-6, is
