@@ -316,9 +316,7 @@ def test_commit_id_rule():
 
 @pytest.mark.parametrize("page", [
     *PAGES,
-    pytest.param(ROOT / "bus" / "SCHEMA.md", marks=pytest.mark.xfail(
-        strict=True, reason="bus/SCHEMA.md names commit 2c9ec1f (its 'The inbox' rationale); "
-                            "its owner removes it, then this mark")),
+    ROOT / "bus" / "SCHEMA.md",
 ], ids=_rel)
 def test_no_commit_ids(page):
     found = commit_ids(page.read_text(encoding="utf-8"))
