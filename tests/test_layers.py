@@ -106,6 +106,50 @@ def test_the_truth_imports_no_engine_or_tool(module):
     assert not bad, f"{module} imports {bad}: {room} may not import {sorted(WORLD_ROOMS[room])}"
 
 
+def private_bus_uses(path: Path) -> list[str]:
+    """The private names of bus/ that ``path`` reaches: ``from bus.x import _y``, a module
+    ``bus._x``, and ``m._y`` for a name ``m`` bound to a bus module by an import."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+    bus_names: set[str] = set()
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and _top(node.module) == "bus" and not node.level:
+            if any(part.startswith("_") for part in node.module.split(".")):
+                out.append(node.module)
+            for a in node.names:
+                if a.name.startswith("_"):
+                    out.append(f"{node.module}.{a.name}")
+                elif node.module == "bus" or (FILES.get(f"{node.module}.{a.name}") is not None):
+                    bus_names.add(a.asname or a.name)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if _top(a.name) == "bus":
+                    if any(part.startswith("_") for part in a.name.split(".")):
+                        out.append(a.name)
+                    bus_names.add(a.asname or a.name)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+            base = node.value
+            while isinstance(base, ast.Attribute):
+                base = base.value
+            if isinstance(base, ast.Name) and base.id in bus_names:
+                out.append(f"{ast.unparse(node.value)}.{node.attr}")
+    return sorted(set(out))
+
+
+@pytest.mark.parametrize("module", sorted(m for m in FILES if _top(m) != "bus"))
+def test_no_module_outside_bus_uses_a_private_bus_name(module):
+    bad = private_bus_uses(FILES[module])
+    assert not bad, f"{module} uses bus internals {bad}: use bus's public names (bus/SCHEMA.md, docs/architecture.md)"
+
+
+def test_the_private_name_check_sees_each_form(tmp_path):
+    f = tmp_path / "x.py"
+    f.write_text("from bus.schema import _Records, decode\nfrom bus import schema\nimport bus.inbox as bi\n"
+                 "def g():\n    return schema._decoder, bi._check, schema.decode\n")
+    assert private_bus_uses(f) == ["bi._check", "bus.schema._Records", "schema._decoder"]
+
+
 @pytest.mark.parametrize("lib", ["zenoh", "msgpack"])
 def test_only_bus_imports_the_wire_libraries(lib):
     bad = sorted(m for m, p in FILES.items() if _top(m) != "bus" and any(_top(i) == lib for i in imports_of(p)))
