@@ -1,7 +1,7 @@
 """auvswarm.faults: the imperfect sea and the imperfect processes. Pure, seeded models;
-the world and the engines apply them.
+the world and the engines apply them. Their parameters are declared and checked with
+``decl.fields`` (an invalid one: ``decl.fields.FieldError``, "<field path>: expected X, found Y").
 
-- ``errors``    ``FaultConfigError(ValueError)``: "<field path>: expected X, found Y"
 - ``acoustics`` link physics: Thorp, Stojanovic path loss, Urick noise, SNR, BPSK, PER
 - ``channel``   ``ChannelParams`` and ``AcousticChannel`` (schedule, send, deliver, history)
 - ``process``   ``ProcessFault``, ``ProcessSchedule`` and the state machine every engine

@@ -52,12 +52,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from faults import acoustics
-from faults._fields import validate_fields
-from faults.errors import FaultConfigError
-
-
-def _f(default, doc: str, unit: str = "", **limits):
-    return field(default=default, metadata={"doc": doc, "unit": unit, **limits})
+from decl.fields import FieldError, check, declare
 
 
 SCHEDULES = ("every_step", "period", "tdma")
@@ -77,9 +72,9 @@ class PartitionWindow:
     Packets in flight when a window opens still arrive (the cut is decided at send time).
     """
 
-    t_start_s: float = _f(0.0, "window start (inclusive)", "s", min=0.0)
-    t_end_s: float = _f(0.0, "window end (exclusive)", "s", min=0.0)
-    groups: tuple[tuple[int, ...], ...] = _f((), "disjoint groups of agent indices; unlisted agents form one more group")
+    t_start_s: float = declare(0.0, "window start (inclusive)", "s", min=0.0)
+    t_end_s: float = declare(0.0, "window end (exclusive)", "s", min=0.0)
+    groups: tuple[tuple[int, ...], ...] = declare((), "disjoint groups of agent indices; unlisted agents form one more group")
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,73 +83,73 @@ class ChannelParams:
     defaults are the paper's perfect channel: every packet to every other agent at the
     next control step, no loss."""
 
-    sound_speed_mps: float = _f(1500.0, "propagation speed", "m/s", min=0.0, min_exclusive=True)
-    propagation: bool = _f(False, "add the propagation delay distance (at send time) / sound speed")
-    bitrate_bps: float = _f(0.0, "modem bit rate for air time 8 size / bitrate (0: no air time)", "bit/s", min=0.0)
-    preamble_s: float = _f(0.0, "per-packet preamble, part of the air time", "s", min=0.0)
-    latency_s: float = _f(0.0, "fixed delay on top of the physical ones", "s", min=0.0)
-    jitter_s: float = _f(0.0, "uniform jitter [0, jitter_s] added to the delay", "s", min=0.0)
-    dropout: float = _f(0.0, "independent loss probability, or mean loss rate with bursts", "", min=0.0, max=1.0)
-    burst_len: float = _f(1.0, "Gilbert-Elliott mean burst length in packets (1: independent)", "packets", min=1.0)
-    range_model: str = _f("none", "range loss model", "", choices=RANGE_MODELS)
-    range_m: float = _f(0.0, "hard cutoff, or 50 % PER range for 'snr'/'logistic' (0: unlimited)", "m", min=0.0)
-    duplicate: float = _f(0.0, "duplication probability", "", min=0.0, max=1.0)
-    reorder: float = _f(0.0, "probability a packet is held back an extra delay", "", min=0.0, max=1.0)
-    corrupt: float = _f(0.0, "probability of flipped bytes (decoders must reject)", "", min=0.0, max=1.0)
-    schedule: str = _f("every_step", "transmit schedule", "", choices=SCHEDULES)
-    period_s: float = _f(0.0, "fixed transmit period for schedule='period'", "s", min=0.0)
-    slot_s: float = _f(0.0, "TDMA slot length for schedule='tdma' (cycle = n_agents slots)", "s", min=0.0)
+    sound_speed_mps: float = declare(1500.0, "propagation speed", "m/s", min=0.0, min_exclusive=True)
+    propagation: bool = declare(False, "add the propagation delay distance (at send time) / sound speed")
+    bitrate_bps: float = declare(0.0, "modem bit rate for air time 8 size / bitrate (0: no air time)", "bit/s", min=0.0)
+    preamble_s: float = declare(0.0, "per-packet preamble, part of the air time", "s", min=0.0)
+    latency_s: float = declare(0.0, "fixed delay on top of the physical ones", "s", min=0.0)
+    jitter_s: float = declare(0.0, "uniform jitter [0, jitter_s] added to the delay", "s", min=0.0)
+    dropout: float = declare(0.0, "independent loss probability, or mean loss rate with bursts", "", min=0.0, max=1.0)
+    burst_len: float = declare(1.0, "Gilbert-Elliott mean burst length in packets (1: independent)", "packets", min=1.0)
+    range_model: str = declare("none", "range loss model", "", choices=RANGE_MODELS)
+    range_m: float = declare(0.0, "hard cutoff, or 50 % PER range for 'snr'/'logistic' (0: unlimited)", "m", min=0.0)
+    duplicate: float = declare(0.0, "duplication probability", "", min=0.0, max=1.0)
+    reorder: float = declare(0.0, "probability a packet is held back an extra delay", "", min=0.0, max=1.0)
+    corrupt: float = declare(0.0, "probability of flipped bytes (decoders must reject)", "", min=0.0, max=1.0)
+    schedule: str = declare("every_step", "transmit schedule", "", choices=SCHEDULES)
+    period_s: float = declare(0.0, "fixed transmit period for schedule='period'", "s", min=0.0)
+    slot_s: float = declare(0.0, "TDMA slot length for schedule='tdma' (cycle = n_agents slots)", "s", min=0.0)
     # --- the fault and range models' details (defaults keep the perfect channel) ---
-    reorder_hold_s: float = _f(1.0, "a reordered copy is held back a uniform [0, reorder_hold_s] extra", "s", min=0.0)
-    duplicate_delay_s: float = _f(0.5, "a duplicate arrives a uniform [0, duplicate_delay_s] after the original", "s", min=0.0)
-    cliff_width_m: float = _f(50.0, "logistic cliff width for range_model='logistic'", "m", min=0.0, min_exclusive=True)
-    freq_khz: float = _f(25.0, "carrier frequency for range_model='snr'", "kHz", min=0.0, min_exclusive=True)
-    source_level_db: float = _f(170.0, "source level for 'snr' (cancels out in the calibration at range_m)", "dB re 1 uPa @ 1 m")
-    bandwidth_hz: float = _f(5000.0, "receiver bandwidth for 'snr'", "Hz", min=0.0, min_exclusive=True)
-    spreading_k: float = _f(1.5, "path-loss spreading exponent k for 'snr' (1.5: practical)", "", min=1.0, max=2.0)
-    shipping: float = _f(0.5, "Urick shipping activity s for 'snr'", "", min=0.0, max=1.0)
-    wind_mps: float = _f(0.0, "wind speed for the Urick noise of 'snr'", "m/s", min=0.0)
-    snr_ref_bytes: int = _f(64, "packet size at which 'snr' has PER = 0.5 at range_m", "B", min=1)
-    partitions: tuple[PartitionWindow, ...] = _f((), "partition windows (PartitionWindow)")
+    reorder_hold_s: float = declare(1.0, "a reordered copy is held back a uniform [0, reorder_hold_s] extra", "s", min=0.0)
+    duplicate_delay_s: float = declare(0.5, "a duplicate arrives a uniform [0, duplicate_delay_s] after the original", "s", min=0.0)
+    cliff_width_m: float = declare(50.0, "logistic cliff width for range_model='logistic'", "m", min=0.0, min_exclusive=True)
+    freq_khz: float = declare(25.0, "carrier frequency for range_model='snr'", "kHz", min=0.0, min_exclusive=True)
+    source_level_db: float = declare(170.0, "source level for 'snr' (cancels out in the calibration at range_m)", "dB re 1 uPa @ 1 m")
+    bandwidth_hz: float = declare(5000.0, "receiver bandwidth for 'snr'", "Hz", min=0.0, min_exclusive=True)
+    spreading_k: float = declare(1.5, "path-loss spreading exponent k for 'snr' (1.5: practical)", "", min=1.0, max=2.0)
+    shipping: float = declare(0.5, "Urick shipping activity s for 'snr'", "", min=0.0, max=1.0)
+    wind_mps: float = declare(0.0, "wind speed for the Urick noise of 'snr'", "m/s", min=0.0)
+    snr_ref_bytes: int = declare(64, "packet size at which 'snr' has PER = 0.5 at range_m", "B", min=1)
+    partitions: tuple[PartitionWindow, ...] = declare((), "partition windows (PartitionWindow)")
 
 
 def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str = "faults.channel") -> None:
-    """Check ``params`` for a swarm of ``n_agents``; raise ``FaultConfigError`` naming
+    """Check ``params`` for a swarm of ``n_agents``; raise ``FieldError`` naming
     the field path, the expected and the found value."""
-    validate_fields(params, path)
+    check(params, path)
     p = params
     if p.schedule == "period" and not p.period_s > 0.0:
-        raise FaultConfigError(f"{path}.period_s", "> 0 with schedule = 'period'", p.period_s)
+        raise FieldError(f"{path}.period_s", "> 0 with schedule = 'period'", p.period_s)
     if p.schedule == "tdma" and not p.slot_s > 0.0:
-        raise FaultConfigError(f"{path}.slot_s", "> 0 with schedule = 'tdma'", p.slot_s)
+        raise FieldError(f"{path}.slot_s", "> 0 with schedule = 'tdma'", p.slot_s)
     if p.range_model in ("snr", "logistic") and not p.range_m > 0.0:
-        raise FaultConfigError(f"{path}.range_m", f"> 0 with range_model = {p.range_model!r}", p.range_m)
+        raise FieldError(f"{path}.range_m", f"> 0 with range_model = {p.range_model!r}", p.range_m)
     limit = p.burst_len / (1.0 + p.burst_len)
     if p.burst_len > 1.0 and limit < p.dropout < 1.0:
-        raise FaultConfigError(f"{path}.dropout", f"<= burst_len / (1 + burst_len) = {limit:.6g} for Gilbert-Elliott "
+        raise FieldError(f"{path}.dropout", f"<= burst_len / (1 + burst_len) = {limit:.6g} for Gilbert-Elliott "
                                f"bursts with burst_len = {p.burst_len:g} (a good run lasts at least one packet), or 1",
                                p.dropout)
     if not isinstance(p.partitions, tuple):
-        raise FaultConfigError(f"{path}.partitions", "a tuple of PartitionWindow", p.partitions)
+        raise FieldError(f"{path}.partitions", "a tuple of PartitionWindow", p.partitions)
     for w, win in enumerate(p.partitions):
         wpath = f"{path}.partitions[{w}]"
         if not isinstance(win, PartitionWindow):
-            raise FaultConfigError(wpath, "a PartitionWindow", win)
-        validate_fields(win, wpath)
+            raise FieldError(wpath, "a PartitionWindow", win)
+        check(win, wpath)
         if not win.t_end_s > win.t_start_s:
-            raise FaultConfigError(f"{wpath}.t_end_s", f"> t_start_s = {win.t_start_s:g}", win.t_end_s)
+            raise FieldError(f"{wpath}.t_end_s", f"> t_start_s = {win.t_start_s:g}", win.t_end_s)
         seen: dict[int, str] = {}
         if not isinstance(win.groups, tuple):
-            raise FaultConfigError(f"{wpath}.groups", "a tuple of tuples of agent indices", win.groups)
+            raise FieldError(f"{wpath}.groups", "a tuple of tuples of agent indices", win.groups)
         for g, group in enumerate(win.groups):
             if not isinstance(group, tuple):
-                raise FaultConfigError(f"{wpath}.groups[{g}]", "a tuple of agent indices", group)
+                raise FieldError(f"{wpath}.groups[{g}]", "a tuple of agent indices", group)
             for m, agent in enumerate(group):
                 apath = f"{wpath}.groups[{g}][{m}]"
                 if isinstance(agent, bool) or not isinstance(agent, int) or not 0 <= agent < n_agents:
-                    raise FaultConfigError(apath, f"an agent index in [0, {n_agents - 1}]", agent)
+                    raise FieldError(apath, f"an agent index in [0, {n_agents - 1}]", agent)
                 if agent in seen:
-                    raise FaultConfigError(apath, f"each agent in one group only (already in {seen[agent]})", agent)
+                    raise FieldError(apath, f"each agent in one group only (already in {seen[agent]})", agent)
                 seen[agent] = f"groups[{g}]"
 
 
@@ -354,11 +349,11 @@ class AcousticChannel:
     def __init__(self, params: ChannelParams, n_agents: int, rng: np.random.Generator, *,
                  step_s: float = 0.1, history: bool = True) -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-            raise FaultConfigError("n_agents", "an integer >= 1", n_agents)
+            raise FieldError("n_agents", "an integer >= 1", n_agents)
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng: expected a numpy.random.Generator, found {type(rng).__name__}")
         if not (isinstance(step_s, (int, float)) and math.isfinite(step_s) and step_s > 0):
-            raise FaultConfigError("step_s", "a finite number > 0", step_s)
+            raise FieldError("step_s", "a finite number > 0", step_s)
         validate_channel_params(params, n_agents=n_agents)
         self.params = params
         self.n_agents = n_agents

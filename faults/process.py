@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from faults._fields import validate_fields
-from faults.errors import FaultConfigError
+from decl.fields import FieldError, check, declare
 
 STATUSES = ("alive", "frozen", "dead")
 TIME_EPS_S = 1e-9
@@ -59,12 +58,11 @@ PROCESS_ACTIONS = tuple(a for a, rule in RULES.items() if rule.scheduled)
 class ProcessFault:
     """At simulated time ``t_s`` apply ``action`` to agent ``agent``."""
 
-    t_s: float = field(default=0.0, metadata={"doc": "when", "unit": "s", "min": 0.0})
-    agent: int = field(default=0, metadata={"doc": "agent index", "min": 0})
-    action: str = field(default="kill", metadata={"doc": "what", "choices": PROCESS_ACTIONS})
-    for_s: float = field(default=0.0, metadata={"doc": "freeze only: thaw this long after t_s (0: until a thaw "
-                                                       "entry), so that one entry is one fault", "unit": "s",
-                                                "min": 0.0})
+    t_s: float = declare(0.0, "when", "s", min=0.0)
+    agent: int = declare(0, "agent index", min=0)
+    action: str = declare("kill", "what", choices=PROCESS_ACTIONS)
+    for_s: float = declare(0.0, "freeze only: thaw this long after t_s (0: until a thaw entry), so that one entry "
+                           "is one fault", "s", min=0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,7 +117,7 @@ class ProcessState:
 class ProcessSchedule:
     """A validated, time-sorted schedule of process faults for ``n_agents`` agents.
 
-    Validation (``FaultConfigError`` naming ``<path>[i].<field>``, expected and found):
+    Validation (``FieldError`` naming ``<path>[i].<field>``, expected and found):
     each entry a ``ProcessFault`` with finite ``t_s >= 0``, ``agent`` in [0, n_agents),
     ``action`` in ``PROCESS_ACTIONS``, ``for_s`` 0 unless the action is a freeze; times
     non-decreasing (faults at equal times apply in the given order); every action a valid
@@ -130,7 +128,7 @@ class ProcessSchedule:
 
     def __init__(self, faults: Sequence[ProcessFault], n_agents: int, *, path: str = "faults.process") -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-            raise FaultConfigError("n_agents", "an integer >= 1", n_agents)
+            raise FieldError("n_agents", "an integer >= 1", n_agents)
         self.n_agents = n_agents
         state = ProcessState.initial(n_agents)
         prev_t = -math.inf
@@ -138,13 +136,13 @@ class ProcessSchedule:
         for i, fault in enumerate(faults):
             where = f"{path}[{i}]"
             if not isinstance(fault, ProcessFault):
-                raise FaultConfigError(where, "a ProcessFault", fault)
-            validate_fields(fault, where)
+                raise FieldError(where, "a ProcessFault", fault)
+            check(fault, where)
             if fault.for_s and fault.action != "freeze":
-                raise FaultConfigError(f"{where}.for_s", f"0 for action {fault.action!r} (a duration is a freeze's)",
+                raise FieldError(f"{where}.for_s", f"0 for action {fault.action!r} (a duration is a freeze's)",
                                        fault.for_s)
             if fault.t_s < prev_t:
-                raise FaultConfigError(f"{where}.t_s", f"faults sorted by time (>= {prev_t:g}, the previous t_s)",
+                raise FieldError(f"{where}.t_s", f"faults sorted by time (>= {prev_t:g}, the previous t_s)",
                                        fault.t_s)
             prev_t = fault.t_s
             expanded.append((fault.t_s, len(expanded), fault, where, f"{where}.action"))
@@ -154,10 +152,10 @@ class ProcessSchedule:
         expanded.sort(key=lambda e: (e[0], e[1]))
         for _, _, fault, where, action_key in expanded:
             if fault.agent >= n_agents:
-                raise FaultConfigError(f"{where}.agent", f"an agent index in [0, {n_agents - 1}]", fault.agent)
+                raise FieldError(f"{where}.agent", f"an agent index in [0, {n_agents - 1}]", fault.agent)
             if not state.can_apply(fault.agent, fault.action):
                 valid = ", ".join(map(repr, state.allowed(fault.agent, scheduled_only=True)))
-                raise FaultConfigError(action_key, f"one of {valid} for agent {fault.agent}, which is "
+                raise FieldError(action_key, f"one of {valid} for agent {fault.agent}, which is "
                                        f"{state.status[fault.agent]!r} at t = {fault.t_s:g} s", fault.action)
             state = state.apply(fault.agent, fault.action)[0]
         self.faults: tuple[ProcessFault, ...] = tuple(e[2] for e in expanded)

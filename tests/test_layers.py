@@ -1,7 +1,8 @@
 """The package's layers point one way (docs/architecture.md): read from the source with ``ast``.
 
 Every ``import`` and ``from ... import`` of the package's modules counts, at module level
-and inside functions alike: ``agent`` imports nothing from ``world`` or ``faults``, only
+and inside functions alike: ``decl`` (the field declarations and their validator) imports none of the others,
+``agent`` imports nothing from ``world`` or ``faults``, only
 ``bus`` imports zenoh or msgpack, and no module of the package reaches itself again
 through its imports (no cycle).
 """
@@ -14,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("agent", "bus", "world", "faults")
+PACKAGES = ("decl", "agent", "bus", "world", "faults")
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:
@@ -83,8 +84,8 @@ def _top(name: str) -> str:
 
 
 # what each package may import of the others (docs/architecture.md, "Layers")
-ALLOWED = {"bus": {"bus"}, "faults": {"faults"}, "agent": {"agent", "bus"},
-           "world": {"world", "agent", "bus", "faults"}}
+ALLOWED = {"decl": {"decl"}, "bus": {"bus", "decl"}, "faults": {"faults", "decl"}, "agent": {"agent", "bus", "decl"},
+           "world": {"world", "agent", "bus", "faults", "decl"}}
 
 
 @pytest.mark.parametrize("module", sorted(FILES))

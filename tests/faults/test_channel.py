@@ -22,7 +22,7 @@ from bus.messages import Packet
 from faults import acoustics
 from faults.channel import (DRAWS_PER_RECEIVER, AcousticChannel, ChannelEvent, ChannelParams, ChannelTally, Delivery,
                             PartitionWindow, corrupt_bytes, history_violations)
-from faults.errors import FaultConfigError
+from decl.fields import FieldError
 
 DT = 0.1
 
@@ -204,7 +204,7 @@ def test_gilbert_elliott_mean_burst_length_and_stationary_loss():
 
 
 def test_gilbert_elliott_infeasible_dropout_is_rejected():
-    with pytest.raises(FaultConfigError) as err:
+    with pytest.raises(FieldError) as err:
         AcousticChannel(ChannelParams(dropout=0.9, burst_len=2.0), 3, np.random.default_rng(0))
     assert str(err.value) == ("faults.channel.dropout: expected <= burst_len / (1 + burst_len) = 0.666667 for "
                               "Gilbert-Elliott bursts with burst_len = 2 (a good run lasts at least one packet), "
@@ -384,7 +384,7 @@ def test_partition_cuts_exactly_the_cross_group_pairs_inside_the_window():
      "faults.channel.partitions[0].groups: expected a tuple of tuples of agent indices, found [[0]]"),
 ])
 def test_partition_validation(window, message):
-    with pytest.raises(FaultConfigError) as err:
+    with pytest.raises(FieldError) as err:
         AcousticChannel(ChannelParams(partitions=(window,)), 5, np.random.default_rng(0))
     assert str(err.value) == message
 
@@ -449,18 +449,18 @@ def test_bad_arguments_are_rejected_with_named_fields():
 
 
 @pytest.mark.parametrize("params, message", [
-    (ChannelParams(dropout=1.5), "faults.channel.dropout: expected <= 1.0, found 1.5"),
-    (ChannelParams(dropout=math.nan), "faults.channel.dropout: expected a finite number, found nan"),
+    (ChannelParams(dropout=1.5), "faults.channel.dropout: expected a number in [0, 1], found 1.5"),
+    (ChannelParams(dropout=math.nan), "faults.channel.dropout: expected a number in [0, 1], found nan"),
     (ChannelParams(range_model="sonar"),
      "faults.channel.range_model: expected one of 'none', 'hard', 'snr', 'logistic', found 'sonar'"),
     (ChannelParams(schedule="tdma"), "faults.channel.slot_s: expected > 0 with schedule = 'tdma', found 0.0"),
     (ChannelParams(schedule="period"), "faults.channel.period_s: expected > 0 with schedule = 'period', found 0.0"),
     (ChannelParams(range_model="snr"), "faults.channel.range_m: expected > 0 with range_model = 'snr', found 0.0"),
     (ChannelParams(propagation=1), "faults.channel.propagation: expected a boolean, found 1"),
-    (ChannelParams(sound_speed_mps=0.0), "faults.channel.sound_speed_mps: expected > 0.0, found 0.0"),
+    (ChannelParams(sound_speed_mps=0.0), "faults.channel.sound_speed_mps: expected a finite number > 0, found 0.0"),
 ])
 def test_channel_params_validation_messages(params, message):
-    with pytest.raises(FaultConfigError) as err:
+    with pytest.raises(FieldError) as err:
         AcousticChannel(params, 3, np.random.default_rng(0))
     assert str(err.value) == message
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from faults.errors import FaultConfigError
+from decl.fields import FieldError
 from faults.process import PROCESS_ACTIONS, RULES, ProcessFault, ProcessSchedule, ProcessState, Transition
 
 F = ProcessFault
@@ -64,21 +64,21 @@ def test_state_machine_replays_due_faults():
     ([F(2.0, 0, "kill"), F(1.0, 1, "kill")],
      "faults.process[1].t_s: expected faults sorted by time (>= 2, the previous t_s), found 1.0"),
     ([F(1.0, 5, "kill")], "faults.process[0].agent: expected an agent index in [0, 2], found 5"),
-    ([F(1.0, -1, "kill")], "faults.process[0].agent: expected >= 0, found -1"),
+    ([F(1.0, -1, "kill")], "faults.process[0].agent: expected an integer >= 0, found -1"),
     ([F(1.0, 0, "pause")],
      "faults.process[0].action: expected one of 'kill', 'freeze', 'thaw', 'restart', found 'pause'"),
-    ([F(-1.0, 0, "kill")], "faults.process[0].t_s: expected >= 0.0, found -1.0"),
-    ([F(math.inf, 0, "kill")], "faults.process[0].t_s: expected a finite number, found inf"),
+    ([F(-1.0, 0, "kill")], "faults.process[0].t_s: expected a finite number >= 0, found -1.0"),
+    ([F(math.inf, 0, "kill")], "faults.process[0].t_s: expected a finite number >= 0, found inf"),
     ([F(1.0, 0, "thaw")],
      "faults.process[0].action: expected one of 'kill', 'freeze', 'restart' for agent 0, which is 'alive' "
      "at t = 1 s, found 'thaw'"),
     ([F(1.0, 0, "kill"), F(2.0, 0, "freeze")],
      "faults.process[1].action: expected one of 'restart' for agent 0, which is 'dead' at t = 2 s, found 'freeze'"),
-    ([F(1.0, 0.5, "kill")], "faults.process[0].agent: expected an integer, found 0.5"),
-    ([(1.0, 0, "kill")], "faults.process[0]: expected a ProcessFault, found (1.0, 0, 'kill')"),
+    ([F(1.0, 0.5, "kill")], "faults.process[0].agent: expected an integer >= 0, found 0.5"),
+    ([(1.0, 0, "kill")], "faults.process[0]: expected a ProcessFault, found [1.0, 0, 'kill']"),
 ])
 def test_validation_names_the_field_the_expected_and_the_found_value(faults, message):
-    with pytest.raises(FaultConfigError) as err:
+    with pytest.raises(FieldError) as err:
         ProcessSchedule(faults, 3)
     assert str(err.value) == message
     assert isinstance(err.value, ValueError)
@@ -119,13 +119,13 @@ def test_allowed_lists_exactly_the_applicable_actions_and_restart_is_always_one(
 
 def test_reports_are_not_schedulable():
     assert PROCESS_ACTIONS == ("kill", "freeze", "thaw", "restart")
-    with pytest.raises(FaultConfigError, match=r"^faults.process\[0\].action: expected one of 'kill', 'freeze', "
+    with pytest.raises(FieldError, match=r"^faults.process\[0\].action: expected one of 'kill', 'freeze', "
                                                r"'thaw', 'restart', found 'dead'$"):
         ProcessSchedule([F(1.0, 0, "dead")], 1)
 
 
 def test_custom_path_prefix():
-    with pytest.raises(FaultConfigError, match=r"^scenario.process\[0\].agent"):
+    with pytest.raises(FieldError, match=r"^scenario.process\[0\].agent"):
         ProcessSchedule([F(0.0, 9, "kill")], 2, path="scenario.process")
 
 
@@ -166,12 +166,12 @@ def test_a_freeze_for_a_duration_is_a_freeze_and_a_thaw():
 @pytest.mark.parametrize("faults, message", [
     ([F(1.0, 0, "kill", for_s=5.0)], "faults.process[0].for_s: expected 0 for action 'kill' (a duration is a "
                                      "freeze's), found 5.0"),
-    ([F(1.0, 0, "freeze", for_s=-1.0)], "faults.process[0].for_s: expected >= 0.0, found -1.0"),
+    ([F(1.0, 0, "freeze", for_s=-1.0)], "faults.process[0].for_s: expected a finite number >= 0, found -1.0"),
     ([F(1.0, 0, "freeze", for_s=5.0), F(2.0, 0, "kill")],
      "faults.process[0].for_s (its thaw): expected one of 'restart' for agent 0, which is 'dead' at t = 6 s, "
      "found 'thaw'"),
 ])
 def test_a_freeze_duration_is_validated(faults, message):
-    with pytest.raises(FaultConfigError) as err:
+    with pytest.raises(FieldError) as err:
         ProcessSchedule(faults, 3)
     assert str(err.value) == message

@@ -43,13 +43,13 @@ import os
 import re
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from world.errors import EngineError, ScenarioError
 from world.tools.sweep_plots import MAIN_METRICS
+from world.truth.scenario import parse_value
 
 __all__ = ["GridPoint", "SweepResult", "build_grid", "check_dask_address", "format_value", "parse_vary",
            "parse_value", "split_values", "sweep", "MAIN_METRICS"]
@@ -73,15 +73,6 @@ DASK_CONNECT_S = 30.0  # how long a Dask sweep tries to reach its scheduler
 
 
 # ----------------------------------------------------------------------------- the grid
-
-def parse_value(text: str) -> Any:
-    """A ``--vary`` / ``--set`` value: a TOML value (``0.3``, ``true``, ``[1, 2]``,
-    ``"lloyd"``), falling back to the bare string (``lloyd``), as ``--set`` does."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
 
 def split_values(text: str) -> list[str]:
     """Split ``V1,V2,...`` on the commas outside brackets, braces and quotes, so a value
