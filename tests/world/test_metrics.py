@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from world.truth.metrics import (
-    OnlineMetrics, compute_metrics, ctime, input_metrics, obstacle_distance, pair_distance_min, ratio_spread,
+    compute_metrics, ctime, input_metrics, obstacle_distance, pair_distance_min, ratio_spread,
 )
+
+from tests.world.reference_metrics import OnlineMetrics
 
 
 def test_ratio_spread_is_population_std():
