@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 from bus import schema  # noqa: E402
 from bus.messages import Decision, Diagnostics, Packet  # noqa: E402
 from world.truth.loop import run_loop  # noqa: E402
+from world.truth.recording import RecordingSink  # noqa: E402
 from world.errors import ScenarioError  # noqa: E402
 from world.truth.scenario import load_scenario  # noqa: E402
 
@@ -113,7 +114,7 @@ def scenario_for(path: str, n: int, duration: float, overrides: list[str]):
 
 def measure(sc, tmp: Path, tag: str) -> dict:
     pool = StandInAgents(sc.swarm.n)
-    summary = run_loop(sc, pool, tmp / tag, progress=False)
+    summary = run_loop(sc, pool, [RecordingSink(sc, tmp / tag, engine=pool.name)], progress=False)
     ticks = summary["ticks"]
     return {"world_ms": (pool.loop_s - pool.agent_s) / ticks * 1e3, "encode_ms": pool.encode_s / ticks * 1e3,
             "sha": summary["trajectory_sha256"], "delivered": summary["packets_delivered"]}

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from world.truth.loop import InprocAgents, run_inproc
-from world.truth.recording import load_run
+from world.truth.recording import RecordingSink, load_run, read_summary
 from world.truth.scenario import load_scenario
 from world.truth.sim import World
 
@@ -109,16 +111,23 @@ def test_the_channel_history_is_built_for_the_recorder_or_a_live_view_only(tmp_p
     assert w.channel.tally.sent == 10 and w.channel.tally.delivered == 20
     assert World(_scenario()).channel.history
 
-    class View:  # what run_loop hands a live view (world.tools.viewer.LiveView.tick)
+    class View:  # a sink that reads the packet events, as world.tools.viewer.LiveView does
+        events = True
         kinds: set = set()
+        closed = None
 
-        def tick(self, world, res):
+        def on_tick(self, world, res):
             self.kinds |= {e.kind for e in res.events}
+
+        def on_close(self, world, summary):
+            self.closed = summary
 
     view = View()
     sc = _scenario("run.record_packets=false", "duration_s=0.5")
-    run_loop(sc, InprocAgents(sc), tmp_path / "view", progress=False, view=view)
+    summary = run_loop(sc, InprocAgents(sc), [RecordingSink(sc, tmp_path / "view", engine="inproc"), view],
+                       progress=False)
     assert view.kinds == {"send", "deliver"} and load_run(tmp_path / "view").packets.size == 0
+    assert view.closed is summary and read_summary(tmp_path / "view") == json.loads(json.dumps(summary))
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -180,7 +189,7 @@ def test_run_loop_sends_each_tick_before_recording_the_previous_and_an_abort_los
     ref = load_run(_run(sc, tmp_path / "ref"))
     pool = _FailingSend(sc, fail_at=7)
     with pytest.raises(KeyboardInterrupt, match="abort at tick 7"):
-        run_loop(sc, pool, tmp_path / "aborted", progress=False)
+        run_loop(sc, pool, [RecordingSink(sc, tmp_path / "aborted", engine="inproc")], progress=False)
     assert pool.sent == list(range(7))
     run = load_run(tmp_path / "aborted")
     # ticks 0..6 were applied (tick 6 before tick 7's send failed): all of them recorded, as in the full run

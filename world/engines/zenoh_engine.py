@@ -99,7 +99,7 @@ from bus.session import (
 )
 from world.truth.loop import ExchangePool, run_loop
 from world.errors import EngineError
-from world.truth.recording import check_new_run_dir, write_summary
+from world.truth.recording import RecordingSink, check_new_run_dir, write_summary
 from world.truth.scenario import Scenario
 from world.truth.sim import World, agent_setups, failsafe_hold_steps
 
@@ -982,7 +982,8 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                 startup_s = None if t_start is None else time.perf_counter() - t_start
                 start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
                 cpu0 = _cpu_now(procs)
-                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite, view=view)
+                sinks = [RecordingSink(scenario, out_dir, engine=pool.name, overwrite=overwrite)]
+                summary = run_loop(scenario, pool, sinks + ([view] if view is not None else []), progress=progress)
                 cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
                 memory = _memory_mb(procs)  # the agents still run: before stop
                 stop_pub.put(Stop(reason="done"))

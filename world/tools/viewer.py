@@ -639,6 +639,14 @@ class LiveView:
         self._events_seen += len(new)
         self.show(frame_from_tick(res, new))
 
+    # a sink of the run loop (world.truth.loop.Sink): it shows the packet events; whoever opened
+    # the view closes it
+    events = True
+    on_tick = tick
+
+    def on_close(self, world, summary) -> None:
+        pass
+
     def show(self, f: Frame) -> None:
         """Publish frame ``f`` (scene when due) to the subscribed clients."""
         if self.listener.static_due:

@@ -3,7 +3,8 @@
 An engine is a way to get tick k's decisions from the agents: by function call
 (``InprocAgents``), or over Zenoh (``world.engines.zenoh_engine``). The loop, the world, the
 recording and the summary are the same code for all of them, which is what makes
-``inproc`` and ``lockstep`` produce identical trajectories.
+``inproc`` and ``lockstep`` produce identical trajectories. What sees the ticks (the
+recording, a live view) is a :class:`Sink` the engine hands the loop.
 
 The world stays an object with a transition (``World.observe`` / ``World.apply``), not an
 explicit state and a pure ``step(state, decisions)``: the engines already meet it only
@@ -16,6 +17,8 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -24,11 +27,11 @@ import numpy as np
 from agent.setup import step_timed
 from bus.messages import Decision, Observation
 from world.truth import metrics as metrics_mod
-from world.truth.recording import Recorder, trajectory_sha256, write_summary
-from world.truth.scenario import Scenario, scenario_to_dict, digest
-from world.truth.sim import World, agent_setups, density_of
+from world.truth.recording import RecordingSink, trajectory_sha256
+from world.truth.scenario import Scenario, digest
+from world.truth.sim import TickResult, World, agent_setups, density_of
 
-__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "run_loop", "run_inproc", "summarise"]
+__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "run_loop", "run_inproc", "summarise"]
 
 
 class AgentPool(Protocol):
@@ -101,95 +104,121 @@ def _progress(total: int, enabled: bool | None):
     return tqdm(total=total, unit="tick", dynamic_ncols=True, file=sys.stderr, leave=True)
 
 
-def run_loop(scenario: Scenario, pool: AgentPool, out_dir: str | Path, *,
-             progress: bool | None = None, overwrite: bool = False, view=None) -> dict:
-    """Run ``scenario`` to its end with decisions from ``pool``; write the run directory
-    (resolved scenario, recording, summary.json) and return the summary. ``view``
-    (``world.tools.viewer.LiveView``) is shown every tick after it is recorded. The channel builds
-    its event history for the recorder (``run.record_packets``) or the view only; the
-    summary's packet counts and ages come from its tally (``faults.channel.ChannelTally``)."""
+class Sink(Protocol):
+    """What sees every applied tick: the run directory (``world.truth.recording.RecordingSink``),
+    a live view (``world.tools.viewer.LiveView``). ``events``: whether it reads the tick's packet
+    events (the channel builds its event history only for such a sink). ``on_close`` comes once,
+    also after an abort (``summary`` None then)."""
+
+    events: bool
+
+    def on_tick(self, world: World, res: TickResult) -> None: ...
+
+    def on_close(self, world: World, summary: dict | None) -> None: ...
+
+
+@dataclass
+class RunArrays:
+    """The run's arrays, row k = tick k: ``t`` (K,) s, ``p`` / ``v`` (K, N, 2) the true state,
+    ``u`` (K, N, 2) the applied commands, the agents' diagnostics ``ratio``, ``area``,
+    ``compute_ms``, ``slack``, ``info_age`` (K, N) (NaN where an agent gave none; ``ratio`` and
+    ``area`` then keep the agent's last value) and ``alive`` (K, N)."""
+
+    t: np.ndarray
+    p: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    ratio: np.ndarray
+    area: np.ndarray
+    compute_ms: np.ndarray
+    slack: np.ndarray
+    info_age: np.ndarray
+    alive: np.ndarray
+
+    @classmethod
+    def empty(cls, n_ticks: int, n: int, dt: float) -> "RunArrays":
+        K = n_ticks
+        return cls(t=np.arange(K) * dt, p=np.empty((K, n, 2)), v=np.empty((K, n, 2)), u=np.empty((K, n, 2)),
+                   ratio=np.full((K, n), np.nan), area=np.full((K, n), np.nan), compute_ms=np.full((K, n), np.nan),
+                   slack=np.zeros((K, n)), info_age=np.full((K, n), np.nan), alive=np.ones((K, n), dtype=bool))
+
+    def record(self, k: int, res: TickResult) -> None:
+        """Row k from the applied tick ``res``."""
+        self.p[k], self.v[k], self.u[k], self.alive[k] = res.p, res.v, res.u, res.alive
+        diags = [None if d is None else d.diagnostics for d in res.decisions]
+        if None not in diags:  # every agent decided: one row assignment per array
+            self.ratio[k] = [d.ratio for d in diags]
+            self.area[k] = [d.area_m2 for d in diags]
+            self.compute_ms[k] = [d.compute_ms for d in diags]
+            self.slack[k] = [d.slack for d in diags]
+            self.info_age[k] = [d.info_age_s for d in diags]
+            return
+        for i, d in enumerate(diags):
+            if d is not None:
+                self.ratio[k, i], self.area[k, i], self.compute_ms[k, i] = d.ratio, d.area_m2, d.compute_ms
+                self.slack[k, i], self.info_age[k, i] = d.slack, d.info_age_s
+            elif k:
+                self.ratio[k, i], self.area[k, i] = self.ratio[k - 1, i], self.area[k - 1, i]
+
+
+def run_loop(scenario: Scenario, pool: AgentPool, sinks: Sequence[Sink] = (), *,
+             progress: bool | None = None) -> dict:
+    """Run ``scenario`` to its end with decisions from ``pool``, hand every applied tick to
+    ``sinks`` (in order) and return the summary (:func:`summarise`). The channel builds its
+    event history only when a sink reads it; the summary's packet counts and ages come from
+    its tally (``faults.channel.ChannelTally``). The pool and the sinks are closed on the way
+    out, also after an error."""
     s = scenario
-    world = World(s, history=s.run.record_packets or view is not None)
-    n, K = world.n, world.n_ticks
-    P = np.empty((K, n, 2))
-    V = np.empty((K, n, 2))
-    U = np.empty((K, n, 2))
-    R = np.full((K, n), np.nan)
-    A = np.full((K, n), np.nan)
-    C = np.full((K, n), np.nan)
-    S = np.zeros((K, n))
-    AGE = np.full((K, n), np.nan)
-    ALIVE = np.ones((K, n), dtype=bool)
-    T = np.arange(K) * world.dt
-    bar = _progress(K, progress)
-    online_cv = math.nan
-    wall0 = time.perf_counter()
-    with Recorder(out_dir, scenario_to_dict(s), n, flush_every_s=s.run.flush_every_s,
-                  overwrite=overwrite, record_packets=s.run.record_packets) as rec:
-        rec.set_meta("engine", pool.name)
-        rec.set_meta("controller", s.agent.controller)
+    summary = world = None
+    try:
+        world = World(s, history=any(sink.events for sink in sinks))
+        K = world.n_ticks
+        run = RunArrays.empty(K, world.n, world.dt)
+        bar = _progress(K, progress)
+        wall0 = time.perf_counter()
         try:
             if K:
                 pool.send(world, world.observe())
             for k in range(K):
-                decisions = pool.collect(world)
-                res = world.apply(decisions)
+                res = world.apply(pool.collect(world))
                 try:
                     if k + 1 < K:
                         # tick k+1 goes out first: the agents compute it while tick k is recorded
                         pool.send(world, world.observe())
                 finally:  # an abort while sending still records the tick that was applied
-                    diags = [None if d is None else d.diagnostics for d in res.decisions]
-                    rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
-                    if res.events:
-                        rec.record_packet_events(res.events)
-                    P[k], V[k], U[k], ALIVE[k] = res.p, res.v, res.u, res.alive
-                    if None not in diags:  # every agent decided: one row assignment per array
-                        R[k] = [d.ratio for d in diags]
-                        A[k] = [d.area_m2 for d in diags]
-                        C[k] = [d.compute_ms for d in diags]
-                        S[k] = [d.slack for d in diags]
-                        AGE[k] = [d.info_age_s for d in diags]
-                    else:
-                        for i, d in enumerate(diags):
-                            if d is not None:
-                                R[k, i], A[k, i], C[k, i], S[k, i] = d.ratio, d.area_m2, d.compute_ms, d.slack
-                                AGE[k, i] = d.info_age_s
-                            elif k:
-                                R[k, i], A[k, i] = R[k - 1, i], A[k - 1, i]
-                if view is not None:
-                    view.tick(world, res)
+                    run.record(k, res)
+                    for sink in sinks:
+                        sink.on_tick(world, res)
                 if bar is not None and (k % 50 == 0 or k == K - 1):
-                    live = R[k][ALIVE[k] & np.isfinite(R[k])]
-                    online_cv = float(live.std() / live.mean()) if live.size and live.mean() else math.nan
+                    live = run.ratio[k][run.alive[k] & np.isfinite(run.ratio[k])]
+                    cv = float(live.std() / live.mean()) if live.size and live.mean() else math.nan
                     el = time.perf_counter() - wall0
-                    bar.set_postfix_str(f"t={res.t:7.1f}s x{(res.t + world.dt) / max(el, 1e-9):5.0f} rt cv={online_cv:.2e}")
+                    bar.set_postfix_str(f"t={res.t:7.1f}s x{(res.t + world.dt) / max(el, 1e-9):5.0f} rt cv={cv:.2e}")
                     bar.update(k + 1 - bar.n)
-            for t_ev, agent, action in world.process_events:
-                rec.record_event(t_ev, action, agent)
         finally:
             if bar is not None:
                 bar.close()
+        summary = summarise(s, pool.name, run, wall_s=time.perf_counter() - wall0, world=world)
+    finally:
+        try:
             pool.close()
-        wall = time.perf_counter() - wall0
-        summary = summarise(s, pool.name, T, P, V, R, A, C, S, ALIVE, wall_s=wall, world=world, info_age=AGE,
-                            u=U)
-        rec.set_meta("summary", summary)
-    write_summary(out_dir, summary)
+        finally:
+            for sink in sinks:
+                sink.on_close(world, summary)
     return summary
 
 
-def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: float,
-              world: World, info_age: np.ndarray | None = None, u: np.ndarray | None = None) -> dict:
-    """summary.json: Table 2 metrics plus run facts; ``u`` (K, N, 2): the applied commands
-    (the input metrics, world.truth.metrics). The packet figures are the channel's tally
+def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world: World) -> dict:
+    """summary.json: Table 2 metrics plus run facts, from the run's arrays (the input metrics
+    from the applied commands, world.truth.metrics). The packet figures are the channel's tally
     (``world.channel.tally``): counts per event kind, and the delivered copies' mean age
     (correctly rounded from the exact sum, ``ChannelTally.age_mean``) and maximum age."""
     oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
     orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
-    m = metrics_mod.compute_metrics(t=T, p=P, ratios=R, obstacle_centers=oc, obstacle_radii=orad,
-                                    d_safe_m=s.safety.d_safe_m, compute_ms=C, alive=ALIVE, u=u, dt_s=s.dt_s,
-                                    u_max=s.per_agent("u_max_mps2"))
+    T, R = run.t, run.ratio
+    m = metrics_mod.compute_metrics(t=T, p=run.p, ratios=R, obstacle_centers=oc, obstacle_radii=orad,
+                                    d_safe_m=s.safety.d_safe_m, compute_ms=run.compute_ms, alive=run.alive,
+                                    u=run.u, dt_s=s.dt_s, u_max=s.per_agent("u_max_mps2"))
     tally = world.channel.tally
     sent, delivered = tally.sent, tally.delivered
     n = s.swarm.n
@@ -205,9 +234,9 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
         "n_agents": n,
         **m.as_dict(),
         "ratios_final": [None if not math.isfinite(x) else float(x) for x in R[-1]],
-        "areas_final": [None if not math.isfinite(x) else float(x) for x in A[-1]],
-        "slack_max": float(np.nanmax(S)) if S.size else 0.0,
-        "trajectory_sha256": trajectory_sha256(P, V),
+        "areas_final": [None if not math.isfinite(x) else float(x) for x in run.area[-1]],
+        "slack_max": float(np.nanmax(run.slack)) if run.slack.size else 0.0,
+        "trajectory_sha256": trajectory_sha256(run.p, run.v),
         "wall_s": wall_s,
         "realtime_factor": (float(T[-1] + s.dt_s) / wall_s) if wall_s > 0 and len(T) else None,
         "packets_sent": sent,
@@ -217,9 +246,9 @@ def summarise(s: Scenario, engine: str, T, P, V, R, A, C, S, ALIVE, *, wall_s: f
         "packet_age_mean_s": tally.age_mean(),
         "packet_age_max_s": tally.age_max(),
         # age of information: per agent step, the age of the stalest neighbour packet it used
-        "info_age_mean_s": _finite_stat(info_age, np.mean),
-        "info_age_max_s": _finite_stat(info_age, np.max),
-        "coverage_sensed": _sensed(s, P[-1], ALIVE[-1]) if len(T) else None,
+        "info_age_mean_s": _finite_stat(run.info_age, np.mean),
+        "info_age_max_s": _finite_stat(run.info_age, np.max),
+        "coverage_sensed": _sensed(s, run.p[-1], run.alive[-1]) if len(T) else None,
         "corrupt_rejected": world.rejected_corrupt,
         "nonfinite_commands": world.nonfinite_commands,
         "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
@@ -236,14 +265,14 @@ def _sensed(s: Scenario, p: np.ndarray, alive: np.ndarray) -> float | None:
     return metrics_mod._none_if_nan(metrics_mod.sensed_fraction(p[alive], r[alive], q, w))
 
 
-def _finite_stat(x: np.ndarray | None, fn) -> float | None:
-    if x is None:
-        return None
+def _finite_stat(x: np.ndarray, fn) -> float | None:
     v = x[np.isfinite(x)]
     return float(fn(v)) if v.size else None
 
 
 def run_inproc(scenario: Scenario, out_dir: str | Path, *, progress: bool | None = None,
-               overwrite: bool = False, view=None) -> dict:
-    """The in-process engine: the fast path for tests and sweeps."""
-    return run_loop(scenario, InprocAgents(scenario), out_dir, progress=progress, overwrite=overwrite, view=view)
+               overwrite: bool = False, view: Sink | None = None) -> dict:
+    """The in-process engine, the fast path for tests and sweeps: the run directory
+    ``out_dir`` (``RecordingSink``) and, if given, the live ``view`` see the ticks."""
+    sinks = [RecordingSink(scenario, out_dir, engine=InprocAgents.name, overwrite=overwrite)]
+    return run_loop(scenario, InprocAgents(scenario), sinks + ([view] if view is not None else []), progress=progress)

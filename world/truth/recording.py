@@ -50,10 +50,10 @@ import numpy as np
 from bus.messages import Diagnostics
 from faults.channel import ChannelEvent
 from world.errors import RecordingError
-from world.truth.scenario import dumps_toml
+from world.truth.scenario import dumps_toml, scenario_to_dict
 
 __all__ = [
-    "Recorder", "check_new_run_dir", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
+    "Recorder", "RecordingSink", "check_new_run_dir", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
     "DIAG_FIELDS", "PACKET_FIELDS", "RECORDING_FILE", "SCENARIO_FILE", "SUMMARY_FILE",
 ]
 
@@ -304,6 +304,39 @@ class Recorder:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class RecordingSink:
+    """The run directory as a sink of the run loop (``world.truth.loop.Sink``): a
+    :class:`Recorder` of ``scenario`` in ``run_dir`` (meta ``engine``, ``controller``), every
+    tick and, with ``run.record_packets``, its packet events; at the end the process events,
+    the summary (meta and ``summary.json``), and the recording closed (also after an abort)."""
+
+    def __init__(self, scenario, run_dir: str | Path, *, engine: str, overwrite: bool = False):
+        s = scenario
+        self.run_dir = Path(run_dir)
+        self.events = s.run.record_packets
+        self.rec = Recorder(run_dir, scenario_to_dict(s), s.swarm.n, flush_every_s=s.run.flush_every_s,
+                            overwrite=overwrite, record_packets=s.run.record_packets)
+        self.rec.set_meta("engine", engine)
+        self.rec.set_meta("controller", s.agent.controller)
+
+    def on_tick(self, world, res) -> None:
+        diags = [None if d is None else d.diagnostics for d in res.decisions]
+        self.rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
+        if res.events:
+            self.rec.record_packet_events(res.events)
+
+    def on_close(self, world, summary: dict | None) -> None:
+        try:
+            if summary is not None:
+                for t_ev, agent, action in world.process_events:
+                    self.rec.record_event(t_ev, action, agent)
+                self.rec.set_meta("summary", summary)
+        finally:
+            self.rec.close()
+        if summary is not None:
+            write_summary(self.run_dir, summary)
 
 
 # ----------------------------------------------------------------------------- reading
