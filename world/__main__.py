@@ -21,7 +21,7 @@ from world.truth.recording import check_new_run_dir
 def build_parser() -> ArgParser:
     p = ArgParser(prog="python -m world", description="The world process of a Zenoh run.")
     p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default the paper's Exp. 3)")
-    p.add_argument("--engine", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--engine", choices=zenoh_engine.ENGINES, default="lockstep")
     p.add_argument("--speed", type=number(0), default=None, metavar="X",
                    help="realtime: simulated seconds per wall second (default run.realtime_speed)")
     p.add_argument("--controller", default=None)

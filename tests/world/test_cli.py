@@ -160,3 +160,29 @@ def test_watch_takes_only_the_observer_identity_of_its_run(tmp_path, capsys):
     assert_one_line(rc, out, "--credentials", "expected the observer's identity, found agent 0 of run 'r1'")
     rc, out = call(cli_main, base + [str(tmp_path / "join" / "observer.json"), "--run", "r2"], capsys)
     assert_one_line(rc, out, "--run", "expected the run of --credentials, 'r1', found 'r2'")
+
+
+def test_one_registry_of_engines_and_one_of_controllers():
+    """The engines are declared once (world.truth.scenario.ENGINES, what run.engine takes), every
+    pool registers under one of those names, and each name has its pool; the controllers are
+    agent.params.CONTROLLER_KINDS. The command lines offer exactly these."""
+    from agent.params import CONTROLLER_KINDS
+    from world.__main__ import build_parser as world_parser
+    from world.engines import zenoh_engine
+    from world.tools.cli import build_parser
+    from world.truth.loop import InprocAgents
+    from world.truth.scenario import ENGINES, RunOptions
+
+    pools = [InprocAgents, zenoh_engine.LockstepPool, zenoh_engine.RealtimePool]
+    assert sorted(p.name for p in pools) == sorted(ENGINES)
+    assert RunOptions.__dataclass_fields__["engine"].metadata["choices"] == ENGINES
+    assert set(zenoh_engine.ENGINES) == set(ENGINES) - {InprocAgents.name}
+
+    def choices(parser, dest):
+        subs = [a for a in parser._actions if a.choices and isinstance(a.choices, dict)]
+        parsers = [p for s in subs for p in s.choices.values()] or [parser]
+        return {tuple(a.choices) for p in parsers for a in p._actions if a.dest == dest and a.choices}
+
+    assert choices(build_parser(), "engine") == {ENGINES}
+    assert choices(build_parser(), "controller") == {CONTROLLER_KINDS}
+    assert choices(world_parser(), "engine") == {zenoh_engine.ENGINES}

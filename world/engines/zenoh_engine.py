@@ -97,16 +97,16 @@ from bus.session import (
     unix_endpoint,
     watch_liveliness_into,
 )
-from world.truth.loop import ExchangePool, run_loop
+from world.truth.loop import ExchangePool, InprocAgents, run_loop
 from world.errors import EngineError
 from world.truth.recording import RecordingSink, check_new_run_dir, write_summary
-from world.truth.scenario import Scenario
+from world.truth.scenario import ENGINES as RUN_ENGINES, Scenario
 from world.truth.sim import World, agent_setups, failsafe_hold_steps
 
 __all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S", "startup_timeout", "reply_timeout"]
 
-ENGINES = ("lockstep", "realtime")
+ENGINES = tuple(e for e in RUN_ENGINES if e != InprocAgents.name)  # the engines of this module
 LOCAL_LINKS = ("unix", "tcp")
 # How long the world waits for every agent to declare itself alive. On a fresh checkout the
 # launcher (agent.launcher) compiles the coverage kernel first (about 20 s of CPU, once; later it

@@ -39,11 +39,11 @@ import time
 from pathlib import Path
 
 from agent.cliargs import EXIT_USAGE, ArgParser, checked, integer, number
+from agent.params import CONTROLLER_KINDS
 from world.errors import EngineError, RecordingError, ScenarioError
+from world.truth.scenario import ENGINES
 
 DEFAULT_SCENARIO = "scenarios/paper_obstacles.toml"
-ENGINE_CHOICES = ("inproc", "lockstep", "realtime")
-CONTROLLERS = ("proposed", "lloyd", "apf", "cbf_only")
 
 # Table 2 of the paper (Exp. 3).
 PAPER_TABLE2 = {
@@ -82,8 +82,8 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
     ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
     ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines;
     ``foxglove`` (host, port) serves the live view (world/tools/viewer.py)."""
-    if engine not in ENGINE_CHOICES:
-        raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
+    if engine not in ENGINES:
+        raise ValueError(f"--engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     view = None
     if foxglove is not None:
         from world.tools.viewer import live_view
@@ -171,7 +171,7 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
     OUT/<method>/ run directories, OUT/table2.txt, OUT/table2.json and the comparison figures."""
     out = Path(out_dir)
     summaries: dict[str, dict] = {}
-    for method in CONTROLLERS:
+    for method in CONTROLLER_KINDS:
         sc = load(scenario_path or _default_scenario(), overrides=list(overrides), controller=method,
                   duration=duration)
         summaries[method] = run(sc, engine=engine, out_dir=out / method, figures=False, progress=progress,
@@ -184,9 +184,9 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
         from world.tools import plots
         from world.truth.recording import load_run
 
-        runs = {m: load_run(out / m) for m in CONTROLLERS}
+        runs = {m: load_run(out / m) for m in CONTROLLER_KINDS}
         plots.plot_comparison(runs, out / "figures")
-        for m in CONTROLLERS:
+        for m in CONTROLLER_KINDS:
             plots.plot_run(runs[m], out / m / "figures")
     return summaries
 
@@ -222,10 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run one scenario")
     r.add_argument("scenario", nargs="?", default=None, help=f"scenario TOML (default {DEFAULT_SCENARIO})")
-    r.add_argument("--engine", choices=ENGINE_CHOICES, default="lockstep",
+    r.add_argument("--engine", choices=ENGINES, default="lockstep",
                    help="lockstep (default: one process per AUV over Zenoh, deterministic), realtime "
                         "(wall clock), inproc (one process, function calls)")
-    r.add_argument("--controller", choices=CONTROLLERS, default=None)
+    r.add_argument("--controller", choices=CONTROLLER_KINDS, default=None)
     r.add_argument("--seed", type=integer(0), default=None)
     r.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -270,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     _agent_arguments(a)
 
     t = sub.add_parser("table2", help="the four methods on Experiment 3, beside the paper's Table 2")
-    t.add_argument("--engine", choices=ENGINE_CHOICES, default="inproc")
+    t.add_argument("--engine", choices=ENGINES, default="inproc")
     t.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     t.add_argument("--scenario", default=None)
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "or agent.robust=false,true (repeatable: the grid is the cartesian product)")
     sw.add_argument("--seeds", type=integer(1), required=True, metavar="N", help="seeds per grid point")
     sw.add_argument("--seed-base", type=integer(0), default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
-    sw.add_argument("--controller", choices=CONTROLLERS, default=None)
+    sw.add_argument("--controller", choices=CONTROLLER_KINDS, default=None)
     sw.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key at every grid point (repeatable)")
