@@ -153,48 +153,31 @@ def _as_run(run) -> Run:
     raise TypeError(f"run: expected a world.truth.recording.Run or a run directory, found {type(run).__name__}")
 
 
-def _per_agent(value, n: int, default: float) -> np.ndarray:
-    if value is None:
-        return np.full(n, float(default))
-    a = np.atleast_1d(np.asarray(value, dtype=np.float64))
-    if a.size == 1:
-        return np.full(n, float(a[0]))
-    if a.size != n:
-        raise ValueError(f"per-agent value: expected 1 or {n} values, found {a.size}")
-    return a
-
-
 class _Facts:
-    """What the figures need from a run's scenario, meta and summary (with defaults)."""
+    """What the figures need from a run: its scenario as the loader reads it (every default
+    filled in, ``world.truth.scenario.parse_scenario``), its meta and summary."""
 
     def __init__(self, run: Run):
-        s = run.scenario or {}
+        from world.truth.scenario import obstacle_arrays, parse_scenario
+
+        s = parse_scenario(run.scenario or {})
         self.n = run.n_agents
-        self.name = str(s.get("name", "scenario"))
+        self.name = s.name
         summ = run.summary or {}
-        self.controller = str(run.meta.get("controller") or summ.get("controller")
-                              or s.get("agent", {}).get("controller", "?"))
-        self.engine = str(run.meta.get("engine") or summ.get("engine")
-                          or s.get("run", {}).get("engine", "?"))
-        self.bounds = tuple(float(x) for x in s.get("domain", {}).get("bounds_m", (0.0, 0.0, 5000.0, 5000.0)))
-        d = s.get("density", {})
-        self.centers = np.asarray(d.get("centers_m", ((2500.0, 4000.0), (1200.0, 1200.0), (3800.0, 1200.0))),
-                                  dtype=np.float64).reshape(-1, 2)
-        self.alpha = float(d.get("alpha", 1e-5))
-        self.floor = float(d.get("floor", 0.3))
-        self.weights = np.asarray(d.get("weights", np.ones(len(self.centers))), dtype=np.float64)
-        obs = s.get("obstacles") or []
-        self.obs_c = np.asarray([o["center_m"] for o in obs], dtype=np.float64).reshape(-1, 2)
-        self.obs_r = np.asarray([o["radius_m"] for o in obs], dtype=np.float64).reshape(-1)
-        part = s.get("partition", {})
-        self.mode = str(part.get("mode", "full"))
-        self.obstacles_in_workload = bool(part.get("obstacles_in_workload", True))
-        sw = s.get("swarm", {})
-        self.capability = _per_agent(sw.get("capability"), self.n, 1.0) if sw.get("capability") is not None \
-            else np.ones(self.n)
-        self.r_sense = _per_agent(sw.get("r_sense_m"), self.n, 600.0)
-        self.u_max = _per_agent(sw.get("u_max_mps2"), self.n, 1.5)
-        self.d_safe = float(s.get("safety", {}).get("d_safe_m", 50.0))
+        self.controller = str(run.meta.get("controller") or summ.get("controller") or s.agent.controller)
+        self.engine = str(run.meta.get("engine") or summ.get("engine") or s.run.engine)
+        self.bounds = tuple(s.domain.bounds_m)
+        d = s.density
+        self.centers = np.asarray(d.centers_m, dtype=np.float64).reshape(-1, 2)
+        self.alpha, self.floor = d.alpha, d.floor
+        self.weights = np.asarray(d.weights, dtype=np.float64)
+        self.obs_c, self.obs_r = obstacle_arrays(s)
+        self.mode = s.partition.mode
+        self.obstacles_in_workload = s.partition.obstacles_in_workload
+        self.capability = s.per_agent("capability")
+        self.r_sense = s.per_agent("r_sense_m")
+        self.u_max = s.per_agent("u_max_mps2")
+        self.d_safe = s.safety.d_safe_m
 
     @property
     def has_obstacles(self) -> bool:
