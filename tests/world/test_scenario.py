@@ -415,3 +415,16 @@ def test_swarm_100_loads_and_runs(tmp_path):
     r = run_inproc(s, tmp_path / "run", progress=False)
     assert r["violations"] == 0 and r["mad_m"] >= 51.0
     assert len(r["ratios_final"]) == 100
+
+
+def test_the_per_agent_keys_are_the_vehicle_fields():
+    """A per-agent key is a field of VehicleParams and of Swarm, with the vehicle's limits, and
+    ``vehicle_params`` hands agent i its entry of each (docs/architecture.md, "Where to change what")."""
+    from world.truth.scenario import PER_AGENT_KEYS, Swarm
+
+    assert PER_AGENT_KEYS == tuple(f.name for f in dataclasses.fields(VehicleParams))
+    for name in PER_AGENT_KEYS:
+        vehicle, swarm = VehicleParams.__dataclass_fields__[name].metadata, Swarm.__dataclass_fields__[name].metadata
+        assert {k: v for k, v in swarm.items() if k != "doc"} == {k: v for k, v in vehicle.items() if k != "doc"}
+    s = parse_scenario({"swarm": {"n": 3, "capability": [1, 2, 3], "v_max_mps": [4, 5, 6]}})
+    assert vehicle_params(s, 2) == VehicleParams(capability=3.0, r_sense_m=600.0, v_max_mps=6.0, u_max_mps2=1.5)

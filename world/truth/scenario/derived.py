@@ -10,18 +10,15 @@ import numpy as np
 from agent.params import VehicleParams
 from decl.fields import num, show
 from world.errors import ScenarioError
+from world.truth.scenario.model import PER_AGENT_KEYS
 
 
 def vehicle_params(s: Scenario, i: int) -> VehicleParams:
-    """Agent ``i``'s :class:`VehicleParams` (capability E_i, r_i, v_max, u_max)."""
+    """Agent ``i``'s :class:`VehicleParams`: its entry of every per-agent swarm list (E_i, r_i,
+    v_max, u_max; ``PER_AGENT_KEYS`` are the vehicle's fields, tests/world/test_scenario.py)."""
     if not (0 <= i < s.swarm.n):
         raise IndexError(f"i: expected an agent index in [0, {s.swarm.n - 1}], found {i}")
-    return VehicleParams(
-        capability=float(s.swarm.capability[i]),
-        r_sense_m=float(s.per_agent("r_sense_m")[i]),
-        v_max_mps=float(s.per_agent("v_max_mps")[i]),
-        u_max_mps2=float(s.per_agent("u_max_mps2")[i]),
-    )
+    return VehicleParams(**{name: float(s.per_agent(name)[i]) for name in PER_AGENT_KEYS})
 
 
 def obstacle_arrays(s: Scenario) -> tuple[np.ndarray, np.ndarray]:

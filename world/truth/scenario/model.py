@@ -22,7 +22,8 @@ from world.truth.scenario.start import initial_state, start_conflict
 ENGINES = ("inproc", "lockstep", "realtime")
 PAPER_CENTERS = ((2500.0, 4000.0), (1200.0, 1200.0), (3800.0, 1200.0))
 PARTITION_MODES = ("full", "sensing")
-# The swarm's per-agent lists (a number, N values or a per-agent form, ``loader.per_agent_values``);
+# The swarm's per-agent lists (a number, N values or a per-agent form, ``loader.per_agent_values``),
+# one per field of VehicleParams (``derived.vehicle_params``); capability first (a list only);
 # append only: the position is the key's seed stream.
 PER_AGENT_KEYS = ("capability", "r_sense_m", "v_max_mps", "u_max_mps2")
 
@@ -229,7 +230,7 @@ def _check_cross(s: Scenario) -> None:
     n = w.n
     if len(w.capability) != n:
         raise err("swarm.capability", f"{n} values (one per agent, swarm.n = {n})", f"{len(w.capability)}")
-    for name in ("r_sense_m", "v_max_mps", "u_max_mps2"):
+    for name in PER_AGENT_KEYS[1:]:
         value = getattr(w, name)
         if isinstance(value, tuple) and len(value) != n:
             raise err(f"swarm.{name}", f"a number or {n} values (one per agent, swarm.n = {n})", f"{len(value)}")
