@@ -36,10 +36,3 @@ from world.truth.scenario.output import digest, dumps_toml, scenario_to_dict
 from world.truth.scenario.overrides import apply_override, parse_value, shorthand_overrides
 from world.truth.scenario.start import SeedStreams, initial_state, seed_streams, start_capacity, start_clearance
 
-__all__ = [
-    "Scenario", "Domain", "Density", "Partition", "ObstacleSpec", "Swarm", "Faults", "RunOptions",
-    "load_scenario", "parse_scenario", "apply_override", "parse_value", "shorthand_overrides",
-    "scenario_to_dict", "dumps_toml", "digest", "vehicle_params", "initial_state", "seed_streams",
-    "SeedStreams", "ENGINES", "obstacle_arrays", "density_mass_m2", "target_ratio", "per_agent_values",
-    "per_agent_stream", "PER_AGENT_KEYS", "PER_AGENT_FORMS", "start_capacity", "start_clearance",
-]

@@ -5,6 +5,7 @@ at its default can be set); its value is validated with the rest by the loader."
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import tomllib
@@ -85,19 +86,24 @@ def apply_override(mapping: dict, text: str) -> dict:
         raise ScenarioError(f"--set: expected KEY=VALUE with a dotted KEY, found {text!r}")
     _check_path(parts)
     value = parse_value(raw.strip())
-    out = _deepcopy(mapping)
+    out = copy.deepcopy(mapping)
     node: Any = out
-    for i, part in enumerate(parts[:-1]):
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
         if isinstance(node, list):
             idx = int(part)
             if idx > len(node):
-                where = ".".join(parts[:i])
-                raise ScenarioError(f"{key}: expected an index in [0, {len(node)}] of {where} "
+                raise ScenarioError(f"{key}: expected an index in [0, {len(node)}] of {'.'.join(parts[:i])} "
                                     f"({len(node)} appends an entry), found {idx}", key=key)
             if idx == len(node):
                 node.append({})
+            if last:
+                node[idx] = value
             node = node[idx]
             continue
+        if last:
+            node[part] = value
+            break
         nxt = node.get(part)
         if nxt is None:
             nxt = node[part] = [] if parts[i + 1].isdigit() else {}
@@ -105,25 +111,4 @@ def apply_override(mapping: dict, text: str) -> dict:
             raise ScenarioError(f"{'.'.join(parts[: i + 1])}: expected a table, found {show(nxt)}",
                                 key=".".join(parts[: i + 1]))
         node = nxt
-    last = parts[-1]
-    if isinstance(node, list):
-        idx = int(last)
-        if idx > len(node):
-            where = ".".join(parts[:-1])
-            raise ScenarioError(f"{key}: expected an index in [0, {len(node)}] of {where} "
-                                f"({len(node)} appends an entry), found {idx}", key=key)
-        if idx == len(node):
-            node.append(value)
-        else:
-            node[idx] = value
-    else:
-        node[last] = value
     return out
-
-
-def _deepcopy(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _deepcopy(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_deepcopy(v) for v in x]
-    return x
