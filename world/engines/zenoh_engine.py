@@ -97,16 +97,16 @@ from bus.session import (
     unix_endpoint,
     watch_liveliness_into,
 )
-from world.truth.loop import ExchangePool, run_loop
+from world.truth.loop import ExchangePool, InprocAgents, run_loop
 from world.errors import EngineError
-from world.truth.recording import check_new_run_dir, write_summary
-from world.truth.scenario import Scenario
+from world.truth.recording import RecordingSink, check_new_run_dir, write_summary
+from world.truth.scenario import ENGINES as RUN_ENGINES, Scenario
 from world.truth.sim import World, agent_setups, failsafe_hold_steps
 
 __all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
            "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S", "startup_timeout", "reply_timeout"]
 
-ENGINES = ("lockstep", "realtime")
+ENGINES = tuple(e for e in RUN_ENGINES if e != InprocAgents.name)  # the engines of this module
 LOCAL_LINKS = ("unix", "tcp")
 # How long the world waits for every agent to declare itself alive. On a fresh checkout the
 # launcher (agent.launcher) compiles the coverage kernel first (about 20 s of CPU, once; later it
@@ -982,7 +982,8 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                 startup_s = None if t_start is None else time.perf_counter() - t_start
                 start_pub.put(Start(run=keys.run, digest=digest_, t0=0.0))
                 cpu0 = _cpu_now(procs)
-                summary = run_loop(scenario, pool, out_dir, progress=progress, overwrite=overwrite, view=view)
+                sinks = [RecordingSink(scenario, out_dir, engine=pool.name, overwrite=overwrite)]
+                summary = run_loop(scenario, pool, sinks + ([view] if view is not None else []), progress=progress)
                 cpu = _cpu_per_tick(cpu0, _cpu_now(procs), summary["ticks"])
                 memory = _memory_mb(procs)  # the agents still run: before stop
                 stop_pub.put(Stop(reason="done"))

@@ -1,0 +1,1 @@
+"""auvswarm.decl: how a parameter is declared and checked (``fields``), below every other package."""
