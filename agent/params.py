@@ -1,6 +1,6 @@
 """Frozen parameter dataclasses of one AUV and its controller (Table 1 defaults).
 
-Each field is declared with ``decl.fields.declare`` (default, doc, unit, limits); those
+Each field is declared with ``bus.declare.declare`` (default, doc, unit, limits); those
 declarations are the scenario keys' validation and documentation.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from decl.fields import declare
+from bus.declare import declare
 
 
 @dataclass(frozen=True, slots=True)

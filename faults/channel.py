@@ -52,7 +52,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from faults import acoustics
-from decl.fields import FieldError, check, declare
+from bus.declare import FieldError, check, declare
 
 
 SCHEDULES = ("every_step", "period", "tdma")

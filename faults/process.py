@@ -24,7 +24,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from decl.fields import FieldError, check, declare
+from bus.declare import FieldError, check, declare
 
 STATUSES = ("alive", "frozen", "dead")
 TIME_EPS_S = 1e-9

@@ -10,12 +10,13 @@ through its imports (no cycle).
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("decl", "agent", "bus", "world", "faults")
+PACKAGES = ("agent", "bus", "world", "faults")
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:
@@ -84,8 +85,22 @@ def _top(name: str) -> str:
 
 
 # what each package may import of the others (docs/architecture.md, "Layers")
-ALLOWED = {"decl": {"decl"}, "bus": {"bus", "decl"}, "faults": {"faults", "decl"}, "agent": {"agent", "bus", "decl"},
-           "world": {"world", "agent", "bus", "faults", "decl"}}
+ALLOWED = {"bus": {"bus"}, "faults": {"faults", "bus"}, "agent": {"agent", "bus"},
+           "world": {"world", "agent", "bus", "faults"}}
+# of bus/, faults/ may import only the parameter declarations (pure: the standard library only)
+FAULTS_FROM_BUS = {"bus", "bus.declare"}
+
+
+@pytest.mark.parametrize("module", sorted(m for m in FILES if _top(m) == "faults"))
+def test_faults_imports_of_bus_only_the_parameter_declarations(module):
+    bad = sorted(i for i in imports_of(FILES[module])
+                 if _top(i) == "bus" and i not in FAULTS_FROM_BUS and not i.startswith("bus.declare."))
+    assert not bad, f"{module} imports {bad}: faults/ may import only bus.declare of bus/"
+
+
+def test_the_parameter_declarations_import_only_the_standard_library():
+    tops = {_top(i) for i in imports_of(FILES["bus.declare"])}
+    assert tops <= set(sys.stdlib_module_names) | {"__future__"}, sorted(tops - set(sys.stdlib_module_names))
 
 
 @pytest.mark.parametrize("module", sorted(FILES))

@@ -17,7 +17,7 @@ import numpy as np
 from faults import acoustics
 from faults.channel import (DRAWS_PER_RECEIVER, TIME_EPS_S, ChannelEvent, ChannelParams, Delivery,
                             validate_channel_params)
-from faults.errors import FaultConfigError
+from bus.declare import FieldError
 
 
 class ReferenceChannel:
@@ -27,11 +27,11 @@ class ReferenceChannel:
     def __init__(self, params: ChannelParams, n_agents: int, rng: np.random.Generator, *,
                  step_s: float = 0.1) -> None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, int) or n_agents < 1:
-            raise FaultConfigError("n_agents", "an integer >= 1", n_agents)
+            raise FieldError("n_agents", "an integer >= 1", n_agents)
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng: expected a numpy.random.Generator, found {type(rng).__name__}")
         if not (isinstance(step_s, (int, float)) and math.isfinite(step_s) and step_s > 0):
-            raise FaultConfigError("step_s", "a finite number > 0", step_s)
+            raise FieldError("step_s", "a finite number > 0", step_s)
         validate_channel_params(params, n_agents=n_agents)
         self.params = params
         self.n_agents = n_agents

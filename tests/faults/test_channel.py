@@ -22,7 +22,7 @@ from bus.messages import Packet
 from faults import acoustics
 from faults.channel import (DRAWS_PER_RECEIVER, AcousticChannel, ChannelEvent, ChannelParams, ChannelTally, Delivery,
                             PartitionWindow, corrupt_bytes, history_violations)
-from decl.fields import FieldError
+from bus.declare import FieldError
 
 DT = 0.1
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from decl.fields import FieldError
+from bus.declare import FieldError
 from faults.process import PROCESS_ACTIONS, RULES, ProcessFault, ProcessSchedule, ProcessState, Transition
 
 F = ProcessFault

@@ -2,7 +2,7 @@
 
 - ``model``      the frozen dataclasses below :class:`Scenario` and the cross-field rules
 - ``loader``     :func:`load_scenario` / :func:`parse_scenario` (validation from the fields'
-  declarations, ``decl.fields``) and the swarm's per-agent forms
+  declarations, ``bus.declare``) and the swarm's per-agent forms
 - ``overrides``  ``--set KEY=VALUE`` (:func:`apply_override`) and the command line's shorthands
 - ``output``     :func:`scenario_to_dict`, :func:`digest`, :func:`dumps_toml`
 - ``start``      the seed streams and the initial state, drawn in the safe set

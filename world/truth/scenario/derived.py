@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from agent.params import VehicleParams
-from decl.fields import num, show
+from bus.declare import num, show
 from world.errors import ScenarioError
 from world.truth.scenario.model import PER_AGENT_KEYS
 

@@ -1,8 +1,8 @@
 """The loader: a TOML file or mapping -> a validated :class:`Scenario`.
 
-The fields' declarations (``decl.fields``) drive the validation, so every error is one line
+The fields' declarations (``bus.declare``) drive the validation, so every error is one line
 naming the key path, the expected and the found value, and an unknown key gets a "did you
-mean" suggestion; here a ``decl.fields.FieldError`` becomes the :class:`ScenarioError` the
+mean" suggestion; here a ``bus.declare.FieldError`` becomes the :class:`ScenarioError` the
 callers catch. The swarm's per-agent forms are resolved to their N values first.
 """
 
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from decl.fields import FieldError, build, convert, describe, show
+from bus.declare import FieldError, build, convert, describe, show
 from world.errors import ScenarioError
 from world.truth.scenario.model import PER_AGENT_KEYS, Scenario, Swarm
 from world.truth.scenario.overrides import apply_override

@@ -1,5 +1,5 @@
 """The scenario's model: the frozen dataclasses below :class:`Scenario` (every key declared
-once, with ``decl.fields.declare``: default, doc, unit, limits) and the cross-field rules that
+once, with ``bus.declare.declare``: default, doc, unit, limits) and the cross-field rules that
 the per-field declarations cannot say (``_check_cross``, run by ``Scenario.__post_init__``)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from typing import Literal
 import numpy as np
 
 from agent.params import AgentParams, SafetyParams, VehicleParams
-from decl.fields import FieldError, declare, num, show
+from bus.declare import FieldError, declare, num, show
 from faults.channel import ChannelParams, validate_channel_params
 from faults.process import ProcessFault, ProcessSchedule
 from world.errors import ScenarioError

@@ -13,7 +13,7 @@ import types
 import typing
 from typing import Any
 
-from decl.fields import hints, join, show, unknown_key
+from bus.declare import hints, join, show, unknown_key
 from world.errors import ScenarioError
 from world.truth.scenario.model import Scenario
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from decl.fields import num
+from bus.declare import num
 from world.errors import ScenarioError
 
 

@@ -22,7 +22,8 @@ every number of the field, also the elements of a list; ``choices`` applies to s
 A violation raises :class:`FieldError`, whose message names the key path, the expected and
 the found value: ``faults.channel.dropout: expected a number in [0, 1], found 1.5``.
 
-This package imports nothing of the others (docs/architecture.md, "Layers").
+It imports nothing but the standard library, so every package may use it: `faults/` imports
+no other module of `bus/` (docs/architecture.md, "Layers"; tests/test_layers.py).
 """
 
 from __future__ import annotations
