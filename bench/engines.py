@@ -44,7 +44,7 @@ sys.path.insert(0, str(REPO))
 from world.truth.loop import run_inproc  # noqa: E402
 from world.errors import ScenarioError  # noqa: E402
 from world.truth.scenario import load_scenario  # noqa: E402
-from world import zenoh_engine  # noqa: E402
+from world.engines import zenoh_engine  # noqa: E402
 
 # bench/against.py runs this script on older trees too, whose worlds cannot be opened
 CAN_OPEN = "insecure_for_benchmark" in inspect.signature(zenoh_engine.run).parameters

@@ -1,4 +1,4 @@
-"""The world's checks of what arrives on ``cmd/<id>`` (world.engines.zenoh_engine, README *Security*),
+"""The world's checks of what arrives on ``cmd/<id>`` (world.engines.pool, README *Security*),
 without a network: the pools' decode, tick and flood rules fed through a real
 ``bus.session.Mailbox``, their publishers replaced by a recorder."""
 
@@ -12,7 +12,9 @@ from bus import schema
 from bus.keys import RunKeys
 from bus.messages import Decision, Packet
 from bus.session import Mailbox, Received
-from world import zenoh_engine as Z
+from world.engines import lockstep, pool as P, realtime
+from world.engines.lockstep import LockstepPool, reply_timeout
+from world.engines.realtime import RealtimePool
 from world.truth.scenario import load_scenario
 
 KEYS = RunKeys("checks")
@@ -29,12 +31,12 @@ class _Sent:
 
 @pytest.fixture
 def pools(monkeypatch):
-    monkeypatch.setattr(Z, "command_publisher", _Sent)
-    monkeypatch.setattr(Z, "state_publisher", _Sent)
+    monkeypatch.setattr(lockstep, "command_publisher", _Sent)
+    monkeypatch.setattr(realtime, "state_publisher", _Sent)
     sc = load_scenario(OBSTACLES, ["duration_s=1"])
 
     def make(cls, **kw):
-        mail = Mailbox(max_pending_per_key=Z.MAX_PENDING_PER_KEY)
+        mail = Mailbox(max_pending_per_key=P.MAX_PENDING_PER_KEY)
         return cls(sc, None, KEYS, mail, None, startup_timeout_s=1.0, **kw), mail
 
     return make
@@ -48,7 +50,7 @@ def cmd(i: int, k: int, *, agent: int | None = None, sender: int | None = None) 
 
 
 def test_lockstep_keeps_one_command_per_agent_for_the_current_tick_and_rejects_the_rest(pools):
-    pool, mail = pools(Z.LockstepPool)
+    pool, mail = pools(LockstepPool)
     pool.k, pool.expected = 7, {0, 1, 2}
     pool.new_tick()
     for item in [cmd(0, 7), cmd(0, 7), cmd(1, 6), cmd(1, 8), cmd(2, 7, sender=0), cmd(3, 7), cmd(2, 7, agent=1),
@@ -65,16 +67,16 @@ def test_lockstep_keeps_one_command_per_agent_for_the_current_tick_and_rejects_t
 
 
 def test_lockstep_drops_a_flood_unread_and_stops_waiting_for_the_flooder(pools):
-    pool, mail = pools(Z.LockstepPool)
+    pool, mail = pools(LockstepPool)
     pool.k, pool.expected = 3, {0, 1}
     pool.new_tick()
-    for _ in range(Z.MAX_PENDING_PER_KEY + 50):  # more than may wait: the mailbox drops 50 at once
+    for _ in range(P.MAX_PENDING_PER_KEY + 50):  # more than may wait: the mailbox drops 50 at once
         mail.put(cmd(1, 2))
     mail.put(cmd(0, 3))
     pool.pump()
     assert pool.got.keys() == {0}
-    assert pool.rejected["stale_tick"] == Z.MAX_MESSAGES_PER_TICK  # decoded, then unread
-    assert pool.rejected["flood"] == 50 + Z.MAX_PENDING_PER_KEY - Z.MAX_MESSAGES_PER_TICK
+    assert pool.rejected["stale_tick"] == P.MAX_MESSAGES_PER_TICK  # decoded, then unread
+    assert pool.rejected["flood"] == 50 + P.MAX_PENDING_PER_KEY - P.MAX_MESSAGES_PER_TICK
     assert pool.flooded == {1} and pool.flood_ticks == [0, 1, 0, 0, 0]
     # the next tick starts afresh
     pool.k += 1
@@ -85,7 +87,7 @@ def test_lockstep_drops_a_flood_unread_and_stops_waiting_for_the_flooder(pools):
 
 
 def test_realtime_holds_the_newest_command_and_rejects_older_repeated_and_future_ones(pools):
-    pool, mail = pools(Z.RealtimePool, speed=10.0)
+    pool, mail = pools(RealtimePool, speed=10.0)
     pool.sent_k = 5
     pool.new_tick()
     for item in [cmd(0, 4), cmd(0, 3), cmd(0, 4), cmd(0, 6), cmd(0, 5)]:
@@ -100,11 +102,11 @@ def test_lockstep_reply_deadline_defaults_to_grow_with_n_and_an_explicit_value_w
     that value; zero is a scenario error naming the key."""
     from world.errors import ScenarioError
 
-    assert Z.reply_timeout(load_scenario(OBSTACLES, ["duration_s=1"])) == 5.0
+    assert reply_timeout(load_scenario(OBSTACLES, ["duration_s=1"])) == 5.0
     big = load_scenario(str(Path(OBSTACLES).parent / "swarm_100.toml"), ["duration_s=1"])
-    assert Z.reply_timeout(big) == pytest.approx(10.0)
-    assert Z.reply_timeout(load_scenario(OBSTACLES, ["duration_s=1", "run.reply_timeout_s=2.5"])) == 2.5
-    pool, _ = pools(Z.LockstepPool)
+    assert reply_timeout(big) == pytest.approx(10.0)
+    assert reply_timeout(load_scenario(OBSTACLES, ["duration_s=1", "run.reply_timeout_s=2.5"])) == 2.5
+    pool, _ = pools(LockstepPool)
     assert pool.timeout_s == 5.0 and pool.stats()["reply_timeout_s"] == 5.0
     with pytest.raises(ScenarioError, match=r"^run\.reply_timeout_s: expected .*> 0.*, found 0"):
         load_scenario(OBSTACLES, ["duration_s=1", "run.reply_timeout_s=0"])
