@@ -1,0 +1,134 @@
+"""The Foxglove WebSocket server of a running world or an observer (``auvswarm run
+--foxglove``, ``auvswarm watch``), and the Foxglove layout of docs/foxglove_layout.json. The
+server binds to loopback unless told otherwise: the Foxglove WebSocket protocol has no
+authentication."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+from world.tools.viewer.frames import Frame, ViewSpec, frame_from_tick
+from world.tools.viewer.scene import DEFAULT_PORT, FRAME_ID, STATIC_TOPIC, SWARM_TOPIC, View, agent_topic
+
+
+def parse_hostport(text: str, *, name: str = "--foxglove") -> tuple[str, int]:
+    """``PORT`` or ``HOST:PORT`` (host default 127.0.0.1: the server has no authentication);
+    ``ValueError`` worded ``<name>: expected ..., found ...``."""
+    host, sep, port = str(text).rpartition(":")
+    host = host.strip("[]") if sep else "127.0.0.1"
+    try:
+        p = int(port)
+    except ValueError:
+        p = -1
+    if not 0 <= p <= 65535 or (sep and not host):
+        raise ValueError(f"{name}: expected PORT or HOST:PORT with a port in 0 .. 65535, found {text!r}")
+    return host, p
+
+
+class _Subscribers:
+    """The server listener: counts subscriptions, asks for the static scene again when a
+    client subscribes to it (a Foxglove server keeps no history)."""
+
+    def __init__(self):
+        self.count = 0
+        self.static_due = True
+
+    def on_subscribe(self, client, channel) -> None:  # a server thread
+        self.count += 1
+        if channel.topic == STATIC_TOPIC:
+            self.static_due = True
+
+    def on_unsubscribe(self, client, channel) -> None:
+        self.count = max(0, self.count - 1)
+
+
+class LiveView:
+    """A Foxglove WebSocket server showing a running world (``world.truth.loop.run_loop`` calls
+    :meth:`tick` after each recorded tick). With no client subscribed a tick costs the
+    trail and MAD/MOD bookkeeping only (``View.track``); process events wait for the first
+    client; with one, every tick's series and logs, and a scene (with the true
+    partition) at most every ``scene_period_s`` of wall time."""
+
+    def __init__(self, spec: ViewSpec, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
+                 scene_period_s: float = 0.05, name: str = "auvswarm", announce: bool = True):
+        import foxglove
+
+        self.ctx = foxglove.Context()
+        self.listener = _Subscribers()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port, context=self.ctx,
+                                                server_listener=self.listener)
+        except Exception as exc:  # the SDK raises its own error type for a taken port
+            from world.errors import EngineError
+
+            raise EngineError(f"--foxglove: cannot serve on {host}:{port} ({exc})") from None
+        self.view = View(spec, self.ctx)
+        self.scene_period_s = float(scene_period_s)
+        self._next_scene = 0.0
+        self._events_seen = 0
+        self.published = 0
+        self.host, self.port = host, int(self.server.port)
+        if announce:
+            print(f"viewer: Foxglove WebSocket server on ws://{host}:{self.port} (no authentication"
+                  + ("; loopback only" if host in ("127.0.0.1", "::1", "localhost") else "") + ")",
+                  file=sys.stderr, flush=True)
+
+    def tick(self, world, res) -> None:
+        self.view.track(res.t, res.p)
+        if self.listener.count == 0:
+            return
+        new = world.process_events[self._events_seen:]
+        self._events_seen += len(new)
+        self.show(frame_from_tick(res, new))
+
+    def show(self, f: Frame) -> None:
+        """Publish frame ``f`` (scene when due) to the subscribed clients."""
+        if self.listener.static_due:
+            self.listener.static_due = False
+            self.view.publish_static(f.t)
+        now = time.monotonic()
+        scene = now >= self._next_scene and self.view.scene.has_sinks()
+        if scene:
+            self._next_scene = now + self.scene_period_s
+        self.view.publish(f, scene=scene)
+        self.published += 1
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+def live_view(scenario, hostport: tuple[str, int] | None) -> LiveView | None:
+    return None if hostport is None else LiveView(ViewSpec.from_scenario(scenario), *hostport)
+
+
+def layout(n: int = 5) -> str:
+    """The Foxglove layout of docs/foxglove_layout.json (``foxglove.layouts`` of the SDK):
+    the 3D panel from above, R_i against time, log10 ccost_cv, the distances against d_safe,
+    the packet ages and the logs."""
+    import foxglove.layouts as fl
+
+    def plot(title, series, ylabel):
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=v, label=lab, enabled=True, timestamp_method="receiveTime") for v, lab in series],
+            show_legend=True, y_axis_label=ylabel, x_axis_val="timestamp"))
+
+    three = fl.ThreeDeePanel(title="swarm (top-down)", config=fl.ThreeDeeConfig(
+        follow_tf=FRAME_ID, follow_mode="follow-none",
+        camera_state=fl.ThreeDeeCameraState(perspective=False, distance=9000.0, phi=0.0, theta_offset=0.0,
+                                            target_offset=(2500.0, 2500.0, 0.0), near=1.0, far=100000.0)))
+    ratios = plot("R_i", [(f"{agent_topic(i)}.ratio", f"R_{i}") for i in range(n)], "R_i (workload units)")
+    cv = plot("ccost_cv (log10)", [(f"{SWARM_TOPIC}.log10_ccost_cv", "log10 ccost_cv")], "log10(std/mean of R_i)")
+    dist = plot("distances vs d_safe", [(f"{SWARM_TOPIC}.min_auv_distance_m", "min AUV-AUV"),
+                                        (f"{SWARM_TOPIC}.min_obstacle_clearance_m", "min obstacle clearance"),
+                                        (f"{SWARM_TOPIC}.d_safe_m", "d_safe")], "m")
+    age = plot("packet age", [(f"{agent_topic(i)}.info_age_s", f"AUV {i}") for i in range(n)], "s")
+    logs = fl.LogPanel(title="channel and process events")
+    lay = fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=3, content=three),
+        fl.SplitItem(proportion=2, content=fl.SplitContainer(direction="column", items=[
+            fl.SplitItem(content=ratios), fl.SplitItem(content=cv), fl.SplitItem(content=dist),
+            fl.SplitItem(content=age), fl.SplitItem(content=logs)])),
+    ]))
+    return json.dumps(json.loads(lay.to_json()), indent=2) + "\n"
