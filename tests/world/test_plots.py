@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from world.truth import metrics
-from world.tools import plots
+from world.tools import comparison_plots, plots
 from world.truth.recording import Recorder, load_run
 from world.truth.scenario import parse_scenario, scenario_to_dict
 
@@ -180,11 +180,11 @@ def test_cost_figure_marks_ctime(obstacle_run):
 def test_comparison_figures(obstacle_run, tmp_path, low_dpi):
     other = make_run(tmp_path / "lloyd", ticks=400, seed=3, controller="lloyd")
     runs = {"proposed": obstacle_run, "lloyd": other, "apf": other, "cbf_only": obstacle_run}
-    paths = plots.plot_comparison(runs, tmp_path / "cmp")
+    paths = comparison_plots.plot_comparison(runs, tmp_path / "cmp")
     _check_pngs(paths, ["fig07_cost_comparison.png", "fig08_obstacle_distance_comparison.png",
                         "fig09_auv_distance_comparison.png", "fig10_trajectories_comparison.png",
                         "fig11_ratios_comparison.png"], low_dpi)
-    fig = plots.fig_obstacle_distance_comparison(runs)
+    fig = comparison_plots.fig_obstacle_distance_comparison(runs)
     lines = {ln.get_gid(): ln for ln in fig.axes[0].get_lines()}
     f = plots._Facts(other)
     expect = np.maximum(metrics.obstacle_distance(other.p, f.obs_c, f.obs_r).min(axis=1), 0.0)
@@ -192,14 +192,14 @@ def test_comparison_figures(obstacle_run, tmp_path, low_dpi):
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert labels[0].startswith("Proposed") and labels[1].startswith("Standard Lloyd")
     assert labels[2].startswith("APF-Based") and labels[3].startswith("CBF-Only")
-    traj = plots.fig_trajectories_comparison(runs)
+    traj = comparison_plots.fig_trajectories_comparison(runs)
     assert [ax.get_title() for ax in traj.axes if ax.get_title()][:4] == [
         "(a) Proposed", "(b) Standard Lloyd", "(c) APF-Based", "(d) CBF-Only"]
 
 
 def test_comparison_rejects_empty():
     with pytest.raises(ValueError, match="runs: expected a non-empty mapping"):
-        plots.plot_comparison({}, "unused")
+        comparison_plots.plot_comparison({}, "unused")
 
 
 def test_dead_agent_nan_diagnostics_sensing_mode(tmp_path):
@@ -311,7 +311,7 @@ def test_inputs_comparison_side_by_side(obstacle_run, free_run, tmp_path):
     from world.truth import metrics
     from world.tools.cli import main as cli_main
 
-    fig = plots.fig_inputs_comparison({"first": obstacle_run, "second": free_run})
+    fig = comparison_plots.fig_inputs_comparison({"first": obstacle_run, "second": free_run})
     titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
     for key, run in (("first", obstacle_run), ("second", free_run)):
         m = metrics.input_metrics(run.u, 0.1, 1.5)

@@ -110,14 +110,14 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
 
 def plot_dirs(run_dirs: list[str | Path], inputs: str | Path | None = None) -> list[Path]:
     """Figures of each run into RUN_DIR/figures/; with ``inputs``, only the applied commands
-    of the runs side by side into that file (``plots.fig_inputs_comparison``)."""
-    from world.tools import plots
+    of the runs side by side into that file (``comparison_plots.fig_inputs_comparison``)."""
+    from world.tools import comparison_plots, plots
     from world.truth.recording import load_run
 
     if inputs is not None:
         path = Path(inputs)
         path.parent.mkdir(parents=True, exist_ok=True)
-        plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
+        comparison_plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
         return [path]
     out: list[Path] = []
     for d in run_dirs:
@@ -181,11 +181,11 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
     (out / "table2.txt").write_text(text + "\n", encoding="utf-8")
     (out / "table2.json").write_text(json.dumps(summaries, indent=2) + "\n", encoding="utf-8")
     if figures:
-        from world.tools import plots
+        from world.tools import comparison_plots, plots
         from world.truth.recording import load_run
 
         runs = {m: load_run(out / m) for m in CONTROLLERS}
-        plots.plot_comparison(runs, out / "figures")
+        comparison_plots.plot_comparison(runs, out / "figures")
         for m in CONTROLLERS:
             plots.plot_run(runs[m], out / m / "figures")
     return summaries

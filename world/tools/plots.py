@@ -1,4 +1,6 @@
-"""The paper's figures (Sec. 5, Figures 2-11) from run recordings.
+"""The paper's figures (Sec. 5, Figures 2-11) from run recordings: the figures of one run,
+and what all figures share (the run's facts, the map layers); the comparisons
+of several runs are ``world.tools.comparison_plots``.
 
 Pure functions of loaded runs (:func:`world.truth.recording.load_run`): nothing here runs
 inside the simulator, and nothing here changes a run. Two layers:
@@ -6,8 +8,8 @@ inside the simulator, and nothing here changes a run. Two layers:
 * ``fig_*`` builders take a :class:`~world.truth.recording.Run` (or a dict of runs) and
   return a :class:`matplotlib.figure.Figure` (``None`` when the figure does not apply,
   e.g. obstacle distances of a run without obstacles). Tests inspect these.
-* :func:`plot_run` and :func:`plot_comparison` build the figures and save them as PNG
-  files into a directory, returning the paths written.
+* :func:`plot_run` and ``comparison_plots.plot_comparison`` build the figures and save them
+  as PNG files into a directory, returning the paths written.
 
 Figures and file names (``NN`` follows the paper's numbering)::
 
@@ -16,19 +18,11 @@ Figures and file names (``NN`` follows the paper's numbering)::
                      fig06_obstacle_distance.png   (only with obstacles)
                      fig09_min_auv_distance.png    (only with N >= 2)
                      fig07_cost.png
-    fig_inputs_comparison: the applied commands of several runs side by side (``auvswarm plot
-                     RUN_DIR ... --inputs FILE``: the two nominals of agent/controllers.py)
-    plot_comparison: fig07_cost_comparison.png
-                     fig08_obstacle_distance_comparison.png   (only with obstacles)
-                     fig09_auv_distance_comparison.png        (only with N >= 2)
-                     fig10_trajectories_comparison.png
-                     fig11_ratios_comparison.png
 
-Long runs are decimated for drawing only where the picture does not change: distance
-curves keep the minimum of every window (:func:`decimate_min`, so a dip below 50 m is
-never hidden), other time series keep each window's minimum and maximum
-(:func:`decimate_envelope`, so saturation and chattering stay visible), trajectories
-keep every ``stride``-th point plus the last one.
+Long runs are decimated for drawing only where the picture does not change
+(``world.tools.decimate``): distance curves keep the minimum of every window, other time
+series each window's minimum and maximum; trajectories keep every ``stride``-th point plus
+the last one.
 
 Dead agents (``alive`` False): their diagnostic curves stop (NaN), their bodies'
 distance curves and trajectories continue in grey (a killed process's vehicle is
@@ -45,7 +39,6 @@ import math
 import sys
 import warnings
 from pathlib import Path
-from typing import Mapping
 
 import matplotlib
 
@@ -58,89 +51,22 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch
 
+from world.tools.decimate import MAX_POINTS, decimate_envelope, decimate_min
 from world.truth import metrics
 from world.truth.recording import Run, load_run
 
 __all__ = [
-    "plot_run", "plot_comparison",
-    "fig_trajectories", "fig_state", "fig_obstacle_distance", "fig_min_auv_distance", "fig_cost",
-    "fig_cost_comparison", "fig_obstacle_distance_comparison", "fig_auv_distance_comparison",
-    "fig_trajectories_comparison", "fig_ratios_comparison", "fig_inputs_comparison",
-    "decimate_min", "decimate_envelope", "METHOD_LABELS", "METHOD_ORDER", "DPI",
+    "plot_run", "fig_trajectories", "fig_state", "fig_obstacle_distance", "fig_min_auv_distance", "fig_cost",
+    "decimate_min", "decimate_envelope", "MAX_POINTS", "DPI",
 ]
 
 DPI = 130
-MAX_POINTS = 3000
-"""Points per drawn time series (after decimation); runs shorter than this are drawn as is."""
 TRAJ_POINTS = 4000
 RASTER_N = 400
-METHOD_ORDER = ("proposed", "lloyd", "apf", "cbf_only")
-METHOD_LABELS = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based",
-                 "cbf_only": "CBF-Only"}
 _METHOD_COLORS = {"proposed": "#e6a100", "lloyd": "#1f77b4", "apf": "#2ca02c", "cbf_only": "#d62728"}
 _RC = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
        "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 12}
 _DEAD = "0.6"
-
-
-# ----------------------------------------------------------------------------- decimation
-
-def _n_windows_width(n: int, max_points: int) -> int:
-    return max(1, math.ceil(n / max(1, max_points)))
-
-
-def _windows(t, y, max_points: int, per_window: int = 1):
-    """Checked float copies of ``t``, ``y`` and ``y`` cut into NaN-padded windows (None when
-    no decimation is needed: at most ``max_points`` samples)."""
-    t = np.asarray(t, dtype=np.float64)
-    y = np.asarray(y, dtype=np.float64)
-    if t.shape != y.shape or t.ndim != 1:
-        raise ValueError(f"t, y: expected equal 1-D shapes, found {t.shape}, {y.shape}")
-    n = t.size
-    if n <= max_points:
-        return t.copy(), y.copy(), None
-    w = _n_windows_width(n, max(1, max_points // per_window))
-    m = math.ceil(n / w)
-    ypad = np.full(m * w, np.nan)
-    ypad[:n] = y
-    return t, y, ypad.reshape(m, w)
-
-
-def decimate_min(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Window minima of a time series for drawing: ``t`` (K,), ``y`` (K,). Returns the
-    input unchanged (copies) when K <= ``max_points``; otherwise, per window of
-    ceil(K / max_points) samples, the sample where ``y`` is smallest (its own time), so
-    the global minimum and every dip survive. NaN is ignored; an all-NaN window gives
-    one NaN sample (a gap in the line)."""
-    t, y, blocks = _windows(t, y, max_points)
-    if blocks is None:
-        return t, y
-    n, (m, w) = t.size, blocks.shape
-    nan = np.isnan(blocks)
-    idx = np.argmin(np.where(nan, np.inf, blocks), axis=1) + np.arange(m) * w
-    idx = np.minimum(idx, n - 1)
-    all_nan = nan.all(axis=1)
-    return t[idx], np.where(all_nan, np.nan, y[idx])
-
-
-def decimate_envelope(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Min/max envelope of a time series for drawing: per window, its minimum and maximum
-    samples in time order (at most ``max_points`` points). Unchanged when K <=
-    ``max_points``. Keeps saturation at the actuator box and chattering visible."""
-    t, y, blocks = _windows(t, y, max_points, per_window=2)
-    if blocks is None:
-        return t, y
-    n, (m, w) = t.size, blocks.shape
-    nan = np.isnan(blocks)
-    base = np.arange(m) * w
-    i_lo = np.argmin(np.where(nan, np.inf, blocks), axis=1) + base
-    i_hi = np.argmax(np.where(nan, -np.inf, blocks), axis=1) + base
-    i_lo, i_hi = np.minimum(i_lo, n - 1), np.minimum(i_hi, n - 1)
-    first, second = np.minimum(i_lo, i_hi), np.maximum(i_lo, i_hi)
-    idx = np.stack([first, second], axis=1).reshape(-1)
-    yy = y[idx]
-    yy[np.repeat(nan.all(axis=1), 2)] = np.nan
-    return t[idx], yy
 
 
 # ----------------------------------------------------------------------------- run facts
@@ -287,8 +213,7 @@ def _draw_density(ax, f: _Facts, *, colorbar_fig: Figure | None = None, n: int =
     x0, y0, x1, y1 = f.bounds
     xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
     X, Y = np.meshgrid(xs, ys)
-    d2 = (X[..., None] - f.centers[:, 0]) ** 2 + (Y[..., None] - f.centers[:, 1]) ** 2
-    phi = np.exp(-f.alpha * d2) @ f.weights + f.floor
+    phi = _density(f)(np.stack([X, Y], axis=-1))
     cs = ax.contourf(X, Y, phi, levels=14, cmap="YlGnBu", alpha=0.45, zorder=0)
     if colorbar_fig is not None:
         cb = colorbar_fig.colorbar(cs, ax=ax, shrink=0.8, pad=0.02)
@@ -306,14 +231,11 @@ def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.n
     """Boundary polylines (segments and sampled arcs) of the partition at positions ``pos``
     (M, 2) with sensing radii ``radii`` (M,), from :func:`agent.coverage.partition`;
     ``None`` when the exact geometry rejects the input (e.g. coincident agents)."""
-    from agent.coverage import partition
     from agent.errors import CoverageError
-    x0, y0, x1, y1 = f.bounds
-    eps = 1e-6 * max(x1 - x0, y1 - y0)
-    q = np.column_stack([np.clip(pos[:, 0], x0 + eps, x1 - eps), np.clip(pos[:, 1], y0 + eps, y1 - eps)])
+    from world.tools.cells import true_partition
     obstacles = () if f.obstacles_in_workload else [((c[0], c[1]), r) for c, r in zip(f.obs_c, f.obs_r)]
     try:
-        part = partition(q, radii, _density(f), f.bounds, mode=f.mode, obstacles=obstacles)
+        part = true_partition(pos, radii, _density(f), f.bounds, f.mode, obstacles=obstacles)
     except CoverageError:  # documented rejection (coincident agents): the raster is the answer
         return None
     except (ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
@@ -535,12 +457,6 @@ def _time_axis(ax, t: np.ndarray) -> None:
         ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
 
 
-def _time_axis_all(ax, items) -> None:
-    ts = [r.t for _, r in items if r.n_ticks]
-    if ts:
-        _time_axis(ax, np.array([min(t[0] for t in ts), max(t[-1] for t in ts)]))
-
-
 def _distance_axes(ax, f: _Facts, label: str):
     ax.axhline(f.d_safe, color="red", ls="--", lw=1.4, label=f"$d_{{safe}}$ = {f.d_safe:g} m", gid="d_safe")
     ax.set_xlabel("time (s)")
@@ -663,246 +579,4 @@ def plot_run(run: Run | str | Path, out_dir: str | Path) -> list[Path]:
     _save(fig_obstacle_distance(run), out_dir / "fig06_obstacle_distance.png", out)
     _save(fig_min_auv_distance(run), out_dir / "fig09_min_auv_distance.png", out)
     _save(fig_cost(run), out_dir / "fig07_cost.png", out)
-    return out
-
-
-# ----------------------------------------------------------------------------- comparison
-
-def _ordered(runs: Mapping[str, Run]) -> list[tuple[str, Run]]:
-    if not isinstance(runs, Mapping) or not runs:
-        raise ValueError(f"runs: expected a non-empty mapping method -> Run, found {runs!r}")
-    keys = [k for k in METHOD_ORDER if k in runs] + [k for k in runs if k not in METHOD_ORDER]
-    return [(k, _as_run(runs[k])) for k in keys]
-
-
-def _label(key: str) -> str:
-    return METHOD_LABELS.get(key, key)
-
-
-def _color(key: str, j: int):
-    return _METHOD_COLORS.get(key, matplotlib.colormaps["tab10"](4 + j % 6))
-
-
-def _comparison_title(items, what: str) -> str:
-    f = _Facts(items[0][1])
-    engines = sorted({_Facts(r).engine for _, r in items})
-    return f"{what}\n{f.name} · engine {', '.join(engines)}"
-
-
-def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
-    """Fig. 7: CCost(t) = std of R_i for each method (log y), CTime marked where defined."""
-    items = _ordered(runs)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
-        ax = fig.add_subplot()
-        any_pos = False
-        for j, (key, run) in enumerate(items):
-            std, _, ct = _cost_series(run)
-            y = _log_safe(std)
-            any_pos |= bool(np.isfinite(y).any())
-            tt, yy = decimate_envelope(run.t, y)
-            final = std[-1] if std.size else math.nan
-            ct_txt = "N/A" if ct is None else f"{ct:.0f} s"
-            ax.plot(tt, yy, color=_color(key, j), lw=1.6, gid=f"ccost_{key}",
-                    label=f"{_label(key)} (final {final:.3g}, CTime {ct_txt})")
-            if ct is not None:
-                ax.axvline(ct, color=_color(key, j), ls=":", lw=1.2)
-        if any_pos:
-            ax.set_yscale("log")
-        ax.set_xlabel("time (s)")
-        _time_axis_all(ax, items)
-        ax.set_ylabel(r"CCost = std$(R_i)$")
-        ax.grid(alpha=0.3)
-        ax.grid(alpha=0.12, which="minor")
-        ax.legend(loc="best")
-        ax.set_title(_comparison_title(items, "Fig. 7: comparison of coverage cost evolution"))
-    return fig
-
-
-def _min_distance_comparison(runs: Mapping[str, Run], *, skip, series, gid: str, ylabel: str,
-                             title: str) -> Figure | None:
-    """One minimum-distance series (m) per method, ``series(run)`` per tick, with the d_safe
-    line; ``None`` when ``skip`` holds for every run."""
-    items = _ordered(runs)
-    if all(skip(r) for _, r in items):
-        return None
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
-        ax = fig.add_subplot()
-        for j, (key, run) in enumerate(items):
-            if skip(run):
-                continue
-            d = series(run)
-            tt, yy = decimate_min(run.t, d)
-            ax.plot(tt, yy, color=_color(key, j), lw=1.4, gid=f"{gid}_{key}",
-                    label=f"{_label(key)} (min {float(np.min(d)):.2f} m)")
-        _time_axis_all(ax, items)
-        _distance_axes(ax, _Facts(items[0][1]), ylabel)
-        ax.legend(loc="best")
-        ax.set_title(_comparison_title(items, title))
-    return fig
-
-
-def fig_obstacle_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
-    """Fig. 8: minimum over the AUVs of the distance to the nearest obstacle surface (m),
-    per method, with the d_safe line. ``None`` when no run has obstacles."""
-
-    def series(run: Run) -> np.ndarray:
-        f = _Facts(run)
-        return np.maximum(metrics.obstacle_distance(run.p, f.obs_c, f.obs_r).min(axis=1), 0.0)
-
-    return _min_distance_comparison(runs, skip=lambda r: not _Facts(r).has_obstacles, series=series, gid="mod",
-                                    ylabel="min distance to obstacle surface (m)",
-                                    title="Fig. 8: minimum distance to static obstacles")
-
-
-def fig_auv_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
-    """Fig. 9: minimum inter-AUV centre distance (m) per method with the d_safe line.
-    ``None`` when every run has a single agent."""
-    return _min_distance_comparison(runs, skip=lambda r: r.n_agents < 2, series=lambda r: metrics.pair_distance_min(r.p),
-                                    gid="mad", ylabel="minimum inter-AUV distance (m)",
-                                    title="Fig. 9: minimum inter-agent distance")
-
-
-def _grid_for(n: int):
-    cols = 1 if n == 1 else 2
-    return math.ceil(n / cols), cols
-
-
-def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
-    """Fig. 10: trajectories of each method in 2 x 2 panels (density, obstacles with the
-    d_safe ring, start o / end * markers)."""
-    items = _ordered(runs)
-    nr, nc = _grid_for(len(items))
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((5.6 * nc, 5.3 * nr + 0.8))
-        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
-        handles = None
-        for j, (key, run) in enumerate(items):
-            ax = axs[j]
-            f = _Facts(run)
-            _draw_density(ax, f, n=120)
-            _draw_obstacles(ax, f)
-            h = _draw_trajectories(ax, run, f, lw=1.3)
-            handles = handles or h
-            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
-        for ax in axs[len(items):]:
-            ax.set_visible(False)
-        fig.legend(handles=handles, loc="outside lower center", ncol=5, frameon=False)
-        fig.suptitle(_comparison_title(items, "Fig. 10: spatial trajectory comparison"))
-    return fig
-
-
-def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
-    """Fig. 11: R_i(t) of each method in 2 x 2 panels."""
-    items = _ordered(runs)
-    nr, nc = _grid_for(len(items))
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((6.0 * nc, 4.0 * nr + 0.8))
-        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
-        handles = labels = None
-        for j, (key, run) in enumerate(items):
-            ax = axs[j]
-            f = _Facts(run)
-            cols = _colors(f.n)
-            ratio = _diag(run, "ratio")
-            k0 = _warmup_ticks(run)
-            ratio[:k0] = np.nan
-            _warmup_note(ax, run, k0)
-            alive = _alive(run)
-            for i in range(f.n):
-                _plot_series(ax, run.t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
-            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
-            _time_axis(ax, run.t)
-            ax.set_xlabel("time (s)")
-            ax.set_ylabel(r"$R_i = T_i / E_i$")
-            ax.grid(alpha=0.3)
-            if handles is None:
-                handles, labels = ax.get_legend_handles_labels()
-        for ax in axs[len(items):]:
-            ax.set_visible(False)
-        fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
-        fig.suptitle(_comparison_title(items, "Fig. 11: workload-to-capability ratio $R_i$ evolution"))
-    return fig
-
-
-def _nominal_label(run: Run) -> str:
-    s = run.scenario or {}
-    a = s.get("agent", {})
-    return f"{a.get('controller', 'proposed')}, nominal {a.get('nominal', 'paper')!r}"
-
-
-def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, float] = (60.0, 75.0)) -> Figure:
-    """The applied commands u_x, u_y (m/s^2) of each run, one column per run: the whole run
-    (min/max envelope, so chattering shows as a filled band) and every tick of u_x over
-    ``zoom_s``; each column's title gives the input metrics of world.truth.metrics (mean
-    |du|/dt, full-box reversals). ``runs``: label -> run, or a list of runs (labelled by
-    their controller and ``agent.nominal``)."""
-    if isinstance(runs, Mapping):
-        items = [(k, _as_run(r)) for k, r in runs.items()]
-    else:
-        items = []
-        for r in runs:
-            r = _as_run(r)
-            label = _nominal_label(r)
-            items.append((label if label not in dict(items) else f"{label} ({r.run_dir.name})", r))
-    if not items:
-        raise ValueError("runs: expected at least one run, found none")
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((5.6 * len(items), 9.0))
-        axs = np.array(fig.subplots(3, len(items), squeeze=False))
-        handles = labels = None
-        for j, (key, run) in enumerate(items):
-            f = _Facts(run)
-            cols = _colors(f.n)
-            alive = _alive(run)
-            dt = float(run.t[1] - run.t[0]) if run.n_ticks > 1 else 0.1
-            m = metrics.input_metrics(run.u, dt, f.u_max)
-            tv = "N/A" if m["input_tv_mps3"] is None else f"{m['input_tv_mps3']:.3g}"
-            for row, comp, name in ((0, 0, "x"), (1, 1, "y")):
-                ax = axs[row, j]
-                for i in range(f.n):
-                    _plot_series(ax, run.t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.7,
-                                 label=_agent_label(f, i))
-                ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
-                _time_axis(ax, run.t)
-            sel = (run.t >= zoom_s[0]) & (run.t <= zoom_s[1])
-            ax = axs[2, j]
-            for i in range(f.n):
-                ax.plot(run.t[sel], np.where(alive[sel, i], run.u[sel, i, 0], np.nan), color=cols[i], lw=0.9,
-                        marker=".", ms=2.5)
-            ax.set_ylabel(r"$u_x$ (m/s$^2$), every tick")
-            if sel.any():
-                ax.set_xlim(run.t[sel][0], run.t[sel][-1])
-            for row in range(3):
-                ax = axs[row, j]
-                um = float(np.max(f.u_max))
-                for sgn in (1, -1):
-                    ax.axhline(sgn * um, color="red", ls="--", lw=1.1, gid="u_max_box", zorder=6)
-                ax.set_ylim(-1.25 * um, 1.25 * um)
-                ax.set_xlabel("time (s)")
-                ax.grid(alpha=0.3)
-            axs[0, j].set_title(f"({chr(97 + j)}) {key}\nmean |du|/dt {tv} m/s$^3$, "
-                                f"{m['input_reversals']} full-box reversals")
-            if handles is None:
-                handles, labels = axs[0, j].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
-        fig.suptitle(f"Applied commands u, {_Facts(items[0][1]).name} (red: the actuator box)")
-    return fig
-
-
-def plot_comparison(runs: Mapping[str, Run | str | Path], out_dir: str | Path) -> list[Path]:
-    """Write the four-method comparison figures (Fig. 7-11) into ``out_dir`` (created).
-    ``runs`` maps method keys ("proposed", "lloyd", "apf", "cbf_only"; others are drawn
-    after these under their own name) to runs or run directories. Returns the paths
-    written; Fig. 8 is skipped when no run has obstacles, Fig. 9 when all are single-agent."""
-    items = dict(_ordered(runs))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    out: list[Path] = []
-    _save(fig_cost_comparison(items), out_dir / "fig07_cost_comparison.png", out)
-    _save(fig_obstacle_distance_comparison(items), out_dir / "fig08_obstacle_distance_comparison.png", out)
-    _save(fig_auv_distance_comparison(items), out_dir / "fig09_auv_distance_comparison.png", out)
-    _save(fig_trajectories_comparison(items), out_dir / "fig10_trajectories_comparison.png", out)
-    _save(fig_ratios_comparison(items), out_dir / "fig11_ratios_comparison.png", out)
     return out
