@@ -339,10 +339,10 @@ def test_dask_dead_worker_is_an_error_row(cluster, tmp_path):
 def test_dask_without_workers_fails_the_rows(tmp_path, monkeypatch):
     """A cluster with no worker: the waiting runs become error rows after DASK_NO_WORKER_S."""
     import distributed
-    import world.tools.sweep as sweep_module
+    from world.tools import sweep_pools
 
-    monkeypatch.setattr(sweep_module, "DASK_NO_WORKER_S", 1.0)
-    monkeypatch.setattr(sweep_module, "_WATCH_S", 0.2)
+    monkeypatch.setattr(sweep_pools, "DASK_NO_WORKER_S", 1.0)
+    monkeypatch.setattr(sweep_pools, "WATCH_S", 0.2)
     with distributed.LocalCluster(n_workers=0, processes=True, host="127.0.0.1", dashboard_address=None) as lc:
         res = sweep(SCENARIO, vary=[f"{ROBUST}=false,true"], seeds=1, duration_s=DURATION, out_dir=tmp_path,
                     progress=False, figures=False, dask=lc.scheduler_address, log=lambda m: None)
@@ -358,13 +358,13 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
 
     import distributed
     import psutil
-    from world.tools.sweep import _dask_pool
+    from world.tools.sweep_pools import dask_pool
 
     def listeners():
         return {c.laddr for c in psutil.Process().net_connections("tcp") if c.status == psutil.CONN_LISTEN}
 
     before = listeners()  # another test's cluster may live in this process
-    with _dask_pool("local", 1, lambda m: None) as (executor, _, _):
+    with dask_pool("local", 1, lambda m: None) as (executor, _, _):
         client = executor._client
         addr = client.scheduler.address
         assert addr.startswith("tls://127.0.0.1:")

@@ -48,8 +48,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from world.errors import EngineError, ScenarioError
+from world.errors import ScenarioError
 from world.tools.sweep_plots import MAIN_METRICS
+from world.tools import sweep_pools as pools
+from world.tools.sweep_pools import check_dask_address
 
 __all__ = ["GridPoint", "SweepResult", "build_grid", "check_dask_address", "format_value", "parse_vary",
            "parse_value", "split_values", "sweep", "MAIN_METRICS"]
@@ -66,10 +68,6 @@ _NON_SCALAR = ("ratios_final", "areas_final", "agents_lost", "process_events")
 _LEAD_METRICS = ("violations", "violations_auv", "violations_obstacle", "ccost", "ccost_cv", "ctime_s",
                  "mod_m", "mad_m", "runtime_ms", "input_tv_mps3", "input_reversals", "input_energy", "delivery_ratio", "packet_age_mean_s",
                  "packet_age_max_s", "info_age_mean_s", "info_age_max_s", "coverage_sensed", "packet_bytes_mean", "wall_s")
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-DASK_NO_WORKER_S = 300.0  # a Dask sweep with pending runs and no worker for this long fails them
-_WATCH_S = 2.0  # how often a Dask sweep looks at its cluster while it waits
-DASK_CONNECT_S = 30.0  # how long a Dask sweep tries to reach its scheduler
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -220,24 +218,6 @@ def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any
             points.append(GridPoint(index=idx, params=params, seed=int(seed), overrides=ov, digest=digest(sc),
                                     run_dir=f"{RUNS_DIR}/{idx:0{width}d}-{_slug(params, int(seed))}"))
     return points
-
-
-# ----------------------------------------------------------------------------- workers
-
-def _init_worker() -> None:
-    """Spawn-worker initializer: one BLAS/OpenMP thread per worker (the pool already
-    uses every core), unless the user set the variables."""
-    for var in _THREAD_VARS:
-        os.environ.setdefault(var, "1")
-
-
-def _run_point(scenario_path: str, overrides: tuple[str, ...], run_dir: str) -> dict:
-    """Worker: load the grid point and run it on the in-process engine (no progress
-    bar, no figures)."""
-    from world.truth.loop import run_inproc
-    from world.truth.scenario import load_scenario
-
-    return run_inproc(load_scenario(scenario_path, overrides), run_dir, progress=False, overwrite=True)
 
 
 # ----------------------------------------------------------------------------- rows
@@ -499,12 +479,12 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
 
     failed = 0
     base = out.resolve()
-    with (_local_pool(n_jobs) if dask is None else _dask_pool(dask, n_jobs, say)) as (pool, stalled, stop):
-        futures = {pool.submit(_run_point, scenario_path, p.overrides, str(base / p.run_dir)): p for p in todo}
+    with (pools.local_pool(n_jobs) if dask is None else pools.dask_pool(dask, n_jobs, say)) as (pool, stalled, stop):
+        futures = {pool.submit(pools.run_point, scenario_path, p.overrides, str(base / p.run_dir)): p for p in todo}
         pending = set(futures)
         try:
             while pending:
-                done, pending = wait(pending, timeout=_WATCH_S if dask is not None else None,
+                done, pending = wait(pending, timeout=pools.WATCH_S if dask is not None else None,
                                      return_when=FIRST_COMPLETED)
                 reason = stalled() if not done else None
                 if reason is not None:  # nothing can run them: each waiting run is a failed row
@@ -513,7 +493,7 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
                     p = futures[fut]
                     if reason is not None:
                         fut.cancel()
-                    summary, error = (None, reason) if reason is not None else _outcome(fut)
+                    summary, error = (None, reason) if reason is not None else pools.outcome(fut)
                     if error is None:
                         _keep_summary(base / p.run_dir, summary)
                         rows[p.index] = _row(p, status="ran", summary=summary)
@@ -532,18 +512,6 @@ def _execute(todo: list[GridPoint], out: Path, scenario_path: str, n_jobs: int,
     return failed
 
 
-def _outcome(fut) -> tuple[dict | None, str | None]:
-    """(summary, None) of a finished run, or (None, the row's error)."""
-    from concurrent.futures.process import BrokenProcessPool
-
-    try:
-        return fut.result(), None
-    except BrokenProcessPool as exc:
-        return None, f"BrokenProcessPool: a worker process died ({exc})"
-    except Exception as exc:  # the worker's exception (or KilledWorker, CancelledError), the row's error
-        return None, f"{type(exc).__name__}: {exc}"
-
-
 def _keep_summary(run_dir: Path, summary: dict) -> None:
     """``run_dir/summary.json`` as the worker returned it, if the worker's copy is not visible
     here (a Dask worker on another filesystem), so that a rerun resumes."""
@@ -552,116 +520,3 @@ def _keep_summary(run_dir: Path, summary: dict) -> None:
     if not (run_dir / SUMMARY_FILE).exists():
         run_dir.mkdir(parents=True, exist_ok=True)
         write_summary(run_dir, summary)
-
-
-class _local_pool:
-    """The spawn process pool as ``(executor, stalled, stop)``: never stalled (a dead
-    worker breaks the pool, whose futures then fail)."""
-
-    def __init__(self, n_jobs: int):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        self.pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker)
-
-    def __enter__(self):
-        return self.pool, lambda: None, self._stop
-
-    def _stop(self) -> None:
-        self.pool.shutdown(wait=False, cancel_futures=True)
-        _terminate_workers(self.pool)
-
-    def __exit__(self, *exc) -> None:
-        self.pool.shutdown(wait=True)
-
-
-def check_dask_address(address: str) -> str:
-    """``address`` if it is ``"local"`` or a scheduler address ``tls://HOST:PORT`` /
-    ``tcp://HOST:PORT``; else a ``ValueError`` worded ``--dask: expected X, found Y``."""
-    if not isinstance(address, str) or not (address == "local" or re.fullmatch(r"(tcp|tls)://\S+:\d+", address)):
-        raise ValueError(f"--dask: expected 'local' or a scheduler address tls://HOST:PORT (or tcp://), "
-                         f"found {address!r}")
-    return address
-
-
-class _dask_pool:
-    """A Dask client as ``(executor, stalled, stop)``, connected to ``address`` or to a
-    LocalCluster it starts (``"local"``: ``n_jobs`` single-threaded worker processes, scheduler
-    and workers on 127.0.0.1 only, no dashboard, mutual TLS with temporary credentials held in
-    this process and passed to its workers, so no other process can submit work to it)."""
-
-    def __init__(self, address: str, n_jobs: int, say):
-        try:
-            import dask
-            from distributed import Client, LocalCluster, Security
-        except ImportError:
-            raise EngineError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
-                              "found it missing") from None
-        self.cluster = None
-        if address == "local":
-            # the scheduler and each worker also listen for HTTP (on 127.0.0.1, without TLS): only
-            # the health route there (no pages of tasks, workers or logs, no metrics)
-            with dask.config.set({"distributed.scheduler.http.routes": ["distributed.http.health"],
-                                  "distributed.worker.http.routes": ["distributed.http.health"]}):
-                self.cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
-                                            host="127.0.0.1", dashboard_address=None,
-                                            security=Security.temporary())
-            self.client = Client(self.cluster, security=self.cluster.security)
-            say(f"sweep: Dask LocalCluster at {self.cluster.scheduler_address} ({n_jobs} worker processes)")
-        else:
-            if address.startswith("tcp://") and not re.match(r"tcp://(127\.|localhost:|\[::1\])", address):
-                say(f"sweep: {address} is plain TCP (no encryption, no authentication); use tls:// "
-                    f"(README \"Sweeps on a cluster\")")
-            try:
-                self.client = Client(address, timeout=f"{DASK_CONNECT_S:g}s")
-            except OSError as exc:
-                raise EngineError(f"--dask: expected a Dask scheduler at {address}, found none ({exc})") from None
-            say(f"sweep: on the Dask cluster at {address} "
-                f"({len(self.client.scheduler_info().get('workers', {}))} workers now)")
-        self.executor = self.client.get_executor(pure=False)
-        self._no_worker_since: float | None = None
-
-    def __enter__(self):
-        return self.executor, self._stalled, self._stop
-
-    def _stalled(self) -> str | None:
-        """Why the waiting runs cannot run (the client lost its scheduler, or no worker for
-        DASK_NO_WORKER_S), or None."""
-        if self.client.status == "connecting":  # reconnecting (bounded by the client's timeout, then "closed")
-            return None
-        if self.client.status != "running":
-            return f"DaskError: the client lost the scheduler (status {self.client.status!r})"
-        n = len(self.client.scheduler_info().get("workers", {}))
-        now = time.monotonic()
-        if n:
-            self._no_worker_since = None
-            return None
-        if self._no_worker_since is None:
-            self._no_worker_since = now
-        if now - self._no_worker_since >= DASK_NO_WORKER_S:
-            return f"DaskError: no worker on the cluster for {DASK_NO_WORKER_S:g} s"
-        return None
-
-    def _stop(self) -> None:
-        self.executor.shutdown(wait=False)
-
-    def __exit__(self, *exc) -> None:
-        try:
-            self.executor.shutdown(wait=exc[0] is None)
-        finally:
-            self.client.close()
-            if self.cluster is not None:
-                self.cluster.close()
-
-
-def _terminate_workers(pool) -> None:
-    """Terminate a process pool's workers (``terminate_workers`` from Python 3.14,
-    the pool's process table before)."""
-    stop = getattr(pool, "terminate_workers", None)
-    if stop is not None:
-        stop()
-        return
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
-        if proc.is_alive():
-            proc.terminate()

@@ -94,7 +94,9 @@ def metric_stats(rows: Sequence[dict], key: str, metric: str, keys: Sequence[str
     ``{line: [(value, stats | None), ...]}`` with stats = dict(median, q1, q3, min, max,
     n, missing) over the successful rows' finite ``metric`` values. ``line`` is a
     tuple of (other key, value) pairs; values in first-seen order."""
-    ok = [r for r in rows if r.get("status") != "error"]
+    import numpy as np
+
+    ok = ok_rows(rows)
     others = [k for k in keys if k != key]
     xs = _distinct([r[key] for r in rows])
     lines: dict[tuple, list] = {}
@@ -107,8 +109,8 @@ def metric_stats(rows: Sequence[dict], key: str, metric: str, keys: Sequence[str
             if not vals:
                 series.append((x, None if not sel else {"n": 0, "missing": len(sel)}))
                 continue
-            series.append((x, {"median": _quantile(vals, 0.5), "q1": _quantile(vals, 0.25),
-                               "q3": _quantile(vals, 0.75), "min": vals[0], "max": vals[-1],
+            q1, median, q3 = (float(q) for q in np.quantile(vals, (0.25, 0.5, 0.75)))
+            series.append((x, {"median": median, "q1": q1, "q3": q3, "min": vals[0], "max": vals[-1],
                                "n": len(vals), "missing": len(sel) - len(vals)}))
         lines[combo] = series
     return lines
@@ -125,14 +127,6 @@ def distribution_groups(rows: Sequence[dict], keys: Sequence[str], metric: str) 
         if v is not None:
             vals.append(v)
     return {point: sorted(vals) for point, vals in out.items()}
-
-
-def _quantile(sorted_vals: Sequence[float], q: float) -> float:
-    """Linear-interpolation quantile (numpy's default) of a sorted, non-empty list."""
-    pos = (len(sorted_vals) - 1) * q
-    lo = math.floor(pos)
-    hi = min(lo + 1, len(sorted_vals) - 1)
-    return sorted_vals[lo] + (sorted_vals[hi] - sorted_vals[lo]) * (pos - lo)
 
 
 def _line_name(combo: tuple) -> str:
@@ -232,20 +226,27 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", name)
 
 
+def _panels(n: int, height: float):
+    """A figure (``matplotlib.figure.Figure``: no pyplot state, nothing to close) with ``n``
+    panels in rows of three, the unused ones hidden."""
+    from matplotlib.figure import Figure
+
+    nrow = math.ceil(n / 3)
+    fig = Figure(figsize=(4.3 * 3, height * nrow), layout="constrained")
+    axes = fig.subplots(nrow, 3, squeeze=False)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    return fig, axes
+
+
 def plot_distributions(rows: Sequence[dict], keys: Sequence[str], path: str | Path, *,
                        metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> Path:
     """One panel per metric: the histogram over the seeds of each grid point (step outlines,
     shared bins; log-spaced bins for ``LOG_METRICS``), with the count of n/a runs in the legend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     metrics = list(metrics or MAIN_METRICS)
-    ncol = 3
-    nrow = math.ceil(len(metrics) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.1 * nrow), layout="constrained", squeeze=False)
+    fig, axes = _panels(len(metrics), 3.1)
     for ax, metric in zip(axes.flat, metrics):
         groups = distribution_groups(rows, keys, metric)
         every = [v for vals in groups.values() for v in vals]
@@ -271,24 +272,17 @@ def plot_distributions(rows: Sequence[dict], keys: Sequence[str], path: str | Pa
         ax.grid(True, alpha=0.3)
         if groups:
             ax.legend(fontsize=7, framealpha=0.85)
-    for ax in list(axes.flat)[len(metrics):]:
-        ax.set_visible(False)
     seeds = len({r.get("seed") for r in rows})
     fig.suptitle(f"{title + ' — ' if title else ''}distributions over {seeds} seeds per grid point", fontsize=10)
-    p = Path(path)
-    fig.savefig(p, dpi=dpi)
-    plt.close(fig)
-    return p
+    fig.savefig(path, dpi=dpi)
+    return Path(path)
 
 
 def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *,
                metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> list[Path]:
     """Write ``<metric>_vs_<key>.png`` for each varied key and metric, and one
     ``overview_<key>.png`` per key; return the paths. No rows or no keys: no figures."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     metrics = list(metrics or MAIN_METRICS)
     out = Path(out_dir)
@@ -301,25 +295,20 @@ def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *
     paths: list[Path] = []
     for key in keys:
         for metric in metrics:
-            fig, ax = plt.subplots(figsize=(6.4, 4.2), layout="constrained")
+            fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+            ax = fig.add_subplot()
             plot_metric(ax, rows, key, metric, keys)
             ax.set_title(f"{METRIC_LABELS.get(metric, metric)} vs {key}", fontsize=10)
             fig.suptitle(head, fontsize=8, color="0.35")
             p = out / f"{_safe(metric)}_vs_{_safe(key)}.png"
             fig.savefig(p, dpi=dpi)
-            plt.close(fig)
             paths.append(p)
-        ncol = 3
-        nrow = math.ceil(len(metrics) / ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow), layout="constrained", squeeze=False)
+        fig, axes = _panels(len(metrics), 3.3)
         for i, metric in enumerate(metrics):
             plot_metric(axes.flat[i], rows, key, metric, keys, legend=(i == 0))
-        for ax in list(axes.flat)[len(metrics):]:
-            ax.set_visible(False)
         fig.suptitle(f"{head}\nmetrics vs {key}", fontsize=10)
         p = out / f"overview_{_safe(key)}.png"
         fig.savefig(p, dpi=dpi)
-        plt.close(fig)
         paths.append(p)
     if seeds >= MIN_SEEDS_FOR_HISTOGRAMS:
         paths.append(plot_distributions(rows, keys, out / "distributions.png", metrics=metrics, title=title))
