@@ -1,4 +1,4 @@
-"""The world's checks of what arrives on ``cmd/<id>`` (world.engines.pool, README *Security*),
+"""The world's checks of what arrives on ``cmd/<id>`` (world.engines.pools, README *Security*),
 without a network: the pools' decode, tick and flood rules fed through a real
 ``bus.session.Mailbox``, their publishers replaced by a recorder."""
 
@@ -12,9 +12,8 @@ from bus import schema
 from bus.keys import RunKeys
 from bus.messages import Decision, Packet
 from bus.session import Mailbox, Received
-from world.engines import lockstep, pool as P, realtime
-from world.engines.lockstep import LockstepPool, reply_timeout
-from world.engines.realtime import RealtimePool
+from world.engines import pools as P
+from world.engines.pools import LockstepPool, RealtimePool, reply_timeout
 from world.truth.scenario import load_scenario
 
 KEYS = RunKeys("checks")
@@ -31,8 +30,8 @@ class _Sent:
 
 @pytest.fixture
 def pools(monkeypatch):
-    monkeypatch.setattr(lockstep, "command_publisher", _Sent)
-    monkeypatch.setattr(realtime, "state_publisher", _Sent)
+    monkeypatch.setattr(P, "command_publisher", _Sent)
+    monkeypatch.setattr(P, "state_publisher", _Sent)
     sc = load_scenario(OBSTACLES, ["duration_s=1"])
 
     def make(cls, **kw):

@@ -10,8 +10,7 @@ the world's liveliness token, and waits until it has seen all N agent tokens. ``
 world`` is the same function with ``--agents external`` for agents started elsewhere.
 
 The world's loop is ``world.truth.loop.run_loop`` (recording and summary are shared with
-``inproc``); the engines are its ``AgentPool``s, ``world.engines.lockstep.LockstepPool`` and
-``world.engines.realtime.RealtimePool`` (what they share: ``world.engines.pool``). The loop
+``inproc``); the engines are its ``AgentPool``s (``world.engines.pools``). The loop
 records tick k - 1 between ``send`` and ``collect``, while the agents compute. The agents
 this process spawns connect over a Unix-domain socket beside the TCP listener
 (``local_link="tcp"``: over ``listen``).
@@ -19,7 +18,7 @@ this process spawns connect over a Unix-domain socket beside the TCP listener
 Security (README *Security*). The router admits only the run's identities (user and
 password; ``tls``: mutual TLS on the ``tls/`` listener too) and lets each do only what
 ``bus.session.run_access_control`` allows; behind that the pools check every command
-(``world.engines.pool``).
+(``world.engines.pools``).
 
 No orphans: agents exit when the world's token disappears or their parent changes.
 """
@@ -57,9 +56,7 @@ from bus.session import (
 )
 from world.engines import procstats
 from world.engines.access import run_access
-from world.engines.lockstep import LockstepPool, reply_timeout
-from world.engines.pool import MAX_PENDING_PER_KEY, ZenohPool
-from world.engines.realtime import RealtimePool
+from world.engines.pools import MAX_PENDING_PER_KEY, LockstepPool, RealtimePool, ZenohPool, reply_timeout
 from world.engines.supervision import AgentProcesses
 from world.errors import EngineError
 from world.truth.loop import run_loop
@@ -125,14 +122,10 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     ``tick_rtt_ms``...).
 
     ``local_link``: how the agents this process spawns connect, ``"unix"`` (a Unix-domain
-    socket in a fresh temporary directory, the default) or ``"tcp"`` (``listen``).
-
-    Security (module docstring): the router always authenticates and authorises; ``tls``:
-    mutual TLS with run CAs on ``listen`` (a ``tls/HOST:PORT`` endpoint; default
-    ``tls/127.0.0.1:<free port>``); ``credentials_dir``: also write the join files for remote
-    agents and observers there (``agent-<k>.json``, ``observer.json``; a 0700 directory).
-    ``insecure_for_benchmark``: no authentication and no access control, only for measuring
-    what they cost (``bench/engines.py``).
+    socket in the run's private directory, the default) or ``"tcp"`` (``listen``). ``tls``:
+    mutual TLS with run CAs on ``listen`` (default ``tls/127.0.0.1:<free port>``);
+    ``credentials_dir``: ``world.engines.access.run_access``; ``insecure_for_benchmark``: no
+    authentication and no access control, only for measuring what they cost (``bench/engines.py``).
 
     Everything runs on this (the main) thread: the run loop, and in each ``collect`` the
     wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set

@@ -1,6 +1,19 @@
-"""What the two Zenoh engines' ``AgentPool``s share (docs/architecture.md "Processes"): the
-hand-off from the Zenoh threads, presence from liveliness, the process-fault executor and the
-checks of every command.
+"""The two Zenoh engines' ``AgentPool``s (docs/design.md §3, docs/architecture.md "Processes"):
+
+* ``LockstepPool``: publish every live agent's observation, wait for every one of their
+  commands for tick k (wall-clock deadline ``reply_timeout``; a late or missing agent is
+  unresponsive for the tick: the world's failsafe, counted in ``unresponsive_ticks``). A
+  restarted or thawed agent's token is awaited before its next observation goes out, so
+  fault schedules stay deterministic. No wall clock enters any decision otherwise, so a run
+  equals ``inproc`` with the same seed.
+* ``RealtimePool``: tick k at wall time ``k dt / speed``; publish the observations
+  (latest-only streams), apply the latest command of each agent (zero-order hold: a command
+  is used until the next one arrives, for at most ``run.failsafe_hold_s`` of simulated time
+  from the tick it first applies, then the world's failsafe; its packet is sent once), never
+  wait.
+
+What they share (``ZenohPool``): the hand-off from the Zenoh threads, presence from
+liveliness, the process-fault executor and the checks of every command.
 
 Hand-off. ``send`` publishes tick k's observations and ``collect`` waits in one place for
 everything the Zenoh threads hand over (commands and liveliness changes, in arrival order,
@@ -27,19 +40,23 @@ that tick (failsafe unless its command was already in).
 from __future__ import annotations
 
 import collections
+import dataclasses
+import math
 import signal
 import sys
 import time
 
+import numpy as np
+
 from bus import schema
 from bus.keys import RunKeys, parse_id
 from bus.messages import Decision
-from bus.session import Mailbox, Received
+from bus.session import Mailbox, Received, command_publisher, state_publisher
 from world.engines.supervision import AgentProcesses
 from world.errors import EngineError
 from world.truth.loop import ExchangePool
 from world.truth.scenario import Scenario
-from world.truth.sim import World
+from world.truth.sim import World, failsafe_hold_steps
 
 MAX_REJECT_EXAMPLES = 5
 # Flood bounds (module docstring): an honest agent sends one command per tick (a late one
@@ -308,3 +325,225 @@ class ZenohPool(ExchangePool):
             "unresponsive_ticks": {str(i): c for i, c in enumerate(self.unresponsive) if c},
             "joins": [[t, i] for t, i in self.joins],
         }
+
+
+# Lockstep's reply deadline when run.reply_timeout_s is not given: a tick's CPU grows faster
+# than N on a fixed machine (README "Scaling": 0.5 s round trip p99 at N = 100 on a quiet
+# 2-core machine, and a loaded one missed 5 s twice), so the default grows with N.
+REPLY_TIMEOUT_MIN_S = 5.0
+REPLY_TIMEOUT_PER_AGENT_S = 0.1
+
+
+def reply_timeout(scenario: Scenario) -> float:
+    """Lockstep's wall-clock deadline for a command (s): ``run.reply_timeout_s``, or
+    max(5, 0.1 N) s when it is not given."""
+    given = scenario.run.reply_timeout_s
+    return float(given) if given is not None else max(REPLY_TIMEOUT_MIN_S, REPLY_TIMEOUT_PER_AGENT_S * scenario.swarm.n)
+
+
+def _percentiles_ms(samples: list[float]) -> dict:
+    if not samples:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(samples) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}
+
+
+class LockstepPool(ZenohPool):
+    """Deterministic: every live agent's command for tick k before the world steps."""
+
+    name = "lockstep"
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, obs_publisher=command_publisher, **kw)
+        self.k = -1
+        self.expected: set[int] = set()
+        self.got: dict[int, Decision] = {}
+        self.rtt_s: list[float] = []
+        self.overhead_s: list[float] = []
+        self.timeout_s = reply_timeout(self.s)
+        self.t_sent = 0.0
+        self.deadline = 0.0
+
+    def on_cmd(self, d: Decision) -> None:
+        """Keep agent i's first command for the current tick k; anything else is rejected."""
+        i = d.agent
+        if d.k == self.k:
+            if i in self.got:
+                self.reject("duplicate_tick", f"cmd/{i}: a second cmd for tick {d.k}")
+            elif i in self.expected:
+                self.got[i] = d
+            else:
+                self.reject("unsolicited", f"cmd/{i}: no observation of tick {d.k} was sent to agent {i}")
+        elif d.k < self.k:
+            self.reject("stale_tick", f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
+        else:
+            self.reject("future_tick", f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
+
+    def on_live(self, key: str, alive: bool) -> None:
+        super().on_live(key, alive)
+        i = parse_id(key)
+        if not alive and i is not None and i in self.expected:
+            self.expected.discard(i)  # it will not answer; apply_live marks it dead
+
+    def send(self, world: World, observations) -> None:
+        """Tick k's observations out to every live, present agent (in id order); the
+        replies are ``collect``'s."""
+        self.pump()
+        self.check_abort()
+        self.execute(world, wait=True)
+        self.apply_live(world)
+        need = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"]
+        for i in need:
+            if not self.present[i]:
+                self.await_present(i, world)
+        self.k = world.k
+        self.new_tick()
+        self.got = {}
+        expected = self.expected = {i for i in need if self.present[i] and world.status[i] == "alive"}
+        self.t_sent = time.perf_counter()
+        order = sorted(expected)
+        for i, data in zip(order, schema.encode_many([observations[i] for i in order])):
+            self.obs_pub[i].put_bytes(data)
+        self.deadline = time.monotonic() + self.timeout_s
+
+    def collect(self, world: World) -> dict[int, Decision]:
+        """Every expected command of tick k, or what came within ``reply_timeout_s``
+        (the others are counted unresponsive: the world brakes them)."""
+        got, expected, deadline, flooded = self.got, self.expected, self.deadline, self.flooded
+        # on_live may shrink self.expected (an agent that left will not answer); a flooding
+        # agent is not waited for (it loses the tick)
+        while not (expected - flooded) <= got.keys() and self.abort is None and self.wait(deadline):
+            pass
+        self.check_abort()
+        if expected and expected <= got.keys():
+            rtt = time.perf_counter() - self.t_sent
+            self.rtt_s.append(rtt)
+            ms = [d.diagnostics.compute_ms for d in got.values()]
+            if all(math.isfinite(m) for m in ms):
+                # the round trip without the slowest agent's controller step: transport,
+                # encode/decode, wake-ups, waiting for a core
+                self.overhead_s.append(max(0.0, rtt - max(ms) * 1e-3))
+        for i in sorted(self.expected - self.got.keys()):
+            self.unresponsive[i] += 1
+            if self.unresponsive[i] <= 3 and i not in self.flooded:
+                print(f"world: agent {i} unresponsive at tick {self.k} (no command within "
+                      f"{self.timeout_s:g} s): failsafe", file=sys.stderr, flush=True)
+        got = {i: d for i, d in self.got.items() if i in self.expected}
+        self.expected = set()
+        self.apply_live(world)
+        return got
+
+    def stats(self) -> dict:
+        out = super().stats()
+        out["reply_timeout_s"] = self.timeout_s
+        out["tick_rtt_ms"] = _percentiles_ms(self.rtt_s)
+        out["tick_overhead_ms"] = _percentiles_ms(self.overhead_s)
+        return out
+
+
+class RealtimePool(ZenohPool):
+    """The world on the wall clock; commands held until the next one arrives."""
+
+    name = "realtime"
+
+    def __init__(self, *args, speed: float, **kw):
+        super().__init__(*args, obs_publisher=state_publisher, **kw)
+        self.speed = float(speed)
+        self.period_s = self.s.dt_s / self.speed
+        self.hold_ticks = failsafe_hold_steps(self.s)  # the failsafe contract (README "The failsafe")
+        self.first_k = [0] * self.n  # the tick each agent's held command first applied
+        self.wall0: float | None = None
+        self.held: list[tuple[Decision, float, int] | None] = [None] * self.n  # (cmd, arrival, incarnation)
+        self.fresh = [False] * self.n
+        self.late_ticks = 0
+        self.max_lag_s = 0.0
+        self.held_ticks = 0
+        self.stale_ticks = 0
+        self.lag_ticks: list[int] = []
+        self._current_inc = [0] * self.n
+        self.sent_k = -1  # the last tick whose observations went out
+
+    def on_cmd(self, d: Decision) -> None:
+        """Hold agent i's newest command; one for a tick not yet observed, an older or a
+        second one for the held tick is rejected."""
+        i = d.agent
+        if d.k > self.sent_k:
+            self.reject("future_tick", f"cmd/{i}: cmd.k: expected at most {self.sent_k} (the last observed tick), "
+                                       f"found {d.k}")
+            return
+        h = self.held[i]
+        if h is not None and h[2] == self._current_inc[i] and d.k <= h[0].k:
+            if d.k == h[0].k:
+                self.reject("duplicate_tick", f"cmd/{i}: a second cmd for tick {d.k}")
+            else:
+                self.reject("stale_tick", f"cmd/{i}: cmd.k: expected more than {h[0].k} (the held command's), "
+                                          f"found {d.k}")
+            return
+        self.held[i] = (d, time.perf_counter(), self._current_inc[i])
+        self.fresh[i] = True
+
+    def _pace(self, k: int) -> None:
+        """Wait for tick k's wall time, handling commands as they arrive."""
+        now = time.monotonic()
+        if self.wall0 is None:
+            self.wall0 = now
+        target = self.wall0 + k * self.period_s
+        if target > now:
+            while self.wait(target) and self.abort is None:
+                pass
+        else:
+            self.pump()
+            lag = now - target
+            self.max_lag_s = max(self.max_lag_s, lag)
+            if lag > self.period_s:
+                self.late_ticks += 1
+
+    def exchange(self, world: World, observations) -> dict[int, Decision]:
+        self._pace(world.k)
+        self.new_tick()
+        self.check_abort()
+        self.execute(world, wait=False)
+        self.apply_live(world)
+        for i in range(self.n):
+            if world.incarnation[i] != self._current_inc[i] or world.status[i] == "dead":
+                self._current_inc[i] = world.incarnation[i]
+                self.held[i] = None  # an old process's command dies with it
+        order = [i for i, o in enumerate(observations) if o is not None and world.status[i] == "alive"
+                 and self.present[i]]
+        for i, data in zip(order, schema.encode_many([observations[i] for i in order])):
+            self.obs_pub[i].put_bytes(data)
+        self.sent_k = world.k
+        out: dict[int, Decision] = {}
+        for i in range(self.n):
+            h = self.held[i]
+            if h is None or world.status[i] != "alive" or h[2] != world.incarnation[i]:
+                continue
+            d = h[0]
+            if self.fresh[i]:
+                self.fresh[i] = False
+                self.first_k[i] = world.k
+                self.lag_ticks.append(world.k - d.k)
+                out[i] = dataclasses.replace(d, k=world.k)
+            elif world.k - self.first_k[i] >= self.hold_ticks:
+                self.stale_ticks += 1  # held for the contract's hold: World.apply's failsafe
+                self.unresponsive[i] += 1
+            else:
+                self.held_ticks += 1
+                out[i] = dataclasses.replace(d, k=world.k, packet=None)  # the packet went out once
+        return out
+
+    def stats(self) -> dict:
+        out = super().stats()
+        lag = np.asarray(self.lag_ticks, dtype=float)
+        out.update({
+            "speed": self.speed,
+            "late_ticks": self.late_ticks,
+            "max_world_lag_ms": self.max_lag_s * 1e3,
+            "held_ticks": self.held_ticks,
+            "stale_ticks": self.stale_ticks,
+            "command_lag_ticks_mean": float(lag.mean()) if lag.size else None,
+            "command_lag_ticks_max": int(lag.max()) if lag.size else None,
+            "command_lag_ticks_p99": float(np.percentile(lag, 99)) if lag.size else None,
+        })
+        return out
