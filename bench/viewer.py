@@ -1,4 +1,4 @@
-"""What the live view costs a run (world/tools/viewer.py, README *Viewing a run*).
+"""What the live view costs a run (world/tools/viewer/, README *Viewing a run*).
 
 The same run (Experiment 3, seed 1, the first ``--duration`` seconds) three ways, in
 interleaved rounds: without ``--foxglove`` (baseline), with the Foxglove server up and no

@@ -11,11 +11,11 @@ process). No randomness, no clock.
 real processes, and queues the ``Transition``s; a dead or frozen agent is not stepped, a
 dead one neither sends nor receives (``AcousticChannel.set_alive``; packets reaching a
 frozen agent are the engine's choice: a real modem buffers them). The engines only execute
-effects: ``_ZenohPool.execute`` (world/engines/zenoh_engine.py: the signals, the respawn) and
+effects: ``ZenohPool.execute`` (world/engines/pools.py: the signals, the respawn) and
 ``InprocAgents`` (world/truth/loop.py: a fresh controller on ``respawn``).
 
 Adding a process fault kind: a row of ``RULES``; a new effect also needs its branch in
-``_ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine must react).
+``ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine must react).
 """
 
 from __future__ import annotations

@@ -81,7 +81,7 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
     """Run one scenario on ``engine``; write the run directory; return the summary.
     ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
     ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines;
-    ``foxglove`` (host, port) serves the live view (world/tools/viewer.py)."""
+    ``foxglove`` (host, port) serves the live view (world/tools/viewer/live.py)."""
     if engine not in ENGINE_CHOICES:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINE_CHOICES)}, found {engine!r}")
     view = None
