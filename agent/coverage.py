@@ -263,7 +263,7 @@ class LocalCell:
     def polylines(self, points_per_rad: float = 40.0) -> list:
         """The boundary as polylines, one (M, 2) array (m) per piece: a segment's two ends, an
         arc sampled with ``points_per_rad`` points per radian (at least 8): for figures and
-        the viewer (world/tools/cells.py)."""
+        the viewer (world/tools/plots.py, world/tools/viewer/scene.py)."""
         out = []
         for pc in self.pieces:
             if pc.kind == "segment":

@@ -391,10 +391,10 @@ def test_dask_local_cluster_is_local_and_tls(tmp_path):
 
 
 def test_unreachable_scheduler_is_an_engine_error(tmp_path, monkeypatch):
-    import world.tools.sweep as sweep_module
     from world.errors import EngineError
+    from world.tools import sweep_pools
 
-    monkeypatch.setattr(sweep_module, "DASK_CONNECT_S", 2.0)
+    monkeypatch.setattr(sweep_pools, "DASK_CONNECT_S", 2.0)
     with pytest.raises(EngineError, match=r"^--dask: expected a Dask scheduler at tcp://127\.0\.0\.1:1, found none "):
         sweep(SCENARIO, vary=[f"{ROBUST}=true"], seeds=1, duration_s=DURATION, out_dir=tmp_path, progress=False,
               figures=False, dask="tcp://127.0.0.1:1", log=lambda m: None)

@@ -250,28 +250,34 @@ def _cell(v: Any) -> str:
 
 class _CsvSink:
     """``sweep.csv`` written as rows arrive (append + flush + fsync-free), the header
-    from the first row that has a summary; rows that come before it wait in memory."""
+    from ``columns`` or else from the first row that has a summary; rows that come before
+    it wait in memory."""
 
-    def __init__(self, path: Path, keys: Sequence[str]):
+    def __init__(self, path: Path, keys: Sequence[str], columns: list[str] | None = None):
         self.path = path
         self.keys = list(keys)
         self.columns: list[str] | None = None
         self._pending: list[dict] = []
         self._fh = None
         self._writer = None
+        if columns is not None:
+            self._open(columns)
+
+    def _open(self, columns: list[str]) -> None:
+        self.columns = columns
+        self._fh = self.path.open("w", newline="", encoding="utf-8")
+        self._writer = csv.DictWriter(self._fh, columns, extrasaction="ignore")
+        self._writer.writeheader()
+        for r in self._pending:
+            self._write(r)
+        self._pending.clear()
 
     def add(self, row: dict, summary: dict | None) -> None:
         if self.columns is None:
             if summary is None:
                 self._pending.append(row)
                 return
-            self.columns = _columns(self.keys, _scalar_keys(summary))
-            self._fh = self.path.open("w", newline="", encoding="utf-8")
-            self._writer = csv.DictWriter(self._fh, self.columns, extrasaction="ignore")
-            self._writer.writeheader()
-            for r in self._pending:
-                self._write(r)
-            self._pending.clear()
+            self._open(_columns(self.keys, _scalar_keys(summary)))
         self._write(row)
 
     def _write(self, row: dict) -> None:
@@ -293,13 +299,11 @@ def write_csv(path: Path, rows: Sequence[dict], keys: Sequence[str]) -> None:
         for k in r:
             if k not in fixed and k not in summary_keys:
                 summary_keys.append(k)
-    cols = _columns(keys, summary_keys)
     tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, cols, extrasaction="ignore")
-        w.writeheader()
-        for r in sorted(rows, key=lambda r: r["index"]):
-            w.writerow({k: _cell(v) for k, v in r.items()})
+    sink = _CsvSink(tmp, keys, _columns(keys, summary_keys))
+    for r in sorted(rows, key=lambda r: r["index"]):
+        sink.add(r, None)
+    sink.close()
     os.replace(tmp, path)
 
 

@@ -26,14 +26,6 @@ def check_credentials(path: str):
     return ident
 
 
-def _observer_config(connect: str, identity):
-    """The observer's Zenoh client configuration, logged in as ``identity`` (``None``: no
-    credentials, which an auvswarm world refuses)."""
-    from bus.session import client_config
-
-    return client_config(connect=[connect], identity=identity)
-
-
 class _Assembler:
     """Frames from a run's traffic (docs/design.md §3): tick k's ``obs/<i>`` (true state,
     inbox: the deliveries) and ``cmd/<i>`` (command, diagnostics). The two reach the
@@ -136,7 +128,7 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
     from bus import schema
     from bus.keys import ROOT, LAYOUT_VERSION, RunKeys
     from bus.messages import Config, Decision, Observation, Stop
-    from bus.session import (LivelinessEvent, Mailbox, SessionError, open_session, query_bytes,
+    from bus.session import (LivelinessEvent, Mailbox, SessionError, client_config, open_session, query_bytes,
                              subscribe_into, watch_liveliness_into)
     from world.errors import EngineError
 
@@ -145,7 +137,7 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
         if run is not None and run != identity.run:
             raise ValueError(f"--run: expected the run of the credentials, {identity.run!r}, found {run!r}")
         run = identity.run
-    cfg = _observer_config(connect, identity)
+    cfg = client_config(connect=[connect], identity=identity)  # no identity: refused by an auvswarm world
     mail = Mailbox()
     try:
         session_cm = open_session(cfg, retry_s=timeout_s)

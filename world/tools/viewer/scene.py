@@ -282,15 +282,10 @@ def _points(xy, z=0.0):
     return [Point3(x=float(x), y=float(y), z=z) for x, y in xy]
 
 
-def _density_rgb(v: np.ndarray) -> np.ndarray:
-    """A light-to-dark blue ramp for phi normalised to [0, 1] (the figures' YlGnBu, coarsely)."""
-    lo, hi = np.array([0.97, 0.99, 0.85]), np.array([0.15, 0.3, 0.6])
-    return lo + (hi - lo) * v[..., None]
-
-
 def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
     """The domain outline, the density phi as a coloured grid (``grid`` x ``grid`` cells), the
     obstacles (discs) and their safety rings at r_o + d_safe."""
+    import matplotlib
     from foxglove.messages import (CylinderPrimitive, LinePrimitive, LinePrimitiveLineType, SceneEntity,
                                    TriangleListPrimitive)
 
@@ -303,7 +298,7 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
     X, Y = np.meshgrid(cx, cy)
     phi = spec.density(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
     v = (phi - phi.min()) / max(phi.max() - phi.min(), 1e-12)
-    rgb = _density_rgb(v)
+    rgb = matplotlib.colormaps["YlGnBu"](v)  # the figures' colour map of phi (world.tools.plots)
     pts, cols = [], []
     for a in range(grid):
         for b in range(grid):
