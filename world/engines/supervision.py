@@ -1,10 +1,5 @@
-"""Supervision of the agent processes a Zenoh world starts (docs/architecture.md "Processes"):
-spawn them through one launcher process, signal them (the process faults of
-``faults.process``), reap them.
-
-The world never forks: ``agent.launcher`` does, from a process started with
-``subprocess.Popen`` before the world's own session opens (the agent's modules are imported
-there once, while the world sets up)."""
+"""The agent processes a Zenoh world starts, through one launcher process: spawn, signal (the
+process faults of ``faults.process``), reap (docs/architecture.md "Processes")."""
 
 from __future__ import annotations
 

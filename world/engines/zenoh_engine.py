@@ -15,10 +15,8 @@ records tick k - 1 between ``send`` and ``collect``, while the agents compute. T
 this process spawns connect over a Unix-domain socket beside the TCP listener
 (``local_link="tcp"``: over ``listen``).
 
-Security (README *Security*). The router admits only the run's identities (user and
-password; ``tls``: mutual TLS on the ``tls/`` listener too) and lets each do only what
-``bus.session.run_access_control`` allows; behind that the pools check every command
-(``world.engines.pools``).
+Security (README *Security*): the router admits only the run's identities and lets each do
+only what they may (``world.engines.access``); behind it the pools check every command.
 
 No orphans: agents exit when the world's token disappears or their parent changes.
 """
