@@ -18,16 +18,10 @@ digest of its grid point is not rerun; its row comes from that summary. A run th
 raises in its worker becomes a row with status ``error`` and the message in ``error``;
 the sweep carries on and reports the failures at the end.
 
-On a Dask cluster (``dask="tls://SCHEDULER:8786"``, or ``"local"`` for a LocalCluster of
-``jobs`` worker processes that this process starts, bound to 127.0.0.1 with temporary mutual
-TLS credentials that only it and its workers hold) the same tasks go to the cluster's workers
-through ``distributed``'s ``concurrent.futures`` executor: the same rows, the same CSV. A
-worker that dies under a run fails that run's row (``KilledWorker``, after the scheduler's
-``allowed-failures`` retries); no worker for ``DASK_NO_WORKER_S`` fails the rows still waiting,
-so a sweep never hangs on an empty cluster. The workers need this package installed and write
-the run directories to ``OUT`` (absolute), so ``OUT`` must be on a filesystem they share; the
-client writes the ``summary.json`` of every returned run that it does not see there, so a
-rerun resumes either way.
+On a Dask cluster (``dask=...``: ``world.tools.sweep_pools``) the same tasks give the same
+rows, the same CSV. Its workers write the run directories to ``OUT`` (absolute), so ``OUT``
+must be on a filesystem they share; this process writes the ``summary.json`` of every
+returned run that it does not see there, so a rerun resumes either way.
 
 This module stays light at import time (no numpy): spawn workers import it first and
 pin the numeric libraries to one thread each before numpy loads.
