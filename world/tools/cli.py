@@ -81,7 +81,7 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
     """Run one scenario on ``engine``; write the run directory; return the summary.
     ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
     ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines;
-    ``foxglove`` (host, port) serves the live view (world/tools/viewer.py)."""
+    ``foxglove`` (host, port) serves the live view (world/tools/viewer/live.py)."""
     if engine not in ENGINES:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     view = None
@@ -110,14 +110,14 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
 
 def plot_dirs(run_dirs: list[str | Path], inputs: str | Path | None = None) -> list[Path]:
     """Figures of each run into RUN_DIR/figures/; with ``inputs``, only the applied commands
-    of the runs side by side into that file (``plots.fig_inputs_comparison``)."""
-    from world.tools import plots
+    of the runs side by side into that file (``comparison_plots.fig_inputs_comparison``)."""
+    from world.tools import comparison_plots, plots
     from world.truth.recording import load_run
 
     if inputs is not None:
         path = Path(inputs)
         path.parent.mkdir(parents=True, exist_ok=True)
-        plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
+        comparison_plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
         return [path]
     out: list[Path] = []
     for d in run_dirs:
@@ -181,11 +181,11 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
     (out / "table2.txt").write_text(text + "\n", encoding="utf-8")
     (out / "table2.json").write_text(json.dumps(summaries, indent=2) + "\n", encoding="utf-8")
     if figures:
-        from world.tools import plots
+        from world.tools import comparison_plots, plots
         from world.truth.recording import load_run
 
         runs = {m: load_run(out / m) for m in CONTROLLER_KINDS}
-        plots.plot_comparison(runs, out / "figures")
+        comparison_plots.plot_comparison(runs, out / "figures")
         for m in CONTROLLER_KINDS:
             plots.plot_run(runs[m], out / m / "figures")
     return summaries
