@@ -1,65 +1,30 @@
-"""Acoustic channel between every sender-receiver pair (docs/design.md §3; the models:
-docs/channel.md "Models").
+"""The acoustic channel between every sender-receiver pair (docs/design.md §3; its models,
+timing, draws and history: docs/channel.md).
 
-Layers: ``ChannelParams`` (frozen, scenario keys ``faults.channel.*``) -> validated by
-``validate_channel_params`` -> one stateful but pure ``AcousticChannel`` per run, owned
-by the world, drawing every random number from the ``numpy.random.Generator`` it is given
-(spawned by the caller from the run's ``SeedSequence``). No clock, no I/O.
-
-Timing convention (the world's tick loop, dt = ``step_s``)::
-
-    for k: t_k = k * dt
-        deliveries, events = channel.deliver(t_k)      # -> inboxes of tick k
-        ... agents decide; for each agent i allowed by channel.may_transmit(i, t_k):
-        events += channel.send(packet_i, len(encoded_i), t_k, true_positions_at_t_k)
-        (or all of them in one channel.send_many, as the world does: the same events)
-
-``deliver(t)`` releases every copy with t_deliver <= t (+1e-9 s for float rounding), so
-with the paper's perfect channel (all delays 0) a packet sent at tick k is in the
-observation of tick k+1, never of tick k (it is sent after tick k's inboxes were built).
-
-Geometry: every decision about a packet (range/SNR loss, propagation delay, partition) is
-taken once, from the true positions at send time of the sender and the receiver
-(docs/channel.md "Models"; a receiver moves a few metres during a flight of a few
-seconds). The only delivery-time check is liveness: a copy reaching a dead receiver is
-dropped with reason ``"dead_receiver"``.
-
-Random draws: each ``send`` draws exactly ``n_agents * DRAWS_PER_RECEIVER`` uniforms in
-one call, whatever the outcome, so the stream stays aligned across engines and
-parameter values (``send_many`` of m packets draws the m blocks in one call: the same
-stream); ``deliver`` draws nothing.
-
-History and tallies: with ``history=True`` (the default) ``send`` / ``send_many`` /
-``deliver`` return every event of the run's history (``ChannelEvent``, one per send and per
-receiver copy), which ``history_violations`` checks (docs/channel.md "Fault testing"); with
-``history=False`` they return no events and build none. Either way ``AcousticChannel.tally``
-(a ``ChannelTally``) counts the events that history holds, per batch of copies rather than per
-copy: the world's summary reads its packet counts and ages from there, and turns the history
-on only for a consumer of the events (the recorder with ``run.record_packets``, a live view).
-Events or not, the draws, the deliveries and the state are the same.
+``ChannelParams`` (scenario keys ``faults.channel.*``) -> ``validate_channel_params`` -> one pure
+``AcousticChannel`` per run: no clock, no I/O, every random number from the generator it is
+given. ``FAULTS`` is the one list of what the channel does to a copy: each drop reason and each
+delay term, in priority and accumulation order, with the draws it takes; ``send_many`` applies
+exactly that list (a rule at its neutral value returns None and drops or delays nobody).
 """
 
 from __future__ import annotations
 
-import functools
 import heapq
-import itertools
 import math
 import operator
-from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+import zlib
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
-from faults import acoustics
 from bus.declare import FieldError, check, declare
-
+from faults import acoustics
+from faults.history import (TIME_EPS_S, ChannelEvent, ChannelTally, Delivery, DeliveryBatch, deliveries_of)
 
 SCHEDULES = ("every_step", "period", "tdma")
 RANGE_MODELS = ("none", "hard", "snr", "logistic")
-DROP_REASONS = ("dead_sender", "dead_receiver", "partition", "range", "snr", "burst", "loss")
-EVENT_KINDS = ("send", "deliver", "drop")
-TIME_EPS_S = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,198 +118,154 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
                 seen[agent] = f"groups[{g}]"
 
 
-# An event is a NamedTuple: it is made once per receiver copy (N (N - 1) per tick) and the
-# recorder stores it as the row it already is (world/truth/recording.py); a slots dataclass cost
-# 1.5x to make and as much again to turn into a row. Deliveries are plain (not frozen) slots
-# dataclasses: a frozen one's __init__ costs 5x as much.
-class ChannelEvent(NamedTuple):
-    """One entry of the channel's history (Jepsen style: every send, delivery and drop).
+# --- the faults ---------------------------------------------------------------------------
 
-    ``kind``: ``"send"`` (one per packet, ``receiver = -1``), ``"deliver"`` (one per copy
-    handed to a receiver) or ``"drop"`` (one per lost receiver copy, with ``reason`` in
-    ``DROP_REASONS``). ``t`` is the simulated time of the event in s (the send time, or
-    the ``deliver(t)`` call); ``age = t - t_sent`` in s; ``t_deliver`` the scheduled
-    arrival time (NaN for sends and drops at send time); ``copy`` 0 for the original, 1
-    for a duplicate; ``corrupt`` and ``reordered`` flag the copy.
-    """
-
-    kind: str
-    t: float
-    sender: int
-    receiver: int
-    seq: int
-    t_sent: float
-    reason: str = ""
-    age: float = 0.0
-    t_deliver: float = math.nan
-    copy: int = 0
-    corrupt: bool = False
-    reordered: bool = False
-
-
-_new_event = functools.partial(tuple.__new__, ChannelEvent)
-
-
-@dataclass(slots=True)
-class ChannelTally:
-    """The counts of a channel's history, kept whether or not its events are built
-    (``AcousticChannel.history``): ``sent`` packets (its ``"send"`` events), ``delivered``
-    copies (``"deliver"``), ``dropped`` copies per reason (``"drop"``, keyed by
-    ``DROP_REASONS``), and the delivered copies' ages as ``ages`` {age in s: copies}. The
-    channel adds a batch at once: a packet's copies released by one ``deliver(t)`` share one
-    age ``t - t_sent``, so k of them add k to one entry. ``age_mean`` and ``age_max`` follow
-    exactly from ``ages``."""
-
-    sent: int = 0
-    delivered: int = 0
-    dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(DROP_REASONS, 0))
-    ages: dict[float, int] = field(default_factory=dict)
-
-    def counts(self) -> dict[str, int]:
-        """Events per kind (``"send"``, ``"deliver"``, ``"drop"``), as counting the history's
-        ``kind`` fields would give them."""
-        return {"send": self.sent, "deliver": self.delivered, "drop": sum(self.dropped.values())}
-
-    def age_mean(self) -> float | None:
-        """Mean age (s) of the delivered copies, None without any: the exact sum of every
-        copy's age (each float an integer multiple of 2^-1074, so the sum is an exact integer
-        in those units) divided by their count with one rounding (Python's int / int is
-        correctly rounded). It does not depend on the order or grouping of the copies."""
-        if not self.ages:
-            return None
-        total = count = 0
-        for age, k in self.ages.items():
-            num, den = age.as_integer_ratio()  # den = 2^e, e <= 1074
-            total += num * k * ((1 << 1074) // den)
-            count += k
-        return total / (count << 1074)
-
-    def age_max(self) -> float | None:
-        """Largest age (s) of a delivered copy, None without any."""
-        return float(max(self.ages)) if self.ages else None
-
-
-def _deliveries(t: float, sender: int, receivers: list[int], seq: int, t_sent: float, age: float,
-                t_del: float) -> map:
-    """The ``"deliver"`` events of one packet's unflagged copies, built in C (the common batch:
-    at N = 100 the world makes N^2 of them per tick, and ``ChannelEvent(...)`` costs a Python
-    call each)."""
-    rep = itertools.repeat
-    return map(_new_event, zip(rep("deliver"), rep(t), rep(sender), receivers, rep(seq), rep(t_sent), rep(""),
-                               rep(age), rep(t_del), rep(0), rep(False), rep(False)))
-
-
-@dataclass(slots=True)
-class Delivery:
-    """A packet copy handed to ``receiver`` by ``deliver(t)``.
-
-    ``age = t - t_sent`` (s) is the age of the information at the observation time ``t``.
-    When ``corrupt`` is true the world must pass the encoded bytes through
-    ``corrupted(data)`` before decoding (the decoder must then reject them).
-    """
-
-    receiver: int
-    sender: int
-    seq: int
-    packet: Any
-    t_sent: float
-    t_deliver: float
-    age: float
-    corrupt: bool = False
-    copy: int = 0
-    reordered: bool = False
-    corrupt_seed: int = 0
-
-    def corrupted(self, data: bytes) -> bytes:
-        """``data`` with bytes flipped if this copy is corrupt (deterministic from the
-        channel's stream via ``corrupt_seed``), else ``data`` unchanged."""
-        if not self.corrupt:
-            return data
-        return corrupt_bytes(data, np.random.default_rng(self.corrupt_seed))
-
-
-@dataclass(slots=True)
-class DeliveryBatch:
-    """The copies of one packet released by one ``deliver_batches(t)`` with one t_deliver: a
-    ``Delivery`` per entry of ``receivers`` (ascending, then by copy), the other columns
-    aligned with it (``copies`` None: all originals)."""
-
-    sender: int
-    seq: int
-    packet: Any
-    t_sent: float
-    t_deliver: float
-    age: float
-    receivers: list[int]
-    copies: list[int] | None
-    corrupt: list[bool]
-    reordered: list[bool]
-    seeds: list[int]
-
-    def delivery(self, j: int) -> Delivery:
-        """Entry ``j`` as a ``Delivery``."""
-        return Delivery(self.receivers[j], self.sender, self.seq, self.packet, self.t_sent, self.t_deliver, self.age,
-                        self.corrupt[j], 0 if self.copies is None else self.copies[j], self.reordered[j],
-                        self.seeds[j])
-
-    def deliveries(self) -> list[Delivery]:
-        return [self.delivery(j) for j in range(len(self.receivers))]
-
-
-def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) -> bytes:
-    """Flip between 1 and ``max_flips`` bytes of ``data`` (XOR with non-zero masks at
-    distinct positions), so the result always differs from a non-empty ``data``.
-
-    Like tc-netem's ``corrupt`` (docs/channel.md "Fault testing"). Draws a fixed number of values from
-    ``rng`` (1 + 2 ``max_flips``) whatever the data. Empty data is returned unchanged.
-    """
-    n_flips = int(rng.integers(1, max_flips + 1))
-    pos = rng.integers(0, max(len(data), 1), size=max_flips)
-    masks = rng.integers(1, 256, size=max_flips)
-    if not data:
-        return data
-    flips: dict[int, int] = {}  # position -> mask, the first draw for a position wins
-    for p, mask in zip(pos[:n_flips].tolist(), masks[:n_flips].tolist()):
-        flips.setdefault(p, mask)
-    out = bytearray(data)
-    for p, mask in flips.items():
-        out[p] ^= mask
-    return bytes(out)
-
-
-# Uniforms drawn per receiver row on every send, in column order: loss (or the Gilbert-Elliott
-# step), range/snr cliff, jitter, reorder, hold, corrupt, duplicate, duplicate delay,
-# duplicate corrupt, corrupt seed, duplicate corrupt seed.
+#: The shared block of uniforms every send draws per receiver row, whatever the parameters
+#: (docs/channel.md "Draws"), by column: loss (or the Gilbert-Elliott step), range cliff, jitter,
+#: reorder, hold, corrupt, duplicate, duplicate delay, duplicate corrupt, corrupt seed,
+#: duplicate corrupt seed. It is fixed: a new fault takes its draws from its own stream.
 DRAWS_PER_RECEIVER = 11
-_DEAD_SENDER, _DEAD_RECEIVER, _PARTITION, _RANGE, _SNR, _BURST, _LOSS = range(len(DROP_REASONS))
+_LOSS_U, _CLIFF_U, _JITTER_U, _REORDER_U, _HOLD_U, _CORRUPT_U, _DUP_U, _DUP_DELAY_U, _DUP_CORRUPT_U, _SEED_U, \
+    _DUP_SEED_U = range(DRAWS_PER_RECEIVER)
+
+
+class Fault(NamedTuple):
+    """One entry of ``FAULTS``: ``kind`` "drop" (``name`` is its drop reason; ``rule(channel,
+    send)`` the (senders, receivers) mask of the copies it drops) or "delay" (``rule`` the term
+    it adds to every copy's delay); None: nothing this send. ``draws``: uniforms per receiver row
+    from the fault's own stream (``fault_stream``), drawn on every send while ``active(params)``,
+    as ``send.own[name]`` (senders, receivers, draws)."""
+
+    name: str
+    kind: str
+    rule: Callable[[Any, Any], Any]
+    draws: int = 0
+    active: Callable[[ChannelParams], bool] = lambda p: False
+
+
+def fault_stream(rng: np.random.Generator, name: str) -> np.random.Generator:
+    """Fault ``name``'s own stream: a child of ``rng``'s seed keyed by the name, so that a new
+    fault shifts no other fault's draws (docs/channel.md "Draws")."""
+    ss = rng.bit_generator.seed_seq
+    key = (*ss.spawn_key, 0xFA017, zlib.crc32(name.encode()))
+    return np.random.Generator(type(rng.bit_generator)(np.random.SeedSequence(ss.entropy, spawn_key=key)))
+
+
+class _Send:
+    """What the rules of one ``send_many`` read: the senders ``S`` (and ``rows``, 0..m-1), the
+    encoded ``sizes``, the positions, every distance (``dist``, None when nothing depends on its
+    value), the shared draws ``u``, the faults' own draws ``own`` and the send time."""
+
+    __slots__ = ("S", "rows", "sizes", "pos", "dist", "u", "own", "t", "reordered")
+
+    def __init__(self, **kw: Any) -> None:
+        for k, v in kw.items():
+            setattr(self, k, v)
+        self.reordered = None
+
+
+def _dead_sender(ch, s):
+    return None if ch._all_alive else np.broadcast_to(~ch._alive[s.S][:, None], s.u.shape[:2])
+
+
+def _dead_receiver(ch, s):
+    return None if ch._all_alive else np.broadcast_to(~ch._alive, s.u.shape[:2])
+
+
+def _partition(ch, s):
+    group = next((g for t0, t1, g in ch._windows if t0 <= s.t < t1), None)
+    return None if group is None else group[None, :] != group[s.S][:, None]
+
+
+def _range(ch, s):
+    if ch._hard == math.inf:
+        return None
+    return s.dist > ch._hard if s.dist is not None else ch._beyond(s.pos, s.S)
+
+
+def _snr(ch, s):
+    """The probabilistic range cliff ('snr' or 'logistic'), one row at a time (the
+    transcendental functions see the arrays the reference gives them)."""
+    p = ch.params
+    if p.range_model not in ("snr", "logistic"):
+        return None
+    out = np.zeros(s.u.shape[:2], dtype=bool)
+    for i, size_bytes in enumerate(s.sizes):
+        if p.range_model == "snr":
+            per = acoustics.per_at_snr_db(acoustics.snr_db(s.dist[i], penalty_db=ch._snr_penalty_db, **ch._snr_kw),
+                                          8 * size_bytes)
+        else:
+            per = acoustics.logistic_per(s.dist[i], p.range_m, p.cliff_width_m)
+        out[i] = s.u[i, :, _CLIFF_U] < per
+    return out
+
+
+def _burst(ch, s):
+    """Gilbert-Elliott: this packet sees its link's current state, then the link moves."""
+    if ch._bad is None:
+        return None
+    burst = ch._bad[s.S]
+    u = s.u[:, :, _LOSS_U]
+    moved = np.where(burst, u >= ch._ge_r, u < ch._ge_p)
+    moved[s.rows, s.S] = burst[s.rows, s.S]
+    ch._bad[s.S] = moved
+    return burst
+
+
+def _loss(ch, s):
+    p = ch.params
+    return s.u[:, :, _LOSS_U] < p.dropout if ch._bad is None and p.dropout > 0.0 else None
+
+
+def _propagation(ch, s):
+    return s.dist * ch._inv_c if ch.params.propagation else None
+
+
+def _jitter(ch, s):
+    p = ch.params
+    return p.jitter_s * s.u[:, :, _JITTER_U] if p.jitter_s else None
+
+
+def _reorder(ch, s):
+    p = ch.params
+    if not p.reorder > 0.0:
+        return None
+    s.reordered = s.u[:, :, _REORDER_U] < p.reorder
+    return np.where(s.reordered, p.reorder_hold_s * s.u[:, :, _HOLD_U], 0.0) if s.reordered.any() else None
+
+
+#: The drop reasons, first reason wins, then the delay terms, added in this order to the fixed
+#: delay latency_s + preamble_s + 8 size / bitrate (docs/channel.md "What happens to a packet").
+FAULTS: tuple[Fault, ...] = (
+    Fault("dead_sender", "drop", _dead_sender),
+    Fault("dead_receiver", "drop", _dead_receiver),
+    Fault("partition", "drop", _partition),
+    Fault("range", "drop", _range),  # hard cutoff, distance > range_m
+    Fault("snr", "drop", _snr),
+    Fault("burst", "drop", _burst),
+    Fault("loss", "drop", _loss),
+    Fault("propagation", "delay", _propagation),  # distance at send time / sound speed
+    Fault("jitter", "delay", _jitter),  # U[0, jitter_s]
+    Fault("reorder", "delay", _reorder),  # reordered copies: U[0, reorder_hold_s]
+)
+DROPS = tuple(f for f in FAULTS if f.kind == "drop")
+DELAYS = tuple(f for f in FAULTS if f.kind == "delay")
+DROP_REASONS = tuple(f.name for f in DROPS)
 _SELF = -2  # the sender's own row: no outcome
 _ROW_ORDER = operator.itemgetter(0, 1, 2)  # (receiver, copy, counter) of ``AcousticChannel._rows``
 
 
 class AcousticChannel:
-    """The acoustic medium of one run (timing and geometry: the module docstring).
+    """The acoustic medium of one run, of ``n_agents`` agents, drawing from ``rng``; ``step_s``
+    (the control period, docs/design.md §3) gives each transmit opportunity of the "period" and
+    "tdma" schedules to exactly one tick.
 
-    ``AcousticChannel(params, n_agents, rng, *, step_s=0.1)``: ``step_s`` is the control
-    period (dt = 0.1 s, docs/design.md §3), used only by the ``"period"`` and ``"tdma"`` schedules to
-    give each transmit opportunity to exactly one tick.
-
-    Loss per receiver copy, first reason wins: ``dead_sender``, ``dead_receiver``,
-    ``partition``, ``range`` (hard cutoff, distance > range_m), ``snr`` (probabilistic
-    range cliff, 'snr' or 'logistic'), then ``burst`` (Gilbert-Elliott bad state, one
-    chain per ordered link advanced by every packet on that link) or ``loss``
-    (independent). Surviving copies are scheduled at
-
-        t_deliver = t_send + latency_s + [distance / sound_speed] + [preamble_s + 8 size / bitrate]
-                    + U[0, jitter_s] + (reordered ? U[0, reorder_hold_s] : 0)
-
-    and, with probability ``duplicate``, a second copy at t_deliver + U[0, duplicate_delay_s].
-    Each copy is independently corrupt with probability ``corrupt``.
-
-    ``history``: whether ``send`` / ``send_many`` / ``deliver`` / ``deliver_batches`` build
-    and return the events (``ChannelEvent``); without it they return empty event lists and the
-    history is known only by its counts, ``tally`` (module docstring, "History and tallies").
-    The attribute may be switched at any time; the tally is kept either way.
-    """
+    Each receiver copy of a packet is dropped by the first ``DROPS`` reason that takes it, or
+    scheduled at t_send + latency_s + preamble_s + 8 size / bitrate + the ``DELAYS`` terms; with
+    probability ``duplicate`` a second copy follows U[0, duplicate_delay_s] later, and each copy
+    is corrupt with probability ``corrupt``. ``history``: whether ``send_many`` and
+    ``deliver_batches`` build the events; ``tally`` counts them either way (docs/channel.md
+    "Fault testing")."""
 
     def __init__(self, params: ChannelParams, n_agents: int, rng: np.random.Generator, *,
                  step_s: float = 0.1, history: bool = True) -> None:
@@ -359,8 +280,9 @@ class AcousticChannel:
         self.n_agents = n_agents
         self.step_s = float(step_s)
         self.history = bool(history)
-        self.tally = ChannelTally()
+        self.tally = ChannelTally(dropped=dict.fromkeys(DROP_REASONS, 0))
         self._rng = rng
+        self._own = {f.name: fault_stream(rng, f.name) for f in FAULTS if f.draws and f.active(params)}
         self._alive = np.ones(n_agents, dtype=bool)
         self._all_alive = True
         self._not_self = ~np.eye(n_agents, dtype=bool)  # [sender, receiver]: a receiver of sender's packets
@@ -370,8 +292,8 @@ class AcousticChannel:
         p = params
         self._air_per_byte = 8.0 / p.bitrate_bps if p.bitrate_bps > 0 else 0.0
         self._inv_c = 1.0 / p.sound_speed_mps if p.propagation else 0.0
-        # Gilbert-Elliott (simple Gilbert: no loss in good, all lost in bad), one chain per
-        # ordered link, drawn from its stationary start; None: independent loss.
+        # Gilbert-Elliott (no loss in good, all lost in bad), one chain per ordered link, from
+        # its stationary start (docs/channel.md "Models"); None: independent loss
         self._bad = None
         if p.burst_len > 1.0 and p.dropout > 0.0:
             if p.dropout >= 1.0:
@@ -388,7 +310,7 @@ class AcousticChannel:
         # every distance exactly (math.hypot) when a delay or a PER depends on its value;
         # a hard cutoff alone needs only which side of range_m each receiver is on
         self._exact_dist = p.propagation or p.range_model in ("snr", "logistic")
-        # Partition windows as (t0, t1, group id per agent; unlisted agents: len(groups)).
+        # partition windows as (t0, t1, group id per agent; unlisted agents: len(groups))
         self._windows = []
         for win in p.partitions:
             group_of = {a: g for g, group in enumerate(win.groups) for a in group}
@@ -443,16 +365,10 @@ class AcousticChannel:
 
     def send_many(self, packets, sizes, t_send: float, positions) -> list[ChannelEvent]:
         """``send`` of each of ``packets`` (with its encoded size in ``sizes``) in turn, all at
-        ``t_send`` from the same ``positions``: the events of one ``send`` after another.
-
-        Every (sender, receiver) decision is taken at once (numpy over the receiver rows of
-        the senders' ``DRAWS_PER_RECEIVER`` uniforms, drawn in one call: the same stream as one
-        call per send; the same comparisons as one receiver at a time, which
-        ``tests/faults/reference_channel.py`` is, held equal event for event by the tests).
-        Every receiver gets an outcome, a drop being an event of the history, so no receiver
-        is skipped (a spatial index would save nothing). The arguments are checked before
-        anything is drawn.
-        """
+        ``t_send`` from the same ``positions``: the events of one ``send`` after another, every
+        (sender, receiver) decision taken at once by the rules of ``FAULTS`` over the receiver
+        rows (the same draws and comparisons as tests/faults/reference_channel.py, one receiver
+        at a time). The arguments are checked before anything is drawn."""
         n, p = self.n_agents, self.params
         senders, seqs = [], []
         for packet, size_bytes in zip(packets, sizes, strict=True):
@@ -474,53 +390,28 @@ class AcousticChannel:
             return [e for pk, sz in zip(packets, sizes) for e in self.send_many([pk], [sz], t_send, pos)]
         t_send = float(t_send)
         S = np.array(senders)
-        rows = np.arange(m)
         u = self._rng.random((m, n, DRAWS_PER_RECEIVER))
-        # the drop reason per (sender, receiver) (index into DROP_REASONS, -1: delivered), the
-        # lowest priority first so that the first reason of the chain in the class docstring wins;
-        # a rule at its neutral value (dropout 0, no cutoff, all alive, ...) drops nobody and is
-        # skipped (a uniform is never < 0)
-        reason = np.full((m, n), -1, dtype=np.int8)
-        cut = self._bad is not None or p.dropout > 0.0 or self._exact_dist or self._hard < math.inf \
-            or not self._all_alive
-        if self._bad is not None:
-            # Gilbert-Elliott: this packet sees the link's current state, then it moves.
-            burst = self._bad[S]
-            moved = np.where(burst, u[:, :, 0] >= self._ge_r, u[:, :, 0] < self._ge_p)
-            moved[rows, S] = burst[rows, S]
-            self._bad[S] = moved
-            reason[burst] = _BURST
-        elif p.dropout > 0.0:
-            reason[u[:, :, 0] < p.dropout] = _LOSS
+        own = {f.name: self._own[f.name].random((m, n, f.draws)) for f in FAULTS if f.name in self._own}
         dist = None
         if self._exact_dist:
             pl = pos.tolist()
             dist = np.array([[math.hypot(x - sx, y - sy) for x, y in pl] for sx, sy in (pl[s] for s in senders)])
-            if p.range_model in ("snr", "logistic"):
-                for i, size_bytes in enumerate(sizes):  # one row at a time: the transcendental
-                    if p.range_model == "snr":          # functions see the arrays they always saw
-                        snr = acoustics.snr_db(dist[i], penalty_db=self._snr_penalty_db, **self._snr_kw)
-                        per = acoustics.per_at_snr_db(snr, 8 * size_bytes)
-                    else:
-                        per = acoustics.logistic_per(dist[i], p.range_m, p.cliff_width_m)
-                    reason[i, u[i, :, 1] < per] = _SNR
-            reason[dist > self._hard] = _RANGE
-        elif self._hard < math.inf:
-            reason[self._beyond(pos, S)] = _RANGE
-        group = next((g for t0, t1, g in self._windows if t0 <= t_send < t1), None)
-        if group is not None:
-            reason[group[None, :] != group[S][:, None]] = _PARTITION
-            cut = True
+        s = _Send(S=S, rows=np.arange(m), sizes=sizes, pos=pos, dist=dist, u=u, own=own, t=t_send)
+        # every rule runs (a rule may move a state); the lowest priority first, so the first wins
+        reason = None
+        for code in range(len(DROPS) - 1, -1, -1):
+            mask = DROPS[code].rule(self, s)
+            if mask is not None:
+                if reason is None:
+                    reason = np.full((m, n), -1, dtype=np.int8)
+                reason[mask] = code
         self.tally.sent += m
-        if not cut:  # every receiver gets every packet
-            self._schedule(self._not_self[S], u, None, sizes, packets, t_send)
+        if reason is None:  # no rule dropped anything: every receiver gets every packet
+            self._schedule(self._not_self[S], s, packets)
             if not self.history:
                 return []
             return [ChannelEvent("send", t_send, sender, -1, seq, t_send) for sender, seq in zip(senders, seqs)]
-        if not self._all_alive:
-            reason[:, ~self._alive] = _DEAD_RECEIVER
-            reason[~self._alive[S]] = _DEAD_SENDER
-        reason[rows, S] = _SELF
+        reason[s.rows, S] = _SELF
         events: list[ChannelEvent] = []
         if self.history:
             # the drops, row by row in receiver order (np.nonzero is row-major)
@@ -544,7 +435,7 @@ class AcousticChannel:
                 dropped[DROP_REASONS[c]] += count
         keep = reason == -1
         if keep.any():
-            self._schedule(keep, u, dist, sizes, packets, t_send)
+            self._schedule(keep, s, packets)
         return events
 
     def deliver(self, t: float) -> tuple[list[Delivery], list[ChannelEvent]]:
@@ -596,7 +487,7 @@ class AcousticChannel:
                 tally.delivered += k
                 ages[age] = ages.get(age, 0) + k
                 if history:
-                    events.extend(_deliveries(t, sender, receivers, seq, t_sent, age, t_del))
+                    events.extend(deliveries_of(t, sender, receivers, seq, t_sent, age, t_del))
                 continue
             if copies is None:
                 copies = [0] * len(receivers)
@@ -636,34 +527,25 @@ class AcousticChannel:
             out[i, r] = math.hypot(x - sx, y - sy) > self._hard
         return out
 
-    def _schedule(self, keep: np.ndarray, u: np.ndarray, dist, sizes, packets, t_send: float) -> None:
-        """Schedule the copies of each of ``packets`` (row i) for the receivers ``keep[i]``
-        (``u`` the draws, ``dist`` every distance or None when no delay depends on it).
+    def _schedule(self, keep: np.ndarray, s: _Send, packets) -> None:
+        """Schedule the copies of each of ``packets`` (row i) for the receivers ``keep[i]``.
 
-        The delay is accumulated in a fixed order (exact float reproducibility), as in the
-        class docstring. The copies go to the heap in batches, one per packet and t_deliver,
+        The delay is the fixed one plus the ``DELAYS`` terms, added in that order (exact float
+        reproducibility). The copies go to the heap in batches, one per packet and t_deliver,
         each in (receiver, copy) order: the heap item (t_deliver, sender, seq, counter,
         receivers, copies (None: all 0), corrupt, reordered, corrupt seeds, packet, t_sent) is
-        ordered by its first four fields (the counter is unique and grows with every batch,
-        packet after packet), so the deliveries come out in (t_deliver, sender, seq, receiver,
-        copy) order."""
-        p = self.params
+        ordered by its first four fields (the counter grows with every batch), so the deliveries
+        come out in (t_deliver, sender, seq, receiver, copy) order."""
+        p, u, t_send = self.params, s.u, s.t
         m = len(packets)
-        fixed = p.latency_s + (p.preamble_s + np.asarray(sizes, dtype=np.int64) * self._air_per_byte)
-        # fixed + dist * 0.0 + 0.0 * u == fixed for every finite distance and draw: without a
-        # jitter or a distance term every copy of row i has delay fixed[i] (delay None)
-        delay = None
-        if dist is not None:
-            delay = fixed[:, None] + dist * self._inv_c + p.jitter_s * u[:, :, 2]
-        elif p.jitter_s:
-            delay = fixed[:, None] + p.jitter_s * u[:, :, 2]
-        reordered = None
-        if p.reorder > 0.0:
-            reordered = u[:, :, 3] < p.reorder
-            if reordered.any():
-                base = np.broadcast_to(fixed[:, None], u.shape[:2]) if delay is None else delay
-                delay = np.where(reordered, base + p.reorder_hold_s * u[:, :, 4], base)
-        dup = (u[:, :, 6] < p.duplicate) & keep if p.duplicate > 0.0 else None
+        fixed = p.latency_s + (p.preamble_s + np.asarray(s.sizes, dtype=np.int64) * self._air_per_byte)
+        delay = None  # None: every copy of row i has delay fixed[i]
+        for f in DELAYS:
+            term = f.rule(self, s)
+            if term is not None:
+                delay = (fixed[:, None] if delay is None else delay) + term
+        reordered = s.reordered
+        dup = (u[:, :, _DUP_U] < p.duplicate) & keep if p.duplicate > 0.0 else None
         if delay is None:
             lo = (t_send + fixed).tolist()
             t_del = np.broadcast_to((t_send + fixed)[:, None], u.shape[:2])
@@ -678,9 +560,9 @@ class AcousticChannel:
         k_row, k_col = np.nonzero(keep)
         ends = np.cumsum(np.bincount(k_row, minlength=m)).tolist()
         cols = k_col.tolist()
-        corrupt = (u[k_row, k_col, 5] < p.corrupt).tolist() if p.corrupt > 0.0 else [False] * len(cols)
+        corrupt = (u[k_row, k_col, _CORRUPT_U] < p.corrupt).tolist() if p.corrupt > 0.0 else [False] * len(cols)
         held = reordered[k_row, k_col].tolist() if reordered is not None else [False] * len(cols)
-        seeds = (u[k_row, k_col, 9] * 2.0**53).astype(np.int64).tolist()
+        seeds = (u[k_row, k_col, _SEED_U] * 2.0**53).astype(np.int64).tolist()
         start = 0
         for i, (packet, end) in enumerate(zip(packets, ends)):
             if end == start:
@@ -693,9 +575,9 @@ class AcousticChannel:
                 continue
             ks = np.array(cols[sl])
             ui = u[i, ks]
-            t_dup = (t_del[i, ks] + p.duplicate_delay_s * ui[:, 7]).tolist()
-            dup_corrupt = (ui[:, 8] < p.corrupt).tolist()
-            dup_seeds = (ui[:, 10] * 2.0**53).astype(np.int64).tolist()
+            t_dup = (t_del[i, ks] + p.duplicate_delay_s * ui[:, _DUP_DELAY_U]).tolist()
+            dup_corrupt = (ui[:, _DUP_CORRUPT_U] < p.corrupt).tolist()
+            dup_seeds = (ui[:, _DUP_SEED_U] * 2.0**53).astype(np.int64).tolist()
             dups = [False] * len(ks) if dup is None else dup[i, ks].tolist()
             groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
             for j, (r, td, bad, h, cs, d) in enumerate(zip(cols[sl], t_del[i, ks].tolist(), corrupt[sl], held[sl],
@@ -728,53 +610,3 @@ class AcousticChannel:
             raise ValueError(f"{name}: expected an agent index in [0, {self.n_agents - 1}], found {agent!r}")
 
 
-def history_violations(events) -> list[str]:
-    """Check a channel history (``ChannelEvent``s in recorded order) against the model,
-    Jepsen style (docs/channel.md "Fault testing"); returns the violations, each worded
-    ``"event <i>.<field>: expected X, found Y"`` (empty when the history is valid).
-
-    Invariants: times never go backwards; every deliver/drop follows the send of its
-    packet (keyed by sender, seq, t_sent) and names another agent; each receiver copy
-    has at most one outcome (copy 0: dropped at send time, or later delivered / dropped);
-    a duplicate (copy 1) only exists for a copy 0 that was not dropped at send time; a
-    delivery happens at or after its t_deliver, which is not before t_sent;
-    ``age = t - t_sent``. Copies still in flight at the end have no outcome yet.
-    """
-    out: list[str] = []
-    sent: set[tuple] = set()
-    outcome: dict[tuple, str] = {}
-    t_last = -math.inf
-
-    def bad(i: int, name: str, expected: str, found) -> None:
-        out.append(f"event {i}.{name}: expected {expected}, found {found!r}")
-
-    for i, e in enumerate(events):
-        if e.kind not in EVENT_KINDS:
-            bad(i, "kind", "one of " + ", ".join(map(repr, EVENT_KINDS)), e.kind)
-            continue
-        if e.t < t_last - TIME_EPS_S:
-            bad(i, "t", f">= {t_last} (the time of an earlier event)", e.t)
-        t_last = max(t_last, e.t)
-        pkt = (e.sender, e.seq, e.t_sent)
-        if e.kind == "send":
-            if pkt in sent:
-                bad(i, "seq", f"a packet not sent before (sender, seq, t_sent) = {pkt}", e.seq)
-            sent.add(pkt)
-            continue
-        if pkt not in sent:
-            bad(i, "seq", f"a packet that was sent (never sent: {pkt})", e.seq)
-        if e.receiver == e.sender:
-            bad(i, "receiver", "an agent other than the sender", e.receiver)
-        if abs(e.age - (e.t - e.t_sent)) > TIME_EPS_S:
-            bad(i, "age", f"t - t_sent = {e.t - e.t_sent}", e.age)
-        key = pkt + (e.receiver, e.copy)
-        if key in outcome:
-            bad(i, "kind", f"no second outcome for copy {key} (first: {outcome[key]})", e.kind)
-        outcome[key] = "drop at send" if e.kind == "drop" and math.isnan(e.t_deliver) else e.kind
-        if e.copy == 1 and outcome.get(pkt + (e.receiver, 0)) in (None, "drop at send"):
-            bad(i, "copy", f"a duplicate of a scheduled copy 0 ({pkt + (e.receiver, 0)} was not)", e.copy)
-        if e.kind == "deliver" and e.t < e.t_deliver - TIME_EPS_S:
-            bad(i, "t", f">= t_deliver = {e.t_deliver} (not delivered before t_deliver)", e.t)
-        if e.kind == "deliver" and e.t_deliver < e.t_sent - TIME_EPS_S:
-            bad(i, "t_deliver", f">= t_sent = {e.t_sent}", e.t_deliver)
-    return out

@@ -8,7 +8,7 @@ import pytest
 
 from bus import schema
 from bus.messages import Packet
-from faults.channel import corrupt_bytes
+from faults.history import corrupt_bytes
 
 PKT = Packet(sender=2, seq=17, t_sent=12.3, p=(2500.0, 2400.5), v=(1.0, -0.5),
              capability=2.0, r_sense_m=600.0, workload=1800.25, ratio=900.125)

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from faults import acoustics
-from faults.channel import (DRAWS_PER_RECEIVER, TIME_EPS_S, ChannelEvent, ChannelParams, Delivery,
-                            validate_channel_params)
+from faults.channel import DRAWS_PER_RECEIVER, ChannelParams, validate_channel_params
+from faults.history import TIME_EPS_S, ChannelEvent, Delivery
 from bus.declare import FieldError
 
 

@@ -20,8 +20,8 @@ from hypothesis import strategies as st
 
 from bus.messages import Packet
 from faults import acoustics
-from faults.channel import (DRAWS_PER_RECEIVER, AcousticChannel, ChannelEvent, ChannelParams, ChannelTally, Delivery,
-                            PartitionWindow, corrupt_bytes, history_violations)
+from faults.channel import DRAWS_PER_RECEIVER, AcousticChannel, ChannelParams, PartitionWindow
+from faults.history import ChannelEvent, ChannelTally, Delivery, corrupt_bytes, history_violations
 from bus.declare import FieldError
 
 DT = 0.1

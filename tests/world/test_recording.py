@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from bus.messages import Diagnostics
-from faults.channel import ChannelEvent
+from faults.history import ChannelEvent
 from world.errors import RecordingError
 from world.truth.recording import (
     DIAG_FIELDS, RECORDING_FILE, Recorder, load_run, read_summary, trajectory_sha256, write_summary,

@@ -48,7 +48,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from bus.messages import Diagnostics
-from faults.channel import ChannelEvent
+from faults.history import ChannelEvent
 from world.errors import RecordingError
 from world.truth.scenario import dumps_toml, scenario_to_dict
 

@@ -37,7 +37,8 @@ from agent.setup import AgentSetup
 from bus import schema
 from bus.inbox import Inbox
 from bus.messages import Decision, Observation, Obstacle, Packet
-from faults.channel import AcousticChannel, ChannelEvent
+from faults.channel import AcousticChannel
+from faults.history import ChannelEvent
 from faults.process import ProcessSchedule, ProcessState, Transition
 from world.truth import dynamics
 from world.truth.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
