@@ -57,19 +57,9 @@ from bus import schema
 from bus.credentials import CredentialsError, Identity, load_identity
 from bus.keys import RunKeys, check_agent_id, check_run_id
 from bus.messages import Bye, Config, Diagnostics, Hello, Observation, Stop
-from bus.session import (
-    SessionError,
-    SubscriptionClosed,
-    check_endpoint,
-    client_config,
-    command_publisher,
-    declare_alive,
-    open_session,
-    query_bytes,
-    subscribe,
-    subscribe_blocking,
-    watch_liveliness,
-)
+from bus.zconfig import check_endpoint, client_config
+from bus.session import (SessionError, SubscriptionClosed, command_publisher, declare_alive, open_session,
+                         query_bytes, subscribe, subscribe_blocking, watch_liveliness)
 
 __all__ = ["AgentOptions", "AgentExit", "run_agent", "main", "EXIT_OK", "EXIT_ERROR", "EXIT_LOST"]
 

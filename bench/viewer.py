@@ -61,7 +61,7 @@ async def _client(port: int) -> None:
 
 
 def _one(way: str, engine: str, duration: float) -> dict:
-    from bus.session import free_port
+    from bus.zconfig import free_port
     from world.tools.cli import load
     from world.tools.viewer import LiveView, ViewSpec
 

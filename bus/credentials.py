@@ -5,7 +5,7 @@ Every run has its own identities, made fresh by the world when it starts:
 
 * ``world``: the router's own (its user and password; with TLS its certificate);
 * ``agent-<k>`` for each agent k: publishes only agent k's keys (the access rules are
-  ``bus.session.run_access_control``);
+  ``bus.zconfig.run_access_control``);
 * ``observer``: reads everything of the run, publishes nothing.
 
 An identity is a small JSON file (``Identity.to_json``): the run id, the role, the agent id,

@@ -1,4 +1,4 @@
-"""The run's identities and access rules (``bus.credentials``, ``bus.session.run_access_control``)
+"""The run's identities and access rules (``bus.credentials``, ``bus.zconfig.run_access_control``)
 on real Zenoh sessions on loopback: who is refused at connect, and what each identity may
 publish, receive, declare and query (README *Security*)."""
 
@@ -15,7 +15,7 @@ import time
 import pytest
 import zenoh
 
-from bus import session as S
+from bus import session as S, zconfig as Z
 from bus.credentials import CredentialsError, Identity, RunCredentials, load_identity, private_dir, write_private
 from bus.keys import RunKeys
 
@@ -92,24 +92,24 @@ def test_every_security_config_is_accepted_by_zenoh(tmp_path):
     for tls in (False, True):
         creds = RunCredentials.make(RUN, N, tls=tls)
         ep = "tls/127.0.0.1:1" if tls else "tcp/127.0.0.1:1"
-        auth = S.RouterAuth(creds.world, str(tmp_path / "users.txt"), S.run_access_control(RUN, N, tls=tls))
-        cfg = S.router_config(listen=[ep, S.unix_endpoint(tmp_path / "w.sock")], auth=auth, low_latency=True)
+        auth = Z.RouterAuth(creds.world, str(tmp_path / "users.txt"), Z.run_access_control(RUN, N, tls=tls))
+        cfg = Z.router_config(listen=[ep, Z.unix_endpoint(tmp_path / "w.sock")], auth=auth, low_latency=True)
         assert json.loads(cfg.get_json("access_control"))["default_permission"] == "deny"
         for ident in (creds.agents[0], creds.observer):
-            c = S.client_config(connect=[ep], identity=ident, low_latency=True)
+            c = Z.client_config(connect=[ep], identity=ident, low_latency=True)
             assert json.loads(c.get_json("transport/auth/usrpwd/user")) == ident.user
-        zenoh.Config.from_json5(json.dumps({"access_control": S.run_access_control(RUN, N, tls=tls)}))
+        zenoh.Config.from_json5(json.dumps({"access_control": Z.run_access_control(RUN, N, tls=tls)}))
     with pytest.raises(ValueError, match=r"^listen: expected tls/HOST:PORT endpoints with TLS credentials, "
                                          r"found 'tcp/127.0.0.1:1'$"):
-        S.router_config(listen=["tcp/127.0.0.1:1"], auth=auth)
+        Z.router_config(listen=["tcp/127.0.0.1:1"], auth=auth)
     with pytest.raises(TypeError, match="auth"):  # an open router is never the default: auth=None is spelled out
-        S.router_config(listen=["tcp/127.0.0.1:1"])
+        Z.router_config(listen=["tcp/127.0.0.1:1"])
     with pytest.raises(TypeError, match="identity"):
-        S.client_config(connect=["tcp/127.0.0.1:1"])
+        Z.client_config(connect=["tcp/127.0.0.1:1"])
     plain = RunCredentials.make(RUN, 1).agents[0]
     with pytest.raises(ValueError, match=r"^connect: expected TLS credentials for the endpoint 'tls/127.0.0.1:1', "
                                          r"found credentials without TLS$"):
-        S.client_config(connect=["tls/127.0.0.1:1"], identity=plain)
+        Z.client_config(connect=["tls/127.0.0.1:1"], identity=plain)
 
 
 # --- real sessions --------------------------------------------------------------------------
@@ -122,12 +122,12 @@ def secured_world(tls: bool = False):
     creds = RunCredentials.make(RUN, N, tls=tls)
     d = tempfile.mkdtemp(prefix="auvswarm-acl-")
     users = write_private(os.path.join(d, "users.txt"), creds.dictionary())
-    port = S.free_port()
-    ep = f"tls/127.0.0.1:{port}" if tls else S.loopback_endpoint(port)
-    unix = S.unix_endpoint(os.path.join(d, "w.sock"))
-    auth = S.RouterAuth(creds.world, str(users), S.run_access_control(RUN, N, tls=tls))
+    port = Z.free_port()
+    ep = f"tls/127.0.0.1:{port}" if tls else Z.loopback_endpoint(port)
+    unix = Z.unix_endpoint(os.path.join(d, "w.sock"))
+    auth = Z.RouterAuth(creds.world, str(users), Z.run_access_control(RUN, N, tls=tls))
     try:
-        with S.open_session(S.router_config(listen=[ep, unix], auth=auth)) as world:
+        with S.open_session(Z.router_config(listen=[ep, unix], auth=auth)) as world:
             mail = S.Mailbox()
             with S.subscribe_into(world, K.all, mail, remote_only=True), \
                     S.subscribe_into(world, "auvswarm/v1/other/**", mail, remote_only=True), \
@@ -142,7 +142,7 @@ def secured_world(tls: bool = False):
 
 
 def client(ep: str, ident: Identity | None, **kw):
-    return S.open_session(S.client_config(connect=[ep], identity=ident), retry_s=kw.get("retry_s", 0.0))
+    return S.open_session(Z.client_config(connect=[ep], identity=ident), retry_s=kw.get("retry_s", 0.0))
 
 
 def collect(session, key_expr: str) -> list[str]:

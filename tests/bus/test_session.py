@@ -15,7 +15,7 @@ import msgpack
 import pytest
 import zenoh
 
-from bus import session as S
+from bus import session as S, zconfig as Z
 from bus.keys import RunKeys
 from bus.messages import Hello, Stop
 from bus.schema import decode, encode
@@ -27,9 +27,9 @@ T = 5.0  # seconds: per-await timeout
 
 @contextlib.contextmanager
 def router_and_client():
-    ep = S.loopback_endpoint(S.free_port())
-    with S.open_session(S.router_config(listen=[ep], auth=None)) as world, \
-            S.open_session(S.client_config(connect=[ep], identity=None), retry_s=2.0) as agent:
+    ep = Z.loopback_endpoint(Z.free_port())
+    with S.open_session(Z.router_config(listen=[ep], auth=None)) as world, \
+            S.open_session(Z.client_config(connect=[ep], identity=None), retry_s=2.0) as agent:
         yield ep, world, agent
 
 
@@ -55,27 +55,27 @@ async def wait_alive(watch, *keys):
 
 def test_configs_validate_their_options():
     with pytest.raises(ValueError, match=r"^endpoint: expected PROTO/ADDRESS .*, found '127.0.0.1:7447'$"):
-        S.router_config(listen=["127.0.0.1:7447"], auth=None)
+        Z.router_config(listen=["127.0.0.1:7447"], auth=None)
     with pytest.raises(ValueError, match=r"^connect: expected a non-empty sequence of endpoints, found 'tcp/x:1'$"):
-        S.client_config(connect="tcp/x:1", identity=None)
+        Z.client_config(connect="tcp/x:1", identity=None)
     with pytest.raises(ValueError, match=r"^lease_ms: expected int >= 100, found 10$"):
-        S.client_config(connect=["tcp/127.0.0.1:1"], identity=None, lease_ms=10)
+        Z.client_config(connect=["tcp/127.0.0.1:1"], identity=None, lease_ms=10)
     with pytest.raises(ValueError, match=r"^port: expected int in 1 \.\. 65535, found 0$"):
-        S.loopback_endpoint(0)
-    assert S.check_endpoint("tcp/0.0.0.0:7447") == "tcp/0.0.0.0:7447"
+        Z.loopback_endpoint(0)
+    assert Z.check_endpoint("tcp/0.0.0.0:7447") == "tcp/0.0.0.0:7447"
 
 
 @pytest.mark.zenoh
 def test_zenoh_failures_are_session_errors():
     """No zenoh type leaves bus: a client with no router, and a router whose port is taken,
     raise ``SessionError``; a publisher on a closed session too."""
-    ep = S.loopback_endpoint(S.free_port())
+    ep = Z.loopback_endpoint(Z.free_port())
     with pytest.raises(S.SessionError):
-        with S.open_session(S.client_config(connect=[ep], identity=None)):
+        with S.open_session(Z.client_config(connect=[ep], identity=None)):
             pass
-    with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
+    with S.open_session(Z.router_config(listen=[ep], auth=None)) as world:
         with pytest.raises(S.SessionError):
-            with S.open_session(S.router_config(listen=[ep], auth=None)):
+            with S.open_session(Z.router_config(listen=[ep], auth=None)):
                 pass
         pub = S.command_publisher(world, "auvswarm/v1/r/ctl/stop")
         assert pub.put(Stop("x")) == len(encode(Stop("x")))
@@ -113,14 +113,14 @@ async def test_pub_sub_round_trip_through_the_bridge():
 
 
 def test_low_latency_configs_turn_on_zenohs_low_latency_transport_and_qos_off():
-    for cfg in (S.router_config(listen=["tcp/127.0.0.1:1"], auth=None, low_latency=True),
-                S.client_config(connect=["tcp/127.0.0.1:1"], identity=None, low_latency=True)):
+    for cfg in (Z.router_config(listen=["tcp/127.0.0.1:1"], auth=None, low_latency=True),
+                Z.client_config(connect=["tcp/127.0.0.1:1"], identity=None, low_latency=True)):
         assert cfg.get_json("transport/unicast/lowlatency") == "true"
         assert cfg.get_json("transport/unicast/qos/enabled") == "false"
-    default = S.client_config(connect=["tcp/127.0.0.1:1"], identity=None)
+    default = Z.client_config(connect=["tcp/127.0.0.1:1"], identity=None)
     assert default.get_json("transport/unicast/lowlatency") == "false"
     with pytest.raises(ValueError, match=r"^low_latency: expected a bool, found 1$"):
-        S.router_config(listen=["tcp/127.0.0.1:1"], auth=None, low_latency=1)
+        Z.router_config(listen=["tcp/127.0.0.1:1"], auth=None, low_latency=1)
 
 
 @pytest.mark.zenoh
@@ -129,10 +129,10 @@ def test_low_latency_configs_turn_on_zenohs_low_latency_transport_and_qos_off():
 def test_low_latency_and_default_sessions_talk_in_any_combination(router_ll, client_ll):
     """A tool with a default configuration still connects to a low-latency world (the
     transport is negotiated per link), and the other way round."""
-    ep = S.loopback_endpoint(S.free_port())
+    ep = Z.loopback_endpoint(Z.free_port())
     k = RunKeys("ll")
-    with S.open_session(S.router_config(listen=[ep], auth=None, low_latency=router_ll)) as world, \
-            S.open_session(S.client_config(connect=[ep], identity=None, low_latency=client_ll), retry_s=2.0) as agent:
+    with S.open_session(Z.router_config(listen=[ep], auth=None, low_latency=router_ll)) as world, \
+            S.open_session(Z.client_config(connect=[ep], identity=None, low_latency=client_ll), retry_s=2.0) as agent:
         mail = S.Mailbox()
         sub = S.subscribe_into(world, k.cmd_all, mail)
         pub = S.command_publisher(agent, k.cmd(2))
@@ -149,28 +149,28 @@ def test_low_latency_and_default_sessions_talk_in_any_combination(router_ll, cli
 
 
 def test_unix_endpoint_names_a_socket_path_and_refuses_one_too_long():
-    assert S.unix_endpoint("/run/x/world.sock") == "unixsock-stream//run/x/world.sock"
-    assert S.check_endpoint(S.unix_endpoint("/run/x/world.sock"))
+    assert Z.unix_endpoint("/run/x/world.sock") == "unixsock-stream//run/x/world.sock"
+    assert Z.check_endpoint(Z.unix_endpoint("/run/x/world.sock"))
     long = "/" + "d" * 120 + "/world.sock"
     with pytest.raises(ValueError, match=r"^path: expected a socket path of 1 \.\. 103 bytes, found '/d+/world.sock' "
                                          r"\(132 bytes\)$"):
-        S.unix_endpoint(long)
+        Z.unix_endpoint(long)
     with pytest.raises(ValueError, match=r"^path: expected a socket path"):
-        S.unix_endpoint("")
+        Z.unix_endpoint("")
 
 
 @pytest.mark.zenoh
 @pytest.mark.timeout(30)
 def test_router_forwards_between_a_unix_socket_client_and_a_tcp_client(tmp_path):
     """The world's two listeners: local agents on the Unix socket, tools on TCP."""
-    tcp = S.loopback_endpoint(S.free_port())
+    tcp = Z.loopback_endpoint(Z.free_port())
     sock_dir = tempfile.mkdtemp(prefix="auvswarm-test-")  # tmp_path may be too long for a socket
-    unix = S.unix_endpoint(os.path.join(sock_dir, "world.sock"))
+    unix = Z.unix_endpoint(os.path.join(sock_dir, "world.sock"))
     k = RunKeys("ux")
     try:
-        with S.open_session(S.router_config(listen=[tcp, unix], auth=None)) as _world, \
-                S.open_session(S.client_config(connect=[unix], identity=None), retry_s=2.0) as agent, \
-                S.open_session(S.client_config(connect=[tcp], identity=None), retry_s=2.0) as tool:
+        with S.open_session(Z.router_config(listen=[tcp, unix], auth=None)) as _world, \
+                S.open_session(Z.client_config(connect=[unix], identity=None), retry_s=2.0) as agent, \
+                S.open_session(Z.client_config(connect=[tcp], identity=None), retry_s=2.0) as tool:
             assert os.path.exists(os.path.join(sock_dir, "world.sock"))
             mail = S.Mailbox()
             sub = S.subscribe_into(tool, k.cmd_all, mail)
@@ -188,7 +188,7 @@ def test_router_forwards_between_a_unix_socket_client_and_a_tcp_client(tmp_path)
 async def test_two_runs_on_one_router_do_not_hear_each_other():
     a, b = RunKeys("run-a"), RunKeys("run-b")
     with router_and_client() as (ep, world, agent):
-        with S.open_session(S.client_config(connect=[ep], identity=None)) as other:
+        with S.open_session(Z.client_config(connect=[ep], identity=None)) as other:
             sub_a = S.subscribe(world, a.all)
             sub_b = S.subscribe(world, b.all)
             alive = S.watch_liveliness(world, "auvswarm/v1/*/alive/*")
@@ -211,17 +211,17 @@ async def test_two_runs_on_one_router_do_not_hear_each_other():
 @pytest.mark.asyncio
 async def test_liveliness_token_disappears_when_the_client_session_closes():
     k = RunKeys("live")
-    ep = S.loopback_endpoint(S.free_port())
-    with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
+    ep = Z.loopback_endpoint(Z.free_port())
+    with S.open_session(Z.router_config(listen=[ep], auth=None)) as world:
         alive = S.watch_liveliness(world, k.alive_all)
-        with S.open_session(S.client_config(connect=[ep], identity=None)) as agent:
+        with S.open_session(Z.client_config(connect=[ep], identity=None)) as agent:
             agent.liveliness().declare_token(k.alive(5))  # never undeclared: the close drops it
             ev = await asyncio.wait_for(alive.recv(), T)
             assert ev == S.LivelinessEvent(k.alive(5), True)
         ev = await asyncio.wait_for(alive.recv(), T)
         assert ev == S.LivelinessEvent(k.alive(5), False)
         # history: a watcher declared later sees tokens already alive
-        with S.open_session(S.client_config(connect=[ep], identity=None)) as agent, \
+        with S.open_session(Z.client_config(connect=[ep], identity=None)) as agent, \
                 S.declare_alive(agent, k.alive(6)):
             await asyncio.sleep(0.2)
             with S.watch_liveliness(world, k.alive_all) as late:
@@ -247,8 +247,8 @@ def test_third_party_plain_session_decodes_per_the_document():
     """A tool with plain zenoh + plain msgpack (no bus code) sees and decodes the traffic; the
     inbox's records with the document's plain-msgpack + struct decoder (bus/SCHEMA.md, "The inbox")."""
     k = RunKeys("third")
-    ep = S.loopback_endpoint(S.free_port())
-    with S.open_session(S.router_config(listen=[ep], auth=None)) as world:
+    ep = Z.loopback_endpoint(Z.free_port())
+    with S.open_session(Z.router_config(listen=[ep], auth=None)) as world:
         # --- the third party: only zenoh and msgpack from here ...
         conf = zenoh.Config()
         conf.insert_json5("mode", '"client"')

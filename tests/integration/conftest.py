@@ -133,7 +133,7 @@ class Launcher:
 @pytest.fixture
 def launch(tmp_path):
     """``launch(name, *args, port=False)`` starts a launcher writing to tmp_path/name."""
-    from bus.session import free_port
+    from bus.zconfig import free_port
 
     started: list[Launcher] = []
 

@@ -13,7 +13,8 @@ import pytest
 
 from bus import schema
 from bus.messages import Decision, Observation
-from bus.session import client_config, command_publisher, free_port, open_session
+from bus.zconfig import client_config, free_port
+from bus.session import command_publisher, open_session
 from tests.integration.conftest import OBSTACLES, REPO, agent_pids, pid_running, wait_for
 from world.truth.loop import run_inproc
 from world.truth.scenario import load_scenario
@@ -187,7 +188,8 @@ def test_agent_refuses_a_bad_config_with_a_clear_error(agent_id, digest, message
     from bus.credentials import RunCredentials, write_private
     from bus.keys import RunKeys
     from bus.messages import Config
-    from bus.session import ConfigServer, RouterAuth, router_config, run_access_control
+    from bus.zconfig import RouterAuth, router_config, run_access_control
+    from bus.session import ConfigServer
     from world.truth.sim import agent_setups
 
     keys, ep = RunKeys("badcfg"), f"tcp/127.0.0.1:{free_port()}"

@@ -20,7 +20,8 @@ from bus import schema
 from bus.credentials import Identity
 from bus.keys import RunKeys
 from bus.messages import Decision, Packet
-from bus.session import SessionError, client_config, command_publisher, open_session
+from bus.zconfig import client_config
+from bus.session import SessionError, command_publisher, open_session
 from tests.integration.conftest import OBSTACLES, wait_for
 from world.truth.loop import run_inproc
 from world.truth.scenario import load_scenario

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import websockets
 
-from bus.session import free_port
+from bus.zconfig import free_port
 from tests.integration.conftest import OBSTACLES, REPO
 from world.truth.recording import load_run
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Iterator
 
 from bus.credentials import CredentialsError, RunCredentials, user_name, write_private
-from bus.session import RouterAuth, run_access_control
+from bus.zconfig import RouterAuth, run_access_control
 from world.errors import EngineError
 
 

@@ -37,21 +37,9 @@ from agent.setup import served_tree, tree_digest
 from bus import schema
 from bus.keys import RunKeys, check_run_id
 from bus.messages import Config, Start, Stop
-from bus.session import (
-    ConfigServer,
-    Mailbox,
-    SessionError,
-    check_endpoint,
-    command_publisher,
-    declare_alive,
-    free_port,
-    loopback_endpoint,
-    open_session,
-    router_config,
-    subscribe_into,
-    unix_endpoint,
-    watch_liveliness_into,
-)
+from bus.zconfig import check_endpoint, free_port, loopback_endpoint, router_config, unix_endpoint
+from bus.session import (ConfigServer, Mailbox, SessionError, command_publisher, declare_alive, open_session,
+                         subscribe_into, watch_liveliness_into)
 from world.engines import procstats
 from world.engines.access import run_access
 from world.engines.pools import MAX_PENDING_PER_KEY, LockstepPool, RealtimePool, ZenohPool, reply_timeout

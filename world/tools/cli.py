@@ -192,7 +192,7 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
 
 
 def _endpoint(text: str) -> str:
-    from bus.session import check_endpoint  # imports zenoh: only when the argument is given
+    from bus.zconfig import check_endpoint  # imports zenoh: only when the argument is given
 
     return check_endpoint(text)
 

@@ -128,7 +128,8 @@ def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, cr
     from bus import schema
     from bus.keys import ROOT, LAYOUT_VERSION, RunKeys
     from bus.messages import Config, Decision, Observation, Stop
-    from bus.session import (LivelinessEvent, Mailbox, SessionError, client_config, open_session, query_bytes,
+    from bus.zconfig import client_config
+    from bus.session import (LivelinessEvent, Mailbox, SessionError, open_session, query_bytes,
                              subscribe_into, watch_liveliness_into)
     from world.errors import EngineError
 
