@@ -37,7 +37,11 @@ def tick_messages():
     from bus import messages
     from bus.messages import Decision, Diagnostics, Observation, Obstacle, Packet
 
-    inbox = getattr(messages, "inbox_of", tuple)  # the inbox's entries (named tuples since obs v2)
+    try:
+        from bus.inbox import Inbox
+        inbox = Inbox.of
+    except ImportError:  # a tree before the inbox records
+        inbox = tuple
 
     pk = tuple(Packet(sender=i, seq=190 + i, t_sent=19.0, p=(2585.19 + 37.1 * i, 2390.18 - 11.3 * i),
                       v=(-2.06, -2.4 + 0.3 * i), capability=1.0 + 0.5 * i, r_sense_m=600.0,

@@ -26,7 +26,8 @@ def cases(sizes: list[int]) -> dict:
 
     from agent.controllers import make_controller
     from bus import schema
-    from bus.messages import Observation, Packet, inbox_of
+    from bus.inbox import Inbox
+    from bus.messages import Observation, Packet
     from world.truth.scenario import load_scenario
     from world.truth.sim import controller_config
 
@@ -37,7 +38,7 @@ def cases(sizes: list[int]) -> dict:
                           v=(-2.06 + 0.01 * i, -2.4 + 0.02 * i), capability=1.0 + 0.5 * (i % 5), r_sense_m=600.0,
                           workload=926.02 + i, ratio=617.35 + 3.1 * i, ratio_rate=-38.83 + i) for i in range(1, n + 1))
         data = schema.encode(Observation(k=191, t=19.1, agent=0, p=(4561.0, 4562.0), v=(2.55, -2.07),
-                                         inbox=inbox_of(pk)))
+                                         inbox=Inbox.of(pk)))
         ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
         beliefs = getattr(ctl, "_neighbour_columns", ctl._neighbours)
 

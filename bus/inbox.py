@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 import struct
 import typing
 from typing import Any, Callable
@@ -29,7 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from bus.fields import ELEM, FMAX, MISSING, STRUCTS, Bad, CHECKERS, SchemaError, Struct, bounds, describe_value, vec2
-from bus.messages import ROWS, InboxPacket, StateRow, as_row
+from bus.messages import ROWS, InboxPacket, StateRow
 
 __all__ = ["Layout", "PACKET_RECORD", "STATE_RECORD", "Inbox", "MAX_RECORDS"]
 
@@ -49,6 +50,7 @@ class Layout:
     def __init__(self, s: Struct, of: bool = False):
         self.name = s.name
         self.row = next(r for r, name in ROWS.items() if name == s.name)
+        self._get = operator.attrgetter(*self.row._fields)
         self.of = of
         self.columns: list[tuple] = []
         self.sub = None
@@ -137,7 +139,7 @@ class Layout:
         if type(r) is self.row:
             return r
         try:
-            return as_row(self.row, r)
+            return tuple.__new__(self.row, self._get(r))
         except AttributeError:
             raise Bad(f"expected a {self.row.__name__} (or an object with its fields), found "
                       f"{describe_value(r)}", f"[{i}]") from None

@@ -13,7 +13,6 @@ m/s^2 (accelerations). Times are simulated seconds.
 from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, field
-from operator import attrgetter
 from typing import Any, NamedTuple
 
 Vec2 = tuple[float, float]
@@ -87,28 +86,9 @@ StateRow = _row_type("StateRow", NeighbourState, "A NeighbourState's fields as a
 #: observation carries 99 packets. Attribute access is that of ``Packet``.
 InboxPacket = _row_type("InboxPacket", Packet, "A Packet's fields as a named tuple (an Observation.inbox entry).")
 
-#: the row type of each struct that travels as records, by its struct name (``bus.schema``)
+#: the row type of each struct that travels as records, by its struct name (``bus.schema``);
+#: ``bus.inbox.Inbox.of`` makes an inbox of ``Packet`` objects or rows
 ROWS: dict[type, str] = {InboxPacket: "packet", StateRow: "state"}
-_FIELDS = {row: attrgetter(*row._fields) for row in ROWS}
-
-
-def as_row(row: type, obj: Any) -> tuple:
-    """``obj`` (a dataclass or any object with the fields of ``row``, one of ``ROWS``) as a
-    ``row``, its fields taken as they are; ``AttributeError`` naming a missing one."""
-    return obj if type(obj) is row else tuple.__new__(row, _FIELDS[row](obj))
-
-
-def inbox_entry(pkt: Packet | InboxPacket) -> InboxPacket:
-    """``pkt`` as an inbox entry, its relay as ``StateRow`` (the world delivers ``Packet``
-    objects; tests build them)."""
-    if type(pkt) is InboxPacket:
-        return pkt
-    return as_row(InboxPacket, pkt)._replace(relay=tuple(as_row(StateRow, st) for st in pkt.relay))
-
-
-def inbox_of(packets) -> tuple[InboxPacket, ...]:
-    """An ``Observation.inbox`` of these packets (``Packet`` or ``InboxPacket``), in order."""
-    return tuple(map(inbox_entry, packets))
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,8 @@ import pytest
 
 from agent.controllers import NeighbourTable, make_controller
 from bus import schema
-from bus.messages import NeighbourState, Observation, Packet, inbox_of
+from bus.inbox import Inbox
+from bus.messages import NeighbourState, Observation, Packet
 from world.truth.scenario import load_scenario
 from world.truth.sim import controller_config
 from tests.agent.reference_neighbours import ReferenceTable, reference_beliefs
@@ -44,8 +45,8 @@ def _form(inbox: list[Packet], k: int):
     if k == 0:
         return tuple(inbox)
     if k == 1:
-        return inbox_of(inbox)
-    obs = Observation(k=0, t=0.0, agent=0, p=(0.0, 0.0), v=(0.0, 0.0), inbox=inbox_of(inbox))
+        return Inbox.of(inbox)
+    obs = Observation(k=0, t=0.0, agent=0, p=(0.0, 0.0), v=(0.0, 0.0), inbox=Inbox.of(inbox))
     return schema.decode(schema.encode(obs)).inbox
 
 
@@ -62,7 +63,7 @@ def test_columns_hold_what_the_scalar_table_holds(relay):
         for k in range(25):
             t = round(t + 0.1, 1)
             inbox = _inbox(rng, t, relay)
-            ref.update(inbox_of(inbox), 0, t, relay)
+            ref.update(Inbox.of(inbox), 0, t, relay)
             col.update(_form(inbox, (trial + k) % 3), 0, t, relay)
             got, want = col.packets(), ref.packets()
             assert [_plain(s) for s in got] == [_plain(s) for s in want]
@@ -100,7 +101,7 @@ def test_the_table_grows_for_large_ids_and_keeps_what_it_held():
         t = round(t + 0.1, 1)
         inbox = [Packet(**{f: getattr(st, f) for f in NeighbourState.__slots__})
                  for st in (_state(rng, j, t) for j in ids)]
-        ref.update(inbox_of(inbox), 0, t)
+        ref.update(Inbox.of(inbox), 0, t)
         col.update(_form(inbox, k % 3), 0, t)
         assert [_plain(s) for s in col.packets()] == [_plain(s) for s in ref.packets()]
         assert [col.received(s.sender) for s in col.packets()] == [ref.received(s.sender) for s in ref.packets()]

@@ -10,7 +10,7 @@ import dataclasses
 
 from bus.inbox import Inbox
 from bus.messages import (
-    Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop, inbox_of,
+    Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop,
 )
 
 PACKET = Packet(sender=2, seq=41, t_sent=4.1, p=(2510.5, 2388.25), v=(1.5, -0.75),
@@ -21,7 +21,7 @@ GOLDEN = {
     "obs": Observation(
         k=42, t=4.2, agent=3, p=(2400.0, 2650.5), v=(-0.5, 1.25),
         obstacles=(Obstacle(center=(2500.0, 3300.0), radius_m=300.0),),
-        inbox=inbox_of((PACKET,
+        inbox=Inbox.of((PACKET,
                         Packet(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0),
                                capability=2.5, r_sense_m=600.0, workload=2270.0, ratio=908.0))),
     ),
@@ -61,7 +61,7 @@ GOLDEN_EXTRA = {
 _RELAY = GOLDEN_EXTRA["packet_relay"]
 GOLDEN_EXTRA["obs_relay"] = Observation(
     k=42, t=4.2, agent=3, p=(2400.0, 2650.5), v=(-0.5, 1.25),
-    inbox=inbox_of((dataclasses.replace(_RELAY, relay=_RELAY.relay[:1]),
+    inbox=Inbox.of((dataclasses.replace(_RELAY, relay=_RELAY.relay[:1]),
                     Packet(sender=4, seq=40, t_sent=4.0, p=(2300.0, 2300.0), v=(0.0, 0.0), capability=2.5,
                            r_sense_m=600.0, workload=2270.0, ratio=908.0, u_max_mps2=1.0),
                     dataclasses.replace(PACKET, sender=1, seq=38, t_sent=3.8, p=(2200.0, 2500.0), ratio_rate=0.25,

@@ -132,3 +132,14 @@ def doc_decoder(doc: str | None = None) -> dict:
     namespace: dict = {}
     exec(compile(block, "bus/SCHEMA.md (decoder:inbox)", "exec"), namespace)
     return namespace
+
+
+def row(obj):
+    """``obj`` (a ``Packet`` or a row) as an unchecked ``InboxPacket``, its relay as ``StateRow``:
+    the rows a test makes bad on purpose (``bus.inbox.Inbox.of`` checks what it packs)."""
+    from bus.messages import InboxPacket, StateRow
+
+    if type(obj) is InboxPacket:
+        return obj
+    relay = tuple(StateRow(*(getattr(s, f) for f in StateRow._fields)) for s in obj.relay)
+    return InboxPacket(*(getattr(obj, f) for f in InboxPacket._fields[:-1]), relay)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
-from bus.messages import inbox_entry
+from tests.bus.records import row
 from bus.fields import STRUCTS, Field
 
 _MAX_ITEMS = 4  # keep generated lists short
@@ -48,7 +48,7 @@ def field_strategy(f: Field):
     if k == "list":
         return st.lists(struct_strategy(f.sub), max_size=_MAX_ITEMS).map(tuple)
     if k == "records":  # rows (bus.messages.ROWS) made from the struct's dataclass values
-        return st.lists(struct_strategy(f.sub).map(inbox_entry), max_size=_MAX_ITEMS).map(tuple)
+        return st.lists(struct_strategy(f.sub).map(row), max_size=_MAX_ITEMS).map(tuple)
     if k == "tree":
         return st.dictionaries(st.text(min_size=1, max_size=8), _tree, max_size=4)
     raise ValueError(k)

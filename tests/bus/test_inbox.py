@@ -18,9 +18,10 @@ from hypothesis import strategies as st
 
 from bus import schema
 from bus.inbox import Inbox
-from bus.messages import InboxPacket, NeighbourState, Observation, Packet, StateRow, inbox_entry, inbox_of
+from bus.messages import InboxPacket, NeighbourState, Observation, Packet, StateRow
 from bus.schema import SchemaError, decode, encode
 from tests.bus import records
+from tests.bus.records import row as unchecked
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET
 from tests.bus.strategies import struct_strategy
 from tests.bus.test_schema import pack, rejects
@@ -62,7 +63,7 @@ def wire_of(o: Observation) -> dict:
 
 
 #: a five-row inbox, rows 1 and 3 relaying (one state and two): of = 1, 3, 3
-RELAY5 = obs_of(inbox_of([packet(1), packet(2, relay=[state(7)]), packet(3), packet(4, relay=[state(8), state(9)]),
+RELAY5 = obs_of(Inbox.of([packet(1), packet(2, relay=[state(7)]), packet(3), packet(4, relay=[state(8), state(9)]),
                           packet(5)]))
 
 
@@ -109,9 +110,9 @@ def test_relay_records_hold_every_rows_entries_led_by_their_row_in_of():
 def test_empty_inbox_is_omitted_and_an_empty_relay_too():
     assert "inbox" not in wire_of(obs_of([]))
     assert decode(encode(obs_of([]))).inbox == ()
-    assert "rl" not in wire_of(obs_of(inbox_of([packet(1), packet(2)])))["inbox"]
+    assert "rl" not in wire_of(obs_of(Inbox.of([packet(1), packet(2)])))["inbox"]
     # what a decoder accepts beyond what auvswarm writes: n = 0 with an empty bin, an empty rl
-    m = wire_of(obs_of(inbox_of([packet(1)])))
+    m = wire_of(obs_of(Inbox.of([packet(1)])))
     m["inbox"] = records.replicate(m["inbox"], 0)
     assert m["inbox"] == {"n": 0, "rows": b""} and decode(pack(m)).inbox == ()
     m = wire_of(RELAY5)
@@ -129,9 +130,9 @@ def test_decoded_rows_read_like_packets():
 
 def test_packets_encode_as_their_inbox_rows():
     pk = [packet(1), packet(2, relay=[state(7), state(8)], u_max_mps2=1.5), packet(3)]
-    rows = inbox_of(pk)
+    rows = Inbox.of(pk)
     assert all(type(r) is InboxPacket for r in rows) and type(rows[1].relay[0]) is StateRow
-    assert inbox_entry(rows[1]) is rows[1]
+    assert unchecked(rows[1]) is rows[1]
     assert encode(obs_of(pk)) == encode(obs_of(rows))
     assert decode(encode(obs_of(pk))) == obs_of(rows)
     # a row whose relay holds NeighbourState objects (not yet StateRow) is the same too
@@ -177,7 +178,7 @@ def test_structure_errors_name_n_rows_or_rl():
 
 
 def test_a_99_row_inbox_names_the_expected_length():
-    m = wire_of(obs_of(inbox_of(packet(i) for i in range(1, 100))))
+    m = wire_of(obs_of(Inbox.of([packet(i) for i in range(1, 100)])))
     assert len(m["inbox"]["rows"]) == 99 * 104
     m["inbox"]["rows"] = b"\x00" * 100
     assert rejects(pack(m)) == \
@@ -185,13 +186,13 @@ def test_a_99_row_inbox_names_the_expected_length():
 
 
 def test_row_count_is_bounded_before_the_records_are_read():
-    m = wire_of(obs_of(inbox_of([packet(1)])))
+    m = wire_of(obs_of(Inbox.of([packet(1)])))
     m["inbox"]["n"] = 257  # the bin still holds one record: the count is checked first
     assert rejects(pack(m)) == "obs.inbox: expected at most 256 items, found 257"
     m["inbox"] = records.replicate(m["inbox"], 256)
     assert len(decode(pack(m)).inbox) == 256
     with pytest.raises(SchemaError, match=r"^obs\.inbox: expected at most 256 items, found 257$"):
-        encode(obs_of(inbox_of([packet(1)]) * 257))
+        encode(obs_of(tuple(Inbox.of([packet(1)])) * 257))
 
 
 # --- value errors, named by row and field --------------------------------------------------
@@ -246,7 +247,7 @@ def test_the_first_bad_value_is_named():
 def test_finite_values_whose_sum_overflows_are_accepted():
     """A field's pass over all records is a C-level sum and extremes; finite values that
     overflow the sum are still valid (the per-value check finds nothing)."""
-    big = obs_of(inbox_of([packet(1, p=(1e308, -1e308)), packet(2, p=(1.7e308, -1.7e308))]))
+    big = obs_of(Inbox.of([packet(1, p=(1e308, -1e308)), packet(2, p=(1.7e308, -1.7e308))]))
     assert decode(encode(big)) == big
     m = wire_of(big)
     records.set_value(m["inbox"], "T", 0, 1.5e308)
@@ -255,7 +256,7 @@ def test_finite_values_whose_sum_overflows_are_accepted():
 
 
 def test_int_fields_take_their_full_range():
-    o = obs_of(inbox_of([packet(0, sender=65535, seq=2**63 - 1), packet(1, sender=0, seq=0)]))
+    o = obs_of(Inbox.of([packet(0, sender=65535, seq=2**63 - 1), packet(1, sender=0, seq=0)]))
     assert decode(encode(o)) == o
 
 
@@ -295,9 +296,9 @@ def test_an_error_inside_a_relayed_entry_is_named_by_its_row_and_place(key, item
 
 
 def test_relay_count_per_row_and_in_all():
-    two = obs_of(inbox_of([packet(1), packet(2)]))
+    two = obs_of(Inbox.of([packet(1), packet(2)]))
     m = wire_of(two)
-    one = wire_of(obs_of(inbox_of([packet(2, relay=[state(9)])])))["inbox"]["rl"]
+    one = wire_of(obs_of(Inbox.of([packet(2, relay=[state(9)])])))["inbox"]["rl"]
     m["inbox"]["rl"] = records.set_of(records.replicate(one, 257), [0] * 257)
     assert rejects(pack(m)) == "obs.inbox[0].rl: expected at most 256 items, found 257"
     records.set_of(m["inbox"]["rl"], [0] * 128 + [1] * 129)  # 257 in all, <= 256 a row
@@ -310,7 +311,7 @@ def test_relay_count_per_row_and_in_all():
 def test_more_relayed_states_in_all_than_one_row_may_hold_round_trip():
     """Nine rows of 40 relayed states (as a scenario's relay bound allows at N = 10): the
     decoder takes what the encoder writes."""
-    o = obs_of(inbox_of(packet(100 + j, relay=[state(i) for i in range(40)]) for j in range(9)))
+    o = obs_of(Inbox.of([packet(100 + j, relay=[state(i) for i in range(40)]) for j in range(9)]))
     data = encode(o)
     assert msgpack.unpackb(data)["inbox"]["rl"]["n"] == 360
     assert decode(data) == o
@@ -322,7 +323,7 @@ def test_encode_names_relay_errors_by_row_and_place():
     assert encode_error(obs_of([packet(1, relay=[state(2)] * 257)])) == \
         "obs.inbox[0].rl: expected at most 256 items, found 257"
     assert encode_error(obs_of([packet(1)]).__class__(
-        k=0, t=0.0, agent=0, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(inbox_entry(packet(1))._replace(relay=None),))) == \
+        k=0, t=0.0, agent=0, p=(0.0, 0.0), v=(0.0, 0.0), inbox=(unchecked(packet(1))._replace(relay=None),))) == \
         "obs.inbox[0].rl: expected array, found nil"
     assert encode_error(obs_of([packet(1, relay=[(1, 2)])])).startswith("obs.inbox[0].rl[0]: expected a StateRow")
 
@@ -354,8 +355,8 @@ def test_encode_refuses_what_the_checkers_refuse(attrs, text):
     o = obs_of([packet(1), packet(2)])
     bad = o.inbox[0].__class__(**{**{f: getattr(o.inbox[0], f) for f in Packet.__dataclass_fields__}, **attrs})
     assert encode_error(obs_of([bad, packet(2)])) == text
-    row = inbox_entry(packet(2))._replace(**attrs)
-    assert encode_error(obs_of(inbox_of([packet(1)]) + (row,))) == text.replace("inbox[0]", "inbox[1]")
+    row = unchecked(packet(2))._replace(**attrs)
+    assert encode_error(obs_of(tuple(Inbox.of([packet(1)])) + (row,))) == text.replace("inbox[0]", "inbox[1]")
     assert inbox_error([packet(1), row]) == text.replace("obs.inbox[0]", "inbox[1]")
 
 
@@ -369,7 +370,7 @@ def test_a_relayed_state_gets_the_same_checks():
     assert encode_error(obs_of([packet(1, relay=[state(2, capability=True)])])) == \
         "obs.inbox[0].rl[0].E: expected float64, found bool True"
     conv = obs_of([packet(1, relay=[state(2, capability=np.float64(3.0), workload=100)])])
-    assert decode(encode(conv)) == obs_of(inbox_of([packet(1, relay=[state(2, workload=100.0)])]))
+    assert decode(encode(conv)) == obs_of(Inbox.of([packet(1, relay=[state(2, workload=100.0)])]))
 
 
 def test_a_row_that_is_not_a_packet_is_refused():
@@ -382,7 +383,7 @@ def test_a_row_that_is_not_a_packet_is_refused():
 def test_an_inbox_encodes_as_its_rows_and_joins_as_their_concatenation():
     """The world's path: each packet's record made once (``Inbox.of(...).each()``), a receiver's
     inbox the join of its copies; the bytes are those of encoding the rows, relays included."""
-    rows = inbox_of([packet(i, relay=[state((i + k) % 30) for k in range(i % 4)]) for i in range(30)])
+    rows = Inbox.of([packet(i, relay=[state((i + k) % 30) for k in range(i % 4)]) for i in range(30)])
     records_ = Inbox.of(rows).each()
     assert [len(r) for r in records_] == [1] * 30 and [r.rows() for r in records_] == [(r,) for r in rows]
     for a in range(30):
@@ -397,19 +398,19 @@ def test_an_inbox_encodes_as_its_rows_and_joins_as_their_concatenation():
 def test_an_inbox_of_packet_objects_is_that_of_their_rows():
     pk = [packet(i, relay=[state(7)] if i == 2 else ()) for i in range(5)]
     got = Inbox.of(pk)
-    assert got == inbox_of(pk) and got.data == Inbox.of(inbox_of(pk)).data
-    assert got.array["id"].tolist() == [0, 1, 2, 3, 4] and got.relay[2] == (inbox_entry(pk[2]).relay[0],)
+    assert got == Inbox.of(pk) and got.data == Inbox.of(Inbox.of(pk)).data
+    assert got.array["id"].tolist() == [0, 1, 2, 3, 4] and got.relay[2] == (unchecked(pk[2]).relay[0],)
     assert not got.words.flags.writeable
 
 
 def test_inbox_of_names_bad_relays_as_encode_does():
-    row = inbox_entry(packet(1))
+    row = unchecked(packet(1))
     for relay, text in [(None, "expected array, found nil"), ("", "expected array, found str ''"),
                         (0, "expected array, found int 0")]:
         assert inbox_error([row, row._replace(relay=relay)]) == f"inbox[1].rl: {text}"
     bad = packet(2, relay=[state(3), state(4, r_sense_m=0.0)])
     assert inbox_error([row, packet(3), bad]) == "inbox[2].rl[1].r: expected > 0, found 0.0"
-    good, worse = inbox_of([packet(1), packet(2, p=(math.nan, 0.0))])
+    good, worse = unchecked(packet(1)), unchecked(packet(2, p=(math.nan, 0.0)))
     assert inbox_error([good, good, worse]) == "inbox[2].pos[0]: expected a finite float, found nan"
 
 
@@ -451,10 +452,10 @@ def test_every_field_names_every_row(key, kind, rl):
 def test_joined_records_encode_as_their_rows_property(pool, picks, as_rows):
     """Observations drawing packets (with or without relays; as rows or as ``Packet``
     objects) from one pool, some twice, as the world joins their records."""
-    pool = inbox_of(pool) if as_rows else pool
+    pool = Inbox.of(pool) if as_rows else pool
     each = Inbox.of(pool).each()
     for a, pick in enumerate(picks):
         want = obs_of([pool[i % len(pool)] for i in pick], agent=a)
         got = obs_of(Inbox.join([each[i % len(pool)] for i in pick]) if pick else (), agent=a)
         assert encode(got) == encode(want)
-        assert decode(encode(got)) == dataclasses.replace(want, inbox=inbox_of(want.inbox))
+        assert decode(encode(got)) == dataclasses.replace(want, inbox=Inbox.of(want.inbox))

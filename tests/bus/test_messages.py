@@ -18,7 +18,8 @@ def test_messages_are_frozen():
 
 def test_inbox_rows_have_the_fields_of_their_dataclasses():
     """An Observation.inbox row (bus/SCHEMA.md, "The inbox") reads like the Packet it stands for."""
-    from bus.messages import ROWS, InboxPacket, NeighbourState, StateRow, inbox_entry, inbox_of
+    from bus.inbox import Inbox
+    from bus.messages import ROWS, InboxPacket, NeighbourState, StateRow
 
     assert InboxPacket._fields == tuple(f.name for f in dataclasses.fields(Packet))
     assert StateRow._fields == tuple(f.name for f in dataclasses.fields(NeighbourState))
@@ -27,9 +28,9 @@ def test_inbox_rows_have_the_fields_of_their_dataclasses():
                         workload=5.0, ratio=2.5, u_max_mps2=1.5)
     pkt = Packet(sender=1, seq=0, t_sent=0.0, p=(1.0, 2.0), v=(0.0, 0.0), capability=1.0, r_sense_m=600.0,
                  workload=10.0, ratio=10.0, relay=(st,))
-    row = inbox_entry(pkt)
+    row = Inbox.of([pkt])[0]
     assert all(getattr(row, f) == getattr(pkt, f) for f in InboxPacket._fields if f != "relay")
     assert row.relay == (StateRow(*dataclasses.astuple(st)),) and row.relay[0].u_max_mps2 == 1.5
-    assert inbox_of([pkt, row]) == (row, row) and inbox_of([pkt, row])[1] is row
+    assert Inbox.of([pkt, row]) == (row, row)
     with pytest.raises(AttributeError):
         row.seq = 3  # type: ignore[misc]

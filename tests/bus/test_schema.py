@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bus import schema
-from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop, inbox_of
+from bus.inbox import Inbox
+from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop
 from bus.schema import MESSAGES, SchemaError, decode, encode
 from tests.bus import records
 from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET, to_plain
