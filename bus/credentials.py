@@ -1,29 +1,8 @@
-"""Who may join a run: per-run identities, their files, and the run's certificate authorities
-(README *Security*, docs/zenoh.md "Access control").
-
-Every run has its own identities, made fresh by the world when it starts:
-
-* ``world``: the router's own (its user and password; with TLS its certificate);
-* ``agent-<k>`` for each agent k: publishes only agent k's keys (the access rules are
-  ``bus.zconfig.run_access_control``);
-* ``observer``: reads everything of the run, publishes nothing.
-
-An identity is a small JSON file (``Identity.to_json``): the run id, the role, the agent id,
-the user name and a random password (Zenoh's ``transport/auth/usrpwd``); with ``tls`` also
-PEM text: the authority that must have signed the peer's certificate, and the identity's own
-certificate and key (mutual TLS). Files are written with mode 0600 into directories of mode 0700
-(``write_private``, ``private_dir``); the router's user/password dictionary
-(``RunCredentials.dictionary``) stays in the world's private directory.
-
-TLS uses two certificate authorities made for the run and then forgotten (their keys are
-never written): the *world CA* signs only the world's certificate, so a client that trusts it
-trusts only this run's world, on any address (host names are not checked: the same join files
-work wherever the world runs); the *client CA* signs the agents' and the observer's
-certificates, whose common name is the identity's user name. A client certificate can
-therefore never pass as the world, and the router matches each link's certificate to its user.
-
-Certificates are made with the ``cryptography`` package (ECDSA P-256, X.509 v3).
-"""
+"""Who may join a run (docs/security.md "What it is made of"): per-run identities (``world``,
+``agent-<k>``, ``observer``; their access rules: ``bus.zconfig.run_access_control``), their JSON
+files (mode 0600 in directories of mode 0700), the router's user/password dictionary and, with
+TLS, the run's two certificate authorities (ECDSA P-256 via ``cryptography``; their keys are
+never written): the world CA signs only the world's certificate, the client CA the others'."""
 
 from __future__ import annotations
 

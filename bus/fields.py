@@ -22,6 +22,7 @@ from typing import Any, Callable
 
 import msgpack
 
+from bus.declare import num
 from bus.messages import MESSAGES, NESTED, ROWS
 
 MAX_INT64 = 2**63 - 1
@@ -81,9 +82,7 @@ def describe_value(x: Any) -> str:
 
 
 def _num(x: float) -> str:
-    if x == MAX_INT64:
-        return "2^63-1"
-    return str(int(x)) if float(x).is_integer() else repr(x)
+    return "2^63-1" if x == MAX_INT64 else num(x)
 
 
 # --- the field tables, derived from bus.messages --------------------------------------------
@@ -167,7 +166,10 @@ def _structs() -> dict[str, Struct]:
         hints = typing.get_type_hints(cls)
         fields = []
         for df in dataclasses.fields(cls):
-            meta = dict(df.metadata)
+            meta = dict(df.metadata)  # bus.declare's limits as the Field's bounds
+            for name_, attr in (("min", "lo"), ("max", "hi"), ("min_exclusive", "lo_open")):
+                if name_ in meta:
+                    meta[attr] = meta.pop(name_)
             kind, sub = _kind(hints[df.name], names)
             if kind == "int":
                 meta = {"lo": 0, "hi": MAX_INT64, **meta}

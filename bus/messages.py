@@ -12,8 +12,10 @@ m/s^2 (accelerations). Times are simulated seconds.
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, field
+from dataclasses import MISSING, dataclass
 from typing import Any, NamedTuple
+
+from bus.declare import declare
 
 Vec2 = tuple[float, float]
 
@@ -24,12 +26,11 @@ RUN_ID_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}"
 
 def wire(key: str, doc: str, unit: str = "", *, default: Any = MISSING, default_factory: Any = MISSING,
          **checks: Any) -> Any:
-    """A message field: its msgpack ``key``, meaning ``doc`` and ``unit`` (for
-    ``bus/SCHEMA.md``) and its ``checks`` (the keyword fields of ``bus.schema.Field``:
-    ``lo``, ``lo_open``, ``hi``, ``inf_ok``, ``min_len``, ``max_len``, ``pattern``,
-    ``max_items``). A field with a default is optional on the wire."""
-    return field(default=default, default_factory=default_factory,
-                 metadata={"key": key, "doc": doc, "unit": unit, **checks})
+    """A message field, declared as a parameter field is (``bus.declare.declare``: ``doc``,
+    ``unit``, the limits ``min``, ``max``, ``min_exclusive``) with its msgpack ``key`` and the
+    wire's own checks (``inf_ok``, ``min_len``, ``max_len``, ``pattern``, ``omit_default``: the
+    keyword fields of ``bus.fields.Field``). A field with a default is optional on the wire."""
+    return declare(default, doc, unit, factory=default_factory, key=key, **checks)
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,19 +45,19 @@ class NeighbourState:
     state as its subject sent it (``t_sent``: the subject's own send time, never the relay's).
     """
 
-    sender: int = wire("id", "sender AUV id", hi=MAX_ID)
+    sender: int = wire("id", "sender AUV id", max=MAX_ID)
     seq: int = wire("seq", "sender's packet counter")
-    t_sent: float = wire("ts", "simulated send time", "s", lo=0.0)
+    t_sent: float = wire("ts", "simulated send time", "s", min=0.0)
     p: Vec2 = wire("pos", "sender position at t_sent", "m")
     v: Vec2 = wire("vel", "sender velocity at t_sent", "m/s")
-    capability: float = wire("E", "capability E_i (Sec. 2.3.1)", "1", lo=0.0, lo_open=True)
-    r_sense_m: float = wire("r", "sensing radius r_i", "m", lo=0.0, lo_open=True)
-    workload: float = wire("T", "workload T_i (Eq. 15)", "workload unit", lo=0.0)
-    ratio: float = wire("R", "ratio R_i = T_i / E_i (Eq. 16)", "workload unit", lo=0.0)
+    capability: float = wire("E", "capability E_i (Sec. 2.3.1)", "1", min=0.0, min_exclusive=True)
+    r_sense_m: float = wire("r", "sensing radius r_i", "m", min=0.0, min_exclusive=True)
+    workload: float = wire("T", "workload T_i (Eq. 15)", "workload unit", min=0.0)
+    ratio: float = wire("R", "ratio R_i = T_i / E_i (Eq. 16)", "workload unit", min=0.0)
     ratio_rate: float = wire("dR", "dR_i/dt over the sender's last control step (receivers extrapolate R_i "
                              "to the current time)", "workload unit/s", default=0.0)
     u_max_mps2: float = wire("um", "sender's actuator limit per axis (0: not sent, receivers assume their own); "
-                             "omitted when 0", "m/s^2", default=0.0, lo=0.0, omit_default=True)
+                             "omitted when 0", "m/s^2", default=0.0, min=0.0, omit_default=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -81,9 +82,7 @@ def _row_type(name: str, cls: type, doc: str) -> type:
 StateRow = _row_type("StateRow", NeighbourState, "A NeighbourState's fields as a named tuple (an inbox entry's relay).")
 
 #: One packet of an ``Observation.inbox``: a ``Packet``'s fields as a named tuple (``relay``: a
-#: tuple of ``StateRow``). The inbox travels as one bin of records (bus/SCHEMA.md, "The inbox"), and the
-#: receiver's entries are built from them without a Python object per field: at N = 100 an
-#: observation carries 99 packets. Attribute access is that of ``Packet``.
+#: tuple of ``StateRow``), made from the inbox's records (bus/SCHEMA.md, "The inbox").
 InboxPacket = _row_type("InboxPacket", Packet, "A Packet's fields as a named tuple (an Observation.inbox entry).")
 
 #: the row type of each struct that travels as records, by its struct name (``bus.schema``);
@@ -96,7 +95,7 @@ class Obstacle:
     """A static circular obstacle (Sec. 5.2): centre in m, radius in m."""
 
     center: Vec2 = wire("c", "centre", "m")
-    radius_m: float = wire("r", "radius", "m", lo=0.0, lo_open=True)
+    radius_m: float = wire("r", "radius", "m", min=0.0, min_exclusive=True)
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,8 +103,8 @@ class Observation:
     """What agent ``agent`` knows at tick ``k`` (time ``t``): docs/design.md §3, step 1."""
 
     k: int = wire("k", "tick index")
-    t: float = wire("t", "simulated time of tick k", "s", lo=0.0)
-    agent: int = wire("id", "receiving AUV id", hi=MAX_ID)
+    t: float = wire("t", "simulated time of tick k", "s", min=0.0)
+    agent: int = wire("id", "receiving AUV id", max=MAX_ID)
     p: Vec2 = wire("pos", "own position (navigation)", "m")
     v: Vec2 = wire("vel", "own velocity (navigation)", "m/s")
     obstacles: tuple[Obstacle, ...] = wire("obst", "obstacles within sensing range", default=())
@@ -118,10 +117,10 @@ class Observation:
 class Diagnostics:
     """Per-step controller diagnostics, recorded by the world ("none": no QP, Lloyd and APF)."""
 
-    workload: float = wire("T", "workload T_i", "workload unit", default=0.0, lo=0.0)
-    ratio: float = wire("R", "ratio R_i", "workload unit", default=0.0, lo=0.0)
-    area_m2: float = wire("A", "cell area", "m^2", default=0.0, lo=0.0)
-    grad_norm: float = wire("g", "cost gradient norm", "1", default=0.0, lo=0.0)
+    workload: float = wire("T", "workload T_i", "workload unit", default=0.0, min=0.0)
+    ratio: float = wire("R", "ratio R_i", "workload unit", default=0.0, min=0.0)
+    area_m2: float = wire("A", "cell area", "m^2", default=0.0, min=0.0)
+    grad_norm: float = wire("g", "cost gradient norm", "1", default=0.0, min=0.0)
     slack: float = wire("s", "QP slack delta (solvers may report tiny negatives)", "1", default=0.0)
     h_min: float = wire("h", "smallest barrier value (+inf: no active rows)", "1", default=float("inf"),
                         inf_ok=True)
@@ -130,10 +129,10 @@ class Diagnostics:
                           default="none", min_len=1, max_len=64)
     fallbacks: int = wire("fb", "solver failures so far", default=0)
     perturbed: bool = wire("pt", "deadlock perturbation applied (Remark 2)", default=False)
-    compute_ms: float = wire("ms", "controller compute time", "ms", default=0.0, lo=0.0)
+    compute_ms: float = wire("ms", "controller compute time", "ms", default=0.0, min=0.0)
     n_neighbours: int = wire("nn", "neighbours in the partition", default=0)
     info_age_s: float = wire("age", "age of the stalest neighbour packet used this step", "s", default=0.0,
-                             lo=0.0)
+                             min=0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,7 +142,7 @@ class Decision:
     its diagnostics."""
 
     k: int = wire("k", "tick index this command answers")
-    agent: int = wire("id", "commanding AUV id", hi=MAX_ID)
+    agent: int = wire("id", "commanding AUV id", max=MAX_ID)
     u: Vec2 = wire("u", "commanded acceleration (the world clips to the box)", "m/s^2")
     packet: Packet | None = wire("pkt", "packet transmitted this step (nil/absent: none)", default=None)
     diagnostics: Diagnostics = wire("diag", "controller diagnostics (absent: defaults)",
@@ -161,8 +160,8 @@ class Hello:
     """Agent -> world: agent ``agent`` (OS process ``pid``, control law ``controller``)
     is up. Sent after the agent declared its subscribers and its liveliness token."""
 
-    agent: int = wire("id", "AUV id", hi=MAX_ID)
-    pid: int = wire("pid", "OS process id", hi=2**32 - 1)
+    agent: int = wire("id", "AUV id", max=MAX_ID)
+    pid: int = wire("pid", "OS process id", max=2**32 - 1)
     controller: str = wire("controller", "control law, e.g. proposed, lloyd, apf, cbf_only",
                            pattern=r"[a-z][a-z0-9_]{0,31}")
 
@@ -175,7 +174,7 @@ class Start:
 
     run: str = wire(**_RUN)
     digest: str = wire(**_DIGEST)
-    t0: float = wire("t0", "simulated time of the first observation", "s", default=0.0, lo=0.0)
+    t0: float = wire("t0", "simulated time of the first observation", "s", default=0.0, min=0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,7 +203,7 @@ class Config:
 class Bye:
     """Agent -> world: agent ``agent`` leaves cleanly (``reason``: e.g. "stop", "signal")."""
 
-    agent: int = wire("id", "AUV id", hi=MAX_ID)
+    agent: int = wire("id", "AUV id", max=MAX_ID)
     reason: str = wire("reason", 'why, e.g. "stop", "signal"', default="", max_len=256)
 
 

@@ -1,22 +1,11 @@
-"""Wire schema: ``bus.messages`` values <-> msgpack bytes, with strict validation; the public
-entry of the bus codec (``encode``, ``decode``, ``encode_frame``, ``decode_frame``,
-``SchemaError``).
+"""Wire schema: ``bus.messages`` values <-> msgpack bytes, strictly validated; the public entry of
+the codec (``encode``, ``decode``, ``encode_frame``, ``decode_frame``, ``SchemaError``).
 
-One declaration drives everything: the dataclasses of ``bus.messages`` become the field tables
-``STRUCTS`` and their checkers (``bus.fields``), from which this module builds one decoder and
-one encoder per struct; the inbox's records have their own codec (``bus.inbox``), frames their
-CRC-32 (``bus.frames``), and ``bus.schemadoc`` writes the tables of ``bus/SCHEMA.md``. Adding a
-message type touches ``bus/messages.py`` (its dataclass and its ``MESSAGES`` entry) and
-``bus/keys.py`` (its key); nothing here.
-
-The rules (``bus/SCHEMA.md`` §3-4): ``decode`` raises :class:`SchemaError` and nothing else,
-whatever the bytes, worded ``"<path>: expected X, found Y"`` with the path naming the field
-(``obs.inbox[2].pos[0]``); unknown keys are ignored, missing required ones are not. ``encode``
-applies the same checks to what it writes (numpy scalars and arrays converted first).
-
-Why not msgspec: it cannot rename dataclass fields (a second declaration), it accepts ints
-beyond 2^53 in float fields, its errors lack the found value, and it does not check what it
-encodes (``python bench/codec.py --msgspec``).
+One decoder and one encoder per struct, built from the field tables ``bus.fields.STRUCTS`` (the
+dataclasses of ``bus.messages``); the inbox's records have their codec in ``bus.inbox``, frames
+their CRC-32 in ``bus.frames``. The rules (bus/SCHEMA.md §3-4): ``decode`` raises
+:class:`SchemaError` and nothing else, worded ``"<path>: expected X, found Y"``; unknown keys are
+ignored, missing required ones are not; ``encode`` applies the same checks to what it writes.
 """
 
 from __future__ import annotations

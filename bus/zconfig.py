@@ -85,16 +85,10 @@ def _base(mode: str, lease_ms: int, low_latency: bool) -> zenoh.Config:
     cfg.insert_json5("scouting/gossip/enabled", "false")
     cfg.insert_json5("scouting/delay", "0")  # else open() waits ~500 ms for scouting
     cfg.insert_json5("transport/link/tx/lease", str(lease_ms))
-    # no shared-memory transport: the bus puts bytes, never SHM buffers, and an enabled SHM
-    # runs a watchdog task in every process (docs/zenoh.md "Many agents": about 0.1 ms of
-    # CPU per agent and tick at N = 100, the watchdog thread and the net runtime's wake-ups)
+    # the bus never puts SHM buffers; SHM's watchdog costs every process (docs/zenoh.md "Threads and asyncio")
     cfg.insert_json5("transport/shared_memory/enabled", "false")
     if low_latency:
-        # Zenoh's low-latency unicast transport: put() writes to the link in the calling
-        # thread (no transmission pipeline, no hop to a TX thread). It needs QoS off, so
-        # priorities and congestion control no longer apply on such links; a put blocks
-        # while the link's socket is full. Used where both ends ask for it, else the
-        # default transport (a tool with a default configuration still connects).
+        # put() writes to the link in the calling thread; QoS off (docs/zenoh.md "Threads and asyncio")
         cfg.insert_json5("transport/unicast/lowlatency", "true")
         cfg.insert_json5("transport/unicast/qos/enabled", "false")
     return cfg
