@@ -273,7 +273,7 @@ ERRORS = [
     ("no type", pack({"v": 1}), "message.type: missing required field"),
     ("type not str", pack({"type": 7, "v": 1}), "message.type: expected str, found int 7"),
     ("unknown type", pack({"type": "foo", "v": 1}),
-     "message.type: expected one of bye, cmd, config, hello, obs, packet, start, stop, found str 'foo'"),
+     f"message.type: expected one of {', '.join(sorted(MESSAGES))}, found str 'foo'"),
     ("no version", _mutated("obs", ["v"], delete=True), "obs.v: missing required field"),
     ("old version", _mutated("obs", ["v"], 1), "obs.v: expected supported version 2, found 1"),
     ("bad version", _mutated("cmd", ["v"], 2), "cmd.v: expected supported version 1, found 2"),
