@@ -15,6 +15,7 @@ import math
 import operator
 import zlib
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, Callable, NamedTuple
 
 import numpy as np
@@ -149,19 +150,6 @@ def fault_stream(rng: np.random.Generator, name: str) -> np.random.Generator:
     ss = rng.bit_generator.seed_seq
     key = (*ss.spawn_key, 0xFA017, zlib.crc32(name.encode()))
     return np.random.Generator(type(rng.bit_generator)(np.random.SeedSequence(ss.entropy, spawn_key=key)))
-
-
-class _Send:
-    """What the rules of one ``send_many`` read: the senders ``S`` (and ``rows``, 0..m-1), the
-    encoded ``sizes``, the positions, every distance (``dist``, None when nothing depends on its
-    value), the shared draws ``u``, the faults' own draws ``own`` and the send time."""
-
-    __slots__ = ("S", "rows", "sizes", "pos", "dist", "u", "own", "t", "reordered")
-
-    def __init__(self, **kw: Any) -> None:
-        for k, v in kw.items():
-            setattr(self, k, v)
-        self.reordered = None
 
 
 def _dead_sender(ch, s):
@@ -396,7 +384,10 @@ class AcousticChannel:
         if self._exact_dist:
             pl = pos.tolist()
             dist = np.array([[math.hypot(x - sx, y - sy) for x, y in pl] for sx, sy in (pl[s] for s in senders)])
-        s = _Send(S=S, rows=np.arange(m), sizes=sizes, pos=pos, dist=dist, u=u, own=own, t=t_send)
+        # what the rules read: senders, encoded sizes, positions, distances (None: nothing depends on
+        # their values), the shared and the faults' own draws, the send time
+        s = SimpleNamespace(S=S, rows=np.arange(m), sizes=sizes, pos=pos, dist=dist, u=u, own=own, t=t_send,
+                            reordered=None)
         # every rule runs (a rule may move a state); the lowest priority first, so the first wins
         reason = None
         for code in range(len(DROPS) - 1, -1, -1):
@@ -527,7 +518,7 @@ class AcousticChannel:
             out[i, r] = math.hypot(x - sx, y - sy) > self._hard
         return out
 
-    def _schedule(self, keep: np.ndarray, s: _Send, packets) -> None:
+    def _schedule(self, keep: np.ndarray, s: SimpleNamespace, packets) -> None:
         """Schedule the copies of each of ``packets`` (row i) for the receivers ``keep[i]``.
 
         The delay is the fixed one plus the ``DELAYS`` terms, added in that order (exact float

@@ -1,21 +1,10 @@
 """Process faults (kill, freeze, thaw, restart: Jepsen's SIGKILL / SIGSTOP / SIGCONT,
-docs/channel.md "Fault testing") and the one state machine every engine follows.
+docs/channel.md "Process faults") and the one state machine every engine follows.
 
 ``ProcessFault`` (scenario entries ``faults.process[i]``) -> ``ProcessSchedule`` (validated,
-sorted, pure queries) -> ``ProcessState.apply`` (pure transitions by ``RULES``: per action,
-the statuses it applies in, the status after, whether it makes a new process (incarnation
-+ 1: engines key a restarted agent's RNG stream on it) and its effect on the agent's
-process). No randomness, no clock.
-
-``World.process`` (world/truth/sim.py) applies the scheduled faults and the engines' reports about
-real processes, and queues the ``Transition``s; a dead or frozen agent is not stepped, a
-dead one neither sends nor receives (``AcousticChannel.set_alive``; packets reaching a
-frozen agent are the engine's choice: a real modem buffers them). The engines only execute
-effects: ``ZenohPool.execute`` (world/engines/pools.py: the signals, the respawn) and
-``InprocAgents`` (world/truth/loop.py: a fresh controller on ``respawn``).
-
-Adding a process fault kind: a row of ``RULES``; a new effect also needs its branch in
-``ZenohPool.execute`` (and in ``InprocAgents`` if the in-process engine must react).
+sorted) -> ``ProcessState.apply``: pure transitions by ``RULES`` (the statuses an action applies
+in, the status after, whether it makes a new process, its effect); engines execute the effects
+(docs/architecture.md "Add a process fault kind"). No randomness, no clock.
 """
 
 from __future__ import annotations
