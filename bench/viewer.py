@@ -63,7 +63,8 @@ async def _client(port: int) -> None:
 def _one(way: str, engine: str, duration: float) -> dict:
     from bus.session import free_port
     from world.tools.cli import load
-    from world.tools.viewer import LiveView, ViewSpec
+    from world.tools.viewer.frames import ViewSpec
+    from world.tools.viewer.live import LiveView
 
     sc = load(str(REPO / "scenarios" / "paper_obstacles.toml"), overrides=[], duration=duration)
     view = client = None

@@ -169,11 +169,12 @@ def test_one_registry_of_engines_and_one_of_controllers():
     from agent.params import CONTROLLER_KINDS
     from world.__main__ import build_parser as world_parser
     from world.engines import zenoh_engine
+    from world.engines.pools import LockstepPool, RealtimePool
     from world.tools.cli import build_parser
     from world.truth.loop import InprocAgents
     from world.truth.scenario import ENGINES, RunOptions
 
-    pools = [InprocAgents, zenoh_engine.LockstepPool, zenoh_engine.RealtimePool]
+    pools = [InprocAgents, LockstepPool, RealtimePool]
     assert sorted(p.name for p in pools) == sorted(ENGINES)
     assert RunOptions.__dataclass_fields__["engine"].metadata["choices"] == ENGINES
     assert set(zenoh_engine.ENGINES) == set(ENGINES) - {InprocAgents.name}

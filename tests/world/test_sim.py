@@ -111,7 +111,7 @@ def test_the_channel_history_is_built_for_the_recorder_or_a_live_view_only(tmp_p
     assert w.channel.tally.sent == 10 and w.channel.tally.delivered == 20
     assert World(_scenario()).channel.history
 
-    class View:  # a sink that reads the packet events, as world.tools.viewer.LiveView does
+    class View:  # a sink that reads the packet events, as world.tools.viewer.live.LiveView does
         events = True
         kinds: set = set()
         closed = None

@@ -19,7 +19,8 @@ from world.tools.cli import main
 from world.truth.recording import load_run
 from world.truth.scenario import load_scenario
 from world.truth.sim import density_of
-from world.tools.viewer import AGENT_FIELDS, SWARM_FIELDS, layout, parse_hostport
+from world.tools.viewer.live import layout, parse_hostport
+from world.tools.viewer.scene import AGENT_FIELDS, SWARM_FIELDS
 
 REPO = Path(__file__).resolve().parents[2]
 OBSTACLES = REPO / "scenarios" / "paper_obstacles.toml"

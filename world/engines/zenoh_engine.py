@@ -54,7 +54,7 @@ from bus.session import (
 )
 from world.engines import procstats
 from world.engines.access import run_access
-from world.engines.pools import MAX_PENDING_PER_KEY, LockstepPool, RealtimePool, ZenohPool, reply_timeout
+from world.engines.pools import MAX_PENDING_PER_KEY, LockstepPool, RealtimePool, ZenohPool
 from world.engines.supervision import AgentProcesses
 from world.errors import EngineError
 from world.truth.loop import InprocAgents, run_loop
@@ -62,8 +62,7 @@ from world.truth.recording import RecordingSink, check_new_run_dir, write_summar
 from world.truth.scenario import ENGINES as RUN_ENGINES, Scenario
 from world.truth.sim import agent_setups
 
-__all__ = ["EngineError", "run", "new_run_id", "agent_endpoint", "AgentProcesses",
-           "LockstepPool", "RealtimePool", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S", "startup_timeout", "reply_timeout"]
+__all__ = ["run", "new_run_id", "agent_endpoint", "ENGINES", "DEFAULT_STARTUP_TIMEOUT_S", "startup_timeout"]
 
 ENGINES = tuple(e for e in RUN_ENGINES if e != InprocAgents.name)  # the engines of this module
 LOCAL_LINKS = ("unix", "tcp")

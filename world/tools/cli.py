@@ -86,7 +86,7 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         raise ValueError(f"--engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     view = None
     if foxglove is not None:
-        from world.tools.viewer import live_view
+        from world.tools.viewer.live import live_view
 
         view = live_view(scenario, foxglove)
     try:
@@ -204,13 +204,13 @@ def _run_id(text: str) -> str:
 
 
 def _hostport(text: str) -> tuple[str, int]:
-    from world.tools.viewer import parse_hostport
+    from world.tools.viewer.live import parse_hostport
 
     return parse_hostport(text)
 
 
 def _credentials(text: str):
-    from world.tools.viewer import check_credentials
+    from world.tools.viewer.observer import check_credentials
 
     return check_credentials(text)
 
@@ -354,13 +354,13 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(str(exc))
             return agent_main(opts, join=join)
         if args.command == "export":
-            from world.tools.viewer import export_mcap
+            from world.tools.viewer.mcap import export_mcap
 
             res = export_mcap(args.run_dir, args.mcap, overwrite=args.overwrite)
             print(f"written: {res['path']} ({res['ticks']} ticks, {res['bytes'] / 1e6:.1f} MB)")
             return 0
         if args.command == "watch":
-            from world.tools.viewer import watch
+            from world.tools.viewer.observer import watch
 
             if args.credentials is not None and args.run not in (None, args.credentials.run):
                 parser.error(f"--run: expected the run of --credentials, {args.credentials.run!r}, found {args.run!r}")

@@ -106,7 +106,7 @@ def _progress(total: int, enabled: bool | None):
 
 class Sink(Protocol):
     """What sees every applied tick: the run directory (``world.truth.recording.RecordingSink``),
-    a live view (``world.tools.viewer.LiveView``). ``events``: whether it reads the tick's packet
+    a live view (``world.tools.viewer.live.LiveView``). ``events``: whether it reads the tick's packet
     events (the channel builds its event history only for such a sink). ``on_close`` comes once,
     also after an abort (``summary`` None then)."""
 

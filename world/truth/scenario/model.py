@@ -129,7 +129,7 @@ class RunOptions:
     realtime_speed: float = declare(1.0, "realtime engine: simulated seconds per wall second", "",
                                min=0.0, min_exclusive=True)
     reply_timeout_s: float | None = declare(None, "lockstep engine: wall-clock deadline for a reply (default: "
-                                       "max(5, 0.1 swarm.n) s, world.engines.zenoh_engine.reply_timeout)", "s",
+                                       "max(5, 0.1 swarm.n) s, world.engines.pools.reply_timeout)", "s",
                                        min=0.0, min_exclusive=True)
     failsafe_hold_s: float = declare(0.2, "realtime engine: longest a command is flown (simulated, whole control "
                                 "steps, at least one) from the tick it first applies; then the failsafe brakes the "
