@@ -226,12 +226,15 @@ def test_single_agent(tmp_path, low_dpi):
     assert plots.fig_min_auv_distance(run) is None
 
 
-def test_coincident_agents_fall_back_to_raster_partition(tmp_path):
+def test_coincident_agents_share_one_exact_cell(tmp_path):
+    """Coincident agents (which agent.coverage.partition rejects) share one cell of the exact
+    partition, drawn as lines like any other."""
     run = make_run(tmp_path / "r", n=2, ticks=50, obstacles=False)
     f = plots._Facts(run)
-    assert plots._partition_lines(f, np.array([[100.0, 100.0], [100.0, 100.0]]), np.array([600.0, 600.0])) is None
-    X, Y, own = plots._owner_raster(f, np.array([[1000.0, 2500.0], [4000.0, 2500.0]]), np.array([600.0, 600.0]))
-    assert own[200, 10] == 0 and own[200, -10] == 1
+    both = plots._partition_lines(f, np.array([[100.0, 100.0], [100.0, 100.0]]), np.array([600.0, 300.0]))
+    one = plots._partition_lines(f, np.array([[100.0, 100.0]]), np.array([600.0]))
+    assert both is not None and len(both) == len(one)
+    assert all(np.array_equal(a, b) for a, b in zip(both, one))
 
 
 def test_decimate_min_keeps_every_dip():

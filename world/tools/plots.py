@@ -62,7 +62,6 @@ __all__ = [
 
 DPI = 130
 TRAJ_POINTS = 4000
-RASTER_N = 400
 _METHOD_COLORS = {"proposed": "#e6a100", "lloyd": "#1f77b4", "apf": "#2ca02c", "cbf_only": "#d62728"}
 _RC = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
        "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 12}
@@ -211,55 +210,38 @@ def _draw_obstacles(ax, f: _Facts):
 
 
 def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.ndarray] | None:
-    """Boundary polylines (segments and sampled arcs) of the partition at positions ``pos``
-    (M, 2) with sensing radii ``radii`` (M,), from :func:`agent.coverage.partition`;
-    ``None`` when the exact geometry rejects the input (e.g. coincident agents)."""
+    """Boundary polylines (segments and sampled arcs) of the partition (Eq. 14,
+    :func:`agent.coverage.partition`) at the distinct positions of ``pos`` (M, 2), coincident
+    agents sharing one cell of their largest sensing radius; ``None`` (with a warning) when
+    the geometry fails."""
     from agent.errors import CoverageError
     from world.tools.cells import true_partition
+    pos, group = np.unique(pos, axis=0, return_inverse=True)
+    r = np.zeros(pos.shape[0])
+    np.maximum.at(r, group.reshape(-1), radii)
     obstacles = () if f.obstacles_in_workload else [((c[0], c[1]), r) for c, r in zip(f.obs_c, f.obs_r)]
     try:
-        part = true_partition(pos, radii, _density(f), f.bounds, f.mode, obstacles=obstacles)
-    except CoverageError:  # documented rejection (coincident agents): the raster is the answer
-        return None
-    except (ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
+        part = true_partition(pos, r, _density(f), f.bounds, f.mode, obstacles=obstacles)
+    except (CoverageError, ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
         warnings.warn(f"partition at the final positions failed ({type(exc).__name__}: {exc}); "
-                      f"drawing the rasterised partition instead", RuntimeWarning, stacklevel=3)
+                      f"drawn without it", RuntimeWarning, stacklevel=3)
         return None
     return [line for cell in part.cells for line in cell.polylines()]
 
 
-def _owner_raster(f: _Facts, pos: np.ndarray, radii: np.ndarray, n: int = RASTER_N):
-    """Owner index on an n x n grid (Eq. 14: closest among the agents whose sensing disk
-    holds the point; -1 uncovered; ``full`` mode ignores the disks)."""
-    x0, y0, x1, y1 = f.bounds
-    X, Y = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
-    d2 = (X[..., None] - pos[:, 0]) ** 2 + (Y[..., None] - pos[:, 1]) ** 2
-    if f.mode == "sensing":
-        d2 = np.where(d2 <= radii ** 2, d2, np.inf)
-    own = np.argmin(d2, axis=-1).astype(np.float64)
-    own[~np.isfinite(d2.min(axis=-1))] = -1
-    return X, Y, own
-
-
-def _draw_partition(ax, f: _Facts, p_final: np.ndarray, alive_final: np.ndarray):
+def _draw_partition(ax, f: _Facts, p_final: np.ndarray, alive_final: np.ndarray) -> bool:
     idx = np.flatnonzero(alive_final & np.isfinite(p_final).all(axis=1))
     if idx.size == 0:
-        return None
-    pos = p_final[idx]
-    lines = _partition_lines(f, pos, f.r_sense[idx])
-    how = "exact" if lines is not None else "raster"
+        return False
+    lines = _partition_lines(f, p_final[idx], f.r_sense[idx])
     if lines is not None:
-        lc = LineCollection(lines, colors="k", linewidths=1.3, zorder=4, gid="partition")
-        ax.add_collection(lc)
-    else:
-        X, Y, own = _owner_raster(f, pos, f.r_sense[idx])
-        ax.contour(X, Y, own, levels=np.arange(-1, idx.size) + 0.5, colors="k", linewidths=1.3, zorder=4)
+        ax.add_collection(LineCollection(lines, colors="k", linewidths=1.3, zorder=4, gid="partition"))
     if f.mode == "sensing":
         cols = _colors(f.n)
         for i in idx:
             ax.add_patch(Circle(p_final[i], f.r_sense[i], fill=False, ls=":", lw=1.2,
                                 edgecolor=cols[i], zorder=4))
-    return how
+    return lines is not None
 
 
 def _stride(k: int, max_points: int = TRAJ_POINTS) -> np.ndarray:
@@ -334,11 +316,10 @@ def fig_trajectories(run: Run) -> Figure:
         ax = fig.add_subplot()
         _draw_density(ax, f, colorbar_fig=fig)
         _draw_obstacles(ax, f)
-        how = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
+        drawn = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
         handles = _draw_trajectories(ax, run, f)
-        if how is not None:
-            handles.append(Line2D([], [], color="k", lw=1.3,
-                                  label="final partition" + (" (raster)" if how == "raster" else "")))
+        if drawn:
+            handles.append(Line2D([], [], color="k", lw=1.3, label="final partition"))
         if f.mode == "sensing":
             handles.append(Line2D([], [], color="0.3", ls=":", label="sensing range"))
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.0, -0.09), ncol=4, frameon=False)
