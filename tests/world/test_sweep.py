@@ -14,12 +14,28 @@ import pytest
 
 from world.tools.cli import main as cli_main
 from world.errors import ScenarioError
-from world.tools.sweep import (MAIN_METRICS, _CsvSink, build_grid, parse_vary, read_csv, split_values, sweep)
+from world.tools.sweep import (MAIN_METRICS, _CsvSink, build_grid, parse_vary, split_values, sweep)
+from world.truth.scenario import parse_value
 from world.tools.sweep_plots import MIN_SEEDS_FOR_HISTOGRAMS, distribution_groups, metric_stats, plot_sweep
 
 SCENARIO = str(Path(__file__).resolve().parents[2] / "scenarios" / "paper_obstacles.toml")
 DURATION = 3.0
 ROBUST = "agent.robust"
+
+
+def read_csv(path: str | Path) -> list[dict]:
+    """Rows of a ``sweep.csv`` with values parsed back (numbers, booleans, empty -> None)."""
+    out = []
+    with Path(path).open(newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            row = {}
+            for k, v in r.items():
+                if k in ("error", "run_dir", "status", "trajectory_sha256", "scenario_digest"):
+                    row[k] = v
+                else:
+                    row[k] = None if v == "" else parse_value(v)
+            out.append(row)
+    return out
 
 
 @pytest.fixture(scope="module")

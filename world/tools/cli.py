@@ -52,7 +52,6 @@ PAPER_TABLE2 = {
     "apf": dict(ccost=5.85, ctime_s=730, mod_m=0.00, mad_m=72.67, violations=6978, runtime_ms=0.21),
     "cbf_only": dict(ccost=396.41, ctime_s=None, mod_m=50.01, mad_m=170.45, violations=0, runtime_ms=0.73),
 }
-METHOD_NAMES = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based", "cbf_only": "CBF-Only"}
 
 
 def _default_scenario() -> str:
@@ -146,6 +145,8 @@ def format_summary(s: dict) -> str:
 
 def format_table2(summaries: dict[str, dict]) -> str:
     """Our Table 2 beside the paper's."""
+    from world.tools.comparison_plots import METHOD_LABELS
+
     cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
             ("MOD (m)", "mod_m", 2), ("MAD (m)", "mad_m", 2), ("Vio.", "violations", 0),
             ("Runtime (ms)", "runtime_ms", 3), ("TV(u) m/s^3", "input_tv_mps3", 2)]
@@ -159,7 +160,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
             pcv = {"proposed": 0.15 / 908}.get(key)
         theirs = "".join(
             f"{_fmt(pcv if c[1] == 'ccost_cv' else paper.get(c[1]), c[2]):>13}" for c in cols)
-        lines.append(f"{METHOD_NAMES.get(key, key):<16}{'ours':<7}{ours}")
+        lines.append(f"{METHOD_LABELS.get(key, key):<16}{'ours':<7}{ours}")
         lines.append(f"{'':<16}{'paper':<7}{theirs}")
     return "\n".join(lines)
 

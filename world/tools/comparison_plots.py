@@ -21,6 +21,8 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
+from agent.params import CONTROLLER_KINDS
+
 from world.tools.plots import (_METHOD_COLORS, _RC, _Facts, _agent_label, _alive, _as_run, _colors, _cost_series,
                                _diag, _distance_axes, _draw_density, _draw_obstacles, _draw_trajectories, _log_safe,
                                _new_fig, _plot_series, _save, _time_axis, _warmup_note, _warmup_ticks)
@@ -32,9 +34,8 @@ __all__ = ["plot_comparison", "fig_cost_comparison", "fig_obstacle_distance_comp
            "fig_auv_distance_comparison", "fig_trajectories_comparison", "fig_ratios_comparison",
            "fig_inputs_comparison", "METHOD_LABELS", "METHOD_ORDER"]
 
-METHOD_ORDER = ("proposed", "lloyd", "apf", "cbf_only")
-METHOD_LABELS = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based",
-                 "cbf_only": "CBF-Only"}
+METHOD_ORDER = CONTROLLER_KINDS
+METHOD_LABELS = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based", "cbf_only": "CBF-Only"}
 
 
 def _time_axis_all(ax, items) -> None:

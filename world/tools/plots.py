@@ -84,6 +84,7 @@ class _Facts:
 
     def __init__(self, run: Run):
         from world.truth.scenario import obstacle_arrays, parse_scenario
+        from world.truth.sim import density_of
 
         s = parse_scenario(run.scenario or {})
         self.n = run.n_agents
@@ -92,10 +93,7 @@ class _Facts:
         self.controller = str(run.meta.get("controller") or summ.get("controller") or s.agent.controller)
         self.engine = str(run.meta.get("engine") or summ.get("engine") or s.run.engine)
         self.bounds = tuple(s.domain.bounds_m)
-        d = s.density
-        self.centers = np.asarray(d.centers_m, dtype=np.float64).reshape(-1, 2)
-        self.alpha, self.floor = d.alpha, d.floor
-        self.weights = np.asarray(d.weights, dtype=np.float64)
+        self.density = density_of(s)
         self.obs_c, self.obs_r = obstacle_arrays(s)
         self.mode = s.partition.mode
         self.obstacles_in_workload = s.partition.obstacles_in_workload
@@ -186,16 +184,11 @@ def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=
 
 # ----------------------------------------------------------------------------- map layers
 
-def _density(f: _Facts):
-    from agent.coverage import GaussianMixture
-    return GaussianMixture(f.centers, alpha=f.alpha, floor=f.floor, weights=f.weights)
-
-
 def _draw_density(ax, f: _Facts, *, colorbar_fig: Figure | None = None, n: int = 160):
     x0, y0, x1, y1 = f.bounds
     xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
     X, Y = np.meshgrid(xs, ys)
-    phi = _density(f)(np.stack([X, Y], axis=-1))
+    phi = f.density(np.stack([X, Y], axis=-1))
     cs = ax.contourf(X, Y, phi, levels=14, cmap="YlGnBu", alpha=0.45, zorder=0)
     if colorbar_fig is not None:
         cb = colorbar_fig.colorbar(cs, ax=ax, shrink=0.8, pad=0.02)
@@ -221,7 +214,7 @@ def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.n
     np.maximum.at(r, group.reshape(-1), radii)
     obstacles = () if f.obstacles_in_workload else [((c[0], c[1]), r) for c, r in zip(f.obs_c, f.obs_r)]
     try:
-        part = true_partition(pos, r, _density(f), f.bounds, f.mode, obstacles=obstacles)
+        part = true_partition(pos, r, f.density, f.bounds, f.mode, obstacles=obstacles)
     except (CoverageError, ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
         warnings.warn(f"partition at the final positions failed ({type(exc).__name__}: {exc}); "
                       f"drawn without it", RuntimeWarning, stacklevel=3)

@@ -292,21 +292,6 @@ def write_csv(path: Path, rows: Sequence[dict], keys: Sequence[str]) -> None:
     os.replace(tmp, path)
 
 
-def read_csv(path: str | Path) -> list[dict[str, Any]]:
-    """Rows of a ``sweep.csv`` with values parsed back (numbers, booleans, empty -> None)."""
-    out = []
-    with Path(path).open(newline="", encoding="utf-8") as fh:
-        for r in csv.DictReader(fh):
-            row = {}
-            for k, v in r.items():
-                if k in ("error", "run_dir", "status", "trajectory_sha256", "scenario_digest"):
-                    row[k] = v
-                else:
-                    row[k] = None if v == "" else parse_value(v)
-            out.append(row)
-    return out
-
-
 # ----------------------------------------------------------------------------- the sweep
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -333,9 +318,10 @@ def _say(msg: str, bar) -> None:
 
 
 def _reusable(out: Path, point: GridPoint) -> dict | None:
-    path = out / point.run_dir / "summary.json"
+    from world.truth.recording import read_summary
+
     try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
+        summary = read_summary(out / point.run_dir)
     except (OSError, ValueError):
         return None
     if isinstance(summary, dict) and summary.get("scenario_digest") == point.digest:

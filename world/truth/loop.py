@@ -28,7 +28,7 @@ from agent.setup import step_timed
 from bus.messages import Decision, Observation
 from world.truth import metrics as metrics_mod
 from world.truth.recording import RecordingSink, trajectory_sha256
-from world.truth.scenario import Scenario, digest
+from world.truth.scenario import Scenario, digest, obstacle_arrays
 from world.truth.sim import TickResult, World, agent_setups, density_of
 
 __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "run_loop", "run_inproc", "summarise"]
@@ -213,8 +213,7 @@ def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world:
     from the applied commands, world.truth.metrics). The packet figures are the channel's tally
     (``world.channel.tally``): counts per event kind, and the delivered copies' mean age
     (correctly rounded from the exact sum, ``ChannelTally.age_mean``) and maximum age."""
-    oc = np.array([o.center_m for o in s.obstacles], dtype=float).reshape(-1, 2)
-    orad = np.array([o.radius_m for o in s.obstacles], dtype=float)
+    oc, orad = obstacle_arrays(s)
     T, R = run.t, run.ratio
     m = metrics_mod.compute_metrics(t=T, p=run.p, ratios=R, obstacle_centers=oc, obstacle_radii=orad,
                                     d_safe_m=s.safety.d_safe_m, compute_ms=run.compute_ms, alive=run.alive,

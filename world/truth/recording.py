@@ -50,7 +50,7 @@ import numpy as np
 from bus.messages import Diagnostics
 from faults.channel import ChannelEvent
 from world.errors import RecordingError
-from world.truth.scenario import dumps_toml, scenario_to_dict
+from world.truth.scenario import canonical_json, digest, dumps_toml, scenario_to_dict
 
 __all__ = [
     "Recorder", "RecordingSink", "check_new_run_dir", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
@@ -153,7 +153,7 @@ class Recorder:
             for suffix in ("", "-wal", "-shm"):
                 Path(str(db) + suffix).unlink(missing_ok=True)
             (self.run_dir / SUMMARY_FILE).unlink(missing_ok=True)
-        scenario_json = json.dumps(scenario_dict, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        scenario_json = canonical_json(scenario_dict)
         (self.run_dir / SCENARIO_FILE).write_text(
             dumps_toml(scenario_dict, header="Resolved scenario of this run (all keys, defaults filled in)."),
             encoding="utf-8")
@@ -166,7 +166,7 @@ class Recorder:
         self._con.executemany("INSERT INTO meta VALUES (?, ?)", [
             ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)),
             ("scenario_json", scenario_json),
-            ("scenario_sha256", hashlib.sha256(scenario_json.encode()).hexdigest()),
+            ("scenario_sha256", digest(scenario_dict)),
             ("closed", "0"),
         ])
         self._con.execute("COMMIT")

@@ -4,7 +4,7 @@
 - ``loader``     :func:`load_scenario` / :func:`parse_scenario` (validation from the fields'
   declarations, ``bus.declare``) and the swarm's per-agent forms
 - ``overrides``  ``--set KEY=VALUE`` (:func:`apply_override`) and the command line's shorthands
-- ``output``     :func:`scenario_to_dict`, :func:`digest`, :func:`dumps_toml`
+- ``output``     :func:`scenario_to_dict`, :func:`canonical_json`, :func:`digest`, :func:`dumps_toml`
 - ``start``      the seed streams and the initial state, drawn in the safe set
 - ``derived``    values derived from a scenario (vehicle parameters, density mass, target ratio)
 
@@ -32,7 +32,7 @@ from world.truth.scenario.loader import (
 from world.truth.scenario.model import (
     ENGINES, PER_AGENT_KEYS, Density, Domain, Faults, ObstacleSpec, Partition, RunOptions, Scenario, Swarm,
 )
-from world.truth.scenario.output import digest, dumps_toml, scenario_to_dict
+from world.truth.scenario.output import canonical_json, digest, dumps_toml, scenario_to_dict
 from world.truth.scenario.overrides import apply_override, parse_value, shorthand_overrides
 from world.truth.scenario.start import SeedStreams, initial_state, seed_streams, start_capacity, start_clearance
 

@@ -26,11 +26,15 @@ def scenario_to_dict(s) -> dict:
     return _to_plain(s)
 
 
+def canonical_json(mapping: dict) -> str:
+    """A plain mapping as compact JSON with sorted keys (what :func:`digest` hashes)."""
+    return json.dumps(mapping, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
 def digest(s) -> str:
-    """A stable SHA-256 hex digest of the resolved scenario (canonical JSON of
-    :func:`scenario_to_dict`, sorted keys)."""
-    text = json.dumps(scenario_to_dict(s), sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+    """A stable SHA-256 hex digest of the resolved scenario ``s`` (or of its
+    :func:`scenario_to_dict` mapping): of its :func:`canonical_json`."""
+    return hashlib.sha256(canonical_json(s if isinstance(s, dict) else scenario_to_dict(s)).encode()).hexdigest()
 
 
 def dumps_toml(mapping: dict, *, header: str = "") -> str:
