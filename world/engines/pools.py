@@ -1,41 +1,12 @@
-"""The two Zenoh engines' ``AgentPool``s (docs/design.md §3, docs/architecture.md "Processes"):
+"""The Zenoh engines' ``AgentPool``s (docs/design.md §3, docs/architecture.md "Processes").
 
-* ``LockstepPool``: publish every live agent's observation, wait for every one of their
-  commands for tick k (wall-clock deadline ``reply_timeout``; a late or missing agent is
-  unresponsive for the tick: the world's failsafe, counted in ``unresponsive_ticks``). A
-  restarted or thawed agent's token is awaited before its next observation goes out, so
-  fault schedules stay deterministic. No wall clock enters any decision otherwise, so a run
-  equals ``inproc`` with the same seed.
-* ``RealtimePool``: tick k at wall time ``k dt / speed``; publish the observations
-  (latest-only streams), apply the latest command of each agent (zero-order hold: a command
-  is used until the next one arrives, for at most ``run.failsafe_hold_s`` of simulated time
-  from the tick it first applies, then the world's failsafe; its packet is sent once), never
-  wait.
-
-What they share (``ZenohPool``): the hand-off from the Zenoh threads, presence from
-liveliness, the process-fault executor and the checks of every command.
-
-Hand-off. ``send`` publishes tick k's observations and ``collect`` waits in one place for
-everything the Zenoh threads hand over (commands and liveliness changes, in arrival order,
-through a ``bus.session.Mailbox``; no event loop: one thread hop per message) until the tick's
-commands are in.
-
-Process faults. A scheduled ``faults.process`` entry is executed on the real process
-(``execute``): kill -> SIGKILL, freeze -> SIGSTOP, thaw -> SIGCONT, restart -> SIGKILL (if
-running) and a new agent process with ``--incarnation``. An unscheduled loss (the token
-disappears: a crash, ``kill -9``) -> ``World.process(i, "dead")`` (failsafe braking, the
-channel stops delivering to and from it, neighbours time it out); a token that appears for a
-dead agent (``auvswarm agent --id K --join RUN --connect EP``) -> ``process(i, "alive")``,
-incarnation + 1 (``apply_live``; the state machine: ``faults.process``).
-
-Command checks (README *Security*). A command whose ``id`` or packet ``sender`` is not its
-key's agent, for a tick that is not current, a second one for the same tick, is rejected and
-counted by reason (``rejected_by_reason``), never applied. A flood on one key is bounded
-twice: at most ``MAX_PENDING_PER_KEY`` messages of a key wait in the mailbox (more are dropped
-by the Zenoh thread), and at most ``MAX_MESSAGES_PER_TICK`` of an agent are decoded per tick;
-the rest is dropped unread, counted as ``flood``, and lockstep does not wait for that agent in
-that tick (failsafe unless its command was already in).
-"""
+``LockstepPool`` waits for every live agent's command of tick k (deadline ``reply_timeout``,
+then the failsafe), so a run equals ``inproc`` with the same seed; ``RealtimePool`` ticks on the
+wall clock and holds each agent's latest command for at most ``run.failsafe_hold_s``. Both
+(``ZenohPool``) take what the Zenoh threads hand over through one ``bus.session.Mailbox``, follow
+presence from liveliness, execute the process faults on the real processes (``faults.process``)
+and check every command, rejecting and counting by reason, with the flood bounds
+``MAX_PENDING_PER_KEY`` and ``MAX_MESSAGES_PER_TICK`` (docs/security.md)."""
 
 from __future__ import annotations
 
@@ -59,8 +30,7 @@ from world.truth.scenario import Scenario
 from world.truth.sim import World, failsafe_hold_steps
 
 MAX_REJECT_EXAMPLES = 5
-# Flood bounds (module docstring): an honest agent sends one command per tick (a late one
-# now and then after a stall).
+# Flood bounds: an honest agent sends one command per tick (now and then a late one).
 MAX_PENDING_PER_KEY = 64
 MAX_MESSAGES_PER_TICK = 16
 #: Why a command was rejected (``rejected_by_reason`` in the summary).
@@ -327,9 +297,8 @@ class ZenohPool(ExchangePool):
         }
 
 
-# Lockstep's reply deadline when run.reply_timeout_s is not given: a tick's CPU grows faster
-# than N on a fixed machine (README "Scaling": 0.5 s round trip p99 at N = 100 on a quiet
-# 2-core machine, and a loaded one missed 5 s twice), so the default grows with N.
+# Lockstep's default reply deadline grows with N: a tick's CPU grows faster than N
+# (docs/architecture.md "Processes").
 REPLY_TIMEOUT_MIN_S = 5.0
 REPLY_TIMEOUT_PER_AGENT_S = 0.1
 

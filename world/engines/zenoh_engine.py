@@ -1,25 +1,10 @@
-"""The Zenoh engines (docs/design.md §3): ``lockstep`` and ``realtime``, and the world process.
+"""The Zenoh engines ``lockstep`` and ``realtime`` (docs/design.md §3): this process is the world.
 
-Process layout. ``auvswarm run --engine lockstep|realtime`` (``run``) *is* the world
-process: it makes the run's identities (``world.engines.access``), spawns the N agent
-processes (each runs ``python -m agent --id K --run RUN --connect EP --credentials FILE
---parent PID``, forked by one launcher process: ``world.engines.supervision``), then opens the
-router-mode session the agents connect to, serves the run's ``config`` (a queryable: every
-agent's ``world.truth.sim.agent_setups``, as ``inproc`` builds its controllers from), holds
-the world's liveliness token, and waits until it has seen all N agent tokens. ``python -m
-world`` is the same function with ``--agents external`` for agents started elsewhere.
-
-The world's loop is ``world.truth.loop.run_loop`` (recording and summary are shared with
-``inproc``); the engines are its ``AgentPool``s (``world.engines.pools``). The loop
-records tick k - 1 between ``send`` and ``collect``, while the agents compute. The agents
-this process spawns connect over a Unix-domain socket beside the TCP listener
-(``local_link="tcp"``: over ``listen``).
-
-Security (README *Security*): the router admits only the run's identities and lets each do
-only what they may (``world.engines.access``); behind it the pools check every command.
-
-No orphans: agents exit when the world's token disappears or their parent changes.
-"""
+``run`` makes the run's identities (``world.engines.access``), starts the agents through one
+launcher (``world.engines.supervision``), opens the router session they connect to (over a
+Unix-domain socket beside the TCP listener by default), serves their ``config``, and runs
+``world.truth.loop.run_loop`` with a pool of ``world.engines.pools``. Processes:
+docs/architecture.md "Processes"; security: docs/security.md."""
 
 from __future__ import annotations
 
@@ -66,13 +51,9 @@ __all__ = ["run", "new_run_id", "agent_endpoint", "ENGINES", "DEFAULT_STARTUP_TI
 
 ENGINES = tuple(e for e in RUN_ENGINES if e != InprocAgents.name)  # the engines of this module
 LOCAL_LINKS = ("unix", "tcp")
-# How long the world waits for every agent to declare itself alive. On a fresh checkout the
-# launcher (agent.launcher) compiles the coverage kernel first (about 20 s of CPU, once; later it
-# loads numba's cache in about 1 s); a spawned agent that exits is reported at once.
+# How long the world waits for every agent's token: a fresh checkout's launcher first compiles
+# the coverage kernel; then per agent five times its start-up (docs/architecture.md "Processes").
 DEFAULT_STARTUP_TIMEOUT_S = 120.0
-# ...plus this much per agent: the launcher forks them one after the other and each then opens
-# its session, fetches its config and builds its controller on the same cores (README
-# "Scaling": about 0.1 s of start-up per agent at N = 100 on 2 cores; 5x that as margin).
 STARTUP_TIMEOUT_PER_AGENT_S = 0.5
 
 
@@ -113,21 +94,15 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
         spawn_agents: bool = True, startup_timeout_s: float | None = None,
         local_link: str = "unix", tls: bool = False, credentials_dir: str | Path | None = None,
         insecure_for_benchmark: bool = False, view=None) -> dict:
-    """Run ``scenario`` on a Zenoh engine with this process as the world (and launcher,
-    with ``spawn_agents``; module docstring); write the run directory; return the summary
-    (summary.json plus the engine's counters: ``rejected_messages``, ``unresponsive_ticks``,
-    ``tick_rtt_ms``...).
+    """Run ``scenario`` on a Zenoh engine with this process as the world (module docstring);
+    write the run directory; return the summary plus the engine's counters.
 
-    ``local_link``: how the agents this process spawns connect, ``"unix"`` (a Unix-domain
-    socket in the run's private directory, the default) or ``"tcp"`` (``listen``). ``tls``:
-    mutual TLS with run CAs on ``listen`` (default ``tls/127.0.0.1:<free port>``);
+    ``local_link``: how spawned agents connect, ``"unix"`` (a socket in the run's private
+    directory) or ``"tcp"`` (``listen``). ``tls``: mutual TLS with run CAs on ``listen``;
     ``credentials_dir``: ``world.engines.access.run_access``; ``insecure_for_benchmark``: no
-    authentication and no access control, only for measuring what they cost (``bench/engines.py``).
-
-    Everything runs on this (the main) thread: the run loop, and in each ``collect`` the
-    wait for what the Zenoh threads queue into the pool's ``Mailbox``. SIGINT/SIGTERM set
-    the pool's ``abort`` and wake that wait; the run stops at the next check (the tick in
-    progress is not applied) and ``KeyboardInterrupt`` is raised."""
+    authentication nor access control, only to measure their cost (``bench/engines.py``).
+    Must run on the main thread: SIGINT/SIGTERM abort the run at the next check
+    (``KeyboardInterrupt``)."""
     t_start = time.perf_counter()  # summary["startup_s"]: to the first tick
     if threading.current_thread() is not threading.main_thread():
         raise EngineError("the Zenoh engines install signal handlers: call run() from the main thread")
@@ -157,9 +132,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     unix = spawn_agents and local_link == "unix"
     with run_access(run_id, n, tls=tls, credentials_dir=credentials_dir, insecure=insecure_for_benchmark) as access:
         if unix:
-            # the agents we start connect over a Unix-domain socket beside the TCP listener (no
-            # port to expose; ``bench/engines.py --local-link`` compares the two); tools and
-            # remote agents use ``listen``, and the router forwards between the two
+            # spawned agents connect over a Unix-domain socket; tools and remote agents use ``listen``
             listen_on.append(unix_endpoint(os.path.join(access.private, "world.sock")))
         procs = AgentProcesses(run_id, listen_on[-1] if unix else agent_endpoint(listen), n,
                                join_timeout_s=startup_timeout_s, credentials=access.agent_files) \
@@ -182,8 +155,7 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
             if procs is not None:
                 procs.start_launcher()  # it imports the agent's modules while our session opens
             try:
-                # lockstep: the low-latency transport (a put writes to the link in this thread);
-                # realtime keeps the pipeline, whose DROP congestion control sheds stale state
+                # lockstep: the low-latency transport; realtime's pipeline sheds stale state (docs/zenoh.md)
                 with open_session(router_config(listen=listen_on, auth=access.auth,
                                                 low_latency=engine == "lockstep")) as session:
                     try:
@@ -210,8 +182,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
                    t_start: float | None = None) -> dict:
     cls = LockstepPool if engine == "lockstep" else RealtimePool
     extra = {"speed": speed} if engine == "realtime" else {}
-    # the config first: the router listens from its open on, so a tool connecting at once
-    # finds the queryable as soon as possible (it still queries until answered: README *Security*)
+    # the config first: a tool connecting at once finds the queryable as soon as possible
     config_server = ConfigServer(session, keys.config, config)
     live_sub = watch_liveliness_into(session, keys.alive_all, mail)
     cmd_sub = subscribe_into(session, keys.cmd_all, mail, remote_only=True)
@@ -226,8 +197,7 @@ def _serve_session(session, scenario, out_dir, keys, mail, procs, config, pool_r
         with declare_alive(session, keys.alive_world):
             try:
                 if procs is not None:
-                    # the router listens and serves the config: every agent's first connection
-                    # attempt and config query are answered (the launcher forks; we never do)
+                    # now every agent's first connection and config query are answered
                     procs.start(list(range(scenario.swarm.n)))
                 pool.wait_for_agents()
                 startup_s = None if t_start is None else time.perf_counter() - t_start

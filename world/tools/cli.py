@@ -1,18 +1,5 @@
-"""``auvswarm``: the command line. Parsing builds a config and calls a function; the same
-functions are what the tests call.
-
-    auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
-                 [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
-                 [--speed X] [--run-id RUN] [--tls] [--credentials DIR] [--foxglove [HOST:]PORT]
-    auvswarm export RUN_DIR --mcap FILE [--overwrite]
-    auvswarm watch --connect ENDPOINT --foxglove [HOST:]PORT [--run RUN] [--credentials FILE]
-    auvswarm agent --id K --join RUN --connect ENDPOINT --credentials FILE
-    auvswarm table2 [--engine E] [--duration S] [--out DIR]
-    auvswarm plot RUN_DIR [RUN_DIR ...] [--inputs FILE]
-    auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
-                   [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] [--dask ADDRESS]
-                   --out DIR
-"""
+"""``auvswarm``: the command line (docs/cli.md). Parsing builds a config and calls a
+function; the same functions are what the tests call."""
 
 from __future__ import annotations
 
@@ -20,16 +7,9 @@ import atexit
 import gc
 import os
 
-# An entry point: pin OpenBLAS to one thread before numpy loads (unless the user chose). Every
-# matrix here is tiny, and a run is up to six processes on the cores; idle BLAS threads only
-# cost CPU (lockstep +9 % real-time factor with it, bench/engines.py).
+# An entry point: one OpenBLAS thread (every matrix is tiny, the cores are shared), and no
+# garbage collection at exit (registered first, so it runs last; docs/architecture.md "Processes").
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-# And skip the interpreter's last garbage collections at exit (gc.freeze: nothing left to
-# collect): with numba, osqp or matplotlib loaded they take 0.15-0.3 s per process, and the
-# launcher waits for its agents to exit (agent/__main__.py does the same). Registered before
-# the other imports, so it runs after their exit handlers (atexit is LIFO); what it skips are
-# finalizers of objects still in reference cycles at exit, which Python does not promise to
-# run anyway (files, sessions and recordings are closed explicitly).
 atexit.register(gc.freeze)
 
 import argparse

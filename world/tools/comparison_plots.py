@@ -1,15 +1,6 @@
-"""The comparison figures of the paper (Sec. 5, Figures 7-11: one curve or panel per method)
-and the applied commands of several runs side by side, from run recordings; the figures of
-one run and the map layers are ``world.tools.plots``. Files (``NN`` as in the paper)::
-
-    plot_comparison: fig07_cost_comparison.png
-                     fig08_obstacle_distance_comparison.png   (only with obstacles)
-                     fig09_auv_distance_comparison.png        (only with N >= 2)
-                     fig10_trajectories_comparison.png
-                     fig11_ratios_comparison.png
-    fig_inputs_comparison: the applied commands of several runs side by side (``auvswarm plot
-                     RUN_DIR ... --inputs FILE``: the two nominals of agent/controllers.py)
-"""
+"""The comparison figures of the paper (Sec. 5, Figures 7-11: one curve or panel per
+method) and the applied commands of several runs side by side (docs/recording.md "Figures");
+the figures of one run and the map layers are ``world.tools.plots``."""
 
 from __future__ import annotations
 
@@ -209,11 +200,9 @@ def _nominal_label(run: Run) -> str:
 
 
 def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, float] = (60.0, 75.0)) -> Figure:
-    """The applied commands u_x, u_y (m/s^2) of each run, one column per run: the whole run
-    (min/max envelope, so chattering shows as a filled band) and every tick of u_x over
-    ``zoom_s``; each column's title gives the input metrics of world.truth.metrics (mean
-    |du|/dt, full-box reversals). ``runs``: label -> run, or a list of runs (labelled by
-    their controller and ``agent.nominal``)."""
+    """The applied commands u_x, u_y of each run, one column per run: the whole run (min/max
+    envelope) and every tick of u_x over ``zoom_s``, titled with the input metrics. ``runs``:
+    label -> run, or a list of runs (labelled by controller and ``agent.nominal``)."""
     if isinstance(runs, Mapping):
         items = [(k, _as_run(r)) for k, r in runs.items()]
     else:
@@ -268,10 +257,8 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
 
 
 def plot_comparison(runs: Mapping[str, Run | str | Path], out_dir: str | Path) -> list[Path]:
-    """Write the four-method comparison figures (Fig. 7-11) into ``out_dir`` (created).
-    ``runs`` maps method keys ("proposed", "lloyd", "apf", "cbf_only"; others are drawn
-    after these under their own name) to runs or run directories. Returns the paths
-    written; Fig. 8 is skipped when no run has obstacles, Fig. 9 when all are single-agent."""
+    """Write the comparison figures (Fig. 7-11) into ``out_dir``; ``runs`` maps method keys
+    (others drawn after them) to runs or run directories. Returns the paths written."""
     items = dict(_ordered(runs))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

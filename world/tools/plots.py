@@ -1,37 +1,11 @@
-"""The paper's figures (Sec. 5, Figures 2-11) from run recordings: the figures of one run,
-and what all figures share (the run's facts, the map layers); the comparisons
-of several runs are ``world.tools.comparison_plots``.
+"""The paper's figures of one run (Sec. 5, Figures 2-9; file names and drawing rules:
+docs/recording.md "Figures"), and what all figures share (the run's facts, the map layers);
+the comparisons of several runs are ``world.tools.comparison_plots``.
 
-Pure functions of loaded runs (:func:`world.truth.recording.load_run`): nothing here runs
-inside the simulator, and nothing here changes a run. Two layers:
-
-* ``fig_*`` builders take a :class:`~world.truth.recording.Run` (or a dict of runs) and
-  return a :class:`matplotlib.figure.Figure` (``None`` when the figure does not apply,
-  e.g. obstacle distances of a run without obstacles). Tests inspect these.
-* :func:`plot_run` and ``comparison_plots.plot_comparison`` build the figures and save them
-  as PNG files into a directory, returning the paths written.
-
-Figures and file names (``NN`` follows the paper's numbering)::
-
-    plot_run:        fig02_trajectories.png  (fig04_... when the run has obstacles)
-                     fig03_state.png         (fig05_state.png with obstacles)
-                     fig06_obstacle_distance.png   (only with obstacles)
-                     fig09_min_auv_distance.png    (only with N >= 2)
-                     fig07_cost.png
-
-Long runs are decimated for drawing only where the picture does not change
-(``world.tools.decimate``): distance curves keep the minimum of every window, other time
-series each window's minimum and maximum; trajectories keep every ``stride``-th point plus
-the last one.
-
-Dead agents (``alive`` False): their diagnostic curves stop (NaN), their bodies'
-distance curves and trajectories continue in grey (a killed process's vehicle is
-still in the water, as in :mod:`world.truth.metrics`), and a grey cross marks the death.
-
-The backend: figures are built with :class:`matplotlib.figure.Figure` directly (no
-pyplot state, nothing to close); importing this module selects the non-interactive
-Agg backend unless pyplot is already in use.
-"""
+Pure functions of loaded runs: ``fig_*`` return a :class:`matplotlib.figure.Figure` (``None``
+when the figure does not apply), :func:`plot_run` saves them as PNG files. Figures are built
+on :class:`~matplotlib.figure.Figure` directly (no pyplot state); importing this module
+selects the Agg backend unless pyplot is already in use."""
 
 from __future__ import annotations
 
@@ -129,11 +103,8 @@ def _diag(run: Run, name: str) -> np.ndarray:
 
 
 def _warmup_ticks(run: Run) -> int:
-    """Leading ticks at which no live agent had heard any neighbour yet (N >= 2): each
-    agent then believes it owns the whole domain, so R_i and the areas spike for one
-    control step (0.1 s) before the first packets arrive. The ratio and area panels
-    leave these ticks out and say so (they would set the y scale otherwise); the
-    recording and the metrics keep them. At most 5 % of the run, else 0."""
+    """Leading ticks at which no live agent had heard a neighbour yet (docs/recording.md
+    "Figures"): left out of the ratio and area panels; at most 5 % of the run, else 0."""
     if run.n_agents < 2 or "n_neighbours" not in run.diag or run.n_ticks == 0:
         return 0
     nb = np.asarray(run.diag["n_neighbours"])

@@ -1,31 +1,7 @@
-"""``auvswarm sweep``: a grid of runs.
-
-The grid is the cartesian product of the ``--vary KEY=V1,V2,...`` values (in the order
-given) times the seeds ``seed_base .. seed_base + seeds - 1``. Every grid point is
-loaded and validated before any run starts, so a typo in a key or a value fails with
-the scenario's own error message (naming the key). The runs go to a spawn-context
-process pool (one in-process engine run per task, figures off), each into
-``OUT/runs/<index>-<slug>/``. Layout of ``OUT``::
-
-    sweep.json       the grid definition (written first)
-    sweep.csv        one row per run, appended and flushed as runs complete, rewritten
-                     sorted by grid index at the end
-    runs/NNNN-.../   the run directories (scenario.toml, recording.sqlite, summary.json)
-    figures/         metric vs varied key; with 10+ seeds the histograms over the seeds (``world.tools.sweep_plots``)
-
-Resuming: a run whose directory already holds a ``summary.json`` with the scenario
-digest of its grid point is not rerun; its row comes from that summary. A run that
-raises in its worker becomes a row with status ``error`` and the message in ``error``;
-the sweep carries on and reports the failures at the end.
-
-On a Dask cluster (``dask=...``: ``world.tools.sweep_pools``) the same tasks give the same
-rows, the same CSV. Its workers write the run directories to ``OUT`` (absolute), so ``OUT``
-must be on a filesystem they share; this process writes the ``summary.json`` of every
-returned run that it does not see there, so a rerun resumes either way.
-
-This module stays light at import time (no numpy): spawn workers import it first and
-pin the numeric libraries to one thread each before numpy loads.
-"""
+"""``auvswarm sweep``: a grid of runs (docs/sweeps.md "The sweep directory": the grid, the
+layout of ``OUT``, resuming, failed runs). The runs go to ``world.tools.sweep_pools`` (a spawn
+process pool or a Dask cluster), one in-process run per task. Light at import time (no
+numpy): spawn workers import it first and pin the numeric libraries to one thread."""
 
 from __future__ import annotations
 
@@ -334,19 +310,14 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
           duration_s: float | None = None, overrides: Sequence[str] = (), jobs: int | None = None,
           progress: bool | None = None, figures: bool = True, dask: str | None = None,
           log: Callable[[str], None] | None = None) -> SweepResult:
-    """Run the grid ``vary`` x seeds of ``scenario_path`` in a spawn process pool.
+    """Run the grid ``vary`` x seeds of ``scenario_path``.
 
-    ``vary``: ``"KEY=V1,V2"`` strings (as on the command line) or ``(KEY, values)``
-    pairs. ``seeds``: how many seeds, ``seed_base .. seed_base + seeds - 1``.
-    ``controller`` / ``duration_s`` / ``overrides`` apply to every point (``--set``
-    first, then the varied keys, then the seed). ``jobs``: worker processes (default:
-    the usable cores). ``progress``: a tqdm bar over runs (default: when stderr is a
-    terminal). ``dask``: run on a Dask cluster instead of the local pool, the scheduler's
-    address (``tls://HOST:8786``; TLS credentials from Dask's configuration) or ``"local"``
-    (a LocalCluster of ``jobs`` worker processes on 127.0.0.1 with temporary TLS; module
-    docstring). Raises :class:`ScenarioError` before any run if a grid point is invalid;
-    a run that fails is a row with status ``error`` (see ``SweepResult.failed``).
-    """
+    ``vary``: ``"KEY=V1,V2"`` strings or ``(KEY, values)`` pairs; ``seeds``: how many, from
+    ``seed_base``. ``controller`` / ``duration_s`` / ``overrides`` apply to every point (``--set``
+    first, then the varied keys, then the seed). ``jobs``: worker processes (default: the usable
+    cores); ``progress``: a tqdm bar (default: on a terminal); ``dask``: a scheduler address or
+    ``"local"`` (docs/sweeps.md). Raises :class:`ScenarioError` before any run for an invalid
+    point; a failed run is a row with status ``error``."""
     t0 = time.perf_counter()
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds: expected an integer >= 1, found {seeds!r}")

@@ -1,20 +1,9 @@
-"""Figures of a sweep: each main metric against each varied key.
-
-Pure functions of the sweep rows (dicts as in ``sweep.csv``: the varied keys, ``seed``,
-``status`` and the summary metrics). For a varied key K, the rows are grouped by the
-values of the other varied keys (one line per combination, e.g. the robust and the
-paper's agent) and, per value of K, summarised over seeds: the median (line and
-markers), the inter-quartile range (dark band) and the min-max range (light band).
-Numeric K is a numeric axis; booleans and strings are categories in the order given
-(drawn as offset bars so the lines do not hide each other). Rows with status ``error``
-and metric values that are N/A (``None``, e.g. CTime of a run that never converged)
-are left out; a point that lost seeds that way is annotated with the count.
-
-    <metric>_vs_<key>.png   one metric against one key
-    overview_<key>.png      all main metrics against one key, one panel each
-    distributions.png       with at least ``MIN_SEEDS_FOR_HISTOGRAMS`` seeds: each main metric's
-                            histogram over the seeds, one per grid point (a Monte-Carlo study)
-"""
+"""Figures of a sweep (docs/sweeps.md "The sweep directory"): each main metric against each
+varied key, from the sweep rows (``sweep.csv``'s dicts). For a varied key K the rows are
+grouped by the other varied keys (one line each) and summarised over seeds per value of K:
+median, inter-quartile and min-max bands. Numeric K is an axis, booleans and strings are
+categories (offset so lines do not hide each other). ``error`` rows and N/A values are left
+out; a point that lost seeds is annotated with the count."""
 
 from __future__ import annotations
 

@@ -1,15 +1,8 @@
-"""Where a sweep's runs execute (``world.tools.sweep``): a spawn-context process pool on this
-machine, or a Dask cluster (``"tls://SCHEDULER:8786"``, or ``"local"`` for a LocalCluster of
-``jobs`` worker processes that this process starts, bound to 127.0.0.1 with temporary mutual
-TLS credentials that only it and its workers hold) through ``distributed``'s
-``concurrent.futures`` executor. A worker that dies under a run fails that run's row
-(``KilledWorker``, after the scheduler's ``allowed-failures`` retries); no worker for
-``DASK_NO_WORKER_S`` fails the rows still waiting, so a sweep never hangs on an empty
-cluster. Both pools are context managers giving ``(executor, stalled, stop)``: the executor,
-``stalled()`` (why the waiting runs can never run, or None) and ``stop()`` (on an interrupt:
-stop the workers now rather than wait for their runs).
-
-Light at import time (no numpy), as ``world.tools.sweep``: spawn workers import it first."""
+"""Where a sweep's runs execute (docs/sweeps.md): a spawn-context process pool, or a Dask
+cluster (a scheduler address, or ``"local"``: a LocalCluster on 127.0.0.1 with temporary mutual
+TLS). Both pools are context managers giving ``(executor, stalled, stop)``: ``stalled()`` says
+why waiting runs can never run (or None), ``stop()`` stops the workers on an interrupt. Light at
+import time (no numpy), as ``world.tools.sweep``."""
 
 from __future__ import annotations
 

@@ -1,16 +1,8 @@
-"""The run loop shared by every engine, and the in-process engine.
-
-An engine is a way to get tick k's decisions from the agents: by function call
-(``InprocAgents``), or over Zenoh (``world.engines.zenoh_engine``). The loop, the world, the
-recording and the summary are the same code for all of them, which is what makes
-``inproc`` and ``lockstep`` produce identical trajectories. What sees the ticks (the
-recording, a live view) is a :class:`Sink` the engine hands the loop.
-
-The world stays an object with a transition (``World.observe`` / ``World.apply``), not an
-explicit state and a pure ``step(state, decisions)``: the engines already meet it only
-through ``run_loop``, and its state (the channel's copies in flight and RNG, the fault
-schedule, the inboxes) would be copied every tick without one engine line saved.
-"""
+"""The run loop shared by every engine, and the in-process engine (docs/architecture.md
+"One tick"). An engine is an ``AgentPool``: by function call (``InprocAgents``) or over Zenoh
+(``world.engines.pools``); the loop, the world, the recording and the summary are one code,
+which is why ``inproc`` and ``lockstep`` produce identical trajectories. What sees the ticks
+is a :class:`Sink`."""
 
 from __future__ import annotations
 
@@ -35,10 +27,9 @@ __all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "ru
 
 
 class AgentPool(Protocol):
-    """Where decisions come from, in two halves: ``send`` hands out tick k's observations
-    (``None`` for agents that cannot observe), ``collect`` returns the decisions that
-    arrived for tick k. Between the two the run loop records tick k - 1, so a pool whose
-    agents run elsewhere (``world.engines.zenoh_engine``) has them computing meanwhile."""
+    """Where decisions come from: ``send`` hands out tick k's observations (``None`` for
+    agents that cannot observe), ``collect`` returns the decisions for tick k. The loop records
+    tick k - 1 in between, while remote agents compute."""
 
     name: str
 
@@ -50,9 +41,8 @@ class AgentPool(Protocol):
 
 
 class ExchangePool:
-    """``send`` / ``collect`` for pools that produce tick k's decisions in one call,
-    ``exchange(world, observations)``: ``send`` keeps the observations, ``collect`` runs
-    ``exchange`` on them."""
+    """``send`` / ``collect`` for pools that produce a tick's decisions in one call,
+    ``exchange(world, observations)``."""
 
     _sent: list[Observation | None] | None = None
 
@@ -105,10 +95,9 @@ def _progress(total: int, enabled: bool | None):
 
 
 class Sink(Protocol):
-    """What sees every applied tick: the run directory (``world.truth.recording.RecordingSink``),
-    a live view (``world.tools.viewer.live.LiveView``). ``events``: whether it reads the tick's packet
-    events (the channel builds its event history only for such a sink). ``on_close`` comes once,
-    also after an abort (``summary`` None then)."""
+    """What sees every applied tick (the recording, a live view). ``events``: whether it
+    reads the packet events (the channel keeps its history only then). ``on_close`` comes
+    once, also after an abort (``summary`` None)."""
 
     events: bool
 
@@ -119,10 +108,9 @@ class Sink(Protocol):
 
 @dataclass
 class RunArrays:
-    """The run's arrays, row k = tick k: ``t`` (K,) s, ``p`` / ``v`` (K, N, 2) the true state,
-    ``u`` (K, N, 2) the applied commands, the agents' diagnostics ``ratio``, ``area``,
-    ``compute_ms``, ``slack``, ``info_age`` (K, N) (NaN where an agent gave none; ``ratio`` and
-    ``area`` then keep the agent's last value) and ``alive`` (K, N)."""
+    """The run's arrays, row k = tick k: ``t``, the true ``p`` / ``v`` and applied ``u``,
+    the diagnostics ``ratio``, ``area``, ``compute_ms``, ``slack``, ``info_age`` (NaN where an
+    agent gave none; ``ratio`` and ``area`` keep its last value) and ``alive``."""
 
     t: np.ndarray
     p: np.ndarray
@@ -164,10 +152,8 @@ class RunArrays:
 def run_loop(scenario: Scenario, pool: AgentPool, sinks: Sequence[Sink] = (), *,
              progress: bool | None = None) -> dict:
     """Run ``scenario`` to its end with decisions from ``pool``, hand every applied tick to
-    ``sinks`` (in order) and return the summary (:func:`summarise`). The channel builds its
-    event history only when a sink reads it; the summary's packet counts and ages come from
-    its tally (``faults.channel.ChannelTally``). The pool and the sinks are closed on the way
-    out, also after an error."""
+    ``sinks`` and return the summary (:func:`summarise`); the pool and the sinks are closed on
+    the way out, also after an error."""
     s = scenario
     summary = world = None
     try:
@@ -209,10 +195,8 @@ def run_loop(scenario: Scenario, pool: AgentPool, sinks: Sequence[Sink] = (), *,
 
 
 def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world: World) -> dict:
-    """summary.json: Table 2 metrics plus run facts, from the run's arrays (the input metrics
-    from the applied commands, world.truth.metrics). The packet figures are the channel's tally
-    (``world.channel.tally``): counts per event kind, and the delivered copies' mean age
-    (correctly rounded from the exact sum, ``ChannelTally.age_mean``) and maximum age."""
+    """summary.json (docs/recording.md): Table 2 metrics plus run facts from the run's arrays;
+    the packet figures from the channel's tally."""
     oc, orad = obstacle_arrays(s)
     T, R = run.t, run.ratio
     m = metrics_mod.compute_metrics(t=T, p=run.p, ratios=R, obstacle_centers=oc, obstacle_radii=orad,

@@ -1,47 +1,9 @@
-"""Table 2 metrics from ground truth (Sec. 5.3, docs/design.md §4 "Metrics").
-
-Inputs are arrays over the whole run: times ``t`` (K,) in s, true positions ``p``
-(K, N, 2) in m, ratios R_i = T_i / E_i ``ratios`` (K, N) (Eq. 16, workload units),
-controller compute times ``compute_ms`` (K, N) in ms, and an optional ``alive``
-mask (K, N). Definitions:
-
-- **CCost** = population standard deviation (ddof = 0) of R_i across the live agents
-  at the last tick. **ccost_cv** = CCost / mean(R_i) there (the paper's 0.15 on
-  R = 908 is 1.65e-4).
-- **CTime** = the first recorded time t_k such that ccost_cv(t_j) <= 1e-2 for every
-  j >= k, i.e. the time after which the ratio spread stays within 1 % of the mean
-  for the rest of the run; ``None`` (N/A) if ccost_cv at the last tick is above the
-  threshold. Ticks where ccost_cv is undefined (mean R <= 0, NaN) count as above.
-- **MOD** = min over the run and all agents of the obstacle surface distance
-  ||p_i - p_o|| - r_o, clipped at 0 (an AUV inside an obstacle reports 0.00, as
-  Table 2 does); ``mod_signed_m`` keeps the signed value (negative = penetration).
-  ``None`` without obstacles.
-- **MAD** = min over the run of the inter-agent centre distance ||p_i - p_j||;
-  ``None`` for N < 2.
-- **Violations** = number of ticks at which any true distance is below its threshold
-  (strictly): some AUV-AUV centre distance < d_safe, or some AUV-obstacle surface
-  distance < d_safe. ``violations_auv`` and ``violations_obstacle`` count the two
-  kinds of tick separately (a tick may count in both; ``violations`` counts it once).
-- **Runtime** = mean controller compute time per agent per control step (ms), over
-  the (tick, agent) entries where the agent was alive and the value is finite.
-- **Inputs** (from the applied commands u (K, N, 2) in m/s^2, the world's, failsafe included;
-  ``None`` without them): ``input_tv_mps3`` = mean over agents and ticks k >= 1 of
-  ||u_k - u_{k-1}|| / dt (m/s^3; a constant command has 0); ``input_reversals`` = number of
-  ticks k >= 1 at which some agent reverses a near-full-box command on some axis: u_{k-1,c}
-  > f u_max and u_{k,c} < -f u_max, or the mirror, f = ``REVERSAL_FRACTION`` = 2/3 (1 m/s^2 of
-  the paper's 1.5); ``input_energy`` = mean over agents and ticks of ||u_k||^2 (m^2/s^4).
-
-- **Sensed coverage** ``coverage_sensed`` (``sensed_fraction``) = the fraction of the
-  integral of phi over Q (less the obstacle interiors where they are not workload) that lies
-  within the sensing radius r_i of some live agent at the last tick, on a midpoint grid of
-  ``COVERAGE_GRID`` x ``COVERAGE_GRID`` cells. In the ``sensing`` partition this is the
-  fraction inside the union of the cells (Eq. 12-14: every cell lies in its agent's disc, and a
-  point of a disc belongs to some cell whatever the agents believe of each other); in the
-  ``full`` partition the cells cover Q and it is the share of the density some vehicle senses.
-
-Distances count every body, dead or alive (a killed process's vehicle is still in
-the water); ratio statistics use live agents only.
-"""
+"""Table 2 metrics from ground truth (Sec. 5.3), defined in docs/metrics.md: CCost and
+ccost_cv, CTime, MOD (and ``mod_signed_m``), MAD, violations, runtime, the input metrics and
+the sensed coverage. Inputs are arrays over the whole run: ``t`` (K,) s, ``p`` (K, N, 2) m,
+``ratios`` R_i (K, N) (Eq. 16), ``compute_ms`` (K, N), ``alive`` (K, N). Distances count every
+body, dead or alive (a killed process's vehicle is still in the water); ratio statistics use
+live agents only."""
 
 from __future__ import annotations
 
@@ -77,7 +39,7 @@ def coverage_grid(density, bounds, holes=(), n: int = COVERAGE_GRID) -> tuple[np
 
 
 def sensed_fraction(p: np.ndarray, r_sense, points: np.ndarray, weights: np.ndarray) -> float:
-    """Sensed coverage (module docstring): the share of ``weights`` (M,) at ``points`` (M, 2)
+    """Sensed coverage (docs/metrics.md): the share of ``weights`` (M,) at ``points`` (M, 2)
     within ``r_sense`` (m, a number or one per agent) of some position of ``p`` (N, 2), m."""
     p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
     r = np.broadcast_to(np.asarray(r_sense, dtype=np.float64), (p.shape[0],))
@@ -92,7 +54,7 @@ def sensed_fraction(p: np.ndarray, r_sense, points: np.ndarray, weights: np.ndar
 
 @dataclass(frozen=True)
 class Metrics:
-    """Table 2 row (see the module docstring for the definitions)."""
+    """Table 2 row (docs/metrics.md)."""
 
     ccost: float | None
     ccost_cv: float | None
@@ -185,9 +147,8 @@ def _reversing(prev: np.ndarray, cur: np.ndarray, lim: np.ndarray) -> np.ndarray
 
 
 def input_metrics(u: np.ndarray, dt_s: float, u_max) -> dict:
-    """``input_tv_mps3``, ``input_reversals`` and ``input_energy`` (module docstring) of the
-    applied commands ``u`` (K, N, 2) in m/s^2, the step ``dt_s`` (s) and the box ``u_max``
-    (m/s^2, a number or one per agent)."""
+    """``input_tv_mps3``, ``input_reversals`` and ``input_energy`` (docs/metrics.md) of the
+    applied commands ``u`` (K, N, 2) m/s^2 with step ``dt_s`` (s) and box ``u_max`` (m/s^2)."""
     u = np.asarray(u, dtype=np.float64)
     if u.ndim != 3 or u.shape[-1] != 2:
         raise ValueError(f"u: expected shape (K, N, 2), found {u.shape}")
@@ -208,13 +169,9 @@ def compute_metrics(*, t: np.ndarray, p: np.ndarray, ratios: np.ndarray,
                     alive: np.ndarray | None = None,
                     ctime_threshold: float = CTIME_CV_THRESHOLD, u: np.ndarray | None = None,
                     dt_s: float | None = None, u_max=None) -> Metrics:
-    """Table 2 metrics of a run (definitions in the module docstring).
-
-    ``t`` (K,) s; ``p`` (K, N, 2) m; ``ratios`` (K, N); ``obstacle_centers`` (M, 2) m,
-    ``obstacle_radii`` (M,) m; ``d_safe_m`` the threshold (m); ``compute_ms`` (K, N)
-    ms; ``alive`` (K, N) bool; the applied commands ``u`` (K, N, 2) m/s^2 with the step
-    ``dt_s`` and the box ``u_max`` for the input metrics.
-    """
+    """Table 2 metrics of a run (docs/metrics.md): shapes as in the module docstring,
+    obstacles (M, 2) and (M,) m, the threshold ``d_safe_m``; the input metrics with ``u``,
+    ``dt_s`` and ``u_max``."""
     t = np.asarray(t, dtype=np.float64)
     p = np.asarray(p, dtype=np.float64)
     ratios = np.asarray(ratios, dtype=np.float64)

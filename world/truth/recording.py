@@ -1,35 +1,8 @@
-"""The run directory: resolved scenario, append-only recording, summary.
-
-Layout of a run directory::
-
-    scenario.toml       the resolved scenario (every key, defaults filled in)
-    recording.sqlite    append-only SQLite database (WAL mode), tables below
-    summary.json        the run's summary (metrics, engine, seed, trajectory hash)
-
-SQLite tables (one transaction per flush; the recorder commits at least every
-``flush_every_s`` simulated seconds, so a killed run keeps everything up to its
-last commit and the file stays readable by any SQLite client):
-
-- ``meta(key TEXT PRIMARY KEY, value TEXT)``: ``format`` = "auvswarm-recording",
-  ``version``, ``n_agents``, ``scenario_json``, ``scenario_sha256``, ``closed``
-  ("1" once :meth:`Recorder.close` ran) and free keys from :meth:`Recorder.set_meta`.
-- ``ticks(k INTEGER PRIMARY KEY, t REAL)``: tick index and simulated time (s).
-- ``agents(k, agent, x, y, vx, vy, ux, uy, alive, <Diagnostics fields>)``, primary
-  key (k, agent): true position (m), velocity (m/s), the applied command (m/s^2), and
-  the controller's :class:`bus.messages.Diagnostics` (``workload``, ``ratio``,
-  ``area_m2``, ``grad_norm``, ``slack``, ``h_min``, ``n_active``, ``qp_status``,
-  ``fallbacks``, ``perturbed``, ``compute_ms``, ``n_neighbours``); NULL diagnostics
-  when the agent gave none that tick (dead, frozen, late).
-- ``packets(kind, t, sender, receiver, seq, t_sent, reason, age, t_deliver, copy,
-  corrupt, reordered)``: the channel's :class:`faults.channel.ChannelEvent` history
-  (``send`` with receiver -1, ``deliver``, ``drop`` with a ``reason``), in the order
-  recorded.
-- ``events(t REAL, kind TEXT, agent INTEGER, detail TEXT)``: free-form run events
-  (agent died, restarted, fallback, ...).
-
-Floats are stored as SQLite REAL (IEEE float64, bit exact; NaN is stored as NULL
-and loads back as NaN).
-"""
+"""The run directory (docs/recording.md): ``scenario.toml`` (the resolved scenario),
+``recording.sqlite`` (append-only SQLite in WAL mode: tables ``meta``, ``ticks``, ``agents``,
+``packets``, ``events``; one transaction per flush, at least every ``flush_every_s`` simulated
+seconds, so a killed run keeps everything up to its last commit) and ``summary.json``.
+Floats are stored bit exact (NaN as NULL, loaded back as NaN)."""
 
 from __future__ import annotations
 
@@ -126,15 +99,9 @@ def check_new_run_dir(run_dir: str | Path, *, overwrite: bool = False, name: str
 
 
 class Recorder:
-    """Append-only writer of one run directory (see the module docstring).
-
-    ``Recorder(run_dir, scenario_dict, n_agents, *, flush_every_s=1.0,
-    overwrite=False)`` creates the directory, writes ``scenario.toml`` and opens
-    ``recording.sqlite``. Rows are buffered and written with ``executemany`` in one
-    transaction per :meth:`flush`; :meth:`record_tick` flushes by itself once
-    ``flush_every_s`` simulated seconds have passed since the last commit. Use as a
-    context manager (``close`` on exit, also on error).
-    """
+    """Append-only writer of one run directory (module docstring): creates it, writes
+    ``scenario.toml``, buffers rows and writes them in one transaction per :meth:`flush`
+    (by itself once ``flush_every_s`` simulated seconds have passed). A context manager."""
 
     def __init__(self, run_dir: str | Path, scenario_dict: dict, n_agents: int, *,
                  flush_every_s: float = 1.0, overwrite: bool = False, record_packets: bool = True):

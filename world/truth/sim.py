@@ -1,25 +1,13 @@
-"""The world: ground truth of one run and its transition (docs/design.md §3).
+"""The world: ground truth of one run and its transition (docs/design.md §3,
+docs/architecture.md "One tick").
 
 ``World`` owns the true states, the acoustic channel, the process-fault schedule and the
-per-agent liveness; it knows nothing about clocks, processes or Zenoh. Per tick k
-(t_k = k dt):
-
-1. ``observe()``: apply the process faults due in (t_{k-1}, t_k], release the channel's
-   copies with t_deliver <= t_k into the receivers' inboxes (a copy is its packet's inbox
-   record, ``Sent.record``; corrupt copies are encoded, corrupted and decoded: the decoder
-   rejects them and the world counts them), and build one ``Observation`` per live,
-   responsive agent (own state, obstacles within sensing range, inbox sorted by (t_deliver,
-   sender, seq): the join of its copies' records, a ``bus.inbox.Inbox``).
-2. The engine gets a ``Decision`` from each agent (by function call or over Zenoh).
-3. ``apply(decisions)``: the actuator box |u_x|, |u_y| <= u_max (Table 1) is applied by the
-   world; an agent with no decision for tick k (dead, frozen, or late) gets the vehicle's
-   failsafe, maximum braking within the box to a stop (like a link-loss failsafe,
-   docs/channel.md "Real modems"; the contract: README "The failsafe", ``failsafe_params``); packets go to the channel with the true positions at t_k, each with its inbox record
-   (``Sent``: checked and packed once, for every copy); the exact
-   zero-order-hold double integrator (Eq. 10) advances the truth to t_{k+1}.
-
-Same seed, same scenario, same decisions: same result, whatever the engine.
-"""
+liveness; no clocks, processes or Zenoh. ``observe()`` applies the process faults due, releases
+the channel's copies into the inboxes (corrupt copies go through the decoder, which rejects
+them) and builds one ``Observation`` per live agent; ``apply(decisions)`` clips to the actuator
+box (Table 1), gives an agent without a decision the failsafe (README "The failsafe"), hands
+the packets to the channel and advances the exact ZOH double integrator (Eq. 10). Same seed,
+scenario and decisions: same result, whatever the engine."""
 
 from __future__ import annotations
 
@@ -100,14 +88,10 @@ def controller_config(s: Scenario, i: int, engine: str = "inproc") -> Controller
 
 
 def agent_setups(s: Scenario, engine: str = "inproc", speed: float | None = None) -> list[AgentSetup]:
-    """What each agent gets from the world, for every engine (the ``config`` message carries
-    exactly this): its ``controller_config``, its seed stream ``seed_streams(s).agents[i]``,
-    the engine, dt and the realtime ``speed`` (default ``run.realtime_speed``).
-
-    Real time: a command computed from the observation of tick k applies one or more ticks
-    later (the agent's timer is not the world's). Each agent budgets for that latency as the
-    paper's Sec. 2.3.3 says, d_safe > v^2 / (2 a) + v_max tau_delay, for both vehicles: the
-    filter's margin grows by 2 v_max ``run.realtime_lag_s``."""
+    """What each agent gets from the world (the ``config`` message carries exactly this): its
+    ``controller_config``, its seed stream, the engine, dt and the realtime ``speed``. In real time
+    a command applies one or more ticks after its observation, so the filter's margin grows by
+    2 v_max ``run.realtime_lag_s`` (Sec. 2.3.3: d_safe > v^2 / (2 a) + v_max tau_delay)."""
     speed = s.run.realtime_speed if speed is None else float(speed)
     out = []
     for i, seq in enumerate(seed_streams(s).agents):
@@ -135,12 +119,9 @@ class TickResult:
 
 
 class World:
-    """Ground truth and its transition for one scenario (module docstring).
-
-    ``history``: whether the channel builds its event history (``AcousticChannel.history``,
-    the events of ``TickResult.events``); default ``run.record_packets``, the recorder being
-    its consumer (the run loop also turns it on for a live view). The packet counts and ages
-    of the summary come from ``channel.tally`` either way."""
+    """Ground truth and its transition for one scenario (module docstring). ``history``:
+    whether the channel keeps its event history (default ``run.record_packets``); the summary's
+    packet figures come from ``channel.tally`` either way."""
 
     def __init__(self, scenario: Scenario, *, history: bool | None = None):
         s = scenario
