@@ -1,10 +1,6 @@
 """``python -m world SCENARIO --engine lockstep|realtime ...``: the world process of a Zenoh
-run (router-mode session, the truth, the acoustic channel, the recording).
-
-By default it also launches its N agents (``--agents spawn``, the same as ``auvswarm run
---engine lockstep|realtime``); with ``--agents external`` it waits for agents started
-elsewhere (``auvswarm agent --id K --run RUN --connect tcp/HOST:PORT --credentials
-agent-K.json``, e.g. on other hosts with ``--listen tcp/0.0.0.0:PORT --credentials DIR``)."""
+run. ``--agents spawn`` (default) launches its N agents, as ``auvswarm run``; ``--agents
+external`` waits for agents started elsewhere (``auvswarm agent --id K --run RUN --connect ...``)."""
 
 from __future__ import annotations
 

@@ -1,20 +1,12 @@
-"""Errors of the ``world`` package.
-
-Every message names the offending key (a dotted path from the scenario root, with
-``[i]`` for array entries), the expected and the found value:
-``faults.channel.dropout: expected a number in [0, 1], found 1.5``.
-"""
+"""Errors of the ``world`` package; every message names the key path, the expected and the
+found value (``faults.channel.dropout: expected a number in [0, 1], found 1.5``)."""
 
 from __future__ import annotations
 
 
 class ScenarioError(ValueError):
-    """An invalid scenario: unknown key, wrong type, out-of-range value, NaN,
-    inconsistent lengths, or a malformed ``--set`` override.
-
-    Attributes: ``key`` (dotted key path or ``None``), ``source`` (file name or
-    ``None``; not part of the message so that messages are stable).
-    """
+    """An invalid scenario or ``--set`` override; ``key`` (dotted path or ``None``) and
+    ``source`` (file name, kept out of the message so messages are stable)."""
 
     def __init__(self, message: str, *, key: str | None = None, source: str | None = None):
         super().__init__(message)

@@ -15,13 +15,9 @@ STOP_GRACE_S = 3.0
 
 
 class AgentProcesses:
-    """The agent processes this world started: spawn, signal, reap. They are forked by one
-    launcher process (``agent.launcher``: the agent's modules imported once, no Zenoh
-    session in it; ``start_launcher`` before the world's own session opens, ``start`` once
-    the world's router listens),
-    share its process group (Ctrl-C reaches them too) and are told its pid (``--parent``):
-    they exit when it does, and it exits with the world. A launcher that dies fails the run
-    (``check``: ``EngineError``)."""
+    """The agent processes this world started, forked by one launcher (``agent.launcher``;
+    docs/architecture.md "Processes"): spawn, signal, reap. They share its process group and exit
+    with it; a dead launcher fails the run (``check``)."""
 
     def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float,
                  credentials: dict[int, Path] | None):

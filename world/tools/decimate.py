@@ -1,7 +1,5 @@
-"""Long time series thinned for drawing where the picture does not change (the figures of
-``world.tools.plots`` and ``world.tools.comparison_plots``): window minima for distances, so
-a dip below d_safe is never hidden, and min/max envelopes for the rest, so saturation and
-chattering stay visible."""
+"""Long time series thinned for drawing where the picture does not change
+(docs/recording.md "Figures"): window minima for distances, min/max envelopes for the rest."""
 
 from __future__ import annotations
 
@@ -35,11 +33,9 @@ def _windows(t, y, max_points: int, per_window: int = 1):
 
 
 def decimate_min(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Window minima of a time series for drawing: ``t`` (K,), ``y`` (K,). Returns the
-    input unchanged (copies) when K <= ``max_points``; otherwise, per window of
-    ceil(K / max_points) samples, the sample where ``y`` is smallest (its own time), so
-    the global minimum and every dip survive. NaN is ignored; an all-NaN window gives
-    one NaN sample (a gap in the line)."""
+    """Window minima for drawing: ``t``, ``y`` (K,) unchanged (copies) when K <= ``max_points``,
+    else per window of ceil(K / max_points) samples the smallest (at its own time), so every dip
+    survives; NaN ignored, an all-NaN window one NaN (a gap)."""
     t, y, blocks = _windows(t, y, max_points)
     if blocks is None:
         return t, y

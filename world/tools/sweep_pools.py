@@ -78,10 +78,8 @@ def check_dask_address(address: str) -> str:
 
 
 class dask_pool:
-    """A Dask client as ``(executor, stalled, stop)``, connected to ``address`` or to a
-    LocalCluster it starts (``"local"``: ``n_jobs`` single-threaded worker processes, scheduler
-    and workers on 127.0.0.1 only, no dashboard, mutual TLS with temporary credentials held in
-    this process and passed to its workers, so no other process can submit work to it)."""
+    """A Dask client as ``(executor, stalled, stop)``, on ``address`` or on a LocalCluster it
+    starts (``"local"``: docs/sweeps.md)."""
 
     def __init__(self, address: str, n_jobs: int, say):
         try:

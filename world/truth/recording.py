@@ -155,10 +155,9 @@ class Recorder:
     def record_tick(self, k: int, t: float, p: np.ndarray, v: np.ndarray, u: np.ndarray,
                     diag_rows: Sequence[Diagnostics | dict | None] | None = None, *,
                     alive: np.ndarray | Sequence[bool] | None = None) -> None:
-        """Buffer tick ``k`` at time ``t`` (s): true positions ``p`` (N, 2) m, velocities
-        ``v`` (N, 2) m/s, applied commands ``u`` (N, 2) m/s^2, one diagnostics row per
-        agent (a :class:`Diagnostics`, a mapping with its field names, or ``None``),
-        and ``alive`` (N,) (default: all alive). Flushes when due."""
+        """Buffer tick ``k`` at ``t`` (s): true ``p``, ``v``, applied ``u`` (N, 2), one
+        diagnostics row per agent (a :class:`Diagnostics`, a mapping or ``None``) and ``alive``
+        (default all). Flushes when due."""
         self._check_open()
         n = self.n_agents
         state = np.concatenate([np.asarray(p, dtype=np.float64).reshape(n, 2),
@@ -274,10 +273,9 @@ class Recorder:
 
 
 class RecordingSink:
-    """The run directory as a sink of the run loop (``world.truth.loop.Sink``): a
-    :class:`Recorder` of ``scenario`` in ``run_dir`` (meta ``engine``, ``controller``), every
-    tick and, with ``run.record_packets``, its packet events; at the end the process events,
-    the summary (meta and ``summary.json``), and the recording closed (also after an abort)."""
+    """The run directory as a run loop sink: a :class:`Recorder` (meta ``engine``,
+    ``controller``) of every tick and, with ``run.record_packets``, its packet events; at the end
+    the process events, the summary, and the recording closed (also after an abort)."""
 
     def __init__(self, scenario, run_dir: str | Path, *, engine: str, overwrite: bool = False):
         s = scenario
@@ -310,11 +308,9 @@ class RecordingSink:
 
 @dataclass(frozen=True)
 class Run:
-    """A loaded recording. Arrays: ``k`` (K,), ``t`` (K,) s, ``p``/``v``/``u``
-    (K, N, 2), ``alive`` (K, N) bool; ``diag[name]`` (K, N) per Diagnostics field
-    (also as attributes: ``run.ratio``), missing values NaN (float), -1 (int), False
-    (bool), "" (str); ``packets`` and ``events`` structured arrays; ``closed`` False
-    for a recording whose writer never closed it (killed run)."""
+    """A loaded recording: ``k``, ``t`` (K,), ``p``/``v``/``u`` (K, N, 2), ``alive`` (K, N);
+    ``diag[name]`` (K, N) per Diagnostics field (also ``run.ratio``), missing as NaN, -1, False,
+    ""; ``packets``, ``events`` structured arrays; ``closed`` False for a killed writer."""
 
     run_dir: Path
     meta: dict

@@ -1,8 +1,6 @@
-"""What the viewer shows of a run, independent of how it is sent: the run's static facts
-(:class:`ViewSpec`) and one tick (:class:`Frame`), built from a running world's tick
-(:func:`frame_from_tick`), a recording (:func:`frames_from_run`) or a Zenoh observer's traffic
-(``world.tools.viewer.observer``), all through :func:`diag_columns` for the controllers'
-diagnostics."""
+"""What the viewer shows of a run, however it is sent: the run's static facts
+(:class:`ViewSpec`) and one tick (:class:`Frame`), from a running world's tick, a recording or
+an observer's traffic, all through :func:`diag_columns`."""
 
 from __future__ import annotations
 

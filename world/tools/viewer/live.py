@@ -1,7 +1,6 @@
-"""The Foxglove WebSocket server of a running world or an observer (``auvswarm run
---foxglove``, ``auvswarm watch``), and the Foxglove layout of docs/foxglove_layout.json. The
-server binds to loopback unless told otherwise: the Foxglove WebSocket protocol has no
-authentication."""
+"""The Foxglove WebSocket server of a running world or an observer (docs/viewer.md "Live"),
+and the layout of docs/foxglove_layout.json. It binds to loopback unless told otherwise: the
+protocol has no authentication."""
 
 from __future__ import annotations
 
@@ -45,11 +44,9 @@ class _Subscribers:
 
 
 class LiveView:
-    """A Foxglove WebSocket server showing a running world (``world.truth.loop.run_loop`` calls
-    :meth:`tick` after each recorded tick). With no client subscribed a tick costs the
-    trail and MAD/MOD bookkeeping only (``View.track``); process events wait for the first
-    client; with one, every tick's series and logs, and a scene (with the true
-    partition) at most every ``scene_period_s`` of wall time."""
+    """A Foxglove WebSocket server showing a running world, a run loop sink. With no client
+    subscribed a tick costs only ``View.track``; with one, every tick's series and logs and a
+    scene at most every ``scene_period_s`` of wall time."""
 
     def __init__(self, spec: ViewSpec, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
                  scene_period_s: float = 0.05, name: str = "auvswarm", announce: bool = True):

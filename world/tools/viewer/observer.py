@@ -27,16 +27,10 @@ def check_credentials(path: str):
 
 
 class _Assembler:
-    """Frames from a run's traffic (docs/design.md §3): tick k's ``obs/<i>`` (true state,
-    inbox: the deliveries) and ``cmd/<i>`` (command, diagnostics). The two reach the
-    observer by different routes through the router (the world's observations at priority
-    REAL_TIME, the agents' commands from their low-latency links, QoS off, at the default
-    priority), so a command of tick k may come before its observations or several ticks
-    after them. Frame k is complete once every agent observed at tick k has answered and
-    tick k + 1 has been observed, or at the latest ``hold_s`` of wall time after its first
-    observation (the real-time engine's agents do not answer every tick; each command
-    counts for the tick it names). Until the first complete tick, incomplete ones are
-    dropped: they were under way while the observer's subscriptions reached the agents."""
+    """Frames from a run's ``obs/<i>`` and ``cmd/<i>`` traffic (docs/viewer.md "Watch"): the
+    two take different routes through the router, so frame k is complete once every agent observed
+    at tick k has answered and tick k + 1 was observed, or ``hold_s`` of wall time after its first
+    observation; incomplete ticks before the first complete one are dropped."""
 
     def __init__(self, n: int, u_max: np.ndarray, obstacles: Sequence = (), hold_s: float = 1.0):
         self.n = n
@@ -116,12 +110,10 @@ class _Assembler:
 
 def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, credentials=None,
           timeout_s: float = 30.0, on_ready=None) -> dict:
-    """Observe a run over Zenoh (a client of the world's router at ``connect``: it subscribes
-    to the run's ``obs``, ``cmd``, ``ctl/stop`` and liveliness keys and publishes nothing)
-    and serve its live view on ``hostport``, until the run stops or its world disappears.
-    ``run``: the run id (default: the identity's run, else the first run whose world token
-    is alive); ``credentials``: the observer's identity file (or a loaded
-    ``bus.credentials.Identity``). Returns the run id and the number of ticks shown."""
+    """Observe a run over Zenoh (subscribing to its ``obs``, ``cmd``, ``ctl/stop`` and
+    liveliness keys, publishing nothing) and serve its live view on ``hostport`` until the run
+    stops (docs/viewer.md "Watch"). ``run``: default the identity's, else the first live world's.
+    Returns the run id and the number of ticks shown."""
     import asyncio
 
     from agent.setup import from_served

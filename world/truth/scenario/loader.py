@@ -1,10 +1,6 @@
-"""The loader: a TOML file or mapping -> a validated :class:`Scenario`.
-
-The fields' declarations (``bus.declare``) drive the validation, so every error is one line
-naming the key path, the expected and the found value, and an unknown key gets a "did you
-mean" suggestion; here a ``bus.declare.FieldError`` becomes the :class:`ScenarioError` the
-callers catch. The swarm's per-agent forms are resolved to their N values first.
-"""
+"""The loader: a TOML file or mapping -> a validated :class:`Scenario`; the fields'
+declarations (``bus.declare``) drive the validation (one-line errors, "did you mean"), and
+the swarm's per-agent forms are resolved to their N values first."""
 
 from __future__ import annotations
 
@@ -102,11 +98,8 @@ def _resolve_per_agent_forms(mapping: dict) -> dict:
 
 
 def parse_scenario(mapping: dict, *, source: str | None = None) -> Scenario:
-    """Validate a TOML-like mapping into a :class:`Scenario`.
-
-    Raises :class:`ScenarioError` (with ``.key`` and ``.source``) on the first
-    problem found.
-    """
+    """Validate a TOML-like mapping into a :class:`Scenario`; :class:`ScenarioError` on the
+    first problem."""
     if not isinstance(mapping, dict):
         raise ScenarioError(f"scenario: expected a table, found {show(mapping)}", source=source)
     try:

@@ -69,14 +69,9 @@ def _check_path(parts: list[str]) -> None:
 
 
 def apply_override(mapping: dict, text: str) -> dict:
-    """Return a copy of ``mapping`` with one ``KEY=VALUE`` override applied.
-
-    ``KEY`` is a dotted path (``faults.channel.dropout``; an integer part indexes an
-    array of tables: ``obstacles.0.radius_m``); it must exist in the schema.
-    ``VALUE`` is parsed as a TOML value (``0.1``, ``true``, ``[1, 2]``,
-    ``{dropout = 0.1}``), falling back to a bare string (``lloyd``). The value itself
-    is validated later, by :func:`parse_scenario`.
-    """
+    """A copy of ``mapping`` with one ``KEY=VALUE`` override applied: ``KEY`` a dotted path in
+    the schema (an integer part indexes an array of tables, ``obstacles.0.radius_m``), ``VALUE`` a
+    TOML value or a bare string, validated later by :func:`parse_scenario`."""
     if "=" not in text:
         raise ScenarioError(f"--set: expected KEY=VALUE, found {text!r}", key=None)
     key, raw = text.split("=", 1)

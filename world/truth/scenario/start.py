@@ -74,15 +74,10 @@ def start_conflict(s: Scenario, p: np.ndarray, i: int) -> tuple[str, str] | None
 
 
 def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Initial positions (N, 2) in m and velocities (N, 2) in m/s (zero), in the safe set
-    of the safety layer (:func:`start_conflict`).
-
-    Explicit ``swarm.positions_m`` are used as given (the scenario's validation has checked
-    them). Otherwise agent i (in index order) is drawn uniformly from the start square with
-    the generator of the ``start`` seed stream (x then y), and redrawn until it is at least
-    ``swarm.start_min_separation_m`` from every agent placed before it and inside the safe
-    set; at most ``MAX_START_DRAWS`` draws per agent, then a :class:`ScenarioError`.
-    """
+    """Initial positions (N, 2) m and zero velocities in the safe set (:func:`start_conflict`):
+    ``swarm.positions_m`` as given (validated), else each agent drawn uniformly from the start
+    square (``start`` seed stream, x then y) until ``start_min_separation_m`` from those before it
+    and inside the safe set; ``MAX_START_DRAWS`` draws per agent, then :class:`ScenarioError`."""
     n = s.swarm.n
     v = np.zeros((n, 2))
     if s.swarm.positions_m is not None:
