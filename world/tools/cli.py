@@ -1,18 +1,5 @@
-"""``auvswarm``: the command line. Parsing builds a config and calls a function; the same
-functions are what the tests call.
-
-    auvswarm run [SCENARIO] [--engine E] [--controller C] [--seed N] [--duration S]
-                 [--set KEY=VALUE ...] [--out DIR] [--no-figures] [--listen ENDPOINT]
-                 [--speed X] [--run-id RUN] [--tls] [--credentials DIR] [--foxglove [HOST:]PORT]
-    auvswarm export RUN_DIR --mcap FILE [--overwrite]
-    auvswarm watch --connect ENDPOINT --foxglove [HOST:]PORT [--run RUN] [--credentials FILE]
-    auvswarm agent --id K --join RUN --connect ENDPOINT --credentials FILE
-    auvswarm table2 [--engine E] [--duration S] [--out DIR]
-    auvswarm plot RUN_DIR [RUN_DIR ...] [--inputs FILE]
-    auvswarm sweep SCENARIO --vary KEY=V1,V2,... [--vary ...] --seeds N [--seed-base B]
-                   [--controller C] [--duration S] [--set KEY=VALUE ...] [--jobs J] [--dask ADDRESS]
-                   --out DIR
-"""
+"""``auvswarm``: the command line (docs/cli.md). Parsing builds a config and calls a
+function; the same functions are what the tests call."""
 
 from __future__ import annotations
 
@@ -20,16 +7,9 @@ import atexit
 import gc
 import os
 
-# An entry point: pin OpenBLAS to one thread before numpy loads (unless the user chose). Every
-# matrix here is tiny, and a run is up to six processes on the cores; idle BLAS threads only
-# cost CPU (lockstep +9 % real-time factor with it, bench/engines.py).
+# An entry point: one OpenBLAS thread (every matrix is tiny, the cores are shared), and no
+# garbage collection at exit (registered first, so it runs last; docs/architecture.md "Processes").
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-# And skip the interpreter's last garbage collections at exit (gc.freeze: nothing left to
-# collect): with numba, osqp or matplotlib loaded they take 0.15-0.3 s per process, and the
-# launcher waits for its agents to exit (agent/__main__.py does the same). Registered before
-# the other imports, so it runs after their exit handlers (atexit is LIFO); what it skips are
-# finalizers of objects still in reference cycles at exit, which Python does not promise to
-# run anyway (files, sessions and recordings are closed explicitly).
 atexit.register(gc.freeze)
 
 import argparse
@@ -52,7 +32,6 @@ PAPER_TABLE2 = {
     "apf": dict(ccost=5.85, ctime_s=730, mod_m=0.00, mad_m=72.67, violations=6978, runtime_ms=0.21),
     "cbf_only": dict(ccost=396.41, ctime_s=None, mod_m=50.01, mad_m=170.45, violations=0, runtime_ms=0.73),
 }
-METHOD_NAMES = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-Based", "cbf_only": "CBF-Only"}
 
 
 def _default_scenario() -> str:
@@ -86,7 +65,7 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         raise ValueError(f"--engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     view = None
     if foxglove is not None:
-        from world.tools.viewer import live_view
+        from world.tools.viewer.live import live_view
 
         view = live_view(scenario, foxglove)
     try:
@@ -146,6 +125,8 @@ def format_summary(s: dict) -> str:
 
 def format_table2(summaries: dict[str, dict]) -> str:
     """Our Table 2 beside the paper's."""
+    from world.tools.comparison_plots import METHOD_LABELS
+
     cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
             ("MOD (m)", "mod_m", 2), ("MAD (m)", "mad_m", 2), ("Vio.", "violations", 0),
             ("Runtime (ms)", "runtime_ms", 3), ("TV(u) m/s^3", "input_tv_mps3", 2)]
@@ -159,7 +140,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
             pcv = {"proposed": 0.15 / 908}.get(key)
         theirs = "".join(
             f"{_fmt(pcv if c[1] == 'ccost_cv' else paper.get(c[1]), c[2]):>13}" for c in cols)
-        lines.append(f"{METHOD_NAMES.get(key, key):<16}{'ours':<7}{ours}")
+        lines.append(f"{METHOD_LABELS.get(key, key):<16}{'ours':<7}{ours}")
         lines.append(f"{'':<16}{'paper':<7}{theirs}")
     return "\n".join(lines)
 
@@ -204,13 +185,13 @@ def _run_id(text: str) -> str:
 
 
 def _hostport(text: str) -> tuple[str, int]:
-    from world.tools.viewer import parse_hostport
+    from world.tools.viewer.live import parse_hostport
 
     return parse_hostport(text)
 
 
 def _credentials(text: str):
-    from world.tools.viewer import check_credentials
+    from world.tools.viewer.observer import check_credentials
 
     return check_credentials(text)
 
@@ -354,13 +335,13 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(str(exc))
             return agent_main(opts, join=join)
         if args.command == "export":
-            from world.tools.viewer import export_mcap
+            from world.tools.viewer.mcap import export_mcap
 
             res = export_mcap(args.run_dir, args.mcap, overwrite=args.overwrite)
             print(f"written: {res['path']} ({res['ticks']} ticks, {res['bytes'] / 1e6:.1f} MB)")
             return 0
         if args.command == "watch":
-            from world.tools.viewer import watch
+            from world.tools.viewer.observer import watch
 
             if args.credentials is not None and args.run not in (None, args.credentials.run):
                 parser.error(f"--run: expected the run of --credentials, {args.credentials.run!r}, found {args.run!r}")

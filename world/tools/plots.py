@@ -1,37 +1,11 @@
-"""The paper's figures (Sec. 5, Figures 2-11) from run recordings: the figures of one run,
-and what all figures share (the run's facts, the map layers); the comparisons
-of several runs are ``world.tools.comparison_plots``.
+"""The paper's figures of one run (Sec. 5, Figures 2-9; file names and drawing rules:
+docs/recording.md "Figures"), and what all figures share (the run's facts, the map layers);
+the comparisons of several runs are ``world.tools.comparison_plots``.
 
-Pure functions of loaded runs (:func:`world.truth.recording.load_run`): nothing here runs
-inside the simulator, and nothing here changes a run. Two layers:
-
-* ``fig_*`` builders take a :class:`~world.truth.recording.Run` (or a dict of runs) and
-  return a :class:`matplotlib.figure.Figure` (``None`` when the figure does not apply,
-  e.g. obstacle distances of a run without obstacles). Tests inspect these.
-* :func:`plot_run` and ``comparison_plots.plot_comparison`` build the figures and save them
-  as PNG files into a directory, returning the paths written.
-
-Figures and file names (``NN`` follows the paper's numbering)::
-
-    plot_run:        fig02_trajectories.png  (fig04_... when the run has obstacles)
-                     fig03_state.png         (fig05_state.png with obstacles)
-                     fig06_obstacle_distance.png   (only with obstacles)
-                     fig09_min_auv_distance.png    (only with N >= 2)
-                     fig07_cost.png
-
-Long runs are decimated for drawing only where the picture does not change
-(``world.tools.decimate``): distance curves keep the minimum of every window, other time
-series each window's minimum and maximum; trajectories keep every ``stride``-th point plus
-the last one.
-
-Dead agents (``alive`` False): their diagnostic curves stop (NaN), their bodies'
-distance curves and trajectories continue in grey (a killed process's vehicle is
-still in the water, as in :mod:`world.truth.metrics`), and a grey cross marks the death.
-
-The backend: figures are built with :class:`matplotlib.figure.Figure` directly (no
-pyplot state, nothing to close); importing this module selects the non-interactive
-Agg backend unless pyplot is already in use.
-"""
+Pure functions of loaded runs: ``fig_*`` return a :class:`matplotlib.figure.Figure` (``None``
+when the figure does not apply), :func:`plot_run` saves them as PNG files. Figures are built
+on :class:`~matplotlib.figure.Figure` directly (no pyplot state); importing this module
+selects the Agg backend unless pyplot is already in use."""
 
 from __future__ import annotations
 
@@ -62,7 +36,6 @@ __all__ = [
 
 DPI = 130
 TRAJ_POINTS = 4000
-RASTER_N = 400
 _METHOD_COLORS = {"proposed": "#e6a100", "lloyd": "#1f77b4", "apf": "#2ca02c", "cbf_only": "#d62728"}
 _RC = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
        "xtick.labelsize": 9, "ytick.labelsize": 9, "figure.titlesize": 12}
@@ -85,6 +58,7 @@ class _Facts:
 
     def __init__(self, run: Run):
         from world.truth.scenario import obstacle_arrays, parse_scenario
+        from world.truth.sim import density_of
 
         s = parse_scenario(run.scenario or {})
         self.n = run.n_agents
@@ -93,10 +67,7 @@ class _Facts:
         self.controller = str(run.meta.get("controller") or summ.get("controller") or s.agent.controller)
         self.engine = str(run.meta.get("engine") or summ.get("engine") or s.run.engine)
         self.bounds = tuple(s.domain.bounds_m)
-        d = s.density
-        self.centers = np.asarray(d.centers_m, dtype=np.float64).reshape(-1, 2)
-        self.alpha, self.floor = d.alpha, d.floor
-        self.weights = np.asarray(d.weights, dtype=np.float64)
+        self.density = density_of(s)
         self.obs_c, self.obs_r = obstacle_arrays(s)
         self.mode = s.partition.mode
         self.obstacles_in_workload = s.partition.obstacles_in_workload
@@ -132,11 +103,8 @@ def _diag(run: Run, name: str) -> np.ndarray:
 
 
 def _warmup_ticks(run: Run) -> int:
-    """Leading ticks at which no live agent had heard any neighbour yet (N >= 2): each
-    agent then believes it owns the whole domain, so R_i and the areas spike for one
-    control step (0.1 s) before the first packets arrive. The ratio and area panels
-    leave these ticks out and say so (they would set the y scale otherwise); the
-    recording and the metrics keep them. At most 5 % of the run, else 0."""
+    """Leading ticks at which no live agent had heard a neighbour yet (docs/recording.md
+    "Figures"): left out of the ratio and area panels; at most 5 % of the run, else 0."""
     if run.n_agents < 2 or "n_neighbours" not in run.diag or run.n_ticks == 0:
         return 0
     nb = np.asarray(run.diag["n_neighbours"])
@@ -187,16 +155,11 @@ def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=
 
 # ----------------------------------------------------------------------------- map layers
 
-def _density(f: _Facts):
-    from agent.coverage import GaussianMixture
-    return GaussianMixture(f.centers, alpha=f.alpha, floor=f.floor, weights=f.weights)
-
-
 def _draw_density(ax, f: _Facts, *, colorbar_fig: Figure | None = None, n: int = 160):
     x0, y0, x1, y1 = f.bounds
     xs, ys = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
     X, Y = np.meshgrid(xs, ys)
-    phi = _density(f)(np.stack([X, Y], axis=-1))
+    phi = f.density(np.stack([X, Y], axis=-1))
     cs = ax.contourf(X, Y, phi, levels=14, cmap="YlGnBu", alpha=0.45, zorder=0)
     if colorbar_fig is not None:
         cb = colorbar_fig.colorbar(cs, ax=ax, shrink=0.8, pad=0.02)
@@ -211,55 +174,38 @@ def _draw_obstacles(ax, f: _Facts):
 
 
 def _partition_lines(f: _Facts, pos: np.ndarray, radii: np.ndarray) -> list[np.ndarray] | None:
-    """Boundary polylines (segments and sampled arcs) of the partition at positions ``pos``
-    (M, 2) with sensing radii ``radii`` (M,), from :func:`agent.coverage.partition`;
-    ``None`` when the exact geometry rejects the input (e.g. coincident agents)."""
+    """Boundary polylines (segments and sampled arcs) of the partition (Eq. 14,
+    :func:`agent.coverage.partition`) at the distinct positions of ``pos`` (M, 2), coincident
+    agents sharing one cell of their largest sensing radius; ``None`` (with a warning) when
+    the geometry fails."""
     from agent.errors import CoverageError
     from world.tools.cells import true_partition
+    pos, group = np.unique(pos, axis=0, return_inverse=True)
+    r = np.zeros(pos.shape[0])
+    np.maximum.at(r, group.reshape(-1), radii)
     obstacles = () if f.obstacles_in_workload else [((c[0], c[1]), r) for c, r in zip(f.obs_c, f.obs_r)]
     try:
-        part = true_partition(pos, radii, _density(f), f.bounds, f.mode, obstacles=obstacles)
-    except CoverageError:  # documented rejection (coincident agents): the raster is the answer
-        return None
-    except (ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
+        part = true_partition(pos, r, f.density, f.bounds, f.mode, obstacles=obstacles)
+    except (CoverageError, ValueError, ArithmeticError) as exc:  # a geometry failure must not cost the figure
         warnings.warn(f"partition at the final positions failed ({type(exc).__name__}: {exc}); "
-                      f"drawing the rasterised partition instead", RuntimeWarning, stacklevel=3)
+                      f"drawn without it", RuntimeWarning, stacklevel=3)
         return None
     return [line for cell in part.cells for line in cell.polylines()]
 
 
-def _owner_raster(f: _Facts, pos: np.ndarray, radii: np.ndarray, n: int = RASTER_N):
-    """Owner index on an n x n grid (Eq. 14: closest among the agents whose sensing disk
-    holds the point; -1 uncovered; ``full`` mode ignores the disks)."""
-    x0, y0, x1, y1 = f.bounds
-    X, Y = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
-    d2 = (X[..., None] - pos[:, 0]) ** 2 + (Y[..., None] - pos[:, 1]) ** 2
-    if f.mode == "sensing":
-        d2 = np.where(d2 <= radii ** 2, d2, np.inf)
-    own = np.argmin(d2, axis=-1).astype(np.float64)
-    own[~np.isfinite(d2.min(axis=-1))] = -1
-    return X, Y, own
-
-
-def _draw_partition(ax, f: _Facts, p_final: np.ndarray, alive_final: np.ndarray):
+def _draw_partition(ax, f: _Facts, p_final: np.ndarray, alive_final: np.ndarray) -> bool:
     idx = np.flatnonzero(alive_final & np.isfinite(p_final).all(axis=1))
     if idx.size == 0:
-        return None
-    pos = p_final[idx]
-    lines = _partition_lines(f, pos, f.r_sense[idx])
-    how = "exact" if lines is not None else "raster"
+        return False
+    lines = _partition_lines(f, p_final[idx], f.r_sense[idx])
     if lines is not None:
-        lc = LineCollection(lines, colors="k", linewidths=1.3, zorder=4, gid="partition")
-        ax.add_collection(lc)
-    else:
-        X, Y, own = _owner_raster(f, pos, f.r_sense[idx])
-        ax.contour(X, Y, own, levels=np.arange(-1, idx.size) + 0.5, colors="k", linewidths=1.3, zorder=4)
+        ax.add_collection(LineCollection(lines, colors="k", linewidths=1.3, zorder=4, gid="partition"))
     if f.mode == "sensing":
         cols = _colors(f.n)
         for i in idx:
             ax.add_patch(Circle(p_final[i], f.r_sense[i], fill=False, ls=":", lw=1.2,
                                 edgecolor=cols[i], zorder=4))
-    return how
+    return lines is not None
 
 
 def _stride(k: int, max_points: int = TRAJ_POINTS) -> np.ndarray:
@@ -334,11 +280,10 @@ def fig_trajectories(run: Run) -> Figure:
         ax = fig.add_subplot()
         _draw_density(ax, f, colorbar_fig=fig)
         _draw_obstacles(ax, f)
-        how = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
+        drawn = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
         handles = _draw_trajectories(ax, run, f)
-        if how is not None:
-            handles.append(Line2D([], [], color="k", lw=1.3,
-                                  label="final partition" + (" (raster)" if how == "raster" else "")))
+        if drawn:
+            handles.append(Line2D([], [], color="k", lw=1.3, label="final partition"))
         if f.mode == "sensing":
             handles.append(Line2D([], [], color="0.3", ls=":", label="sensing range"))
         ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.0, -0.09), ncol=4, frameon=False)

@@ -1,35 +1,8 @@
-"""The run directory: resolved scenario, append-only recording, summary.
-
-Layout of a run directory::
-
-    scenario.toml       the resolved scenario (every key, defaults filled in)
-    recording.sqlite    append-only SQLite database (WAL mode), tables below
-    summary.json        the run's summary (metrics, engine, seed, trajectory hash)
-
-SQLite tables (one transaction per flush; the recorder commits at least every
-``flush_every_s`` simulated seconds, so a killed run keeps everything up to its
-last commit and the file stays readable by any SQLite client):
-
-- ``meta(key TEXT PRIMARY KEY, value TEXT)``: ``format`` = "auvswarm-recording",
-  ``version``, ``n_agents``, ``scenario_json``, ``scenario_sha256``, ``closed``
-  ("1" once :meth:`Recorder.close` ran) and free keys from :meth:`Recorder.set_meta`.
-- ``ticks(k INTEGER PRIMARY KEY, t REAL)``: tick index and simulated time (s).
-- ``agents(k, agent, x, y, vx, vy, ux, uy, alive, <Diagnostics fields>)``, primary
-  key (k, agent): true position (m), velocity (m/s), the applied command (m/s^2), and
-  the controller's :class:`bus.messages.Diagnostics` (``workload``, ``ratio``,
-  ``area_m2``, ``grad_norm``, ``slack``, ``h_min``, ``n_active``, ``qp_status``,
-  ``fallbacks``, ``perturbed``, ``compute_ms``, ``n_neighbours``); NULL diagnostics
-  when the agent gave none that tick (dead, frozen, late).
-- ``packets(kind, t, sender, receiver, seq, t_sent, reason, age, t_deliver, copy,
-  corrupt, reordered)``: the channel's :class:`faults.channel.ChannelEvent` history
-  (``send`` with receiver -1, ``deliver``, ``drop`` with a ``reason``), in the order
-  recorded.
-- ``events(t REAL, kind TEXT, agent INTEGER, detail TEXT)``: free-form run events
-  (agent died, restarted, fallback, ...).
-
-Floats are stored as SQLite REAL (IEEE float64, bit exact; NaN is stored as NULL
-and loads back as NaN).
-"""
+"""The run directory (docs/recording.md): ``scenario.toml`` (the resolved scenario),
+``recording.sqlite`` (append-only SQLite in WAL mode: tables ``meta``, ``ticks``, ``agents``,
+``packets``, ``events``; one transaction per flush, at least every ``flush_every_s`` simulated
+seconds, so a killed run keeps everything up to its last commit) and ``summary.json``.
+Floats are stored bit exact (NaN as NULL, loaded back as NaN)."""
 
 from __future__ import annotations
 
@@ -50,7 +23,7 @@ import numpy as np
 from bus.messages import Diagnostics
 from faults.history import ChannelEvent
 from world.errors import RecordingError
-from world.truth.scenario import dumps_toml, scenario_to_dict
+from world.truth.scenario import canonical_json, digest, dumps_toml, scenario_to_dict
 
 __all__ = [
     "Recorder", "RecordingSink", "check_new_run_dir", "Run", "load_run", "trajectory_sha256", "write_summary", "read_summary",
@@ -126,15 +99,9 @@ def check_new_run_dir(run_dir: str | Path, *, overwrite: bool = False, name: str
 
 
 class Recorder:
-    """Append-only writer of one run directory (see the module docstring).
-
-    ``Recorder(run_dir, scenario_dict, n_agents, *, flush_every_s=1.0,
-    overwrite=False)`` creates the directory, writes ``scenario.toml`` and opens
-    ``recording.sqlite``. Rows are buffered and written with ``executemany`` in one
-    transaction per :meth:`flush`; :meth:`record_tick` flushes by itself once
-    ``flush_every_s`` simulated seconds have passed since the last commit. Use as a
-    context manager (``close`` on exit, also on error).
-    """
+    """Append-only writer of one run directory (module docstring): creates it, writes
+    ``scenario.toml``, buffers rows and writes them in one transaction per :meth:`flush`
+    (by itself once ``flush_every_s`` simulated seconds have passed). A context manager."""
 
     def __init__(self, run_dir: str | Path, scenario_dict: dict, n_agents: int, *,
                  flush_every_s: float = 1.0, overwrite: bool = False, record_packets: bool = True):
@@ -153,7 +120,7 @@ class Recorder:
             for suffix in ("", "-wal", "-shm"):
                 Path(str(db) + suffix).unlink(missing_ok=True)
             (self.run_dir / SUMMARY_FILE).unlink(missing_ok=True)
-        scenario_json = json.dumps(scenario_dict, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        scenario_json = canonical_json(scenario_dict)
         (self.run_dir / SCENARIO_FILE).write_text(
             dumps_toml(scenario_dict, header="Resolved scenario of this run (all keys, defaults filled in)."),
             encoding="utf-8")
@@ -166,7 +133,7 @@ class Recorder:
         self._con.executemany("INSERT INTO meta VALUES (?, ?)", [
             ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)),
             ("scenario_json", scenario_json),
-            ("scenario_sha256", hashlib.sha256(scenario_json.encode()).hexdigest()),
+            ("scenario_sha256", digest(scenario_dict)),
             ("closed", "0"),
         ])
         self._con.execute("COMMIT")
@@ -188,10 +155,9 @@ class Recorder:
     def record_tick(self, k: int, t: float, p: np.ndarray, v: np.ndarray, u: np.ndarray,
                     diag_rows: Sequence[Diagnostics | dict | None] | None = None, *,
                     alive: np.ndarray | Sequence[bool] | None = None) -> None:
-        """Buffer tick ``k`` at time ``t`` (s): true positions ``p`` (N, 2) m, velocities
-        ``v`` (N, 2) m/s, applied commands ``u`` (N, 2) m/s^2, one diagnostics row per
-        agent (a :class:`Diagnostics`, a mapping with its field names, or ``None``),
-        and ``alive`` (N,) (default: all alive). Flushes when due."""
+        """Buffer tick ``k`` at ``t`` (s): true ``p``, ``v``, applied ``u`` (N, 2), one
+        diagnostics row per agent (a :class:`Diagnostics`, a mapping or ``None``) and ``alive``
+        (default all). Flushes when due."""
         self._check_open()
         n = self.n_agents
         state = np.concatenate([np.asarray(p, dtype=np.float64).reshape(n, 2),
@@ -307,10 +273,9 @@ class Recorder:
 
 
 class RecordingSink:
-    """The run directory as a sink of the run loop (``world.truth.loop.Sink``): a
-    :class:`Recorder` of ``scenario`` in ``run_dir`` (meta ``engine``, ``controller``), every
-    tick and, with ``run.record_packets``, its packet events; at the end the process events,
-    the summary (meta and ``summary.json``), and the recording closed (also after an abort)."""
+    """The run directory as a run loop sink: a :class:`Recorder` (meta ``engine``,
+    ``controller``) of every tick and, with ``run.record_packets``, its packet events; at the end
+    the process events, the summary, and the recording closed (also after an abort)."""
 
     def __init__(self, scenario, run_dir: str | Path, *, engine: str, overwrite: bool = False):
         s = scenario
@@ -343,11 +308,9 @@ class RecordingSink:
 
 @dataclass(frozen=True)
 class Run:
-    """A loaded recording. Arrays: ``k`` (K,), ``t`` (K,) s, ``p``/``v``/``u``
-    (K, N, 2), ``alive`` (K, N) bool; ``diag[name]`` (K, N) per Diagnostics field
-    (also as attributes: ``run.ratio``), missing values NaN (float), -1 (int), False
-    (bool), "" (str); ``packets`` and ``events`` structured arrays; ``closed`` False
-    for a recording whose writer never closed it (killed run)."""
+    """A loaded recording: ``k``, ``t`` (K,), ``p``/``v``/``u`` (K, N, 2), ``alive`` (K, N);
+    ``diag[name]`` (K, N) per Diagnostics field (also ``run.ratio``), missing as NaN, -1, False,
+    ""; ``packets``, ``events`` structured arrays; ``closed`` False for a killed writer."""
 
     run_dir: Path
     meta: dict
