@@ -1,41 +1,33 @@
-"""The CBF rows of the safety filter (Eq. 39-49) and the link rows of connectivity maintenance.
+"""The CBF rows of the safety filter (Eq. 39-49), the link rows of connectivity maintenance and the
+filter's input checks.
 
-Every row is written ``A @ u >= b`` (``A`` of shape (2,), ``u`` the commanded acceleration,
-m/s^2) and carries its barrier value ``h``. The rows are generated here and nowhere else:
-``inter_auv_rows`` (ZCBF h_ij, Eq. 39-43, the pair's constraint split by braking authority,
-``braking_split``; half and half, Eq. 42, for equal bounds), ``obstacle_rows`` (HOCBF h_io,
-Eq. 44-46, surface clearance, docs/design.md §4), ``boundary_rows`` (the HOCBF of Eq. 44-46 on each
-edge of the mission space Q: the paper's Q is bounded, Sec. 2.3.1, but it states no row for it)
-and ``velocity_row`` (ZCBF h_v, Eq. 47-49; the paper's ``A_v u <= b_v`` stored as
-``(-A_v) u >= -b_v``). ``link_rows`` and ``spanning_tree`` (connectivity maintenance, beyond the
-paper, ``safety.link_range_m``; docs/design.md §4) keep the links of the swarm's spanning tree
-within a range: the braking barrier of Eq. 39 reversed. Each public function has a scalar core
-(``_inter_auv_row``, ``_obstacle_row``, ...) on plain floats, which ``agent.safety.SafetyFilter``
-calls row by row; the public functions take arrays and return ``Rows``.
+Every row is ``A @ u >= b`` (``A`` of shape (2,), ``u`` the commanded acceleration, m/s^2) with
+its barrier value ``h``. Each row kind is a scalar core on plain floats (``_inter_auv_row``,
+``_obstacle_row``, ``_edge_row``, ``_link_row``, ``_velocity_row``) and, for the collision and
+link rows, a *rows function* ``(f, keep, px, py, vx, vy, data) -> [(id, h, part), ...]`` that
+agent/safety.py's table ``_SOURCES`` names with its input (``data``: that input, checked by the
+entry's parser): ``f`` the ``SafetyFilter`` (``f.safety``, ``f.u_max``, ``f.d_safe`` =
+d_safe + margin_m, ``f.domain``, ``f.memory`` for state kept between steps, cleared by
+``reset``), ``keep(id, distance)`` the activation rule with hysteresis (Sec. 3.2), ``part`` the
+row (A_x, A_y, b) or what the entry's finishing function turns into it. The rows: inter-AUV
+(ZCBF h_ij, Eq. 39-43, split by braking authority, ``braking_split``), obstacles (HOCBF h_io,
+Eq. 44-46, surface clearance), the edges of Q (Eq. 44-46 on each edge; the paper's Q is bounded,
+Sec. 2.3.1, but it states no row), the hard velocity row (ZCBF h_v, Eq. 47-49; the paper's
+``A_v u <= b_v`` stored as ``(-A_v) u >= -b_v``) and the link rows (beyond the paper, Eq. 39
+reversed on the own edges of a spanning tree; docs/design.md §4). The array forms of the rows
+that the tests hold to the paper are tests/agent/reference_cbf.py.
 
-Conventions where the paper leaves a gap (all conservative):
+Conventions where the paper leaves a gap (all conservative; docs/mathematics.md):
 
 * **d <= d_safe** (Eq. 39 undefined): the square root is extended sign-preservingly,
-  ``h_ij = 2 sgn(d - d_s) sqrt(u_max |d - d_s|) + Δpᵀ Δv / d``, continuous, increasing in d and
-  negative inside, so the row keeps pushing the pair apart; its L_f h floors ``|d - d_s|`` at
-  ``_GAP_FLOOR_M`` so it stays finite at d = d_s.
-* **b clipping.** Each collision row's ``b`` is clipped to ``±cap``, ``cap = u_max ||A||_1``, the
-  largest ``A @ u`` the box can deliver: below, nothing changes (every box command satisfies the
-  row); above, an unattainable demand (L_f h -> -inf as d -> d_safe+ while closing) becomes "push
-  at full power along A", which keeps the shared slack δ from growing without bound.
-  With ``safety.push_limit = "ray"``, where the velocity row excludes that corner (the vehicle
-  already moves along A near its speed bound), ``b`` is clipped further, to the largest push
-  along A itself that the box and the velocity row allow (``ray_limit``; at least 0). With the
-  corner as demand, such a row is unattainable, the slack takes it, and the QP then buys A u by
-  sliding along the velocity row to a box corner: at an angle θ between A and -v the sideways
-  gain is sin θ per m/s^2 against a slack cost of weight p = 10^4, so the optimum sits on the
-  corner on the side of sgn θ, and the sideways step turns v past A within one tick: the
-  command flips between two corners every tick. Clipped to the ray, the row can be met exactly
-  near alpha A, and the command is the projection of u_nom onto a set that moves continuously.
-* **Sampled data.** The rows are continuous-time; the world applies them with a zero-order hold
-  over ``dt_s``. The velocity row is tightened to the exact one-step condition (``velocity_row``)
-  and the collision thresholds are inflated by ``margin_m`` (``SafetyParams``).
-* **Coincident points** (d < ``_DIR_EPS_M``): the unit direction is undefined; ``A = (1, 0)``.
+  ``h_ij = 2 sgn(d - d_s) sqrt(u_max |d - d_s|) + Δpᵀ Δv / d``; L_f h floors ``|d - d_s|`` at
+  ``_GAP_FLOOR_M``.
+* **b clipping**: each collision row's ``b`` is clipped to ``±u_max ||A||_1``, the largest ``A u``
+  the box delivers; with ``safety.push_limit = "ray"`` further to the largest push along A that
+  the box and the velocity row allow (``ray_limit``; docs/mathematics.md, "Unattainable rows").
+* **Sampled data**: the velocity row is tightened to the exact one-step condition under the
+  zero-order hold (``_velocity_row``); the collision thresholds are inflated by ``margin_m``.
+* **Coincident points** (d < ``_DIR_EPS_M``): ``A = (1, 0)``.
 """
 
 from __future__ import annotations
@@ -47,19 +39,20 @@ import numpy as np
 
 from agent.errors import SafetyError
 
-__all__ = ["Rows", "inter_auv_barrier", "inter_auv_rows", "braking_split", "obstacle_barrier", "obstacle_rows",
-           "velocity_row", "boundary_rows", "link_rows", "spanning_tree", "ray_limit", "EDGES"]
+__all__ = ["Rows", "Neighbours", "SELF", "braking_split", "spanning_tree", "ray_limit", "EDGES"]
 
 _GAP_FLOOR_M = 1.0e-9  # floor on |d - d_safe| inside L_f h_ij (m)
 _ROOT_FLOOR = math.sqrt(_GAP_FLOOR_M)
 _DIR_EPS_M = 1.0e-9  # below this distance the unit direction is undefined (m)
 _VEL_CAP_FRACTION = 0.999  # hard velocity row demands at most this share of full braking
+SELF = "self"  # the own node's id in the filter's spanning tree (the filter knows the neighbours' ids only)
+EDGES = (("x_min", 1.0, 0.0), ("x_max", -1.0, 0.0), ("y_min", 0.0, 1.0), ("y_max", 0.0, -1.0))
 
 
 @dataclass(frozen=True, slots=True)
 class Rows:
-    """Rows ``A @ u >= b``: ``A`` (n, 2) (unit normals for collision rows), ``b`` (n,) in m/s^2 (m^2/s^3
-    for the velocity row), barrier values ``h`` (n,) (m/s for h_ij, m for h_io, m^2/s^2 for h_v)."""
+    """Rows ``A @ u >= b``: ``A`` (n, 2), ``b`` (n,) in m/s^2 (m^2/s^3 for the velocity row), ``h``
+    (n,) (m/s for h_ij and h_l, m for h_io and h_e, m^2/s^2 for h_v)."""
 
     A: np.ndarray
     b: np.ndarray
@@ -67,9 +60,103 @@ class Rows:
     w: np.ndarray | None = None  # slack weight of each collision row (A u + w δ >= b); None: 1
 
 
+# ----------------------------------------------------------------------------- input checks
+
+
+class Neighbours:
+    """The neighbours as the filter takes them without a check: ``items`` = [(id, p_x, p_y, v_x, v_y,
+    margin_m, r_j, u_max_j), ...] (m, m/s; margin_m >= 0 inflates d_safe for that row; r_j > 0 the
+    neighbour's sensing radius, inf allowed; u_max_j > 0 its braking bound, None: the own), unique
+    ids, finite values: the controller's columns, checked on receipt. Any other form goes through
+    ``parse_neighbours``."""
+
+    __slots__ = ("items",)
+
+    def __init__(self, ids, xs, ys, vxs, vys, margins, radii, u_maxs):
+        self.items = list(zip(ids, xs, ys, vxs, vys, margins, radii, u_maxs))
+
+
+def _show(x):  # the found value in an error message; field names are format strings (item index)
+    return x.tolist() if isinstance(x, np.ndarray) else x
+
+
+def _pair(x, name: str, k: int = 0) -> tuple[float, float]:
+    """(x0, x1) as floats from a finite pair (tuple, list, array of shape (2,))."""
+    try:
+        a, b = x
+        a, b = float(a), float(b)
+        if math.isfinite(a) and math.isfinite(b) and type(x) is not str:
+            return a, b
+    except (TypeError, ValueError):
+        pass
+    raise SafetyError(f"{name.format(k)}: expected a finite (x, y) pair, found {_show(x)!r}")
+
+
+def _length(x, name: str, k: int = 0) -> float:
+    """A finite number >= 0 (m)."""
+    try:
+        y = float(x)
+        if math.isfinite(y) and y >= 0.0:
+            return y
+    except (TypeError, ValueError):
+        pass
+    raise SafetyError(f"{name.format(k)}: expected a finite number >= 0, found {_show(x)!r}")
+
+
+def _positive(x, name: str, k: int) -> float:
+    """A number > 0 (``inf`` allowed)."""
+    try:
+        y = float(x)
+        if y > 0.0 and not math.isnan(y):
+            return y
+    except (TypeError, ValueError):
+        pass
+    raise SafetyError(f"{name.format(k)}: expected a number > 0, found {_show(x)!r}")
+
+
+def _items(items, name: str, fields: str, sizes: tuple) -> list:
+    """The items as a list, each a tuple or list of one of ``sizes``, with unique ids (item[0])."""
+    items, seen = list(items), set()
+    for k, item in enumerate(items):
+        if type(item) not in (tuple, list) or len(item) not in sizes:
+            raise SafetyError(f"{name}[{k}]: expected {fields}, found {item!r}")
+        try:
+            repeated = item[0] in seen
+        except TypeError:
+            raise SafetyError(f"{name}[{k}]: expected a hashable id, found {item[0]!r}") from None
+        if repeated:
+            raise SafetyError(f"{name}[{k}]: expected a unique id, found {item[0]!r} twice")
+        seen.add(item[0])
+    return items
+
+
+def parse_neighbours(neighbours) -> list:
+    """``Neighbours.items`` as they are, or from [(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]]), ...]
+    (pairs: tuple, list or array) checked item by item: margin_m defaults to 0, r_j to inf (j sees
+    i), u_max_j to None; ``SafetyError`` names the first bad field."""
+    if type(neighbours) is Neighbours:
+        return neighbours.items
+    items = _items(neighbours, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
+    return [(item[0], *_pair(item[1], "neighbours[{}].p_j", k), *_pair(item[2], "neighbours[{}].v_j", k),
+             _length(item[3], "neighbours[{}].margin_m", k) if len(item) >= 4 else 0.0,
+             _positive(item[4], "neighbours[{}].r_j", k) if len(item) >= 5 else math.inf,
+             _positive(item[5], "neighbours[{}].u_max_j", k) if len(item) == 6 and item[5] is not None else None)
+            for k, item in enumerate(items)]
+
+
+def parse_obstacles(obstacles) -> list:
+    """[(id, c_x, c_y, radius), ...] from [(id, center, radius), ...] (m)."""
+    items = _items(obstacles, "obstacles", "(id, center, radius)", (3,))
+    return [(item[0], *_pair(item[1], "obstacles[{}].center", k), _length(item[2], "obstacles[{}].radius", k))
+            for k, item in enumerate(items)]
+
+
+# ----------------------------------------------------------------------------- scalar cores
+
+
 def _direction(dx: float, dy: float, d: float | None = None) -> tuple[float, float, float]:
     """(d, n_x, n_y): the length of (dx, dy) (``d`` if the caller has it) and its unit direction,
-    (1, 0) when d < ``_DIR_EPS_M`` (coincident points; the callers divide by ``max(d, _DIR_EPS_M)``)."""
+    (1, 0) when d < ``_DIR_EPS_M``."""
     if d is None:
         d = math.hypot(dx, dy)
     if d < _DIR_EPS_M:
@@ -78,30 +165,18 @@ def _direction(dx: float, dy: float, d: float | None = None) -> tuple[float, flo
 
 
 def braking_split(u_i: float, u_j: float, seen: bool = True) -> tuple[float, float]:
-    """(ū, share) of the pair (i, j) for agent i: the braking bound ū of its barrier h_ij (Eq. 39
-    with ū for u_max, m/s^2) and the share of the pair's constraint (Eq. 41) it takes (Eq. 42-43
-    with ``share`` for 1/2), after Wang, Ames and Egerstedt (IEEE T-RO 2017).
-
-    Eq. 39, ``2 sqrt(u_max (d - d_s)) = sqrt(2 (u_max + u_max)(d - d_s))``, is the closing speed
-    the pair can still cancel within the gap d - d_s when *both* brake at u_max along Δp: the
-    relative deceleration is the sum of the two bounds. With bounds u_i, u_j it is u_i + u_j,
-    so ū = (u_i + u_j) / 2, and Eq. 41 is split in proportion to authority,
-    ``share = u_i / (u_i + u_j)``: i's row A u_i >= -share (L_f h + λ1 h) and j's
-    A_ji u_j >= -(1 - share) (L_f h + λ1 h) (A_ji = -A_ij, the same h_ij) add up to Eq. 41, and
-    each vehicle's demand is its own fraction of the relative braking. ``seen = False`` (j cannot
-    see i, d > r_j): j does not brake for i, so i takes the whole constraint (share 1) with the
-    relative deceleration it alone delivers, u_i: ū = u_i / 2. Equal bounds, both seeing:
-    ū = u_i and share = 1/2 exactly (Eq. 39, 42 as printed, bit for bit)."""
+    """(ū, share) of the pair (i, j) for agent i: the braking bound ū of h_ij (Eq. 39 with ū for
+    u_max) and i's share of Eq. 41 (Eq. 42-43 with ``share`` for 1/2): ū = (u_i + u_j) / 2,
+    share = u_i / (u_i + u_j); ``seen = False`` (j cannot see i): ū = u_i / 2, share 1. Equal
+    bounds, both seeing: Eq. 39 and 42 bit for bit (docs/mathematics.md, "Who brakes for a pair")."""
     if not seen:
         return 0.5 * u_i, 1.0
     return 0.5 * (u_i + u_j), u_i / (u_i + u_j)
 
 
 def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1, u_bar, share):
-    """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp = (dpx, dpy), Δv = (dvx, dvy): Eq. 39-43
-    with the braking bound ``u_bar`` in h_ij and ``share`` of Eq. 41 (``braking_split``); ``u_max``
-    (own box) clips b. See ``inter_auv_barrier`` and ``inter_auv_rows``. In two parts, h
-    (``_inter_auv_h``) and b (``_inter_auv_b``): the filter computes b only for the rows its cap keeps."""
+    """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp, Δv (Eq. 39-43, ``braking_split``'s ū and
+    share; ``u_max`` the own box, which clips b)."""
     d, nx, ny = _direction(dpx, dpy)
     h, s, root = _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar)
     b, lfh = _inter_auv_b(u_max, lambda1, d, nx, ny, dvx, dvy, s, root, h, u_bar, share)
@@ -109,8 +184,7 @@ def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1, u_bar, share):
 
 
 def _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar):
-    """(h_ij, s, sqrt(ū |d - d_s|)) of Eq. 39 at distance ``d`` along the unit normal (nx, ny)
-    (``_direction``), s = Δpᵀ Δv / d the range rate (m/s)."""
+    """(h_ij, s, sqrt(ū |d - d_s|)) of Eq. 39, s = Δpᵀ Δv / d the range rate (m/s)."""
     s = nx * dvx + ny * dvy
     gap = d - d_safe
     root = math.sqrt(u_bar * abs(gap))
@@ -125,14 +199,9 @@ def _inter_auv_b(u_max, lambda1, d, nx, ny, dvx, dvy, s, root, h, u_bar, share):
 
 
 def _link_row(dpx, dpy, dvx, dvy, u_max, link_range, lambda1, u_bar, share):
-    """One link row (A_x, A_y, b, h, L_f h) for Δp = p_i - p_j = (dpx, dpy), Δv = (dvx, dvy): the
-    braking barrier of Eq. 39 reversed, the pair able to stop separating before the range R,
-
-        h_l = 2 sgn(R - d) sqrt(ū |R - d|) - Δpᵀ Δv / d,
-
-    (h_l >= 0: separating at s = Δpᵀ Δv / d > 0, the pair stops within R - d when it brakes the
-    separation at 2 ū), L_f h_l = -ū s / sqrt(ū |R - d|) - (||Δv||^2 - s^2) / d, and Eq. 41-43 with
-    the normal reversed: A = -Δpᵀ / d, b = -share (L_f h_l + λ1 h_l), clipped to ``±u_max ||A||_1``."""
+    """One link row (A_x, A_y, b, h, L_f h) for Δp = p_i - p_j, Δv: Eq. 39 reversed,
+    h_l = 2 sgn(R - d) sqrt(ū |R - d|) - Δpᵀ Δv / d, A = -Δpᵀ / d, b = -share (L_f h_l + λ1 h_l)
+    clipped to ``±u_max ||A||_1`` (docs/design.md §4, "Connectivity maintenance")."""
     d, nx, ny = _direction(dpx, dpy)
     s = nx * dvx + ny * dvy  # separation rate (m/s)
     gap = link_range - d
@@ -144,7 +213,8 @@ def _link_row(dpx, dpy, dvx, dvy, u_max, link_range, lambda1, u_bar, share):
 
 
 def _obstacle_row(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
-    """One obstacle row (A_x, A_y, b, h, L_f h, L_f^2 h) for p_i - p_o = (dpx, dpy): Eq. 44-46."""
+    """One obstacle row (A_x, A_y, b, h, L_f h, L_f^2 h) for p_i - p_o = (dpx, dpy): Eq. 44-46,
+    h_io = ||p_i - p_o|| - (r_o + d_safe)."""
     d, nx, ny = _direction(dpx, dpy)
     h = d - (radius + d_safe)
     lfh = nx * vx + ny * vy
@@ -155,7 +225,7 @@ def _obstacle_row(dpx, dpy, vx, vy, radius, u_max, d_safe, k1, k2):
 
 def _edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2):
     """One domain-edge row (A_x, A_y, b, h, L_f h): Eq. 44-46 for h_e = n_eᵀ p - c_e - margin
-    (``dist`` = n_eᵀ p - c_e, the distance inside the edge; L_f^2 h_e = 0 for a straight edge)."""
+    (``dist`` = n_eᵀ p - c_e, the distance inside the edge; L_f^2 h_e = 0)."""
     h = dist - margin
     lfh = nx * vx + ny * vy
     cap = u_max * (abs(nx) + abs(ny))
@@ -163,7 +233,10 @@ def _edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2):
 
 
 def _velocity_row(vx, vy, v_max, u_max, lambda3, dt):
-    """The velocity row (A_x, A_y, b, h): Eq. 47-49, see ``velocity_row``."""
+    """The velocity row (A_x, A_y, b, h): Eq. 47-49, A = -2 vᵀ, b = -b_v, h = v_max^2 - ||v||^2.
+    Sampled data (dt > 0): b_v = min(λ3 h, h / dt - 2 dt u_max^2) keeps ||v_{k+1}|| <= v_max for
+    every box command meeting the row; -b_v is capped at ``_VEL_CAP_FRACTION`` of the box's
+    largest braking, 2 u_max ||v||_1 (the row is hard)."""
     h = v_max * v_max - (vx * vx + vy * vy)
     b_v = lambda3 * h
     if dt > 0.0:
@@ -171,15 +244,10 @@ def _velocity_row(vx, vy, v_max, u_max, lambda3, dt):
     return -2.0 * vx, -2.0 * vy, min(-b_v, _VEL_CAP_FRACTION * 2.0 * u_max * (abs(vx) + abs(vy))), h
 
 
-EDGES = (("x_min", 1.0, 0.0), ("x_max", -1.0, 0.0), ("y_min", 0.0, 1.0), ("y_max", 0.0, -1.0))
-
-
 def ray_limit(ax: float, ay: float, b: float, vel: tuple, u_max: float) -> float:
-    """``b`` of a collision row (A = (``ax``, ``ay``), unit) under ``safety.push_limit = "ray"``:
-    unchanged unless the velocity row ``vel`` = (c_x, c_y, b_v, h_v), c u >= b_v, excludes the
-    box corner u_max (sgn A_x, sgn A_y) that delivers A u = u_max ||A||_1; then at most the
-    largest alpha >= 0 with alpha A inside the box (alpha <= u_max / ||A||_inf) and the velocity
-    row (alpha c A >= b_v). See the module docstring, "b clipping"."""
+    """``b`` of a collision row (A unit) under ``safety.push_limit = "ray"``: unchanged unless the
+    velocity row ``vel`` = (c_x, c_y, b_v, h_v) excludes the box corner u_max sgn(A); then at most
+    the largest alpha >= 0 with alpha A inside the box and the velocity row."""
     cx, cy, bv = vel[0], vel[1], vel[2]
     if b <= 0.0 or cx * math.copysign(u_max, ax) + cy * math.copysign(u_max, ay) >= bv:
         return b
@@ -195,73 +263,11 @@ def edge_distances(px: float, py: float, domain) -> tuple:
     return px - xmin, xmax - px, py - ymin, ymax - py
 
 
-def _as_rows(out) -> Rows:
-    if not out:
-        return Rows(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
-    arr = np.array([o[:4] for o in out])
-    return Rows(arr[:, :2], arr[:, 2].copy(), arr[:, 3].copy())
-
-
-def _points(x) -> list:
-    return np.asarray(x, dtype=float).reshape(-1, 2).tolist()
-
-
-def inter_auv_barrier(dp, dv, *, u_max: float, d_safe: float) -> tuple[np.ndarray, np.ndarray]:
-    """h_ij (Eq. 39, m/s) and L_f h_ij (after Eq. 43, m/s^2: the derivative along Eq. 10 with u = 0),
-    ``L_f h = u_max Δpᵀ Δv / (sqrt(u_max (d - d_s)) d) + ||Δv||^2 / d - (Δpᵀ Δv)^2 / d^3``, for
-    ``dp = p_i - p_j`` (m) and ``dv = v_i - v_j`` (m/s) of shape (n, 2); extended to d <= d_s as
-    the module docstring says, always finite."""
-    out = [_inter_auv_row(a[0], a[1], w[0], w[1], u_max, d_safe, 0.0, u_max, 0.5)
-           for a, w in zip(_points(dp), _points(dv))]
-    return np.array([o[3] for o in out]), np.array([o[4] for o in out])
-
-
-def _per_neighbour(x, n: int, name: str) -> list:
-    X = np.asarray(x, dtype=float).reshape(-1).tolist()
-    X = X * n if np.ndim(x) == 0 else X
-    if len(X) != n:
-        raise SafetyError(f"{name}: expected a number or {n} values (one per neighbour), found {len(X)}")
-    return X
-
-
-def inter_auv_rows(p_i, v_i, p_j, v_j, *, u_max: float, d_safe, lambda1: float, u_max_j=None, seen=True) -> Rows:
-    """Inter-AUV ZCBF rows (Eq. 39-43) for own ``p_i`` (m), ``v_i`` (m/s) and neighbours ``p_j``,
-    ``v_j`` of shape (n, 2): ``A_ij = Δpᵀ / ||Δp||``, ``b_ij = -share (L_f h + λ1 h)`` (Eq. 43;
-    ``braking_split``: share = u_max / (u_max + u_max_j), 1 where the neighbour cannot see i,
-    h_ij with ū for u_max) clipped to ``±u_max ||A||_1``, ``h`` = h_ij (m/s). ``d_safe`` (m),
-    ``u_max_j`` (m/s^2, None: ``u_max``, the half-and-half split of Eq. 42) and ``seen`` (bool): one
-    value or one per neighbour (the robust agent inflates each d_safe by its staleness margin)."""
-    (px, py), (vx, vy) = _points(p_i)[0], _points(v_i)[0]
-    P, V = _points(p_j), _points(v_j)
-    D = _per_neighbour(d_safe, len(P), "d_safe")
-    Uj = _per_neighbour(u_max if u_max_j is None else u_max_j, len(P), "u_max_j")
-    S = _per_neighbour(seen, len(P), "seen")
-    return _as_rows([_inter_auv_row(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, d, lambda1,
-                                    *braking_split(u_max, uj, bool(sn)))
-                     for q, w, d, uj, sn in zip(P, V, D, Uj, S)])
-
-
-def link_rows(p_i, v_i, p_j, v_j, *, u_max: float, link_range: float, lambda1: float) -> Rows:
-    """Link rows of connectivity maintenance (beyond the paper) for own ``p_i`` (m), ``v_i`` (m/s) and
-    the tree neighbours ``p_j``, ``v_j`` of shape (n, 2): ``A = -Δpᵀ / ||Δp||``,
-    ``b = -(L_f h_l + λ1 h_l)`` clipped to ``±u_max ||A||_1``, ``h`` = h_l (m/s; ``_link_row``) with
-    ū = u_max / 2 and the whole constraint (``braking_split`` with ``seen = False``): each end keeps
-    the link alone, since its partner's tree may differ while their tables converge, and the
-    relative braking it can count on is its own. ``link_range`` R in m."""
-    (px, py), (vx, vy) = _points(p_i)[0], _points(v_i)[0]
-    u_bar, share = braking_split(u_max, u_max, False)
-    return _as_rows([_link_row(px - q[0], py - q[1], vx - w[0], vy - w[1], u_max, link_range, lambda1, u_bar, share)
-                     for q, w in zip(_points(p_j), _points(v_j))])
-
-
 def spanning_tree(ids, points, previous=frozenset(), hysteresis: float = 0.0) -> frozenset:
-    """The edges (frozensets of two ids) of a minimum spanning tree of the complete graph on
-    ``points`` (n, 2) (m) with ``ids``, edge weight the distance, less ``hysteresis`` (m) for the
-    edges in ``previous`` (so a tree is replaced only by one shorter by more than that). Prim's
-    algorithm from the first point, ties to the lowest index: the same points in the same order
-    give the same tree, so agents whose tables agree compute the same tree. A minimum spanning
-    tree's longest edge is the shortest range at which the disk graph of the points is connected,
-    so keeping its edges within a range keeps that graph connected with the fewest constraints."""
+    """The edges (frozensets of two ids) of a minimum spanning tree of ``points`` (n, 2) (m) with
+    ``ids``, edge weight the distance less ``hysteresis`` (m) for the edges in ``previous``. Prim's
+    algorithm from the first point, ties to the lowest index: agents whose tables agree compute
+    the same tree (docs/design.md §4, "Connectivity maintenance")."""
     ids = list(ids)
     n = len(ids)
     if n < 2:
@@ -288,51 +294,81 @@ def spanning_tree(ids, points, previous=frozenset(), hysteresis: float = 0.0) ->
     return frozenset(edges)
 
 
-def obstacle_barrier(p_i, v_i, centers, radii, *, d_safe: float):
-    """(h, L_f h, L_f^2 h, A) of static circular obstacles (Eq. 44-46), ``centers`` (n, 2) and
-    ``radii`` (n,) in m: ``h_io = ||p_i - p_o|| - (r_o + d_safe)`` (m, surface clearance),
-    ``L_f h = (p_i - p_o)ᵀ v_i / ||p_i - p_o||`` (m/s) and
-    ``L_f^2 h = ||v_i||^2 / ||p_i - p_o|| - ((p_i - p_o)ᵀ v_i)^2 / ||p_i - p_o||^3`` (m/s^2)."""
-    out = _obstacle_all(p_i, v_i, centers, radii, 1.0, d_safe, 0.0, 0.0)
-    if not out:
-        z = np.zeros(0)
-        return z, z, z, np.zeros((0, 2))
-    arr = np.array(out)
-    return arr[:, 3], arr[:, 4], arr[:, 5], arr[:, :2]
+# ----------------------------------------------------------------------------- rows functions
 
 
-def _obstacle_all(p_i, v_i, centers, radii, u_max, d_safe, k1, k2):
-    (px, py), (vx, vy) = _points(p_i)[0], _points(v_i)[0]
-    R = np.asarray(radii, dtype=float).reshape(-1).tolist()
-    return [_obstacle_row(px - c[0], py - c[1], vx, vy, r, u_max, d_safe, k1, k2) for c, r in zip(_points(centers), R)]
+def _ready(ident, row) -> tuple:
+    """The candidate (id, h, (A_x, A_y, b)) of a scalar core's row (A_x, A_y, b, h, ...)."""
+    return ident, row[3], row[:3]
 
 
-def obstacle_rows(p_i, v_i, centers, radii, *, u_max: float, d_safe: float, k1: float, k2: float) -> Rows:
-    """Obstacle HOCBF rows (Eq. 46): ``A_io = (p_i - p_o)ᵀ / ||p_i - p_o||``,
-    ``b_io = -(L_f^2 h + (k1 + k2) L_f h + k1 k2 h)`` (m/s^2), b clipped to ``±u_max ||A||_1``.
-    ``h`` is h_io (m)."""
-    return _as_rows(_obstacle_all(p_i, v_i, centers, radii, u_max, d_safe, k1, k2))
+def inter_auv_rows(f, keep, px, py, vx, vy, neighbours):
+    """Eq. 39-43 with ``braking_split``: h for every neighbour ``keep`` keeps, the rest of the row
+    for those the cap keeps (``inter_auv_finish``). Whether j sees i is i's copy of j's activation
+    rule (within r_j, kept up to r_j + ε_hys once seen), so equal radii split half and half."""
+    u_max, d_safe, eps = f.u_max, f.d_safe, float(f.safety.eps_hys_m)
+    seen_by, was = set(), f.memory.get("seen_by", ())
+    out = []
+    for ident, qx, qy, wx, wy, margin, r_j, u_j in neighbours:
+        dx, dy = px - qx, py - qy
+        d = math.hypot(dx, dy)
+        seen = d <= r_j or (d <= r_j + eps and ident in was)
+        if seen:
+            seen_by.add(ident)
+        if keep(ident, d):
+            u_bar, share = braking_split(u_max, u_max if u_j is None else u_j, seen)
+            _, nx, ny = _direction(dx, dy, d)
+            dvx, dvy = vx - wx, vy - wy
+            h, s, root = _inter_auv_h(d, nx, ny, dvx, dvy, d_safe + margin, u_bar)
+            out.append((ident, h, (d, nx, ny, dvx, dvy, s, root, h, u_bar, share)))
+    f.memory["seen_by"] = seen_by
+    return out
 
 
-def boundary_rows(p_i, v_i, domain, *, u_max: float, margin: float, k1: float, k2: float) -> Rows:
-    """Domain-edge HOCBF rows, one per edge of ``domain`` = (xmin, ymin, xmax, ymax) (m), in the
-    order x_min, x_max, y_min, y_max: ``A_e = n_eᵀ`` (the inward normal),
-    ``b_e = -((k1 + k2) L_f h_e + k1 k2 h_e)`` (m/s^2; Eq. 46 with L_f^2 h_e = 0), b clipped to
-    ``±u_max ||A||_1``; ``h_e`` = distance inside the edge minus ``margin`` (m)."""
-    (px, py), (vx, vy) = _points(p_i)[0], _points(v_i)[0]
-    return _as_rows([_edge_row(nx, ny, d, vx, vy, u_max, margin, k1, k2)
-                     for (_, nx, ny), d in zip(EDGES, edge_distances(px, py, domain))])
+def inter_auv_finish(f, part):
+    """The row (A_x, A_y, b) of a kept neighbour from ``inter_auv_rows``' part (Eq. 43)."""
+    return part[1], part[2], _inter_auv_b(f.u_max, f.safety.lambda1, *part)[0]
 
 
-def velocity_row(v_i, *, v_max: float, u_max: float, lambda3: float, dt: float = 0.0) -> Rows:
-    """Speed ZCBF row (Eq. 47-49): the paper's ``A_v u <= b_v``, ``A_v = 2 v_iᵀ``,
-    ``b_v = λ3 (v_max^2 - ||v_i||^2)`` (Eq. 48-49), stored as ``A = -2 v_iᵀ``, ``b = -b_v``
-    (m^2/s^3); ``h = v_max^2 - ||v||^2``. Sampled data (``dt > 0``, s): under a zero-order hold
-    ``||v + u dt||^2 = ||v||^2 + 2 dt vᵀu + dt^2 ||u||^2`` and ``||u||^2 <= 2 u_max^2`` in the box, so
-    ``b_v = min(λ3 h, h / dt - 2 dt u_max^2)`` guarantees ``||v_{k+1}|| <= v_max`` for every box
-    command satisfying the row (the second term binds only within ~1e-3 v_max of the limit);
-    ``dt = 0`` gives the paper's row. The row is hard, so ``-b_v`` is capped at
-    ``_VEL_CAP_FRACTION`` of the largest braking the box can deliver, ``2 u_max ||v||_1`` (binding
-    only when ``||v||`` is well above ``v_max``)."""
-    ax, ay, b, h = _velocity_row(*_points(v_i)[0], v_max, u_max, lambda3, dt)
-    return Rows(np.array([[ax, ay]]), np.array([b]), np.array([h]))
+def obstacle_rows(f, keep, px, py, vx, vy, obstacles):
+    """Eq. 44-46 for each obstacle ``keep`` keeps by its surface distance."""
+    u_max, d_safe, k1, k2 = f.u_max, f.d_safe, f.safety.k1, f.safety.k2
+    return [_ready(ident, _obstacle_row(px - cx, py - cy, vx, vy, r, u_max, d_safe, k1, k2))
+            for ident, cx, cy, r in obstacles if keep(ident, math.hypot(cx - px, cy - py) - r)]
+
+
+def boundary_rows(f, keep, px, py, vx, vy, _=None):
+    """Eq. 44-46 on each edge of ``f.domain`` (none without a domain) that ``keep`` keeps."""
+    if f.domain is None:
+        return []
+    u_max, margin, k1, k2 = f.u_max, f.safety.margin_m, f.safety.k1, f.safety.k2
+    return [_ready(ident, _edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2))
+            for (ident, nx, ny), dist in zip(EDGES, edge_distances(px, py, f.domain)) if keep(ident, dist)]
+
+
+def link_rows(f, keep, px, py, vx, vy, neighbours):
+    """Connectivity maintenance (``safety.link_range_m`` > 0): the link rows of the own edges of
+    the spanning tree of the own and every neighbour's position (``spanning_tree``, the last tree's
+    edges ``link_hysteresis_m`` shorter), or with ``link_graph = "range"`` of every neighbour within
+    R (kept up to R + hysteresis). The tree decides, not ``keep``. Each end keeps the link alone
+    (``braking_split`` with ``seen = False``): its partner's tree may differ."""
+    sp = f.safety
+    link_range = float(sp.link_range_m)
+    if link_range <= 0.0 or not neighbours:
+        f.memory["tree"] = frozenset()
+        return []
+    was = f.memory.get("tree", frozenset())
+    if sp.link_graph == "range":
+        off = link_range + sp.link_hysteresis_m
+        mine = {nb[0] for nb in neighbours if (d := math.hypot(nb[1] - px, nb[2] - py)) <= link_range
+                or (d <= off and frozenset((SELF, nb[0])) in was)}
+        f.memory["tree"] = frozenset(frozenset((SELF, j)) for j in mine)
+    else:
+        ids = [SELF] + [nb[0] for nb in neighbours]
+        tree = f.memory["tree"] = spanning_tree(ids, [(px, py)] + [(nb[1], nb[2]) for nb in neighbours], was,
+                                                sp.link_hysteresis_m)
+        mine = {j for e in tree if SELF in e for j in e if j != SELF}
+    u_max, lambda1 = f.u_max, sp.lambda1
+    u_bar, share = braking_split(u_max, u_max, False)
+    return [_ready(ident, _link_row(px - qx, py - qy, vx - wx, vy - wy, u_max, link_range, lambda1, u_bar, share))
+            for ident, qx, qy, wx, wy, *_ in neighbours if ident in mine]

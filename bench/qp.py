@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.cbf import velocity_row
+from tests.agent.reference_cbf import velocity_row
 from agent.params import SafetyParams, VehicleParams
 from agent.qp import SlackQP
 from agent.safety import SafetyFilter

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from agent.params import SafetyParams, VehicleParams
-from agent.cbf import boundary_rows
+from tests.agent.reference_cbf import boundary_rows
 from agent.safety import SafetyError, SafetyFilter
 
 VP = VehicleParams()

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from agent import qp
-from agent.cbf import braking_split, inter_auv_barrier, inter_auv_rows, obstacle_barrier, obstacle_rows, velocity_row
+from agent.cbf import braking_split
+from tests.agent.reference_cbf import inter_auv_barrier, inter_auv_rows, obstacle_barrier, obstacle_rows, velocity_row
 from agent.params import SafetyParams, VehicleParams
 from agent.qp import braking_command
 from agent.safety import Neighbours, SafetyError, SafetyFilter

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from agent.params import SafetyParams, VehicleParams
-from agent.cbf import link_rows, spanning_tree
+from agent.cbf import spanning_tree
+from tests.agent.reference_cbf import link_rows
 from agent.safety import SELF, SafetyFilter
 
 VP = VehicleParams()

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agent import qp
-from agent.cbf import inter_auv_rows, obstacle_rows
+from tests.agent.reference_cbf import inter_auv_rows, obstacle_rows
 from agent.params import SafetyParams, VehicleParams
 from agent.safety import SafetyFilter
 
