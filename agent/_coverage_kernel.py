@@ -1,8 +1,7 @@
 """The implementation of :mod:`agent.coverage`'s cell (numba; imported lazily by ``coverage._kernel``).
 
-One entry point, :func:`cell`, compiled once per checkout (``cache=True``: the machine code
-is stored next to this file in ``__pycache__`` and loaded by later processes; numba writes
-its cache files atomically, so processes compiling at the same time are safe). Two stages:
+One entry point, :func:`cell`, compiled once per checkout (``cache=True``: stored in
+``__pycache__``, written atomically). Two stages:
 
 * geometry (:func:`_geometry`), the cell Omega_i of Eq. 12-14 as oriented pieces (segments,
   arcs) labelled with the owner of their far side. Convex cells: the domain rectangle (full
@@ -13,14 +12,11 @@ its cache files atomically, so processes compiling at the same time are safe). T
   cell: not convex) and obstacles near the cell go through :func:`_split`: every candidate
   curve is cut at its intersections and the sub-pieces with Omega_i on exactly one side are
   kept (membership straight from Eq. 14);
-* quadrature: Green's theorem over the pieces with Gauss-Legendre nodes, the Gaussian terms by
-  closed-form erf antiderivatives (Eq. 15-16: workload, area, centroid) and the boundary
-  forces F_Gamma of the gradient (docs/design.md §4, Eq. 30-37).
+* quadrature: Green's theorem over the pieces (Gauss-Legendre, the Gaussian terms by erf
+  antiderivatives): workload, area, centroid (Eq. 15-16) and the boundary forces (Eq. 30-37).
 
-The paper's scenarios (equal radii, no obstacle excluded from the cells) take the convex
-paths only, whose floating-point operations the pinned trajectories depend on. Tested against
-the numpy reference tests/agent/reference_coverage.py on random cells (to 1e-12,
-tests/agent/test_coverage_kernel.py).
+The paper's scenarios take the convex paths only, whose floating-point operations the pinned
+trajectories depend on. Tested against tests/agent/reference_coverage.py (to 1e-12).
 """
 
 from __future__ import annotations
@@ -31,10 +27,8 @@ import numba
 import numpy as np
 from numba.core.registry import cpu_target
 
-# numba's one-time set-up of its CPU target (its typing and lowering tables: ~0.2 s), which
-# the first load of a cached function would do otherwise: here, at import, so that it runs
-# before agent.coverage takes its compile lock, and agents starting together queue there
-# only for the load itself (~0.02 s) or a compile (bench/startup.py: five agents at once)
+# numba's one-time set-up of its CPU target, at import: before agent.coverage takes its compile
+# lock, so agents starting together queue there only for the load or a compile
 cpu_target.target_context.refresh()
 
 # the reference's constants (tests/agent/test_coverage_kernel.py checks them)

@@ -1,49 +1,25 @@
 """Density, modified Voronoi partition, exact workloads and the boundary forces of the cost
-gradient (Sec. 2.3, 3.1; Eq. 12-16, 30-37).
+gradient (Sec. 2.3, 3.1; Eq. 12-16, 30-37; docs/design.md §4).
 
-Layers (top to bottom):
+:class:`GaussianMixture` is the density phi; :func:`local_cell` one agent's cell from its own and
+its neighbours' positions (what a distributed AUV knows; validated here, once); :func:`partition`
+all agents' cells. Both go through the numba kernel agent/_coverage_kernel.py (Green's theorem on
+the cell's boundary pieces, the Gaussian terms in closed form), compiled once per checkout
+(:func:`load_kernel`) and tested against tests/agent/reference_coverage.py.
 
-* public API: :class:`GaussianMixture` (the density phi), :func:`local_cell` (one agent's cell
-  from its own and its neighbours' positions only: what a distributed AUV knows; validated
-  here, once), :func:`partition` (all agents) and :func:`cost_gradient` (one agent, from
-  everybody's ratios), both loops over the one cell function;
-* the implementation, agent/_coverage_kernel.py (numba): the geometry of the cell Omega_i as
-  oriented boundary pieces (segments and circular arcs, each tagged with who owns the other
-  side) and Green's theorem on them with Gauss-Legendre nodes (the Gaussian terms use
-  closed-form erf antiderivatives, so the only approximation is 1-D quadrature of smooth
-  integrands: relative error below 1e-9). It is compiled once per checkout and cached in
-  agent/__pycache__, loaded when a controller is built (:func:`load_kernel`) or by the first
-  cell; tests/agent/reference_coverage.py is the numpy reference it is tested against;
-* the consensus gradient built from the cell's boundary forces: agent/consensus.py.
+Partition, ``mode="sensing"``: Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c) (Eq. 12-14; V_i ∩ C_i with
+equal radii, Eq. 13); ``mode="full"``: the plain Voronoi partition of the rectangle Q. Obstacle
+discs may be removed from every cell (``obstacles=``: static arcs, no gradient term).
 
-Partition (Eq. 12-14, docs/design.md §4), ``mode="sensing"``::
+Boundary forces: grad_{p_i} J = sum over the pieces Gamma moving with p_i of 2 (R_i - R_o) F_Gamma,
+o the owner of the other side (neighbour j, or uncovered with ratio c); on a bisector
+F = ∫ phi (q - p_i) / ||p_j - p_i|| ds, on an own arc F = ∫ phi (q - p_i) / r_i ds
+(``LocalCell.boundary_force``, by owner; agent/consensus.py reads them).
 
-    Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c)
-
-i.e. the points of Q inside i's sensing disk C_i for which i is the closest agent among
-those whose disk contains the point (H_ij is the half-plane closer to i than to j). With
-equal radii this is V_i ∩ C_i (Eq. 13). Only neighbours with ||p_i - p_j|| < r_i + r_j
-matter. ``mode="full"`` is the plain Voronoi partition of the domain rectangle Q.
-
-Optionally, obstacle discs are removed from every cell (``obstacles=``; default: none).
-Their arcs are static boundary pieces (no gradient term).
-
-Boundary forces (docs/design.md §4, the corrected gradient generalising Eq. 30-37): the cost
-J = sum_k T_k^2 / E_k - 2 c sum_k T_k has grad_{p_i} J = sum over the pieces Gamma of dOmega_i
-moving with p_i of 2 (R_i - R_o(Gamma)) F_Gamma, o(Gamma) the owner of the other side
-(neighbour j, or "uncovered" with ratio c). The moving pieces are bisectors with neighbours,
-F = ∫ phi (q - p_i) / ||p_j - p_i|| ds, and arcs of i's own sensing circle,
-F = ∫ phi (q - p_i) / r_i ds; ``LocalCell.boundary_force`` holds them by owner.
-
-Units: positions, radii in m; workloads and areas in m^2 (phi is dimensionless).
-
-Degenerate input:
-
-* coincident agents (distance < ``COINCIDENT_M``): :func:`partition` and
-  :func:`cost_gradient` raise :class:`~agent.errors.CoverageError`; :func:`local_cell`
-  ignores such a neighbour (listed in ``LocalCell.ignored``) so a controller keeps running.
-* empty cell or zero workload (only possible when an obstacle covers the agent): workload 0
-  and the centroid is the agent's own position.
+Units: m and m^2 (phi dimensionless). Coincident agents (closer than ``COINCIDENT_M``):
+:func:`partition` raises :class:`~agent.errors.CoverageError`, :func:`local_cell` ignores the
+neighbour (``LocalCell.ignored``). An empty cell (an obstacle covering the agent): workload 0, the
+centroid the agent's position.
 """
 
 from __future__ import annotations
@@ -55,23 +31,10 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from agent.consensus import consensus_gradient
 from agent.errors import CoverageError
 
-__all__ = [
-    "COINCIDENT_M",
-    "MODES",
-    "STATIC",
-    "UNCOVERED",
-    "BoundaryPiece",
-    "GaussianMixture",
-    "LocalCell",
-    "Partition",
-    "cost_gradient",
-    "load_kernel",
-    "local_cell",
-    "partition",
-]
+__all__ = ["COINCIDENT_M", "MODES", "STATIC", "UNCOVERED", "BoundaryPiece", "GaussianMixture", "LocalCell",
+           "Partition", "load_kernel", "local_cell", "partition"]
 
 MODES = ("sensing", "full")
 COINCIDENT_M = 1e-9
@@ -192,14 +155,10 @@ class GaussianMixture:
 
 
 class BoundaryPiece(NamedTuple):
-    """One oriented piece of dOmega_i (counter-clockwise w.r.t. Omega_i).
-
-    ``kind`` is "segment" (from ``start`` to ``end``) or "arc" (of the circle ``center``,
-    ``radius``, angles ``theta0`` -> ``theta1`` rad, increasing = counter-clockwise).
-    ``owner``: neighbour index owning the other side, ``UNCOVERED`` (-1) or ``STATIC`` (-2,
-    domain edge, obstacle or a neighbour's sensing circle: no gradient term).
-    ``moving``: the piece moves with p_i (bisector or own sensing arc).
-    """
+    """One piece of dOmega_i, counter-clockwise: a "segment" ``start`` -> ``end`` or an "arc" of the
+    circle ``center``, ``radius`` from ``theta0`` to ``theta1`` (rad, increasing). ``owner`` of the
+    other side: a neighbour index, ``UNCOVERED`` or ``STATIC`` (no gradient term); ``moving``: it
+    moves with p_i (bisector or own arc)."""
 
     kind: str
     start: tuple
@@ -214,16 +173,11 @@ class BoundaryPiece(NamedTuple):
 
 @dataclass(frozen=True, slots=True, eq=False)
 class LocalCell:
-    """Agent i's cell Omega_i from its own and its neighbours' positions (Eq. 14-16).
-
-    ``workload`` T_i = ∫_{Omega_i} phi (m^2, Eq. 15), ``area`` (m^2), ``centroid`` (2,) the
-    phi-weighted centroid (m; the agent's own position when the workload is 0).
-    ``neighbour_positions`` (M, 2) m: the neighbours the cell was computed from;
-    ``neighbours``: their indices sharing a moving boundary piece, ``ignored``: those ignored
-    as coincident. ``boundary_force`` (M + 1, 2), m: row j = sum of F_Gamma over the moving
-    pieces whose other side neighbour j owns, row M = over own arcs bordering uncovered space
-    (docs/design.md §4); agent/consensus.py turns them into the gradient.
-    """
+    """Agent i's cell Omega_i (Eq. 14-16): ``workload`` T_i (m^2, Eq. 15), ``area`` (m^2), the
+    phi-weighted ``centroid`` (m; the own position at workload 0), ``neighbour_positions`` (M, 2)
+    it was computed from, ``neighbours`` their indices sharing a moving piece, ``ignored`` the
+    coincident ones, ``boundary_force`` (M + 1, 2) m: row j the F_Gamma of the moving pieces
+    neighbour j owns the other side of, row M of the own arcs bordering uncovered space."""
 
     position: np.ndarray
     radius_m: float
@@ -401,28 +355,13 @@ def _check_coincident(pos):
 # public API
 
 
-def local_cell(
-    p_i,
-    r_i: float,
-    neighbour_positions,
-    neighbour_radii,
-    density: GaussianMixture,
-    domain,
-    mode: str = "sensing",
-    *,
-    obstacles: Sequence = (),
-) -> LocalCell:
-    """Agent i's cell, workload, area, centroid and boundary forces from local knowledge.
-
-    ``p_i`` (2,) m, ``r_i`` sensing radius m (unused in ``full`` mode but validated),
-    ``neighbour_positions`` (M, 2) m and ``neighbour_radii`` (M,) m of the neighbours i knows
-    (any superset of the relevant ones; others are pruned), ``density`` phi, ``domain``
-    (xmin, ymin, xmax, ymax) m, ``mode`` "sensing" (Eq. 12-14) or "full" (plain Voronoi),
-    ``obstacles``: ((x, y), radius) discs excluded from the cell (default none). Arrays or
-    plain floats and lists (the controller's) alike. A neighbour closer than ``COINCIDENT_M``
-    to p_i is ignored (``.ignored``) so a controller keeps running; the gradient of the cost
-    is :func:`agent.consensus.consensus_gradient` of the result.
-    """
+def local_cell(p_i, r_i: float, neighbour_positions, neighbour_radii, density: GaussianMixture, domain,
+               mode: str = "sensing", *, obstacles: Sequence = ()) -> LocalCell:
+    """Agent i's cell from local knowledge: ``p_i`` (2,) m, ``r_i`` sensing radius m (validated
+    in ``full`` mode too), ``neighbour_positions`` (M, 2) m and ``neighbour_radii`` (M,) m of the
+    neighbours i knows (any superset of the relevant ones), ``density`` phi, ``domain`` (xmin,
+    ymin, xmax, ymax) m, ``mode``, ``obstacles`` ((x, y), radius) discs excluded from the cell.
+    Arrays or plain floats and lists alike."""
     _check_mode(mode)
     _check_density(density)
     dom = _check_domain(domain)
@@ -446,22 +385,10 @@ def local_cell(
     return _cell(px, py, r, pn, rn, density, dom, mode, _check_obstacles(obstacles))
 
 
-def partition(
-    positions,
-    radii,
-    density: GaussianMixture,
-    domain,
-    mode: str = "sensing",
-    *,
-    obstacles: Sequence = (),
-) -> Partition:
-    """Modified Voronoi partition of all agents (Eq. 12-14; ``full``: plain Voronoi of Q).
-
-    ``positions`` (N, 2) m inside ``domain`` = (xmin, ymin, xmax, ymax) m, ``radii`` (N,)
-    sensing radii m, ``density`` phi, ``obstacles`` ((x, y), radius) discs excluded from the
-    cells (default none). Returns workloads T_i (Eq. 15, m^2), areas (m^2) and phi-weighted
-    centroids (m). Coincident agents raise :class:`CoverageError`.
-    """
+def partition(positions, radii, density: GaussianMixture, domain, mode: str = "sensing", *,
+              obstacles: Sequence = ()) -> Partition:
+    """The partition of all agents (Eq. 12-15): ``positions`` (N, 2) m inside ``domain``, ``radii``
+    (N,) m, the rest as for :func:`local_cell`; coincident agents raise :class:`CoverageError`."""
     pos, rad, dom, obs = _check_all(positions, radii, density, domain, mode, obstacles)
     n = len(pos)
     cells, others_all, nbrs = [], [], []
@@ -478,44 +405,6 @@ def partition(
     for a in (workloads, areas, centroids):
         a.setflags(write=False)
     return Partition(mode, workloads, areas, centroids, tuple(nbrs), tuple(cells), tuple(others_all))
-
-
-def cost_gradient(
-    i: int,
-    positions,
-    radii,
-    ratios,
-    density: GaussianMixture,
-    domain,
-    mode: str = "sensing",
-    target_ratio: float = 0.0,
-    *,
-    obstacles: Sequence = (),
-) -> np.ndarray:
-    """grad_{p_i} J (2,) of J = sum_k T_k^2/E_k - 2c sum_k T_k (docs/design.md §4; Eq. 37 when
-    c = 0), the exact reading of Eq. 33 (agent/consensus.py).
-
-    ``ratios`` (N,) R_k = T_k / E_k as agent i knows them (any unit; the result is in that
-    unit x m), ``target_ratio`` c: the ratio assigned to uncovered space.
-    """
-    pos, rad, dom, obs = _check_all(positions, radii, density, domain, mode, obstacles)
-    n = len(pos)
-    if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not (0 <= i < n):
-        raise _fail("i", f"an agent index in [0, {n})", repr(i))
-    rat = np.asarray(ratios, dtype=float)
-    if rat.shape != (n,):
-        raise _fail("ratios", f"shape ({n},)", f"shape {rat.shape}")
-    if not np.isfinite(rat).all():
-        raise _fail("ratios", "finite values", rat.tolist())
-    try:
-        c = float(target_ratio)
-    except (TypeError, ValueError):
-        raise _fail("target_ratio", "a finite number", repr(target_ratio)) from None
-    if not math.isfinite(c):
-        raise _fail("target_ratio", "a finite number", target_ratio)
-    others = np.delete(np.arange(n), i)
-    cell = _cell(float(pos[i, 0]), float(pos[i, 1]), float(rad[i]), pos[others], rad[others], density, dom, mode, obs)
-    return np.array(consensus_gradient(cell, rat[i], rat[others], c, bisector="exact"))
 
 
 def _check_all(positions, radii, density, domain, mode, obstacles):
@@ -538,10 +427,8 @@ _kernel_fn = None
 
 
 def _kernel():
-    """The compiled kernel, loaded by one call on a lone agent's cell: from numba's cache in
-    agent/__pycache__ (~0.3 s with numba's start-up), or compiled and cached there once per
-    checkout (~25 s of CPU). Processes starting together (a swarm of agents) take turns under
-    a file lock, so one compiles and the others load its cache instead of all compiling."""
+    """The compiled kernel, loaded from numba's cache or compiled into it by one call on a lone
+    agent's cell, under a file lock: of processes starting together one compiles, the others load."""
     global _kernel_fn
     if _kernel_fn is None:
         from agent import _coverage_kernel
@@ -555,11 +442,8 @@ def _kernel():
 
 
 def load_kernel() -> None:
-    """Load the numba kernel now. Every controller does, when it is built
-    (``agent.controllers.Controller``), so that no control step compiles or loads it (a compile
-    there would miss the lockstep reply deadline: agents build their controller before they
-    declare themselves alive); other users load it with their first cell. A process that
-    computes no cell (the world of the Zenoh engines) does not import numba at all."""
+    """Load the numba kernel now: every controller does when it is built, so that no control step
+    compiles or loads it (other users load it with their first cell)."""
     _kernel()
 
 
@@ -592,7 +476,7 @@ class _compile_lock:
 
 
 def _cell(px, py, r, pn, rn, density, dom, mode, obs) -> LocalCell:
-    """The one cell function behind ``local_cell``, ``partition`` and ``cost_gradient``
+    """The one cell function behind ``local_cell`` and ``partition``
     (validated input; ``pn``, ``rn``, ``obs`` float64 arrays in C order). The kernel's output
     vector: header (status, workload, area, centroid, p_i, #segments, #arcs, #ignored,
     #neighbours), force (m + 1, 2), pieces, ignored and neighbour indices; position, centroid

@@ -25,6 +25,7 @@ from agent.controllers import REFERENCE_RATE, ControllerConfig, make_controller,
 from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
 from world.truth import dynamics
+from tests.agent.reference_gradient import cost_gradient
 
 DT = 0.1
 D_SAFE = 50.0
@@ -59,7 +60,7 @@ def nominal_grad(i, pos, ratios, mode, c, bisector):
     """grad_{p_i} J from the coverage core (exact reading) or through agent.consensus (radial)."""
     rad = np.full(len(pos), 600.0)
     if bisector == "exact":
-        return coverage.cost_gradient(i, pos, rad, ratios, DENS, DOM, mode, c)
+        return cost_gradient(i, pos, rad, ratios, DENS, DOM, mode, c)
     part = coverage.partition(pos, rad, DENS, DOM, mode)
     o = list(part.others[i])
     return np.array(consensus_gradient(part.cells[i], ratios[i], np.asarray(ratios)[o], c, bisector=bisector))

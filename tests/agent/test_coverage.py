@@ -22,11 +22,11 @@ from agent.coverage import (
     COINCIDENT_M,
     GaussianMixture,
     LocalCell,
-    cost_gradient,
     local_cell,
     partition,
 )
 from agent.errors import CoverageError
+from tests.agent.reference_gradient import cost_gradient
 
 
 def _grad(*args, **kw):
