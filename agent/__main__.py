@@ -4,30 +4,22 @@
 from __future__ import annotations
 
 import os
-import signal
 import sys
 
 
 def _die_with_launcher_from_the_start() -> None:
-    """Linux: when started by a launcher (``--parent PID`` = our parent), ask the kernel to
-    SIGKILL us when it exits, before the imports below (numpy, zenoh, the numba kernel take
-    seconds on a loaded machine, during which no parent poll runs). ``agent.node`` does the
-    same again after parsing (it also covers other entry points)."""
+    """Started by a launcher (``--parent PID`` = our parent): die with it from before the imports
+    below, which take seconds on a loaded machine (``agent.node`` asks again after parsing)."""
     argv = sys.argv[1:]
-    if not sys.platform.startswith("linux") or "--parent" not in argv:
+    if "--parent" not in argv:
         return
     try:
         pid = int(argv[argv.index("--parent") + 1])
     except (ValueError, IndexError):
         return  # argparse reports it below
-    if pid != os.getppid():
-        return
-    try:
-        import ctypes
+    from agent.cliargs import die_with_parent
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+    die_with_parent(pid)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Command-line parsing shared by the entry points (``python -m agent``, ``auvswarm``,
 ``python -m world``): bad input is one line naming the argument, the expected and the
-found value, and exit code 2; never a usage dump or a traceback.
+found value, and exit code 2; never a usage dump or a traceback. And ``die_with_parent``,
+the ``--parent`` option's kernel side.
 
 ``ArgParser`` is ``argparse.ArgumentParser`` with that ``error``; its subparsers inherit it.
 The value types (``integer``, ``number``, ``checked``) word their failures
@@ -13,12 +14,14 @@ from __future__ import annotations
 import argparse
 import difflib
 import math
+import os
 import re
+import signal
 import sys
 from collections.abc import Callable
 from typing import NoReturn
 
-__all__ = ["ArgParser", "integer", "number", "checked", "EXIT_USAGE"]
+__all__ = ["ArgParser", "integer", "number", "checked", "die_with_parent", "EXIT_USAGE"]
 
 EXIT_USAGE = 2  # bad input: the command cannot start as given
 
@@ -104,3 +107,25 @@ def checked(check: Callable[[str], str]) -> Callable[[str], str]:
 
     parse.__name__ = getattr(check, "__name__", "value")
     return parse
+
+
+PR_SET_PDEATHSIG, PR_SET_NAME = 1, 15
+
+
+def prctl(option: int, arg) -> None:
+    """Linux ``prctl(option, arg)``; nothing elsewhere or where it fails."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(option, arg, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Linux: the kernel SIGKILLs this process as soon as its parent exits (``PR_SET_PDEATHSIG``),
+    even in a long import or step where no poll runs; only if ``parent_pid`` is the parent."""
+    if os.getppid() == parent_pid:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))

@@ -1,43 +1,21 @@
 """The agent launcher ("zygote"): one process that imports the agent's heavy modules once and
-forks one child per agent (docs/architecture.md "Processes", docs/zenoh.md "Shutdown and
-processes").
+forks one child per agent (docs/architecture.md, "Processes"; docs/zenoh.md, "Shutdown and processes").
 
-Why. An agent process started with ``python -m agent`` spends most of its start-up before
-its first control step importing numpy, daqp and zenoh and loading the numba coverage
-kernel from its cache (``bench/startup.py``: about 0.7 s of CPU each); N agents started
-together pay it N times on the same cores. The launcher pays it once: ``python -m
-agent.launcher --parent WORLD_PID --run RUN`` imports ``agent.__main__`` (``agent.node``,
-``bus.session``), ``agent.controllers`` and ``agent.safety`` (with daqp, the QP solver of
-``agent.qp``: every module an agent process imports), loads the kernel
-(``agent.coverage.load_kernel``), freezes the garbage collector's heap (``gc.freeze``: the
-children's collections do not write to the shared pages) and then forks on request. A child
-runs ``agent.__main__.cli(argv)`` exactly as ``python -m agent ARGV`` would and leaves with
-``os._exit`` (no interpreter teardown, as the entry point skips its garbage collection).
+``python -m agent.launcher --parent WORLD_PID --run RUN`` imports what every agent process imports
+and loads the numba kernels (``preload``), freezes the collector's heap (``gc.freeze``) and forks
+on request; a child runs ``agent.__main__.cli(argv)`` and leaves with ``os._exit``. It forks only
+while single-threaded (no Zenoh session, no event loop, no thread: docs/zenoh.md).
 
-Fork safety. The launcher never opens a Zenoh session, never runs an event loop and starts
-no thread; before every fork it checks that it is single-threaded (``/proc/self/task``) and
-refuses otherwise (a fork of a threaded process, e.g. one holding a Zenoh runtime, can hang
-the child). Each child opens its own session, as a ``python -m agent`` process does.
-``OPENBLAS_NUM_THREADS=1`` is set before numpy loads, so OpenBLAS starts no thread pool;
-the numba kernel is not parallel (no threading layer is started).
+Protocol (the world's side is :class:`Launcher`): on stdin one JSON object per line,
+``{"argv": [...], "name": "agent-K"}`` (a credentials *file path*, never a password); on stdout
+``ready PID SECONDS`` once the imports are done, ``spawned PID`` per request in order, ``exit PID
+CODE`` when a child ended (CODE as ``subprocess.Popen.returncode``), ``error TEXT`` for a request
+it could not serve. The children inherit the launcher's stderr (the world's) and are named
+``agent-K`` (``/proc/PID/comm``).
 
-Protocol (the world's side is :class:`Launcher`): requests on the launcher's stdin, one JSON
-object per line, ``{"argv": [...], "name": "agent-K"}`` (the agent's command-line arguments:
-a credentials *file path*, never a password); replies on its stdout, one line each:
-``ready PID`` once the imports are done, ``spawned PID`` per request (in request order), ``exit
-PID CODE`` when a child has ended (CODE as ``subprocess.Popen.returncode``: negative for a
-signal), ``error TEXT`` for a request it could not serve. The children inherit the
-launcher's stderr (the world's): an agent's start-up error is its one line there, and its
-exit code comes back as ``exit``.
-
-Lifetime. The launcher dies with the world (``prctl(PR_SET_PDEATHSIG)``, and a poll of its
-parent), and every child with the launcher (``agent.node`` asks the kernel the same for its
-parent, the launcher); the world fails the run with a clear error when the launcher is gone
-(:meth:`Launcher.check`). At the end of its stdin the launcher SIGKILLs the children still
-running, reaps them and exits. SIGINT (Ctrl-C reaches the whole process group) is ignored by
-the launcher itself: the world shuts its agents down in order.
-
-Children are named ``agent-K`` (``/proc/PID/comm``); their command line is the launcher's.
+Lifetime: the launcher dies with the world, every child with the launcher (``PR_SET_PDEATHSIG``,
+``agent.cliargs.die_with_parent``, and a poll of the parent); at the end of its stdin it SIGKILLs
+and reaps its children. It ignores SIGINT.
 """
 
 from __future__ import annotations
@@ -50,11 +28,11 @@ import subprocess
 import sys
 import time
 
+from agent.cliargs import PR_SET_NAME, PR_SET_PDEATHSIG, ArgParser, integer, prctl
+
 __all__ = ["Launcher", "LauncherError", "Child", "serve"]
 
 PARENT_POLL_S = 0.2
-_PR_SET_PDEATHSIG = 1
-_PR_SET_NAME = 15
 
 
 class LauncherError(RuntimeError):
@@ -62,17 +40,6 @@ class LauncherError(RuntimeError):
 
 
 # --- the launcher process -----------------------------------------------------------------------
-
-
-def _prctl(option: int, arg) -> None:
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(option, arg, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
 
 
 def _threads() -> int:
@@ -106,7 +73,7 @@ def _child(argv: list[str], name: str, wake_fds: tuple[int, int]) -> None:
     """The forked child: an agent process running ``python -m agent ARGV``. Never returns."""
     code = 1
     try:
-        _prctl(_PR_SET_NAME, name.encode()[:15])
+        prctl(PR_SET_NAME, name.encode()[:15])
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
@@ -140,7 +107,7 @@ def _child(argv: list[str], name: str, wake_fds: tuple[int, int]) -> None:
 
 def serve(parent_pid: int) -> int:
     """The launcher's main loop (module docstring); returns its exit code."""
-    _prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL))
+    prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL))
     if os.getppid() != parent_pid:
         print(f"agent launcher: --parent: expected the launching process {os.getppid()}, found {parent_pid}",
               file=sys.stderr, flush=True)
@@ -380,9 +347,6 @@ class Launcher:
             self.pump(min(left, 0.2))
         return out
 
-    def spawn(self, argv: list[str], name: str) -> Child:
-        return self.spawn_many([(argv, name)])[0]
-
     def close(self, timeout_s: float = 5.0) -> None:
         """End the launcher (it SIGKILLs children still running) and reap it."""
         try:
@@ -399,8 +363,6 @@ class Launcher:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from agent.cliargs import ArgParser, integer
-
     p = ArgParser(prog="python -m agent.launcher",
                   description="Fork agent processes for a world (started by the world; reads requests on stdin).")
     p.add_argument("--parent", dest="parent_pid", type=integer(1), required=True, metavar="PID")

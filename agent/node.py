@@ -1,43 +1,24 @@
-"""The AUV process: bus in, controller step, bus out (docs/design.md §3; no math here).
+"""The AUV process: bus in, controller step, bus out (docs/architecture.md, "Processes"; no math here).
 
-Layers, outside in:
+:func:`main` runs :func:`run_agent` under ``asyncio.run``: a client session with the run identity
+(``--credentials FILE``, ``bus.credentials``), the run's ``config`` fetched from the world by a
+query (so a restarted agent can join with only the run id and an endpoint) and checked against its
+digest, the controller built from it as ``inproc`` does, the subscribers, *then* the liveliness
+token ``auvswarm/v1/<run>/alive/<id>`` (docs/zenoh.md: a put sent before the subscription has
+propagated is lost), and one ``asyncio.TaskGroup``:
 
-* ``python -m agent`` / ``auvswarm agent`` parse the command line into :class:`AgentOptions`
-  and call :func:`main`, which asks the kernel to kill the process with its parent (Linux)
-  and runs :func:`run_agent` under ``asyncio.run``;
-* :func:`run_agent` opens a client session (always closed) with its run identity
-  (``--credentials FILE``: ``bus.credentials``; the world admits no one without one),
-  fetches the run's ``config``
-  from the world (a Zenoh query, so a restarted agent can join a running run with only
-  the run id and an endpoint): its ``agent.setup.AgentSetup``, checked against the
-  message's digest; builds the controller from it as ``inproc`` does, declares its
-  subscribers, *then* its liveliness token ``auvswarm/v1/<run>/alive/<id>`` (docs/zenoh.md:
-  a put sent before the subscription has propagated is lost; the world sends only after it
-  sees the token), and runs one ``asyncio.TaskGroup``:
+- ``control``: on a control thread blocking in a Zenoh channel (``bus.session.subscribe_blocking``:
+  no Python on Zenoh's threads, no event-loop hop), decode each observation,
+  ``agent.setup.step_timed``, publish the command. Lockstep: FIFO, one command per observation;
+  realtime: only the newest observation waits (``latest=True``);
+- ``watch_world``: exit when the world's token disappears for ``WORLD_GRACE_S`` or never appears
+  within the join timeout;
+- ``watch_parent``: exit when the parent process changes, polled every ``PARENT_POLL_S`` (on
+  Linux the kernel also ends the agent with its parent: ``agent.cliargs.die_with_parent``);
+- ``watch_stop``: exit on the world's ``stop`` message.
 
-  - ``control``: decode each observation, ``agent.setup.step_timed`` (the controller reads
-    no clock), publish the command, on a control thread that blocks in a Zenoh channel
-    (``bus.session.subscribe_blocking``): no Python on Zenoh's threads and no event-loop hop
-    between an observation and its step, while the event loop (watchers, signals) stays
-    idle on the main thread. Lockstep (the setup's ``engine`` is not ``"realtime"``): a FIFO
-    channel, one command per observation, in order. Realtime: a channel that holds only the
-    newest observation (``latest=True``): the agent steps as soon as one arrives, and an
-    observation that arrives during a step replaces any older one still waiting, so the
-    command answers the newest state one step's compute after it arrived (README
-    *Scaling*: an own control timer added up to one period of phase to every command);
-  - ``watch_world``: exit when the world's token disappears for 0.5 s (world killed: the
-    socket closes at once; world frozen: after the lease, about 1 s) or never appears within
-    the join timeout;
-  - ``watch_parent``: exit when the parent process changes (the launcher died: orphans
-    are re-parented), polled every second (on Linux the kernel ends the agent with its
-    parent at once, ``_die_with_parent``: the poll is the portable path, and a 10 Hz poll
-    cost each agent's event loop about 0.1 ms of CPU per tick at N = 100, README *Scaling*);
-  - ``watch_stop``: exit on the world's ``stop`` message.
-
-SIGINT/SIGTERM (loop signal handlers) end the group too. On the way out the agent sends
-``bye``, undeclares its token and closes the session.
-
-Exit codes: 0 stop or signal, 1 startup/config error, 3 world or parent lost.
+SIGINT/SIGTERM end the group too. On the way out the agent sends ``bye``, undeclares its token
+and closes the session. Exit codes: 0 stop or signal, 1 startup/config error, 3 world or parent lost.
 """
 
 from __future__ import annotations
@@ -52,24 +33,14 @@ import threading
 import time
 from dataclasses import dataclass
 
+from agent.cliargs import die_with_parent
 from agent.setup import AgentSetup, SetupError, from_served, step_timed, tree_digest
 from bus import schema
 from bus.credentials import CredentialsError, Identity, load_identity
 from bus.keys import RunKeys, check_agent_id, check_run_id
 from bus.messages import Bye, Config, Diagnostics, Hello, Observation, Stop
-from bus.session import (
-    SessionError,
-    SubscriptionClosed,
-    check_endpoint,
-    client_config,
-    command_publisher,
-    declare_alive,
-    open_session,
-    query_bytes,
-    subscribe,
-    subscribe_blocking,
-    watch_liveliness,
-)
+from bus.session import (SessionError, SubscriptionClosed, check_endpoint, client_config, command_publisher,
+                         declare_alive, open_session, query_bytes, subscribe, subscribe_blocking, watch_liveliness)
 
 __all__ = ["AgentOptions", "AgentExit", "run_agent", "main", "EXIT_OK", "EXIT_ERROR", "EXIT_LOST"]
 
@@ -84,15 +55,11 @@ CONTROL_JOIN_S = 2.0
 
 @dataclass(frozen=True, slots=True)
 class AgentOptions:
-    """One agent process.
-
-    ``incarnation``: the restart count the world has for this agent (the launcher passes
-    it for scheduled restarts: ``AgentSetup.make_controller(incarnation)``, as in
-    ``InprocAgents``); ``None`` for a hand-started join, which then uses incarnation 1. ``parent_pid``: exit when ``os.getppid()`` differs
-    (``None``: the parent at start). ``join_timeout_s``: how long to wait for the world
-    (session, config, the world's token). ``identity``: this agent's credentials of the run
-    (``bus.credentials.load_identity``); ``None`` only against the benchmark's open world
-    (``bench/engines.py``, ``--no-credentials-for-benchmark``)."""
+    """One agent process. ``incarnation``: the world's restart count for this agent (seeds
+    ``AgentSetup.make_controller``; ``None`` for a hand-started join: 1). ``parent_pid``: exit when
+    ``os.getppid()`` differs (``None``: the parent at start). ``join_timeout_s``: how long to wait
+    for the world. ``identity``: this agent's credentials of the run; ``None`` only against the
+    benchmark's open world (``--no-credentials-for-benchmark``)."""
 
     agent_id: int
     run: str
@@ -206,7 +173,6 @@ class _Node:
         self.realtime = setup.engine == "realtime"
         self.rejected = 0
         self.encode_errors = 0
-        self.steps = 0
         self.last_k = -1
         self.control_thread: threading.Thread | None = None
         self.cmd_pub = command_publisher(session, keys.cmd(self.id))
@@ -232,7 +198,6 @@ class _Node:
 
     def step_and_publish(self, obs: Observation) -> None:
         d = step_timed(self.controller, obs)
-        self.steps += 1
         self.last_k = obs.k
         try:
             data = schema.encode(d)
@@ -405,29 +370,13 @@ async def _serve(opts: AgentOptions, session, keys: RunKeys, stop: asyncio.Event
     return code
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Linux: the kernel SIGKILLs this process as soon as its parent exits
-    (``prctl(PR_SET_PDEATHSIG)``), even while it is busy in a long import (building the
-    controller takes seconds on a loaded machine) or a step, where the parent poll cannot
-    run; the poll stays as the portable path. Only for the real parent (``--parent`` may
-    name another process)."""
-    if not sys.platform.startswith("linux") or os.getppid() != parent_pid:
-        return
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # the parent poll still applies; a parent gone before the prctl is seen by _check_parent
-
-
 def main(opts: AgentOptions, *, join: bool = False) -> int:
     """Run the agent process (``python -m agent``, ``auvswarm agent``); returns the exit code.
 
     ``join``: started by hand to rejoin a running run (incarnation 1 unless given)."""
     if join and opts.incarnation is None:
         opts = dataclasses.replace(opts, incarnation=1)
-    _die_with_parent(opts.parent_pid if opts.parent_pid is not None else os.getppid())
+    die_with_parent(opts.parent_pid if opts.parent_pid is not None else os.getppid())
     return asyncio.run(run_agent(opts))
 
 
