@@ -1,59 +1,17 @@
 """The consensus gradient of Eq. 37-38 (grad_{p_i} J, docs/design.md §4) from one agent's cell,
-under three readings of the boundary velocity.
+under three readings of the bisector's velocity in Eq. 33 (``agent.bisector_force``;
+docs/mathematics.md, "Which boundary velocity" and "Large swarms"):
 
-Eq. 33 writes dT_k/dp_i = ∮ phi n_k^T (dq/dp_i) ds and never says what dq/dp_i is on a
-bisector. Three readings, selectable (``agent.bisector_force``):
+``exact``   the true velocity of the Voronoi boundary (Cortés et al.): F_ij = ∫ phi (q - p_i) / d_ij ds
+            = 1/2 (∫ phi ds) n_ij + (1/d_ij) (∫ phi s ds) t_ij (s: arc length from the pair's
+            axis), the exact gradient of J = sum T^2/E - 2c sum T.
+``radial``  the bisector moves with the pair's midpoint, dq/dp_i = I/2:
+            F_ij^rad = (F_ij . n_ij) n_ij (no rotation term; not a gradient).
+``capped``  the exact force with its rotation term F_ij^t cut to at most |F_ij . n_ij|.
 
-``exact``
-    The true velocity of the Voronoi boundary (Cortés et al.): on the bisector with j,
-    n_ij^T dq/dp_i = (q - p_i)^T / d_ij, so
-    F_ij = ∫ phi (q - p_i) / d_ij ds = 1/2 (∫ phi ds) n_ij + (1/d_ij) (∫ phi s ds) t_ij,
-    where s is arc length along the bisector from the foot of the pair's axis. This is the
-    exact gradient of J = sum T^2/E - 2c sum T (docs/design.md §4), J is a Lyapunov function of the
-    continuous-time PD law (Eq. 25-29).
-
-``radial``
-    The bisector moves with the midpoint of the pair, dq/dp_i = I/2: the exact normal
-    displacement for motion along the pair's axis n_ij = (p_j - p_i)/d_ij, without the
-    rotation of the bisector. F_ij^rad = (F_ij . n_ij) n_ij = 1/2 (∫ phi ds) n_ij.
-    An overloaded agent backs away from its less loaded neighbours along their axes and an
-    underloaded one closes in, which disperses a cluster.
-
-``capped``
-    The exact force with its rotation term bounded by its translation term:
-    F_ij^cap = (F_ij . n_ij) n_ij + min(1, |F_ij . n_ij| / |F_ij^t|) F_ij^t, F_ij^t the rotation
-    term (1/d_ij)(∫ phi s ds) t_ij. Where the rotation term is the smaller (a spread swarm
-    near balance) it is the exact gradient; where it dominates (a bisector much longer than
-    the pair's distance: the clustered start, a pair held at d_safe by the barrier) it is cut
-    to the translation term's size, |F^cap| <= sqrt(2) |F^rad|. The ratios still respond
-    to the bisector's rotation, so next to a close pair its fastest mode can be beyond what
-    the sampled loop holds (README "Larger swarms"): ``agent.stiffness_cap`` and
-    :func:`stiffness` bound it.
-
-Why the radial field is not enough at N = 50 (README "Larger swarms"): it is not a gradient.
-Linearised about a balanced configuration (all R equal) the nominal field is
-(2 / unit) B G, G = dR/dP the exact response of the ratios and B the force rows; the modes
-are the eigenvalues mu of k_p (2 / unit) G B, each one x'' = -mu x - k_d x'. With the exact
-rows B = G^T (up to the unit), G G^T is positive semi-definite and no mode diverges. With the
-radial rows G B = G_n G_n^T + G_t G_n^T (G_t the rotation part of the response) is not: at
-N = 50 balanced configurations have real mu < 0 (growth about 0.004-0.15 /s), a static
-divergence that no choice of k_p, k_d or the unit removes (a negative eigenvalue stays
-negative under any positive scaling); at N = 5 and 20 none were found. The capped rows equal
-the exact ones on all but the few bisectors whose rotation term dominates, and were measured
-stable at the same configurations.
-
-Why both: the rotation term (1/d) ∫ phi s ds grows like L^2 / d for a bisector of length L
-between agents d apart. From the paper's start (five AUVs within +-300 m in a 5000 m square,
-every bisector a ray to the border) it makes the consensus mode so stiff (k_p lambda_max of the
-Hessian ~1e3 s^-2, ``python -m bench.stiffness``) that the paper's sampled PD law
-(Delta t = 0.1 s, k_p = 0.5, k_d = 1; stable only below ~20 s^-2) relay-oscillates at the
-actuator box around a balanced *cluster* and never converges; the radial field keeps k_p lambda
-below 1 s^-2 there and reproduces the paper's experiments (README "Results"). Arcs of the own
-sensing circle translate rigidly with p_i, so their forces are the same in every reading.
-
-The input is the cell of :func:`agent.coverage.local_cell`: its ``boundary_force`` rows F_j
-(bisector with neighbour j) and F_M (own arcs bordering uncovered space), its position and
-the neighbour positions it was computed from.
+Arcs of the own sensing circle translate rigidly with p_i: the same force in every reading. The
+input is an ``agent.coverage.LocalCell``: ``boundary_force`` rows F_j (bisector with neighbour j)
+and F_M (own arcs bordering uncovered space), its position and its neighbours' positions.
 """
 
 from __future__ import annotations
@@ -118,16 +76,10 @@ def consensus_gradient(cell, own_ratio: float, neighbour_ratios, target_ratio: f
 
 def stiffness(cell, own_capability: float, neighbour_capabilities, *, bisector: str = "exact") -> float:
     """S_i (m^2) bounding agent i's own block of the linearised nominal field about a balanced
-    state: || d(k_p grad_{p_i} J) / d p_i || <= 2 k_p S_i / unit^2 (s^-2, J in workload units).
-
-    About a balanced state (all R equal) d grad_{p_i} J = sum_Gamma 2 f_Gamma (dR_i - dR_o)
-    (Eq. 37, the rows f of the chosen reading), and moving p_i alone changes T_i by
-    (sum_Gamma F_Gamma) . dp_i and a neighbour's T_j by -F_ij . dp_i (the exact boundary
-    forces F: docs/design.md §4), so S_i = sum_Gamma |f_Gamma| (|sum F| / E_i + |F_Gamma| / E_o),
-    E_o the neighbour's capability (an own arc borders uncovered space, whose R is fixed: no
-    second term). The rows' norms: exact |F|, radial |F . n|, capped sqrt((F . n)^2 +
-    min(|F^t|, |F . n|)^2) (module docstring). ``agent.stiffness_cap`` uses it
-    (agent/controllers.py)."""
+    state, || d(k_p grad_{p_i} J) / d p_i || <= 2 k_p S_i / unit^2 (s^-2):
+    S_i = sum_Gamma |f_Gamma| (|sum F| / E_i + |F_Gamma| / E_o), f the rows of the reading
+    (exact |F|, radial |F . n|, capped sqrt((F . n)^2 + min(|F^t|, |F . n|)^2)), E_o the
+    neighbour's capability (no second term for an own arc). For ``agent.stiffness_cap``."""
     if bisector not in BISECTOR_FORCES:
         raise CoverageError(f"bisector: expected one of {BISECTOR_FORCES}, found {bisector!r}")
     rows = cell.boundary_force.tolist()

@@ -8,14 +8,11 @@
               neighbours (no CBF); actuator box and velocity ZCBF only.
 ``cbf_only``  Lloyd's nominal through the full safety QP (no workload consensus).
 
-A controller is a deterministic object: its state is the neighbour table (latest packet per
-sender), the QP's warm start and active sets, and its own ``numpy.random.Generator``. It reads
-no clock and does no I/O; the engine measures its compute time.
+A controller is deterministic: its state is the neighbour table, the filter's active sets and
+its own ``numpy.random.Generator``; it reads no clock and does no I/O.
 
-Units: the controller measures workloads in units of ``AgentParams.workload_unit_m2``
-(T_i [unit] = T_i [m^2] / unit), so R_i = T_i / E_i is in the same unit and J (docs/design.md §4) is
-``sum T_k^2 / E_k - 2 c sum T_k`` in unit^2. Its gradient in unit^2/m is the coverage core's
-boundary formula (R in units, F in m) divided by the unit.
+Units: workloads in units of ``AgentParams.workload_unit_m2`` (docs/design.md §4), so R_i = T_i / E_i
+and J are in that unit (unit^2) and the gradient in unit^2/m is the coverage core's (m) over the unit.
 """
 
 from __future__ import annotations
@@ -51,23 +48,15 @@ class ControllerConfig:
     mode: str = "full"
     target_ratio: float = 0.0  # c, in workload units
     workload_obstacles: tuple[Obstacle, ...] = ()  # obstacle interiors excluded from Q
-    failsafe: FailsafeParams = FailsafeParams()  # the engine's failsafe contract (README "The failsafe")
+    failsafe: FailsafeParams = FailsafeParams()  # the engine's failsafe contract (docs/failsafe.md)
 
 
 def failsafe_envelope(p, v, t_free: float, fs: FailsafeParams) -> tuple[tuple[float, float], float]:
-    """A disc (centre (m), radius (m)) holding every position, from now on, of a vehicle in
-    state (``p``, ``v``) that flies any command inside its box for at most ``t_free`` s and then
-    follows the failsafe contract (``FailsafeParams``: per-axis braking to a stop, held), under
-    the zero-order-hold double integrator of Eq. 10 and the box of Table 1.
-
-    Per axis (the box and the failsafe act on each axis alone): the largest coordinate ever
-    reached is max(x0, x_T + max(w_T, 0)^2 / (2 u_b)), x_T = x0 + v0 T + u T^2 / 2 and
-    w_T = v0 + u T after full thrust (u = ``u_max_mps2``; the stop point x + w|w| / (2 u_b)
-    increases with both x and w, which full thrust maximises together; before T the position
-    is convex in t under full thrust, so at most at an end), then braking at u_b =
-    ``u_brake_mps2``; the smallest likewise. The zero-order hold's last braking step goes at
-    most u step_s^2 / 8 beyond the continuous stop. The disc is the circle around the
-    rectangle of both axes' intervals (centre: near the predicted stop point)."""
+    """A disc (centre (m), radius (m)) holding every future position of a vehicle in state (``p``,
+    ``v``) that flies any box command for at most ``t_free`` s and then follows the failsafe
+    contract (``FailsafeParams``; docs/failsafe.md): per axis the farthest full thrust for T and
+    then braking at ``u_brake_mps2`` reach either way, plus the zero-order hold's last braking
+    step (at most u step_s^2 / 8); the circle around the rectangle of both axes' intervals."""
     T = max(0.0, float(t_free))
     u, ub = fs.u_max_mps2, fs.u_brake_mps2
     pad = u * fs.step_s * fs.step_s / 8.0
@@ -84,20 +73,15 @@ def failsafe_envelope(p, v, t_free: float, fs: FailsafeParams) -> tuple[tuple[fl
 
 
 REFERENCE_RATE = 3.0
-"""The smooth nominal's reference moves by at most this many u_max per second: fast enough to
-follow a gradient that stale neighbour information makes jump (at 1 u_max the reference lags
-and the swarm limit-cycles under 80 % dropout, ``python -m bench.nominal``), slow enough that
-one step can never reverse the command across the box (the bound in ``nominal_command``)."""
+"""The smooth nominal's reference moves by at most this many u_max per second (docs/mathematics.md,
+"A nominal a thruster can follow")."""
 
 
 def stopping_limits(px: float, py: float, neighbours, obstacles, edges, decel: float) -> list:
-    """Half-planes ``w . n <= c`` on the smooth nominal's desired velocity w (m/s), one per
-    neighbour, obstacle and edge of Q (``nominal_command``): n the unit vector from p = (``px``,
-    ``py``) toward it and ``c = sqrt(2 decel gap)``, the speed from which a vehicle braking at
-    ``decel`` (m/s^2) alone stops within the ``gap`` (m) left to it. ``neighbours``: (q_j, clearance)
-    with the centre q_j and the clearance the filter keeps to it (d_safe + margin + the staleness
-    margin); ``obstacles``: (centre, radius + d_safe + margin); ``edges``: (n_x, n_y, gap) with the
-    outward normal. A gap below 0 counts as 0 (w may then only move away)."""
+    """Half-planes ``w . n <= c`` on the smooth nominal's desired velocity w (m/s), one per disc of
+    ``neighbours`` and ``obstacles`` ((centre, clearance), m) and per edge (``edges``: outward
+    normal and gap): n the unit vector from (``px``, ``py``) toward it, ``c = sqrt(2 decel gap)``
+    the speed from which braking at ``decel`` (m/s^2) stops within the gap (below 0: 0)."""
     out = []
     two_a = 2.0 * decel
     for (qx, qy), clear in (*neighbours, *obstacles):  # a disc each: centre and clearance
@@ -111,11 +95,9 @@ def stopping_limits(px: float, py: float, neighbours, obstacles, edges, decel: f
 
 
 def _govern(wx: float, wy: float, limits) -> tuple[float, float]:
-    """The desired velocity (``wx``, ``wy``) inside every half-plane ``w . n <= c`` of ``limits``
-    (c >= 0, so w = 0 is inside all): the most violated one's excess normal component removed, up
-    to three times (w slides along a neighbour or an obstacle instead of stopping), then, if one
-    is still violated, w scaled by the least c / (w . n). Each step is a projection onto a convex
-    set holding 0, so ||w|| never grows."""
+    """(``wx``, ``wy``) inside every half-plane ``w . n <= c`` of ``limits`` (c >= 0): the most
+    violated one's excess removed, up to three times (w slides along instead of stopping), then w
+    scaled by the least c / (w . n); each step a projection onto a convex set holding 0."""
     for _ in range(3):
         worst, excess = None, 0.0
         for lim in limits:
@@ -138,37 +120,13 @@ def nominal_command(gx: float, gy: float, vx: float, vy: float, a: AgentParams, 
                     ) -> tuple[float, float, tuple[float, float] | None]:
     """The nominal command (m/s^2) for the cost gradient ``(gx, gy)`` (unit^2/m) at velocity
     ``(vx, vy)`` (m/s), by ``a.nominal``; returns (u_x, u_y, the new reference).
-
-    ``"paper"``: Eq. 38, u = -k_p grad J - k_d v (no reference: ``None``).
-
-    ``"smooth"``: Eq. 38 read as a velocity-reference PD. Eq. 38 is k_d (w - v) with
-    w = -(k_p / k_d) grad J, the velocity at which it commands nothing. The smooth law tracks
-    a reference v_r instead of w: w bounded in norm by v_ref = ``smooth_speed_fraction``
-    v_max, then kept inside the half-planes ``limits`` (``stopping_limits``: toward each
-    neighbour, obstacle and edge at most the speed from which braking alone at
-    ``smooth_stop_fraction`` u_max stops within the gap; ``_govern``), and v_r moved toward it
-    by at most a_r ``dt`` per step, a_r = ``REFERENCE_RATE``
-    u_max (``reference`` is the last step's v_r, ``dt`` the time since it; the first step
-    starts from v_r = v). The command u = k_d (v_r - v) is scaled into the actuator box,
-    u <- u min(1, u_max / max(|u_x|, |u_y|)) (direction kept). Where ||w|| <= v_ref, w moves
-    by less than a_r dt per step and u is inside the box (near the balanced state) this is
-    Eq. 38 exactly. Elsewhere the nominal is rate-bounded whatever the gradient does: one
-    step moves v_r by at most a_r dt and v by at most sqrt(2) u_max dt (the applied command
-    is in the box), so k_d (v_r - v) moves by at most k_d (a_r + sqrt(2) u_max) dt, and the
-    scaling onto the box (a radial retraction onto a square, Lipschitz constant at most
-    2 sqrt 2) by at most 2 sqrt 2 k_d (a_r + sqrt(2) u_max) dt: 1.87 m/s^2 with the paper's
-    values, less than the 2 f u_max = 2 m/s^2 of a full-box reversal (world.truth.metrics). In the transit the vehicle
-    settles at v_r (u -> 0) below the speed limit, so the velocity row of Eq. 48 is not driven
-    on and off. Needs k_d > 0 (the scenario checks it). The safety rows are the same for both
-    nominals (docs/design.md §4); the QP only sees another u_nom.
-
-    ``smooth_antiwindup`` (``Controller.step``): after the filter, v_r += (u - u_nom) / k_d, the
-    back-calculation of anti-windup. Where the filter overrides the nominal for a while (a row
-    pushing away from a stale neighbour), v_r would otherwise stay where the gradient wants it
-    while v is pushed elsewhere, and when the row lets go the nominal k_d (v_r - v) would jump to
-    the opposite side of the box; taken up, the next nominal starts from the applied command and
-    the bound above holds across the release. Where the filter changes nothing, v_r is unchanged.
-    """
+    ``"paper"``: Eq. 38, u = -k_p grad J - k_d v (reference ``None``). ``"smooth"``: Eq. 38 as a
+    velocity-reference PD, u = k_d (v_r - v) scaled into the box, v_r following
+    w = -(k_p / k_d) grad J (bounded by ``smooth_speed_fraction`` v_max, kept inside ``limits``:
+    ``stopping_limits``) at most at ``REFERENCE_RATE`` u_max from ``reference`` over ``dt`` (the
+    first step from v_r = v); needs k_d > 0. Its one-step bound and the anti-windup that
+    ``Controller.step`` applies after the filter: docs/mathematics.md, "A nominal a thruster can
+    follow"."""
     kp, kd = a.kp, a.kd
     if a.nominal != "smooth":
         return -kp * gx - kd * vx, -kp * gy - kd * vy, None  # Eq. 38
@@ -198,12 +156,9 @@ _kernel_mod = None
 
 
 def neighbour_kernel():
-    """agent/_neighbour_kernel.py, its two functions loaded (from numba's cache in
-    agent/__pycache__) or compiled and cached there once per checkout, by one call each on the
-    argument types of the control step, under the coverage kernel's compile lock
-    (``coverage._compile_lock``: agents starting together take turns, one compiles). Imported by
-    the first table, not with this module (the world process of the Zenoh engines imports this
-    module but runs no controller, and needs no numba)."""
+    """agent/_neighbour_kernel.py, loaded or compiled (cached in agent/__pycache__) by one call of
+    each function under the coverage kernel's compile lock; by the first table, not at import
+    (the world process imports this module but runs no controller)."""
     global _kernel_mod
     if _kernel_mod is None:
         from agent import _neighbour_kernel as k
@@ -223,29 +178,15 @@ def record_source(columns: tuple[str, ...]) -> np.ndarray:
 
 
 class NeighbourTable:
-    """Latest state per agent, with the tick time it was received.
+    """Latest state per agent, with the time it was received: per agent the freshest by the
+    subject's own (send time, seq), strictly newer replacing, heard directly or relayed
+    (``agent.relay``: a relayed state keeps its send time; never the own id, nor a relayed state
+    sent after the observation time; docs/mathematics.md, "Relayed neighbour state").
 
-    The paper's agent (``robust = false``) trusts the last packet as if it were current.
-    The robust agent (``robust = true``) dead-reckons each neighbour from its packet,
-    ``p_j(t) = p_j + v_j (t - t_sent)``; ``age`` feeds the staleness margin of the barrier;
-    a neighbour silent for longer than ``neighbour_timeout_s`` becomes a static obstacle, its
-    failsafe envelope (``failsafe_envelope``, from the packet and its receipt time).
-
-    Relay (``agent.relay``): the entries of a packet's ``relay`` digest compete with direct
-    packets on the same terms. Per agent the table keeps the freshest state, by the subject's
-    own (send time, seq), strictly newer replacing (of equal keys the first heard stays),
-    whether heard directly or relayed; a relayed entry is aged from its original send time
-    like any other, so relaying never makes a state look younger, and it never replaces a
-    fresher state (a direct one included). The own id is never accepted, nor a relayed state
-    sent after the observation time (no one can have heard it yet).
-
-    On columns: row j of ``w`` holds agent j's latest state in the table's own layout
-    (agent/_neighbour_kernel.py ``COLUMNS``, int64, ``f`` the same memory as float64),
-    ``have[j]`` whether there is one, ``recv[j]`` the time it arrived. A direct inbox is merged
-    by one call of the numba kernel (``merge``, each column taken from the inbox record's word
-    of the same attribute: ``record_source``), relayed entries one by one. The scalar reference
-    of these rules is tests/agent/reference_neighbours.py (tests/agent/test_columns.py holds
-    the table to it)."""
+    Row j of ``w`` holds agent j's state (agent/_neighbour_kernel.py ``COLUMNS``, int64; ``f`` the
+    same memory as float64), ``have[j]`` whether there is one, ``recv[j]`` when it arrived. A direct
+    inbox is merged by the kernel's ``merge``, relayed entries one by one; the scalar reference is
+    tests/agent/reference_neighbours.py."""
 
     def __init__(self) -> None:
         self._kernel = k = neighbour_kernel()
@@ -307,19 +248,9 @@ class NeighbourTable:
                         *f[:, k.E:k.WORDS].T.tolist()))
 
     def digest(self, n_max: int, t: float, max_age: float) -> tuple[NeighbourState, ...]:
-        """The relay digest of this table at time ``t``: at most ``n_max`` of the states at most
-        ``max_age`` s old, each as its subject sent it (no nested relay), the freshest first
-        (latest send time, then lowest id), in id order.
-
-        Why an age limit: a state relayed on and on would circulate long after its subject went
-        out of reach (the graph of acoustic links split), each receiver taking it for news; its
-        staleness margin and, once timed out, its failsafe envelope (which grows with the time
-        between its send time and its receipt) would then block the receivers' QPs for nothing.
-
-        Why the freshest: the staleness margin a receiver adds grows with the square of the
-        age (agent/_neighbour_kernel.py ``beliefs``), so a fresh state is the one it can use with
-        the least inflation, and the freshest states are also those that carry news (an old one
-        has most likely reached the receiver already on another path)."""
+        """The relay digest at time ``t``: at most ``n_max`` of the states at most ``max_age`` s old,
+        each as its subject sent it, the freshest (latest send time, then lowest id), in id order
+        (why: docs/mathematics.md, "Relayed neighbour state")."""
         js = np.flatnonzero(self.have)
         ts = self.f[js, self._kernel.TS]
         keep = ts >= t - max_age
@@ -327,18 +258,6 @@ class NeighbourTable:
         if len(js) > n_max:
             js = np.sort(js[np.lexsort((js, -ts))[:n_max]])
         return tuple(self.states(self.w[js]))
-
-
-class _Nbrs:
-    """The neighbours of one step as columns (``Controller._neighbour_columns``; the kernel's
-    ``beliefs``): ``w`` their records (int64 words by sender id), ``p`` the believed positions
-    (M, 2), ``cols`` (9, M): believed ratio, staleness margin, age, then r_sense, capability,
-    v x, y, u_max and id of the records."""
-
-    __slots__ = ("w", "p", "cols")
-
-    def __init__(self, w, p, cols):
-        self.w, self.p, self.cols = w, p, cols
 
 
 class Controller:
@@ -350,9 +269,7 @@ class Controller:
                 f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
                 f"found {config.agent.controller!r}"
             )
-        # Imported and loaded by the first controller, not with this module: the world process
-        # of the Zenoh engines imports it (world.truth.loop) but runs no controller, so it needs
-        # neither agent.safety nor numba (the coverage kernel).
+        # by the first controller, not at import: the world process imports this module only
         from agent.safety import Neighbours, SafetyFilter
 
         coverage.load_kernel()
@@ -367,8 +284,7 @@ class Controller:
                                         a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
                                         veh.u_max_mps2], np.float64)
         self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
-        # The mission space Q is a safe set of the controllers with the safety layer; Lloyd and
-        # APF keep only the box and the velocity row (Sec. 5.3).
+        # Q is a safe set of the controllers with the safety layer only (Sec. 5.3)
         keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
         self._filter = SafetyFilter(config.vehicle, config.safety, domain=config.domain if keep_in else None)
         self._Neighbours = Neighbours  # the filter's input form (step)
@@ -383,40 +299,23 @@ class Controller:
 
     # -- helpers ----------------------------------------------------------------------
 
-    def _neighbours(self, t: float) -> list[tuple[NeighbourState, tuple[float, float], float, float, float]]:
-        """``_neighbour_columns`` as rows (state, believed position, ratio, margin, age), for
-        inspection (the step reads the columns)."""
-        nb = self._neighbour_columns(t)
-        return list(zip(self._table.states(nb.w), map(tuple, nb.p.tolist()), *nb.cols[:3].tolist()))
-
-    def _neighbour_columns(self, t: float) -> _Nbrs:
-        """The beliefs about each known neighbour at observation time ``t``: believed position
-        (m), believed ratio, staleness margin (m) and age (s), with the records they come from.
-
-        A packet of age tau = t - t_sent describes the neighbour tau ago; with the paper's
-        perfect channel tau is one control step (docs/design.md §3). ``predict`` extrapolates it to
-        ``t`` (first-order hold): p_j + v_j h and R_j + (dR_j/dt) h with h = min(tau,
-        ``predict_horizon_s``); without it the last packet is used as is (the discrete
-        consensus term then mixes R_i(t) with R_j(t - tau) and limit-cycles, see README).
-        The robust agent dead-reckons the position over the whole age and inflates the barrier
-        by a staleness margin (agent/_neighbour_kernel.py ``beliefs``); a neighbour silent for
-        longer than ``neighbour_timeout_s`` leaves the list (the partition and the consensus go
-        on without it) for ``self.stopped``: (sender, centre, radius) of its failsafe envelope,
-        a static obstacle of the safety filter until it is heard again (``silent_envelope``).
-        One call of the numba kernel; its scalar reference is tests/agent/reference_neighbours.py."""
+    def _neighbour_columns(self, t: float) -> tuple:
+        """The beliefs about each known neighbour at time ``t`` (agent/_neighbour_kernel.py
+        ``beliefs``): ``predict`` extrapolates a packet of age tau by min(tau, ``predict_horizon_s``)
+        (first-order hold, docs/mathematics.md); the robust agent dead-reckons the position over
+        the whole age, adds the staleness margin, and moves a neighbour silent for longer than
+        ``neighbour_timeout_s`` to ``self.stopped`` (sender, centre, radius of its failsafe
+        envelope, ``silent_envelope``), a static obstacle of the filter (docs/failsafe.md).
+        Returns (records (M, words) by sender id, believed positions (M, 2), columns (9, M):
+        believed ratio, staleness margin, age, then r_sense, capability, v x, y, u_max and id)."""
         tab = self._table
         r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
         self.stopped = [(st.sender, *self.silent_envelope(st)) for st in tab.states(tab.w[out])] if len(out) else []
-        return _Nbrs(r, p, cols)
+        return r, p, cols
 
     def silent_envelope(self, pkt: InboxPacket) -> tuple[tuple[float, float], float]:
-        """Where neighbour ``pkt.sender`` can be from now on if it fell silent after ``pkt``:
-        its failsafe envelope (``failsafe_envelope``). The contract (``FailsafeParams``) bounds
-        its free flight: the packet left with the command's first tick t_a >= t_sent and reached
-        us one tick later at the earliest (t_received >= t_a + step_s), and the command was flown
-        for at most ``hold_s`` from t_a, so T <= t_received - step_s - t_sent + hold_s. That
-        holds if ``pkt`` was the last packet it sent (a vehicle alive but unheard is not bound
-        by it: before ``neighbour_timeout_s`` the staleness margin covers that case)."""
+        """The failsafe envelope of neighbour ``pkt.sender`` if ``pkt`` was its last packet: free
+        flight T <= t_received - step_s - t_sent + hold_s (docs/failsafe.md)."""
         fs = self.config.failsafe
         t_free = max(0.0, self._table.received(pkt.sender) - fs.step_s - pkt.t_sent) + fs.hold_s
         return failsafe_envelope(pkt.p, pkt.v, t_free, fs)
@@ -429,20 +328,18 @@ class Controller:
         a = cfg.agent
         veh = cfg.vehicle
         self._table.update(obs.inbox, cfg.agent_id, float(obs.t), a.relay)
-        # own state and neighbours as plain floats (2-vectors: the same IEEE operations as
-        # numpy, far fewer Python-level calls); the coverage and safety layers take them as is
+        # own state and neighbours as plain floats (the same IEEE operations as numpy)
         px, py = float(obs.p[0]), float(obs.p[1])
         vx, vy = float(obs.v[0]), float(obs.v[1])
-        nb = self._neighbour_columns(obs.t)
-        n_nbrs = len(nb.w)
-        nbr_p = list(map(tuple, nb.p.tolist()))
-        nbr_ratios, margins, ages, radii, capabilities, nvx, nvy, nbr_um, ids = nb.cols.tolist()
-        # The partition needs a point of Q: an AUV pushed outside the domain (nothing confines
-        # it there) is partitioned from the nearest point of Q; the filter keeps the true state.
+        nb_w, nb_p, nb_cols = self._neighbour_columns(obs.t)
+        n_nbrs = len(nb_w)
+        nbr_p = list(map(tuple, nb_p.tolist()))
+        nbr_ratios, margins, ages, radii, capabilities, nvx, nvy, nbr_um, ids = nb_cols.tolist()
+        # outside Q (nothing confines Lloyd or APF) the cell is that of the nearest point of Q
         xmin, ymin, xmax, ymax = cfg.domain
         cell = coverage.local_cell(
-            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb.p,
-            nb.cols[3], cfg.density, cfg.domain, mode=cfg.mode,
+            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb_p,
+            nb_cols[3], cfg.density, cfg.domain, mode=cfg.mode,
             obstacles=self._excl,
         )
         unit = self._unit
@@ -456,7 +353,7 @@ class Controller:
                                         bisector=a.bisector_force)
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
-            if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (README "Larger swarms")
+            if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (docs/mathematics.md, "Large swarms")
                 sig = 2.0 * a.kp * stiffness(cell, veh.capability, capabilities,
                                              bisector=a.bisector_force) / (unit * unit)
                 if sig > a.stiffness_cap:
@@ -494,7 +391,7 @@ class Controller:
             # packet where the sender sent it (agent.relay), else None: the own (half and half)
             relay = a.relay
             um = [u or None for u in nbr_um] if relay else [None] * n_nbrs
-            neighbours = self._Neighbours(map(int, ids), *nb.p.T.tolist(), nvx, nvy, margins, radii, um)
+            neighbours = self._Neighbours(map(int, ids), *nb_p.T.tolist(), nvx, nvy, margins, radii, um)
             res = self._filter.filter((ux, uy), (px, py), (vx, vy), neighbours, obstacles)
         else:
             res = self._filter.filter((ux, uy), (px, py), (vx, vy))
@@ -530,11 +427,8 @@ class Controller:
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 
     def _stopping_limits(self, px: float, py: float, nbr_p, margins, obstacles: tuple[Obstacle, ...]) -> list:
-        """The smooth nominal's half-planes (``stopping_limits``) for what the safety filter keeps
-        this agent from: every neighbour at its believed position with the filter's clearance
-        (d_safe + margin_m + its staleness margin), every obstacle and failsafe envelope of a
-        stopped neighbour by its surface, and the edges of Q if the filter keeps the agent in;
-        braking at ``smooth_stop_fraction`` u_max."""
+        """``stopping_limits`` for what the filter keeps this agent from, with the filter's clearances:
+        neighbours, obstacles, stopped neighbours' envelopes, the edges of Q if kept in."""
         sp = self.config.safety
         clear = sp.d_safe_m + sp.margin_m
         nbrs = [(q, clear + m) for q, m in zip(nbr_p, margins)]
@@ -549,11 +443,9 @@ class Controller:
         return stopping_limits(px, py, nbrs, obst, edges, decel)
 
     def _repulsion(self, p: tuple[float, float], nbr_p, obstacles: tuple[Obstacle, ...]) -> tuple[float, float]:
-        """APF repulsion (Sec. 5.3 b), the classic Khatib field on the clearance rho beyond the
-        safety threshold: u_rep = k (1/rho - 1/rho0) / rho^2 * n for rho < rho0, where n is the
-        unit vector away from the neighbour or obstacle centre, rho = d - r - d_safe (d the
-        centre distance, r the obstacle radius or 0 for a neighbour) floored at 1 m, rho0 =
-        ``apf_range_m`` and k = ``apf_gain`` (m^3/s^2)."""
+        """APF repulsion (Sec. 5.3 b), Khatib's field u = k (1/rho - 1/rho0) / rho^2 n for rho < rho0:
+        n away from the centre, rho = d - r - d_safe floored at 1 m (r = 0 for a neighbour),
+        rho0 = ``apf_range_m``, k = ``apf_gain`` (m^3/s^2)."""
         a = self.config.agent
         d_safe = self.config.safety.d_safe_m
         px, py = p
@@ -572,6 +464,4 @@ class Controller:
         return ox, oy
 
 
-def make_controller(config: ControllerConfig, rng: np.random.Generator) -> Controller:
-    """The controller for ``config.agent.controller`` (one of CONTROLLER_KINDS)."""
-    return Controller(config, rng)
+make_controller = Controller  # (config, rng): the controller for config.agent.controller

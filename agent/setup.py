@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from agent import coverage
-from agent.controllers import Controller, ControllerConfig, make_controller
+from agent.controllers import Controller, ControllerConfig
 from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle
 
@@ -58,7 +58,7 @@ class AgentSetup:
 
     def make_controller(self, incarnation: int = 0) -> Controller:
         """A fresh controller, as a new process of this incarnation has."""
-        return make_controller(self.controller, self.rng(incarnation))
+        return Controller(self.controller, self.rng(incarnation))
 
     def to_tree(self) -> dict:
         """A map of msgpack-safe values (``bus.schema``'s config tree)."""

@@ -39,7 +39,7 @@ def cases(sizes: list[int]) -> dict:
         data = schema.encode(Observation(k=191, t=19.1, agent=0, p=(4561.0, 4562.0), v=(2.55, -2.07),
                                          inbox=inbox_of(pk)))
         ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
-        beliefs = getattr(ctl, "_neighbour_columns", ctl._neighbours)
+        beliefs = getattr(ctl, "_neighbour_columns", None) or ctl._neighbours
 
         def call(ctl=ctl, data=data, beliefs=beliefs):
             obs = schema.decode(data)

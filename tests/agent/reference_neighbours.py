@@ -112,3 +112,10 @@ def staleness_margin(config, age: float) -> float:
     e_p = min(0.5 * acc * age * age, 2.0 * veh.v_max_mps * age)
     e_v = min(acc * age, 2.0 * veh.v_max_mps)
     return 2.0 * (e_p + e_v * e_v / (4.0 * veh.u_max_mps2))
+
+
+def neighbour_rows(ctl, t: float) -> list:
+    """``Controller._neighbour_columns`` at ``t`` as rows (state, believed position, ratio, margin,
+    age), for inspection."""
+    w, p, cols = ctl._neighbour_columns(t)
+    return list(zip(ctl._table.states(w), map(tuple, p.tolist()), *cols[:3].tolist()))

@@ -17,7 +17,7 @@ from bus import schema
 from bus.messages import NeighbourState, Observation, Packet, inbox_of
 from world.truth.scenario import load_scenario
 from world.truth.sim import controller_config
-from tests.agent.reference_neighbours import ReferenceTable, reference_beliefs
+from tests.agent.reference_neighbours import ReferenceTable, neighbour_rows, reference_beliefs
 
 
 def _state(rng: random.Random, j: int, t: float) -> NeighbourState:
@@ -81,7 +81,7 @@ def test_vectorised_beliefs_are_bit_for_bit_the_scalar_ones(sets):
     for k in range(40):
         t = round(t + 0.1, 1)
         ctl._table.update(_form(_inbox(rng, t, s.agent.relay), k % 3), 0, t, s.agent.relay)
-        got = ctl._neighbours(t)
+        got = neighbour_rows(ctl, t)
         stopped = ctl.stopped
         want, want_stopped = reference_beliefs(ctl, t)
         assert stopped == want_stopped

@@ -15,7 +15,7 @@ from bus import schema
 from bus.messages import NeighbourState, Observation, Packet
 from world.truth.scenario import load_scenario
 from world.truth.sim import controller_config
-from tests.agent.reference_neighbours import staleness_margin
+from tests.agent.reference_neighbours import neighbour_rows, staleness_margin
 
 
 def state(j, t_sent, seq=None, p=(0.0, 0.0), v=(0.0, 0.0)) -> NeighbourState:
@@ -159,7 +159,7 @@ def test_the_robust_agent_ages_a_relayed_state_from_its_original_send_time():
     obs = Observation(k=101, t=10.1, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0),
                       inbox=(packet(1, 10.0, relay=[far], p=(2700.0, 2500.0)),))
     d = ctl.step(obs)
-    nb = {pk.sender: (q, m, age) for pk, q, _, m, age in ctl._neighbours(10.1)}
+    nb = {pk.sender: (q, m, age) for pk, q, _, m, age in neighbour_rows(ctl, 10.1)}
     q, m, age = nb[2]
     assert age == pytest.approx(3.1)
     assert q == pytest.approx((2450.0 + 3.1, 2700.0 + 0.5 * 3.1))
@@ -169,7 +169,7 @@ def test_the_robust_agent_ages_a_relayed_state_from_its_original_send_time():
     direct, _ = _controller("agent.relay=true")
     direct.step(replace(obs, inbox=(packet(1, 10.0, p=(2700.0, 2500.0)),
                                     Packet(**{f: getattr(far, f) for f in far.__slots__}))))
-    assert {pk.sender: (q, m, age) for pk, q, _, m, age in direct._neighbours(10.1)} == nb
+    assert {pk.sender: (q, m, age) for pk, q, _, m, age in neighbour_rows(direct, 10.1)} == nb
     # its packet relays both and carries its u_max; it encodes
     pkt = d.packet
     assert [x.sender for x in pkt.relay] == [1, 2] and pkt.relay[1] == far

@@ -10,6 +10,7 @@ from bus.messages import Observation, Packet
 from world.truth.loop import run_inproc
 from world.truth.scenario import load_scenario
 from world.truth.sim import controller_config
+from tests.agent.reference_neighbours import neighbour_rows
 
 
 def _controller(robust: bool, **agent):
@@ -34,7 +35,7 @@ def test_staleness_margin_formula():
                          inbox=(_packet(1, 0.0, (2600.0, 2500.0)),)))
 
     def margin(c, tau):
-        (row,) = c._neighbours(tau)
+        (row,) = neighbour_rows(c, tau)
         return row[3]
 
     for tau in (0.1, 1.0, 5.0, 60.0):
@@ -55,14 +56,14 @@ def test_robust_agent_drops_silent_neighbours_and_dead_reckons():
     obs = Observation(k=0, t=0.5, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0), inbox=(pkt,))
     d = ctl.step(obs)
     assert d.diagnostics.n_neighbours == 1
-    believed = ctl._neighbours(4.0)  # the packet is 4 s old: dead-reckoned over the whole age
+    believed = neighbour_rows(ctl, 4.0)  # the packet is 4 s old: dead-reckoned over the whole age
     assert believed[0][1] == pytest.approx([2604.0, 2500.0])
     d = ctl.step(Observation(k=1, t=10.5, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
     assert d.diagnostics.n_neighbours == 0  # silent for 10.5 s > 10 s timeout: out of the partition
     assert [j for j, _, _ in ctl.stopped] == [1]  # but kept as a static obstacle (tests/world/test_failsafe.py)
     paper, _ = _controller(False)
     paper.step(obs)
-    assert paper._neighbours(4.0)[0][1] == pytest.approx([2601.0, 2500.0])  # horizon 1 s
+    assert neighbour_rows(paper, 4.0)[0][1] == pytest.approx([2601.0, 2500.0])  # horizon 1 s
     d = paper.step(Observation(k=1, t=60.0, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0)))
     assert d.diagnostics.n_neighbours == 1  # the paper's agent trusts the last packet forever
 
