@@ -1,24 +1,13 @@
 """The implementation of :class:`agent.controllers.NeighbourTable`'s merge and of
-``Controller._neighbour_columns``'s beliefs (numba; imported lazily by
-``agent.controllers.neighbour_kernel``).
+``Controller._neighbour_columns``'s beliefs (numba; loaded by ``agent.controllers.neighbour_kernel``).
 
-Two entry points, :func:`merge` and :func:`beliefs`, one call each per control step (the
-numpy version of the same rules took some 50 small numpy calls a step, a fixed cost that
-made a step of a swarm of 5 slower than the scalar table). Compiled once per checkout
-(``cache=True``: the machine code is stored next to this file in ``__pycache__``, like
-agent/_coverage_kernel.py) under the same compile lock. No ``fastmath``: every value is the
-IEEE double operation of the scalar reference (tests/agent/reference_neighbours.py: the
-table, the beliefs and the staleness margin one packet at a time, the code before this kernel)
-in the same order, so the trajectories are bit for bit those of the scalar code
-(tests/agent/test_columns.py).
-
-The table is the agent's own: one row per sender, one int64 column per entry of ``COLUMNS``
-(the float ones by their bits, read through a float64 view), declared here so that its
-offsets are compiled in (fewer arguments, a cheaper call) and a change of them changes this
-file, numba's cache key. ``merge`` fills it from the inbox's records through ``src``, the
-record word of each column, which ``agent.controllers`` takes by attribute name from the
-public record declaration (``bus.inbox.PACKET_RECORD.word``): the wire's layout reaches this
-code only as that argument.
+One call of :func:`merge` and one of :func:`beliefs` per control step, compiled once per checkout
+(``cache=True``, like agent/_coverage_kernel.py). No ``fastmath``: every value is the IEEE double
+operation of the scalar reference tests/agent/reference_neighbours.py, in the same order
+(tests/agent/test_columns.py). The table has one row per sender and one int64 column per entry of
+``COLUMNS`` (floats by their bits), declared here so that its offsets are compiled in; ``merge``
+takes each column from the inbox record's word ``src`` (``bus.inbox.PACKET_RECORD.word``), so the
+wire's layout reaches this code only as that argument.
 """
 
 from __future__ import annotations

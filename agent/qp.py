@@ -7,30 +7,12 @@ with x = (u_x, u_y, δ), ``p = safety.slack_penalty``. The collision rows carry 
 weight ``w_k`` (agent/safety.py, "One slack, weighted"), the velocity row with w = 0 (hard); the
 link stage (agent/safety.py, "Link rows") solves a QP of the same form with its own rows.
 
-**Solver.** DAQP (Arnström, Bemporad and Axehill, IEEE TAC 2022), a dual active-set method in C for
-small dense QPs: exact (its iterate is the minimiser on its working set, solved by an updated LDLᵀ
-factorisation), and it finishes in a number of iterations bounded by the number of rows in
-practice. The box and δ >= 0 are its simple bounds, the rows its general constraints.
-``python -m bench.qp`` measures it against the exact enumeration-based active-set solver of
-tests/agent/reference_qp.py on random feasible instances of this form at 8, 16 and 32 rows and on
-the QPs of the paper's start states (``bench.safety``): the same optimum to 3e-13, no failure;
-at 32 rows a median of 117 us against 17.5 ms and a p99 of 211 us against 55 ms (the reference's
-fallback tries every set of at most three rows, rows^3); on the paper's start states, where most
-QPs bind one or two rows, about equal (median 20.5 against 18.9 us, p99 57 against 66 us).
-
-``PRIMAL_TOL`` is DAQP's feasibility tolerance: a row violated by less is taken as met, so the
-optimum is exact to about that (1e-9 in the tests, against enumeration); DAQP's default, 1e-6, is
-not. ``SING_TOL`` is the pivot below which DAQP takes a working set as dependent: a static row's
-slack enters the scaled system as w^2 / p (1e-8 at w = 0.01, p = 10^4), and with DAQP's default,
-3.7e-11, such a row meeting the velocity row at a face of the box was taken as dependent and the
-QP reported infeasible (3 of 12,000 degenerate random instances, tests/agent/test_qp.py's
-``random_rows``); at 1e-13, none, and the optimum within 1e-9 relative of enumeration. The solve is a pure function of its input (DAQP is deterministic; no warm start from earlier
-steps), so a filter's answer does not depend on its history.
-
-If DAQP reports anything but an optimum (never seen in the tests: every instance of this form is
-feasible, the velocity row's demand being capped inside the box), ``solve`` says so and the
-filter commands the **fallback**, maximum braking in the box (``braking_command``), which never
-increases the speed.
+**Solver.** DAQP (Arnström, Bemporad and Axehill, IEEE TAC 2022), a dual active-set method for
+small dense QPs, exact on its working set: the box and δ >= 0 its simple bounds, the rows its
+general constraints; a pure function of its input (no warm start). Its tolerances, ``PRIMAL_TOL``
+and ``SING_TOL``, are tightened from DAQP's defaults (docs/design.md §4, "Safety"). If it reports
+anything but an optimum, ``solve`` says so and the filter commands the **fallback**, maximum
+braking in the box (``braking_command``), which never increases the speed.
 """
 
 from __future__ import annotations
@@ -45,7 +27,7 @@ __all__ = ["QPSolution", "SlackQP", "braking_command", "NOMINAL", "SOLVED"]
 NOMINAL = "nominal feasible"  # the nominal command meets every row and the box: it is the optimum, δ = 0
 SOLVED = "solved"  # DAQP's optimum
 PRIMAL_TOL = 1.0e-12  # DAQP's primal feasibility tolerance (its default 1e-6 leaves a row up to that violated)
-SING_TOL = 1.0e-13  # DAQP's singularity tolerance of a working-set pivot (module docstring; its default 3.7e-11)
+SING_TOL = 1.0e-13  # DAQP's singularity tolerance of a working-set pivot (its default 3.7e-11)
 _INF = 1.0e30  # DAQP's infinity (a bound at or beyond it is absent)
 _EXIT = {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit", -5: "nonconvex",
          -6: "overdetermined initial active set", -7: "time limit"}
