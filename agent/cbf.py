@@ -1,33 +1,29 @@
-"""The CBF rows of the safety filter (Eq. 39-49), the link rows of connectivity maintenance and the
-filter's input checks.
+"""The CBF rows of the safety filter (Eq. 39-49), the link rows of connectivity maintenance, and
+the checks of the filter's inputs.
 
-Every row is ``A @ u >= b`` (``A`` of shape (2,), ``u`` the commanded acceleration, m/s^2) with
-its barrier value ``h``. Each row kind is a scalar core on plain floats (``_inter_auv_row``,
-``_obstacle_row``, ``_edge_row``, ``_link_row``, ``_velocity_row``) and, for the collision and
-link rows, a *rows function* ``(f, keep, px, py, vx, vy, data) -> [(id, h, part), ...]`` that
-agent/safety.py's table ``_SOURCES`` names with its input (``data``: that input, checked by the
-entry's parser): ``f`` the ``SafetyFilter`` (``f.safety``, ``f.u_max``, ``f.d_safe`` =
-d_safe + margin_m, ``f.domain``, ``f.memory`` for state kept between steps, cleared by
-``reset``), ``keep(id, distance)`` the activation rule with hysteresis (Sec. 3.2), ``part`` the
-row (A_x, A_y, b) or what the entry's finishing function turns into it. The rows: inter-AUV
-(ZCBF h_ij, Eq. 39-43, split by braking authority, ``braking_split``), obstacles (HOCBF h_io,
-Eq. 44-46, surface clearance), the edges of Q (Eq. 44-46 on each edge; the paper's Q is bounded,
-Sec. 2.3.1, but it states no row), the hard velocity row (ZCBF h_v, Eq. 47-49; the paper's
-``A_v u <= b_v`` stored as ``(-A_v) u >= -b_v``) and the link rows (beyond the paper, Eq. 39
-reversed on the own edges of a spanning tree; docs/design.md §4). The array forms of the rows
-that the tests hold to the paper are tests/agent/reference_cbf.py.
+Every row is ``A @ u >= b`` (u the commanded acceleration, m/s^2) with its barrier value ``h``.
+A row kind is a scalar core on plain floats (``_inter_auv_row``, ``_obstacle_row``, ``_edge_row``,
+``_link_row``, ``_velocity_row``) and a *rows function* ``(f, keep, px, py, vx, vy, data) ->
+[(id, h, part), ...]`` that agent/safety.py's ``_SOURCES`` names: ``f`` the ``SafetyFilter``
+(``f.safety``, ``f.u_max``, ``f.d_safe`` = d_safe + margin_m, ``f.domain``, and ``f.memory`` for
+state between steps), ``keep(id, distance)`` the activation with hysteresis (Sec. 3.2), ``data``
+the entry's input as its parser returned it, ``part`` the row (A_x, A_y, b) or what the entry's
+finishing function turns into it. Inter-AUV: ZCBF h_ij, Eq. 39-43, split by braking authority
+(``braking_split``); obstacles: HOCBF h_io, Eq. 44-46, by surface clearance; the edges of Q:
+Eq. 44-46 on each edge (the paper's Q is bounded, Sec. 2.3.1, but it states no row); velocity:
+ZCBF h_v, Eq. 47-49, the paper's ``A_v u <= b_v`` stored as ``(-A_v) u >= -b_v``; link rows:
+Eq. 39 reversed, beyond the paper (docs/design.md §4). The rows in array form, as the tests hold
+them to the paper: tests/agent/reference_cbf.py.
 
-Conventions where the paper leaves a gap (all conservative; docs/mathematics.md):
+Conventions where the paper leaves a gap (all conservative; docs/mathematics.md, "Safety"):
 
-* **d <= d_safe** (Eq. 39 undefined): the square root is extended sign-preservingly,
-  ``h_ij = 2 sgn(d - d_s) sqrt(u_max |d - d_s|) + Δpᵀ Δv / d``; L_f h floors ``|d - d_s|`` at
-  ``_GAP_FLOOR_M``.
-* **b clipping**: each collision row's ``b`` is clipped to ``±u_max ||A||_1``, the largest ``A u``
-  the box delivers; with ``safety.push_limit = "ray"`` further to the largest push along A that
-  the box and the velocity row allow (``ray_limit``; docs/mathematics.md, "Unattainable rows").
-* **Sampled data**: the velocity row is tightened to the exact one-step condition under the
-  zero-order hold (``_velocity_row``); the collision thresholds are inflated by ``margin_m``.
-* **Coincident points** (d < ``_DIR_EPS_M``): ``A = (1, 0)``.
+* d <= d_safe: Eq. 39's root extended sign-preservingly, 2 sgn(d - d_s) sqrt(u_max |d - d_s|);
+  L_f h floors ``|d - d_s|`` at ``_GAP_FLOOR_M``.
+* b is clipped to ``±u_max ||A||_1``, the largest ``A u`` of the box; with ``safety.push_limit =
+  "ray"`` further by ``ray_limit`` (docs/mathematics.md, "Unattainable rows").
+* Sampled data: the velocity row is the exact one-step condition of the zero-order hold; the
+  collision thresholds are inflated by ``margin_m``.
+* Coincident points (d < ``_DIR_EPS_M``): ``A = (1, 0)``.
 """
 
 from __future__ import annotations
@@ -92,26 +88,16 @@ def _pair(x, name: str, k: int = 0) -> tuple[float, float]:
     raise SafetyError(f"{name.format(k)}: expected a finite (x, y) pair, found {_show(x)!r}")
 
 
-def _length(x, name: str, k: int = 0) -> float:
-    """A finite number >= 0 (m)."""
+def _number(x, name: str, k: int = 0, positive: bool = False) -> float:
+    """A finite number >= 0 (m), or with ``positive`` a number > 0 (``inf`` allowed)."""
     try:
         y = float(x)
-        if math.isfinite(y) and y >= 0.0:
+        if (y > 0.0 and not math.isnan(y)) if positive else (math.isfinite(y) and y >= 0.0):
             return y
     except (TypeError, ValueError):
         pass
-    raise SafetyError(f"{name.format(k)}: expected a finite number >= 0, found {_show(x)!r}")
-
-
-def _positive(x, name: str, k: int) -> float:
-    """A number > 0 (``inf`` allowed)."""
-    try:
-        y = float(x)
-        if y > 0.0 and not math.isnan(y):
-            return y
-    except (TypeError, ValueError):
-        pass
-    raise SafetyError(f"{name.format(k)}: expected a number > 0, found {_show(x)!r}")
+    raise SafetyError(f"{name.format(k)}: expected {'a number > 0' if positive else 'a finite number >= 0'}, "
+                      f"found {_show(x)!r}")
 
 
 def _items(items, name: str, fields: str, sizes: tuple) -> list:
@@ -138,16 +124,16 @@ def parse_neighbours(neighbours) -> list:
         return neighbours.items
     items = _items(neighbours, "neighbours", "(id, p_j, v_j[, margin_m[, r_j[, u_max_j]]])", (3, 4, 5, 6))
     return [(item[0], *_pair(item[1], "neighbours[{}].p_j", k), *_pair(item[2], "neighbours[{}].v_j", k),
-             _length(item[3], "neighbours[{}].margin_m", k) if len(item) >= 4 else 0.0,
-             _positive(item[4], "neighbours[{}].r_j", k) if len(item) >= 5 else math.inf,
-             _positive(item[5], "neighbours[{}].u_max_j", k) if len(item) == 6 and item[5] is not None else None)
+             _number(item[3], "neighbours[{}].margin_m", k) if len(item) >= 4 else 0.0,
+             _number(item[4], "neighbours[{}].r_j", k, True) if len(item) >= 5 else math.inf,
+             _number(item[5], "neighbours[{}].u_max_j", k, True) if len(item) == 6 and item[5] is not None else None)
             for k, item in enumerate(items)]
 
 
 def parse_obstacles(obstacles) -> list:
     """[(id, c_x, c_y, radius), ...] from [(id, center, radius), ...] (m)."""
     items = _items(obstacles, "obstacles", "(id, center, radius)", (3,))
-    return [(item[0], *_pair(item[1], "obstacles[{}].center", k), _length(item[2], "obstacles[{}].radius", k))
+    return [(item[0], *_pair(item[1], "obstacles[{}].center", k), _number(item[2], "obstacles[{}].radius", k))
             for k, item in enumerate(items)]
 
 

@@ -1,34 +1,28 @@
 """CBF safety filter: the slack QP of Eq. 50 over the rows of agent/cbf.py, once per control step.
 
-``SafetyFilter.filter`` builds the collision rows of the step from the table ``_SOURCES``, the hard
-velocity row (Eq. 47-49) and, with ``safety.link_range_m`` > 0, the link rows, and solves Eq. 50
-with the actuator box of Table 1 (agent/qp.py: DAQP; the braking fallback, ``status="fallback"``,
-if it reports no optimum). ``filter`` raises ``SafetyError`` for invalid input only.
+``SafetyFilter.filter`` builds the rows of the step from the table ``_SOURCES`` and the hard
+velocity row (Eq. 47-49) and solves Eq. 50 in the actuator box of Table 1 (agent/qp.py; the
+braking fallback, ``status="fallback"``, if DAQP reports no optimum). It raises ``SafetyError``
+for invalid input only.
 
-**Row sources.** Each entry of ``_SOURCES`` names its kind (the first element of the keys in
-``SafetyResult.active``), its pool (``max_neighbour_rows``; ``max_obstacle_rows`` for the static
-rows, obstacles first, the edges of Q in what they leave; ``max_link_rows``), its rows function
-in agent/cbf.py, the keyword of ``filter`` it reads with that input's check (``Neighbours`` are
-taken as they are), and, where the rest of a row costs more than its h, the function giving the
-row of a candidate the cap keeps. One loop applies to all of them the activation with
-hysteresis (Sec. 3.2: active within R_s, released beyond R_s + ε_hys), the cap (the smallest h
-kept) and the slack weight. A new row kind is its rows function in agent/cbf.py and its entry
-here; a new input is one more keyword the controller hands to ``filter``
-(docs/architecture.md, "Where to change what").
+**Row sources.** An entry of ``_SOURCES`` names the kind (``SafetyResult.active``'s keys), the
+pool (its cap and slack weight), the rows function of agent/cbf.py, the keyword of ``filter`` it
+reads with that input's parser, and where the rest of a row costs more than its h the function
+completing a row the cap keeps. One loop applies to all of them the activation with hysteresis
+(Sec. 3.2: within R_s, released beyond R_s + ε_hys), the cap (the smallest h kept; static rows:
+obstacles first, the edges of Q in what they leave) and the slack weight. A new row kind is its
+rows function in agent/cbf.py and its entry here; a new input, one more keyword the controller
+hands to ``filter`` (docs/architecture.md, "Where to change what").
 
-**Link rows, a lower priority** (pool ``"link"``; not in Eq. 50): Eq. 50 is solved first without
-them; where its command breaks a link row, the link rows are solved in a QP of the same form (own
-slack δ_l, the hard velocity row, the box) and Eq. 50 is solved again with that optimum as its
-nominal, so a link row gives way entirely before a collision row gives way at all, and link rows
-that Eq. 50's command meets change no bit (docs/design.md §4, "Connectivity maintenance").
+**Link rows, a lower priority** (pool ``"link"``, not in Eq. 50): where Eq. 50's command breaks a
+link row, the link rows are solved in a QP of the same form (own slack δ_l, the velocity row, the
+box) and Eq. 50 again with that optimum as its nominal: a link row gives way entirely before a
+collision row gives way at all (docs/design.md §4, "Connectivity maintenance").
 
-Conventions where the paper leaves a gap (docs/mathematics.md, "Safety"; the rows' own: agent/cbf.py):
-
-* **One slack, weighted**: static rows carry Eq. 50's δ with weight ``w = safety.static_slack_weight``
-  (``A u + w δ >= b``), inter-AUV rows with weight 1, so an unmeetable inter-AUV row (a stale
-  neighbour) does not relax the static rows with it.
-* **Activation**: a neighbour by its centre distance, an obstacle by its *surface* distance
-  ``||p - p_o|| - r_o`` (works for r_o > R_s), an edge by the distance to it.
+Conventions where the paper leaves a gap (docs/mathematics.md, "Safety"): Eq. 50's one slack δ
+is carried by the static rows with weight ``safety.static_slack_weight`` (``A u + w δ >= b``), by
+the inter-AUV rows with 1; a neighbour activates by its centre distance, an obstacle by its
+*surface* distance ``||p - p_o|| - r_o`` (works for r_o > R_s), an edge by the distance to it.
 """
 
 from __future__ import annotations
