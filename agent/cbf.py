@@ -2,8 +2,8 @@
 the checks of the filter's inputs.
 
 Every row is ``A @ u >= b`` (u the commanded acceleration, m/s^2) with its barrier value ``h``.
-A row kind is a scalar core on plain floats (``_inter_auv_row``, ``_obstacle_row``, ``_edge_row``,
-``_link_row``, ``_velocity_row``) and a *rows function* ``(f, keep, px, py, vx, vy, data) ->
+A row kind is a scalar core on plain floats (``_inter_auv_h`` with ``_inter_auv_b``, ``_obstacle_row``,
+``_edge_row``, ``_link_row``, ``_velocity_row``) and a *rows function* ``(f, keep, px, py, vx, vy, data) ->
 [(id, h, part), ...]`` that agent/safety.py's ``_SOURCES`` names: ``f`` the ``SafetyFilter``
 (``f.safety``, ``f.u_max``, ``f.d_safe`` = d_safe + margin_m, ``f.domain``, and ``f.memory`` for
 state between steps), ``keep(id, distance)`` the activation with hysteresis (Sec. 3.2), ``data``
@@ -158,15 +158,6 @@ def braking_split(u_i: float, u_j: float, seen: bool = True) -> tuple[float, flo
     if not seen:
         return 0.5 * u_i, 1.0
     return 0.5 * (u_i + u_j), u_i / (u_i + u_j)
-
-
-def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1, u_bar, share):
-    """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp, Δv (Eq. 39-43, ``braking_split``'s ū and
-    share; ``u_max`` the own box, which clips b)."""
-    d, nx, ny = _direction(dpx, dpy)
-    h, s, root = _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar)
-    b, lfh = _inter_auv_b(u_max, lambda1, d, nx, ny, dvx, dvy, s, root, h, u_bar, share)
-    return nx, ny, b, h, lfh
 
 
 def _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar):

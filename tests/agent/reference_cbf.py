@@ -6,9 +6,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from agent.cbf import (EDGES, Rows, _edge_row, _inter_auv_row, _link_row, _obstacle_row, _velocity_row, braking_split,
-                       edge_distances)
+from agent.cbf import (EDGES, Rows, _direction, _edge_row, _inter_auv_b, _inter_auv_h, _link_row, _obstacle_row,
+                       _velocity_row, braking_split, edge_distances)
 from agent.errors import SafetyError
+
+
+def _inter_auv_row(dpx, dpy, dvx, dvy, u_max, d_safe, lambda1, u_bar, share):
+    """One inter-AUV row (A_x, A_y, b, h, L_f h) for Δp, Δv (Eq. 39-43, ``braking_split``'s ū and
+    share; ``u_max`` the own box, which clips b)."""
+    d, nx, ny = _direction(dpx, dpy)
+    h, s, root = _inter_auv_h(d, nx, ny, dvx, dvy, d_safe, u_bar)
+    b, lfh = _inter_auv_b(u_max, lambda1, d, nx, ny, dvx, dvy, s, root, h, u_bar, share)
+    return nx, ny, b, h, lfh
 
 
 def _as_rows(out) -> Rows:
