@@ -30,10 +30,10 @@ def _argv(i: int, launcher: Launcher, *extra: str) -> list[str]:
 def test_a_child_s_usage_error_and_exit_code_come_back(capfd):
     lx = Launcher("t-launcher-usage", ready_timeout_s=90)
     try:
-        bad = lx.spawn(["--id", "0", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--join-timeout", "-1",
-                        "--no-credentials-for-benchmark"], "agent-0")
+        [bad] = lx.spawn_many([(["--id", "0", "--run", "r", "--connect", "tcp/127.0.0.1:9", "--join-timeout", "-1",
+                                 "--no-credentials-for-benchmark"], "agent-0")])
         assert bad.wait(30) == 2
-        ok = lx.spawn(_argv(1, lx), "agent-1")
+        [ok] = lx.spawn_many([(_argv(1, lx), "agent-1")])
         assert ok.poll() is None
         wait_for(lambda: open(f"/proc/{ok.pid}/comm").read().strip() == "agent-1", 30.0, "the child's name")
         with open(f"/proc/{ok.pid}/status") as f:
@@ -62,7 +62,7 @@ def test_agents_die_with_the_launcher_and_its_death_is_an_error():
             wait_for(lambda: lx.check() and False, 30.0, "check() to raise")
         assert all(k.poll() is not None for k in kids)
         with pytest.raises(LauncherError):
-            lx.spawn(_argv(9, lx), "agent-9")
+            lx.spawn_many([(_argv(9, lx), "agent-9")])
     finally:
         lx.close()
 
