@@ -22,7 +22,7 @@ ID, SEQ, TS, POS, VEL, E, R, T, RATIO, DRATIO, UM = (COLUMNS.index(a) for a in (
     "sender", "seq", "t_sent", "p", "v", "capability", "r_sense_m", "workload", "ratio", "ratio_rate", "u_max_mps2"))
 WORDS = len(COLUMNS)
 #: the entries of ``beliefs``'s parameter vector (``Controller``'s, made once)
-P_PREDICT, P_ROBUST, P_HORIZON, P_TIMEOUT, P_ACC, P_VMAX, P_UMAX, N_PARAMS = range(8)
+P_PREDICT, P_ROBUST, P_HORIZON, P_TIMEOUT, P_ACC, P_VMAX, P_UMAX, P_RELEASE, N_PARAMS = range(9)
 
 
 @numba.njit(cache=True)
@@ -61,7 +61,7 @@ def merge(w, have, recv, a, nw, src, own_id, t):
 
 
 @numba.njit(cache=True)
-def beliefs(w, have, t, params):
+def beliefs(w, have, held, t, params):
     """The beliefs about the held neighbours at time ``t`` (``Controller._neighbour_columns``):
     returns (r, p, cols, out): ``r`` the records of the neighbours in the partition (M x words,
     by sender id), ``p`` their believed positions (M x 2), ``cols`` (9 x M) their believed
@@ -72,7 +72,9 @@ def beliefs(w, have, t, params):
     0.0, as ``x if x > 0.0 else 0.0``), the staleness margin (``robust``; acc = sqrt(2) u_max);
     ``out`` the row indices of the neighbours silent for longer than ``timeout`` (``robust``).
     ``params`` (``P_*``): predict and robust (1.0 or 0.0), horizon, timeout (s), acc, v_max,
-    u_max (the vehicle's).
+    u_max (the vehicle's), release (m/s; 0: off). ``held`` (rows by sender: the margin last used
+    and its time, +inf before the first) lets the robust agent release a margin at most at
+    ``release`` m/s after a fresh packet, never below the fresh packet's bound.
 
     The staleness margin (robust agent; 0 for the paper's): the distance by which the inter-AUV
     barrier is inflated for a neighbour whose information is ``age`` s old. The dead-reckoned
@@ -85,6 +87,7 @@ def beliefs(w, have, t, params):
     robust = params[P_ROBUST] != 0.0
     horizon, timeout = params[P_HORIZON], params[P_TIMEOUT]
     acc, v_max, u_max = params[P_ACC], params[P_VMAX], params[P_UMAX]
+    release = params[P_RELEASE]
     size = w.shape[0]
     wf = w.view(np.float64)
     idx = np.empty(size, np.int64)
@@ -123,9 +126,16 @@ def beliefs(w, have, t, params):
         if robust and age > 0.0:  # the staleness margin (docstring)
             e_p = min(0.5 * acc * age * age, 2.0 * v_max * age)
             e_v = min(acc * age, 2.0 * v_max)
-            cols[1, k] = 2.0 * (e_p + e_v * e_v / (4.0 * u_max))
+            margin = 2.0 * (e_p + e_v * e_v / (4.0 * u_max))
         else:
-            cols[1, k] = 0.0
+            margin = 0.0
+        if robust and release > 0.0:  # the margin shrinks at most at ``release`` m/s (held[j]: margin, time)
+            if held[j, 1] <= t:
+                floor = held[j, 0] - release * (t - held[j, 1])
+                margin = margin if margin > floor else floor
+            held[j, 0] = margin
+            held[j, 1] = t
+        cols[1, k] = margin
         cols[2, k] = age
         cols[3, k] = wf[j, R]
         cols[4, k] = wf[j, E]

@@ -330,7 +330,7 @@ def link_rows(f, keep, px, py, vx, vy, neighbours):
     R (kept up to R + hysteresis). The tree decides, not ``keep``. Each end keeps the link alone
     (``braking_split`` with ``seen = False``): its partner's tree may differ."""
     sp = f.safety
-    link_range = float(sp.link_range_m)
+    link_range = 0.0 if sp.link_range_m == "auto" else float(sp.link_range_m)  # "auto": ControllerConfig
     if link_range <= 0.0 or not neighbours:
         f.memory["tree"] = frozenset()
         return []

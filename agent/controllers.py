@@ -50,6 +50,14 @@ class ControllerConfig:
     workload_obstacles: tuple[Obstacle, ...] = ()  # obstacle interiors excluded from Q
     failsafe: FailsafeParams = FailsafeParams()  # the engine's failsafe contract (docs/failsafe.md)
 
+    def __post_init__(self) -> None:
+        # "auto" (agent.relay, safety.link_range_m) follows the channel's range, which the world
+        # resolves (world.truth.scenario); a config made without a scenario knows no range: off
+        if self.agent.relay == "auto":
+            object.__setattr__(self, "agent", dataclasses.replace(self.agent, relay=False))
+        if self.safety.link_range_m == "auto":
+            object.__setattr__(self, "safety", dataclasses.replace(self.safety, link_range_m=0.0))
+
 
 def failsafe_envelope(p, v, t_free: float, fs: FailsafeParams) -> tuple[tuple[float, float], float]:
     """A disc (centre (m), radius (m)) holding every future position of a vehicle in state (``p``,
@@ -166,9 +174,16 @@ def neighbour_kernel():
         w, have, recv = np.zeros((1, k.WORDS), np.int64), np.zeros(1, bool), np.zeros(1)
         with coverage._compile_lock(os.path.dirname(k.__file__)):
             k.merge(w, have, recv, Inbox.of(()).words, PACKET_RECORD.words, record_source(k.COLUMNS), 0, 0.0)
-            k.beliefs(w, have, 0.0, np.zeros(k.N_PARAMS))
+            k.beliefs(w, have, _held(1), 0.0, np.zeros(k.N_PARAMS))
         _kernel_mod = k
     return _kernel_mod
+
+
+def _held(size: int) -> np.ndarray:
+    """The staleness margins last used, by sender (margin, time; +inf: none yet)."""
+    h = np.zeros((size, 2))
+    h[:, 1] = np.inf
+    return h
 
 
 def record_source(columns: tuple[str, ...]) -> np.ndarray:
@@ -195,6 +210,7 @@ class NeighbourTable:
         self.f = self.w.view(np.float64)
         self.have = np.zeros(16, bool)
         self.recv = np.zeros(16)
+        self.held = _held(16)
 
     def _grow(self, size: int) -> None:
         old = len(self.w)
@@ -202,8 +218,9 @@ class NeighbourTable:
             return
         size = max(size, 2 * old, 16)
         w, have, recv = np.zeros((size, self.w.shape[1]), np.int64), np.zeros(size, bool), np.zeros(size)
-        w[:old], have[:old], recv[:old] = self.w, self.have, self.recv
-        self.w, self.f, self.have, self.recv = w, w.view(np.float64), have, recv
+        held = _held(size)
+        w[:old], have[:old], recv[:old], held[:old] = self.w, self.have, self.recv, self.held
+        self.w, self.f, self.have, self.recv, self.held = w, w.view(np.float64), have, recv, held
 
     def update(self, inbox, own_id: int, t: float, relay: bool = False) -> None:
         """Keep each agent's newest state and the observation time ``t`` it came with;
@@ -278,11 +295,11 @@ class Controller:
         self._rng = rng
         self._table = NeighbourTable()
         # the kernel's beliefs parameters (agent/_neighbour_kernel.py P_*: predict, robust,
-        # horizon, timeout, acc = sqrt(2) u_max (the staleness margin's), v_max, u_max)
+        # horizon, timeout, acc = sqrt(2) u_max (the staleness margin's), v_max, u_max, release)
         a, veh = config.agent, config.vehicle
         self._belief_params = np.array([float(a.predict or a.robust), float(a.robust), a.predict_horizon_s,
                                         a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
-                                        veh.u_max_mps2], np.float64)
+                                        veh.u_max_mps2, a.margin_release_mps], np.float64)
         self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
         # Q is a safe set of the controllers with the safety layer only (Sec. 5.3)
         keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
@@ -290,7 +307,7 @@ class Controller:
         self._Neighbours = Neighbours  # the filter's input form (step)
         self._keep_in = keep_in
         self._seq = 0
-        self._prev_ratio: tuple[float, float] | None = None
+        self._prev_ratio: tuple[float, float, list] | None = None  # (t, R_i, the cell's neighbour ids)
         self._reference: tuple[float, tuple[float, float]] | None = None  # (t, v_r) of the smooth nominal
         self._unit = float(config.agent.workload_unit_m2)
         self._excl = tuple((o.center, o.radius_m) for o in config.workload_obstacles)
@@ -309,7 +326,7 @@ class Controller:
         Returns (records (M, words) by sender id, believed positions (M, 2), columns (9, M):
         believed ratio, staleness margin, age, then r_sense, capability, v x, y, u_max and id)."""
         tab = self._table
-        r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, t, self._belief_params)
+        r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, tab.held, t, self._belief_params)
         self.stopped = [(st.sender, *self.silent_envelope(st)) for st in tab.states(tab.w[out])] if len(out) else []
         return r, p, cols
 
@@ -400,10 +417,14 @@ class Controller:
             t_r, (rx, ry) = self._reference
             self._reference = (t_r, (rx + (u0 - ux) / a.kd, ry + (u1 - uy) / a.kd))
 
+        # dR_i/dt for the neighbours' first-order hold (Eq. 16 over time): the finite difference
+        # of R_i between two steps whose cells were cut by the same neighbours. Across a change
+        # of that set (the first packets heard, a neighbour timed out) R_i jumps, and the
+        # difference is no rate (R 9080 -> 2409 in one 0.1 s step at the paper's start): 0 then.
         rate = 0.0
         t = float(obs.t)
         prev = self._prev_ratio
-        if prev is not None and t > prev[0]:
+        if prev is not None and t > prev[0] and prev[2] == ids:
             rate = (ratio - prev[1]) / (t - prev[0])
         workload = float(workload)
         ratio = float(ratio)
@@ -416,7 +437,7 @@ class Controller:
             packet = dataclasses.replace(packet, u_max_mps2=float(veh.u_max_mps2),
                                          relay=self._table.digest(a.relay_max_entries, t, a.relay_max_age_s))
         self._seq += 1
-        self._prev_ratio = (t, ratio)
+        self._prev_ratio = (t, ratio, ids)
         diag = Diagnostics(
             workload=workload, ratio=ratio, area_m2=float(cell.area),
             grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),

@@ -186,5 +186,24 @@ def _params(cls, tree: object, path: str):
     """A parameter dataclass from its map (exact keys, the field's type)."""
     hints = typing.get_type_hints(cls)
     t = _keys(tree, path, tuple(f.name for f in dataclasses.fields(cls)))
-    return cls(**{k: _num(v, f"{path}.{k}") if hints[k] is float else _typed(v, hints[k], f"{path}.{k}")
-                  for k, v in t.items()})
+    return cls(**{k: _value(v, hints[k], f"{path}.{k}") for k, v in t.items()})
+
+
+def _value(x: object, tp, path: str):
+    """``x`` as the field type ``tp``: a number, an exact type, a ``Literal`` or a union of them."""
+    if tp is float:
+        return _num(x, path)
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is typing.Literal:
+        if any(x == a and type(x) is type(a) for a in args):
+            return x
+        raise SetupError(f"{path}: expected one of {', '.join(map(repr, args))}, found {x!r}")
+    if args:  # a union: the first member that takes it
+        for member in args:
+            try:
+                return _value(x, member, path)
+            except SetupError:
+                pass
+        raise SetupError(f"{path}: expected {' or '.join(getattr(a, '__name__', repr(a)) for a in args)}, "
+                         f"found {x!r}")
+    return _typed(x, tp, path)

@@ -86,3 +86,24 @@ def logistic_per(distance_m, range_m: float, width_m: float):
     """The logistic loss cliff 1 / (1 + exp(-(d - range_m) / width_m)): PER = 0.5 at ``range_m``."""
     x = (np.asarray(distance_m, dtype=float) - range_m) / width_m
     return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def half_loss_range_m(range_m: float, bits: int, ref_bits: int, *, f_khz: float, source_level_db: float,
+                      bandwidth_hz: float, shipping: float = 0.5, wind_mps: float = 0.0,
+                      k: float = SPREADING_PRACTICAL) -> float:
+    """The distance at which a ``bits``-bit packet is lost with probability 1/2, on the SNR
+    model calibrated so that a ``ref_bits``-bit packet is at ``range_m`` (``snr_penalty_db``):
+    the SNR falls with distance, so the root of SNR(d) = ``snr_for_per_db(0.5, bits)`` is
+    bracketed by [1 m, range_m] for ``bits >= ref_bits`` and found by bisection (1 cm)."""
+    kw = dict(f_khz=f_khz, source_level_db=source_level_db, bandwidth_hz=bandwidth_hz, shipping=shipping,
+              wind_mps=wind_mps, k=k)
+    penalty = snr_penalty_db(range_m, ref_bits, **kw)
+    need = snr_for_per_db(0.5, bits)
+    lo, hi = 1.0, float(range_m) * max(1.0, ref_bits / bits) * 4.0
+    while hi - lo > 0.01:
+        mid = 0.5 * (lo + hi)
+        if float(snr_db(mid, penalty_db=penalty, **kw)) >= need:
+            lo = mid
+        else:
+            hi = mid
+    return lo

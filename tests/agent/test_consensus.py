@@ -18,7 +18,7 @@ import pytest
 from agent.consensus import consensus_gradient, stiffness
 from agent.coverage import GaussianMixture, local_cell, partition
 from agent.errors import CoverageError
-from agent.params import BISECTOR_FORCES, AgentParams
+from agent.params import BISECTOR_FORCES, PAPER_LAWS, AgentParams
 
 DOMAIN = (0.0, 0.0, 5000.0, 5000.0)
 PHI = GaussianMixture.paper()
@@ -142,7 +142,7 @@ def test_bad_reading_and_bad_neighbour_rows_are_named():
 
 def test_parameter_choices_and_default():
     assert BISECTOR_FORCES == ("exact", "radial", "capped")
-    assert AgentParams().bisector_force == "radial"
+    assert AgentParams().bisector_force == "capped" and PAPER_LAWS["agent"]["bisector_force"] == "radial"
 
 
 @pytest.mark.parametrize("seed", range(10))

@@ -22,7 +22,7 @@ import pytest
 from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
 from agent.controllers import REFERENCE_RATE, ControllerConfig, make_controller, nominal_command, stopping_limits
-from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, AgentParams, SafetyParams, VehicleParams
+from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, PAPER_LAWS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
 from world.truth import dynamics
 from tests.agent.reference_gradient import cost_gradient
@@ -37,11 +37,17 @@ V_MAX = VehicleParams().v_max_mps
 PAPER_UNIT = AgentParams().workload_unit_m2
 
 
+def paper(**kw) -> AgentParams:
+    """The paper's agent and laws (agent.params.PAPER_LAWS), with ``kw``: what these tests hold
+    the controller to, unless a test asks for one of the defaults' departures by name."""
+    return AgentParams(**{**PAPER_LAWS["agent"], **kw})
+
+
 def config(kind="proposed", *, i=0, mode="full", c=0.0, E=1.0, r=600.0, density=DENS, domain=DOM,
            **agent_kw) -> ControllerConfig:
     return ControllerConfig(
         agent_id=i, vehicle=VehicleParams(capability=E, r_sense_m=r),
-        agent=AgentParams(controller=kind, **agent_kw), safety=SafetyParams(dt_s=DT),
+        agent=paper(controller=kind, **agent_kw), safety=SafetyParams(**{**PAPER_LAWS["safety"], "dt_s": DT}),
         density=density, domain=domain, mode=mode, target_ratio=c,
     )
 
@@ -412,7 +418,7 @@ def test_deadlock_perturbation_is_seeded():
 
 # ----------------------------------------------------------------------------- the smooth nominal
 
-SMOOTH = AgentParams(nominal="smooth")
+SMOOTH = paper(nominal="smooth")
 V_REF = SMOOTH.smooth_speed_fraction * V_MAX
 STEP_BOUND = 2.0 * math.sqrt(2.0) * SMOOTH.kd * (REFERENCE_RATE + math.sqrt(2.0)) * U_MAX * DT  # its docstring
 
@@ -454,8 +460,8 @@ def test_smooth_nominal_is_eq38_near_the_balanced_state():
     assert (ux, uy) == pytest.approx((-SMOOTH.kp * g[0] - SMOOTH.kd * v[0], -SMOOTH.kp * g[1] - SMOOTH.kd * v[1]),
                                      abs=1e-15)
     assert ref == pytest.approx(w)
-    paper = nominal_command(*g, *v, AgentParams(), None, DT)
-    assert paper == (-0.5 * g[0] - 1.0 * v[0], -0.5 * g[1] - 1.0 * v[1], None)
+    eq38 = nominal_command(*g, *v, paper(), None, DT)
+    assert eq38 == (-0.5 * g[0] - 1.0 * v[0], -0.5 * g[1] - 1.0 * v[1], None)
 
 
 def test_smooth_nominal_through_the_controller_keeps_d_safe_without_reversals():
@@ -580,7 +586,7 @@ def test_governed_reference_slides_along_a_neighbour():
     """One neighbour straight east at a gap of 4 m: the desired velocity's eastward component is
     cut to sqrt(2 a gap) and the northward one kept; at a gap of 0 only moving away or along is
     left; a neighbour behind changes nothing."""
-    a = AgentParams(nominal="smooth")
+    a = paper(nominal="smooth")
     decel = a.smooth_stop_fraction * U_MAX
     lims = stopping_limits(0.0, 0.0, [((55.0, 0.0), 51.0)], [], (), decel)
     assert lims == [pytest.approx((1.0, 0.0, math.sqrt(2.0 * decel * 4.0)))]
@@ -604,7 +610,7 @@ def test_smooth_nominal_alone_arrives_slowly_at_a_static_neighbour():
     veh = VehicleParams()
     out = {}
     for frac in (0.0, 0.5):
-        a = AgentParams(nominal="smooth", smooth_stop_fraction=frac)
+        a = paper(nominal="smooth", smooth_stop_fraction=frac)
         p, v = np.zeros(2), np.array([4.75, 0.0])
         ref = (4.75, 0.0)
         q, clear = np.array([500.0, 0.0]), 51.0

@@ -1,5 +1,7 @@
 """Experiment-scale checks of the paper's Experiment 3 (Sec. 5.3, Table 2).
 
+Each runs under the paper preset (``preset = "paper"``: the paper's laws), with the keys it
+varies set by name, so that it holds the phenomenon it was written for whatever the defaults.
 Marked ``slow``: CI runs a bounded version (the first 150 s, which hold the transit past the
 obstacles where Lloyd collides); ``AUVSWARM_FULL=1`` runs the full 1500 s.
 """
@@ -18,7 +20,7 @@ DURATION_S = 1500.0 if FULL else 150.0
 
 
 def _run(tmp_path, controller: str) -> dict:
-    s = load_scenario("scenarios/paper_obstacles.toml", [
+    s = load_scenario("scenarios/paper_obstacles.toml", ["preset=paper", 
         f'agent.controller="{controller}"', f"duration_s={DURATION_S}", "run.record_packets=false"])
     return run_inproc(s, tmp_path / controller, progress=False)
 
@@ -48,7 +50,7 @@ def test_smooth_nominal_converges_without_chatter(tmp_path):
     nominal's 357 s, README) with no full-box reversal and no violation; the paper nominal's
     mean |du|/dt is 6.9 m/s^3 over 1500 s of the same run (the smooth one's 0.012). The full version runs Experiment 3 to
     1500 s for both nominals and checks the README's targets."""
-    s = load_scenario("scenarios/paper_free.toml", ["agent.nominal=smooth", "duration_s=500",
+    s = load_scenario("scenarios/paper_free.toml", ["preset=paper", "agent.nominal=smooth", "duration_s=500",
                                                     "run.record_packets=false"])
     r = run_inproc(s, tmp_path / "exp1", progress=False)
     assert r["ccost_cv"] < 1e-6 and r["ctime_s"] is not None and r["ctime_s"] < 460.0, (r["ccost_cv"], r["ctime_s"])
@@ -57,7 +59,7 @@ def test_smooth_nominal_converges_without_chatter(tmp_path):
     if FULL:
         runs = {}
         for nominal in ("paper", "smooth"):
-            s = load_scenario("scenarios/paper_obstacles.toml", [f"agent.nominal={nominal}", "run.record_packets=false"])
+            s = load_scenario("scenarios/paper_obstacles.toml", ["preset=paper", f"agent.nominal={nominal}", "run.record_packets=false"])
             runs[nominal] = run_inproc(s, tmp_path / nominal, progress=False)
         paper, smooth = runs["paper"], runs["smooth"]
         assert smooth["input_tv_mps3"] <= 0.1 * paper["input_tv_mps3"]
@@ -72,16 +74,17 @@ def test_smooth_nominal_stops_short_of_a_squeeze(tmp_path):
     AUV 1 held on an obstacle's safety surface; AUV 2 cannot brake without closing on AUV 0 and
     AUV 1 cannot give way, so the slack relaxes the inter-AUV rows. Without the stopping bound
     (``smooth_stop_fraction = 0``) AUVs 1 and 2 come to 49.1 m at t ~ 101-104 s; with it
-    (the default) every pair keeps d_safe and the slack stays small."""
+    (the default) every pair keeps d_safe and the slack stays below 0.2 m/s^2 (0.17 at its
+    largest), against more than 1.6 without it."""
     out = {}
     for frac in (0.0, 0.5):
-        s = load_scenario("scenarios/paper_obstacles.toml", [
+        s = load_scenario("scenarios/paper_obstacles.toml", ["preset=paper", 
             "seed=266", "agent.nominal=smooth", f"agent.smooth_stop_fraction={frac}", "duration_s=110",
             "run.record_packets=false"])
         out[frac] = run_inproc(s, tmp_path / str(frac), progress=False)
     assert out[0.0]["violations"] > 0 and out[0.0]["mad_m"] < 50.0, out[0.0]["mad_m"]
     assert out[0.5]["violations"] == 0 and out[0.5]["mad_m"] >= 50.0, out[0.5]["mad_m"]
-    assert out[0.5]["slack_max"] < 0.1, out[0.5]["slack_max"]
+    assert out[0.5]["slack_max"] < 0.2 and out[0.0]["slack_max"] > 1.0, (out[0.5]["slack_max"], out[0.0]["slack_max"])
 
 
 def test_antiwindup_and_ray_limit_remove_the_robust_agents_reversals(tmp_path):
@@ -95,7 +98,7 @@ def test_antiwindup_and_ray_limit_remove_the_robust_agents_reversals(tmp_path):
     out = {}
     for aw in (False, True):
         for limit in ("corner", "ray"):
-            s = load_scenario("scenarios/paper_obstacles.toml", [
+            s = load_scenario("scenarios/paper_obstacles.toml", ["preset=paper", 
                 "agent.nominal=smooth", "agent.robust=true", "faults.channel.dropout=0.8", "duration_s=330",
                 "run.record_packets=false", f"agent.smooth_antiwindup={str(aw).lower()}",
                 f"safety.push_limit={limit}"])

@@ -15,7 +15,7 @@ FULL = os.environ.get("AUVSWARM_FULL") == "1"  # the experiment-scale check belo
 
 def _run(tmp_path, name, *sets):
     s = load_scenario(EXP3, ["agent.robust=true", "faults.channel.range_model=hard", "run.record_packets=false",
-                             *sets])
+                             "agent.relay=false", "safety.link_range_m=0", *sets])  # relay alone, by name
     return run_inproc(s, tmp_path / name, progress=False)
 
 

@@ -24,7 +24,7 @@ def err(mapping):
 @pytest.mark.parametrize("mapping, message", [
     ({"faults": {"channel": {"dropout": 1.5}}}, "faults.channel.dropout: expected a number in [0, 1], found 1.5"),
     ({"faults": {"channel": {"dropot": 0.1}}}, "faults.channel.dropot: unknown key, did you mean 'dropout'?"),
-    ({"zzz": 1}, "zzz: unknown key, expected one of: name, description, seed, duration_s, dt_s, domain, "
+    ({"zzz": 1}, "zzz: unknown key, expected one of: name, description, seed, preset, duration_s, dt_s, domain, "
                  "density, partition, obstacles, swarm, agent, safety, faults, run"),
     ({"seed": True}, "seed: expected an integer >= 0, found true"),
     ({"seed": 1.0}, "seed: expected an integer >= 0, found 1.0"),
@@ -89,7 +89,8 @@ def test_invalid_toml_is_a_scenario_error(tmp_path):
 def test_float_accepts_int_and_defaults_fill_in():
     s = parse_scenario({"duration_s": 10, "agent": {"kp": 1}})
     assert s.duration_s == 10.0 and isinstance(s.duration_s, float)
-    assert s.agent == dataclasses.replace(AgentParams(), kp=1.0)
+    # the defaults fill in, "auto" resolved against the channel (no range limit: relay off)
+    assert s.agent == dataclasses.replace(AgentParams(), kp=1.0, relay=False)
     assert s.n_ticks == 100
 
 
@@ -428,3 +429,44 @@ def test_the_per_agent_keys_are_the_vehicle_fields():
         assert {k: v for k, v in swarm.items() if k != "doc"} == {k: v for k, v in vehicle.items() if k != "doc"}
     s = parse_scenario({"swarm": {"n": 3, "capability": [1, 2, 3], "v_max_mps": [4, 5, 6]}})
     assert vehicle_params(s, 2) == VehicleParams(capability=3.0, r_sense_m=600.0, v_max_mps=6.0, u_max_mps2=1.5)
+
+
+def test_the_paper_preset_gives_the_paper_laws_under_the_files_own_keys():
+    from agent.params import PAPER_LAWS
+
+    s = parse_scenario({"preset": "paper", "agent": {"kp": 1, "nominal": "smooth"}})
+    assert s.preset == "paper" and s.agent.kp == 1.0
+    assert s.agent.nominal == "smooth"  # a key the file gives wins over the preset
+    assert s.agent.bisector_force == "radial" and s.agent.robust is False and s.agent.relay is False
+    assert s.safety.push_limit == "corner" and s.safety.link_range_m == 0.0
+    assert {k: getattr(s.agent, k) for k in PAPER_LAWS["agent"] if k != "nominal"} == \
+        {k: v for k, v in PAPER_LAWS["agent"].items() if k != "nominal"}
+    d = parse_scenario({})
+    assert d.preset == "defaults" and d.agent.nominal == "smooth" and d.agent.robust is True
+    with pytest.raises(ScenarioError, match=r"^preset: expected one of 'defaults', 'paper', found 'papr'$"):
+        parse_scenario({"preset": "papr"})
+
+
+@pytest.mark.parametrize("model, want", [("none", (False, 0.0)), ("hard", (True, 950.0)), ("logistic", (True, 950.0))])
+def test_relay_and_link_rows_follow_the_channels_range(model, want):
+    ch = {"range_model": model, "range_m": 1000.0} if model != "none" else {}
+    s = parse_scenario({"faults": {"channel": ch}})
+    assert (s.agent.relay, s.safety.link_range_m) == want
+    # the user's own choice stands; the baselines without neighbour rows get no link rows
+    s = parse_scenario({"faults": {"channel": ch}, "agent": {"relay": False}, "safety": {"link_range_m": 700}})
+    assert (s.agent.relay, s.safety.link_range_m) == (False, 700.0 if model != "none" else 700.0)
+    assert parse_scenario({"faults": {"channel": ch}, "agent": {"controller": "lloyd"}}).safety.link_range_m == 0.0
+
+
+def test_the_snr_models_link_range_is_where_the_runs_packet_is_lost_half_the_time():
+    from faults import acoustics
+
+    s = parse_scenario({"faults": {"channel": {"range_model": "snr", "range_m": 1000.0}}})
+    c = s.faults.channel
+    link = s.safety.link_range_m / 0.95
+    kw = dict(f_khz=c.freq_khz, source_level_db=c.source_level_db, bandwidth_hz=c.bandwidth_hz, shipping=c.shipping,
+              wind_mps=c.wind_mps, k=c.spreading_k)
+    pen = acoustics.snr_penalty_db(c.range_m, 8 * c.snr_ref_bytes, **kw)
+    bits = 8 * (160 + 4 * 150)  # a packet with the relay's digest of the other four (bus.schema.MAX_STATE_BYTES)
+    per = float(acoustics.per_at_snr_db(acoustics.snr_db(link, penalty_db=pen, **kw), bits))
+    assert per == pytest.approx(0.5, abs=1e-3) and link < c.range_m  # a bigger packet is lost sooner

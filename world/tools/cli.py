@@ -123,8 +123,12 @@ def format_summary(s: dict) -> str:
     )
 
 
+DEFAULTS_KEY = "proposed-defaults"  # table2's run of the proposed method at the defaults
+
+
 def format_table2(summaries: dict[str, dict]) -> str:
-    """Our Table 2 beside the paper's."""
+    """Our Table 2 beside the paper's: each method under the paper preset, then the proposed
+    method at the defaults (``DEFAULTS_KEY``), if run."""
     from world.tools.comparison_plots import METHOD_LABELS
 
     cols = [("CCost", "ccost", 2), ("CCost/mean", "ccost_cv", 2), ("CTime (s)", "ctime_s", 1),
@@ -134,6 +138,10 @@ def format_table2(summaries: dict[str, dict]) -> str:
     lines = [head, "-" * len(head)]
     for key, s in summaries.items():
         ours = "".join(f"{_fmt(s.get(c[1]), c[2]):>13}" for c in cols)
+        if key == DEFAULTS_KEY:
+            lines += ["", f"{'Proposed':<16}{'dflt':<7}{ours}", "(dflt: the proposed method at the defaults, "
+                      "no preset; the rows above: preset = 'paper')"]
+            continue
         paper = PAPER_TABLE2.get(key, {})
         pcv = None
         if key in PAPER_TABLE2 and paper.get("ccost") is not None:
@@ -148,15 +156,17 @@ def format_table2(summaries: dict[str, dict]) -> str:
 def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
            scenario_path: str | None = None, figures: bool = True, progress: bool | None = None,
            overrides: list[str] = ()) -> dict[str, dict]:
-    """The four methods on Experiment 3; returns {method: summary}; writes
-    OUT/<method>/ run directories, OUT/table2.txt, OUT/table2.json and the comparison figures."""
+    """The four methods on Experiment 3 under the paper preset (the paper's Table 2), then the
+    proposed method at the defaults; returns {method or DEFAULTS_KEY: summary}; writes
+    OUT/<method>/ and OUT/proposed-defaults/ run directories, OUT/table2.txt, OUT/table2.json
+    and the comparison figures of the four."""
     out = Path(out_dir)
     summaries: dict[str, dict] = {}
-    for method in CONTROLLER_KINDS:
-        sc = load(scenario_path or _default_scenario(), overrides=list(overrides), controller=method,
+    for key, method, preset in [(m, m, ["preset=\"paper\""]) for m in CONTROLLER_KINDS] + [(DEFAULTS_KEY, "proposed", [])]:
+        sc = load(scenario_path or _default_scenario(), overrides=preset + list(overrides), controller=method,
                   duration=duration)
-        summaries[method] = run(sc, engine=engine, out_dir=out / method, figures=False, progress=progress,
-                                overwrite=True)
+        summaries[key] = run(sc, engine=engine, out_dir=out / key, figures=False, progress=progress,
+                             overwrite=True)
     text = format_table2(summaries)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table2.txt").write_text(text + "\n", encoding="utf-8")
@@ -196,6 +206,21 @@ def _credentials(text: str):
     return check_credentials(text)
 
 
+def _preset_argument(p: argparse.ArgumentParser) -> None:
+    from world.truth.scenario.presets import PRESETS
+
+    p.add_argument("--preset", choices=tuple(PRESETS), default=None,
+                   help="the scenario's top-level preset: 'paper' gives the paper's laws exactly (radial Eq. 33, "
+                        "Eq. 38 as printed, the corner push limit, the paper's agent, no relay, no link rows); "
+                        "keys the file or --set gives win (docs/scenarios.md)")
+
+
+def _overrides(args) -> list[str]:
+    """``--set`` with ``--preset`` (a scenario key like any other) in front."""
+    preset = getattr(args, "preset", None)
+    return ([f"preset={json.dumps(preset)}"] if preset else []) + list(args.overrides)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = ArgParser(prog="auvswarm", description="Heterogeneous AUV swarm coverage with CBF safety "
                                 "(Mao et al. 2026), one process per vehicle over Eclipse Zenoh.")
@@ -211,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. --set faults.channel.dropout=0.3 (repeatable)")
+    _preset_argument(r)
     r.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/<scenario>-<time>)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     r.add_argument("--listen", type=checked(_endpoint), default=None, metavar="ENDPOINT",
@@ -250,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     _agent_arguments(a)
 
-    t = sub.add_parser("table2", help="the four methods on Experiment 3, beside the paper's Table 2")
+    t = sub.add_parser("table2", help="the four methods on Experiment 3 under the paper preset and the proposed one "
+                                      "at the defaults, beside the paper's Table 2")
     t.add_argument("--engine", choices=ENGINES, default="inproc")
     t.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     t.add_argument("--scenario", default=None)
@@ -274,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
     sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a scenario key at every grid point (repeatable)")
+    _preset_argument(sw)
     sw.add_argument("--jobs", type=integer(1), default=None, metavar="J",
                     help="worker processes (default: the usable cores)")
     from world.tools.sweep import check_dask_address
@@ -304,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             path = args.scenario or _default_scenario()
-            sc = load(path, overrides=args.overrides, controller=args.controller, seed=args.seed,
+            sc = load(path, overrides=_overrides(args), controller=args.controller, seed=args.seed,
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
             zenoh_only = [f"--{k.replace('_', '-')}" for k in ("listen", "speed", "run_id") if getattr(args, k)]
@@ -358,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
             from world.tools.sweep import sweep
 
             res = sweep(args.scenario, vary=args.vary, seeds=args.seeds, seed_base=args.seed_base,
-                        controller=args.controller, duration_s=args.duration, overrides=args.overrides,
+                        controller=args.controller, duration_s=args.duration, overrides=_overrides(args),
                         jobs=args.jobs, out_dir=args.out, figures=not args.no_figures, dask=args.dask)
             print(f"sweep: {len(res.points)} runs ({res.ran} ran, {res.reused} reused, {res.failed} failed) "
                   f"in {res.wall_s:.1f} s")

@@ -13,6 +13,7 @@ import numpy as np
 
 from bus.declare import FieldError, build, convert, describe, show
 from world.errors import ScenarioError
+from world.truth.scenario.presets import PRESETS, with_preset
 from world.truth.scenario.model import PER_AGENT_KEYS, Scenario, Swarm
 from world.truth.scenario.overrides import apply_override
 
@@ -102,6 +103,11 @@ def parse_scenario(mapping: dict, *, source: str | None = None) -> Scenario:
     first problem."""
     if not isinstance(mapping, dict):
         raise ScenarioError(f"scenario: expected a table, found {show(mapping)}", source=source)
+    preset = mapping.get("preset", "defaults")
+    if not isinstance(preset, str) or preset not in PRESETS:  # checked before its values are merged in
+        raise ScenarioError(f"preset: expected one of {', '.join(map(repr, PRESETS))}, found {show(preset)}",
+                            key="preset", source=source)
+    mapping = with_preset(mapping, preset)
     try:
         return _as_scenario_error(lambda: build(Scenario, _resolve_per_agent_forms(mapping), ""))
     except ScenarioError as err:

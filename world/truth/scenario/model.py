@@ -4,7 +4,7 @@ the per-field declarations cannot say (``_check_cross``, run by ``Scenario.__pos
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -14,6 +14,7 @@ from bus.declare import FieldError, declare, num, show
 from faults.channel import ChannelParams, validate_channel_params
 from faults.process import ProcessFault, ProcessSchedule
 from world.errors import ScenarioError
+from world.truth.scenario.presets import PRESETS
 from world.truth.scenario.start import initial_state, start_conflict
 
 # The engines a run can take (``run.engine``, ``auvswarm run --engine``): every pool registers
@@ -148,6 +149,10 @@ class Scenario:
     name: str = declare("scenario", "scenario name")
     description: str = declare("", "free text")
     seed: int = declare(1, "run seed (numpy SeedSequence entropy)", "", min=0)
+    preset: str = declare("defaults", "the values under the file's own: 'defaults' (the best measured configuration) or "
+                          "'paper' (the paper's laws exactly: radial Eq. 33, Eq. 38 as printed, the corner push limit, "
+                          "the paper's agent, no relay, no link rows; world/truth/scenario/presets.py)", "",
+                          choices=tuple(PRESETS))
     duration_s: float = declare(1500.0, "simulated duration", "s", min=0.0, min_exclusive=True)
     dt_s: float = declare(0.1, "control / integration step", "s", min=0.0, min_exclusive=True)
     domain: Domain = declare(factory=Domain)
@@ -161,6 +166,7 @@ class Scenario:
     run: RunOptions = declare(factory=RunOptions)
 
     def __post_init__(self) -> None:
+        _resolve_auto(self)
         _check_cross(self)
 
     @property
@@ -179,6 +185,48 @@ class Scenario:
         value = getattr(self.swarm, name)
         arr = np.asarray(value, dtype=np.float64)
         return np.full(self.swarm.n, float(arr)) if arr.ndim == 0 else arr.copy()
+
+
+LINK_RANGE_FRACTION = 0.95  # safety.link_range_m = "auto": this share of the half-loss range
+
+
+def link_loss_range_m(s: Scenario) -> float:
+    """The distance at which the channel loses half the packets of this run (0: no range limit):
+    ``range_m`` for the hard cutoff and the logistic cliff (PER 1/2 there by definition); for the
+    SNR model, where a bigger packet is lost sooner, the distance at which a packet with the
+    relay's largest digest is (docs/design.md, "Range-aware by default")."""
+    c = s.faults.channel
+    if c.range_model == "none" or not c.range_m > 0.0:
+        return 0.0
+    if c.range_model != "snr":
+        return float(c.range_m)
+    from bus.schema import MAX_STATE_BYTES
+    from faults.acoustics import half_loss_range_m
+
+    relayed = min(s.agent.relay_max_entries, s.swarm.n - 1) if s.agent.relay is True else 0
+    bits = 8 * (PACKET_FRAME_BYTES + relayed * MAX_STATE_BYTES)
+    return half_loss_range_m(c.range_m, bits, 8 * c.snr_ref_bytes, f_khz=c.freq_khz,
+                             source_level_db=c.source_level_db, bandwidth_hz=c.bandwidth_hz,
+                             shipping=c.shipping, wind_mps=c.wind_mps, k=c.spreading_k)
+
+
+PACKET_FRAME_BYTES = 160  # a state packet's acoustic frame, at most (bus/SCHEMA.md §8: 145 B measured)
+
+
+def _resolve_auto(s: Scenario) -> None:
+    """``agent.relay = "auto"`` and ``safety.link_range_m = "auto"`` follow the channel's range
+    (docs/design.md, "Range-aware by default"): with a range limit, relayed state on and the
+    spanning tree's links kept within ``LINK_RANGE_FRACTION`` of the half-loss range (the
+    controllers with neighbour rows only); without one, both off, so the run is bit for bit the
+    one with both off. The scenario holds the resolved values."""
+    limited = s.faults.channel.range_model != "none" and s.faults.channel.range_m > 0.0
+    agent, safety = s.agent, s.safety
+    if agent.relay == "auto":
+        agent = replace(agent, relay=limited)
+        object.__setattr__(s, "agent", agent)
+    if safety.link_range_m == "auto":
+        link = LINK_RANGE_FRACTION * link_loss_range_m(s) if agent.controller in ("proposed", "cbf_only") else 0.0
+        object.__setattr__(s, "safety", replace(safety, link_range_m=link))
 
 
 def _check_cross(s: Scenario) -> None:
