@@ -14,11 +14,11 @@ import pytest
 from world.truth.loop import run_inproc
 from world.truth.scenario import load_scenario
 
-# first 300 ticks (30 s) of each paper scenario, in-process
+# first 300 ticks (30 s) of each paper scenario under the paper preset (the paper's laws), in-process
 PINNED_300_TICKS = {
-    "paper_free": "3f23e1c02d4d6cfca72302fb91cfd476741258477ecfa6be1b582d9b83091ce4",
+    "paper_free": "84f93460b29719b40b326e57cc228a8c29fc5556580aea5fd7952894d4ee0982",
     "paper_free_sensing": "d6c8dcc8543c864cfc845ee623318265368e19d6fbc56db2d832da05b8669e13",
-    "paper_obstacles": "61926e1f46fdad56dae29f4ce084bc55f297bc8bdb885c7f9732403ef19b5395",
+    "paper_obstacles": "b97bb1b673f61ab9e7119fd618bb854b603277dd9c7acfd1e24cdb13109f1365",
     "paper_obstacles_sensing": "d6c8dcc8543c864cfc845ee623318265368e19d6fbc56db2d832da05b8669e13",
 }
 
@@ -28,22 +28,22 @@ PINNED_300_TICKS = {
 # pin differs from paper_free's, the sensing pair's agree); from tick 798 (sensing: 799) the
 # obstacle rows bend the trajectories away from the obstacle-free runs, so these pins hold the HOCBF rows
 PINNED_OBSTACLES_1000_TICKS = {
-    "paper_obstacles": "bec470aae71ee9477f2a74095ed5f75e27ab48b963bef67b486a3e5da92ecc8f",
+    "paper_obstacles": "5c747613a76fc268a9af960bd8bc94e56c27675227d1156d618684741268ad0c",
     "paper_obstacles_sensing": "6fecca7c081753c854cc9f781252b6131b4c560f5cc3842dd3dd29b61efe6885",
 }
 
-# Experiment 3 under channel faults with the robust agent, 8 s (80 ticks)
+# Experiment 3 under channel faults at the defaults (the robust agent), 8 s (80 ticks)
 CHANNEL_FAULTS = [
     "faults.channel.dropout=0.3", "faults.channel.burst_len=3.0", "faults.channel.latency_s=0.7",
     "faults.channel.jitter_s=0.3", "faults.channel.duplicate=0.1", "faults.channel.corrupt=0.1",
     "agent.robust=true", "duration_s=8",
 ]
-PINNED_CHANNEL_FAULTS = "c2ef35b641f18ead38d7bed45336f1dc41b152adaf85e1ee604f8abe560caf0e"
+PINNED_CHANNEL_FAULTS = "0f175bb8a14efbbb5b2853092cb4d7a26982f2749f04304c8852033ebeeff3ae"
 
 
 @pytest.mark.parametrize("name", sorted(PINNED_300_TICKS))
 def test_paper_scenario_trajectory_is_pinned(name, tmp_path):
-    s = load_scenario(f"scenarios/{name}.toml", ["duration_s=30", "run.record_packets=false"])
+    s = load_scenario(f"scenarios/{name}.toml", ["preset=paper", "duration_s=30", "run.record_packets=false"])
     r = run_inproc(s, tmp_path / name, progress=False)
     assert r["ticks"] == 300
     assert r["trajectory_sha256"] == PINNED_300_TICKS[name]
@@ -51,7 +51,7 @@ def test_paper_scenario_trajectory_is_pinned(name, tmp_path):
 
 @pytest.mark.parametrize("name", sorted(PINNED_OBSTACLES_1000_TICKS))
 def test_obstacle_rows_are_pinned(name, tmp_path):
-    s = load_scenario(f"scenarios/{name}.toml", ["duration_s=100", "run.record_packets=false"])
+    s = load_scenario(f"scenarios/{name}.toml", ["preset=paper", "duration_s=100", "run.record_packets=false"])
     r = run_inproc(s, tmp_path / name, progress=False)
     assert r["ticks"] == 1000 and r["violations"] == 0
     assert r["trajectory_sha256"] == PINNED_OBSTACLES_1000_TICKS[name]
@@ -62,6 +62,21 @@ def test_channel_faults_with_the_robust_agent_are_pinned(tmp_path):
                    progress=False)
     assert r["ticks"] == 80 and r["corrupt_rejected"] > 0
     assert r["trajectory_sha256"] == PINNED_CHANNEL_FAULTS
+
+
+# first 300 ticks of each paper scenario at the defaults (docs/design.md, "The defaults")
+PINNED_DEFAULTS_300_TICKS = {
+    "paper_free": "e0edebd3d001061c1f06524c8f8ed4ea0709e662baf497f8394b528834c5c851",
+    "paper_obstacles": "e0edebd3d001061c1f06524c8f8ed4ea0709e662baf497f8394b528834c5c851",
+}
+
+
+@pytest.mark.parametrize("name", sorted(PINNED_DEFAULTS_300_TICKS))
+def test_the_defaults_trajectory_is_pinned(name, tmp_path):
+    s = load_scenario(f"scenarios/{name}.toml", ["duration_s=30", "run.record_packets=false"])
+    r = run_inproc(s, tmp_path / name, progress=False)
+    assert r["ticks"] == 300 and r["violations"] == 0
+    assert r["trajectory_sha256"] == PINNED_DEFAULTS_300_TICKS[name]
 
 
 def test_experiment1_converges_to_consensus(tmp_path):
