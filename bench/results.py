@@ -358,6 +358,9 @@ is `median [min, max]`, CTime over seeds is `reached/runs (median s)`.
 """
 
 
+MISSING = "Sections declared in bench/results.py whose studies have not been run for this page yet:"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.results", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="20 s runs, at most 2 seeds (CI)")
@@ -385,11 +388,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         parts[s.title] = render(s, run_section(s, out / key, quick=a.quick, jobs=a.jobs, say=say), out / key,
                                 quick=a.quick, figures_dir=figures_dir, doc_dir=doc.parent)
     body = [HEADER.format(keys=", ".join(known))]
+    missing = [s for s in SECTIONS if s.title not in parts]
+    if missing:
+        body.append(MISSING + "".join(f"\n- {s.title}: `python -m bench.results --only {s.key}`" for s in missing) + "\n")
     body += [parts[s.title] for s in SECTIONS if s.title in parts]
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text("\n".join(body).rstrip() + "\n", encoding="utf-8")
     say(f"results: wrote {doc}")
+    if doc == DOC and "table2" in wanted:
+        write_readme(REPO / "README.md", parts[known["table2"].title])
+        say("results: wrote the README's results table")
     return 0
+
+
+README_BEGIN, README_END = "<!-- BEGIN RESULTS", "<!-- END RESULTS -->"
+
+
+def write_readme(path: Path, table2_section: str) -> None:
+    """The README's headline table: Table 2 as docs/results.md has it (between the README's
+    ``BEGIN RESULTS`` and ``END RESULTS`` markers)."""
+    text = path.read_text(encoding="utf-8")
+    i, j = text.index(README_BEGIN), text.index(README_END)
+    table = "\n".join(line for line in table2_section.splitlines() if line.startswith("|"))
+    block = (f"{README_BEGIN}: written by `python -m bench.results --only table2` -->\n\n{table}\n\n"
+             "Reproduce: `auvswarm table2 --engine inproc --out runs/table2` (the same runs; `--engine lockstep` "
+             "gives the same trajectories). Every experiment: [docs/results.md](docs/results.md).\n\n")
+    path.write_text(text[:i] + block + text[j:], encoding="utf-8")
 
 
 def _split(text: str) -> dict[str, str]:

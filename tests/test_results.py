@@ -26,11 +26,16 @@ def test_every_section_has_studies_with_unique_names_and_known_columns():
         assert all(c in results.COLUMNS for c in s.columns)
 
 
-def test_the_page_names_every_section_it_is_written_from():
+def test_the_page_holds_each_section_or_names_it_as_not_run():
+    """docs/results.md is the command's output: its sections are the declared ones, in their
+    order, and every declared section is either on the page or named as not run yet."""
     page = (ROOT / "docs" / "results.md").read_text(encoding="utf-8")
     assert page.startswith("# Results")
+    titles = [line[3:] for line in page.splitlines() if line.startswith("## ")]
+    declared = [s.title for s in results.SECTIONS]
+    assert titles == [t for t in declared if t in titles], titles
     for s in results.SECTIONS:
-        assert f"## {s.title}" in page, f"docs/results.md lacks the section {s.key!r}: run python -m bench.results"
+        assert s.title in titles or f"- {s.title}: `python -m bench.results --only {s.key}`" in page, s.key
 
 
 @pytest.mark.parametrize("only", ["table2,exp1", "montecarlo"] + (["defaults,faults,range,process,larger"] if FULL else []))
@@ -45,7 +50,7 @@ def test_quick_mode_runs_the_sweeps_and_writes_their_figures(tmp_path, only):
         for st in section.studies:
             rows = list(csv.DictReader((tmp_path / "out" / key / st.name / "sweep.csv").open()))
             assert rows and all(r["status"] in ("ran", "reused") for r in rows)
-            assert all(float(r["duration_s"]) == results.QUICK_DURATION_S for r in rows)
+            assert all(float(r["duration_s"]) == pytest.approx(results.QUICK_DURATION_S) for r in rows)
             assert f"--out runs/results/{st.name}" in page
     if "table2" in only:  # the table holds the runs' own figures
         rows = list(csv.DictReader((tmp_path / "out" / "table2" / "table2-defaults" / "sweep.csv").open()))
