@@ -18,7 +18,8 @@ def test_lockstep_with_relay_equals_inproc(launch, tmp_path):
     sets = ["agent.robust=true", "agent.relay=true", "faults.channel.range_model=hard",
             "faults.channel.range_m=400", "duration_s=8"]
     ref = run_inproc(load_scenario(OBSTACLES, sets), tmp_path / "inproc", progress=False)
-    plain = run_inproc(load_scenario(OBSTACLES, sets[:1] + sets[2:]), tmp_path / "plain", progress=False)
+    plain = run_inproc(load_scenario(OBSTACLES, sets[:1] + sets[2:] + ["agent.relay=false"]), tmp_path / "plain",
+                       progress=False)
     assert plain["trajectory_sha256"] != ref["trajectory_sha256"]  # the relay changes what the agents know
     assert ref["packet_bytes_mean"] > plain["packet_bytes_mean"] + 300
     lx = launch("relay", OBSTACLES, "--engine", "lockstep", *[a for s in sets for a in ("--set", s)])
