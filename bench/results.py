@@ -239,7 +239,7 @@ SECTIONS: tuple[Section, ...] = (
                  ("agent.bisector_force=radial", "agent.stiffness_cap=0")),
                 ("push", "push_limit = corner", ("safety.push_limit=corner",)),
                 ("robust", "robust = false", ("agent.robust=false",)),
-                ("release", "margin_release_mps = 0", ("agent.margin_release_mps=0",)),
+                ("release", "margin_release_mps = 3 (on)", ("agent.margin_release_mps=3",)),
             )
         ),
     ),
