@@ -330,7 +330,7 @@ def run_section(section: Section, out: Path, *, quick: bool, jobs: int | None,
 
 def render(section: Section, results: dict[str, list[dict]], out: Path, *, quick: bool, figures_dir: Path,
            doc_dir: Path) -> str:
-    text = [f"## {section.title}", "", section.intro, ""]
+    text = [f"## {section.title}", MARK.format(key=section.key), "", section.intro, ""]
     text += ["```", *(( _quick(st) if quick else st).command("runs/results") for st in section.studies), "```", ""]
     text += [(section.table or _table)(section, results), ""]
     if section.notes:
@@ -358,6 +358,7 @@ is `median [min, max]`, CTime over seeds is `reached/runs (median s)`.
 """
 
 
+MARK = "<!-- written by python -m bench.results --only {key} -->"
 MISSING = "Sections declared in bench/results.py whose studies have not been run for this page yet:"
 
 
@@ -417,7 +418,8 @@ def write_readme(path: Path, table2_section: str) -> None:
 
 
 def _split(text: str) -> dict[str, str]:
-    """The sections of an existing page by title (a ``--only`` run rewrites its own)."""
+    """The sections of an existing page by title that this command wrote (``MARK`` under the
+    title): a ``--only`` run rewrites its own and keeps these."""
     out, title, buf = {}, None, []
     for line in text.splitlines():
         if line.startswith("## "):
@@ -428,7 +430,7 @@ def _split(text: str) -> dict[str, str]:
             buf.append(line)
     if title:
         out[title] = "\n".join(buf).rstrip() + "\n"
-    return out
+    return {k: v for k, v in out.items() if v.splitlines()[1:2] and v.splitlines()[1].startswith(MARK[:30])}
 
 
 if __name__ == "__main__":

@@ -65,3 +65,11 @@ def test_an_unknown_section_is_one_line_and_exit_code_2(capsys):
     assert results.main(["--quick", "--only", "tabel2"]) == 2
     err = capsys.readouterr().err
     assert "--only: expected one of table2" in err and "found 'tabel2'" in err
+
+
+def test_only_sections_the_command_wrote_are_kept_by_a_partial_run():
+    title = results.SECTIONS[3].title
+    hand = f"# Results\n\n## {title}\n\n| a hand-written table |\n"
+    assert results._split(hand) == {}
+    made = f"# Results\n\n## {title}\n{results.MARK.format(key=results.SECTIONS[3].key)}\n\n| made |\n"
+    assert list(results._split(made)) == [title]
