@@ -1,4 +1,5 @@
-"""The generated parts of ``bus/SCHEMA.md``: the field table of every struct (``bus.fields.STRUCTS``)
+"""The generated parts of ``bus/SCHEMA.md``: the message-type table (``bus.messages.MESSAGES``)
+under ``<!-- messages:types -->``, the field table of every struct (``bus.fields.STRUCTS``)
 under its ``<!-- fields:NAME -->`` marker and the inbox record's words (``bus.inbox.PACKET_RECORD``)
 under ``<!-- layout:inbox -->``; ``python -m bus.schemadoc --update bus/SCHEMA.md`` rewrites them
 (tests/bus/test_contract.py holds the document to the code)."""
@@ -12,6 +13,7 @@ import sys
 
 from bus.fields import STRUCTS, Field
 from bus.inbox import PACKET_RECORD
+from bus.messages import MESSAGES
 
 TABLE_HEADER = ("key", "field", "msgpack type", "unit", "range", "required", "default", "meaning")
 
@@ -44,15 +46,25 @@ def markdown_tables() -> dict[str, str]:
     return out
 
 
+def message_types_table() -> str:
+    """Markdown text of the message-type table of ``bus/SCHEMA.md`` §6, one row per ``MESSAGES`` entry."""
+    lines = ["| type | v | Python class | key | purpose |", "|---|---|---|---|---|"]
+    lines += [f"| `{name}` | {m.version} | `{m.cls.__name__}` | `{m.key}` | {m.doc} |"
+              for name, m in MESSAGES.items()]
+    return "\n".join(lines)
+
+
 def update_doc(text: str) -> str:
     """``text`` (``bus/SCHEMA.md``) with every table under a ``<!-- fields:NAME -->`` marker
     replaced by the current ``markdown_tables()[NAME]``, and the record's under
-    ``<!-- layout:inbox -->`` by ``PACKET_RECORD.markdown()``."""
-    tables = {"fields": markdown_tables(), "layout": {"inbox": PACKET_RECORD.markdown()}}
+    ``<!-- layout:inbox -->`` by ``PACKET_RECORD.markdown()`` and the one under
+    ``<!-- messages:types -->`` by ``message_types_table()``."""
+    tables = {"fields": markdown_tables(), "layout": {"inbox": PACKET_RECORD.markdown()},
+              "messages": {"types": message_types_table()}}
     out, lines, i = [], text.splitlines(), 0
     while i < len(lines):
         out.append(lines[i])
-        m = re.fullmatch(r"<!-- (fields|layout):(\w+) -->", lines[i].strip())
+        m = re.fullmatch(r"<!-- (fields|layout|messages):(\w+) -->", lines[i].strip())
         i += 1
         if m:
             out.extend(tables[m.group(1)][m.group(2)].splitlines())

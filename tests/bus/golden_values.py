@@ -1,4 +1,5 @@
-"""The example value of each message type behind ``tests/bus/golden/<type>.{msgpack,json}``.
+"""The example value of each message type behind ``tests/bus/golden/<type>.json`` (its bytes as
+hex, its type, class and value as plain JSON: one file a golden vector).
 
 Regenerate the files (only when the schema deliberately changes, with a version bump or a
 new optional field) with ``python -m tests.bus.make_golden``.
@@ -7,11 +8,26 @@ new optional field) with ``python -m tests.bus.make_golden``.
 from __future__ import annotations
 
 import dataclasses
+import json
+import pathlib
 
 from bus.inbox import Inbox
 from bus.messages import (
     Bye, Config, Decision, Diagnostics, Hello, NeighbourState, Observation, Obstacle, Packet, Start, Stop,
 )
+
+GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
+
+
+def golden_doc(name: str) -> dict:
+    """The golden vector ``name``: ``{"type", "class", "hex", "value"}``."""
+    return json.loads((GOLDEN_DIR / f"{name}.json").read_text(encoding="utf-8"))
+
+
+def golden_bytes(name: str) -> bytes:
+    """The golden vector ``name``'s wire bytes."""
+    return bytes.fromhex(golden_doc(name)["hex"])
+
 
 PACKET = Packet(sender=2, seq=41, t_sent=4.1, p=(2510.5, 2388.25), v=(1.5, -0.75),
                 capability=1.5, r_sense_m=600.0, workload=1362.0, ratio=908.0)

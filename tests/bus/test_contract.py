@@ -13,9 +13,9 @@ from bus.keys import RunKeys
 from bus.schema import MESSAGES, STRUCTS, SchemaError, decode
 from bus.schemadoc import TABLE_HEADER, describe
 from tests.bus import records
+from tests.bus.golden_values import golden_bytes
 
 DOC = (pathlib.Path(schema.__file__).with_name("SCHEMA.md")).read_text()
-GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
 
 
 def _split_row(line: str) -> tuple[str, ...]:
@@ -70,17 +70,17 @@ def test_document_keys_match_bus_keys():
 
 def test_worked_example_hex_is_the_golden_packet():
     block = re.search(r"<!-- golden:packet -->\n```\n(.*?)```", DOC, re.S).group(1)
-    assert bytes.fromhex(block) == (GOLDEN_DIR / "packet.msgpack").read_bytes()
+    assert bytes.fromhex(block) == golden_bytes("packet")
 
 
 def test_worked_example_annotation_covers_every_byte():
     block = re.search(r"Reading it:\n\n```\n(.*?)```", DOC, re.S).group(1)
     text = "".join(line.split("#")[0] for line in block.splitlines())
-    assert bytes.fromhex(text) == (GOLDEN_DIR / "packet.msgpack").read_bytes()
+    assert bytes.fromhex(text) == golden_bytes("packet")
 
 
 def _golden_obs(name: str) -> dict:
-    return msgpack.unpackb((GOLDEN_DIR / f"{name}.msgpack").read_bytes(), raw=False)
+    return msgpack.unpackb(golden_bytes(name), raw=False)
 
 
 def test_inbox_worked_example_is_the_golden_obs_inbox_byte_for_byte():
@@ -88,7 +88,7 @@ def test_inbox_worked_example_is_the_golden_obs_inbox_byte_for_byte():
     text = "".join(line.split("#")[0] for line in block.splitlines())
     inbox = _golden_obs("obs")["inbox"]
     assert bytes.fromhex(text) == msgpack.packb(inbox, use_bin_type=True)
-    assert f"{len(bytes.fromhex(text))} of its {len((GOLDEN_DIR / 'obs.msgpack').read_bytes())} bytes" in DOC
+    assert f"{len(bytes.fromhex(text))} of its {len(golden_bytes('obs'))} bytes" in DOC
 
 
 def test_relay_records_example_is_the_golden_obs_relay_inbox():
@@ -119,7 +119,7 @@ def test_documented_numpy_dtypes_read_the_golden_inboxes():
     exec(compile(block, "bus/SCHEMA.md (dtype:inbox)", "exec"), ns)
     assert ns["PACKET"].itemsize == 104 and ns["RELAY"].itemsize == 112
     packets, relayed = ns["inbox_arrays"](_golden_obs("obs_relay"))
-    want = decode((GOLDEN_DIR / "obs_relay.msgpack").read_bytes()).inbox
+    want = decode(golden_bytes("obs_relay")).inbox
     assert packets["id"].tolist() == [r.sender for r in want]
     assert packets["pos"].tolist() == [list(r.p) for r in want] and packets["T"].tolist() == [r.workload for r in want]
     assert relayed["of"].tolist() == [0, 2, 2]
@@ -138,7 +138,7 @@ def doc_inbox_decoder():
 def test_documented_decoder_reads_the_golden_inboxes(name):
     """The document's sketch with plain msgpack and struct gives the packets ``decode`` gives."""
     got = doc_inbox_decoder()["inbox_packets"](_golden_obs(name))
-    want = decode((GOLDEN_DIR / f"{name}.msgpack").read_bytes()).inbox
+    want = decode(golden_bytes(name)).inbox
     keys = {f.attr: f.key for f in STRUCTS["packet"].fields}
 
     def plain(row):
@@ -159,7 +159,7 @@ def _doc_error_rows():
 
 
 def _example_input(problem: str) -> bytes:
-    obs = msgpack.unpackb((GOLDEN_DIR / "obs.msgpack").read_bytes())
+    obs = msgpack.unpackb(golden_bytes("obs"))
     pk = lambda o: msgpack.packb(o, use_bin_type=True)  # noqa: E731
     if problem == "not msgpack":
         return b"\xc1"
@@ -190,10 +190,10 @@ def _example_input(problem: str) -> bytes:
     elif problem == "record value":
         records.set_value(obs["inbox"], "pos", 1, float("nan"), axis=1)
     elif problem == "relay rows":
-        obs = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
+        obs = msgpack.unpackb(golden_bytes("obs_relay"))
         records.set_value(obs["inbox"]["rl"], "of", 2, 0)
     elif problem == "relayed value":
-        obs = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
+        obs = msgpack.unpackb(golden_bytes("obs_relay"))
         records.set_value(obs["inbox"]["rl"], "E", 2, -1.0)
     else:
         raise KeyError(problem)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import collections
 import math
 import os
-import pathlib
 import time
 
 import msgpack
@@ -20,15 +19,15 @@ import numpy as np
 import pytest
 
 from bus.schema import MESSAGES, STRUCTS, SchemaError, decode, encode
+from tests.bus.golden_values import golden_bytes
 
-GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
 N = int(os.environ.get("AUVSWARM_FUZZ_N", "100000"))
 SEED = 20260512
 
 #: the corpus: every type's golden vector, and the relay vectors (the packet's ``rl`` list and
 #: the inbox's ``rl`` records); ``TYPE_OF``: the message type of each
 TYPE_OF = {name: name for name in MESSAGES} | {"packet_relay": "packet", "obs_relay": "obs"}
-GOLDEN = {name: (GOLDEN_DIR / f"{name}.msgpack").read_bytes() for name in sorted(TYPE_OF)}
+GOLDEN = {name: golden_bytes(name) for name in sorted(TYPE_OF)}
 
 _WEIRD = [None, True, False, 0, -1, 1, 2**63, 2**64 - 1, -(2**63), 2**53 + 1, 1.5, -0.0,
           math.nan, math.inf, -math.inf, 1e308, 5e-324, "", "x", "proposed", "a" * 300,

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import pathlib
 import struct
 
 import msgpack
@@ -22,11 +21,10 @@ from bus.messages import InboxPacket, NeighbourState, Observation, Packet, State
 from bus.schema import SchemaError, decode, encode
 from tests.bus import records
 from tests.bus.records import row as unchecked
-from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET
+from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET, golden_bytes
 from tests.bus.strategies import struct_strategy
 from tests.bus.test_schema import pack, rejects
 
-GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
 
 
 def encode_error(msg) -> str:
@@ -71,7 +69,7 @@ RELAY5 = obs_of(Inbox.of([packet(1), packet(2, relay=[state(7)]), packet(3), pac
 
 
 def test_layout_is_n_then_one_bin_of_little_endian_records():
-    inbox = msgpack.unpackb((GOLDEN_DIR / "obs.msgpack").read_bytes())["inbox"]
+    inbox = msgpack.unpackb(golden_bytes("obs"))["inbox"]
     assert list(inbox) == ["n", "rows"]  # "rl" omitted: no relay
     assert inbox["n"] == 2 and len(inbox["rows"]) == 2 * 104
     fields = [f for f in schema.STRUCTS["packet"].fields if f.kind != "list"]
@@ -337,7 +335,7 @@ def test_numpy_scalars_and_ints_in_float_fields_are_accepted():
                         r_sense_m=600, workload=1362, ratio=np.int32(908), p=np.array([2510.5, 2388.25]),
                         v=(np.float64(1.5), -0.75))
     o = dataclasses.replace(GOLDEN["obs"], inbox=(conv, GOLDEN["obs"].inbox[1]))
-    assert encode(o) == (GOLDEN_DIR / "obs.msgpack").read_bytes()
+    assert encode(o) == golden_bytes("obs")
     assert encode(dataclasses.replace(o, inbox=Inbox.of(o.inbox))) == encode(o)
 
 
@@ -415,10 +413,10 @@ def test_inbox_of_names_bad_relays_as_encode_does():
 
 
 def test_golden_relay_observation_layout():
-    m = msgpack.unpackb((GOLDEN_DIR / "obs_relay.msgpack").read_bytes())
+    m = msgpack.unpackb(golden_bytes("obs_relay"))
     assert m["v"] == 2 and "obst" in m and m["inbox"]["n"] == 3
     assert records.values(m["inbox"]["rl"], "of") == [0, 2, 2]
-    assert decode((GOLDEN_DIR / "obs_relay.msgpack").read_bytes()) == GOLDEN_EXTRA["obs_relay"]
+    assert decode(golden_bytes("obs_relay")) == GOLDEN_EXTRA["obs_relay"]
 
 
 def _bad_value_cases():

@@ -17,15 +17,10 @@ from bus.inbox import Inbox
 from bus.messages import Config, Decision, Diagnostics, Observation, Obstacle, Packet, Stop
 from bus.schema import MESSAGES, SchemaError, decode, encode
 from tests.bus import records
-from tests.bus.golden_values import GOLDEN, GOLDEN_EXTRA, PACKET, to_plain
+from tests.bus.golden_values import GOLDEN, GOLDEN_DIR, GOLDEN_EXTRA, PACKET, golden_bytes, golden_doc, to_plain
 from tests.bus.strategies import message_strategy
 
-GOLDEN_DIR = pathlib.Path(__file__).with_name("golden")
 TYPES = sorted(MESSAGES)
-
-
-def golden_bytes(name: str) -> bytes:
-    return (GOLDEN_DIR / f"{name}.msgpack").read_bytes()
 
 
 def wire(name: str) -> dict:
@@ -48,7 +43,6 @@ def rejects(data: bytes) -> str:
 
 def test_every_message_type_has_a_golden_vector():
     assert sorted(GOLDEN) == TYPES
-    assert sorted(p.stem for p in GOLDEN_DIR.glob("*.msgpack")) == sorted(TYPES + list(GOLDEN_EXTRA))
     assert sorted(p.stem for p in GOLDEN_DIR.glob("*.json")) == sorted(TYPES + list(GOLDEN_EXTRA))
 
 
@@ -64,9 +58,8 @@ def test_decode_golden_bytes_gives_golden_value(name):
 
 @pytest.mark.parametrize("name", TYPES)
 def test_golden_json_matches_bytes_and_value(name):
-    doc = json.loads((GOLDEN_DIR / f"{name}.json").read_text())
+    doc = golden_doc(name)
     assert doc["type"] == name
-    assert bytes.fromhex(doc["hex"]) == golden_bytes(name)
     decoded = decode(golden_bytes(name))
     assert type(decoded).__name__ == doc["class"]
     assert to_plain(decoded) == doc["value"]
@@ -83,8 +76,8 @@ def test_golden_bytes_are_plain_msgpack_maps_with_type_and_version(name):
 
 @pytest.mark.parametrize("name", sorted(GOLDEN_EXTRA))
 def test_extra_golden_vectors_encode_and_decode(name):
-    doc = json.loads((GOLDEN_DIR / f"{name}.json").read_text())
-    assert encode(GOLDEN_EXTRA[name]) == golden_bytes(name) == bytes.fromhex(doc["hex"])
+    doc = golden_doc(name)
+    assert encode(GOLDEN_EXTRA[name]) == golden_bytes(name)
     assert decode(golden_bytes(name)) == GOLDEN_EXTRA[name]
     assert to_plain(GOLDEN_EXTRA[name]) == doc["value"]
 
