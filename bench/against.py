@@ -10,7 +10,9 @@ REV is checked out into a temporary git worktree (removed afterwards), and this 
 own packages (agent, bus, world, faults, scenarios). SCRIPT must accept ``--json FILE`` and write
 its figures there as one JSON object (nested objects are flattened to ``a.b`` keys). The rounds
 alternate between the two trees (new, old, new, old, ...), so a load that comes and goes on the
-machine hits both alike. Printed for every numeric figure (or only the ``--key`` ones): the
+machine hits both alike. ``--new-arg ARG`` (repeatable) is added to this checkout's runs only:
+``--new-arg=--set --new-arg=preset=paper`` compares the paper's laws here with an older tree
+whose defaults were those laws. Printed for every numeric figure (or only the ``--key`` ones): the
 median on each side, the ratio new / old, and the spread of the rounds.
 """
 
@@ -60,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("rev", help="the commit to compare against (anything git rev-parse takes)")
     p.add_argument("--rounds", type=int, default=3, help="runs on each side (default 3)")
     p.add_argument("--key", action="append", default=[], help="print only these figures")
+    p.add_argument("--new-arg", action="append", default=[], metavar="ARG",
+                   help="an argument for this checkout's runs only (repeatable), e.g. --new-arg=--set "
+                        "--new-arg=preset=paper so that it runs the laws an older tree ran by default")
     opts = p.parse_args(argv[:cut])
     if not argv[cut + 1:]:
         print("bench/against.py: expected a SCRIPT after '--', found nothing", file=sys.stderr)
@@ -82,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             shutil.copytree(REPO / "bench", old / "bench", ignore=shutil.ignore_patterns("__pycache__"))
             runs: dict[str, list[dict[str, float]]] = {"new": [], "old": []}
             for r in range(opts.rounds):
-                for side, tree in (("new", REPO), ("old", old)):
-                    runs[side].append(_run(tree, script, args, Path(tmp) / f"{side}-{r}.json"))
+                for side, tree, extra in (("new", REPO, opts.new_arg), ("old", old, [])):
+                    runs[side].append(_run(tree, script, [*args, *extra], Path(tmp) / f"{side}-{r}.json"))
                     print(f"round {r + 1}/{opts.rounds} {side} done", file=sys.stderr, flush=True)
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=REPO, capture_output=True)

@@ -21,7 +21,8 @@ points both trees have (``load_scenario``, ``run_inproc``, ``Controller.step``, 
 ``decode_step_cpu_us`` the median of decode + step per agent-step) before its step, as an agent
 process gets it (the in-process engine otherwise hands the world's rows straight to the step).
 
-Run: ``python -m bench.control [--scenario FILE] [--warmup 50] [--ticks 200] [--wire] [--json FILE]``.
+Run: ``python -m bench.control [--scenario FILE] [--warmup 50] [--ticks 200] [--wire] [--set KEY=VALUE]
+[--json FILE]``.
 """
 
 from __future__ import annotations
@@ -36,24 +37,29 @@ from pathlib import Path
 COLD_BYTES = 16 * 2**20  # written before each cold step (more than the per-core L2)
 
 
-def measure(tree: Path, scenario: Path, warmup: int, ticks: int, cold: bool, wire: bool = False) -> dict:
+def measure(tree: Path, scenario: Path, warmup: int, ticks: int, cold: bool, wire: bool = False,
+            overrides: tuple[str, ...] = ()) -> dict:
     """Median control step and filter call (us) of the tree on ``sys.path``; ``wire``: each
     observation is encoded (untimed, the world's part) and decoded before its step, as an agent
     process receives it, and the decode is timed too (``decode_us``, ``decode_cpu_us``; the step
-    then steps the decoded observation)."""
+    then steps the decoded observation). ``overrides``: ``KEY=VALUE`` as ``--set`` takes them."""
     import numpy as np
 
     from agent import controllers, safety
     from bus import schema
-    from world.truth.loop import run_inproc
-    from world.truth.scenario import load_scenario
+    try:
+        from world.truth.loop import run_inproc
+        from world.truth.scenario import load_scenario
+    except ImportError:  # a tree from before world/ had its rooms (bench/against.py)
+        from world.engine import run_inproc
+        from world.scenario import load_scenario
 
     entry = "filter_floats" if hasattr(safety.SafetyFilter, "filter_floats") else "filter"
     orig_step, orig_filter = controllers.Controller.step, getattr(safety.SafetyFilter, entry)
     steps, cpu, calls, state = [], [], [], {"n": 0, "timed": False}
     dec, dec_cpu = [], []
     junk = np.zeros(COLD_BYTES // 8)
-    s = load_scenario(tree / scenario, [f"duration_s={(warmup + ticks) / 10.0}", "run.record_packets=false"])
+    s = load_scenario(tree / scenario, [f"duration_s={(warmup + ticks) / 10.0}", "run.record_packets=false", *overrides])
     n_agents = s.swarm.n
 
     def step(self, obs):
@@ -108,12 +114,14 @@ def main(argv=None) -> None:
     ap.add_argument("--wire", action="store_true",
                     help="each observation encoded and decoded before its step (the agent process's path), "
                          "the decode timed too")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="a scenario override, as auvswarm run --set takes it (repeatable)")
     ap.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the figures as JSON")
     a = ap.parse_args(argv)
     tree = Path(__file__).resolve().parents[1]
     figures = {}
     for variant in ("warm", "cold"):
-        r = figures[variant] = measure(tree, a.scenario, a.warmup, a.ticks, variant == "cold", a.wire)
+        r = figures[variant] = measure(tree, a.scenario, a.warmup, a.ticks, variant == "cold", a.wire, tuple(a.overrides))
         print(f"{r.pop('steps')} agent-steps at the start of {a.scenario.stem} ({variant} caches): median control step "
               f"{r['step_us']:.1f} us ({r['step_cpu_us']:.1f} us CPU time), median safety filter call "
               f"({r.pop('entry')}) {r['filter_us']:.1f} us"

@@ -41,10 +41,16 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from world.truth.loop import run_inproc  # noqa: E402
 from world.errors import ScenarioError  # noqa: E402
-from world.truth.scenario import load_scenario  # noqa: E402
-from world.engines import zenoh_engine  # noqa: E402
+
+try:
+    from world.engines import zenoh_engine
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import load_scenario
+except ImportError:  # a tree from before world/ had its rooms (bench/against.py)
+    from world import zenoh_engine
+    from world.engine import run_inproc
+    from world.scenario import load_scenario
 
 # bench/against.py runs this script on older trees too, whose worlds cannot be opened
 CAN_OPEN = "insecure_for_benchmark" in inspect.signature(zenoh_engine.run).parameters

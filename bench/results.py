@@ -108,6 +108,15 @@ def _ctime(rows):
     return f"{len(v)}/{len(rows)} ({_num(statistics.median(v), 1)})" if v else f"0/{len(rows)}"
 
 
+def _quantiles(rows):
+    """CTime over the runs that converged: median [10th, 90th percentile] (s)."""
+    v = sorted(_values(rows, "ctime_s"))
+    if len(v) < 2:
+        return _ctime(rows)
+    q = statistics.quantiles(v, n=10, method="inclusive")
+    return f"{_num(statistics.median(v), 1)} [{_num(q[0], 1)}, {_num(q[-1], 1)}]"
+
+
 def _violations(rows):
     bad = [r for r in rows if (r.get("violations") or 0) > 0]
     total = sum(r.get("violations") or 0 for r in rows)
@@ -132,6 +141,7 @@ COLUMNS: dict[str, Callable[[list[dict]], str]] = {
     "violations (AUV / obstacle)": _violations,
     "runs with a violation": _violations,
     "CTime (s)": _ctime,
+    "CTime median [p10, p90] (s)": _quantiles,
     "ccost_cv": lambda r: _spread(r, "ccost_cv"),
     "MAD min (m)": lambda r: _min(r, "mad_m", 2),
     "MOD min (m)": lambda r: _min(r, "mod_m", 2),
@@ -297,11 +307,12 @@ SECTIONS: tuple[Section, ...] = (
     Section(
         "montecarlo", "Monte Carlo: 300 starts",
         "Experiment 3, 300 seeds (each its own random start within +-300 m, drawn in the safe set), "
-        "1500 s, at the defaults and under the paper preset: zero violations in N runs bound the "
-        "probability of a violation per run by 3 / N at 95 % confidence.",
-        (Study("mc-defaults", "defaults", seeds=300, figures=("distributions.png",)),
-         Study("mc-paper", "paper preset", seeds=300, sets=(PAPER,))),
-        columns=SEEDED,
+        "800 s (twice the paper preset's CTime at seed 1), at the defaults and under the paper preset: zero "
+        "violations in N runs bound the probability of a violation per run by 3 / N at 95 % confidence. "
+        "CTime (s) counts the runs that converged by 800 s.",
+        (Study("mc-defaults", "defaults", seeds=300, duration_s=800.0, figures=("distributions.png",)),
+         Study("mc-paper", "paper preset", seeds=300, duration_s=800.0, sets=(PAPER,))),
+        columns=(*SEEDED[:2], "CTime median [p10, p90] (s)", *SEEDED[2:]),
     ),
 )
 

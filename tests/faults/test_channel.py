@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import os
 from collections import Counter
 from fractions import Fraction
 
@@ -25,6 +26,8 @@ from faults.history import ChannelEvent, ChannelTally, Delivery, corrupt_bytes, 
 from bus.declare import FieldError
 
 DT = 0.1
+#: packets of the rate tests: 25,000 (their 4-sigma bounds widen by 2); 100,000 with AUVSWARM_FULL=1
+PACKETS = 100_000 if os.environ.get("AUVSWARM_FULL") == "1" else 25_000
 
 
 def pkt(sender: int, seq: int, t: float) -> Packet:
@@ -160,7 +163,7 @@ def test_delay_of_exactly_one_step_lands_on_the_next_tick_despite_rounding():
 # ---- loss ---------------------------------------------------------------------------
 
 def test_independent_loss_rate_matches_dropout():
-    n_pkt, p = 100_000, 0.3
+    n_pkt, p = PACKETS, 0.3
     ch = AcousticChannel(ChannelParams(dropout=p), 2, np.random.default_rng(11))
     pos = ring(2)
     drops = 0
@@ -169,7 +172,7 @@ def test_independent_loss_rate_matches_dropout():
         drops += len(ev) - 1
         assert all(e.reason == "loss" for e in ev[1:])
     sigma = math.sqrt(p * (1 - p) / n_pkt)
-    assert abs(drops / n_pkt - p) < 4 * sigma  # 4-sigma: 0.0058
+    assert abs(drops / n_pkt - p) < 4 * sigma  # 4-sigma: 0.0058 at 100,000 packets, 0.012 at 25,000
 
 
 def _loss_sequence(params: ChannelParams, n_pkt: int, seed: int) -> np.ndarray:
@@ -183,7 +186,7 @@ def _loss_sequence(params: ChannelParams, n_pkt: int, seed: int) -> np.ndarray:
 
 
 def test_gilbert_elliott_mean_burst_length_and_stationary_loss():
-    n_pkt, d, b = 100_000, 0.2, 4.0
+    n_pkt, d, b = PACKETS, 0.2, 4.0
     lost = _loss_sequence(ChannelParams(dropout=d, burst_len=b), n_pkt, seed=5)
     # Stationary loss: the Markov chain has lag-1 correlation rho = 1 - p - r, which
     # inflates the variance of the mean by (1 + rho) / (1 - rho).
@@ -191,7 +194,7 @@ def test_gilbert_elliott_mean_burst_length_and_stationary_loss():
     p = d * r / (1 - d)
     rho = 1 - p - r
     sigma = math.sqrt(d * (1 - d) / n_pkt * (1 + rho) / (1 - rho))
-    assert abs(lost.mean() - d) < 4 * sigma  # 4-sigma: 0.0118
+    assert abs(lost.mean() - d) < 4 * sigma  # 4-sigma: 0.0118 at 100,000 packets
     # Burst (loss run) lengths are geometric with mean 1/r = b and sd sqrt(1-r)/r.
     edges = np.diff(np.concatenate([[0], lost.astype(int), [0]]))
     runs = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
@@ -242,7 +245,7 @@ def test_snr_model_is_calibrated_to_half_per_at_range_and_is_a_monotone_cliff():
 
 
 def test_snr_and_logistic_channel_lose_half_at_range_m():
-    n_pkt = 20_000
+    n_pkt = PACKETS // 5
     for params in (ChannelParams(range_model="snr", range_m=1500.0, snr_ref_bytes=40),
                    ChannelParams(range_model="logistic", range_m=1500.0, cliff_width_m=30.0)):
         ch = AcousticChannel(params, 3, np.random.default_rng(2))
@@ -252,7 +255,7 @@ def test_snr_and_logistic_channel_lose_half_at_range_m():
             for e in ch.send(pkt(0, k, 0.0), 40, 0.0, pos)[1:]:
                 assert e.reason == "snr"
                 drops[e.receiver] += 1
-        assert abs(drops[1] / n_pkt - 0.5) < 4 * math.sqrt(0.25 / n_pkt)  # 4-sigma: 0.014
+        assert abs(drops[1] / n_pkt - 0.5) < 4 * math.sqrt(0.25 / n_pkt)  # 4-sigma: 0.014 at 20,000 packets
         assert drops[2] == 0  # well inside the range: PER ~ 0
 
 

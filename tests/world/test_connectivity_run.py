@@ -58,18 +58,21 @@ def test_relay_links_and_the_capped_field_balance_at_1000_m(tmp_path):
     1000 m hard range with relay, link rows at 950 m and the capped bisector with the stiffness
     cap balances the ratios (CTime 562 s for seed 1 at the defaults, which set relay and the link
     rows themselves at this range) with 0 violations; without the link rows the same field does
-    not. Bounded: 700 s (the full 1500 s with AUVSWARM_FULL=1)."""
+    not. Bounded: 700 s with the link rows only (the full 1500 s, and the run without the rows,
+    with AUVSWARM_FULL=1; the 300 s test above shows the graph splitting without them)."""
     import os
 
-    duration = 1500.0 if os.environ.get("AUVSWARM_FULL") == "1" else 700.0
+    full = os.environ.get("AUVSWARM_FULL") == "1"
+    duration = 1500.0 if full else 700.0
     sets = ["agent.robust=true", "agent.relay=true", "faults.channel.range_model=hard", "faults.channel.range_m=1000",
             "agent.bisector_force=capped", "agent.stiffness_cap=5", "run.record_packets=false",
             f"duration_s={duration}"]
     on = run_inproc(load_scenario(EXP3, sets + ["safety.link_range_m=950"]), tmp_path / "on", progress=False)
     assert on["ccost_cv"] <= 1e-2 and on["ctime_s"] is not None, (on["ccost_cv"], on["ctime_s"])
     assert on["violations"] == 0 and on["mad_m"] >= 50.0 and on["mod_m"] >= 50.0
-    off = run_inproc(load_scenario(EXP3, sets + ["safety.link_range_m=0"]), tmp_path / "off", progress=False)
-    assert off["ccost_cv"] > 1e-2, off["ccost_cv"]
+    if full:
+        off = run_inproc(load_scenario(EXP3, sets + ["safety.link_range_m=0"]), tmp_path / "off", progress=False)
+        assert off["ccost_cv"] > 1e-2, off["ccost_cv"]
 
 
 @pytest.mark.parametrize("sets, message", [
