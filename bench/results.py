@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shlex
 import shutil
 import statistics
 import sys
@@ -63,7 +64,7 @@ class Study:
         parts = ["auvswarm sweep", self.scenario]
         parts += [f"--vary {v}" for v in self.vary]
         parts += [f"--seeds {self.seeds}"]
-        parts += [f"--set {s}" for s in (*self.sets, NO_PACKETS)]
+        parts += [f"--set {shlex.quote(s)}" for s in (*self.sets, NO_PACKETS)]
         if self.duration_s is not None:
             parts.append(f"--duration {self.duration_s:g}")
         parts.append(f"--out {out}/{self.name}")
@@ -299,8 +300,10 @@ SECTIONS: tuple[Section, ...] = (
     Section(
         "larger", "Larger swarms",
         "Experiment 1 with N = 20 and N = 50 AUVs sharing the paper's 25 km^2, the paper's five "
-        "capabilities cycled, seed 1, 1500 s, at the defaults and under the paper preset.",
-        tuple(Study(f"n{n}-{tag}", f"N = {n}, {label}", scenario=EXP1,
+        "capabilities cycled, seed 1, at the defaults and under the paper preset: 1500 s for N = 20, "
+        "3000 s for N = 50 (the farthest cells are reached later, and the packed cells at the density "
+        "peaks are rearranged with vehicles at the clearance).",
+        tuple(Study(f"n{n}-{tag}", f"N = {n}, {label}", scenario=EXP1, duration_s=3000.0 if n == 50 else None,
                     sets=(f"swarm.n={n}", "swarm.capability={pattern = [1, 1.5, 2, 2.5, 3]}", *sets))
               for n in (20, 50) for tag, label, sets in (("defaults", "defaults", ()), ("paper", "paper preset", (PAPER,)))),
     ),
@@ -392,13 +395,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     doc = Path(a.doc) if a.doc else (out / "results.md" if a.quick else DOC)
     figures_dir = doc.parent / "figures" / "results" if doc == DOC else out / "figures"
     say = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
-    parts = {}
-    if doc.exists() and a.only:  # keep the other sections of the page as they are
-        parts = _split(doc.read_text(encoding="utf-8"))
+    written = {}
     for key in wanted:
         s = known[key]
-        parts[s.title] = render(s, run_section(s, out / key, quick=a.quick, jobs=a.jobs, say=say), out / key,
-                                quick=a.quick, figures_dir=figures_dir, doc_dir=doc.parent)
+        written[s.title] = render(s, run_section(s, out / key, quick=a.quick, jobs=a.jobs, say=say), out / key,
+                                  quick=a.quick, figures_dir=figures_dir, doc_dir=doc.parent)
+    parts = {}
+    if doc.exists() and a.only:  # the page's other sections as they are now (another --only may have written them)
+        parts = _split(doc.read_text(encoding="utf-8"))
+    parts.update(written)
     body = [HEADER.format(keys=", ".join(known))]
     missing = [s for s in SECTIONS if s.title not in parts]
     if missing:
