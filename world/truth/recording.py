@@ -61,21 +61,13 @@ def _schema() -> list[str]:
     ]
 
 
-def _plain(x: Any) -> Any:
-    """numpy scalars -> Python; non-finite floats -> None (JSON null)."""
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def _py(x: Any) -> Any:
     """numpy scalars -> Python scalars (what sqlite3 can bind)."""
     return x.item() if isinstance(x, np.generic) else x
 
 
 def _json_safe(x: Any) -> Any:
+    """``x`` with Python containers and scalars only; non-finite floats -> None (JSON null)."""
     if isinstance(x, dict):
         return {str(k): _json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
@@ -84,7 +76,8 @@ def _json_safe(x: Any) -> Any:
         return _json_safe(x.tolist())
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
         return _json_safe(dataclasses.asdict(x))
-    return _plain(x)
+    x = _py(x)
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 def check_new_run_dir(run_dir: str | Path, *, overwrite: bool = False, name: str = "run_dir") -> None:

@@ -80,14 +80,6 @@ def _json_schema(title: str, fields: Sequence[tuple[str, str, str]]) -> dict:
             "properties": props}
 
 
-
-def _num(x) -> float | None:
-    """JSON has no NaN or inf: null."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
 class View:
     """The channels of one sink's ``foxglove.Context`` and the frames -> messages code
     (module docstring). ``trail_s`` seconds of trail sampled every ``trail_every_s``."""
@@ -102,10 +94,10 @@ class View:
         self.static = SceneUpdateChannel(STATIC_TOPIC, context=context)
         self.channel_log = LogChannel(CHANNEL_TOPIC, context=context)
         self.events_log = LogChannel(EVENTS_TOPIC, context=context)
-        agent_schema = foxglove.Schema(name="auvswarm.AgentState", encoding="jsonschema",
-                                       data=json.dumps(_json_schema("auvswarm.AgentState", AGENT_FIELDS)).encode())
-        swarm_schema = foxglove.Schema(name="auvswarm.SwarmState", encoding="jsonschema",
-                                       data=json.dumps(_json_schema("auvswarm.SwarmState", SWARM_FIELDS)).encode())
+        agent_schema, swarm_schema = (foxglove.Schema(name=name, encoding="jsonschema",
+                                                      data=json.dumps(_json_schema(name, fields)).encode())
+                                      for name, fields in (("auvswarm.AgentState", AGENT_FIELDS),
+                                                           ("auvswarm.SwarmState", SWARM_FIELDS)))
         self.agents = [foxglove.Channel(agent_topic(i), schema=agent_schema, message_encoding="json", context=context)
                        for i in range(spec.n)]
         self.swarm = foxglove.Channel(SWARM_TOPIC, schema=swarm_schema, message_encoding="json", context=context)
@@ -117,8 +109,7 @@ class View:
         self._mod = math.inf
         self._unfolded: list = []
         self._last_stamp: tuple = (None, None)
-        self._oc = np.array([c for c, _ in spec.obstacles], dtype=float).reshape(-1, 2)
-        self._or = np.array([r for _, r in spec.obstacles], dtype=float)
+        self.set_obstacles(spec.obstacles)
         self.cell_failures = 0
 
     def set_obstacles(self, obstacles: Sequence) -> None:
@@ -213,12 +204,10 @@ class View:
         M = self._fg.messages
         for kind, t, s, r, seq, reason, age in f.packets:
             pns, pts = self._stamp(t)
-            if kind == "drop":
-                self.channel_log.log(M.Log(timestamp=pts, level=M.LogLevel.Warning, name="channel",
-                                           message=f"drop {s} -> {r} seq {seq}: {reason}"), log_time=pns)
-            else:
-                self.channel_log.log(M.Log(timestamp=pts, level=M.LogLevel.Debug, name="channel",
-                                           message=f"{kind} {s} -> {r} seq {seq}, age {age:.3f} s"), log_time=pns)
+            drop = kind == "drop"
+            self.channel_log.log(M.Log(timestamp=pts, level=M.LogLevel.Warning if drop else M.LogLevel.Debug,
+                                       name="channel", message=f"drop {s} -> {r} seq {seq}: {reason}" if drop else
+                                       f"{kind} {s} -> {r} seq {seq}, age {age:.3f} s"), log_time=pns)
         for t, agent, what in f.events:
             ens, ets = self._stamp(max(t, 0.0))
             self.events_log.log(M.Log(timestamp=ets, level=M.LogLevel.Warning, name="process",
@@ -253,8 +242,8 @@ def _jsonable(msg: dict) -> dict:
             out[k] = v
         elif isinstance(v, (int, np.integer)):
             out[k] = int(v)
-        else:
-            out[k] = _num(v)
+        else:  # JSON has no NaN or inf: null
+            out[k] = metrics._none_if_nan(v)
     return out
 
 
