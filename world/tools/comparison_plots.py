@@ -14,9 +14,9 @@ from matplotlib.figure import Figure
 
 from agent.params import CONTROLLER_KINDS
 
-from world.tools.plots import (_METHOD_COLORS, _RC, _Facts, _agent_label, _alive, _as_run, _colors, _cost_series,
-                               _diag, _distance_axes, _draw_density, _draw_obstacles, _draw_trajectories, _log_safe,
-                               _new_fig, _plot_series, _save, _time_axis, _warmup_note, _warmup_ticks)
+from world.tools.plots import (_METHOD_COLORS, _Facts, _alive, _as_run, _colors, _cost_series, _diag, _distance_axes,
+                               _draw_density, _draw_obstacles, _draw_trajectories, _figure, _log_safe, _plot_agents,
+                               _save, _time_axis, _warmup_note, _warmup_ticks)
 from world.tools.decimate import decimate_envelope, decimate_min
 from world.truth import metrics
 from world.truth.recording import Run
@@ -59,8 +59,7 @@ def _comparison_title(items, what: str) -> str:
 def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 7: CCost(t) = std of R_i for each method (log y), CTime marked where defined."""
     items = _ordered(runs)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
+    with _figure((9.5, 5.4)) as fig:
         ax = fig.add_subplot()
         any_pos = False
         for j, (key, run) in enumerate(items):
@@ -93,8 +92,7 @@ def _min_distance_comparison(runs: Mapping[str, Run], *, skip, series, gid: str,
     items = _ordered(runs)
     if all(skip(r) for _, r in items):
         return None
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
+    with _figure((9.5, 5.4)) as fig:
         ax = fig.add_subplot()
         for j, (key, run) in enumerate(items):
             if skip(run):
@@ -141,8 +139,7 @@ def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
     d_safe ring, start o / end * markers)."""
     items = _ordered(runs)
     nr, nc = _grid_for(len(items))
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((5.6 * nc, 5.3 * nr + 0.8))
+    with _figure((5.6 * nc, 5.3 * nr + 0.8)) as fig:
         axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
         handles = None
         for j, (key, run) in enumerate(items):
@@ -164,21 +161,16 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 11: R_i(t) of each method in 2 x 2 panels."""
     items = _ordered(runs)
     nr, nc = _grid_for(len(items))
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((6.0 * nc, 4.0 * nr + 0.8))
+    with _figure((6.0 * nc, 4.0 * nr + 0.8)) as fig:
         axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
         handles = labels = None
         for j, (key, run) in enumerate(items):
             ax = axs[j]
-            f = _Facts(run)
-            cols = _colors(f.n)
             ratio = _diag(run, "ratio")
             k0 = _warmup_ticks(run)
             ratio[:k0] = np.nan
             _warmup_note(ax, run, k0)
-            alive = _alive(run)
-            for i in range(f.n):
-                _plot_series(ax, run.t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+            _plot_agents(ax, run, _Facts(run), ratio)
             ax.set_title(f"({chr(97 + j)}) {_label(key)}")
             _time_axis(ax, run.t)
             ax.set_xlabel("time (s)")
@@ -213,8 +205,7 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
             items.append((label if label not in dict(items) else f"{label} ({r.run_dir.name})", r))
     if not items:
         raise ValueError("runs: expected at least one run, found none")
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((5.6 * len(items), 9.0))
+    with _figure((5.6 * len(items), 9.0)) as fig:
         axs = np.array(fig.subplots(3, len(items), squeeze=False))
         handles = labels = None
         for j, (key, run) in enumerate(items):
@@ -226,9 +217,7 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
             tv = "N/A" if m["input_tv_mps3"] is None else f"{m['input_tv_mps3']:.3g}"
             for row, comp, name in ((0, 0, "x"), (1, 1, "y")):
                 ax = axs[row, j]
-                for i in range(f.n):
-                    _plot_series(ax, run.t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.7,
-                                 label=_agent_label(f, i))
+                _plot_agents(ax, run, f, run.u[:, :, comp], lw=0.7)
                 ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
                 _time_axis(ax, run.t)
             sel = (run.t >= zoom_s[0]) & (run.t <= zoom_s[1])

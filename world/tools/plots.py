@@ -9,6 +9,7 @@ selects the Agg backend unless pyplot is already in use."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import warnings
@@ -124,10 +125,6 @@ def _alive(run: Run) -> np.ndarray:
     return np.asarray(run.alive, dtype=bool)
 
 
-def _masked(values: np.ndarray, alive: np.ndarray) -> np.ndarray:
-    return np.where(alive, np.asarray(values, dtype=np.float64), np.nan)
-
-
 def _death_ticks(alive_i: np.ndarray) -> np.ndarray:
     """Ticks at which an agent goes from alive to dead."""
     a = alive_i.astype(np.int8)
@@ -151,6 +148,19 @@ def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=
         if np.isfinite(y[k - 1]):
             ax.plot([t[k - 1]], [y[k - 1]], marker="x", color=_DEAD, ms=7, mew=2, zorder=5)
     return line
+
+
+def _plot_agents(ax, run: Run, f: "_Facts", Y: np.ndarray, **kw) -> list:
+    """Each agent's column of ``Y`` (K, N) over time (:func:`_plot_series`), in its colour
+    and with its label."""
+    cols, alive = _colors(f.n), _alive(run)
+    return [_plot_series(ax, run.t, Y[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i), **kw)
+            for i in range(f.n)]
+
+
+def _time_axis(ax, t: np.ndarray) -> None:
+    if t.size:
+        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
 
 
 # ----------------------------------------------------------------------------- map layers
@@ -264,9 +274,11 @@ def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend:
 
 # ----------------------------------------------------------------------------- single run
 
-def _new_fig(size) -> Figure:
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
-    return fig
+@contextlib.contextmanager
+def _figure(size):
+    """A figure of ``size`` inches (constrained layout), drawn under the figures' rc settings."""
+    with matplotlib.rc_context(_RC):
+        yield Figure(figsize=size, dpi=DPI, layout="constrained")
 
 
 def fig_trajectories(run: Run) -> Figure:
@@ -275,8 +287,7 @@ def fig_trajectories(run: Run) -> Figure:
     with the d_safe ring (dashed); sensing circles in ``sensing`` mode."""
     run = _as_run(run)
     f = _Facts(run)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((8.2, 7.0))
+    with _figure((8.2, 7.0)) as fig:
         ax = fig.add_subplot()
         _draw_density(ax, f, colorbar_fig=fig)
         _draw_obstacles(ax, f)
@@ -298,7 +309,7 @@ def _inset_zoom(ax, t, Y, alive, cols, frac: float = 0.3):
     if t.size < 4:
         return None
     k0 = int(t.size * (1 - frac))
-    seg = _masked(Y[k0:], alive[k0:])
+    seg = np.where(alive[k0:], Y[k0:], np.nan)
     if not np.isfinite(seg).any():
         return None
     lo, hi = np.nanmin(seg), np.nanmax(seg)
@@ -330,35 +341,29 @@ def fig_state(run: Run) -> Figure:
     f = _Facts(run)
     alive = _alive(run)
     t = run.t
-    cols = _colors(f.n)
     ratio, area = _diag(run, "ratio"), _diag(run, "area_m2")
     k0 = _warmup_ticks(run)
     ratio[:k0] = np.nan
     area[:k0] = np.nan
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((12.0, 8.2))
+    with _figure((12.0, 8.2)) as fig:
         axs = fig.subplots(2, 2)
         a, b, c, d = axs[0, 0], axs[0, 1], axs[1, 0], axs[1, 1]
-        for i in range(f.n):
-            _plot_series(a, t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        _plot_agents(a, run, f, ratio)
         a.set_ylabel(r"$R_i = T_i / E_i$")
         a.set_title("(a) workload-to-capability ratio")
         if np.isfinite(ratio).any():
-            _inset_zoom(a, t, ratio, alive, cols)
+            _inset_zoom(a, t, ratio, alive, _colors(f.n))
         else:
             a.text(0.5, 0.5, "no ratio recorded", transform=a.transAxes, ha="center", color="0.4")
         amax = np.nanmax(np.abs(area)) if np.isfinite(area).any() else 1.0
         ex = int(round(math.log10(amax))) if amax > 0 else 0  # 10^7 m^2 for the paper's domain
-        for i in range(f.n):
-            _plot_series(b, t, area[:, i] / 10.0 ** ex, color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        _plot_agents(b, run, f, area / 10.0 ** ex)
         _warmup_note(a, run, k0)
         _warmup_note(b, run, k0)
         b.set_ylabel(rf"cell area ($\times 10^{{{ex}}}$ m$^2$)")
         b.set_title("(b) spatial area allocation")
         for ax, comp, name in ((c, 0, "x"), (d, 1, "y")):
-            for i in range(f.n):
-                _plot_series(ax, t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.8,
-                             label=_agent_label(f, i))
+            _plot_agents(ax, run, f, run.u[:, :, comp], lw=0.8)
             for j, um in enumerate(np.unique(f.u_max)):
                 lab = r"$\pm u_{max}$" if j == 0 else None
                 for sgn in (1, -1):
@@ -371,18 +376,12 @@ def fig_state(run: Run) -> Figure:
         for ax in (a, b, c, d):
             ax.set_xlabel("time (s)")
             ax.grid(alpha=0.3)
-            if t.size:
-                ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1)
+            _time_axis(ax, t)
         h, lab = c.get_legend_handles_labels()
         fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), frameon=False)
         num = 5 if f.has_obstacles else 3
         fig.suptitle(f.title(f"Fig. {num}: coverage control state"))
     return fig
-
-
-def _time_axis(ax, t: np.ndarray) -> None:
-    if t.size:
-        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
 
 
 def _distance_axes(ax, f: _Facts, label: str):
@@ -402,14 +401,9 @@ def fig_obstacle_distance(run: Run) -> Figure | None:
     if not f.has_obstacles:
         return None
     dist = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r)
-    alive = _alive(run)
-    cols = _colors(f.n)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.0, 5.2))
+    with _figure((9.0, 5.2)) as fig:
         ax = fig.add_subplot()
-        for i in range(f.n):
-            line = _plot_series(ax, run.t, dist[:, i], color=cols[i], alive=alive[:, i], how="min",
-                                dead_body=True, label=_agent_label(f, i))
+        for i, line in enumerate(_plot_agents(ax, run, f, dist, how="min", dead_body=True)):
             line.set_gid(f"obstacle_distance_{i}")
         _distance_axes(ax, f, "distance to nearest obstacle surface (m)")
         _time_axis(ax, run.t)
@@ -431,8 +425,7 @@ def fig_min_auv_distance(run: Run) -> Figure | None:
     if f.n < 2:
         return None
     dmin = metrics.pair_distance_min(run.p)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.0, 5.0))
+    with _figure((9.0, 5.0)) as fig:
         ax = fig.add_subplot()
         tt, yy = decimate_min(run.t, dmin)
         ax.plot(tt, yy, color="#1f77b4", lw=1.4, label=r"$\min_{i \neq j} \|p_i - p_j\|$", gid="min_auv_distance")
@@ -461,8 +454,7 @@ def fig_cost(run: Run) -> Figure:
     run = _as_run(run)
     f = _Facts(run)
     std, cv, ct = _cost_series(run)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.0, 5.0))
+    with _figure((9.0, 5.0)) as fig:
         ax = fig.add_subplot()
         tt, yy = decimate_envelope(run.t, _log_safe(std))
         ax.plot(tt, yy, color=_METHOD_COLORS.get(f.controller, "#e6a100"), lw=1.5,
