@@ -7,10 +7,9 @@ from __future__ import annotations
 import sys
 import time
 
-from agent.cliargs import EXIT_USAGE, ArgParser, checked, integer, number
+from agent.cliargs import ArgParser, checked, integer, number
 from world.engines import zenoh_engine
-from world.tools.cli import _default_scenario, _endpoint, _run_id, _unexpected, format_summary, load
-from world.errors import EngineError, RecordingError, ScenarioError
+from world.tools.cli import _default_scenario, _endpoint, _run_id, fail, format_summary, load
 from world.truth.recording import check_new_run_dir
 
 
@@ -51,20 +50,8 @@ def main(argv: list[str] | None = None) -> int:
                                    run_id=args.run_id, spawn_agents=args.agents == "spawn",
                                    startup_timeout_s=args.startup_timeout_s, overwrite=args.overwrite,
                                    tls=args.tls, credentials_dir=args.credentials_dir)
-    except ScenarioError as exc:
-        print(f"world: scenario error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except RecordingError as exc:  # --out
-        print(f"world: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except EngineError as exc:
-        print(f"world: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("world: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # one line (exit 1), see world.tools.cli.main
-        return _unexpected(exc, "world")
+    except (Exception, KeyboardInterrupt) as exc:  # one line, see world.tools.cli.main
+        return fail(exc, "world", files=False)
     print(format_summary(summary))
     print(f"run directory: {out}")
     return 0

@@ -13,6 +13,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 atexit.register(gc.freeze)
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -37,10 +38,7 @@ PAPER_TABLE2 = {
 def _default_scenario() -> str:
     """The default scenario, relative to the working directory, else to the checkout."""
     here = Path(DEFAULT_SCENARIO)
-    if here.exists():
-        return str(here)
-    repo = Path(__file__).resolve().parents[2] / DEFAULT_SCENARIO
-    return str(repo)
+    return str(here if here.exists() else Path(__file__).resolve().parents[2] / DEFAULT_SCENARIO)
 
 
 def load(scenario_path: str, *, overrides: list[str], controller: str | None = None,
@@ -143,9 +141,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
                       "no preset; the rows above: preset = 'paper')"]
             continue
         paper = PAPER_TABLE2.get(key, {})
-        pcv = None
-        if key in PAPER_TABLE2 and paper.get("ccost") is not None:
-            pcv = {"proposed": 0.15 / 908}.get(key)
+        pcv = {"proposed": 0.15 / 908}.get(key)  # the paper's CCost over its R* = 908 (Fig. 3a)
         theirs = "".join(
             f"{_fmt(pcv if c[1] == 'ccost_cv' else paper.get(c[1]), c[2]):>13}" for c in cols)
         lines.append(f"{METHOD_LABELS.get(key, key):<16}{'ours':<7}{ours}")
@@ -182,33 +178,31 @@ def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
     return summaries
 
 
-def _endpoint(text: str) -> str:
-    from bus.zconfig import check_endpoint  # imports zenoh: only when the argument is given
+def _lazy(module: str, name: str):
+    """The argument check ``module.name``, imported when an argument needs it (``bus.zconfig``
+    imports zenoh)."""
+    def check(text: str):
+        return getattr(importlib.import_module(module), name)(text)
 
-    return check_endpoint(text)
-
-
-def _run_id(text: str) -> str:
-    from bus.keys import check_run_id
-
-    return check_run_id(text)
+    check.__name__ = name
+    return check
 
 
-def _hostport(text: str) -> tuple[str, int]:
-    from world.tools.viewer.live import parse_hostport
-
-    return parse_hostport(text)
-
-
-def _credentials(text: str):
-    from world.tools.viewer.observer import check_credentials
-
-    return check_credentials(text)
+_endpoint = _lazy("bus.zconfig", "check_endpoint")
+_run_id = _lazy("bus.keys", "check_run_id")
+_hostport = _lazy("world.tools.viewer.live", "parse_hostport")
+_credentials = _lazy("world.tools.viewer.observer", "check_credentials")
 
 
-def _preset_argument(p: argparse.ArgumentParser) -> None:
+def _scenario_arguments(p: argparse.ArgumentParser, set_help: str, *, seed: bool = False) -> None:
+    """``--controller``, ``--seed`` (with ``seed``), ``--duration``, ``--set`` and ``--preset``."""
     from world.truth.scenario.presets import PRESETS
 
+    p.add_argument("--controller", choices=CONTROLLER_KINDS, default=None)
+    if seed:
+        p.add_argument("--seed", type=integer(0), default=None)
+    p.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=set_help)
     p.add_argument("--preset", choices=tuple(PRESETS), default=None,
                    help="the scenario's top-level preset: 'paper' gives the paper's laws exactly (radial Eq. 33, "
                         "Eq. 38 as printed, the corner push limit, the paper's agent, no relay, no link rows); "
@@ -231,12 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--engine", choices=ENGINES, default="lockstep",
                    help="lockstep (default: one process per AUV over Zenoh, deterministic), realtime "
                         "(wall clock), inproc (one process, function calls)")
-    r.add_argument("--controller", choices=CONTROLLER_KINDS, default=None)
-    r.add_argument("--seed", type=integer(0), default=None)
-    r.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
-    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, e.g. --set faults.channel.dropout=0.3 (repeatable)")
-    _preset_argument(r)
+    _scenario_arguments(r, "override a scenario key, e.g. --set faults.channel.dropout=0.3 (repeatable)", seed=True)
     r.add_argument("--out", default=None, metavar="DIR", help="run directory (default runs/<scenario>-<time>)")
     r.add_argument("--no-figures", action="store_true", help="skip the figures")
     r.add_argument("--listen", type=checked(_endpoint), default=None, metavar="ENDPOINT",
@@ -297,11 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "or agent.robust=false,true (repeatable: the grid is the cartesian product)")
     sw.add_argument("--seeds", type=integer(1), required=True, metavar="N", help="seeds per grid point")
     sw.add_argument("--seed-base", type=integer(0), default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
-    sw.add_argument("--controller", choices=CONTROLLER_KINDS, default=None)
-    sw.add_argument("--duration", type=number(0), default=None, metavar="SECONDS")
-    sw.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a scenario key at every grid point (repeatable)")
-    _preset_argument(sw)
+    _scenario_arguments(sw, "override a scenario key at every grid point (repeatable)")
     sw.add_argument("--jobs", type=integer(1), default=None, metavar="J",
                     help="worker processes (default: the usable cores)")
     from world.tools.sweep import check_dask_address
@@ -373,7 +358,6 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.credentials is not None and args.run not in (None, args.credentials.run):
                 parser.error(f"--run: expected the run of --credentials, {args.credentials.run!r}, found {args.run!r}")
-
             res = watch(args.connect, args.foxglove, run=args.run, credentials=args.credentials,
                         timeout_s=args.timeout)
             print(f"watched run {res['run']}: {res['frames']} ticks")
@@ -394,33 +378,28 @@ def main(argv: list[str] | None = None) -> int:
             return 1 if res.failed else 0
         parser.print_help()
         return 0
-    except ScenarioError as exc:
-        print(f"auvswarm: scenario error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except RecordingError as exc:  # --out, RUN_DIR
-        print(f"auvswarm: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as exc:
-        if exc.filename is None:  # not a file the user named
-            return _unexpected(exc)
-        print(f"auvswarm: {_oneline(exc)}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("auvswarm: interrupted", file=sys.stderr)
-        return 130
-    except EngineError as exc:
-        print(f"auvswarm: {exc}", file=sys.stderr)
-        return 1
-    except Exception as exc:  # a bug: still one line, unless asked for the traceback
-        return _unexpected(exc)
+    except (Exception, KeyboardInterrupt) as exc:
+        return fail(exc)
 
 
-def _unexpected(exc: Exception, prog: str = "auvswarm") -> int:
-    """An exception nobody expected (a bug) as one line and exit code 1."""
-    if os.environ.get("AUVSWARM_TRACEBACK"):
-        raise exc
-    print(f"{prog}: unexpected error (AUVSWARM_TRACEBACK=1 shows where): {_oneline(exc)}", file=sys.stderr)
-    return 1
+def fail(exc: BaseException, prog: str = "auvswarm", *, files: bool = True) -> int:
+    """The exit code of ``exc`` out of ``prog``'s main (``main``), told on one line; ``files``: an
+    ``OSError`` naming a file is bad input (else, as any exception nobody expected, a bug: exit 1,
+    and ``AUVSWARM_TRACEBACK=1`` raises it)."""
+    if isinstance(exc, KeyboardInterrupt):
+        msg, code = "interrupted", 130
+    elif isinstance(exc, ScenarioError):
+        msg, code = f"scenario error: {exc}", EXIT_USAGE
+    elif isinstance(exc, (RecordingError, EngineError)):  # --out, RUN_DIR; a run that started
+        msg, code = str(exc), EXIT_USAGE if isinstance(exc, RecordingError) else 1
+    elif files and isinstance(exc, OSError) and exc.filename is not None:
+        msg, code = _oneline(exc), EXIT_USAGE
+    else:
+        if os.environ.get("AUVSWARM_TRACEBACK"):
+            raise exc
+        msg, code = f"unexpected error (AUVSWARM_TRACEBACK=1 shows where): {_oneline(exc)}", 1
+    print(f"{prog}: {msg}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":
