@@ -66,33 +66,24 @@ def split_values(text: str) -> list[str]:
     return out
 
 
-def format_value(v: Any) -> str:
-    """A value as written in the CSV and in ``--set``: TOML spelling for booleans and
-    arrays, the bare text for strings, ``repr`` for floats, empty for ``None``."""
+def format_value(v: Any, *, toml: bool = False) -> str:
+    """A value as written in the CSV and the run directory names: TOML spelling for booleans and
+    arrays, the bare text for strings, ``repr`` for floats, empty for ``None``, JSON for tables.
+    ``toml``: as a ``--set`` value (strings quoted, tables inline, e.g. ``{pattern = [1, 2]}``)."""
+    if isinstance(v, str):
+        return json.dumps(v) if toml else v
+    if isinstance(v, dict):
+        if not toml:
+            return json.dumps(v, sort_keys=True)
+        return "{" + ", ".join(f"{k if re.fullmatch(r'[A-Za-z0-9_-]+', k) else json.dumps(k)} = "
+                               f"{format_value(x, toml=True)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(json.dumps(x) if isinstance(x, str) else format_value(x, toml=toml) for x in v) + "]"
     if v is None:
         return ""
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(format_value(x) if not isinstance(x, str) else json.dumps(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return json.dumps(v, sort_keys=True)
-    return str(v)
-
-
-def _override_text(v: Any) -> str:
-    """``v`` spelled as a TOML value for an override (strings quoted, tables inline, e.g. a
-    per-agent form ``{pattern = [1, 2]}``)."""
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k if re.fullmatch(r'[A-Za-z0-9_-]+', k) else json.dumps(k)} = {_override_text(x)}"
-                               for k, x in v.items()) + "}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_override_text(x) for x in v) + "]"
-    return format_value(v)
+    return repr(v) if isinstance(v, float) else str(v)
 
 
 def parse_vary(specs: Sequence[str]) -> list[tuple[str, list[Any]]]:
@@ -173,7 +164,7 @@ def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any
     for combo in combos:
         params = tuple(zip(keys, combo))
         for seed in seeds:
-            ov = tuple(base + [f"{k}={_override_text(v)}" for k, v in params] + [f"seed={int(seed)}"])
+            ov = tuple(base + [f"{k}={format_value(v, toml=True)}" for k, v in params] + [f"seed={int(seed)}"])
             sc = load_scenario(scenario_path, ov)
             idx = len(points)
             points.append(GridPoint(index=idx, params=params, seed=int(seed), overrides=ov, digest=digest(sc),
@@ -201,12 +192,6 @@ def _row(point: GridPoint, *, status: str, summary: dict | None = None, error: s
         for k in _scalar_keys(summary):
             row[k] = summary[k]
     return row
-
-
-def _cell(v: Any) -> str:
-    if isinstance(v, float) and not math.isfinite(v):
-        return ""
-    return format_value(v)
 
 
 class _CsvSink:
@@ -242,7 +227,8 @@ class _CsvSink:
         self._write(row)
 
     def _write(self, row: dict) -> None:
-        self._writer.writerow({k: _cell(v) for k, v in row.items()})
+        self._writer.writerow({k: "" if isinstance(v, float) and not math.isfinite(v) else format_value(v)
+                               for k, v in row.items()})
         self._fh.flush()
 
     def close(self) -> None:
@@ -287,10 +273,7 @@ class SweepResult:
 
 
 def _say(msg: str, bar) -> None:
-    if bar is not None:
-        bar.write(msg, file=sys.stderr)
-    else:
-        print(msg, file=sys.stderr)
+    (print if bar is None else bar.write)(msg, file=sys.stderr)  # tqdm's write keeps the bar below
 
 
 def _reusable(out: Path, point: GridPoint) -> dict | None:
@@ -300,9 +283,7 @@ def _reusable(out: Path, point: GridPoint) -> dict | None:
         summary = read_summary(out / point.run_dir)
     except (OSError, ValueError):
         return None
-    if isinstance(summary, dict) and summary.get("scenario_digest") == point.digest:
-        return summary
-    return None
+    return summary if isinstance(summary, dict) and summary.get("scenario_digest") == point.digest else None
 
 
 def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str, Sequence[Any]]], seeds: int,
@@ -331,7 +312,7 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
         grid_vary = parse_vary(list(vary))  # type: ignore[arg-type]
     else:
         grid_vary = [(str(k), list(vs)) for k, vs in vary]  # type: ignore[misc]
-        parse_vary([f"{k}={','.join(_override_text(v) for v in vs)}" for k, vs in grid_vary])
+        parse_vary([f"{k}={','.join(format_value(v, toml=True) for v in vs)}" for k, vs in grid_vary])
     keys = [k for k, _ in grid_vary]
     seed_list = list(range(seed_base, seed_base + seeds))
     scenario_path = str(scenario_path)
@@ -377,13 +358,9 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
     if rows:
         say(f"sweep: {len(rows)} of {len(points)} runs already done (summary.json with the same scenario "
             f"digest), not rerun")
-    if jobs is not None:
-        n_jobs = jobs
-    elif hasattr(os, "sched_getaffinity"):
-        n_jobs = len(os.sched_getaffinity(0))
-    else:
-        n_jobs = os.cpu_count() or 1
-    n_jobs = max(1, min(n_jobs, len(todo) or 1))
+    if jobs is None:
+        jobs = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    n_jobs = max(1, min(jobs, len(todo) or 1))
     failed = 0
     try:
         if todo:
