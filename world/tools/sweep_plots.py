@@ -139,7 +139,7 @@ def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[
         name = _line_name(combo)
         pts = [(x, s) for x, s in series if s is not None and s.get("n")]
         any_data |= bool(pts)
-        off = 0.0
+        off = 0.0 if numeric else (li - (n_lines - 1) / 2) * (0.6 / n_lines)  # categories: side by side
         if numeric and pts:
             pts.sort(key=lambda p: p[0])
             X = [x for x, _ in pts]
@@ -155,8 +155,6 @@ def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[
             ax.plot(X, med, linestyle=style, marker=marker, color=c, markersize=5, linewidth=1.6, label=name,
                     markerfacecolor="white" if li % 2 else c)
         elif pts:
-            width = 0.6 / n_lines
-            off = (li - (n_lines - 1) / 2) * width
             X = [xs.index(x) + off for x, _ in pts]
             for xp, (_, s) in zip(X, pts):
                 ax.vlines(xp, s["min"], s["max"], color=c, alpha=0.45, linewidth=1.2)
@@ -164,8 +162,6 @@ def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[
             ax.plot(X, [s["median"] for _, s in pts], marker=marker, color=c, markersize=6, markeredgecolor="white",
                     label=name, linestyle=style if len(X) > 1 else "none", linewidth=1.0)
         positive_seen |= any(s["min"] > 0 for _, s in pts)
-        if not numeric:
-            off = (li - (n_lines - 1) / 2) * (0.6 / n_lines)
         for x, s in series if pts else ():
             if s is not None and s.get("missing"):
                 xp = (x if numeric else xs.index(x) + off)
@@ -193,7 +189,7 @@ def plot_metric(ax, rows: Sequence[dict], key: str, metric: str, keys: Sequence[
         ax.set_yticks([])
     elif metric.startswith("violations") or metric in ("delivery_ratio", "packets_sent", "corrupt_rejected"):
         top = max([s["max"] for ser in lines.values() for _, s in ser if s is not None and s.get("n")] + [0.0])
-        top = max(top * 1.08, 1.0 if metric == "delivery_ratio" else 1.0)
+        top = max(top * 1.08, 1.0)
         ax.set_ylim(-0.04 * top, top)
         if metric != "delivery_ratio":
             from matplotlib.ticker import MaxNLocator
