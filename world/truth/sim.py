@@ -17,7 +17,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent import coverage
 from agent.controllers import ControllerConfig
 from agent.params import FailsafeParams
 from agent.qp import braking_command
@@ -29,7 +28,8 @@ from faults.channel import AcousticChannel
 from faults.history import ChannelEvent
 from faults.process import ProcessSchedule, ProcessState, Transition
 from world.truth import dynamics
-from world.truth.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
+from world.truth.scenario import (Scenario, density_of, initial_state, obstacle_arrays, seed_streams, target_ratio,
+                                  vehicle_params)
 
 __all__ = ["World", "TickResult", "Sent", "agent_setups", "controller_config", "density_of", "failsafe_params",
            "failsafe_hold_steps"]
@@ -42,13 +42,6 @@ class Sent(NamedTuple):
     seq: int
     packet: Packet
     record: Inbox
-
-
-def density_of(s: Scenario) -> coverage.GaussianMixture:
-    """The scenario's density phi (Sec. 5)."""
-    d = s.density
-    return coverage.GaussianMixture(np.array(d.centers_m, dtype=float), alpha=d.alpha, floor=d.floor,
-                                    weights=np.array(d.weights, dtype=float))
 
 
 def _obstacles(s: Scenario) -> tuple[Obstacle, ...]:
@@ -129,7 +122,7 @@ class World:
         self.scenario = s
         self.n = s.swarm.n
         self.dt = float(s.dt_s)
-        self.n_ticks = int(round(s.duration_s / s.dt_s))
+        self.n_ticks = s.n_ticks
         streams = seed_streams(s)
         self.p, self.v = initial_state(s)
         self.p = np.array(self.p, dtype=float)
@@ -138,8 +131,7 @@ class World:
         self.u_max = np.array([[vp.u_max_mps2] * 2 for vp in self.vehicles])
         self.r_sense = np.array([vp.r_sense_m for vp in self.vehicles])
         self.obstacles = _obstacles(s)
-        self._obs_c = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
-        self._obs_r = np.array([o.radius_m for o in self.obstacles], dtype=float)
+        self._obs_c, self._obs_r = obstacle_arrays(s)
         self._near_cache: list[tuple[list[bool], tuple[Obstacle, ...]]] = [([], ())] * self.n
         self._u_lim = [float(vp.u_max_mps2) for vp in self.vehicles]
         self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
@@ -161,10 +153,6 @@ class World:
     def t(self) -> float:
         """Simulated time of the current tick, s."""
         return self.k * self.dt
-
-    @property
-    def done(self) -> bool:
-        return self.k >= self.n_ticks
 
     @property
     def status(self) -> tuple[str, ...]:

@@ -6,7 +6,7 @@ shorthands), ``output`` (mapping, digest, TOML), ``start`` (seed streams, initia
 ``derived`` (vehicle parameters, density mass, target ratio). Every error is a
 :class:`~world.errors.ScenarioError` naming the key path, the expected and the found value."""
 
-from world.truth.scenario.derived import density_mass_m2, obstacle_arrays, target_ratio, vehicle_params
+from world.truth.scenario.derived import density_mass_m2, density_of, obstacle_arrays, target_ratio, vehicle_params
 from world.truth.scenario.loader import (
     PER_AGENT_FORMS, load_scenario, parse_scenario, per_agent_stream, per_agent_values,
 )

@@ -27,6 +27,15 @@ def obstacle_arrays(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return oc, np.asarray([o.radius_m for o in s.obstacles], dtype=np.float64)
 
 
+def density_of(s: Scenario):
+    """The scenario's density phi (Sec. 5), an ``agent.coverage.GaussianMixture``."""
+    from agent.coverage import GaussianMixture
+
+    d = s.density
+    return GaussianMixture(np.asarray(d.centers_m, dtype=float), alpha=d.alpha, floor=d.floor,
+                           weights=np.asarray(d.weights, dtype=float))
+
+
 def _disk_mass(s: Scenario, center, radius: float, n: int = 96) -> float:
     """Integral of phi over a disk (polar Gauss-Legendre, n x 2n nodes; phi is smooth,
     so this is exact to ~1e-12 relative for the paper's radii)."""
@@ -48,12 +57,8 @@ def density_mass_m2(s: Scenario) -> float:
     all of Q in closed form (erf; the paper's phi gives 8,442,476.53 m^2), minus the
     obstacle disks when ``partition.obstacles_in_workload`` is false (then the disks
     must lie inside Q and not overlap each other)."""
-    from agent.coverage import GaussianMixture
-
-    d = s.density
     x0, y0, x1, y1 = s.domain.bounds_m
-    total = GaussianMixture(np.asarray(d.centers_m, dtype=float), alpha=d.alpha, floor=d.floor,
-                            weights=np.asarray(d.weights, dtype=float)).total_mass((x0, y0, x1, y1))
+    total = density_of(s).total_mass((x0, y0, x1, y1))
     if not s.partition.obstacles_in_workload:
         for i, o in enumerate(s.obstacles):
             (cx, cy), r = o.center_m, o.radius_m

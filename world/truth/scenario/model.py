@@ -43,11 +43,6 @@ class Domain:
     bounds_m: tuple[float, float, float, float] = declare(
         (0.0, 0.0, 5000.0, 5000.0), "x_min, y_min, x_max, y_max", "m")
 
-    @property
-    def area_m2(self) -> float:
-        x0, y0, x1, y1 = self.bounds_m
-        return (x1 - x0) * (y1 - y0)
-
 
 @dataclass(frozen=True, slots=True)
 class Density:
@@ -173,11 +168,6 @@ class Scenario:
     def n_ticks(self) -> int:
         """Number of steps: round(duration_s / dt_s)."""
         return int(round(self.duration_s / self.dt_s))
-
-    @property
-    def capability(self) -> np.ndarray:
-        """E_i as an (N,) array."""
-        return np.asarray(self.swarm.capability, dtype=np.float64)
 
     def per_agent(self, name: str) -> np.ndarray:
         """A per-agent swarm field (``r_sense_m``, ``v_max_mps``, ``u_max_mps2``,
