@@ -281,9 +281,6 @@ class ZenohPool(ExchangePool):
 
     # -- the run loop's side ---------------------------------------------------------------------
 
-    def close(self) -> None:
-        pass
-
     def stats(self) -> dict:
         return {
             "run_id": self.keys.run,
@@ -344,10 +341,9 @@ class LockstepPool(ZenohPool):
                 self.got[i] = d
             else:
                 self.reject("unsolicited", f"cmd/{i}: no observation of tick {d.k} was sent to agent {i}")
-        elif d.k < self.k:
-            self.reject("stale_tick", f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
         else:
-            self.reject("future_tick", f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
+            self.reject("stale_tick" if d.k < self.k else "future_tick",
+                        f"cmd/{i}: cmd.k: expected {self.k} (the current tick), found {d.k}")
 
     def on_live(self, key: str, alive: bool) -> None:
         super().on_live(key, alive)

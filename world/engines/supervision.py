@@ -3,6 +3,7 @@ process faults of ``faults.process``), reap (docs/architecture.md "Processes")."
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import time
@@ -97,25 +98,15 @@ class AgentProcesses:
         """Wait up to ``grace_s`` for every agent to exit (they got ``stop`` or lost the
         world), then SIGTERM, then SIGKILL; reap all."""
         procs = list(self.procs.values()) + self.old
-        for p in procs:
-            if p.poll() is None:
-                try:
-                    p.send_signal(signal.SIGCONT)  # a frozen agent cannot exit
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + grace_s
-        for sig in (None, signal.SIGTERM, signal.SIGKILL):
+        for sig in (signal.SIGCONT, signal.SIGTERM, signal.SIGKILL):  # SIGCONT: a frozen agent cannot exit
             for p in procs:
-                if p.poll() is None and sig is not None:
-                    try:
+                if p.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
                         p.send_signal(sig)
-                    except ProcessLookupError:
-                        pass
             for p in procs:
-                try:
+                with contextlib.suppress(subprocess.TimeoutExpired):
                     p.wait(timeout=max(0.05, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
             if all(p.poll() is not None for p in procs):
                 break
             deadline = time.monotonic() + 1.0

@@ -11,10 +11,6 @@ MAX_POINTS = 3000
 """Points per drawn time series (after decimation); runs shorter than this are drawn as is."""
 
 
-def _n_windows_width(n: int, max_points: int) -> int:
-    return max(1, math.ceil(n / max(1, max_points)))
-
-
 def _windows(t, y, max_points: int, per_window: int = 1):
     """Checked float copies of ``t``, ``y`` and ``y`` cut into NaN-padded windows (None when
     no decimation is needed: at most ``max_points`` samples)."""
@@ -25,7 +21,7 @@ def _windows(t, y, max_points: int, per_window: int = 1):
     n = t.size
     if n <= max_points:
         return t.copy(), y.copy(), None
-    w = _n_windows_width(n, max(1, max_points // per_window))
+    w = max(1, math.ceil(n / max(1, max_points // per_window)))  # samples per window
     m = math.ceil(n / w)
     ypad = np.full(m * w, np.nan)
     ypad[:n] = y

@@ -346,14 +346,9 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
             rows[p.index] = _row(p, status="reused", summary=summary)
             sink.add(rows[p.index], summary)
 
-    if progress is None:
-        progress = sys.stderr.isatty()
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    from world.truth.loop import progress_bar
 
-        bar = tqdm(total=len(points), initial=len(points) - len(todo), unit="run", dynamic_ncols=True,
-                   file=sys.stderr)
+    bar = progress_bar(progress, total=len(points), initial=len(points) - len(todo), unit="run", dynamic_ncols=True)
     say = log or (lambda m: _say(m, bar))
     if rows:
         say(f"sweep: {len(rows)} of {len(points)} runs already done (summary.json with the same scenario "

@@ -23,7 +23,8 @@ from world.truth.recording import RecordingSink, trajectory_sha256
 from world.truth.scenario import Scenario, digest, obstacle_arrays
 from world.truth.sim import TickResult, World, agent_setups, density_of
 
-__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "run_loop", "run_inproc", "summarise"]
+__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "progress_bar", "run_loop", "run_inproc",
+           "summarise"]
 
 
 class AgentPool(Protocol):
@@ -58,6 +59,9 @@ class ExchangePool:
     def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]:
         raise NotImplementedError
 
+    def close(self) -> None:
+        pass
+
 
 class InprocAgents(ExchangePool):
     """All controllers in this process, called in agent order; compute time measured
@@ -80,18 +84,14 @@ class InprocAgents(ExchangePool):
             out[i] = step_timed(self._controllers[i], obs)
         return out
 
-    def close(self) -> None:
-        pass
 
-
-def _progress(total: int, enabled: bool | None):
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
+def progress_bar(enabled: bool | None, **kw):
+    """A tqdm bar on stderr (``enabled`` None: when stderr is a terminal) of tqdm's ``kw``, or None."""
+    if not (sys.stderr.isatty() if enabled is None else enabled):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="tick", dynamic_ncols=True, file=sys.stderr, leave=True)
+    return tqdm(file=sys.stderr, **kw)
 
 
 class Sink(Protocol):
@@ -160,7 +160,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, sinks: Sequence[Sink] = (), *,
         world = World(s, history=any(sink.events for sink in sinks))
         K = world.n_ticks
         run = RunArrays.empty(K, world.n, world.dt)
-        bar = _progress(K, progress)
+        bar = progress_bar(progress, total=K, unit="tick", dynamic_ncols=True, leave=True)
         wall0 = time.perf_counter()
         try:
             if K:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from world.tools.viewer.frames import ViewSpec, frames_from_run
@@ -16,6 +15,7 @@ def export_mcap(run_dir: str | Path, path: str | Path, *, overwrite: bool = Fals
     import foxglove
     from foxglove.mcap import MCAPWriteOptions
 
+    from world.truth.loop import progress_bar
     from world.truth.recording import load_run
     from world.truth.scenario import parse_scenario
 
@@ -29,11 +29,7 @@ def export_mcap(run_dir: str | Path, path: str | Path, *, overwrite: bool = Fals
     ctx = foxglove.Context()
     writer = foxglove.open_mcap(path, allow_overwrite=True, context=ctx,
                                 writer_options=MCAPWriteOptions(compression_threads=0))
-    bar = None
-    if progress or (progress is None and sys.stderr.isatty()):
-        from tqdm import tqdm
-
-        bar = tqdm(total=run.n_ticks, unit="tick", file=sys.stderr, leave=False)
+    bar = progress_bar(progress, total=run.n_ticks, unit="tick", leave=False)
     try:
         view = View(spec, ctx)
         view.publish_static(float(run.t[0]) if run.n_ticks else 0.0)
