@@ -43,6 +43,9 @@ STATE_FIELDS = ("x", "y", "vx", "vy", "ux", "uy")
 _EVENT_HINTS = typing.get_type_hints(ChannelEvent)
 PACKET_FIELDS: tuple[str, ...] = ChannelEvent._fields
 _PACKET_TYPES = {name: _EVENT_HINTS[name] for name in PACKET_FIELDS}
+# the agents table's columns in order, by Python type (NULL and a missing row load as _FILL)
+_AGENT_TYPES = {"k": int, "agent": int, **dict.fromkeys(STATE_FIELDS, float), "alive": bool, **_DIAG_HINTS}
+_FILL = {float: (np.nan, np.float64), bool: (False, bool), int: (-1, np.int64), str: ("", object)}
 _DIAG_GET = operator.attrgetter(*DIAG_FIELDS)
 _DIAG_NONE = (None,) * len(DIAG_FIELDS)
 
@@ -130,8 +133,7 @@ class Recorder:
             ("closed", "0"),
         ])
         self._con.execute("COMMIT")
-        ncol = 2 + len(STATE_FIELDS) + 1 + len(DIAG_FIELDS)
-        self._agent_sql = f"INSERT INTO agents VALUES ({', '.join('?' * ncol)})"
+        self._agent_sql = f"INSERT INTO agents VALUES ({', '.join('?' * len(_AGENT_TYPES))})"
         self._packet_sql = f"INSERT INTO packets VALUES ({', '.join('?' * len(PACKET_FIELDS))})"
         self._ticks: list[tuple[int, float]] = []
         self._states: list[np.ndarray] = []
@@ -335,8 +337,8 @@ class Run:
         raise AttributeError(f"Run has no attribute {name!r}")
 
 
-def _select_structured(con: sqlite3.Connection, table: str, kinds: dict[str, type]) -> np.ndarray:
-    """All rows of ``table`` (insertion order) as a structured array; NULLs become
+def _select_structured(con: sqlite3.Connection, table: str, kinds: dict[str, type], order: str = "rowid") -> np.ndarray:
+    """All rows of ``table`` (by ``order``, default insertion) as a structured array; NULLs become
     NaN (float), -1 (int), False (bool) or "" (str), filled in by SQLite."""
     exprs, dtype = [], []
     for name, kind in kinds.items():
@@ -353,7 +355,7 @@ def _select_structured(con: sqlite3.Connection, table: str, kinds: dict[str, typ
         else:
             exprs.append(f"IFNULL({name}, -1)")
             dtype.append((name, "i8"))
-    rows = con.execute(f"SELECT {', '.join(exprs)} FROM {table} ORDER BY rowid").fetchall()
+    rows = con.execute(f"SELECT {', '.join(exprs)} FROM {table} ORDER BY {order}").fetchall()
     out = np.empty(len(rows), dtype=dtype)
     if rows:
         for (name, _), col in zip(dtype, zip(*rows)):
@@ -381,44 +383,23 @@ def load_run(run_dir: str | Path) -> Run:
         ticks = con.execute("SELECT k, t FROM ticks ORDER BY k").fetchall()
         k = np.array([r[0] for r in ticks], dtype=np.int64)
         t = np.array([r[1] for r in ticks], dtype=np.float64)
-        K = k.size
-        num_diag = [f for f in DIAG_FIELDS if _DIAG_HINTS[f] is not str]
-        str_diag = [f for f in DIAG_FIELDS if _DIAG_HINTS[f] is str]
-        cols = ["k", "agent", *STATE_FIELDS, "alive", *num_diag]
-        rows = con.execute(f"SELECT {', '.join(cols)} FROM agents ORDER BY k, agent").fetchall()
-        srows = con.execute(f"SELECT {', '.join(str_diag)} FROM agents ORDER BY k, agent").fetchall() \
-            if str_diag else []
+        agents = _select_structured(con, "agents", _AGENT_TYPES, order="k, agent")
         packets = _select_structured(con, "packets", _PACKET_TYPES)
         events = _select_structured(con, "events", {"t": float, "kind": str, "agent": int, "detail": str})
         con.execute("COMMIT")
     finally:
         con.close()
-    mat = np.array(rows, dtype=np.float64).reshape(len(rows), len(cols))
-    ki = np.searchsorted(k, mat[:, 0].astype(np.int64))
-    ai = mat[:, 1].astype(np.int64)
+    ki, ai = np.searchsorted(k, agents["k"]), agents["agent"]
 
-    def grid(col: int, fill: float) -> np.ndarray:
-        g = np.full((K, n), fill, dtype=np.float64)
-        g[ki, ai] = mat[:, col]
+    def grid(name: str) -> np.ndarray:  # (K, N) of one column, _FILL where an agent has no row
+        fill, dtype = _FILL[_AGENT_TYPES[name]]
+        g = np.full((k.size, n), fill, dtype=dtype)
+        g[ki, ai] = agents[name]
         return g
 
-    state = np.stack([grid(2 + j, np.nan) for j in range(len(STATE_FIELDS))], axis=-1)
-    alive = grid(2 + len(STATE_FIELDS), 0.0).astype(bool)
-    diag: dict[str, np.ndarray] = {}
-    base = 3 + len(STATE_FIELDS)
-    for j, name in enumerate(num_diag):
-        kind = _DIAG_HINTS[name]
-        g = grid(base + j, np.nan)
-        if kind is float:
-            diag[name] = g
-        elif kind is bool:
-            diag[name] = np.where(np.isnan(g), 0.0, g).astype(bool)
-        else:
-            diag[name] = np.where(np.isnan(g), -1, g).astype(np.int64)
-    for j, name in enumerate(str_diag):
-        g = np.full((K, n), "", dtype=object)
-        g[ki, ai] = ["" if r[j] is None else r[j] for r in srows]
-        diag[name] = g
+    state = np.stack([grid(name) for name in STATE_FIELDS], axis=-1)
+    alive = grid("alive")
+    diag = {name: grid(name) for name in DIAG_FIELDS}
     summary = read_summary(run_dir)
     return Run(
         run_dir=run_dir, meta=meta, scenario=json.loads(meta["scenario_json"]), summary=summary,
