@@ -6,6 +6,7 @@ import time (no numpy), as ``world.tools.sweep``."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import time
@@ -46,26 +47,24 @@ def outcome(fut) -> tuple[dict | None, str | None]:
         return None, f"{type(exc).__name__}: {exc}"
 
 
-class local_pool:
+@contextlib.contextmanager
+def local_pool(n_jobs: int):
     """The spawn process pool as ``(executor, stalled, stop)``: never stalled (a dead
     worker breaks the pool, whose futures then fail)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
-    def __init__(self, n_jobs: int):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker)
 
-        self.pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_init_worker)
+    def stop() -> None:
+        pool.shutdown(wait=False, cancel_futures=True)
+        _terminate_workers(pool)
 
-    def __enter__(self):
-        return self.pool, lambda: None, self._stop
-
-    def _stop(self) -> None:
-        self.pool.shutdown(wait=False, cancel_futures=True)
-        _terminate_workers(self.pool)
-
-    def __exit__(self, *exc) -> None:
-        self.pool.shutdown(wait=True)
+    try:
+        yield pool, lambda: None, stop
+    finally:
+        pool.shutdown(wait=True)
 
 
 def check_dask_address(address: str) -> str:
@@ -77,72 +76,67 @@ def check_dask_address(address: str) -> str:
     return address
 
 
-class dask_pool:
+@contextlib.contextmanager
+def dask_pool(address: str, n_jobs: int, say):
     """A Dask client as ``(executor, stalled, stop)``, on ``address`` or on a LocalCluster it
     starts (``"local"``: docs/sweeps.md)."""
-
-    def __init__(self, address: str, n_jobs: int, say):
+    try:
+        import dask
+        from distributed import Client, LocalCluster, Security
+    except ImportError:
+        raise EngineError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
+                          "found it missing") from None
+    cluster = None
+    if address == "local":
+        # the scheduler and each worker also listen for HTTP (on 127.0.0.1, without TLS): only
+        # the health route there (no pages of tasks, workers or logs, no metrics)
+        with dask.config.set({"distributed.scheduler.http.routes": ["distributed.http.health"],
+                              "distributed.worker.http.routes": ["distributed.http.health"]}):
+            cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=None, security=Security.temporary())
+        client = Client(cluster, security=cluster.security)
+        say(f"sweep: Dask LocalCluster at {cluster.scheduler_address} ({n_jobs} worker processes)")
+    else:
+        if address.startswith("tcp://") and not re.match(r"tcp://(127\.|localhost:|\[::1\])", address):
+            say(f"sweep: {address} is plain TCP (no encryption, no authentication); use tls:// "
+                f"(README \"Sweeps on a cluster\")")
         try:
-            import dask
-            from distributed import Client, LocalCluster, Security
-        except ImportError:
-            raise EngineError("--dask: expected the 'distributed' package (pip install 'auvswarm[cluster]'), "
-                              "found it missing") from None
-        self.cluster = None
-        if address == "local":
-            # the scheduler and each worker also listen for HTTP (on 127.0.0.1, without TLS): only
-            # the health route there (no pages of tasks, workers or logs, no metrics)
-            with dask.config.set({"distributed.scheduler.http.routes": ["distributed.http.health"],
-                                  "distributed.worker.http.routes": ["distributed.http.health"]}):
-                self.cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
-                                            host="127.0.0.1", dashboard_address=None,
-                                            security=Security.temporary())
-            self.client = Client(self.cluster, security=self.cluster.security)
-            say(f"sweep: Dask LocalCluster at {self.cluster.scheduler_address} ({n_jobs} worker processes)")
-        else:
-            if address.startswith("tcp://") and not re.match(r"tcp://(127\.|localhost:|\[::1\])", address):
-                say(f"sweep: {address} is plain TCP (no encryption, no authentication); use tls:// "
-                    f"(README \"Sweeps on a cluster\")")
-            try:
-                self.client = Client(address, timeout=f"{DASK_CONNECT_S:g}s")
-            except OSError as exc:
-                raise EngineError(f"--dask: expected a Dask scheduler at {address}, found none ({exc})") from None
-            say(f"sweep: on the Dask cluster at {address} "
-                f"({len(self.client.scheduler_info().get('workers', {}))} workers now)")
-        self.executor = self.client.get_executor(pure=False)
-        self._no_worker_since: float | None = None
+            client = Client(address, timeout=f"{DASK_CONNECT_S:g}s")
+        except OSError as exc:
+            raise EngineError(f"--dask: expected a Dask scheduler at {address}, found none ({exc})") from None
+        say(f"sweep: on the Dask cluster at {address} ({len(client.scheduler_info().get('workers', {}))} workers now)")
+    executor = client.get_executor(pure=False)
+    no_worker_since: float | None = None
 
-    def __enter__(self):
-        return self.executor, self._stalled, self._stop
-
-    def _stalled(self) -> str | None:
+    def stalled() -> str | None:
         """Why the waiting runs cannot run (the client lost its scheduler, or no worker for
         DASK_NO_WORKER_S), or None."""
-        if self.client.status == "connecting":  # reconnecting (bounded by the client's timeout, then "closed")
+        nonlocal no_worker_since
+        if client.status == "connecting":  # reconnecting (bounded by the client's timeout, then "closed")
             return None
-        if self.client.status != "running":
-            return f"DaskError: the client lost the scheduler (status {self.client.status!r})"
-        n = len(self.client.scheduler_info().get("workers", {}))
+        if client.status != "running":
+            return f"DaskError: the client lost the scheduler (status {client.status!r})"
         now = time.monotonic()
-        if n:
-            self._no_worker_since = None
+        if client.scheduler_info().get("workers", {}):
+            no_worker_since = None
             return None
-        if self._no_worker_since is None:
-            self._no_worker_since = now
-        if now - self._no_worker_since >= DASK_NO_WORKER_S:
+        if no_worker_since is None:
+            no_worker_since = now
+        if now - no_worker_since >= DASK_NO_WORKER_S:
             return f"DaskError: no worker on the cluster for {DASK_NO_WORKER_S:g} s"
         return None
 
-    def _stop(self) -> None:
-        self.executor.shutdown(wait=False)
-
-    def __exit__(self, *exc) -> None:
+    ok = False
+    try:
+        yield executor, stalled, lambda: executor.shutdown(wait=False)
+        ok = True
+    finally:
         try:
-            self.executor.shutdown(wait=exc[0] is None)
+            executor.shutdown(wait=ok)
         finally:
-            self.client.close()
-            if self.cluster is not None:
-                self.cluster.close()
+            client.close()
+            if cluster is not None:
+                cluster.close()
 
 
 def _terminate_workers(pool) -> None:
