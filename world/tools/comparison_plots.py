@@ -31,8 +31,7 @@ METHOD_LABELS = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-
 
 def _time_axis_all(ax, items) -> None:
     ts = [r.t for _, r in items if r.n_ticks]
-    if ts:
-        _time_axis(ax, np.array([min(t[0] for t in ts), max(t[-1] for t in ts)]))
+    _time_axis(ax, np.array([min(t[0] for t in ts), max(t[-1] for t in ts)]) if ts else np.zeros(0))
 
 
 def _ordered(runs: Mapping[str, Run]) -> list[tuple[str, Run]]:
@@ -59,8 +58,7 @@ def _comparison_title(items, what: str) -> str:
 def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 7: CCost(t) = std of R_i for each method (log y), CTime marked where defined."""
     items = _ordered(runs)
-    with _figure((9.5, 5.4)) as fig:
-        ax = fig.add_subplot()
+    with _figure((9.5, 5.4)) as (fig, ax):
         any_pos = False
         for j, (key, run) in enumerate(items):
             std, _, ct = _cost_series(run)
@@ -75,10 +73,8 @@ def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
                 ax.axvline(ct, color=_color(key, j), ls=":", lw=1.2)
         if any_pos:
             ax.set_yscale("log")
-        ax.set_xlabel("time (s)")
         _time_axis_all(ax, items)
         ax.set_ylabel(r"CCost = std$(R_i)$")
-        ax.grid(alpha=0.3)
         ax.grid(alpha=0.12, which="minor")
         ax.legend(loc="best")
         ax.set_title(_comparison_title(items, "Fig. 7: comparison of coverage cost evolution"))
@@ -92,8 +88,7 @@ def _min_distance_comparison(runs: Mapping[str, Run], *, skip, series, gid: str,
     items = _ordered(runs)
     if all(skip(r) for _, r in items):
         return None
-    with _figure((9.5, 5.4)) as fig:
-        ax = fig.add_subplot()
+    with _figure((9.5, 5.4)) as (fig, ax):
         for j, (key, run) in enumerate(items):
             if skip(run):
                 continue
@@ -139,8 +134,8 @@ def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
     d_safe ring, start o / end * markers)."""
     items = _ordered(runs)
     nr, nc = _grid_for(len(items))
-    with _figure((5.6 * nc, 5.3 * nr + 0.8)) as fig:
-        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
+    with _figure((5.6 * nc, 5.3 * nr + 0.8), nr, nc) as (fig, axs):
+        axs = np.atleast_1d(axs).reshape(-1)
         handles = None
         for j, (key, run) in enumerate(items):
             ax = axs[j]
@@ -161,8 +156,8 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 11: R_i(t) of each method in 2 x 2 panels."""
     items = _ordered(runs)
     nr, nc = _grid_for(len(items))
-    with _figure((6.0 * nc, 4.0 * nr + 0.8)) as fig:
-        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
+    with _figure((6.0 * nc, 4.0 * nr + 0.8), nr, nc) as (fig, axs):
+        axs = np.atleast_1d(axs).reshape(-1)
         handles = labels = None
         for j, (key, run) in enumerate(items):
             ax = axs[j]
@@ -173,9 +168,7 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
             _plot_agents(ax, run, _Facts(run), ratio)
             ax.set_title(f"({chr(97 + j)}) {_label(key)}")
             _time_axis(ax, run.t)
-            ax.set_xlabel("time (s)")
             ax.set_ylabel(r"$R_i = T_i / E_i$")
-            ax.grid(alpha=0.3)
             if handles is None:
                 handles, labels = ax.get_legend_handles_labels()
         for ax in axs[len(items):]:
@@ -205,8 +198,7 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
             items.append((label if label not in dict(items) else f"{label} ({r.run_dir.name})", r))
     if not items:
         raise ValueError("runs: expected at least one run, found none")
-    with _figure((5.6 * len(items), 9.0)) as fig:
-        axs = np.array(fig.subplots(3, len(items), squeeze=False))
+    with _figure((5.6 * len(items), 9.0), 3, len(items), squeeze=False) as (fig, axs):
         handles = labels = None
         for j, (key, run) in enumerate(items):
             f = _Facts(run)

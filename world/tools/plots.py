@@ -159,8 +159,11 @@ def _plot_agents(ax, run: Run, f: "_Facts", Y: np.ndarray, **kw) -> list:
 
 
 def _time_axis(ax, t: np.ndarray) -> None:
+    """A time x axis over ``t`` (s), with the grid."""
     if t.size:
         ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+    ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
 
 
 # ----------------------------------------------------------------------------- map layers
@@ -275,10 +278,12 @@ def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend:
 # ----------------------------------------------------------------------------- single run
 
 @contextlib.contextmanager
-def _figure(size):
-    """A figure of ``size`` inches (constrained layout), drawn under the figures' rc settings."""
+def _figure(size, *grid, **kw):
+    """``(figure, axes)``: a figure of ``size`` inches (constrained layout) drawn under the figures' rc
+    settings, with one axes or ``subplots(*grid, **kw)``."""
     with matplotlib.rc_context(_RC):
-        yield Figure(figsize=size, dpi=DPI, layout="constrained")
+        fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+        yield fig, fig.subplots(*grid, **kw) if grid else fig.add_subplot()
 
 
 def fig_trajectories(run: Run) -> Figure:
@@ -287,8 +292,7 @@ def fig_trajectories(run: Run) -> Figure:
     with the d_safe ring (dashed); sensing circles in ``sensing`` mode."""
     run = _as_run(run)
     f = _Facts(run)
-    with _figure((8.2, 7.0)) as fig:
-        ax = fig.add_subplot()
+    with _figure((8.2, 7.0)) as (fig, ax):
         _draw_density(ax, f, colorbar_fig=fig)
         _draw_obstacles(ax, f)
         drawn = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
@@ -345,8 +349,7 @@ def fig_state(run: Run) -> Figure:
     k0 = _warmup_ticks(run)
     ratio[:k0] = np.nan
     area[:k0] = np.nan
-    with _figure((12.0, 8.2)) as fig:
-        axs = fig.subplots(2, 2)
+    with _figure((12.0, 8.2), 2, 2) as (fig, axs):
         a, b, c, d = axs[0, 0], axs[0, 1], axs[1, 0], axs[1, 1]
         _plot_agents(a, run, f, ratio)
         a.set_ylabel(r"$R_i = T_i / E_i$")
@@ -374,8 +377,6 @@ def fig_state(run: Run) -> Figure:
             ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
             ax.set_title(f"({'c' if comp == 0 else 'd'}) control input $u_{name}$")
         for ax in (a, b, c, d):
-            ax.set_xlabel("time (s)")
-            ax.grid(alpha=0.3)
             _time_axis(ax, t)
         h, lab = c.get_legend_handles_labels()
         fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), frameon=False)
@@ -386,10 +387,8 @@ def fig_state(run: Run) -> Figure:
 
 def _distance_axes(ax, f: _Facts, label: str):
     ax.axhline(f.d_safe, color="red", ls="--", lw=1.4, label=f"$d_{{safe}}$ = {f.d_safe:g} m", gid="d_safe")
-    ax.set_xlabel("time (s)")
     ax.set_ylabel(label)
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
 
 
 def fig_obstacle_distance(run: Run) -> Figure | None:
@@ -401,8 +400,7 @@ def fig_obstacle_distance(run: Run) -> Figure | None:
     if not f.has_obstacles:
         return None
     dist = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r)
-    with _figure((9.0, 5.2)) as fig:
-        ax = fig.add_subplot()
+    with _figure((9.0, 5.2)) as (fig, ax):
         for i, line in enumerate(_plot_agents(ax, run, f, dist, how="min", dead_body=True)):
             line.set_gid(f"obstacle_distance_{i}")
         _distance_axes(ax, f, "distance to nearest obstacle surface (m)")
@@ -425,8 +423,7 @@ def fig_min_auv_distance(run: Run) -> Figure | None:
     if f.n < 2:
         return None
     dmin = metrics.pair_distance_min(run.p)
-    with _figure((9.0, 5.0)) as fig:
-        ax = fig.add_subplot()
+    with _figure((9.0, 5.0)) as (fig, ax):
         tt, yy = decimate_min(run.t, dmin)
         ax.plot(tt, yy, color="#1f77b4", lw=1.4, label=r"$\min_{i \neq j} \|p_i - p_j\|$", gid="min_auv_distance")
         _distance_axes(ax, f, "minimum inter-AUV distance (m)")
@@ -454,8 +451,7 @@ def fig_cost(run: Run) -> Figure:
     run = _as_run(run)
     f = _Facts(run)
     std, cv, ct = _cost_series(run)
-    with _figure((9.0, 5.0)) as fig:
-        ax = fig.add_subplot()
+    with _figure((9.0, 5.0)) as (fig, ax):
         tt, yy = decimate_envelope(run.t, _log_safe(std))
         ax.plot(tt, yy, color=_METHOD_COLORS.get(f.controller, "#e6a100"), lw=1.5,
                 label=r"CCost = std$(R_i)$", gid="ccost")
@@ -468,9 +464,7 @@ def fig_cost(run: Run) -> Figure:
                        label=f"CTime = {ct:.1f} s (std/mean $\\leq$ {metrics.CTIME_CV_THRESHOLD:.0%} after)")
         final = std[-1] if std.size else math.nan
         _time_axis(ax, run.t)
-        ax.set_xlabel("time (s)")
         ax.set_ylabel(r"CCost = std$(R_i)$")
-        ax.grid(alpha=0.3)
         ax.grid(alpha=0.12, which="minor")
         ax.legend(loc="best")
         ct_txt = "N/A" if ct is None else f"{ct:.1f} s"
