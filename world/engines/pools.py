@@ -1,12 +1,7 @@
-"""The Zenoh engines' ``AgentPool``s (docs/design.md §3, docs/architecture.md "Processes").
-
-``LockstepPool`` waits for every live agent's command of tick k (deadline ``reply_timeout``,
-then the failsafe), so a run equals ``inproc`` with the same seed; ``RealtimePool`` ticks on the
-wall clock and holds each agent's latest command for at most ``run.failsafe_hold_s``. Both
-(``ZenohPool``) take what the Zenoh threads hand over through one ``bus.session.Mailbox``, follow
-presence from liveliness, execute the process faults on the real processes (``faults.process``)
-and check every command, rejecting and counting by reason, with the flood bounds
-``MAX_PENDING_PER_KEY`` and ``MAX_MESSAGES_PER_TICK`` (docs/security.md)."""
+"""The Zenoh engines' ``AgentPool``s (docs/design.md §3, docs/architecture.md "Processes"):
+``LockstepPool`` waits for every live agent's command of tick k (so a run equals ``inproc``),
+``RealtimePool`` ticks on the wall clock and holds each agent's latest command for at most
+``run.failsafe_hold_s``; both check every command within the flood bounds (docs/security.md)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,6 @@
-"""The Zenoh engines ``lockstep`` and ``realtime`` (docs/design.md §3): this process is the world.
-
-``run`` makes the run's identities (``world.engines.access``), starts the agents through one
-launcher (``world.engines.supervision``), opens the router session they connect to (over a
-Unix-domain socket beside the TCP listener by default), serves their ``config``, and runs
-``world.truth.loop.run_loop`` with a pool of ``world.engines.pools``. Processes:
-docs/architecture.md "Processes"; security: docs/security.md."""
+"""The Zenoh engines ``lockstep`` and ``realtime`` (docs/design.md §3): this process is the world,
+the router its agents connect to (over a Unix-domain socket beside the TCP listener by default);
+processes: docs/architecture.md "Processes"; security: docs/security.md."""
 
 from __future__ import annotations
 

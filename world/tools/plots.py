@@ -1,11 +1,8 @@
 """The paper's figures of one run (Sec. 5, Figures 2-9; file names and drawing rules:
-docs/recording.md "Figures"), and what all figures share (the run's facts, the map layers);
-the comparisons of several runs are ``world.tools.comparison_plots``.
-
-Pure functions of loaded runs: ``fig_*`` return a :class:`matplotlib.figure.Figure` (``None``
-when the figure does not apply), :func:`plot_run` saves them as PNG files. Figures are built
-on :class:`~matplotlib.figure.Figure` directly (no pyplot state); importing this module
-selects the Agg backend unless pyplot is already in use."""
+docs/recording.md "Figures") and what all figures share; the comparisons are
+``world.tools.comparison_plots``. ``fig_*`` return a :class:`~matplotlib.figure.Figure` (``None``
+when it does not apply), built without pyplot state; importing this module selects the Agg
+backend unless pyplot is already in use."""
 
 from __future__ import annotations
 

@@ -1,8 +1,6 @@
 """The run loop shared by every engine, and the in-process engine (docs/architecture.md
-"One tick"). An engine is an ``AgentPool``: by function call (``InprocAgents``) or over Zenoh
-(``world.engines.pools``); the loop, the world, the recording and the summary are one code,
-which is why ``inproc`` and ``lockstep`` produce identical trajectories. What sees the ticks
-is a :class:`Sink`."""
+"One tick"): the loop, the world, the recording and the summary are one code, which is why
+``inproc`` and ``lockstep`` produce identical trajectories."""
 
 from __future__ import annotations
 

@@ -1,9 +1,7 @@
-"""Table 2 metrics from ground truth (Sec. 5.3), defined in docs/metrics.md: CCost and
-ccost_cv, CTime, MOD (and ``mod_signed_m``), MAD, violations, runtime, the input metrics and
-the sensed coverage. Inputs are arrays over the whole run: ``t`` (K,) s, ``p`` (K, N, 2) m,
-``ratios`` R_i (K, N) (Eq. 16), ``compute_ms`` (K, N), ``alive`` (K, N). Distances count every
-body, dead or alive (a killed process's vehicle is still in the water); ratio statistics use
-live agents only."""
+"""Table 2 metrics from ground truth (Sec. 5.3), defined in docs/metrics.md. Inputs are arrays
+over the whole run: ``t`` (K,) s, ``p`` (K, N, 2) m, ``ratios`` R_i (K, N) (Eq. 16), ``compute_ms``
+(K, N), ``alive`` (K, N). Distances count every body, dead or alive (a killed process's vehicle is
+still in the water); ratio statistics use live agents only."""
 
 from __future__ import annotations
 

@@ -1,8 +1,6 @@
-"""The run directory (docs/recording.md): ``scenario.toml`` (the resolved scenario),
-``recording.sqlite`` (append-only SQLite in WAL mode: tables ``meta``, ``ticks``, ``agents``,
-``packets``, ``events``; one transaction per flush, at least every ``flush_every_s`` simulated
-seconds, so a killed run keeps everything up to its last commit) and ``summary.json``.
-Floats are stored bit exact (NaN as NULL, loaded back as NaN)."""
+"""The run directory (docs/recording.md): ``scenario.toml``, ``recording.sqlite`` (append-only,
+one transaction per flush: a killed run keeps everything up to its last commit) and
+``summary.json``. Floats are stored bit exact (NaN as NULL, loaded back as NaN)."""
 
 from __future__ import annotations
 

@@ -1,13 +1,6 @@
-"""The world: ground truth of one run and its transition (docs/design.md §3,
-docs/architecture.md "One tick").
-
-``World`` owns the true states, the acoustic channel, the process-fault schedule and the
-liveness; no clocks, processes or Zenoh. ``observe()`` applies the process faults due, releases
-the channel's copies into the inboxes (corrupt copies go through the decoder, which rejects
-them) and builds one ``Observation`` per live agent; ``apply(decisions)`` clips to the actuator
-box (Table 1), gives an agent without a decision the failsafe (README "The failsafe"), hands
-the packets to the channel and advances the exact ZOH double integrator (Eq. 10). Same seed,
-scenario and decisions: same result, whatever the engine."""
+"""The world: ground truth of one run and its transition, with no clocks, processes or Zenoh
+(docs/design.md §3; ``World.observe`` and ``World.apply``: docs/architecture.md "One tick").
+Same seed, scenario and decisions: same result, whatever the engine."""
 
 from __future__ import annotations
 

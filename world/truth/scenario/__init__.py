@@ -1,10 +1,6 @@
-"""Scenarios: TOML -> frozen, validated dataclasses (docs/scenarios.md).
-
-``model`` (the dataclasses and cross-field rules), ``loader`` (validation from the fields'
-declarations, ``bus.declare``; the per-agent forms), ``overrides`` (``--set`` and the
-shorthands), ``output`` (mapping, digest, TOML), ``start`` (seed streams, initial state),
-``derived`` (vehicle parameters, density mass, target ratio). Every error is a
-:class:`~world.errors.ScenarioError` naming the key path, the expected and the found value."""
+"""Scenarios: TOML -> frozen, validated dataclasses (docs/scenarios.md; one module per step,
+each saying what it holds). Every error is a :class:`~world.errors.ScenarioError` naming the key
+path, the expected and the found value."""
 
 from world.truth.scenario.derived import density_mass_m2, density_of, obstacle_arrays, target_ratio, vehicle_params
 from world.truth.scenario.loader import (

@@ -86,13 +86,8 @@ class ObstacleSpec:
 class Swarm:
     """The AUVs: number, heterogeneous parameters and start (Sec. 5, Table 1).
 
-    Start: if ``positions_m`` is given, those; otherwise uniform in the square
-    ``start_center_m`` +- ``start_half_width_m`` (default centre: the domain centre),
-    drawn from the start-position seed stream, each agent redrawn until it is in the
-    safe set the safety layer assumes (``initial_state``: d_safe + margin from the agents
-    placed before it and from every obstacle surface, margin inside Q); explicit
-    positions are checked against the same set. Initial velocities are zero.
-    """
+    The start: ``positions_m``, else drawn in the start square inside the safe set the safety
+    layer assumes (``start.initial_state``, which also checks explicit positions)."""
 
     n: int = declare(5, "number of AUVs N", "", min=1)
     capability: tuple[float, ...] = _per_agent(

@@ -1,12 +1,7 @@
-"""Presets: a named set of scenario values under the file's own (top-level ``preset``).
-
-``"defaults"`` is the scenario as declared, the best configuration measured (docs/design.md,
-"The defaults"). ``"paper"`` gives the paper's laws exactly: the radial reading of Eq. 33 with
-the paper's gains, the nominal PD law of Eq. 38 as printed, a collision row's demand clipped at
-the box's corner, the paper's agent (the last packet trusted as current, extrapolated at most
-``predict_horizon_s``), no relayed state and no connectivity rows. A key the file or ``--set``
-gives wins over the preset's value.
-"""
+"""Presets: a named set of scenario values under the file's own (top-level ``preset``; a key the
+file or ``--set`` gives wins). ``"defaults"``: the scenario as declared, the best configuration
+measured (docs/design.md, "The defaults"); ``"paper"``: the paper's laws exactly
+(``agent.params.PAPER_LAWS``, the ``preset`` key of docs/scenarios.md)."""
 
 from __future__ import annotations
 
