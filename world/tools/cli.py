@@ -96,10 +96,7 @@ def plot_dirs(run_dirs: list[str | Path], inputs: str | Path | None = None) -> l
         path.parent.mkdir(parents=True, exist_ok=True)
         comparison_plots.fig_inputs_comparison([load_run(d) for d in run_dirs]).savefig(path, dpi=plots.DPI)
         return [path]
-    out: list[Path] = []
-    for d in run_dirs:
-        out.extend(plots.plot_run(load_run(d), Path(d) / "figures"))
-    return out
+    return [p for d in run_dirs for p in plots.plot_run(load_run(d), Path(d) / "figures")]
 
 
 def _fmt(x, nd=2) -> str:

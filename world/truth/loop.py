@@ -204,7 +204,7 @@ def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world:
     sent, delivered = tally.sent, tally.delivered
     n = s.swarm.n
     possible = sent * (n - 1)
-    out = {
+    return {
         "engine": engine,
         "controller": s.agent.controller,
         "scenario": s.name,
@@ -235,7 +235,6 @@ def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world:
         "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
         "process_events": [[t, a, act] for t, a, act in world.process_events],
     }
-    return out
 
 
 def _sensed(s: Scenario, p: np.ndarray, alive: np.ndarray) -> float | None:

@@ -125,11 +125,8 @@ class Recorder:
         for stmt in _schema():
             self._con.execute(stmt)
         self._con.executemany("INSERT INTO meta VALUES (?, ?)", [
-            ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)),
-            ("scenario_json", scenario_json),
-            ("scenario_sha256", digest(scenario_dict)),
-            ("closed", "0"),
-        ])
+            ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)), ("scenario_json", scenario_json),
+            ("scenario_sha256", digest(scenario_dict)), ("closed", "0")])
         self._con.execute("COMMIT")
         self._agent_sql = f"INSERT INTO agents VALUES ({', '.join('?' * len(_AGENT_TYPES))})"
         self._packet_sql = f"INSERT INTO packets VALUES ({', '.join('?' * len(PACKET_FIELDS))})"

@@ -117,9 +117,7 @@ class World:
         self.dt = float(s.dt_s)
         self.n_ticks = s.n_ticks
         streams = seed_streams(s)
-        self.p, self.v = initial_state(s)
-        self.p = np.array(self.p, dtype=float)
-        self.v = np.array(self.v, dtype=float)
+        self.p, self.v = (np.array(a, dtype=float) for a in initial_state(s))
         self.vehicles = [vehicle_params(s, i) for i in range(self.n)]
         self.u_max = np.array([[vp.u_max_mps2] * 2 for vp in self.vehicles])
         self.r_sense = np.array([vp.r_sense_m for vp in self.vehicles])
@@ -197,12 +195,11 @@ class World:
                     try:
                         got = schema.decode_frame(data)
                     except schema.SchemaError:
+                        got = None
+                    if isinstance(got, Packet):
+                        inbox[r].append(Inbox.of((got,)))
+                    else:  # the decoder rejected it, or it is not a packet
                         self.rejected_corrupt += 1
-                        continue
-                    if not isinstance(got, Packet):
-                        self.rejected_corrupt += 1
-                        continue
-                    inbox[r].append(Inbox.of((got,)))
                 else:
                     inbox[r].append(sent.record)
 

@@ -48,11 +48,8 @@ class _Assembler:
         self.obstacles: dict = {(tuple(c), float(r)): True for c, r in obstacles}
 
     def _tick(self, k: int) -> dict:
-        tk = self.ticks.get(k)
-        if tk is None:
-            tk = self.ticks[k] = {"t": None, "p": {}, "v": {}, "u": {}, "diag": {}, "packets": [],
-                                  "wall": time.monotonic()}
-        return tk
+        return self.ticks.setdefault(k, {"t": None, "p": {}, "v": {}, "u": {}, "diag": {}, "packets": [],
+                                         "wall": time.monotonic()})
 
     def on_obs(self, o) -> None:
         if o.k <= self.done:

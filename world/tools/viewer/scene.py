@@ -291,11 +291,9 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
     pts, cols = [], []
     for a in range(grid):
         for b in range(grid):
-            xa, xb, ya, yb = xs[b], xs[b + 1], ys[a], ys[a + 1]
-            quad = [(xa, ya), (xb, ya), (xb, yb), (xa, ya), (xb, yb), (xa, yb)]
-            pts.extend(quad)
-            c = _color(rgb[a, b])
-            cols.extend([c] * 6)
+            (xa, xb), (ya, yb) = xs[b:b + 2], ys[a:a + 2]
+            pts.extend([(xa, ya), (xb, ya), (xb, yb), (xa, ya), (xb, yb), (xa, yb)])  # two triangles
+            cols.extend([_color(rgb[a, b])] * 6)
     out.append(SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="density", triangles=[TriangleListPrimitive(
         pose=_pose(0, 0, -1.0), points=_points(pts), colors=cols)]))
     th = np.linspace(0, 2 * math.pi, 97)
@@ -350,11 +348,8 @@ def agent_entities(spec: ViewSpec, ts, f: Frame, cells: list, trails: list) -> l
             r = spec.radii[i]
             ent["cylinders"] = [CylinderPrimitive(pose=_pose(x, y, 0.0), size=_vec(2 * r, 2 * r, 0.5), bottom_scale=1.0,
                                                   top_scale=1.0, color=_color(rgb, 0.12))]
-            if cells[i] is not None:
-                seg = []
-                for line in cells[i]:
-                    for a, b in zip(line[:-1], line[1:]):
-                        seg.extend([a, b])
+            if cells[i] is not None:  # each polyline as the segments of a line list
+                seg = [q for line in cells[i] for a, b in zip(line[:-1], line[1:]) for q in (a, b)]
                 lines.append(LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_pose(0, 0, 4.0), thickness=2.5,
                                            scale_invariant=True, points=_points(seg), color=_color(rgb)))
         ent["lines"] = lines
