@@ -39,21 +39,17 @@ _PARAMS_STREAM = 4  # the root SeedSequence's child for the per-agent draws (the
 
 
 def per_agent_stream(seed: int, key: str) -> np.random.SeedSequence:
-    """The seed stream of the per-agent draws of ``swarm.<key>``: child ``[4]`` of
-    ``SeedSequence(seed)``, then its child ``PER_AGENT_KEYS.index(key)`` (one per key, so a
-    draw of one key never moves another's)."""
+    """The seed stream of the per-agent draws of ``swarm.<key>`` (docs/scenarios.md "Seeds"): child
+    ``[4]`` of ``SeedSequence(seed)``, then its child ``PER_AGENT_KEYS.index(key)``."""
     root = np.random.SeedSequence(seed, spawn_key=(_PARAMS_STREAM,))
     return root.spawn(len(PER_AGENT_KEYS))[PER_AGENT_KEYS.index(key)]
 
 
 @_scenario_errors
 def per_agent_values(spec: dict, n: int, seed: int, key: str) -> tuple[float, ...]:
-    """The N values of the per-agent form ``spec`` for ``swarm.<key>``: ``{pattern = [v, ...]}``
-    cycled to N (agent i gets v[i mod len]); ``{linspace = [a, b]}`` N evenly spaced values
-    from a to b (both included; N = 1: a); ``{uniform = [low, high]}`` N draws uniform in
-    [low, high); ``{choice = [v, ...]}`` N draws from the list with replacement. The draws
-    come from :func:`per_agent_stream`. Every given number is checked against the key's
-    limits (those of ``VehicleParams``), so every resolved value is inside them."""
+    """The N values of the per-agent form ``spec`` for ``swarm.<key>`` (docs/scenarios.md "Per-agent
+    lists"), every given number checked against the key's limits (those of ``VehicleParams``); the
+    draws from :func:`per_agent_stream`."""
     path = f"swarm.{key}"
     meta = dict(Swarm.__dataclass_fields__[key].metadata)
     if len(spec) != 1 or next(iter(spec)) not in PER_AGENT_FORMS:

@@ -37,11 +37,10 @@ MAX_START_DRAWS = 10_000
 
 
 def start_clearance(s: Scenario) -> float:
-    """The least distance (m) between two AUVs, and between an AUV and an obstacle surface, in
-    the safe set the safety layer assumes at t = 0: ``safety.d_safe_m + safety.margin_m``, the
-    threshold of the filter's inter-AUV ZCBF (Eq. 39, h_ij >= 0 at zero relative velocity) and of
-    its obstacle HOCBF (Eq. 44-46, h_io >= 0 and, with zero velocity, psi_1 = L_f h_io + k1 h_io
-    >= 0); docs/design.md §4. The CBF guarantee (forward invariance) holds from a start inside it."""
+    """The least AUV-AUV and AUV-obstacle-surface distance (m) of the safe set the safety layer
+    assumes at t = 0 (docs/scenarios.md "The start", docs/design.md §4): ``safety.d_safe_m +
+    safety.margin_m``, the threshold of the inter-AUV ZCBF (Eq. 39, h_ij >= 0 at zero relative
+    velocity) and of the obstacle HOCBF (Eq. 44-46, h_io >= 0 and psi_1 >= 0 at zero velocity)."""
     return s.safety.d_safe_m + s.safety.margin_m
 
 
@@ -74,10 +73,9 @@ def start_conflict(s: Scenario, p: np.ndarray, i: int) -> tuple[str, str] | None
 
 
 def initial_state(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Initial positions (N, 2) m and zero velocities in the safe set (:func:`start_conflict`):
-    ``swarm.positions_m`` as given (validated), else each agent drawn uniformly from the start
-    square (``start`` seed stream, x then y) until ``start_min_separation_m`` from those before it
-    and inside the safe set; ``MAX_START_DRAWS`` draws per agent, then :class:`ScenarioError`."""
+    """Initial positions (N, 2) m and zero velocities in the safe set (docs/scenarios.md "The
+    start"): ``swarm.positions_m``, else each agent drawn from the start square (``start`` seed
+    stream, x then y) until ``start_min_separation_m`` from those before it and inside the set."""
     n = s.swarm.n
     v = np.zeros((n, 2))
     if s.swarm.positions_m is not None:
