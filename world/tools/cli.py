@@ -149,10 +149,8 @@ def format_table2(summaries: dict[str, dict]) -> str:
 def table2(*, engine: str, out_dir: str | Path, duration: float | None = None,
            scenario_path: str | None = None, figures: bool = True, progress: bool | None = None,
            overrides: list[str] = ()) -> dict[str, dict]:
-    """The four methods on Experiment 3 under the paper preset (the paper's Table 2), then the
-    proposed method at the defaults; returns {method or DEFAULTS_KEY: summary}; writes
-    OUT/<method>/ and OUT/proposed-defaults/ run directories, OUT/table2.txt, OUT/table2.json
-    and the comparison figures of the four."""
+    """``auvswarm table2`` (docs/cli.md): the four methods under the paper preset, then the proposed
+    method at the defaults; returns {method or DEFAULTS_KEY: summary}."""
     out = Path(out_dir)
     summaries: dict[str, dict] = {}
     for key, method, preset in [(m, m, ["preset=\"paper\""]) for m in CONTROLLER_KINDS] + [(DEFAULTS_KEY, "proposed", [])]:
@@ -305,10 +303,8 @@ def _oneline(exc: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The ``auvswarm`` command; returns the exit code: 0, 2 for bad input (usage, scenario,
-    files, ``--out``: one line naming what is wrong, ``ArgParser``), 1 when a run that started
-    fails (an ``EngineError``, a failed sweep point, an unexpected error, also one line),
-    130 when interrupted."""
+    """The ``auvswarm`` command; returns the exit code (docs/cli.md "Errors and exit codes"; 1 also
+    for a failed sweep point)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -380,9 +376,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def fail(exc: BaseException, prog: str = "auvswarm", *, files: bool = True) -> int:
-    """The exit code of ``exc`` out of ``prog``'s main (``main``), told on one line; ``files``: an
-    ``OSError`` naming a file is bad input (else, as any exception nobody expected, a bug: exit 1,
-    and ``AUVSWARM_TRACEBACK=1`` raises it)."""
+    """The exit code of ``exc`` out of ``prog``'s main, told on one line (docs/cli.md "Errors and exit
+    codes"): 2 bad input, 1 a run that failed or a bug, 130 interrupted; ``files``: an ``OSError``
+    naming a file is bad input."""
     if isinstance(exc, KeyboardInterrupt):
         msg, code = "interrupted", 130
     elif isinstance(exc, ScenarioError):

@@ -291,14 +291,9 @@ def sweep(scenario_path: str | Path, *, vary: Sequence[str] | Sequence[tuple[str
           duration_s: float | None = None, overrides: Sequence[str] = (), jobs: int | None = None,
           progress: bool | None = None, figures: bool = True, dask: str | None = None,
           log: Callable[[str], None] | None = None) -> SweepResult:
-    """Run the grid ``vary`` x seeds of ``scenario_path``.
-
+    """Run the grid ``vary`` x seeds of ``scenario_path`` (docs/sweeps.md, the flags: docs/cli.md).
     ``vary``: ``"KEY=V1,V2"`` strings or ``(KEY, values)`` pairs; ``seeds``: how many, from
-    ``seed_base``. ``controller`` / ``duration_s`` / ``overrides`` apply to every point (``--set``
-    first, then the varied keys, then the seed). ``jobs``: worker processes (default: the usable
-    cores); ``progress``: a tqdm bar (default: on a terminal); ``dask``: a scheduler address or
-    ``"local"`` (docs/sweeps.md). Raises :class:`ScenarioError` before any run for an invalid
-    point; a failed run is a row with status ``error``."""
+    ``seed_base``; ``overrides``, ``controller`` and ``duration_s`` go first, then the varied keys, then the seed."""
     t0 = time.perf_counter()
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds: expected an integer >= 1, found {seeds!r}")
