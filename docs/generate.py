@@ -1,4 +1,5 @@
-"""The generated reference pages: docs/scenarios.md and docs/cli.md.
+"""The generated reference pages, docs/scenarios.md and docs/cli.md, and the viewer's layout
+docs/foxglove_layout.json.
 
     python docs/generate.py            # rewrite the generated part of each page
     python docs/generate.py --check    # exit 1 naming each page that is not current
@@ -9,8 +10,9 @@ rewritten. The scenario reference is walked from :class:`world.truth.scenario.Sc
 (its fields, their type hints and their metadata ``doc``, ``unit``, ``min``, ``max``,
 ``min_exclusive``, ``max_exclusive``, ``choices``; nested dataclasses are sections,
 tuples of dataclasses arrays of tables); the CLI reference from
-``world.tools.cli.build_parser()``. Nothing here lists keys, sections or flags by hand.
-tests/test_docs.py keeps both pages equal to this output.
+``world.tools.cli.build_parser()``; the layout with the SDK's ``foxglove.layouts``. Nothing here
+lists keys, sections or flags by hand. tests/test_docs.py keeps both pages equal to this output,
+tests/world/test_viewer.py the layout.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import json
 import sys
 import types
 import typing
@@ -298,9 +301,45 @@ def cli_reference() -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
+# --------------------------------------------------------------------------- the viewer's layout
+
+def foxglove_layout(n: int = 5) -> str:
+    """The Foxglove layout of docs/foxglove_layout.json (``foxglove.layouts`` of the SDK):
+    the 3D panel from above, R_i against time, log10 ccost_cv, the distances against d_safe,
+    the packet ages and the logs."""
+    import foxglove.layouts as fl
+
+    from world.tools.viewer.scene import FRAME_ID, SWARM_TOPIC, agent_topic
+
+    def plot(title, series, ylabel):
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=v, label=lab, enabled=True, timestamp_method="receiveTime") for v, lab in series],
+            show_legend=True, y_axis_label=ylabel, x_axis_val="timestamp"))
+
+    three = fl.ThreeDeePanel(title="swarm (top-down)", config=fl.ThreeDeeConfig(
+        follow_tf=FRAME_ID, follow_mode="follow-none",
+        camera_state=fl.ThreeDeeCameraState(perspective=False, distance=9000.0, phi=0.0, theta_offset=0.0,
+                                            target_offset=(2500.0, 2500.0, 0.0), near=1.0, far=100000.0)))
+    ratios = plot("R_i", [(f"{agent_topic(i)}.ratio", f"R_{i}") for i in range(n)], "R_i (workload units)")
+    cv = plot("ccost_cv (log10)", [(f"{SWARM_TOPIC}.log10_ccost_cv", "log10 ccost_cv")], "log10(std/mean of R_i)")
+    dist = plot("distances vs d_safe", [(f"{SWARM_TOPIC}.min_auv_distance_m", "min AUV-AUV"),
+                                        (f"{SWARM_TOPIC}.min_obstacle_clearance_m", "min obstacle clearance"),
+                                        (f"{SWARM_TOPIC}.d_safe_m", "d_safe")], "m")
+    age = plot("packet age", [(f"{agent_topic(i)}.info_age_s", f"AUV {i}") for i in range(n)], "s")
+    logs = fl.LogPanel(title="channel and process events")
+    lay = fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=3, content=three),
+        fl.SplitItem(proportion=2, content=fl.SplitContainer(direction="column", items=[
+            fl.SplitItem(content=ratios), fl.SplitItem(content=cv), fl.SplitItem(content=dist),
+            fl.SplitItem(content=age), fl.SplitItem(content=logs)])),
+    ]))
+    return json.dumps(json.loads(lay.to_json()), indent=2) + "\n"
+
+
 # --------------------------------------------------------------------------- the pages
 
 PAGES = {"docs/scenarios.md": scenario_reference, "docs/cli.md": cli_reference}
+FILES = {"docs/foxglove_layout.json": foxglove_layout}  # generated whole
 
 
 def render(page: str, text: str) -> str:
@@ -330,6 +369,15 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 path.write_text(new, encoding="utf-8")
                 print(f"wrote {page}")
+    for name, make in FILES.items():
+        path = ROOT / name
+        new = make()
+        if not path.exists() or path.read_text(encoding="utf-8") != new:
+            if args.check:
+                stale.append(name)
+            else:
+                path.write_text(new, encoding="utf-8")
+                print(f"wrote {name}")
     for page in stale:
         print(f"{page}: not current; run python docs/generate.py", file=sys.stderr)
     return 1 if stale else 0

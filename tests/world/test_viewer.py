@@ -19,7 +19,7 @@ from world.tools.cli import main
 from world.truth.recording import load_run
 from world.truth.scenario import load_scenario
 from world.truth.sim import density_of
-from world.tools.viewer.live import layout, parse_hostport
+from world.tools.viewer.live import parse_hostport
 from world.tools.viewer.scene import AGENT_FIELDS, SWARM_FIELDS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -159,8 +159,13 @@ def test_export_errors_are_one_line(exported, tmp_path, capsys):
 
 
 def test_layout_file_is_the_generated_one():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("docs_generate", REPO / "docs" / "generate.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
     text = (REPO / "docs" / "foxglove_layout.json").read_text()
-    assert text == layout()
+    assert text == gen.foxglove_layout()
     lay = json.loads(text)
     flat = json.dumps(lay)
     assert '"panelType": "ThreeDee"' in flat and '"perspective": false' in flat

@@ -1,15 +1,13 @@
-"""The Foxglove WebSocket server of a running world or an observer (docs/viewer.md "Live"),
-and the layout of docs/foxglove_layout.json. It binds to loopback unless told otherwise: the
-protocol has no authentication."""
+"""The Foxglove WebSocket server of a running world or an observer (docs/viewer.md "Live"). It
+binds to loopback unless told otherwise: the protocol has no authentication."""
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 from world.tools.viewer.frames import Frame, ViewSpec, frame_from_tick
-from world.tools.viewer.scene import DEFAULT_PORT, FRAME_ID, STATIC_TOPIC, SWARM_TOPIC, View, agent_topic
+from world.tools.viewer.scene import DEFAULT_PORT, STATIC_TOPIC, View
 
 
 def parse_hostport(text: str, *, name: str = "--foxglove") -> tuple[str, int]:
@@ -107,33 +105,3 @@ class LiveView:
 def live_view(scenario, hostport: tuple[str, int] | None) -> LiveView | None:
     return None if hostport is None else LiveView(ViewSpec.from_scenario(scenario), *hostport)
 
-
-def layout(n: int = 5) -> str:
-    """The Foxglove layout of docs/foxglove_layout.json (``foxglove.layouts`` of the SDK):
-    the 3D panel from above, R_i against time, log10 ccost_cv, the distances against d_safe,
-    the packet ages and the logs."""
-    import foxglove.layouts as fl
-
-    def plot(title, series, ylabel):
-        return fl.PlotPanel(title=title, config=fl.PlotConfig(
-            paths=[fl.PlotSeries(value=v, label=lab, enabled=True, timestamp_method="receiveTime") for v, lab in series],
-            show_legend=True, y_axis_label=ylabel, x_axis_val="timestamp"))
-
-    three = fl.ThreeDeePanel(title="swarm (top-down)", config=fl.ThreeDeeConfig(
-        follow_tf=FRAME_ID, follow_mode="follow-none",
-        camera_state=fl.ThreeDeeCameraState(perspective=False, distance=9000.0, phi=0.0, theta_offset=0.0,
-                                            target_offset=(2500.0, 2500.0, 0.0), near=1.0, far=100000.0)))
-    ratios = plot("R_i", [(f"{agent_topic(i)}.ratio", f"R_{i}") for i in range(n)], "R_i (workload units)")
-    cv = plot("ccost_cv (log10)", [(f"{SWARM_TOPIC}.log10_ccost_cv", "log10 ccost_cv")], "log10(std/mean of R_i)")
-    dist = plot("distances vs d_safe", [(f"{SWARM_TOPIC}.min_auv_distance_m", "min AUV-AUV"),
-                                        (f"{SWARM_TOPIC}.min_obstacle_clearance_m", "min obstacle clearance"),
-                                        (f"{SWARM_TOPIC}.d_safe_m", "d_safe")], "m")
-    age = plot("packet age", [(f"{agent_topic(i)}.info_age_s", f"AUV {i}") for i in range(n)], "s")
-    logs = fl.LogPanel(title="channel and process events")
-    lay = fl.Layout(content=fl.SplitContainer(direction="row", items=[
-        fl.SplitItem(proportion=3, content=three),
-        fl.SplitItem(proportion=2, content=fl.SplitContainer(direction="column", items=[
-            fl.SplitItem(content=ratios), fl.SplitItem(content=cv), fl.SplitItem(content=dist),
-            fl.SplitItem(content=age), fl.SplitItem(content=logs)])),
-    ]))
-    return json.dumps(json.loads(lay.to_json()), indent=2) + "\n"
