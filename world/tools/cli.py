@@ -63,9 +63,9 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         raise ValueError(f"--engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
     view = None
     if foxglove is not None:
-        from world.tools.viewer.live import live_view
+        from world.tools.viewer.live import LiveView, ViewSpec
 
-        view = live_view(scenario, foxglove)
+        view = LiveView(ViewSpec.from_scenario(scenario), *foxglove)
     try:
         if engine == "inproc":
             from world.truth.loop import run_inproc

@@ -101,7 +101,3 @@ class LiveView:
     def close(self) -> None:
         self.server.stop()
 
-
-def live_view(scenario, hostport: tuple[str, int] | None) -> LiveView | None:
-    return None if hostport is None else LiveView(ViewSpec.from_scenario(scenario), *hostport)
-

@@ -107,9 +107,8 @@ class _Assembler:
 
 def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, credentials=None,
           timeout_s: float = 30.0, on_ready=None) -> dict:
-    """Observe a run over Zenoh (subscribing to its ``obs``, ``cmd``, ``ctl/stop`` and
-    liveliness keys, publishing nothing) and serve its live view on ``hostport`` until the run
-    stops (docs/viewer.md "Watch"). ``run``: default the identity's, else the first live world's.
+    """Observe a run over Zenoh, publishing nothing, and serve its live view on ``hostport`` until the
+    run stops (docs/viewer.md "Watch"); ``run``: default the identity's, else the first live world's.
     Returns the run id and the number of ticks shown."""
     import asyncio
 
