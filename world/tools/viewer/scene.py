@@ -9,7 +9,13 @@ import math
 from dataclasses import replace
 from typing import Any, Sequence
 
+import foxglove
 import numpy as np
+from foxglove.channels import LogChannel, SceneUpdateChannel
+from foxglove.messages import (ArrowPrimitive, Color, CylinderPrimitive, KeyValuePair, LinePrimitive,
+                               LinePrimitiveLineType, Log, LogLevel, Point3, Pose, Quaternion, SceneEntity,
+                               SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate, SpherePrimitive,
+                               TextPrimitive, Timestamp, TriangleListPrimitive, Vector3)
 
 from agent.errors import CoverageError
 from world.tools.cells import true_partition
@@ -85,11 +91,7 @@ class View:
     (module docstring). ``trail_s`` seconds of trail sampled every ``trail_every_s``."""
 
     def __init__(self, spec: ViewSpec, context, *, trail_s: float = 120.0, trail_every_s: float = 2.0):
-        import foxglove
-        from foxglove.channels import LogChannel, SceneUpdateChannel
-
         self.spec = spec
-        self._fg = foxglove
         self.scene = SceneUpdateChannel(SCENE_TOPIC, context=context)
         self.static = SceneUpdateChannel(STATIC_TOPIC, context=context)
         self.channel_log = LogChannel(CHANNEL_TOPIC, context=context)
@@ -151,13 +153,13 @@ class View:
         if t == self._last_stamp[0]:
             return self._last_stamp[1]
         ns = int(round(t * 1e9))
-        out = ns, self._fg.messages.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+        out = ns, Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
         self._last_stamp = (t, out)
         return out
 
     def publish_static(self, t: float = 0.0) -> None:
         ns, ts = self._stamp(t)
-        self.static.log(self._fg.messages.SceneUpdate(entities=static_entities(self.spec, ts)), log_time=ns)
+        self.static.log(SceneUpdate(entities=static_entities(self.spec, ts)), log_time=ns)
 
     def publish(self, f: Frame, *, scene: bool = True, series: bool = True) -> None:
         """Log frame ``f``: its scene (``scene``), the JSON series (``series``) and its logs."""
@@ -175,9 +177,9 @@ class View:
         areas = None
         if scene:
             cells, areas = self._cells(p, alive)
-            self.scene.log(self._fg.messages.SceneUpdate(
-                deletions=[self._fg.messages.SceneEntityDeletion(
-                    timestamp=ts, type=self._fg.messages.SceneEntityDeletionType.All)],
+            self.scene.log(SceneUpdate(
+                deletions=[SceneEntityDeletion(
+                    timestamp=ts, type=SceneEntityDeletionType.All)],
                 entities=agent_entities(self.spec, ts, f, cells, self._trails)), log_time=ns)
         if series:
             self._fold()
@@ -201,16 +203,15 @@ class View:
                 "min_auv_distance_m": pair_min, "min_obstacle_clearance_m": obs_min, "mad_m": self._mad,
                 "mod_m": max(0.0, self._mod) if math.isfinite(self._mod) else None, "d_safe_m": self.spec.d_safe_m,
             }), log_time=ns)
-        M = self._fg.messages
         for kind, t, s, r, seq, reason, age in f.packets:
             pns, pts = self._stamp(t)
             drop = kind == "drop"
-            self.channel_log.log(M.Log(timestamp=pts, level=M.LogLevel.Warning if drop else M.LogLevel.Debug,
+            self.channel_log.log(Log(timestamp=pts, level=LogLevel.Warning if drop else LogLevel.Debug,
                                        name="channel", message=f"drop {s} -> {r} seq {seq}: {reason}" if drop else
                                        f"{kind} {s} -> {r} seq {seq}, age {age:.3f} s"), log_time=pns)
         for t, agent, what in f.events:
             ens, ets = self._stamp(max(t, 0.0))
-            self.events_log.log(M.Log(timestamp=ets, level=M.LogLevel.Warning, name="process",
+            self.events_log.log(Log(timestamp=ets, level=LogLevel.Warning, name="process",
                                       message=f"AUV {agent}: {what}"), log_time=ens)
 
     def _cells(self, p: np.ndarray, alive: np.ndarray):
@@ -248,26 +249,18 @@ def _jsonable(msg: dict) -> dict:
 
 
 def _vec(x, y, z=0.0):
-    from foxglove.messages import Vector3
-
     return Vector3(x=float(x), y=float(y), z=float(z))
 
 
 def _pose(x, y, z=0.0, yaw=0.0):
-    from foxglove.messages import Pose, Quaternion
-
     return Pose(position=_vec(x, y, z), orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
 
 
 def _color(rgb, a=1.0):
-    from foxglove.messages import Color
-
     return Color(r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(a))
 
 
 def _points(xy, z=0.0):
-    from foxglove.messages import Point3
-
     return [Point3(x=float(x), y=float(y), z=z) for x, y in xy]
 
 
@@ -275,8 +268,6 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
     """The domain outline, the density phi as a coloured grid (``grid`` x ``grid`` cells), the
     obstacles (discs) and their safety rings at r_o + d_safe."""
     import matplotlib
-    from foxglove.messages import (CylinderPrimitive, LinePrimitive, LinePrimitiveLineType, SceneEntity,
-                                   TriangleListPrimitive)
 
     x0, y0, x1, y1 = spec.domain
     out = [SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="domain", lines=[LinePrimitive(
@@ -313,9 +304,6 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
 def agent_entities(spec: ViewSpec, ts, f: Frame, cells: list, trails: list) -> list:
     """Per AUV one entity ``auv<i>``: sphere (diameter d_safe), label, velocity arrow (its
     length: the distance covered in 30 s), sensing disk, partition cell, trail."""
-    from foxglove.messages import (ArrowPrimitive, CylinderPrimitive, KeyValuePair, LinePrimitive,
-                                   LinePrimitiveLineType, SceneEntity, SpherePrimitive, TextPrimitive)
-
     out = []
     ratio = f.diag.get("ratio", [None] * spec.n)
     for i in range(spec.n):
