@@ -4,6 +4,7 @@ one transaction per flush: a killed run keeps everything up to its last commit) 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -92,7 +93,7 @@ def check_new_run_dir(run_dir: str | Path, *, overwrite: bool = False, name: str
         raise RecordingError(f"{name}: expected a directory without a recording, found {RECORDING_FILE} in {run_dir}")
 
 
-class Recorder:
+class Recorder(contextlib.AbstractContextManager):
     """Append-only writer of one run directory (module docstring): creates it, writes
     ``scenario.toml``, buffers rows and writes them in one transaction per :meth:`flush`
     (by itself once ``flush_every_s`` simulated seconds have passed). A context manager."""
@@ -254,9 +255,6 @@ class Recorder:
     def _check_open(self) -> None:
         if self._closed:
             raise RecordingError(f"recorder: expected an open recording, found it closed ({self.run_dir})")
-
-    def __enter__(self) -> "Recorder":
-        return self
 
     def __exit__(self, *exc) -> None:
         self.close()

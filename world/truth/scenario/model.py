@@ -176,10 +176,8 @@ LINK_RANGE_FRACTION = 0.95  # safety.link_range_m = "auto": this share of the ha
 
 
 def link_loss_range_m(s: Scenario) -> float:
-    """The distance at which the channel loses half the packets of this run (0: no range limit):
-    ``range_m`` for the hard cutoff and the logistic cliff (PER 1/2 there by definition); for the
-    SNR model, where a bigger packet is lost sooner, the distance at which a packet with the
-    relay's largest digest is (docs/design.md, "Range-aware by default")."""
+    """The distance at which the channel loses half the packets of this run, 0 without a range limit
+    (docs/design.md §8 "Range-aware by default")."""
     c = s.faults.channel
     if c.range_model == "none" or not c.range_m > 0.0:
         return 0.0
@@ -199,11 +197,9 @@ PACKET_FRAME_BYTES = 160  # a state packet's acoustic frame, at most (bus/SCHEMA
 
 
 def _resolve_auto(s: Scenario) -> None:
-    """``agent.relay = "auto"`` and ``safety.link_range_m = "auto"`` follow the channel's range
-    (docs/design.md, "Range-aware by default"): with a range limit, relayed state on and the
-    spanning tree's links kept within ``LINK_RANGE_FRACTION`` of the half-loss range (the
-    controllers with neighbour rows only); without one, both off, so the run is bit for bit the
-    one with both off. The scenario holds the resolved values."""
+    """``agent.relay = "auto"`` and ``safety.link_range_m = "auto"`` resolved from the channel's range
+    (docs/design.md §8 "Range-aware by default"; links for the controllers with neighbour rows only);
+    the scenario holds the resolved values."""
     limited = s.faults.channel.range_model != "none" and s.faults.channel.range_m > 0.0
     agent, safety = s.agent, s.safety
     if agent.relay == "auto":
