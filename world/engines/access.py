@@ -1,7 +1,5 @@
-"""Who may join a Zenoh run and do what (README *Security*): the run's identities (one per
-agent, the world's, a read-only observer's; ``bus.credentials``) in a private temporary
-directory (0700, files 0600), the router's password dictionary, and its access-control rules
-(``bus.session.run_access_control``). The directory is removed when the run ends; it also
+"""Who may join a Zenoh run and do what (docs/security.md "What it is made of": the identities,
+the private directory, the password dictionary, the access rules). The private directory also
 holds the Unix-domain socket of the agents the world spawns."""
 
 from __future__ import annotations

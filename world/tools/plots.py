@@ -124,8 +124,7 @@ def _alive(run: Run) -> np.ndarray:
 
 def _death_ticks(alive_i: np.ndarray) -> np.ndarray:
     """Ticks at which an agent goes from alive to dead."""
-    a = alive_i.astype(np.int8)
-    return np.flatnonzero(np.diff(a) < 0) + 1
+    return np.flatnonzero(np.diff(alive_i.astype(np.int8)) < 0) + 1
 
 
 def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=1.2, dead_body=False, **kw):
@@ -133,11 +132,10 @@ def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=
     in grey when ``dead_body`` (a body's distance), else not at all."""
     dec = decimate_envelope if how == "envelope" else decimate_min
     y = np.asarray(y, dtype=np.float64)
-    if alive is None or alive.all():
-        tt, yy = dec(t, y)
-        return ax.plot(tt, yy, color=color, lw=lw, label=label, **kw)[0]
-    tt, yy = dec(t, np.where(alive, y, np.nan))
-    line = ax.plot(tt, yy, color=color, lw=lw, label=label, **kw)[0]
+    always = alive is None or alive.all()
+    line = ax.plot(*dec(t, y if always else np.where(alive, y, np.nan)), color=color, lw=lw, label=label, **kw)[0]
+    if always:
+        return line
     if dead_body:
         td, yd = dec(t, np.where(alive, np.nan, y))
         ax.plot(td, yd, color=_DEAD, lw=lw * 0.8, ls="--")
