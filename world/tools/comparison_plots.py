@@ -4,6 +4,7 @@ the figures of one run and the map layers are ``world.tools.plots``."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 from typing import Mapping
@@ -124,29 +125,33 @@ def fig_auv_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
                                     title="Fig. 9: minimum inter-agent distance")
 
 
-def _grid_for(n: int):
-    cols = 1 if n == 1 else 2
-    return math.ceil(n / cols), cols
+@contextlib.contextmanager
+def _method_panels(items, width: float, height: float):
+    """``(figure, [(axes, run), ...])``: one panel per method titled (a), (b), ..., two per row (one
+    for a single run) of ``width`` x ``height`` inches, the unused one hidden."""
+    nc = 1 if len(items) == 1 else 2
+    nr = math.ceil(len(items) / nc)
+    with _figure((width * nc, height * nr + 0.8), nr, nc) as (fig, axs):
+        axs = np.atleast_1d(axs).reshape(-1)
+        for ax in axs[len(items):]:
+            ax.set_visible(False)
+        for j, (ax, (key, _)) in enumerate(zip(axs, items)):
+            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
+        yield fig, [(ax, run) for ax, (_, run) in zip(axs, items)]
 
 
 def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 10: trajectories of each method in 2 x 2 panels (density, obstacles with the
     d_safe ring, start o / end * markers)."""
     items = _ordered(runs)
-    nr, nc = _grid_for(len(items))
-    with _figure((5.6 * nc, 5.3 * nr + 0.8), nr, nc) as (fig, axs):
-        axs = np.atleast_1d(axs).reshape(-1)
+    with _method_panels(items, 5.6, 5.3) as (fig, panels):
         handles = None
-        for j, (key, run) in enumerate(items):
-            ax = axs[j]
+        for ax, run in panels:
             f = _Facts(run)
             _draw_density(ax, f, n=120)
             _draw_obstacles(ax, f)
             h = _draw_trajectories(ax, run, f, lw=1.3)
             handles = handles or h
-            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
-        for ax in axs[len(items):]:
-            ax.set_visible(False)
         fig.legend(handles=handles, loc="outside lower center", ncol=5, frameon=False)
         fig.suptitle(_comparison_title(items, "Fig. 10: spatial trajectory comparison"))
     return fig
@@ -155,24 +160,18 @@ def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
 def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 11: R_i(t) of each method in 2 x 2 panels."""
     items = _ordered(runs)
-    nr, nc = _grid_for(len(items))
-    with _figure((6.0 * nc, 4.0 * nr + 0.8), nr, nc) as (fig, axs):
-        axs = np.atleast_1d(axs).reshape(-1)
+    with _method_panels(items, 6.0, 4.0) as (fig, panels):
         handles = labels = None
-        for j, (key, run) in enumerate(items):
-            ax = axs[j]
+        for ax, run in panels:
             ratio = _diag(run, "ratio")
             k0 = _warmup_ticks(run)
             ratio[:k0] = np.nan
             _warmup_note(ax, run, k0)
             _plot_agents(ax, run, _Facts(run), ratio)
-            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
             _time_axis(ax, run.t)
             ax.set_ylabel(r"$R_i = T_i / E_i$")
             if handles is None:
                 handles, labels = ax.get_legend_handles_labels()
-        for ax in axs[len(items):]:
-            ax.set_visible(False)
         fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
         fig.suptitle(_comparison_title(items, "Fig. 11: workload-to-capability ratio $R_i$ evolution"))
     return fig
