@@ -17,8 +17,7 @@ STOP_GRACE_S = 3.0
 
 class AgentProcesses:
     """The agent processes this world started, forked by one launcher (``agent.launcher``;
-    docs/architecture.md "Processes"): spawn, signal, reap. They share its process group and exit
-    with it; a dead launcher fails the run (``check``)."""
+    docs/architecture.md "Processes"): spawn, signal, reap; a dead launcher fails the run (``check``)."""
 
     def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float,
                  credentials: dict[int, Path] | None):

@@ -139,8 +139,7 @@ def format_table2(summaries: dict[str, dict]) -> str:
             continue
         paper = PAPER_TABLE2.get(key, {})
         pcv = {"proposed": 0.15 / 908}.get(key)  # the paper's CCost over its R* = 908 (Fig. 3a)
-        theirs = "".join(
-            f"{_fmt(pcv if c[1] == 'ccost_cv' else paper.get(c[1]), c[2]):>13}" for c in cols)
+        theirs = "".join(f"{_fmt(pcv if c[1] == 'ccost_cv' else paper.get(c[1]), c[2]):>13}" for c in cols)
         lines.append(f"{METHOD_LABELS.get(key, key):<16}{'ours':<7}{ours}")
         lines.append(f"{'':<16}{'paper':<7}{theirs}")
     return "\n".join(lines)

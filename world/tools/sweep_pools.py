@@ -1,8 +1,7 @@
-"""Where a sweep's runs execute (docs/sweeps.md): a spawn-context process pool, or a Dask
-cluster (a scheduler address, or ``"local"``: a LocalCluster on 127.0.0.1 with temporary mutual
-TLS). Both pools are context managers giving ``(executor, stalled, stop)``: ``stalled()`` says
-why waiting runs can never run (or None), ``stop()`` stops the workers on an interrupt. Light at
-import time (no numpy), as ``world.tools.sweep``."""
+"""Where a sweep's runs execute (docs/sweeps.md): a spawn-context process pool, or a Dask cluster.
+Both pools are context managers giving ``(executor, stalled, stop)``: ``stalled()`` says why waiting
+runs can never run (or None), ``stop()`` stops the workers on an interrupt. Light at import time
+(no numpy), as ``world.tools.sweep``."""
 
 from __future__ import annotations
 

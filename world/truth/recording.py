@@ -126,8 +126,8 @@ class Recorder(contextlib.AbstractContextManager):
         for stmt in _schema():
             self._con.execute(stmt)
         self._con.executemany("INSERT INTO meta VALUES (?, ?)", [
-            ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)), ("scenario_json", scenario_json),
-            ("scenario_sha256", digest(scenario_dict)), ("closed", "0")])
+            ("format", FORMAT), ("version", str(VERSION)), ("n_agents", str(n_agents)),
+            ("scenario_json", scenario_json), ("scenario_sha256", digest(scenario_dict)), ("closed", "0")])
         self._con.execute("COMMIT")
         self._agent_sql = f"INSERT INTO agents VALUES ({', '.join('?' * len(_AGENT_TYPES))})"
         self._packet_sql = f"INSERT INTO packets VALUES ({', '.join('?' * len(PACKET_FIELDS))})"
@@ -406,9 +406,8 @@ def load_run(run_dir: str | Path) -> Run:
 # ----------------------------------------------------------------------------- hashes, summary
 
 def trajectory_sha256(p: np.ndarray, v: np.ndarray) -> str:
-    """SHA-256 (hex) of the true positions and velocities as little-endian float64 in
-    (tick, agent, x, y, vx, vy) order; ``p``, ``v`` of shape (K, N, 2). Used to compare
-    runs across engines."""
+    """SHA-256 (hex) of the true positions and velocities ``p``, ``v`` (K, N, 2) as docs/recording.md
+    defines it (little-endian float64, (tick, agent, x, y, vx, vy) order): runs compared across engines."""
     p = np.asarray(p, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     if p.shape != v.shape or p.ndim != 3 or p.shape[-1] != 2:
