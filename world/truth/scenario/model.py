@@ -59,14 +59,10 @@ class Density:
 class Partition:
     """Partition model (Eq. 12-14, docs/design.md §4).
 
-    ``mode = "full"``: plain Voronoi partition of Q (what the paper's figures show);
-    ``"sensing"``: cells limited to each agent's sensing disk. ``target_ratio`` is c of
-    J = sum T^2/E - 2 c sum T: ``"auto"`` = integral(phi over Q) / sum(E), in workload
-    units; it only changes anything in ``sensing`` mode. ``obstacles_in_workload``
-    (default true, the paper's reading: its 1 m grid Voronoi mass runs over all of Q
-    and its R* = 908 equals integral(phi over Q) / (sum E * unit)): whether obstacle
-    interiors count as workload.
-    """
+    ``mode = "full"``: plain Voronoi partition of Q (what the paper's figures show); ``"sensing"``:
+    cells limited to each agent's sensing disk. ``target_ratio`` (c of J, effective in ``sensing``
+    mode only) and ``obstacles_in_workload`` (default true: the paper's R* = 908 counts all of Q):
+    docs/design.md §4 and ``derived.target_ratio``."""
 
     mode: str = declare("full", "partition mode", "", choices=PARTITION_MODES)
     target_ratio: Literal["auto"] | float = declare(
