@@ -224,11 +224,12 @@ def _stride(k: int, max_points: int = TRAJ_POINTS) -> np.ndarray:
     return idx
 
 
-def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend: bool = True, lw: float = 1.6):
+def _draw_trajectories(ax, run: Run, f: _Facts, *, lw: float = 1.6) -> list:
+    """Each AUV's trajectory (start o, end * with its number, a cross where it was lost) over the
+    domain; returns the legend handles."""
     cols = _colors(f.n)
     alive = _alive(run)
-    K = run.n_ticks
-    idx = _stride(K)
+    idx = _stride(run.n_ticks)
     for i in range(f.n):
         p = run.p[idx, i, :]
         a = alive[idx, i]
@@ -246,28 +247,25 @@ def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend:
         ax.plot(*ps, marker="o", ms=6, mfc="white", mec=cols[i], mew=1.8, zorder=6)
         end_col = cols[i] if alive[ok[-1], i] else _DEAD
         ax.plot(*pe, marker="*", ms=13, mfc=end_col, mec="k", mew=0.7, zorder=7)
-        if numbers:
-            ax.annotate(str(i + 1), pe, xytext=(6, 6), textcoords="offset points", fontsize=10,
-                        fontweight="bold", color="k", zorder=8,
-                        bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=cols[i], alpha=0.85))
+        ax.annotate(str(i + 1), pe, xytext=(6, 6), textcoords="offset points", fontsize=10,
+                    fontweight="bold", color="k", zorder=8,
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=cols[i], alpha=0.85))
     x0, y0, x1, y1 = f.bounds
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    if legend:
-        handles, labels = ax.get_legend_handles_labels()
-        handles += [Line2D([], [], marker="o", ls="", mfc="white", mec="k", label="start"),
-                    Line2D([], [], marker="*", ls="", ms=11, mfc="0.5", mec="k", label="end")]
-        if not alive.all():
-            handles.append(Line2D([], [], marker="x", ls="--", color=_DEAD, mec="0.3", mew=2,
-                                  label="agent lost (after: grey)"))
-        if f.has_obstacles:
-            handles += [Patch(facecolor="0.55", edgecolor="0.25", label="obstacle"),
-                        Line2D([], [], color="0.2", ls="--", label=f"{f.d_safe:g} m safety ring")]
-        return handles
-    return None
+    handles = ax.get_legend_handles_labels()[0] + [
+        Line2D([], [], marker="o", ls="", mfc="white", mec="k", label="start"),
+        Line2D([], [], marker="*", ls="", ms=11, mfc="0.5", mec="k", label="end")]
+    if not alive.all():
+        handles.append(Line2D([], [], marker="x", ls="--", color=_DEAD, mec="0.3", mew=2,
+                              label="agent lost (after: grey)"))
+    if f.has_obstacles:
+        handles += [Patch(facecolor="0.55", edgecolor="0.25", label="obstacle"),
+                    Line2D([], [], color="0.2", ls="--", label=f"{f.d_safe:g} m safety ring")]
+    return handles
 
 
 # ----------------------------------------------------------------------------- single run
