@@ -19,12 +19,8 @@ def step(p: np.ndarray, v: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.nda
     v = np.asarray(v, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
     if not (p.shape == v.shape == u.shape) or p.shape[-1:] != (2,):
-        raise ValueError(
-            f"p, v, u: expected equal shapes (..., 2), found {p.shape}, {v.shape}, {u.shape}"
-        )
-    p_next = p + v * dt + (0.5 * dt * dt) * u
-    v_next = v + u * dt
-    return p_next, v_next
+        raise ValueError(f"p, v, u: expected equal shapes (..., 2), found {p.shape}, {v.shape}, {u.shape}")
+    return p + v * dt + (0.5 * dt * dt) * u, v + u * dt
 
 
 def clip_box(u: np.ndarray, u_max) -> np.ndarray:
@@ -36,5 +32,4 @@ def clip_box(u: np.ndarray, u_max) -> np.ndarray:
         lim = lim[:, None]
     if np.any(~(lim > 0)):
         raise ValueError(f"u_max: expected values > 0, found {np.asarray(u_max).tolist()!r}")
-    out = np.where(np.isnan(u), 0.0, u)
-    return np.clip(out, -lim, lim)
+    return np.clip(np.where(np.isnan(u), 0.0, u), -lim, lim)

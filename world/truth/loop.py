@@ -75,12 +75,7 @@ class InprocAgents(ExchangePool):
         for tr in world.take_transitions():
             if tr.effect == "respawn":  # a fresh controller, as a new process would be
                 self._controllers[tr.agent] = self._setups[tr.agent].make_controller(tr.incarnation)
-        out: dict[int, Decision] = {}
-        for i, obs in enumerate(observations):
-            if obs is None:
-                continue
-            out[i] = step_timed(self._controllers[i], obs)
-        return out
+        return {i: step_timed(self._controllers[i], obs) for i, obs in enumerate(observations) if obs is not None}
 
 
 def progress_bar(enabled: bool | None, **kw):
