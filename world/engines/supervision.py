@@ -3,6 +3,7 @@ process faults of ``faults.process``), reap (docs/architecture.md "Processes")."
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import time
@@ -16,8 +17,7 @@ STOP_GRACE_S = 3.0
 
 class AgentProcesses:
     """The agent processes this world started, forked by one launcher (``agent.launcher``;
-    docs/architecture.md "Processes"): spawn, signal, reap. They share its process group and exit
-    with it; a dead launcher fails the run (``check``)."""
+    docs/architecture.md "Processes"): spawn, signal, reap; a dead launcher fails the run (``check``)."""
 
     def __init__(self, run_id: str, endpoint: str, n: int, *, join_timeout_s: float,
                  credentials: dict[int, Path] | None):
@@ -97,25 +97,15 @@ class AgentProcesses:
         """Wait up to ``grace_s`` for every agent to exit (they got ``stop`` or lost the
         world), then SIGTERM, then SIGKILL; reap all."""
         procs = list(self.procs.values()) + self.old
-        for p in procs:
-            if p.poll() is None:
-                try:
-                    p.send_signal(signal.SIGCONT)  # a frozen agent cannot exit
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + grace_s
-        for sig in (None, signal.SIGTERM, signal.SIGKILL):
+        for sig in (signal.SIGCONT, signal.SIGTERM, signal.SIGKILL):  # SIGCONT: a frozen agent cannot exit
             for p in procs:
-                if p.poll() is None and sig is not None:
-                    try:
+                if p.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
                         p.send_signal(sig)
-                    except ProcessLookupError:
-                        pass
             for p in procs:
-                try:
+                with contextlib.suppress(subprocess.TimeoutExpired):
                     p.wait(timeout=max(0.05, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
             if all(p.poll() is not None for p in procs):
                 break
             deadline = time.monotonic() + 1.0

@@ -4,6 +4,7 @@ the figures of one run and the map layers are ``world.tools.plots``."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 from typing import Mapping
@@ -14,9 +15,9 @@ from matplotlib.figure import Figure
 
 from agent.params import CONTROLLER_KINDS
 
-from world.tools.plots import (_METHOD_COLORS, _RC, _Facts, _agent_label, _alive, _as_run, _colors, _cost_series,
-                               _diag, _distance_axes, _draw_density, _draw_obstacles, _draw_trajectories, _log_safe,
-                               _new_fig, _plot_series, _save, _time_axis, _warmup_note, _warmup_ticks)
+from world.tools.plots import (_METHOD_COLORS, _Facts, _alive, _as_run, _colors, _cost_series, _diag, _distance_axes,
+                               _draw_density, _draw_obstacles, _draw_trajectories, _figure, _log_safe, _plot_agents,
+                               _save, _time_axis, _warmup_note, _warmup_ticks)
 from world.tools.decimate import decimate_envelope, decimate_min
 from world.truth import metrics
 from world.truth.recording import Run
@@ -31,8 +32,7 @@ METHOD_LABELS = {"proposed": "Proposed", "lloyd": "Standard Lloyd", "apf": "APF-
 
 def _time_axis_all(ax, items) -> None:
     ts = [r.t for _, r in items if r.n_ticks]
-    if ts:
-        _time_axis(ax, np.array([min(t[0] for t in ts), max(t[-1] for t in ts)]))
+    _time_axis(ax, np.array([min(t[0] for t in ts), max(t[-1] for t in ts)]) if ts else np.zeros(0))
 
 
 def _ordered(runs: Mapping[str, Run]) -> list[tuple[str, Run]]:
@@ -59,9 +59,7 @@ def _comparison_title(items, what: str) -> str:
 def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 7: CCost(t) = std of R_i for each method (log y), CTime marked where defined."""
     items = _ordered(runs)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
-        ax = fig.add_subplot()
+    with _figure((9.5, 5.4)) as (fig, ax):
         any_pos = False
         for j, (key, run) in enumerate(items):
             std, _, ct = _cost_series(run)
@@ -76,10 +74,8 @@ def fig_cost_comparison(runs: Mapping[str, Run]) -> Figure:
                 ax.axvline(ct, color=_color(key, j), ls=":", lw=1.2)
         if any_pos:
             ax.set_yscale("log")
-        ax.set_xlabel("time (s)")
         _time_axis_all(ax, items)
         ax.set_ylabel(r"CCost = std$(R_i)$")
-        ax.grid(alpha=0.3)
         ax.grid(alpha=0.12, which="minor")
         ax.legend(loc="best")
         ax.set_title(_comparison_title(items, "Fig. 7: comparison of coverage cost evolution"))
@@ -93,9 +89,7 @@ def _min_distance_comparison(runs: Mapping[str, Run], *, skip, series, gid: str,
     items = _ordered(runs)
     if all(skip(r) for _, r in items):
         return None
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.5, 5.4))
-        ax = fig.add_subplot()
+    with _figure((9.5, 5.4)) as (fig, ax):
         for j, (key, run) in enumerate(items):
             if skip(run):
                 continue
@@ -131,30 +125,33 @@ def fig_auv_distance_comparison(runs: Mapping[str, Run]) -> Figure | None:
                                     title="Fig. 9: minimum inter-agent distance")
 
 
-def _grid_for(n: int):
-    cols = 1 if n == 1 else 2
-    return math.ceil(n / cols), cols
+@contextlib.contextmanager
+def _method_panels(items, width: float, height: float):
+    """``(figure, [(axes, run), ...])``: one panel per method titled (a), (b), ..., two per row (one
+    for a single run) of ``width`` x ``height`` inches, the unused one hidden."""
+    nc = 1 if len(items) == 1 else 2
+    nr = math.ceil(len(items) / nc)
+    with _figure((width * nc, height * nr + 0.8), nr, nc) as (fig, axs):
+        axs = np.atleast_1d(axs).reshape(-1)
+        for ax in axs[len(items):]:
+            ax.set_visible(False)
+        for j, (ax, (key, _)) in enumerate(zip(axs, items)):
+            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
+        yield fig, [(ax, run) for ax, (_, run) in zip(axs, items)]
 
 
 def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 10: trajectories of each method in 2 x 2 panels (density, obstacles with the
     d_safe ring, start o / end * markers)."""
     items = _ordered(runs)
-    nr, nc = _grid_for(len(items))
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((5.6 * nc, 5.3 * nr + 0.8))
-        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
+    with _method_panels(items, 5.6, 5.3) as (fig, panels):
         handles = None
-        for j, (key, run) in enumerate(items):
-            ax = axs[j]
+        for ax, run in panels:
             f = _Facts(run)
             _draw_density(ax, f, n=120)
             _draw_obstacles(ax, f)
             h = _draw_trajectories(ax, run, f, lw=1.3)
             handles = handles or h
-            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
-        for ax in axs[len(items):]:
-            ax.set_visible(False)
         fig.legend(handles=handles, loc="outside lower center", ncol=5, frameon=False)
         fig.suptitle(_comparison_title(items, "Fig. 10: spatial trajectory comparison"))
     return fig
@@ -163,31 +160,18 @@ def fig_trajectories_comparison(runs: Mapping[str, Run]) -> Figure:
 def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
     """Fig. 11: R_i(t) of each method in 2 x 2 panels."""
     items = _ordered(runs)
-    nr, nc = _grid_for(len(items))
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((6.0 * nc, 4.0 * nr + 0.8))
-        axs = np.atleast_1d(fig.subplots(nr, nc)).reshape(-1)
+    with _method_panels(items, 6.0, 4.0) as (fig, panels):
         handles = labels = None
-        for j, (key, run) in enumerate(items):
-            ax = axs[j]
-            f = _Facts(run)
-            cols = _colors(f.n)
+        for ax, run in panels:
             ratio = _diag(run, "ratio")
             k0 = _warmup_ticks(run)
             ratio[:k0] = np.nan
             _warmup_note(ax, run, k0)
-            alive = _alive(run)
-            for i in range(f.n):
-                _plot_series(ax, run.t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
-            ax.set_title(f"({chr(97 + j)}) {_label(key)}")
+            _plot_agents(ax, run, _Facts(run), ratio)
             _time_axis(ax, run.t)
-            ax.set_xlabel("time (s)")
             ax.set_ylabel(r"$R_i = T_i / E_i$")
-            ax.grid(alpha=0.3)
             if handles is None:
                 handles, labels = ax.get_legend_handles_labels()
-        for ax in axs[len(items):]:
-            ax.set_visible(False)
         fig.legend(handles, labels, loc="outside lower center", ncol=min(6, len(handles or [])), frameon=False)
         fig.suptitle(_comparison_title(items, "Fig. 11: workload-to-capability ratio $R_i$ evolution"))
     return fig
@@ -213,9 +197,7 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
             items.append((label if label not in dict(items) else f"{label} ({r.run_dir.name})", r))
     if not items:
         raise ValueError("runs: expected at least one run, found none")
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((5.6 * len(items), 9.0))
-        axs = np.array(fig.subplots(3, len(items), squeeze=False))
+    with _figure((5.6 * len(items), 9.0), 3, len(items), squeeze=False) as (fig, axs):
         handles = labels = None
         for j, (key, run) in enumerate(items):
             f = _Facts(run)
@@ -226,9 +208,7 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
             tv = "N/A" if m["input_tv_mps3"] is None else f"{m['input_tv_mps3']:.3g}"
             for row, comp, name in ((0, 0, "x"), (1, 1, "y")):
                 ax = axs[row, j]
-                for i in range(f.n):
-                    _plot_series(ax, run.t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.7,
-                                 label=_agent_label(f, i))
+                _plot_agents(ax, run, f, run.u[:, :, comp], lw=0.7)
                 ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
                 _time_axis(ax, run.t)
             sel = (run.t >= zoom_s[0]) & (run.t <= zoom_s[1])

@@ -1,14 +1,12 @@
 """The paper's figures of one run (Sec. 5, Figures 2-9; file names and drawing rules:
-docs/recording.md "Figures"), and what all figures share (the run's facts, the map layers);
-the comparisons of several runs are ``world.tools.comparison_plots``.
-
-Pure functions of loaded runs: ``fig_*`` return a :class:`matplotlib.figure.Figure` (``None``
-when the figure does not apply), :func:`plot_run` saves them as PNG files. Figures are built
-on :class:`~matplotlib.figure.Figure` directly (no pyplot state); importing this module
-selects the Agg backend unless pyplot is already in use."""
+docs/recording.md "Figures") and what all figures share; the comparisons are
+``world.tools.comparison_plots``. ``fig_*`` return a :class:`~matplotlib.figure.Figure` (``None``
+when it does not apply), built without pyplot state; importing this module selects the Agg
+backend unless pyplot is already in use."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import warnings
@@ -124,14 +122,9 @@ def _alive(run: Run) -> np.ndarray:
     return np.asarray(run.alive, dtype=bool)
 
 
-def _masked(values: np.ndarray, alive: np.ndarray) -> np.ndarray:
-    return np.where(alive, np.asarray(values, dtype=np.float64), np.nan)
-
-
 def _death_ticks(alive_i: np.ndarray) -> np.ndarray:
     """Ticks at which an agent goes from alive to dead."""
-    a = alive_i.astype(np.int8)
-    return np.flatnonzero(np.diff(a) < 0) + 1
+    return np.flatnonzero(np.diff(alive_i.astype(np.int8)) < 0) + 1
 
 
 def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=1.2, dead_body=False, **kw):
@@ -139,11 +132,10 @@ def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=
     in grey when ``dead_body`` (a body's distance), else not at all."""
     dec = decimate_envelope if how == "envelope" else decimate_min
     y = np.asarray(y, dtype=np.float64)
-    if alive is None or alive.all():
-        tt, yy = dec(t, y)
-        return ax.plot(tt, yy, color=color, lw=lw, label=label, **kw)[0]
-    tt, yy = dec(t, np.where(alive, y, np.nan))
-    line = ax.plot(tt, yy, color=color, lw=lw, label=label, **kw)[0]
+    always = alive is None or alive.all()
+    line = ax.plot(*dec(t, y if always else np.where(alive, y, np.nan)), color=color, lw=lw, label=label, **kw)[0]
+    if always:
+        return line
     if dead_body:
         td, yd = dec(t, np.where(alive, np.nan, y))
         ax.plot(td, yd, color=_DEAD, lw=lw * 0.8, ls="--")
@@ -151,6 +143,22 @@ def _plot_series(ax, t, y, *, color, label=None, alive=None, how="envelope", lw=
         if np.isfinite(y[k - 1]):
             ax.plot([t[k - 1]], [y[k - 1]], marker="x", color=_DEAD, ms=7, mew=2, zorder=5)
     return line
+
+
+def _plot_agents(ax, run: Run, f: "_Facts", Y: np.ndarray, **kw) -> list:
+    """Each agent's column of ``Y`` (K, N) over time (:func:`_plot_series`), in its colour
+    and with its label."""
+    cols, alive = _colors(f.n), _alive(run)
+    return [_plot_series(ax, run.t, Y[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i), **kw)
+            for i in range(f.n)]
+
+
+def _time_axis(ax, t: np.ndarray) -> None:
+    """A time x axis over ``t`` (s), with the grid."""
+    if t.size:
+        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
+    ax.set_xlabel("time (s)")
+    ax.grid(alpha=0.3)
 
 
 # ----------------------------------------------------------------------------- map layers
@@ -216,11 +224,12 @@ def _stride(k: int, max_points: int = TRAJ_POINTS) -> np.ndarray:
     return idx
 
 
-def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend: bool = True, lw: float = 1.6):
+def _draw_trajectories(ax, run: Run, f: _Facts, *, lw: float = 1.6) -> list:
+    """Each AUV's trajectory (start o, end * with its number, a cross where it was lost) over the
+    domain; returns the legend handles."""
     cols = _colors(f.n)
     alive = _alive(run)
-    K = run.n_ticks
-    idx = _stride(K)
+    idx = _stride(run.n_ticks)
     for i in range(f.n):
         p = run.p[idx, i, :]
         a = alive[idx, i]
@@ -238,35 +247,36 @@ def _draw_trajectories(ax, run: Run, f: _Facts, *, numbers: bool = True, legend:
         ax.plot(*ps, marker="o", ms=6, mfc="white", mec=cols[i], mew=1.8, zorder=6)
         end_col = cols[i] if alive[ok[-1], i] else _DEAD
         ax.plot(*pe, marker="*", ms=13, mfc=end_col, mec="k", mew=0.7, zorder=7)
-        if numbers:
-            ax.annotate(str(i + 1), pe, xytext=(6, 6), textcoords="offset points", fontsize=10,
-                        fontweight="bold", color="k", zorder=8,
-                        bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=cols[i], alpha=0.85))
+        ax.annotate(str(i + 1), pe, xytext=(6, 6), textcoords="offset points", fontsize=10,
+                    fontweight="bold", color="k", zorder=8,
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=cols[i], alpha=0.85))
     x0, y0, x1, y1 = f.bounds
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    if legend:
-        handles, labels = ax.get_legend_handles_labels()
-        handles += [Line2D([], [], marker="o", ls="", mfc="white", mec="k", label="start"),
-                    Line2D([], [], marker="*", ls="", ms=11, mfc="0.5", mec="k", label="end")]
-        if not alive.all():
-            handles.append(Line2D([], [], marker="x", ls="--", color=_DEAD, mec="0.3", mew=2,
-                                  label="agent lost (after: grey)"))
-        if f.has_obstacles:
-            handles += [Patch(facecolor="0.55", edgecolor="0.25", label="obstacle"),
-                        Line2D([], [], color="0.2", ls="--", label=f"{f.d_safe:g} m safety ring")]
-        return handles
-    return None
+    handles = ax.get_legend_handles_labels()[0] + [
+        Line2D([], [], marker="o", ls="", mfc="white", mec="k", label="start"),
+        Line2D([], [], marker="*", ls="", ms=11, mfc="0.5", mec="k", label="end")]
+    if not alive.all():
+        handles.append(Line2D([], [], marker="x", ls="--", color=_DEAD, mec="0.3", mew=2,
+                              label="agent lost (after: grey)"))
+    if f.has_obstacles:
+        handles += [Patch(facecolor="0.55", edgecolor="0.25", label="obstacle"),
+                    Line2D([], [], color="0.2", ls="--", label=f"{f.d_safe:g} m safety ring")]
+    return handles
 
 
 # ----------------------------------------------------------------------------- single run
 
-def _new_fig(size) -> Figure:
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
-    return fig
+@contextlib.contextmanager
+def _figure(size, *grid, **kw):
+    """``(figure, axes)``: a figure of ``size`` inches (constrained layout) drawn under the figures' rc
+    settings, with one axes or ``subplots(*grid, **kw)``."""
+    with matplotlib.rc_context(_RC):
+        fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+        yield fig, fig.subplots(*grid, **kw) if grid else fig.add_subplot()
 
 
 def fig_trajectories(run: Run) -> Figure:
@@ -275,9 +285,7 @@ def fig_trajectories(run: Run) -> Figure:
     with the d_safe ring (dashed); sensing circles in ``sensing`` mode."""
     run = _as_run(run)
     f = _Facts(run)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((8.2, 7.0))
-        ax = fig.add_subplot()
+    with _figure((8.2, 7.0)) as (fig, ax):
         _draw_density(ax, f, colorbar_fig=fig)
         _draw_obstacles(ax, f)
         drawn = _draw_partition(ax, f, run.p[-1], _alive(run)[-1])
@@ -298,7 +306,7 @@ def _inset_zoom(ax, t, Y, alive, cols, frac: float = 0.3):
     if t.size < 4:
         return None
     k0 = int(t.size * (1 - frac))
-    seg = _masked(Y[k0:], alive[k0:])
+    seg = np.where(alive[k0:], Y[k0:], np.nan)
     if not np.isfinite(seg).any():
         return None
     lo, hi = np.nanmin(seg), np.nanmax(seg)
@@ -330,35 +338,28 @@ def fig_state(run: Run) -> Figure:
     f = _Facts(run)
     alive = _alive(run)
     t = run.t
-    cols = _colors(f.n)
     ratio, area = _diag(run, "ratio"), _diag(run, "area_m2")
     k0 = _warmup_ticks(run)
     ratio[:k0] = np.nan
     area[:k0] = np.nan
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((12.0, 8.2))
-        axs = fig.subplots(2, 2)
+    with _figure((12.0, 8.2), 2, 2) as (fig, axs):
         a, b, c, d = axs[0, 0], axs[0, 1], axs[1, 0], axs[1, 1]
-        for i in range(f.n):
-            _plot_series(a, t, ratio[:, i], color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        _plot_agents(a, run, f, ratio)
         a.set_ylabel(r"$R_i = T_i / E_i$")
         a.set_title("(a) workload-to-capability ratio")
         if np.isfinite(ratio).any():
-            _inset_zoom(a, t, ratio, alive, cols)
+            _inset_zoom(a, t, ratio, alive, _colors(f.n))
         else:
             a.text(0.5, 0.5, "no ratio recorded", transform=a.transAxes, ha="center", color="0.4")
         amax = np.nanmax(np.abs(area)) if np.isfinite(area).any() else 1.0
         ex = int(round(math.log10(amax))) if amax > 0 else 0  # 10^7 m^2 for the paper's domain
-        for i in range(f.n):
-            _plot_series(b, t, area[:, i] / 10.0 ** ex, color=cols[i], alive=alive[:, i], label=_agent_label(f, i))
+        _plot_agents(b, run, f, area / 10.0 ** ex)
         _warmup_note(a, run, k0)
         _warmup_note(b, run, k0)
         b.set_ylabel(rf"cell area ($\times 10^{{{ex}}}$ m$^2$)")
         b.set_title("(b) spatial area allocation")
         for ax, comp, name in ((c, 0, "x"), (d, 1, "y")):
-            for i in range(f.n):
-                _plot_series(ax, t, run.u[:, i, comp], color=cols[i], alive=alive[:, i], lw=0.8,
-                             label=_agent_label(f, i))
+            _plot_agents(ax, run, f, run.u[:, :, comp], lw=0.8)
             for j, um in enumerate(np.unique(f.u_max)):
                 lab = r"$\pm u_{max}$" if j == 0 else None
                 for sgn in (1, -1):
@@ -369,10 +370,7 @@ def fig_state(run: Run) -> Figure:
             ax.set_ylabel(rf"$u_{name}$ (m/s$^2$)")
             ax.set_title(f"({'c' if comp == 0 else 'd'}) control input $u_{name}$")
         for ax in (a, b, c, d):
-            ax.set_xlabel("time (s)")
-            ax.grid(alpha=0.3)
-            if t.size:
-                ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1)
+            _time_axis(ax, t)
         h, lab = c.get_legend_handles_labels()
         fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), frameon=False)
         num = 5 if f.has_obstacles else 3
@@ -380,17 +378,10 @@ def fig_state(run: Run) -> Figure:
     return fig
 
 
-def _time_axis(ax, t: np.ndarray) -> None:
-    if t.size:
-        ax.set_xlim(t[0], t[-1] if t[-1] > t[0] else t[0] + 1.0)
-
-
 def _distance_axes(ax, f: _Facts, label: str):
     ax.axhline(f.d_safe, color="red", ls="--", lw=1.4, label=f"$d_{{safe}}$ = {f.d_safe:g} m", gid="d_safe")
-    ax.set_xlabel("time (s)")
     ax.set_ylabel(label)
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
 
 
 def fig_obstacle_distance(run: Run) -> Figure | None:
@@ -402,14 +393,8 @@ def fig_obstacle_distance(run: Run) -> Figure | None:
     if not f.has_obstacles:
         return None
     dist = metrics.obstacle_distance(run.p, f.obs_c, f.obs_r)
-    alive = _alive(run)
-    cols = _colors(f.n)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.0, 5.2))
-        ax = fig.add_subplot()
-        for i in range(f.n):
-            line = _plot_series(ax, run.t, dist[:, i], color=cols[i], alive=alive[:, i], how="min",
-                                dead_body=True, label=_agent_label(f, i))
+    with _figure((9.0, 5.2)) as (fig, ax):
+        for i, line in enumerate(_plot_agents(ax, run, f, dist, how="min", dead_body=True)):
             line.set_gid(f"obstacle_distance_{i}")
         _distance_axes(ax, f, "distance to nearest obstacle surface (m)")
         _time_axis(ax, run.t)
@@ -431,9 +416,7 @@ def fig_min_auv_distance(run: Run) -> Figure | None:
     if f.n < 2:
         return None
     dmin = metrics.pair_distance_min(run.p)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.0, 5.0))
-        ax = fig.add_subplot()
+    with _figure((9.0, 5.0)) as (fig, ax):
         tt, yy = decimate_min(run.t, dmin)
         ax.plot(tt, yy, color="#1f77b4", lw=1.4, label=r"$\min_{i \neq j} \|p_i - p_j\|$", gid="min_auv_distance")
         _distance_axes(ax, f, "minimum inter-AUV distance (m)")
@@ -461,9 +444,7 @@ def fig_cost(run: Run) -> Figure:
     run = _as_run(run)
     f = _Facts(run)
     std, cv, ct = _cost_series(run)
-    with matplotlib.rc_context(_RC):
-        fig = _new_fig((9.0, 5.0))
-        ax = fig.add_subplot()
+    with _figure((9.0, 5.0)) as (fig, ax):
         tt, yy = decimate_envelope(run.t, _log_safe(std))
         ax.plot(tt, yy, color=_METHOD_COLORS.get(f.controller, "#e6a100"), lw=1.5,
                 label=r"CCost = std$(R_i)$", gid="ccost")
@@ -476,9 +457,7 @@ def fig_cost(run: Run) -> Figure:
                        label=f"CTime = {ct:.1f} s (std/mean $\\leq$ {metrics.CTIME_CV_THRESHOLD:.0%} after)")
         final = std[-1] if std.size else math.nan
         _time_axis(ax, run.t)
-        ax.set_xlabel("time (s)")
         ax.set_ylabel(r"CCost = std$(R_i)$")
-        ax.grid(alpha=0.3)
         ax.grid(alpha=0.12, which="minor")
         ax.legend(loc="best")
         ct_txt = "N/A" if ct is None else f"{ct:.1f} s"

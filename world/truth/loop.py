@@ -1,8 +1,6 @@
 """The run loop shared by every engine, and the in-process engine (docs/architecture.md
-"One tick"). An engine is an ``AgentPool``: by function call (``InprocAgents``) or over Zenoh
-(``world.engines.pools``); the loop, the world, the recording and the summary are one code,
-which is why ``inproc`` and ``lockstep`` produce identical trajectories. What sees the ticks
-is a :class:`Sink`."""
+"One tick"): the loop, the world, the recording and the summary are one code, which is why
+``inproc`` and ``lockstep`` produce identical trajectories."""
 
 from __future__ import annotations
 
@@ -23,7 +21,8 @@ from world.truth.recording import RecordingSink, trajectory_sha256
 from world.truth.scenario import Scenario, digest, obstacle_arrays
 from world.truth.sim import TickResult, World, agent_setups, density_of
 
-__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "run_loop", "run_inproc", "summarise"]
+__all__ = ["AgentPool", "ExchangePool", "InprocAgents", "Sink", "RunArrays", "progress_bar", "run_loop", "run_inproc",
+           "summarise"]
 
 
 class AgentPool(Protocol):
@@ -58,6 +57,9 @@ class ExchangePool:
     def exchange(self, world: World, observations: list[Observation | None]) -> dict[int, Decision]:
         raise NotImplementedError
 
+    def close(self) -> None:
+        pass
+
 
 class InprocAgents(ExchangePool):
     """All controllers in this process, called in agent order; compute time measured
@@ -73,25 +75,16 @@ class InprocAgents(ExchangePool):
         for tr in world.take_transitions():
             if tr.effect == "respawn":  # a fresh controller, as a new process would be
                 self._controllers[tr.agent] = self._setups[tr.agent].make_controller(tr.incarnation)
-        out: dict[int, Decision] = {}
-        for i, obs in enumerate(observations):
-            if obs is None:
-                continue
-            out[i] = step_timed(self._controllers[i], obs)
-        return out
-
-    def close(self) -> None:
-        pass
+        return {i: step_timed(self._controllers[i], obs) for i, obs in enumerate(observations) if obs is not None}
 
 
-def _progress(total: int, enabled: bool | None):
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
+def progress_bar(enabled: bool | None, **kw):
+    """A tqdm bar on stderr (``enabled`` None: when stderr is a terminal) of tqdm's ``kw``, or None."""
+    if not (sys.stderr.isatty() if enabled is None else enabled):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="tick", dynamic_ncols=True, file=sys.stderr, leave=True)
+    return tqdm(file=sys.stderr, **kw)
 
 
 class Sink(Protocol):
@@ -160,7 +153,7 @@ def run_loop(scenario: Scenario, pool: AgentPool, sinks: Sequence[Sink] = (), *,
         world = World(s, history=any(sink.events for sink in sinks))
         K = world.n_ticks
         run = RunArrays.empty(K, world.n, world.dt)
-        bar = _progress(K, progress)
+        bar = progress_bar(progress, total=K, unit="tick", dynamic_ncols=True, leave=True)
         wall0 = time.perf_counter()
         try:
             if K:
@@ -206,7 +199,7 @@ def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world:
     sent, delivered = tally.sent, tally.delivered
     n = s.swarm.n
     possible = sent * (n - 1)
-    out = {
+    return {
         "engine": engine,
         "controller": s.agent.controller,
         "scenario": s.name,
@@ -237,7 +230,6 @@ def summarise(s: Scenario, engine: str, run: RunArrays, *, wall_s: float, world:
         "agents_lost": sorted({a for _, a, act in world.process_events if act in ("kill", "dead")}),
         "process_events": [[t, a, act] for t, a, act in world.process_events],
     }
-    return out
 
 
 def _sensed(s: Scenario, p: np.ndarray, alive: np.ndarray) -> float | None:

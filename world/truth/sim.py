@@ -1,13 +1,6 @@
-"""The world: ground truth of one run and its transition (docs/design.md §3,
-docs/architecture.md "One tick").
-
-``World`` owns the true states, the acoustic channel, the process-fault schedule and the
-liveness; no clocks, processes or Zenoh. ``observe()`` applies the process faults due, releases
-the channel's copies into the inboxes (corrupt copies go through the decoder, which rejects
-them) and builds one ``Observation`` per live agent; ``apply(decisions)`` clips to the actuator
-box (Table 1), gives an agent without a decision the failsafe (README "The failsafe"), hands
-the packets to the channel and advances the exact ZOH double integrator (Eq. 10). Same seed,
-scenario and decisions: same result, whatever the engine."""
+"""The world: ground truth of one run and its transition, with no clocks, processes or Zenoh
+(docs/design.md §3; ``World.observe`` and ``World.apply``: docs/architecture.md "One tick").
+Same seed, scenario and decisions: same result, whatever the engine."""
 
 from __future__ import annotations
 
@@ -17,7 +10,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from agent import coverage
 from agent.controllers import ControllerConfig
 from agent.params import FailsafeParams
 from agent.qp import braking_command
@@ -29,7 +21,8 @@ from faults.channel import AcousticChannel
 from faults.history import ChannelEvent
 from faults.process import ProcessSchedule, ProcessState, Transition
 from world.truth import dynamics
-from world.truth.scenario import Scenario, initial_state, seed_streams, target_ratio, vehicle_params
+from world.truth.scenario import (Scenario, density_of, initial_state, obstacle_arrays, seed_streams, target_ratio,
+                                  vehicle_params)
 
 __all__ = ["World", "TickResult", "Sent", "agent_setups", "controller_config", "density_of", "failsafe_params",
            "failsafe_hold_steps"]
@@ -42,13 +35,6 @@ class Sent(NamedTuple):
     seq: int
     packet: Packet
     record: Inbox
-
-
-def density_of(s: Scenario) -> coverage.GaussianMixture:
-    """The scenario's density phi (Sec. 5)."""
-    d = s.density
-    return coverage.GaussianMixture(np.array(d.centers_m, dtype=float), alpha=d.alpha, floor=d.floor,
-                                    weights=np.array(d.weights, dtype=float))
 
 
 def _obstacles(s: Scenario) -> tuple[Obstacle, ...]:
@@ -129,17 +115,14 @@ class World:
         self.scenario = s
         self.n = s.swarm.n
         self.dt = float(s.dt_s)
-        self.n_ticks = int(round(s.duration_s / s.dt_s))
+        self.n_ticks = s.n_ticks
         streams = seed_streams(s)
-        self.p, self.v = initial_state(s)
-        self.p = np.array(self.p, dtype=float)
-        self.v = np.array(self.v, dtype=float)
+        self.p, self.v = (np.array(a, dtype=float) for a in initial_state(s))
         self.vehicles = [vehicle_params(s, i) for i in range(self.n)]
         self.u_max = np.array([[vp.u_max_mps2] * 2 for vp in self.vehicles])
         self.r_sense = np.array([vp.r_sense_m for vp in self.vehicles])
         self.obstacles = _obstacles(s)
-        self._obs_c = np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 2)
-        self._obs_r = np.array([o.radius_m for o in self.obstacles], dtype=float)
+        self._obs_c, self._obs_r = obstacle_arrays(s)
         self._near_cache: list[tuple[list[bool], tuple[Obstacle, ...]]] = [([], ())] * self.n
         self._u_lim = [float(vp.u_max_mps2) for vp in self.vehicles]
         self.channel = AcousticChannel(s.faults.channel, self.n, np.random.default_rng(streams.channel),
@@ -161,10 +144,6 @@ class World:
     def t(self) -> float:
         """Simulated time of the current tick, s."""
         return self.k * self.dt
-
-    @property
-    def done(self) -> bool:
-        return self.k >= self.n_ticks
 
     @property
     def status(self) -> tuple[str, ...]:
@@ -216,12 +195,11 @@ class World:
                     try:
                         got = schema.decode_frame(data)
                     except schema.SchemaError:
+                        got = None
+                    if isinstance(got, Packet):
+                        inbox[r].append(Inbox.of((got,)))
+                    else:  # the decoder rejected it, or it is not a packet
                         self.rejected_corrupt += 1
-                        continue
-                    if not isinstance(got, Packet):
-                        self.rejected_corrupt += 1
-                        continue
-                    inbox[r].append(Inbox.of((got,)))
                 else:
                     inbox[r].append(sent.record)
 

@@ -48,11 +48,8 @@ class _Assembler:
         self.obstacles: dict = {(tuple(c), float(r)): True for c, r in obstacles}
 
     def _tick(self, k: int) -> dict:
-        tk = self.ticks.get(k)
-        if tk is None:
-            tk = self.ticks[k] = {"t": None, "p": {}, "v": {}, "u": {}, "diag": {}, "packets": [],
-                                  "wall": time.monotonic()}
-        return tk
+        return self.ticks.setdefault(k, {"t": None, "p": {}, "v": {}, "u": {}, "diag": {}, "packets": [],
+                                         "wall": time.monotonic()})
 
     def on_obs(self, o) -> None:
         if o.k <= self.done:
@@ -110,9 +107,8 @@ class _Assembler:
 
 def watch(connect: str, hostport: tuple[str, int], *, run: str | None = None, credentials=None,
           timeout_s: float = 30.0, on_ready=None) -> dict:
-    """Observe a run over Zenoh (subscribing to its ``obs``, ``cmd``, ``ctl/stop`` and
-    liveliness keys, publishing nothing) and serve its live view on ``hostport`` until the run
-    stops (docs/viewer.md "Watch"). ``run``: default the identity's, else the first live world's.
+    """Observe a run over Zenoh, publishing nothing, and serve its live view on ``hostport`` until the
+    run stops (docs/viewer.md "Watch"); ``run``: default the identity's, else the first live world's.
     Returns the run id and the number of ticks shown."""
     import asyncio
 

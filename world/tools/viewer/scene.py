@@ -9,7 +9,13 @@ import math
 from dataclasses import replace
 from typing import Any, Sequence
 
+import foxglove
 import numpy as np
+from foxglove.channels import LogChannel, SceneUpdateChannel
+from foxglove.messages import (ArrowPrimitive, Color, CylinderPrimitive, KeyValuePair, LinePrimitive,
+                               LinePrimitiveLineType, Log, LogLevel, Point3, Pose, Quaternion, SceneEntity,
+                               SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate, SpherePrimitive,
+                               TextPrimitive, Timestamp, TriangleListPrimitive, Vector3)
 
 from agent.errors import CoverageError
 from world.tools.cells import true_partition
@@ -80,32 +86,20 @@ def _json_schema(title: str, fields: Sequence[tuple[str, str, str]]) -> dict:
             "properties": props}
 
 
-
-def _num(x) -> float | None:
-    """JSON has no NaN or inf: null."""
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
 class View:
     """The channels of one sink's ``foxglove.Context`` and the frames -> messages code
     (module docstring). ``trail_s`` seconds of trail sampled every ``trail_every_s``."""
 
     def __init__(self, spec: ViewSpec, context, *, trail_s: float = 120.0, trail_every_s: float = 2.0):
-        import foxglove
-        from foxglove.channels import LogChannel, SceneUpdateChannel
-
         self.spec = spec
-        self._fg = foxglove
         self.scene = SceneUpdateChannel(SCENE_TOPIC, context=context)
         self.static = SceneUpdateChannel(STATIC_TOPIC, context=context)
         self.channel_log = LogChannel(CHANNEL_TOPIC, context=context)
         self.events_log = LogChannel(EVENTS_TOPIC, context=context)
-        agent_schema = foxglove.Schema(name="auvswarm.AgentState", encoding="jsonschema",
-                                       data=json.dumps(_json_schema("auvswarm.AgentState", AGENT_FIELDS)).encode())
-        swarm_schema = foxglove.Schema(name="auvswarm.SwarmState", encoding="jsonschema",
-                                       data=json.dumps(_json_schema("auvswarm.SwarmState", SWARM_FIELDS)).encode())
+        agent_schema, swarm_schema = (foxglove.Schema(name=name, encoding="jsonschema",
+                                                      data=json.dumps(_json_schema(name, fields)).encode())
+                                      for name, fields in (("auvswarm.AgentState", AGENT_FIELDS),
+                                                           ("auvswarm.SwarmState", SWARM_FIELDS)))
         self.agents = [foxglove.Channel(agent_topic(i), schema=agent_schema, message_encoding="json", context=context)
                        for i in range(spec.n)]
         self.swarm = foxglove.Channel(SWARM_TOPIC, schema=swarm_schema, message_encoding="json", context=context)
@@ -117,8 +111,7 @@ class View:
         self._mod = math.inf
         self._unfolded: list = []
         self._last_stamp: tuple = (None, None)
-        self._oc = np.array([c for c, _ in spec.obstacles], dtype=float).reshape(-1, 2)
-        self._or = np.array([r for _, r in spec.obstacles], dtype=float)
+        self.set_obstacles(spec.obstacles)
         self.cell_failures = 0
 
     def set_obstacles(self, obstacles: Sequence) -> None:
@@ -160,13 +153,13 @@ class View:
         if t == self._last_stamp[0]:
             return self._last_stamp[1]
         ns = int(round(t * 1e9))
-        out = ns, self._fg.messages.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+        out = ns, Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
         self._last_stamp = (t, out)
         return out
 
     def publish_static(self, t: float = 0.0) -> None:
         ns, ts = self._stamp(t)
-        self.static.log(self._fg.messages.SceneUpdate(entities=static_entities(self.spec, ts)), log_time=ns)
+        self.static.log(SceneUpdate(entities=static_entities(self.spec, ts)), log_time=ns)
 
     def publish(self, f: Frame, *, scene: bool = True, series: bool = True) -> None:
         """Log frame ``f``: its scene (``scene``), the JSON series (``series``) and its logs."""
@@ -184,9 +177,9 @@ class View:
         areas = None
         if scene:
             cells, areas = self._cells(p, alive)
-            self.scene.log(self._fg.messages.SceneUpdate(
-                deletions=[self._fg.messages.SceneEntityDeletion(
-                    timestamp=ts, type=self._fg.messages.SceneEntityDeletionType.All)],
+            self.scene.log(SceneUpdate(
+                deletions=[SceneEntityDeletion(
+                    timestamp=ts, type=SceneEntityDeletionType.All)],
                 entities=agent_entities(self.spec, ts, f, cells, self._trails)), log_time=ns)
         if series:
             self._fold()
@@ -210,18 +203,15 @@ class View:
                 "min_auv_distance_m": pair_min, "min_obstacle_clearance_m": obs_min, "mad_m": self._mad,
                 "mod_m": max(0.0, self._mod) if math.isfinite(self._mod) else None, "d_safe_m": self.spec.d_safe_m,
             }), log_time=ns)
-        M = self._fg.messages
         for kind, t, s, r, seq, reason, age in f.packets:
             pns, pts = self._stamp(t)
-            if kind == "drop":
-                self.channel_log.log(M.Log(timestamp=pts, level=M.LogLevel.Warning, name="channel",
-                                           message=f"drop {s} -> {r} seq {seq}: {reason}"), log_time=pns)
-            else:
-                self.channel_log.log(M.Log(timestamp=pts, level=M.LogLevel.Debug, name="channel",
-                                           message=f"{kind} {s} -> {r} seq {seq}, age {age:.3f} s"), log_time=pns)
+            drop = kind == "drop"
+            self.channel_log.log(Log(timestamp=pts, level=LogLevel.Warning if drop else LogLevel.Debug,
+                                       name="channel", message=f"drop {s} -> {r} seq {seq}: {reason}" if drop else
+                                       f"{kind} {s} -> {r} seq {seq}, age {age:.3f} s"), log_time=pns)
         for t, agent, what in f.events:
             ens, ets = self._stamp(max(t, 0.0))
-            self.events_log.log(M.Log(timestamp=ets, level=M.LogLevel.Warning, name="process",
+            self.events_log.log(Log(timestamp=ets, level=LogLevel.Warning, name="process",
                                       message=f"AUV {agent}: {what}"), log_time=ens)
 
     def _cells(self, p: np.ndarray, alive: np.ndarray):
@@ -253,32 +243,24 @@ def _jsonable(msg: dict) -> dict:
             out[k] = v
         elif isinstance(v, (int, np.integer)):
             out[k] = int(v)
-        else:
-            out[k] = _num(v)
+        else:  # JSON has no NaN or inf: null
+            out[k] = metrics._none_if_nan(v)
     return out
 
 
 def _vec(x, y, z=0.0):
-    from foxglove.messages import Vector3
-
     return Vector3(x=float(x), y=float(y), z=float(z))
 
 
 def _pose(x, y, z=0.0, yaw=0.0):
-    from foxglove.messages import Pose, Quaternion
-
     return Pose(position=_vec(x, y, z), orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
 
 
 def _color(rgb, a=1.0):
-    from foxglove.messages import Color
-
     return Color(r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(a))
 
 
 def _points(xy, z=0.0):
-    from foxglove.messages import Point3
-
     return [Point3(x=float(x), y=float(y), z=z) for x, y in xy]
 
 
@@ -286,8 +268,6 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
     """The domain outline, the density phi as a coloured grid (``grid`` x ``grid`` cells), the
     obstacles (discs) and their safety rings at r_o + d_safe."""
     import matplotlib
-    from foxglove.messages import (CylinderPrimitive, LinePrimitive, LinePrimitiveLineType, SceneEntity,
-                                   TriangleListPrimitive)
 
     x0, y0, x1, y1 = spec.domain
     out = [SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="domain", lines=[LinePrimitive(
@@ -302,11 +282,9 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
     pts, cols = [], []
     for a in range(grid):
         for b in range(grid):
-            xa, xb, ya, yb = xs[b], xs[b + 1], ys[a], ys[a + 1]
-            quad = [(xa, ya), (xb, ya), (xb, yb), (xa, ya), (xb, yb), (xa, yb)]
-            pts.extend(quad)
-            c = _color(rgb[a, b])
-            cols.extend([c] * 6)
+            (xa, xb), (ya, yb) = xs[b:b + 2], ys[a:a + 2]
+            pts.extend([(xa, ya), (xb, ya), (xb, yb), (xa, ya), (xb, yb), (xa, yb)])  # two triangles
+            cols.extend([_color(rgb[a, b])] * 6)
     out.append(SceneEntity(timestamp=ts, frame_id=FRAME_ID, id="density", triangles=[TriangleListPrimitive(
         pose=_pose(0, 0, -1.0), points=_points(pts), colors=cols)]))
     th = np.linspace(0, 2 * math.pi, 97)
@@ -326,9 +304,6 @@ def static_entities(spec: ViewSpec, ts, *, grid: int = 50) -> list:
 def agent_entities(spec: ViewSpec, ts, f: Frame, cells: list, trails: list) -> list:
     """Per AUV one entity ``auv<i>``: sphere (diameter d_safe), label, velocity arrow (its
     length: the distance covered in 30 s), sensing disk, partition cell, trail."""
-    from foxglove.messages import (ArrowPrimitive, CylinderPrimitive, KeyValuePair, LinePrimitive,
-                                   LinePrimitiveLineType, SceneEntity, SpherePrimitive, TextPrimitive)
-
     out = []
     ratio = f.diag.get("ratio", [None] * spec.n)
     for i in range(spec.n):
@@ -361,11 +336,8 @@ def agent_entities(spec: ViewSpec, ts, f: Frame, cells: list, trails: list) -> l
             r = spec.radii[i]
             ent["cylinders"] = [CylinderPrimitive(pose=_pose(x, y, 0.0), size=_vec(2 * r, 2 * r, 0.5), bottom_scale=1.0,
                                                   top_scale=1.0, color=_color(rgb, 0.12))]
-            if cells[i] is not None:
-                seg = []
-                for line in cells[i]:
-                    for a, b in zip(line[:-1], line[1:]):
-                        seg.extend([a, b])
+            if cells[i] is not None:  # each polyline as the segments of a line list
+                seg = [q for line in cells[i] for a, b in zip(line[:-1], line[1:]) for q in (a, b)]
                 lines.append(LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_pose(0, 0, 4.0), thickness=2.5,
                                            scale_invariant=True, points=_points(seg), color=_color(rgb)))
         ent["lines"] = lines

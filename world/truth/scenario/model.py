@@ -43,11 +43,6 @@ class Domain:
     bounds_m: tuple[float, float, float, float] = declare(
         (0.0, 0.0, 5000.0, 5000.0), "x_min, y_min, x_max, y_max", "m")
 
-    @property
-    def area_m2(self) -> float:
-        x0, y0, x1, y1 = self.bounds_m
-        return (x1 - x0) * (y1 - y0)
-
 
 @dataclass(frozen=True, slots=True)
 class Density:
@@ -64,14 +59,10 @@ class Density:
 class Partition:
     """Partition model (Eq. 12-14, docs/design.md §4).
 
-    ``mode = "full"``: plain Voronoi partition of Q (what the paper's figures show);
-    ``"sensing"``: cells limited to each agent's sensing disk. ``target_ratio`` is c of
-    J = sum T^2/E - 2 c sum T: ``"auto"`` = integral(phi over Q) / sum(E), in workload
-    units; it only changes anything in ``sensing`` mode. ``obstacles_in_workload``
-    (default true, the paper's reading: its 1 m grid Voronoi mass runs over all of Q
-    and its R* = 908 equals integral(phi over Q) / (sum E * unit)): whether obstacle
-    interiors count as workload.
-    """
+    ``mode = "full"``: plain Voronoi partition of Q (what the paper's figures show); ``"sensing"``:
+    cells limited to each agent's sensing disk. ``target_ratio`` (c of J, effective in ``sensing``
+    mode only) and ``obstacles_in_workload`` (default true: the paper's R* = 908 counts all of Q):
+    docs/design.md §4 and ``derived.target_ratio``."""
 
     mode: str = declare("full", "partition mode", "", choices=PARTITION_MODES)
     target_ratio: Literal["auto"] | float = declare(
@@ -91,13 +82,8 @@ class ObstacleSpec:
 class Swarm:
     """The AUVs: number, heterogeneous parameters and start (Sec. 5, Table 1).
 
-    Start: if ``positions_m`` is given, those; otherwise uniform in the square
-    ``start_center_m`` +- ``start_half_width_m`` (default centre: the domain centre),
-    drawn from the start-position seed stream, each agent redrawn until it is in the
-    safe set the safety layer assumes (``initial_state``: d_safe + margin from the agents
-    placed before it and from every obstacle surface, margin inside Q); explicit
-    positions are checked against the same set. Initial velocities are zero.
-    """
+    The start: ``positions_m``, else drawn in the start square inside the safe set the safety
+    layer assumes (``start.initial_state``, which also checks explicit positions)."""
 
     n: int = declare(5, "number of AUVs N", "", min=1)
     capability: tuple[float, ...] = _per_agent(
@@ -174,11 +160,6 @@ class Scenario:
         """Number of steps: round(duration_s / dt_s)."""
         return int(round(self.duration_s / self.dt_s))
 
-    @property
-    def capability(self) -> np.ndarray:
-        """E_i as an (N,) array."""
-        return np.asarray(self.swarm.capability, dtype=np.float64)
-
     def per_agent(self, name: str) -> np.ndarray:
         """A per-agent swarm field (``r_sense_m``, ``v_max_mps``, ``u_max_mps2``,
         ``capability``) broadcast to an (N,) array."""
@@ -191,10 +172,8 @@ LINK_RANGE_FRACTION = 0.95  # safety.link_range_m = "auto": this share of the ha
 
 
 def link_loss_range_m(s: Scenario) -> float:
-    """The distance at which the channel loses half the packets of this run (0: no range limit):
-    ``range_m`` for the hard cutoff and the logistic cliff (PER 1/2 there by definition); for the
-    SNR model, where a bigger packet is lost sooner, the distance at which a packet with the
-    relay's largest digest is (docs/design.md, "Range-aware by default")."""
+    """The distance at which the channel loses half the packets of this run, 0 without a range limit
+    (docs/design.md §8 "Range-aware by default")."""
     c = s.faults.channel
     if c.range_model == "none" or not c.range_m > 0.0:
         return 0.0
@@ -214,11 +193,9 @@ PACKET_FRAME_BYTES = 160  # a state packet's acoustic frame, at most (bus/SCHEMA
 
 
 def _resolve_auto(s: Scenario) -> None:
-    """``agent.relay = "auto"`` and ``safety.link_range_m = "auto"`` follow the channel's range
-    (docs/design.md, "Range-aware by default"): with a range limit, relayed state on and the
-    spanning tree's links kept within ``LINK_RANGE_FRACTION`` of the half-loss range (the
-    controllers with neighbour rows only); without one, both off, so the run is bit for bit the
-    one with both off. The scenario holds the resolved values."""
+    """``agent.relay = "auto"`` and ``safety.link_range_m = "auto"`` resolved from the channel's range
+    (docs/design.md §8 "Range-aware by default"; links for the controllers with neighbour rows only);
+    the scenario holds the resolved values."""
     limited = s.faults.channel.range_model != "none" and s.faults.channel.range_m > 0.0
     agent, safety = s.agent, s.safety
     if agent.relay == "auto":
