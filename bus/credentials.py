@@ -74,8 +74,7 @@ class Identity:
             raise CredentialsError(f"user: expected {user_name(self.role, self.agent)!r}, found {self.user!r}")
         pw = self.password
         if not isinstance(pw, str) or not 16 <= len(pw) <= 256 or ":" in pw or not pw.isprintable() or " " in pw:
-            found = f"{len(pw)} characters" if isinstance(pw, str) and 16 <= len(pw) <= 256 else \
-                f"{len(pw)} characters" if isinstance(pw, str) else repr(pw)
+            found = f"{len(pw)} characters" if isinstance(pw, str) else repr(pw)
             if isinstance(pw, str) and 16 <= len(pw) <= 256:
                 found += " with ':', a space or a control character"
             raise CredentialsError(f"password: expected 16-256 printable characters without ':' or spaces, "
@@ -233,40 +232,30 @@ def _tls_material(users: list[str]) -> dict[str, Tls]:
                              key_encipherment=False, data_encipherment=False, key_agreement=False,
                              encipher_only=False, decipher_only=False)
 
-    def authority(name: str):
+    def certificate(cn: str, ca_key=None, ca_cert=None, server: bool = False):
+        """A CA's self-signed certificate (no ``ca_cert``), or a leaf signed by ``ca_key``."""
         key = ec.generate_private_key(ec.SECP256R1())
-        subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
-        cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject)
-                .public_key(key.public_key()).serial_number(x509.random_serial_number())
-                .not_valid_before(start).not_valid_after(end)
-                .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-                .add_extension(usage(True), critical=True)
-                .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
-                .sign(key, hashes.SHA256()))
-        return key, cert
-
-    def leaf(ca_key, ca_cert, cn: str, server: bool):
-        key = ec.generate_private_key(ec.SECP256R1())
+        ca = ca_cert is None
+        subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+        b = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject if ca else ca_cert.subject)
+             .public_key(key.public_key()).serial_number(x509.random_serial_number())
+             .not_valid_before(start).not_valid_after(end)
+             .add_extension(x509.BasicConstraints(ca=ca, path_length=0 if ca else None), critical=True)
+             .add_extension(usage(ca), critical=True))
+        if ca:
+            return key, b.add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()),
+                                        critical=False).sign(key, hashes.SHA256())
         eku = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
-        cert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
-                .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-                .not_valid_before(start).not_valid_after(end)
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(usage(False), critical=True)
-                .add_extension(x509.ExtendedKeyUsage([eku]), critical=False)
-                .add_extension(x509.SubjectAlternativeName([x509.DNSName(cn)]), critical=False)
-                .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-                .sign(ca_key, hashes.SHA256()))
-        return key, cert
+        b = (b.add_extension(x509.ExtendedKeyUsage([eku]), critical=False)
+             .add_extension(x509.SubjectAlternativeName([x509.DNSName(cn)]), critical=False)
+             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False))
+        return key, b.sign(ca_key, hashes.SHA256())
 
-    world_ca_key, world_ca = authority("auvswarm run world CA")
-    client_ca_key, client_ca = authority("auvswarm run client CA")
+    world_ca_key, world_ca = certificate("auvswarm run world CA")
+    client_ca_key, client_ca = certificate("auvswarm run client CA")
     out: dict[str, Tls] = {}
     for user in users:
-        if user == "world":
-            k, c = leaf(world_ca_key, world_ca, user, server=True)
-            out[user] = Tls(ca=pem_cert(client_ca), cert=pem_cert(c), key=pem_key(k))
-        else:
-            k, c = leaf(client_ca_key, client_ca, user, server=False)
-            out[user] = Tls(ca=pem_cert(world_ca), cert=pem_cert(c), key=pem_key(k))
+        server = user == "world"  # the world's certificate by the world CA, the others' by the client CA
+        k, c = certificate(user, *((world_ca_key, world_ca) if server else (client_ca_key, client_ca)), server)
+        out[user] = Tls(ca=pem_cert(client_ca if server else world_ca), cert=pem_cert(c), key=pem_key(k))
     return out
