@@ -185,8 +185,23 @@ def _b64(pem: str) -> str:
     return base64.b64encode(pem.encode("ascii")).decode("ascii")
 
 
-def _insert_tls(cfg: zenoh.Config, identity: Identity, *, listening: bool) -> None:
+def _log_in(cfg: zenoh.Config, identity: Identity, name: str, endpoints: list[str], *, listening: bool,
+            dictionary_file: str | None = None) -> None:
+    """``identity``'s user and password (the router: also the dictionary) and its TLS material,
+    if any, into ``cfg``; ``endpoints`` (option ``name``) must be TLS ones exactly with TLS."""
     t = identity.tls
+    for e in endpoints:
+        proto = e.partition("/")[0]
+        if t is not None and proto not in ("tls", "unixsock-stream"):
+            raise ValueError(f"{name}: expected tls/HOST:PORT endpoints with TLS credentials, found {e!r}")
+        if t is None and proto == "tls":
+            raise ValueError(f"{name}: expected TLS credentials for the endpoint {e!r}, found credentials without TLS")
+    usrpwd = {"user": identity.user, "password": identity.password}
+    if dictionary_file is not None:
+        usrpwd["dictionary_file"] = os.fspath(dictionary_file)
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if t is None:
+        return
     side = "listen" if listening else "connect"
     tls = {"root_ca_certificate_base64": _b64(t.ca), f"{side}_private_key_base64": _b64(t.key),
            f"{side}_certificate_base64": _b64(t.cert), "enable_mtls": True}
@@ -195,22 +210,6 @@ def _insert_tls(cfg: zenoh.Config, identity: Identity, *, listening: bool) -> No
         # vouches for is this run's world, on whichever address it runs
         tls["verify_name_on_connect"] = False
     cfg.insert_json5("transport/link/tls", json.dumps(tls))
-
-
-def _insert_user(cfg: zenoh.Config, identity: Identity, dictionary_file: str | None = None) -> None:
-    usrpwd = {"user": identity.user, "password": identity.password}
-    if dictionary_file is not None:
-        usrpwd["dictionary_file"] = os.fspath(dictionary_file)
-    cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
-
-
-def _check_tls_endpoints(name: str, endpoints: list[str], tls: bool) -> None:
-    for e in endpoints:
-        proto = e.partition("/")[0]
-        if tls and proto not in ("tls", "unixsock-stream"):
-            raise ValueError(f"{name}: expected tls/HOST:PORT endpoints with TLS credentials, found {e!r}")
-        if not tls and proto == "tls":
-            raise ValueError(f"{name}: expected TLS credentials for the endpoint {e!r}, found credentials without TLS")
 
 
 def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Sequence[str] = (),
@@ -230,18 +229,15 @@ def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Se
             raise ValueError(f"auth: expected a RouterAuth or None, found {type(auth).__name__}")
         if auth.world.role != "world":
             raise ValueError(f"auth.world: expected the world's identity, found {auth.world.describe()}")
-        _check_tls_endpoints("listen", listen, auth.world.tls is not None)
-        _insert_user(cfg, auth.world, auth.dictionary_file)
-        if auth.world.tls is not None:
-            _insert_tls(cfg, auth.world, listening=True)
+        _log_in(cfg, auth.world, "listen", listen, listening=True, dictionary_file=auth.dictionary_file)
         cfg.insert_json5("access_control", json.dumps(auth.access_control))
-    cfg.insert_json5("listen/endpoints", _json_list(listen))
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))
     cfg.insert_json5("transport/unicast/accept_pending", str(ROUTER_ACCEPT_PENDING))
     cfg.insert_json5("transport/unicast/max_sessions", str(ROUTER_MAX_SESSIONS))
     cfg.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
     cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))
     if connect:
-        cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
+        cfg.insert_json5("connect/endpoints", json.dumps(_endpoints("connect", connect)))
     return cfg
 
 
@@ -259,15 +255,8 @@ def client_config(*, connect: Sequence[str], identity: Identity | None, lease_ms
     if identity is not None:
         if not isinstance(identity, Identity):
             raise ValueError(f"identity: expected a bus.credentials.Identity or None, found {type(identity).__name__}")
-        _check_tls_endpoints("connect", connect, identity.tls is not None)
-        _insert_user(cfg, identity)
-        if identity.tls is not None:
-            _insert_tls(cfg, identity, listening=False)
-    cfg.insert_json5("connect/endpoints", _json_list(connect))
+        _log_in(cfg, identity, "connect", connect, listening=False)
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
     cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))  # a loaded router (above)
     return cfg
-
-
-def _json_list(items: list[str]) -> str:
-    return "[" + ", ".join('"' + i.replace("\\", "\\\\").replace('"', '\\"') + '"' for i in items) + "]"
 
