@@ -132,19 +132,38 @@ class _Declared:
         self.close()
 
 
-class _Bridge(_Declared):
-    """Zenoh thread -> event loop hand-off: the callback stores, schedules at most one
-    pending wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
+def _received(sample: zenoh.Sample) -> Received:  # Zenoh thread: the bytes copied
+    return Received(str(sample.key_expr), sample.payload.to_bytes())
 
-    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None):
+
+def _liveliness_event(sample: zenoh.Sample) -> LivelinessEvent:  # Zenoh thread
+    return LivelinessEvent(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+
+class Subscription(_Declared):
+    """Every sample on ``key_expr``, in arrival order, as ``Received`` (``item``: as what else).
+    ``maxlen`` bounds the queue (oldest dropped and counted in ``dropped``); ``None``: unbounded.
+
+    Zenoh thread -> event loop hand-off: the callback stores, schedules at most one pending
+    wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
+
+    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None = None,
+                 maxlen: int | None = None, item=_received):
         super().__init__(key_expr)
         self._loop = loop or asyncio.get_running_loop()
         self._event = asyncio.Event()
         self._wake_pending = False
         self._closed = False
+        self._q: collections.deque = collections.deque(maxlen=maxlen)
+        self._maxlen = maxlen
+        self._item = item
+        self.dropped = 0
 
-    # Zenoh thread
-    def _schedule(self) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, schedule, return
+        q = self._q
+        if self._maxlen is not None and len(q) >= self._maxlen:
+            self.dropped += 1
+        q.append(self._item(sample))
         if not self._wake_pending:
             self._wake_pending = True
             try:
@@ -152,23 +171,16 @@ class _Bridge(_Declared):
             except RuntimeError:  # the loop is closed: nobody is listening any more
                 pass
 
-    # event loop
-    def _wake(self) -> None:
+    def _wake(self) -> None:  # event loop
         self._wake_pending = False
         self._event.set()
-
-    def _has_items(self) -> bool:
-        raise NotImplementedError
-
-    def _pop(self) -> Any:
-        raise NotImplementedError
 
     async def recv(self) -> Any:
         """The next item; waits for one. Raises ``SubscriptionClosed`` once closed and
         drained."""
         while True:
-            if self._has_items():
-                return self._pop()
+            if self._q:
+                return self._q.popleft()
             if self._closed:
                 raise SubscriptionClosed(self.key_expr)
             self._event.clear()
@@ -176,9 +188,9 @@ class _Bridge(_Declared):
 
     def try_recv(self) -> Any | None:
         """The next item if one is queued, else ``None``."""
-        return self._pop() if self._has_items() else None
+        return self._q.popleft() if self._q else None
 
-    def __aiter__(self) -> "_Bridge":
+    def __aiter__(self) -> "Subscription":
         return self
 
     async def __anext__(self) -> Any:
@@ -193,39 +205,8 @@ class _Bridge(_Declared):
         super().close()
         self._event.set()
 
-
-class Subscription(_Bridge):
-    """Every sample on ``key_expr``, in arrival order, as ``Received``. ``maxlen`` bounds
-    the queue (oldest dropped and counted in ``dropped``); ``None``: unbounded."""
-
-    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None = None,
-                 maxlen: int | None = None):
-        super().__init__(key_expr, loop)
-        self._q: collections.deque = collections.deque(maxlen=maxlen)
-        self._maxlen = maxlen
-        self.dropped = 0
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, schedule, return
-        q = self._q
-        if self._maxlen is not None and len(q) >= self._maxlen:
-            self.dropped += 1
-        q.append(Received(str(sample.key_expr), sample.payload.to_bytes()))
-        self._schedule()
-
-    def _has_items(self) -> bool:
-        return bool(self._q)
-
-    def _pop(self) -> Received:
-        return self._q.popleft()
-
     def __len__(self) -> int:
         return len(self._q)
-
-
-class _LivelinessWatch(Subscription):
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
-        self._q.append(LivelinessEvent(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-        self._schedule()
 
 
 def subscribe(session: zenoh.Session, key_expr: str, *, maxlen: int | None = None,
@@ -245,7 +226,7 @@ def watch_liveliness(session: zenoh.Session, key_expr: str, *, history: bool = T
                      loop: asyncio.AbstractEventLoop | None = None) -> Subscription:
     """Liveliness tokens on ``key_expr`` (e.g. ``RunKeys(run).alive_all``) as
     ``LivelinessEvent(key, alive)``; ``history`` also reports tokens already alive."""
-    sub = _LivelinessWatch(key_expr, loop)
+    sub = Subscription(key_expr, loop, item=_liveliness_event)
     sub._zobj = session.liveliness().declare_subscriber(key_expr, sub._on_sample, history=history)
     return sub
 
@@ -301,10 +282,7 @@ class Mailbox:
         (``None``: no limit; 0: never waits). An empty list on timeout or ``wake``."""
         q = self._q
         try:
-            if timeout is not None and timeout <= 0:
-                first = q.get_nowait()
-            else:
-                first = q.get(timeout=timeout)
+            first = q.get_nowait() if timeout is not None and timeout <= 0 else q.get(timeout=timeout)
         except queue.Empty:
             return []
         out = [] if first is self._WAKE else [first]
@@ -337,12 +315,8 @@ def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
     Zenoh-thread callback copies the bytes and returns. ``remote_only`` ignores this
     session's own puts."""
     put = mailbox.put
-
-    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
-        put(Received(str(sample.key_expr), sample.payload.to_bytes()))
-
     kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-    return _Declared(key_expr, session.declare_subscriber(key_expr, on_sample, **kw))
+    return _Declared(key_expr, session.declare_subscriber(key_expr, lambda sample: put(_received(sample)), **kw))
 
 
 def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
@@ -350,12 +324,8 @@ def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbo
     """Liveliness tokens on ``key_expr`` into ``mailbox`` as ``LivelinessEvent(key,
     alive)``; ``history`` also reports tokens already alive."""
     put = mailbox.put
-    kind_put = zenoh.SampleKind.PUT
-
-    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
-        put(LivelinessEvent(str(sample.key_expr), sample.kind == kind_put))
-
-    return _Declared(key_expr, session.liveliness().declare_subscriber(key_expr, on_sample, history=history))
+    return _Declared(key_expr, session.liveliness().declare_subscriber(
+        key_expr, lambda sample: put(_liveliness_event(sample)), history=history))
 
 
 class BlockingSubscription(_Declared):
@@ -380,7 +350,7 @@ class BlockingSubscription(_Declared):
             sample = self._handler.recv()
         except zenoh.ZError:  # "channel is empty and closed"
             raise SubscriptionClosed(self.key_expr) from None
-        return Received(str(sample.key_expr), sample.payload.to_bytes())
+        return _received(sample)
 
 
 def subscribe_blocking(session: zenoh.Session, key_expr: str, *, latest: bool = False,
