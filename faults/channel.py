@@ -121,10 +121,8 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
 
 # --- the faults ---------------------------------------------------------------------------
 
-#: The shared block of uniforms every send draws per receiver row, whatever the parameters
-#: (docs/channel.md "Draws"), by column: loss (or the Gilbert-Elliott step), range cliff, jitter,
-#: reorder, hold, corrupt, duplicate, duplicate delay, duplicate corrupt, corrupt seed,
-#: duplicate corrupt seed. It is fixed: a new fault takes its draws from its own stream.
+#: The shared block of uniforms every send draws per receiver row, whatever the parameters, by
+#: column (docs/channel.md "Draws"). It is fixed: a new fault takes its draws from its own stream.
 DRAWS_PER_RECEIVER = 11
 _LOSS_U, _CLIFF_U, _JITTER_U, _REORDER_U, _HOLD_U, _CORRUPT_U, _DUP_U, _DUP_DELAY_U, _DUP_CORRUPT_U, _SEED_U, \
     _DUP_SEED_U = range(DRAWS_PER_RECEIVER)
@@ -472,30 +470,25 @@ class AcousticChannel:
             if copies is None and (plain or not (any(corrupt) or any(reordered))) \
                     and (all_alive or all([alive[r] for r in receivers])):
                 # one packet to every receiver, no flags: the common batch (perfect channel, latency)
-                batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
-                                             reordered, seeds))
-                k = len(receivers)
-                tally.delivered += k
-                ages[age] = ages.get(age, 0) + k
+                kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt, reordered, seeds)
                 if history:
                     events.extend(deliveries_of(t, sender, receivers, seq, t_sent, age, t_del))
-                continue
-            if copies is None:
-                copies = [0] * len(receivers)
-            kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
-            for r, copy, bad, held, cs in zip(receivers, copies, corrupt, reordered, seeds):
-                if not alive[r]:
-                    tally.dropped["dead_receiver"] += 1
+            else:
+                kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
+                for r, copy, bad, held, cs in zip(receivers, copies or [0] * len(receivers), corrupt, reordered,
+                                                  seeds):
+                    if not alive[r]:
+                        tally.dropped["dead_receiver"] += 1
+                        if history:
+                            events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del,
+                                                       copy, bad, held))
+                        continue
+                    for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
+                                      (r, copy, bad, held, cs)):
+                        col.append(x)
                     if history:
-                        events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del,
-                                                   copy, bad, held))
-                    continue
-                for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
-                                  (r, copy, bad, held, cs)):
-                    col.append(x)
-                if history:
-                    events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad,
-                                               held))
+                        events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad,
+                                                   held))
             if kept.receivers:
                 batches.append(kept)
                 k = len(kept.receivers)

@@ -14,9 +14,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from bus.declare import FieldError, check, declare
+from faults.history import TIME_EPS_S
 
 STATUSES = ("alive", "frozen", "dead")
-TIME_EPS_S = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,12 +159,3 @@ class ProcessSchedule:
         lo = -math.inf if t_prev is None else t_prev + TIME_EPS_S
         hi = t_now + TIME_EPS_S
         return [f for f in self.faults if lo < f.t_s <= hi]
-
-    def state_at(self, t: float) -> ProcessState:
-        """The state after every fault with t_s <= t (s): a pure function of time."""
-        state = ProcessState.initial(self.n_agents)
-        for f in self.faults:
-            if f.t_s > t + TIME_EPS_S:
-                break
-            state = state.apply(f.agent, f.action)[0]
-        return state

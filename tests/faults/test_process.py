@@ -7,10 +7,21 @@ import math
 import pytest
 
 from bus.declare import FieldError
+from faults.history import TIME_EPS_S
 from faults.process import PROCESS_ACTIONS, RULES, ProcessFault, ProcessSchedule, ProcessState, Transition
 
 F = ProcessFault
 DT = 0.1
+
+
+def state_at(sched: ProcessSchedule, t: float) -> ProcessState:
+    """The state after every fault of ``sched`` with t_s <= t (s): a pure function of time."""
+    state = ProcessState.initial(sched.n_agents)
+    for f in sched.faults:
+        if f.t_s > t + TIME_EPS_S:
+            break
+        state = state.apply(f.agent, f.action)[0]
+    return state
 
 
 def test_due_returns_every_fault_exactly_once_over_a_tick_loop():
@@ -36,16 +47,16 @@ def test_due_is_half_open_and_tolerates_float_rounding():
 def test_states_implied_by_the_actions():
     sched = ProcessSchedule([F(1.0, 0, "freeze"), F(2.0, 0, "thaw"), F(3.0, 1, "kill"), F(4.0, 1, "restart"),
                              F(5.0, 2, "freeze"), F(6.0, 2, "kill"), F(7.0, 0, "restart")], 3)
-    assert sched.state_at(0.0) == ProcessState.initial(3)
-    s = sched.state_at(1.5)
+    assert state_at(sched, 0.0) == ProcessState.initial(3)
+    s = state_at(sched, 1.5)
     assert s.status[0] == "frozen"
-    assert sched.state_at(2.0).status[0] == "alive"
-    s = sched.state_at(3.0)
+    assert state_at(sched, 2.0).status[0] == "alive"
+    s = state_at(sched, 3.0)
     assert s.status[1] == "dead" and s.incarnation == (0, 0, 0)
-    s = sched.state_at(4.0)
+    s = state_at(sched, 4.0)
     assert s.status[1] == "alive" and s.incarnation == (0, 1, 0)  # a fresh process rejoins
-    assert sched.state_at(5.5).status[2] == "frozen" and sched.state_at(6.0).status[2] == "dead"
-    end = sched.state_at(math.inf)
+    assert state_at(sched, 5.5).status[2] == "frozen" and state_at(sched, 6.0).status[2] == "dead"
+    end = state_at(sched, math.inf)
     assert end.status == ("alive", "alive", "dead") and end.incarnation == (1, 1, 0)
 
 
@@ -56,7 +67,7 @@ def test_state_machine_replays_due_faults():
     for k in range(10):
         for f in sched.due(t_prev, k * DT):
             state = state.apply(f.agent, f.action)[0]
-        assert state == sched.state_at(k * DT)
+        assert state == state_at(sched, k * DT)
         t_prev = k * DT
 
 
@@ -159,8 +170,8 @@ def test_the_world_applies_faults_and_reports_through_the_state_machine_and_queu
 def test_a_freeze_for_a_duration_is_a_freeze_and_a_thaw():
     sched = ProcessSchedule([F(5.0, 1, "freeze", for_s=20.0), F(10.0, 0, "kill")], 3)
     assert sched.faults == (F(5.0, 1, "freeze", for_s=20.0), F(10.0, 0, "kill"), F(25.0, 1, "thaw"))
-    assert sched.state_at(24.9).status == ("dead", "frozen", "alive")
-    assert sched.state_at(25.0).status == ("dead", "alive", "alive")
+    assert state_at(sched, 24.9).status == ("dead", "frozen", "alive")
+    assert state_at(sched, 25.0).status == ("dead", "alive", "alive")
 
 
 @pytest.mark.parametrize("faults, message", [
