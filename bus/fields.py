@@ -247,6 +247,15 @@ def vec2(x: Any) -> tuple[float, float]:
     return tuple(each(ELEM, x))
 
 
+def array(x: Any, n_max: int) -> Any:
+    """``x`` if it is an array (tuple or list) of at most ``n_max`` items, else ``Bad``."""
+    if type(x) is not tuple and type(x) is not list:
+        raise Bad(f"expected array, found {describe_value(x)}")
+    if len(x) > n_max:
+        raise Bad(f"expected at most {n_max} items, found {len(x)}")
+    return x
+
+
 def each(check: Callable[[Any], Any], items: Any) -> list:
     """``[check(x) for x in items]``, naming the index of the item that fails."""
     out = []

@@ -29,7 +29,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from bus.fields import ELEM, FMAX, MISSING, STRUCTS, Bad, CHECKERS, SchemaError, Struct, bounds, describe_value, vec2
+from bus.fields import (ELEM, FMAX, MISSING, STRUCTS, Bad, CHECKERS, SchemaError, Struct, array, bounds, describe_value,
+                        vec2)
 from bus.messages import ROWS, InboxPacket, StateRow
 
 __all__ = ["Layout", "PACKET_RECORD", "STATE_RECORD", "Inbox", "MAX_RECORDS"]
@@ -298,12 +299,8 @@ _EMPTY = Inbox(b"", 0)
 
 def _of(x: Any) -> Inbox:
     """``Inbox.of`` raising ``Bad``: the rows checked and packed, their relays as ``StateRow``."""
-    if type(x) is not tuple and type(x) is not list:
-        raise Bad(f"expected array, found {describe_value(x)}")
-    if not x:
+    if not array(x, MAX_RECORDS):
         return _EMPTY
-    if len(x) > MAX_RECORDS:
-        raise Bad(f"expected at most {MAX_RECORDS} items, found {len(x)}")
     rows = x if set(map(type, x)) <= {InboxPacket} else [PACKET_RECORD.as_row(r, i) for i, r in enumerate(x)]
     inbox = Inbox(PACKET_RECORD.pack(rows), len(rows))
     rls = [r[-1] for r in rows]
@@ -316,11 +313,8 @@ def _of(x: Any) -> Inbox:
 
 
 def _relay_items(rl: Any, i: int) -> list:
-    if type(rl) is not tuple and type(rl) is not list:
-        raise Bad(f"expected array, found {describe_value(rl)}", f"[{i}].{_RL}")
-    if len(rl) > MAX_RECORDS:
-        raise Bad(f"expected at most {MAX_RECORDS} items, found {len(rl)}", f"[{i}].{_RL}")
     try:
+        rl = array(rl, MAX_RECORDS)
         return [st if type(st) is StateRow else STATE_RECORD.as_row(st, j) for j, st in enumerate(rl)]
     except Bad as e:
         raise e.at(f"[{i}].{_RL}") from None

@@ -18,7 +18,7 @@ from typing import Any, Callable
 import msgpack
 
 from bus import frames, inbox as _inbox
-from bus.fields import (CHECKERS, MISSING, STRUCTS, Bad, Field, SchemaError, Struct, as_bytes, bounds,
+from bus.fields import (CHECKERS, MISSING, STRUCTS, Bad, Field, SchemaError, Struct, array, as_bytes, bounds,
                         describe_value, each)
 from bus.frames import FRAME_CRC_BYTES
 from bus.messages import MAX_ID, MESSAGES, RUN_ID_PATTERN, Message
@@ -50,14 +50,7 @@ def _nested(f: Field, codecs: dict[str, Callable[[Any], Any]]) -> Callable[[Any]
     if f.kind == "optional":
         return lambda x: None if x is None else codecs[name](x)
 
-    def items(x: Any) -> tuple:
-        if type(x) is not tuple and type(x) is not list:
-            raise Bad(f"expected array, found {describe_value(x)}")
-        if len(x) > n_max:
-            raise Bad(f"expected at most {n_max} items, found {len(x)}")
-        return tuple(each(codecs[name], x))
-
-    return items
+    return lambda x: tuple(each(codecs[name], array(x, n_max)))
 
 
 def _setter(cls: type, attr: str) -> Callable[[Any, Any], None]:

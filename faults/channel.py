@@ -470,7 +470,8 @@ class AcousticChannel:
             if copies is None and (plain or not (any(corrupt) or any(reordered))) \
                     and (all_alive or all([alive[r] for r in receivers])):
                 # one packet to every receiver, no flags: the common batch (perfect channel, latency)
-                kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt, reordered, seeds)
+                kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt, reordered,
+                                     seeds)
                 if history:
                     events.extend(deliveries_of(t, sender, receivers, seq, t_sent, age, t_del))
             else:
