@@ -176,11 +176,8 @@ def hints(cls) -> dict[str, Any]:
 
 def _in_range(x: float, meta: dict) -> bool:
     lo, hi = meta.get("min"), meta.get("max")
-    if lo is not None and (x < lo or (meta.get("min_exclusive") and x == lo)):
-        return False
-    if hi is not None and (x > hi or (meta.get("max_exclusive") and x == hi)):
-        return False
-    return True
+    return not ((lo is not None and (x < lo or (meta.get("min_exclusive") and x == lo)))
+                or (hi is not None and (x > hi or (meta.get("max_exclusive") and x == hi))))
 
 
 def _shape_of(value: Any) -> str:
@@ -259,10 +256,7 @@ def convert(tp: Any, value: Any, path: str, meta: dict) -> Any:
             raise _fail(path, tp, meta, value)
         return x
     if tp is str:
-        if not isinstance(value, str):
-            raise _fail(path, tp, meta, value)
-        choices = meta.get("choices")
-        if choices and value not in choices:
+        if not isinstance(value, str) or (meta.get("choices") and value not in meta["choices"]):
             raise _fail(path, tp, meta, value)
         return value
     raise TypeError(f"{path}: unsupported field type {tp!r}")  # a programming error, not input

@@ -1,21 +1,14 @@
-"""The inbox (bus/SCHEMA.md, "The inbox"): the one declaration of its record, its codec, and
-``Inbox``, the typed value the decoder hands the agent and the world hands its engines.
+"""The inbox (bus/SCHEMA.md, "The inbox": the records, their checks in order, the decoded form):
+the one declaration of its record, its codec, and ``Inbox``, the typed value the decoder hands the
+agent and the world hands its engines.
 
-The record is declared once, by ``Layout``, from a struct's field table (``bus.fields.STRUCTS``,
-itself the dataclasses of ``bus.messages``): the struct's scalar fields in table order, each as
-little-endian 8-byte words (int: int64, float: float64, vec2: two float64, x then y).
-``PACKET_RECORD`` is an inbox row (the ``packet`` table; its list field ``rl`` travels beside
-the records), ``STATE_RECORD`` a relayed entry (``of``, the int64 index of the row holding it,
-then the ``state`` table). From a layout come the numpy dtype (``dtype``), the ``struct``
-format (``format``), the first word of each dataclass attribute (``word``: what the agent's
-neighbour table reads by name) and the record's table in bus/SCHEMA.md (``markdown``).
-
-Every value of a record gets its field's checker (``bus.fields``), at the boundary: the decoder
-checks a records map's words once (``Layout.check``: one numpy comparison of every float word
-and one of every int word with their fields' bounds, and, where one fails, the field's checker
-value by value in the documented order, which names the first bad value, ``obs.inbox[3].ts``);
-``Inbox.of`` checks the rows it packs, as the encoder does. An ``Inbox`` holds only checked
-records, so the encoder writes its bytes as they are.
+``Layout`` declares a record from a struct's field table (``bus.fields.STRUCTS``): its numpy
+``dtype``, ``struct`` ``format``, the first ``word`` of each attribute (what the agent's neighbour
+table reads by name) and its table in bus/SCHEMA.md (``markdown``). ``PACKET_RECORD`` is an inbox
+row, ``STATE_RECORD`` a relayed entry (led by ``of``, its row's index). Every value gets its field's
+checker (``bus.fields``) at the boundary: ``Layout.check`` on decoded words, ``Inbox.of`` on the rows
+it packs, as the encoder does; an ``Inbox`` holds only checked records, so the encoder writes its
+bytes as they are.
 """
 
 from __future__ import annotations
@@ -217,13 +210,10 @@ _RL = PACKET_RECORD.sub.key  # "rl"
 
 
 class Inbox(typing.Sequence):
-    """Checked inbox records (bus/SCHEMA.md, "The inbox"): ``data`` the n records of
-    ``PACKET_RECORD`` one after the other (bytes), ``words`` the same memory as one read-only
-    int64 vector (the float words by their bits; a decoded inbox's is the message's own bin),
-    ``array`` as a structured array of ``PACKET_RECORD.dtype``, ``relay`` each row's relayed
-    entries (tuples of ``StateRow``) or None when no row relays; and the row API of the tuple of
-    ``InboxPacket`` it stands for (``len``, indexing, iteration, equality with a tuple of rows),
-    the rows made on first use.
+    """Checked inbox records (bus/SCHEMA.md, "The inbox", the decoded form): ``data`` the n records
+    of ``PACKET_RECORD`` (bytes), ``words`` the same memory as a read-only int64 vector, ``array``
+    as a structured array, ``relay`` each row's relayed entries (tuples of ``StateRow``) or None;
+    and the row API of the tuple of ``InboxPacket`` it stands for, the rows made on first use.
 
     Made by the decoder (``bus.schema.decode``), by ``Inbox.of`` (rows or ``Packet`` objects,
     checked as the encoder checks) and by ``Inbox.join`` (the concatenation of inboxes: the world
