@@ -1,4 +1,4 @@
-"""The implementation of :mod:`agent.coverage`'s cell (numba; imported lazily by ``coverage._kernel``).
+"""The implementation of :mod:`agent.coverage`'s cell (numba; imported lazily by ``coverage.load_kernel``).
 
 One entry point, :func:`cell`, compiled once per checkout (``cache=True``: stored in
 ``__pycache__``, written atomically). Two stages:
@@ -496,10 +496,7 @@ def _split_own_arcs(arcs, px, py, r, pn, rn, large, dom, nb, nb_r2, rel, obs, m)
 @numba.njit(cache=True)
 def _geometry(full, px, py, r, dom, pn, rn, obs, d2):
     """Omega_i as pieces: segments (S, 5) (x0, y0, x1, y1, slot), arcs (A, 6) (cx, cy, rho,
-    theta0, theta1, slot). Convex cells (full mode; sensing mode with r_j >= r_i for every
-    relevant neighbour) clip a box by the bisectors (Sutherland-Hodgman), intersected with the
-    own disk in sensing mode; neighbours with r_j < r_i (their chord and circle bound the cell)
-    and obstacles near the cell go through :func:`_split`."""
+    theta0, theta1, slot), by the module docstring's geometry stage."""
     m = pn.shape[0]
     c2 = COINCIDENT_M**2
     st = float(m + 1)  # label of static edges

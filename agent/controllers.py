@@ -30,8 +30,8 @@ from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParam
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
 from bus.inbox import PACKET_RECORD, Inbox
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
-           "nominal_command", "stopping_limits", "REFERENCE_RATE"]
+__all__ = ["ControllerConfig", "Controller", "NeighbourTable", "failsafe_envelope", "nominal_command",
+           "stopping_limits", "REFERENCE_RATE"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -282,10 +282,8 @@ class Controller:
 
     def __init__(self, config: ControllerConfig, rng: np.random.Generator):
         if config.agent.controller not in CONTROLLER_KINDS:
-            raise ValueError(
-                f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
-                f"found {config.agent.controller!r}"
-            )
+            raise ValueError(f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
+                             f"found {config.agent.controller!r}")
         # by the first controller, not at import: the world process imports this module only
         from agent.safety import Neighbours, SafetyFilter
 
@@ -354,11 +352,8 @@ class Controller:
         nbr_ratios, margins, ages, radii, capabilities, nvx, nvy, nbr_um, ids = nb_cols.tolist()
         # outside Q (nothing confines Lloyd or APF) the cell is that of the nearest point of Q
         xmin, ymin, xmax, ymax = cfg.domain
-        cell = coverage.local_cell(
-            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb_p,
-            nb_cols[3], cfg.density, cfg.domain, mode=cfg.mode,
-            obstacles=self._excl,
-        )
+        cell = coverage.local_cell((min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb_p,
+                                   nb_cols[3], cfg.density, cfg.domain, mode=cfg.mode, obstacles=self._excl)
         unit = self._unit
         workload = cell.workload / unit
         ratio = workload / veh.capability
@@ -381,12 +376,7 @@ class Controller:
             ux, uy, ref = nominal_command(gx, gy, vx, vy, a, veh, None if prev is None else prev[1],
                                           0.0 if prev is None else float(obs.t) - prev[0], limits)  # Eq. 38
             self._reference = None if ref is None else (float(obs.t), ref)
-            if (
-                kind == "proposed"
-                and math.hypot(vx, vy) < a.eps_v_mps
-                and grad_norm > a.eps_g
-                and a.perturb_mps2 > 0.0
-            ):
+            if kind == "proposed" and math.hypot(vx, vy) < a.eps_v_mps and grad_norm > a.eps_g and a.perturb_mps2 > 0.0:
                 theta = self._rng.uniform(0.0, 2.0 * math.pi)
                 ux += a.perturb_mps2 * math.cos(theta)
                 uy += a.perturb_mps2 * math.sin(theta)
@@ -428,23 +418,18 @@ class Controller:
             rate = (ratio - prev[1]) / (t - prev[0])
         workload = float(workload)
         ratio = float(ratio)
-        packet = Packet(
-            sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
-            capability=self._capability, r_sense_m=self._r_sense,
-            workload=workload, ratio=ratio, ratio_rate=float(rate),
-        )
+        packet = Packet(sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
+                        capability=self._capability, r_sense_m=self._r_sense, workload=workload, ratio=ratio,
+                        ratio_rate=float(rate))
         if a.relay:  # the own u_max and the digest of the freshest states held (NeighbourTable.digest)
             packet = dataclasses.replace(packet, u_max_mps2=float(veh.u_max_mps2),
                                          relay=self._table.digest(a.relay_max_entries, t, a.relay_max_age_s))
         self._seq += 1
         self._prev_ratio = (t, ratio, ids)
-        diag = Diagnostics(
-            workload=workload, ratio=ratio, area_m2=float(cell.area),
-            grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
-            n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
-            perturbed=perturbed, n_neighbours=n_nbrs,
-            info_age_s=max(ages, default=0.0),
-        )
+        diag = Diagnostics(workload=workload, ratio=ratio, area_m2=float(cell.area), grad_norm=grad_norm,
+                           slack=float(res.slack), h_min=float(res.h_min), n_active=len(res.active),
+                           qp_status=res.status, fallbacks=self._filter.fallbacks, perturbed=perturbed,
+                           n_neighbours=n_nbrs, info_age_s=max(ages, default=0.0))
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 
     def _stopping_limits(self, px: float, py: float, nbr_p, margins, obstacles: tuple[Obstacle, ...]) -> list:
@@ -484,5 +469,3 @@ class Controller:
                 oy += mag * dy / d
         return ox, oy
 
-
-make_controller = Controller  # (config, rng): the controller for config.agent.controller

@@ -49,8 +49,7 @@ def _fail(arg: str, expected: str, found) -> CoverageError:
     return CoverageError(f"{arg}: expected {expected}, found {found}")
 
 
-# --------------------------------------------------------------------------------------
-# density
+# --- density ----------------------------------------------------------------------------
 
 
 class GaussianMixture:
@@ -83,20 +82,14 @@ class GaussianMixture:
         c.setflags(write=False)
         w.setflags(write=False)
         sa = math.sqrt(alpha)
-        for name, value in (
-            ("centers", c),
-            ("alpha", float(alpha)),
-            ("floor", float(floor)),
-            ("weights", w),
-            # the kernel's view (agent/_coverage_kernel.py: cell): K, sqrt(alpha), floor, alpha,
-            # piece length, sqrt(pi / alpha) / 2, 1 / (2 alpha), sqrt(alpha) c_x, sqrt(alpha) c_y,
-            # w, c_x, c_y (a private writable copy: numba types read-only arrays apart)
-            ("_kparams", np.concatenate((
-                [len(c), sa, float(floor), float(alpha), min(1e4, 2.0 / sa),
-                 0.5 * math.sqrt(math.pi / alpha), 0.5 / float(alpha)],
-                sa * c[:, 0], sa * c[:, 1], w, c[:, 0], c[:, 1],
-            ))),
-        ):
+        # the kernel's view (agent/_coverage_kernel.py: cell): K, sqrt(alpha), floor, alpha,
+        # piece length, sqrt(pi / alpha) / 2, 1 / (2 alpha), sqrt(alpha) c_x, sqrt(alpha) c_y,
+        # w, c_x, c_y (a private writable copy: numba types read-only arrays apart)
+        kparams = np.concatenate(([len(c), sa, float(floor), float(alpha), min(1e4, 2.0 / sa),
+                                   0.5 * math.sqrt(math.pi / alpha), 0.5 / float(alpha)],
+                                  sa * c[:, 0], sa * c[:, 1], w, c[:, 0], c[:, 1]))
+        for name, value in (("centers", c), ("alpha", float(alpha)), ("floor", float(floor)), ("weights", w),
+                            ("_kparams", kparams)):
             object.__setattr__(self, name, value)
 
     def __setattr__(self, name, value):
@@ -132,26 +125,19 @@ class GaussianMixture:
         return gauss + self.floor * (xmax - xmin) * (ymax - ymin)
 
     def __repr__(self) -> str:
-        return (
-            f"GaussianMixture(centers={self.centers.tolist()}, alpha={self.alpha}, "
-            f"floor={self.floor}, weights={self.weights.tolist()})"
-        )
+        return (f"GaussianMixture(centers={self.centers.tolist()}, alpha={self.alpha}, floor={self.floor}, "
+                f"weights={self.weights.tolist()})")
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, GaussianMixture):
             return NotImplemented
-        return (
-            self.alpha == other.alpha
-            and self.floor == other.floor
-            and np.array_equal(self.centers, other.centers)
-            and np.array_equal(self.weights, other.weights)
-        )
+        return (self.alpha == other.alpha and self.floor == other.floor
+                and np.array_equal(self.centers, other.centers) and np.array_equal(self.weights, other.weights))
 
     __hash__ = None  # type: ignore[assignment]
 
 
-# --------------------------------------------------------------------------------------
-# results
+# --- results ----------------------------------------------------------------------------
 
 
 class BoundaryPiece(NamedTuple):
@@ -250,8 +236,7 @@ class Partition:
         return float(self.areas.sum())
 
 
-# --------------------------------------------------------------------------------------
-# validation
+# --- validation -------------------------------------------------------------------------
 
 
 def _check_domain(domain):
@@ -344,15 +329,11 @@ def _check_coincident(pos):
     k = int(np.argmin(d2))
     i, j = divmod(k, n)
     if d2[i, j] < COINCIDENT_M**2:
-        raise _fail(
-            "positions",
-            f"distinct agents (pairwise distance >= {COINCIDENT_M} m)",
-            f"agents {min(i, j)} and {max(i, j)} at distance {math.sqrt(d2[i, j]):.3g} m",
-        )
+        raise _fail("positions", f"distinct agents (pairwise distance >= {COINCIDENT_M} m)",
+                    f"agents {min(i, j)} and {max(i, j)} at distance {math.sqrt(d2[i, j]):.3g} m")
 
 
-# --------------------------------------------------------------------------------------
-# public API
+# --- public API -------------------------------------------------------------------------
 
 
 def local_cell(p_i, r_i: float, neighbour_positions, neighbour_radii, density: GaussianMixture, domain,
@@ -420,15 +401,16 @@ def _check_all(positions, radii, density, domain, mode, obstacles):
     return pos, rad, dom, _check_obstacles(obstacles)
 
 
-# --------------------------------------------------------------------------------------
-# the kernel
+# --- the kernel -------------------------------------------------------------------------
 
 _kernel_fn = None
 
 
-def _kernel():
+def load_kernel():
     """The compiled kernel, loaded from numba's cache or compiled into it by one call on a lone
-    agent's cell, under a file lock: of processes starting together one compiles, the others load."""
+    agent's cell, under a file lock: of processes starting together one compiles, the others load.
+    Every controller loads it when it is built, so that no control step compiles or loads it
+    (other users load it with their first cell)."""
     global _kernel_fn
     if _kernel_fn is None:
         from agent import _coverage_kernel
@@ -439,12 +421,6 @@ def _kernel():
                  np.zeros((0, 3)), GaussianMixture([(0.5, 0.5)])._kparams)
         _kernel_fn = cell
     return _kernel_fn
-
-
-def load_kernel() -> None:
-    """Load the numba kernel now: every controller does when it is built, so that no control step
-    compiles or loads it (other users load it with their first cell)."""
-    _kernel()
 
 
 class _compile_lock:
@@ -481,7 +457,7 @@ def _cell(px, py, r, pn, rn, density, dom, mode, obs) -> LocalCell:
     vector: header (status, workload, area, centroid, p_i, #segments, #arcs, #ignored,
     #neighbours), force (m + 1, 2), pieces, ignored and neighbour indices; position, centroid
     and force are read-only views of it."""
-    out = (_kernel_fn or _kernel())(mode == "full", px, py, r, dom, pn, rn, obs, density._kparams)
+    out = (_kernel_fn or load_kernel())(mode == "full", px, py, r, dom, pn, rn, obs, density._kparams)
     if out[0] != 0.0:  # an invalid neighbour (only local_cell's input can have one): name it
         _check_points("neighbour_positions", pn)
         _check_radii("neighbour_radii", rn, len(pn))

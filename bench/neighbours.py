@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 def cases(sizes: list[int]) -> dict:
     import numpy as np
 
-    from agent.controllers import make_controller
+    from agent.controllers import Controller
     from bus import schema
     from bus.inbox import Inbox
     from bus.messages import Observation, Packet
@@ -39,7 +39,7 @@ def cases(sizes: list[int]) -> dict:
                           workload=926.02 + i, ratio=617.35 + 3.1 * i, ratio_rate=-38.83 + i) for i in range(1, n + 1))
         data = schema.encode(Observation(k=191, t=19.1, agent=0, p=(4561.0, 4562.0), v=(2.55, -2.07),
                                          inbox=Inbox.of(pk)))
-        ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
+        ctl = Controller(controller_config(s, 0), np.random.default_rng(0))
         beliefs = getattr(ctl, "_neighbour_columns", None) or ctl._neighbours
 
         def call(ctl=ctl, data=data, beliefs=beliefs):

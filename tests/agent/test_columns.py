@@ -12,7 +12,7 @@ import random
 import numpy as np
 import pytest
 
-from agent.controllers import NeighbourTable, make_controller
+from agent.controllers import Controller, NeighbourTable
 from bus import schema
 from bus.inbox import Inbox
 from bus.messages import NeighbourState, Observation, Packet
@@ -76,7 +76,7 @@ def test_columns_hold_what_the_scalar_table_holds(relay):
                                   ["agent.robust=true", "agent.relay=true"]])
 def test_vectorised_beliefs_are_bit_for_bit_the_scalar_ones(sets):
     s = load_scenario("scenarios/paper_obstacles.toml", sets)
-    ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
+    ctl = Controller(controller_config(s, 0), np.random.default_rng(0))
     rng = random.Random(5)
     t = 0.0
     for k in range(40):

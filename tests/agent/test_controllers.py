@@ -21,7 +21,7 @@ import pytest
 
 from agent import coverage
 from agent.consensus import consensus_gradient, stiffness
-from agent.controllers import REFERENCE_RATE, ControllerConfig, make_controller, nominal_command, stopping_limits
+from agent.controllers import REFERENCE_RATE, Controller, ControllerConfig, nominal_command, stopping_limits
 from agent.params import BISECTOR_FORCES, CONTROLLER_KINDS, PAPER_LAWS, AgentParams, SafetyParams, VehicleParams
 from bus.messages import Decision, Observation, Obstacle, Packet
 from world.truth import dynamics
@@ -73,7 +73,7 @@ def nominal_grad(i, pos, ratios, mode, c, bisector):
 
 
 def ctl(cfg, seed=0):
-    return make_controller(cfg, np.random.default_rng(seed))
+    return Controller(cfg, np.random.default_rng(seed))
 
 
 def in_box(u, u_max=U_MAX):
@@ -194,7 +194,7 @@ def test_unknown_controller_kind_raises_naming_the_field():
     cfg = config("proposed")
     bad = replace(cfg, agent=replace(cfg.agent, controller="voronoi"))
     with pytest.raises(ValueError) as exc:
-        make_controller(bad, np.random.default_rng(0))
+        Controller(bad, np.random.default_rng(0))
     assert str(exc.value) == "agent.controller: expected one of proposed, lloyd, apf, cbf_only, found 'voronoi'"
 
 

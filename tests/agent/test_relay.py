@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.controllers import NeighbourTable, make_controller
+from agent.controllers import Controller, NeighbourTable
 from bus import schema
 from bus.messages import NeighbourState, Observation, Packet
 from world.truth.scenario import load_scenario
@@ -147,7 +147,7 @@ def test_a_relayed_state_that_times_out_gets_the_envelope_of_its_relay_time():
 
 def _controller(*sets):
     s = load_scenario("scenarios/paper_obstacles.toml", ["agent.robust=true", *sets])
-    return make_controller(controller_config(s, 0), np.random.default_rng(0)), s
+    return Controller(controller_config(s, 0), np.random.default_rng(0)), s
 
 
 def test_the_robust_agent_ages_a_relayed_state_from_its_original_send_time():

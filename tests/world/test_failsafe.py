@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.controllers import failsafe_envelope, make_controller
+from agent.controllers import Controller, failsafe_envelope
 from agent.params import FailsafeParams
 from agent.qp import braking_command
 from bus.messages import Decision, Observation, Packet
@@ -101,7 +101,7 @@ def test_the_envelope_holds_every_position_of_a_vehicle_that_falls_silent(engine
     s = _scenario("duration_s=1000", "run.failsafe_hold_s=0.3", "agent.robust=true")
     fs = failsafe_params(s, engine)
     world = World(s)
-    ctl = make_controller(controller_config(s, 1, engine), np.random.default_rng(1))
+    ctl = Controller(controller_config(s, 1, engine), np.random.default_rng(1))
     dt, v_max = s.dt_s, s.swarm.v_max_mps
     hold = round(fs.hold_s / dt)
     rng = np.random.default_rng(16)
@@ -143,7 +143,7 @@ def test_the_envelope_is_a_stopping_disc():
 def _heard_once(robust: bool):
     """Agent 0's controller after one step in which it heard AUV 1 (200 m away, 2 m/s toward it)."""
     s = _scenario(f"agent.robust={str(robust).lower()}", "agent.neighbour_timeout_s=10")
-    ctl = make_controller(controller_config(s, 0), np.random.default_rng(0))
+    ctl = Controller(controller_config(s, 0), np.random.default_rng(0))
     pkt = Packet(sender=1, seq=0, t_sent=0.0, p=(2600.0, 2500.0), v=(-2.0, 0.0), capability=1.5, r_sense_m=600.0,
                  workload=500.0, ratio=333.0)
     ctl.step(Observation(k=1, t=0.1, agent=0, p=(2400.0, 2500.0), v=(0.0, 0.0), inbox=(pkt,)))

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from agent.controllers import make_controller
+from agent.controllers import Controller
 from bus.messages import Observation, Packet
 from world.truth.loop import run_inproc
 from world.truth.scenario import load_scenario
@@ -16,7 +16,7 @@ from tests.agent.reference_neighbours import neighbour_rows
 def _controller(robust: bool, **agent):
     s = load_scenario("scenarios/paper_obstacles.toml",
                       [f"agent.robust={str(robust).lower()}"] + [f"agent.{k}={v}" for k, v in agent.items()])
-    return make_controller(controller_config(s, 0), np.random.default_rng(0)), s
+    return Controller(controller_config(s, 0), np.random.default_rng(0)), s
 
 
 def _packet(sender, t_sent, p, v=(0.0, 0.0)):
