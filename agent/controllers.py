@@ -361,8 +361,7 @@ class Controller:
         grad_norm = 0.0
         kind = self.kind
         if kind == "proposed" or kind == "apf":
-            gx, gy = consensus_gradient(cell, ratio, nbr_ratios, cfg.target_ratio,
-                                        bisector=a.bisector_force)
+            gx, gy = consensus_gradient(cell, ratio, nbr_ratios, cfg.target_ratio, bisector=a.bisector_force)
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (docs/mathematics.md, "Large swarms")

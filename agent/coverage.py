@@ -194,10 +194,9 @@ class LocalCell:
             out.append(BoundaryPiece("segment", (x0, y0), (x1, y1), None, None, None, None, owner(slot), slot < m))
         for k in range(o + 5 * ns, o + 5 * ns + 6 * na, 6):
             cx, cy, rho, t0, t1, slot = v[k : k + 5] + [int(v[k + 5])]
-            out.append(BoundaryPiece(
-                "arc", (cx + rho * math.cos(t0), cy + rho * math.sin(t0)),
-                (cx + rho * math.cos(t1), cy + rho * math.sin(t1)), (cx, cy), rho, t0, t1, owner(slot), slot <= m,
-            ))
+            out.append(BoundaryPiece("arc", (cx + rho * math.cos(t0), cy + rho * math.sin(t0)),
+                                     (cx + rho * math.cos(t1), cy + rho * math.sin(t1)), (cx, cy), rho, t0, t1,
+                                     owner(slot), slot <= m))
         return tuple(out)
 
     def polylines(self, points_per_rad: float = 40.0) -> list:

@@ -189,13 +189,11 @@ class _Node:
         except schema.SchemaError as exc:
             self._reject(str(exc))
             return None
-        if not isinstance(msg, Observation):
-            self._reject(f"expected an obs message, found {type(msg).__name__}")
-            return None
-        if msg.agent != self.id:
-            self._reject(f"obs.id: expected {self.id}, found {msg.agent}")
-            return None
-        return msg
+        if isinstance(msg, Observation) and msg.agent == self.id:
+            return msg
+        self._reject(f"obs.id: expected {self.id}, found {msg.agent}" if isinstance(msg, Observation)
+                     else f"expected an obs message, found {type(msg).__name__}")
+        return None
 
     def step_and_publish(self, obs: Observation) -> None:
         d = step_timed(self.controller, obs)

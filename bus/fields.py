@@ -256,14 +256,15 @@ def array(x: Any, n_max: int) -> Any:
     return x
 
 
-def each(check: Callable[[Any], Any], items: Any) -> list:
-    """``[check(x) for x in items]``, naming the index of the item that fails."""
+def each(check: Callable[[Any], Any], items: Any, key: str | None = None) -> list:
+    """``[check(x) for x in items]``, naming the index of the item that fails (with ``key``: and
+    its field ``key``, the items being one field's values of records, ``[3].ts``)."""
     out = []
     for i, x in enumerate(items):
         try:
             out.append(check(x))
         except Bad as e:
-            raise e.at(f"[{i}]") from None
+            raise (e if key is None else e.at(f".{key}")).at(f"[{i}]") from None
     return out
 
 

@@ -23,7 +23,7 @@ from typing import Any, Callable
 import numpy as np
 
 from bus.fields import (ELEM, FMAX, MISSING, STRUCTS, Bad, CHECKERS, SchemaError, Struct, array, bounds, describe_value,
-                        vec2)
+                        each, vec2)
 from bus.messages import ROWS, InboxPacket, StateRow
 
 __all__ = ["Layout", "PACKET_RECORD", "STATE_RECORD", "Inbox", "MAX_RECORDS"]
@@ -151,13 +151,13 @@ class Layout:
             if kind == "vec2":
                 axes = list(zip(*col)) if set(map(type, col)) == _TUPLE and set(map(len, col)) == _TWO else None
                 if axes is None or not set(map(type, axes[0])) | set(map(type, axes[1])) <= _FLOAT:
-                    axes = list(zip(*_each(vec2, col, key))) if col else [(), ()]  # each through the checker
+                    axes = list(zip(*each(vec2, col, key))) if col else [(), ()]  # each through the checker
                 for axis, vals in enumerate(axes):
                     if not _in_range(vals, kind, lo, hi):
                         culprit(vals, key, check, axis)
                     words.append(vals)
                 continue
-            vals = col if set(map(type, col)) <= (_INT if kind == "int" else _FLOAT) else _each(check, col, key)
+            vals = col if set(map(type, col)) <= (_INT if kind == "int" else _FLOAT) else each(check, col, key)
             if not _in_range(vals, kind, lo, hi):
                 culprit(vals, key, check)
             words.append(vals)
@@ -181,16 +181,6 @@ def _in_range(vals: Any, kind: str, lo: Any, hi: Any) -> bool:
     if kind != "int" and hi != math.inf and not math.isfinite(sum(vals)):
         return False
     return lo <= min(vals) and max(vals) <= hi
-
-
-def _each(check: Callable[[Any], Any], col: Any, key: str) -> list:
-    out = []
-    for i, v in enumerate(col):
-        try:
-            out.append(check(v))
-        except Bad as e:
-            raise e.at(f".{key}").at(f"[{i}]") from None
-    return out
 
 
 def culprit(vals: Any, key: str, check: Callable[[Any], Any], axis: int | None = None) -> None:

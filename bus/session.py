@@ -3,9 +3,8 @@
 QoS of their traffic, the asyncio bridge (``subscribe``, ``watch_liveliness``: the callback
 copies the bytes, queues them and schedules one wake-up), and without an event loop the
 ``Mailbox`` FIFO (``subscribe_into``, ``watch_liveliness_into``) and ``subscribe_blocking`` (no
-Python on Zenoh's threads). Subscribers are declared before the liveliness token, and a sender
-sends only after it saw the receiver's token (docs/zenoh.md "Sessions and topology"). No zenoh
-type leaves this module but the session; a Zenoh failure is a :class:`SessionError`."""
+Python on Zenoh's threads). Subscribers before the liveliness token: docs/zenoh.md "Sessions and
+topology". No zenoh type leaves this module but the session; a Zenoh failure is a :class:`SessionError`."""
 
 from __future__ import annotations
 

@@ -63,8 +63,7 @@ def check_endpoint(endpoint: object) -> str:
     """Return ``endpoint`` if it looks like a Zenoh locator (``tcp/HOST:PORT``, ``udp/...``,
     ``tls/...``, ``quic/...``, ``ws/...``, ``unixsock-stream/...``), else ``ValueError``."""
     if not isinstance(endpoint, str) or _ENDPOINT_RE.fullmatch(endpoint) is None:
-        raise ValueError(f"endpoint: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447, "
-                         f"found {endpoint!r}")
+        raise ValueError(f"endpoint: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447, found {endpoint!r}")
     return endpoint
 
 
@@ -96,7 +95,7 @@ def _base(mode: str, lease_ms: int, low_latency: bool) -> zenoh.Config:
 
 # --- security --------------------------------------------------------------------------------
 
-# What each identity may do (README *Security*). Zenoh's access control sees a message at the
+# What each identity may do (docs/security.md). Zenoh's access control sees a message at the
 # router as "ingress" (from that client) or "egress" (to it); rules name the message kinds.
 _AGENT_PUBLISHES = ("cmd", "pkt", "ctl/hello", "ctl/bye")
 
@@ -106,20 +105,11 @@ def _allow(rule_id: str, messages: list[str], flow: str, key_exprs: list[str]) -
 
 
 def run_access_control(run: str, n: int, *, tls: bool = False) -> dict:
-    """Zenoh's ``access_control`` for run ``run`` with agents 0 .. n-1 (default deny;
-    keys of other runs are out of everyone's reach):
-
-    * agent k: puts on ``cmd/k``, ``pkt/k``, ``ctl/hello/k``, ``ctl/bye/k``; its liveliness
-      token ``alive/k``; subscribes to ``obs/k``, ``ctl/start``, ``ctl/stop``, ``config``;
-      queries ``config``; watches the world's token ``alive/world``; receives exactly those
-      (and the run's subscriber declarations, without which its publishers stay silent);
-    * observer: subscribes to, queries and watches every key of the run; publishes nothing;
-    * world: everything in its run.
-
-    Subjects are the identities' user names (``transport/auth/usrpwd``); with ``tls`` a link
-    of the TLS listener must also present the certificate whose common name is that user
-    (a password with another identity's certificate matches nobody), while the local
-    Unix-socket link (a 0700 directory) goes by the user name alone."""
+    """Zenoh's ``access_control`` for run ``run`` with agents 0 .. n-1: default deny, keys of other
+    runs out of everyone's reach, each identity's rights as the table of docs/security.md "What it
+    is made of" lists them. Subjects are the identities' user names (``transport/auth/usrpwd``);
+    with ``tls`` a link of the TLS listener must also present the certificate whose common name is
+    that user, while the local Unix-socket link (a 0700 directory) goes by the user name alone."""
     keys = RunKeys(run)
     if type(n) is not int or n < 1:
         raise ValueError(f"n: expected int >= 1, found {n!r}")
@@ -165,8 +155,7 @@ def run_access_control(run: str, n: int, *, tls: bool = False) -> dict:
     everything = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
                   "liveliness_query", "declare_liveliness_subscriber"]
     policy("world", [_allow(f"world.{flow}", everything, flow, [keys.all]) for flow in ("ingress", "egress")])
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 @dataclass(frozen=True, slots=True)

@@ -244,14 +244,10 @@ _ROW_ORDER = operator.itemgetter(0, 1, 2)  # (receiver, copy, counter) of ``Acou
 class AcousticChannel:
     """The acoustic medium of one run, of ``n_agents`` agents, drawing from ``rng``; ``step_s``
     (the control period, docs/design.md §3) gives each transmit opportunity of the "period" and
-    "tdma" schedules to exactly one tick.
-
-    Each receiver copy of a packet is dropped by the first ``DROPS`` reason that takes it, or
-    scheduled at t_send + latency_s + preamble_s + 8 size / bitrate + the ``DELAYS`` terms; with
-    probability ``duplicate`` a second copy follows U[0, duplicate_delay_s] later, and each copy
-    is corrupt with probability ``corrupt``. ``history``: whether ``send_many`` and
-    ``deliver_batches`` build the events; ``tally`` counts them either way (docs/channel.md
-    "Fault testing")."""
+    "tdma" schedules to exactly one tick. Each receiver copy goes through ``FAULTS``, then the
+    duplicate and corrupt draws (docs/channel.md "What happens to a packet"). ``history``: whether
+    ``send_many`` and ``deliver_batches`` build the events; ``tally`` counts them either way
+    (docs/channel.md "Fault testing")."""
 
     def __init__(self, params: ChannelParams, n_agents: int, rng: np.random.Generator, *,
                  step_s: float = 0.1, history: bool = True) -> None:
