@@ -229,11 +229,6 @@ class Partition:
     cells: tuple
     others: tuple
 
-    @property
-    def covered_area(self) -> float:
-        """Sum of the cell areas, m^2."""
-        return float(self.areas.sum())
-
 
 # --- validation -------------------------------------------------------------------------
 

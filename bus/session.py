@@ -185,10 +185,6 @@ class Subscription(_Declared):
             self._event.clear()
             await self._event.wait()
 
-    def try_recv(self) -> Any | None:
-        """The next item if one is queued, else ``None``."""
-        return self._q.popleft() if self._q else None
-
     def __aiter__(self) -> "Subscription":
         return self
 

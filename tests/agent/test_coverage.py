@@ -235,7 +235,7 @@ def test_cell_whose_vertices_lie_on_its_circle():
     part = partition(pos, rad, PHI, DOMAIN, "sensing")
     # the quarter disk in Q, the whole second disk, less their lens (d = r sqrt 2: pi r^2 / 2 - r^2)
     union = 0.25 * math.pi * 50.0**2 + math.pi * 50.0**2 - (0.5 * math.pi * 50.0**2 - 50.0**2)
-    assert part.covered_area == pytest.approx(union, rel=1e-12)
+    assert part.areas.sum() == pytest.approx(union, rel=1e-12)
 
 
 def test_equal_radii_sensing_cell_is_voronoi_cell_in_disk():

@@ -85,8 +85,7 @@ def test_sensing_areas_add_up_to_covered_area(cfg):
         return
     part = partition(pos, rad, PHI, DOMAIN, "sensing")
     ref = union_area_in_domain(pos, rad)
-    assert part.covered_area == np.float64(part.areas.sum())
-    assert abs(part.covered_area - ref) <= 1e-7 * ref + 1e-3
+    assert abs(part.areas.sum() - ref) <= 1e-7 * ref + 1e-3
     assert (part.areas > 0).all()
     # the Gaussian part is >= 0 (up to quadrature error, relative to the workload)
     assert (part.workloads - 0.3 * part.areas >= -1e-8 * part.workloads).all()

@@ -201,7 +201,7 @@ async def test_two_runs_on_one_router_do_not_hear_each_other():
                 assert decode(ra.payload).controller == "lloyd" and ra.key == a.hello(1)
                 assert decode(rb.payload).controller == "apf" and rb.key == b.hello(1)
                 await asyncio.sleep(0.2)
-                assert sub_a.try_recv() is None and sub_b.try_recv() is None
+                assert len(sub_a) == 0 and len(sub_b) == 0  # nothing more queued
             for s in (sub_a, sub_b, alive):
                 s.close()
 
