@@ -76,13 +76,9 @@ def beliefs(w, have, held, t, params):
     and its time, +inf before the first) lets the robust agent release a margin at most at
     ``release`` m/s after a fresh packet, never below the fresh packet's bound.
 
-    The staleness margin (robust agent; 0 for the paper's): the distance by which the inter-AUV
-    barrier is inflated for a neighbour whose information is ``age`` s old. The dead-reckoned
-    position p_j + v_j tau is off by at most e_p = min(0.5 a tau^2, 2 v_max tau) and the
-    velocity by e_v = min(a tau, 2 v_max), a = sqrt(2) u_max the largest acceleration inside
-    the box (docs/channel.md, "Staleness margin"). A velocity error e_v is absorbed by the
-    braking barrier (Eq. 39) with e_v^2 / (4 u_max) of extra distance. Both agents reason about
-    each other with equally old information, so the pair's margin is twice one agent's bound."""
+    The staleness margin (robust agent; 0 for the paper's) inflates the inter-AUV barrier (Eq. 39)
+    of a neighbour whose information is tau = ``age`` s old by 2 (e_p + e_v^2 / (4 u_max)), e_p =
+    min(0.5 a tau^2, 2 v_max tau), e_v = min(a tau, 2 v_max): why, docs/channel.md "Staleness margin"."""
     predict = params[P_PREDICT] != 0.0
     robust = params[P_ROBUST] != 0.0
     horizon, timeout = params[P_HORIZON], params[P_TIMEOUT]

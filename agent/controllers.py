@@ -315,14 +315,10 @@ class Controller:
     # -- helpers ----------------------------------------------------------------------
 
     def _neighbour_columns(self, t: float) -> tuple:
-        """The beliefs about each known neighbour at time ``t`` (agent/_neighbour_kernel.py
-        ``beliefs``): ``predict`` extrapolates a packet of age tau by min(tau, ``predict_horizon_s``)
-        (first-order hold, docs/mathematics.md); the robust agent dead-reckons the position over
-        the whole age, adds the staleness margin, and moves a neighbour silent for longer than
-        ``neighbour_timeout_s`` to ``self.stopped`` (sender, centre, radius of its failsafe
-        envelope, ``silent_envelope``), a static obstacle of the filter (docs/failsafe.md).
-        Returns (records (M, words) by sender id, believed positions (M, 2), columns (9, M):
-        believed ratio, staleness margin, age, then r_sense, capability, v x, y, u_max and id)."""
+        """The beliefs about each known neighbour at time ``t``: (records, believed positions, columns)
+        as agent/_neighbour_kernel.py ``beliefs`` returns them; the neighbours silent for longer than
+        ``neighbour_timeout_s`` go to ``self.stopped`` (sender, centre, radius of its failsafe
+        envelope, ``silent_envelope``), static obstacles of the filter (docs/failsafe.md)."""
         tab = self._table
         r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, tab.held, t, self._belief_params)
         self.stopped = [(st.sender, *self.silent_envelope(st)) for st in tab.states(tab.w[out])] if len(out) else []

@@ -7,14 +7,11 @@ all agents' cells. Both go through the numba kernel agent/_coverage_kernel.py (G
 the cell's boundary pieces, the Gaussian terms in closed form), compiled once per checkout
 (:func:`load_kernel`) and tested against tests/agent/reference_coverage.py.
 
-Partition, ``mode="sensing"``: Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c) (Eq. 12-14; V_i ∩ C_i with
-equal radii, Eq. 13); ``mode="full"``: the plain Voronoi partition of the rectangle Q. Obstacle
-discs may be removed from every cell (``obstacles=``: static arcs, no gradient term).
-
-Boundary forces: grad_{p_i} J = sum over the pieces Gamma moving with p_i of 2 (R_i - R_o) F_Gamma,
-o the owner of the other side (neighbour j, or uncovered with ratio c); on a bisector
-F = ∫ phi (q - p_i) / ||p_j - p_i|| ds, on an own arc F = ∫ phi (q - p_i) / r_i ds
-(``LocalCell.boundary_force``, by owner; agent/consensus.py reads them).
+Partition, ``mode="sensing"``: Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c) (Eq. 12-14); ``mode="full"``:
+the plain Voronoi partition of the rectangle Q; obstacle discs may be removed from every cell
+(``obstacles=``: static arcs, no gradient term). Boundary forces (``LocalCell.boundary_force``, by
+owner; agent/consensus.py reads them): the F_Gamma of grad_{p_i} J = sum 2 (R_i - R_o) F_Gamma over
+the pieces moving with p_i, on a bisector and on an own arc as docs/design.md §4 defines them.
 
 Units: m and m^2 (phi dimensionless). Coincident agents (closer than ``COINCIDENT_M``):
 :func:`partition` raises :class:`~agent.errors.CoverageError`, :func:`local_cell` ignores the

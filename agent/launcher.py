@@ -20,6 +20,7 @@ and reaps its children. It ignores SIGINT.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
@@ -136,11 +137,9 @@ def serve(parent_pid: int) -> int:
         except InterruptedError:
             ready = []
         if wake_r in ready:
-            try:
+            with contextlib.suppress(BlockingIOError):
                 while os.read(wake_r, 512):
                     pass
-            except BlockingIOError:
-                pass
         _reap(children)
         if 0 not in ready:
             continue
@@ -153,10 +152,8 @@ def serve(parent_pid: int) -> int:
             if line.strip():
                 _spawn(line, children, (wake_r, wake_w))
     for pid in children:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     deadline = time.monotonic() + 5.0
     while children and time.monotonic() < deadline:
         _reap(children)
@@ -349,10 +346,8 @@ class Launcher:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """End the launcher (it SIGKILLs children still running) and reap it."""
-        try:
+        with contextlib.suppress(OSError):
             self.proc.stdin.close()
-        except OSError:
-            pass
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:

@@ -5,14 +5,12 @@ velocity row (Eq. 47-49) and solves Eq. 50 in the actuator box of Table 1 (agent
 braking fallback, ``status="fallback"``, if DAQP reports no optimum). It raises ``SafetyError``
 for invalid input only.
 
-**Row sources.** An entry of ``_SOURCES`` names the kind (``SafetyResult.active``'s keys), the
-pool (its cap and slack weight), the rows function of agent/cbf.py, the keyword of ``filter`` it
-reads with that input's parser, and where the rest of a row costs more than its h the function
-completing a row the cap keeps. One loop applies to all of them the activation with hysteresis
-(Sec. 3.2: within R_s, released beyond R_s + ε_hys), the cap (the smallest h kept; static rows:
-obstacles first, the edges of Q in what they leave) and the slack weight. A new row kind is its
-rows function in agent/cbf.py and its entry here; a new input, one more keyword the controller
-hands to ``filter`` (docs/architecture.md, "Where to change what").
+**Row sources.** An entry of ``_SOURCES`` (its fields: ``_Source``) per row kind. One loop applies
+to all of them the activation with hysteresis (Sec. 3.2: within R_s, released beyond R_s + ε_hys),
+the cap (the smallest h kept; static rows: obstacles first, the edges of Q in what they leave) and
+the slack weight. A new row kind is its rows function in agent/cbf.py and its entry here; a new
+input, one more keyword the controller hands to ``filter`` (docs/architecture.md, "Where to change
+what").
 
 **Link rows, a lower priority** (pool ``"link"``, not in Eq. 50): where Eq. 50's command breaks a
 link row, the link rows are solved in a QP of the same form (own slack δ_l, the velocity row, the
@@ -99,7 +97,7 @@ class _Source(NamedTuple):
     rows: Callable  # agent/cbf.py's rows function: (filter, keep, px, py, vx, vy, data) -> [(id, h, part), ...]
     input: str | None = None  # the keyword of ``filter`` whose value is data (None: no input)
     parse: Callable | None = None  # its check, value -> data (one parse per input and call)
-    row: Callable | None = None  # (filter, part) -> (A_x, A_y, b) of a row the cap keeps; None: part is that row
+    row: Callable | None = None  # (filter, part) -> (A_x, A_y, b), made for kept rows only (dearer than h); None: part
 
 
 #: The rows of Eq. 50 and the link rows, in QP order (module docstring, "Row sources").
