@@ -21,8 +21,9 @@ from hypothesis import strategies as st
 from bus.messages import Packet
 from faults import acoustics
 from faults.channel import DRAWS_PER_RECEIVER, AcousticChannel, ChannelParams, PartitionWindow
-from faults.history import ChannelEvent, ChannelTally, Delivery, corrupt_bytes, history_violations
+from faults.history import ChannelEvent, ChannelTally, Delivery, corrupt_bytes
 from bus.declare import FieldError
+from tests.faults.history_check import history_violations
 
 DT = 0.1
 
