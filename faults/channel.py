@@ -270,7 +270,6 @@ class AcousticChannel:
         self._not_self = ~np.eye(n_agents, dtype=bool)  # [sender, receiver]: a receiver of sender's packets
         self._pending: list[tuple] = []  # heap of batches (``_push``)
         self._counter = 0
-        self._in_flight = 0
         p = params
         self._air_per_byte = 8.0 / p.bitrate_bps if p.bitrate_bps > 0 else 0.0
         self._inv_c = 1.0 / p.sound_speed_mps if p.propagation else 0.0
@@ -307,11 +306,6 @@ class AcousticChannel:
         self._check_agent(agent, "agent")
         self._alive[agent] = bool(alive)
         self._all_alive = bool(self._alive.all())
-
-    @property
-    def in_flight(self) -> int:
-        """Number of scheduled copies not yet delivered (the history's open operations)."""
-        return self._in_flight
 
     # ---- schedule ----------------------------------------------------------------
     def may_transmit(self, agent: int, t: float) -> bool:
@@ -461,7 +455,6 @@ class AcousticChannel:
                     rows += self._rows(heapq.heappop(pending))
                 rows.sort(key=_ROW_ORDER)
                 receivers, copies, _, corrupt, reordered, seeds = (list(c) for c in zip(*rows))
-            self._in_flight -= len(receivers)
             age = t - t_sent
             if copies is None and (plain or not (any(corrupt) or any(reordered))) \
                     and (all_alive or all([alive[r] for r in receivers])):
@@ -575,7 +568,6 @@ class AcousticChannel:
 
     def _push(self, t_del, sender, seq, receivers, copies, corrupt, reordered, seeds, packet, t_sent) -> None:
         self._counter += 1
-        self._in_flight += len(receivers)
         heapq.heappush(self._pending, (t_del, sender, seq, self._counter, receivers, copies, corrupt, reordered,
                                        seeds, packet, t_sent))
 

@@ -25,6 +25,13 @@ from faults.history import ChannelEvent, ChannelTally, Delivery, corrupt_bytes
 from bus.declare import FieldError
 from tests.faults.history_check import history_violations
 
+
+def in_flight(ch) -> int:
+    """Scheduled copies not yet delivered (the history's open operations): the reference counts
+    them, the channel holds them in its heap of batches (``AcousticChannel._push``)."""
+    return ch.in_flight if hasattr(ch, "in_flight") else sum(len(item[4]) for item in ch._pending)
+
+
 DT = 0.1
 
 
@@ -281,8 +288,8 @@ def test_delay_is_latency_plus_distance_over_1500_plus_air_time():
 def test_copies_are_not_released_before_t_deliver():
     ch = AcousticChannel(ChannelParams(latency_s=0.35), 2, np.random.default_rng(0))
     ch.send(pkt(0, 0, 0.0), 10, 0.0, ring(2))
-    assert ch.deliver(0.3)[0] == [] and ch.in_flight == 1
-    assert len(ch.deliver(0.4)[0]) == 1 and ch.in_flight == 0
+    assert ch.deliver(0.3)[0] == [] and in_flight(ch) == 1
+    assert len(ch.deliver(0.4)[0]) == 1 and in_flight(ch) == 0
 
 
 # ---- schedules -----------------------------------------------------------------------
@@ -440,9 +447,9 @@ def test_bad_arguments_are_rejected_with_named_fields():
         ch.send(pkt(0, 0, 0.0), 10, math.nan, ring(3))
     with pytest.raises(ValueError, match=r"^agent: expected an agent index in \[0, 2\], found 3$"):
         ch.may_transmit(3, 0.0)
-    assert ch.in_flight == 0  # nothing was scheduled by a rejected call
+    assert in_flight(ch) == 0  # nothing was scheduled by a rejected call
     ch.send(pkt(np.int64(1), 0, 0.0), np.int32(10), 0.0, ring(3).tolist())  # numpy integers, nested lists
-    assert ch.in_flight == 2
+    assert in_flight(ch) == 2
     with pytest.raises(TypeError):
         ChannelParams(dropuot=0.1)  # misspelt keys are not ignored
     with pytest.raises(TypeError, match="rng: expected a numpy.random.Generator"):
@@ -527,7 +534,7 @@ def test_delay_and_ordering_invariants(latency, jitter, prop, bitrate, size, dro
             # before a (tiny) send time, which a world never does
             assert d.t_deliver <= t + 1e-9 and d.age == pytest.approx(t - d.t_sent) and d.age >= -1e-9
         delivered += got
-    assert ch.in_flight == 0
+    assert in_flight(ch) == 0
     air = (8 * size / bitrate) if bitrate > 0 else 0.0
     seen = set()
     for d in delivered:
@@ -634,17 +641,17 @@ def _replay(ch, script) -> list[tuple[list, list, int]]:
             delivered, events = ch.deliver(args)
             got = [(d.receiver, d.sender, d.seq, d.t_sent, d.t_deliver, d.age, d.corrupt, d.copy, d.reordered,
                     d.corrupt_seed, d.packet.seq) for d in delivered]
-        out.append((list(events), got, ch.in_flight))
+        out.append((list(events), got, in_flight(ch)))
     return out
 
 
 def _trace(ch, script, n: int) -> list:
     """Run ``script`` on ``ch``; every event and delivery as reprs, in order."""
     out = []
-    for events, got, in_flight in _replay(ch, script):
+    for events, got, n_open in _replay(ch, script):
         out += [repr(tuple(e)) for e in events]
         out += [repr(d) for d in got]
-        out.append(in_flight)
+        out.append(n_open)
     return out
 
 
@@ -748,7 +755,7 @@ def test_the_tally_counts_the_history_and_is_the_same_without_it():
     want = _counted(history)
     assert _tallied(on.tally) == want
     assert nothing == [] and off.tally == on.tally
-    assert inboxes_off == inboxes_on and off.in_flight == on.in_flight > 0
+    assert inboxes_off == inboxes_on and in_flight(off) == in_flight(on) > 0
     assert rng_off.bit_generator.state == rng_on.bit_generator.state
     # the faults did act: every drop reason of the scenario, dead receivers at delivery time too
     assert set(want["dropped"]) == {"burst", "snr", "partition", "dead_receiver", "dead_sender"}
