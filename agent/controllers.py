@@ -206,11 +206,9 @@ class NeighbourTable:
     def __init__(self) -> None:
         self._kernel = k = neighbour_kernel()
         self._src = record_source(k.COLUMNS)
-        self.w = np.zeros((16, k.WORDS), np.int64)
-        self.f = self.w.view(np.float64)
-        self.have = np.zeros(16, bool)
-        self.recv = np.zeros(16)
-        self.held = _held(16)
+        self.w, self.have, self.recv, self.held = (np.zeros((0, k.WORDS), np.int64), np.zeros(0, bool),
+                                                   np.zeros(0), _held(0))
+        self._grow(16)
 
     def _grow(self, size: int) -> None:
         old = len(self.w)

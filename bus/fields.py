@@ -2,11 +2,10 @@
 
 The dataclasses of ``bus.messages`` (each field's ``wire`` metadata and type annotation)
 become ``STRUCTS``, one ``Struct`` (a table of ``Field``) per message and nested struct; each
-field gets one checker (``CHECKERS``), applied to what is decoded and to what is encoded:
-a bool is not an int, nor an integral float; float fields take float64, float32 and ints up
-to 2^53; floats are finite unless a field allows +inf (``diag.h``). A failed check raises
-``Bad``, whose path the codecs (``bus.schema``, ``bus.inbox``) extend field by field and turn
-into one ``SchemaError`` worded ``"<path>: expected X, found Y"``.
+field gets one checker (``CHECKERS``, the number rules of bus/SCHEMA.md §3), applied to what is
+decoded and to what is encoded. A failed check raises ``Bad``, whose path the codecs
+(``bus.schema``, ``bus.inbox``) extend field by field and turn into one ``SchemaError`` worded
+``"<path>: expected X, found Y"``.
 """
 
 from __future__ import annotations

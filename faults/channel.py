@@ -100,8 +100,7 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
     for w, win in enumerate(p.partitions):
         wpath = f"{path}.partitions[{w}]"
         if not isinstance(win, PartitionWindow):
-            raise FieldError(wpath, "a PartitionWindow", win)
-        check(win, wpath)
+            raise FieldError(wpath, "a PartitionWindow", win)  # its fields: check(params) above
         if not win.t_end_s > win.t_start_s:
             raise FieldError(f"{wpath}.t_end_s", f"> t_start_s = {win.t_start_s:g}", win.t_end_s)
         seen: dict[int, str] = {}
