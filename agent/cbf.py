@@ -235,11 +235,6 @@ def ray_limit(ax: float, ay: float, b: float, vel: tuple, u_max: float) -> float
     return min(b, max(alpha, 0.0))
 
 
-def edge_distances(px: float, py: float, domain) -> tuple:
-    xmin, ymin, xmax, ymax = domain
-    return px - xmin, xmax - px, py - ymin, ymax - py
-
-
 def spanning_tree(ids, points, previous=frozenset(), hysteresis: float = 0.0) -> frozenset:
     """The edges (frozensets of two ids) of a minimum spanning tree of ``points`` (n, 2) (m) with
     ``ids``, edge weight the distance less ``hysteresis`` (m) for the edges in ``previous``. Prim's
@@ -319,8 +314,9 @@ def boundary_rows(f, keep, px, py, vx, vy, _=None):
     if f.domain is None:
         return []
     u_max, margin, k1, k2 = f.u_max, f.safety.margin_m, f.safety.k1, f.safety.k2
+    xmin, ymin, xmax, ymax = f.domain
     return [_ready(ident, _edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2))
-            for (ident, nx, ny), dist in zip(EDGES, edge_distances(px, py, f.domain)) if keep(ident, dist)]
+            for (ident, nx, ny), dist in zip(EDGES, (px - xmin, xmax - px, py - ymin, ymax - py)) if keep(ident, dist)]
 
 
 def link_rows(f, keep, px, py, vx, vy, neighbours):

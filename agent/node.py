@@ -5,20 +5,12 @@
 query (so a restarted agent can join with only the run id and an endpoint) and checked against its
 digest, the controller built from it as ``inproc`` does, the subscribers, *then* the liveliness
 token ``auvswarm/v1/<run>/alive/<id>`` (docs/zenoh.md: a put sent before the subscription has
-propagated is lost), and one ``asyncio.TaskGroup``:
-
-- ``control``: on a control thread blocking in a Zenoh channel (``bus.session.subscribe_blocking``:
-  no Python on Zenoh's threads, no event-loop hop), decode each observation,
-  ``agent.setup.step_timed``, publish the command. Lockstep: FIFO, one command per observation;
-  realtime: only the newest observation waits (``latest=True``);
-- ``watch_world``: exit when the world's token disappears for ``WORLD_GRACE_S`` or never appears
-  within the join timeout;
-- ``watch_parent``: exit when the parent process changes, polled every ``PARENT_POLL_S`` (on
-  Linux the kernel also ends the agent with its parent: ``agent.cliargs.die_with_parent``);
-- ``watch_stop``: exit on the world's ``stop`` message.
-
-SIGINT/SIGTERM end the group too. On the way out the agent sends ``bye``, undeclares its token
-and closes the session. Exit codes: 0 stop or signal, 1 startup/config error, 3 world or parent lost.
+propagated is lost), and one ``asyncio.TaskGroup`` of ``_Node.control`` on a control thread
+blocking in a Zenoh channel (``bus.session.subscribe_blocking``: no Python on Zenoh's threads, no
+event-loop hop), ``_watch_world``, ``_watch_parent`` (on Linux the kernel also ends the agent with
+its parent: ``agent.cliargs.die_with_parent``) and ``_watch_stop``; SIGINT/SIGTERM end it too. On
+the way out the agent sends ``bye``, undeclares its token and closes the session. Exit codes: 0 stop
+or signal, 1 startup/config error, 3 world or parent lost.
 """
 
 from __future__ import annotations
@@ -213,9 +205,10 @@ class _Node:
         self.cmd_pub.put_bytes(data)
 
     def control(self, obs_sub) -> None:
-        """On the control thread: step on every observation ``obs_sub`` (a
-        ``BlockingSubscription``: FIFO in lockstep, newest only in realtime) hands over that is
-        newer than the last one stepped, until it is closed."""
+        """On the control thread: decode, step (``agent.setup.step_timed``) and publish the command
+        of every observation ``obs_sub`` (a ``BlockingSubscription``: FIFO in lockstep, one command
+        per observation; newest only in realtime) hands over that is newer than the last one
+        stepped, until it is closed."""
         self.control_thread = threading.current_thread()
         while True:
             try:
@@ -257,7 +250,8 @@ async def _in_thread(fn, *args, name: str) -> threading.Thread:
 
 async def _watch_world(session, keys: RunKeys, timeout_s: float) -> None:
     """Exit when the world's token disappears for longer than ``WORLD_GRACE_S`` (a thawed
-    agent whose link expired sees it go and come back within ~20 ms while it reconnects)."""
+    agent whose link expired sees it go and come back within ~20 ms while it reconnects) or
+    never appears within ``timeout_s``."""
     alive: bool | None = None
     with watch_liveliness(session, keys.alive_world) as sub:
         while True:
@@ -274,12 +268,14 @@ async def _watch_world(session, keys: RunKeys, timeout_s: float) -> None:
 
 
 async def _watch_parent(parent_pid: int) -> None:
+    """Exit when the parent process changes, polled every ``PARENT_POLL_S``."""
     while True:
         await asyncio.sleep(PARENT_POLL_S)
         _check_parent(parent_pid)
 
 
 async def _watch_stop(stop_sub) -> None:
+    """Exit on the world's ``stop`` message."""
     async for rec in stop_sub:
         try:
             msg = schema.decode(rec.payload)

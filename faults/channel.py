@@ -399,11 +399,10 @@ class AcousticChannel:
             ends = np.cumsum(np.bincount(d_row, minlength=m)).tolist()
             d_col = d_col.tolist()
             start = 0
-            for i, (sender, seq, end) in enumerate(zip(senders, seqs, ends)):
+            for sender, seq, end in zip(senders, seqs, ends):
                 events.append(ChannelEvent("send", t_send, sender, -1, seq, t_send))
-                if end > start:
-                    events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
-                                   for r, c in zip(d_col[start:end], d_code[start:end])])
+                events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
+                               for r, c in zip(d_col[start:end], d_code[start:end])])
                 start = end
         else:
             codes = reason[reason >= 0]

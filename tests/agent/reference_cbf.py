@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from agent.cbf import (EDGES, Rows, _direction, _edge_row, _inter_auv_b, _inter_auv_h, _link_row, _obstacle_row,
-                       _velocity_row, braking_split, edge_distances)
+                       _velocity_row, braking_split)
 from agent.errors import SafetyError
 
 
@@ -94,8 +94,9 @@ def boundary_rows(p_i, v_i, domain, *, u_max: float, margin: float, k1: float, k
     """Domain-edge HOCBF rows, one per edge of ``domain`` = (xmin, ymin, xmax, ymax), in the order
     x_min, x_max, y_min, y_max (Eq. 46 with L_f^2 h_e = 0)."""
     (px, py), (vx, vy) = _points(p_i)[0], _points(v_i)[0]
+    xmin, ymin, xmax, ymax = domain
     return _as_rows([_edge_row(nx, ny, d, vx, vy, u_max, margin, k1, k2)
-                     for (_, nx, ny), d in zip(EDGES, edge_distances(px, py, domain))])
+                     for (_, nx, ny), d in zip(EDGES, (px - xmin, xmax - px, py - ymin, ymax - py))])
 
 
 def velocity_row(v_i, *, v_max: float, u_max: float, lambda3: float, dt: float = 0.0) -> Rows:
