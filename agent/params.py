@@ -48,12 +48,9 @@ class SafetyParams:
 
 @dataclass(frozen=True, slots=True)
 class FailsafeParams:
-    """The failsafe contract of the run's engine, which every agent may rely on (README "The
-    failsafe", bus/SCHEMA.md §9): a vehicle flies a command for at most ``hold_s`` from the tick
-    the world first applies it; from then on, until a new command arrives, it brakes at full
-    box authority, ``clip(-v / step_s, -u_max, u_max)`` per axis (``agent.qp.braking_command``),
-    to a stop, and holds station. Set by the world (``world.truth.sim.agent_setups``), not a scenario
-    section."""
+    """The failsafe contract of the run's engine, which every agent may rely on (docs/failsafe.md,
+    bus/SCHEMA.md §9): a command flown for at most ``hold_s``, then braking at full box authority
+    to a stop. Set by the world (``world.truth.sim.agent_setups``), not a scenario section."""
 
     hold_s: float = declare(0.1, "longest a command is flown from the tick it first applies (inproc, lockstep: one control step; realtime: run.failsafe_hold_s)", "s", min=0.0, min_exclusive=True)
     step_s: float = declare(0.1, "the world's tick: the zero-order hold of every command, the failsafe's included", "s", min=0.0, min_exclusive=True)
@@ -70,10 +67,8 @@ NOMINALS = ("paper", "smooth")  # the nominal law of Eq. 38 or its velocity-refe
 class AgentParams:
     """Controller parameters shared by the swarm (Eq. 38, Remark 2, Sec. 5.3).
 
-    ``workload_unit_m2``: the controller measures workloads T_i in units of this many
-    m^2 of phi-weighted area. 929.79 m^2 makes the paper's steady state
-    R* = integral(phi) / (sum(E) * unit) = 908 (Fig. 3a) with the paper's phi and E.
-    """
+    ``workload_unit_m2``: workloads T_i in units of this many m^2 of phi-weighted area; 929.79 m^2
+    makes the paper's steady state R* = integral(phi) / (sum(E) unit) = 908 (Fig. 3a)."""
 
     controller: str = declare("proposed", "control law", "", choices=CONTROLLER_KINDS)
     kp: float = declare(0.5, "proportional gain k_p (Eq. 38)", "", min=0.0)
