@@ -19,7 +19,7 @@ import re
 import signal
 import sys
 from collections.abc import Callable
-from typing import NoReturn
+from typing import Any, NoReturn
 
 __all__ = ["ArgParser", "integer", "number", "checked", "die_with_parent", "EXIT_USAGE"]
 
@@ -60,38 +60,34 @@ class ArgParser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
-def integer(lo: int | None = None) -> Callable[[str], int]:
-    """An argparse type: an integer (>= ``lo``)."""
-    want = "an integer" if lo is None else f"an integer >= {lo}"
+def _typed(name: str, convert: Callable, want: str, ok: Callable, shown: Callable) -> Callable[[str], Any]:
+    """An argparse type named ``name``: ``convert(text)`` where that works and is ``ok``, else
+    ``expected <want>, found <the text quoted, or shown(value, text)>``."""
 
-    def parse(text: str) -> int:
+    def parse(text: str):
         try:
-            v = int(text)
+            v = convert(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {want}, found {text!r}") from None
-        if lo is not None and v < lo:
-            raise argparse.ArgumentTypeError(f"expected {want}, found {v}")
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {want}, found {shown(v, text)}")
         return v
 
-    parse.__name__ = "integer"
+    parse.__name__ = name
     return parse
+
+
+def integer(lo: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer (>= ``lo``)."""
+    return _typed("integer", int, "an integer" if lo is None else f"an integer >= {lo}",
+                  lambda v: lo is None or v >= lo, lambda v, text: v)
 
 
 def number(lo: float | None = None, *, exclusive: bool = True) -> Callable[[str], float]:
     """An argparse type: a finite number (> ``lo``, or >= with ``exclusive=False``)."""
-    want = "a finite number" + ("" if lo is None else f" {'>' if exclusive else '>='} {lo:g}")
-
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {want}, found {text!r}") from None
-        if not math.isfinite(v) or (lo is not None and (v < lo or (exclusive and v == lo))):
-            raise argparse.ArgumentTypeError(f"expected {want}, found {text}")
-        return v
-
-    parse.__name__ = "number"
-    return parse
+    return _typed("number", float, "a finite number" + ("" if lo is None else f" {'>' if exclusive else '>='} {lo:g}"),
+                  lambda v: math.isfinite(v) and not (lo is not None and (v < lo or (exclusive and v == lo))),
+                  lambda v, text: text)
 
 
 def checked(check: Callable[[str], str]) -> Callable[[str], str]:

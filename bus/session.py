@@ -387,16 +387,12 @@ class ConfigServer(_Declared):
         query.reply(self.key_expr, self.payload)
 
 
-def _query_blocking(session: zenoh.Session, key: str, timeout_s: float) -> bytes | None:
-    for reply in session.get(key, timeout=timeout_s):
-        if reply.ok is not None:
-            return reply.ok.payload.to_bytes()
-    return None
-
-
 async def query_bytes(session: zenoh.Session, key: str, *, timeout_s: float = 2.0) -> bytes | None:
     """The first reply's payload to a query on ``key`` (``None``: no reply within
     ``timeout_s``). The blocking get runs in a worker thread."""
-    return await asyncio.to_thread(_query_blocking, session, key, timeout_s)
+    def first() -> bytes | None:  # in the worker thread: the get blocks
+        return next((r.ok.payload.to_bytes() for r in session.get(key, timeout=timeout_s) if r.ok is not None), None)
+
+    return await asyncio.to_thread(first)
 
 
