@@ -443,11 +443,9 @@ class _compile_lock:
 
 
 def _cell(px, py, r, pn, rn, density, dom, mode, obs) -> LocalCell:
-    """The one cell function behind ``local_cell`` and ``partition``
-    (validated input; ``pn``, ``rn``, ``obs`` float64 arrays in C order). The kernel's output
-    vector: header (status, workload, area, centroid, p_i, #segments, #arcs, #ignored,
-    #neighbours), force (m + 1, 2), pieces, ignored and neighbour indices; position, centroid
-    and force are read-only views of it."""
+    """The one cell function behind ``local_cell`` and ``partition`` (validated input; ``pn``, ``rn``,
+    ``obs`` float64 arrays in C order). Position, centroid and force are read-only views of the
+    kernel's output vector (its layout: agent/_coverage_kernel.py, ``HEADER`` and ``cell``)."""
     out = (_kernel_fn or load_kernel())(mode == "full", px, py, r, dom, pn, rn, obs, density._kparams)
     if out[0] != 0.0:  # an invalid neighbour (only local_cell's input can have one): name it
         _check_points("neighbour_positions", pn)

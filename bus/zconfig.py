@@ -203,10 +203,9 @@ def _log_in(cfg: zenoh.Config, identity: Identity, name: str, endpoints: list[st
 
 def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Sequence[str] = (),
                   lease_ms: int = DEFAULT_LEASE_MS, low_latency: bool = False) -> zenoh.Config:
-    """The world's session: router mode listening on ``listen`` (e.g.
-    ``[loopback_endpoint(port)]`` or ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally
-    also connecting to other routers; scouting off; link lease ``lease_ms``;
-    ``low_latency``: offer Zenoh's low-latency transport (see ``_base``).
+    """The world's session (``_base``: scouting off, link lease ``lease_ms``, ``low_latency``
+    offered): router mode listening on ``listen`` (e.g. ``[loopback_endpoint(port)]`` or
+    ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally also connecting to other routers.
 
     ``auth``: authenticate and authorise every session (``RouterAuth``; with a TLS world
     identity the ``tls/...`` endpoints require mutual TLS). ``None`` admits anyone to
@@ -232,9 +231,8 @@ def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Se
 
 def client_config(*, connect: Sequence[str], identity: Identity | None, lease_ms: int = DEFAULT_LEASE_MS,
                   low_latency: bool = False) -> zenoh.Config:
-    """An agent's (or a tool's) session: client mode connecting to ``connect`` (the world's
-    endpoint, e.g. ``tcp/HOST:PORT``); scouting off; link lease ``lease_ms``;
-    ``low_latency``: ask for Zenoh's low-latency transport (see ``_base``).
+    """An agent's (or a tool's) session (``_base``: scouting off, link lease ``lease_ms``,
+    ``low_latency`` asked for): client mode connecting to ``connect`` (the world's endpoint).
 
     ``identity``: the run identity to log in with (``bus.credentials.load_identity``; with
     TLS material the session presents its certificate and trusts only the run's world CA);

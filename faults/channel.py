@@ -425,7 +425,7 @@ class AcousticChannel:
         either way). Draws no random numbers.
         """
         batches, events = self.deliver_batches(t)
-        return [d for b in batches for d in b.deliveries()], events
+        return [b.delivery(j) for b in batches for j in range(len(b.receivers))], events
 
     def deliver_batches(self, t: float) -> tuple[list[DeliveryBatch], list[ChannelEvent]]:
         """``deliver(t)`` with the deliveries grouped by packet: one ``DeliveryBatch`` per run

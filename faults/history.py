@@ -149,9 +149,6 @@ class DeliveryBatch:
                         self.corrupt[j], 0 if self.copies is None else self.copies[j], self.reordered[j],
                         self.seeds[j])
 
-    def deliveries(self) -> list[Delivery]:
-        return [self.delivery(j) for j in range(len(self.receivers))]
-
 
 def corrupt_bytes(data: bytes, rng: np.random.Generator, *, max_flips: int = 4) -> bytes:
     """Flip between 1 and ``max_flips`` bytes of ``data`` (XOR with non-zero masks at
