@@ -111,19 +111,12 @@ class Layout:
                 vals = (a if kind == "int" else f)[first + (axis or 0)::self.words].tolist()
                 culprit(vals, key, check, axis)
 
-    def unpack(self, n: int, data: bytes) -> list:
-        """The values of n records, column by column (a vec2 column as (x, y) tuples; ``of``
-        first when the records have it); unchecked: the caller checked them."""
-        words = self.packer(n).unpack(data)
-        w = self.words
-        out = [words[0::w]] if self.of else []
-        for _, _, kind, first, *_ in self.columns:
-            out.append(list(zip(words[first::w], words[first + 1::w])) if kind == "vec2" else words[first::w])
-        return out
-
     def rows(self, n: int, data: bytes, *extra: Any) -> list:
-        """The n records as ``self.row`` tuples (without ``of``), ``extra`` columns appended."""
-        cols = self.unpack(n, data)[1 if self.of else 0:]
+        """The n records as ``self.row`` tuples (without ``of``; a vec2 as an (x, y) tuple), ``extra``
+        columns appended; unchecked: the caller checked them."""
+        words, w = self.packer(n).unpack(data), self.words
+        cols = [list(zip(words[first::w], words[first + 1::w])) if kind == "vec2" else words[first::w]
+                for _, _, kind, first, *_ in self.columns]
         return list(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols, *extra)))
 
     # -- packing checked rows -------------------------------------------------------------------
