@@ -130,12 +130,10 @@ def describe(tp: Any, meta: dict, plural: bool = False) -> str:
         return "tables" if plural else "a table"
     if origin is tuple:
         args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            inner = describe(args[0], meta, plural=True)
-            return f"lists of {inner}" if plural else f"a list of {inner}"
-        same = bool(args) and all(a is args[0] for a in args)
-        inner = describe(args[0], meta, plural=True) if same else "values"
-        return f"lists of {len(args)} {inner}" if plural else f"a list of {len(args)} {inner}"
+        var = len(args) == 2 and args[1] is Ellipsis  # tuple[X, ...]: any length
+        inner = describe(args[0], meta, plural=True) if var or (args and all(a is args[0] for a in args)) else "values"
+        count = "" if var else f"{len(args)} "
+        return f"lists of {count}{inner}" if plural else f"a list of {count}{inner}"
     if tp in _NOUNS:
         one, many = _NOUNS[tp]
         if tp is str and meta.get("choices"):
@@ -231,14 +229,10 @@ def convert(tp: Any, value: Any, path: str, meta: dict) -> Any:
         return build(tp, value, path)
     if origin is tuple:
         args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
+        var = len(args) == 2 and args[1] is Ellipsis
+        if not isinstance(value, (list, tuple)) or (not var and len(value) != len(args)):
             raise _fail(path, tp, meta, value)
-        if len(args) == 2 and args[1] is Ellipsis:
-            elems = [args[0]] * len(value)
-        else:
-            if len(value) != len(args):
-                raise _fail(path, tp, meta, value)
-            elems = list(args)
+        elems = [args[0]] * len(value) if var else list(args)
         return tuple(convert(et, v, f"{path}[{i}]", meta) for i, (et, v) in enumerate(zip(elems, value)))
     if tp is bool:
         if isinstance(value, bool):
@@ -249,10 +243,8 @@ def convert(tp: Any, value: Any, path: str, meta: dict) -> Any:
             raise _fail(path, tp, meta, value)
         return int(value)
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _fail(path, tp, meta, value)
-        x = float(value)
-        if not math.isfinite(x) or not _in_range(x, meta):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(x := float(value)) \
+                or not _in_range(x, meta):
             raise _fail(path, tp, meta, value)
         return x
     if tp is str:
