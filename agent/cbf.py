@@ -28,6 +28,7 @@ Conventions where the paper leaves a gap (all conservative; docs/mathematics.md,
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -78,24 +79,20 @@ def _show(x):  # the found value in an error message; field names are format str
 
 def _pair(x, name: str, k: int = 0) -> tuple[float, float]:
     """(x0, x1) as floats from a finite pair (tuple, list, array of shape (2,))."""
-    try:
+    with contextlib.suppress(TypeError, ValueError):
         a, b = x
         a, b = float(a), float(b)
         if math.isfinite(a) and math.isfinite(b) and type(x) is not str:
             return a, b
-    except (TypeError, ValueError):
-        pass
     raise SafetyError(f"{name.format(k)}: expected a finite (x, y) pair, found {_show(x)!r}")
 
 
 def _number(x, name: str, k: int = 0, positive: bool = False) -> float:
     """A finite number >= 0 (m), or with ``positive`` a number > 0 (``inf`` allowed)."""
-    try:
+    with contextlib.suppress(TypeError, ValueError):
         y = float(x)
         if (y > 0.0 and not math.isnan(y)) if positive else (math.isfinite(y) and y >= 0.0):
             return y
-    except (TypeError, ValueError):
-        pass
     raise SafetyError(f"{name.format(k)}: expected {'a number > 0' if positive else 'a finite number >= 0'}, "
                       f"found {_show(x)!r}")
 

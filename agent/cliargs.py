@@ -12,6 +12,7 @@ argument's name).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import math
 import os
@@ -112,12 +113,10 @@ def prctl(option: int, arg) -> None:
     """Linux ``prctl(option, arg)``; nothing elsewhere or where it fails."""
     if not sys.platform.startswith("linux"):
         return
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         import ctypes
 
         ctypes.CDLL(None, use_errno=True).prctl(option, arg, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
 
 
 def die_with_parent(parent_pid: int) -> None:

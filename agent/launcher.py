@@ -253,11 +253,9 @@ class Launcher:
 
     def __init__(self, run_id: str, *, ready_timeout_s: float):
         self.ready_timeout_s = ready_timeout_s
-        env = dict(os.environ)
-        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        # OPENBLAS_NUM_THREADS: set by preload before numpy loads, for the launcher and its children
         self.proc = subprocess.Popen([sys.executable, "-m", "agent.launcher", "--parent", str(os.getpid()),
-                                      "--run", run_id], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     close_fds=True, env=env)
+                                      "--run", run_id], stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True)
         self.pid = self.proc.pid
         os.set_blocking(self.proc.stdout.fileno(), False)
         self.children: dict[int, Child] = {}

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import os
 import signal
@@ -237,10 +238,8 @@ async def _in_thread(fn, *args, name: str) -> threading.Thread:
             fn(*args)
         except BaseException as e:  # handed to the task group
             exc = e
-        try:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody is waiting any more
             loop.call_soon_threadsafe(settle, exc)
-        except RuntimeError:  # the loop is closed: nobody is waiting any more
-            pass
 
     th = threading.Thread(target=target, name=name, daemon=True)
     th.start()

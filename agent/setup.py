@@ -14,6 +14,7 @@ stream, ``SeedSequence(entropy, spawn_key=spawn_key + (n - 1,))``, the same chil
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -200,10 +201,8 @@ def _value(x: object, tp, path: str):
         raise SetupError(f"{path}: expected one of {', '.join(map(repr, args))}, found {x!r}")
     if args:  # a union: the first member that takes it
         for member in args:
-            try:
+            with contextlib.suppress(SetupError):
                 return _value(x, member, path)
-            except SetupError:
-                pass
         raise SetupError(f"{path}: expected {' or '.join(getattr(a, '__name__', repr(a)) for a in args)}, "
                          f"found {x!r}")
     return _typed(x, tp, path)

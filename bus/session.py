@@ -165,10 +165,8 @@ class Subscription(_Declared):
         q.append(self._item(sample))
         if not self._wake_pending:
             self._wake_pending = True
-            try:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nobody is listening any more
                 self._loop.call_soon_threadsafe(self._wake)
-            except RuntimeError:  # the loop is closed: nobody is listening any more
-                pass
 
     def _wake(self) -> None:  # event loop
         self._wake_pending = False
