@@ -208,10 +208,8 @@ class Child:
         self.returncode: int | None = None
         self._pidfd: int | None = None
         if hasattr(os, "pidfd_open"):
-            try:
+            with contextlib.suppress(OSError):  # already gone: its exit line is on the way
                 self._pidfd = os.pidfd_open(pid)
-            except OSError:
-                self._pidfd = None  # already gone: its exit line is on the way
 
     def poll(self) -> int | None:
         if self.returncode is None:

@@ -22,8 +22,7 @@ every number of the field, also the elements of a list; ``choices`` applies to s
 A violation raises :class:`FieldError`, whose message names the key path, the expected and
 the found value: ``faults.channel.dropout: expected a number in [0, 1], found 1.5``.
 
-It imports nothing but the standard library, so every package may use it: `faults/` imports
-no other module of `bus/` (docs/architecture.md, "Layers"; tests/test_layers.py).
+It imports only the standard library, so every package may use it (docs/architecture.md, "Layers").
 """
 
 from __future__ import annotations
@@ -272,10 +271,8 @@ def build(cls: type, mapping: dict, path: str = "") -> Any:
             raise FieldError(join(path, name), describe(types_[name], dict(f.metadata)), None)
     try:
         return cls(**kwargs)
-    except FieldError:
-        raise
     except (TypeError, ValueError) as err:
-        if hasattr(err, "key"):  # an error of a layer above that names its own key
+        if hasattr(err, "key"):  # a FieldError, or an error of a layer above that names its own key
             raise
         raise FieldError(path, "", None, message=f"{path or cls.__name__}: {err}") from err
 

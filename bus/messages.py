@@ -1,13 +1,8 @@
-"""Typed, frozen message types exchanged between the world and the agents.
-
-These are the domain values every layer shares. They are plain Python (floats, ints,
-tuples): no numpy, no msgpack, no zenoh. Each field also declares its wire form
-(``wire``: the short msgpack key, the unit, the meaning and the checks), and ``MESSAGES``
-names the message types; ``bus.schema`` derives the codec and the tables of
-``bus/SCHEMA.md`` from these declarations alone.
-
-Vectors are ``(x, y)`` tuples of floats in metres (positions), m/s (velocities) and
-m/s^2 (accelerations). Times are simulated seconds.
+"""Typed, frozen message types exchanged between the world and the agents: the domain values every
+layer shares, plain Python (floats, ints, tuples; no numpy, msgpack or zenoh). Each field also
+declares its wire form (``wire``: the short msgpack key, the unit, the meaning and the checks), and
+``MESSAGES`` names the message types; ``bus.schema`` derives the codec and the tables of
+``bus/SCHEMA.md`` from these declarations alone. Vectors (``(x, y)`` tuples) and times: bus/SCHEMA.md §3.
 """
 
 from __future__ import annotations
