@@ -290,13 +290,12 @@ class Controller:
         self.kind = config.agent.controller
         self._rng = rng
         self._table = NeighbourTable()
-        # the kernel's beliefs parameters (agent/_neighbour_kernel.py P_*: predict, robust,
-        # horizon, timeout, acc = sqrt(2) u_max (the staleness margin's), v_max, u_max, release)
+        # the kernel's beliefs parameters, in the order of agent/_neighbour_kernel.py P_* (acc = sqrt(2) u_max)
         a, veh = config.agent, config.vehicle
         self._belief_params = np.array([float(a.predict or a.robust), float(a.robust), a.predict_horizon_s,
                                         a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
                                         veh.u_max_mps2, a.margin_release_mps], np.float64)
-        self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
+        self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbour_columns
         # Q is a safe set of the controllers with the safety layer only (Sec. 5.3)
         keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
         self._filter = SafetyFilter(config.vehicle, config.safety, domain=config.domain if keep_in else None)

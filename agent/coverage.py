@@ -21,6 +21,7 @@ centroid the agent's position.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from dataclasses import dataclass, field
@@ -414,32 +415,27 @@ def load_kernel():
     return _kernel_fn
 
 
-class _compile_lock:
+@contextlib.contextmanager
+def _compile_lock(directory):
     """Exclusive flock on __pycache__/_coverage_kernel.lock next to the kernel (no lock where
     that is not possible: the compile is still safe, numba writes its cache atomically)."""
+    path = os.path.join(directory, "__pycache__", "_coverage_kernel.lock")
+    fd = None
+    try:
+        import fcntl
 
-    def __init__(self, directory):
-        self.path = os.path.join(directory, "__pycache__", "_coverage_kernel.lock")
-        self.fd = None
-
-    def __enter__(self):
-        try:
-            import fcntl
-
-            os.makedirs(os.path.dirname(self.path), exist_ok=True)
-            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
-            fcntl.flock(self.fd, fcntl.LOCK_EX)
-        except (ImportError, OSError):
-            if self.fd is not None:
-                os.close(self.fd)
-            self.fd = None
-        return self
-
-    def __exit__(self, *exc):
-        if self.fd is not None:
-            os.close(self.fd)  # releases the lock
-            self.fd = None
-        return False
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    except (ImportError, OSError):
+        if fd is not None:
+            os.close(fd)
+        fd = None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
 
 
 def _cell(px, py, r, pn, rn, density, dom, mode, obs) -> LocalCell:

@@ -78,14 +78,13 @@ class Publisher:
 
 
 def command_publisher(session: zenoh.Session, key: str) -> Publisher:
-    """Reliable control traffic (commands, lockstep observations, lifecycle): congestion
-    control BLOCK, priority REAL_TIME (one priority, so these keep their order)."""
+    """Reliable control traffic (commands, lockstep observations, lifecycle; bus/SCHEMA.md §1, QoS)."""
     return Publisher(session, key, zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME)
 
 
 def state_publisher(session: zenoh.Session, key: str) -> Publisher:
-    """A state stream where only the latest value matters (real-time observations):
-    congestion control DROP, priority DATA_HIGH. Pair with ``subscribe_blocking(latest=True)``."""
+    """A state stream where only the latest value matters (real-time observations; bus/SCHEMA.md §1,
+    QoS). Pair with ``subscribe_blocking(latest=True)``."""
     return Publisher(session, key, zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH)
 
 
