@@ -153,13 +153,12 @@ class Subscription(_Declared):
         self._wake_pending = False
         self._closed = False
         self._q: collections.deque = collections.deque(maxlen=maxlen)
-        self._maxlen = maxlen
         self._item = item
         self.dropped = 0
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, schedule, return
         q = self._q
-        if self._maxlen is not None and len(q) >= self._maxlen:
+        if q.maxlen is not None and len(q) >= q.maxlen:
             self.dropped += 1
         q.append(self._item(sample))
         if not self._wake_pending:
