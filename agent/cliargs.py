@@ -1,7 +1,6 @@
-"""Command-line parsing shared by the entry points (``python -m agent``, ``auvswarm``,
-``python -m world``): bad input is one line naming the argument, the expected and the
-found value, and exit code 2; never a usage dump or a traceback. And ``die_with_parent``,
-the ``--parent`` option's kernel side.
+"""Command-line parsing shared by the entry points (``python -m agent``, ``auvswarm``, ``python -m
+world``): bad input is one line and exit code 2 (docs/cli.md). And ``die_with_parent``, the
+``--parent`` option's kernel side.
 
 ``ArgParser`` is ``argparse.ArgumentParser`` with that ``error``; its subparsers inherit it.
 The value types (``integer``, ``number``, ``checked``) word their failures

@@ -12,5 +12,4 @@ class CoverageError(ValueError):
 
 
 class SafetyError(ValueError):
-    """Bad input to the safety layer (``agent.safety.SafetyFilter``, the row functions of ``agent.cbf``);
-    the message names the argument or field, the expected and the found value."""
+    """Bad input to the safety layer (``agent.safety.SafetyFilter``, the row functions of ``agent.cbf``)."""

@@ -4,7 +4,7 @@
                                        -u_max <= u_x, u_y <= u_max (Table 1, per axis),  δ >= 0,
 
 with x = (u_x, u_y, δ), ``p = safety.slack_penalty``. The collision rows carry the slack with their
-weight ``w_k`` (agent/safety.py, "One slack, weighted"), the velocity row with w = 0 (hard); the
+weight ``w_k`` (agent/safety.py, the conventions), the velocity row with w = 0 (hard); the
 link stage (agent/safety.py, "Link rows") solves a QP of the same form with its own rows.
 
 **Solver.** DAQP (Arnström, Bemporad and Axehill, IEEE TAC 2022), a dual active-set method for

@@ -1,8 +1,6 @@
-"""Who may join a run (docs/security.md "What it is made of"): per-run identities (``world``,
-``agent-<k>``, ``observer``; their access rules: ``bus.zconfig.run_access_control``), their JSON
-files (mode 0600 in directories of mode 0700), the router's user/password dictionary and, with
-TLS, the run's two certificate authorities (ECDSA P-256 via ``cryptography``; their keys are
-never written): the world CA signs only the world's certificate, the client CA the others'."""
+"""Who may join a run (docs/security.md "What it is made of"): per-run identities (their access
+rules: ``bus.zconfig.run_access_control``), their JSON files, the router's user/password dictionary
+and, with TLS, the run's two certificate authorities (ECDSA P-256 via ``cryptography``)."""
 
 from __future__ import annotations
 
@@ -207,7 +205,7 @@ class RunCredentials:
 
 
 def _tls_material(users: list[str]) -> dict[str, Tls]:
-    """A world CA for the ``world`` certificate, a client CA for the others (module docstring)."""
+    """A world CA that signs only the ``world`` certificate, a client CA the others' (their keys never written)."""
     try:
         from cryptography import x509
         from cryptography.hazmat.primitives import hashes, serialization
