@@ -1,9 +1,7 @@
 """The channel's history (docs/channel.md "Fault testing"): its events, their tally and the
 deliveries ``AcousticChannel.deliver`` hands out (the Jepsen-style check of a history is the tests'
-oracle, tests/faults/history_check.py).
-
-An event is a named tuple, made once per receiver copy and stored by the recorder as the row it
-already is (world/truth/recording.py); why not a dataclass: docs/channel.md "Fault testing".
+oracle, tests/faults/history_check.py). An event is a named tuple, made once per receiver copy (why:
+``deliveries_of``) and stored by the recorder as the row it already is (world/truth/recording.py).
 """
 
 from __future__ import annotations
