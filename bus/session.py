@@ -320,14 +320,12 @@ def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbo
 
 
 class BlockingSubscription(_Declared):
-    """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()``
-    blocks (GIL released) until the next ``Received`` and raises ``SubscriptionClosed``
-    once the subscription (or its session) is closed. No Python runs on Zenoh's threads:
-    samples wait in a Zenoh FIFO channel of ``capacity`` (when it is full, Zenoh's receive
-    thread waits: size it above the messages in flight); with ``latest`` in a ring of
-    ``capacity`` that drops the oldest instead (capacity 1: ``recv()`` returns the newest
-    sample not yet received; a state stream). ``close()`` may be called from another thread
-    and wakes a blocked ``recv()``."""
+    """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()`` blocks (GIL
+    released) until the next ``Received`` and raises ``SubscriptionClosed`` once the subscription (or
+    its session) is closed, also by ``close()`` from another thread. No Python runs on Zenoh's
+    threads: samples wait in a Zenoh FIFO channel of ``capacity`` (when full, Zenoh's receive thread
+    waits: size it above the messages in flight), with ``latest`` in a ring that drops the oldest
+    (capacity 1: the newest sample not yet received; docs/zenoh.md, "Threads and asyncio")."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, capacity: int = 1024, latest: bool = False):
         handler = zenoh.handlers.RingChannel(capacity) if latest else zenoh.handlers.FifoChannel(capacity)

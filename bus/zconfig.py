@@ -220,10 +220,9 @@ def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Se
         _log_in(cfg, auth.world, "listen", listen, listening=True, dictionary_file=auth.dictionary_file)
         cfg.insert_json5("access_control", json.dumps(auth.access_control))
     cfg.insert_json5("listen/endpoints", json.dumps(listen))
-    cfg.insert_json5("transport/unicast/accept_pending", str(ROUTER_ACCEPT_PENDING))
-    cfg.insert_json5("transport/unicast/max_sessions", str(ROUTER_MAX_SESSIONS))
-    cfg.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
-    cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))
+    for key, value in (("accept_pending", ROUTER_ACCEPT_PENDING), ("max_sessions", ROUTER_MAX_SESSIONS),
+                       ("accept_timeout", ACCEPT_TIMEOUT_MS), ("open_timeout", OPEN_TIMEOUT_MS)):
+        cfg.insert_json5(f"transport/unicast/{key}", str(value))
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(_endpoints("connect", connect)))
     return cfg
