@@ -245,14 +245,13 @@ def _check_domain(domain):
     return d
 
 
-def _check_mode(mode):
+def _check_setting(mode, density, domain):
+    """The checks every cell function starts with: ``mode``, ``density``, then ``domain`` (returned)."""
     if mode not in MODES:
         raise _fail("mode", "one of 'sensing', 'full'", repr(mode))
-
-
-def _check_density(density):
     if not isinstance(density, GaussianMixture):
         raise _fail("density", "a GaussianMixture", type(density).__name__)
+    return _check_domain(domain)
 
 
 def _array(arg, value):
@@ -335,9 +334,7 @@ def local_cell(p_i, r_i: float, neighbour_positions, neighbour_radii, density: G
     neighbours i knows (any superset of the relevant ones), ``density`` phi, ``domain`` (xmin,
     ymin, xmax, ymax) m, ``mode``, ``obstacles`` ((x, y), radius) discs excluded from the cell.
     Arrays or plain floats and lists alike."""
-    _check_mode(mode)
-    _check_density(density)
-    dom = _check_domain(domain)
+    dom = _check_setting(mode, density, domain)
     try:
         px, py = map(float, p_i)
     except (TypeError, ValueError):
@@ -381,9 +378,7 @@ def partition(positions, radii, density: GaussianMixture, domain, mode: str = "s
 
 
 def _check_all(positions, radii, density, domain, mode, obstacles):
-    _check_mode(mode)
-    _check_density(density)
-    dom = _check_domain(domain)
+    dom = _check_setting(mode, density, domain)
     pos = _check_points("positions", positions)
     if len(pos) == 0:
         raise _fail("positions", "at least one agent", "shape (0, 2)")

@@ -158,10 +158,9 @@ class SafetyFilter:
 
     def filter(self, u_nom, p, v, neighbours=(), obstacles=(), **inputs) -> SafetyResult:
         """Eq. 50 for the nominal ``u_nom`` (m/s^2) at own ``p`` (m), ``v`` (m/s), each a pair (tuple,
-        list or array); ``neighbours`` a ``Neighbours`` or [(id, p_j, v_j[, margin_m[, r_j[,
-        u_max_j]]]), ...] (``Neighbours``' fields), ``obstacles`` [(id, center (m), radius (m)), ...]
-        and any other input a source of ``_SOURCES`` names, by keyword. ``SafetyError`` naming the
-        field for invalid input; the fallback if the solver fails."""
+        list or array); ``neighbours``, ``obstacles`` (as ``cbf.parse_neighbours`` and ``parse_obstacles``
+        take them) and any other input a source of ``_SOURCES`` names, by keyword. ``SafetyError``
+        naming the field for invalid input; the fallback if the solver fails."""
         ux, uy = _pair(u_nom, "u_nom")
         px, py = _pair(p, "p")
         vx, vy = _pair(v, "v")
