@@ -28,6 +28,7 @@ Conventions where the paper leaves a gap (all conservative; docs/mathematics.md,
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -78,24 +79,20 @@ def _show(x):  # the found value in an error message; field names are format str
 
 def _pair(x, name: str, k: int = 0) -> tuple[float, float]:
     """(x0, x1) as floats from a finite pair (tuple, list, array of shape (2,))."""
-    try:
+    with contextlib.suppress(TypeError, ValueError):
         a, b = x
         a, b = float(a), float(b)
         if math.isfinite(a) and math.isfinite(b) and type(x) is not str:
             return a, b
-    except (TypeError, ValueError):
-        pass
     raise SafetyError(f"{name.format(k)}: expected a finite (x, y) pair, found {_show(x)!r}")
 
 
 def _number(x, name: str, k: int = 0, positive: bool = False) -> float:
     """A finite number >= 0 (m), or with ``positive`` a number > 0 (``inf`` allowed)."""
-    try:
+    with contextlib.suppress(TypeError, ValueError):
         y = float(x)
         if (y > 0.0 and not math.isnan(y)) if positive else (math.isfinite(y) and y >= 0.0):
             return y
-    except (TypeError, ValueError):
-        pass
     raise SafetyError(f"{name.format(k)}: expected {'a number > 0' if positive else 'a finite number >= 0'}, "
                       f"found {_show(x)!r}")
 
@@ -235,11 +232,6 @@ def ray_limit(ax: float, ay: float, b: float, vel: tuple, u_max: float) -> float
     return min(b, max(alpha, 0.0))
 
 
-def edge_distances(px: float, py: float, domain) -> tuple:
-    xmin, ymin, xmax, ymax = domain
-    return px - xmin, xmax - px, py - ymin, ymax - py
-
-
 def spanning_tree(ids, points, previous=frozenset(), hysteresis: float = 0.0) -> frozenset:
     """The edges (frozensets of two ids) of a minimum spanning tree of ``points`` (n, 2) (m) with
     ``ids``, edge weight the distance less ``hysteresis`` (m) for the edges in ``previous``. Prim's
@@ -319,8 +311,9 @@ def boundary_rows(f, keep, px, py, vx, vy, _=None):
     if f.domain is None:
         return []
     u_max, margin, k1, k2 = f.u_max, f.safety.margin_m, f.safety.k1, f.safety.k2
+    xmin, ymin, xmax, ymax = f.domain
     return [_ready(ident, _edge_row(nx, ny, dist, vx, vy, u_max, margin, k1, k2))
-            for (ident, nx, ny), dist in zip(EDGES, edge_distances(px, py, f.domain)) if keep(ident, dist)]
+            for (ident, nx, ny), dist in zip(EDGES, (px - xmin, xmax - px, py - ymin, ymax - py)) if keep(ident, dist)]
 
 
 def link_rows(f, keep, px, py, vx, vy, neighbours):

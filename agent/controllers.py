@@ -30,8 +30,8 @@ from agent.params import AgentParams, FailsafeParams, SafetyParams, VehicleParam
 from bus.messages import Decision, Diagnostics, InboxPacket, NeighbourState, Obstacle, Observation, Packet
 from bus.inbox import PACKET_RECORD, Inbox
 
-__all__ = ["ControllerConfig", "Controller", "make_controller", "NeighbourTable", "failsafe_envelope",
-           "nominal_command", "stopping_limits", "REFERENCE_RATE"]
+__all__ = ["ControllerConfig", "Controller", "NeighbourTable", "failsafe_envelope", "nominal_command",
+           "stopping_limits", "REFERENCE_RATE"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,11 +206,9 @@ class NeighbourTable:
     def __init__(self) -> None:
         self._kernel = k = neighbour_kernel()
         self._src = record_source(k.COLUMNS)
-        self.w = np.zeros((16, k.WORDS), np.int64)
-        self.f = self.w.view(np.float64)
-        self.have = np.zeros(16, bool)
-        self.recv = np.zeros(16)
-        self.held = _held(16)
+        self.w, self.have, self.recv, self.held = (np.zeros((0, k.WORDS), np.int64), np.zeros(0, bool),
+                                                   np.zeros(0), _held(0))
+        self._grow(16)
 
     def _grow(self, size: int) -> None:
         old = len(self.w)
@@ -282,10 +280,8 @@ class Controller:
 
     def __init__(self, config: ControllerConfig, rng: np.random.Generator):
         if config.agent.controller not in CONTROLLER_KINDS:
-            raise ValueError(
-                f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
-                f"found {config.agent.controller!r}"
-            )
+            raise ValueError(f"agent.controller: expected one of {', '.join(CONTROLLER_KINDS)}, "
+                             f"found {config.agent.controller!r}")
         # by the first controller, not at import: the world process imports this module only
         from agent.safety import Neighbours, SafetyFilter
 
@@ -294,13 +290,12 @@ class Controller:
         self.kind = config.agent.controller
         self._rng = rng
         self._table = NeighbourTable()
-        # the kernel's beliefs parameters (agent/_neighbour_kernel.py P_*: predict, robust,
-        # horizon, timeout, acc = sqrt(2) u_max (the staleness margin's), v_max, u_max, release)
+        # the kernel's beliefs parameters, in the order of agent/_neighbour_kernel.py P_* (acc = sqrt(2) u_max)
         a, veh = config.agent, config.vehicle
         self._belief_params = np.array([float(a.predict or a.robust), float(a.robust), a.predict_horizon_s,
                                         a.neighbour_timeout_s, math.sqrt(2.0) * veh.u_max_mps2, veh.v_max_mps,
                                         veh.u_max_mps2, a.margin_release_mps], np.float64)
-        self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbours
+        self.stopped: list[tuple[int, tuple[float, float], float]] = []  # see _neighbour_columns
         # Q is a safe set of the controllers with the safety layer only (Sec. 5.3)
         keep_in = config.safety.keep_in_domain and self.kind in ("proposed", "cbf_only")
         self._filter = SafetyFilter(config.vehicle, config.safety, domain=config.domain if keep_in else None)
@@ -317,14 +312,10 @@ class Controller:
     # -- helpers ----------------------------------------------------------------------
 
     def _neighbour_columns(self, t: float) -> tuple:
-        """The beliefs about each known neighbour at time ``t`` (agent/_neighbour_kernel.py
-        ``beliefs``): ``predict`` extrapolates a packet of age tau by min(tau, ``predict_horizon_s``)
-        (first-order hold, docs/mathematics.md); the robust agent dead-reckons the position over
-        the whole age, adds the staleness margin, and moves a neighbour silent for longer than
-        ``neighbour_timeout_s`` to ``self.stopped`` (sender, centre, radius of its failsafe
-        envelope, ``silent_envelope``), a static obstacle of the filter (docs/failsafe.md).
-        Returns (records (M, words) by sender id, believed positions (M, 2), columns (9, M):
-        believed ratio, staleness margin, age, then r_sense, capability, v x, y, u_max and id)."""
+        """The beliefs about each known neighbour at time ``t``: (records, believed positions, columns)
+        as agent/_neighbour_kernel.py ``beliefs`` returns them; the neighbours silent for longer than
+        ``neighbour_timeout_s`` go to ``self.stopped`` (sender, centre, radius of its failsafe
+        envelope, ``silent_envelope``), static obstacles of the filter (docs/failsafe.md)."""
         tab = self._table
         r, p, cols, out = tab._kernel.beliefs(tab.w, tab.have, tab.held, t, self._belief_params)
         self.stopped = [(st.sender, *self.silent_envelope(st)) for st in tab.states(tab.w[out])] if len(out) else []
@@ -354,11 +345,8 @@ class Controller:
         nbr_ratios, margins, ages, radii, capabilities, nvx, nvy, nbr_um, ids = nb_cols.tolist()
         # outside Q (nothing confines Lloyd or APF) the cell is that of the nearest point of Q
         xmin, ymin, xmax, ymax = cfg.domain
-        cell = coverage.local_cell(
-            (min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb_p,
-            nb_cols[3], cfg.density, cfg.domain, mode=cfg.mode,
-            obstacles=self._excl,
-        )
+        cell = coverage.local_cell((min(max(px, xmin), xmax), min(max(py, ymin), ymax)), veh.r_sense_m, nb_p,
+                                   nb_cols[3], cfg.density, cfg.domain, mode=cfg.mode, obstacles=self._excl)
         unit = self._unit
         workload = cell.workload / unit
         ratio = workload / veh.capability
@@ -366,8 +354,7 @@ class Controller:
         grad_norm = 0.0
         kind = self.kind
         if kind == "proposed" or kind == "apf":
-            gx, gy = consensus_gradient(cell, ratio, nbr_ratios, cfg.target_ratio,
-                                        bisector=a.bisector_force)
+            gx, gy = consensus_gradient(cell, ratio, nbr_ratios, cfg.target_ratio, bisector=a.bisector_force)
             gx, gy = gx / unit, gy / unit
             grad_norm = math.hypot(gx, gy)
             if a.stiffness_cap > 0.0:  # a per-agent gain: the sampled loop holds its mode (docs/mathematics.md, "Large swarms")
@@ -381,12 +368,7 @@ class Controller:
             ux, uy, ref = nominal_command(gx, gy, vx, vy, a, veh, None if prev is None else prev[1],
                                           0.0 if prev is None else float(obs.t) - prev[0], limits)  # Eq. 38
             self._reference = None if ref is None else (float(obs.t), ref)
-            if (
-                kind == "proposed"
-                and math.hypot(vx, vy) < a.eps_v_mps
-                and grad_norm > a.eps_g
-                and a.perturb_mps2 > 0.0
-            ):
+            if kind == "proposed" and math.hypot(vx, vy) < a.eps_v_mps and grad_norm > a.eps_g and a.perturb_mps2 > 0.0:
                 theta = self._rng.uniform(0.0, 2.0 * math.pi)
                 ux += a.perturb_mps2 * math.cos(theta)
                 uy += a.perturb_mps2 * math.sin(theta)
@@ -428,23 +410,18 @@ class Controller:
             rate = (ratio - prev[1]) / (t - prev[0])
         workload = float(workload)
         ratio = float(ratio)
-        packet = Packet(
-            sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
-            capability=self._capability, r_sense_m=self._r_sense,
-            workload=workload, ratio=ratio, ratio_rate=float(rate),
-        )
+        packet = Packet(sender=cfg.agent_id, seq=self._seq, t_sent=t, p=(px, py), v=(vx, vy),
+                        capability=self._capability, r_sense_m=self._r_sense, workload=workload, ratio=ratio,
+                        ratio_rate=float(rate))
         if a.relay:  # the own u_max and the digest of the freshest states held (NeighbourTable.digest)
             packet = dataclasses.replace(packet, u_max_mps2=float(veh.u_max_mps2),
                                          relay=self._table.digest(a.relay_max_entries, t, a.relay_max_age_s))
         self._seq += 1
         self._prev_ratio = (t, ratio, ids)
-        diag = Diagnostics(
-            workload=workload, ratio=ratio, area_m2=float(cell.area),
-            grad_norm=grad_norm, slack=float(res.slack), h_min=float(res.h_min),
-            n_active=len(res.active), qp_status=res.status, fallbacks=self._filter.fallbacks,
-            perturbed=perturbed, n_neighbours=n_nbrs,
-            info_age_s=max(ages, default=0.0),
-        )
+        diag = Diagnostics(workload=workload, ratio=ratio, area_m2=float(cell.area), grad_norm=grad_norm,
+                           slack=float(res.slack), h_min=float(res.h_min), n_active=len(res.active),
+                           qp_status=res.status, fallbacks=self._filter.fallbacks, perturbed=perturbed,
+                           n_neighbours=n_nbrs, info_age_s=max(ages, default=0.0))
         return Decision(k=obs.k, agent=cfg.agent_id, u=(u0, u1), packet=packet, diagnostics=diag)
 
     def _stopping_limits(self, px: float, py: float, nbr_p, margins, obstacles: tuple[Obstacle, ...]) -> list:
@@ -484,5 +461,3 @@ class Controller:
                 oy += mag * dy / d
         return ox, oy
 
-
-make_controller = Controller  # (config, rng): the controller for config.agent.controller

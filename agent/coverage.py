@@ -7,14 +7,11 @@ all agents' cells. Both go through the numba kernel agent/_coverage_kernel.py (G
 the cell's boundary pieces, the Gaussian terms in closed form), compiled once per checkout
 (:func:`load_kernel`) and tested against tests/agent/reference_coverage.py.
 
-Partition, ``mode="sensing"``: Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c) (Eq. 12-14; V_i ∩ C_i with
-equal radii, Eq. 13); ``mode="full"``: the plain Voronoi partition of the rectangle Q. Obstacle
-discs may be removed from every cell (``obstacles=``: static arcs, no gradient term).
-
-Boundary forces: grad_{p_i} J = sum over the pieces Gamma moving with p_i of 2 (R_i - R_o) F_Gamma,
-o the owner of the other side (neighbour j, or uncovered with ratio c); on a bisector
-F = ∫ phi (q - p_i) / ||p_j - p_i|| ds, on an own arc F = ∫ phi (q - p_i) / r_i ds
-(``LocalCell.boundary_force``, by owner; agent/consensus.py reads them).
+Partition, ``mode="sensing"``: Omega_i = Q ∩ C_i ∩ ⋂_j (H_ij ∪ C_j^c) (Eq. 12-14); ``mode="full"``:
+the plain Voronoi partition of the rectangle Q; obstacle discs may be removed from every cell
+(``obstacles=``: static arcs, no gradient term). Boundary forces (``LocalCell.boundary_force``, by
+owner; agent/consensus.py reads them): the F_Gamma of grad_{p_i} J = sum 2 (R_i - R_o) F_Gamma over
+the pieces moving with p_i, on a bisector and on an own arc as docs/design.md §4 defines them.
 
 Units: m and m^2 (phi dimensionless). Coincident agents (closer than ``COINCIDENT_M``):
 :func:`partition` raises :class:`~agent.errors.CoverageError`, :func:`local_cell` ignores the
@@ -24,6 +21,7 @@ centroid the agent's position.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from dataclasses import dataclass, field
@@ -49,8 +47,7 @@ def _fail(arg: str, expected: str, found) -> CoverageError:
     return CoverageError(f"{arg}: expected {expected}, found {found}")
 
 
-# --------------------------------------------------------------------------------------
-# density
+# --- density ----------------------------------------------------------------------------
 
 
 class GaussianMixture:
@@ -83,20 +80,14 @@ class GaussianMixture:
         c.setflags(write=False)
         w.setflags(write=False)
         sa = math.sqrt(alpha)
-        for name, value in (
-            ("centers", c),
-            ("alpha", float(alpha)),
-            ("floor", float(floor)),
-            ("weights", w),
-            # the kernel's view (agent/_coverage_kernel.py: cell): K, sqrt(alpha), floor, alpha,
-            # piece length, sqrt(pi / alpha) / 2, 1 / (2 alpha), sqrt(alpha) c_x, sqrt(alpha) c_y,
-            # w, c_x, c_y (a private writable copy: numba types read-only arrays apart)
-            ("_kparams", np.concatenate((
-                [len(c), sa, float(floor), float(alpha), min(1e4, 2.0 / sa),
-                 0.5 * math.sqrt(math.pi / alpha), 0.5 / float(alpha)],
-                sa * c[:, 0], sa * c[:, 1], w, c[:, 0], c[:, 1],
-            ))),
-        ):
+        # the kernel's view (agent/_coverage_kernel.py: cell): K, sqrt(alpha), floor, alpha,
+        # piece length, sqrt(pi / alpha) / 2, 1 / (2 alpha), sqrt(alpha) c_x, sqrt(alpha) c_y,
+        # w, c_x, c_y (a private writable copy: numba types read-only arrays apart)
+        kparams = np.concatenate(([len(c), sa, float(floor), float(alpha), min(1e4, 2.0 / sa),
+                                   0.5 * math.sqrt(math.pi / alpha), 0.5 / float(alpha)],
+                                  sa * c[:, 0], sa * c[:, 1], w, c[:, 0], c[:, 1]))
+        for name, value in (("centers", c), ("alpha", float(alpha)), ("floor", float(floor)), ("weights", w),
+                            ("_kparams", kparams)):
             object.__setattr__(self, name, value)
 
     def __setattr__(self, name, value):
@@ -132,26 +123,19 @@ class GaussianMixture:
         return gauss + self.floor * (xmax - xmin) * (ymax - ymin)
 
     def __repr__(self) -> str:
-        return (
-            f"GaussianMixture(centers={self.centers.tolist()}, alpha={self.alpha}, "
-            f"floor={self.floor}, weights={self.weights.tolist()})"
-        )
+        return (f"GaussianMixture(centers={self.centers.tolist()}, alpha={self.alpha}, floor={self.floor}, "
+                f"weights={self.weights.tolist()})")
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, GaussianMixture):
             return NotImplemented
-        return (
-            self.alpha == other.alpha
-            and self.floor == other.floor
-            and np.array_equal(self.centers, other.centers)
-            and np.array_equal(self.weights, other.weights)
-        )
+        return (self.alpha == other.alpha and self.floor == other.floor
+                and np.array_equal(self.centers, other.centers) and np.array_equal(self.weights, other.weights))
 
     __hash__ = None  # type: ignore[assignment]
 
 
-# --------------------------------------------------------------------------------------
-# results
+# --- results ----------------------------------------------------------------------------
 
 
 class BoundaryPiece(NamedTuple):
@@ -208,10 +192,9 @@ class LocalCell:
             out.append(BoundaryPiece("segment", (x0, y0), (x1, y1), None, None, None, None, owner(slot), slot < m))
         for k in range(o + 5 * ns, o + 5 * ns + 6 * na, 6):
             cx, cy, rho, t0, t1, slot = v[k : k + 5] + [int(v[k + 5])]
-            out.append(BoundaryPiece(
-                "arc", (cx + rho * math.cos(t0), cy + rho * math.sin(t0)),
-                (cx + rho * math.cos(t1), cy + rho * math.sin(t1)), (cx, cy), rho, t0, t1, owner(slot), slot <= m,
-            ))
+            out.append(BoundaryPiece("arc", (cx + rho * math.cos(t0), cy + rho * math.sin(t0)),
+                                     (cx + rho * math.cos(t1), cy + rho * math.sin(t1)), (cx, cy), rho, t0, t1,
+                                     owner(slot), slot <= m))
         return tuple(out)
 
     def polylines(self, points_per_rad: float = 40.0) -> list:
@@ -244,14 +227,8 @@ class Partition:
     cells: tuple
     others: tuple
 
-    @property
-    def covered_area(self) -> float:
-        """Sum of the cell areas, m^2."""
-        return float(self.areas.sum())
 
-
-# --------------------------------------------------------------------------------------
-# validation
+# --- validation -------------------------------------------------------------------------
 
 
 def _check_domain(domain):
@@ -268,14 +245,13 @@ def _check_domain(domain):
     return d
 
 
-def _check_mode(mode):
+def _check_setting(mode, density, domain):
+    """The checks every cell function starts with: ``mode``, ``density``, then ``domain`` (returned)."""
     if mode not in MODES:
         raise _fail("mode", "one of 'sensing', 'full'", repr(mode))
-
-
-def _check_density(density):
     if not isinstance(density, GaussianMixture):
         raise _fail("density", "a GaussianMixture", type(density).__name__)
+    return _check_domain(domain)
 
 
 def _array(arg, value):
@@ -344,15 +320,11 @@ def _check_coincident(pos):
     k = int(np.argmin(d2))
     i, j = divmod(k, n)
     if d2[i, j] < COINCIDENT_M**2:
-        raise _fail(
-            "positions",
-            f"distinct agents (pairwise distance >= {COINCIDENT_M} m)",
-            f"agents {min(i, j)} and {max(i, j)} at distance {math.sqrt(d2[i, j]):.3g} m",
-        )
+        raise _fail("positions", f"distinct agents (pairwise distance >= {COINCIDENT_M} m)",
+                    f"agents {min(i, j)} and {max(i, j)} at distance {math.sqrt(d2[i, j]):.3g} m")
 
 
-# --------------------------------------------------------------------------------------
-# public API
+# --- public API -------------------------------------------------------------------------
 
 
 def local_cell(p_i, r_i: float, neighbour_positions, neighbour_radii, density: GaussianMixture, domain,
@@ -362,9 +334,7 @@ def local_cell(p_i, r_i: float, neighbour_positions, neighbour_radii, density: G
     neighbours i knows (any superset of the relevant ones), ``density`` phi, ``domain`` (xmin,
     ymin, xmax, ymax) m, ``mode``, ``obstacles`` ((x, y), radius) discs excluded from the cell.
     Arrays or plain floats and lists alike."""
-    _check_mode(mode)
-    _check_density(density)
-    dom = _check_domain(domain)
+    dom = _check_setting(mode, density, domain)
     try:
         px, py = map(float, p_i)
     except (TypeError, ValueError):
@@ -408,9 +378,7 @@ def partition(positions, radii, density: GaussianMixture, domain, mode: str = "s
 
 
 def _check_all(positions, radii, density, domain, mode, obstacles):
-    _check_mode(mode)
-    _check_density(density)
-    dom = _check_domain(domain)
+    dom = _check_setting(mode, density, domain)
     pos = _check_points("positions", positions)
     if len(pos) == 0:
         raise _fail("positions", "at least one agent", "shape (0, 2)")
@@ -420,15 +388,16 @@ def _check_all(positions, radii, density, domain, mode, obstacles):
     return pos, rad, dom, _check_obstacles(obstacles)
 
 
-# --------------------------------------------------------------------------------------
-# the kernel
+# --- the kernel -------------------------------------------------------------------------
 
 _kernel_fn = None
 
 
-def _kernel():
+def load_kernel():
     """The compiled kernel, loaded from numba's cache or compiled into it by one call on a lone
-    agent's cell, under a file lock: of processes starting together one compiles, the others load."""
+    agent's cell, under a file lock: of processes starting together one compiles, the others load.
+    Every controller loads it when it is built, so that no control step compiles or loads it
+    (other users load it with their first cell)."""
     global _kernel_fn
     if _kernel_fn is None:
         from agent import _coverage_kernel
@@ -441,47 +410,34 @@ def _kernel():
     return _kernel_fn
 
 
-def load_kernel() -> None:
-    """Load the numba kernel now: every controller does when it is built, so that no control step
-    compiles or loads it (other users load it with their first cell)."""
-    _kernel()
-
-
-class _compile_lock:
+@contextlib.contextmanager
+def _compile_lock(directory):
     """Exclusive flock on __pycache__/_coverage_kernel.lock next to the kernel (no lock where
     that is not possible: the compile is still safe, numba writes its cache atomically)."""
+    path = os.path.join(directory, "__pycache__", "_coverage_kernel.lock")
+    fd = None
+    try:
+        import fcntl
 
-    def __init__(self, directory):
-        self.path = os.path.join(directory, "__pycache__", "_coverage_kernel.lock")
-        self.fd = None
-
-    def __enter__(self):
-        try:
-            import fcntl
-
-            os.makedirs(os.path.dirname(self.path), exist_ok=True)
-            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
-            fcntl.flock(self.fd, fcntl.LOCK_EX)
-        except (ImportError, OSError):
-            if self.fd is not None:
-                os.close(self.fd)
-            self.fd = None
-        return self
-
-    def __exit__(self, *exc):
-        if self.fd is not None:
-            os.close(self.fd)  # releases the lock
-            self.fd = None
-        return False
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    except (ImportError, OSError):
+        if fd is not None:
+            os.close(fd)
+        fd = None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
 
 
 def _cell(px, py, r, pn, rn, density, dom, mode, obs) -> LocalCell:
-    """The one cell function behind ``local_cell`` and ``partition``
-    (validated input; ``pn``, ``rn``, ``obs`` float64 arrays in C order). The kernel's output
-    vector: header (status, workload, area, centroid, p_i, #segments, #arcs, #ignored,
-    #neighbours), force (m + 1, 2), pieces, ignored and neighbour indices; position, centroid
-    and force are read-only views of it."""
-    out = (_kernel_fn or _kernel())(mode == "full", px, py, r, dom, pn, rn, obs, density._kparams)
+    """The one cell function behind ``local_cell`` and ``partition`` (validated input; ``pn``, ``rn``,
+    ``obs`` float64 arrays in C order). Position, centroid and force are read-only views of the
+    kernel's output vector (its layout: agent/_coverage_kernel.py, ``HEADER`` and ``cell``)."""
+    out = (_kernel_fn or load_kernel())(mode == "full", px, py, r, dom, pn, rn, obs, density._kparams)
     if out[0] != 0.0:  # an invalid neighbour (only local_cell's input can have one): name it
         _check_points("neighbour_positions", pn)
         _check_radii("neighbour_radii", rn, len(pn))

@@ -20,6 +20,7 @@ and reaps its children. It ignores SIGINT.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import select
@@ -136,11 +137,9 @@ def serve(parent_pid: int) -> int:
         except InterruptedError:
             ready = []
         if wake_r in ready:
-            try:
+            with contextlib.suppress(BlockingIOError):
                 while os.read(wake_r, 512):
                     pass
-            except BlockingIOError:
-                pass
         _reap(children)
         if 0 not in ready:
             continue
@@ -153,10 +152,8 @@ def serve(parent_pid: int) -> int:
             if line.strip():
                 _spawn(line, children, (wake_r, wake_w))
     for pid in children:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     deadline = time.monotonic() + 5.0
     while children and time.monotonic() < deadline:
         _reap(children)
@@ -211,10 +208,8 @@ class Child:
         self.returncode: int | None = None
         self._pidfd: int | None = None
         if hasattr(os, "pidfd_open"):
-            try:
+            with contextlib.suppress(OSError):  # already gone: its exit line is on the way
                 self._pidfd = os.pidfd_open(pid)
-            except OSError:
-                self._pidfd = None  # already gone: its exit line is on the way
 
     def poll(self) -> int | None:
         if self.returncode is None:
@@ -256,11 +251,9 @@ class Launcher:
 
     def __init__(self, run_id: str, *, ready_timeout_s: float):
         self.ready_timeout_s = ready_timeout_s
-        env = dict(os.environ)
-        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        # OPENBLAS_NUM_THREADS: set by preload before numpy loads, for the launcher and its children
         self.proc = subprocess.Popen([sys.executable, "-m", "agent.launcher", "--parent", str(os.getpid()),
-                                      "--run", run_id], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     close_fds=True, env=env)
+                                      "--run", run_id], stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True)
         self.pid = self.proc.pid
         os.set_blocking(self.proc.stdout.fileno(), False)
         self.children: dict[int, Child] = {}
@@ -349,10 +342,8 @@ class Launcher:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """End the launcher (it SIGKILLs children still running) and reap it."""
-        try:
+        with contextlib.suppress(OSError):
             self.proc.stdin.close()
-        except OSError:
-            pass
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:

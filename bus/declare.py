@@ -22,8 +22,7 @@ every number of the field, also the elements of a list; ``choices`` applies to s
 A violation raises :class:`FieldError`, whose message names the key path, the expected and
 the found value: ``faults.channel.dropout: expected a number in [0, 1], found 1.5``.
 
-It imports nothing but the standard library, so every package may use it: `faults/` imports
-no other module of `bus/` (docs/architecture.md, "Layers"; tests/test_layers.py).
+It imports only the standard library, so every package may use it (docs/architecture.md, "Layers").
 """
 
 from __future__ import annotations
@@ -130,12 +129,10 @@ def describe(tp: Any, meta: dict, plural: bool = False) -> str:
         return "tables" if plural else "a table"
     if origin is tuple:
         args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            inner = describe(args[0], meta, plural=True)
-            return f"lists of {inner}" if plural else f"a list of {inner}"
-        same = bool(args) and all(a is args[0] for a in args)
-        inner = describe(args[0], meta, plural=True) if same else "values"
-        return f"lists of {len(args)} {inner}" if plural else f"a list of {len(args)} {inner}"
+        var = len(args) == 2 and args[1] is Ellipsis  # tuple[X, ...]: any length
+        inner = describe(args[0], meta, plural=True) if var or (args and all(a is args[0] for a in args)) else "values"
+        count = "" if var else f"{len(args)} "
+        return f"lists of {count}{inner}" if plural else f"a list of {count}{inner}"
     if tp in _NOUNS:
         one, many = _NOUNS[tp]
         if tp is str and meta.get("choices"):
@@ -176,11 +173,8 @@ def hints(cls) -> dict[str, Any]:
 
 def _in_range(x: float, meta: dict) -> bool:
     lo, hi = meta.get("min"), meta.get("max")
-    if lo is not None and (x < lo or (meta.get("min_exclusive") and x == lo)):
-        return False
-    if hi is not None and (x > hi or (meta.get("max_exclusive") and x == hi)):
-        return False
-    return True
+    return not ((lo is not None and (x < lo or (meta.get("min_exclusive") and x == lo)))
+                or (hi is not None and (x > hi or (meta.get("max_exclusive") and x == hi))))
 
 
 def _shape_of(value: Any) -> str:
@@ -234,14 +228,10 @@ def convert(tp: Any, value: Any, path: str, meta: dict) -> Any:
         return build(tp, value, path)
     if origin is tuple:
         args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
+        var = len(args) == 2 and args[1] is Ellipsis
+        if not isinstance(value, (list, tuple)) or (not var and len(value) != len(args)):
             raise _fail(path, tp, meta, value)
-        if len(args) == 2 and args[1] is Ellipsis:
-            elems = [args[0]] * len(value)
-        else:
-            if len(value) != len(args):
-                raise _fail(path, tp, meta, value)
-            elems = list(args)
+        elems = [args[0]] * len(value) if var else list(args)
         return tuple(convert(et, v, f"{path}[{i}]", meta) for i, (et, v) in enumerate(zip(elems, value)))
     if tp is bool:
         if isinstance(value, bool):
@@ -252,17 +242,12 @@ def convert(tp: Any, value: Any, path: str, meta: dict) -> Any:
             raise _fail(path, tp, meta, value)
         return int(value)
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise _fail(path, tp, meta, value)
-        x = float(value)
-        if not math.isfinite(x) or not _in_range(x, meta):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(x := float(value)) \
+                or not _in_range(x, meta):
             raise _fail(path, tp, meta, value)
         return x
     if tp is str:
-        if not isinstance(value, str):
-            raise _fail(path, tp, meta, value)
-        choices = meta.get("choices")
-        if choices and value not in choices:
+        if not isinstance(value, str) or (meta.get("choices") and value not in meta["choices"]):
             raise _fail(path, tp, meta, value)
         return value
     raise TypeError(f"{path}: unsupported field type {tp!r}")  # a programming error, not input
@@ -286,10 +271,8 @@ def build(cls: type, mapping: dict, path: str = "") -> Any:
             raise FieldError(join(path, name), describe(types_[name], dict(f.metadata)), None)
     try:
         return cls(**kwargs)
-    except FieldError:
-        raise
     except (TypeError, ValueError) as err:
-        if hasattr(err, "key"):  # an error of a layer above that names its own key
+        if hasattr(err, "key"):  # a FieldError, or an error of a layer above that names its own key
             raise
         raise FieldError(path, "", None, message=f"{path or cls.__name__}: {err}") from err
 

@@ -2,11 +2,10 @@
 
 The dataclasses of ``bus.messages`` (each field's ``wire`` metadata and type annotation)
 become ``STRUCTS``, one ``Struct`` (a table of ``Field``) per message and nested struct; each
-field gets one checker (``CHECKERS``), applied to what is decoded and to what is encoded:
-a bool is not an int, nor an integral float; float fields take float64, float32 and ints up
-to 2^53; floats are finite unless a field allows +inf (``diag.h``). A failed check raises
-``Bad``, whose path the codecs (``bus.schema``, ``bus.inbox``) extend field by field and turn
-into one ``SchemaError`` worded ``"<path>: expected X, found Y"``.
+field gets one checker (``CHECKERS``, the number rules of bus/SCHEMA.md §3), applied to what is
+decoded and to what is encoded. A failed check raises ``Bad``, whose path the codecs
+(``bus.schema``, ``bus.inbox``) extend field by field and turn into one ``SchemaError`` worded
+``"<path>: expected X, found Y"``.
 """
 
 from __future__ import annotations
@@ -247,14 +246,24 @@ def vec2(x: Any) -> tuple[float, float]:
     return tuple(each(ELEM, x))
 
 
-def each(check: Callable[[Any], Any], items: Any) -> list:
-    """``[check(x) for x in items]``, naming the index of the item that fails."""
+def array(x: Any, n_max: int) -> Any:
+    """``x`` if it is an array (tuple or list) of at most ``n_max`` items, else ``Bad``."""
+    if type(x) is not tuple and type(x) is not list:
+        raise Bad(f"expected array, found {describe_value(x)}")
+    if len(x) > n_max:
+        raise Bad(f"expected at most {n_max} items, found {len(x)}")
+    return x
+
+
+def each(check: Callable[[Any], Any], items: Any, key: str | None = None) -> list:
+    """``[check(x) for x in items]``, naming the index of the item that fails (with ``key``: and
+    its field ``key``, the items being one field's values of records, ``[3].ts``)."""
     out = []
     for i, x in enumerate(items):
         try:
             out.append(check(x))
         except Bad as e:
-            raise e.at(f"[{i}]") from None
+            raise (e if key is None else e.at(f".{key}")).at(f"[{i}]") from None
     return out
 
 

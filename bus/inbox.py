@@ -1,21 +1,14 @@
-"""The inbox (bus/SCHEMA.md, "The inbox"): the one declaration of its record, its codec, and
-``Inbox``, the typed value the decoder hands the agent and the world hands its engines.
+"""The inbox (bus/SCHEMA.md, "The inbox": the records, their checks in order, the decoded form):
+the one declaration of its record, its codec, and ``Inbox``, the typed value the decoder hands the
+agent and the world hands its engines.
 
-The record is declared once, by ``Layout``, from a struct's field table (``bus.fields.STRUCTS``,
-itself the dataclasses of ``bus.messages``): the struct's scalar fields in table order, each as
-little-endian 8-byte words (int: int64, float: float64, vec2: two float64, x then y).
-``PACKET_RECORD`` is an inbox row (the ``packet`` table; its list field ``rl`` travels beside
-the records), ``STATE_RECORD`` a relayed entry (``of``, the int64 index of the row holding it,
-then the ``state`` table). From a layout come the numpy dtype (``dtype``), the ``struct``
-format (``format``), the first word of each dataclass attribute (``word``: what the agent's
-neighbour table reads by name) and the record's table in bus/SCHEMA.md (``markdown``).
-
-Every value of a record gets its field's checker (``bus.fields``), at the boundary: the decoder
-checks a records map's words once (``Layout.check``: one numpy comparison of every float word
-and one of every int word with their fields' bounds, and, where one fails, the field's checker
-value by value in the documented order, which names the first bad value, ``obs.inbox[3].ts``);
-``Inbox.of`` checks the rows it packs, as the encoder does. An ``Inbox`` holds only checked
-records, so the encoder writes its bytes as they are.
+``Layout`` declares a record from a struct's field table (``bus.fields.STRUCTS``): its numpy
+``dtype``, ``struct`` ``format``, the first ``word`` of each attribute (what the agent's neighbour
+table reads by name) and its table in bus/SCHEMA.md (``markdown``). ``PACKET_RECORD`` is an inbox
+row, ``STATE_RECORD`` a relayed entry (led by ``of``, its row's index). Every value gets its field's
+checker (``bus.fields``) at the boundary: ``Layout.check`` on decoded words, ``Inbox.of`` on the rows
+it packs, as the encoder does; an ``Inbox`` holds only checked records, so the encoder writes its
+bytes as they are.
 """
 
 from __future__ import annotations
@@ -29,7 +22,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from bus.fields import ELEM, FMAX, MISSING, STRUCTS, Bad, CHECKERS, SchemaError, Struct, bounds, describe_value, vec2
+from bus.fields import (ELEM, FMAX, MISSING, STRUCTS, Bad, CHECKERS, SchemaError, Struct, array, bounds, describe_value,
+                        each, vec2)
 from bus.messages import ROWS, InboxPacket, StateRow
 
 __all__ = ["Layout", "PACKET_RECORD", "STATE_RECORD", "Inbox", "MAX_RECORDS"]
@@ -117,19 +111,12 @@ class Layout:
                 vals = (a if kind == "int" else f)[first + (axis or 0)::self.words].tolist()
                 culprit(vals, key, check, axis)
 
-    def unpack(self, n: int, data: bytes) -> list:
-        """The values of n records, column by column (a vec2 column as (x, y) tuples; ``of``
-        first when the records have it); unchecked: the caller checked them."""
-        words = self.packer(n).unpack(data)
-        w = self.words
-        out = [words[0::w]] if self.of else []
-        for _, _, kind, first, *_ in self.columns:
-            out.append(list(zip(words[first::w], words[first + 1::w])) if kind == "vec2" else words[first::w])
-        return out
-
     def rows(self, n: int, data: bytes, *extra: Any) -> list:
-        """The n records as ``self.row`` tuples (without ``of``), ``extra`` columns appended."""
-        cols = self.unpack(n, data)[1 if self.of else 0:]
+        """The n records as ``self.row`` tuples (without ``of``; a vec2 as an (x, y) tuple), ``extra``
+        columns appended; unchecked: the caller checked them."""
+        words, w = self.packer(n).unpack(data), self.words
+        cols = [list(zip(words[first::w], words[first + 1::w])) if kind == "vec2" else words[first::w]
+                for _, _, kind, first, *_ in self.columns]
         return list(map(tuple.__new__, itertools.repeat(self.row, n), zip(*cols, *extra)))
 
     # -- packing checked rows -------------------------------------------------------------------
@@ -157,13 +144,13 @@ class Layout:
             if kind == "vec2":
                 axes = list(zip(*col)) if set(map(type, col)) == _TUPLE and set(map(len, col)) == _TWO else None
                 if axes is None or not set(map(type, axes[0])) | set(map(type, axes[1])) <= _FLOAT:
-                    axes = list(zip(*_each(vec2, col, key))) if col else [(), ()]  # each through the checker
+                    axes = list(zip(*each(vec2, col, key))) if col else [(), ()]  # each through the checker
                 for axis, vals in enumerate(axes):
                     if not _in_range(vals, kind, lo, hi):
                         culprit(vals, key, check, axis)
                     words.append(vals)
                 continue
-            vals = col if set(map(type, col)) <= (_INT if kind == "int" else _FLOAT) else _each(check, col, key)
+            vals = col if set(map(type, col)) <= (_INT if kind == "int" else _FLOAT) else each(check, col, key)
             if not _in_range(vals, kind, lo, hi):
                 culprit(vals, key, check)
             words.append(vals)
@@ -189,16 +176,6 @@ def _in_range(vals: Any, kind: str, lo: Any, hi: Any) -> bool:
     return lo <= min(vals) and max(vals) <= hi
 
 
-def _each(check: Callable[[Any], Any], col: Any, key: str) -> list:
-    out = []
-    for i, v in enumerate(col):
-        try:
-            out.append(check(v))
-        except Bad as e:
-            raise e.at(f".{key}").at(f"[{i}]") from None
-    return out
-
-
 def culprit(vals: Any, key: str, check: Callable[[Any], Any], axis: int | None = None) -> None:
     """Raise the field checker's error for the first bad value of a column, if any."""
     for i, v in enumerate(vals):
@@ -216,13 +193,10 @@ _RL = PACKET_RECORD.sub.key  # "rl"
 
 
 class Inbox(typing.Sequence):
-    """Checked inbox records (bus/SCHEMA.md, "The inbox"): ``data`` the n records of
-    ``PACKET_RECORD`` one after the other (bytes), ``words`` the same memory as one read-only
-    int64 vector (the float words by their bits; a decoded inbox's is the message's own bin),
-    ``array`` as a structured array of ``PACKET_RECORD.dtype``, ``relay`` each row's relayed
-    entries (tuples of ``StateRow``) or None when no row relays; and the row API of the tuple of
-    ``InboxPacket`` it stands for (``len``, indexing, iteration, equality with a tuple of rows),
-    the rows made on first use.
+    """Checked inbox records (bus/SCHEMA.md, "The inbox", the decoded form): ``data`` the n records
+    of ``PACKET_RECORD`` (bytes), ``words`` the same memory as a read-only int64 vector, ``array``
+    as a structured array, ``relay`` each row's relayed entries (tuples of ``StateRow``) or None;
+    and the row API of the tuple of ``InboxPacket`` it stands for, the rows made on first use.
 
     Made by the decoder (``bus.schema.decode``), by ``Inbox.of`` (rows or ``Packet`` objects,
     checked as the encoder checks) and by ``Inbox.join`` (the concatenation of inboxes: the world
@@ -298,12 +272,8 @@ _EMPTY = Inbox(b"", 0)
 
 def _of(x: Any) -> Inbox:
     """``Inbox.of`` raising ``Bad``: the rows checked and packed, their relays as ``StateRow``."""
-    if type(x) is not tuple and type(x) is not list:
-        raise Bad(f"expected array, found {describe_value(x)}")
-    if not x:
+    if not array(x, MAX_RECORDS):
         return _EMPTY
-    if len(x) > MAX_RECORDS:
-        raise Bad(f"expected at most {MAX_RECORDS} items, found {len(x)}")
     rows = x if set(map(type, x)) <= {InboxPacket} else [PACKET_RECORD.as_row(r, i) for i, r in enumerate(x)]
     inbox = Inbox(PACKET_RECORD.pack(rows), len(rows))
     rls = [r[-1] for r in rows]
@@ -316,11 +286,8 @@ def _of(x: Any) -> Inbox:
 
 
 def _relay_items(rl: Any, i: int) -> list:
-    if type(rl) is not tuple and type(rl) is not list:
-        raise Bad(f"expected array, found {describe_value(rl)}", f"[{i}].{_RL}")
-    if len(rl) > MAX_RECORDS:
-        raise Bad(f"expected at most {MAX_RECORDS} items, found {len(rl)}", f"[{i}].{_RL}")
     try:
+        rl = array(rl, MAX_RECORDS)
         return [st if type(st) is StateRow else STATE_RECORD.as_row(st, j) for j, st in enumerate(rl)]
     except Bad as e:
         raise e.at(f"[{i}].{_RL}") from None

@@ -3,9 +3,8 @@
 QoS of their traffic, the asyncio bridge (``subscribe``, ``watch_liveliness``: the callback
 copies the bytes, queues them and schedules one wake-up), and without an event loop the
 ``Mailbox`` FIFO (``subscribe_into``, ``watch_liveliness_into``) and ``subscribe_blocking`` (no
-Python on Zenoh's threads). Subscribers are declared before the liveliness token, and a sender
-sends only after it saw the receiver's token (docs/zenoh.md "Sessions and topology"). No zenoh
-type leaves this module but the session; a Zenoh failure is a :class:`SessionError`."""
+Python on Zenoh's threads). Subscribers before the liveliness token: docs/zenoh.md "Sessions and
+topology". No zenoh type leaves this module but the session; a Zenoh failure is a :class:`SessionError`."""
 
 from __future__ import annotations
 
@@ -79,14 +78,13 @@ class Publisher:
 
 
 def command_publisher(session: zenoh.Session, key: str) -> Publisher:
-    """Reliable control traffic (commands, lockstep observations, lifecycle): congestion
-    control BLOCK, priority REAL_TIME (one priority, so these keep their order)."""
+    """Reliable control traffic (commands, lockstep observations, lifecycle; bus/SCHEMA.md §1, QoS)."""
     return Publisher(session, key, zenoh.CongestionControl.BLOCK, zenoh.Priority.REAL_TIME)
 
 
 def state_publisher(session: zenoh.Session, key: str) -> Publisher:
-    """A state stream where only the latest value matters (real-time observations):
-    congestion control DROP, priority DATA_HIGH. Pair with ``subscribe_blocking(latest=True)``."""
+    """A state stream where only the latest value matters (real-time observations; bus/SCHEMA.md §1,
+    QoS). Pair with ``subscribe_blocking(latest=True)``."""
     return Publisher(session, key, zenoh.CongestionControl.DROP, zenoh.Priority.DATA_HIGH)
 
 
@@ -132,53 +130,58 @@ class _Declared:
         self.close()
 
 
-class _Bridge(_Declared):
-    """Zenoh thread -> event loop hand-off: the callback stores, schedules at most one
-    pending wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
+def _received(sample: zenoh.Sample) -> Received:  # Zenoh thread: the bytes copied
+    return Received(str(sample.key_expr), sample.payload.to_bytes())
 
-    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None):
+
+def _liveliness_event(sample: zenoh.Sample) -> LivelinessEvent:  # Zenoh thread
+    return LivelinessEvent(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+
+class Subscription(_Declared):
+    """Every sample on ``key_expr``, in arrival order, as ``Received`` (``item``: as what else).
+    ``maxlen`` bounds the queue (oldest dropped and counted in ``dropped``); ``None``: unbounded.
+
+    Zenoh thread -> event loop hand-off: the callback stores, schedules at most one pending
+    wake-up, and returns; the loop side awaits an ``asyncio.Event``."""
+
+    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None = None,
+                 maxlen: int | None = None, item=_received):
         super().__init__(key_expr)
         self._loop = loop or asyncio.get_running_loop()
         self._event = asyncio.Event()
         self._wake_pending = False
         self._closed = False
+        self._q: collections.deque = collections.deque(maxlen=maxlen)
+        self._item = item
+        self.dropped = 0
 
-    # Zenoh thread
-    def _schedule(self) -> None:
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, schedule, return
+        q = self._q
+        if q.maxlen is not None and len(q) >= q.maxlen:
+            self.dropped += 1
+        q.append(self._item(sample))
         if not self._wake_pending:
             self._wake_pending = True
-            try:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nobody is listening any more
                 self._loop.call_soon_threadsafe(self._wake)
-            except RuntimeError:  # the loop is closed: nobody is listening any more
-                pass
 
-    # event loop
-    def _wake(self) -> None:
+    def _wake(self) -> None:  # event loop
         self._wake_pending = False
         self._event.set()
-
-    def _has_items(self) -> bool:
-        raise NotImplementedError
-
-    def _pop(self) -> Any:
-        raise NotImplementedError
 
     async def recv(self) -> Any:
         """The next item; waits for one. Raises ``SubscriptionClosed`` once closed and
         drained."""
         while True:
-            if self._has_items():
-                return self._pop()
+            if self._q:
+                return self._q.popleft()
             if self._closed:
                 raise SubscriptionClosed(self.key_expr)
             self._event.clear()
             await self._event.wait()
 
-    def try_recv(self) -> Any | None:
-        """The next item if one is queued, else ``None``."""
-        return self._pop() if self._has_items() else None
-
-    def __aiter__(self) -> "_Bridge":
+    def __aiter__(self) -> "Subscription":
         return self
 
     async def __anext__(self) -> Any:
@@ -193,39 +196,8 @@ class _Bridge(_Declared):
         super().close()
         self._event.set()
 
-
-class Subscription(_Bridge):
-    """Every sample on ``key_expr``, in arrival order, as ``Received``. ``maxlen`` bounds
-    the queue (oldest dropped and counted in ``dropped``); ``None``: unbounded."""
-
-    def __init__(self, key_expr: str, loop: asyncio.AbstractEventLoop | None = None,
-                 maxlen: int | None = None):
-        super().__init__(key_expr, loop)
-        self._q: collections.deque = collections.deque(maxlen=maxlen)
-        self._maxlen = maxlen
-        self.dropped = 0
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread: copy, schedule, return
-        q = self._q
-        if self._maxlen is not None and len(q) >= self._maxlen:
-            self.dropped += 1
-        q.append(Received(str(sample.key_expr), sample.payload.to_bytes()))
-        self._schedule()
-
-    def _has_items(self) -> bool:
-        return bool(self._q)
-
-    def _pop(self) -> Received:
-        return self._q.popleft()
-
     def __len__(self) -> int:
         return len(self._q)
-
-
-class _LivelinessWatch(Subscription):
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh thread
-        self._q.append(LivelinessEvent(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-        self._schedule()
 
 
 def subscribe(session: zenoh.Session, key_expr: str, *, maxlen: int | None = None,
@@ -245,7 +217,7 @@ def watch_liveliness(session: zenoh.Session, key_expr: str, *, history: bool = T
                      loop: asyncio.AbstractEventLoop | None = None) -> Subscription:
     """Liveliness tokens on ``key_expr`` (e.g. ``RunKeys(run).alive_all``) as
     ``LivelinessEvent(key, alive)``; ``history`` also reports tokens already alive."""
-    sub = _LivelinessWatch(key_expr, loop)
+    sub = Subscription(key_expr, loop, item=_liveliness_event)
     sub._zobj = session.liveliness().declare_subscriber(key_expr, sub._on_sample, history=history)
     return sub
 
@@ -301,10 +273,7 @@ class Mailbox:
         (``None``: no limit; 0: never waits). An empty list on timeout or ``wake``."""
         q = self._q
         try:
-            if timeout is not None and timeout <= 0:
-                first = q.get_nowait()
-            else:
-                first = q.get(timeout=timeout)
+            first = q.get_nowait() if timeout is not None and timeout <= 0 else q.get(timeout=timeout)
         except queue.Empty:
             return []
         out = [] if first is self._WAKE else [first]
@@ -337,12 +306,8 @@ def subscribe_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
     Zenoh-thread callback copies the bytes and returns. ``remote_only`` ignores this
     session's own puts."""
     put = mailbox.put
-
-    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
-        put(Received(str(sample.key_expr), sample.payload.to_bytes()))
-
     kw = {"allowed_origin": zenoh.Locality.REMOTE} if remote_only else {}
-    return _Declared(key_expr, session.declare_subscriber(key_expr, on_sample, **kw))
+    return _Declared(key_expr, session.declare_subscriber(key_expr, lambda sample: put(_received(sample)), **kw))
 
 
 def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbox, *,
@@ -350,23 +315,17 @@ def watch_liveliness_into(session: zenoh.Session, key_expr: str, mailbox: Mailbo
     """Liveliness tokens on ``key_expr`` into ``mailbox`` as ``LivelinessEvent(key,
     alive)``; ``history`` also reports tokens already alive."""
     put = mailbox.put
-    kind_put = zenoh.SampleKind.PUT
-
-    def on_sample(sample: zenoh.Sample) -> None:  # Zenoh thread
-        put(LivelinessEvent(str(sample.key_expr), sample.kind == kind_put))
-
-    return _Declared(key_expr, session.liveliness().declare_subscriber(key_expr, on_sample, history=history))
+    return _Declared(key_expr, session.liveliness().declare_subscriber(
+        key_expr, lambda sample: put(_liveliness_event(sample)), history=history))
 
 
 class BlockingSubscription(_Declared):
-    """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()``
-    blocks (GIL released) until the next ``Received`` and raises ``SubscriptionClosed``
-    once the subscription (or its session) is closed. No Python runs on Zenoh's threads:
-    samples wait in a Zenoh FIFO channel of ``capacity`` (when it is full, Zenoh's receive
-    thread waits: size it above the messages in flight); with ``latest`` in a ring of
-    ``capacity`` that drops the oldest instead (capacity 1: ``recv()`` returns the newest
-    sample not yet received; a state stream). ``close()`` may be called from another thread
-    and wakes a blocked ``recv()``."""
+    """Every sample on ``key_expr``, in arrival order, for one worker thread: ``recv()`` blocks (GIL
+    released) until the next ``Received`` and raises ``SubscriptionClosed`` once the subscription (or
+    its session) is closed, also by ``close()`` from another thread. No Python runs on Zenoh's
+    threads: samples wait in a Zenoh FIFO channel of ``capacity`` (when full, Zenoh's receive thread
+    waits: size it above the messages in flight), with ``latest`` in a ring that drops the oldest
+    (capacity 1: the newest sample not yet received; docs/zenoh.md, "Threads and asyncio")."""
 
     def __init__(self, session: zenoh.Session, key_expr: str, capacity: int = 1024, latest: bool = False):
         handler = zenoh.handlers.RingChannel(capacity) if latest else zenoh.handlers.FifoChannel(capacity)
@@ -380,7 +339,7 @@ class BlockingSubscription(_Declared):
             sample = self._handler.recv()
         except zenoh.ZError:  # "channel is empty and closed"
             raise SubscriptionClosed(self.key_expr) from None
-        return Received(str(sample.key_expr), sample.payload.to_bytes())
+        return _received(sample)
 
 
 def subscribe_blocking(session: zenoh.Session, key_expr: str, *, latest: bool = False,
@@ -422,16 +381,12 @@ class ConfigServer(_Declared):
         query.reply(self.key_expr, self.payload)
 
 
-def _query_blocking(session: zenoh.Session, key: str, timeout_s: float) -> bytes | None:
-    for reply in session.get(key, timeout=timeout_s):
-        if reply.ok is not None:
-            return reply.ok.payload.to_bytes()
-    return None
-
-
 async def query_bytes(session: zenoh.Session, key: str, *, timeout_s: float = 2.0) -> bytes | None:
     """The first reply's payload to a query on ``key`` (``None``: no reply within
     ``timeout_s``). The blocking get runs in a worker thread."""
-    return await asyncio.to_thread(_query_blocking, session, key, timeout_s)
+    def first() -> bytes | None:  # in the worker thread: the get blocks
+        return next((r.ok.payload.to_bytes() for r in session.get(key, timeout=timeout_s) if r.ok is not None), None)
+
+    return await asyncio.to_thread(first)
 
 

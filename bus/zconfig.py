@@ -63,8 +63,7 @@ def check_endpoint(endpoint: object) -> str:
     """Return ``endpoint`` if it looks like a Zenoh locator (``tcp/HOST:PORT``, ``udp/...``,
     ``tls/...``, ``quic/...``, ``ws/...``, ``unixsock-stream/...``), else ``ValueError``."""
     if not isinstance(endpoint, str) or _ENDPOINT_RE.fullmatch(endpoint) is None:
-        raise ValueError(f"endpoint: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447, "
-                         f"found {endpoint!r}")
+        raise ValueError(f"endpoint: expected PROTO/ADDRESS such as tcp/127.0.0.1:7447, found {endpoint!r}")
     return endpoint
 
 
@@ -96,7 +95,7 @@ def _base(mode: str, lease_ms: int, low_latency: bool) -> zenoh.Config:
 
 # --- security --------------------------------------------------------------------------------
 
-# What each identity may do (README *Security*). Zenoh's access control sees a message at the
+# What each identity may do (docs/security.md). Zenoh's access control sees a message at the
 # router as "ingress" (from that client) or "egress" (to it); rules name the message kinds.
 _AGENT_PUBLISHES = ("cmd", "pkt", "ctl/hello", "ctl/bye")
 
@@ -106,20 +105,11 @@ def _allow(rule_id: str, messages: list[str], flow: str, key_exprs: list[str]) -
 
 
 def run_access_control(run: str, n: int, *, tls: bool = False) -> dict:
-    """Zenoh's ``access_control`` for run ``run`` with agents 0 .. n-1 (default deny;
-    keys of other runs are out of everyone's reach):
-
-    * agent k: puts on ``cmd/k``, ``pkt/k``, ``ctl/hello/k``, ``ctl/bye/k``; its liveliness
-      token ``alive/k``; subscribes to ``obs/k``, ``ctl/start``, ``ctl/stop``, ``config``;
-      queries ``config``; watches the world's token ``alive/world``; receives exactly those
-      (and the run's subscriber declarations, without which its publishers stay silent);
-    * observer: subscribes to, queries and watches every key of the run; publishes nothing;
-    * world: everything in its run.
-
-    Subjects are the identities' user names (``transport/auth/usrpwd``); with ``tls`` a link
-    of the TLS listener must also present the certificate whose common name is that user
-    (a password with another identity's certificate matches nobody), while the local
-    Unix-socket link (a 0700 directory) goes by the user name alone."""
+    """Zenoh's ``access_control`` for run ``run`` with agents 0 .. n-1: default deny, keys of other
+    runs out of everyone's reach, each identity's rights as the table of docs/security.md "What it
+    is made of" lists them. Subjects are the identities' user names (``transport/auth/usrpwd``);
+    with ``tls`` a link of the TLS listener must also present the certificate whose common name is
+    that user, while the local Unix-socket link (a 0700 directory) goes by the user name alone."""
     keys = RunKeys(run)
     if type(n) is not int or n < 1:
         raise ValueError(f"n: expected int >= 1, found {n!r}")
@@ -165,8 +155,7 @@ def run_access_control(run: str, n: int, *, tls: bool = False) -> dict:
     everything = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
                   "liveliness_query", "declare_liveliness_subscriber"]
     policy("world", [_allow(f"world.{flow}", everything, flow, [keys.all]) for flow in ("ingress", "egress")])
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,8 +174,23 @@ def _b64(pem: str) -> str:
     return base64.b64encode(pem.encode("ascii")).decode("ascii")
 
 
-def _insert_tls(cfg: zenoh.Config, identity: Identity, *, listening: bool) -> None:
+def _log_in(cfg: zenoh.Config, identity: Identity, name: str, endpoints: list[str], *, listening: bool,
+            dictionary_file: str | None = None) -> None:
+    """``identity``'s user and password (the router: also the dictionary) and its TLS material,
+    if any, into ``cfg``; ``endpoints`` (option ``name``) must be TLS ones exactly with TLS."""
     t = identity.tls
+    for e in endpoints:
+        proto = e.partition("/")[0]
+        if t is not None and proto not in ("tls", "unixsock-stream"):
+            raise ValueError(f"{name}: expected tls/HOST:PORT endpoints with TLS credentials, found {e!r}")
+        if t is None and proto == "tls":
+            raise ValueError(f"{name}: expected TLS credentials for the endpoint {e!r}, found credentials without TLS")
+    usrpwd = {"user": identity.user, "password": identity.password}
+    if dictionary_file is not None:
+        usrpwd["dictionary_file"] = os.fspath(dictionary_file)
+    cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if t is None:
+        return
     side = "listen" if listening else "connect"
     tls = {"root_ca_certificate_base64": _b64(t.ca), f"{side}_private_key_base64": _b64(t.key),
            f"{side}_certificate_base64": _b64(t.cert), "enable_mtls": True}
@@ -197,28 +201,11 @@ def _insert_tls(cfg: zenoh.Config, identity: Identity, *, listening: bool) -> No
     cfg.insert_json5("transport/link/tls", json.dumps(tls))
 
 
-def _insert_user(cfg: zenoh.Config, identity: Identity, dictionary_file: str | None = None) -> None:
-    usrpwd = {"user": identity.user, "password": identity.password}
-    if dictionary_file is not None:
-        usrpwd["dictionary_file"] = os.fspath(dictionary_file)
-    cfg.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
-
-
-def _check_tls_endpoints(name: str, endpoints: list[str], tls: bool) -> None:
-    for e in endpoints:
-        proto = e.partition("/")[0]
-        if tls and proto not in ("tls", "unixsock-stream"):
-            raise ValueError(f"{name}: expected tls/HOST:PORT endpoints with TLS credentials, found {e!r}")
-        if not tls and proto == "tls":
-            raise ValueError(f"{name}: expected TLS credentials for the endpoint {e!r}, found credentials without TLS")
-
-
 def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Sequence[str] = (),
                   lease_ms: int = DEFAULT_LEASE_MS, low_latency: bool = False) -> zenoh.Config:
-    """The world's session: router mode listening on ``listen`` (e.g.
-    ``[loopback_endpoint(port)]`` or ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally
-    also connecting to other routers; scouting off; link lease ``lease_ms``;
-    ``low_latency``: offer Zenoh's low-latency transport (see ``_base``).
+    """The world's session (``_base``: scouting off, link lease ``lease_ms``, ``low_latency``
+    offered): router mode listening on ``listen`` (e.g. ``[loopback_endpoint(port)]`` or
+    ``["tcp/0.0.0.0:7447"]`` for other hosts), optionally also connecting to other routers.
 
     ``auth``: authenticate and authorise every session (``RouterAuth``; with a TLS world
     identity the ``tls/...`` endpoints require mutual TLS). ``None`` admits anyone to
@@ -230,26 +217,21 @@ def router_config(*, listen: Sequence[str], auth: RouterAuth | None, connect: Se
             raise ValueError(f"auth: expected a RouterAuth or None, found {type(auth).__name__}")
         if auth.world.role != "world":
             raise ValueError(f"auth.world: expected the world's identity, found {auth.world.describe()}")
-        _check_tls_endpoints("listen", listen, auth.world.tls is not None)
-        _insert_user(cfg, auth.world, auth.dictionary_file)
-        if auth.world.tls is not None:
-            _insert_tls(cfg, auth.world, listening=True)
+        _log_in(cfg, auth.world, "listen", listen, listening=True, dictionary_file=auth.dictionary_file)
         cfg.insert_json5("access_control", json.dumps(auth.access_control))
-    cfg.insert_json5("listen/endpoints", _json_list(listen))
-    cfg.insert_json5("transport/unicast/accept_pending", str(ROUTER_ACCEPT_PENDING))
-    cfg.insert_json5("transport/unicast/max_sessions", str(ROUTER_MAX_SESSIONS))
-    cfg.insert_json5("transport/unicast/accept_timeout", str(ACCEPT_TIMEOUT_MS))
-    cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    for key, value in (("accept_pending", ROUTER_ACCEPT_PENDING), ("max_sessions", ROUTER_MAX_SESSIONS),
+                       ("accept_timeout", ACCEPT_TIMEOUT_MS), ("open_timeout", OPEN_TIMEOUT_MS)):
+        cfg.insert_json5(f"transport/unicast/{key}", str(value))
     if connect:
-        cfg.insert_json5("connect/endpoints", _json_list(_endpoints("connect", connect)))
+        cfg.insert_json5("connect/endpoints", json.dumps(_endpoints("connect", connect)))
     return cfg
 
 
 def client_config(*, connect: Sequence[str], identity: Identity | None, lease_ms: int = DEFAULT_LEASE_MS,
                   low_latency: bool = False) -> zenoh.Config:
-    """An agent's (or a tool's) session: client mode connecting to ``connect`` (the world's
-    endpoint, e.g. ``tcp/HOST:PORT``); scouting off; link lease ``lease_ms``;
-    ``low_latency``: ask for Zenoh's low-latency transport (see ``_base``).
+    """An agent's (or a tool's) session (``_base``: scouting off, link lease ``lease_ms``,
+    ``low_latency`` asked for): client mode connecting to ``connect`` (the world's endpoint).
 
     ``identity``: the run identity to log in with (``bus.credentials.load_identity``; with
     TLS material the session presents its certificate and trusts only the run's world CA);
@@ -259,15 +241,8 @@ def client_config(*, connect: Sequence[str], identity: Identity | None, lease_ms
     if identity is not None:
         if not isinstance(identity, Identity):
             raise ValueError(f"identity: expected a bus.credentials.Identity or None, found {type(identity).__name__}")
-        _check_tls_endpoints("connect", connect, identity.tls is not None)
-        _insert_user(cfg, identity)
-        if identity.tls is not None:
-            _insert_tls(cfg, identity, listening=False)
-    cfg.insert_json5("connect/endpoints", _json_list(connect))
+        _log_in(cfg, identity, "connect", connect, listening=False)
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
     cfg.insert_json5("transport/unicast/open_timeout", str(OPEN_TIMEOUT_MS))  # a loaded router (above)
     return cfg
-
-
-def _json_list(items: list[str]) -> str:
-    return "[" + ", ".join('"' + i.replace("\\", "\\\\").replace('"', '\\"') + '"' for i in items) + "]"
 

@@ -100,8 +100,7 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
     for w, win in enumerate(p.partitions):
         wpath = f"{path}.partitions[{w}]"
         if not isinstance(win, PartitionWindow):
-            raise FieldError(wpath, "a PartitionWindow", win)
-        check(win, wpath)
+            raise FieldError(wpath, "a PartitionWindow", win)  # its fields: check(params) above
         if not win.t_end_s > win.t_start_s:
             raise FieldError(f"{wpath}.t_end_s", f"> t_start_s = {win.t_start_s:g}", win.t_end_s)
         seen: dict[int, str] = {}
@@ -121,10 +120,8 @@ def validate_channel_params(params: ChannelParams, *, n_agents: int, path: str =
 
 # --- the faults ---------------------------------------------------------------------------
 
-#: The shared block of uniforms every send draws per receiver row, whatever the parameters
-#: (docs/channel.md "Draws"), by column: loss (or the Gilbert-Elliott step), range cliff, jitter,
-#: reorder, hold, corrupt, duplicate, duplicate delay, duplicate corrupt, corrupt seed,
-#: duplicate corrupt seed. It is fixed: a new fault takes its draws from its own stream.
+#: The shared block of uniforms every send draws per receiver row, whatever the parameters, by
+#: column (docs/channel.md "Draws"). It is fixed: a new fault takes its draws from its own stream.
 DRAWS_PER_RECEIVER = 11
 _LOSS_U, _CLIFF_U, _JITTER_U, _REORDER_U, _HOLD_U, _CORRUPT_U, _DUP_U, _DUP_DELAY_U, _DUP_CORRUPT_U, _SEED_U, \
     _DUP_SEED_U = range(DRAWS_PER_RECEIVER)
@@ -246,14 +243,10 @@ _ROW_ORDER = operator.itemgetter(0, 1, 2)  # (receiver, copy, counter) of ``Acou
 class AcousticChannel:
     """The acoustic medium of one run, of ``n_agents`` agents, drawing from ``rng``; ``step_s``
     (the control period, docs/design.md §3) gives each transmit opportunity of the "period" and
-    "tdma" schedules to exactly one tick.
-
-    Each receiver copy of a packet is dropped by the first ``DROPS`` reason that takes it, or
-    scheduled at t_send + latency_s + preamble_s + 8 size / bitrate + the ``DELAYS`` terms; with
-    probability ``duplicate`` a second copy follows U[0, duplicate_delay_s] later, and each copy
-    is corrupt with probability ``corrupt``. ``history``: whether ``send_many`` and
-    ``deliver_batches`` build the events; ``tally`` counts them either way (docs/channel.md
-    "Fault testing")."""
+    "tdma" schedules to exactly one tick. Each receiver copy goes through ``FAULTS``, then the
+    duplicate and corrupt draws (docs/channel.md "What happens to a packet"). ``history``: whether
+    ``send_many`` and ``deliver_batches`` build the events; ``tally`` counts them either way
+    (docs/channel.md "Fault testing")."""
 
     def __init__(self, params: ChannelParams, n_agents: int, rng: np.random.Generator, *,
                  step_s: float = 0.1, history: bool = True) -> None:
@@ -276,7 +269,6 @@ class AcousticChannel:
         self._not_self = ~np.eye(n_agents, dtype=bool)  # [sender, receiver]: a receiver of sender's packets
         self._pending: list[tuple] = []  # heap of batches (``_push``)
         self._counter = 0
-        self._in_flight = 0
         p = params
         self._air_per_byte = 8.0 / p.bitrate_bps if p.bitrate_bps > 0 else 0.0
         self._inv_c = 1.0 / p.sound_speed_mps if p.propagation else 0.0
@@ -313,11 +305,6 @@ class AcousticChannel:
         self._check_agent(agent, "agent")
         self._alive[agent] = bool(alive)
         self._all_alive = bool(self._alive.all())
-
-    @property
-    def in_flight(self) -> int:
-        """Number of scheduled copies not yet delivered (the history's open operations)."""
-        return self._in_flight
 
     # ---- schedule ----------------------------------------------------------------
     def may_transmit(self, agent: int, t: float) -> bool:
@@ -412,11 +399,10 @@ class AcousticChannel:
             ends = np.cumsum(np.bincount(d_row, minlength=m)).tolist()
             d_col = d_col.tolist()
             start = 0
-            for i, (sender, seq, end) in enumerate(zip(senders, seqs, ends)):
+            for sender, seq, end in zip(senders, seqs, ends):
                 events.append(ChannelEvent("send", t_send, sender, -1, seq, t_send))
-                if end > start:
-                    events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
-                                   for r, c in zip(d_col[start:end], d_code[start:end])])
+                events.extend([ChannelEvent("drop", t_send, sender, r, seq, t_send, DROP_REASONS[c])
+                               for r, c in zip(d_col[start:end], d_code[start:end])])
                 start = end
         else:
             codes = reason[reason >= 0]
@@ -439,7 +425,7 @@ class AcousticChannel:
         either way). Draws no random numbers.
         """
         batches, events = self.deliver_batches(t)
-        return [d for b in batches for d in b.deliveries()], events
+        return [b.delivery(j) for b in batches for j in range(len(b.receivers))], events
 
     def deliver_batches(self, t: float) -> tuple[list[DeliveryBatch], list[ChannelEvent]]:
         """``deliver(t)`` with the deliveries grouped by packet: one ``DeliveryBatch`` per run
@@ -467,35 +453,30 @@ class AcousticChannel:
                     rows += self._rows(heapq.heappop(pending))
                 rows.sort(key=_ROW_ORDER)
                 receivers, copies, _, corrupt, reordered, seeds = (list(c) for c in zip(*rows))
-            self._in_flight -= len(receivers)
             age = t - t_sent
             if copies is None and (plain or not (any(corrupt) or any(reordered))) \
                     and (all_alive or all([alive[r] for r in receivers])):
                 # one packet to every receiver, no flags: the common batch (perfect channel, latency)
-                batches.append(DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt,
-                                             reordered, seeds))
-                k = len(receivers)
-                tally.delivered += k
-                ages[age] = ages.get(age, 0) + k
+                kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, receivers, None, corrupt, reordered,
+                                     seeds)
                 if history:
                     events.extend(deliveries_of(t, sender, receivers, seq, t_sent, age, t_del))
-                continue
-            if copies is None:
-                copies = [0] * len(receivers)
-            kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
-            for r, copy, bad, held, cs in zip(receivers, copies, corrupt, reordered, seeds):
-                if not alive[r]:
-                    tally.dropped["dead_receiver"] += 1
+            else:
+                kept = DeliveryBatch(sender, seq, packet, t_sent, t_del, age, [], [], [], [], [])
+                for r, copy, bad, held, cs in zip(receivers, copies or [0] * len(receivers), corrupt, reordered,
+                                                  seeds):
+                    if not alive[r]:
+                        tally.dropped["dead_receiver"] += 1
+                        if history:
+                            events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del,
+                                                       copy, bad, held))
+                        continue
+                    for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
+                                      (r, copy, bad, held, cs)):
+                        col.append(x)
                     if history:
-                        events.append(ChannelEvent("drop", t, sender, r, seq, t_sent, "dead_receiver", age, t_del,
-                                                   copy, bad, held))
-                    continue
-                for col, x in zip((kept.receivers, kept.copies, kept.corrupt, kept.reordered, kept.seeds),
-                                  (r, copy, bad, held, cs)):
-                    col.append(x)
-                if history:
-                    events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad,
-                                               held))
+                        events.append(ChannelEvent("deliver", t, sender, r, seq, t_sent, "", age, t_del, copy, bad,
+                                                   held))
             if kept.receivers:
                 batches.append(kept)
                 k = len(kept.receivers)
@@ -585,7 +566,6 @@ class AcousticChannel:
 
     def _push(self, t_del, sender, seq, receivers, copies, corrupt, reordered, seeds, packet, t_sent) -> None:
         self._counter += 1
-        self._in_flight += len(receivers)
         heapq.heappush(self._pending, (t_del, sender, seq, self._counter, receivers, copies, corrupt, reordered,
                                        seeds, packet, t_sent))
 
