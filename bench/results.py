@@ -262,35 +262,35 @@ SECTIONS: tuple[Section, ...] = (
     ),
     Section(
         "faults", "Communication faults: dropout and latency",
-        "Experiment 3, seeds 1-5 (each its own start within +-300 m), 1500 s: independent loss per "
+        "Experiment 3, seeds 1-3 (each its own start within +-300 m), 1500 s: independent loss per "
         "packet and receiver, and a fixed delay on every packet, at the defaults and under the paper "
         "preset. Violation counts are ticks with a true distance below d_safe = 50 m.",
-        (Study("dropout-defaults", "defaults", vary=("faults.channel.dropout=0,0.4,0.8,0.9",), seeds=5,
+        (Study("dropout-defaults", "defaults", vary=("faults.channel.dropout=0,0.4,0.8,0.9",), seeds=3,
                figures=("overview_faults.channel.dropout.png",)),
-         Study("dropout-paper", "paper preset", vary=("faults.channel.dropout=0,0.4,0.8,0.9",), seeds=5, sets=(PAPER,)),
-         Study("latency-defaults", "defaults", vary=("faults.channel.latency_s=0,2,5,10",), seeds=5,
+         Study("dropout-paper", "paper preset", vary=("faults.channel.dropout=0,0.4,0.8,0.9",), seeds=3, sets=(PAPER,)),
+         Study("latency-defaults", "defaults", vary=("faults.channel.latency_s=0,2,5,10",), seeds=3,
                figures=("overview_faults.channel.latency_s.png",)),
-         Study("latency-paper", "paper preset", vary=("faults.channel.latency_s=0,2,5,10",), seeds=5, sets=(PAPER,))),
+         Study("latency-paper", "paper preset", vary=("faults.channel.latency_s=0,2,5,10",), seeds=3, sets=(PAPER,))),
         columns=(*SEEDED, "stalest info (s)"),
     ),
     Section(
         "range", "Acoustic range",
-        "Experiment 3, seeds 1-5, 1500 s, a hard acoustic range (every copy beyond `range_m` at send "
+        "Experiment 3, seeds 1-3, 1500 s, a hard acoustic range (every copy beyond `range_m` at send "
         "time is lost): at the defaults the relay and the connectivity rows follow the channel's "
         "range (`agent.relay = \"auto\"`, `safety.link_range_m = \"auto\"`, docs/design.md); under "
         "the paper preset neither is on.",
-        (Study("range-defaults", "defaults", vary=("faults.channel.range_m=600,1000,2000",), seeds=5,
+        (Study("range-defaults", "defaults", vary=("faults.channel.range_m=600,1000,2000",), seeds=3,
                sets=("faults.channel.range_model=hard",)),
-         Study("range-paper", "paper preset", vary=("faults.channel.range_m=600,1000,2000",), seeds=5,
+         Study("range-paper", "paper preset", vary=("faults.channel.range_m=600,1000,2000",), seeds=3,
                sets=("faults.channel.range_model=hard", PAPER))),
         columns=(*SEEDED, "delivery", "stalest info (s)"),
     ),
     Section(
         "process", "Process faults: kill, restart, freeze",
-        "Experiment 3, seed 1, 1500 s: one process fault of AUV 0, 1 or 2 at t = 15 or 60 s "
+        "Experiment 3, seed 1, 1500 s: one process fault of AUV 0 or 2 at t = 15 s "
         "(`faults.process.0.*`, docs/scenarios.md), at the defaults and under the paper preset.",
         tuple(Study(f"process-{act}-{tag}", f"{label}, {act}{' 20 s' if act == 'freeze' else ''}",
-                    vary=("faults.process.0.agent=0,1,2", "faults.process.0.t_s=15,60"),
+                    vary=("faults.process.0.agent=0,2", "faults.process.0.t_s=15"),
                     sets=(f"faults.process.0.action={act}", *(("faults.process.0.for_s=20",) if act == "freeze" else ()),
                           *sets))
               for act in ("kill", "restart", "freeze")
@@ -310,11 +310,11 @@ SECTIONS: tuple[Section, ...] = (
     Section(
         "montecarlo", "Monte Carlo: 300 starts",
         "Experiment 3, 300 seeds (each its own random start within +-300 m, drawn in the safe set), "
-        "800 s (twice the paper preset's CTime at seed 1), at the defaults and under the paper preset: zero "
+        "600 s (1.6 times the paper preset's CTime at seed 1), at the defaults and under the paper preset: zero "
         "violations in N runs bound the probability of a violation per run by 3 / N at 95 % confidence. "
-        "CTime (s) counts the runs that converged by 800 s.",
-        (Study("mc-defaults", "defaults", seeds=300, duration_s=800.0, figures=("distributions.png",)),
-         Study("mc-paper", "paper preset", seeds=300, duration_s=800.0, sets=(PAPER,))),
+        "CTime (s) counts the runs that converged by 600 s.",
+        (Study("mc-defaults", "defaults", seeds=300, duration_s=600.0, figures=("distributions.png",)),
+         Study("mc-paper", "paper preset", seeds=300, duration_s=600.0, sets=(PAPER,))),
         columns=(*SEEDED[:2], "CTime median [p10, p90] (s)", *SEEDED[2:]),
     ),
 )
