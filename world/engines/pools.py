@@ -411,7 +411,7 @@ class RealtimePool(ZenohPool):
         super().__init__(*args, obs_publisher=state_publisher, **kw)
         self.speed = float(speed)
         self.period_s = self.s.dt_s / self.speed
-        self.hold_ticks = failsafe_hold_steps(self.s)  # the failsafe contract (README "The failsafe")
+        self.hold_ticks = failsafe_hold_steps(self.s)  # the failsafe contract (docs/failsafe.md)
         self.first_k = [0] * self.n  # the tick each agent's held command first applied
         self.wall0: float | None = None
         self.held: list[tuple[Decision, float, int] | None] = [None] * self.n  # (cmd, arrival, incarnation)

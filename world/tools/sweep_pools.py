@@ -98,7 +98,7 @@ def dask_pool(address: str, n_jobs: int, say):
     else:
         if address.startswith("tcp://") and not re.match(r"tcp://(127\.|localhost:|\[::1\])", address):
             say(f"sweep: {address} is plain TCP (no encryption, no authentication); use tls:// "
-                f"(README \"Sweeps on a cluster\")")
+                f"(docs/sweeps.md)")
         try:
             client = Client(address, timeout=f"{DASK_CONNECT_S:g}s")
         except OSError as exc:

@@ -43,7 +43,7 @@ def _obstacles(s: Scenario) -> tuple[Obstacle, ...]:
 
 
 def failsafe_params(s: Scenario, engine: str = "inproc") -> FailsafeParams:
-    """The failsafe contract of ``engine`` (README "The failsafe"): a command is flown for at
+    """The failsafe contract of ``engine`` (docs/failsafe.md): a command is flown for at
     most one control step (inproc, lockstep) or ``failsafe_hold_steps`` steps (realtime) from
     the tick it first applies, then the vehicle brakes (``World.apply``)."""
     dt = float(s.dt_s)
@@ -261,7 +261,7 @@ class World:
             if d is not None and st == "alive" and d.k == self.k:
                 used[i] = d
             else:
-                # the failsafe (README "The failsafe"): full box authority against the velocity
+                # the failsafe (docs/failsafe.md): full box authority against the velocity
                 # per axis, to a stop, then station held; the same law as the filter's fallback
                 ux, uy = braking_command(vl[i], u_max=self._u_lim[i], dt=dt).tolist()
             lim = self._u_lim[i]  # the actuator box (finite values: as dynamics.clip_box)

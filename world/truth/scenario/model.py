@@ -120,7 +120,7 @@ class RunOptions:
                                        min=0.0, min_exclusive=True)
     failsafe_hold_s: float = declare(0.2, "realtime engine: longest a command is flown (simulated, whole control "
                                 "steps, at least one) from the tick it first applies; then the failsafe brakes the "
-                                "vehicle until a new command arrives (README \"The failsafe\")", "s",
+                                "vehicle until a new command arrives (docs/failsafe.md)", "s",
                                 min=0.0, min_exclusive=True)
     realtime_lag_s: float = declare(0.5, "realtime engine: command latency (simulated) the agents budget for; "
                                "d_safe is inflated by 2 v_max times this (Sec. 2.3.3: d_safe > ... + v_max tau_delay)",
