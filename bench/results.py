@@ -167,6 +167,8 @@ class Section:
     columns: tuple[str, ...] = SAFETY
     notes: str = ""
     table: Callable[["Section", dict[str, list[dict]]], str] | None = None
+    #: figures drawn from the section's runs: (results, out) -> [(caption, file written)]
+    plots: Callable[[dict[str, list[dict]], Path], list[tuple[str, Path]]] | None = None
 
 
 def _group(rows: list[dict], keys: Sequence[str]) -> list[tuple[str, list[dict]]]:
@@ -217,6 +219,19 @@ def _table2(section: Section, results: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def _table2_figures(results: dict[str, list[dict]], out: Path) -> list[tuple[str, Path]]:
+    """Fig. 10 and 11 of the paper from the four runs under the paper preset
+    (``world.tools.comparison_plots``, as ``auvswarm table2`` draws them)."""
+    from world.tools.comparison_plots import plot_comparison
+
+    runs = {r["agent.controller"]: out / "table2-paper" / r["run_dir"]
+            for r in results["table2-paper"] if r.get("status") != "error"}
+    written = {p.name: p for p in plot_comparison(runs, out / "figures")}
+    return [("Experiment 3 under the paper preset: the trajectories of the four methods (Fig. 10)",
+             written["fig10_trajectories_comparison.png"]),
+            ("their ratios R_i (Fig. 11)", written["fig11_ratios_comparison.png"])]
+
+
 _P = "`--set preset=paper`"
 SECTIONS: tuple[Section, ...] = (
     Section(
@@ -229,6 +244,7 @@ SECTIONS: tuple[Section, ...] = (
                figures=()),
          Study("table2-defaults", "defaults")),
         table=_table2,
+        plots=_table2_figures,
         notes="Lloyd has no safety layer and crosses an obstacle; CBF-only keeps 0 violations and leaves "
               "the ratios unbalanced; APF balances them but enters the obstacles' margin. CCost/mean is "
               "the final coefficient of variation of the ratios R_i (docs/design.md, metrics).",
@@ -246,8 +262,10 @@ SECTIONS: tuple[Section, ...] = (
                 ("all", "**defaults**", ()),
                 ("paper", "paper preset", (PAPER,)),
                 ("nominal", "nominal = paper", ("agent.nominal=paper",)),
+                ("stop", "smooth_stop_fraction = 0 (no stopping bound)", ("agent.smooth_stop_fraction=0",)),
                 ("field", "bisector_force = radial, no stiffness cap",
                  ("agent.bisector_force=radial", "agent.stiffness_cap=0")),
+                ("cap", "stiffness_cap = 2", ("agent.stiffness_cap=2",)),
                 ("push", "push_limit = corner", ("safety.push_limit=corner",)),
                 ("robust", "robust = false", ("agent.robust=false",)),
                 ("release", "margin_release_mps = 3 (on)", ("agent.margin_release_mps=3",)),
@@ -305,7 +323,13 @@ SECTIONS: tuple[Section, ...] = (
         "peaks are rearranged with vehicles at the clearance).",
         tuple(Study(f"n{n}-{tag}", f"N = {n}, {label}", scenario=EXP1, duration_s=3000.0 if n == 50 else None,
                     sets=(f"swarm.n={n}", "swarm.capability={pattern = [1, 1.5, 2, 2.5, 3]}", *sets))
-              for n in (20, 50) for tag, label, sets in (("defaults", "defaults", ()), ("paper", "paper preset", (PAPER,)))),
+              for n in (20, 50) for tag, label, sets in (("defaults", "defaults", ()), ("paper", "paper preset", (PAPER,)),
+                                                         *((("nostop", "defaults, smooth_stop_fraction = 0",
+                                                             ("agent.smooth_stop_fraction=0",)),) if n == 50 else ()))),
+        notes="At N = 50 the balanced state packs vehicles at the clearance around the density peaks. The smooth "
+              "nominal's stopping bound (docs/mathematics.md) lets a vehicle close on a neighbour only as fast as "
+              "it could brake alone, so the packed cells rearrange slowly; the row without it shows what the bound "
+              "costs there (docs/design.md, \"The defaults\", why it stays on).",
     ),
     Section(
         "montecarlo", "Monte Carlo: 300 starts",
@@ -349,15 +373,17 @@ def render(section: Section, results: dict[str, list[dict]], out: Path, *, quick
     text += [(section.table or _table)(section, results), ""]
     if section.notes:
         text += [section.notes, ""]
-    for st in section.studies:
-        for fig in st.figures:
-            src = out / st.name / "figures" / fig
-            if not src.exists():
-                continue
-            dst = figures_dir / f"{st.name}-{fig}"
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(src, dst)
-            text += [f"![{st.label}: {fig.removesuffix('.png')}]({dst.relative_to(doc_dir).as_posix()})", ""]
+    shown = [(f"{st.label}: {fig.removesuffix('.png')}", out / st.name / "figures" / fig, f"{st.name}-{fig}")
+             for st in section.studies for fig in st.figures]
+    if section.plots is not None:
+        shown += [(caption, src, f"{section.key}-{src.name}") for caption, src in section.plots(results, out)]
+    for caption, src, name in shown:
+        if not src.exists():
+            continue
+        dst = figures_dir / name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+        text += [f"![{caption}]({dst.relative_to(doc_dir).as_posix()})", ""]
     return "\n".join(text)
 
 

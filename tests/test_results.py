@@ -55,6 +55,8 @@ def test_quick_mode_runs_the_sweeps_and_writes_their_figures(tmp_path, only):
     if "table2" in only:  # the table holds the runs' own figures
         rows = list(csv.DictReader((tmp_path / "out" / "table2" / "table2-defaults" / "sweep.csv").open()))
         assert f"| | **defaults** | {results._num(float(rows[0]['ccost']), 2)} |" in page
+        for fig in ("table2-fig10_trajectories_comparison.png", "table2-fig11_ratios_comparison.png"):
+            assert (tmp_path / "out" / "figures" / fig).stat().st_size > 10_000 and f"(out/figures/{fig})" in page
     # a second call reuses every run (resumable) and writes the same page
     again = tmp_path / "again.md"
     assert results.main(["--quick", "--only", only, "--out", str(tmp_path / "out"), "--doc", str(again)]) == 0
