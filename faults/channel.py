@@ -551,18 +551,14 @@ class AcousticChannel:
             dup_corrupt = (ui[:, _DUP_CORRUPT_U] < p.corrupt).tolist()
             dup_seeds = (ui[:, _DUP_SEED_U] * 2.0**53).astype(np.int64).tolist()
             dups = [False] * len(ks) if dup is None else dup[i, ks].tolist()
-            groups: dict[float, list[list]] = {}  # t_deliver -> columns, in push order
+            groups: dict[float, list[tuple]] = {}  # t_deliver -> (receiver, copy, corrupt, held, seed), in push order
             for j, (r, td, bad, h, cs, d) in enumerate(zip(cols[sl], t_del[i, ks].tolist(), corrupt[sl], held[sl],
                                                            seeds[sl], dups)):
-                g = groups.setdefault(td, [[], [], [], [], []])
-                for col, x in zip(g, (r, 0, bad, h, cs)):
-                    col.append(x)
+                groups.setdefault(td, []).append((r, 0, bad, h, cs))
                 if d:
-                    g = groups.setdefault(t_dup[j], [[], [], [], [], []])
-                    for col, x in zip(g, (r, 1, dup_corrupt[j], h, dup_seeds[j])):
-                        col.append(x)
-            for td, (rs, copies, bad, h, cs) in groups.items():
-                self._push(td, packet.sender, packet.seq, rs, copies, bad, h, cs, packet, t_send)
+                    groups.setdefault(t_dup[j], []).append((r, 1, dup_corrupt[j], h, dup_seeds[j]))
+            for td, rows in groups.items():
+                self._push(td, packet.sender, packet.seq, *(list(c) for c in zip(*rows)), packet, t_send)
 
     def _push(self, t_del, sender, seq, receivers, copies, corrupt, reordered, seeds, packet, t_sent) -> None:
         self._counter += 1

@@ -137,12 +137,8 @@ def _slug(params: Sequence[tuple[str, Any]], seed: int) -> str:
     """``dropout=0.3_robust=true_seed=2``: the last part of each key, unless two varied
     keys share it; characters outside ``[A-Za-z0-9._=+-]`` become ``-``."""
     lasts = [k.rsplit(".", 1)[-1] for k, _ in params]
-    parts = []
-    for (k, v), last in zip(params, lasts):
-        name = last if lasts.count(last) == 1 else k
-        parts.append(f"{name}={format_value(v)}")
-    parts.append(f"seed={seed}")
-    return re.sub(r"[^A-Za-z0-9._=+-]+", "-", "_".join(parts))[:120]
+    parts = [f"{last if lasts.count(last) == 1 else k}={format_value(v)}" for (k, v), last in zip(params, lasts)]
+    return re.sub(r"[^A-Za-z0-9._=+-]+", "-", "_".join([*parts, f"seed={seed}"]))[:120]
 
 
 def build_grid(scenario_path: str | Path, vary: Sequence[tuple[str, Sequence[Any]]], seeds: Sequence[int], *,
@@ -189,8 +185,7 @@ def _row(point: GridPoint, *, status: str, summary: dict | None = None, error: s
     row: dict[str, Any] = {"index": point.index, **point.params_dict, "seed": point.seed, "status": status,
                            "error": error, "run_dir": point.run_dir}
     if summary is not None:
-        for k in _scalar_keys(summary):
-            row[k] = summary[k]
+        row.update({k: summary[k] for k in _scalar_keys(summary)})
     return row
 
 
@@ -240,12 +235,8 @@ class _CsvSink:
 def write_csv(path: Path, rows: Sequence[dict], keys: Sequence[str]) -> None:
     """The final ``sweep.csv``: sorted by grid index, columns from every row's summary
     (atomic: temp file + rename)."""
-    summary_keys: list[str] = []
     fixed = {"index", *keys, "seed", "status", "error", "run_dir"}
-    for r in rows:
-        for k in r:
-            if k not in fixed and k not in summary_keys:
-                summary_keys.append(k)
+    summary_keys = list(dict.fromkeys(k for r in rows for k in r if k not in fixed))  # in order of appearance
     tmp = path.with_suffix(".csv.tmp")
     sink = _CsvSink(tmp, keys, _columns(keys, summary_keys))
     for r in sorted(rows, key=lambda r: r["index"]):

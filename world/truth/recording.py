@@ -47,6 +47,8 @@ _AGENT_TYPES = {"k": int, "agent": int, **dict.fromkeys(STATE_FIELDS, float), "a
 _FILL = {float: (np.nan, np.float64), bool: (False, bool), int: (-1, np.int64), str: ("", object)}
 _DIAG_GET = operator.attrgetter(*DIAG_FIELDS)
 _DIAG_NONE = (None,) * len(DIAG_FIELDS)
+# a column's SELECT expression and dtype by Python type (str: its width, _select_structured)
+_SELECT = {float: ("{}", "f8"), bool: ("IFNULL({}, 0) != 0", "?"), int: ("IFNULL({}, -1)", "i8")}
 
 
 def _schema() -> list[str]:
@@ -151,9 +153,7 @@ class Recorder(contextlib.AbstractContextManager):
         (default all). Flushes when due."""
         self._check_open()
         n = self.n_agents
-        state = np.concatenate([np.asarray(p, dtype=np.float64).reshape(n, 2),
-                                np.asarray(v, dtype=np.float64).reshape(n, 2),
-                                np.asarray(u, dtype=np.float64).reshape(n, 2)], axis=1)
+        state = np.concatenate([np.asarray(x, dtype=np.float64).reshape(n, 2) for x in (p, v, u)], axis=1)
         self._ticks.append((int(k), float(t)))
         self._states.append(state)
         self._alive.append(np.ones(n, dtype=bool) if alive is None else np.asarray(alive, dtype=bool).reshape(n))
@@ -162,13 +162,8 @@ class Recorder(contextlib.AbstractContextManager):
         else:
             if len(diag_rows) != n:
                 raise ValueError(f"diag_rows: expected {n} rows, found {len(diag_rows)}")
-            for d in diag_rows:
-                if d is None:
-                    self._diags.append(_DIAG_NONE)
-                elif isinstance(d, dict):
-                    self._diags.append(tuple(d.get(name) for name in DIAG_FIELDS))
-                else:
-                    self._diags.append(_DIAG_GET(d))
+            self._diags.extend([_DIAG_NONE if d is None else tuple(d.get(name) for name in DIAG_FIELDS)
+                                if isinstance(d, dict) else _DIAG_GET(d) for d in diag_rows])
         if self._last_commit_t is None:
             self._last_commit_t = float(t)
         if float(t) - self._last_commit_t >= self.flush_every_s - 1e-9 or len(self._diags) >= 200_000:
@@ -185,14 +180,10 @@ class Recorder(contextlib.AbstractContextManager):
         if type(events) is list and all([type(e) is ChannelEvent for e in events]):
             self._packets.extend(events)  # the run loop's case: each event is its row already
             return
-        for e in events:
-            if type(e) is ChannelEvent:  # fast path (plain Python values by construction)
-                row = e
-            elif isinstance(e, dict):
-                row = tuple(_py(e.get(name)) for name in PACKET_FIELDS)
-            else:
-                row = tuple(_py(getattr(e, name, None)) for name in PACKET_FIELDS)
-            self._packets.append(row)
+        # a ChannelEvent is its row (plain Python values by construction)
+        self._packets.extend([e if type(e) is ChannelEvent else tuple(_py(e.get(name)) for name in PACKET_FIELDS)
+                              if isinstance(e, dict) else tuple(_py(getattr(e, name, None)) for name in PACKET_FIELDS)
+                              for e in events])
 
     def record_event(self, t: float, kind: str, agent: int | None = None, detail: Any = None) -> None:
         """Buffer a free-form run event at time ``t`` (s); ``detail`` is stored as text
@@ -337,17 +328,11 @@ def _select_structured(con: sqlite3.Connection, table: str, kinds: dict[str, typ
     for name, kind in kinds.items():
         if kind is str:
             width = con.execute(f"SELECT max(length({name})) FROM {table}").fetchone()[0] or 1
-            exprs.append(f"IFNULL({name}, '')")
-            dtype.append((name, f"U{width}"))
-        elif kind is float:
-            exprs.append(name)
-            dtype.append((name, "f8"))
-        elif kind is bool:
-            exprs.append(f"IFNULL({name}, 0) != 0")
-            dtype.append((name, "?"))
+            expr, code = "IFNULL({}, '')", f"U{width}"
         else:
-            exprs.append(f"IFNULL({name}, -1)")
-            dtype.append((name, "i8"))
+            expr, code = _SELECT.get(kind, _SELECT[int])
+        exprs.append(expr.format(name))
+        dtype.append((name, code))
     rows = con.execute(f"SELECT {', '.join(exprs)} FROM {table} ORDER BY {order}").fetchall()
     out = np.empty(len(rows), dtype=dtype)
     if rows:
@@ -394,13 +379,9 @@ def load_run(run_dir: str | Path) -> Run:
     alive = grid("alive")
     diag = {name: grid(name) for name in DIAG_FIELDS}
     summary = read_summary(run_dir)
-    return Run(
-        run_dir=run_dir, meta=meta, scenario=json.loads(meta["scenario_json"]), summary=summary,
-        k=k, t=t, p=state[..., 0:2].copy(), v=state[..., 2:4].copy(), u=state[..., 4:6].copy(),
-        alive=alive, diag=diag,
-        packets=packets, events=events,
-        closed=meta.get("closed") == "1",
-    )
+    return Run(run_dir=run_dir, meta=meta, scenario=json.loads(meta["scenario_json"]), summary=summary, k=k, t=t,
+               p=state[..., 0:2].copy(), v=state[..., 2:4].copy(), u=state[..., 4:6].copy(), alive=alive, diag=diag,
+               packets=packets, events=events, closed=meta.get("closed") == "1")
 
 
 # ----------------------------------------------------------------------------- hashes, summary
