@@ -165,9 +165,9 @@ def test_watch_takes_only_the_observer_identity_of_its_run(tmp_path, capsys):
 def test_one_registry_of_engines_and_one_of_controllers():
     """The engines are declared once (world.truth.scenario.ENGINES, what run.engine takes), every
     pool registers under one of those names, and each name has its pool; the controllers are
-    agent.params.CONTROLLER_KINDS. The command lines offer exactly these."""
+    agent.params.CONTROLLER_KINDS. The command lines offer exactly these (``python -m world`` is
+    ``auvswarm run``)."""
     from agent.params import CONTROLLER_KINDS
-    from world.__main__ import build_parser as world_parser
     from world.engines import zenoh_engine
     from world.engines.pools import LockstepPool, RealtimePool
     from world.tools.cli import build_parser
@@ -186,4 +186,3 @@ def test_one_registry_of_engines_and_one_of_controllers():
 
     assert choices(build_parser(), "engine") == {ENGINES}
     assert choices(build_parser(), "controller") == {CONTROLLER_KINDS}
-    assert choices(world_parser(), "engine") == {zenoh_engine.ENGINES}

@@ -54,10 +54,12 @@ def load(scenario_path: str, *, overrides: list[str], controller: str | None = N
 def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
         progress: bool | None = None, listen: str | None = None, overwrite: bool = False,
         speed: float | None = None, run_id: str | None = None, tls: bool = False,
-        credentials_dir: str | None = None, foxglove: tuple[str, int] | None = None) -> dict:
+        credentials_dir: str | None = None, foxglove: tuple[str, int] | None = None, spawn_agents: bool = True,
+        startup_timeout_s: float | None = None) -> dict:
     """Run one scenario on ``engine``; write the run directory; return the summary.
-    ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls`` and
-    ``credentials_dir`` (join files for remote agents and observers) are for the Zenoh engines;
+    ``listen``, ``speed`` (realtime: simulated s per wall s), ``run_id``, ``tls``,
+    ``credentials_dir`` (join files for remote agents and observers), ``spawn_agents`` (false: wait
+    for agents started elsewhere) and ``startup_timeout_s`` are for the Zenoh engines;
     ``foxglove`` (host, port) serves the live view (world/tools/viewer/live.py)."""
     if engine not in ENGINES:
         raise ValueError(f"--engine: expected one of {', '.join(ENGINES)}, found {engine!r}")
@@ -76,7 +78,8 @@ def run(scenario, *, engine: str, out_dir: str | Path, figures: bool = True,
 
             summary = zenoh_engine.run(scenario, out_dir, engine=engine, progress=progress, listen=listen,
                                        overwrite=overwrite, speed=speed, run_id=run_id, tls=tls,
-                                       credentials_dir=credentials_dir, view=view)
+                                       credentials_dir=credentials_dir, view=view, spawn_agents=spawn_agents,
+                                       startup_timeout_s=startup_timeout_s)
     finally:
         if view is not None:
             view.close()
@@ -210,6 +213,8 @@ def _overrides(args) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from world.engines.zenoh_engine import DEFAULT_STARTUP_TIMEOUT_S, STARTUP_TIMEOUT_PER_AGENT_S
+
     p = ArgParser(prog="auvswarm", description="Heterogeneous AUV swarm coverage with CBF safety "
                                 "(Mao et al. 2026), one process per vehicle over Eclipse Zenoh.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -226,8 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh engines: the world's listen endpoint, e.g. tcp/0.0.0.0:7447")
     r.add_argument("--speed", type=number(0), default=None, metavar="X",
                    help="realtime engine: simulated seconds per wall second (default run.realtime_speed)")
-    r.add_argument("--run-id", type=checked(_run_id), default=None, metavar="RUN",
+    r.add_argument("--run-id", "--run", dest="run_id", type=checked(_run_id), default=None, metavar="RUN",
                    help="Zenoh engines: the run id in the key expressions (default <scenario>-<random>)")
+    r.add_argument("--agents", choices=("spawn", "external"), default="spawn",
+                   help="Zenoh engines: spawn the agent processes (default) or wait for agents started elsewhere "
+                        "(auvswarm agent --id K --run RUN --connect ...)")
+    r.add_argument("--startup-timeout", dest="startup_timeout_s", type=number(0), default=None, metavar="SECONDS",
+                   help=f"Zenoh engines: how long to wait for all agents (default {DEFAULT_STARTUP_TIMEOUT_S:g} s + "
+                        f"{STARTUP_TIMEOUT_PER_AGENT_S:g} s per agent)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing recording in --out")
     r.add_argument("--tls", action="store_true",
                    help="Zenoh engines: mutual TLS with certificates of a run CA (--listen tls/HOST:PORT)")
     r.add_argument("--credentials", dest="credentials_dir", default=None, metavar="DIR",
@@ -313,15 +325,17 @@ def main(argv: list[str] | None = None) -> int:
                       duration=args.duration)
             out = args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
             zenoh_only = [f"--{k.replace('_', '-')}" for k in ("listen", "speed", "run_id") if getattr(args, k)]
+            zenoh_only += ["--agents"] * (args.agents != "spawn") + ["--startup-timeout"] * bool(args.startup_timeout_s)
             if args.engine == "inproc" and zenoh_only:
                 parser.error(f"{', '.join(zenoh_only)}: expected only with --engine lockstep or realtime, "
                              "found --engine inproc")
             from world.truth.recording import check_new_run_dir
 
-            check_new_run_dir(out, name="--out")
+            check_new_run_dir(out, overwrite=args.overwrite, name="--out")
             summary = run(sc, engine=args.engine, out_dir=out, figures=not args.no_figures, listen=args.listen,
-                          speed=args.speed, run_id=args.run_id, tls=args.tls,
-                          credentials_dir=args.credentials_dir, foxglove=args.foxglove)
+                          speed=args.speed, run_id=args.run_id, tls=args.tls, overwrite=args.overwrite,
+                          credentials_dir=args.credentials_dir, foxglove=args.foxglove,
+                          spawn_agents=args.agents == "spawn", startup_timeout_s=args.startup_timeout_s)
             print(format_summary(summary))
             print(f"run directory: {out}")
             return 0
