@@ -54,12 +54,6 @@ def new_run_id(scenario: Scenario) -> str:
     return check_run_id(f"{base}-{secrets.token_hex(4)}")
 
 
-def default_listen(tls: bool) -> str:
-    """``tcp/127.0.0.1:<free port>`` (``tls/...`` with ``tls``)."""
-    ep = loopback_endpoint(free_port())
-    return "tls/" + ep.partition("/")[2] if tls else ep
-
-
 def agent_endpoint(listen: str) -> str:
     """Where local agents connect for a world listening on ``listen``: a wildcard host
     (``0.0.0.0``, ``[::]``) becomes loopback."""
@@ -96,7 +90,9 @@ def run(scenario: Scenario, out_dir: str | Path, *, engine: str, progress: bool 
     if not (math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed: expected a finite number > 0, found {speed!r}")
     run_id = check_run_id(run_id) if run_id is not None else new_run_id(scenario)
-    listen = check_endpoint(listen) if listen is not None else default_listen(tls)
+    if listen is None:  # tcp/127.0.0.1:<free port>, tls/... with tls
+        listen = loopback_endpoint(free_port()).replace("tcp/", "tls/" if tls else "tcp/", 1)
+    listen = check_endpoint(listen)
     if insecure_for_benchmark and (tls or credentials_dir is not None):
         raise ValueError("insecure_for_benchmark: expected no tls and no credentials_dir with it, found them")
     if tls != listen.startswith("tls/"):

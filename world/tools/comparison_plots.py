@@ -177,12 +177,6 @@ def fig_ratios_comparison(runs: Mapping[str, Run]) -> Figure:
     return fig
 
 
-def _nominal_label(run: Run) -> str:
-    s = run.scenario or {}
-    a = s.get("agent", {})
-    return f"{a.get('controller', 'proposed')}, nominal {a.get('nominal', 'paper')!r}"
-
-
 def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, float] = (60.0, 75.0)) -> Figure:
     """The applied commands u_x, u_y of each run, one column per run: the whole run (min/max
     envelope) and every tick of u_x over ``zoom_s``, titled with the input metrics. ``runs``:
@@ -193,7 +187,8 @@ def fig_inputs_comparison(runs: Mapping[str, Run] | list, zoom_s: tuple[float, f
         items = []
         for r in runs:
             r = _as_run(r)
-            label = _nominal_label(r)
+            a = (r.scenario or {}).get("agent", {})  # the resolved scenario names every key
+            label = f"{a.get('controller')}, nominal {a.get('nominal')!r}"
             items.append((label if label not in dict(items) else f"{label} ({r.run_dir.name})", r))
     if not items:
         raise ValueError("runs: expected at least one run, found none")

@@ -159,11 +159,6 @@ class World:
 
     # -- 1. observations ---------------------------------------------------------------
 
-    def _apply_process_faults(self, t: float) -> None:
-        for f in self.schedule.due(self._t_prev, t):
-            self.process(f.agent, f.action)
-        self._t_prev = t
-
     def process(self, agent: int, action: str) -> Transition:
         """Apply a scheduled fault or an engine's report ("dead", "alive") of a real process
         through the state machine (``faults.process``); the channel follows liveness; the
@@ -224,7 +219,9 @@ class World:
         """Observations for tick k, ``None`` for agents that are dead or frozen."""
         t = self.t
         k = self.k
-        self._apply_process_faults(t)
+        for f in self.schedule.due(self._t_prev, t):  # the process faults due by now
+            self.process(f.agent, f.action)
+        self._t_prev = t
         self._deliver(t)
         boxes, self._inbox = self._inbox, [[] for _ in range(self.n)]
         near = self._near_obstacles()

@@ -79,9 +79,8 @@ _PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.1
 
 
 def _json_schema(title: str, fields: Sequence[tuple[str, str, str]]) -> dict:
-    props = {}
-    for name, kind, doc in fields:
-        props[name] = {"type": [kind, "null"] if kind in ("number", "integer") else kind, "description": doc}
+    props = {name: {"type": [kind, "null"] if kind in ("number", "integer") else kind, "description": doc}
+             for name, kind, doc in fields}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
             "properties": props}
 
