@@ -313,7 +313,7 @@ SECTIONS: tuple[Section, ...] = (
                           *sets))
               for act in ("kill", "restart", "freeze")
               for tag, label, sets in (("defaults", "defaults", ()), ("paper", "paper preset", (PAPER,)))),
-        columns=("runs", "runs with a violation", "CTime (s)", "ccost_cv", "MAD min (m)", "MOD min (m)", "reversals"),
+        columns=("violations (AUV / obstacle)", "CTime (s)", "ccost_cv", "MAD min (m)", "MOD min (m)", "reversals"),
     ),
     Section(
         "larger", "Larger swarms",
@@ -369,7 +369,8 @@ def run_section(section: Section, out: Path, *, quick: bool, jobs: int | None,
 def render(section: Section, results: dict[str, list[dict]], out: Path, *, quick: bool, figures_dir: Path,
            doc_dir: Path) -> str:
     text = [f"## {section.title}", MARK.format(key=section.key), "", section.intro, ""]
-    text += ["```", *(( _quick(st) if quick else st).command("runs/results") for st in section.studies), "```", ""]
+    commands = [(_quick(st) if quick else st).command(f"runs/results/{section.key}") for st in section.studies]
+    text += ["```", *commands, "```", ""]
     text += [(section.table or _table)(section, results), ""]
     if section.notes:
         text += [section.notes, ""]

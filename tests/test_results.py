@@ -51,7 +51,7 @@ def test_quick_mode_runs_the_sweeps_and_writes_their_figures(tmp_path, only):
             rows = list(csv.DictReader((tmp_path / "out" / key / st.name / "sweep.csv").open()))
             assert rows and all(r["status"] in ("ran", "reused") for r in rows)
             assert all(float(r["duration_s"]) == pytest.approx(results.QUICK_DURATION_S) for r in rows)
-            assert f"--out runs/results/{st.name}" in page
+            assert f"--out runs/results/{key}/{st.name}" in page
     if "table2" in only:  # the table holds the runs' own figures
         rows = list(csv.DictReader((tmp_path / "out" / "table2" / "table2-defaults" / "sweep.csv").open()))
         assert f"| | **defaults** | {results._num(float(rows[0]['ccost']), 2)} |" in page
