@@ -422,3 +422,13 @@ def test_bad_dask_address_is_one_line(capsys):
     assert info.value.code == 2
     assert capsys.readouterr().err.strip() == ("auvswarm sweep: --dask: expected 'local' or a scheduler address "
                                                "tls://HOST:PORT (or tcp://), found 'scheduler'")
+
+
+def test_a_sweep_without_vary_is_the_seeds_alone(tmp_path, capsys):
+    """``auvswarm sweep SCENARIO --seeds N`` (no ``--vary``): one grid point, N seeded runs, each
+    its own start (a Monte Carlo, as docs/results.md's Monte Carlo section prints it)."""
+    rc = cli_main(["sweep", SCENARIO, "--seeds", "2", "--duration", "1", "--out", str(tmp_path / "mc"), "--no-figures"])
+    assert rc == 0, capsys.readouterr()
+    rows = list(csv.DictReader((tmp_path / "mc" / "sweep.csv").open()))
+    assert [r["seed"] for r in rows] == ["1", "2"] and all(r["status"] == "ran" for r in rows)
+    assert rows[0]["trajectory_sha256"] != rows[1]["trajectory_sha256"]

@@ -287,9 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="a grid of runs (varied keys x seeds) in parallel; CSV and plots")
     sw.add_argument("scenario", help="scenario TOML")
-    sw.add_argument("--vary", action="append", default=[], required=True, metavar="KEY=V1,V2,...",
+    sw.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
                     help="a scenario key and its values (TOML values), e.g. faults.channel.dropout=0,0.4,0.8 "
-                         "or agent.robust=false,true (repeatable: the grid is the cartesian product)")
+                         "or agent.robust=false,true (repeatable: the grid is the cartesian product; none: "
+                         "one grid point, the seeds alone, a Monte Carlo)")
     sw.add_argument("--seeds", type=integer(1), required=True, metavar="N", help="seeds per grid point")
     sw.add_argument("--seed-base", type=integer(0), default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
     _scenario_arguments(sw, "override a scenario key at every grid point (repeatable)")
