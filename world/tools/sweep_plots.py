@@ -266,12 +266,13 @@ def plot_distributions(rows: Sequence[dict], keys: Sequence[str], path: str | Pa
 def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *,
                metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> list[Path]:
     """Write ``<metric>_vs_<key>.png`` for each varied key and metric, and one
-    ``overview_<key>.png`` per key; return the paths. No rows or no keys: no figures."""
+    ``overview_<key>.png`` per key, and with enough seeds ``distributions.png`` (also for a sweep of
+    the seeds alone, no keys); return the paths. No rows: no figures."""
     from matplotlib.figure import Figure
 
     metrics = list(metrics or MAIN_METRICS)
     out = Path(out_dir)
-    if not rows or not keys:
+    if not rows:
         return []
     out.mkdir(parents=True, exist_ok=True)
     seeds = len({r.get("seed") for r in rows})
