@@ -265,9 +265,8 @@ def plot_distributions(rows: Sequence[dict], keys: Sequence[str], path: str | Pa
 
 def plot_sweep(rows: Sequence[dict], keys: Sequence[str], out_dir: str | Path, *,
                metrics: Sequence[str] | None = None, title: str = "", dpi: int = 110) -> list[Path]:
-    """Write ``<metric>_vs_<key>.png`` for each varied key and metric, and one
-    ``overview_<key>.png`` per key, and with enough seeds ``distributions.png`` (also for a sweep of
-    the seeds alone, no keys); return the paths. No rows: no figures."""
+    """Write ``<metric>_vs_<key>.png`` and ``overview_<key>.png`` per varied key, with enough seeds
+    ``distributions.png`` (also without keys: the seeds alone); return the paths (none without rows)."""
     from matplotlib.figure import Figure
 
     metrics = list(metrics or MAIN_METRICS)
