@@ -307,7 +307,41 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", required=True, metavar="DIR",
                     help="sweep directory (sweep.csv, sweep.json, runs/, figures/); rerun to resume")
     sw.add_argument("--no-figures", action="store_true", help="skip the figures")
+
+    from world.tools import chaos as _chaos
+
+    ch = sub.add_parser("chaos", help="deterministic simulation testing: each seed draws a scenario with faults, "
+                                      "runs it and checks the invariants; failures shrunk to regression files")
+    ch.add_argument("--seeds", type=integer(1), required=True, metavar="N", help="how many seeds")
+    ch.add_argument("--seed-base", type=integer(0), default=1, metavar="B", help="first seed (default 1: seeds 1..N)")
+    ch.add_argument("--jobs", type=integer(1), default=None, metavar="J",
+                    help="worker processes (default: the usable cores)")
+    ch.add_argument("--dask", type=checked(check_dask_address), default=None, metavar="ADDRESS",
+                    help="run the seeds on a Dask cluster, as auvswarm sweep --dask (docs/sweeps.md)")
+    ch.add_argument("--out", required=True, metavar="DIR",
+                    help="chaos directory (chaos.csv, results/, scenarios/, runs/ of failing seeds); rerun to resume")
+    ch.add_argument("--lockstep-rate", type=_rate, default=_chaos.LOCKSTEP_RATE, metavar="P",
+                    help="share of the seeds also run on lockstep (its trajectory_sha256 equal to inproc's)")
+    ch.add_argument("--realtime-rate", type=_rate, default=_chaos.REALTIME_RATE, metavar="P",
+                    help=f"share of the seeds with N <= {_chaos.REALTIME_MAX_N} also run on realtime (the safety "
+                         "invariants only)")
+    ch.add_argument("--shrink-max", type=integer(0), default=2, metavar="K",
+                    help="failing seeds shrunk per invariant, the cheapest first (0: none)")
+    ch.add_argument("--shrink-budget", type=integer(1), default=40, metavar="RUNS",
+                    help="most runs one shrink makes")
+    ch.add_argument("--regressions", default=None, metavar="DIR",
+                    help="where the shrunk failures go as regression files (default OUT/regressions; the "
+                         "repository's: tests/regressions)")
+    ch.add_argument("--keep-runs", action="store_true", help="keep the run directories of passing seeds too")
     return p
+
+
+def _rate(text: str) -> float:
+    """An argparse type: a probability in [0, 1]."""
+    v = number(0, exclusive=False)(text)
+    if v > 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], found {text}")
+    return v
 
 
 def _oneline(exc: BaseException) -> str:
@@ -319,7 +353,7 @@ def _oneline(exc: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """The ``auvswarm`` command; returns the exit code (docs/cli.md "Errors and exit codes"; 1 also
-    for a failed sweep point)."""
+    for a failed sweep point and a chaos seed that broke an invariant)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -386,6 +420,22 @@ def main(argv: list[str] | None = None) -> int:
                   f"in {res.wall_s:.1f} s")
             print(f"written: {res.csv_path}, {res.json_path}" + (f", {args.out}/figures/" if res.figures else ""))
             return 1 if res.failed else 0
+        if args.command == "chaos":
+            from world.tools.chaos import chaos, format_tallies
+
+            res = chaos(seeds=args.seeds, seed_base=args.seed_base, jobs=args.jobs, dask=args.dask, out_dir=args.out,
+                        lockstep_rate=args.lockstep_rate, realtime_rate=args.realtime_rate,
+                        shrink_max=args.shrink_max, shrink_budget=args.shrink_budget,
+                        regressions_dir=args.regressions, keep_runs=args.keep_runs)
+            engines = {e: sum(1 for r in res.rows if e in r["engines"].split("+")) for e in ("inproc", "lockstep",
+                                                                                              "realtime")}
+            print(f"chaos: {len(res.rows)} seeds ({res.ran} ran, {res.reused} reused, {res.errors} failed to run) in "
+                  f"{res.wall_s:.1f} s; engines: " + ", ".join(f"{e} {c}" for e, c in engines.items()))
+            print(format_tallies(res.tallies))
+            for s in res.shrinks:
+                print(f"regression: {s['path']} ({s['invariant']}, seed {s['seed']}, {s['runs']} runs)")
+            print(f"written: {res.csv_path}")
+            return 1 if res.failures else 0
         parser.print_help()
         return 0
     except (Exception, KeyboardInterrupt) as exc:

@@ -1,0 +1,1300 @@
+"""``auvswarm chaos``: deterministic simulation testing of the swarm (docs/chaos.md).
+
+One seed draws a whole scenario (swarm, vehicles, obstacles, start, channel, partitions, process
+faults) from the seed alone, within the bounds of :data:`BOUNDS`, as a mapping the scenario loader
+accepts; the run is checked against the named invariants of :data:`INVARIANTS` on the in-process
+engine and, for a sampled share of the seeds, on ``lockstep`` and ``realtime``; a failing seed is
+shrunk (:func:`shrink`, greedy, one reduction at a time, while the same invariant still fails) to a
+small scenario written as a regression file (``tests/regressions/``, replayed by
+tests/test_regressions.py). The seeds run in the sweep's pools (``world.tools.sweep_pools``).
+Light at import time (no numpy), as ``world.tools.sweep``."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import csv
+import dataclasses
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from world.tools import sweep_pools as pools
+from world.tools.sweep_pools import check_dask_address
+
+__all__ = ["BOUNDS", "INVARIANTS", "ChaosResult", "EngineRun", "ShrinkResult", "bounds_table", "chaos",
+           "Verdict", "check_dask_address", "check_invariants", "draw_scenario", "engines_for", "parse_regression",
+           "PLANTED", "planted_kill", "reductions", "regression_text", "run_case", "shrink", "summarise_case"]
+
+ROOT = Path(__file__).resolve().parents[2]
+CSV_FILE = "chaos.csv"
+RESULTS_DIR = "results"
+SCENARIOS_DIR = "scenarios"
+RUNS_DIR = "runs"
+REGRESSIONS_DIR = "regressions"
+SHRINK_DIR = "shrink"
+#: Bumped whenever the generator draws differently: a result of another version is rerun.
+GENERATOR_VERSION = 2
+#: The chaos draws' own seed stream: child ``(CHAOS_KEY,)`` of ``SeedSequence(seed)`` (the run's
+#: own streams are its children 0-4, docs/scenarios.md "Seeds"), one grandchild per aspect.
+CHAOS_KEY = 0xC4A05
+STREAMS = ("size", "domain", "vehicles", "start", "obstacles", "channel", "partitions", "process", "engines")
+
+PASS, FAIL, NA = "pass", "fail", "n/a"
+
+# ----------------------------------------------------------------------------- the bounds
+
+#: (probability, N low, N high, duration low, duration high): fewer simulated seconds for large N.
+N_BANDS = ((0.6, 2, 8, 15.0, 40.0), (0.3, 9, 20, 8.0, 20.0), (0.1, 21, 40, 5.0, 10.0))
+DOMAIN_SIDE_M = (2000.0, 8000.0)
+DOMAIN_ASPECT = (1.0, 2.0)
+P_EQUAL = 0.5  # each per-agent key: one value for all agents with this probability
+PER_AGENT_RANGES = {"capability": (1.0, 3.0), "r_sense_m": (300.0, 1000.0), "v_max_mps": (2.0, 6.0),
+                    "u_max_mps2": (0.5, 2.0)}
+UNEQUAL_FORMS = ("list", "uniform", "linspace", "choice", "pattern")
+OBSTACLES = (0, 10)
+OBSTACLE_RADIUS_M = (50.0, 400.0)
+OBSTACLE_START_GAP_M = 10.0  # beyond the start clearance: obstacles leave the start square free
+START_FILL = (0.05, 0.40)  # share of the start square the agents' clearance disks fill (the loader draws to ~0.45)
+START_HALF_WIDTH_MIN_M = 60.0
+# An agent has no constraint for a neighbour it has not heard yet (docs/chaos.md "Failures found"):
+# at t = 0 nobody has heard anybody until the first packets arrive (latency_s, losses). Started this
+# far apart, two vehicles accelerating at 2 m/s^2 towards each other need ~7 s to reach the clearance.
+START_MIN_SEPARATION_M = 150.0
+P_START_OFF_CENTRE = 0.5
+P_SENSING = 0.5
+P_NO_PACKETS = 0.5  # run.record_packets = false (a recording option: the packet table is a third of a run's cost)
+# (probability the key is set, low, high); otherwise its default (the perfect channel's value)
+CHANNEL_DRAWS = {"latency_s": (0.6, 0.0, 2.0), "jitter_s": (0.3, 0.0, 0.5), "dropout": (0.7, 0.0, 0.9),
+                 "burst_len": (0.5, 1.0, 20.0), "corrupt": (0.4, 0.0, 0.3), "duplicate": (0.2, 0.0, 0.2),
+                 "reorder": (0.2, 0.0, 0.2)}
+P_PROPAGATION = 0.3
+RANGE_MODELS = (("none", 0.4), ("hard", 0.2), ("snr", 0.2), ("logistic", 0.2))
+RANGE_M = (500.0, 3000.0)
+PARTITION_WINDOWS = ((0, 0.6), (1, 0.25), (2, 0.15))
+PARTITION_LEN_S = (2.0, 20.0)  # below agent.neighbour_timeout_s (30 s): docs/failsafe.md
+PARTITION_START_S = 10.0  # windows open after this: before it a pair cut off at once may never have heard each other
+FAULTS_PER_KIND = (0, 3)
+FAULT_KINDS = ("kill", "freeze", "restart")
+FREEZE_FOR_S = (0.5, 15.0)
+LOCKSTEP_RATE = 0.02
+REALTIME_RATE = 0.01
+REALTIME_MAX_N = 10  # realtime runs N + 1 processes on the wall clock: more than the shared cores keep up with
+
+#: The table of docs/chaos.md "The generator's bounds" (:func:`bounds_table`; the test keeps them equal).
+BOUNDS: tuple[tuple[str, str, str], ...] = (
+    ("swarm.n", "2-40", "a band, then uniform in it: " + "; ".join(
+        f"{p:.0%} {lo}-{hi}" for p, lo, hi, _, _ in N_BANDS)),
+    ("duration_s", "5-40 s", "uniform in the band's range: " + "; ".join(
+        f"N {lo}-{hi}: {dlo:g}-{dhi:g} s" for _, lo, hi, dlo, dhi in N_BANDS)),
+    ("domain.bounds_m", f"sides {DOMAIN_SIDE_M[0]:g}-{DOMAIN_SIDE_M[1] * DOMAIN_ASPECT[1]:g} m",
+     f"a side uniform in {DOMAIN_SIDE_M[0]:g}-{DOMAIN_SIDE_M[1]:g} m, the other that times an aspect uniform "
+     f"in {DOMAIN_ASPECT[0]:g}-{DOMAIN_ASPECT[1]:g}; the density's centres and decay scaled with it"),
+    *((f"swarm.{k}", f"{lo:g}-{hi:g}", f"one value for all ({P_EQUAL:.0%}) or unequal: an explicit list or a form "
+       f"({', '.join(f for f in UNEQUAL_FORMS if f != 'list')})") for k, (lo, hi) in PER_AGENT_RANGES.items()),
+    ("obstacles", f"{OBSTACLES[0]}-{OBSTACLES[1]}, radius {OBSTACLE_RADIUS_M[0]:g}-{OBSTACLE_RADIUS_M[1]:g} m",
+     f"centre uniform in the domain, redrawn until the surface is {OBSTACLE_START_GAP_M:g} m beyond the start "
+     "clearance from the start square (else left out)"),
+    ("swarm.start_min_separation_m", f"{START_MIN_SEPARATION_M:g} m",
+     "fixed: an agent has no constraint for a neighbour it has not heard, and at t = 0 it has heard none "
+     "until the first packets arrive (latency, losses); two vehicles accelerating at 2 m/s^2 towards each "
+     "other need ~7 s to close 150 m to the clearance"),
+    ("swarm.start_half_width_m", f"fill {START_FILL[0]:g}-{START_FILL[1]:g}, >= {START_HALF_WIDTH_MIN_M:g} m",
+     f"the half width at which disks of {START_MIN_SEPARATION_M:g} m fill that share of the square (the loader's "
+     f"random start draws up to ~0.45), at most the domain's; centred ({1 - P_START_OFF_CENTRE:.0%}) or "
+     "anywhere inside the domain"),
+    ("partition.mode", "full, sensing", f"sensing with {P_SENSING:.0%}"),
+    ("run.record_packets", "true, false", f"false with {P_NO_PACKETS:.0%} (the packet table costs a third of a run)"),
+    *((f"faults.channel.{k}", f"{lo:g}-{hi:g}", f"uniform with {p:.0%}, else the default")
+      for k, (p, lo, hi) in CHANNEL_DRAWS.items()),
+    ("faults.channel.dropout with bursts", "<= burst_len / (1 + burst_len)", "capped to the loader's bound"),
+    ("faults.channel.propagation", "true, false", f"true with {P_PROPAGATION:.0%}"),
+    ("faults.channel.range_model", ", ".join(m for m, _ in RANGE_MODELS),
+     ", ".join(f"{m} {p:.0%}" for m, p in RANGE_MODELS) + f"; range_m uniform {RANGE_M[0]:g}-{RANGE_M[1]:g} m"),
+    ("faults.channel.partitions", f"0-{PARTITION_WINDOWS[-1][0]} windows of {PARTITION_LEN_S[0]:g}-"
+     f"{PARTITION_LEN_S[1]:g} s", ", ".join(f"{k}: {p:.0%}" for k, p in PARTITION_WINDOWS) +
+     f"; start uniform from {PARTITION_START_S:g} s to the end (none in a shorter run: a pair cut off from the "
+     "start may never have heard each other), one or two random groups (the rest one more); shorter than "
+     "agent.neighbour_timeout_s (a longer silence breaks the failsafe envelope's premise)"),
+    ("faults.process", f"{FAULTS_PER_KIND[0]}-{FAULTS_PER_KIND[1]} of each of " + ", ".join(FAULT_KINDS),
+     f"times uniform in the run; each on a random agent it is a valid transition for (a frozen agent is left "
+     f"alone until its thaw); freeze for_s uniform {FREEZE_FOR_S[0]:g}-{FREEZE_FOR_S[1]:g} s; a restart only "
+     "while every other agent is alive and unfrozen, and after a restart no kill or freeze of an agent not "
+     "restarted (a restarted controller knows no neighbour: a silent one it never learns of)"),
+    ("engines", f"inproc; lockstep {LOCKSTEP_RATE:.0%}; realtime {REALTIME_RATE:.1%} with N <= {REALTIME_MAX_N}",
+     "--lockstep-rate, --realtime-rate (a uniform of the seed below the rate)"),
+)
+
+
+def bounds_table() -> str:
+    """The generator's bounds as the markdown table of docs/chaos.md."""
+    lines = ["| parameter | bound | how it is drawn |", "|---|---|---|"]
+    lines += [f"| `{k}` | {b} | {how} |" for k, b, how in BOUNDS]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- the generator
+
+def _streams(seed: int) -> dict:
+    import numpy as np
+
+    root = np.random.SeedSequence(int(seed), spawn_key=(CHAOS_KEY,))
+    return {name: np.random.default_rng(ss) for name, ss in zip(STREAMS, root.spawn(len(STREAMS)))}
+
+
+def _r(x: float, digits: int = 4) -> float:
+    """``x`` to ``digits`` significant digits (readable TOML)."""
+    return float(f"{float(x):.{digits}g}")
+
+
+def _apart_m() -> float:
+    """The start's clearance with the default safety keys (d_safe + margin)."""
+    from agent.params import SafetyParams
+
+    s = SafetyParams()
+    return s.d_safe_m + s.margin_m
+
+
+def _per_agent(g, key: str, n: int):
+    lo, hi = PER_AGENT_RANGES[key]
+    if g.random() < P_EQUAL:
+        v = _r(g.uniform(lo, hi), 3)
+        return [v] * n if key == "capability" else v
+    form = UNEQUAL_FORMS[int(g.integers(len(UNEQUAL_FORMS)))]
+    if form == "list":
+        return [_r(x, 3) for x in g.uniform(lo, hi, size=n)]
+    if form in ("uniform", "linspace"):
+        a, b = sorted(_r(x, 3) for x in g.uniform(lo, hi, size=2))
+        return {form: [a, b]}
+    return {form: [_r(x, 3) for x in g.uniform(lo, hi, size=int(g.integers(2, 5)))]}
+
+
+def _fault_schedule(g, n: int, duration: float) -> list[dict]:
+    """Process faults valid by construction: times first, then each on an agent the action is a
+    valid transition for (``faults.process.RULES``), a frozen agent untouched until its thaw."""
+    from faults.process import RULES
+
+    counts = {k: int(g.integers(FAULTS_PER_KIND[0], FAULTS_PER_KIND[1] + 1)) for k in FAULT_KINDS}
+    slots = sorted((round(float(g.uniform(0.0, duration - 0.01)), 2), kind) for kind in FAULT_KINDS
+                   for _ in range(counts[kind]))
+    status = ["alive"] * n
+    thaw_at = [-1.0] * n  # a frozen agent's thaw time
+    restarted: set[int] = set()
+    out = []
+    for t, kind in slots:
+        for i in range(n):
+            if status[i] == "frozen" and thaw_at[i] < t:
+                status[i] = "alive"
+        ok = [i for i in range(n) if status[i] in RULES[kind].before and status[i] != "frozen"]
+        if kind == "restart":  # the others all alive and unfrozen: a fresh controller hears each of them
+            ok = [i for i in ok if all(status[j] == "alive" for j in range(n) if j != i)]
+        elif restarted:  # no silent agent a restarted controller has never heard
+            ok = [i for i in ok if i in restarted]
+        pick = int(g.integers(len(ok))) if ok else None
+        if pick is None:
+            continue
+        i = ok[pick]
+        if kind == "restart":
+            restarted.add(i)
+        entry = {"t_s": t, "agent": i, "action": kind}
+        if kind == "freeze":
+            entry["for_s"] = round(float(g.uniform(*FREEZE_FOR_S)), 2)
+            thaw_at[i] = t + entry["for_s"]
+        status[i] = RULES[kind].after
+        out.append(entry)
+    return out
+
+
+def draw_scenario(seed: int) -> dict:
+    """The scenario of chaos seed ``seed`` as a mapping for ``parse_scenario`` (the run's own
+    ``seed`` is the same number); every draw from the seed's chaos streams, within :data:`BOUNDS`."""
+    from world.truth.scenario.model import PAPER_CENTERS, PER_AGENT_KEYS
+    from world.truth.scenario.start import _start_half_width
+
+    r = _streams(seed)
+    g = r["size"]
+    band = N_BANDS[int(g.choice(len(N_BANDS), p=[b[0] for b in N_BANDS]))]
+    n = int(g.integers(band[1], band[2] + 1))
+    duration = round(float(g.uniform(band[3], band[4])), 1)
+
+    g = r["domain"]
+    side, aspect = float(g.uniform(*DOMAIN_SIDE_M)), float(g.uniform(*DOMAIN_ASPECT))
+    w, h = (side * aspect, side) if g.random() < 0.5 else (side, side * aspect)
+    w, h = float(round(w)), float(round(h))
+    scale2 = w * h / 5000.0 ** 2
+    mapping: dict[str, Any] = {
+        "name": f"chaos-{seed}",
+        "description": f"auvswarm chaos seed {seed} (generator version {GENERATOR_VERSION})",
+        "seed": int(seed),
+        "duration_s": duration,
+        "domain": {"bounds_m": [0.0, 0.0, w, h]},
+        "density": {"centers_m": [[_r(cx * w / 5000.0, 5), _r(cy * h / 5000.0, 5)] for cx, cy in PAPER_CENTERS],
+                    "alpha": _r(1.0e-5 / scale2)},
+    }
+    if g.random() < P_SENSING:
+        mapping["partition"] = {"mode": "sensing"}
+    if g.random() < P_NO_PACKETS:
+        mapping["run"] = {"record_packets": False}
+
+    g = r["vehicles"]
+    swarm: dict[str, Any] = {"n": n}
+    for key in PER_AGENT_KEYS:
+        swarm[key] = _per_agent(g, key, n)
+
+    g = r["start"]
+    apart = _apart_m()
+    swarm["start_min_separation_m"] = START_MIN_SEPARATION_M
+    half = max(START_HALF_WIDTH_MIN_M,
+               round(_start_half_width(n, START_MIN_SEPARATION_M, float(g.uniform(*START_FILL))), 1))
+    half = min(half, 0.5 * min(w, h) - 10.0)
+    swarm["start_half_width_m"] = half
+    cx, cy = 0.5 * w, 0.5 * h
+    if g.random() < P_START_OFF_CENTRE:
+        cx = round(float(g.uniform(half + 5.0, w - half - 5.0)), 1)
+        cy = round(float(g.uniform(half + 5.0, h - half - 5.0)), 1)
+        swarm["start_center_m"] = [cx, cy]
+    mapping["swarm"] = swarm
+
+    g = r["obstacles"]
+    obstacles = []
+    for _ in range(int(g.integers(OBSTACLES[0], OBSTACLES[1] + 1))):
+        for _try in range(50):
+            ox, oy = round(float(g.uniform(0.0, w)), 1), round(float(g.uniform(0.0, h)), 1)
+            rad = round(float(g.uniform(*OBSTACLE_RADIUS_M)), 1)
+            dx, dy = max(abs(ox - cx) - half, 0.0), max(abs(oy - cy) - half, 0.0)
+            if math.hypot(dx, dy) - rad >= apart + OBSTACLE_START_GAP_M:
+                obstacles.append({"center_m": [ox, oy], "radius_m": rad})
+                break
+    if obstacles:
+        mapping["obstacles"] = obstacles
+
+    g = r["channel"]
+    ch: dict[str, Any] = {}
+    for key, (p, lo, hi) in CHANNEL_DRAWS.items():
+        u, x = g.random(), float(g.uniform(lo, hi))
+        if u < p:
+            ch[key] = _r(x, 3)
+    if "burst_len" in ch and ch["burst_len"] > 1.0 and "dropout" in ch:
+        limit = ch["burst_len"] / (1.0 + ch["burst_len"])
+        ch["dropout"] = min(ch["dropout"], math.floor(limit * 1000.0) / 1000.0)
+    if g.random() < P_PROPAGATION:
+        ch["propagation"] = True
+    model = RANGE_MODELS[int(g.choice(len(RANGE_MODELS), p=[p for _, p in RANGE_MODELS]))][0]
+    rng_m = round(float(g.uniform(*RANGE_M)), 0)
+    if model != "none":
+        ch["range_model"], ch["range_m"] = model, rng_m
+
+    g = r["partitions"]
+    windows = []
+    count = PARTITION_WINDOWS[int(g.choice(len(PARTITION_WINDOWS), p=[p for _, p in PARTITION_WINDOWS]))][0]
+    for _ in range(count if duration > PARTITION_START_S + 1.0 else 0):
+        t0 = round(float(g.uniform(PARTITION_START_S, duration - 0.01)), 2)
+        length = round(float(g.uniform(*PARTITION_LEN_S)), 2)
+        order = [int(i) for i in g.permutation(n)]
+        k = int(g.integers(1, n)) if n > 1 else 1  # agents in the listed groups (the rest: one more group)
+        listed = sorted(order[:k])
+        if int(g.integers(1, 3)) == 2 and k >= 2:
+            cut = int(g.integers(1, k))
+            groups = [sorted(order[:cut]), sorted(order[cut:k])]
+        else:
+            groups = [listed]
+        windows.append({"t_start_s": t0, "t_end_s": round(t0 + length, 2), "groups": groups})
+    if windows:
+        ch["partitions"] = windows
+    faults: dict[str, Any] = {}
+    if ch:
+        faults["channel"] = ch
+    process = _fault_schedule(r["process"], n, duration)
+    if process:
+        faults["process"] = process
+    if faults:
+        mapping["faults"] = faults
+    return mapping
+
+
+def engine_draws(seed: int) -> tuple[float, float]:
+    """The seed's two uniforms that pick lockstep and realtime (``engines_for``)."""
+    u = _streams(seed)["engines"].random(2)
+    return float(u[0]), float(u[1])
+
+
+def engines_for(seed: int, mapping: dict, *, lockstep_rate: float = LOCKSTEP_RATE,
+                realtime_rate: float = REALTIME_RATE) -> tuple[str, ...]:
+    """The engines seed ``seed`` runs on: inproc always, lockstep and realtime for the sampled share."""
+    u_lock, u_rt = engine_draws(seed)
+    n = int(mapping.get("swarm", {}).get("n", 5))
+    out = ["inproc"]
+    if u_lock < lockstep_rate:
+        out.append("lockstep")
+    if u_rt < realtime_rate and n <= REALTIME_MAX_N:
+        out.append("realtime")
+    return tuple(out)
+
+
+def _faults(mapping: dict) -> list[dict]:
+    return list(mapping.get("faults", {}).get("process", []))
+
+
+def _channel(mapping: dict) -> dict:
+    return dict(mapping.get("faults", {}).get("channel", {}))
+
+
+def summarise_case(mapping: dict) -> dict:
+    """The drawn parameters in a few CSV columns."""
+    sw = mapping.get("swarm", {})
+    ch = _channel(mapping)
+    b = mapping.get("domain", {}).get("bounds_m", [0, 0, 5000, 5000])
+    unequal = [k for k in ("capability", "r_sense_m", "v_max_mps", "u_max_mps2")
+               if isinstance(sw.get(k), dict) or (isinstance(sw.get(k), list) and len(set(sw[k])) > 1)]
+    kinds = [f["action"] for f in _faults(mapping)]
+    return {
+        "n": sw.get("n", 5),
+        "duration_s": mapping.get("duration_s"),
+        "domain_m": f"{b[2] - b[0]:g}x{b[3] - b[1]:g}",
+        "unequal": "+".join(unequal),
+        "obstacles": len(mapping.get("obstacles", [])),
+        "start_half_width_m": sw.get("start_half_width_m"),
+        "partition_mode": mapping.get("partition", {}).get("mode", "full"),
+        "latency_s": ch.get("latency_s", 0.0),
+        "dropout": ch.get("dropout", 0.0),
+        "burst_len": ch.get("burst_len", 1.0),
+        "range": f"{ch['range_model']}:{ch['range_m']:g}" if "range_model" in ch else "none",
+        "corrupt": ch.get("corrupt", 0.0),
+        "partitions": len(ch.get("partitions", [])),
+        "kills": kinds.count("kill"),
+        "freezes": kinds.count("freeze"),
+        "restarts": kinds.count("restart"),
+    }
+
+
+# ----------------------------------------------------------------------------- running a case
+
+INPROC_WALL_FACTOR = 20.0  # no_hang, inproc: a wall time this many times the bound is a hang however loaded the machine
+HANG_FIXED_S = 60.0  # no_hang: a run's time is at most this ...
+HANG_S_PER_AGENT_SIM_S = 0.1  # ... plus this per agent and simulated second (inproc measures ~0.01 at N = 40)
+ZENOH_HANG_S_PER_AGENT_SIM_S = 0.5  # lockstep / realtime: on top of their start-up timeout and, realtime, the run's length
+
+
+def hang_bound_s(engine: str, n: int, duration_s: float, realtime_speed: float = 1.0) -> float:
+    """The wall-time bound of ``no_hang`` for a run of ``n`` agents and ``duration_s`` on ``engine``."""
+    if engine == "inproc":
+        return HANG_FIXED_S + HANG_S_PER_AGENT_SIM_S * n * duration_s
+    from world.engines.zenoh_engine import startup_timeout  # light: no Zenoh session at import
+
+    extra = duration_s / realtime_speed if engine == "realtime" else 0.0
+    return HANG_FIXED_S + startup_timeout(n) + extra + ZENOH_HANG_S_PER_AGENT_SIM_S * n * duration_s
+
+
+@dataclasses.dataclass
+class EngineRun:
+    """One engine's run of a case: its run directory, summary (None if it produced none), the
+    error that ended it (None: finished), whether it hit the hang bound, wall time and bound."""
+
+    engine: str
+    run_dir: Path
+    summary: dict | None
+    error: str | None
+    timed_out: bool
+    wall_s: float
+    bound_s: float
+    cpu_s: float | None = None  # inproc: the run's CPU time (what no_hang bounds)
+    _run: Any = None
+
+    def recording(self):
+        """``load_run`` of the run directory (cached); raises what ``load_run`` raises."""
+        if self._run is None:
+            from world.truth.recording import load_run
+
+            self._run = load_run(self.run_dir)
+        return self._run
+
+
+class RunTimeout(BaseException):
+    """The in-process run passed its hang bound (a BaseException: nothing on the way catches it)."""
+
+
+@contextlib.contextmanager
+def _deadline(cpu_s: float, wall_s: float) -> Iterator[None]:
+    """Raise :class:`RunTimeout` in this thread after ``cpu_s`` of this process's CPU time or
+    ``wall_s`` of wall time, whichever comes first (the main thread of a POSIX process only:
+    elsewhere, a Dask worker's thread, the bounds are only measured). An outer wall-clock timer
+    (pytest-timeout's) is put back afterwards with what is left of it."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
+        yield
+        return
+
+    def on_timer(signum, frame):
+        what = "CPU" if signum == signal.SIGPROF else "wall"
+        raise RunTimeout(f"no result within {cpu_s if what == 'CPU' else wall_s:.0f} s of {what} time")
+
+    t0 = time.monotonic()
+    old = {sig: signal.signal(sig, on_timer) for sig in (signal.SIGALRM, signal.SIGPROF)}
+    outer = signal.setitimer(signal.ITIMER_REAL, wall_s)[0]
+    signal.setitimer(signal.ITIMER_PROF, cpu_s)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_PROF, 0.0)
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if outer > 0.0:
+            signal.setitimer(signal.ITIMER_REAL, max(outer - (time.monotonic() - t0), 1e-3))
+
+
+def _oneline(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}"[:500]
+
+
+def _run_inproc(mapping: dict, run_dir: Path, bound_s: float) -> EngineRun:
+    """The in-process run, stopped past ``bound_s`` of CPU time (or ``INPROC_WALL_FACTOR`` times
+    it of wall time: a worker starved by the scheduler is slow, not hung)."""
+    from world.truth.loop import run_inproc
+    from world.truth.scenario import parse_scenario
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    summary, error, timed_out = None, None, False
+    try:
+        with _deadline(bound_s, INPROC_WALL_FACTOR * bound_s):
+            summary = run_inproc(parse_scenario(mapping), run_dir, progress=False, overwrite=True)
+    except RunTimeout as exc:
+        error, timed_out = str(exc), True
+    except Exception as exc:  # the invariant no_exception reports it
+        error = _oneline(exc)
+    return EngineRun("inproc", run_dir, summary, error, timed_out, time.perf_counter() - t0, bound_s,
+                     cpu_s=time.process_time() - c0)
+
+
+def _run_zenoh(engine: str, mapping: dict, run_dir: Path, bound_s: float) -> EngineRun:
+    """``python -m world.tools.cli run SCENARIO --engine ENGINE`` in its own session (killed with its
+    group past ``bound_s``), this checkout first on the path."""
+    from world.truth.recording import read_summary
+    from world.truth.scenario import dumps_toml
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    toml = run_dir.parent / f"{engine}-scenario.toml"
+    toml.write_text(dumps_toml(mapping), encoding="utf-8")
+    cmd = [sys.executable, "-m", "world.tools.cli", "run", str(toml), "--engine", engine, "--out", str(run_dir),
+           "--no-figures", "--overwrite"]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]),
+           "AUVSWARM_TRACEBACK": ""}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                            start_new_session=True, text=True, env=env)
+    timed_out = False
+    try:
+        _, err = proc.communicate(timeout=bound_s)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        _, err = proc.communicate()
+    except BaseException:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    wall = time.perf_counter() - t0
+    (run_dir.parent / f"{engine}-stderr.txt").write_text(err or "", encoding="utf-8")
+    error = None
+    if timed_out:
+        error = f"no result within {bound_s:.0f} s"
+    elif proc.returncode != 0:
+        last = [ln for ln in (err or "").splitlines() if ln.strip()][-1:] or [""]
+        error = f"exit code {proc.returncode}: {last[0][:400]}"
+    try:
+        summary = read_summary(run_dir)
+    except (OSError, ValueError):
+        summary = None
+    return EngineRun(engine, run_dir, summary, error, timed_out, wall, bound_s)
+
+
+def run_case(mapping: dict, run_root: str | Path, engines: Sequence[str] = ("inproc",)) -> dict[str, EngineRun]:
+    """Run the case ``mapping`` on each of ``engines`` into ``run_root/ENGINE``."""
+    from world.truth.scenario import parse_scenario
+
+    sc = parse_scenario(mapping)
+    root = Path(run_root)
+    out = {}
+    for engine in engines:
+        bound = hang_bound_s(engine, sc.swarm.n, sc.duration_s, sc.run.realtime_speed)
+        if engine == "inproc":
+            out[engine] = _run_inproc(mapping, root / engine, bound)
+        else:
+            out[engine] = _run_zenoh(engine, mapping, root / engine, bound)
+    return out
+
+
+# ----------------------------------------------------------------------------- the invariants
+
+SLACK_TOL = 1.0e-2  # m/s^2: a slack above it is a relaxed row (the finite penalty leaves ~1e-4 on a binding one)
+SLACK_WINDOW_S = 20.0  # a violation is excused by a relaxed row of an agent involved within this long before it
+
+
+class Verdict(NamedTuple):
+    """An invariant on one case: pass / fail / n/a, why, and the engine runs it failed on."""
+
+    status: str
+    detail: str = ""
+    engines: tuple[str, ...] = ()
+
+
+def _status(statuses: Sequence[str]) -> str:
+    """Fail if any, else pass if any, else n/a."""
+    return FAIL if FAIL in statuses else PASS if PASS in statuses else NA
+
+
+def _per_run(check: Callable[[Any, EngineRun], tuple[str, str]], engines: Sequence[str] | None = None):
+    """An invariant checked on each engine run (``engines``: those it applies to)."""
+    def invariant(sc, runs: dict[str, EngineRun]) -> Verdict:
+        results = []
+        for name, er in runs.items():
+            if engines is not None and name not in engines:
+                continue
+            try:
+                st, why = check(sc, er)
+            except Exception as exc:  # a recording that cannot be read: that is what fails
+                st, why = FAIL, _oneline(exc)
+            results.append((name, st, why))
+        st = _status([s for _, s, _ in results])
+        details = [f"{name}: {why}" for name, s, why in results if s == st and why]
+        return Verdict(st, "; ".join(details), tuple(name for name, s, _ in results if s == FAIL))
+
+    invariant.__doc__ = check.__doc__
+    return invariant
+
+
+def _no_exception(sc, er: EngineRun) -> tuple[str, str]:
+    """The run ended without an exception (a hang is no_hang's) and no controller raised
+    (``agent_errors`` of the summary empty)."""
+    if er.timed_out:
+        return NA, ""
+    if er.error is not None:
+        return FAIL, er.error
+    if er.summary is None:
+        return FAIL, "no summary.json"
+    if er.summary.get("agent_errors"):
+        return FAIL, f"agent_errors {er.summary['agent_errors'][:3]}"
+    return PASS, ""
+
+
+def _no_hang(sc, er: EngineRun) -> tuple[str, str]:
+    """The run within ``hang_bound_s``: inproc its CPU time (and its wall time within
+    INPROC_WALL_FACTOR times the bound), lockstep and realtime their wall time, start-up included."""
+    if er.timed_out:
+        return FAIL, er.error or "stopped at its bound"
+    used, what = (er.cpu_s, "CPU") if er.cpu_s is not None else (er.wall_s, "wall")
+    if used > er.bound_s:
+        return FAIL, f"{what} {used:.1f} s > bound {er.bound_s:.0f} s"
+    return PASS, ""
+
+
+def _recording_agrees(sc, er: EngineRun) -> tuple[str, str]:
+    """The recording loads, is closed and agrees with summary.json: ticks, the scenario digest,
+    trajectory_sha256 recomputed from its p and v, the process events and the agents lost."""
+    from world.truth.recording import trajectory_sha256
+
+    s = er.summary
+    if s is None:
+        return NA, ""
+    r = er.recording()
+    bad = []
+    if not r.closed:
+        bad.append("recording not closed")
+    if r.n_ticks != s["ticks"]:
+        bad.append(f"ticks {r.n_ticks} != summary {s['ticks']}")
+    if r.meta.get("scenario_sha256") != s.get("scenario_digest"):
+        bad.append("scenario digest differs")
+    sha = trajectory_sha256(r.p, r.v)
+    if sha != s["trajectory_sha256"]:
+        bad.append(f"trajectory_sha256 {sha[:12]} != summary {s['trajectory_sha256'][:12]}")
+    events = [[float(e["t"]), int(e["agent"]), str(e["kind"])] for e in r.events]
+    if events != [[float(t), int(a), str(k)] for t, a, k in s.get("process_events", [])]:
+        bad.append("process events differ")
+    lost = sorted({a for _, a, k in events if k in ("kill", "dead")})
+    if lost != list(s.get("agents_lost", [])):
+        bad.append(f"agents lost {lost} != summary {s.get('agents_lost')}")
+    return (FAIL, "; ".join(bad)) if bad else (PASS, "")
+
+
+def _process_status(r, n: int, dt: float):
+    """(status (K, N) of "alive" / "frozen" / "dead" from the recording's process events,
+    the set of (tick, agent) with a non-finite command)."""
+    import numpy as np
+
+    K = r.n_ticks
+    status = np.full((K, n), "alive", dtype=object)
+    nonfinite = set()
+    for e in r.events:
+        k, a, kind = int(round(float(e["t"]) / dt)), int(e["agent"]), str(e["kind"])
+        if kind == "nonfinite_command":
+            nonfinite.add((k, a))
+            continue
+        after = {"kill": "dead", "dead": "dead", "freeze": "frozen", "thaw": "alive", "restart": "alive",
+                 "alive": "alive"}.get(kind)
+        if after is not None and k < K:
+            status[k:, a] = after
+    return status, nonfinite
+
+
+def _failsafe_only_on_faults(sc, er: EngineRun) -> tuple[str, str]:
+    """Every alive, unfrozen agent decides every tick, but for a non-finite command (inproc; lockstep
+    also up to its ``unresponsive_ticks``, whose runs then differ from inproc); no frozen or dead agent
+    decides. Realtime: n/a (its held commands and failsafe ticks follow the wall clock)."""
+    import numpy as np
+
+    if er.summary is None:
+        return NA, ""
+    r = er.recording()
+    n = r.n_agents
+    status, nonfinite = _process_status(r, n, sc.dt_s)
+    decided = (r.diag["qp_status"] != "") | np.isfinite(r.diag["compute_ms"])
+    free = {int(i): int(c) for i, c in (er.summary.get("unresponsive_ticks") or {}).items()}
+    bad = []
+    ks, ais = np.nonzero((status == "alive") & ~decided)
+    for k, a in zip(ks.tolist(), ais.tolist()):
+        if (k, a) in nonfinite:
+            continue
+        if free.get(a, 0) > 0:
+            free[a] -= 1
+            continue
+        bad.append(f"agent {a} alive without a decision at tick {k} (t = {k * sc.dt_s:.1f} s)")
+    ks, ais = np.nonzero((status != "alive") & decided)
+    bad += [f"agent {a} {status[k, a]} but decided at tick {k}" for k, a in zip(ks.tolist(), ais.tolist())]
+    if not np.array_equal(r.alive, status != "dead"):
+        k, a = (int(x[0]) for x in np.nonzero(r.alive != (status != "dead")))
+        bad.append(f"recorded alive {bool(r.alive[k, a])} of agent {a} at tick {k} against its process events")
+    if bad:
+        return FAIL, f"{len(bad)} ticks: " + "; ".join(bad[:3])
+    return PASS, ""
+
+
+def _violations(sc, r):
+    """Per violating tick k: (k, involved agents, what) from the recording's positions."""
+    import numpy as np
+
+    from world.truth.scenario import obstacle_arrays
+
+    p = r.p
+    d_safe = sc.safety.d_safe_m
+    diff = p[:, :, None, :] - p[:, None, :, :]
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    n = p.shape[1]
+    dist[:, np.arange(n), np.arange(n)] = np.inf
+    oc, orad = obstacle_arrays(sc)
+    clear = (np.hypot(p[:, :, None, 0] - oc[None, None, :, 0], p[:, :, None, 1] - oc[None, None, :, 1])
+             - orad[None, None, :]) if len(orad) else np.full(p.shape[:2] + (0,), np.inf)
+    out = []
+    for k in np.nonzero((dist < d_safe).any(axis=(1, 2)) | (clear < d_safe).any(axis=(1, 2)))[0].tolist():
+        pairs = [(int(i), int(j)) for i, j in zip(*np.nonzero(np.triu(dist[k] < d_safe, 1)))]
+        obs = [(int(i), int(o)) for i, o in zip(*np.nonzero(clear[k] < d_safe))]
+        agents = sorted({a for pr in pairs for a in pr} | {i for i, _ in obs})
+        what = ", ".join([f"AUVs {i}-{j} at {dist[k, i, j]:.1f} m" for i, j in pairs] +
+                         [f"AUV {i} {clear[k, i, o]:.1f} m from obstacle {o}" for i, o in obs])
+        out.append((k, agents, what))
+    return out
+
+
+def _no_violation(sc, er: EngineRun) -> tuple[str, str]:
+    """No true violation (an AUV pair closer than d_safe, or an AUV closer than d_safe to an obstacle
+    surface) where the safety layer's assumptions hold: the start is feasible (the loader), the agent
+    is the robust one with the full QP, and no agent involved relaxed a row (recorded slack above
+    SLACK_TOL) within SLACK_WINDOW_S before the tick. Violations all so excused: n/a."""
+    import numpy as np
+
+    s = er.summary
+    if s is None:
+        return NA, ""
+    if not (sc.agent.robust and sc.agent.controller in ("proposed", "cbf_only")):
+        return NA, ""
+    if s["violations"] == 0:
+        return PASS, ""
+    r = er.recording()
+    slack = np.nan_to_num(r.diag["slack"], nan=0.0)
+    w = int(round(SLACK_WINDOW_S / sc.dt_s))
+    true, excused = [], 0
+    for k, agents, what in _violations(sc, r):
+        relaxed = slack[max(0, k - w):k + 1][:, agents].max() if agents else 0.0
+        if relaxed > SLACK_TOL:
+            excused += 1
+        else:
+            true.append(f"tick {k} (t = {k * sc.dt_s:.1f} s): {what}, slack <= {relaxed:.2g}")
+    if true:
+        return FAIL, f"{len(true)} violation ticks without slack (first {true[0]})"
+    return NA, f"{excused} violation ticks, each after slack > {SLACK_TOL:g}"
+
+
+def _lockstep_equals_inproc(sc, runs: dict[str, EngineRun]) -> Verdict:
+    """Sampled runs: the lockstep run's trajectory_sha256 equals the inproc run's."""
+    a, b = runs.get("inproc"), runs.get("lockstep")
+    if a is None or b is None or a.summary is None or b.summary is None or b.error is not None:
+        return Verdict(NA)
+    if a.summary["trajectory_sha256"] != b.summary["trajectory_sha256"]:
+        return Verdict(FAIL, f"lockstep {b.summary['trajectory_sha256'][:12]} != inproc "
+                       f"{a.summary['trajectory_sha256'][:12]} (unresponsive {b.summary.get('unresponsive_ticks')})",
+                       ("inproc", "lockstep"))
+    return Verdict(PASS)
+
+
+def _rejections_counted(sc, er: EngineRun) -> tuple[str, str]:
+    """Zenoh runs: rejected_messages == sum(rejected_by_reason.values())."""
+    s = er.summary
+    if s is None or "rejected_messages" not in s:
+        return NA, ""
+    total = sum(s.get("rejected_by_reason", {}).values())
+    if s["rejected_messages"] != total:
+        return FAIL, f"rejected_messages {s['rejected_messages']} != sum by reason {total}"
+    return PASS, ""
+
+
+#: name -> invariant(scenario, {engine: EngineRun}) -> Verdict; docs/chaos.md "The invariants".
+INVARIANTS: dict[str, Callable] = {
+    "no_violation": _per_run(_no_violation),
+    "no_exception": _per_run(_no_exception),
+    "no_hang": _per_run(_no_hang),
+    "recording_agrees": _per_run(_recording_agrees),
+    "failsafe_only_on_faults": _per_run(_failsafe_only_on_faults, engines=("inproc", "lockstep")),
+    "lockstep_equals_inproc": _lockstep_equals_inproc,
+    "rejections_counted": _per_run(_rejections_counted, engines=("lockstep", "realtime")),
+}
+
+
+def planted_kill(sc, runs: dict[str, EngineRun] | None = None) -> Verdict:
+    """The shrinker's planted failure (tests/world/test_chaos.py, tests/regressions/): fails whenever
+    N >= 3 and a kill happens (a kill entry before the end), whatever the runs say."""
+    kills = [f for f in sc.faults.process if f.action == "kill" and f.t_s < sc.duration_s]
+    if sc.swarm.n >= 3 and kills:
+        return Verdict(FAIL, f"N = {sc.swarm.n} with {len(kills)} kill(s)")
+    return Verdict(PASS)
+
+
+#: Invariants that are not properties of the swarm: the shrinker's own tests.
+PLANTED: dict[str, Callable] = {"planted_kill": planted_kill}
+
+
+def check_invariants(scenario, runs: dict[str, EngineRun],
+                     invariants: dict[str, Callable] | None = None) -> dict[str, Verdict]:
+    """Every invariant on the runs of one case: name -> :class:`Verdict`."""
+    return {name: fn(scenario, runs) for name, fn in (invariants or INVARIANTS).items()}
+
+
+# ----------------------------------------------------------------------------- shrinking
+
+@dataclasses.dataclass(frozen=True)
+class ShrinkResult:
+    """The smallest failing mapping found, the reductions kept, how many runs were made and whether
+    the budget ran out."""
+
+    mapping: dict
+    kept: list[str]
+    runs: int
+    exhausted: bool
+
+
+def _resolved_forms(mapping: dict) -> dict:
+    """``mapping`` with the swarm's per-agent forms resolved to their N values (the same scenario)."""
+    from world.truth.scenario import PER_AGENT_KEYS, per_agent_values
+
+    sw = mapping.get("swarm", {})
+    if not any(isinstance(sw.get(k), dict) for k in PER_AGENT_KEYS):
+        return mapping
+    out = copy.deepcopy(mapping)
+    n, seed = int(sw.get("n", 5)), int(mapping.get("seed", 1))
+    for k in PER_AGENT_KEYS:
+        if isinstance(sw.get(k), dict):
+            out["swarm"][k] = list(per_agent_values(sw[k], n, seed, k))
+    return out
+
+
+def _set_faults(m: dict, *, process: list | None = None, channel: dict | None = None) -> dict:
+    out = copy.deepcopy(m)
+    faults = out.setdefault("faults", {})
+    if process is not None:
+        if process:
+            faults["process"] = process
+        else:
+            faults.pop("process", None)
+    if channel is not None:
+        if channel:
+            faults["channel"] = channel
+        else:
+            faults.pop("channel", None)
+    if not faults:
+        out.pop("faults")
+    return out
+
+
+def _drop_agents(m: dict, drop: set[int]) -> dict:
+    """``m`` without the agents ``drop``: per-agent lists, faults and partition groups re-indexed."""
+    sw = m["swarm"]
+    n = int(sw.get("n", 5))
+    keep = [i for i in range(n) if i not in drop]
+    new = {old: k for k, old in enumerate(keep)}
+    out = copy.deepcopy(m)
+    out["swarm"]["n"] = len(keep)
+    for k, v in sw.items():
+        if k in ("capability", "r_sense_m", "v_max_mps", "u_max_mps2", "positions_m") and isinstance(v, list):
+            out["swarm"][k] = [v[i] for i in keep]
+    process = [dict(f, agent=new[f["agent"]]) for f in _faults(m) if f.get("agent", 0) in new]
+    ch = _channel(m)
+    if "partitions" in ch:
+        windows = []
+        for wdw in ch["partitions"]:
+            groups = [[new[a] for a in g if a in new] for g in wdw.get("groups", [])]
+            groups = [g for g in groups if g]
+            if groups:
+                windows.append(dict(wdw, groups=groups))
+        if windows:
+            ch["partitions"] = windows
+        else:
+            ch.pop("partitions")
+    return _set_faults(out, process=process, channel=ch)
+
+
+def _chunks(n: int) -> Iterator[set[int]]:
+    """Sets of agents to drop, largest first (half, quarter, ... one), from the end: while two stay."""
+    size = n // 2
+    while size >= 1:
+        for start in range(n - size, -1, -size):
+            if n - size >= 2:
+                yield set(range(start, start + size))
+        size //= 2
+
+
+def reductions(mapping: dict) -> Iterator[tuple[str, dict]]:
+    """Every one-step simplification of ``mapping`` (a name and the new mapping), in the order the
+    shrinker tries them: fewer agents, fewer process faults, fewer obstacles, a simpler channel,
+    shorter, then the rest back to the defaults. Some may be invalid (the shrinker skips them)."""
+    m = _resolved_forms(mapping)
+    if m is not mapping:
+        yield "per-agent forms resolved", m
+    sw = m.get("swarm", {})
+    n = int(sw.get("n", 5))
+    for drop in _chunks(n):
+        yield f"drop agents {min(drop)}-{max(drop)}", _drop_agents(m, drop)
+    faults = _faults(m)
+    if len(faults) > 1:
+        yield "no process faults", _set_faults(m, process=[])
+    for i in reversed(range(len(faults))):
+        yield f"drop process fault {i} ({faults[i]['action']})", _set_faults(m, process=faults[:i] + faults[i + 1:])
+    obstacles = m.get("obstacles", [])
+    if obstacles:
+        yield "no obstacles", {k: v for k, v in m.items() if k != "obstacles"}
+    for i in reversed(range(len(obstacles)) if len(obstacles) > 1 else ()):
+        yield f"drop obstacle {i}", dict(m, obstacles=obstacles[:i] + obstacles[i + 1:])
+    ch = _channel(m)
+    if len(ch) > 1:
+        yield "perfect channel", _set_faults(m, channel={})
+    windows = ch.get("partitions", [])
+    for i in reversed(range(len(windows)) if len(windows) > 1 else ()):
+        yield f"drop partition window {i}", _set_faults(m, channel=dict(ch, partitions=windows[:i] + windows[i + 1:]))
+    for key in list(ch):
+        less = {k: v for k, v in ch.items() if k != key and not (key == "range_model" and k == "range_m")}
+        yield f"channel {key} default", _set_faults(m, channel=less)
+    duration = float(m.get("duration_s", 1500.0))
+    ends = [float(f["t_s"]) + float(f.get("for_s", 0.0)) for f in faults]
+    ends += [float(w_["t_end_s"]) for w_ in windows]
+    if ends:
+        cut = round(max(ends) + 2.0, 1)
+        if cut < duration:
+            yield f"duration {cut:g} s (2 s past the last fault)", dict(m, duration_s=cut)
+    half = round(duration / 2.0, 1)
+    if half >= 1.0:
+        yield f"duration {half:g} s", _cut(m, half)
+    for key in ("capability", "r_sense_m", "v_max_mps", "u_max_mps2"):
+        v = sw.get(key)
+        if isinstance(v, list) and len(set(v)) > 1:
+            yield f"swarm.{key} equal", dict(m, swarm=dict(sw, **{key: [v[0]] * n if key == "capability" else v[0]}))
+    for key in ("start_center_m", "start_half_width_m", "start_min_separation_m"):
+        if key in sw:
+            yield f"swarm.{key} default", dict(m, swarm={k: v for k, v in sw.items() if k != key})
+    for key in ("partition", "density", "run"):
+        if key in m:
+            yield f"{key} default", {k: v for k, v in m.items() if k != key}
+
+
+def _cut(m: dict, duration: float) -> dict:
+    """``m`` at ``duration`` s, without the faults and partition windows that start after it."""
+    out = dict(m, duration_s=duration)
+    process = [f for f in _faults(m) if float(f["t_s"]) < duration]
+    ch = _channel(m)
+    if "partitions" in ch:
+        kept = [w for w in ch["partitions"] if float(w["t_start_s"]) < duration]
+        if kept:
+            ch["partitions"] = kept
+        else:
+            ch.pop("partitions")
+    return _set_faults(out, process=process, channel=ch)
+
+
+def _valid(mapping: dict) -> bool:
+    from world.errors import ScenarioError
+    from world.truth.scenario import parse_scenario
+
+    try:
+        parse_scenario(mapping)
+    except ScenarioError:
+        return False
+    return True
+
+
+def shrink(mapping: dict, still_fails: Callable[[dict], bool], *, budget: int = 60,
+           valid: Callable[[dict], bool] = _valid, log: Callable[[str], None] | None = None) -> ShrinkResult:
+    """Greedy shrinking: try :func:`reductions` of the current mapping in order; keep the first that is
+    valid and for which ``still_fails`` (the same invariant fails) and start over; stop when none is
+    kept or after ``budget`` calls of ``still_fails``."""
+    cur = mapping
+    kept: list[str] = []
+    runs = 0
+    seen: set[str] = set()
+    while True:
+        for name, cand in reductions(cur):
+            key = json.dumps(cand, sort_keys=True)
+            if key in seen or not valid(cand):
+                continue
+            seen.add(key)
+            if name == "per-agent forms resolved":  # the same scenario: no run needed
+                cur = cand
+                break
+            if runs >= budget:
+                return ShrinkResult(cur, kept, runs, True)
+            runs += 1
+            if still_fails(cand):
+                cur = cand
+                kept.append(name)
+                if log is not None:
+                    log(f"shrink: kept {name}")
+                break
+        else:
+            return ShrinkResult(cur, kept, runs, False)
+
+
+REGRESSION_RE = re.compile(r"^# invariant = \"(?P<name>[a-z_]+)\"$", re.M)
+STATUS_RE = re.compile(r"^# status = \"(?P<status>[a-z]+)\"$", re.M)
+
+
+def regression_text(mapping: dict, invariant: str, *, seed: int, detail: str = "", kept: Sequence[str] = (),
+                    status: str = "open") -> str:
+    """A regression file: the header comments (``# invariant = "NAME"`` and ``# status = "..."`` are
+    what tests/test_regressions.py reads: ``open`` a failure not fixed yet, ``fixed`` one that must
+    hold now, ``planted`` the shrinker's planted case) and the mapping as TOML."""
+    from world.truth.scenario import dumps_toml
+
+    header = "\n".join([
+        f"auvswarm chaos regression: seed {seed} broke the invariant below; shrunk by",
+        *(f"  {k}" for k in kept),
+        f"failure: {detail[:300]}" if detail else "",
+        "tests/test_regressions.py replays it on inproc; status fixed: the invariant must hold,",
+        "open: a known failure (expected to fail), planted: the shrinker's planted case",
+        f'invariant = "{invariant}"',
+        f'status = "{status}"',
+    ])
+    return dumps_toml(mapping, header="\n".join(line for line in header.splitlines() if line))
+
+
+def parse_regression(text: str) -> tuple[str, str]:
+    """(invariant, status) of a regression file's header."""
+    m = REGRESSION_RE.search(text)
+    if m is None:
+        raise ValueError('regression file: expected a header line # invariant = "NAME", found none')
+    st = STATUS_RE.search(text)
+    return m["name"], st["status"] if st else "open"
+
+
+# ----------------------------------------------------------------------------- one seed (a worker)
+
+def _seed_name(seed: int) -> str:
+    return f"seed-{seed:06d}"
+
+
+def chaos_seed(seed: int, out_dir: str, engines: tuple[str, ...], keep_runs: bool = False) -> dict:
+    """Worker: draw seed ``seed``, run it on ``engines``, check the invariants, write
+    ``OUT/results/seed-NNNNNN.json`` (the resume marker) and return it."""
+    from world.truth.scenario import digest, dumps_toml, parse_scenario
+
+    out = Path(out_dir)
+    name = _seed_name(seed)
+    t0 = time.perf_counter()
+    mapping = draw_scenario(seed)
+    (out / SCENARIOS_DIR).mkdir(parents=True, exist_ok=True)
+    (out / SCENARIOS_DIR / f"{name}.toml").write_text(
+        dumps_toml(mapping, header=f"auvswarm chaos seed {seed}: auvswarm run THIS --engine inproc replays it"),
+        encoding="utf-8")
+    sc = parse_scenario(mapping)
+    run_root = out / RUNS_DIR / name
+    runs = run_case(mapping, run_root, engines)
+    checks = check_invariants(sc, runs)
+    failed = [k for k, v in checks.items() if v.status == FAIL]
+    result = {
+        "seed": seed,
+        "generator": GENERATOR_VERSION,
+        "digest": digest(sc),
+        "engines": list(engines),
+        "params": summarise_case(mapping),
+        "invariants": {k: {"status": v.status, "detail": v.detail, "engines": list(v.engines)}
+                       for k, v in checks.items()},
+        "failed": failed,
+        "wall_s": {e: round(r.wall_s, 3) for e, r in runs.items()},
+        "total_wall_s": round(time.perf_counter() - t0, 3),
+    }
+    if not failed and not keep_runs:
+        shutil.rmtree(run_root, ignore_errors=True)
+    path = out / RESULTS_DIR / f"{name}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return result
+
+
+def _still_fails(invariant: str, engines: tuple[str, ...], work: Path) -> Callable[[dict], bool]:
+    from world.truth.scenario import parse_scenario
+
+    counter = [0]
+
+    def run(mapping: dict) -> bool:
+        counter[0] += 1
+        root = work / f"step-{counter[0]:03d}"
+        try:
+            runs = run_case(mapping, root, engines)
+            verdict = INVARIANTS[invariant](parse_scenario(mapping), runs)
+        finally:
+            shutil.rmtree(root, ignore_errors=True)
+        return verdict.status == FAIL
+
+    return run
+
+
+def shrink_seed(seed: int, invariant: str, engines: tuple[str, ...], out_dir: str, regressions_dir: str,
+                budget: int, detail: str = "") -> dict:
+    """Worker: shrink seed ``seed``'s failure of ``invariant`` (rerun on ``engines``, those it failed
+    on) and write the regression
+    file ``REGRESSIONS/INVARIANT-seed-NNNNNN.toml``; returns what was done."""
+    work = Path(out_dir) / SHRINK_DIR / f"{_seed_name(seed)}-{invariant}"
+    res = shrink(draw_scenario(seed), _still_fails(invariant, tuple(engines), work), budget=budget)
+    shutil.rmtree(work, ignore_errors=True)
+    path = Path(regressions_dir) / f"{invariant}-{_seed_name(seed)}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(regression_text(res.mapping, invariant, seed=seed, detail=detail, kept=res.kept),
+                    encoding="utf-8")
+    return {"seed": seed, "invariant": invariant, "path": str(path), "runs": res.runs, "exhausted": res.exhausted,
+            "kept": res.kept, "params": summarise_case(res.mapping)}
+
+
+# ----------------------------------------------------------------------------- the driver
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ChaosResult:
+    """What :func:`chaos` did: one row per seed (sorted), the tallies per invariant
+    ({status: count}), how many seeds ran and were reused, the shrinks, the files."""
+
+    out_dir: Path
+    rows: list[dict]
+    tallies: dict[str, dict[str, int]]
+    ran: int
+    reused: int
+    errors: int
+    shrinks: list[dict]
+    csv_path: Path
+    wall_s: float
+
+    @property
+    def failures(self) -> int:
+        """Seeds with at least one failed invariant (or whose task failed)."""
+        return sum(1 for r in self.rows if r["failed"]) + self.errors
+
+
+PARAM_COLUMNS = ("n", "duration_s", "domain_m", "unequal", "obstacles", "start_half_width_m", "partition_mode",
+                 "latency_s", "dropout", "burst_len", "range", "corrupt", "partitions", "kills", "freezes", "restarts")
+
+
+def _row(result: dict) -> dict:
+    row = {"seed": result["seed"], "engines": "+".join(result["engines"]), **result["params"]}
+    row.update({k: v["status"] for k, v in result["invariants"].items()})
+    row["failed"] = "+".join(result["failed"])
+    row["wall_s"] = result["total_wall_s"]
+    first = result["failed"][0] if result["failed"] else None
+    row["detail"] = f"{first}: {result['invariants'][first]['detail']}" if first else ""
+    return row
+
+
+def _columns() -> list[str]:
+    return ["seed", "engines", *PARAM_COLUMNS, *INVARIANTS, "failed", "wall_s", "detail"]
+
+
+def _reusable(out: Path, seed: int, engines: tuple[str, ...]) -> dict | None:
+    path = out / RESULTS_DIR / f"{_seed_name(seed)}.json"
+    try:
+        result = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    ok = (isinstance(result, dict) and result.get("generator") == GENERATOR_VERSION and result.get("seed") == seed
+          and tuple(result.get("engines", ())) == engines and set(result.get("invariants", {})) == set(INVARIANTS))
+    return result if ok else None
+
+
+def tally(rows: Sequence[dict]) -> dict[str, dict[str, int]]:
+    """{invariant: {pass, fail, n/a: count}} over ``rows``."""
+    out = {k: {PASS: 0, FAIL: 0, NA: 0} for k in INVARIANTS}
+    for r in rows:
+        for k in INVARIANTS:
+            out[k][r[k]] += 1
+    return out
+
+
+def format_tallies(tallies: dict[str, dict[str, int]]) -> str:
+    lines = [f"{'invariant':<26}{'pass':>7}{'fail':>7}{'n/a':>7}"]
+    lines += [f"{k:<26}{t[PASS]:>7}{t[FAIL]:>7}{t[NA]:>7}" for k, t in tallies.items()]
+    return "\n".join(lines)
+
+
+def _write_csv(path: Path, rows: Sequence[dict]) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, _columns(), extrasaction="ignore")
+        w.writeheader()
+        for r in sorted(rows, key=lambda r: r["seed"]):
+            w.writerow(r)
+    os.replace(tmp, path)
+
+
+def chaos(*, seeds: int, out_dir: str | Path, seed_base: int = 1, jobs: int | None = None, dask: str | None = None,
+          lockstep_rate: float = LOCKSTEP_RATE, realtime_rate: float = REALTIME_RATE, shrink_failures: bool = True,
+          shrink_budget: int = 40, shrink_max: int = 2, regressions_dir: str | Path | None = None,
+          keep_runs: bool = False, progress: bool | None = None,
+          log: Callable[[str], None] | None = None) -> ChaosResult:
+    """Run chaos seeds ``seed_base .. seed_base + seeds - 1`` (docs/chaos.md; the flags: docs/cli.md):
+    each drawn, run and checked in a worker; ``OUT/chaos.csv`` one row per seed; then up to
+    ``shrink_max`` failing seeds per invariant shrunk (``shrink_budget`` runs each) into regression
+    files in ``regressions_dir`` (default ``OUT/regressions``)."""
+    t0 = time.perf_counter()
+    for name, v, lo in (("seeds", seeds, 1), ("seed_base", seed_base, 0), ("shrink_budget", shrink_budget, 0),
+                        ("shrink_max", shrink_max, 0)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ValueError(f"{name}: expected an integer >= {lo}, found {v!r}")
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise ValueError(f"jobs: expected an integer >= 1 or None, found {jobs!r}")
+    for name, v in (("lockstep_rate", lockstep_rate), ("realtime_rate", realtime_rate)):
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0):
+            raise ValueError(f"{name}: expected a number in [0, 1], found {v!r}")
+    if dask is not None:
+        check_dask_address(dask)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    regressions = Path(regressions_dir) if regressions_dir is not None else out / REGRESSIONS_DIR
+    seed_list = list(range(seed_base, seed_base + seeds))
+    plan = {s: engines_for(s, draw_scenario(s), lockstep_rate=lockstep_rate, realtime_rate=realtime_rate)
+            for s in seed_list}
+    results: dict[int, dict] = {}
+    for s in seed_list:
+        r = _reusable(out, s, plan[s])
+        if r is not None:
+            results[s] = r
+    reused = len(results)
+    todo = [s for s in seed_list if s not in results]
+
+    from world.truth.loop import progress_bar
+
+    bar = progress_bar(progress, total=len(seed_list), initial=reused, unit="seed", dynamic_ncols=True)
+    say = log or (lambda m: (print if bar is None else bar.write)(m, file=sys.stderr))
+    if reused:
+        say(f"chaos: {reused} of {len(seed_list)} seeds already done (a result file), not rerun")
+    if jobs is None:
+        jobs = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    n_jobs = max(1, min(jobs, len(todo) or 1))
+    errors = 0
+    shrinks: list[dict] = []
+    csv_path = out / CSV_FILE
+    base = str(out.resolve())
+    previous = None
+    if threading.current_thread() is threading.main_thread():  # SIGTERM as Ctrl-C: the workers are stopped
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        with (pools.local_pool(n_jobs) if dask is None else pools.dask_pool(dask, n_jobs, say)) as (pool, stalled, stop):
+            try:
+                errors = _gather(pool, stalled, dask is not None,
+                                 {pool.submit(chaos_seed, s, base, plan[s], keep_runs): s for s in todo},
+                                 results, bar, say, csv_path)
+                rows = [_row(results[s]) for s in seed_list if s in results]
+                _write_csv(csv_path, rows)
+                if shrink_failures and shrink_max:
+                    jobs_ = _shrink_plan(rows, results, shrink_max)
+                    if jobs_:
+                        say(f"chaos: shrinking {len(jobs_)} failing seed(s), at most {shrink_budget} runs each")
+                        futs = {pool.submit(shrink_seed, s, inv, tuple(results[s]["invariants"][inv]["engines"]),
+                                            base, str(regressions.resolve()), shrink_budget,
+                                            results[s]["invariants"][inv]["detail"]): (s, inv)
+                                for s, inv in jobs_}
+                        for fut in futs:
+                            res, err = pools.outcome(fut)
+                            if err is not None:
+                                say(f"chaos: shrinking seed {futs[fut][0]} failed: {err}")
+                                continue
+                            shrinks.append(res)
+                            say(f"chaos: seed {res['seed']} ({res['invariant']}) shrunk in {res['runs']} runs to "
+                                f"N = {res['params']['n']}, {res['params']['duration_s']} s: {res['path']}")
+            except BaseException:
+                stop()
+                raise
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        if bar is not None:
+            bar.close()
+    rows = [_row(results[s]) for s in seed_list if s in results]
+    _write_csv(csv_path, rows)
+    return ChaosResult(out_dir=out, rows=rows, tallies=tally(rows), ran=len(todo) - errors, reused=reused,
+                       errors=errors, shrinks=shrinks, csv_path=csv_path, wall_s=time.perf_counter() - t0)
+
+
+def _gather(pool, stalled, watch: bool, futures: dict, results: dict, bar, say, csv_path: Path) -> int:
+    """Collect the seeds' results as they complete (rows appended to the CSV); return the tasks that failed."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    errors = 0
+    pending = set(futures)
+    with csv_path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, _columns(), extrasaction="ignore")
+        w.writeheader()
+        for s in sorted(results):
+            w.writerow(_row(results[s]))
+        while pending:
+            done, pending = wait(pending, timeout=pools.WATCH_S if watch else None, return_when=FIRST_COMPLETED)
+            reason = stalled() if not done else None
+            if reason is not None:
+                done, pending = pending, set()
+            for fut in sorted(done, key=lambda f: futures[f]):
+                seed = futures[fut]
+                result, error = (None, reason) if reason is not None else pools.outcome(fut)
+                if error is not None:
+                    errors += 1
+                    say(f"chaos: seed {seed} failed to run: {error}")
+                else:
+                    results[seed] = result
+                    w.writerow(_row(result))
+                    fh.flush()
+                    if result["failed"]:
+                        say(f"chaos: seed {seed} fails {', '.join(result['failed'])}: "
+                            f"{_row(result)['detail'][:300]}")
+                if bar is not None:
+                    bar.update(1)
+    return errors
+
+
+def _shrink_plan(rows: Sequence[dict], results: dict[int, dict], shrink_max: int) -> list[tuple[int, str]]:
+    """Up to ``shrink_max`` failing seeds per invariant, the cheapest first (N x duration)."""
+    out: list[tuple[int, str]] = []
+    for inv in INVARIANTS:
+        failing = sorted((r for r in rows if r[inv] == FAIL), key=lambda r: (r["n"] * r["duration_s"], r["seed"]))
+        out += [(r["seed"], inv) for r in failing[:shrink_max]]
+    return out
