@@ -2,7 +2,7 @@
 docs/chaos.md "Regressions"): each file is replayed on the in-process engine and its invariant
 checked. Its header says what it is: ``status = "fixed"``, a failure that was fixed, whose invariant
 must hold now (and every other invariant with it); ``"open"``, a failure described but not fixed
-(strict xfail: it must still fail, so that a fix is noticed); ``"planted"``, the shrinker's planted
+(it must still fail, reported as an xfail, so that a fix is noticed); ``"planted"``, the shrinker's planted
 case (the planted invariant still fails on it, and every real invariant holds). The planted case is
 also shrunk and replayed here from scratch, so this module asserts something with no file at all."""
 
@@ -34,9 +34,7 @@ def _params():
     out = []
     for path in FILES:
         invariant, status = C.parse_regression(path.read_text(encoding="utf-8"))
-        marks = [pytest.mark.xfail(strict=True, reason=f"open: {invariant} still fails (docs/chaos.md)")] \
-            if status == "open" else []
-        out.append(pytest.param(path, invariant, status, id=path.stem, marks=marks))
+        out.append(pytest.param(path, invariant, status, id=path.stem))
     return out
 
 
@@ -51,6 +49,10 @@ def test_regression_holds(path: Path, invariant: str, status: str, tmp_path):
         assert all(v.status != C.FAIL for v in verdicts.values()), verdicts
         return
     assert invariant in C.INVARIANTS, f"{path.name}: unknown invariant {invariant!r}"
+    if status == "open":  # still failing, as described; once it holds, the file's status becomes fixed
+        assert verdicts[invariant].status == C.FAIL, \
+            f"{path.name}: {invariant} holds now ({verdicts[invariant]}): set its status to fixed"
+        pytest.xfail(f"open: {invariant} still fails ({verdicts[invariant].detail[:120]})")
     assert verdicts[invariant].status == C.PASS, f"{path.name}: {invariant} {verdicts[invariant]}"
     assert all(v.status != C.FAIL for v in verdicts.values()), verdicts
 

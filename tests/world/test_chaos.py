@@ -119,7 +119,7 @@ def test_the_planted_failure_shrinks_to_three_agents_and_one_kill():
     assert res.kept and all(_planted_fails(m) for m in [res.mapping])
     # N = 2 passes, and so does the scenario without its kill: it is minimal
     assert not any(_planted_fails(m) for name, m in C.reductions(res.mapping)
-                   if name.startswith(("drop agents", "drop process fault")) and C._valid(m))
+                   if name.startswith(("drop agent", "drop process fault")) and C._valid(m))
 
 
 def test_the_committed_planted_regression_is_the_shrinkers_output():

@@ -44,7 +44,7 @@ RUNS_DIR = "runs"
 REGRESSIONS_DIR = "regressions"
 SHRINK_DIR = "shrink"
 #: Bumped whenever the generator draws differently: a result of another version is rerun.
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 #: The chaos draws' own seed stream: child ``(CHAOS_KEY,)`` of ``SeedSequence(seed)`` (the run's
 #: own streams are its children 0-4, docs/scenarios.md "Seeds"), one grandchild per aspect.
 CHAOS_KEY = 0xC4A05
@@ -65,8 +65,8 @@ UNEQUAL_FORMS = ("list", "uniform", "linspace", "choice", "pattern")
 OBSTACLES = (0, 10)
 OBSTACLE_RADIUS_M = (50.0, 400.0)
 OBSTACLE_START_GAP_M = 10.0  # beyond the start clearance: obstacles leave the start square free
-START_FILL = (0.05, 0.40)  # share of the start square the agents' clearance disks fill (the loader draws to ~0.45)
-START_HALF_WIDTH_MIN_M = 60.0
+START_FILL = (0.05, 0.30)  # share of the start square the agents' clearance disks fill (the loader draws to ~0.45)
+START_HALF_WIDTH_MIN_M = 150.0  # two agents 150 m apart in a smaller square take many redraws
 # An agent has no constraint for a neighbour it has not heard yet (docs/chaos.md "Failures found"):
 # at t = 0 nobody has heard anybody until the first packets arrive (latency_s, losses). Started this
 # far apart, two vehicles accelerating at 2 m/s^2 towards each other need ~7 s to reach the clearance.
@@ -861,46 +861,42 @@ def _drop_agents(m: dict, drop: set[int]) -> dict:
     return _set_faults(out, process=process, channel=ch)
 
 
-def _chunks(n: int) -> Iterator[set[int]]:
-    """Sets of agents to drop, largest first (half, quarter, ... one), from the end: while two stay."""
+def _chunks(n: int, smallest: int = 1, largest: int | None = None) -> Iterator[set[int]]:
+    """Sets of agents to drop, largest first (half, quarter, ... down to ``smallest``, none above
+    ``largest``), from the end, while two agents stay."""
     size = n // 2
-    while size >= 1:
-        for start in range(n - size, -1, -size):
-            if n - size >= 2:
-                yield set(range(start, start + size))
+    while size >= max(smallest, 1):
+        if largest is None or size <= largest:
+            for start in range(n - size, -1, -size):
+                if n - size >= 2:
+                    yield set(range(start, start + size))
         size //= 2
 
 
 def reductions(mapping: dict) -> Iterator[tuple[str, dict]]:
     """Every one-step simplification of ``mapping`` (a name and the new mapping), in the order the
-    shrinker tries them: fewer agents, fewer process faults, fewer obstacles, a simpler channel,
-    shorter, then the rest back to the defaults. Some may be invalid (the shrinker skips them)."""
+    shrinker tries them, the big steps first: half or a quarter of the agents fewer, no process
+    faults, no obstacles, a perfect channel, shorter; then one fault, obstacle, partition window or
+    channel key at a time, smaller groups of agents down to one; then the per-agent keys equal and
+    the rest back to the defaults. Some may be invalid (the shrinker skips them)."""
     m = _resolved_forms(mapping)
     if m is not mapping:
         yield "per-agent forms resolved", m
     sw = m.get("swarm", {})
     n = int(sw.get("n", 5))
-    for drop in _chunks(n):
+    big = max(2, n // 4)
+    for drop in _chunks(n, smallest=big):
         yield f"drop agents {min(drop)}-{max(drop)}", _drop_agents(m, drop)
     faults = _faults(m)
+    obstacles = m.get("obstacles", [])
+    ch = _channel(m)
+    windows = ch.get("partitions", [])
     if len(faults) > 1:
         yield "no process faults", _set_faults(m, process=[])
-    for i in reversed(range(len(faults))):
-        yield f"drop process fault {i} ({faults[i]['action']})", _set_faults(m, process=faults[:i] + faults[i + 1:])
-    obstacles = m.get("obstacles", [])
     if obstacles:
         yield "no obstacles", {k: v for k, v in m.items() if k != "obstacles"}
-    for i in reversed(range(len(obstacles)) if len(obstacles) > 1 else ()):
-        yield f"drop obstacle {i}", dict(m, obstacles=obstacles[:i] + obstacles[i + 1:])
-    ch = _channel(m)
     if len(ch) > 1:
         yield "perfect channel", _set_faults(m, channel={})
-    windows = ch.get("partitions", [])
-    for i in reversed(range(len(windows)) if len(windows) > 1 else ()):
-        yield f"drop partition window {i}", _set_faults(m, channel=dict(ch, partitions=windows[:i] + windows[i + 1:]))
-    for key in list(ch):
-        less = {k: v for k, v in ch.items() if k != key and not (key == "range_model" and k == "range_m")}
-        yield f"channel {key} default", _set_faults(m, channel=less)
     duration = float(m.get("duration_s", 1500.0))
     ends = [float(f["t_s"]) + float(f.get("for_s", 0.0)) for f in faults]
     ends += [float(w_["t_end_s"]) for w_ in windows]
@@ -911,6 +907,18 @@ def reductions(mapping: dict) -> Iterator[tuple[str, dict]]:
     half = round(duration / 2.0, 1)
     if half >= 1.0:
         yield f"duration {half:g} s", _cut(m, half)
+    for i in reversed(range(len(faults))):
+        yield f"drop process fault {i} ({faults[i]['action']})", _set_faults(m, process=faults[:i] + faults[i + 1:])
+    for i in reversed(range(len(obstacles)) if len(obstacles) > 1 else ()):
+        yield f"drop obstacle {i}", dict(m, obstacles=obstacles[:i] + obstacles[i + 1:])
+    for i in reversed(range(len(windows)) if len(windows) > 1 else ()):
+        yield f"drop partition window {i}", _set_faults(m, channel=dict(ch, partitions=windows[:i] + windows[i + 1:]))
+    for key in list(ch):
+        less = {k: v for k, v in ch.items() if k != key and not (key == "range_model" and k == "range_m")}
+        yield f"channel {key} default", _set_faults(m, channel=less)
+    for drop in _chunks(n, largest=big - 1):
+        yield f"drop agent{'s' if len(drop) > 1 else ''} {min(drop)}" + (f"-{max(drop)}" if len(drop) > 1 else ""), \
+            _drop_agents(m, drop)
     for key in ("capability", "r_sense_m", "v_max_mps", "u_max_mps2"):
         v = sw.get(key)
         if isinstance(v, list) and len(set(v)) > 1:
@@ -1170,7 +1178,7 @@ def _write_csv(path: Path, rows: Sequence[dict]) -> None:
 
 def chaos(*, seeds: int, out_dir: str | Path, seed_base: int = 1, jobs: int | None = None, dask: str | None = None,
           lockstep_rate: float = LOCKSTEP_RATE, realtime_rate: float = REALTIME_RATE, shrink_failures: bool = True,
-          shrink_budget: int = 40, shrink_max: int = 2, regressions_dir: str | Path | None = None,
+          shrink_budget: int = 60, shrink_max: int = 2, regressions_dir: str | Path | None = None,
           keep_runs: bool = False, progress: bool | None = None,
           log: Callable[[str], None] | None = None) -> ChaosResult:
     """Run chaos seeds ``seed_base .. seed_base + seeds - 1`` (docs/chaos.md; the flags: docs/cli.md):

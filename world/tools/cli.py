@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "invariants only)")
     ch.add_argument("--shrink-max", type=integer(0), default=2, metavar="K",
                     help="failing seeds shrunk per invariant, the cheapest first (0: none)")
-    ch.add_argument("--shrink-budget", type=integer(1), default=40, metavar="RUNS",
+    ch.add_argument("--shrink-budget", type=integer(1), default=60, metavar="RUNS",
                     help="most runs one shrink makes")
     ch.add_argument("--regressions", default=None, metavar="DIR",
                     help="where the shrunk failures go as regression files (default OUT/regressions; the "
