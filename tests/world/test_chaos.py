@@ -43,7 +43,11 @@ def test_draws_are_deterministic_valid_and_within_bounds():
         assert all(f.t_s < sc.duration_s for f in sc.faults.process)
         assert all(C.FREEZE_FOR_S[0] <= f.for_s <= C.FREEZE_FOR_S[1] for f in sc.faults.process if f.action == "freeze")
         ProcessSchedule(sc.faults.process, n)
+        blind = C.blind_time_s(m.get("faults", {}).get("channel", {}))
+        closing = min(sc.per_agent("u_max_mps2").max() * blind ** 2, 2 * sc.per_agent("v_max_mps").max() * blind)
+        assert sc.swarm.start_min_separation_m >= 51.0 + closing + C.START_GAP_M - 0.1, seed
         windows = sc.faults.channel.partitions
+        assert all(w.t_start_s >= max(C.PARTITION_START_S, blind) for w in windows), seed
         assert len(windows) <= 2
         assert all(C.PARTITION_LEN_S[0] - 0.02 <= w.t_end_s - w.t_start_s <= C.PARTITION_LEN_S[1] + 0.02
                    for w in windows)
@@ -73,6 +77,16 @@ def test_the_draws_cover_every_kind():
         kinds |= {f["action"] for f in m.get("faults", {}).get("process", [])}
     assert all(seen.values()), seen
     assert kinds == set(C.FAULT_KINDS)
+
+
+def test_the_blind_time_of_a_channel():
+    assert C.blind_time_s({}) == pytest.approx(0.1)  # the perfect channel: the next step
+    assert C.blind_time_s({"latency_s": 1.0, "jitter_s": 0.5}) == pytest.approx(1.6)
+    iid = C.blind_time_s({"dropout": 0.5})
+    assert iid == pytest.approx(0.1 + 0.1 * np.log(1e-6) / np.log(0.5))  # 0.5^k = 1e-6: k = 20 steps
+    assert C.blind_time_s({"dropout": 0.5, "burst_len": 10.0}) > C.blind_time_s({"dropout": 0.5})
+    assert C.blind_time_s({"corrupt": 0.5}) == pytest.approx(iid)
+    assert C.blind_time_s({"reorder": 0.1, "propagation": True}) == pytest.approx(2.1)
 
 
 def test_engines_are_sampled_from_the_seed():

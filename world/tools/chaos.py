@@ -44,7 +44,7 @@ RUNS_DIR = "runs"
 REGRESSIONS_DIR = "regressions"
 SHRINK_DIR = "shrink"
 #: Bumped whenever the generator draws differently: a result of another version is rerun.
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 #: The chaos draws' own seed stream: child ``(CHAOS_KEY,)`` of ``SeedSequence(seed)`` (the run's
 #: own streams are its children 0-4, docs/scenarios.md "Seeds"), one grandchild per aspect.
 CHAOS_KEY = 0xC4A05
@@ -65,12 +65,14 @@ UNEQUAL_FORMS = ("list", "uniform", "linspace", "choice", "pattern")
 OBSTACLES = (0, 10)
 OBSTACLE_RADIUS_M = (50.0, 400.0)
 OBSTACLE_START_GAP_M = 10.0  # beyond the start clearance: obstacles leave the start square free
-START_FILL = (0.05, 0.30)  # share of the start square the agents' clearance disks fill (the loader draws to ~0.45)
-START_HALF_WIDTH_MIN_M = 150.0  # two agents 150 m apart in a smaller square take many redraws
+START_FILL = (0.05, 0.35)  # share of the start square the agents' separation disks fill (the loader draws to ~0.45)
+START_HALF_WIDTH_MIN_M = 60.0  # and at least the separation: two agents that far apart in a smaller square take long
 # An agent has no constraint for a neighbour it has not heard yet (docs/chaos.md "Failures found"):
-# at t = 0 nobody has heard anybody until the first packets arrive (latency_s, losses). Started this
-# far apart, two vehicles accelerating at 2 m/s^2 towards each other need ~7 s to reach the clearance.
-START_MIN_SEPARATION_M = 150.0
+# at t = 0 nobody has heard anybody until the first packets arrive (latency_s, losses). The start
+# separation is the clearance plus what two vehicles can close from rest in the channel's blind time
+# (``blind_time_s``: the delays, and the losses until a pair has heard each other but for BLIND_P).
+BLIND_P = 1.0e-6
+START_GAP_M = 5.0  # on top of the clearance and the closing distance
 P_START_OFF_CENTRE = 0.5
 P_SENSING = 0.5
 P_NO_PACKETS = 0.5  # run.record_packets = false (a recording option: the packet table is a third of a run's cost)
@@ -83,7 +85,7 @@ RANGE_MODELS = (("none", 0.4), ("hard", 0.2), ("snr", 0.2), ("logistic", 0.2))
 RANGE_M = (500.0, 3000.0)
 PARTITION_WINDOWS = ((0, 0.6), (1, 0.25), (2, 0.15))
 PARTITION_LEN_S = (2.0, 20.0)  # below agent.neighbour_timeout_s (30 s): docs/failsafe.md
-PARTITION_START_S = 10.0  # windows open after this: before it a pair cut off at once may never have heard each other
+PARTITION_START_S = 10.0  # windows open after this and the blind time: a pair cut off first may never have heard each other
 FAULTS_PER_KIND = (0, 3)
 FAULT_KINDS = ("kill", "freeze", "restart")
 FREEZE_FOR_S = (0.5, 15.0)
@@ -105,14 +107,17 @@ BOUNDS: tuple[tuple[str, str, str], ...] = (
     ("obstacles", f"{OBSTACLES[0]}-{OBSTACLES[1]}, radius {OBSTACLE_RADIUS_M[0]:g}-{OBSTACLE_RADIUS_M[1]:g} m",
      f"centre uniform in the domain, redrawn until the surface is {OBSTACLE_START_GAP_M:g} m beyond the start "
      "clearance from the start square (else left out)"),
-    ("swarm.start_min_separation_m", f"{START_MIN_SEPARATION_M:g} m",
-     "fixed: an agent has no constraint for a neighbour it has not heard, and at t = 0 it has heard none "
-     "until the first packets arrive (latency, losses); two vehicles accelerating at 2 m/s^2 towards each "
-     "other need ~7 s to close 150 m to the clearance"),
+    ("swarm.start_min_separation_m", "clearance + closing in the blind time",
+     "from the channel: an agent has no constraint for a neighbour it has not heard, and at t = 0 it has heard "
+     "none; the blind time T is the channel's delays (latency, jitter, reorder hold, propagation, one step) "
+     f"plus the losses' time until a pair has heard each other but for a chance of {BLIND_P:g} (iid: "
+     "ln P / ln p steps, bursts: ln P / ln(1 - 1/burst_len)); the separation is d_safe + margin + "
+     f"min(u_max T^2, 2 v_max T) + {START_GAP_M:g} m with the swarm's largest u_max and v_max (56 m on a "
+     "perfect channel)"),
     ("swarm.start_half_width_m", f"fill {START_FILL[0]:g}-{START_FILL[1]:g}, >= {START_HALF_WIDTH_MIN_M:g} m",
-     f"the half width at which disks of {START_MIN_SEPARATION_M:g} m fill that share of the square (the loader's "
-     f"random start draws up to ~0.45), at most the domain's; centred ({1 - P_START_OFF_CENTRE:.0%}) or "
-     "anywhere inside the domain"),
+     "the half width at which disks of the separation fill that share of the square (the loader's random start "
+     "draws up to ~0.45), at least the separation and at most the domain's; centred "
+     f"({1 - P_START_OFF_CENTRE:.0%}) or anywhere inside the domain"),
     ("partition.mode", "full, sensing", f"sensing with {P_SENSING:.0%}"),
     ("run.record_packets", "true, false", f"false with {P_NO_PACKETS:.0%} (the packet table costs a third of a run)"),
     *((f"faults.channel.{k}", f"{lo:g}-{hi:g}", f"uniform with {p:.0%}, else the default")
@@ -123,8 +128,8 @@ BOUNDS: tuple[tuple[str, str, str], ...] = (
      ", ".join(f"{m} {p:.0%}" for m, p in RANGE_MODELS) + f"; range_m uniform {RANGE_M[0]:g}-{RANGE_M[1]:g} m"),
     ("faults.channel.partitions", f"0-{PARTITION_WINDOWS[-1][0]} windows of {PARTITION_LEN_S[0]:g}-"
      f"{PARTITION_LEN_S[1]:g} s", ", ".join(f"{k}: {p:.0%}" for k, p in PARTITION_WINDOWS) +
-     f"; start uniform from {PARTITION_START_S:g} s to the end (none in a shorter run: a pair cut off from the "
-     "start may never have heard each other), one or two random groups (the rest one more); shorter than "
+     f"; start uniform from max({PARTITION_START_S:g} s, the blind time) to the end (none in a shorter run: a "
+     "pair cut off first may never have heard each other), one or two random groups (the rest one more); shorter than "
      "agent.neighbour_timeout_s (a longer silence breaks the failsafe envelope's premise)"),
     ("faults.process", f"{FAULTS_PER_KIND[0]}-{FAULTS_PER_KIND[1]} of each of " + ", ".join(FAULT_KINDS),
      f"times uniform in the run; each on a random agent it is a valid transition for (a frozen agent is left "
@@ -215,6 +220,45 @@ def _fault_schedule(g, n: int, duration: float) -> list[dict]:
     return out
 
 
+def blind_time_s(ch: dict, dt_s: float = 0.1, p_blind: float = BLIND_P) -> float:
+    """How long two agents may go without hearing each other on the channel ``ch`` (a
+    ``faults.channel`` mapping) at the start, but for a chance of ``p_blind``: the delays (latency,
+    jitter, the reorder hold, 1 s of propagation, one step), plus the losses' time: iid loss
+    (dropout, and corruption, the decoders' rejections) ln p_blind / ln p steps; Gilbert-Elliott bursts
+    ln p_blind / ln(1 - 1 / burst_len) steps (a link stays in its bad state that long)."""
+    from faults.channel import ChannelParams
+
+    d = ChannelParams()
+    get = lambda k: float(ch.get(k, getattr(d, k)))  # noqa: E731
+    delay = get("latency_s") + get("jitter_s") + dt_s
+    delay += get("reorder_hold_s") if get("reorder") > 0.0 else 0.0
+    delay += 1.0 if ch.get("propagation") else 0.0
+    loss = 1.0 - (1.0 - get("dropout")) * (1.0 - get("corrupt"))
+    steps = 0.0
+    if 0.0 < loss < 1.0:
+        steps = math.log(p_blind) / math.log(loss)
+    if get("burst_len") > 1.0 and get("dropout") > 0.0:
+        steps = max(steps, math.log(p_blind) / math.log(1.0 - 1.0 / get("burst_len")))
+    return delay + steps * dt_s
+
+
+def _largest(v, lo_hi: tuple[float, float]) -> float:
+    """The largest value a per-agent key can take: a number, a list, or a form's largest number."""
+    if isinstance(v, dict):
+        return max(float(x) for x in next(iter(v.values())))
+    if isinstance(v, list):
+        return max(float(x) for x in v)
+    return float(v)
+
+
+def _closing_m(swarm: dict, t_s: float) -> float:
+    """What two vehicles of ``swarm`` can close from rest in ``t_s``: each accelerating at most its
+    u_max up to its v_max, min(u T^2, 2 v T) with the largest u_max and v_max."""
+    u = _largest(swarm["u_max_mps2"], PER_AGENT_RANGES["u_max_mps2"])
+    v = _largest(swarm["v_max_mps"], PER_AGENT_RANGES["v_max_mps"])
+    return min(u * t_s * t_s, 2.0 * v * t_s)
+
+
 def draw_scenario(seed: int) -> dict:
     """The scenario of chaos seed ``seed`` as a mapping for ``parse_scenario`` (the run's own
     ``seed`` is the same number); every draw from the seed's chaos streams, within :data:`BOUNDS`."""
@@ -251,11 +295,28 @@ def draw_scenario(seed: int) -> dict:
     for key in PER_AGENT_KEYS:
         swarm[key] = _per_agent(g, key, n)
 
+    g = r["channel"]
+    ch: dict[str, Any] = {}
+    for key, (p, lo, hi) in CHANNEL_DRAWS.items():
+        u, x = g.random(), float(g.uniform(lo, hi))
+        if u < p:
+            ch[key] = _r(x, 3)
+    if "burst_len" in ch and ch["burst_len"] > 1.0 and "dropout" in ch:
+        limit = ch["burst_len"] / (1.0 + ch["burst_len"])
+        ch["dropout"] = min(ch["dropout"], math.floor(limit * 1000.0) / 1000.0)
+    if g.random() < P_PROPAGATION:
+        ch["propagation"] = True
+    model = RANGE_MODELS[int(g.choice(len(RANGE_MODELS), p=[p for _, p in RANGE_MODELS]))][0]
+    rng_m = round(float(g.uniform(*RANGE_M)), 0)
+    if model != "none":
+        ch["range_model"], ch["range_m"] = model, rng_m
+
     g = r["start"]
     apart = _apart_m()
-    swarm["start_min_separation_m"] = START_MIN_SEPARATION_M
-    half = max(START_HALF_WIDTH_MIN_M,
-               round(_start_half_width(n, START_MIN_SEPARATION_M, float(g.uniform(*START_FILL))), 1))
+    blind = blind_time_s(ch, mapping.get("dt_s", 0.1))
+    sep = round(apart + _closing_m(swarm, blind) + START_GAP_M, 1)
+    swarm["start_min_separation_m"] = sep
+    half = max(START_HALF_WIDTH_MIN_M, sep, round(_start_half_width(n, sep, float(g.uniform(*START_FILL))), 1))
     half = min(half, 0.5 * min(w, h) - 10.0)
     swarm["start_half_width_m"] = half
     cx, cy = 0.5 * w, 0.5 * h
@@ -278,27 +339,12 @@ def draw_scenario(seed: int) -> dict:
     if obstacles:
         mapping["obstacles"] = obstacles
 
-    g = r["channel"]
-    ch: dict[str, Any] = {}
-    for key, (p, lo, hi) in CHANNEL_DRAWS.items():
-        u, x = g.random(), float(g.uniform(lo, hi))
-        if u < p:
-            ch[key] = _r(x, 3)
-    if "burst_len" in ch and ch["burst_len"] > 1.0 and "dropout" in ch:
-        limit = ch["burst_len"] / (1.0 + ch["burst_len"])
-        ch["dropout"] = min(ch["dropout"], math.floor(limit * 1000.0) / 1000.0)
-    if g.random() < P_PROPAGATION:
-        ch["propagation"] = True
-    model = RANGE_MODELS[int(g.choice(len(RANGE_MODELS), p=[p for _, p in RANGE_MODELS]))][0]
-    rng_m = round(float(g.uniform(*RANGE_M)), 0)
-    if model != "none":
-        ch["range_model"], ch["range_m"] = model, rng_m
-
     g = r["partitions"]
     windows = []
     count = PARTITION_WINDOWS[int(g.choice(len(PARTITION_WINDOWS), p=[p for _, p in PARTITION_WINDOWS]))][0]
-    for _ in range(count if duration > PARTITION_START_S + 1.0 else 0):
-        t0 = round(float(g.uniform(PARTITION_START_S, duration - 0.01)), 2)
+    first = max(PARTITION_START_S, blind)
+    for _ in range(count if duration > first + 1.0 else 0):
+        t0 = round(float(g.uniform(first, duration - 0.01)), 2)
         length = round(float(g.uniform(*PARTITION_LEN_S)), 2)
         order = [int(i) for i in g.permutation(n)]
         k = int(g.integers(1, n)) if n > 1 else 1  # agents in the listed groups (the rest: one more group)
@@ -368,7 +414,7 @@ def summarise_case(mapping: dict) -> dict:
         "latency_s": ch.get("latency_s", 0.0),
         "dropout": ch.get("dropout", 0.0),
         "burst_len": ch.get("burst_len", 1.0),
-        "range": f"{ch['range_model']}:{ch['range_m']:g}" if "range_model" in ch else "none",
+        "range": f"{ch['range_model']}:{ch.get('range_m', 0.0):g}" if "range_model" in ch else "none",
         "corrupt": ch.get("corrupt", 0.0),
         "partitions": len(ch.get("partitions", [])),
         "kills": kinds.count("kill"),
@@ -1052,7 +1098,9 @@ def chaos_seed(seed: int, out_dir: str, engines: tuple[str, ...], keep_runs: boo
         "invariants": {k: {"status": v.status, "detail": v.detail, "engines": list(v.engines)}
                        for k, v in checks.items()},
         "failed": failed,
+        "metrics": _metrics(runs.get("inproc")),
         "wall_s": {e: round(r.wall_s, 3) for e, r in runs.items()},
+        "cpu_s": {e: round(r.cpu_s, 3) for e, r in runs.items() if r.cpu_s is not None},
         "total_wall_s": round(time.perf_counter() - t0, 3),
     }
     if not failed and not keep_runs:
@@ -1063,6 +1111,20 @@ def chaos_seed(seed: int, out_dir: str, engines: tuple[str, ...], keep_runs: boo
     tmp.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     return result
+
+
+METRIC_COLUMNS = ("violations", "mad_m", "mod_signed_m", "slack_max", "agents_lost")
+
+
+def _metrics(er: EngineRun | None) -> dict:
+    """A few figures of the inproc run for the CSV: how close the run came (violation ticks, the least
+    AUV distance and obstacle clearance), the largest slack, how many agents it lost."""
+    s = er.summary if er is not None else None
+    if s is None:
+        return dict.fromkeys(METRIC_COLUMNS)
+    out = {k: s.get(k) for k in METRIC_COLUMNS[:-1]}
+    out["agents_lost"] = len(s.get("agents_lost", []))
+    return out
 
 
 def _still_fails(invariant: str, engines: tuple[str, ...], work: Path) -> Callable[[dict], bool]:
@@ -1129,6 +1191,7 @@ PARAM_COLUMNS = ("n", "duration_s", "domain_m", "unequal", "obstacles", "start_h
 def _row(result: dict) -> dict:
     row = {"seed": result["seed"], "engines": "+".join(result["engines"]), **result["params"]}
     row.update({k: v["status"] for k, v in result["invariants"].items()})
+    row.update({k: _short(v) for k, v in result.get("metrics", {}).items()})
     row["failed"] = "+".join(result["failed"])
     row["wall_s"] = result["total_wall_s"]
     first = result["failed"][0] if result["failed"] else None
@@ -1136,8 +1199,12 @@ def _row(result: dict) -> dict:
     return row
 
 
+def _short(v):
+    return round(v, 6) if isinstance(v, float) else v
+
+
 def _columns() -> list[str]:
-    return ["seed", "engines", *PARAM_COLUMNS, *INVARIANTS, "failed", "wall_s", "detail"]
+    return ["seed", "engines", *PARAM_COLUMNS, *INVARIANTS, "failed", *METRIC_COLUMNS, "wall_s", "detail"]
 
 
 def _reusable(out: Path, seed: int, engines: tuple[str, ...]) -> dict | None:
