@@ -14,6 +14,7 @@ from bus.inbox import Inbox
 from faults.channel import AcousticChannel, ChannelParams
 from world.errors import ScenarioError
 from world.truth.loop import run_inproc
+from world.truth.recording import load_run
 from world.truth.scenario import load_scenario
 from world.truth.sim import World, controller_config
 
@@ -133,7 +134,13 @@ def test_a_sea_run_reports_the_truth_and_the_navigation(tmp_path):
     assert len(nav["error_mean_m"]) == 5 and all(e > 0.0 for e in nav["error_mean_m"])
     assert sum(nav["fixes"]) + sum(nav["fixes_lost"]) == 5  # one fix each, at 60 s
     assert summary["nav_error_max_m"] == max(nav["error_max_m"])
+    # the recording holds each tick's error and bound, the statistics' input
+    run = load_run(tmp_path / "run")
+    assert run.nav_error.shape == run.alive.shape and np.isfinite(run.nav_bound).all()
+    assert np.nanmax(run.nav_error, axis=0).tolist() == nav["error_max_m"]
+    assert np.mean(run.nav_error > run.nav_bound, axis=0).tolist() == nav["outside_bound_fraction"]
     # the coverage metrics are of the true partition, the agents' own beside them
     assert summary["ccost_cv"] != summary["ccost_cv_believed"]
     plain = run_inproc(load_scenario(OBSTACLES, ["duration_s=70"]), tmp_path / "plain")
     assert "navigation" not in plain and "ccost_believed" not in plain
+    assert np.isnan(load_run(tmp_path / "plain").nav_error).all()

@@ -44,11 +44,12 @@ RUNS_DIR = "runs"
 REGRESSIONS_DIR = "regressions"
 SHRINK_DIR = "shrink"
 #: Bumped whenever the generator draws differently: a result of another version is rerun.
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 #: The chaos draws' own seed stream: child ``(CHAOS_KEY,)`` of ``SeedSequence(seed)`` (the run's
 #: own streams are its children 0-4, docs/scenarios.md "Seeds"), one grandchild per aspect.
 CHAOS_KEY = 0xC4A05
-STREAMS = ("size", "domain", "vehicles", "start", "obstacles", "channel", "partitions", "process", "engines")
+STREAMS = ("size", "domain", "vehicles", "start", "obstacles", "channel", "partitions", "process", "engines",
+           "navigation", "current")
 
 PASS, FAIL, NA = "pass", "fail", "n/a"
 
@@ -89,6 +90,23 @@ PARTITION_START_S = 10.0  # windows open after this and the blind time: a pair c
 FAULTS_PER_KIND = (0, 3)
 FAULT_KINDS = ("kill", "freeze", "restart")
 FREEZE_FOR_S = (0.5, 15.0)
+P_NAVIGATION = 0.4  # [navigation] dead reckoning with fixes, else perfect navigation
+NAV_DRIFT = (0.0, 0.02)  # drift_fraction: a good DVL 0.2-0.5 %, a low-grade unit 1-2 % (docs/sea.md)
+NAV_HEADING_DEG = (0.0, 1.0)
+NAV_INITIAL_SIGMA_M = (0.0, 5.0)
+NAV_FIX_PERIOD_S = (5.0, 120.0)  # or no fixes (P_NAV_NO_FIX)
+P_NAV_NO_FIX = 0.1
+NAV_FIX_DEPTH_M = (0.0, 500.0)
+NAV_FIX_ACCURACY = (0.001, 0.01)
+NAV_FIX_LOSS = (0.0, 0.5)
+NAV_CONFIDENCE = (0.95, 0.999)  # drawn with 50 %, else the default 0.99
+P_CURRENT = 0.4  # [current] a Gauss-Markov uniform part and a field, else no current
+CURRENT_MEAN_SHARE = 0.2  # the uniform part's mean speed: up to this share of the slowest v_max
+CURRENT_SIGMA_MPS = (0.0, 0.05)
+CURRENT_TAU_S = (60.0, 1200.0)
+CURRENT_FIELD_SHARE = 0.1  # the field's largest speed over the domain: up to this share of the slowest v_max
+CURRENT_FIELDS = (("uniform", 0.5), ("shear", 0.25), ("vortex", 0.25))
+CURRENT_CORE_M = (100.0, 1000.0)
 LOCKSTEP_RATE = 0.02
 REALTIME_RATE = 0.01
 REALTIME_MAX_N = 10  # realtime runs N + 1 processes on the wall clock: more than the shared cores keep up with
@@ -136,6 +154,21 @@ BOUNDS: tuple[tuple[str, str, str], ...] = (
      f"alone until its thaw); freeze for_s uniform {FREEZE_FOR_S[0]:g}-{FREEZE_FOR_S[1]:g} s; a restart only "
      "while every other agent is alive and unfrozen, and after a restart no kill or freeze of an agent not "
      "restarted (a restarted controller knows no neighbour: a silent one it never learns of)"),
+    ("navigation.model", "none, dead_reckoning", f"dead_reckoning with {P_NAVIGATION:.0%}: drift_fraction "
+     f"{NAV_DRIFT[0]:g}-{NAV_DRIFT[1]:g}, heading_error_deg {NAV_HEADING_DEG[0]:g}-{NAV_HEADING_DEG[1]:g} and "
+     f"initial_sigma_m {NAV_INITIAL_SIGMA_M[0]:g}-{NAV_INITIAL_SIGMA_M[1]:g} (each with 50%, else 0), a fix every "
+     f"{NAV_FIX_PERIOD_S[0]:g}-{NAV_FIX_PERIOD_S[1]:g} s (none with {P_NAV_NO_FIX:.0%}) from a station anywhere in "
+     f"the domain at depth {NAV_FIX_DEPTH_M[0]:g}-{NAV_FIX_DEPTH_M[1]:g} m, accuracy {NAV_FIX_ACCURACY[0]:g}-"
+     f"{NAV_FIX_ACCURACY[1]:g} of the slant range, fix_loss {NAV_FIX_LOSS[0]:g}-{NAV_FIX_LOSS[1]:g}, confidence "
+     f"{NAV_CONFIDENCE[0]:g}-{NAV_CONFIDENCE[1]:g} with 50%; the start separation and the obstacles' gap grow by "
+     "the initial error bounds (a start feasible for the robust rows)"),
+    ("current.model", "none, gauss_markov", f"gauss_markov with {P_CURRENT:.0%}: mean speed up to "
+     f"{CURRENT_MEAN_SHARE:g} of the slowest v_max in a uniform direction, sigma_mps {CURRENT_SIGMA_MPS[0]:g}-"
+     f"{CURRENT_SIGMA_MPS[1]:g}, tau_s {CURRENT_TAU_S[0]:g}-{CURRENT_TAU_S[1]:g}, clamps the mean +- (3 sigma + "
+     "0.02 m/s); the field " + ", ".join(f"{m} {p:.0%}" for m, p in CURRENT_FIELDS) + f", its largest speed over "
+     f"the domain up to {CURRENT_FIELD_SHARE:g} of the slowest v_max (vortex core {CURRENT_CORE_M[0]:g}-"
+     f"{CURRENT_CORE_M[1]:g} m, centre in the domain); the start separation grows by what the field can close in "
+     "the blind time (a uniform current moves every vehicle alike)"),
     ("engines", f"inproc; lockstep {LOCKSTEP_RATE:.0%}; realtime {REALTIME_RATE:.1%} with N <= {REALTIME_MAX_N}",
      "--lockstep-rate, --realtime-rate (a uniform of the seed below the rate)"),
 )
@@ -251,6 +284,70 @@ def _largest(v, lo_hi: tuple[float, float]) -> float:
     return float(v)
 
 
+def _smallest(v) -> float:
+    """The smallest value a per-agent key can take: a number, a list, or a form's smallest number."""
+    if isinstance(v, dict):
+        return min(float(x) for x in next(iter(v.values())))
+    if isinstance(v, list):
+        return min(float(x) for x in v)
+    return float(v)
+
+
+def _navigation(g, w: float, h: float) -> tuple[dict | None, float]:
+    """The ``[navigation]`` section (or None) and each vehicle's initial error bound (m)."""
+    from faults.navigation import NavigationParams
+
+    if g.random() >= P_NAVIGATION:
+        return None, 0.0
+    nav: dict[str, Any] = {"model": "dead_reckoning", "drift_fraction": _r(g.uniform(*NAV_DRIFT), 3)}
+    for key, lo_hi in (("heading_error_deg", NAV_HEADING_DEG), ("initial_sigma_m", NAV_INITIAL_SIGMA_M)):
+        u, x = g.random(), float(g.uniform(*lo_hi))
+        if u < 0.5:
+            nav[key] = _r(x, 3)
+    u, period = g.random(), round(float(g.uniform(*NAV_FIX_PERIOD_S)), 1)
+    nav["fix_period_s"] = 0.0 if u < P_NAV_NO_FIX else period
+    nav["fix_station_m"] = [round(float(g.uniform(0.0, w)), 1), round(float(g.uniform(0.0, h)), 1)]
+    nav["fix_depth_m"] = round(float(g.uniform(*NAV_FIX_DEPTH_M)), 1)
+    nav["fix_accuracy_fraction"] = _r(g.uniform(*NAV_FIX_ACCURACY), 3)
+    nav["fix_loss"] = _r(g.uniform(*NAV_FIX_LOSS), 3)
+    u, conf = g.random(), round(float(g.uniform(*NAV_CONFIDENCE)), 4)
+    if u < 0.5:
+        nav["confidence"] = conf
+    confidence = nav.get("confidence", NavigationParams().confidence)
+    # the 2-D Gaussian's radius at that confidence (each axis sigma): sigma sqrt(-2 ln(1 - c))
+    e0 = nav.get("initial_sigma_m", 0.0) * math.sqrt(-2.0 * math.log1p(-confidence))
+    return nav, e0
+
+
+def _current(g, w: float, h: float, v_min: float) -> tuple[dict | None, float]:
+    """The ``[current]`` section (or None) and the largest speed of its field over the domain (m/s)."""
+    if g.random() >= P_CURRENT:
+        return None, 0.0
+    speed, heading = float(g.uniform(0.0, CURRENT_MEAN_SHARE * v_min)), float(g.uniform(0.0, 2.0 * math.pi))
+    sigma = _r(g.uniform(*CURRENT_SIGMA_MPS), 3)
+    mean = [_r(speed * math.cos(heading), 3), _r(speed * math.sin(heading), 3)]
+    pad = 3.0 * sigma + 0.02
+    cur: dict[str, Any] = {"model": "gauss_markov", "mean_mps": mean, "sigma_mps": sigma,
+                           "tau_s": round(float(g.uniform(*CURRENT_TAU_S)), 1),
+                           "min_mps": [_r(m - pad, 3) for m in mean], "max_mps": [_r(m + pad, 3) for m in mean]}
+    field = CURRENT_FIELDS[int(g.choice(len(CURRENT_FIELDS), p=[p for _, p in CURRENT_FIELDS]))][0]
+    peak = float(g.uniform(0.0, CURRENT_FIELD_SHARE * v_min))
+    sign = 1.0 if g.random() < 0.5 else -1.0
+    centre = [round(float(g.uniform(0.0, w)), 1), round(float(g.uniform(0.0, h)), 1)]
+    core = round(float(g.uniform(*CURRENT_CORE_M)), 1)
+    if field == "shear":  # |k| max |y - y0| = peak with the origin at a random y
+        cur.update(field="shear", shear_origin_m=centre[1],
+                   shear_per_s=_r(sign * peak / max(centre[1], h - centre[1]), 3))
+    elif field == "vortex":  # the Lamb-Oseen profile's peak, Gamma / (2 pi r_c) x 0.638
+        from faults.current import LAMB_OSEEN_PEAK
+
+        cur.update(field="vortex", vortex_center_m=centre, vortex_core_m=core,
+                   vortex_circulation_m2ps=_r(sign * peak * 2.0 * math.pi * core / LAMB_OSEEN_PEAK, 3))
+    else:
+        peak = 0.0
+    return cur, peak
+
+
 def _closing_m(swarm: dict, t_s: float) -> float:
     """What two vehicles of ``swarm`` can close from rest in ``t_s``: each accelerating at most its
     u_max up to its v_max, min(u T^2, 2 v T) with the largest u_max and v_max."""
@@ -311,10 +408,16 @@ def draw_scenario(seed: int) -> dict:
     if model != "none":
         ch["range_model"], ch["range_m"] = model, rng_m
 
+    nav, e0 = _navigation(r["navigation"], w, h)
+    cur, field_peak = _current(r["current"], w, h, _smallest(swarm["v_max_mps"]))
+    for key, section in (("navigation", nav), ("current", cur)):
+        if section is not None:
+            mapping[key] = section
+
     g = r["start"]
-    apart = _apart_m()
+    apart = _apart_m() + 2.0 * e0  # the robust inter-AUV rows' threshold at t = 0 (docs/sea.md)
     blind = blind_time_s(ch, mapping.get("dt_s", 0.1))
-    sep = round(apart + _closing_m(swarm, blind) + START_GAP_M, 1)
+    sep = round(apart + _closing_m(swarm, blind) + 2.0 * field_peak * blind + START_GAP_M, 1)
     swarm["start_min_separation_m"] = sep
     half = max(START_HALF_WIDTH_MIN_M, sep, round(_start_half_width(n, sep, float(g.uniform(*START_FILL))), 1))
     half = min(half, 0.5 * min(w, h) - 10.0)
@@ -420,6 +523,9 @@ def summarise_case(mapping: dict) -> dict:
         "kills": kinds.count("kill"),
         "freezes": kinds.count("freeze"),
         "restarts": kinds.count("restart"),
+        "nav_drift": mapping.get("navigation", {}).get("drift_fraction", 0.0),
+        "current_mps": _r(math.hypot(*mapping.get("current", {}).get("mean_mps", [0.0, 0.0])), 3),
+        "current_field": mapping["current"].get("field", "uniform") if "current" in mapping else "none",
     }
 
 
@@ -754,8 +860,10 @@ def _violations(sc, r):
 def _no_violation(sc, er: EngineRun) -> tuple[str, str]:
     """No true violation (an AUV pair closer than d_safe, or an AUV closer than d_safe to an obstacle
     surface) where the safety layer's assumptions hold: the start is feasible (the loader), the agent
-    is the robust one with the full QP, and no agent involved relaxed a row (recorded slack above
-    SLACK_TOL) within SLACK_WINDOW_S before the tick. Violations all so excused: n/a."""
+    is the robust one with the full QP, no agent involved relaxed a row (recorded slack above
+    SLACK_TOL) and, with navigation, no agent involved had its true position outside the error bound
+    it was given (the robust rows' premise, docs/sea.md), within SLACK_WINDOW_S before the tick.
+    Violations all so excused: n/a."""
     import numpy as np
 
     s = er.summary
@@ -767,17 +875,22 @@ def _no_violation(sc, er: EngineRun) -> tuple[str, str]:
         return PASS, ""
     r = er.recording()
     slack = np.nan_to_num(r.diag["slack"], nan=0.0)
+    with np.errstate(invalid="ignore"):
+        outside = r.nav_error > r.nav_bound  # False where there is no navigation (NaN)
     w = int(round(SLACK_WINDOW_S / sc.dt_s))
-    true, excused = [], 0
+    true, by_slack, by_nav = [], 0, 0
     for k, agents, what in _violations(sc, r):
         relaxed = slack[max(0, k - w):k + 1][:, agents].max() if agents else 0.0
         if relaxed > SLACK_TOL:
-            excused += 1
+            by_slack += 1
+        elif agents and outside[max(0, k - w):k + 1][:, agents].any():
+            by_nav += 1
         else:
             true.append(f"tick {k} (t = {k * sc.dt_s:.1f} s): {what}, slack <= {relaxed:.2g}")
     if true:
         return FAIL, f"{len(true)} violation ticks without slack (first {true[0]})"
-    return NA, f"{excused} violation ticks, each after slack > {SLACK_TOL:g}"
+    return NA, (f"{by_slack + by_nav} violation ticks, each after slack > {SLACK_TOL:g} ({by_slack}) or a "
+                f"position outside its navigation bound ({by_nav})")
 
 
 def _lockstep_equals_inproc(sc, runs: dict[str, EngineRun]) -> Verdict:
@@ -924,7 +1037,7 @@ def reductions(mapping: dict) -> Iterator[tuple[str, dict]]:
     shrinker tries them, the big steps first: half or a quarter of the agents fewer, no process
     faults, no obstacles, a perfect channel, shorter; then one fault, obstacle, partition window or
     channel key at a time, smaller groups of agents down to one; then the per-agent keys equal and
-    the rest back to the defaults. Some may be invalid (the shrinker skips them)."""
+    the rest back to the defaults; navigation and the current go whole, then one key at a time. Some may be invalid (the shrinker skips them)."""
     m = _resolved_forms(mapping)
     if m is not mapping:
         yield "per-agent forms resolved", m
@@ -943,6 +1056,9 @@ def reductions(mapping: dict) -> Iterator[tuple[str, dict]]:
         yield "no obstacles", {k: v for k, v in m.items() if k != "obstacles"}
     if len(ch) > 1:
         yield "perfect channel", _set_faults(m, channel={})
+    for section, what in (("navigation", "perfect navigation"), ("current", "no current")):
+        if section in m:
+            yield what, {k: v for k, v in m.items() if k != section}
     duration = float(m.get("duration_s", 1500.0))
     ends = [float(f["t_s"]) + float(f.get("for_s", 0.0)) for f in faults]
     ends += [float(w_["t_end_s"]) for w_ in windows]
@@ -962,6 +1078,9 @@ def reductions(mapping: dict) -> Iterator[tuple[str, dict]]:
     for key in list(ch):
         less = {k: v for k, v in ch.items() if k != key and not (key == "range_model" and k == "range_m")}
         yield f"channel {key} default", _set_faults(m, channel=less)
+    for section in ("navigation", "current"):
+        for key in [k for k in m.get(section, {}) if k != "model"]:
+            yield f"{section}.{key} default", dict(m, **{section: {k: v for k, v in m[section].items() if k != key}})
     for drop in _chunks(n, largest=big - 1):
         yield f"drop agent{'s' if len(drop) > 1 else ''} {min(drop)}" + (f"-{max(drop)}" if len(drop) > 1 else ""), \
             _drop_agents(m, drop)

@@ -30,7 +30,7 @@ __all__ = [
 ]
 
 FORMAT = "auvswarm-recording"
-VERSION = 1
+VERSION = 2  # 2: the agents table has nav_error_m, nav_bound_m
 RECORDING_FILE = "recording.sqlite"
 SCENARIO_FILE = "scenario.toml"
 SUMMARY_FILE = "summary.json"
@@ -39,11 +39,12 @@ _SQL_TYPES = {float: "REAL", int: "INTEGER", bool: "INTEGER", str: "TEXT"}
 _DIAG_HINTS = typing.get_type_hints(Diagnostics)
 DIAG_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Diagnostics))
 STATE_FIELDS = ("x", "y", "vx", "vy", "ux", "uy")
+NAV_FIELDS = ("nav_error_m", "nav_bound_m")  # |estimate - truth| and the bound the agent was given (NULL: no navigation)
 _EVENT_HINTS = typing.get_type_hints(ChannelEvent)
 PACKET_FIELDS: tuple[str, ...] = ChannelEvent._fields
 _PACKET_TYPES = {name: _EVENT_HINTS[name] for name in PACKET_FIELDS}
 # the agents table's columns in order, by Python type (NULL and a missing row load as _FILL)
-_AGENT_TYPES = {"k": int, "agent": int, **dict.fromkeys(STATE_FIELDS, float), "alive": bool, **_DIAG_HINTS}
+_AGENT_TYPES = {"k": int, "agent": int, **dict.fromkeys(STATE_FIELDS + NAV_FIELDS, float), "alive": bool, **_DIAG_HINTS}
 _FILL = {float: (np.nan, np.float64), bool: (False, bool), int: (-1, np.int64), str: ("", object)}
 _DIAG_GET = operator.attrgetter(*DIAG_FIELDS)
 _DIAG_NONE = (None,) * len(DIAG_FIELDS)
@@ -53,7 +54,7 @@ _SELECT = {float: ("{}", "f8"), bool: ("IFNULL({}, 0) != 0", "?"), int: ("IFNULL
 
 def _schema() -> list[str]:
     diag_cols = ", ".join(f"{n} {_SQL_TYPES[_DIAG_HINTS[n]]}" for n in DIAG_FIELDS)
-    state_cols = ", ".join(f"{n} REAL" for n in STATE_FIELDS)
+    state_cols = ", ".join(f"{n} REAL" for n in STATE_FIELDS + NAV_FIELDS)
     pkt_cols = ", ".join(f"{n} {_SQL_TYPES[_PACKET_TYPES[n]]}" for n in PACKET_FIELDS)
     return [
         "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)",
@@ -147,13 +148,17 @@ class Recorder(contextlib.AbstractContextManager):
 
     def record_tick(self, k: int, t: float, p: np.ndarray, v: np.ndarray, u: np.ndarray,
                     diag_rows: Sequence[Diagnostics | dict | None] | None = None, *,
-                    alive: np.ndarray | Sequence[bool] | None = None) -> None:
+                    alive: np.ndarray | Sequence[bool] | None = None,
+                    nav_error: np.ndarray | None = None, nav_bound: np.ndarray | None = None) -> None:
         """Buffer tick ``k`` at ``t`` (s): true ``p``, ``v``, applied ``u`` (N, 2), one
-        diagnostics row per agent (a :class:`Diagnostics`, a mapping or ``None``) and ``alive``
-        (default all). Flushes when due."""
+        diagnostics row per agent (a :class:`Diagnostics`, a mapping or ``None``), ``alive``
+        (default all) and, with navigation, each vehicle's position error and the bound its agent
+        was given (N,) (default NULL). Flushes when due."""
         self._check_open()
         n = self.n_agents
-        state = np.concatenate([np.asarray(x, dtype=np.float64).reshape(n, 2) for x in (p, v, u)], axis=1)
+        nav = [np.full((n, 1), np.nan) if x is None else np.asarray(x, dtype=np.float64).reshape(n, 1)
+               for x in (nav_error, nav_bound)]
+        state = np.concatenate([np.asarray(x, dtype=np.float64).reshape(n, 2) for x in (p, v, u)] + nav, axis=1)
         self._ticks.append((int(k), float(t)))
         self._states.append(state)
         self._alive.append(np.ones(n, dtype=bool) if alive is None else np.asarray(alive, dtype=bool).reshape(n))
@@ -267,7 +272,8 @@ class RecordingSink:
 
     def on_tick(self, world, res) -> None:
         diags = [None if d is None else d.diagnostics for d in res.decisions]
-        self.rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive)
+        self.rec.record_tick(res.k, res.t, res.p, res.v, res.u, diags, alive=res.alive,
+                             nav_error=res.nav_error, nav_bound=res.nav_radius)
         if res.events:
             self.rec.record_packet_events(res.events)
 
@@ -287,7 +293,8 @@ class RecordingSink:
 
 @dataclass(frozen=True)
 class Run:
-    """A loaded recording: ``k``, ``t`` (K,), ``p``/``v``/``u`` (K, N, 2), ``alive`` (K, N);
+    """A loaded recording: ``k``, ``t`` (K,), ``p``/``v``/``u`` (K, N, 2), ``alive`` and
+    ``nav_error``/``nav_bound`` (K, N; NaN without navigation);
     ``diag[name]`` (K, N) per Diagnostics field (also ``run.ratio``), missing as NaN, -1, False,
     ""; ``packets``, ``events`` structured arrays; ``closed`` False for a killed writer."""
 
@@ -300,6 +307,8 @@ class Run:
     p: np.ndarray
     v: np.ndarray
     u: np.ndarray
+    nav_error: np.ndarray  # (K, N) m, NaN without navigation
+    nav_bound: np.ndarray
     alive: np.ndarray
     diag: dict
     packets: np.ndarray
@@ -361,7 +370,9 @@ def load_run(run_dir: str | Path) -> Run:
         ticks = con.execute("SELECT k, t FROM ticks ORDER BY k").fetchall()
         k = np.array([r[0] for r in ticks], dtype=np.int64)
         t = np.array([r[1] for r in ticks], dtype=np.float64)
-        agents = _select_structured(con, "agents", _AGENT_TYPES, order="k, agent")
+        kinds = _AGENT_TYPES if int(meta.get("version", 1)) >= 2 else \
+            {name: kind for name, kind in _AGENT_TYPES.items() if name not in NAV_FIELDS}
+        agents = _select_structured(con, "agents", kinds, order="k, agent")
         packets = _select_structured(con, "packets", _PACKET_TYPES)
         events = _select_structured(con, "events", {"t": float, "kind": str, "agent": int, "detail": str})
         con.execute("COMMIT")
@@ -369,10 +380,11 @@ def load_run(run_dir: str | Path) -> Run:
         con.close()
     ki, ai = np.searchsorted(k, agents["k"]), agents["agent"]
 
-    def grid(name: str) -> np.ndarray:  # (K, N) of one column, _FILL where an agent has no row
+    def grid(name: str) -> np.ndarray:  # (K, N) of one column, _FILL where an agent has no row (or column)
         fill, dtype = _FILL[_AGENT_TYPES[name]]
         g = np.full((k.size, n), fill, dtype=dtype)
-        g[ki, ai] = agents[name]
+        if name in kinds:
+            g[ki, ai] = agents[name]
         return g
 
     state = np.stack([grid(name) for name in STATE_FIELDS], axis=-1)
@@ -380,7 +392,8 @@ def load_run(run_dir: str | Path) -> Run:
     diag = {name: grid(name) for name in DIAG_FIELDS}
     summary = read_summary(run_dir)
     return Run(run_dir=run_dir, meta=meta, scenario=json.loads(meta["scenario_json"]), summary=summary, k=k, t=t,
-               p=state[..., 0:2].copy(), v=state[..., 2:4].copy(), u=state[..., 4:6].copy(), alive=alive, diag=diag,
+               p=state[..., 0:2].copy(), v=state[..., 2:4].copy(), u=state[..., 4:6].copy(),
+               nav_error=grid("nav_error_m"), nav_bound=grid("nav_bound_m"), alive=alive, diag=diag,
                packets=packets, events=events, closed=meta.get("closed") == "1")
 
 
