@@ -2,7 +2,9 @@
 docs/chaos.md "Regressions"): each file is replayed on the in-process engine and its invariant
 checked. Its header says what it is: ``status = "fixed"``, a failure that was fixed, whose invariant
 must hold now (and every other invariant with it); ``"open"``, a failure described but not fixed
-(it must still fail, reported as an xfail, so that a fix is noticed); ``"planted"``, the shrinker's planted
+(it must still fail, reported as an xfail, so that a fix is noticed); ``"bounded"``, a failure
+outside a premise of the guarantee (``chaos.outside_bounds`` names it, the generator draws no such
+scenario, docs/chaos.md "Failures and their bounds"): it must still fail, so the bound is needed; ``"planted"``, the shrinker's planted
 case (the planted invariant still fails on it, and every real invariant holds). The planted case is
 also shrunk and replayed here from scratch, so this module asserts something with no file at all."""
 
@@ -41,7 +43,7 @@ def _params():
 @pytest.mark.parametrize(("path", "invariant", "status"), _params())
 def test_regression_holds(path: Path, invariant: str, status: str, tmp_path):
     sc = load_scenario(path)
-    assert status in ("fixed", "open", "planted"), f"{path.name}: status {status!r}"
+    assert status in ("fixed", "open", "bounded", "planted"), f"{path.name}: status {status!r}"
     assert sc == parse_scenario(_mapping(path))
     verdicts = _replay(sc, path, tmp_path)
     if status == "planted":
@@ -53,8 +55,18 @@ def test_regression_holds(path: Path, invariant: str, status: str, tmp_path):
         assert verdicts[invariant].status == C.FAIL, \
             f"{path.name}: {invariant} holds now ({verdicts[invariant]}): set its status to fixed"
         pytest.xfail(f"open: {invariant} still fails ({verdicts[invariant].detail[:120]})")
+    if status == "bounded":  # outside a documented premise, and the premise is needed: it fails there
+        assert C.outside_bounds(sc), f"{path.name}: within every generator bound, yet marked bounded"
+        assert verdicts[invariant].status == C.FAIL, \
+            f"{path.name}: {invariant} holds now ({verdicts[invariant]}): the bound may be relaxed"
+        return
     assert verdicts[invariant].status == C.PASS, f"{path.name}: {invariant} {verdicts[invariant]}"
     assert all(v.status != C.FAIL for v in verdicts.values()), verdicts
+
+
+def test_no_regression_is_open():
+    """Every failure the search found is fixed or bounded (docs/chaos.md)."""
+    assert [p.name for p in FILES if C.parse_regression(p.read_text(encoding="utf-8"))[1] == "open"] == []
 
 
 def test_there_is_a_planted_regression():

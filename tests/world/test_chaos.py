@@ -57,12 +57,21 @@ def test_draws_are_deterministic_valid_and_within_bounds():
         for key, (lo, hi) in C.PER_AGENT_RANGES.items():
             v = sc.per_agent(key)
             assert np.all((v >= lo - 1e-9) & (v <= hi + 1e-9)), (seed, key, v)
+        nav = sc.navigation
+        if nav.model != "none":
+            assert C.NAV_DRIFT[0] <= nav.drift_fraction <= C.NAV_DRIFT[1] and nav.initial_sigma_m <= C.NAV_INITIAL_SIGMA_M[1]
+            assert nav.fix_period_s == 0.0 or C.NAV_FIX_PERIOD_S[0] <= nav.fix_period_s <= C.NAV_FIX_PERIOD_S[1]
+        if sc.current.model != "none":  # within the generator's share of the slowest vehicle's speed
+            v_min = sc.per_agent("v_max_mps").min()
+            assert np.hypot(*sc.current.mean_mps) <= C.CURRENT_MEAN_SHARE * v_min + 1e-3, seed
+            assert C._field_peak_mps(sc) <= C.CURRENT_FIELD_SHARE * v_min * 1.01 + 1e-9, seed
+        assert C.outside_bounds(sc) == [], seed  # no premise of the guarantee broken
     assert C.draw_scenario(1) != C.draw_scenario(2)
 
 
 def test_the_draws_cover_every_kind():
     seen = {"n_small": False, "n_large": False, "sensing": False, "obstacles": False, "partitions": False,
-            "forms": False, "range": False}
+            "forms": False, "range": False, "navigation": False, "no_fix": False, "shear": False, "vortex": False}
     kinds = set()
     for seed in range(1, 201):
         m = C.draw_scenario(seed)
@@ -74,9 +83,33 @@ def test_the_draws_cover_every_kind():
         seen["partitions"] |= p["partitions"] == 2
         seen["forms"] |= any(isinstance(v, dict) for v in m["swarm"].values())
         seen["range"] |= p["range"].startswith("snr")
+        seen["navigation"] |= p["nav_drift"] > 0.01
+        seen["no_fix"] |= m.get("navigation", {}).get("fix_period_s") == 0.0
+        seen["shear"] |= p["current_field"] == "shear"
+        seen["vortex"] |= p["current_field"] == "vortex"
         kinds |= {f["action"] for f in m.get("faults", {}).get("process", [])}
     assert all(seen.values()), seen
     assert kinds == set(C.FAULT_KINDS)
+
+
+def test_outside_bounds_names_each_broken_premise():
+    base = {"seed": 3, "duration_s": 30.0, "swarm": {"n": 3, "capability": [1.0, 1.0, 1.0],
+                                                     "start_min_separation_m": 60.0, "start_half_width_m": 300.0}}
+    assert C.outside_bounds(parse_scenario(base)) == []
+    close = dict(base, swarm=dict(base["swarm"], positions_m=[[1000.0, 1000.0], [1052.0, 1000.0], [2000.0, 2000.0]]),
+                 faults={"channel": {"latency_s": 1.0}})
+    assert [x.split(":")[0] for x in C.outside_bounds(parse_scenario(close))] == ["start separation"]
+    early = dict(base, faults={"channel": {"partitions": [{"t_start_s": 2.0, "t_end_s": 5.0, "groups": [[0]]}]}})
+    assert [x.split(":")[0] for x in C.outside_bounds(parse_scenario(early))] == ["partition window"]
+    restart = dict(base, faults={"process": [{"t_s": 5.0, "agent": 0, "action": "kill"},
+                                             {"t_s": 9.0, "agent": 1, "action": "restart"}]})
+    assert [x.split(":")[0] for x in C.outside_bounds(parse_scenario(restart))] == ["restart"]
+    later = dict(base, faults={"process": [{"t_s": 5.0, "agent": 1, "action": "restart"},
+                                           {"t_s": 9.0, "agent": 0, "action": "kill"}]})
+    assert [x.split(":")[0] for x in C.outside_bounds(parse_scenario(later))] == ["restart"]
+    ok = dict(base, faults={"process": [{"t_s": 5.0, "agent": 1, "action": "restart"},
+                                        {"t_s": 9.0, "agent": 1, "action": "kill"}]})
+    assert C.outside_bounds(parse_scenario(ok)) == []
 
 
 def test_the_blind_time_of_a_channel():

@@ -356,6 +356,80 @@ def _closing_m(swarm: dict, t_s: float) -> float:
     return min(u * t_s * t_s, 2.0 * v * t_s)
 
 
+def _field_peak_mps(sc) -> float:
+    """The largest speed of the current's spatial field over the domain (the uniform part, the same
+    for every vehicle, left out)."""
+    import dataclasses
+
+    import numpy as np
+
+    from faults.current import Current
+
+    calm = dataclasses.replace(sc.current, model="none", mean_mps=(0.0, 0.0), sigma_mps=0.0,
+                               min_mps=(-1.0, -1.0), max_mps=(1.0, 1.0))
+    return Current(calm, np.random.default_rng(0), sc.dt_s).speed_bound(sc.domain.bounds_m)
+
+
+def _initial_bound_m(nav) -> float:
+    """Each vehicle's navigation error bound at t = 0: the 2-D Gaussian's radius at the confidence,
+    initial_sigma_m sqrt(-2 ln(1 - confidence))."""
+    if nav.model == "none":
+        return 0.0
+    return nav.initial_sigma_m * math.sqrt(-2.0 * math.log1p(-nav.confidence))
+
+
+def outside_bounds(sc) -> list[str]:
+    """The premises of the safety guarantee that scenario ``sc`` breaks, as the generator's bounds
+    state them (docs/chaos.md "Failures and their bounds"); the generator draws none of them:
+
+    - ``start separation``: two agents start closer than the clearance, the robust rows' initial
+      navigation bounds and what they can close while neither has heard the other (the blind time);
+    - ``partition window``: a window that opens before max(PARTITION_START_S, the blind time) or
+      lasts agent.neighbour_timeout_s or longer;
+    - ``restart``: a restart while another agent is dead or frozen, or a kill or freeze of an agent
+      not restarted after a restart (a restarted controller knows no neighbour)."""
+    import dataclasses
+
+    import numpy as np
+
+    from world.truth.scenario.start import initial_state
+
+    out = []
+    ch = dataclasses.asdict(sc.faults.channel)
+    blind = blind_time_s(ch, sc.dt_s)
+    p, _ = initial_state(sc)
+    if sc.swarm.n >= 2:
+        d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
+        d[np.diag_indices(sc.swarm.n)] = np.inf
+        swarm = {"u_max_mps2": sc.per_agent("u_max_mps2").tolist(), "v_max_mps": sc.per_agent("v_max_mps").tolist()}
+        need = (sc.safety.d_safe_m + sc.safety.margin_m + 2.0 * _initial_bound_m(sc.navigation)
+                + _closing_m(swarm, blind) + 2.0 * _field_peak_mps(sc) * blind)
+        if d.min() < need:
+            out.append(f"start separation: {d.min():.1f} m < {need:.1f} m (blind time {blind:.2f} s)")
+    first = max(PARTITION_START_S, blind)
+    for w_ in sc.faults.channel.partitions:
+        if w_.t_start_s < first or w_.t_end_s - w_.t_start_s >= sc.agent.neighbour_timeout_s:
+            out.append(f"partition window: {w_.t_start_s:g}-{w_.t_end_s:g} s (from {first:g} s, "
+                       f"shorter than {sc.agent.neighbour_timeout_s:g} s)")
+    status, thaw, restarted = ["alive"] * sc.swarm.n, [0.0] * sc.swarm.n, set()
+    for f_ in sorted(sc.faults.process, key=lambda f_: f_.t_s):
+        for i in range(sc.swarm.n):
+            if status[i] == "frozen" and thaw[i] < f_.t_s:
+                status[i] = "alive"
+        i = f_.agent
+        if f_.action == "restart":
+            if any(status[j] != "alive" for j in range(sc.swarm.n) if j != i):
+                out.append(f"restart: agent {i} at {f_.t_s:g} s while another agent is dead or frozen")
+            restarted.add(i)
+            status[i] = "alive"
+        elif f_.action in ("kill", "freeze"):
+            if restarted and i not in restarted:
+                out.append(f"restart: {f_.action} of agent {i} at {f_.t_s:g} s after a restart of another")
+            status[i] = "dead" if f_.action == "kill" else "frozen"
+            thaw[i] = f_.t_s + (f_.for_s or 0.0)
+    return out
+
+
 def draw_scenario(seed: int) -> dict:
     """The scenario of chaos seed ``seed`` as a mapping for ``parse_scenario`` (the run's own
     ``seed`` is the same number); every draw from the seed's chaos streams, within :data:`BOUNDS`."""
@@ -1168,7 +1242,8 @@ def regression_text(mapping: dict, invariant: str, *, seed: int, detail: str = "
         *(f"  {k}" for k in kept),
         f"failure: {detail[:300]}" if detail else "",
         "tests/test_regressions.py replays it on inproc; status fixed: the invariant must hold,",
-        "open: a known failure (expected to fail), planted: the shrinker's planted case",
+        "open: a known failure (expected to fail), bounded: outside a premise the generator respects",
+        "(chaos.outside_bounds; it must still fail), planted: the shrinker's planted case",
         f'invariant = "{invariant}"',
         f'status = "{status}"',
     ])
@@ -1304,7 +1379,8 @@ class ChaosResult:
 
 
 PARAM_COLUMNS = ("n", "duration_s", "domain_m", "unequal", "obstacles", "start_half_width_m", "partition_mode",
-                 "latency_s", "dropout", "burst_len", "range", "corrupt", "partitions", "kills", "freezes", "restarts")
+                 "latency_s", "dropout", "burst_len", "range", "corrupt", "partitions", "kills", "freezes", "restarts",
+                 "nav_drift", "current_mps", "current_field")
 
 
 def _row(result: dict) -> dict:
@@ -1350,6 +1426,54 @@ def format_tallies(tallies: dict[str, dict[str, int]]) -> str:
     lines = [f"{'invariant':<26}{'pass':>7}{'fail':>7}{'n/a':>7}"]
     lines += [f"{k:<26}{t[PASS]:>7}{t[FAIL]:>7}{t[NA]:>7}" for k, t in tallies.items()]
     return "\n".join(lines)
+
+
+REPORT_BEGIN, REPORT_END = "<!-- BEGIN CHAOS RESULTS -->", "<!-- END CHAOS RESULTS -->"
+
+
+def report_markdown(res: "ChaosResult", command: str) -> str:
+    """The run's tallies as markdown for docs/chaos.md (``auvswarm chaos --report FILE``): the
+    command, the seeds and engines, the invariants' pass / fail / n/a, the failing seeds, and how
+    close the runs came (violation ticks excused, the least distances)."""
+    rows = res.rows
+    engines = {e: sum(1 for r in rows if e in r["engines"].split("+")) for e in ("inproc", "lockstep", "realtime")}
+    lines = [f"`{command}` (generator version {GENERATOR_VERSION}): {len(rows)} seeds "
+             f"({', '.join(f'{e} {c}' for e, c in engines.items())}), {res.errors} failed to run; "
+             f"{sum(float(r['wall_s'] or 0.0) for r in rows) / 60.0:.0f} min of worker time.", "",
+             "| invariant | pass | fail | n/a |", "|---|---|---|---|"]
+    lines += [f"| `{k}` | {t[PASS]} | {t[FAIL]} | {t[NA]} |" for k, t in res.tallies.items()]
+    failing = [r for r in rows if r["failed"]]
+    lines += ["", f"Seeds that failed an invariant: {len(failing)}" + (":" if failing else ".")]
+    lines += [f"- seed {r['seed']}: {r['detail'][:200]}" for r in failing]
+
+    def num(r, k):
+        try:
+            return float(r[k])
+        except (TypeError, ValueError, KeyError):
+            return None
+
+    vio = [r for r in rows if (num(r, "violations") or 0.0) > 0]
+    sea = [r for r in rows if float(r.get("nav_drift") or 0.0) > 0.0 or r.get("current_field", "none") != "none"]
+    mad = [x for x in (num(r, "mad_m") for r in rows) if x is not None]
+    mod = [x for x in (num(r, "mod_signed_m") for r in rows) if x is not None]
+    lines += ["", f"Seeds with navigation error or a current: {len(sea)}. Seeds with violation ticks, each "
+              f"excused (a relaxed row or a position outside its navigation bound, `no_violation` n/a): {len(vio)}"
+              + (f"; the least AUV-AUV distance of any run {min(mad):.1f} m, the least obstacle clearance "
+                 f"{min(mod):.1f} m (d_safe 50 m)." if mad and mod else ".")]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(path: str | Path, text: str) -> None:
+    """Put ``text`` between REPORT_BEGIN and REPORT_END in ``path`` (appended if the markers are missing)."""
+    path = Path(path)
+    doc = path.read_text(encoding="utf-8") if path.exists() else ""
+    block = f"{REPORT_BEGIN}\n{text}{REPORT_END}"
+    if REPORT_BEGIN in doc and REPORT_END in doc:
+        a, b = doc.index(REPORT_BEGIN), doc.index(REPORT_END) + len(REPORT_END)
+        doc = doc[:a] + block + doc[b:]
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(doc, encoding="utf-8")
 
 
 def _write_csv(path: Path, rows: Sequence[dict]) -> None:

@@ -333,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where the shrunk failures go as regression files (default OUT/regressions; the "
                          "repository's: tests/regressions)")
     ch.add_argument("--keep-runs", action="store_true", help="keep the run directories of passing seeds too")
+    ch.add_argument("--report", default=None, metavar="FILE",
+                    help="write the tallies as markdown into FILE between its chaos-results markers "
+                         "(docs/chaos.md)")
     return p
 
 
@@ -435,6 +438,13 @@ def main(argv: list[str] | None = None) -> int:
             for s in res.shrinks:
                 print(f"regression: {s['path']} ({s['invariant']}, seed {s['seed']}, {s['runs']} runs)")
             print(f"written: {res.csv_path}")
+            if args.report:
+                from world.tools.chaos import report_markdown, write_report
+
+                flags = [f"--seeds {args.seeds}"] + ([f"--seed-base {args.seed_base}"] if args.seed_base != 1 else [])
+                flags += [f"--lockstep-rate {args.lockstep_rate:g}", f"--realtime-rate {args.realtime_rate:g}"]
+                write_report(args.report, report_markdown(res, "auvswarm chaos " + " ".join(flags)))
+                print(f"written: {args.report}")
             return 1 if res.failures else 0
         parser.print_help()
         return 0
