@@ -342,7 +342,8 @@ def test_a_bounded_chaos_run_has_no_failures_and_resumes(tmp_path, capsys):
     assert [int(r["seed"]) for r in rows] == list(range(1, 21))
     assert all(r[k] in (PASS, NA) for r in rows for k in C.INVARIANTS)
     assert all(r["no_exception"] == PASS and r["recording_agrees"] == PASS for r in rows)
-    assert set(rows[0]) >= {"n", "kills", "dropout", "wall_s", *C.INVARIANTS}
+    assert set(rows[0]) >= {"n", "kills", "dropout", "nav_drift", "current_field", "wall_s", *C.INVARIANTS}
+    assert any(float(r["nav_drift"]) > 0 for r in rows) and any(r["current_field"] != "none" for r in rows)
     assert "no_violation" in text and "20 seeds (20 ran, 0 reused" in text
     assert len(list((out / C.SCENARIOS_DIR).glob("*.toml"))) == 20
     assert not list((out / C.RUNS_DIR).glob("*"))  # passing seeds keep no run directory
