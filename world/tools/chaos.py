@@ -1460,6 +1460,15 @@ def report_markdown(res: "ChaosResult", command: str) -> str:
               f"excused (a relaxed row or a position outside its navigation bound, `no_violation` n/a): {len(vio)}"
               + (f"; the least AUV-AUV distance of any run {min(mad):.1f} m, the least obstacle clearance "
                  f"{min(mod):.1f} m (d_safe 50 m)." if mad and mod else ".")]
+    for r in rows:
+        if r["no_violation"] == NA and (num(r, "violations") or 0.0) > 0:
+            try:
+                detail = json.loads((res.out_dir / RESULTS_DIR / f"{_seed_name(int(r['seed']))}.json").read_text(
+                    encoding="utf-8"))["invariants"]["no_violation"]["detail"]
+            except (OSError, ValueError, KeyError):
+                detail = ""
+            lines.append(f"- seed {r['seed']} (N = {r['n']}, {r['kills']} kills, {r['freezes']} freezes, MAD "
+                         f"{num(r, 'mad_m') or float('nan'):.1f} m): {detail}")
     return "\n".join(lines) + "\n"
 
 
