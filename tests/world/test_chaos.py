@@ -364,6 +364,7 @@ def test_chaos_checks_its_arguments(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # 330 s on 2 cores
 @pytest.mark.skipif(not FULL, reason="300 seeds with lockstep and realtime samples: AUVSWARM_FULL=1")
 def test_a_full_chaos_run_has_no_failures(tmp_path):
     res = C.chaos(seeds=300, seed_base=1000, out_dir=tmp_path, lockstep_rate=0.05, realtime_rate=0.05,
