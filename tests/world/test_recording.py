@@ -80,6 +80,32 @@ def test_round_trip(tmp_path):
     assert read_summary(tmp_path) == run.summary
 
 
+def test_navigation_columns_and_a_version_1_recording(tmp_path):
+    """Version 2 stores each tick's navigation error and bound (NULL without navigation, NaN when
+    loaded); a version-1 recording (no such columns) still loads, its navigation all NaN."""
+    s = parse_scenario({"swarm": {"n": 3, "capability": [1, 2, 3]}})
+    P, V, U = fake_run(K=5)
+    err, bound = np.array([0.5, 1.5, 2.5]), np.array([1.0, 1.0, 3.0])
+    for name, nav in (("nav", (err, bound)), ("plain", (None, None))):
+        with Recorder(tmp_path / name, scenario_to_dict(s), 3) as rec:
+            for k in range(5):
+                rec.record_tick(k, k * 0.1, P[k], V[k], U[k], nav_error=nav[0], nav_bound=nav[1])
+    run = load_run(tmp_path / "nav")
+    assert run.meta["version"] == "2"
+    np.testing.assert_array_equal(run.nav_error, np.tile(err, (5, 1)))
+    np.testing.assert_array_equal(run.nav_bound, np.tile(bound, (5, 1)))
+    assert np.isnan(load_run(tmp_path / "plain").nav_error).all()
+    con = sqlite3.connect(tmp_path / "nav" / RECORDING_FILE)  # what version 1 wrote
+    with con:
+        con.execute("ALTER TABLE agents DROP COLUMN nav_error_m")
+        con.execute("ALTER TABLE agents DROP COLUMN nav_bound_m")
+        con.execute("UPDATE meta SET value = '1' WHERE key = 'version'")
+    con.close()
+    old = load_run(tmp_path / "nav")
+    np.testing.assert_array_equal(old.p, P)
+    assert np.isnan(old.nav_error).all() and np.isnan(old.nav_bound).all()
+
+
 def test_refuses_to_overwrite(tmp_path):
     Recorder(tmp_path, {}, 1).close()
     with pytest.raises(RecordingError, match=r"^run_dir: expected a directory without a recording"):
