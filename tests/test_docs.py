@@ -337,3 +337,26 @@ def test_readme_keeps_the_ci_test_command():
     assert "python3 -m pytest -q" in ci
     assert "python3 -m pytest -q" in README.read_text(encoding="utf-8")
     assert "python3 -m pip install -e '.[test]'" in README.read_text(encoding="utf-8")
+
+
+@pytest.mark.parametrize("section", ["current", "navigation"])
+def test_every_sea_key_is_documented_in_sea_md(section):
+    """docs/sea.md's key tables name every field of [current] and [navigation] with its default."""
+    import dataclasses
+
+    from bus.declare import num
+    from faults.current import CurrentParams
+    from faults.navigation import NavigationParams
+
+    def spelt(v):  # as the page spells a default
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return f'"{v}"'
+        if isinstance(v, tuple):
+            return "[" + ", ".join(num(x) for x in v) + "]"
+        return num(v)
+
+    text = (ROOT / "docs" / "sea.md").read_text(encoding="utf-8")
+    for f in dataclasses.fields({"current": CurrentParams, "navigation": NavigationParams}[section]):
+        assert f"| `{f.name}` | `{spelt(f.default)}` |" in text, f"{section}.{f.name}"

@@ -204,25 +204,3 @@ def test_constructor_and_argument_checks():
         cur.velocity_at(np.zeros(3))
     with pytest.raises(FieldError, match=r"^bounds_m: expected x_min < x_max and y_min < y_max"):
         cur.speed_bound((0.0, 0.0, -1.0, 5.0))
-
-
-def test_every_key_is_documented_in_sea_md():
-    """docs/sea.md's key table names every field with its default."""
-    import dataclasses
-    from pathlib import Path
-
-    from bus.declare import num
-
-    def spelt(v):  # as the page spells a default
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return f'"{v}"'
-        if isinstance(v, tuple):
-            return "[" + ", ".join(num(x) for x in v) + "]"
-        return num(v)
-
-    text = (Path(__file__).resolve().parents[2] / "docs" / "sea.md").read_text()
-    for f in dataclasses.fields(CurrentParams):
-        value = spelt(f.default)
-        assert f"| `{f.name}` | `{value}` |" in text, f.name

@@ -236,25 +236,3 @@ def test_argument_checks():
         nav.step(0.1, np.zeros((3, 2)), np.zeros((3, 2)))
     with pytest.raises(ValueError, match=r"^v_true: expected finite values, found nan$"):
         nav.step(0.2, np.zeros((3, 2)), np.full((3, 2), np.nan))
-
-
-def test_every_key_is_documented_in_sea_md():
-    """docs/sea.md's key table names every field with its default."""
-    import dataclasses
-    from pathlib import Path
-
-    from bus.declare import num
-
-    def spelt(v):  # as the page spells a default
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return f'"{v}"'
-        if isinstance(v, tuple):
-            return "[" + ", ".join(num(x) for x in v) + "]"
-        return num(v)
-
-    text = (Path(__file__).resolve().parents[2] / "docs" / "sea.md").read_text()
-    for f in dataclasses.fields(NavigationParams):
-        value = spelt(f.default)
-        assert f"| `{f.name}` | `{value}` |" in text, f.name
