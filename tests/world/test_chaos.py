@@ -347,10 +347,18 @@ def test_a_bounded_chaos_run_has_no_failures_and_resumes(tmp_path, capsys):
     assert "no_violation" in text and "20 seeds (20 ran, 0 reused" in text
     assert len(list((out / C.SCENARIOS_DIR).glob("*.toml"))) == 20
     assert not list((out / C.RUNS_DIR).glob("*"))  # passing seeds keep no run directory
+    doc = tmp_path / "doc.md"
+    doc.write_text(f"# Chaos\n\n{C.REPORT_BEGIN}\nold\n{C.REPORT_END}\n\nafter\n", encoding="utf-8")
     code = cli_main(["chaos", "--seeds", "20", "--jobs", "1", "--out", str(out), "--lockstep-rate", "0",
-                     "--realtime-rate", "0"])
+                     "--realtime-rate", "0", "--report", str(doc)])
     assert code == 0 and "20 seeds (0 ran, 20 reused" in capsys.readouterr().out
     assert _read(out / C.CSV_FILE) == rows
+    # the report replaces what stood between the markers, from the same rows
+    text = doc.read_text(encoding="utf-8")
+    assert text.startswith("# Chaos\n") and text.endswith("after\n") and "\nold\n" not in text
+    assert "`auvswarm chaos --seeds 20 --lockstep-rate 0 --realtime-rate 0`" in text
+    passed = sum(r["no_violation"] == PASS for r in rows)
+    assert f"| `no_violation` | {passed} | 0 | {20 - passed} |" in text and "failed an invariant: 0." in text
 
 
 def test_chaos_checks_its_arguments(tmp_path):
@@ -361,6 +369,9 @@ def test_chaos_checks_its_arguments(tmp_path):
     with pytest.raises(SystemExit) as exc:
         cli_main(["chaos", "--seeds", "1", "--out", str(tmp_path), "--realtime-rate", "1.5"])
     assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:  # refused before any seed runs
+        cli_main(["chaos", "--seeds", "1", "--out", str(tmp_path / "c"), "--report", str(tmp_path / "no" / "f.md")])
+    assert exc.value.code == 2 and not (tmp_path / "c").exists()
 
 
 @pytest.mark.slow

@@ -275,22 +275,13 @@ def blind_time_s(ch: dict, dt_s: float = 0.1, p_blind: float = BLIND_P) -> float
     return delay + steps * dt_s
 
 
-def _largest(v, lo_hi: tuple[float, float]) -> float:
-    """The largest value a per-agent key can take: a number, a list, or a form's largest number."""
+def _values(v) -> list[float]:
+    """Every value a per-agent key names: a number, a list, or a form's numbers."""
     if isinstance(v, dict):
-        return max(float(x) for x in next(iter(v.values())))
+        return [float(x) for x in next(iter(v.values()))]
     if isinstance(v, list):
-        return max(float(x) for x in v)
-    return float(v)
-
-
-def _smallest(v) -> float:
-    """The smallest value a per-agent key can take: a number, a list, or a form's smallest number."""
-    if isinstance(v, dict):
-        return min(float(x) for x in next(iter(v.values())))
-    if isinstance(v, list):
-        return min(float(x) for x in v)
-    return float(v)
+        return [float(x) for x in v]
+    return [float(v)]
 
 
 def _navigation(g, w: float, h: float) -> tuple[dict | None, float]:
@@ -314,8 +305,7 @@ def _navigation(g, w: float, h: float) -> tuple[dict | None, float]:
     if u < 0.5:
         nav["confidence"] = conf
     confidence = nav.get("confidence", NavigationParams().confidence)
-    # the 2-D Gaussian's radius at that confidence (each axis sigma): sigma sqrt(-2 ln(1 - c))
-    e0 = nav.get("initial_sigma_m", 0.0) * math.sqrt(-2.0 * math.log1p(-confidence))
+    e0 = _initial_bound_m(nav.get("initial_sigma_m", 0.0), confidence)
     return nav, e0
 
 
@@ -351,8 +341,7 @@ def _current(g, w: float, h: float, v_min: float) -> tuple[dict | None, float]:
 def _closing_m(swarm: dict, t_s: float) -> float:
     """What two vehicles of ``swarm`` can close from rest in ``t_s``: each accelerating at most its
     u_max up to its v_max, min(u T^2, 2 v T) with the largest u_max and v_max."""
-    u = _largest(swarm["u_max_mps2"], PER_AGENT_RANGES["u_max_mps2"])
-    v = _largest(swarm["v_max_mps"], PER_AGENT_RANGES["v_max_mps"])
+    u, v = max(_values(swarm["u_max_mps2"])), max(_values(swarm["v_max_mps"]))
     return min(u * t_s * t_s, 2.0 * v * t_s)
 
 
@@ -370,12 +359,12 @@ def _field_peak_mps(sc) -> float:
     return Current(calm, np.random.default_rng(0), sc.dt_s).speed_bound(sc.domain.bounds_m)
 
 
-def _initial_bound_m(nav) -> float:
-    """Each vehicle's navigation error bound at t = 0: the 2-D Gaussian's radius at the confidence,
-    initial_sigma_m sqrt(-2 ln(1 - confidence))."""
-    if nav.model == "none":
-        return 0.0
-    return nav.initial_sigma_m * math.sqrt(-2.0 * math.log1p(-nav.confidence))
+def _initial_bound_m(sigma_m: float, confidence: float) -> float:
+    """A vehicle's navigation error bound at t = 0 (docs/sea.md): the confidence radius of an
+    isotropic initial error of ``sigma_m`` per axis, sigma sqrt(chi2_2(confidence))."""
+    from faults.navigation import chi2_2_quantile
+
+    return sigma_m * math.sqrt(chi2_2_quantile(confidence))
 
 
 def outside_bounds(sc) -> list[str]:
@@ -402,8 +391,10 @@ def outside_bounds(sc) -> list[str]:
         d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
         d[np.diag_indices(sc.swarm.n)] = np.inf
         swarm = {"u_max_mps2": sc.per_agent("u_max_mps2").tolist(), "v_max_mps": sc.per_agent("v_max_mps").tolist()}
-        need = (sc.safety.d_safe_m + sc.safety.margin_m + 2.0 * _initial_bound_m(sc.navigation)
-                + _closing_m(swarm, blind) + 2.0 * _field_peak_mps(sc) * blind)
+        nav = sc.navigation
+        e0 = _initial_bound_m(nav.initial_sigma_m, nav.confidence) if nav.model != "none" else 0.0
+        need = (sc.safety.d_safe_m + sc.safety.margin_m + 2.0 * e0 + _closing_m(swarm, blind)
+                + 2.0 * _field_peak_mps(sc) * blind)
         if d.min() < need:
             out.append(f"start separation: {d.min():.1f} m < {need:.1f} m (blind time {blind:.2f} s)")
     first = max(PARTITION_START_S, blind)
@@ -483,7 +474,7 @@ def draw_scenario(seed: int) -> dict:
         ch["range_model"], ch["range_m"] = model, rng_m
 
     nav, e0 = _navigation(r["navigation"], w, h)
-    cur, field_peak = _current(r["current"], w, h, _smallest(swarm["v_max_mps"]))
+    cur, field_peak = _current(r["current"], w, h, min(_values(swarm["v_max_mps"])))
     for key, section in (("navigation", nav), ("current", cur)):
         if section is not None:
             mapping[key] = section

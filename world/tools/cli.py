@@ -426,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "chaos":
             from world.tools.chaos import chaos, format_tallies
 
+            if args.report and not Path(args.report).resolve().parent.is_dir():  # before hours of seeds
+                parser.error(f"--report: expected a file in an existing directory, found {args.report}")
+
             res = chaos(seeds=args.seeds, seed_base=args.seed_base, jobs=args.jobs, dask=args.dask, out_dir=args.out,
                         lockstep_rate=args.lockstep_rate, realtime_rate=args.realtime_rate,
                         shrink_max=args.shrink_max, shrink_budget=args.shrink_budget,
